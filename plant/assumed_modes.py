@@ -65,6 +65,9 @@ __all__ = [
     "cantilever_roots",
     "exact_free_hub_frequencies",
     "free_hub_frequencies",
+    "gauge_output",
+    "gauge_row",
+    "gauge_weights",
     "hub_clamped_frequencies",
     "linearise_assumed_modes",
     "measure_outputs",
@@ -533,6 +536,74 @@ def measure_outputs(n_modes: int) -> ca.Function:
     return ca.Function(f"flexlink_am{n}_measure", [x, p], [y], ["x", "p"], ["y"])
 
 
+def _check_gauge_position(position: Any) -> float:
+    if isinstance(position, bool) or not isinstance(position, int | float | np.floating):
+        raise ConfigError(
+            f"gauge_position: expected a number x/L in [0, 0.9], got {position!r} "
+            f"({type(position).__name__})"
+        )
+    position = float(position)
+    # The curvature of mode 1 vanishes at the free end, so a gauge there cannot be
+    # calibrated; beyond 0.9 L the calibration factor exceeds 300 and noise would dominate.
+    if not (math.isfinite(position) and 0.0 <= position <= 0.9):
+        raise ConfigError(
+            f"gauge_position: must lie on the link between the clamp (0) and 0.9 L, as a "
+            f"fraction x/L, got {position!r}"
+        )
+    return position
+
+
+def gauge_weights(n_modes: int, position: float = 0.0) -> np.ndarray:
+    """What a strain gauge calibrated on mode 1 reads of each mode, per unit tip angle.
+
+    A foil gauge at x_g = position * L measures the surface strain, proportional to the
+    curvature w''(x_g) = sum_i Phi_i''(xi_g) eta_i / L^2. Quanser calibrates its gain so
+    that it reads the tip deflection of the first mode (1 V per inch, Appendix A), i.e. the
+    reading, converted to an angle, is
+
+        alpha_gauge = sum_i [Phi_i''(xi_g) / Phi_1''(xi_g)] Phi_1(1) eta_i / L,
+
+    while the tip angle is alpha = sum_i Phi_i(1) eta_i / L. The weight of mode i relative to
+    its tip contribution is g_i = Phi_i''(xi_g) Phi_1(1) / (Phi_1''(xi_g) Phi_i(1)); at the
+    clamp Phi_i''(0) = 2 (beta_i L)^2 and Phi_i(1) = 2 (-1)^(i+1), so g = (1, -6.27, 17.55,
+    -34.4, ...): the gauge sees the higher modes far more strongly than the tip angle does.
+
+    Returns
+    -------
+    ndarray, (n_modes,)
+        g_i [-]; g_1 = 1.
+    """
+    n = _check_n_modes(n_modes)
+    xi = _check_gauge_position(position)
+    tip = modal_integrals(n).tip
+    curv = np.array([float(mode_shape(i, xi, 2)) for i in range(1, n + 1)])
+    return curv * tip[0] / (curv[0] * tip)
+
+
+@cache
+def _gauge_output(n_modes: int, position: float) -> ca.Function:
+    n = n_modes
+    x, q, q_dot = _state_symbols(n)
+    p, ns = symbolic_am_params()
+    row = ca.DM(gauge_weights(n, position) * modal_integrals(n).tip)
+    alpha_g = ca.dot(row, q[:n]) / ns.L_link
+    return ca.Function(f"flexlink_am{n}_gauge", [x, p], [alpha_g], ["x", "p"], ["alpha_gauge"])
+
+
+def gauge_output(n_modes: int, position: float = 0.0) -> ca.Function:
+    """``f(x[2N+2], p[14]) -> alpha_gauge``: the tip angle as the calibrated strain gauge
+    reads it [rad] (see :func:`gauge_weights`; equal to alpha for N = 1).
+
+    Parameters
+    ----------
+    n_modes : int
+        N, 1..:data:`MAX_MODES`.
+    position : float
+        Gauge position x/L, 0 (at the clamp, default) to 0.9.
+    """
+    return _gauge_output(_check_n_modes(n_modes), _check_gauge_position(position))
+
+
 # --- numeric helpers (all derived from the symbolic functions above) ----------------------
 
 
@@ -563,6 +634,15 @@ def linearise_assumed_modes(am: AssumedModesParams) -> tuple[np.ndarray, np.ndar
     )
     A, B, Cy = jac(np.zeros(2 * n + 2), 0.0)
     return np.array(A, dtype=float), np.array(B, dtype=float), np.array(Cy, dtype=float)
+
+
+def gauge_row(am: AssumedModesParams, position: float = 0.0) -> np.ndarray:
+    """Row c, (2N+2,), with alpha_gauge = c . x for the state x (:func:`gauge_output`)."""
+    n = am.n_modes
+    x = ca.SX.sym("x", 2 * n + 2)
+    f = gauge_output(n, position)
+    row = ca.Function("gauge_row", [x], [ca.jacobian(f(x, am.to_vector()), x)])
+    return np.array(row(np.zeros(2 * n + 2)), dtype=float).ravel()
 
 
 def hub_clamped_frequencies(am: AssumedModesParams) -> np.ndarray:

@@ -36,7 +36,12 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from plant.assumed_modes import AssumedModesParams, linearise_assumed_modes
+from plant.assumed_modes import (
+    AssumedModesParams,
+    _check_gauge_position,
+    gauge_row,
+    linearise_assumed_modes,
+)
 from plant.design_model import linearise
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
@@ -88,6 +93,10 @@ class HifiSpec:
         Cut-off wc of the derivative filter [rad/s] (default 2 pi 50).
     filter_damping : float
         Damping zeta of the derivative filter [-] (default 0.9).
+    gauge_position : float or None
+        Where the strain gauge sits, x/L (default 0: at the clamp, as on the FLEXGAGE). It
+        reads root strain calibrated on mode 1 (:func:`plant.assumed_modes.gauge_weights`);
+        ``None`` idealises it to read the true tip deflection angle.
     coulomb_Nm : float
         Coulomb friction torque at the hub (output side) [N m], >= 0 (default 0).
     coulomb_smoothing : float
@@ -109,6 +118,7 @@ class HifiSpec:
     velocity: str = "filter"
     filter_cutoff: float = 2.0 * math.pi * 50.0
     filter_damping: float = 0.9
+    gauge_position: float | None = 0.0
     coulomb_Nm: float = 0.0
     coulomb_smoothing: float = 0.01
     motor_inductance_H: float = 0.0
@@ -135,6 +145,8 @@ class HifiSpec:
             object.__setattr__(self, name, _number(name, getattr(self, name), lo=0, strict=strict))
         if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
             raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
+        if self.gauge_position is not None:
+            object.__setattr__(self, "gauge_position", _check_gauge_position(self.gauge_position))
         # Validate the filter against the rate now rather than at the first sample.
         DerivativeFilter(1.0 / self.rate_hz, self.filter_cutoff, self.filter_damping)
         # n_modes and stiffness_match are checked by AssumedModesParams.
@@ -187,6 +199,9 @@ class HifiPlant:
         Armature resistance [Ohm] and K_m K_g [V s / rad] (used only with inductance).
     L_link : float, optional
         Link length [m] (what the strain gauge's D = L alpha uses); Table 1 when omitted.
+    gauge : ndarray, (n,), optional
+        Row mapping the state to the angle the strain gauge reads [rad]
+        (:func:`plant.assumed_modes.gauge_row`); default the true alpha, ``Cy[0]``.
     """
 
     def __init__(
@@ -202,6 +217,7 @@ class HifiPlant:
         R_m: float = 1.0,
         K_emf: float = 0.0,
         L_link: float | None = None,
+        gauge: np.ndarray | None = None,
     ) -> None:
         A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float).reshape(-1)
@@ -212,6 +228,9 @@ class HifiPlant:
                 f"plant matrices: expected A (n, n), B (n,), Cy (4, n), got {A.shape}, "
                 f"{B.shape}, {Cy.shape}"
             )
+        Cg = Cy[0].copy() if gauge is None else np.asarray(gauge, dtype=float).reshape(-1)
+        if Cg.shape != (n,):
+            raise ConfigError(f"gauge: expected a row of {n} numbers, got shape {Cg.shape}")
         self.coulomb_Nm = _number("coulomb_Nm", coulomb_Nm, lo=0)
         self.coulomb_smoothing = _number("coulomb_smoothing", coulomb_smoothing, lo=0, strict=True)
         self.motor_inductance_H = _number("motor_inductance_H", motor_inductance_H, lo=0)
@@ -233,7 +252,9 @@ class HifiPlant:
             B = np.append(np.zeros(n), 1.0 / L_m)
             B_torque = np.append(B_torque, 0.0)
             Cy = np.hstack([Cy, np.zeros((4, 1))])
+            Cg = np.append(Cg, 0.0)
         self.A, self.B, self.Cy, self.B_torque = A, B, Cy, B_torque
+        self.Cg = Cg
         self._theta_dot_row = Cy[3]
         self._zoh_cache: OrderedDict[float, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._binary: list[tuple[np.ndarray, np.ndarray]] = []
@@ -258,11 +279,14 @@ class HifiPlant:
         coulomb_Nm: float = 0.0,
         coulomb_smoothing: float = 0.01,
         motor_inductance_H: float = 0.0,
+        gauge_position: float | None = 0.0,
     ) -> HifiPlant:
-        """The assumed-modes plant (2N + 2 states, + the current with inductance)."""
+        """The assumed-modes plant (2N + 2 states, + the current with inductance), its strain
+        gauge at ``gauge_position`` x/L (``None``: reading the true tip deflection)."""
         if not isinstance(am, AssumedModesParams):
             raise ConfigError(f"am: expected AssumedModesParams, got {type(am).__name__}")
         A, B, Cy = linearise_assumed_modes(am)
+        gauge = None if gauge_position is None else gauge_row(am, gauge_position)
         d = am.design
         return cls(
             A,
@@ -275,6 +299,7 @@ class HifiPlant:
             R_m=d.R_m,
             K_emf=d.K_m * d.K_g,
             L_link=d.L_link,
+            gauge=gauge,
         )
 
     @classmethod
@@ -285,6 +310,7 @@ class HifiPlant:
             coulomb_Nm=spec.coulomb_Nm,
             coulomb_smoothing=spec.coulomb_smoothing,
             motor_inductance_H=spec.motor_inductance_H,
+            gauge_position=spec.gauge_position,
         )
 
     @classmethod
@@ -319,8 +345,13 @@ class HifiPlant:
         self.t = 0.0
 
     def outputs(self, x: np.ndarray | None = None) -> np.ndarray:
-        """[alpha, theta, alpha_dot, theta_dot] of the current state (or of ``x``)."""
+        """True [alpha, theta, alpha_dot, theta_dot] of the current state (or of ``x``)."""
         return self.Cy @ (self.x if x is None else x)
+
+    def gauge_alpha(self, x: np.ndarray | None = None) -> float:
+        """The tip angle as the calibrated strain gauge reads it [rad] (before the sensor's
+        own gain error, offset, noise and ADC)."""
+        return float(self.Cg @ (self.x if x is None else x))
 
     def friction_torque(self, x: np.ndarray) -> float:
         """Coulomb torque at the hub, -F_c tanh(theta_dot / v_s) [N m]."""
@@ -583,6 +614,7 @@ def simulate_high_fidelity(
             coulomb_Nm=spec.coulomb_Nm,
             coulomb_smoothing=spec.coulomb_smoothing,
             motor_inductance_H=spec.motor_inductance_H,
+            gauge_position=spec.gauge_position,
         )
     elif not isinstance(plant, HifiPlant):
         raise ConfigError(
@@ -612,7 +644,7 @@ def simulate_high_fidelity(
     for k in range(n + 1):
         y = plant.outputs()
         x_true[k] = y
-        r: SensorReading = sensors.read(y[0], y[1])
+        r: SensorReading = sensors.read(plant.gauge_alpha(), y[1])
         thd, ald = ctrl.velocities(r.theta, r.alpha)
         if exact:
             thd, ald = float(y[3]), float(y[2])

@@ -245,6 +245,7 @@ class SimulatedRig(_RigBase):
             coulomb_Nm=self.spec.coulomb_Nm,
             coulomb_smoothing=self.spec.coulomb_smoothing,
             motor_inductance_H=self.spec.motor_inductance_H,
+            gauge_position=self.spec.gauge_position,
         )
         self.sensors = Sensors(self.spec.sensors, self.gauge_length, seed=self.spec.seed)
         self._clock = WallClock()
@@ -286,7 +287,8 @@ class SimulatedRig(_RigBase):
         t = self.now()
         self._advance_to(t)
         y = self.plant.outputs()
-        r = self.sensors.read(float(y[0]), float(y[1]))
+        # The gauge reads root strain (calibrated on mode 1), not the tip angle.
+        r = self.sensors.read(self.plant.gauge_alpha(), float(y[1]))
         self.truth.append((t, float(y[0]), float(y[1])))
         return Measurement(
             t=t,

@@ -309,22 +309,34 @@ class DerivativeFilter:
         a0 = c * c + 2.0 * z * w * c + w * w
         self.b = np.array([w * w * c, 0.0, -w * w * c]) / a0
         self.a = np.array([1.0, 2.0 * (w * w - c * c) / a0, (c * c - 2.0 * z * w * c + w * w) / a0])
-        self._s1 = 0.0
-        self._s2 = 0.0
+        self.A, self.B, self.C, self.D = self.state_space()
+        self._s = np.zeros(2)
+
+    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(A, B, C, D) of the transposed direct form II: s+ = A s + B u, y = C s + D u.
+
+        With y = b0 u + s1, s1+ = b1 u - a1 y + s2, s2+ = b2 u - a2 y:
+        A = [[-a1, 1], [-a2, 0]], B = [b1 - a1 b0, b2 - a2 b0], C = [1, 0], D = b0.
+        :meth:`step` uses exactly these matrices, and so does every closed-loop model of the
+        sampled law (one implementation of the filter).
+        """
+        b, a = self.b, self.a
+        A = np.array([[-a[1], 1.0], [-a[2], 0.0]])
+        B = np.array([b[1] - a[1] * b[0], b[2] - a[2] * b[0]])
+        return A, B, np.array([1.0, 0.0]), float(b[0])
 
     def reset(self, u0: float = 0.0) -> None:
         """Put the filter at rest with a constant input ``u0`` (output 0)."""
-        b = self.b
-        # Steady state of the transposed form for constant u0 and y = 0.
-        self._s2 = b[2] * u0
-        self._s1 = b[1] * u0 + self._s2
+        # Steady state s = A s + B u0: s = (I - A)^-1 B u0 (then y = C s + D u0 = 0, since
+        # the filter has no DC gain).
+        self._s = np.linalg.solve(np.eye(2) - self.A, self.B * float(u0))
 
     def step(self, u: float) -> float:
         """Feed one sample ``u``; return the velocity estimate [unit of u per second]."""
-        b, a = self.b, self.a
-        y = b[0] * u + self._s1
-        self._s1 = b[1] * u - a[1] * y + self._s2
-        self._s2 = b[2] * u - a[2] * y
+        u = float(u)
+        s = self._s
+        y = self.C @ s + self.D * u
+        self._s = self.A @ s + self.B * u
         return float(y)
 
     def frequency_response(self, omega: np.ndarray) -> np.ndarray:

@@ -19,7 +19,15 @@ from scipy.stats import qmc
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
 
-__all__ = ["DEFAULT_BOX_SPEC", "SAMPLERS", "Interval", "UncertaintyBox"]
+__all__ = [
+    "DEFAULT_BOX_SPEC",
+    "LOOP_NOMINAL",
+    "LOOP_PARAM_NAMES",
+    "SAMPLERS",
+    "Interval",
+    "Scenario",
+    "UncertaintyBox",
+]
 
 SAMPLERS: tuple[str, ...] = ("sobol", "lhs")
 
@@ -35,8 +43,43 @@ DEFAULT_BOX_SPEC: dict[str, dict[str, Any]] = {
     "eta_g": {"rel": 0.10},
     "K_t": {"rel": 0.10, "tie": ["K_m"]},  # K_t = K_m in SI for a DC motor
     "R_m": {"rel": 0.10},
+    # What decides spillover on the rig: the damping of the link's modes (a steel ruler:
+    # roughly 0.5-2 %) and the strain gauge's calibration (its gain potentiometer).
+    "modal_damping": {"min": 0.005, "max": 0.02},
+    "gauge_gain": {"rel": 0.05},
 }
-"""The default box of the robust-tuning issue, widened where needed to cover Quanser's values."""
+"""The default box: the robust-tuning issue's, widened where needed to cover Quanser's values,
+with the modal damping and the gauge calibration of the sampled-loop issue."""
+
+LOOP_PARAM_NAMES: tuple[str, ...] = ("modal_damping", "gauge_gain")
+"""Uncertain quantities of the loop that runs that are not design-model parameters:
+``modal_damping`` [-], the damping ratio of every link mode (0 to 0.2), and ``gauge_gain``
+[-], the strain gauge's actual sensitivity over the one its conversion assumes (> 0)."""
+
+LOOP_NOMINAL: dict[str, float] = {"modal_damping": 0.01, "gauge_gain": 1.0}
+"""Their nominal values (1 % modal damping, a correctly calibrated gauge)."""
+
+_LOOP_RANGES: dict[str, tuple[float, float]] = {"modal_damping": (0.0, 0.2)}
+_KNOWN: tuple[str, ...] = (*PARAM_NAMES, *LOOP_PARAM_NAMES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """One sampled plant of the loop that runs.
+
+    Attributes
+    ----------
+    params : FlexibleLinkParams
+        Motor, gearbox, hub and link parameters (SI).
+    modal_damping : float
+        Damping ratio of every link mode [-] (default 0.01).
+    gauge_gain : float
+        Actual gauge sensitivity over the calibrated one [-] (default 1).
+    """
+
+    params: FlexibleLinkParams
+    modal_damping: float = LOOP_NOMINAL["modal_damping"]
+    gauge_gain: float = LOOP_NOMINAL["gauge_gain"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -80,18 +123,28 @@ class UncertaintyBox:
         seen: set[str] = set()
         for iv in self.intervals:
             for name in (iv.name, *iv.tied):
-                if name not in PARAM_NAMES:
+                if name not in _KNOWN:
                     raise ConfigError(
-                        f"uncertainty.{name}: unknown parameter; known: {', '.join(PARAM_NAMES)}"
+                        f"uncertainty.{name}: unknown parameter; known: {', '.join(_KNOWN)}"
                     )
                 if name in seen:
                     raise ConfigError(f"uncertainty.{name}: appears more than once")
                 seen.add(name)
-            if not (math.isfinite(iv.lo) and math.isfinite(iv.hi) and 0 < iv.lo < iv.hi):
+            if iv.name in LOOP_PARAM_NAMES and iv.tied:
+                raise ConfigError(f"uncertainty.{iv.name}.tie: a loop quantity cannot be tied")
+            lo_ok = 0 <= iv.lo if iv.name == "modal_damping" else 0 < iv.lo
+            if not (math.isfinite(iv.lo) and math.isfinite(iv.hi) and lo_ok and iv.lo < iv.hi):
+                rule = "0 <= min < max" if iv.name == "modal_damping" else "0 < min < max"
                 raise ConfigError(
-                    f"uncertainty.{iv.name}: bounds must satisfy 0 < min < max, "
-                    f"got [{iv.lo!r}, {iv.hi!r}]"
+                    f"uncertainty.{iv.name}: bounds must satisfy {rule}, got [{iv.lo!r}, {iv.hi!r}]"
                 )
+            if iv.name in _LOOP_RANGES:
+                lo_r, hi_r = _LOOP_RANGES[iv.name]
+                if iv.lo < lo_r or iv.hi > hi_r:
+                    raise ConfigError(
+                        f"uncertainty.{iv.name}: the range must lie within [{lo_r:g}, {hi_r:g}], "
+                        f"got [{iv.lo!r}, {iv.hi!r}]"
+                    )
             for name in (iv.name, *iv.tied):
                 if name in ("eta_m", "eta_g") and iv.hi > 1.0:
                     raise ConfigError(
@@ -111,8 +164,8 @@ class UncertaintyBox:
         intervals = []
         for name, item in spec.items():
             where = f"uncertainty.{name}"
-            if name not in PARAM_NAMES:
-                raise ConfigError(f"{where}: unknown parameter; known: {', '.join(PARAM_NAMES)}")
+            if name not in _KNOWN:
+                raise ConfigError(f"{where}: unknown parameter; known: {', '.join(_KNOWN)}")
             if not isinstance(item, Mapping):
                 raise ConfigError(f"{where}: expected a table {{rel = r}} or {{min = a, max = b}}")
             extra = sorted(set(item) - {"rel", "min", "max", "tie"})
@@ -121,7 +174,7 @@ class UncertaintyBox:
                     f"{where}: unknown key(s) {', '.join(extra)}; "
                     "use rel, or min and max, and optionally tie"
                 )
-            nom = getattr(nominal, name)
+            nom = LOOP_NOMINAL[name] if name in LOOP_NOMINAL else getattr(nominal, name)
             if "rel" in item:
                 if "min" in item or "max" in item:
                     raise ConfigError(f"{where}: give either rel or min/max, not both")
@@ -154,18 +207,34 @@ class UncertaintyBox:
         """Number of independent uncertain directions."""
         return len(self.intervals)
 
-    def at_unit(self, u: np.ndarray) -> list[FlexibleLinkParams]:
-        """Parameters at points ``u`` of the unit cube, shape (n, dimension)."""
+    def scenarios_at_unit(self, u: np.ndarray) -> list[Scenario]:
+        """Scenarios (parameters, modal damping, gauge gain) at points ``u`` of the unit
+        cube, shape (n, dimension)."""
         u = np.atleast_2d(np.asarray(u, dtype=float))
         out = []
         for row in u:
             changes: dict[str, float] = {}
+            loop = dict(LOOP_NOMINAL)
             for iv, ui in zip(self.intervals, row, strict=True):
                 value = iv.lo + float(ui) * (iv.hi - iv.lo)
+                if iv.name in LOOP_PARAM_NAMES:
+                    loop[iv.name] = value
+                    continue
                 for name in (iv.name, *iv.tied):
                     changes[name] = value
-            out.append(dataclasses.replace(self.nominal, **changes))
+            out.append(Scenario(params=dataclasses.replace(self.nominal, **changes), **loop))
         return out
+
+    def at_unit(self, u: np.ndarray) -> list[FlexibleLinkParams]:
+        """Design parameters at points ``u`` of the unit cube, shape (n, dimension) (the
+        loop quantities of the same points are in :meth:`scenarios_at_unit`)."""
+        return [s.params for s in self.scenarios_at_unit(u)]
+
+    def sample_scenarios(
+        self, n: int, *, seed: int = 0, method: str = "sobol", corners: bool = False
+    ) -> list[Scenario]:
+        """:meth:`sample` with the loop quantities: the same points as whole scenarios."""
+        return self.scenarios_at_unit(self._points(n, seed=seed, method=method, corners=corners))
 
     def sample(
         self, n: int, *, seed: int = 0, method: str = "sobol", corners: bool = False
@@ -177,6 +246,9 @@ class UncertaintyBox:
         ConfigError
             If ``n`` < 1 (and no corners) or ``method`` is unknown.
         """
+        return self.at_unit(self._points(n, seed=seed, method=method, corners=corners))
+
+    def _points(self, n: int, *, seed: int, method: str, corners: bool) -> np.ndarray:
         if isinstance(n, bool) or not isinstance(n, int) or n < 0 or (n == 0 and not corners):
             raise ConfigError(f"scenarios: expected a whole number >= 1, got {n!r}")
         if method not in SAMPLERS:
@@ -192,7 +264,7 @@ class UncertaintyBox:
                 pts = qmc.LatinHypercube(self.dimension, seed=seed).random(n)
         if corners:
             pts = np.vstack([pts, self.corner_points()])
-        return self.at_unit(pts)
+        return pts
 
     def corner_points(self) -> np.ndarray:
         """The 2^dimension corners of the unit cube, shape (2^d, d)."""
@@ -201,6 +273,10 @@ class UncertaintyBox:
     def vertices(self) -> list[FlexibleLinkParams]:
         """The box's 2^dimension vertices as parameter sets."""
         return self.at_unit(self.corner_points())
+
+    def vertex_scenarios(self) -> list[Scenario]:
+        """The box's 2^dimension vertices as scenarios (with the loop quantities)."""
+        return self.scenarios_at_unit(self.corner_points())
 
     def to_spec(self) -> dict[str, dict[str, Any]]:
         """Absolute form of the box, for reports and provenance."""

@@ -168,8 +168,31 @@ def test_simulated_rig_readings_follow_appendix_a_and_the_encoder():
     _, alpha_true, theta_true = rig.truth[-1]
     assert abs(m.theta - theta_true) <= Q / 2 + 1e-15
     lsb = 20.0 / 4096
-    assert abs(m.alpha - alpha_true) <= gauge_volts_to_alpha(lsb / 2, TABLE1.L_link) + 1e-15
+    # The gauge reads root strain calibrated on mode 1, not the tip angle: the reading is
+    # within an ADC step of the gauge-weighted modes, computed here from the modal state.
+    n = rig.am.n_modes
+    eta = rig.plant.x[:n]
+    tip = np.array([2.0 * (-1) ** i for i in range(n)])  # Phi_i(1)
+    b = np.array([1.8751040687119611, 4.6940911329741745, 7.854757438237612][:n])
+    curvature_root = 2.0 * b**2  # Phi_i''(0), by hand from the mode shape
+    alpha_gauge = float(np.sum(curvature_root / curvature_root[0] * tip[0] * eta)) / TABLE1.L_link
+    assert abs(m.alpha - alpha_gauge) <= gauge_volts_to_alpha(lsb / 2, TABLE1.L_link) + 1e-15
+    assert alpha_true == pytest.approx(float(tip @ eta) / TABLE1.L_link, rel=1e-12)
     assert abs(m.theta) > 0.05  # the hub moved under 2 V
+    rig.close()
+
+
+def test_gauge_only_reading_tip_angle_when_idealised():
+    rig = SimulatedRig(
+        TABLE1,
+        spec=HifiSpec(gauge_position=None, sensors=SensorSpec(gauge_noise_V=0.0, adc_bits=None)),
+    )
+    rig.open()
+    rig.write(2.0)
+    rig.wait_until(0.15)
+    m = rig.read()
+    _, alpha_true, _ = rig.truth[-1]
+    assert m.alpha == pytest.approx(alpha_true, rel=1e-12)
     rig.close()
 
 

@@ -45,6 +45,7 @@ DEFAULT_BOUNDS_BY_HAND = {
     "K_t": (0.00767 * 0.9, 0.00767 * 1.1),
     "R_m": (2.6 * 0.9, 2.6 * 1.1),
 }
+LOOP_BOUNDS_BY_HAND = {"modal_damping": (0.005, 0.02), "gauge_gain": (0.95, 1.05)}
 UNCERTAIN = set(DEFAULT_BOUNDS_BY_HAND) | {"K_m"}  # K_m is tied to K_t
 
 
@@ -55,11 +56,11 @@ def box() -> UncertaintyBox:
 
 # --------------------------------------------------------------------------- construction
 def test_default_box_bounds_match_hand_values(box) -> None:
-    assert box.dimension == 9
+    assert box.dimension == 11
     assert box.nominal == TABLE1
     got = {iv.name: (iv.lo, iv.hi) for iv in box.intervals}
-    assert set(got) == set(DEFAULT_BOUNDS_BY_HAND)
-    for name, (lo, hi) in DEFAULT_BOUNDS_BY_HAND.items():
+    assert set(got) == set(DEFAULT_BOUNDS_BY_HAND) | set(LOOP_BOUNDS_BY_HAND)
+    for name, (lo, hi) in {**DEFAULT_BOUNDS_BY_HAND, **LOOP_BOUNDS_BY_HAND}.items():
         assert got[name] == pytest.approx((lo, hi), rel=1e-12), name
     ties = {iv.name: iv.tied for iv in box.intervals}
     assert ties["K_t"] == ("K_m",)
@@ -160,7 +161,7 @@ def test_corners_add_the_vertices(box) -> None:
     # Vertices enumerated independently from the hand-typed bounds.
     names = list(DEFAULT_BOUNDS_BY_HAND)
     expected = set()
-    for choice in itertools.product((0, 1), repeat=d):
+    for choice in itertools.product((0, 1), repeat=len(names)):
         expected.add(
             tuple(
                 round(DEFAULT_BOUNDS_BY_HAND[nm][c], 12)
@@ -276,3 +277,29 @@ def test_efficiency_cap_applies_to_tied_parameters() -> None:
 
 def test_default_spec_constant_is_the_default_box() -> None:
     assert UncertaintyBox.from_spec(DEFAULT_BOX_SPEC) == UncertaintyBox.default()
+
+
+def test_scenarios_carry_the_loop_quantities_of_the_same_points(box) -> None:
+    scen = box.sample_scenarios(16, seed=3)
+    params = box.sample(16, seed=3)
+    assert [s.params for s in scen] == params
+    assert all(0.005 <= s.modal_damping <= 0.02 for s in scen)
+    assert all(0.95 <= s.gauge_gain <= 1.05 for s in scen)
+    assert len({s.modal_damping for s in scen}) == 16
+    corners = box.vertex_scenarios()
+    assert len(corners) == 2**11
+    assert {s.modal_damping for s in corners} == {0.005, 0.02}
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ({"modal_damping": {"min": 0.0, "max": 0.3}}, r"uncertainty.modal_damping: the range"),
+        ({"modal_damping": {"min": -0.1, "max": 0.1}}, r"uncertainty.modal_damping: bounds"),
+        ({"gauge_gain": {"min": 0.0, "max": 1.1}}, r"uncertainty.gauge_gain: bounds"),
+        ({"gauge_gain": {"rel": 0.1, "tie": ["K_m"]}}, r"gauge_gain.tie: a loop quantity"),
+    ],
+)
+def test_bad_loop_ranges_are_refused(spec, match) -> None:
+    with pytest.raises(ConfigError, match=match):
+        UncertaintyBox.from_spec(spec)

@@ -31,6 +31,7 @@ __all__ = [
     "gains_document",
     "load_gains_file",
     "provenance",
+    "validation_problem",
     "write_gains_file",
 ]
 
@@ -56,6 +57,9 @@ class LoadedGains:
         The nominal parameters the law was computed for.
     document : dict
         The whole file as read.
+    validation : dict or None
+        The recorded check on the loop that runs (``None`` when the file has none), see
+        :func:`validation_problem`.
     """
 
     gains: CLGains
@@ -64,6 +68,34 @@ class LoadedGains:
     voltage_limit_V: float
     params: FlexibleLinkParams
     document: dict[str, Any]
+    validation: dict[str, Any] | None = None
+
+
+VALIDATION_VERDICTS: tuple[str, ...] = ("pass", "fail")
+
+
+def validation_problem(validation: Any) -> str:
+    """Why a recorded validation does not allow the gains to run ('' when it does).
+
+    A file may drive a rig only if ``validation.verdict`` is ``"pass"``: the gains were
+    found stable on the sampled N-mode loop (both alpha readings) for every hold-out
+    scenario and box corner when they were written (docs/design.md, "Which model decides").
+    """
+    if validation is None:
+        return (
+            "the file records no validation on the loop that runs (written by an older "
+            "cltune or by hand); re-run `cltune tune`, or check it with `cltune validate` "
+            "and pass --accept-unvalidated to use it anyway"
+        )
+    if not isinstance(validation, dict) or validation.get("verdict") not in VALIDATION_VERDICTS:
+        return "validation.verdict must be 'pass' or 'fail'; the file was edited or corrupted"
+    if validation["verdict"] != "pass":
+        reason = validation.get("reason") or "no reason recorded"
+        return (
+            f"its recorded validation failed on the {validation.get('model', 'loop model')}: "
+            f"{reason}; pass --accept-unvalidated to use it anyway"
+        )
+    return ""
 
 
 def _git_commit() -> str:
@@ -107,9 +139,12 @@ def gains_document(
     voltage_limit_V: float = 4.2,
     metrics: dict[str, Any] | None = None,
     prov: dict[str, Any] | None = None,
+    validation: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The gains file as a dict, with K computed from the CL law for these gains."""
+    """The gains file as a dict, with K computed from the CL law for these gains;
+    ``validation`` is the record of the check on the loop that runs (omitted if None)."""
     law = cl_law(gains, params, friction)
+    extra = {} if validation is None else {"validation": validation}
     return {
         "schema_version": SCHEMA_VERSION,
         "controller": CONTROLLER,
@@ -120,6 +155,7 @@ def gains_document(
         "nominal_parameters": params.to_dict(),
         "metrics": metrics if metrics is not None else {"nominal": {}, "robust": {}},
         "provenance": prov if prov is not None else provenance(),
+        **extra,
     }
 
 
@@ -142,8 +178,12 @@ def _field(doc: dict[str, Any], key: str, where: str) -> Any:
     return doc[key]
 
 
-def validate_gains_document(doc: Any, *, where: str = "gains file") -> LoadedGains:
-    """Check a gains document against DESIGN.md; raise :class:`GainsFileError` naming the field."""
+def validate_gains_document(
+    doc: Any, *, where: str = "gains file", require_validation: bool = False
+) -> LoadedGains:
+    """Check a gains document (docs/design.md, "The gains file"); raise
+    :class:`GainsFileError` naming the field. With ``require_validation`` the file must also
+    record a passed validation on the loop that runs (:func:`validation_problem`)."""
     if not isinstance(doc, dict):
         raise GainsFileError(f"{where}: expected a JSON object at the top level")
     version = _field(doc, "schema_version", where)
@@ -204,6 +244,13 @@ def validate_gains_document(doc: Any, *, where: str = "gains file") -> LoadedGai
             f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains "
             f"and nominal_parameters ({K_law.tolist()}); the file was edited or corrupted"
         )
+    validation = doc.get("validation")
+    if validation is not None and not isinstance(validation, dict):
+        raise GainsFileError(f"{where}: validation must be an object")
+    if require_validation:
+        problem = validation_problem(validation)
+        if problem:
+            raise GainsFileError(f"{where}: refused: {problem}")
     return LoadedGains(
         gains=gains,
         K=K_law,
@@ -211,11 +258,19 @@ def validate_gains_document(doc: Any, *, where: str = "gains file") -> LoadedGai
         voltage_limit_V=float(vlim),
         params=params,
         document=doc,
+        validation=validation,
     )
 
 
-def load_gains_file(path: str | os.PathLike[str]) -> LoadedGains:
-    """Read and validate a gains file; errors name the file and the field."""
+def load_gains_file(
+    path: str | os.PathLike[str], *, require_validation: bool = True
+) -> LoadedGains:
+    """Read and validate a gains file; errors name the file and the field.
+
+    By default the file must record a passed validation on the loop that runs
+    (:func:`validation_problem`); checks that examine gains (``certify``, ``validate``)
+    pass ``require_validation=False``, and so does ``--accept-unvalidated``.
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -229,4 +284,4 @@ def load_gains_file(path: str | os.PathLike[str]) -> LoadedGains:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise GainsFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return validate_gains_document(doc, where=str(path))
+    return validate_gains_document(doc, where=str(path), require_validation=require_validation)

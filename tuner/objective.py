@@ -30,6 +30,7 @@ __all__ = [
     "TERM_NAMES",
     "ObjectiveWeights",
     "routh_hurwitz_function",
+    "sampled_terms_function",
     "scenario_terms_function",
 ]
 
@@ -112,20 +113,41 @@ def scenario_terms_function(spec: SimulationSpec, peak_p: int = 8) -> ca.Functio
     p = ca.MX.sym("p", 11)
     X, Vc, _ = traj(ca.DM.zeros(4), K, p, spec.theta_d, spec.v_max)
     t = ca.DM(np.arange(1, n + 1) * dt).T  # X[:, k] is the state at (k+1) dt
-    alpha = X[0, :]
-    err = X[0, :] + X[1, :] - spec.theta_d
-    T = n * dt
+    terms = _terms(t, dt, X[0, :] + X[1, :], X[0, :], Vc, spec.theta_d, peak_p)
+    return ca.Function("scenario_terms", [K, p], [terms, Vc], ["K", "p"], ["terms", "V_cmd"])
+
+
+def _terms(
+    t: ca.DM, dt: float, tip: ca.MX, alpha: ca.MX, Vc: ca.MX, theta_d: float, peak_p: int
+) -> ca.MX:
+    """The four terms of :data:`TERM_NAMES` from records on the grid ``t`` (1 x n)."""
+    err = tip - theta_d
+    T = t.numel() * dt
     itae = ca.sum2(t * ca.sqrt(err**2 + ABS_SMOOTHING**2)) * dt
     alpha_peak = (ca.sum2(alpha**peak_p) * dt / T) ** (1.0 / peak_p)
     alpha_ise = ca.sum2(alpha**2) * dt
     effort = ca.sum2(Vc**2) * dt / T
-    return ca.Function(
-        "scenario_terms",
-        [K, p],
-        [ca.vertcat(itae, alpha_peak, alpha_ise, effort), Vc],
-        ["K", "p"],
-        ["terms", "V_cmd"],
-    )
+    return ca.vertcat(itae, alpha_peak, alpha_ise, effort)
+
+
+@cache
+def sampled_terms_function(m: int, spec: SimulationSpec, dt: float, peak_p: int = 8) -> ca.Function:
+    """``terms(K[4], col) -> terms[4]`` of one scenario of the sampled loop
+    (:mod:`tuner.sampled_loop`; ``col`` a column of
+    :func:`tuner.sampled_loop.scenario_columns`), on the loop's grid t_k = k dt, k = 0..n,
+    with ``spec``'s clamp (smooth for gradients), step, duration and voltage limit."""
+    from tuner.sampled_loop import trajectory_function
+
+    n = round(spec.duration / dt)
+    traj = trajectory_function(m, n, spec.clamp, spec.smoothness)
+    K = ca.MX.sym("K", 4)
+    sizes = [m * m, m, 4 * m, 2 * m]
+    col = ca.MX.sym("col", sum(sizes))
+    F, G, Ce, rows = ca.vertsplit(col, np.cumsum([0, *sizes]).tolist())
+    tip, alpha, Vc = traj(ca.DM.zeros(m), K, F, G, Ce, rows, spec.theta_d, spec.v_max)
+    t = ca.DM(np.arange(n + 1) * dt).T
+    terms = _terms(t, dt, tip, alpha, Vc, spec.theta_d, peak_p)
+    return ca.Function("sampled_terms", [K, col], [terms], ["K", "col"], ["terms"])
 
 
 def _char_poly(M: ca.SX) -> list[ca.SX]:

@@ -28,19 +28,50 @@ from scipy.stats import qmc
 
 from plant.errors import ConfigError, GainsError
 from plant.parameters import FlexibleLinkParams
+from plant.uncertainty import Scenario
 from tuner.cl_law import cl_gain_function
 from tuner.closed_loop import pole_extremes
 from tuner.gains import CLGains, positivity_violations
 from tuner.jit import jit_available, jit_options, jit_workdir
+from tuner.nlp_blocks import KBlock
 from tuner.objective import (
     TERM_NAMES,
     ObjectiveWeights,
     routh_hurwitz_function,
     scenario_terms_function,
 )
+from tuner.sampled_loop import (
+    ALPHA_SOURCES,
+    discretise,
+    nominal_scenario,
+    sensitivity_function,
+    smooth_decay_rate,
+    smooth_terms,
+    spectral_radius,
+)
 from tuner.tune_config import TuneConfig
 
-__all__ = ["GainMap", "StartResult", "TuneProblem", "TuneResult", "build_problem", "tune"]
+__all__ = [
+    "GainMap",
+    "StartResult",
+    "TuneProblem",
+    "TuneResult",
+    "as_params",
+    "as_scenarios",
+    "build_problem",
+    "tune",
+]
+
+
+def as_params(scenarios: list) -> list[FlexibleLinkParams]:
+    """Design parameters of scenarios given as Scenario or FlexibleLinkParams."""
+    return [s.params if isinstance(s, Scenario) else s for s in scenarios]
+
+
+def as_scenarios(scenarios: list) -> list[Scenario]:
+    """Scenarios (a bare FlexibleLinkParams gets the nominal damping and gauge)."""
+    return [s if isinstance(s, Scenario) else nominal_scenario(s) for s in scenarios]
+
 
 Progress = Callable[[str], None]
 FEAS_TOL = 1e-6
@@ -216,23 +247,31 @@ class TuneProblem:
         self.secondary = secondary
         self.mode = mode or cfg.mode
         self.aggregate = aggregate or cfg.aggregate
-        self.scenarios = scenarios
+        self.model = cfg.loop_model
+        self.scenarios = as_params(scenarios)
         self.map = GainMap(self.mode, cfg.start)
         if use_jit is None:
             use_jit = cfg.jit == "on" or (cfg.jit == "auto" and jit_available())
         self.use_jit = use_jit
         N = len(scenarios)
-        P = ca.DM(np.column_stack([p.to_vector() for p in scenarios]))
+        P = ca.DM(np.column_stack([p.to_vector() for p in self.scenarios]))
         p_nom = cfg.nominal.to_vector()
 
         z = ca.MX.sym("z", self.map.size)
         gains = self.map.gains_expr(z)
         K = cl_gain_function(cfg.friction)(gains, p_nom).T  # 4 x 1
-        terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
-
-        # normalisation: the start gains on the nominal plant
         K0 = np.array(cl_gain_function(cfg.friction)(cfg.start.to_vector(), p_nom))
-        ref = np.array(terms_fn(K0.T, p_nom)[0]).ravel()
+        if self.model == "sampled":
+            if cfg.voltage == "no_saturation":
+                raise ConfigError(
+                    "tune.voltage: 'no_saturation' works only with loop.model = 'design'; "
+                    "the sampled loop keeps the 4.2 V clamp in the loop"
+                )
+            ref = self._build_sampled(cfg, as_scenarios(scenarios), K0.ravel())
+        else:
+            terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
+            # normalisation: the start gains on the nominal plant
+            ref = np.array(terms_fn(K0.T, p_nom)[0]).ravel()
         w = cfg.weights.vector()
         scale = np.where(w > 0, w / np.where(ref > 0, ref, 1.0), 0.0)
         self.reference_terms = dict(zip(TERM_NAMES, ref.tolist(), strict=True))
@@ -247,12 +286,22 @@ class TuneProblem:
         # bounds, voltage). Used by the NLP, for feasibility checks and for loaded files.
         gs = ca.MX.sym("g", 5)
         Ks = ca.MX.sym("K", 4)
-        terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
         core: list[ca.MX] = []
         lo: list[np.ndarray] = []
         hi: list[np.ndarray] = []
         self.rh_fn = None
-        if cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max):
+        if self.model == "sampled":
+            terms = ca.reshape(self.terms_block(Ks), 4, N)
+            # every scenario's sampled loop, with both alpha readings, decays at least
+            # as fast as sigma_min (smooth upper bound on ln(spectral radius) / T)
+            rates = self.rate_block(Ks)
+            core.append(rates)
+            lo.append(np.full(rates.numel(), cfg.sigma_min))
+            hi.append(np.full(rates.numel(), np.inf))
+            self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
+        else:
+            terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
+        if self.model == "design" and (cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max)):
             rh = routh_hurwitz_function(cfg.sigma_min, cfg.pole_speed_max).map(N)(
                 ca.repmat(Ks, 1, N), P
             )
@@ -366,7 +415,7 @@ class TuneProblem:
             "ipopt.hessian_approximation": cfg.hessian,
             "ipopt.mu_strategy": "adaptive",
         }
-        if self.use_jit:
+        if self.use_jit and self.model == "design":
             opts.update(jit_options())
             with jit_workdir():
                 self.J_fn = ca.Function("scenario_objectives", [z], [J], jit_options())
@@ -415,6 +464,10 @@ class TuneProblem:
             viol = max(viol, lo_b - v, v - hi_b)
         if positivity_violations(*g, margin=self.cfg.margin):
             viol = max(viol, 1.0)
+        if self.model == "sampled":
+            # exact: eigenvalues of every scenario's sampled loop, both alpha readings
+            rate = self.slowest_rate(K)
+            return max(viol, self.cfg.sigma_min - rate if rate < self.cfg.sigma_min else 0.0)
         re, radius = pole_extremes(K, self.scenarios)
         viol = max(viol, re + self.cfg.sigma_min if re >= -self.cfg.sigma_min else 0.0)
         if radius > self.cfg.pole_speed_max * (1 + 1e-6):
@@ -426,8 +479,60 @@ class TuneProblem:
         return np.array(self.J_fn(z)).ravel()
 
     def max_real_part(self, z: np.ndarray) -> float:
-        """Largest real part of the linear closed-loop poles over the scenarios at z [1/s]."""
-        return pole_extremes(np.array(self.K_fn(z)).ravel(), self.scenarios)[0]
+        """Largest real part of the linear closed-loop poles over the scenarios at z [1/s]
+        (sampled model: of the continuous-equivalent poles, -slowest decay rate)."""
+        K = np.array(self.K_fn(z)).ravel()
+        if self.model == "sampled":
+            return -self.slowest_rate(K)
+        return pole_extremes(K, self.scenarios)[0]
+
+    def slowest_rate(self, K: np.ndarray) -> float:
+        """Sampled model: the smallest decay rate -ln(rho) / T over the scenarios and both
+        alpha readings [1/s] (exact eigenvalues; < 0 is unstable)."""
+        rho = max(float(np.max(spectral_radius(K, pl))) for pl in self.plants.values())
+        return -math.log(rho) / self.cfg.loop.dt if rho > 0 else math.inf
+
+    def _build_sampled(
+        self, cfg: TuneConfig, scenarios: list[Scenario], K0: np.ndarray
+    ) -> np.ndarray:
+        """Discretise the scenarios and build the two numeric blocks of the sampled NLP
+        (:mod:`tuner.nlp_blocks`); returns the normalising terms of the start gains on
+        the nominal scenario."""
+        loop = cfg.loop
+        self.plants = {src: discretise(scenarios, loop.reading(src)) for src in ALPHA_SOURCES}
+        obj_plants = self.plants[loop.alpha_source]
+        n = round(cfg.spec.duration / loop.dt)
+        kw = {
+            "theta_d": cfg.spec.theta_d,
+            "duration": cfg.spec.duration,
+            "v_max": cfg.spec.v_max,
+            "smoothness": cfg.smoothness,
+            "peak_p": cfg.weights.peak_p,
+        }
+        try:
+            fn, _ = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=self.use_jit)
+        except RuntimeError:
+            if cfg.jit == "on":
+                raise
+            fn, _ = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
+            self.use_jit = False
+        N = obj_plants.size
+
+        def terms(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            t, dt = smooth_terms(K, obj_plants, function=fn, **kw)
+            return t.reshape(4 * N), dt.reshape(4 * N, 4)
+
+        def rates(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            parts = [smooth_decay_rate(K, pl) for pl in self.plants.values()]
+            return (
+                -np.concatenate([p[0] for p in parts]),
+                -np.concatenate([p[1] for p in parts]),
+            )
+
+        self.terms_block = KBlock("sampled_terms", terms, 4 * N)
+        self.rate_block = KBlock("sampled_decay_rates", rates, 2 * N)
+        nominal = discretise([nominal_scenario(cfg.nominal)], loop)
+        return smooth_terms(K0, nominal, **kw)[0][0]
 
     def secondary_objectives(self, z: np.ndarray) -> np.ndarray:
         """Normalised second objective of every scenario at z, shape (N,) (needs

@@ -17,14 +17,17 @@ from tuner.closed_loop import SimulationSpec
 from tuner.gains import CLGains
 from tuner.law import FRICTION_MODES
 from tuner.objective import ObjectiveWeights
+from tuner.sampled_loop import LoopModel
 
 __all__ = ["AGGREGATES", "MODES", "TuneConfig", "default_config_document", "load_tune_config"]
 
 MODES: tuple[str, ...] = ("all", "epsilon,c0")
 AGGREGATES: tuple[str, ...] = ("mean", "worst", "cvar")
 VOLTAGE_MODES: tuple[str, ...] = ("clamp", "no_saturation")
+LOOP_MODELS: tuple[str, ...] = ("sampled", "design")
 TABLES: tuple[str, ...] = (
     "tune",
+    "loop",
     "experiment",
     "objective",
     "start",
@@ -51,7 +54,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, 
             out[table] = copy.deepcopy(values)  # a box given replaces the default box
             continue
         known = set(base.get(table, {}))
-        if table in ("tune", "experiment", "objective", "start", "bounds"):
+        if table in ("tune", "loop", "experiment", "objective", "start", "bounds"):
             unknown = sorted(set(values) - known)
             if unknown:
                 raise ConfigError(
@@ -141,6 +144,8 @@ class TuneConfig:
     hessian: str
     jit: str
     spec: SimulationSpec
+    loop_model: str
+    loop: LoopModel
     weights: ObjectiveWeights
     start: CLGains
     bounds: dict[str, tuple[float, float]]
@@ -225,6 +230,12 @@ def load_tune_config(
             field, _, rule = msg.partition(": ")
             msg = f"experiment.{spec_keys.get(field, field)}: {rule}"
         raise ConfigError(msg) from None
+    lp = dict(doc["loop"])
+    loop_model = _choice(lp.pop("model"), LOOP_MODELS, "loop.model")
+    try:
+        loop = LoopModel(**lp)
+    except TypeError as exc:
+        raise ConfigError(f"loop: {exc}") from None
     obj = dict(doc["objective"])
     try:
         weights = ObjectiveWeights(**obj)
@@ -280,6 +291,8 @@ def load_tune_config(
         hessian=_choice(t["hessian"], ("limited-memory", "exact"), "tune.hessian"),
         jit=_choice(t["jit"], ("auto", "on", "off"), "tune.jit"),
         spec=spec,
+        loop_model=loop_model,
+        loop=loop,
         weights=weights,
         start=start,
         bounds=bounds,
