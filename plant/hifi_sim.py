@@ -518,8 +518,31 @@ class HifiResult:
 class SampledController:
     """The rig's digital law: derivative filters on the measured angles, V = clip(K . e).
 
-    One object per run; :meth:`step` is called once per sample with the sensor reading.
-    (``tuner.runner`` drives real rigs with the same arithmetic on ``LinearLaw.K``.)
+    One object per run; per sample, :meth:`velocities` then :meth:`command` are called with
+    the sensor reading. This is the one implementation of the sampled law: the runner that
+    drives rigs (``tuner.runner``) and :func:`simulate_high_fidelity` both step it, and the
+    tuner's sampled loop model (``tuner.sampled_loop``) is built from the same filter
+    matrices (:meth:`plant.sensors.DerivativeFilter.state_space`).
+
+    Parameters
+    ----------
+    K : array_like, (4,)
+        Gain row on e = [alpha, theta - theta_d, alpha_dot, theta_dot] [V/rad, V s/rad].
+    theta_d : float
+        Set-point [rad].
+    v_max : float
+        Clamp [V], > 0.
+    dt : float
+        Sample period [s], > 0.
+    cutoff : float
+        Derivative-filter cut-off [rad/s], below the Nyquist frequency pi / dt.
+    damping : float
+        Derivative-filter damping ratio [-], > 0.
+
+    Raises
+    ------
+    ConfigError
+        K not 4 finite numbers, theta_d not finite, v_max not > 0, or a bad filter.
     """
 
     def __init__(
@@ -532,29 +555,37 @@ class SampledController:
         cutoff: float,
         damping: float,
     ) -> None:
-        self.K = np.asarray(K, dtype=float).reshape(4)
-        self.theta_d = float(theta_d)
-        self.v_max = float(v_max)
+        K = np.asarray(K, dtype=float).reshape(-1)
+        if K.shape != (4,) or not np.all(np.isfinite(K)):
+            raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
+        self.K = K
+        self.theta_d = _number("theta_d", theta_d)
+        self.v_max = _number("v_max", v_max, lo=0, strict=True)
         self.f_theta = DerivativeFilter(dt, cutoff, damping)
         self.f_alpha = DerivativeFilter(dt, cutoff, damping)
         self._started = False
 
     def velocities(self, theta: float, alpha: float) -> tuple[float, float]:
-        """(theta_dot, alpha_dot) estimates; the first call puts the filters at rest."""
+        """(theta_dot, alpha_dot) estimates [rad/s] from the measured angles [rad]; the
+        first call puts the filters at rest at those angles."""
         if not self._started:
             self.f_theta.reset(theta)
             self.f_alpha.reset(alpha)
             self._started = True
         return self.f_theta.step(theta), self.f_alpha.step(alpha)
 
+    def clamp(self, v: float) -> float:
+        """The voltage actually applied for a command ``v``: clip(v, -v_max, v_max) [V]."""
+        return min(max(float(v), -self.v_max), self.v_max)
+
     def command(
         self, theta: float, alpha: float, theta_dot: float, alpha_dot: float
     ) -> tuple[float, float]:
-        """(V_cmd, V_applied) for the error state e = [alpha, theta - theta_d, alpha_dot,
-        theta_dot]."""
+        """(V_cmd, V_applied) [V] for the error state e = [alpha, theta - theta_d,
+        alpha_dot, theta_dot]: V_cmd = K . e, V_applied = :meth:`clamp` (V_cmd)."""
         e = np.array([alpha, theta - self.theta_d, alpha_dot, theta_dot])
         v = float(e @ self.K)
-        return v, min(max(v, -self.v_max), self.v_max)
+        return v, self.clamp(v)
 
 
 def simulate_high_fidelity(

@@ -23,12 +23,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from plant.errors import ConfigError
-from tuner.metrics import METRIC_NAMES, StepMetrics, settling_time, step_metrics
+from tuner.metrics import (
+    DEFAULT_SETTLE_HOLD_S,
+    METRIC_NAMES,
+    StepMetrics,
+    settling_time,
+    step_metrics,
+    step_metrics_batch,
+)
 
 V_MAX = 4.2
 
 
-def _metrics(t, tip, theta_d, *, alpha=None, v_cmd=None, v_max=V_MAX, band=0.02) -> StepMetrics:
+def _metrics(
+    t, tip, theta_d, *, alpha=None, v_cmd=None, v_max=V_MAX, band=0.02, **kwargs
+) -> StepMetrics:
     t = np.asarray(t, dtype=float)
     zeros = np.zeros_like(t)
     return step_metrics(
@@ -39,6 +48,7 @@ def _metrics(t, tip, theta_d, *, alpha=None, v_cmd=None, v_max=V_MAX, band=0.02)
         v_cmd=zeros if v_cmd is None else v_cmd,
         v_max=v_max,
         band=band,
+        **kwargs,
     )
 
 
@@ -156,13 +166,17 @@ def test_record_always_inside_settles_at_first_sample() -> None:
 
 
 def test_settling_time_band_edge_counts_as_inside() -> None:
-    # |y - target| <= tolerance is inside (exactly representable numbers).
+    # |y - target| <= tolerance is inside (exactly representable numbers). No hold here:
+    # this checks the band edge, and settling at the last sample is held for 0 s.
     t = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
     y = np.array([0.0, 2.0, 1.5, 0.5, 1.25])
-    assert settling_time(t, y, 1.0, 0.5) == 2.0  # sample 1 (|1.0|) is the last outside
-    assert settling_time(t, y, 1.0, 1.0) == 0.0
-    assert settling_time(t, y, 1.0, 0.25) == 3.0 + 1.0  # 0.5 at t=3 is outside -> t[4]
-    assert settling_time(t, y, 1.0, 0.1) == math.inf
+    assert settling_time(t, y, 1.0, 0.5, settle_hold_s=0.0) == 2.0  # t=1 last outside
+    assert settling_time(t, y, 1.0, 1.0, settle_hold_s=0.0) == 0.0
+    assert settling_time(t, y, 1.0, 0.25, settle_hold_s=0.0) == 4.0  # 0.5 at t=3 is outside
+    assert settling_time(t, y, 1.0, 0.1, settle_hold_s=0.0) == math.inf
+    # With the default 0.5 s hold, settling at the very last sample does not count.
+    assert settling_time(t, y, 1.0, 0.5) == 2.0
+    assert settling_time(t, y, 1.0, 0.25) == math.inf
 
 
 def test_diverged_record_is_not_settled() -> None:
@@ -182,6 +196,103 @@ def test_overshoot_of_a_negative_step_uses_the_sign() -> None:
     # Excursions to the "wrong" side (positive here) are undershoot, not overshoot.
     tip2 = np.array([0.0, 0.5, -0.5, -0.9, -1.0])
     assert _metrics(t, tip2, -1.0).overshoot_pct == 0.0
+
+
+# --------------------------------------------------------------------------- the hold rule
+# A decaying oscillation y = 1 - exp(-SIGMA t) cos(OMEGA t) (y(0) = 0): its envelope reaches
+# the 2 % band at ln(50) / SIGMA = 3.91 s; the last exit from the band is found on the
+# analytic expression (dense scan, then brentq), independently of the code under test.
+SIGMA, OMEGA = 1.0, 2 * math.pi * 5.0
+HOLD_DT = 1e-4
+
+
+def _decaying_error(t):
+    return -np.exp(-SIGMA * t) * np.cos(OMEGA * t)
+
+
+def _decaying_last_exit(band: float = 0.02) -> float:
+    scan = np.linspace(0.0, 6.0, 600_001)
+    outside = np.flatnonzero(np.abs(_decaying_error(scan)) > band)
+    k = outside[-1]
+    return scipy.optimize.brentq(
+        lambda x: abs(_decaying_error(x)) - band, scan[k], scan[k + 1], xtol=1e-14
+    )
+
+
+def _decaying_record(inside_for: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The oscillation up to ``inside_for`` seconds after its last exit from the band."""
+    t_exit = _decaying_last_exit()
+    t = np.arange(0.0, t_exit + inside_for + HOLD_DT / 2, HOLD_DT)
+    return t, 1.0 + _decaying_error(t), t_exit
+
+
+def test_record_inside_only_for_its_last_fraction_of_a_second_is_not_settled() -> None:
+    t, tip, t_exit = _decaying_record(0.2)
+    assert t[-1] - t_exit == pytest.approx(0.2, abs=HOLD_DT)
+    assert DEFAULT_SETTLE_HOLD_S == 0.5
+    assert _metrics(t, tip, 1.0).settling_time_s == math.inf  # default hold 0.5 s
+    assert _metrics(t, tip, 1.0, settle_hold_s=0.5).settling_time_s == math.inf
+    assert settling_time(t, tip, 1.0, 0.02) == math.inf
+    # The same record with a 0.1 s hold settles at the analytic last exit.
+    m = _metrics(t, tip, 1.0, settle_hold_s=0.1)
+    assert t_exit <= m.settling_time_s <= t_exit + HOLD_DT + 1e-12
+    # The hold is measured from the settling time to the last sample: 0.19 s is enough
+    # here, 0.21 s is not.
+    assert math.isfinite(_metrics(t, tip, 1.0, settle_hold_s=0.19).settling_time_s)
+    assert _metrics(t, tip, 1.0, settle_hold_s=0.21).settling_time_s == math.inf
+    # The other metrics do not depend on the hold.
+    a = _metrics(t, tip, 1.0, settle_hold_s=0.1).to_dict()
+    b = _metrics(t, tip, 1.0).to_dict()
+    assert {k: v for k, v in a.items() if k != "settling_time_s"} == {
+        k: v for k, v in b.items() if k != "settling_time_s"
+    }
+
+
+def test_decaying_oscillation_held_long_enough_settles_at_the_last_exit() -> None:
+    t, tip, t_exit = _decaying_record(0.6)
+    m = _metrics(t, tip, 1.0)
+    assert t_exit <= m.settling_time_s <= t_exit + HOLD_DT + 1e-12
+
+
+def test_first_order_settles_at_the_analytic_time_once_held() -> None:
+    # y = 1 - exp(-t / tau) enters the band for good at tau ln(50).
+    t_settle = TAU * math.log(50.0)
+    for extra, settled in ((0.6, True), (0.4, False)):
+        t = np.arange(0.0, t_settle + extra + FO_DT / 2, FO_DT)
+        m = _metrics(t, 1.0 - np.exp(-t / TAU), 1.0)
+        if settled:
+            assert t_settle <= m.settling_time_s <= t_settle + FO_DT + 1e-12
+        else:
+            assert m.settling_time_s == math.inf
+
+
+def test_hold_of_zero_is_the_plain_last_exit_rule() -> None:
+    t = np.linspace(0.0, 1.0, 101)
+    tip = np.ones_like(t)
+    tip[-2] = 1.05  # the second-last sample is outside: settles at the last sample
+    assert _metrics(t, tip, 1.0, settle_hold_s=0.0).settling_time_s == 1.0
+    assert _metrics(t, tip, 1.0).settling_time_s == math.inf
+
+
+def test_record_shorter_than_the_hold_is_not_settled_even_if_always_inside() -> None:
+    t = np.linspace(0.0, 0.4, 41)
+    tip = np.ones_like(t)
+    assert _metrics(t, tip, 1.0).settling_time_s == math.inf
+    assert _metrics(t, tip, 1.0, settle_hold_s=0.4).settling_time_s == 0.0
+
+
+def test_batch_applies_the_hold_row_by_row() -> None:
+    t, tip, t_exit = _decaying_record(0.3)
+    tips = np.stack([tip, np.ones_like(tip)])
+    zeros = np.zeros_like(tips)
+    rows = step_metrics_batch(t, tips, 1.0, alpha=zeros, v_cmd=zeros, v_max=V_MAX)
+    ts = rows[:, METRIC_NAMES.index("settling_time_s")]
+    assert ts[0] == math.inf and ts[1] == 0.0
+    rows = step_metrics_batch(
+        t, tips, 1.0, alpha=zeros, v_cmd=zeros, v_max=V_MAX, settle_hold_s=0.25
+    )
+    ts = rows[:, METRIC_NAMES.index("settling_time_s")]
+    assert t_exit <= ts[0] <= t_exit + HOLD_DT + 1e-12 and ts[1] == 0.0
 
 
 # --------------------------------------------------------------------------- deflection, voltage
@@ -290,3 +401,28 @@ def test_config_error_is_a_value_error() -> None:
     # Callers that only know the built-ins can still catch the refusal.
     with pytest.raises(ValueError, match="band"):
         _metrics(GOOD_T, np.ones(5), 1.0, band=2.0)
+
+
+@pytest.mark.parametrize("hold", [-0.1, math.nan, math.inf, -math.inf])
+def test_bad_settle_hold_is_refused(hold: float) -> None:
+    with pytest.raises(ConfigError, match=r"^settle_hold_s: must be finite and >= 0, got"):
+        _metrics(GOOD_T, np.ones(5), 1.0, settle_hold_s=hold)
+    zeros = np.zeros((1, 5))
+    with pytest.raises(ConfigError, match=r"^settle_hold_s: must be finite and >= 0, got"):
+        step_metrics_batch(
+            GOOD_T, np.ones((1, 5)), 1.0, alpha=zeros, v_cmd=zeros, v_max=V_MAX, settle_hold_s=hold
+        )
+    with pytest.raises(ConfigError, match=r"^settle_hold_s: must be finite and >= 0, got"):
+        settling_time(GOOD_T, np.ones(5), 1.0, 0.02, settle_hold_s=hold)
+
+
+@pytest.mark.parametrize("hold", ["0.5", None, True, [0.5]])
+def test_non_numeric_settle_hold_is_refused(hold) -> None:
+    with pytest.raises(ConfigError, match=r"^settle_hold_s: expected a number of seconds, got"):
+        _metrics(GOOD_T, np.ones(5), 1.0, settle_hold_s=hold)
+
+
+def test_settle_hold_error_is_one_line() -> None:
+    with pytest.raises(ConfigError) as info:
+        _metrics(GOOD_T, np.ones(5), 1.0, settle_hold_s=-1.0)
+    assert "\n" not in str(info.value)

@@ -1,11 +1,13 @@
 """Tests of the rig runner (tuner/runner.py) and of ``cltune rig``.
 
 End to end on the simulated rig (log, metrics, figure; the runner + SimulatedRig reproduce
-plant.hifi_sim.simulate_high_fidelity), and every exit path on the simulated rig or on the
-Quanser backend over the fake HIL of tests/test_rig.py: each safety limit, the missed-deadline
-budget, faults on read and on write, a KeyboardInterrupt from the board and a SIGTERM. Each
-must end with 0 V written (the log's last row), the board closed, the right exit code and a
-complete log.
+plant.hifi_sim.simulate_high_fidelity, and the runner's law is plant.hifi_sim.SampledController),
+and every exit path on the simulated rig or on the Quanser backend over the fake HIL of
+tests/test_rig.py: each safety limit, the missed-deadline budget, faults on read and on write,
+a KeyboardInterrupt from the board and a SIGTERM. Each must end with 0 V written (the log's
+last row), the board closed, the right exit code and a complete log. A step that does not
+settle (hold rule of tuner.metrics) or ends in a limit cycle exits 6, never "completed"; the
+prediction is the sampled 3-mode loop; gains files without a passed validation are refused.
 """
 
 from __future__ import annotations
@@ -24,45 +26,73 @@ import pytest
 from test_rig import FakeHIL, FakeHILError, fake_factory
 
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiSpec, simulate_high_fidelity
+from plant.hifi_sim import HifiSpec, SampledController, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, QuanserRig, RigError, SimulatedRig
 from tuner.cl_law import cl_law
 from tuner.cli import main
-from tuner.closed_loop import SimulationSpec, simulate
 from tuner.gains import CLGains
 from tuner.gains_file import load_gains_file, write_gains_file
 from tuner.metrics import step_metrics
 from tuner.runner import (
+    EXIT_CODES,
     EXIT_DEADLINE,
     EXIT_FAULT,
     EXIT_INTERRUPTED,
     EXIT_LIMIT,
+    EXIT_NOT_SETTLED,
     EXIT_OK,
     LOG_COLUMNS,
     LOG_FORMAT,
     RunSpec,
+    plot_compare,
+    predict,
     read_log,
     run_rig,
+    step_verdict,
 )
+from tuner.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
 
 TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(epsilon=2.6, c0=5.0)  # settles in ~2 s without overshoot on the design model
+# Stable on the sampled 3-mode loop (spectral radius 0.9978 at 1 kHz, checked below): settles
+# at 1.40 s with 4 % overshoot and a 2.2 deg peak tip deflection on the simulated rig.
+GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
+# K = [14.03, -1.466, 1.510, 0.0564]: unstable on the sampled 3-mode loop (spectral radius
+# 1.009); on the simulated rig it ends in a saturated oscillation of the second link mode.
+UNSTABLE = CLGains(a1=92.32, a2=-70.30, a3=135.29, epsilon=0.2629, c0=2.853)
+PASSED = {"verdict": "pass", "model": "test"}
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
 def gains_file(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("gains") / "gains.json"
-    write_gains_file(path, GOOD, TABLE1)
+    write_gains_file(path, GOOD, TABLE1, validation=PASSED)
     return path
 
 
 @pytest.fixture(scope="module")
 def paper_gains_file(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("gains") / "paper.json"
-    write_gains_file(path, CLGains(), TABLE1)
+    write_gains_file(path, CLGains(), TABLE1, validation=PASSED)
     return path
+
+
+@pytest.fixture(scope="module")
+def unstable_gains_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("gains") / "unstable.json"
+    write_gains_file(path, UNSTABLE, TABLE1, validation=PASSED)
+    return path
+
+
+def test_fixture_gains_are_what_the_tests_assume():
+    plants = discretise([nominal_scenario(TABLE1)], LoopModel())
+    from tuner.sampled_loop import spectral_radius
+
+    assert spectral_radius(cl_law(GOOD, TABLE1).K, plants)[0] < 0.999
+    K = cl_law(UNSTABLE, TABLE1).K
+    np.testing.assert_allclose(K, [14.04, -1.466, 1.510, 0.0565], rtol=2e-3)
+    assert spectral_radius(K, plants)[0] > 1.005
 
 
 def _rows(path: Path) -> tuple[list[str], list[dict[str, str]]]:
@@ -124,9 +154,15 @@ def test_simulated_rig_end_to_end(gains_file, tmp_path):
     ).to_dict()
     report = json.loads((tmp_path / "metrics.json").read_text())
     assert report["metrics"] == pytest.approx(expected)
-    pred = simulate(cl_law(GOOD, TABLE1), TABLE1, SimulationSpec(duration=2.0, dt=1e-3)).metrics()
-    assert report["predicted_design_model"] == pytest.approx(pred.to_dict())
-    assert report["metrics"]["settling_time_s"] == pytest.approx(pred.settling_time_s, abs=0.15)
+    assert math.isfinite(expected["settling_time_s"])  # settles at 1.4 s, held 0.6 s
+    # The prediction is the sampled 3-mode loop on the nominal scenario at the run's rate.
+    plants = discretise([nominal_scenario(TABLE1)], LoopModel(rate_hz=1000.0))
+    rec = simulate_sampled(loaded.K, plants, theta_d=math.radians(50), duration=2.0, v_max=4.2)
+    pred = dict(zip(expected, rec.metrics_rows()[0], strict=True))
+    assert report["predicted_sampled_loop"] == pytest.approx(pred)
+    assert "sampled 3-mode loop" in report["prediction_model"]
+    assert report["metrics"]["settling_time_s"] == pytest.approx(pred["settling_time_s"], abs=0.05)
+    assert report["status"] == "completed" and "settled at t = 1.4" in report["message"]
     tm = report["timing"]
     assert tm["deadline_misses"] == 0 and tm["samples"] == 2001
     assert tm["pacing"] == "simulated time" and tm["loop_time_mean_ms"] > 0
@@ -182,7 +218,7 @@ def test_pulse_experiment_has_free_segments(gains_file, tmp_path):
 def test_tip_deflection_limit_trips_and_ends_at_zero_volts(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig = SimulatedRig(loaded.params)
-    spec = RunSpec(duration=2.0, alpha_limit=math.radians(1.0))  # the step bends the tip ~1.8 deg
+    spec = RunSpec(duration=2.0, alpha_limit=math.radians(1.0))  # the step bends the tip ~2.2 deg
     result = run_rig(rig, loaded, spec, tmp_path)
     assert (result.status, result.exit_code) == ("limit", EXIT_LIMIT)
     assert "tip deflection |alpha|" in result.message and "limit 1 deg" in result.message
@@ -346,8 +382,10 @@ def test_open_failure_propagates_and_leaves_no_folder(gains_file, tmp_path):
 
 
 def test_exit_codes_are_distinct():
-    codes = [EXIT_OK, EXIT_LIMIT, EXIT_DEADLINE, EXIT_FAULT, EXIT_INTERRUPTED]
-    assert len(set(codes)) == 5 and EXIT_OK == 0 and 2 not in codes
+    codes = [EXIT_OK, EXIT_LIMIT, EXIT_DEADLINE, EXIT_FAULT, EXIT_NOT_SETTLED, EXIT_INTERRUPTED]
+    assert len(set(codes)) == 6 and EXIT_OK == 0 and 2 not in codes
+    assert EXIT_NOT_SETTLED == 6
+    assert EXIT_CODES["not settled"] == EXIT_CODES["limit cycle"] == 6
 
 
 # --- input checks ---------------------------------------------------------------------------------
@@ -423,14 +461,14 @@ def test_cli_rig_sim(gains_file, tmp_path, capsys):
             "--gains",
             str(gains_file),
             "--duration",
-            "1",
+            "2.5",
             "--out",
             str(tmp_path / "run"),
         ],
         capsys,
     )
     assert code == 0, err
-    assert "run completed" in out and "loop timing" in out
+    assert "run completed" in out and "settled at t = 1.4" in out and "loop timing" in out
     for name in ("log.csv", "metrics.json", "compare.png"):
         assert (tmp_path / "run" / name).exists()
     code, out, err = _cli(
@@ -501,3 +539,255 @@ def test_cli_rig_quanser_without_package_and_sim_only_flags(
     assert code == 2 and "--real-time: applies to --backend sim only" in err
     code, _, err = _cli(["rig", "--backend", "sim", "--gains", str(tmp_path / "none.json")], capsys)
     assert code == 2 and "gains file not found" in err
+
+
+# --- one sampled law ------------------------------------------------------------------------------
+
+
+def test_runner_law_is_the_sampled_controller(gains_file, tmp_path):
+    """Replaying the logged angles through plant.hifi_sim.SampledController gives the logged
+    velocity estimates and voltages bit for bit (the runner has no law of its own)."""
+    loaded = load_gains_file(gains_file)
+    spec = RunSpec(duration=0.5, rate_hz=500.0, filter_cutoff=2 * math.pi * 30.0)
+    run_rig(SimulatedRig(loaded.params, spec=HifiSpec(rate_hz=500.0)), loaded, spec, tmp_path)
+    log = read_log(tmp_path / "log.csv")
+    ctrl = SampledController(
+        loaded.K,
+        theta_d=spec.theta_d,
+        v_max=loaded.voltage_limit_V,
+        dt=spec.period,
+        cutoff=spec.filter_cutoff,
+        damping=spec.filter_damping,
+    )
+    for i, (th, al) in enumerate(zip(log.column("theta"), log.column("alpha"), strict=True)):
+        thd, ald = ctrl.velocities(th, al)
+        v_cmd, v_app = ctrl.command(th, al, thd, ald)
+        assert (thd, ald) == (log.column("theta_dot_est")[i], log.column("alpha_dot_est")[i])
+        assert (v_cmd, v_app) == (log.column("V_cmd")[i], log.column("V_applied")[i])
+
+
+def test_sampled_controller_clamp_and_errors():
+    ctrl = SampledController(
+        [1.0, 2.0, 0.0, 0.0], theta_d=1.0, v_max=4.2, dt=1e-3, cutoff=300.0, damping=0.9
+    )
+    assert ctrl.clamp(9.0) == 4.2 and ctrl.clamp(-9.0) == -4.2 and ctrl.clamp(1.5) == 1.5
+    assert ctrl.command(0.0, 0.0, 0.0, 0.0) == (-2.0, -2.0)
+    assert ctrl.command(0.0, -3.0, 0.0, 0.0) == (-5.0, -4.2)  # (theta, alpha, ...)
+    kwargs = {"theta_d": 1.0, "v_max": 4.2, "dt": 1e-3, "cutoff": 300.0, "damping": 0.9}
+    with pytest.raises(ConfigError, match=r"^K: expected 4 finite numbers"):
+        SampledController([1.0, 2.0, 3.0], **kwargs)
+    with pytest.raises(ConfigError, match=r"^K: expected 4 finite numbers"):
+        SampledController([1.0, math.nan, 0.0, 0.0], **kwargs)
+    with pytest.raises(ConfigError, match=r"^v_max: must be > 0"):
+        SampledController([1.0, 2.0, 0.0, 0.0], **{**kwargs, "v_max": 0.0})
+    with pytest.raises(ConfigError, match=r"^theta_d: must be finite"):
+        SampledController([1.0, 2.0, 0.0, 0.0], **{**kwargs, "theta_d": math.inf})
+    with pytest.raises(ConfigError, match=r"^filter cutoff: must be below the Nyquist"):
+        SampledController([1.0, 2.0, 0.0, 0.0], **{**kwargs, "cutoff": 4000.0})
+
+
+# --- the prediction: the sampled 3-mode loop --------------------------------------------------
+
+
+def test_prediction_is_the_sampled_loop_at_the_run_rate_and_filters(gains_file, tmp_path):
+    loaded = load_gains_file(gains_file)
+    spec = RunSpec(
+        duration=2.2, rate_hz=500.0, filter_cutoff=2 * math.pi * 40.0, filter_damping=0.8
+    )
+    run_rig(SimulatedRig(loaded.params, spec=HifiSpec(rate_hz=500.0)), loaded, spec, tmp_path)
+    log = read_log(tmp_path / "log.csv")
+    pred = predict(log, loaded)
+    loop = LoopModel(rate_hz=500.0, filter_cutoff_hz=40.0, filter_damping=0.8)
+    rec = simulate_sampled(
+        loaded.K,
+        discretise([nominal_scenario(loaded.params)], loop),
+        theta_d=spec.theta_d,
+        duration=2.2,
+        v_max=4.2,
+    )
+    np.testing.assert_array_equal(pred.t, rec.t)
+    np.testing.assert_allclose(pred.tip, rec.tip[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pred.alpha, rec.alpha[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pred.v_cmd, rec.v_cmd[0], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(pred.v_applied, np.clip(rec.v_cmd[0], -4.2, 4.2))
+    assert pred.model == loop.label
+    # Without the gains file the log header gives the same prediction.
+    again = predict(log)
+    np.testing.assert_array_equal(again.tip, pred.tip)
+    # The measured record and the prediction agree (same loop, realistic sensors).
+    measured = step_metrics(
+        log.column("t"),
+        log.column("theta") + log.column("alpha"),
+        spec.theta_d,
+        alpha=log.column("alpha"),
+        v_cmd=log.column("V_cmd"),
+        v_max=4.2,
+    )
+    assert measured.settling_time_s == pytest.approx(pred.metrics().settling_time_s, abs=0.05)
+    # compare.png labels it as the sampled 3-mode loop prediction.
+    import matplotlib.pyplot as plt
+
+    fig = plot_compare(log, pred)
+    labels = [t.get_text() for ax in fig.axes for t in ax.get_legend().get_texts()]
+    plt.close(fig)
+    assert "tip, sampled 3-mode loop prediction" in labels
+    assert "sampled 3-mode loop prediction" in labels
+    assert not any("design model" in lb for lb in labels)
+
+
+# --- the verdict ----------------------------------------------------------------------------------
+
+
+def _verdict(t, tip, v_cmd, **kwargs):
+    return step_verdict(t, tip, 1.0, alpha=np.zeros_like(t), v_cmd=v_cmd, v_max=4.2, **kwargs)
+
+
+T4 = np.arange(4001) * 1e-3
+
+
+def test_verdict_settled_when_held():
+    tip = 1.0 - np.exp(-T4 / 0.3)  # enters the 2 % band for good at 0.3 ln 50 = 1.17 s
+    status, reason = _verdict(T4, tip, np.zeros_like(T4))
+    assert status == "completed" and reason.startswith("settled at t = 1.17")
+
+
+def test_verdict_not_settled_when_inside_only_at_the_end():
+    # A slow oscillation that ends inside the band by chance: the old "last exit" rule gave
+    # a settling time of ~4 s; the hold rule says not settled.
+    tip = 1.0 + 0.1 * np.sin(2 * math.pi * 2.0 * T4)
+    status, reason = _verdict(T4, tip, np.zeros_like(T4))
+    assert status == "not settled"
+    assert "did not stay inside the 2 % band for 0.5 s" in reason
+    # The same oscillation with the voltage saturated where |sin| > 0.6, i.e.
+    # 1 - 2 asin(0.6) / pi = 59 % of the time: a limit cycle.
+    v = np.where(
+        np.sin(2 * math.pi * 2.0 * T4) > 0.6,
+        5.0,
+        np.where(np.sin(2 * math.pi * 2.0 * T4) < -0.6, -5.0, 0.0),
+    )
+    status, reason = _verdict(T4, tip, v)
+    assert 1 - 2 * math.asin(0.6) / math.pi == pytest.approx(0.59, abs=0.001)
+    assert status == "limit cycle" and "saturated 59% of the time" in reason
+
+
+def test_verdict_saturation_without_oscillation_is_not_a_limit_cycle():
+    tip = 0.5 + 0.1 * T4  # creeping towards the set-point, saturated, no oscillation
+    status, _ = _verdict(T4, tip, np.full_like(T4, 5.0))
+    assert status == "not settled"
+
+
+def test_verdict_oscillation_saturated_at_most_10_percent_is_not_a_limit_cycle():
+    tip = 1.0 + 0.1 * np.sin(2 * math.pi * 2.0 * T4)
+    v = np.zeros_like(T4)
+    v[-100:] = 5.0  # exactly 10 % of the last second (1001 samples): not more than 10 %
+    assert _verdict(T4, tip, v)[0] == "not settled"
+    v[-120:] = 5.0
+    assert _verdict(T4, tip, v)[0] == "limit cycle"
+
+
+def test_verdict_short_record_inside_the_band():
+    t = np.arange(301) * 1e-3
+    status, reason = _verdict(t, np.ones_like(t), np.zeros_like(t))
+    assert status == "not settled" and "shorter than the 0.5 s hold" in reason
+
+
+def test_verdict_errors():
+    with pytest.raises(ConfigError, match=r"^settle_hold_s: must be finite and >= 0"):
+        _verdict(T4, np.ones_like(T4), np.zeros_like(T4), settle_hold_s=-1.0)
+    with pytest.raises(ConfigError, match=r"^theta_d: must be a finite non-zero step"):
+        step_verdict(T4, np.ones_like(T4), 0.0, alpha=T4, v_cmd=T4, v_max=4.2)
+
+
+def test_short_step_run_is_not_settled_and_exits_6(gains_file, tmp_path):
+    loaded = load_gains_file(gains_file)
+    result = run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=1.0), tmp_path)
+    assert (result.status, result.exit_code) == ("not settled", EXIT_NOT_SETTLED)
+    assert result.message.startswith("ran the full 1 s, but the tip did not stay inside")
+    assert result.summary().startswith("run not settled (exit 6): ")
+    assert result.metrics["settling_time_s"] == math.inf
+    report = json.loads((tmp_path / "metrics.json").read_text())
+    assert (report["status"], report["exit_code"]) == ("not settled", 6)
+    assert read_log(tmp_path / "log.csv").header["status"]["status"] == "not settled"
+    _assert_stopped_at_zero(tmp_path)
+
+
+def test_pulse_run_gets_no_verdict(gains_file, tmp_path):
+    loaded = load_gains_file(gains_file)
+    spec = RunSpec(experiment="pulse", duration=1.0, pulse_V=1.0)
+    result = run_rig(SimulatedRig(loaded.params), loaded, spec, tmp_path)
+    assert (result.status, result.exit_code) == ("completed", EXIT_OK)
+
+
+# --- the command line: verdicts and refused gains -----------------------------------------------
+
+
+def _rig_cli(gains: Path, out: Path, capsys, *extra: str) -> tuple[int, str, str]:
+    return _cli(
+        ["rig", "--backend", "sim", "--gains", str(gains), "--out", str(out), *extra], capsys
+    )
+
+
+def test_cli_rig_unstable_gains_end_in_a_limit_cycle_and_exit_6(
+    unstable_gains_file, tmp_path, capsys
+):
+    code, out, err = _rig_cli(unstable_gains_file, tmp_path / "u", capsys)
+    assert code == EXIT_NOT_SETTLED == 6, err
+    verdict = out.splitlines()[0]
+    assert verdict.startswith("run ended in a limit cycle (exit 6): ran the full 4 s, but")
+    assert "completed" not in verdict
+    assert err.strip().splitlines()[-1].startswith("cltune rig: limit cycle: ")
+    report = json.loads((tmp_path / "u" / "metrics.json").read_text())
+    assert report["status"] == "limit cycle" and report["metrics"]["settling_time_s"] == "inf"
+    # The sampled loop predicted it: the prediction does not settle either.
+    assert report["predicted_sampled_loop"]["settling_time_s"] == "inf"
+
+
+def test_cli_rig_short_run_says_not_settled(gains_file, tmp_path, capsys):
+    code, out, err = _rig_cli(gains_file, tmp_path / "s", capsys, "--duration", "1")
+    assert code == 6, err
+    assert out.splitlines()[0].startswith("run not settled (exit 6): ")
+    assert "cltune rig: not settled: " in err
+
+
+@pytest.mark.parametrize(
+    ("validation", "match"),
+    [
+        (None, "refused: the file records no validation on the loop that runs"),
+        (
+            {"verdict": "fail", "model": "sampled 3-mode loop", "reason": "rho 1.009"},
+            "refused: its recorded validation failed on the sampled 3-mode loop: rho 1.009",
+        ),
+    ],
+    ids=["missing", "failed"],
+)
+def test_cli_rig_refuses_unvalidated_gains_unless_accepted(tmp_path, capsys, validation, match):
+    gains = tmp_path / "gains.json"
+    write_gains_file(gains, GOOD, TABLE1, validation=validation)
+    code, out, err = _rig_cli(gains, tmp_path / "x", capsys, "--duration", "2.5")
+    assert code == 2 and out == ""
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and match in lines[0], err
+    assert "--accept-unvalidated" in lines[0]
+    assert not (tmp_path / "x").exists()
+    code, out, err = _rig_cli(
+        gains, tmp_path / "y", capsys, "--duration", "2.5", "--accept-unvalidated"
+    )
+    assert code == 0, err
+    assert out.startswith("run completed (exit 0): ")
+
+
+def test_cli_rig_help_documents_the_exit_codes(capsys):
+    code, out, _ = _cli(["rig", "--help"], capsys)
+    assert code == 0
+    text = " ".join(out.split())
+    for words in (
+        "0 completed",
+        "2 bad input",
+        "3 a safety limit tripped",
+        "4 missed-deadline budget exceeded",
+        "5 rig fault",
+        "6 step not settled or limit cycle",
+        "130 interrupted",
+        "--accept-unvalidated",
+    ):
+        assert words in text, words

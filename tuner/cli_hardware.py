@@ -2,8 +2,10 @@
 
 ``tuner.cli`` calls :func:`add_commands` when this module exists. Bad input raises
 :class:`plant.errors.ConfigError` naming the flag and the rule, which ``cltune`` prints as one
-line with exit code 2, before anything touches a rig. A run that starts ends with the
-runner's exit code (0 completed, 3 limit, 4 missed deadlines, 5 fault, 130 interrupted).
+line with exit code 2, before anything touches a rig; so is a gains file whose recorded
+validation on the loop that runs is missing or failed, unless ``--accept-unvalidated`` is
+given. A run that starts ends with the runner's exit code (0 completed and settled, 3 limit,
+4 missed deadlines, 5 fault, 6 not settled or limit cycle, 130 interrupted).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from plant.rig import QuanserRig, Rig, SimulatedRig
 from plant.sensors import SensorSpec
 from tuner.cli import _check_out_dir, _finite_float, default_out_dir
 from tuner.gains_file import LoadedGains, load_gains_file
-from tuner.runner import EXPERIMENTS, RunSpec, run_rig
+from tuner.runner import EXPERIMENTS, LIMIT_CYCLE_WINDOW_S, RunSpec, run_rig
 
 __all__ = ["add_commands"]
 
@@ -76,12 +78,24 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         help="run gains on a rig (simulated or Quanser) with safety limits and a log",
         description="Run a gains file on a rig at a fixed rate: V = clip(K . e, +-V_max), "
         "velocities from derivative filters, stop on tip-deflection / hub-angle limits and on "
-        "missed deadlines, 0 V on every exit. Writes log.csv, metrics.json and compare.png. "
-        "Exit codes: 0 completed, 3 limit tripped, 4 missed-deadline budget, 5 fault, "
-        "130 interrupted, 2 bad input.",
+        "missed deadlines, 0 V on every exit. Writes log.csv, metrics.json and compare.png "
+        "(measured vs the sampled 3-mode loop prediction). A step run is settled only if the "
+        "tip stays inside the 2 % band for 0.5 s before the end; otherwise its verdict is "
+        f"'not settled', or 'limit cycle' when the last {LIMIT_CYCLE_WINDOW_S:g} s still "
+        "oscillates with the voltage saturated more than 10 % of it.",
+        epilog="Exit codes: 0 completed (a step run also settled); 2 bad input, or a gains "
+        "file without a passed validation (see --accept-unvalidated), nothing run; 3 a "
+        "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
+        "settled or limit cycle; 130 interrupted (Ctrl-C or SIGTERM).",
     )
     p.add_argument("--backend", choices=("sim", "quanser"), required=True)
     p.add_argument("--gains", type=Path, required=True, metavar="FILE", help="gains file (JSON)")
+    p.add_argument(
+        "--accept-unvalidated",
+        action="store_true",
+        help="run a gains file whose recorded validation on the sampled N-mode loop is "
+        "missing or failed (refused by default: such gains may be unstable on the rig)",
+    )
     p.add_argument("--duration", type=_finite_float, default=4.0, metavar="S", help="[s]")
     p.add_argument("--rate", type=_finite_float, default=1000.0, metavar="HZ", help="[Hz]")
     p.add_argument("--step-deg", type=_finite_float, default=50.0, metavar="D", help="[deg]")
@@ -228,7 +242,7 @@ def _quanser_rig(args: argparse.Namespace, loaded: LoadedGains) -> QuanserRig:
 
 def _run_rig(args: argparse.Namespace) -> int:
     _refuse_other_backend(args)
-    loaded = load_gains_file(args.gains)
+    loaded = load_gains_file(args.gains, require_validation=not args.accept_unvalidated)
     spec = _run_spec(args)
     if spec.experiment == "pulse" and spec.pulse_V > loaded.voltage_limit_V:
         raise ConfigError(

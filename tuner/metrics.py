@@ -3,18 +3,39 @@
 Simulation, Monte Carlo and rig logs all call :func:`step_metrics` (one record) or
 :func:`step_metrics_batch` (many records on one grid, the same code: ``step_metrics`` is
 its one-row case), so a number printed anywhere in cltune means the same thing.
+
+Settled means settled: a record counts as settled only if, from its settling time on, it
+stays inside the band for at least ``settle_hold_s`` (default
+:data:`DEFAULT_SETTLE_HOLD_S` = 0.5 s) before the record ends. A record that merely happens
+to be inside the band at its last few samples (a limit cycle caught at a zero crossing, a
+record cut short) has settling time ``inf``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
 from plant.errors import ConfigError
 
-__all__ = ["METRIC_NAMES", "StepMetrics", "settling_time", "step_metrics", "step_metrics_batch"]
+__all__ = [
+    "DEFAULT_SETTLE_HOLD_S",
+    "METRIC_NAMES",
+    "StepMetrics",
+    "settling_time",
+    "step_metrics",
+    "step_metrics_batch",
+]
+
+DEFAULT_SETTLE_HOLD_S = 0.5
+"""How long a record must stay inside the band after its settling time to count as
+settled [s]."""
+
+_HOLD_ROUNDING_S = 1e-9
+"""Slack on the hold for the rounding of time stamps (1.9 - 1.4 = 0.49999999999999989) [s]."""
 
 METRIC_NAMES: tuple[str, ...] = (
     "settling_time_s",
@@ -36,7 +57,8 @@ class StepMetrics:
     ----------
     settling_time_s : float
         First time after which |tip - theta_d| <= band * |step| for the rest of the record
-        [s]; ``inf`` when the record ends outside the band.
+        [s]; ``inf`` when the record does not then stay inside for at least
+        ``settle_hold_s`` before it ends (in particular when it ends outside the band).
     overshoot_pct : float
         max(0, (max(sign * tip) - |step|) / |step| * 100) [%].
     peak_tip_deflection_deg : float
@@ -64,27 +86,64 @@ class StepMetrics:
         return asdict(self)
 
 
-def _settling_rows(t: np.ndarray, y: np.ndarray, target: float, tolerance: float) -> np.ndarray:
+def _settling_rows(
+    t: np.ndarray, y: np.ndarray, target: float, tolerance: float, settle_hold_s: float
+) -> np.ndarray:
     """Settling time of each row of y (n, m): the sample after the last one outside the
-    band, t[0] if none is outside, inf if the last sample is outside."""
+    band (t[0] if none is outside), inf unless the record then stays inside for at least
+    ``settle_hold_s`` before its last sample (so inf if the last sample is outside)."""
     m = t.size
     outside = np.abs(y - target) > tolerance
     last = m - 1 - np.argmax(outside[:, ::-1], axis=1)
-    return np.where(
+    settle = np.where(
         ~outside.any(axis=1),
         t[0],
         np.where(last == m - 1, math.inf, t[np.minimum(last + 1, m - 1)]),
     )
+    held = t[-1] - settle >= settle_hold_s - _HOLD_ROUNDING_S
+    return np.where(held, settle, math.inf)
 
 
-def settling_time(t: np.ndarray, y: np.ndarray, target: float, tolerance: float) -> float:
+def _check_hold(settle_hold_s: Any) -> float:
+    if isinstance(settle_hold_s, bool) or not isinstance(
+        settle_hold_s, int | float | np.integer | np.floating
+    ):
+        raise ConfigError(f"settle_hold_s: expected a number of seconds, got {settle_hold_s!r}")
+    if not (math.isfinite(settle_hold_s) and settle_hold_s >= 0):
+        raise ConfigError(f"settle_hold_s: must be finite and >= 0, got {settle_hold_s!r}")
+    return float(settle_hold_s)
+
+
+def settling_time(
+    t: np.ndarray,
+    y: np.ndarray,
+    target: float,
+    tolerance: float,
+    *,
+    settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
+) -> float:
     """First sample time after which |y - target| <= tolerance to the end; ``inf`` if never.
 
-    The python-control ``step_info`` convention: the time of the sample that follows the
-    last sample outside the band (0 if no sample is outside).
+    The python-control ``step_info`` convention (the time of the sample that follows the
+    last sample outside the band, t[0] if no sample is outside), with the hold rule of
+    this module: ``inf`` unless the record then stays inside for at least
+    ``settle_hold_s`` [s] before it ends.
+
+    Parameters
+    ----------
+    t : ndarray, (m,)
+        Sample times [s], increasing.
+    y : ndarray, (m,)
+        The signal [any unit].
+    target, tolerance : float
+        Centre and half-width of the band [unit of y].
+    settle_hold_s : float
+        Least time inside the band before the record ends [s], finite and >= 0
+        (default 0.5).
     """
+    hold = _check_hold(settle_hold_s)
     t = np.asarray(t, dtype=float)
-    return float(_settling_rows(t, np.asarray(y, dtype=float)[None], target, tolerance)[0])
+    return float(_settling_rows(t, np.asarray(y, dtype=float)[None], target, tolerance, hold)[0])
 
 
 def _check_common(t: np.ndarray, theta_d: float, v_max: float, band: float) -> None:
@@ -106,6 +165,7 @@ def _metrics_rows(
     v_cmd: np.ndarray,
     v_max: float,
     band: float,
+    settle_hold_s: float,
 ) -> np.ndarray:
     """The metrics of DESIGN.md section 2 for records in the rows of (n, m) arrays, columns
     in the order of :data:`METRIC_NAMES` (inputs already checked)."""
@@ -113,7 +173,7 @@ def _metrics_rows(
     err = tip - theta_d
     sign = math.copysign(1.0, theta_d)
     finite = np.all(np.isfinite(tip), axis=1)
-    settle = _settling_rows(t, tip, theta_d, band * step)
+    settle = _settling_rows(t, tip, theta_d, band * step, settle_hold_s)
     overshoot = np.maximum(0.0, (np.max(sign * tip, axis=1) - step) / step * 100.0)
     dt = np.diff(t)
 
@@ -144,12 +204,40 @@ def step_metrics_batch(
     v_cmd: np.ndarray,
     v_max: float,
     band: float = 0.02,
+    settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
 ) -> np.ndarray:
     """Exact metrics of n records sharing one time grid, shape (n, len(METRIC_NAMES)).
 
     The same computation as :func:`step_metrics` (which is its one-record case), done for
     all rows at once: ``tip``, ``alpha`` and ``v_cmd`` are (n, m) arrays, ``t`` is (m,).
     Columns are in the order of :data:`METRIC_NAMES`.
+
+    Parameters
+    ----------
+    t : ndarray, (m,)
+        Sample times [s], strictly increasing, m >= 2.
+    tip : ndarray, (n, m)
+        Tip angles theta + alpha [rad], one record per row.
+    theta_d : float
+        Set-point (the step) [rad], finite and non-zero.
+    alpha : ndarray, (n, m)
+        Tip deflection angles [rad].
+    v_cmd : ndarray, (n, m)
+        Commanded voltages [V].
+    v_max : float
+        Voltage limit [V], > 0.
+    band : float
+        Settling band as a fraction of |step| [-], in (0, 1) (default 0.02).
+    settle_hold_s : float
+        A record is settled only if it stays inside the band for at least this long
+        after its settling time, before the record ends [s]; finite and >= 0 (default
+        0.5). Otherwise its settling time is ``inf``.
+
+    Raises
+    ------
+    ConfigError
+        Shapes that do not match, times not increasing, or a bad theta_d, v_max, band or
+        settle_hold_s.
     """
     t = np.asarray(t, dtype=float)
     tip = np.asarray(tip, dtype=float)
@@ -169,7 +257,8 @@ def step_metrics_batch(
             f"{t.shape}, {tip.shape}, {alpha.shape}, {v_cmd.shape}"
         )
     _check_common(t, theta_d, v_max, band)
-    return _metrics_rows(t, tip, theta_d, alpha, v_cmd, v_max, band)
+    hold = _check_hold(settle_hold_s)
+    return _metrics_rows(t, tip, theta_d, alpha, v_cmd, v_max, band, hold)
 
 
 def step_metrics(
@@ -181,6 +270,7 @@ def step_metrics(
     v_cmd: np.ndarray,
     v_max: float,
     band: float = 0.02,
+    settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
 ) -> StepMetrics:
     """Exact metrics of a step of size ``theta_d`` [rad] from rest at 0.
 
@@ -199,7 +289,21 @@ def step_metrics(
     v_max : float
         Voltage limit [V], > 0.
     band : float
-        Settling band as a fraction of |step| (default 0.02).
+        Settling band as a fraction of |step| [-], in (0, 1) (default 0.02).
+    settle_hold_s : float
+        The record is settled only if it stays inside the band for at least this long
+        after its settling time, before the record ends [s]; finite and >= 0 (default
+        0.5). Otherwise ``settling_time_s`` is ``inf``.
+
+    Returns
+    -------
+    StepMetrics
+
+    Raises
+    ------
+    ConfigError
+        Records of different lengths or shorter than 2 samples, times not increasing, or a
+        bad theta_d, v_max, band or settle_hold_s.
     """
     t = np.asarray(t, dtype=float)
     tip = np.asarray(tip, dtype=float)
@@ -212,5 +316,6 @@ def step_metrics(
             f"{t.shape}, {tip.shape}, {alpha.shape}, {v_cmd.shape}"
         )
     _check_common(t, theta_d, v_max, band)
-    row = _metrics_rows(t, tip[None], theta_d, alpha[None], v_cmd[None], v_max, band)[0]
+    hold = _check_hold(settle_hold_s)
+    row = _metrics_rows(t, tip[None], theta_d, alpha[None], v_cmd[None], v_max, band, hold)[0]
     return StepMetrics(**{k: float(v) for k, v in zip(METRIC_NAMES, row, strict=True)})

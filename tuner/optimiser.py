@@ -21,6 +21,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -241,6 +242,8 @@ class TuneProblem:
         aggregate: str | None = None,
         use_jit: bool | None = None,
         secondary: ObjectiveWeights | None = None,
+        stability_extra: list[Scenario] | None = None,
+        reuse: TuneProblem | None = None,
     ) -> None:
         t0 = time.perf_counter()
         self.cfg = cfg
@@ -267,7 +270,9 @@ class TuneProblem:
                     "tune.voltage: 'no_saturation' works only with loop.model = 'design'; "
                     "the sampled loop keeps the 4.2 V clamp in the loop"
                 )
-            ref = self._build_sampled(cfg, as_scenarios(scenarios), K0.ravel())
+            ref = self._build_sampled(
+                cfg, as_scenarios(scenarios), K0.ravel(), list(stability_extra or []), reuse
+            )
         else:
             terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
             # normalisation: the start gains on the nominal plant
@@ -296,7 +301,11 @@ class TuneProblem:
             # as fast as sigma_min (smooth upper bound on ln(spectral radius) / T)
             rates = self.rate_block(Ks)
             core.append(rates)
-            lo.append(np.full(rates.numel(), cfg.sigma_min))
+            # tuning scenarios decay at >= sigma_min; exchanged corners (stability only)
+            # need only be stable
+            n_ex = len(self.stability_extra)
+            per_reading = np.concatenate([np.full(N, cfg.sigma_min), np.zeros(n_ex)])
+            lo.append(np.tile(per_reading, len(ALPHA_SOURCES)))
             hi.append(np.full(rates.numel(), np.inf))
             self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
         else:
@@ -465,9 +474,12 @@ class TuneProblem:
         if positivity_violations(*g, margin=self.cfg.margin):
             viol = max(viol, 1.0)
         if self.model == "sampled":
-            # exact: eigenvalues of every scenario's sampled loop, both alpha readings
-            rate = self.slowest_rate(K)
-            return max(viol, self.cfg.sigma_min - rate if rate < self.cfg.sigma_min else 0.0)
+            # exact: eigenvalues of every scenario's sampled loop, both alpha readings;
+            # tuning scenarios need sigma_min, exchanged corners only stability
+            N = len(self.scenarios)
+            rate, rate_extra = self.slowest_rate(K, split=N)
+            short = max(self.cfg.sigma_min - rate, -rate_extra, 0.0)
+            return max(viol, short)
         re, radius = pole_extremes(K, self.scenarios)
         viol = max(viol, re + self.cfg.sigma_min if re >= -self.cfg.sigma_min else 0.0)
         if radius > self.cfg.pole_speed_max * (1 + 1e-6):
@@ -486,21 +498,51 @@ class TuneProblem:
             return -self.slowest_rate(K)
         return pole_extremes(K, self.scenarios)[0]
 
-    def slowest_rate(self, K: np.ndarray) -> float:
-        """Sampled model: the smallest decay rate -ln(rho) / T over the scenarios and both
-        alpha readings [1/s] (exact eigenvalues; < 0 is unstable)."""
-        rho = max(float(np.max(spectral_radius(K, pl))) for pl in self.plants.values())
-        return -math.log(rho) / self.cfg.loop.dt if rho > 0 else math.inf
+    def slowest_rate(self, K: np.ndarray, split: int | None = None) -> Any:
+        """Sampled model: the smallest decay rate -ln(rho) / T over the scenarios (and the
+        exchanged corners) and both alpha readings [1/s] (exact eigenvalues; < 0 is
+        unstable). With ``split`` = number of tuning scenarios: (tuning rate, corner rate)."""
+        rho = np.max([spectral_radius(K, pl) for pl in self.plants.values()], axis=0)
+
+        def rate(r: np.ndarray) -> float:
+            worst = float(np.max(r)) if r.size else 0.0
+            return -math.log(worst) / self.cfg.loop.dt if worst > 0 else math.inf
+
+        if split is None:
+            return rate(rho)
+        return rate(rho[:split]), rate(rho[split:])
 
     def _build_sampled(
-        self, cfg: TuneConfig, scenarios: list[Scenario], K0: np.ndarray
+        self,
+        cfg: TuneConfig,
+        scenarios: list[Scenario],
+        K0: np.ndarray,
+        extra: list[Scenario],
+        reuse: TuneProblem | None,
     ) -> np.ndarray:
         """Discretise the scenarios and build the two numeric blocks of the sampled NLP
-        (:mod:`tuner.nlp_blocks`); returns the normalising terms of the start gains on
-        the nominal scenario."""
+        (:mod:`tuner.nlp_blocks`); ``extra`` scenarios join the stability constraints only.
+        ``reuse``: a problem over the same scenarios and experiment whose compiled objective
+        block is taken over (the corner exchange rebuilds only the constraints).
+        Returns the normalising terms of the start gains on the nominal scenario."""
         loop = cfg.loop
-        self.plants = {src: discretise(scenarios, loop.reading(src)) for src in ALPHA_SOURCES}
-        obj_plants = self.plants[loop.alpha_source]
+        self.stability_extra = extra
+        self.plants = {
+            src: discretise(scenarios + extra, loop.reading(src)) for src in ALPHA_SOURCES
+        }
+
+        def rates(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            parts = [smooth_decay_rate(K, pl) for pl in self.plants.values()]
+            return (
+                -np.concatenate([p[0] for p in parts]),
+                -np.concatenate([p[1] for p in parts]),
+            )
+
+        self.rate_block = KBlock("sampled_decay_rates", rates, 2 * (len(scenarios) + len(extra)))
+        if reuse is not None and reuse.model == "sampled":
+            self.terms_block, self.use_jit = reuse.terms_block, reuse.use_jit
+            return np.array([reuse.reference_terms[k] for k in TERM_NAMES])
+        obj_plants = discretise(scenarios, loop)
         n = round(cfg.spec.duration / loop.dt)
         kw = {
             "theta_d": cfg.spec.theta_d,
@@ -522,15 +564,7 @@ class TuneProblem:
             t, dt = smooth_terms(K, obj_plants, function=fn, **kw)
             return t.reshape(4 * N), dt.reshape(4 * N, 4)
 
-        def rates(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            parts = [smooth_decay_rate(K, pl) for pl in self.plants.values()]
-            return (
-                -np.concatenate([p[0] for p in parts]),
-                -np.concatenate([p[1] for p in parts]),
-            )
-
         self.terms_block = KBlock("sampled_terms", terms, 4 * N)
-        self.rate_block = KBlock("sampled_decay_rates", rates, 2 * N)
         nominal = discretise([nominal_scenario(cfg.nominal)], loop)
         return smooth_terms(K0, nominal, **kw)[0][0]
 
@@ -640,8 +674,17 @@ def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[
     quasi-random starts (Sobol, seeded) at which every scenario simulates to finite numbers
     and, where pole constraints are on, meets them: a start the integrator cannot follow, or
     deep in the infeasible region, wastes IPOPT's time."""
-    starts = [problem.map.from_gains(cfg.start)]
+    # A warm start (the epsilon,c0 optimum, itself started from the start gains) replaces
+    # the start gains: on the loop that runs they are far from feasible and cost IPOPT its
+    # whole iteration budget.
+    starts = [] if warm and problem.model == "sampled" else [problem.map.from_gains(cfg.start)]
     starts += [problem.map.from_gains(g) for g in warm]
+    if problem.model == "sampled" and problem.rh_fn is not None:
+        # On the loop that runs the paper's gains are spillover-unstable: IPOPT spends
+        # its iterations getting back to stability. Drop unstable fixed starts when a
+        # stable one (e.g. the epsilon,c0 optimum) is there.
+        stable = [z for z in starts if np.all(np.array(problem.rh_fn(z)) > 0)]
+        starts = stable or starts
     n_fixed = len(starts)
     if cfg.multistart:
         lo, hi = problem.map.multistart_box(cfg.bounds, cfg.margin)
@@ -669,12 +712,21 @@ def build_problem(
     use_jit: bool | None = None,
     progress: Progress = lambda _: None,
     secondary: ObjectiveWeights | None = None,
+    stability_extra: list[Scenario] | None = None,
+    reuse: TuneProblem | None = None,
 ) -> TuneProblem:
     """A :class:`TuneProblem`, JIT-compiled when possible, falling back to the VM on failure.
 
-    ``secondary`` adds the epsilon-constraint hook (see :class:`TuneProblem`).
+    ``secondary`` adds the epsilon-constraint hook (see :class:`TuneProblem`);
+    ``stability_extra`` scenarios join the sampled model's stability constraints only.
     """
-    kw = {"mode": mode, "aggregate": aggregate, "secondary": secondary}
+    kw = {
+        "mode": mode,
+        "aggregate": aggregate,
+        "secondary": secondary,
+        "stability_extra": stability_extra,
+        "reuse": reuse,
+    }
     try:
         return TuneProblem(cfg, scenarios, use_jit=use_jit, **kw)
     except RuntimeError as exc:

@@ -4,7 +4,10 @@ The loop (one iteration per tick t_k = k / rate on the rig's clock):
 
 1. wait for the tick, read the rig (theta from the encoder, alpha from the gauge);
 2. stop if |alpha| or |theta| is beyond its limit (before anything is written);
-3. velocities from the derivative filters (:class:`plant.sensors.DerivativeFilter`);
+3. velocities from the derivative filters, V_cmd and the clamp, all by
+   :class:`plant.hifi_sim.SampledController` (the one implementation of the sampled law,
+   which :func:`plant.hifi_sim.simulate_high_fidelity` also steps and the tuner's sampled
+   loop model is built from);
 4. ``step`` experiment: V_cmd = K . e with e = [alpha, theta - theta_d, alpha_dot,
    theta_dot] (the gains file's law); ``pulse`` experiment: an open-loop voltage doublet then
    0 V (a free-oscillation segment for ``cltune identify``);
@@ -17,11 +20,19 @@ fault or any other exception, Ctrl-C or SIGTERM - the runner writes 0 V (retryin
 that write as the last row (phase ``stop``), and closes the rig; signals are deferred while it
 does so. Then the log is written atomically (``log.csv``: ``#`` metadata lines, a header row,
 one row per sample), the exact metrics of the record (``tuner.metrics.step_metrics``) go to
-``metrics.json`` next to the design-model prediction, and ``compare.png`` overlays the two.
+``metrics.json`` next to the prediction of the sampled 3-mode loop model
+(:func:`tuner.sampled_loop.simulate_sampled`), and ``compare.png`` overlays the two.
 
-Exit codes (:data:`EXIT_CODES`): 0 completed, 3 limit tripped, 4 missed-deadline budget
-exceeded, 5 fault, 130 interrupted (Ctrl-C or SIGTERM). Bad input is refused before the rig is
-opened (``ConfigError``, exit 2 from the CLI).
+A step run that reaches its end gets a verdict from its metrics (:func:`step_verdict`):
+settled only if the tip stays inside the 2 % band for at least ``settle_hold_s`` (0.5 s)
+before the record ends (:mod:`tuner.metrics`); otherwise ``not settled``, or ``limit
+cycle`` when the last second still oscillates with the voltage saturated more than 10 % of
+it. Either is never reported as ``completed``.
+
+Exit codes (:data:`EXIT_CODES`): 0 completed (and, for a step, settled), 3 limit tripped,
+4 missed-deadline budget exceeded, 5 fault, 6 not settled or limit cycle, 130 interrupted
+(Ctrl-C or SIGTERM). Bad input is refused before the rig is opened (``ConfigError``, exit 2
+from the CLI).
 """
 
 from __future__ import annotations
@@ -45,13 +56,10 @@ import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiPlant
+from plant.hifi_sim import HifiPlant, SampledController
 from plant.rig import Rig
-from plant.sensors import DerivativeFilter
-from tuner.closed_loop import SimulationSpec, simulate
 from tuner.gains_file import LoadedGains
-from tuner.law import LinearLaw
-from tuner.metrics import StepMetrics, step_metrics
+from tuner.metrics import DEFAULT_SETTLE_HOLD_S, METRIC_NAMES, StepMetrics, step_metrics
 
 __all__ = [
     "EXIT_CODES",
@@ -59,10 +67,16 @@ __all__ = [
     "EXIT_FAULT",
     "EXIT_INTERRUPTED",
     "EXIT_LIMIT",
+    "EXIT_NOT_SETTLED",
     "EXIT_OK",
     "EXPERIMENTS",
+    "LIMIT_CYCLE_SATURATED_FRACTION",
+    "LIMIT_CYCLE_WINDOW_S",
     "LOG_COLUMNS",
     "LOG_FORMAT",
+    "PREDICTION_MODES",
+    "RAN_TO_END",
+    "Prediction",
     "RigLog",
     "RunResult",
     "RunSpec",
@@ -71,21 +85,37 @@ __all__ = [
     "predict",
     "read_log",
     "run_rig",
+    "step_verdict",
 ]
 
 EXIT_OK = 0
 EXIT_LIMIT = 3
 EXIT_DEADLINE = 4
 EXIT_FAULT = 5
+EXIT_NOT_SETTLED = 6
 EXIT_INTERRUPTED = 130
 EXIT_CODES: dict[str, int] = {
     "completed": EXIT_OK,
     "limit": EXIT_LIMIT,
     "deadline": EXIT_DEADLINE,
     "fault": EXIT_FAULT,
+    "not settled": EXIT_NOT_SETTLED,
+    "limit cycle": EXIT_NOT_SETTLED,
     "interrupted": EXIT_INTERRUPTED,
 }
 """Run status -> process exit code."""
+
+RAN_TO_END: frozenset[str] = frozenset({"completed", "not settled", "limit cycle"})
+"""Statuses of a run that reached the end of its record (the others were stopped early)."""
+
+LIMIT_CYCLE_WINDOW_S = 1.0
+"""A step that is not settled is a limit cycle when, over the last this-many seconds [s] ..."""
+
+LIMIT_CYCLE_SATURATED_FRACTION = 0.10
+"""... it still oscillates with the voltage saturated more than this fraction of them [-]."""
+
+PREDICTION_MODES = 3
+"""Link modes of the sampled loop model that predicts a step run."""
 
 EXPERIMENTS: tuple[str, ...] = ("step", "pulse")
 LOG_FORMAT = "cltune rig log, format 1"
@@ -279,6 +309,11 @@ class RunSpec:
         return d
 
 
+def _status_words(status: str) -> str:
+    """The status as it reads after "run": 'limit cycle' -> 'ended in a limit cycle'."""
+    return "ended in a limit cycle" if status == "limit cycle" else status
+
+
 @dataclass
 class RunResult:
     """What a rig run did.
@@ -286,7 +321,9 @@ class RunResult:
     Attributes
     ----------
     status : str
-        ``completed``, ``limit``, ``deadline``, ``fault`` or ``interrupted``.
+        ``completed``, ``not settled``, ``limit cycle`` (a step that ran to its end but did
+        not settle, see :func:`step_verdict`), ``limit``, ``deadline``, ``fault`` or
+        ``interrupted``.
     exit_code : int
         :data:`EXIT_CODES` of the status.
     message : str
@@ -300,7 +337,7 @@ class RunResult:
     metrics : dict or None
         Exact metrics of the logged step (``step`` experiments with >= 2 samples).
     predicted : dict or None
-        The design model's metrics for the same experiment.
+        The sampled 3-mode loop model's metrics for the same experiment.
     files : dict
         Paths written.
     """
@@ -317,7 +354,7 @@ class RunResult:
 
     def summary(self) -> str:
         """A few lines for the terminal."""
-        lines = [f"run {self.status} (exit {self.exit_code}): {self.message}"]
+        lines = [f"run {_status_words(self.status)} (exit {self.exit_code}): {self.message}"]
         tm = self.timing
         if tm.get("loop_time_mean_ms") is not None:
             lines.append(
@@ -328,12 +365,15 @@ class RunResult:
             )
         if self.metrics:
             m, p = self.metrics, self.predicted or {}
-            if self.status != "completed":
+            if self.status not in RAN_TO_END:
                 lines.append(
                     "(measured metrics cover only the record up to the stop; the prediction "
                     "is the full experiment)"
                 )
-            lines.append("metric                      measured    predicted (design model)")
+            lines.append(
+                f"metric                      measured    predicted (sampled "
+                f"{PREDICTION_MODES}-mode loop)"
+            )
             for key, label in (
                 ("settling_time_s", "settling time [s]"),
                 ("overshoot_pct", "overshoot [%]"),
@@ -546,13 +586,18 @@ def run_rig(
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"out: cannot create folder {out} ({exc.strerror})") from None
-    law = LinearLaw(name="cl", K=loaded.K, label="CL law from the gains file")
     header = _header(loaded, spec, rig, header_extra)
     period = spec.period
     last_index = spec.n_samples - 1
     log = _Log(spec.n_samples + 1)
-    f_theta = DerivativeFilter(period, spec.filter_cutoff, spec.filter_damping)
-    f_alpha = DerivativeFilter(period, spec.filter_cutoff, spec.filter_damping)
+    ctrl = SampledController(
+        loaded.K,
+        theta_d=spec.theta_d,
+        v_max=v_max,
+        dt=period,
+        cutoff=spec.filter_cutoff,
+        damping=spec.filter_damping,
+    )
     real_time = bool(getattr(rig, "real_time", True))
 
     with _terminate_as_exception():
@@ -594,19 +639,15 @@ def run_rig(
                         f"hub angle |theta| = {math.degrees(abs(theta)):.2f} deg exceeded "
                         f"the limit {math.degrees(spec.theta_limit):g} deg at t = {t:.3f} s"
                     )
-                if k == 0:
-                    f_theta.reset(theta)
-                    f_alpha.reset(alpha)
-                theta_dot = f_theta.step(theta)
-                alpha_dot = f_alpha.step(alpha)
+                theta_dot, alpha_dot = ctrl.velocities(theta, alpha)  # k = 0: at rest
                 if spec.experiment == "step":
-                    e = np.array([alpha, theta - spec.theta_d, alpha_dot, theta_dot])
-                    v_cmd, phase = float(law.commanded_voltage(e)), "control"
+                    v_cmd, v_app = ctrl.command(theta, alpha, theta_dot, alpha_dot)
+                    phase = "control"
                 else:
                     v_cmd, phase = spec.pulse_voltage(t)
+                    v_app = ctrl.clamp(v_cmd)
                 if not math.isfinite(v_cmd):
                     raise ValueError(f"non-finite commanded voltage {v_cmd!r}")
-                v_app = min(max(v_cmd, -v_max), v_max)
                 rig.write(v_app)
                 loop_time = time.perf_counter() - w0
                 log.add(
@@ -693,7 +734,6 @@ def run_rig(
         log,
         loaded,
         spec,
-        law,
         status=status,
         exit_code=exit_code,
         message=message,
@@ -728,13 +768,118 @@ def _safe_close(rig: Rig) -> str:
         return f"closing the rig failed ({_one_line(exc)})"
 
 
+def _alternations(x: np.ndarray, level: float) -> int:
+    """How often x swings from above +level to below -level or back (samples with
+    |x| <= level are skipped: a hysteresis, so noise about 0 does not count)."""
+    side = np.sign(x[np.abs(x) > level])
+    return int(np.count_nonzero(np.diff(side)))
+
+
+def step_verdict(
+    t: np.ndarray,
+    tip: np.ndarray,
+    theta_d: float,
+    *,
+    alpha: np.ndarray,
+    v_cmd: np.ndarray,
+    v_max: float,
+    band: float = 0.02,
+    settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
+) -> tuple[str, str]:
+    """Whether a step record that ran to its end settled: (status, one-line reason).
+
+    ``completed``: the tip settled by the hold rule of :mod:`tuner.metrics` (inside the
+    band from the settling time on, for at least ``settle_hold_s`` before the record
+    ends). Otherwise ``limit cycle`` when, over the last :data:`LIMIT_CYCLE_WINDOW_S` of
+    the record, it still oscillates (the tip error swings across the band from one side
+    to the other, or the command from +v_max to -v_max, at least twice) with the command
+    saturated (|V_cmd| > v_max) more than :data:`LIMIT_CYCLE_SATURATED_FRACTION` of the
+    samples; else ``not settled``.
+
+    Parameters
+    ----------
+    t : ndarray, (m,)
+        Sample times [s], m >= 2.
+    tip, alpha : ndarray, (m,)
+        Measured tip angle theta + alpha and tip deflection [rad].
+    theta_d : float
+        Set-point [rad], non-zero.
+    v_cmd : ndarray, (m,)
+        Commanded voltage before the clamp [V].
+    v_max : float
+        Voltage limit [V], > 0.
+    band : float
+        Settling band as a fraction of |theta_d| [-] (default 0.02).
+    settle_hold_s : float
+        Least time inside the band before the end [s] (default 0.5).
+
+    Returns
+    -------
+    status : str
+        ``completed``, ``not settled`` or ``limit cycle`` (keys of :data:`EXIT_CODES`).
+    reason : str
+        One line saying why (without the status words).
+
+    Raises
+    ------
+    ConfigError
+        As :func:`tuner.metrics.step_metrics`.
+    """
+    t = np.asarray(t, dtype=float)
+    tip = np.asarray(tip, dtype=float)
+    v_cmd = np.asarray(v_cmd, dtype=float)
+    m = step_metrics(
+        t,
+        tip,
+        theta_d,
+        alpha=alpha,
+        v_cmd=v_cmd,
+        v_max=v_max,
+        band=band,
+        settle_hold_s=settle_hold_s,
+    )
+    band_pct = f"{band * 100:g} %"
+    if math.isfinite(m.settling_time_s):
+        return (
+            "completed",
+            f"settled at t = {m.settling_time_s:.3f} s ({band_pct} band, held "
+            f"{t[-1] - m.settling_time_s:.3g} s >= {settle_hold_s:g} s)",
+        )
+    tol = band * abs(theta_d)
+    err = tip - theta_d
+    window = t >= t[-1] - LIMIT_CYCLE_WINDOW_S
+    span = float(t[-1] - t[window][0])
+    saturated = float(np.mean(np.abs(v_cmd[window]) > v_max))
+    swings = max(_alternations(err[window], tol), _alternations(v_cmd[window], v_max))
+    lo, hi = np.degrees(np.nanmin(err[window])), np.degrees(np.nanmax(err[window]))
+    if swings >= 2 and saturated > LIMIT_CYCLE_SATURATED_FRACTION:
+        return (
+            "limit cycle",
+            f"over the last {span:.3g} s the tip error still swings "
+            f"{lo:+.3g} .. {hi:+.3g} deg about the set-point with the voltage saturated "
+            f"{saturated:.0%} of the time: these gains do not settle this loop",
+        )
+    outside = np.flatnonzero(~(np.abs(err) <= tol))
+    if not outside.size:
+        return (
+            "not settled",
+            f"the tip stayed inside the {band_pct} band, but the record "
+            f"({t[-1] - t[0]:.3g} s) is shorter than the {settle_hold_s:g} s hold",
+        )
+    return (
+        "not settled",
+        f"the tip did not stay inside the {band_pct} band for {settle_hold_s:g} s "
+        f"before the end (last outside at t = {t[outside[-1]]:.3f} s; tip error "
+        f"{lo:+.3g} .. {hi:+.3g} deg over the last {span:.3g} s)",
+    )
+
+
 def _finish(
     out: Path,
     header: dict[str, Any],
     log: _Log,
     loaded: LoadedGains,
     spec: RunSpec,
-    law: LinearLaw,
     *,
     status: str,
     exit_code: int,
@@ -743,9 +888,30 @@ def _finish(
     real_time: bool,
     stop_written: bool,
 ) -> RunResult:
-    """Write log.csv first (the record matters most), then metrics.json and compare.png."""
+    """Write log.csv first (the record matters most), then metrics.json and compare.png.
+
+    A step run that reached its end gets its verdict (:func:`step_verdict`) before the log
+    is written, so the log header, metrics.json and the exit code all carry it.
+    """
     timing = _timing(log, misses, real_time)
     samples = timing["samples"]
+    if status == "completed" and spec.experiment == "step" and samples >= 2:
+        rows = np.array([p != "stop" for p in log.phase], dtype=bool)
+        theta, alpha = log.column("theta")[rows], log.column("alpha")[rows]
+        status, verdict = step_verdict(
+            log.column("t")[rows],
+            theta + alpha,
+            spec.theta_d,
+            alpha=alpha,
+            v_cmd=log.column("V_cmd")[rows],
+            v_max=float(loaded.voltage_limit_V),
+        )
+        exit_code = EXIT_CODES[status]
+        message = (
+            f"{message}; {verdict}"
+            if status == "completed"
+            else f"ran the full {spec.duration:g} s, but {verdict}"
+        )
     header = {
         **header,
         "status": {"status": status, "exit_code": exit_code, "message": message},
@@ -778,11 +944,15 @@ def _finish(
         result.predicted = predicted.to_dict() if predicted is not None else None
         report |= {
             "metrics": result.metrics,
-            "predicted_design_model": result.predicted,
+            "predicted_sampled_loop": result.predicted,
+            "prediction_model": pred.model if pred is not None else None,
+            "settle_hold_s": DEFAULT_SETTLE_HOLD_S,
             "metrics_note": "exact metrics (tuner.metrics.step_metrics) of the measured tip "
-            "angle theta + alpha over the logged control samples; the prediction is the "
-            "design model (tuner.closed_loop.simulate) with the gains file's nominal "
-            "parameters at dt = 1 / rate",
+            "angle theta + alpha over the logged control samples; settled only if the tip "
+            f"stays inside the 2 % band for {DEFAULT_SETTLE_HOLD_S:g} s before the record "
+            "ends. The prediction is the sampled 3-mode loop model "
+            "(tuner.sampled_loop.simulate_sampled) with the gains file's nominal "
+            "parameters, the run's rate and derivative filters",
         }
     else:
         report["metrics_note"] = (
@@ -943,15 +1113,42 @@ def log_metrics(rlog: RigLog) -> StepMetrics | None:
 
 @dataclass(frozen=True)
 class Prediction:
-    """The design model's response for a logged experiment."""
+    """A model's response for a logged experiment.
+
+    Attributes
+    ----------
+    t : ndarray, (n,)
+        Sample times [s].
+    alpha, theta : ndarray, (n,)
+        True tip deflection and hub angle [rad].
+    v_cmd, v_applied : ndarray, (n,)
+        Commanded (before the clamp) and applied voltage [V].
+    theta_d : float or None
+        Set-point [rad] (None for a pulse experiment).
+    v_max : float
+        Voltage limit [V].
+    model : str
+        What predicted it, for legends and reports (e.g. the :attr:`LoopModel.label
+        <tuner.sampled_loop.LoopModel.label>` of the sampled loop).
+    short : str
+        A short name of the model for legends, e.g. ``"sampled 3-mode loop"``.
+    """
 
     t: np.ndarray
-    x: np.ndarray
+    alpha: np.ndarray
+    theta: np.ndarray
     v_cmd: np.ndarray
     v_applied: np.ndarray
     theta_d: float | None
     v_max: float
+    model: str = ""
+    short: str = ""
     _metrics: StepMetrics | None = None
+
+    @property
+    def tip(self) -> np.ndarray:
+        """Tip angle theta + alpha [rad]."""
+        return self.theta + self.alpha
 
     def metrics(self) -> StepMetrics | None:
         """Step metrics of the prediction (None for a pulse experiment)."""
@@ -959,13 +1156,17 @@ class Prediction:
 
 
 def predict(rlog: RigLog, loaded: LoadedGains | None = None) -> Prediction | None:
-    """Design-model prediction of a logged experiment (nominal parameters of the header).
+    """Model prediction of a logged experiment (nominal parameters of the header).
 
-    ``step``: ``tuner.closed_loop.simulate`` of the logged law at dt = 1 / rate over the
-    planned duration. ``pulse``: the design model driven open loop by the logged V_applied
-    (zero-order hold, exact). None when the log has fewer than 2 samples.
+    ``step``: the sampled loop that runs (:func:`tuner.sampled_loop.simulate_sampled`) of the
+    logged law on the nominal scenario (:func:`tuner.sampled_loop.nominal_scenario`: the
+    gains file's parameters, 1 % modal damping, calibrated gauge at the clamp) with
+    :data:`PREDICTION_MODES` link modes, at the run's rate and with the run's derivative
+    filters, over the planned duration. ``pulse``: the design model driven open loop by the
+    logged V_applied (zero-order hold, exact). None when the log has fewer than 2 samples.
     """
     from plant.parameters import FlexibleLinkParams
+    from tuner.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
 
     if rlog.n_control < 2:
         return None
@@ -978,18 +1179,29 @@ def predict(rlog: RigLog, loaded: LoadedGains | None = None) -> Prediction | Non
     rate = float(run.get("rate_hz", 1000.0))
     if run.get("experiment", "step") == "step":
         theta_d = math.radians(float(run["theta_d_deg"]))
-        sim_spec = SimulationSpec(
-            theta_d=theta_d, duration=float(run["duration_s"]), dt=1.0 / rate, v_max=v_max
+        loop = LoopModel(
+            n_modes=PREDICTION_MODES,
+            rate_hz=rate,
+            filter_cutoff_hz=float(run.get("filter_cutoff_rad_s", 2.0 * math.pi * 50.0))
+            / (2.0 * math.pi),
+            filter_damping=float(run.get("filter_damping", 0.9)),
         )
-        r = simulate(LinearLaw(name="cl", K=K), params, sim_spec)
+        plants = discretise([nominal_scenario(params)], loop)
+        rec = simulate_sampled(
+            K, plants, theta_d=theta_d, duration=float(run["duration_s"]), v_max=v_max
+        )
+        row = rec.metrics_rows()[0]
         return Prediction(
-            t=r.t,
-            x=r.x,
-            v_cmd=r.v_cmd,
-            v_applied=r.v_applied,
+            t=rec.t,
+            alpha=rec.alpha[0],
+            theta=rec.theta[0],
+            v_cmd=rec.v_cmd[0],
+            v_applied=np.clip(rec.v_cmd[0], -v_max, v_max),
             theta_d=theta_d,
             v_max=v_max,
-            _metrics=r.metrics(),
+            model=loop.label,
+            short=f"sampled {loop.n_modes}-mode loop",
+            _metrics=StepMetrics(**{k: float(v) for k, v in zip(METRIC_NAMES, row, strict=True)}),
         )
     t = rlog.column("t")
     v = rlog.column("V_applied")
@@ -999,7 +1211,17 @@ def predict(rlog: RigLog, loaded: LoadedGains | None = None) -> Prediction | Non
         x[i] = plant.outputs()
         plant.advance(t[i + 1] - t[i], v[i])
     x[-1] = plant.outputs()
-    return Prediction(t=t, x=x, v_cmd=v, v_applied=v, theta_d=None, v_max=v_max)
+    return Prediction(
+        t=t,
+        alpha=x[:, 0],
+        theta=x[:, 1],
+        v_cmd=v,
+        v_applied=v,
+        theta_d=None,
+        v_max=v_max,
+        model="design model (eqs. 28-33), open loop on the logged voltage",
+        short="design model, same voltage",
+    )
 
 
 def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
@@ -1035,11 +1257,11 @@ def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
         if pred is not None:
             ax1.plot(
                 pred.t,
-                np.degrees(pred.x[:, 0] + pred.x[:, 1]),
+                np.degrees(pred.tip),
                 color="tab:blue",
                 lw=1.0,
                 ls="--",
-                label="tip, predicted (design model)",
+                label=f"tip, {pred.short} prediction",
             )
         ax1.plot(t, np.degrees(theta), color="0.55", lw=0.8, label=f"hub θ, {meas}")
         hub_lim = float(run.get("theta_limit_deg", math.nan))
@@ -1059,11 +1281,11 @@ def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
         if pred is not None:
             ax1.plot(
                 pred.t,
-                np.degrees(pred.x[:, 1]),
+                np.degrees(pred.theta),
                 color="tab:blue",
                 lw=1.0,
                 ls="--",
-                label="hub θ, predicted (design model, same voltage)",
+                label=f"hub θ, predicted ({pred.short})",
             )
         ax1.set_ylabel("hub angle θ [deg]")
         ax1.set_title("(a) hub response to the voltage doublets")
@@ -1080,11 +1302,11 @@ def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
     if pred is not None:
         ax2.plot(
             pred.t,
-            np.degrees(pred.x[:, 0]),
+            np.degrees(pred.alpha),
             color="tab:blue",
             lw=1.0,
             ls="--",
-            label="predicted (design model)",
+            label=f"{pred.short} prediction" if step else f"predicted ({pred.short})",
         )
     lim = float(run.get("alpha_limit_deg", math.nan))
     if math.isfinite(lim):
@@ -1110,7 +1332,12 @@ def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
     ax3.plot(t, v_app, color="tab:orange", lw=1.1, label="applied (measured run)")
     if pred is not None and step:
         ax3.plot(
-            pred.t, pred.v_applied, color="tab:blue", lw=1.0, ls="--", label="applied (predicted)"
+            pred.t,
+            pred.v_applied,
+            color="tab:blue",
+            lw=1.0,
+            ls="--",
+            label=f"applied, {pred.short} prediction",
         )
     for s in (1, -1):
         ax3.axhline(
@@ -1125,7 +1352,7 @@ def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
     ax3.set_xlabel("time [s]")
     ax3.set_title("(c) control effort")
     status = rlog.header.get("status", {})
-    if status.get("status") not in (None, "completed"):
+    if status.get("status") is not None and status.get("status") not in RAN_TO_END:
         t_stop = float(rlog.column("t", control_only=False)[-1])
         for ax in (ax1, ax2, ax3):
             ax.axvline(t_stop, color="tab:red", lw=1.2)
@@ -1149,7 +1376,7 @@ def plot_compare(rlog: RigLog, pred: Prediction | None) -> Any:
         ended = ended[:107] + "..."
     fig.suptitle(
         f"{'step' if step else 'pulse'} experiment, {backend} rig: measured vs predicted\n"
-        f"{what}\nrun {status.get('status', '?')}: {ended}",
+        f"{what}\nrun {_status_words(status.get('status', '?'))}: {ended}",
         fontsize=10,
     )
     fig.tight_layout()

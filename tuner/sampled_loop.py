@@ -61,12 +61,15 @@ __all__ = [
     "LoopModel",
     "LoopRecords",
     "SampledPlants",
+    "StabilityCheck",
     "closed_loop_matrices",
     "discretise",
+    "discretise_sets",
     "nominal_scenario",
     "simulate_sampled",
     "smooth_decay_rate",
     "spectral_radius",
+    "stability_check",
     "trajectory_function",
 ]
 
@@ -470,6 +473,28 @@ class LoopRecords:
     theta_d: float
     v_max: float
 
+    def results(self, spec: Any, label: str = "", delay_samples: int = 0) -> list[Any]:
+        """The records as :class:`tuner.closed_loop.SimulationResult` objects (for the
+        plots and summaries that take them); the velocity columns are NaN (the loop's
+        state is modal, not [alpha_dot, theta_dot])."""
+        from tuner.closed_loop import SimulationResult
+
+        applied = np.clip(self.v_cmd, -self.v_max, self.v_max)
+        if delay_samples:
+            applied = np.concatenate([np.zeros((applied.shape[0], 1)), applied[:, :-1]], 1)
+        nan = np.full(self.t.size, math.nan)
+        return [
+            SimulationResult(
+                t=self.t,
+                x=np.column_stack([self.alpha[i], self.theta[i], nan, nan]),
+                v_cmd=self.v_cmd[i],
+                v_applied=applied[i],
+                spec=spec,
+                label=label,
+            )
+            for i in range(self.tip.shape[0])
+        ]
+
     def metrics_rows(self, **kwargs: Any) -> np.ndarray:
         """Exact metrics of every record (:func:`tuner.metrics.step_metrics_batch`)."""
         from tuner.metrics import step_metrics_batch
@@ -517,9 +542,9 @@ def simulate_sampled(
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n + 1):
             X[k] = xi
-            v = np.einsum("sm,sm->s", H, xi) - offset
+            v = (H * xi).sum(axis=1) - offset
             V[k] = v
-            xi = np.einsum("sij,sj->si", F, xi) + G * np.clip(v, -v_max, v_max)[:, None]
+            xi = np.matmul(F, xi[:, :, None])[:, :, 0] + G * np.clip(v, -v_max, v_max)[:, None]
     alpha = np.einsum("ksm,sm->sk", X, plants.c_alpha)
     theta = np.einsum("ksm,sm->sk", X, plants.c_theta)
     return LoopRecords(
@@ -765,4 +790,103 @@ def scenario_columns(plants: SampledPlants) -> np.ndarray:
             )
             for i in range(S)
         ]
+    )
+
+
+# --------------------------------------------------------------------------- the gate
+@dataclass(frozen=True)
+class StabilityCheck:
+    """Eigenvalue check of one gain row on the loop that runs (both alpha readings).
+
+    Attributes
+    ----------
+    passed : bool
+        Every checked scenario's sampled closed loop has spectral radius < 1 with both the
+        gauge and the tip-angle reading.
+    model : str
+        :attr:`LoopModel.label` of the loop checked (with the gauge reading).
+    loop : dict
+        :meth:`LoopModel.to_dict`.
+    counts : dict
+        Number of scenarios checked per set (e.g. ``{"holdout": 256, "corners": 2048}``).
+    worst_radius, worst_rate : dict
+        Per reading (``gauge``, ``tip``): the largest spectral radius [-] and the
+        corresponding decay rate -ln(rho) rate_hz [1/s] (negative: unstable).
+    worst_where : dict
+        Per reading: the set and index of the worst scenario.
+    """
+
+    passed: bool
+    model: str
+    loop: dict[str, Any]
+    counts: dict[str, int]
+    worst_radius: dict[str, float]
+    worst_rate: dict[str, float]
+    worst_where: dict[str, str]
+
+    @property
+    def reason(self) -> str:
+        """One line: why the check failed ('' when it passed)."""
+        bad = [
+            f"{src} reading: spectral radius {self.worst_radius[src]:.6f} "
+            f"(decay {self.worst_rate[src]:+.3f} 1/s) at {self.worst_where[src]}"
+            for src in self.worst_radius
+            if self.worst_radius[src] >= 1.0
+        ]
+        return ("unstable: " + "; ".join(bad)) if bad else ""
+
+    def record(self) -> dict[str, Any]:
+        """The ``validation`` block of the gains file."""
+        return {
+            "verdict": "pass" if self.passed else "fail",
+            "model": self.model,
+            "loop": self.loop,
+            "readings": list(self.worst_radius),
+            "scenarios": self.counts,
+            "worst_spectral_radius": self.worst_radius,
+            "worst_decay_rate_per_s": self.worst_rate,
+            "worst_scenario": self.worst_where,
+            "reason": self.reason,
+        }
+
+
+def discretise_sets(
+    loop: LoopModel, sets: dict[str, list[Scenario]]
+) -> dict[str, dict[str, SampledPlants]]:
+    """``{set name: {reading: plants}}`` for both alpha readings (empty sets dropped), so
+    that many gain rows can be checked without discretising again."""
+    return {
+        name: {src: discretise(sc, loop.reading(src)) for src in ALPHA_SOURCES}
+        for name, sc in sets.items()
+        if sc
+    }
+
+
+def stability_check(
+    K: np.ndarray, loop: LoopModel, plant_sets: dict[str, dict[str, SampledPlants]]
+) -> StabilityCheck:
+    """Check ``K`` on ``loop`` for every scenario of ``plant_sets``
+    (:func:`discretise_sets`, e.g. hold-out and corners), with the gauge and with the
+    tip-angle reading (exact eigenvalues)."""
+    radius: dict[str, float] = {}
+    rate: dict[str, float] = {}
+    where: dict[str, str] = {}
+    for src in ALPHA_SOURCES:
+        worst, at = -1.0, ""
+        for name, by_src in plant_sets.items():
+            rho = spectral_radius(K, by_src[src])
+            i = int(np.argmax(rho))
+            if rho[i] > worst:
+                worst, at = float(rho[i]), f"{name} #{i}"
+        radius[src] = worst
+        rate[src] = -math.log(worst) * loop.rate_hz if worst > 0 else math.inf
+        where[src] = at
+    return StabilityCheck(
+        passed=all(r < 1.0 for r in radius.values()),
+        model=loop.reading("gauge").label,
+        loop=loop.to_dict(),
+        counts={name: by_src["gauge"].size for name, by_src in plant_sets.items()},
+        worst_radius=radius,
+        worst_rate=rate,
+        worst_where=where,
     )
