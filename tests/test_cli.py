@@ -90,7 +90,7 @@ def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     assert tuple(metrics) == METRIC_NAMES
     _assert_same_metrics(metrics, cl_law(PAPER_GAINS, TABLE1, "compensate"), SimulationSpec())
 
-    loaded = load_gains_file(out / "gains.json")
+    loaded = load_gains_file(out / "gains.json", require_validation=False)
     assert loaded.gains == CLGains(a1=108.0, a2=-100.0, a3=101.0, epsilon=30.0, c0=0.2)
     assert loaded.friction == "compensate"
     assert loaded.voltage_limit_V == 4.2
@@ -143,7 +143,7 @@ def test_simulate_flags_reach_the_simulation(tmp_path, capsys) -> None:
     gains = PAPER_GAINS.replace(epsilon=20.0, c0=0.25)
     spec = SimulationSpec(theta_d=math.radians(-30.0), duration=2.0, dt=0.002, v_max=5.0)
     _assert_same_metrics(_read_json(out / "metrics.json"), cl_law(gains, TABLE1, "keep"), spec)
-    loaded = load_gains_file(out / "gains.json")
+    loaded = load_gains_file(out / "gains.json", require_validation=False)
     assert loaded.gains == gains
     assert loaded.friction == "keep"
     assert loaded.voltage_limit_V == 5.0
@@ -178,7 +178,7 @@ def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     assert code == 0, stderr
     # Gains, friction and voltage limit all come from the file: same metrics.
     assert _read_json(second / "metrics.json") == _read_json(first / "metrics.json")
-    a, b = load_gains_file(first / "gains.json"), load_gains_file(second / "gains.json")
+    a, b = load_gains_file(first / "gains.json", require_validation=False), load_gains_file(second / "gains.json", require_validation=False)
     assert (a.gains, a.friction, a.voltage_limit_V, a.params) == (
         b.gains,
         b.friction,

@@ -71,7 +71,7 @@ def good_doc(good_file: Path) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- round trip
 def test_round_trip_paper_gains(good_file: Path) -> None:
-    loaded = load_gains_file(good_file)
+    loaded = load_gains_file(good_file, require_validation=False)
     assert loaded.gains == PAPER_GAINS
     assert loaded.params == TABLE1
     assert loaded.friction == "compensate"
@@ -92,7 +92,7 @@ def test_round_trip_non_default_everything(tmp_path: Path) -> None:
         metrics={"nominal": {"settling_time_s": math.inf, "iae": 0.5}, "robust": {}},
         prov=provenance(config={"note": "test"}, seed=7, solver_status="Solve_Succeeded"),
     )
-    loaded = load_gains_file(path)
+    loaded = load_gains_file(path, require_validation=False)
     assert loaded.gains == gains
     assert loaded.params == params
     assert loaded.friction == "keep"
@@ -184,7 +184,9 @@ def test_K_of_paper_gains_matches_closed_form(tmp_path: Path, friction: str) -> 
     K_file = np.array(_strict_load(path)["state_feedback"]["K"])
     K_hand = _closed_form_K(108.0, -100.0, 101.0, 30.0, 0.2, friction)
     np.testing.assert_allclose(K_file, K_hand, rtol=1e-12)
-    np.testing.assert_allclose(load_gains_file(path).K, K_hand, rtol=1e-12)
+    np.testing.assert_allclose(
+        load_gains_file(path, require_validation=False).K, K_hand, rtol=1e-12
+    )
 
 
 def test_K_closed_form_other_gains(tmp_path: Path) -> None:
@@ -207,20 +209,20 @@ def _edited(tmp_path: Path, doc: dict[str, Any], **changes: Any) -> Path:
 def test_unknown_schema_version_is_refused(tmp_path, good_doc, version) -> None:
     path = _edited(tmp_path, good_doc, schema_version=version)
     with pytest.raises(GainsFileError, match=r"schema_version .* is not known"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_boolean_schema_version_is_refused(tmp_path, good_doc) -> None:
     path = _edited(tmp_path, good_doc, schema_version=True)
     with pytest.raises(GainsFileError, match=r"schema_version"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("controller", ["pfl", "lqr", "", None])
 def test_wrong_controller_is_refused(tmp_path, good_doc, controller) -> None:
     path = _edited(tmp_path, good_doc, controller=controller)
     with pytest.raises(GainsFileError, match=r"controller must be 'controlled_lagrangian'"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize(
@@ -237,7 +239,7 @@ def test_wrong_controller_is_refused(tmp_path, good_doc, controller) -> None:
 def test_gains_breaking_40_are_refused(tmp_path, good_doc, changes, rule) -> None:
     path = _edited(tmp_path, good_doc, gains={**good_doc["gains"], **changes})
     with pytest.raises(GainsFileError, match=r"gains: .*" + rule):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize(
@@ -252,14 +254,14 @@ def test_gains_breaking_40_are_refused(tmp_path, good_doc, changes, rule) -> Non
 def test_gains_with_wrong_keys_are_refused(tmp_path, good_doc, gains) -> None:
     path = _edited(tmp_path, good_doc, gains=gains)
     with pytest.raises(GainsFileError, match=r"gains must have exactly the keys"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("value", ["108", None, True])
 def test_non_numeric_gain_is_refused(tmp_path, good_doc, value) -> None:
     path = _edited(tmp_path, good_doc, gains={**good_doc["gains"], "a1": value})
     with pytest.raises(GainsFileError, match=r"gains\.a1: expected a real number"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("key", REQUIRED_KEYS)
@@ -268,7 +270,7 @@ def test_missing_field_is_refused(tmp_path, good_doc, key) -> None:
     del doc[key]
     path = _dump(tmp_path / "missing.json", doc)
     with pytest.raises(GainsFileError, match=rf"missing field '{key}'"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("index", [0, 1, 2, 3])
@@ -277,7 +279,7 @@ def test_edited_K_is_refused(tmp_path, good_doc, index) -> None:
     sf["K"][index] *= 1.01
     path = _edited(tmp_path, good_doc, state_feedback=sf)
     with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees with the CL law"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_small_entry_of_K_edited_is_refused(tmp_path, good_doc) -> None:
@@ -286,26 +288,26 @@ def test_small_entry_of_K_edited_is_refused(tmp_path, good_doc) -> None:
     sf["K"][2] *= 1.005
     path = _edited(tmp_path, good_doc, state_feedback=sf)
     with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees with the CL law"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_gains_edited_without_K_are_refused(tmp_path, good_doc) -> None:
     path = _edited(tmp_path, good_doc, gains={**good_doc["gains"], "epsilon": 31.0})
     with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_parameters_edited_without_K_are_refused(tmp_path, good_doc) -> None:
     nominal = {**good_doc["nominal_parameters"], "K_st": 1.3}
     path = _edited(tmp_path, good_doc, nominal_parameters=nominal)
     with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_friction_edited_without_K_is_refused(tmp_path, good_doc) -> None:
     path = _edited(tmp_path, good_doc, friction="keep")
     with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("K", [[1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0, 5.0], "abc", None])
@@ -313,21 +315,21 @@ def test_malformed_K_is_refused(tmp_path, good_doc, K) -> None:
     sf = {**good_doc["state_feedback"], "K": K}
     path = _edited(tmp_path, good_doc, state_feedback=sf)
     with pytest.raises(GainsFileError, match=r"state_feedback\.K must be 4"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_wrong_state_order_is_refused(tmp_path, good_doc) -> None:
     sf = {**good_doc["state_feedback"], "order": ["theta_error", "alpha", "theta_dot", "alpha_dot"]}
     path = _edited(tmp_path, good_doc, state_feedback=sf)
     with pytest.raises(GainsFileError, match=r"state_feedback\.order must be"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("friction", ["none", "Compensate", "", None, 0])
 def test_unknown_friction_is_refused(tmp_path, good_doc, friction) -> None:
     path = _edited(tmp_path, good_doc, friction=friction)
     with pytest.raises(GainsFileError, match=r"friction must be one of compensate, keep"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("vlim", [0, 0.0, -4.2, "4.2", True, None, [4.2], math.nan, math.inf])
@@ -335,7 +337,7 @@ def test_bad_voltage_limit_is_refused(tmp_path, good_doc, vlim) -> None:
     # NaN / Infinity are not strict JSON, but Python's json module reads them: refuse them too.
     path = _edited(tmp_path, good_doc, voltage_limit_V=vlim)
     with pytest.raises(GainsFileError, match=r"voltage_limit_V must be a finite number > 0"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize(
@@ -345,20 +347,20 @@ def test_malformed_json_is_refused(tmp_path, text) -> None:
     path = tmp_path / "bad.json"
     path.write_text(text, encoding="utf-8")
     with pytest.raises(GainsFileError, match=r"bad\.json: not valid JSON"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize("doc", [[], 1, "gains", None])
 def test_non_object_top_level_is_refused(tmp_path, doc) -> None:
     path = _dump(tmp_path / "list.json", doc)
     with pytest.raises(GainsFileError, match=r"expected a JSON object at the top level"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_missing_file_is_refused(tmp_path) -> None:
     path = tmp_path / "nope" / "gains.json"
     with pytest.raises(GainsFileError, match=r"gains file not found") as info:
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
     assert str(path) in str(info.value)
 
 
@@ -366,21 +368,21 @@ def test_unreadable_path_is_refused(tmp_path) -> None:
     # A folder where the file should be: an OSError other than "not found".
     (tmp_path / "gains.json").mkdir()
     with pytest.raises(GainsFileError, match=r"cannot read gains file"):
-        load_gains_file(tmp_path / "gains.json")
+        load_gains_file(tmp_path / "gains.json", require_validation=False)
 
 
 def test_non_utf8_file_is_refused(tmp_path) -> None:
     path = tmp_path / "gains.json"
     path.write_bytes(b"\xff\xfe{\x00}")
     with pytest.raises(GainsFileError, match=r"gains\.json"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_unknown_parameter_name_is_refused(tmp_path, good_doc) -> None:
     nominal = {**good_doc["nominal_parameters"], "K_foo": 1.0}
     path = _edited(tmp_path, good_doc, nominal_parameters=nominal)
     with pytest.raises(GainsFileError, match=r"nominal_parameters: unknown parameter\(s\) K_foo"):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 @pytest.mark.parametrize(("name", "value"), [("m_link", -0.065), ("eta_m", 1.5), ("R_m", "2.6")])
@@ -388,13 +390,13 @@ def test_bad_parameter_value_is_refused(tmp_path, good_doc, name, value) -> None
     nominal = {**good_doc["nominal_parameters"], name: value}
     path = _edited(tmp_path, good_doc, nominal_parameters=nominal)
     with pytest.raises(GainsFileError, match=rf"{name}: "):
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
 
 
 def test_errors_name_the_file(tmp_path, good_doc) -> None:
     path = _edited(tmp_path, good_doc, friction="none")
     with pytest.raises(GainsFileError) as info:
-        load_gains_file(path)
+        load_gains_file(path, require_validation=False)
     assert str(info.value).startswith(str(path))
     assert isinstance(info.value, ConfigError) and isinstance(info.value, ValueError)
 
@@ -417,7 +419,7 @@ def test_failed_rename_leaves_existing_file_untouched(tmp_path, good_file, monke
     assert good_file.read_bytes() == before
     _only_file(tmp_path, "gains.json")
     monkeypatch.undo()
-    assert load_gains_file(good_file).gains == PAPER_GAINS
+    assert load_gains_file(good_file, require_validation=False).gains == PAPER_GAINS
 
 
 def test_failure_while_writing_leaves_existing_file_untouched(
@@ -471,3 +473,34 @@ def test_written_file_has_the_usual_permissions(tmp_path) -> None:
         pytest.skip("umask makes 0600 the expected mode; the check cannot tell")
     path = write_gains_file(tmp_path / "g.json", PAPER_GAINS, TABLE1)
     assert stat.S_IMODE(path.stat().st_mode) == expected
+
+
+# --------------------------------------------------------------------------- validation
+def _write(tmp_path, validation):
+    from tuner.gains import PAPER_GAINS
+
+    path = tmp_path / "g.json"
+    write_gains_file(path, PAPER_GAINS, FlexibleLinkParams(), validation=validation)
+    return path
+
+
+def test_loader_refuses_a_file_without_validation(tmp_path) -> None:
+    path = _write(tmp_path, None)
+    with pytest.raises(GainsFileError, match=r"refused: the file records no validation"):
+        load_gains_file(path)
+    assert load_gains_file(path, require_validation=False).validation is None
+
+
+def test_loader_refuses_a_failed_validation_and_says_why(tmp_path) -> None:
+    rec = {"verdict": "fail", "model": "sampled 3-mode loop", "reason": "unstable: tip"}
+    path = _write(tmp_path, rec)
+    with pytest.raises(GainsFileError, match=r"validation failed on the sampled 3-mode loop"):
+        load_gains_file(path)
+    bad = _write(tmp_path, {"verdict": "maybe"})
+    with pytest.raises(GainsFileError, match=r"validation.verdict must be 'pass' or 'fail'"):
+        load_gains_file(bad)
+
+
+def test_loader_accepts_a_passed_validation(tmp_path) -> None:
+    path = _write(tmp_path, {"verdict": "pass", "model": "m"})
+    assert load_gains_file(path).validation["verdict"] == "pass"

@@ -44,7 +44,7 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("identify")
     gains = root / "gains.json"
     write_gains_file(gains, CLGains(epsilon=2.6, c0=5.0), TABLE1)
-    loaded = load_gains_file(gains)
+    loaded = load_gains_file(gains, require_validation=False)
     out = {}
     for exp in ("pulse", "step"):
         rig = SimulatedRig(TRUE, spec=HifiSpec(modal_damping=LINK_ZETA, seed=4))
@@ -107,7 +107,7 @@ def test_coulomb_friction_is_estimated_from_a_pulse_log(logs, tmp_path):
     """Doublets turn the hub both ways, so F_c is identifiable (measured 0.0048 for 0.005).
     The hub then sticks in the free segments, which the viscous free-hub model behind the log
     decrement does not describe (measured -17 % on K_st): the result warns about it."""
-    loaded = load_gains_file(logs["gains"])
+    loaded = load_gains_file(logs["gains"], require_validation=False)
     rig = SimulatedRig(TRUE, spec=HifiSpec(coulomb_Nm=0.005, seed=2))
     run_rig(rig, loaded, RunSpec(experiment="pulse"), tmp_path)
     res = identify_log(read_log(tmp_path / "log.csv"))

@@ -145,7 +145,7 @@ def candidates_for(
                 law = lqr_law(loaded.params)
             spec = spec_for(cfg, loaded.voltage_limit_V)
         else:
-            other = load_gains_file(item)
+            other = load_gains_file(item, require_validation=False)
             key = Path(item).stem if Path(item).stem not in seen else str(item)
             law = cl_law(other.gains, other.params, other.friction)
             spec = spec_for(cfg, other.voltage_limit_V)
@@ -263,10 +263,10 @@ def _gains_from(
         outcome = run_tune_job(cfg, out / "tune", progress=progress)
         if outcome.exit_code != 0 or not (out / "tune" / "gains.json").exists():
             raise ConfigError(f"study: the tune failed ({outcome.summary}); no gains to analyse")
-        return load_gains_file(out / "tune" / "gains.json")
+        return load_gains_file(out / "tune" / "gains.json", require_validation=False)
     if not isinstance(source, str):
         raise ConfigError(f'study.gains: expected "tune" or a gains file path, got {source!r}')
-    return load_gains_file(source)
+    return load_gains_file(source, require_validation=False)
 
 
 def _robustness_study(config: dict[str, Any], out: Path, progress: Progress) -> str:

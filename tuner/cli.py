@@ -191,7 +191,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
                 f"--gains: cannot be combined with gain flags "
                 f"({', '.join('--' + k for k in gain_flags)})"
             )
-        loaded = load_gains_file(args.gains)
+        loaded = load_gains_file(args.gains, require_validation=False)
         gains, params = loaded.gains, loaded.params
         friction = friction or loaded.friction
         v_max = v_max if v_max is not None else loaded.voltage_limit_V

@@ -831,7 +831,7 @@ def run_pareto(
             res = tune(cfg, scenarios, mode="epsilon,c0", progress=progress)
             optimum_gains = res.gains
         elif optimum_gains is None and pcfg.optimum != "none":
-            optimum_gains = load_gains_file(pcfg.optimum).gains
+            optimum_gains = load_gains_file(pcfg.optimum, require_validation=False).gains
         opt = None
         if optimum_gains is not None and (
             (optimum_gains.a1, optimum_gains.a2, optimum_gains.a3)

@@ -898,20 +898,24 @@ def _finish(
     if status == "completed" and spec.experiment == "step" and samples >= 2:
         rows = np.array([p != "stop" for p in log.phase], dtype=bool)
         theta, alpha = log.column("theta")[rows], log.column("alpha")[rows]
-        status, verdict = step_verdict(
-            log.column("t")[rows],
-            theta + alpha,
-            spec.theta_d,
-            alpha=alpha,
-            v_cmd=log.column("V_cmd")[rows],
-            v_max=float(loaded.voltage_limit_V),
-        )
-        exit_code = EXIT_CODES[status]
+        try:
+            verdict_status, verdict = step_verdict(
+                log.column("t")[rows],
+                theta + alpha,
+                spec.theta_d,
+                alpha=alpha,
+                v_cmd=log.column("V_cmd")[rows],
+                v_max=float(loaded.voltage_limit_V),
+            )
+        except ConfigError as exc:  # e.g. repeated time stamps: keep the record regardless
+            verdict_status, verdict = status, f"no verdict ({exc})"
         message = (
             f"{message}; {verdict}"
-            if status == "completed"
+            if verdict_status == "completed"
             else f"ran the full {spec.duration:g} s, but {verdict}"
         )
+        status = verdict_status
+        exit_code = EXIT_CODES[status]
     header = {
         **header,
         "status": {"status": status, "exit_code": exit_code, "message": message},

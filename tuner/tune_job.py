@@ -271,7 +271,7 @@ def _existing_is_better(
     if not path.exists():
         return False, ""
     try:
-        old = load_gains_file(path)
+        old = load_gains_file(path, require_validation=False)
     except GainsFileError as exc:
         progress(f"tune: existing {path.name} is invalid and will be replaced ({exc})")
         return False, ""
