@@ -1,10 +1,61 @@
-"""Robust-stability certificate of fixed gains over the uncertainty box (LMIs with cvxpy).
+"""Robust-stability certificates of fixed gains over the uncertainty box (LMIs with cvxpy).
 
-What is certified, precisely
-----------------------------
-The scenario set S is the box's 2^d vertices plus ``samples`` scrambled-Sobol points (and
-nothing else). For each p in S the unsaturated error dynamics are e' = A_cl(p) e with
-A_cl(p) = A(p) + B(p) K, K the gains file's row (designed on the nominal plant).
+Two models, named in every verdict:
+
+- **the sampled N-mode loop** (:func:`certify_sampled`, the default of ``cltune certify``):
+  the loop that runs on the rig, :mod:`tuner.sampled_loop` (exact ZOH, derivative filters,
+  alpha from the strain gauge *and*, separately, from the tip angle). See "The sampled
+  loop" below.
+- **the design model** (:func:`certify`, ``cltune certify --model design``): the
+  continuous one-mode model of eqs. (28)-(33) the paper designs on. It says nothing about
+  the higher link modes or the sampling (docs/results.md, "spillover caveat").
+
+The sampled loop
+----------------
+The scenario set S is the box's 2^d vertices (:meth:`UncertaintyBox.vertex_scenarios`: every
+dimension, including the modal damping and the gauge gain) plus ``samples`` scrambled-Sobol
+scenarios. For each alpha reading and each p in S the unsaturated loop is
+xi_(k+1) = A_cl(p) xi_k with A_cl = F + G K^T Ce (:func:`tuner.sampled_loop.closed_loop_matrices`).
+
+1. **Eigenvalues first.** rho_i = spectral radius of A_cl(p_i); any rho_i >= 1 is an
+   unstable scenario, and then no Lyapunov function exists (no SDP is solved).
+2. **Common quadratic Lyapunov function with contraction rho** (discrete time):
+   P > 0 with A_i^T P A_i <= rho^2 P for every p_i in S, i.e. V = xi^T P xi shrinks by at
+   least rho^2 per sample, |xi_k| <= sqrt(cond P) rho^k |xi_0|; reported as the decay rate
+   sigma = -ln(rho) rate_hz [1/s]. The inequality is equivalent to the Schur-complement LMI
+   [[rho^2 P, A^T P], [P A, P]] >= 0, affine in A, so it holds on the convex hull of the
+   A_cl(p_i) (and for arbitrary switching among them); A_cl is not affine in the
+   parameters, so the box itself is covered only a posteriori (``validation_samples`` fresh
+   iid scenarios checked against P, with a Clopper-Pearson bound). The best rho is found by
+   bisection on sigma in (0, sigma_eig], sigma_eig = -ln(max_i rho_i) rate_hz (no quadratic
+   certificate can beat the slowest eigenvalue).
+3. **Cutting planes, exact checks.** 2048 LMIs of size 12 in one cvxpy problem take minutes
+   per solve (measured: ~20-35 s for 320), so each solve sees a *working set*: the
+   ``working_set`` scenarios of largest rho_i, then, round after round, the ``cuts_per_round``
+   worst violators of the last P among all of S. A P is accepted only after the exact check
+   on every scenario of S: rho_P,i = ||L^T A_i L^-T||_2 (P = L L^T, numpy SVD), the
+   contraction of V along A_i; its decay is -ln(max_i rho_P,i) rate_hz, and it must not beat
+   the eigenvalues (rho_P,i >= rho_i, else :class:`SolverError`). An SDP that is infeasible on
+   a working set is infeasible on S (a subset of the constraints), so "no common quadratic
+   Lyapunov function" is then a statement about S.
+4. **Numerics.** The LMIs are written in the real modal coordinates of the nominal
+   scenario's closed loop (P = I is then the nominal plant's own Lyapunov function, and
+   lightly damped modes are O(1)); in the raw state a single scenario's Lyapunov matrix has
+   a condition number ~1e10.
+
+Physics of the outcome: lightly damped link modes (0.5-2 %) whose frequency moves with
+K_st, m_link, L_link have no common quadratic Lyapunov function (already a single
+oscillator with a +-24 % frequency spread needs ~20 % damping for one), so over the default
+box the usual verdict for stable gains is "stable at every checked point, but not
+certified". A box whose dimensions do not move the mode frequencies can be certified.
+
+The design model
+----------------
+The scenario set S is the box's 2^d vertices (of its design-model dimensions; the loop
+quantities modal damping and gauge gain do not enter eqs. 28-33) plus ``samples``
+scrambled-Sobol points (and nothing else). For each p in S the unsaturated error dynamics
+are e' = A_cl(p) e with A_cl(p) = A(p) + B(p) K, K the gains file's row (designed on the
+nominal plant).
 
 1. **Common quadratic Lyapunov function with decay rate alpha.** P > 0 with
    A_cl(p)^T P + P A_cl(p) <= -2 alpha P for every p in S. The inequality is affine in
@@ -40,40 +91,68 @@ reported. A solver failure is reported with cvxpy's status; it never yields a ce
 
 from __future__ import annotations
 
+import itertools
 import math
 import textwrap
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import cvxpy as cp
 import numpy as np
+import scipy.linalg
 
 from plant.design_model import design_jacobians
 from plant.errors import ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
-from plant.uncertainty import UncertaintyBox
+from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from tuner.cl_law import cl_energy_function
 from tuner.gains import CLGains
 from tuner.montecarlo import box_matrix, iid_unit_samples, violation_bound
+from tuner.sampled_loop import (
+    ALPHA_SOURCES,
+    LoopModel,
+    discretise,
+    nominal_scenario,
+)
+from tuner.sampled_loop import closed_loop_matrices as sampled_closed_loop_matrices
 
 __all__ = [
+    "DESIGN_MODEL_LABEL",
     "EXIT_NOT_CERTIFIED",
+    "MODELS",
     "SOLVERS",
     "Certificate",
     "CertificateOptions",
+    "ReadingCertificate",
     "RegionOfAttraction",
+    "SampledCertificate",
+    "SampledCertificateOptions",
     "certify",
+    "certify_sampled",
     "closed_loop_matrices",
     "decay_rate_of",
+    "design_dimensions",
+    "joint_label",
+    "lyapunov_contraction",
     "plot_poles",
     "plot_region_of_attraction",
+    "plot_sampled_poles",
+    "sampled_scenario_set",
     "scenario_set",
+    "spectral_radius_of",
+    "write_sampled_certificate",
 ]
 
+MODELS: tuple[str, ...] = ("sampled", "design")
+"""What ``cltune certify --model`` certifies: the sampled N-mode loop (default) or the
+continuous design model."""
+DESIGN_MODEL_LABEL = "design model (continuous, one link mode, eqs. 28-33)"
+"""How verdicts on the design model name it."""
 EXIT_NOT_CERTIFIED = 3
 """Exit code of ``cltune certify`` when the gains are not certified (errors exit 2)."""
 SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
@@ -153,16 +232,30 @@ class CertificateOptions:
 
 
 # --------------------------------------------------------------------------- matrices
+def design_dimensions(box: UncertaintyBox) -> list[int]:
+    """Indices of the box's intervals that enter the design model (every one but the loop
+    quantities :data:`plant.uncertainty.LOOP_PARAM_NAMES`)."""
+    return [j for j, iv in enumerate(box.intervals) if iv.name not in LOOP_PARAM_NAMES]
+
+
 def scenario_set(
     box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = 7
 ) -> tuple[np.ndarray, list[str]]:
-    """Parameter rows (n, 11) of the vertices and Sobol samples, with a tag per row."""
+    """Design-model parameter rows (n, 11) of the vertices and Sobol samples, with a tag per
+    row. The vertices are those of the design dimensions (:func:`design_dimensions`): the
+    loop quantities do not enter the design model, so their corners would only repeat
+    plants; a vertex tag's bits follow those dimensions in the box's order."""
     parts: list[np.ndarray] = []
     tags: list[str] = []
     if vertices:
-        corners = box.corner_points()
+        dims = design_dimensions(box)
+        bits = np.array(list(itertools.product((0.0, 1.0), repeat=len(dims)))).reshape(
+            -1, len(dims)
+        )
+        corners = np.full((bits.shape[0], box.dimension), 0.5)
+        corners[:, dims] = bits
         parts.append(box_matrix(box, corners))
-        tags += ["vertex " + "".join(str(int(c)) for c in row) for row in corners]
+        tags += ["vertex " + "".join(str(int(c)) for c in row) for row in bits]
     if samples:
         pts = np.array([p.to_vector() for p in box.sample(samples, seed=seed)])
         parts.append(pts)
@@ -316,12 +409,20 @@ class Certificate:
     nominal_roa: RegionOfAttraction | None = None
     nominal_parameters: np.ndarray | None = None
 
+    @property
+    def verdict(self) -> str:
+        """The verdict line, naming the model: ``CERTIFIED on the design model (...): ...``."""
+        head = "CERTIFIED" if self.certified else "NOT CERTIFIED"
+        return f"{head} on the {DESIGN_MODEL_LABEL}: {self.message}"
+
     def document(self) -> dict[str, Any]:
         """The ``certificate.json`` document."""
         worst = int(np.argmax(self.max_real_part))
         h_worst = int(np.argmin(self.hessian_min_eig))
         return {
             "certified": self.certified,
+            "model": DESIGN_MODEL_LABEL,
+            "verdict": self.verdict,
             "message": self.message,
             "what_is_certified": (
                 "the unsaturated loop e' = A_cl e for every matrix in the convex hull of "
@@ -366,7 +467,7 @@ class Certificate:
             else "NOT positive definite everywhere"
         )
         lines = [
-            f"**{'CERTIFIED' if self.certified else 'NOT CERTIFIED'}**: {self.message}",
+            f"**{self.verdict}**",
             "",
             f"- Scenarios: {self.n_vertices} vertices + {self.n_samples} Sobol samples; "
             f"worst max Re(pole) {d['scenarios']['worst_max_real_part_per_s']:.4f} /s "
@@ -638,7 +739,7 @@ def certify(
         raise ConfigError(f"voltage_limit_V: must be finite and > 0, got {v_max!r}")
     nominal = nominal or box.nominal
     P_rows, tags = scenario_set(box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed)
-    n_vert = (2**box.dimension) if opts.vertices else 0
+    n_vert = (2 ** len(design_dimensions(box))) if opts.vertices else 0
     progress(
         f"certify: {P_rows.shape[0]} scenarios ({n_vert} vertices + {opts.samples} samples), "
         f"solver {opts.solver}"
@@ -761,6 +862,798 @@ def certify(
         nominal_roa=nom["roa"],
         nominal_parameters=nominal.to_vector()[None, :],
     )
+
+
+# --------------------------------------------------------------------------- sampled loop
+@dataclass(frozen=True, kw_only=True)
+class SampledCertificateOptions:
+    """Settings of :func:`certify_sampled` (the module docstring, "The sampled loop").
+
+    Attributes
+    ----------
+    samples : int
+        Scrambled-Sobol scenarios in addition to the vertices (>= 0, default 256).
+    seed : int
+        Seed of those samples (>= 0).
+    vertices : bool
+        Include the box's 2^d vertices (every dimension, the loop quantities included).
+    readings : tuple of str
+        The alpha readings certified, each its own loop (default both: gauge and tip).
+    solver : str
+        ``CLARABEL`` (default) or ``SCS``.
+    rate_rtol : float
+        Relative width of the decay-rate bracket at which the bisection stops, in (0, 1).
+    max_bisections : int
+        Most bisection steps per reading (>= 1).
+    working_set : int
+        Scenarios (largest spectral radius first) the first SDP of a reading sees (>= 1).
+    cuts_per_round : int
+        Worst violators of the last P added to the working set per round (>= 1).
+    max_rounds : int
+        Most cutting-plane rounds per SDP decision (>= 1).
+    validation_samples : int
+        Fresh iid scenarios of the box checked against each reading's P (>= 0).
+    validation_seed : int
+        Seed of those (>= 0).
+    confidence : float
+        Confidence of the Clopper-Pearson bounds on the fresh samples, in (0, 1).
+    """
+
+    samples: int = 256
+    seed: int = 7
+    vertices: bool = True
+    readings: tuple[str, ...] = ALPHA_SOURCES
+    solver: str = "CLARABEL"
+    rate_rtol: float = 0.01
+    max_bisections: int = 20
+    working_set: int = 8
+    cuts_per_round: int = 8
+    max_rounds: int = 30
+    validation_samples: int = 2000
+    validation_seed: int = 8
+    confidence: float = 0.99
+
+    def __post_init__(self) -> None:
+        for name, lo in (
+            ("samples", 0),
+            ("seed", 0),
+            ("max_bisections", 1),
+            ("working_set", 1),
+            ("cuts_per_round", 1),
+            ("max_rounds", 1),
+            ("validation_samples", 0),
+            ("validation_seed", 0),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"certificate.{name}: expected a whole number >= {lo}, got {v!r}")
+        if not isinstance(self.vertices, bool):
+            raise ConfigError(
+                f"certificate.vertices: expected true or false, got {self.vertices!r}"
+            )
+        readings = self.readings
+        if isinstance(readings, str) or not isinstance(readings, tuple | list):
+            raise ConfigError(
+                f"certificate.readings: expected a list of {', '.join(ALPHA_SOURCES)}, "
+                f"got {readings!r}"
+            )
+        if (
+            not readings
+            or len(set(readings)) != len(readings)
+            or any(r not in ALPHA_SOURCES for r in readings)
+        ):
+            raise ConfigError(
+                f"certificate.readings: expected distinct entries of {', '.join(ALPHA_SOURCES)}, "
+                f"got {list(readings)!r}"
+            )
+        object.__setattr__(self, "readings", tuple(readings))
+        if self.solver not in SOLVERS:
+            raise ConfigError(
+                f"certificate.solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}"
+            )
+        if not (isinstance(self.rate_rtol, int | float) and 0 < self.rate_rtol < 1):
+            raise ConfigError(f"certificate.rate_rtol: must be in (0, 1), got {self.rate_rtol!r}")
+        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
+            raise ConfigError(f"certificate.confidence: must be in (0, 1), got {self.confidence!r}")
+        if not self.vertices and self.samples == 0:
+            raise ConfigError(
+                "certificate: no scenarios (vertices off and samples = 0); "
+                "enable vertices or give samples >= 1"
+            )
+
+
+def sampled_scenario_set(
+    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = 7
+) -> tuple[list[Scenario], list[str]]:
+    """Scenarios of the box's 2^d vertices (every dimension, loop quantities included) and
+    ``samples`` Sobol points, with a tag per scenario (a vertex's bits follow
+    ``box.intervals``: 0 = min, 1 = max)."""
+    scenarios: list[Scenario] = []
+    tags: list[str] = []
+    if vertices:
+        corners = box.corner_points()
+        scenarios += box.scenarios_at_unit(corners)
+        tags += ["vertex " + "".join(str(int(c)) for c in row) for row in corners]
+    if samples:
+        scenarios += box.sample_scenarios(samples, seed=seed)
+        tags += [f"sample {i}" for i in range(samples)]
+    return scenarios, tags
+
+
+def lyapunov_contraction(P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """For each A_i of ``A`` (n, m, m): the contraction r_i of V = xi^T P xi along
+    xi_(k+1) = A_i xi_k, the least r with A_i^T P A_i <= r^2 P [-].
+
+    r_i = ||L^T A_i L^-T||_2 with P = L L^T (largest singular value, numpy); V(A_i xi) <=
+    r_i^2 V(xi), so r_i < 1 proves stability and r_i >= spectral radius of A_i. Raises
+    ``numpy.linalg.LinAlgError`` if P is not positive definite.
+    """
+    L = np.linalg.cholesky(0.5 * (P + P.T))
+    Li = scipy.linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True)
+    return np.linalg.norm(L.T @ A @ Li.T, ord=2, axis=(1, 2))
+
+
+def _modal_basis(A0: np.ndarray) -> np.ndarray:
+    """Real modal basis T of ``A0`` (columns Re v, Im v of each complex pair, v of each real
+    eigenvalue): T^-1 A0 T is block diagonal with scaled rotations, so P = I is A0's own
+    Lyapunov matrix. The identity when A0 is (nearly) defective."""
+    lam, V = np.linalg.eig(A0)
+    used = np.zeros(lam.size, dtype=bool)
+    cols: list[np.ndarray] = []
+    for i in range(lam.size):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(lam[i].imag) > 1e-12 * max(1.0, abs(lam[i])):
+            free = np.flatnonzero(~used)
+            j = free[np.argmin(np.abs(lam[free] - np.conj(lam[i])))]
+            used[j] = True
+            cols += [V[:, i].real, V[:, i].imag]
+        else:
+            cols.append(V[:, i].real)
+    T = np.column_stack(cols)
+    if T.shape != A0.shape or not np.all(np.isfinite(T)) or np.linalg.cond(T) > 1e8:
+        return np.eye(A0.shape[0])
+    return T
+
+
+class _DiscreteLyapunovLMI:
+    """A_i^T P A_i <= r2 P on a working set, P >= I, least trace; r2 a DPP parameter."""
+
+    def __init__(self, As: np.ndarray) -> None:
+        m = As.shape[1]
+        self.P = cp.Variable((m, m), symmetric=True)
+        self.r2 = cp.Parameter(nonneg=True)
+        cons = [self.P >> np.eye(m)]
+        for A in As:
+            M = A.T @ self.P @ A - self.r2 * self.P
+            cons.append(0.5 * (M + M.T) << 0)
+        self.problem = cp.Problem(cp.Minimize(cp.trace(self.P)), cons)
+
+    def solve(self, rho: float, solver: str) -> tuple[str, np.ndarray | None]:
+        """(cvxpy status, symmetric P or None) for contraction ``rho``."""
+        self.r2.value = rho**2
+        status = _solve(self.problem, solver)
+        P = self.P.value
+        if status not in _ACCEPT or P is None or not np.all(np.isfinite(P)):
+            return status, None
+        return status, 0.5 * (P + P.T)
+
+
+@dataclass(frozen=True)
+class ReadingCertificate:
+    """The certificate of one alpha reading (one loop) of :func:`certify_sampled`.
+
+    Attributes
+    ----------
+    loop : LoopModel
+        The loop certified (its ``label`` names it in verdicts).
+    status : str
+        ``certified``, ``unstable`` (some scenario by eigenvalues), ``no_common_lyapunov``
+        (the SDP is infeasible on a working set), ``not_found`` (no verified P within the
+        cutting-plane / bisection budget) or ``solver_failed``.
+    message : str
+        One line: what holds and why.
+    decay_rate : float
+        Verified decay rate -ln(rho_P) rate_hz of the best P [1/s] (0 if none).
+    contraction : float
+        Its rho_P = max_i ||L^T A_i L^-T||_2 over the scenario set [-] (nan if none).
+    eigen_radius : ndarray, (S,)
+        Spectral radius of every scenario's closed loop [-].
+    eigen_decay : float
+        -ln(max eigen_radius) rate_hz [1/s]: no quadratic certificate can beat it (< 0:
+        unstable).
+    unstable : list of str
+        Tags of the scenarios with spectral radius >= 1.
+    P : ndarray or None, (m, m)
+        Lyapunov matrix on the loop state xi (plant, filters[, held voltage]), scaled to
+        lambda_min = 1.
+    working_set : list of str
+        The scenarios the last SDP saw (for ``no_common_lyapunov``: a subset of the scenario
+        set on which no common quadratic Lyapunov function exists).
+    validation : dict
+        Fresh iid scenarios: unstable by eigenvalues, not covered by P, and bounds.
+    lmi_log : list of dict
+        Every SDP solve: target decay [1/s], working-set size, status, verified decay.
+    poles : ndarray, (S, m)
+        Continuous-equivalent poles ln(lambda) rate_hz of every scenario [1/s] (for plots).
+    """
+
+    loop: LoopModel
+    status: str
+    message: str
+    decay_rate: float
+    contraction: float
+    eigen_radius: np.ndarray
+    eigen_decay: float
+    unstable: list[str]
+    P: np.ndarray | None
+    working_set: list[str]
+    validation: dict[str, Any]
+    lmi_log: list[dict[str, Any]]
+    poles: np.ndarray
+
+    @property
+    def certified(self) -> bool:
+        """A verified common quadratic Lyapunov function with decay > 0 exists."""
+        return self.status == "certified"
+
+    def document(self, tags: list[str]) -> dict[str, Any]:
+        """JSON-ready dict (``tags`` of the scenario set, for the worst scenario)."""
+        worst = int(np.argmax(self.eigen_radius))
+        return {
+            "loop": self.loop.to_dict(),
+            "label": self.loop.label,
+            "status": self.status,
+            "certified": self.certified,
+            "message": self.message,
+            "decay_rate_per_s": self.decay_rate,
+            "contraction_per_sample": None if math.isnan(self.contraction) else self.contraction,
+            "eigenvalue_bound_per_s": self.eigen_decay,
+            "max_spectral_radius": float(self.eigen_radius[worst]),
+            "worst": tags[worst],
+            "unstable": self.unstable,
+            "lyapunov_P": None if self.P is None else self.P.tolist(),
+            "lyapunov_condition_number": None if self.P is None else float(np.linalg.cond(self.P)),
+            "working_set": self.working_set,
+            "validation": self.validation,
+            "lmi_solves": self.lmi_log,
+        }
+
+
+@dataclass(frozen=True)
+class SampledCertificate:
+    """Outcome of :func:`certify_sampled`: every reading's certificate.
+
+    Attributes
+    ----------
+    certified : bool
+        Every reading is certified.
+    verdict : str
+        One line naming each loop (``loop.label``) and its decay rate or why it is not
+        certified, and what was covered.
+    readings : tuple of ReadingCertificate
+    tags : list of str
+        Scenario tags (vertices, then samples).
+    n_vertices, n_samples : int
+    box : dict
+        The box (:meth:`UncertaintyBox.to_spec`) and the order of a vertex tag's bits.
+    K : ndarray, (4,)
+    solver : str
+    time_s : float
+        Wall time [s].
+    coverage : str
+        What was checked, in words (vertices, samples, dimensions).
+    """
+
+    certified: bool
+    verdict: str
+    readings: tuple[ReadingCertificate, ...]
+    tags: list[str]
+    n_vertices: int
+    n_samples: int
+    box: dict[str, Any]
+    K: np.ndarray
+    solver: str
+    time_s: float
+    coverage: str = ""
+
+    @property
+    def decay_rate(self) -> float:
+        """The smallest verified decay rate over the readings [1/s] (0 if any has none)."""
+        return min(r.decay_rate for r in self.readings)
+
+    def document(self) -> dict[str, Any]:
+        """The ``certificate.json`` document."""
+        return {
+            "model": "sampled",
+            "certified": self.certified,
+            "verdict": self.verdict,
+            "what_is_certified": (
+                "per alpha reading, the unsaturated sampled loop xi_(k+1) = A_cl xi_k for every "
+                f"matrix in the convex hull of A_cl(p) over {len(self.tags)} scenarios "
+                f"({self.n_vertices} box vertices + {self.n_samples} Sobol samples), by a "
+                "common quadratic Lyapunov function verified on every one of them; not the "
+                "whole box (A_cl is not affine in the parameters): see each reading's "
+                "'validation' for fresh iid scenarios; not the clamped loop"
+            ),
+            "decay_rate_per_s": self.decay_rate,
+            "K": self.K.tolist(),
+            "scenarios": {
+                "count": len(self.tags),
+                "vertices": self.n_vertices,
+                "samples": self.n_samples,
+                "box": self.box,
+            },
+            "readings": {r.loop.alpha_source: r.document(self.tags) for r in self.readings},
+            "solver": self.solver,
+            "time_s": self.time_s,
+        }
+
+    def markdown(self) -> str:
+        """A short human summary: the verdict, then one table row per reading."""
+        lines = [
+            f"**{self.verdict}**",
+            "",
+            "| alpha reading | scenarios | unstable | max spectral radius | eigenvalue bound "
+            "[1/s] | certified decay [1/s] | SDP working set | fresh iid: unstable / not "
+            "covered |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in self.readings:
+            v = r.validation
+            fresh = (
+                f"{v['unstable']} / {v['not_covered']} of {v['samples']}"
+                if v.get("samples")
+                else "-"
+            )
+            lines.append(
+                f"| {r.loop.alpha_source} | {len(self.tags)} | {len(r.unstable)} | "
+                f"{float(np.max(r.eigen_radius)):.6f} | {r.eigen_decay:.4g} | "
+                f"{r.decay_rate:.4g} | {len(r.working_set)} | {fresh} |"
+            )
+        lines.append("")
+        for r in self.readings:
+            lines.append(f"- {r.loop.alpha_source}: {r.message}.")
+            v = r.validation
+            if v.get("samples") and r.P is not None:
+                lines.append(
+                    f"  Fresh iid scenarios: share not covered by P <= "
+                    f"{100 * v['not_covered_bound']:.3g}% at {100 * v['confidence']:g}% "
+                    "confidence."
+                )
+        lines.append(
+            f"- Scenarios: {self.coverage} (the ±V_max clamp is not covered); "
+            f"{self.time_s:.1f} s ({self.solver})."
+        )
+        return "\n".join(lines)
+
+
+def joint_label(loops: list[LoopModel]) -> str:
+    """One name for several readings of a loop: the labels' common head, then each tail,
+    e.g. '... derivative filters, alpha from the strain gauge and alpha from the tip angle'."""
+    labels = [lp.label for lp in loops]
+    if len(set(labels)) == 1:
+        return labels[0]
+    n = 0
+    while all(len(lb) > n for lb in labels) and len({lb[n] for lb in labels}) == 1:
+        n += 1
+    cut = labels[0][:n].rfind(", ")
+    if cut < 0:
+        return " and ".join(labels)
+    return f"{labels[0][:cut]}, " + " and ".join(lb[cut + 2 :] for lb in labels)
+
+
+def _coverage(box: UncertaintyBox, n_vert: int, n_samples: int) -> str:
+    loop_dims = [iv.name for iv in box.intervals if iv.name in LOOP_PARAM_NAMES]
+    incl = f", {' and '.join(loop_dims)} included" if loop_dims else ""
+    return (
+        f"{n_vert} box vertices (all {box.dimension} dimensions{incl}) + {n_samples} Sobol "
+        "samples; unsaturated loop"
+    )
+
+
+class _ReadingSolver:
+    """The cutting-plane bisection of one reading (module docstring, items 2-4)."""
+
+    def __init__(
+        self,
+        Az: np.ndarray,
+        radius: np.ndarray,
+        rate_hz: float,
+        opts: SampledCertificateOptions,
+        progress: Progress,
+    ) -> None:
+        self.Az, self.radius, self.rate = Az, radius, rate_hz
+        self.opts, self.progress = opts, progress
+        order = np.argsort(-radius, kind="stable")
+        self.W: list[int] = [int(i) for i in order[: opts.working_set]]
+        self._lmi: tuple[tuple[int, ...], _DiscreteLyapunovLMI] | None = None
+        self.best_rho = math.inf
+        self.best_P: np.ndarray | None = None
+        self.best_r: np.ndarray | None = None
+        self.log: list[dict[str, Any]] = []
+
+    def lmi(self) -> _DiscreteLyapunovLMI:
+        key = tuple(self.W)
+        if self._lmi is None or self._lmi[0] != key:
+            self._lmi = (key, _DiscreteLyapunovLMI(self.Az[list(key)]))
+        return self._lmi[1]
+
+    def decide(self, sigma: float) -> str:
+        """``feasible`` (a verified P at about this decay), ``infeasible`` (the SDP has no
+        solution on the working set), or why neither could be decided."""
+        rho = math.exp(-sigma / self.rate)
+        tol = 1e-3 * (1.0 - rho)
+        for _ in range(self.opts.max_rounds):
+            status, P = self.lmi().solve(rho, self.opts.solver)
+            entry: dict[str, Any] = {
+                "target_decay_per_s": sigma,
+                "working_set": len(self.W),
+                "status": status,
+                "verified_decay_per_s": None,
+            }
+            self.log.append(entry)
+            if status in _INFEASIBLE:
+                return "infeasible"
+            if P is None:
+                return f"solver status {status}"
+            try:
+                r = lyapunov_contraction(P, self.Az)
+            except np.linalg.LinAlgError:
+                return f"solver status {status}, P not positive definite"
+            r_max = float(np.max(r))
+            if r_max < 1.0:
+                entry["verified_decay_per_s"] = -math.log(r_max) * self.rate
+                if r_max < self.best_rho:
+                    self.best_rho, self.best_P, self.best_r = r_max, P, r
+            violators = np.flatnonzero(r > rho + tol)
+            if violators.size == 0:
+                return "feasible"
+            members = set(self.W)
+            new = [int(i) for i in violators[np.argsort(-r[violators])] if int(i) not in members]
+            if not new:
+                return "inaccurate (the solver's P misses its own working set)"
+            self.W += new[: self.opts.cuts_per_round]
+            self.progress(
+                f"    cutting planes: {violators.size} scenarios violate the target; working "
+                f"set now {len(self.W)}"
+            )
+        return f"undecided after {self.opts.max_rounds} cutting-plane rounds"
+
+    def run(self) -> str:
+        """Bisection on the decay rate; returns the first decision (plain stability)."""
+        r_eig = float(np.max(self.radius))
+        hi = -math.log(r_eig) * self.rate
+        first = self.decide(1e-3 * hi)
+        self.progress(f"  SDP at decay {1e-3 * hi:.4g} 1/s: {first}")
+        if self.best_P is None:
+            return first
+        lo = self.best_decay
+        for _ in range(self.opts.max_bisections):
+            if hi - lo <= self.opts.rate_rtol * hi:
+                break
+            mid = 0.5 * (lo + hi)
+            outcome = self.decide(mid)
+            if outcome == "feasible":
+                lo = max(lo, self.best_decay)
+            else:
+                hi = mid
+            self.progress(f"  decay bisection: [{lo:.5g}, {hi:.5g}] 1/s, last {outcome}")
+        return first
+
+    @property
+    def best_decay(self) -> float:
+        return -math.log(self.best_rho) * self.rate if self.best_P is not None else 0.0
+
+
+def _certify_reading(
+    K: np.ndarray,
+    scenarios: list[Scenario],
+    tags: list[str],
+    loop: LoopModel,
+    nominal: Scenario,
+    fresh: list[Scenario],
+    opts: SampledCertificateOptions,
+    progress: Progress,
+) -> ReadingCertificate:
+    plants = discretise(scenarios, loop)
+    A = sampled_closed_loop_matrices(K, plants)
+    lam = np.linalg.eigvals(A)
+    radius = np.max(np.abs(lam), axis=1)
+    with np.errstate(divide="ignore"):
+        poles = np.log(lam.astype(complex)) * loop.rate_hz
+    r_eig = float(np.max(radius))
+    eigen_decay = -math.log(r_eig) * loop.rate_hz if r_eig > 0 else math.inf
+    unstable = [tags[i] for i in np.flatnonzero(radius >= 1.0)]
+    progress(
+        f"certify: {loop.label}: {len(tags)} scenarios, max spectral radius {r_eig:.6f} "
+        f"(eigenvalue bound {eigen_decay:.4g} 1/s), {len(unstable)} unstable"
+    )
+    T = _modal_basis(sampled_closed_loop_matrices(K, discretise([nominal], loop))[0])
+    Ti = np.linalg.inv(T)
+    Az = Ti @ A @ T
+    validation: dict[str, Any] = {"samples": len(fresh)}
+    fresh_A = None
+    if fresh:
+        fresh_A = sampled_closed_loop_matrices(K, discretise(fresh, loop))
+        rv = spectral_radius_of(fresh_A)
+        n_unst = int(np.count_nonzero(rv >= 1.0))
+        validation.update(
+            {
+                "seed": opts.validation_seed,
+                "sampling": "iid uniform on the box (every dimension)",
+                "unstable": n_unst,
+                "unstable_bound": violation_bound(n_unst, len(fresh), opts.confidence),
+                "max_spectral_radius": float(np.max(rv)),
+                "confidence": opts.confidence,
+            }
+        )
+    if unstable:
+        worst = int(np.argmax(radius))
+        message = (
+            f"unstable at {len(unstable)} of {len(tags)} checked scenarios by eigenvalues "
+            f"(worst: {tags[worst]}, spectral radius {r_eig:.6f}, growing at "
+            f"{-eigen_decay:.4g} 1/s); no Lyapunov function exists"
+        )
+        if fresh:
+            validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
+        return ReadingCertificate(
+            loop=loop,
+            status="unstable",
+            message=message,
+            decay_rate=0.0,
+            contraction=math.nan,
+            eigen_radius=radius,
+            eigen_decay=eigen_decay,
+            unstable=unstable,
+            P=None,
+            working_set=[],
+            validation=validation,
+            lmi_log=[],
+            poles=poles,
+        )
+    solver = _ReadingSolver(Az, radius, loop.rate_hz, opts, progress)
+    first = solver.run()
+    if solver.log and solver.log[0]["status"] not in _ACCEPT + _INFEASIBLE:
+        raise SolverError(
+            f"certify: cvxpy/{opts.solver} failed on the Lyapunov LMIs of the {loop.label} "
+            f"(status: {solver.log[0]['status']}); no certificate is claimed; try the other solver "
+            f"(--solver {'SCS' if opts.solver == 'CLARABEL' else 'CLARABEL'})"
+        )
+    Pz, r = solver.best_P, solver.best_r
+    stable_text = f"stable at every checked point (slowest eigenvalue decay {eigen_decay:.4g} 1/s)"
+    if Pz is None or r is None:
+        if first == "infeasible":
+            status = "no_common_lyapunov"
+            message = (
+                f"{stable_text} but no common quadratic Lyapunov function (the SDP is "
+                f"infeasible already on {len(solver.W)} of the {len(tags)} scenarios)"
+            )
+        else:
+            status = "not_found"
+            message = f"{stable_text} but no common quadratic Lyapunov function was found ({first})"
+        if fresh:
+            validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
+        return ReadingCertificate(
+            loop=loop,
+            status=status,
+            message=message,
+            decay_rate=0.0,
+            contraction=math.nan,
+            eigen_radius=radius,
+            eigen_decay=eigen_decay,
+            unstable=[],
+            P=None,
+            working_set=[tags[i] for i in solver.W],
+            validation=validation,
+            lmi_log=solver.log,
+            poles=poles,
+        )
+    # the eigenvalues re-check every answer: rho_P,i >= spectral radius, always
+    if np.any(r < radius * (1.0 - 1e-9) - 1e-12):
+        i = int(np.argmax(radius - r))
+        raise SolverError(
+            f"certify: the verified contraction {r[i]:.9f} of {tags[i]} is below its spectral "
+            f"radius {radius[i]:.9f}: inconsistent numerics, no certificate is claimed"
+        )
+    decay = solver.best_decay
+    P = Ti.T @ Pz @ Ti
+    P = P / np.linalg.eigvalsh(0.5 * (P + P.T))[0]
+    if fresh_A is not None:
+        rf = lyapunov_contraction(Pz, Ti @ fresh_A @ T)
+        not_cov = int(np.count_nonzero(rf >= 1.0))
+        below = int(np.count_nonzero(rf > solver.best_rho))
+        validation.update(
+            {
+                "not_covered": not_cov,
+                "not_covered_bound": violation_bound(not_cov, len(fresh), opts.confidence),
+                "below_certified_rate": below,
+                "worst_verified_decay_per_s": -math.log(float(np.max(rf))) * loop.rate_hz
+                if float(np.max(rf)) < 1.0
+                else None,
+            }
+        )
+    message = (
+        f"common quadratic Lyapunov function, decay >= {decay:.4g} 1/s (eigenvalue bound "
+        f"{eigen_decay:.4g} 1/s), verified on all {len(tags)} scenarios"
+    )
+    return ReadingCertificate(
+        loop=loop,
+        status="certified",
+        message=message,
+        decay_rate=decay,
+        contraction=solver.best_rho,
+        eigen_radius=radius,
+        eigen_decay=eigen_decay,
+        unstable=[],
+        P=P,
+        working_set=[tags[i] for i in solver.W],
+        validation=validation,
+        lmi_log=solver.log,
+        poles=poles,
+    )
+
+
+def spectral_radius_of(A: np.ndarray) -> np.ndarray:
+    """Spectral radius of every matrix of a stack (S, m, m) [-]."""
+    return np.max(np.abs(np.linalg.eigvals(A)), axis=1)
+
+
+def certify_sampled(
+    K: np.ndarray,
+    box: UncertaintyBox,
+    *,
+    loop: LoopModel | None = None,
+    options: SampledCertificateOptions | None = None,
+    nominal: FlexibleLinkParams | None = None,
+    progress: Progress = lambda _: None,
+) -> SampledCertificate:
+    """Certify the gain row ``K`` on the sampled N-mode loop over ``box``, for every alpha
+    reading of ``options.readings`` (module docstring, "The sampled loop").
+
+    Parameters
+    ----------
+    K : ndarray, (4,)
+        Gain row on e = [alpha, theta_error, alpha_dot, theta_dot] [V/rad, V s/rad].
+    box : UncertaintyBox
+        Its vertices (every dimension) and Sobol samples are the scenario set.
+    loop : LoopModel
+        The loop (default :class:`LoopModel()`); its ``alpha_source`` is replaced by each
+        reading.
+    options : SampledCertificateOptions
+    nominal : FlexibleLinkParams
+        The nominal plant (default ``box.nominal``): its closed loop gives the LMIs'
+        coordinates.
+
+    Raises
+    ------
+    ConfigError
+        Bad ``K``, ``loop`` or ``options``.
+    SolverError
+        cvxpy's solver fails on a reading's first SDP, or the numerics are inconsistent.
+    """
+    t0 = time.perf_counter()
+    opts = options or SampledCertificateOptions()
+    if not isinstance(opts, SampledCertificateOptions):
+        raise ConfigError(f"options: expected SampledCertificateOptions, got {type(opts).__name__}")
+    loop = LoopModel() if loop is None else loop
+    if not isinstance(loop, LoopModel):
+        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
+    K = np.asarray(K, dtype=float).ravel()
+    if K.shape != (4,) or not np.all(np.isfinite(K)):
+        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
+    scenarios, tags = sampled_scenario_set(
+        box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed
+    )
+    n_vert = 2**box.dimension if opts.vertices else 0
+    fresh: list[Scenario] = []
+    if opts.validation_samples:
+        U = iid_unit_samples(box.dimension, opts.validation_samples, opts.validation_seed)
+        fresh = box.scenarios_at_unit(U)
+    nom = nominal_scenario(nominal or box.nominal)
+    progress(
+        f"certify: sampled loop, {len(tags)} scenarios ({n_vert} vertices + {opts.samples} "
+        f"samples) x {len(opts.readings)} alpha readings, solver {opts.solver}"
+    )
+    readings = tuple(
+        _certify_reading(K, scenarios, tags, loop.reading(src), nom, fresh, opts, progress)
+        for src in opts.readings
+    )
+    certified = all(r.certified for r in readings)
+    covered = _coverage(box, n_vert, opts.samples)
+    joint = joint_label([r.loop for r in readings])
+    if certified:
+        rates = ", ".join(f"{r.loop.alpha_source} {r.decay_rate:.4g}" for r in readings)
+        verdict = (
+            f"CERTIFIED on the {joint}: decay >= {min(r.decay_rate for r in readings):.4g} "
+            f"1/s ({rates} 1/s; a common quadratic Lyapunov function per reading, verified "
+            f"on {covered})"
+        )
+    else:
+        messages = [r.message for r in readings]
+        if len(readings) > 1 and len(set(messages)) == 1:
+            reasons = f"{'both' if len(readings) == 2 else 'all'} readings: {messages[0]}"
+        else:
+            reasons = "; ".join(f"{r.loop.alpha_source}: {r.message}" for r in readings)
+        verdict = f"NOT CERTIFIED on the {joint}: {reasons} (checked: {covered})"
+    return SampledCertificate(
+        certified=certified,
+        verdict=verdict,
+        readings=readings,
+        tags=tags,
+        n_vertices=n_vert,
+        n_samples=opts.samples,
+        box={
+            "intervals": box.to_spec(),
+            "vertex_bits": [iv.name for iv in box.intervals],
+        },
+        K=K,
+        solver=opts.solver,
+        time_s=time.perf_counter() - t0,
+        coverage=covered,
+    )
+
+
+def write_sampled_certificate(cert: SampledCertificate, out: Path) -> list[str]:
+    """Write ``certificate.json``, ``certificate.md`` and ``certificate_poles.png``."""
+    from plant._io import atomic_write_json, atomic_write_text
+    from tuner.plots import save_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "certificate.json", cert.document())
+    atomic_write_text(
+        out / "certificate.md", "# Robustness certificate\n\n" + cert.markdown() + "\n"
+    )
+    save_figure(plot_sampled_poles(cert), out / "certificate_poles.png")
+    return ["certificate.json", "certificate.md", "certificate_poles.png"]
+
+
+def plot_sampled_poles(cert: SampledCertificate) -> Any:
+    """Continuous-equivalent poles ln(lambda) rate_hz of every scenario, one panel per
+    reading, with the eigenvalue bound and the certified decay rate."""
+    import matplotlib.pyplot as plt
+
+    n = len(cert.readings)
+    fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 4.8), squeeze=False)
+    is_vertex = np.array([t.startswith("vertex") for t in cert.tags])
+    for ax, r in zip(axes[0], cert.readings, strict=True):
+        for mask, label, color in (
+            (is_vertex, f"{int(is_vertex.sum())} box vertices", "tab:blue"),
+            (~is_vertex, f"{int((~is_vertex).sum())} Sobol samples", "tab:orange"),
+        ):
+            pts = r.poles[mask].ravel()
+            pts = pts[np.isfinite(pts) & (pts.imag >= 0)]
+            if pts.size:
+                ax.scatter(pts.real, pts.imag, s=5, alpha=0.4, color=color, label=label)
+        ax.axvline(
+            -r.eigen_decay,
+            color="k",
+            ls="--",
+            lw=1,
+            label=f"slowest pole: Re = {-r.eigen_decay:.3g} 1/s",
+        )
+        if r.certified:
+            ax.axvline(
+                -r.decay_rate,
+                color="tab:green",
+                lw=1.5,
+                label=f"certified decay: Re = -{r.decay_rate:.3g} 1/s",
+            )
+        ax.axvline(0, color="tab:red", lw=1, ls=":", label="stability limit")
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xlabel("Re(ln λ / T) [1/s] (symmetric log, linear in [-1, 1])")
+        ax.set_ylabel("Im(ln λ / T) [rad/s]")
+        ax.set_title(textwrap.fill(f"{r.loop.label}: {r.status}", 70), fontsize=8)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"Sampled-loop closed-loop poles over {len(cert.tags)} scenarios "
+        f"({'certified' if cert.certified else 'NOT certified'})",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return fig
 
 
 # --------------------------------------------------------------------------- figures

@@ -31,7 +31,7 @@ import scipy.stats
 from plant._io import atomic_write_bytes, atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
-from plant.uncertainty import UncertaintyBox
+from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
 from tuner.closed_loop import SimulationSpec, batch_backend
 from tuner.law import LinearLaw
 from tuner.metrics import METRIC_NAMES
@@ -165,16 +165,20 @@ def iid_unit_samples(dimension: int, n: int, seed: int) -> np.ndarray:
 
 
 def box_matrix(box: UncertaintyBox, u: np.ndarray) -> np.ndarray:
-    """Parameter vectors at unit-cube points ``u`` (n, d), shape (n, 11).
+    """Design-model parameter vectors at unit-cube points ``u`` (n, d), shape (n, 11).
 
     The same map as :meth:`plant.uncertainty.UncertaintyBox.at_unit` (tied parameters
-    included), without building one dataclass per row.
+    included), without building one dataclass per row. The loop quantities of the box
+    (:data:`plant.uncertainty.LOOP_PARAM_NAMES`: modal damping, gauge gain) are not design
+    parameters: their columns of ``u`` are ignored (the design model has neither).
     """
     u = np.atleast_2d(np.asarray(u, dtype=float))
-    if u.shape[1] != box.dimension:
-        raise ConfigError(f"u: expected {box.dimension} columns, got {u.shape[1]}")
+    if u.ndim != 2 or u.shape[1] != box.dimension:
+        raise ConfigError(f"u: expected {box.dimension} columns, got shape {u.shape}")
     P = np.tile(box.nominal.to_vector(), (u.shape[0], 1))
     for j, iv in enumerate(box.intervals):
+        if iv.name in LOOP_PARAM_NAMES:
+            continue
         value = iv.lo + u[:, j] * (iv.hi - iv.lo)
         for name in (iv.name, *iv.tied):
             P[:, PARAM_NAMES.index(name)] = value
