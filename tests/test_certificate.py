@@ -1,6 +1,7 @@
-"""The robustness certificate (tuner/certificate.py).
+"""The robustness certificates (tuner/certificate.py): the design model's and, at the end,
+the sampled loop's.
 
-Independent cross-checks:
+Independent cross-checks of the design-model certificate:
 
 * the decay rate of a given P against closed forms (P = I, A = -a I; P from eigenvectors);
 * every certificate against numpy eigenvalues of every scenario, computed here from
@@ -22,20 +23,30 @@ import math
 import cvxpy as cp
 import numpy as np
 import pytest
+import scipy.linalg
 
 from plant.design_model import linearise
 from plant.errors import ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
 from tuner.certificate import (
+    DESIGN_MODEL_LABEL,
     CertificateOptions,
+    SampledCertificateOptions,
     certify,
+    certify_sampled,
     decay_rate_of,
+    design_dimensions,
+    lyapunov_contraction,
+    sampled_scenario_set,
     scenario_set,
+    spectral_radius_of,
 )
 from tuner.cl_law import cl_law
 from tuner.closed_loop import SimulationSpec, simulate
 from tuner.gains import CLGains
+from tuner.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.sampled_loop import closed_loop_matrices as sampled_closed_loop
 
 BOX3 = UncertaintyBox.from_spec(
     {"B_eq": {"min": 0.002, "max": 0.015}, "K_t": {"rel": 0.1, "tie": ["K_m"]}, "R_m": {"rel": 0.1}}
@@ -279,3 +290,250 @@ def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
     K = cl_law(BAD).K  # unstable vertices: P = I cannot be a Lyapunov function
     cert = certify(K, BAD, BOX3, options=OPTS)
     assert not cert.certified and cert.P is None
+
+
+# =========================================================================== sampled loop
+# Independent cross-checks of the sampled-loop certificate: the contraction of a given P
+# against closed forms and against the generalised eigenvalues of (A^T P A, P) (scipy); the
+# eigenvalues of every scenario from tuner.sampled_loop.spectral_radius (a different path
+# from the certificate's); the returned P against the Lyapunov inequality in the raw loop
+# coordinates; the unstable scenarios named against the eigenvalues.
+STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
+"""Stable on the sampled 3-mode loop, both readings, at all 2048 vertices of the default box,
+256 Sobol and 2000 iid samples (max spectral radius 0.99847: decay >= 1.53 1/s)."""
+UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
+"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop (gauge: 2234 of
+the 2304 default scenarios)."""
+NO_FREQ_BOX = UncertaintyBox.from_spec(
+    {
+        "B_eq": {"min": 0.002, "max": 0.015},
+        "R_m": {"rel": 0.1},
+        "modal_damping": {"min": 0.005, "max": 0.02},
+        "gauge_gain": {"rel": 0.05},
+    }
+)
+"""A box whose dimensions do not move the link's mode frequencies: quadratically stable."""
+SOPTS = SampledCertificateOptions(samples=4, validation_samples=40, rate_rtol=0.05)
+
+
+def _generalised_contraction(P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """sqrt of the largest generalised eigenvalue of (A^T P A, P), per A (scipy)."""
+    return np.sqrt([scipy.linalg.eigh(a.T @ P @ a, P, eigvals_only=True)[-1] for a in A])
+
+
+def test_contraction_closed_forms_and_generalised_eigenvalues():
+    c, s = math.cos(0.3), math.sin(0.3)
+    R = np.array([[[c, -s], [s, c]]])
+    np.testing.assert_allclose(lyapunov_contraction(np.eye(2), 0.9 * R), [0.9], rtol=1e-12)
+    # a diagonal A and a diagonal P: the largest |a_ii|
+    A = np.array([np.diag([0.5, -0.3]), np.diag([0.2, 0.7])])
+    np.testing.assert_allclose(lyapunov_contraction(np.diag([1.0, 4.0]), A), [0.5, 0.7])
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 5, 5)) * 0.3
+    M = rng.normal(size=(5, 5))
+    P = M @ M.T + 5 * np.eye(5)
+    r = lyapunov_contraction(P, A)
+    np.testing.assert_allclose(r, _generalised_contraction(P, A), rtol=1e-10)
+    assert np.all(r >= spectral_radius_of(A) * (1 - 1e-12))
+    with pytest.raises(np.linalg.LinAlgError):
+        lyapunov_contraction(-np.eye(5), A)
+
+
+def test_sampled_scenario_set_covers_every_dimension():
+    scen, tags = sampled_scenario_set(NO_FREQ_BOX, vertices=True, samples=3, seed=1)
+    assert len(scen) == 16 + 3 and tags[0] == "vertex 0000" and tags[-1] == "sample 2"
+    damping = {s.modal_damping for s in scen[:16]}
+    gains = {s.gauge_gain for s in scen[:16]}
+    assert damping == {0.005, 0.02} and gains == pytest.approx({0.95, 1.05})
+    assert len(UncertaintyBox.default().vertex_scenarios()) == 2048
+
+
+@pytest.fixture(scope="module")
+def sampled_good():
+    K = cl_law(STABLE).K
+    return K, certify_sampled(K, NO_FREQ_BOX, options=SOPTS)
+
+
+@pytest.mark.slow
+def test_sampled_certificate_agrees_with_eigenvalues(sampled_good):
+    K, cert = sampled_good
+    assert cert.certified, cert.verdict
+    assert cert.verdict.startswith(
+        "CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH, 50 Hz derivative filters, alpha "
+        "from the strain gauge and alpha from the tip angle: decay >= "
+    )
+    assert "16 box vertices (all 4 dimensions, modal_damping and gauge_gain included)" in (
+        cert.verdict
+    )
+    scen, _ = sampled_scenario_set(NO_FREQ_BOX, vertices=True, samples=4, seed=SOPTS.seed)
+    assert [r.loop.alpha_source for r in cert.readings] == ["gauge", "tip"]
+    for r in cert.readings:
+        plants = discretise(scen, LoopModel(alpha_source=r.loop.alpha_source))
+        rho = spectral_radius(K, plants)
+        np.testing.assert_allclose(r.eigen_radius, rho, rtol=1e-10)
+        eig_decay = -math.log(rho.max()) * 1000.0
+        assert r.eigen_decay == pytest.approx(eig_decay, rel=1e-9)
+        # a quadratic certificate cannot beat the slowest eigenvalue, and bisects close to it
+        assert 0 < r.decay_rate <= eig_decay * (1 + 1e-9)
+        assert r.decay_rate >= 0.9 * eig_decay
+        # the returned P, in the raw loop state, satisfies A^T P A <= rho^2 P everywhere
+        contraction = _generalised_contraction(r.P, sampled_closed_loop(K, plants))
+        assert contraction.max() <= math.exp(-r.decay_rate / 1000.0) * (1 + 1e-7)
+        assert r.validation["samples"] == 40 and r.validation["not_covered"] == 0
+        assert r.validation["unstable"] == 0
+    assert cert.decay_rate == min(r.decay_rate for r in cert.readings)
+    doc = cert.document()
+    assert doc["model"] == "sampled" and set(doc["readings"]) == {"gauge", "tip"}
+    assert "convex hull" in doc["what_is_certified"]
+    assert cert.markdown().startswith("**CERTIFIED on the sampled 3-mode loop")
+
+
+def test_sampled_unstable_gains_are_named_by_eigenvalues():
+    K = cl_law(UNSTABLE).K
+    np.testing.assert_allclose(K, [14.04, -1.466, 1.510, 0.0565], rtol=1e-8)
+    box = UncertaintyBox.default()
+    opts = SampledCertificateOptions(samples=8, validation_samples=0)
+    cert = certify_sampled(K, box, options=opts)
+    assert not cert.certified
+    assert cert.verdict.startswith(
+        "NOT CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH, 50 Hz derivative filters"
+    )
+    scen, tags = sampled_scenario_set(box, vertices=True, samples=8, seed=opts.seed)
+    for r in cert.readings:
+        rho = spectral_radius(K, discretise(scen, LoopModel(alpha_source=r.loop.alpha_source)))
+        assert r.status == "unstable" and r.lmi_log == []  # no SDP: none can exist
+        assert r.unstable == [t for t, x in zip(tags, rho, strict=True) if x >= 1.0]
+        assert r.P is None and r.decay_rate == 0.0
+        assert f"unstable at {len(r.unstable)} of {len(tags)} checked scenarios" in r.message
+    assert len(cert.readings[0].unstable) > 2000  # gauge
+
+
+@pytest.mark.slow
+def test_sampled_stable_but_not_quadratically_stable_default_box():
+    """Every one of the 2048 vertices (and the samples) is stable, yet no common quadratic
+    Lyapunov function exists: lightly damped modes at frequencies that move with K_st."""
+    K = cl_law(STABLE).K
+    box = UncertaintyBox.default()
+    cert = certify_sampled(
+        K, box, options=SampledCertificateOptions(samples=16, validation_samples=0)
+    )
+    assert not cert.certified
+    scen, tags = sampled_scenario_set(box, vertices=True, samples=16, seed=7)
+    assert len(tags) == 2048 + 16
+    for r in cert.readings:
+        rho = spectral_radius(K, discretise(scen, LoopModel(alpha_source=r.loop.alpha_source)))
+        assert rho.max() < 1.0 and r.unstable == []
+        assert r.status == "no_common_lyapunov"
+        assert set(r.working_set) <= set(tags) and r.lmi_log[0]["status"].startswith("infeasible")
+    assert "stable at every checked point" in cert.verdict
+    assert "but no common quadratic Lyapunov function" in cert.verdict
+    assert "2048 box vertices (all 11 dimensions" in cert.verdict
+
+
+def test_single_oscillator_frequency_spread_needs_damping():
+    """The physics behind the default box's verdict, independently of the loop: a +-24 %
+    frequency spread of a 1.25 %-damped oscillator has no common quadratic Lyapunov
+    function (continuous time, cvxpy), 20 % damping has."""
+    out = {}
+    for zeta in (0.0125, 0.2):
+        As = [np.array([[0.0, 1.0], [-(w**2), -2 * zeta * w]]) for w in (1.0, 1.24)]
+        P = cp.Variable((2, 2), symmetric=True)
+        cons = [P >> np.eye(2)] + [A.T @ P + P @ A << -1e-6 * np.eye(2) for A in As]
+        prob = cp.Problem(cp.Minimize(0), cons)
+        prob.solve(solver="CLARABEL")
+        out[zeta] = prob.status
+    assert out == {0.0125: "infeasible", 0.2: "optimal"}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"readings": ("gauge", "camera")}, r"certificate.readings: expected distinct entries"),
+        ({"readings": "gauge"}, r"certificate.readings: expected a list of gauge, tip"),
+        ({"readings": ()}, r"certificate.readings: expected distinct entries"),
+        ({"working_set": 0}, r"certificate.working_set: expected a whole number >= 1, got 0"),
+        ({"cuts_per_round": 1.5}, r"certificate.cuts_per_round: expected a whole number >= 1"),
+        ({"max_rounds": 0}, r"certificate.max_rounds: expected a whole number >= 1"),
+        ({"samples": -1}, r"certificate.samples: expected a whole number >= 0, got -1"),
+        ({"vertices": False, "samples": 0}, r"certificate: no scenarios"),
+        ({"vertices": 1}, r"certificate.vertices: expected true or false, got 1"),
+        ({"solver": "MOSEK"}, r"certificate.solver: expected one of CLARABEL, SCS"),
+        ({"rate_rtol": 1.0}, r"certificate.rate_rtol: must be in \(0, 1\)"),
+        ({"confidence": 0.0}, r"certificate.confidence: must be in \(0, 1\)"),
+        ({"validation_seed": -3}, r"certificate.validation_seed: expected a whole number >= 0"),
+    ],
+)
+def test_sampled_option_errors(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        SampledCertificateOptions(**kwargs)
+
+
+def test_sampled_argument_errors():
+    K = cl_law(STABLE).K
+    with pytest.raises(ConfigError, match=r"K: expected 4 finite gains"):
+        certify_sampled(np.array([1.0, np.nan, 0.0, 0.0]), NO_FREQ_BOX, options=SOPTS)
+    with pytest.raises(ConfigError, match=r"loop: expected a LoopModel, got dict"):
+        certify_sampled(K, NO_FREQ_BOX, loop={}, options=SOPTS)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"options: expected SampledCertificateOptions"):
+        certify_sampled(K, NO_FREQ_BOX, options=OPTS)  # type: ignore[arg-type]
+
+
+def test_sampled_solver_failure_is_reported_never_certified(monkeypatch):
+    def broken(self, *args, **kwargs):
+        raise cp.error.SolverError("Solver 'CLARABEL' failed. Try another solver.")
+
+    monkeypatch.setattr(cp.Problem, "solve", broken)
+    with pytest.raises(
+        SolverError,
+        match=r"certify: cvxpy/CLARABEL failed on the Lyapunov LMIs of the sampled 3-mode "
+        r"loop.*\(status: solver_error",
+    ):
+        certify_sampled(cl_law(STABLE).K, NO_FREQ_BOX, options=SOPTS)
+
+
+def test_sampled_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
+    """A solver that says 'optimal' with P = I on a set without a common quadratic Lyapunov
+    function: the exact check on every scenario refuses it."""
+
+    def liar(self, *args, **kwargs):
+        for v in self.variables():
+            v.value = np.eye(v.shape[0])
+        self._status = "optimal"
+        return 0.0
+
+    monkeypatch.setattr(cp.Problem, "solve", liar)
+    monkeypatch.setattr(cp.Problem, "status", property(lambda self: "optimal"))
+    box = UncertaintyBox.from_spec({"K_st": {"min": 1.30, "max": 1.992}})
+    cert = certify_sampled(
+        cl_law(STABLE).K,
+        box,
+        options=SampledCertificateOptions(samples=8, validation_samples=0, max_rounds=2),
+    )
+    assert not cert.certified
+    for r in cert.readings:
+        assert r.P is None and r.status == "not_found" and r.decay_rate == 0.0
+
+
+def test_sampled_inconsistent_check_raises(monkeypatch):
+    """A verified contraction below a spectral radius is impossible: it is reported as a
+    solver error instead of a certificate."""
+    import tuner.certificate as certificate
+
+    monkeypatch.setattr(certificate, "lyapunov_contraction", lambda P, A: np.zeros(A.shape[0]))
+    with pytest.raises(SolverError, match=r"is below its spectral radius"):
+        certify_sampled(cl_law(STABLE).K, NO_FREQ_BOX, options=SOPTS)
+
+
+def test_design_vertices_skip_the_loop_quantities():
+    box = UncertaintyBox.default()
+    P_rows, tags = scenario_set(box, vertices=True, samples=2)
+    assert len(tags) == 2**9 + 2 and tags[0] == "vertex 000000000"
+    assert len({tuple(r) for r in P_rows[:512]}) == 512  # no repeated plant
+    assert design_dimensions(box) == list(range(9))
+
+
+def test_design_verdict_names_the_model(good):
+    _, cert = good
+    assert cert.verdict.startswith(f"CERTIFIED on the {DESIGN_MODEL_LABEL}: ")
+    assert cert.document()["model"] == DESIGN_MODEL_LABEL
+    assert cert.markdown().startswith("**CERTIFIED on the design model (continuous")

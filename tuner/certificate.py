@@ -1203,7 +1203,8 @@ class SampledCertificate:
         for r in self.readings:
             v = r.validation
             fresh = (
-                f"{v['unstable']} / {v['not_covered']} of {v['samples']}"
+                f"{v['unstable']} / {v['not_covered'] if r.P is not None else '- (no P)'} of "
+                f"{v['samples']}"
                 if v.get("samples")
                 else "-"
             )

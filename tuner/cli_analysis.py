@@ -2,7 +2,9 @@
 
 Registered by :func:`add_commands` (picked up by :mod:`tuner.cli`). Errors follow the CLI's
 rule: one line naming the flag or field and the rule, exit code 2; ``certify`` (and
-``robustness``) exit 3 when the gains are not certified.
+``robustness``) exit 3 when the gains are not certified, ``validate --fidelity high`` exits 3
+when the validation fails. These commands examine gains, so they read gains files whether
+or not the file records a passed validation (``require_validation=False``).
 """
 
 from __future__ import annotations
@@ -16,7 +18,16 @@ from pathlib import Path
 from typing import Any
 
 from plant.errors import ConfigError
-from tuner.certificate import EXIT_NOT_CERTIFIED, SOLVERS, CertificateOptions, certify
+from tuner.certificate import (
+    EXIT_NOT_CERTIFIED,
+    MODELS,
+    SOLVERS,
+    CertificateOptions,
+    SampledCertificateOptions,
+    certify,
+    certify_sampled,
+    write_sampled_certificate,
+)
 from tuner.cli import _check_out_dir, _make_out_dir, default_out_dir
 from tuner.gains_file import load_gains_file
 from tuner.montecarlo import DEFAULT_LIMITS, YieldSpec, run_monte_carlo, summary_markdown
@@ -71,16 +82,26 @@ def _whole(value: int | None, flag: str, minimum: int) -> None:
         raise ConfigError(f"{flag}: expected a whole number >= {minimum}, got {value}")
 
 
-def _cert_options(args: argparse.Namespace) -> CertificateOptions:
+def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCertificateOptions:
+    """The options of the model ``args.model`` certifies (``--roa-decay``: design only)."""
     _whole(args.samples, "--samples", 0)
     _whole(args.validation_samples, "--validation-samples", 0)
     _whole(args.seed, "--seed", 0)
     kw: dict[str, Any] = {"solver": args.solver, "vertices": not args.no_vertices}
-    for key in ("samples", "seed", "validation_samples", "roa_decay"):
+    for key in ("samples", "seed", "validation_samples"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
     if not kw["vertices"] and kw.get("samples", 256) == 0:
         raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
+    if args.model == "sampled":
+        if args.roa_decay is not None:
+            raise ConfigError(
+                "--roa-decay: only with --model design (the sampled-loop certificate has no "
+                "region-of-attraction part)"
+            )
+        return SampledCertificateOptions(**kw)
+    if args.roa_decay is not None:
+        kw["roa_decay"] = args.roa_decay
     return CertificateOptions(**kw)
 
 
@@ -107,7 +128,7 @@ def _add_cert_flags(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="R",
-        help="decay rate the invariant ellipsoid must guarantee [1/s] (0.01)",
+        help="--model design: decay rate the invariant ellipsoid must guarantee [1/s] (0.01)",
     )
 
 
@@ -115,13 +136,24 @@ def _add_cert_flags(p: argparse.ArgumentParser) -> None:
 def _add_certify(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "certify",
-        help="certify robust stability of a gains file (LMIs) and its region of attraction",
-        description="Common quadratic Lyapunov function (best decay rate) over the box's "
-        "vertices and sampled scenarios, the shaped-energy Hessian check of eq. (45), and "
-        "an invariant-ellipsoid estimate of the region of attraction with the voltage "
-        "clamp. Exit 0 when certified, 3 when not, 2 on errors.",
+        help="certify robust stability of a gains file (LMIs) on the sampled loop or the "
+        "design model",
+        description="Default (--model sampled): the sampled N-mode loop that runs on the rig "
+        "([loop] table of --config: modes, rate, filters, gauge), for alpha read from the "
+        "strain gauge and from the tip angle: eigenvalues of every box vertex (all "
+        "dimensions, modal damping and gauge gain included) and Sobol sample, then a "
+        "discrete-time common quadratic Lyapunov function (best decay rate by bisection, "
+        "cutting planes, every answer verified in numpy). --model design: the continuous "
+        "design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region of attraction). "
+        "Exit 0 when certified, 3 when not, 2 on errors.",
     )
     p.add_argument("gains", type=Path, help="gains file (JSON)")
+    p.add_argument(
+        "--model",
+        choices=MODELS,
+        default="sampled",
+        help="sampled: the sampled N-mode loop (default); design: the continuous design model",
+    )
     _add_cert_flags(p)
     _add_common(p, out="certify")
     p.set_defaults(func=_run_certify)
@@ -130,14 +162,29 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
 def _run_certify(args: argparse.Namespace) -> int:
     from tuner.analysis_studies import analysis_config, box_for, write_certificate
 
-    loaded = load_gains_file(args.gains)
-    cfg = analysis_config(args.config)
     opts = _cert_options(args)
+    loaded = load_gains_file(args.gains, require_validation=False)
+    cfg = analysis_config(args.config)
+    box = box_for(cfg, loaded)
     out = _check_out_dir(args.out or default_out_dir("certify"))
+    if isinstance(opts, SampledCertificateOptions):
+        scert = certify_sampled(
+            loaded.K,
+            box,
+            loop=cfg.loop,
+            options=opts,
+            nominal=loaded.params,
+            progress=_progress,
+        )
+        _make_out_dir(out)
+        write_sampled_certificate(scert, out)
+        print(scert.markdown())
+        print(f"wrote {out}/")
+        return 0 if scert.certified else EXIT_NOT_CERTIFIED
     cert = certify(
         loaded.K,
         loaded.gains,
-        box_for(cfg, loaded),
+        box,
         v_max=loaded.voltage_limit_V,
         step=cfg.spec.theta_d,
         options=opts,
@@ -194,14 +241,16 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=None,
         metavar="METRIC=MAX",
-        help="another limit, e.g. overshoot_pct=10 or peak_command_V=4.2 (repeatable)",
+        help="another limit, e.g. overshoot_pct=10 or peak_command_V=4.2 (repeatable); with "
+        "--fidelity high only the limits given (--spec, --spec-settling, --spec-alpha-deg) "
+        "apply, on top of stable and settled",
     )
     p.add_argument(
         "--confidence",
         type=float,
         default=0.99,
         metavar="C",
-        help="confidence of the bound (0.99)",
+        help="confidence of the bound on the violation (failure) probability (0.99)",
     )
     p.add_argument(
         "--compare",
@@ -214,7 +263,9 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "--fidelity",
         choices=("design", "high"),
         default="design",
-        help="design model (default) or the higher-fidelity plant (tuner.hifi_validate)",
+        help="design model (default) or the higher-fidelity loop (tuner.hifi_validate: "
+        "prints a table and PASS/FAIL, exit 3 on a fail: a case unstable, not settled or "
+        "outside a given limit)",
     )
     _add_parallel(p)
     _add_common(p, out="validate")
@@ -222,52 +273,27 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_validate(args: argparse.Namespace) -> int:
-    from tuner.analysis_studies import analysis_config, box_for, candidates_for, spec_for
+    from tuner.analysis_studies import analysis_config, box_for, candidates_for
 
     _whole(args.samples, "--samples", 1)
     _whole(args.seed, "--seed", 0)
-    limits = dict(DEFAULT_LIMITS)
+    given: dict[str, float] = {}
     if args.spec_settling is not None:
-        limits["settling_time_s"] = args.spec_settling
+        given["settling_time_s"] = args.spec_settling
     if args.spec_alpha_deg is not None:
-        limits["peak_tip_deflection_deg"] = args.spec_alpha_deg
-    yield_spec = YieldSpec(limits=_parse_spec(args.spec, limits))
+        given["peak_tip_deflection_deg"] = args.spec_alpha_deg
+    given = _parse_spec(args.spec, given)
+    yield_spec = YieldSpec(limits={**DEFAULT_LIMITS, **given})
     if not 0 < args.confidence < 1:
         raise ConfigError(f"--confidence: must be in (0, 1), got {args.confidence:g}")
-    loaded = load_gains_file(args.gains)
+    if args.fidelity == "high" and args.compare:
+        raise ConfigError("--compare: only with --fidelity design")
+    loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
     box = box_for(cfg, loaded)
     out = _check_out_dir(args.out or default_out_dir("validate"))
     if args.fidelity == "high":
-        if args.compare:
-            raise ConfigError("--compare: only with --fidelity design")
-        try:
-            hifi = importlib.import_module("tuner.hifi_validate")
-        except ModuleNotFoundError as exc:
-            if exc.name not in ("tuner.hifi_validate", "tuner"):
-                raise
-            raise ConfigError(
-                "--fidelity high: the high-fidelity validation (tuner.hifi_validate) is not "
-                "available in this installation; use --fidelity design"
-            ) from None
-        fn = hifi.validate_high_fidelity
-        kwargs: dict[str, Any] = {
-            "box": box,
-            "samples": args.samples,
-            "seed": args.seed,
-            "spec": spec_for(cfg, loaded.voltage_limit_V),
-            "out": out,
-            "progress": _progress,
-        }
-        params = inspect.signature(fn).parameters
-        for extra, value in (("yield_spec", yield_spec), ("confidence", args.confidence)):
-            if extra in params:
-                kwargs[extra] = value
-        _make_out_dir(out)
-        result = fn(loaded, **kwargs)
-        print(json.dumps(result, indent=2, default=str))
-        print(f"wrote {out}/")
-        return 0
+        return _run_validate_high(args, loaded, cfg, box, out, given)
     stem = Path(args.gains).stem
     candidates = candidates_for(
         loaded, args.compare, cfg, name="tuned" if stem == "gains" else stem
@@ -287,6 +313,63 @@ def _run_validate(args: argparse.Namespace) -> int:
     _write_mc(res, out)
     print(summary_markdown(res))
     print(f"wrote {out}/")
+    return 0
+
+
+def _run_validate_high(
+    args: argparse.Namespace,
+    loaded: Any,
+    cfg: Any,
+    box: Any,
+    out: Path,
+    given: dict[str, float],
+) -> int:
+    """``validate --fidelity high``: the high-fidelity loop of the config's [loop] table
+    with the default sensors; exit 3 on a fail (tuner.hifi_validate)."""
+    from plant.sensors import SensorSpec
+    from tuner.analysis_studies import spec_for
+    from tuner.sampled_loop import nominal_scenario
+
+    try:
+        hifi = importlib.import_module("tuner.hifi_validate")
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("tuner.hifi_validate", "tuner"):
+            raise
+        raise ConfigError(
+            "--fidelity high: the high-fidelity validation (tuner.hifi_validate) is not "
+            "available in this installation; use --fidelity design"
+        ) from None
+    fn = hifi.validate_high_fidelity
+    params = inspect.signature(fn).parameters
+    kwargs: dict[str, Any] = {
+        "box": box,
+        "samples": args.samples,
+        "seed": args.seed,
+        "spec": spec_for(cfg, loaded.voltage_limit_V),
+        "out": out,
+        "progress": _progress,
+    }
+    if "hifi" in params:
+        kwargs["hifi"] = cfg.loop.hifi_spec(nominal_scenario(loaded.params), sensors=SensorSpec())
+    for name, value, flag in (
+        ("limits", YieldSpec(limits=given) if given else None, "--spec"),
+        ("confidence", args.confidence, "--confidence"),
+    ):
+        if name in params:
+            kwargs[name] = value
+        elif value is not None and (name != "confidence" or value != 0.99):
+            raise ConfigError(
+                f"{flag}: this installation's tuner.hifi_validate does not take it; drop the "
+                "flag or use --fidelity design"
+            )
+    _make_out_dir(out)
+    result = fn(loaded, **kwargs)
+    text = result.get("markdown") if isinstance(result, dict) else None
+    print(text if text else json.dumps(result, indent=2, default=str))
+    print(f"wrote {out}/")
+    verdict = result.get("verdict") if isinstance(result, dict) else None
+    if isinstance(verdict, dict) and not verdict.get("passed", False):
+        return getattr(hifi, "EXIT_FAILED", EXIT_NOT_CERTIFIED)
     return 0
 
 
@@ -318,7 +401,7 @@ def _run_robustness(args: argparse.Namespace) -> int:
 
     _whole(args.samples, "--samples", 1)
     _whole(args.seed, "--seed", 0)
-    loaded = load_gains_file(args.gains)
+    loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
     opts = certificate_options(read_tables(args.config).get("certificate", {}))
     out = _check_out_dir(args.out or default_out_dir("robustness"))
