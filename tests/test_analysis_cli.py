@@ -1,7 +1,9 @@
 """The analysis commands (certify, validate, robustness, pareto) and study kinds.
 
 Every documented error is one line on stderr with exit code 2; certify exits 0 when
-certified and 3 when not.
+certified and 3 when not (the sampled loop by default, the design model with --model
+design); validate --fidelity high exits 0 on a pass and 3 on a fail. Both read gains files
+without (or with a failed) validation record.
 """
 
 from __future__ import annotations
@@ -30,6 +32,20 @@ R_m = { rel = 0.1 }
 GOOD = CLGains(epsilon=2.16248, c0=2.8296)
 BAD = CLGains(epsilon=2.0, c0=0.05)
 CERT_FLAGS = ["--samples", "2", "--validation-samples", "20"]
+DESIGN = ["--model", "design"]
+STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
+"""Stable on the sampled 3-mode loop over the whole default box (both readings)."""
+UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
+"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop."""
+HIFI = """
+[experiment]
+duration_s = 3.0
+[uncertainty]
+B_eq = { min = 0.002, max = 0.015 }
+R_m = { rel = 0.1 }
+modal_damping = { min = 0.005, max = 0.02 }
+"""
+FAILED_RECORD = {"verdict": "fail", "model": "sampled 3-mode loop", "reason": "unstable"}
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +54,17 @@ def files(tmp_path_factory):
     (d / "tiny.toml").write_text(TINY, encoding="utf-8")
     write_gains_file(d / "good.json", GOOD, FlexibleLinkParams())
     write_gains_file(d / "bad.json", BAD, FlexibleLinkParams())
+    (d / "hifi.toml").write_text(HIFI, encoding="utf-8")
+    # no validation record, and a failed one: the checking commands read both
+    write_gains_file(d / "stable.json", STABLE, FlexibleLinkParams())
+    write_gains_file(d / "unstable.json", UNSTABLE, FlexibleLinkParams(), validation=FAILED_RECORD)
+    # --compare loads with the shipping rule (tuner.analysis_studies): a passed record
+    write_gains_file(
+        d / "other.json",
+        BAD,
+        FlexibleLinkParams(),
+        validation={"verdict": "pass", "model": "sampled 3-mode loop"},
+    )
     doc = json.loads((d / "good.json").read_text())
     doc["state_feedback"]["K"][0] += 1.0
     (d / "edited.json").write_text(json.dumps(doc))
@@ -56,11 +83,54 @@ def _one_line_error(capsys, command: str, match: str) -> None:
 
 
 # --------------------------------------------------------------------------- certify
-def test_certify_certified_exits_0(files, tmp_path, capsys):
+def test_certify_design_certified_exits_0(files, tmp_path, capsys):
     code = main(
         [
             "certify",
             str(files / "good.json"),
+            "--config",
+            str(files / "tiny.toml"),
+            *DESIGN,
+            *CERT_FLAGS,
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "**CERTIFIED on the design model (continuous, one link mode" in out
+    assert "decay rate" in out
+    doc = json.loads((tmp_path / "certificate.json").read_text())
+    assert doc["certified"] and doc["scenarios"]["count"] == 8 + 2
+    for f in ("certificate.md", "certificate_poles.png", "certificate_roa.png"):
+        assert (tmp_path / f).stat().st_size > 0
+
+
+def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
+    code = main(
+        [
+            "certify",
+            str(files / "bad.json"),
+            "--config",
+            str(files / "tiny.toml"),
+            *DESIGN,
+            *CERT_FLAGS,
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == EXIT_NOT_CERTIFIED == 3
+    assert "**NOT CERTIFIED on the design model" in capsys.readouterr().out
+    assert not json.loads((tmp_path / "certificate.json").read_text())["certified"]
+
+
+@pytest.mark.slow
+def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
+    """The tiny box moves no mode frequency: a common quadratic Lyapunov function exists."""
+    code = main(
+        [
+            "certify",
+            str(files / "stable.json"),
             "--config",
             str(files / "tiny.toml"),
             *CERT_FLAGS,
@@ -70,18 +140,30 @@ def test_certify_certified_exits_0(files, tmp_path, capsys):
     )
     assert code == 0
     out = capsys.readouterr().out
-    assert "**CERTIFIED**" in out and "decay rate" in out
+    first = out.splitlines()[0]
+    assert first.startswith(
+        "**CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH, 50 Hz derivative filters, alpha "
+        "from the strain gauge and alpha from the tip angle: decay >= "
+    )
+    assert "8 box vertices (all 3 dimensions) + 2 Sobol samples" in first
     doc = json.loads((tmp_path / "certificate.json").read_text())
-    assert doc["certified"] and doc["scenarios"]["count"] == 8 + 2
-    for f in ("certificate.md", "certificate_poles.png", "certificate_roa.png"):
+    assert doc["model"] == "sampled" and doc["certified"]
+    assert doc["scenarios"]["count"] == 8 + 2
+    for reading in ("gauge", "tip"):
+        r = doc["readings"][reading]
+        assert r["status"] == "certified"
+        assert 0 < r["decay_rate_per_s"] <= r["eigenvalue_bound_per_s"] * (1 + 1e-9)
+        assert r["validation"]["samples"] == 20 and r["validation"]["not_covered"] == 0
+    for f in ("certificate.md", "certificate_poles.png"):
         assert (tmp_path / f).stat().st_size > 0
 
 
-def test_certify_destabilising_gains_exit_3(files, tmp_path, capsys):
+def test_certify_sampled_unstable_exit_3(files, tmp_path, capsys):
+    """A failed validation record does not stop the check; unstable gains exit 3."""
     code = main(
         [
             "certify",
-            str(files / "bad.json"),
+            str(files / "unstable.json"),
             "--config",
             str(files / "tiny.toml"),
             *CERT_FLAGS,
@@ -89,9 +171,35 @@ def test_certify_destabilising_gains_exit_3(files, tmp_path, capsys):
             str(tmp_path),
         ]
     )
-    assert code == EXIT_NOT_CERTIFIED == 3
-    assert "NOT CERTIFIED" in capsys.readouterr().out
-    assert not json.loads((tmp_path / "certificate.json").read_text())["certified"]
+    assert code == EXIT_NOT_CERTIFIED
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH")
+    assert "gauge: unstable at 10 of 10 checked scenarios by eigenvalues" in first
+    doc = json.loads((tmp_path / "certificate.json").read_text())
+    assert doc["readings"]["gauge"]["status"] == "unstable" and not doc["certified"]
+
+
+@pytest.mark.slow
+def test_certify_default_box_stable_but_not_certified(files, tmp_path, capsys):
+    """The default box: every vertex stable, no common quadratic Lyapunov function."""
+    code = main(
+        [
+            "certify",
+            str(files / "stable.json"),
+            "--samples",
+            "0",
+            "--validation-samples",
+            "0",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == EXIT_NOT_CERTIFIED
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop")
+    assert "both readings: stable at every checked point" in first
+    assert "but no common quadratic Lyapunov function" in first
+    assert "2048 box vertices (all 11 dimensions, modal_damping and gauge_gain included)" in first
 
 
 @pytest.mark.parametrize(
@@ -100,7 +208,9 @@ def test_certify_destabilising_gains_exit_3(files, tmp_path, capsys):
         (["--samples", "-1"], "--samples: expected a whole number >= 0, got -1"),
         (["--validation-samples", "-5"], "--validation-samples: expected a whole number >= 0"),
         (["--no-vertices", "--samples", "0"], "--no-vertices: needs --samples >= 1"),
-        (["--roa-decay", "0"], "certificate.roa_decay: must be a finite rate > 0"),
+        ([*DESIGN, "--roa-decay", "0"], "certificate.roa_decay: must be a finite rate > 0"),
+        (["--roa-decay", "0.1"], "--roa-decay: only with --model design"),
+        (["--solver", "SCS", "--seed", "-2"], "--seed: expected a whole number >= 0, got -2"),
     ],
 )
 def test_certify_bad_flags(files, tmp_path, capsys, extra, match):
@@ -158,7 +268,7 @@ def test_validate_with_compare(files, tmp_path, capsys):
             "--compare",
             "paper",
             "lqr",
-            str(files / "bad.json"),
+            str(files / "other.json"),
             "--workers",
             "1",
             "--out",
@@ -167,14 +277,14 @@ def test_validate_with_compare(files, tmp_path, capsys):
     )
     assert code == 0
     out = capsys.readouterr().out
-    assert "| good:" in out and "| paper:" in out and "| lqr:" in out and "| bad:" in out
+    assert "| good:" in out and "| paper:" in out and "| lqr:" in out and "| other:" in out
     doc = json.loads((tmp_path / "montecarlo.json").read_text())
     assert doc["samples"] == 16 and doc["spec"] == {
         "settling_time_s": 0.9,
         "peak_tip_deflection_deg": 10.0,
         "overshoot_pct": 30.0,
     }
-    assert list(doc["controllers"]) == ["good", "paper", "lqr", "bad"]
+    assert list(doc["controllers"]) == ["good", "paper", "lqr", "other"]
     for f in ("montecarlo_hist.png", "montecarlo_ecdf.png", "montecarlo_yield.png"):
         assert (tmp_path / f).stat().st_size > 10_000
 
@@ -222,15 +332,19 @@ def test_validate_high_fidelity_absent(files, tmp_path, capsys, monkeypatch):
     _one_line_error(capsys, "validate", "--fidelity high: the high-fidelity validation")
 
 
-def test_validate_high_fidelity_calls_the_hardware_module(files, tmp_path, capsys, monkeypatch):
+def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, monkeypatch):
     calls = {}
 
-    def validate_high_fidelity(loaded, *, box, samples, seed, spec, out, progress):
+    def validate_high_fidelity(
+        loaded, *, box, samples, seed, spec, out, progress, hifi, limits, confidence
+    ):
         calls.update(loaded=loaded, box=box, samples=samples, seed=seed, spec=spec, out=out)
-        return {"yield": 1.0, "samples": samples}
+        calls.update(hifi=hifi, limits=limits, confidence=confidence)
+        return {"verdict": {"passed": False}, "markdown": "**FAIL on the fake loop**"}
 
     fake = types.ModuleType("tuner.hifi_validate")
     fake.validate_high_fidelity = validate_high_fidelity
+    fake.EXIT_FAILED = 3
     monkeypatch.setitem(sys.modules, "tuner.hifi_validate", fake)
     code = main(
         [
@@ -244,15 +358,96 @@ def test_validate_high_fidelity_calls_the_hardware_module(files, tmp_path, capsy
             "7",
             "--seed",
             "9",
+            "--spec-settling",
+            "2.5",
+            "--spec",
+            "overshoot_pct=5",
+            "--confidence",
+            "0.9",
             "--out",
             str(tmp_path),
         ]
     )
-    assert code == 0
+    assert code == 3
     assert calls["samples"] == 7 and calls["seed"] == 9
     assert calls["loaded"].gains == GOOD
     assert calls["box"].dimension == 3 and calls["spec"].duration == 1.0
-    assert '"yield": 1.0' in capsys.readouterr().out
+    assert calls["limits"].limits == {"settling_time_s": 2.5, "overshoot_pct": 5.0}
+    assert calls["confidence"] == 0.9
+    assert calls["hifi"].n_modes == 3 and calls["hifi"].gauge_position == 0.0
+    assert calls["hifi"].sensors.counts_per_rev == 4096  # the rig's sensors, not ideal ones
+    assert capsys.readouterr().out.startswith("**FAIL on the fake loop**")
+
+
+def test_validate_high_fidelity_refuses_flags_an_old_module_drops(
+    files, tmp_path, capsys, monkeypatch
+):
+    def validate_high_fidelity(loaded, *, box, samples, seed, spec, out, progress):
+        return {"yield": 1.0}
+
+    fake = types.ModuleType("tuner.hifi_validate")
+    fake.validate_high_fidelity = validate_high_fidelity
+    monkeypatch.setitem(sys.modules, "tuner.hifi_validate", fake)
+    argv = ["validate", str(files / "good.json"), "--fidelity", "high", "--samples", "2"]
+    assert main([*argv, "--spec", "overshoot_pct=5", "--out", str(tmp_path / "a")]) == 2
+    _one_line_error(capsys, "validate", "--spec: this installation's tuner.hifi_validate")
+    assert main([*argv, "--confidence", "0.9", "--out", str(tmp_path / "b")]) == 2
+    _one_line_error(capsys, "validate", "--confidence: this installation's tuner.hifi_validate")
+
+
+def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
+    argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
+    code = main([*argv, "--fidelity", "high", "--samples", "3", "--out", str(tmp_path)])
+    assert code == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert lines[0].startswith(
+        "**PASS on the high-fidelity 3-mode loop, 1 kHz ZOH, 4096-count encoder, 12-bit gauge "
+        "ADC, 50 Hz derivative filters, alpha from the strain gauge: nominal + 3 iid box "
+        "samples, every case stable and settled"
+    )
+    assert "failure probability over the box <= 78.5% at 99% confidence" in lines[0]
+    assert "| case | spectral radius |" in out and out.count("| pass |") == 4
+    doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
+    assert doc["verdict"]["passed"] and len(doc["per_sample"]) == 3
+    assert (tmp_path / "hifi_summary.md").read_text().startswith("# High-fidelity validation")
+
+
+def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path, capsys):
+    argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
+    code = main(
+        [
+            *argv,
+            "--fidelity",
+            "high",
+            "--samples",
+            "2",
+            "--spec-settling",
+            "1.0",
+            "--confidence",
+            "0.9",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == 3
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("**FAIL on the high-fidelity 3-mode loop")
+    assert "3 of 3 cases fail (0 unstable, 0 not settled, 3 outside the spec" in first
+    assert "required: stable and settled, settling_time_s <= 1" in first
+    assert "failure probability over the box <= 100% at 90% confidence" in first
+
+
+def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
+    argv = ["validate", str(files / "unstable.json"), "--config", str(files / "hifi.toml")]
+    code = main([*argv, "--fidelity", "high", "--samples", "2", "--out", str(tmp_path)])
+    assert code == 3
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith(
+        "**FAIL on the high-fidelity 3-mode loop, 1 kHz ZOH, 4096-count encoder"
+    )
+    assert "3 of 3 cases fail (3 unstable" in out and "FAIL: unstable (spectral radius 1.0" in out
+    assert not json.loads((tmp_path / "hifi_metrics.json").read_text())["verdict"]["passed"]
 
 
 # --------------------------------------------------------------------------- robustness

@@ -178,7 +178,10 @@ def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     assert code == 0, stderr
     # Gains, friction and voltage limit all come from the file: same metrics.
     assert _read_json(second / "metrics.json") == _read_json(first / "metrics.json")
-    a, b = load_gains_file(first / "gains.json", require_validation=False), load_gains_file(second / "gains.json", require_validation=False)
+    a, b = (
+        load_gains_file(first / "gains.json", require_validation=False),
+        load_gains_file(second / "gains.json", require_validation=False),
+    )
     assert (a.gains, a.friction, a.voltage_limit_V, a.params) == (
         b.gains,
         b.friction,

@@ -1,8 +1,11 @@
-"""Tests of tuner/hifi_validate.py: the high-fidelity Monte Carlo report and its files.
+"""Tests of tuner/hifi_validate.py: the high-fidelity Monte Carlo report, its verdict, files.
 
 The design-model numbers must be tuner.closed_loop.simulate's, the high-fidelity ones
-tuner.metrics.step_metrics of plant.hifi_sim.simulate_high_fidelity on the same sample (true
-and measured tip angle), and both files must be written.
+tuner.metrics.step_metrics of plant.hifi_sim.simulate_high_fidelity on the same iid sample
+(true and measured tip angle, the sample's modal damping and gauge error), the files must
+be written, and the verdict must follow the rule: any case unstable (spectral radius of the
+sampled loop from tuner.sampled_loop, computed here) or not settled or outside the limits
+fails.
 """
 
 from __future__ import annotations
@@ -11,27 +14,46 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
-from plant.uncertainty import UncertaintyBox
+from plant.uncertainty import Scenario, UncertaintyBox
 from tuner.cl_law import cl_law
 from tuner.closed_loop import SimulationSpec, simulate
 from tuner.gains import CLGains
 from tuner.gains_file import load_gains_file, write_gains_file
-from tuner.hifi_validate import HIFI_FIGURE, HIFI_METRICS, hifi_metrics, validate_high_fidelity
+from tuner.hifi_validate import (
+    HIFI_FIGURE,
+    HIFI_METRICS,
+    HIFI_SUMMARY,
+    hifi_label,
+    hifi_metrics,
+    linear_loop_of,
+    validate_high_fidelity,
+)
 from tuner.metrics import METRIC_NAMES
+from tuner.montecarlo import YieldSpec, iid_unit_samples
+from tuner.sampled_loop import LoopModel, discretise, spectral_radius
 
 TABLE1 = FlexibleLinkParams()
+STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
+"""Stable on the sampled 3-mode loop over the default box; settles in ~2.3 s."""
+UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
+"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop with the gauge."""
+
+
+def _loaded(tmp_path_factory, gains: CLGains):
+    path = tmp_path_factory.mktemp("g") / "gains.json"
+    write_gains_file(path, gains, TABLE1)
+    return load_gains_file(path, require_validation=False)
 
 
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
-    path = tmp_path_factory.mktemp("g") / "gains.json"
-    write_gains_file(path, CLGains(epsilon=2.6, c0=5.0), TABLE1)
-    return load_gains_file(path)
+    return _loaded(tmp_path_factory, CLGains(epsilon=2.6, c0=5.0))
 
 
 def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
@@ -43,6 +65,9 @@ def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
     )
     assert len(lines) == 4 and "nominal" in lines[0]
     assert (tmp_path / HIFI_FIGURE).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / HIFI_SUMMARY).read_text().splitlines()[2] == (
+        f"**{summary['verdict']['line']}**"
+    )
     on_disk = json.loads((tmp_path / HIFI_METRICS).read_text())
     assert on_disk["samples"] == 3 and len(on_disk["per_sample"]) == 3
     assert summary["files"]["metrics"].endswith(HIFI_METRICS)
@@ -63,12 +88,14 @@ def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
     )
     assert nominal["hifi_true"] == pytest.approx(hifi_metrics(hf).to_dict())
     assert nominal["hifi_measured"] == pytest.approx(hifi_metrics(hf, measured=True).to_dict())
-    # Sample i is box.sample(...)[i] (the changed parameters are reported).
-    samples = box.sample(3, seed=7)
+    # Sample i is the i-th iid point of the box (the changed parameters are reported).
+    samples = box.scenarios_at_unit(iid_unit_samples(box.dimension, 3, 7))
     assert "per_sample" not in summary  # in the file only
     first = on_disk["per_sample"][0]
-    assert first["parameters_changed"]["K_st"] == samples[0].K_st
-    design0 = simulate(law, samples[0], spec).metrics().to_dict()
+    assert first["parameters_changed"]["K_st"] == samples[0].params.K_st
+    assert first["parameters_changed"]["modal_damping"] == samples[0].modal_damping
+    assert first["parameters_changed"]["gauge_gain"] == samples[0].gauge_gain
+    design0 = simulate(law, samples[0].params, spec).metrics().to_dict()
     assert first["design"] == pytest.approx(
         {k: ("inf" if v == math.inf else v) for k, v in design0.items()}
     )
@@ -118,3 +145,86 @@ def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
         )
     with pytest.raises(ConfigError, match="spec: expected a SimulationSpec"):
         validate_high_fidelity(loaded, box=box, samples=1, seed=0, spec=None, out=tmp_path)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"seed: expected a whole number >= 0, got -1"):
+        validate_high_fidelity(loaded, box=box, samples=1, seed=-1, spec=spec, out=tmp_path)
+    with pytest.raises(ConfigError, match=r"limits: expected a YieldSpec or None, got dict"):
+        validate_high_fidelity(
+            loaded,
+            box=box,
+            samples=1,
+            seed=0,
+            spec=spec,
+            out=tmp_path,
+            limits={"settling_time_s": 1.0},  # type: ignore[arg-type]
+        )
+    with pytest.raises(ConfigError, match=r"confidence: must be in \(0, 1\), got 1.5"):
+        validate_high_fidelity(
+            loaded, box=box, samples=1, seed=0, spec=spec, out=tmp_path, confidence=1.5
+        )
+
+
+# --------------------------------------------------------------------------- verdict
+def _radii(K, loaded, box, samples, seed, hifi):
+    """Spectral radius of every case's sampled loop, built here from the cases' scenarios."""
+    scen = box.scenarios_at_unit(iid_unit_samples(box.dimension, samples, seed))
+    cases = [Scenario(params=loaded.params, modal_damping=hifi.modal_damping), *scen]
+    loop = LoopModel(n_modes=hifi.n_modes, rate_hz=hifi.rate_hz)
+    return spectral_radius(K, discretise(cases, loop))
+
+
+def test_stable_gains_pass(tmp_path_factory, tmp_path):
+    loaded = _loaded(tmp_path_factory, STABLE)
+    box = UncertaintyBox.default(loaded.params)
+    spec = SimulationSpec(duration=3.0, v_max=loaded.voltage_limit_V)
+    s = validate_high_fidelity(loaded, box=box, samples=3, seed=11, spec=spec, out=tmp_path)
+    v = s["verdict"]
+    assert v["passed"] and v["failed_cases"] == 0 and v["cases"] == 4
+    assert v["line"].startswith(f"PASS on the {hifi_label(HifiSpec())}: nominal + 3 iid box")
+    assert v["bound"] == pytest.approx(1 - 0.01 ** (1 / 3))
+    radii = _radii(loaded.K, loaded, box, 3, 11, HifiSpec())
+    got = [c["spectral_radius"] for c in s["checks"]]
+    np.testing.assert_allclose(got, radii, rtol=1e-10)
+    assert all(c["stable"] and c["settled"] and c["within_spec"] for c in s["checks"])
+    assert "| nominal | 0.99" in s["markdown"] and s["markdown"].count("| pass |") == 4
+
+
+def test_unstable_gains_fail(tmp_path_factory, tmp_path):
+    loaded = _loaded(tmp_path_factory, UNSTABLE)
+    np.testing.assert_allclose(loaded.K, [14.04, -1.466, 1.510, 0.0565], rtol=1e-8)
+    box = UncertaintyBox.default(loaded.params)
+    spec = SimulationSpec(duration=2.0, v_max=loaded.voltage_limit_V)
+    s = validate_high_fidelity(loaded, box=box, samples=2, seed=3, spec=spec, out=tmp_path)
+    v = s["verdict"]
+    radii = _radii(loaded.K, loaded, box, 2, 3, HifiSpec())
+    assert np.all(radii >= 1.0)
+    assert not v["passed"] and v["unstable"] == 3 and v["failed_samples"] == 2
+    assert v["bound"] == 1.0
+    assert v["line"].startswith(f"FAIL on the {hifi_label(HifiSpec())}: 3 of 3 cases fail")
+    assert s["checks"][0]["reasons"][0] == f"unstable (spectral radius {radii[0]:.6f})"
+
+
+def test_limits_decide_and_are_reported(tmp_path_factory, tmp_path):
+    loaded = _loaded(tmp_path_factory, STABLE)
+    box = UncertaintyBox.default(loaded.params)
+    spec = SimulationSpec(duration=3.0, v_max=loaded.voltage_limit_V)
+    limits = YieldSpec(limits={"settling_time_s": 1.0})
+    s = validate_high_fidelity(
+        loaded, box=box, samples=1, seed=0, spec=spec, out=tmp_path, limits=limits
+    )
+    v = s["verdict"]
+    assert not v["passed"] and v["outside_spec"] == 2 and v["unstable"] == 0
+    assert "required: stable and settled, settling_time_s <= 1" in v["line"]
+    assert s["checks"][0]["reasons"][0].startswith("outside the spec: settling_time_s 2.")
+    assert s["limits"] == {"settling_time_s": 1.0}
+
+
+def test_linear_loop_of_the_high_fidelity_spec():
+    assert linear_loop_of(HifiSpec()) == LoopModel()
+    assert linear_loop_of(HifiSpec(gauge_position=None)) == LoopModel(alpha_source="tip")
+    assert linear_loop_of(HifiSpec(delay_samples=1, rate_hz=500.0)) == LoopModel(
+        delay_samples=1, rate_hz=500.0
+    )
+    # friction, inductance and exact velocities are not the linear sampled loop
+    assert linear_loop_of(HifiSpec(coulomb_Nm=0.01)) is None
+    assert linear_loop_of(HifiSpec.ideal()) is None
+    assert "1-sample delay" in hifi_label(HifiSpec(delay_samples=1))

@@ -119,6 +119,24 @@ def test_box_matrix_equals_at_unit():
     np.testing.assert_array_equal(P[:, PARAM_NAMES.index("K_t")], P[:, PARAM_NAMES.index("K_m")])
 
 
+def test_box_matrix_ignores_the_loop_quantities():
+    """modal_damping and gauge_gain are box dimensions but not design parameters: moving
+    them changes no design-model parameter row (and the map does not fail on them)."""
+    names = [iv.name for iv in BOX.intervals]
+    assert names[-2:] == ["modal_damping", "gauge_gain"]
+    u = iid_unit_samples(BOX.dimension, 5, seed=1)
+    v = u.copy()
+    v[:, -2:] = 1.0 - v[:, -2:]
+    np.testing.assert_array_equal(box_matrix(BOX, u), box_matrix(BOX, v))
+    loop_only = UncertaintyBox.from_spec({"modal_damping": {"min": 0.005, "max": 0.02}})
+    np.testing.assert_array_equal(
+        box_matrix(loop_only, np.array([[0.0], [1.0]])),
+        np.tile(loop_only.nominal.to_vector(), (2, 1)),
+    )
+    with pytest.raises(ConfigError, match=r"u: expected 11 columns, got shape \(5, 9\)"):
+        box_matrix(BOX, u[:, :9])
+
+
 def test_iid_samples_seeded_and_uniform():
     a = iid_unit_samples(9, 4000, seed=11)
     np.testing.assert_array_equal(a, iid_unit_samples(9, 4000, seed=11))

@@ -151,7 +151,9 @@ def test_tune_writes_every_output(base_run) -> None:
 
 def test_tune_gains_file_is_consistent(base_run) -> None:
     out = base_run["out"]
-    loaded = load_gains_file(out / "gains.json", require_validation=False)  # validates (40), schema and K
+    loaded = load_gains_file(
+        out / "gains.json", require_validation=False
+    )  # validates (40), schema and K
     metrics = _read_json(out / "metrics.json")
     g = loaded.gains
     assert g.a1 == 108.0  # mode all keeps a1

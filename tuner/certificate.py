@@ -43,11 +43,13 @@ xi_(k+1) = A_cl(p) xi_k with A_cl = F + G K^T Ce (:func:`tuner.sampled_loop.clos
    lightly damped modes are O(1)); in the raw state a single scenario's Lyapunov matrix has
    a condition number ~1e10.
 
-Physics of the outcome: lightly damped link modes (0.5-2 %) whose frequency moves with
-K_st, m_link, L_link have no common quadratic Lyapunov function (already a single
-oscillator with a +-24 % frequency spread needs ~20 % damping for one), so over the default
-box the usual verdict for stable gains is "stable at every checked point, but not
-certified". A box whose dimensions do not move the mode frequencies can be certified.
+Physics of the outcome: lightly damped link modes (0.5-2 %) whose frequencies move with
+K_st, m_link, L_link have no common quadratic Lyapunov function (already a single 1.25 %
+damped oscillator whose frequency varies by a factor 1.24, the K_st range of the default
+box, has none; with 20 % damping it has one: tests/test_certificate.py), so over the
+default box the verdict for stable gains is "stable at every checked point but no common
+quadratic Lyapunov function", exit 3. A box whose dimensions do not move the mode
+frequencies (motor, friction, modal damping, gauge gain) can be certified.
 
 The design model
 ----------------
@@ -1274,6 +1276,7 @@ class _ReadingSolver:
         self.best_P: np.ndarray | None = None
         self.best_r: np.ndarray | None = None
         self.log: list[dict[str, Any]] = []
+        self.first_decay = 0.0
 
     def lmi(self) -> _DiscreteLyapunovLMI:
         key = tuple(self.W)
@@ -1305,7 +1308,7 @@ class _ReadingSolver:
                 return f"solver status {status}, P not positive definite"
             r_max = float(np.max(r))
             if r_max < 1.0:
-                entry["verified_decay_per_s"] = -math.log(r_max) * self.rate
+                entry["verified_decay_per_s"] = -math.log(max(r_max, 1e-300)) * self.rate
                 if r_max < self.best_rho:
                     self.best_rho, self.best_P, self.best_r = r_max, P, r
             violators = np.flatnonzero(r > rho + tol)
@@ -1326,8 +1329,9 @@ class _ReadingSolver:
         """Bisection on the decay rate; returns the first decision (plain stability)."""
         r_eig = float(np.max(self.radius))
         hi = -math.log(r_eig) * self.rate
-        first = self.decide(1e-3 * hi)
-        self.progress(f"  SDP at decay {1e-3 * hi:.4g} 1/s: {first}")
+        self.first_decay = 1e-3 * hi
+        first = self.decide(self.first_decay)
+        self.progress(f"  SDP at decay {self.first_decay:.4g} 1/s: {first}")
         if self.best_P is None:
             return first
         lo = self.best_decay
@@ -1345,7 +1349,9 @@ class _ReadingSolver:
 
     @property
     def best_decay(self) -> float:
-        return -math.log(self.best_rho) * self.rate if self.best_P is not None else 0.0
+        if self.best_P is None:
+            return 0.0
+        return -math.log(max(self.best_rho, 1e-300)) * self.rate
 
 
 def _certify_reading(
@@ -1423,17 +1429,21 @@ def _certify_reading(
             f"(--solver {'SCS' if opts.solver == 'CLARABEL' else 'CLARABEL'})"
         )
     Pz, r = solver.best_P, solver.best_r
-    stable_text = f"stable at every checked point (slowest eigenvalue decay {eigen_decay:.4g} 1/s)"
+    slowest = f"slowest eigenvalue decay {eigen_decay:.4g} 1/s"
     if Pz is None or r is None:
         if first == "infeasible":
             status = "no_common_lyapunov"
             message = (
-                f"{stable_text} but no common quadratic Lyapunov function (the SDP is "
+                "stable at every checked point but no common quadratic Lyapunov function "
+                f"({slowest}; none with decay >= {solver.first_decay:.3g} 1/s: the SDP is "
                 f"infeasible already on {len(solver.W)} of the {len(tags)} scenarios)"
             )
         else:
             status = "not_found"
-            message = f"{stable_text} but no common quadratic Lyapunov function was found ({first})"
+            message = (
+                "stable at every checked point but no common quadratic Lyapunov function was "
+                f"found ({slowest}; {first})"
+            )
         if fresh:
             validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
         return ReadingCertificate(

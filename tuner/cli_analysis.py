@@ -377,10 +377,12 @@ def _run_validate_high(
 def _add_robustness(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "robustness",
-        help="certificate + Monte Carlo of a gains file against the paper, PFL and LQR",
-        description="Runs certify on the gains file and on the paper's gains, then validate "
-        "with --compare paper pfl lqr; writes every file of both and summary.md. Exit 0 "
-        "when the gains file is certified, 3 when not.",
+        help="design-model certificate + Monte Carlo of a gains file against the paper, PFL "
+        "and LQR",
+        description="Runs certify --model design on the gains file and on the paper's gains, "
+        "then validate with --compare paper pfl lqr (design model); writes every file of both "
+        "and summary.md. Exit 0 when the gains file is certified on the design model, 3 when "
+        "not. For the loop that runs, use certify and validate --fidelity high.",
     )
     p.add_argument("gains", type=Path, help="gains file (JSON)")
     p.add_argument("--samples", type=int, default=1000, metavar="N", help="Monte Carlo plants")

@@ -304,7 +304,7 @@ class TuneProblem:
             # tuning scenarios decay at >= sigma_min; exchanged corners (stability only)
             # need only be stable
             n_ex = len(self.stability_extra)
-            per_reading = np.concatenate([np.full(N, cfg.sigma_min), np.zeros(n_ex)])
+            per_reading = np.full(N + n_ex, cfg.sigma_min)
             lo.append(np.tile(per_reading, len(ALPHA_SOURCES)))
             hi.append(np.full(rates.numel(), np.inf))
             self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
@@ -478,7 +478,7 @@ class TuneProblem:
             # tuning scenarios need sigma_min, exchanged corners only stability
             N = len(self.scenarios)
             rate, rate_extra = self.slowest_rate(K, split=N)
-            short = max(self.cfg.sigma_min - rate, -rate_extra, 0.0)
+            short = max(self.cfg.sigma_min - min(rate, rate_extra), 0.0)
             return max(viol, short)
         re, radius = pole_extremes(K, self.scenarios)
         viol = max(viol, re + self.cfg.sigma_min if re >= -self.cfg.sigma_min else 0.0)
@@ -600,6 +600,31 @@ class TuneProblem:
             viol = max(viol, f2 - epsilon if f2 > epsilon else 0.0)
         return gains, (obj if math.isfinite(obj) else math.inf), viol
 
+    def match_gains(self, K_target: np.ndarray, tries: int = 8) -> np.ndarray | None:
+        """z whose CL law reproduces the gain row ``K_target`` (least squares in z, seeded
+        starts around the start gains), or None when no z reproduces it to 1e-6 relative.
+
+        In mode ``all`` the map z -> K is locally one-to-one, so the CL family reaches e.g.
+        the LQR baseline's K: a start that is stable on the loop that runs.
+        """
+        from scipy.optimize import least_squares
+
+        target = np.asarray(K_target, dtype=float).ravel()
+        scale = np.maximum(np.abs(target), 1.0)
+
+        def residual(z: np.ndarray) -> np.ndarray:
+            return (np.array(self.K_fn(z)).ravel() - target) / scale
+
+        lo, hi = self.xlo[: self.nz], self.xhi[: self.nz]
+        z0 = self.map.from_gains(self.cfg.start)
+        rng = np.random.default_rng(self.cfg.seed)
+        for k in range(tries):
+            start = np.clip(z0 + (rng.normal(size=self.nz) * 2.0 if k else 0.0), lo, hi)
+            r = least_squares(residual, start, bounds=(lo, hi))
+            if np.max(np.abs(r.fun)) < 1e-6:
+                return r.x
+        return None
+
     def _aux0(self, J: np.ndarray) -> np.ndarray:
         """Start values of the epigraph variables of one aggregate of J."""
         if self.aggregate == "mean":
@@ -679,6 +704,13 @@ def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[
     # whole iteration budget.
     starts = [] if warm and problem.model == "sampled" else [problem.map.from_gains(cfg.start)]
     starts += [problem.map.from_gains(g) for g in warm]
+    if problem.model == "sampled" and problem.mode == "all":
+        # the CL gains that reproduce the LQR baseline (stable on the loop that runs)
+        from tuner.baselines import lqr_law
+
+        z_lqr = problem.match_gains(lqr_law(cfg.nominal).K)
+        if z_lqr is not None:
+            starts.append(z_lqr)
     if problem.model == "sampled" and problem.rh_fn is not None:
         # On the loop that runs the paper's gains are spillover-unstable: IPOPT spends
         # its iterations getting back to stability. Drop unstable fixed starts when a
@@ -693,9 +725,10 @@ def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[
             u = qmc.Sobol(problem.nz, scramble=True, seed=cfg.seed).random(16 * cfg.multistart)
         for ui in u:
             z = lo + ui * (hi - lo)
-            if not np.all(np.isfinite(problem.objectives(z))):
-                continue
+            # the cheap stability test first: the objectives simulate every scenario
             if problem.rh_fn is not None and not np.all(np.array(problem.rh_fn(z)) > 0):
+                continue
+            if not np.all(np.isfinite(problem.objectives(z))):
                 continue
             starts.append(z)
             if len(starts) == cfg.multistart + n_fixed:

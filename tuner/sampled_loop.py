@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any
 
 import casadi as ca
@@ -303,28 +303,24 @@ def _output_rows(n_modes: int, gauge_position: float) -> ca.Function:
     return ca.Function("am_output_rows", [p], rows, ["p"], ["c_alpha", "c_theta", "c_gauge"])
 
 
-def discretise(scenarios: list[Scenario], loop: LoopModel) -> SampledPlants:
-    """Exact ZOH discretisation of every scenario's plant, closed with the sampled law's
-    filters and measurements (see the module docstring). Batched: one CasADi call for the
-    matrices of all scenarios, one stacked ``expm``.
-
-    Raises
-    ------
-    ConfigError
-        ``scenarios`` empty or not :class:`plant.uncertainty.Scenario`, or bad parameters.
-    """
-    if not isinstance(loop, LoopModel):
-        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
-    if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
-        raise ConfigError("scenarios: expected a non-empty list of plant.uncertainty.Scenario")
-    n = loop.n_modes
+@lru_cache(maxsize=8)
+def _zoh_plants(
+    scenarios: tuple[Scenario, ...],
+    n_modes: int,
+    stiffness_match: str,
+    dt: float,
+    gauge_position: float,
+) -> tuple[np.ndarray, ...]:
+    """(Phi, Gamma, c_alpha, c_theta, c_gauge) of every scenario, read-only; cached (the
+    same scenarios are discretised for both alpha readings and for many gain rows)."""
+    n = n_modes
     S = len(scenarios)
     P = np.column_stack(
         [
             AssumedModesParams.from_design(
                 s.params,
                 n_modes=n,
-                stiffness_match=loop.stiffness_match,  # type: ignore[arg-type]
+                stiffness_match=stiffness_match,  # type: ignore[arg-type]
                 modal_damping=s.modal_damping,
             ).to_vector()
             for s in scenarios
@@ -348,10 +344,34 @@ def discretise(scenarios: list[Scenario], loop: LoopModel) -> SampledPlants:
     aug[:, nq:nx, :nq] = -Minv_K
     aug[:, nq:nx, nq:nx] = -Minv_C
     aug[:, nq:nx, nx] = Minv_W
-    E = scipy.linalg.expm(aug * loop.dt)
+    E = scipy.linalg.expm(aug * dt)
     Phi, Gamma = E[:, :nx, :nx], E[:, :nx, nx]
-    rows = _output_rows(n, loop.gauge_position).map(S)(P)
+    rows = _output_rows(n, gauge_position).map(S)(P)
     c_alpha, c_theta, c_gauge = (np.array(r, dtype=float).reshape(S, nx) for r in rows)
+    out = (Phi, Gamma, c_alpha, c_theta, c_gauge)
+    for arr in out:
+        arr.setflags(write=False)
+    return out
+
+
+def discretise(scenarios: list[Scenario], loop: LoopModel) -> SampledPlants:
+    """Exact ZOH discretisation of every scenario's plant, closed with the sampled law's
+    filters and measurements (see the module docstring). Batched: one CasADi call for the
+    matrices of all scenarios, one stacked ``expm``.
+
+    Raises
+    ------
+    ConfigError
+        ``scenarios`` empty or not :class:`plant.uncertainty.Scenario`, or bad parameters.
+    """
+    if not isinstance(loop, LoopModel):
+        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
+    if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
+        raise ConfigError("scenarios: expected a non-empty list of plant.uncertainty.Scenario")
+    Phi, Gamma, c_alpha, c_theta, c_gauge = _zoh_plants(
+        tuple(scenarios), loop.n_modes, loop.stiffness_match, loop.dt, loop.gauge_position
+    )
+    S, nx = Phi.shape[0], Phi.shape[1]
     gain = np.array([s.gauge_gain for s in scenarios])[:, None]
     c_meas = gain * (c_gauge if loop.alpha_source == "gauge" else c_alpha)
 
@@ -576,6 +596,9 @@ def _nonzeros(a: np.ndarray, sp: ca.Sparsity) -> np.ndarray:
     return a[:, np.array(r, dtype=int), np.array(c, dtype=int)]
 
 
+_PARALLEL = "thread"
+
+
 def sensitivity_function(
     plants: SampledPlants, n_steps: int, smoothness: float, *, use_jit: bool = True
 ) -> tuple[ca.Function, np.ndarray]:
@@ -643,7 +666,7 @@ def sensitivity_function(
     )
     S = plants.size
     Kx, thx, vmx = ca.MX.sym("K", 4), ca.MX.sym("theta_d"), ca.MX.sym("v_max")
-    allf = one.map(S, "thread", 2)(ca.DM(cols), Kx, thx, vmx)
+    allf = one.map(S, _PARALLEL, 2)(ca.DM(cols), Kx, thx, vmx)
     f = ca.Function(
         "sampled_sensitivities", [Kx, thx, vmx], [allf], ["K", "theta_d", "v_max"], ["Y"]
     )

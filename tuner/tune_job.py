@@ -186,7 +186,7 @@ def _tune_with_corner_exchange(
     if cfg.loop_model != "sampled" or not corner_plants:
         return problem, result
     extra: list[Scenario] = []
-    limit = 1.0  # a corner joins when its sampled loop is not stable
+    limit = math.exp(-cfg.sigma_min * cfg.loop.dt)  # decays slower than sigma_min
     quiet = dataclasses.replace(cfg, multistart=0)
     for round_ in range(1, EXCHANGE_ROUNDS + 1):
         if not result.success or result.gains is None:
@@ -322,8 +322,11 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
             if mode == "all" and results["epsilon,c0"].gains is not None
             else []
         )
+        # the epsilon,c0 optimum is a warm start (and the fallback) of mode all: the corner
+        # exchange is spent only on the mode that is meant to ship
+        exchange = gate_plants.get("corners", {}) if mode == cfg.mode else {}
         problems[mode], results[mode] = _tune_with_corner_exchange(
-            cfg, mode, scenarios, corners, gate_plants.get("corners", {}), warm, progress
+            cfg, mode, scenarios, corners, exchange, warm, progress
         )
     main = results[cfg.mode]
     out.mkdir(parents=True, exist_ok=True)
