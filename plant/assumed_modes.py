@@ -583,7 +583,7 @@ def gauge_weights(n_modes: int, position: float = 0.0) -> np.ndarray:
 @cache
 def _gauge_output(n_modes: int, position: float) -> ca.Function:
     n = n_modes
-    x, q, q_dot = _state_symbols(n)
+    x, q, _ = _state_symbols(n)
     p, ns = symbolic_am_params()
     row = ca.DM(gauge_weights(n, position) * modal_integrals(n).tip)
     alpha_g = ca.dot(row, q[:n]) / ns.L_link

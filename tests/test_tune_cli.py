@@ -25,10 +25,11 @@ import pytest
 from plant.parameters import FlexibleLinkParams
 from tuner.cl_law import cl_law
 from tuner.cli import main
-from tuner.closed_loop import SimulationSpec, simulate
+from tuner.closed_loop import SimulationSpec
 from tuner.gains import PAPER_GAINS, CLGains
 from tuner.gains_file import load_gains_file, write_gains_file
 from tuner.optimiser import build_problem
+from tuner.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
 from tuner.tune_config import load_tune_config
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -36,9 +37,31 @@ OUTPUTS = {"gains.json", "metrics.json", "report.md", "response_nominal.png", "e
 LAWS = {"paper eps=20", "paper eps=30", "tuned eps,c0", "tuned all", "PFL", "LQR"}
 TABLE1 = FlexibleLinkParams()
 SPEC_1S = SimulationSpec(duration=1.0)
+
+
+def _sampled_nominal(K: np.ndarray) -> dict[str, float]:
+    """Exact metrics of K on the nominal sampled 3-mode loop, 1 s (the tune's model)."""
+    from tuner.metrics import METRIC_NAMES
+
+    rec = simulate_sampled(
+        K,
+        discretise([nominal_scenario(TABLE1)], LoopModel()),
+        theta_d=SPEC_1S.theta_d,
+        duration=1.0,
+        v_max=4.2,
+    )
+    return dict(zip(METRIC_NAMES, rec.metrics_rows()[0].tolist(), strict=True))
+
+
+# A narrow box (K_st +-2 %, modal damping 1-2 %: 4 corners) in which a 3-scenario tune on
+# the sampled loop finds gains that pass the shipping check, so the job's outputs can be
+# checked; the default box's check is in test_default_box_refuses_spillover_unstable_gains.
 TINY = """
 [experiment]
 duration_s = 1.0
+[uncertainty]
+K_st = { rel = 0.02 }
+modal_damping = { min = 0.01, max = 0.02 }
 [tune]
 scenarios = 3
 multistart = 0
@@ -170,9 +193,13 @@ def test_tune_gains_file_is_consistent(base_run) -> None:
     assert prov["solver_status"] == metrics["solver"]["all"]["status"]
     assert prov["config"]["document"]["tune"]["scenarios"] == 3
     assert prov["config"]["document"]["experiment"]["duration_s"] == 1.0
-    # the file's nominal metrics are the exact metrics of its own law, recomputed here
-    direct = simulate(cl_law(g, TABLE1), TABLE1, SPEC_1S).metrics().to_dict()
-    _same_metrics(doc["metrics"]["nominal"], direct)
+    # the file's nominal metrics are the exact metrics of its own law on the sampled loop,
+    # recomputed here; the file records the passed check on the loop that runs
+    _same_metrics(doc["metrics"]["nominal"], _sampled_nominal(cl_law(g, TABLE1).K))
+    assert doc["validation"]["verdict"] == "pass"
+    assert doc["validation"]["scenarios"] == {"holdout": 8, "corners": 4}
+    assert max(doc["validation"]["worst_spectral_radius"].values()) < 1.0
+    assert load_gains_file(out / "gains.json").validation == doc["validation"]
     assert doc["metrics"]["robust"]["tuning"]["count"] == 3
     assert doc["metrics"]["robust"]["holdout"]["count"] == 8
 
@@ -192,10 +219,7 @@ def test_tune_metrics_compare_every_controller(base_run) -> None:
     for eps in (20.0, 30.0):
         law = cl_law(PAPER_GAINS.replace(epsilon=eps, c0=0.2), TABLE1)
         np.testing.assert_allclose(table[f"paper eps={eps:g}"]["K"], law.K, rtol=1e-12)
-        _same_metrics(
-            table[f"paper eps={eps:g}"]["nominal"],
-            simulate(law, TABLE1, SPEC_1S).metrics().to_dict(),
-        )
+        _same_metrics(table[f"paper eps={eps:g}"]["nominal"], _sampled_nominal(law.K))
     # the tuning scenarios are the config's samples
     cfg = load_tune_config(base_run["config"])
     expected = [p.to_dict() for p in cfg.box.sample(3, seed=1)]
@@ -208,7 +232,7 @@ def test_tune_metrics_compare_every_controller(base_run) -> None:
     assert metrics["solver"]["all"]["objective"] <= metrics["solver"]["epsilon,c0"]["objective"]
     report = (base_run["out"] / "report.md").read_text(encoding="utf-8")
     assert report.startswith("# cltune tune report (all, worst)")
-    assert "gains.json written." in report
+    assert "**use these gains: gains.json**" in report
     for name in LAWS:
         assert name in report
 
@@ -231,7 +255,7 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
     )
     for entry in metrics["comparison"].values():
         assert entry["tuning"]["count"] == 2
-    cfg = load_tune_config(overrides={"tune": {"scenarios": 2, "seed": 3}})
+    cfg = load_tune_config(tmp_path / "tiny.toml", overrides={"tune": {"scenarios": 2, "seed": 3}})
     expected = [p.to_dict() for p in cfg.box.sample(2, seed=3)]
     assert [s["parameters"] for s in metrics["tuned_per_scenario"]] == expected
     loaded = load_gains_file(out / "gains.json", require_validation=False)
@@ -345,7 +369,7 @@ def test_better_existing_gains_are_kept_byte_identical(base_run, tmp_path, capsy
     assert new.gains != old.gains
     # the claim holds: on the new problem the kept gains are at least as good
     cfg = load_tune_config(base_run["config"], overrides={"tune": {"mode": "epsilon,c0"}})
-    problem = build_problem(cfg, cfg.box.sample(3, seed=1), mode="epsilon,c0")
+    problem = build_problem(cfg, cfg.box.sample_scenarios(3, seed=1), mode="epsilon,c0")
     J_old = problem.aggregate_value(problem.objectives_of_law(old.K))
     J_new = problem.aggregate_value(problem.objectives_of_law(new.K))
     assert J_old <= J_new
@@ -394,15 +418,49 @@ def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, mon
 
 
 def test_existing_gains_infeasible_for_the_new_study_are_not_kept(base_run, tmp_path, capsys):
+    # The new study adds one sample of computation delay: the folder's gains (tuned without
+    # it) are unstable on that loop, so they are replaced, and the new ones are stable on it.
+    from tuner.sampled_loop import spectral_radius
+
     out = tmp_path / "out"
     shutil.copytree(base_run["out"], out)
+    old = load_gains_file(out / "gains.json")
     cfg = _config(
-        tmp_path / "cfg", 'voltage = "no_saturation"\n', {"max_iter = 30": "max_iter = 80"}
+        tmp_path / "cfg", "[loop]\ndelay_samples = 1\n", {"max_iter = 30": "max_iter = 80"}
     )
     code, _, stderr = _run(["tune", "--config", str(cfg), "--out", str(out)], capsys)
     assert code == 0, stderr
-    kept = load_gains_file(out / "gains.json", require_validation=False)
+    assert "breaks this study's constraints" in stderr
+    kept = load_gains_file(out / "gains.json")
+    assert kept.gains != old.gains
     study = load_tune_config(cfg)
-    for p in study.box.sample(3, seed=1):
-        v = simulate(cl_law(kept.gains, TABLE1), p, study.spec).v_cmd
-        assert np.max(np.abs(v)) <= study.spec.v_max * 1.01
+    plants = discretise(study.box.sample_scenarios(3, seed=1), study.loop)
+    assert spectral_radius(old.K, plants).max() > 1.0
+    assert spectral_radius(kept.K, plants).max() < 1.0
+    assert kept.validation["loop"]["delay_samples"] == 1
+
+
+@pytest.mark.slow
+def test_default_box_refuses_spillover_unstable_gains(tmp_path, capsys) -> None:
+    # Tuned on the one-mode design model, the gains are unstable on the sampled 3-mode loop
+    # at some box corners (spillover): the job must exit 4, write no gains file, and say
+    # which scenario binds.
+    cfg = tmp_path / "design.toml"
+    cfg.write_text(
+        '[loop]\nmodel = "design"\n[experiment]\nduration_s = 2.0\n'
+        "[tune]\nscenarios = 4\nmultistart = 0\nholdout_samples = 8\nmax_iter = 40\n",
+        encoding="utf-8",
+    )
+    out = tmp_path / "out"
+    code, stdout, stderr = _run(["tune", "--config", str(cfg), "--out", str(out)], capsys)
+    assert code == 4, stderr
+    assert not (out / "gains.json").exists()
+    assert not (out / "gains.new.json").exists()
+    assert "(gains.json not written)" in stdout
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "No tuned gains pass the check on the loop that runs" in report
+    assert re.search(r"spectral radius 1\.\d+ \(decay -[\d.]+ 1/s\) at corners #\d+", report)
+    metrics = _read_json(out / "metrics.json")
+    assert metrics["shipped_mode"] is None
+    for key in ("tuned all", "tuned eps,c0"):
+        assert metrics["comparison"][key]["loop_check"]["verdict"] == "fail"

@@ -7,6 +7,7 @@ stderr naming the field and the rule; outputs are written atomically.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import importlib.util
 import math
@@ -15,7 +16,7 @@ import sys
 from collections.abc import Sequence
 from datetime import datetime
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from plant._io import atomic_write_json
 from plant.errors import CltuneError, ConfigError
@@ -224,6 +225,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
             "duration_s": spec.duration,
             "dt_s": spec.dt,
         }
+        check = default_loop_check(law.K, params)
         write_gains_file(
             out / "gains.json",
             gains,
@@ -232,6 +234,16 @@ def _run_simulate(args: argparse.Namespace) -> int:
             voltage_limit_V=v_max,
             metrics={"nominal": metrics.to_dict(), "robust": {}},
             prov=provenance(config=config, solver_status="not tuned (simulate)"),
+            validation=check.record(),
+        )
+        print(
+            f"loop that runs ({check.model}): "
+            + (
+                "stable on the default hold-out set and box corners"
+                if check.passed
+                else f"UNSTABLE, {check.reason}; gains.json records the failed check and "
+                "cltune rig will refuse it"
+            )
         )
     parts = [law.label] + ([f"friction {friction}"] if law.name != "lqr" else [])
     parts.append(f"step {args.step_deg:g} deg, limit ±{v_max:g} V")
@@ -253,6 +265,19 @@ def _run_simulate(args: argparse.Namespace) -> int:
     )
     print(f"wrote {out}/")
     return 0
+
+
+def default_loop_check(K: Any, params: FlexibleLinkParams) -> Any:
+    """The shipping check of the default study (sampled loop, its hold-out set and box
+    corners around ``params``) for a gain row: what ``tune`` records in gains.json."""
+    from tuner.sampled_loop import discretise_sets, stability_check
+    from tuner.tune_config import load_tune_config
+
+    cfg = load_tune_config()
+    box = dataclasses.replace(cfg.box, nominal=params)
+    holdout = box.sample_scenarios(cfg.holdout_samples, seed=cfg.holdout_seed, method=cfg.sampler)
+    sets = discretise_sets(cfg.loop, {"holdout": holdout, "corners": box.vertex_scenarios()})
+    return stability_check(K, cfg.loop, sets)
 
 
 # --------------------------------------------------------------------------- tune
@@ -288,6 +313,14 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--aggregate", choices=("mean", "worst", "cvar"), default=None)
     p.add_argument("--scenarios", type=int, default=None, metavar="N")
     p.add_argument("--seed", type=int, default=None, metavar="S")
+    p.add_argument(
+        "--model",
+        choices=("sampled", "design"),
+        default=None,
+        help="model the optimiser tunes on: sampled (default: the 3-mode loop that runs on "
+        "the rig) or design (the paper's continuous one-mode model); gains ship only if "
+        "they pass the sampled-loop check either way",
+    )
     p.set_defaults(func=_run_tune)
 
 
@@ -305,7 +338,8 @@ def _run_tune(args: argparse.Namespace) -> int:
                 ("seed", args.seed),
             )
             if v is not None
-        }
+        },
+        **({"loop": {"model": args.model}} if args.model else {}),
     }
     cfg = load_tune_config(args.config, overrides=overrides, params_file=args.params)
     out = _check_out_dir(args.out or default_out_dir("tune"))
