@@ -43,11 +43,17 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     """A pulse log and a step log of the 'true' plant, recorded with Table 1 gains file."""
     root = tmp_path_factory.mktemp("identify")
     gains = root / "gains.json"
-    write_gains_file(gains, CLGains(epsilon=2.6, c0=5.0), TABLE1)
+    write_gains_file(
+        gains, CLGains(epsilon=2.6, c0=5.0), TABLE1, validation={"verdict": "pass", "model": "t"}
+    )
     loaded = load_gains_file(gains, require_validation=False)
     out = {}
     for exp in ("pulse", "step"):
-        rig = SimulatedRig(TRUE, spec=HifiSpec(modal_damping=LINK_ZETA, seed=4))
+        # The estimator fits a one-mode link: these logs are taken with the gauge reading
+        # the tip angle (gauge_position=None), so the test measures the estimator, not the
+        # higher modes a root-strain gauge adds (test_root_strain_gauge_bias below).
+        spec = HifiSpec(modal_damping=LINK_ZETA, seed=4, gauge_position=None)
+        rig = SimulatedRig(TRUE, spec=spec)
         run_rig(rig, loaded, RunSpec(experiment=exp), root / exp)
         out[exp] = root / exp / "log.csv"
     out["gains"] = gains
@@ -108,7 +114,7 @@ def test_coulomb_friction_is_estimated_from_a_pulse_log(logs, tmp_path):
     The hub then sticks in the free segments, which the viscous free-hub model behind the log
     decrement does not describe (measured -17 % on K_st): the result warns about it."""
     loaded = load_gains_file(logs["gains"], require_validation=False)
-    rig = SimulatedRig(TRUE, spec=HifiSpec(coulomb_Nm=0.005, seed=2))
+    rig = SimulatedRig(TRUE, spec=HifiSpec(coulomb_Nm=0.005, seed=2, gauge_position=None))
     run_rig(rig, loaded, RunSpec(experiment="pulse"), tmp_path)
     res = identify_log(read_log(tmp_path / "log.csv"))
     assert res.hub["coulomb_Nm"] == pytest.approx(0.005, abs=0.0015)
@@ -172,3 +178,17 @@ def test_identify_errors(logs, tmp_path, capsys):
     )
     with pytest.raises(ConfigError, match="identically zero"):
         identify_log(read_log(flat))
+
+
+def test_root_strain_gauge_bias(tmp_path):
+    # With the gauge at the clamp (root strain, modes 2 and 3 amplified 6.3x and 17.5x) the
+    # one-mode fit still finds the stiffness from a pulse log, a little less accurately.
+    gains = tmp_path / "gains.json"
+    write_gains_file(
+        gains, CLGains(epsilon=2.6, c0=5.0), TABLE1, validation={"verdict": "pass", "model": "t"}
+    )
+    rig = SimulatedRig(TRUE, spec=HifiSpec(modal_damping=LINK_ZETA, seed=4))
+    run_rig(rig, load_gains_file(gains), RunSpec(experiment="pulse"), tmp_path / "pulse")
+    res = identify_log(read_log(tmp_path / "pulse" / "log.csv"))
+    assert _rel(res.link_lsq["K_st"], TRUE.K_st) < 0.03
+    assert res.link_lsq["coupling_g"] == pytest.approx(1.138, abs=0.05)

@@ -36,7 +36,22 @@ from tuner.optimiser import GainMap, TuneProblem, build_problem, tune
 from tuner.tune_config import TuneConfig, load_tune_config
 
 TABLE1 = FlexibleLinkParams()
+# This module tests the NLP on the continuous design model (Routh-Hurwitz pole region,
+# recomputation by tuner.closed_loop.simulate); the sampled-loop NLP is tested in
+# tests/test_sampled_tuning.py.
 TINY = """
+[loop]
+model = "design"
+[uncertainty]   # the design-model box (without modal damping and gauge gain)
+K_st = { min = 1.30, max = 1.992 }
+m_link = { rel = 0.10 }
+L_link = { min = 0.381, max = 0.440055 }
+J_hub = { rel = 0.15 }
+B_eq = { min = 0.002, max = 0.015 }
+eta_m = { rel = 0.10 }
+eta_g = { rel = 0.10 }
+K_t = { rel = 0.10, tie = ["K_m"] }
+R_m = { rel = 0.10 }
 [experiment]
 duration_s = 1.0
 [tune]

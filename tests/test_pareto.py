@@ -31,7 +31,21 @@ from tuner.pareto import (
 )
 from tuner.tune_config import load_tune_config
 
+# The sweep's machinery, on the continuous design model and its box (the sampled loop is
+# the default model of `cltune pareto`; its NLP is tested in tests/test_tune_cli.py).
 TINY = """
+[loop]
+model = "design"
+[uncertainty]
+K_st = { min = 1.30, max = 1.992 }
+m_link = { rel = 0.10 }
+L_link = { min = 0.381, max = 0.440055 }
+J_hub = { rel = 0.15 }
+B_eq = { min = 0.002, max = 0.015 }
+eta_m = { rel = 0.10 }
+eta_g = { rel = 0.10 }
+K_t = { rel = 0.10, tie = ["K_m"] }
+R_m = { rel = 0.10 }
 [experiment]
 duration_s = 1.0
 [tune]
@@ -69,9 +83,17 @@ def warm(cfg, scenarios, problem):
 
 
 @pytest.fixture(scope="module")
-def run(cfg, tmp_path_factory):
+def long_cfg(tmp_path_factory):
+    """TINY with 2 s records: settled means 0.5 s inside the band before the record ends."""
+    path = tmp_path_factory.mktemp("cfg2") / "tiny.toml"
+    path.write_text(TINY.replace("duration_s = 1.0", "duration_s = 2.0"), encoding="utf-8")
+    return load_tune_config(path)
+
+
+@pytest.fixture(scope="module")
+def run(long_cfg, tmp_path_factory):
     out = tmp_path_factory.mktemp("pareto")
-    doc = run_pareto(cfg, PCFG, out)
+    doc = run_pareto(long_cfg, PCFG, out)
     return out, doc
 
 
@@ -162,8 +184,9 @@ def test_pareto_json_front_is_non_dominated_and_monotone(run):
     assert (out / "heatmaps.png").stat().st_size > 10_000
 
 
-def test_exact_metrics_are_fresh_simulations(run, cfg, scenarios):
+def test_exact_metrics_are_fresh_simulations(run, long_cfg, scenarios):
     _, doc = run
+    cfg = long_cfg
     for p in doc["points"][:2]:
         law = cl_law(CLGains(**p["gains"]), cfg.nominal, cfg.friction)
         ms = [simulate(law, s, cfg.spec).metrics() for s in scenarios]

@@ -178,14 +178,17 @@ def sensitivities(
     t, J = terms_and_jacobian_function(spec, peak_p)(K, p)
     t = np.array(t).ravel()
     J = np.array(J)
-    names = [(iv.name, *iv.tied) for iv in box.intervals]
+    # design-model sensitivities: the loop quantities (modal damping, gauge gain) of the
+    # box do not enter the design model
+    design = [iv for iv in box.intervals if iv.name in PARAM_NAMES]
+    names = [(iv.name, *iv.tied) for iv in design]
     cols = [[PARAM_NAMES.index(n) for n in group] for group in names]
     d = np.column_stack([J[:, c] @ p[c] for c in cols])
     with np.errstate(divide="ignore", invalid="ignore"):
         el = np.where(np.abs(t)[:, None] > 0, d / t[:, None], 0.0)
-    intervals = np.array([[iv.lo, iv.hi] for iv in box.intervals])
+    intervals = np.array([[iv.lo, iv.hi] for iv in design])
     change = 100.0 * el * np.log(intervals[:, 1] / intervals[:, 0])[None, :]
-    labels = [iv.name + (f" (= {', '.join(iv.tied)})" if iv.tied else "") for iv in box.intervals]
+    labels = [iv.name + (f" (= {', '.join(iv.tied)})" if iv.tied else "") for iv in design]
     return SensitivityResult(
         parameters=labels,
         names=names,
