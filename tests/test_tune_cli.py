@@ -283,6 +283,18 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
 VLIM = "duration_s = 1.0"
 BAD_INPUT = [
     (["--scenarios", "0"], {}, "", r"tune\.scenarios: expected a whole number >= 1, got 0"),
+    ([], {}, "[loop]\nn_modes = 11\n", r"loop\.n_modes: must be between 1 and 10, got 11"),
+    ([], {}, "[loop]\nn_modes = 0\n", r"loop\.n_modes: must be between 1 and 10, got 0"),
+    ([], {}, "[loop]\nrate_hz = 90.0\n", r"loop\.filter_cutoff_hz: must be below the Nyquist"),
+    ([], {}, "[loop]\ngauge_position = 1.5\n", r"loop\.gauge_position: must lie on the link"),
+    ([], {}, "[loop]\nmodel = 'fast'\n", r"loop\.model: expected one of sampled, design"),
+    (
+        [],
+        {"modal_damping = { min = 0.01, max = 0.02 }": "modal_damping = { min = 0.1, max = 0.3 }"},
+        "",
+        r"uncertainty\.modal_damping: the range must lie within \[0, 0\.2\]",
+    ),
+    (["--model", "fe"], {}, "", r"--model"),
     (["--scenarios", "x"], {}, "", r"--scenarios"),
     (["--mode", "a2"], {}, "", r"--mode"),
     (["--aggregate", "max"], {}, "", r"--aggregate"),
@@ -395,7 +407,10 @@ def test_failed_solve_exits_4_and_keeps_the_existing_gains(tmp_path, capsys) -> 
     metrics = _read_json(out / "metrics.json")
     assert metrics["solver"]["all"]["success"] is False
     assert "tuned all" not in metrics["comparison"]
-    assert "No feasible gains" in (out / "report.md").read_text(encoding="utf-8")
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "No feasible gains" in report
+    # the report names the scenario whose sampled loop keeps the constraint from holding
+    assert re.search(r"binding: tuning scenario #\d, (gauge|tip) reading, decay", report)
 
 
 def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, monkeypatch) -> None:

@@ -498,6 +498,23 @@ class TuneProblem:
             return -self.slowest_rate(K)
         return pole_extremes(K, self.scenarios)[0]
 
+    def binding_scenario(self, K: np.ndarray) -> str:
+        """Sampled model: '; binding: ...' naming the scenario and reading whose loop
+        decays slowest under K (the one that keeps the stability constraints from holding)."""
+        worst, where = -math.inf, ""
+        N = len(self.scenarios)
+        for src, pl in self.plants.items():
+            rho = spectral_radius(K, pl)
+            i = int(np.argmax(rho))
+            if rho[i] > worst:
+                kind = f"tuning scenario #{i}" if i < N else f"box corner #{i - N} (exchanged)"
+                where, worst = f"{kind}, {src} reading", float(rho[i])
+        rate = -math.log(worst) / self.cfg.loop.dt
+        return (
+            f"; binding: {where}, decay {rate:+.3f} 1/s against sigma_min "
+            f"{self.cfg.sigma_min:g} 1/s"
+        )
+
     def slowest_rate(self, K: np.ndarray, split: int | None = None) -> Any:
         """Sampled model: the smallest decay rate -ln(rho) / T over the scenarios (and the
         exchanged corners) and both alpha readings [1/s] (exact eigenvalues; < 0 is
@@ -694,6 +711,12 @@ class TuneProblem:
         )
 
 
+def cl_law_K(problem: TuneProblem, gains: CLGains) -> np.ndarray:
+    """The gain row of ``gains`` for the problem's nominal plant and friction mode."""
+    p_nom = problem.cfg.nominal.to_vector()
+    return np.array(cl_gain_function(problem.cfg.friction)(gains.to_vector(), p_nom)).ravel()
+
+
 def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[np.ndarray]:
     """The start gains, the warm starts (e.g. the epsilon,c0 optimum for mode ``all``), then
     quasi-random starts (Sobol, seeded) at which every scenario simulates to finite numbers
@@ -832,13 +855,19 @@ def tune(
         "aggregate": aggregate,
     }
     if not feasible:
+        closest = min(results, key=lambda r: r.max_violation)
+        binding = (
+            problem.binding_scenario(cl_law_K(problem, closest.gains))
+            if problem.model == "sampled" and closest.gains is not None
+            else ""
+        )
         return TuneResult(
             success=False,
             status="no feasible start",
             gains=None,
             objective=math.inf,
             message=f"no start reached a feasible point in {len(results)} starts "
-            f"(best violation {min(r.max_violation for r in results):.3g})",
+            f"(best violation {closest.max_violation:.3g}{binding})",
             **common,
         )
     best = min(feasible, key=lambda r: r.objective)

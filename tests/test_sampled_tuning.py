@@ -1,0 +1,71 @@
+"""The NLP on the sampled loop (tuner.optimiser with loop.model = "sampled")."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tuner.baselines import lqr_law
+from tuner.optimiser import build_problem, tune
+from tuner.sampled_loop import discretise, spectral_radius
+from tuner.tune_config import load_tune_config
+
+TINY = """
+[experiment]
+duration_s = 1.0
+[uncertainty]
+K_st = { rel = 0.02 }
+modal_damping = { min = 0.01, max = 0.02 }
+[tune]
+scenarios = 3
+multistart = 0
+holdout_samples = 8
+max_iter = 30
+jit = "off"
+"""
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    path = Path(tmp_path_factory.mktemp("cfg")) / "tiny.toml"
+    path.write_text(TINY, encoding="utf-8")
+    cfg = load_tune_config(path)
+    scenarios = cfg.box.sample_scenarios(cfg.scenarios, seed=cfg.seed)
+    problem = build_problem(cfg, scenarios, mode="all")
+    return cfg, scenarios, problem
+
+
+def test_the_cl_family_reaches_the_lqr_gain_row(setup) -> None:
+    cfg, _, problem = setup
+    K = lqr_law(cfg.nominal).K
+    z = problem.match_gains(K)
+    assert z is not None
+    np.testing.assert_allclose(np.array(problem.K_fn(z)).ravel(), K, rtol=1e-6)
+    assert problem.map.to_gains(z).a1 == cfg.start.a1  # (40) holds: to_gains validates
+
+
+def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> None:
+    cfg, scenarios, problem = setup
+    res = tune(cfg, scenarios, mode="all", problem=problem)
+    assert res.success, res.message
+    K = np.array(problem.K_fn(problem.map.from_gains(res.gains))).ravel()
+    for src in ("gauge", "tip"):
+        rho = spectral_radius(K, discretise(scenarios, cfg.loop.reading(src)))
+        rate = -np.log(rho) * cfg.loop.rate_hz
+        assert np.all(rate >= cfg.sigma_min * (1 - 1e-6)), (src, rate)
+    assert res.objective < res.start_objective or math.isinf(res.start_objective)
+
+
+def test_unstable_gains_violate_the_problem(setup) -> None:
+    from tuner.gains import CLGains
+
+    _, _, problem = setup
+    g = CLGains(a1=108, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
+    from tuner.cl_law import cl_law
+
+    K = cl_law(g, problem.cfg.nominal, problem.cfg.friction).K
+    assert problem.slowest_rate(K) < 0
+    assert problem.law_violation(g, K) > problem.cfg.sigma_min
