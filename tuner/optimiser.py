@@ -43,6 +43,7 @@ from tuner.objective import (
 )
 from tuner.sampled_loop import (
     ALPHA_SOURCES,
+    BufferedFunction,
     discretise,
     nominal_scenario,
     sensitivity_function,
@@ -576,6 +577,7 @@ class TuneProblem:
             fn, _ = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
             self.use_jit = False
         N = obj_plants.size
+        fn = BufferedFunction(fn, (N, n + 1, 15), 3)
 
         def terms(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             t, dt = smooth_terms(K, obj_plants, function=fn, **kw)

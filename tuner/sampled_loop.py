@@ -449,24 +449,19 @@ def smooth_decay_rate(
     K = np.asarray(K, dtype=float).reshape(4)
     A = closed_loop_matrices(K, plants)
     T = plants.loop.dt
-    S = plants.size
-    s = np.empty(S)
-    ds = np.empty((S, 4))
-    for i in range(S):
-        lam, wl, vr = scipy.linalg.eig(A[i], left=True, right=True)
-        r = np.log(np.abs(lam)) / T
-        top = r.max()
-        weights = np.exp(sharpness * (r - top))
-        total = weights.sum()
-        s[i] = top + math.log(total) / sharpness
-        weights /= total
-        denom = np.einsum("mi,mi->i", wl.conj(), vr)
-        denom = np.where(np.abs(denom) < 1e-12, 1e-12, denom)
-        wG = wl.conj().T @ plants.G[i]  # (m,)
-        Cv = plants.Ce[i] @ vr  # (4, m)
-        dlam = (wG[None, :] * Cv) / denom[None, :]  # (4, m)
-        dr = np.real(dlam / lam[None, :]) / T
-        ds[i] = dr @ weights
+    lam, V = np.linalg.eig(A)  # (S, m), (S, m, m): right eigenvectors in the columns
+    # The rows of V^-1 are the left eigenvectors scaled so that w_i^H v_i = 1.
+    W = np.linalg.inv(V)
+    r = np.log(np.abs(lam)) / T
+    top = r.max(axis=1, keepdims=True)
+    weights = np.exp(sharpness * (r - top))
+    total = weights.sum(axis=1, keepdims=True)
+    s = (top + np.log(total) / sharpness)[:, 0]
+    weights /= total
+    wG = np.matmul(W, plants.G[:, :, None].astype(complex))[:, :, 0]  # (S, m)
+    CeV = np.matmul(plants.Ce.astype(complex), V)  # (S, 4, m)
+    dr = np.real(wG[:, None, :] * CeV / lam[:, None, :]) / T  # (S, 4, m)
+    ds = np.einsum("sjm,sm->sj", dr, weights)
     return s, ds
 
 
@@ -565,13 +560,15 @@ def simulate_sampled(
             v = (H * xi).sum(axis=1) - offset
             V[k] = v
             xi = np.matmul(F, xi[:, :, None])[:, :, 0] + G * np.clip(v, -v_max, v_max)[:, None]
-    alpha = np.einsum("ksm,sm->sk", X, plants.c_alpha)
-    theta = np.einsum("ksm,sm->sk", X, plants.c_theta)
+    Xs = X.transpose(1, 0, 2)  # (S, n+1, m)
+    rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=2)  # (S, m, 3)
+    out = np.matmul(Xs, rows)  # (S, n+1, 3)
+    alpha, theta = out[:, :, 0], out[:, :, 1]
     return LoopRecords(
         t=np.arange(n + 1) * plants.loop.dt,
         tip=alpha + theta,
         alpha=alpha,
-        alpha_meas=np.einsum("ksm,sm->sk", X, plants.c_meas),
+        alpha_meas=out[:, :, 2],
         theta=theta,
         v_cmd=V.T.copy(),
         theta_d=theta_d,
@@ -673,24 +670,32 @@ def sensitivity_function(
     return (jit_function(f, "sampled_sensitivities") if use_jit else f), cols
 
 
-def evaluate_into(f: ca.Function, args: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
-    """Evaluate a single-output CasADi function straight into a new numpy array.
+class BufferedFunction:
+    """A single-output CasADi function evaluated straight into a reused numpy array.
 
     CasADi's result is column-major, so an (r, c) output lands in an array of shape
-    ``shape`` = (..., r) read in C order (``(c, r)`` for a plain matrix); this avoids the
-    element-by-element DM -> numpy conversion, which costs more than the evaluation for
-    outputs of millions of numbers.
+    ``shape`` = (..., r) read in C order (``(c, r)`` for a plain matrix). This avoids the
+    element-by-element DM -> numpy conversion (which costs more than the evaluation for
+    outputs of millions of numbers) and builds the evaluation buffer once (~40 ms each).
+    The returned array is overwritten by the next call.
     """
-    buf, run = f.buffer()
-    held = [np.ascontiguousarray(a, dtype=float) for a in args]
-    for i, a in enumerate(held):
-        buf.set_arg(i, memoryview(a))
-    out = np.empty(shape)
-    if out.size != f.sparsity_out(0).numel():
-        raise ConfigError(f"evaluate_into: shape {shape} does not hold {f.size_out(0)}")
-    buf.set_res(0, memoryview(out))
-    run()
-    return out
+
+    def __init__(self, f: ca.Function, shape: tuple[int, ...], n_args: int) -> None:
+        self.out = np.empty(shape)
+        if self.out.size != f.sparsity_out(0).numel():
+            raise ConfigError(f"BufferedFunction: shape {shape} does not hold {f.size_out(0)}")
+        self.function = f
+        self._buf, self._run = f.buffer()
+        self._args = [np.zeros(f.sparsity_in(i).numel()) for i in range(n_args)]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        self._buf.set_res(0, memoryview(self.out))
+
+    def __call__(self, *args: Any) -> np.ndarray:
+        for held, a in zip(self._args, args, strict=True):
+            held[:] = np.asarray(a, dtype=float).ravel()
+        self._run()
+        return self.out
 
 
 def smooth_terms(
@@ -702,7 +707,7 @@ def smooth_terms(
     v_max: float,
     smoothness: float,
     peak_p: int,
-    function: ca.Function | None = None,
+    function: ca.Function | BufferedFunction | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The optimiser's smooth objective terms of every scenario and their gradient in K.
 
@@ -727,25 +732,30 @@ def smooth_terms(
     S = plants.size
     if function is None:
         function = sensitivity_function(plants, n, smoothness)[0]
-    Y = evaluate_into(function, [K, np.array([theta_d]), np.array([v_max])], (S, n + 1, 15))
-    Y = Y.transpose(1, 0, 2)  # (n+1, S, 15)
-    tip, alpha, V = Y[:, :, 0:5], Y[:, :, 5:10], Y[:, :, 10:15]
+    if isinstance(function, ca.Function):
+        function = BufferedFunction(function, (S, n + 1, 15), 3)
+    Y = function(K, theta_d, v_max)  # (S, n+1, 15): [tip, alpha, V] and d/dK of each
     t = np.arange(n + 1) * dt
     T = (n + 1) * dt
-    err = tip[:, :, 0] - theta_d
+
+    def weighted(w: np.ndarray, first: int) -> np.ndarray:
+        """sum_k w[s, k] * Y[s, k, first + 1 : first + 5]: (S, 4), one batched product."""
+        return np.matmul(w[:, None, :], Y[:, :, first + 1 : first + 5])[:, 0, :]
+
+    err = Y[:, :, 0] - theta_d
     a = np.sqrt(err**2 + ABS_SMOOTHING**2)
-    itae = (t @ a) * dt
-    d_itae = np.einsum("k,ks,ksj->sj", t, err / a, tip[:, :, 1:]) * dt
-    al = alpha[:, :, 0]
-    mean_p = np.sum(al**peak_p, axis=0) * dt / T
+    itae = (a @ t) * dt
+    d_itae = weighted(t * err / a, 0) * dt
+    al = Y[:, :, 5]
+    mean_p = np.sum(al**peak_p, axis=1) * dt / T
     peak = mean_p ** (1.0 / peak_p)
-    d_mean = np.einsum("ks,ksj->sj", peak_p * al ** (peak_p - 1), alpha[:, :, 1:]) * dt / T
+    d_mean = weighted(peak_p * al ** (peak_p - 1), 5) * dt / T
     d_peak = (peak / (peak_p * np.where(mean_p > 0, mean_p, 1.0)))[:, None] * d_mean
-    ise = np.sum(al**2, axis=0) * dt
-    d_ise = np.einsum("ks,ksj->sj", 2 * al, alpha[:, :, 1:]) * dt
-    vv = V[:, :, 0]
-    effort = np.sum(vv**2, axis=0) * dt / T
-    d_effort = np.einsum("ks,ksj->sj", 2 * vv, V[:, :, 1:]) * dt / T
+    ise = np.sum(al**2, axis=1) * dt
+    d_ise = weighted(2 * al, 5) * dt
+    vv = Y[:, :, 10]
+    effort = np.sum(vv**2, axis=1) * dt / T
+    d_effort = weighted(2 * vv, 10) * dt / T
     terms = np.column_stack([itae, peak, ise, effort])
     return terms, np.stack([d_itae, d_peak, d_ise, d_effort], axis=1)
 

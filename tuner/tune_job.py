@@ -171,6 +171,7 @@ def _tune_with_corner_exchange(
     corner_plants: dict[str, Any],
     warm: list,
     progress: Progress,
+    reuse: TuneProblem | None = None,
 ) -> tuple[TuneProblem, TuneResult]:
     """Tune, then make the result stable at the box corners by scenario exchange.
 
@@ -181,7 +182,8 @@ def _tune_with_corner_exchange(
     :data:`EXCHANGE_ROUNDS` times. The hold-out set never enters the tuning, so its check
     stays independent. Design model: one plain solve.
     """
-    problem = build_problem(cfg, scenarios, mode=mode, progress=progress)
+    # ``reuse``: a problem over the same scenarios whose compiled objective is taken over
+    problem = build_problem(cfg, scenarios, mode=mode, progress=progress, reuse=reuse)
     result = tune(cfg, scenarios, mode=mode, progress=progress, problem=problem, warm_starts=warm)
     if cfg.loop_model != "sampled" or not corner_plants:
         return problem, result
@@ -326,7 +328,7 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         # exchange is spent only on the mode that is meant to ship
         exchange = gate_plants.get("corners", {}) if mode == cfg.mode else {}
         problems[mode], results[mode] = _tune_with_corner_exchange(
-            cfg, mode, scenarios, corners, exchange, warm, progress
+            cfg, mode, scenarios, corners, exchange, warm, progress, problems.get("epsilon,c0")
         )
     main = results[cfg.mode]
     out.mkdir(parents=True, exist_ok=True)
