@@ -54,8 +54,10 @@ def _job(model: str) -> tuple[float, int, str]:
 
 
 def main() -> None:
-    print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python "
-          f"{platform.python_version()}, casadi {ca.__version__}, numpy {np.__version__}")
+    print(
+        f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python "
+        f"{platform.python_version()}, casadi {ca.__version__}, numpy {np.__version__}"
+    )
     t_s = _objective_and_gradient("sampled")
     t_d = _objective_and_gradient("design")
     print(
@@ -64,8 +66,10 @@ def main() -> None:
     )
     job_s, code_s, _ = _job("sampled")
     job_d, code_d, _ = _job("design")
-    print(f"default tune job: sampled {job_s:.1f} s (exit {code_s}), design {job_d:.1f} s "
-          f"(exit {code_d}), ratio {job_s / job_d:.2f}")
+    print(
+        f"default tune job: sampled {job_s:.1f} s (exit {code_s}), design {job_d:.1f} s "
+        f"(exit {code_d}), ratio {job_s / job_d:.2f}"
+    )
     print(f"[{'PASS' if job_s <= 60.0 else 'FAIL'}] default tune on the sampled loop <= 60 s")
 
 
