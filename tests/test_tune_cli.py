@@ -432,25 +432,32 @@ def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, mon
     assert "(gains.json not written)" in stdout
 
 
-def test_existing_gains_infeasible_for_the_new_study_are_not_kept(base_run, tmp_path, capsys):
-    # The new study adds one sample of computation delay: the folder's gains (tuned without
-    # it) are unstable on that loop, so they are replaced, and the new ones are stable on it.
+def test_existing_gains_infeasible_for_the_new_study_are_not_kept(tmp_path, capsys):
+    # The folder holds gains that are stable on the tiny study's loop but unstable with one
+    # sample of computation delay; the new study adds the delay, so they are replaced, and
+    # the new ones are stable on that loop.
     from tuner.sampled_loop import spectral_radius
 
+    old_gains = CLGains(
+        a1=108.0, a2=-98.45013731247822, a3=96.88762116986908, epsilon=10.7395, c0=3.32378
+    )
     out = tmp_path / "out"
-    shutil.copytree(base_run["out"], out)
-    old = load_gains_file(out / "gains.json")
+    out.mkdir()
+    write_gains_file(
+        out / "gains.json", old_gains, TABLE1, validation={"verdict": "pass", "model": "t"}
+    )
     cfg = _config(
         tmp_path / "cfg", "[loop]\ndelay_samples = 1\n", {"max_iter = 30": "max_iter = 80"}
     )
+    study = load_tune_config(cfg)
+    plants = discretise(study.box.sample_scenarios(3, seed=1), study.loop)
+    old_K = cl_law(old_gains, TABLE1).K
+    assert spectral_radius(old_K, plants).max() > 1.0  # the premise
     code, _, stderr = _run(["tune", "--config", str(cfg), "--out", str(out)], capsys)
     assert code == 0, stderr
     assert "breaks this study's constraints" in stderr
     kept = load_gains_file(out / "gains.json")
-    assert kept.gains != old.gains
-    study = load_tune_config(cfg)
-    plants = discretise(study.box.sample_scenarios(3, seed=1), study.loop)
-    assert spectral_radius(old.K, plants).max() > 1.0
+    assert kept.gains != old_gains
     assert spectral_radius(kept.K, plants).max() < 1.0
     assert kept.validation["loop"]["delay_samples"] == 1
 

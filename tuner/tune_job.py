@@ -440,7 +440,9 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         )
         save_figure(
             plot_response(
-                nominal_result, f"tuned ({cfg.mode}, {cfg.aggregate}): {tuned_law.label}"
+                nominal_result,
+                f"{tuned_key} ({cfg.aggregate}), nominal plant, {_model_name(cfg)}:\n"
+                f"{tuned_law.label}",
             ),
             out / "response_nominal.png",
         )
