@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.signal
+from _configs import DESIGN_BOX
 
 from plant.design_model import linearise
 from plant.parameters import FlexibleLinkParams
@@ -39,20 +40,13 @@ TABLE1 = FlexibleLinkParams()
 # This module tests the NLP on the continuous design model (Routh-Hurwitz pole region,
 # recomputation by tuner.closed_loop.simulate); the sampled-loop NLP is tested in
 # tests/test_sampled_tuning.py.
-TINY = """
+TINY = (
+    """
 [loop]
 model = "design"
-[uncertainty]   # the design-model box (without modal damping and gauge gain)
-K_st = { min = 1.30, max = 1.992 }
-m_link = { rel = 0.10 }
-L_link = { min = 0.381, max = 0.440055 }
-J_hub = { rel = 0.15 }
-B_eq = { min = 0.002, max = 0.015 }
-eta_m = { rel = 0.10 }
-eta_g = { rel = 0.10 }
-K_t = { rel = 0.10, tie = ["K_m"] }
-R_m = { rel = 0.10 }
-[experiment]
+"""
+    + DESIGN_BOX
+    + """[experiment]
 duration_s = 1.0
 [tune]
 scenarios = 3
@@ -61,6 +55,7 @@ holdout_samples = 8
 max_iter = 30
 jit = "off"
 """
+)
 
 
 def _tiny(tmp_path: Path, extra: dict | None = None) -> TuneConfig:

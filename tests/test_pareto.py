@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _configs import DESIGN_BOX
 
 from plant.errors import ConfigError
 from tuner.cl_law import cl_law
@@ -33,20 +34,13 @@ from tuner.tune_config import load_tune_config
 
 # The sweep's machinery, on the continuous design model and its box (the sampled loop is
 # the default model of `cltune pareto`; its NLP is tested in tests/test_tune_cli.py).
-TINY = """
+TINY = (
+    """
 [loop]
 model = "design"
-[uncertainty]
-K_st = { min = 1.30, max = 1.992 }
-m_link = { rel = 0.10 }
-L_link = { min = 0.381, max = 0.440055 }
-J_hub = { rel = 0.15 }
-B_eq = { min = 0.002, max = 0.015 }
-eta_m = { rel = 0.10 }
-eta_g = { rel = 0.10 }
-K_t = { rel = 0.10, tie = ["K_m"] }
-R_m = { rel = 0.10 }
-[experiment]
+"""
+    + DESIGN_BOX
+    + """[experiment]
 duration_s = 1.0
 [tune]
 scenarios = 2
@@ -55,6 +49,7 @@ max_iter = 60
 jit = "off"
 holdout_samples = 0
 """
+)
 PCFG = ParetoConfig(
     points=5, modes=("epsilon,c0",), grid=3, grid_scenarios=2, optimum="none", max_iter=60
 )

@@ -7,25 +7,27 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _configs import NARROW_BOX
 
 from tuner.baselines import lqr_law
 from tuner.optimiser import build_problem, tune
 from tuner.sampled_loop import discretise, spectral_radius
 from tuner.tune_config import load_tune_config
 
-TINY = """
+TINY = (
+    """
 [experiment]
 duration_s = 1.0
-[uncertainty]
-K_st = { rel = 0.02 }
-modal_damping = { min = 0.01, max = 0.02 }
-[tune]
+"""
+    + NARROW_BOX
+    + """[tune]
 scenarios = 3
 multistart = 0
 holdout_samples = 8
 max_iter = 30
 jit = "off"
 """
+)
 
 
 @pytest.fixture(scope="module")

@@ -53,6 +53,7 @@ from plant.assumed_modes import (
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
 from plant.sensors import DerivativeFilter, SensorSpec
+from plant.sensors import _check_number as _number  # one number validator for plant/, tuner/
 from plant.uncertainty import LOOP_NOMINAL, Scenario
 
 __all__ = [
@@ -79,17 +80,6 @@ ALPHA_SOURCES: tuple[str, ...] = ("gauge", "tip")
 
 MAX_LOOP_MODES = 10
 """Most link modes a loop model takes (mode 10 is ~2 kHz: far above any loop rate)."""
-
-
-def _number(name: str, value: Any, *, lo: float, strict: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ConfigError(f"{name}: expected a real number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value < lo or (strict and value == lo):
-        raise ConfigError(
-            f"{name}: must be finite and {'>' if strict else '>='} {lo:g}, got {value!r}"
-        )
-    return value
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,10 +122,12 @@ class LoopModel:
         if not 1 <= n <= MAX_LOOP_MODES:
             raise ConfigError(f"loop.n_modes: must be between 1 and {MAX_LOOP_MODES}, got {n}")
         object.__setattr__(self, "n_modes", int(n))
-        object.__setattr__(self, "rate_hz", _number("loop.rate_hz", self.rate_hz, lo=0))
+        object.__setattr__(
+            self, "rate_hz", _number("loop.rate_hz", self.rate_hz, lo=0, strict=True)
+        )
         if isinstance(self.delay_samples, bool) or self.delay_samples not in (0, 1):
             raise ConfigError(f"loop.delay_samples: expected 0 or 1, got {self.delay_samples!r}")
-        fc = _number("loop.filter_cutoff_hz", self.filter_cutoff_hz, lo=0)
+        fc = _number("loop.filter_cutoff_hz", self.filter_cutoff_hz, lo=0, strict=True)
         if fc >= self.rate_hz / 2:
             raise ConfigError(
                 f"loop.filter_cutoff_hz: must be below the Nyquist frequency rate_hz / 2 = "
@@ -143,7 +135,9 @@ class LoopModel:
             )
         object.__setattr__(self, "filter_cutoff_hz", fc)
         object.__setattr__(
-            self, "filter_damping", _number("loop.filter_damping", self.filter_damping, lo=0)
+            self,
+            "filter_damping",
+            _number("loop.filter_damping", self.filter_damping, lo=0, strict=True),
         )
         try:
             pos = _check_gauge_position(self.gauge_position)
@@ -541,9 +535,11 @@ def simulate_sampled(
     K = np.asarray(K, dtype=float).reshape(4)
     if not np.all(np.isfinite(K)):
         raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
-    theta_d = _number("theta_d", abs(theta_d), lo=0) * math.copysign(1.0, theta_d)
-    duration = _number("duration", duration, lo=0)
-    v_max = _number("v_max", v_max, lo=0)
+    theta_d = _number("theta_d", theta_d)
+    if theta_d == 0.0:
+        raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
+    duration = _number("duration", duration, lo=0, strict=True)
+    v_max = _number("v_max", v_max, lo=0, strict=True)
     n = round(duration / plants.loop.dt)
     if n < 1:
         raise ConfigError(f"duration: must be at least one sample period, got {duration}")

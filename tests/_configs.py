@@ -1,0 +1,22 @@
+"""TOML snippets shared by the tests' tiny studies."""
+
+DESIGN_BOX = """
+[uncertainty]   # the design-model box (without modal damping and gauge gain)
+K_st = { min = 1.30, max = 1.992 }
+m_link = { rel = 0.10 }
+L_link = { min = 0.381, max = 0.440055 }
+J_hub = { rel = 0.15 }
+B_eq = { min = 0.002, max = 0.015 }
+eta_m = { rel = 0.10 }
+eta_g = { rel = 0.10 }
+K_t = { rel = 0.10, tie = ["K_m"] }
+R_m = { rel = 0.10 }
+"""
+"""The box of the robust-tuning issue (9 design parameters; the same Sobol samples as then)."""
+
+NARROW_BOX = """
+[uncertainty]
+K_st = { rel = 0.02 }
+modal_damping = { min = 0.01, max = 0.02 }
+"""
+"""K_st +-2 %, modal damping 1-2 % (4 corners): a tiny sampled-loop tune passes its check."""
