@@ -20,3 +20,19 @@ K_st = { rel = 0.02 }
 modal_damping = { min = 0.01, max = 0.02 }
 """
 """K_st +-2 %, modal damping 1-2 % (4 corners): a tiny sampled-loop tune passes its check."""
+
+TINY_SAMPLED = (
+    """
+[experiment]
+duration_s = 1.0
+"""
+    + NARROW_BOX
+    + """[tune]
+scenarios = 3
+multistart = 0
+holdout_samples = 8
+max_iter = 30
+jit = "off"
+"""
+)
+"""A 3-scenario, 1 s study on the sampled loop in the narrow box (VM, no multistart)."""

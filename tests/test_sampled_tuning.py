@@ -7,27 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _configs import NARROW_BOX
+from _configs import TINY_SAMPLED
 
 from tuner.baselines import lqr_law
 from tuner.optimiser import build_problem, tune
 from tuner.sampled_loop import discretise, spectral_radius
 from tuner.tune_config import load_tune_config
 
-TINY = (
-    """
-[experiment]
-duration_s = 1.0
-"""
-    + NARROW_BOX
-    + """[tune]
-scenarios = 3
-multistart = 0
-holdout_samples = 8
-max_iter = 30
-jit = "off"
-"""
-)
+TINY = TINY_SAMPLED
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _configs import NARROW_BOX
+from _configs import TINY_SAMPLED
 
 from plant.parameters import FlexibleLinkParams
 from tuner.cl_law import cl_law
@@ -57,20 +57,7 @@ def _sampled_nominal(K: np.ndarray) -> dict[str, float]:
 # A narrow box (K_st +-2 %, modal damping 1-2 %: 4 corners) in which a 3-scenario tune on
 # the sampled loop finds gains that pass the shipping check, so the job's outputs can be
 # checked; the default box's check is in test_default_box_refuses_spillover_unstable_gains.
-TINY = (
-    """
-[experiment]
-duration_s = 1.0
-"""
-    + NARROW_BOX
-    + """[tune]
-scenarios = 3
-multistart = 0
-holdout_samples = 8
-max_iter = 30
-jit = "off"
-"""
-)
+TINY = TINY_SAMPLED
 
 
 def _config(folder: Path, extra: str = "", replace: dict[str, str] | None = None) -> Path:

@@ -30,6 +30,7 @@ from scipy.stats import qmc
 from plant.errors import ConfigError, GainsError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario
+from tuner.baselines import lqr_law
 from tuner.cl_law import cl_gain_function
 from tuner.closed_loop import pole_extremes
 from tuner.gains import CLGains, positivity_violations
@@ -570,11 +571,11 @@ class TuneProblem:
             "peak_p": cfg.weights.peak_p,
         }
         try:
-            fn, _ = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=self.use_jit)
+            fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=self.use_jit)
         except RuntimeError:
             if cfg.jit == "on":
                 raise
-            fn, _ = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
+            fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
             self.use_jit = False
         N = obj_plants.size
         fn = BufferedFunction(fn, (N, n + 1, 15), 3)
@@ -731,8 +732,6 @@ def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[
     starts += [problem.map.from_gains(g) for g in warm]
     if problem.model == "sampled" and problem.mode == "all":
         # the CL gains that reproduce the LQR baseline (stable on the loop that runs)
-        from tuner.baselines import lqr_law
-
         z_lqr = problem.match_gains(lqr_law(cfg.nominal).K)
         if z_lqr is not None:
             starts.append(z_lqr)

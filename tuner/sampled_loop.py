@@ -589,12 +589,9 @@ def _nonzeros(a: np.ndarray, sp: ca.Sparsity) -> np.ndarray:
     return a[:, np.array(r, dtype=int), np.array(c, dtype=int)]
 
 
-_PARALLEL = "thread"
-
-
 def sensitivity_function(
     plants: SampledPlants, n_steps: int, smoothness: float, *, use_jit: bool = True
-) -> tuple[ca.Function, np.ndarray]:
+) -> ca.Function:
     """The loop and its forward sensitivities to K, as one CasADi function of K.
 
     ``f(K, theta_d, v_max) -> Y`` with Y of shape (15, S (n_steps + 1)): rows [tip,
@@ -602,7 +599,7 @@ def sensitivity_function(
     scenario. The state carries Z = [xi, d xi/dK] (m x 5), propagated with the sensitivity
     equation D_(k+1) = F D_k + G sat'(V_k) dV_k/dK, dV_k/dK = e_k + K^T Ce D_k, through
     the smooth clamp of :func:`tuner.closed_loop.saturate`. Only the structural nonzeros of
-    F, G, Ce enter (per-scenario columns, the second return value), the step is
+    F, G, Ce enter (as per-scenario constant columns), the step is
     ``mapaccum``-ed over time and ``map``-ped over scenarios on two threads, and the whole
     function is JIT-compiled when a C compiler works (else CasADi's virtual machine).
     """
@@ -659,11 +656,11 @@ def sensitivity_function(
     )
     S = plants.size
     Kx, thx, vmx = ca.MX.sym("K", 4), ca.MX.sym("theta_d"), ca.MX.sym("v_max")
-    allf = one.map(S, _PARALLEL, 2)(ca.DM(cols), Kx, thx, vmx)
+    allf = one.map(S, "thread", 2)(ca.DM(cols), Kx, thx, vmx)
     f = ca.Function(
         "sampled_sensitivities", [Kx, thx, vmx], [allf], ["K", "theta_d", "v_max"], ["Y"]
     )
-    return (jit_function(f, "sampled_sensitivities") if use_jit else f), cols
+    return jit_function(f, "sampled_sensitivities") if use_jit else f
 
 
 class BufferedFunction:
@@ -727,7 +724,7 @@ def smooth_terms(
     n = round(duration / dt)
     S = plants.size
     if function is None:
-        function = sensitivity_function(plants, n, smoothness)[0]
+        function = sensitivity_function(plants, n, smoothness)
     if isinstance(function, ca.Function):
         function = BufferedFunction(function, (S, n + 1, 15), 3)
     Y = function(K, theta_d, v_max)  # (S, n+1, 15): [tip, alpha, V] and d/dK of each

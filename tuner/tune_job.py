@@ -18,10 +18,7 @@ from typing import Any
 import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
-from plant.assumed_modes import AssumedModesParams, linearise_assumed_modes
 from plant.errors import GainsFileError
-from plant.hifi_sim import HifiSpec
-from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario
 from tuner.baselines import lqr_law, pfl_law
 from tuner.cl_law import cl_law
@@ -78,21 +75,6 @@ def rows_summary(rows: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def spillover_real_part(law: LinearLaw, params: FlexibleLinkParams) -> float:
-    """Largest real part of the law on the 3-mode assumed-modes plant (ideal sensors,
-    continuous time, the high-fidelity default of 1% modal damping) [1/s].
-
-    The design model has one flexible mode; a law that is fine there can destabilise the
-    second mode (spillover). > 0 means the gains will not survive the rig.
-    """
-    spec = HifiSpec()
-    am = AssumedModesParams.from_design(
-        params, n_modes=spec.n_modes, modal_damping=spec.modal_damping
-    )
-    A, B, Cy = linearise_assumed_modes(am)
-    return float(np.max(np.linalg.eigvals(A + B @ (law.K[None, :] @ Cy)).real))
-
-
 @dataclass
 class TuneOutcome:
     """What the job produced (also written to the output folder)."""
@@ -125,7 +107,6 @@ def _evaluate(
             )
         else:
             entry["nominal"] = simulate(law, cfg.nominal, cfg.spec).metrics().to_dict()
-        entry["spillover_max_real_part"] = spillover_real_part(law, cfg.nominal)
         check = stability_check(law.K, cfg.loop, gate_plants)
         entry["loop_check"] = check.record()
         for set_name, scen in sets.items():
@@ -136,7 +117,8 @@ def _evaluate(
             else:
                 res = simulate_batch(law, as_params(scen), cfg.spec, jit=cfg.jit != "off")
                 entry[set_name] = metric_summary(res)
-            entry[set_name]["max_real_part"] = max_real_part(law.K, as_params(scen))
+            if not sampled:  # the design model's poles; the sampled loop's are in loop_check
+                entry[set_name]["max_real_part"] = max_real_part(law.K, as_params(scen))
         table[name] = entry
         progress(
             f"  evaluated {name}: nominal settling "
@@ -237,10 +219,6 @@ def _tune_with_corner_exchange(
 
 def _fmt(v: float, digits: int = 3) -> str:
     return "inf" if v == math.inf else f"{v:.{digits}f}"
-
-
-def _unstable(re: float) -> str:
-    return " UNSTABLE" if re >= 0 else ""
 
 
 def _comparison_markdown(table: dict[str, dict[str, Any]], set_name: str) -> str:
