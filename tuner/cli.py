@@ -285,8 +285,10 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "tune",
         help="tune the CL gains robustly (the main job; no arguments = embedded default study)",
-        description="Tune the CL gains by IPOPT over sampled plant scenarios and write "
-        "gains.json, metrics.json, report.md and figures.",
+        description="Tune the CL gains over sampled plant scenarios on the loop that runs "
+        "and write gains.json, metrics.json, report.md and figures. Default objective: the "
+        "shortest worst-case settling time that meets the [spec] table (overshoot, peak "
+        "deflection, both step sizes, the 4.2 V clamp).",
     )
     p.add_argument(
         "--config",
@@ -310,6 +312,29 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
         help="output folder (default runs/tune-<time>)",
     )
     p.add_argument("--mode", choices=("epsilon,c0", "all"), default=None)
+    p.add_argument(
+        "--objective",
+        choices=("spec", "weighted"),
+        default=None,
+        help="spec (default: fastest settling meeting the specification) or weighted (the "
+        "[objective] surrogates; implied by --model design)",
+    )
+    p.add_argument(
+        "--overshoot-max", type=float, default=None, metavar="PCT",
+        help="spec: largest overshoot [%%] (default 5)",
+    )
+    p.add_argument(
+        "--peak-alpha-max", type=float, default=None, metavar="DEG",
+        help="spec: largest tip deflection, gauge and true [deg] (default 6)",
+    )
+    p.add_argument(
+        "--settling-max", type=float, default=None, metavar="S",
+        help="spec: upper limit on the settling time [s] (default none: only minimised)",
+    )
+    p.add_argument(
+        "--steps", type=str, default=None, metavar="DEG[,DEG...]",
+        help="spec: step sizes the gains must serve [deg] (default 50,30)",
+    )
     p.add_argument("--aggregate", choices=("mean", "worst", "cvar"), default=None)
     p.add_argument("--scenarios", type=int, default=None, metavar="N")
     p.add_argument("--seed", type=int, default=None, metavar="S")
@@ -341,6 +366,27 @@ def _run_tune(args: argparse.Namespace) -> int:
         },
         **({"loop": {"model": args.model}} if args.model else {}),
     }
+    objective = args.objective or ("weighted" if args.model == "design" else None)
+    if objective:
+        overrides["tune"]["objective"] = objective
+    spec = {
+        k: v
+        for k, v in (
+            ("overshoot_pct_max", args.overshoot_max),
+            ("peak_alpha_deg_max", args.peak_alpha_max),
+            ("settling_s_max", args.settling_max),
+        )
+        if v is not None
+    }
+    if args.steps is not None:
+        try:
+            spec["steps_deg"] = [float(v) for v in args.steps.split(",")]
+        except ValueError:
+            raise ConfigError(
+                f"--steps: expected step sizes in deg separated by commas, got {args.steps!r}"
+            ) from None
+    if spec:
+        overrides["spec"] = spec
     cfg = load_tune_config(args.config, overrides=overrides, params_file=args.params)
     out = _check_out_dir(args.out or default_out_dir("tune"))
     outcome = run_tune_job(cfg, out, progress=lambda msg: print(msg, file=sys.stderr, flush=True))

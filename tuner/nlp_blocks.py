@@ -28,11 +28,11 @@ BlockFun = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 class _Cache:
-    def __init__(self, fun: BlockFun) -> None:
+    def __init__(self, fun: BlockFun, n_in: int) -> None:
         self.fun = fun
         self.key: bytes | None = None
         self.value = np.zeros(0)
-        self.jac = np.zeros((0, 4))
+        self.jac = np.zeros((0, n_in))
         self.calls = 0
 
     def __call__(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -48,9 +48,9 @@ class _Cache:
 
 
 class _Jacobian(ca.Callback):
-    def __init__(self, name: str, cache: _Cache, n_out: int, opts: dict) -> None:
+    def __init__(self, name: str, cache: _Cache, n_in: int, n_out: int, opts: dict) -> None:
         ca.Callback.__init__(self)
-        self._cache, self._n_out = cache, n_out
+        self._cache, self._n_in, self._n_out = cache, n_in, n_out
         self.construct(name, opts)
 
     def get_n_in(self) -> int:
@@ -60,29 +60,33 @@ class _Jacobian(ca.Callback):
         return 1
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(4, 1) if i == 0 else ca.Sparsity.dense(self._n_out, 1)
+        return ca.Sparsity.dense(self._n_in, 1) if i == 0 else ca.Sparsity.dense(self._n_out, 1)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(self._n_out, 4)
+        return ca.Sparsity.dense(self._n_out, self._n_in)
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
         return [ca.DM(self._cache(np.array(arg[0]))[1])]
 
 
 class KBlock(ca.Callback):
-    """``y[n_out] = fun(K[4])`` as a CasADi function with the Jacobian ``fun`` returns.
+    """``y[n_out] = fun(x[n_in])`` as a CasADi function with the Jacobian ``fun`` returns.
 
     Parameters
     ----------
     name : str
     fun : callable
-        ``fun(K) -> (y (n_out,), dy/dK (n_out, 4))``.
+        ``fun(x) -> (y (n_out,), dy/dx (n_out, n_in))``.
     n_out : int
+    n_in : int
+        Size of the input (default 4: the gain row K; the specification block takes K and
+        the target settling times).
     """
 
-    def __init__(self, name: str, fun: BlockFun, n_out: int) -> None:
+    def __init__(self, name: str, fun: BlockFun, n_out: int, n_in: int = 4) -> None:
         ca.Callback.__init__(self)
-        self._cache = _Cache(fun)
+        self._n_in = int(n_in)
+        self._cache = _Cache(fun, self._n_in)
         self._n_out = int(n_out)
         self._jac: _Jacobian | None = None  # kept alive while CasADi holds it
         self.construct(name, {})
@@ -99,7 +103,7 @@ class KBlock(ca.Callback):
         return 1
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(4, 1)
+        return ca.Sparsity.dense(self._n_in, 1)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
         return ca.Sparsity.dense(self._n_out, 1)
@@ -111,5 +115,5 @@ class KBlock(ca.Callback):
         return True
 
     def get_jacobian(self, name: str, inames: list, onames: list, opts: dict) -> ca.Function:
-        self._jac = _Jacobian(name, self._cache, self._n_out, opts)
+        self._jac = _Jacobian(name, self._cache, self._n_in, self._n_out, opts)
         return self._jac

@@ -46,6 +46,7 @@ from tuner.sampled_loop import (
     ALPHA_SOURCES,
     BufferedFunction,
     discretise,
+    SENSITIVITY_ROWS,
     nominal_scenario,
     sensitivity_function,
     smooth_decay_rate,
@@ -578,7 +579,7 @@ class TuneProblem:
             fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
             self.use_jit = False
         N = obj_plants.size
-        fn = BufferedFunction(fn, (N, n + 1, 15), 3)
+        fn = BufferedFunction(fn, (N, n + 1, SENSITIVITY_ROWS), 3)
 
         def terms(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             t, dt = smooth_terms(K, obj_plants, function=fn, **kw)

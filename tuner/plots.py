@@ -16,7 +16,13 @@ import matplotlib.pyplot as plt
 from plant._io import atomic_write_bytes
 from tuner.closed_loop import SimulationResult
 
-__all__ = ["plot_envelope", "plot_paper_layout", "plot_response", "save_figure"]
+__all__ = [
+    "plot_envelope",
+    "plot_paper_layout",
+    "plot_response",
+    "plot_spec_envelope",
+    "save_figure",
+]
 
 BAND = 0.02
 
@@ -144,6 +150,74 @@ def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = ""
         ax.grid(alpha=0.3)
     ax1.legend(fontsize=7, loc="lower right")
     ax3.legend(fontsize=7, loc="upper right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_spec_envelope(
+    groups: dict[str, object],
+    *,
+    peak_alpha_deg_max: float,
+    overshoot_pct_max: float,
+    band: float,
+    title: str = "",
+) -> plt.Figure:
+    """Envelopes (min-max over scenarios, and the median) of one step on the sampled loop,
+    against the specification: tip angle with the settling band and the overshoot limit,
+    alpha as the gauge reads it and true with the deflection limit, the applied voltage
+    with the clamp. ``groups``: label -> :class:`tuner.sampled_loop.LoopRecords` (same step).
+    """
+    import numpy as np
+
+    fig, axes = plt.subplots(4, 1, figsize=(8, 10.5), sharex=True)
+    first = next(iter(groups.values()))
+    every = max(1, first.t.size // 1000)  # ~1000 points per curve are plenty on screen
+    t, ref = first.t[::every], math.degrees(first.theta_d)
+    half = band * abs(ref)
+    ax = axes[0]
+    ax.axhline(ref, color="k", lw=0.8, ls="--", label="set-point")
+    ax.axhspan(ref - half, ref + half, color="tab:green", alpha=0.15, label=f"{band:.0%} band")
+    ax.axhline(
+        ref * (1 + overshoot_pct_max / 100), color="tab:red", lw=1.0, ls=":",
+        label=f"{overshoot_pct_max:g} % overshoot limit",
+    )
+    for k, s in enumerate((1, -1)):
+        for a in axes[1:3]:
+            a.axhline(
+                s * peak_alpha_deg_max, color="tab:red", lw=1.0, ls=":",
+                label=f"±{peak_alpha_deg_max:g} deg limit" if k == 0 else None,
+            )
+        axes[3].axhline(
+            s * first.v_max, color="tab:red", lw=1.0, ls=":",
+            label=f"±{first.v_max:g} V clamp" if k == 0 else None,
+        )
+    for label, rec in groups.items():
+        applied = np.clip(rec.v_cmd, -rec.v_max, rec.v_max)
+        data = tuple(
+            d[:, ::every]
+            for d in (
+                np.degrees(rec.tip), np.degrees(rec.alpha_meas), np.degrees(rec.alpha), applied
+            )
+        )
+        for a, d in zip(axes, data, strict=True):
+            (line,) = a.plot(t, np.median(d, axis=0), lw=1.1, label=f"{label} (median)")
+            a.fill_between(
+                t, d.min(axis=0), d.max(axis=0), color=line.get_color(), alpha=0.25,
+                label=f"{label} (min-max, {d.shape[0]} scenarios)",
+            )
+    axes[0].set_ylabel("tip angle θ+α [deg]")
+    axes[1].set_ylabel("α as the gauge reads it [deg]")
+    axes[2].set_ylabel("true tip deflection α [deg]")
+    axes[3].set_ylabel("applied voltage [V]")
+    axes[3].set_xlabel("time [s]")
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.set_xlim(0, float(t[-1]))
+    axes[0].legend(fontsize=7, loc="lower right")
+    for a in axes[1:]:
+        a.legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -59,6 +59,11 @@ from plant.uncertainty import LOOP_NOMINAL, Scenario
 __all__ = [
     "ALPHA_SOURCES",
     "MAX_LOOP_MODES",
+    "ROW_ALPHA",
+    "ROW_READ",
+    "ROW_TIP",
+    "ROW_VOLTS",
+    "SENSITIVITY_ROWS",
     "LoopModel",
     "LoopRecords",
     "SampledPlants",
@@ -80,6 +85,11 @@ ALPHA_SOURCES: tuple[str, ...] = ("gauge", "tip")
 
 MAX_LOOP_MODES = 10
 """Most link modes a loop model takes (mode 10 is ~2 kHz: far above any loop rate)."""
+
+ROW_TIP, ROW_ALPHA, ROW_READ, ROW_VOLTS = 0, 5, 10, 15
+"""Row offsets in the output of :func:`sensitivity_function`: each quantity (tip angle, true
+alpha, alpha as the law reads it, commanded voltage) is followed by its 4 derivatives in K."""
+SENSITIVITY_ROWS = 20
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -530,7 +540,8 @@ def simulate_sampled(
     """Step responses from rest with the exact clamp, all scenarios at once (numpy).
 
     The record has round(duration / T) + 1 samples; at t_k the outputs are those of xi_k and
-    the voltage commanded from them.
+    the voltage commanded from them. (A JIT-compiled CasADi version of this loop was
+    measured no faster: ~0.6 us per scenario-step either way.)
     """
     K = np.asarray(K, dtype=float).reshape(4)
     if not np.all(np.isfinite(K)):
@@ -594,25 +605,36 @@ def sensitivity_function(
 ) -> ca.Function:
     """The loop and its forward sensitivities to K, as one CasADi function of K.
 
-    ``f(K, theta_d, v_max) -> Y`` with Y of shape (15, S (n_steps + 1)): rows [tip,
-    d tip/dK (4), alpha, d alpha/dK (4), V_cmd, d V_cmd/dK (4)] at t_k = k T, scenario after
-    scenario. The state carries Z = [xi, d xi/dK] (m x 5), propagated with the sensitivity
-    equation D_(k+1) = F D_k + G sat'(V_k) dV_k/dK, dV_k/dK = e_k + K^T Ce D_k, through
-    the smooth clamp of :func:`tuner.closed_loop.saturate`. Only the structural nonzeros of
-    F, G, Ce enter (as per-scenario constant columns), the step is
-    ``mapaccum``-ed over time and ``map``-ped over scenarios on two threads, and the whole
-    function is JIT-compiled when a C compiler works (else CasADi's virtual machine).
+    ``f(K, theta_d, v_max) -> Y`` with Y of shape (20, S (n_steps + 1)): rows [tip,
+    d tip/dK (4), alpha, d alpha/dK (4), alpha as the law reads it, its d/dK (4), V_cmd,
+    d V_cmd/dK (4)] at t_k = k T, scenario after scenario (offsets :data:`ROW_TIP`,
+    :data:`ROW_ALPHA`, :data:`ROW_READ`, :data:`ROW_VOLTS`). The state carries
+    Z = [xi, d xi/dK] (m x 5), propagated with the sensitivity equation
+    D_(k+1) = F D_k + G sat'(V_k) dV_k/dK, dV_k/dK = e_k + K^T Ce D_k, through the smooth
+    clamp of :func:`tuner.closed_loop.saturate`. Only the structural nonzeros of F, G, Ce
+    enter (as per-scenario columns of numbers); the one-scenario trajectory is
+    ``mapaccum``-ed over time, JIT-compiled when a C compiler works (else CasADi's virtual
+    machine) and cached per structure, so a new scenario set costs no new compilation; it
+    is ``map``-ped over the scenarios on two threads.
     """
-    from tuner.closed_loop import saturate
-    from tuner.jit import jit_function
+    one, cols = _compiled_loop(plants, n_steps, smoothness, use_jit)
+    Kx, thx, vmx = ca.MX.sym("K", 4), ca.MX.sym("theta_d"), ca.MX.sym("v_max")
+    allf = one.map(plants.size, "thread", 2)(ca.DM(cols), Kx, thx, vmx)
+    return ca.Function(
+        "sampled_sensitivities", [Kx, thx, vmx], [allf], ["K", "theta_d", "v_max"], ["Y"]
+    )
 
-    m = plants.n_states
+
+def _compiled_loop(
+    plants: SampledPlants, n_steps: int, smoothness: float, use_jit: bool
+) -> tuple[ca.Function, np.ndarray]:
+    """The cached one-scenario loop function for the structure of ``plants`` and the
+    per-scenario columns of numbers it takes, (nnz, S)."""
     spF = _pattern(plants.F)
     spG = _pattern(plants.G[:, :, None])
     spC = _pattern(plants.Ce)
-    rows = np.stack([plants.c_alpha, plants.c_theta], axis=1)  # (S, 2, m)
+    rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=1)  # (S, 3, m)
     spR = _pattern(rows)
-    sizes = [spF.nnz(), spG.nnz(), spC.nnz(), spR.nnz()]
     cols = np.concatenate(
         [
             _nonzeros(plants.F, spF),
@@ -622,6 +644,32 @@ def sensitivity_function(
         ],
         axis=1,
     ).T
+    one = _sensitivity_trajectory(
+        plants.n_states,
+        tuple(sp.serialize() for sp in (spF, spG, spC, spR)),
+        int(n_steps),
+        float(smoothness),
+        bool(use_jit),
+    )
+    return one, cols
+
+
+@lru_cache(maxsize=8)
+def _sensitivity_trajectory(
+    m: int,
+    patterns: tuple[str, ...],
+    n_steps: int,
+    smoothness: float,
+    use_jit: bool,
+) -> ca.Function:
+    """``one(c, K, theta_d, v_max) -> Y (20 x n_steps+1)`` for one scenario whose F, G, Ce
+    and output rows have the nonzeros ``c`` in the serialised sparsity ``patterns``: the
+    smooth-clamp loop and its K-derivatives (rows as :func:`sensitivity_function`)."""
+    from tuner.closed_loop import saturate
+    from tuner.jit import jit_function
+
+    spF, spG, spC, spR = (ca.Sparsity.deserialize(p) for p in patterns)
+    sizes = [spF.nnz(), spG.nnz(), spC.nnz(), spR.nnz()]
     Z = ca.SX.sym("Z", m, 5)
     c = ca.SX.sym("c", sum(sizes))
     K = ca.SX.sym("K", 4)
@@ -634,15 +682,14 @@ def sensitivity_function(
     CZ = Ce @ Z
     e = CZ[:, 0] - ca.vertcat(0, th, 0, 0)
     v = ca.dot(K, e)
+    RZ = R @ Z  # [alpha; theta; alpha read] and their sensitivities
     dv = e.T + K.T @ CZ[:, 1:]  # 1 x 4
     vs = ca.SX.sym("v")
     sat = saturate(vs, vm, "smooth", smoothness)
     sat_fn = ca.Function("smooth_clamp", [vs, vm], [sat, ca.gradient(sat, vs)])
     u, du_dv = sat_fn(v, vm)
-    du = du_dv * dv
-    Z_next = F @ Z + G @ ca.horzcat(u, du)
-    RZ = R @ Z  # [alpha; theta] and their sensitivities
-    y = ca.vertcat((RZ[0, :] + RZ[1, :]).T, RZ[0, :].T, v, dv.T)
+    Z_next = F @ Z + G @ ca.horzcat(u, du_dv * dv)
+    y = ca.vertcat((RZ[0, :] + RZ[1, :]).T, RZ[0, :].T, RZ[2, :].T, v, dv.T)
     step = ca.Function(
         "sampled_sensitivity_step", [ca.vec(Z), ca.vertcat(c, K, th, vm)], [ca.vec(Z_next), y]
     )
@@ -652,15 +699,9 @@ def sensitivity_function(
     one = ca.Function(
         "sampled_sensitivity_one",
         [cs, Ks, ths, vms],
-        [acc(ca.DM.zeros(5 * m), ca.vertcat(cs, Ks, ths, vms))[1]],
+        [acc(ca.DM.zeros(Z.numel()), ca.vertcat(cs, Ks, ths, vms))[1]],
     )
-    S = plants.size
-    Kx, thx, vmx = ca.MX.sym("K", 4), ca.MX.sym("theta_d"), ca.MX.sym("v_max")
-    allf = one.map(S, "thread", 2)(ca.DM(cols), Kx, thx, vmx)
-    f = ca.Function(
-        "sampled_sensitivities", [Kx, thx, vmx], [allf], ["K", "theta_d", "v_max"], ["Y"]
-    )
-    return jit_function(f, "sampled_sensitivities") if use_jit else f
+    return jit_function(one, "sampled_sensitivity_one") if use_jit else one
 
 
 class BufferedFunction:
@@ -726,8 +767,8 @@ def smooth_terms(
     if function is None:
         function = sensitivity_function(plants, n, smoothness)
     if isinstance(function, ca.Function):
-        function = BufferedFunction(function, (S, n + 1, 15), 3)
-    Y = function(K, theta_d, v_max)  # (S, n+1, 15): [tip, alpha, V] and d/dK of each
+        function = BufferedFunction(function, (S, n + 1, SENSITIVITY_ROWS), 3)
+    Y = function(K, theta_d, v_max)  # (S, n+1, 20): [tip, alpha, alpha read, V] and d/dK
     t = np.arange(n + 1) * dt
     T = (n + 1) * dt
 
@@ -735,20 +776,20 @@ def smooth_terms(
         """sum_k w[s, k] * Y[s, k, first + 1 : first + 5]: (S, 4), one batched product."""
         return np.matmul(w[:, None, :], Y[:, :, first + 1 : first + 5])[:, 0, :]
 
-    err = Y[:, :, 0] - theta_d
+    err = Y[:, :, ROW_TIP] - theta_d
     a = np.sqrt(err**2 + ABS_SMOOTHING**2)
     itae = (a @ t) * dt
-    d_itae = weighted(t * err / a, 0) * dt
-    al = Y[:, :, 5]
+    d_itae = weighted(t * err / a, ROW_TIP) * dt
+    al = Y[:, :, ROW_ALPHA]
     mean_p = np.sum(al**peak_p, axis=1) * dt / T
     peak = mean_p ** (1.0 / peak_p)
-    d_mean = weighted(peak_p * al ** (peak_p - 1), 5) * dt / T
+    d_mean = weighted(peak_p * al ** (peak_p - 1), ROW_ALPHA) * dt / T
     d_peak = (peak / (peak_p * np.where(mean_p > 0, mean_p, 1.0)))[:, None] * d_mean
     ise = np.sum(al**2, axis=1) * dt
-    d_ise = weighted(2 * al, 5) * dt
-    vv = Y[:, :, 10]
+    d_ise = weighted(2 * al, ROW_ALPHA) * dt
+    vv = Y[:, :, ROW_VOLTS]
     effort = np.sum(vv**2, axis=1) * dt / T
-    d_effort = weighted(2 * vv, 10) * dt / T
+    d_effort = weighted(2 * vv, ROW_VOLTS) * dt / T
     terms = np.column_stack([itae, peak, ise, effort])
     return terms, np.stack([d_itae, d_peak, d_ise, d_effort], axis=1)
 

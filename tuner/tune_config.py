@@ -18,6 +18,7 @@ from tuner.gains import CLGains
 from tuner.law import FRICTION_MODES
 from tuner.objective import ObjectiveWeights
 from tuner.sampled_loop import LoopModel
+from tuner.specification import Specification
 
 __all__ = ["AGGREGATES", "MODES", "TuneConfig", "default_config_document", "load_tune_config"]
 
@@ -25,8 +26,10 @@ MODES: tuple[str, ...] = ("all", "epsilon,c0")
 AGGREGATES: tuple[str, ...] = ("mean", "worst", "cvar")
 VOLTAGE_MODES: tuple[str, ...] = ("clamp", "no_saturation")
 LOOP_MODELS: tuple[str, ...] = ("sampled", "design")
+OBJECTIVES: tuple[str, ...] = ("spec", "weighted")
 TABLES: tuple[str, ...] = (
     "tune",
+    "spec",
     "loop",
     "experiment",
     "objective",
@@ -54,7 +57,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, 
             out[table] = copy.deepcopy(values)  # a box given replaces the default box
             continue
         known = set(base.get(table, {}))
-        if table in ("tune", "loop", "experiment", "objective", "start", "bounds"):
+        if table in ("tune", "spec", "loop", "experiment", "objective", "start", "bounds"):
             unknown = sorted(set(values) - known)
             if unknown:
                 raise ConfigError(
@@ -124,6 +127,7 @@ class TuneConfig:
     Build with :func:`load_tune_config`; ``document`` is the merged TOML for provenance.
     """
 
+    objective: str
     mode: str
     aggregate: str
     cvar_beta: float
@@ -144,6 +148,11 @@ class TuneConfig:
     hessian: str
     jit: str
     spec: SimulationSpec
+    specification: Specification
+    families: tuple[str, ...]
+    exchange_samples: int
+    exchange_seed: int
+    hifi_samples: int
     loop_model: str
     loop: LoopModel
     weights: ObjectiveWeights
@@ -230,6 +239,23 @@ def load_tune_config(
             field, _, rule = msg.partition(": ")
             msg = f"experiment.{spec_keys.get(field, field)}: {rule}"
         raise ConfigError(msg) from None
+    sp = dict(doc["spec"])
+    families_raw = sp.pop("families")
+    if isinstance(families_raw, str) or not isinstance(families_raw, list) or not families_raw:
+        raise ConfigError(
+            f"spec.families: expected a list of friction modes ({', '.join(FRICTION_MODES)}), "
+            f"got {families_raw!r}"
+        )
+    families = tuple(_choice(f, FRICTION_MODES, "spec.families") for f in families_raw)
+    if len(set(families)) != len(families):
+        raise ConfigError(f"spec.families: each friction mode at most once, got {families_raw!r}")
+    exchange_samples = _whole(sp.pop("exchange_samples"), "spec.exchange_samples", 0)
+    exchange_seed = _whole(sp.pop("exchange_seed"), "spec.exchange_seed", 0)
+    hifi_samples = _whole(sp.pop("hifi_samples"), "spec.hifi_samples", 0)
+    try:
+        specification = Specification(**sp)
+    except ConfigError as exc:
+        raise ConfigError(f"spec.{exc}") from None
     lp = dict(doc["loop"])
     loop_model = _choice(lp.pop("model"), LOOP_MODELS, "loop.model")
     try:
@@ -271,6 +297,7 @@ def load_tune_config(
     if not isinstance(corners, bool):
         raise ConfigError(f"tune.corners: expected true or false, got {corners!r}")
     cfg = TuneConfig(
+        objective=_choice(t["objective"], OBJECTIVES, "tune.objective"),
         mode=_choice(t["mode"], MODES, "tune.mode"),
         aggregate=_choice(t["aggregate"], AGGREGATES, "tune.aggregate"),
         cvar_beta=_number(t["cvar_beta"], "tune.cvar_beta", lo=0.0, hi=1.0, hi_open=True),
@@ -291,6 +318,11 @@ def load_tune_config(
         hessian=_choice(t["hessian"], ("limited-memory", "exact"), "tune.hessian"),
         jit=_choice(t["jit"], ("auto", "on", "off"), "tune.jit"),
         spec=spec,
+        specification=specification,
+        families=families,
+        exchange_samples=exchange_samples,
+        exchange_seed=exchange_seed,
+        hifi_samples=hifi_samples,
         loop_model=loop_model,
         loop=loop,
         weights=weights,
@@ -305,6 +337,22 @@ def load_tune_config(
             f"tune.pole_speed_max: must exceed tune.sigma_min ({cfg.sigma_min:g}), "
             f"got {cfg.pole_speed_max:g}"
         )
+    if cfg.objective == "spec":
+        if cfg.aggregate == "mean":
+            raise ConfigError(
+                "tune.aggregate: the spec objective minimises the worst or the CVaR settling "
+                "time ('worst' or 'cvar'), got 'mean'"
+            )
+        if cfg.loop_model != "sampled":
+            raise ConfigError(
+                "tune.objective: 'spec' tunes on the sampled loop (loop.model = 'sampled'); "
+                "the design model takes objective = 'weighted'"
+            )
+        if cfg.exchange_samples and cfg.exchange_seed in (cfg.seed, cfg.holdout_seed):
+            raise ConfigError(
+                "spec.exchange_seed: must differ from tune.seed and tune.holdout_seed (the "
+                "exchange pool must be fresh samples)"
+            )
     if cfg.holdout_samples and cfg.holdout_seed == cfg.seed:
         raise ConfigError(
             "tune.holdout_seed: must differ from tune.seed (a hold-out set must be fresh samples)"

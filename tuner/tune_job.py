@@ -81,7 +81,7 @@ class TuneOutcome:
 
     out: Path
     exit_code: int
-    result: TuneResult
+    result: TuneResult | None  # None for the spec objective (see metrics.json)
     gains_written: bool
     summary: str
 
@@ -274,7 +274,12 @@ def _existing_is_better(
 
 
 def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None) -> TuneOutcome:
-    """Run the whole default job into ``out`` (see the module docstring)."""
+    """Run the whole default job into ``out`` (see the module docstring); with
+    ``tune.objective = "spec"`` (the default) the spec-driven job of :mod:`tuner.spec_job`."""
+    if cfg.objective == "spec":
+        from tuner.spec_job import run_spec_job
+
+        return run_spec_job(cfg, out, progress)
     t_start = time.perf_counter()
     scenarios = cfg.box.sample_scenarios(
         cfg.scenarios, seed=cfg.seed, method=cfg.sampler, corners=cfg.corners
