@@ -28,6 +28,7 @@ duration_s = 1.0
 """
     + NARROW_BOX
     + """[tune]
+objective = "weighted"
 scenarios = 3
 multistart = 0
 holdout_samples = 8
@@ -36,3 +37,20 @@ jit = "off"
 """
 )
 """A 3-scenario, 1 s study on the sampled loop in the narrow box (VM, no multistart)."""
+
+TINY_SPEC = (
+    """
+[experiment]
+duration_s = 2.5
+"""
+    + NARROW_BOX
+    + """[tune]
+scenarios = 3
+holdout_samples = 8
+[spec]
+horizon_s = 2.0
+exchange_samples = 8
+hifi_samples = 0
+"""
+)
+"""A 3-scenario spec study on the sampled loop in the narrow box (8 pool, 8 hold-out)."""

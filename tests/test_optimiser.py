@@ -49,6 +49,7 @@ model = "design"
     + """[experiment]
 duration_s = 1.0
 [tune]
+objective = "weighted"
 scenarios = 3
 multistart = 0
 holdout_samples = 8

@@ -43,6 +43,7 @@ model = "design"
     + """[experiment]
 duration_s = 1.0
 [tune]
+objective = "weighted"
 scenarios = 2
 multistart = 0
 max_iter = 60

@@ -459,7 +459,8 @@ def test_default_box_refuses_spillover_unstable_gains(tmp_path, capsys) -> None:
     cfg = tmp_path / "design.toml"
     cfg.write_text(
         '[loop]\nmodel = "design"\n[experiment]\nduration_s = 2.0\n'
-        "[tune]\nscenarios = 4\nmultistart = 0\nholdout_samples = 8\nmax_iter = 40\n",
+        '[tune]\nobjective = "weighted"\nscenarios = 4\nmultistart = 0\n'
+        "holdout_samples = 8\nmax_iter = 40\n",
         encoding="utf-8",
     )
     out = tmp_path / "out"

@@ -149,7 +149,9 @@ def test_params_file_sets_the_nominal(tmp_path) -> None:
 
 def test_overrides_win_over_the_file(tmp_path) -> None:
     path = _write(tmp_path, "[tune]\nscenarios = 5\nseed = 4\nmode = 'epsilon,c0'\n")
-    cfg = load_tune_config(path, overrides={"tune": {"scenarios": 7, "aggregate": "mean"}})
+    cfg = load_tune_config(
+        path, overrides={"tune": {"scenarios": 7, "aggregate": "mean", "objective": "weighted"}}
+    )
     assert cfg.scenarios == 7  # override beats the file
     assert cfg.seed == 4  # the file beats the default
     assert cfg.mode == "epsilon,c0"

@@ -320,19 +320,31 @@ def _add_tune(sub: argparse._SubParsersAction) -> None:
         "[objective] surrogates; implied by --model design)",
     )
     p.add_argument(
-        "--overshoot-max", type=float, default=None, metavar="PCT",
+        "--overshoot-max",
+        type=float,
+        default=None,
+        metavar="PCT",
         help="spec: largest overshoot [%%] (default 5)",
     )
     p.add_argument(
-        "--peak-alpha-max", type=float, default=None, metavar="DEG",
+        "--peak-alpha-max",
+        type=float,
+        default=None,
+        metavar="DEG",
         help="spec: largest tip deflection, gauge and true [deg] (default 6)",
     )
     p.add_argument(
-        "--settling-max", type=float, default=None, metavar="S",
+        "--settling-max",
+        type=float,
+        default=None,
+        metavar="S",
         help="spec: upper limit on the settling time [s] (default none: only minimised)",
     )
     p.add_argument(
-        "--steps", type=str, default=None, metavar="DEG[,DEG...]",
+        "--steps",
+        type=str,
+        default=None,
+        metavar="DEG[,DEG...]",
         help="spec: step sizes the gains must serve [deg] (default 50,30)",
     )
     p.add_argument("--aggregate", choices=("mean", "worst", "cvar"), default=None)

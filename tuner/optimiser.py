@@ -44,9 +44,9 @@ from tuner.objective import (
 )
 from tuner.sampled_loop import (
     ALPHA_SOURCES,
+    SENSITIVITY_ROWS,
     BufferedFunction,
     discretise,
-    SENSITIVITY_ROWS,
     nominal_scenario,
     sensitivity_function,
     smooth_decay_rate,

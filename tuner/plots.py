@@ -21,6 +21,7 @@ __all__ = [
     "plot_paper_layout",
     "plot_response",
     "plot_spec_envelope",
+    "plot_spec_pareto",
     "save_figure",
 ]
 
@@ -180,17 +181,26 @@ def plot_spec_envelope(
     ax.axhline(ref, color="k", lw=0.8, ls="--", label="set-point")
     ax.axhspan(ref - half, ref + half, color="tab:green", alpha=0.15, label=f"{band:.0%} band")
     ax.axhline(
-        ref * (1 + overshoot_pct_max / 100), color="tab:red", lw=1.0, ls=":",
+        ref * (1 + overshoot_pct_max / 100),
+        color="tab:red",
+        lw=1.0,
+        ls=":",
         label=f"{overshoot_pct_max:g} % overshoot limit",
     )
     for k, s in enumerate((1, -1)):
         for a in axes[1:3]:
             a.axhline(
-                s * peak_alpha_deg_max, color="tab:red", lw=1.0, ls=":",
+                s * peak_alpha_deg_max,
+                color="tab:red",
+                lw=1.0,
+                ls=":",
                 label=f"±{peak_alpha_deg_max:g} deg limit" if k == 0 else None,
             )
         axes[3].axhline(
-            s * first.v_max, color="tab:red", lw=1.0, ls=":",
+            s * first.v_max,
+            color="tab:red",
+            lw=1.0,
+            ls=":",
             label=f"±{first.v_max:g} V clamp" if k == 0 else None,
         )
     for label, rec in groups.items():
@@ -198,13 +208,20 @@ def plot_spec_envelope(
         data = tuple(
             d[:, ::every]
             for d in (
-                np.degrees(rec.tip), np.degrees(rec.alpha_meas), np.degrees(rec.alpha), applied
+                np.degrees(rec.tip),
+                np.degrees(rec.alpha_meas),
+                np.degrees(rec.alpha),
+                applied,
             )
         )
         for a, d in zip(axes, data, strict=True):
             (line,) = a.plot(t, np.median(d, axis=0), lw=1.1, label=f"{label} (median)")
             a.fill_between(
-                t, d.min(axis=0), d.max(axis=0), color=line.get_color(), alpha=0.25,
+                t,
+                d.min(axis=0),
+                d.max(axis=0),
+                color=line.get_color(),
+                alpha=0.25,
                 label=f"{label} (min-max, {d.shape[0]} scenarios)",
             )
     axes[0].set_ylabel("tip angle θ+α [deg]")
@@ -220,5 +237,68 @@ def plot_spec_envelope(
         a.legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_spec_pareto(doc: dict) -> plt.Figure:
+    """Minimum worst-case settling time against the deflection limit (the spec sweep of
+    :mod:`tuner.spec_pareto`), each point marked by its high-fidelity verdict, with the
+    paper, PFL and LQR as reference points."""
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    pts = [p for p in doc["points"] if p["met"]]
+    if pts:
+        x = [p["peak_alpha_deg_max"] for p in pts]
+        y = [p["worst_settling_s"] for p in pts]
+        ax.plot(x, y, color="tab:blue", lw=1.2, label="minimum worst-case settling (tuning + pool)")
+        for verdict, marker, color in (("pass", "o", "tab:green"), ("fail", "X", "tab:red")):
+            sel = [p for p in pts if p["verdict"] == verdict]
+            if sel:
+                ax.scatter(
+                    [p["peak_alpha_deg_max"] for p in sel],
+                    [p["worst_settling_s"] for p in sel],
+                    marker=marker,
+                    s=60,
+                    color=color,
+                    zorder=3,
+                    label=f"high fidelity: {verdict}",
+                )
+        hy = [p["holdout"]["worst"]["settling_time_s"] for p in pts]
+        ax.plot(x, hy, ls="--", color="tab:gray", marker=".", label="same gains, hold-out worst")
+    bad = [p["peak_alpha_deg_max"] for p in doc["points"] if not p["met"]]
+    top = max([p["worst_settling_s"] for p in pts] + [1.0]) * 1.5
+    for r_name, marker in (("paper eps=30", "s"), ("PFL", "^"), ("LQR", "D")):
+        r = doc["references"].get(r_name)
+        if r is None:
+            continue
+        yv = r["worst_settling_s"] if math.isfinite(r["worst_settling_s"]) else top
+        label = r_name + ("" if r["stable"] else " (unstable on the loop that runs)")
+        if not math.isfinite(r["worst_settling_s"]):
+            label += ", never settles: drawn at the top"
+        ax.scatter(
+            [r["peak_alpha_deg"]],
+            [yv],
+            marker=marker,
+            s=70,
+            edgecolor="k",
+            facecolor="none" if not r["stable"] else "tab:orange",
+            zorder=4,
+            label=label,
+        )
+    for b in bad:
+        ax.axvline(b, color="tab:red", alpha=0.15, lw=6)
+    if bad:
+        ax.plot([], [], color="tab:red", alpha=0.3, lw=6, label="no gains meet the spec")
+    ax.set_xlabel("peak tip deflection: limit (sweep) or reached (references) [deg]")
+    ax.set_ylabel("worst-case settling time, 2% band [s]")
+    ax.set_ylim(0, top * 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    spec = doc["spec"]
+    ax.set_title(
+        f"Spec sweep on the {doc['model']}\novershoot <= {spec['overshoot_pct_max']:g} %, "
+        f"steps {', '.join(f'{s:g}' for s in spec['steps_deg'])} deg, clamp in the loop",
+        fontsize=9,
+    )
     fig.tight_layout()
     return fig

@@ -63,7 +63,13 @@ def _hifi_case(args: tuple) -> list[float]:
         K, hs.plant_params(params), theta_d=step, duration=duration, v_max=v_max, spec=hs
     )
     m = step_metrics(
-        r.t, r.tip, r.theta_d, alpha=r.alpha, v_cmd=r.v_cmd, v_max=r.v_max, band=band,
+        r.t,
+        r.tip,
+        r.theta_d,
+        alpha=r.alpha,
+        v_cmd=r.v_cmd,
+        v_max=r.v_max,
+        band=band,
         settle_hold_s=hold,
     )
     with np.errstate(invalid="ignore"):
@@ -120,8 +126,16 @@ def hifi_spec_rows(
         for step in spec.steps_rad:
             for params, hs in cases:
                 jobs.append(
-                    (np.asarray(K), params, hs, float(step), cfg.spec.duration, cfg.spec.v_max,
-                     spec.band, spec.settle_hold_s)
+                    (
+                        np.asarray(K),
+                        params,
+                        hs,
+                        float(step),
+                        cfg.spec.duration,
+                        cfg.spec.v_max,
+                        spec.band,
+                        spec.settle_hold_s,
+                    )
                 )
                 keys.append(name)
     if workers > 1 and len(jobs) > 4:
@@ -160,8 +174,9 @@ def _existing_is_better(path: Path, cfg: TuneConfig, plants: Any, new_t: float) 
     except GainsFileError:
         return False, ""
     s = spec_summary(
-        spec_rows(old.K, plants, cfg.specification, duration=cfg.spec.duration,
-                  v_max=cfg.spec.v_max),
+        spec_rows(
+            old.K, plants, cfg.specification, duration=cfg.spec.duration, v_max=cfg.spec.v_max
+        ),
         cfg.specification,
     )
     t = s["worst"]["settling_time_s"]
@@ -216,8 +231,15 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         base = done[0].problem.scenarios if done else scenarios
         extra = done[0].problem.stability_extra if done else []
         results[fam] = tune_to_spec(
-            cfg, base, pool, friction=fam, start_K=start_K, corners=corners,
-            corner_plants=gate_plants.get("corners"), stability_extra=extra, progress=progress,
+            cfg,
+            base,
+            pool,
+            friction=fam,
+            start_K=start_K,
+            corners=corners,
+            corner_plants=gate_plants.get("corners"),
+            stability_extra=extra,
+            progress=progress,
         )
     chosen = _choose(results)
 
@@ -242,8 +264,9 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
     }
     # ------------------------------------------------------------------ the gate
     order = [chosen] if chosen else []
-    order += [f for f in results if f != chosen and results[f].best is not None
-              and results[f].best.met]
+    order += [
+        f for f in results if f != chosen and results[f].best is not None and results[f].best.met
+    ]
     shipped: str | None = None
     gate_notes: list[str] = []
     for fam in order:
@@ -290,8 +313,9 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
             "spec": spec.to_dict(),
             "model": cfg.loop.label,
             "nominal": {},
-            "robust": {k: table[key][k] for k in ("tuning", "holdout", "high_fidelity")
-                       if k in table[key]},
+            "robust": {
+                k: table[key][k] for k in ("tuning", "holdout", "high_fidelity") if k in table[key]
+            },
         }
         prov = provenance(
             config={"document": cfg.document, "box": cfg.box.to_spec()},
@@ -332,8 +356,19 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         "time_s": elapsed,
     }
     atomic_write_json(out / "metrics.json", metrics_doc)
-    report = _report(cfg, results, table, chosen, shipped, gains_written, note, gate_notes,
-                     len(holdout), len(pool), elapsed)
+    report = _report(
+        cfg,
+        results,
+        table,
+        chosen,
+        shipped,
+        gains_written,
+        note,
+        gate_notes,
+        len(holdout),
+        len(pool),
+        elapsed,
+    )
     atomic_write_text(out / "report.md", report)
     main = results[shipped or chosen or next(iter(results))]
     if shipped is None:
@@ -342,10 +377,16 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
             if chosen is None
             else "no result is stable on the loop that runs: " + "; ".join(gate_notes)
         )
-        return TuneOutcome(out=out, exit_code=EXIT_NOT_CONVERGED, result=None,
-                           gains_written=False, summary=reason)
-    return TuneOutcome(out=out, exit_code=0, result=None, gains_written=gains_written,
-                       summary=_lead_table(cfg, table, f"tuned ({shipped})"))
+        return TuneOutcome(
+            out=out, exit_code=EXIT_NOT_CONVERGED, result=None, gains_written=False, summary=reason
+        )
+    return TuneOutcome(
+        out=out,
+        exit_code=0,
+        result=None,
+        gains_written=gains_written,
+        summary=_lead_table(cfg, table, f"tuned ({shipped})"),
+    )
 
 
 def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
@@ -362,9 +403,16 @@ def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
         "diagnosis": r.diagnosis,
         "time_s": r.time_s,
         "solves": [
-            {"status": s.status, "success": s.success, "iterations": s.iterations,
-             "evaluations": s.evaluations, "time_s": s.time_s, "smooth_value": s.value,
-             "exact_worst_settling_s": s.worst_settling_s, "met": s.met}
+            {
+                "status": s.status,
+                "success": s.success,
+                "iterations": s.iterations,
+                "evaluations": s.evaluations,
+                "time_s": s.time_s,
+                "smooth_value": s.value,
+                "exact_worst_settling_s": s.worst_settling_s,
+                "met": s.met,
+            }
             for s in r.solves
         ],
     }
@@ -385,16 +433,21 @@ def _lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
     """Spec, then worst (median) of the tuned gains on tuning / hold-out / high fidelity,
     and of the paper's gains and LQR on hold-out / high fidelity."""
     spec = cfg.specification
-    cols = [(tuned, "tuning"), (tuned, "holdout"), (tuned, "high_fidelity"),
-            ("paper eps=30", "holdout"), ("paper eps=30", "high_fidelity"),
-            ("LQR", "holdout"), ("LQR", "high_fidelity")]
-    names = {"tuning": "tuning set", "holdout": "hold-out", "high_fidelity": "high fidelity"}
-    head = ["quantity", "spec"] + [
-        f"{'tuned' if k == tuned else k} · {names[s]}" for k, s in cols
+    cols = [
+        (tuned, "tuning"),
+        (tuned, "holdout"),
+        (tuned, "high_fidelity"),
+        ("paper eps=30", "holdout"),
+        ("paper eps=30", "high_fidelity"),
+        ("LQR", "holdout"),
+        ("LQR", "high_fidelity"),
     ]
+    names = {"tuning": "tuning set", "holdout": "hold-out", "high_fidelity": "high fidelity"}
+    head = ["quantity", "spec"] + [f"{'tuned' if k == tuned else k} · {names[s]}" for k, s in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lim = {
-        "settling_time_s": "minimise" if not math.isfinite(spec.settling_s_max)
+        "settling_time_s": "minimise"
+        if not math.isfinite(spec.settling_s_max)
         else f"≤ {spec.settling_s_max:g}",
         "overshoot_pct": f"≤ {spec.overshoot_pct_max:g}",
         "peak_alpha_deg": f"≤ {spec.peak_alpha_deg_max:g}",
@@ -408,8 +461,13 @@ def _lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
         "peak_alpha_read_deg": "peak deflection, gauge [deg]",
         "peak_command_V": "peak command [V]",
     }
-    digits = {"settling_time_s": 3, "overshoot_pct": 2, "peak_alpha_deg": 2,
-              "peak_alpha_read_deg": 2, "peak_command_V": 2}
+    digits = {
+        "settling_time_s": 3,
+        "overshoot_pct": 2,
+        "peak_alpha_deg": 2,
+        "peak_alpha_read_deg": 2,
+        "peak_command_V": 2,
+    }
     for c in SPEC_COLUMNS:
         cells = [_cell(table.get(k, {}).get(s), c, digits[c]) for k, s in cols]
         lines.append(f"| {label[c]} | {lim[c]} | " + " | ".join(cells) + " |")
@@ -423,7 +481,10 @@ def _lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
         sm = table.get(k, {}).get(s)
         verdict.append("—" if sm is None else ("**met**" if sm["met"] else "not met"))
     lines.append("| spec | | " + " | ".join(verdict) + " |")
-    return "\n".join(lines) + "\n\nCells: worst (median) over the records (every scenario at every step size)."
+    return (
+        "\n".join(lines)
+        + "\n\nCells: worst (median) over the records (every scenario at every step size)."
+    )
 
 
 def _report(
@@ -485,7 +546,8 @@ def _report(
         ptxt = (
             f"; pool worst settling {pool['worst']['settling_time_s']:.3f} s, spec "
             f"{'met' if pool['met'] else 'NOT met: ' + '; '.join(pool['violations'])}"
-            if pool else ""
+            if pool
+            else ""
         )
         lines.append(
             f"- **{fam}**{' (chosen)' if fam == chosen else ''}: spec "
@@ -505,33 +567,48 @@ def _report(
     for n in gate_notes:
         lines.append(f"- {n}")
     lines += ["", _loop_check_markdown(table), ""]
-    lines += ["Figures: `envelope.png` (hold-out, largest step, tuned vs LQR), "
-              "`response_nominal.png`.", ""]
+    lines += [
+        "Figures: `envelope.png` (hold-out, largest step, tuned vs LQR), `response_nominal.png`.",
+        "",
+    ]
     return "\n".join(lines)
 
 
-def _figures(out: Path, cfg: TuneConfig, laws: dict[str, LinearLaw], key: str,
-             set_plants: dict[str, Any]) -> None:
+def _figures(
+    out: Path, cfg: TuneConfig, laws: dict[str, LinearLaw], key: str, set_plants: dict[str, Any]
+) -> None:
     spec = cfg.specification
     step = float(spec.steps_rad[0])
     pl = set_plants.get("holdout", set_plants["tuning"])
     groups = {
-        name: simulate_sampled(laws[name].K, pl, theta_d=step, duration=cfg.spec.duration,
-                               v_max=cfg.spec.v_max)
+        name: simulate_sampled(
+            laws[name].K, pl, theta_d=step, duration=cfg.spec.duration, v_max=cfg.spec.v_max
+        )
         for name in (key, "LQR")
     }
-    kw = {"peak_alpha_deg_max": spec.peak_alpha_deg_max,
-          "overshoot_pct_max": spec.overshoot_pct_max, "band": spec.band}
+    kw = {
+        "peak_alpha_deg_max": spec.peak_alpha_deg_max,
+        "overshoot_pct_max": spec.overshoot_pct_max,
+        "band": spec.band,
+    }
     save_figure(
         plot_spec_envelope(
-            groups, title=f"{math.degrees(step):g} deg step, {pl.size} hold-out scenarios, "
-            f"{cfg.loop.label}", **kw),
+            groups,
+            title=f"{math.degrees(step):g} deg step, {pl.size} hold-out scenarios, "
+            f"{cfg.loop.label}",
+            **kw,
+        ),
         out / "envelope.png",
     )
     nominal = discretise([nominal_scenario(cfg.nominal)], cfg.loop)
     groups = {
-        f"{key}, {s:g} deg": simulate_sampled(laws[key].K, nominal, theta_d=math.radians(s),
-                                            duration=cfg.spec.duration, v_max=cfg.spec.v_max)
+        f"{key}, {s:g} deg": simulate_sampled(
+            laws[key].K,
+            nominal,
+            theta_d=math.radians(s),
+            duration=cfg.spec.duration,
+            v_max=cfg.spec.v_max,
+        )
         for s in spec.steps_deg[:1]
     }
     save_figure(

@@ -161,9 +161,7 @@ class SpecTerms:
                 self.simulations += 1
         return out
 
-    def __call__(
-        self, K: np.ndarray, T: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Values (4, R): [band KS (<= 1), overshoot KS [%], (alpha/alpha_max)^2 KS and the
         same for the alpha read], their K-derivatives (4, R, 4) and the band's T-derivative
         (R,) for the records' target times T (R,)."""
@@ -187,8 +185,8 @@ class SpecTerms:
             dT[r] = np.sum(p * e**2 * (-w * (1.0 - w) / BAND_TAU_S), axis=1)
             sign = math.copysign(1.0, d)
             over = 100.0 * (sign * tip - abs(d)) / abs(d)
-            O, po = _ks(over, RHO_OVERSHOOT)
-            vals[1, r] = O
+            over_ks, po = _ks(over, RHO_OVERSHOOT)
+            vals[1, r] = over_ks
             dK[1, r] = _weighted(po * (100.0 * sign / abs(d)), Y, ROW_TIP)
             for i, row in ((2, ROW_ALPHA), (3, ROW_READ)):
                 a = Y[:, :, row] / alpha_max
@@ -260,8 +258,7 @@ class SpecProblem:
             raise ConfigError(f"structure: expected 'cl' or 'unstructured', got {structure!r}")
         if cfg.aggregate not in ("worst", "cvar"):
             raise ConfigError(
-                f"tune.aggregate: the spec objective takes 'worst' or 'cvar', got "
-                f"{cfg.aggregate!r}"
+                f"tune.aggregate: the spec objective takes 'worst' or 'cvar', got {cfg.aggregate!r}"
             )
         self.cfg, self.spec = cfg, cfg.specification
         self.friction, self.structure = friction, structure
@@ -377,19 +374,22 @@ class SpecProblem:
         return None
 
     # ------------------------------------------------------------------ the NLP
-    def _layout(self, objective: str) -> tuple[int, np.ndarray, np.ndarray]:
-        """Number of variables and bounds: [z, T-block, (s)]."""
+    def _layout(self, objective: str, cap: bool = True) -> tuple[int, np.ndarray, np.ndarray]:
+        """Number of variables and bounds: [z, T-block, (s)]; ``cap``: T <= settling_s_max."""
         cvar = self.cfg.aggregate == "cvar" and objective == "settling"
         nT = 2 * self.R + 1 if cvar else 1
+        T_hi = self.T_hi if cap else self.spec.horizon_s - self.spec.settle_hold_s
         lo = np.concatenate([self.zlo, np.zeros(nT)])
-        hi = np.concatenate([self.zhi, np.full(nT, self.T_hi)])
+        hi = np.concatenate([self.zhi, np.full(nT, T_hi)])
         if cvar:  # [T_r, eta, u_r]
             hi[self.nz + self.R + 1 :] = np.inf
         if objective != "settling":
             lo, hi = np.append(lo, -np.inf), np.append(hi, np.inf)
         return lo.size, lo, hi
 
-    def constraints(self, x: np.ndarray, objective: str = "settling") -> tuple[np.ndarray, np.ndarray]:
+    def constraints(
+        self, x: np.ndarray, objective: str = "settling"
+    ) -> tuple[np.ndarray, np.ndarray]:
         """c(x) <= 0 and its Jacobian (module docstring)."""
         spec, cfg, R, nz = self.spec, self.cfg, self.R, self.nz
         cvar = cfg.aggregate == "cvar" and objective == "settling"
@@ -466,7 +466,7 @@ class SpecProblem:
         return (lambda x: float(x[nz])), (lambda x: np.eye(x.size)[nz])
 
     def _x0(self, z0: np.ndarray, T0: float, objective: str) -> np.ndarray:
-        n, lo, hi = self._layout(objective)
+        _, lo, hi = self._layout(objective)
         T0 = float(np.clip(T0, 0.0, self.T_hi))
         if self.cfg.aggregate == "cvar" and objective == "settling":
             x = np.concatenate([z0, np.full(self.R, T0), [T0], np.zeros(self.R)])
@@ -483,12 +483,14 @@ class SpecProblem:
         *,
         objective: str = "settling",
         max_iter: int = 100,
+        settling_cap: bool = True,
     ) -> SpecSolve:
         """SLSQP from z0 and the exact check of the result.
 
         ``objective``: ``settling`` (the spec problem), or ``overshoot`` / ``peak_alpha`` to
         find the least value of that item (relative to its limit, 0 = at the limit) with
         the rest of the spec enforced (what an infeasible spec reports).
+        ``settling_cap = False`` drops T <= settling_s_max (the settling time reachable).
         """
         if objective not in ("settling", "overshoot", "peak_alpha"):
             raise ConfigError(f"objective: unknown {objective!r}")
@@ -496,7 +498,7 @@ class SpecProblem:
         if T0 is None:
             T0 = self.T_hi
         t0 = time.perf_counter()
-        n, lo, hi = self._layout(objective)
+        _, lo, hi = self._layout(objective, settling_cap)
         cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         count = [0]
 
@@ -626,31 +628,57 @@ def _pool_offenders(rows: np.ndarray, S: int, spec: Specification, target: float
 
 
 def _diagnose(problem: SpecProblem, z: np.ndarray, progress: Progress) -> list[str]:
-    """Why no gains meet the spec: for each limit, the best value reached with the others
-    enforced (a relaxed solve from z)."""
-    spec = problem.spec
-    lines = []
-    for item, name, unit, limit in (
-        ("overshoot", "overshoot", "%", spec.overshoot_pct_max),
-        ("peak_alpha", "peak deflection (gauge and true)", "deg", spec.peak_alpha_deg_max),
-    ):
-        sol = problem.solve(z, objective=item)
+    """Why no gains meet the spec: for each limit, the best value reachable with the other
+    limits enforced (a relaxed solve from z, checked with the exact metrics), and what the
+    exact check of that result still breaks. A limit that cannot be met that way is
+    marked BINDING."""
+    spec, tol = problem.spec, 1e-3
+    lim = {
+        "overshoot": spec.overshoot_pct_max,
+        "peak_alpha": spec.peak_alpha_deg_max,
+        "settling": spec.settling_s_max,
+    }
+    units = {"overshoot": "%", "peak_alpha": "deg", "settling": "s"}
+    names = {
+        "overshoot": "overshoot",
+        "peak_alpha": "peak deflection (gauge and true)",
+        "settling": "settling time",
+    }
+    record_end = spec.horizon_s - spec.settle_hold_s
+
+    def values(sol: SpecSolve) -> dict[str, float]:
         w = sol.exact["worst"]
-        if item == "overshoot":
-            best = w["overshoot_pct"]
-            others = f"peak deflection <= {spec.peak_alpha_deg_max:g} deg"
+        return {
+            "overshoot": w["overshoot_pct"],
+            "peak_alpha": max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]),
+            "settling": w["settling_time_s"],
+        }
+
+    items = ["peak_alpha", "overshoot"] + (["settling"] if math.isfinite(lim["settling"]) else [])
+    lines = []
+    for item in items:
+        if item == "settling":
+            sol = problem.solve(z, settling_cap=False)
         else:
-            best = max(w["peak_alpha_deg"], w["peak_alpha_read_deg"])
-            others = f"overshoot <= {spec.overshoot_pct_max:g} %"
-        if math.isfinite(spec.settling_s_max):
-            others += f", settling <= {spec.settling_s_max:g} s"
-        binding = best > limit * (1 + 1e-3) + 1e-9 or not sol.success
-        lines.append(
-            f"{name} {best:.3g} {unit} at best with {others} and every loop decaying at "
-            f">= {problem.cfg.sigma_min:g} 1/s (limit {limit:g} {unit})"
-            + (": BINDING" if binding else "")
-        )
-        progress(f"tune: diagnosis: {lines[-1]}")
+            sol = problem.solve(z, objective=item)
+        v = values(sol)
+        others = [k for k in items if k != item]
+        held = " and ".join(f"{k.replace('_', ' ')} <= {lim[k]:g} {units[k]}" for k in others)
+        line = f"{names[item]} {v[item]:.3g} {units[item]} at best with {held}"
+        broken = [
+            f"{k.replace('_', ' ')} {v[k]:.3g} {units[k]}"
+            for k in others
+            if v[k] > lim[k] * (1 + tol) + tol
+        ]
+        if not math.isfinite(v["settling"]) or v["settling"] > record_end + tol:
+            broken.append(f"the move does not settle within {record_end:g} s")
+        if broken:
+            line += " - but even then " + ", ".join(broken)
+        line += f" (limit {lim[item]:g} {units[item]})"
+        if v[item] > lim[item] * (1 + tol) + tol or broken:
+            line += ": BINDING"
+        lines.append(line)
+        progress(f"tune: diagnosis: {line}")
     return lines
 
 
@@ -668,6 +696,7 @@ def tune_to_spec(
     stability_extra: list[Scenario] | None = None,
     progress: Progress = lambda _: None,
     max_iter: int = 100,
+    diagnose: bool = True,
 ) -> SpecTuneResult:
     """Solve the spec problem for one family of K, then exchange scenarios from ``pool``.
 
@@ -723,7 +752,10 @@ def tune_to_spec(
         picks: list[int] = []
         if pool_plants is not None:
             rows = spec_rows(
-                best.K, pool_plants, cfg.specification, duration=cfg.spec.duration,
+                best.K,
+                pool_plants,
+                cfg.specification,
+                duration=cfg.spec.duration,
                 v_max=cfg.spec.v_max,
             )
             result.pool = spec_summary(rows, cfg.specification)
@@ -750,7 +782,8 @@ def tune_to_spec(
         if added:
             why.append(
                 f"{len(added)} pool scenarios exceed the tuning worst case or the spec ("
-                + ("; ".join(result.pool["violations"]) or "slower settling") + ")"
+                + ("; ".join(result.pool["violations"]) or "slower settling")
+                + ")"
             )
         if new_corners:
             why.append(f"{len(new_corners)} box corners decay slower than sigma_min")
@@ -777,11 +810,14 @@ def tune_to_spec(
         result.best = sol
     if pool_plants is not None:
         rows = spec_rows(
-            result.best.K, pool_plants, cfg.specification, duration=cfg.spec.duration,
+            result.best.K,
+            pool_plants,
+            cfg.specification,
+            duration=cfg.spec.duration,
             v_max=cfg.spec.v_max,
         )
         result.pool = spec_summary(rows, cfg.specification)
-    if not result.best.met:
+    if not result.best.met and diagnose:
         result.diagnosis = _diagnose(result.problem, result.best.z, progress)
     result.time_s = time.perf_counter() - t_start
     return result

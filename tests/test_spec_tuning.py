@@ -1,0 +1,296 @@
+"""Tuning to a specification (tuner.specification, tuner.spec_tuning, tuner.spec_job).
+
+Cross-checks: the smooth quantities and their derivatives against finite differences and
+against the exact metrics (the KS maximum is never below the true one), the linear shortcut
+of the smaller steps against simulating them, and the end-to-end job as a user runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from _configs import TINY_SPEC
+
+from plant.errors import ConfigError
+from tuner.baselines import lqr_law
+from tuner.cli import main
+from tuner.sampled_loop import discretise, simulate_sampled
+from tuner.spec_tuning import SpecProblem, SpecTerms, _ks, tune_to_spec
+from tuner.specification import Specification, spec_rows, spec_summary
+from tuner.tune_config import load_tune_config
+
+
+@pytest.fixture(scope="module")
+def cfg(tmp_path_factory):
+    path = tmp_path_factory.mktemp("spec") / "tiny.toml"
+    path.write_text(TINY_SPEC, encoding="utf-8")
+    return load_tune_config(path)
+
+
+@pytest.fixture(scope="module")
+def scenarios(cfg):
+    return cfg.box.sample_scenarios(3, seed=cfg.seed)
+
+
+# --------------------------------------------------------------------------- the spec
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"overshoot_pct_max": -1.0}, r"overshoot_pct_max: must be >= 0"),
+        ({"peak_alpha_deg_max": 0.0}, r"peak_alpha_deg_max: must be > 0"),
+        ({"settling_s_max": 0.0}, r"settling_s_max: expected a time > 0"),
+        ({"band": 1.0}, r"band: must be a fraction in \(0, 1\)"),
+        ({"steps_deg": []}, r"steps_deg: expected non-zero step sizes"),
+        ({"steps_deg": [50.0, 0.0]}, r"steps_deg: expected non-zero"),
+        ({"steps_deg": [30.0, 30.0]}, r"steps_deg: step sizes must differ"),
+        ({"steps_deg": 50.0}, r"steps_deg: expected a list"),
+        ({"horizon_s": 0.4}, r"horizon_s: must exceed settle_hold_s"),
+    ],
+)
+def test_bad_specifications_name_the_field(changes, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        Specification(**changes)
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"spec": {"families": ["nope"]}}, r"spec.families: expected one of"),
+        ({"spec": {"families": "keep"}}, r"spec.families: expected a list"),
+        ({"spec": {"overshoot_pct_max": -2}}, r"spec.overshoot_pct_max: must be >= 0"),
+        ({"spec": {"exchange_seed": 1}}, r"spec.exchange_seed: must differ"),
+        ({"tune": {"aggregate": "mean"}}, r"tune.aggregate: the spec objective"),
+        ({"loop": {"model": "design"}}, r"tune.objective: 'spec' tunes on the sampled loop"),
+    ],
+)
+def test_bad_spec_configs_are_refused(table, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_tune_config(overrides=table)
+
+
+def test_steps_are_ordered_largest_first() -> None:
+    s = Specification(steps_deg=(30.0, -50.0, 10.0))
+    np.testing.assert_allclose(np.degrees(s.steps_rad), [-50.0, 30.0, 10.0])
+
+
+def test_spec_summary_by_hand() -> None:
+    spec = Specification(overshoot_pct_max=5.0, peak_alpha_deg_max=6.0)
+    rows = np.array(
+        [
+            [0.5, 1.0, 3.0, 3.5, 2.0],
+            [0.9, 6.0, 5.0, 6.5, 3.0],
+            [math.inf, 0.0, 1.0, 1.0, 1.0],
+        ]
+    )
+    s = spec_summary(rows, spec)
+    assert not s["met"]
+    assert s["worst"]["settling_time_s"] == math.inf
+    assert s["median"]["overshoot_pct"] == 1.0
+    assert s["settled_fraction"] == pytest.approx(2 / 3)
+    text = "; ".join(s["violations"])
+    assert "not settled: 1 of 3" in text
+    assert "overshoot_pct 6 % > 5 % (1 of 3 records)" in text
+    assert "peak_alpha_read_deg 6.5 deg > 6 deg (1 of 3 records)" in text
+    assert "peak_alpha_deg" not in text.replace("peak_alpha_read_deg", "")
+    assert spec_summary(rows[:1], spec)["met"]
+
+
+def test_smaller_steps_by_the_linear_shortcut_equal_simulating_them(cfg, scenarios) -> None:
+    pl = discretise(scenarios, cfg.loop)
+    spec = cfg.specification
+    for K in (lqr_law(cfg.nominal).K, lqr_law(cfg.nominal).K * 0.3):  # saturating, linear
+        fast = spec_rows(K, pl, spec, duration=2.5, v_max=4.2)
+        ref = []
+        for d in spec.steps_rad:
+            rec = simulate_sampled(K, pl, theta_d=float(d), duration=2.5, v_max=4.2)
+            m = rec.metrics_rows()
+            read = np.degrees(np.max(np.abs(rec.alpha_meas), axis=1))
+            ref.append(np.column_stack([m[:, 0], m[:, 1], m[:, 2], read, m[:, 3]]))
+        np.testing.assert_allclose(fast, np.vstack(ref), rtol=1e-9, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- smooth terms
+def test_ks_is_an_upper_bound_within_log_n_over_rho() -> None:
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(5, 400))
+    ks, w = _ks(v, 50.0)
+    assert np.all(ks >= v.max(axis=1))
+    assert np.all(ks <= v.max(axis=1) + math.log(400) / 50.0)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+
+
+def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
+    pl = discretise(scenarios, cfg.loop)
+    spec = cfg.specification
+    terms = SpecTerms(pl, spec, v_max=4.2, smoothness=cfg.smoothness, use_jit=False)
+    K = lqr_law(cfg.nominal).K * 0.5
+    T = np.full(terms.records, 0.8)
+    vals, _, _ = terms(K, T)
+    rows = spec_rows(K, pl, spec, duration=spec.horizon_s, v_max=4.2)
+    a_max = spec.peak_alpha_deg_max
+    assert np.all(vals[1] >= rows[:, 1] - 0.01)  # overshoot KS >= exact (smooth clamp: 0.01 %)
+    assert np.all(vals[2] >= (rows[:, 2] / a_max) ** 2 * (1 - 1e-3))
+    assert np.all(vals[3] >= (rows[:, 3] / a_max) ** 2 * (1 - 1e-3))
+    # band: w >= sigmoid(4) from T on, so KS >= 0.98 max e^2 over the samples after T
+    rec = simulate_sampled(
+        K, pl, theta_d=float(spec.steps_rad[0]), duration=spec.horizon_s, v_max=4.2
+    )
+    d = float(spec.steps_rad[0])
+    e2 = ((rec.tip - d) / (spec.band * abs(d))) ** 2
+    after = rec.t >= 0.8
+    assert np.all(vals[0][: pl.size] >= 0.98 * e2[:, after].max(axis=1) * (1 - 1e-6))
+
+
+def test_spec_terms_derivatives_match_finite_differences(cfg, scenarios) -> None:
+    pl = discretise(scenarios[:2], cfg.loop)
+    terms = SpecTerms(pl, cfg.specification, v_max=4.2, smoothness=cfg.smoothness, use_jit=False)
+    K = lqr_law(cfg.nominal).K * 0.6
+    T = np.full(terms.records, 0.7)
+    _, dK, dT = terms(K, T)
+    for j in range(4):
+        h = 1e-6 * max(1.0, abs(K[j]))
+        e = np.zeros(4)
+        e[j] = h
+        fd = (terms(K + e, T)[0] - terms(K - e, T)[0]) / (2 * h)
+        np.testing.assert_allclose(dK[:, :, j], fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+    h = 1e-6
+    fd = (terms(K, T + h)[0][0] - terms(K, T - h)[0][0]) / (2 * h)
+    np.testing.assert_allclose(dT, fd, rtol=1e-4, atol=1e-8)
+
+
+def test_constraint_jacobian_matches_finite_differences(cfg, scenarios) -> None:
+    pr = SpecProblem(cfg, scenarios[:2], friction="compensate")
+    z = pr.match(lqr_law(cfg.nominal).K * 0.7)
+    assert z is not None
+    x = np.append(z, 0.9)
+    _, J = pr.constraints(x)
+    for i in range(x.size):
+        h = 1e-6 * max(1.0, abs(x[i]))
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        fd = (pr.constraints(xp)[0] - pr.constraints(xm)[0]) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+# --------------------------------------------------------------------------- solves
+def test_solve_meets_the_spec_exactly_and_T_is_the_exact_settling_time(cfg, scenarios) -> None:
+    pr = SpecProblem(cfg, scenarios, friction="compensate")
+    sol = pr.solve(pr.match(lqr_law(cfg.nominal).K))
+    assert sol.success, sol.status
+    assert sol.met, sol.exact["violations"]
+    # the smooth band constraint holds from T on: the exact settling time is at most T
+    # (to the 1 % the shifted step leaves) and not much below it (T is minimised)
+    assert sol.worst_settling_s <= sol.value + 2e-3
+    assert sol.worst_settling_s >= sol.value - 0.02
+    w = sol.exact["worst"]
+    assert w["overshoot_pct"] <= cfg.specification.overshoot_pct_max
+    assert max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) <= 6.0
+    # T is minimal: a tighter deflection limit cannot settle faster
+    tight = dataclasses_replace_spec(cfg, peak_alpha_deg_max=4.0)
+    sol4 = SpecProblem(tight, scenarios, friction="compensate").solve(sol.z)
+    assert sol4.met
+    assert sol4.worst_settling_s > sol.worst_settling_s
+
+
+def dataclasses_replace_spec(cfg, **changes):
+    import dataclasses
+
+    return dataclasses.replace(cfg, specification=dataclasses.replace(cfg.specification, **changes))
+
+
+def test_cvar_is_at_most_the_worst_case(cfg, scenarios) -> None:
+    import dataclasses
+
+    c = dataclasses.replace(cfg, aggregate="cvar", cvar_beta=0.5)
+    pr = SpecProblem(c, scenarios, friction="compensate")
+    z0 = pr.match(lqr_law(cfg.nominal).K)
+    sol = pr.solve(z0)
+    assert sol.met
+    worst = SpecProblem(cfg, scenarios, friction="compensate").solve(z0)
+    assert sol.value <= worst.value + 1e-6
+
+
+def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
+    # a1 fixed, (a2, a3, eps, c0) free: z -> K is locally onto, so the CL structure costs
+    # nothing against a free K on this problem (docs/tuning.md)
+    lqr = lqr_law(cfg.nominal).K
+    cl = tune_to_spec(cfg, scenarios, [], friction="compensate", start_K=[lqr])
+    free = tune_to_spec(
+        cfg, scenarios, [], friction="compensate", structure="unstructured", start_K=[lqr]
+    )
+    assert cl.met and free.met
+    assert cl.best.worst_settling_s == pytest.approx(free.best.worst_settling_s, abs=2e-3)
+
+
+# --------------------------------------------------------------------------- the job
+def _run(argv, capsys):
+    code = main(argv)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+@pytest.fixture(scope="module")
+def tiny_job(tmp_path_factory):
+    d = tmp_path_factory.mktemp("specjob")
+    cfg = d / "tiny.toml"
+    cfg.write_text(TINY_SPEC, encoding="utf-8")
+    out = d / "out"
+    code = main(["tune", "--config", str(cfg), "--out", str(out)])
+    return code, out
+
+
+def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
+    code, out = tiny_job
+    assert code == 0
+    for name in ("gains.json", "metrics.json", "report.md", "envelope.png", "response_nominal.png"):
+        assert (out / name).is_file(), name
+    gains = json.loads((out / "gains.json").read_text())
+    assert gains["validation"]["verdict"] == "pass"
+    robust = gains["metrics"]["robust"]
+    assert robust["holdout"]["met"] and robust["tuning"]["met"]
+    report = (out / "report.md").read_text()
+    assert report.splitlines()[2].startswith("| quantity | spec | tuned")
+    assert "**use these gains: gains.json**" in report
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["objective"] == "spec"
+    assert set(m["families"]) == {"compensate", "keep"}
+    assert m["shipped_family"] in m["families"]
+
+
+def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -> None:
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        TINY_SPEC.replace("[spec]\n", '[spec]\nfamilies = ["compensate"]\n'), encoding="utf-8"
+    )
+    out = tmp_path / "out"
+    code, stdout, stderr = _run(
+        ["tune", "--config", str(cfg), "--out", str(out), "--peak-alpha-max", "0.5"], capsys
+    )
+    assert code == 4, stderr
+    assert not (out / "gains.json").exists()
+    assert "no gains meet the specification" in stdout
+    assert "peak deflection (gauge and true)" in stdout and "BINDING" in stdout
+    report = (out / "report.md").read_text()
+    assert "No gains meet the specification" in report
+    assert "(limit 0.5 deg): BINDING" in report
+
+
+def test_bad_spec_flags_are_refused(tmp_path, capsys) -> None:
+    code, _, err = _run(["tune", "--steps", "50,abc", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "--steps: expected step sizes in deg" in err
+    code, _, err = _run(["tune", "--overshoot-max", "-3", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "spec.overshoot_pct_max: must be >= 0" in err
+
+
+def test_spec_rows_read_alpha_and_true_alpha_differently(cfg, scenarios) -> None:
+    # the gauge reads root strain: its alpha differs from the true tip deflection
+    pl = discretise(scenarios, cfg.loop)
+    K = lqr_law(cfg.nominal).K
+    rows = spec_rows(K, pl, cfg.specification, duration=2.5, v_max=4.2)
+    assert np.all(rows[:, 3] != rows[:, 2])
