@@ -272,10 +272,10 @@ def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -
     )
     assert code == 4, stderr
     assert not (out / "gains.json").exists()
-    assert "no gains meet the specification" in stdout
+    assert "the tuner found no gains that meet the specification" in stdout
     assert "peak deflection (gauge and true)" in stdout and "BINDING" in stdout
     report = (out / "report.md").read_text()
-    assert "No gains meet the specification" in report
+    assert "The tuner found no gains that meet the specification" in report
     assert "(limit 0.5 deg): BINDING" in report
 
 

@@ -429,10 +429,27 @@ def _run_robustness(args: argparse.Namespace) -> int:
 def _add_pareto(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "pareto",
-        help="Pareto fronts (tip deflection vs settling time) and (eps, c0) heat maps",
-        description="Epsilon-constraint sweep of the robust NLP (warm-started), exact "
-        "re-evaluation, dominated points filtered; writes pareto.json, pareto.png and "
-        "heatmaps.png. A [pareto] table in --config sets the details.",
+        help="Pareto front of specifications: minimum worst-case settling time against the "
+        "deflection limit",
+        description="Spec objective (default): sweeps spec.peak_alpha_deg_max (--alpha-limits, "
+        "default 12 to 2 deg), solving the spec problem at each limit warm-started from its "
+        "neighbour, checks each point on a hold-out set and the high-fidelity loop, and plots "
+        "the front with the paper, PFL and LQR; writes pareto.json, pareto.md, pareto.png. "
+        "With --objective weighted: the epsilon-constraint sweep of the weighted surrogates "
+        "(a [pareto] table in --config sets its details; writes heatmaps.png too).",
+    )
+    p.add_argument(
+        "--objective",
+        choices=("spec", "weighted"),
+        default=None,
+        help="spec (default) or weighted (the surrogate sweep)",
+    )
+    p.add_argument(
+        "--alpha-limits",
+        type=str,
+        default=None,
+        metavar="DEG[,DEG...]",
+        help="spec sweep: deflection limits [deg] (default 12,10,8,6,4,3,2)",
     )
     p.add_argument(
         "--mode",
@@ -456,11 +473,12 @@ def _run_pareto(args: argparse.Namespace) -> int:
     from tuner.analysis_studies import analysis_config, pareto_markdown, read_tables
     from tuner.pareto import pareto_config_from_mapping, run_pareto
 
+    cfg = analysis_config(args.config)
+
     _whole(args.points, "--points", 2)
     _whole(args.grid, "--grid", 0)
     if args.grid == 1:
         raise ConfigError("--grid: expected 0 (no heat maps) or a whole number >= 2, got 1")
-    cfg = analysis_config(args.config)
     table = dict(read_tables(args.config).get("pareto", {}))
     if args.mode is not None:
         table["modes"] = ["epsilon,c0", "all"] if args.mode == "both" else [args.mode]
@@ -471,10 +489,33 @@ def _run_pareto(args: argparse.Namespace) -> int:
     if args.cold:
         table["warm"] = False
     pcfg = pareto_config_from_mapping(table, peak_p=cfg.weights.peak_p)
+    if (args.objective or cfg.objective) == "spec":
+        return _run_spec_pareto(args, cfg)
     out = _check_out_dir(args.out or default_out_dir("pareto"))
     with make_executor(args.workers, args.scheduler) as ex:
         doc = run_pareto(cfg, pcfg, out, executor=ex, progress=_progress)
     print(pareto_markdown(doc))
+    print(f"wrote {out}/")
+    return 0
+
+
+def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> int:
+    from tuner.spec_pareto import DEFAULT_ALPHA_LIMITS, run_spec_pareto, spec_pareto_markdown
+
+    limits = DEFAULT_ALPHA_LIMITS
+    if args.alpha_limits is not None:
+        try:
+            limits = tuple(float(v) for v in args.alpha_limits.split(","))
+        except ValueError:
+            raise ConfigError(
+                f"--alpha-limits: expected limits in deg separated by commas, got "
+                f"{args.alpha_limits!r}"
+            ) from None
+    if cfg.loop_model != "sampled":
+        raise ConfigError("pareto: the spec sweep runs on the sampled loop (loop.model = sampled)")
+    out = _check_out_dir(args.out or default_out_dir("pareto"))
+    doc = run_spec_pareto(cfg, out, alpha_limits=limits, progress=_progress)
+    print(spec_pareto_markdown(doc))
     print(f"wrote {out}/")
     return 0
 

@@ -261,7 +261,7 @@ def plot_spec_pareto(doc: dict) -> plt.Figure:
                     s=60,
                     color=color,
                     zorder=3,
-                    label=f"high fidelity: {verdict}",
+                    label=f"stable at every corner and high fidelity meets the spec: {verdict}",
                 )
         hy = [p["holdout"]["worst"]["settling_time_s"] for p in pts]
         ax.plot(x, hy, ls="--", color="tab:gray", marker=".", label="same gains, hold-out worst")
@@ -272,7 +272,9 @@ def plot_spec_pareto(doc: dict) -> plt.Figure:
         if r is None:
             continue
         yv = r["worst_settling_s"] if math.isfinite(r["worst_settling_s"]) else top
-        label = r_name + ("" if r["stable"] else " (unstable on the loop that runs)")
+        label = f"{r_name} (overshoot {r['overshoot_pct']:.0f} %)" + (
+            "" if r["stable"] else ", unstable on the loop that runs"
+        )
         if not math.isfinite(r["worst_settling_s"]):
             label += ", never settles: drawn at the top"
         ax.scatter(
@@ -288,12 +290,19 @@ def plot_spec_pareto(doc: dict) -> plt.Figure:
     for b in bad:
         ax.axvline(b, color="tab:red", alpha=0.15, lw=6)
     if bad:
-        ax.plot([], [], color="tab:red", alpha=0.3, lw=6, label="no gains meet the spec")
+        ax.plot(
+            [],
+            [],
+            color="tab:red",
+            alpha=0.3,
+            lw=6,
+            label="the tuner found no gains that meet the spec",
+        )
     ax.set_xlabel("peak tip deflection: limit (sweep) or reached (references) [deg]")
     ax.set_ylabel("worst-case settling time, 2% band [s]")
     ax.set_ylim(0, top * 1.05)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="lower right")
     spec = doc["spec"]
     ax.set_title(
         f"Spec sweep on the {doc['model']}\novershoot <= {spec['overshoot_pct_max']:g} %, "

@@ -338,7 +338,10 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
             progress(f"tune: {note}; the new gains are in {target.name}")
         _figures(out, cfg, laws, key, set_plants)
     elif chosen is None:
-        progress("tune: FAILED: no gains meet the specification; no gains file written")
+        progress(
+            "tune: FAILED: the tuner found no gains that meet the specification; no gains "
+            "file written"
+        )
     else:
         progress("tune: FAILED: no result passes the stability gate; no gains file written")
 
@@ -373,7 +376,7 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
     main = results[shipped or chosen or next(iter(results))]
     if shipped is None:
         reason = (
-            "no gains meet the specification: " + "; ".join(main.diagnosis)
+            "the tuner found no gains that meet the specification: " + "; ".join(main.diagnosis)
             if chosen is None
             else "no result is stable on the loop that runs: " + "; ".join(gate_notes)
         )
@@ -511,7 +514,12 @@ def _report(
         else:
             lines.append(f"gains.json NOT replaced: {note}; the new gains are in gains.new.json.")
     elif chosen is None:
-        lines.append("**No gains meet the specification. No gains file was written.**")
+        lines.append(
+            "**The tuner found no gains that meet the specification. No gains file was "
+            "written.** For each limit, the best value the tuner reached with the others "
+            "held (SLSQP is a local solver: these are the values it reached, not proven "
+            "limits):"
+        )
         lines.append("")
         for fam, r in results.items():
             for d in r.diagnosis:

@@ -32,8 +32,16 @@ from tuner.tune_config import TuneConfig
 
 __all__ = ["DEFAULT_ALPHA_LIMITS", "run_spec_pareto", "spec_pareto_markdown"]
 
-DEFAULT_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0)
+DEFAULT_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 6.0, 4.0, 3.0, 2.0)
 """Deflection limits of the default sweep [deg], loosest first."""
+PARETO_MAX_ITER = 40
+"""SLSQP iterations per solve of a sweep point (a warm start needs ~5-30)."""
+PARETO_SOLVE_BUDGET_S = 12.0
+"""Wall time after which a sweep point's solve stops (then the next start is tried): a good
+warm start needs 2-10 s here, one that wanders into saturated iterates can take minutes."""
+PARETO_EXCHANGE_ROUNDS = 3
+"""Exchange checks per sweep point (two re-solves at most; the points carry the exchanged
+scenarios forward, so later points need fewer)."""
 PARETO_HIFI_SAMPLES = 2
 """Box samples (besides the nominal plant) of each point's high-fidelity check."""
 
@@ -78,16 +86,26 @@ def run_spec_pareto(
         range(len(limits)), key=lambda k: abs(limits[k] - cfg.specification.peak_alpha_deg_max)
     )
     order = [centre, *range(centre - 1, -1, -1), *range(centre + 1, len(limits))]
-    z_prev, extra = None, []
-    z_centre, centre_scenarios = None, (scenarios, [])
+    z_prev, extra, t_prev = None, [], None
+    z_centre, centre_scenarios, t_centre = None, (scenarios, []), None
     for i, idx in enumerate(order):
         a = limits[idx]
         if idx == centre - 1 or (idx == centre + 1):
-            z_prev = z_centre  # each direction starts again from the centre point
+            z_prev, t_prev = z_centre, t_centre  # each direction starts from the centre
         if idx == centre + 1:
             scenarios, extra = centre_scenarios
+        # the optimiser's records must hold the settling time plus the hold: tighter
+        # limits settle later than the neighbour did
+        horizon = cfg.specification.horizon_s
+        if t_prev is not None:
+            horizon = min(
+                cfg.spec.duration, max(horizon, 1.3 * t_prev + cfg.specification.settle_hold_s)
+            )
         c = dataclasses.replace(
-            cfg, specification=dataclasses.replace(cfg.specification, peak_alpha_deg_max=a)
+            cfg,
+            specification=dataclasses.replace(
+                cfg.specification, peak_alpha_deg_max=a, horizon_s=horizon
+            ),
         )
         res = tune_to_spec(
             c,
@@ -95,18 +113,23 @@ def run_spec_pareto(
             pool,
             friction=family,
             starts=[z_prev] if z_prev is not None else None,
-            start_K=[lqr.K],
+            start_K=[lqr.K],  # the fallback when the neighbour's gains do not get there
             corners=corners,
             corner_plants=gate.get("corners"),
             stability_extra=extra,
             diagnose=False,
+            max_iter=PARETO_MAX_ITER,
+            exchange_rounds=PARETO_EXCHANGE_ROUNDS,
+            time_budget_s=PARETO_SOLVE_BUDGET_S,
+            progress=lambda m: progress("  " + m),
         )
         point: dict[str, Any] = {"peak_alpha_deg_max": a, "met": bool(res.best and res.best.met)}
         if res.best is not None and res.best.met:
             scenarios, extra = res.problem.scenarios, res.problem.stability_extra
             z_prev = res.best.z
+            t_prev = res.best.worst_settling_s
             if idx == centre:
-                z_centre, centre_scenarios = z_prev, (scenarios, extra)
+                z_centre, centre_scenarios, t_centre = z_prev, (scenarios, extra), t_prev
             K = res.best.K
             hold = _point_summary(K, c, hold_plants)
             hifi = spec_summary(
@@ -125,6 +148,10 @@ def run_spec_pareto(
                 high_fidelity=hifi,
                 loop_check=check.record(),
                 verdict="pass" if (hifi["met"] and check.passed) else "fail",
+                verdict_reason="; ".join(
+                    ([] if check.passed else [f"unstable: {check.reason}"])
+                    + [f"high fidelity: {v}" for v in hifi["violations"]]
+                ),
             )
         elapsed = time.perf_counter() - t0
         eta = elapsed / (i + 1) * (len(order) - i - 1)
@@ -132,10 +159,11 @@ def run_spec_pareto(
             f"pareto: {i + 1}/{len(limits)}: peak deflection <= {a:g} deg: "
             + (
                 f"worst settling {point['worst_settling_s']:.3f} s (hold-out "
-                f"{point['holdout']['worst']['settling_time_s']:.3f} s), high fidelity "
+                f"{point['holdout']['worst']['settling_time_s']:.3f} s), checks "
                 f"{point['verdict']}"
+                + (f" ({point['verdict_reason']})" if point["verdict_reason"] else "")
                 if point["met"]
-                else "no gains meet the spec"
+                else "the tuner found no gains that meet the spec"
             )
             + f" [{elapsed:.0f} s elapsed, about {eta:.0f} s to go]"
         )
@@ -185,18 +213,18 @@ def spec_pareto_markdown(doc: dict[str, Any]) -> str:
         f"(family `{doc['family']}`); {doc['time_s']:.0f} s.",
         "",
         "| peak deflection limit [deg] | worst settling, tuning+pool [s] | hold-out worst [s] "
-        "| hold-out spec | high fidelity |",
+        "| hold-out spec | checks (stable at every corner, high fidelity) |",
         "|---|---|---|---|---|",
     ]
     for p in doc["points"]:
         if not p["met"]:
-            lines.append(f"| {p['peak_alpha_deg_max']:g} | infeasible | — | — | — |")
+            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — |")
             continue
         h = p["holdout"]
         lines.append(
             f"| {p['peak_alpha_deg_max']:g} | {p['worst_settling_s']:.3f} | "
             f"{h['worst']['settling_time_s']:.3f} | {'met' if h['met'] else 'not met'} | "
-            f"{p['verdict']} |"
+            f"{p['verdict']}{': ' + p['verdict_reason'] if p['verdict_reason'] else ''} |"
         )
     lines += [
         "",

@@ -484,6 +484,7 @@ class SpecProblem:
         objective: str = "settling",
         max_iter: int = 100,
         settling_cap: bool = True,
+        time_budget_s: float = math.inf,
     ) -> SpecSolve:
         """SLSQP from z0 and the exact check of the result.
 
@@ -491,6 +492,8 @@ class SpecProblem:
         find the least value of that item (relative to its limit, 0 = at the limit) with
         the rest of the spec enforced (what an infeasible spec reports).
         ``settling_cap = False`` drops T <= settling_s_max (the settling time reachable).
+        ``time_budget_s``: stop after the iteration that exceeds it (the result is checked
+        like any other; a sweep uses it to bound a start that wanders).
         """
         if objective not in ("settling", "overshoot", "peak_alpha"):
             raise ConfigError(f"objective: unknown {objective!r}")
@@ -517,6 +520,11 @@ class SpecProblem:
             return cache[key]
 
         f, g = self._objective(objective)
+
+        def budget(_: np.ndarray) -> None:
+            if time.perf_counter() - t0 > time_budget_s:
+                raise StopIteration
+
         res = minimize(
             f,
             self._x0(z0, T0, objective),
@@ -527,6 +535,7 @@ class SpecProblem:
                 {"type": "ineq", "fun": lambda x: -cons(x)[0], "jac": lambda x: -cons(x)[1]}
             ],
             options={"maxiter": max_iter, "ftol": 1e-7},
+            callback=budget,
         )
         x = res.x
         c, _ = cons(x)
@@ -627,6 +636,25 @@ def _pool_offenders(rows: np.ndarray, S: int, spec: Specification, target: float
     return sorted(picks)
 
 
+def _excess(summary: dict[str, Any], cfg: Any) -> float:
+    """How far an exact summary is from the spec: the largest ratio of overshoot or peak
+    deflection (either reading) to its limit, plus 1 if not settled (<= 1: met)."""
+    spec, w = cfg.specification, summary["worst"]
+    ratio = max(
+        w["overshoot_pct"] / max(spec.overshoot_pct_max, 1e-3),
+        max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) / spec.peak_alpha_deg_max,
+    )
+    return float(ratio + (0.0 if math.isfinite(w["settling_time_s"]) else 1.0))
+
+
+def _pool_record(cfg: Any, settling_s: float) -> float:
+    """Length of the pool's records [s]: the optimiser's horizon, or longer when the tuning
+    set's worst settling time plus the hold (and 0.5 s) needs it; at most the experiment."""
+    spec = cfg.specification
+    need = settling_s + spec.settle_hold_s + 0.5 if math.isfinite(settling_s) else math.inf
+    return min(cfg.spec.duration, max(spec.horizon_s, need))
+
+
 def _diagnose(problem: SpecProblem, z: np.ndarray, progress: Progress) -> list[str]:
     """Why no gains meet the spec: for each limit, the best value reachable with the other
     limits enforced (a relaxed solve from z, checked with the exact metrics), and what the
@@ -697,6 +725,8 @@ def tune_to_spec(
     progress: Progress = lambda _: None,
     max_iter: int = 100,
     diagnose: bool = True,
+    exchange_rounds: int = EXCHANGE_ROUNDS,
+    time_budget_s: float = math.inf,
 ) -> SpecTuneResult:
     """Solve the spec problem for one family of K, then exchange scenarios from ``pool``.
 
@@ -705,8 +735,9 @@ def tune_to_spec(
     result (meeting the spec, then fastest) continues. The pool (fresh box samples, not
     the hold-out set) is checked with the exact metrics after each solve; the worst
     offenders join the tuning set and the problem is re-solved from the last result, at
-    most :data:`EXCHANGE_ROUNDS` times. Likewise the box ``corners`` (``corner_plants``:
-    their discretised loops per alpha reading): those whose loop decays slower than
+    most ``exchange_rounds - 1`` times (default :data:`EXCHANGE_ROUNDS` = 4 checks).
+    Likewise the box ``corners`` (``corner_plants``: their discretised loops per alpha
+    reading): those whose loop decays slower than
     sigma_min join the decay constraints only (the corners are far outside what the
     samples cover, and stability, not the spec, is what must hold there).
     """
@@ -724,11 +755,19 @@ def tune_to_spec(
     if structure == "cl":
         zs.append(problem.z_of_gains(cfg.start))
     result = SpecTuneResult(friction=friction, structure=structure, best=None, problem=problem)
-    for z0 in zs:
-        K0 = problem.K_of(z0)[0]
-        if problem.slowest_rate(K0) <= 0:  # an unstable start: nothing to learn from
-            continue
-        sol = problem.solve(z0, max_iter=max_iter)
+    # unstable starts teach nothing; the others run nearest-to-the-spec first (the exact
+    # worst excess over the limits), since a start that meets the spec ends the search
+    checked = [
+        (z, problem.exact(problem.K_of(z)[0]))
+        for z in zs
+        if problem.slowest_rate(problem.K_of(z)[0]) > 0
+    ]
+    for z0, ex in sorted(checked, key=lambda c: _excess(c[1], cfg)):
+        # T starts at the start's own exact worst settling time (where it is feasible)
+        t0 = ex["worst"]["settling_time_s"]
+        sol = problem.solve(
+            z0, t0 if math.isfinite(t0) else None, max_iter=max_iter, time_budget_s=time_budget_s
+        )
         result.solves.append(sol)
         progress(
             f"tune [{label}]: start {len(result.solves)}: {sol.status.lower()} after "
@@ -745,17 +784,19 @@ def tune_to_spec(
         return result
     pool_plants = discretise(pool, cfg.loop) if pool else None
     limit = math.exp(-cfg.sigma_min * cfg.loop.dt)
-    for round_ in range(1, EXCHANGE_ROUNDS + 1):
+    for round_ in range(1, exchange_rounds + 1):
         best = result.best
         if not best.met:
             break
         picks: list[int] = []
         if pool_plants is not None:
+            # records of the optimiser's length: the pool picks offenders; the hold-out
+            # set (full records) is the independent check
             rows = spec_rows(
                 best.K,
                 pool_plants,
                 cfg.specification,
-                duration=cfg.spec.duration,
+                duration=_pool_record(cfg, best.worst_settling_s),
                 v_max=cfg.spec.v_max,
             )
             result.pool = spec_summary(rows, cfg.specification)
@@ -768,9 +809,9 @@ def tune_to_spec(
         new_corners = [corners[i] for i in sorted(set(slow)) if corners[i] not in extra]
         if not picks and not new_corners:
             break
-        if round_ == EXCHANGE_ROUNDS:
+        if round_ == exchange_rounds:
             result.exchange.append(
-                f"after {EXCHANGE_ROUNDS - 1} exchanges {len(picks)} pool scenarios and "
+                f"after {exchange_rounds - 1} exchanges {len(picks)} pool scenarios and "
                 f"{len(new_corners)} box corners still exceed the tuning set's worst case, the "
                 "spec or the decay limit"
             )
@@ -795,7 +836,9 @@ def tune_to_spec(
         problem = SpecProblem(
             cfg, scenarios, friction=friction, structure=structure, stability_extra=extra
         )
-        sol = problem.solve(best.z, best.worst_settling_s, max_iter=max_iter)
+        sol = problem.solve(
+            best.z, best.worst_settling_s, max_iter=max_iter, time_budget_s=time_budget_s
+        )
         result.solves.append(sol)
         result.problem = problem
         progress(
@@ -813,7 +856,7 @@ def tune_to_spec(
             result.best.K,
             pool_plants,
             cfg.specification,
-            duration=cfg.spec.duration,
+            duration=_pool_record(cfg, result.best.worst_settling_s),
             v_max=cfg.spec.v_max,
         )
         result.pool = spec_summary(rows, cfg.specification)

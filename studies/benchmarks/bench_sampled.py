@@ -5,7 +5,8 @@ Prints, measured in this one run (these machines are noisy: compare the ratios):
 1. one objective + gradient over the default study's 32 scenarios x 4 s, mode ``all``:
    the sampled loop (exact ZOH, 12 states with filters, forward sensitivities, JIT) and the
    design model's RK4 loop (4 states, CasADi AD through the NLP, JIT), same starting z;
-2. the whole default ``cltune tune`` job on each model (``[loop] model``), with its verdict.
+2. the whole ``cltune tune --objective weighted`` job on each model (``[loop] model``), with
+   its verdict (the spec objective's benchmark is ``bench_spec.py``).
 
 It asserts nothing; the targets (whole default job <= 60 s) are printed as PASS/FAIL.
 
@@ -29,7 +30,7 @@ from tuner.tune_job import run_tune_job
 
 def _objective_and_gradient(model: str, repeats: int = 5) -> float:
     """Median seconds of one (objective vector, Jacobian) evaluation at the start's z."""
-    cfg = load_tune_config(overrides={"loop": {"model": model}})
+    cfg = load_tune_config(overrides={"loop": {"model": model}, "tune": {"objective": "weighted"}})
     scenarios = cfg.box.sample_scenarios(cfg.scenarios, seed=cfg.seed)
     problem = build_problem(cfg, scenarios, mode="all")
     z = ca.MX.sym("z", problem.nz)
@@ -46,7 +47,7 @@ def _objective_and_gradient(model: str, repeats: int = 5) -> float:
 
 
 def _job(model: str) -> tuple[float, int, str]:
-    cfg = load_tune_config(overrides={"loop": {"model": model}})
+    cfg = load_tune_config(overrides={"loop": {"model": model}, "tune": {"objective": "weighted"}})
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         outcome = run_tune_job(cfg, Path(d) / "out")
