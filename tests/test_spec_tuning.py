@@ -294,3 +294,35 @@ def test_spec_rows_read_alpha_and_true_alpha_differently(cfg, scenarios) -> None
     K = lqr_law(cfg.nominal).K
     rows = spec_rows(K, pl, cfg.specification, duration=2.5, v_max=4.2)
     assert np.all(rows[:, 3] != rows[:, 2])
+
+
+# --------------------------------------------------------------------------- the sweep
+def test_spec_pareto_is_monotone_and_marks_its_points(tmp_path, capsys) -> None:
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        TINY_SPEC.replace("[spec]\n", '[spec]\nfamilies = ["compensate"]\n'), encoding="utf-8"
+    )
+    out = tmp_path / "p"
+    code, _, stderr = _run(
+        ["pareto", "--config", str(cfg), "--alpha-limits", "4,8", "--out", str(out)], capsys
+    )
+    assert code == 0, stderr
+    assert "pareto: 2/2" in stderr and "to go]" in stderr  # progress with an estimate
+    doc = json.loads((out / "pareto.json").read_text())
+    pts = {p["peak_alpha_deg_max"]: p for p in doc["points"]}
+    assert set(pts) == {4.0, 8.0} and all(p["met"] for p in pts.values())
+    # a tighter deflection limit cannot settle faster; each point is within its own limit
+    assert pts[4.0]["worst_settling_s"] >= pts[8.0]["worst_settling_s"] - 1e-3
+    for a, p in pts.items():
+        w = p["holdout"]["worst"]
+        assert max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) <= a * 1.02
+        assert p["verdict"] in ("pass", "fail")
+    assert set(doc["references"]) == {"paper eps=30", "PFL", "LQR"}
+    assert (out / "pareto.png").stat().st_size > 10_000
+    assert "| 4 |" in (out / "pareto.md").read_text()
+
+
+def test_pareto_alpha_limits_must_be_numbers(tmp_path, capsys) -> None:
+    code, _, err = _run(["pareto", "--alpha-limits", "6,x", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "--alpha-limits: expected limits in deg" in err

@@ -302,7 +302,7 @@ def plot_spec_pareto(doc: dict) -> plt.Figure:
     ax.set_ylabel("worst-case settling time, 2% band [s]")
     ax.set_ylim(0, top * 1.05)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center right")  # the front and LQR sit low and left
     spec = doc["spec"]
     ax.set_title(
         f"Spec sweep on the {doc['model']}\novershoot <= {spec['overshoot_pct_max']:g} %, "

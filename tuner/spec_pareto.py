@@ -149,7 +149,7 @@ def run_spec_pareto(
                 loop_check=check.record(),
                 verdict="pass" if (hifi["met"] and check.passed) else "fail",
                 verdict_reason="; ".join(
-                    ([] if check.passed else [f"unstable: {check.reason}"])
+                    ([] if check.passed else [check.reason])
                     + [f"high fidelity: {v}" for v in hifi["violations"]]
                 ),
             )
