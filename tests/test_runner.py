@@ -158,8 +158,21 @@ def test_simulated_rig_end_to_end(gains_file, tmp_path):
     # The prediction is the sampled 3-mode loop on the nominal scenario at the run's rate.
     plants = discretise([nominal_scenario(TABLE1)], LoopModel(rate_hz=1000.0))
     rec = simulate_sampled(loaded.K, plants, theta_d=math.radians(50), duration=2.0, v_max=4.2)
-    pred = dict(zip(expected, rec.metrics_rows()[0], strict=True))
+    # ... of what the log records: alpha (and so the tip angle) as the gauge reads it
+    gauge = step_metrics(
+        rec.t,
+        rec.theta[0] + rec.alpha_meas[0],
+        math.radians(50),
+        alpha=rec.alpha_meas[0],
+        v_cmd=rec.v_cmd[0],
+        v_max=4.2,
+    ).to_dict()
+    pred = dict(zip(expected, gauge.values(), strict=True))
     assert report["predicted_sampled_loop"] == pytest.approx(pred)
+    # the simulated rig's gauge (quantised, noisy) reads what the model predicts it reads
+    assert report["metrics"]["peak_tip_deflection_deg"] == pytest.approx(
+        pred["peak_tip_deflection_deg"], rel=0.02
+    )
     assert "sampled 3-mode loop" in report["prediction_model"]
     assert report["metrics"]["settling_time_s"] == pytest.approx(pred["settling_time_s"], abs=0.05)
     assert report["status"] == "completed" and "settled at t = 1.4" in report["message"]
@@ -606,8 +619,10 @@ def test_prediction_is_the_sampled_loop_at_the_run_rate_and_filters(gains_file, 
         v_max=4.2,
     )
     np.testing.assert_array_equal(pred.t, rec.t)
-    np.testing.assert_allclose(pred.tip, rec.tip[0], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(pred.alpha, rec.alpha[0], rtol=0, atol=1e-12)
+    # alpha as the gauge reads it (what the log records), on the true hub angle
+    np.testing.assert_allclose(pred.alpha, rec.alpha_meas[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pred.theta, rec.theta[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pred.tip, rec.theta[0] + rec.alpha_meas[0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(pred.v_cmd, rec.v_cmd[0], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(pred.v_applied, np.clip(rec.v_cmd[0], -4.2, 4.2))
     assert pred.model == loop.label

@@ -59,7 +59,13 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiPlant, SampledController
 from plant.rig import Rig
 from tuner.gains_file import LoadedGains
-from tuner.metrics import DEFAULT_SETTLE_HOLD_S, METRIC_NAMES, StepMetrics, step_metrics
+from tuner.metrics import (
+    DEFAULT_SETTLE_HOLD_S,
+    METRIC_NAMES,
+    StepMetrics,
+    step_metrics,
+    step_metrics_batch,
+)
 
 __all__ = [
     "EXIT_CODES",
@@ -1163,8 +1169,9 @@ def predict(rlog: RigLog, loaded: LoadedGains | None = None) -> Prediction | Non
     """Model prediction of a logged experiment (nominal parameters of the header).
 
     ``step``: the sampled loop that runs (:func:`tuner.sampled_loop.simulate_sampled`) of the
-    logged law on the nominal scenario (:func:`tuner.sampled_loop.nominal_scenario`: the
-    gains file's parameters, 1 % modal damping, calibrated gauge at the clamp) with
+    logged law, alpha as the gauge reads it (what the log records), on the nominal
+    scenario (:func:`tuner.sampled_loop.nominal_scenario`: the gains file's parameters,
+    1 % modal damping, calibrated gauge at the clamp) with
     :data:`PREDICTION_MODES` link modes, at the run's rate and with the run's derivative
     filters, over the planned duration. ``pulse``: the design model driven open loop by the
     logged V_applied (zero-order hold, exact). None when the log has fewer than 2 samples.
@@ -1194,10 +1201,19 @@ def predict(rlog: RigLog, loaded: LoadedGains | None = None) -> Prediction | Non
         rec = simulate_sampled(
             K, plants, theta_d=theta_d, duration=float(run["duration_s"]), v_max=v_max
         )
-        row = rec.metrics_rows()[0]
+        # predict what the log will show: alpha as the calibrated gauge reads it (the log's
+        # alpha and tip angle are the gauge's), not the true tip deflection
+        row = step_metrics_batch(
+            rec.t,
+            rec.theta + rec.alpha_meas,
+            theta_d,
+            alpha=rec.alpha_meas,
+            v_cmd=rec.v_cmd,
+            v_max=v_max,
+        )[0]
         return Prediction(
             t=rec.t,
-            alpha=rec.alpha[0],
+            alpha=rec.alpha_meas[0],
             theta=rec.theta[0],
             v_cmd=rec.v_cmd[0],
             v_applied=np.clip(rec.v_cmd[0], -v_max, v_max),
