@@ -32,7 +32,7 @@ from tuner.baselines import lqr_law
 from tuner.cl_law import cl_law
 from tuner.gains_file import load_gains_file, provenance, write_gains_file
 from tuner.law import LinearLaw
-from tuner.metrics import step_metrics
+from tuner.metrics import METRIC_NAMES, step_metrics
 from tuner.montecarlo import iid_unit_samples
 from tuner.plots import plot_spec_envelope, save_figure
 from tuner.sampled_loop import (
@@ -309,10 +309,26 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         res = results[shipped]
         new_t = table[key]["tuning"]["worst"]["settling_time_s"]
         better, note = _existing_is_better(gains_path, cfg, set_plants["tuning"], new_t)
+        nominal_rec = simulate_sampled(
+            laws[key].K,
+            discretise([nominal_scenario(p)], cfg.loop),
+            theta_d=float(spec.steps_rad[0]),
+            duration=cfg.spec.duration,
+            v_max=cfg.spec.v_max,
+        )
         metrics_block = {
             "spec": spec.to_dict(),
             "model": cfg.loop.label,
-            "nominal": {},
+            # exact metrics of the largest step on the nominal plant (the rig's first run)
+            "nominal": dict(
+                zip(
+                    METRIC_NAMES,
+                    nominal_rec.metrics_rows(band=spec.band, settle_hold_s=spec.settle_hold_s)[
+                        0
+                    ].tolist(),
+                    strict=True,
+                )
+            ),
             "robust": {
                 k: table[key][k] for k in ("tuning", "holdout", "high_fidelity") if k in table[key]
             },
