@@ -33,6 +33,14 @@ GOOD = CLGains(epsilon=2.16248, c0=2.8296)
 BAD = CLGains(epsilon=2.0, c0=0.05)
 CERT_FLAGS = ["--samples", "2", "--validation-samples", "20"]
 DESIGN = ["--model", "design"]
+
+
+def _certify(files, tmp_path, gains, *flags):
+    """``cltune certify`` of a test gains file with the tiny study, into tmp_path."""
+    argv = ["certify", str(files / gains), "--config", str(files / "tiny.toml"), *flags]
+    return main([*argv, "--out", str(tmp_path)])
+
+
 STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
 """Stable on the sampled 3-mode loop over the whole default box (both readings)."""
 UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
@@ -84,18 +92,7 @@ def _one_line_error(capsys, command: str, match: str) -> None:
 
 # --------------------------------------------------------------------------- certify
 def test_certify_design_certified_exits_0(files, tmp_path, capsys):
-    code = main(
-        [
-            "certify",
-            str(files / "good.json"),
-            "--config",
-            str(files / "tiny.toml"),
-            *DESIGN,
-            *CERT_FLAGS,
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    code = _certify(files, tmp_path, "good.json", *DESIGN, *CERT_FLAGS)
     assert code == 0
     out = capsys.readouterr().out
     assert "**CERTIFIED on the design model (continuous, one link mode" in out
@@ -107,18 +104,7 @@ def test_certify_design_certified_exits_0(files, tmp_path, capsys):
 
 
 def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
-    code = main(
-        [
-            "certify",
-            str(files / "bad.json"),
-            "--config",
-            str(files / "tiny.toml"),
-            *DESIGN,
-            *CERT_FLAGS,
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    code = _certify(files, tmp_path, "bad.json", *DESIGN, *CERT_FLAGS)
     assert code == EXIT_NOT_CERTIFIED == 3
     assert "**NOT CERTIFIED on the design model" in capsys.readouterr().out
     assert not json.loads((tmp_path / "certificate.json").read_text())["certified"]
@@ -127,17 +113,7 @@ def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
 @pytest.mark.slow
 def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
     """The tiny box moves no mode frequency: a common quadratic Lyapunov function exists."""
-    code = main(
-        [
-            "certify",
-            str(files / "stable.json"),
-            "--config",
-            str(files / "tiny.toml"),
-            *CERT_FLAGS,
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    code = _certify(files, tmp_path, "stable.json", *CERT_FLAGS)
     assert code == 0
     out = capsys.readouterr().out
     first = out.splitlines()[0]
@@ -160,17 +136,7 @@ def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
 
 def test_certify_sampled_unstable_exit_3(files, tmp_path, capsys):
     """A failed validation record does not stop the check; unstable gains exit 3."""
-    code = main(
-        [
-            "certify",
-            str(files / "unstable.json"),
-            "--config",
-            str(files / "tiny.toml"),
-            *CERT_FLAGS,
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    code = _certify(files, tmp_path, "unstable.json", *CERT_FLAGS)
     assert code == EXIT_NOT_CERTIFIED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH")
@@ -214,17 +180,7 @@ def test_certify_default_box_stable_but_not_certified(files, tmp_path, capsys):
     ],
 )
 def test_certify_bad_flags(files, tmp_path, capsys, extra, match):
-    code = main(
-        [
-            "certify",
-            str(files / "good.json"),
-            "--config",
-            str(files / "tiny.toml"),
-            *extra,
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    code = _certify(files, tmp_path, "good.json", *extra)
     assert code == 2
     _one_line_error(capsys, "certify", match)
 

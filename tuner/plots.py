@@ -196,13 +196,7 @@ def plot_spec_envelope(
                 ls=":",
                 label=f"±{peak_alpha_deg_max:g} deg limit" if k == 0 else None,
             )
-        axes[3].axhline(
-            s * first.v_max,
-            color="tab:red",
-            lw=1.0,
-            ls=":",
-            label=f"±{first.v_max:g} V clamp" if k == 0 else None,
-        )
+    _limit(axes[3], first.v_max)
     for label, rec in groups.items():
         applied = np.clip(rec.v_cmd, -rec.v_max, rec.v_max)
         data = tuple(

@@ -31,6 +31,7 @@ from plant.hifi_sim import HifiSpec, simulate_high_fidelity
 from tuner.baselines import lqr_law
 from tuner.cl_law import cl_law
 from tuner.gains_file import load_gains_file, provenance, write_gains_file
+from tuner.hifi_validate import _case_spec
 from tuner.law import LinearLaw
 from tuner.metrics import METRIC_NAMES, step_metrics
 from tuner.montecarlo import iid_unit_samples
@@ -42,15 +43,14 @@ from tuner.sampled_loop import (
     simulate_sampled,
     stability_check,
 )
-from tuner.spec_tuning import SpecTuneResult, tune_to_spec
-from tuner.specification import SPEC_COLUMNS, spec_rows, spec_summary
+from tuner.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
+from tuner.specification import SPEC_COLUMNS, spec_summary
 from tuner.tune_config import TuneConfig
+from tuner.tune_job import EXIT_NOT_CONVERGED, TuneOutcome, _loop_check_markdown
 
 __all__ = ["HIFI_MODES", "hifi_spec_rows", "run_spec_job"]
 
 Progress = Callable[[str], None]
-
-EXIT_NOT_CONVERGED = 4
 
 HIFI_MODES = 5
 """Link modes of the high-fidelity check (the tuning loop has ``loop.n_modes`` = 3)."""
@@ -96,17 +96,13 @@ def hifi_cases(cfg: TuneConfig, samples: int, seed: int) -> list[tuple[Any, Hifi
         gauge_position=cfg.loop.gauge_position,
         stiffness_match=cfg.loop.stiffness_match,
     )
-    import dataclasses
-
-    cases = [(cfg.nominal, base)]
+    # each case as `cltune validate --fidelity high` builds it (its noise seed, the
+    # sample's modal damping and gauge calibration error)
+    varied = {iv.name for iv in cfg.box.intervals}
+    cases = [(cfg.nominal, _case_spec(base, None, varied, 0))]
     if samples:
         scen = cfg.box.scenarios_at_unit(iid_unit_samples(cfg.box.dimension, samples, seed))
-        for i, s in enumerate(scen):
-            sensors = dataclasses.replace(base.sensors, gauge_gain_error=s.gauge_gain - 1.0)
-            hs = dataclasses.replace(
-                base, seed=i + 1, modal_damping=s.modal_damping, sensors=sensors
-            )
-            cases.append((s.params, hs))
+        cases += [(s.params, _case_spec(base, s, varied, i + 1)) for i, s in enumerate(scen)]
     return cases
 
 
@@ -173,12 +169,7 @@ def _existing_is_better(path: Path, cfg: TuneConfig, plants: Any, new_t: float) 
         old = load_gains_file(path, require_validation=False)
     except GainsFileError:
         return False, ""
-    s = spec_summary(
-        spec_rows(
-            old.K, plants, cfg.specification, duration=cfg.spec.duration, v_max=cfg.spec.v_max
-        ),
-        cfg.specification,
-    )
+    s = spec_check(old.K, plants, cfg)
     t = s["worst"]["settling_time_s"]
     if s["met"] and t <= new_t:
         return True, (
@@ -190,24 +181,11 @@ def _existing_is_better(path: Path, cfg: TuneConfig, plants: Any, new_t: float) 
 
 def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None) -> Any:
     """Run the spec-driven tune into ``out`` (module docstring); returns a TuneOutcome."""
-    from tuner.tune_job import TuneOutcome
 
     t_start = time.perf_counter()
     spec = cfg.specification
-    scenarios = cfg.box.sample_scenarios(
-        cfg.scenarios, seed=cfg.seed, method=cfg.sampler, corners=cfg.corners
-    )
-    pool = (
-        cfg.box.sample_scenarios(cfg.exchange_samples, seed=cfg.exchange_seed, method=cfg.sampler)
-        if cfg.exchange_samples
-        else []
-    )
-    holdout = (
-        cfg.box.sample_scenarios(cfg.holdout_samples, seed=cfg.holdout_seed, method=cfg.sampler)
-        if cfg.holdout_samples
-        else []
-    )
-    corners = cfg.box.vertex_scenarios()
+    sets = cfg.scenario_sets()
+    scenarios, pool, holdout, corners = (sets[k] for k in ("tuning", "pool", "holdout", "corners"))
     progress(
         f"tune: specification: overshoot <= {spec.overshoot_pct_max:g} %, peak deflection <= "
         f"{spec.peak_alpha_deg_max:g} deg (gauge and true), settling in the {spec.band:.0%} "
@@ -284,10 +262,7 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
     progress("tune: exact spec metrics (exact clamp, every step) on the tuning and hold-out sets")
     for name in shown:
         for set_name, pl in set_plants.items():
-            rows = spec_rows(
-                laws[name].K, pl, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max
-            )
-            table[name][set_name] = spec_summary(rows, spec)
+            table[name][set_name] = spec_check(laws[name].K, pl, cfg)
 
     # ------------------------------------------------------------------ high fidelity
     progress(
@@ -352,7 +327,7 @@ def run_spec_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         gains_written = not better
         if better:
             progress(f"tune: {note}; the new gains are in {target.name}")
-        _figures(out, cfg, laws, key, set_plants)
+        _figures(out, cfg, laws, key, set_plants, nominal_rec)
     elif chosen is None:
         progress(
             "tune: FAILED: the tuner found no gains that meet the specification; no gains "
@@ -519,8 +494,6 @@ def _report(
     n_pool: int,
     elapsed: float,
 ) -> str:
-    from tuner.tune_job import _loop_check_markdown
-
     spec = cfg.specification
     lines = [f"# cltune tune report (specification, {cfg.aggregate} settling time)", ""]
     if shipped:
@@ -599,8 +572,15 @@ def _report(
 
 
 def _figures(
-    out: Path, cfg: TuneConfig, laws: dict[str, LinearLaw], key: str, set_plants: dict[str, Any]
+    out: Path,
+    cfg: TuneConfig,
+    laws: dict[str, LinearLaw],
+    key: str,
+    set_plants: dict[str, Any],
+    nominal: Any,
 ) -> None:
+    """envelope.png (hold-out, largest step, tuned vs LQR) and response_nominal.png
+    (``nominal``: the shipped law's records on the nominal plant at the largest step)."""
     spec = cfg.specification
     step = float(spec.steps_rad[0])
     pl = set_plants.get("holdout", set_plants["tuning"])
@@ -624,18 +604,11 @@ def _figures(
         ),
         out / "envelope.png",
     )
-    nominal = discretise([nominal_scenario(cfg.nominal)], cfg.loop)
-    groups = {
-        f"{key}, {s:g} deg": simulate_sampled(
-            laws[key].K,
-            nominal,
-            theta_d=math.radians(s),
-            duration=cfg.spec.duration,
-            v_max=cfg.spec.v_max,
-        )
-        for s in spec.steps_deg[:1]
-    }
     save_figure(
-        plot_spec_envelope(groups, title=f"nominal plant, {cfg.loop.label}", **kw),
+        plot_spec_envelope(
+            {f"{key}, {math.degrees(step):g} deg": nominal},
+            title=f"nominal plant, {cfg.loop.label}",
+            **kw,
+        ),
         out / "response_nominal.png",
     )

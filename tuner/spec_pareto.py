@@ -19,15 +19,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from plant._io import atomic_write_json, atomic_write_text
 from tuner.baselines import lqr_law, pfl_law
 from tuner.cl_law import cl_law
 from tuner.sampled_loop import discretise, discretise_sets, stability_check
 from tuner.spec_job import hifi_spec_rows
-from tuner.spec_tuning import tune_to_spec
-from tuner.specification import spec_rows, spec_summary
+from tuner.spec_tuning import spec_check, tune_to_spec
+from tuner.specification import spec_summary
 from tuner.tune_config import TuneConfig
 
 __all__ = ["DEFAULT_ALPHA_LIMITS", "run_spec_pareto", "spec_pareto_markdown"]
@@ -46,11 +44,6 @@ PARETO_HIFI_SAMPLES = 2
 """Box samples (besides the nominal plant) of each point's high-fidelity check."""
 
 
-def _point_summary(K: np.ndarray, cfg: TuneConfig, plants: Any) -> dict[str, Any]:
-    rows = spec_rows(K, plants, cfg.specification, duration=cfg.spec.duration, v_max=cfg.spec.v_max)
-    return spec_summary(rows, cfg.specification)
-
-
 def run_spec_pareto(
     cfg: TuneConfig,
     out: Path,
@@ -65,16 +58,12 @@ def run_spec_pareto(
         from plant.errors import ConfigError
 
         raise ConfigError(f"alpha limits: expected finite values > 0 [deg], got {alpha_limits!r}")
-    scenarios = cfg.box.sample_scenarios(cfg.scenarios, seed=cfg.seed, method=cfg.sampler)
-    pool = (
-        cfg.box.sample_scenarios(cfg.exchange_samples, seed=cfg.exchange_seed, method=cfg.sampler)
-        if cfg.exchange_samples
-        else []
+    sets = cfg.scenario_sets()
+    scenarios, pool, corners = sets["tuning"], sets["pool"], sets["corners"]
+    # every point is checked on a hold-out set: one sample at least
+    holdout = sets["holdout"] or cfg.box.sample_scenarios(
+        1, seed=cfg.holdout_seed, method=cfg.sampler
     )
-    holdout = cfg.box.sample_scenarios(
-        max(cfg.holdout_samples, 1), seed=cfg.holdout_seed, method=cfg.sampler
-    )
-    corners = cfg.box.vertex_scenarios()
     gate = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
     hold_plants = discretise(holdout, cfg.loop)
     family = cfg.families[0]
@@ -131,7 +120,7 @@ def run_spec_pareto(
             if idx == centre:
                 z_centre, centre_scenarios, t_centre = z_prev, (scenarios, extra), t_prev
             K = res.best.K
-            hold = _point_summary(K, c, hold_plants)
+            hold = spec_check(K, hold_plants, c)
             hifi = spec_summary(
                 hifi_spec_rows({"p": K}, c, PARETO_HIFI_SAMPLES, cfg.holdout_seed + 1)["p"],
                 c.specification,
@@ -175,7 +164,7 @@ def run_spec_pareto(
         ("PFL", pfl_law(cfg.nominal, friction=family).K),
         ("LQR", lqr.K),
     ):
-        s = _point_summary(K, cfg, hold_plants)
+        s = spec_check(K, hold_plants, cfg)
         references[name] = {
             "K": list(map(float, K)),
             "worst_settling_s": s["worst"]["settling_time_s"],

@@ -73,6 +73,7 @@ __all__ = [
     "SpecSolve",
     "SpecTerms",
     "SpecTuneResult",
+    "spec_check",
     "tune_to_spec",
 ]
 
@@ -100,6 +101,15 @@ EXCHANGE_PER_CORNER_ROUND = 4
 """Box corners added to the decay constraints per alpha reading and round."""
 SETTLING_SLACK_S = 0.002
 """A pool record counts as slower than the tuning set's worst only beyond this [s]."""
+
+
+def spec_check(K: np.ndarray, plants: SampledPlants, cfg: Any) -> dict[str, Any]:
+    """The study's exact spec check of K on ``plants``: :func:`tuner.specification.spec_rows`
+    for the experiment's duration and clamp, summarised by
+    :func:`tuner.specification.spec_summary`."""
+    spec = cfg.specification
+    rows = spec_rows(K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max)
+    return spec_summary(rows, spec)
 
 
 def _ks(v: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
@@ -240,8 +250,6 @@ class SpecProblem:
     structure : str
         ``cl`` (the CL gains, cfg.mode) or ``unstructured`` (the four entries of K free:
         what the CL structure is compared with).
-    terms : SpecTerms, optional
-        Reuse the compiled quantities of a problem over the same scenarios.
     """
 
     def __init__(
@@ -251,7 +259,6 @@ class SpecProblem:
         *,
         friction: str,
         structure: str = "cl",
-        terms: SpecTerms | None = None,
         stability_extra: list[Scenario] | None = None,
     ) -> None:
         if structure not in ("cl", "unstructured"):
@@ -264,23 +271,21 @@ class SpecProblem:
         self.friction, self.structure = friction, structure
         self.scenarios = list(scenarios)
         self.plants = discretise(self.scenarios, cfg.loop)
-        if terms is None:
-            use_jit = cfg.jit == "on" or cfg.jit == "auto"
-            terms = SpecTerms(
-                self.plants,
-                self.spec,
-                v_max=cfg.spec.v_max,
-                smoothness=cfg.smoothness,
-                use_jit=use_jit,
-            )
-        self.terms = terms
+        # jit "auto" without a compiler falls back to CasADi's VM inside the sensitivity build
+        self.terms = SpecTerms(
+            self.plants,
+            self.spec,
+            v_max=cfg.spec.v_max,
+            smoothness=cfg.smoothness,
+            use_jit=cfg.jit != "off",
+        )
         # box corners exchanged in for stability only (not for the spec)
         self.stability_extra = list(stability_extra or [])
         self.rate_plants = {
             src: discretise(self.scenarios + self.stability_extra, cfg.loop.reading(src))
             for src in ALPHA_SOURCES
         }
-        self.R = terms.records
+        self.R = self.terms.records
         self.T_hi = min(self.spec.settling_s_max, self.spec.horizon_s - self.spec.settle_hold_s)
         self._build_map()
 
@@ -560,10 +565,7 @@ class SpecProblem:
     def exact(self, K: np.ndarray) -> dict[str, Any]:
         """Exact spec summary of K on this problem's scenarios (experiment duration), plus
         the slowest decay rate over both readings [1/s]."""
-        rows = spec_rows(
-            K, self.plants, self.spec, duration=self.cfg.spec.duration, v_max=self.cfg.spec.v_max
-        )
-        summary = spec_summary(rows, self.spec)
+        summary = spec_check(K, self.plants, self.cfg)
         summary["slowest_decay_per_s"] = self.slowest_rate(K)
         if summary["slowest_decay_per_s"] < self.cfg.sigma_min - 1e-6:
             summary["met"] = False
@@ -757,10 +759,9 @@ def tune_to_spec(
     result = SpecTuneResult(friction=friction, structure=structure, best=None, problem=problem)
     # unstable starts teach nothing; the others run nearest-to-the-spec first (the exact
     # worst excess over the limits), since a start that meets the spec ends the search
+    Ks = [problem.K_of(z)[0] for z in zs]
     checked = [
-        (z, problem.exact(problem.K_of(z)[0]))
-        for z in zs
-        if problem.slowest_rate(problem.K_of(z)[0]) > 0
+        (z, problem.exact(K)) for z, K in zip(zs, Ks, strict=True) if problem.slowest_rate(K) > 0
     ]
     for z0, ex in sorted(checked, key=lambda c: _excess(c[1], cfg)):
         # T starts at the start's own exact worst settling time (where it is feasible)

@@ -162,6 +162,25 @@ class TuneConfig:
     nominal: FlexibleLinkParams
     document: dict[str, Any]
 
+    def scenario_sets(self) -> dict[str, list]:
+        """The study's scenario sets, each from its own seed: ``tuning`` (``scenarios``
+        samples, plus the corners with ``corners = true``), ``pool`` (the spec objective's
+        exchange pool), ``holdout`` (fresh samples, never tuned on) and ``corners`` (all
+        2^d vertices of the box). Empty lists where the study asks for none."""
+        box, method = self.box, self.sampler
+
+        def fresh(n: int, seed: int) -> list:
+            return box.sample_scenarios(n, seed=seed, method=method) if n else []
+
+        return {
+            "tuning": box.sample_scenarios(
+                self.scenarios, seed=self.seed, method=method, corners=self.corners
+            ),
+            "pool": fresh(self.exchange_samples, self.exchange_seed),
+            "holdout": fresh(self.holdout_samples, self.holdout_seed),
+            "corners": box.vertex_scenarios(),
+        }
+
     @property
     def smooth_spec(self) -> SimulationSpec:
         """The experiment with the smooth clamp, as the optimiser sees it."""

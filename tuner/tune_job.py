@@ -281,15 +281,8 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
 
         return run_spec_job(cfg, out, progress)
     t_start = time.perf_counter()
-    scenarios = cfg.box.sample_scenarios(
-        cfg.scenarios, seed=cfg.seed, method=cfg.sampler, corners=cfg.corners
-    )
-    holdout = (
-        cfg.box.sample_scenarios(cfg.holdout_samples, seed=cfg.holdout_seed, method=cfg.sampler)
-        if cfg.holdout_samples
-        else []
-    )
-    corners = cfg.box.vertex_scenarios()
+    sets = cfg.scenario_sets()
+    scenarios, holdout, corners = sets["tuning"], sets["holdout"], sets["corners"]
     progress(
         f"tune: {len(scenarios)} scenarios (seed {cfg.seed}), hold-out "
         f"{len(holdout)} (seed {cfg.holdout_seed}), {len(corners)} box corners; "

@@ -40,6 +40,7 @@ import numpy as np
 from scipy.optimize import differential_evolution
 
 from tuner.baselines import lqr_law
+from tuner.gains import positivity_violations
 from tuner.optimiser import build_problem, tune
 from tuner.sampled_loop import discretise
 from tuner.spec_tuning import SpecProblem
@@ -57,9 +58,9 @@ def _exact_objective(problem: SpecProblem, cfg, plants):
     spec = cfg.specification
 
     def f(z: np.ndarray) -> float:
-        a2, a3 = z[0], z[1]
-        if not (cfg.start.a1 + a2 > cfg.margin and cfg.start.a1 * a3 - a2**2 > cfg.margin):
-            return 2 * PENALTY
+        gains = problem.gains_of(z)
+        if gains is None or positivity_violations(*gains.to_vector(), margin=cfg.margin):
+            return 2 * PENALTY  # breaks (40)
         K = problem.K_of(z)[0]
         rate = problem.slowest_rate(K)
         if rate < cfg.sigma_min:
