@@ -209,6 +209,9 @@ def plot_spec_envelope(
             )
         )
         for a, d in zip(axes, data, strict=True):
+            if d.shape[0] == 1:  # one record: the curve itself, no envelope
+                a.plot(t, d[0], lw=1.1, label=label)
+                continue
             (line,) = a.plot(t, np.median(d, axis=0), lw=1.1, label=f"{label} (median)")
             a.fill_between(
                 t,
