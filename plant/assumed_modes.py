@@ -52,6 +52,7 @@ from plant.parameters import (
     link_inertia,
     voltage_to_torque,
 )
+from plant.validation import real, whole
 
 __all__ = [
     "AM_PARAM_NAMES",
@@ -88,13 +89,7 @@ _RHO_RTOL = 1e-9
 
 
 def _check_n_modes(n_modes: Any, *, where: str = "n_modes") -> int:
-    if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer):
-        raise ConfigError(
-            f"{where}: expected an integer number of modes, got {n_modes!r} "
-            f"({type(n_modes).__name__})"
-        )
-    if not 1 <= n_modes <= MAX_MODES:
-        raise ConfigError(f"{where}: must be between 1 and {MAX_MODES}, got {n_modes}")
+    return whole(where, n_modes, lo=1, hi=MAX_MODES)
     return int(n_modes)
 
 
@@ -113,13 +108,7 @@ def _cached_per_n_modes(builder: Callable[[int], _R]) -> Callable[[int], _R]:
 
 
 def _check_real(name: str, value: Any, *, allow_zero: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ConfigError(f"{name}: expected a real number, got {value!r} ({type(value).__name__})")
-    value = float(value)
-    rule = ">= 0" if allow_zero else "> 0"
-    if not math.isfinite(value) or value < 0.0 or (value == 0.0 and not allow_zero):
-        raise ConfigError(f"{name}: must be finite and {rule}, got {value!r}")
-    return value
+    return real(name, value, lo=0.0, lo_open=not allow_zero)
 
 
 # --- dimensionless cantilever modes -------------------------------------------------------
@@ -252,9 +241,7 @@ def modal_integrals(n_modes: int, n_quad: int | None = None) -> ModalIntegrals:
     n_modes = _check_n_modes(n_modes)
     if n_quad is None:
         n_quad = _quad_points(n_modes)
-    elif isinstance(n_quad, bool) or not isinstance(n_quad, int | np.integer) or n_quad < 2:
-        raise ConfigError(f"n_quad: expected an integer >= 2, got {n_quad!r}")
-    return _modal_integrals(n_modes, int(n_quad))
+    return _modal_integrals(n_modes, whole("n_quad", n_quad, lo=2))
 
 
 @cache
@@ -537,20 +524,9 @@ def measure_outputs(n_modes: int) -> ca.Function:
 
 
 def _check_gauge_position(position: Any) -> float:
-    if isinstance(position, bool) or not isinstance(position, int | float | np.floating):
-        raise ConfigError(
-            f"gauge_position: expected a number x/L in [0, 0.9], got {position!r} "
-            f"({type(position).__name__})"
-        )
-    position = float(position)
     # The curvature of mode 1 vanishes at the free end, so a gauge there cannot be
     # calibrated; beyond 0.9 L the calibration factor exceeds 300 and noise would dominate.
-    if not (math.isfinite(position) and 0.0 <= position <= 0.9):
-        raise ConfigError(
-            f"gauge_position: must lie on the link between the clamp (0) and 0.9 L, as a "
-            f"fraction x/L, got {position!r}"
-        )
-    return position
+    return real("gauge_position (x/L, from the clamp)", position, lo=0.0, hi=0.9)
 
 
 def gauge_weights(n_modes: int, position: float = 0.0) -> np.ndarray:

@@ -5,7 +5,15 @@ Every message says what was expected, what was received and, where useful, what 
 
 from __future__ import annotations
 
-__all__ = ["CltuneError", "ConfigError", "GainsError", "GainsFileError", "SolverError"]
+__all__ = [
+    "CltuneError",
+    "ConfigError",
+    "GainsError",
+    "GainsFileError",
+    "RigError",
+    "RigUnavailableError",
+    "SolverError",
+]
 
 
 class CltuneError(Exception):
@@ -26,3 +34,11 @@ class GainsFileError(ConfigError):
 
 class SolverError(CltuneError, RuntimeError):
     """A numerical solver failed (integration, optimisation, certificate)."""
+
+
+class RigError(CltuneError, RuntimeError):
+    """A rig could not be opened, read, written or closed (hardware or driver fault)."""
+
+
+class RigUnavailableError(RigError):
+    """The backend's driver package is not installed."""

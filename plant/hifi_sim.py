@@ -1,6 +1,6 @@
 """Higher-fidelity closed loop: the assumed-modes plant under a sampled-data controller.
 
-What the design-model simulation (``tuner.closed_loop``) leaves out, and this adds:
+What the design-model simulation (``tuner.sim.closed_loop``) leaves out, and this adds:
 
 - the distributed link: N clamped-free modes on the hub (:mod:`plant.assumed_modes`, eq. 24),
   each sample's plant built with :meth:`AssumedModesParams.from_design`;
@@ -46,7 +46,7 @@ from plant.design_model import linearise
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from plant.sensors import DerivativeFilter, SensorReading, Sensors, SensorSpec
-from plant.sensors import _check_number as _number  # one validator for plant/
+from plant.validation import real, whole
 
 __all__ = [
     "VELOCITY_SOURCES",
@@ -125,7 +125,7 @@ class HifiSpec:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "rate_hz", _number("rate_hz", self.rate_hz, lo=0, strict=True))
+        object.__setattr__(self, "rate_hz", real("rate_hz", self.rate_hz, lo=0, lo_open=True))
         if self.delay_samples not in (0, 1) or isinstance(self.delay_samples, bool):
             raise ConfigError(f"delay_samples: expected 0 or 1, got {self.delay_samples!r}")
         if not isinstance(self.sensors, SensorSpec):
@@ -142,9 +142,8 @@ class HifiSpec:
             ("motor_inductance_H", False),
             ("modal_damping", False),
         ):
-            object.__setattr__(self, name, _number(name, getattr(self, name), lo=0, strict=strict))
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
-            raise ConfigError(f"seed: expected an integer, got {self.seed!r}")
+            object.__setattr__(self, name, real(name, getattr(self, name), lo=0, lo_open=strict))
+        whole("seed", self.seed)
         if self.gauge_position is not None:
             object.__setattr__(self, "gauge_position", _check_gauge_position(self.gauge_position))
         # Validate the filter against the rate now rather than at the first sample.
@@ -231,10 +230,10 @@ class HifiPlant:
         Cg = Cy[0].copy() if gauge is None else np.asarray(gauge, dtype=float).reshape(-1)
         if Cg.shape != (n,):
             raise ConfigError(f"gauge: expected a row of {n} numbers, got shape {Cg.shape}")
-        self.coulomb_Nm = _number("coulomb_Nm", coulomb_Nm, lo=0)
-        self.coulomb_smoothing = _number("coulomb_smoothing", coulomb_smoothing, lo=0, strict=True)
-        self.motor_inductance_H = _number("motor_inductance_H", motor_inductance_H, lo=0)
-        beta = _number("beta", beta, lo=0, strict=True)
+        self.coulomb_Nm = real("coulomb_Nm", coulomb_Nm, lo=0)
+        self.coulomb_smoothing = real("coulomb_smoothing", coulomb_smoothing, lo=0, lo_open=True)
+        self.motor_inductance_H = real("motor_inductance_H", motor_inductance_H, lo=0)
+        beta = real("beta", beta, lo=0, lo_open=True)
         B_torque = B / beta  # effect of 1 N m at the hub
         theta_dot_row = Cy[3]
         if self.motor_inductance_H > 0.0:
@@ -520,8 +519,8 @@ class SampledController:
 
     One object per run; per sample, :meth:`velocities` then :meth:`command` are called with
     the sensor reading. This is the one implementation of the sampled law: the runner that
-    drives rigs (``tuner.runner``) and :func:`simulate_high_fidelity` both step it, and the
-    tuner's sampled loop model (``tuner.sampled_loop``) is built from the same filter
+    drives rigs (``tuner.hardware.runner``) and :func:`simulate_high_fidelity` both step it, and the
+    tuner's sampled loop model (``tuner.sim.sampled_loop``) is built from the same filter
     matrices (:meth:`plant.sensors.DerivativeFilter.state_space`).
 
     Parameters
@@ -559,8 +558,8 @@ class SampledController:
         if K.shape != (4,) or not np.all(np.isfinite(K)):
             raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
         self.K = K
-        self.theta_d = _number("theta_d", theta_d)
-        self.v_max = _number("v_max", v_max, lo=0, strict=True)
+        self.theta_d = real("theta_d", theta_d)
+        self.v_max = real("v_max", v_max, lo=0, lo_open=True)
         self.f_theta = DerivativeFilter(dt, cutoff, damping)
         self.f_alpha = DerivativeFilter(dt, cutoff, damping)
         self._started = False
@@ -634,11 +633,11 @@ def simulate_high_fidelity(
     K = np.asarray(K, dtype=float).reshape(-1)
     if K.shape != (4,) or not np.all(np.isfinite(K)):
         raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
-    theta_d = _number("theta_d", theta_d)
+    theta_d = real("theta_d", theta_d)
     if theta_d == 0.0:
         raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
-    duration = _number("duration", duration, lo=0, strict=True)
-    v_max = _number("v_max", v_max, lo=0, strict=True)
+    duration = real("duration", duration, lo=0, lo_open=True)
+    v_max = real("v_max", v_max, lo=0, lo_open=True)
     if isinstance(plant, AssumedModesParams):
         plant = HifiPlant.from_assumed_modes(
             plant,

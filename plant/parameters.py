@@ -8,9 +8,7 @@ symbols (the symbolic models): one implementation of each piece of physics.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -19,8 +17,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from plant._io import atomic_write_text
+from plant._io import atomic_write_text, read_toml
 from plant.errors import ConfigError
+from plant.validation import positive
 
 __all__ = [
     "INCH",
@@ -103,14 +102,7 @@ class FlexibleLinkParams:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
-                raise ConfigError(
-                    f"{f.name}: expected a real number, got {value!r} ({type(value).__name__})"
-                )
-            if not math.isfinite(value) or value <= 0.0:
-                raise ConfigError(f"{f.name}: must be finite and > 0, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
+            object.__setattr__(self, f.name, positive(f.name, getattr(self, f.name)))
         for name in ("eta_m", "eta_g"):
             if getattr(self, name) > 1.0:
                 raise ConfigError(f"{name}: an efficiency must be <= 1, got {getattr(self, name)}")
@@ -163,16 +155,7 @@ class FlexibleLinkParams:
     def from_toml(cls, path: str | os.PathLike[str]) -> FlexibleLinkParams:
         """Read a TOML file with a ``[parameters]`` table (SI values; missing = Table 1)."""
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: parameters file not found") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"{path}: parameters file is not UTF-8 text") from None
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read parameters file ({exc.strerror})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        data = read_toml(path, "parameters file")
         table = data.get("parameters")
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: expected a [parameters] table")

@@ -15,7 +15,7 @@ runner paces itself by (:meth:`Rig.now`, :meth:`Rig.wait_until`), so the same ru
   install them. A ``hil_factory`` argument replaces the real HIL (tests use a fake).
 
 Every rig is a context manager; closing a rig writes 0 V first. Safety (limits, 0 V on every
-exit path, logs) is the runner's job (``tuner.runner``); a rig only refuses non-finite
+exit path, logs) is the runner's job (``tuner.hardware.runner``); a rig only refuses non-finite
 voltages and clamps to its output range.
 """
 
@@ -31,7 +31,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from plant.assumed_modes import AssumedModesParams
-from plant.errors import CltuneError, ConfigError
+from plant.errors import ConfigError, RigError, RigUnavailableError
 from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.sensors import (
@@ -41,6 +41,7 @@ from plant.sensors import (
     counts_to_theta,
     gauge_volts_to_alpha,
 )
+from plant.validation import is_real, whole
 
 __all__ = [
     "QUANSER_INSTALL_HINT",
@@ -59,14 +60,6 @@ QUANSER_INSTALL_HINT = (
     "wheels, installed with pip from the SDK's python folder, see docs/hardware.md), "
     "or use --backend sim"
 )
-
-
-class RigError(CltuneError, RuntimeError):
-    """A rig could not be opened, read, written or closed (hardware or driver fault)."""
-
-
-class RigUnavailableError(RigError):
-    """The backend's driver package is not installed."""
 
 
 @dataclass(frozen=True)
@@ -161,7 +154,7 @@ class WallClock:
 
 
 def _check_volts(volts: Any) -> float:
-    if isinstance(volts, bool) or not isinstance(volts, int | float | np.floating | np.integer):
+    if not is_real(volts):
         raise RigError(f"write: expected a voltage in volts, got {volts!r}")
     v = float(volts)
     if not math.isfinite(v):
@@ -428,8 +421,7 @@ class QuanserRig(_RigBase):
             ("gauge_channel", gauge_channel),
             ("motor_channel", motor_channel),
         ):
-            if isinstance(ch, bool) or not isinstance(ch, int) or ch < 0:
-                raise ConfigError(f"{name}: expected a channel number >= 0, got {ch!r}")
+            whole(name, ch, lo=0)
         for name, sign in (("encoder_sign", encoder_sign), ("gauge_sign", gauge_sign)):
             if sign not in (1, -1) or isinstance(sign, bool):
                 raise ConfigError(f"{name}: expected +1 or -1, got {sign!r}")
@@ -445,12 +437,7 @@ class QuanserRig(_RigBase):
                 or not (math.isfinite(value) and value > 0)
             ):
                 raise ConfigError(f"{name}: must be a finite number > 0, got {value!r}")
-        if (
-            isinstance(counts_per_rev, bool)
-            or not isinstance(counts_per_rev, int)
-            or (counts_per_rev < 1)
-        ):
-            raise ConfigError(f"counts_per_rev: expected an integer >= 1, got {counts_per_rev!r}")
+        whole("counts_per_rev", counts_per_rev, lo=1)
         self.board_type, self.board_id = board_type, board_id
         self.L_link = float(L_link)
         self.counts_per_rev = counts_per_rev

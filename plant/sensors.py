@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from plant.errors import ConfigError
 from plant.parameters import INCH
+from plant.validation import real, whole
 
 __all__ = [
     "ENCODER_COUNTS_PER_REV",
@@ -54,31 +54,12 @@ GAUGE_V_PER_INCH = 1.0
 """Strain-gauge calibration of Appendix A: 1 V per inch of tip deflection."""
 
 
-def _check_number(name: str, value: Any, *, lo: float | None = None, strict: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ConfigError(f"{name}: expected a real number, got {value!r} ({type(value).__name__})")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ConfigError(f"{name}: must be finite, got {value!r}")
-    if lo is not None and (value < lo or (strict and value == lo)):
-        raise ConfigError(f"{name}: must be {'>' if strict else '>='} {lo:g}, got {value!r}")
-    return value
-
-
-def _check_int(name: str, value: Any, *, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ConfigError(f"{name}: expected an integer, got {value!r} ({type(value).__name__})")
-    if value < lo:
-        raise ConfigError(f"{name}: must be >= {lo}, got {value}")
-    return int(value)
-
-
 # --- encoder ------------------------------------------------------------------------------
 
 
 def encoder_resolution(counts_per_rev: int = ENCODER_COUNTS_PER_REV) -> float:
     """Angle of one encoder count, 2 pi / counts_per_rev [rad] (1.534e-3 rad for 4096)."""
-    return 2.0 * math.pi / _check_int("counts_per_rev", counts_per_rev, lo=1)
+    return 2.0 * math.pi / whole("counts_per_rev", counts_per_rev, lo=1)
 
 
 def theta_to_counts(theta: float, counts_per_rev: int = ENCODER_COUNTS_PER_REV) -> int:
@@ -153,24 +134,18 @@ class SensorSpec:
 
     def __post_init__(self) -> None:
         if self.counts_per_rev is not None:
-            _check_int("counts_per_rev", self.counts_per_rev, lo=1)
+            whole("counts_per_rev", self.counts_per_rev, lo=1)
         if self.adc_bits is not None:
-            bits = _check_int("adc_bits", self.adc_bits, lo=1)
-            if bits > 32:
-                raise ConfigError(f"adc_bits: must be <= 32, got {bits}")
+            whole("adc_bits", self.adc_bits, lo=1, hi=32)
         object.__setattr__(
-            self, "adc_range_V", _check_number("adc_range_V", self.adc_range_V, lo=0, strict=True)
+            self, "adc_range_V", real("adc_range_V", self.adc_range_V, lo=0, lo_open=True)
         )
-        object.__setattr__(
-            self, "gauge_noise_V", _check_number("gauge_noise_V", self.gauge_noise_V, lo=0)
-        )
-        gain = _check_number("gauge_gain_error", self.gauge_gain_error)
+        object.__setattr__(self, "gauge_noise_V", real("gauge_noise_V", self.gauge_noise_V, lo=0))
+        gain = real("gauge_gain_error", self.gauge_gain_error)
         if gain <= -1.0:
             raise ConfigError(f"gauge_gain_error: must be > -1, got {gain!r}")
         object.__setattr__(self, "gauge_gain_error", gain)
-        object.__setattr__(
-            self, "gauge_offset_V", _check_number("gauge_offset_V", self.gauge_offset_V)
-        )
+        object.__setattr__(self, "gauge_offset_V", real("gauge_offset_V", self.gauge_offset_V))
 
     @classmethod
     def ideal(cls) -> SensorSpec:
@@ -236,7 +211,7 @@ class Sensors:
         if not isinstance(spec, SensorSpec):
             raise ConfigError(f"spec: expected a SensorSpec, got {type(spec).__name__}")
         self.spec = spec
-        self.L_link = _check_number("L_link", L_link, lo=0, strict=True)
+        self.L_link = real("L_link", L_link, lo=0, lo_open=True)
         self._seed = seed
         self.rng = np.random.default_rng(seed)
 
@@ -295,9 +270,9 @@ class DerivativeFilter:
     """
 
     def __init__(self, dt: float, cutoff: float = 2.0 * math.pi * 50.0, damping: float = 0.9):
-        self.dt = _check_number("dt", dt, lo=0, strict=True)
-        self.cutoff = _check_number("filter cutoff", cutoff, lo=0, strict=True)
-        self.damping = _check_number("filter damping", damping, lo=0, strict=True)
+        self.dt = real("dt", dt, lo=0, lo_open=True)
+        self.cutoff = real("filter cutoff", cutoff, lo=0, lo_open=True)
+        self.damping = real("filter damping", damping, lo=0, lo_open=True)
         if self.cutoff >= math.pi / self.dt:
             raise ConfigError(
                 f"filter cutoff: must be below the Nyquist frequency pi / dt = "

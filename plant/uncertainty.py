@@ -18,6 +18,7 @@ from scipy.stats import qmc
 
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
+from plant.validation import probability, real, whole
 
 __all__ = [
     "DEFAULT_BOX_SPEC",
@@ -178,9 +179,7 @@ class UncertaintyBox:
             if "rel" in item:
                 if "min" in item or "max" in item:
                     raise ConfigError(f"{where}: give either rel or min/max, not both")
-                r = item["rel"]
-                if isinstance(r, bool) or not isinstance(r, int | float) or not 0 < r < 1:
-                    raise ConfigError(f"{where}.rel: must be a number in (0, 1), got {r!r}")
+                r = probability(f"{where}.rel", item["rel"])
                 lo, hi = nom * (1 - r), nom * (1 + r)
                 if name in ("eta_m", "eta_g"):
                     hi = min(hi, 1.0)
@@ -189,8 +188,7 @@ class UncertaintyBox:
                     raise ConfigError(f"{where}: expected both min and max (or rel)")
                 lo, hi = item["min"], item["max"]
                 for key, v in (("min", lo), ("max", hi)):
-                    if isinstance(v, bool) or not isinstance(v, int | float):
-                        raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
+                    real(f"{where}.{key}", v)
             tie = item.get("tie", [])
             if not isinstance(tie, list) or not all(isinstance(t, str) for t in tie):
                 raise ConfigError(f"{where}.tie: expected a list of parameter names")
@@ -249,8 +247,7 @@ class UncertaintyBox:
         return self.at_unit(self._points(n, seed=seed, method=method, corners=corners))
 
     def _points(self, n: int, *, seed: int, method: str, corners: bool) -> np.ndarray:
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0 or (n == 0 and not corners):
-            raise ConfigError(f"scenarios: expected a whole number >= 1, got {n!r}")
+        whole("scenarios", n, lo=0 if corners else 1)
         if method not in SAMPLERS:
             raise ConfigError(f"sampler: expected one of {', '.join(SAMPLERS)}, got {method!r}")
         pts = np.zeros((0, self.dimension))

@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 
 from plant.parameters import FlexibleLinkParams
-from tuner.certificate import EXIT_NOT_CERTIFIED
+from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.cli import main
-from tuner.gains import CLGains
-from tuner.gains_file import write_gains_file
+from tuner.control.cl_gains import CLGains
+from tuner.control.gains_file import write_gains_file
 
 TINY = """
 [experiment]
@@ -66,7 +66,7 @@ def files(tmp_path_factory):
     # no validation record, and a failed one: the checking commands read both
     write_gains_file(d / "stable.json", STABLE, FlexibleLinkParams())
     write_gains_file(d / "unstable.json", UNSTABLE, FlexibleLinkParams(), validation=FAILED_RECORD)
-    # --compare loads with the shipping rule (tuner.analysis_studies): a passed record
+    # --compare loads with the shipping rule (tuner.analysis.study_kinds): a passed record
     write_gains_file(
         d / "other.json",
         BAD,
@@ -280,7 +280,7 @@ def test_validate_errors(files, tmp_path, capsys, extra, match):
 
 
 def test_validate_high_fidelity_absent(files, tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(sys.modules, "tuner.hifi_validate", None)  # import fails
+    monkeypatch.setitem(sys.modules, "tuner.analysis.high_fidelity", None)  # import fails
     code = main(
         ["validate", str(files / "good.json"), "--fidelity", "high", "--out", str(tmp_path)]
     )
@@ -298,10 +298,10 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
         calls.update(hifi=hifi, limits=limits, confidence=confidence)
         return {"verdict": {"passed": False}, "markdown": "**FAIL on the fake loop**"}
 
-    fake = types.ModuleType("tuner.hifi_validate")
+    fake = types.ModuleType("tuner.analysis.high_fidelity")
     fake.validate_high_fidelity = validate_high_fidelity
     fake.EXIT_FAILED = 3
-    monkeypatch.setitem(sys.modules, "tuner.hifi_validate", fake)
+    monkeypatch.setitem(sys.modules, "tuner.analysis.high_fidelity", fake)
     code = main(
         [
             "validate",
@@ -341,14 +341,16 @@ def test_validate_high_fidelity_refuses_flags_an_old_module_drops(
     def validate_high_fidelity(loaded, *, box, samples, seed, spec, out, progress):
         return {"yield": 1.0}
 
-    fake = types.ModuleType("tuner.hifi_validate")
+    fake = types.ModuleType("tuner.analysis.high_fidelity")
     fake.validate_high_fidelity = validate_high_fidelity
-    monkeypatch.setitem(sys.modules, "tuner.hifi_validate", fake)
+    monkeypatch.setitem(sys.modules, "tuner.analysis.high_fidelity", fake)
     argv = ["validate", str(files / "good.json"), "--fidelity", "high", "--samples", "2"]
     assert main([*argv, "--spec", "overshoot_pct=5", "--out", str(tmp_path / "a")]) == 2
-    _one_line_error(capsys, "validate", "--spec: this installation's tuner.hifi_validate")
+    _one_line_error(capsys, "validate", "--spec: this installation's tuner.analysis.high_fidelity")
     assert main([*argv, "--confidence", "0.9", "--out", str(tmp_path / "b")]) == 2
-    _one_line_error(capsys, "validate", "--confidence: this installation's tuner.hifi_validate")
+    _one_line_error(
+        capsys, "validate", "--confidence: this installation's tuner.analysis.high_fidelity"
+    )
 
 
 def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
@@ -454,7 +456,7 @@ def test_pareto_config_errors_name_the_table(tmp_path, capsys):
 
 # --------------------------------------------------------------------------- studies
 def test_study_kinds_are_registered():
-    from tuner.studies import study_kinds
+    from tuner.analysis.studies import study_kinds
 
     assert {"robustness", "pareto", "sensitivity"} <= set(study_kinds())
 
@@ -467,7 +469,7 @@ def _study(tmp_path: Path, text: str) -> Path:
 
 
 def test_robustness_study_tiny(files, tmp_path):
-    from tuner.studies import run_study
+    from tuner.analysis.studies import run_study
 
     folder = _study(
         tmp_path,
@@ -495,7 +497,7 @@ validation_samples = 10
 
 
 def test_sensitivity_study_tiny(files, tmp_path):
-    from tuner.studies import run_study
+    from tuner.analysis.studies import run_study
 
     folder = _study(
         tmp_path,
@@ -532,7 +534,7 @@ compare_paper = false
 )
 def test_study_config_errors(tmp_path, text, match):
     from plant.errors import ConfigError
-    from tuner.studies import run_study
+    from tuner.analysis.studies import run_study
 
     folder = _study(tmp_path, text)
     with pytest.raises(ConfigError, match=match):

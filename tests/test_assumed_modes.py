@@ -327,10 +327,10 @@ def _base():
         ({"rho": 0.0}, r"rho: must be finite and > 0"),
         ({"rho": float("inf")}, r"rho: must be finite and > 0"),
         ({"rho": 0.2}, r"rho: must equal design.m_link / design.L_link"),
-        ({"n_modes": 0}, r"n_modes: must be between 1 and 100"),
-        ({"n_modes": MAX_MODES + 1}, r"n_modes: must be between 1 and 100"),
-        ({"n_modes": 2.0}, r"n_modes: expected an integer"),
-        ({"n_modes": True}, r"n_modes: expected an integer"),
+        ({"n_modes": 0}, r"n_modes: expected a whole number between 1 and 100"),
+        ({"n_modes": MAX_MODES + 1}, r"n_modes: expected a whole number between 1 and 100"),
+        ({"n_modes": 2.0}, r"n_modes: expected a whole number"),
+        ({"n_modes": True}, r"n_modes: expected a whole number"),
         ({"modal_damping": -0.01}, r"modal_damping: must be finite and >= 0"),
         ({"modal_damping": float("inf")}, r"modal_damping: must be finite and >= 0"),
         ({"modal_damping": None}, r"modal_damping: expected a real number"),
@@ -353,7 +353,7 @@ def test_from_design_errors():
         AssumedModesParams.from_design(TABLE1, stiffness_match="dynamic")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"params: expected a FlexibleLinkParams"):
         AssumedModesParams.from_design({"K_st": 1.66})  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match=r"n_modes: must be between 1 and 100"):
+    with pytest.raises(ConfigError, match=r"n_modes: expected a whole number between 1 and 100"):
         AssumedModesParams.from_design(TABLE1, n_modes=0)
     with pytest.raises(ConfigError, match=r"modal_damping: must be finite and >= 0"):
         AssumedModesParams.from_design(TABLE1, modal_damping=-1.0)
@@ -362,24 +362,24 @@ def test_from_design_errors():
 def test_function_argument_errors():
     with pytest.raises(ConfigError, match=r"assumed-modes parameter vector: expected 14 values"):
         AssumedModesParams.from_vector(np.zeros(11))
-    with pytest.raises(ConfigError, match=r"n_modes: must be between 1 and 100"):
+    with pytest.raises(ConfigError, match=r"n_modes: expected a whole number between 1 and 100"):
         assumed_modes_dynamics(0)
-    with pytest.raises(ConfigError, match=r"n_modes: expected an integer"):
+    with pytest.raises(ConfigError, match=r"n_modes: expected a whole number"):
         modal_integrals(1.5)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match=r"n_quad: expected an integer >= 2"):
+    with pytest.raises(ConfigError, match=r"n_quad: expected a whole number >= 2"):
         modal_integrals(3, n_quad=1)
     # The per-N caches validate first: 1.0 / True must not return the cached N = 1 objects.
     assumed_modes_dynamics(1)
     modal_integrals(1)
-    with pytest.raises(ConfigError, match=r"n_modes: expected an integer"):
+    with pytest.raises(ConfigError, match=r"n_modes: expected a whole number"):
         assumed_modes_dynamics(True)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match=r"n_modes: expected an integer"):
+    with pytest.raises(ConfigError, match=r"n_modes: expected a whole number"):
         modal_integrals(1.0)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match=r"n_modes: expected an integer"):
+    with pytest.raises(ConfigError, match=r"n_modes: expected a whole number"):
         cantilever_roots(1.0)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"derivative: expected 0, 1, 2 or 3"):
         mode_shape(1, 0.5, derivative=4)
-    with pytest.raises(ConfigError, match=r"mode number i: must be between 1 and 100"):
+    with pytest.raises(ConfigError, match=r"mode number i: expected a whole number between 1 and"):
         mode_shape(0, 0.5)
-    with pytest.raises(ConfigError, match=r"count: must be between 1 and 100"):
+    with pytest.raises(ConfigError, match=r"count: expected a whole number between 1 and 100"):
         exact_free_hub_frequencies(_base(), 0)

@@ -8,8 +8,8 @@ from _reference import J_LINK, K_ST, plant_qdd
 from plant.design_model import linearise
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
-from tuner.baselines import lqr_law, pfl_law
-from tuner.closed_loop import closed_loop_poles
+from tuner.control.baselines import lqr_law, pfl_law
+from tuner.sim.closed_loop import closed_loop_poles
 
 
 def test_pfl_makes_hub_a_second_order_system():

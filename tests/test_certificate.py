@@ -1,4 +1,4 @@
-"""The robustness certificates (tuner/certificate.py): the design model's and, at the end,
+"""The robustness certificates (tuner/analysis/certificate.py): the design model's and, at the end,
 the sampled loop's.
 
 Independent cross-checks of the design-model certificate:
@@ -29,7 +29,7 @@ from plant.design_model import linearise
 from plant.errors import ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
-from tuner.certificate import (
+from tuner.analysis.certificate import (
     DESIGN_MODEL_LABEL,
     CertificateOptions,
     SampledCertificateOptions,
@@ -42,11 +42,11 @@ from tuner.certificate import (
     scenario_set,
     spectral_radius_of,
 )
-from tuner.cl_law import cl_law
-from tuner.closed_loop import SimulationSpec, simulate
-from tuner.gains import CLGains
-from tuner.sampled_loop import LoopModel, discretise, spectral_radius
-from tuner.sampled_loop import closed_loop_matrices as sampled_closed_loop
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop
 
 BOX3 = UncertaintyBox.from_spec(
     {"B_eq": {"min": 0.002, "max": 0.015}, "K_t": {"rel": 0.1, "tie": ["K_m"]}, "R_m": {"rel": 0.1}}
@@ -202,7 +202,7 @@ def test_region_of_attraction_is_invariant_in_simulation(good):
     assert roa.H @ np.linalg.inv(roa.P) @ roa.H <= 4.2**2 * (1 + 1e-9)
     amp = math.radians(roa.amplitude_deg) * 0.999
     spec = SimulationSpec(theta_d=amp, duration=4.0)
-    from tuner.law import LinearLaw
+    from tuner.control.linear_law import LinearLaw
 
     law = LinearLaw(name="k", K=K)
     for p in BOX3.vertices():
@@ -224,7 +224,7 @@ def test_saturated_region_is_invariant_in_simulation():
     roa = cert.roa
     amp = math.radians(roa.amplitude_deg) * 0.999
     assert abs(K[1]) * amp > 4.2  # the first command saturates: beyond the linear region
-    from tuner.law import LinearLaw
+    from tuner.control.linear_law import LinearLaw
 
     for p in BOX3.vertices():
         r = simulate(LinearLaw(name="k", K=K), p, SimulationSpec(theta_d=amp, duration=3.0))
@@ -295,7 +295,7 @@ def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
 # =========================================================================== sampled loop
 # Independent cross-checks of the sampled-loop certificate: the contraction of a given P
 # against closed forms and against the generalised eigenvalues of (A^T P A, P) (scipy); the
-# eigenvalues of every scenario from tuner.sampled_loop.spectral_radius (a different path
+# eigenvalues of every scenario from tuner.sim.sampled_loop.spectral_radius (a different path
 # from the certificate's); the returned P against the Lyapunov inequality in the raw loop
 # coordinates; the unstable scenarios named against the eigenvalues.
 STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
@@ -519,7 +519,7 @@ def test_sampled_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
 def test_sampled_inconsistent_check_raises(monkeypatch):
     """A verified contraction below a spectral radius is impossible: it is reported as a
     solver error instead of a certificate."""
-    import tuner.certificate as certificate
+    import tuner.analysis.certificate as certificate
 
     monkeypatch.setattr(certificate, "lyapunov_contraction", lambda P, A: np.zeros(A.shape[0]))
     with pytest.raises(SolverError, match=r"is below its spectral radius"):

@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 
 from plant.errors import ConfigError, GainsError
 from plant.parameters import FlexibleLinkParams
-from tuner.cl_law import cl_construction, cl_energy_function, cl_gain_function, cl_law
-from tuner.closed_loop import SimulationSpec, simulate
-from tuner.gains import CLGains, positivity_violations
+from tuner.control.cl_gains import CLGains, positivity_violations
+from tuner.control.cl_law import cl_construction, cl_energy_function, cl_gain_function, cl_law
+from tuner.sim.closed_loop import SimulationSpec, simulate
 
 PAPER = CLGains()
 

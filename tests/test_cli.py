@@ -1,8 +1,8 @@
-"""Tests of the ``cltune`` command line (tuner/cli.py, DESIGN.md section 3).
+"""Tests of the ``cltune`` command line (tuner/cli/__init__.py, DESIGN.md section 3).
 
 ``tuner.cli.main`` runs in-process (capsys) for speed; the installed ``cltune`` console script
 runs through subprocess for the help text and one bad-input case. Outputs are checked against
-the library called directly (tuner.closed_loop.simulate + metrics), and every bad input must
+the library called directly (tuner.sim.closed_loop.simulate + metrics), and every bad input must
 exit non-zero with exactly one non-empty stderr line naming the field, writing nothing.
 """
 
@@ -22,14 +22,14 @@ import numpy as np
 import pytest
 
 from plant.parameters import FlexibleLinkParams
-from tuner.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
-from tuner.cl_law import cl_law
 from tuner.cli import main
-from tuner.closed_loop import SimulationSpec, simulate
-from tuner.gains import PAPER_GAINS, CLGains
-from tuner.gains_file import load_gains_file, write_gains_file
-from tuner.law import LinearLaw
-from tuner.metrics import METRIC_NAMES
+from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
+from tuner.control.cl_gains import PAPER_GAINS, CLGains
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.control.linear_law import LinearLaw
+from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.metrics import METRIC_NAMES
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {

@@ -12,8 +12,9 @@ from scipy.integrate import solve_ivp
 from plant.design_model import linearise
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
-from tuner.cl_law import cl_law
-from tuner.closed_loop import (
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import (
     SimulationSpec,
     closed_loop_poles,
     saturate,
@@ -21,7 +22,6 @@ from tuner.closed_loop import (
     simulate_batch,
     smooth_clamp_error_bound,
 )
-from tuner.gains import CLGains
 
 
 def test_unsaturated_rk4_equals_matrix_exponential():
@@ -153,7 +153,7 @@ def test_batch_bad_input():
 
 
 def test_jit_function_compiles_single_output_functions():
-    from tuner.jit import jit_available, jit_function
+    from tuner.sim.native import jit_available, jit_function
 
     x = ca.SX.sym("x")
     f = ca.Function("square", [x], [x**2])

@@ -1,4 +1,4 @@
-"""Tests of the versioned gains file (tuner/gains_file.py, DESIGN.md section 3).
+"""Tests of the versioned gains file (tuner/control/gains_file.py, DESIGN.md section 3).
 
 Round trip, the strict-JSON layout of DESIGN.md, every refusal of the loader (each naming the
 field), atomic writes (a failed write never clobbers a good file nor leaves a temp file), and K
@@ -20,9 +20,9 @@ import pytest
 import plant._io
 from plant.errors import ConfigError, GainsFileError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
-from tuner.cl_law import cl_law
-from tuner.gains import PAPER_GAINS, CLGains
-from tuner.gains_file import (
+from tuner.control.cl_gains import PAPER_GAINS, CLGains
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import (
     SCHEMA_VERSION,
     gains_document,
     load_gains_file,
@@ -477,7 +477,7 @@ def test_written_file_has_the_usual_permissions(tmp_path) -> None:
 
 # --------------------------------------------------------------------------- validation
 def _write(tmp_path, validation):
-    from tuner.gains import PAPER_GAINS
+    from tuner.control.cl_gains import PAPER_GAINS
 
     path = tmp_path / "g.json"
     write_gains_file(path, PAPER_GAINS, FlexibleLinkParams(), validation=validation)

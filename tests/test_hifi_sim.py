@@ -4,7 +4,7 @@
   against scipy's solve_ivp with the same piecewise-constant voltage.
 - The motor-inductance extension against the plant without it (L -> 0) and its steady state.
 - With ideal sensors and exact velocities, the sampled loop on the design model against
-  tuner.closed_loop.simulate (what is left is the 1 kHz zero-order hold), and the N = 1
+  tuner.sim.closed_loop.simulate (what is left is the 1 kHz zero-order hold), and the N = 1
   assumed-modes plant (frequency stiffness match) against the design model (measured
   differences in the comments; the tolerances leave a margin).
 - Sensors, delay and seeding inside the loop; every documented ConfigError.
@@ -24,10 +24,10 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiPlant, HifiSpec, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.sensors import SensorSpec
-from tuner.cl_law import cl_law
-from tuner.closed_loop import simulate
-from tuner.gains import CLGains
-from tuner.metrics import step_metrics
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import simulate
+from tuner.sim.metrics import step_metrics
 
 TABLE1 = FlexibleLinkParams()
 STEP = math.radians(50.0)
@@ -212,16 +212,16 @@ def test_sensors_delay_and_seed_in_the_loop():
     [
         ({"delay_samples": 2}, "delay_samples: expected 0 or 1"),
         ({"velocity": "tacho"}, "velocity: expected one of filter, exact"),
-        ({"rate_hz": 0.0}, "rate_hz: must be > 0"),
+        ({"rate_hz": 0.0}, "rate_hz: must be finite and > 0"),
         ({"rate_hz": 100.0}, "Nyquist"),  # 50 Hz cut-off is 314 rad/s = Nyquist at 100 Hz
-        ({"coulomb_Nm": -0.1}, "coulomb_Nm: must be >= 0"),
-        ({"coulomb_smoothing": 0.0}, "coulomb_smoothing: must be > 0"),
-        ({"motor_inductance_H": -1e-3}, "motor_inductance_H: must be >= 0"),
-        ({"modal_damping": -0.1}, "modal_damping: must be >= 0"),
-        ({"n_modes": 0}, "n_modes: must be between 1 and 100"),
+        ({"coulomb_Nm": -0.1}, "coulomb_Nm: must be finite and >= 0"),
+        ({"coulomb_smoothing": 0.0}, "coulomb_smoothing: must be finite and > 0"),
+        ({"motor_inductance_H": -1e-3}, "motor_inductance_H: must be finite and >= 0"),
+        ({"modal_damping": -0.1}, "modal_damping: must be finite and >= 0"),
+        ({"n_modes": 0}, "n_modes: expected a whole number between 1 and 100"),
         ({"stiffness_match": "energy"}, "stiffness_match: expected 'frequency' or 'static'"),
         ({"sensors": "ideal"}, "sensors: expected a SensorSpec"),
-        ({"seed": 1.5}, "seed: expected an integer"),
+        ({"seed": 1.5}, "seed: expected a whole number"),
     ],
 )
 def test_hifi_spec_errors(kwargs, match):
@@ -238,7 +238,7 @@ def test_simulate_high_fidelity_errors():
         simulate_high_fidelity(K, am, theta_d=0.0, duration=1.0)
     with pytest.raises(ConfigError, match="duration: must be at least one sample period"):
         simulate_high_fidelity(K, am, theta_d=STEP, duration=1e-4)
-    with pytest.raises(ConfigError, match="v_max: must be > 0"):
+    with pytest.raises(ConfigError, match="v_max: must be finite and > 0"):
         simulate_high_fidelity(K, am, theta_d=STEP, duration=1.0, v_max=0.0)
     with pytest.raises(ConfigError, match="plant: expected AssumedModesParams or HifiPlant"):
         simulate_high_fidelity(K, TABLE1, theta_d=STEP, duration=1.0)  # type: ignore[arg-type]

@@ -1,10 +1,10 @@
-"""Tests of tuner/hifi_validate.py: the high-fidelity Monte Carlo report, its verdict, files.
+"""Tests of tuner/analysis/high_fidelity.py: the high-fidelity Monte Carlo report, verdict, files.
 
-The design-model numbers must be tuner.closed_loop.simulate's, the high-fidelity ones
-tuner.metrics.step_metrics of plant.hifi_sim.simulate_high_fidelity on the same iid sample
+The design-model numbers must be tuner.sim.closed_loop.simulate's, the high-fidelity ones
+tuner.sim.metrics.step_metrics of plant.hifi_sim.simulate_high_fidelity on the same iid sample
 (true and measured tip angle, the sample's modal damping and gauge error), the files must
 be written, and the verdict must follow the rule: any case unstable (spectral radius of the
-sampled loop from tuner.sampled_loop, computed here) or not settled or outside the limits
+sampled loop from tuner.sim.sampled_loop, computed here) or not settled or outside the limits
 fails.
 """
 
@@ -21,11 +21,7 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
-from tuner.cl_law import cl_law
-from tuner.closed_loop import SimulationSpec, simulate
-from tuner.gains import CLGains
-from tuner.gains_file import load_gains_file, write_gains_file
-from tuner.hifi_validate import (
+from tuner.analysis.high_fidelity import (
     HIFI_FIGURE,
     HIFI_METRICS,
     HIFI_SUMMARY,
@@ -34,9 +30,13 @@ from tuner.hifi_validate import (
     linear_loop_of,
     validate_high_fidelity,
 )
-from tuner.metrics import METRIC_NAMES
-from tuner.montecarlo import YieldSpec, iid_unit_samples
-from tuner.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 
 TABLE1 = FlexibleLinkParams()
 STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)

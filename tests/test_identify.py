@@ -1,4 +1,4 @@
-"""Tests of parameter identification from rig logs (tuner/identify.py, ``cltune identify``).
+"""Tests of parameter identification from rig logs (tuner/hardware/identify.py, cltune identify).
 
 Logs come from the simulated rig (3 assumed modes, link damping 0.01, default sensors: 4096
 counts, 12-bit gauge ADC with 2 mV noise) whose plant has known parameters different from the
@@ -27,11 +27,11 @@ from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.rig import SimulatedRig
 from tuner.cli import main
-from tuner.gains import CLGains
-from tuner.gains_file import load_gains_file, write_gains_file
-from tuner.identify import identify_log, run_identify
-from tuner.runner import RunSpec, read_log, run_rig
-from tuner.tune_config import load_tune_config
+from tuner.control.cl_gains import CLGains
+from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.hardware.identify import identify_log, run_identify
+from tuner.hardware.runner import RunSpec, read_log, run_rig
+from tuner.tuning.config import load_tune_config
 
 TABLE1 = FlexibleLinkParams()
 TRUE = dataclasses.replace(TABLE1, K_st=1.45, B_eq=0.010, K_t=0.0080, K_m=0.0080)

@@ -1,4 +1,4 @@
-"""Tests of the step-response metrics (tuner/metrics.py, DESIGN.md section 2).
+"""Tests of the step-response metrics (tuner/sim/metrics.py, DESIGN.md section 2).
 
 Every expected number comes from a closed form or an independent computation, never from the
 code under test:
@@ -23,7 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from plant.errors import ConfigError
-from tuner.metrics import (
+from tuner.sim.metrics import (
     DEFAULT_SETTLE_HOLD_S,
     METRIC_NAMES,
     StepMetrics,

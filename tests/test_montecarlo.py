@@ -1,4 +1,4 @@
-"""Monte Carlo validation (tuner/montecarlo.py).
+"""Monte Carlo validation (tuner/analysis/montecarlo.py).
 
 Cross-checks: the Clopper-Pearson bound against its closed form (k = 0) and against the
 binomial distribution it inverts (k > 0); the vectorised box map against
@@ -18,12 +18,7 @@ import scipy.stats
 
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from tuner.baselines import lqr_law
-from tuner.cl_law import cl_law
-from tuner.closed_loop import SimulationSpec, simulate
-from tuner.gains import CLGains
-from tuner.metrics import METRIC_NAMES
-from tuner.montecarlo import (
+from tuner.analysis.montecarlo import (
     Candidate,
     YieldSpec,
     box_matrix,
@@ -33,6 +28,11 @@ from tuner.montecarlo import (
     violation_bound,
     write_monte_carlo,
 )
+from tuner.control.baselines import lqr_law
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.metrics import METRIC_NAMES
 
 SPEC = SimulationSpec(duration=1.0)
 BOX = UncertaintyBox.default()

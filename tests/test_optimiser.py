@@ -1,4 +1,4 @@
-"""Tests of the robust tuner (tuner/optimiser.py, tuner/objective.py, tuner/jit.py).
+"""Tests of the robust tuner (tuning/optimiser.py, tuning/objective.py, sim/native.py in tuner/).
 
 Cross-checks that do not reuse the code under test:
 
@@ -28,17 +28,17 @@ from _configs import DESIGN_BOX
 
 from plant.design_model import linearise
 from plant.parameters import FlexibleLinkParams
-from tuner.cl_law import cl_law
-from tuner.closed_loop import SimulationSpec, simulate
-from tuner.gains import PAPER_GAINS, CLGains, positivity_violations
-from tuner.jit import jit_available
-from tuner.objective import ABS_SMOOTHING, routh_hurwitz_function
-from tuner.optimiser import GainMap, TuneProblem, build_problem, tune
-from tuner.tune_config import TuneConfig, load_tune_config
+from tuner.control.cl_gains import PAPER_GAINS, CLGains, positivity_violations
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.native import jit_available
+from tuner.tuning.config import TuneConfig, load_tune_config
+from tuner.tuning.objective import ABS_SMOOTHING, routh_hurwitz_function
+from tuner.tuning.optimiser import GainMap, TuneProblem, build_problem, tune
 
 TABLE1 = FlexibleLinkParams()
 # This module tests the NLP on the continuous design model (Routh-Hurwitz pole region,
-# recomputation by tuner.closed_loop.simulate); the sampled-loop NLP is tested in
+# recomputation by tuner.sim.closed_loop.simulate); the sampled-loop NLP is tested in
 # tests/test_sampled_tuning.py.
 TINY = (
     """
@@ -502,7 +502,7 @@ def test_jit_auto_gives_the_same_optimum_as_the_vm(tmp_path, monkeypatch) -> Non
 
 
 def test_jit_off_never_compiles(cfg, scenarios, monkeypatch) -> None:
-    import tuner.optimiser as opt
+    import tuner.tuning.optimiser as opt
 
     def boom() -> bool:
         raise AssertionError("jit_available must not be consulted with jit = off")
@@ -513,7 +513,7 @@ def test_jit_off_never_compiles(cfg, scenarios, monkeypatch) -> None:
 
 
 def test_jit_unavailable_falls_back_to_the_vm(cfg, scenarios, monkeypatch) -> None:
-    import tuner.optimiser as opt
+    import tuner.tuning.optimiser as opt
 
     monkeypatch.setattr(opt, "jit_available", lambda: False)
     problem = TuneProblem(dataclasses.replace(cfg, jit="auto"), scenarios, mode="epsilon,c0")

@@ -18,17 +18,17 @@ import pytest
 
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from tuner.cl_law import cl_law
-from tuner.closed_loop import (
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import (
     SimulationSpec,
     batch_backend,
     simulate,
     simulate_metrics,
     simulate_records,
 )
-from tuner.gains import CLGains
-from tuner.metrics import METRIC_NAMES
-from tuner.parallel import (
+from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.parallel import (
     DaskExecutor,
     LocalPoolExecutor,
     SerialExecutor,
@@ -64,7 +64,7 @@ def test_records_equal_simulate(plants, K_rows, jit):
     t, R = simulate_records(K_rows, P, SPEC, jit=jit)
     assert R.shape == (P.shape[0], 3, SPEC.n_steps + 1)
     for i in (0, 4, 11):
-        from tuner.law import LinearLaw
+        from tuner.control.linear_law import LinearLaw
 
         r = simulate(LinearLaw(name="k", K=K_rows[i]), ps[i], SPEC)
         np.testing.assert_allclose(t, r.t, rtol=0, atol=1e-15)
@@ -84,7 +84,7 @@ def test_compiled_and_vm_agree(plants, K_rows):
 def test_batch_metrics_equal_record_metrics(plants, K_rows):
     ps, P = plants
     M = simulate_metrics(K_rows, P, SPEC, chunk=5)
-    from tuner.law import LinearLaw
+    from tuner.control.linear_law import LinearLaw
 
     for i in range(P.shape[0]):
         ref = _metrics_of(simulate(LinearLaw(name="k", K=K_rows[i]), ps[i], SPEC))

@@ -1,4 +1,4 @@
-"""Pareto sweep (tuner/pareto.py) and the epsilon-constraint hook of TuneProblem.
+"""Pareto sweep (tuner/analysis/pareto.py) and the epsilon-constraint hook of TuneProblem.
 
 Checks: the dominance filter on hand-made points; every epsilon-constrained point meets its
 bound; the surrogate front is monotone; anchors are the extremes; the exact metrics in
@@ -18,11 +18,7 @@ import pytest
 from _configs import DESIGN_BOX
 
 from plant.errors import ConfigError
-from tuner.cl_law import cl_law
-from tuner.closed_loop import simulate
-from tuner.gains import CLGains
-from tuner.objective import ObjectiveWeights
-from tuner.pareto import (
+from tuner.analysis.pareto import (
     ParetoConfig,
     build_sweep_problem,
     non_dominated,
@@ -30,7 +26,11 @@ from tuner.pareto import (
     run_pareto,
     sweep,
 )
-from tuner.tune_config import load_tune_config
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import simulate
+from tuner.tuning.config import load_tune_config
+from tuner.tuning.objective import ObjectiveWeights
 
 # The sweep's machinery, on the continuous design model and its box (the sampled loop is
 # the default model of `cltune pareto`; its NLP is tested in tests/test_tune_cli.py).
@@ -141,7 +141,7 @@ def test_hook_leaves_the_plain_problem_alone(cfg, scenarios, problem):
     """(1, 0) weights and no bound: the plain min-ITAE problem of the same config."""
     from dataclasses import replace
 
-    from tuner.optimiser import TuneProblem
+    from tuner.tuning.optimiser import TuneProblem
 
     plain = TuneProblem(replace(cfg, weights=PCFG.primary), scenarios, mode="epsilon,c0")
     z0 = plain.map.from_gains(cfg.start)
@@ -226,7 +226,7 @@ def test_config_errors(table, match):
 
 
 def test_secondary_peak_p_must_match(cfg, scenarios):
-    from tuner.optimiser import TuneProblem
+    from tuner.tuning.optimiser import TuneProblem
 
     with pytest.raises(ConfigError, match=r"secondary objective: peak_p must equal"):
         TuneProblem(cfg, scenarios, secondary=ObjectiveWeights(alpha_peak=1.0, peak_p=4))

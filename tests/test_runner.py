@@ -1,4 +1,4 @@
-"""Tests of the rig runner (tuner/runner.py) and of ``cltune rig``.
+"""Tests of the rig runner (tuner/hardware/runner.py) and of ``cltune rig``.
 
 End to end on the simulated rig (log, metrics, figure; the runner + SimulatedRig reproduce
 plant.hifi_sim.simulate_high_fidelity, and the runner's law is plant.hifi_sim.SampledController),
@@ -6,7 +6,7 @@ and every exit path on the simulated rig or on the Quanser backend over the fake
 tests/test_rig.py: each safety limit, the missed-deadline budget, faults on read and on write,
 a KeyboardInterrupt from the board and a SIGTERM. Each must end with 0 V written (the log's
 last row), the board closed, the right exit code and a complete log. A step that does not
-settle (hold rule of tuner.metrics) or ends in a limit cycle exits 6, never "completed"; the
+settle (hold rule of tuner.sim.metrics) or ends in a limit cycle exits 6, never "completed"; the
 prediction is the sampled 3-mode loop; gains files without a passed validation are refused.
 """
 
@@ -29,12 +29,11 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec, SampledController, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, QuanserRig, RigError, SimulatedRig
-from tuner.cl_law import cl_law
 from tuner.cli import main
-from tuner.gains import CLGains
-from tuner.gains_file import load_gains_file, write_gains_file
-from tuner.metrics import step_metrics
-from tuner.runner import (
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.hardware.runner import (
     EXIT_CODES,
     EXIT_DEADLINE,
     EXIT_FAULT,
@@ -51,7 +50,8 @@ from tuner.runner import (
     run_rig,
     step_verdict,
 )
-from tuner.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
+from tuner.sim.metrics import step_metrics
+from tuner.sim.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
 
 TABLE1 = FlexibleLinkParams()
 # Stable on the sampled 3-mode loop (spectral radius 0.9978 at 1 kHz, checked below): settles
@@ -87,7 +87,7 @@ def unstable_gains_file(tmp_path_factory) -> Path:
 
 def test_fixture_gains_are_what_the_tests_assume():
     plants = discretise([nominal_scenario(TABLE1)], LoopModel())
-    from tuner.sampled_loop import spectral_radius
+    from tuner.sim.sampled_loop import spectral_radius
 
     assert spectral_radius(cl_law(GOOD, TABLE1).K, plants)[0] < 0.999
     K = cl_law(UNSTABLE, TABLE1).K

@@ -1,4 +1,4 @@
-"""The sampled N-mode loop model (tuner.sampled_loop), cross-checked independently.
+"""The sampled N-mode loop model (tuner.sim.sampled_loop), cross-checked independently.
 
 - the strain gauge's mode weights against the curvature at the root computed by hand;
 - the exact ZOH discretisation against a fine classic RK4 of the continuous plant;
@@ -20,19 +20,18 @@ from plant.errors import ConfigError
 from plant.hifi_sim import simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
-from tuner.closed_loop import SimulationSpec
-from tuner.objective import sampled_terms_function
-from tuner.sampled_loop import (
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.sim.sampled_loop import (
     LoopModel,
     discretise,
     discretise_sets,
     scenario_columns,
     simulate_sampled,
     smooth_decay_rate,
-    smooth_terms,
     spectral_radius,
     stability_check,
 )
+from tuner.tuning.objective import sampled_terms_function, smooth_terms
 
 TABLE1 = FlexibleLinkParams()
 UNSTABLE_K = np.array([14.04, -1.466, 1.510, 0.0565])  # the old default all-mode result
@@ -157,7 +156,7 @@ def test_decay_rate_gradient_matches_central_differences() -> None:
 
 
 def test_the_old_default_gains_fail_the_check_and_lqr_passes() -> None:
-    from tuner.baselines import lqr_law
+    from tuner.control.baselines import lqr_law
 
     box = UncertaintyBox.default()
     loop = LoopModel()

@@ -1,4 +1,4 @@
-"""The NLP on the sampled loop (tuner.optimiser with loop.model = "sampled")."""
+"""The NLP on the sampled loop (tuner.tuning.optimiser with loop.model = "sampled")."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from _configs import TINY_SAMPLED
 
-from tuner.baselines import lqr_law
-from tuner.optimiser import build_problem, tune
-from tuner.sampled_loop import discretise, spectral_radius
-from tuner.tune_config import load_tune_config
+from tuner.control.baselines import lqr_law
+from tuner.sim.sampled_loop import discretise, spectral_radius
+from tuner.tuning.config import load_tune_config
+from tuner.tuning.optimiser import build_problem, tune
 
 TINY = TINY_SAMPLED
 
@@ -49,11 +49,11 @@ def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> 
 
 
 def test_unstable_gains_violate_the_problem(setup) -> None:
-    from tuner.gains import CLGains
+    from tuner.control.cl_gains import CLGains
 
     _, _, problem = setup
     g = CLGains(a1=108, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
-    from tuner.cl_law import cl_law
+    from tuner.control.cl_law import cl_law
 
     K = cl_law(g, problem.cfg.nominal, problem.cfg.friction).K
     assert problem.slowest_rate(K) < 0

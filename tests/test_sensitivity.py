@@ -1,4 +1,4 @@
-"""Sensitivities by CasADi AD (tuner/sensitivity.py) against central finite differences."""
+"""Sensitivities by CasADi AD (tuner/analysis/sensitivity.py) against central finite differences."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import pytest
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
 from plant.uncertainty import UncertaintyBox
-from tuner.cl_law import cl_law
-from tuner.closed_loop import SimulationSpec
-from tuner.gains import CLGains
-from tuner.objective import TERM_NAMES, scenario_terms_function
-from tuner.sensitivity import plot_sensitivity, sensitivities
+from tuner.analysis.sensitivity import plot_sensitivity, sensitivities
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.tuning.objective import TERM_NAMES, scenario_terms_function
 
 SMOOTH = SimulationSpec(duration=1.0, clamp="smooth")
 BOX = UncertaintyBox.default()
@@ -89,7 +89,7 @@ def test_document_and_figure(result, tmp_path):
     assert [p["name"] for p in doc["parameters"]] == result.parameters
     assert set(doc["parameters"][0]["elasticity"]) == set(TERM_NAMES)
     assert "| K_st |" in result.markdown()
-    from tuner.plots import save_figure
+    from tuner.plots.common import save_figure
 
     save_figure(plot_sensitivity(result), tmp_path / "s.png")
     assert (tmp_path / "s.png").stat().st_size > 10_000

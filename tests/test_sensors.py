@@ -119,11 +119,11 @@ def test_gauge_gain_error_offset_and_seeded_noise():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"counts_per_rev": 0}, "counts_per_rev: must be >= 1"),
-        ({"counts_per_rev": 4096.0}, "counts_per_rev: expected an integer"),
-        ({"adc_bits": 40}, "adc_bits: must be <= 32"),
-        ({"adc_range_V": 0.0}, "adc_range_V: must be > 0"),
-        ({"gauge_noise_V": -1e-3}, "gauge_noise_V: must be >= 0"),
+        ({"counts_per_rev": 0}, "counts_per_rev: expected a whole number >= 1"),
+        ({"counts_per_rev": 4096.0}, "counts_per_rev: expected a whole number"),
+        ({"adc_bits": 40}, "adc_bits: expected a whole number between 1 and 32"),
+        ({"adc_range_V": 0.0}, "adc_range_V: must be finite and > 0"),
+        ({"gauge_noise_V": -1e-3}, "gauge_noise_V: must be finite and >= 0"),
         ({"gauge_gain_error": -1.0}, "gauge_gain_error: must be > -1"),
         ({"gauge_offset_V": math.inf}, "gauge_offset_V: must be finite"),
     ],
@@ -136,7 +136,7 @@ def test_sensor_spec_errors(kwargs, match):
 def test_sensors_errors():
     with pytest.raises(ConfigError, match="spec: expected a SensorSpec"):
         Sensors({}, L)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="L_link: must be > 0"):
+    with pytest.raises(ConfigError, match="L_link: must be finite and > 0"):
         Sensors(SensorSpec(), 0.0)
 
 
@@ -191,9 +191,9 @@ def test_filter_is_a_derivative_below_the_cutoff():
 def test_filter_errors():
     with pytest.raises(ConfigError, match="Nyquist"):
         DerivativeFilter(1e-2, 2 * math.pi * 60)  # Nyquist is 314 rad/s at 100 Hz
-    with pytest.raises(ConfigError, match="dt: must be > 0"):
+    with pytest.raises(ConfigError, match="dt: must be finite and > 0"):
         DerivativeFilter(0.0)
-    with pytest.raises(ConfigError, match="filter damping: must be > 0"):
+    with pytest.raises(ConfigError, match="filter damping: must be finite and > 0"):
         DerivativeFilter(DT, WC, 0.0)
-    with pytest.raises(ConfigError, match="filter cutoff: must be > 0"):
+    with pytest.raises(ConfigError, match="filter cutoff: must be finite and > 0"):
         DerivativeFilter(DT, -1.0)

@@ -1,4 +1,4 @@
-"""Tuning to a specification (tuner.specification, tuner.spec_tuning, tuner.spec_job).
+"""Tuning to a specification (tuner.tuning: specification, spec_tuning, spec_job).
 
 Cross-checks: the smooth quantities and their derivatives against finite differences and
 against the exact metrics (the KS maximum is never below the true one), the linear shortcut
@@ -15,12 +15,12 @@ import pytest
 from _configs import TINY_SPEC
 
 from plant.errors import ConfigError
-from tuner.baselines import lqr_law
 from tuner.cli import main
-from tuner.sampled_loop import discretise, simulate_sampled
-from tuner.spec_tuning import SpecProblem, SpecTerms, _ks, tune_to_spec
-from tuner.specification import Specification, spec_rows, spec_summary
-from tuner.tune_config import load_tune_config
+from tuner.control.baselines import lqr_law
+from tuner.sim.sampled_loop import discretise, simulate_sampled
+from tuner.tuning.config import load_tune_config
+from tuner.tuning.spec_tuning import SpecProblem, SpecTerms, _ks, tune_to_spec
+from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Tests of ``cltune tune`` (tuner/cli.py ``_run_tune``, tuner/tune_job.py).
+"""Tests of ``cltune tune`` (tuner/cli/__init__.py ``_run_tune``, tuner/tuning/job.py).
 
 ``tuner.cli.main`` runs in-process on a tiny study (1 s record, 3 scenarios, 8 hold-out
 samples, no multistart, VM). Outputs are cross-checked against the library called directly
@@ -24,14 +24,14 @@ import pytest
 from _configs import TINY_SAMPLED
 
 from plant.parameters import FlexibleLinkParams
-from tuner.cl_law import cl_law
 from tuner.cli import main
-from tuner.closed_loop import SimulationSpec
-from tuner.gains import PAPER_GAINS, CLGains
-from tuner.gains_file import load_gains_file, write_gains_file
-from tuner.optimiser import build_problem
-from tuner.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
-from tuner.tune_config import load_tune_config
+from tuner.control.cl_gains import PAPER_GAINS, CLGains
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.sim.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
+from tuner.tuning.config import load_tune_config
+from tuner.tuning.optimiser import build_problem
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 OUTPUTS = {"gains.json", "metrics.json", "report.md", "response_nominal.png", "envelope.png"}
@@ -42,7 +42,7 @@ SPEC_1S = SimulationSpec(duration=1.0)
 
 def _sampled_nominal(K: np.ndarray) -> dict[str, float]:
     """Exact metrics of K on the nominal sampled 3-mode loop, 1 s (the tune's model)."""
-    from tuner.metrics import METRIC_NAMES
+    from tuner.sim.metrics import METRIC_NAMES
 
     rec = simulate_sampled(
         K,
@@ -404,7 +404,7 @@ def test_failed_solve_exits_4_and_keeps_the_existing_gains(tmp_path, capsys) -> 
 
 def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, monkeypatch) -> None:
     # force the failure: every start is reported infeasible
-    import tuner.optimiser as opt
+    import tuner.tuning.optimiser as opt
 
     real = opt.TuneProblem.solve_from
 
@@ -425,7 +425,7 @@ def test_existing_gains_infeasible_for_the_new_study_are_not_kept(tmp_path, caps
     # The folder holds gains that are stable on the tiny study's loop but unstable with one
     # sample of computation delay; the new study adds the delay, so they are replaced, and
     # the new ones are stable on that loop.
-    from tuner.sampled_loop import spectral_radius
+    from tuner.sim.sampled_loop import spectral_radius
 
     old_gains = CLGains(
         a1=108.0, a2=-98.45013731247822, a3=96.88762116986908, epsilon=10.7395, c0=3.32378

@@ -1,4 +1,4 @@
-"""Tests of the tuning-study configuration (tuner/tune_config.py, tuner/default_study.toml).
+"""Tests of the tuning-study configuration (tuner/tuning/config.py and default_study.toml).
 
 The embedded default is checked against the values DESIGN.md and the paper give, a user TOML
 and the overrides dict are checked to change exactly the keys they name, and every documented
@@ -18,18 +18,18 @@ import pytest
 from plant.errors import ConfigError, GainsError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
-from tuner.closed_loop import SimulationSpec
-from tuner.gains import PAPER_GAINS, CLGains
-from tuner.objective import ObjectiveWeights
-from tuner.tune_config import (
+from tuner.control.cl_gains import PAPER_GAINS, CLGains
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.tuning.config import (
     AGGREGATES,
     MODES,
     TuneConfig,
     default_config_document,
     load_tune_config,
 )
+from tuner.tuning.objective import ObjectiveWeights
 
-TUNE_DIR = Path(__file__).resolve().parent.parent / "tuner"
+TUNE_DIR = Path(__file__).resolve().parent.parent / "tuner" / "tuning"
 
 
 def _write(tmp_path: Path, text: str, name: str = "study.toml") -> Path:

@@ -1,8 +1,11 @@
 """Control and tuning: gains, the CL law and baselines, closed loop, metrics, files, CLI."""
 
-from tuner.baselines import lqr_law, pfl_law
-from tuner.cl_law import cl_construction, cl_energy_function, cl_gain_function, cl_law
-from tuner.closed_loop import (
+from tuner.control.baselines import lqr_law, pfl_law
+from tuner.control.cl_gains import GAIN_NAMES, PAPER_GAINS, CLGains, positivity_violations
+from tuner.control.cl_law import cl_construction, cl_energy_function, cl_gain_function, cl_law
+from tuner.control.gains_file import LoadedGains, load_gains_file, write_gains_file
+from tuner.control.linear_law import FRICTION_MODES, LinearLaw
+from tuner.sim.closed_loop import (
     Poles,
     SimulationResult,
     SimulationSpec,
@@ -12,14 +15,11 @@ from tuner.closed_loop import (
     simulate_batch,
     trajectory_function,
 )
-from tuner.gains import GAIN_NAMES, PAPER_GAINS, CLGains, positivity_violations
-from tuner.gains_file import LoadedGains, load_gains_file, write_gains_file
-from tuner.law import FRICTION_MODES, LinearLaw
-from tuner.metrics import METRIC_NAMES, StepMetrics, step_metrics
-from tuner.objective import ObjectiveWeights
-from tuner.optimiser import TuneProblem, TuneResult, build_problem, tune
-from tuner.tune_config import TuneConfig, load_tune_config
-from tuner.tune_job import run_tune_job
+from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
+from tuner.tuning.config import TuneConfig, load_tune_config
+from tuner.tuning.job import run_tune_job
+from tuner.tuning.objective import ObjectiveWeights
+from tuner.tuning.optimiser import TuneProblem, TuneResult, build_problem, tune
 
 __all__ = [
     "FRICTION_MODES",

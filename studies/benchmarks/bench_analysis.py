@@ -5,7 +5,7 @@ Run from the repository root (about 4-6 minutes on an idle 2-core machine)::
     python studies/benchmarks/bench_analysis.py
 
 1. **Monte Carlo throughput.** 10,000 iid plants of the default box x 4 s at 1 ms (the
-   tuned-like gains eps = 2.2, c0 = 2.8), exact metrics from ``tuner.metrics.step_metrics``,
+   tuned-like gains eps = 2.2, c0 = 2.8), exact metrics from ``tuner.sim.metrics.step_metrics``,
    on the default local process pool (2 workers here): once cold (pool start-up, imports
    and the C compilation of the closed loop in each worker included) and once warm (the
    same pool again). Target: < 10 s. Against a plain ``scipy.integrate.solve_ivp`` loop
@@ -39,15 +39,15 @@ from scipy.integrate import solve_ivp
 from plant.design_model import linearise
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
-from tuner.cl_law import cl_law
-from tuner.closed_loop import SimulationSpec
-from tuner.gains import CLGains
-from tuner.jit import jit_available
-from tuner.metrics import METRIC_NAMES, step_metrics
-from tuner.montecarlo import box_matrix, iid_unit_samples
-from tuner.parallel import LocalPoolExecutor, default_workers, evaluate_metrics
-from tuner.pareto import ParetoConfig, build_sweep_problem, sweep
-from tuner.tune_config import load_tune_config
+from tuner.analysis.montecarlo import box_matrix, iid_unit_samples
+from tuner.analysis.pareto import ParetoConfig, build_sweep_problem, sweep
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.sim.metrics import METRIC_NAMES, step_metrics
+from tuner.sim.native import jit_available
+from tuner.sim.parallel import LocalPoolExecutor, default_workers, evaluate_metrics
+from tuner.tuning.config import load_tune_config
 
 REPO = Path(__file__).resolve().parents[2]
 MC_TARGET_S = 10.0

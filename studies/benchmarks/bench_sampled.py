@@ -23,9 +23,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from tuner.optimiser import build_problem
-from tuner.tune_config import load_tune_config
-from tuner.tune_job import run_tune_job
+from tuner.tuning.config import load_tune_config
+from tuner.tuning.job import run_tune_job
+from tuner.tuning.optimiser import build_problem
 
 
 def _objective_and_gradient(model: str, repeats: int = 5) -> float:

@@ -8,7 +8,7 @@ No scenario exchange (the set stays fixed, so the values compare).
 
 Prints, measured in this one run (these machines are noisy: compare the ratios):
 
-1. **SLSQP on the smooth spec problem** (tuner.spec_tuning, from the LQR-matched start, the
+1. **SLSQP on the smooth spec problem** (tuner.tuning.spec_tuning, from the LQR-matched start, the
    build of the compiled sensitivities included): its exact worst settling time and wall time;
 2. **differential evolution on the exact metrics** (scipy, same scenarios, same loop; a
    violated spec or an unstable loop is penalised above any feasible value): its trace of
@@ -39,14 +39,14 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from tuner.baselines import lqr_law
-from tuner.gains import positivity_violations
-from tuner.optimiser import build_problem, tune
-from tuner.sampled_loop import discretise
-from tuner.spec_tuning import SpecProblem
-from tuner.specification import spec_rows, spec_summary
-from tuner.tune_config import load_tune_config
-from tuner.tune_job import run_tune_job
+from tuner.control.baselines import lqr_law
+from tuner.control.cl_gains import positivity_violations
+from tuner.sim.sampled_loop import discretise
+from tuner.tuning.config import load_tune_config
+from tuner.tuning.job import run_tune_job
+from tuner.tuning.optimiser import build_problem, tune
+from tuner.tuning.spec_tuning import SpecProblem
+from tuner.tuning.specification import spec_rows, spec_summary
 
 PENALTY = 10.0
 """Added to a DE candidate that breaks the spec or is unstable [s] (above any settling)."""
@@ -177,7 +177,7 @@ def main() -> None:
     wres = tune(wcfg, scenarios, mode="all", problem=wprob)
     t_w = time.perf_counter() - t0
     if wres.gains is not None:
-        from tuner.cl_law import cl_law
+        from tuner.control.cl_law import cl_law
 
         Kw = cl_law(wres.gains, cfg.nominal, wcfg.friction).K
         sw = spec_summary(

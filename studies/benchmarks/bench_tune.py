@@ -7,11 +7,11 @@ Run from the repository root (about 3-4 minutes on an idle 2-core machine)::
 Three benchmarks, printed in this order after the machine and library versions:
 
 1. Global quality: the default job's robust tune (mode ``epsilon,c0``, then mode ``all``
-   warm-started from it, as :func:`tuner.tune_job.run_tune_job` does) against
+   warm-started from it, as :func:`tuner.tuning.job.run_tune_job` does) against
    ``scipy.optimize.differential_evolution`` on the same robust objective, the same
    scenarios, the same z coordinates and the same constraints (as a penalty).
 2. Speed of one objective + gradient evaluation over 64 scenarios x 4 s at 1 ms: a CasADi
-   function built from :class:`tuner.optimiser.TuneProblem` (JIT and virtual machine)
+   function built from :class:`tuner.tuning.optimiser.TuneProblem` (JIT and virtual machine)
    against what a user would write without cltune (``scipy.integrate.solve_ivp`` per
    scenario, the objective in numpy, forward finite differences over z).
 3. The whole default job, ``run_tune_job(load_tune_config(), out)``, end to end in a fresh
@@ -44,12 +44,12 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import differential_evolution
 
 from plant.parameters import FlexibleLinkParams
-from tuner.gains import GAIN_NAMES, positivity_violations
-from tuner.jit import jit_available, jit_options
-from tuner.objective import ABS_SMOOTHING, TERM_NAMES
-from tuner.optimiser import TuneProblem, build_problem, tune
-from tuner.tune_config import TuneConfig, load_tune_config
-from tuner.tune_job import run_tune_job
+from tuner.control.cl_gains import GAIN_NAMES, positivity_violations
+from tuner.sim.native import jit_available, jit_options
+from tuner.tuning.config import TuneConfig, load_tune_config
+from tuner.tuning.job import run_tune_job
+from tuner.tuning.objective import ABS_SMOOTHING, TERM_NAMES
+from tuner.tuning.optimiser import TuneProblem, build_problem, tune
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO / "runs" / "bench_tune"
@@ -302,7 +302,7 @@ def bench_quality(cfg: TuneConfig, args: argparse.Namespace) -> dict[str, Any]:
 class NumpyBaseline:
     """The robust objective as a user would write it without cltune: the CL law (23) and the
     design model (28)-(33) in numpy, ``solve_ivp`` (RK45) per scenario, the objective terms of
-    :mod:`tuner.objective` from the samples on the 1 ms grid, gradient by forward differences
+    :mod:`tuner.tuning.objective` from the samples on the 1 ms grid, gradient by forward differences
     over z (5 solves per scenario)."""
 
     def __init__(self, cfg: TuneConfig, rtol: float = 1e-6, atol: float = 1e-9) -> None:

@@ -1,0 +1,116 @@
+"""The one validation vocabulary of cltune: checks that name the field and the rule.
+
+Every check takes the field's name first (``"spec.band"``, ``"n_modes"``) and the value, and
+returns the value in its canonical Python type or raises :class:`~plant.errors.ConfigError`
+with a one-line message ``"<field>: <rule>, got <value>"``. Booleans are never numbers here;
+numpy scalars are accepted wherever Python numbers are. Library code names fields; only the
+command line translates a field into its flag.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from plant.errors import ConfigError
+
+__all__ = [
+    "choice",
+    "finite_array",
+    "is_real",
+    "is_whole",
+    "positive",
+    "probability",
+    "real",
+    "whole",
+]
+
+
+def is_real(value: Any) -> bool:
+    """True for an int, float or numpy real scalar that is not a bool."""
+    return not isinstance(value, bool | np.bool_) and isinstance(
+        value, int | float | np.integer | np.floating
+    )
+
+
+def is_whole(value: Any) -> bool:
+    """True for an int or numpy integer scalar that is not a bool."""
+    return not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer)
+
+
+def real(
+    field: str,
+    value: Any,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> float:
+    """A finite real number in [lo, hi] (``lo_open``/``hi_open`` exclude the end)."""
+    if not is_real(value):
+        kind = type(value).__name__
+        raise ConfigError(f"{field}: expected a real number, got {value!r} ({kind})")
+    number = float(value)
+    too_low = lo is not None and (number < lo or (lo_open and number == lo))
+    too_high = hi is not None and (number > hi or (hi_open and number == hi))
+    if not math.isfinite(number) or too_low or too_high:
+        rule = _rule(lo, hi, lo_open, hi_open)
+        raise ConfigError(f"{field}: must be finite{rule}, got {value!r}")
+    return number
+
+
+def _rule(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+    """' and > 0', ' and in [0, 0.9]', or '' (no bound)."""
+    if lo is not None and hi is not None:
+        return f" and in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f" and {'>' if lo_open else '>='} {lo:g}"
+    if hi is not None:
+        return f" and {'<' if hi_open else '<='} {hi:g}"
+    return ""
+
+
+def positive(field: str, value: Any) -> float:
+    """A finite real number > 0."""
+    return real(field, value, lo=0.0, lo_open=True)
+
+
+def probability(field: str, value: Any) -> float:
+    """A probability strictly between 0 and 1."""
+    return real(field, value, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+
+
+def whole(field: str, value: Any, *, lo: int | None = None, hi: int | None = None) -> int:
+    """A whole number in [lo, hi]."""
+    in_range = is_whole(value) and (lo is None or value >= lo) and (hi is None or value <= hi)
+    if not in_range:
+        if lo is not None and hi is not None:
+            rule = f" between {lo} and {hi}"
+        else:
+            rule = f" >= {lo}" if lo is not None else (f" <= {hi}" if hi is not None else "")
+        raise ConfigError(f"{field}: expected a whole number{rule}, got {value!r}")
+    return int(value)
+
+
+def choice(field: str, value: Any, choices: Sequence[str]) -> str:
+    """One of the names in ``choices``."""
+    if not isinstance(value, str) or value not in choices:
+        raise ConfigError(f"{field}: expected one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def finite_array(field: str, value: Any, *, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A float array of finite numbers (of ``shape`` when given)."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{field}: expected an array of real numbers, got {value!r}") from None
+    if shape is not None and array.shape != shape:
+        raise ConfigError(f"{field}: expected shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ConfigError(f"{field}: every entry must be finite, got {value!r}")
+    return array

@@ -1,0 +1,1818 @@
+"""Robust-stability certificates of fixed gains over the uncertainty box (LMIs with cvxpy).
+
+Two models, named in every verdict:
+
+- **the sampled N-mode loop** (:func:`certify_sampled`, the default of ``cltune certify``):
+  the loop that runs on the rig, :mod:`tuner.sim.sampled_loop` (exact ZOH, derivative filters,
+  alpha from the strain gauge *and*, separately, from the tip angle). See "The sampled
+  loop" below.
+- **the design model** (:func:`certify`, ``cltune certify --model design``): the
+  continuous one-mode model of eqs. (28)-(33) the paper designs on. It says nothing about
+  the higher link modes or the sampling (docs/results.md, "spillover caveat").
+
+The sampled loop
+----------------
+The scenario set S is the box's 2^d vertices (:meth:`UncertaintyBox.vertex_scenarios`: every
+dimension, including the modal damping and the gauge gain) plus ``samples`` scrambled-Sobol
+scenarios. For each alpha reading and each p in S the unsaturated loop is
+xi_(k+1) = A_cl(p) xi_k with A_cl = F + G K^T Ce
+(:func:`tuner.sim.sampled_loop.closed_loop_matrices`).
+
+1. **Eigenvalues first.** rho_i = spectral radius of A_cl(p_i); any rho_i >= 1 is an
+   unstable scenario, and then no Lyapunov function exists (no SDP is solved).
+2. **Common quadratic Lyapunov function with contraction rho** (discrete time):
+   P > 0 with A_i^T P A_i <= rho^2 P for every p_i in S, i.e. V = xi^T P xi shrinks by at
+   least rho^2 per sample, |xi_k| <= sqrt(cond P) rho^k |xi_0|; reported as the decay rate
+   sigma = -ln(rho) rate_hz [1/s]. The inequality is equivalent to the Schur-complement LMI
+   [[rho^2 P, A^T P], [P A, P]] >= 0, affine in A, so it holds on the convex hull of the
+   A_cl(p_i) (and for arbitrary switching among them); A_cl is not affine in the
+   parameters, so the box itself is covered only a posteriori (``validation_samples`` fresh
+   iid scenarios checked against P, with a Clopper-Pearson bound). The best rho is found by
+   bisection on sigma in (0, sigma_eig], sigma_eig = -ln(max_i rho_i) rate_hz (no quadratic
+   certificate can beat the slowest eigenvalue).
+3. **Cutting planes, exact checks.** 2048 LMIs of size 12 in one cvxpy problem take minutes
+   per solve (measured: ~20-35 s for 320), so each solve sees a *working set*: the
+   ``working_set`` scenarios of largest rho_i, then, round after round, the ``cuts_per_round``
+   worst violators of the last P among all of S. A P is accepted only after the exact check
+   on every scenario of S: rho_P,i = ||L^T A_i L^-T||_2 (P = L L^T, numpy SVD), the
+   contraction of V along A_i; its decay is -ln(max_i rho_P,i) rate_hz, and it must not beat
+   the eigenvalues (rho_P,i >= rho_i, else :class:`SolverError`). An SDP that is infeasible on
+   a working set is infeasible on S (a subset of the constraints), so "no common quadratic
+   Lyapunov function" is then a statement about S.
+4. **Numerics.** The LMIs are written in the real modal coordinates of the nominal
+   scenario's closed loop (P = I is then the nominal plant's own Lyapunov function, and
+   lightly damped modes are O(1)); in the raw state a single scenario's Lyapunov matrix has
+   a condition number ~1e10.
+
+Physics of the outcome: lightly damped link modes (0.5-2 %) whose frequencies move with
+K_st, m_link, L_link have no common quadratic Lyapunov function (already a single 1.25 %
+damped oscillator whose frequency varies by a factor 1.24, the K_st range of the default
+box, has none; with 20 % damping it has one: tests/test_certificate.py), so over the
+default box the verdict for stable gains is "stable at every checked point but no common
+quadratic Lyapunov function", exit 3. A box whose dimensions do not move the mode
+frequencies (motor, friction, modal damping, gauge gain) can be certified.
+
+The design model
+----------------
+The scenario set S is the box's 2^d vertices (of its design-model dimensions; the loop
+quantities modal damping and gauge gain do not enter eqs. 28-33) plus ``samples``
+scrambled-Sobol points (and nothing else). For each p in S the unsaturated error dynamics
+are e' = A_cl(p) e with A_cl(p) = A(p) + B(p) K, K the gains file's row (designed on the
+nominal plant).
+
+1. **Common quadratic Lyapunov function with decay rate alpha.** P > 0 with
+   A_cl(p)^T P + P A_cl(p) <= -2 alpha P for every p in S. The inequality is affine in
+   A_cl, so it then holds for every matrix in the convex hull co{A_cl(p) : p in S}:
+   |e(t)| <= sqrt(cond P) exp(-alpha t) |e(0)| for any (even time-varying) mixture of
+   those matrices. A_cl is *not* affine in the parameters (1/J, K_st/J, ... enter), so the
+   box itself is not covered by this argument; a posteriori, ``validation_samples`` fresh
+   iid plants of the box are checked against the same P, and the Clopper-Pearson bound on
+   the share of plants it does not cover is reported.
+   The best alpha is found by bisection on the generalised-eigenvalue problem (a DPP
+   parameter, so cvxpy compiles the LMIs once).
+2. **Eq. (45), the CL-specific check.** The shaped energy E_hat = T_hat + U_hat is
+   quadratic in e; its Hessian (39) must be positive definite in every scenario (E_hat is
+   the closed loop's Lyapunov candidate of the method). Its smallest eigenvalue is reported.
+3. **Region of attraction with the clamp** (Hu & Lin's invariant ellipsoid for a saturated
+   linear loop). E(P, 1) = {e : e^T P e <= 1} is contractively invariant for
+   e' = A e + B sat(K e) if some row H has |H e| <= V_max on E(P, 1) and both
+   A + B K and A + B H satisfy the Lyapunov inequality (then sat(K e) lies in the convex
+   hull of K e and H e on E). With Q = P^{-1}, Y = H Q, robustly over S:
+   He(A Q + B K Q) <= -2 beta Q, He(A Q + B Y) <= -2 beta Q, [[V_max^2, Y], [Y^T, Q]] >= 0,
+   and e0 = theta_d [0, -1, 0, 0] must lie in E: [[eta, d^T], [d, Q]] >= 0 with
+   theta_d^2 = 1 / eta maximised. The result is reported as the largest step amplitude
+   [deg] from rest whose initial error state lies in the certified ellipsoid.
+
+Numerics
+--------
+States are scaled (velocities divided by a frequency w, the median closed-loop pole
+magnitude, and time multiplied by w) so the LMIs are O(1) even with poles from 0.1 to
+150 rad/s. No solver status is taken on trust: every P (and H) the solver returns is
+checked afterwards with numpy eigenvalues, and only the checked decay rate / ellipsoid is
+reported. A solver failure is reported with cvxpy's status; it never yields a certificate.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import textwrap
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import cvxpy as cp
+import numpy as np
+import scipy.linalg
+
+from plant.design_model import design_jacobians
+from plant.errors import ConfigError, SolverError
+from plant.parameters import FlexibleLinkParams
+from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
+from tuner.analysis.montecarlo import box_matrix, iid_unit_samples, violation_bound
+from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_energy_function
+from tuner.sim.sampled_loop import (
+    ALPHA_SOURCES,
+    LoopModel,
+    discretise,
+    nominal_scenario,
+)
+from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop_matrices
+
+__all__ = [
+    "DESIGN_MODEL_LABEL",
+    "EXIT_NOT_CERTIFIED",
+    "MODELS",
+    "SOLVERS",
+    "Certificate",
+    "CertificateOptions",
+    "ReadingCertificate",
+    "RegionOfAttraction",
+    "SampledCertificate",
+    "SampledCertificateOptions",
+    "certify",
+    "certify_sampled",
+    "closed_loop_matrices",
+    "decay_rate_of",
+    "design_dimensions",
+    "joint_label",
+    "lyapunov_contraction",
+    "plot_poles",
+    "plot_region_of_attraction",
+    "plot_sampled_poles",
+    "sampled_scenario_set",
+    "scenario_set",
+    "spectral_radius_of",
+    "write_sampled_certificate",
+]
+
+MODELS: tuple[str, ...] = ("sampled", "design")
+"""What ``cltune certify --model`` certifies: the sampled N-mode loop (default) or the
+continuous design model."""
+DESIGN_MODEL_LABEL = "design model (continuous, one link mode, eqs. 28-33)"
+"""How verdicts on the design model name it."""
+EXIT_NOT_CERTIFIED = 3
+"""Exit code of ``cltune certify`` when the gains are not certified (errors exit 2)."""
+SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
+_ACCEPT = ("optimal", "optimal_inaccurate")
+_INFEASIBLE = ("infeasible", "infeasible_inaccurate")
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CertificateOptions:
+    """Settings of :func:`certify`.
+
+    Attributes
+    ----------
+    samples : int
+        Scrambled-Sobol scenarios in addition to the vertices (>= 0).
+    seed : int
+        Seed of those samples.
+    vertices : bool
+        Include the box's 2^d vertices.
+    solver : str
+        ``CLARABEL`` (default) or ``SCS``.
+    rate_rtol : float
+        Relative width at which the bisection on the decay rate stops.
+    max_bisections : int
+    roa_decay : float
+        Decay rate beta the invariant ellipsoid must guarantee [1/s] (> 0 makes the
+        inequalities strict).
+    validation_samples : int
+        Fresh iid plants of the box checked against the certificate's P afterwards (>= 0).
+    validation_seed : int
+    confidence : float
+        Confidence of the bound on the share of uncovered plants, in (0, 1).
+    """
+
+    samples: int = 256
+    seed: int = 7
+    vertices: bool = True
+    solver: str = "CLARABEL"
+    rate_rtol: float = 1e-3
+    max_bisections: int = 40
+    roa_decay: float = 0.01
+    validation_samples: int = 2000
+    validation_seed: int = 8
+    confidence: float = 0.99
+
+    def __post_init__(self) -> None:
+        for name, lo in (("samples", 0), ("seed", 0), ("max_bisections", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"certificate.{name}: expected a whole number >= {lo}, got {v!r}")
+        for name in ("validation_samples", "validation_seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"certificate.{name}: expected a whole number >= 0, got {v!r}")
+        if self.solver not in SOLVERS:
+            raise ConfigError(
+                f"certificate.solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}"
+            )
+        if not (isinstance(self.rate_rtol, int | float) and 0 < self.rate_rtol < 1):
+            raise ConfigError(f"certificate.rate_rtol: must be in (0, 1), got {self.rate_rtol!r}")
+        if not (
+            isinstance(self.roa_decay, int | float)
+            and math.isfinite(self.roa_decay)
+            and self.roa_decay > 0
+        ):
+            raise ConfigError(
+                f"certificate.roa_decay: must be a finite rate > 0 [1/s], got {self.roa_decay!r}"
+            )
+        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
+            raise ConfigError(f"certificate.confidence: must be in (0, 1), got {self.confidence!r}")
+        if not self.vertices and self.samples == 0:
+            raise ConfigError(
+                "certificate: no scenarios (vertices off and samples = 0); "
+                "enable vertices or give samples >= 1"
+            )
+
+
+# --------------------------------------------------------------------------- matrices
+def design_dimensions(box: UncertaintyBox) -> list[int]:
+    """Indices of the box's intervals that enter the design model (every one but the loop
+    quantities :data:`plant.uncertainty.LOOP_PARAM_NAMES`)."""
+    return [j for j, iv in enumerate(box.intervals) if iv.name not in LOOP_PARAM_NAMES]
+
+
+def scenario_set(
+    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = 7
+) -> tuple[np.ndarray, list[str]]:
+    """Design-model parameter rows (n, 11) of the vertices and Sobol samples, with a tag per
+    row. The vertices are those of the design dimensions (:func:`design_dimensions`): the
+    loop quantities do not enter the design model, so their corners would only repeat
+    plants; a vertex tag's bits follow those dimensions in the box's order."""
+    parts: list[np.ndarray] = []
+    tags: list[str] = []
+    if vertices:
+        dims = design_dimensions(box)
+        bits = np.array(list(itertools.product((0.0, 1.0), repeat=len(dims)))).reshape(
+            -1, len(dims)
+        )
+        corners = np.full((bits.shape[0], box.dimension), 0.5)
+        corners[:, dims] = bits
+        parts.append(box_matrix(box, corners))
+        tags += ["vertex " + "".join(str(int(c)) for c in row) for row in bits]
+    if samples:
+        pts = np.array([p.to_vector() for p in box.sample(samples, seed=seed)])
+        parts.append(pts)
+        tags += [f"sample {i}" for i in range(samples)]
+    return np.vstack(parts), tags
+
+
+def closed_loop_matrices(K: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A_i, B_i) of the design model for parameter rows P (n, 11): shapes (n,4,4), (n,4,1).
+
+    From :func:`plant.design_model.design_jacobians` (mapped over the rows).
+    """
+    n = P.shape[0]
+    A, B = design_jacobians().map(n)(P.T)
+    A = np.array(A.full()).reshape(4, n, 4).transpose(1, 0, 2)
+    B = np.array(B.full()).reshape(4, n, 1).transpose(1, 0, 2)
+    return A, B
+
+
+def decay_rate_of(P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """For each A_i (n, 4, 4): the largest alpha with A_i^T P + P A_i <= -2 alpha P.
+
+    alpha_i = -lambda_max(L^{-1} (A_i^T P + P A_i) L^{-T}) / 2 with P = L L^T: the decay
+    rate of V = e^T P e along e' = A_i e. Raises ``numpy.linalg.LinAlgError`` if P is not
+    positive definite.
+    """
+    L = np.linalg.cholesky(0.5 * (P + P.T))
+    Li = np.linalg.inv(L)
+    M = np.einsum("nji,jk->nik", A, P) + np.einsum("ij,njk->nik", P, A)
+    S = Li @ M @ Li.T
+    return -0.5 * np.linalg.eigvalsh(0.5 * (S + S.transpose(0, 2, 1)))[:, -1]
+
+
+def _solve(prob: cp.Problem, solver: str) -> str:
+    """Solve; return cvxpy's status, or ``solver_error: ...`` when the solver raised."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            prob.solve(solver=solver)
+    except cp.error.SolverError as exc:
+        return f"solver_error: {str(exc).splitlines()[0][:160]}"
+    except (ValueError, ArithmeticError) as exc:
+        return f"solver_error: {type(exc).__name__}: {str(exc)[:160]}"
+    return str(prob.status)
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class RegionOfAttraction:
+    """A verified invariant ellipsoid of the clamped loop (or why there is none).
+
+    Attributes
+    ----------
+    status : str
+        ``certified`` or the reason there is no ellipsoid.
+    amplitude_deg : float
+        Largest step (deg) from rest whose initial error lies in the ellipsoid (0 if none).
+    covers_step : bool
+        ``amplitude_deg >= step_deg``.
+    step_deg : float
+        The experiment's step [deg].
+    P : ndarray or None, (4, 4)
+        Ellipsoid {e : e^T P e <= 1} in error-state units (rad, rad/s), level included.
+    H : ndarray or None, (4,)
+        The auxiliary feedback of the Hu-Lin construction [V per state unit].
+    decay_rate : float
+        Verified decay rate of V inside the ellipsoid [1/s].
+    solver_status : str
+    """
+
+    status: str
+    amplitude_deg: float
+    covers_step: bool
+    step_deg: float
+    P: np.ndarray | None = None
+    H: np.ndarray | None = None
+    decay_rate: float = 0.0
+    solver_status: str = ""
+
+    def document(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {
+            "status": self.status,
+            "amplitude_deg": self.amplitude_deg,
+            "covers_step": self.covers_step,
+            "step_deg": self.step_deg,
+            "P": None if self.P is None else self.P.tolist(),
+            "H": None if self.H is None else self.H.tolist(),
+            "decay_rate_per_s": self.decay_rate,
+            "solver_status": self.solver_status,
+        }
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """Outcome of :func:`certify` (see the module docstring for what each part means).
+
+    Attributes
+    ----------
+    certified : bool
+        A verified common Lyapunov function with decay rate > 0 exists over the scenarios
+        and the shaped-energy Hessian is positive definite in every scenario.
+    message : str
+        One line saying what is (not) certified and why.
+    decay_rate : float
+        Best verified decay rate alpha [1/s] (0 if none).
+    eigen_bound : float
+        min over scenarios of -max Re(eig A_cl) [1/s]: no quadratic certificate can beat it.
+    P : ndarray or None, (4, 4)
+        The Lyapunov matrix of the best decay rate, error-state units, scaled to
+        lambda_min = 1.
+    n_scenarios, n_vertices, n_samples : int
+    max_real_part : ndarray, (n,)
+        Largest real part of the poles of each scenario [1/s].
+    unstable : list of str
+        Tags of scenarios with a pole in the closed right half-plane.
+    hessian_min_eig : ndarray, (n,)
+        Smallest eigenvalue of the shaped-energy Hessian (39) per scenario.
+    roa : RegionOfAttraction
+    validation : dict
+        Fresh-sample check of P (and of the ellipsoid).
+    nominal : dict
+        The same analysis on the nominal plant alone.
+    lmi_log : list of dict
+        Every LMI solve: decay rate tried, status, verified rate.
+    """
+
+    certified: bool
+    message: str
+    decay_rate: float
+    eigen_bound: float
+    P: np.ndarray | None
+    n_scenarios: int
+    n_vertices: int
+    n_samples: int
+    tags: list[str]
+    max_real_part: np.ndarray
+    unstable: list[str]
+    hessian_min_eig: np.ndarray
+    roa: RegionOfAttraction
+    validation: dict[str, Any]
+    nominal: dict[str, Any]
+    state_scale: float
+    solver: str
+    time_s: float
+    lmi_log: list[dict[str, Any]] = field(default_factory=list)
+    poles: np.ndarray | None = None
+    scenario_parameters: np.ndarray | None = None
+    K: np.ndarray | None = None
+    v_max: float = 4.2
+    nominal_roa: RegionOfAttraction | None = None
+    nominal_parameters: np.ndarray | None = None
+
+    @property
+    def verdict(self) -> str:
+        """The verdict line, naming the model: ``CERTIFIED on the design model (...): ...``."""
+        head = "CERTIFIED" if self.certified else "NOT CERTIFIED"
+        return f"{head} on the {DESIGN_MODEL_LABEL}: {self.message}"
+
+    def document(self) -> dict[str, Any]:
+        """The ``certificate.json`` document."""
+        worst = int(np.argmax(self.max_real_part))
+        h_worst = int(np.argmin(self.hessian_min_eig))
+        return {
+            "certified": self.certified,
+            "model": DESIGN_MODEL_LABEL,
+            "verdict": self.verdict,
+            "message": self.message,
+            "what_is_certified": (
+                "the unsaturated loop e' = A_cl e for every matrix in the convex hull of "
+                f"A_cl(p) over {self.n_scenarios} scenarios ({self.n_vertices} box vertices "
+                f"+ {self.n_samples} Sobol samples); not the whole box (A_cl is not affine "
+                "in the parameters): see 'validation' for fresh box samples"
+            ),
+            "decay_rate_per_s": self.decay_rate,
+            "eigenvalue_bound_per_s": self.eigen_bound,
+            "lyapunov_P": None if self.P is None else self.P.tolist(),
+            "lyapunov_condition_number": None if self.P is None else float(np.linalg.cond(self.P)),
+            "scenarios": {
+                "count": self.n_scenarios,
+                "vertices": self.n_vertices,
+                "samples": self.n_samples,
+                "worst_max_real_part_per_s": float(self.max_real_part[worst]),
+                "worst": self.tags[worst],
+                "unstable": self.unstable,
+            },
+            "energy_hessian_eq45": {
+                "positive_definite_everywhere": bool(np.all(self.hessian_min_eig > 0)),
+                "smallest_eigenvalue": float(self.hessian_min_eig[h_worst]),
+                "at": self.tags[h_worst],
+            },
+            "region_of_attraction": self.roa.document(),
+            "validation": self.validation,
+            "nominal_plant_only": self.nominal,
+            "state_scale_rad_per_s": self.state_scale,
+            "solver": self.solver,
+            "time_s": self.time_s,
+            "lmi_solves": self.lmi_log,
+        }
+
+    def markdown(self) -> str:
+        """A short human summary."""
+        d = self.document()
+        roa = self.roa
+        v = self.validation
+        hess_text = (
+            "positive definite in every scenario"
+            if np.all(self.hessian_min_eig > 0)
+            else "NOT positive definite everywhere"
+        )
+        lines = [
+            f"**{self.verdict}**",
+            "",
+            f"- Scenarios: {self.n_vertices} vertices + {self.n_samples} Sobol samples; "
+            f"worst max Re(pole) {d['scenarios']['worst_max_real_part_per_s']:.4f} /s "
+            f"({d['scenarios']['worst']}); {len(self.unstable)} unstable.",
+            f"- Common quadratic Lyapunov function: decay rate {self.decay_rate:.4g} /s "
+            f"(eigenvalue bound {self.eigen_bound:.4g} /s) over the convex hull of the "
+            "scenarios' closed-loop matrices.",
+            f"- Shaped-energy Hessian (39)/(45): smallest eigenvalue "
+            f"{d['energy_hessian_eq45']['smallest_eigenvalue']:.4g} "
+            f"({hess_text}).",
+            f"- Region of attraction with the ±V_max clamp: {roa.status}; largest certified "
+            f"step {roa.amplitude_deg:.3g} deg "
+            f"({'covers' if roa.covers_step else 'does not cover'} the {roa.step_deg:g} deg step).",
+        ]
+        if v.get("samples"):
+            lines.append(
+                f"- Fresh box samples: {v['samples']} iid plants, {v['unstable']} unstable by "
+                f"eigenvalues, {v['not_covered']} not covered by P; share of uncovered plants "
+                f"<= {100 * v['not_covered_bound']:.3g}% at {100 * v['confidence']:g}% confidence."
+            )
+        nom = self.nominal
+        lines.append(
+            f"- Nominal plant alone: decay rate {nom['decay_rate_per_s']:.4g} /s, certified step "
+            f"{nom['roa_amplitude_deg']:.3g} deg."
+        )
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- LMIs
+class _LyapunovLMI:
+    """A^T P + P A + 2 alpha P <= 0 for all scaled A_i, P >= I; alpha a DPP parameter."""
+
+    def __init__(self, As: np.ndarray) -> None:
+        self.P = cp.Variable((4, 4), symmetric=True)
+        self.alpha = cp.Parameter(nonneg=True)
+        cons = [self.P >> np.eye(4)]
+        for A in As:
+            M = A.T @ self.P + self.P @ A + 2 * self.alpha * self.P
+            cons.append(0.5 * (M + M.T) << 0)
+        # least trace: a bounded, well-conditioned P among the feasible ones
+        self.problem = cp.Problem(cp.Minimize(cp.trace(self.P)), cons)
+        self.As = As
+
+    def try_rate(self, alpha: float, solver: str) -> tuple[str, float, np.ndarray | None]:
+        """(status, verified decay rate of the returned P (-inf if none), P)."""
+        self.alpha.value = alpha
+        status = _solve(self.problem, solver)
+        P = self.P.value
+        if status not in _ACCEPT or P is None or not np.all(np.isfinite(P)):
+            return status, -math.inf, None
+        try:
+            rate = float(np.min(decay_rate_of(P, self.As)))
+        except np.linalg.LinAlgError:
+            return status + " (P not positive definite)", -math.inf, None
+        return status, rate, P
+
+
+def _best_decay_rate(
+    As: np.ndarray, bound: float, opts: CertificateOptions, progress: Progress
+) -> tuple[float, np.ndarray | None, list[dict[str, Any]], str]:
+    """Bisection on alpha (scaled units); returns (rate, P, log, first status)."""
+    lmi = _LyapunovLMI(As)
+    log: list[dict[str, Any]] = []
+    # first: plain stability (a tiny positive rate keeps the LMI strict)
+    a0 = max(bound, 0.0) * 1e-4
+    status, rate, P = lmi.try_rate(a0, opts.solver)
+    log.append({"alpha_scaled": a0, "status": status, "verified_scaled": rate})
+    first = status
+    if status not in _ACCEPT + _INFEASIBLE:
+        return 0.0, None, log, first
+    if not (rate > 0 and P is not None):
+        return 0.0, None, log, first
+    best, best_P = rate, P
+    lo, hi = rate, bound
+    for _ in range(opts.max_bisections):
+        if hi - lo <= opts.rate_rtol * hi:
+            break
+        mid = 0.5 * (lo + hi)
+        status, rate, P = lmi.try_rate(mid, opts.solver)
+        log.append({"alpha_scaled": mid, "status": status, "verified_scaled": rate})
+        if P is not None and rate > best:
+            best, best_P = rate, P
+        # the solver's verdict steers the bisection; only verified rates are reported
+        if P is not None and rate > 0:
+            lo = max(mid, rate) if rate < hi else lo
+        else:
+            hi = mid
+        progress(f"  decay-rate bisection: [{lo:.5g}, {hi:.5g}] (scaled), last {status}")
+    return best, best_P, log, first
+
+
+def _roa(
+    As: np.ndarray,
+    Bs: np.ndarray,
+    Ks: np.ndarray,
+    v_max: float,
+    beta: float,
+    solver: str,
+) -> tuple[str, float, np.ndarray | None, np.ndarray | None, float]:
+    """Hu-Lin ellipsoid in scaled coordinates: (status, amplitude [rad], P, H, decay)."""
+    Q = cp.Variable((4, 4), symmetric=True)
+    Y = cp.Variable((1, 4))
+    eta = cp.Variable((1, 1))
+    d = np.array([[0.0], [1.0], [0.0], [0.0]])  # e0 / theta_d (sign irrelevant)
+    KQ = Ks[None, :] @ Q
+    cons = [
+        Q >> 1e-9 * np.eye(4),
+        cp.bmat([[np.array([[v_max**2]]), Y], [Y.T, Q]]) >> 0,
+        cp.bmat([[eta, d.T], [d, Q]]) >> 0,
+    ]
+    for A, B in zip(As, Bs, strict=True):
+        for M in (A @ Q + B @ KQ, A @ Q + B @ Y):
+            S = M + M.T + 2 * beta * Q
+            cons.append(0.5 * (S + S.T) << 0)
+    prob = cp.Problem(cp.Minimize(eta), cons)
+    status = _solve(prob, solver)
+    if status not in _ACCEPT or Q.value is None or Y.value is None:
+        return status, 0.0, None, None, 0.0
+    Qv = 0.5 * (Q.value + Q.value.T)
+    try:
+        P = np.linalg.inv(Qv)
+        H = (Y.value @ P).ravel()
+        r1 = decay_rate_of(P, As + Bs @ Ks[None, :])
+        r2 = decay_rate_of(P, As + Bs @ H[None, :])
+    except np.linalg.LinAlgError:
+        return status + " (Q not positive definite)", 0.0, None, None, 0.0
+    rate = float(min(r1.min(), r2.min()))
+    if not rate > 0:
+        return status + f" (a-posteriori check failed: decay {rate:.3g})", 0.0, None, None, 0.0
+    # the level c for which E(P, c) lies inside |H e| <= v_max, exactly
+    hqh = float(H @ Qv @ H)
+    c = min(1.0, v_max**2 / hqh) * (1 - 1e-9) if hqh > 0 else 1.0
+    amp = math.sqrt(c / float(P[1, 1]))  # e0 = theta_d d, d = [0, 1, 0, 0]
+    return status, amp, P / c, H, rate
+
+
+def _hessian_min_eigs(gains: CLGains, P: np.ndarray) -> np.ndarray:
+    n = P.shape[0]
+    H = cl_energy_function().map(n)(
+        np.zeros((4, n)), np.tile(gains.to_vector()[:, None], (1, n)), P.T
+    )[1]
+    H = np.array(ca.DM(H).full()).reshape(4, n, 4).transpose(1, 0, 2)
+    return np.linalg.eigvalsh(0.5 * (H + H.transpose(0, 2, 1)))[:, 0]
+
+
+def _scaled(
+    A: np.ndarray, B: np.ndarray, K: np.ndarray, w: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """z = T^{-1} e with T = diag(1, 1, w, w), tau = w t: A_z = T^{-1} A T / w, etc."""
+    T = np.diag([1.0, 1.0, w, w])
+    Ti = np.diag([1.0, 1.0, 1.0 / w, 1.0 / w])
+    return Ti @ A @ T / w, Ti @ B / w, K @ T
+
+
+def _analyse(
+    A: np.ndarray,
+    B: np.ndarray,
+    K: np.ndarray,
+    v_max: float,
+    step: float,
+    opts: CertificateOptions,
+    progress: Progress,
+    w: float,
+) -> dict[str, Any]:
+    """Decay rate and ellipsoid for one scenario set (scaled internally)."""
+    Acl = A + B @ K[None, :]
+    ev = np.linalg.eigvals(Acl)
+    max_re = ev.real.max(axis=1)
+    bound = float(-max_re.max())
+    As, Bs, Ks = _scaled(A, B, K, w)
+    Acl_s = As + Bs @ Ks[None, :]
+    rate_s, P_s, log, first = _best_decay_rate(Acl_s, bound / w, opts, progress)
+    T_inv = np.diag([1.0, 1.0, 1.0 / w, 1.0 / w])
+    P = None
+    if P_s is not None:
+        P = T_inv @ P_s @ T_inv  # V = z^T P_s z = e^T (T^-T P_s T^-1) e
+        P = P / np.linalg.eigvalsh(P)[0]
+    out: dict[str, Any] = {
+        "poles": ev,
+        "decay_rate": rate_s * w if P_s is not None else 0.0,
+        "P": P,
+        "P_scaled": P_s,
+        "bound": bound,
+        "max_re": max_re,
+        "log": [
+            {
+                "alpha_per_s": e["alpha_scaled"] * w,
+                "status": e["status"],
+                "verified_per_s": e["verified_scaled"] * w,
+            }
+            for e in log
+        ],
+        "first_status": first,
+    }
+    if P_s is None:
+        out["roa"] = RegionOfAttraction(
+            status="not computed: no common quadratic Lyapunov function for the unsaturated "
+            "loop, so no invariant ellipsoid of this kind exists",
+            amplitude_deg=0.0,
+            covers_step=False,
+            step_deg=math.degrees(abs(step)),
+        )
+        return out
+    beta = min(opts.roa_decay, 0.5 * out["decay_rate"])
+    status, amp, Pr, H, rate = _roa(As, Bs, Ks, v_max, beta / w, opts.solver)
+    for factor in (0.25, 4.0):  # the SDP is scale-sensitive: retry before giving up
+        if Pr is not None:
+            break
+        w2 = w * factor
+        As2, Bs2, Ks2 = _scaled(A, B, K, w2)
+        status, amp, Pr2, H2, rate2 = _roa(As2, Bs2, Ks2, v_max, beta / w2, opts.solver)
+        if Pr2 is not None:  # back to the first scaling: z2 = S z with S = diag(1,1,w/w2,..)
+            S = np.diag([1.0, 1.0, w / w2, w / w2])
+            Pr, H, rate = S @ Pr2 @ S, H2 @ S, rate2 * w2 / w
+    amp_deg = math.degrees(amp)
+    out["roa"] = RegionOfAttraction(
+        status="certified" if Pr is not None else f"not certified (solver status {status})",
+        amplitude_deg=amp_deg,
+        covers_step=amp_deg >= math.degrees(abs(step)),
+        step_deg=math.degrees(abs(step)),
+        P=None if Pr is None else T_inv @ Pr @ T_inv,
+        H=None if H is None else H @ T_inv,
+        decay_rate=rate * w,
+        solver_status=status,
+    )
+    return out
+
+
+# --------------------------------------------------------------------------- driver
+def certify(
+    K: np.ndarray,
+    gains: CLGains,
+    box: UncertaintyBox,
+    *,
+    v_max: float = 4.2,
+    step: float = math.radians(50.0),
+    options: CertificateOptions | None = None,
+    nominal: FlexibleLinkParams | None = None,
+    progress: Progress = lambda _: None,
+) -> Certificate:
+    """Certify the gain row ``K`` (of ``gains``) over ``box``; see the module docstring.
+
+    Parameters
+    ----------
+    K : ndarray, (4,)
+        Gain row on e = [alpha, theta_error, alpha_dot, theta_dot].
+    gains : CLGains
+        The CL gains of ``K`` (for the shaped-energy Hessian).
+    box : UncertaintyBox
+    v_max : float
+        Actuator limit [V].
+    step : float
+        The experiment's set-point step [rad] (only to say whether the ellipsoid covers it).
+    options : CertificateOptions
+    nominal : FlexibleLinkParams
+        The nominal plant (default ``box.nominal``) for the nominal-only analysis.
+
+    Raises
+    ------
+    SolverError
+        When cvxpy's solver fails (status other than optimal/infeasible) on the first LMI.
+    """
+    t0 = time.perf_counter()
+    opts = options or CertificateOptions()
+    K = np.asarray(K, dtype=float).ravel()
+    if K.shape != (4,) or not np.all(np.isfinite(K)):
+        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
+    if not (math.isfinite(v_max) and v_max > 0):
+        raise ConfigError(f"voltage_limit_V: must be finite and > 0, got {v_max!r}")
+    nominal = nominal or box.nominal
+    P_rows, tags = scenario_set(box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed)
+    n_vert = (2 ** len(design_dimensions(box))) if opts.vertices else 0
+    progress(
+        f"certify: {P_rows.shape[0]} scenarios ({n_vert} vertices + {opts.samples} samples), "
+        f"solver {opts.solver}"
+    )
+    A, B = closed_loop_matrices(K, P_rows)
+    ev = np.linalg.eigvals(A + B @ K[None, :])
+    mags = np.abs(ev).ravel()
+    w = float(np.clip(np.median(mags[mags > 0]) if np.any(mags > 0) else 1.0, 1e-2, 1e4))
+    main = _analyse(A, B, K, v_max, step, opts, progress, w)
+    first = main["first_status"]
+    if first not in _ACCEPT + _INFEASIBLE:
+        raise SolverError(
+            f"certify: cvxpy/{opts.solver} failed on the Lyapunov LMIs (status: {first}); "
+            "no certificate is claimed; try the other solver (--solver "
+            f"{'SCS' if opts.solver == 'CLARABEL' else 'CLARABEL'})"
+        )
+    max_re = main["max_re"]
+    unstable = [tags[i] for i in np.flatnonzero(max_re >= 0)]
+    hmin = _hessian_min_eigs(gains, P_rows)
+    progress(f"certify: decay rate {main['decay_rate']:.4g} /s; ROA {main['roa'].status}")
+
+    # fresh iid plants of the box against the same P (and ellipsoid)
+    validation: dict[str, Any] = {"samples": opts.validation_samples}
+    if opts.validation_samples:
+        U = iid_unit_samples(box.dimension, opts.validation_samples, opts.validation_seed)
+        Av, Bv = closed_loop_matrices(K, box_matrix(box, U))
+        Av_cl = Av + Bv @ K[None, :]
+        re_v = np.linalg.eigvals(Av_cl).real.max(axis=1)
+        n_unst = int(np.count_nonzero(re_v >= 0))
+        if main["P"] is not None:
+            not_cov = int(np.count_nonzero(decay_rate_of(main["P"], Av_cl) <= 0))
+        else:
+            not_cov = opts.validation_samples
+        roa = main["roa"]
+        if roa.P is not None and roa.H is not None:
+            r1 = decay_rate_of(roa.P, Av_cl)
+            r2 = decay_rate_of(roa.P, Av + Bv @ roa.H[None, :])
+            roa_not = int(np.count_nonzero(np.minimum(r1, r2) <= 0))
+        else:
+            roa_not = opts.validation_samples
+        validation.update(
+            {
+                "seed": opts.validation_seed,
+                "sampling": "iid uniform on the box",
+                "unstable": n_unst,
+                "worst_max_real_part_per_s": float(re_v.max()),
+                "not_covered": not_cov,
+                "not_covered_bound": violation_bound(
+                    not_cov, opts.validation_samples, opts.confidence
+                ),
+                "roa_not_covered": roa_not,
+                "roa_not_covered_bound": violation_bound(
+                    roa_not, opts.validation_samples, opts.confidence
+                ),
+                "confidence": opts.confidence,
+            }
+        )
+
+    # the nominal plant alone (small, for comparison)
+    An, Bn = closed_loop_matrices(K, nominal.to_vector()[None, :])
+    nom_opts = CertificateOptions(
+        samples=1, vertices=False, solver=opts.solver, roa_decay=opts.roa_decay
+    )
+    nom = _analyse(An, Bn, K, v_max, step, nom_opts, lambda _: None, w)
+    nominal_doc = {
+        "decay_rate_per_s": nom["decay_rate"],
+        "eigenvalue_bound_per_s": nom["bound"],
+        "roa_amplitude_deg": nom["roa"].amplitude_deg,
+        "roa_status": nom["roa"].status,
+    }
+
+    rate = main["decay_rate"]
+    h_ok = bool(np.all(hmin > 0))
+    certified = rate > 0 and h_ok
+    if certified:
+        message = (
+            f"common quadratic Lyapunov function with decay rate {rate:.4g} /s over the convex "
+            f"hull of {len(tags)} scenarios' closed-loop matrices; energy Hessian positive "
+            "definite in every scenario"
+        )
+    elif unstable:
+        message = (
+            f"{len(unstable)} of {len(tags)} scenarios are unstable by eigenvalues "
+            f"(worst: {tags[int(np.argmax(max_re))]}, max Re = {max_re.max():.4g} /s); "
+            f"the LMIs report {first}"
+        )
+    elif rate <= 0:
+        checked = "; the solver's P failed the a-posteriori check" if first in _ACCEPT else ""
+        message = (
+            "every scenario is stable by eigenvalues, but no common quadratic Lyapunov "
+            f"function was found (LMI status {first}{checked}; quadratic stability is "
+            "sufficient, not necessary)"
+        )
+    else:
+        message = "the shaped-energy Hessian is not positive definite in every scenario"
+    return Certificate(
+        certified=certified,
+        message=message,
+        decay_rate=rate,
+        eigen_bound=main["bound"],
+        P=main["P"],
+        n_scenarios=len(tags),
+        n_vertices=n_vert,
+        n_samples=opts.samples,
+        tags=tags,
+        max_real_part=max_re,
+        unstable=unstable,
+        hessian_min_eig=hmin,
+        roa=main["roa"],
+        validation=validation,
+        nominal=nominal_doc,
+        state_scale=w,
+        solver=opts.solver,
+        time_s=time.perf_counter() - t0,
+        lmi_log=main["log"],
+        poles=main["poles"],
+        scenario_parameters=P_rows,
+        K=K,
+        v_max=v_max,
+        nominal_roa=nom["roa"],
+        nominal_parameters=nominal.to_vector()[None, :],
+    )
+
+
+# --------------------------------------------------------------------------- sampled loop
+@dataclass(frozen=True, kw_only=True)
+class SampledCertificateOptions:
+    """Settings of :func:`certify_sampled` (the module docstring, "The sampled loop").
+
+    Attributes
+    ----------
+    samples : int
+        Scrambled-Sobol scenarios in addition to the vertices (>= 0, default 256).
+    seed : int
+        Seed of those samples (>= 0).
+    vertices : bool
+        Include the box's 2^d vertices (every dimension, the loop quantities included).
+    readings : tuple of str
+        The alpha readings certified, each its own loop (default both: gauge and tip).
+    solver : str
+        ``CLARABEL`` (default) or ``SCS``.
+    rate_rtol : float
+        Relative width of the decay-rate bracket at which the bisection stops, in (0, 1).
+    max_bisections : int
+        Most bisection steps per reading (>= 1).
+    working_set : int
+        Scenarios (largest spectral radius first) the first SDP of a reading sees (>= 1).
+    cuts_per_round : int
+        Worst violators of the last P added to the working set per round (>= 1).
+    max_rounds : int
+        Most cutting-plane rounds per SDP decision (>= 1).
+    validation_samples : int
+        Fresh iid scenarios of the box checked against each reading's P (>= 0).
+    validation_seed : int
+        Seed of those (>= 0).
+    confidence : float
+        Confidence of the Clopper-Pearson bounds on the fresh samples, in (0, 1).
+    """
+
+    samples: int = 256
+    seed: int = 7
+    vertices: bool = True
+    readings: tuple[str, ...] = ALPHA_SOURCES
+    solver: str = "CLARABEL"
+    rate_rtol: float = 0.01
+    max_bisections: int = 20
+    working_set: int = 8
+    cuts_per_round: int = 8
+    max_rounds: int = 30
+    validation_samples: int = 2000
+    validation_seed: int = 8
+    confidence: float = 0.99
+
+    def __post_init__(self) -> None:
+        for name, lo in (
+            ("samples", 0),
+            ("seed", 0),
+            ("max_bisections", 1),
+            ("working_set", 1),
+            ("cuts_per_round", 1),
+            ("max_rounds", 1),
+            ("validation_samples", 0),
+            ("validation_seed", 0),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"certificate.{name}: expected a whole number >= {lo}, got {v!r}")
+        if not isinstance(self.vertices, bool):
+            raise ConfigError(
+                f"certificate.vertices: expected true or false, got {self.vertices!r}"
+            )
+        readings = self.readings
+        if isinstance(readings, str) or not isinstance(readings, tuple | list):
+            raise ConfigError(
+                f"certificate.readings: expected a list of {', '.join(ALPHA_SOURCES)}, "
+                f"got {readings!r}"
+            )
+        if (
+            not readings
+            or len(set(readings)) != len(readings)
+            or any(r not in ALPHA_SOURCES for r in readings)
+        ):
+            raise ConfigError(
+                f"certificate.readings: expected distinct entries of {', '.join(ALPHA_SOURCES)}, "
+                f"got {list(readings)!r}"
+            )
+        object.__setattr__(self, "readings", tuple(readings))
+        if self.solver not in SOLVERS:
+            raise ConfigError(
+                f"certificate.solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}"
+            )
+        if not (isinstance(self.rate_rtol, int | float) and 0 < self.rate_rtol < 1):
+            raise ConfigError(f"certificate.rate_rtol: must be in (0, 1), got {self.rate_rtol!r}")
+        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
+            raise ConfigError(f"certificate.confidence: must be in (0, 1), got {self.confidence!r}")
+        if not self.vertices and self.samples == 0:
+            raise ConfigError(
+                "certificate: no scenarios (vertices off and samples = 0); "
+                "enable vertices or give samples >= 1"
+            )
+
+
+def sampled_scenario_set(
+    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = 7
+) -> tuple[list[Scenario], list[str]]:
+    """Scenarios of the box's 2^d vertices (every dimension, loop quantities included) and
+    ``samples`` Sobol points, with a tag per scenario (a vertex's bits follow
+    ``box.intervals``: 0 = min, 1 = max)."""
+    scenarios: list[Scenario] = []
+    tags: list[str] = []
+    if vertices:
+        corners = box.corner_points()
+        scenarios += box.scenarios_at_unit(corners)
+        tags += ["vertex " + "".join(str(int(c)) for c in row) for row in corners]
+    if samples:
+        scenarios += box.sample_scenarios(samples, seed=seed)
+        tags += [f"sample {i}" for i in range(samples)]
+    return scenarios, tags
+
+
+def lyapunov_contraction(P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """For each A_i of ``A`` (n, m, m): the contraction r_i of V = xi^T P xi along
+    xi_(k+1) = A_i xi_k, the least r with A_i^T P A_i <= r^2 P [-].
+
+    r_i = ||L^T A_i L^-T||_2 with P = L L^T (largest singular value, numpy); V(A_i xi) <=
+    r_i^2 V(xi), so r_i < 1 proves stability and r_i >= spectral radius of A_i. Raises
+    ``numpy.linalg.LinAlgError`` if P is not positive definite.
+    """
+    L = np.linalg.cholesky(0.5 * (P + P.T))
+    Li = scipy.linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True)
+    return np.linalg.norm(L.T @ A @ Li.T, ord=2, axis=(1, 2))
+
+
+def _modal_basis(A0: np.ndarray) -> np.ndarray:
+    """Real modal basis T of ``A0`` (columns Re v, Im v of each complex pair, v of each real
+    eigenvalue): T^-1 A0 T is block diagonal with scaled rotations, so P = I is A0's own
+    Lyapunov matrix. The identity when A0 is (nearly) defective."""
+    lam, V = np.linalg.eig(A0)
+    used = np.zeros(lam.size, dtype=bool)
+    cols: list[np.ndarray] = []
+    for i in range(lam.size):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(lam[i].imag) > 1e-12 * max(1.0, abs(lam[i])):
+            free = np.flatnonzero(~used)
+            j = free[np.argmin(np.abs(lam[free] - np.conj(lam[i])))]
+            used[j] = True
+            cols += [V[:, i].real, V[:, i].imag]
+        else:
+            cols.append(V[:, i].real)
+    T = np.column_stack(cols)
+    if T.shape != A0.shape or not np.all(np.isfinite(T)) or np.linalg.cond(T) > 1e8:
+        return np.eye(A0.shape[0])
+    return T
+
+
+class _DiscreteLyapunovLMI:
+    """A_i^T P A_i <= r2 P on a working set, P >= I, least trace; r2 a DPP parameter."""
+
+    def __init__(self, As: np.ndarray) -> None:
+        m = As.shape[1]
+        self.P = cp.Variable((m, m), symmetric=True)
+        self.r2 = cp.Parameter(nonneg=True)
+        cons = [self.P >> np.eye(m)]
+        for A in As:
+            M = A.T @ self.P @ A - self.r2 * self.P
+            cons.append(0.5 * (M + M.T) << 0)
+        self.problem = cp.Problem(cp.Minimize(cp.trace(self.P)), cons)
+
+    def solve(self, rho: float, solver: str) -> tuple[str, np.ndarray | None]:
+        """(cvxpy status, symmetric P or None) for contraction ``rho``."""
+        self.r2.value = rho**2
+        status = _solve(self.problem, solver)
+        P = self.P.value
+        if status not in _ACCEPT or P is None or not np.all(np.isfinite(P)):
+            return status, None
+        return status, 0.5 * (P + P.T)
+
+
+@dataclass(frozen=True)
+class ReadingCertificate:
+    """The certificate of one alpha reading (one loop) of :func:`certify_sampled`.
+
+    Attributes
+    ----------
+    loop : LoopModel
+        The loop certified (its ``label`` names it in verdicts).
+    status : str
+        ``certified``, ``unstable`` (some scenario by eigenvalues), ``no_common_lyapunov``
+        (the SDP is infeasible on a working set), ``not_found`` (no verified P within the
+        cutting-plane / bisection budget) or ``solver_failed``.
+    message : str
+        One line: what holds and why.
+    decay_rate : float
+        Verified decay rate -ln(rho_P) rate_hz of the best P [1/s] (0 if none).
+    contraction : float
+        Its rho_P = max_i ||L^T A_i L^-T||_2 over the scenario set [-] (nan if none).
+    eigen_radius : ndarray, (S,)
+        Spectral radius of every scenario's closed loop [-].
+    eigen_decay : float
+        -ln(max eigen_radius) rate_hz [1/s]: no quadratic certificate can beat it (< 0:
+        unstable).
+    unstable : list of str
+        Tags of the scenarios with spectral radius >= 1.
+    P : ndarray or None, (m, m)
+        Lyapunov matrix on the loop state xi (plant, filters[, held voltage]), scaled to
+        lambda_min = 1.
+    working_set : list of str
+        The scenarios the last SDP saw (for ``no_common_lyapunov``: a subset of the scenario
+        set on which no common quadratic Lyapunov function exists).
+    validation : dict
+        Fresh iid scenarios: unstable by eigenvalues, not covered by P, and bounds.
+    lmi_log : list of dict
+        Every SDP solve: target decay [1/s], working-set size, status, verified decay.
+    poles : ndarray, (S, m)
+        Continuous-equivalent poles ln(lambda) rate_hz of every scenario [1/s] (for plots).
+    """
+
+    loop: LoopModel
+    status: str
+    message: str
+    decay_rate: float
+    contraction: float
+    eigen_radius: np.ndarray
+    eigen_decay: float
+    unstable: list[str]
+    P: np.ndarray | None
+    working_set: list[str]
+    validation: dict[str, Any]
+    lmi_log: list[dict[str, Any]]
+    poles: np.ndarray
+
+    @property
+    def certified(self) -> bool:
+        """A verified common quadratic Lyapunov function with decay > 0 exists."""
+        return self.status == "certified"
+
+    def document(self, tags: list[str]) -> dict[str, Any]:
+        """JSON-ready dict (``tags`` of the scenario set, for the worst scenario)."""
+        worst = int(np.argmax(self.eigen_radius))
+        return {
+            "loop": self.loop.to_dict(),
+            "label": self.loop.label,
+            "status": self.status,
+            "certified": self.certified,
+            "message": self.message,
+            "decay_rate_per_s": self.decay_rate,
+            "contraction_per_sample": None if math.isnan(self.contraction) else self.contraction,
+            "eigenvalue_bound_per_s": self.eigen_decay,
+            "max_spectral_radius": float(self.eigen_radius[worst]),
+            "worst": tags[worst],
+            "unstable": self.unstable,
+            "lyapunov_P": None if self.P is None else self.P.tolist(),
+            "lyapunov_condition_number": None if self.P is None else float(np.linalg.cond(self.P)),
+            "working_set": self.working_set,
+            "validation": self.validation,
+            "lmi_solves": self.lmi_log,
+        }
+
+
+@dataclass(frozen=True)
+class SampledCertificate:
+    """Outcome of :func:`certify_sampled`: every reading's certificate.
+
+    Attributes
+    ----------
+    certified : bool
+        Every reading is certified.
+    verdict : str
+        One line naming each loop (``loop.label``) and its decay rate or why it is not
+        certified, and what was covered.
+    readings : tuple of ReadingCertificate
+    tags : list of str
+        Scenario tags (vertices, then samples).
+    n_vertices, n_samples : int
+    box : dict
+        The box (:meth:`UncertaintyBox.to_spec`) and the order of a vertex tag's bits.
+    K : ndarray, (4,)
+    solver : str
+    time_s : float
+        Wall time [s].
+    coverage : str
+        What was checked, in words (vertices, samples, dimensions).
+    """
+
+    certified: bool
+    verdict: str
+    readings: tuple[ReadingCertificate, ...]
+    tags: list[str]
+    n_vertices: int
+    n_samples: int
+    box: dict[str, Any]
+    K: np.ndarray
+    solver: str
+    time_s: float
+    coverage: str = ""
+
+    @property
+    def decay_rate(self) -> float:
+        """The smallest verified decay rate over the readings [1/s] (0 if any has none)."""
+        return min(r.decay_rate for r in self.readings)
+
+    def document(self) -> dict[str, Any]:
+        """The ``certificate.json`` document."""
+        return {
+            "model": "sampled",
+            "certified": self.certified,
+            "verdict": self.verdict,
+            "what_is_certified": (
+                "per alpha reading, the unsaturated sampled loop xi_(k+1) = A_cl xi_k for every "
+                f"matrix in the convex hull of A_cl(p) over {len(self.tags)} scenarios "
+                f"({self.n_vertices} box vertices + {self.n_samples} Sobol samples), by a "
+                "common quadratic Lyapunov function verified on every one of them; not the "
+                "whole box (A_cl is not affine in the parameters): see each reading's "
+                "'validation' for fresh iid scenarios; not the clamped loop"
+            ),
+            "decay_rate_per_s": self.decay_rate,
+            "K": self.K.tolist(),
+            "scenarios": {
+                "count": len(self.tags),
+                "vertices": self.n_vertices,
+                "samples": self.n_samples,
+                "box": self.box,
+            },
+            "readings": {r.loop.alpha_source: r.document(self.tags) for r in self.readings},
+            "solver": self.solver,
+            "time_s": self.time_s,
+        }
+
+    def markdown(self) -> str:
+        """A short human summary: the verdict, then one table row per reading."""
+        lines = [
+            f"**{self.verdict}**",
+            "",
+            "| alpha reading | scenarios | unstable | max spectral radius | eigenvalue bound "
+            "[1/s] | certified decay [1/s] | SDP working set | fresh iid: unstable / not "
+            "covered |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in self.readings:
+            v = r.validation
+            fresh = (
+                f"{v['unstable']} / {v['not_covered'] if r.P is not None else '- (no P)'} of "
+                f"{v['samples']}"
+                if v.get("samples")
+                else "-"
+            )
+            lines.append(
+                f"| {r.loop.alpha_source} | {len(self.tags)} | {len(r.unstable)} | "
+                f"{float(np.max(r.eigen_radius)):.6f} | {r.eigen_decay:.4g} | "
+                f"{r.decay_rate:.4g} | {len(r.working_set)} | {fresh} |"
+            )
+        lines.append("")
+        for r in self.readings:
+            lines.append(f"- {r.loop.alpha_source}: {r.message}.")
+            v = r.validation
+            if v.get("samples") and r.P is not None:
+                lines.append(
+                    f"  Fresh iid scenarios: share not covered by P <= "
+                    f"{100 * v['not_covered_bound']:.3g}% at {100 * v['confidence']:g}% "
+                    "confidence."
+                )
+        lines.append(
+            f"- Scenarios: {self.coverage} (the ±V_max clamp is not covered); "
+            f"{self.time_s:.1f} s ({self.solver})."
+        )
+        return "\n".join(lines)
+
+
+def joint_label(loops: list[LoopModel]) -> str:
+    """One name for several readings of a loop: the labels' common head, then each tail,
+    e.g. '... derivative filters, alpha from the strain gauge and alpha from the tip angle'."""
+    labels = [lp.label for lp in loops]
+    if len(set(labels)) == 1:
+        return labels[0]
+    n = 0
+    while all(len(lb) > n for lb in labels) and len({lb[n] for lb in labels}) == 1:
+        n += 1
+    cut = labels[0][:n].rfind(", ")
+    if cut < 0:
+        return " and ".join(labels)
+    return f"{labels[0][:cut]}, " + " and ".join(lb[cut + 2 :] for lb in labels)
+
+
+def _coverage(box: UncertaintyBox, n_vert: int, n_samples: int) -> str:
+    loop_dims = [iv.name for iv in box.intervals if iv.name in LOOP_PARAM_NAMES]
+    incl = f", {' and '.join(loop_dims)} included" if loop_dims else ""
+    return (
+        f"{n_vert} box vertices (all {box.dimension} dimensions{incl}) + {n_samples} Sobol "
+        "samples; unsaturated loop"
+    )
+
+
+class _ReadingSolver:
+    """The cutting-plane bisection of one reading (module docstring, items 2-4)."""
+
+    def __init__(
+        self,
+        Az: np.ndarray,
+        radius: np.ndarray,
+        rate_hz: float,
+        opts: SampledCertificateOptions,
+        progress: Progress,
+    ) -> None:
+        self.Az, self.radius, self.rate = Az, radius, rate_hz
+        self.opts, self.progress = opts, progress
+        order = np.argsort(-radius, kind="stable")
+        self.W: list[int] = [int(i) for i in order[: opts.working_set]]
+        self._lmi: tuple[tuple[int, ...], _DiscreteLyapunovLMI] | None = None
+        self.best_rho = math.inf
+        self.best_P: np.ndarray | None = None
+        self.best_r: np.ndarray | None = None
+        self.log: list[dict[str, Any]] = []
+        self.first_decay = 0.0
+
+    def lmi(self) -> _DiscreteLyapunovLMI:
+        key = tuple(self.W)
+        if self._lmi is None or self._lmi[0] != key:
+            self._lmi = (key, _DiscreteLyapunovLMI(self.Az[list(key)]))
+        return self._lmi[1]
+
+    def decide(self, sigma: float) -> str:
+        """``feasible`` (a verified P at about this decay), ``infeasible`` (the SDP has no
+        solution on the working set), or why neither could be decided."""
+        rho = math.exp(-sigma / self.rate)
+        tol = 1e-3 * (1.0 - rho)
+        for _ in range(self.opts.max_rounds):
+            status, P = self.lmi().solve(rho, self.opts.solver)
+            entry: dict[str, Any] = {
+                "target_decay_per_s": sigma,
+                "working_set": len(self.W),
+                "status": status,
+                "verified_decay_per_s": None,
+            }
+            self.log.append(entry)
+            if status in _INFEASIBLE:
+                return "infeasible"
+            if P is None:
+                return f"solver status {status}"
+            try:
+                r = lyapunov_contraction(P, self.Az)
+            except np.linalg.LinAlgError:
+                return f"solver status {status}, P not positive definite"
+            r_max = float(np.max(r))
+            if r_max < 1.0:
+                entry["verified_decay_per_s"] = -math.log(max(r_max, 1e-300)) * self.rate
+                if r_max < self.best_rho:
+                    self.best_rho, self.best_P, self.best_r = r_max, P, r
+            violators = np.flatnonzero(r > rho + tol)
+            if violators.size == 0:
+                return "feasible"
+            members = set(self.W)
+            new = [int(i) for i in violators[np.argsort(-r[violators])] if int(i) not in members]
+            if not new:
+                return "inaccurate (the solver's P misses its own working set)"
+            self.W += new[: self.opts.cuts_per_round]
+            self.progress(
+                f"    cutting planes: {violators.size} scenarios violate the target; working "
+                f"set now {len(self.W)}"
+            )
+        return f"undecided after {self.opts.max_rounds} cutting-plane rounds"
+
+    def run(self) -> str:
+        """Bisection on the decay rate; returns the first decision (plain stability)."""
+        r_eig = float(np.max(self.radius))
+        hi = -math.log(r_eig) * self.rate
+        self.first_decay = 1e-3 * hi
+        first = self.decide(self.first_decay)
+        self.progress(f"  SDP at decay {self.first_decay:.4g} 1/s: {first}")
+        if self.best_P is None:
+            return first
+        lo = self.best_decay
+        for _ in range(self.opts.max_bisections):
+            if hi - lo <= self.opts.rate_rtol * hi:
+                break
+            mid = 0.5 * (lo + hi)
+            outcome = self.decide(mid)
+            if outcome == "feasible":
+                lo = max(lo, self.best_decay)
+            else:
+                hi = mid
+            self.progress(f"  decay bisection: [{lo:.5g}, {hi:.5g}] 1/s, last {outcome}")
+        return first
+
+    @property
+    def best_decay(self) -> float:
+        if self.best_P is None:
+            return 0.0
+        return -math.log(max(self.best_rho, 1e-300)) * self.rate
+
+
+def _certify_reading(
+    K: np.ndarray,
+    scenarios: list[Scenario],
+    tags: list[str],
+    loop: LoopModel,
+    nominal: Scenario,
+    fresh: list[Scenario],
+    opts: SampledCertificateOptions,
+    progress: Progress,
+) -> ReadingCertificate:
+    plants = discretise(scenarios, loop)
+    A = sampled_closed_loop_matrices(K, plants)
+    lam = np.linalg.eigvals(A)
+    radius = np.max(np.abs(lam), axis=1)
+    with np.errstate(divide="ignore"):
+        poles = np.log(lam.astype(complex)) * loop.rate_hz
+    r_eig = float(np.max(radius))
+    eigen_decay = -math.log(r_eig) * loop.rate_hz if r_eig > 0 else math.inf
+    unstable = [tags[i] for i in np.flatnonzero(radius >= 1.0)]
+    progress(
+        f"certify: {loop.label}: {len(tags)} scenarios, max spectral radius {r_eig:.6f} "
+        f"(eigenvalue bound {eigen_decay:.4g} 1/s), {len(unstable)} unstable"
+    )
+    T = _modal_basis(sampled_closed_loop_matrices(K, discretise([nominal], loop))[0])
+    Ti = np.linalg.inv(T)
+    Az = Ti @ A @ T
+    validation: dict[str, Any] = {"samples": len(fresh)}
+    fresh_A = None
+    if fresh:
+        fresh_A = sampled_closed_loop_matrices(K, discretise(fresh, loop))
+        rv = spectral_radius_of(fresh_A)
+        n_unst = int(np.count_nonzero(rv >= 1.0))
+        validation.update(
+            {
+                "seed": opts.validation_seed,
+                "sampling": "iid uniform on the box (every dimension)",
+                "unstable": n_unst,
+                "unstable_bound": violation_bound(n_unst, len(fresh), opts.confidence),
+                "max_spectral_radius": float(np.max(rv)),
+                "confidence": opts.confidence,
+            }
+        )
+    if unstable:
+        worst = int(np.argmax(radius))
+        message = (
+            f"unstable at {len(unstable)} of {len(tags)} checked scenarios by eigenvalues "
+            f"(worst: {tags[worst]}, spectral radius {r_eig:.6f}, growing at "
+            f"{-eigen_decay:.4g} 1/s); no Lyapunov function exists"
+        )
+        if fresh:
+            validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
+        return ReadingCertificate(
+            loop=loop,
+            status="unstable",
+            message=message,
+            decay_rate=0.0,
+            contraction=math.nan,
+            eigen_radius=radius,
+            eigen_decay=eigen_decay,
+            unstable=unstable,
+            P=None,
+            working_set=[],
+            validation=validation,
+            lmi_log=[],
+            poles=poles,
+        )
+    solver = _ReadingSolver(Az, radius, loop.rate_hz, opts, progress)
+    first = solver.run()
+    if solver.log and solver.log[0]["status"] not in _ACCEPT + _INFEASIBLE:
+        raise SolverError(
+            f"certify: cvxpy/{opts.solver} failed on the Lyapunov LMIs of the {loop.label} "
+            f"(status: {solver.log[0]['status']}); no certificate is claimed; try the other solver "
+            f"(--solver {'SCS' if opts.solver == 'CLARABEL' else 'CLARABEL'})"
+        )
+    Pz, r = solver.best_P, solver.best_r
+    slowest = f"slowest eigenvalue decay {eigen_decay:.4g} 1/s"
+    if Pz is None or r is None:
+        if first == "infeasible":
+            status = "no_common_lyapunov"
+            message = (
+                "stable at every checked point but no common quadratic Lyapunov function "
+                f"({slowest}; none with decay >= {solver.first_decay:.3g} 1/s: the SDP is "
+                f"infeasible already on {len(solver.W)} of the {len(tags)} scenarios)"
+            )
+        else:
+            status = "not_found"
+            message = (
+                "stable at every checked point but no common quadratic Lyapunov function was "
+                f"found ({slowest}; {first})"
+            )
+        if fresh:
+            validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
+        return ReadingCertificate(
+            loop=loop,
+            status=status,
+            message=message,
+            decay_rate=0.0,
+            contraction=math.nan,
+            eigen_radius=radius,
+            eigen_decay=eigen_decay,
+            unstable=[],
+            P=None,
+            working_set=[tags[i] for i in solver.W],
+            validation=validation,
+            lmi_log=solver.log,
+            poles=poles,
+        )
+    # the eigenvalues re-check every answer: rho_P,i >= spectral radius, always
+    if np.any(r < radius * (1.0 - 1e-9) - 1e-12):
+        i = int(np.argmax(radius - r))
+        raise SolverError(
+            f"certify: the verified contraction {r[i]:.9f} of {tags[i]} is below its spectral "
+            f"radius {radius[i]:.9f}: inconsistent numerics, no certificate is claimed"
+        )
+    decay = solver.best_decay
+    P = Ti.T @ Pz @ Ti
+    P = P / np.linalg.eigvalsh(0.5 * (P + P.T))[0]
+    if fresh_A is not None:
+        rf = lyapunov_contraction(Pz, Ti @ fresh_A @ T)
+        not_cov = int(np.count_nonzero(rf >= 1.0))
+        below = int(np.count_nonzero(rf > solver.best_rho))
+        validation.update(
+            {
+                "not_covered": not_cov,
+                "not_covered_bound": violation_bound(not_cov, len(fresh), opts.confidence),
+                "below_certified_rate": below,
+                "worst_verified_decay_per_s": -math.log(float(np.max(rf))) * loop.rate_hz
+                if float(np.max(rf)) < 1.0
+                else None,
+            }
+        )
+    message = (
+        f"common quadratic Lyapunov function, decay >= {decay:.4g} 1/s (eigenvalue bound "
+        f"{eigen_decay:.4g} 1/s), verified on all {len(tags)} scenarios"
+    )
+    return ReadingCertificate(
+        loop=loop,
+        status="certified",
+        message=message,
+        decay_rate=decay,
+        contraction=solver.best_rho,
+        eigen_radius=radius,
+        eigen_decay=eigen_decay,
+        unstable=[],
+        P=P,
+        working_set=[tags[i] for i in solver.W],
+        validation=validation,
+        lmi_log=solver.log,
+        poles=poles,
+    )
+
+
+def spectral_radius_of(A: np.ndarray) -> np.ndarray:
+    """Spectral radius of every matrix of a stack (S, m, m) [-]."""
+    return np.max(np.abs(np.linalg.eigvals(A)), axis=1)
+
+
+def certify_sampled(
+    K: np.ndarray,
+    box: UncertaintyBox,
+    *,
+    loop: LoopModel | None = None,
+    options: SampledCertificateOptions | None = None,
+    nominal: FlexibleLinkParams | None = None,
+    progress: Progress = lambda _: None,
+) -> SampledCertificate:
+    """Certify the gain row ``K`` on the sampled N-mode loop over ``box``, for every alpha
+    reading of ``options.readings`` (module docstring, "The sampled loop").
+
+    Parameters
+    ----------
+    K : ndarray, (4,)
+        Gain row on e = [alpha, theta_error, alpha_dot, theta_dot] [V/rad, V s/rad].
+    box : UncertaintyBox
+        Its vertices (every dimension) and Sobol samples are the scenario set.
+    loop : LoopModel
+        The loop (default :class:`LoopModel()`); its ``alpha_source`` is replaced by each
+        reading.
+    options : SampledCertificateOptions
+    nominal : FlexibleLinkParams
+        The nominal plant (default ``box.nominal``): its closed loop gives the LMIs'
+        coordinates.
+
+    Raises
+    ------
+    ConfigError
+        Bad ``K``, ``loop`` or ``options``.
+    SolverError
+        cvxpy's solver fails on a reading's first SDP, or the numerics are inconsistent.
+    """
+    t0 = time.perf_counter()
+    opts = options or SampledCertificateOptions()
+    if not isinstance(opts, SampledCertificateOptions):
+        raise ConfigError(f"options: expected SampledCertificateOptions, got {type(opts).__name__}")
+    loop = LoopModel() if loop is None else loop
+    if not isinstance(loop, LoopModel):
+        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
+    K = np.asarray(K, dtype=float).ravel()
+    if K.shape != (4,) or not np.all(np.isfinite(K)):
+        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
+    scenarios, tags = sampled_scenario_set(
+        box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed
+    )
+    n_vert = 2**box.dimension if opts.vertices else 0
+    fresh: list[Scenario] = []
+    if opts.validation_samples:
+        U = iid_unit_samples(box.dimension, opts.validation_samples, opts.validation_seed)
+        fresh = box.scenarios_at_unit(U)
+    nom = nominal_scenario(nominal or box.nominal)
+    progress(
+        f"certify: sampled loop, {len(tags)} scenarios ({n_vert} vertices + {opts.samples} "
+        f"samples) x {len(opts.readings)} alpha readings, solver {opts.solver}"
+    )
+    readings = tuple(
+        _certify_reading(K, scenarios, tags, loop.reading(src), nom, fresh, opts, progress)
+        for src in opts.readings
+    )
+    certified = all(r.certified for r in readings)
+    covered = _coverage(box, n_vert, opts.samples)
+    joint = joint_label([r.loop for r in readings])
+    if certified:
+        rates = ", ".join(f"{r.loop.alpha_source} {r.decay_rate:.4g}" for r in readings)
+        verdict = (
+            f"CERTIFIED on the {joint}: decay >= {min(r.decay_rate for r in readings):.4g} "
+            f"1/s ({rates} 1/s; a common quadratic Lyapunov function per reading, verified "
+            f"on {covered})"
+        )
+    else:
+        messages = [r.message for r in readings]
+        if len(readings) > 1 and len(set(messages)) == 1:
+            reasons = f"{'both' if len(readings) == 2 else 'all'} readings: {messages[0]}"
+        else:
+            reasons = "; ".join(f"{r.loop.alpha_source}: {r.message}" for r in readings)
+        verdict = f"NOT CERTIFIED on the {joint}: {reasons} (checked: {covered})"
+    return SampledCertificate(
+        certified=certified,
+        verdict=verdict,
+        readings=readings,
+        tags=tags,
+        n_vertices=n_vert,
+        n_samples=opts.samples,
+        box={
+            "intervals": box.to_spec(),
+            "vertex_bits": [iv.name for iv in box.intervals],
+        },
+        K=K,
+        solver=opts.solver,
+        time_s=time.perf_counter() - t0,
+        coverage=covered,
+    )
+
+
+def write_sampled_certificate(cert: SampledCertificate, out: Path) -> list[str]:
+    """Write ``certificate.json``, ``certificate.md`` and ``certificate_poles.png``."""
+    from plant._io import atomic_write_json, atomic_write_text
+    from tuner.plots.common import save_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "certificate.json", cert.document())
+    atomic_write_text(
+        out / "certificate.md", "# Robustness certificate\n\n" + cert.markdown() + "\n"
+    )
+    save_figure(plot_sampled_poles(cert), out / "certificate_poles.png")
+    return ["certificate.json", "certificate.md", "certificate_poles.png"]
+
+
+def plot_sampled_poles(cert: SampledCertificate) -> Any:
+    """Continuous-equivalent poles ln(lambda) rate_hz of every scenario, one panel per
+    reading, with the eigenvalue bound and the certified decay rate."""
+    import matplotlib.pyplot as plt
+
+    n = len(cert.readings)
+    fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 4.8), squeeze=False)
+    is_vertex = np.array([t.startswith("vertex") for t in cert.tags])
+    for ax, r in zip(axes[0], cert.readings, strict=True):
+        for mask, label, color in (
+            (is_vertex, f"{int(is_vertex.sum())} box vertices", "tab:blue"),
+            (~is_vertex, f"{int((~is_vertex).sum())} Sobol samples", "tab:orange"),
+        ):
+            pts = r.poles[mask].ravel()
+            pts = pts[np.isfinite(pts) & (pts.imag >= 0)]
+            if pts.size:
+                ax.scatter(pts.real, pts.imag, s=5, alpha=0.4, color=color, label=label)
+        ax.axvline(
+            -r.eigen_decay,
+            color="k",
+            ls="--",
+            lw=1,
+            label=f"slowest pole: Re = {-r.eigen_decay:.3g} 1/s",
+        )
+        if r.certified:
+            ax.axvline(
+                -r.decay_rate,
+                color="tab:green",
+                lw=1.5,
+                label=f"certified decay: Re = -{r.decay_rate:.3g} 1/s",
+            )
+        ax.axvline(0, color="tab:red", lw=1, ls=":", label="stability limit")
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xlabel("Re(ln λ / T) [1/s] (symmetric log, linear in [-1, 1])")
+        ax.set_ylabel("Im(ln λ / T) [rad/s]")
+        ax.set_title(textwrap.fill(f"{r.loop.label}: {r.status}", 70), fontsize=8)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"Sampled-loop closed-loop poles over {len(cert.tags)} scenarios "
+        f"({'certified' if cert.certified else 'NOT certified'})",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------- figures
+def plot_poles(cert: Certificate, title: str = "") -> Any:
+    """Closed-loop poles of every scenario, with the certified decay rate and the
+    eigenvalue bound (symmetric-log real axis: poles span 0.1 to 150 /s)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8.5, 5))
+    ev = cert.poles
+    is_vertex = np.array([t.startswith("vertex") for t in cert.tags])
+    for mask, label, color in (
+        (is_vertex, f"{int(is_vertex.sum())} box vertices", "tab:blue"),
+        (~is_vertex, f"{int((~is_vertex).sum())} Sobol samples", "tab:orange"),
+    ):
+        pts = ev[mask].ravel()
+        pts = pts[pts.imag >= 0]
+        if pts.size:
+            ax.scatter(pts.real, pts.imag, s=6, alpha=0.5, color=color, label=label)
+    ax.axvline(
+        -cert.eigen_bound,
+        color="k",
+        ls="--",
+        lw=1,
+        label=f"slowest scenario pole: Re = {-cert.eigen_bound:.3g} /s",
+    )
+    if cert.decay_rate > 0:
+        ax.axvline(
+            -cert.decay_rate,
+            color="tab:green",
+            lw=1.5,
+            label=f"certified decay rate: Re = -{cert.decay_rate:.3g} /s",
+        )
+    ax.axvline(0, color="tab:red", lw=1, ls=":", label="imaginary axis")
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlim(right=1.0)
+    ax.set_xlabel("Re(s) [1/s] (symmetric log scale, linear in [-1, 1])")
+    ax.set_ylabel("Im(s) [rad/s]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(
+        title
+        or f"Unsaturated closed-loop poles over {cert.n_scenarios} scenarios "
+        f"({'certified' if cert.certified else 'NOT certified'})",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return fig
+
+
+def _ellipse(Pm: np.ndarray, i: int, j: int, scale: np.ndarray) -> np.ndarray:
+    """Boundary of the projection of {e : e^T Pm e <= 1} onto coordinates (i, j)."""
+    Q = np.linalg.inv(Pm)[np.ix_([i, j], [i, j])]
+    L = np.linalg.cholesky(0.5 * (Q + Q.T))
+    t = np.linspace(0, 2 * np.pi, 200)
+    return (L @ np.vstack([np.cos(t), np.sin(t)])) * scale[[i, j]][:, None]
+
+
+def plot_region_of_attraction(
+    cert: Certificate, *, trajectories: int = 8, dt: float = 1e-3, duration: float = 4.0
+) -> Any:
+    """Projections of the certified ellipsoid with clamped-loop trajectories from the
+    largest certified step on the slowest scenarios (they must stay inside: invariance)."""
+    import matplotlib.pyplot as plt
+
+    from tuner.control.linear_law import LinearLaw
+    from tuner.sim.closed_loop import SimulationSpec, simulate
+
+    roa, scen, max_re = cert.roa, cert.scenario_parameters, cert.max_real_part
+    robust = roa.P is not None
+    if not robust and cert.nominal_roa is not None and cert.nominal_roa.P is not None:
+        # no robust ellipsoid: show the nominal plant's, labelled as such
+        roa, scen, max_re = cert.nominal_roa, cert.nominal_parameters, np.zeros(1)
+    if roa.P is None or cert.K is None or scen is None:
+        fig, ax = plt.subplots(figsize=(7, 2.5))
+        ax.text(
+            0.5,
+            0.5,
+            "No certified invariant ellipsoid:\n" + textwrap.fill(roa.status, 70),
+            ha="center",
+            va="center",
+            fontsize=9,
+            transform=ax.transAxes,
+        )
+        ax.set_axis_off()
+        return fig
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    deg = np.degrees(np.ones(4))
+    pairs = (
+        (1, 3, "hub error θ - θ_d [deg]", "hub rate θ' [deg/s]"),
+        (1, 0, "hub error θ - θ_d [deg]", "tip deflection α [deg]"),
+    )
+    amp = math.radians(roa.amplitude_deg)
+    law = LinearLaw(name="certified", K=cert.K)
+    spec = SimulationSpec(theta_d=amp, duration=duration, dt=dt, v_max=cert.v_max)
+    order = np.argsort(-max_re)[:trajectories]
+    runs = [simulate(law, FlexibleLinkParams.from_vector(scen[k]), spec) for k in order]
+    for ax, (i, j, xl, yl) in zip(axes, pairs, strict=True):
+        e = _ellipse(roa.P, i, j, deg)
+        ax.plot(
+            e[0],
+            e[1],
+            color="tab:green",
+            lw=2,
+            label="certified invariant ellipsoid" + ("" if robust else " (nominal plant)"),
+        )
+        for n, r in enumerate(runs):
+            err = r.x - np.array([0.0, amp, 0.0, 0.0])
+            ax.plot(
+                np.degrees(err[:, i]),
+                np.degrees(err[:, j]),
+                lw=0.8,
+                alpha=0.8,
+                label=(
+                    "clamped-loop trajectories (slowest scenarios)"
+                    if robust
+                    else "clamped-loop trajectory (nominal plant)"
+                )
+                if n == 0
+                else None,
+            )
+        ax.plot(
+            [-roa.amplitude_deg],
+            [0.0],
+            "ko",
+            label=f"start: step of {roa.amplitude_deg:.3g} deg (certified)",
+        )
+        if roa.step_deg != roa.amplitude_deg:
+            ax.plot(
+                [-roa.step_deg],
+                [0.0],
+                "x",
+                color="tab:red",
+                ms=9,
+                label=f"the experiment's {roa.step_deg:g} deg step "
+                f"({'inside' if roa.covers_step else 'outside'})",
+            )
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle(
+        f"Region of attraction with the ±{cert.v_max:g} V clamp (Hu-Lin ellipsoid, robust over "
+        f"{cert.n_scenarios} scenarios), projections"
+        if robust
+        else f"NO robust ellipsoid ({textwrap.shorten(cert.roa.status, 60)}); the nominal "
+        f"plant's alone, ±{cert.v_max:g} V clamp, projections"
+    )
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,600 @@
+"""Validate gains on the higher-fidelity loop over Monte Carlo samples of the uncertainty box.
+
+For the nominal plant and for each sample of the box, the same gains run twice:
+
+- *design model*: ``tuner.sim.closed_loop.simulate`` (continuous law, eqs. 28-33) - the
+  prediction the tuner optimised;
+- *high fidelity*: :func:`plant.hifi_sim.simulate_high_fidelity` - N assumed modes built from
+  that sample's parameters and modal damping, the law sampled with a zero-order hold,
+  encoder and strain-gauge quantisation and noise (the gauge with the sample's calibration
+  error), velocities from the derivative filters.
+
+Every record's metrics come from ``tuner.sim.metrics.step_metrics``: the high-fidelity run on the
+true tip angle (what the link does) and on the measured one (what a rig log would show).
+
+Pass or fail
+------------
+A case (the nominal plant or a sample) **fails** when it is
+
+- *unstable*: the spectral radius of its linear sampled loop (:mod:`tuner.sim.sampled_loop`, the
+  same modes, rate, delay, filters and gauge as the high-fidelity run, without quantisation,
+  noise and clamp) is >= 1, or the record is not finite. (With Coulomb friction, motor
+  inductance or exact velocities the linear loop is not the same loop: then only the record
+  decides, and the table says "n/a");
+- *not settled*: the true tip angle is not inside the 2 % band, and staying, before the
+  record ends (``settling_time_s`` is ``inf``);
+- *outside the spec*: a given limit (``limits``, a :class:`tuner.analysis.montecarlo.YieldSpec`) is
+  exceeded by the true tip's metrics. Without ``limits`` only stability and settling count.
+
+The validation **passes** when no case fails. The samples are iid uniform on the box (as
+``cltune validate`` on the design model), so the number k of failing samples out of N gives
+the one-sided Clopper-Pearson bound on the failure probability over the box at
+``confidence`` (:func:`tuner.analysis.montecarlo.violation_bound`).
+
+``cltune validate GAINS --fidelity high`` calls :func:`validate_high_fidelity` and prints
+:func:`hifi_markdown`; it exits :data:`EXIT_FAILED` on a fail.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant._io import atomic_write_json, atomic_write_text
+from plant.errors import ConfigError
+from plant.hifi_sim import HifiResult, HifiSpec, simulate_high_fidelity
+from plant.parameters import FlexibleLinkParams
+from plant.uncertainty import Scenario, UncertaintyBox
+from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples, violation_bound
+from tuner.control.gains_file import LoadedGains
+from tuner.control.linear_law import LinearLaw
+from tuner.plots.common import save_figure
+from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
+from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
+from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+
+__all__ = [
+    "EXIT_FAILED",
+    "HIFI_FIGURE",
+    "HIFI_METRICS",
+    "HIFI_SUMMARY",
+    "hifi_label",
+    "hifi_markdown",
+    "hifi_metrics",
+    "linear_loop_of",
+    "validate_high_fidelity",
+]
+
+EXIT_FAILED = 3
+"""Exit code of ``cltune validate --fidelity high`` when the validation fails (errors: 2)."""
+TABLE_ROWS = 32
+"""Most cases :func:`hifi_markdown` lists one by one (beyond: the failing ones only)."""
+
+HIFI_METRICS = "hifi_metrics.json"
+HIFI_FIGURE = "hifi_compare.png"
+HIFI_SUMMARY = "hifi_summary.md"
+RECORDS: tuple[str, ...] = ("design", "hifi_true", "hifi_measured")
+"""design: design-model prediction; hifi_true: high-fidelity loop, true tip angle;
+hifi_measured: the same run seen through the sensors (encoder + gauge)."""
+
+
+def hifi_metrics(result: HifiResult, *, measured: bool = False) -> StepMetrics:
+    """Exact metrics of a high-fidelity record, of the true (default) or measured tip angle."""
+    if measured:
+        tip, alpha = result.tip_measured, result.alpha_meas
+    else:
+        tip, alpha = result.tip, result.alpha
+    return step_metrics(
+        result.t, tip, result.theta_d, alpha=alpha, v_cmd=result.v_cmd, v_max=result.v_max
+    )
+
+
+def _changed(p: FlexibleLinkParams, nominal: FlexibleLinkParams) -> dict[str, float]:
+    """The parameters of ``p`` that differ from ``nominal`` (what the sample changed)."""
+    a, b = p.to_dict(), nominal.to_dict()
+    return {k: v for k, v in a.items() if v != b[k]}
+
+
+def linear_loop_of(hifi: HifiSpec) -> LoopModel | None:
+    """The sampled linear loop (:class:`tuner.sim.sampled_loop.LoopModel`) that ``hifi`` runs
+    without quantisation, noise and clamp; ``None`` when it is not one (Coulomb friction,
+    motor inductance or exact velocities)."""
+    if hifi.velocity != "filter" or hifi.coulomb_Nm > 0 or hifi.motor_inductance_H > 0:
+        return None
+    return LoopModel(
+        n_modes=hifi.n_modes,
+        rate_hz=hifi.rate_hz,
+        delay_samples=hifi.delay_samples,
+        filter_cutoff_hz=hifi.filter_cutoff / (2.0 * math.pi),
+        filter_damping=hifi.filter_damping,
+        gauge_position=0.0 if hifi.gauge_position is None else hifi.gauge_position,
+        alpha_source="tip" if hifi.gauge_position is None else "gauge",
+        stiffness_match=hifi.stiffness_match,
+    )
+
+
+def hifi_label(hifi: HifiSpec) -> str:
+    """A short name of the high-fidelity loop for verdict lines."""
+    s = hifi.sensors
+    rate = f"{hifi.rate_hz / 1000:g} kHz" if hifi.rate_hz >= 1000 else f"{hifi.rate_hz:g} Hz"
+    enc = f"{s.counts_per_rev}-count encoder" if s.counts_per_rev else "ideal encoder"
+    adc = f"{s.adc_bits}-bit gauge ADC" if s.adc_bits else "unquantised gauge"
+    vel = (
+        f"{hifi.filter_cutoff / (2 * math.pi):g} Hz derivative filters"
+        if hifi.velocity == "filter"
+        else "exact velocities"
+    )
+    alpha = (
+        "alpha from the strain gauge" if hifi.gauge_position is not None else "alpha from the tip"
+    )
+    extra = "".join(
+        (
+            ", 1-sample delay" if hifi.delay_samples else "",
+            f", Coulomb {hifi.coulomb_Nm:g} N m" if hifi.coulomb_Nm else "",
+            f", {hifi.motor_inductance_H * 1e3:g} mH inductance" if hifi.motor_inductance_H else "",
+        )
+    )
+    return (
+        f"high-fidelity {hifi.n_modes}-mode loop, {rate} ZOH, {enc}, {adc}, {vel}, {alpha}{extra}"
+    )
+
+
+def _case_spec(hifi: HifiSpec, scenario: Scenario | None, varied: set[str], i: int) -> HifiSpec:
+    """The high-fidelity spec of case ``i``: its own noise seed and, for the loop quantities
+    the box varies, the scenario's modal damping and gauge calibration error."""
+    changes: dict[str, Any] = {"seed": hifi.seed + i}
+    if scenario is not None and "modal_damping" in varied:
+        changes["modal_damping"] = scenario.modal_damping
+    if scenario is not None and "gauge_gain" in varied:
+        err = (1.0 + hifi.sensors.gauge_gain_error) * scenario.gauge_gain - 1.0
+        changes["sensors"] = dataclasses.replace(hifi.sensors, gauge_gain_error=err)
+    return dataclasses.replace(hifi, **changes)
+
+
+def _aggregate(rows: list[dict[str, float]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"count": len(rows)}
+    for key in METRIC_NAMES:
+        vals = np.array([r[key] for r in rows], dtype=float)
+        out[key] = {
+            "median": float(np.median(vals)),
+            "worst": float(np.max(vals)),
+            "best": float(np.min(vals)),
+        }
+    out["settled_fraction"] = float(np.mean([math.isfinite(r["settling_time_s"]) for r in rows]))
+    return out
+
+
+def validate_high_fidelity(
+    loaded: LoadedGains,
+    *,
+    box: UncertaintyBox,
+    samples: int,
+    seed: int,
+    spec: SimulationSpec,
+    out: Path,
+    progress: Callable[[str], None] = lambda s: None,
+    hifi: HifiSpec | None = None,
+    limits: YieldSpec | None = None,
+    confidence: float = 0.99,
+) -> dict[str, Any]:
+    """Run the gains on the high-fidelity loop and on the design model, nominal + samples,
+    and decide pass or fail (module docstring).
+
+    Parameters
+    ----------
+    loaded : LoadedGains
+        The gains file (its K is the law; its nominal parameters are the first case).
+    box : UncertaintyBox
+        Where the samples come from: iid uniform points (numpy ``default_rng(seed)``, as
+        :func:`tuner.analysis.montecarlo.iid_unit_samples`); the loop quantities the box varies
+        (modal damping, gauge gain) enter each sample's high-fidelity run.
+    samples : int
+        Number of box samples, >= 0 (the nominal case always runs).
+    seed : int
+        Seed of the box sampling, >= 0; case i's sensor noise uses ``hifi.seed + i``.
+    spec : SimulationSpec
+        The step (theta_d, duration, v_max; dt is the design model's step). Pass the gains
+        file's voltage_limit_V as v_max to validate what the rig will apply.
+    out : Path
+        Folder for ``hifi_metrics.json``, ``hifi_summary.md`` and ``hifi_compare.png``
+        (created).
+    progress : callable
+        Called with one line per case.
+    hifi : HifiSpec, optional
+        Modes, rate, sensors, filter, friction (default :class:`plant.hifi_sim.HifiSpec`).
+    limits : YieldSpec, optional
+        Limits on the true tip's metrics (s, %, deg, V, ...); default none (only stability
+        and settling decide).
+    confidence : float
+        Confidence of the bound on the failure probability, in (0, 1) (default 0.99).
+
+    Returns
+    -------
+    dict
+        ``verdict`` (``passed``, the one-line ``line``, counts, the failure-probability
+        ``bound``), ``checks`` (per case: spectral radius, stable, settled, within spec,
+        reasons), ``nominal`` metrics of the three records (:data:`RECORDS`), ``aggregate``
+        (median / worst / best per metric, settled fraction) per record over the box samples,
+        ``difference`` (high fidelity minus design model, median and worst over all cases),
+        the settings, the written ``files`` and ``markdown`` (:func:`hifi_markdown`, also
+        written to ``hifi_summary.md``). ``hifi_metrics.json`` holds the same (but the
+        markdown) plus ``per_sample`` (every sample's records and changed parameters).
+
+    Raises
+    ------
+    ConfigError
+        ``samples`` or ``seed`` is not a whole number, ``samples`` < 0, ``seed`` < 0, a bad
+        ``spec``, ``hifi`` or ``limits``, or ``confidence`` not in (0, 1).
+    """
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
+        raise ConfigError(f"samples: expected a whole number >= 0, got {samples!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: expected a whole number >= 0, got {seed!r}")
+    if not isinstance(spec, SimulationSpec):
+        raise ConfigError(f"spec: expected a SimulationSpec, got {type(spec).__name__}")
+    hifi = HifiSpec() if hifi is None else hifi
+    if not isinstance(hifi, HifiSpec):
+        raise ConfigError(f"hifi: expected a HifiSpec, got {type(hifi).__name__}")
+    if limits is not None and not isinstance(limits, YieldSpec):
+        raise ConfigError(f"limits: expected a YieldSpec or None, got {type(limits).__name__}")
+    if (
+        isinstance(confidence, bool)
+        or not isinstance(confidence, int | float)
+        or not 0 < confidence < 1
+    ):
+        raise ConfigError(f"confidence: must be in (0, 1), got {confidence!r}")
+    out = Path(out)
+    law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
+    cases: list[tuple[str, FlexibleLinkParams, Scenario | None]] = [
+        ("nominal", loaded.params, None)
+    ]
+    if samples:
+        scen = box.scenarios_at_unit(iid_unit_samples(box.dimension, samples, seed))
+        cases += [(f"sample {i}", s.params, s) for i, s in enumerate(scen)]
+    varied = {iv.name for iv in box.intervals}
+    specs = [_case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
+    linear = linear_loop_of(hifi)
+    radius: list[float | None] = [None] * len(cases)
+    if linear is not None:
+        loop_scenarios = [
+            Scenario(
+                params=params,
+                modal_damping=hs.modal_damping,
+                gauge_gain=1.0 + hs.sensors.gauge_gain_error,
+            )
+            for (_, params, _), hs in zip(cases, specs, strict=True)
+        ]
+        radius = [float(r) for r in spectral_radius(loaded.K, discretise(loop_scenarios, linear))]
+    records: list[dict[str, Any]] = []
+    traces: list[tuple[SimulationResult, HifiResult]] = []
+    for i, ((name, params, scenario), hs) in enumerate(zip(cases, specs, strict=True)):
+        progress(f"high fidelity: {name} ({i + 1}/{len(cases)})")
+        design = simulate(law, params, spec)
+        hf = simulate_high_fidelity(
+            law.K,
+            hs.plant_params(params),
+            theta_d=spec.theta_d,
+            duration=spec.duration,
+            v_max=spec.v_max,
+            spec=hs,
+        )
+        true_m = hifi_metrics(hf)
+        changed = _changed(params, loaded.params)
+        if scenario is not None:
+            changed.update(
+                {k: getattr(scenario, k) for k in ("modal_damping", "gauge_gain") if k in varied}
+            )
+        records.append(
+            {
+                "case": name,
+                "parameters_changed": changed,
+                "design": design.metrics().to_dict(),
+                "hifi_true": true_m.to_dict(),
+                "hifi_measured": hifi_metrics(hf, measured=True).to_dict(),
+                "max_tip_difference_deg": float(
+                    np.max(np.abs(np.degrees(np.interp(hf.t, design.t, design.tip) - hf.tip)))
+                ),
+                "check": _check(name, radius[i], hf, true_m, limits),
+            }
+        )
+        traces.append((design, hf))
+    box_rows = records[1:] or records
+    verdict = _verdict(records, samples, limits, confidence, hifi_label(hifi))
+    summary: dict[str, Any] = {
+        "verdict": verdict,
+        "model": hifi_label(hifi),
+        "linear_loop": None if linear is None else linear.to_dict(),
+        "checks": [r["check"] for r in records],
+        "gains": loaded.gains.to_dict(),
+        "K": loaded.K.tolist(),
+        "friction": loaded.friction,
+        "experiment": {
+            "theta_d_deg": math.degrees(spec.theta_d),
+            "duration_s": spec.duration,
+            "design_dt_s": spec.dt,
+            "v_max_V": spec.v_max,
+        },
+        "hifi": hifi.to_dict(),
+        "box": box.to_spec(),
+        "samples": samples,
+        "seed": seed,
+        "sampling": "iid uniform on the box (numpy default_rng(seed).random)",
+        "limits": {} if limits is None else dict(limits.limits),
+        "confidence": confidence,
+        "nominal": records[0],
+        "per_sample": records[1:],
+        "aggregate": {rec: _aggregate([r[rec] for r in box_rows]) for rec in RECORDS},
+        "difference": _differences(records),
+        "note": "design: tuner.sim.closed_loop.simulate (design model, continuous law); hifi_true: "
+        "plant.hifi_sim (assumed modes, sampled law, sensors, derivative filters), metrics of the "
+        "true tip angle; hifi_measured: same run, metrics of the tip angle the sensors report. "
+        "All metrics by tuner.sim.metrics.step_metrics. aggregate is over the box samples (or the "
+        "nominal case when samples = 0). A case fails when unstable (spectral radius of its "
+        "linear sampled loop >= 1, or a non-finite record), not settled (true tip), or outside "
+        "the limits.",
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    files = {
+        "metrics": str(out / HIFI_METRICS),
+        "figure": str(out / HIFI_FIGURE),
+        "summary": str(out / HIFI_SUMMARY),
+    }
+    summary["files"] = files
+    text = hifi_markdown(summary)
+    atomic_write_json(out / HIFI_METRICS, summary)
+    atomic_write_text(out / HIFI_SUMMARY, "# High-fidelity validation\n\n" + text + "\n")
+    save_figure(_figure(traces, loaded, hifi, spec), out / HIFI_FIGURE)
+    # The returned summary leaves the per-sample records to the file (they can be many).
+    return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
+
+
+def _check(
+    name: str,
+    radius: float | None,
+    hf: HifiResult,
+    metrics: StepMetrics,
+    limits: YieldSpec | None,
+) -> dict[str, Any]:
+    """One case's pass/fail (module docstring) and the reasons of a fail."""
+    finite = bool(np.all(np.isfinite(hf.x)) and np.all(np.isfinite(hf.v_cmd)))
+    stable = finite and (radius is None or radius < 1.0)
+    settled = math.isfinite(metrics.settling_time_s)
+    row = np.array([[getattr(metrics, k) for k in METRIC_NAMES]], dtype=float)
+    spec_ok = True if limits is None else bool(limits.passed(row)[0])
+    reasons = []
+    if not stable:
+        reasons.append(
+            "unstable"
+            + (f" (spectral radius {radius:.6f})" if radius is not None and radius >= 1 else "")
+            + ("" if finite else " (record not finite)")
+        )
+    if not settled:
+        reasons.append("not settled")
+    if not spec_ok and limits is not None:
+        bad = [
+            f"{k} {getattr(metrics, k):.4g} > {v:g}"
+            for k, v in limits.limits.items()
+            if not (math.isfinite(getattr(metrics, k)) and getattr(metrics, k) <= v)
+        ]
+        reasons.append("outside the spec: " + ", ".join(bad))
+    return {
+        "case": name,
+        "spectral_radius": radius,
+        "stable": stable,
+        "settled": settled,
+        "within_spec": spec_ok,
+        "passed": stable and settled and spec_ok,
+        "reasons": reasons,
+    }
+
+
+def _verdict(
+    records: list[dict[str, Any]],
+    samples: int,
+    limits: YieldSpec | None,
+    confidence: float,
+    label: str,
+) -> dict[str, Any]:
+    checks = [r["check"] for r in records]
+    failed = [c for c in checks if not c["passed"]]
+    n_unst = sum(not c["stable"] for c in checks)
+    n_unset = sum(not c["settled"] for c in checks)
+    n_spec = sum(not c["within_spec"] for c in checks)
+    k = sum(not c["passed"] for c in checks[1:])
+    bound = violation_bound(k, samples, confidence) if samples else None
+    criteria = "stable and settled" + (f", {limits.describe()}" if limits is not None else "")
+    cases = f"nominal + {samples} iid box samples"
+    bound_text = (
+        f"; failure probability over the box <= {100 * bound:.3g}% at {100 * confidence:g}% "
+        "confidence"
+        if bound is not None
+        else ""
+    )
+    radii = [c["spectral_radius"] for c in checks if c["spectral_radius"] is not None]
+    if not failed:
+        worst = f"; max spectral radius {max(radii):.6f}" if radii else ""
+        line = f"PASS on the {label}: {cases}, every case {criteria}{worst}{bound_text}"
+    else:
+        parts = [f"{n_unst} unstable", f"{n_unset} not settled"]
+        if limits is not None:
+            parts.append(f"{n_spec} outside the spec")
+        first = failed[0]
+        line = (
+            f"FAIL on the {label}: {len(failed)} of {len(checks)} cases fail "
+            f"({', '.join(parts)}; required: {criteria}); first: {first['case']} "
+            f"({'; '.join(first['reasons'])}){bound_text}"
+        )
+    return {
+        "passed": not failed,
+        "line": line,
+        "criteria": criteria,
+        "cases": len(checks),
+        "failed_cases": len(failed),
+        "unstable": n_unst,
+        "not_settled": n_unset,
+        "outside_spec": n_spec,
+        "failed_samples": k,
+        "bound": bound,
+        "confidence": confidence,
+    }
+
+
+def _fmt(v: Any, digits: str = ".3f") -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, str):
+        return v
+    return "inf" if v == math.inf else format(v, digits)
+
+
+def hifi_markdown(summary: dict[str, Any]) -> str:
+    """The pass/fail verdict and a table of the cases (all of them up to
+    :data:`TABLE_ROWS`, else the failing ones) of a ``hifi_metrics.json`` document (the
+    returned summary of :func:`validate_high_fidelity` carries it as ``markdown``)."""
+    verdict = summary["verdict"]
+    rows = [summary["nominal"], *summary["per_sample"]]
+    shown = rows if len(rows) <= TABLE_ROWS else [r for r in rows if not r["check"]["passed"]]
+    lines = [
+        f"**{verdict['line']}**",
+        "",
+        "| case | spectral radius | settling [s] | overshoot [%] | peak α [deg] | "
+        "peak V_cmd [V] | design-model settling [s] | result |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in shown[:TABLE_ROWS]:
+        m, c = r["hifi_true"], r["check"]
+        result = "pass" if c["passed"] else "FAIL: " + "; ".join(c["reasons"])
+        lines.append(
+            f"| {r['case']} | {_fmt(c['spectral_radius'], '.6f')} | "
+            f"{_fmt(m['settling_time_s'])} | {_fmt(m['overshoot_pct'], '.2f')} | "
+            f"{_fmt(m['peak_tip_deflection_deg'], '.2f')} | {_fmt(m['peak_command_V'], '.2f')} | "
+            f"{_fmt(r['design']['settling_time_s'])} | {result} |"
+        )
+    if len(shown) < len(rows):
+        lines.append(
+            f"\n({len(rows)} cases; {len(shown)} failing shown"
+            + (f", the first {TABLE_ROWS}" if len(shown) > TABLE_ROWS else "")
+            + "; every case is in hifi_metrics.json)"
+        )
+    agg = summary["aggregate"]["hifi_true"]
+    lines += [
+        "",
+        f"Box samples ({agg['count']}): settled {100 * agg['settled_fraction']:.0f}%, worst "
+        f"settling {_fmt(agg['settling_time_s']['worst'])} s, worst peak α "
+        f"{_fmt(agg['peak_tip_deflection_deg']['worst'], '.2f')} deg, worst peak V_cmd "
+        f"{_fmt(agg['peak_command_V']['worst'], '.2f')} V (true tip, high fidelity).",
+    ]
+    return "\n".join(lines)
+
+
+def _differences(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """High fidelity (true tip) minus design model, per metric, over all cases."""
+    out: dict[str, Any] = {}
+    for key in METRIC_NAMES:
+        d = np.array([r["hifi_true"][key] - r["design"][key] for r in records], dtype=float)
+        d = d[np.isfinite(d)]
+        out[key] = (
+            {"median": float(np.median(d)), "worst_abs": float(np.max(np.abs(d)))}
+            if d.size
+            else {"median": math.nan, "worst_abs": math.nan}
+        )
+    return out
+
+
+def _figure(
+    traces: list[tuple[SimulationResult, HifiResult]],
+    loaded: LoadedGains,
+    hifi: HifiSpec,
+    spec: SimulationSpec,
+) -> Any:
+    """The paper's layout: (a) tracking of the reference, (b) control effort; design model
+    (the paper's "simulation") against the high-fidelity loop (standing in for "experiment")."""
+    import matplotlib.pyplot as plt
+
+    from tuner.plots.common import BAND
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
+    ref = math.degrees(spec.theta_d)
+    ax1.axhline(ref, color="k", lw=0.8, ls="--", label="set-point")
+    ax1.axhspan(
+        ref - BAND * abs(ref), ref + BAND * abs(ref), color="tab:green", alpha=0.15, label="2% band"
+    )
+    many = len(traces) > 1
+    for design, hf in traces[1:]:
+        ax1.plot(design.t, np.degrees(design.tip), color="tab:blue", lw=0.5, alpha=0.25)
+        ax1.plot(hf.t, np.degrees(hf.tip), color="tab:orange", lw=0.5, alpha=0.25)
+        ax2.plot(design.t, design.v_applied, color="tab:blue", lw=0.5, alpha=0.25)
+        ax2.plot(hf.t, hf.v_applied, color="tab:orange", lw=0.5, alpha=0.25)
+    design, hf = traces[0]
+    ax1.plot(hf.t, np.degrees(hf.tip), color="tab:orange", lw=1.8, label="high fidelity, true tip")
+    ax1.plot(
+        design.t,
+        np.degrees(design.tip),
+        color="tab:blue",
+        lw=1.4,
+        ls="--",
+        zorder=5,
+        label="design model (prediction)",
+    )
+    ax1.plot(
+        hf.t,
+        np.degrees(hf.tip_measured),
+        color="tab:red",
+        lw=0.8,
+        ls=":",
+        label="high fidelity, measured tip (encoder + gauge)",
+    )
+    ax2.plot(hf.t, hf.v_applied, color="tab:orange", lw=1.0, label="high fidelity (held)")
+    ax2.plot(
+        design.t,
+        design.v_applied,
+        color="tab:blue",
+        lw=1.4,
+        ls="--",
+        zorder=5,
+        label="design model",
+    )
+    for s in (1, -1):
+        ax2.axhline(
+            s * spec.v_max,
+            color="tab:red",
+            lw=1.0,
+            ls=":",
+            label=f"±{spec.v_max:g} V limit" if s == 1 else None,
+        )
+    if many:
+        k = len(traces) - 1
+        ax1.plot([], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {k} box samples")
+        ax1.plot([], [], color="tab:orange", lw=0.6, alpha=0.5, label=f"high fidelity, {k} samples")
+    ax1.set_title("(a) tracking of the reference (nominal plant bold)")
+    ax1.set_xlabel("time [s]")
+    ax1.set_ylabel("tip angle θ+α [deg]")
+    ax2.set_title("(b) control effort: applied voltage")
+    ax2.set_xlabel("time [s]")
+    ax2.set_ylabel("applied voltage [V]")
+    ax2.set_ylim(-1.3 * spec.v_max, 1.3 * spec.v_max)
+    for ax in (ax1, ax2):
+        ax.set_xlim(0, spec.duration)
+        ax.grid(alpha=0.3)
+    handles = ax1.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0][-1:]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    g = loaded.gains
+    s = hifi.sensors
+    enc = f"{s.counts_per_rev}-count encoder" if s.counts_per_rev else "ideal encoder"
+    adc = f"{s.adc_bits}-bit gauge ADC" if s.adc_bits else "ideal gauge"
+    fig.suptitle(
+        f"design model vs high fidelity: a1 {g.a1:g}, a2 {g.a2:g}, a3 {g.a3:g}, "
+        f"ε {g.epsilon:g}, c0 {g.c0:g} ({loaded.friction})\n"
+        f"high fidelity: {hifi.n_modes} modes (ζ {hifi.modal_damping:g}), "
+        f"{hifi.rate_hz:g} Hz ZOH{', 1-sample delay' if hifi.delay_samples else ''}, {enc}, "
+        f"{adc}, velocity {hifi.velocity}"
+        + (f" ({hifi.filter_cutoff / (2 * math.pi):g} Hz)" if hifi.velocity == "filter" else ""),
+        fontsize=10,
+    )
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    return fig

@@ -1,0 +1,607 @@
+"""Monte Carlo validation of fixed gains on fresh plant samples, with a statistical bound.
+
+A validation draws N plants **independently and uniformly** from the uncertainty box (not
+the quasi-random Sobol points the tuner uses: the binomial bound below needs iid samples),
+simulates every controller on the same plants (exact clamp, the record's grid), takes the
+exact metrics from :func:`tuner.sim.metrics.step_metrics` and checks them against a
+:class:`YieldSpec` (default: settling time <= 1.5 s and peak |alpha| <= 10 deg).
+
+For a fixed design and N iid samples with k violations, the one-sided Clopper-Pearson bound
+eps_u (:func:`violation_bound`) satisfies P(violation probability <= eps_u) >= confidence;
+with k = 0 it is eps_u = 1 - (1 - confidence)^(1/N) (the scenario-approach bound for a
+design that was not fitted to these samples). It says nothing about plants outside the box.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import scipy.stats
+
+from plant._io import atomic_write_bytes, atomic_write_json
+from plant.errors import ConfigError
+from plant.parameters import PARAM_NAMES
+from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
+from tuner.control.linear_law import LinearLaw
+from tuner.plots.common import save_figure
+from tuner.sim.closed_loop import SimulationSpec, batch_backend
+from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
+
+__all__ = [
+    "DEFAULT_LIMITS",
+    "Candidate",
+    "ControllerResult",
+    "MonteCarloResult",
+    "YieldSpec",
+    "box_matrix",
+    "iid_unit_samples",
+    "plot_ecdf",
+    "plot_histograms",
+    "plot_yield",
+    "run_monte_carlo",
+    "summary_markdown",
+    "violation_bound",
+    "write_monte_carlo",
+]
+
+Progress = Callable[[str], None]
+
+DEFAULT_LIMITS: dict[str, float] = {"settling_time_s": 1.5, "peak_tip_deflection_deg": 10.0}
+"""The default spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
+
+METRIC_LABELS: dict[str, str] = {
+    "settling_time_s": "settling time (2% band) [s]",
+    "overshoot_pct": "overshoot [%]",
+    "peak_tip_deflection_deg": "peak tip deflection |α| [deg]",
+    "peak_command_V": "peak commanded voltage [V]",
+    "saturated_fraction": "fraction of time saturated [-]",
+    "iae": "IAE of tip error [rad s]",
+    "ise": "ISE of tip error [rad² s]",
+    "itae": "ITAE of tip error [rad s²]",
+}
+
+
+# --------------------------------------------------------------------------- spec, bound
+@dataclass(frozen=True, kw_only=True)
+class YieldSpec:
+    """Pass/fail requirement on the exact metrics: every named metric <= its limit.
+
+    Attributes
+    ----------
+    limits : mapping of str to float
+        Metric name (one of :data:`tuner.sim.metrics.METRIC_NAMES`) -> upper limit, in the
+        metric's own unit (s, %, deg, V, -, ...). A non-finite metric (e.g. a record that
+        never settles, ``inf``) always fails.
+    """
+
+    limits: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_LIMITS))
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.limits, Mapping) or not self.limits:
+            raise ConfigError("spec: expected at least one metric limit, got none")
+        clean: dict[str, float] = {}
+        for name, value in self.limits.items():
+            if name not in METRIC_NAMES:
+                raise ConfigError(
+                    f"spec: unknown metric {name!r}; known: {', '.join(METRIC_NAMES)}"
+                )
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float | np.floating)
+                or not math.isfinite(value)
+                or value < 0
+            ):
+                raise ConfigError(f"spec.{name}: limit must be a finite number >= 0, got {value!r}")
+            clean[name] = float(value)
+        object.__setattr__(self, "limits", clean)
+
+    def passed(self, metrics: np.ndarray) -> np.ndarray:
+        """Boolean pass mask for a metrics array (n, len(METRIC_NAMES))."""
+        metrics = np.atleast_2d(metrics)
+        ok = np.ones(metrics.shape[0], dtype=bool)
+        for name, limit in self.limits.items():
+            col = metrics[:, METRIC_NAMES.index(name)]
+            ok &= np.isfinite(col) & (col <= limit)
+        return ok
+
+    def describe(self) -> str:
+        """E.g. ``settling_time_s <= 1.5, peak_tip_deflection_deg <= 10``."""
+        return ", ".join(f"{k} <= {v:g}" for k, v in self.limits.items())
+
+
+def violation_bound(violations: int, samples: int, confidence: float = 0.99) -> float:
+    """One-sided Clopper-Pearson upper bound on a violation probability.
+
+    For a fixed design evaluated on ``samples`` iid plants with ``violations`` failures:
+    with probability at least ``confidence`` (over the draw of the samples), the true
+    violation probability is at most the returned eps, the largest eps with
+    P(Binomial(samples, eps) <= violations) >= 1 - confidence. For ``violations = 0`` this
+    is 1 - (1 - confidence)^(1/samples).
+
+    Raises
+    ------
+    ConfigError
+        If ``samples`` < 1, ``violations`` is not in [0, samples] or ``confidence`` is not
+        in (0, 1).
+    """
+    if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
+        raise ConfigError(f"samples: expected a whole number >= 1, got {samples!r}")
+    if (
+        isinstance(violations, bool)
+        or not isinstance(violations, int | np.integer)
+        or not 0 <= violations <= samples
+    ):
+        raise ConfigError(
+            f"violations: expected a whole number in [0, {samples}], got {violations!r}"
+        )
+    if not (isinstance(confidence, int | float) and 0 < confidence < 1):
+        raise ConfigError(f"confidence: must be in (0, 1), got {confidence!r}")
+    if violations == samples:
+        return 1.0
+    if violations == 0:
+        return float(-math.expm1(math.log1p(-confidence) / samples))
+    return float(scipy.stats.beta.ppf(confidence, violations + 1, samples - violations))
+
+
+# --------------------------------------------------------------------------- sampling
+def iid_unit_samples(dimension: int, n: int, seed: int) -> np.ndarray:
+    """``n`` iid uniform points of the unit cube [0, 1)^dimension (numpy PCG64, seeded)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"samples: expected a whole number >= 1, got {n!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: expected a whole number >= 0, got {seed!r}")
+    return np.random.default_rng(seed).random((n, dimension))
+
+
+def box_matrix(box: UncertaintyBox, u: np.ndarray) -> np.ndarray:
+    """Design-model parameter vectors at unit-cube points ``u`` (n, d), shape (n, 11).
+
+    The same map as :meth:`plant.uncertainty.UncertaintyBox.at_unit` (tied parameters
+    included), without building one dataclass per row. The loop quantities of the box
+    (:data:`plant.uncertainty.LOOP_PARAM_NAMES`: modal damping, gauge gain) are not design
+    parameters: their columns of ``u`` are ignored (the design model has neither).
+    """
+    u = np.atleast_2d(np.asarray(u, dtype=float))
+    if u.ndim != 2 or u.shape[1] != box.dimension:
+        raise ConfigError(f"u: expected {box.dimension} columns, got shape {u.shape}")
+    P = np.tile(box.nominal.to_vector(), (u.shape[0], 1))
+    for j, iv in enumerate(box.intervals):
+        if iv.name in LOOP_PARAM_NAMES:
+            continue
+        value = iv.lo + u[:, j] * (iv.hi - iv.lo)
+        for name in (iv.name, *iv.tied):
+            P[:, PARAM_NAMES.index(name)] = value
+    return P
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class Candidate:
+    """A controller to validate.
+
+    Attributes
+    ----------
+    name : str
+        Short name for files and legends (e.g. ``tuned``, ``paper``, ``lqr``).
+    law : LinearLaw
+    spec : SimulationSpec
+        The experiment (its ``v_max`` is the controller's voltage limit).
+    """
+
+    name: str
+    law: LinearLaw
+    spec: SimulationSpec
+
+
+@dataclass(frozen=True)
+class ControllerResult:
+    """One controller's Monte Carlo outcome.
+
+    Attributes
+    ----------
+    name, label : str
+    K : ndarray, (4,)
+    metrics : ndarray, (N, len(METRIC_NAMES))
+        Exact metrics per sample, columns in the order of METRIC_NAMES.
+    passed : ndarray of bool, (N,)
+    violations : int
+    yield_fraction : float
+        Share of samples meeting the spec.
+    bound : float
+        Clopper-Pearson upper bound on the violation probability at ``confidence``.
+    v_max : float
+        Voltage limit used [V].
+    """
+
+    name: str
+    label: str
+    K: np.ndarray
+    metrics: np.ndarray
+    passed: np.ndarray
+    violations: int
+    yield_fraction: float
+    bound: float
+    v_max: float
+
+    def column(self, metric: str) -> np.ndarray:
+        """One metric over the samples."""
+        return self.metrics[:, METRIC_NAMES.index(metric)]
+
+    def summary(self, confidence: float) -> dict[str, Any]:
+        """Plain-dict summary (quantiles of every metric, yield, bound) for JSON."""
+        stats: dict[str, Any] = {}
+        for k, name in enumerate(METRIC_NAMES):
+            col = self.metrics[:, k]
+            fin = col[np.isfinite(col)]
+            # order statistics (method "lower"): exact with inf entries, no interpolation
+            q = np.quantile(col, [0.5, 0.9, 0.99], method="lower")
+            stats[name] = {
+                "min": float(np.min(col)),
+                "median": float(q[0]),
+                "p90": float(q[1]),
+                "p99": float(q[2]),
+                "max": float(np.max(col)),
+                "mean_finite": float(np.mean(fin)) if fin.size else math.nan,
+                "non_finite": int(col.size - fin.size),
+            }
+        return {
+            "label": self.label,
+            "K": self.K.tolist(),
+            "voltage_limit_V": self.v_max,
+            "samples": int(self.passed.size),
+            "violations": self.violations,
+            "yield": self.yield_fraction,
+            "violation_probability_bound": self.bound,
+            "confidence": confidence,
+            "settled_fraction": float(np.mean(np.isfinite(self.column("settling_time_s")))),
+            "metrics": stats,
+        }
+
+
+@dataclass(frozen=True)
+class MonteCarloResult:
+    """A Monte Carlo validation (see the module docstring).
+
+    Attributes
+    ----------
+    samples, seed : int
+    unit : ndarray, (N, d)
+        The iid unit-cube points.
+    P : ndarray, (N, 11)
+        Plant parameters per sample (order of PARAM_NAMES).
+    box : UncertaintyBox
+    yield_spec : YieldSpec
+    confidence : float
+    controllers : dict of str to ControllerResult
+        In the order given; the first is the one under test.
+    spec : SimulationSpec
+        The first controller's experiment.
+    time_s : float
+        Wall time of the simulations [s].
+    executor : str
+        Where they ran.
+    backend : str
+        ``compiled C`` or ``CasADi VM``.
+    """
+
+    samples: int
+    seed: int
+    unit: np.ndarray
+    P: np.ndarray
+    box: UncertaintyBox
+    yield_spec: YieldSpec
+    confidence: float
+    controllers: dict[str, ControllerResult]
+    spec: SimulationSpec
+    time_s: float
+    executor: str
+    backend: str
+
+    def document(self) -> dict[str, Any]:
+        """The ``montecarlo.json`` document."""
+        return {
+            "samples": self.samples,
+            "seed": self.seed,
+            "sampling": "iid uniform on the box (numpy default_rng(seed).random)",
+            "box": self.box.to_spec(),
+            "experiment": {
+                "step_deg": math.degrees(self.spec.theta_d),
+                "duration_s": self.spec.duration,
+                "dt_s": self.spec.dt,
+                "clamp": self.spec.clamp,
+            },
+            "spec": self.yield_spec.limits,
+            "confidence": self.confidence,
+            "bound": "one-sided Clopper-Pearson upper bound on the violation probability; "
+            "k = 0: 1 - (1 - confidence)^(1/N)",
+            "controllers": {
+                name: c.summary(self.confidence) for name, c in self.controllers.items()
+            },
+            "time_s": self.time_s,
+            "executor": self.executor,
+            "backend": self.backend,
+        }
+
+
+def run_monte_carlo(
+    candidates: Sequence[Candidate],
+    box: UncertaintyBox,
+    *,
+    samples: int = 1000,
+    seed: int = 2027,
+    yield_spec: YieldSpec | None = None,
+    confidence: float = 0.99,
+    executor: Executor | None = None,
+    jit: bool = True,
+    progress: Progress = lambda _: None,
+) -> MonteCarloResult:
+    """Validate every candidate on the same ``samples`` iid plants of ``box``.
+
+    Raises
+    ------
+    ConfigError
+        If ``samples`` < 1, the candidates are empty or their names repeat, or
+        ``confidence`` is not in (0, 1).
+    """
+    yield_spec = yield_spec or YieldSpec()
+    if not candidates:
+        raise ConfigError("controllers: expected at least one controller to validate")
+    names = [c.name for c in candidates]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"controllers: names must be distinct, got {names}")
+    if not (isinstance(confidence, int | float) and 0 < confidence < 1):
+        raise ConfigError(f"--confidence: must be in (0, 1), got {confidence!r}")
+    unit = iid_unit_samples(box.dimension, samples, seed)
+    P = box_matrix(box, unit)
+    executor = executor or SerialExecutor()
+    backend = batch_backend(candidates[0].spec, jit)
+    progress(
+        f"validate: {samples} iid samples (seed {seed}) x {len(candidates)} controller(s), "
+        f"{candidates[0].spec.duration:g} s at {candidates[0].spec.dt * 1e3:g} ms, "
+        f"{backend}, on {executor.describe()}"
+    )
+    t0 = time.perf_counter()
+    # one call per distinct experiment (usually one), all controllers' rows together, so
+    # the workers stay busy across controllers
+    metrics: dict[str, np.ndarray] = {}
+    by_spec: dict[SimulationSpec, list[Candidate]] = {}
+    for c in candidates:
+        by_spec.setdefault(c.spec, []).append(c)
+    for spec, group in by_spec.items():
+        K = np.vstack([np.tile(c.law.K, (samples, 1)) for c in group])
+        M = evaluate_metrics(
+            K, np.tile(P, (len(group), 1)), spec, executor=executor, jit=jit, progress=progress
+        )
+        for i, c in enumerate(group):
+            metrics[c.name] = M[i * samples : (i + 1) * samples]
+    elapsed = time.perf_counter() - t0
+    results: dict[str, ControllerResult] = {}
+    for c in candidates:
+        ok = yield_spec.passed(metrics[c.name])
+        k = int(np.count_nonzero(~ok))
+        results[c.name] = ControllerResult(
+            name=c.name,
+            label=c.law.label,
+            K=c.law.K,
+            metrics=metrics[c.name],
+            passed=ok,
+            violations=k,
+            yield_fraction=float(np.mean(ok)),
+            bound=violation_bound(k, samples, confidence),
+            v_max=c.spec.v_max,
+        )
+        progress(
+            f"  {c.name}: yield {100 * results[c.name].yield_fraction:.1f}% "
+            f"({k} of {samples} violate {yield_spec.describe()}); violation probability "
+            f"<= {100 * results[c.name].bound:.3g}% at {100 * confidence:g}% confidence"
+        )
+    return MonteCarloResult(
+        samples=samples,
+        seed=seed,
+        unit=unit,
+        P=P,
+        box=box,
+        yield_spec=yield_spec,
+        confidence=confidence,
+        controllers=results,
+        spec=candidates[0].spec,
+        time_s=elapsed,
+        executor=executor.describe(),
+        backend=backend,
+    )
+
+
+# --------------------------------------------------------------------------- figures
+PLOT_METRICS = ("settling_time_s", "overshoot_pct", "peak_tip_deflection_deg", "peak_command_V")
+
+
+def _reference_lines(ax: plt.Axes, metric: str, res: MonteCarloResult, vertical: bool) -> None:
+    line = ax.axvline if vertical else ax.axhline
+    limit = res.yield_spec.limits.get(metric)
+    if limit is not None:
+        unit = METRIC_LABELS[metric].rsplit("[", 1)[-1].rstrip("]")
+        line(limit, color="k", ls="--", lw=1.2, label=f"spec ≤ {limit:g} {unit}")
+    if metric == "peak_command_V":
+        vmax = res.spec.v_max
+        line(vmax, color="tab:red", ls=":", lw=1.2, label=f"{vmax:g} V limit")
+
+
+def _finite(col: np.ndarray) -> tuple[np.ndarray, int]:
+    fin = col[np.isfinite(col)]
+    return fin, int(col.size - fin.size)
+
+
+def plot_histograms(res: MonteCarloResult) -> plt.Figure:
+    """Histograms of settling time, overshoot, peak |alpha| and peak voltage per controller."""
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    for ax, metric in zip(axes.ravel(), PLOT_METRICS, strict=True):
+        cols = {n: _finite(c.column(metric)) for n, c in res.controllers.items()}
+        finite = np.concatenate([v for v, _ in cols.values()] + [np.zeros(0)])
+        log = (
+            metric == "peak_command_V"
+            and finite.size
+            and finite.max() / max(finite.min(), 1e-9) > 30
+        )
+        if finite.size:
+            lo, hi = float(finite.min()), float(finite.max())
+            if log:
+                bins = np.geomspace(max(lo, 1e-3), hi * 1.01, 50)
+            else:
+                bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 50)
+        else:
+            bins = 10
+        for name, (vals, n_inf) in cols.items():
+            extra = f", {n_inf} not settled" if n_inf and metric == "settling_time_s" else ""
+            ax.hist(vals, bins=bins, histtype="step", lw=1.5, label=f"{name}{extra}")
+        if log:
+            ax.set_xscale("log")
+        _reference_lines(ax, metric, res, vertical=True)
+        ax.set_xlabel(METRIC_LABELS[metric])
+        ax.set_ylabel("samples")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(
+        f"Monte Carlo: {res.samples} iid plants of the uncertainty box "
+        f"(seed {res.seed}), {math.degrees(res.spec.theta_d):g} deg step, "
+        f"±{res.spec.v_max:g} V clamp"
+    )
+    fig.tight_layout()
+    return fig
+
+
+def plot_ecdf(res: MonteCarloResult) -> plt.Figure:
+    """Empirical CDFs of the same four metrics, every controller on one axis per metric.
+
+    A curve that ends below 1 is the share of plants that never settle within the record.
+    """
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    for ax, metric in zip(axes.ravel(), PLOT_METRICS, strict=True):
+        log = False
+        for name, c in res.controllers.items():
+            col = c.column(metric)
+            vals = np.sort(col[np.isfinite(col)])
+            y = np.arange(1, vals.size + 1) / col.size
+            label = name
+            if vals.size < col.size:
+                label += f" ({100 * (1 - vals.size / col.size):.0f}% never settle)"
+            ax.step(vals, y, where="post", lw=1.5, label=label)
+            if metric == "peak_command_V" and vals.size and vals.max() > 30 * max(vals.min(), 1e-9):
+                log = True
+        if metric == "peak_command_V":
+            spread = np.concatenate([c.column(metric) for c in res.controllers.values()])
+            if np.nanmax(spread) > 30 * max(np.nanmin(spread), 1e-9) or log:
+                ax.set_xscale("log")
+        _reference_lines(ax, metric, res, vertical=True)
+        ax.set_xlabel(METRIC_LABELS[metric])
+        ax.set_ylabel("fraction of plants ≤ x")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"Monte Carlo ECDFs over {res.samples} iid plants (seed {res.seed})")
+    fig.tight_layout()
+    return fig
+
+
+def plot_yield(res: MonteCarloResult) -> plt.Figure:
+    """Yield against the spec per controller, with the bound on the violation probability."""
+    names = list(res.controllers)
+    yields = [100 * res.controllers[n].yield_fraction for n in names]
+    lower = [100 * (1 - res.controllers[n].bound) for n in names]
+    fig, ax = plt.subplots(figsize=(max(5.5, 1.6 * len(names) + 2), 4.2))
+    x = np.arange(len(names))
+    ax.bar(x, yields, color="tab:blue", alpha=0.8, label="measured yield")
+    ax.hlines(
+        lower,
+        x - 0.3,
+        x + 0.3,
+        color="k",
+        lw=2,
+        zorder=3,
+        label=f"lower bound on the yield at {100 * res.confidence:g}% confidence",
+    )
+    for xi, n in zip(x, names, strict=True):
+        c = res.controllers[n]
+        ax.annotate(
+            f"{100 * c.yield_fraction:.1f}%\nP(viol.) ≤ {100 * c.bound:.3g}%",
+            (xi, min(100.0, 100 * c.yield_fraction)),
+            textcoords="offset points",
+            xytext=(0, 4),
+            ha="center",
+            fontsize=8,
+        )
+    ax.set_xticks(x, names)
+    ax.set_ylim(0, 118)
+    ax.set_ylabel("plants meeting the spec [%]")
+    ax.set_title(
+        f"Yield against {res.yield_spec.describe()} ({res.samples} iid plants)", fontsize=9
+    )
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def write_monte_carlo(res: MonteCarloResult, out: Path) -> list[str]:
+    """Write ``montecarlo.json``, ``montecarlo_samples.npz`` and the three figures."""
+    import io
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "montecarlo.json", res.document())
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        unit=res.unit,
+        parameters=res.P,
+        parameter_names=np.array(PARAM_NAMES),
+        metric_names=np.array(METRIC_NAMES),
+        **{f"metrics_{n}": c.metrics for n, c in res.controllers.items()},
+    )
+    atomic_write_bytes(out / "montecarlo_samples.npz", buf.getvalue())
+    save_figure(plot_histograms(res), out / "montecarlo_hist.png")
+    save_figure(plot_ecdf(res), out / "montecarlo_ecdf.png")
+    save_figure(plot_yield(res), out / "montecarlo_yield.png")
+    return [
+        "montecarlo.json",
+        "montecarlo_samples.npz",
+        "montecarlo_hist.png",
+        "montecarlo_ecdf.png",
+        "montecarlo_yield.png",
+    ]
+
+
+def summary_markdown(res: MonteCarloResult) -> str:
+    """A short markdown table of the Monte Carlo result."""
+    lines = [
+        f"{res.samples} iid plants of the box (seed {res.seed}); spec "
+        f"{res.yield_spec.describe()}; bound at {100 * res.confidence:g}% confidence "
+        f"(Clopper-Pearson). {res.time_s:.1f} s on {res.executor} ({res.backend}).",
+        "",
+        "| controller | yield | violations | P(violation) ≤ | settled | median / max settling [s]"
+        " | max peak α [deg] | max peak V_cmd [V] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, c in res.controllers.items():
+        ts = c.column("settling_time_s")
+        lines.append(
+            f"| {name}: {c.label} | {100 * c.yield_fraction:.1f}% | {c.violations} | "
+            f"{100 * c.bound:.3g}% | {100 * np.mean(np.isfinite(ts)):.0f}% | "
+            f"{_fmt(float(np.quantile(ts, 0.5, method='lower')))} / {_fmt(float(np.max(ts)))} | "
+            f"{np.max(c.column('peak_tip_deflection_deg')):.2f} | "
+            f"{np.max(c.column('peak_command_V')):.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def _fmt(v: float) -> str:
+    return "inf" if v == math.inf else f"{v:.3f}"

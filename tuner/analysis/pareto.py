@@ -1,0 +1,871 @@
+"""Pareto fronts between tip deflection and settling time, and (epsilon, c0) heat maps.
+
+The sweep is an epsilon-constraint method on the robust NLP of :mod:`tuner.tuning.optimiser`
+(one compiled NLP per mode, through the ``secondary`` hook of
+:class:`~tuner.tuning.optimiser.TuneProblem`):
+
+* f1 = robust aggregate (the config's mean / worst / cvar) of the settling surrogate
+  (normalised ITAE of the tip error, ``[pareto.primary]``);
+* f2 = the same aggregate of the deflection surrogate (normalised L^p norm and ISE of
+  alpha, ``[pareto.secondary]``; an ``effort`` weight adds the voltage);
+* two anchors: min f1 (epsilon = inf) and min f2 (a small weight on f1 breaks ties);
+* in between, min f1 s.t. f2 <= epsilon_k for epsilon_k spaced geometrically from the
+  first anchor's f2 down to the second's. Each solve starts from the previous solution
+  (warm start) unless ``warm = false``.
+
+Every point is then re-evaluated on the exact metrics (exact clamp, the record's grid,
+worst over the tuning scenarios, :func:`tuner.sim.metrics.step_metrics`). Points that do not
+settle on every scenario, or that another point of the same mode beats on both worst
+settling time and worst peak |alpha|, are dropped from the front (and listed as rejected).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.colors import LogNorm
+
+from plant._io import atomic_write_json
+from plant.errors import ConfigError
+from plant.parameters import FlexibleLinkParams
+from tuner.control.cl_gains import PAPER_GAINS, CLGains
+from tuner.control.cl_law import cl_gain_function
+from tuner.control.gains_file import load_gains_file
+from tuner.plots.common import save_figure
+from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
+from tuner.tuning.config import MODES, TuneConfig
+from tuner.tuning.objective import TERM_NAMES, ObjectiveWeights
+from tuner.tuning.optimiser import TuneProblem, build_problem, tune
+
+__all__ = [
+    "PAPER_POINTS",
+    "GridResult",
+    "ParetoConfig",
+    "ParetoPoint",
+    "SweepResult",
+    "build_sweep_problem",
+    "exact_worst",
+    "grid_heatmaps",
+    "non_dominated",
+    "pareto_config_from_mapping",
+    "plot_front",
+    "plot_heatmaps",
+    "run_pareto",
+    "sweep",
+]
+
+Progress = Callable[[str], None]
+
+PAPER_POINTS: tuple[tuple[float, float], ...] = (
+    (10.0, 0.2),
+    (15.0, 0.2),
+    (20.0, 0.2),
+    (30.0, 0.2),
+    (40.0, 0.2),
+    (50.0, 0.2),
+    (20.0, 0.15),
+    (20.0, 0.17),
+    (20.0, 0.25),
+)
+"""The paper's hand-tuned (epsilon, c0) of Figs. 2-10 (a = 108, -100, 101)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParetoConfig:
+    """Settings of a Pareto study.
+
+    Attributes
+    ----------
+    points : int
+        Points per front, anchors included (>= 2).
+    modes : tuple of str
+        ``epsilon,c0`` and/or ``all``.
+    primary : ObjectiveWeights
+        Settling surrogate f1 (default ITAE only).
+    secondary : ObjectiveWeights
+        Deflection surrogate f2 (default the tune objective's alpha terms, 0.5 + 0.5).
+    anchor_weight : float
+        Weight of f1 when minimising f2 for the second anchor (> 0, small).
+    warm : bool
+        Start each point from the previous one's solution.
+    grid : int
+        Heat-map cells per axis (0: no heat maps).
+    grid_epsilon, grid_c0 : tuple of float
+        Heat-map ranges (log axes), > 0.
+    grid_scenarios : int
+        Tuning scenarios used for the heat maps (the first ones; 0 = all).
+    optimum : str
+        ``tune`` (mark the epsilon,c0 optimum of the config's objective on the heat maps),
+        ``none``, or the path of a gains file to mark.
+    """
+
+    points: int = 15
+    modes: tuple[str, ...] = ("epsilon,c0", "all")
+    primary: ObjectiveWeights = field(
+        default_factory=lambda: ObjectiveWeights(itae=1.0, alpha_peak=0.0, alpha_ise=0.0)
+    )
+    secondary: ObjectiveWeights = field(
+        default_factory=lambda: ObjectiveWeights(itae=0.0, alpha_peak=0.5, alpha_ise=0.5)
+    )
+    anchor_weight: float = 1e-3
+    warm: bool = True
+    grid: int = 25
+    grid_epsilon: tuple[float, float] = (0.01, 100.0)
+    grid_c0: tuple[float, float] = (0.01, 100.0)
+    grid_scenarios: int = 16
+    optimum: str = "tune"
+    max_iter: int = 150
+
+    def __post_init__(self) -> None:
+        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 2:
+            raise ConfigError(f"pareto.points: expected a whole number >= 2, got {self.points!r}")
+        if not self.modes or any(m not in MODES for m in self.modes):
+            raise ConfigError(
+                f"pareto.modes: expected one or more of {', '.join(MODES)}, got {self.modes!r}"
+            )
+        object.__setattr__(self, "modes", tuple(dict.fromkeys(self.modes)))
+        if not (isinstance(self.anchor_weight, int | float) and 0 < self.anchor_weight < 1):
+            raise ConfigError(
+                f"pareto.anchor_weight: must be in (0, 1), got {self.anchor_weight!r}"
+            )
+        if (
+            isinstance(self.grid, bool)
+            or not isinstance(self.grid, int)
+            or self.grid < 0
+            or self.grid == 1
+        ):
+            raise ConfigError(f"pareto.grid: expected 0 or a whole number >= 2, got {self.grid!r}")
+        for name in ("grid_epsilon", "grid_c0"):
+            r = getattr(self, name)
+            if (
+                not isinstance(r, Sequence)
+                or len(r) != 2
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in r)
+                or not (0 < r[0] < r[1] < math.inf)
+            ):
+                raise ConfigError(
+                    f"pareto.{name}: expected [min, max] with 0 < min < max, got {r!r}"
+                )
+            object.__setattr__(self, name, (float(r[0]), float(r[1])))
+        if (
+            isinstance(self.grid_scenarios, bool)
+            or not isinstance(self.grid_scenarios, int)
+            or self.grid_scenarios < 0
+        ):
+            raise ConfigError(
+                f"pareto.grid_scenarios: expected a whole number >= 0, got {self.grid_scenarios!r}"
+            )
+        if (
+            isinstance(self.max_iter, bool)
+            or not isinstance(self.max_iter, int)
+            or self.max_iter < 1
+        ):
+            raise ConfigError(
+                f"pareto.max_iter: expected a whole number >= 1, got {self.max_iter!r}"
+            )
+        if self.primary.peak_p != self.secondary.peak_p:
+            raise ConfigError("pareto: primary and secondary must use the same peak_p")
+
+
+def pareto_config_from_mapping(
+    table: Mapping[str, Any], *, peak_p: int = 8, where: str = "pareto"
+) -> ParetoConfig:
+    """Build from a ``[pareto]`` TOML table (unknown keys refused)."""
+    known = {f.name for f in dataclasses.fields(ParetoConfig)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+        )
+    kw: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in ("primary", "secondary"):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{where}.{key}: expected a table of term weights")
+            bad = sorted(set(value) - set(TERM_NAMES))
+            if bad:
+                raise ConfigError(
+                    f"{where}.{key}: unknown term(s) {', '.join(bad)}; "
+                    f"known: {', '.join(TERM_NAMES)}"
+                )
+            weights = {n: 0.0 for n in TERM_NAMES} | dict(value)
+            try:
+                kw[key] = ObjectiveWeights(**weights, peak_p=peak_p)
+            except ConfigError as exc:
+                raise ConfigError(f"{where}.{key}: {exc}") from None
+        elif key == "modes":
+            kw[key] = tuple(value) if isinstance(value, list) else value
+        else:
+            kw[key] = tuple(value) if isinstance(value, list) else value
+    if "primary" not in kw:
+        kw["primary"] = ObjectiveWeights(itae=1.0, alpha_peak=0.0, alpha_ise=0.0, peak_p=peak_p)
+    if "secondary" not in kw:
+        kw["secondary"] = ObjectiveWeights(itae=0.0, alpha_peak=0.5, alpha_ise=0.5, peak_p=peak_p)
+    return ParetoConfig(**kw)
+
+
+# --------------------------------------------------------------------------- sweep
+@dataclass(frozen=True)
+class ParetoPoint:
+    """One solve of the sweep.
+
+    Attributes
+    ----------
+    mode : str
+    index : int
+        Position in the sweep (0 = settling anchor, last = deflection anchor).
+    epsilon : float
+        Bound on f2 (inf for the anchors).
+    gains : CLGains or None
+    K : ndarray or None, (4,)
+    f1, f2 : float
+        Settling and deflection surrogates (robust aggregates) at the result.
+    status : str
+        IPOPT status.
+    feasible : bool
+    iterations : int
+    time_s : float
+    exact : dict
+        Worst-over-scenario exact metrics (filled by :func:`exact_worst`).
+    """
+
+    mode: str
+    index: int
+    epsilon: float
+    gains: CLGains | None
+    K: np.ndarray | None
+    f1: float
+    f2: float
+    status: str
+    feasible: bool
+    iterations: int
+    time_s: float
+    exact: dict[str, float] = field(default_factory=dict)
+
+    def document(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {
+            "mode": self.mode,
+            "index": self.index,
+            "epsilon": self.epsilon,
+            "gains": self.gains.to_dict() if self.gains else None,
+            "K": None if self.K is None else self.K.tolist(),
+            "objectives": {"settling_surrogate_f1": self.f1, "deflection_surrogate_f2": self.f2},
+            "exact_worst": self.exact,
+            "status": self.status,
+            "feasible": self.feasible,
+            "iterations": self.iterations,
+            "time_s": self.time_s,
+        }
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """The epsilon-constraint sweep of one mode."""
+
+    mode: str
+    points: list[ParetoPoint]
+    epsilons: list[float]
+    warm: bool
+    solve_time_s: float
+    build_time_s: float
+    iterations: int
+
+
+def _point(
+    problem: TuneProblem,
+    mode: str,
+    index: int,
+    z0: np.ndarray,
+    epsilon: float,
+    weights: tuple[float, float],
+) -> tuple[ParetoPoint, np.ndarray | None]:
+    r = problem.solve_from(z0, index, epsilon=epsilon, weights=weights)
+    if r.gains is None:
+        return (
+            ParetoPoint(
+                mode,
+                index,
+                epsilon,
+                None,
+                None,
+                math.inf,
+                math.inf,
+                r.status,
+                False,
+                r.iterations,
+                r.time_s,
+            ),
+            None,
+        )
+    z = problem.map.from_gains(r.gains)
+    f1 = problem.aggregate_value(problem.objectives(z))
+    f2 = problem.aggregate_value(problem.secondary_objectives(z))
+    K = np.array(problem.K_fn(z)).ravel()
+    return (
+        ParetoPoint(
+            mode, index, epsilon, r.gains, K, f1, f2, r.status, r.feasible, r.iterations, r.time_s
+        ),
+        z if r.feasible else None,
+    )
+
+
+def build_sweep_problem(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    pcfg: ParetoConfig,
+    mode: str,
+    progress: Progress = lambda _: None,
+) -> TuneProblem:
+    """The NLP of one mode with f1 = ``pcfg.primary`` and the f2 <= epsilon hook."""
+    cfg1 = dataclasses.replace(cfg, weights=pcfg.primary, max_iter=pcfg.max_iter)
+    return build_problem(cfg1, scenarios, mode=mode, secondary=pcfg.secondary, progress=progress)
+
+
+def sweep(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    pcfg: ParetoConfig,
+    mode: str,
+    *,
+    problem: TuneProblem | None = None,
+    warm: bool | None = None,
+    epsilons: Sequence[float] | None = None,
+    progress: Progress = lambda _: None,
+) -> SweepResult:
+    """The epsilon-constraint front of one mode (see the module docstring).
+
+    Parameters
+    ----------
+    problem : TuneProblem, optional
+        A prebuilt :func:`build_sweep_problem` (reuse across warm / cold runs).
+    warm : bool, optional
+        Default ``pcfg.warm``. Cold: every solve starts from the config's start gains.
+    epsilons : sequence of float, optional
+        The interior bounds to use instead of spacing them between the anchors (for
+        comparing warm and cold sweeps on the same points).
+    """
+    warm = pcfg.warm if warm is None else warm
+    t_build = time.perf_counter()
+    if problem is None:
+        progress(f"pareto [{mode}]: building the NLP over {len(scenarios)} scenarios")
+        problem = build_sweep_problem(cfg, scenarios, pcfg, mode, progress)
+    build_time = time.perf_counter() - t_build if problem is not None else 0.0
+    z_start = problem.map.from_gains(cfg.start)
+    t0 = time.perf_counter()
+    points: list[ParetoPoint] = []
+    a, z_a = _point(problem, mode, 0, z_start, math.inf, (1.0, 0.0))
+    points.append(a)
+    progress(f"pareto [{mode}]: settling anchor f1={a.f1:.4g}, f2={a.f2:.4g} ({a.status})")
+    b, _ = _point(
+        problem,
+        mode,
+        pcfg.points - 1,
+        z_a if (warm and z_a is not None) else z_start,
+        math.inf,
+        (pcfg.anchor_weight, 1.0),
+    )
+    progress(f"pareto [{mode}]: deflection anchor f1={b.f1:.4g}, f2={b.f2:.4g} ({b.status})")
+    if epsilons is None:
+        if a.feasible and b.feasible and a.f2 > b.f2 > 0:
+            eps = np.geomspace(a.f2, b.f2, pcfg.points)[1:-1].tolist()
+        else:
+            eps = []
+            progress(f"pareto [{mode}]: anchors unusable; no interior points")
+    else:
+        eps = [float(e) for e in epsilons]
+    # The sweep walks from the deflection anchor towards the settling one (loosening the
+    # bound), so every warm start (the previous solution) is feasible for the next bound.
+    z_b = problem.map.from_gains(b.gains) if (b.feasible and b.gains is not None) else None
+    history: list[tuple[float, np.ndarray]] = [(math.log(b.f2), z_b)] if z_b is not None else []
+    interior: list[ParetoPoint] = []
+    prev_f1 = b.f1
+    for k, e in sorted(enumerate(eps, 1), key=lambda ke: ke[1]):
+        # warm: a secant predictor along the front (in log f2) from the last two solutions,
+        # then the last solution itself, then the start gains; cold: the start gains only
+        starts: list[np.ndarray] = []
+        if warm and len(history) >= 2:
+            (l0, z0_), (l1, z1_) = history[-2], history[-1]
+            if l1 != l0:
+                starts.append(z1_ + (z1_ - z0_) * (math.log(e) - l1) / (l1 - l0))
+        if warm and history:
+            starts.append(history[-1][1])
+        starts.append(z_start)
+        # the previous solution is feasible for this looser bound, so a result worse than
+        # it (a poorer local optimum) is not accepted: the next start is tried instead
+        f1_prev = prev_f1 if (warm and history) else math.inf
+        iters, secs = 0, 0.0
+        best: tuple[ParetoPoint, np.ndarray] | None = None
+        last: ParetoPoint | None = None
+        for z0 in starts:
+            p, z = _point(problem, mode, k, z0, e, (1.0, 0.0))
+            iters, secs, last = iters + p.iterations, secs + p.time_s, p
+            if z is not None and (best is None or p.f1 < best[0].f1):
+                best = (p, z)
+            if best is not None and best[0].f1 <= f1_prev * (1 + 1e-6):
+                break
+        p = dataclasses.replace(best[0] if best else last, iterations=iters, time_s=secs)
+        interior.append(p)
+        if best is not None:
+            history.append((math.log(max(p.f2, 1e-300)), best[1]))
+            prev_f1 = p.f1
+        progress(
+            f"  [{mode}] point {k + 1}/{pcfg.points}: f2 <= {e:.4g}: f1={p.f1:.4g}, "
+            f"f2={p.f2:.4g} ({p.status}, {p.iterations} it, {p.time_s:.1f} s)"
+        )
+    points += sorted(interior, key=lambda p: p.index)
+    points.append(b)
+    return SweepResult(
+        mode=mode,
+        points=points,
+        epsilons=eps,
+        warm=warm,
+        solve_time_s=time.perf_counter() - t0,
+        build_time_s=build_time,
+        iterations=sum(p.iterations for p in points),
+    )
+
+
+# --------------------------------------------------------------------------- exact
+def exact_worst(
+    Ks: Sequence[np.ndarray],
+    scenarios: list[FlexibleLinkParams],
+    cfg: TuneConfig,
+    *,
+    executor: Executor | None = None,
+    progress: Progress | None = None,
+) -> list[dict[str, float]]:
+    """Worst (and for settling also mean) exact metrics over ``scenarios`` per gain row."""
+    if not Ks:
+        return []
+    P = np.array([p.to_vector() for p in scenarios])
+    S = P.shape[0]
+    K = np.vstack([np.tile(np.asarray(k, dtype=float), (S, 1)) for k in Ks])
+    M = evaluate_metrics(
+        K, np.tile(P, (len(Ks), 1)), cfg.spec, executor=executor, progress=progress
+    ).reshape(len(Ks), S, len(METRIC_NAMES))
+    out = []
+    for block in M:
+        d = {f"worst_{n}": float(np.max(block[:, j])) for j, n in enumerate(METRIC_NAMES)}
+        ts = block[:, METRIC_NAMES.index("settling_time_s")]
+        d["settled_fraction"] = float(np.mean(np.isfinite(ts)))
+        d["mean_settling_time_s"] = float(np.mean(ts)) if np.all(np.isfinite(ts)) else math.inf
+        out.append(d)
+    return out
+
+
+def non_dominated(points: Sequence[tuple[float, float]]) -> list[int]:
+    """Indices of the points (both coordinates minimised) no other point dominates.
+
+    q dominates p when q <= p in both coordinates and q < p in at least one. Non-finite
+    points are never on the front. Returned in increasing first coordinate.
+    """
+    idx = []
+    for i, (x, y) in enumerate(points):
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        dominated = any(
+            (qx <= x and qy <= y and (qx < x or qy < y))
+            for j, (qx, qy) in enumerate(points)
+            if j != i and math.isfinite(qx) and math.isfinite(qy)
+        )
+        duplicate = any(
+            (qx, qy) == (x, y) for j, (qx, qy) in enumerate(points) if j < i
+        )  # keep the first of exact ties
+        if not dominated and not duplicate:
+            idx.append(i)
+    return sorted(idx, key=lambda i: (points[i][0], points[i][1]))
+
+
+# --------------------------------------------------------------------------- grid
+@dataclass(frozen=True)
+class GridResult:
+    """Exact worst-case metrics over an (epsilon, c0) grid at fixed a1..a3."""
+
+    epsilon: np.ndarray
+    c0: np.ndarray
+    base: CLGains
+    metrics: dict[str, np.ndarray]  # name -> (n_c0, n_eps)
+    scenarios: int
+    time_s: float
+
+
+def grid_heatmaps(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    pcfg: ParetoConfig,
+    *,
+    base: CLGains = PAPER_GAINS,
+    executor: Executor | None = None,
+    progress: Progress = lambda _: None,
+) -> GridResult:
+    """Worst-over-scenario exact metrics on a log grid of (epsilon, c0), a1..a3 of ``base``."""
+    eps = np.geomspace(*pcfg.grid_epsilon, pcfg.grid)
+    c0 = np.geomspace(*pcfg.grid_c0, pcfg.grid)
+    scen = scenarios[: pcfg.grid_scenarios] if pcfg.grid_scenarios else scenarios
+    E, C = np.meshgrid(eps, c0)  # rows: c0, columns: epsilon
+    G = np.column_stack(
+        [
+            np.full(E.size, base.a1),
+            np.full(E.size, base.a2),
+            np.full(E.size, base.a3),
+            E.ravel(),
+            C.ravel(),
+        ]
+    )
+    Kfun = cl_gain_function(cfg.friction).map(E.size)
+    K = np.array(Kfun(G.T, np.tile(cfg.nominal.to_vector()[:, None], (1, E.size)))).reshape(
+        E.size, 4
+    )
+    progress(
+        f"pareto: heat maps, {pcfg.grid}x{pcfg.grid} gains x {len(scen)} scenarios = "
+        f"{E.size * len(scen)} simulations"
+    )
+    t0 = time.perf_counter()
+    rows = exact_worst(list(K), scen, cfg, executor=executor)
+    keys = ("worst_settling_time_s", "worst_peak_tip_deflection_deg", "worst_peak_command_V")
+    metrics = {k: np.array([r[k] for r in rows]).reshape(E.shape) for k in keys}
+    return GridResult(
+        epsilon=eps,
+        c0=c0,
+        base=base,
+        metrics=metrics,
+        scenarios=len(scen),
+        time_s=time.perf_counter() - t0,
+    )
+
+
+# --------------------------------------------------------------------------- figures
+_MODE_STYLE = {"epsilon,c0": ("tab:blue", "o"), "all": ("tab:orange", "s")}
+
+
+def plot_front(
+    sweeps: Mapping[str, SweepResult],
+    front: Mapping[str, list[ParetoPoint]],
+    paper: Mapping[str, dict[str, float]],
+    cfg: TuneConfig,
+    n_scenarios: int,
+) -> plt.Figure:
+    """(a) the surrogate fronts, (b) the exact worst-case fronts, the paper's gains marked.
+
+    Colour in (b): worst peak commanded voltage [V].
+    """
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.2))
+    for mode, sw in sweeps.items():
+        color, marker = _MODE_STYLE[mode]
+        pts = [p for p in sw.points if p.feasible]
+        ax1.plot(
+            [p.f2 for p in pts],
+            [p.f1 for p in pts],
+            marker=marker,
+            color=color,
+            lw=1,
+            label=f"mode {mode} ({len(pts)} feasible solves)",
+        )
+    ax1.set_xlabel("deflection surrogate f2 (robust, normalised α terms) [-]")
+    ax1.set_ylabel("settling surrogate f1 (robust, normalised ITAE) [-]")
+    ax1.set_xscale("log")
+    ax1.set_yscale("log")
+    ax1.set_title("(a) ε-constraint fronts on the surrogates")
+    ax1.grid(alpha=0.3, which="both")
+    ax1.legend(fontsize=8)
+
+    t_end = cfg.spec.duration
+    vmax_all = [p.exact["worst_peak_command_V"] for pts in front.values() for p in pts] + [
+        d["worst_peak_command_V"] for d in paper.values()
+    ]
+    norm = LogNorm(vmin=max(min(vmax_all), 1e-2), vmax=max(max(vmax_all), 1e-2 * 1.01))
+    sc = None
+    for mode, pts in front.items():
+        color, marker = _MODE_STYLE[mode]
+        xs = [p.exact["worst_settling_time_s"] for p in pts]
+        ys = [p.exact["worst_peak_tip_deflection_deg"] for p in pts]
+        ax2.plot(xs, ys, color=color, lw=1, zorder=1, label=f"front, mode {mode} ({len(pts)})")
+        sc = ax2.scatter(
+            xs,
+            ys,
+            c=[p.exact["worst_peak_command_V"] for p in pts],
+            cmap="viridis",
+            norm=norm,
+            marker=marker,
+            edgecolors=color,
+            s=45,
+            zorder=2,
+        )
+    for k, (name, d) in enumerate(paper.items()):
+        ts = d["worst_settling_time_s"]
+        y = d["worst_peak_tip_deflection_deg"]
+        settled = math.isfinite(ts)
+        x = ts if settled else t_end
+        ax2.scatter(
+            [x],
+            [y],
+            marker="X" if settled else ">",
+            s=110,
+            color="tab:red",
+            zorder=3,
+            label=(f"{name}" + ("" if settled else f" (not settled in {t_end:g} s: at the edge)")),
+        )
+        ax2.annotate(
+            f"{name}\n{d['worst_peak_command_V']:.0f} V",
+            (x, y),
+            textcoords="offset points",
+            xytext=(-8, 6 + 10 * (k % 2)),
+            ha="right",
+            fontsize=7,
+            color="tab:red",
+        )
+    if sc is not None:
+        cb = fig.colorbar(sc, ax=ax2)
+        cb.set_label(f"worst peak commanded voltage [V] (red: the {cfg.spec.v_max:g} V limit)")
+        if norm.vmin < cfg.spec.v_max < norm.vmax:
+            cb.ax.axhline(cfg.spec.v_max, color="tab:red", lw=2)
+    ax2.set_xlim(0, t_end * 1.04)
+    ax2.set_yscale("log")
+    ax2.set_xlabel(f"worst settling time (2% band) over the {n_scenarios} scenarios [s]")
+    ax2.set_ylabel("worst peak tip deflection |α| [deg]")
+    ax2.set_title("(b) exact metrics (exact clamp), non-dominated points")
+    ax2.grid(alpha=0.3, which="both")
+    ax2.legend(fontsize=7, loc="lower left")
+    fig.suptitle(
+        f"Pareto fronts, {cfg.aggregate} aggregation, {math.degrees(cfg.spec.theta_d):g} deg "
+        f"step, ±{cfg.spec.v_max:g} V clamp"
+    )
+    fig.tight_layout()
+    return fig
+
+
+def plot_heatmaps(
+    grid: GridResult,
+    cfg: TuneConfig,
+    *,
+    optimum: tuple[float, float] | None = None,
+    front: Sequence[ParetoPoint] = (),
+) -> plt.Figure:
+    """Worst settling time, worst peak |alpha| and worst peak voltage over the grid (log
+    axes), the paper's points, the epsilon,c0 front and the optimum marked."""
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2))
+    panels = (
+        ("worst_settling_time_s", "worst settling time [s]", "viridis", False),
+        ("worst_peak_tip_deflection_deg", "worst peak tip deflection |α| [deg]", "magma", True),
+        ("worst_peak_command_V", "worst peak commanded voltage [V]", "cividis", True),
+    )
+    for ax, (key, label, cmap, log) in zip(axes, panels, strict=True):
+        data = grid.metrics[key]
+        masked = np.ma.masked_invalid(data)
+        cm = plt.get_cmap(cmap).with_extremes(bad="lightgrey")
+        norm = LogNorm(vmin=max(np.nanmin(masked), 1e-3), vmax=np.nanmax(masked)) if log else None
+        mesh = ax.pcolormesh(grid.epsilon, grid.c0, masked, cmap=cm, norm=norm, shading="nearest")
+        cb = fig.colorbar(mesh, ax=ax)
+        cb.set_label(
+            label + (f" (red: {cfg.spec.v_max:g} V)" if key == "worst_peak_command_V" else "")
+        )
+        if (
+            key == "worst_peak_command_V"
+            and norm is not None
+            and norm.vmin < cfg.spec.v_max < norm.vmax
+        ):
+            ax.contour(
+                grid.epsilon,
+                grid.c0,
+                data,
+                levels=[cfg.spec.v_max],
+                colors="tab:red",
+                linewidths=1.5,
+            )
+            cb.ax.axhline(cfg.spec.v_max, color="tab:red", lw=2)
+        if key == "worst_settling_time_s" and np.any(~np.isfinite(data)):
+            ax.plot([], [], "s", color="lightgrey", label="never settles on some scenario")
+        pe = np.array(PAPER_POINTS)
+        ax.scatter(
+            pe[:, 0],
+            pe[:, 1],
+            marker="o",
+            facecolors="w",
+            edgecolors="k",
+            s=36,
+            linewidths=1.0,
+            label="paper's (ε, c0), Figs. 2-10",
+            zorder=3,
+        )
+        if front:
+            ax.plot(
+                [p.gains.epsilon for p in front],
+                [p.gains.c0 for p in front],
+                ".-",
+                color="tab:cyan",
+                ms=6,
+                lw=1.2,
+                label="ε,c0 ε-constraint sweep",
+            )
+        if optimum is not None:
+            ax.scatter(
+                [optimum[0]],
+                [optimum[1]],
+                marker="*",
+                s=220,
+                color="tab:red",
+                edgecolors="k",
+                label="tuned optimum (ε, c0)",
+                zorder=4,
+            )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        half_e = math.sqrt(grid.epsilon[1] / grid.epsilon[0])  # half a cell (log axes)
+        half_c = math.sqrt(grid.c0[1] / grid.c0[0])
+        ax.set_xlim(grid.epsilon[0] / half_e, grid.epsilon[-1] * half_e)
+        ax.set_ylim(grid.c0[0] / half_c, grid.c0[-1] * half_c)
+        ax.set_xlabel("ε (potential shaping) [-]")
+        ax.set_ylabel("c0 (damping injection) [-]")
+        ax.legend(fontsize=7, loc="lower left")
+    b = grid.base
+    fig.suptitle(
+        f"Exact worst-case metrics over {grid.scenarios} scenarios, a = ({b.a1:g}, {b.a2:g}, "
+        f"{b.a3:g}) (the paper's); grey = not settled within {cfg.spec.duration:g} s"
+    )
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------- driver
+def run_pareto(
+    cfg: TuneConfig,
+    pcfg: ParetoConfig,
+    out: Path,
+    *,
+    executor: Executor | None = None,
+    progress: Progress = lambda _: None,
+    optimum_gains: CLGains | None = None,
+) -> dict[str, Any]:
+    """Sweep every mode, re-evaluate exactly, filter, write ``pareto.json``, ``pareto.png``
+    and (``pcfg.grid`` > 0) ``heatmaps.png`` / ``heatmaps.json``; returns the document."""
+    t0 = time.perf_counter()
+    executor = executor or SerialExecutor()
+    scenarios = cfg.box.sample(
+        cfg.scenarios, seed=cfg.seed, method=cfg.sampler, corners=cfg.corners
+    )
+    sweeps = {m: sweep(cfg, scenarios, pcfg, m, progress=progress) for m in pcfg.modes}
+    feasible = [p for sw in sweeps.values() for p in sw.points if p.feasible and p.K is not None]
+    paper_laws = {"paper ε=20": PAPER_GAINS.replace(epsilon=20.0), "paper ε=30": PAPER_GAINS}
+    paper_K = [
+        np.array(cl_gain_function(cfg.friction)(g.to_vector(), cfg.nominal.to_vector())).ravel()
+        for g in paper_laws.values()
+    ]
+    progress(f"pareto: exact metrics of {len(feasible)} points + the paper's gains")
+    rows = exact_worst([p.K for p in feasible] + paper_K, scenarios, cfg, executor=executor)
+    points = [dataclasses.replace(p, exact=r) for p, r in zip(feasible, rows, strict=False)]
+    paper = {name: rows[len(feasible) + i] for i, name in enumerate(paper_laws)}
+    front: dict[str, list[ParetoPoint]] = {}
+    rejected: list[dict[str, Any]] = []
+    for mode in pcfg.modes:
+        pts = [p for p in points if p.mode == mode]
+        coords = [
+            (p.exact["worst_settling_time_s"], p.exact["worst_peak_tip_deflection_deg"])
+            for p in pts
+        ]
+        keep = non_dominated(coords)
+        front[mode] = [pts[i] for i in keep]
+        for i, p in enumerate(pts):
+            if i not in keep:
+                reason = (
+                    "does not settle on every scenario"
+                    if not math.isfinite(coords[i][0])
+                    else "dominated on exact worst settling time and peak |alpha|"
+                )
+                rejected.append({**p.document(), "reason": reason})
+    for sw in sweeps.values():
+        for p in sw.points:
+            if not p.feasible:
+                rejected.append({**p.document(), "reason": f"solver: {p.status}"})
+    doc: dict[str, Any] = {
+        "points": [p.document() for mode in pcfg.modes for p in front[mode]],
+        "rejected": rejected,
+        "paper": {
+            name: {"gains": g.to_dict(), "exact_worst": paper[name]}
+            for name, g in paper_laws.items()
+        },
+        "settings": {
+            "aggregate": cfg.aggregate,
+            "modes": list(pcfg.modes),
+            "points_per_front": pcfg.points,
+            "scenarios": len(scenarios),
+            "seed": cfg.seed,
+            "primary_f1": pcfg.primary.to_dict(),
+            "secondary_f2": pcfg.secondary.to_dict(),
+            "warm_start": pcfg.warm,
+            "experiment": {
+                "step_deg": math.degrees(cfg.spec.theta_d),
+                "duration_s": cfg.spec.duration,
+                "dt_s": cfg.spec.dt,
+                "voltage_limit_V": cfg.spec.v_max,
+            },
+        },
+        "timing": {
+            mode: {
+                "solve_time_s": sw.solve_time_s,
+                "build_time_s": sw.build_time_s,
+                "iterations": sw.iterations,
+            }
+            for mode, sw in sweeps.items()
+        },
+        "executor": executor.describe(),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    save_figure(plot_front(sweeps, front, paper, cfg, len(scenarios)), out / "pareto.png")
+    if pcfg.grid:
+        grid = grid_heatmaps(cfg, scenarios, pcfg, executor=executor, progress=progress)
+        if optimum_gains is None and pcfg.optimum == "tune":
+            progress("pareto: tuning (epsilon,c0) with the config's objective for the heat maps")
+            res = tune(cfg, scenarios, mode="epsilon,c0", progress=progress)
+            optimum_gains = res.gains
+        elif optimum_gains is None and pcfg.optimum != "none":
+            optimum_gains = load_gains_file(pcfg.optimum, require_validation=False).gains
+        opt = None
+        if optimum_gains is not None and (
+            (optimum_gains.a1, optimum_gains.a2, optimum_gains.a3)
+            == (PAPER_GAINS.a1, PAPER_GAINS.a2, PAPER_GAINS.a3)
+        ):
+            opt = (optimum_gains.epsilon, optimum_gains.c0)
+        save_figure(
+            plot_heatmaps(
+                grid,
+                cfg,
+                optimum=opt,
+                front=[
+                    p
+                    for p in sweeps.get("epsilon,c0", SweepResult("", [], [], True, 0, 0, 0)).points
+                    if p.feasible
+                ],
+            ),
+            out / "heatmaps.png",
+        )
+        atomic_write_json(
+            out / "heatmaps.json",
+            {
+                "epsilon": grid.epsilon.tolist(),
+                "c0": grid.c0.tolist(),
+                "a": [grid.base.a1, grid.base.a2, grid.base.a3],
+                "scenarios": grid.scenarios,
+                "rows": "c0",
+                "columns": "epsilon",
+                **{k: v.tolist() for k, v in grid.metrics.items()},
+                "optimum": None if opt is None else {"epsilon": opt[0], "c0": opt[1]},
+                "time_s": grid.time_s,
+            },
+        )
+        doc["heatmaps"] = {"file": "heatmaps.png", "optimum": opt, "time_s": grid.time_s}
+    doc["time_s"] = time.perf_counter() - t0
+    atomic_write_json(out / "pareto.json", doc)
+    return doc

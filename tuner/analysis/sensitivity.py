@@ -1,0 +1,258 @@
+"""Sensitivity of the tuning surrogates to each uncertain plant parameter, by CasADi AD.
+
+For fixed gains (the law K is designed on the nominal plant and does not change), the
+surrogate terms of :mod:`tuner.tuning.objective` (ITAE, L^p norm and ISE of alpha, mean-square
+voltage) are functions of the *plant* parameters p through the same RK4 closed loop the
+optimiser uses (:func:`tuner.tuning.objective.scenario_terms_function`, symbolic in p). CasADi
+differentiates that function exactly (algorithmic differentiation through the whole
+``mapaccum``), giving for each uncertain parameter theta of the box (tied parameters move
+together, e.g. K_t = K_m):
+
+* d term / d log theta = sum over the tied names n of p_n d term / d p_n;
+* the elasticity (d term / d log theta) / term: the % change of the term per % change of
+  theta (what the bar chart shows, comparable across terms);
+* the first-order change over the box: elasticity * ln(hi / lo), in % of the term.
+
+The smooth clamp is used by default (the optimiser's view; the derivative is then defined
+everywhere). The tests compare the AD values with central finite differences.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache
+
+import casadi as ca
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from plant.errors import ConfigError
+from plant.parameters import PARAM_NAMES, FlexibleLinkParams
+from plant.uncertainty import UncertaintyBox
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.tuning.objective import TERM_NAMES, scenario_terms_function
+
+__all__ = [
+    "TERM_LABELS",
+    "SensitivityResult",
+    "plot_sensitivity",
+    "sensitivities",
+    "terms_and_jacobian_function",
+]
+
+TERM_LABELS: dict[str, str] = {
+    "itae": "ITAE of tip error (settling surrogate)",
+    "alpha_peak": "L^p norm of α (peak-deflection surrogate)",
+    "alpha_ise": "ISE of α",
+    "effort": "mean-square commanded voltage",
+}
+
+
+TERM_UNITS: dict[str, str] = {
+    "itae": "rad s²",
+    "alpha_peak": "rad",
+    "alpha_ise": "rad² s",
+    "effort": "V²",
+}
+
+
+@cache
+def terms_and_jacobian_function(spec: SimulationSpec, peak_p: int = 8) -> ca.Function:
+    """``dterms(K[4], p[11]) -> (terms[4], d terms / d p [4 x 11])`` by CasADi AD."""
+    terms_fn = scenario_terms_function(spec, peak_p)
+    K = ca.MX.sym("K", 4)
+    p = ca.MX.sym("p", 11)
+    t = terms_fn(K, p)[0]
+    return ca.Function(
+        "terms_jacobian", [K, p], [t, ca.jacobian(t, p)], ["K", "p"], ["terms", "dterms_dp"]
+    )
+
+
+@dataclass(frozen=True)
+class SensitivityResult:
+    """Sensitivities of the four surrogate terms at one plant, for one gain row.
+
+    Attributes
+    ----------
+    parameters : list of str
+        The box's uncertain parameters (tied ones named as ``K_t (= K_m)``).
+    names : list of tuple of str
+        The plant parameters each one moves.
+    intervals : ndarray, (n, 2)
+        Box bounds [lo, hi], SI.
+    terms : ndarray, (4,)
+        Term values at the plant, order of TERM_NAMES (units: rad s^2, rad, rad^2 s, V^2).
+    d_dlogp : ndarray, (4, n)
+        d term / d log theta (units of the term).
+    elasticity : ndarray, (4, n)
+        d log term / d log theta [-].
+    box_change_pct : ndarray, (4, n)
+        First-order change across the interval: 100 elasticity ln(hi / lo) [%].
+    at : FlexibleLinkParams
+    K : ndarray, (4,)
+    spec : SimulationSpec
+    """
+
+    parameters: list[str]
+    names: list[tuple[str, ...]]
+    intervals: np.ndarray
+    terms: np.ndarray
+    d_dlogp: np.ndarray
+    elasticity: np.ndarray
+    box_change_pct: np.ndarray
+    at: FlexibleLinkParams
+    K: np.ndarray
+    spec: SimulationSpec
+
+    def document(self) -> dict:
+        """JSON-ready dict."""
+        return {
+            "method": "CasADi algorithmic differentiation of tuner.tuning.objective's "
+            "scenario_terms_function with respect to the plant parameters; K fixed",
+            "clamp": self.spec.clamp,
+            "at_parameters": self.at.to_dict(),
+            "K": self.K.tolist(),
+            "terms": dict(zip(TERM_NAMES, self.terms.tolist(), strict=True)),
+            "parameters": [
+                {
+                    "name": name,
+                    "moves": list(moves),
+                    "interval": self.intervals[j].tolist(),
+                    "d_term_d_log_p": dict(
+                        zip(TERM_NAMES, self.d_dlogp[:, j].tolist(), strict=True)
+                    ),
+                    "elasticity": dict(
+                        zip(TERM_NAMES, self.elasticity[:, j].tolist(), strict=True)
+                    ),
+                    "box_change_pct": dict(
+                        zip(TERM_NAMES, self.box_change_pct[:, j].tolist(), strict=True)
+                    ),
+                }
+                for j, (name, moves) in enumerate(zip(self.parameters, self.names, strict=True))
+            ],
+        }
+
+    def markdown(self) -> str:
+        """Table of elasticities (rows: parameters, columns: terms)."""
+        head = "| parameter | " + " | ".join(f"{t} elasticity" for t in TERM_NAMES) + " |"
+        lines = [head, "|" + "---|" * (len(TERM_NAMES) + 1)]
+        for j, name in enumerate(self.parameters):
+            cells = " | ".join(f"{self.elasticity[i, j]:+.3f}" for i in range(len(TERM_NAMES)))
+            lines.append(f"| {name} | {cells} |")
+        return "\n".join(lines)
+
+
+def sensitivities(
+    K: np.ndarray,
+    box: UncertaintyBox,
+    spec: SimulationSpec,
+    *,
+    peak_p: int = 8,
+    at: FlexibleLinkParams | None = None,
+) -> SensitivityResult:
+    """Sensitivities of the surrogate terms to each uncertain parameter of ``box``.
+
+    Parameters
+    ----------
+    K : ndarray, (4,)
+        Gain row (fixed; the controller keeps its nominal design).
+    box : UncertaintyBox
+        Which parameters are uncertain (and their tied partners and ranges).
+    spec : SimulationSpec
+        The experiment; use the smooth clamp (``TuneConfig.smooth_spec``) for the
+        optimiser's surrogates.
+    peak_p : int
+        Exponent of the L^p norm of alpha.
+    at : FlexibleLinkParams
+        Plant at which to differentiate (default ``box.nominal``).
+    """
+    K = np.asarray(K, dtype=float).ravel()
+    if K.shape != (4,) or not np.all(np.isfinite(K)):
+        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
+    at = at or box.nominal
+    p = at.to_vector()
+    t, J = terms_and_jacobian_function(spec, peak_p)(K, p)
+    t = np.array(t).ravel()
+    J = np.array(J)
+    # design-model sensitivities: the loop quantities (modal damping, gauge gain) of the
+    # box do not enter the design model
+    design = [iv for iv in box.intervals if iv.name in PARAM_NAMES]
+    names = [(iv.name, *iv.tied) for iv in design]
+    cols = [[PARAM_NAMES.index(n) for n in group] for group in names]
+    d = np.column_stack([J[:, c] @ p[c] for c in cols])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        el = np.where(np.abs(t)[:, None] > 0, d / t[:, None], 0.0)
+    intervals = np.array([[iv.lo, iv.hi] for iv in design])
+    change = 100.0 * el * np.log(intervals[:, 1] / intervals[:, 0])[None, :]
+    labels = [iv.name + (f" (= {', '.join(iv.tied)})" if iv.tied else "") for iv in design]
+    return SensitivityResult(
+        parameters=labels,
+        names=names,
+        intervals=intervals,
+        terms=t,
+        d_dlogp=d,
+        elasticity=el,
+        box_change_pct=change,
+        at=at,
+        K=K,
+        spec=spec,
+    )
+
+
+def plot_sensitivity(res: SensitivityResult, title: str = "") -> plt.Figure:
+    """Bar charts: elasticity of each term (left column) and the first-order change over
+    the box interval (right column), one row per term."""
+    n_t = len(TERM_NAMES)
+    fig, axes = plt.subplots(n_t, 2, figsize=(12, 2.3 * n_t + 1.2), sharey=True)
+    y = np.arange(len(res.parameters))
+    for i, term in enumerate(TERM_NAMES):
+        for col, (data, xlabel) in enumerate(
+            (
+                (res.elasticity[i], "elasticity d ln(term) / d ln(p) [-]"),
+                (res.box_change_pct[i], "first-order change over the box interval [%]"),
+            )
+        ):
+            ax = axes[i, col]
+            colors = ["tab:red" if v > 0 else "tab:blue" for v in data]
+            ax.barh(y, data, color=colors, alpha=0.85)
+            ax.axvline(0, color="k", lw=0.8)
+            ax.set_yticks(y, res.parameters, fontsize=8)
+            ax.grid(alpha=0.3, axis="x")
+            if col == 0:
+                ax.set_title(
+                    f"{TERM_LABELS[term]} = {res.terms[i]:.4g} {TERM_UNITS[term]}",
+                    fontsize=9,
+                    loc="left",
+                )
+            if i == n_t - 1:
+                ax.set_xlabel(xlabel)
+            lim = max(float(np.max(np.abs(data))), 1e-12) * 1.15
+            ax.set_xlim(-lim, lim)
+    axes[0, 0].set_ylim(len(res.parameters) - 0.5, -0.5)  # shared: first parameter on top
+    fig.suptitle(
+        title
+        or (
+            f"Sensitivity of the surrogate terms to the plant parameters "
+            f"({res.spec.clamp} clamp; red: the term grows with p)"
+        )
+    )
+    fig.tight_layout()
+    return fig
+
+
+def _fd_check(
+    K: np.ndarray, box: UncertaintyBox, spec: SimulationSpec, j: int, h: float = 1e-4
+) -> np.ndarray:  # pragma: no cover - helper kept for manual checks
+    """Central difference of the terms in log theta_j (for reference)."""
+    terms = scenario_terms_function(spec)
+    iv = box.intervals[j]
+    out = []
+    for s in (1.0, -1.0):
+        changes = {n: getattr(box.nominal, n) * math.exp(s * h) for n in (iv.name, *iv.tied)}
+        p = box.nominal.to_dict() | changes
+        out.append(np.array(terms(K, np.array([p[n] for n in PARAM_NAMES]))[0]).ravel())
+    return (out[0] - out[1]) / (2 * h)

@@ -1,0 +1,409 @@
+"""Analysis studies (``cltune study robustness | pareto | sensitivity``) and their helpers.
+
+A study config is a TOML file with a ``[study]`` table (``kind`` and the study's own keys),
+the study's own tables (``[montecarlo]``, ``[certificate]``, ``[pareto]``,
+``[sensitivity]``) and, optionally, the tables of a tune config (``[tune]``,
+``[experiment]``, ``[uncertainty]``, ...; see ``tuner/tuning/default_study.toml``), which set the
+box, the experiment and, with ``gains = "tune"``, the tune that produces the gains.
+
+The helpers here are shared with the ``certify``, ``validate``, ``robustness`` and
+``pareto`` commands of :mod:`tuner.cli.analysis`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from plant._io import atomic_write_json, atomic_write_text
+from plant.errors import ConfigError
+from plant.uncertainty import UncertaintyBox
+from tuner.analysis.certificate import (
+    Certificate,
+    CertificateOptions,
+    certify,
+    plot_poles,
+    plot_region_of_attraction,
+)
+from tuner.analysis.montecarlo import (
+    Candidate,
+    MonteCarloResult,
+    YieldSpec,
+    run_monte_carlo,
+    summary_markdown,
+    write_monte_carlo,
+)
+from tuner.control.baselines import lqr_law, pfl_law
+from tuner.control.cl_gains import PAPER_GAINS
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import LoadedGains, load_gains_file
+from tuner.plots.common import save_figure
+from tuner.sim.closed_loop import SimulationSpec
+from tuner.sim.parallel import Executor, make_executor
+from tuner.tuning.config import TuneConfig, load_tune_config
+
+__all__ = [
+    "BUILTIN_CONTROLLERS",
+    "STUDY_KINDS",
+    "analysis_config",
+    "box_for",
+    "candidates_for",
+    "certificate_options",
+    "pareto_markdown",
+    "read_tables",
+    "run_robustness",
+    "spec_for",
+    "write_certificate",
+]
+
+Progress = Callable[[str], None]
+BUILTIN_CONTROLLERS: tuple[str, ...] = ("paper", "pfl", "lqr")
+"""Names ``--compare`` accepts besides gains files: the paper's gains (eps = 30, c0 = 0.2),
+PFL (zeta 0.6, omega_n 6.5 rad/s) and LQR (Q = diag(200, 200, 1, 1), R = 1)."""
+OWN_TABLES: tuple[str, ...] = ("study", "montecarlo", "certificate", "pareto", "sensitivity")
+
+
+# --------------------------------------------------------------------------- config
+def analysis_config(
+    path: str | Path | None = None,
+    *,
+    document: dict[str, Any] | None = None,
+    where: str = "config",
+) -> TuneConfig:
+    """The tune config of an analysis (default study overlaid by the file / document);
+    the analysis tables (``OWN_TABLES``) are left to the caller."""
+    return load_tune_config(path, document=document, where=where, extra_tables=OWN_TABLES)
+
+
+def read_tables(path: str | Path | None) -> dict[str, Any]:
+    """The analysis tables of a config file (empty without a file)."""
+    if path is None:
+        return {}
+    import tomllib
+
+    try:
+        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return {k: v for k, v in doc.items() if k in OWN_TABLES}
+
+
+def box_for(cfg: TuneConfig, loaded: LoadedGains) -> UncertaintyBox:
+    """The config's box centred on the gains file's nominal parameters (``rel`` ranges
+    are relative to the plant the law was designed for)."""
+    return UncertaintyBox.from_spec(cfg.document["uncertainty"], loaded.params)
+
+
+def spec_for(cfg: TuneConfig, v_max: float) -> SimulationSpec:
+    """The config's experiment with the controller's own voltage limit."""
+    return dataclasses.replace(cfg.spec, v_max=v_max)
+
+
+def _check_keys(table: Any, known: Sequence[str], where: str) -> dict[str, Any]:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: expected a table")
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+        )
+    return dict(table)
+
+
+def certificate_options(table: Mapping[str, Any], where: str = "certificate") -> CertificateOptions:
+    """:class:`CertificateOptions` from a ``[certificate]`` table (unknown keys refused)."""
+    known = [f.name for f in dataclasses.fields(CertificateOptions)]
+    return CertificateOptions(**_check_keys(table, known, where))
+
+
+def candidates_for(
+    loaded: LoadedGains, compare: Sequence[str], cfg: TuneConfig, name: str = "tuned"
+) -> list[Candidate]:
+    """The gains file under test, then each ``compare`` entry: a built-in name
+    (:data:`BUILTIN_CONTROLLERS`) or the path of another gains file."""
+    out = [
+        Candidate(
+            name,
+            cl_law(loaded.gains, loaded.params, loaded.friction),
+            spec_for(cfg, loaded.voltage_limit_V),
+        )
+    ]
+    seen = {name}
+    for item in compare:
+        if item in BUILTIN_CONTROLLERS:
+            key = item
+            if item == "paper":
+                law = cl_law(PAPER_GAINS, loaded.params, loaded.friction)
+            elif item == "pfl":
+                law = pfl_law(loaded.params, friction=loaded.friction)
+            else:
+                law = lqr_law(loaded.params)
+            spec = spec_for(cfg, loaded.voltage_limit_V)
+        else:
+            other = load_gains_file(item, require_validation=False)
+            key = Path(item).stem if Path(item).stem not in seen else str(item)
+            law = cl_law(other.gains, other.params, other.friction)
+            spec = spec_for(cfg, other.voltage_limit_V)
+        if key in seen:
+            raise ConfigError(f"--compare: {item!r} is given twice")
+        seen.add(key)
+        out.append(Candidate(key, law, spec))
+    return out
+
+
+def _yield_spec(table: Mapping[str, Any], where: str) -> YieldSpec:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: expected a table metric = limit")
+    return YieldSpec(limits=dict(table))
+
+
+# --------------------------------------------------------------------------- outputs
+def write_certificate(cert: Certificate, out: Path, suffix: str = "") -> list[str]:
+    """``certificate{suffix}.json`` / ``.md`` and the poles / region-of-attraction figures."""
+    out.mkdir(parents=True, exist_ok=True)
+    names = [
+        f"certificate{suffix}.json",
+        f"certificate{suffix}.md",
+        f"certificate_poles{suffix}.png",
+        f"certificate_roa{suffix}.png",
+    ]
+    atomic_write_json(out / names[0], cert.document())
+    atomic_write_text(out / names[1], "# Robustness certificate\n\n" + cert.markdown() + "\n")
+    save_figure(plot_poles(cert), out / names[2])
+    save_figure(plot_region_of_attraction(cert), out / names[3])
+    return names
+
+
+def run_robustness(
+    loaded: LoadedGains,
+    cfg: TuneConfig,
+    out: Path,
+    *,
+    compare: Sequence[str] = BUILTIN_CONTROLLERS,
+    cert_options: CertificateOptions | None = None,
+    certify_also: Sequence[str] = ("paper",),
+    samples: int = 1000,
+    seed: int = 2027,
+    yield_spec: YieldSpec | None = None,
+    confidence: float = 0.99,
+    executor: Executor | None = None,
+    progress: Progress = lambda _: None,
+) -> tuple[Certificate, MonteCarloResult, str]:
+    """Certificate of the gains (and of ``certify_also`` built-ins) plus a Monte Carlo
+    comparison with ``compare``; writes everything to ``out``; returns a markdown summary."""
+    box = box_for(cfg, loaded)
+    cert_options = cert_options or CertificateOptions()
+    progress("robustness: certificate of the gains under test")
+    cert = certify(
+        loaded.K,
+        loaded.gains,
+        box,
+        v_max=loaded.voltage_limit_V,
+        step=cfg.spec.theta_d,
+        options=cert_options,
+        nominal=loaded.params,
+        progress=progress,
+    )
+    write_certificate(cert, out)
+    others: dict[str, Certificate] = {}
+    for name in certify_also:
+        if name != "paper":
+            raise ConfigError(f"certify_also: only 'paper' is supported, got {name!r}")
+        progress("robustness: certificate of the paper's gains")
+        K = cl_law(PAPER_GAINS, loaded.params, loaded.friction).K
+        others[name] = certify(
+            K,
+            PAPER_GAINS,
+            box,
+            v_max=loaded.voltage_limit_V,
+            step=cfg.spec.theta_d,
+            options=cert_options,
+            nominal=loaded.params,
+            progress=progress,
+        )
+        write_certificate(others[name], out, f"_{name}")
+    mc = run_monte_carlo(
+        candidates_for(loaded, compare, cfg),
+        box,
+        samples=samples,
+        seed=seed,
+        yield_spec=yield_spec,
+        confidence=confidence,
+        executor=executor,
+        progress=progress,
+    )
+    write_monte_carlo(mc, out)
+    lines = ["## Certificate (gains under test)", "", cert.markdown(), ""]
+    for name, c in others.items():
+        lines += [f"## Certificate ({name})", "", c.markdown(), ""]
+    lines += ["## Monte Carlo", "", summary_markdown(mc), ""]
+    return cert, mc, "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- studies
+def _executor_from(study: Mapping[str, Any]) -> Executor:
+    workers = study.get("workers")
+    scheduler = study.get("scheduler") or None
+    return make_executor(workers, scheduler)
+
+
+def _gains_from(
+    study: Mapping[str, Any], cfg: TuneConfig, out: Path, progress: Progress
+) -> LoadedGains:
+    source = study.get("gains", "tune")
+    if source == "tune":
+        from tuner.tuning.job import run_tune_job
+
+        progress('study: tuning first (gains = "tune")')
+        outcome = run_tune_job(cfg, out / "tune", progress=progress)
+        if outcome.exit_code != 0 or not (out / "tune" / "gains.json").exists():
+            raise ConfigError(f"study: the tune failed ({outcome.summary}); no gains to analyse")
+        return load_gains_file(out / "tune" / "gains.json", require_validation=False)
+    if not isinstance(source, str):
+        raise ConfigError(f'study.gains: expected "tune" or a gains file path, got {source!r}')
+    return load_gains_file(source, require_validation=False)
+
+
+def _robustness_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
+    study = _check_keys(
+        config.get("study", {}),
+        ("kind", "gains", "compare", "certify_also", "workers", "scheduler"),
+        "study",
+    )
+    mc = _check_keys(
+        config.get("montecarlo", {}), ("samples", "seed", "confidence", "spec"), "montecarlo"
+    )
+    cfg = analysis_config(document=config, where="study config")
+    cert_opts = certificate_options(config.get("certificate", {}))
+    yspec = _yield_spec(mc["spec"], "montecarlo.spec") if "spec" in mc else YieldSpec()
+    loaded = _gains_from(study, cfg, out, progress)
+    with _executor_from(study) as ex:
+        _, _, text = run_robustness(
+            loaded,
+            cfg,
+            out,
+            compare=study.get("compare", list(BUILTIN_CONTROLLERS)),
+            cert_options=cert_opts,
+            certify_also=study.get("certify_also", ["paper"]),
+            samples=mc.get("samples", 1000),
+            seed=mc.get("seed", 2027),
+            yield_spec=yspec,
+            confidence=mc.get("confidence", 0.99),
+            executor=ex,
+            progress=progress,
+        )
+    g = loaded.gains
+    head = (
+        f"# Study `robustness`\n\nGains: a = ({g.a1:.6g}, {g.a2:.6g}, {g.a3:.6g}), "
+        f"eps = {g.epsilon:.6g}, c0 = {g.c0:.6g} (friction `{loaded.friction}`, "
+        f"±{loaded.voltage_limit_V:g} V). Figures: `certificate_poles*.png`, "
+        "`certificate_roa*.png`, `montecarlo_hist.png`, `montecarlo_ecdf.png`, "
+        "`montecarlo_yield.png`.\n\n"
+    )
+    atomic_write_text(out / "summary.md", head + text)
+    return text
+
+
+def _pareto_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
+    from tuner.analysis.pareto import pareto_config_from_mapping, run_pareto
+
+    study = _check_keys(config.get("study", {}), ("kind", "workers", "scheduler"), "study")
+    cfg = analysis_config(document=config, where="study config")
+    pcfg = pareto_config_from_mapping(config.get("pareto", {}), peak_p=cfg.weights.peak_p)
+    with _executor_from(study) as ex:
+        doc = run_pareto(cfg, pcfg, out, executor=ex, progress=progress)
+    text = pareto_markdown(doc)
+    atomic_write_text(
+        out / "summary.md",
+        "# Study `pareto`\n\nFigures: `pareto.png` (fronts), `heatmaps.png` ((eps, c0) "
+        "maps).\n\n" + text + "\n",
+    )
+    return text
+
+
+def pareto_markdown(doc: Mapping[str, Any]) -> str:
+    """Table of the non-dominated points of a ``pareto.json`` document."""
+
+    def fmt(v: float) -> str:
+        return "inf" if v == math.inf or v == "inf" else f"{v:.3f}"
+
+    lines = [
+        f"{len(doc['points'])} non-dominated points ({len(doc['rejected'])} rejected), "
+        f"aggregation {doc['settings']['aggregate']}, {doc['settings']['scenarios']} scenarios.",
+        "",
+        "| mode | # | eps bound on f2 | f1 (settling surr.) | f2 (deflection surr.) "
+        "| worst settling [s] | worst peak α [deg] | worst peak V_cmd [V] "
+        "| gains (a2, a3, eps, c0) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for p in doc["points"]:
+        g, ex, ob = p["gains"], p["exact_worst"], p["objectives"]
+        lines.append(
+            f"| {p['mode']} | {p['index']} | {fmt(p['epsilon'])} | "
+            f"{ob['settling_surrogate_f1']:.4f} | {ob['deflection_surrogate_f2']:.4f} | "
+            f"{fmt(ex['worst_settling_time_s'])} | {ex['worst_peak_tip_deflection_deg']:.2f} | "
+            f"{ex['worst_peak_command_V']:.2f} | {g['a2']:.4g}, {g['a3']:.4g}, "
+            f"{g['epsilon']:.4g}, {g['c0']:.4g} |"
+        )
+    for name, d in doc["paper"].items():
+        ex = d["exact_worst"]
+        lines.append(
+            f"| {name} | - | - | - | - | {fmt(ex['worst_settling_time_s'])} | "
+            f"{ex['worst_peak_tip_deflection_deg']:.2f} | {ex['worst_peak_command_V']:.2f} | "
+            f"-100, 101, {d['gains']['epsilon']:g}, {d['gains']['c0']:g} |"
+        )
+    return "\n".join(lines)
+
+
+def _sensitivity_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
+    from tuner.analysis.sensitivity import plot_sensitivity, sensitivities
+
+    study = _check_keys(config.get("study", {}), ("kind", "gains", "compare_paper"), "study")
+    sens = _check_keys(config.get("sensitivity", {}), ("clamp",), "sensitivity")
+    cfg = analysis_config(document=config, where="study config")
+    loaded = _gains_from(study, cfg, out, progress)
+    clamp = sens.get("clamp", "smooth")
+    if clamp not in ("smooth", "exact"):
+        raise ConfigError(f"sensitivity.clamp: expected smooth or exact, got {clamp!r}")
+    spec = cfg.smooth_spec if clamp == "smooth" else cfg.spec
+    spec = dataclasses.replace(spec, v_max=loaded.voltage_limit_V)
+    box = box_for(cfg, loaded)
+    runs = {"tuned": cl_law(loaded.gains, loaded.params, loaded.friction).K}
+    if study.get("compare_paper", True):
+        runs["paper"] = cl_law(PAPER_GAINS, loaded.params, loaded.friction).K
+    doc: dict[str, Any] = {}
+    parts = []
+    for name, K in runs.items():
+        progress(f"sensitivity: {name} gains, CasADi AD of the surrogate terms")
+        res = sensitivities(K, box, spec, peak_p=cfg.weights.peak_p, at=loaded.params)
+        doc[name] = res.document()
+        save_figure(
+            plot_sensitivity(
+                res,
+                f"Sensitivity of the surrogates to the plant parameters, {name} gains "
+                f"(nominal plant, {clamp} clamp; red: the term grows with p)",
+            ),
+            out / f"sensitivity_{name}.png",
+        )
+        parts += [f"## {name} gains", "", res.markdown(), ""]
+    atomic_write_json(out / "sensitivity.json", doc)
+    text = "\n".join(parts)
+    atomic_write_text(
+        out / "summary.md",
+        "# Study `sensitivity`\n\nElasticities d ln(term) / d ln(p) of the tuning surrogates "
+        "at the nominal plant (CasADi AD; K fixed). Figures: `sensitivity_*.png`.\n\n" + text,
+    )
+    return text
+
+
+STUDY_KINDS: dict[str, Callable[[dict[str, Any], Path, Progress], str]] = {
+    "robustness": _robustness_study,
+    "pareto": _pareto_study,
+    "sensitivity": _sensitivity_study,
+}
+"""The study kinds of this module (picked up by :func:`tuner.analysis.studies.study_kinds`)."""

@@ -1,0 +1,640 @@
+"""The closed loop (design plant + linear law + voltage clamp), built once in CasADi.
+
+The loop is ``xdot = f(x, sat(K . e), p)`` with e = x - [0, theta_d, 0, 0], f the design
+model of :mod:`plant.design_model` and ``sat`` the clamp at +-V_max (exact, or a smooth
+version for gradient-based tuning). It is integrated with classic RK4 on a fixed grid
+(default 1 ms) by ``mapaccum``, and batched over parameter scenarios by ``Function.map``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from functools import cache
+
+import casadi as ca
+import numpy as np
+
+from plant.design_model import design_jacobians, linearise
+from plant.errors import ConfigError, SolverError
+from plant.parameters import FlexibleLinkParams
+from tuner.control.linear_law import LinearLaw
+from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
+
+__all__ = [
+    "CLAMPS",
+    "Poles",
+    "SimulationResult",
+    "SimulationSpec",
+    "batch_backend",
+    "closed_loop_poles",
+    "closed_loop_rhs",
+    "max_real_part",
+    "pole_extremes",
+    "record_function",
+    "saturate",
+    "simulate",
+    "simulate_batch",
+    "simulate_metrics",
+    "simulate_records",
+    "smooth_clamp_error_bound",
+    "trajectory_function",
+]
+
+CLAMPS: tuple[str, ...] = ("exact", "smooth")
+DEFAULT_SMOOTHNESS = 50.0
+"""Sharpness k [1/V] of the smooth clamp; its worst error is ln(2)/k = 0.0139 V."""
+METRICS_BLOCK = 8
+"""Records per :func:`tuner.sim.metrics.step_metrics_batch` call in :func:`simulate_metrics`
+(measured: 8 rows of 4001 samples are twice as fast per record as 1 or 128)."""
+
+
+def _check_positive(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
+        raise ConfigError(f"{name}: expected a real number, got {value!r}")
+    if not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"{name}: must be finite and > 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimulationSpec:
+    """A step-response experiment.
+
+    Attributes
+    ----------
+    theta_d : float
+        Hub/tip set-point step [rad] (default 50 deg, the paper's figures).
+    duration : float
+        Length of the record [s] (default 4).
+    dt : float
+        Integration and sampling step [s] (default 1 ms).
+    v_max : float
+        Actuator limit: the commanded voltage is clamped to +-v_max [V] (default 4.2).
+    clamp : str
+        ``"exact"`` (min/max) or ``"smooth"`` (softplus, for gradients).
+    smoothness : float
+        Sharpness k of the smooth clamp [1/V]; worst error ln(2)/k.
+    """
+
+    theta_d: float = math.radians(50.0)
+    duration: float = 4.0
+    dt: float = 1e-3
+    v_max: float = 4.2
+    clamp: str = "exact"
+    smoothness: float = DEFAULT_SMOOTHNESS
+
+    def __post_init__(self) -> None:
+        if (
+            isinstance(self.theta_d, bool)
+            or not isinstance(self.theta_d, int | float)
+            or not math.isfinite(self.theta_d)
+            or self.theta_d == 0
+        ):
+            raise ConfigError(f"theta_d: must be a finite non-zero step, got {self.theta_d!r}")
+        object.__setattr__(self, "theta_d", float(self.theta_d))
+        for name in ("duration", "dt", "v_max", "smoothness"):
+            object.__setattr__(self, name, _check_positive(name, getattr(self, name)))
+        if self.dt > self.duration:
+            raise ConfigError(f"dt: must be <= duration ({self.duration} s), got {self.dt}")
+        if self.clamp not in CLAMPS:
+            raise ConfigError(f"clamp: expected one of {', '.join(CLAMPS)}, got {self.clamp!r}")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of integration steps, round(duration / dt)."""
+        return round(self.duration / self.dt)
+
+
+def saturate(
+    v: ca.SX, v_max: ca.SX, clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS
+) -> ca.SX:
+    """Clamp ``v`` to [-v_max, v_max], exactly or smoothly.
+
+    The smooth clamp is v - s(v - v_max) + s(-v - v_max) with s(z) = softplus(k z) / k,
+    which differs from the exact clamp by at most ln(2)/k (attained at |v| = v_max).
+    """
+    if clamp == "exact":
+        return ca.fmin(ca.fmax(v, -v_max), v_max)
+    k = smoothness
+
+    def softplus(z: ca.SX) -> ca.SX:
+        return (ca.fmax(k * z, 0) + ca.log1p(ca.exp(-ca.fabs(k * z)))) / k
+
+    return v - softplus(v - v_max) + softplus(-v - v_max)
+
+
+def smooth_clamp_error_bound(smoothness: float = DEFAULT_SMOOTHNESS) -> float:
+    """Largest |smooth clamp - exact clamp| over all inputs [V]: ln(2)/k."""
+    return math.log(2.0) / smoothness
+
+
+def _linear_loop(
+    x: ca.SX,
+    K: ca.SX,
+    A: ca.SX,
+    B: ca.SX,
+    theta_d: ca.SX,
+    v_max: ca.SX,
+    clamp: str,
+    smoothness: float,
+) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """xdot = A x + B sat(K . e): the design model is exactly linear, so the loop is this
+    with (A, B) from :func:`plant.design_model.design_jacobians` (derived, not retyped)."""
+    e = x - ca.vertcat(0, theta_d, 0, 0)
+    v_cmd = ca.dot(K, e)
+    v_app = saturate(v_cmd, v_max, clamp, smoothness)
+    return A @ x + B * v_app, v_cmd, v_app
+
+
+@cache
+def closed_loop_rhs(clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS) -> ca.Function:
+    """``cl_rhs(x, K[4], p[11], theta_d, v_max) -> (xdot, V_cmd, V_applied)``."""
+    x = ca.SX.sym("x", 4)
+    K = ca.SX.sym("K", 4)
+    p = ca.SX.sym("p", 11)
+    theta_d = ca.SX.sym("theta_d")
+    v_max = ca.SX.sym("v_max")
+    A, B = design_jacobians()(p)
+    xdot, v_cmd, v_app = _linear_loop(x, K, A, B, theta_d, v_max, clamp, smoothness)
+    return ca.Function(
+        "cl_rhs",
+        [x, K, p, theta_d, v_max],
+        [xdot, v_cmd, v_app],
+        ["x", "K", "p", "theta_d", "v_max"],
+        ["xdot", "V_cmd", "V_applied"],
+    )
+
+
+def _jacobian_sparsity() -> tuple[ca.Sparsity, ca.Sparsity]:
+    J = design_jacobians()
+    return J.sparsity_out(0), J.sparsity_out(1)
+
+
+@cache
+def _rk4_step(dt: float, clamp: str, smoothness: float) -> ca.Function:
+    """One RK4 step; the non-accumulated input u = [K, nz(A), nz(B), theta_d, v_max]."""
+    spA, spB = _jacobian_sparsity()
+    nA, nB = spA.nnz(), spB.nnz()
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u", 4 + nA + nB + 2)
+    K = u[:4]
+    A = ca.SX(spA, u[4 : 4 + nA])
+    B = ca.SX(spB, u[4 + nA : 4 + nA + nB])
+    th, vm = u[4 + nA + nB], u[5 + nA + nB]
+
+    def f(xx: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        return _linear_loop(xx, K, A, B, th, vm, clamp, smoothness)
+
+    k1, v_cmd, v_app = f(x)
+    k2 = f(x + dt / 2 * k1)[0]
+    k3 = f(x + dt / 2 * k2)[0]
+    k4 = f(x + dt * k3)[0]
+    x_next = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("rk4", [x, u], [x_next, v_cmd, v_app])
+
+
+@cache
+def trajectory_function(
+    n_steps: int, dt: float, clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS
+) -> ca.Function:
+    """``traj(x0[4], K[4], p[11], theta_d, v_max) -> (X[4 x n], V_cmd[1 x n], V_app[1 x n])``.
+
+    ``X[:, k]`` is the state at t = (k+1) dt; ``V_cmd[k]`` the commanded voltage at t = k dt.
+    """
+    step = _rk4_step(dt, clamp, smoothness)
+    acc = step.mapaccum("rk4_acc", n_steps)
+    x0 = ca.MX.sym("x0", 4)
+    K = ca.MX.sym("K", 4)
+    p = ca.MX.sym("p", 11)
+    th = ca.MX.sym("theta_d")
+    vm = ca.MX.sym("v_max")
+    A, B = design_jacobians()(p)  # once per trajectory, outside the time loop
+    u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps)
+    X, Vc, Va = acc(x0, u)
+    return ca.Function(
+        "trajectory",
+        [x0, K, p, th, vm],
+        [X, Vc, Va],
+        ["x0", "K", "p", "theta_d", "v_max"],
+        ["X", "V_cmd", "V_applied"],
+    )
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """A simulated step response on the grid t_k = k dt, k = 0..n.
+
+    Attributes
+    ----------
+    t : ndarray, (n+1,)
+        Time [s].
+    x : ndarray, (n+1, 4)
+        State [alpha, theta, alpha_dot, theta_dot] [rad, rad, rad/s, rad/s].
+    v_cmd, v_applied : ndarray, (n+1,)
+        Commanded (before the clamp) and applied voltage [V].
+    spec : SimulationSpec
+        The experiment.
+    label : str
+        Controller label.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    v_cmd: np.ndarray
+    v_applied: np.ndarray
+    spec: SimulationSpec
+    label: str = ""
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """Tip deflection angle [rad]."""
+        return self.x[:, 0]
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Hub angle [rad]."""
+        return self.x[:, 1]
+
+    @property
+    def tip(self) -> np.ndarray:
+        """Tip angle theta + alpha [rad]."""
+        return self.x[:, 0] + self.x[:, 1]
+
+    def metrics(self) -> StepMetrics:
+        """Exact step-response metrics of this record (DESIGN.md section 2)."""
+        return step_metrics(
+            self.t,
+            self.tip,
+            self.spec.theta_d,
+            alpha=self.alpha,
+            v_cmd=self.v_cmd,
+            v_max=self.spec.v_max,
+        )
+
+
+def _assemble(
+    X: np.ndarray, Vc: np.ndarray, Va: np.ndarray, K: np.ndarray, spec: SimulationSpec, label: str
+) -> SimulationResult:
+    """Prepend x0 = 0 and append the final-sample voltage so every array has n+1 rows."""
+    x = np.vstack([np.zeros((1, 4)), np.asarray(X).T])
+    e_end = x[-1] - np.array([0.0, spec.theta_d, 0.0, 0.0])
+    v_end = float(e_end @ K)
+    va_end = (
+        float(np.clip(v_end, -spec.v_max, spec.v_max))
+        if spec.clamp == "exact"
+        else float(saturate(ca.DM(v_end), spec.v_max, "smooth", spec.smoothness))
+    )
+    v_cmd = np.append(np.asarray(Vc).ravel(), v_end)
+    v_app = np.append(np.asarray(Va).ravel(), va_end)
+    t = np.arange(x.shape[0]) * spec.dt
+    return SimulationResult(t=t, x=x, v_cmd=v_cmd, v_applied=v_app, spec=spec, label=label)
+
+
+def simulate(
+    law: LinearLaw, params: FlexibleLinkParams | None = None, spec: SimulationSpec | None = None
+) -> SimulationResult:
+    """Step response of the design plant ``params`` under ``law`` from rest at the origin."""
+    params = params or FlexibleLinkParams()
+    spec = spec or SimulationSpec()
+    traj = trajectory_function(spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
+    X, Vc, Va = traj(np.zeros(4), law.K, params.to_vector(), spec.theta_d, spec.v_max)
+    return _assemble(np.array(X), np.array(Vc), np.array(Va), law.K, spec, law.label)
+
+
+@cache
+def _batch_function(spec: SimulationSpec, n: int, threads: int, jit: bool) -> ca.Function:
+    traj = trajectory_function(spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
+    fmap = traj.map(n, "thread", threads)
+    if not jit:
+        return fmap
+    from tuner.sim.native import jit_function  # local: compiling is optional
+
+    return jit_function(fmap, "batch")
+
+
+def simulate_batch(
+    law: LinearLaw | list[LinearLaw],
+    params: list[FlexibleLinkParams],
+    spec: SimulationSpec | None = None,
+    *,
+    threads: int = 2,
+    jit: bool = False,
+) -> list[SimulationResult]:
+    """Step responses of many plants (and optionally one law per plant) in one mapped call.
+
+    ``jit=True`` compiles the mapped integrator with CasADi's JIT when a C compiler works
+    (see :mod:`tuner.sim.native`), else it silently uses the virtual machine; results are the same.
+    """
+    spec = spec or SimulationSpec()
+    if not params:
+        raise ConfigError("params: expected at least one scenario, got none")
+    laws = law if isinstance(law, list) else [law] * len(params)
+    if len(laws) != len(params):
+        raise ConfigError(f"law: expected 1 or {len(params)} laws, got {len(laws)}")
+    n = len(params)
+    fmap = _batch_function(spec, n, threads, jit)
+    K = np.column_stack([lw.K for lw in laws])
+    P = np.column_stack([p.to_vector() for p in params])
+    X, Vc, Va = fmap(np.zeros((4, n)), K, P, spec.theta_d, spec.v_max)
+    X, Vc, Va = X.full(), Vc.full(), Va.full()
+    m = spec.n_steps
+    return [
+        _assemble(
+            X[:, i * m : (i + 1) * m],
+            Vc[:, i * m : (i + 1) * m],
+            Va[:, i * m : (i + 1) * m],
+            laws[i].K,
+            spec,
+            laws[i].label,
+        )
+        for i in range(n)
+    ]
+
+
+# --------------------------------------------------------------------------- batch path
+RECORD_UNROLL = 10
+"""RK4 steps per block of :func:`record_function` (straight-line code the C compiler can
+schedule; measured 1.3-2x faster than one step per call, identical numbers)."""
+
+
+@cache
+def _rk4_block(dt: float, clamp: str, smoothness: float, steps: int) -> ca.Function:
+    """``steps`` consecutive :func:`_rk4_step` calls as one SX function (same operations
+    in the same order, hence the same numbers)."""
+    step = _rk4_step(dt, clamp, smoothness)
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u", step.size1_in(1))
+    xs, vcs, vas = [], [], []
+    xk = x
+    for _ in range(steps):
+        xk, vc, va = step(xk, u)
+        xs.append(xk)
+        vcs.append(vc)
+        vas.append(va)
+    return ca.Function("rk4_block", [x, u], [ca.horzcat(*xs), ca.horzcat(*vcs), ca.horzcat(*vas)])
+
+
+@cache
+def record_function(
+    n_steps: int, dt: float, clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS
+) -> ca.Function:
+    """``record(K[4], p[11], theta_d, v_max) -> R[3 x (n+1)]``: a step response from rest.
+
+    Rows of ``R`` are the tip angle theta + alpha [rad], the deflection alpha [rad] and the
+    commanded voltage [V] on t_k = k dt, k = 0..n: exactly what :func:`step_metrics` needs,
+    the same RK4 steps as :func:`trajectory_function` (same numbers; a test compares them
+    with :func:`simulate`), grouped in blocks of up to :data:`RECORD_UNROLL` steps, without
+    the other states. Used for large batches (Monte Carlo, grids), where copying whole
+    trajectories into Python objects would cost more than integrating them.
+    """
+    unroll = max(u for u in range(1, RECORD_UNROLL + 1) if n_steps % u == 0)
+    acc = _rk4_block(dt, clamp, smoothness, unroll).mapaccum("rk4_blocks", n_steps // unroll)
+    K = ca.MX.sym("K", 4)
+    p = ca.MX.sym("p", 11)
+    th = ca.MX.sym("theta_d")
+    vm = ca.MX.sym("v_max")
+    A, B = design_jacobians()(p)  # once per record, outside the time loop
+    u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps // unroll)
+    X, Vc, _ = acc(ca.DM.zeros(4), u)
+    e_end = X[:, -1] - ca.vertcat(0, th, 0, 0)
+    zero = ca.MX.zeros(1, 1)  # x0 = 0: tip and alpha start at 0
+    R = ca.vertcat(
+        ca.horzcat(zero, X[0, :] + X[1, :]),
+        ca.horzcat(zero, X[0, :]),
+        ca.horzcat(Vc, ca.dot(K, e_end)),
+    )
+    # dense output: the compiled version writes it straight into a numpy array
+    return ca.Function(
+        "step_record", [K, p, th, vm], [ca.densify(R)], ["K", "p", "theta_d", "v_max"], ["R"]
+    )
+
+
+class _NativeRecord:
+    """:func:`record_function` compiled to a shared library and called through ctypes.
+
+    CasADi's own JIT returns ``DM`` objects whose conversion to numpy costs more than the
+    integration for long records (about 60 ns per number). Here CasADi generates the C code
+    of the same function, the C compiler builds it (``-O2``, no machine-specific flags, so
+    every machine computes the same numbers) and each call writes its output straight into
+    a numpy array. Work arrays are allocated per batch, so threads may call concurrently
+    (ctypes releases the GIL during the call).
+    """
+
+    def __init__(self, fn: ca.Function, directory: str) -> None:
+        name = fn.name()
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(fn)
+        gen.generate(directory + os.sep)
+        src = os.path.join(directory, f"{name}.c")
+        lib_path = os.path.join(directory, f"{name}.so")
+        cc = os.environ.get("CC") or shutil.which("gcc") or "cc"
+        subprocess.run(
+            [cc, "-O2", "-shared", "-fPIC", "-o", lib_path, src],
+            check=True,
+            capture_output=True,
+            timeout=300,
+        )
+        self._ct = ctypes
+        self._lib = ctypes.CDLL(lib_path)
+        self._fn = getattr(self._lib, name)
+        ci = ctypes.c_longlong  # casadi_int
+        sizes = [ci() for _ in range(4)]
+        getattr(self._lib, f"{name}_work")(*[ctypes.byref(s) for s in sizes])
+        self.sz_arg, self.sz_res, self.sz_iw, self.sz_w = (max(int(s.value), 1) for s in sizes)
+        self.shape_out = (fn.size1_out(0), fn.size2_out(0))
+
+    def __call__(self, K: np.ndarray, P: np.ndarray, theta_d: float, v_max: float) -> np.ndarray:
+        """Records of n plants, shape (n, n_cols, n_rows) (CasADi's column-major order)."""
+        ct = self._ct
+        dp = ct.POINTER(ct.c_double)
+        n = P.shape[0]
+        K = np.ascontiguousarray(K, dtype=float)
+        P = np.ascontiguousarray(P, dtype=float)
+        scalars = np.array([theta_d, v_max], dtype=float)
+        rows, cols = self.shape_out
+        out = np.empty((n, cols, rows))
+        arg = (dp * self.sz_arg)()
+        res = (dp * self.sz_res)()
+        iw = (ct.c_longlong * self.sz_iw)()
+        w = np.zeros(self.sz_w)
+        w_ptr = w.ctypes.data_as(dp)
+        arg[2] = scalars[0:].ctypes.data_as(dp)
+        arg[3] = scalars[1:].ctypes.data_as(dp)
+        for i in range(n):
+            arg[0] = K[i].ctypes.data_as(dp)
+            arg[1] = P[i].ctypes.data_as(dp)
+            res[0] = out[i].ctypes.data_as(dp)
+            if self._fn(arg, res, iw, w_ptr, 0) != 0:
+                raise SolverError(f"compiled closed loop: evaluation failed for scenario {i}")
+        return out
+
+
+@cache
+def _native_record(spec_key: tuple[int, float, str, float]) -> _NativeRecord | None:
+    """The compiled record function for (n_steps, dt, clamp, smoothness), built once per
+    process; None when no C compiler works (callers then use CasADi's virtual machine)."""
+    from tuner.sim.native import jit_available
+
+    if not jit_available():
+        return None
+    directory = tempfile.mkdtemp(prefix="cltune-native-")
+    atexit.register(shutil.rmtree, directory, ignore_errors=True)
+    try:
+        return _NativeRecord(record_function(*spec_key), directory)
+    except (OSError, subprocess.SubprocessError, AttributeError):
+        return None
+
+
+def batch_backend(spec: SimulationSpec, jit: bool = True) -> str:
+    """Build (once per process) what :func:`simulate_records` will use for ``spec``; returns
+    ``"compiled C"`` or ``"CasADi VM"`` (no working C compiler, or ``jit=False``)."""
+    key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
+    if jit and _native_record(key) is not None:
+        return "compiled C"
+    record_function(*key)
+    return "CasADi VM"
+
+
+def _check_batch(K: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    P = np.asarray(P, dtype=float)
+    if P.ndim != 2 or P.shape[1] != 11 or P.shape[0] == 0:
+        raise ConfigError(f"P: expected parameter rows of shape (n >= 1, 11), got {P.shape}")
+    K = np.asarray(K, dtype=float)
+    if K.shape == (4,):
+        K = np.broadcast_to(K, (P.shape[0], 4))
+    if K.shape != (P.shape[0], 4) or not np.all(np.isfinite(K)):
+        raise ConfigError(
+            f"K: expected 4 finite gains or one row per scenario ({P.shape[0]}, 4), got {K.shape}"
+        )
+    return K, P
+
+
+def simulate_records(
+    K: np.ndarray,
+    P: np.ndarray,
+    spec: SimulationSpec | None = None,
+    *,
+    jit: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step responses of many (K, plant) pairs as arrays, from rest.
+
+    Parameters
+    ----------
+    K : ndarray, (4,) or (n, 4)
+        One gain row for all plants, or one per plant.
+    P : ndarray, (n, 11)
+        Plant parameter vectors (order of :data:`plant.parameters.PARAM_NAMES`).
+    spec : SimulationSpec
+    jit : bool
+        Use the compiled closed loop (:class:`_NativeRecord`) when a C compiler works;
+        otherwise, or with ``jit=False``, CasADi's virtual machine. Same numbers.
+
+    Returns
+    -------
+    t : ndarray, (m+1,)
+        Time grid [s].
+    R : ndarray, (n, 3, m+1)
+        Tip angle theta + alpha [rad], deflection alpha [rad] and commanded voltage [V].
+    """
+    spec = spec or SimulationSpec()
+    K, P = _check_batch(K, P)
+    key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
+    t = np.arange(spec.n_steps + 1) * spec.dt
+    native = _native_record(key) if jit else None
+    if native is not None:
+        return t, native(K, P, spec.theta_d, spec.v_max).transpose(0, 2, 1)
+    n = P.shape[0]
+    R = record_function(*key).map(n)(K.T, P.T, spec.theta_d, spec.v_max).full()
+    return t, R.reshape(3, n, spec.n_steps + 1).transpose(1, 0, 2)
+
+
+def simulate_metrics(
+    K: np.ndarray,
+    P: np.ndarray,
+    spec: SimulationSpec | None = None,
+    *,
+    jit: bool = True,
+    chunk: int = 128,
+) -> np.ndarray:
+    """Exact step metrics of many (K, plant) pairs, shape (n, len(METRIC_NAMES)).
+
+    Columns in the order of :data:`tuner.sim.metrics.METRIC_NAMES`; the rows come from
+    :func:`tuner.sim.metrics.step_metrics_batch` (the code of ``step_metrics``, all rows of a
+    chunk at once), ``chunk`` records at a time so memory stays bounded (3 x 4001 numbers
+    per 4 s record). Arguments as :func:`simulate_records`.
+    """
+    spec = spec or SimulationSpec()
+    K, P = _check_batch(K, P)
+    n = P.shape[0]
+    out = np.empty((n, len(METRIC_NAMES)))
+    for start in range(0, n, max(1, int(chunk))):
+        stop = min(start + max(1, int(chunk)), n)
+        t, R = simulate_records(K[start:stop], P[start:stop], spec, jit=jit)
+        # a few records per call: whole chunks would fall out of the CPU caches
+        for s in range(0, stop - start, METRICS_BLOCK):
+            b = R[s : s + METRICS_BLOCK]
+            out[start + s : start + s + b.shape[0]] = step_metrics_batch(
+                t, b[:, 0], spec.theta_d, alpha=b[:, 1], v_cmd=b[:, 2], v_max=spec.v_max
+            )
+    return out
+
+
+@dataclass(frozen=True)
+class Poles:
+    """Poles of the unsaturated linear closed loop A + B K.
+
+    Attributes
+    ----------
+    poles : ndarray, (4,) complex
+        Eigenvalues [1/s], sorted by natural frequency, one of each conjugate pair first
+        (positive imaginary part).
+    omega_n : ndarray, (4,)
+        Natural frequencies |s| [rad/s].
+    zeta : ndarray, (4,)
+        Damping ratios -Re(s)/|s| [-].
+    """
+
+    poles: np.ndarray
+    omega_n: np.ndarray
+    zeta: np.ndarray
+
+    @property
+    def max_real_part(self) -> float:
+        """Largest real part [1/s]; < 0 means asymptotically stable."""
+        return float(np.max(self.poles.real))
+
+
+def closed_loop_poles(law: LinearLaw, params: FlexibleLinkParams | None = None) -> Poles:
+    """Poles of the design plant ``params`` under ``law`` without saturation."""
+    A, B = linearise(params or FlexibleLinkParams())
+    ev = np.linalg.eigvals(A + B @ law.K[None, :])
+    ev = ev[np.lexsort((-ev.imag, np.abs(ev)))]
+    wn = np.abs(ev)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zeta = np.where(wn > 0, -ev.real / np.where(wn > 0, wn, 1.0), -1.0)
+    return Poles(poles=ev, omega_n=wn, zeta=zeta)
+
+
+def pole_extremes(K: np.ndarray, scenarios: list[FlexibleLinkParams]) -> tuple[float, float]:
+    """(largest real part [1/s], largest magnitude [rad/s]) of the unsaturated closed-loop
+    poles A_i + B_i K over the plants."""
+    K = np.asarray(K, dtype=float).ravel()
+    worst_re, worst_abs = -math.inf, 0.0
+    for p in scenarios:
+        A, B = linearise(p)
+        ev = np.linalg.eigvals(A + B @ K[None, :])
+        worst_re = max(worst_re, float(np.max(ev.real)))
+        worst_abs = max(worst_abs, float(np.max(np.abs(ev))))
+    return worst_re, worst_abs
+
+
+def max_real_part(K: np.ndarray, scenarios: list[FlexibleLinkParams]) -> float:
+    """Largest real part of the unsaturated closed-loop poles A_i + B_i K over plants [1/s]."""
+    return pole_extremes(K, scenarios)[0]

@@ -1,0 +1,884 @@
+"""Robust tuning of the CL gains with IPOPT (``casadi.nlpsol``), multistarted.
+
+Decision variables are a reparametrisation z of the gains in which the inequalities (40)
+hold strictly by construction:
+
+* mode ``epsilon,c0``: z = (log eps, log c0); a1, a2, a3 fixed at the start gains;
+* mode ``all``: z = (log s, log d, log eps, log c0) with s = a1 + a2 and d = a1 a3 - a2^2,
+  so a2 = s - a1 and a3 = (a2^2 + d) / a1. a1 stays at its start value: the CL law is
+  invariant under (a1, a2, a3, eps, c0) -> (l a1, l a2, l a3, eps / l, l c0) for any l > 0
+  (K does not change; see docs/tuning.md), so fixing a1 removes a flat direction without
+  losing any reachable law.
+
+The margin of (40) and the bounds are NLP constraints. Every scenario's linear closed loop
+must have its poles left of -sigma_min (Routh-Hurwitz conditions, smooth in z).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.stats import qmc
+
+from plant.errors import ConfigError, GainsError
+from plant.parameters import FlexibleLinkParams
+from plant.uncertainty import Scenario
+from tuner.control.baselines import lqr_law
+from tuner.control.cl_gains import CLGains, positivity_violations
+from tuner.control.cl_law import cl_gain_function
+from tuner.sim.closed_loop import pole_extremes
+from tuner.sim.native import jit_available, jit_options, jit_workdir
+from tuner.sim.sampled_loop import (
+    ALPHA_SOURCES,
+    SENSITIVITY_ROWS,
+    BufferedFunction,
+    discretise,
+    nominal_scenario,
+    sensitivity_function,
+    smooth_decay_rate,
+    spectral_radius,
+)
+from tuner.tuning.config import TuneConfig
+from tuner.tuning.nlp_blocks import KBlock
+from tuner.tuning.objective import (
+    TERM_NAMES,
+    ObjectiveWeights,
+    routh_hurwitz_function,
+    scenario_terms_function,
+    smooth_terms,
+)
+
+__all__ = [
+    "GainMap",
+    "StartResult",
+    "TuneProblem",
+    "TuneResult",
+    "as_params",
+    "as_scenarios",
+    "build_problem",
+    "tune",
+]
+
+
+def as_params(scenarios: list) -> list[FlexibleLinkParams]:
+    """Design parameters of scenarios given as Scenario or FlexibleLinkParams."""
+    return [s.params if isinstance(s, Scenario) else s for s in scenarios]
+
+
+def as_scenarios(scenarios: list) -> list[Scenario]:
+    """Scenarios (a bare FlexibleLinkParams gets the nominal damping and gauge)."""
+    return [s if isinstance(s, Scenario) else nominal_scenario(s) for s in scenarios]
+
+
+Progress = Callable[[str], None]
+FEAS_TOL = 1e-6
+"""Largest constraint violation (scaled units) for an IPOPT result to count as feasible."""
+
+
+# --------------------------------------------------------------------------- gain map
+@dataclass(frozen=True)
+class GainMap:
+    """z <-> gains for one mode (see the module docstring)."""
+
+    mode: str
+    start: CLGains
+
+    @property
+    def size(self) -> int:
+        """Number of decision variables."""
+        return 2 if self.mode == "epsilon,c0" else 4
+
+    def gains_expr(self, z: ca.MX) -> ca.MX:
+        """The gain vector (a1, a2, a3, eps, c0) as a CasADi expression of z."""
+        a1 = self.start.a1
+        if self.mode == "epsilon,c0":
+            return ca.vertcat(a1, self.start.a2, self.start.a3, ca.exp(z[0]), ca.exp(z[1]))
+        # z = log(s, d, kappa_theta, kappa_d): eps = kappa_theta s / d, c0 = kappa_d d / s
+        a2 = ca.exp(z[0]) - a1
+        a3 = (a2**2 + ca.exp(z[1])) / a1
+        return ca.vertcat(a1, a2, a3, ca.exp(z[2] + z[0] - z[1]), ca.exp(z[3] + z[1] - z[0]))
+
+    def to_vector(self, z: np.ndarray) -> np.ndarray:
+        """Numeric gains vector for z."""
+        zz = ca.DM(np.asarray(z, dtype=float))
+        return np.array(ca.evalf(self.gains_expr(zz))).ravel()
+
+    def to_gains(self, z: np.ndarray) -> CLGains:
+        """Validated gains for z (may raise :class:`GainsError` on round-off at the edge)."""
+        return CLGains.from_vector(self.to_vector(z))
+
+    def from_gains(self, g: CLGains) -> np.ndarray:
+        """z for the gains ``g`` (a1 must be the start's in mode ``all``)."""
+        if self.mode == "epsilon,c0":
+            return np.log([g.epsilon, g.c0])
+        s = g.a1 + g.a2
+        d = g.a1 * g.a3 - g.a2**2
+        return np.log([s, d, g.epsilon * d / s, g.c0 * s / d])
+
+    def box(
+        self, bounds: dict[str, tuple[float, float]], margin: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Simple bounds on z (in mode ``all`` the epsilon and c0 bounds are constraints)."""
+        lo_e, hi_e = (math.log(max(v, margin)) for v in bounds["epsilon"])
+        lo_c, hi_c = (math.log(max(v, margin)) for v in bounds["c0"])
+        if self.mode == "epsilon,c0":
+            return np.array([lo_e, lo_c]), np.array([hi_e, hi_c])
+        tiny = math.log(max(margin, 1e-9))
+        return (
+            np.array([tiny, tiny, -60.0, -60.0]),
+            np.array([math.log(1e6), math.log(1e12), 60.0, 60.0]),
+        )
+
+    def multistart_box(
+        self, bounds: dict[str, tuple[float, float]], margin: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where quasi-random starts are drawn: two decades either side of the start in
+        every coordinate of z, within the bounds."""
+        lo, hi = self.box(bounds, margin)
+        z0 = self.from_gains(self.start)
+        spread = math.log(100.0)
+        return np.maximum(lo, z0 - spread), np.minimum(hi, z0 + spread)
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class StartResult:
+    """One IPOPT run of the multistart.
+
+    Attributes
+    ----------
+    index : int
+        0 for the start gains, then the quasi-random starts.
+    start_gains : dict
+    gains : CLGains or None
+        The result, or None when its gains are invalid.
+    objective : float
+        The robust aggregate of the scenario objectives at the result (``inf`` if invalid).
+    status : str
+        IPOPT's return status.
+    feasible : bool
+        Constraint violation <= FEAS_TOL and (40) with the margin.
+    iterations : int
+    time_s : float
+    max_violation : float
+    """
+
+    index: int
+    start_gains: dict[str, float]
+    gains: CLGains | None
+    objective: float
+    status: str
+    feasible: bool
+    iterations: int
+    time_s: float
+    max_violation: float
+    max_real_part: float
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    """Outcome of :func:`tune`, like ``scipy.optimize.OptimizeResult``.
+
+    Attributes
+    ----------
+    success : bool
+        A feasible result was found.
+    status : str
+        IPOPT status of the chosen start (or ``"no feasible start"``).
+    message : str
+        One-line human summary.
+    gains : CLGains or None
+        Best feasible gains; None when ``success`` is False.
+    objective : float
+        Robust aggregate of the normalised scenario objectives at ``gains``.
+    start_objective : float
+        The same at the start gains.
+    iterations : int
+        IPOPT iterations summed over starts.
+    time_s : float
+        Wall time of the solves, compilation included [s].
+    starts : list of StartResult
+    jit : bool
+        Whether CasADi's JIT compiled the NLP.
+    mode, aggregate : str
+    """
+
+    success: bool
+    status: str
+    message: str
+    gains: CLGains | None
+    objective: float
+    start_objective: float
+    iterations: int
+    time_s: float
+    starts: list[StartResult] = field(default_factory=list)
+    jit: bool = False
+    mode: str = ""
+    aggregate: str = ""
+
+
+# --------------------------------------------------------------------------- problem
+class TuneProblem:
+    """The robust NLP over a fixed set of scenarios (built once, solved from many starts).
+
+    Epsilon-constraint hook (for Pareto sweeps): with ``secondary`` weights, a second
+    normalised objective J2_i = sum_k w2_k term_k / ref_k is aggregated the same way
+    (mean / worst / cvar) into f2, the NLP objective becomes w_1 f1 + w_2 f2 with the
+    weights an NLP parameter, and one constraint row f2 <= epsilon is added; both are set
+    per solve (:meth:`solve_from`), so one compiled NLP serves a whole sweep. Without
+    ``secondary`` the problem is exactly the plain one.
+    """
+
+    def __init__(
+        self,
+        cfg: TuneConfig,
+        scenarios: list[FlexibleLinkParams],
+        *,
+        mode: str | None = None,
+        aggregate: str | None = None,
+        use_jit: bool | None = None,
+        secondary: ObjectiveWeights | None = None,
+        stability_extra: list[Scenario] | None = None,
+        reuse: TuneProblem | None = None,
+    ) -> None:
+        t0 = time.perf_counter()
+        self.cfg = cfg
+        self.secondary = secondary
+        self.mode = mode or cfg.mode
+        self.aggregate = aggregate or cfg.aggregate
+        self.model = cfg.loop_model
+        self.scenarios = as_params(scenarios)
+        self.map = GainMap(self.mode, cfg.start)
+        if use_jit is None:
+            use_jit = cfg.jit == "on" or (cfg.jit == "auto" and jit_available())
+        self.use_jit = use_jit
+        N = len(scenarios)
+        P = ca.DM(np.column_stack([p.to_vector() for p in self.scenarios]))
+        p_nom = cfg.nominal.to_vector()
+
+        z = ca.MX.sym("z", self.map.size)
+        gains = self.map.gains_expr(z)
+        K = cl_gain_function(cfg.friction)(gains, p_nom).T  # 4 x 1
+        K0 = np.array(cl_gain_function(cfg.friction)(cfg.start.to_vector(), p_nom))
+        if self.model == "sampled":
+            if cfg.voltage == "no_saturation":
+                raise ConfigError(
+                    "tune.voltage: 'no_saturation' works only with loop.model = 'design'; "
+                    "the sampled loop keeps the 4.2 V clamp in the loop"
+                )
+            ref = self._build_sampled(
+                cfg, as_scenarios(scenarios), K0.ravel(), list(stability_extra or []), reuse
+            )
+        else:
+            terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
+            # normalisation: the start gains on the nominal plant
+            ref = np.array(terms_fn(K0.T, p_nom)[0]).ravel()
+        w = cfg.weights.vector()
+        scale = np.where(w > 0, w / np.where(ref > 0, ref, 1.0), 0.0)
+        self.reference_terms = dict(zip(TERM_NAMES, ref.tolist(), strict=True))
+        if secondary is not None and secondary.peak_p != cfg.weights.peak_p:
+            raise ConfigError(
+                f"secondary objective: peak_p must equal objective.peak_p "
+                f"({cfg.weights.peak_p}), got {secondary.peak_p}"
+            )
+
+        # Everything that depends on the law, as a function of (gains, K): the scenario
+        # objectives and the "core" constraints a result must meet (pole region, gain
+        # bounds, voltage). Used by the NLP, for feasibility checks and for loaded files.
+        gs = ca.MX.sym("g", 5)
+        Ks = ca.MX.sym("K", 4)
+        core: list[ca.MX] = []
+        lo: list[np.ndarray] = []
+        hi: list[np.ndarray] = []
+        self.rh_fn = None
+        if self.model == "sampled":
+            terms = ca.reshape(self.terms_block(Ks), 4, N)
+            # every scenario's sampled loop, with both alpha readings, decays at least
+            # as fast as sigma_min (smooth upper bound on ln(spectral radius) / T)
+            rates = self.rate_block(Ks)
+            core.append(rates)
+            # tuning scenarios decay at >= sigma_min; exchanged corners (stability only)
+            # need only be stable
+            n_ex = len(self.stability_extra)
+            per_reading = np.full(N + n_ex, cfg.sigma_min)
+            lo.append(np.tile(per_reading, len(ALPHA_SOURCES)))
+            hi.append(np.full(rates.numel(), np.inf))
+            self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
+        else:
+            terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
+        if self.model == "design" and (cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max)):
+            rh = routh_hurwitz_function(cfg.sigma_min, cfg.pole_speed_max).map(N)(
+                ca.repmat(Ks, 1, N), P
+            )
+            core.append(ca.vec(rh))
+            lo.append(np.zeros(rh.numel()))
+            hi.append(np.full(rh.numel(), np.inf))
+            self.rh_fn = ca.Function("rh_z", [z], [ca.Function("rh", [Ks], [rh])(K)])
+        (lo2, hi2), (lo3, hi3) = cfg.bounds["a2"], cfg.bounds["a3"]
+        (lo_e, hi_e), (lo_c, hi_c) = cfg.bounds["epsilon"], cfg.bounds["c0"]
+        n_bounds = 4 if self.mode == "all" else 0  # constant in mode epsilon,c0 (z bounds)
+        if n_bounds:
+            core.append(ca.vertcat(gs[1], gs[2], ca.log(gs[3]), ca.log(gs[4])))
+            lo.append(
+                np.array(
+                    [
+                        lo2,
+                        max(lo3, cfg.margin),
+                        math.log(max(lo_e, cfg.margin)),
+                        math.log(max(lo_c, cfg.margin)),
+                    ]
+                )
+            )
+            hi.append(np.array([hi2, hi3, math.log(hi_e), math.log(hi_c)]))
+        if cfg.voltage == "no_saturation":
+            core.append(ca.vec(v_cmd) / cfg.spec.v_max)
+            lo.append(-np.ones(N * cfg.spec.n_steps))
+            hi.append(np.ones(N * cfg.spec.n_steps))
+        self.core_lo = np.concatenate(lo) if lo else np.zeros(0)
+        self.core_hi = np.concatenate(hi) if hi else np.zeros(0)
+        law_fn = ca.Function(
+            "law_terms",
+            [gs, Ks],
+            [ca.mtimes(ca.DM(scale).T, terms), ca.vertcat(*core) if core else ca.MX(0, 1)],
+        )
+        self.law_fn = law_fn
+        J, core_z = law_fn(gains, K)  # J: 1 x N normalised objectives
+        if secondary is not None:
+            w2 = secondary.vector()
+            scale2 = np.where(w2 > 0, w2 / np.where(ref > 0, ref, 1.0), 0.0)
+            self.secondary_law_fn = ca.Function(
+                "secondary_terms", [gs, Ks], [ca.mtimes(ca.DM(scale2).T, terms)]
+            )
+            J2 = self.secondary_law_fn(gains, K)
+
+        cons: list[ca.MX] = [core_z]
+        cons_lo: list[np.ndarray] = [self.core_lo]
+        cons_hi: list[np.ndarray] = [self.core_hi]
+        self.J_fn = ca.Function("scenario_objectives", [z], [J])
+        self.K_fn = ca.Function("gain_row", [z], [K])
+        zlo, zhi = self.map.box(cfg.bounds, cfg.margin)
+        if self.aggregate == "mean":
+            x, f, extra = z, ca.sum2(J) / N, []
+            xlo, xhi = zlo, zhi
+        elif self.aggregate == "worst":
+            tau = ca.MX.sym("tau")
+            x, f = ca.vertcat(z, tau), tau
+            extra = [(J.T - tau, -np.inf, 0.0)]
+            xlo, xhi = np.append(zlo, -np.inf), np.append(zhi, np.inf)
+        else:  # cvar (Rockafellar-Uryasev)
+            eta = ca.MX.sym("eta")
+            s = ca.MX.sym("s", N)
+            x = ca.vertcat(z, eta, s)
+            f = eta + ca.sum1(s) / ((1.0 - cfg.cvar_beta) * N)
+            extra = [(J.T - eta - s, -np.inf, 0.0)]
+            xlo = np.concatenate([zlo, [-np.inf], np.zeros(N)])
+            xhi = np.concatenate([zhi, [np.inf], np.full(N, np.inf)])
+        nlp_p: dict[str, ca.MX] = {}
+        if secondary is not None:
+            # the second objective's aggregate f2, its own epigraph variables, the
+            # parametric objective w_1 f1 + w_2 f2 and the row f2 <= epsilon (last row)
+            if self.aggregate == "mean":
+                f2 = ca.sum2(J2) / N
+            elif self.aggregate == "worst":
+                tau2 = ca.MX.sym("tau2")
+                x, f2 = ca.vertcat(x, tau2), tau2
+                extra.append((J2.T - tau2, -np.inf, 0.0))
+                xlo, xhi = np.append(xlo, -np.inf), np.append(xhi, np.inf)
+            else:
+                eta2 = ca.MX.sym("eta2")
+                s2 = ca.MX.sym("s2", N)
+                x = ca.vertcat(x, eta2, s2)
+                f2 = eta2 + ca.sum1(s2) / ((1.0 - cfg.cvar_beta) * N)
+                extra.append((J2.T - eta2 - s2, -np.inf, 0.0))
+                xlo = np.concatenate([xlo, [-np.inf], np.zeros(N)])
+                xhi = np.concatenate([xhi, [np.inf], np.full(N, np.inf)])
+            weights_p = ca.MX.sym("objective_weights", 2)
+            f = weights_p[0] * f + weights_p[1] * f2
+            nlp_p = {"p": weights_p}
+            self.J2_fn = ca.Function("secondary_objectives", [z], [J2])
+        for expr, lo, hi in extra:
+            cons.append(expr)
+            cons_lo.append(np.full(N, lo))
+            cons_hi.append(np.full(N, hi))
+        if secondary is not None:
+            cons.append(f2)
+            cons_lo.append(np.array([-np.inf]))
+            cons_hi.append(np.array([np.inf]))
+        self.nz, self.N = self.map.size, N
+        self.xlo, self.xhi = xlo, xhi
+        self.glo, self.ghi = np.concatenate(cons_lo), np.concatenate(cons_hi)
+        g = ca.vertcat(*cons)
+        self.g_fn = ca.Function("constraints", [x], [g])
+        opts = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": cfg.max_iter,
+            "ipopt.tol": 1e-5,
+            "ipopt.acceptable_tol": 1e-3,
+            "ipopt.acceptable_iter": 5,
+            "ipopt.hessian_approximation": cfg.hessian,
+            "ipopt.mu_strategy": "adaptive",
+        }
+        if self.use_jit and self.model == "design":
+            opts.update(jit_options())
+            with jit_workdir():
+                self.J_fn = ca.Function("scenario_objectives", [z], [J], jit_options())
+                if secondary is not None:
+                    self.J2_fn = ca.Function("secondary_objectives", [z], [J2], jit_options())
+                self.solver = ca.nlpsol("cltune", "ipopt", {"x": x, "f": f, "g": g, **nlp_p}, opts)
+        else:
+            self.solver = ca.nlpsol("cltune", "ipopt", {"x": x, "f": f, "g": g, **nlp_p}, opts)
+        self.build_time_s = time.perf_counter() - t0
+
+    def aggregate_value(self, J: np.ndarray) -> float:
+        """The robust aggregate of normalised scenario objectives ``J`` (shape (N,)).
+
+        ``cvar`` is the Rockafellar-Uryasev value min_eta eta + sum((J - eta)+)/((1-beta) N),
+        the quantity the NLP minimises (the mean of the worst (1-beta) N values when that
+        is a whole number).
+        """
+        J = np.asarray(J, dtype=float).ravel()
+        if self.aggregate == "mean":
+            return float(np.mean(J))
+        if self.aggregate == "worst":
+            return float(np.max(J))
+        if not np.all(np.isfinite(J)):
+            return math.inf
+        denom = (1.0 - self.cfg.cvar_beta) * J.size
+        # convex and piecewise linear in eta: the minimum sits at one of the J values
+        return float(min(eta + np.sum(np.maximum(J - eta, 0.0)) / denom for eta in J))
+
+    def objectives_of_law(self, K: np.ndarray, gains: CLGains | None = None) -> np.ndarray:
+        """Normalised objective of every scenario for any gain row K (e.g. a loaded file)."""
+        g = (gains or self.cfg.start).to_vector()
+        return np.array(self.law_fn(g, np.asarray(K, dtype=float))[0]).ravel()
+
+    def law_violation(self, gains: CLGains, K: np.ndarray) -> float:
+        """Largest violation of this problem's constraints by (gains, K); 0 when feasible.
+
+        Covers the pole region (Routh-Hurwitz and, exactly, eigenvalues), the gain bounds,
+        the (40) margin and, with ``no_saturation``, the voltage limit.
+        """
+        g = gains.to_vector()
+        c = np.array(self.law_fn(g, np.asarray(K, dtype=float))[1]).ravel()
+        viol = float(np.max(np.concatenate([[0.0], self.core_lo - c, c - self.core_hi])))
+        for name in ("a2", "a3", "epsilon", "c0"):
+            lo_b, hi_b = self.cfg.bounds[name]
+            v = getattr(gains, name)
+            viol = max(viol, lo_b - v, v - hi_b)
+        if positivity_violations(*g, margin=self.cfg.margin):
+            viol = max(viol, 1.0)
+        if self.model == "sampled":
+            # exact: eigenvalues of every scenario's sampled loop, both alpha readings;
+            # tuning scenarios need sigma_min, exchanged corners only stability
+            N = len(self.scenarios)
+            rate, rate_extra = self.slowest_rate(K, split=N)
+            short = max(self.cfg.sigma_min - min(rate, rate_extra), 0.0)
+            return max(viol, short)
+        re, radius = pole_extremes(K, self.scenarios)
+        viol = max(viol, re + self.cfg.sigma_min if re >= -self.cfg.sigma_min else 0.0)
+        if radius > self.cfg.pole_speed_max * (1 + 1e-6):
+            viol = max(viol, radius / self.cfg.pole_speed_max - 1)
+        return viol
+
+    def objectives(self, z: np.ndarray) -> np.ndarray:
+        """Normalised objective of every scenario at z, shape (N,)."""
+        return np.array(self.J_fn(z)).ravel()
+
+    def max_real_part(self, z: np.ndarray) -> float:
+        """Largest real part of the linear closed-loop poles over the scenarios at z [1/s]
+        (sampled model: of the continuous-equivalent poles, -slowest decay rate)."""
+        K = np.array(self.K_fn(z)).ravel()
+        if self.model == "sampled":
+            return -self.slowest_rate(K)
+        return pole_extremes(K, self.scenarios)[0]
+
+    def binding_scenario(self, K: np.ndarray) -> str:
+        """Sampled model: '; binding: ...' naming the scenario and reading whose loop
+        decays slowest under K (the one that keeps the stability constraints from holding)."""
+        worst, where = -math.inf, ""
+        N = len(self.scenarios)
+        for src, pl in self.plants.items():
+            rho = spectral_radius(K, pl)
+            i = int(np.argmax(rho))
+            if rho[i] > worst:
+                kind = f"tuning scenario #{i}" if i < N else f"box corner #{i - N} (exchanged)"
+                where, worst = f"{kind}, {src} reading", float(rho[i])
+        rate = -math.log(worst) / self.cfg.loop.dt
+        return (
+            f"; binding: {where}, decay {rate:+.3f} 1/s against sigma_min "
+            f"{self.cfg.sigma_min:g} 1/s"
+        )
+
+    def slowest_rate(self, K: np.ndarray, split: int | None = None) -> Any:
+        """Sampled model: the smallest decay rate -ln(rho) / T over the scenarios (and the
+        exchanged corners) and both alpha readings [1/s] (exact eigenvalues; < 0 is
+        unstable). With ``split`` = number of tuning scenarios: (tuning rate, corner rate)."""
+        rho = np.max([spectral_radius(K, pl) for pl in self.plants.values()], axis=0)
+
+        def rate(r: np.ndarray) -> float:
+            worst = float(np.max(r)) if r.size else 0.0
+            return -math.log(worst) / self.cfg.loop.dt if worst > 0 else math.inf
+
+        if split is None:
+            return rate(rho)
+        return rate(rho[:split]), rate(rho[split:])
+
+    def _build_sampled(
+        self,
+        cfg: TuneConfig,
+        scenarios: list[Scenario],
+        K0: np.ndarray,
+        extra: list[Scenario],
+        reuse: TuneProblem | None,
+    ) -> np.ndarray:
+        """Discretise the scenarios and build the two numeric blocks of the sampled NLP
+        (:mod:`tuner.tuning.nlp_blocks`); ``extra`` scenarios join the stability constraints only.
+        ``reuse``: a problem over the same scenarios and experiment whose compiled objective
+        block is taken over (the corner exchange rebuilds only the constraints).
+        Returns the normalising terms of the start gains on the nominal scenario."""
+        loop = cfg.loop
+        self.stability_extra = extra
+        self.plants = {
+            src: discretise(scenarios + extra, loop.reading(src)) for src in ALPHA_SOURCES
+        }
+
+        def rates(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            parts = [smooth_decay_rate(K, pl) for pl in self.plants.values()]
+            return (
+                -np.concatenate([p[0] for p in parts]),
+                -np.concatenate([p[1] for p in parts]),
+            )
+
+        self.rate_block = KBlock("sampled_decay_rates", rates, 2 * (len(scenarios) + len(extra)))
+        if reuse is not None and reuse.model == "sampled":
+            self.terms_block, self.use_jit = reuse.terms_block, reuse.use_jit
+            return np.array([reuse.reference_terms[k] for k in TERM_NAMES])
+        obj_plants = discretise(scenarios, loop)
+        n = round(cfg.spec.duration / loop.dt)
+        kw = {
+            "theta_d": cfg.spec.theta_d,
+            "duration": cfg.spec.duration,
+            "v_max": cfg.spec.v_max,
+            "smoothness": cfg.smoothness,
+            "peak_p": cfg.weights.peak_p,
+        }
+        try:
+            fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=self.use_jit)
+        except RuntimeError:
+            if cfg.jit == "on":
+                raise
+            fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
+            self.use_jit = False
+        N = obj_plants.size
+        fn = BufferedFunction(fn, (N, n + 1, SENSITIVITY_ROWS), 3)
+
+        def terms(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            t, dt = smooth_terms(K, obj_plants, function=fn, **kw)
+            return t.reshape(4 * N), dt.reshape(4 * N, 4)
+
+        self.terms_block = KBlock("sampled_terms", terms, 4 * N)
+        nominal = discretise([nominal_scenario(cfg.nominal)], loop)
+        return smooth_terms(K0, nominal, **kw)[0][0]
+
+    def secondary_objectives(self, z: np.ndarray) -> np.ndarray:
+        """Normalised second objective of every scenario at z, shape (N,) (needs
+        ``secondary``)."""
+        if self.secondary is None:
+            raise ConfigError("secondary_objectives: this problem has no secondary objective")
+        return np.array(self.J2_fn(z)).ravel()
+
+    def evaluate(
+        self,
+        z: np.ndarray,
+        *,
+        epsilon: float = math.inf,
+        weights: tuple[float, float] = (1.0, 0.0),
+    ) -> tuple[CLGains | None, float, float]:
+        """(gains, robust objective, constraint violation) at z; (None, inf, inf) if invalid.
+
+        With a secondary objective the objective is w_1 f1 + w_2 f2 and the violation
+        includes f2 - epsilon.
+        """
+        try:
+            gains = self.map.to_gains(z)
+        except GainsError:
+            return None, math.inf, math.inf
+        K = np.array(self.K_fn(z)).ravel()
+        obj = self.aggregate_value(self.objectives(z))
+        viol = self.law_violation(gains, K)
+        if self.secondary is not None:
+            f2 = self.aggregate_value(self.secondary_objectives(z))
+            obj = weights[0] * obj + weights[1] * f2
+            viol = max(viol, f2 - epsilon if f2 > epsilon else 0.0)
+        return gains, (obj if math.isfinite(obj) else math.inf), viol
+
+    def match_gains(self, K_target: np.ndarray, tries: int = 8) -> np.ndarray | None:
+        """z whose CL law reproduces the gain row ``K_target`` (least squares in z, seeded
+        starts around the start gains), or None when no z reproduces it to 1e-6 relative.
+
+        In mode ``all`` the map z -> K is locally one-to-one, so the CL family reaches e.g.
+        the LQR baseline's K: a start that is stable on the loop that runs.
+        """
+        from scipy.optimize import least_squares
+
+        target = np.asarray(K_target, dtype=float).ravel()
+        scale = np.maximum(np.abs(target), 1.0)
+
+        def residual(z: np.ndarray) -> np.ndarray:
+            return (np.array(self.K_fn(z)).ravel() - target) / scale
+
+        lo, hi = self.xlo[: self.nz], self.xhi[: self.nz]
+        z0 = self.map.from_gains(self.cfg.start)
+        rng = np.random.default_rng(self.cfg.seed)
+        for k in range(tries):
+            start = np.clip(z0 + (rng.normal(size=self.nz) * 2.0 if k else 0.0), lo, hi)
+            r = least_squares(residual, start, bounds=(lo, hi))
+            if np.max(np.abs(r.fun)) < 1e-6:
+                return r.x
+        return None
+
+    def _aux0(self, J: np.ndarray) -> np.ndarray:
+        """Start values of the epigraph variables of one aggregate of J."""
+        if self.aggregate == "mean":
+            return np.zeros(0)
+        if self.aggregate == "worst":
+            return np.array([J.max()])
+        eta = float(np.quantile(J, self.cfg.cvar_beta))
+        return np.concatenate([[eta], np.maximum(J - eta, 0.0)])
+
+    def _x0(self, z0: np.ndarray) -> np.ndarray:
+        parts = [z0, self._aux0(self.objectives(z0))]
+        if self.secondary is not None:
+            parts.append(self._aux0(self.secondary_objectives(z0)))
+        return np.concatenate(parts)
+
+    def solve_from(
+        self,
+        z0: np.ndarray,
+        index: int = 0,
+        *,
+        epsilon: float = math.inf,
+        weights: tuple[float, float] = (1.0, 0.0),
+    ) -> StartResult:
+        """Run IPOPT from z0; keep the start itself if it is feasible and IPOPT's end is not
+        (or is worse), so a feasible warm start is never lost to an early stop.
+
+        ``epsilon`` and ``weights`` apply only with a secondary objective: minimise
+        w_1 f1 + w_2 f2 subject to f2 <= epsilon.
+        """
+        z0 = np.clip(np.asarray(z0, dtype=float), self.xlo[: self.nz], self.xhi[: self.nz])
+        t0 = time.perf_counter()
+        ubg, extra_args = self.ghi, {}
+        if self.secondary is not None:
+            ubg = self.ghi.copy()
+            ubg[-1] = epsilon
+            extra_args = {"p": np.asarray(weights, dtype=float)}
+        sol = self.solver(
+            x0=self._x0(z0), lbx=self.xlo, ubx=self.xhi, lbg=self.glo, ubg=ubg, **extra_args
+        )
+        elapsed = time.perf_counter() - t0
+        stats = self.solver.stats()
+        status = str(stats["return_status"])
+        z = np.array(sol["x"]).ravel()[: self.nz]
+        gains, obj, viol = self.evaluate(z, epsilon=epsilon, weights=weights)
+        feasible = gains is not None and viol <= FEAS_TOL and math.isfinite(obj)
+        g0, obj0, viol0 = self.evaluate(z0, epsilon=epsilon, weights=weights)
+        if (
+            g0 is not None
+            and viol0 <= FEAS_TOL
+            and math.isfinite(obj0)
+            and (not feasible or obj0 < obj)
+        ):
+            z, gains, obj, viol, feasible = z0, g0, obj0, viol0, True
+            status = f"{status} (start kept: feasible and better)"
+        start = self.map.to_vector(z0)
+        return StartResult(
+            index=index,
+            start_gains=dict(zip(("a1", "a2", "a3", "epsilon", "c0"), start.tolist(), strict=True)),
+            gains=gains,
+            objective=obj,
+            status=status,
+            feasible=bool(feasible),
+            iterations=int(stats.get("iter_count", 0)),
+            time_s=elapsed,
+            max_violation=viol,
+            max_real_part=self.max_real_part(z),
+        )
+
+
+def cl_law_K(problem: TuneProblem, gains: CLGains) -> np.ndarray:
+    """The gain row of ``gains`` for the problem's nominal plant and friction mode."""
+    p_nom = problem.cfg.nominal.to_vector()
+    return np.array(cl_gain_function(problem.cfg.friction)(gains.to_vector(), p_nom)).ravel()
+
+
+def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[np.ndarray]:
+    """The start gains, the warm starts (e.g. the epsilon,c0 optimum for mode ``all``), then
+    quasi-random starts (Sobol, seeded) at which every scenario simulates to finite numbers
+    and, where pole constraints are on, meets them: a start the integrator cannot follow, or
+    deep in the infeasible region, wastes IPOPT's time."""
+    # A warm start (the epsilon,c0 optimum, itself started from the start gains) replaces
+    # the start gains: on the loop that runs they are far from feasible and cost IPOPT its
+    # whole iteration budget.
+    starts = [] if warm and problem.model == "sampled" else [problem.map.from_gains(cfg.start)]
+    starts += [problem.map.from_gains(g) for g in warm]
+    if problem.model == "sampled" and problem.mode == "all":
+        # the CL gains that reproduce the LQR baseline (stable on the loop that runs)
+        z_lqr = problem.match_gains(lqr_law(cfg.nominal).K)
+        if z_lqr is not None:
+            starts.append(z_lqr)
+    if problem.model == "sampled" and problem.rh_fn is not None:
+        # On the loop that runs the paper's gains are spillover-unstable: IPOPT spends
+        # its iterations getting back to stability. Drop unstable fixed starts when a
+        # stable one (e.g. the epsilon,c0 optimum) is there.
+        stable = [z for z in starts if np.all(np.array(problem.rh_fn(z)) > 0)]
+        starts = stable or starts
+    n_fixed = len(starts)
+    if cfg.multistart:
+        lo, hi = problem.map.multistart_box(cfg.bounds, cfg.margin)
+        with warnings.catch_warnings():  # Sobol balance warning for counts not 2^k
+            warnings.simplefilter("ignore", UserWarning)
+            u = qmc.Sobol(problem.nz, scramble=True, seed=cfg.seed).random(16 * cfg.multistart)
+        for ui in u:
+            z = lo + ui * (hi - lo)
+            # the cheap stability test first: the objectives simulate every scenario
+            if problem.rh_fn is not None and not np.all(np.array(problem.rh_fn(z)) > 0):
+                continue
+            if not np.all(np.isfinite(problem.objectives(z))):
+                continue
+            starts.append(z)
+            if len(starts) == cfg.multistart + n_fixed:
+                break
+    return starts
+
+
+def build_problem(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    *,
+    mode: str | None = None,
+    aggregate: str | None = None,
+    use_jit: bool | None = None,
+    progress: Progress = lambda _: None,
+    secondary: ObjectiveWeights | None = None,
+    stability_extra: list[Scenario] | None = None,
+    reuse: TuneProblem | None = None,
+) -> TuneProblem:
+    """A :class:`TuneProblem`, JIT-compiled when possible, falling back to the VM on failure.
+
+    ``secondary`` adds the epsilon-constraint hook (see :class:`TuneProblem`);
+    ``stability_extra`` scenarios join the sampled model's stability constraints only.
+    """
+    kw = {
+        "mode": mode,
+        "aggregate": aggregate,
+        "secondary": secondary,
+        "stability_extra": stability_extra,
+        "reuse": reuse,
+    }
+    try:
+        return TuneProblem(cfg, scenarios, use_jit=use_jit, **kw)
+    except RuntimeError as exc:
+        if use_jit is False or cfg.jit == "on":
+            raise
+        progress(
+            f"tune: JIT compilation failed ({str(exc).splitlines()[0][:120]}); "
+            "falling back to CasADi's virtual machine"
+        )
+        return TuneProblem(cfg, scenarios, use_jit=False, **kw)
+
+
+def tune(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    *,
+    mode: str | None = None,
+    aggregate: str | None = None,
+    progress: Progress = lambda _: None,
+    use_jit: bool | None = None,
+    problem: TuneProblem | None = None,
+    warm_starts: list[CLGains] | None = None,
+) -> TuneResult:
+    """Tune the CL gains robustly over ``scenarios`` (multistart IPOPT, best feasible kept).
+
+    Starts: the config's start gains, then ``warm_starts`` (gains with the start's a1; an
+    epsilon,c0 result is a point of mode ``all``, so mode ``all`` can only improve on it),
+    then ``cfg.multistart`` quasi-random starts. Pass a prebuilt ``problem`` to reuse it.
+    """
+    t0 = time.perf_counter()
+    mode = mode or cfg.mode
+    aggregate = aggregate or cfg.aggregate
+    if problem is None:
+        progress(f"tune [{mode}, {aggregate}]: building the NLP over {len(scenarios)} scenarios")
+        problem = build_problem(
+            cfg, scenarios, mode=mode, aggregate=aggregate, use_jit=use_jit, progress=progress
+        )
+    progress(
+        f"tune [{mode}, {aggregate}]: NLP over {problem.N} scenarios "
+        f"({'JIT-compiled' if problem.use_jit else 'VM'}, built in {problem.build_time_s:.1f} s)"
+    )
+    start_obj = problem.aggregate_value(problem.objectives(problem.map.from_gains(cfg.start)))
+    results = []
+    starts = _starts(problem, cfg, [g for g in (warm_starts or []) if g.a1 == cfg.start.a1])
+    for i, z0 in enumerate(starts):
+        r = problem.solve_from(z0, index=i)
+        results.append(r)
+        g = r.gains
+        desc = (
+            (
+                f"eps={g.epsilon:.4g}, c0={g.c0:.4g}"
+                + (f", a2={g.a2:.4g}, a3={g.a3:.4g}" if mode == "all" else "")
+            )
+            if g
+            else "-"
+        )
+        progress(
+            f"  start {i + 1}/{len(starts)}: objective {r.objective:.4f} "
+            f"({'feasible' if r.feasible else 'INFEASIBLE'}, {r.status}, "
+            f"{r.iterations} it, {r.time_s:.1f} s) {desc}"
+        )
+    feasible = [r for r in results if r.feasible]
+    common = {
+        "start_objective": start_obj,
+        "iterations": sum(r.iterations for r in results),
+        "time_s": time.perf_counter() - t0,
+        "starts": results,
+        "jit": problem.use_jit,
+        "mode": mode,
+        "aggregate": aggregate,
+    }
+    if not feasible:
+        closest = min(results, key=lambda r: r.max_violation)
+        binding = (
+            problem.binding_scenario(cl_law_K(problem, closest.gains))
+            if problem.model == "sampled" and closest.gains is not None
+            else ""
+        )
+        return TuneResult(
+            success=False,
+            status="no feasible start",
+            gains=None,
+            objective=math.inf,
+            message=f"no start reached a feasible point in {len(results)} starts "
+            f"(best violation {closest.max_violation:.3g}{binding})",
+            **common,
+        )
+    best = min(feasible, key=lambda r: r.objective)
+    return TuneResult(
+        success=True,
+        status=best.status,
+        gains=best.gains,
+        objective=best.objective,
+        message=f"best of {len(results)} starts: start {best.index + 1}, "
+        f"objective {best.objective:.4f} (start gains {start_obj:.4f})",
+        **common,
+    )
