@@ -44,7 +44,7 @@ from plant.assumed_modes import (
 )
 from plant.design_model import linearise
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.sensors import DerivativeFilter, SensorReading, Sensors, SensorSpec
 from plant.validation import real, whole
 
@@ -593,7 +593,7 @@ def simulate_high_fidelity(
     *,
     theta_d: float,
     duration: float,
-    v_max: float = 4.2,
+    v_max: float = ACTUATOR_LIMIT_V,
     spec: HifiSpec | None = None,
     gauge_length: float | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -611,7 +611,7 @@ def simulate_high_fidelity(
     duration : float
         Record length [s], > 0.
     v_max : float
-        Clamp [V], > 0 (default 4.2).
+        Clamp [V], > 0 (default :data:`~plant.parameters.ACTUATOR_LIMIT_V`).
     spec : HifiSpec, optional
         Loop, sensor and filter settings (default :class:`HifiSpec`).
     gauge_length : float, optional

@@ -22,6 +22,7 @@ from plant.errors import ConfigError
 from plant.validation import positive
 
 __all__ = [
+    "ACTUATOR_LIMIT_V",
     "INCH",
     "PARAM_NAMES",
     "FlexibleLinkParams",
@@ -34,6 +35,10 @@ __all__ = [
 
 INCH = 0.0254
 """One inch in metres."""
+
+ACTUATOR_LIMIT_V = 4.2
+"""The experiment's actuator clamp [V]: the motor command is limited to +-4.2 V (paper,
+Section 5). The one source of the default ``v_max`` / ``voltage_limit_V`` everywhere."""
 
 
 def link_inertia(p: Any) -> Any:

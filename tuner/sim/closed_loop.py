@@ -23,7 +23,7 @@ import numpy as np
 
 from plant.design_model import design_jacobians, linearise
 from plant.errors import ConfigError, SolverError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from tuner.control.linear_law import LinearLaw
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
 
@@ -76,7 +76,8 @@ class SimulationSpec:
     dt : float
         Integration and sampling step [s] (default 1 ms).
     v_max : float
-        Actuator limit: the commanded voltage is clamped to +-v_max [V] (default 4.2).
+        Actuator limit: the commanded voltage is clamped to +-v_max [V] (default
+        :data:`~plant.parameters.ACTUATOR_LIMIT_V`, 4.2).
     clamp : str
         ``"exact"`` (min/max) or ``"smooth"`` (softplus, for gradients).
     smoothness : float
@@ -86,7 +87,7 @@ class SimulationSpec:
     theta_d: float = math.radians(50.0)
     duration: float = 4.0
     dt: float = 1e-3
-    v_max: float = 4.2
+    v_max: float = ACTUATOR_LIMIT_V
     clamp: str = "exact"
     smoothness: float = DEFAULT_SMOOTHNESS
 
