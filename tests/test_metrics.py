@@ -418,7 +418,7 @@ def test_bad_settle_hold_is_refused(hold: float) -> None:
 
 @pytest.mark.parametrize("hold", ["0.5", None, True, [0.5]])
 def test_non_numeric_settle_hold_is_refused(hold) -> None:
-    with pytest.raises(ConfigError, match=r"^settle_hold_s: expected a number of seconds, got"):
+    with pytest.raises(ConfigError, match=r"^settle_hold_s: expected a real number, got"):
         _metrics(GOOD_T, np.ones(5), 1.0, settle_hold_s=hold)
 
 

@@ -145,14 +145,14 @@ def test_make_executor_choices():
 
 @pytest.mark.parametrize("workers", [0, -3])
 def test_bad_workers(workers):
-    with pytest.raises(ConfigError, match=r"--workers: expected a whole number >= 1"):
+    with pytest.raises(ConfigError, match=r"^workers: expected a whole number >= 1"):
         make_executor(workers)
-    with pytest.raises(ConfigError, match=r"--workers: expected a whole number >= 1"):
+    with pytest.raises(ConfigError, match=r"^workers: expected a whole number >= 1"):
         LocalPoolExecutor(workers)
 
 
 def test_unreachable_scheduler_is_one_clear_error():
-    with pytest.raises(ConfigError, match=r"--scheduler: cannot connect to 'tcp://127.0.0.1:9'"):
+    with pytest.raises(ConfigError, match=r"^scheduler: cannot connect to 'tcp://127.0.0.1:9'"):
         DaskExecutor("tcp://127.0.0.1:9", timeout=0.5)
 
 

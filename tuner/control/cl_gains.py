@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from plant.errors import ConfigError, GainsError
+from plant.validation import real
 
 __all__ = ["GAIN_NAMES", "PAPER_GAINS", "CLGains", "positivity_violations"]
 
@@ -67,12 +67,7 @@ class CLGains:
 
     def __post_init__(self) -> None:
         for name in GAIN_NAMES:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
-                raise ConfigError(f"{name}: expected a real number, got {value!r}")
-            if not math.isfinite(value):
-                raise ConfigError(f"{name}: must be finite, got {value!r}")
-            object.__setattr__(self, name, float(value))
+            object.__setattr__(self, name, real(name, getattr(self, name)))
         bad = positivity_violations(self.a1, self.a2, self.a3, self.epsilon, self.c0)
         if bad:
             raise GainsError(

@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from plant._io import atomic_write_json
+from plant._io import atomic_write_json, read_text
 from plant.errors import ConfigError, GainsError, GainsFileError
 from plant.parameters import FlexibleLinkParams
+from plant.validation import is_real
 from tuner.control.cl_gains import GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.linear_law import ERROR_STATE_NAMES, FRICTION_MODES
@@ -186,64 +187,18 @@ def validate_gains_document(
     record a passed validation on the loop that runs (:func:`validation_problem`)."""
     if not isinstance(doc, dict):
         raise GainsFileError(f"{where}: expected a JSON object at the top level")
-    version = _field(doc, "schema_version", where)
-    if isinstance(version, bool) or version != SCHEMA_VERSION:
-        raise GainsFileError(
-            f"{where}: schema_version {version!r} is not known (this cltune reads "
-            f"{SCHEMA_VERSION}); upgrade cltune or re-export the file"
-        )
-    controller = _field(doc, "controller", where)
-    if controller != CONTROLLER:
-        raise GainsFileError(f"{where}: controller must be '{CONTROLLER}', got {controller!r}")
-    g = _field(doc, "gains", where)
-    if not isinstance(g, dict) or set(g) != set(GAIN_NAMES):
-        raise GainsFileError(f"{where}: gains must have exactly the keys {', '.join(GAIN_NAMES)}")
-    try:
-        gains = CLGains(**g)
-    except GainsError as exc:
-        raise GainsFileError(f"{where}: gains: {exc}") from None
-    except ConfigError as exc:
-        raise GainsFileError(f"{where}: gains.{exc}") from None
+    _check_header(doc, where)
+    gains = _read_gains(doc, where)
     friction = _field(doc, "friction", where)
     if friction not in FRICTION_MODES:
         raise GainsFileError(
             f"{where}: friction must be one of {', '.join(FRICTION_MODES)}, got {friction!r}"
         )
     vlim = _field(doc, "voltage_limit_V", where)
-    if (
-        isinstance(vlim, bool)
-        or not isinstance(vlim, int | float)
-        or not (math.isfinite(vlim) and vlim > 0)
-    ):
+    if not is_real(vlim) or not (math.isfinite(vlim) and vlim > 0):
         raise GainsFileError(f"{where}: voltage_limit_V must be a finite number > 0, got {vlim!r}")
-    nominal = _field(doc, "nominal_parameters", where)
-    if not isinstance(nominal, dict):
-        raise GainsFileError(f"{where}: nominal_parameters must be an object")
-    try:
-        params = FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
-    except ConfigError as exc:
-        raise GainsFileError(f"{where}: {exc}") from None
-    sf = _field(doc, "state_feedback", where)
-    if not isinstance(sf, dict):
-        raise GainsFileError(f"{where}: state_feedback must be an object")
-    if sf.get("order") != list(ERROR_STATE_NAMES):
-        raise GainsFileError(
-            f"{where}: state_feedback.order must be {list(ERROR_STATE_NAMES)}, "
-            f"got {sf.get('order')!r}"
-        )
-    try:
-        K = np.asarray(sf.get("K"), dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers") from None
-    if K.shape != (4,) or not np.all(np.isfinite(K)):
-        raise GainsFileError(f"{where}: state_feedback.K must be 4 finite numbers, got {K!r}")
-    K_law = cl_law(gains, params, friction).K
-    # Entry by entry: JSON round-trips floats exactly, so only round-off of the law differs.
-    if not np.allclose(K, K_law, rtol=K_RTOL, atol=1e-12 * np.linalg.norm(K_law)):
-        raise GainsFileError(
-            f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains "
-            f"and nominal_parameters ({K_law.tolist()}); the file was edited or corrupted"
-        )
+    params = _read_params(doc, where)
+    K_law = _check_state_feedback(doc, where, cl_law(gains, params, friction).K)
     validation = doc.get("validation")
     if validation is not None and not isinstance(validation, dict):
         raise GainsFileError(f"{where}: validation must be an object")
@@ -262,6 +217,68 @@ def validate_gains_document(
     )
 
 
+def _check_header(doc: dict[str, Any], where: str) -> None:
+    """schema_version and controller are the ones this cltune reads."""
+    version = _field(doc, "schema_version", where)
+    if isinstance(version, bool) or version != SCHEMA_VERSION:
+        raise GainsFileError(
+            f"{where}: schema_version {version!r} is not known (this cltune reads "
+            f"{SCHEMA_VERSION}); upgrade cltune or re-export the file"
+        )
+    controller = _field(doc, "controller", where)
+    if controller != CONTROLLER:
+        raise GainsFileError(f"{where}: controller must be '{CONTROLLER}', got {controller!r}")
+
+
+def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
+    """The five CL gains, checked against (40) by :class:`CLGains`."""
+    g = _field(doc, "gains", where)
+    if not isinstance(g, dict) or set(g) != set(GAIN_NAMES):
+        raise GainsFileError(f"{where}: gains must have exactly the keys {', '.join(GAIN_NAMES)}")
+    try:
+        return CLGains(**g)
+    except GainsError as exc:
+        raise GainsFileError(f"{where}: gains: {exc}") from None
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: gains.{exc}") from None
+
+
+def _read_params(doc: dict[str, Any], where: str) -> FlexibleLinkParams:
+    """The nominal plant parameters the law was built for."""
+    nominal = _field(doc, "nominal_parameters", where)
+    if not isinstance(nominal, dict):
+        raise GainsFileError(f"{where}: nominal_parameters must be an object")
+    try:
+        return FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: {exc}") from None
+
+
+def _check_state_feedback(doc: dict[str, Any], where: str, K_law: np.ndarray) -> np.ndarray:
+    """state_feedback holds the error-state order and the K of the CL law; returns K_law."""
+    sf = _field(doc, "state_feedback", where)
+    if not isinstance(sf, dict):
+        raise GainsFileError(f"{where}: state_feedback must be an object")
+    if sf.get("order") != list(ERROR_STATE_NAMES):
+        raise GainsFileError(
+            f"{where}: state_feedback.order must be {list(ERROR_STATE_NAMES)}, "
+            f"got {sf.get('order')!r}"
+        )
+    try:
+        K = np.asarray(sf.get("K"), dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers") from None
+    if K.shape != (4,) or not np.all(np.isfinite(K)):
+        raise GainsFileError(f"{where}: state_feedback.K must be 4 finite numbers, got {K!r}")
+    # Entry by entry: JSON round-trips floats exactly, so only round-off of the law differs.
+    if not np.allclose(K, K_law, rtol=K_RTOL, atol=1e-12 * np.linalg.norm(K_law)):
+        raise GainsFileError(
+            f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains "
+            f"and nominal_parameters ({K_law.tolist()}); the file was edited or corrupted"
+        )
+    return K_law
+
+
 def load_gains_file(
     path: str | os.PathLike[str], *, require_validation: bool = True
 ) -> LoadedGains:
@@ -272,14 +289,7 @@ def load_gains_file(
     pass ``require_validation=False``, and so does ``--accept-unvalidated``.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise GainsFileError(f"{path}: gains file not found") from None
-    except UnicodeDecodeError:
-        raise GainsFileError(f"{path}: not UTF-8 text (a gains file is JSON)") from None
-    except OSError as exc:
-        raise GainsFileError(f"{path}: cannot read gains file ({exc.strerror})") from None
+    text = read_text(path, "gains file", error=GainsFileError)
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:

@@ -24,6 +24,7 @@ import numpy as np
 from plant.design_model import design_jacobians, linearise
 from plant.errors import ConfigError, SolverError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.validation import choice, is_real, positive
 from tuner.control.linear_law import LinearLaw
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
 
@@ -55,14 +56,6 @@ METRICS_BLOCK = 8
 (measured: 8 rows of 4001 samples are twice as fast per record as 1 or 128)."""
 
 
-def _check_positive(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
-        raise ConfigError(f"{name}: expected a real number, got {value!r}")
-    if not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"{name}: must be finite and > 0, got {value!r}")
-    return float(value)
-
-
 @dataclass(frozen=True, kw_only=True)
 class SimulationSpec:
     """A step-response experiment.
@@ -92,20 +85,14 @@ class SimulationSpec:
     smoothness: float = DEFAULT_SMOOTHNESS
 
     def __post_init__(self) -> None:
-        if (
-            isinstance(self.theta_d, bool)
-            or not isinstance(self.theta_d, int | float)
-            or not math.isfinite(self.theta_d)
-            or self.theta_d == 0
-        ):
+        if not is_real(self.theta_d) or not math.isfinite(self.theta_d) or self.theta_d == 0:
             raise ConfigError(f"theta_d: must be a finite non-zero step, got {self.theta_d!r}")
         object.__setattr__(self, "theta_d", float(self.theta_d))
         for name in ("duration", "dt", "v_max", "smoothness"):
-            object.__setattr__(self, name, _check_positive(name, getattr(self, name)))
+            object.__setattr__(self, name, positive(name, getattr(self, name)))
+        choice("clamp", self.clamp, CLAMPS)
         if self.dt > self.duration:
             raise ConfigError(f"dt: must be <= duration ({self.duration} s), got {self.dt}")
-        if self.clamp not in CLAMPS:
-            raise ConfigError(f"clamp: expected one of {', '.join(CLAMPS)}, got {self.clamp!r}")
 
     @property
     def n_steps(self) -> int:
@@ -157,20 +144,20 @@ def _linear_loop(
 @cache
 def closed_loop_rhs(clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS) -> ca.Function:
     """``cl_rhs(x, K[4], p[11], theta_d, v_max) -> (xdot, V_cmd, V_applied)``."""
-    x = ca.SX.sym("x", 4)
-    K = ca.SX.sym("K", 4)
-    p = ca.SX.sym("p", 11)
-    theta_d = ca.SX.sym("theta_d")
-    v_max = ca.SX.sym("v_max")
+    x, K, p, theta_d, v_max = args = _loop_symbols(ca.SX)
     A, B = design_jacobians()(p)
-    xdot, v_cmd, v_app = _linear_loop(x, K, A, B, theta_d, v_max, clamp, smoothness)
-    return ca.Function(
-        "cl_rhs",
-        [x, K, p, theta_d, v_max],
-        [xdot, v_cmd, v_app],
-        ["x", "K", "p", "theta_d", "v_max"],
-        ["xdot", "V_cmd", "V_applied"],
-    )
+    outputs = _linear_loop(x, K, A, B, theta_d, v_max, clamp, smoothness)
+    return ca.Function("cl_rhs", args, outputs, LOOP_INPUTS, ["xdot", "V_cmd", "V_applied"])
+
+
+LOOP_INPUTS = ["x", "K", "p", "theta_d", "v_max"]
+"""Input names of :func:`closed_loop_rhs` and :func:`trajectory_function` (x is x0 there)."""
+
+
+def _loop_symbols(kind: type[ca.SX] | type[ca.MX]) -> list[ca.SX | ca.MX]:
+    """Symbols x[4], K[4], p[11], theta_d, v_max of ``kind`` (SX or MX)."""
+    sizes = {"x": 4, "K": 4, "p": 11, "theta_d": 1, "v_max": 1}
+    return [kind.sym(name, size) for name, size in sizes.items()]
 
 
 def _jacobian_sparsity() -> tuple[ca.Sparsity, ca.Sparsity]:
@@ -211,21 +198,11 @@ def trajectory_function(
     """
     step = _rk4_step(dt, clamp, smoothness)
     acc = step.mapaccum("rk4_acc", n_steps)
-    x0 = ca.MX.sym("x0", 4)
-    K = ca.MX.sym("K", 4)
-    p = ca.MX.sym("p", 11)
-    th = ca.MX.sym("theta_d")
-    vm = ca.MX.sym("v_max")
+    x0, K, p, th, vm = args = _loop_symbols(ca.MX)
     A, B = design_jacobians()(p)  # once per trajectory, outside the time loop
     u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps)
-    X, Vc, Va = acc(x0, u)
-    return ca.Function(
-        "trajectory",
-        [x0, K, p, th, vm],
-        [X, Vc, Va],
-        ["x0", "K", "p", "theta_d", "v_max"],
-        ["X", "V_cmd", "V_applied"],
-    )
+    names = ["x0", *LOOP_INPUTS[1:]]
+    return ca.Function("trajectory", args, acc(x0, u), names, ["X", "V_cmd", "V_applied"])
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError
+from plant.validation import real
 
 __all__ = [
     "DEFAULT_SETTLE_HOLD_S",
@@ -105,13 +106,7 @@ def _settling_rows(
 
 
 def _check_hold(settle_hold_s: Any) -> float:
-    if isinstance(settle_hold_s, bool) or not isinstance(
-        settle_hold_s, int | float | np.integer | np.floating
-    ):
-        raise ConfigError(f"settle_hold_s: expected a number of seconds, got {settle_hold_s!r}")
-    if not (math.isfinite(settle_hold_s) and settle_hold_s >= 0):
-        raise ConfigError(f"settle_hold_s: must be finite and >= 0, got {settle_hold_s!r}")
-    return float(settle_hold_s)
+    return real("settle_hold_s", settle_hold_s, lo=0.0)
 
 
 def settling_time(
@@ -272,28 +267,10 @@ def step_metrics(
     band: float = 0.02,
     settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
 ) -> StepMetrics:
-    """Exact metrics of a step of size ``theta_d`` [rad] from rest at 0.
+    """Exact metrics of one step record of size ``theta_d`` [rad] from rest at 0.
 
-    Parameters
-    ----------
-    t : ndarray, (n,)
-        Sample times [s], increasing.
-    tip : ndarray, (n,)
-        Tip angle theta + alpha [rad].
-    theta_d : float
-        Set-point (the step) [rad], non-zero.
-    alpha : ndarray, (n,)
-        Tip deflection angle [rad].
-    v_cmd : ndarray, (n,)
-        Commanded voltage [V].
-    v_max : float
-        Voltage limit [V], > 0.
-    band : float
-        Settling band as a fraction of |step| [-], in (0, 1) (default 0.02).
-    settle_hold_s : float
-        The record is settled only if it stays inside the band for at least this long
-        after its settling time, before the record ends [s]; finite and >= 0 (default
-        0.5). Otherwise ``settling_time_s`` is ``inf``.
+    The one-record case of :func:`step_metrics_batch`: the same parameters, with ``tip``,
+    ``alpha`` and ``v_cmd`` 1-D arrays of the length of ``t``.
 
     Returns
     -------

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError, SolverError
+from plant.validation import whole
 from tuner.sim.closed_loop import SimulationSpec, batch_backend, simulate_metrics
 from tuner.sim.metrics import METRIC_NAMES
 
@@ -156,9 +157,7 @@ class LocalPoolExecutor(Executor):
 
     def __init__(self, workers: int | None = None) -> None:
         workers = default_workers() if workers is None else workers
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ConfigError(f"--workers: expected a whole number >= 1, got {workers!r}")
-        self.workers = workers
+        self.workers = whole("workers", workers, lo=1)
         self._pool: ProcessPoolExecutor | None = None
 
     def _ensure(self) -> ProcessPoolExecutor:
@@ -186,7 +185,7 @@ class LocalPoolExecutor(Executor):
             raise SolverError(
                 "local process pool: a worker process died (out of memory, or a script that "
                 "starts cltune work at import time: guard it with "
-                "if __name__ == '__main__':); retry with --workers 1"
+                "if __name__ == '__main__':); retry with workers = 1"
             ) from None
         return out
 
@@ -212,16 +211,16 @@ class DaskExecutor(Executor):
                 from distributed import Client
             except ImportError:
                 raise ConfigError(
-                    "--scheduler: needs Dask's distributed scheduler, which is not "
-                    "installed; pip install 'dask[distributed]' (or run without --scheduler)"
+                    "scheduler: needs Dask's distributed scheduler, which is not "
+                    "installed; pip install 'dask[distributed]' (or run without a scheduler)"
                 ) from None
             if not isinstance(address, str) or not address.strip():
-                raise ConfigError(f"--scheduler: expected an address, got {address!r}")
+                raise ConfigError(f"scheduler: expected an address, got {address!r}")
             try:
                 client = Client(address, timeout=timeout)
             except (OSError, TimeoutError) as exc:
                 raise ConfigError(
-                    f"--scheduler: cannot connect to {address!r} ({exc}); is a dask "
+                    f"scheduler: cannot connect to {address!r} ({exc}); is a dask "
                     "scheduler running there?"
                 ) from None
             self._owns_client = True
@@ -256,10 +255,8 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
     a local pool (``workers`` > 1, default one per core) or in-process (``workers`` = 1)."""
     if scheduler is not None:
         return DaskExecutor(scheduler)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)):
-        raise ConfigError(f"--workers: expected a whole number >= 1, got {workers!r}")
-    if workers is not None and workers < 1:
-        raise ConfigError(f"--workers: expected a whole number >= 1, got {workers!r}")
+    if workers is not None:
+        whole("workers", workers, lo=1)
     n = default_workers() if workers is None else workers
     return SerialExecutor() if n == 1 else LocalPoolExecutor(n)
 
@@ -295,8 +292,7 @@ def evaluate_metrics(
     K = np.array(np.broadcast_to(K, (n, 4)) if K.shape == (4,) else K)
     if K.shape != (n, 4):
         raise ConfigError(f"K: expected (4,) or ({n}, 4), got {K.shape}")
-    if isinstance(task_size, bool) or not isinstance(task_size, int) or task_size < 1:
-        raise ConfigError(f"task_size: expected a whole number >= 1, got {task_size!r}")
+    whole("task_size", task_size, lo=1)
     tasks = [
         MetricsTask(K=K[s : s + task_size], P=P[s : s + task_size], spec=spec, jit=jit)
         for s in range(0, n, task_size)

@@ -54,7 +54,7 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
 from plant.sensors import DerivativeFilter, SensorSpec
 from plant.uncertainty import LOOP_NOMINAL, Scenario
-from plant.validation import real
+from plant.validation import real, whole
 
 __all__ = [
     "ALPHA_SOURCES",
@@ -126,12 +126,8 @@ class LoopModel:
     stiffness_match: str = "frequency"
 
     def __post_init__(self) -> None:
-        n = self.n_modes
-        if isinstance(n, bool) or not isinstance(n, int | np.integer):
-            raise ConfigError(f"loop.n_modes: expected a whole number, got {n!r}")
-        if not 1 <= n <= MAX_LOOP_MODES:
-            raise ConfigError(f"loop.n_modes: must be between 1 and {MAX_LOOP_MODES}, got {n}")
-        object.__setattr__(self, "n_modes", int(n))
+        n_modes = whole("loop.n_modes", self.n_modes, lo=1, hi=MAX_LOOP_MODES)
+        object.__setattr__(self, "n_modes", n_modes)
         object.__setattr__(self, "rate_hz", real("loop.rate_hz", self.rate_hz, lo=0, lo_open=True))
         if isinstance(self.delay_samples, bool) or self.delay_samples not in (0, 1):
             raise ConfigError(f"loop.delay_samples: expected 0 or 1, got {self.delay_samples!r}")
