@@ -242,10 +242,10 @@ def test_saturated_region_is_invariant_in_simulation():
         ({"solver": "MOSEK"}, r"certificate.solver: expected one of CLARABEL, SCS, got 'MOSEK'"),
         ({"samples": -1}, r"certificate.samples: expected a whole number >= 0, got -1"),
         ({"vertices": False, "samples": 0}, r"certificate: no scenarios"),
-        ({"roa_decay": 0.0}, r"certificate.roa_decay: must be a finite rate > 0"),
-        ({"confidence": 1.0}, r"certificate.confidence: must be in \(0, 1\)"),
+        ({"roa_decay": 0.0}, r"certificate.roa_decay: must be finite and > 0, got 0.0"),
+        ({"confidence": 1.0}, r"certificate.confidence: must be finite and in \(0, 1\)"),
         ({"validation_samples": -2}, r"certificate.validation_samples: expected a whole number"),
-        ({"rate_rtol": 0}, r"certificate.rate_rtol: must be in \(0, 1\)"),
+        ({"rate_rtol": 0}, r"certificate.rate_rtol: must be finite and in \(0, 1\), got 0"),
     ],
 )
 def test_option_errors(kwargs, match):
@@ -254,7 +254,7 @@ def test_option_errors(kwargs, match):
 
 
 def test_bad_K_and_voltage():
-    with pytest.raises(ConfigError, match=r"K: expected 4 finite gains"):
+    with pytest.raises(ConfigError, match=r"K: expected shape \(4,\), got \(3,\)"):
         certify(np.ones(3), GOOD, BOX3, options=OPTS)
     with pytest.raises(ConfigError, match=r"voltage_limit_V: must be finite and > 0"):
         certify(cl_law(GOOD).K, GOOD, BOX3, v_max=0.0, options=OPTS)
@@ -282,11 +282,11 @@ def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
                 if len(v.shape) == 2 and v.shape[0] == v.shape[1]
                 else np.zeros(v.shape)
             )
-        self._status = "optimal"
+        self._status = cp.OPTIMAL
         return 0.0
 
     monkeypatch.setattr(cp.Problem, "solve", liar)
-    monkeypatch.setattr(cp.Problem, "status", property(lambda self: "optimal"))
+    monkeypatch.setattr(cp.Problem, "status", property(lambda self: cp.OPTIMAL))
     K = cl_law(BAD).K  # unstable vertices: P = I cannot be a Lyapunov function
     cert = certify(K, BAD, BOX3, options=OPTS)
     assert not cert.certified and cert.P is None
@@ -444,7 +444,7 @@ def test_single_oscillator_frequency_spread_needs_damping():
         prob = cp.Problem(cp.Minimize(0), cons)
         prob.solve(solver="CLARABEL")
         out[zeta] = prob.status
-    assert out == {0.0125: "infeasible", 0.2: "optimal"}
+    assert out == {0.0125: cp.INFEASIBLE, 0.2: cp.OPTIMAL}
 
 
 @pytest.mark.parametrize(
@@ -460,8 +460,8 @@ def test_single_oscillator_frequency_spread_needs_damping():
         ({"vertices": False, "samples": 0}, r"certificate: no scenarios"),
         ({"vertices": 1}, r"certificate.vertices: expected true or false, got 1"),
         ({"solver": "MOSEK"}, r"certificate.solver: expected one of CLARABEL, SCS"),
-        ({"rate_rtol": 1.0}, r"certificate.rate_rtol: must be in \(0, 1\)"),
-        ({"confidence": 0.0}, r"certificate.confidence: must be in \(0, 1\)"),
+        ({"rate_rtol": 1.0}, r"certificate.rate_rtol: must be finite and in \(0, 1\)"),
+        ({"confidence": 0.0}, r"certificate.confidence: must be finite and in \(0, 1\)"),
         ({"validation_seed": -3}, r"certificate.validation_seed: expected a whole number >= 0"),
     ],
 )
@@ -472,7 +472,7 @@ def test_sampled_option_errors(kwargs, match):
 
 def test_sampled_argument_errors():
     K = cl_law(STABLE).K
-    with pytest.raises(ConfigError, match=r"K: expected 4 finite gains"):
+    with pytest.raises(ConfigError, match=r"K: every entry must be finite"):
         certify_sampled(np.array([1.0, np.nan, 0.0, 0.0]), NO_FREQ_BOX, options=SOPTS)
     with pytest.raises(ConfigError, match=r"loop: expected a LoopModel, got dict"):
         certify_sampled(K, NO_FREQ_BOX, loop={}, options=SOPTS)  # type: ignore[arg-type]
@@ -500,11 +500,11 @@ def test_sampled_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
     def liar(self, *args, **kwargs):
         for v in self.variables():
             v.value = np.eye(v.shape[0])
-        self._status = "optimal"
+        self._status = cp.OPTIMAL
         return 0.0
 
     monkeypatch.setattr(cp.Problem, "solve", liar)
-    monkeypatch.setattr(cp.Problem, "status", property(lambda self: "optimal"))
+    monkeypatch.setattr(cp.Problem, "status", property(lambda self: cp.OPTIMAL))
     box = UncertaintyBox.from_spec({"K_st": {"min": 1.30, "max": 1.992}})
     cert = certify_sampled(
         cl_law(STABLE).K,

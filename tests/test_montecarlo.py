@@ -70,10 +70,10 @@ def test_bound_monotone_and_edges():
     [
         ((0, 0, 0.9), r"samples: expected a whole number >= 1, got 0"),
         ((0, -5, 0.9), r"samples: expected a whole number >= 1, got -5"),
-        ((11, 10, 0.9), r"violations: expected a whole number in \[0, 10\], got 11"),
-        ((-1, 10, 0.9), r"violations: expected a whole number in \[0, 10\]"),
-        ((0, 10, 1.0), r"confidence: must be in \(0, 1\)"),
-        ((0, 10, 0.0), r"confidence: must be in \(0, 1\)"),
+        ((11, 10, 0.9), r"violations: expected a whole number between 0 and 10, got 11"),
+        ((-1, 10, 0.9), r"violations: expected a whole number between 0 and 10"),
+        ((0, 10, 1.0), r"confidence: must be finite and in \(0, 1\), got 1.0"),
+        ((0, 10, 0.0), r"confidence: must be finite and in \(0, 1\)"),
     ],
 )
 def test_bound_errors(args, match):
@@ -96,9 +96,9 @@ def test_yield_spec_defaults_and_mask():
     ("limits", "match"),
     [
         ({"settling": 1.0}, r"spec: unknown metric 'settling'; known: settling_time_s"),
-        ({"overshoot_pct": -1}, r"spec.overshoot_pct: limit must be a finite number >= 0"),
-        ({"overshoot_pct": math.inf}, r"spec.overshoot_pct: limit must be a finite number"),
-        ({"overshoot_pct": True}, r"spec.overshoot_pct: limit must be a finite number"),
+        ({"overshoot_pct": -1}, r"spec.overshoot_pct: must be finite and >= 0, got -1"),
+        ({"overshoot_pct": math.inf}, r"spec.overshoot_pct: must be finite and >= 0, got inf"),
+        ({"overshoot_pct": True}, r"spec.overshoot_pct: expected a real number, got True"),
         ({}, r"spec: expected at least one metric limit"),
     ],
 )
@@ -237,5 +237,5 @@ def test_run_errors():
         run_monte_carlo([c, c], BOX, samples=3)
     with pytest.raises(ConfigError, match=r"samples: expected a whole number >= 1, got 0"):
         run_monte_carlo([c], BOX, samples=0)
-    with pytest.raises(ConfigError, match=r"--confidence: must be in \(0, 1\)"):
+    with pytest.raises(ConfigError, match=r"^confidence: must be finite and in \(0, 1\)"):
         run_monte_carlo([c], BOX, samples=3, confidence=1.5)

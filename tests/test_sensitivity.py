@@ -10,7 +10,7 @@ import pytest
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
 from plant.uncertainty import UncertaintyBox
-from tuner.analysis.sensitivity import plot_sensitivity, sensitivities
+from tuner.analysis.sensitivity import sensitivities
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec
@@ -90,13 +90,14 @@ def test_document_and_figure(result, tmp_path):
     assert set(doc["parameters"][0]["elasticity"]) == set(TERM_NAMES)
     assert "| K_st |" in result.markdown()
     from tuner.plots.common import save_figure
+    from tuner.plots.sensitivity import plot_sensitivity
 
     save_figure(plot_sensitivity(result), tmp_path / "s.png")
     assert (tmp_path / "s.png").stat().st_size > 10_000
 
 
 def test_bad_K():
-    with pytest.raises(ConfigError, match=r"K: expected 4 finite gains"):
+    with pytest.raises(ConfigError, match=r"K: every entry must be finite"):
         sensitivities(np.array([1.0, np.nan, 0.0, 0.0]), BOX, SMOOTH)
 
 

@@ -96,7 +96,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import textwrap
 import time
 import warnings
 from collections.abc import Callable
@@ -111,11 +110,18 @@ import scipy.linalg
 
 from plant.design_model import design_jacobians
 from plant.errors import ConfigError, SolverError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
-from tuner.analysis.montecarlo import box_matrix, iid_unit_samples, violation_bound
+from plant.validation import choice, finite_array, positive, probability, whole
+from tuner.analysis.montecarlo import (
+    DEFAULT_CONFIDENCE,
+    box_matrix,
+    iid_unit_samples,
+    violation_bound,
+)
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_energy_function
+from tuner.plots.certificate import plot_sampled_poles
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopModel,
@@ -125,6 +131,10 @@ from tuner.sim.sampled_loop import (
 from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop_matrices
 
 __all__ = [
+    "DEFAULT_SAMPLES",
+    "DEFAULT_SEED",
+    "DEFAULT_VALIDATION_SAMPLES",
+    "DEFAULT_VALIDATION_SEED",
     "DESIGN_MODEL_LABEL",
     "EXIT_NOT_CERTIFIED",
     "MODELS",
@@ -142,9 +152,6 @@ __all__ = [
     "design_dimensions",
     "joint_label",
     "lyapunov_contraction",
-    "plot_poles",
-    "plot_region_of_attraction",
-    "plot_sampled_poles",
     "sampled_scenario_set",
     "scenario_set",
     "spectral_radius_of",
@@ -159,13 +166,60 @@ DESIGN_MODEL_LABEL = "design model (continuous, one link mode, eqs. 28-33)"
 EXIT_NOT_CERTIFIED = 3
 """Exit code of ``cltune certify`` when the gains are not certified (errors exit 2)."""
 SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
-_ACCEPT = ("optimal", "optimal_inaccurate")
-_INFEASIBLE = ("infeasible", "infeasible_inaccurate")
+"""The SDP solvers (cvxpy names); the first is the default."""
+DEFAULT_SAMPLES = 256
+"""Default number of scrambled-Sobol scenarios in addition to the box vertices."""
+DEFAULT_SEED = 7
+"""Default seed of those scenarios."""
+DEFAULT_VALIDATION_SAMPLES = 2000
+"""Default number of fresh iid scenarios checked against a certificate afterwards."""
+DEFAULT_VALIDATION_SEED = 8
+"""Default seed of those (differs from :data:`DEFAULT_SEED`)."""
+_ACCEPT = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+"""cvxpy statuses whose answer is checked (and then possibly used)."""
+_INFEASIBLE = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
+"""cvxpy statuses that say the LMIs have no solution."""
 Progress = Callable[[str], None]
 
 
 @dataclass(frozen=True, kw_only=True)
-class CertificateOptions:
+class _ScenarioOptions:
+    """The settings both certificates share: the scenario set, the SDP solver and the check
+    on fresh iid scenarios afterwards (documented in :class:`CertificateOptions` and
+    :class:`SampledCertificateOptions`)."""
+
+    samples: int = DEFAULT_SAMPLES
+    seed: int = DEFAULT_SEED
+    vertices: bool = True
+    solver: str = SOLVERS[0]
+    validation_samples: int = DEFAULT_VALIDATION_SAMPLES
+    validation_seed: int = DEFAULT_VALIDATION_SEED
+    confidence: float = DEFAULT_CONFIDENCE
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "seed", "validation_samples", "validation_seed"):
+            self._set(name, whole(f"certificate.{name}", getattr(self, name), lo=0))
+        choice("certificate.solver", self.solver, SOLVERS)
+        self._set("confidence", probability("certificate.confidence", self.confidence))
+        if not self.vertices and self.samples == 0:
+            raise ConfigError(
+                "certificate: no scenarios (vertices off and samples = 0); "
+                "enable vertices or give samples >= 1"
+            )
+
+    def _set(self, name: str, value: Any) -> None:
+        """Store a checked value in its canonical type (the options are frozen)."""
+        object.__setattr__(self, name, value)
+
+    def _check_bisection(self, rate_rtol: float, *budgets: str) -> None:
+        """``rate_rtol`` in (0, 1) and the whole-number ``budgets`` (field names) >= 1."""
+        self._set("rate_rtol", probability("certificate.rate_rtol", rate_rtol))
+        for name in budgets:
+            self._set(name, whole(f"certificate.{name}", getattr(self, name), lo=1))
+
+
+@dataclass(frozen=True, kw_only=True)
+class CertificateOptions(_ScenarioOptions):
     """Settings of :func:`certify`.
 
     Attributes
@@ -178,60 +232,27 @@ class CertificateOptions:
         Include the box's 2^d vertices.
     solver : str
         ``CLARABEL`` (default) or ``SCS``.
+    validation_samples : int
+        Fresh iid plants of the box checked against the certificate's P afterwards (>= 0).
+    validation_seed : int
+    confidence : float
+        Confidence of the bound on the share of uncovered plants, in (0, 1).
     rate_rtol : float
         Relative width at which the bisection on the decay rate stops.
     max_bisections : int
     roa_decay : float
         Decay rate beta the invariant ellipsoid must guarantee [1/s] (> 0 makes the
         inequalities strict).
-    validation_samples : int
-        Fresh iid plants of the box checked against the certificate's P afterwards (>= 0).
-    validation_seed : int
-    confidence : float
-        Confidence of the bound on the share of uncovered plants, in (0, 1).
     """
 
-    samples: int = 256
-    seed: int = 7
-    vertices: bool = True
-    solver: str = "CLARABEL"
     rate_rtol: float = 1e-3
     max_bisections: int = 40
     roa_decay: float = 0.01
-    validation_samples: int = 2000
-    validation_seed: int = 8
-    confidence: float = 0.99
 
     def __post_init__(self) -> None:
-        for name, lo in (("samples", 0), ("seed", 0), ("max_bisections", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ConfigError(f"certificate.{name}: expected a whole number >= {lo}, got {v!r}")
-        for name in ("validation_samples", "validation_seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ConfigError(f"certificate.{name}: expected a whole number >= 0, got {v!r}")
-        if self.solver not in SOLVERS:
-            raise ConfigError(
-                f"certificate.solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}"
-            )
-        if not (isinstance(self.rate_rtol, int | float) and 0 < self.rate_rtol < 1):
-            raise ConfigError(f"certificate.rate_rtol: must be in (0, 1), got {self.rate_rtol!r}")
-        if not (
-            isinstance(self.roa_decay, int | float)
-            and math.isfinite(self.roa_decay)
-            and self.roa_decay > 0
-        ):
-            raise ConfigError(
-                f"certificate.roa_decay: must be a finite rate > 0 [1/s], got {self.roa_decay!r}"
-            )
-        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
-            raise ConfigError(f"certificate.confidence: must be in (0, 1), got {self.confidence!r}")
-        if not self.vertices and self.samples == 0:
-            raise ConfigError(
-                "certificate: no scenarios (vertices off and samples = 0); "
-                "enable vertices or give samples >= 1"
-            )
+        super().__post_init__()
+        self._check_bisection(self.rate_rtol, "max_bisections")
+        self._set("roa_decay", positive("certificate.roa_decay", self.roa_decay))
 
 
 # --------------------------------------------------------------------------- matrices
@@ -242,7 +263,7 @@ def design_dimensions(box: UncertaintyBox) -> list[int]:
 
 
 def scenario_set(
-    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = 7
+    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = DEFAULT_SEED
 ) -> tuple[np.ndarray, list[str]]:
     """Design-model parameter rows (n, 11) of the vertices and Sobol samples, with a tag per
     row. The vertices are those of the design dimensions (:func:`design_dimensions`): the
@@ -340,13 +361,14 @@ class RegionOfAttraction:
 
     def document(self) -> dict[str, Any]:
         """JSON-ready dict."""
+        P, H = (None if m is None else m.tolist() for m in (self.P, self.H))
         return {
             "status": self.status,
             "amplitude_deg": self.amplitude_deg,
             "covers_step": self.covers_step,
             "step_deg": self.step_deg,
-            "P": None if self.P is None else self.P.tolist(),
-            "H": None if self.H is None else self.H.tolist(),
+            "P": P,
+            "H": H,
             "decay_rate_per_s": self.decay_rate,
             "solver_status": self.solver_status,
         }
@@ -408,7 +430,7 @@ class Certificate:
     poles: np.ndarray | None = None
     scenario_parameters: np.ndarray | None = None
     K: np.ndarray | None = None
-    v_max: float = 4.2
+    v_max: float = ACTUATOR_LIMIT_V
     nominal_roa: RegionOfAttraction | None = None
     nominal_parameters: np.ndarray | None = None
 
@@ -705,7 +727,7 @@ def certify(
     gains: CLGains,
     box: UncertaintyBox,
     *,
-    v_max: float = 4.2,
+    v_max: float = ACTUATOR_LIMIT_V,
     step: float = math.radians(50.0),
     options: CertificateOptions | None = None,
     nominal: FlexibleLinkParams | None = None,
@@ -735,11 +757,8 @@ def certify(
     """
     t0 = time.perf_counter()
     opts = options or CertificateOptions()
-    K = np.asarray(K, dtype=float).ravel()
-    if K.shape != (4,) or not np.all(np.isfinite(K)):
-        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
-    if not (math.isfinite(v_max) and v_max > 0):
-        raise ConfigError(f"voltage_limit_V: must be finite and > 0, got {v_max!r}")
+    K = finite_array("K", np.ravel(K), shape=(4,))
+    v_max = positive("voltage_limit_V", v_max)
     nominal = nominal or box.nominal
     P_rows, tags = scenario_set(box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed)
     n_vert = (2 ** len(design_dimensions(box))) if opts.vertices else 0
@@ -748,112 +767,28 @@ def certify(
         f"solver {opts.solver}"
     )
     A, B = closed_loop_matrices(K, P_rows)
-    ev = np.linalg.eigvals(A + B @ K[None, :])
-    mags = np.abs(ev).ravel()
-    w = float(np.clip(np.median(mags[mags > 0]) if np.any(mags > 0) else 1.0, 1e-2, 1e4))
+    w = _state_scale(np.linalg.eigvals(A + B @ K[None, :]))
     main = _analyse(A, B, K, v_max, step, opts, progress, w)
-    first = main["first_status"]
-    if first not in _ACCEPT + _INFEASIBLE:
-        raise SolverError(
-            f"certify: cvxpy/{opts.solver} failed on the Lyapunov LMIs (status: {first}); "
-            "no certificate is claimed; try the other solver (--solver "
-            f"{'SCS' if opts.solver == 'CLARABEL' else 'CLARABEL'})"
-        )
-    max_re = main["max_re"]
-    unstable = [tags[i] for i in np.flatnonzero(max_re >= 0)]
+    _raise_on_solver_failure(main["first_status"], opts.solver, "the Lyapunov LMIs")
     hmin = _hessian_min_eigs(gains, P_rows)
     progress(f"certify: decay rate {main['decay_rate']:.4g} /s; ROA {main['roa'].status}")
-
-    # fresh iid plants of the box against the same P (and ellipsoid)
-    validation: dict[str, Any] = {"samples": opts.validation_samples}
-    if opts.validation_samples:
-        U = iid_unit_samples(box.dimension, opts.validation_samples, opts.validation_seed)
-        Av, Bv = closed_loop_matrices(K, box_matrix(box, U))
-        Av_cl = Av + Bv @ K[None, :]
-        re_v = np.linalg.eigvals(Av_cl).real.max(axis=1)
-        n_unst = int(np.count_nonzero(re_v >= 0))
-        if main["P"] is not None:
-            not_cov = int(np.count_nonzero(decay_rate_of(main["P"], Av_cl) <= 0))
-        else:
-            not_cov = opts.validation_samples
-        roa = main["roa"]
-        if roa.P is not None and roa.H is not None:
-            r1 = decay_rate_of(roa.P, Av_cl)
-            r2 = decay_rate_of(roa.P, Av + Bv @ roa.H[None, :])
-            roa_not = int(np.count_nonzero(np.minimum(r1, r2) <= 0))
-        else:
-            roa_not = opts.validation_samples
-        validation.update(
-            {
-                "seed": opts.validation_seed,
-                "sampling": "iid uniform on the box",
-                "unstable": n_unst,
-                "worst_max_real_part_per_s": float(re_v.max()),
-                "not_covered": not_cov,
-                "not_covered_bound": violation_bound(
-                    not_cov, opts.validation_samples, opts.confidence
-                ),
-                "roa_not_covered": roa_not,
-                "roa_not_covered_bound": violation_bound(
-                    roa_not, opts.validation_samples, opts.confidence
-                ),
-                "confidence": opts.confidence,
-            }
-        )
-
-    # the nominal plant alone (small, for comparison)
-    An, Bn = closed_loop_matrices(K, nominal.to_vector()[None, :])
-    nom_opts = CertificateOptions(
-        samples=1, vertices=False, solver=opts.solver, roa_decay=opts.roa_decay
-    )
-    nom = _analyse(An, Bn, K, v_max, step, nom_opts, lambda _: None, w)
-    nominal_doc = {
-        "decay_rate_per_s": nom["decay_rate"],
-        "eigenvalue_bound_per_s": nom["bound"],
-        "roa_amplitude_deg": nom["roa"].amplitude_deg,
-        "roa_status": nom["roa"].status,
-    }
-
-    rate = main["decay_rate"]
-    h_ok = bool(np.all(hmin > 0))
-    certified = rate > 0 and h_ok
-    if certified:
-        message = (
-            f"common quadratic Lyapunov function with decay rate {rate:.4g} /s over the convex "
-            f"hull of {len(tags)} scenarios' closed-loop matrices; energy Hessian positive "
-            "definite in every scenario"
-        )
-    elif unstable:
-        message = (
-            f"{len(unstable)} of {len(tags)} scenarios are unstable by eigenvalues "
-            f"(worst: {tags[int(np.argmax(max_re))]}, max Re = {max_re.max():.4g} /s); "
-            f"the LMIs report {first}"
-        )
-    elif rate <= 0:
-        checked = "; the solver's P failed the a-posteriori check" if first in _ACCEPT else ""
-        message = (
-            "every scenario is stable by eigenvalues, but no common quadratic Lyapunov "
-            f"function was found (LMI status {first}{checked}; quadratic stability is "
-            "sufficient, not necessary)"
-        )
-    else:
-        message = "the shaped-energy Hessian is not positive definite in every scenario"
+    nom = _nominal_analysis(K, nominal, v_max, step, opts, w)
     return Certificate(
-        certified=certified,
-        message=message,
-        decay_rate=rate,
+        certified=main["decay_rate"] > 0 and bool(np.all(hmin > 0)),
+        message=_design_message(main, hmin, tags),
+        decay_rate=main["decay_rate"],
         eigen_bound=main["bound"],
         P=main["P"],
         n_scenarios=len(tags),
         n_vertices=n_vert,
         n_samples=opts.samples,
         tags=tags,
-        max_real_part=max_re,
-        unstable=unstable,
+        max_real_part=main["max_re"],
+        unstable=[tags[i] for i in np.flatnonzero(main["max_re"] >= 0)],
         hessian_min_eig=hmin,
         roa=main["roa"],
-        validation=validation,
-        nominal=nominal_doc,
+        validation=_design_validation(K, box, main, opts),
+        nominal=nom["document"],
         state_scale=w,
         solver=opts.solver,
         time_s=time.perf_counter() - t0,
@@ -867,9 +802,114 @@ def certify(
     )
 
 
+def _state_scale(poles: np.ndarray) -> float:
+    """The frequency w [rad/s] that scales the velocities: the median closed-loop pole
+    magnitude (1 if every pole is 0), clipped to [1e-2, 1e4]."""
+    mags = np.abs(poles).ravel()
+    return float(np.clip(np.median(mags[mags > 0]) if np.any(mags > 0) else 1.0, 1e-2, 1e4))
+
+
+def _raise_on_solver_failure(status: str, solver: str, what: str) -> None:
+    """:class:`SolverError` unless ``status`` (of the first SDP on ``what``) is optimal or
+    infeasible: a solver failure never yields a verdict."""
+    if status in _ACCEPT + _INFEASIBLE:
+        return
+    other = "SCS" if solver == "CLARABEL" else "CLARABEL"
+    raise SolverError(
+        f"certify: cvxpy/{solver} failed on {what} (status: {status}); no certificate is "
+        f"claimed; try the other solver (certificate.solver = {other})"
+    )
+
+
+def _design_validation(
+    K: np.ndarray, box: UncertaintyBox, main: dict[str, Any], opts: CertificateOptions
+) -> dict[str, Any]:
+    """Fresh iid plants of the box against the certificate's P and ellipsoid (``main``)."""
+    n = opts.validation_samples
+    validation: dict[str, Any] = {"samples": n}
+    if not n:
+        return validation
+    U = iid_unit_samples(box.dimension, n, opts.validation_seed)
+    Av, Bv = closed_loop_matrices(K, box_matrix(box, U))
+    Av_cl = Av + Bv @ K[None, :]
+    re_v = np.linalg.eigvals(Av_cl).real.max(axis=1)
+    not_cov = n
+    if main["P"] is not None:
+        not_cov = int(np.count_nonzero(decay_rate_of(main["P"], Av_cl) <= 0))
+    roa, roa_not = main["roa"], n
+    if roa.P is not None and roa.H is not None:
+        r1 = decay_rate_of(roa.P, Av_cl)
+        r2 = decay_rate_of(roa.P, Av + Bv @ roa.H[None, :])
+        roa_not = int(np.count_nonzero(np.minimum(r1, r2) <= 0))
+    validation.update(
+        {
+            "seed": opts.validation_seed,
+            "sampling": "iid uniform on the box",
+            "unstable": int(np.count_nonzero(re_v >= 0)),
+            "worst_max_real_part_per_s": float(re_v.max()),
+            "not_covered": not_cov,
+            "not_covered_bound": violation_bound(not_cov, n, opts.confidence),
+            "roa_not_covered": roa_not,
+            "roa_not_covered_bound": violation_bound(roa_not, n, opts.confidence),
+            "confidence": opts.confidence,
+        }
+    )
+    return validation
+
+
+def _nominal_analysis(
+    K: np.ndarray,
+    nominal: FlexibleLinkParams,
+    v_max: float,
+    step: float,
+    opts: CertificateOptions,
+    w: float,
+) -> dict[str, Any]:
+    """The same analysis on the nominal plant alone (for comparison): its summary
+    (``document``) and its ellipsoid (``roa``)."""
+    An, Bn = closed_loop_matrices(K, nominal.to_vector()[None, :])
+    nom_opts = CertificateOptions(
+        samples=1, vertices=False, solver=opts.solver, roa_decay=opts.roa_decay
+    )
+    nom = _analyse(An, Bn, K, v_max, step, nom_opts, lambda _: None, w)
+    document = {
+        "decay_rate_per_s": nom["decay_rate"],
+        "eigenvalue_bound_per_s": nom["bound"],
+        "roa_amplitude_deg": nom["roa"].amplitude_deg,
+        "roa_status": nom["roa"].status,
+    }
+    return {"document": document, "roa": nom["roa"]}
+
+
+def _design_message(main: dict[str, Any], hmin: np.ndarray, tags: list[str]) -> str:
+    """The one-line reason of the design-model verdict."""
+    rate, first, max_re = main["decay_rate"], main["first_status"], main["max_re"]
+    unstable = np.flatnonzero(max_re >= 0)
+    if rate > 0 and np.all(hmin > 0):
+        return (
+            f"common quadratic Lyapunov function with decay rate {rate:.4g} /s over the convex "
+            f"hull of {len(tags)} scenarios' closed-loop matrices; energy Hessian positive "
+            "definite in every scenario"
+        )
+    if unstable.size:
+        return (
+            f"{unstable.size} of {len(tags)} scenarios are unstable by eigenvalues "
+            f"(worst: {tags[int(np.argmax(max_re))]}, max Re = {max_re.max():.4g} /s); "
+            f"the LMIs report {first}"
+        )
+    if rate <= 0:
+        checked = "; the solver's P failed the a-posteriori check" if first in _ACCEPT else ""
+        return (
+            "every scenario is stable by eigenvalues, but no common quadratic Lyapunov "
+            f"function was found (LMI status {first}{checked}; quadratic stability is "
+            "sufficient, not necessary)"
+        )
+    return "the shaped-energy Hessian is not positive definite in every scenario"
+
+
 # --------------------------------------------------------------------------- sampled loop
 @dataclass(frozen=True, kw_only=True)
-class SampledCertificateOptions:
+class SampledCertificateOptions(_ScenarioOptions):
     """Settings of :func:`certify_sampled` (the module docstring, "The sampled loop").
 
     Attributes
@@ -880,10 +920,14 @@ class SampledCertificateOptions:
         Seed of those samples (>= 0).
     vertices : bool
         Include the box's 2^d vertices (every dimension, the loop quantities included).
-    readings : tuple of str
-        The alpha readings certified, each its own loop (default both: gauge and tip).
     solver : str
         ``CLARABEL`` (default) or ``SCS``.
+    validation_samples : int
+        Fresh iid scenarios of the box checked against each reading's P (>= 0).
+    validation_seed : int
+        Seed of those (>= 0).
+    confidence : float
+        Confidence of the Clopper-Pearson bounds on the fresh samples, in (0, 1).
     rate_rtol : float
         Relative width of the decay-rate bracket at which the bisection stops, in (0, 1).
     max_bisections : int
@@ -894,42 +938,22 @@ class SampledCertificateOptions:
         Worst violators of the last P added to the working set per round (>= 1).
     max_rounds : int
         Most cutting-plane rounds per SDP decision (>= 1).
-    validation_samples : int
-        Fresh iid scenarios of the box checked against each reading's P (>= 0).
-    validation_seed : int
-        Seed of those (>= 0).
-    confidence : float
-        Confidence of the Clopper-Pearson bounds on the fresh samples, in (0, 1).
+    readings : tuple of str
+        The alpha readings certified, each its own loop (default both: gauge and tip).
     """
 
-    samples: int = 256
-    seed: int = 7
-    vertices: bool = True
-    readings: tuple[str, ...] = ALPHA_SOURCES
-    solver: str = "CLARABEL"
     rate_rtol: float = 0.01
     max_bisections: int = 20
     working_set: int = 8
     cuts_per_round: int = 8
     max_rounds: int = 30
-    validation_samples: int = 2000
-    validation_seed: int = 8
-    confidence: float = 0.99
+    readings: tuple[str, ...] = ALPHA_SOURCES
 
     def __post_init__(self) -> None:
-        for name, lo in (
-            ("samples", 0),
-            ("seed", 0),
-            ("max_bisections", 1),
-            ("working_set", 1),
-            ("cuts_per_round", 1),
-            ("max_rounds", 1),
-            ("validation_samples", 0),
-            ("validation_seed", 0),
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ConfigError(f"certificate.{name}: expected a whole number >= {lo}, got {v!r}")
+        super().__post_init__()
+        self._check_bisection(
+            self.rate_rtol, "max_bisections", "working_set", "cuts_per_round", "max_rounds"
+        )
         if not isinstance(self.vertices, bool):
             raise ConfigError(
                 f"certificate.vertices: expected true or false, got {self.vertices!r}"
@@ -949,24 +973,11 @@ class SampledCertificateOptions:
                 f"certificate.readings: expected distinct entries of {', '.join(ALPHA_SOURCES)}, "
                 f"got {list(readings)!r}"
             )
-        object.__setattr__(self, "readings", tuple(readings))
-        if self.solver not in SOLVERS:
-            raise ConfigError(
-                f"certificate.solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}"
-            )
-        if not (isinstance(self.rate_rtol, int | float) and 0 < self.rate_rtol < 1):
-            raise ConfigError(f"certificate.rate_rtol: must be in (0, 1), got {self.rate_rtol!r}")
-        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
-            raise ConfigError(f"certificate.confidence: must be in (0, 1), got {self.confidence!r}")
-        if not self.vertices and self.samples == 0:
-            raise ConfigError(
-                "certificate: no scenarios (vertices off and samples = 0); "
-                "enable vertices or give samples >= 1"
-            )
+        self._set("readings", tuple(readings))
 
 
 def sampled_scenario_set(
-    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = 7
+    box: UncertaintyBox, *, vertices: bool = True, samples: int = 0, seed: int = DEFAULT_SEED
 ) -> tuple[list[Scenario], list[str]]:
     """Scenarios of the box's 2^d vertices (every dimension, loop quantities included) and
     ``samples`` Sobol points, with a tag per scenario (a vertex's bits follow
@@ -1127,6 +1138,8 @@ class ReadingCertificate:
 @dataclass(frozen=True)
 class SampledCertificate:
     """Outcome of :func:`certify_sampled`: every reading's certificate.
+
+    The gains are certified only if every alpha reading is (each its own loop).
 
     Attributes
     ----------
@@ -1355,6 +1368,32 @@ class _ReadingSolver:
         return -math.log(max(self.best_rho, 1e-300)) * self.rate
 
 
+@dataclass(frozen=True)
+class _Eigen:
+    """The eigenvalue facts of one reading over the scenario set."""
+
+    radius: np.ndarray
+    """Spectral radius per scenario (S,) [-]."""
+    poles: np.ndarray
+    """Continuous-equivalent poles ln(lambda) rate_hz (S, m) [1/s]."""
+    decay: float
+    """-ln(max radius) rate_hz [1/s] (< 0: unstable)."""
+    unstable: list[str]
+    """Tags of the scenarios with spectral radius >= 1."""
+
+    @classmethod
+    def of(cls, A: np.ndarray, rate_hz: float, tags: list[str]) -> _Eigen:
+        """From the closed-loop matrices ``A`` (S, m, m) at ``rate_hz`` [Hz]."""
+        lam = np.linalg.eigvals(A)
+        radius = np.max(np.abs(lam), axis=1)
+        with np.errstate(divide="ignore"):
+            poles = np.log(lam.astype(complex)) * rate_hz
+        r_eig = float(np.max(radius))
+        decay = -math.log(r_eig) * rate_hz if r_eig > 0 else math.inf
+        unstable = [tags[i] for i in np.flatnonzero(radius >= 1.0)]
+        return cls(radius=radius, poles=poles, decay=decay, unstable=unstable)
+
+
 def _certify_reading(
     K: np.ndarray,
     scenarios: list[Scenario],
@@ -1365,146 +1404,142 @@ def _certify_reading(
     opts: SampledCertificateOptions,
     progress: Progress,
 ) -> ReadingCertificate:
-    plants = discretise(scenarios, loop)
-    A = sampled_closed_loop_matrices(K, plants)
-    lam = np.linalg.eigvals(A)
-    radius = np.max(np.abs(lam), axis=1)
-    with np.errstate(divide="ignore"):
-        poles = np.log(lam.astype(complex)) * loop.rate_hz
-    r_eig = float(np.max(radius))
-    eigen_decay = -math.log(r_eig) * loop.rate_hz if r_eig > 0 else math.inf
-    unstable = [tags[i] for i in np.flatnonzero(radius >= 1.0)]
+    """The certificate of one reading (``loop``): eigenvalues first, then the cutting-plane
+    bisection in the nominal closed loop's modal coordinates, then the fresh scenarios."""
+    A = sampled_closed_loop_matrices(K, discretise(scenarios, loop))
+    eig = _Eigen.of(A, loop.rate_hz, tags)
     progress(
-        f"certify: {loop.label}: {len(tags)} scenarios, max spectral radius {r_eig:.6f} "
-        f"(eigenvalue bound {eigen_decay:.4g} 1/s), {len(unstable)} unstable"
+        f"certify: {loop.label}: {len(tags)} scenarios, max spectral radius "
+        f"{float(np.max(eig.radius)):.6f} (eigenvalue bound {eig.decay:.4g} 1/s), "
+        f"{len(eig.unstable)} unstable"
     )
     T = _modal_basis(sampled_closed_loop_matrices(K, discretise([nominal], loop))[0])
     Ti = np.linalg.inv(T)
-    Az = Ti @ A @ T
-    validation: dict[str, Any] = {"samples": len(fresh)}
-    fresh_A = None
-    if fresh:
-        fresh_A = sampled_closed_loop_matrices(K, discretise(fresh, loop))
-        rv = spectral_radius_of(fresh_A)
-        n_unst = int(np.count_nonzero(rv >= 1.0))
-        validation.update(
-            {
-                "seed": opts.validation_seed,
-                "sampling": "iid uniform on the box (every dimension)",
-                "unstable": n_unst,
-                "unstable_bound": violation_bound(n_unst, len(fresh), opts.confidence),
-                "max_spectral_radius": float(np.max(rv)),
-                "confidence": opts.confidence,
-            }
-        )
-    if unstable:
-        worst = int(np.argmax(radius))
+    fresh_A = sampled_closed_loop_matrices(K, discretise(fresh, loop)) if fresh else None
+    validation = _fresh_eigen_validation(fresh_A, opts)
+    if eig.unstable:
+        worst = int(np.argmax(eig.radius))
         message = (
-            f"unstable at {len(unstable)} of {len(tags)} checked scenarios by eigenvalues "
-            f"(worst: {tags[worst]}, spectral radius {r_eig:.6f}, growing at "
-            f"{-eigen_decay:.4g} 1/s); no Lyapunov function exists"
+            f"unstable at {len(eig.unstable)} of {len(tags)} checked scenarios by eigenvalues "
+            f"(worst: {tags[worst]}, spectral radius {eig.radius[worst]:.6f}, growing at "
+            f"{-eig.decay:.4g} 1/s); no Lyapunov function exists"
         )
-        if fresh:
-            validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
-        return ReadingCertificate(
-            loop=loop,
-            status="unstable",
-            message=message,
-            decay_rate=0.0,
-            contraction=math.nan,
-            eigen_radius=radius,
-            eigen_decay=eigen_decay,
-            unstable=unstable,
-            P=None,
-            working_set=[],
-            validation=validation,
-            lmi_log=[],
-            poles=poles,
-        )
-    solver = _ReadingSolver(Az, radius, loop.rate_hz, opts, progress)
+        return _reading(loop, eig, "unstable", message, validation)
+    solver = _ReadingSolver(Ti @ A @ T, eig.radius, loop.rate_hz, opts, progress)
     first = solver.run()
-    if solver.log and solver.log[0]["status"] not in _ACCEPT + _INFEASIBLE:
-        raise SolverError(
-            f"certify: cvxpy/{opts.solver} failed on the Lyapunov LMIs of the {loop.label} "
-            f"(status: {solver.log[0]['status']}); no certificate is claimed; try the other solver "
-            f"(--solver {'SCS' if opts.solver == 'CLARABEL' else 'CLARABEL'})"
-        )
-    Pz, r = solver.best_P, solver.best_r
+    if solver.log:
+        what = f"the Lyapunov LMIs of the {loop.label}"
+        _raise_on_solver_failure(solver.log[0]["status"], opts.solver, what)
+    if solver.best_P is None or solver.best_r is None:
+        status, message = _uncertified_reason(solver, first, eig.decay, len(tags))
+        return _reading(loop, eig, status, message, validation, solver=solver, tags=tags)
+    _check_against_eigenvalues(solver.best_r, eig.radius, tags)
+    P = Ti.T @ solver.best_P @ Ti
+    P = P / np.linalg.eigvalsh(0.5 * (P + P.T))[0]
+    if fresh_A is not None:
+        rf = lyapunov_contraction(solver.best_P, Ti @ fresh_A @ T)
+        validation.update(_fresh_lyapunov_validation(rf, solver.best_rho, loop.rate_hz, opts))
+    message = (
+        f"common quadratic Lyapunov function, decay >= {solver.best_decay:.4g} 1/s (eigenvalue "
+        f"bound {eig.decay:.4g} 1/s), verified on all {len(tags)} scenarios"
+    )
+    return _reading(loop, eig, "certified", message, validation, solver=solver, tags=tags, P=P)
+
+
+def _reading(
+    loop: LoopModel,
+    eig: _Eigen,
+    status: str,
+    message: str,
+    validation: dict[str, Any],
+    *,
+    solver: _ReadingSolver | None = None,
+    tags: list[str] | None = None,
+    P: np.ndarray | None = None,
+) -> ReadingCertificate:
+    """A reading's certificate: with ``P`` (on the loop state) certified by ``solver``'s best
+    contraction, else without a Lyapunov function (every fresh scenario then uncovered)."""
+    if P is None and validation["samples"]:
+        validation = {**validation, "not_covered": validation["samples"], "not_covered_bound": 1.0}
+    return ReadingCertificate(
+        loop=loop,
+        status=status,
+        message=message,
+        decay_rate=solver.best_decay if solver is not None and P is not None else 0.0,
+        contraction=solver.best_rho if solver is not None and P is not None else math.nan,
+        eigen_radius=eig.radius,
+        eigen_decay=eig.decay,
+        unstable=eig.unstable,
+        P=P,
+        working_set=[tags[i] for i in solver.W] if solver is not None and tags else [],
+        validation=validation,
+        lmi_log=solver.log if solver is not None else [],
+        poles=eig.poles,
+    )
+
+
+def _uncertified_reason(
+    solver: _ReadingSolver, first: str, eigen_decay: float, n_scenarios: int
+) -> tuple[str, str]:
+    """(status, message) of a stable reading without a verified Lyapunov function."""
     slowest = f"slowest eigenvalue decay {eigen_decay:.4g} 1/s"
-    if Pz is None or r is None:
-        if first == "infeasible":
-            status = "no_common_lyapunov"
-            message = (
-                "stable at every checked point but no common quadratic Lyapunov function "
-                f"({slowest}; none with decay >= {solver.first_decay:.3g} 1/s: the SDP is "
-                f"infeasible already on {len(solver.W)} of the {len(tags)} scenarios)"
-            )
-        else:
-            status = "not_found"
-            message = (
-                "stable at every checked point but no common quadratic Lyapunov function was "
-                f"found ({slowest}; {first})"
-            )
-        if fresh:
-            validation.update({"not_covered": len(fresh), "not_covered_bound": 1.0})
-        return ReadingCertificate(
-            loop=loop,
-            status=status,
-            message=message,
-            decay_rate=0.0,
-            contraction=math.nan,
-            eigen_radius=radius,
-            eigen_decay=eigen_decay,
-            unstable=[],
-            P=None,
-            working_set=[tags[i] for i in solver.W],
-            validation=validation,
-            lmi_log=solver.log,
-            poles=poles,
+    if first == "infeasible":
+        return "no_common_lyapunov", (
+            "stable at every checked point but no common quadratic Lyapunov function "
+            f"({slowest}; none with decay >= {solver.first_decay:.3g} 1/s: the SDP is "
+            f"infeasible already on {len(solver.W)} of the {n_scenarios} scenarios)"
         )
-    # the eigenvalues re-check every answer: rho_P,i >= spectral radius, always
+    return "not_found", (
+        "stable at every checked point but no common quadratic Lyapunov function was "
+        f"found ({slowest}; {first})"
+    )
+
+
+def _check_against_eigenvalues(r: np.ndarray, radius: np.ndarray, tags: list[str]) -> None:
+    """The eigenvalues re-check every answer: a verified contraction is never below the
+    spectral radius (:class:`SolverError` otherwise)."""
     if np.any(r < radius * (1.0 - 1e-9) - 1e-12):
         i = int(np.argmax(radius - r))
         raise SolverError(
             f"certify: the verified contraction {r[i]:.9f} of {tags[i]} is below its spectral "
             f"radius {radius[i]:.9f}: inconsistent numerics, no certificate is claimed"
         )
-    decay = solver.best_decay
-    P = Ti.T @ Pz @ Ti
-    P = P / np.linalg.eigvalsh(0.5 * (P + P.T))[0]
-    if fresh_A is not None:
-        rf = lyapunov_contraction(Pz, Ti @ fresh_A @ T)
-        not_cov = int(np.count_nonzero(rf >= 1.0))
-        below = int(np.count_nonzero(rf > solver.best_rho))
-        validation.update(
-            {
-                "not_covered": not_cov,
-                "not_covered_bound": violation_bound(not_cov, len(fresh), opts.confidence),
-                "below_certified_rate": below,
-                "worst_verified_decay_per_s": -math.log(float(np.max(rf))) * loop.rate_hz
-                if float(np.max(rf)) < 1.0
-                else None,
-            }
-        )
-    message = (
-        f"common quadratic Lyapunov function, decay >= {decay:.4g} 1/s (eigenvalue bound "
-        f"{eigen_decay:.4g} 1/s), verified on all {len(tags)} scenarios"
-    )
-    return ReadingCertificate(
-        loop=loop,
-        status="certified",
-        message=message,
-        decay_rate=decay,
-        contraction=solver.best_rho,
-        eigen_radius=radius,
-        eigen_decay=eigen_decay,
-        unstable=[],
-        P=P,
-        working_set=[tags[i] for i in solver.W],
-        validation=validation,
-        lmi_log=solver.log,
-        poles=poles,
-    )
+
+
+def _fresh_eigen_validation(
+    fresh_A: np.ndarray | None, opts: SampledCertificateOptions
+) -> dict[str, Any]:
+    """The fresh iid scenarios (closed loops ``fresh_A``) by eigenvalues: how many are
+    unstable, with the Clopper-Pearson bound."""
+    if fresh_A is None:
+        return {"samples": 0}
+    n = fresh_A.shape[0]
+    rv = spectral_radius_of(fresh_A)
+    n_unst = int(np.count_nonzero(rv >= 1.0))
+    return {
+        "samples": n,
+        "seed": opts.validation_seed,
+        "sampling": "iid uniform on the box (every dimension)",
+        "unstable": n_unst,
+        "unstable_bound": violation_bound(n_unst, n, opts.confidence),
+        "max_spectral_radius": float(np.max(rv)),
+        "confidence": opts.confidence,
+    }
+
+
+def _fresh_lyapunov_validation(
+    rf: np.ndarray, rho: float, rate_hz: float, opts: SampledCertificateOptions
+) -> dict[str, Any]:
+    """The fresh scenarios against the certified P (their contractions ``rf``): not covered
+    (rf >= 1), slower than the certified contraction ``rho``, and the worst decay [1/s]."""
+    not_cov = int(np.count_nonzero(rf >= 1.0))
+    worst = float(np.max(rf))
+    return {
+        "not_covered": not_cov,
+        "not_covered_bound": violation_bound(not_cov, rf.size, opts.confidence),
+        "below_certified_rate": int(np.count_nonzero(rf > rho)),
+        "worst_verified_decay_per_s": -math.log(worst) * rate_hz if worst < 1.0 else None,
+    }
 
 
 def spectral_radius_of(A: np.ndarray) -> np.ndarray:
@@ -1552,9 +1587,7 @@ def certify_sampled(
     loop = LoopModel() if loop is None else loop
     if not isinstance(loop, LoopModel):
         raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
-    K = np.asarray(K, dtype=float).ravel()
-    if K.shape != (4,) or not np.all(np.isfinite(K)):
-        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
+    K = finite_array("K", np.ravel(K), shape=(4,))
     scenarios, tags = sampled_scenario_set(
         box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed
     )
@@ -1572,39 +1605,40 @@ def certify_sampled(
         _certify_reading(K, scenarios, tags, loop.reading(src), nom, fresh, opts, progress)
         for src in opts.readings
     )
-    certified = all(r.certified for r in readings)
     covered = _coverage(box, n_vert, opts.samples)
-    joint = joint_label([r.loop for r in readings])
-    if certified:
-        rates = ", ".join(f"{r.loop.alpha_source} {r.decay_rate:.4g}" for r in readings)
-        verdict = (
-            f"CERTIFIED on the {joint}: decay >= {min(r.decay_rate for r in readings):.4g} "
-            f"1/s ({rates} 1/s; a common quadratic Lyapunov function per reading, verified "
-            f"on {covered})"
-        )
-    else:
-        messages = [r.message for r in readings]
-        if len(readings) > 1 and len(set(messages)) == 1:
-            reasons = f"{'both' if len(readings) == 2 else 'all'} readings: {messages[0]}"
-        else:
-            reasons = "; ".join(f"{r.loop.alpha_source}: {r.message}" for r in readings)
-        verdict = f"NOT CERTIFIED on the {joint}: {reasons} (checked: {covered})"
+    box_doc = {"intervals": box.to_spec(), "vertex_bits": [iv.name for iv in box.intervals]}
     return SampledCertificate(
-        certified=certified,
-        verdict=verdict,
+        certified=all(r.certified for r in readings),
+        verdict=_sampled_verdict(readings, covered),
         readings=readings,
         tags=tags,
         n_vertices=n_vert,
         n_samples=opts.samples,
-        box={
-            "intervals": box.to_spec(),
-            "vertex_bits": [iv.name for iv in box.intervals],
-        },
+        box=box_doc,
         K=K,
         solver=opts.solver,
         time_s=time.perf_counter() - t0,
         coverage=covered,
     )
+
+
+def _sampled_verdict(readings: tuple[ReadingCertificate, ...], covered: str) -> str:
+    """The verdict line: the loops' joint name, each reading's decay rate or reason, and
+    what was checked (``covered``)."""
+    joint = joint_label([r.loop for r in readings])
+    if all(r.certified for r in readings):
+        rates = ", ".join(f"{r.loop.alpha_source} {r.decay_rate:.4g}" for r in readings)
+        return (
+            f"CERTIFIED on the {joint}: decay >= {min(r.decay_rate for r in readings):.4g} "
+            f"1/s ({rates} 1/s; a common quadratic Lyapunov function per reading, verified "
+            f"on {covered})"
+        )
+    messages = [r.message for r in readings]
+    if len(readings) > 1 and len(set(messages)) == 1:
+        reasons = f"{'both' if len(readings) == 2 else 'all'} readings: {messages[0]}"
+    else:
+        reasons = "; ".join(f"{r.loop.alpha_source}: {r.message}" for r in readings)
+    return f"NOT CERTIFIED on the {joint}: {reasons} (checked: {covered})"
 
 
 def write_sampled_certificate(cert: SampledCertificate, out: Path) -> list[str]:
@@ -1619,200 +1653,3 @@ def write_sampled_certificate(cert: SampledCertificate, out: Path) -> list[str]:
     )
     save_figure(plot_sampled_poles(cert), out / "certificate_poles.png")
     return ["certificate.json", "certificate.md", "certificate_poles.png"]
-
-
-def plot_sampled_poles(cert: SampledCertificate) -> Any:
-    """Continuous-equivalent poles ln(lambda) rate_hz of every scenario, one panel per
-    reading, with the eigenvalue bound and the certified decay rate."""
-    import matplotlib.pyplot as plt
-
-    n = len(cert.readings)
-    fig, axes = plt.subplots(1, n, figsize=(6.5 * n, 4.8), squeeze=False)
-    is_vertex = np.array([t.startswith("vertex") for t in cert.tags])
-    for ax, r in zip(axes[0], cert.readings, strict=True):
-        for mask, label, color in (
-            (is_vertex, f"{int(is_vertex.sum())} box vertices", "tab:blue"),
-            (~is_vertex, f"{int((~is_vertex).sum())} Sobol samples", "tab:orange"),
-        ):
-            pts = r.poles[mask].ravel()
-            pts = pts[np.isfinite(pts) & (pts.imag >= 0)]
-            if pts.size:
-                ax.scatter(pts.real, pts.imag, s=5, alpha=0.4, color=color, label=label)
-        ax.axvline(
-            -r.eigen_decay,
-            color="k",
-            ls="--",
-            lw=1,
-            label=f"slowest pole: Re = {-r.eigen_decay:.3g} 1/s",
-        )
-        if r.certified:
-            ax.axvline(
-                -r.decay_rate,
-                color="tab:green",
-                lw=1.5,
-                label=f"certified decay: Re = -{r.decay_rate:.3g} 1/s",
-            )
-        ax.axvline(0, color="tab:red", lw=1, ls=":", label="stability limit")
-        ax.set_xscale("symlog", linthresh=1.0)
-        ax.set_xlabel("Re(ln λ / T) [1/s] (symmetric log, linear in [-1, 1])")
-        ax.set_ylabel("Im(ln λ / T) [rad/s]")
-        ax.set_title(textwrap.fill(f"{r.loop.label}: {r.status}", 70), fontsize=8)
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7, loc="best")
-    fig.suptitle(
-        f"Sampled-loop closed-loop poles over {len(cert.tags)} scenarios "
-        f"({'certified' if cert.certified else 'NOT certified'})",
-        fontsize=10,
-    )
-    fig.tight_layout()
-    return fig
-
-
-# --------------------------------------------------------------------------- figures
-def plot_poles(cert: Certificate, title: str = "") -> Any:
-    """Closed-loop poles of every scenario, with the certified decay rate and the
-    eigenvalue bound (symmetric-log real axis: poles span 0.1 to 150 /s)."""
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8.5, 5))
-    ev = cert.poles
-    is_vertex = np.array([t.startswith("vertex") for t in cert.tags])
-    for mask, label, color in (
-        (is_vertex, f"{int(is_vertex.sum())} box vertices", "tab:blue"),
-        (~is_vertex, f"{int((~is_vertex).sum())} Sobol samples", "tab:orange"),
-    ):
-        pts = ev[mask].ravel()
-        pts = pts[pts.imag >= 0]
-        if pts.size:
-            ax.scatter(pts.real, pts.imag, s=6, alpha=0.5, color=color, label=label)
-    ax.axvline(
-        -cert.eigen_bound,
-        color="k",
-        ls="--",
-        lw=1,
-        label=f"slowest scenario pole: Re = {-cert.eigen_bound:.3g} /s",
-    )
-    if cert.decay_rate > 0:
-        ax.axvline(
-            -cert.decay_rate,
-            color="tab:green",
-            lw=1.5,
-            label=f"certified decay rate: Re = -{cert.decay_rate:.3g} /s",
-        )
-    ax.axvline(0, color="tab:red", lw=1, ls=":", label="imaginary axis")
-    ax.set_xscale("symlog", linthresh=1.0)
-    ax.set_xlim(right=1.0)
-    ax.set_xlabel("Re(s) [1/s] (symmetric log scale, linear in [-1, 1])")
-    ax.set_ylabel("Im(s) [rad/s]")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="best")
-    ax.set_title(
-        title
-        or f"Unsaturated closed-loop poles over {cert.n_scenarios} scenarios "
-        f"({'certified' if cert.certified else 'NOT certified'})",
-        fontsize=10,
-    )
-    fig.tight_layout()
-    return fig
-
-
-def _ellipse(Pm: np.ndarray, i: int, j: int, scale: np.ndarray) -> np.ndarray:
-    """Boundary of the projection of {e : e^T Pm e <= 1} onto coordinates (i, j)."""
-    Q = np.linalg.inv(Pm)[np.ix_([i, j], [i, j])]
-    L = np.linalg.cholesky(0.5 * (Q + Q.T))
-    t = np.linspace(0, 2 * np.pi, 200)
-    return (L @ np.vstack([np.cos(t), np.sin(t)])) * scale[[i, j]][:, None]
-
-
-def plot_region_of_attraction(
-    cert: Certificate, *, trajectories: int = 8, dt: float = 1e-3, duration: float = 4.0
-) -> Any:
-    """Projections of the certified ellipsoid with clamped-loop trajectories from the
-    largest certified step on the slowest scenarios (they must stay inside: invariance)."""
-    import matplotlib.pyplot as plt
-
-    from tuner.control.linear_law import LinearLaw
-    from tuner.sim.closed_loop import SimulationSpec, simulate
-
-    roa, scen, max_re = cert.roa, cert.scenario_parameters, cert.max_real_part
-    robust = roa.P is not None
-    if not robust and cert.nominal_roa is not None and cert.nominal_roa.P is not None:
-        # no robust ellipsoid: show the nominal plant's, labelled as such
-        roa, scen, max_re = cert.nominal_roa, cert.nominal_parameters, np.zeros(1)
-    if roa.P is None or cert.K is None or scen is None:
-        fig, ax = plt.subplots(figsize=(7, 2.5))
-        ax.text(
-            0.5,
-            0.5,
-            "No certified invariant ellipsoid:\n" + textwrap.fill(roa.status, 70),
-            ha="center",
-            va="center",
-            fontsize=9,
-            transform=ax.transAxes,
-        )
-        ax.set_axis_off()
-        return fig
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    deg = np.degrees(np.ones(4))
-    pairs = (
-        (1, 3, "hub error θ - θ_d [deg]", "hub rate θ' [deg/s]"),
-        (1, 0, "hub error θ - θ_d [deg]", "tip deflection α [deg]"),
-    )
-    amp = math.radians(roa.amplitude_deg)
-    law = LinearLaw(name="certified", K=cert.K)
-    spec = SimulationSpec(theta_d=amp, duration=duration, dt=dt, v_max=cert.v_max)
-    order = np.argsort(-max_re)[:trajectories]
-    runs = [simulate(law, FlexibleLinkParams.from_vector(scen[k]), spec) for k in order]
-    for ax, (i, j, xl, yl) in zip(axes, pairs, strict=True):
-        e = _ellipse(roa.P, i, j, deg)
-        ax.plot(
-            e[0],
-            e[1],
-            color="tab:green",
-            lw=2,
-            label="certified invariant ellipsoid" + ("" if robust else " (nominal plant)"),
-        )
-        for n, r in enumerate(runs):
-            err = r.x - np.array([0.0, amp, 0.0, 0.0])
-            ax.plot(
-                np.degrees(err[:, i]),
-                np.degrees(err[:, j]),
-                lw=0.8,
-                alpha=0.8,
-                label=(
-                    "clamped-loop trajectories (slowest scenarios)"
-                    if robust
-                    else "clamped-loop trajectory (nominal plant)"
-                )
-                if n == 0
-                else None,
-            )
-        ax.plot(
-            [-roa.amplitude_deg],
-            [0.0],
-            "ko",
-            label=f"start: step of {roa.amplitude_deg:.3g} deg (certified)",
-        )
-        if roa.step_deg != roa.amplitude_deg:
-            ax.plot(
-                [-roa.step_deg],
-                [0.0],
-                "x",
-                color="tab:red",
-                ms=9,
-                label=f"the experiment's {roa.step_deg:g} deg step "
-                f"({'inside' if roa.covers_step else 'outside'})",
-            )
-        ax.set_xlabel(xl)
-        ax.set_ylabel(yl)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    fig.suptitle(
-        f"Region of attraction with the ±{cert.v_max:g} V clamp (Hu-Lin ellipsoid, robust over "
-        f"{cert.n_scenarios} scenarios), projections"
-        if robust
-        else f"NO robust ellipsoid ({textwrap.shorten(cert.roa.status, 60)}); the nominal "
-        f"plant's alone, ±{cert.v_max:g} V clamp, projections"
-    )
-    fig.tight_layout()
-    return fig

@@ -21,10 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import scipy.stats
 
@@ -32,23 +28,24 @@ from plant._io import atomic_write_bytes, atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
 from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
+from plant.validation import probability, real, whole
 from tuner.control.linear_law import LinearLaw
-from tuner.plots.common import save_figure
+from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
 from tuner.sim.closed_loop import SimulationSpec, batch_backend
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
 
 __all__ = [
+    "DEFAULT_CONFIDENCE",
     "DEFAULT_LIMITS",
+    "DEFAULT_SAMPLES",
+    "DEFAULT_SEED",
     "Candidate",
     "ControllerResult",
     "MonteCarloResult",
     "YieldSpec",
     "box_matrix",
     "iid_unit_samples",
-    "plot_ecdf",
-    "plot_histograms",
-    "plot_yield",
     "run_monte_carlo",
     "summary_markdown",
     "violation_bound",
@@ -59,17 +56,12 @@ Progress = Callable[[str], None]
 
 DEFAULT_LIMITS: dict[str, float] = {"settling_time_s": 1.5, "peak_tip_deflection_deg": 10.0}
 """The default spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
-
-METRIC_LABELS: dict[str, str] = {
-    "settling_time_s": "settling time (2% band) [s]",
-    "overshoot_pct": "overshoot [%]",
-    "peak_tip_deflection_deg": "peak tip deflection |α| [deg]",
-    "peak_command_V": "peak commanded voltage [V]",
-    "saturated_fraction": "fraction of time saturated [-]",
-    "iae": "IAE of tip error [rad s]",
-    "ise": "ISE of tip error [rad² s]",
-    "itae": "ITAE of tip error [rad s²]",
-}
+DEFAULT_SAMPLES = 1000
+"""Default number of iid plants of a validation."""
+DEFAULT_SEED = 2027
+"""Default seed of those plants (differs from the tune's seeds)."""
+DEFAULT_CONFIDENCE = 0.99
+"""Default confidence of the Clopper-Pearson bound on the violation probability."""
 
 
 # --------------------------------------------------------------------------- spec, bound
@@ -96,14 +88,7 @@ class YieldSpec:
                 raise ConfigError(
                     f"spec: unknown metric {name!r}; known: {', '.join(METRIC_NAMES)}"
                 )
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float | np.floating)
-                or not math.isfinite(value)
-                or value < 0
-            ):
-                raise ConfigError(f"spec.{name}: limit must be a finite number >= 0, got {value!r}")
-            clean[name] = float(value)
+            clean[name] = real(f"spec.{name}", value, lo=0.0)
         object.__setattr__(self, "limits", clean)
 
     def passed(self, metrics: np.ndarray) -> np.ndarray:
@@ -120,7 +105,7 @@ class YieldSpec:
         return ", ".join(f"{k} <= {v:g}" for k, v in self.limits.items())
 
 
-def violation_bound(violations: int, samples: int, confidence: float = 0.99) -> float:
+def violation_bound(violations: int, samples: int, confidence: float = DEFAULT_CONFIDENCE) -> float:
     """One-sided Clopper-Pearson upper bound on a violation probability.
 
     For a fixed design evaluated on ``samples`` iid plants with ``violations`` failures:
@@ -135,18 +120,9 @@ def violation_bound(violations: int, samples: int, confidence: float = 0.99) -> 
         If ``samples`` < 1, ``violations`` is not in [0, samples] or ``confidence`` is not
         in (0, 1).
     """
-    if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
-        raise ConfigError(f"samples: expected a whole number >= 1, got {samples!r}")
-    if (
-        isinstance(violations, bool)
-        or not isinstance(violations, int | np.integer)
-        or not 0 <= violations <= samples
-    ):
-        raise ConfigError(
-            f"violations: expected a whole number in [0, {samples}], got {violations!r}"
-        )
-    if not (isinstance(confidence, int | float) and 0 < confidence < 1):
-        raise ConfigError(f"confidence: must be in (0, 1), got {confidence!r}")
+    samples = whole("samples", samples, lo=1)
+    violations = whole("violations", violations, lo=0, hi=samples)
+    confidence = probability("confidence", confidence)
     if violations == samples:
         return 1.0
     if violations == 0:
@@ -157,10 +133,8 @@ def violation_bound(violations: int, samples: int, confidence: float = 0.99) -> 
 # --------------------------------------------------------------------------- sampling
 def iid_unit_samples(dimension: int, n: int, seed: int) -> np.ndarray:
     """``n`` iid uniform points of the unit cube [0, 1)^dimension (numpy PCG64, seeded)."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ConfigError(f"samples: expected a whole number >= 1, got {n!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: expected a whole number >= 0, got {seed!r}")
+    n = whole("samples", n, lo=1)
+    seed = whole("seed", seed, lo=0)
     return np.random.default_rng(seed).random((n, dimension))
 
 
@@ -190,6 +164,8 @@ def box_matrix(box: UncertaintyBox, u: np.ndarray) -> np.ndarray:
 class Candidate:
     """A controller to validate.
 
+    Every candidate of a run is simulated on the same plants, each in its own experiment.
+
     Attributes
     ----------
     name : str
@@ -207,6 +183,8 @@ class Candidate:
 @dataclass(frozen=True)
 class ControllerResult:
     """One controller's Monte Carlo outcome.
+
+    Pass or fail per sample is the run's :class:`YieldSpec` on the exact metrics.
 
     Attributes
     ----------
@@ -338,10 +316,10 @@ def run_monte_carlo(
     candidates: Sequence[Candidate],
     box: UncertaintyBox,
     *,
-    samples: int = 1000,
-    seed: int = 2027,
+    samples: int = DEFAULT_SAMPLES,
+    seed: int = DEFAULT_SEED,
     yield_spec: YieldSpec | None = None,
-    confidence: float = 0.99,
+    confidence: float = DEFAULT_CONFIDENCE,
     executor: Executor | None = None,
     jit: bool = True,
     progress: Progress = lambda _: None,
@@ -355,13 +333,8 @@ def run_monte_carlo(
         ``confidence`` is not in (0, 1).
     """
     yield_spec = yield_spec or YieldSpec()
-    if not candidates:
-        raise ConfigError("controllers: expected at least one controller to validate")
-    names = [c.name for c in candidates]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"controllers: names must be distinct, got {names}")
-    if not (isinstance(confidence, int | float) and 0 < confidence < 1):
-        raise ConfigError(f"--confidence: must be in (0, 1), got {confidence!r}")
+    _check_candidates(candidates)
+    confidence = probability("confidence", confidence)
     unit = iid_unit_samples(box.dimension, samples, seed)
     P = box_matrix(box, unit)
     executor = executor or SerialExecutor()
@@ -372,40 +345,12 @@ def run_monte_carlo(
         f"{backend}, on {executor.describe()}"
     )
     t0 = time.perf_counter()
-    # one call per distinct experiment (usually one), all controllers' rows together, so
-    # the workers stay busy across controllers
-    metrics: dict[str, np.ndarray] = {}
-    by_spec: dict[SimulationSpec, list[Candidate]] = {}
-    for c in candidates:
-        by_spec.setdefault(c.spec, []).append(c)
-    for spec, group in by_spec.items():
-        K = np.vstack([np.tile(c.law.K, (samples, 1)) for c in group])
-        M = evaluate_metrics(
-            K, np.tile(P, (len(group), 1)), spec, executor=executor, jit=jit, progress=progress
-        )
-        for i, c in enumerate(group):
-            metrics[c.name] = M[i * samples : (i + 1) * samples]
+    metrics = _simulate(candidates, P, executor=executor, jit=jit, progress=progress)
     elapsed = time.perf_counter() - t0
-    results: dict[str, ControllerResult] = {}
-    for c in candidates:
-        ok = yield_spec.passed(metrics[c.name])
-        k = int(np.count_nonzero(~ok))
-        results[c.name] = ControllerResult(
-            name=c.name,
-            label=c.law.label,
-            K=c.law.K,
-            metrics=metrics[c.name],
-            passed=ok,
-            violations=k,
-            yield_fraction=float(np.mean(ok)),
-            bound=violation_bound(k, samples, confidence),
-            v_max=c.spec.v_max,
-        )
-        progress(
-            f"  {c.name}: yield {100 * results[c.name].yield_fraction:.1f}% "
-            f"({k} of {samples} violate {yield_spec.describe()}); violation probability "
-            f"<= {100 * results[c.name].bound:.3g}% at {100 * confidence:g}% confidence"
-        )
+    results = {
+        c.name: _controller_result(c, metrics[c.name], yield_spec, confidence, progress)
+        for c in candidates
+    }
     return MonteCarloResult(
         samples=samples,
         seed=seed,
@@ -422,139 +367,78 @@ def run_monte_carlo(
     )
 
 
-# --------------------------------------------------------------------------- figures
-PLOT_METRICS = ("settling_time_s", "overshoot_pct", "peak_tip_deflection_deg", "peak_command_V")
+def _check_candidates(candidates: Sequence[Candidate]) -> None:
+    """At least one candidate, with distinct names."""
+    if not candidates:
+        raise ConfigError("controllers: expected at least one controller to validate")
+    names = [c.name for c in candidates]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"controllers: names must be distinct, got {names}")
 
 
-def _reference_lines(ax: plt.Axes, metric: str, res: MonteCarloResult, vertical: bool) -> None:
-    line = ax.axvline if vertical else ax.axhline
-    limit = res.yield_spec.limits.get(metric)
-    if limit is not None:
-        unit = METRIC_LABELS[metric].rsplit("[", 1)[-1].rstrip("]")
-        line(limit, color="k", ls="--", lw=1.2, label=f"spec ≤ {limit:g} {unit}")
-    if metric == "peak_command_V":
-        vmax = res.spec.v_max
-        line(vmax, color="tab:red", ls=":", lw=1.2, label=f"{vmax:g} V limit")
+def _simulate(
+    candidates: Sequence[Candidate],
+    P: np.ndarray,
+    *,
+    executor: Executor,
+    jit: bool,
+    progress: Progress,
+) -> dict[str, np.ndarray]:
+    """Metrics (N, len(METRIC_NAMES)) of every candidate on the plants ``P`` (N, 11).
 
-
-def _finite(col: np.ndarray) -> tuple[np.ndarray, int]:
-    fin = col[np.isfinite(col)]
-    return fin, int(col.size - fin.size)
-
-
-def plot_histograms(res: MonteCarloResult) -> plt.Figure:
-    """Histograms of settling time, overshoot, peak |alpha| and peak voltage per controller."""
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
-    for ax, metric in zip(axes.ravel(), PLOT_METRICS, strict=True):
-        cols = {n: _finite(c.column(metric)) for n, c in res.controllers.items()}
-        finite = np.concatenate([v for v, _ in cols.values()] + [np.zeros(0)])
-        log = (
-            metric == "peak_command_V"
-            and finite.size
-            and finite.max() / max(finite.min(), 1e-9) > 30
-        )
-        if finite.size:
-            lo, hi = float(finite.min()), float(finite.max())
-            if log:
-                bins = np.geomspace(max(lo, 1e-3), hi * 1.01, 50)
-            else:
-                bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 50)
-        else:
-            bins = 10
-        for name, (vals, n_inf) in cols.items():
-            extra = f", {n_inf} not settled" if n_inf and metric == "settling_time_s" else ""
-            ax.hist(vals, bins=bins, histtype="step", lw=1.5, label=f"{name}{extra}")
-        if log:
-            ax.set_xscale("log")
-        _reference_lines(ax, metric, res, vertical=True)
-        ax.set_xlabel(METRIC_LABELS[metric])
-        ax.set_ylabel("samples")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(
-        f"Monte Carlo: {res.samples} iid plants of the uncertainty box "
-        f"(seed {res.seed}), {math.degrees(res.spec.theta_d):g} deg step, "
-        f"±{res.spec.v_max:g} V clamp"
-    )
-    fig.tight_layout()
-    return fig
-
-
-def plot_ecdf(res: MonteCarloResult) -> plt.Figure:
-    """Empirical CDFs of the same four metrics, every controller on one axis per metric.
-
-    A curve that ends below 1 is the share of plants that never settle within the record.
+    One call per distinct experiment (usually one), all controllers' rows together, so the
+    workers stay busy across controllers.
     """
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
-    for ax, metric in zip(axes.ravel(), PLOT_METRICS, strict=True):
-        log = False
-        for name, c in res.controllers.items():
-            col = c.column(metric)
-            vals = np.sort(col[np.isfinite(col)])
-            y = np.arange(1, vals.size + 1) / col.size
-            label = name
-            if vals.size < col.size:
-                label += f" ({100 * (1 - vals.size / col.size):.0f}% never settle)"
-            ax.step(vals, y, where="post", lw=1.5, label=label)
-            if metric == "peak_command_V" and vals.size and vals.max() > 30 * max(vals.min(), 1e-9):
-                log = True
-        if metric == "peak_command_V":
-            spread = np.concatenate([c.column(metric) for c in res.controllers.values()])
-            if np.nanmax(spread) > 30 * max(np.nanmin(spread), 1e-9) or log:
-                ax.set_xscale("log")
-        _reference_lines(ax, metric, res, vertical=True)
-        ax.set_xlabel(METRIC_LABELS[metric])
-        ax.set_ylabel("fraction of plants ≤ x")
-        ax.set_ylim(0, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle(f"Monte Carlo ECDFs over {res.samples} iid plants (seed {res.seed})")
-    fig.tight_layout()
-    return fig
-
-
-def plot_yield(res: MonteCarloResult) -> plt.Figure:
-    """Yield against the spec per controller, with the bound on the violation probability."""
-    names = list(res.controllers)
-    yields = [100 * res.controllers[n].yield_fraction for n in names]
-    lower = [100 * (1 - res.controllers[n].bound) for n in names]
-    fig, ax = plt.subplots(figsize=(max(5.5, 1.6 * len(names) + 2), 4.2))
-    x = np.arange(len(names))
-    ax.bar(x, yields, color="tab:blue", alpha=0.8, label="measured yield")
-    ax.hlines(
-        lower,
-        x - 0.3,
-        x + 0.3,
-        color="k",
-        lw=2,
-        zorder=3,
-        label=f"lower bound on the yield at {100 * res.confidence:g}% confidence",
-    )
-    for xi, n in zip(x, names, strict=True):
-        c = res.controllers[n]
-        ax.annotate(
-            f"{100 * c.yield_fraction:.1f}%\nP(viol.) ≤ {100 * c.bound:.3g}%",
-            (xi, min(100.0, 100 * c.yield_fraction)),
-            textcoords="offset points",
-            xytext=(0, 4),
-            ha="center",
-            fontsize=8,
+    n = P.shape[0]
+    metrics: dict[str, np.ndarray] = {}
+    by_spec: dict[SimulationSpec, list[Candidate]] = {}
+    for c in candidates:
+        by_spec.setdefault(c.spec, []).append(c)
+    for spec, group in by_spec.items():
+        K = np.vstack([np.tile(c.law.K, (n, 1)) for c in group])
+        M = evaluate_metrics(
+            K, np.tile(P, (len(group), 1)), spec, executor=executor, jit=jit, progress=progress
         )
-    ax.set_xticks(x, names)
-    ax.set_ylim(0, 118)
-    ax.set_ylabel("plants meeting the spec [%]")
-    ax.set_title(
-        f"Yield against {res.yield_spec.describe()} ({res.samples} iid plants)", fontsize=9
+        for i, c in enumerate(group):
+            metrics[c.name] = M[i * n : (i + 1) * n]
+    return metrics
+
+
+def _controller_result(
+    c: Candidate,
+    metrics: np.ndarray,
+    yield_spec: YieldSpec,
+    confidence: float,
+    progress: Progress,
+) -> ControllerResult:
+    """One candidate's yield and bound from its metrics over the samples."""
+    ok = yield_spec.passed(metrics)
+    k = int(np.count_nonzero(~ok))
+    n = int(ok.size)
+    result = ControllerResult(
+        name=c.name,
+        label=c.law.label,
+        K=c.law.K,
+        metrics=metrics,
+        passed=ok,
+        violations=k,
+        yield_fraction=float(np.mean(ok)),
+        bound=violation_bound(k, n, confidence),
+        v_max=c.spec.v_max,
     )
-    ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8, loc="upper right")
-    fig.tight_layout()
-    return fig
+    progress(
+        f"  {c.name}: yield {100 * result.yield_fraction:.1f}% "
+        f"({k} of {n} violate {yield_spec.describe()}); violation probability "
+        f"<= {100 * result.bound:.3g}% at {100 * confidence:g}% confidence"
+    )
+    return result
 
 
 def write_monte_carlo(res: MonteCarloResult, out: Path) -> list[str]:
     """Write ``montecarlo.json``, ``montecarlo_samples.npz`` and the three figures."""
     import io
+
+    from tuner.plots.common import save_figure
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "montecarlo.json", res.document())

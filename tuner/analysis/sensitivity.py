@@ -24,40 +24,22 @@ from dataclasses import dataclass
 from functools import cache
 
 import casadi as ca
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
-from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
+from plant.validation import finite_array
+from tuner.plots.sensitivity import TERM_LABELS, TERM_UNITS
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.tuning.objective import TERM_NAMES, scenario_terms_function
 
 __all__ = [
     "TERM_LABELS",
+    "TERM_UNITS",
     "SensitivityResult",
-    "plot_sensitivity",
     "sensitivities",
     "terms_and_jacobian_function",
 ]
-
-TERM_LABELS: dict[str, str] = {
-    "itae": "ITAE of tip error (settling surrogate)",
-    "alpha_peak": "L^p norm of α (peak-deflection surrogate)",
-    "alpha_ise": "ISE of α",
-    "effort": "mean-square commanded voltage",
-}
-
-
-TERM_UNITS: dict[str, str] = {
-    "itae": "rad s²",
-    "alpha_peak": "rad",
-    "alpha_ise": "rad² s",
-    "effort": "V²",
-}
 
 
 @cache
@@ -107,6 +89,11 @@ class SensitivityResult:
     at: FlexibleLinkParams
     K: np.ndarray
     spec: SimulationSpec
+
+    @property
+    def term_names(self) -> tuple[str, ...]:
+        """The terms of the rows of ``terms``, ``d_dlogp``, ... (:data:`TERM_NAMES`)."""
+        return TERM_NAMES
 
     def document(self) -> dict:
         """JSON-ready dict."""
@@ -170,9 +157,7 @@ def sensitivities(
     at : FlexibleLinkParams
         Plant at which to differentiate (default ``box.nominal``).
     """
-    K = np.asarray(K, dtype=float).ravel()
-    if K.shape != (4,) or not np.all(np.isfinite(K)):
-        raise ConfigError(f"K: expected 4 finite gains, got {K!r}")
+    K = finite_array("K", np.ravel(K), shape=(4,))
     at = at or box.nominal
     p = at.to_vector()
     t, J = terms_and_jacobian_function(spec, peak_p)(K, p)
@@ -201,47 +186,6 @@ def sensitivities(
         K=K,
         spec=spec,
     )
-
-
-def plot_sensitivity(res: SensitivityResult, title: str = "") -> plt.Figure:
-    """Bar charts: elasticity of each term (left column) and the first-order change over
-    the box interval (right column), one row per term."""
-    n_t = len(TERM_NAMES)
-    fig, axes = plt.subplots(n_t, 2, figsize=(12, 2.3 * n_t + 1.2), sharey=True)
-    y = np.arange(len(res.parameters))
-    for i, term in enumerate(TERM_NAMES):
-        for col, (data, xlabel) in enumerate(
-            (
-                (res.elasticity[i], "elasticity d ln(term) / d ln(p) [-]"),
-                (res.box_change_pct[i], "first-order change over the box interval [%]"),
-            )
-        ):
-            ax = axes[i, col]
-            colors = ["tab:red" if v > 0 else "tab:blue" for v in data]
-            ax.barh(y, data, color=colors, alpha=0.85)
-            ax.axvline(0, color="k", lw=0.8)
-            ax.set_yticks(y, res.parameters, fontsize=8)
-            ax.grid(alpha=0.3, axis="x")
-            if col == 0:
-                ax.set_title(
-                    f"{TERM_LABELS[term]} = {res.terms[i]:.4g} {TERM_UNITS[term]}",
-                    fontsize=9,
-                    loc="left",
-                )
-            if i == n_t - 1:
-                ax.set_xlabel(xlabel)
-            lim = max(float(np.max(np.abs(data))), 1e-12) * 1.15
-            ax.set_xlim(-lim, lim)
-    axes[0, 0].set_ylim(len(res.parameters) - 0.5, -0.5)  # shared: first parameter on top
-    fig.suptitle(
-        title
-        or (
-            f"Sensitivity of the surrogate terms to the plant parameters "
-            f"({res.spec.clamp} clamp; red: the term grows with p)"
-        )
-    )
-    fig.tight_layout()
-    return fig
 
 
 def _fd_check(

@@ -21,13 +21,7 @@ from typing import Any
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from tuner.analysis.certificate import (
-    Certificate,
-    CertificateOptions,
-    certify,
-    plot_poles,
-    plot_region_of_attraction,
-)
+from tuner.analysis.certificate import Certificate, CertificateOptions, certify
 from tuner.analysis.montecarlo import (
     Candidate,
     MonteCarloResult,
@@ -40,6 +34,7 @@ from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import LoadedGains, load_gains_file
+from tuner.plots.certificate import plot_poles, plot_region_of_attraction
 from tuner.plots.common import save_figure
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.parallel import Executor, make_executor
@@ -361,7 +356,8 @@ def pareto_markdown(doc: Mapping[str, Any]) -> str:
 
 
 def _sensitivity_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
-    from tuner.analysis.sensitivity import plot_sensitivity, sensitivities
+    from tuner.analysis.sensitivity import sensitivities
+    from tuner.plots.sensitivity import plot_sensitivity
 
     study = _check_keys(config.get("study", {}), ("kind", "gains", "compare_paper"), "study")
     sens = _check_keys(config.get("sensitivity", {}), ("clamp",), "sensitivity")
