@@ -1,6 +1,8 @@
-"""Higher-fidelity closed loop: the assumed-modes plant under a sampled-data controller.
+"""Higher-fidelity plant and experiment: the assumed-modes link, sampled, with sensors.
 
-What the design-model simulation (``tuner.sim.closed_loop``) leaves out, and this adds:
+What the design-model simulation (``tuner.sim.closed_loop``) leaves out, and the
+higher-fidelity closed loop (``tuner.sim.hifi_loop.simulate_high_fidelity``) adds, described
+here by :class:`HifiSpec` and integrated by :class:`HifiPlant`:
 
 - the distributed link: N clamped-free modes on the hub (:mod:`plant.assumed_modes`, eq. 24),
   each sample's plant built with :meth:`AssumedModesParams.from_design`;
@@ -19,9 +21,10 @@ discretisation); with friction, classic RK4 substeps are used (step chosen from 
 eigenvalue, see :meth:`HifiPlant.substeps`). Both are cross-checked against
 ``scipy.integrate.solve_ivp`` in the tests.
 
-The controller is a gain row K on e = [alpha, theta - theta_d, alpha_dot, theta_dot] with the
-clamp at +-v_max (DESIGN.md section 3); ``plant`` does not import ``tuner``, so K comes in as
-numbers.
+The controller is the sampled law of ``tuner.control.sampled_law`` (a gain row K on
+e = [alpha, theta - theta_d, alpha_dot, theta_dot] with the clamp at +-v_max, DESIGN.md
+section 3); ``plant`` does not import ``tuner``, so the loop that steps plant, sensors and law
+together lives in ``tuner.sim.hifi_loop``.
 """
 
 from __future__ import annotations
@@ -29,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import OrderedDict
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,17 +46,15 @@ from plant.assumed_modes import (
 )
 from plant.design_model import linearise
 from plant.errors import ConfigError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
-from plant.sensors import DerivativeFilter, SensorReading, Sensors, SensorSpec
-from plant.validation import real, whole
+from plant.parameters import FlexibleLinkParams
+from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING, SensorSpec, check_below_nyquist
+from plant.validation import choice, is_whole, real, whole
 
 __all__ = [
+    "SRV02_MOTOR_INDUCTANCE_H",
     "VELOCITY_SOURCES",
     "HifiPlant",
-    "HifiResult",
     "HifiSpec",
-    "SampledController",
-    "simulate_high_fidelity",
 ]
 
 VELOCITY_SOURCES: tuple[str, ...] = ("filter", "exact")
@@ -116,24 +116,26 @@ class HifiSpec:
     modal_damping: float = 0.01
     sensors: SensorSpec = field(default_factory=SensorSpec)
     velocity: str = "filter"
-    filter_cutoff: float = 2.0 * math.pi * 50.0
-    filter_damping: float = 0.9
+    filter_cutoff: float = FILTER_CUTOFF_RAD_S
+    filter_damping: float = FILTER_DAMPING
     gauge_position: float | None = 0.0
     coulomb_Nm: float = 0.0
     coulomb_smoothing: float = 0.01
     motor_inductance_H: float = 0.0
     seed: int = 0
 
+    @property
+    def dt(self) -> float:
+        """Sample period 1 / rate_hz [s]."""
+        return 1.0 / self.rate_hz
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate_hz", real("rate_hz", self.rate_hz, lo=0, lo_open=True))
-        if self.delay_samples not in (0, 1) or isinstance(self.delay_samples, bool):
+        if not is_whole(self.delay_samples) or self.delay_samples not in (0, 1):
             raise ConfigError(f"delay_samples: expected 0 or 1, got {self.delay_samples!r}")
         if not isinstance(self.sensors, SensorSpec):
             raise ConfigError(f"sensors: expected a SensorSpec, got {type(self.sensors).__name__}")
-        if self.velocity not in VELOCITY_SOURCES:
-            raise ConfigError(
-                f"velocity: expected one of {', '.join(VELOCITY_SOURCES)}, got {self.velocity!r}"
-            )
+        choice("velocity", self.velocity, VELOCITY_SOURCES)
         for name, strict in (
             ("filter_cutoff", True),
             ("filter_damping", True),
@@ -146,8 +148,8 @@ class HifiSpec:
         whole("seed", self.seed)
         if self.gauge_position is not None:
             object.__setattr__(self, "gauge_position", _check_gauge_position(self.gauge_position))
-        # Validate the filter against the rate now rather than at the first sample.
-        DerivativeFilter(1.0 / self.rate_hz, self.filter_cutoff, self.filter_damping)
+        # Check the filter against the rate now rather than at the first sample.
+        check_below_nyquist(self.filter_cutoff, self.dt)
         # n_modes and stiffness_match are checked by AssumedModesParams.
         self.plant_params(FlexibleLinkParams())
 
@@ -156,11 +158,6 @@ class HifiSpec:
         """Ideal sensors, exact velocities, no delay (then only sampling and the modes differ)."""
         base = {"sensors": SensorSpec.ideal(), "velocity": "exact", "delay_samples": 0}
         return cls(**{**base, **changes})
-
-    @property
-    def dt(self) -> float:
-        """Sample period 1 / rate_hz [s]."""
-        return 1.0 / self.rate_hz
 
     def plant_params(self, design: FlexibleLinkParams) -> AssumedModesParams:
         """The assumed-modes plant of this spec for the design parameters ``design``."""
@@ -451,257 +448,3 @@ class HifiPlant:
                 x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             self.x = x
         self.t += dt
-
-
-@dataclass(frozen=True)
-class HifiResult:
-    """A sampled-data step response on t_k = k / rate_hz, k = 0..n.
-
-    Attributes
-    ----------
-    t : ndarray, (n+1,)
-        Sample times [s].
-    x : ndarray, (n+1, 4)
-        True [alpha, theta, alpha_dot, theta_dot] at the samples [rad, rad/s].
-    theta_meas, alpha_meas : ndarray, (n+1,)
-        Angles as measured (encoder counts, gauge volts by Appendix A) [rad].
-    theta_dot_est, alpha_dot_est : ndarray, (n+1,)
-        Velocities the law used [rad/s].
-    v_cmd : ndarray, (n+1,)
-        Law output K . e at t_k before the clamp [V].
-    v_applied : ndarray, (n+1,)
-        Voltage on the motor during [t_k, t_(k+1)) [V] (the clamped command, one sample
-        late with ``delay_samples = 1``).
-    encoder_counts : ndarray of int, (n+1,)
-    gauge_volts : ndarray, (n+1,)
-    theta_d, v_max : float
-        Set-point [rad] and clamp [V].
-    spec : HifiSpec
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    theta_meas: np.ndarray
-    alpha_meas: np.ndarray
-    theta_dot_est: np.ndarray
-    alpha_dot_est: np.ndarray
-    v_cmd: np.ndarray
-    v_applied: np.ndarray
-    encoder_counts: np.ndarray
-    gauge_volts: np.ndarray
-    theta_d: float
-    v_max: float
-    spec: HifiSpec
-
-    @property
-    def alpha(self) -> np.ndarray:
-        """True tip deflection angle [rad]."""
-        return self.x[:, 0]
-
-    @property
-    def theta(self) -> np.ndarray:
-        """True hub angle [rad]."""
-        return self.x[:, 1]
-
-    @property
-    def tip(self) -> np.ndarray:
-        """True tip angle theta + alpha [rad]."""
-        return self.x[:, 0] + self.x[:, 1]
-
-    @property
-    def tip_measured(self) -> np.ndarray:
-        """Tip angle as the sensors see it, theta_meas + alpha_meas [rad]."""
-        return self.theta_meas + self.alpha_meas
-
-
-class SampledController:
-    """The rig's digital law: derivative filters on the measured angles, V = clip(K . e).
-
-    One object per run; per sample, :meth:`velocities` then :meth:`command` are called with
-    the sensor reading. This is the one implementation of the sampled law: the runner that
-    drives rigs (``tuner.hardware.runner``) and :func:`simulate_high_fidelity` both step it, and the
-    tuner's sampled loop model (``tuner.sim.sampled_loop``) is built from the same filter
-    matrices (:meth:`plant.sensors.DerivativeFilter.state_space`).
-
-    Parameters
-    ----------
-    K : array_like, (4,)
-        Gain row on e = [alpha, theta - theta_d, alpha_dot, theta_dot] [V/rad, V s/rad].
-    theta_d : float
-        Set-point [rad].
-    v_max : float
-        Clamp [V], > 0.
-    dt : float
-        Sample period [s], > 0.
-    cutoff : float
-        Derivative-filter cut-off [rad/s], below the Nyquist frequency pi / dt.
-    damping : float
-        Derivative-filter damping ratio [-], > 0.
-
-    Raises
-    ------
-    ConfigError
-        K not 4 finite numbers, theta_d not finite, v_max not > 0, or a bad filter.
-    """
-
-    def __init__(
-        self,
-        K: np.ndarray,
-        *,
-        theta_d: float,
-        v_max: float,
-        dt: float,
-        cutoff: float,
-        damping: float,
-    ) -> None:
-        K = np.asarray(K, dtype=float).reshape(-1)
-        if K.shape != (4,) or not np.all(np.isfinite(K)):
-            raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
-        self.K = K
-        self.theta_d = real("theta_d", theta_d)
-        self.v_max = real("v_max", v_max, lo=0, lo_open=True)
-        self.f_theta = DerivativeFilter(dt, cutoff, damping)
-        self.f_alpha = DerivativeFilter(dt, cutoff, damping)
-        self._started = False
-
-    def velocities(self, theta: float, alpha: float) -> tuple[float, float]:
-        """(theta_dot, alpha_dot) estimates [rad/s] from the measured angles [rad]; the
-        first call puts the filters at rest at those angles."""
-        if not self._started:
-            self.f_theta.reset(theta)
-            self.f_alpha.reset(alpha)
-            self._started = True
-        return self.f_theta.step(theta), self.f_alpha.step(alpha)
-
-    def clamp(self, v: float) -> float:
-        """The voltage actually applied for a command ``v``: clip(v, -v_max, v_max) [V]."""
-        return min(max(float(v), -self.v_max), self.v_max)
-
-    def command(
-        self, theta: float, alpha: float, theta_dot: float, alpha_dot: float
-    ) -> tuple[float, float]:
-        """(V_cmd, V_applied) [V] for the error state e = [alpha, theta - theta_d,
-        alpha_dot, theta_dot]: V_cmd = K . e, V_applied = :meth:`clamp` (V_cmd)."""
-        e = np.array([alpha, theta - self.theta_d, alpha_dot, theta_dot])
-        v = float(e @ self.K)
-        return v, self.clamp(v)
-
-
-def simulate_high_fidelity(
-    K: np.ndarray,
-    plant: AssumedModesParams | HifiPlant,
-    *,
-    theta_d: float,
-    duration: float,
-    v_max: float = ACTUATOR_LIMIT_V,
-    spec: HifiSpec | None = None,
-    gauge_length: float | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> HifiResult:
-    """Step response of the higher-fidelity loop from rest at the origin.
-
-    Parameters
-    ----------
-    K : array_like, (4,)
-        Gain row on e = [alpha, theta - theta_d, alpha_dot, theta_dot] [V/rad, V s/rad].
-    plant : AssumedModesParams or HifiPlant
-        The plant; an AssumedModesParams gets ``spec``'s friction and inductance.
-    theta_d : float
-        Set-point step [rad], non-zero.
-    duration : float
-        Record length [s], > 0.
-    v_max : float
-        Clamp [V], > 0 (default :data:`~plant.parameters.ACTUATOR_LIMIT_V`).
-    spec : HifiSpec, optional
-        Loop, sensor and filter settings (default :class:`HifiSpec`).
-    gauge_length : float, optional
-        Link length the gauge conversion alpha = 0.0254 V / L assumes [m] (default: the
-        plant's own L, a gauge calibrated on the actual link).
-
-    Returns
-    -------
-    HifiResult
-
-    Raises
-    ------
-    ConfigError
-        Bad K, theta_d, duration, v_max or spec.
-    """
-    spec = HifiSpec() if spec is None else spec
-    if not isinstance(spec, HifiSpec):
-        raise ConfigError(f"spec: expected a HifiSpec, got {type(spec).__name__}")
-    K = np.asarray(K, dtype=float).reshape(-1)
-    if K.shape != (4,) or not np.all(np.isfinite(K)):
-        raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
-    theta_d = real("theta_d", theta_d)
-    if theta_d == 0.0:
-        raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
-    duration = real("duration", duration, lo=0, lo_open=True)
-    v_max = real("v_max", v_max, lo=0, lo_open=True)
-    if isinstance(plant, AssumedModesParams):
-        plant = HifiPlant.from_assumed_modes(
-            plant,
-            coulomb_Nm=spec.coulomb_Nm,
-            coulomb_smoothing=spec.coulomb_smoothing,
-            motor_inductance_H=spec.motor_inductance_H,
-            gauge_position=spec.gauge_position,
-        )
-    elif not isinstance(plant, HifiPlant):
-        raise ConfigError(
-            f"plant: expected AssumedModesParams or HifiPlant, got {type(plant).__name__}"
-        )
-    dt = spec.dt
-    n = round(duration / dt)
-    if n < 1:
-        raise ConfigError(f"duration: must be at least one sample period ({dt} s), got {duration}")
-    sensors = Sensors(spec.sensors, gauge_length or plant.L_link, seed=spec.seed)
-    ctrl = SampledController(
-        K,
-        theta_d=theta_d,
-        v_max=v_max,
-        dt=dt,
-        cutoff=spec.filter_cutoff,
-        damping=spec.filter_damping,
-    )
-    plant.reset()
-    cols = {
-        k: np.zeros(n + 1) for k in ("theta_m", "alpha_m", "thd", "ald", "v_cmd", "v_app", "volts")
-    }
-    counts = np.zeros(n + 1, dtype=np.int64)
-    x_true = np.zeros((n + 1, 4))
-    exact = spec.velocity == "exact"
-    v_prev = 0.0
-    for k in range(n + 1):
-        y = plant.outputs()
-        x_true[k] = y
-        r: SensorReading = sensors.read(plant.gauge_alpha(), y[1])
-        thd, ald = ctrl.velocities(r.theta, r.alpha)
-        if exact:
-            thd, ald = float(y[3]), float(y[2])
-        v_cmd, v_now = ctrl.command(r.theta, r.alpha, thd, ald)
-        applied = v_now if spec.delay_samples == 0 else v_prev
-        v_prev = v_now
-        cols["theta_m"][k], cols["alpha_m"][k] = r.theta, r.alpha
-        cols["thd"][k], cols["ald"][k] = thd, ald
-        cols["v_cmd"][k], cols["v_app"][k] = v_cmd, applied
-        cols["volts"][k] = r.gauge_volts
-        counts[k] = r.encoder_counts
-        if k < n:
-            plant.advance(dt, applied)
-        if progress is not None and k % 1000 == 0:
-            progress(k, n)
-    return HifiResult(
-        t=np.arange(n + 1) * dt,
-        x=x_true,
-        theta_meas=cols["theta_m"],
-        alpha_meas=cols["alpha_m"],
-        theta_dot_est=cols["thd"],
-        alpha_dot_est=cols["ald"],
-        v_cmd=cols["v_cmd"],
-        v_applied=cols["v_app"],
-        encoder_counts=counts,
-        gauge_volts=cols["volts"],
-        theta_d=theta_d,
-        v_max=v_max,
-        spec=spec,
-    )

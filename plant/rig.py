@@ -41,7 +41,7 @@ from plant.sensors import (
     counts_to_theta,
     gauge_volts_to_alpha,
 )
-from plant.validation import is_real, whole
+from plant.validation import is_real, is_whole, positive, real, whole
 
 __all__ = [
     "QUANSER_INSTALL_HINT",
@@ -225,14 +225,10 @@ class SimulatedRig(_RigBase):
                 "params: expected FlexibleLinkParams or AssumedModesParams, "
                 f"got {type(params).__name__}"
             )
-        if not (math.isfinite(output_delay_s) and output_delay_s >= 0):
-            raise ConfigError(f"output_delay_s: must be finite and >= 0, got {output_delay_s!r}")
-        if not (math.isfinite(max_output_V) and max_output_V > 0):
-            raise ConfigError(f"max_output_V: must be finite and > 0, got {max_output_V!r}")
+        self.output_delay_s = real("output_delay_s", output_delay_s, lo=0)
+        self.max_output_V = positive("max_output_V", max_output_V)
         self.real_time = bool(real_time)
-        self.output_delay_s = float(output_delay_s)
         self.gauge_length = self.am.design.L_link if gauge_length is None else float(gauge_length)
-        self.max_output_V = float(max_output_V)
         self.plant = HifiPlant.from_assumed_modes(
             self.am,
             coulomb_Nm=self.spec.coulomb_Nm,
@@ -423,7 +419,7 @@ class QuanserRig(_RigBase):
         ):
             whole(name, ch, lo=0)
         for name, sign in (("encoder_sign", encoder_sign), ("gauge_sign", gauge_sign)):
-            if sign not in (1, -1) or isinstance(sign, bool):
+            if not is_whole(sign) or sign not in (1, -1):
                 raise ConfigError(f"{name}: expected +1 or -1, got {sign!r}")
         for name, value in (
             ("L_link", L_link),
@@ -431,12 +427,7 @@ class QuanserRig(_RigBase):
             ("amplifier_gain", amplifier_gain),
             ("max_output_V", max_output_V),
         ):
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not (math.isfinite(value) and value > 0)
-            ):
-                raise ConfigError(f"{name}: must be a finite number > 0, got {value!r}")
+            positive(name, value)
         whole("counts_per_rev", counts_per_rev, lo=1)
         self.board_type, self.board_id = board_type, board_id
         self.L_link = float(L_link)

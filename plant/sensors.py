@@ -15,9 +15,11 @@ angles through the second-order high-pass "derivative filter" of Quanser's contr
 
     H(s) = s wc^2 / (s^2 + 2 zeta wc s + wc^2),
 
-a derivative s below the cut-off wc and a roll-off above it; :class:`DerivativeFilter` is
-its Tustin (bilinear) discretisation, whose DC gain is exactly 0 (the numerator carries the
-factor 1 - z^-1).
+a derivative s below the cut-off wc and a roll-off above it. The filter itself (its Tustin
+discretisation) is part of the sampled law, ``tuner.control.sampled_law.DerivativeFilter``;
+this module keeps what the rig fixes: the default cut-off and damping
+(:data:`FILTER_CUTOFF_RAD_S`, :data:`FILTER_DAMPING`) and the Nyquist rule
+(:func:`check_below_nyquist`).
 
 Everything here is numeric and seeded; nothing imports from ``tuner``.
 """
@@ -35,12 +37,14 @@ from plant.validation import real, whole
 
 __all__ = [
     "ENCODER_COUNTS_PER_REV",
+    "FILTER_CUTOFF_RAD_S",
+    "FILTER_DAMPING",
     "GAUGE_V_PER_INCH",
-    "DerivativeFilter",
     "SensorReading",
     "SensorSpec",
     "Sensors",
     "alpha_to_gauge_volts",
+    "check_below_nyquist",
     "counts_to_theta",
     "encoder_resolution",
     "gauge_volts_to_alpha",
@@ -245,78 +249,27 @@ class Sensors:
         )
 
 
-# --- derivative filter ----------------------------------------------------------------------
+# --- velocity estimate -----------------------------------------------------------------------
+
+FILTER_CUTOFF_RAD_S = 2.0 * math.pi * 50.0
+"""Default cut-off wc of the derivative filters that estimate the velocities [rad/s] (50 Hz)."""
+
+FILTER_DAMPING = 0.9
+"""Default damping ratio zeta of the derivative filters [-]."""
 
 
-class DerivativeFilter:
-    """Tustin discretisation of H(s) = s wc^2 / (s^2 + 2 zeta wc s + wc^2).
+def check_below_nyquist(cutoff: float, dt: float) -> None:
+    """Refuse a derivative-filter cut-off ``cutoff`` [rad/s] at or above the Nyquist
+    frequency pi / dt of the sample period ``dt`` [s] (the Tustin filter needs wc < pi / dt).
 
-    With c = 2 / dt the bilinear map s = c (1 - z^-1) / (1 + z^-1) gives
-
-        H(z) = wc^2 c (1 - z^-2) / [(c^2 + 2 zeta wc c + wc^2)
-               + 2 (wc^2 - c^2) z^-1 + (c^2 - 2 zeta wc c + wc^2) z^-2],
-
-    realised in transposed direct form II. H(1) = 0 exactly (no DC gain); for frequencies
-    well below wc (and the Nyquist frequency) H(e^{j w dt}) ~ j w, a derivative.
-
-    Parameters
-    ----------
-    dt : float
-        Sample period [s], > 0.
-    cutoff : float
-        wc [rad/s], > 0 and below the Nyquist frequency pi / dt (default 2 pi 50).
-    damping : float
-        zeta [-], > 0 (default 0.9).
+    Raises
+    ------
+    ConfigError
+        ``cutoff >= pi / dt`` (the message names ``filter cutoff``).
     """
-
-    def __init__(self, dt: float, cutoff: float = 2.0 * math.pi * 50.0, damping: float = 0.9):
-        self.dt = real("dt", dt, lo=0, lo_open=True)
-        self.cutoff = real("filter cutoff", cutoff, lo=0, lo_open=True)
-        self.damping = real("filter damping", damping, lo=0, lo_open=True)
-        if self.cutoff >= math.pi / self.dt:
-            raise ConfigError(
-                f"filter cutoff: must be below the Nyquist frequency pi / dt = "
-                f"{math.pi / self.dt:.4g} rad/s, got {self.cutoff:.4g} rad/s; "
-                "lower the cut-off or raise the sample rate"
-            )
-        c = 2.0 / self.dt
-        w, z = self.cutoff, self.damping
-        a0 = c * c + 2.0 * z * w * c + w * w
-        self.b = np.array([w * w * c, 0.0, -w * w * c]) / a0
-        self.a = np.array([1.0, 2.0 * (w * w - c * c) / a0, (c * c - 2.0 * z * w * c + w * w) / a0])
-        self.A, self.B, self.C, self.D = self.state_space()
-        self._s = np.zeros(2)
-
-    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """(A, B, C, D) of the transposed direct form II: s+ = A s + B u, y = C s + D u.
-
-        With y = b0 u + s1, s1+ = b1 u - a1 y + s2, s2+ = b2 u - a2 y:
-        A = [[-a1, 1], [-a2, 0]], B = [b1 - a1 b0, b2 - a2 b0], C = [1, 0], D = b0.
-        :meth:`step` uses exactly these matrices, and so does every closed-loop model of the
-        sampled law (one implementation of the filter).
-        """
-        b, a = self.b, self.a
-        A = np.array([[-a[1], 1.0], [-a[2], 0.0]])
-        B = np.array([b[1] - a[1] * b[0], b[2] - a[2] * b[0]])
-        return A, B, np.array([1.0, 0.0]), float(b[0])
-
-    def reset(self, u0: float = 0.0) -> None:
-        """Put the filter at rest with a constant input ``u0`` (output 0)."""
-        # Steady state s = A s + B u0: s = (I - A)^-1 B u0 (then y = C s + D u0 = 0, since
-        # the filter has no DC gain).
-        self._s = np.linalg.solve(np.eye(2) - self.A, self.B * float(u0))
-
-    def step(self, u: float) -> float:
-        """Feed one sample ``u``; return the velocity estimate [unit of u per second]."""
-        u = float(u)
-        s = self._s
-        y = self.C @ s + self.D * u
-        self._s = self.A @ s + self.B * u
-        return float(y)
-
-    def frequency_response(self, omega: np.ndarray) -> np.ndarray:
-        """H(e^{j omega dt}) at angular frequencies ``omega`` [rad/s] (complex, [1/s])."""
-        zi = np.exp(-1j * np.asarray(omega, dtype=float) * self.dt)
-        return (self.b[0] + self.b[1] * zi + self.b[2] * zi**2) / (
-            self.a[0] + self.a[1] * zi + self.a[2] * zi**2
+    if cutoff >= math.pi / dt:
+        raise ConfigError(
+            f"filter cutoff: must be below the Nyquist frequency pi / dt = "
+            f"{math.pi / dt:.4g} rad/s, got {cutoff:.4g} rad/s; "
+            "lower the cut-off or raise the sample rate"
         )

@@ -1,4 +1,4 @@
-"""Tests of the higher-fidelity sampled-data loop (plant/hifi_sim.py).
+"""Tests of the higher-fidelity sampled-data loop (plant/hifi_sim.py, tuner/sim/hifi_loop.py).
 
 - The sample-to-sample integration (exact ZOH by expm; RK4 substeps with Coulomb friction)
   against scipy's solve_ivp with the same piecewise-constant voltage.
@@ -21,12 +21,13 @@ import scipy.integrate
 
 from plant.assumed_modes import AssumedModesParams
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiPlant, HifiSpec, simulate_high_fidelity
+from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.sensors import SensorSpec
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import simulate
+from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import step_metrics
 
 TABLE1 = FlexibleLinkParams()

@@ -29,8 +29,10 @@ from plant.rig import SimulatedRig
 from tuner.cli import main
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.hardware.experiment import RunSpec
 from tuner.hardware.identify import identify_log, run_identify
-from tuner.hardware.runner import RunSpec, read_log, run_rig
+from tuner.hardware.log import read_log
+from tuner.hardware.runner import run_rig
 from tuner.tuning.config import load_tune_config
 
 TABLE1 = FlexibleLinkParams()

@@ -376,8 +376,8 @@ def test_quanser_rig_without_the_package_says_how_to_install(monkeypatch):
         ({"encoder_channel": -1}, "encoder_channel: expected a whole number >= 0"),
         ({"gauge_channel": 1.0}, "gauge_channel: expected a whole number >= 0"),
         ({"encoder_sign": 2}, "encoder_sign: expected \\+1 or -1"),
-        ({"amplifier_gain": 0.0}, "amplifier_gain: must be a finite number > 0"),
-        ({"L_link": math.nan}, "L_link: must be a finite number > 0"),
+        ({"amplifier_gain": 0.0}, "amplifier_gain: must be finite and > 0"),
+        ({"L_link": math.nan}, "L_link: must be finite and > 0"),
         ({"counts_per_rev": 0}, "counts_per_rev: expected a whole number >= 1"),
     ],
 )

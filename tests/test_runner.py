@@ -1,7 +1,9 @@
-"""Tests of the rig runner (tuner/hardware/runner.py) and of ``cltune rig``.
+"""Tests of the rig runner (tuner/hardware/: runner, loop, log, report, prediction) and of
+``cltune rig``.
 
 End to end on the simulated rig (log, metrics, figure; the runner + SimulatedRig reproduce
-plant.hifi_sim.simulate_high_fidelity, and the runner's law is plant.hifi_sim.SampledController),
+tuner.sim.hifi_loop.simulate_high_fidelity, and the runner's law is
+tuner.control.sampled_law.SampledController),
 and every exit path on the simulated rig or on the Quanser backend over the fake HIL of
 tests/test_rig.py: each safety limit, the missed-deadline budget, faults on read and on write,
 a KeyboardInterrupt from the board and a SIGTERM. Each must end with 0 V written (the log's
@@ -26,14 +28,18 @@ import pytest
 from test_rig import FakeHIL, FakeHILError, fake_factory
 
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiSpec, SampledController, simulate_high_fidelity
+from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, QuanserRig, RigError, SimulatedRig
 from tuner.cli import main
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
-from tuner.hardware.runner import (
+from tuner.control.sampled_law import SampledController
+from tuner.hardware.experiment import RunSpec
+from tuner.hardware.log import LOG_COLUMNS, LOG_FORMAT, read_log
+from tuner.hardware.prediction import predict
+from tuner.hardware.report import (
     EXIT_CODES,
     EXIT_DEADLINE,
     EXIT_FAULT,
@@ -41,15 +47,11 @@ from tuner.hardware.runner import (
     EXIT_LIMIT,
     EXIT_NOT_SETTLED,
     EXIT_OK,
-    LOG_COLUMNS,
-    LOG_FORMAT,
-    RunSpec,
     plot_compare,
-    predict,
-    read_log,
-    run_rig,
     step_verdict,
 )
+from tuner.hardware.runner import run_rig
+from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
 
@@ -414,7 +416,7 @@ def test_exit_codes_are_distinct():
         ({"theta_d": 0.0}, "theta_d: a step experiment needs a non-zero set-point"),
         ({"theta_d": math.radians(120)}, "theta_d: the set-point 120 deg must lie inside"),
         ({"alpha_limit": -1.0}, "alpha_limit: must be finite and > 0"),
-        ({"max_deadline_misses": -1}, "max_deadline_misses: expected an integer >= 0"),
+        ({"max_deadline_misses": -1}, "max_deadline_misses: expected a whole number >= 0"),
         ({"filter_cutoff": 2 * math.pi * 600}, "Nyquist"),
         ({"pulse_period": 0.3}, "pulse_period: must be >= 2 pulse_width \\+ 0.3 s"),
         ({"pulse_start": -1.0}, "pulse_start: must be finite and >= 0"),
@@ -511,8 +513,8 @@ def test_cli_rig_sim(gains_file, tmp_path, capsys):
         (["--duration", "-1"], "--duration: must be finite and > 0"),
         (["--step-deg", "150"], "--step-deg: the set-point 150 deg must lie inside"),
         (["--filter-hz", "900"], "--filter-hz: must be below the Nyquist"),
-        (["--max-misses", "-2"], "--max-misses: expected an integer >= 0"),
-        (["--modes", "0"], "--modes: must be between 1 and 100"),
+        (["--max-misses", "-2"], "--max-misses: expected a whole number >= 0"),
+        (["--modes", "0"], "--modes: expected a whole number between 1 and 100"),
         (["--board", "q8_usb"], "--board: applies to --backend quanser only"),
         (["--experiment", "pulse", "--pulse-volts", "9"], "--pulse-volts: must not exceed"),
         (["--sim-params", "/nonexistent.toml"], "parameters file not found"),
@@ -558,8 +560,8 @@ def test_cli_rig_quanser_without_package_and_sim_only_flags(
 
 
 def test_runner_law_is_the_sampled_controller(gains_file, tmp_path):
-    """Replaying the logged angles through plant.hifi_sim.SampledController gives the logged
-    velocity estimates and voltages bit for bit (the runner has no law of its own)."""
+    """Replaying the logged angles through tuner.control.sampled_law.SampledController gives
+    the logged velocity estimates and voltages bit for bit (the runner has no law of its own)."""
     loaded = load_gains_file(gains_file)
     spec = RunSpec(duration=0.5, rate_hz=500.0, filter_cutoff=2 * math.pi * 30.0)
     run_rig(SimulatedRig(loaded.params, spec=HifiSpec(rate_hz=500.0)), loaded, spec, tmp_path)
@@ -591,7 +593,7 @@ def test_sampled_controller_clamp_and_errors():
         SampledController([1.0, 2.0, 3.0], **kwargs)
     with pytest.raises(ConfigError, match=r"^K: expected 4 finite numbers"):
         SampledController([1.0, math.nan, 0.0, 0.0], **kwargs)
-    with pytest.raises(ConfigError, match=r"^v_max: must be > 0"):
+    with pytest.raises(ConfigError, match=r"^v_max: must be finite and > 0"):
         SampledController([1.0, 2.0, 0.0, 0.0], **{**kwargs, "v_max": 0.0})
     with pytest.raises(ConfigError, match=r"^theta_d: must be finite"):
         SampledController([1.0, 2.0, 0.0, 0.0], **{**kwargs, "theta_d": math.inf})

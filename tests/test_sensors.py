@@ -1,4 +1,5 @@
-"""Tests of the sensor models and the derivative filter (plant/sensors.py).
+"""Tests of the sensor models (plant/sensors.py) and the derivative filter
+(tuner/control/sampled_law.py).
 
 Closed forms: the encoder step is 2 pi / 4096, the gauge reads 1 V per inch of tip deflection
 (Appendix A: alpha = 0.0254 V / L), the ADC code is 20 V / 2^12. The Tustin derivative filter
@@ -18,7 +19,6 @@ from plant.errors import ConfigError
 from plant.parameters import INCH, FlexibleLinkParams
 from plant.sensors import (
     ENCODER_COUNTS_PER_REV,
-    DerivativeFilter,
     Sensors,
     SensorSpec,
     alpha_to_gauge_volts,
@@ -27,6 +27,7 @@ from plant.sensors import (
     gauge_volts_to_alpha,
     theta_to_counts,
 )
+from tuner.control.sampled_law import DerivativeFilter
 
 L = FlexibleLinkParams().L_link
 Q = 2 * math.pi / 4096

@@ -47,7 +47,7 @@ import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiResult, HifiSpec, simulate_high_fidelity
+from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples, violation_bound
@@ -55,6 +55,7 @@ from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
 from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
+from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 

@@ -59,7 +59,8 @@ from plant._io import atomic_write_json
 from plant.assumed_modes import AssumedModesParams, cantilever_roots, numeric_matrices
 from plant.errors import ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
-from tuner.hardware.runner import RigLog, read_log
+from plant.validation import choice
+from tuner.hardware.log import RigLog, read_log
 
 __all__ = [
     "STIFFNESS_SOURCES",
@@ -616,7 +617,7 @@ def identify_log(
     Parameters
     ----------
     rlog : RigLog
-        From :func:`tuner.hardware.runner.read_log`.
+        From :func:`tuner.hardware.log.read_log`.
     base : FlexibleLinkParams, optional
         Fixed parameters (default: the log header's nominal parameters).
     stiffness_source : {"lsq", "logdec"}
@@ -631,11 +632,7 @@ def identify_log(
     SolverError
         The CasADi fit did not converge.
     """
-    if stiffness_source not in STIFFNESS_SOURCES:
-        raise ConfigError(
-            f"stiffness_source: expected one of {', '.join(STIFFNESS_SOURCES)}, "
-            f"got {stiffness_source!r}"
-        )
+    choice("stiffness_source", stiffness_source, STIFFNESS_SOURCES)
     if base is None:
         try:
             base = FlexibleLinkParams.from_mapping(
@@ -664,7 +661,7 @@ def identify_log(
     logdec = _link_logdec(free, base, hub["D_eq"]) if free is not None else None
     if stiffness_source == "logdec" and logdec is None:
         raise ConfigError(
-            f"{rlog.path}: --stiffness-from logdec needs free-oscillation segments; this log "
+            f"{rlog.path}: stiffness_source logdec needs free-oscillation segments; this log "
             "has none (record one with `cltune rig --experiment pulse`)"
         )
     K_st = (logdec if stiffness_source == "logdec" else link)["K_st"]  # type: ignore[index]
@@ -707,7 +704,7 @@ def run_identify(
     base = FlexibleLinkParams.from_toml(params_file) if params_file is not None else None
     out = Path(out) if out is not None else log_path.parent / "params.toml"
     if out.exists() and out.is_dir():
-        raise ConfigError(f"--out: {out} is a folder; give a file name such as params.toml")
+        raise ConfigError(f"out: {out} is a folder; give a file name such as params.toml")
     result = identify_log(rlog, base=base, stiffness_source=stiffness_source)
     toml_path = result.params.to_toml(out)
     json_path = atomic_write_json(

@@ -52,9 +52,10 @@ from plant.assumed_modes import (
 )
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
-from plant.sensors import DerivativeFilter, SensorSpec
+from plant.sensors import SensorSpec
 from plant.uncertainty import LOOP_NOMINAL, Scenario
 from plant.validation import real
+from tuner.control.sampled_law import DerivativeFilter
 
 __all__ = [
     "ALPHA_SOURCES",

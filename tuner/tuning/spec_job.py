@@ -27,7 +27,7 @@ import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import GainsFileError
-from plant.hifi_sim import HifiSpec, simulate_high_fidelity
+from plant.hifi_sim import HifiSpec
 from tuner.analysis.high_fidelity import _case_spec
 from tuner.analysis.montecarlo import iid_unit_samples
 from tuner.control.baselines import lqr_law
@@ -35,6 +35,7 @@ from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, provenance, write_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_spec_envelope, save_figure
+from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES, step_metrics
 from tuner.sim.sampled_loop import (
     discretise,
