@@ -21,7 +21,7 @@ from plant.design_model import (
     linearise,
 )
 from plant.errors import CltuneError, ConfigError, GainsError, GainsFileError, SolverError
-from plant.hifi_sim import HifiPlant, HifiResult, HifiSpec, simulate_high_fidelity
+from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import (
     INCH,
     PARAM_NAMES,
@@ -33,7 +33,7 @@ from plant.parameters import (
     voltage_to_torque,
 )
 from plant.rig import Measurement, QuanserRig, Rig, RigError, SimulatedRig
-from plant.sensors import DerivativeFilter, Sensors, SensorSpec
+from plant.sensors import Sensors, SensorSpec
 from plant.uncertainty import DEFAULT_BOX_SPEC, UncertaintyBox
 
 __all__ = [
@@ -45,12 +45,10 @@ __all__ = [
     "AssumedModesParams",
     "CltuneError",
     "ConfigError",
-    "DerivativeFilter",
     "FlexibleLinkParams",
     "GainsError",
     "GainsFileError",
     "HifiPlant",
-    "HifiResult",
     "HifiSpec",
     "LagrangianTerms",
     "Measurement",
@@ -74,7 +72,6 @@ __all__ = [
     "linearise_assumed_modes",
     "link_inertia",
     "measure_outputs",
-    "simulate_high_fidelity",
     "symbolic_params",
     "voltage_to_torque",
 ]

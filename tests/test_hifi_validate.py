@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiSpec, simulate_high_fidelity
+from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from tuner.analysis.high_fidelity import (
@@ -35,6 +35,7 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 

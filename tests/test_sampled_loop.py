@@ -17,10 +17,10 @@ import pytest
 
 from plant.assumed_modes import AssumedModesParams, gauge_weights, linearise_assumed_modes
 from plant.errors import ConfigError
-from plant.hifi_sim import simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from tuner.sim.closed_loop import SimulationSpec
+from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.sampled_loop import (
     LoopModel,
     discretise,
