@@ -9,12 +9,11 @@ without (or with a failed) validation record.
 from __future__ import annotations
 
 import json
-import sys
-import types
 from pathlib import Path
 
 import pytest
 
+from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.cli import main
@@ -250,11 +249,11 @@ def test_validate_with_compare(files, tmp_path, capsys):
     [
         (["--samples", "0"], "--samples: expected a whole number >= 1, got 0"),
         (["--samples", "-4"], "--samples: expected a whole number >= 1, got -4"),
-        (["--spec", "settling=1"], "spec: unknown metric 'settling'; known: settling_time_s"),
+        (["--spec", "settling=1"], "--spec: unknown metric 'settling'; known: settling_time_s"),
         (["--spec", "overshoot_pct"], "--spec: expected METRIC=MAX, got 'overshoot_pct'"),
         (["--spec", "overshoot_pct=abc"], "--spec: overshoot_pct: expected a number"),
         (["--spec-alpha-deg", "-1"], "spec.peak_tip_deflection_deg: limit must be a finite"),
-        (["--confidence", "1.5"], "--confidence: must be in (0, 1), got 1.5"),
+        (["--confidence", "1.5"], "--confidence: must be finite and in (0, 1), got 1.5"),
         (["--compare", "nowhere.json"], "nowhere.json: gains file not found"),
         (["--compare", "paper", "paper"], "--compare: 'paper' is given twice"),
         (["--workers", "0"], "--workers: expected a whole number >= 1, got 0"),
@@ -279,13 +278,60 @@ def test_validate_errors(files, tmp_path, capsys, extra, match):
     _one_line_error(capsys, "validate", match)
 
 
-def test_validate_high_fidelity_absent(files, tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(sys.modules, "tuner.analysis.high_fidelity", None)  # import fails
-    code = main(
-        ["validate", str(files / "good.json"), "--fidelity", "high", "--out", str(tmp_path)]
-    )
-    assert code == 2
-    _one_line_error(capsys, "validate", "--fidelity high: the high-fidelity validation")
+@pytest.mark.parametrize(
+    ("target", "message", "shown"),
+    [
+        (
+            "make_executor",
+            "workers: expected a whole number >= 1, got 0",
+            "--workers: expected a whole number >= 1, got 0",
+        ),
+        (
+            "make_executor",
+            "scheduler: cannot connect to 'tcp://nowhere:1' (refused)",
+            "--scheduler: cannot connect to 'tcp://nowhere:1' (refused)",
+        ),
+        (
+            "run_monte_carlo",
+            "confidence: must be finite and in (0, 1), got 1.5",
+            "--confidence: must be finite and in (0, 1), got 1.5",
+        ),
+        (
+            "run_monte_carlo",
+            "samples: expected a whole number >= 1, got 0",
+            "--samples: expected a whole number >= 1, got 0",
+        ),
+        (
+            "run_monte_carlo",
+            "montecarlo.confidence: must be finite and in (0, 1), got 1.5",
+            "error: montecarlo.confidence: must be finite",
+        ),
+    ],
+)
+def test_validate_shows_library_fields_as_flags(
+    files, tmp_path, capsys, monkeypatch, target, message, shown
+):
+    """The library names fields (``workers: ...``); validate shows the flag."""
+
+    def refuse(*args, **kwargs):
+        raise ConfigError(message)
+
+    monkeypatch.setattr(f"tuner.cli.analysis.{target}", refuse)
+    argv = ["validate", str(files / "good.json"), "--config", str(files / "tiny.toml")]
+    assert main([*argv, "--samples", "4", "--workers", "1", "--out", str(tmp_path / "o")]) == 2
+    _one_line_error(capsys, "validate", shown)
+    assert not (tmp_path / "o").exists()
+
+
+def test_pareto_objective_table_is_not_the_objective_flag(tmp_path, capsys, monkeypatch):
+    """A bare ``objective`` in a message is the [objective] table: no flag in front."""
+
+    def refuse(*args, **kwargs):
+        raise ConfigError("objective: all weights are zero")
+
+    monkeypatch.setattr("tuner.analysis.study_kinds.analysis_config", refuse)
+    assert main(["pareto", "--objective", "weighted", "--out", str(tmp_path)]) == 2
+    _one_line_error(capsys, "pareto", "error: objective: all weights are zero")
 
 
 def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, monkeypatch):
@@ -298,10 +344,9 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
         calls.update(hifi=hifi, limits=limits, confidence=confidence)
         return {"verdict": {"passed": False}, "markdown": "**FAIL on the fake loop**"}
 
-    fake = types.ModuleType("tuner.analysis.high_fidelity")
-    fake.validate_high_fidelity = validate_high_fidelity
-    fake.EXIT_FAILED = 3
-    monkeypatch.setitem(sys.modules, "tuner.analysis.high_fidelity", fake)
+    monkeypatch.setattr(
+        "tuner.analysis.high_fidelity.validate_high_fidelity", validate_high_fidelity
+    )
     code = main(
         [
             "validate",
@@ -333,24 +378,6 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
     assert calls["hifi"].n_modes == 3 and calls["hifi"].gauge_position == 0.0
     assert calls["hifi"].sensors.counts_per_rev == 4096  # the rig's sensors, not ideal ones
     assert capsys.readouterr().out.startswith("**FAIL on the fake loop**")
-
-
-def test_validate_high_fidelity_refuses_flags_an_old_module_drops(
-    files, tmp_path, capsys, monkeypatch
-):
-    def validate_high_fidelity(loaded, *, box, samples, seed, spec, out, progress):
-        return {"yield": 1.0}
-
-    fake = types.ModuleType("tuner.analysis.high_fidelity")
-    fake.validate_high_fidelity = validate_high_fidelity
-    monkeypatch.setitem(sys.modules, "tuner.analysis.high_fidelity", fake)
-    argv = ["validate", str(files / "good.json"), "--fidelity", "high", "--samples", "2"]
-    assert main([*argv, "--spec", "overshoot_pct=5", "--out", str(tmp_path / "a")]) == 2
-    _one_line_error(capsys, "validate", "--spec: this installation's tuner.analysis.high_fidelity")
-    assert main([*argv, "--confidence", "0.9", "--out", str(tmp_path / "b")]) == 2
-    _one_line_error(
-        capsys, "validate", "--confidence: this installation's tuner.analysis.high_fidelity"
-    )
 
 
 def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
@@ -533,7 +560,6 @@ compare_paper = false
     ],
 )
 def test_study_config_errors(tmp_path, text, match):
-    from plant.errors import ConfigError
     from tuner.analysis.studies import run_study
 
     folder = _study(tmp_path, text)

@@ -1,4 +1,4 @@
-"""Tests of the ``cltune`` command line (tuner/cli/__init__.py, DESIGN.md section 3).
+"""Tests of the ``cltune`` command line (tuner/cli/, DESIGN.md section 3).
 
 ``tuner.cli.main`` runs in-process (capsys) for speed; the installed ``cltune`` console script
 runs through subprocess for the help text and one bad-input case. Outputs are checked against
@@ -8,6 +8,7 @@ exit non-zero with exactly one non-empty stderr line naming the field, writing n
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -22,7 +23,17 @@ import numpy as np
 import pytest
 
 from plant.parameters import FlexibleLinkParams
-from tuner.cli import main
+from tuner.cli import build_parser, main
+from tuner.cli._common import (
+    EXIT_MEANINGS,
+    ExitCode,
+    FieldFlags,
+    Parser,
+    finite_float,
+    positive_float,
+    probability,
+    whole_number,
+)
 from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_law
@@ -231,14 +242,18 @@ def _bad_params_toml(tmp_path: Path) -> str:
 Argv = Callable[[Path], list[str]]
 BAD_INPUTS: list[tuple[str, Argv, str]] = [
     ("unknown-flag", lambda p: ["simulate", "--bogus", "1"], r"unrecognized arguments: --bogus"),
-    ("dt-abc", lambda p: ["simulate", "--dt", "abc"], r"--dt.*expected a number.*'abc'"),
+    ("dt-abc", lambda p: ["simulate", "--dt", "abc"], r"--dt.*expected a real number.*'abc'"),
     ("dt-nan", lambda p: ["simulate", "--dt", "nan"], r"--dt.*must be finite"),
     ("dt-inf", lambda p: ["simulate", "--dt", "inf"], r"--dt.*must be finite"),
     ("dt-negative", lambda p: ["simulate", "--dt", "-1"], r"\bdt\b.*> 0"),
-    ("dt-above-duration", lambda p: ["simulate", "--dt", "5", "--duration", "1"], r"\bdt\b"),
+    (
+        "dt-above-duration",
+        lambda p: ["simulate", "--dt", "5", "--duration", "1"],
+        r"error: --dt: must be <= duration",
+    ),
     ("duration-zero", lambda p: ["simulate", "--duration", "0"], r"\bduration\b.*> 0"),
     ("voltage-limit-zero", lambda p: ["simulate", "--voltage-limit", "0"], r"voltage.limit.*> 0"),
-    ("step-zero", lambda p: ["simulate", "--step-deg", "0"], r"step"),
+    ("step-zero", lambda p: ["simulate", "--step-deg", "0"], r"error: --step-deg: .*non-zero"),
     ("a2-breaks-40", lambda p: ["simulate", "--a2", "-200"], r"a1 \+ a2 > 0.*a1\*a3 - a2\^2 > 0"),
     ("c0-zero", lambda p: ["simulate", "--c0", "0"], r"c0 > 0"),
     ("controller", lambda p: ["simulate", "--controller", "pid"], r"--controller.*invalid choice"),
@@ -465,3 +480,132 @@ def test_unknown_study_exits_2_naming_the_known_ones(tmp_path, capsys, monkeypat
     assert len(lines) == 1
     assert "nosuchstudy" in lines[0] and "known: paper_sweeps" in lines[0]
     assert list(tmp_path.iterdir()) == []  # no runs/ folder was created
+
+
+# --------------------------------------------------------------------------- shared parts
+COMMANDS = {
+    "tune",
+    "simulate",
+    "study",
+    "certify",
+    "validate",
+    "robustness",
+    "pareto",
+    "rig",
+    "identify",
+}
+
+
+def _commands() -> dict[str, argparse.ArgumentParser]:
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(sub.choices)
+
+
+def test_every_command_is_registered() -> None:
+    assert set(_commands()) == COMMANDS
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_flag_has_help_and_shows_its_default_once(command) -> None:
+    parser = _commands()[command]
+    text = parser.format_help()
+    assert "(default: None)" not in text and "(default: False)" not in text
+    formatter = parser._get_formatter()
+    for action in parser._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        assert action.help, f"{command} {action.option_strings[0]} has no help"
+        shown = formatter._expand_help(action) if action.help else ""
+        assert shown.count("(default") <= 1, (command, action.option_strings[0], shown)
+
+
+def test_help_texts_show_the_defaults(capsys) -> None:
+    assert main(["tune", "--help"]) == 0
+    tune = " ".join(capsys.readouterr().out.split())  # the text as read, not as wrapped
+    for text in ("(default: 32)", "(default: worst)", "(default: 50,30)", "(default: sampled)"):
+        assert text in tune, text
+    assert main(["rig", "--help"]) == 0
+    rig = " ".join(capsys.readouterr().out.split())
+    assert "(default: 1000.0)" in rig and "(default: q2_usb)" in rig and "Exit codes: 0" in rig
+    assert main(["--help"]) == 0
+    top = " ".join(capsys.readouterr().out.split())
+    assert "Exit codes: 0 done" in top and "130 interrupted" in top
+
+
+def test_usage_errors_return_2_and_help_returns_0(capsys) -> None:
+    assert main(["simulate", "--bogus"]) == ExitCode.ERROR == 2
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+    assert main(["simulate", "--help"]) == ExitCode.OK == 0
+
+
+def test_exit_codes_are_the_libraries() -> None:
+    from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
+    from tuner.analysis.high_fidelity import EXIT_FAILED
+    from tuner.hardware import runner
+    from tuner.tuning.job import EXIT_NOT_CONVERGED
+
+    assert ExitCode.NOT_CERTIFIED == EXIT_NOT_CERTIFIED == 3
+    assert ExitCode.VALIDATION_FAILED == EXIT_FAILED == 3
+    assert ExitCode.NOT_CONVERGED == EXIT_NOT_CONVERGED == 4
+    assert ExitCode.OK == runner.EXIT_OK == 0
+    assert ExitCode.LIMIT_TRIPPED == runner.EXIT_LIMIT == 3
+    assert ExitCode.DEADLINE_MISSED == runner.EXIT_DEADLINE == 4
+    assert ExitCode.RIG_FAULT == runner.EXIT_FAULT == 5
+    assert ExitCode.NOT_SETTLED == runner.EXIT_NOT_SETTLED == 6
+    assert ExitCode.INTERRUPTED == runner.EXIT_INTERRUPTED == 130
+    assert set(runner.EXIT_CODES.values()) <= set(ExitCode)
+    assert set(EXIT_MEANINGS) == set(ExitCode.__members__)  # aliases included
+
+
+def test_interrupt_exits_130(tmp_path, capsys, monkeypatch) -> None:
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("tuner.analysis.studies.run_study", interrupted)
+    assert main(["study", "paper_sweeps", "--out", str(tmp_path / "o")]) == 130
+    assert capsys.readouterr().err == "cltune study: interrupted\n"
+
+
+def test_field_flags_translate_fields_of_the_command() -> None:
+    p = Parser(prog="x")
+    p.add_argument("gains")
+    p.add_argument("--validation-samples", help="h")
+    p.add_argument("--objective", help="h")
+    p.add_argument("--step-deg", help="h")
+    flags = FieldFlags(p, {"theta_d": "--step-deg", "objective": None})
+    rule = "expected a whole number >= 0, got -1"
+    assert flags.translate(f"validation_samples: {rule}") == f"--validation-samples: {rule}"
+    assert flags.translate("theta_d: must be finite") == "--step-deg: must be finite"
+    for unchanged in (
+        "gains: a positional argument has no flag",
+        "objective: all weights are zero",  # the [objective] table, not --objective
+        "spec.band: a config field",
+        "certificate.samples: expected a whole number >= 0, got -1",
+        "gains break the positivity inequalities (40)/(22): a1 + a2 > 0",
+        "no field at all",
+    ):
+        assert flags.translate(unchanged) == unchanged
+
+
+@pytest.mark.parametrize(
+    ("kind", "text", "message"),
+    [
+        (finite_float, "abc", "expected a real number, got 'abc'"),
+        (finite_float, "nan", "must be finite, got nan"),
+        (positive_float, "0", "must be finite and > 0, got 0.0"),
+        (probability, "1", "must be finite and in (0, 1), got 1.0"),
+        (whole_number(1), "0", "expected a whole number >= 1, got 0"),
+        (whole_number(0), "1.5", "expected a whole number >= 0, got '1.5'"),
+        (whole_number(), "x", "expected a whole number, got 'x'"),
+    ],
+)
+def test_argument_types_use_the_validation_vocabulary(kind, text, message) -> None:
+    with pytest.raises(argparse.ArgumentTypeError) as info:
+        kind(text)
+    assert str(info.value) == message
+
+
+def test_argument_types_accept_good_values() -> None:
+    assert finite_float("-2.5") == -2.5 and positive_float("1e-3") == 1e-3
+    assert probability("0.99") == 0.99
+    assert whole_number(0)("0") == 0 and whole_number()("-3") == -3

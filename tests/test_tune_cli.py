@@ -1,4 +1,4 @@
-"""Tests of ``cltune tune`` (tuner/cli/__init__.py ``_run_tune``, tuner/tuning/job.py).
+"""Tests of ``cltune tune`` (tuner/cli/tune.py, tuner/tuning/job.py).
 
 ``tuner.cli.main`` runs in-process on a tiny study (1 s record, 3 scenarios, 8 hold-out
 samples, no multistart, VM). Outputs are cross-checked against the library called directly
@@ -275,7 +275,12 @@ BAD_INPUT = [
     ([], {}, "[loop]\nn_modes = 11\n", r"loop\.n_modes: must be between 1 and 10, got 11"),
     ([], {}, "[loop]\nn_modes = 0\n", r"loop\.n_modes: must be between 1 and 10, got 0"),
     ([], {}, "[loop]\nrate_hz = 90.0\n", r"loop\.filter_cutoff_hz: must be below the Nyquist"),
-    ([], {}, "[loop]\ngauge_position = 1.5\n", r"loop\.gauge_position: must lie on the link"),
+    (
+        [],
+        {},
+        "[loop]\ngauge_position = 1.5\n",
+        r"loop\.gauge_position \(x/L, from the clamp\): must be finite and in \[0, 0\.9\]",
+    ),
     ([], {}, "[loop]\nmodel = 'fast'\n", r"loop\.model: expected one of sampled, design"),
     (
         [],
@@ -313,7 +318,7 @@ BAD_INPUT = [
         [],
         {},
         "[objective]\nitae = 0.0\nalpha_peak = 0.0\nalpha_ise = 0.0\neffort = 0.0\n",
-        r"objective: all weights are zero",
+        r"error: objective: all weights are zero",
     ),
     ([], {}, "holdout_seed = 1\n", r"tune\.holdout_seed: must differ"),
     ([], {}, "[tune\n", r"tiny\.toml: not valid TOML"),

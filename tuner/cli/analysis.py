@@ -1,25 +1,21 @@
 """The analysis commands of ``cltune``: ``certify``, ``validate``, ``robustness``, ``pareto``.
 
-Registered by :func:`add_commands` (picked up by :mod:`tuner.cli`). Errors follow the CLI's
-rule: one line naming the flag or field and the rule, exit code 2; ``certify`` (and
-``robustness``) exit 3 when the gains are not certified, ``validate --fidelity high`` exits 3
-when the validation fails. These commands examine gains, so they read gains files whether
-or not the file records a passed validation (``require_validation=False``).
+Errors follow the CLI's rule: one line naming the flag or field and the rule, exit code 2;
+``certify`` (and ``robustness``) exit 3 when the gains are not certified, ``validate
+--fidelity high`` exits 3 when the validation fails (:class:`~tuner.cli._common.ExitCode`).
+These commands examine gains, so they read gains files whether or not the file records a
+passed validation (``require_validation=False``).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import inspect
-import json
-import sys
 from pathlib import Path
 from typing import Any
 
 from plant.errors import ConfigError
+from plant.parameters import ACTUATOR_LIMIT_V
 from tuner.analysis.certificate import (
-    EXIT_NOT_CERTIFIED,
     MODELS,
     SOLVERS,
     CertificateOptions,
@@ -30,45 +26,59 @@ from tuner.analysis.certificate import (
 )
 from tuner.analysis.montecarlo import DEFAULT_LIMITS, YieldSpec, run_monte_carlo, summary_markdown
 from tuner.analysis.montecarlo import write_monte_carlo as _write_mc
-from tuner.cli import _check_out_dir, _make_out_dir, default_out_dir
-from tuner.control.gains_file import load_gains_file
+from tuner.analysis.pareto import ParetoConfig
+from tuner.analysis.spec_pareto import DEFAULT_ALPHA_LIMITS
+from tuner.cli._common import (
+    ExitCode,
+    add_command,
+    add_gains,
+    add_out,
+    add_samples,
+    add_seed,
+    finite_float,
+    make_out_dir,
+    out_folder,
+    print_progress,
+    print_result,
+    probability,
+    whole_number,
+)
+from tuner.control.gains_file import LoadedGains, load_gains_file
 from tuner.sim.parallel import make_executor
 
 __all__ = ["add_commands"]
 
 
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``certify``, ``validate``, ``robustness`` and ``pareto`` to ``cltune``."""
+    _add_certify(sub)
+    _add_validate(sub)
+    _add_robustness(sub)
+    _add_pareto(sub)
 
 
-def _add_common(p: argparse.ArgumentParser, *, config: bool = True, out: str = "") -> None:
-    if config:
-        p.add_argument(
-            "--config",
-            type=Path,
-            default=None,
-            metavar="FILE",
-            help="TOML with tune-config tables ([uncertainty], [experiment], ...; see "
-            "tuner/tuning/default_study.toml) and analysis tables; default: the embedded study",
-        )
+def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
     p.add_argument(
-        "--out",
+        "--config",
         type=Path,
         default=None,
-        metavar="DIR",
-        help=f"output folder (default runs/{out}-<time>)",
+        metavar="FILE",
+        help="TOML with tune-config tables ([uncertainty], [experiment], ...; see "
+        "tuner/tuning/default_study.toml) and analysis tables (default: the embedded study)",
     )
+    add_out(p, f"runs/{command}-<time>")
 
 
 def _add_parallel(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
+    g = p.add_argument_group("parallel simulation")
+    g.add_argument(
         "--workers",
-        type=int,
+        type=whole_number(1),
         default=None,
         metavar="W",
         help="local worker processes (default: one per core; 1 = in this process)",
     )
-    p.add_argument(
+    g.add_argument(
         "--scheduler",
         default=None,
         metavar="ADDRESS",
@@ -77,16 +87,62 @@ def _add_parallel(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _whole(value: int | None, flag: str, minimum: int) -> None:
-    if value is not None and value < minimum:
-        raise ConfigError(f"{flag}: expected a whole number >= {minimum}, got {value}")
+# --------------------------------------------------------------------------- certify
+def _add_certify(sub: argparse._SubParsersAction) -> None:
+    p = add_command(
+        sub,
+        "certify",
+        _run_certify,
+        help="certify robust stability of a gains file (LMIs) on the sampled loop or the "
+        "design model",
+        description="Default (--model sampled): the sampled N-mode loop that runs on the rig "
+        "([loop] table of --config: modes, rate, filters, gauge), for alpha read from the "
+        "strain gauge and from the tip angle: eigenvalues of every box vertex (all "
+        "dimensions, modal damping and gauge gain included) and Sobol sample, then a "
+        "discrete-time common quadratic Lyapunov function (best decay rate by bisection, "
+        "cutting planes, every answer verified in numpy). --model design: the continuous "
+        "design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region of attraction). "
+        "Exit 0 when certified, 3 when not, 2 on errors.",
+    )
+    add_gains(p)
+    p.add_argument(
+        "--model",
+        choices=MODELS,
+        default="sampled",
+        help="sampled: the sampled N-mode loop; design: the continuous design model",
+    )
+    g = p.add_argument_group("certificate")
+    sampled, design = SampledCertificateOptions(), CertificateOptions()
+    add_samples(
+        g,
+        f"Sobol scenarios in addition to the box vertices (default: {sampled.samples})",
+        default=None,
+        minimum=0,
+    )
+    add_seed(g, f"seed of those samples (default: {sampled.seed})")
+    g.add_argument("--no-vertices", action="store_true", help="leave out the 2^d vertices")
+    g.add_argument("--solver", choices=SOLVERS, default="CLARABEL", help="SDP solver")
+    g.add_argument(
+        "--validation-samples",
+        type=whole_number(0),
+        default=None,
+        metavar="M",
+        help="fresh iid box plants checked against the certificate afterwards "
+        f"(default: {sampled.validation_samples})",
+    )
+    g.add_argument(
+        "--roa-decay",
+        type=finite_float,
+        default=None,
+        metavar="R",
+        help="--model design: decay rate the invariant ellipsoid must guarantee [1/s] "
+        f"(default: {design.roa_decay:g})",
+    )
+    _add_config_and_out(p, "certify")
 
 
 def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCertificateOptions:
     """The options of the model ``args.model`` certifies (``--roa-decay``: design only)."""
-    _whole(args.samples, "--samples", 0)
-    _whole(args.validation_samples, "--validation-samples", 0)
-    _whole(args.seed, "--seed", 0)
     kw: dict[str, Any] = {"solver": args.solver, "vertices": not args.no_vertices}
     for key in ("samples", "seed", "validation_samples"):
         if getattr(args, key) is not None:
@@ -105,153 +161,43 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
     return CertificateOptions(**kw)
 
 
-def _add_cert_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--samples",
-        type=int,
-        default=None,
-        metavar="N",
-        help="Sobol scenarios in addition to the box vertices (default 256)",
-    )
-    p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of those (7)")
-    p.add_argument("--no-vertices", action="store_true", help="leave out the 2^d vertices")
-    p.add_argument("--solver", choices=SOLVERS, default="CLARABEL", help="SDP solver")
-    p.add_argument(
-        "--validation-samples",
-        type=int,
-        default=None,
-        metavar="M",
-        help="fresh iid box plants checked against the certificate afterwards (2000)",
-    )
-    p.add_argument(
-        "--roa-decay",
-        type=float,
-        default=None,
-        metavar="R",
-        help="--model design: decay rate the invariant ellipsoid must guarantee [1/s] (0.01)",
-    )
-
-
-# --------------------------------------------------------------------------- certify
-def _add_certify(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "certify",
-        help="certify robust stability of a gains file (LMIs) on the sampled loop or the "
-        "design model",
-        description="Default (--model sampled): the sampled N-mode loop that runs on the rig "
-        "([loop] table of --config: modes, rate, filters, gauge), for alpha read from the "
-        "strain gauge and from the tip angle: eigenvalues of every box vertex (all "
-        "dimensions, modal damping and gauge gain included) and Sobol sample, then a "
-        "discrete-time common quadratic Lyapunov function (best decay rate by bisection, "
-        "cutting planes, every answer verified in numpy). --model design: the continuous "
-        "design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region of attraction). "
-        "Exit 0 when certified, 3 when not, 2 on errors.",
-    )
-    p.add_argument("gains", type=Path, help="gains file (JSON)")
-    p.add_argument(
-        "--model",
-        choices=MODELS,
-        default="sampled",
-        help="sampled: the sampled N-mode loop (default); design: the continuous design model",
-    )
-    _add_cert_flags(p)
-    _add_common(p, out="certify")
-    p.set_defaults(func=_run_certify)
-
-
-def _run_certify(args: argparse.Namespace) -> int:
+def _run_certify(args: argparse.Namespace) -> ExitCode:
     from tuner.analysis.study_kinds import analysis_config, box_for, write_certificate
 
     opts = _cert_options(args)
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
     box = box_for(cfg, loaded)
-    out = _check_out_dir(args.out or default_out_dir("certify"))
+    out = out_folder(args.out, "certify")
+    common = {"options": opts, "nominal": loaded.params, "progress": print_progress}
     if isinstance(opts, SampledCertificateOptions):
-        scert = certify_sampled(
-            loaded.K,
-            box,
-            loop=cfg.loop,
-            options=opts,
-            nominal=loaded.params,
-            progress=_progress,
-        )
-        _make_out_dir(out)
-        write_sampled_certificate(scert, out)
-        print(scert.markdown())
-        print(f"wrote {out}/")
-        return 0 if scert.certified else EXIT_NOT_CERTIFIED
-    cert = certify(
-        loaded.K,
-        loaded.gains,
-        box,
-        v_max=loaded.voltage_limit_V,
-        step=cfg.spec.theta_d,
-        options=opts,
-        nominal=loaded.params,
-        progress=_progress,
-    )
-    _make_out_dir(out)
-    write_certificate(cert, out)
-    print(cert.markdown())
-    print(f"wrote {out}/")
-    return 0 if cert.certified else EXIT_NOT_CERTIFIED
+        cert = certify_sampled(loaded.K, box, loop=cfg.loop, **common)
+        write = write_sampled_certificate
+    else:
+        v_max, step = loaded.voltage_limit_V, cfg.spec.theta_d
+        cert = certify(loaded.K, loaded.gains, box, v_max=v_max, step=step, **common)
+        write = write_certificate
+    make_out_dir(out)
+    write(cert, out)
+    print_result(cert.markdown(), out)
+    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
 
 
 # --------------------------------------------------------------------------- validate
-def _parse_spec(items: list[str] | None, limits: dict[str, float]) -> dict[str, float]:
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--spec: expected METRIC=MAX, got {item!r}")
-        try:
-            limits[name.strip()] = float(value)
-        except ValueError:
-            raise ConfigError(f"--spec: {name.strip()}: expected a number, got {value!r}") from None
-    return limits
-
-
 def _add_validate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "validate",
+        _run_validate,
         help="Monte Carlo validation of a gains file on fresh plant samples (yield, bound)",
         description="Simulate the gains (and --compare controllers) on N fresh iid plants of "
         "the uncertainty box, report the exact metrics' distributions, the yield against a "
         "spec and the Clopper-Pearson bound on the violation probability.",
     )
-    p.add_argument("gains", type=Path, help="gains file (JSON)")
-    p.add_argument("--samples", type=int, default=1000, metavar="N", help="plants (1000)")
-    p.add_argument("--seed", type=int, default=2027, metavar="S", help="sampling seed (2027)")
-    p.add_argument(
-        "--spec-settling",
-        type=float,
-        default=None,
-        metavar="S",
-        help=f"settling-time limit [s] (default {DEFAULT_LIMITS['settling_time_s']:g})",
-    )
-    p.add_argument(
-        "--spec-alpha-deg",
-        type=float,
-        default=None,
-        metavar="D",
-        help=f"peak |alpha| limit [deg] (default {DEFAULT_LIMITS['peak_tip_deflection_deg']:g})",
-    )
-    p.add_argument(
-        "--spec",
-        action="append",
-        default=None,
-        metavar="METRIC=MAX",
-        help="another limit, e.g. overshoot_pct=10 or peak_command_V=4.2 (repeatable); with "
-        "--fidelity high only the limits given (--spec, --spec-settling, --spec-alpha-deg) "
-        "apply, on top of stable and settled",
-    )
-    p.add_argument(
-        "--confidence",
-        type=float,
-        default=0.99,
-        metavar="C",
-        help="confidence of the bound on the violation (failure) probability (0.99)",
-    )
+    add_gains(p)
+    add_samples(p, "fresh iid box plants", default=1000, minimum=1)
+    add_seed(p, "sampling seed", default=2027)
+    _add_limit_flags(p.add_argument_group("specification"))
     p.add_argument(
         "--compare",
         nargs="+",
@@ -263,35 +209,77 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "--fidelity",
         choices=("design", "high"),
         default="design",
-        help="design model (default) or the higher-fidelity loop (tuner.analysis.high_fidelity: "
+        help="design model or the higher-fidelity loop (tuner.analysis.high_fidelity: "
         "prints a table and PASS/FAIL, exit 3 on a fail: a case unstable, not settled or "
         "outside a given limit)",
     )
     _add_parallel(p)
-    _add_common(p, out="validate")
-    p.set_defaults(func=_run_validate)
+    _add_config_and_out(p, "validate")
 
 
-def _run_validate(args: argparse.Namespace) -> int:
+def _add_limit_flags(g: argparse._ArgumentGroup) -> None:
+    g.add_argument(
+        "--spec-settling",
+        type=finite_float,
+        default=None,
+        metavar="S",
+        help=f"settling-time limit [s] (default: {DEFAULT_LIMITS['settling_time_s']:g})",
+    )
+    g.add_argument(
+        "--spec-alpha-deg",
+        type=finite_float,
+        default=None,
+        metavar="D",
+        help=f"peak |alpha| limit [deg] (default: {DEFAULT_LIMITS['peak_tip_deflection_deg']:g})",
+    )
+    g.add_argument(
+        "--spec",
+        action="append",
+        default=None,
+        metavar="METRIC=MAX",
+        help=f"another limit, e.g. overshoot_pct=10 or peak_command_V={ACTUATOR_LIMIT_V:g} "
+        "(repeatable); with --fidelity high only the limits given (--spec, --spec-settling, "
+        "--spec-alpha-deg) apply, on top of stable and settled",
+    )
+    g.add_argument(
+        "--confidence",
+        type=probability,
+        default=0.99,
+        metavar="C",
+        help="confidence of the bound on the violation (failure) probability",
+    )
+
+
+def _given_limits(args: argparse.Namespace) -> dict[str, float]:
+    """The metric limits the flags give (``--spec-settling``, ``--spec-alpha-deg``,
+    ``--spec METRIC=MAX``)."""
+    limits: dict[str, float] = {}
+    if args.spec_settling is not None:
+        limits["settling_time_s"] = args.spec_settling
+    if args.spec_alpha_deg is not None:
+        limits["peak_tip_deflection_deg"] = args.spec_alpha_deg
+    for item in args.spec or []:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--spec: expected METRIC=MAX, got {item!r}")
+        try:
+            limits[name.strip()] = float(value)
+        except ValueError:
+            raise ConfigError(f"--spec: {name.strip()}: expected a number, got {value!r}") from None
+    return limits
+
+
+def _run_validate(args: argparse.Namespace) -> ExitCode:
     from tuner.analysis.study_kinds import analysis_config, box_for, candidates_for
 
-    _whole(args.samples, "--samples", 1)
-    _whole(args.seed, "--seed", 0)
-    given: dict[str, float] = {}
-    if args.spec_settling is not None:
-        given["settling_time_s"] = args.spec_settling
-    if args.spec_alpha_deg is not None:
-        given["peak_tip_deflection_deg"] = args.spec_alpha_deg
-    given = _parse_spec(args.spec, given)
+    given = _given_limits(args)
     yield_spec = YieldSpec(limits={**DEFAULT_LIMITS, **given})
-    if not 0 < args.confidence < 1:
-        raise ConfigError(f"--confidence: must be in (0, 1), got {args.confidence:g}")
     if args.fidelity == "high" and args.compare:
         raise ConfigError("--compare: only with --fidelity design")
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
     box = box_for(cfg, loaded)
-    out = _check_out_dir(args.out or default_out_dir("validate"))
+    out = out_folder(args.out, "validate")
     if args.fidelity == "high":
         return _run_validate_high(args, loaded, cfg, box, out, given)
     stem = Path(args.gains).stem
@@ -307,129 +295,55 @@ def _run_validate(args: argparse.Namespace) -> int:
             yield_spec=yield_spec,
             confidence=args.confidence,
             executor=ex,
-            progress=_progress,
+            progress=print_progress,
         )
-    _make_out_dir(out)
+    make_out_dir(out)
     _write_mc(res, out)
-    print(summary_markdown(res))
-    print(f"wrote {out}/")
-    return 0
+    print_result(summary_markdown(res), out)
+    return ExitCode.OK
 
 
 def _run_validate_high(
     args: argparse.Namespace,
-    loaded: Any,
+    loaded: LoadedGains,
     cfg: Any,
     box: Any,
     out: Path,
     given: dict[str, float],
-) -> int:
+) -> ExitCode:
     """``validate --fidelity high``: the high-fidelity loop of the config's [loop] table
-    with the default sensors; exit 3 on a fail (tuner.analysis.high_fidelity)."""
+    with the rig's sensors (tuner.analysis.high_fidelity); exit 3 on a fail."""
     from plant.sensors import SensorSpec
+    from tuner.analysis.high_fidelity import validate_high_fidelity
     from tuner.analysis.study_kinds import spec_for
     from tuner.sim.sampled_loop import nominal_scenario
 
-    try:
-        hifi = importlib.import_module("tuner.analysis.high_fidelity")
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("tuner.analysis.high_fidelity", "tuner"):
-            raise
-        raise ConfigError(
-            "--fidelity high: the high-fidelity validation (tuner.analysis.high_fidelity) is not "
-            "available in this installation; use --fidelity design"
-        ) from None
-    fn = hifi.validate_high_fidelity
-    params = inspect.signature(fn).parameters
-    kwargs: dict[str, Any] = {
-        "box": box,
-        "samples": args.samples,
-        "seed": args.seed,
-        "spec": spec_for(cfg, loaded.voltage_limit_V),
-        "out": out,
-        "progress": _progress,
-    }
-    if "hifi" in params:
-        kwargs["hifi"] = cfg.loop.hifi_spec(nominal_scenario(loaded.params), sensors=SensorSpec())
-    for name, value, flag in (
-        ("limits", YieldSpec(limits=given) if given else None, "--spec"),
-        ("confidence", args.confidence, "--confidence"),
-    ):
-        if name in params:
-            kwargs[name] = value
-        elif value is not None and (name != "confidence" or value != 0.99):
-            raise ConfigError(
-                f"{flag}: this installation's tuner.analysis.high_fidelity does not take it; "
-                "drop the "
-                "flag or use --fidelity design"
-            )
-    _make_out_dir(out)
-    result = fn(loaded, **kwargs)
-    text = result.get("markdown") if isinstance(result, dict) else None
-    print(text if text else json.dumps(result, indent=2, default=str))
-    print(f"wrote {out}/")
-    verdict = result.get("verdict") if isinstance(result, dict) else None
-    if isinstance(verdict, dict) and not verdict.get("passed", False):
-        return getattr(hifi, "EXIT_FAILED", EXIT_NOT_CERTIFIED)
-    return 0
-
-
-# --------------------------------------------------------------------------- robustness
-def _add_robustness(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "robustness",
-        help="design-model certificate + Monte Carlo of a gains file against the paper, PFL "
-        "and LQR",
-        description="Runs certify --model design on the gains file and on the paper's gains, "
-        "then validate with --compare paper pfl lqr (design model); writes every file of both "
-        "and summary.md. Exit 0 when the gains file is certified on the design model, 3 when "
-        "not. For the loop that runs, use certify and validate --fidelity high.",
+    spec = spec_for(cfg, loaded.voltage_limit_V)
+    hifi = cfg.loop.hifi_spec(nominal_scenario(loaded.params), sensors=SensorSpec())
+    make_out_dir(out)
+    result = validate_high_fidelity(
+        loaded,
+        box=box,
+        samples=args.samples,
+        seed=args.seed,
+        spec=spec,
+        out=out,
+        progress=print_progress,
+        hifi=hifi,
+        limits=YieldSpec(limits=given) if given else None,
+        confidence=args.confidence,
     )
-    p.add_argument("gains", type=Path, help="gains file (JSON)")
-    p.add_argument("--samples", type=int, default=1000, metavar="N", help="Monte Carlo plants")
-    p.add_argument("--seed", type=int, default=2027, metavar="S", help="Monte Carlo seed")
-    _add_parallel(p)
-    _add_common(p, out="robustness")
-    p.set_defaults(func=_run_robustness)
-
-
-def _run_robustness(args: argparse.Namespace) -> int:
-    from plant._io import atomic_write_text
-    from tuner.analysis.study_kinds import (
-        analysis_config,
-        certificate_options,
-        read_tables,
-        run_robustness,
-    )
-
-    _whole(args.samples, "--samples", 1)
-    _whole(args.seed, "--seed", 0)
-    loaded = load_gains_file(args.gains, require_validation=False)
-    cfg = analysis_config(args.config)
-    opts = certificate_options(read_tables(args.config).get("certificate", {}))
-    out = _check_out_dir(args.out or default_out_dir("robustness"))
-    _make_out_dir(out)
-    with make_executor(args.workers, args.scheduler) as ex:
-        cert, _, text = run_robustness(
-            loaded,
-            cfg,
-            out,
-            cert_options=opts,
-            samples=args.samples,
-            seed=args.seed,
-            executor=ex,
-            progress=_progress,
-        )
-    atomic_write_text(out / "summary.md", "# cltune robustness\n\n" + text)
-    print(text)
-    print(f"wrote {out}/")
-    return 0 if cert.certified else EXIT_NOT_CERTIFIED
+    print_result(result["markdown"], out)
+    return ExitCode.OK if result["verdict"]["passed"] else ExitCode.VALIDATION_FAILED
 
 
 # --------------------------------------------------------------------------- pareto
 def _add_pareto(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "pareto",
+        _run_pareto,
+        renamed={"objective": None},  # a bare objective is the [objective] table
         help="Pareto front of specifications: minimum worst-case settling time against the "
         "deflection limit",
         description="Spec objective (default): sweeps spec.peak_alpha_deg_max (--alpha-limits, "
@@ -450,34 +364,39 @@ def _add_pareto(sub: argparse._SubParsersAction) -> None:
         type=str,
         default=None,
         metavar="DEG[,DEG...]",
-        help="spec sweep: deflection limits [deg] (default 12,10,8,6,4,3,2)",
+        help="spec sweep: deflection limits [deg] "
+        f"(default: {','.join(f'{a:g}' for a in DEFAULT_ALPHA_LIMITS)})",
     )
-    p.add_argument(
+    w = p.add_argument_group("weighted sweep (default: the config's [pareto] table)")
+    w.add_argument(
         "--mode",
         choices=("epsilon,c0", "all", "both"),
         default=None,
-        help="which gains are free (default: both modes, or [pareto] modes)",
+        help="which gains are free (default: both)",
     )
-    p.add_argument("--points", type=int, default=None, metavar="N", help="points per front (15)")
-    p.add_argument(
-        "--grid", type=int, default=None, metavar="G", help="heat-map cells per axis (25; 0: none)"
-    )
-    p.add_argument(
+    table = ParetoConfig()
+    for flag, lo, metavar, what, shown in (
+        ("--points", 2, "N", "points per front", table.points),
+        ("--grid", 0, "G", "heat-map cells per axis; 0: no heat maps", table.grid),
+    ):
+        w.add_argument(
+            flag,
+            type=whole_number(lo),
+            default=None,
+            metavar=metavar,
+            help=f"{what} (default: {shown})",
+        )
+    w.add_argument(
         "--cold", action="store_true", help="no warm starts (every point from the start gains)"
     )
     _add_parallel(p)
-    _add_common(p, out="pareto")
-    p.set_defaults(func=_run_pareto)
+    _add_config_and_out(p, "pareto")
 
 
-def _run_pareto(args: argparse.Namespace) -> int:
-    from tuner.analysis.pareto import pareto_config_from_mapping, run_pareto
-    from tuner.analysis.study_kinds import analysis_config, pareto_markdown, read_tables
+def _pareto_table(args: argparse.Namespace) -> dict[str, Any]:
+    """The config's [pareto] table with the flags applied."""
+    from tuner.analysis.study_kinds import read_tables
 
-    cfg = analysis_config(args.config)
-
-    _whole(args.points, "--points", 2)
-    _whole(args.grid, "--grid", 0)
     if args.grid == 1:
         raise ConfigError("--grid: expected 0 (no heat maps) or a whole number >= 2, got 1")
     table = dict(read_tables(args.config).get("pareto", {}))
@@ -489,18 +408,25 @@ def _run_pareto(args: argparse.Namespace) -> int:
         table["grid"] = args.grid
     if args.cold:
         table["warm"] = False
-    pcfg = pareto_config_from_mapping(table, peak_p=cfg.weights.peak_p)
+    return table
+
+
+def _run_pareto(args: argparse.Namespace) -> ExitCode:
+    from tuner.analysis.pareto import pareto_config_from_mapping, run_pareto
+    from tuner.analysis.study_kinds import analysis_config, pareto_markdown
+
+    cfg = analysis_config(args.config)
+    pcfg = pareto_config_from_mapping(_pareto_table(args), peak_p=cfg.weights.peak_p)
     if (args.objective or cfg.objective) == "spec":
         return _run_spec_pareto(args, cfg)
-    out = _check_out_dir(args.out or default_out_dir("pareto"))
+    out = out_folder(args.out, "pareto")
     with make_executor(args.workers, args.scheduler) as ex:
-        doc = run_pareto(cfg, pcfg, out, executor=ex, progress=_progress)
-    print(pareto_markdown(doc))
-    print(f"wrote {out}/")
-    return 0
+        doc = run_pareto(cfg, pcfg, out, executor=ex, progress=print_progress)
+    print_result(pareto_markdown(doc), out)
+    return ExitCode.OK
 
 
-def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> int:
+def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> ExitCode:
     from tuner.analysis.spec_pareto import (
         DEFAULT_ALPHA_LIMITS,
         run_spec_pareto,
@@ -518,16 +444,57 @@ def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> int:
             ) from None
     if cfg.loop_model != "sampled":
         raise ConfigError("pareto: the spec sweep runs on the sampled loop (loop.model = sampled)")
-    out = _check_out_dir(args.out or default_out_dir("pareto"))
-    doc = run_spec_pareto(cfg, out, alpha_limits=limits, progress=_progress)
-    print(spec_pareto_markdown(doc))
-    print(f"wrote {out}/")
-    return 0
+    out = out_folder(args.out, "pareto")
+    doc = run_spec_pareto(cfg, out, alpha_limits=limits, progress=print_progress)
+    print_result(spec_pareto_markdown(doc), out)
+    return ExitCode.OK
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``certify``, ``validate``, ``robustness`` and ``pareto`` to ``cltune``."""
-    _add_certify(sub)
-    _add_validate(sub)
-    _add_robustness(sub)
-    _add_pareto(sub)
+# --------------------------------------------------------------------------- robustness
+def _add_robustness(sub: argparse._SubParsersAction) -> None:
+    p = add_command(
+        sub,
+        "robustness",
+        _run_robustness,
+        help="design-model certificate + Monte Carlo of a gains file against the paper, PFL "
+        "and LQR",
+        description="Runs certify --model design on the gains file and on the paper's gains, "
+        "then validate with --compare paper pfl lqr (design model); writes every file of both "
+        "and summary.md. Exit 0 when the gains file is certified on the design model, 3 when "
+        "not. For the loop that runs, use certify and validate --fidelity high.",
+    )
+    add_gains(p)
+    add_samples(p, "Monte Carlo plants", default=1000, minimum=1)
+    add_seed(p, "Monte Carlo seed", default=2027)
+    _add_parallel(p)
+    _add_config_and_out(p, "robustness")
+
+
+def _run_robustness(args: argparse.Namespace) -> ExitCode:
+    from plant._io import atomic_write_text
+    from tuner.analysis.study_kinds import (
+        analysis_config,
+        certificate_options,
+        read_tables,
+        run_robustness,
+    )
+
+    loaded = load_gains_file(args.gains, require_validation=False)
+    cfg = analysis_config(args.config)
+    opts = certificate_options(read_tables(args.config).get("certificate", {}))
+    out = out_folder(args.out, "robustness")
+    make_out_dir(out)
+    with make_executor(args.workers, args.scheduler) as ex:
+        cert, _, text = run_robustness(
+            loaded,
+            cfg,
+            out,
+            cert_options=opts,
+            samples=args.samples,
+            seed=args.seed,
+            executor=ex,
+            progress=print_progress,
+        )
+    atomic_write_text(out / "summary.md", "# cltune robustness\n\n" + text)
+    print_result(text, out)
+    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED

@@ -1,16 +1,17 @@
 """Hardware subcommands of ``cltune``: ``rig`` (run gains on a rig) and ``identify``.
 
-``tuner.cli`` calls :func:`add_commands` when this module exists. Bad input raises
-:class:`plant.errors.ConfigError` naming the flag and the rule, which ``cltune`` prints as one
-line with exit code 2, before anything touches a rig; so is a gains file whose recorded
-validation on the loop that runs is missing or failed, unless ``--accept-unvalidated`` is
-given. A run that starts ends with the runner's exit code (0 completed and settled, 3 limit,
-4 missed deadlines, 5 fault, 6 not settled or limit cycle, 130 interrupted).
+Bad input raises :class:`plant.errors.ConfigError` naming the flag and the rule, which
+``cltune`` prints as one line with exit code 2, before anything touches a rig; so is a gains
+file whose recorded validation on the loop that runs is missing or failed, unless
+``--accept-unvalidated`` is given. A run that starts ends with the runner's exit code
+(:class:`~tuner.cli._common.ExitCode`: 0 completed and settled, 3 limit, 4 missed deadlines,
+5 fault, 6 not settled or limit cycle, 130 interrupted).
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import sys
 from pathlib import Path
@@ -21,60 +22,82 @@ from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.rig import QuanserRig, Rig, SimulatedRig
 from plant.sensors import SensorSpec
-from tuner.cli import _check_out_dir, _finite_float, default_out_dir
+from tuner.cli._common import (
+    ExitCode,
+    add_command,
+    add_gains,
+    add_out,
+    add_seed,
+    check_out_dir,
+    finite_float,
+    out_folder,
+    positive_float,
+    print_progress,
+    print_result,
+    whole_number,
+)
 from tuner.control.gains_file import LoadedGains, load_gains_file
 from tuner.hardware.runner import EXPERIMENTS, LIMIT_CYCLE_WINDOW_S, RunSpec, run_rig
 
 __all__ = ["add_commands"]
 
-RUN_FLAGS = {
+SIM_FIELDS = {
+    "modes": "n_modes",
+    "modal_damping": "modal_damping",
+    "seed": "seed",
+    "coulomb": "coulomb_Nm",
+    "inductance": "motor_inductance_H",
+}
+"""Flag (dest) -> :class:`plant.hifi_sim.HifiSpec` field of the simulated rig."""
+SIM_ONLY = ("real_time", "sim_params", *SIM_FIELDS, "ideal_sensors", "output_delay_samples")
+"""The flags (dests) of ``--backend sim`` only."""
+QUANSER_FIELDS = {
+    "board": "board_type",
+    "board_id": "board_id",
+    "encoder_channel": "encoder_channel",
+    "gauge_channel": "gauge_channel",
+    "motor_channel": "motor_channel",
+    "amplifier_gain": "amplifier_gain",
+    "encoder_sign": "encoder_sign",
+    "gauge_sign": "gauge_sign",
+}
+"""Flag (dest) -> :class:`plant.rig.QuanserRig` argument; all of ``--backend quanser`` only."""
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+RENAMED = {
     "rate_hz": "--rate",
-    "duration": "--duration",
     "theta_d": "--step-deg",
-    "experiment": "--experiment",
     "pulse_V": "--pulse-volts",
-    "pulse_width": "--pulse-width",
-    "pulse_period": "--pulse-period",
-    "pulse_start": "--pulse-start",
     "alpha_limit": "--alpha-limit-deg",
     "theta_limit": "--theta-limit-deg",
     "max_deadline_misses": "--max-misses",
     "filter_cutoff": "--filter-hz",
-    "filter_damping": "--filter-damping",
+    **{
+        field: _flag(dest)
+        for dest, field in {**SIM_FIELDS, **QUANSER_FIELDS}.items()
+        if field != dest
+    },
 }
-"""RunSpec field -> command-line flag, so errors name what the user typed."""
-
-SIM_FLAGS = {
-    "real_time": "--real-time",
-    "sim_params": "--sim-params",
-    "modes": "--modes",
-    "modal_damping": "--modal-damping",
-    "seed": "--seed",
-    "ideal_sensors": "--ideal-sensors",
-    "coulomb": "--coulomb",
-    "inductance": "--inductance",
-    "output_delay_samples": "--output-delay-samples",
-}
-QUANSER_FLAGS = {
-    "board": "--board",
-    "board_id": "--board-id",
-    "encoder_channel": "--encoder-channel",
-    "gauge_channel": "--gauge-channel",
-    "motor_channel": "--motor-channel",
-    "amplifier_gain": "--amplifier-gain",
-    "encoder_sign": "--encoder-sign",
-    "gauge_sign": "--gauge-sign",
-}
+"""RunSpec, HifiSpec and QuanserRig field -> flag of ``rig`` where the names differ."""
 
 
-def _renamed(exc: ConfigError, names: dict[str, str]) -> ConfigError:
-    field, sep, rule = str(exc).partition(": ")
-    return ConfigError(f"{names[field]}: {rule}") if sep and field in names else exc
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``rig`` and ``identify`` to the ``cltune`` subcommands."""
+    _add_rig(sub)
+    _add_identify(sub)
 
 
+# --------------------------------------------------------------------------- rig
 def _add_rig(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "rig",
+        _run_rig,
+        renamed=RENAMED,
         help="run gains on a rig (simulated or Quanser) with safety limits and a log",
         description="Run a gains file on a rig at a fixed rate: V = clip(K . e, +-V_max), "
         "velocities from derivative filters, stop on tip-deflection / hub-angle limits and on "
@@ -88,39 +111,95 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
         "settled or limit cycle; 130 interrupted (Ctrl-C or SIGTERM).",
     )
-    p.add_argument("--backend", choices=("sim", "quanser"), required=True)
-    p.add_argument("--gains", type=Path, required=True, metavar="FILE", help="gains file (JSON)")
+    p.add_argument(
+        "--backend",
+        choices=("sim", "quanser"),
+        required=True,
+        help="sim: the simulated high-fidelity rig; quanser: a Quanser HIL board",
+    )
+    add_gains(p, flag=True, required=True)
     p.add_argument(
         "--accept-unvalidated",
         action="store_true",
         help="run a gains file whose recorded validation on the sampled N-mode loop is "
         "missing or failed (refused by default: such gains may be unstable on the rig)",
     )
-    p.add_argument("--duration", type=_finite_float, default=4.0, metavar="S", help="[s]")
-    p.add_argument("--rate", type=_finite_float, default=1000.0, metavar="HZ", help="[Hz]")
-    p.add_argument("--step-deg", type=_finite_float, default=50.0, metavar="D", help="[deg]")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default runs/rig-<time>")
-    e = p.add_argument_group("experiment")
+    _add_numbers(p, _RUN_FLAGS)
+    add_out(p, "runs/rig-<time>")
+    _add_experiment_flags(p.add_argument_group("experiment"))
+    _add_safety_flags(p.add_argument_group("safety and filters"))
+    _add_sim_flags(p.add_argument_group("simulated rig (--backend sim)"))
+    _add_quanser_flags(p.add_argument_group("Quanser rig (--backend quanser)"))
+
+
+_RUN_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
+    ("--duration", positive_float, 4.0, "S", "record length [s]"),
+    ("--rate", positive_float, 1000.0, "HZ", "loop rate [Hz]"),
+    ("--step-deg", finite_float, 50.0, "D", "set-point [deg]"),
+)
+"""Flag, type, default, metavar and help of the numbers that make the RunSpec."""
+_PULSE_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
+    ("--pulse-volts", positive_float, 1.5, "V", "pulse: doublet amplitude [V]"),
+    ("--pulse-width", positive_float, 0.1, "S", "pulse: width of each half of a doublet [s]"),
+    ("--pulse-period", positive_float, 1.0, "S", "pulse: time from one doublet to the next [s]"),
+    ("--pulse-start", finite_float, 0.2, "S", "pulse: first doublet [s]"),
+)
+_SAFETY_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
+    (
+        "--alpha-limit-deg",
+        positive_float,
+        20.0,
+        "D",
+        "stop when |tip deflection| exceeds this [deg]",
+    ),
+    ("--theta-limit-deg", positive_float, 100.0, "D", "stop when |hub angle| exceeds this [deg]"),
+    ("--max-misses", whole_number(), 50, "N", "missed-deadline budget"),
+    ("--filter-hz", positive_float, 50.0, "HZ", "derivative filter cutoff [Hz]"),
+    ("--filter-damping", positive_float, 0.9, "Z", "derivative filter damping ratio"),
+)
+_SIM_NUMBERS: tuple[tuple[str, Any, str, str], ...] = (
+    ("modes", whole_number(), "N", "assumed modes"),
+    ("modal_damping", finite_float, "Z", "damping ratio of every link mode"),
+    ("coulomb", finite_float, "NM", "hub Coulomb friction [N m]"),
+    ("inductance", finite_float, "H", "motor inductance [H]"),
+)
+"""Dest, type, metavar and help of the simulated rig's numbers (default: HifiSpec's)."""
+_QUANSER_SETTINGS: tuple[tuple[str, Any, str, str], ...] = (
+    ("board", str, "TYPE", "HIL board type"),
+    ("board_id", str, "ID", "board identifier"),
+    ("encoder_channel", whole_number(), "CH", "encoder channel of the board"),
+    ("gauge_channel", whole_number(), "CH", "gauge channel of the board"),
+    ("motor_channel", whole_number(), "CH", "motor channel of the board"),
+    ("amplifier_gain", finite_float, "G", "amplifier gain [V/V]"),
+)
+"""Dest, type, metavar and help of the Quanser rig's settings (default: QuanserRig's)."""
+
+
+def _add_numbers(
+    g: argparse.ArgumentParser | argparse._ArgumentGroup,
+    rows: tuple[tuple[str, Any, float, str, str], ...],
+) -> None:
+    for flag, kind, default, metavar, what in rows:
+        g.add_argument(flag, type=kind, default=default, metavar=metavar, help=what)
+
+
+def _add_experiment_flags(e: argparse._ArgumentGroup) -> None:
     e.add_argument(
         "--experiment",
         choices=EXPERIMENTS,
         default="step",
-        help="step: closed-loop step (default); pulse: open-loop voltage doublets with 0 V "
+        help="step: closed-loop step; pulse: open-loop voltage doublets with 0 V "
         "free-oscillation segments, for `cltune identify`",
     )
-    e.add_argument("--pulse-volts", type=_finite_float, default=1.5, metavar="V")
-    e.add_argument("--pulse-width", type=_finite_float, default=0.1, metavar="S")
-    e.add_argument("--pulse-period", type=_finite_float, default=1.0, metavar="S")
-    e.add_argument("--pulse-start", type=_finite_float, default=0.2, metavar="S")
-    s = p.add_argument_group("safety and filters")
-    s.add_argument("--alpha-limit-deg", type=_finite_float, default=20.0, metavar="D")
-    s.add_argument("--theta-limit-deg", type=_finite_float, default=100.0, metavar="D")
-    s.add_argument("--max-misses", type=int, default=50, metavar="N", help="missed-deadline budget")
-    s.add_argument(
-        "--filter-hz", type=_finite_float, default=50.0, metavar="HZ", help="derivative filter"
-    )
-    s.add_argument("--filter-damping", type=_finite_float, default=0.9, metavar="Z")
-    g = p.add_argument_group("simulated rig (--backend sim)")
+    _add_numbers(e, _PULSE_FLAGS)
+
+
+def _add_safety_flags(s: argparse._ArgumentGroup) -> None:
+    _add_numbers(s, _SAFETY_FLAGS)
+
+
+def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
+    hifi = HifiSpec()
     g.add_argument("--real-time", action="store_true", default=None, help="pace by the wall clock")
     g.add_argument(
         "--sim-params",
@@ -129,49 +208,71 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="parameters TOML of the simulated plant (default: the gains file's nominal)",
     )
-    g.add_argument("--modes", type=int, default=None, metavar="N", help="assumed modes (3)")
-    g.add_argument("--modal-damping", type=_finite_float, default=None, metavar="Z")
-    g.add_argument("--seed", type=int, default=None, metavar="S", help="sensor noise seed")
-    g.add_argument("--ideal-sensors", action="store_true", default=None)
-    g.add_argument("--coulomb", type=_finite_float, default=None, metavar="NM")
-    g.add_argument("--inductance", type=_finite_float, default=None, metavar="H")
-    g.add_argument("--output-delay-samples", type=int, default=None, choices=(0, 1))
-    q = p.add_argument_group("Quanser rig (--backend quanser)")
-    q.add_argument("--board", default=None, metavar="TYPE", help="HIL board type (q2_usb)")
-    q.add_argument("--board-id", default=None, metavar="ID", help="board identifier (0)")
-    q.add_argument("--encoder-channel", type=int, default=None, metavar="CH")
-    q.add_argument("--gauge-channel", type=int, default=None, metavar="CH")
-    q.add_argument("--motor-channel", type=int, default=None, metavar="CH")
-    q.add_argument("--amplifier-gain", type=_finite_float, default=None, metavar="G")
-    q.add_argument("--encoder-sign", type=int, default=None, choices=(1, -1))
-    q.add_argument("--gauge-sign", type=int, default=None, choices=(1, -1))
-    p.set_defaults(func=_run_rig)
+    for dest, kind, metavar, what in _SIM_NUMBERS:
+        shown = getattr(hifi, SIM_FIELDS[dest])
+        g.add_argument(
+            _flag(dest), type=kind, default=None, metavar=metavar, help=f"{what} (default: {shown})"
+        )
+    add_seed(g, f"sensor noise seed (default: {hifi.seed})", minimum=None)
+    g.add_argument(
+        "--ideal-sensors",
+        action="store_true",
+        default=None,
+        help="exact angles: no encoder quantisation, gauge ADC or noise",
+    )
+    g.add_argument(
+        "--output-delay-samples",
+        type=int,
+        default=None,
+        choices=(0, 1),
+        help="samples of delay between the command and the amplifier (default: 0)",
+    )
+
+
+def _add_quanser_flags(q: argparse._ArgumentGroup) -> None:
+    defaults = inspect.signature(QuanserRig).parameters
+    for dest, kind, metavar, what in _QUANSER_SETTINGS:
+        shown = defaults[QUANSER_FIELDS[dest]].default
+        q.add_argument(
+            _flag(dest), type=kind, default=None, metavar=metavar, help=f"{what} (default: {shown})"
+        )
+    for what in ("encoder", "gauge"):
+        shown = defaults[f"{what}_sign"].default
+        q.add_argument(
+            f"--{what}-sign",
+            type=int,
+            default=None,
+            choices=(1, -1),
+            help=f"sign of the {what} reading (default: {shown})",
+        )
 
 
 def _run_spec(args: argparse.Namespace) -> RunSpec:
-    try:
-        return RunSpec(
-            rate_hz=args.rate,
-            duration=args.duration,
-            theta_d=math.radians(args.step_deg),
-            experiment=args.experiment,
-            pulse_V=args.pulse_volts,
-            pulse_width=args.pulse_width,
-            pulse_period=args.pulse_period,
-            pulse_start=args.pulse_start,
-            alpha_limit=math.radians(args.alpha_limit_deg),
-            theta_limit=math.radians(args.theta_limit_deg),
-            max_deadline_misses=args.max_misses,
-            filter_cutoff=2.0 * math.pi * args.filter_hz,
-            filter_damping=args.filter_damping,
-        )
-    except ConfigError as exc:
-        raise _renamed(exc, RUN_FLAGS) from None
+    return RunSpec(
+        rate_hz=args.rate,
+        duration=args.duration,
+        theta_d=math.radians(args.step_deg),
+        experiment=args.experiment,
+        pulse_V=args.pulse_volts,
+        pulse_width=args.pulse_width,
+        pulse_period=args.pulse_period,
+        pulse_start=args.pulse_start,
+        alpha_limit=math.radians(args.alpha_limit_deg),
+        theta_limit=math.radians(args.theta_limit_deg),
+        max_deadline_misses=args.max_misses,
+        filter_cutoff=2.0 * math.pi * args.filter_hz,
+        filter_damping=args.filter_damping,
+    )
+
+
+def _given(args: argparse.Namespace, fields: dict[str, str]) -> dict[str, Any]:
+    """``{field: value}`` of the flags given, for ``fields`` (dest -> field)."""
+    return {f: getattr(args, d) for d, f in fields.items() if getattr(args, d) is not None}
 
 
 def _refuse_other_backend(args: argparse.Namespace) -> None:
-    other = QUANSER_FLAGS if args.backend == "sim" else SIM_FLAGS
-    given = [flag for dest, flag in other.items() if getattr(args, dest) is not None]
+    other = QUANSER_FIELDS if args.backend == "sim" else SIM_ONLY
+    given = [_flag(dest) for dest in other if getattr(args, dest) is not None]
     if given:
         owner = "quanser" if args.backend == "sim" else "sim"
         raise ConfigError(
@@ -185,62 +286,20 @@ def _sim_rig(args: argparse.Namespace, loaded: LoadedGains, spec: RunSpec) -> Si
         if args.sim_params is not None
         else loaded.params
     )
-    changes: dict[str, Any] = {"rate_hz": spec.rate_hz}
-    for dest, field in (
-        ("modes", "n_modes"),
-        ("modal_damping", "modal_damping"),
-        ("seed", "seed"),
-        ("coulomb", "coulomb_Nm"),
-        ("inductance", "motor_inductance_H"),
-    ):
-        if getattr(args, dest) is not None:
-            changes[field] = getattr(args, dest)
+    changes: dict[str, Any] = {"rate_hz": spec.rate_hz, **_given(args, SIM_FIELDS)}
     if args.ideal_sensors:
         changes["sensors"] = SensorSpec.ideal()
-    try:
-        hifi = HifiSpec(**changes)
-    except ConfigError as exc:
-        names = {
-            "n_modes": "--modes",
-            "modal_damping": "--modal-damping",
-            "seed": "--seed",
-            "coulomb_Nm": "--coulomb",
-            "motor_inductance_H": "--inductance",
-        }
-        raise _renamed(exc, names) from None
     delay = (args.output_delay_samples or 0) * spec.period
-    return SimulatedRig(params, spec=hifi, real_time=bool(args.real_time), output_delay_s=delay)
+    return SimulatedRig(
+        params, spec=HifiSpec(**changes), real_time=bool(args.real_time), output_delay_s=delay
+    )
 
 
 def _quanser_rig(args: argparse.Namespace, loaded: LoadedGains) -> QuanserRig:
-    kwargs: dict[str, Any] = {"L_link": loaded.params.L_link}
-    for dest, key in (
-        ("board", "board_type"),
-        ("board_id", "board_id"),
-        ("encoder_channel", "encoder_channel"),
-        ("gauge_channel", "gauge_channel"),
-        ("motor_channel", "motor_channel"),
-        ("amplifier_gain", "amplifier_gain"),
-        ("encoder_sign", "encoder_sign"),
-        ("gauge_sign", "gauge_sign"),
-    ):
-        if getattr(args, dest) is not None:
-            kwargs[key] = getattr(args, dest)
-    try:
-        return QuanserRig(**kwargs)
-    except ConfigError as exc:
-        names = {
-            "board_type": "--board",
-            "board_id": "--board-id",
-            "encoder_channel": "--encoder-channel",
-            "gauge_channel": "--gauge-channel",
-            "motor_channel": "--motor-channel",
-            "amplifier_gain": "--amplifier-gain",
-        }
-        raise _renamed(exc, names) from None
+    return QuanserRig(L_link=loaded.params.L_link, **_given(args, QUANSER_FIELDS))
 
 
-def _run_rig(args: argparse.Namespace) -> int:
+def _run_rig(args: argparse.Namespace) -> ExitCode:
     _refuse_other_backend(args)
     loaded = load_gains_file(args.gains, require_validation=not args.accept_unvalidated)
     spec = _run_spec(args)
@@ -249,26 +308,28 @@ def _run_rig(args: argparse.Namespace) -> int:
             f"--pulse-volts: must not exceed the gains file's voltage_limit_V "
             f"{loaded.voltage_limit_V:g} V, got {spec.pulse_V:g}"
         )
-    out = _check_out_dir(args.out or default_out_dir("rig"))
+    out = out_folder(args.out, "rig")
     rig: Rig = _sim_rig(args, loaded, spec) if args.backend == "sim" else _quanser_rig(args, loaded)
     result = run_rig(
         rig,
         loaded,
         spec,
         out,
-        progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+        progress=print_progress,
         header_extra={"command": " ".join(["cltune", *sys.argv[1:]]) if sys.argv else ""},
     )
-    print(result.summary())
-    print(f"wrote {out}/")
-    if result.exit_code != 0:
+    print_result(result.summary(), out)
+    if result.exit_code != ExitCode.OK:
         print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
-    return result.exit_code
+    return ExitCode(result.exit_code)
 
 
+# --------------------------------------------------------------------------- identify
 def _add_identify(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "identify",
+        _run_identify,
         help="identify K_st, link damping, motor constant and hub friction from a rig log",
         description="Estimate the link stiffness and damping (CasADi least squares with the "
         "hub angle as input, and the free-oscillation log decrement of a pulse log) and the "
@@ -276,13 +337,7 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`.",
     )
     p.add_argument("log", type=Path, help="log.csv written by `cltune rig`")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="parameters TOML to write (default: params.toml beside the log)",
-    )
+    add_out(p, "params.toml beside the log", metavar="FILE", what="parameters TOML to write")
     p.add_argument(
         "--params",
         type=Path,
@@ -294,19 +349,18 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         "--stiffness-from",
         choices=("lsq", "logdec"),
         default="lsq",
-        help="which K_st estimate to write (default lsq)",
+        help="which K_st estimate to write",
     )
-    p.set_defaults(func=_run_identify)
 
 
-def _run_identify(args: argparse.Namespace) -> int:
+def _run_identify(args: argparse.Namespace) -> ExitCode:
     from tuner.hardware.identify import run_identify
 
     out = args.out if args.out is not None else args.log.parent / "params.toml"
     if out.exists() and out.is_dir():
         raise ConfigError(f"--out: {out} is a folder; give a file name such as params.toml")
     try:
-        _check_out_dir(out.parent)
+        check_out_dir(out.parent)
     except ConfigError as exc:
         raise ConfigError(str(exc).replace("--out: ", "--out: folder ", 1)) from None
     result, toml_path, json_path = run_identify(
@@ -315,10 +369,4 @@ def _run_identify(args: argparse.Namespace) -> int:
     print(result.report())
     print(f"wrote {toml_path} and {json_path}")
     print(f"next: cltune tune --params {toml_path}")
-    return 0
-
-
-def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``rig`` and ``identify`` to the ``cltune`` subcommands."""
-    _add_rig(sub)
-    _add_identify(sub)
+    return ExitCode.OK

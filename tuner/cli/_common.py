@@ -1,0 +1,334 @@
+"""What every ``cltune`` command shares: exit codes, the parser and help formatter, argparse
+types, the shared flags, output folders, and the translation of library fields into flags.
+
+Library messages name fields (``"samples: expected a whole number >= 1, got 0"``); a
+command's :class:`FieldFlags` shows them as the flag the user typed (``--samples: ...``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import functools
+import math
+import os
+import sys
+from collections.abc import Callable, Mapping
+from datetime import datetime
+from pathlib import Path
+from typing import Any, NoReturn
+
+from plant import validation
+from plant.errors import ConfigError
+from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
+from tuner.analysis.high_fidelity import EXIT_FAILED
+from tuner.hardware.runner import (
+    EXIT_DEADLINE,
+    EXIT_FAULT,
+    EXIT_INTERRUPTED,
+    EXIT_LIMIT,
+    EXIT_NOT_SETTLED,
+)
+from tuner.sim.metrics import StepMetrics
+from tuner.tuning.job import EXIT_NOT_CONVERGED
+
+__all__ = [
+    "EXIT_MEANINGS",
+    "METRIC_ROWS",
+    "ExitCode",
+    "FieldFlags",
+    "HelpFormatter",
+    "Parser",
+    "add_command",
+    "add_gains",
+    "add_out",
+    "add_samples",
+    "add_seed",
+    "check_out_dir",
+    "default_out_dir",
+    "exit_codes_help",
+    "finite_float",
+    "format_metrics",
+    "make_out_dir",
+    "out_folder",
+    "positive_float",
+    "print_progress",
+    "print_result",
+    "probability",
+    "whole_number",
+]
+
+
+class ExitCode(enum.IntEnum):
+    """The exit codes of ``cltune`` (:data:`EXIT_MEANINGS` says what each means); those of
+    a finished job are the library's own constants, 3 and 4 under a name per command."""
+
+    OK = 0
+    ERROR = 2
+    NOT_CERTIFIED = EXIT_NOT_CERTIFIED
+    VALIDATION_FAILED = EXIT_FAILED
+    LIMIT_TRIPPED = EXIT_LIMIT
+    NOT_CONVERGED = EXIT_NOT_CONVERGED
+    DEADLINE_MISSED = EXIT_DEADLINE
+    RIG_FAULT = EXIT_FAULT
+    NOT_SETTLED = EXIT_NOT_SETTLED
+    INTERRUPTED = EXIT_INTERRUPTED
+
+
+EXIT_MEANINGS: dict[str, str] = {
+    "OK": "done (certified, passed, tuned; a rig step run also settled)",
+    "ERROR": "bad input or an error to fix: one line on stderr, nothing run",
+    "NOT_CERTIFIED": "not certified (certify, robustness)",
+    "VALIDATION_FAILED": "validation failed (validate --fidelity high)",
+    "LIMIT_TRIPPED": "a safety limit tripped (rig)",
+    "NOT_CONVERGED": "no gains meet the spec or pass the check on the loop that runs (tune)",
+    "DEADLINE_MISSED": "missed-deadline budget exceeded (rig)",
+    "RIG_FAULT": "rig fault (rig)",
+    "NOT_SETTLED": "step not settled or limit cycle (rig)",
+    "INTERRUPTED": "interrupted (Ctrl-C or SIGTERM)",
+}
+"""What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""
+
+
+def exit_codes_help() -> str:
+    """``Exit codes: 0 done ...; 2 ...; ...``: every code and its meanings."""
+    by_code: dict[int, list[str]] = {}
+    for name, code in ExitCode.__members__.items():  # aliases included
+        by_code.setdefault(int(code), []).append(EXIT_MEANINGS[name])
+    return (
+        "Exit codes: "
+        + "; ".join(f"{code} {', '.join(meanings)}" for code, meanings in by_code.items())
+        + "."
+    )
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each flag's default as ``(default: X)``, except when there is none to show
+    (``None``, ``False`` of a switch, an empty list): such a flag's help says what applies."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        default = action.default
+        if default is None or default is False or (isinstance(default, list) and not default):
+            return action.help
+        return super()._get_help_string(action)
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser with :class:`HelpFormatter` whose errors are one line on stderr and
+    exit code :attr:`ExitCode.ERROR`."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(ExitCode.ERROR, f"{self.prog}: error: {message}\n")
+
+
+# --------------------------------------------------------------------------- field -> flag
+class FieldFlags:
+    """A command's field -> flag translation for library messages.
+
+    A field with the name of one of the command's flags (``samples`` for ``--samples``,
+    ``validation_samples`` for ``--validation-samples``) is that flag; ``renamed`` lists the
+    fields whose flag has another name (``theta_d`` -> ``--step-deg``), and maps a field to
+    ``None`` when the library's field of that name is not the flag (``objective``, the
+    ``[objective]`` table, is not ``--objective``).
+    """
+
+    def __init__(self, parser: argparse.ArgumentParser, renamed: Mapping[str, str | None]):
+        self._parser = parser
+        self._renamed = dict(renamed)
+
+    def flag(self, field: str) -> str | None:
+        """The flag of ``field``, or None when the command has none."""
+        if field in self._renamed:
+            return self._renamed[field]
+        # argparse has no public list of a parser's arguments; _actions is that list
+        for action in self._parser._actions:
+            longs = [s for s in action.option_strings if s.startswith("--")]
+            if action.dest == field and longs:
+                return longs[0]
+        return None
+
+    def translate(self, message: str) -> str:
+        """``"<field>: <rule>"`` as ``"<flag>: <rule>"`` when the field has a flag."""
+        field, sep, rule = message.partition(": ")
+        flag = self.flag(field) if sep else None
+        return f"{flag}: {rule}" if flag else message
+
+
+def add_command(
+    sub: argparse._SubParsersAction,
+    name: str,
+    run: Callable[[argparse.Namespace], int],
+    *,
+    renamed: Mapping[str, str | None] | None = None,
+    **kwargs: Any,
+) -> argparse.ArgumentParser:
+    """Add the subcommand ``name`` (``help``, ``description``, ... in ``kwargs``) whose
+    ``run(args)`` returns the exit code; ``renamed``: see :class:`FieldFlags`."""
+    p = sub.add_parser(name, **kwargs)
+    p.set_defaults(run=run, field_flags=FieldFlags(p, renamed or {}))
+    return p
+
+
+# --------------------------------------------------------------------------- argparse types
+_FIELD = "value"
+"""The field name the types give plant.validation; the message then loses it (argparse
+puts the flag in front)."""
+
+
+def _argument_type(
+    parse: Callable[[str], Any], check: Callable[[str, Any], Any], noun: str
+) -> Callable[[str], Any]:
+    """An argparse type: ``parse`` the text and ``check`` the value with plant.validation;
+    its message is the rule's (``must be finite and > 0, got -1.0``), or ``expected <noun>,
+    got '<text>'`` for a text that does not parse."""
+
+    def convert(text: str) -> Any:
+        try:
+            value = parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {noun}, got {text!r}") from None
+        try:
+            return check(_FIELD, value)
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{_FIELD}: ")) from None
+
+    return convert
+
+
+finite_float = _argument_type(float, validation.real, "a real number")
+"""argparse type: a finite real number."""
+positive_float = _argument_type(float, validation.positive, "a real number")
+"""argparse type: a finite real number > 0."""
+probability = _argument_type(float, validation.probability, "a real number")
+"""argparse type: a real number strictly between 0 and 1."""
+
+
+@functools.cache
+def whole_number(lo: int | None = None) -> Callable[[str], int]:
+    """argparse type: a whole number >= ``lo`` (any whole number when ``lo`` is None)."""
+    noun = "a whole number" + ("" if lo is None else f" >= {lo}")
+    return _argument_type(int, functools.partial(validation.whole, lo=lo), noun)
+
+
+# --------------------------------------------------------------------------- shared flags
+def add_out(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    default: str,
+    *,
+    metavar: str = "DIR",
+    what: str = "output folder",
+) -> None:
+    """``--out``: where the command writes (``default`` says where when it is not given)."""
+    p.add_argument(
+        "--out", type=Path, default=None, metavar=metavar, help=f"{what} (default: {default})"
+    )
+
+
+def add_gains(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    help: str = "gains file (JSON)",
+    *,
+    flag: bool = False,
+    required: bool = False,
+) -> None:
+    """The gains file: a positional ``gains`` argument, or ``--gains FILE`` with ``flag``."""
+    if flag:
+        p.add_argument(
+            "--gains", type=Path, default=None, required=required, metavar="FILE", help=help
+        )
+    else:
+        p.add_argument("gains", type=Path, help=help)
+
+
+def add_samples(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    help: str,
+    *,
+    default: int | None,
+    minimum: int,
+) -> None:
+    """``--samples N``: a whole number >= ``minimum``."""
+    p.add_argument("--samples", type=whole_number(minimum), default=default, metavar="N", help=help)
+
+
+def add_seed(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    help: str,
+    *,
+    default: int | None = None,
+    minimum: int | None = 0,
+) -> None:
+    """``--seed S``: a whole number >= ``minimum`` (any whole number when None)."""
+    p.add_argument("--seed", type=whole_number(minimum), default=default, metavar="S", help=help)
+
+
+# --------------------------------------------------------------------------- output folders
+def default_out_dir(command: str) -> Path:
+    """``runs/<command>-<local time>`` under the current folder (git-ignored)."""
+    return Path("runs") / f"{command}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def check_out_dir(out: Path) -> Path:
+    """Refuse an ``--out`` that cannot become a folder, before any work is done."""
+    for parent in (out, *out.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out: {parent} exists and is not a folder")
+            if not os.access(parent, os.W_OK):
+                raise ConfigError(f"--out: {parent} is not writable")
+            break
+    return out
+
+
+def out_folder(out: Path | None, command: str) -> Path:
+    """The checked output folder: ``out``, or :func:`default_out_dir` of ``command``."""
+    return check_out_dir(out or default_out_dir(command))
+
+
+def make_out_dir(out: Path) -> None:
+    """Create the output folder (and its parents)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot create folder {out} ({exc.strerror})") from None
+
+
+# --------------------------------------------------------------------------- output text
+def print_result(text: str, out: Path, note: str = "") -> None:
+    """The command's result ``text`` and ``wrote <out>/<note>``, to stdout."""
+    print(text)
+    print(f"wrote {out}/{note}")
+
+
+def print_progress(msg: str) -> None:
+    """A progress line, to stderr (stdout holds the result)."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+METRIC_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("settling_time_s", "settling time (2% band)", "s"),
+    ("overshoot_pct", "overshoot", "%"),
+    ("peak_tip_deflection_deg", "peak tip deflection |alpha|", "deg"),
+    ("peak_command_V", "peak commanded voltage", "V"),
+    ("saturated_fraction", "fraction of time saturated", "-"),
+    ("iae", "IAE of tip error", "rad s"),
+    ("ise", "ISE of tip error", "rad^2 s"),
+    ("itae", "ITAE of tip error", "rad s^2"),
+)
+"""Metric key, label and unit of each row of :func:`format_metrics`."""
+
+
+def format_metrics(metrics: StepMetrics) -> str:
+    """The metrics as an aligned text table."""
+    d = metrics.to_dict()
+    width = max(len(label) for _, label, _ in METRIC_ROWS)
+    lines = [f"{'metric':<{width}}  {'value':>12}  unit", "-" * (width + 22)]
+    for key, label, unit in METRIC_ROWS:
+        v = d[key]
+        text = "inf (not settled)" if v == math.inf else f"{v:12.4f}"
+        lines.append(f"{label:<{width}}  {text:>12}  {unit}")
+    return "\n".join(lines)

@@ -1,0 +1,290 @@
+"""``cltune simulate``: a step response of the design model under the CL law, PFL or LQR.
+
+Writes metrics.json, gains.json (CL only, with the check of the loop that runs) and
+response.png; prints the metrics table, K and the closed-loop poles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+from plant._io import atomic_write_json
+from plant.errors import ConfigError
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from tuner.cli._common import (
+    ExitCode,
+    add_command,
+    add_gains,
+    add_out,
+    finite_float,
+    format_metrics,
+    make_out_dir,
+    out_folder,
+    positive_float,
+)
+from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
+from tuner.control.cl_gains import GAIN_NAMES, CLGains
+from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import load_gains_file, provenance, write_gains_file
+from tuner.control.linear_law import FRICTION_MODES, LinearLaw
+from tuner.plots.common import plot_response, save_figure
+from tuner.sim.closed_loop import (
+    Poles,
+    SimulationResult,
+    SimulationSpec,
+    closed_loop_poles,
+    simulate,
+)
+from tuner.sim.metrics import StepMetrics
+
+__all__ = ["add_commands", "default_loop_check"]
+
+RENAMED = {
+    "theta_d": "--step-deg",
+    "v_max": "--voltage-limit",
+    "zeta": "--pfl-zeta",
+    "omega_n": "--pfl-omega",
+    "Q": "--lqr-q",
+    "R": "--lqr-r",
+}
+"""Library field -> flag of ``simulate`` where the names differ."""
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``simulate`` to the ``cltune`` subcommands."""
+    p = add_command(
+        sub,
+        "simulate",
+        _run_simulate,
+        renamed=RENAMED,
+        help="simulate a step response of the design model",
+        description="Simulate the flexible link under a controller and write "
+        "metrics.json, gains.json (CL) and response.png.",
+    )
+    _add_gain_flags(p)
+    _add_run_flags(p)
+    _add_baseline_flags(p.add_argument_group("baselines"))
+    add_out(p, "runs/simulate-<time>")
+
+
+def _add_gain_flags(p: argparse.ArgumentParser) -> None:
+    paper = CLGains()
+    g = p.add_argument_group("CL gains (default: the paper's)")
+    for name in GAIN_NAMES:
+        g.add_argument(
+            f"--{name}",
+            type=finite_float,
+            default=None,
+            metavar="X",
+            help=f"gain {name} of the CL law (default: {getattr(paper, name):g})",
+        )
+    add_gains(
+        g,
+        "gains file (instead of the gain flags); its friction, voltage limit and nominal "
+        "parameters are used unless given as flags",
+        flag=True,
+    )
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller",
+        choices=("cl", "pfl", "lqr"),
+        default="cl",
+        help="the CL law, partial feedback linearisation (PFL) or LQR",
+    )
+    p.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="plant parameters TOML with a [parameters] table (default: Table 1)",
+    )
+    p.add_argument(
+        "--step-deg", type=finite_float, default=50.0, metavar="DEG", help="set-point [deg]"
+    )
+    p.add_argument(
+        "--duration", type=positive_float, default=4.0, metavar="S", help="record length [s]"
+    )
+    p.add_argument(
+        "--dt", type=positive_float, default=1e-3, metavar="S", help="integration step [s]"
+    )
+    p.add_argument(
+        "--friction",
+        choices=FRICTION_MODES,
+        default=None,
+        help="CL/PFL friction handling (default: the gains file's, else compensate)",
+    )
+    p.add_argument(
+        "--voltage-limit",
+        type=positive_float,
+        default=None,
+        metavar="V",
+        help=f"actuator clamp [V] (default: the gains file's, else {ACTUATOR_LIMIT_V:g})",
+    )
+
+
+def _add_baseline_flags(b: argparse._ArgumentGroup) -> None:
+    b.add_argument(
+        "--pfl-zeta", type=finite_float, default=0.6, metavar="Z", help="PFL damping ratio"
+    )
+    b.add_argument(
+        "--pfl-omega", type=finite_float, default=6.5, metavar="W", help="PFL frequency [rad/s]"
+    )
+    b.add_argument(
+        "--lqr-q",
+        type=finite_float,
+        nargs=4,
+        default=list(DEFAULT_LQR_Q),
+        metavar=("QA", "QT", "QAD", "QTD"),
+        help="LQR state weights on alpha, theta error, alpha_dot, theta_dot",
+    )
+    b.add_argument(
+        "--lqr-r", type=finite_float, default=DEFAULT_LQR_R, metavar="R", help="LQR input weight"
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Plant:
+    """What ``simulate`` runs: the CL gains, the plant, friction handling and clamp."""
+
+    gains: CLGains
+    params: FlexibleLinkParams
+    friction: str
+    v_max: float
+
+
+def _plant_from_args(args: argparse.Namespace) -> _Plant:
+    """Gains from the flags or from ``--gains``; ``--params``, ``--friction`` and
+    ``--voltage-limit`` override the file's."""
+    gain_flags = {n: getattr(args, n) for n in GAIN_NAMES if getattr(args, n) is not None}
+    friction, v_max = args.friction, args.voltage_limit
+    if args.gains is not None:
+        if gain_flags:
+            raise ConfigError(
+                f"--gains: cannot be combined with gain flags "
+                f"({', '.join('--' + k for k in gain_flags)})"
+            )
+        loaded = load_gains_file(args.gains, require_validation=False)
+        gains, params = loaded.gains, loaded.params
+        friction = friction or loaded.friction
+        v_max = v_max if v_max is not None else loaded.voltage_limit_V
+    else:
+        gains, params = CLGains(**gain_flags), FlexibleLinkParams()
+    if args.params is not None:
+        params = FlexibleLinkParams.from_toml(args.params)
+    return _Plant(
+        gains,
+        params,
+        friction or "compensate",
+        ACTUATOR_LIMIT_V if v_max is None else v_max,
+    )
+
+
+def _law(args: argparse.Namespace, plant: _Plant) -> LinearLaw:
+    if args.controller == "cl":
+        return cl_law(plant.gains, plant.params, plant.friction)
+    if args.controller == "pfl":
+        return pfl_law(
+            plant.params, zeta=args.pfl_zeta, omega_n=args.pfl_omega, friction=plant.friction
+        )
+    return lqr_law(plant.params, Q=args.lqr_q, R=args.lqr_r)
+
+
+def _run_simulate(args: argparse.Namespace) -> ExitCode:
+    plant = _plant_from_args(args)
+    spec = SimulationSpec(
+        theta_d=math.radians(args.step_deg), duration=args.duration, dt=args.dt, v_max=plant.v_max
+    )
+    law = _law(args, plant)
+    out = out_folder(args.out, "simulate")
+    result = simulate(law, plant.params, spec)
+    metrics = result.metrics()
+    poles = closed_loop_poles(law, plant.params)
+    make_out_dir(out)
+    atomic_write_json(out / "metrics.json", metrics.to_dict())
+    if args.controller == "cl":
+        _write_checked_gains(out / "gains.json", args, law, plant, spec, metrics)
+    _save_response(out / "response.png", result, args, law, plant)
+    _print_summary(law, metrics, poles)
+    print(f"wrote {out}/")
+    return ExitCode.OK
+
+
+def _write_checked_gains(
+    path: Path,
+    args: argparse.Namespace,
+    law: LinearLaw,
+    plant: _Plant,
+    spec: SimulationSpec,
+    metrics: StepMetrics,
+) -> None:
+    """gains.json of the simulated CL gains with the check of the loop that runs (not
+    tuned); prints the check's verdict."""
+    config = {
+        "command": "simulate",
+        "step_deg": args.step_deg,
+        "duration_s": spec.duration,
+        "dt_s": spec.dt,
+    }
+    check = default_loop_check(law.K, plant.params)
+    write_gains_file(
+        path,
+        plant.gains,
+        plant.params,
+        friction=plant.friction,
+        voltage_limit_V=plant.v_max,
+        metrics={"nominal": metrics.to_dict(), "robust": {}},
+        prov=provenance(config=config, solver_status="not tuned (simulate)"),
+        validation=check.record(),
+    )
+    verdict = (
+        "stable on the default hold-out set and box corners"
+        if check.passed
+        else f"UNSTABLE, {check.reason}; gains.json records the failed check and "
+        "cltune rig will refuse it"
+    )
+    print(f"loop that runs ({check.model}): {verdict}")
+
+
+def _save_response(
+    path: Path, result: SimulationResult, args: argparse.Namespace, law: LinearLaw, plant: _Plant
+) -> None:
+    parts = [law.label] + ([f"friction {plant.friction}"] if law.name != "lqr" else [])
+    parts.append(f"step {args.step_deg:g} deg, limit ±{plant.v_max:g} V")
+    save_figure(plot_response(result, " | ".join(parts)), path)
+
+
+def _print_summary(law: LinearLaw, metrics: StepMetrics, poles: Poles) -> None:
+    """The controller, K, the metrics table and the closed-loop poles, to stdout."""
+    print(f"controller: {law.label}")
+    print(
+        "K [V/rad, V/rad, V s/rad, V s/rad] on [alpha, theta_error, alpha_dot, theta_dot]: "
+        + ", ".join(f"{k:.6g}" for k in law.K)
+    )
+    print(format_metrics(metrics))
+    print(
+        "closed-loop poles (unsaturated): "
+        + ", ".join(
+            f"{s.real:.3f}{s.imag:+.3f}j (zeta {z:.3f})"
+            for s, z in zip(poles.poles, poles.zeta, strict=True)
+            if s.imag >= 0
+        )
+    )
+
+
+def default_loop_check(K: Any, params: FlexibleLinkParams) -> Any:
+    """The shipping check of the default study (sampled loop, its hold-out set and box
+    corners around ``params``) for a gain row: what ``tune`` records in gains.json."""
+    from tuner.sim.sampled_loop import discretise_sets, stability_check
+    from tuner.tuning.config import load_tune_config
+
+    cfg = load_tune_config()
+    box = dataclasses.replace(cfg.box, nominal=params)
+    holdout = box.sample_scenarios(cfg.holdout_samples, seed=cfg.holdout_seed, method=cfg.sampler)
+    sets = discretise_sets(cfg.loop, {"holdout": holdout, "corners": box.vertex_scenarios()})
+    return stability_check(K, cfg.loop, sets)

@@ -1,0 +1,203 @@
+"""``cltune tune``: tune the CL gains robustly (the main job).
+
+The flags overlay the study config (``--config``, else the embedded default study); errors in
+the config name its fields (``tune.scenarios: ...``). Exit 0 with gains.json, 4
+(:attr:`ExitCode.NOT_CONVERGED`) when no gains meet the spec or pass the check on the loop
+that runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from plant.errors import ConfigError
+from plant.parameters import ACTUATOR_LIMIT_V
+from tuner.cli._common import (
+    ExitCode,
+    add_command,
+    add_out,
+    add_seed,
+    finite_float,
+    out_folder,
+    print_progress,
+    print_result,
+    whole_number,
+)
+from tuner.tuning.config import default_config_document
+
+__all__ = ["add_commands"]
+
+RENAMED: dict[str, str | None] = {"objective": None}
+"""A bare ``objective`` in a message is the config's [objective] table, not ``--objective``."""
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``tune`` to the ``cltune`` subcommands (the flags' defaults shown are the
+    embedded default study's)."""
+    default = default_config_document()
+    p = add_command(
+        sub,
+        "tune",
+        _run_tune,
+        renamed=RENAMED,
+        help="tune the CL gains robustly (the main job; no arguments = embedded default study)",
+        description="Tune the CL gains over sampled plant scenarios on the loop that runs "
+        "and write gains.json, metrics.json, report.md and figures. Default objective: the "
+        "shortest worst-case settling time that meets the [spec] table (overshoot, peak "
+        f"deflection, both step sizes, the {ACTUATOR_LIMIT_V:g} V clamp).",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="study TOML overlaying the embedded default (see tuner/tuning/default_study.toml)",
+    )
+    p.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="nominal plant parameters TOML with a [parameters] table",
+    )
+    add_out(p, "runs/tune-<time>")
+    _add_search_flags(
+        p.add_argument_group("search (default: the config's [tune] and [loop] tables)"), default
+    )
+    _add_spec_flags(
+        p.add_argument_group("specification (default: the config's [spec] table)"),
+        default["spec"],
+    )
+
+
+_CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
+    (
+        "mode",
+        "tune",
+        ("epsilon,c0", "all"),
+        "which gains are free: all (a2, a3, epsilon, c0) or epsilon,c0",
+    ),
+    (
+        "objective",
+        "tune",
+        ("spec", "weighted"),
+        "spec (fastest settling meeting the specification) or weighted (the [objective] "
+        "surrogates; implied by --model design)",
+    ),
+    (
+        "aggregate",
+        "tune",
+        ("mean", "worst", "cvar"),
+        "how the scenarios' objectives combine (mean: weighted only)",
+    ),
+    (
+        "model",
+        "loop",
+        ("sampled", "design"),
+        "model the optimiser tunes on: sampled (the 3-mode loop that runs on the rig) or "
+        "design (the paper's continuous one-mode model); gains ship only if they pass the "
+        "sampled-loop check either way",
+    ),
+)
+"""Flag (dest), its config table, its choices and help."""
+_LIMITS: tuple[tuple[str, str, Any, str, str], ...] = (
+    ("overshoot_max", "overshoot_pct_max", finite_float, "PCT", "largest overshoot [%%]"),
+    (
+        "peak_alpha_max",
+        "peak_alpha_deg_max",
+        finite_float,
+        "DEG",
+        "largest tip deflection, gauge and true [deg]",
+    ),
+    (
+        "settling_max",
+        "settling_s_max",
+        float,  # inf is allowed
+        "S",
+        "upper limit on the settling time [s]; inf: none, only minimised",
+    ),
+)
+"""Flag (dest), its [spec] key, type, metavar and help."""
+
+
+def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> None:
+    for dest, table, choices, what in _CHOICES:
+        g.add_argument(
+            "--" + dest,
+            choices=choices,
+            default=None,
+            help=f"{what} (default: {default[table][dest]})",
+        )
+    g.add_argument(
+        "--scenarios",
+        type=whole_number(),
+        default=None,
+        metavar="N",
+        help=f"plant samples the optimiser tunes on (default: {default['tune']['scenarios']})",
+    )
+    add_seed(g, f"seed of those samples (default: {default['tune']['seed']})", minimum=None)
+
+
+def _add_spec_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> None:
+    for dest, key, kind, metavar, what in _LIMITS:
+        g.add_argument(
+            "--" + dest.replace("_", "-"),
+            type=kind,
+            default=None,
+            metavar=metavar,
+            help=f"{what} (default: {default[key]:g})",
+        )
+    g.add_argument(
+        "--steps",
+        type=str,
+        default=None,
+        metavar="DEG[,DEG...]",
+        help="step sizes the gains must serve [deg] "
+        f"(default: {','.join(f'{v:g}' for v in default['steps_deg'])})",
+    )
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The config tables the flags set."""
+    tune = {
+        k: getattr(args, k)
+        for k in ("mode", "aggregate", "scenarios", "seed")
+        if getattr(args, k) is not None
+    }
+    objective = args.objective or ("weighted" if args.model == "design" else None)
+    if objective:
+        tune["objective"] = objective
+    overrides: dict[str, Any] = {"tune": tune}
+    if args.model:
+        overrides["loop"] = {"model": args.model}
+    spec = _spec_overrides(args)
+    if spec:
+        overrides["spec"] = spec
+    return overrides
+
+
+def _spec_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    spec = {
+        key: getattr(args, dest) for dest, key, *_ in _LIMITS if getattr(args, dest) is not None
+    }
+    if args.steps is not None:
+        try:
+            spec["steps_deg"] = [float(v) for v in args.steps.split(",")]
+        except ValueError:
+            raise ConfigError(
+                f"--steps: expected step sizes in deg separated by commas, got {args.steps!r}"
+            ) from None
+    return spec
+
+
+def _run_tune(args: argparse.Namespace) -> ExitCode:
+    from tuner.tuning.config import load_tune_config
+    from tuner.tuning.job import run_tune_job
+
+    cfg = load_tune_config(args.config, overrides=_overrides(args), params_file=args.params)
+    out = out_folder(args.out, "tune")
+    outcome = run_tune_job(cfg, out, progress=print_progress)
+    print_result(outcome.summary, out, "" if outcome.gains_written else " (gains.json not written)")
+    return ExitCode(outcome.exit_code)
