@@ -22,7 +22,7 @@ from plant import validation
 from plant.errors import ConfigError
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.analysis.high_fidelity import EXIT_FAILED
-from tuner.hardware.runner import (
+from tuner.hardware.report import (
     EXIT_DEADLINE,
     EXIT_FAULT,
     EXIT_INTERRUPTED,
