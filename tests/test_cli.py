@@ -541,19 +541,19 @@ def test_usage_errors_return_2_and_help_returns_0(capsys) -> None:
 def test_exit_codes_are_the_libraries() -> None:
     from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
     from tuner.analysis.high_fidelity import EXIT_FAILED
-    from tuner.hardware import runner
+    from tuner.hardware import report
     from tuner.tuning.job import EXIT_NOT_CONVERGED
 
     assert ExitCode.NOT_CERTIFIED == EXIT_NOT_CERTIFIED == 3
     assert ExitCode.VALIDATION_FAILED == EXIT_FAILED == 3
     assert ExitCode.NOT_CONVERGED == EXIT_NOT_CONVERGED == 4
-    assert ExitCode.OK == runner.EXIT_OK == 0
-    assert ExitCode.LIMIT_TRIPPED == runner.EXIT_LIMIT == 3
-    assert ExitCode.DEADLINE_MISSED == runner.EXIT_DEADLINE == 4
-    assert ExitCode.RIG_FAULT == runner.EXIT_FAULT == 5
-    assert ExitCode.NOT_SETTLED == runner.EXIT_NOT_SETTLED == 6
-    assert ExitCode.INTERRUPTED == runner.EXIT_INTERRUPTED == 130
-    assert set(runner.EXIT_CODES.values()) <= set(ExitCode)
+    assert ExitCode.OK == report.EXIT_OK == 0
+    assert ExitCode.LIMIT_TRIPPED == report.EXIT_LIMIT == 3
+    assert ExitCode.DEADLINE_MISSED == report.EXIT_DEADLINE == 4
+    assert ExitCode.RIG_FAULT == report.EXIT_FAULT == 5
+    assert ExitCode.NOT_SETTLED == report.EXIT_NOT_SETTLED == 6
+    assert ExitCode.INTERRUPTED == report.EXIT_INTERRUPTED == 130
+    assert set(report.EXIT_CODES.values()) <= set(ExitCode)
     assert set(EXIT_MEANINGS) == set(ExitCode.__members__)  # aliases included
 
 
