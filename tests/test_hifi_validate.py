@@ -157,7 +157,7 @@ def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
             out=tmp_path,
             limits={"settling_time_s": 1.0},  # type: ignore[arg-type]
         )
-    with pytest.raises(ConfigError, match=r"confidence: must be in \(0, 1\), got 1.5"):
+    with pytest.raises(ConfigError, match=r"confidence: must be finite and in \(0, 1\), got 1.5"):
         validate_high_fidelity(
             loaded, box=box, samples=1, seed=0, spec=spec, out=tmp_path, confidence=1.5
         )

@@ -3,7 +3,8 @@
 Checks: the dominance filter on hand-made points; every epsilon-constrained point meets its
 bound; the surrogate front is monotone; anchors are the extremes; the exact metrics in
 pareto.json equal fresh simulations of each point's gains; the front in the file is
-non-dominated and monotone; warm starts need fewer iterations than cold ones.
+non-dominated and monotone; warm starts need fewer iterations than cold ones; the paths of
+a study config are relative to the study's folder.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +20,18 @@ import pytest
 from _configs import DESIGN_BOX
 
 from plant.errors import ConfigError
+from plant.parameters import FlexibleLinkParams
 from tuner.analysis.pareto import (
     ParetoConfig,
     build_sweep_problem,
     non_dominated,
-    pareto_config_from_mapping,
     run_pareto,
     sweep,
 )
+from tuner.analysis.study_kinds import pareto_config_from_mapping
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import write_gains_file
 from tuner.sim.closed_loop import simulate
 from tuner.tuning.config import load_tune_config
 from tuner.tuning.objective import ObjectiveWeights
@@ -217,7 +221,7 @@ def test_heatmap_grid(run, cfg):
         ({"colour": "red"}, r"pareto: unknown key\(s\) colour"),
         ({"primary": {"settling": 1.0}}, r"pareto.primary: unknown term\(s\) settling"),
         ({"secondary": {"itae": 0.0}}, r"pareto.secondary: objective: all weights are zero"),
-        ({"anchor_weight": 0.0}, r"pareto.anchor_weight: must be in \(0, 1\)"),
+        ({"anchor_weight": 0.0}, r"pareto.anchor_weight: must be finite and in \(0, 1\)"),
     ],
 )
 def test_config_errors(table, match):
@@ -235,3 +239,40 @@ def test_secondary_peak_p_must_match(cfg, scenarios):
 def test_run_pareto_default_paths(tmp_path: Path):
     assert PCFG.modes == ("epsilon,c0",)
     assert ParetoConfig().points == 15
+
+
+# --------------------------------------------------------------------------- studies
+def _study_folder(tmp_path: Path, text: str) -> Path:
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "config.toml").write_text(text, encoding="utf-8")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    return folder
+
+
+def test_study_paths_are_relative_to_the_study_folder(tmp_path, monkeypatch):
+    """``[pareto] optimum = "gains.json"`` is the study folder's file, whatever the current
+    folder; its (epsilon, c0) is marked on the heat maps."""
+    from tuner.analysis.studies import run_study
+
+    folder = _study_folder(
+        tmp_path,
+        '[study]\nkind = "pareto"\n[pareto]\npoints = 2\nmodes = ["epsilon,c0"]\ngrid = 2\n'
+        'grid_scenarios = 1\nmax_iter = 60\noptimum = "gains.json"\n' + TINY,
+    )
+    write_gains_file(folder / "gains.json", CLGains(epsilon=2.6, c0=5.0), FlexibleLinkParams())
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    run_study(str(folder), tmp_path / "out")
+    hm = json.loads((tmp_path / "out" / "heatmaps.json").read_text())
+    assert hm["optimum"] == {"epsilon": 2.6, "c0": 5.0}
+
+
+def test_study_gains_file_is_looked_up_in_the_study_folder(tmp_path, monkeypatch):
+    from tuner.analysis.studies import run_study
+
+    folder = _study_folder(tmp_path, '[study]\nkind = "sensitivity"\ngains = "nope.json"\n' + TINY)
+    (tmp_path / "elsewhere" / "nope.json").write_text("{}", encoding="utf-8")  # not this one
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    with pytest.raises(ConfigError, match=re.escape(str(folder / "nope.json"))):
+        run_study(str(folder), tmp_path / "out")

@@ -50,10 +50,12 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiResult, HifiSpec, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
+from plant.validation import probability, whole
 from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples, violation_bound
 from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
+from tuner.plots.high_fidelity import plot_hifi_compare
 from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
@@ -156,6 +158,11 @@ def _case_spec(hifi: HifiSpec, scenario: Scenario | None, varied: set[str], i: i
     return dataclasses.replace(hifi, **changes)
 
 
+Case = tuple[str, FlexibleLinkParams, Scenario | None]
+"""A case of the validation: its name, its plant parameters and its box sample (None for
+the nominal plant)."""
+
+
 def _aggregate(rows: list[dict[str, float]]) -> dict[str, Any]:
     out: dict[str, Any] = {"count": len(rows)}
     for key in METRIC_NAMES:
@@ -231,10 +238,59 @@ def validate_high_fidelity(
         ``samples`` or ``seed`` is not a whole number, ``samples`` < 0, ``seed`` < 0, a bad
         ``spec``, ``hifi`` or ``limits``, or ``confidence`` not in (0, 1).
     """
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
-        raise ConfigError(f"samples: expected a whole number >= 0, got {samples!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: expected a whole number >= 0, got {seed!r}")
+    hifi = _checked_arguments(samples, seed, spec, hifi, limits, confidence)
+    cases = _cases(loaded.params, box, samples, seed)
+    varied = {iv.name for iv in box.intervals}
+    specs = [_case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
+    linear = linear_loop_of(hifi)
+    radius = _spectral_radii(loaded.K, cases, specs, linear)
+    law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
+    runs = []
+    for i, (case, hs) in enumerate(zip(cases, specs, strict=True)):
+        progress(f"high fidelity: {case[0]} ({i + 1}/{len(cases)})")
+        runs.append(_run_case(law, case, hs, spec, loaded.params, varied, radius[i], limits))
+    settings = {"samples": samples, "seed": seed, "limits": limits, "confidence": confidence}
+    summary = _summary([r for r, _ in runs], loaded, box, hifi, linear, spec, **settings)
+    text = _write_outputs(Path(out), summary, [t for _, t in runs], loaded, hifi, spec)
+    # The returned summary leaves the per-sample records to the file (they can be many).
+    return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
+
+
+def _write_outputs(
+    out: Path,
+    summary: dict[str, Any],
+    traces: list[tuple[SimulationResult, HifiResult]],
+    loaded: LoadedGains,
+    hifi: HifiSpec,
+    spec: SimulationSpec,
+) -> str:
+    """``hifi_metrics.json`` (``summary`` with the ``files`` it adds), ``hifi_summary.md`` and
+    ``hifi_compare.png`` in ``out`` (created); returns the markdown."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary["files"] = {
+        "metrics": str(out / HIFI_METRICS),
+        "figure": str(out / HIFI_FIGURE),
+        "summary": str(out / HIFI_SUMMARY),
+    }
+    text = hifi_markdown(summary)
+    atomic_write_json(out / HIFI_METRICS, summary)
+    atomic_write_text(out / HIFI_SUMMARY, "# High-fidelity validation\n\n" + text + "\n")
+    save_figure(plot_hifi_compare(traces, loaded, hifi, spec), out / HIFI_FIGURE)
+    return text
+
+
+def _checked_arguments(
+    samples: Any,
+    seed: Any,
+    spec: Any,
+    hifi: HifiSpec | None,
+    limits: Any,
+    confidence: Any,
+) -> HifiSpec:
+    """Refuse bad arguments of :func:`validate_high_fidelity` (naming them); returns the
+    high-fidelity spec (the default one for None)."""
+    whole("samples", samples, lo=0)
+    whole("seed", seed, lo=0)
     if not isinstance(spec, SimulationSpec):
         raise ConfigError(f"spec: expected a SimulationSpec, got {type(spec).__name__}")
     hifi = HifiSpec() if hifi is None else hifi
@@ -242,71 +298,98 @@ def validate_high_fidelity(
         raise ConfigError(f"hifi: expected a HifiSpec, got {type(hifi).__name__}")
     if limits is not None and not isinstance(limits, YieldSpec):
         raise ConfigError(f"limits: expected a YieldSpec or None, got {type(limits).__name__}")
-    if (
-        isinstance(confidence, bool)
-        or not isinstance(confidence, int | float)
-        or not 0 < confidence < 1
-    ):
-        raise ConfigError(f"confidence: must be in (0, 1), got {confidence!r}")
-    out = Path(out)
-    law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
-    cases: list[tuple[str, FlexibleLinkParams, Scenario | None]] = [
-        ("nominal", loaded.params, None)
-    ]
+    probability("confidence", confidence)
+    return hifi
+
+
+def _cases(nominal: FlexibleLinkParams, box: UncertaintyBox, samples: int, seed: int) -> list[Case]:
+    """The nominal plant, then ``samples`` iid uniform samples of ``box`` (``seed``)."""
+    cases: list[Case] = [("nominal", nominal, None)]
     if samples:
         scen = box.scenarios_at_unit(iid_unit_samples(box.dimension, samples, seed))
         cases += [(f"sample {i}", s.params, s) for i, s in enumerate(scen)]
-    varied = {iv.name for iv in box.intervals}
-    specs = [_case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
-    linear = linear_loop_of(hifi)
-    radius: list[float | None] = [None] * len(cases)
-    if linear is not None:
-        loop_scenarios = [
-            Scenario(
-                params=params,
-                modal_damping=hs.modal_damping,
-                gauge_gain=1.0 + hs.sensors.gauge_gain_error,
-            )
-            for (_, params, _), hs in zip(cases, specs, strict=True)
-        ]
-        radius = [float(r) for r in spectral_radius(loaded.K, discretise(loop_scenarios, linear))]
-    records: list[dict[str, Any]] = []
-    traces: list[tuple[SimulationResult, HifiResult]] = []
-    for i, ((name, params, scenario), hs) in enumerate(zip(cases, specs, strict=True)):
-        progress(f"high fidelity: {name} ({i + 1}/{len(cases)})")
-        design = simulate(law, params, spec)
-        hf = simulate_high_fidelity(
-            law.K,
-            hs.plant_params(params),
-            theta_d=spec.theta_d,
-            duration=spec.duration,
-            v_max=spec.v_max,
-            spec=hs,
+    return cases
+
+
+def _spectral_radii(
+    K: np.ndarray, cases: list[Case], specs: list[HifiSpec], linear: LoopModel | None
+) -> list[float | None]:
+    """Each case's spectral radius of its linear sampled loop (the case's plant, modal
+    damping and gauge gain); all None when the high-fidelity loop is not linear."""
+    if linear is None:
+        return [None] * len(cases)
+    loop_scenarios = [
+        Scenario(
+            params=params,
+            modal_damping=hs.modal_damping,
+            gauge_gain=1.0 + hs.sensors.gauge_gain_error,
         )
-        true_m = hifi_metrics(hf)
-        changed = _changed(params, loaded.params)
-        if scenario is not None:
-            changed.update(
-                {k: getattr(scenario, k) for k in ("modal_damping", "gauge_gain") if k in varied}
-            )
-        records.append(
-            {
-                "case": name,
-                "parameters_changed": changed,
-                "design": design.metrics().to_dict(),
-                "hifi_true": true_m.to_dict(),
-                "hifi_measured": hifi_metrics(hf, measured=True).to_dict(),
-                "max_tip_difference_deg": float(
-                    np.max(np.abs(np.degrees(np.interp(hf.t, design.t, design.tip) - hf.tip)))
-                ),
-                "check": _check(name, radius[i], hf, true_m, limits),
-            }
+        for (_, params, _), hs in zip(cases, specs, strict=True)
+    ]
+    return [float(r) for r in spectral_radius(K, discretise(loop_scenarios, linear))]
+
+
+def _run_case(
+    law: LinearLaw,
+    case: Case,
+    hs: HifiSpec,
+    spec: SimulationSpec,
+    nominal: FlexibleLinkParams,
+    varied: set[str],
+    radius: float | None,
+    limits: YieldSpec | None,
+) -> tuple[dict[str, Any], tuple[SimulationResult, HifiResult]]:
+    """One case on the design model and on the high-fidelity loop ``hs``: its record (the
+    three records' metrics, what the sample changed, the largest tip difference, the
+    pass/fail check) and the two traces."""
+    name, params, scenario = case
+    design = simulate(law, params, spec)
+    hf = simulate_high_fidelity(
+        law.K,
+        hs.plant_params(params),
+        theta_d=spec.theta_d,
+        duration=spec.duration,
+        v_max=spec.v_max,
+        spec=hs,
+    )
+    true_m = hifi_metrics(hf)
+    changed = _changed(params, nominal)
+    if scenario is not None:
+        changed.update(
+            {k: getattr(scenario, k) for k in ("modal_damping", "gauge_gain") if k in varied}
         )
-        traces.append((design, hf))
+    record = {
+        "case": name,
+        "parameters_changed": changed,
+        "design": design.metrics().to_dict(),
+        "hifi_true": true_m.to_dict(),
+        "hifi_measured": hifi_metrics(hf, measured=True).to_dict(),
+        "max_tip_difference_deg": float(
+            np.max(np.abs(np.degrees(np.interp(hf.t, design.t, design.tip) - hf.tip)))
+        ),
+        "check": _check(name, radius, hf, true_m, limits),
+    }
+    return record, (design, hf)
+
+
+def _summary(
+    records: list[dict[str, Any]],
+    loaded: LoadedGains,
+    box: UncertaintyBox,
+    hifi: HifiSpec,
+    linear: LoopModel | None,
+    spec: SimulationSpec,
+    *,
+    samples: int,
+    seed: int,
+    limits: YieldSpec | None,
+    confidence: float,
+) -> dict[str, Any]:
+    """The ``hifi_metrics.json`` document (but its ``files``): the verdict, the checks, the
+    settings, the nominal and per-sample records, their aggregates and differences."""
     box_rows = records[1:] or records
-    verdict = _verdict(records, samples, limits, confidence, hifi_label(hifi))
-    summary: dict[str, Any] = {
-        "verdict": verdict,
+    return {
+        "verdict": _verdict(records, samples, limits, confidence, hifi_label(hifi)),
         "model": hifi_label(hifi),
         "linear_loop": None if linear is None else linear.to_dict(),
         "checks": [r["check"] for r in records],
@@ -338,19 +421,6 @@ def validate_high_fidelity(
         "linear sampled loop >= 1, or a non-finite record), not settled (true tip), or outside "
         "the limits.",
     }
-    out.mkdir(parents=True, exist_ok=True)
-    files = {
-        "metrics": str(out / HIFI_METRICS),
-        "figure": str(out / HIFI_FIGURE),
-        "summary": str(out / HIFI_SUMMARY),
-    }
-    summary["files"] = files
-    text = hifi_markdown(summary)
-    atomic_write_json(out / HIFI_METRICS, summary)
-    atomic_write_text(out / HIFI_SUMMARY, "# High-fidelity validation\n\n" + text + "\n")
-    save_figure(_figure(traces, loaded, hifi, spec), out / HIFI_FIGURE)
-    # The returned summary leaves the per-sample records to the file (they can be many).
-    return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
 
 
 def _check(
@@ -504,97 +574,3 @@ def _differences(records: list[dict[str, Any]]) -> dict[str, Any]:
             else {"median": math.nan, "worst_abs": math.nan}
         )
     return out
-
-
-def _figure(
-    traces: list[tuple[SimulationResult, HifiResult]],
-    loaded: LoadedGains,
-    hifi: HifiSpec,
-    spec: SimulationSpec,
-) -> Any:
-    """The paper's layout: (a) tracking of the reference, (b) control effort; design model
-    (the paper's "simulation") against the high-fidelity loop (standing in for "experiment")."""
-    import matplotlib.pyplot as plt
-
-    from tuner.plots.common import BAND
-
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
-    ref = math.degrees(spec.theta_d)
-    ax1.axhline(ref, color="k", lw=0.8, ls="--", label="set-point")
-    ax1.axhspan(
-        ref - BAND * abs(ref), ref + BAND * abs(ref), color="tab:green", alpha=0.15, label="2% band"
-    )
-    many = len(traces) > 1
-    for design, hf in traces[1:]:
-        ax1.plot(design.t, np.degrees(design.tip), color="tab:blue", lw=0.5, alpha=0.25)
-        ax1.plot(hf.t, np.degrees(hf.tip), color="tab:orange", lw=0.5, alpha=0.25)
-        ax2.plot(design.t, design.v_applied, color="tab:blue", lw=0.5, alpha=0.25)
-        ax2.plot(hf.t, hf.v_applied, color="tab:orange", lw=0.5, alpha=0.25)
-    design, hf = traces[0]
-    ax1.plot(hf.t, np.degrees(hf.tip), color="tab:orange", lw=1.8, label="high fidelity, true tip")
-    ax1.plot(
-        design.t,
-        np.degrees(design.tip),
-        color="tab:blue",
-        lw=1.4,
-        ls="--",
-        zorder=5,
-        label="design model (prediction)",
-    )
-    ax1.plot(
-        hf.t,
-        np.degrees(hf.tip_measured),
-        color="tab:red",
-        lw=0.8,
-        ls=":",
-        label="high fidelity, measured tip (encoder + gauge)",
-    )
-    ax2.plot(hf.t, hf.v_applied, color="tab:orange", lw=1.0, label="high fidelity (held)")
-    ax2.plot(
-        design.t,
-        design.v_applied,
-        color="tab:blue",
-        lw=1.4,
-        ls="--",
-        zorder=5,
-        label="design model",
-    )
-    for s in (1, -1):
-        ax2.axhline(
-            s * spec.v_max,
-            color="tab:red",
-            lw=1.0,
-            ls=":",
-            label=f"±{spec.v_max:g} V limit" if s == 1 else None,
-        )
-    if many:
-        k = len(traces) - 1
-        ax1.plot([], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {k} box samples")
-        ax1.plot([], [], color="tab:orange", lw=0.6, alpha=0.5, label=f"high fidelity, {k} samples")
-    ax1.set_title("(a) tracking of the reference (nominal plant bold)")
-    ax1.set_xlabel("time [s]")
-    ax1.set_ylabel("tip angle θ+α [deg]")
-    ax2.set_title("(b) control effort: applied voltage")
-    ax2.set_xlabel("time [s]")
-    ax2.set_ylabel("applied voltage [V]")
-    ax2.set_ylim(-1.3 * spec.v_max, 1.3 * spec.v_max)
-    for ax in (ax1, ax2):
-        ax.set_xlim(0, spec.duration)
-        ax.grid(alpha=0.3)
-    handles = ax1.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0][-1:]
-    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    g = loaded.gains
-    s = hifi.sensors
-    enc = f"{s.counts_per_rev}-count encoder" if s.counts_per_rev else "ideal encoder"
-    adc = f"{s.adc_bits}-bit gauge ADC" if s.adc_bits else "ideal gauge"
-    fig.suptitle(
-        f"design model vs high fidelity: a1 {g.a1:g}, a2 {g.a2:g}, a3 {g.a3:g}, "
-        f"ε {g.epsilon:g}, c0 {g.c0:g} ({loaded.friction})\n"
-        f"high fidelity: {hifi.n_modes} modes (ζ {hifi.modal_damping:g}), "
-        f"{hifi.rate_hz:g} Hz ZOH{', 1-sample delay' if hifi.delay_samples else ''}, {enc}, "
-        f"{adc}, velocity {hifi.velocity}"
-        + (f" ({hifi.filter_cutoff / (2 * math.pi):g} Hz)" if hifi.velocity == "filter" else ""),
-        fontsize=10,
-    )
-    fig.tight_layout(rect=(0, 0.1, 1, 1))
-    return fig

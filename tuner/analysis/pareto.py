@@ -29,24 +29,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.colors import LogNorm
 
 from plant._io import atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
+from plant.validation import is_real, is_whole, probability, whole
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_gain_function
 from tuner.control.gains_file import load_gains_file
 from tuner.plots.common import save_figure
+from tuner.plots.pareto import plot_front, plot_heatmaps
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
 from tuner.tuning.config import MODES, TuneConfig
-from tuner.tuning.objective import TERM_NAMES, ObjectiveWeights
+from tuner.tuning.objective import ObjectiveWeights
 from tuner.tuning.optimiser import TuneProblem, build_problem, tune
 
 __all__ = [
@@ -59,9 +56,6 @@ __all__ = [
     "exact_worst",
     "grid_heatmaps",
     "non_dominated",
-    "pareto_config_from_mapping",
-    "plot_front",
-    "plot_heatmaps",
     "run_pareto",
     "sweep",
 ]
@@ -80,6 +74,11 @@ PAPER_POINTS: tuple[tuple[float, float], ...] = (
     (20.0, 0.25),
 )
 """The paper's hand-tuned (epsilon, c0) of Figs. 2-10 (a = 108, -100, 101)."""
+PAPER_LAWS: dict[str, CLGains] = {
+    "paper ε=20": PAPER_GAINS.replace(epsilon=20.0),
+    "paper ε=30": PAPER_GAINS,
+}
+"""The paper's gains every front is compared with (exact metrics on the same scenarios)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -109,6 +108,8 @@ class ParetoConfig:
     optimum : str
         ``tune`` (mark the epsilon,c0 optimum of the config's objective on the heat maps),
         ``none``, or the path of a gains file to mark.
+    max_iter : int
+        IPOPT iterations per solve (>= 1).
     """
 
     points: int = 15
@@ -129,91 +130,35 @@ class ParetoConfig:
     max_iter: int = 150
 
     def __post_init__(self) -> None:
-        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 2:
-            raise ConfigError(f"pareto.points: expected a whole number >= 2, got {self.points!r}")
+        object.__setattr__(self, "points", whole("pareto.points", self.points, lo=2))
         if not self.modes or any(m not in MODES for m in self.modes):
             raise ConfigError(
                 f"pareto.modes: expected one or more of {', '.join(MODES)}, got {self.modes!r}"
             )
         object.__setattr__(self, "modes", tuple(dict.fromkeys(self.modes)))
-        if not (isinstance(self.anchor_weight, int | float) and 0 < self.anchor_weight < 1):
-            raise ConfigError(
-                f"pareto.anchor_weight: must be in (0, 1), got {self.anchor_weight!r}"
-            )
-        if (
-            isinstance(self.grid, bool)
-            or not isinstance(self.grid, int)
-            or self.grid < 0
-            or self.grid == 1
-        ):
+        weight = probability("pareto.anchor_weight", self.anchor_weight)
+        object.__setattr__(self, "anchor_weight", weight)
+        if not (is_whole(self.grid) and (self.grid == 0 or self.grid >= 2)):
             raise ConfigError(f"pareto.grid: expected 0 or a whole number >= 2, got {self.grid!r}")
         for name in ("grid_epsilon", "grid_c0"):
-            r = getattr(self, name)
-            if (
-                not isinstance(r, Sequence)
-                or len(r) != 2
-                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in r)
-                or not (0 < r[0] < r[1] < math.inf)
-            ):
-                raise ConfigError(
-                    f"pareto.{name}: expected [min, max] with 0 < min < max, got {r!r}"
-                )
-            object.__setattr__(self, name, (float(r[0]), float(r[1])))
-        if (
-            isinstance(self.grid_scenarios, bool)
-            or not isinstance(self.grid_scenarios, int)
-            or self.grid_scenarios < 0
-        ):
-            raise ConfigError(
-                f"pareto.grid_scenarios: expected a whole number >= 0, got {self.grid_scenarios!r}"
-            )
-        if (
-            isinstance(self.max_iter, bool)
-            or not isinstance(self.max_iter, int)
-            or self.max_iter < 1
-        ):
-            raise ConfigError(
-                f"pareto.max_iter: expected a whole number >= 1, got {self.max_iter!r}"
-            )
+            object.__setattr__(self, name, _log_range(f"pareto.{name}", getattr(self, name)))
+        scen = whole("pareto.grid_scenarios", self.grid_scenarios, lo=0)
+        object.__setattr__(self, "grid_scenarios", scen)
+        object.__setattr__(self, "max_iter", whole("pareto.max_iter", self.max_iter, lo=1))
         if self.primary.peak_p != self.secondary.peak_p:
             raise ConfigError("pareto: primary and secondary must use the same peak_p")
 
 
-def pareto_config_from_mapping(
-    table: Mapping[str, Any], *, peak_p: int = 8, where: str = "pareto"
-) -> ParetoConfig:
-    """Build from a ``[pareto]`` TOML table (unknown keys refused)."""
-    known = {f.name for f in dataclasses.fields(ParetoConfig)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
-        )
-    kw: dict[str, Any] = {}
-    for key, value in table.items():
-        if key in ("primary", "secondary"):
-            if not isinstance(value, Mapping):
-                raise ConfigError(f"{where}.{key}: expected a table of term weights")
-            bad = sorted(set(value) - set(TERM_NAMES))
-            if bad:
-                raise ConfigError(
-                    f"{where}.{key}: unknown term(s) {', '.join(bad)}; "
-                    f"known: {', '.join(TERM_NAMES)}"
-                )
-            weights = {n: 0.0 for n in TERM_NAMES} | dict(value)
-            try:
-                kw[key] = ObjectiveWeights(**weights, peak_p=peak_p)
-            except ConfigError as exc:
-                raise ConfigError(f"{where}.{key}: {exc}") from None
-        elif key == "modes":
-            kw[key] = tuple(value) if isinstance(value, list) else value
-        else:
-            kw[key] = tuple(value) if isinstance(value, list) else value
-    if "primary" not in kw:
-        kw["primary"] = ObjectiveWeights(itae=1.0, alpha_peak=0.0, alpha_ise=0.0, peak_p=peak_p)
-    if "secondary" not in kw:
-        kw["secondary"] = ObjectiveWeights(itae=0.0, alpha_peak=0.5, alpha_ise=0.5, peak_p=peak_p)
-    return ParetoConfig(**kw)
+def _log_range(field: str, value: Any) -> tuple[float, float]:
+    """``[min, max]`` with 0 < min < max < inf (a heat-map axis, log spaced)."""
+    if not (
+        isinstance(value, Sequence)
+        and len(value) == 2
+        and all(is_real(v) for v in value)
+        and 0 < value[0] < value[1] < math.inf
+    ):
+        raise ConfigError(f"{field}: expected [min, max] with 0 < min < max, got {value!r}")
+    return float(value[0]), float(value[1])
 
 
 # --------------------------------------------------------------------------- sweep
@@ -365,9 +310,7 @@ def sweep(
     build_time = time.perf_counter() - t_build if problem is not None else 0.0
     z_start = problem.map.from_gains(cfg.start)
     t0 = time.perf_counter()
-    points: list[ParetoPoint] = []
     a, z_a = _point(problem, mode, 0, z_start, math.inf, (1.0, 0.0))
-    points.append(a)
     progress(f"pareto [{mode}]: settling anchor f1={a.f1:.4g}, f2={a.f2:.4g} ({a.status})")
     b, _ = _point(
         problem,
@@ -378,55 +321,15 @@ def sweep(
         (pcfg.anchor_weight, 1.0),
     )
     progress(f"pareto [{mode}]: deflection anchor f1={b.f1:.4g}, f2={b.f2:.4g} ({b.status})")
-    if epsilons is None:
-        if a.feasible and b.feasible and a.f2 > b.f2 > 0:
-            eps = np.geomspace(a.f2, b.f2, pcfg.points)[1:-1].tolist()
-        else:
-            eps = []
-            progress(f"pareto [{mode}]: anchors unusable; no interior points")
-    else:
+    if epsilons is not None:
         eps = [float(e) for e in epsilons]
-    # The sweep walks from the deflection anchor towards the settling one (loosening the
-    # bound), so every warm start (the previous solution) is feasible for the next bound.
-    z_b = problem.map.from_gains(b.gains) if (b.feasible and b.gains is not None) else None
-    history: list[tuple[float, np.ndarray]] = [(math.log(b.f2), z_b)] if z_b is not None else []
-    interior: list[ParetoPoint] = []
-    prev_f1 = b.f1
-    for k, e in sorted(enumerate(eps, 1), key=lambda ke: ke[1]):
-        # warm: a secant predictor along the front (in log f2) from the last two solutions,
-        # then the last solution itself, then the start gains; cold: the start gains only
-        starts: list[np.ndarray] = []
-        if warm and len(history) >= 2:
-            (l0, z0_), (l1, z1_) = history[-2], history[-1]
-            if l1 != l0:
-                starts.append(z1_ + (z1_ - z0_) * (math.log(e) - l1) / (l1 - l0))
-        if warm and history:
-            starts.append(history[-1][1])
-        starts.append(z_start)
-        # the previous solution is feasible for this looser bound, so a result worse than
-        # it (a poorer local optimum) is not accepted: the next start is tried instead
-        f1_prev = prev_f1 if (warm and history) else math.inf
-        iters, secs = 0, 0.0
-        best: tuple[ParetoPoint, np.ndarray] | None = None
-        last: ParetoPoint | None = None
-        for z0 in starts:
-            p, z = _point(problem, mode, k, z0, e, (1.0, 0.0))
-            iters, secs, last = iters + p.iterations, secs + p.time_s, p
-            if z is not None and (best is None or p.f1 < best[0].f1):
-                best = (p, z)
-            if best is not None and best[0].f1 <= f1_prev * (1 + 1e-6):
-                break
-        p = dataclasses.replace(best[0] if best else last, iterations=iters, time_s=secs)
-        interior.append(p)
-        if best is not None:
-            history.append((math.log(max(p.f2, 1e-300)), best[1]))
-            prev_f1 = p.f1
-        progress(
-            f"  [{mode}] point {k + 1}/{pcfg.points}: f2 <= {e:.4g}: f1={p.f1:.4g}, "
-            f"f2={p.f2:.4g} ({p.status}, {p.iterations} it, {p.time_s:.1f} s)"
-        )
-    points += sorted(interior, key=lambda p: p.index)
-    points.append(b)
+    elif a.feasible and b.feasible and a.f2 > b.f2 > 0:
+        eps = np.geomspace(a.f2, b.f2, pcfg.points)[1:-1].tolist()
+    else:
+        eps = []
+        progress(f"pareto [{mode}]: anchors unusable; no interior points")
+    interior = _interior(problem, mode, pcfg.points, eps, b, z_start, warm, progress)
+    points = [a, *sorted(interior, key=lambda p: p.index), b]
     return SweepResult(
         mode=mode,
         points=points,
@@ -436,6 +339,85 @@ def sweep(
         build_time_s=build_time,
         iterations=sum(p.iterations for p in points),
     )
+
+
+def _interior(
+    problem: TuneProblem,
+    mode: str,
+    n_points: int,
+    eps: Sequence[float],
+    b: ParetoPoint,
+    z_start: np.ndarray,
+    warm: bool,
+    progress: Progress,
+) -> list[ParetoPoint]:
+    """The interior points, solved from the tightest bound to the loosest.
+
+    The sweep walks from the deflection anchor ``b`` towards the settling one (loosening the
+    bound), so every warm start (the previous solution) is feasible for the next bound; a
+    result worse than the previous one (a poorer local optimum) is not accepted while
+    another start is left.
+    """
+    z_b = problem.map.from_gains(b.gains) if (b.feasible and b.gains is not None) else None
+    history: list[tuple[float, np.ndarray]] = [(math.log(b.f2), z_b)] if z_b is not None else []
+    interior: list[ParetoPoint] = []
+    prev_f1 = b.f1
+    for k, e in sorted(enumerate(eps, 1), key=lambda ke: ke[1]):
+        starts = _starts(history, e, z_start, warm)
+        f1_prev = prev_f1 if (warm and history) else math.inf
+        p, z = _best_of(problem, mode, k, e, starts, f1_prev)
+        interior.append(p)
+        if z is not None:
+            history.append((math.log(max(p.f2, 1e-300)), z))
+            prev_f1 = p.f1
+        progress(
+            f"  [{mode}] point {k + 1}/{n_points}: f2 <= {e:.4g}: f1={p.f1:.4g}, "
+            f"f2={p.f2:.4g} ({p.status}, {p.iterations} it, {p.time_s:.1f} s)"
+        )
+    return interior
+
+
+def _starts(
+    history: Sequence[tuple[float, np.ndarray]], e: float, z_start: np.ndarray, warm: bool
+) -> list[np.ndarray]:
+    """Starts for the bound ``e``: warm, a secant predictor along the front (in log f2) from
+    the last two solutions, then the last solution itself, then the start gains; cold, the
+    start gains only."""
+    starts: list[np.ndarray] = []
+    if warm and len(history) >= 2:
+        (l0, z0), (l1, z1) = history[-2], history[-1]
+        if l1 != l0:
+            starts.append(z1 + (z1 - z0) * (math.log(e) - l1) / (l1 - l0))
+    if warm and history:
+        starts.append(history[-1][1])
+    starts.append(z_start)
+    return starts
+
+
+def _best_of(
+    problem: TuneProblem,
+    mode: str,
+    index: int,
+    e: float,
+    starts: Sequence[np.ndarray],
+    f1_prev: float,
+) -> tuple[ParetoPoint, np.ndarray | None]:
+    """min f1 s.t. f2 <= ``e`` from each start in turn until a feasible result is no worse
+    than ``f1_prev``; the best feasible result (else the last), with the iterations and time
+    of every start, and its z (None when none was feasible)."""
+    iters, secs = 0, 0.0
+    best: tuple[ParetoPoint, np.ndarray] | None = None
+    last: ParetoPoint | None = None
+    for z0 in starts:
+        p, z = _point(problem, mode, index, z0, e, (1.0, 0.0))
+        iters, secs, last = iters + p.iterations, secs + p.time_s, p
+        if z is not None and (best is None or p.f1 < best[0].f1):
+            best = (p, z)
+        if best is not None and best[0].f1 <= f1_prev * (1 + 1e-6):
+            break
+    chosen = best[0] if best is not None else last
+    z_best = best[1] if best is not None else None
+    return dataclasses.replace(chosen, iterations=iters, time_s=secs), z_best
 
 
 # --------------------------------------------------------------------------- exact
@@ -547,198 +529,6 @@ def grid_heatmaps(
     )
 
 
-# --------------------------------------------------------------------------- figures
-_MODE_STYLE = {"epsilon,c0": ("tab:blue", "o"), "all": ("tab:orange", "s")}
-
-
-def plot_front(
-    sweeps: Mapping[str, SweepResult],
-    front: Mapping[str, list[ParetoPoint]],
-    paper: Mapping[str, dict[str, float]],
-    cfg: TuneConfig,
-    n_scenarios: int,
-) -> plt.Figure:
-    """(a) the surrogate fronts, (b) the exact worst-case fronts, the paper's gains marked.
-
-    Colour in (b): worst peak commanded voltage [V].
-    """
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.2))
-    for mode, sw in sweeps.items():
-        color, marker = _MODE_STYLE[mode]
-        pts = [p for p in sw.points if p.feasible]
-        ax1.plot(
-            [p.f2 for p in pts],
-            [p.f1 for p in pts],
-            marker=marker,
-            color=color,
-            lw=1,
-            label=f"mode {mode} ({len(pts)} feasible solves)",
-        )
-    ax1.set_xlabel("deflection surrogate f2 (robust, normalised α terms) [-]")
-    ax1.set_ylabel("settling surrogate f1 (robust, normalised ITAE) [-]")
-    ax1.set_xscale("log")
-    ax1.set_yscale("log")
-    ax1.set_title("(a) ε-constraint fronts on the surrogates")
-    ax1.grid(alpha=0.3, which="both")
-    ax1.legend(fontsize=8)
-
-    t_end = cfg.spec.duration
-    vmax_all = [p.exact["worst_peak_command_V"] for pts in front.values() for p in pts] + [
-        d["worst_peak_command_V"] for d in paper.values()
-    ]
-    norm = LogNorm(vmin=max(min(vmax_all), 1e-2), vmax=max(max(vmax_all), 1e-2 * 1.01))
-    sc = None
-    for mode, pts in front.items():
-        color, marker = _MODE_STYLE[mode]
-        xs = [p.exact["worst_settling_time_s"] for p in pts]
-        ys = [p.exact["worst_peak_tip_deflection_deg"] for p in pts]
-        ax2.plot(xs, ys, color=color, lw=1, zorder=1, label=f"front, mode {mode} ({len(pts)})")
-        sc = ax2.scatter(
-            xs,
-            ys,
-            c=[p.exact["worst_peak_command_V"] for p in pts],
-            cmap="viridis",
-            norm=norm,
-            marker=marker,
-            edgecolors=color,
-            s=45,
-            zorder=2,
-        )
-    for k, (name, d) in enumerate(paper.items()):
-        ts = d["worst_settling_time_s"]
-        y = d["worst_peak_tip_deflection_deg"]
-        settled = math.isfinite(ts)
-        x = ts if settled else t_end
-        ax2.scatter(
-            [x],
-            [y],
-            marker="X" if settled else ">",
-            s=110,
-            color="tab:red",
-            zorder=3,
-            label=(f"{name}" + ("" if settled else f" (not settled in {t_end:g} s: at the edge)")),
-        )
-        ax2.annotate(
-            f"{name}\n{d['worst_peak_command_V']:.0f} V",
-            (x, y),
-            textcoords="offset points",
-            xytext=(-8, 6 + 10 * (k % 2)),
-            ha="right",
-            fontsize=7,
-            color="tab:red",
-        )
-    if sc is not None:
-        cb = fig.colorbar(sc, ax=ax2)
-        cb.set_label(f"worst peak commanded voltage [V] (red: the {cfg.spec.v_max:g} V limit)")
-        if norm.vmin < cfg.spec.v_max < norm.vmax:
-            cb.ax.axhline(cfg.spec.v_max, color="tab:red", lw=2)
-    ax2.set_xlim(0, t_end * 1.04)
-    ax2.set_yscale("log")
-    ax2.set_xlabel(f"worst settling time (2% band) over the {n_scenarios} scenarios [s]")
-    ax2.set_ylabel("worst peak tip deflection |α| [deg]")
-    ax2.set_title("(b) exact metrics (exact clamp), non-dominated points")
-    ax2.grid(alpha=0.3, which="both")
-    ax2.legend(fontsize=7, loc="lower left")
-    fig.suptitle(
-        f"Pareto fronts, {cfg.aggregate} aggregation, {math.degrees(cfg.spec.theta_d):g} deg "
-        f"step, ±{cfg.spec.v_max:g} V clamp"
-    )
-    fig.tight_layout()
-    return fig
-
-
-def plot_heatmaps(
-    grid: GridResult,
-    cfg: TuneConfig,
-    *,
-    optimum: tuple[float, float] | None = None,
-    front: Sequence[ParetoPoint] = (),
-) -> plt.Figure:
-    """Worst settling time, worst peak |alpha| and worst peak voltage over the grid (log
-    axes), the paper's points, the epsilon,c0 front and the optimum marked."""
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2))
-    panels = (
-        ("worst_settling_time_s", "worst settling time [s]", "viridis", False),
-        ("worst_peak_tip_deflection_deg", "worst peak tip deflection |α| [deg]", "magma", True),
-        ("worst_peak_command_V", "worst peak commanded voltage [V]", "cividis", True),
-    )
-    for ax, (key, label, cmap, log) in zip(axes, panels, strict=True):
-        data = grid.metrics[key]
-        masked = np.ma.masked_invalid(data)
-        cm = plt.get_cmap(cmap).with_extremes(bad="lightgrey")
-        norm = LogNorm(vmin=max(np.nanmin(masked), 1e-3), vmax=np.nanmax(masked)) if log else None
-        mesh = ax.pcolormesh(grid.epsilon, grid.c0, masked, cmap=cm, norm=norm, shading="nearest")
-        cb = fig.colorbar(mesh, ax=ax)
-        cb.set_label(
-            label + (f" (red: {cfg.spec.v_max:g} V)" if key == "worst_peak_command_V" else "")
-        )
-        if (
-            key == "worst_peak_command_V"
-            and norm is not None
-            and norm.vmin < cfg.spec.v_max < norm.vmax
-        ):
-            ax.contour(
-                grid.epsilon,
-                grid.c0,
-                data,
-                levels=[cfg.spec.v_max],
-                colors="tab:red",
-                linewidths=1.5,
-            )
-            cb.ax.axhline(cfg.spec.v_max, color="tab:red", lw=2)
-        if key == "worst_settling_time_s" and np.any(~np.isfinite(data)):
-            ax.plot([], [], "s", color="lightgrey", label="never settles on some scenario")
-        pe = np.array(PAPER_POINTS)
-        ax.scatter(
-            pe[:, 0],
-            pe[:, 1],
-            marker="o",
-            facecolors="w",
-            edgecolors="k",
-            s=36,
-            linewidths=1.0,
-            label="paper's (ε, c0), Figs. 2-10",
-            zorder=3,
-        )
-        if front:
-            ax.plot(
-                [p.gains.epsilon for p in front],
-                [p.gains.c0 for p in front],
-                ".-",
-                color="tab:cyan",
-                ms=6,
-                lw=1.2,
-                label="ε,c0 ε-constraint sweep",
-            )
-        if optimum is not None:
-            ax.scatter(
-                [optimum[0]],
-                [optimum[1]],
-                marker="*",
-                s=220,
-                color="tab:red",
-                edgecolors="k",
-                label="tuned optimum (ε, c0)",
-                zorder=4,
-            )
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        half_e = math.sqrt(grid.epsilon[1] / grid.epsilon[0])  # half a cell (log axes)
-        half_c = math.sqrt(grid.c0[1] / grid.c0[0])
-        ax.set_xlim(grid.epsilon[0] / half_e, grid.epsilon[-1] * half_e)
-        ax.set_ylim(grid.c0[0] / half_c, grid.c0[-1] * half_c)
-        ax.set_xlabel("ε (potential shaping) [-]")
-        ax.set_ylabel("c0 (damping injection) [-]")
-        ax.legend(fontsize=7, loc="lower left")
-    b = grid.base
-    fig.suptitle(
-        f"Exact worst-case metrics over {grid.scenarios} scenarios, a = ({b.a1:g}, {b.a2:g}, "
-        f"{b.a3:g}) (the paper's); grey = not settled within {cfg.spec.duration:g} s"
-    )
-    fig.tight_layout()
-    return fig
-
-
 # --------------------------------------------------------------------------- driver
 def run_pareto(
     cfg: TuneConfig,
@@ -757,19 +547,70 @@ def run_pareto(
         cfg.scenarios, seed=cfg.seed, method=cfg.sampler, corners=cfg.corners
     )
     sweeps = {m: sweep(cfg, scenarios, pcfg, m, progress=progress) for m in pcfg.modes}
+    points, paper = _exact_points(sweeps, scenarios, cfg, executor, progress)
+    front, rejected = _fronts(points, sweeps, pcfg.modes)
+    doc: dict[str, Any] = {
+        "points": [p.document() for mode in pcfg.modes for p in front[mode]],
+        "rejected": rejected,
+        "paper": {
+            name: {"gains": g.to_dict(), "exact_worst": paper[name]}
+            for name, g in PAPER_LAWS.items()
+        },
+        "settings": _settings(cfg, pcfg, len(scenarios)),
+        "timing": {
+            mode: {
+                "solve_time_s": sw.solve_time_s,
+                "build_time_s": sw.build_time_s,
+                "iterations": sw.iterations,
+            }
+            for mode, sw in sweeps.items()
+        },
+        "executor": executor.describe(),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    fig = plot_front(
+        sweeps, front, paper, spec=cfg.spec, aggregate=cfg.aggregate, n_scenarios=len(scenarios)
+    )
+    save_figure(fig, out / "pareto.png")
+    if pcfg.grid:
+        doc["heatmaps"] = _write_heatmaps(
+            cfg, scenarios, pcfg, sweeps, out, executor, progress, optimum_gains
+        )
+    doc["time_s"] = time.perf_counter() - t0
+    atomic_write_json(out / "pareto.json", doc)
+    return doc
+
+
+def _exact_points(
+    sweeps: Mapping[str, SweepResult],
+    scenarios: list[FlexibleLinkParams],
+    cfg: TuneConfig,
+    executor: Executor,
+    progress: Progress,
+) -> tuple[list[ParetoPoint], dict[str, dict[str, float]]]:
+    """The feasible points of every sweep with their exact worst-case metrics, and the
+    exact worst-case metrics of :data:`PAPER_LAWS` (by name), in one batch."""
     feasible = [p for sw in sweeps.values() for p in sw.points if p.feasible and p.K is not None]
-    paper_laws = {"paper ε=20": PAPER_GAINS.replace(epsilon=20.0), "paper ε=30": PAPER_GAINS}
+    gain_fn = cl_gain_function(cfg.friction)
     paper_K = [
-        np.array(cl_gain_function(cfg.friction)(g.to_vector(), cfg.nominal.to_vector())).ravel()
-        for g in paper_laws.values()
+        np.array(gain_fn(g.to_vector(), cfg.nominal.to_vector())).ravel()
+        for g in PAPER_LAWS.values()
     ]
     progress(f"pareto: exact metrics of {len(feasible)} points + the paper's gains")
     rows = exact_worst([p.K for p in feasible] + paper_K, scenarios, cfg, executor=executor)
     points = [dataclasses.replace(p, exact=r) for p, r in zip(feasible, rows, strict=False)]
-    paper = {name: rows[len(feasible) + i] for i, name in enumerate(paper_laws)}
+    paper = {name: rows[len(feasible) + i] for i, name in enumerate(PAPER_LAWS)}
+    return points, paper
+
+
+def _fronts(
+    points: Sequence[ParetoPoint], sweeps: Mapping[str, SweepResult], modes: Sequence[str]
+) -> tuple[dict[str, list[ParetoPoint]], list[dict[str, Any]]]:
+    """Each mode's non-dominated points (exact worst settling time and peak |alpha|), and
+    the rejected ones with the reason: not settled, dominated, or the solver failed."""
     front: dict[str, list[ParetoPoint]] = {}
     rejected: list[dict[str, Any]] = []
-    for mode in pcfg.modes:
+    for mode in modes:
         pts = [p for p in points if p.mode == mode]
         coords = [
             (p.exact["worst_settling_time_s"], p.exact["worst_peak_tip_deflection_deg"])
@@ -789,83 +630,88 @@ def run_pareto(
         for p in sw.points:
             if not p.feasible:
                 rejected.append({**p.document(), "reason": f"solver: {p.status}"})
-    doc: dict[str, Any] = {
-        "points": [p.document() for mode in pcfg.modes for p in front[mode]],
-        "rejected": rejected,
-        "paper": {
-            name: {"gains": g.to_dict(), "exact_worst": paper[name]}
-            for name, g in paper_laws.items()
+    return front, rejected
+
+
+def _settings(cfg: TuneConfig, pcfg: ParetoConfig, n_scenarios: int) -> dict[str, Any]:
+    """The ``settings`` of ``pareto.json``: the sweep and the experiment."""
+    return {
+        "aggregate": cfg.aggregate,
+        "modes": list(pcfg.modes),
+        "points_per_front": pcfg.points,
+        "scenarios": n_scenarios,
+        "seed": cfg.seed,
+        "primary_f1": pcfg.primary.to_dict(),
+        "secondary_f2": pcfg.secondary.to_dict(),
+        "warm_start": pcfg.warm,
+        "experiment": {
+            "step_deg": math.degrees(cfg.spec.theta_d),
+            "duration_s": cfg.spec.duration,
+            "dt_s": cfg.spec.dt,
+            "voltage_limit_V": cfg.spec.v_max,
         },
-        "settings": {
-            "aggregate": cfg.aggregate,
-            "modes": list(pcfg.modes),
-            "points_per_front": pcfg.points,
-            "scenarios": len(scenarios),
-            "seed": cfg.seed,
-            "primary_f1": pcfg.primary.to_dict(),
-            "secondary_f2": pcfg.secondary.to_dict(),
-            "warm_start": pcfg.warm,
-            "experiment": {
-                "step_deg": math.degrees(cfg.spec.theta_d),
-                "duration_s": cfg.spec.duration,
-                "dt_s": cfg.spec.dt,
-                "voltage_limit_V": cfg.spec.v_max,
-            },
-        },
-        "timing": {
-            mode: {
-                "solve_time_s": sw.solve_time_s,
-                "build_time_s": sw.build_time_s,
-                "iterations": sw.iterations,
-            }
-            for mode, sw in sweeps.items()
-        },
-        "executor": executor.describe(),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    save_figure(plot_front(sweeps, front, paper, cfg, len(scenarios)), out / "pareto.png")
-    if pcfg.grid:
-        grid = grid_heatmaps(cfg, scenarios, pcfg, executor=executor, progress=progress)
-        if optimum_gains is None and pcfg.optimum == "tune":
-            progress("pareto: tuning (epsilon,c0) with the config's objective for the heat maps")
-            res = tune(cfg, scenarios, mode="epsilon,c0", progress=progress)
-            optimum_gains = res.gains
-        elif optimum_gains is None and pcfg.optimum != "none":
-            optimum_gains = load_gains_file(pcfg.optimum, require_validation=False).gains
-        opt = None
-        if optimum_gains is not None and (
-            (optimum_gains.a1, optimum_gains.a2, optimum_gains.a3)
-            == (PAPER_GAINS.a1, PAPER_GAINS.a2, PAPER_GAINS.a3)
-        ):
-            opt = (optimum_gains.epsilon, optimum_gains.c0)
-        save_figure(
-            plot_heatmaps(
-                grid,
-                cfg,
-                optimum=opt,
-                front=[
-                    p
-                    for p in sweeps.get("epsilon,c0", SweepResult("", [], [], True, 0, 0, 0)).points
-                    if p.feasible
-                ],
-            ),
-            out / "heatmaps.png",
-        )
-        atomic_write_json(
-            out / "heatmaps.json",
-            {
-                "epsilon": grid.epsilon.tolist(),
-                "c0": grid.c0.tolist(),
-                "a": [grid.base.a1, grid.base.a2, grid.base.a3],
-                "scenarios": grid.scenarios,
-                "rows": "c0",
-                "columns": "epsilon",
-                **{k: v.tolist() for k, v in grid.metrics.items()},
-                "optimum": None if opt is None else {"epsilon": opt[0], "c0": opt[1]},
-                "time_s": grid.time_s,
-            },
-        )
-        doc["heatmaps"] = {"file": "heatmaps.png", "optimum": opt, "time_s": grid.time_s}
-    doc["time_s"] = time.perf_counter() - t0
-    atomic_write_json(out / "pareto.json", doc)
-    return doc
+
+
+def _write_heatmaps(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    pcfg: ParetoConfig,
+    sweeps: Mapping[str, SweepResult],
+    out: Path,
+    executor: Executor,
+    progress: Progress,
+    optimum_gains: CLGains | None,
+) -> dict[str, Any]:
+    """``heatmaps.png`` and ``heatmaps.json`` over the (epsilon, c0) grid; returns the
+    ``heatmaps`` entry of ``pareto.json``."""
+    grid = grid_heatmaps(cfg, scenarios, pcfg, executor=executor, progress=progress)
+    opt = _heatmap_optimum(cfg, scenarios, pcfg, optimum_gains, progress)
+    eps_c0 = sweeps.get("epsilon,c0")
+    fig = plot_heatmaps(
+        grid,
+        spec=cfg.spec,
+        paper_points=PAPER_POINTS,
+        optimum=opt,
+        front=[p for p in eps_c0.points if p.feasible] if eps_c0 is not None else [],
+    )
+    save_figure(fig, out / "heatmaps.png")
+    atomic_write_json(
+        out / "heatmaps.json",
+        {
+            "epsilon": grid.epsilon.tolist(),
+            "c0": grid.c0.tolist(),
+            "a": [grid.base.a1, grid.base.a2, grid.base.a3],
+            "scenarios": grid.scenarios,
+            "rows": "c0",
+            "columns": "epsilon",
+            **{k: v.tolist() for k, v in grid.metrics.items()},
+            "optimum": None if opt is None else {"epsilon": opt[0], "c0": opt[1]},
+            "time_s": grid.time_s,
+        },
+    )
+    return {"file": "heatmaps.png", "optimum": opt, "time_s": grid.time_s}
+
+
+def _heatmap_optimum(
+    cfg: TuneConfig,
+    scenarios: list[FlexibleLinkParams],
+    pcfg: ParetoConfig,
+    gains: CLGains | None,
+    progress: Progress,
+) -> tuple[float, float] | None:
+    """The (epsilon, c0) to mark on the heat maps: of ``gains``, else of the epsilon,c0 tune
+    (``pcfg.optimum = "tune"``) or of the gains file ``pcfg.optimum``; None for
+    ``"none"`` or for gains whose a1..a3 are not the paper's (not on the maps)."""
+    if gains is None and pcfg.optimum == "tune":
+        progress("pareto: tuning (epsilon,c0) with the config's objective for the heat maps")
+        gains = tune(cfg, scenarios, mode="epsilon,c0", progress=progress).gains
+    elif gains is None and pcfg.optimum != "none":
+        gains = load_gains_file(pcfg.optimum, require_validation=False).gains
+    if gains is not None and (gains.a1, gains.a2, gains.a3) == (
+        PAPER_GAINS.a1,
+        PAPER_GAINS.a2,
+        PAPER_GAINS.a3,
+    ):
+        return gains.epsilon, gains.c0
+    return None

@@ -15,20 +15,30 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from plant._io import atomic_write_json, atomic_write_text
+from plant.errors import ConfigError
+from plant.uncertainty import Scenario
+from plant.validation import positive
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_law import cl_law
-from tuner.sim.sampled_loop import discretise, discretise_sets, stability_check
+from tuner.plots.common import save_figure
+from tuner.plots.pareto import plot_spec_pareto
+from tuner.sim.sampled_loop import SampledPlants, discretise, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.spec_job import hifi_spec_rows
-from tuner.tuning.spec_tuning import spec_check, tune_to_spec
+from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
 
 __all__ = ["DEFAULT_ALPHA_LIMITS", "run_spec_pareto", "spec_pareto_markdown"]
+
+Progress = Callable[[str], None]
 
 DEFAULT_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 6.0, 4.0, 3.0, 2.0)
 """Deflection limits of the default sweep [deg], loosest first."""
@@ -44,140 +54,71 @@ PARETO_HIFI_SAMPLES = 2
 """Box samples (besides the nominal plant) of each point's high-fidelity check."""
 
 
+@dataclass(frozen=True)
+class _Checks:
+    """Where every sweep point is checked: the hold-out plants (exact metrics) and the
+    loops of the hold-out set and the box corners (stability)."""
+
+    plants: SampledPlants
+    gate: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class _Warm:
+    """What a solved point hands its neighbour: its solution z, its worst settling time
+    [s], and the tuning scenarios and stability scenarios exchanged in so far."""
+
+    scenarios: list[Scenario]
+    extra: list[Scenario] = field(default_factory=list)
+    z: np.ndarray | None = None
+    settling_s: float | None = None
+
+
 def run_spec_pareto(
     cfg: TuneConfig,
     out: Path,
     *,
     alpha_limits: tuple[float, ...] = DEFAULT_ALPHA_LIMITS,
-    progress: Callable[[str], None] = lambda _: None,
+    progress: Progress = lambda _: None,
 ) -> dict[str, Any]:
-    """Sweep the deflection limit; write pareto.json, pareto.png and pareto.md into ``out``."""
-    t0 = time.perf_counter()
-    limits = sorted({float(a) for a in alpha_limits}, reverse=True)
-    if not limits or any(not (math.isfinite(a) and a > 0) for a in limits):
-        from plant.errors import ConfigError
+    """Sweep the deflection limit; write pareto.json, pareto.png and pareto.md into ``out``.
 
-        raise ConfigError(f"alpha limits: expected finite values > 0 [deg], got {alpha_limits!r}")
+    Parameters
+    ----------
+    cfg : TuneConfig
+        The study (its ``[spec]``, loop, box and scenario sets); the first friction family
+        of ``spec.families`` is swept.
+    out : Path
+        Output folder (created).
+    alpha_limits : tuple of float
+        The deflection limits [deg], each > 0 (swept from the study's own limit outwards).
+    progress : callable
+        Called with one line per point (and the solver's lines).
+
+    Raises
+    ------
+    ConfigError
+        No limit, or a limit that is not a finite number > 0.
+    """
+    t0 = time.perf_counter()
+    limits = _limits(alpha_limits)
     sets = cfg.scenario_sets()
-    scenarios, pool, corners = sets["tuning"], sets["pool"], sets["corners"]
     # every point is checked on a hold-out set: one sample at least
     holdout = sets["holdout"] or cfg.box.sample_scenarios(
         1, seed=cfg.holdout_seed, method=cfg.sampler
     )
-    gate = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
-    hold_plants = discretise(holdout, cfg.loop)
-    family = cfg.families[0]
-    lqr = lqr_law(cfg.nominal)
-    points: list[dict[str, Any]] = []
-    # start at the study's own limit (or the nearest), then walk outwards, each point
-    # warm-started from its neighbour with the scenarios exchanged in so far
-    centre = min(
-        range(len(limits)), key=lambda k: abs(limits[k] - cfg.specification.peak_alpha_deg_max)
+    checks = _Checks(
+        plants=discretise(holdout, cfg.loop),
+        gate=discretise_sets(cfg.loop, {"holdout": holdout, "corners": sets["corners"]}),
     )
-    order = [centre, *range(centre - 1, -1, -1), *range(centre + 1, len(limits))]
-    z_prev, extra, t_prev = None, [], None
-    z_centre, centre_scenarios, t_centre = None, (scenarios, []), None
-    for i, idx in enumerate(order):
-        a = limits[idx]
-        if idx == centre - 1 or (idx == centre + 1):
-            z_prev, t_prev = z_centre, t_centre  # each direction starts from the centre
-        if idx == centre + 1:
-            scenarios, extra = centre_scenarios
-        # the optimiser's records must hold the settling time plus the hold: tighter
-        # limits settle later than the neighbour did
-        horizon = cfg.specification.horizon_s
-        if t_prev is not None:
-            horizon = min(
-                cfg.spec.duration, max(horizon, 1.3 * t_prev + cfg.specification.settle_hold_s)
-            )
-        c = dataclasses.replace(
-            cfg,
-            specification=dataclasses.replace(
-                cfg.specification, peak_alpha_deg_max=a, horizon_s=horizon
-            ),
-        )
-        res = tune_to_spec(
-            c,
-            scenarios,
-            pool,
-            friction=family,
-            starts=[z_prev] if z_prev is not None else None,
-            start_K=[lqr.K],  # the fallback when the neighbour's gains do not get there
-            corners=corners,
-            corner_plants=gate.get("corners"),
-            stability_extra=extra,
-            diagnose=False,
-            max_iter=PARETO_MAX_ITER,
-            exchange_rounds=PARETO_EXCHANGE_ROUNDS,
-            time_budget_s=PARETO_SOLVE_BUDGET_S,
-            progress=lambda m: progress("  " + m),
-        )
-        point: dict[str, Any] = {"peak_alpha_deg_max": a, "met": bool(res.best and res.best.met)}
-        if res.best is not None and res.best.met:
-            scenarios, extra = res.problem.scenarios, res.problem.stability_extra
-            z_prev = res.best.z
-            t_prev = res.best.worst_settling_s
-            if idx == centre:
-                z_centre, centre_scenarios, t_centre = z_prev, (scenarios, extra), t_prev
-            K = res.best.K
-            hold = spec_check(K, hold_plants, c)
-            hifi = spec_summary(
-                hifi_spec_rows({"p": K}, c, PARETO_HIFI_SAMPLES, cfg.holdout_seed + 1)["p"],
-                c.specification,
-            )
-            check = stability_check(K, cfg.loop, gate)
-            point.update(
-                gains=res.best.gains.to_dict() if res.best.gains else None,
-                K=K.tolist(),
-                worst_settling_s=max(
-                    res.best.worst_settling_s,
-                    res.pool["worst"]["settling_time_s"] if res.pool else 0.0,
-                ),
-                holdout=hold,
-                high_fidelity=hifi,
-                loop_check=check.record(),
-                verdict="pass" if (hifi["met"] and check.passed) else "fail",
-                verdict_reason="; ".join(
-                    ([] if check.passed else [check.reason])
-                    + [f"high fidelity: {v}" for v in hifi["violations"]]
-                ),
-            )
-        elapsed = time.perf_counter() - t0
-        eta = elapsed / (i + 1) * (len(order) - i - 1)
-        progress(
-            f"pareto: {i + 1}/{len(limits)}: peak deflection <= {a:g} deg: "
-            + (
-                f"worst settling {point['worst_settling_s']:.3f} s (hold-out "
-                f"{point['holdout']['worst']['settling_time_s']:.3f} s), checks "
-                f"{point['verdict']}"
-                + (f" ({point['verdict_reason']})" if point["verdict_reason"] else "")
-                if point["met"]
-                else "the tuner found no gains that meet the spec"
-            )
-            + f" [{elapsed:.0f} s elapsed, about {eta:.0f} s to go]"
-        )
-        points.append(point)
-    points.sort(key=lambda p: -p["peak_alpha_deg_max"])
-    references = {}
-    for name, K in (
-        ("paper eps=30", cl_law(cfg.start.replace(epsilon=30.0, c0=0.2), cfg.nominal, family).K),
-        ("PFL", pfl_law(cfg.nominal, friction=family).K),
-        ("LQR", lqr.K),
-    ):
-        s = spec_check(K, hold_plants, cfg)
-        references[name] = {
-            "K": list(map(float, K)),
-            "worst_settling_s": s["worst"]["settling_time_s"],
-            "peak_alpha_deg": max(s["worst"]["peak_alpha_deg"], s["worst"]["peak_alpha_read_deg"]),
-            "overshoot_pct": s["worst"]["overshoot_pct"],
-            "stable": stability_check(K, cfg.loop, gate).passed,
-        }
+    lqr = lqr_law(cfg.nominal)
+    points = _sweep(cfg, limits, sets, checks, lqr.K, t0, progress)
     doc = {
         "model": cfg.loop.label,
         "spec": cfg.specification.to_dict(),
-        "family": family,
-        "points": points,
-        "references": references,
+        "family": cfg.families[0],
+        "points": sorted(points, key=lambda p: -p["peak_alpha_deg_max"]),
+        "references": _references(cfg, lqr.K, checks),
         "holdout_samples": len(holdout),
         "time_s": time.perf_counter() - t0,
     }
@@ -186,10 +127,165 @@ def run_spec_pareto(
     atomic_write_text(
         out / "pareto.md", "# cltune pareto (specification)\n\n" + spec_pareto_markdown(doc) + "\n"
     )
-    from tuner.plots.common import plot_spec_pareto, save_figure
-
     save_figure(plot_spec_pareto(doc), out / "pareto.png")
     return doc
+
+
+def _limits(alpha_limits: Sequence[float]) -> list[float]:
+    """The distinct limits [deg], loosest first; each a finite number > 0."""
+    if not alpha_limits:
+        raise ConfigError("alpha_limits: expected at least one limit [deg], got none")
+    return sorted({positive("alpha_limits", a) for a in alpha_limits}, reverse=True)
+
+
+def _sweep(
+    cfg: TuneConfig,
+    limits: list[float],
+    sets: dict[str, list[Scenario]],
+    checks: _Checks,
+    lqr_K: np.ndarray,
+    t0: float,
+    progress: Progress,
+) -> list[dict[str, Any]]:
+    """Solve and check every limit: first the study's own limit (or the nearest), then
+    outwards in both directions, each point warm-started from its neighbour with the
+    scenarios exchanged in so far (each direction starts from the centre)."""
+    centre = min(
+        range(len(limits)), key=lambda k: abs(limits[k] - cfg.specification.peak_alpha_deg_max)
+    )
+    order = [centre, *range(centre - 1, -1, -1), *range(centre + 1, len(limits))]
+    warm = centre_warm = _Warm(scenarios=sets["tuning"])
+    points: list[dict[str, Any]] = []
+    for i, idx in enumerate(order):
+        if idx in (centre - 1, centre + 1):
+            warm = centre_warm
+        c = _point_config(cfg, limits[idx], warm.settling_s)
+        res = _solve(c, warm, sets, checks, lqr_K, progress)
+        point: dict[str, Any] = {
+            "peak_alpha_deg_max": limits[idx],
+            "met": bool(res.best and res.best.met),
+        }
+        if res.best is not None and res.best.met:
+            warm = _Warm(
+                scenarios=res.problem.scenarios,
+                extra=res.problem.stability_extra,
+                z=res.best.z,
+                settling_s=res.best.worst_settling_s,
+            )
+            if idx == centre:
+                centre_warm = warm
+            point.update(_checked(res, c, checks))
+        elapsed = time.perf_counter() - t0
+        eta = elapsed / (i + 1) * (len(order) - i - 1)
+        progress(
+            f"pareto: {i + 1}/{len(limits)}: {_point_line(point)} "
+            f"[{elapsed:.0f} s elapsed, about {eta:.0f} s to go]"
+        )
+        points.append(point)
+    return points
+
+
+def _point_config(cfg: TuneConfig, alpha_max: float, t_prev: float | None) -> TuneConfig:
+    """The study with the deflection limit ``alpha_max`` [deg]. The optimiser's records
+    must hold the settling time plus the hold: tighter limits settle later than the
+    neighbour did (``t_prev`` [s]), so the horizon grows with it (up to the record)."""
+    spec = cfg.specification
+    horizon = spec.horizon_s
+    if t_prev is not None:
+        horizon = min(cfg.spec.duration, max(horizon, 1.3 * t_prev + spec.settle_hold_s))
+    return dataclasses.replace(
+        cfg,
+        specification=dataclasses.replace(spec, peak_alpha_deg_max=alpha_max, horizon_s=horizon),
+    )
+
+
+def _solve(
+    c: TuneConfig,
+    warm: _Warm,
+    sets: dict[str, list[Scenario]],
+    checks: _Checks,
+    lqr_K: np.ndarray,
+    progress: Progress,
+) -> SpecTuneResult:
+    """The spec problem of one point, from the neighbour's solution (else LQR's gains, the
+    fallback when the neighbour's do not get there), with a short budget per solve."""
+    return tune_to_spec(
+        c,
+        warm.scenarios,
+        sets["pool"],
+        friction=c.families[0],
+        starts=[warm.z] if warm.z is not None else None,
+        start_K=[lqr_K],
+        corners=sets["corners"],
+        corner_plants=checks.gate.get("corners"),
+        stability_extra=warm.extra,
+        diagnose=False,
+        max_iter=PARETO_MAX_ITER,
+        exchange_rounds=PARETO_EXCHANGE_ROUNDS,
+        time_budget_s=PARETO_SOLVE_BUDGET_S,
+        progress=lambda m: progress("  " + m),
+    )
+
+
+def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, Any]:
+    """A point's gains, its worst settling time (tuning set and pool), its hold-out and
+    high-fidelity checks, its loop check and the verdict (pass: stable at every corner and
+    the high-fidelity loop meets the spec)."""
+    best = res.best
+    K = best.K
+    hifi = spec_summary(
+        hifi_spec_rows({"p": K}, c, PARETO_HIFI_SAMPLES, c.holdout_seed + 1)["p"],
+        c.specification,
+    )
+    check = stability_check(K, c.loop, checks.gate)
+    return {
+        "gains": best.gains.to_dict() if best.gains else None,
+        "K": K.tolist(),
+        "worst_settling_s": max(
+            best.worst_settling_s, res.pool["worst"]["settling_time_s"] if res.pool else 0.0
+        ),
+        "holdout": spec_check(K, checks.plants, c),
+        "high_fidelity": hifi,
+        "loop_check": check.record(),
+        "verdict": "pass" if (hifi["met"] and check.passed) else "fail",
+        "verdict_reason": "; ".join(
+            ([] if check.passed else [check.reason])
+            + [f"high fidelity: {v}" for v in hifi["violations"]]
+        ),
+    }
+
+
+def _point_line(point: dict[str, Any]) -> str:
+    """One point's progress line: its worst settling times and verdict, or no gains."""
+    head = f"peak deflection <= {point['peak_alpha_deg_max']:g} deg: "
+    if not point["met"]:
+        return head + "the tuner found no gains that meet the spec"
+    reason = f" ({point['verdict_reason']})" if point["verdict_reason"] else ""
+    return (
+        head + f"worst settling {point['worst_settling_s']:.3f} s (hold-out "
+        f"{point['holdout']['worst']['settling_time_s']:.3f} s), checks {point['verdict']}{reason}"
+    )
+
+
+def _references(cfg: TuneConfig, lqr_K: np.ndarray, checks: _Checks) -> dict[str, Any]:
+    """The paper's gains (eps = 30, c0 = 0.2), PFL and LQR on the same hold-out plants:
+    worst settling time, peak deflection (gauge or true), overshoot, loop stability."""
+    family = cfg.families[0]
+    references = {}
+    for name, K in (
+        ("paper eps=30", cl_law(cfg.start.replace(epsilon=30.0, c0=0.2), cfg.nominal, family).K),
+        ("PFL", pfl_law(cfg.nominal, friction=family).K),
+        ("LQR", lqr_K),
+    ):
+        w = spec_check(K, checks.plants, cfg)["worst"]
+        references[name] = {
+            "K": list(map(float, K)),
+            "worst_settling_s": w["settling_time_s"],
+            "peak_alpha_deg": max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]),
+            "overshoot_pct": w["overshoot_pct"],
+            "stable": stability_check(K, cfg.loop, checks.gate).passed,
+        }
+    return references
 
 
 def spec_pareto_markdown(doc: dict[str, Any]) -> str:

@@ -1,31 +1,39 @@
 """Studies: a folder with ``config.toml`` and ``README.md``; ``cltune study NAME`` runs it.
 
-A config names its ``kind`` in ``[study]``; each kind is one function here.
+A study config names its ``kind`` in ``[study]``. :data:`STUDY_KINDS` is the one registry of
+kinds: each maps to the function that runs it, ``(config, folder, out, progress) -> summary``.
+``paper_sweeps`` (the paper's figures on the design model) is here; ``robustness``, ``pareto``
+and ``sensitivity`` are in :mod:`tuner.analysis.study_kinds`. Paths in a study config (``gains =
+"path"``, ``compare``, ``[pareto] optimum``) are relative to the study's folder, not to the
+current one.
 """
 
 from __future__ import annotations
 
 import csv
-import importlib
-import importlib.util
 import io
 import math
-import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import matplotlib.pyplot as plt
 import numpy as np
 
-from plant._io import atomic_write_json, atomic_write_text
+from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.validation import choice
+from tuner.analysis.study_kinds import (
+    check_keys,
+    pareto_study,
+    robustness_study,
+    sensitivity_study,
+)
 from tuner.control.baselines import pfl_law
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.linear_law import LinearLaw, check_friction
-from tuner.plots.common import plot_paper_layout, save_figure
+from tuner.plots.common import plot_damping_scan, plot_paper_layout, save_figure
 from tuner.sim.closed_loop import (
     SimulationResult,
     SimulationSpec,
@@ -34,12 +42,24 @@ from tuner.sim.closed_loop import (
 )
 from tuner.sim.metrics import METRIC_NAMES
 
-__all__ = ["STUDIES_DIR", "find_study", "load_study_config", "run_study", "study_kinds"]
+__all__ = [
+    "STUDIES_DIR",
+    "STUDY_KINDS",
+    "StudyRunner",
+    "find_study",
+    "load_study_config",
+    "run_study",
+    "study_kinds",
+]
 
 STUDIES_DIR = Path(__file__).resolve().parents[2] / "studies"
 """The repository's ``studies/`` folder (present in a source checkout / editable install)."""
 
 Progress = Callable[[str], None]
+StudyRunner = Callable[[dict[str, Any], Path, Path, Progress], str]
+"""A study kind: ``(config, folder, out, progress)`` -> a short text summary; ``config`` is the
+parsed ``config.toml``, ``folder`` the study's folder (paths in the config are relative to
+it), ``out`` the output folder (created)."""
 
 
 def find_study(name: str) -> Path:
@@ -59,42 +79,37 @@ def find_study(name: str) -> Path:
 
 def load_study_config(folder: Path) -> dict[str, Any]:
     """Parse ``folder/config.toml``; errors name the file."""
-    path = folder / "config.toml"
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return read_toml(folder / "config.toml", "study config")
+
+
+def study_kinds() -> tuple[str, ...]:
+    """The names of the study kinds (the keys of :data:`STUDY_KINDS`)."""
+    return tuple(STUDY_KINDS)
 
 
 def run_study(name: str, out: Path, progress: Progress = lambda _: None) -> str:
-    """Run the study ``name`` into folder ``out``; returns a short text summary."""
+    """Run the study ``name`` (:func:`find_study`) into folder ``out``; returns a short text
+    summary."""
     folder = find_study(name)
     config = load_study_config(folder)
-    kind = config.get("study", {}).get("kind")
-    kinds = study_kinds()
-    runner = kinds.get(kind)
-    if runner is None:
-        raise ConfigError(
-            f"{folder}/config.toml: study.kind must be one of {', '.join(kinds)}, got {kind!r}"
-        )
+    study = config.get("study", {})
+    kind = study.get("kind") if isinstance(study, Mapping) else None
+    runner = STUDY_KINDS[choice(f"{folder / 'config.toml'}: study.kind", kind, study_kinds())]
     out.mkdir(parents=True, exist_ok=True)
-    return runner(config, out, progress)
+    return runner(config, folder, out, progress)
 
 
-# --------------------------------------------------------------------------- helpers
+# ------------------------------------------------------------------ paper_sweeps: helpers
 def _experiment(config: dict[str, Any]) -> tuple[SimulationSpec, FlexibleLinkParams, str]:
-    exp = config.get("experiment", {})
-    known = {"step_deg", "duration_s", "dt_s", "voltage_limit_V", "friction"}
-    unknown = sorted(set(exp) - known)
-    if unknown:
-        raise ConfigError(
-            f"experiment: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
-        )
+    """The ``[experiment]`` (step, record, clamp, friction mode) and ``[parameters]`` of a
+    paper_sweeps config."""
+    known = ("dt_s", "duration_s", "friction", "step_deg", "voltage_limit_V")
+    exp = check_keys(config.get("experiment", {}), known, "experiment")
     spec = SimulationSpec(
         theta_d=math.radians(exp.get("step_deg", 50.0)),
         duration=exp.get("duration_s", 4.0),
         dt=exp.get("dt_s", 1e-3),
-        v_max=exp.get("voltage_limit_V", 4.2),
+        v_max=exp.get("voltage_limit_V", ACTUATOR_LIMIT_V),
     )
     params = FlexibleLinkParams.from_mapping(config.get("parameters", {}))
     return spec, params, check_friction(exp.get("friction", "compensate"))
@@ -147,38 +162,14 @@ def _csv(rows: list[dict[str, Any]]) -> str:
 
 
 # --------------------------------------------------------------------------- paper_sweeps
-def _paper_sweeps(config: dict[str, Any], out: Path, progress: Progress) -> str:
+def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``paper_sweeps``: every ``[[case]]`` in the paper's layout, the ``[[group]]``
+    overlays and the ``[damping_scan]``; writes the metrics and ``summary.md`` (the config
+    names no files: ``folder`` is not used)."""
     spec, params, friction = _experiment(config)
     base = CLGains(**config.get("base_gains", {}))
     cases = config.get("case", [])
-    if not cases:
-        raise ConfigError("case: expected at least one [[case]] table")
-    laws: list[LinearLaw] = []
-    ids: list[str] = []
-    short: list[str] = []
-    for i, case in enumerate(cases):
-        fig = case.get("figure")
-        if not isinstance(fig, int):
-            raise ConfigError(f"case[{i}].figure: expected the paper's figure number, got {fig!r}")
-        ids.append(f"Fig. {fig}")
-        controller = case.get("controller", "cl")
-        if controller == "cl":
-            gains = base.replace(**{k: case[k] for k in ("epsilon", "c0") if k in case})
-            laws.append(cl_law(gains, params, friction))
-            short.append(f"ε={gains.epsilon:g}, c0={gains.c0:g}")
-        elif controller == "pfl":
-            laws.append(
-                pfl_law(
-                    params,
-                    zeta=case.get("zeta", 0.6),
-                    omega_n=case.get("omega_n", 6.5),
-                    friction=friction,
-                )
-            )
-            short.append(laws[-1].label)
-        else:
-            raise ConfigError(f"case[{i}].controller: expected cl or pfl, got {controller!r}")
-
+    laws, ids, short = _paper_cases(cases, base, params, friction)
     progress(
         f"paper_sweeps: simulating {len(laws)} cases ({spec.duration:g} s at "
         f"{spec.dt * 1e3:g} ms, step {math.degrees(spec.theta_d):g} deg, friction {friction})"
@@ -211,7 +202,9 @@ def _paper_sweeps(config: dict[str, Any], out: Path, progress: Progress) -> str:
     scan = config.get("damping_scan")
     if scan:
         progress("damping scan over c0")
-        _damping_scan(scan, base, params, out)
+        data = _damping_scan(scan, base, params)
+        save_figure(plot_damping_scan(data), out / "damping_vs_c0.png")
+        atomic_write_json(out / "damping_vs_c0.json", data)
 
     atomic_write_json(out / "metrics.json", {"friction": friction, "cases": rows})
     atomic_write_text(out / "metrics.csv", _csv(rows))
@@ -226,16 +219,50 @@ def _paper_sweeps(config: dict[str, Any], out: Path, progress: Progress) -> str:
     return table
 
 
+def _paper_cases(
+    cases: list[dict[str, Any]], base: CLGains, params: FlexibleLinkParams, friction: str
+) -> tuple[list[LinearLaw], list[str], list[str]]:
+    """The law of every ``[[case]]`` (CL gains on ``base``, or PFL), its id ("Fig. N") and
+    its short label for the overlays."""
+    if not cases:
+        raise ConfigError("case: expected at least one [[case]] table")
+    laws: list[LinearLaw] = []
+    ids: list[str] = []
+    short: list[str] = []
+    for i, case in enumerate(cases):
+        fig = case.get("figure")
+        if not isinstance(fig, int):
+            raise ConfigError(f"case[{i}].figure: expected the paper's figure number, got {fig!r}")
+        ids.append(f"Fig. {fig}")
+        controller = case.get("controller", "cl")
+        if controller == "cl":
+            gains = base.replace(**{k: case[k] for k in ("epsilon", "c0") if k in case})
+            laws.append(cl_law(gains, params, friction))
+            short.append(f"ε={gains.epsilon:g}, c0={gains.c0:g}")
+        elif controller == "pfl":
+            laws.append(
+                pfl_law(
+                    params,
+                    zeta=case.get("zeta", 0.6),
+                    omega_n=case.get("omega_n", 6.5),
+                    friction=friction,
+                )
+            )
+            short.append(laws[-1].label)
+        else:
+            raise ConfigError(f"case[{i}].controller: expected cl or pfl, got {controller!r}")
+    return laws, ids, short
+
+
 def _damping_scan(
-    scan: dict[str, Any], base: CLGains, params: FlexibleLinkParams, out: Path
-) -> None:
-    """Smallest closed-loop damping ratio against c0, for both friction modes."""
+    scan: dict[str, Any], base: CLGains, params: FlexibleLinkParams
+) -> dict[str, Any]:
+    """Smallest closed-loop damping ratio against c0, for both friction modes and every
+    epsilon of ``scan`` (the ``damping_vs_c0.json`` document)."""
     c0s = np.geomspace(scan.get("c0_min", 0.05), scan.get("c0_max", 50.0), scan.get("points", 60))
-    eps_values = scan.get("epsilon", [base.epsilon])
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
     data: dict[str, Any] = {"c0": c0s.tolist(), "curves": []}
     for friction in ("compensate", "keep"):
-        for eps in eps_values:
+        for eps in scan.get("epsilon", [base.epsilon]):
             zmin = [
                 float(
                     np.min(
@@ -246,31 +273,14 @@ def _damping_scan(
                 )
                 for c in c0s
             ]
-            ax.semilogx(
-                c0s,
-                zmin,
-                ls="-" if friction == "compensate" else "--",
-                label=f"ε={eps:g}, friction {friction}",
-            )
             data["curves"].append({"epsilon": eps, "friction": friction, "min_zeta": zmin})
-    ax.axvspan(0.15, 0.25, color="tab:orange", alpha=0.2, label="paper's c0 range 0.15-0.25")
-    ax.set_xlabel("damping-injection gain c0 [-]")
-    ax.set_ylabel("smallest closed-loop damping ratio ζ [-]")
-    ax.set_title("Damping of the unsaturated CL loop (Table 1, a = (108, -100, 101))")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    save_figure(fig, out / "damping_vs_c0.png")
-    atomic_write_json(out / "damping_vs_c0.json", data)
+    return data
 
 
-_KINDS: dict[str, Callable[[dict[str, Any], Path, Progress], str]] = {
+STUDY_KINDS: dict[str, StudyRunner] = {
     "paper_sweeps": _paper_sweeps,
+    "robustness": robustness_study,
+    "pareto": pareto_study,
+    "sensitivity": sensitivity_study,
 }
-
-
-def study_kinds() -> dict[str, Callable[[dict[str, Any], Path, Progress], str]]:
-    """Every study kind: the ones here plus ``STUDY_KINDS`` of :mod:`tuner.analysis.study_kinds`."""
-    kinds = dict(_KINDS)
-    if importlib.util.find_spec("tuner.analysis.study_kinds") is not None:
-        kinds.update(importlib.import_module("tuner.analysis.study_kinds").STUDY_KINDS)
-    return kinds
+"""The one registry of study kinds: ``[study] kind`` -> the function that runs it."""

@@ -4,10 +4,13 @@ A study config is a TOML file with a ``[study]`` table (``kind`` and the study's
 the study's own tables (``[montecarlo]``, ``[certificate]``, ``[pareto]``,
 ``[sensitivity]``) and, optionally, the tables of a tune config (``[tune]``,
 ``[experiment]``, ``[uncertainty]``, ...; see ``tuner/tuning/default_study.toml``), which set the
-box, the experiment and, with ``gains = "tune"``, the tune that produces the gains.
+box, the experiment and, with ``gains = "tune"``, the tune that produces the gains. Paths in
+a study config (gains files) are relative to the study's folder.
 
-The helpers here are shared with the ``certify``, ``validate``, ``robustness`` and
-``pareto`` commands of :mod:`tuner.cli.analysis`.
+Each kind is one function ``(config, folder, out, progress) -> summary`` listed in the registry
+:data:`tuner.analysis.studies.STUDY_KINDS`. The parsers of the tables and the other helpers here
+are shared with the ``certify``, ``validate``, ``robustness`` and ``pareto`` commands of
+:mod:`tuner.cli.analysis`.
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from plant._io import atomic_write_json, atomic_write_text
+from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
+from plant.validation import choice
 from tuner.analysis.certificate import (
     Certificate,
     CertificateOptions,
@@ -36,25 +40,34 @@ from tuner.analysis.montecarlo import (
     summary_markdown,
     write_monte_carlo,
 )
+from tuner.analysis.pareto import ParetoConfig, run_pareto
+from tuner.analysis.sensitivity import plot_sensitivity, sensitivities
 from tuner.control.baselines import lqr_law, pfl_law
-from tuner.control.cl_gains import PAPER_GAINS
+from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import LoadedGains, load_gains_file
+from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.parallel import Executor, make_executor
 from tuner.tuning.config import TuneConfig, load_tune_config
+from tuner.tuning.objective import TERM_NAMES, ObjectiveWeights
 
 __all__ = [
     "BUILTIN_CONTROLLERS",
-    "STUDY_KINDS",
     "analysis_config",
     "box_for",
     "candidates_for",
     "certificate_options",
+    "certify_gains",
+    "check_keys",
+    "pareto_config_from_mapping",
     "pareto_markdown",
+    "pareto_study",
     "read_tables",
+    "robustness_study",
     "run_robustness",
+    "sensitivity_study",
     "spec_for",
     "write_certificate",
 ]
@@ -82,14 +95,7 @@ def read_tables(path: str | Path | None) -> dict[str, Any]:
     """The analysis tables of a config file (empty without a file)."""
     if path is None:
         return {}
-    import tomllib
-
-    try:
-        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    doc = read_toml(path, "config file")
     return {k: v for k, v in doc.items() if k in OWN_TABLES}
 
 
@@ -104,28 +110,78 @@ def spec_for(cfg: TuneConfig, v_max: float) -> SimulationSpec:
     return dataclasses.replace(cfg.spec, v_max=v_max)
 
 
-def _check_keys(table: Any, known: Sequence[str], where: str) -> dict[str, Any]:
+def check_keys(
+    table: Any,
+    known: Sequence[str],
+    where: str,
+    *,
+    what: str = "key",
+    expected: str = "a table",
+) -> dict[str, Any]:
+    """``table`` as a dict when it is a table whose keys are all ``known``; else a
+    :class:`ConfigError` naming ``where``, the unknown keys (``what``: "key", "term") and
+    the known ones, in the order given."""
     if not isinstance(table, Mapping):
-        raise ConfigError(f"{where}: expected a table")
+        raise ConfigError(f"{where}: expected {expected}")
     unknown = sorted(set(table) - set(known))
     if unknown:
         raise ConfigError(
-            f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+            f"{where}: unknown {what}(s) {', '.join(unknown)}; known: {', '.join(known)}"
         )
     return dict(table)
 
 
 def certificate_options(table: Mapping[str, Any], where: str = "certificate") -> CertificateOptions:
     """:class:`CertificateOptions` from a ``[certificate]`` table (unknown keys refused)."""
-    known = [f.name for f in dataclasses.fields(CertificateOptions)]
-    return CertificateOptions(**_check_keys(table, known, where))
+    known = sorted(f.name for f in dataclasses.fields(CertificateOptions))
+    return CertificateOptions(**check_keys(table, known, where))
+
+
+def pareto_config_from_mapping(
+    table: Mapping[str, Any], *, peak_p: int = 8, where: str = "pareto"
+) -> ParetoConfig:
+    """:class:`~tuner.analysis.pareto.ParetoConfig` from a ``[pareto]`` table (unknown keys
+    refused); ``primary`` and ``secondary`` are tables of term weights (the missing terms 0)."""
+    known = sorted(f.name for f in dataclasses.fields(ParetoConfig))
+    kw: dict[str, Any] = {}
+    for key, value in check_keys(table, known, where).items():
+        if key in ("primary", "secondary"):
+            kw[key] = _weights(value, peak_p, f"{where}.{key}")
+        else:
+            kw[key] = tuple(value) if isinstance(value, list) else value
+    if "primary" not in kw:
+        kw["primary"] = ObjectiveWeights(itae=1.0, alpha_peak=0.0, alpha_ise=0.0, peak_p=peak_p)
+    if "secondary" not in kw:
+        kw["secondary"] = ObjectiveWeights(itae=0.0, alpha_peak=0.5, alpha_ise=0.5, peak_p=peak_p)
+    return ParetoConfig(**kw)
+
+
+def _weights(table: Any, peak_p: int, where: str) -> ObjectiveWeights:
+    """Term weights from a table (``itae``, ``alpha_peak``, ...; the missing ones 0)."""
+    weights = check_keys(table, TERM_NAMES, where, what="term", expected="a table of term weights")
+    try:
+        return ObjectiveWeights(**({n: 0.0 for n in TERM_NAMES} | weights), peak_p=peak_p)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _yield_spec(table: Mapping[str, Any], where: str) -> YieldSpec:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: expected a table metric = limit")
+    return YieldSpec(limits=dict(table))
 
 
 def candidates_for(
-    loaded: LoadedGains, compare: Sequence[str], cfg: TuneConfig, name: str = "tuned"
+    loaded: LoadedGains,
+    compare: Sequence[str],
+    cfg: TuneConfig,
+    name: str = "tuned",
+    *,
+    folder: Path | None = None,
 ) -> list[Candidate]:
     """The gains file under test, then each ``compare`` entry: a built-in name
-    (:data:`BUILTIN_CONTROLLERS`) or the path of another gains file."""
+    (:data:`BUILTIN_CONTROLLERS`) or the path of another gains file (relative to ``folder``
+    when given, else to the current folder)."""
     out = [
         Candidate(
             name,
@@ -137,29 +193,32 @@ def candidates_for(
     for item in compare:
         if item in BUILTIN_CONTROLLERS:
             key = item
-            if item == "paper":
-                law = cl_law(PAPER_GAINS, loaded.params, loaded.friction)
-            elif item == "pfl":
-                law = pfl_law(loaded.params, friction=loaded.friction)
-            else:
-                law = lqr_law(loaded.params)
+            law = _builtin_law(item, loaded)
             spec = spec_for(cfg, loaded.voltage_limit_V)
         else:
-            other = load_gains_file(item, require_validation=False)
+            other = load_gains_file(_in_folder(folder, item), require_validation=False)
             key = Path(item).stem if Path(item).stem not in seen else str(item)
             law = cl_law(other.gains, other.params, other.friction)
             spec = spec_for(cfg, other.voltage_limit_V)
         if key in seen:
-            raise ConfigError(f"--compare: {item!r} is given twice")
+            raise ConfigError(f"compare: {item!r} is given twice")
         seen.add(key)
         out.append(Candidate(key, law, spec))
     return out
 
 
-def _yield_spec(table: Mapping[str, Any], where: str) -> YieldSpec:
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"{where}: expected a table metric = limit")
-    return YieldSpec(limits=dict(table))
+def _builtin_law(name: str, loaded: LoadedGains) -> LinearLaw:
+    """The built-in controller ``name`` for the gains file's plant and friction mode."""
+    if name == "paper":
+        return cl_law(PAPER_GAINS, loaded.params, loaded.friction)
+    if name == "pfl":
+        return pfl_law(loaded.params, friction=loaded.friction)
+    return lqr_law(loaded.params)
+
+
+def _in_folder(folder: Path | None, path: str | Path) -> Path:
+    """``path`` relative to ``folder`` (a study's folder); an absolute path as it is."""
+    return Path(path) if folder is None else folder / path
 
 
 # --------------------------------------------------------------------------- outputs
@@ -179,6 +238,31 @@ def write_certificate(cert: Certificate, out: Path, suffix: str = "") -> list[st
     return names
 
 
+def certify_gains(
+    loaded: LoadedGains,
+    cfg: TuneConfig,
+    box: UncertaintyBox,
+    options: CertificateOptions,
+    *,
+    gains: CLGains | None = None,
+    progress: Progress = lambda _: None,
+) -> Certificate:
+    """The certificate over ``box`` of the gains file's law, or of ``gains`` on the file's
+    plant and friction mode: the file's voltage limit [V] and nominal plant, the config's
+    step [rad]."""
+    K = loaded.K if gains is None else cl_law(gains, loaded.params, loaded.friction).K
+    return certify(
+        K,
+        loaded.gains if gains is None else gains,
+        box,
+        v_max=loaded.voltage_limit_V,
+        step=cfg.spec.theta_d,
+        options=options,
+        nominal=loaded.params,
+        progress=progress,
+    )
+
+
 def run_robustness(
     loaded: LoadedGains,
     cfg: TuneConfig,
@@ -193,42 +277,27 @@ def run_robustness(
     confidence: float = 0.99,
     executor: Executor | None = None,
     progress: Progress = lambda _: None,
+    folder: Path | None = None,
 ) -> tuple[Certificate, MonteCarloResult, str]:
     """Certificate of the gains (and of ``certify_also`` built-ins) plus a Monte Carlo
-    comparison with ``compare``; writes everything to ``out``; returns a markdown summary."""
+    comparison with ``compare`` (gains files relative to ``folder`` when given); writes
+    everything to ``out``; returns a markdown summary."""
     box = box_for(cfg, loaded)
     cert_options = cert_options or CertificateOptions()
     progress("robustness: certificate of the gains under test")
-    cert = certify(
-        loaded.K,
-        loaded.gains,
-        box,
-        v_max=loaded.voltage_limit_V,
-        step=cfg.spec.theta_d,
-        options=cert_options,
-        nominal=loaded.params,
-        progress=progress,
-    )
+    cert = certify_gains(loaded, cfg, box, cert_options, progress=progress)
     write_certificate(cert, out)
     others: dict[str, Certificate] = {}
     for name in certify_also:
         if name != "paper":
             raise ConfigError(f"certify_also: only 'paper' is supported, got {name!r}")
         progress("robustness: certificate of the paper's gains")
-        K = cl_law(PAPER_GAINS, loaded.params, loaded.friction).K
-        others[name] = certify(
-            K,
-            PAPER_GAINS,
-            box,
-            v_max=loaded.voltage_limit_V,
-            step=cfg.spec.theta_d,
-            options=cert_options,
-            nominal=loaded.params,
-            progress=progress,
+        others[name] = certify_gains(
+            loaded, cfg, box, cert_options, gains=PAPER_GAINS, progress=progress
         )
         write_certificate(others[name], out, f"_{name}")
     mc = run_monte_carlo(
-        candidates_for(loaded, compare, cfg),
+        candidates_for(loaded, compare, cfg, folder=folder),
         box,
         samples=samples,
         seed=seed,
@@ -253,8 +322,10 @@ def _executor_from(study: Mapping[str, Any]) -> Executor:
 
 
 def _gains_from(
-    study: Mapping[str, Any], cfg: TuneConfig, out: Path, progress: Progress
+    study: Mapping[str, Any], folder: Path, cfg: TuneConfig, out: Path, progress: Progress
 ) -> LoadedGains:
+    """The gains a study analyses: ``gains = "tune"`` tunes first (into ``out/tune``),
+    else the gains file at that path, relative to the study's ``folder``."""
     source = study.get("gains", "tune")
     if source == "tune":
         from tuner.tuning.job import run_tune_job
@@ -266,22 +337,21 @@ def _gains_from(
         return load_gains_file(out / "tune" / "gains.json", require_validation=False)
     if not isinstance(source, str):
         raise ConfigError(f'study.gains: expected "tune" or a gains file path, got {source!r}')
-    return load_gains_file(source, require_validation=False)
+    return load_gains_file(_in_folder(folder, source), require_validation=False)
 
 
-def _robustness_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
-    study = _check_keys(
-        config.get("study", {}),
-        ("kind", "gains", "compare", "certify_also", "workers", "scheduler"),
-        "study",
-    )
-    mc = _check_keys(
-        config.get("montecarlo", {}), ("samples", "seed", "confidence", "spec"), "montecarlo"
+def robustness_study(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``robustness``: :func:`run_robustness` on the study's gains; writes
+    ``summary.md``."""
+    known = ("certify_also", "compare", "gains", "kind", "scheduler", "workers")
+    study = check_keys(config.get("study", {}), known, "study")
+    mc = check_keys(
+        config.get("montecarlo", {}), ("confidence", "samples", "seed", "spec"), "montecarlo"
     )
     cfg = analysis_config(document=config, where="study config")
     cert_opts = certificate_options(config.get("certificate", {}))
     yspec = _yield_spec(mc["spec"], "montecarlo.spec") if "spec" in mc else YieldSpec()
-    loaded = _gains_from(study, cfg, out, progress)
+    loaded = _gains_from(study, folder, cfg, out, progress)
     with _executor_from(study) as ex:
         _, _, text = run_robustness(
             loaded,
@@ -296,6 +366,7 @@ def _robustness_study(config: dict[str, Any], out: Path, progress: Progress) -> 
             confidence=mc.get("confidence", 0.99),
             executor=ex,
             progress=progress,
+            folder=folder,
         )
     g = loaded.gains
     head = (
@@ -309,12 +380,14 @@ def _robustness_study(config: dict[str, Any], out: Path, progress: Progress) -> 
     return text
 
 
-def _pareto_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
-    from tuner.analysis.pareto import pareto_config_from_mapping, run_pareto
-
-    study = _check_keys(config.get("study", {}), ("kind", "workers", "scheduler"), "study")
+def pareto_study(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``pareto``: :func:`tuner.analysis.pareto.run_pareto` with the ``[pareto]`` table
+    (``optimum``, a gains file, relative to the study's folder); writes ``summary.md``."""
+    study = check_keys(config.get("study", {}), ("kind", "scheduler", "workers"), "study")
     cfg = analysis_config(document=config, where="study config")
     pcfg = pareto_config_from_mapping(config.get("pareto", {}), peak_p=cfg.weights.peak_p)
+    if pcfg.optimum not in ("tune", "none"):
+        pcfg = dataclasses.replace(pcfg, optimum=str(_in_folder(folder, pcfg.optimum)))
     with _executor_from(study) as ex:
         doc = run_pareto(cfg, pcfg, out, executor=ex, progress=progress)
     text = pareto_markdown(doc)
@@ -360,16 +433,15 @@ def pareto_markdown(doc: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _sensitivity_study(config: dict[str, Any], out: Path, progress: Progress) -> str:
-    from tuner.analysis.sensitivity import plot_sensitivity, sensitivities
-
-    study = _check_keys(config.get("study", {}), ("kind", "gains", "compare_paper"), "study")
-    sens = _check_keys(config.get("sensitivity", {}), ("clamp",), "sensitivity")
+def sensitivity_study(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``sensitivity``: elasticities of the surrogate terms to the plant parameters for
+    the study's gains (and the paper's); writes ``sensitivity.json``, the figures and
+    ``summary.md``."""
+    study = check_keys(config.get("study", {}), ("compare_paper", "gains", "kind"), "study")
+    sens = check_keys(config.get("sensitivity", {}), ("clamp",), "sensitivity")
+    clamp = choice("sensitivity.clamp", sens.get("clamp", "smooth"), ("smooth", "exact"))
     cfg = analysis_config(document=config, where="study config")
-    loaded = _gains_from(study, cfg, out, progress)
-    clamp = sens.get("clamp", "smooth")
-    if clamp not in ("smooth", "exact"):
-        raise ConfigError(f"sensitivity.clamp: expected smooth or exact, got {clamp!r}")
+    loaded = _gains_from(study, folder, cfg, out, progress)
     spec = cfg.smooth_spec if clamp == "smooth" else cfg.spec
     spec = dataclasses.replace(spec, v_max=loaded.voltage_limit_V)
     box = box_for(cfg, loaded)
@@ -399,11 +471,3 @@ def _sensitivity_study(config: dict[str, Any], out: Path, progress: Progress) ->
         "at the nominal plant (CasADi AD; K fixed). Figures: `sensitivity_*.png`.\n\n" + text,
     )
     return text
-
-
-STUDY_KINDS: dict[str, Callable[[dict[str, Any], Path, Progress], str]] = {
-    "robustness": _robustness_study,
-    "pareto": _pareto_study,
-    "sensitivity": _sensitivity_study,
-}
-"""The study kinds of this module (picked up by :func:`tuner.analysis.studies.study_kinds`)."""

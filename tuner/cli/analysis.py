@@ -471,8 +471,13 @@ def _add_pareto(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_pareto(args: argparse.Namespace) -> int:
-    from tuner.analysis.pareto import pareto_config_from_mapping, run_pareto
-    from tuner.analysis.study_kinds import analysis_config, pareto_markdown, read_tables
+    from tuner.analysis.pareto import run_pareto
+    from tuner.analysis.study_kinds import (
+        analysis_config,
+        pareto_config_from_mapping,
+        pareto_markdown,
+        read_tables,
+    )
 
     cfg = analysis_config(args.config)
 

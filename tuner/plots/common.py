@@ -1,42 +1,60 @@
-"""Figures for people: labelled axes with units, legends, the voltage limit and the 2% band."""
+"""Figures for people: labelled axes with units, legends, the voltage limit and the 2% band.
+
+The style helpers every figure of :mod:`tuner.plots` shares live here: :func:`save_figure`,
+the set-point with its settling band (:func:`_band`), the symmetric limit lines
+(:func:`_limit`), the median and min-max envelope over scenarios (:func:`_envelope`) and the
+legend below the panels (:func:`_legend_below`); the ones with a leading underscore are for
+the modules of this package. matplotlib is imported inside the functions that draw, so
+importing :mod:`tuner` neither loads it nor changes its backend.
+"""
 
 from __future__ import annotations
 
 import io
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
+import numpy as np
 
 from plant._io import atomic_write_bytes
 from tuner.sim.closed_loop import SimulationResult
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
 __all__ = [
+    "BAND",
+    "plot_damping_scan",
     "plot_envelope",
     "plot_paper_layout",
     "plot_response",
     "plot_spec_envelope",
-    "plot_spec_pareto",
     "save_figure",
 ]
 
 BAND = 0.02
+"""Half-width of the settling band, relative to the step (2 %)."""
 
 
-def save_figure(fig: plt.Figure, path: str | os.PathLike[str]) -> Path:
-    """Save ``fig`` as PNG atomically and close it."""
+def save_figure(fig: Figure, path: str | os.PathLike[str]) -> Path:
+    """Save ``fig`` as PNG (120 dpi) atomically to ``path`` and close it; returns the path."""
+    import matplotlib.pyplot as plt
+
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     plt.close(fig)
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def _band(ax: plt.Axes, theta_d: float, t_end: float, label: bool = True) -> None:
+# --------------------------------------------------------------------------- style helpers
+def _band(ax: Axes, theta_d: float, t_end: float, label: bool = True) -> None:
+    """The set-point ``theta_d`` [rad] drawn in deg with the 2 % band; x from 0 to ``t_end``
+    [s]."""
     ref = math.degrees(theta_d)
     half = BAND * abs(ref)
     ax.axhline(ref, color="k", lw=0.8, ls="--", label="set-point" if label else None)
@@ -46,19 +64,42 @@ def _band(ax: plt.Axes, theta_d: float, t_end: float, label: bool = True) -> Non
     ax.set_xlim(0, t_end)
 
 
-def _limit(ax: plt.Axes, v_max: float, label: bool = True) -> None:
+def _limit(
+    ax: Axes, v_max: float, label: bool = True, *, text: str | None = None, lw: float = 1.0
+) -> None:
+    """Dotted red lines (width ``lw``) at +-``v_max``; when ``label``, the legend names the
+    upper one ``text`` (default ``"±v_max V limit"``, for a voltage limit [V])."""
+    text = f"±{v_max:g} V limit" if text is None else text
     for s in (1, -1):
         ax.axhline(
-            s * v_max,
-            color="tab:red",
-            lw=1.0,
-            ls=":",
-            label=f"±{v_max:g} V limit" if (label and s == 1) else None,
+            s * v_max, color="tab:red", lw=lw, ls=":", label=text if (label and s == 1) else None
         )
 
 
-def plot_response(result: SimulationResult, title: str = "") -> plt.Figure:
+def _envelope(ax: Axes, t: np.ndarray, data: np.ndarray, label: str) -> Line2D:
+    """The median of ``data`` (scenarios x time) and its min-max band, in one colour."""
+    (line,) = ax.plot(t, np.median(data, axis=0), lw=1.1, label=f"{label} (median)")
+    ax.fill_between(
+        t,
+        data.min(axis=0),
+        data.max(axis=0),
+        color=line.get_color(),
+        alpha=0.25,
+        label=f"{label} (min-max, {data.shape[0]} scenarios)",
+    )
+    return line
+
+
+def _legend_below(fig: Figure, handles: Sequence[Any], ncol: int) -> None:
+    """One legend for every panel, centred below them, without a frame."""
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
+
+
+# --------------------------------------------------------------------------- responses
+def plot_response(result: SimulationResult, title: str = "") -> Figure:
     """Tip angle with the 2% band, tip deflection, commanded and applied voltage."""
+    import matplotlib.pyplot as plt
+
     fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True)
     t = result.t
     t_end = float(t[-1])
@@ -87,11 +128,13 @@ def plot_response(result: SimulationResult, title: str = "") -> plt.Figure:
 
 def plot_paper_layout(
     results: Sequence[SimulationResult], labels: Sequence[str], title: str = ""
-) -> plt.Figure:
+) -> Figure:
     """The paper's figure layout: (a) tracking of the reference, (b) control effort.
 
     One colour per case in both panels; a shared legend below the panels.
     """
+    import matplotlib.pyplot as plt
+
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.6))
     t_end = max(float(r.t[-1]) for r in results)
     _band(ax1, results[0].spec.theta_d, t_end)
@@ -110,9 +153,7 @@ def plot_paper_layout(
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
     handles = ax1.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
-    fig.legend(
-        handles=handles, loc="lower center", ncol=min(4, len(handles)), fontsize=8, frameon=False
-    )
+    _legend_below(fig, handles, ncol=min(4, len(handles)))
     if title:
         fig.suptitle(title)
     rows = math.ceil(len(handles) / min(4, len(handles)))
@@ -120,9 +161,9 @@ def plot_paper_layout(
     return fig
 
 
-def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = "") -> plt.Figure:
+def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = "") -> Figure:
     """Envelope (min-max band and median) of tip angle and tip deflection over scenarios."""
-    import numpy as np
+    import matplotlib.pyplot as plt
 
     fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True)
     first = next(iter(groups.values()))[0]
@@ -133,15 +174,7 @@ def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = ""
         alpha = np.degrees(np.array([r.alpha for r in results]))
         volts = np.array([r.v_applied for r in results])
         for ax, data in ((ax1, tip), (ax2, alpha), (ax3, volts)):
-            (line,) = ax.plot(t, np.median(data, axis=0), lw=1.1, label=f"{label} (median)")
-            ax.fill_between(
-                t,
-                data.min(axis=0),
-                data.max(axis=0),
-                color=line.get_color(),
-                alpha=0.25,
-                label=f"{label} (min-max, {len(results)} scenarios)",
-            )
+            _envelope(ax, t, data, label)
     _limit(ax3, first.spec.v_max)
     ax1.set_ylabel("tip angle θ+α [deg]")
     ax2.set_ylabel("tip deflection α [deg]")
@@ -157,25 +190,17 @@ def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = ""
     return fig
 
 
-def plot_spec_envelope(
-    groups: dict[str, object],
+def _spec_limits(
+    axes: Sequence[Axes],
+    ref: float,
     *,
-    peak_alpha_deg_max: float,
-    overshoot_pct_max: float,
     band: float,
-    title: str = "",
-) -> plt.Figure:
-    """Envelopes (min-max over scenarios, and the median) of one step on the sampled loop,
-    against the specification: tip angle with the settling band and the overshoot limit,
-    alpha as the gauge reads it and true with the deflection limit, the applied voltage
-    with the clamp. ``groups``: label -> :class:`tuner.sim.sampled_loop.LoopRecords` (same step).
-    """
-    import numpy as np
-
-    fig, axes = plt.subplots(4, 1, figsize=(8, 10.5), sharex=True)
-    first = next(iter(groups.values()))
-    every = max(1, first.t.size // 1000)  # ~1000 points per curve are plenty on screen
-    t, ref = first.t[::every], math.degrees(first.theta_d)
+    overshoot_pct_max: float,
+    peak_alpha_deg_max: float,
+    v_max: float,
+) -> None:
+    """The set-point ``ref`` [deg] with the settling band and the overshoot limit (first
+    panel), the deflection limit (the two alpha panels) and the clamp (the voltage panel)."""
     half = band * abs(ref)
     ax = axes[0]
     ax.axhline(ref, color="k", lw=0.8, ls="--", label="set-point")
@@ -187,40 +212,46 @@ def plot_spec_envelope(
         ls=":",
         label=f"{overshoot_pct_max:g} % overshoot limit",
     )
-    for k, s in enumerate((1, -1)):
-        for a in axes[1:3]:
-            a.axhline(
-                s * peak_alpha_deg_max,
-                color="tab:red",
-                lw=1.0,
-                ls=":",
-                label=f"±{peak_alpha_deg_max:g} deg limit" if k == 0 else None,
-            )
-    _limit(axes[3], first.v_max)
+    for a in axes[1:3]:
+        _limit(a, peak_alpha_deg_max, text=f"±{peak_alpha_deg_max:g} deg limit")
+    _limit(axes[3], v_max)
+
+
+def plot_spec_envelope(
+    groups: dict[str, object],
+    *,
+    peak_alpha_deg_max: float,
+    overshoot_pct_max: float,
+    band: float,
+    title: str = "",
+) -> Figure:
+    """Envelopes (min-max over scenarios, and the median) of one step on the sampled loop,
+    against the specification: tip angle with the settling band and the overshoot limit,
+    alpha as the gauge reads it and true with the deflection limit, the applied voltage
+    with the clamp. ``groups``: label -> :class:`tuner.sim.sampled_loop.LoopRecords` (same step).
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(4, 1, figsize=(8, 10.5), sharex=True)
+    first: Any = next(iter(groups.values()))
+    every = max(1, first.t.size // 1000)  # ~1000 points per curve are plenty on screen
+    t = first.t[::every]
+    _spec_limits(
+        axes,
+        math.degrees(first.theta_d),
+        band=band,
+        overshoot_pct_max=overshoot_pct_max,
+        peak_alpha_deg_max=peak_alpha_deg_max,
+        v_max=first.v_max,
+    )
     for label, rec in groups.items():
         applied = np.clip(rec.v_cmd, -rec.v_max, rec.v_max)
-        data = tuple(
-            d[:, ::every]
-            for d in (
-                np.degrees(rec.tip),
-                np.degrees(rec.alpha_meas),
-                np.degrees(rec.alpha),
-                applied,
-            )
-        )
-        for a, d in zip(axes, data, strict=True):
+        channels = (np.degrees(rec.tip), np.degrees(rec.alpha_meas), np.degrees(rec.alpha), applied)
+        for a, d in zip(axes, (c[:, ::every] for c in channels), strict=True):
             if d.shape[0] == 1:  # one record: the curve itself, no envelope
                 a.plot(t, d[0], lw=1.1, label=label)
-                continue
-            (line,) = a.plot(t, np.median(d, axis=0), lw=1.1, label=f"{label} (median)")
-            a.fill_between(
-                t,
-                d.min(axis=0),
-                d.max(axis=0),
-                color=line.get_color(),
-                alpha=0.25,
-                label=f"{label} (min-max, {d.shape[0]} scenarios)",
-            )
+            else:
+                _envelope(a, t, d, label)
     axes[0].set_ylabel("tip angle θ+α [deg]")
     axes[1].set_ylabel("α as the gauge reads it [deg]")
     axes[2].set_ylabel("true tip deflection α [deg]")
@@ -238,73 +269,25 @@ def plot_spec_envelope(
     return fig
 
 
-def plot_spec_pareto(doc: dict) -> plt.Figure:
-    """Minimum worst-case settling time against the deflection limit (the spec sweep of
-    :mod:`tuner.analysis.spec_pareto`), each point marked by its high-fidelity verdict, with the
-    paper, PFL and LQR as reference points."""
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    pts = [p for p in doc["points"] if p["met"]]
-    if pts:
-        x = [p["peak_alpha_deg_max"] for p in pts]
-        y = [p["worst_settling_s"] for p in pts]
-        ax.plot(x, y, color="tab:blue", lw=1.2, label="minimum worst-case settling (tuning + pool)")
-        for verdict, marker, color in (("pass", "o", "tab:green"), ("fail", "X", "tab:red")):
-            sel = [p for p in pts if p["verdict"] == verdict]
-            if sel:
-                ax.scatter(
-                    [p["peak_alpha_deg_max"] for p in sel],
-                    [p["worst_settling_s"] for p in sel],
-                    marker=marker,
-                    s=60,
-                    color=color,
-                    zorder=3,
-                    label=f"stable at every corner and high fidelity meets the spec: {verdict}",
-                )
-        hy = [p["holdout"]["worst"]["settling_time_s"] for p in pts]
-        ax.plot(x, hy, ls="--", color="tab:gray", marker=".", label="same gains, hold-out worst")
-    bad = [p["peak_alpha_deg_max"] for p in doc["points"] if not p["met"]]
-    top = max([p["worst_settling_s"] for p in pts] + [1.0]) * 1.5
-    for r_name, marker in (("paper eps=30", "s"), ("PFL", "^"), ("LQR", "D")):
-        r = doc["references"].get(r_name)
-        if r is None:
-            continue
-        yv = r["worst_settling_s"] if math.isfinite(r["worst_settling_s"]) else top
-        label = f"{r_name} (overshoot {r['overshoot_pct']:.0f} %)" + (
-            "" if r["stable"] else ", unstable on the loop that runs"
+def plot_damping_scan(scan: Mapping[str, Any]) -> Figure:
+    """Smallest closed-loop damping ratio against c0 (log axis), one curve per epsilon and
+    friction mode, the paper's c0 range shaded. ``scan``: the ``damping_vs_c0.json`` document
+    (``c0`` and ``curves`` of ``epsilon``, ``friction`` and ``min_zeta``)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for curve in scan["curves"]:
+        friction = curve["friction"]
+        ax.semilogx(
+            scan["c0"],
+            curve["min_zeta"],
+            ls="-" if friction == "compensate" else "--",
+            label=f"ε={curve['epsilon']:g}, friction {friction}",
         )
-        if not math.isfinite(r["worst_settling_s"]):
-            label += ", never settles: drawn at the top"
-        ax.scatter(
-            [r["peak_alpha_deg"]],
-            [yv],
-            marker=marker,
-            s=70,
-            edgecolor="k",
-            facecolor="none" if not r["stable"] else "tab:orange",
-            zorder=4,
-            label=label,
-        )
-    for b in bad:
-        ax.axvline(b, color="tab:red", alpha=0.15, lw=6)
-    if bad:
-        ax.plot(
-            [],
-            [],
-            color="tab:red",
-            alpha=0.3,
-            lw=6,
-            label="the tuner found no gains that meet the spec",
-        )
-    ax.set_xlabel("peak tip deflection: limit (sweep) or reached (references) [deg]")
-    ax.set_ylabel("worst-case settling time, 2% band [s]")
-    ax.set_ylim(0, top * 1.05)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="center right")  # the front and LQR sit low and left
-    spec = doc["spec"]
-    ax.set_title(
-        f"Spec sweep on the {doc['model']}\novershoot <= {spec['overshoot_pct_max']:g} %, "
-        f"steps {', '.join(f'{s:g}' for s in spec['steps_deg'])} deg, clamp in the loop",
-        fontsize=9,
-    )
-    fig.tight_layout()
+    ax.axvspan(0.15, 0.25, color="tab:orange", alpha=0.2, label="paper's c0 range 0.15-0.25")
+    ax.set_xlabel("damping-injection gain c0 [-]")
+    ax.set_ylabel("smallest closed-loop damping ratio ζ [-]")
+    ax.set_title("Damping of the unsaturated CL loop (Table 1, a = (108, -100, 101))")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
     return fig
