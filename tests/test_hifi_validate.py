@@ -1,7 +1,7 @@
 """Tests of tuner/analysis/high_fidelity.py: the high-fidelity Monte Carlo report, verdict, files.
 
 The design-model numbers must be tuner.sim.closed_loop.simulate's, the high-fidelity ones
-tuner.sim.metrics.step_metrics of plant.hifi_sim.simulate_high_fidelity on the same iid sample
+tuner.sim.metrics.step_metrics of tuner.sim.hifi_loop.simulate_high_fidelity on the same iid sample
 (true and measured tip angle, the sample's modal damping and gauge error), the files must
 be written, and the verdict must follow the rule: any case unstable (spectral radius of the
 sampled loop from tuner.sim.sampled_loop, computed here) or not settled or outside the limits
@@ -158,7 +158,7 @@ def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
             out=tmp_path,
             limits={"settling_time_s": 1.0},  # type: ignore[arg-type]
         )
-    with pytest.raises(ConfigError, match=r"confidence: must be in \(0, 1\), got 1.5"):
+    with pytest.raises(ConfigError, match=r"confidence: must be finite and in \(0, 1\), got 1.5"):
         validate_high_fidelity(
             loaded, box=box, samples=1, seed=0, spec=spec, out=tmp_path, confidence=1.5
         )

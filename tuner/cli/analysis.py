@@ -412,8 +412,12 @@ def _pareto_table(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _run_pareto(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.pareto import pareto_config_from_mapping, run_pareto
-    from tuner.analysis.study_kinds import analysis_config, pareto_markdown
+    from tuner.analysis.pareto import run_pareto
+    from tuner.analysis.study_kinds import (
+        analysis_config,
+        pareto_config_from_mapping,
+        pareto_markdown,
+    )
 
     cfg = analysis_config(args.config)
     pcfg = pareto_config_from_mapping(_pareto_table(args), peak_p=cfg.weights.peak_p)

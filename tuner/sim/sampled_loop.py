@@ -11,9 +11,10 @@ decides"). Per scenario it is
   gauge at the clamp (root strain calibrated on mode 1, :func:`plant.assumed_modes.gauge_weights`,
   times the scenario's calibration error ``gauge_gain``), or, with ``alpha_source = "tip"``,
   the true tip deflection angle;
-- the runner's sampled law, exactly as :class:`plant.hifi_sim.SampledController` runs it:
-  the Tustin derivative filters of :class:`plant.sensors.DerivativeFilter` (their state-space
-  form, the same matrices the runner steps) on both measured angles,
+- the sampled law, exactly as :class:`tuner.control.sampled_law.SampledController` runs it on
+  the rig: the Tustin derivative filters of
+  :class:`tuner.control.sampled_law.DerivativeFilter` (their state-space form, the same
+  matrices the runner steps) on both measured angles,
   e = [alpha_m, theta_m - theta_d, alpha_dot_f, theta_dot_f], V = clip(K . e, +-V_max),
   optionally applied one sample late (computation delay).
 
