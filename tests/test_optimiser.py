@@ -27,6 +27,7 @@ import scipy.signal
 from _configs import DESIGN_BOX
 
 from plant.design_model import linearise
+from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import PAPER_GAINS, CLGains, positivity_violations
 from tuner.control.cl_law import cl_law
@@ -34,7 +35,7 @@ from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.native import jit_available
 from tuner.tuning.config import TuneConfig, load_tune_config
 from tuner.tuning.objective import ABS_SMOOTHING, routh_hurwitz_function
-from tuner.tuning.optimiser import GainMap, TuneProblem, build_problem, tune
+from tuner.tuning.optimiser import GainMap, TuneProblem, build_problem, ipopt_options, tune
 
 TABLE1 = FlexibleLinkParams()
 # This module tests the NLP on the continuous design model (Routh-Hurwitz pole region,
@@ -518,3 +519,49 @@ def test_jit_unavailable_falls_back_to_the_vm(cfg, scenarios, monkeypatch) -> No
     monkeypatch.setattr(opt, "jit_available", lambda: False)
     problem = TuneProblem(dataclasses.replace(cfg, jit="auto"), scenarios, mode="epsilon,c0")
     assert problem.use_jit is False
+
+
+# --------------------------------------------------------------------------- [tune.ipopt]
+def test_ipopt_options_are_the_study_keys_and_the_table(cfg) -> None:
+    assert ipopt_options(cfg) == {
+        "print_time": False,
+        "ipopt.max_iter": cfg.max_iter,
+        "ipopt.hessian_approximation": cfg.hessian,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.tol": 1e-5,
+        "ipopt.acceptable_tol": 1e-3,
+        "ipopt.acceptable_iter": 5,
+        "ipopt.mu_strategy": "adaptive",
+    }
+
+
+def test_an_ipopt_option_reaches_the_solver(tmp_path, scenarios, monkeypatch) -> None:
+    import casadi as ca
+
+    seen: list[tuple[str, dict]] = []
+    nlpsol = ca.nlpsol
+
+    def spy(name, plugin, nlp, opts):
+        seen.append((name, dict(opts)))
+        return nlpsol(name, plugin, nlp, opts)
+
+    monkeypatch.setattr(ca, "nlpsol", spy)
+    cfg = _tiny(tmp_path, {"tune": {"ipopt": {"max_wall_time": 1e-9, "tol": 1e-7}}})
+    problem = TuneProblem(cfg, scenarios, mode="epsilon,c0")
+    opts = dict(seen)["cltune"]
+    assert opts["ipopt.tol"] == 1e-7 and opts["ipopt.max_wall_time"] == 1e-9
+    assert opts["ipopt.acceptable_iter"] == 5  # the default table's options stay
+    # IPOPT itself honours it: no time for a single iteration
+    result = problem.solve_from(problem.map.from_gains(cfg.start))
+    assert result.status.startswith("Maximum_WallTime_Exceeded")
+    assert result.iterations == 0
+
+
+def test_an_option_ipopt_does_not_know_is_refused_naming_it(tmp_path, scenarios) -> None:
+    cfg = _tiny(tmp_path, {"tune": {"ipopt": {"no_such_option": 1}}})
+    with pytest.raises(ConfigError, match=r"tune\.ipopt\.no_such_option: IPOPT refuses 1"):
+        build_problem(cfg, scenarios, mode="epsilon,c0")
+    cfg = _tiny(tmp_path, {"tune": {"ipopt": {"tol": "tight"}}})
+    with pytest.raises(ConfigError, match=r"tune\.ipopt\.tol: IPOPT refuses 'tight'"):
+        build_problem(cfg, scenarios, mode="epsilon,c0")

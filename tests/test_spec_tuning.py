@@ -15,6 +15,7 @@ import pytest
 from _configs import TINY_SPEC
 
 from plant.errors import ConfigError
+from plant.parameters import ACTUATOR_LIMIT_V
 from tuner.cli import main
 from tuner.control.baselines import lqr_law
 from tuner.sim.sampled_loop import discretise, simulate_sampled
@@ -39,8 +40,8 @@ def scenarios(cfg):
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
-        ({"overshoot_pct_max": -1.0}, r"overshoot_pct_max: must be >= 0"),
-        ({"peak_alpha_deg_max": 0.0}, r"peak_alpha_deg_max: must be > 0"),
+        ({"overshoot_pct_max": -1.0}, r"overshoot_pct_max: must be finite and >= 0"),
+        ({"peak_alpha_deg_max": 0.0}, r"peak_alpha_deg_max: must be finite and > 0"),
         ({"settling_s_max": 0.0}, r"settling_s_max: expected a time > 0"),
         ({"band": 1.0}, r"band: must be a fraction in \(0, 1\)"),
         ({"steps_deg": []}, r"steps_deg: expected non-zero step sizes"),
@@ -60,7 +61,7 @@ def test_bad_specifications_name_the_field(changes, message) -> None:
     [
         ({"spec": {"families": ["nope"]}}, r"spec.families: expected one of"),
         ({"spec": {"families": "keep"}}, r"spec.families: expected a list"),
-        ({"spec": {"overshoot_pct_max": -2}}, r"spec.overshoot_pct_max: must be >= 0"),
+        ({"spec": {"overshoot_pct_max": -2}}, r"spec.overshoot_pct_max: must be finite and >= 0"),
         ({"spec": {"exchange_seed": 1}}, r"spec.exchange_seed: must differ"),
         ({"tune": {"aggregate": "mean"}}, r"tune.aggregate: the spec objective"),
         ({"loop": {"model": "design"}}, r"tune.objective: 'spec' tunes on the sampled loop"),
@@ -102,10 +103,10 @@ def test_smaller_steps_by_the_linear_shortcut_equal_simulating_them(cfg, scenari
     pl = discretise(scenarios, cfg.loop)
     spec = cfg.specification
     for K in (lqr_law(cfg.nominal).K, lqr_law(cfg.nominal).K * 0.3):  # saturating, linear
-        fast = spec_rows(K, pl, spec, duration=2.5, v_max=4.2)
+        fast = spec_rows(K, pl, spec, duration=2.5, v_max=ACTUATOR_LIMIT_V)
         ref = []
         for d in spec.steps_rad:
-            rec = simulate_sampled(K, pl, theta_d=float(d), duration=2.5, v_max=4.2)
+            rec = simulate_sampled(K, pl, theta_d=float(d), duration=2.5, v_max=ACTUATOR_LIMIT_V)
             m = rec.metrics_rows()
             read = np.degrees(np.max(np.abs(rec.alpha_meas), axis=1))
             ref.append(np.column_stack([m[:, 0], m[:, 1], m[:, 2], read, m[:, 3]]))
@@ -125,18 +126,18 @@ def test_ks_is_an_upper_bound_within_log_n_over_rho() -> None:
 def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
     pl = discretise(scenarios, cfg.loop)
     spec = cfg.specification
-    terms = SpecTerms(pl, spec, v_max=4.2, smoothness=cfg.smoothness, use_jit=False)
+    terms = SpecTerms(pl, spec, v_max=ACTUATOR_LIMIT_V, smoothness=cfg.smoothness, use_jit=False)
     K = lqr_law(cfg.nominal).K * 0.5
     T = np.full(terms.records, 0.8)
     vals, _, _ = terms(K, T)
-    rows = spec_rows(K, pl, spec, duration=spec.horizon_s, v_max=4.2)
+    rows = spec_rows(K, pl, spec, duration=spec.horizon_s, v_max=ACTUATOR_LIMIT_V)
     a_max = spec.peak_alpha_deg_max
     assert np.all(vals[1] >= rows[:, 1] - 0.01)  # overshoot KS >= exact (smooth clamp: 0.01 %)
     assert np.all(vals[2] >= (rows[:, 2] / a_max) ** 2 * (1 - 1e-3))
     assert np.all(vals[3] >= (rows[:, 3] / a_max) ** 2 * (1 - 1e-3))
     # band: w >= sigmoid(4) from T on, so KS >= 0.98 max e^2 over the samples after T
     rec = simulate_sampled(
-        K, pl, theta_d=float(spec.steps_rad[0]), duration=spec.horizon_s, v_max=4.2
+        K, pl, theta_d=float(spec.steps_rad[0]), duration=spec.horizon_s, v_max=ACTUATOR_LIMIT_V
     )
     d = float(spec.steps_rad[0])
     e2 = ((rec.tip - d) / (spec.band * abs(d))) ** 2
@@ -146,7 +147,9 @@ def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
 
 def test_spec_terms_derivatives_match_finite_differences(cfg, scenarios) -> None:
     pl = discretise(scenarios[:2], cfg.loop)
-    terms = SpecTerms(pl, cfg.specification, v_max=4.2, smoothness=cfg.smoothness, use_jit=False)
+    terms = SpecTerms(
+        pl, cfg.specification, v_max=ACTUATOR_LIMIT_V, smoothness=cfg.smoothness, use_jit=False
+    )
     K = lqr_law(cfg.nominal).K * 0.6
     T = np.full(terms.records, 0.7)
     _, dK, dT = terms(K, T)
@@ -285,14 +288,14 @@ def test_bad_spec_flags_are_refused(tmp_path, capsys) -> None:
     assert "--steps: expected step sizes in deg" in err
     code, _, err = _run(["tune", "--overshoot-max", "-3", "--out", str(tmp_path / "o")], capsys)
     assert code == 2
-    assert "spec.overshoot_pct_max: must be >= 0" in err
+    assert "spec.overshoot_pct_max: must be finite and >= 0" in err
 
 
 def test_spec_rows_read_alpha_and_true_alpha_differently(cfg, scenarios) -> None:
     # the gauge reads root strain: its alpha differs from the true tip deflection
     pl = discretise(scenarios, cfg.loop)
     K = lqr_law(cfg.nominal).K
-    rows = spec_rows(K, pl, cfg.specification, duration=2.5, v_max=4.2)
+    rows = spec_rows(K, pl, cfg.specification, duration=2.5, v_max=ACTUATOR_LIMIT_V)
     assert np.all(rows[:, 3] != rows[:, 2])
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from plant.errors import ConfigError, GainsError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.sim.closed_loop import SimulationSpec
@@ -49,7 +49,7 @@ def test_embedded_default_loads_with_the_documented_values() -> None:
     assert cfg.spec.theta_d == pytest.approx(50.0 * math.pi / 180.0, rel=1e-15)
     assert cfg.spec.duration == 4.0
     assert cfg.spec.dt == 0.001
-    assert cfg.spec.v_max == 4.2
+    assert cfg.spec.v_max == ACTUATOR_LIMIT_V
     assert cfg.spec.clamp == "exact"
     assert cfg.friction == "compensate"
     assert cfg.start == CLGains(a1=108.0, a2=-100.0, a3=101.0, epsilon=30.0, c0=0.2)
@@ -66,8 +66,12 @@ def test_embedded_default_loads_with_the_documented_values() -> None:
 def test_default_document_is_the_packaged_toml() -> None:
     with (TUNE_DIR / "default_study.toml").open("rb") as fh:
         on_disk = tomllib.load(fh)
+    # the clamp has one source, plant.parameters: the file leaves it out
+    assert "voltage_limit_V" not in on_disk["experiment"]
+    on_disk["experiment"]["voltage_limit_V"] = ACTUATOR_LIMIT_V
     assert default_config_document() == on_disk
     assert load_tune_config().document == on_disk
+    assert list(default_config_document()["experiment"])[-1] == "voltage_limit_V"
 
 
 def test_default_box_is_the_module_default_box() -> None:
@@ -204,11 +208,19 @@ BAD_OVERRIDES: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"tune": {"scenarios": True}}, ConfigError, r"tune\.scenarios: expected a whole number >= 1"),
     ({"tune": {"max_iter": 0}}, ConfigError, r"tune\.max_iter: expected a whole number >= 1"),
     ({"tune": {"multistart": -1}}, ConfigError, r"tune\.multistart: expected a whole number >= 0"),
-    ({"tune": {"cvar_beta": 1.0}}, ConfigError, r"tune\.cvar_beta: must be < 1, got 1"),
-    ({"tune": {"cvar_beta": -0.1}}, ConfigError, r"tune\.cvar_beta: must be >= 0"),
-    ({"tune": {"margin": -1e-3}}, ConfigError, r"tune\.margin: must be >= 0"),
-    ({"tune": {"sigma_min": -1.0}}, ConfigError, r"tune\.sigma_min: must be >= 0"),
-    ({"tune": {"smoothness": 0.0}}, ConfigError, r"tune\.smoothness: must be > 0"),
+    (
+        {"tune": {"cvar_beta": 1.0}},
+        ConfigError,
+        r"tune\.cvar_beta: must be finite and in \[0, 1\), got 1",
+    ),
+    (
+        {"tune": {"cvar_beta": -0.1}},
+        ConfigError,
+        r"tune\.cvar_beta: must be finite and in \[0, 1\), got -0\.1",
+    ),
+    ({"tune": {"margin": -1e-3}}, ConfigError, r"tune\.margin: must be finite and >= 0"),
+    ({"tune": {"sigma_min": -1.0}}, ConfigError, r"tune\.sigma_min: must be finite and >= 0"),
+    ({"tune": {"smoothness": 0.0}}, ConfigError, r"tune\.smoothness: must be finite and > 0"),
     ({"tune": {"corners": 1}}, ConfigError, r"tune\.corners: expected true or false, got 1"),
     (
         {"tune": {"pole_speed_max": 0.1}},
@@ -220,7 +232,11 @@ BAD_OVERRIDES: list[tuple[dict[str, Any], type[Exception], str]] = [
         ConfigError,
         r"tune\.pole_speed_max: must exceed tune\.sigma_min",
     ),
-    ({"tune": {"pole_speed_max": -5.0}}, ConfigError, r"tune\.pole_speed_max: must be > 0"),
+    (
+        {"tune": {"pole_speed_max": -5.0}},
+        ConfigError,
+        r"tune\.pole_speed_max: must be finite and > 0",
+    ),
     (
         {"tune": {"holdout_seed": 1}},
         ConfigError,
@@ -265,7 +281,7 @@ BAD_OVERRIDES: list[tuple[dict[str, Any], type[Exception], str]] = [
         ConfigError,
         r"objective: all weights are zero",
     ),
-    ({"objective": {"itae": -1.0}}, ConfigError, r"objective\.itae: must be a finite weight >= 0"),
+    ({"objective": {"itae": -1.0}}, ConfigError, r"objective\.itae: must be finite and >= 0"),
     (
         {"objective": {"peak_p": 7}},
         ConfigError,
@@ -275,12 +291,12 @@ BAD_OVERRIDES: list[tuple[dict[str, Any], type[Exception], str]] = [
     (
         {"experiment": {"voltage_limit_V": "4.2"}},
         ConfigError,
-        r"experiment\.voltage_limit_V: expected a finite number",
+        r"experiment\.voltage_limit_V: expected a real number, got '4\.2' \(str\)",
     ),
     (
         {"experiment": {"dt_s": math.nan}},
         ConfigError,
-        r"experiment\.dt_s: expected a finite number",
+        r"experiment\.dt_s: must be finite, got nan",
     ),
     (
         {"uncertainty": {"K_st": {"min": 2.0, "max": 1.0}}},
@@ -320,14 +336,14 @@ def test_missing_config_file(tmp_path) -> None:
 )
 def test_malformed_toml(tmp_path, text) -> None:
     path = _write(tmp_path, text)
-    with pytest.raises(ConfigError, match=r"study\.toml: not valid TOML"):
+    with pytest.raises(ConfigError, match=r"study\.toml: config file is not valid TOML"):
         load_tune_config(path)
 
 
 def test_non_utf8_config(tmp_path) -> None:
     path = tmp_path / "latin.toml"
     path.write_bytes("[tune]\nmode = 'é'\n".encode("latin-1"))
-    with pytest.raises(ConfigError, match=r"latin\.toml: not valid TOML"):
+    with pytest.raises(ConfigError, match=r"latin\.toml: config file is not UTF-8 text"):
         load_tune_config(path)
 
 
@@ -385,3 +401,58 @@ def test_errors_from_a_user_file(tmp_path) -> None:
 def test_valid_config_spec_is_a_simulation_spec() -> None:
     cfg = load_tune_config(overrides={"experiment": {"duration_s": 1.0, "dt_s": 0.002}})
     assert cfg.spec == SimulationSpec(duration=1.0, dt=0.002)
+
+
+# --------------------------------------------------------------------------- [tune.ipopt]
+IPOPT_BEFORE: dict[str, Any] = {
+    "print_level": 0,
+    "sb": "yes",
+    "tol": 1e-5,
+    "acceptable_tol": 1e-3,
+    "acceptable_iter": 5,
+    "mu_strategy": "adaptive",
+}
+"""The IPOPT options the optimiser hard-coded before the table existed (typed as then)."""
+
+
+def test_ipopt_table_defaults_are_the_former_options() -> None:
+    ipopt = load_tune_config().ipopt
+    assert ipopt == IPOPT_BEFORE
+    assert {k: type(v) for k, v in ipopt.items()} == {k: type(v) for k, v in IPOPT_BEFORE.items()}
+
+
+def test_ipopt_options_merge_option_by_option(tmp_path) -> None:
+    path = _write(tmp_path, "[tune.ipopt]\ntol = 1e-7\nlinear_solver = 'mumps'\n")
+    cfg = load_tune_config(path)
+    assert cfg.ipopt == {**IPOPT_BEFORE, "tol": 1e-7, "linear_solver": "mumps"}
+    assert cfg.document["tune"]["ipopt"] == cfg.ipopt
+    both = load_tune_config(path, overrides={"tune": {"ipopt": {"tol": 1e-6}, "scenarios": 4}})
+    assert both.ipopt == {**IPOPT_BEFORE, "tol": 1e-6, "linear_solver": "mumps"}
+    assert both.scenarios == 4
+    # an override of other [tune] keys leaves the options alone
+    assert load_tune_config(path, overrides={"tune": {"scenarios": 4}}).ipopt == cfg.ipopt
+
+
+BAD_IPOPT = [
+    ({"tol": True}, r"tune\.ipopt\.tol: expected a string, a whole number or a real number"),
+    ({"tol": [1e-5]}, r"tune\.ipopt\.tol: expected a string, a whole number or a real number"),
+    ({"tol": math.inf}, r"tune\.ipopt\.tol: must be finite, got inf"),
+    ({"max_iter": 10}, r"tune\.ipopt\.max_iter: set by tune\.max_iter, not here"),
+    (
+        {"hessian_approximation": "exact"},
+        r"tune\.ipopt\.hessian_approximation: set by tune\.hessian",
+    ),
+    (3, r"command line: \[tune\.ipopt\] must be a table of IPOPT options"),
+]
+
+
+@pytest.mark.parametrize(("ipopt", "match"), BAD_IPOPT)
+def test_bad_ipopt_entries_are_refused_naming_the_option(ipopt, match) -> None:
+    with pytest.raises(ConfigError, match=match):
+        load_tune_config(overrides={"tune": {"ipopt": ipopt}})
+
+
+def test_a_nested_ipopt_table_in_a_file_is_refused(tmp_path) -> None:
+    path = _write(tmp_path, "[tune.ipopt.warm]\nstart = 'yes'\n")
+    with pytest.raises(ConfigError, match=r"tune\.ipopt\.warm: expected a string"):
+        load_tune_config(path)

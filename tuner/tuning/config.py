@@ -1,33 +1,48 @@
-"""The configuration of a tuning study: the embedded default, a TOML file, CLI overrides."""
+"""The configuration of a tuning study: the embedded default, a TOML file, CLI overrides.
+
+:func:`load_tune_config` merges the three documents (:func:`merged_document`) and hands each
+table to its own parser (``_tune_fields``, ``_experiment_spec``, ``_spec_fields``, ...);
+every parser names the ``table.key`` it refuses, in the words of :mod:`plant.validation`.
+"""
 
 from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from plant._io import read_toml
 from plant.errors import ConfigError, GainsError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.uncertainty import SAMPLERS, UncertaintyBox
-from plant.validation import whole
-from tuner.control.cl_gains import CLGains
+from plant.validation import choice, is_real, is_whole, positive, real, whole
+from tuner.control.cl_gains import CLGains, positivity_violations
 from tuner.control.linear_law import FRICTION_MODES
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.sampled_loop import LoopModel
 from tuner.tuning.objective import ObjectiveWeights
 from tuner.tuning.specification import Specification
 
-__all__ = ["AGGREGATES", "MODES", "TuneConfig", "default_config_document", "load_tune_config"]
+__all__ = [
+    "AGGREGATES",
+    "IPOPT_KEYS_SET_ELSEWHERE",
+    "MODES",
+    "TuneConfig",
+    "default_config_document",
+    "load_tune_config",
+    "merged_document",
+]
 
 MODES: tuple[str, ...] = ("all", "epsilon,c0")
 AGGREGATES: tuple[str, ...] = ("mean", "worst", "cvar")
 VOLTAGE_MODES: tuple[str, ...] = ("clamp", "no_saturation")
 LOOP_MODELS: tuple[str, ...] = ("sampled", "design")
 OBJECTIVES: tuple[str, ...] = ("spec", "weighted")
+HESSIANS: tuple[str, ...] = ("limited-memory", "exact")
+JIT_MODES: tuple[str, ...] = ("auto", "on", "off")
 TABLES: tuple[str, ...] = (
     "tune",
     "spec",
@@ -39,17 +54,40 @@ TABLES: tuple[str, ...] = (
     "uncertainty",
     "parameters",
 )
+CLOSED_TABLES: tuple[str, ...] = TABLES[:7]
+"""Tables whose keys are fixed by the default (an unknown key is refused)."""
+IPOPT_TABLE = "ipopt"
+"""The sub-table ``[tune.ipopt]``: options handed to IPOPT as they are."""
+IPOPT_KEYS_SET_ELSEWHERE: dict[str, str] = {
+    "max_iter": "tune.max_iter",
+    "hessian_approximation": "tune.hessian",
+}
+"""IPOPT options that the study sets through its own keys (refused in ``[tune.ipopt]``)."""
+EXPERIMENT_FIELDS: dict[str, str] = {
+    "theta_d": "step_deg",
+    "duration": "duration_s",
+    "dt": "dt_s",
+    "v_max": "voltage_limit_V",
+}
+"""SimulationSpec attribute -> its key in ``[experiment]`` (for the messages)."""
 
 
 def default_config_document() -> dict[str, Any]:
-    """The embedded default study (``tuner/tuning/default_study.toml``) as a dict."""
-    text = (
-        resources.files("tuner.tuning").joinpath("default_study.toml").read_text(encoding="utf-8")
-    )
-    return tomllib.loads(text)
+    """The embedded default study (``tuner/tuning/default_study.toml``) as a dict, with
+    ``experiment.voltage_limit_V`` = :data:`plant.parameters.ACTUATOR_LIMIT_V` (its one
+    source; the file leaves it out)."""
+    path = resources.files("tuner.tuning").joinpath("default_study.toml")
+    doc = read_toml(path, "embedded default study")
+    doc["experiment"].setdefault("voltage_limit_V", ACTUATOR_LIMIT_V)
+    return doc
 
 
+# --------------------------------------------------------------------------- merging
 def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, Any]:
+    """``base`` overlaid by ``over`` table by table (``where`` names ``over`` in messages).
+
+    A given ``[uncertainty]`` replaces the default box; ``[tune.ipopt]`` is merged option by
+    option (any name: IPOPT judges them); the other closed tables refuse unknown keys."""
     out = copy.deepcopy(base)
     for table, values in over.items():
         if table not in TABLES:
@@ -60,24 +98,179 @@ def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, 
             out[table] = copy.deepcopy(values)  # a box given replaces the default box
             continue
         known = set(base.get(table, {}))
-        if table in ("tune", "spec", "loop", "experiment", "objective", "start", "bounds"):
+        if table in CLOSED_TABLES:
             unknown = sorted(set(values) - known)
             if unknown:
                 raise ConfigError(
                     f"{where}: unknown key(s) in [{table}]: {', '.join(unknown)}; "
                     f"known: {', '.join(sorted(known))}"
                 )
-        out.setdefault(table, {}).update(copy.deepcopy(values))
+        values = copy.deepcopy(values)
+        if table == "tune" and IPOPT_TABLE in values:
+            values[IPOPT_TABLE] = _merge_ipopt(out["tune"].get(IPOPT_TABLE, {}), values, where)
+        out.setdefault(table, {}).update(values)
     return out
 
 
+def _merge_ipopt(base: dict[str, Any], tune: dict[str, Any], where: str) -> dict[str, Any]:
+    """The default ``[tune.ipopt]`` options overlaid by the ones ``tune`` gives."""
+    given = tune[IPOPT_TABLE]
+    if not isinstance(given, dict):
+        raise ConfigError(f"{where}: [tune.{IPOPT_TABLE}] must be a table of IPOPT options")
+    return {**base, **given}
+
+
+def merged_document(
+    path: str | Path | None = None,
+    *,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    extra_tables: tuple[str, ...] = (),
+    document: dict[str, Any] | None = None,
+    where: str = "config",
+) -> dict[str, Any]:
+    """The default study overlaid by the file ``path`` (or ``document``), then by
+    ``overrides`` (arguments as :func:`load_tune_config`); not validated beyond the keys."""
+    doc = default_config_document()
+    if path is not None and document is not None:
+        raise ConfigError("config: give a file or a document, not both")
+    if path is not None:
+        path = Path(path)
+        document, where = read_toml(path, "config file"), str(path)
+    if document is not None:
+        doc = _merge(doc, {k: v for k, v in document.items() if k not in extra_tables}, where)
+    if overrides:
+        doc = _merge(doc, overrides, "command line")
+    return doc
+
+
+# --------------------------------------------------------------------------- the tables
+def _positive_or_inf(field: str, value: Any) -> float:
+    """``inf`` (no limit) or a finite number > 0."""
+    if is_real(value) and value == math.inf:
+        return math.inf
+    return positive(field, value)
+
+
+def _ipopt_options(values: Any) -> dict[str, str | int | float]:
+    """``[tune.ipopt]``: option name -> a string, a whole number or a finite real (IPOPT
+    refuses names and values it does not know when the solver is built)."""
+    if not isinstance(values, dict):
+        raise ConfigError(f"tune.{IPOPT_TABLE}: must be a table of IPOPT options, got {values!r}")
+    out: dict[str, str | int | float] = {}
+    for name, value in values.items():
+        field = f"tune.{IPOPT_TABLE}.{name}"
+        if name in IPOPT_KEYS_SET_ELSEWHERE:
+            raise ConfigError(f"{field}: set by {IPOPT_KEYS_SET_ELSEWHERE[name]}, not here")
+        if isinstance(value, str):
+            out[name] = value
+        elif is_whole(value):
+            out[name] = int(value)
+        elif is_real(value):
+            out[name] = real(field, value)
+        else:
+            raise ConfigError(
+                f"{field}: expected a string, a whole number or a real number, got {value!r}"
+            )
+    return out
+
+
+def _tune_fields(t: dict[str, Any]) -> dict[str, Any]:
+    """The ``[tune]`` table (``margin`` is read with ``[start]``)."""
+    corners = t["corners"]
+    if not isinstance(corners, bool):
+        raise ConfigError(f"tune.corners: expected true or false, got {corners!r}")
+    return {
+        "objective": choice("tune.objective", t["objective"], OBJECTIVES),
+        "mode": choice("tune.mode", t["mode"], MODES),
+        "aggregate": choice("tune.aggregate", t["aggregate"], AGGREGATES),
+        "cvar_beta": real("tune.cvar_beta", t["cvar_beta"], lo=0.0, hi=1.0, hi_open=True),
+        "scenarios": whole("tune.scenarios", t["scenarios"], lo=1),
+        "sampler": choice("tune.sampler", t["sampler"], SAMPLERS),
+        "corners": corners,
+        "seed": whole("tune.seed", t["seed"], lo=0),
+        "holdout_samples": whole("tune.holdout_samples", t["holdout_samples"], lo=0),
+        "holdout_seed": whole("tune.holdout_seed", t["holdout_seed"], lo=0),
+        "multistart": whole("tune.multistart", t["multistart"], lo=0),
+        "sigma_min": real("tune.sigma_min", t["sigma_min"], lo=0.0),
+        "pole_speed_max": _positive_or_inf("tune.pole_speed_max", t["pole_speed_max"]),
+        "voltage": choice("tune.voltage", t["voltage"], VOLTAGE_MODES),
+        "smoothness": positive("tune.smoothness", t["smoothness"]),
+        "friction": choice("tune.friction", t["friction"], FRICTION_MODES),
+        "max_iter": whole("tune.max_iter", t["max_iter"], lo=1),
+        "hessian": choice("tune.hessian", t["hessian"], HESSIANS),
+        "jit": choice("tune.jit", t["jit"], JIT_MODES),
+        "ipopt": _ipopt_options(t.get(IPOPT_TABLE, {})),
+    }
+
+
+def _experiment_spec(exp: dict[str, Any]) -> SimulationSpec:
+    """The ``[experiment]`` table; SimulationSpec's own refusals are renamed to its keys."""
+    try:
+        return SimulationSpec(
+            theta_d=math.radians(real("experiment.step_deg", exp["step_deg"])),
+            duration=real("experiment.duration_s", exp["duration_s"]),
+            dt=real("experiment.dt_s", exp["dt_s"]),
+            v_max=real("experiment.voltage_limit_V", exp["voltage_limit_V"]),
+        )
+    except ConfigError as exc:
+        msg = str(exc)
+        if not msg.startswith("experiment."):
+            field, _, rule = msg.partition(": ")
+            msg = f"experiment.{EXPERIMENT_FIELDS.get(field, field)}: {rule}"
+        raise ConfigError(msg) from None
+
+
+def _families(raw: Any) -> tuple[str, ...]:
+    """``spec.families``: a non-empty list of distinct friction modes."""
+    if isinstance(raw, str) or not isinstance(raw, list) or not raw:
+        raise ConfigError(
+            f"spec.families: expected a list of friction modes ({', '.join(FRICTION_MODES)}), "
+            f"got {raw!r}"
+        )
+    families = tuple(choice("spec.families", f, FRICTION_MODES) for f in raw)
+    if len(set(families)) != len(families):
+        raise ConfigError(f"spec.families: each friction mode at most once, got {raw!r}")
+    return families
+
+
+def _spec_fields(table: dict[str, Any]) -> dict[str, Any]:
+    """The ``[spec]`` table: the Specification and the spec job's own keys."""
+    sp = dict(table)
+    fields = {
+        "families": _families(sp.pop("families")),
+        "exchange_samples": whole("spec.exchange_samples", sp.pop("exchange_samples"), lo=0),
+        "exchange_seed": whole("spec.exchange_seed", sp.pop("exchange_seed"), lo=0),
+        "hifi_samples": whole("spec.hifi_samples", sp.pop("hifi_samples"), lo=0),
+    }
+    try:
+        fields["specification"] = Specification(**sp)
+    except ConfigError as exc:
+        raise ConfigError(f"spec.{exc}") from None
+    return fields
+
+
+def _loop_fields(table: dict[str, Any]) -> dict[str, Any]:
+    """The ``[loop]`` table: which model, and the sampled loop's settings."""
+    lp = dict(table)
+    model = choice("loop.model", lp.pop("model"), LOOP_MODELS)
+    try:
+        return {"loop_model": model, "loop": LoopModel(**lp)}
+    except TypeError as exc:
+        raise ConfigError(f"loop: {exc}") from None
+
+
+def _objective_weights(table: dict[str, Any]) -> ObjectiveWeights:
+    """The ``[objective]`` table."""
+    try:
+        return ObjectiveWeights(**table)
+    except TypeError as exc:
+        raise ConfigError(f"objective: {exc}") from None
+
+
 def _bounds(doc: dict[str, Any], name: str) -> tuple[float, float]:
+    """``bounds.<name>``: [min, max], finite, min < max (and min > 0 for epsilon, c0)."""
     b = doc["bounds"][name]
-    if (
-        not isinstance(b, list)
-        or len(b) != 2
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in b)
-    ):
+    if not isinstance(b, list) or len(b) != 2 or not all(is_real(v) for v in b):
         raise ConfigError(f"bounds.{name}: expected [min, max], got {b!r}")
     lo, hi = float(b[0]), float(b[1])
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
@@ -87,45 +280,76 @@ def _bounds(doc: dict[str, Any], name: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _choice(value: Any, choices: tuple[str, ...], where: str) -> str:
-    if value not in choices:
-        raise ConfigError(f"{where}: expected one of {', '.join(choices)}, got {value!r}")
-    return value
+def _gain_fields(doc: dict[str, Any]) -> dict[str, Any]:
+    """``[start]``, ``tune.margin`` and ``[bounds]``: start gains that keep (40) with the
+    margin and lie inside the bounds."""
+    try:
+        start = CLGains(**doc["start"])
+    except GainsError as exc:
+        raise GainsError(f"start: {exc}") from None
+    except (ConfigError, TypeError) as exc:
+        raise ConfigError(f"start.{exc}") from None
+    margin = real("tune.margin", doc["tune"]["margin"], lo=0.0)
+    bad = positivity_violations(*start.to_vector(), margin=margin)
+    if bad:
+        raise GainsError(
+            f"start: the start gains break (40) with margin {margin:g}: " + "; ".join(bad)
+        )
+    bounds = {name: _bounds(doc, name) for name in ("epsilon", "c0", "a2", "a3")}
+    for name in ("epsilon", "c0"):
+        lo, hi = bounds[name]
+        v = getattr(start, name)
+        if not lo <= v <= hi:
+            raise ConfigError(f"start.{name}: {v:g} lies outside bounds.{name} [{lo:g}, {hi:g}]")
+    return {"start": start, "margin": margin, "bounds": bounds}
 
 
-def _whole(value: Any, where: str, minimum: int) -> int:
-    return whole(where, value, lo=minimum)
+def _plant_fields(doc: dict[str, Any], params_file: str | Path | None) -> dict[str, Any]:
+    """``[parameters]`` (or the parameters file) and ``[uncertainty]``."""
+    nominal = (
+        FlexibleLinkParams.from_toml(params_file)
+        if params_file is not None
+        else FlexibleLinkParams.from_mapping(doc.get("parameters", {}), where="parameters")
+    )
+    return {"nominal": nominal, "box": UncertaintyBox.from_spec(doc["uncertainty"], nominal)}
 
 
-def _number(
-    value: Any,
-    where: str,
-    *,
-    lo: float | None = None,
-    lo_open: bool = False,
-    hi: float | None = None,
-    hi_open: bool = False,
-) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-    if lo is not None and (value <= lo if lo_open else value < lo):
-        raise ConfigError(f"{where}: must be {'>' if lo_open else '>='} {lo:g}, got {value!r}")
-    if hi is not None and (value >= hi if hi_open else value > hi):
-        raise ConfigError(f"{where}: must be {'<' if hi_open else '<='} {hi:g}, got {value!r}")
-    return float(value)
+def _check_consistency(cfg: TuneConfig) -> None:
+    """The rules that tie tables together (pole region, spec objective, fresh seeds)."""
+    if cfg.pole_speed_max <= cfg.sigma_min:
+        raise ConfigError(
+            f"tune.pole_speed_max: must exceed tune.sigma_min ({cfg.sigma_min:g}), "
+            f"got {cfg.pole_speed_max:g}"
+        )
+    if cfg.objective == "spec":
+        if cfg.aggregate == "mean":
+            raise ConfigError(
+                "tune.aggregate: the spec objective minimises the worst or the CVaR settling "
+                "time ('worst' or 'cvar'), got 'mean'"
+            )
+        if cfg.loop_model != "sampled":
+            raise ConfigError(
+                "tune.objective: 'spec' tunes on the sampled loop (loop.model = 'sampled'); "
+                "the design model takes objective = 'weighted'"
+            )
+        if cfg.exchange_samples and cfg.exchange_seed in (cfg.seed, cfg.holdout_seed):
+            raise ConfigError(
+                "spec.exchange_seed: must differ from tune.seed and tune.holdout_seed (the "
+                "exchange pool must be fresh samples)"
+            )
+    if cfg.holdout_samples and cfg.holdout_seed == cfg.seed:
+        raise ConfigError(
+            "tune.holdout_seed: must differ from tune.seed (a hold-out set must be fresh samples)"
+        )
 
 
-def _speed(value: Any) -> float:
-    if isinstance(value, float) and value == math.inf:
-        return value
-    return _number(value, "tune.pole_speed_max", lo=0.0, lo_open=True)
-
-
+# --------------------------------------------------------------------------- the config
 @dataclass(frozen=True, kw_only=True)
 class TuneConfig:
     """A validated tuning study (see ``tuner/tuning/default_study.toml`` for every field's meaning).
 
-    Build with :func:`load_tune_config`; ``document`` is the merged TOML for provenance.
+    Build with :func:`load_tune_config`; ``document`` is the merged TOML for provenance;
+    ``ipopt`` holds the ``[tune.ipopt]`` options (name -> value, without the prefix).
     """
 
     objective: str
@@ -148,6 +372,7 @@ class TuneConfig:
     max_iter: int
     hessian: str
     jit: str
+    ipopt: dict[str, str | int | float]
     spec: SimulationSpec
     specification: Specification
     families: tuple[str, ...]
@@ -208,173 +433,46 @@ def load_tune_config(
 
     Parameters
     ----------
+    path : str or Path, optional
+        A study TOML (same layout as the default).
+    overrides : dict, optional
+        Table -> key -> value, applied last (the command line's flags).
+    params_file : str or Path, optional
+        A parameters TOML that replaces ``[parameters]`` as the nominal plant.
     extra_tables : tuple of str
         Tables of the file (or ``document``) that belong to the caller (e.g. ``pareto``,
         ``study``): skipped here instead of refused as unknown; the caller validates them.
     document : dict, optional
         An already parsed config (e.g. a study's ``config.toml``), merged like a file and
         named ``where`` in messages. Not together with ``path``.
+    where : str
+        How messages name ``document``.
 
     Raises
     ------
     ConfigError
         Naming the table.key and the rule for any invalid entry.
+    GainsError
+        Start gains that break (40).
     """
-    doc = default_config_document()
-    if path is not None and document is not None:
-        raise ConfigError("config: give a file or a document, not both")
-    if path is not None:
-        path = Path(path)
-        try:
-            user = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-        user = {k: v for k, v in user.items() if k not in extra_tables}
-        doc = _merge(doc, user, str(path))
-    if document is not None:
-        doc = _merge(doc, {k: v for k, v in document.items() if k not in extra_tables}, where)
-    if overrides:
-        doc = _merge(doc, overrides, "command line")
-
-    t = doc["tune"]
-    exp = doc["experiment"]
-    spec_keys = {
-        "theta_d": "step_deg",
-        "duration": "duration_s",
-        "dt": "dt_s",
-        "v_max": "voltage_limit_V",
-    }
-    try:
-        spec = SimulationSpec(
-            theta_d=math.radians(_number(exp["step_deg"], "experiment.step_deg")),
-            duration=_number(exp["duration_s"], "experiment.duration_s"),
-            dt=_number(exp["dt_s"], "experiment.dt_s"),
-            v_max=_number(exp["voltage_limit_V"], "experiment.voltage_limit_V"),
-        )
-    except ConfigError as exc:
-        msg = str(exc)
-        if not msg.startswith("experiment."):
-            field, _, rule = msg.partition(": ")
-            msg = f"experiment.{spec_keys.get(field, field)}: {rule}"
-        raise ConfigError(msg) from None
-    sp = dict(doc["spec"])
-    families_raw = sp.pop("families")
-    if isinstance(families_raw, str) or not isinstance(families_raw, list) or not families_raw:
-        raise ConfigError(
-            f"spec.families: expected a list of friction modes ({', '.join(FRICTION_MODES)}), "
-            f"got {families_raw!r}"
-        )
-    families = tuple(_choice(f, FRICTION_MODES, "spec.families") for f in families_raw)
-    if len(set(families)) != len(families):
-        raise ConfigError(f"spec.families: each friction mode at most once, got {families_raw!r}")
-    exchange_samples = _whole(sp.pop("exchange_samples"), "spec.exchange_samples", 0)
-    exchange_seed = _whole(sp.pop("exchange_seed"), "spec.exchange_seed", 0)
-    hifi_samples = _whole(sp.pop("hifi_samples"), "spec.hifi_samples", 0)
-    try:
-        specification = Specification(**sp)
-    except ConfigError as exc:
-        raise ConfigError(f"spec.{exc}") from None
-    lp = dict(doc["loop"])
-    loop_model = _choice(lp.pop("model"), LOOP_MODELS, "loop.model")
-    try:
-        loop = LoopModel(**lp)
-    except TypeError as exc:
-        raise ConfigError(f"loop: {exc}") from None
-    obj = dict(doc["objective"])
-    try:
-        weights = ObjectiveWeights(**obj)
-    except TypeError as exc:
-        raise ConfigError(f"objective: {exc}") from None
-    try:
-        start = CLGains(**doc["start"])
-    except GainsError as exc:
-        raise GainsError(f"start: {exc}") from None
-    except (ConfigError, TypeError) as exc:
-        raise ConfigError(f"start.{exc}") from None
-    margin = _number(t["margin"], "tune.margin", lo=0.0)
-    from tuner.control.cl_gains import positivity_violations
-
-    bad = positivity_violations(*start.to_vector(), margin=margin)
-    if bad:
-        raise GainsError(
-            f"start: the start gains break (40) with margin {margin:g}: " + "; ".join(bad)
-        )
-    bounds = {name: _bounds(doc, name) for name in ("epsilon", "c0", "a2", "a3")}
-    for name in ("epsilon", "c0"):
-        lo, hi = bounds[name]
-        v = getattr(start, name)
-        if not lo <= v <= hi:
-            raise ConfigError(f"start.{name}: {v:g} lies outside bounds.{name} [{lo:g}, {hi:g}]")
-    nominal = (
-        FlexibleLinkParams.from_toml(params_file)
-        if params_file is not None
-        else FlexibleLinkParams.from_mapping(doc.get("parameters", {}), where="parameters")
+    doc = merged_document(
+        path, overrides=overrides, extra_tables=extra_tables, document=document, where=where
     )
-    box = UncertaintyBox.from_spec(doc["uncertainty"], nominal)
-    corners = t["corners"]
-    if not isinstance(corners, bool):
-        raise ConfigError(f"tune.corners: expected true or false, got {corners!r}")
+    spec = _experiment_spec(doc["experiment"])
+    spec_fields = _spec_fields(doc["spec"])
+    loop_fields = _loop_fields(doc["loop"])
+    weights = _objective_weights(doc["objective"])
+    gain_fields = _gain_fields(doc)
+    plant_fields = _plant_fields(doc, params_file)
     cfg = TuneConfig(
-        objective=_choice(t["objective"], OBJECTIVES, "tune.objective"),
-        mode=_choice(t["mode"], MODES, "tune.mode"),
-        aggregate=_choice(t["aggregate"], AGGREGATES, "tune.aggregate"),
-        cvar_beta=_number(t["cvar_beta"], "tune.cvar_beta", lo=0.0, hi=1.0, hi_open=True),
-        scenarios=_whole(t["scenarios"], "tune.scenarios", 1),
-        sampler=_choice(t["sampler"], SAMPLERS, "tune.sampler"),
-        corners=corners,
-        seed=_whole(t["seed"], "tune.seed", 0),
-        holdout_samples=_whole(t["holdout_samples"], "tune.holdout_samples", 0),
-        holdout_seed=_whole(t["holdout_seed"], "tune.holdout_seed", 0),
-        multistart=_whole(t["multistart"], "tune.multistart", 0),
-        margin=margin,
-        sigma_min=_number(t["sigma_min"], "tune.sigma_min", lo=0.0),
-        pole_speed_max=_speed(t["pole_speed_max"]),
-        voltage=_choice(t["voltage"], VOLTAGE_MODES, "tune.voltage"),
-        smoothness=_number(t["smoothness"], "tune.smoothness", lo=0.0, lo_open=True),
-        friction=_choice(t["friction"], FRICTION_MODES, "tune.friction"),
-        max_iter=_whole(t["max_iter"], "tune.max_iter", 1),
-        hessian=_choice(t["hessian"], ("limited-memory", "exact"), "tune.hessian"),
-        jit=_choice(t["jit"], ("auto", "on", "off"), "tune.jit"),
+        **_tune_fields(doc["tune"]),
+        **spec_fields,
+        **loop_fields,
+        **gain_fields,
+        **plant_fields,
         spec=spec,
-        specification=specification,
-        families=families,
-        exchange_samples=exchange_samples,
-        exchange_seed=exchange_seed,
-        hifi_samples=hifi_samples,
-        loop_model=loop_model,
-        loop=loop,
         weights=weights,
-        start=start,
-        bounds=bounds,
-        box=box,
-        nominal=nominal,
         document=doc,
     )
-    if cfg.pole_speed_max <= cfg.sigma_min:
-        raise ConfigError(
-            f"tune.pole_speed_max: must exceed tune.sigma_min ({cfg.sigma_min:g}), "
-            f"got {cfg.pole_speed_max:g}"
-        )
-    if cfg.objective == "spec":
-        if cfg.aggregate == "mean":
-            raise ConfigError(
-                "tune.aggregate: the spec objective minimises the worst or the CVaR settling "
-                "time ('worst' or 'cvar'), got 'mean'"
-            )
-        if cfg.loop_model != "sampled":
-            raise ConfigError(
-                "tune.objective: 'spec' tunes on the sampled loop (loop.model = 'sampled'); "
-                "the design model takes objective = 'weighted'"
-            )
-        if cfg.exchange_samples and cfg.exchange_seed in (cfg.seed, cfg.holdout_seed):
-            raise ConfigError(
-                "spec.exchange_seed: must differ from tune.seed and tune.holdout_seed (the "
-                "exchange pool must be fresh samples)"
-            )
-    if cfg.holdout_samples and cfg.holdout_seed == cfg.seed:
-        raise ConfigError(
-            "tune.holdout_seed: must differ from tune.seed (a hold-out set must be fresh samples)"
-        )
+    _check_consistency(cfg)
     return cfg

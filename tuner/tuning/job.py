@@ -2,7 +2,10 @@
 
 Data flow: config -> scenarios (and a fresh hold-out set) -> robust NLP (both modes) ->
 exact metrics (exact clamp, the record's grid) of the tuned gains, the paper's gains and the
-PFL / LQR baselines on the same scenarios -> gains.json, metrics.json, report.md, figures.
+PFL / LQR baselines on the same scenarios -> the stability gate on the loop that runs
+(:func:`tuner.tuning.shipping.stability_gate`) -> gains.json
+(:func:`tuner.tuning.shipping.ship_gains`), metrics.json, report.md
+(:func:`tuner.tuning.report.tune_report`), figures.
 """
 
 from __future__ import annotations
@@ -11,7 +14,6 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,7 @@ from plant.errors import GainsFileError
 from plant.uncertainty import Scenario
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import load_gains_file, provenance, write_gains_file
+from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_envelope, plot_response, save_figure
 from tuner.sim.closed_loop import (
@@ -41,13 +43,13 @@ from tuner.sim.sampled_loop import (
     spectral_radius,
     stability_check,
 )
+from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.optimiser import TuneProblem, TuneResult, as_params, build_problem, tune
+from tuner.tuning.report import comparison_markdown, fmt, model_name, tune_report
+from tuner.tuning.shipping import EXIT_NOT_CONVERGED, TuneOutcome
 
 __all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "metric_summary", "run_tune_job"]
-
-EXIT_NOT_CONVERGED = 4
-"""Exit code of ``cltune tune`` when no feasible gains were found."""
 
 Progress = Callable[[str], None]
 
@@ -73,17 +75,6 @@ def rows_summary(rows: np.ndarray) -> dict[str, Any]:
         }
     out["settled_fraction"] = float(np.mean(np.isfinite(rows[:, 0])))
     return out
-
-
-@dataclass
-class TuneOutcome:
-    """What the job produced (also written to the output folder)."""
-
-    out: Path
-    exit_code: int
-    result: TuneResult | None  # None for the spec objective (see metrics.json)
-    gains_written: bool
-    summary: str
 
 
 def _evaluate(
@@ -122,7 +113,7 @@ def _evaluate(
         table[name] = entry
         progress(
             f"  evaluated {name}: nominal settling "
-            f"{_fmt(entry['nominal']['settling_time_s'])} s, "
+            f"{fmt(entry['nominal']['settling_time_s'])} s, "
             f"peak alpha {entry['nominal']['peak_tip_deflection_deg']:.2f} deg; "
             f"loop that runs: {'stable' if check.passed else 'UNSTABLE'} "
             f"(worst radius gauge {check.worst_radius['gauge']:.6f}, "
@@ -217,33 +208,6 @@ def _tune_with_corner_exchange(
     return problem, result
 
 
-def _fmt(v: float, digits: int = 3) -> str:
-    return "inf" if v == math.inf else f"{v:.{digits}f}"
-
-
-def _comparison_markdown(table: dict[str, dict[str, Any]], set_name: str) -> str:
-    head = (
-        "| controller | nominal settling [s] | worst settling [s] | settled | "
-        "worst overshoot [%] | worst peak α [deg] | worst peak V_cmd [V] | "
-        "worst saturated | median settling [s] |"
-    )
-    lines = [head, "|" + "---|" * 9]
-    for name, e in table.items():
-        s = e.get(set_name)
-        if not s:
-            continue
-        lines.append(
-            f"| {name}: {e['label']} | {_fmt(e['nominal']['settling_time_s'])} | "
-            f"{_fmt(s['settling_time_s']['worst'])} | {100 * s['settled_fraction']:.0f}% | "
-            f"{_fmt(s['overshoot_pct']['worst'], 1)} | "
-            f"{_fmt(s['peak_tip_deflection_deg']['worst'], 2)} | "
-            f"{_fmt(s['peak_command_V']['worst'], 1)} | "
-            f"{_fmt(s['saturated_fraction']['worst'], 3)} | "
-            f"{_fmt(s['settling_time_s']['median'])} |"
-        )
-    return "\n".join(lines)
-
-
 def _existing_is_better(
     path: Path, problem: TuneProblem, new_objective: float, progress: Progress
 ) -> tuple[bool, str]:
@@ -273,6 +237,10 @@ def _existing_is_better(
     return False, ""
 
 
+MODE_KEYS = {"all": "tuned all", "epsilon,c0": "tuned eps,c0"}
+"""The table entry of each mode's tuned law."""
+
+
 def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None) -> TuneOutcome:
     """Run the whole default job into ``out`` (see the module docstring); with
     ``tune.objective = "spec"`` (the default) the spec-driven job of
@@ -290,27 +258,79 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         f"mode {cfg.mode}, {cfg.aggregate}, tuned on the "
         + (cfg.loop.label if cfg.loop_model == "sampled" else "continuous design model")
     )
+    gate_plants = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
+    problems, results = _tune_modes(cfg, scenarios, corners, gate_plants, progress)
+    out.mkdir(parents=True, exist_ok=True)
 
-    # epsilon,c0 first: its optimum is a warm start of mode all (which contains it)
+    laws = _laws(cfg, results)
+    progress("tune: exact metrics (exact clamp) on nominal, tuning and hold-out sets")
+    table = _evaluate(laws, cfg, {"tuning": scenarios, "holdout": holdout}, gate_plants, progress)
+    # Only gains stable on the loop that runs (every hold-out scenario and box corner,
+    # gauge and tip readings) may ship; prefer the configured mode, else the other.
+    candidates = [cfg.mode] + [m for m in ("all", "epsilon,c0") if m != cfg.mode]
+    candidates = [m for m in candidates if MODE_KEYS[m] in table and results[m].success]
+    chosen, gate_notes = shipping.stability_gate(
+        [(m, MODE_KEYS[m]) for m in candidates], table, cfg.mode, progress
+    )
+    main = results[chosen or cfg.mode]
+    tuned_key = MODE_KEYS[chosen or cfg.mode]
+
+    written, kept = _ship(out, cfg, results, problems, table, chosen, bool(holdout), progress)
+    shipment = shipping.Shipment(chosen, gate_notes, written, kept)
+    per_scenario, fine = _tuned_outputs(out, cfg, laws, tuned_key, scenarios)
+    metrics_doc = {
+        "model": model_name(cfg),
+        "shipped_mode": chosen,
+        "gate": gate_notes,
+        "mode": cfg.mode,
+        "aggregate": cfg.aggregate,
+        "solver": {mode: _result_dict(r) for mode, r in results.items()},
+        "comparison": table,
+        "tuned_per_scenario": per_scenario,
+        "integration_check": {"dt_s": cfg.spec.dt / 4, "nominal": fine},
+        "reference_terms": problems[cfg.mode].reference_terms,
+    }
+    atomic_write_json(out / "metrics.json", metrics_doc)
+    report = tune_report(
+        cfg,
+        results,
+        table,
+        shipment,
+        tuned_key=tuned_key,
+        fine=fine,
+        n_holdout=len(holdout),
+        elapsed=time.perf_counter() - t_start,
+    )
+    atomic_write_text(out / "report.md", report)
+    return _outcome(out, main, shipment, table, bool(holdout))
+
+
+def _tune_modes(
+    cfg: TuneConfig,
+    scenarios: list[Scenario],
+    corners: list[Scenario],
+    gate_plants: dict[str, Any],
+    progress: Progress,
+) -> tuple[dict[str, TuneProblem], dict[str, TuneResult]]:
+    """Both modes, epsilon,c0 first: its optimum is a warm start (and the fallback) of mode
+    all, which contains it; the corner exchange is spent only on the mode meant to ship."""
     results: dict[str, TuneResult] = {}
     problems: dict[str, TuneProblem] = {}
-    gate_plants = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
     for mode in ("epsilon,c0", "all"):
         warm = (
             [results["epsilon,c0"].gains]
             if mode == "all" and results["epsilon,c0"].gains is not None
             else []
         )
-        # the epsilon,c0 optimum is a warm start (and the fallback) of mode all: the corner
-        # exchange is spent only on the mode that is meant to ship
         exchange = gate_plants.get("corners", {}) if mode == cfg.mode else {}
         problems[mode], results[mode] = _tune_with_corner_exchange(
             cfg, mode, scenarios, corners, exchange, warm, progress, problems.get("epsilon,c0")
         )
-    main = results[cfg.mode]
-    out.mkdir(parents=True, exist_ok=True)
+    return problems, results
 
-    # ------------------------------------------------------------------ exact evaluation
+
+def _laws(cfg: TuneConfig, results: dict[str, TuneResult]) -> dict[str, LinearLaw]:
+    """The paper's gains (eps = 20 and 30), each mode's tuned gains, PFL and LQR."""
     p = cfg.nominal
     laws: dict[str, LinearLaw] = {
         "paper eps=20": cl_law(cfg.start.replace(epsilon=20.0, c0=0.2), p, cfg.friction),
@@ -321,173 +341,150 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
             laws[key] = cl_law(results[mode].gains, p, cfg.friction)
     laws["PFL"] = pfl_law(p, friction=cfg.friction)
     laws["LQR"] = lqr_law(p)
-    progress("tune: exact metrics (exact clamp) on nominal, tuning and hold-out sets")
-    table = _evaluate(laws, cfg, {"tuning": scenarios, "holdout": holdout}, gate_plants, progress)
+    return laws
 
-    # ------------------------------------------------------------------ the gate
-    # Only gains stable on the loop that runs (every hold-out scenario and box corner,
-    # gauge and tip readings) may ship; prefer the configured mode, else the other.
-    candidates = [cfg.mode] + [m for m in ("all", "epsilon,c0") if m != cfg.mode]
-    keys = {"all": "tuned all", "epsilon,c0": "tuned eps,c0"}
-    chosen: str | None = None
-    gate_notes: list[str] = []
-    for mode in candidates:
-        key = keys[mode]
-        if key not in table or not results[mode].success:
-            continue
-        check = table[key]["loop_check"]
-        if check["verdict"] == "pass":
-            chosen = mode
-            break
-        gate_notes.append(f"the {mode} result fails on the {check['model']}: {check['reason']}")
-    if chosen is not None and chosen != cfg.mode:
-        gate_notes.append(f"shipping the {chosen} result instead, which passes")
-    for line in gate_notes:
-        progress(f"tune: {line}")
-    main = results[chosen] if chosen is not None else results[cfg.mode]
-    ship_failed = chosen is None
 
-    # ------------------------------------------------------------------ outputs
-    tuned_key = keys[chosen] if chosen is not None else keys[cfg.mode]
-    gains_path = out / "gains.json"
-    gains_written = False
-    note = ""
-    config_prov = {"document": cfg.document, "box": cfg.box.to_spec()}
-    if main.success and main.gains is not None and not ship_failed:
-        better, note = _existing_is_better(gains_path, problems[chosen], main.objective, progress)
+def _ship(
+    out: Path,
+    cfg: TuneConfig,
+    results: dict[str, TuneResult],
+    problems: dict[str, TuneProblem],
+    table: dict[str, dict[str, Any]],
+    chosen: str | None,
+    has_holdout: bool,
+    progress: Progress,
+) -> tuple[bool, str]:
+    """Write the chosen mode's gains file (or gains.new.json when the existing gains.json
+    scores at least as well), or say why none is written; returns (gains.json written,
+    why the existing file was kept)."""
+    main = results[chosen or cfg.mode]
+    if main.success and main.gains is not None and chosen is not None:
+        key = MODE_KEYS[chosen]
+        keep = _existing_is_better(
+            out / shipping.GAINS_FILE, problems[chosen], main.objective, progress
+        )
         metrics_block = {
-            "nominal": table[tuned_key]["nominal"],
+            "nominal": table[key]["nominal"],
             "robust": {
-                "tuning": table[tuned_key]["tuning"],
-                **({"holdout": table[tuned_key]["holdout"]} if holdout else {}),
+                "tuning": table[key]["tuning"],
+                **({"holdout": table[key]["holdout"]} if has_holdout else {}),
             },
         }
-        prov = provenance(config=config_prov, seed=cfg.seed, solver_status=main.status)
-        target = out / "gains.new.json" if better else gains_path
-        write_gains_file(
-            target,
+        written = shipping.ship_gains(
+            out,
+            cfg,
             main.gains,
-            p,
             friction=cfg.friction,
-            voltage_limit_V=cfg.spec.v_max,
             metrics=metrics_block,
-            prov=prov,
-            validation=table[tuned_key]["loop_check"],
+            solver_status=main.status,
+            validation=table[key]["loop_check"],
+            keep_existing=keep,
+            progress=progress,
         )
-        gains_written = not better
-        if better:
-            progress(f"tune: {note}; the new gains are in {target.name}")
-    elif ship_failed and any(r.success for r in results.values()):
+        return written, keep[1]
+    if chosen is None and any(r.success for r in results.values()):
         progress(
             "tune: FAILED: no tuned gains are stable on the loop that runs for every "
             "hold-out scenario and corner; no gains file written"
         )
     else:
         progress(f"tune: FAILED: {main.message}; no gains file written")
+    return False, ""
 
-    per_scenario = []
-    if tuned_key in laws:
-        tuned_law = laws[tuned_key]
-        for i, r in enumerate(_records(tuned_law, scenarios, cfg)):
-            per_scenario.append(
-                {
-                    "index": i,
-                    "parameters": scenarios[i].params.to_dict(),
-                    "modal_damping": scenarios[i].modal_damping,
-                    "gauge_gain": scenarios[i].gauge_gain,
-                    **r.metrics().to_dict(),
-                }
-            )
-        nominal_result = _records(tuned_law, [nominal_scenario(p)], cfg)[0]
-        fine = (
-            {}
-            if cfg.loop_model == "sampled"  # exact discretisation: no step to halve
-            else simulate(
-                tuned_law,
-                p,
-                SimulationSpec(
-                    theta_d=cfg.spec.theta_d,
-                    duration=cfg.spec.duration,
-                    dt=cfg.spec.dt / 4,
-                    v_max=cfg.spec.v_max,
-                ),
-            )
-            .metrics()
-            .to_dict()
-        )
-        save_figure(
-            plot_response(
-                nominal_result,
-                f"{tuned_key} ({cfg.aggregate}), nominal plant, {_model_name(cfg)}:\n"
-                f"{tuned_law.label}",
-            ),
-            out / "response_nominal.png",
-        )
-        save_figure(
-            plot_envelope(
-                {
-                    "paper ε=30, c0=0.2": _records(laws["paper eps=30"], scenarios, cfg),
-                    f"tuned ({tuned_key.removeprefix('tuned ')})": _records(
-                        tuned_law, scenarios, cfg
-                    ),
-                },
-                title=f"Envelope over {len(scenarios)} tuning scenarios ({_model_name(cfg)})",
-            ),
-            out / "envelope.png",
-        )
-    else:
-        fine = {}
 
-    solver = {mode: _result_dict(r) for mode, r in results.items()}
-    metrics_doc = {
-        "model": _model_name(cfg),
-        "shipped_mode": chosen,
-        "gate": gate_notes,
-        "mode": cfg.mode,
-        "aggregate": cfg.aggregate,
-        "solver": solver,
-        "comparison": table,
-        "tuned_per_scenario": per_scenario,
-        "integration_check": {"dt_s": cfg.spec.dt / 4, "nominal": fine},
-        "reference_terms": problems[cfg.mode].reference_terms,
-    }
-    atomic_write_json(out / "metrics.json", metrics_doc)
-    elapsed = time.perf_counter() - t_start
-    report = _report(
-        cfg, results, table, holdout, elapsed, gains_written, note, fine, tuned_key, gate_notes
+def _tuned_outputs(
+    out: Path,
+    cfg: TuneConfig,
+    laws: dict[str, LinearLaw],
+    tuned_key: str,
+    scenarios: list[Scenario],
+) -> tuple[list[dict[str, Any]], dict[str, float]]:
+    """The tuned law's metrics on every tuning scenario, the design model's integration
+    check (nominal plant at dt/4; none on the sampled loop, an exact discretisation) and the
+    figures; nothing without a tuned law."""
+    if tuned_key not in laws:
+        return [], {}
+    tuned_law = laws[tuned_key]
+    per_scenario = [
+        {
+            "index": i,
+            "parameters": scenarios[i].params.to_dict(),
+            "modal_damping": scenarios[i].modal_damping,
+            "gauge_gain": scenarios[i].gauge_gain,
+            **r.metrics().to_dict(),
+        }
+        for i, r in enumerate(_records(tuned_law, scenarios, cfg))
+    ]
+    fine: dict[str, float] = {}
+    if cfg.loop_model != "sampled":
+        quarter = SimulationSpec(
+            theta_d=cfg.spec.theta_d,
+            duration=cfg.spec.duration,
+            dt=cfg.spec.dt / 4,
+            v_max=cfg.spec.v_max,
+        )
+        fine = simulate(tuned_law, cfg.nominal, quarter).metrics().to_dict()
+    _figures(out, cfg, laws, tuned_key, scenarios)
+    return per_scenario, fine
+
+
+def _figures(
+    out: Path,
+    cfg: TuneConfig,
+    laws: dict[str, LinearLaw],
+    tuned_key: str,
+    scenarios: list[Scenario],
+) -> None:
+    """response_nominal.png (the tuned law on the nominal plant) and envelope.png (the
+    paper's gains against the tuned ones over the tuning scenarios)."""
+    tuned_law = laws[tuned_key]
+    nominal_result = _records(tuned_law, [nominal_scenario(cfg.nominal)], cfg)[0]
+    save_figure(
+        plot_response(
+            nominal_result,
+            f"{tuned_key} ({cfg.aggregate}), nominal plant, {model_name(cfg)}:\n{tuned_law.label}",
+        ),
+        out / "response_nominal.png",
     )
-    atomic_write_text(out / "report.md", report)
-    if ship_failed:
-        return TuneOutcome(
-            out=out,
-            exit_code=EXIT_NOT_CONVERGED,
-            result=main,
-            gains_written=False,
-            summary=(
-                "no tuned gains are stable on the loop that runs: " + "; ".join(gate_notes)
-                if gate_notes
-                else main.message
-            ),
+    save_figure(
+        plot_envelope(
+            {
+                "paper ε=30, c0=0.2": _records(laws["paper eps=30"], scenarios, cfg),
+                f"tuned ({tuned_key.removeprefix('tuned ')})": _records(tuned_law, scenarios, cfg),
+            },
+            title=f"Envelope over {len(scenarios)} tuning scenarios ({model_name(cfg)})",
+        ),
+        out / "envelope.png",
+    )
+
+
+def _outcome(
+    out: Path, main: TuneResult, shipment: shipping.Shipment, table: dict, has_holdout: bool
+) -> TuneOutcome:
+    """Exit 0 with the comparison table when gains ship; else exit 4 with the reason."""
+    if shipment.name is None:
+        summary = (
+            "no tuned gains are stable on the loop that runs: " + "; ".join(shipment.notes)
+            if shipment.notes
+            else main.message
         )
-    if not main.success:
+    elif not main.success:
+        summary = main.message
+    else:
         return TuneOutcome(
             out=out,
-            exit_code=EXIT_NOT_CONVERGED,
+            exit_code=0,
             result=main,
-            gains_written=False,
-            summary=main.message,
+            gains_written=shipment.written,
+            summary=comparison_markdown(table, "holdout" if has_holdout else "tuning"),
         )
     return TuneOutcome(
         out=out,
-        exit_code=0,
+        exit_code=EXIT_NOT_CONVERGED,
         result=main,
-        gains_written=gains_written,
-        summary=_comparison_markdown(table, "holdout" if holdout else "tuning"),
+        gains_written=False,
+        summary=summary,
     )
-
-
-def _model_name(cfg: TuneConfig) -> str:
-    return cfg.loop.label if cfg.loop_model == "sampled" else "continuous design model"
 
 
 def _records(law: LinearLaw, scenarios: list[Scenario], cfg: TuneConfig) -> list[SimulationResult]:
@@ -505,6 +502,7 @@ def _records(law: LinearLaw, scenarios: list[Scenario], cfg: TuneConfig) -> list
 
 
 def _result_dict(r: TuneResult) -> dict[str, Any]:
+    """One mode's TuneResult for metrics.json, every start included."""
     return {
         "success": r.success,
         "status": r.status,
@@ -531,101 +529,3 @@ def _result_dict(r: TuneResult) -> dict[str, Any]:
             for s in r.starts
         ],
     }
-
-
-def _report(
-    cfg: TuneConfig,
-    results: dict[str, TuneResult],
-    table: dict[str, Any],
-    holdout: list,
-    elapsed: float,
-    gains_written: bool,
-    note: str,
-    fine: dict[str, float],
-    tuned_key: str,
-    gate_notes: list[str],
-) -> str:
-    main = results[cfg.mode]
-    model = _model_name(cfg)
-    lines = [f"# cltune tune report ({cfg.mode}, {cfg.aggregate})", ""]
-    lines.append(
-        f"Tuned and evaluated on the **{model}**. Step "
-        f"{math.degrees(cfg.spec.theta_d):g} deg, {cfg.spec.duration:g} s, clamp "
-        f"±{cfg.spec.v_max:g} V, friction `{cfg.friction}`; {cfg.scenarios} scenarios "
-        f"({cfg.sampler}, seed {cfg.seed}{', + corners' if cfg.corners else ''}); hold-out "
-        f"{len(holdout)} (seed {cfg.holdout_seed}). Total time {elapsed:.1f} s."
-    )
-    lines += ["", "## Solver", ""]
-    for mode, r in results.items():
-        g = r.gains
-        gtxt = ", ".join(f"{k}={v:.6g}" for k, v in g.to_dict().items()) if g else "none"
-        lines.append(
-            f"- **{mode}**: {'success' if r.success else 'FAILED'} ({r.status}); "
-            f"{r.message}; {r.iterations} iterations, {r.time_s:.1f} s, "
-            f"{'JIT' if r.jit else 'VM'}; gains: {gtxt}"
-        )
-    lines += ["", "## Which gains ship", ""]
-    lines.append(
-        "Gains ship only if the loop that runs — the "
-        f"{cfg.loop.label.replace('alpha from the strain gauge', 'alpha from the gauge')} — "
-        "is stable (spectral radius < 1) for every hold-out scenario and every box corner, "
-        "with alpha read by the strain gauge and by the true tip angle."
-    )
-    lines.append("")
-    for line in gate_notes:
-        lines.append(f"- {line}")
-    shipped = tuned_key in table and table[tuned_key]["loop_check"]["verdict"] == "pass"
-    if shipped and gains_written:
-        lines.append(f"\n**use these gains: gains.json** ({tuned_key}).")
-    elif shipped:
-        lines.append(f"\ngains.json NOT replaced: {note}.")
-    elif not main.success:
-        lines.append(f"\n**No feasible gains: {main.message}. No gains file was written.**")
-    else:
-        lines.append(
-            "\n**No tuned gains pass the check on the loop that runs. No gains file was written.**"
-        )
-    lines += ["", _loop_check_markdown(table)]
-    lines.append("")
-    lines.append(
-        "The optimiser minimises smooth surrogates (ITAE for settling, the L^"
-        f"{cfg.weights.peak_p} norm of alpha for its peak, ISE of alpha) with the smooth "
-        f"clamp; every number below is the exact metric with the exact clamp on the {model} "
-        "(settled: inside the 2 % band for the hold time before the record ends)."
-    )
-    for set_name, title in (("tuning", "Tuning scenarios"), ("holdout", "Hold-out scenarios")):
-        if set_name == "holdout" and not holdout:
-            continue
-        lines += ["", f"## {title} ({model})", "", _comparison_markdown(table, set_name)]
-    if fine and tuned_key in table:
-        coarse = table[tuned_key]["nominal"]
-        lines += [
-            "",
-            "## Integration check (design model)",
-            "",
-            f"Nominal metrics of the tuned gains at dt/4 = {cfg.spec.dt / 4 * 1e3:g} ms: "
-            f"settling {_fmt(fine['settling_time_s'])} s "
-            f"(vs {_fmt(coarse['settling_time_s'])}), "
-            f"peak α {fine['peak_tip_deflection_deg']:.4f} deg "
-            f"(vs {coarse['peak_tip_deflection_deg']:.4f}).",
-        ]
-    lines += ["", "Figures: `response_nominal.png`, `envelope.png`.", ""]
-    return "\n".join(lines)
-
-
-def _loop_check_markdown(table: dict[str, Any]) -> str:
-    """Worst spectral radius and decay rate of every law on the loop that runs."""
-    lines = [
-        "| controller | verdict | worst ρ (gauge) | decay [1/s] | worst ρ (tip) | decay [1/s] |",
-        "|---|---|---|---|---|---|",
-    ]
-    for name, e in table.items():
-        c = e["loop_check"]
-        r, d = c["worst_spectral_radius"], c["worst_decay_rate_per_s"]
-        lines.append(
-            f"| {name} | {'stable' if c['verdict'] == 'pass' else '**UNSTABLE**'} | "
-            f"{r['gauge']:.6f} | {d['gauge']:+.3f} | {r['tip']:.6f} | {d['tip']:+.3f} |"
-        )
-    counts = next(iter(table.values()))["loop_check"]["scenarios"] if table else {}
-    where = ", ".join(f"{v} {k}" for k, v in counts.items())
-    return "\n".join(lines) + f"\n\nChecked on {where} (exact eigenvalues)."

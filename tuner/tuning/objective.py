@@ -24,6 +24,7 @@ import numpy as np
 
 from plant.design_model import design_dynamics
 from plant.errors import ConfigError
+from plant.validation import is_whole, real
 from tuner.sim.closed_loop import SimulationSpec, trajectory_function
 from tuner.sim.sampled_loop import (
     ROW_ALPHA,
@@ -75,31 +76,6 @@ class ObjectiveWeights:
     effort: float = 0.0
     peak_p: int = 8
 
-    def __post_init__(self) -> None:
-        for name in TERM_NAMES:
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not (math.isfinite(v) and v >= 0)
-            ):
-                raise ConfigError(f"objective.{name}: must be a finite weight >= 0, got {v!r}")
-            object.__setattr__(self, name, float(v))
-        if not any(getattr(self, n) > 0 for n in TERM_NAMES):
-            raise ConfigError(
-                "objective: all weights are zero; give at least one of "
-                f"{', '.join(TERM_NAMES)} a weight > 0"
-            )
-        if (
-            isinstance(self.peak_p, bool)
-            or not isinstance(self.peak_p, int)
-            or self.peak_p < 2
-            or self.peak_p % 2
-        ):
-            raise ConfigError(
-                f"objective.peak_p: must be an even whole number >= 2, got {self.peak_p!r}"
-            )
-
     def vector(self) -> np.ndarray:
         """Weights in the order of :data:`TERM_NAMES`."""
         return np.array([getattr(self, n) for n in TERM_NAMES])
@@ -107,6 +83,20 @@ class ObjectiveWeights:
     def to_dict(self) -> dict[str, float]:
         """Plain dict for provenance."""
         return asdict(self)
+
+    def __post_init__(self) -> None:
+        """Validate every field (the messages name ``objective.<field>``)."""
+        for name in TERM_NAMES:
+            object.__setattr__(self, name, real(f"objective.{name}", getattr(self, name), lo=0.0))
+        if not any(getattr(self, n) > 0 for n in TERM_NAMES):
+            raise ConfigError(
+                "objective: all weights are zero; give at least one of "
+                f"{', '.join(TERM_NAMES)} a weight > 0"
+            )
+        p = self.peak_p
+        if not is_whole(p) or p < 2 or p % 2:
+            raise ConfigError(f"objective.peak_p: must be an even whole number >= 2, got {p!r}")
+        object.__setattr__(self, "peak_p", int(p))
 
 
 @cache

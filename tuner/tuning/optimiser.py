@@ -21,7 +21,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -186,6 +186,8 @@ class StartResult:
 class TuneResult:
     """Outcome of :func:`tune`, like ``scipy.optimize.OptimizeResult``.
 
+    The best feasible start's gains, with the record of every start.
+
     Attributes
     ----------
     success : bool
@@ -225,6 +227,54 @@ class TuneResult:
 
 
 # --------------------------------------------------------------------------- problem
+class _Epigraph(NamedTuple):
+    """One robust aggregate of the scenario objectives J (1 x N) as NLP pieces: the extra
+    variables (and their bounds), the aggregate's value, and the rows ``rows <= 0`` that
+    tie the variables to J (mean: no variables, no rows)."""
+
+    variables: list[ca.MX]
+    value: ca.MX
+    rows: ca.MX | None
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def ipopt_options(cfg: TuneConfig) -> dict[str, Any]:
+    """The ``casadi.nlpsol`` options of the study's IPOPT solves: ``tune.max_iter``,
+    ``tune.hessian`` and every ``[tune.ipopt]`` option (prefixed ``ipopt.``)."""
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "ipopt.max_iter": cfg.max_iter,
+        "ipopt.hessian_approximation": cfg.hessian,
+    }
+    opts.update({f"ipopt.{name}": value for name, value in cfg.ipopt.items()})
+    return opts
+
+
+def check_ipopt_options(opts: dict[str, Any]) -> None:
+    """Build a one-variable IPOPT solver with ``opts``: an option IPOPT does not know, or a
+    value of the wrong type, raises :class:`ConfigError` naming ``tune.ipopt.<name>``,
+    before any expensive build (and before it could pass for a JIT compilation error)."""
+    if _ipopt_refusal(opts) is None:
+        return
+    for name, value in opts.items():
+        reason = _ipopt_refusal({name: value})
+        if reason is not None:
+            raise ConfigError(f"tune.{name}: IPOPT refuses {value!r} ({reason})")
+    raise ConfigError(f"tune.ipopt: IPOPT refuses the options ({_ipopt_refusal(opts)})")
+
+
+def _ipopt_refusal(opts: dict[str, Any]) -> str | None:
+    """Why IPOPT refuses ``opts`` (CasADi's message without its source locations), or None."""
+    x = ca.MX.sym("x")
+    try:
+        ca.nlpsol("cltune_options", "ipopt", {"x": x, "f": x**2}, opts)
+    except RuntimeError as exc:
+        lines = str(exc).strip().splitlines()
+        return " ".join(lines[1:] or lines).split(": ", 1)[-1]
+    return None
+
+
 class TuneProblem:
     """The robust NLP over a fixed set of scenarios (built once, solved from many starts).
 
@@ -234,6 +284,9 @@ class TuneProblem:
     weights an NLP parameter, and one constraint row f2 <= epsilon is added; both are set
     per solve (:meth:`solve_from`), so one compiled NLP serves a whole sweep. Without
     ``secondary`` the problem is exactly the plain one.
+
+    The NLP's variables are x = [z, epigraph of f1, epigraph of f2]; its rows are the law's
+    core constraints (:attr:`law_fn`), the epigraph rows of f1, those of f2, then f2.
     """
 
     def __init__(
@@ -259,27 +312,60 @@ class TuneProblem:
         if use_jit is None:
             use_jit = cfg.jit == "on" or (cfg.jit == "auto" and jit_available())
         self.use_jit = use_jit
-        N = len(scenarios)
-        P = ca.DM(np.column_stack([p.to_vector() for p in self.scenarios]))
-        p_nom = cfg.nominal.to_vector()
+        opts = ipopt_options(cfg)
+        check_ipopt_options(opts)
+        self.nz, self.N = self.map.size, len(scenarios)
 
-        z = ca.MX.sym("z", self.map.size)
+        z = ca.MX.sym("z", self.nz)
         gains = self.map.gains_expr(z)
+        p_nom = cfg.nominal.to_vector()
         K = cl_gain_function(cfg.friction)(gains, p_nom).T  # 4 x 1
         K0 = np.array(cl_gain_function(cfg.friction)(cfg.start.to_vector(), p_nom))
+        ref, terms_fn = self._reference(scenarios, K0, stability_extra, reuse)
+        J, J2 = self._law_functions(z, gains, K, ref, terms_fn)
+        self.J_fn = ca.Function("scenario_objectives", [z], [J])
+        self.K_fn = ca.Function("gain_row", [z], [K])
+        x, f, g, nlp_p = self._assemble(z, J, J2)
+        self.g_fn = ca.Function("constraints", [x], [g])
+        self._build_solver({"x": x, "f": f, "g": g, **nlp_p}, opts, z, J, J2)
+        self.build_time_s = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ the build
+    def _reference(
+        self,
+        scenarios: list,
+        K0: np.ndarray,
+        stability_extra: list[Scenario] | None,
+        reuse: TuneProblem | None,
+    ) -> tuple[np.ndarray, ca.Function | None]:
+        """The normalising terms (the start gains on the nominal plant) and, on the design
+        model, the per-scenario terms function (the sampled model builds its blocks here)."""
+        cfg = self.cfg
         if self.model == "sampled":
             if cfg.voltage == "no_saturation":
                 raise ConfigError(
                     "tune.voltage: 'no_saturation' works only with loop.model = 'design'; "
-                    "the sampled loop keeps the 4.2 V clamp in the loop"
+                    f"the sampled loop keeps the {cfg.spec.v_max:g} V clamp in the loop"
                 )
-            ref = self._build_sampled(
-                cfg, as_scenarios(scenarios), K0.ravel(), list(stability_extra or []), reuse
-            )
-        else:
-            terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
-            # normalisation: the start gains on the nominal plant
-            ref = np.array(terms_fn(K0.T, p_nom)[0]).ravel()
+            extra = list(stability_extra or [])
+            ref = self._build_sampled(cfg, as_scenarios(scenarios), K0.ravel(), extra, reuse)
+            return ref, None
+        terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
+        return np.array(terms_fn(K0.T, cfg.nominal.to_vector())[0]).ravel(), terms_fn
+
+    def _law_functions(
+        self,
+        z: ca.MX,
+        gains: ca.MX,
+        K: ca.MX,
+        ref: np.ndarray,
+        terms_fn: ca.Function | None,
+    ) -> tuple[ca.MX, ca.MX | None]:
+        """Everything that depends on the law, as a function of (gains, K): the normalised
+        scenario objectives and the "core" constraints a result must meet (pole region, gain
+        bounds, voltage), :attr:`law_fn`, used by the NLP, for feasibility checks and for
+        loaded files. Returns J (1 x N) and, with a secondary objective, J2 at z."""
+        cfg, secondary = self.cfg, self.secondary
         w = cfg.weights.vector()
         scale = np.where(w > 0, w / np.where(ref > 0, ref, 1.0), 0.0)
         self.reference_terms = dict(zip(TERM_NAMES, ref.tolist(), strict=True))
@@ -288,155 +374,150 @@ class TuneProblem:
                 f"secondary objective: peak_p must equal objective.peak_p "
                 f"({cfg.weights.peak_p}), got {secondary.peak_p}"
             )
-
-        # Everything that depends on the law, as a function of (gains, K): the scenario
-        # objectives and the "core" constraints a result must meet (pole region, gain
-        # bounds, voltage). Used by the NLP, for feasibility checks and for loaded files.
         gs = ca.MX.sym("g", 5)
         Ks = ca.MX.sym("K", 4)
-        core: list[ca.MX] = []
-        lo: list[np.ndarray] = []
-        hi: list[np.ndarray] = []
-        self.rh_fn = None
-        if self.model == "sampled":
-            terms = ca.reshape(self.terms_block(Ks), 4, N)
-            # every scenario's sampled loop, with both alpha readings, decays at least
-            # as fast as sigma_min (smooth upper bound on ln(spectral radius) / T)
-            rates = self.rate_block(Ks)
-            core.append(rates)
-            # tuning scenarios decay at >= sigma_min; exchanged corners (stability only)
-            # need only be stable
-            n_ex = len(self.stability_extra)
-            per_reading = np.full(N + n_ex, cfg.sigma_min)
-            lo.append(np.tile(per_reading, len(ALPHA_SOURCES)))
-            hi.append(np.full(rates.numel(), np.inf))
-            self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
-        else:
-            terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
-        if self.model == "design" and (cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max)):
-            rh = routh_hurwitz_function(cfg.sigma_min, cfg.pole_speed_max).map(N)(
-                ca.repmat(Ks, 1, N), P
-            )
-            core.append(ca.vec(rh))
-            lo.append(np.zeros(rh.numel()))
-            hi.append(np.full(rh.numel(), np.inf))
-            self.rh_fn = ca.Function("rh_z", [z], [ca.Function("rh", [Ks], [rh])(K)])
-        (lo2, hi2), (lo3, hi3) = cfg.bounds["a2"], cfg.bounds["a3"]
-        (lo_e, hi_e), (lo_c, hi_c) = cfg.bounds["epsilon"], cfg.bounds["c0"]
-        n_bounds = 4 if self.mode == "all" else 0  # constant in mode epsilon,c0 (z bounds)
-        if n_bounds:
-            core.append(ca.vertcat(gs[1], gs[2], ca.log(gs[3]), ca.log(gs[4])))
-            lo.append(
-                np.array(
-                    [
-                        lo2,
-                        max(lo3, cfg.margin),
-                        math.log(max(lo_e, cfg.margin)),
-                        math.log(max(lo_c, cfg.margin)),
-                    ]
-                )
-            )
-            hi.append(np.array([hi2, hi3, math.log(hi_e), math.log(hi_c)]))
-        if cfg.voltage == "no_saturation":
-            core.append(ca.vec(v_cmd) / cfg.spec.v_max)
-            lo.append(-np.ones(N * cfg.spec.n_steps))
-            hi.append(np.ones(N * cfg.spec.n_steps))
-        self.core_lo = np.concatenate(lo) if lo else np.zeros(0)
-        self.core_hi = np.concatenate(hi) if hi else np.zeros(0)
-        law_fn = ca.Function(
+        terms, rows = self._core_rows(z, K, gs, Ks, terms_fn)
+        core = [r[0] for r in rows]
+        self.core_lo = np.concatenate([r[1] for r in rows]) if rows else np.zeros(0)
+        self.core_hi = np.concatenate([r[2] for r in rows]) if rows else np.zeros(0)
+        self.law_fn = ca.Function(
             "law_terms",
             [gs, Ks],
             [ca.mtimes(ca.DM(scale).T, terms), ca.vertcat(*core) if core else ca.MX(0, 1)],
         )
-        self.law_fn = law_fn
-        J, core_z = law_fn(gains, K)  # J: 1 x N normalised objectives
-        if secondary is not None:
-            w2 = secondary.vector()
-            scale2 = np.where(w2 > 0, w2 / np.where(ref > 0, ref, 1.0), 0.0)
-            self.secondary_law_fn = ca.Function(
-                "secondary_terms", [gs, Ks], [ca.mtimes(ca.DM(scale2).T, terms)]
-            )
-            J2 = self.secondary_law_fn(gains, K)
+        J, self._core_z = self.law_fn(gains, K)  # J: 1 x N normalised objectives
+        if secondary is None:
+            return J, None
+        w2 = secondary.vector()
+        scale2 = np.where(w2 > 0, w2 / np.where(ref > 0, ref, 1.0), 0.0)
+        self.secondary_law_fn = ca.Function(
+            "secondary_terms", [gs, Ks], [ca.mtimes(ca.DM(scale2).T, terms)]
+        )
+        return J, self.secondary_law_fn(gains, K)
 
-        cons: list[ca.MX] = [core_z]
-        cons_lo: list[np.ndarray] = [self.core_lo]
-        cons_hi: list[np.ndarray] = [self.core_hi]
-        self.J_fn = ca.Function("scenario_objectives", [z], [J])
-        self.K_fn = ca.Function("gain_row", [z], [K])
-        zlo, zhi = self.map.box(cfg.bounds, cfg.margin)
+    def _core_rows(
+        self, z: ca.MX, K: ca.MX, gs: ca.MX, Ks: ca.MX, terms_fn: ca.Function | None
+    ) -> tuple[ca.MX, list[tuple[ca.MX, np.ndarray, np.ndarray]]]:
+        """The scenario terms (4 x N) as expressions of ``Ks`` and the core constraint rows
+        (expression of ``gs``/``Ks``, lower, upper bounds); sets :attr:`rh_fn` (the pole
+        region at z, all > 0 inside) where there is one."""
+        cfg, N = self.cfg, self.N
+        rows: list[tuple[ca.MX, np.ndarray, np.ndarray]] = []
+        self.rh_fn = None
+        if self.model == "sampled":
+            terms = ca.reshape(self.terms_block(Ks), 4, N)
+            # every scenario's sampled loop, with both alpha readings, decays at least
+            # as fast as sigma_min (smooth upper bound on ln(spectral radius) / T); tuning
+            # scenarios decay at >= sigma_min; exchanged corners (stability only) too
+            rates = self.rate_block(Ks)
+            per_reading = np.full(N + len(self.stability_extra), cfg.sigma_min)
+            rows.append(
+                (
+                    rates,
+                    np.tile(per_reading, len(ALPHA_SOURCES)),
+                    np.full(rates.numel(), np.inf),
+                )
+            )
+            self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
+        else:
+            P = ca.DM(np.column_stack([p.to_vector() for p in self.scenarios]))
+            terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
+            if cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max):
+                rh = routh_hurwitz_function(cfg.sigma_min, cfg.pole_speed_max).map(N)(
+                    ca.repmat(Ks, 1, N), P
+                )
+                rows.append((ca.vec(rh), np.zeros(rh.numel()), np.full(rh.numel(), np.inf)))
+                self.rh_fn = ca.Function("rh_z", [z], [ca.Function("rh", [Ks], [rh])(K)])
+        if self.mode == "all":  # the bounds are constant in mode epsilon,c0 (z bounds)
+            rows.append(self._gain_bound_rows(gs))
+        if cfg.voltage == "no_saturation":
+            n = N * cfg.spec.n_steps
+            rows.append((ca.vec(v_cmd) / cfg.spec.v_max, -np.ones(n), np.ones(n)))
+        return terms, rows
+
+    def _gain_bound_rows(self, gs: ca.MX) -> tuple[ca.MX, np.ndarray, np.ndarray]:
+        """Mode ``all``: the study's bounds on a2, a3, ln epsilon, ln c0 as rows of ``gs``."""
+        cfg = self.cfg
+        (lo2, hi2), (lo3, hi3) = cfg.bounds["a2"], cfg.bounds["a3"]
+        (lo_e, hi_e), (lo_c, hi_c) = cfg.bounds["epsilon"], cfg.bounds["c0"]
+        lo = [
+            lo2,
+            max(lo3, cfg.margin),
+            math.log(max(lo_e, cfg.margin)),
+            math.log(max(lo_c, cfg.margin)),
+        ]
+        return (
+            ca.vertcat(gs[1], gs[2], ca.log(gs[3]), ca.log(gs[4])),
+            np.array(lo),
+            np.array([hi2, hi3, math.log(hi_e), math.log(hi_c)]),
+        )
+
+    def _epigraph(self, J: ca.MX, suffix: str) -> _Epigraph:
+        """The aggregate of J (1 x N) as NLP pieces: mean; worst (min tau with J_i <= tau);
+        cvar (Rockafellar-Uryasev: min eta + sum s_i / ((1 - beta) N), J_i - eta <= s_i,
+        s_i >= 0)."""
+        N = self.N
         if self.aggregate == "mean":
-            x, f, extra = z, ca.sum2(J) / N, []
-            xlo, xhi = zlo, zhi
-        elif self.aggregate == "worst":
-            tau = ca.MX.sym("tau")
-            x, f = ca.vertcat(z, tau), tau
-            extra = [(J.T - tau, -np.inf, 0.0)]
-            xlo, xhi = np.append(zlo, -np.inf), np.append(zhi, np.inf)
-        else:  # cvar (Rockafellar-Uryasev)
-            eta = ca.MX.sym("eta")
-            s = ca.MX.sym("s", N)
-            x = ca.vertcat(z, eta, s)
-            f = eta + ca.sum1(s) / ((1.0 - cfg.cvar_beta) * N)
-            extra = [(J.T - eta - s, -np.inf, 0.0)]
-            xlo = np.concatenate([zlo, [-np.inf], np.zeros(N)])
-            xhi = np.concatenate([zhi, [np.inf], np.full(N, np.inf)])
-        nlp_p: dict[str, ca.MX] = {}
-        if secondary is not None:
-            # the second objective's aggregate f2, its own epigraph variables, the
-            # parametric objective w_1 f1 + w_2 f2 and the row f2 <= epsilon (last row)
-            if self.aggregate == "mean":
-                f2 = ca.sum2(J2) / N
-            elif self.aggregate == "worst":
-                tau2 = ca.MX.sym("tau2")
-                x, f2 = ca.vertcat(x, tau2), tau2
-                extra.append((J2.T - tau2, -np.inf, 0.0))
-                xlo, xhi = np.append(xlo, -np.inf), np.append(xhi, np.inf)
-            else:
-                eta2 = ca.MX.sym("eta2")
-                s2 = ca.MX.sym("s2", N)
-                x = ca.vertcat(x, eta2, s2)
-                f2 = eta2 + ca.sum1(s2) / ((1.0 - cfg.cvar_beta) * N)
-                extra.append((J2.T - eta2 - s2, -np.inf, 0.0))
-                xlo = np.concatenate([xlo, [-np.inf], np.zeros(N)])
-                xhi = np.concatenate([xhi, [np.inf], np.full(N, np.inf)])
+            return _Epigraph([], ca.sum2(J) / N, None, np.zeros(0), np.zeros(0))
+        if self.aggregate == "worst":
+            tau = ca.MX.sym("tau" + suffix)
+            return _Epigraph([tau], tau, J.T - tau, np.array([-np.inf]), np.array([np.inf]))
+        eta = ca.MX.sym("eta" + suffix)
+        s = ca.MX.sym("s" + suffix, N)
+        return _Epigraph(
+            [eta, s],
+            eta + ca.sum1(s) / ((1.0 - self.cfg.cvar_beta) * N),
+            J.T - eta - s,
+            np.concatenate([[-np.inf], np.zeros(N)]),
+            np.concatenate([[np.inf], np.full(N, np.inf)]),
+        )
+
+    def _assemble(
+        self, z: ca.MX, J: ca.MX, J2: ca.MX | None
+    ) -> tuple[ca.MX, ca.MX, ca.MX, dict[str, ca.MX]]:
+        """x, f, g and the parameters of the NLP (class docstring); sets the bounds
+        ``xlo``/``xhi``, ``glo``/``ghi`` and, with a secondary objective, :attr:`J2_fn`."""
+        parts = [self._epigraph(J, "")]
+        if J2 is not None:
+            parts.append(self._epigraph(J2, "2"))
+        variables = [z] + [v for p in parts for v in p.variables]
+        x = ca.vertcat(*variables) if len(variables) > 1 else z
+        zlo, zhi = self.map.box(self.cfg.bounds, self.cfg.margin)
+        self.xlo = np.concatenate([zlo, *(p.lo for p in parts)])
+        self.xhi = np.concatenate([zhi, *(p.hi for p in parts)])
+        cons, cons_lo, cons_hi = [self._core_z], [self.core_lo], [self.core_hi]
+        for p in parts:
+            if p.rows is not None:
+                cons.append(p.rows)
+                cons_lo.append(np.full(self.N, -np.inf))
+                cons_hi.append(np.full(self.N, 0.0))
+        f, nlp_p = parts[0].value, {}
+        if J2 is not None:
+            # the parametric objective w_1 f1 + w_2 f2 and the row f2 <= epsilon (last row)
             weights_p = ca.MX.sym("objective_weights", 2)
-            f = weights_p[0] * f + weights_p[1] * f2
+            f = weights_p[0] * f + weights_p[1] * parts[1].value
             nlp_p = {"p": weights_p}
             self.J2_fn = ca.Function("secondary_objectives", [z], [J2])
-        for expr, lo, hi in extra:
-            cons.append(expr)
-            cons_lo.append(np.full(N, lo))
-            cons_hi.append(np.full(N, hi))
-        if secondary is not None:
-            cons.append(f2)
+            cons.append(parts[1].value)
             cons_lo.append(np.array([-np.inf]))
             cons_hi.append(np.array([np.inf]))
-        self.nz, self.N = self.map.size, N
-        self.xlo, self.xhi = xlo, xhi
         self.glo, self.ghi = np.concatenate(cons_lo), np.concatenate(cons_hi)
-        g = ca.vertcat(*cons)
-        self.g_fn = ca.Function("constraints", [x], [g])
-        opts = {
-            "ipopt.print_level": 0,
-            "print_time": False,
-            "ipopt.sb": "yes",
-            "ipopt.max_iter": cfg.max_iter,
-            "ipopt.tol": 1e-5,
-            "ipopt.acceptable_tol": 1e-3,
-            "ipopt.acceptable_iter": 5,
-            "ipopt.hessian_approximation": cfg.hessian,
-            "ipopt.mu_strategy": "adaptive",
-        }
-        if self.use_jit and self.model == "design":
-            opts.update(jit_options())
-            with jit_workdir():
-                self.J_fn = ca.Function("scenario_objectives", [z], [J], jit_options())
-                if secondary is not None:
-                    self.J2_fn = ca.Function("secondary_objectives", [z], [J2], jit_options())
-                self.solver = ca.nlpsol("cltune", "ipopt", {"x": x, "f": f, "g": g, **nlp_p}, opts)
-        else:
-            self.solver = ca.nlpsol("cltune", "ipopt", {"x": x, "f": f, "g": g, **nlp_p}, opts)
-        self.build_time_s = time.perf_counter() - t0
+        return x, f, ca.vertcat(*cons), nlp_p
+
+    def _build_solver(
+        self, nlp: dict[str, ca.MX], opts: dict[str, Any], z: ca.MX, J: ca.MX, J2: ca.MX | None
+    ) -> None:
+        """The IPOPT solver; on the design model with JIT, the objectives and the solver's
+        functions compiled (the sampled model's blocks are compiled on their own)."""
+        if not (self.use_jit and self.model == "design"):
+            self.solver = ca.nlpsol("cltune", "ipopt", nlp, opts)
+            return
+        opts = {**opts, **jit_options()}
+        with jit_workdir():
+            self.J_fn = ca.Function("scenario_objectives", [z], [J], jit_options())
+            if J2 is not None:
+                self.J2_fn = ca.Function("secondary_objectives", [z], [J2], jit_options())
+            self.solver = ca.nlpsol("cltune", "ipopt", nlp, opts)
 
     def aggregate_value(self, J: np.ndarray) -> float:
         """The robust aggregate of normalised scenario objectives ``J`` (shape (N,)).
@@ -832,21 +913,7 @@ def tune(
     for i, z0 in enumerate(starts):
         r = problem.solve_from(z0, index=i)
         results.append(r)
-        g = r.gains
-        desc = (
-            (
-                f"eps={g.epsilon:.4g}, c0={g.c0:.4g}"
-                + (f", a2={g.a2:.4g}, a3={g.a3:.4g}" if mode == "all" else "")
-            )
-            if g
-            else "-"
-        )
-        progress(
-            f"  start {i + 1}/{len(starts)}: objective {r.objective:.4f} "
-            f"({'feasible' if r.feasible else 'INFEASIBLE'}, {r.status}, "
-            f"{r.iterations} it, {r.time_s:.1f} s) {desc}"
-        )
-    feasible = [r for r in results if r.feasible]
+        progress(_start_line(r, len(starts), mode))
     common = {
         "start_objective": start_obj,
         "iterations": sum(r.iterations for r in results),
@@ -856,6 +923,29 @@ def tune(
         "mode": mode,
         "aggregate": aggregate,
     }
+    return _best_of(problem, results, common)
+
+
+def _start_line(r: StartResult, n_starts: int, mode: str) -> str:
+    """The progress line of one start: objective, feasibility, status, the gains found."""
+    g = r.gains
+    if g is None:
+        desc = "-"
+    else:
+        desc = f"eps={g.epsilon:.4g}, c0={g.c0:.4g}"
+        if mode == "all":
+            desc += f", a2={g.a2:.4g}, a3={g.a3:.4g}"
+    return (
+        f"  start {r.index + 1}/{n_starts}: objective {r.objective:.4f} "
+        f"({'feasible' if r.feasible else 'INFEASIBLE'}, {r.status}, "
+        f"{r.iterations} it, {r.time_s:.1f} s) {desc}"
+    )
+
+
+def _best_of(problem: TuneProblem, results: list[StartResult], common: dict) -> TuneResult:
+    """The TuneResult of the multistart: the best feasible start, or the failure naming the
+    closest start's violation (and, on the sampled model, the binding scenario)."""
+    feasible = [r for r in results if r.feasible]
     if not feasible:
         closest = min(results, key=lambda r: r.max_violation)
         binding = (
@@ -879,6 +969,6 @@ def tune(
         gains=best.gains,
         objective=best.objective,
         message=f"best of {len(results)} starts: start {best.index + 1}, "
-        f"objective {best.objective:.4f} (start gains {start_obj:.4f})",
+        f"objective {best.objective:.4f} (start gains {common['start_objective']:.4f})",
         **common,
     )

@@ -42,6 +42,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import casadi as ca
@@ -744,11 +745,43 @@ def tune_to_spec(
     samples cover, and stability, not the spec, is what must hold there).
     """
     t_start = time.perf_counter()
-    label = f"{friction}" if structure == "cl" else "unstructured K"
-    extra = list(stability_extra or [])
-    problem = SpecProblem(
-        cfg, scenarios, friction=friction, structure=structure, stability_extra=extra
+    search = _Exchange(
+        cfg=cfg,
+        friction=friction,
+        structure=structure,
+        pool=pool,
+        corners=corners or [],
+        corner_plants=corner_plants or {},
+        extra=list(stability_extra or []),
+        solve_kw={"max_iter": max_iter, "time_budget_s": time_budget_s},
+        progress=progress,
     )
+    problem = search.problem(scenarios)
+    result = SpecTuneResult(friction=friction, structure=structure, best=None, problem=problem)
+    search.solve_starts(result, _start_points(problem, cfg, starts, start_K, structure))
+    if result.best is None:
+        result.diagnosis = ["no start gives a stable loop on every tuning scenario"]
+        result.time_s = time.perf_counter() - t_start
+        return result
+    for round_ in range(1, exchange_rounds + 1):
+        if not search.exchange_round(result, round_, exchange_rounds):
+            break
+    if search.pool_plants is not None:
+        result.pool = spec_summary(search.pool_rows(result.best), cfg.specification)
+    if not result.best.met and diagnose:
+        result.diagnosis = _diagnose(result.problem, result.best.z, progress)
+    result.time_s = time.perf_counter() - t_start
+    return result
+
+
+def _start_points(
+    problem: SpecProblem,
+    cfg: Any,
+    starts: list[np.ndarray] | None,
+    start_K: list[np.ndarray] | None,
+    structure: str,
+) -> list[np.ndarray]:
+    """The given z, the z that reproduce the gain rows ``start_K``, the study's start gains."""
     zs = [np.asarray(z, dtype=float) for z in (starts or [])]
     for K in start_K or []:
         z = problem.match(K)
@@ -756,112 +789,148 @@ def tune_to_spec(
             zs.append(z)
     if structure == "cl":
         zs.append(problem.z_of_gains(cfg.start))
-    result = SpecTuneResult(friction=friction, structure=structure, best=None, problem=problem)
-    # unstable starts teach nothing; the others run nearest-to-the-spec first (the exact
-    # worst excess over the limits), since a start that meets the spec ends the search
-    Ks = [problem.K_of(z)[0] for z in zs]
-    checked = [
-        (z, problem.exact(K)) for z, K in zip(zs, Ks, strict=True) if problem.slowest_rate(K) > 0
-    ]
-    for z0, ex in sorted(checked, key=lambda c: _excess(c[1], cfg)):
-        # T starts at the start's own exact worst settling time (where it is feasible)
-        t0 = ex["worst"]["settling_time_s"]
-        sol = problem.solve(
-            z0, t0 if math.isfinite(t0) else None, max_iter=max_iter, time_budget_s=time_budget_s
+    return zs
+
+
+@dataclass
+class _Exchange:
+    """The settings of one family's search (:func:`tune_to_spec`) and its steps: the solves
+    from the starts, and the rounds of the scenario exchange (``extra``: the box corners
+    exchanged in so far, for the decay constraints only)."""
+
+    cfg: Any
+    friction: str
+    structure: str
+    pool: list[Scenario]
+    corners: list[Scenario]
+    corner_plants: dict[str, SampledPlants]
+    extra: list[Scenario]
+    solve_kw: dict[str, Any]
+    progress: Progress
+
+    def __post_init__(self) -> None:
+        self.label = self.friction if self.structure == "cl" else "unstructured K"
+
+    @cached_property
+    def pool_plants(self) -> SampledPlants | None:
+        """The pool's discretised loops (None without a pool)."""
+        return discretise(self.pool, self.cfg.loop) if self.pool else None
+
+    def problem(self, scenarios: list[Scenario]) -> SpecProblem:
+        """The spec problem over ``scenarios`` and the corners exchanged in so far."""
+        return SpecProblem(
+            self.cfg,
+            scenarios,
+            friction=self.friction,
+            structure=self.structure,
+            stability_extra=self.extra,
         )
-        result.solves.append(sol)
-        progress(
-            f"tune [{label}]: start {len(result.solves)}: {sol.status.lower()} after "
-            f"{sol.iterations} iterations ({sol.time_s:.1f} s): exact worst settling "
-            f"{sol.worst_settling_s:.3f} s, spec {'met' if sol.met else 'NOT met'}"
+
+    def _report(self, what: str, sol: SpecSolve) -> None:
+        self.progress(
+            f"tune [{self.label}]: {what}: {sol.status.lower()} after {sol.iterations} "
+            f"iterations ({sol.time_s:.1f} s): exact worst settling {sol.worst_settling_s:.3f} "
+            f"s, spec {'met' if sol.met else 'NOT met'}"
         )
-        if _better(sol, result.best):
-            result.best = sol
-        if sol.met:
-            break
-    if result.best is None:
-        result.diagnosis = ["no start gives a stable loop on every tuning scenario"]
-        result.time_s = time.perf_counter() - t_start
-        return result
-    pool_plants = discretise(pool, cfg.loop) if pool else None
-    limit = math.exp(-cfg.sigma_min * cfg.loop.dt)
-    for round_ in range(1, exchange_rounds + 1):
-        best = result.best
-        if not best.met:
-            break
-        picks: list[int] = []
-        if pool_plants is not None:
-            # records of the optimiser's length: the pool picks offenders; the hold-out
-            # set (full records) is the independent check
-            rows = spec_rows(
-                best.K,
-                pool_plants,
-                cfg.specification,
-                duration=_pool_record(cfg, best.worst_settling_s),
-                v_max=cfg.spec.v_max,
-            )
-            result.pool = spec_summary(rows, cfg.specification)
-            picks = _pool_offenders(rows, len(pool), cfg.specification, best.worst_settling_s)
+
+    def solve_starts(self, result: SpecTuneResult, zs: list[np.ndarray]) -> None:
+        """Solve from the stable starts, nearest-to-the-spec first (the exact worst excess
+        over the limits), until one meets the spec; the best goes to ``result.best``."""
+        problem = result.problem
+        # unstable starts teach nothing; a start that meets the spec ends the search
+        Ks = [problem.K_of(z)[0] for z in zs]
+        checked = [
+            (z, problem.exact(K))
+            for z, K in zip(zs, Ks, strict=True)
+            if problem.slowest_rate(K) > 0
+        ]
+        for z0, ex in sorted(checked, key=lambda c: _excess(c[1], self.cfg)):
+            # T starts at the start's own exact worst settling time (where it is feasible)
+            t0 = ex["worst"]["settling_time_s"]
+            sol = problem.solve(z0, t0 if math.isfinite(t0) else None, **self.solve_kw)
+            result.solves.append(sol)
+            self._report(f"start {len(result.solves)}", sol)
+            if _better(sol, result.best):
+                result.best = sol
+            if sol.met:
+                break
+
+    def pool_rows(self, best: SpecSolve) -> np.ndarray:
+        """Spec rows of the pool for ``best``: records of the optimiser's length (the pool
+        picks offenders; the hold-out set, full records, is the independent check)."""
+        return spec_rows(
+            best.K,
+            self.pool_plants,
+            self.cfg.specification,
+            duration=_pool_record(self.cfg, best.worst_settling_s),
+            v_max=self.cfg.spec.v_max,
+        )
+
+    def slow_corners(self, K: np.ndarray) -> list[Scenario]:
+        """Box corners not yet exchanged in whose loop decays slower than sigma_min (the
+        slowest few per alpha reading)."""
+        limit = math.exp(-self.cfg.sigma_min * self.cfg.loop.dt)
         slow: list[int] = []
-        for pl in (corner_plants or {}).values():
-            rho = spectral_radius(best.K, pl)
+        for pl in self.corner_plants.values():
+            rho = spectral_radius(K, pl)
             bad = np.flatnonzero(rho > limit)
             slow += bad[np.argsort(-rho[bad])][:EXCHANGE_PER_CORNER_ROUND].tolist()
-        new_corners = [corners[i] for i in sorted(set(slow)) if corners[i] not in extra]
+        return [self.corners[i] for i in sorted(set(slow)) if self.corners[i] not in self.extra]
+
+    def exchange_round(self, result: SpecTuneResult, round_: int, rounds: int) -> bool:
+        """Check the best result on the pool and the corners; add the offenders and re-solve
+        from it. False when the exchange ends (nothing to add, the last round, or a re-solve
+        that no longer meets the spec: the previous result is kept)."""
+        best = result.best
+        if not best.met:
+            return False
+        picks: list[int] = []
+        if self.pool_plants is not None:
+            rows = self.pool_rows(best)
+            result.pool = spec_summary(rows, self.cfg.specification)
+            picks = _pool_offenders(
+                rows, len(self.pool), self.cfg.specification, best.worst_settling_s
+            )
+        new_corners = self.slow_corners(best.K)
         if not picks and not new_corners:
-            break
-        if round_ == exchange_rounds:
+            return False
+        if round_ == rounds:
             result.exchange.append(
-                f"after {exchange_rounds - 1} exchanges {len(picks)} pool scenarios and "
+                f"after {rounds - 1} exchanges {len(picks)} pool scenarios and "
                 f"{len(new_corners)} box corners still exceed the tuning set's worst case, the "
                 "spec or the decay limit"
             )
-            break
-        added = [pool[i] for i in picks]
-        scenarios = problem.scenarios + added
-        extra += new_corners
-        why = []
-        if added:
-            why.append(
-                f"{len(added)} pool scenarios exceed the tuning worst case or the spec ("
-                + ("; ".join(result.pool["violations"]) or "slower settling")
-                + ")"
-            )
-        if new_corners:
-            why.append(f"{len(new_corners)} box corners decay slower than sigma_min")
+            return False
+        scenarios = result.problem.scenarios + [self.pool[i] for i in picks]
+        self.extra += new_corners
         result.exchange.append(
-            f"round {round_}: {' and '.join(why)}; re-solving on {len(scenarios)} scenarios "
-            f"(+ {len(extra)} corners for stability)"
+            f"round {round_}: {_exchange_reason(result, len(picks), len(new_corners))}; "
+            f"re-solving on {len(scenarios)} scenarios (+ {len(self.extra)} corners for "
+            "stability)"
         )
-        progress(f"tune [{label}]: exchange {result.exchange[-1]}")
-        problem = SpecProblem(
-            cfg, scenarios, friction=friction, structure=structure, stability_extra=extra
-        )
-        sol = problem.solve(
-            best.z, best.worst_settling_s, max_iter=max_iter, time_budget_s=time_budget_s
-        )
+        self.progress(f"tune [{self.label}]: exchange {result.exchange[-1]}")
+        problem = self.problem(scenarios)
+        sol = problem.solve(best.z, best.worst_settling_s, **self.solve_kw)
         result.solves.append(sol)
         result.problem = problem
-        progress(
-            f"tune [{label}]: re-solve: {sol.status.lower()} after {sol.iterations} iterations "
-            f"({sol.time_s:.1f} s): exact worst settling {sol.worst_settling_s:.3f} s, "
-            f"spec {'met' if sol.met else 'NOT met'}"
-        )
+        self._report("re-solve", sol)
         if not sol.met:
             result.exchange.append("the re-solve did not meet the spec; kept the previous result")
             result.best = best
-            break
+            return False
         result.best = sol
-    if pool_plants is not None:
-        rows = spec_rows(
-            result.best.K,
-            pool_plants,
-            cfg.specification,
-            duration=_pool_record(cfg, result.best.worst_settling_s),
-            v_max=cfg.spec.v_max,
+        return True
+
+
+def _exchange_reason(result: SpecTuneResult, n_added: int, n_corners: int) -> str:
+    """Why a round of the exchange re-solves: the pool offenders, the slow corners."""
+    why = []
+    if n_added:
+        why.append(
+            f"{n_added} pool scenarios exceed the tuning worst case or the spec ("
+            + ("; ".join(result.pool["violations"]) or "slower settling")
+            + ")"
         )
-        result.pool = spec_summary(rows, cfg.specification)
-    if not result.best.met and diagnose:
-        result.diagnosis = _diagnose(result.problem, result.best.z, progress)
-    result.time_s = time.perf_counter() - t_start
-    return result
+    if n_corners:
+        why.append(f"{n_corners} box corners decay slower than sigma_min")
+    return " and ".join(why)

@@ -11,7 +11,8 @@ A control engineer states what the move must do, not weights of surrogates:
 - optionally ``settling_s_max``: an upper limit on the settling time [s];
 - ``steps_deg``: the step sizes the gains must serve (default 50 and 30 deg); every
   scenario runs at each;
-- the voltage limit is the experiment's clamp (4.2 V), applied in the loop.
+- the voltage limit is the experiment's clamp (``experiment.voltage_limit_V``, by default
+  :data:`plant.parameters.ACTUATOR_LIMIT_V`), applied in the loop.
 
 The objective is the settling time itself: the worst case (or the CVaR) over every
 scenario and step size. :func:`spec_rows` gives the exact metrics of each record (exact
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError
-from plant.validation import real
+from plant.validation import is_real, real
 
 __all__ = ["SPEC_COLUMNS", "Specification", "spec_rows", "spec_summary"]
 
@@ -83,7 +84,7 @@ class Specification:
             real("peak_alpha_deg_max", self.peak_alpha_deg_max, lo=0, lo_open=True),
         )
         s_max = self.settling_s_max
-        if not (isinstance(s_max, int | float) and not isinstance(s_max, bool) and s_max > 0):
+        if not (is_real(s_max) and s_max > 0):
             raise ConfigError(f"settling_s_max: expected a time > 0 [s] (or inf), got {s_max!r}")
         put(self, "settling_s_max", float(s_max))
         band = real("band", self.band, lo=0, lo_open=True)
@@ -92,7 +93,7 @@ class Specification:
         put(self, "band", band)
         put(self, "settle_hold_s", real("settle_hold_s", self.settle_hold_s, lo=0))
         steps = self.steps_deg
-        if isinstance(steps, int | float) or not hasattr(steps, "__iter__"):
+        if is_real(steps) or not hasattr(steps, "__iter__"):
             raise ConfigError(f"steps_deg: expected a list of step sizes [deg], got {steps!r}")
         steps = tuple(real("steps_deg", s) for s in steps)
         if not steps or any(s == 0 for s in steps):

@@ -1,0 +1,116 @@
+"""The spec job's high-fidelity check: spec rows of gain rows on the high-fidelity loop.
+
+The loop is :func:`plant.hifi_sim.simulate_high_fidelity` (more modes, quantised sensors,
+noise), each case built as ``cltune validate --fidelity high`` builds it; the metrics are the
+sampled loop's (:meth:`tuner.sim.sampled_loop.LoopRecords.metrics_rows`, the spec's band and
+hold) plus the peak deflection the gauge read.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from plant.hifi_sim import HifiSpec, simulate_high_fidelity
+from tuner.analysis.high_fidelity import _case_spec
+from tuner.analysis.montecarlo import iid_unit_samples
+from tuner.sim.sampled_loop import LoopRecords
+from tuner.tuning.config import TuneConfig
+
+__all__ = ["HIFI_MODES", "hifi_cases", "hifi_spec_rows"]
+
+HIFI_MODES = 5
+"""Link modes of the high-fidelity check (the tuning loop has ``loop.n_modes`` = 3)."""
+
+
+def _hifi_case(args: tuple) -> list[float]:
+    """One record's spec row (:data:`tuner.tuning.specification.SPEC_COLUMNS`)."""
+    K, params, hs, step, duration, v_max, band, hold = args
+    r = simulate_high_fidelity(
+        K, hs.plant_params(params), theta_d=step, duration=duration, v_max=v_max, spec=hs
+    )
+    record = LoopRecords(
+        t=r.t,
+        tip=r.tip[None],
+        alpha=r.alpha[None],
+        alpha_meas=r.alpha_meas[None],
+        theta=r.x[None, :, 1],
+        v_cmd=r.v_cmd[None],
+        theta_d=r.theta_d,
+        v_max=r.v_max,
+    )
+    m = record.metrics_rows(band=band, settle_hold_s=hold)[0]
+    with np.errstate(invalid="ignore"):
+        read = float(np.degrees(np.max(np.abs(r.alpha_meas))))
+    return [
+        float(m[0]),
+        float(m[1]),
+        float(m[2]),
+        read if math.isfinite(read) else math.inf,
+        float(m[3]),
+    ]
+
+
+def hifi_cases(cfg: TuneConfig, samples: int, seed: int) -> list[tuple[Any, HifiSpec]]:
+    """Nominal + ``samples`` iid box samples as (parameters, HifiSpec) of the high-fidelity
+    loop: :data:`HIFI_MODES` modes, the loop's rate, filters and gauge, 4096-count encoder,
+    12-bit gauge ADC with noise, each sample's modal damping and gauge calibration error."""
+    base = HifiSpec(
+        n_modes=HIFI_MODES,
+        rate_hz=cfg.loop.rate_hz,
+        delay_samples=cfg.loop.delay_samples,
+        filter_cutoff=2 * math.pi * cfg.loop.filter_cutoff_hz,
+        filter_damping=cfg.loop.filter_damping,
+        gauge_position=cfg.loop.gauge_position,
+        stiffness_match=cfg.loop.stiffness_match,
+    )
+    # each case as `cltune validate --fidelity high` builds it (its noise seed, the
+    # sample's modal damping and gauge calibration error)
+    varied = {iv.name for iv in cfg.box.intervals}
+    cases = [(cfg.nominal, _case_spec(base, None, varied, 0))]
+    if samples:
+        scen = cfg.box.scenarios_at_unit(iid_unit_samples(cfg.box.dimension, samples, seed))
+        cases += [(s.params, _case_spec(base, s, varied, i + 1)) for i, s in enumerate(scen)]
+    return cases
+
+
+def hifi_spec_rows(
+    laws: dict[str, np.ndarray],
+    cfg: TuneConfig,
+    samples: int,
+    seed: int,
+    workers: int = 2,
+) -> dict[str, np.ndarray]:
+    """Spec rows (:data:`tuner.tuning.specification.SPEC_COLUMNS`) of each law's K on the
+    high-fidelity loop, every case of :func:`hifi_cases` at every step size (two processes)."""
+    spec = cfg.specification
+    cases = hifi_cases(cfg, samples, seed)
+    jobs, keys = [], []
+    for name, K in laws.items():
+        for step in spec.steps_rad:
+            for params, hs in cases:
+                jobs.append(
+                    (
+                        np.asarray(K),
+                        params,
+                        hs,
+                        float(step),
+                        cfg.spec.duration,
+                        cfg.spec.v_max,
+                        spec.band,
+                        spec.settle_hold_s,
+                    )
+                )
+                keys.append(name)
+    if workers > 1 and len(jobs) > 4:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            rows = list(pool.map(_hifi_case, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
+    else:
+        rows = [_hifi_case(j) for j in jobs]
+    out: dict[str, list] = {name: [] for name in laws}
+    for k, r in zip(keys, rows, strict=True):
+        out[k].append(r)
+    return {k: np.array(v) for k, v in out.items()}

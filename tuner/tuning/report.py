@@ -1,0 +1,345 @@
+"""The text of the ``cltune tune`` reports: ``report.md`` of both jobs and their tables.
+
+:func:`tune_report` writes the weighted job's report (:mod:`tuner.tuning.job`),
+:func:`spec_report` the spec job's (:mod:`tuner.tuning.spec_job`); both end with the
+stability gate and :func:`loop_check_markdown`, the table of every law on the loop that runs.
+:func:`comparison_markdown` and :func:`lead_table` are the tables the command line prints.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+from tuner.tuning.config import TuneConfig
+from tuner.tuning.hifi_check import HIFI_MODES
+from tuner.tuning.shipping import Shipment
+from tuner.tuning.specification import SPEC_COLUMNS
+
+if TYPE_CHECKING:
+    from tuner.tuning.optimiser import TuneResult
+    from tuner.tuning.spec_tuning import SpecTuneResult
+
+__all__ = [
+    "comparison_markdown",
+    "fmt",
+    "lead_table",
+    "loop_check_markdown",
+    "model_name",
+    "spec_report",
+    "tune_report",
+]
+
+SPEC_ROWS: dict[str, tuple[str, int]] = {
+    "settling_time_s": ("settling time [s]", 3),
+    "overshoot_pct": ("overshoot [%]", 2),
+    "peak_alpha_deg": ("peak deflection, true [deg]", 2),
+    "peak_alpha_read_deg": ("peak deflection, gauge [deg]", 2),
+    "peak_command_V": ("peak command [V]", 2),
+}
+"""Label and decimals of each spec column in :func:`lead_table`."""
+SET_NAMES = {"tuning": "tuning set", "holdout": "hold-out", "high_fidelity": "high fidelity"}
+
+
+def fmt(v: float, digits: int = 3) -> str:
+    """``v`` with ``digits`` decimals, or ``inf``."""
+    return "inf" if v == math.inf else f"{v:.{digits}f}"
+
+
+def model_name(cfg: TuneConfig) -> str:
+    """The model the study tunes and evaluates on."""
+    return cfg.loop.label if cfg.loop_model == "sampled" else "continuous design model"
+
+
+def loop_check_markdown(table: dict[str, Any]) -> str:
+    """Worst spectral radius and decay rate of every law on the loop that runs."""
+    lines = [
+        "| controller | verdict | worst ρ (gauge) | decay [1/s] | worst ρ (tip) | decay [1/s] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, e in table.items():
+        c = e["loop_check"]
+        r, d = c["worst_spectral_radius"], c["worst_decay_rate_per_s"]
+        lines.append(
+            f"| {name} | {'stable' if c['verdict'] == 'pass' else '**UNSTABLE**'} | "
+            f"{r['gauge']:.6f} | {d['gauge']:+.3f} | {r['tip']:.6f} | {d['tip']:+.3f} |"
+        )
+    counts = next(iter(table.values()))["loop_check"]["scenarios"] if table else {}
+    where = ", ".join(f"{v} {k}" for k, v in counts.items())
+    return "\n".join(lines) + f"\n\nChecked on {where} (exact eigenvalues)."
+
+
+# --------------------------------------------------------------------------- weighted job
+def comparison_markdown(table: dict[str, dict[str, Any]], set_name: str) -> str:
+    """The weighted job's table: every law's exact metrics on one scenario set."""
+    head = (
+        "| controller | nominal settling [s] | worst settling [s] | settled | "
+        "worst overshoot [%] | worst peak α [deg] | worst peak V_cmd [V] | "
+        "worst saturated | median settling [s] |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for name, e in table.items():
+        s = e.get(set_name)
+        if not s:
+            continue
+        lines.append(
+            f"| {name}: {e['label']} | {fmt(e['nominal']['settling_time_s'])} | "
+            f"{fmt(s['settling_time_s']['worst'])} | {100 * s['settled_fraction']:.0f}% | "
+            f"{fmt(s['overshoot_pct']['worst'], 1)} | "
+            f"{fmt(s['peak_tip_deflection_deg']['worst'], 2)} | "
+            f"{fmt(s['peak_command_V']['worst'], 1)} | "
+            f"{fmt(s['saturated_fraction']['worst'], 3)} | "
+            f"{fmt(s['settling_time_s']['median'])} |"
+        )
+    return "\n".join(lines)
+
+
+def tune_report(
+    cfg: TuneConfig,
+    results: dict[str, TuneResult],
+    table: dict[str, Any],
+    shipment: Shipment,
+    *,
+    tuned_key: str,
+    fine: dict[str, float],
+    n_holdout: int,
+    elapsed: float,
+) -> str:
+    """``report.md`` of the weighted job: the study, each mode's solve, which gains ship
+    (and why), the exact metrics on the tuning and hold-out sets, the integration check
+    (``fine``: the nominal metrics at dt/4 of the design model; empty: none)."""
+    model = model_name(cfg)
+    lines = [f"# cltune tune report ({cfg.mode}, {cfg.aggregate})", ""]
+    lines.append(
+        f"Tuned and evaluated on the **{model}**. Step "
+        f"{math.degrees(cfg.spec.theta_d):g} deg, {cfg.spec.duration:g} s, clamp "
+        f"±{cfg.spec.v_max:g} V, friction `{cfg.friction}`; {cfg.scenarios} scenarios "
+        f"({cfg.sampler}, seed {cfg.seed}{', + corners' if cfg.corners else ''}); hold-out "
+        f"{n_holdout} (seed {cfg.holdout_seed}). Total time {elapsed:.1f} s."
+    )
+    lines += ["", "## Solver", ""] + [_solver_line(mode, r) for mode, r in results.items()]
+    lines += ["", "## Which gains ship", ""]
+    lines.append(
+        "Gains ship only if the loop that runs — the "
+        f"{cfg.loop.label.replace('alpha from the strain gauge', 'alpha from the gauge')} — "
+        "is stable (spectral radius < 1) for every hold-out scenario and every box corner, "
+        "with alpha read by the strain gauge and by the true tip angle."
+    )
+    lines.append("")
+    lines += [f"- {line}" for line in shipment.notes]
+    lines.append(_tune_verdict(results[cfg.mode], table, tuned_key, shipment))
+    lines += ["", loop_check_markdown(table), ""]
+    lines.append(
+        "The optimiser minimises smooth surrogates (ITAE for settling, the L^"
+        f"{cfg.weights.peak_p} norm of alpha for its peak, ISE of alpha) with the smooth "
+        f"clamp; every number below is the exact metric with the exact clamp on the {model} "
+        "(settled: inside the 2 % band for the hold time before the record ends)."
+    )
+    for set_name, title in (("tuning", "Tuning scenarios"), ("holdout", "Hold-out scenarios")):
+        if set_name == "holdout" and not n_holdout:
+            continue
+        lines += ["", f"## {title} ({model})", "", comparison_markdown(table, set_name)]
+    if fine and tuned_key in table:
+        lines += ["", *_integration_check(cfg, fine, table[tuned_key]["nominal"])]
+    lines += ["", "Figures: `response_nominal.png`, `envelope.png`.", ""]
+    return "\n".join(lines)
+
+
+def _solver_line(mode: str, r: TuneResult) -> str:
+    """One mode's solve: status, message, iterations, time, the gains."""
+    g = r.gains
+    gtxt = ", ".join(f"{k}={v:.6g}" for k, v in g.to_dict().items()) if g else "none"
+    return (
+        f"- **{mode}**: {'success' if r.success else 'FAILED'} ({r.status}); "
+        f"{r.message}; {r.iterations} iterations, {r.time_s:.1f} s, "
+        f"{'JIT' if r.jit else 'VM'}; gains: {gtxt}"
+    )
+
+
+def _tune_verdict(main: TuneResult, table: dict[str, Any], key: str, shipment: Shipment) -> str:
+    """The weighted report's verdict line: which file to use, or why none was written."""
+    shipped = key in table and table[key]["loop_check"]["verdict"] == "pass"
+    if shipped and shipment.written:
+        return f"\n**use these gains: gains.json** ({key})."
+    if shipped:
+        return f"\ngains.json NOT replaced: {shipment.kept}."
+    if not main.success:
+        return f"\n**No feasible gains: {main.message}. No gains file was written.**"
+    return "\n**No tuned gains pass the check on the loop that runs. No gains file was written.**"
+
+
+def _integration_check(cfg: TuneConfig, fine: dict[str, float], coarse: dict[str, Any]) -> list:
+    """The design model's step-halving check: the nominal metrics at dt/4 against dt."""
+    return [
+        "## Integration check (design model)",
+        "",
+        f"Nominal metrics of the tuned gains at dt/4 = {cfg.spec.dt / 4 * 1e3:g} ms: "
+        f"settling {fmt(fine['settling_time_s'])} s "
+        f"(vs {fmt(coarse['settling_time_s'])}), "
+        f"peak α {fine['peak_tip_deflection_deg']:.4f} deg "
+        f"(vs {coarse['peak_tip_deflection_deg']:.4f}).",
+    ]
+
+
+# --------------------------------------------------------------------------- spec job
+def _cell(summary: dict[str, Any] | None, col: str, digits: int) -> str:
+    """Worst (median) of one spec column, or a dash where the set was not checked."""
+    if summary is None:
+        return "—"
+    w, m = summary["worst"][col], summary["median"][col]
+
+    def f(v: float) -> str:
+        return f"{v:.{digits}f}" if math.isfinite(v) else "not settled"
+
+    return f"{f(w)} ({f(m)})"
+
+
+def _spec_limits(cfg: TuneConfig) -> dict[str, str]:
+    """The 'spec' column of :func:`lead_table`."""
+    spec = cfg.specification
+    settling = (
+        "minimise" if not math.isfinite(spec.settling_s_max) else f"≤ {spec.settling_s_max:g}"
+    )
+    return {
+        "settling_time_s": settling,
+        "overshoot_pct": f"≤ {spec.overshoot_pct_max:g}",
+        "peak_alpha_deg": f"≤ {spec.peak_alpha_deg_max:g}",
+        "peak_alpha_read_deg": f"≤ {spec.peak_alpha_deg_max:g}",
+        "peak_command_V": f"clamped at {cfg.spec.v_max:g}",
+    }
+
+
+def lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
+    """Spec, then worst (median) of the tuned gains on tuning / hold-out / high fidelity,
+    and of the paper's gains and LQR on hold-out / high fidelity."""
+    cols = [
+        (tuned, "tuning"),
+        (tuned, "holdout"),
+        (tuned, "high_fidelity"),
+        ("paper eps=30", "holdout"),
+        ("paper eps=30", "high_fidelity"),
+        ("LQR", "holdout"),
+        ("LQR", "high_fidelity"),
+    ]
+    head = ["quantity", "spec"]
+    head += [f"{'tuned' if k == tuned else k} · {SET_NAMES[s]}" for k, s in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    limits = _spec_limits(cfg)
+    summaries = [table.get(k, {}).get(s) for k, s in cols]
+    for c in SPEC_COLUMNS:
+        label, digits = SPEC_ROWS[c]
+        cells = [_cell(sm, c, digits) for sm in summaries]
+        lines.append(f"| {label} | {limits[c]} | " + " | ".join(cells) + " |")
+    settled = ["—" if sm is None else f"{100 * sm['settled_fraction']:.1f} %" for sm in summaries]
+    lines.append("| settled | 100 % | " + " | ".join(settled) + " |")
+    verdict = ["—" if sm is None else ("**met**" if sm["met"] else "not met") for sm in summaries]
+    lines.append("| spec | | " + " | ".join(verdict) + " |")
+    return (
+        "\n".join(lines)
+        + "\n\nCells: worst (median) over the records (every scenario at every step size)."
+    )
+
+
+def spec_report(
+    cfg: TuneConfig,
+    results: dict[str, SpecTuneResult],
+    table: dict[str, Any],
+    shipment: Shipment,
+    *,
+    chosen: str | None,
+    n_holdout: int,
+    n_pool: int,
+    elapsed: float,
+) -> str:
+    """``report.md`` of the spec job: the lead table (or why nothing ships), the study, each
+    family's tuning and exchange (``chosen``: the family that met the spec fastest), which
+    gains ship and the loop that runs."""
+    lines = [f"# cltune tune report (specification, {cfg.aggregate} settling time)", ""]
+    if shipment.name:
+        lines += [lead_table(cfg, table, f"tuned ({shipment.name})"), "", _use_line(shipment)]
+    elif chosen is None:
+        lines += _no_gains_lines(results)
+    else:
+        lines.append("**No result passes the stability gate. No gains file was written.**")
+    lines += ["", _spec_study(cfg, n_holdout, n_pool, elapsed), ""]
+    lines += [
+        "Every number is an exact metric (exact clamp; settled = inside the band and held "
+        f"{cfg.specification.settle_hold_s:g} s before the record ends). The optimiser "
+        "minimises a target time T with smooth constraints that imply the exact ones "
+        "(docs/tuning.md).",
+        "",
+        "## Families of the CL law",
+        "",
+    ]
+    for fam, r in results.items():
+        lines += _family_lines(fam, r, chosen)
+    lines += ["", "## Which gains ship", ""]
+    lines.append(
+        "Gains ship only if they meet the spec on the tuning scenarios and the loop that runs "
+        "is stable (spectral radius < 1) for every hold-out scenario and box corner, with alpha "
+        "read by the gauge and by the true tip angle."
+    )
+    lines += [f"- {n}" for n in shipment.notes]
+    lines += ["", loop_check_markdown(table), ""]
+    lines += [
+        "Figures: `envelope.png` (hold-out, largest step, tuned vs LQR), `response_nominal.png`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _use_line(shipment: Shipment) -> str:
+    """Which file holds the shipped gains."""
+    if shipment.written:
+        return f"**use these gains: gains.json** (CL law, friction `{shipment.name}`)."
+    return f"gains.json NOT replaced: {shipment.kept}; the new gains are in gains.new.json."
+
+
+def _no_gains_lines(results: dict[str, SpecTuneResult]) -> list[str]:
+    """Why no gains meet the spec: each family's diagnosis."""
+    lines = [
+        "**The tuner found no gains that meet the specification. No gains file was "
+        "written.** For each limit, the best value the tuner reached with the others "
+        "held (SLSQP is a local solver: these are the values it reached, not proven "
+        "limits):",
+        "",
+    ]
+    return lines + [f"- {fam}: {d}" for fam, r in results.items() for d in r.diagnosis]
+
+
+def _spec_study(cfg: TuneConfig, n_holdout: int, n_pool: int, elapsed: float) -> str:
+    """The spec report's paragraph on the loop, the steps and the scenario sets."""
+    spec = cfg.specification
+    return (
+        f"Tuned and checked on the **{cfg.loop.label}**; steps "
+        f"{', '.join(f'{s:g}' for s in spec.steps_deg)} deg, clamp ±{cfg.spec.v_max:g} V, "
+        f"records {cfg.spec.duration:g} s (the optimiser's {spec.horizon_s:g} s). Tuning set: "
+        f"{cfg.scenarios} samples (seed {cfg.seed}) plus the pool scenarios exchanged in; "
+        f"exchange pool {n_pool} (seed {cfg.exchange_seed}); hold-out {n_holdout} fresh "
+        f"samples (seed {cfg.holdout_seed}), never used in tuning; high fidelity: "
+        f"{HIFI_MODES}-mode loop with quantised sensors and noise, nominal + "
+        f"{cfg.hifi_samples} samples. Total time {elapsed:.1f} s."
+    )
+
+
+def _family_lines(fam: str, r: SpecTuneResult, chosen: str | None) -> list[str]:
+    """One family of the CL law: its result, the pool check, the solves and the exchange."""
+    b = r.best
+    if b is None:
+        return [f"- **{fam}**: no stable start"]
+    g = ", ".join(f"{k}={v:.6g}" for k, v in b.gains.to_dict().items()) if b.gains else "-"
+    pool = r.pool
+    ptxt = (
+        f"; pool worst settling {pool['worst']['settling_time_s']:.3f} s, spec "
+        f"{'met' if pool['met'] else 'NOT met: ' + '; '.join(pool['violations'])}"
+        if pool
+        else ""
+    )
+    head = (
+        f"- **{fam}**{' (chosen)' if fam == chosen else ''}: spec "
+        f"{'met' if b.met else 'NOT met'} on {len(r.problem.scenarios)} tuning scenarios, "
+        f"exact worst settling {b.worst_settling_s:.3f} s{ptxt}; {len(r.solves)} solves, "
+        f"{sum(s.iterations for s in r.solves)} SLSQP iterations, {r.time_s:.1f} s; "
+        f"gains {g}; K = [{', '.join(f'{k:.5g}' for k in b.K)}]"
+    )
+    return [head] + [f"  - exchange {e}" for e in r.exchange]

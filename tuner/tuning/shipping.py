@@ -1,0 +1,151 @@
+"""What the two ``cltune tune`` jobs share when they ship: the stability gate, the gains file
+and the outcome.
+
+Both the weighted job (:mod:`tuner.tuning.job`) and the spec job (:mod:`tuner.tuning.spec_job`)
+ship gains only if the loop that runs is stable for every hold-out scenario and box corner
+(:func:`stability_gate`), and write them to ``gains.json``, or to ``gains.new.json`` when the
+folder already holds gains at least as good (:func:`ship_gains`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from tuner.control.cl_gains import CLGains
+from tuner.control.gains_file import provenance, write_gains_file
+from tuner.tuning.config import TuneConfig
+
+if TYPE_CHECKING:
+    from tuner.tuning.optimiser import TuneResult
+
+__all__ = ["EXIT_NOT_CONVERGED", "Shipment", "TuneOutcome", "ship_gains", "stability_gate"]
+
+EXIT_NOT_CONVERGED = 4
+"""Exit code of ``cltune tune`` when no feasible gains were found."""
+GAINS_FILE = "gains.json"
+NEW_GAINS_FILE = "gains.new.json"
+"""Where the new gains go when the existing ``gains.json`` is kept."""
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class TuneOutcome:
+    """What the job produced (also written to the output folder)."""
+
+    out: Path
+    exit_code: int
+    result: TuneResult | None  # None for the spec objective (see metrics.json)
+    gains_written: bool
+    summary: str
+
+
+@dataclass(frozen=True)
+class Shipment:
+    """What a job decided to ship, for its report.
+
+    Built from :func:`stability_gate` and :func:`ship_gains`.
+
+    Attributes
+    ----------
+    name : str or None
+        The result that passes the stability gate (a mode or a friction family); None
+        when none does.
+    notes : list of str
+        The gate's notes (:func:`stability_gate`).
+    written : bool
+        ``gains.json`` was written (False: no gains ship, or they went to gains.new.json).
+    kept : str
+        Why the existing ``gains.json`` was kept ('' when it was not).
+    """
+
+    name: str | None
+    notes: list[str]
+    written: bool = False
+    kept: str = ""
+
+
+def stability_gate(
+    candidates: list[tuple[str, str]],
+    table: dict[str, dict[str, Any]],
+    preferred: str | None,
+    progress: Progress,
+) -> tuple[str | None, list[str]]:
+    """The first candidate whose law is stable on the loop that runs, and the gate's notes.
+
+    Parameters
+    ----------
+    candidates : list of (name, key)
+        In order of preference: the result's name (a mode or a friction family) and its
+        entry in ``table``, whose ``loop_check`` record decides.
+    table : dict
+        The job's comparison table.
+    preferred : str or None
+        The result the job meant to ship (a note says when another one ships instead).
+    progress : callable
+        Receives each note as ``"tune: <note>"``.
+
+    Returns
+    -------
+    name : str or None
+        The candidate that passes, None when none does.
+    notes : list of str
+        One line per candidate that fails, and which one ships instead.
+    """
+    passed: str | None = None
+    notes: list[str] = []
+    for name, key in candidates:
+        check = table[key]["loop_check"]
+        if check["verdict"] == "pass":
+            passed = name
+            break
+        notes.append(f"the {name} result fails on the {check['model']}: {check['reason']}")
+    if passed is not None and passed != preferred:
+        notes.append(f"shipping the {passed} result instead, which passes")
+    for line in notes:
+        progress(f"tune: {line}")
+    return passed, notes
+
+
+def ship_gains(
+    out: Path,
+    cfg: TuneConfig,
+    gains: CLGains,
+    *,
+    friction: str,
+    metrics: dict[str, Any],
+    solver_status: str,
+    validation: dict[str, Any],
+    keep_existing: tuple[bool, str],
+    progress: Progress,
+) -> bool:
+    """Write the gains file of ``gains`` (the study's nominal plant and clamp, provenance with
+    the merged config and the box) into ``out``.
+
+    ``keep_existing`` = (better, note): when the existing ``gains.json`` is at least as
+    good, the new gains go to ``gains.new.json`` and ``note`` (why) is reported. Returns
+    whether ``gains.json`` was written.
+    """
+    better, note = keep_existing
+    prov = provenance(
+        config={"document": cfg.document, "box": cfg.box.to_spec()},
+        seed=cfg.seed,
+        solver_status=solver_status,
+    )
+    target = out / (NEW_GAINS_FILE if better else GAINS_FILE)
+    write_gains_file(
+        target,
+        gains,
+        cfg.nominal,
+        friction=friction,
+        voltage_limit_V=cfg.spec.v_max,
+        metrics=metrics,
+        prov=prov,
+        validation=validation,
+    )
+    if better:
+        progress(f"tune: {note}; the new gains are in {target.name}")
+    return not better
