@@ -321,7 +321,7 @@ BAD_INPUT = [
         r"error: objective: all weights are zero",
     ),
     ([], {}, "holdout_seed = 1\n", r"tune\.holdout_seed: must differ"),
-    ([], {}, "[tune\n", r"tiny\.toml: not valid TOML"),
+    ([], {}, "[tune\n", r"tiny\.toml: config file is not valid TOML"),
 ]
 
 
