@@ -39,7 +39,7 @@ __all__ = [
 ]
 
 STATE_NAMES: tuple[str, ...] = ("alpha", "theta", "alpha_dot", "theta_dot")
-"""State order shared by every module (DESIGN.md section 2)."""
+"""State order shared by every module (docs/design.md section 2)."""
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,8 @@ eigenvalue, see :meth:`HifiPlant.substeps`). Both are cross-checked against
 ``scipy.integrate.solve_ivp`` in the tests.
 
 The controller is the sampled law of ``tuner.control.sampled_law`` (a gain row K on
-e = [alpha, theta - theta_d, alpha_dot, theta_dot] with the clamp at +-v_max, DESIGN.md
-section 3); ``plant`` does not import ``tuner``, so the loop that steps plant, sensors and law
+e = [alpha, theta - theta_d, alpha_dot, theta_dot] with the clamp at +-v_max, docs/design.md
+section 2); ``plant`` does not import ``tuner``, so the loop that steps plant, sensors and law
 together lives in ``tuner.sim.hifi_loop``.
 """
 

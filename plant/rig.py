@@ -1,4 +1,4 @@
-"""The hardware interface: a ``Rig`` protocol and two backends (DESIGN.md section 3).
+"""The hardware interface: a ``Rig`` protocol and two backends (docs/hardware.md).
 
 A rig is opened, read (hub encoder counts -> theta, strain-gauge volts -> alpha by
 Appendix A, a time stamp), written (the motor voltage) and closed; it also owns the clock the

@@ -1,6 +1,6 @@
 """Sensors of the SRV02 + flexible link, and the velocity estimate the real rig must use.
 
-The rig measures two things (DESIGN.md section 3, "The hardware interface"):
+The rig measures two things (docs/hardware.md):
 
 - the hub angle theta by an incremental encoder, 1024 lines = 4096 counts per revolution in
   quadrature, zeroed when the run starts: theta = counts * 2 pi / 4096;

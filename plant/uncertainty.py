@@ -34,7 +34,7 @@ SAMPLERS: tuple[str, ...] = ("sobol", "lhs")
 
 DEFAULT_BOX_SPEC: dict[str, dict[str, Any]] = {
     # Quanser's material gives K_st 1.3..1.66 and a 0.381 m link: the lower bounds reach
-    # them (DESIGN.md: the box must cover these spreads), the rest is +-20% / +5%.
+    # them (docs/design.md section 2: the box must cover these spreads), the rest is +-20% / +5%.
     "K_st": {"min": 1.30, "max": 1.66 * 1.2},
     "m_link": {"rel": 0.10},
     "L_link": {"min": 0.381, "max": 16.5 * 0.0254 * 1.05},

@@ -1,4 +1,4 @@
-"""Tests of the ``cltune`` command line (tuner/cli/, DESIGN.md section 3).
+"""Tests of the ``cltune`` command line (tuner/cli/, docs/design.md section 6).
 
 ``tuner.cli.main`` runs in-process (capsys) for speed; the installed ``cltune`` console script
 runs through subprocess for the help text and one bad-input case. Outputs are checked against

@@ -1,6 +1,6 @@
-"""Tests of the versioned gains file (tuner/control/gains_file.py, DESIGN.md section 3).
+"""Tests of the versioned gains file (tuner/control/gains_file.py, docs/design.md section 5).
 
-Round trip, the strict-JSON layout of DESIGN.md, every refusal of the loader (each naming the
+Round trip, the strict-JSON layout of docs/design.md, every refusal of the loader (each naming the
 field), atomic writes (a failed write never clobbers a good file nor leaves a temp file), and K
 against the closed form of eq. (23) derived by hand for the design model (28)-(34).
 """

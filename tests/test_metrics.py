@@ -1,4 +1,4 @@
-"""Tests of the step-response metrics (tuner/sim/metrics.py, DESIGN.md section 2).
+"""Tests of the step-response metrics (tuner/sim/metrics.py, docs/design.md section 3).
 
 Every expected number comes from a closed form or an independent computation, never from the
 code under test:

@@ -1,6 +1,6 @@
 """Tests of the tuning-study configuration (tuner/tuning/config.py and default_study.toml).
 
-The embedded default is checked against the values DESIGN.md and the paper give, a user TOML
+The embedded default is checked against the values docs/design.md and the paper give, a user TOML
 and the overrides dict are checked to change exactly the keys they name, and every documented
 refusal is checked to name the table.key it refuses.
 """
@@ -348,7 +348,7 @@ def test_non_utf8_config(tmp_path) -> None:
 
 
 # The experiment's own numbers: refused (by SimulationSpec) but the message must name the
-# config field (DESIGN.md: errors name the field), not SimulationSpec's attribute.
+# config field (docs/design.md section 8: errors name the field), not SimulationSpec's attribute.
 EXPERIMENT_BAD = [
     ("voltage_limit_V", 0),
     ("voltage_limit_V", 0.0),

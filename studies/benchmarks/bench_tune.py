@@ -1,4 +1,4 @@
-"""Benchmarks of the cltune tuner: ratios measured in one run (DESIGN.md section 5).
+"""Benchmarks of the cltune tuner: ratios measured in one run (docs/design.md section 10).
 
 Run from the repository root (about 3-4 minutes on an idle 2-core machine)::
 

@@ -1,4 +1,4 @@
-"""The versioned gains file that the controller package loads (DESIGN.md section 3).
+"""The versioned gains file that the controller package loads (docs/design.md section 5).
 
 :func:`write_gains_file` writes it atomically; :func:`load_gains_file` validates it (schema,
 controller, inequalities (40), K consistent with the gains) and returns gains and K.

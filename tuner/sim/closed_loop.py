@@ -205,8 +205,29 @@ def trajectory_function(
     return ca.Function("trajectory", args, acc(x0, u), names, ["X", "V_cmd", "V_applied"])
 
 
+class StateAngles:
+    """The angles of a record whose state ``x`` starts [alpha, theta, ...] (rows = samples)."""
+
+    x: np.ndarray
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """Tip deflection angle [rad]."""
+        return self.x[:, 0]
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Hub angle [rad]."""
+        return self.x[:, 1]
+
+    @property
+    def tip(self) -> np.ndarray:
+        """Tip angle theta + alpha [rad]."""
+        return self.x[:, 0] + self.x[:, 1]
+
+
 @dataclass(frozen=True)
-class SimulationResult:
+class SimulationResult(StateAngles):
     """A simulated step response on the grid t_k = k dt, k = 0..n.
 
     Attributes
@@ -230,23 +251,8 @@ class SimulationResult:
     spec: SimulationSpec
     label: str = ""
 
-    @property
-    def alpha(self) -> np.ndarray:
-        """Tip deflection angle [rad]."""
-        return self.x[:, 0]
-
-    @property
-    def theta(self) -> np.ndarray:
-        """Hub angle [rad]."""
-        return self.x[:, 1]
-
-    @property
-    def tip(self) -> np.ndarray:
-        """Tip angle theta + alpha [rad]."""
-        return self.x[:, 0] + self.x[:, 1]
-
     def metrics(self) -> StepMetrics:
-        """Exact step-response metrics of this record (DESIGN.md section 2)."""
+        """Exact step-response metrics of this record (docs/design.md section 3)."""
         return step_metrics(
             self.t,
             self.tip,

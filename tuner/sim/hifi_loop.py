@@ -28,12 +28,13 @@ from plant.parameters import ACTUATOR_LIMIT_V
 from plant.sensors import Sensors
 from plant.validation import real
 from tuner.control.sampled_law import SampledController, gain_row
+from tuner.sim.closed_loop import StateAngles
 
 __all__ = ["HifiResult", "simulate_high_fidelity"]
 
 
 @dataclass(frozen=True)
-class HifiResult:
+class HifiResult(StateAngles):
     """A sampled-data step response on t_k = k / rate_hz, k = 0..n.
 
     Attributes
@@ -71,21 +72,6 @@ class HifiResult:
     theta_d: float
     v_max: float
     spec: HifiSpec
-
-    @property
-    def alpha(self) -> np.ndarray:
-        """True tip deflection angle [rad]."""
-        return self.x[:, 0]
-
-    @property
-    def theta(self) -> np.ndarray:
-        """True hub angle [rad]."""
-        return self.x[:, 1]
-
-    @property
-    def tip(self) -> np.ndarray:
-        """True tip angle theta + alpha [rad]."""
-        return self.x[:, 0] + self.x[:, 1]
 
     @property
     def tip_measured(self) -> np.ndarray:

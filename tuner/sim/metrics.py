@@ -1,4 +1,4 @@
-"""Exact step-response metrics (DESIGN.md section 2), one implementation for every record.
+"""Exact step-response metrics (docs/design.md section 3), one implementation for every record.
 
 Simulation, Monte Carlo and rig logs all call :func:`step_metrics` (one record) or
 :func:`step_metrics_batch` (many records on one grid, the same code: ``step_metrics`` is
@@ -162,7 +162,7 @@ def _metrics_rows(
     band: float,
     settle_hold_s: float,
 ) -> np.ndarray:
-    """The metrics of DESIGN.md section 2 for records in the rows of (n, m) arrays, columns
+    """The metrics of docs/design.md section 3 for records in the rows of (n, m) arrays, columns
     in the order of :data:`METRIC_NAMES` (inputs already checked)."""
     step = abs(theta_d)
     err = tip - theta_d

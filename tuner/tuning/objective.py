@@ -10,7 +10,7 @@ on documented smooth surrogates computed from the same RK4 closed loop with the 
 * ``alpha_ise``: integral of alpha^2 [rad^2 s];
 * ``effort``: mean square of the commanded voltage [V^2].
 
-Every reported number is the exact metric of DESIGN.md, recomputed with the exact clamp.
+Every reported number is the exact metric of docs/design.md, recomputed with the exact clamp.
 """
 
 from __future__ import annotations
