@@ -68,7 +68,7 @@ def test_default_box_bounds_match_hand_values(box) -> None:
 
 
 def test_default_box_covers_quanser_spreads(box) -> None:
-    # docs/design.md section 2 (the box): B_eq 0.004 vs 0.015, link 0.419 vs 0.381 m, K_st 1.3..1.66.
+    # docs/design.md section 2: B_eq 0.004 vs 0.015, link 0.419 vs 0.381 m, K_st 1.3..1.66.
     b = {iv.name: (iv.lo, iv.hi) for iv in box.intervals}
     for name, values in (
         ("B_eq", (0.004, 0.015)),
