@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import run_cli as _run
 
 from plant.parameters import FlexibleLinkParams
-from tuner.cli import main
 from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_law
@@ -43,16 +43,6 @@ METRIC_KEYS = {
     "itae",
 }
 TABLE1 = FlexibleLinkParams()
-
-
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """main(argv) -> (exit code, stdout, stderr); argparse's SystemExit becomes the code."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def _reject_constant(name: str) -> Any:

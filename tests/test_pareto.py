@@ -29,7 +29,6 @@ from tuner.analysis.pareto import (
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import simulate
-from tuner.tuning.config import load_tune_config
 from tuner.tuning.objective import ObjectiveWeights
 
 # The sweep's machinery, on the continuous design model and its box (the sampled loop is
@@ -57,10 +56,8 @@ PCFG = ParetoConfig(
 
 
 @pytest.fixture(scope="module")
-def cfg(tmp_path_factory):
-    path = tmp_path_factory.mktemp("cfg") / "tiny.toml"
-    path.write_text(TINY, encoding="utf-8")
-    return load_tune_config(path)
+def cfg(study_config):
+    return study_config(TINY)
 
 
 @pytest.fixture(scope="module")
@@ -79,11 +76,9 @@ def warm(cfg, scenarios, problem):
 
 
 @pytest.fixture(scope="module")
-def long_cfg(tmp_path_factory):
+def long_cfg(study_config):
     """TINY with 2 s records: settled means 0.5 s inside the band before the record ends."""
-    path = tmp_path_factory.mktemp("cfg2") / "tiny.toml"
-    path.write_text(TINY.replace("duration_s = 1.0", "duration_s = 2.0"), encoding="utf-8")
-    return load_tune_config(path)
+    return study_config(TINY.replace("duration_s = 1.0", "duration_s = 2.0"))
 
 
 @pytest.fixture(scope="module")

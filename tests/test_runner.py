@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_cli as _cli
 from test_rig import FakeHIL, FakeHILError, fake_factory
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec, SampledController, simulate_high_fidelity
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, QuanserRig, RigError, SimulatedRig
-from tuner.cli import main
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
@@ -454,15 +454,6 @@ def test_read_log_errors(tmp_path):
 
 
 # --- command line --------------------------------------------------------------------------------
-
-
-def _cli(argv: list[str], capsys) -> tuple[int, str, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_cli_rig_sim(gains_file, tmp_path, capsys):

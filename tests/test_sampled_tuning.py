@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,17 +10,14 @@ from _configs import TINY_SAMPLED
 
 from tuner.control.baselines import lqr_law
 from tuner.sim.sampled_loop import discretise, spectral_radius
-from tuner.tuning.config import load_tune_config
 from tuner.tuning.optimiser import build_problem, tune
 
 TINY = TINY_SAMPLED
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    path = Path(tmp_path_factory.mktemp("cfg")) / "tiny.toml"
-    path.write_text(TINY, encoding="utf-8")
-    cfg = load_tune_config(path)
+def setup(study_config):
+    cfg = study_config(TINY)
     scenarios = cfg.box.sample_scenarios(cfg.scenarios, seed=cfg.seed)
     problem = build_problem(cfg, scenarios, mode="all")
     return cfg, scenarios, problem

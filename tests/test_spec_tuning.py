@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 from _configs import TINY_SPEC
+from conftest import run_cli as _run
 
 from plant.errors import ConfigError
 from tuner.cli import main
@@ -24,10 +25,8 @@ from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 
 @pytest.fixture(scope="module")
-def cfg(tmp_path_factory):
-    path = tmp_path_factory.mktemp("spec") / "tiny.toml"
-    path.write_text(TINY_SPEC, encoding="utf-8")
-    return load_tune_config(path)
+def cfg(study_config):
+    return study_config(TINY_SPEC)
 
 
 @pytest.fixture(scope="module")
@@ -227,12 +226,6 @@ def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
 
 
 # --------------------------------------------------------------------------- the job
-def _run(argv, capsys):
-    code = main(argv)
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
 @pytest.fixture(scope="module")
 def tiny_job(tmp_path_factory):
     d = tmp_path_factory.mktemp("specjob")

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 from _configs import TINY_SAMPLED
+from conftest import run_cli as _run
 
 from plant.parameters import FlexibleLinkParams
 from tuner.cli import main
@@ -71,16 +72,6 @@ def _config(folder: Path, extra: str = "", replace: dict[str, str] | None = None
     path = folder / "tiny.toml"
     path.write_text(text + extra, encoding="utf-8")
     return path
-
-
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """main(argv) -> (exit code, stdout, stderr); argparse's SystemExit becomes the code."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def _run_quiet(argv: list[str]) -> tuple[int, str, str]:

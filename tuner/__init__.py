@@ -1,59 +1,106 @@
-"""Control and tuning: gains, the CL law and baselines, closed loop, metrics, files, CLI."""
+"""Control and tuning of the flexible link: the user-facing API of cltune, loaded on use.
 
-from tuner.control.baselines import lqr_law, pfl_law
-from tuner.control.cl_gains import GAIN_NAMES, PAPER_GAINS, CLGains, positivity_violations
-from tuner.control.cl_law import cl_construction, cl_energy_function, cl_gain_function, cl_law
-from tuner.control.gains_file import LoadedGains, load_gains_file, write_gains_file
-from tuner.control.linear_law import FRICTION_MODES, LinearLaw
-from tuner.sim.closed_loop import (
-    Poles,
-    SimulationResult,
-    SimulationSpec,
-    closed_loop_poles,
-    closed_loop_rhs,
-    simulate,
-    simulate_batch,
-    trajectory_function,
-)
-from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
-from tuner.tuning.config import TuneConfig, load_tune_config
-from tuner.tuning.job import run_tune_job
-from tuner.tuning.objective import ObjectiveWeights
-from tuner.tuning.optimiser import TuneProblem, TuneResult, build_problem, tune
+``import tuner`` is cheap and has no side effects: it imports neither CasADi, cvxpy nor
+matplotlib, and it does not touch matplotlib's backend. Each name of :data:`__all__` is
+imported from its module the first time it is used, e.g. ``tuner.simulate`` is
+:func:`tuner.sim.closed_loop.simulate`. The subpackages and their layers are described in
+docs/design.md: ``control`` (gains, laws, the gains file), ``sim`` (closed loops, metrics),
+``plots``, ``tuning``, ``analysis`` and ``hardware``, and ``cli`` on top.
+"""
 
-__all__ = [
-    "FRICTION_MODES",
-    "GAIN_NAMES",
-    "METRIC_NAMES",
-    "PAPER_GAINS",
-    "CLGains",
-    "LinearLaw",
-    "LoadedGains",
-    "ObjectiveWeights",
-    "Poles",
-    "SimulationResult",
-    "SimulationSpec",
-    "StepMetrics",
-    "TuneConfig",
-    "TuneProblem",
-    "TuneResult",
-    "build_problem",
-    "cl_construction",
-    "cl_energy_function",
-    "cl_gain_function",
-    "cl_law",
-    "closed_loop_poles",
-    "closed_loop_rhs",
-    "load_gains_file",
-    "load_tune_config",
-    "lqr_law",
-    "pfl_law",
-    "positivity_violations",
-    "run_tune_job",
-    "simulate",
-    "simulate_batch",
-    "step_metrics",
-    "trajectory_function",
-    "tune",
-    "write_gains_file",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_API: dict[str, str] = {
+    # gains, laws and the gains file
+    "CLGains": "tuner.control.cl_gains",
+    "PAPER_GAINS": "tuner.control.cl_gains",
+    "LinearLaw": "tuner.control.linear_law",
+    "cl_law": "tuner.control.cl_law",
+    "lqr_law": "tuner.control.baselines",
+    "pfl_law": "tuner.control.baselines",
+    "LoadedGains": "tuner.control.gains_file",
+    "load_gains_file": "tuner.control.gains_file",
+    "write_gains_file": "tuner.control.gains_file",
+    # simulation and metrics
+    "SimulationSpec": "tuner.sim.closed_loop",
+    "SimulationResult": "tuner.sim.closed_loop",
+    "simulate": "tuner.sim.closed_loop",
+    "simulate_batch": "tuner.sim.closed_loop",
+    "LoopModel": "tuner.sim.sampled_loop",
+    "StabilityCheck": "tuner.sim.sampled_loop",
+    "stability_check": "tuner.sim.sampled_loop",
+    "StepMetrics": "tuner.sim.metrics",
+    "step_metrics": "tuner.sim.metrics",
+    # tuning
+    "TuneConfig": "tuner.tuning.config",
+    "load_tune_config": "tuner.tuning.config",
+    "TuneResult": "tuner.tuning.optimiser",
+    "tune": "tuner.tuning.optimiser",
+    "TuneOutcome": "tuner.tuning.job",
+    "run_tune_job": "tuner.tuning.job",
+    # analysis: certificates, Monte Carlo, high fidelity, studies
+    "Certificate": "tuner.analysis.certificate",
+    "certify": "tuner.analysis.certificate",
+    "SampledCertificate": "tuner.analysis.certificate",
+    "certify_sampled": "tuner.analysis.certificate",
+    "YieldSpec": "tuner.analysis.montecarlo",
+    "MonteCarloResult": "tuner.analysis.montecarlo",
+    "run_monte_carlo": "tuner.analysis.montecarlo",
+    "validate_high_fidelity": "tuner.analysis.high_fidelity",
+    "run_study": "tuner.analysis.studies",
+    # hardware
+    "RunSpec": "tuner.hardware.runner",
+    "RunResult": "tuner.hardware.runner",
+    "run_rig": "tuner.hardware.runner",
+    "read_log": "tuner.hardware.runner",
+    "IdentifyResult": "tuner.hardware.identify",
+    "identify_log": "tuner.hardware.identify",
+    # errors (one hierarchy, shared with plant)
+    "CltuneError": "plant.errors",
+    "ConfigError": "plant.errors",
+    "GainsError": "plant.errors",
+    "GainsFileError": "plant.errors",
+    "SolverError": "plant.errors",
+    "RigError": "plant.errors",
+    "RigUnavailableError": "plant.errors",
+}
+"""The user-facing API: name -> the module that defines it."""
+
+_ALSO: dict[str, str] = {
+    "FRICTION_MODES": "tuner.control.linear_law",
+    "GAIN_NAMES": "tuner.control.cl_gains",
+    "METRIC_NAMES": "tuner.sim.metrics",
+    "ObjectiveWeights": "tuner.tuning.objective",
+    "Poles": "tuner.sim.closed_loop",
+    "TuneProblem": "tuner.tuning.optimiser",
+    "build_problem": "tuner.tuning.optimiser",
+    "cl_construction": "tuner.control.cl_law",
+    "cl_energy_function": "tuner.control.cl_law",
+    "cl_gain_function": "tuner.control.cl_law",
+    "closed_loop_poles": "tuner.sim.closed_loop",
+    "closed_loop_rhs": "tuner.sim.closed_loop",
+    "positivity_violations": "tuner.control.cl_gains",
+    "trajectory_function": "tuner.sim.closed_loop",
+}
+"""Names ``tuner`` exported before its API was trimmed (constants, CasADi builders): still
+importable from ``tuner``, but not part of ``__all__``; import them from their modules."""
+
+__all__ = sorted(_API)
+
+
+def __getattr__(name: str) -> Any:
+    """Import ``name`` from its module on first use and keep it (PEP 562)."""
+    module = _API.get(name) or _ALSO.get(name)
+    if module is None:
+        raise AttributeError(f"module 'tuner' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    """The module's own names and the user-facing API (:data:`__all__`)."""
+    return sorted({*globals(), *__all__})

@@ -1,0 +1,150 @@
+"""The layout of the project and the top-level API (docs/design.md, "Layers").
+
+``import tuner`` is lazy and has no side effects (checked in a fresh interpreter, through
+``sys.modules`` and matplotlib's backend); every name ``tuner`` exports resolves to the
+object of its module; the README's layout table, the import-linter layers and the
+command table of docs/design.md match the folders and the parser.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import tuner
+
+REPO = Path(__file__).resolve().parents[1]
+
+USER_API = (
+    "tune run_tune_job simulate simulate_batch load_gains_file write_gains_file "
+    "load_tune_config TuneConfig TuneResult CLGains PAPER_GAINS LinearLaw step_metrics "
+    "StepMetrics SimulationSpec SimulationResult certify Certificate run_monte_carlo "
+    "validate_high_fidelity run_rig CltuneError ConfigError GainsError GainsFileError "
+    "SolverError RigError RigUnavailableError"
+).split()
+"""Names the top-level API must offer (issue 12, "No side effects on import")."""
+
+EXPORTED_BEFORE = (
+    "FRICTION_MODES GAIN_NAMES METRIC_NAMES PAPER_GAINS CLGains LinearLaw LoadedGains "
+    "ObjectiveWeights Poles SimulationResult SimulationSpec StepMetrics TuneConfig TuneProblem "
+    "TuneResult build_problem cl_construction cl_energy_function cl_gain_function cl_law "
+    "closed_loop_poles closed_loop_rhs load_gains_file load_tune_config lqr_law pfl_law "
+    "positivity_violations run_tune_job simulate simulate_batch step_metrics "
+    "trajectory_function tune write_gains_file"
+).split()
+"""``tuner.__all__`` before the API was made lazy: each name must still import."""
+
+BUILDERS = {"build_problem", "cl_construction", "closed_loop_rhs", "trajectory_function"}
+"""CasADi builders: importable from ``tuner`` for old code, not part of its API."""
+
+
+def _fresh_python(code: str, **env: str) -> str:
+    """stdout of ``python -c code`` in a fresh interpreter with this checkout first on the
+    path, without MPLBACKEND unless given in ``env``."""
+    environ = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
+    environ["PYTHONPATH"] = os.pathsep.join([str(REPO), environ.get("PYTHONPATH", "")])
+    environ.update(env)
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=environ,
+        cwd=REPO,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    return done.stdout.strip()
+
+
+def _packages(root: str) -> set[str]:
+    """Dotted names of the subpackages (folders with ``__init__.py``) of ``root``."""
+    return {f"{root}.{p.name}" for p in (REPO / root).iterdir() if (p / "__init__.py").is_file()}
+
+
+# --------------------------------------------------------------------------- import tuner
+def test_import_tuner_loads_neither_casadi_cvxpy_nor_matplotlib() -> None:
+    heavy = "('casadi', 'cvxpy', 'matplotlib')"
+    code = f"import sys, tuner; print([m for m in {heavy} if m in sys.modules])"
+    assert _fresh_python(code) == "[]"
+
+
+def test_import_tuner_keeps_the_default_matplotlib_backend() -> None:
+    default = _fresh_python("import matplotlib; print(matplotlib.get_backend())")
+    assert _fresh_python("import tuner, matplotlib; print(matplotlib.get_backend())") == default
+
+
+@pytest.mark.slow
+def test_importing_any_module_keeps_the_users_backend() -> None:
+    """No module calls ``matplotlib.use`` when imported (it would switch a notebook's
+    backend): import every module of plant and tuner with the user's choice set."""
+    code = (
+        "import importlib, pkgutil, matplotlib, plant, tuner\n"
+        "for pkg in (plant, tuner):\n"
+        "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
+        "        importlib.import_module(m.name)\n"
+        "print(matplotlib.get_backend())"
+    )
+    assert _fresh_python(code, MPLBACKEND="svg") == "svg"
+
+
+# --------------------------------------------------------------------------- the API
+def test_every_name_of_the_api_map_resolves_to_its_module() -> None:
+    for name, module in {**tuner._API, **tuner._ALSO}.items():
+        value = getattr(importlib.import_module(module), name, None)
+        assert value is not None, f"tuner.{name}: {module} has no {name}"
+        assert getattr(tuner, name) is value, name
+
+
+def test_all_is_the_user_facing_api() -> None:
+    assert tuner.__all__ == sorted(tuner._API)
+    assert set(USER_API) <= set(tuner.__all__)
+    assert not BUILDERS & set(tuner.__all__)
+    assert not set(tuner._API) & set(tuner._ALSO)
+    assert set(tuner.__all__) <= set(dir(tuner))
+
+
+def test_names_exported_before_are_still_importable() -> None:
+    namespace: dict[str, object] = {}
+    exec(f"from tuner import {', '.join(EXPORTED_BEFORE)}", namespace)
+    assert all(namespace[name] is getattr(tuner, name) for name in EXPORTED_BEFORE)
+
+
+def test_an_unknown_name_is_an_attribute_error() -> None:
+    with pytest.raises(AttributeError, match="module 'tuner' has no attribute 'nosuch'"):
+        _ = tuner.nosuch
+    with pytest.raises(ImportError, match="nosuch"):
+        exec("from tuner import nosuch", {})
+
+
+# --------------------------------------------------------------------------- the layout
+def test_readme_layout_table_matches_the_folders() -> None:
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    listed = set(re.findall(r"^\| `([a-z_]+(?:/[a-z_]+)?)/` \|", readme, flags=re.M))
+    packages = {name.replace(".", "/") for name in _packages("tuner")}
+    assert {row for row in listed if row.startswith("tuner/")} == packages
+    assert {"plant", "studies", "docs", "tests"} <= listed
+
+
+def test_every_tuner_subpackage_is_in_one_import_layer() -> None:
+    config = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
+    contracts = config["tool"]["importlinter"]["contracts"]
+    (layers,) = [c["layers"] for c in contracts if c["type"] == "layers"]
+    names = [name.strip() for layer in layers for name in re.split(r"[|:]", layer)]
+    assert sorted(names) == sorted(_packages("tuner"))
+
+
+def test_design_doc_lists_every_command(cli) -> None:
+    code, out, _ = cli(["--help"])
+    assert code == 0
+    commands = set(re.findall(r"^ {4}([a-z]+)(?: |$)", out, flags=re.M))
+    design = (REPO / "docs" / "design.md").read_text(encoding="utf-8")
+    documented = set(re.findall(r"^\| `cltune ([a-z]+)", design, flags=re.M))
+    assert commands and documented == commands
