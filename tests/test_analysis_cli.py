@@ -91,6 +91,7 @@ def _one_line_error(capsys, command: str, match: str) -> None:
 
 
 # --------------------------------------------------------------------------- certify
+@pytest.mark.slow
 def test_certify_design_certified_exits_0(files, tmp_path, capsys):
     code = _certify(files, tmp_path, "good.json", *DESIGN, *CERT_FLAGS)
     assert code == 0
@@ -103,6 +104,7 @@ def test_certify_design_certified_exits_0(files, tmp_path, capsys):
         assert (tmp_path / f).stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
     code = _certify(files, tmp_path, "bad.json", *DESIGN, *CERT_FLAGS)
     assert code == EXIT_NOT_CERTIFIED == 3
@@ -134,6 +136,7 @@ def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
         assert (tmp_path / f).stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_certify_sampled_unstable_exit_3(files, tmp_path, capsys):
     """A failed validation record does not stop the check; unstable gains exit 3."""
     code = _certify(files, tmp_path, "unstable.json", *CERT_FLAGS)
@@ -206,6 +209,7 @@ def test_box_without_volume_is_one_line(files, tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- validate
+@pytest.mark.slow
 def test_validate_with_compare(files, tmp_path, capsys):
     code = main(
         [
@@ -353,6 +357,7 @@ def test_validate_high_fidelity_refuses_flags_an_old_module_drops(
     )
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
     code = main([*argv, "--fidelity", "high", "--samples", "3", "--out", str(tmp_path)])
@@ -371,6 +376,7 @@ def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
     assert (tmp_path / "hifi_summary.md").read_text().startswith("# High-fidelity validation")
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path, capsys):
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
     code = main(
@@ -396,6 +402,7 @@ def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path
     assert "failure probability over the box <= 100% at 90% confidence" in first
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
     argv = ["validate", str(files / "unstable.json"), "--config", str(files / "hifi.toml")]
     code = main([*argv, "--fidelity", "high", "--samples", "2", "--out", str(tmp_path)])
@@ -409,6 +416,7 @@ def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- robustness
+@pytest.mark.slow
 def test_robustness_command(files, tmp_path, capsys):
     cfg = files / "rob.toml"
     cfg.write_text(TINY + "\n[certificate]\nsamples = 1\nvalidation_samples = 10\n")
@@ -468,6 +476,7 @@ def _study(tmp_path: Path, text: str) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_robustness_study_tiny(files, tmp_path):
     from tuner.analysis.studies import run_study
 
@@ -496,6 +505,7 @@ validation_samples = 10
     assert json.loads((out / "montecarlo.json").read_text())["spec"] == {"settling_time_s": 0.9}
 
 
+@pytest.mark.slow
 def test_sensitivity_study_tiny(files, tmp_path):
     from tuner.analysis.studies import run_study
 

@@ -275,6 +275,7 @@ def _simulate_with_work(am, x0, voltage, t_end):
 
 
 @pytest.mark.parametrize("n", [1, 3])
+@pytest.mark.slow
 def test_work_energy_balance_undamped_modes(n):
     # dE/dt = beta V theta_dot - D_eq theta_dot^2 exactly (zeta = 0), so
     # E(t) - E(0) = int (beta V theta_dot - D_eq theta_dot^2) dt along the trajectory.
@@ -289,6 +290,7 @@ def test_work_energy_balance_undamped_modes(n):
     assert np.ptp(E) > 1e-3 * scale  # the balance is not trivially satisfied
 
 
+@pytest.mark.slow
 def test_work_energy_balance_with_modal_damping():
     am = AssumedModesParams.from_design(TABLE1, n_modes=2, modal_damping=0.05)
     x0 = np.array([0.01, -0.002, 0.0, 0.0, 0.0, 0.0])

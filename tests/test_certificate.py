@@ -164,6 +164,7 @@ def test_destabilising_gains_are_not_certified(bad):
     assert cert.nominal["decay_rate_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_stable_but_not_quadratically_stable_is_reported_honestly():
     """The paper's gains: every scenario stable, yet no common quadratic Lyapunov function
     over the default box's corners (lightly damped modes at different frequencies)."""
@@ -214,6 +215,7 @@ def test_region_of_attraction_is_invariant_in_simulation(good):
         assert V[-1] < V[0]  # and converges
 
 
+@pytest.mark.slow
 def test_saturated_region_is_invariant_in_simulation():
     """Large gains (the clamp is active from the certified step on): the ellipsoid of the
     Hu-Lin construction still contains every clamped trajectory that starts in it."""
@@ -480,6 +482,7 @@ def test_sampled_argument_errors():
         certify_sampled(K, NO_FREQ_BOX, options=OPTS)  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_sampled_solver_failure_is_reported_never_certified(monkeypatch):
     def broken(self, *args, **kwargs):
         raise cp.error.SolverError("Solver 'CLARABEL' failed. Try another solver.")
@@ -516,6 +519,7 @@ def test_sampled_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
         assert r.P is None and r.status == "not_found" and r.decay_rate == 0.0
 
 
+@pytest.mark.slow
 def test_sampled_inconsistent_check_raises(monkeypatch):
     """A verified contraction below a spectral radius is impossible: it is reported as a
     solver error instead of a certificate."""

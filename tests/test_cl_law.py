@@ -102,6 +102,7 @@ def test_paper_k_closed_form_and_friction_difference():
     np.testing.assert_allclose(np.array(g(PAPER.to_vector(), p.to_vector())).ravel(), Kc)
 
 
+@pytest.mark.slow
 def test_shaped_energy_decays_at_minus_c0_wu_squared():
     """Unsaturated: E_hat(T) - E_hat(0) = -int c0 (W_hat^T q_dot)^2 dt, E_hat non-increasing."""
     g = CLGains(epsilon=20, c0=1.0)
@@ -132,6 +133,7 @@ def test_energy_hessian_is_eq_39():
 @given(
     a1=st.floats(-50, 200), a2=st.floats(-200, 200), a3=st.floats(-50, 200), eps=st.floats(-10, 60)
 )
+@pytest.mark.slow
 def test_hessian_positive_definite_exactly_when_40_holds(a1, a2, a3, eps):
     s, d = a1 + a2, a1 * a3 - a2**2
     # stay away from the boundaries, where definiteness is decided by rounding

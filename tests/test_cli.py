@@ -69,6 +69,7 @@ def _files(folder: Path) -> set[str]:
 
 
 # --------------------------------------------------------------------------- simulate
+@pytest.mark.slow
 def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     out = tmp_path / "run"
     code, stdout, stderr = _run(["simulate", "--out", str(out)], capsys)
@@ -109,6 +110,7 @@ def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     assert str(out) in stdout
 
 
+@pytest.mark.slow
 def test_simulate_stores_inf_as_a_string(tmp_path, capsys) -> None:
     # 0.2 s is far too short for the lightly damped loop to settle: settling time is inf.
     out = tmp_path / "short"
@@ -124,6 +126,7 @@ def test_simulate_stores_inf_as_a_string(tmp_path, capsys) -> None:
     )
 
 
+@pytest.mark.slow
 def test_simulate_flags_reach_the_simulation(tmp_path, capsys) -> None:
     out = tmp_path / "flags"
     argv = ["simulate", "--epsilon", "20", "--c0", "0.25", "--friction", "keep"]
@@ -146,6 +149,7 @@ def test_simulate_flags_reach_the_simulation(tmp_path, capsys) -> None:
         ("lqr", lqr_law(TABLE1, Q=DEFAULT_LQR_Q, R=DEFAULT_LQR_R)),
     ],
 )
+@pytest.mark.slow
 def test_simulate_baselines_write_no_gains_file(tmp_path, capsys, controller, law) -> None:
     out = tmp_path / controller
     code, stdout, stderr = _run(["simulate", "--controller", controller, "--out", str(out)], capsys)
@@ -156,6 +160,7 @@ def test_simulate_baselines_write_no_gains_file(tmp_path, capsys, controller, la
     assert "settling time (2% band)" in stdout
 
 
+@pytest.mark.slow
 def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     first = tmp_path / "first"
     argv = ["simulate", "--epsilon", "15", "--c0", "0.5", "--friction", "keep"]
@@ -181,6 +186,7 @@ def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     np.testing.assert_array_equal(a.K, b.K)
 
 
+@pytest.mark.slow
 def test_simulate_default_out_folder_is_under_runs(tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     code, stdout, _ = _run(["simulate", "--duration", "0.5"], capsys)
@@ -286,6 +292,7 @@ def test_bad_input_exits_with_one_line_and_writes_nothing(
     assert not out.exists() or not any(out.iterdir())
 
 
+@pytest.mark.slow
 def test_bad_input_after_a_good_run_leaves_the_outputs_alone(tmp_path, capsys) -> None:
     out = tmp_path / "out"
     assert _run(["simulate", "--duration", "0.5", "--out", str(out)], capsys)[0] == 0
@@ -353,6 +360,7 @@ def _console_script() -> str:
     return exe
 
 
+@pytest.mark.slow
 def test_console_script_help_lists_subcommands() -> None:
     proc = subprocess.run(
         [_console_script(), "--help"], capture_output=True, text=True, timeout=120, check=False
@@ -361,6 +369,7 @@ def test_console_script_help_lists_subcommands() -> None:
     assert "simulate" in proc.stdout and "study" in proc.stdout
 
 
+@pytest.mark.slow
 def test_console_script_bad_input_exits_2_with_one_line(tmp_path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run(
@@ -377,6 +386,7 @@ def test_console_script_bad_input_exits_2_with_one_line(tmp_path) -> None:
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_console_script_simulate_runs(tmp_path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run(
@@ -407,6 +417,7 @@ STUDY_FILES = {
 }
 
 
+@pytest.mark.slow
 def test_study_paper_sweeps(tmp_path, capsys) -> None:
     out = tmp_path / "study"
     code, stdout, stderr = _run(["study", "paper_sweeps", "--out", str(out)], capsys)

@@ -47,6 +47,7 @@ def test_unsaturated_rk4_equals_matrix_exponential():
         (CLGains(epsilon=20, c0=5.0), 1e-3, 2e-5),
     ],
 )
+@pytest.mark.slow
 def test_saturated_rk4_equals_solve_ivp(gains, dt, tol):
     p = FlexibleLinkParams()
     law = cl_law(gains, p)

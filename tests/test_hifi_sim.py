@@ -75,6 +75,7 @@ def test_exact_zoh_matches_solve_ivp():
     assert np.max(np.abs(ours - ref) / scale) < 1e-9
 
 
+@pytest.mark.slow
 def test_binary_steps_match_expm_for_arbitrary_durations():
     """The real-time path composes cached 2^j-microsecond steps instead of calling expm."""
     am = AssumedModesParams.from_design(TABLE1, n_modes=3)

@@ -56,6 +56,7 @@ def loaded(tmp_path_factory):
     return _loaded(tmp_path_factory, CLGains(epsilon=2.6, c0=5.0))
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
     box = UncertaintyBox.default(loaded.params)
     spec = SimulationSpec(duration=3.0, v_max=loaded.voltage_limit_V)
@@ -114,6 +115,7 @@ def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
     assert math.isfinite(nominal["max_tip_difference_deg"])
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
     spec = SimulationSpec(duration=1.0)
     box = UncertaintyBox.default(loaded.params)
@@ -172,6 +174,7 @@ def _radii(K, loaded, box, samples, seed, hifi):
     return spectral_radius(K, discretise(cases, loop))
 
 
+@pytest.mark.slow
 def test_stable_gains_pass(tmp_path_factory, tmp_path):
     loaded = _loaded(tmp_path_factory, STABLE)
     box = UncertaintyBox.default(loaded.params)
@@ -188,6 +191,7 @@ def test_stable_gains_pass(tmp_path_factory, tmp_path):
     assert "| nominal | 0.99" in s["markdown"] and s["markdown"].count("| pass |") == 4
 
 
+@pytest.mark.slow
 def test_unstable_gains_fail(tmp_path_factory, tmp_path):
     loaded = _loaded(tmp_path_factory, UNSTABLE)
     np.testing.assert_allclose(loaded.K, [14.04, -1.466, 1.510, 0.0565], rtol=1e-8)
@@ -203,6 +207,7 @@ def test_unstable_gains_fail(tmp_path_factory, tmp_path):
     assert s["checks"][0]["reasons"][0] == f"unstable (spectral radius {radii[0]:.6f})"
 
 
+@pytest.mark.slow
 def test_limits_decide_and_are_reported(tmp_path_factory, tmp_path):
     loaded = _loaded(tmp_path_factory, STABLE)
     box = UncertaintyBox.default(loaded.params)

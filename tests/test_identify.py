@@ -64,6 +64,7 @@ def _rel(a: float, b: float) -> float:
     return abs(a / b - 1.0)
 
 
+@pytest.mark.slow
 def test_pulse_log_recovers_the_parameters(logs):
     res = identify_log(read_log(logs["pulse"]))
     assert res.base == TABLE1  # fixed values from the log's nominal parameters
@@ -92,6 +93,7 @@ def test_pulse_log_recovers_the_parameters(logs):
     assert "log decrement" in res.report()
 
 
+@pytest.mark.slow
 def test_step_log_recovers_the_parameters(logs):
     res = identify_log(read_log(logs["step"]))
     assert res.link_logdec is None  # no free-oscillation segment in a closed-loop step
@@ -102,6 +104,7 @@ def test_step_log_recovers_the_parameters(logs):
     assert "no free-oscillation segment" in res.report()
 
 
+@pytest.mark.slow
 def test_log_decrement_can_be_the_written_stiffness(logs):
     res = identify_log(read_log(logs["pulse"]), stiffness_source="logdec")
     assert res.params.K_st == res.link_logdec["K_st"]
@@ -109,6 +112,7 @@ def test_log_decrement_can_be_the_written_stiffness(logs):
         identify_log(read_log(logs["step"]), stiffness_source="logdec")
 
 
+@pytest.mark.slow
 def test_coulomb_friction_is_estimated_from_a_pulse_log(logs, tmp_path):
     """Doublets turn the hub both ways, so F_c is identifiable (measured 0.0048 for 0.005).
     The hub then sticks in the free segments, which the viscous free-hub model behind the log
@@ -124,6 +128,7 @@ def test_coulomb_friction_is_estimated_from_a_pulse_log(logs, tmp_path):
     assert any("two K_st estimates differ" in w for w in res.warnings)
 
 
+@pytest.mark.slow
 def test_cli_identify_writes_a_params_file_that_tune_accepts(logs, tmp_path, capsys):
     out = tmp_path / "p.toml"
     code = main(["identify", str(logs["pulse"]), "--out", str(out)])
@@ -137,6 +142,7 @@ def test_cli_identify_writes_a_params_file_that_tune_accepts(logs, tmp_path, cap
     assert load_tune_config(None, params_file=out).nominal == params
 
 
+@pytest.mark.slow
 def test_run_identify_defaults_and_base_params(logs, tmp_path):
     base = tmp_path / "base.toml"
     dataclasses.replace(TABLE1, R_m=2.7).to_toml(base)
@@ -147,6 +153,7 @@ def test_run_identify_defaults_and_base_params(logs, tmp_path):
     assert json_path.name == "x.identify.json" and toml_path.exists()
 
 
+@pytest.mark.slow
 def test_identify_errors(logs, tmp_path, capsys):
     with pytest.raises(ConfigError, match="stiffness_source: expected one of lsq, logdec"):
         identify_log(read_log(logs["pulse"]), stiffness_source="fem")
@@ -180,6 +187,7 @@ def test_identify_errors(logs, tmp_path, capsys):
         identify_log(read_log(flat))
 
 
+@pytest.mark.slow
 def test_root_strain_gauge_bias(tmp_path):
     # With the gauge at the clamp (root strain, modes 2 and 3 amplified 6.3x and 17.5x) the
     # one-mode fit still finds the stiffness from a pulse log, a little less accurately.

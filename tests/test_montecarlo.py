@@ -170,6 +170,7 @@ def mc():
     return run_monte_carlo(cands, BOX, samples=24, seed=4, yield_spec=spec, confidence=0.95)
 
 
+@pytest.mark.slow
 def test_metrics_equal_single_simulations(mc):
     plants = BOX.at_unit(mc.unit)
     for name, c in mc.controllers.items():
@@ -186,6 +187,7 @@ def test_metrics_equal_single_simulations(mc):
         assert c.v_max == spec.v_max
 
 
+@pytest.mark.slow
 def test_yield_and_bound_consistent(mc):
     ts = METRIC_NAMES.index("settling_time_s")
     pa = METRIC_NAMES.index("peak_tip_deflection_deg")
@@ -200,6 +202,7 @@ def test_yield_and_bound_consistent(mc):
     assert mc.controllers["paper"].bound == 1.0
 
 
+@pytest.mark.slow
 def test_same_seed_same_plants_and_numbers(mc):
     again = run_monte_carlo(
         [Candidate("tuned", cl_law(CLGains(epsilon=2.2, c0=2.8)), SPEC)],
@@ -215,6 +218,7 @@ def test_same_seed_same_plants_and_numbers(mc):
     )
 
 
+@pytest.mark.slow
 def test_files_and_summary(mc, tmp_path):
     files = write_monte_carlo(mc, tmp_path)
     for f in files:

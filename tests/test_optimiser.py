@@ -357,6 +357,7 @@ def test_objectives_against_a_recomputation_from_simulate(tmp_path) -> None:
 
 # --------------------------------------------------------------------------- tuning
 @pytest.mark.parametrize("mode", ["epsilon,c0", "all"])
+@pytest.mark.slow
 def test_tiny_tune_succeeds_and_meets_every_constraint(cfg, scenarios, problems, results, mode):
     r = results[mode]
     problem = problems[mode]
@@ -398,6 +399,7 @@ def test_tiny_tune_succeeds_and_meets_every_constraint(cfg, scenarios, problems,
     )
 
 
+@pytest.mark.slow
 def test_mode_all_warm_started_is_no_worse_than_epsilon_c0(results) -> None:
     ec, warm = results["epsilon,c0"], results["all warm"]
     assert warm.success
@@ -407,6 +409,7 @@ def test_mode_all_warm_started_is_no_worse_than_epsilon_c0(results) -> None:
     assert warm.objective <= results["all"].objective * (1 + 1e-9)
 
 
+@pytest.mark.slow
 def test_mode_all_keeps_a_feasible_warm_start_when_ipopt_stops_early(tmp_path) -> None:
     cfg = _tiny(tmp_path, {"tune": {"aggregate": "cvar"}})
     scen = cfg.box.sample(cfg.scenarios, seed=cfg.seed)
@@ -417,6 +420,7 @@ def test_mode_all_keeps_a_feasible_warm_start_when_ipopt_stops_early(tmp_path) -
     assert warm.objective <= ec.objective * (1 + 1e-9)
 
 
+@pytest.mark.slow
 def test_aggregates_each_run_and_are_consistent(tmp_path) -> None:
     cfg = _tiny(tmp_path)
     scen = cfg.box.sample(cfg.scenarios, seed=cfg.seed)
@@ -437,6 +441,7 @@ def test_aggregates_each_run_and_are_consistent(tmp_path) -> None:
     np.testing.assert_allclose(np.max(out["cvar"]), np.max(out["worst"]), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_multistart_adds_starts_and_keeps_the_best(tmp_path) -> None:
     cfg = _tiny(tmp_path, {"tune": {"multistart": 1}})
     scen = cfg.box.sample(cfg.scenarios, seed=cfg.seed)
@@ -450,6 +455,7 @@ def test_multistart_adds_starts_and_keeps_the_best(tmp_path) -> None:
     assert r.iterations == sum(s.iterations for s in r.starts)
 
 
+@pytest.mark.slow
 def test_no_saturation_keeps_the_commanded_voltage_within_the_limit(tmp_path) -> None:
     cfg = _tiny(tmp_path, {"tune": {"voltage": "no_saturation", "max_iter": 80}})
     scen = cfg.box.sample(cfg.scenarios, seed=cfg.seed)
@@ -466,6 +472,7 @@ def test_no_saturation_keeps_the_commanded_voltage_within_the_limit(tmp_path) ->
     assert np.max(np.abs(simulate(start_law, scen[0], cfg.spec).v_cmd)) > 10 * cfg.spec.v_max
 
 
+@pytest.mark.slow
 def test_infeasible_problem_is_reported_not_hidden(tmp_path) -> None:
     cfg = _tiny(tmp_path, {"tune": {"sigma_min": 60.0}})  # no gains put every pole there
     scen = cfg.box.sample(cfg.scenarios, seed=cfg.seed)
@@ -479,6 +486,7 @@ def test_infeasible_problem_is_reported_not_hidden(tmp_path) -> None:
     assert all(not s.feasible for s in r.starts)
 
 
+@pytest.mark.slow
 def test_jit_auto_gives_the_same_optimum_as_the_vm(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)  # CasADi's shell compiler writes its sources to the cwd
     scen_cfg = _tiny(tmp_path)

@@ -59,6 +59,7 @@ def _metrics_of(result) -> np.ndarray:
 
 
 @pytest.mark.parametrize("jit", [True, False])
+@pytest.mark.slow
 def test_records_equal_simulate(plants, K_rows, jit):
     ps, P = plants
     t, R = simulate_records(K_rows, P, SPEC, jit=jit)
@@ -108,6 +109,7 @@ def test_task_size_does_not_change_results(plants, K_rows):
     np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_local_pool_equals_in_process(plants, K_rows):
     _, P = plants
     serial = evaluate_metrics(K_rows, P, SPEC, executor=SerialExecutor(), task_size=4)
@@ -117,6 +119,7 @@ def test_local_pool_equals_in_process(plants, K_rows):
     np.testing.assert_array_equal(serial, pooled)
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_equals_in_process(plants, K_rows):
     import distributed  # in the test extra: a missing install must fail, not skip
 
@@ -151,6 +154,7 @@ def test_bad_workers(workers):
         LocalPoolExecutor(workers)
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_one_clear_error():
     with pytest.raises(ConfigError, match=r"--scheduler: cannot connect to 'tcp://127.0.0.1:9'"):
         DaskExecutor("tcp://127.0.0.1:9", timeout=0.5)

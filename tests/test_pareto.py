@@ -98,6 +98,7 @@ def test_non_dominated_by_hand():
 
 
 # --------------------------------------------------------------------------- the sweep
+@pytest.mark.slow
 def test_every_point_meets_its_bound(warm):
     assert len(warm.points) == PCFG.points
     assert len(warm.epsilons) == PCFG.points - 2
@@ -106,6 +107,7 @@ def test_every_point_meets_its_bound(warm):
         assert p.f2 <= p.epsilon * (1 + 1e-6) + 1e-9
 
 
+@pytest.mark.slow
 def test_surrogate_front_is_monotone(warm):
     pts = [p for p in warm.points if p.feasible]
     f1 = [p.f1 for p in pts]
@@ -118,6 +120,7 @@ def test_surrogate_front_is_monotone(warm):
     assert pts[-1].f2 <= min(f2) * (1 + 1e-3)
 
 
+@pytest.mark.slow
 def test_warm_starts_save_iterations(cfg, scenarios, problem, warm):
     cold = sweep(
         cfg, scenarios, PCFG, "epsilon,c0", problem=problem, warm=False, epsilons=warm.epsilons
@@ -132,6 +135,7 @@ def test_warm_starts_save_iterations(cfg, scenarios, problem, warm):
     assert warm.points[-1].f2 <= cold.points[-1].f2 * (1 + 2e-2)
 
 
+@pytest.mark.slow
 def test_hook_leaves_the_plain_problem_alone(cfg, scenarios, problem):
     """(1, 0) weights and no bound: the plain min-ITAE problem of the same config."""
     from dataclasses import replace
@@ -148,6 +152,7 @@ def test_hook_leaves_the_plain_problem_alone(cfg, scenarios, problem):
 
 
 # --------------------------------------------------------------------------- the file
+@pytest.mark.slow
 def test_pareto_json_front_is_non_dominated_and_monotone(run):
     out, _ = run
     on_disk = json.loads((out / "pareto.json").read_text())
@@ -175,6 +180,7 @@ def test_pareto_json_front_is_non_dominated_and_monotone(run):
     assert (out / "heatmaps.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_exact_metrics_are_fresh_simulations(run, long_cfg, scenarios):
     _, doc = run
     cfg = long_cfg
@@ -191,6 +197,7 @@ def test_exact_metrics_are_fresh_simulations(run, long_cfg, scenarios):
     assert paper["worst_settling_time_s"] == math.inf  # the paper's gains do not settle
 
 
+@pytest.mark.slow
 def test_heatmap_grid(run, cfg):
     out, _ = run
     hm = json.loads((out / "heatmaps.json").read_text())

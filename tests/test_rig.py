@@ -320,6 +320,7 @@ def test_quanser_rig_scaling_signs_gain_and_clamp():
     assert rig.describe()["amplifier_gain"] == 2.0
 
 
+@pytest.mark.slow
 def test_quanser_rig_errors_are_rig_errors():
     # read / write faults
     factory = fake_factory(fail={"read_encoder": 2})

@@ -117,6 +117,7 @@ def _assert_stopped_at_zero(out: Path) -> list[dict[str, str]]:
 # --- end to end -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_simulated_rig_end_to_end(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     spec = RunSpec(duration=2.0)
@@ -183,6 +184,7 @@ def test_simulated_rig_end_to_end(gains_file, tmp_path):
     assert "loop timing" in result.summary()
 
 
+@pytest.mark.slow
 def test_runner_reproduces_simulate_high_fidelity(gains_file, tmp_path):
     """Runner + SimulatedRig in simulated time == the sampled-data simulation, same seed."""
     loaded = load_gains_file(gains_file)
@@ -202,6 +204,7 @@ def test_runner_reproduces_simulate_high_fidelity(gains_file, tmp_path):
     np.testing.assert_allclose(log.column("theta_dot_est"), ref.theta_dot_est, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_pulse_experiment_has_free_segments(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     spec = RunSpec(experiment="pulse", duration=2.5, pulse_V=1.0)
@@ -228,6 +231,7 @@ def test_pulse_experiment_has_free_segments(gains_file, tmp_path):
 # --- safety limits -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_tip_deflection_limit_trips_and_ends_at_zero_volts(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig = SimulatedRig(loaded.params)
@@ -243,6 +247,7 @@ def test_tip_deflection_limit_trips_and_ends_at_zero_volts(gains_file, tmp_path)
     assert json.loads((tmp_path / "metrics.json").read_text())["exit_code"] == EXIT_LIMIT
 
 
+@pytest.mark.slow
 def test_hub_angle_limit_trips(paper_gains_file, tmp_path):
     loaded = load_gains_file(paper_gains_file)  # the paper's gains overshoot by ~70 %
     rig = SimulatedRig(loaded.params)
@@ -262,6 +267,7 @@ class _SlowRig(SimulatedRig):
         return super().read()
 
 
+@pytest.mark.slow
 def test_missed_deadline_budget_stops_the_run(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig = _SlowRig(loaded.params, real_time=True)
@@ -287,6 +293,7 @@ def _quanser(**fake) -> tuple[QuanserRig, list[FakeHIL]]:
 
 
 @pytest.mark.parametrize("method", ["read_encoder", "read_analog"])
+@pytest.mark.slow
 def test_read_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path, method):
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={method: 30})
@@ -300,6 +307,7 @@ def test_read_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path, m
     assert json.loads((tmp_path / "metrics.json").read_text())["status"] == "fault"
 
 
+@pytest.mark.slow
 def test_write_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={"write_analog": 41})  # write 1 is open's 0 V
@@ -312,6 +320,7 @@ def test_write_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path):
     assert len(rows) == 39 + 1
 
 
+@pytest.mark.slow
 def test_a_board_that_refuses_every_write_is_still_closed(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={"write_analog": "all_after:11"})
@@ -323,6 +332,7 @@ def test_a_board_that_refuses_every_write_is_still_closed(gains_file, tmp_path):
     assert rows[-1]["phase"] == "stop" and rows[-1]["V_applied"] == "nan"
 
 
+@pytest.mark.slow
 def test_keyboard_interrupt_from_the_board_ends_at_zero_volts(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={"read_encoder": 50}, exc=KeyboardInterrupt())
@@ -334,6 +344,7 @@ def test_keyboard_interrupt_from_the_board_ends_at_zero_volts(gains_file, tmp_pa
     assert len(rows) == 49 + 1
 
 
+@pytest.mark.slow
 def test_interrupt_during_the_zero_volt_write_is_retried(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     # write 21 (a control write) and write 22 (the first stop attempt) raise Ctrl-C
@@ -355,6 +366,7 @@ class _TerminatedRig(SimulatedRig):
         return m
 
 
+@pytest.mark.slow
 def test_sigterm_ends_at_zero_volts_and_restores_the_handler(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     before = signal.getsignal(signal.SIGTERM)
@@ -374,6 +386,7 @@ class _NanRig(SimulatedRig):
         return Measurement(m.t, m.encoder_counts, math.nan, m.theta, math.nan) if m.t > 0.05 else m
 
 
+@pytest.mark.slow
 def test_non_finite_measurement_is_a_fault(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig = _NanRig(loaded.params)
@@ -456,6 +469,7 @@ def test_read_log_errors(tmp_path):
 # --- command line --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_rig_sim(gains_file, tmp_path, capsys):
     code, out, err = _cli(
         [
@@ -548,6 +562,7 @@ def test_cli_rig_quanser_without_package_and_sim_only_flags(
 # --- one sampled law ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_runner_law_is_the_sampled_controller(gains_file, tmp_path):
     """Replaying the logged angles through plant.hifi_sim.SampledController gives the logged
     velocity estimates and voltages bit for bit (the runner has no law of its own)."""
@@ -593,6 +608,7 @@ def test_sampled_controller_clamp_and_errors():
 # --- the prediction: the sampled 3-mode loop --------------------------------------------------
 
 
+@pytest.mark.slow
 def test_prediction_is_the_sampled_loop_at_the_run_rate_and_filters(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     spec = RunSpec(
@@ -704,6 +720,7 @@ def test_verdict_errors():
         step_verdict(T4, np.ones_like(T4), 0.0, alpha=T4, v_cmd=T4, v_max=4.2)
 
 
+@pytest.mark.slow
 def test_short_step_run_is_not_settled_and_exits_6(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     result = run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=1.0), tmp_path)
@@ -717,6 +734,7 @@ def test_short_step_run_is_not_settled_and_exits_6(gains_file, tmp_path):
     _assert_stopped_at_zero(tmp_path)
 
 
+@pytest.mark.slow
 def test_pulse_run_gets_no_verdict(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     spec = RunSpec(experiment="pulse", duration=1.0, pulse_V=1.0)
@@ -733,6 +751,7 @@ def _rig_cli(gains: Path, out: Path, capsys, *extra: str) -> tuple[int, str, str
     )
 
 
+@pytest.mark.slow
 def test_cli_rig_unstable_gains_end_in_a_limit_cycle_and_exit_6(
     unstable_gains_file, tmp_path, capsys
 ):
@@ -748,6 +767,7 @@ def test_cli_rig_unstable_gains_end_in_a_limit_cycle_and_exit_6(
     assert report["predicted_sampled_loop"]["settling_time_s"] == "inf"
 
 
+@pytest.mark.slow
 def test_cli_rig_short_run_says_not_settled(gains_file, tmp_path, capsys):
     code, out, err = _rig_cli(gains_file, tmp_path / "s", capsys, "--duration", "1")
     assert code == 6, err
@@ -766,6 +786,7 @@ def test_cli_rig_short_run_says_not_settled(gains_file, tmp_path, capsys):
     ],
     ids=["missing", "failed"],
 )
+@pytest.mark.slow
 def test_cli_rig_refuses_unvalidated_gains_unless_accepted(tmp_path, capsys, validation, match):
     gains = tmp_path / "gains.json"
     write_gains_file(gains, GOOD, TABLE1, validation=validation)

@@ -118,6 +118,7 @@ def test_batched_loop_equals_the_sample_by_sample_hifi_loop(delay) -> None:
     np.testing.assert_allclose(rec.v_cmd[0], h.v_cmd, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_forward_sensitivities_match_casadi_ad() -> None:
     loop = LoopModel()
     box = UncertaintyBox.default()

@@ -23,6 +23,7 @@ def setup(study_config):
     return cfg, scenarios, problem
 
 
+@pytest.mark.slow
 def test_the_cl_family_reaches_the_lqr_gain_row(setup) -> None:
     cfg, _, problem = setup
     K = lqr_law(cfg.nominal).K
@@ -32,6 +33,7 @@ def test_the_cl_family_reaches_the_lqr_gain_row(setup) -> None:
     assert problem.map.to_gains(z).a1 == cfg.start.a1  # (40) holds: to_gains validates
 
 
+@pytest.mark.slow
 def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> None:
     cfg, scenarios, problem = setup
     res = tune(cfg, scenarios, mode="all", problem=problem)
@@ -44,6 +46,7 @@ def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> 
     assert res.objective < res.start_objective or math.isinf(res.start_objective)
 
 
+@pytest.mark.slow
 def test_unstable_gains_violate_the_problem(setup) -> None:
     from tuner.control.cl_gains import CLGains
 

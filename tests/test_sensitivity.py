@@ -84,6 +84,7 @@ def test_exact_clamp_is_differentiable_away_from_the_corners():
     np.testing.assert_allclose(r.d_dlogp[:, 0], fd, rtol=1e-5, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_document_and_figure(result, tmp_path):
     doc = result.document()
     assert [p["name"] for p in doc["parameters"]] == result.parameters

@@ -97,6 +97,7 @@ def test_spec_summary_by_hand() -> None:
     assert spec_summary(rows[:1], spec)["met"]
 
 
+@pytest.mark.slow
 def test_smaller_steps_by_the_linear_shortcut_equal_simulating_them(cfg, scenarios) -> None:
     pl = discretise(scenarios, cfg.loop)
     spec = cfg.specification
@@ -121,6 +122,7 @@ def test_ks_is_an_upper_bound_within_log_n_over_rho() -> None:
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
 
 
+@pytest.mark.slow
 def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
     pl = discretise(scenarios, cfg.loop)
     spec = cfg.specification
@@ -143,6 +145,7 @@ def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
     assert np.all(vals[0][: pl.size] >= 0.98 * e2[:, after].max(axis=1) * (1 - 1e-6))
 
 
+@pytest.mark.slow
 def test_spec_terms_derivatives_match_finite_differences(cfg, scenarios) -> None:
     pl = discretise(scenarios[:2], cfg.loop)
     terms = SpecTerms(pl, cfg.specification, v_max=4.2, smoothness=cfg.smoothness, use_jit=False)
@@ -160,6 +163,7 @@ def test_spec_terms_derivatives_match_finite_differences(cfg, scenarios) -> None
     np.testing.assert_allclose(dT, fd, rtol=1e-4, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_constraint_jacobian_matches_finite_differences(cfg, scenarios) -> None:
     pr = SpecProblem(cfg, scenarios[:2], friction="compensate")
     z = pr.match(lqr_law(cfg.nominal).K * 0.7)
@@ -176,6 +180,7 @@ def test_constraint_jacobian_matches_finite_differences(cfg, scenarios) -> None:
 
 
 # --------------------------------------------------------------------------- solves
+@pytest.mark.slow
 def test_solve_meets_the_spec_exactly_and_T_is_the_exact_settling_time(cfg, scenarios) -> None:
     pr = SpecProblem(cfg, scenarios, friction="compensate")
     sol = pr.solve(pr.match(lqr_law(cfg.nominal).K))
@@ -201,6 +206,7 @@ def dataclasses_replace_spec(cfg, **changes):
     return dataclasses.replace(cfg, specification=dataclasses.replace(cfg.specification, **changes))
 
 
+@pytest.mark.slow
 def test_cvar_is_at_most_the_worst_case(cfg, scenarios) -> None:
     import dataclasses
 
@@ -213,6 +219,7 @@ def test_cvar_is_at_most_the_worst_case(cfg, scenarios) -> None:
     assert sol.value <= worst.value + 1e-6
 
 
+@pytest.mark.slow
 def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
     # a1 fixed, (a2, a3, eps, c0) free: z -> K is locally onto, so the CL structure costs
     # nothing against a free K on this problem (docs/tuning.md)
@@ -236,6 +243,7 @@ def tiny_job(tmp_path_factory):
     return code, out
 
 
+@pytest.mark.slow
 def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     code, out = tiny_job
     assert code == 0
@@ -254,6 +262,7 @@ def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     assert m["shipped_family"] in m["families"]
 
 
+@pytest.mark.slow
 def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -> None:
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(
@@ -290,6 +299,7 @@ def test_spec_rows_read_alpha_and_true_alpha_differently(cfg, scenarios) -> None
 
 
 # --------------------------------------------------------------------------- the sweep
+@pytest.mark.slow
 def test_spec_pareto_is_monotone_and_marks_its_points(tmp_path, capsys) -> None:
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(

@@ -138,6 +138,7 @@ def base_run(tmp_path_factory) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- the main run
+@pytest.mark.slow
 def test_tune_writes_every_output(base_run) -> None:
     out = base_run["out"]
     assert base_run["code"] == 0, base_run["stderr"]
@@ -152,6 +153,7 @@ def test_tune_writes_every_output(base_run) -> None:
     assert "existing gains.json is invalid and will be replaced" in base_run["stderr"]
 
 
+@pytest.mark.slow
 def test_tune_gains_file_is_consistent(base_run) -> None:
     out = base_run["out"]
     loaded = load_gains_file(
@@ -184,6 +186,7 @@ def test_tune_gains_file_is_consistent(base_run) -> None:
     assert doc["metrics"]["robust"]["holdout"]["count"] == 8
 
 
+@pytest.mark.slow
 def test_tune_metrics_compare_every_controller(base_run) -> None:
     metrics = _read_json(base_run["out"] / "metrics.json")
     assert metrics["mode"] == "all"
@@ -217,6 +220,7 @@ def test_tune_metrics_compare_every_controller(base_run) -> None:
         assert name in report
 
 
+@pytest.mark.slow
 def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
     out = tmp_path / "out"
     out.mkdir()
@@ -343,6 +347,7 @@ def test_bad_voltage_limit_line_names_the_config_field(tmp_path, capsys) -> None
 
 
 # --------------------------------------------------------------------------- never overwrite
+@pytest.mark.slow
 def test_better_existing_gains_are_kept_byte_identical(base_run, tmp_path, capsys) -> None:
     # Same scenarios, restricted search (a1..a3 frozen): the mode-all gains already in the
     # folder are better on the new problem, so they stay and the new ones go aside.
@@ -371,6 +376,7 @@ def test_better_existing_gains_are_kept_byte_identical(base_run, tmp_path, capsy
     assert "NOT replaced" in (out / "report.md").read_text(encoding="utf-8")
 
 
+@pytest.mark.slow
 def test_failed_solve_exits_4_and_keeps_the_existing_gains(tmp_path, capsys) -> None:
     out = tmp_path / "out"
     out.mkdir()
@@ -393,6 +399,7 @@ def test_failed_solve_exits_4_and_keeps_the_existing_gains(tmp_path, capsys) -> 
     assert re.search(r"binding: tuning scenario #\d, (gauge|tip) reading, decay", report)
 
 
+@pytest.mark.slow
 def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, monkeypatch) -> None:
     # force the failure: every start is reported infeasible
     import tuner.tuning.optimiser as opt
@@ -412,6 +419,7 @@ def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, mon
     assert "(gains.json not written)" in stdout
 
 
+@pytest.mark.slow
 def test_existing_gains_infeasible_for_the_new_study_are_not_kept(tmp_path, capsys):
     # The folder holds gains that are stable on the tiny study's loop but unstable with one
     # sample of computation delay; the new study adds the delay, so they are replaced, and
