@@ -55,7 +55,7 @@ _API: dict[str, str] = {
     "RunSpec": "tuner.hardware.runner",
     "RunResult": "tuner.hardware.runner",
     "run_rig": "tuner.hardware.runner",
-    "read_log": "tuner.hardware.runner",
+    "read_log": "tuner.hardware.log",
     "IdentifyResult": "tuner.hardware.identify",
     "identify_log": "tuner.hardware.identify",
     # errors (one hierarchy, shared with plant)
