@@ -90,6 +90,7 @@ def _one_line_error(capsys, command: str, match: str) -> None:
 
 
 # --------------------------------------------------------------------------- certify
+@pytest.mark.slow
 def test_certify_design_certified_exits_0(files, tmp_path, capsys):
     code = _certify(files, tmp_path, "good.json", *DESIGN, *CERT_FLAGS)
     assert code == 0
@@ -102,6 +103,7 @@ def test_certify_design_certified_exits_0(files, tmp_path, capsys):
         assert (tmp_path / f).stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
     code = _certify(files, tmp_path, "bad.json", *DESIGN, *CERT_FLAGS)
     assert code == EXIT_NOT_CERTIFIED == 3
@@ -133,6 +135,7 @@ def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
         assert (tmp_path / f).stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_certify_sampled_unstable_exit_3(files, tmp_path, capsys):
     """A failed validation record does not stop the check; unstable gains exit 3."""
     code = _certify(files, tmp_path, "unstable.json", *CERT_FLAGS)
@@ -205,6 +208,7 @@ def test_box_without_volume_is_one_line(files, tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- validate
+@pytest.mark.slow
 def test_validate_with_compare(files, tmp_path, capsys):
     code = main(
         [
@@ -380,6 +384,7 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
     assert capsys.readouterr().out.startswith("**FAIL on the fake loop**")
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
     code = main([*argv, "--fidelity", "high", "--samples", "3", "--out", str(tmp_path)])
@@ -398,6 +403,7 @@ def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
     assert (tmp_path / "hifi_summary.md").read_text().startswith("# High-fidelity validation")
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path, capsys):
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
     code = main(
@@ -423,6 +429,7 @@ def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path
     assert "failure probability over the box <= 100% at 90% confidence" in first
 
 
+@pytest.mark.slow
 def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
     argv = ["validate", str(files / "unstable.json"), "--config", str(files / "hifi.toml")]
     code = main([*argv, "--fidelity", "high", "--samples", "2", "--out", str(tmp_path)])
@@ -436,6 +443,7 @@ def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- robustness
+@pytest.mark.slow
 def test_robustness_command(files, tmp_path, capsys):
     cfg = files / "rob.toml"
     cfg.write_text(TINY + "\n[certificate]\nsamples = 1\nvalidation_samples = 10\n")
@@ -495,6 +503,7 @@ def _study(tmp_path: Path, text: str) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_robustness_study_tiny(files, tmp_path):
     from tuner.analysis.studies import run_study
 
@@ -523,6 +532,7 @@ validation_samples = 10
     assert json.loads((out / "montecarlo.json").read_text())["spec"] == {"settling_time_s": 0.9}
 
 
+@pytest.mark.slow
 def test_sensitivity_study_tiny(files, tmp_path):
     from tuner.analysis.studies import run_study
 

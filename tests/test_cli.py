@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import run_cli as _run
 
 from plant.parameters import FlexibleLinkParams
 from tuner.cli import build_parser, main
@@ -56,16 +57,6 @@ METRIC_KEYS = {
 TABLE1 = FlexibleLinkParams()
 
 
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """main(argv) -> (exit code, stdout, stderr); argparse's SystemExit becomes the code."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
 def _reject_constant(name: str) -> Any:
     raise ValueError(f"non-strict JSON constant {name}")
 
@@ -90,6 +81,7 @@ def _files(folder: Path) -> set[str]:
 
 
 # --------------------------------------------------------------------------- simulate
+@pytest.mark.slow
 def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     out = tmp_path / "run"
     code, stdout, stderr = _run(["simulate", "--out", str(out)], capsys)
@@ -130,6 +122,7 @@ def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     assert str(out) in stdout
 
 
+@pytest.mark.slow
 def test_simulate_stores_inf_as_a_string(tmp_path, capsys) -> None:
     # 0.2 s is far too short for the lightly damped loop to settle: settling time is inf.
     out = tmp_path / "short"
@@ -145,6 +138,7 @@ def test_simulate_stores_inf_as_a_string(tmp_path, capsys) -> None:
     )
 
 
+@pytest.mark.slow
 def test_simulate_flags_reach_the_simulation(tmp_path, capsys) -> None:
     out = tmp_path / "flags"
     argv = ["simulate", "--epsilon", "20", "--c0", "0.25", "--friction", "keep"]
@@ -167,6 +161,7 @@ def test_simulate_flags_reach_the_simulation(tmp_path, capsys) -> None:
         ("lqr", lqr_law(TABLE1, Q=DEFAULT_LQR_Q, R=DEFAULT_LQR_R)),
     ],
 )
+@pytest.mark.slow
 def test_simulate_baselines_write_no_gains_file(tmp_path, capsys, controller, law) -> None:
     out = tmp_path / controller
     code, stdout, stderr = _run(["simulate", "--controller", controller, "--out", str(out)], capsys)
@@ -177,6 +172,7 @@ def test_simulate_baselines_write_no_gains_file(tmp_path, capsys, controller, la
     assert "settling time (2% band)" in stdout
 
 
+@pytest.mark.slow
 def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     first = tmp_path / "first"
     argv = ["simulate", "--epsilon", "15", "--c0", "0.5", "--friction", "keep"]
@@ -202,6 +198,7 @@ def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     np.testing.assert_array_equal(a.K, b.K)
 
 
+@pytest.mark.slow
 def test_simulate_default_out_folder_is_under_runs(tmp_path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     code, stdout, _ = _run(["simulate", "--duration", "0.5"], capsys)
@@ -311,6 +308,7 @@ def test_bad_input_exits_with_one_line_and_writes_nothing(
     assert not out.exists() or not any(out.iterdir())
 
 
+@pytest.mark.slow
 def test_bad_input_after_a_good_run_leaves_the_outputs_alone(tmp_path, capsys) -> None:
     out = tmp_path / "out"
     assert _run(["simulate", "--duration", "0.5", "--out", str(out)], capsys)[0] == 0
@@ -378,6 +376,7 @@ def _console_script() -> str:
     return exe
 
 
+@pytest.mark.slow
 def test_console_script_help_lists_subcommands() -> None:
     proc = subprocess.run(
         [_console_script(), "--help"], capture_output=True, text=True, timeout=120, check=False
@@ -386,6 +385,7 @@ def test_console_script_help_lists_subcommands() -> None:
     assert "simulate" in proc.stdout and "study" in proc.stdout
 
 
+@pytest.mark.slow
 def test_console_script_bad_input_exits_2_with_one_line(tmp_path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run(
@@ -402,6 +402,7 @@ def test_console_script_bad_input_exits_2_with_one_line(tmp_path) -> None:
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_console_script_simulate_runs(tmp_path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run(
@@ -432,6 +433,7 @@ STUDY_FILES = {
 }
 
 
+@pytest.mark.slow
 def test_study_paper_sweeps(tmp_path, capsys) -> None:
     out = tmp_path / "study"
     code, stdout, stderr = _run(["study", "paper_sweeps", "--out", str(out)], capsys)

@@ -33,7 +33,6 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import write_gains_file
 from tuner.sim.closed_loop import simulate
-from tuner.tuning.config import load_tune_config
 from tuner.tuning.objective import ObjectiveWeights
 
 # The sweep's machinery, on the continuous design model and its box (the sampled loop is
@@ -61,10 +60,8 @@ PCFG = ParetoConfig(
 
 
 @pytest.fixture(scope="module")
-def cfg(tmp_path_factory):
-    path = tmp_path_factory.mktemp("cfg") / "tiny.toml"
-    path.write_text(TINY, encoding="utf-8")
-    return load_tune_config(path)
+def cfg(study_config):
+    return study_config(TINY)
 
 
 @pytest.fixture(scope="module")
@@ -83,11 +80,9 @@ def warm(cfg, scenarios, problem):
 
 
 @pytest.fixture(scope="module")
-def long_cfg(tmp_path_factory):
+def long_cfg(study_config):
     """TINY with 2 s records: settled means 0.5 s inside the band before the record ends."""
-    path = tmp_path_factory.mktemp("cfg2") / "tiny.toml"
-    path.write_text(TINY.replace("duration_s = 1.0", "duration_s = 2.0"), encoding="utf-8")
-    return load_tune_config(path)
+    return study_config(TINY.replace("duration_s = 1.0", "duration_s = 2.0"))
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +102,7 @@ def test_non_dominated_by_hand():
 
 
 # --------------------------------------------------------------------------- the sweep
+@pytest.mark.slow
 def test_every_point_meets_its_bound(warm):
     assert len(warm.points) == PCFG.points
     assert len(warm.epsilons) == PCFG.points - 2
@@ -115,6 +111,7 @@ def test_every_point_meets_its_bound(warm):
         assert p.f2 <= p.epsilon * (1 + 1e-6) + 1e-9
 
 
+@pytest.mark.slow
 def test_surrogate_front_is_monotone(warm):
     pts = [p for p in warm.points if p.feasible]
     f1 = [p.f1 for p in pts]
@@ -127,6 +124,7 @@ def test_surrogate_front_is_monotone(warm):
     assert pts[-1].f2 <= min(f2) * (1 + 1e-3)
 
 
+@pytest.mark.slow
 def test_warm_starts_save_iterations(cfg, scenarios, problem, warm):
     cold = sweep(
         cfg, scenarios, PCFG, "epsilon,c0", problem=problem, warm=False, epsilons=warm.epsilons
@@ -141,6 +139,7 @@ def test_warm_starts_save_iterations(cfg, scenarios, problem, warm):
     assert warm.points[-1].f2 <= cold.points[-1].f2 * (1 + 2e-2)
 
 
+@pytest.mark.slow
 def test_hook_leaves_the_plain_problem_alone(cfg, scenarios, problem):
     """(1, 0) weights and no bound: the plain min-ITAE problem of the same config."""
     from dataclasses import replace
@@ -157,6 +156,7 @@ def test_hook_leaves_the_plain_problem_alone(cfg, scenarios, problem):
 
 
 # --------------------------------------------------------------------------- the file
+@pytest.mark.slow
 def test_pareto_json_front_is_non_dominated_and_monotone(run):
     out, _ = run
     on_disk = json.loads((out / "pareto.json").read_text())
@@ -184,6 +184,7 @@ def test_pareto_json_front_is_non_dominated_and_monotone(run):
     assert (out / "heatmaps.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_exact_metrics_are_fresh_simulations(run, long_cfg, scenarios):
     _, doc = run
     cfg = long_cfg
@@ -200,6 +201,7 @@ def test_exact_metrics_are_fresh_simulations(run, long_cfg, scenarios):
     assert paper["worst_settling_time_s"] == math.inf  # the paper's gains do not settle
 
 
+@pytest.mark.slow
 def test_heatmap_grid(run, cfg):
     out, _ = run
     hm = json.loads((out / "heatmaps.json").read_text())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,22 +10,20 @@ from _configs import TINY_SAMPLED
 
 from tuner.control.baselines import lqr_law
 from tuner.sim.sampled_loop import discretise, spectral_radius
-from tuner.tuning.config import load_tune_config
 from tuner.tuning.optimiser import build_problem, tune
 
 TINY = TINY_SAMPLED
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    path = Path(tmp_path_factory.mktemp("cfg")) / "tiny.toml"
-    path.write_text(TINY, encoding="utf-8")
-    cfg = load_tune_config(path)
+def setup(study_config):
+    cfg = study_config(TINY)
     scenarios = cfg.box.sample_scenarios(cfg.scenarios, seed=cfg.seed)
     problem = build_problem(cfg, scenarios, mode="all")
     return cfg, scenarios, problem
 
 
+@pytest.mark.slow
 def test_the_cl_family_reaches_the_lqr_gain_row(setup) -> None:
     cfg, _, problem = setup
     K = lqr_law(cfg.nominal).K
@@ -36,6 +33,7 @@ def test_the_cl_family_reaches_the_lqr_gain_row(setup) -> None:
     assert problem.map.to_gains(z).a1 == cfg.start.a1  # (40) holds: to_gains validates
 
 
+@pytest.mark.slow
 def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> None:
     cfg, scenarios, problem = setup
     res = tune(cfg, scenarios, mode="all", problem=problem)
@@ -48,6 +46,7 @@ def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> 
     assert res.objective < res.start_objective or math.isinf(res.start_objective)
 
 
+@pytest.mark.slow
 def test_unstable_gains_violate_the_problem(setup) -> None:
     from tuner.control.cl_gains import CLGains
 

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 from _configs import TINY_SPEC
+from conftest import run_cli as _run
 
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V
@@ -25,10 +26,8 @@ from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 
 @pytest.fixture(scope="module")
-def cfg(tmp_path_factory):
-    path = tmp_path_factory.mktemp("spec") / "tiny.toml"
-    path.write_text(TINY_SPEC, encoding="utf-8")
-    return load_tune_config(path)
+def cfg(study_config):
+    return study_config(TINY_SPEC)
 
 
 @pytest.fixture(scope="module")
@@ -99,6 +98,7 @@ def test_spec_summary_by_hand() -> None:
     assert spec_summary(rows[:1], spec)["met"]
 
 
+@pytest.mark.slow
 def test_smaller_steps_by_the_linear_shortcut_equal_simulating_them(cfg, scenarios) -> None:
     pl = discretise(scenarios, cfg.loop)
     spec = cfg.specification
@@ -123,6 +123,7 @@ def test_ks_is_an_upper_bound_within_log_n_over_rho() -> None:
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
 
 
+@pytest.mark.slow
 def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
     pl = discretise(scenarios, cfg.loop)
     spec = cfg.specification
@@ -145,6 +146,7 @@ def test_spec_terms_bound_the_exact_quantities(cfg, scenarios) -> None:
     assert np.all(vals[0][: pl.size] >= 0.98 * e2[:, after].max(axis=1) * (1 - 1e-6))
 
 
+@pytest.mark.slow
 def test_spec_terms_derivatives_match_finite_differences(cfg, scenarios) -> None:
     pl = discretise(scenarios[:2], cfg.loop)
     terms = SpecTerms(
@@ -164,6 +166,7 @@ def test_spec_terms_derivatives_match_finite_differences(cfg, scenarios) -> None
     np.testing.assert_allclose(dT, fd, rtol=1e-4, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_constraint_jacobian_matches_finite_differences(cfg, scenarios) -> None:
     pr = SpecProblem(cfg, scenarios[:2], friction="compensate")
     z = pr.match(lqr_law(cfg.nominal).K * 0.7)
@@ -180,6 +183,7 @@ def test_constraint_jacobian_matches_finite_differences(cfg, scenarios) -> None:
 
 
 # --------------------------------------------------------------------------- solves
+@pytest.mark.slow
 def test_solve_meets_the_spec_exactly_and_T_is_the_exact_settling_time(cfg, scenarios) -> None:
     pr = SpecProblem(cfg, scenarios, friction="compensate")
     sol = pr.solve(pr.match(lqr_law(cfg.nominal).K))
@@ -205,6 +209,7 @@ def dataclasses_replace_spec(cfg, **changes):
     return dataclasses.replace(cfg, specification=dataclasses.replace(cfg.specification, **changes))
 
 
+@pytest.mark.slow
 def test_cvar_is_at_most_the_worst_case(cfg, scenarios) -> None:
     import dataclasses
 
@@ -217,6 +222,7 @@ def test_cvar_is_at_most_the_worst_case(cfg, scenarios) -> None:
     assert sol.value <= worst.value + 1e-6
 
 
+@pytest.mark.slow
 def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
     # a1 fixed, (a2, a3, eps, c0) free: z -> K is locally onto, so the CL structure costs
     # nothing against a free K on this problem (docs/tuning.md)
@@ -230,12 +236,6 @@ def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
 
 
 # --------------------------------------------------------------------------- the job
-def _run(argv, capsys):
-    code = main(argv)
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
 @pytest.fixture(scope="module")
 def tiny_job(tmp_path_factory):
     d = tmp_path_factory.mktemp("specjob")
@@ -246,6 +246,7 @@ def tiny_job(tmp_path_factory):
     return code, out
 
 
+@pytest.mark.slow
 def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     code, out = tiny_job
     assert code == 0
@@ -264,6 +265,7 @@ def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     assert m["shipped_family"] in m["families"]
 
 
+@pytest.mark.slow
 def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -> None:
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(
@@ -300,6 +302,7 @@ def test_spec_rows_read_alpha_and_true_alpha_differently(cfg, scenarios) -> None
 
 
 # --------------------------------------------------------------------------- the sweep
+@pytest.mark.slow
 def test_spec_pareto_is_monotone_and_marks_its_points(tmp_path, capsys) -> None:
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(
