@@ -62,8 +62,8 @@ def test_gauge_outside_the_link_is_refused(position) -> None:
 @pytest.mark.parametrize(
     ("changes", "match"),
     [
-        ({"n_modes": 0}, r"loop.n_modes: must be between 1 and 10"),
-        ({"n_modes": 11}, r"loop.n_modes: must be between 1 and 10"),
+        ({"n_modes": 0}, r"loop.n_modes: expected a whole number between 1 and 10"),
+        ({"n_modes": 11}, r"loop.n_modes: expected a whole number between 1 and 10"),
         ({"rate_hz": 80.0}, r"loop.filter_cutoff_hz: must be below the Nyquist frequency"),
         ({"delay_samples": 2}, r"loop.delay_samples: expected 0 or 1"),
         ({"alpha_source": "camera"}, r"loop.alpha_source: expected one of gauge, tip"),

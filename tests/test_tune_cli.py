@@ -267,8 +267,18 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
 VLIM = "duration_s = 1.0"
 BAD_INPUT = [
     (["--scenarios", "0"], {}, "", r"tune\.scenarios: expected a whole number >= 1, got 0"),
-    ([], {}, "[loop]\nn_modes = 11\n", r"loop\.n_modes: must be between 1 and 10, got 11"),
-    ([], {}, "[loop]\nn_modes = 0\n", r"loop\.n_modes: must be between 1 and 10, got 0"),
+    (
+        [],
+        {},
+        "[loop]\nn_modes = 11\n",
+        r"loop\.n_modes: expected a whole number between 1 and 10, got 11",
+    ),
+    (
+        [],
+        {},
+        "[loop]\nn_modes = 0\n",
+        r"loop\.n_modes: expected a whole number between 1 and 10, got 0",
+    ),
     ([], {}, "[loop]\nrate_hz = 90.0\n", r"loop\.filter_cutoff_hz: must be below the Nyquist"),
     (
         [],
