@@ -21,6 +21,7 @@ _API: dict[str, str] = {
     "cl_law": "tuner.control.cl_law",
     "lqr_law": "tuner.control.baselines",
     "pfl_law": "tuner.control.baselines",
+    "SampledController": "tuner.control.sampled_law",
     "LoadedGains": "tuner.control.gains_file",
     "load_gains_file": "tuner.control.gains_file",
     "write_gains_file": "tuner.control.gains_file",
@@ -32,6 +33,8 @@ _API: dict[str, str] = {
     "LoopModel": "tuner.sim.sampled_loop",
     "StabilityCheck": "tuner.sim.sampled_loop",
     "stability_check": "tuner.sim.sampled_loop",
+    "HifiResult": "tuner.sim.hifi_loop",
+    "simulate_high_fidelity": "tuner.sim.hifi_loop",
     "StepMetrics": "tuner.sim.metrics",
     "step_metrics": "tuner.sim.metrics",
     # tuning
