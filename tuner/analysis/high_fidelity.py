@@ -51,7 +51,12 @@ from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from plant.validation import probability, whole
-from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples, violation_bound
+from tuner.analysis.montecarlo import (
+    DEFAULT_CONFIDENCE,
+    YieldSpec,
+    iid_unit_samples,
+    violation_bound,
+)
 from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
@@ -188,7 +193,7 @@ def validate_high_fidelity(
     progress: Callable[[str], None] = lambda s: None,
     hifi: HifiSpec | None = None,
     limits: YieldSpec | None = None,
-    confidence: float = 0.99,
+    confidence: float = DEFAULT_CONFIDENCE,
 ) -> dict[str, Any]:
     """Run the gains on the high-fidelity loop and on the design model, nominal + samples,
     and decide pass or fail (module docstring).

@@ -15,6 +15,8 @@ from typing import Any
 
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V
+from tuner.analysis import certificate as cert
+from tuner.analysis import montecarlo as mc
 from tuner.analysis.certificate import (
     MODELS,
     SOLVERS,
@@ -147,7 +149,7 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
     for key in ("samples", "seed", "validation_samples"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
-    if not kw["vertices"] and kw.get("samples", 256) == 0:
+    if not kw["vertices"] and kw.get("samples", cert.DEFAULT_SAMPLES) == 0:
         raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
     if args.model == "sampled":
         if args.roa_decay is not None:
@@ -195,8 +197,8 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "spec and the Clopper-Pearson bound on the violation probability.",
     )
     add_gains(p)
-    add_samples(p, "fresh iid box plants", default=1000, minimum=1)
-    add_seed(p, "sampling seed", default=2027)
+    add_samples(p, "fresh iid box plants", default=mc.DEFAULT_SAMPLES, minimum=1)
+    add_seed(p, "sampling seed", default=mc.DEFAULT_SEED)
     _add_limit_flags(p.add_argument_group("specification"))
     p.add_argument(
         "--compare",
@@ -244,7 +246,7 @@ def _add_limit_flags(g: argparse._ArgumentGroup) -> None:
     g.add_argument(
         "--confidence",
         type=probability,
-        default=0.99,
+        default=mc.DEFAULT_CONFIDENCE,
         metavar="C",
         help="confidence of the bound on the violation (failure) probability",
     )
@@ -468,8 +470,8 @@ def _add_robustness(sub: argparse._SubParsersAction) -> None:
         "not. For the loop that runs, use certify and validate --fidelity high.",
     )
     add_gains(p)
-    add_samples(p, "Monte Carlo plants", default=1000, minimum=1)
-    add_seed(p, "Monte Carlo seed", default=2027)
+    add_samples(p, "Monte Carlo plants", default=mc.DEFAULT_SAMPLES, minimum=1)
+    add_seed(p, "Monte Carlo seed", default=mc.DEFAULT_SEED)
     _add_parallel(p)
     _add_config_and_out(p, "robustness")
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from plant._io import atomic_write_json, read_text
 from plant.errors import ConfigError, GainsError, GainsFileError
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.validation import is_real
 from tuner.control.cl_gains import GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
@@ -137,7 +137,7 @@ def gains_document(
     params: FlexibleLinkParams,
     *,
     friction: str = "compensate",
-    voltage_limit_V: float = 4.2,
+    voltage_limit_V: float = ACTUATOR_LIMIT_V,
     metrics: dict[str, Any] | None = None,
     prov: dict[str, Any] | None = None,
     validation: dict[str, Any] | None = None,
