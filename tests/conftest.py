@@ -1,6 +1,6 @@
 """Shared test helpers: the in-process command-line runner and the tiny-study loader.
 
-``run_cli(argv, capsys)`` (also the fixture ``cli``) runs ``tuner.cli.main`` in this process
+``_cli.run_cli(argv, capsys)`` (also the fixture ``cli``) runs ``tuner.cli.main`` in this process
 and returns (exit code, stdout, stderr); ``study_config(text)`` writes a study TOML to a
 fresh folder and loads it as a :class:`~tuner.tuning.config.TuneConfig`.
 
@@ -14,19 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-
-
-def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """``tuner.cli.main(argv)`` -> (exit code, stdout, stderr); argparse's ``SystemExit``
-    (``--help``, a bad flag) becomes its code."""
-    from tuner.cli import main
-
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
+from _cli import run_cli
 
 
 @pytest.fixture

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import run_cli as _run
+from _cli import run_cli as _run
 
 from plant.parameters import FlexibleLinkParams
 from tuner.cli import build_parser, main

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli as _cli
+from _cli import run_cli as _cli
 from test_rig import FakeHIL, FakeHILError, fake_factory
 
 from plant.errors import ConfigError

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 import pytest
+from _cli import run_cli as _run
 from _configs import TINY_SPEC
-from conftest import run_cli as _run
 
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _cli import run_cli as _run
 from _configs import TINY_SAMPLED
-from conftest import run_cli as _run
 
 from plant.parameters import FlexibleLinkParams
 from tuner.cli import main
