@@ -32,7 +32,7 @@ from tuner.plots.common import save_figure
 from tuner.plots.pareto import plot_spec_pareto
 from tuner.sim.sampled_loop import SampledPlants, discretise, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
-from tuner.tuning.spec_job import hifi_spec_rows
+from tuner.tuning.hifi_check import hifi_spec_rows
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
 

@@ -39,7 +39,7 @@ from tuner.sim.sampled_loop import (
 )
 from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
-from tuner.tuning.hifi_check import HIFI_MODES, hifi_cases, hifi_spec_rows
+from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.report import lead_table, spec_report
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
@@ -47,7 +47,7 @@ from tuner.tuning.specification import spec_summary
 if TYPE_CHECKING:
     from tuner.sim.sampled_loop import LoopRecords
 
-__all__ = ["HIFI_MODES", "hifi_cases", "hifi_spec_rows", "run_spec_job"]
+__all__ = ["run_spec_job"]
 
 Progress = Callable[[str], None]
 

@@ -148,20 +148,16 @@ class SpecTerms:
         self.n = round(spec.horizon_s / dt)
         self.t = np.arange(self.n + 1) * dt
         S = plants.size
-        try:
-            fn = sensitivity_function(plants, self.n, smoothness, use_jit=use_jit)
-        except RuntimeError:
-            fn = sensitivity_function(plants, self.n, smoothness, use_jit=False)
+        # jit_function already falls back to the uncompiled function without a compiler
+        fn = sensitivity_function(plants, self.n, smoothness, use_jit=use_jit)
         self.function = BufferedFunction(fn, (S, self.n + 1, SENSITIVITY_ROWS), 3)
         self.steps = spec.steps_rad
         self.records = S * self.steps.size
-        self.simulations = 0
 
     def _trajectories(self, K: np.ndarray) -> list[np.ndarray]:
         """Y (S, n+1, 20) for each step; scaled copies of the largest when it is linear."""
         big = float(self.steps[0])
         Y0 = self.function(K, big, self.v_max).copy()
-        self.simulations += 1
         out = [Y0]
         linear = np.max(np.abs(Y0[:, :, ROW_VOLTS])) <= self.v_max - LINEAR_MARGIN_V
         for d in self.steps[1:]:
@@ -169,7 +165,6 @@ class SpecTerms:
                 out.append(Y0 * (float(d) / big))
             else:
                 out.append(self.function(K, float(d), self.v_max).copy())
-                self.simulations += 1
         return out
 
     def __call__(self, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -355,7 +350,7 @@ class SpecProblem:
         logs = [math.log(gains.epsilon), math.log(gains.c0)]
         return np.array([gains.a2, gains.a3, *logs] if self.nz == 4 else logs)
 
-    def match(self, K_target: np.ndarray, z0: np.ndarray | None = None) -> np.ndarray | None:
+    def match(self, K_target: np.ndarray) -> np.ndarray | None:
         """z whose K reproduces ``K_target`` (to 1e-6 relative), or None (least squares)."""
         from scipy.optimize import least_squares
 
@@ -363,10 +358,9 @@ class SpecProblem:
         if self._zfun is None:
             return target.copy()
         scale = np.maximum(np.abs(target), 1.0)
-        starts = [z0] if z0 is not None else []
         base = self.z_of_gains(self.cfg.start)
         rng = np.random.default_rng(self.cfg.seed)
-        starts += [base] + [base + rng.normal(size=self.nz) * 2.0 for _ in range(6)]
+        starts = [base] + [base + rng.normal(size=self.nz) * 2.0 for _ in range(6)]
         for s in starts:
             s = np.clip(s, self.zlo, self.zhi)
             r = least_squares(
@@ -766,8 +760,8 @@ def tune_to_spec(
     for round_ in range(1, exchange_rounds + 1):
         if not search.exchange_round(result, round_, exchange_rounds):
             break
-    if search.pool_plants is not None:
-        result.pool = spec_summary(search.pool_rows(result.best), cfg.specification)
+    if search.pool_plants is not None and search.pool_checked is not result.best:
+        search.check_pool(result, result.best)
     if not result.best.met and diagnose:
         result.diagnosis = _diagnose(result.problem, result.best.z, progress)
     result.time_s = time.perf_counter() - t_start
@@ -810,6 +804,7 @@ class _Exchange:
 
     def __post_init__(self) -> None:
         self.label = self.friction if self.structure == "cl" else "unstructured K"
+        self.pool_checked: SpecSolve | None = None  # the solve result.pool summarises
 
     @cached_property
     def pool_plants(self) -> SampledPlants | None:
@@ -855,16 +850,20 @@ class _Exchange:
             if sol.met:
                 break
 
-    def pool_rows(self, best: SpecSolve) -> np.ndarray:
-        """Spec rows of the pool for ``best``: records of the optimiser's length (the pool
-        picks offenders; the hold-out set, full records, is the independent check)."""
-        return spec_rows(
+    def check_pool(self, result: SpecTuneResult, best: SpecSolve) -> np.ndarray:
+        """Spec rows of the pool for ``best`` (records of the optimiser's length: the pool
+        picks offenders; the hold-out set, full records, is the independent check); their
+        summary becomes ``result.pool``."""
+        rows = spec_rows(
             best.K,
             self.pool_plants,
             self.cfg.specification,
             duration=_pool_record(self.cfg, best.worst_settling_s),
             v_max=self.cfg.spec.v_max,
         )
+        result.pool = spec_summary(rows, self.cfg.specification)
+        self.pool_checked = best
+        return rows
 
     def slow_corners(self, K: np.ndarray) -> list[Scenario]:
         """Box corners not yet exchanged in whose loop decays slower than sigma_min (the
@@ -886,8 +885,7 @@ class _Exchange:
             return False
         picks: list[int] = []
         if self.pool_plants is not None:
-            rows = self.pool_rows(best)
-            result.pool = spec_summary(rows, self.cfg.specification)
+            rows = self.check_pool(result, best)
             picks = _pool_offenders(
                 rows, len(self.pool), self.cfg.specification, best.worst_settling_s
             )
