@@ -910,13 +910,11 @@ class _Exchange:
         problem = self.problem(scenarios)
         sol = problem.solve(best.z, best.worst_settling_s, **self.solve_kw)
         result.solves.append(sol)
-        result.problem = problem
         self._report("re-solve", sol)
         if not sol.met:
             result.exchange.append("the re-solve did not meet the spec; kept the previous result")
-            result.best = best
             return False
-        result.best = sol
+        result.best, result.problem = sol, problem
         return True
 
 
