@@ -27,10 +27,11 @@ from plant.errors import ConfigError
 from plant.uncertainty import Scenario
 from plant.validation import positive
 from tuner.control.baselines import lqr_law, pfl_law
+from tuner.control.cl_gains import PAPER_GAINS
 from tuner.control.cl_law import cl_law
 from tuner.plots.common import save_figure
 from tuner.plots.pareto import plot_spec_pareto
-from tuner.sim.sampled_loop import SampledPlants, discretise, discretise_sets, stability_check
+from tuner.sim.sampled_loop import SampledPlants, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import hifi_spec_rows
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
@@ -107,10 +108,8 @@ def run_spec_pareto(
     holdout = sets["holdout"] or cfg.box.sample_scenarios(
         1, seed=cfg.holdout_seed, method=cfg.sampler
     )
-    checks = _Checks(
-        plants=discretise(holdout, cfg.loop),
-        gate=discretise_sets(cfg.loop, {"holdout": holdout, "corners": sets["corners"]}),
-    )
+    gate = discretise_sets(cfg.loop, {"holdout": holdout, "corners": sets["corners"]})
+    checks = _Checks(plants=gate["holdout"][cfg.loop.alpha_source], gate=gate)
     lqr = lqr_law(cfg.nominal)
     points = _sweep(cfg, limits, sets, checks, lqr.K, t0, progress)
     doc = {
@@ -273,7 +272,7 @@ def _references(cfg: TuneConfig, lqr_K: np.ndarray, checks: _Checks) -> dict[str
     family = cfg.families[0]
     references = {}
     for name, K in (
-        ("paper eps=30", cl_law(cfg.start.replace(epsilon=30.0, c0=0.2), cfg.nominal, family).K),
+        ("paper eps=30", cl_law(PAPER_GAINS, cfg.nominal, family).K),
         ("PFL", pfl_law(cfg.nominal, friction=family).K),
         ("LQR", lqr_K),
     ):

@@ -15,14 +15,13 @@ from typing import Any
 
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V
-from tuner.analysis import certificate as cert
+from tuner.analysis import certificate as cert_module
 from tuner.analysis import montecarlo as mc
 from tuner.analysis.certificate import (
     MODELS,
     SOLVERS,
     CertificateOptions,
     SampledCertificateOptions,
-    certify,
     certify_sampled,
     write_sampled_certificate,
 )
@@ -149,7 +148,7 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
     for key in ("samples", "seed", "validation_samples"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
-    if not kw["vertices"] and kw.get("samples", cert.DEFAULT_SAMPLES) == 0:
+    if not kw["vertices"] and kw.get("samples", cert_module.DEFAULT_SAMPLES) == 0:
         raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
     if args.model == "sampled":
         if args.roa_decay is not None:
@@ -164,20 +163,30 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
 
 
 def _run_certify(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.study_kinds import analysis_config, box_for, write_certificate
+    from tuner.analysis.study_kinds import (
+        analysis_config,
+        box_for,
+        certify_gains,
+        write_certificate,
+    )
 
     opts = _cert_options(args)
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
     box = box_for(cfg, loaded)
     out = out_folder(args.out, "certify")
-    common = {"options": opts, "nominal": loaded.params, "progress": print_progress}
     if isinstance(opts, SampledCertificateOptions):
-        cert = certify_sampled(loaded.K, box, loop=cfg.loop, **common)
+        cert = certify_sampled(
+            loaded.K,
+            box,
+            loop=cfg.loop,
+            options=opts,
+            nominal=loaded.params,
+            progress=print_progress,
+        )
         write = write_sampled_certificate
     else:
-        v_max, step = loaded.voltage_limit_V, cfg.spec.theta_d
-        cert = certify(loaded.K, loaded.gains, box, v_max=v_max, step=step, **common)
+        cert = certify_gains(loaded, cfg, box, opts, progress=print_progress)
         write = write_certificate
     make_out_dir(out)
     write(cert, out)

@@ -19,6 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from tuner.plots.common import _band, _limit
+
 __all__ = ["PredictionRecord", "RigRecord", "plot_rig_compare"]
 
 _MEASURED = {"color": "tab:orange"}
@@ -138,7 +140,6 @@ def _step_tracking_panel(
     ax: Any, rlog: RigRecord, pred: PredictionRecord | None, meas: str, t_end: float
 ) -> None:
     """(a) of a step: set-point, 2 % band, measured and predicted tip, hub, hub limit."""
-    from tuner.plots.common import _band
 
     run = rlog.run
     theta, alpha = rlog.column("theta"), rlog.column("alpha")
@@ -195,8 +196,7 @@ def _deflection_panel(
     if math.isfinite(lim):
         peak = float(np.max(np.abs(np.degrees(alpha)))) if alpha.size else 0.0
         if peak > _ALPHA_LIMIT_SHOWN * lim:
-            ax.axhline(lim, label=f"±{lim:g} deg safety limit", **_SAFETY)
-            ax.axhline(-lim, **_SAFETY)
+            _limit(ax, lim, text=f"±{lim:g} deg safety limit", lw=_SAFETY["lw"])
         else:
             title = f"(b) tip deflection (safety limit ±{lim:g} deg, off scale)"
     ax.set_title(title)
@@ -206,7 +206,6 @@ def _deflection_panel(
 def _voltage_panel(ax: Any, rlog: RigRecord, pred: PredictionRecord | None, v_max: float) -> None:
     """(c): commanded and applied voltage of the run, the predicted applied voltage (a step)
     and the clamp."""
-    from tuner.plots.common import _limit
 
     t = rlog.column("t")
     ax.plot(t, rlog.column("V_cmd"), color="0.6", lw=0.7, label="commanded (measured run)")
