@@ -90,7 +90,6 @@ _RHO_RTOL = 1e-9
 
 def _check_n_modes(n_modes: Any, *, where: str = "n_modes") -> int:
     return whole(where, n_modes, lo=1, hi=MAX_MODES)
-    return int(n_modes)
 
 
 _R = TypeVar("_R")

@@ -38,7 +38,7 @@ from plant.sensors import (
     ENCODER_COUNTS_PER_REV,
     GAUGE_V_PER_INCH,
     Sensors,
-    counts_to_theta,
+    encoder_resolution,
     gauge_volts_to_alpha,
 )
 from plant.validation import is_real, is_whole, positive, real, whole
@@ -432,6 +432,7 @@ class QuanserRig(_RigBase):
         self.board_type, self.board_id = board_type, board_id
         self.L_link = float(L_link)
         self.counts_per_rev = counts_per_rev
+        self._q = encoder_resolution(counts_per_rev)  # one count [rad], once, not per read
         self.gauge_v_per_inch = float(gauge_v_per_inch)
         self.encoder_sign, self.gauge_sign = encoder_sign, gauge_sign
         self.amplifier_gain = float(amplifier_gain)
@@ -499,7 +500,7 @@ class QuanserRig(_RigBase):
             t=t,
             encoder_counts=counts,
             gauge_volts=volts,
-            theta=self.encoder_sign * counts_to_theta(counts, self.counts_per_rev),
+            theta=self.encoder_sign * counts * self._q,
             alpha=self.gauge_sign * gauge_volts_to_alpha(volts, self.L_link, self.gauge_v_per_inch),
         )
 

@@ -48,6 +48,7 @@ __all__ = [
     "counts_to_theta",
     "encoder_resolution",
     "gauge_volts_to_alpha",
+    "quantise",
     "theta_to_counts",
 ]
 
@@ -72,7 +73,13 @@ def theta_to_counts(theta: float, counts_per_rev: int = ENCODER_COUNTS_PER_REV) 
     The count is the number of code edges crossed; placing the zero half a count from an edge
     makes the quantisation error |theta - counts q| <= q / 2, symmetric about the true angle.
     """
-    return math.floor(theta / encoder_resolution(counts_per_rev) + 0.5)
+    return quantise(theta, encoder_resolution(counts_per_rev))
+
+
+def quantise(theta: float, resolution: float) -> int:
+    """floor(theta / resolution + 1/2): :func:`theta_to_counts` for a resolution [rad] known
+    to be valid (the per-sample form, without re-checking counts_per_rev)."""
+    return math.floor(theta / resolution + 0.5)
 
 
 def counts_to_theta(counts: int, counts_per_rev: int = ENCODER_COUNTS_PER_REV) -> float:
@@ -216,6 +223,8 @@ class Sensors:
             raise ConfigError(f"spec: expected a SensorSpec, got {type(spec).__name__}")
         self.spec = spec
         self.L_link = real("L_link", L_link, lo=0, lo_open=True)
+        # one encoder count [rad], computed once (read() runs every sample)
+        self._q = encoder_resolution(spec.counts_per_rev or ENCODER_COUNTS_PER_REV)
         self._seed = seed
         self.rng = np.random.default_rng(seed)
 
@@ -226,12 +235,8 @@ class Sensors:
     def read(self, alpha: float, theta: float) -> SensorReading:
         """Readings of the sensors for the true angles ``alpha``, ``theta`` [rad]."""
         s = self.spec
-        if s.counts_per_rev is None:
-            counts = theta_to_counts(theta)
-            theta_m = float(theta)
-        else:
-            counts = theta_to_counts(theta, s.counts_per_rev)
-            theta_m = counts_to_theta(counts, s.counts_per_rev)
+        counts = quantise(theta, self._q)
+        theta_m = float(theta) if s.counts_per_rev is None else counts * self._q
         volts = (1.0 + s.gauge_gain_error) * alpha_to_gauge_volts(alpha, self.L_link)
         volts += s.gauge_offset_V
         if s.gauge_noise_V > 0.0:
