@@ -7,13 +7,10 @@ import pytest
 
 
 def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """``tuner.cli.main(argv)`` -> (exit code, stdout, stderr); argparse's ``SystemExit``
-    (``--help``, a bad flag) becomes its code."""
+    """``tuner.cli.main(argv)`` -> (exit code, stdout, stderr); ``main`` itself returns
+    argparse's code for ``--help`` and a bad flag."""
     from tuner.cli import main
 
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
+    code = main(argv)
     out, err = capsys.readouterr()
     return code, out, err

@@ -29,13 +29,10 @@ import numpy as np
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
 from plant.validation import finite_array
-from tuner.plots.sensitivity import TERM_LABELS, TERM_UNITS
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.tuning.objective import TERM_NAMES, scenario_terms_function
 
 __all__ = [
-    "TERM_LABELS",
-    "TERM_UNITS",
     "SensitivityResult",
     "sensitivities",
     "terms_and_jacobian_function",

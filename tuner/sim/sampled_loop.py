@@ -579,10 +579,6 @@ def simulate_sampled(
     )
 
 
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 0.5 * (1.0 + np.tanh(0.5 * z))
-
-
 def _pattern(a: np.ndarray) -> ca.Sparsity:
     """Union of the nonzeros of a stack (S, r, c) as a CasADi sparsity (r, c)."""
     nz = np.any(a != 0.0, axis=0)
