@@ -71,11 +71,13 @@ __all__ = [
     "HIFI_FIGURE",
     "HIFI_METRICS",
     "HIFI_SUMMARY",
+    "case_spec",
     "hifi_label",
     "hifi_markdown",
     "hifi_metrics",
     "linear_loop_of",
     "validate_high_fidelity",
+    "validation_cases",
 ]
 
 EXIT_FAILED = 3
@@ -152,7 +154,7 @@ def hifi_label(hifi: HifiSpec) -> str:
     )
 
 
-def _case_spec(hifi: HifiSpec, scenario: Scenario | None, varied: set[str], i: int) -> HifiSpec:
+def case_spec(hifi: HifiSpec, scenario: Scenario | None, varied: set[str], i: int) -> HifiSpec:
     """The high-fidelity spec of case ``i``: its own noise seed and, for the loop quantities
     the box varies, the scenario's modal damping and gauge calibration error."""
     changes: dict[str, Any] = {"seed": hifi.seed + i}
@@ -245,9 +247,9 @@ def validate_high_fidelity(
         ``spec``, ``hifi`` or ``limits``, or ``confidence`` not in (0, 1).
     """
     hifi = _checked_arguments(samples, seed, spec, hifi, limits, confidence)
-    cases = _cases(loaded.params, box, samples, seed)
+    cases = validation_cases(loaded.params, box, samples, seed)
     varied = {iv.name for iv in box.intervals}
-    specs = [_case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
+    specs = [case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
     linear = linear_loop_of(hifi)
     radius = _spectral_radii(loaded.K, cases, specs, linear)
     law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
@@ -308,7 +310,9 @@ def _checked_arguments(
     return hifi
 
 
-def _cases(nominal: FlexibleLinkParams, box: UncertaintyBox, samples: int, seed: int) -> list[Case]:
+def validation_cases(
+    nominal: FlexibleLinkParams, box: UncertaintyBox, samples: int, seed: int
+) -> list[Case]:
     """The nominal plant, then ``samples`` iid uniform samples of ``box`` (``seed``)."""
     cases: list[Case] = [("nominal", nominal, None)]
     if samples:

@@ -8,18 +8,18 @@ hold) plus the peak deflection the gauge read.
 
 from __future__ import annotations
 
-import math
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
 
 from plant.hifi_sim import HifiSpec
-from tuner.analysis.high_fidelity import _case_spec
-from tuner.analysis.montecarlo import iid_unit_samples
+from plant.sensors import SensorSpec
+from tuner.analysis.high_fidelity import case_spec, validation_cases
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.sampled_loop import LoopRecords
 from tuner.tuning.config import TuneConfig
+from tuner.tuning.specification import spec_columns
 
 __all__ = ["HIFI_MODES", "hifi_cases", "hifi_spec_rows"]
 
@@ -29,7 +29,7 @@ HIFI_MODES = 5
 
 def _hifi_case(args: tuple) -> list[float]:
     """One record's spec row (:data:`tuner.tuning.specification.SPEC_COLUMNS`)."""
-    K, params, hs, step, duration, v_max, band, hold = args
+    K, params, hs, step, duration, v_max, spec = args
     r = simulate_high_fidelity(
         K, hs.plant_params(params), theta_d=step, duration=duration, v_max=v_max, spec=hs
     )
@@ -43,39 +43,19 @@ def _hifi_case(args: tuple) -> list[float]:
         theta_d=r.theta_d,
         v_max=r.v_max,
     )
-    m = record.metrics_rows(band=band, settle_hold_s=hold)[0]
-    with np.errstate(invalid="ignore"):
-        read = float(np.degrees(np.max(np.abs(r.alpha_meas))))
-    return [
-        float(m[0]),
-        float(m[1]),
-        float(m[2]),
-        read if math.isfinite(read) else math.inf,
-        float(m[3]),
-    ]
+    return [float(v) for v in spec_columns(record, spec)[0]]
 
 
 def hifi_cases(cfg: TuneConfig, samples: int, seed: int) -> list[tuple[Any, HifiSpec]]:
     """Nominal + ``samples`` iid box samples as (parameters, HifiSpec) of the high-fidelity
     loop: :data:`HIFI_MODES` modes, the loop's rate, filters and gauge, 4096-count encoder,
     12-bit gauge ADC with noise, each sample's modal damping and gauge calibration error."""
-    base = HifiSpec(
-        n_modes=HIFI_MODES,
-        rate_hz=cfg.loop.rate_hz,
-        delay_samples=cfg.loop.delay_samples,
-        filter_cutoff=2 * math.pi * cfg.loop.filter_cutoff_hz,
-        filter_damping=cfg.loop.filter_damping,
-        gauge_position=cfg.loop.gauge_position,
-        stiffness_match=cfg.loop.stiffness_match,
-    )
     # each case as `cltune validate --fidelity high` builds it (its noise seed, the
     # sample's modal damping and gauge calibration error)
+    base = cfg.loop.hifi_spec(n_modes=HIFI_MODES, sensors=SensorSpec())
     varied = {iv.name for iv in cfg.box.intervals}
-    cases = [(cfg.nominal, _case_spec(base, None, varied, 0))]
-    if samples:
-        scen = cfg.box.scenarios_at_unit(iid_unit_samples(cfg.box.dimension, samples, seed))
-        cases += [(s.params, _case_spec(base, s, varied, i + 1)) for i, s in enumerate(scen)]
-    return cases
+    cases = validation_cases(cfg.nominal, cfg.box, samples, seed)
+    return [(p, case_spec(base, sc, varied, i)) for i, (_, p, sc) in enumerate(cases)]
 
 
 def hifi_spec_rows(
@@ -101,8 +81,7 @@ def hifi_spec_rows(
                         float(step),
                         cfg.spec.duration,
                         cfg.spec.v_max,
-                        spec.band,
-                        spec.settle_hold_s,
+                        spec,
                     )
                 )
                 keys.append(name)

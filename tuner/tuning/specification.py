@@ -24,14 +24,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from plant.errors import ConfigError
 from plant.validation import is_real, real
 
-__all__ = ["SPEC_COLUMNS", "Specification", "spec_rows", "spec_summary"]
+if TYPE_CHECKING:
+    from tuner.sim.sampled_loop import LoopRecords
+
+__all__ = ["SPEC_COLUMNS", "Specification", "spec_columns", "spec_rows", "spec_summary"]
 
 SPEC_COLUMNS: tuple[str, ...] = (
     "settling_time_s",
@@ -150,13 +153,9 @@ def spec_rows(
 
     def run(pl: Any, step: float) -> tuple[np.ndarray, np.ndarray]:
         rec = simulate_sampled(K, pl, theta_d=step, duration=duration, v_max=v_max)
-        m = rec.metrics_rows(band=spec.band, settle_hold_s=spec.settle_hold_s)
         with np.errstate(invalid="ignore"):
-            read = np.degrees(np.max(np.abs(rec.alpha_meas), axis=1))
             peak_v = np.max(np.abs(rec.v_cmd), axis=1)
-        read = np.where(np.isfinite(read), read, math.inf)
-        rows = np.column_stack([m[:, 0], m[:, 1], m[:, 2], read, m[:, 3]])
-        return rows, ~(peak_v <= v_max)  # NaN (blown up) counts as saturated
+        return spec_columns(rec, spec), ~(peak_v <= v_max)  # NaN (blown up): saturated
 
     steps = spec.steps_rad
     big, saturated = run(plants, float(steps[0]))
@@ -169,6 +168,17 @@ def spec_rows(
             rows[idx] = run(plants.subset(idx), float(step))[0]
         out.append(rows)
     return np.vstack(out)
+
+
+def spec_columns(rec: LoopRecords, spec: Specification) -> np.ndarray:
+    """The :data:`SPEC_COLUMNS` of each record of ``rec``, shape (S, 5): the exact metrics
+    with the spec's band and hold, and the peak deflection the gauge read [deg] (inf for a
+    record that blew up)."""
+    m = rec.metrics_rows(band=spec.band, settle_hold_s=spec.settle_hold_s)
+    with np.errstate(invalid="ignore"):
+        read = np.degrees(np.max(np.abs(rec.alpha_meas), axis=1))
+    read = np.where(np.isfinite(read), read, math.inf)
+    return np.column_stack([m[:, 0], m[:, 1], m[:, 2], read, m[:, 3]])
 
 
 def spec_summary(rows: np.ndarray, spec: Specification) -> dict[str, Any]:
