@@ -40,7 +40,6 @@ from tuner.sim.sampled_loop import (
     discretise_sets,
     nominal_scenario,
     simulate_sampled,
-    spectral_radius,
     stability_check,
 )
 from tuner.tuning import shipping
@@ -132,8 +131,6 @@ def _loop_rows(K: np.ndarray, plants: Any, cfg: TuneConfig) -> np.ndarray:
 
 EXCHANGE_ROUNDS = 3
 """Most re-solves of the corner exchange in :func:`_tune_with_corner_exchange`."""
-EXCHANGE_PER_ROUND = 4
-"""Corners added per reading and round."""
 
 
 def _tune_with_corner_exchange(
@@ -161,18 +158,12 @@ def _tune_with_corner_exchange(
     if cfg.loop_model != "sampled" or not corner_plants:
         return problem, result
     extra: list[Scenario] = []
-    limit = math.exp(-cfg.sigma_min * cfg.loop.dt)  # decays slower than sigma_min
     quiet = dataclasses.replace(cfg, multistart=0)
     for round_ in range(1, EXCHANGE_ROUNDS + 1):
         if not result.success or result.gains is None:
             break
         K = cl_law(result.gains, cfg.nominal, cfg.friction).K
-        worst: list[int] = []
-        for plants in corner_plants.values():
-            rho = spectral_radius(K, plants)
-            bad = np.flatnonzero(rho > limit)
-            worst += bad[np.argsort(-rho[bad])][:EXCHANGE_PER_ROUND].tolist()
-        added = [corners[i] for i in sorted(set(worst)) if corners[i] not in extra]
+        added = shipping.slow_corners(K, corners, corner_plants, cfg, extra)
         if not added:
             break
         extra += added

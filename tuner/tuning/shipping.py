@@ -9,19 +9,32 @@ folder already holds gains at least as good (:func:`ship_gains`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
+from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import provenance, write_gains_file
+from tuner.sim.sampled_loop import SampledPlants, spectral_radius
 from tuner.tuning.config import TuneConfig
 
 if TYPE_CHECKING:
     from tuner.tuning.optimiser import TuneResult
 
-__all__ = ["EXIT_NOT_CONVERGED", "Shipment", "TuneOutcome", "ship_gains", "stability_gate"]
+__all__ = [
+    "CORNERS_PER_ROUND",
+    "EXIT_NOT_CONVERGED",
+    "Shipment",
+    "TuneOutcome",
+    "ship_gains",
+    "slow_corners",
+    "stability_gate",
+]
 
 EXIT_NOT_CONVERGED = 4
 """Exit code of ``cltune tune`` when no feasible gains were found."""
@@ -30,6 +43,28 @@ NEW_GAINS_FILE = "gains.new.json"
 """Where the new gains go when the existing ``gains.json`` is kept."""
 
 Progress = Callable[[str], None]
+
+CORNERS_PER_ROUND = 4
+"""Box corners a corner-exchange round adds to the stability constraints, per alpha reading."""
+
+
+def slow_corners(
+    K: np.ndarray,
+    corners: list[Scenario],
+    corner_plants: dict[str, SampledPlants],
+    cfg: TuneConfig,
+    exclude: list[Scenario],
+) -> list[Scenario]:
+    """The box corners not in ``exclude`` whose sampled loop decays slower than
+    ``cfg.sigma_min`` [1/s] with ``K``: the slowest :data:`CORNERS_PER_ROUND` of each alpha
+    reading's plants in ``corner_plants``, in corner order."""
+    limit = math.exp(-cfg.sigma_min * cfg.loop.dt)
+    slow: list[int] = []
+    for plants in corner_plants.values():
+        rho = spectral_radius(K, plants)
+        bad = np.flatnonzero(rho > limit)
+        slow += bad[np.argsort(-rho[bad])][:CORNERS_PER_ROUND].tolist()
+    return [corners[i] for i in sorted(set(slow)) if corners[i] not in exclude]
 
 
 @dataclass

@@ -67,6 +67,7 @@ from tuner.sim.sampled_loop import (
     smooth_decay_rate,
     spectral_radius,
 )
+from tuner.tuning.shipping import slow_corners
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 __all__ = [
@@ -98,8 +99,6 @@ EXCHANGE_ROUNDS = 4
 """Most re-solves of the scenario exchange of :func:`tune_to_spec`."""
 EXCHANGE_PER_CRITERION = 2
 """Pool scenarios added per criterion (settling, overshoot, each deflection) and round."""
-EXCHANGE_PER_CORNER_ROUND = 4
-"""Box corners added to the decay constraints per alpha reading and round."""
 SETTLING_SLACK_S = 0.002
 """A pool record counts as slower than the tuning set's worst only beyond this [s]."""
 
@@ -866,15 +865,8 @@ class _Exchange:
         return rows
 
     def slow_corners(self, K: np.ndarray) -> list[Scenario]:
-        """Box corners not yet exchanged in whose loop decays slower than sigma_min (the
-        slowest few per alpha reading)."""
-        limit = math.exp(-self.cfg.sigma_min * self.cfg.loop.dt)
-        slow: list[int] = []
-        for pl in self.corner_plants.values():
-            rho = spectral_radius(K, pl)
-            bad = np.flatnonzero(rho > limit)
-            slow += bad[np.argsort(-rho[bad])][:EXCHANGE_PER_CORNER_ROUND].tolist()
-        return [self.corners[i] for i in sorted(set(slow)) if self.corners[i] not in self.extra]
+        """Box corners not yet exchanged in whose loop decays slower than sigma_min."""
+        return slow_corners(K, self.corners, self.corner_plants, self.cfg, self.extra)
 
     def exchange_round(self, result: SpecTuneResult, round_: int, rounds: int) -> bool:
         """Check the best result on the pool and the corners; add the offenders and re-solve
