@@ -143,13 +143,24 @@ def _check_shown(
     shown: list[str],
     set_plants: dict[str, Any],
     progress: Progress,
-) -> None:
+    plotted: tuple[str, ...] = (),
+) -> dict[str, LoopRecords]:
     """Exact spec metrics of the ``shown`` laws on the tuning and hold-out sets, then on the
-    high-fidelity loop, into ``table``."""
+    high-fidelity loop, into ``table``; returns the largest-step records of the ``plotted``
+    laws on the envelope figure's set (:func:`_envelope_set`), simulated once for both."""
     progress("tune: exact spec metrics (exact clamp, every step) on the tuning and hold-out sets")
+    figure_set = _envelope_set(set_plants)
+    step = float(cfg.specification.steps_rad[0])
+    records: dict[str, LoopRecords] = {}
     for name in shown:
         for set_name, pl in set_plants.items():
-            table[name][set_name] = spec_check(laws[name].K, pl, cfg)
+            rec = None
+            if name in plotted and set_name == figure_set:
+                rec = simulate_sampled(
+                    laws[name].K, pl, theta_d=step, duration=cfg.spec.duration, v_max=cfg.spec.v_max
+                )
+                records[name] = rec
+            table[name][set_name] = spec_check(laws[name].K, pl, cfg, largest=rec)
     progress(
         f"tune: high-fidelity check ({HIFI_MODES} modes, quantised sensors, noise): nominal + "
         f"{cfg.hifi_samples} samples at each step"
@@ -159,6 +170,12 @@ def _check_shown(
     )
     for name, rows in hifi.items():
         table[name]["high_fidelity"] = spec_summary(rows, cfg.specification)
+    return records
+
+
+def _envelope_set(set_plants: dict[str, Any]) -> str:
+    """The set envelope.png shows: the hold-out set (the tuning set when there is none)."""
+    return "holdout" if "holdout" in set_plants else "tuning"
 
 
 # --------------------------------------------------------------------------- the job
@@ -177,8 +194,9 @@ def run_spec_job(
 
     laws = _laws(cfg, results)
     final_tuning = results[chosen].problem.scenarios if chosen else sets["tuning"]
-    checked_sets = {"tuning": final_tuning, "holdout": sets["holdout"]}
-    set_plants = {k: discretise(v, cfg.loop) for k, v in checked_sets.items() if v}
+    set_plants = {"tuning": discretise(final_tuning, cfg.loop)} if final_tuning else {}
+    if sets["holdout"]:  # discretised once, for the gate: the loop's own reading
+        set_plants["holdout"] = gate_plants["holdout"][cfg.loop.alpha_source]
     table: dict[str, dict[str, Any]] = {
         name: {
             "label": law.label,
@@ -190,12 +208,13 @@ def run_spec_job(
     shipped, gate_notes = _gate(results, chosen, table, progress)
     # exact spec metrics of what ships and of the references
     shown = ([f"tuned ({shipped})"] if shipped else []) + ["paper eps=30", "LQR"]
-    _check_shown(cfg, laws, table, shown, set_plants, progress)
+    plotted = (f"tuned ({shipped})", "LQR") if shipped else ()
+    held = _check_shown(cfg, laws, table, shown, set_plants, progress, plotted)
 
     out.mkdir(parents=True, exist_ok=True)
     written, kept = False, ""
     if shipped:
-        written, kept = _ship(out, cfg, results[shipped], laws, table, set_plants, progress)
+        written, kept = _ship(out, cfg, results[shipped], laws, table, set_plants, held, progress)
     elif chosen is None:
         progress(
             "tune: FAILED: the tuner found no gains that meet the specification; no gains "
@@ -269,6 +288,7 @@ def _ship(
     laws: dict[str, LinearLaw],
     table: dict[str, dict[str, Any]],
     set_plants: dict[str, Any],
+    held: dict[str, LoopRecords],
     progress: Progress,
 ) -> tuple[bool, str]:
     """Write the gains file of ``res`` (the family that ships; or gains.new.json, when the
@@ -300,7 +320,7 @@ def _ship(
         keep_existing=keep,
         progress=progress,
     )
-    _figures(out, cfg, laws, key, set_plants, nominal_rec)
+    _figures(out, cfg, key, set_plants, held, nominal_rec)
     return written, keep[1]
 
 
@@ -370,22 +390,17 @@ def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
 def _figures(
     out: Path,
     cfg: TuneConfig,
-    laws: dict[str, LinearLaw],
     key: str,
     set_plants: dict[str, Any],
+    held: dict[str, LoopRecords],
     nominal: LoopRecords,
 ) -> None:
-    """envelope.png (hold-out, largest step, tuned vs LQR) and response_nominal.png
-    (``nominal``: the shipped law's records on the nominal plant at the largest step)."""
+    """envelope.png (``held``: hold-out records of the largest step, tuned vs LQR) and
+    response_nominal.png (``nominal``: the shipped law on the nominal plant, largest step)."""
     spec = cfg.specification
     step = float(spec.steps_rad[0])
-    pl = set_plants.get("holdout", set_plants["tuning"])
-    groups = {
-        name: simulate_sampled(
-            laws[name].K, pl, theta_d=step, duration=cfg.spec.duration, v_max=cfg.spec.v_max
-        )
-        for name in (key, "LQR")
-    }
+    pl = set_plants[_envelope_set(set_plants)]
+    groups = {name: held[name] for name in (key, "LQR")}
     kw = {
         "peak_alpha_deg_max": spec.peak_alpha_deg_max,
         "overshoot_pct_max": spec.overshoot_pct_max,

@@ -61,6 +61,7 @@ from tuner.sim.sampled_loop import (
     ROW_VOLTS,
     SENSITIVITY_ROWS,
     BufferedFunction,
+    LoopRecords,
     SampledPlants,
     discretise,
     sensitivity_function,
@@ -103,12 +104,16 @@ SETTLING_SLACK_S = 0.002
 """A pool record counts as slower than the tuning set's worst only beyond this [s]."""
 
 
-def spec_check(K: np.ndarray, plants: SampledPlants, cfg: Any) -> dict[str, Any]:
+def spec_check(
+    K: np.ndarray, plants: SampledPlants, cfg: Any, largest: LoopRecords | None = None
+) -> dict[str, Any]:
     """The study's exact spec check of K on ``plants``: :func:`tuner.tuning.specification.spec_rows`
-    for the experiment's duration and clamp, summarised by
-    :func:`tuner.tuning.specification.spec_summary`."""
+    for the experiment's duration and clamp (``largest``: the records of the largest step,
+    when already simulated), summarised by :func:`tuner.tuning.specification.spec_summary`."""
     spec = cfg.specification
-    rows = spec_rows(K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max)
+    rows = spec_rows(
+        K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max, largest=largest
+    )
     return spec_summary(rows, spec)
 
 

@@ -138,7 +138,13 @@ class Specification:
 
 
 def spec_rows(
-    K: np.ndarray, plants: Any, spec: Specification, *, duration: float, v_max: float
+    K: np.ndarray,
+    plants: Any,
+    spec: Specification,
+    *,
+    duration: float,
+    v_max: float,
+    largest: LoopRecords | None = None,
 ) -> np.ndarray:
     """Exact metrics of every record, scenario by scenario for each step of
     ``spec.steps_rad`` in turn: shape (S * n_steps, len(SPEC_COLUMNS)).
@@ -148,17 +154,20 @@ def spec_rows(
     spec's band and hold. A scenario whose largest step never reaches the clamp is linear,
     so its smaller steps are exact scaled copies (same settling time and overshoot, peaks
     scaled by the step ratio); only the scenarios that saturate are simulated again.
+    ``largest``: the records of the largest step on ``plants``, when the caller has them
+    (they are then not simulated again).
     """
     from tuner.sim.sampled_loop import simulate_sampled
 
-    def run(pl: Any, step: float) -> tuple[np.ndarray, np.ndarray]:
-        rec = simulate_sampled(K, pl, theta_d=step, duration=duration, v_max=v_max)
+    def run(pl: Any, step: float, rec: LoopRecords | None = None) -> tuple[np.ndarray, np.ndarray]:
+        if rec is None:
+            rec = simulate_sampled(K, pl, theta_d=step, duration=duration, v_max=v_max)
         with np.errstate(invalid="ignore"):
             peak_v = np.max(np.abs(rec.v_cmd), axis=1)
         return spec_columns(rec, spec), ~(peak_v <= v_max)  # NaN (blown up): saturated
 
     steps = spec.steps_rad
-    big, saturated = run(plants, float(steps[0]))
+    big, saturated = run(plants, float(steps[0]), largest)
     out = [big]
     for step in steps[1:]:
         ratio = abs(float(step) / float(steps[0]))
