@@ -13,6 +13,7 @@ from typing import Any, Literal
 import numpy as np
 
 from plant.errors import ConfigError
+from plant.validation import choice
 
 __all__ = [
     "ERROR_STATE_NAMES",
@@ -20,6 +21,7 @@ __all__ = [
     "FrictionMode",
     "LinearLaw",
     "check_friction",
+    "gain_row",
 ]
 
 FrictionMode = Literal["compensate", "keep"]
@@ -32,11 +34,21 @@ ERROR_STATE_NAMES: tuple[str, ...] = ("alpha", "theta_error", "alpha_dot", "thet
 
 def check_friction(friction: str) -> str:
     """Return ``friction`` if it is a known mode, else raise :class:`ConfigError`."""
-    if friction not in FRICTION_MODES:
-        raise ConfigError(
-            f"friction: expected one of {', '.join(FRICTION_MODES)}, got {friction!r}"
-        )
-    return friction
+    return choice("friction", friction, FRICTION_MODES)
+
+
+def gain_row(K: object) -> np.ndarray:
+    """``K`` as a float array of 4 finite gains [V/rad, V s/rad].
+
+    Raises
+    ------
+    ConfigError
+        ``K`` is not 4 finite numbers.
+    """
+    row = np.asarray(K, dtype=float).reshape(-1)
+    if row.shape != (4,) or not np.all(np.isfinite(row)):
+        raise ConfigError(f"K: expected 4 finite numbers, got {row!r}")
+    return row
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,10 +73,7 @@ class LinearLaw:
     details: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        K = np.asarray(self.K, dtype=float).ravel()
-        if K.shape != (4,) or not np.all(np.isfinite(K)):
-            raise ConfigError(f"K: expected 4 finite numbers, got {self.K!r}")
-        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "K", gain_row(self.K))
 
     def commanded_voltage(self, e: np.ndarray) -> np.ndarray:
         """Commanded (unclamped) voltage for error states ``e`` of shape (..., 4) [V]."""

@@ -20,25 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.errors import ConfigError
 from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING, check_below_nyquist
 from plant.validation import real
+from tuner.control.linear_law import gain_row
 
-__all__ = ["DerivativeFilter", "SampledController", "gain_row"]
-
-
-def gain_row(K: object) -> np.ndarray:
-    """``K`` as a float array of 4 finite gains [V/rad, V s/rad].
-
-    Raises
-    ------
-    ConfigError
-        ``K`` is not 4 finite numbers.
-    """
-    row = np.asarray(K, dtype=float).reshape(-1)
-    if row.shape != (4,) or not np.all(np.isfinite(row)):
-        raise ConfigError(f"K: expected 4 finite numbers, got {row!r}")
-    return row
+__all__ = ["DerivativeFilter", "SampledController"]
 
 
 class DerivativeFilter:

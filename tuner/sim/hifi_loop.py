@@ -27,7 +27,8 @@ from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import ACTUATOR_LIMIT_V
 from plant.sensors import Sensors
 from plant.validation import real
-from tuner.control.sampled_law import SampledController, gain_row
+from tuner.control.linear_law import gain_row
+from tuner.control.sampled_law import SampledController
 from tuner.sim.closed_loop import StateAngles
 
 __all__ = ["HifiResult", "simulate_high_fidelity"]

@@ -55,7 +55,8 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
 from plant.sensors import SensorSpec
 from plant.uncertainty import LOOP_NOMINAL, Scenario
-from plant.validation import real, whole
+from plant.validation import choice, real, whole
+from tuner.control.linear_law import gain_row
 from tuner.control.sampled_law import DerivativeFilter
 
 __all__ = [
@@ -150,11 +151,7 @@ class LoopModel:
         except ConfigError as exc:
             raise ConfigError(f"loop.{exc}") from None
         object.__setattr__(self, "gauge_position", pos)
-        if self.alpha_source not in ALPHA_SOURCES:
-            raise ConfigError(
-                f"loop.alpha_source: expected one of {', '.join(ALPHA_SOURCES)}, "
-                f"got {self.alpha_source!r}"
-            )
+        choice("loop.alpha_source", self.alpha_source, ALPHA_SOURCES)
         if self.stiffness_match not in ("frequency", "static"):
             raise ConfigError(
                 f"loop.stiffness_match: expected 'frequency' or 'static', "
@@ -539,9 +536,7 @@ def simulate_sampled(
     the voltage commanded from them. (A JIT-compiled CasADi version of this loop was
     measured no faster: ~0.6 us per scenario-step either way.)
     """
-    K = np.asarray(K, dtype=float).reshape(4)
-    if not np.all(np.isfinite(K)):
-        raise ConfigError(f"K: expected 4 finite numbers, got {K!r}")
+    K = gain_row(K)
     theta_d = real("theta_d", theta_d)
     if theta_d == 0.0:
         raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
