@@ -90,13 +90,11 @@ EXIT_MEANINGS: dict[str, str] = {
 """What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""
 
 
-def exit_codes_help(names: tuple[str, ...] | None = None) -> str:
-    """``Exit codes: 0 done ...; 2 ...; ...``: every code and its meanings (only the
-    :class:`ExitCode` members ``names`` when given, e.g. a command's own)."""
+def exit_codes_help() -> str:
+    """``Exit codes: 0 done ...; 2 ...; ...``: every code and its meanings."""
     by_code: dict[int, list[str]] = {}
     for name, code in ExitCode.__members__.items():  # aliases included
-        if names is None or name in names:
-            by_code.setdefault(int(code), []).append(EXIT_MEANINGS[name])
+        by_code.setdefault(int(code), []).append(EXIT_MEANINGS[name])
     return (
         "Exit codes: "
         + "; ".join(f"{code} {', '.join(meanings)}" for code, meanings in by_code.items())

@@ -29,7 +29,6 @@ from tuner.cli._common import (
     add_out,
     add_seed,
     check_out_dir,
-    exit_codes_help,
     finite_float,
     out_folder,
     positive_float,
@@ -41,17 +40,6 @@ from tuner.control.gains_file import LoadedGains, load_gains_file
 from tuner.hardware.runner import EXPERIMENTS, LIMIT_CYCLE_WINDOW_S, RunSpec, run_rig
 
 __all__ = ["add_commands"]
-
-RIG_EXIT_CODES = (
-    "OK",
-    "ERROR",
-    "LIMIT_TRIPPED",
-    "DEADLINE_MISSED",
-    "RIG_FAULT",
-    "NOT_SETTLED",
-    "INTERRUPTED",
-)
-"""The :class:`ExitCode` members a rig run can end with (``rig --help`` lists them)."""
 
 SIM_FIELDS = {
     "modes": "n_modes",
@@ -118,8 +106,10 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         "tip stays inside the 2 % band for 0.5 s before the end; otherwise its verdict is "
         f"'not settled', or 'limit cycle' when the last {LIMIT_CYCLE_WINDOW_S:g} s still "
         "oscillates with the voltage saturated more than 10 % of it.",
-        epilog=exit_codes_help(RIG_EXIT_CODES)
-        + " A gains file without a passed validation is bad input (see --accept-unvalidated).",
+        epilog="Exit codes: 0 completed (a step run also settled); 2 bad input, or a gains "
+        "file without a passed validation (see --accept-unvalidated), nothing run; 3 a "
+        "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
+        "settled or limit cycle; 130 interrupted (Ctrl-C or SIGTERM).",
     )
     p.add_argument(
         "--backend",
