@@ -1,9 +1,9 @@
 """The spec job's high-fidelity check: spec rows of gain rows on the high-fidelity loop.
 
-The loop is :func:`plant.hifi_sim.simulate_high_fidelity` (more modes, quantised sensors,
-noise), each case built as ``cltune validate --fidelity high`` builds it; the metrics are the
-sampled loop's (:meth:`tuner.sim.sampled_loop.LoopRecords.metrics_rows`, the spec's band and
-hold) plus the peak deflection the gauge read.
+The loop is :func:`tuner.sim.hifi_loop.simulate_high_fidelity` (more modes, quantised
+sensors, noise), each case built as ``cltune validate --fidelity high`` builds it
+(:func:`tuner.analysis.high_fidelity.validation_cases`, ``case_spec``); the rows are
+:func:`tuner.tuning.specification.spec_columns` of its records, as on the sampled loop.
 """
 
 from __future__ import annotations
