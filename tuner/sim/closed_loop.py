@@ -17,6 +17,7 @@ import subprocess
 import tempfile
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -24,8 +25,8 @@ import numpy as np
 from plant.design_model import design_jacobians, linearise
 from plant.errors import ConfigError, SolverError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
-from plant.validation import choice, is_real, positive
-from tuner.control.linear_law import LinearLaw
+from plant.validation import choice, is_real, positive, real
+from tuner.control.linear_law import LinearLaw, gain_row
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
 
 __all__ = [
@@ -203,6 +204,23 @@ def trajectory_function(
     u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps)
     names = ["x0", *LOOP_INPUTS[1:]]
     return ca.Function("trajectory", args, acc(x0, u), names, ["X", "V_cmd", "V_applied"])
+
+
+def sampled_step(
+    K: Any, theta_d: Any, duration: Any, v_max: Any, dt: float
+) -> tuple[np.ndarray, float, float, float, int]:
+    """The checked arguments of a sampled step response: (K, theta_d [rad], duration [s],
+    v_max [V], n samples after t = 0 at the period ``dt`` [s])."""
+    K = gain_row(K)
+    theta_d = real("theta_d", theta_d)
+    if theta_d == 0.0:
+        raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
+    duration = real("duration", duration, lo=0, lo_open=True)
+    v_max = real("v_max", v_max, lo=0, lo_open=True)
+    n = round(duration / dt)
+    if n < 1:
+        raise ConfigError(f"duration: must be at least one sample period ({dt} s), got {duration}")
+    return K, theta_d, duration, v_max, n
 
 
 class StateAngles:

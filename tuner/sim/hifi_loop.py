@@ -26,10 +26,8 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import ACTUATOR_LIMIT_V
 from plant.sensors import Sensors
-from plant.validation import real
-from tuner.control.linear_law import gain_row
 from tuner.control.sampled_law import SampledController
-from tuner.sim.closed_loop import StateAngles
+from tuner.sim.closed_loop import StateAngles, sampled_step
 
 __all__ = ["HifiResult", "simulate_high_fidelity"]
 
@@ -129,18 +127,8 @@ def simulate_high_fidelity(
     spec = HifiSpec() if spec is None else spec
     if not isinstance(spec, HifiSpec):
         raise ConfigError(f"spec: expected a HifiSpec, got {type(spec).__name__}")
-    K = gain_row(K)
-    theta_d = real("theta_d", theta_d)
-    if theta_d == 0.0:
-        raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
-    duration = real("duration", duration, lo=0, lo_open=True)
-    v_max = real("v_max", v_max, lo=0, lo_open=True)
+    K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, spec.dt)
     plant = _hifi_plant(plant, spec)
-    n = round(duration / spec.dt)
-    if n < 1:
-        raise ConfigError(
-            f"duration: must be at least one sample period ({spec.dt} s), got {duration}"
-        )
     sensors = Sensors(spec.sensors, gauge_length or plant.L_link, seed=spec.seed)
     ctrl = SampledController(
         K,

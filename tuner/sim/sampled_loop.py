@@ -56,8 +56,8 @@ from plant.hifi_sim import HifiSpec
 from plant.sensors import SensorSpec
 from plant.uncertainty import LOOP_NOMINAL, Scenario
 from plant.validation import choice, real, whole
-from tuner.control.linear_law import gain_row
 from tuner.control.sampled_law import DerivativeFilter
+from tuner.sim.closed_loop import sampled_step
 
 __all__ = [
     "ALPHA_SOURCES",
@@ -536,15 +536,7 @@ def simulate_sampled(
     the voltage commanded from them. (A JIT-compiled CasADi version of this loop was
     measured no faster: ~0.6 us per scenario-step either way.)
     """
-    K = gain_row(K)
-    theta_d = real("theta_d", theta_d)
-    if theta_d == 0.0:
-        raise ConfigError("theta_d: must be a finite non-zero step, got 0.0")
-    duration = real("duration", duration, lo=0, lo_open=True)
-    v_max = real("v_max", v_max, lo=0, lo_open=True)
-    n = round(duration / plants.loop.dt)
-    if n < 1:
-        raise ConfigError(f"duration: must be at least one sample period, got {duration}")
+    K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, plants.loop.dt)
     S, m = plants.size, plants.n_states
     H = np.einsum("j,sjm->sm", K, plants.Ce)  # V = H xi - K_theta theta_d
     offset = K[1] * theta_d
