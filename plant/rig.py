@@ -15,16 +15,21 @@ runner paces itself by (:meth:`Rig.now`, :meth:`Rig.wait_until`), so the same ru
   install them. A ``hil_factory`` argument replaces the real HIL (tests use a fake).
 
 Every rig is a context manager; closing a rig writes 0 V first. Safety (limits, 0 V on every
-exit path, logs) is the runner's job (``tuner.hardware.runner``); a rig only refuses non-finite
-voltages and clamps to its output range.
+exit path, logs) is the runner's job (``tuner.hardware.runner``); a rig refuses non-finite
+voltages, clamps to its output range (its :attr:`~Rig.amplifier_limit_V`) and returns the
+voltage it applied. After :meth:`~Rig.start_sampling` its watchdog is armed: every write
+reloads it, and when the writes stop for longer than the timeout (the controlling process hung
+or was killed) the motor goes to 0 V without the program's help (docs/hardware.md, section 5).
 """
 
 from __future__ import annotations
 
 import math
+import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol, runtime_checkable
 
@@ -41,6 +46,7 @@ from plant.sensors import (
     encoder_resolution,
     gauge_volts_to_alpha,
 )
+from plant.sim_board import BoardState, start_watchdog_process
 from plant.validation import is_real, is_whole, positive, real, whole
 
 __all__ = [
@@ -78,6 +84,9 @@ class Measurement:
         Hub angle counts * 2 pi / counts_per_rev [rad].
     alpha : float
         Tip deflection angle 0.0254 * V / L (Appendix A) [rad].
+    overruns : int
+        Samples of a hardware-timed rig that were skipped before this one because the
+        program was late (0 for a rig paced in software; the runner counts those itself).
     """
 
     t: float
@@ -85,24 +94,34 @@ class Measurement:
     gauge_volts: float
     theta: float
     alpha: float
+    overruns: int = 0
 
 
 @runtime_checkable
 class Rig(Protocol):
     """What the runner needs from a flexible-link rig.
 
-    ``open`` zeroes the encoder and starts the clock; ``read`` returns a :class:`Measurement`;
-    ``write`` sets the motor voltage [V] (held until the next write); ``close`` writes 0 V and
-    releases the hardware (idempotent). ``now`` is the rig's clock [s since open] and
-    ``wait_until(t)`` returns once ``now() >= t``. ``describe`` gives the configuration for
-    log headers.
+    ``open`` zeroes the encoder and starts the clock; ``start_sampling(period_s,
+    watchdog_timeout_s)`` arms the watchdog (and on a board that can, starts hardware-timed
+    sampling: then ``hardware_timed`` is True, ``read`` blocks until the next sample of the
+    board's clock and ``wait_until`` does nothing); ``read`` returns a :class:`Measurement`;
+    ``write`` sets the motor voltage [V] (held until the next write, reloading the watchdog)
+    and returns the voltage applied after the rig's clamp to +-``amplifier_limit_V``;
+    ``close`` writes 0 V, stops the watchdog and releases the hardware (idempotent). ``now``
+    is the rig's clock [s since open] and ``wait_until(t)`` returns once ``now() >= t``.
+    ``describe`` gives the configuration for log headers.
     """
+
+    hardware_timed: bool
+    amplifier_limit_V: float
 
     def open(self) -> None: ...
 
+    def start_sampling(self, period_s: float, watchdog_timeout_s: float) -> None: ...
+
     def read(self) -> Measurement: ...
 
-    def write(self, volts: float) -> None: ...
+    def write(self, volts: float) -> float: ...
 
     def close(self) -> None: ...
 
@@ -200,7 +219,22 @@ class SimulatedRig(_RigBase):
         Link length the Appendix A conversion assumes [m] (default the plant's own).
     max_output_V : float
         The output stage clamps to +-max_output_V [V] (default 10, the Q2-USB DAC range).
+    board_file : path, optional
+        Keep the amplifier's output in this shared file and enforce the watchdog on it from
+        a separate process (:mod:`plant.sim_board`), as a real board does: then a killed
+        run is seen to leave 0 V. Without it the watchdog is modelled inside this process
+        only (the plant sees 0 V once writes stop for longer than the timeout).
+
+    Notes
+    -----
+    The watchdog (armed by :meth:`start_sampling`): when no write comes for longer than its
+    timeout, the simulated amplifier goes to 0 V from the moment it expired; later writes of
+    a non-zero voltage raise :class:`RigError` (a real board holds its expiration state until
+    the watchdog is cleared, here: until :meth:`close`).
     """
+
+    hardware_timed = False
+    """Paced in software by :meth:`wait_until` (simulated or wall-clock time)."""
 
     def __init__(
         self,
@@ -211,6 +245,7 @@ class SimulatedRig(_RigBase):
         output_delay_s: float = 0.0,
         gauge_length: float | None = None,
         max_output_V: float = 10.0,
+        board_file: str | Path | None = None,
     ) -> None:
         self.spec = HifiSpec() if spec is None else spec
         if not isinstance(self.spec, HifiSpec):
@@ -242,6 +277,13 @@ class SimulatedRig(_RigBase):
         self._volts = 0.0
         self._pending: list[tuple[float, float]] = []
         self._is_open = False
+        self.board_file = None if board_file is None else Path(board_file)
+        self._board: BoardState | None = None
+        self._watcher: subprocess.Popen[bytes] | None = None
+        self._watchdog_s = 0.0  # 0: not armed
+        self._last_write_t = 0.0
+        self.watchdog_expired_at: float | None = None
+        """Rig time [s] at which the watchdog set 0 V, or None."""
         self.truth: list[tuple[float, float, float]] = []
         """(t, true alpha, true theta) at every read, for tests and reports."""
 
@@ -254,10 +296,31 @@ class SimulatedRig(_RigBase):
         self._volts = 0.0
         self._pending = []
         self.truth = []
+        self._watchdog_s, self.watchdog_expired_at = 0.0, None
         if self.real_time and self.plant.is_linear:
             self.plant.prepare_binary()  # no expm inside the real-time loop
         self._clock.start()
         self._is_open = True
+
+    def start_sampling(self, period_s: float, watchdog_timeout_s: float) -> None:
+        """Arm the watchdog with ``watchdog_timeout_s`` [s] (pacing stays in software).
+
+        With a ``board_file``, the file is reset to 0 V and a watchdog process is started on
+        it (:func:`plant.sim_board.start_watchdog_process`).
+        """
+        self._require_open("start_sampling")
+        positive("period_s", period_s)
+        timeout = positive("watchdog_timeout_s", watchdog_timeout_s)
+        if self.board_file is not None:
+            self._board = BoardState(self.board_file)
+            self._board.arm(timeout)
+            self._watcher = start_watchdog_process(self.board_file)
+        self._watchdog_s, self._last_write_t = timeout, self.now()
+
+    @property
+    def amplifier_limit_V(self) -> float:
+        """The largest voltage this rig can put on the motor [V] (its output clamp)."""
+        return self.max_output_V
 
     def now(self) -> float:
         """Simulated time, or wall-clock seconds since open with ``real_time``."""
@@ -287,24 +350,53 @@ class SimulatedRig(_RigBase):
             alpha=r.alpha,
         )
 
-    def write(self, volts: float) -> None:
-        """Hold ``volts`` on the motor from now (+ output_delay_s), clamped to the output range."""
+    def write(self, volts: float) -> float:
+        """Hold ``volts`` on the motor from now (+ output_delay_s), clamped to the output
+        range, and reload the watchdog; returns the voltage applied [V].
+
+        Raises
+        ------
+        RigError
+            A non-finite voltage, or a non-zero one after the watchdog expired.
+        """
         self._require_open("write")
         v = min(max(_check_volts(volts), -self.max_output_V), self.max_output_V)
         t = self.now()
         self._advance_to(t)
+        if self._board is not None and not self._board.write(v):
+            self._expire(t)
+        if self.watchdog_expired_at is not None:
+            if v == 0.0:
+                return 0.0
+            raise RigError(
+                f"write: the watchdog expired at t = {self.watchdog_expired_at:.4f} s (no write "
+                f"for {self._watchdog_s * 1e3:g} ms); the amplifier is held at 0 V until the "
+                "rig is closed"
+            )
+        self._last_write_t = t
         if self.output_delay_s == 0.0:
             self._volts = v
         else:
             self._pending.append((t + self.output_delay_s, v))
+        return v
 
     def close(self) -> None:
-        """0 V from now on; the rig must be opened again to be used."""
+        """0 V from now on, watchdog stopped; the rig must be opened again to be used."""
         if self._is_open:
             self._advance_to(self.now())
             self._volts = 0.0
             self._pending = []
         self._is_open = False
+        self._watchdog_s = 0.0
+        board, watcher, self._board, self._watcher = self._board, self._watcher, None, None
+        if board is not None:
+            board.stop()
+            board.close()
+        if watcher is not None:
+            try:
+                watcher.wait(timeout=2.0)  # it exits within a poll of the stopped record
+            except subprocess.TimeoutExpired:  # pragma: no cover - a stuck watcher
+                watcher.kill()
 
     def describe(self) -> dict[str, Any]:
         """Configuration for log headers."""
@@ -318,6 +410,9 @@ class SimulatedRig(_RigBase):
             "hifi": self.spec.to_dict(),
             "output_delay_s": self.output_delay_s,
             "gauge_length_m": self.gauge_length,
+            "amplifier_limit_V": self.amplifier_limit_V,
+            "watchdog_timeout_s": self._watchdog_s or None,
+            "board_file": None if self.board_file is None else str(self.board_file),
         }
 
     # --- helpers --------------------------------------------------------------------------
@@ -335,6 +430,25 @@ class SimulatedRig(_RigBase):
             raise RigError(f"{op}: the simulated rig is not open; call open() first")
 
     def _advance_to(self, t: float) -> None:
+        """Integrate from the plant's time to ``t``: delayed writes on the way, and 0 V from
+        the moment the watchdog expires when the last write is older than its timeout."""
+        if (
+            self._watchdog_s
+            and self.watchdog_expired_at is None
+            and t - self._last_write_t > self._watchdog_s
+        ):
+            t_expired = self._last_write_t + self._watchdog_s
+            self._integrate_to(max(t_expired, self.plant.t))
+            self._expire(t_expired)
+        self._integrate_to(t)
+
+    def _expire(self, t: float) -> None:
+        """The watchdog fired at ``t``: 0 V, pending writes dropped."""
+        self._volts, self._pending = 0.0, []
+        if self.watchdog_expired_at is None:
+            self.watchdog_expired_at = float(t)
+
+    def _integrate_to(self, t: float) -> None:
         """Integrate from the plant's time to ``t``, applying delayed writes on the way."""
         while self._pending and self._pending[0][0] <= t:
             t_eff, v = self._pending.pop(0)

@@ -113,6 +113,8 @@ def _assert_stopped_at_zero(out: Path) -> list[dict[str, str]]:
     assert float(last["V_applied"]) == 0.0 and float(last["V_cmd"]) == 0.0
     assert all(r["phase"] != "stop" for r in rows[:-1])
     assert float(last["t"]) >= float(rows[-2]["t"]) if len(rows) > 1 else True
+    assert any(m.startswith("# status: ") for m in meta)  # the footer: the record is whole
+    assert not read_log(out / "log.csv").truncated
     return rows
 
 
@@ -375,11 +377,13 @@ def test_sigterm_ends_at_zero_volts_and_restores_the_handler(gains_file, tmp_pat
     rig = _TerminatedRig(loaded.params)
     result = run_rig(rig, loaded, RunSpec(duration=2.0), tmp_path)
     assert (result.status, result.exit_code) == ("interrupted", EXIT_INTERRUPTED)
-    assert "SIGTERM" in result.message and "t = 0.099 s" in result.message  # last reading
+    # The handler only records the signal: the iteration that read t = 0.1 s completes, and
+    # the loop stops at the next tick, before reading again.
+    assert "SIGTERM" in result.message and "t = 0.100 s" in result.message  # last reading
     assert signal.getsignal(signal.SIGTERM) is before
     assert rig.applied_voltage == 0.0
     rows = _assert_stopped_at_zero(tmp_path)
-    assert len(rows) == 100 + 1  # samples at 0 .. 0.099 s, then the stop row
+    assert len(rows) == 101 + 1  # samples at 0 .. 0.100 s, then the stop row
 
 
 class _NanRig(SimulatedRig):

@@ -28,6 +28,7 @@ from tuner.hardware.report import (
     EXIT_INTERRUPTED,
     EXIT_LIMIT,
     EXIT_NOT_SETTLED,
+    EXIT_RECORD_ELSEWHERE,
 )
 from tuner.sim.metrics import StepMetrics
 from tuner.tuning.job import EXIT_NOT_CONVERGED
@@ -72,6 +73,7 @@ class ExitCode(enum.IntEnum):
     DEADLINE_MISSED = EXIT_DEADLINE
     RIG_FAULT = EXIT_FAULT
     NOT_SETTLED = EXIT_NOT_SETTLED
+    RECORD_ELSEWHERE = EXIT_RECORD_ELSEWHERE
     INTERRUPTED = EXIT_INTERRUPTED
 
 
@@ -85,6 +87,8 @@ EXIT_MEANINGS: dict[str, str] = {
     "DEADLINE_MISSED": "missed-deadline budget exceeded (rig)",
     "RIG_FAULT": "rig fault (rig)",
     "NOT_SETTLED": "step not settled or limit cycle (rig)",
+    "RECORD_ELSEWHERE": "the rig ran, but its out folder could not take the record: it is "
+    "in the rescue folder named on stderr (rig)",
     "INTERRUPTED": "interrupted (Ctrl-C or SIGTERM)",
 }
 """What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""

@@ -49,7 +49,14 @@ SIM_FIELDS = {
     "inductance": "motor_inductance_H",
 }
 """Flag (dest) -> :class:`plant.hifi_sim.HifiSpec` field of the simulated rig."""
-SIM_ONLY = ("real_time", "sim_params", *SIM_FIELDS, "ideal_sensors", "output_delay_samples")
+SIM_ONLY = (
+    "real_time",
+    "sim_params",
+    *SIM_FIELDS,
+    "ideal_sensors",
+    "output_delay_samples",
+    "board_file",
+)
 """The flags (dests) of ``--backend sim`` only."""
 QUANSER_FIELDS = {
     "board": "board_type",
@@ -109,7 +116,8 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         epilog="Exit codes: 0 completed (a step run also settled); 2 bad input, or a gains "
         "file without a passed validation (see --accept-unvalidated), nothing run; 3 a "
         "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
-        "settled or limit cycle; 130 interrupted (Ctrl-C or SIGTERM).",
+        "settled or limit cycle; 7 the rig ran but the out folder could not take the record, "
+        "which is in the rescue folder named on stderr; 130 interrupted (Ctrl-C or SIGTERM).",
     )
     p.add_argument(
         "--backend",
@@ -213,7 +221,7 @@ def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
         g.add_argument(
             _flag(dest), type=kind, default=None, metavar=metavar, help=f"{what} (default: {shown})"
         )
-    add_seed(g, f"sensor noise seed (default: {hifi.seed})", minimum=None)
+    add_seed(g, f"sensor noise seed (default: {hifi.seed})")
     g.add_argument(
         "--ideal-sensors",
         action="store_true",
@@ -226,6 +234,14 @@ def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
         default=None,
         choices=(0, 1),
         help="samples of delay between the command and the amplifier (default: 0)",
+    )
+    g.add_argument(
+        "--board-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="keep the simulated amplifier's output in FILE, with the board's watchdog run "
+        "by a separate process (shows that a killed run leaves 0 V; see docs/hardware.md)",
     )
 
 
@@ -291,7 +307,11 @@ def _sim_rig(args: argparse.Namespace, loaded: LoadedGains, spec: RunSpec) -> Si
         changes["sensors"] = SensorSpec.ideal()
     delay = (args.output_delay_samples or 0) * spec.period
     return SimulatedRig(
-        params, spec=HifiSpec(**changes), real_time=bool(args.real_time), output_delay_s=delay
+        params,
+        spec=HifiSpec(**changes),
+        real_time=bool(args.real_time),
+        output_delay_s=delay,
+        board_file=args.board_file,
     )
 
 

@@ -14,7 +14,7 @@ from plant.errors import ConfigError
 from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING
 from plant.validation import choice, positive, real, whole
 
-__all__ = ["EXPERIMENTS", "RunSpec"]
+__all__ = ["EXPERIMENTS", "WATCHDOG_MIN_S", "WATCHDOG_PERIODS", "RunSpec"]
 
 FREE_SEGMENT_S = 0.3
 """Least free-oscillation time after a doublet [s] (a few cycles of the first link mode)."""
@@ -31,6 +31,12 @@ _POSITIVE_FIELDS = (
     "filter_damping",
 )
 """The :class:`RunSpec` fields that must be finite and > 0."""
+
+WATCHDOG_PERIODS = 10
+"""The board's watchdog expires after this many sample periods without a write ..."""
+WATCHDOG_MIN_S = 0.05
+"""... and never sooner than this [s]: a Python loop on a desktop kernel can be held up for
+tens of milliseconds by the scheduler, which is not a dead controller (docs/hardware.md)."""
 
 EXPERIMENTS: tuple[str, ...] = ("step", "pulse")
 """``step``: the gains file's law tracks a set-point; ``pulse``: open-loop voltage doublets."""
@@ -150,6 +156,12 @@ class RunSpec:
         return 1.0 / self.rate_hz
 
     @property
+    def watchdog_timeout(self) -> float:
+        """The board's watchdog timeout [s]: :data:`WATCHDOG_PERIODS` periods, at least
+        :data:`WATCHDOG_MIN_S`."""
+        return max(WATCHDOG_PERIODS * self.period, WATCHDOG_MIN_S)
+
+    @property
     def n_samples(self) -> int:
         """Samples of the record, round(duration * rate) + 1 (t = 0 .. duration)."""
         return round(self.duration * self.rate_hz) + 1
@@ -179,6 +191,7 @@ class RunSpec:
             "max_deadline_misses": self.max_deadline_misses,
             "filter_cutoff_rad_s": self.filter_cutoff,
             "filter_damping": self.filter_damping,
+            "watchdog_timeout_s": self.watchdog_timeout,
         }
         if self.experiment == "pulse":
             d |= {

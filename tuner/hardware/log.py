@@ -1,9 +1,19 @@
-"""The rig log: rows kept in memory during a run, ``log.csv`` written after it and read back.
+"""The rig log: streamed to ``log.csv`` while the run goes, kept in memory for the report,
+and read back.
 
-``log.csv`` (format :data:`LOG_FORMAT`): a first line ``# cltune rig log, format 1``, then
+``log.csv`` (format :data:`LOG_FORMAT`): a first line ``# cltune rig log, format 2``, then
 ``# key: <JSON>`` metadata lines (the rig, the run, the gains and K, the voltage limit, the
-nominal parameters, the status and the loop timing), a header row of :data:`LOG_COLUMNS` and
-one row per sample; the last row (phase ``stop``) is the final 0 V write.
+nominal parameters, the loop's scheduling), a header row of :data:`LOG_COLUMNS`, one row per
+sample - the last one (phase ``stop``) is the final 0 V write - and, once the run has ended,
+``# key: <JSON>`` footer lines (the status, the loop timing, the stream's own record).
+
+:class:`LogStream` writes it during the run: the metadata at the start, then rows handed to
+a writer thread through a bounded queue (the control loop never waits for the disk; a row
+that finds the queue full is counted as dropped), appended and flushed every
+:data:`FLUSH_S` at the latest; the footer, a flush and an ``fsync`` at the end. A process
+that is killed leaves every row up to its last flush. :func:`read_log` reads such a file and
+says so (:attr:`RigLog.truncated`); format 1 (the whole file written after the run, the
+status in the metadata) is still read.
 """
 
 from __future__ import annotations
@@ -12,11 +22,14 @@ import csv
 import io
 import json
 import math
+import os
+import queue
+import threading
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -27,9 +40,11 @@ from tuner.control.gains_file import LoadedGains
 from tuner.hardware.experiment import RunSpec
 
 __all__ = [
+    "FLUSH_S",
     "LOG_COLUMNS",
     "LOG_FORMAT",
     "LogBuffer",
+    "LogStream",
     "RigLog",
     "format_log",
     "law_from_header",
@@ -37,7 +52,12 @@ __all__ = [
     "read_log",
 ]
 
-LOG_FORMAT = "cltune rig log, format 1"
+LOG_FORMAT = "cltune rig log, format 2"
+_READABLE_FORMATS = ("cltune rig log, format 1", LOG_FORMAT)
+FLUSH_S = 0.05
+"""The writer thread appends and flushes the rows it has at least this often [s]."""
+QUEUE_ROWS = 20000
+"""Rows the writer's queue holds (20 s at 1 kHz) before rows are dropped from the stream."""
 LOG_COLUMNS: tuple[str, ...] = (
     "t",
     "theta",
@@ -49,16 +69,24 @@ LOG_COLUMNS: tuple[str, ...] = (
     "alpha_dot_est",
     "encoder_counts",
     "gauge_V",
+    "missed_ticks",
     "phase",
 )
-"""Log columns: t [s since the first sample], theta, alpha [rad], V_cmd, V_applied [V],
-loop_time [s, read to write on the wall clock], velocity estimates [rad/s], raw encoder
-counts, raw gauge volts, and the phase (control | rest | pulse | free | stop)."""
+"""Log columns: t [s since the first sample], theta, alpha [rad], V_cmd [V], V_applied [V,
+what the rig reports it applied], loop_time [s, read to write on the wall clock], velocity
+estimates [rad/s], raw encoder counts, raw gauge volts, the ticks missed just before this
+sample (a late iteration: overruns of a hardware-timed board, skipped ticks of software
+pacing) and the phase (control | rest | pulse | free | stop)."""
 
 _REQUIRED = ("t", "theta", "alpha", "V_cmd", "V_applied", "phase")
 """Columns :func:`read_log` insists on."""
 
 _COUNTS = LOG_COLUMNS.index("encoder_counts")
+_WHOLE = (_COUNTS, LOG_COLUMNS.index("missed_ticks"))
+"""Columns written as integers."""
+
+MAX_GAP_S = 1.0
+"""A log whose time stamps jump by more than this (and 1000 periods) is not one run [s]."""
 
 
 # --------------------------------------------------------------------------- during the run
@@ -72,7 +100,7 @@ class LogBuffer:
     """
 
     def __init__(self, capacity: int) -> None:
-        self.num = np.full((capacity, len(LOG_COLUMNS) - 1), np.nan)
+        self.num = np.full((max(1, min(capacity, 1 << 16)), len(LOG_COLUMNS) - 1), np.nan)
         self.phase: list[str] = []
         self.n = 0
 
@@ -87,7 +115,11 @@ class LogBuffer:
     def add_stop(self, t: float, theta: float, alpha: float, written: bool) -> None:
         """Append the ``stop`` row: 0 V commanded, 0 V applied if ``written`` (else NaN)."""
         nan = math.nan
-        self.add((t, theta, alpha, 0.0, 0.0 if written else nan, *[nan] * 5), "stop")
+        self.add((t, theta, alpha, 0.0, 0.0 if written else nan, *[nan] * 5, 0), "stop")
+
+    def row_text(self, i: int) -> str:
+        """Row ``i`` as a line of ``log.csv``."""
+        return format_row(self.num[i], self.phase[i])
 
     def column(self, name: str) -> np.ndarray:
         """The rows so far of a numeric column."""
@@ -146,6 +178,7 @@ def log_header(
         rig_info = {"describe_failed": str(exc)}
     return {
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "pid": os.getpid(),
         "cltune_version": version,
         "rig": rig_info,
         "run": spec.to_dict(),
@@ -159,20 +192,144 @@ def log_header(
     }
 
 
-def format_log(header: dict[str, Any], log: LogBuffer) -> str:
-    """The text of ``log.csv``: the format line, the metadata, the column header, the rows."""
+def format_row(row: Any, phase: str) -> str:
+    """One sample as a line of ``log.csv`` (the numeric columns, then the phase)."""
+    cells = [repr(float(v)) if math.isfinite(v) else "nan" for v in row]
+    for j in _WHOLE:
+        cells[j] = str(int(row[j])) if math.isfinite(row[j]) else "nan"
+    return ",".join(cells) + f",{phase}\n"
+
+
+def _metadata_lines(meta: dict[str, Any]) -> str:
+    return "".join(f"# {k}: {json.dumps(_plain(v), allow_nan=True)}\n" for k, v in meta.items())
+
+
+def _preamble(header: dict[str, Any]) -> str:
+    """The format line, the metadata and the column header row."""
+    return f"# {LOG_FORMAT}\n" + _metadata_lines(header) + ",".join(LOG_COLUMNS) + "\n"
+
+
+def format_log(header: dict[str, Any], log: LogBuffer, footer: dict[str, Any]) -> str:
+    """The whole text of ``log.csv`` from memory: the preamble, the rows, the footer."""
     buf = io.StringIO()
-    buf.write(f"# {LOG_FORMAT}\n")
-    for key, value in header.items():
-        buf.write(f"# {key}: {json.dumps(_plain(value), allow_nan=True)}\n")
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(LOG_COLUMNS)
+    buf.write(_preamble(header))
     for i in range(log.n):
-        row = log.num[i]
-        cells = [repr(float(v)) if np.isfinite(v) else "nan" for v in row]
-        cells[_COUNTS] = str(int(row[_COUNTS])) if np.isfinite(row[_COUNTS]) else "nan"
-        w.writerow([*cells, log.phase[i]])
+        buf.write(log.row_text(i))
+    buf.write(_metadata_lines(footer))
     return buf.getvalue()
+
+
+class LogStream:
+    """``log.csv`` written while the run goes (see the module docstring).
+
+    Opening writes the metadata (and fsyncs it); :meth:`put` hands a row to the writer
+    thread without blocking; :meth:`close` writes the rest and the footer, flushes and
+    fsyncs. A write error does not stop the run: the stream records it
+    (:attr:`error`) and stops writing, and the caller writes the record elsewhere.
+
+    Parameters
+    ----------
+    path : Path
+        The file (created or replaced).
+    header : dict
+        The metadata (:func:`log_header`).
+    flush_s : float
+        Longest time between two flushes [s] (default :data:`FLUSH_S`).
+
+    Raises
+    ------
+    OSError
+        The file cannot be created or its metadata not written.
+    """
+
+    def __init__(self, path: Path, header: dict[str, Any], *, flush_s: float = FLUSH_S) -> None:
+        self.path = Path(path)
+        self.flush_s = float(flush_s)
+        self.rows_written = 0
+        self.dropped = 0
+        self.flushes = 0
+        self.error: str | None = None
+        self._queue: queue.Queue[str | None] = queue.Queue(maxsize=QUEUE_ROWS)
+        self._file: TextIO = open(self.path, "w", encoding="utf-8", newline="")  # noqa: SIM115
+        try:
+            self._file.write(_preamble(header))
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError:
+            self._file.close()
+            raise
+        self._thread = threading.Thread(target=self._write_rows, name="log-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, line: str) -> None:
+        """Queue one row (a line of :func:`format_row`); a full queue drops it (counted)."""
+        try:
+            self._queue.put_nowait(line)
+        except queue.Full:
+            self.dropped += 1
+
+    def _write_rows(self) -> None:
+        """The writer thread: take rows, append and flush them at least every flush_s."""
+        _drop_real_time_priority()
+        done = False
+        while not done:
+            lines: list[str] = []
+            try:
+                lines.append(self._queue.get(timeout=self.flush_s))
+                while True:
+                    lines.append(self._queue.get_nowait())
+            except queue.Empty:
+                pass
+            if lines and lines[-1] is None:
+                done = True
+                lines.pop()
+            if lines and self.error is None:
+                try:
+                    self._file.write("".join(lines))  # type: ignore[arg-type]
+                    self._file.flush()
+                    self.rows_written += len(lines)
+                    self.flushes += 1
+                except OSError as exc:
+                    self.error = f"writing {self.path}: {exc.strerror or exc}"
+
+    def close(self, footer: dict[str, Any]) -> None:
+        """Write the queued rows and ``footer``, flush, fsync and close; ``footer`` gains the
+        stream's own counts (key ``stream``). Never raises: a failure is in :attr:`error`."""
+        self._queue.put(None)
+        self._thread.join()
+        footer["stream"] = {
+            "rows_streamed": self.rows_written,
+            "rows_dropped": self.dropped,
+            "flushes": self.flushes,
+            "flush_interval_s": self.flush_s,
+        }
+        try:
+            if self.error is None:
+                self._file.write(_metadata_lines(footer))
+                self._file.flush()
+                os.fsync(self._file.fileno())
+        except OSError as exc:
+            self.error = f"writing {self.path}: {exc.strerror or exc}"
+        finally:
+            try:
+                self._file.close()
+            except OSError as exc:  # pragma: no cover - a failing close after a good flush
+                self.error = self.error or f"closing {self.path}: {exc.strerror or exc}"
+
+    @property
+    def complete(self) -> bool:
+        """True when every row and the footer reached the file."""
+        return self.error is None and self.dropped == 0
+
+
+def _drop_real_time_priority() -> None:
+    """The writer thread runs at normal priority even if the loop's thread raised its own
+    (a thread created after ``sched_setscheduler`` inherits it)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux, or not permitted
+        pass
 
 
 def _plain(value: Any) -> Any:
@@ -197,19 +354,35 @@ class RigLog:
     Attributes
     ----------
     header : dict
-        The ``#`` metadata (JSON values).
+        The ``#`` metadata (JSON values), the footer's included.
     data : dict of ndarray
         Numeric columns of :data:`LOG_COLUMNS` (all rows, the ``stop`` row included).
     phase : ndarray of str
         The phase column.
     path : Path
         The file it was read from.
+    truncated : bool
+        The file ends without the run's status (the process was killed or crashed while
+        the log was being streamed): it holds the rows up to the last flush.
     """
 
     header: dict[str, Any]
     data: dict[str, np.ndarray]
     phase: np.ndarray
     path: Path
+    truncated: bool = False
+
+    @property
+    def truncation_note(self) -> str:
+        """One line about a truncated log ('' for a complete one)."""
+        if not self.truncated:
+            return ""
+        t = self.data["t"]
+        end = f"after t = {t[-1]:.3f} s" if t.size else "before the first sample"
+        return (
+            f"{self.path}: truncated log: it ends {end} without the run's status (the run "
+            f"was killed or crashed); {t.size} row(s) up to the last flush are used"
+        )
 
     @property
     def control(self) -> np.ndarray:
@@ -246,38 +419,98 @@ def read_log(path: str | Path) -> RigLog:
     Raises
     ------
     ConfigError
-        The file is missing, unreadable, not a cltune rig log, lacks a column or holds a
-        value that is not a number (the message names the line).
+        The file is missing, unreadable, not a cltune rig log, lacks a column, holds a
+        value that is not a number, or time stamps that are not those of one run at the
+        header's rate (the message names the line).
+
+    Notes
+    -----
+    A log streamed by a run that was killed ends without its footer, perhaps in the middle
+    of a row: that row is dropped and the log is returned with ``truncated`` set.
     """
     path = Path(path)
-    lines = read_text(path, "log file").splitlines()
-    if not lines or lines[0].strip() != f"# {LOG_FORMAT}":
+    text = read_text(path, "log file")
+    lines = text.splitlines()
+    cut = bool(lines) and not text.endswith(("\n", "\r"))
+    if not lines or lines[0].strip() not in {f"# {f}" for f in _READABLE_FORMATS}:
         raise ConfigError(
             f"{path}: not a cltune rig log (expected a first line '# {LOG_FORMAT}'); "
             "logs come from `cltune rig`"
         )
-    header, body_start = _read_metadata(path, lines)
-    rows = list(csv.reader(lines[body_start:]))
+    if cut:
+        lines.pop()  # the last row was being written when the run died
+    header, body_start = _read_metadata(path, lines, 1)
+    body_end = next(
+        (i for i in range(body_start, len(lines)) if lines[i].startswith("#")), len(lines)
+    )
+    footer, rest = _read_metadata(path, lines, body_end)
+    if rest < len(lines):
+        raise ConfigError(f"{path}: line {rest + 1}: a row after the footer metadata")
+    rows = list(csv.reader(lines[body_start:body_end]))
     if not rows:
         raise ConfigError(f"{path}: no column header row after the metadata")
     data, phase = _read_rows(path, rows, first_line=body_start + 1)
-    return RigLog(header=header, data=data, phase=phase, path=path)
+    header |= footer
+    _check_times(path, data["t"], phase, header.get("run"), first_line=body_start + 2)
+    truncated = cut or "status" not in header
+    return RigLog(header=header, data=data, phase=phase, path=path, truncated=truncated)
 
 
-def _read_metadata(path: Path, lines: list[str]) -> tuple[dict[str, Any], int]:
-    """The ``#`` metadata after the format line, and the index of the first other line."""
-    header: dict[str, Any] = {}
-    for i, line in enumerate(lines[1:], start=1):
+def _read_metadata(path: Path, lines: list[str], start: int) -> tuple[dict[str, Any], int]:
+    """The ``#`` metadata from line index ``start`` on, and the index of the first other
+    line."""
+    meta: dict[str, Any] = {}
+    for i in range(start, len(lines)):
+        line = lines[i]
         if not line.startswith("#"):
-            return header, i
+            return meta, i
         key, sep, value = line[1:].partition(":")
         if not sep:
             continue
         try:
-            header[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
+            meta[key.strip()] = json.loads(value)
+        except (json.JSONDecodeError, RecursionError):
             raise ConfigError(f"{path}: line {i + 1}: metadata is not valid JSON") from None
-    return header, len(lines)
+    return meta, len(lines)
+
+
+def _check_times(
+    path: Path, t: np.ndarray, phase: np.ndarray, run: Any, *, first_line: int
+) -> None:
+    """The time stamps of one run: finite, increasing (the ``stop`` row may repeat the last
+    one), without a gap of more than :data:`MAX_GAP_S` and 1000 periods, and stepping by
+    the header's period (a log in milliseconds is refused)."""
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise ConfigError(f"{path}: line {first_line + bad[0]}: t = {t[bad[0]]} is not finite")
+    control = phase != "stop"
+    dt = np.diff(t)
+    strict = control[1:]  # a step into a control row must be > 0; into the stop row >= 0
+    back = np.flatnonzero(np.where(strict, dt <= 0, dt < 0))
+    if back.size:
+        i = back[0] + 1
+        raise ConfigError(
+            f"{path}: line {first_line + i}: t = {t[i]:.9g} s does not come after the "
+            f"previous time stamp {t[i - 1]:.9g} s"
+        )
+    rate = run.get("rate_hz") if isinstance(run, dict) else None
+    period = 1.0 / rate if isinstance(rate, int | float) and 0 < rate < math.inf else None
+    steps = dt[strict]
+    if period and steps.size:
+        typical = float(np.median(steps))
+        if not 0.2 * period <= typical <= 100.0 * period:  # late loops skip ticks
+            raise ConfigError(
+                f"{path}: t steps by {typical:.6g} (median) but the header's rate "
+                f"{rate:g} Hz means {period:.6g} s: t must be in seconds since the first "
+                "sample"
+            )
+    max_gap = max(MAX_GAP_S, 1000 * period) if period else MAX_GAP_S
+    if dt.size and float(np.max(dt)) > max_gap:
+        i = int(np.argmax(dt)) + 1
+        raise ConfigError(
+            f"{path}: line {first_line + i}: t jumps by {dt[i - 1]:.6g} s after t = "
+            f"{t[i - 1]:.6g} s (more than {max_gap:g} s): this is not the record of one run"
+        )
 
 
 def _read_rows(

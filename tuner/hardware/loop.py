@@ -1,22 +1,33 @@
 """The paced loop: one iteration per tick t_k = k / rate on the rig's clock, safely stopped.
 
+After opening the rig, the loop arms its watchdog (:meth:`plant.rig.Rig.start_sampling`
+with :attr:`tuner.hardware.experiment.RunSpec.watchdog_timeout`): if this process stops
+writing - killed, hung, out of memory - the board itself puts 0 V on the motor.
+
 Per iteration:
 
-1. wait for the tick, read the rig (theta from the encoder, alpha from the gauge);
+1. wait for the tick (a hardware-timed board: its next sample), read the rig (theta from
+   the encoder, alpha from the gauge);
 2. stop if |alpha| or |theta| is beyond its limit (before anything is written);
 3. velocities from the derivative filters, and for a ``step`` V_cmd = K . e with
    e = [alpha, theta - theta_d, alpha_dot, theta_dot] (the gains file's law), for a ``pulse``
    the open-loop doublet voltage; then the clamp: all by the one sampled law,
    :class:`tuner.control.sampled_law.SampledController`;
-4. write V_applied = clip(V_cmd, +-voltage_limit_V) and log the sample;
+4. write V = clip(V_cmd, +-voltage_limit_V), log the sample with the voltage the rig says
+   it applied;
 5. count a missed deadline when the iteration ends after the next tick (the loop then skips
-   the ticks that have passed, keeping the time grid); stop when more than
-   ``max_deadline_misses`` were missed.
+   the ticks that have passed, keeping the time grid; a hardware-timed board reports the
+   samples it skipped as overruns); stop when more than ``max_deadline_misses`` were missed.
 
-Whatever ends the loop - the end of the record, a limit, the missed-deadline budget, a rig
-fault or any other exception, Ctrl-C or SIGTERM - 0 V is written (retrying once), that write
-is logged as the last row (phase ``stop``) and the rig is closed, with Ctrl-C and SIGTERM
-deferred meanwhile. :func:`run_paced` returns how it ended (:class:`LoopEnd`).
+Ctrl-C (SIGINT) and SIGTERM never raise inside the loop: :func:`stop_signals` records them
+and the loop ends at the next tick as ``interrupted``. The handlers are installed for the
+whole run, even where the shell made the process ignore SIGINT (``cltune rig ... &`` from a
+script), and stay until the record is on disk, so no burst of signals can skip the stop or
+the log. Whatever ends the loop - the end of the record, a limit, the missed-deadline
+budget, a rig fault or any other exception (``SystemExit`` and ``GeneratorExit`` from the
+rig included), a signal - 0 V is written (retrying once), that write is logged as the last
+row (phase ``stop``) and the rig is closed. :func:`run_paced` returns how it ended
+(:class:`LoopEnd`).
 """
 
 from __future__ import annotations
@@ -33,9 +44,9 @@ from typing import Any
 from plant.rig import Rig
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.log import LogBuffer
+from tuner.hardware.log import LogBuffer, LogStream
 
-__all__ = ["LoopEnd", "Progress", "run_paced", "signals_deferred"]
+__all__ = ["LoopEnd", "Progress", "run_paced", "stop_signals"]
 
 Progress = Callable[[str], None]
 """Called with a line of text about once per second of experiment time."""
@@ -64,8 +75,8 @@ class LoopEnd:
     stop_written: bool
 
 
-class _Terminated(BaseException):
-    """Raised in the loop by the SIGTERM handler (a BaseException, like KeyboardInterrupt)."""
+class _Interrupted(Exception):
+    """A recorded SIGINT or SIGTERM, raised by the loop itself at a tick."""
 
 
 class _LimitTrip(Exception):
@@ -88,32 +99,20 @@ class _Progress:
 
 
 @contextlib.contextmanager
-def _terminate_as_exception() -> Iterator[None]:
-    """SIGTERM raises :class:`_Terminated` inside the loop (main thread only)."""
+def stop_signals(received: list[str]) -> Iterator[None]:
+    """SIGINT and SIGTERM are recorded in ``received`` (their names), never raised, until
+    the block ends (main thread only; elsewhere Python cannot take signals anyway).
+
+    A SIGINT that the process was started ignoring (a background job of a script) is
+    handled too: a rig run must stop on ``kill -INT``.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum: int, frame: Any) -> None:
-        raise _Terminated(f"signal {signal.Signals(signum).name}")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-@contextlib.contextmanager
-def signals_deferred(received: list[str]) -> Iterator[None]:
-    """While the rig is being stopped (or the log written), Ctrl-C and SIGTERM are recorded
-    in ``received``, not raised (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        received.append(signal.Signals(signum).name)
+        if len(received) < 100:  # a burst of signals is one request to stop
+            received.append(signal.Signals(signum).name)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -123,6 +122,19 @@ def signals_deferred(received: list[str]) -> Iterator[None]:
             signal.signal(s, h)
 
 
+@dataclass
+class _Sinks:
+    """Where the rows go: kept in memory (for the report) and streamed to disk."""
+
+    memory: LogBuffer
+    stream: LogStream | None
+
+    def add(self, row: tuple[float, ...], phase: str) -> None:
+        self.memory.add(row, phase)
+        if self.stream is not None:
+            self.stream.put(self.memory.row_text(self.memory.n - 1))
+
+
 def run_paced(
     rig: Rig,
     ctrl: SampledController,
@@ -130,14 +142,16 @@ def run_paced(
     log: LogBuffer,
     *,
     progress: Progress,
-    on_open_failure: Callable[[], None],
+    stream: LogStream | None = None,
+    received: list[str] | None = None,
 ) -> LoopEnd:
-    """Open ``rig``, run ``spec`` on it with the law ``ctrl`` logging into ``log``, stop it.
+    """Run ``spec`` on the opened ``rig`` with the law ``ctrl``, logging into ``log`` (and
+    ``stream``), then stop and close it.
 
     Parameters
     ----------
     rig : Rig
-        Not yet opened; it is always closed on return.
+        Opened; it is always closed on return.
     ctrl : SampledController
         The law (velocities, command, clamp) at the rate of ``spec``.
     spec : RunSpec
@@ -146,87 +160,98 @@ def run_paced(
         Receives one row per sample and the final ``stop`` row.
     progress : callable
         Called with a line of text about once per second of experiment time.
-    on_open_failure : callable
-        Called when the rig cannot be opened, before the error propagates.
-
-    Raises
-    ------
-    RigError
-        The rig could not be opened (nothing has run).
-    KeyboardInterrupt
-        SIGTERM or Ctrl-C while opening the rig.
+    stream : LogStream, optional
+        Also receives every row, for ``log.csv`` on disk while the run goes.
+    received : list of str, optional
+        The signals recorded by :func:`stop_signals` (the caller installs them around the
+        whole run); the loop stops at the tick after one arrives.
     """
-    with _terminate_as_exception():
-        _open(rig, on_open_failure)
-        state = _Progress()
-        status, message = "completed", f"completed {spec.duration:g} s"
-        try:
-            _run_ticks(rig, ctrl, spec, log, progress, state)
-        except _LimitTrip as exc:
-            status, message = "limit", str(exc)
-        except _DeadlineBudget as exc:
-            status, message = "deadline", str(exc)
-        except KeyboardInterrupt:
-            status, message = "interrupted", f"interrupted (Ctrl-C) at t = {state.t_last:.3f} s"
-        except _Terminated as exc:
-            status, message = "interrupted", f"interrupted ({exc}) at t = {state.t_last:.3f} s"
-        except Exception as exc:
+    received = [] if received is None else received
+    sinks = _Sinks(log, stream)
+    state = _Progress()
+    status, message = "completed", f"completed {spec.duration:g} s"
+    try:
+        rig.start_sampling(spec.period, spec.watchdog_timeout)
+        _run_ticks(rig, ctrl, spec, sinks, progress, state, received)
+    except _LimitTrip as exc:
+        status, message = "limit", str(exc)
+    except _DeadlineBudget as exc:
+        status, message = "deadline", str(exc)
+    except _Interrupted as exc:
+        status, message = "interrupted", f"interrupted ({exc}) at t = {state.t_last:.3f} s"
+    except KeyboardInterrupt:  # raised by a rig or a callback, not by our handlers
+        status, message = "interrupted", f"interrupted (Ctrl-C) at t = {state.t_last:.3f} s"
+    except BaseException as exc:  # SystemExit / GeneratorExit from a rig too: keep the log
+        status = "fault"
+        message = f"fault at t = {state.t_last:.3f} s: {_one_line(exc)}"
+    finally:
+        stop_written, notes = _stop(rig, sinks, state)
+    if received and status == "completed":
+        status, message = "interrupted", f"interrupted ({_signal_names(received)}) while stopping"
+    for note in notes:
+        message += f"; {note}"
+        if status == "completed":
             status = "fault"
-            message = f"fault at t = {state.t_last:.3f} s: {_one_line(exc)}"
-        finally:
-            stop_written, notes, received = _stop(rig, log, state)
-        if received and status == "completed":
-            status, message = "interrupted", f"interrupted ({received[0]}) while stopping"
-        for note in notes:
-            message += f"; {note}"
-            if status == "completed":
-                status = "fault"
     return LoopEnd(status=status, message=message, misses=state.misses, stop_written=stop_written)
 
 
-def _open(rig: Rig, on_failure: Callable[[], None]) -> None:
-    """Open ``rig``; a failure propagates (nothing has been written to the motor yet)."""
-    try:
-        rig.open()
-    except BaseException as exc:
-        on_failure()
-        if isinstance(exc, _Terminated):
-            _safe_close(rig)
-            raise KeyboardInterrupt(f"{exc} while opening the rig") from None
-        raise
+def _signal_names(received: list[str]) -> str:
+    """'SIGINT' or 'SIGINT x400' for what :func:`stop_signals` recorded."""
+    first = received[0]
+    return first if len(received) == 1 else f"{first} x{len(received)}"
 
 
 def _run_ticks(
     rig: Rig,
     ctrl: SampledController,
     spec: RunSpec,
-    log: LogBuffer,
+    sinks: _Sinks,
     progress: Progress,
     state: _Progress,
+    received: list[str],
 ) -> None:
     """The iterations k = 0 .. n_samples - 1, then the last voltage held for its period."""
     period = spec.period
-    state.t_start = rig.now()
+    hardware_timed = bool(getattr(rig, "hardware_timed", False))
+    state.t_start = 0.0 if hardware_timed else rig.now()
     k = 0
+    missed = 0
     next_report = 1.0
     while k <= spec.n_samples - 1:
         rig.wait_until(state.t_start + k * period)
-        t, loop_time = _iteration(rig, ctrl, spec, log, state)
+        if received:
+            raise _Interrupted(_signal_names(received))
+        t, loop_time, overruns = _iteration(rig, ctrl, spec, sinks, state, missed)
         if t >= next_report:
             progress(f"rig: t = {t:.1f} / {spec.duration:g} s")
             next_report += 1.0
-        k = _next_tick(rig, spec, state, k + 1, loop_time)
+        if hardware_timed:  # the board skipped `overruns` samples before this one
+            if overruns:
+                state.misses += 1
+                _check_budget(spec, state, loop_time)
+            k, missed = k + 1 + overruns, 0
+        else:
+            k_next = _next_tick(rig, spec, state, k + 1, loop_time)
+            k, missed = k_next, k_next - (k + 1)
     # Normal end: hold the last voltage for its full period, then stop.
     rig.wait_until(state.t_start + k * period)
 
 
 def _iteration(
-    rig: Rig, ctrl: SampledController, spec: RunSpec, log: LogBuffer, state: _Progress
-) -> tuple[float, float]:
-    """Read, check the limits, compute and write the voltage, log the sample; (t, loop
-    time [s], read to write on the wall clock)."""
+    rig: Rig,
+    ctrl: SampledController,
+    spec: RunSpec,
+    sinks: _Sinks,
+    state: _Progress,
+    missed: int,
+) -> tuple[float, float, int]:
+    """Read, check the limits, compute and write the voltage, log the sample (with the
+    ticks ``missed`` before it); (t, loop time [s] read to write on the wall clock, samples
+    the board skipped before this one)."""
     w0 = time.perf_counter()
     m = rig.read()
+    overruns = int(getattr(m, "overruns", 0) or 0)
+    missed += overruns
     t = m.t - state.t_start
     theta, alpha = float(m.theta), float(m.alpha)
     state.t_last, state.last_theta, state.last_alpha = t, theta, alpha
@@ -242,11 +267,13 @@ def _iteration(
         v_app = ctrl.clamp(v_cmd)
     if not math.isfinite(v_cmd):
         raise ValueError(f"non-finite commanded voltage {v_cmd!r}")
-    rig.write(v_app)
+    applied = rig.write(v_app)
     loop_time = time.perf_counter() - w0
+    if applied is not None:  # what the board says it put out (its own clamp included)
+        v_app = float(applied)
     row = (t, theta, alpha, v_cmd, v_app, loop_time, theta_dot, alpha_dot)
-    log.add((*row, m.encoder_counts, m.gauge_volts), phase)
-    return t, loop_time
+    sinks.add((*row, m.encoder_counts, m.gauge_volts, missed), phase)
+    return t, loop_time, overruns
 
 
 def _check_limits(spec: RunSpec, theta: float, alpha: float, t: float) -> None:
@@ -271,29 +298,34 @@ def _next_tick(rig: Rig, spec: RunSpec, state: _Progress, k: int, loop_time: flo
     if now <= state.t_start + k * period:
         return k
     state.misses += 1
-    if state.misses > spec.max_deadline_misses:
-        raise _DeadlineBudget(
-            f"missed {state.misses} deadlines (budget {spec.max_deadline_misses}) "
-            f"at {spec.rate_hz:g} Hz; last iteration took "
-            f"{loop_time * 1e3:.3f} ms against a {period * 1e3:.3f} ms period"
-        )
+    _check_budget(spec, state, loop_time)
     # Keep the time grid: skip the ticks that have already passed.
     return math.floor((now - state.t_start) / period) + 1
 
 
-def _stop(rig: Rig, log: LogBuffer, state: _Progress) -> tuple[bool, list[str], list[str]]:
-    """Write 0 V, log it as the ``stop`` row and close the rig, signals deferred;
-    (0 V written, notes of what failed, signals received meanwhile)."""
-    received: list[str] = []
-    with signals_deferred(received):
-        stop_written, stop_note = _safe_stop(rig)
-        try:
-            t_stop = rig.now() - state.t_start
-        except Exception:
-            t_stop = state.t_last
-        log.add_stop(max(t_stop, state.t_last), state.last_theta, state.last_alpha, stop_written)
-        close_note = _safe_close(rig)
-    return stop_written, [n for n in (stop_note, close_note) if n], received
+def _check_budget(spec: RunSpec, state: _Progress, loop_time: float) -> None:
+    if state.misses > spec.max_deadline_misses:
+        raise _DeadlineBudget(
+            f"missed {state.misses} deadlines (budget {spec.max_deadline_misses}) "
+            f"at {spec.rate_hz:g} Hz; last iteration took "
+            f"{loop_time * 1e3:.3f} ms against a {spec.period * 1e3:.3f} ms period"
+        )
+
+
+def _stop(rig: Rig, sinks: _Sinks, state: _Progress) -> tuple[bool, list[str]]:
+    """Write 0 V, log it as the ``stop`` row and close the rig; (0 V written, notes of what
+    failed)."""
+    stop_written, stop_note = _safe_stop(rig)
+    try:
+        t_stop = rig.now() - state.t_start
+    except BaseException:
+        t_stop = state.t_last
+    t_stop = max(t_stop, state.t_last) if math.isfinite(t_stop) else state.t_last
+    sinks.memory.add_stop(t_stop, state.last_theta, state.last_alpha, stop_written)
+    if sinks.stream is not None:
+        sinks.stream.put(sinks.memory.row_text(sinks.memory.n - 1))
+    close_note = _safe_close(rig)
+    return stop_written, [n for n in (stop_note, close_note) if n]
 
 
 def _one_line(exc: BaseException | None) -> str:

@@ -6,20 +6,25 @@ before the record ends (:mod:`tuner.sim.metrics`); otherwise ``not settled``, or
 cycle`` when the last second still oscillates with the voltage saturated more than 10 % of
 it. Either is never reported as ``completed``.
 
-Then (:func:`finish`) the log is written atomically (``log.csv``, :mod:`tuner.hardware.log`),
-the exact metrics of the record (``tuner.sim.metrics.step_metrics``) go to ``metrics.json``
-next to the prediction of the sampled 3-mode loop model (:mod:`tuner.hardware.prediction`),
-and ``compare.png`` overlays the two (:func:`plot_compare`).
+Then (:func:`finish`) the streamed ``log.csv`` gets its footer (status, timing) and is
+fsynced (:class:`tuner.hardware.log.LogStream`), the exact metrics of the record
+(``tuner.sim.metrics.step_metrics``) go to ``metrics.json`` next to the prediction of the
+sampled 3-mode loop model (:mod:`tuner.hardware.prediction`), and ``compare.png`` overlays
+the two (:func:`plot_compare`). Should the out folder have become unwritable during the run,
+all three go to a rescue folder (:func:`rescue_folder`) that the message names.
 
 Exit codes (:data:`EXIT_CODES`): 0 completed (and, for a step, settled), 3 limit tripped,
-4 missed-deadline budget exceeded, 5 fault, 6 not settled or limit cycle, 130 interrupted
-(Ctrl-C or SIGTERM).
+4 missed-deadline budget exceeded, 5 fault, 6 not settled or limit cycle, 7 the record is in
+the rescue folder (whatever the run's status), 130 interrupted (Ctrl-C or SIGTERM).
 """
 
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +34,15 @@ from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from tuner.control.gains_file import LoadedGains
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.log import LogBuffer, RigLog, format_log, law_from_header, read_log
-from tuner.hardware.loop import LoopEnd, signals_deferred
+from tuner.hardware.log import (
+    LogBuffer,
+    LogStream,
+    RigLog,
+    format_log,
+    law_from_header,
+    read_log,
+)
+from tuner.hardware.loop import LoopEnd
 from tuner.hardware.prediction import PREDICTION_MODES, Prediction, predict
 from tuner.sim.metrics import DEFAULT_SETTLE_HOLD_S, StepMetrics, step_metrics
 
@@ -42,13 +54,16 @@ __all__ = [
     "EXIT_LIMIT",
     "EXIT_NOT_SETTLED",
     "EXIT_OK",
+    "EXIT_RECORD_ELSEWHERE",
     "LIMIT_CYCLE_SATURATED_FRACTION",
     "LIMIT_CYCLE_WINDOW_S",
     "RAN_TO_END",
     "RunResult",
     "finish",
     "log_metrics",
+    "not_run_footer",
     "plot_compare",
+    "rescue_folder",
     "status_words",
     "step_verdict",
 ]
@@ -58,6 +73,8 @@ EXIT_LIMIT = 3
 EXIT_DEADLINE = 4
 EXIT_FAULT = 5
 EXIT_NOT_SETTLED = 6
+EXIT_RECORD_ELSEWHERE = 7
+"""The rig ran, but its out folder could not take the record: it is in the rescue folder."""
 EXIT_INTERRUPTED = 130
 EXIT_CODES: dict[str, int] = {
     "completed": EXIT_OK,
@@ -120,6 +137,9 @@ class RunResult:
         The sampled 3-mode loop model's metrics for the same experiment.
     files : dict
         Paths written.
+    rescued_to : str or None
+        The rescue folder, when the out folder could not take the record (then
+        ``exit_code`` is :data:`EXIT_RECORD_ELSEWHERE`).
     """
 
     status: str
@@ -131,6 +151,7 @@ class RunResult:
     metrics: dict[str, Any] | None = None
     predicted: dict[str, Any] | None = None
     files: dict[str, str] = field(default_factory=dict)
+    rescued_to: str | None = None
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -310,29 +331,66 @@ def log_metrics(rlog: RigLog) -> StepMetrics | None:
 
 
 # --------------------------------------------------------------------------- the files
+def not_run_footer() -> dict[str, Any]:
+    """The footer of a log whose rig never ran (it could not be opened)."""
+    return {"status": {"status": "not run", "exit_code": None, "message": "rig not opened"}}
+
+
+def rescue_folder() -> Path:
+    """A new folder for a record the out folder could not take.
+
+    The first writable of ``$CLTUNE_RESCUE_DIR``, ``$XDG_STATE_HOME/cltune/rescue`` (or
+    ``~/.local/state/cltune/rescue``) and ``<temp>/cltune-rescue``; in it ``rig-<time>-<pid>``.
+
+    Raises
+    ------
+    OSError
+        None of them can be written.
+    """
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    bases = [os.environ.get("CLTUNE_RESCUE_DIR"), str(Path(state) / "cltune" / "rescue")]
+    bases.append(str(Path(tempfile.gettempdir()) / "cltune-rescue"))
+    name = f"rig-{datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
+    error: OSError | None = None
+    for base in filter(None, bases):
+        try:
+            folder = Path(base) / name
+            folder.mkdir(parents=True, exist_ok=True)
+            return folder
+        except OSError as exc:
+            error = exc
+    raise error or OSError("no rescue folder")
+
+
 def finish(
     out: Path,
     header: dict[str, Any],
     log: LogBuffer,
+    stream: LogStream,
     loaded: LoadedGains,
     spec: RunSpec,
     end: LoopEnd,
     *,
     real_time: bool,
 ) -> RunResult:
-    """Write log.csv first (the record matters most), then metrics.json and compare.png.
+    """Close the streamed log.csv with its footer, then write metrics.json and compare.png.
 
-    A step run that reached its end gets its verdict (:func:`step_verdict`) before the log
-    is written, so the log header, metrics.json and the exit code all carry it.
+    A step run that reached its end gets its verdict (:func:`step_verdict`) before the
+    footer is written, so the log, metrics.json and the exit code all carry it. When the
+    stream lost rows (a full queue) the whole log is rewritten from memory; when the out
+    folder cannot take a file, every file goes to :func:`rescue_folder` instead and the
+    exit code is :data:`EXIT_RECORD_ELSEWHERE`.
 
     Parameters
     ----------
     out : Path
         The run's folder (exists).
     header : dict
-        The log's metadata so far (:func:`tuner.hardware.log.log_header`).
+        The log's metadata (:func:`tuner.hardware.log.log_header`).
     log : LogBuffer
         The rows of the run, the ``stop`` row last.
+    stream : LogStream
+        The log being streamed to ``out / "log.csv"``.
     loaded : LoadedGains
         The gains file of the run.
     spec : RunSpec
@@ -354,14 +412,32 @@ def finish(
         stop_written=end.stop_written,
         timing=timing,
     )
-    header = {
-        **header,
+    footer = {
         "status": {"status": status, "exit_code": result.exit_code, "message": message},
         "timing": timing,
     }
-    with signals_deferred([]):  # a second Ctrl-C must not cost the record
-        files = {"log": str(atomic_write_text(out / "log.csv", format_log(header, log)))}
-    rlog = read_log(out / "log.csv")
+    stream.close(footer)
+    try:
+        if stream.error is None and stream.dropped:  # the file lacks rows: write it whole
+            footer["stream_rewritten"] = f"{stream.dropped} row(s) dropped from the stream"
+            atomic_write_text(stream.path, format_log(header, log, footer))
+        elif stream.error is not None:
+            raise OSError(stream.error)
+        result.files = _write_reports(out, stream.path, spec, result, loaded)
+    except OSError as exc:
+        _rescue(result, out, header, log, footer, spec, loaded, exc)
+    return result
+
+
+def _write_reports(
+    out: Path, log_path: Path, spec: RunSpec, result: RunResult, loaded: LoadedGains
+) -> dict[str, str]:
+    """metrics.json and compare.png of the log at ``log_path`` into ``out``; the files."""
+    files = {"log": str(log_path)}
+    try:
+        rlog = read_log(log_path)
+    except ConfigError as exc:  # the folder lost the file (moved, replaced, unreadable)
+        raise OSError(f"cannot read back {log_path}: {exc}") from None
     pred = predict(rlog, loaded)
     files["metrics"] = str(
         atomic_write_json(out / "metrics.json", _report(spec, result, rlog, pred))
@@ -370,8 +446,33 @@ def finish(
         from tuner.plots.common import save_figure
 
         files["compare"] = str(save_figure(plot_compare(rlog, pred), out / "compare.png"))
-    result.files = files
-    return result
+    return files
+
+
+def _rescue(
+    result: RunResult,
+    out: Path,
+    header: dict[str, Any],
+    log: LogBuffer,
+    footer: dict[str, Any],
+    spec: RunSpec,
+    loaded: LoadedGains,
+    exc: OSError,
+) -> None:
+    """Write the whole record into a rescue folder and say so in ``result`` (exit 7)."""
+    reason = exc.strerror or str(exc)
+    folder = rescue_folder()  # an OSError here propagates: nowhere is writable
+    footer["rescued"] = {"out": str(out), "reason": reason}
+    result.exit_code = EXIT_RECORD_ELSEWHERE
+    result.rescued_to = str(folder)
+    result.message += (
+        f"; the out folder {out} could not take the record ({reason}): the log, metrics and "
+        f"figure are in {folder}"
+    )
+    footer["status"] = {"status": result.status, "exit_code": result.exit_code}
+    footer["status"]["message"] = result.message
+    log_path = atomic_write_text(folder / "log.csv", format_log(header, log, footer))
+    result.files = _write_reports(folder, log_path, spec, result, loaded)
 
 
 def _judge_step(

@@ -30,9 +30,9 @@ from plant.rig import Rig
 from tuner.control.gains_file import LoadedGains
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import EXPERIMENTS, RunSpec
-from tuner.hardware.log import LogBuffer, log_header
-from tuner.hardware.loop import Progress, run_paced
-from tuner.hardware.report import LIMIT_CYCLE_WINDOW_S, RunResult, finish
+from tuner.hardware.log import LogBuffer, LogStream, log_header
+from tuner.hardware.loop import Progress, run_paced, stop_signals
+from tuner.hardware.report import LIMIT_CYCLE_WINDOW_S, RunResult, finish, not_run_footer
 
 __all__ = ["EXPERIMENTS", "LIMIT_CYCLE_WINDOW_S", "RunResult", "RunSpec", "run_rig"]
 """run_rig and what a caller needs to call it (the CLI takes the experiment names and the
@@ -59,7 +59,10 @@ def run_rig(
     spec : RunSpec
         Experiment and limits.
     out : path
-        Folder for ``log.csv``, ``metrics.json`` and ``compare.png`` (created).
+        Folder for ``log.csv`` (streamed during the run), ``metrics.json`` and
+        ``compare.png`` (created). Should it become unwritable during the run, the record
+        goes to a rescue folder (:func:`tuner.hardware.report.rescue_folder`) and the result
+        says where (exit code :data:`~tuner.hardware.report.EXIT_RECORD_ELSEWHERE`).
     progress : callable
         Called with a line of text about once per second of experiment time.
     header_extra : dict, optional
@@ -72,41 +75,73 @@ def run_rig(
     Raises
     ------
     ConfigError
-        The voltage limit of ``loaded`` is below the pulse amplitude, or ``out`` cannot be
-        created (nothing has touched the rig then).
+        The voltage limit of ``loaded`` is below the pulse amplitude or above the rig's
+        amplifier limit, or ``out`` cannot be created or written (nothing has touched the
+        rig then).
     RigError
-        The rig could not be opened (nothing has run).
+        The rig could not be opened (nothing has run; no files are left).
     """
     if not isinstance(spec, RunSpec):
         raise ConfigError(f"spec: expected a RunSpec, got {type(spec).__name__}")
-    v_max = float(loaded.voltage_limit_V)
-    if spec.experiment == "pulse" and spec.pulse_V > v_max:
-        raise ConfigError(
-            f"pulse_V: must not exceed the gains file's voltage_limit_V {v_max:g} V, "
-            f"got {spec.pulse_V:g} V"
-        )
+    v_max = _check_voltage_limit(rig, loaded, spec)
     out = Path(out)
     created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"out: cannot create folder {out} ({exc.strerror})") from None
-    header = log_header(loaded, spec, rig, header_extra)
-    log = LogBuffer(spec.n_samples + 1)
-    ctrl = SampledController(
-        loaded.K,
-        theta_d=spec.theta_d,
-        v_max=v_max,
-        dt=spec.period,
-        cutoff=spec.filter_cutoff,
-        damping=spec.filter_damping,
-    )
-    real_time = bool(getattr(rig, "real_time", True))
 
     def remove_new_folder() -> None:  # leave no empty output folder behind
         if created:
             with contextlib.suppress(OSError):
                 out.rmdir()
 
-    end = run_paced(rig, ctrl, spec, log, progress=progress, on_open_failure=remove_new_folder)
-    return finish(out, header, log, loaded, spec, end, real_time=real_time)
+    received: list[str] = []
+    with stop_signals(received):  # from here to the last file: signals only stop the loop
+        header = log_header(loaded, spec, rig, header_extra)
+        try:
+            stream = LogStream(out / "log.csv", header)
+        except OSError as exc:
+            remove_new_folder()
+            raise ConfigError(
+                f"out: cannot write {out / 'log.csv'} ({exc.strerror}); nothing ran"
+            ) from None
+        try:
+            rig.open()
+        except BaseException:
+            stream.close(not_run_footer())
+            with contextlib.suppress(OSError):
+                (out / "log.csv").unlink()
+            remove_new_folder()
+            raise
+        log = LogBuffer(spec.n_samples + 1)
+        ctrl = SampledController(
+            loaded.K,
+            theta_d=spec.theta_d,
+            v_max=v_max,
+            dt=spec.period,
+            cutoff=spec.filter_cutoff,
+            damping=spec.filter_damping,
+        )
+        end = run_paced(rig, ctrl, spec, log, progress=progress, stream=stream, received=received)
+        real_time = bool(getattr(rig, "real_time", True))
+        return finish(out, header, log, stream, loaded, spec, end, real_time=real_time)
+
+
+def _check_voltage_limit(rig: Rig, loaded: LoadedGains, spec: RunSpec) -> float:
+    """The gains file's voltage limit [V], checked against the pulse amplitude and against
+    what the rig's amplifier can put out."""
+    v_max = float(loaded.voltage_limit_V)
+    if spec.experiment == "pulse" and spec.pulse_V > v_max:
+        raise ConfigError(
+            f"pulse_V: must not exceed the gains file's voltage_limit_V {v_max:g} V, "
+            f"got {spec.pulse_V:g} V"
+        )
+    amp = float(getattr(rig, "amplifier_limit_V", float("inf")))
+    if v_max > amp:
+        raise ConfigError(
+            f"voltage_limit_V: the gains file's {v_max:g} V exceeds what the rig's amplifier "
+            f"can put out, {amp:g} V: the law would saturate where the file says it does not; "
+            "use gains tuned for this limit"
+        )
+    return v_max
