@@ -129,7 +129,7 @@ def watch(path: str | Path, *, max_life_s: float = 24 * 3600.0) -> int:
     t_end = time.monotonic() + max_life_s
     try:
         while time.monotonic() < t_end:
-            volts, last, timeout, state = RECORD.unpack_from(m, 0)
+            _, last, timeout, state = RECORD.unpack_from(m, 0)
             if state != RUNNING:
                 return state
             if timeout > 0 and time.monotonic() - last > timeout:

@@ -93,7 +93,7 @@ def test_simulated_watchdog_puts_zero_volts_on_the_plant_when_writes_stop():
         assert dog.applied_voltage == 0.0
         np.testing.assert_allclose(dog.true_outputs(), ref.true_outputs(), rtol=0, atol=1e-12)
         assert abs(dog.true_outputs()[1]) > 1e-6  # the 3 V did move the hub: not vacuous
-        with pytest.raises(RigError, match="watchdog expired at t = 0.0500 s"):
+        with pytest.raises(RigError, match=r"watchdog expired at t = 0\.0500 s"):
             dog.write(1.0)
         assert dog.write(0.0) == 0.0  # 0 V is what the board holds anyway
     assert dog.watchdog_expired_at is None or not dog._is_open  # closed: cleared on reopen

@@ -250,7 +250,7 @@ class LogStream:
         self.flushes = 0
         self.error: str | None = None
         self._queue: queue.Queue[str | None] = queue.Queue(maxsize=QUEUE_ROWS)
-        self._file: TextIO = open(self.path, "w", encoding="utf-8", newline="")  # noqa: SIM115
+        self._file: TextIO = open(self.path, "w", encoding="utf-8", newline="")
         try:
             self._file.write(_preamble(header))
             self._file.flush()
