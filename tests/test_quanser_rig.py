@@ -66,8 +66,11 @@ class FakeClock:
 class FakeTask:
     """A reader task's buffer on the fake board's clock."""
 
-    def __init__(self, samples_in_buffer: int, analog: list[int], encoder: list[int]) -> None:
+    def __init__(
+        self, samples_in_buffer: int, analog: list[int], encoder: list[int], first_after: int
+    ) -> None:
         self.samples_in_buffer = samples_in_buffer
+        self.first_after = first_after  # periods from task_start to the first sample
         self.analog, self.encoder = analog, encoder
         self.started_at: float | None = None
         self.period = math.nan
@@ -78,7 +81,7 @@ class FakeTask:
 
     def sample_time(self, j: int) -> float:
         assert self.started_at is not None
-        return self.started_at + j * self.period
+        return self.started_at + (j + self.first_after) * self.period
 
 
 class FakeBoard:
@@ -93,12 +96,21 @@ class FakeBoard:
     no_watchdog : bool
         The board cannot set an analog expiration state (like most cards, says the HIL
         reference): ``watchdog_set_analog_expiration_state`` raises error -591.
+    first_sample_after : int
+        Periods from ``task_start`` to a task's first sample, 0 or 1 (the HIL reference does
+        not say which).
     """
 
     def __init__(
-        self, clock: FakeClock, *, fail: dict | None = None, no_watchdog: bool = False
+        self,
+        clock: FakeClock,
+        *,
+        fail: dict | None = None,
+        no_watchdog: bool = False,
+        first_sample_after: int = 0,
     ) -> None:
         self.clock = clock
+        self.first_sample_after = first_sample_after
         self.fail = fail or {}
         self.no_watchdog = no_watchdog
         self.calls: list[tuple] = []  # (name, *arguments)
@@ -221,7 +233,12 @@ class FakeBoard:
     def task_create_reader(self, samples_in_buffer, ai, n_ai, enc, n_enc, di, n_di, oi, n_oi):
         self._call("task_create_reader", samples_in_buffer, ai.tolist(), enc.tolist())
         assert (di, n_di, oi, n_oi) == (None, 0, None, 0)
-        task = FakeTask(samples_in_buffer, self._channels(ai, n_ai), self._channels(enc, n_enc))
+        task = FakeTask(
+            samples_in_buffer,
+            self._channels(ai, n_ai),
+            self._channels(enc, n_enc),
+            self.first_sample_after,
+        )
         self.tasks.append(task)
         return task
 
@@ -375,11 +392,12 @@ def test_a_late_loop_gets_the_newest_sample_and_the_count_of_skipped_ones():
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(0.0, 3.5), min_size=1, max_size=30))
-def test_every_sample_is_used_or_counted_whatever_the_delays(delays):
+@given(st.lists(st.floats(0.0, 3.5), min_size=1, max_size=30), st.sampled_from([0, 1]))
+def test_every_sample_is_used_or_counted_whatever_the_delays(delays, first_sample_after):
     """Loop iterations that compute for delays[i] periods: time stamps stay on the board's
-    grid, nothing is lost uncounted, and a reading is never more than 1.25 periods stale."""
-    rig, board = started()
+    grid, nothing is lost uncounted, and a reading is never more than 1.25 periods stale,
+    whether the task takes its first sample at task_start or a period later."""
+    rig, board = started(first_sample_after=first_sample_after)
     task = board.tasks[0]
     previous = -1
     for delay in delays:
@@ -396,6 +414,19 @@ def test_every_sample_is_used_or_counted_whatever_the_delays(delays):
         rig.write(0.5)  # within the watchdog timeout: <= 3.5 + 1 periods since the last
     assert board.motor_volts == 0.5 and not board.wd_expired
     rig.close()
+
+
+def test_a_loop_later_than_the_watchdog_timeout_reads_then_finds_the_motor_cut():
+    rig, board = started()
+    step(rig, board, 1.0, 0.1 * PERIOD)
+    board.advance(6.3 * PERIOD)  # > TIMEOUT, < the task buffer: samples 1 to 6 wait
+    m = rig.read()
+    assert (m.t, m.overruns) == (6 * PERIOD, 5)
+    assert m.gauge_volts == 0.0  # the newest sample already saw the watchdog's 0 V
+    with pytest.raises(RigError, match="watchdog expired"):
+        rig.write(1.0)
+    rig.close()
+    assert board.closed and board.motor_volts == 0.0
 
 
 def test_a_loop_later_than_the_task_buffer_is_a_rig_error():
@@ -585,3 +616,12 @@ def test_a_stopped_task_is_a_rig_error():
         rig.read()
     rig.close()
     assert board.closed
+
+
+def test_a_failing_task_read_is_a_rig_error_with_the_hil_message():
+    rig, board = started(fail={"task_read": 2})
+    step(rig, board, 1.0, 0.1 * PERIOD)
+    with pytest.raises(RigError, match=r"quanser: read failed \(-1234: task_read failed\)"):
+        rig.read()
+    rig.close()
+    assert board.closed and board.motor_volts == 0.0
