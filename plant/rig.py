@@ -749,11 +749,13 @@ class QuanserRig(_RigBase):
             raise RigError(f"quanser: read failed ({_hil_message(exc)})") from None
         return self._measurement(self.now(), int(self._enc_buf[0]), float(self._ai_buf[0]))
 
-    def write(self, volts: float) -> None:
-        """Command ``volts`` at the motor (board output volts / amplifier_gain, clamped).
+    def write(self, volts: float) -> float:
+        """Command ``volts`` at the motor (board output volts / amplifier_gain, clamped);
+        returns the voltage at the motor [V] (board output x amplifier_gain).
 
         With the watchdog armed it is reloaded first (``watchdog_reload``); if it had expired,
-        nothing is written and a RigError says so (the board holds 0 V until close).
+        nothing is written: a non-zero voltage raises RigError, 0 V returns 0 (the board holds
+        its 0 V expiration state until close).
         """
         card = self._require_open("write")
         v = _check_volts(volts) / self.amplifier_gain
@@ -763,6 +765,8 @@ class QuanserRig(_RigBase):
                 alive = card.watchdog_reload()
             except Exception as exc:
                 raise RigError(f"quanser: watchdog reload failed ({_hil_message(exc)})") from None
+            if not alive and v == 0.0:
+                return 0.0
             if not alive:
                 raise RigError(
                     "quanser: the board's watchdog expired (no write within "
@@ -774,6 +778,13 @@ class QuanserRig(_RigBase):
             card.write_analog(self._ao_ch, 1, self._ao_buf)
         except Exception as exc:
             raise RigError(f"quanser: write failed ({_hil_message(exc)})") from None
+        return float(self._ao_buf[0]) * self.amplifier_gain
+
+    @property
+    def amplifier_limit_V(self) -> float:
+        """The largest voltage the board can put on the motor [V]: its output range times
+        the amplifier gain."""
+        return self.max_output_V * self.amplifier_gain
 
     def close(self) -> None:
         """Write 0 V, end the hardware timing and close the board, every step attempted.

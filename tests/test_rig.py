@@ -90,8 +90,13 @@ class FakeHIL:
         assert num == channels.size
         assert isinstance(buffer, np.ndarray) and buffer.dtype == dtype, buffer
         assert buffer.size >= num
+        self._call(name, (channels.tolist(), num))
+
+    def _call(self, name: str, args: tuple = ()) -> None:
+        """Record the call; raise if the ``fail`` rules say so."""
+        assert not self.closed, f"{name} after close"
         n = self.count[name] = self.count.get(name, 0) + 1
-        self.calls.append((name, (channels.tolist(), num)))
+        self.calls.append((name, args))
         rule = self.fail.get(name)
         hit = (
             rule == n
@@ -121,6 +126,51 @@ class FakeHIL:
     def close(self) -> None:
         self.closed = True
         self.plant.close()
+
+    # The watchdog and the reader task (HIL reference, pages "Watchdog" and "Task IO"): the
+    # watchdog never expires here (tests/test_quanser_rig.py models expiry); the task takes a
+    # sample of the plant every period on the wall clock, the first a period after task_start,
+    # and task_read blocks until the samples it asks for exist.
+    def watchdog_set_analog_expiration_state(self, channels, num_channels, voltages) -> None:
+        self._call("watchdog_set_analog_expiration_state", (list(channels), list(voltages)))
+
+    def watchdog_start(self, timeout) -> None:
+        self._call("watchdog_start", (timeout,))
+
+    def watchdog_reload(self) -> bool:
+        self._call("watchdog_reload")
+        return True
+
+    def watchdog_stop(self) -> None:
+        self._call("watchdog_stop")
+
+    def watchdog_clear(self) -> None:
+        self._call("watchdog_clear")
+
+    def task_create_reader(self, samples_in_buffer, ai, n_ai, enc, n_enc, *others) -> str:
+        self._call("task_create_reader", (samples_in_buffer, list(ai), list(enc)))
+        return "task"
+
+    def task_start(self, task, clock, frequency, num_samples) -> None:
+        self._call("task_start", (clock, frequency))
+        self.task_period, self.task_t0, self.task_taken = 1.0 / frequency, time.perf_counter(), 0
+
+    def task_read(self, task, num_samples, analog, encoder, digital, other) -> int:
+        self._call("task_read", (num_samples,))
+        due = self.task_t0 + (self.task_taken + num_samples) * self.task_period
+        while time.perf_counter() < due:
+            time.sleep(max(0.0, due - time.perf_counter() - 2e-4))
+        for i in range(num_samples):
+            m = self.plant.read()
+            analog[i], encoder[i] = m.gauge_volts, m.encoder_counts + self.encoder_offset
+        self.task_taken += num_samples
+        return num_samples
+
+    def task_stop(self, task) -> None:
+        self._call("task_stop")
+
+    def task_delete(self, task) -> None:
+        self._call("task_delete")
 
 
 def fake_factory(**kwargs):

@@ -296,7 +296,7 @@ def _quanser(**fake) -> tuple[QuanserRig, list[FakeHIL]]:
     return QuanserRig(hil_factory=factory), factory.made
 
 
-@pytest.mark.parametrize("method", ["read_encoder", "read_analog"])
+@pytest.mark.parametrize("method", ["task_read"])  # hardware timed: one call reads both
 @pytest.mark.slow
 def test_read_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path, method):
     loaded = load_gains_file(gains_file)
@@ -339,7 +339,7 @@ def test_a_board_that_refuses_every_write_is_still_closed(gains_file, tmp_path):
 @pytest.mark.slow
 def test_keyboard_interrupt_from_the_board_ends_at_zero_volts(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
-    rig, made = _quanser(fail={"read_encoder": 50}, exc=KeyboardInterrupt())
+    rig, made = _quanser(fail={"task_read": 50}, exc=KeyboardInterrupt())
     result = run_rig(rig, loaded, RT, tmp_path)
     assert (result.status, result.exit_code) == ("interrupted", EXIT_INTERRUPTED)
     assert "Ctrl-C" in result.message
@@ -824,3 +824,34 @@ def test_cli_rig_help_documents_the_exit_codes(capsys):
         "--accept-unvalidated",
     ):
         assert words in text, words
+
+
+@pytest.mark.slow
+def test_quanser_run_is_hardware_timed_with_the_watchdog_armed(gains_file, tmp_path):
+    """On the Quanser backend the loop samples on the board's clock (time stamps exactly
+    k / rate) and the watchdog is armed before the first write and reloaded by every one."""
+    loaded = load_gains_file(gains_file)
+    rig, made = _quanser()
+    spec = RunSpec(duration=0.5, max_deadline_misses=10**6)
+    result = run_rig(rig, loaded, spec, tmp_path)
+    assert result.stop_written
+    names = [name for name, _ in made[0].calls]
+    first_write = names.index("write_analog", names.index("task_start"))
+    assert names.index("watchdog_start") < first_write
+    assert names.count("watchdog_reload") >= result.samples  # every control write reloads
+    assert names[-6:] == [  # QuanserRig.close: 0 V, end the task and the watchdog, 0 V
+        "write_analog",
+        "task_stop",
+        "task_delete",
+        "watchdog_stop",
+        "watchdog_clear",
+        "write_analog",
+    ]
+    assert made[0].closed and made[0].writes[-2:] == [0.0, 0.0]
+    rlog = read_log(tmp_path / "log.csv")
+    assert rlog.header["rig"]["hardware_timed"] is True
+    assert rlog.header["rig"]["watchdog_timeout_s"] == spec.watchdog_timeout
+    k = rlog.column("t") / spec.period
+    np.testing.assert_allclose(k, np.round(k), atol=1e-9)  # on the board's sample grid
+    missed = rlog.column("missed_ticks")
+    assert round(k[-1]) == rlog.n_control - 1 + missed.sum()  # every sample used or counted

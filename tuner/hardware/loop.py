@@ -67,12 +67,16 @@ class LoopEnd:
         Missed deadlines.
     stop_written : bool
         True when the final 0 V write succeeded.
+    rig : dict or None
+        The rig's :meth:`~plant.rig.Rig.describe` once sampling started (its clock and
+        watchdog), or None when it did not start.
     """
 
     status: str
     message: str
     misses: int
     stop_written: bool
+    rig: dict[str, Any] | None = None
 
 
 class _Interrupted(Exception):
@@ -170,8 +174,10 @@ def run_paced(
     sinks = _Sinks(log, stream)
     state = _Progress()
     status, message = "completed", f"completed {spec.duration:g} s"
+    described = None
     try:
         rig.start_sampling(spec.period, spec.watchdog_timeout)
+        described = _describe(rig)
         _run_ticks(rig, ctrl, spec, sinks, progress, state, received)
     except _LimitTrip as exc:
         status, message = "limit", str(exc)
@@ -192,7 +198,20 @@ def run_paced(
         message += f"; {note}"
         if status == "completed":
             status = "fault"
-    return LoopEnd(status=status, message=message, misses=state.misses, stop_written=stop_written)
+    return LoopEnd(
+        status=status,
+        message=message,
+        misses=state.misses,
+        stop_written=stop_written,
+        rig=described,
+    )
+
+
+def _describe(rig: Rig) -> dict[str, Any]:
+    try:
+        return rig.describe()
+    except Exception as exc:  # a description is not worth failing a run for
+        return {"describe_failed": _one_line(exc)}
 
 
 def _signal_names(received: list[str]) -> str:

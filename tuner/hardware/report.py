@@ -416,6 +416,8 @@ def finish(
         "status": {"status": status, "exit_code": result.exit_code, "message": message},
         "timing": timing,
     }
+    if end.rig is not None:  # as sampling started: the clock and the watchdog it armed
+        footer["rig"] = end.rig
     stream.close(footer)
     try:
         if stream.error is None and stream.dropped:  # the file lacks rows: write it whole

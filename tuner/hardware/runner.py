@@ -31,7 +31,8 @@ from tuner.control.gains_file import LoadedGains
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import EXPERIMENTS, RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, log_header
-from tuner.hardware.loop import Progress, run_paced, stop_signals
+from tuner.hardware.loop import LoopEnd, Progress, run_paced, stop_signals
+from tuner.hardware.realtime import raise_priority, restore_priority
 from tuner.hardware.report import LIMIT_CYCLE_WINDOW_S, RunResult, finish, not_run_footer
 
 __all__ = ["EXPERIMENTS", "LIMIT_CYCLE_WINDOW_S", "RunResult", "RunSpec", "run_rig"]
@@ -83,7 +84,7 @@ def run_rig(
     """
     if not isinstance(spec, RunSpec):
         raise ConfigError(f"spec: expected a RunSpec, got {type(spec).__name__}")
-    v_max = _check_voltage_limit(rig, loaded, spec)
+    _check_voltage_limit(rig, loaded, spec)
     out = Path(out)
     created = not out.exists()
     try:
@@ -96,36 +97,60 @@ def run_rig(
             with contextlib.suppress(OSError):
                 out.rmdir()
 
+    real_time = bool(getattr(rig, "real_time", True))
     received: list[str] = []
     with stop_signals(received):  # from here to the last file: signals only stop the loop
-        header = log_header(loaded, spec, rig, header_extra)
+        priority = raise_priority() if real_time else {"requested": False}
         try:
-            stream = LogStream(out / "log.csv", header)
-        except OSError as exc:
-            remove_new_folder()
-            raise ConfigError(
-                f"out: cannot write {out / 'log.csv'} ({exc.strerror}); nothing ran"
-            ) from None
-        try:
-            rig.open()
+            end, header, log, stream = _run(
+                rig, loaded, spec, out, progress, header_extra, priority, received
+            )
         except BaseException:
-            stream.close(not_run_footer())
-            with contextlib.suppress(OSError):
-                (out / "log.csv").unlink()
             remove_new_folder()
             raise
-        log = LogBuffer(spec.n_samples + 1)
-        ctrl = SampledController(
-            loaded.K,
-            theta_d=spec.theta_d,
-            v_max=v_max,
-            dt=spec.period,
-            cutoff=spec.filter_cutoff,
-            damping=spec.filter_damping,
-        )
-        end = run_paced(rig, ctrl, spec, log, progress=progress, stream=stream, received=received)
-        real_time = bool(getattr(rig, "real_time", True))
+        finally:
+            restore_priority(priority)
         return finish(out, header, log, stream, loaded, spec, end, real_time=real_time)
+
+
+def _run(
+    rig: Rig,
+    loaded: LoadedGains,
+    spec: RunSpec,
+    out: Path,
+    progress: Progress,
+    header_extra: dict[str, Any] | None,
+    priority: dict[str, Any],
+    received: list[str],
+) -> tuple[LoopEnd, dict[str, Any], LogBuffer, LogStream]:
+    """Start the log stream, open the rig and run the loop; (how it ended, the log header,
+    the rows in memory, the stream). Nothing is left on disk when the rig cannot be opened."""
+    scheduling = {k: v for k, v in priority.items() if not k.startswith("previous")}
+    header = log_header(loaded, spec, rig, {"scheduling": scheduling, **(header_extra or {})})
+    try:
+        stream = LogStream(out / "log.csv", header)
+    except OSError as exc:
+        raise ConfigError(
+            f"out: cannot write {out / 'log.csv'} ({exc.strerror}); nothing ran"
+        ) from None
+    try:
+        rig.open()
+    except BaseException:
+        stream.close(not_run_footer())
+        with contextlib.suppress(OSError):
+            (out / "log.csv").unlink()
+        raise
+    log = LogBuffer(spec.n_samples + 1)
+    ctrl = SampledController(
+        loaded.K,
+        theta_d=spec.theta_d,
+        v_max=float(loaded.voltage_limit_V),
+        dt=spec.period,
+        cutoff=spec.filter_cutoff,
+        damping=spec.filter_damping,
+    )
+    end = run_paced(rig, ctrl, spec, log, progress=progress, stream=stream, received=received)
+    return end, header, log, stream
 
 
 def _check_voltage_limit(rig: Rig, loaded: LoadedGains, spec: RunSpec) -> float:
