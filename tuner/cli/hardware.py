@@ -338,7 +338,7 @@ def _run_rig(args: argparse.Namespace) -> ExitCode:
         progress=print_progress,
         header_extra={"command": " ".join(["cltune", *sys.argv[1:]]) if sys.argv else ""},
     )
-    print_result(result.summary(), out)
+    print_result(result.summary(), Path(result.rescued_to) if result.rescued_to else out)
     if result.exit_code != ExitCode.OK:
         print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
     return ExitCode(result.exit_code)
