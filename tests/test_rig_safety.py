@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from plant.errors import ConfigError, RigError
 from plant.parameters import FlexibleLinkParams
@@ -28,7 +30,12 @@ from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import log as log_module
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LOG_COLUMNS, LogStream, read_log
-from tuner.hardware.report import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_RECORD_ELSEWHERE
+from tuner.hardware.report import (
+    EXIT_FAULT,
+    EXIT_INTERRUPTED,
+    EXIT_RECORD_ELSEWHERE,
+    log_metrics,
+)
 from tuner.hardware.runner import run_rig
 
 TABLE1 = FlexibleLinkParams()
@@ -413,3 +420,55 @@ def test_rig_refuses_a_negative_seed(cli, gains_file, tmp_path):
     )
     assert code == 2 and "--seed" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+_CELLS = st.sampled_from(
+    ["nan", "inf", "-inf", "1e308", "-1e308", "1" * 400, "", "x", "0", "-0.0", "1e-320", "3"]
+)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    edits=st.lists(
+        st.tuples(st.integers(0, 10**6), st.integers(0, len(LOG_COLUMNS) - 1), _CELLS),
+        max_size=4,
+    ),
+    cut=st.one_of(st.none(), st.integers(0, 10**7)),
+)
+def test_any_damaged_log_is_read_or_refused_in_one_line(
+    good_log_text, tmp_path_factory, edits, cut
+):
+    """Cells replaced by odd tokens, or the file cut anywhere: ``read_log`` returns a log
+    whose time stamps are finite and increasing, or refuses it with a ConfigError; so does
+    the step metrics of what it returned. Nothing else (no traceback)."""
+    lines = good_log_text.splitlines(keepends=True)
+    body = [i for i, ln in enumerate(lines) if ln[:1].isdigit()]
+    for row, col, token in edits:
+        i = body[row % len(body)]
+        cells = lines[i].rstrip("\n").split(",")
+        cells[col] = token
+        lines[i] = ",".join(cells) + "\n"
+    text = "".join(lines)
+    if cut is not None:
+        text = text[: cut % (len(text) + 1)]
+    path = tmp_path_factory.mktemp("damaged") / "log.csv"
+    path.write_text(text)
+    try:
+        rlog = read_log(path)
+    except ConfigError as exc:
+        assert "\n" not in str(exc)
+        return
+    t = rlog.column("t", control_only=False)
+    assert np.all(np.isfinite(t)) and np.all(np.diff(t) >= 0)
+    if "# status: " not in text:  # the footer was cut off
+        assert rlog.truncated
+    assert np.all(np.abs(rlog.column("theta")) <= 100) and np.all(np.isfinite(rlog.column("V_cmd")))
+    try:
+        log_metrics(rlog)
+    except ConfigError as exc:
+        assert "\n" not in str(exc)
+
+
+@pytest.fixture(scope="module")
+def good_log_text(good_log) -> str:
+    return good_log.read_text()

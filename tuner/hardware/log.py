@@ -452,6 +452,7 @@ def read_log(path: str | Path) -> RigLog:
     data, phase = _read_rows(path, rows, first_line=body_start + 1)
     header |= footer
     _check_times(path, data["t"], phase, header.get("run"), first_line=body_start + 2)
+    _check_values(path, data, phase, first_line=body_start + 2)
     truncated = cut or "status" not in header
     return RigLog(header=header, data=data, phase=phase, path=path, truncated=truncated)
 
@@ -472,6 +473,23 @@ def _read_metadata(path: Path, lines: list[str], start: int) -> tuple[dict[str, 
         except (json.JSONDecodeError, RecursionError):
             raise ConfigError(f"{path}: line {i + 1}: metadata is not valid JSON") from None
     return meta, len(lines)
+
+
+_PLAUSIBLE = {"theta": (100.0, "rad"), "alpha": (100.0, "rad"), "V_cmd": (1e3, "V")}
+"""Largest magnitude a logged sample can hold (far beyond any limit the runner enforces)."""
+
+
+def _check_values(path: Path, data: dict[str, np.ndarray], phase: np.ndarray, *, first_line: int):
+    """The sampled rows' angles and command are finite and of a plausible size."""
+    control = phase != "stop"
+    for name, (bound, unit) in _PLAUSIBLE.items():
+        bad = np.flatnonzero(control & ~(np.abs(data[name]) <= bound))
+        if bad.size:
+            i = bad[0]
+            raise ConfigError(
+                f"{path}: line {first_line + i}: {name} = {data[name][i]:g} {unit} is not a "
+                f"sample a rig run logs (finite, |{name}| <= {bound:g} {unit})"
+            )
 
 
 def _check_times(
