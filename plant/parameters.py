@@ -19,17 +19,22 @@ import numpy as np
 
 from plant._io import atomic_write_text, read_toml
 from plant.errors import ConfigError
-from plant.validation import positive
+from plant.validation import positive, real, shown
 
 __all__ = [
     "ACTUATOR_LIMIT_V",
     "INCH",
     "PARAM_NAMES",
+    "PLAUSIBLE_FACTOR",
+    "PLAUSIBLE_RANGES",
+    "VOLTAGE_LIMIT_MAX_V",
     "FlexibleLinkParams",
     "back_emf_damping",
     "equivalent_damping",
     "link_inertia",
+    "plausible_parameter",
     "symbolic_params",
+    "voltage_limit",
     "voltage_to_torque",
 ]
 
@@ -39,6 +44,17 @@ INCH = 0.0254
 ACTUATOR_LIMIT_V = 4.2
 """The experiment's actuator clamp [V]: the motor command is limited to +-4.2 V (paper,
 Section 5). The one source of the default ``v_max`` / ``voltage_limit_V`` everywhere."""
+
+VOLTAGE_LIMIT_MAX_V = 24.0
+"""The largest plausible clamp [V]: the 24 V supply of the SRV02's power amplifiers (Quanser
+UPM-2405; the motor itself is rated 6 V). A ``voltage_limit_V`` above it was not meant for
+this plant. It is a plausibility bound of the file and the flags, not the rig's own output
+limit, which the rig checks (lower) when it opens."""
+
+
+def voltage_limit(field: str, value: Any) -> float:
+    """A clamp [V]: a finite number in (0, :data:`VOLTAGE_LIMIT_MAX_V`]."""
+    return real(field, value, lo=0.0, lo_open=True, hi=VOLTAGE_LIMIT_MAX_V)
 
 
 def link_inertia(p: Any) -> Any:
@@ -146,15 +162,29 @@ class FlexibleLinkParams:
         return {n: getattr(self, n) for n in PARAM_NAMES}
 
     @classmethod
-    def from_mapping(cls, data: dict[str, Any], *, where: str = "parameters") -> FlexibleLinkParams:
-        """Build from a mapping; unknown names are refused with the list of known ones."""
+    def from_mapping(cls, data: Any, *, where: str = "parameters") -> FlexibleLinkParams:
+        """Build from a mapping read from a file (missing names = Table 1).
+
+        Unknown names are refused with the list of known ones, and every value must lie in
+        its :data:`PLAUSIBLE_RANGES` (:func:`plausible_parameter`); errors start with
+        ``where``.
+        """
+        if not isinstance(data, dict):
+            kind = type(data).__name__
+            raise ConfigError(
+                f"{where}: expected a table of parameters (name: value), got {shown(data)} ({kind})"
+            )
         unknown = sorted(set(data) - set(PARAM_NAMES))
         if unknown:
             raise ConfigError(
-                f"{where}: unknown parameter(s) {', '.join(unknown)}; "
+                f"{where}: unknown parameter(s) {', '.join(map(str, unknown))}; "
                 f"known: {', '.join(PARAM_NAMES)}"
             )
-        return dataclasses.replace(cls(), **data)
+        try:
+            values = {name: plausible_parameter(name, value) for name, value in data.items()}
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        return dataclasses.replace(cls(), **values)
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike[str]) -> FlexibleLinkParams:
@@ -175,6 +205,52 @@ class FlexibleLinkParams:
 
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(FlexibleLinkParams))
 """Order of the parameter vector used by every symbolic function."""
+
+PLAUSIBLE_FACTOR = 100.0
+"""How far from Table 1 a parameter read from a file may lie: a factor either side."""
+
+PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
+    **{
+        f.name: (f.default / PLAUSIBLE_FACTOR, f.default * PLAUSIBLE_FACTOR)
+        for f in dataclasses.fields(FlexibleLinkParams)
+    },
+    "eta_m": (0.01, 1.0),  # an efficiency: at most 1
+    "eta_g": (0.01, 1.0),
+}
+"""The one table of plausible parameter values [SI], (lo, hi) inclusive, for every parameter
+read from a file: a gains file's ``nominal_parameters``, a ``--params`` TOML, a study's or a
+tune config's ``[parameters]``, a rig log's header (:meth:`FlexibleLinkParams.from_mapping`).
+
+Each parameter may lie a factor :data:`PLAUSIBLE_FACTOR` (100) either side of Table 1, the
+efficiencies eta_m and eta_g in [0.01, 1]:
+
+=========  ===============  ===============  ==================
+parameter  low              high             unit
+=========  ===============  ===============  ==================
+m_link     6.5e-4           6.5              kg
+L_link     4.191e-3         41.91            m
+J_hub      2.086e-5         0.2086           kg m^2
+K_st       0.0166           166              N m / rad
+B_eq       4e-5             0.4              N m s / rad
+eta_m      0.01             1                -
+eta_g      0.01             1                -
+K_t        7.67e-5          0.767            N m / A
+K_m        7.67e-5          0.767            V s / rad
+K_g        0.7              7000             -
+R_m        0.026            260              Ohm
+=========  ===============  ===============  ==================
+
+Outside it the design model is not this plant (and its numbers overflow: ``K_st = 1e300`` or
+``m_link = 1e-300`` give NaN metrics). :class:`FlexibleLinkParams` itself only requires > 0,
+so studies and limit cases (``B_eq = 1e-12``) can build any positive plant in code.
+"""
+
+
+def plausible_parameter(name: str, value: Any) -> float:
+    """``value`` of the parameter ``name`` if it lies in its :data:`PLAUSIBLE_RANGES`
+    (``"K_st: must be finite and in [0.0166, 166], got 1e+300"``)."""
+    lo, hi = PLAUSIBLE_RANGES[name]
+    return real(name, value, lo=lo, hi=hi)
 
 
 def symbolic_params(prefix: str = "p") -> tuple[ca.SX, SimpleNamespace]:

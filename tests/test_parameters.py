@@ -8,7 +8,13 @@ import pytest
 from _reference import BETA, D_EQ, J_LINK
 
 from plant.errors import ConfigError
-from plant.parameters import PARAM_NAMES, FlexibleLinkParams
+from plant.parameters import (
+    PARAM_NAMES,
+    PLAUSIBLE_FACTOR,
+    PLAUSIBLE_RANGES,
+    FlexibleLinkParams,
+    plausible_parameter,
+)
 
 
 def test_table1_defaults_in_si():
@@ -83,3 +89,58 @@ def test_unknown_names_and_bad_files(tmp_path):
         FlexibleLinkParams.from_toml(notable)
     with pytest.raises(ConfigError, match="expected 11 values"):
         FlexibleLinkParams.from_vector(np.ones(3))
+
+
+# --------------------------------------------------------------------------- plausible ranges
+def test_plausible_ranges_cover_every_parameter_around_table1():
+    assert set(PLAUSIBLE_RANGES) == set(PARAM_NAMES)
+    table1 = FlexibleLinkParams()
+    for name, (lo, hi) in PLAUSIBLE_RANGES.items():
+        value = getattr(table1, name)
+        assert 0 < lo < value <= hi, name
+        if name in ("eta_m", "eta_g"):
+            assert (lo, hi) == (0.01, 1.0)  # an efficiency is at most 1
+        else:
+            assert (lo, hi) == pytest.approx((value / 100, value * 100), rel=1e-15)
+    assert PLAUSIBLE_FACTOR == 100
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "match"),
+    [
+        ("K_st", 1e300, r"^K_st: must be finite and in \[0\.0166, 166\], got 1e\+300$"),
+        ("m_link", 1e-300, r"^m_link: must be finite and in \[0\.00065, 6\.5\], got 1e-300$"),
+        ("R_m", 261.0, r"^R_m: must be finite and in \[0\.026, 260\]"),
+        ("eta_g", 1.2, r"^eta_g: must be finite and in \[0\.01, 1\]"),
+        ("K_t", math.nan, r"^K_t: must be finite"),
+        ("J_hub", "big", r"^J_hub: expected a real number"),
+        ("K_g", 10**400, r"^K_g: must be finite and in \[0\.7, 7000\], got an integer of about"),
+    ],
+)
+def test_implausible_parameters_from_a_mapping_are_refused(name, value, match):
+    with pytest.raises(ConfigError, match=match):
+        plausible_parameter(name, value)
+    with pytest.raises(ConfigError, match="^where: " + match.removeprefix("^")):
+        FlexibleLinkParams.from_mapping({name: value}, where="where")
+
+
+def test_implausible_parameters_file_is_refused(tmp_path):
+    # `--params` with K_st = 1e100 gave NaN metrics and exit 0 (issue 10).
+    f = tmp_path / "p.toml"
+    f.write_text("[parameters]\nK_st = 1e100\n")
+    with pytest.raises(ConfigError, match=r"p\.toml \[parameters\]: K_st: must be finite and in"):
+        FlexibleLinkParams.from_toml(f)
+
+
+def test_tune_config_parameters_are_checked_too(tmp_path):
+    from tuner.tuning.config import load_tune_config
+
+    f = tmp_path / "study.toml"
+    f.write_text("[parameters]\nm_link = 1e-300\n")
+    with pytest.raises(ConfigError, match=r"^parameters: m_link: must be finite and in"):
+        load_tune_config(f)
+
+
+def test_code_may_still_build_any_positive_plant():
+    # Only what is read from a file is held to the plausible ranges (limit cases in code).
+    assert FlexibleLinkParams(B_eq=1e-12).B_eq == 1e-12
