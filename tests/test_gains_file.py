@@ -332,12 +332,27 @@ def test_unknown_friction_is_refused(tmp_path, good_doc, friction) -> None:
         load_gains_file(path, require_validation=False)
 
 
-@pytest.mark.parametrize("vlim", [0, 0.0, -4.2, "4.2", True, None, [4.2], math.nan, math.inf])
+@pytest.mark.parametrize(
+    "vlim", [0, 0.0, -4.2, math.nan, math.inf, 24.000001, 1e300, 10**400], ids=repr
+)
 def test_bad_voltage_limit_is_refused(tmp_path, good_doc, vlim) -> None:
     # NaN / Infinity are not strict JSON, but Python's json module reads them: refuse them too.
+    # Above 24 V (plant.parameters.VOLTAGE_LIMIT_MAX_V) no SRV02 amplifier goes.
     path = _edited(tmp_path, good_doc, voltage_limit_V=vlim)
-    with pytest.raises(GainsFileError, match=r"voltage_limit_V must be a finite number > 0"):
+    with pytest.raises(GainsFileError, match=r"voltage_limit_V: must be finite and in \(0, 24\]"):
         load_gains_file(path, require_validation=False)
+
+
+@pytest.mark.parametrize("vlim", ["4.2", True, None, [4.2]])
+def test_non_numeric_voltage_limit_is_refused(tmp_path, good_doc, vlim) -> None:
+    path = _edited(tmp_path, good_doc, voltage_limit_V=vlim)
+    with pytest.raises(GainsFileError, match=r"voltage_limit_V: expected a real number"):
+        load_gains_file(path, require_validation=False)
+
+
+def test_voltage_limit_at_the_bound_loads(tmp_path, good_doc) -> None:
+    path = _edited(tmp_path, good_doc, voltage_limit_V=24)
+    assert load_gains_file(path, require_validation=False).voltage_limit_V == 24.0
 
 
 @pytest.mark.parametrize(

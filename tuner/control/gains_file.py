@@ -1,15 +1,16 @@
 """The versioned gains file that the controller package loads (docs/design.md section 5).
 
 :func:`write_gains_file` writes it atomically; :func:`load_gains_file` validates it (schema,
-controller, inequalities (40), K consistent with the gains) and returns gains and K.
+controller, every number finite and plausible, inequalities (40), K consistent with the gains,
+the nominal closed loop stable) and returns gains and K.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
+import sys
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
@@ -19,20 +20,25 @@ from typing import Any
 import numpy as np
 
 from plant._io import atomic_write_json, read_text
+from plant.design_model import linearise
 from plant.errors import ConfigError, GainsError, GainsFileError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
-from plant.validation import is_real
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams, voltage_limit
+from plant.validation import is_real, real, shown
 from tuner.control.cl_gains import GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.linear_law import ERROR_STATE_NAMES, FRICTION_MODES
 
 __all__ = [
+    "GAIN_MAX",
     "SCHEMA_VERSION",
     "LoadedGains",
     "gains_document",
     "load_gains_file",
+    "nominal_loop_problem",
     "provenance",
+    "validate_gains_document",
     "validation_problem",
+    "write_gains_document",
     "write_gains_file",
 ]
 
@@ -41,6 +47,11 @@ CONTROLLER = "controlled_lagrangian"
 LAW_TEXT = "V = clip(K . e, -voltage_limit_V, voltage_limit_V)"
 K_RTOL = 1e-9
 """Relative tolerance, entry by entry, for K to count as agreeing with the gains."""
+K_ATOL_REL = 1e-12
+"""Absolute tolerance of each entry of K, relative to the largest entry of the law's K."""
+GAIN_MAX = 1e6
+"""Plausibility bound on each of the five gains, |gain| <= 1e6 (ten times the widest
+``[bounds]`` of the default study, a3 <= 1e5; the paper's gains are about 100)."""
 
 
 @dataclass(frozen=True)
@@ -168,7 +179,12 @@ def write_gains_file(
     The document is validated before anything is written, so an invalid result never
     replaces an existing file.
     """
-    doc = gains_document(gains, params, **kwargs)
+    return write_gains_document(path, gains_document(gains, params, **kwargs))
+
+
+def write_gains_document(path: str | os.PathLike[str], doc: dict[str, Any]) -> Path:
+    """Atomically write a gains document after :func:`validate_gains_document` (so a file
+    the loader would refuse is never written)."""
     validate_gains_document(doc, where=str(path))
     return atomic_write_json(path, doc)
 
@@ -192,13 +208,18 @@ def validate_gains_document(
     friction = _field(doc, "friction", where)
     if friction not in FRICTION_MODES:
         raise GainsFileError(
-            f"{where}: friction must be one of {', '.join(FRICTION_MODES)}, got {friction!r}"
+            f"{where}: friction must be one of {', '.join(FRICTION_MODES)}, got {shown(friction)}"
         )
     vlim = _field(doc, "voltage_limit_V", where)
-    if not is_real(vlim) or not (math.isfinite(vlim) and vlim > 0):
-        raise GainsFileError(f"{where}: voltage_limit_V must be a finite number > 0, got {vlim!r}")
+    try:
+        vlim = voltage_limit("voltage_limit_V", vlim)
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: {exc}") from None
     params = _read_params(doc, where)
-    K_law = _check_state_feedback(doc, where, cl_law(gains, params, friction).K)
+    K_law = _check_state_feedback(doc, where, _law_K(gains, params, friction, where))
+    problem = nominal_loop_problem(K_law, params)
+    if problem:
+        raise GainsFileError(f"{where}: state_feedback.K: {problem}")
     validation = doc.get("validation")
     if validation is not None and not isinstance(validation, dict):
         raise GainsFileError(f"{where}: validation must be an object")
@@ -210,7 +231,7 @@ def validate_gains_document(
         gains=gains,
         K=K_law,
         friction=friction,
-        voltage_limit_V=float(vlim),
+        voltage_limit_V=vlim,
         params=params,
         document=doc,
         validation=validation,
@@ -222,12 +243,12 @@ def _check_header(doc: dict[str, Any], where: str) -> None:
     version = _field(doc, "schema_version", where)
     if isinstance(version, bool) or version != SCHEMA_VERSION:
         raise GainsFileError(
-            f"{where}: schema_version {version!r} is not known (this cltune reads "
+            f"{where}: schema_version {shown(version)} is not known (this cltune reads "
             f"{SCHEMA_VERSION}); upgrade cltune or re-export the file"
         )
     controller = _field(doc, "controller", where)
     if controller != CONTROLLER:
-        raise GainsFileError(f"{where}: controller must be '{CONTROLLER}', got {controller!r}")
+        raise GainsFileError(f"{where}: controller must be '{CONTROLLER}', got {shown(controller)}")
 
 
 def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
@@ -236,7 +257,9 @@ def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
     if not isinstance(g, dict) or set(g) != set(GAIN_NAMES):
         raise GainsFileError(f"{where}: gains must have exactly the keys {', '.join(GAIN_NAMES)}")
     try:
-        return CLGains(**g)
+        # the plausibility bound first: (40) squares a2, which overflows for |a2| > 1e154
+        values = {n: real(n, g[n], lo=-GAIN_MAX, hi=GAIN_MAX) for n in GAIN_NAMES}
+        return CLGains(**values)
     except GainsError as exc:
         raise GainsFileError(f"{where}: gains: {exc}") from None
     except ConfigError as exc:
@@ -244,14 +267,28 @@ def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
 
 
 def _read_params(doc: dict[str, Any], where: str) -> FlexibleLinkParams:
-    """The nominal plant parameters the law was built for."""
+    """The nominal plant parameters the law was built for, each in its plausible range
+    (:data:`plant.parameters.PLAUSIBLE_RANGES`)."""
     nominal = _field(doc, "nominal_parameters", where)
     if not isinstance(nominal, dict):
-        raise GainsFileError(f"{where}: nominal_parameters must be an object")
+        raise GainsFileError(
+            f"{where}: nominal_parameters must be an object (name: value), got "
+            f"{shown(nominal)} ({type(nominal).__name__})"
+        )
     try:
         return FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
     except ConfigError as exc:
         raise GainsFileError(f"{where}: {exc}") from None
+
+
+def _law_K(gains: CLGains, params: FlexibleLinkParams, friction: str, where: str) -> np.ndarray:
+    """K of the CL law of ``gains`` at ``params``; refused when it is not finite."""
+    try:
+        return cl_law(gains, params, friction).K
+    except ConfigError:  # LinearLaw refuses a K that is not 4 finite numbers
+        raise GainsFileError(
+            f"{where}: gains: the CL law of these gains and nominal_parameters has no finite K"
+        ) from None
 
 
 def _check_state_feedback(doc: dict[str, Any], where: str, K_law: np.ndarray) -> np.ndarray:
@@ -262,21 +299,48 @@ def _check_state_feedback(doc: dict[str, Any], where: str, K_law: np.ndarray) ->
     if sf.get("order") != list(ERROR_STATE_NAMES):
         raise GainsFileError(
             f"{where}: state_feedback.order must be {list(ERROR_STATE_NAMES)}, "
-            f"got {sf.get('order')!r}"
+            f"got {shown(sf.get('order'))}"
         )
-    try:
-        K = np.asarray(sf.get("K"), dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers") from None
-    if K.shape != (4,) or not np.all(np.isfinite(K)):
-        raise GainsFileError(f"{where}: state_feedback.K must be 4 finite numbers, got {K!r}")
-    # Entry by entry: JSON round-trips floats exactly, so only round-off of the law differs.
-    if not np.allclose(K, K_law, rtol=K_RTOL, atol=1e-12 * np.linalg.norm(K_law)):
+    K = sf.get("K")
+    if not (isinstance(K, list) and len(K) == 4 and all(is_real(k) for k in K)):
+        raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers, got {shown(K)}")
+    K = np.array(K, dtype=float)
+    if not np.all(np.isfinite(K)):
         raise GainsFileError(
-            f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains "
-            f"and nominal_parameters ({K_law.tolist()}); the file was edited or corrupted"
+            f"{where}: state_feedback.K must be 4 finite numbers, got {shown(K.tolist())}"
+        )
+    # Entry by entry: JSON round-trips floats exactly, so only round-off of the law differs.
+    # The absolute part scales with the largest entry (a norm could overflow to inf).
+    atol = K_ATOL_REL * float(np.max(np.abs(K_law)))
+    with np.errstate(over="ignore"):
+        agrees = bool(np.all(np.abs(K - K_law) <= atol + K_RTOL * np.abs(K_law)))
+    if not agrees:
+        raise GainsFileError(
+            f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains, "
+            f"friction and nominal_parameters ({K_law.tolist()}); the file was edited or "
+            "corrupted"
         )
     return K_law
+
+
+def nominal_loop_problem(K: np.ndarray, params: FlexibleLinkParams) -> str:
+    """Why the nominal closed loop of ``K`` is not stable ('' when it is).
+
+    The loop is the design model at ``params`` (continuous time, :func:`plant.design_model.
+    linearise`) under V = K . e without the clamp; it must have every pole in Re s < 0.
+    """
+    A, B = linearise(params)
+    with np.errstate(all="ignore"):
+        closed = A + B @ np.asarray(K, dtype=float)[None, :]
+    if not np.all(np.isfinite(closed)):
+        return "the nominal closed loop A + B K overflows (not finite); K is not plausible"
+    worst = float(np.max(np.linalg.eigvals(closed).real))
+    if not worst < 0:
+        return (
+            "the nominal closed loop (design model at nominal_parameters) is not stable: the "
+            f"largest real part of its poles is {worst:+.6g} 1/s, must be < 0"
+        )
+    return ""
 
 
 def load_gains_file(
@@ -294,4 +358,13 @@ def load_gains_file(
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise GainsFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise GainsFileError(
+            f"{path}: not valid JSON for a gains file (nested too deeply)"
+        ) from None
+    except ValueError:  # json reads no integer of more than sys.get_int_max_str_digits()
+        raise GainsFileError(
+            f"{path}: not valid JSON for a gains file (an integer of more than "
+            f"{sys.get_int_max_str_digits()} digits)"
+        ) from None
     return validate_gains_document(doc, where=str(path), require_validation=require_validation)
