@@ -249,7 +249,11 @@ BAD_INPUTS: list[tuple[str, Argv, str]] = [
         r"error: --dt: must be <= duration",
     ),
     ("duration-zero", lambda p: ["simulate", "--duration", "0"], r"\bduration\b.*> 0"),
-    ("voltage-limit-zero", lambda p: ["simulate", "--voltage-limit", "0"], r"voltage.limit.*> 0"),
+    (
+        "voltage-limit-zero",
+        lambda p: ["simulate", "--voltage-limit", "0"],
+        r"voltage.limit.*in \(0, 24\]",
+    ),
     ("step-zero", lambda p: ["simulate", "--step-deg", "0"], r"error: --step-deg: .*non-zero"),
     ("a2-breaks-40", lambda p: ["simulate", "--a2", "-200"], r"a1 \+ a2 > 0.*a1\*a3 - a2\^2 > 0"),
     ("c0-zero", lambda p: ["simulate", "--c0", "0"], r"c0 > 0"),

@@ -20,6 +20,7 @@ from typing import Any, NoReturn
 
 from plant import validation
 from plant.errors import ConfigError
+from plant.parameters import voltage_limit as _voltage_limit
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.analysis.high_fidelity import EXIT_FAILED
 from tuner.hardware.report import (
@@ -55,6 +56,7 @@ __all__ = [
     "print_progress",
     "print_result",
     "probability",
+    "voltage_limit",
     "whole_number",
 ]
 
@@ -66,6 +68,7 @@ class ExitCode(enum.IntEnum):
     OK = 0
     ERROR = 2
     NOT_CERTIFIED = EXIT_NOT_CERTIFIED
+    GAINS_REFUSED = 3
     VALIDATION_FAILED = EXIT_FAILED
     LIMIT_TRIPPED = EXIT_LIMIT
     NOT_CONVERGED = EXIT_NOT_CONVERGED
@@ -79,6 +82,8 @@ EXIT_MEANINGS: dict[str, str] = {
     "OK": "done (certified, passed, tuned; a rig step run also settled)",
     "ERROR": "bad input or an error to fix: one line on stderr, nothing run",
     "NOT_CERTIFIED": "not certified (certify, robustness)",
+    "GAINS_REFUSED": "the simulated gains would be refused by a controller: no gains file "
+    "written (simulate)",
     "VALIDATION_FAILED": "validation failed (validate --fidelity high)",
     "LIMIT_TRIPPED": "a safety limit tripped (rig)",
     "NOT_CONVERGED": "no gains meet the spec or pass the check on the loop that runs (tune)",
@@ -205,6 +210,8 @@ positive_float = _argument_type(float, validation.positive, "a real number")
 """argparse type: a finite real number > 0."""
 probability = _argument_type(float, validation.probability, "a real number")
 """argparse type: a real number strictly between 0 and 1."""
+voltage_limit = _argument_type(float, _voltage_limit, "a real number")
+"""argparse type: a clamp [V] in (0, :data:`plant.parameters.VOLTAGE_LIMIT_MAX_V`]."""
 
 
 @functools.cache

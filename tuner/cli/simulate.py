@@ -1,7 +1,9 @@
 """``cltune simulate``: a step response of the design model under the CL law, PFL or LQR.
 
 Writes metrics.json, gains.json (CL only, with the check of the loop that runs) and
-response.png; prints the metrics table, K and the closed-loop poles.
+response.png; prints the metrics table, K and the closed-loop poles. The gains file is
+validated as a controller loads it before it is written (refused: no gains file, exit 3), and an
+existing gains.json is never replaced (the new file is then gains.new.json).
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from plant._io import atomic_write_json
-from plant.errors import ConfigError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.errors import ConfigError, GainsFileError
+from plant.parameters import ACTUATOR_LIMIT_V, VOLTAGE_LIMIT_MAX_V, FlexibleLinkParams
 from tuner.cli._common import (
     ExitCode,
     add_command,
@@ -25,11 +27,19 @@ from tuner.cli._common import (
     make_out_dir,
     out_folder,
     positive_float,
+    print_progress,
+    voltage_limit,
 )
 from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
 from tuner.control.cl_gains import GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import load_gains_file, provenance, write_gains_file
+from tuner.control.gains_file import (
+    gains_document,
+    load_gains_file,
+    provenance,
+    validate_gains_document,
+    write_gains_document,
+)
 from tuner.control.linear_law import FRICTION_MODES, LinearLaw
 from tuner.plots.common import plot_response, save_figure
 from tuner.sim.closed_loop import (
@@ -40,6 +50,7 @@ from tuner.sim.closed_loop import (
     simulate,
 )
 from tuner.sim.metrics import StepMetrics
+from tuner.tuning.shipping import GAINS_FILE, NEW_GAINS_FILE
 
 __all__ = ["add_commands", "default_loop_check"]
 
@@ -121,10 +132,11 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--voltage-limit",
-        type=positive_float,
+        type=voltage_limit,
         default=None,
         metavar="V",
-        help=f"actuator clamp [V] (default: the gains file's, else {ACTUATOR_LIMIT_V:g})",
+        help=f"actuator clamp [V], at most {VOLTAGE_LIMIT_MAX_V:g} (default: the gains file's, "
+        f"else {ACTUATOR_LIMIT_V:g})",
     )
 
 
@@ -207,48 +219,72 @@ def _run_simulate(args: argparse.Namespace) -> ExitCode:
     poles = closed_loop_poles(law, plant.params)
     make_out_dir(out)
     atomic_write_json(out / "metrics.json", metrics.to_dict())
+    refusal = ""
     if args.controller == "cl":
-        _write_checked_gains(out / "gains.json", args, law, plant, spec, metrics)
+        refusal = _write_checked_gains(out, args, law, plant, spec, metrics)
     _save_response(out / "response.png", result, args, law, plant)
     _print_summary(law, metrics, poles)
     print(f"wrote {out}/")
+    if refusal:
+        print_progress(f"cltune simulate: no gains file written: {refusal}")
+        return ExitCode.GAINS_REFUSED
     return ExitCode.OK
 
 
 def _write_checked_gains(
-    path: Path,
+    out: Path,
     args: argparse.Namespace,
     law: LinearLaw,
     plant: _Plant,
     spec: SimulationSpec,
     metrics: StepMetrics,
-) -> None:
-    """gains.json of the simulated CL gains with the check of the loop that runs (not
-    tuned); prints the check's verdict."""
+) -> str:
+    """The gains file of the simulated CL gains with the check of the loop that runs (not
+    tuned), if a controller would load it; prints the check's verdict.
+
+    Returns why a controller would refuse the file (nothing is written then), or ''.
+    An existing gains.json is never replaced: the file is then gains.new.json.
+    """
     config = {
         "command": "simulate",
         "step_deg": args.step_deg,
         "duration_s": spec.duration,
         "dt_s": spec.dt,
     }
-    check = default_loop_check(law.K, plant.params)
-    write_gains_file(
-        path,
+    doc = gains_document(
         plant.gains,
         plant.params,
         friction=plant.friction,
         voltage_limit_V=plant.v_max,
         metrics={"nominal": metrics.to_dict(), "robust": {}},
         prov=provenance(config=config, solver_status="not tuned (simulate)"),
-        validation=check.record(),
     )
+    try:  # what load_gains_file checks, before the (longer) check of the loop that runs
+        validate_gains_document(doc, where="a controller would refuse the simulated gains")
+    except GainsFileError as exc:
+        return str(exc)
+    check = default_loop_check(law.K, plant.params)
+    path = _gains_path(out)
+    write_gains_document(path, {**doc, "validation": check.record()})
     verdict = (
         "stable on the default hold-out set and box corners"
         if check.passed
-        else f"UNSTABLE, {check.reason}; gains.json records the failed check and "
+        else f"UNSTABLE, {check.reason}; {path.name} records the failed check and "
         "cltune rig will refuse it"
     )
     print(f"loop that runs ({check.model}): {verdict}")
+    return ""
+
+
+def _gains_path(out: Path) -> Path:
+    """gains.json, or gains.new.json when ``out`` already holds a gains.json (simulate never
+    replaces one: it may be tuned); says so."""
+    kept = out / GAINS_FILE
+    if not (kept.exists() or kept.is_symlink()):
+        return kept
+    new = out / NEW_GAINS_FILE
+    print(f"{kept} exists and is kept (simulate never replaces it); the new gains are in {new}")
+    return new
 
 
 def _save_response(
