@@ -335,14 +335,18 @@ def _numeric_paths(doc: dict[str, Any]) -> list[tuple[Any, ...]]:
     return paths
 
 
-def _get(doc: Any, path: tuple[Any, ...]) -> Any:
-    for key in path:
-        doc = doc[key]
-    return doc
+def _container(doc: Any, path: tuple[Any, ...]) -> Any:
+    """The dict or list that holds ``path``'s entry, or None when an earlier edit replaced
+    it (or the entry) by something else."""
+    for key in path[:-1]:
+        doc = doc[key] if _holds(doc, key) else None
+    return doc if _holds(doc, path[-1]) else None
 
 
-def _set(doc: Any, path: tuple[Any, ...], value: Any) -> None:
-    _get(doc, path[:-1])[path[-1]] = value
+def _holds(doc: Any, key: Any) -> bool:
+    if isinstance(doc, dict):
+        return key in doc
+    return isinstance(doc, list) and isinstance(key, int) and key < len(doc)
 
 
 def _field_name(path: tuple[Any, ...]) -> str:
@@ -382,11 +386,10 @@ def _mutated(draw: st.DrawFn) -> tuple[dict[str, Any], list[tuple[Any, ...]]]:
     )
     done: list[tuple[Any, ...]] = []
     for path in paths:
-        try:
-            old = _get(doc, path)
-        except (KeyError, IndexError, TypeError):  # an earlier edit replaced its container
+        holder = _container(doc, path)
+        if holder is None:  # an earlier edit replaced its container
             continue
-        _set(doc, path, draw(_near(old)))
+        holder[path[-1]] = draw(_near(holder[path[-1]]))
         done.append(path)
     return doc, done
 
