@@ -175,3 +175,11 @@ def test_non_numeric_gains_are_refused():
         CLGains(a1="108")
     with pytest.raises(ConfigError, match="friction: expected one of compensate, keep"):
         cl_law(PAPER, friction="cancel")
+
+
+def test_positivity_of_huge_gains_is_a_violation_not_an_overflow(cli, tmp_path):
+    """a2 = 1e200: a2^2 overflows a float; (40) must report it violated, not raise."""
+    got = positivity_violations(a1=108.0, a2=1e200, a3=101.0, epsilon=30.0, c0=0.2)
+    assert got == ["a1*a3 - a2^2 > 0 (got -inf)"]
+    code, _, err = cli(["simulate", "--a2", "1e200", "--out", str(tmp_path / "s")])
+    assert code == 2 and "(40)" in err and len(err.strip().splitlines()) == 1

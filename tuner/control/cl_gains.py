@@ -35,7 +35,7 @@ def positivity_violations(
         ("a3 > {m}", a3),
         ("epsilon > {m}", epsilon),
         ("a1 + a2 > {m}", a1 + a2),
-        ("a1*a3 - a2^2 > {m}", a1 * a3 - a2**2),
+        ("a1*a3 - a2^2 > {m}", a1 * a3 - a2 * a2),  # a2**2 raises on overflow, * gives inf
         ("c0 > {m}", c0),
     )
     m = f"{margin:g}"
