@@ -193,10 +193,12 @@ def log_header(
 
 
 def format_row(row: Any, phase: str) -> str:
-    """One sample as a line of ``log.csv`` (the numeric columns, then the phase)."""
-    cells = [repr(float(v)) if math.isfinite(v) else "nan" for v in row]
+    """One sample as a line of ``log.csv`` (the numeric columns, then the phase): shortest
+    round-trip reprs (``nan``, ``inf`` as such), integers for the counts (6 us a row)."""
+    cells = [repr(float(v)) for v in row]
     for j in _WHOLE:
-        cells[j] = str(int(row[j])) if math.isfinite(row[j]) else "nan"
+        if math.isfinite(row[j]):
+            cells[j] = str(int(row[j]))
     return ",".join(cells) + f",{phase}\n"
 
 

@@ -44,7 +44,7 @@ from typing import Any
 from plant.rig import Rig
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.log import LogBuffer, LogStream
+from tuner.hardware.log import LogBuffer, LogStream, format_row
 
 __all__ = ["LoopEnd", "Progress", "run_paced", "stop_signals"]
 
@@ -136,7 +136,7 @@ class _Sinks:
     def add(self, row: tuple[float, ...], phase: str) -> None:
         self.memory.add(row, phase)
         if self.stream is not None:
-            self.stream.put(self.memory.row_text(self.memory.n - 1))
+            self.stream.put(format_row(row, phase))
 
 
 def run_paced(
