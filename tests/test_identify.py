@@ -21,16 +21,21 @@ import dataclasses
 from pathlib import Path
 
 import pytest
+from _cli import run_cli
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.rig import SimulatedRig
 from tuner.cli import main
+from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
+from tuner.hardware import identify
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.identify import identify_log, run_identify
+from tuner.hardware.identify import EXIT_REFUSED, IdentifyRefused, identify_log, run_identify
 from tuner.hardware.log import read_log
 from tuner.hardware.runner import run_rig
 from tuner.tuning.config import load_tune_config
@@ -202,3 +207,160 @@ def test_root_strain_gauge_bias(tmp_path):
     res = identify_log(read_log(tmp_path / "pulse" / "log.csv"))
     assert _rel(res.link_lsq["K_st"], TRUE.K_st) < 0.03
     assert res.link_lsq["coupling_g"] == pytest.approx(1.138, abs=0.05)
+
+
+# --------------------------------------------------------------------------- refusals
+CHANNELS = ("theta", "alpha", "V_applied")
+
+
+def _remap(src: Path, dst: Path, **cols: tuple[str, float]) -> Path:
+    """``src`` with columns replaced: ``theta=("alpha", 1.0)`` writes the alpha column into
+    theta; ``theta=("theta", -1.0)`` negates it. Every other line is copied as it is."""
+    lines = src.read_text().splitlines()
+    body = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))
+    names = lines[body].split(",")
+    idx = {n: names.index(n) for n in names}
+    out = lines[: body + 1]
+    for ln in lines[body + 1 :]:
+        cells = ln.split(",")
+        new = list(cells)
+        for target, (source, sign) in cols.items():
+            new[idx[target]] = repr(sign * float(cells[idx[source]]))
+        out.append(",".join(new))
+    dst.write_text("\n".join(out) + "\n")
+    return dst
+
+
+def _refused(argv: list[str], out: Path, capsys) -> list[str]:
+    """Run ``cltune identify``, assert it refused (exit 8, nothing written): its stderr."""
+    code, stdout, stderr = run_cli(argv, capsys)
+    assert code == ExitCode.IDENTIFY_REFUSED == EXIT_REFUSED == 8, stderr
+    assert not out.exists() and not out.with_name(out.stem + ".identify.json").exists()
+    assert "wrote" not in stdout
+    lines = stderr.strip().splitlines()
+    assert all(ln.startswith("cltune identify: ") for ln in lines)
+    assert len(lines) >= 2 and "nothing written" in lines[-1]
+    return lines
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("exp", ["pulse", "step"])
+def test_negated_theta_is_refused(logs, tmp_path, capsys, exp):
+    """Before: K_st 49.9 (g at its bound 20, zeta 1e-40), K_t 0.00038, B_eq 3.64, exit 0."""
+    bad = _remap(logs[exp], tmp_path / "log.csv", theta=("theta", -1.0))
+    out = tmp_path / "p.toml"
+    for extra in ([], ["--accept-outliers"]):  # a sign mistake is never accepted
+        lines = _refused(["identify", str(bad), "--out", str(out), *extra], out, capsys)
+        assert len(lines) == 2
+        assert "theta moves negative while V_applied > 0" in lines[0]
+        assert "encoder sign is reversed" in lines[0] and "encoder_sign" in lines[0]
+        assert "--accept-outliers does not override" in lines[-1]
+
+
+@pytest.mark.slow
+def test_negated_gauge_is_refused(logs, tmp_path, capsys):
+    bad = _remap(logs["pulse"], tmp_path / "log.csv", alpha=("alpha", -1.0))
+    out = tmp_path / "p.toml"
+    lines = _refused(["identify", str(bad), "--out", str(out)], out, capsys)
+    assert len(lines) == 2 and "gauge_sign" in lines[0] and "theta moves" not in lines[0]
+
+
+@pytest.mark.slow
+def test_negated_voltage_is_refused(logs, tmp_path, capsys):
+    # theta and alpha agree with each other, not with V: the motor leads (or both signs).
+    bad = _remap(logs["pulse"], tmp_path / "log.csv", V_applied=("V_applied", -1.0))
+    out = tmp_path / "p.toml"
+    lines = _refused(["identify", str(bad), "--out", str(out)], out, capsys)
+    assert len(lines) == 2 and "motor" in lines[0] and "alpha agrees with theta" in lines[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("exp", ["pulse", "step"])
+def test_swapped_theta_and_alpha_are_refused(logs, tmp_path, capsys, exp):
+    """Before (pulse): K_st 1.16 (-20 %), K_t 0.0042 (-48 %), B_eq 0.066 (x6.6), exit 0."""
+    bad = _remap(logs[exp], tmp_path / "log.csv", theta=("alpha", 1.0), alpha=("theta", 1.0))
+    out = tmp_path / "p.toml"
+    lines = _refused(["identify", str(bad), "--out", str(out), "--accept-outliers"], out, capsys)
+    assert any("theta and alpha columns are swapped" in ln for ln in lines[:-1])
+    assert any("gauge_channel" in ln for ln in lines[:-1])
+
+
+@pytest.mark.slow
+def test_a_fit_at_a_bound_is_refused(logs, tmp_path, capsys):
+    """The hub fit's beta is bounded to 0.05-20 x the base's: with a base whose R_m is 1/25
+    of the rig's, beta (and D_eq) are 25 x the rig's and beta ends at its lower bound. Not
+    overridable."""
+    base = tmp_path / "base.toml"
+    dataclasses.replace(TABLE1, R_m=TRUE.R_m / 25).to_toml(base)
+    out = tmp_path / "p.toml"
+    argv = ["identify", str(logs["pulse"]), "--out", str(out), "--params", str(base)]
+    lines = _refused([*argv, "--accept-outliers"], out, capsys)
+    assert any("hub fit: beta / base" in ln and "lower bound 0.05" in ln for ln in lines)
+    assert "--accept-outliers does not override" in lines[-1]
+
+
+@pytest.mark.slow
+def test_a_base_that_makes_the_fit_diverge_is_one_line(logs, tmp_path, capsys):
+    # Was a traceback (ValueError: residuals are not finite in the initial point): a base
+    # motor constant 40 x the rig's makes D_eq 1600 x, and RK4 at 1 ms diverges.
+    base = tmp_path / "base.toml"
+    dataclasses.replace(TABLE1, K_t=40 * TRUE.K_t, K_m=40 * TRUE.K_m).to_toml(base)
+    out = tmp_path / "p.toml"
+    argv = ["identify", str(logs["pulse"]), "--out", str(out), "--params", str(base)]
+    code, _, stderr = run_cli(argv, capsys)
+    assert code == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert "hub_fit: the model diverges at the starting point" in stderr and not out.exists()
+
+
+@pytest.mark.slow
+def test_the_fit_of_a_negated_theta_log_ends_at_a_bound(logs, tmp_path):
+    """What made the absurd numbers: the link fit's coupling g goes to its upper bound 20."""
+    flipped = _remap(logs["pulse"], tmp_path / "log.csv", theta=("theta", -1.0))
+    sig = identify._uniform(read_log(flipped))
+    _, th1, _ = identify._smooth_derivatives(sig.theta, sig.dt)
+    link = identify._link_lsq(sig, th1, TABLE1)
+    assert link["coupling_g"] == pytest.approx(20.0)
+    assert any(f.startswith("link fit: g = 20 is at its upper bound 20") for f in link["at_bound"])
+
+
+@pytest.mark.slow
+def test_an_outlier_is_refused_unless_accepted(logs, tmp_path, capsys):
+    """A base whose K_st is 3.5 x the rig's (1.45): the estimate is outside 1/3-3 x."""
+    base = tmp_path / "base.toml"
+    dataclasses.replace(TABLE1, K_st=5.0).to_toml(base)
+    out = tmp_path / "p.toml"
+    argv = ["identify", str(logs["pulse"]), "--out", str(out), "--params", str(base)]
+    lines = _refused(argv, out, capsys)
+    assert len(lines) == 2
+    assert "K_st = 1.45" in lines[0] and "nominal 5" in lines[0] and "1.667 to 15" in lines[0]
+    assert "--accept-outliers" in lines[-1] and "does not override" not in lines[-1]
+    code, stdout, stderr = run_cli([*argv, "--accept-outliers"], capsys)
+    assert code == 0, stderr
+    assert "warning: K_st = 1.45" in stdout and "accepted" in stdout
+    assert _rel(FlexibleLinkParams.from_toml(out).K_st, TRUE.K_st) < 0.01
+
+
+@pytest.mark.slow
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    exp=st.sampled_from(["pulse", "step"]),
+    order=st.permutations(CHANNELS),
+    signs=st.tuples(*[st.sampled_from([1.0, -1.0])] * 3),
+)
+def test_sign_and_channel_mistakes_never_pass_as_plausible(logs, tmp_path, exp, order, signs):
+    """Any sign flip or permutation of theta, alpha and V_applied is refused, or (the log
+    itself, or its mirror image with every sign flipped) identifies within the plausible
+    factor of the nominal values; never a written outlier."""
+    cols = {c: (src, s) for c, src, s in zip(CHANNELS, order, signs, strict=True)}
+    bad = _remap(logs[exp], tmp_path / f"{exp}-{'-'.join(order)}-{signs}.csv", **cols)
+    try:
+        res = identify_log(read_log(bad))
+    except IdentifyRefused as exc:
+        assert exc.findings
+        return
+    assert tuple(order) == CHANNELS and len(set(signs)) == 1  # only a consistent log passes
+    for name, factor in (("K_st", 3), ("K_t", 3), ("K_m", 3), ("B_eq", 5)):
+        assert 1 / factor <= getattr(res.params, name) / getattr(TABLE1, name) <= factor
+    assert _rel(res.params.K_st, TRUE.K_st) < 0.03 and _rel(res.params.K_t, TRUE.K_t) < 0.01

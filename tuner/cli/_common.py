@@ -22,6 +22,7 @@ from plant import validation
 from plant.errors import ConfigError
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.analysis.high_fidelity import EXIT_FAILED
+from tuner.hardware.identify import EXIT_REFUSED
 from tuner.hardware.report import (
     EXIT_DEADLINE,
     EXIT_FAULT,
@@ -73,6 +74,7 @@ class ExitCode(enum.IntEnum):
     RIG_FAULT = EXIT_FAULT
     NOT_SETTLED = EXIT_NOT_SETTLED
     INTERRUPTED = EXIT_INTERRUPTED
+    IDENTIFY_REFUSED = EXIT_REFUSED
 
 
 EXIT_MEANINGS: dict[str, str] = {
@@ -86,6 +88,8 @@ EXIT_MEANINGS: dict[str, str] = {
     "RIG_FAULT": "rig fault (rig)",
     "NOT_SETTLED": "step not settled or limit cycle (rig)",
     "INTERRUPTED": "interrupted (Ctrl-C or SIGTERM)",
+    "IDENTIFY_REFUSED": "identification refused: a sign or channel mistake, a fit at a bound, "
+    "or an implausible estimate (identify)",
 }
 """What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""
 

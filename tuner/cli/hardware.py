@@ -334,7 +334,9 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         description="Estimate the link stiffness and damping (CasADi least squares with the "
         "hub angle as input, and the free-oscillation log decrement of a pulse log) and the "
         "motor constant K_t = K_m and viscous friction B_eq (output-error fit of the hub) "
-        "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`.",
+        "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`. "
+        "Refuses (exit 8, nothing written) a log with a sign or channel mistake, a fit that "
+        "ends at a bound, or an estimate outside 1/3-3 x the base values.",
     )
     p.add_argument("log", type=Path, help="log.csv written by `cltune rig`")
     add_out(p, "params.toml beside the log", metavar="FILE", what="parameters TOML to write")
@@ -351,10 +353,16 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         default="lsq",
         help="which K_st estimate to write",
     )
+    p.add_argument(
+        "--accept-outliers",
+        action="store_true",
+        help="write estimates outside 1/3-3 x the base values anyway (with a warning); a sign "
+        "or channel mistake or a fit at a bound is always refused (exit 8)",
+    )
 
 
 def _run_identify(args: argparse.Namespace) -> ExitCode:
-    from tuner.hardware.identify import run_identify
+    from tuner.hardware.identify import IdentifyRefused, run_identify
 
     out = args.out if args.out is not None else args.log.parent / "params.toml"
     if out.exists() and out.is_dir():
@@ -363,9 +371,18 @@ def _run_identify(args: argparse.Namespace) -> ExitCode:
         check_out_dir(out.parent)
     except ConfigError as exc:
         raise ConfigError(str(exc).replace("--out: ", "--out: folder ", 1)) from None
-    result, toml_path, json_path = run_identify(
-        args.log, out, params_file=args.params, stiffness_source=args.stiffness_from
-    )
+    try:
+        result, toml_path, json_path = run_identify(
+            args.log,
+            out,
+            params_file=args.params,
+            stiffness_source=args.stiffness_from,
+            accept_outliers=args.accept_outliers,
+        )
+    except IdentifyRefused as exc:
+        for line in exc.lines():
+            print(f"cltune identify: {line}", file=sys.stderr)
+        return ExitCode.IDENTIFY_REFUSED
     print(result.report())
     print(f"wrote {toml_path} and {json_path}")
     print(f"next: cltune tune --params {toml_path}")

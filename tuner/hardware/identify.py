@@ -39,6 +39,17 @@ Three estimates, all from one log (``cltune rig`` writes it; any step log works,
 
 The written parameters are the base ones with K_st (from 1, or 2 on request), K_t = K_m
 (from 3) and B_eq (from 3) replaced. See docs/hardware.md for the accuracy.
+
+Nothing is written (:class:`IdentifyRefused`, exit code :data:`EXIT_REFUSED`) when
+
+* **a sign or channel is wrong** (checked before fitting, :func:`_signal_findings`; never
+  overridable): a positive voltage must turn the hub positive, alpha must be a deflection
+  (small against theta below the link's frequency) that lags the hub's acceleration;
+* **a fit ends at a bound** (:func:`_at_bounds`; never overridable): the bounds lie 20-1000 x
+  away from the base values, so a parameter that ends there is not an estimate, the model
+  could not explain the log;
+* **an estimate is implausible** (:func:`_outliers`): outside :data:`PLAUSIBLE_FACTORS` of
+  the base values; ``accept_outliers`` writes it anyway, with a warning.
 """
 
 from __future__ import annotations
@@ -57,13 +68,17 @@ import scipy.signal
 
 from plant._io import atomic_write_json
 from plant.assumed_modes import AssumedModesParams, cantilever_roots, numeric_matrices
-from plant.errors import ConfigError, SolverError
+from plant.design_model import linearise
+from plant.errors import CltuneError, ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
 from plant.validation import choice
 from tuner.hardware.log import RigLog, read_log
 
 __all__ = [
+    "EXIT_REFUSED",
+    "PLAUSIBLE_FACTORS",
     "STIFFNESS_SOURCES",
+    "IdentifyRefused",
     "IdentifyResult",
     "identify_log",
     "run_identify",
@@ -71,6 +86,40 @@ __all__ = [
 
 STIFFNESS_SOURCES: tuple[str, ...] = ("lsq", "logdec")
 """Which K_st estimate goes into the parameters file."""
+
+EXIT_REFUSED = 8
+"""Exit code of ``cltune identify`` when it refuses a log (:class:`IdentifyRefused`)."""
+
+PLAUSIBLE_FACTORS: dict[str, float] = {"K_st": 3.0, "K_t": 3.0, "B_eq": 5.0, "coupling": 3.0}
+"""An estimate outside [1/f, f] x its base value (Table 1, the log's nominal parameters or
+``--params``) is refused unless ``accept_outliers``: K_st, K_t = K_m and B_eq against the
+base's; the couplings g and m_c / J_link against the design model's 1 (a uniform link's first
+mode has 1.138 and 0.853). 3 x is far beyond the spread of one kind of rig (motor constants
++-10 %, R_m +-20 % with temperature) and small enough to catch a wrong part or unit: the other
+gearbox (K_g 14 for 70, 5 x in beta), another link (stiffness goes with the thickness cubed),
+a wrong base, or a mistake the sign and channel checks cannot see. B_eq gets 5 x: viscous
+friction changes 2-3 x with temperature and lubrication, and its estimate is the small
+difference of D_eq and the back-EMF part (5-20 x larger), so it carries the errors of both
+(0.0122 for 0.010 with Coulomb friction, 3 x the Table 1 value 0.004)."""
+
+SIGN_MARGIN = 0.5
+"""A sign is accepted when its statistic (a cosine or correlation, see
+:func:`_signal_findings`) is >= this margin, reversed when <= -margin; in between the channel
+does not carry the signal it should. On simulated pulse and step logs (K_st 1.0-2.4, K_t
+0.0065-0.009, B_eq 0.002-0.01, with or without Coulomb friction or a root strain gauge) the
+correct signs give +0.61 to +1.0 (and -0.84 to -1.0 for alpha against theta'') with base
+values up to 3 x off in K_st, K_t or B_eq; every other sign flip or permutation of theta,
+alpha and V_applied is refused."""
+
+DEFLECTION_RATIO_MAX = 1.0
+"""Largest rms of alpha / rms of theta below a quarter of the base link frequency: the link
+equation gives |alpha / theta| = g (f / f_link)^2 / |1 - (f / f_link)^2| <= 0.26 there even
+for a link 3 x softer than the base (measured on the same logs: 0.001-0.15); swapped theta
+and alpha give 30 (pulse log) and 208 (step log)."""
+
+BOUND_MARGIN = 0.01
+"""A fitted parameter within this relative distance of a non-zero bound is at the bound
+(within 1e-6 of a zero bound, in the fit's scaled units of order 1)."""
 
 B_EQ_FLOOR = 1e-5
 """Smallest B_eq written [N m s / rad] (FlexibleLinkParams needs > 0)."""
@@ -81,6 +130,42 @@ fitting [Hz]. The equations are linear and time invariant, so filtering every te
 same filter leaves their coefficients unchanged; 10 Hz keeps the first link mode (3-6 Hz) and
 removes the second (about 21 Hz, which the one-mode equations do not describe) and the
 quantisation noise."""
+
+
+class IdentifyRefused(CltuneError):
+    """Identification refused: nothing may be written.
+
+    Attributes
+    ----------
+    findings : list of str
+        One line per finding (a sign or channel mistake, a fit at a bound, an outlier).
+    overridable : bool
+        True when every finding is an outlier (``accept_outliers`` would write them).
+    """
+
+    def __init__(self, path: Path, findings: list[str], *, overridable: bool) -> None:
+        self.path = path
+        self.findings = list(findings)
+        self.overridable = overridable
+        super().__init__("\n".join(self.lines()))
+
+    def advice(self) -> str:
+        """The final line: what to check, and what ``--accept-outliers`` does here."""
+        if self.overridable:
+            return (
+                f"{self.path}: nothing written; if the rig really differs this much from the "
+                "base parameters, give the right ones with --params, or --accept-outliers "
+                "writes the estimates anyway"
+            )
+        return (
+            f"{self.path}: nothing written; check the signs and channels (docs/hardware.md "
+            "section 1) and that the log moves hub and link (`cltune rig --experiment pulse`); "
+            "--accept-outliers does not override a sign or channel mistake or a fit at a bound"
+        )
+
+    def lines(self) -> list[str]:
+        """The findings, then :meth:`advice`."""
+        return [*self.findings, self.advice()]
 
 
 @dataclass
@@ -100,7 +185,8 @@ class IdentifyResult:
         omega_d_rad_s, sigma_1_s, zeta_free_mode, extrema, segments, K_st, zeta_link; None
         without free-oscillation segments.
     hub : dict
-        beta, D_eq, coupling_m_c, coulomb_Nm, K_t, B_eq, rms_residual.
+        beta, D_eq, coupling_m_c, coulomb_Nm, K_t, B_eq, rms_residual (each fit's dict also
+        holds ``at_bound``, the parameters that ended at a bound; empty for the fits written).
     stiffness_source : str
         ``"lsq"`` or ``"logdec"``.
     warnings : list of str
@@ -171,6 +257,11 @@ class _Signals:
     volts: np.ndarray
     phase: np.ndarray
 
+
+_STILL_LOG = (
+    "log: the voltage or the hub motion is identically zero; identification needs a moving hub "
+    "(run a step or pulse experiment)"
+)
 
 _HUB_ALPHA_HZ = 10.0
 """Cut-off of the low-pass on alpha where it drives the hub fit [Hz]."""
@@ -246,6 +337,108 @@ def _fit_rows(sig: _Signals) -> slice:
     return slice(0, max(10, sig.t.size - round(_END_TRIM_S / sig.dt)))
 
 
+# --------------------------------------------------------------------------- signs, channels
+def _cosine(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+
+
+def _nominal_hub_angle(sig: _Signals, base: FlexibleLinkParams) -> np.ndarray:
+    """theta of the design model with the base parameters, from rest, driven by the log's
+    held voltage (exact zero-order-hold discretisation)."""
+    A, B = linearise(base)
+    n = A.shape[0]
+    Phi = scipy.linalg.expm(np.block([[A, B], [np.zeros((1, n + 1))]]) * sig.dt)
+    Ad, Bd = Phi[:n, :n], Phi[:n, n]
+    x, theta = np.zeros(n), np.empty(sig.t.size)
+    for k, v in enumerate(sig.volts):
+        theta[k] = x[1]
+        x = Ad @ x + Bd * v
+    return theta
+
+
+def _signal_findings(sig: _Signals, base: FlexibleLinkParams) -> list[str]:
+    """Sign and channel mistakes, found before any fit (one line each; empty if none).
+
+    Three statistics, each scale-free, so they hold for any plant near the base one:
+
+    * **theta follows V**: the cosine between theta - theta(0) and the hub angle of the
+      design model with the base parameters driven by the logged voltage from rest. The
+      hub's rigid-body motion (beta V = J_tot theta'' + D_eq theta', beta > 0) dominates
+      theta, so a positive voltage turns the hub positive for any positive parameters:
+      the cosine is near +1 whatever the exact values, near -1 with a reversed encoder or
+      motor, near 0 when the column is not the hub angle.
+    * **alpha is a deflection**: below a quarter of the base link frequency the link
+      equation gives |alpha / theta| = g (f / f_link)^2 / |1 - (f / f_link)^2|, a small
+      fraction (:data:`DEFLECTION_RATIO_MAX`); a rotation (the hub angle in the gauge's
+      column) is as large as theta there.
+    * **alpha lags the hub's acceleration**: in the same band alpha = -(g / omega^2)
+      theta'' (the link's inertia holds the tip back), so the correlation of alpha with
+      theta'' is near -1 when alpha's sign agrees with theta's, +1 when it does not.
+
+    Together they separate a reversed encoder (theta against V, alpha against theta), a
+    reversed gauge (alpha alone), a reversed motor or both sensors (theta against V, alpha
+    with theta) and swapped or wrong channels.
+
+    Raises
+    ------
+    ConfigError
+        The voltage or the hub angle is identically zero (nothing to identify).
+    """
+    theta_rest = sig.theta - sig.theta[0]
+    if not np.any(sig.volts) or not np.any(theta_rest):
+        raise ConfigError(_STILL_LOG)
+    findings = []
+    wiring = "(docs/hardware.md section 1)"
+    cos_v = _cosine(theta_rest, _nominal_hub_angle(sig, base))
+    f_band = math.sqrt(base.K_st / base.J_link) / (2 * math.pi) / 4
+    alpha_lf = _smooth_derivatives(sig.alpha - np.median(sig.alpha), sig.dt, f_band)[0]
+    theta_lf, _, theta_acc = _smooth_derivatives(theta_rest, sig.dt, f_band)
+    ratio = float(np.sqrt(np.mean(alpha_lf**2) / np.mean(theta_lf**2)))
+    corr = float(np.corrcoef(alpha_lf, theta_acc)[0, 1]) if np.any(alpha_lf) else 0.0
+    alpha_with_theta = corr <= -SIGN_MARGIN
+    if ratio > DEFLECTION_RATIO_MAX:
+        findings.append(
+            f"alpha moves like a rotation, not a deflection: below {f_band:.2g} Hz (a quarter "
+            f"of the base link frequency) its rms is {ratio:.3g} x theta's, a link's deflection "
+            f"stays below {DEFLECTION_RATIO_MAX:g} x there: the theta and alpha columns are "
+            "swapped, or the gauge channel is not the strain gauge; check encoder_channel / "
+            f"gauge_channel {wiring}"
+        )
+    if cos_v <= -SIGN_MARGIN:
+        if alpha_with_theta:
+            findings.append(
+                f"theta moves negative while V_applied > 0 (cosine {cos_v:+.2f} with the "
+                "nominal model's response) and alpha agrees with theta: the motor's polarity "
+                "is reversed (the motor leads or the amplifier), or both encoder_sign and "
+                f"gauge_sign are; check the motor wiring and the signs {wiring}"
+            )
+        else:
+            findings.append(
+                f"theta moves negative while V_applied > 0 (cosine {cos_v:+.2f} with the "
+                "nominal model's response): the encoder sign is reversed; check encoder_sign "
+                f"/ the encoder wiring {wiring}"
+            )
+    elif cos_v < SIGN_MARGIN:
+        findings.append(
+            f"theta does not follow V_applied (cosine {cos_v:+.2f} with the nominal model's "
+            f"response, a hub angle gives > {SIGN_MARGIN:g}): the theta column is not the hub "
+            f"angle, or the log does not move the hub; check encoder_channel {wiring}"
+        )
+    if ratio <= DEFLECTION_RATIO_MAX and cos_v >= SIGN_MARGIN and corr >= SIGN_MARGIN:
+        findings.append(
+            f"alpha rises with the hub's acceleration (correlation {corr:+.2f}; the link lags "
+            "it, which gives alpha < 0 while theta'' > 0): the gauge sign is reversed; check "
+            f"gauge_sign / the gauge wiring {wiring}"
+        )
+    elif ratio <= DEFLECTION_RATIO_MAX and abs(corr) < SIGN_MARGIN:
+        findings.append(
+            f"alpha does not follow the hub's acceleration (correlation {corr:+.2f}, a link "
+            f"deflection gives < -{SIGN_MARGIN:g}): the alpha column is not the strain gauge; "
+            f"check gauge_channel {wiring}"
+        )
+    return findings
+
+
 # --------------------------------------------------------------------------- hub
 def _hub_initial(sig: _Signals, base: FlexibleLinkParams) -> tuple[float, float, float]:
     """(beta, D_eq, m_c) by linear regression on filtered derivatives (the starting point).
@@ -263,10 +456,7 @@ def _hub_initial(sig: _Signals, base: FlexibleLinkParams) -> tuple[float, float,
     y = (J_tot * th2)[_fit_rows(sig)]
     scale = np.linalg.norm(X, axis=0)
     if np.any(scale == 0):
-        raise ConfigError(
-            "log: the voltage or the hub motion is identically zero; identification needs a "
-            "moving hub (run a step or pulse experiment)"
-        )
+        raise ConfigError(_STILL_LOG)
     coef, *_ = np.linalg.lstsq(X / scale, y, rcond=None)
     beta, D_eq, m_c = (float(v) for v in coef / scale)
     if not (0.2 * base.beta < beta < 5 * base.beta and 0.2 * base.D_eq < D_eq < 5 * base.D_eq):
@@ -291,7 +481,8 @@ def _least_squares(
     (Gauss-Newton with a trust region: a handful of model evaluations, where IPOPT with an
     exact Hessian of the 5000-step integrator was ~0.6 s per iteration).
 
-    Returns (solution, mean squared residual, info) or raises SolverError.
+    Returns (solution, mean squared residual, info) or raises SolverError (also when the
+    residual is not finite at the starting point: the integrator diverges there).
     """
     r = ca.vec(resid)
     fn = ca.Function(name, [z], [r, ca.jacobian(r, z)])
@@ -306,6 +497,12 @@ def _least_squares(
         return cache[key]
 
     z0 = np.clip(np.asarray(z0, dtype=float), lbx, ubx)
+    if not np.all(np.isfinite(evaluate(z0)[0])):
+        raise SolverError(
+            f"{name}: the model diverges at the starting point (the base parameters' damping "
+            "or stiffness is far from the log's plant); check --params / the log's "
+            "nominal_parameters"
+        )
     sol = scipy.optimize.least_squares(
         lambda v: evaluate(v)[0],
         z0,
@@ -325,6 +522,40 @@ def _least_squares(
         )
     mse = float(np.mean(sol.fun**2))
     return sol.x, mse, {"status": sol.message, "evaluations": int(sol.nfev)}
+
+
+def _at_bounds(
+    fit: str,
+    names: tuple[str, ...],
+    z: np.ndarray,
+    lbx: list,
+    ubx: list,
+    zero_is_physical: tuple[str, ...] = (),
+) -> list[str]:
+    """One line per parameter of ``z`` that ended at a bound (:data:`BOUND_MARGIN`).
+
+    ``zero_is_physical`` names parameters whose bound 0 is a value they may take (no Coulomb
+    friction); every other bound lies far outside the plausible values.
+    """
+    found = []
+    for name, v, lo, hi in zip(names, z, lbx, ubx, strict=True):
+        for side, b in (("lower", lo), ("upper", hi)):
+            if b == 0:
+                hit = name not in zero_is_physical and abs(v) <= 1e-6
+            else:
+                hit = abs(v - b) <= BOUND_MARGIN * abs(b)
+            if hit:
+                found.append(
+                    f"{fit} fit: {name} = {v:.4g} is at its {side} bound {b:g}: the model "
+                    "cannot explain the log"
+                )
+    return found
+
+
+_HUB_Z = ("beta / base", "D_eq / base", "m_c / J_link", "F_c / 0.01 N m", "w(0)", "q(0)")
+"""The hub fit's scaled unknowns (:func:`_hub_lsq`)."""
+_LINK_Z = ("omega^2 / base", "c / (2 omega_base)", "g", "gauge offset / 1 mrad", "y(0)", "y'(0)")
+"""The link fit's scaled unknowns (:func:`_link_lsq`)."""
 
 
 def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
@@ -389,6 +620,7 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
     ubx = [20.0, 50.0, 5.0, 1e2, 1e5, 1e5]
     zs, fval, info = _least_squares("hub_fit", z, resid, z0, lbx, ubx)
     return {
+        "at_bound": _at_bounds("hub", _HUB_Z, zs, lbx, ubx, zero_is_physical=(_HUB_Z[3],)),
         "beta": base.beta * zs[0],
         "D_eq": base.D_eq * zs[1],
         "coupling_m_c": base.J_link * zs[2],
@@ -485,6 +717,7 @@ def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[
     omega = math.sqrt(w2_hat)
     rms = math.sqrt(fval) * sigma
     return {
+        "at_bound": _at_bounds("link", _LINK_Z, zs, lbx, ubx),
         "omega_rad_s": omega,
         "zeta": c_hat / (2.0 * omega),
         "coupling_g": float(zs[2]),
@@ -593,10 +826,12 @@ def _link_logdec(free: dict[str, Any], base: FlexibleLinkParams, D_eq: float) ->
         p = _am_first_pole(base, D_eq, EI0 * math.exp(v[0]), max(v[1], 0.0))
         return np.array([(p.real - target.real), (p.imag - target.imag)]) / abs(target)
 
-    sol = scipy.optimize.least_squares(residual, x0=[0.0, 0.01], bounds=([-3, 0], [3, 0.5]))
+    lbx, ubx = [-3.0, 0.0], [3.0, 0.5]
+    sol = scipy.optimize.least_squares(residual, x0=[0.0, 0.01], bounds=(lbx, ubx))
     EI = EI0 * math.exp(sol.x[0])
     return {
         **free,
+        "at_bound": _at_bounds("log decrement", ("ln(EI / base)", "zeta_link"), sol.x, lbx, ubx),
         "K_st": _k_st_from_EI(base, EI),
         "zeta_link": float(sol.x[1]),
         "EI_Nm2": EI,
@@ -605,12 +840,39 @@ def _link_logdec(free: dict[str, Any], base: FlexibleLinkParams, D_eq: float) ->
     }
 
 
+# --------------------------------------------------------------------------- plausibility
+def _outliers(
+    K_st: float, hub: dict[str, Any], link: dict[str, Any], base: FlexibleLinkParams
+) -> list[str]:
+    """One line per estimate outside :data:`PLAUSIBLE_FACTORS` of its base value."""
+    checks = (
+        ("K_st", K_st, base.K_st, " N m/rad", PLAUSIBLE_FACTORS["K_st"]),
+        ("K_t = K_m", hub["K_t"], base.K_t, " N m/A", PLAUSIBLE_FACTORS["K_t"]),
+        ("B_eq", hub["B_eq"], base.B_eq, " N m s/rad", PLAUSIBLE_FACTORS["B_eq"]),
+        ("link coupling g", link["coupling_g"], 1.0, "", PLAUSIBLE_FACTORS["coupling"]),
+        (
+            "hub coupling m_c / J_link",
+            hub["coupling_ratio"],
+            1.0,
+            "",
+            PLAUSIBLE_FACTORS["coupling"],
+        ),
+    )
+    return [
+        f"{name} = {est:.4g}{unit} is outside {nom / F:.4g} to {nom * F:.4g} (nominal {nom:.4g}, "
+        f"x 1/{F:g} to {F:g})"
+        for name, est, nom, unit, F in checks
+        if not nom / F <= est <= nom * F
+    ]
+
+
 # --------------------------------------------------------------------------- entry points
 def identify_log(
     rlog: RigLog,
     *,
     base: FlexibleLinkParams | None = None,
     stiffness_source: str = "lsq",
+    accept_outliers: bool = False,
 ) -> IdentifyResult:
     """Identify K_st, link damping, K_t = K_m and B_eq from a rig log.
 
@@ -619,16 +881,22 @@ def identify_log(
     rlog : RigLog
         From :func:`tuner.hardware.log.read_log`.
     base : FlexibleLinkParams, optional
-        Fixed parameters (default: the log header's nominal parameters).
+        Fixed parameters and the nominal values of the plausibility check (default: the log
+        header's nominal parameters).
     stiffness_source : {"lsq", "logdec"}
         Which K_st estimate to write.
+    accept_outliers : bool
+        Return estimates outside :data:`PLAUSIBLE_FACTORS` of the base values (with a
+        warning each) instead of refusing them.
 
     Raises
     ------
     ConfigError
         Unknown ``stiffness_source``; too short or flat a log; ``logdec`` requested for a log
-        without free-oscillation segments; an estimate that is not physical (K_st or beta
-        <= 0).
+        without free-oscillation segments.
+    IdentifyRefused
+        A sign or channel mistake (:func:`_signal_findings`, found before fitting), a fit
+        that ended at a bound, or (unless ``accept_outliers``) an implausible estimate.
     SolverError
         The CasADi fit did not converge.
     """
@@ -641,13 +909,11 @@ def identify_log(
         except ConfigError as exc:
             raise ConfigError(f"{rlog.path}: {exc}") from None
     sig = _uniform(rlog)
+    mistakes = _signal_findings(sig, base)
+    if mistakes:
+        raise IdentifyRefused(rlog.path, mistakes, overridable=False)
     warnings: list[str] = []
     hub = _hub_lsq(sig, base)
-    if hub["beta"] <= 0:
-        raise ConfigError(
-            f"{rlog.path}: the hub fit gives beta = {hub['beta']:.3g} <= 0; the log does not "
-            "excite the hub enough (check the encoder sign, or run --experiment pulse)"
-        )
     k, B_eq = _motor_constants(hub, base)
     hub |= {"K_t": k, "B_eq": B_eq}
     if B_eq <= 0:
@@ -664,9 +930,17 @@ def identify_log(
             f"{rlog.path}: stiffness_source logdec needs free-oscillation segments; this log "
             "has none (record one with `cltune rig --experiment pulse`)"
         )
-    K_st = (logdec if stiffness_source == "logdec" else link)["K_st"]  # type: ignore[index]
-    if not (math.isfinite(K_st) and K_st > 0):
-        raise ConfigError(f"{rlog.path}: identified K_st = {K_st!r} is not a positive number")
+    stiffness = logdec if stiffness_source == "logdec" else link
+    K_st = stiffness["K_st"]  # type: ignore[index]
+    pinned = hub["at_bound"] + link["at_bound"]
+    if logdec is not None and stiffness is logdec:
+        pinned += logdec["at_bound"]
+    elif logdec is not None:
+        warnings += [f"{p} (its K_st is not the one written)" for p in logdec["at_bound"]]
+    outliers = _outliers(K_st, hub, link, base)
+    if pinned or (outliers and not accept_outliers):
+        raise IdentifyRefused(rlog.path, pinned + outliers, overridable=not pinned)
+    warnings += [f"{o}; accepted (--accept-outliers), written anyway" for o in outliers]
     if logdec is not None and abs(logdec["K_st"] / link["K_st"] - 1) > 0.1:
         warnings.append(
             f"the two K_st estimates differ by {100 * (logdec['K_st'] / link['K_st'] - 1):+.1f} %"
@@ -690,8 +964,12 @@ def run_identify(
     *,
     params_file: str | Path | None = None,
     stiffness_source: str = "lsq",
+    accept_outliers: bool = False,
 ) -> tuple[IdentifyResult, Path, Path]:
     """Identify from ``log_path``; write the parameters TOML and a JSON report beside it.
+
+    Nothing is written when :func:`identify_log` raises (:class:`IdentifyRefused` among
+    others).
 
     Returns
     -------
@@ -705,7 +983,9 @@ def run_identify(
     out = Path(out) if out is not None else log_path.parent / "params.toml"
     if out.exists() and out.is_dir():
         raise ConfigError(f"out: {out} is a folder; give a file name such as params.toml")
-    result = identify_log(rlog, base=base, stiffness_source=stiffness_source)
+    result = identify_log(
+        rlog, base=base, stiffness_source=stiffness_source, accept_outliers=accept_outliers
+    )
     toml_path = result.params.to_toml(out)
     json_path = atomic_write_json(
         out.with_name(out.stem + ".identify.json"), {"log": str(log_path), **result.to_dict()}
