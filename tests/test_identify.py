@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 from _cli import run_cli
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from plant.errors import ConfigError
@@ -349,6 +349,8 @@ def test_an_outlier_is_refused_unless_accepted(logs, tmp_path, capsys):
     order=st.permutations(CHANNELS),
     signs=st.tuples(*[st.sampled_from([1.0, -1.0])] * 3),
 )
+@example(exp="step", order=CHANNELS, signs=(-1.0, -1.0, -1.0))  # the mirror image passes
+@example(exp="pulse", order=("alpha", "theta", "V_applied"), signs=(1.0, 1.0, 1.0))
 def test_sign_and_channel_mistakes_never_pass_as_plausible(logs, tmp_path, exp, order, signs):
     """Any sign flip or permutation of theta, alpha and V_applied is refused, or (the log
     itself, or its mirror image with every sign flipped) identifies within the plausible

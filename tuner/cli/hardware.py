@@ -336,7 +336,7 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         "motor constant K_t = K_m and viscous friction B_eq (output-error fit of the hub) "
         "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`. "
         "Refuses (exit 8, nothing written) a log with a sign or channel mistake, a fit that "
-        "ends at a bound, or an estimate outside 1/3-3 x the base values.",
+        "ends at a bound, or an estimate outside 1/3-3 x the base values (B_eq 1/5-5 x).",
     )
     p.add_argument("log", type=Path, help="log.csv written by `cltune rig`")
     add_out(p, "params.toml beside the log", metavar="FILE", what="parameters TOML to write")
@@ -356,8 +356,8 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--accept-outliers",
         action="store_true",
-        help="write estimates outside 1/3-3 x the base values anyway (with a warning); a sign "
-        "or channel mistake or a fit at a bound is always refused (exit 8)",
+        help="write estimates outside 1/3-3 x the base values (B_eq 1/5-5 x) anyway, with a "
+        "warning; a sign or channel mistake or a fit at a bound is always refused (exit 8)",
     )
 
 
