@@ -178,7 +178,8 @@ def test_identify_errors(logs, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1 and "log file not found" in err
     flat = tmp_path / "flat.csv"
-    rows = [",".join(["0"] * 10 + ["control"]) for _ in range(300)]
+    n_numeric = len(body[0].split(",")) - 1  # every column but the last, phase
+    rows = [",".join(["0"] * n_numeric + ["control"]) for _ in range(300)]
     flat.write_text(
         "\n".join(
             [
@@ -215,13 +216,17 @@ CHANNELS = ("theta", "alpha", "V_applied")
 
 def _remap(src: Path, dst: Path, **cols: tuple[str, float]) -> Path:
     """``src`` with columns replaced: ``theta=("alpha", 1.0)`` writes the alpha column into
-    theta; ``theta=("theta", -1.0)`` negates it. Every other line is copied as it is."""
+    theta; ``theta=("theta", -1.0)`` negates it. Every other line (``#`` metadata before or
+    after the rows) is copied as it is."""
     lines = src.read_text().splitlines()
     body = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))
     names = lines[body].split(",")
     idx = {n: names.index(n) for n in names}
     out = lines[: body + 1]
     for ln in lines[body + 1 :]:
+        if ln.startswith("#") or not ln:
+            out.append(ln)
+            continue
         cells = ln.split(",")
         new = list(cells)
         for target, (source, sign) in cols.items():
