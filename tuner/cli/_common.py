@@ -23,6 +23,7 @@ from plant.errors import ConfigError
 from plant.parameters import voltage_limit as _voltage_limit
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.analysis.high_fidelity import EXIT_FAILED
+from tuner.hardware.identify import EXIT_REFUSED
 from tuner.hardware.report import (
     EXIT_DEADLINE,
     EXIT_FAULT,
@@ -78,6 +79,7 @@ class ExitCode(enum.IntEnum):
     NOT_SETTLED = EXIT_NOT_SETTLED
     RECORD_ELSEWHERE = EXIT_RECORD_ELSEWHERE
     INTERRUPTED = EXIT_INTERRUPTED
+    IDENTIFY_REFUSED = EXIT_REFUSED
 
 
 EXIT_MEANINGS: dict[str, str] = {
@@ -95,6 +97,8 @@ EXIT_MEANINGS: dict[str, str] = {
     "RECORD_ELSEWHERE": "the rig ran, but its out folder could not take the record: it is "
     "in the rescue folder named on stderr (rig)",
     "INTERRUPTED": "interrupted (Ctrl-C or SIGTERM)",
+    "IDENTIFY_REFUSED": "identification refused: a sign or channel mistake, a fit at a bound, "
+    "or an implausible estimate (identify)",
 }
 """What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""
 
