@@ -371,3 +371,16 @@ def test_sign_and_channel_mistakes_never_pass_as_plausible(logs, tmp_path, exp, 
     for name, factor in (("K_st", 3), ("K_t", 3), ("K_m", 3), ("B_eq", 5)):
         assert 1 / factor <= getattr(res.params, name) / getattr(TABLE1, name) <= factor
     assert _rel(res.params.K_st, TRUE.K_st) < 0.03 and _rel(res.params.K_t, TRUE.K_t) < 0.01
+
+
+def test_identify_reads_a_truncated_log_and_says_so(logs, tmp_path, capsys):
+    """A pulse log cut as a killed run leaves it (no footer, the last row half written):
+    identify uses the rows up to the cut and the report says the log is truncated."""
+    text = logs["pulse"].read_text()
+    rows_end = text.index("\n# status: ")
+    cut = tmp_path / "log.csv"
+    cut.write_text(text[: rows_end - 20])  # drop the footer and the end of the last row
+    code, stdout, _ = run_cli(["identify", str(cut), "--out", str(tmp_path / "p.toml")], capsys)
+    assert code == 0, stdout
+    assert "truncated log" in stdout and "killed or crashed" in stdout
+    assert (tmp_path / "p.toml").exists()

@@ -23,10 +23,10 @@ from plant.errors import ConfigError
 from plant.parameters import voltage_limit as _voltage_limit
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.analysis.high_fidelity import EXIT_FAILED
-from tuner.hardware.identify import EXIT_REFUSED
 from tuner.hardware.report import (
     EXIT_DEADLINE,
     EXIT_FAULT,
+    EXIT_IDENTIFY_REFUSED,
     EXIT_INTERRUPTED,
     EXIT_LIMIT,
     EXIT_NOT_SETTLED,
@@ -79,7 +79,7 @@ class ExitCode(enum.IntEnum):
     NOT_SETTLED = EXIT_NOT_SETTLED
     RECORD_ELSEWHERE = EXIT_RECORD_ELSEWHERE
     INTERRUPTED = EXIT_INTERRUPTED
-    IDENTIFY_REFUSED = EXIT_REFUSED
+    IDENTIFY_REFUSED = EXIT_IDENTIFY_REFUSED
 
 
 EXIT_MEANINGS: dict[str, str] = {

@@ -73,6 +73,7 @@ from plant.errors import CltuneError, ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
 from plant.validation import choice
 from tuner.hardware.log import RigLog, read_log
+from tuner.hardware.report import EXIT_IDENTIFY_REFUSED
 
 __all__ = [
     "EXIT_REFUSED",
@@ -87,7 +88,7 @@ __all__ = [
 STIFFNESS_SOURCES: tuple[str, ...] = ("lsq", "logdec")
 """Which K_st estimate goes into the parameters file."""
 
-EXIT_REFUSED = 8
+EXIT_REFUSED = EXIT_IDENTIFY_REFUSED
 """Exit code of ``cltune identify`` when it refuses a log (:class:`IdentifyRefused`)."""
 
 PLAUSIBLE_FACTORS: dict[str, float] = {"K_st": 3.0, "K_t": 3.0, "B_eq": 5.0, "coupling": 3.0}
@@ -912,7 +913,7 @@ def identify_log(
     mistakes = _signal_findings(sig, base)
     if mistakes:
         raise IdentifyRefused(rlog.path, mistakes, overridable=False)
-    warnings: list[str] = []
+    warnings: list[str] = [rlog.truncation_note] if rlog.truncated else []
     hub = _hub_lsq(sig, base)
     k, B_eq = _motor_constants(hub, base)
     hub |= {"K_t": k, "B_eq": B_eq}

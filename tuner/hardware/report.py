@@ -50,6 +50,7 @@ __all__ = [
     "EXIT_CODES",
     "EXIT_DEADLINE",
     "EXIT_FAULT",
+    "EXIT_IDENTIFY_REFUSED",
     "EXIT_INTERRUPTED",
     "EXIT_LIMIT",
     "EXIT_NOT_SETTLED",
@@ -75,6 +76,9 @@ EXIT_FAULT = 5
 EXIT_NOT_SETTLED = 6
 EXIT_RECORD_ELSEWHERE = 7
 """The rig ran, but its out folder could not take the record: it is in the rescue folder."""
+EXIT_IDENTIFY_REFUSED = 8
+"""``cltune identify`` refused the log (defined here, with the rig's codes, so that the CLI
+knows every code without importing the identification and scipy.signal)."""
 EXIT_INTERRUPTED = 130
 EXIT_CODES: dict[str, int] = {
     "completed": EXIT_OK,
