@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import tempfile
 import tomllib
 from pathlib import Path
@@ -12,9 +13,11 @@ from typing import Any
 from plant.errors import ConfigError
 
 __all__ = [
+    "DEFAULT_MAX_BYTES",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "read_bytes",
     "read_text",
     "read_toml",
 ]
@@ -75,26 +78,107 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
-def read_text(
-    path: str | os.PathLike[str], what: str, *, error: type[ConfigError] = ConfigError
-) -> str:
-    """The UTF-8 text of ``path``; a missing, unreadable or non-UTF-8 file raises ``error``
-    with one line naming the file and ``what`` it should be (``"gains file"``, ``"rig log"``).
+DEFAULT_MAX_BYTES = 64 * 2**20
+"""Largest file :func:`read_text` reads unless told otherwise [bytes] (64 MiB: a gains file or
+config is a few KiB; a rig log of 1 kHz rows is about 150 KiB per second of run)."""
+
+
+def read_bytes(
+    path: str | os.PathLike[str],
+    what: str,
+    *,
+    error: type[ConfigError] = ConfigError,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+) -> bytes:
+    """The bytes of the regular file ``path``, at most ``max_bytes`` of them.
+
+    The file is checked with ``os.stat`` before it is opened and opened non-blocking, so a
+    FIFO never blocks and a device (a symlink to ``/dev/zero``) is never read; at most
+    ``max_bytes + 1`` bytes are read, so a file that grows while it is read cannot exhaust
+    memory. Every refusal raises ``error`` with one line naming the file, ``what`` it should
+    be (``"gains file"``, ``"rig log"``) and the rule.
     """
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        _check_regular(path, os.stat(path), what, error, max_bytes)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise error(f"{path}: {what} not found") from None
-    except UnicodeDecodeError:
-        raise error(f"{path}: {what} is not UTF-8 text") from None
     except OSError as exc:
         raise error(f"{path}: cannot read {what} ({exc.strerror})") from None
+    try:
+        with os.fdopen(fd, "rb") as fh:
+            # replaced between stat and open: judge what was opened
+            _check_regular(path, os.fstat(fh.fileno()), what, error, max_bytes)
+            data = fh.read(max_bytes + 1)
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what} ({exc.strerror})") from None
+    if len(data) > max_bytes:
+        raise error(_too_large(path, what, max_bytes, f"more than {len(data) - 1} bytes"))
+    return data
 
 
-def read_toml(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
+def _check_regular(
+    path: Path, st: os.stat_result, what: str, error: type[ConfigError], max_bytes: int
+) -> None:
+    """Refuse anything but a regular file of at most ``max_bytes``."""
+    if not stat.S_ISREG(st.st_mode):
+        target = os.path.realpath(path)
+        via = f" ({target})" if target != os.path.abspath(path) else ""
+        raise error(
+            f"{path}: cannot read {what}: expected a regular file, got {_kind(st.st_mode)}{via}"
+        )
+    if st.st_size > max_bytes:
+        raise error(_too_large(path, what, max_bytes, f"{st.st_size} bytes"))
+
+
+def _too_large(path: Path, what: str, max_bytes: int, size: str) -> str:
+    return (
+        f"{path}: {what} must be at most {max_bytes} bytes ({max_bytes / 2**20:g} MiB), got {size}"
+    )
+
+
+def _kind(mode: int) -> str:
+    """What a file that is not regular is, in words."""
+    kinds = (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    )
+    return next((name for test, name in kinds if test(mode)), "a special file")
+
+
+def read_text(
+    path: str | os.PathLike[str],
+    what: str,
+    *,
+    error: type[ConfigError] = ConfigError,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+) -> str:
+    """The UTF-8 text of the regular file ``path`` (at most ``max_bytes``), newlines
+    translated to ``\\n`` as by ``open()``; a missing, special, oversized, unreadable or
+    non-UTF-8 file raises ``error`` with one line naming the file and ``what`` it should be
+    (see :func:`read_bytes`): ``"x.toml: config file is not UTF-8 text (byte 0xff at offset
+    12)"``.
+    """
+    data = read_bytes(path, what, error=error, max_bytes=max_bytes)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(
+            f"{path}: {what} is not UTF-8 text "
+            f"(byte 0x{exc.object[exc.start]:02x} at offset {exc.start})"
+        ) from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
+def read_toml(
+    path: str | os.PathLike[str], what: str, *, max_bytes: int = DEFAULT_MAX_BYTES
+) -> dict[str, Any]:
     """The TOML document in ``path`` (errors as :func:`read_text`, or not valid TOML)."""
-    text = read_text(path, what)
+    text = read_text(path, what, max_bytes=max_bytes)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -27,6 +27,7 @@ import scipy.stats
 from plant._io import atomic_write_bytes, atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
+from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
 from plant.validation import probability, real, whole
 from tuner.control.linear_law import LinearLaw
@@ -40,6 +41,7 @@ __all__ = [
     "DEFAULT_LIMITS",
     "DEFAULT_SAMPLES",
     "DEFAULT_SEED",
+    "MONTE_CARLO_BYTES_PER_SAMPLE",
     "Candidate",
     "ControllerResult",
     "MonteCarloResult",
@@ -62,6 +64,15 @@ DEFAULT_SEED = 2027
 """Default seed of those plants (differs from the tune's seeds)."""
 DEFAULT_CONFIDENCE = 0.99
 """Default confidence of the Clopper-Pearson bound on the violation probability."""
+MONTE_CARLO_BYTES_PER_SAMPLE = 1024
+"""Memory of a validation per sample and per controller [bytes]: the arrays that live for
+the whole run (unit points and parameter rows, 8 x (d + 11) bytes; per controller the tiled
+gains and plants, the metrics and their copy, 8 x (4 + 11 + 2 x 8)) and the npz written at
+the end (the same arrays again, compressed in memory); the records themselves are simulated
+in bounded chunks. Measured once as the peak RSS of ``cltune validate`` (one controller, 2
+workers, 4 s at 1 ms) at 1000, 8000 and 24000 samples: 186, 199 and 212 MiB, 0.8 kB per
+sample over the last interval (1.9 kB over the first, where the allocator's steps show);
+rounded up to 1 KiB. 1e9 samples need about 954 GiB."""
 
 
 # --------------------------------------------------------------------------- spec, bound
@@ -329,12 +340,19 @@ def run_monte_carlo(
     Raises
     ------
     ConfigError
-        If ``samples`` < 1, the candidates are empty or their names repeat, or
-        ``confidence`` is not in (0, 1).
+        If ``samples`` < 1 or would not fit in memory
+        (:data:`MONTE_CARLO_BYTES_PER_SAMPLE`), the candidates are empty or their names
+        repeat, or ``confidence`` is not in (0, 1).
     """
     yield_spec = yield_spec or YieldSpec()
     _check_candidates(candidates)
     confidence = probability("confidence", confidence)
+    samples = whole("samples", samples, lo=1)
+    require_memory(
+        "samples",
+        float(samples) * len(candidates) * MONTE_CARLO_BYTES_PER_SAMPLE,
+        f"{samples} Monte Carlo samples x {len(candidates)} controller(s)",
+    )
     unit = iid_unit_samples(box.dimension, samples, seed)
     P = box_matrix(box, unit)
     executor = executor or SerialExecutor()

@@ -25,21 +25,30 @@ import numpy as np
 from plant.design_model import design_jacobians, linearise
 from plant.errors import ConfigError, SolverError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.resources import require_memory
 from plant.validation import choice, is_real, positive, real
 from tuner.control.linear_law import LinearLaw, gain_row
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
 
 __all__ = [
     "CLAMPS",
+    "DEFAULT_DT",
+    "RK4_REAL_LIMIT",
+    "RK4_SECTOR_POINTS",
+    "SIMULATE_BYTES_PER_STEP",
     "Poles",
     "SimulationResult",
     "SimulationSpec",
     "batch_backend",
+    "check_rk4_step",
     "closed_loop_poles",
     "closed_loop_rhs",
     "max_real_part",
     "pole_extremes",
     "record_function",
+    "require_simulation_memory",
+    "rk4_amplification",
+    "rk4_stable_step",
     "saturate",
     "simulate",
     "simulate_batch",
@@ -52,6 +61,18 @@ __all__ = [
 CLAMPS: tuple[str, ...] = ("exact", "smooth")
 DEFAULT_SMOOTHNESS = 50.0
 """Sharpness k [1/V] of the smooth clamp; its worst error is ln(2)/k = 0.0139 V."""
+DEFAULT_DT = 1e-3
+"""Default integration step of :class:`SimulationSpec` [s]."""
+SIMULATE_BYTES_PER_STEP = 3200
+"""Memory of :func:`simulate` per RK4 step of one record [bytes] (the CasADi ``mapaccum``
+evaluation, its 20-number input per step, the outputs and the result arrays).
+
+Measured once as the peak RSS of one :func:`simulate` above the bare interpreter, for
+1e4 to 4e6 steps (1 ms and 0.1 ms): 61 MiB at 1e4, 584 MiB at 1e5 to 3e5, 674 MiB at 8e5,
+5.6 GiB at 2e6 and at 4e6 steps. It is not linear (the allocator and CasADi's evaluation
+grow in jumps); the largest per-step figure at a size where the jumps dominate the fixed
+cost is 3.0 kB (2e6 steps), rounded up to 3.2 kB. A default record (4000 steps) needs 13 MB.
+"""
 METRICS_BLOCK = 8
 """Records per :func:`tuner.sim.metrics.step_metrics_batch` call in :func:`simulate_metrics`
 (measured: 8 rows of 4001 samples are twice as fast per record as 1 or 128)."""
@@ -80,7 +101,7 @@ class SimulationSpec:
 
     theta_d: float = math.radians(50.0)
     duration: float = 4.0
-    dt: float = 1e-3
+    dt: float = DEFAULT_DT
     v_max: float = ACTUATOR_LIMIT_V
     clamp: str = "exact"
     smoothness: float = DEFAULT_SMOOTHNESS
@@ -206,6 +227,128 @@ def trajectory_function(
     return ca.Function("trajectory", args, acc(x0, u), names, ["X", "V_cmd", "V_applied"])
 
 
+# --------------------------------------------------------------------------- step size
+RK4_SECTOR_POINTS = 5
+"""Gain fractions s = 0, 0.25, .., 1 whose loops A + s B K the step-size check covers: the
+clamp passes s K e with s in [0, 1] (saturated: s < 1), so these are the margin for it."""
+RK4_REAL_LIMIT = 2.785293563405282
+"""The RK4 stability limit on the negative real axis: |R(-x)| <= 1 for 0 <= x <= this, the
+real root of x^3 - 4 x^2 + 12 x - 24 = 0 (R(-x) = 1)."""
+_RK4_COEFFS = np.array([1.0, 1.0, 1.0 / 2, 1.0 / 6, 1.0 / 24])
+"""Taylor coefficients of the RK4 amplification factor R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24."""
+
+
+def rk4_amplification(z: Any) -> np.ndarray:
+    """|R(z)| of classic RK4 for z = lambda dt (any shape): a mode grows per step iff > 1."""
+    z = np.asarray(z, dtype=complex)
+    return np.abs(np.polynomial.polynomial.polyval(z, _RK4_COEFFS))
+
+
+RK4_REGION_RADIUS = 7.0
+"""No z with |z| >= 7 is in the RK4 region: there |z|^4/24 exceeds the other terms of R by > 1."""
+
+
+def rk4_stable_step(pole: complex) -> float:
+    """Largest step h [s] with |R(pole h')| <= 1 for every h' in (0, h] (RK4 integrates the
+    mode ``pole`` [1/s] without growth); ``inf`` for a pole with Re > 0 or at 0 (the loop
+    itself grows or stands: no step size is to blame).
+
+    Found along the ray x pole / |pole|: the first x on a grid of 0.001 up to
+    :data:`RK4_REGION_RADIUS` where |R| > 1, refined by bisection to 1e-12 relative; on the
+    negative real axis this is :data:`RK4_REAL_LIMIT` / |pole|.
+    """
+    pole = complex(pole)
+    size = abs(pole)
+    if pole.real > 0 or size == 0:
+        return math.inf
+    u = pole / size
+    x = np.linspace(0.0, RK4_REGION_RADIUS, 7001)[1:]
+    outside = np.flatnonzero(rk4_amplification(u * x) > 1.0)
+    if outside.size == 0:  # pragma: no cover - impossible by the radius
+        return math.inf
+    lo, hi = (x[outside[0] - 1] if outside[0] else 0.0), x[outside[0]]
+    while hi - lo > 1e-12 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if rk4_amplification(u * mid) <= 1.0 else (lo, mid)
+    return float(lo) / size
+
+
+def _sector_poles(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Poles of A_i + s B_i K_i for the gain fractions of :data:`RK4_SECTOR_POINTS`, shape
+    (n, RK4_SECTOR_POINTS, 4), from stacked A (n, 4, 4), B (n, 4, 1), K (n, 4)."""
+    s = np.linspace(0.0, 1.0, RK4_SECTOR_POINTS)
+    BK = B[:, None, :, :] * K[:, None, None, :]  # (n, 1, 4, 4)
+    loops = A[:, None] + s[None, :, None, None] * BK
+    return np.linalg.eigvals(loops)
+
+
+def _stacked_jacobians(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The design model's (A, B) of every parameter row of P (n, 11): (n, 4, 4), (n, 4, 1)."""
+    n = P.shape[0]
+    A, B = design_jacobians().map(n)(P.T)
+    A = np.asarray(ca.densify(A), dtype=float).reshape(4, n, 4).transpose(1, 0, 2)
+    return A, np.asarray(ca.densify(B), dtype=float).T[:, :, None]
+
+
+def check_rk4_step(dt: float, K: Any, P: Any) -> None:
+    """Refuse an integration step ``dt`` [s] at which RK4 is unstable for the loop's poles.
+
+    The poles are those of the design model linearised by :func:`design_jacobians`, under the
+    gains K (4,) or (n, 4) for the parameter rows P (11,) or (n, 11), at every gain fraction
+    of :data:`RK4_SECTOR_POINTS` (the clamp's sector). Poles with Re > 0 are the loop's own
+    instability and do not count.
+
+    Raises
+    ------
+    ConfigError
+        ``"dt: RK4 is unstable at 0.02 s for the pole -148.7 1/s; use dt <= 0.0187 s"``.
+    """
+    P = np.atleast_2d(np.asarray(P, dtype=float))
+    K = np.broadcast_to(np.asarray(K, dtype=float), (P.shape[0], 4))
+    A, B = _stacked_jacobians(P)
+    poles = _sector_poles(A, B, K)
+    bad = (rk4_amplification(poles * dt) > 1.0 + 1e-12) & (poles.real <= 0)
+    if not bad.any():
+        return
+    i = int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])  # the first plant that fails
+    steps = np.vectorize(rk4_stable_step)(poles[i])
+    fraction, which = np.unravel_index(int(np.argmin(steps)), steps.shape)
+    pole = poles[i, fraction, which]
+    where = [f"scenario {i}"] if P.shape[0] > 1 else []
+    if fraction < RK4_SECTOR_POINTS - 1:
+        where.append(f"{100 * fraction / (RK4_SECTOR_POINTS - 1):.0f} % of K (saturated)")
+    text = f"{pole.real:.4g}" + (f"{pole.imag:+.4g}j" if abs(pole.imag) > 0 else "")
+    raise ConfigError(
+        f"dt: RK4 is unstable at {dt:g} s for the pole {text} 1/s"
+        + (f" ({', '.join(where)})" if where else "")
+        + f"; use dt <= {_round_down(float(steps[fraction, which])):g} s"
+    )
+
+
+def _round_down(x: float) -> float:
+    """x rounded down to 3 significant digits (a step that is surely inside the bound)."""
+    scale = 10.0 ** (math.floor(math.log10(x)) - 2)
+    return math.floor(x / scale) * scale
+
+
+def require_simulation_memory(spec: SimulationSpec, records: int = 1) -> None:
+    """Refuse ``records`` design-model records of ``spec`` that cannot fit in memory
+    (:data:`SIMULATE_BYTES_PER_STEP` per step); the field named is ``dt`` when the step is
+    below the default, else ``duration``.
+
+    Raises
+    ------
+    ConfigError
+        ``"duration: needs about 29.1 TiB for 1e+10 RK4 steps (1e+07 s at dt = 0.001 s), but
+        only 21.3 GiB is available"``.
+    """
+    field = "dt" if spec.dt < DEFAULT_DT else "duration"
+    what = f"{spec.n_steps:.3g} RK4 steps ({spec.duration:g} s at dt = {spec.dt:g} s)"
+    if records > 1:
+        what += f" x {records} records"
+    require_memory(field, float(spec.n_steps) * records * SIMULATE_BYTES_PER_STEP, what)
+
+
 def sampled_step(
     K: Any, theta_d: Any, duration: Any, v_max: Any, dt: float
 ) -> tuple[np.ndarray, float, float, float, int]:
@@ -302,9 +445,16 @@ def _assemble(
 def simulate(
     law: LinearLaw, params: FlexibleLinkParams | None = None, spec: SimulationSpec | None = None
 ) -> SimulationResult:
-    """Step response of the design plant ``params`` under ``law`` from rest at the origin."""
+    """Step response of the design plant ``params`` under ``law`` from rest at the origin.
+
+    Refuses (``ConfigError``) before any work a record that cannot fit in memory
+    (:func:`require_simulation_memory`) and a step at which RK4 is unstable for the loop's
+    poles (:func:`check_rk4_step`); the batch functions below do the same.
+    """
     params = params or FlexibleLinkParams()
     spec = spec or SimulationSpec()
+    require_simulation_memory(spec)
+    check_rk4_step(spec.dt, law.K, params.to_vector())
     traj = trajectory_function(spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
     X, Vc, Va = traj(np.zeros(4), law.K, params.to_vector(), spec.theta_d, spec.v_max)
     return _assemble(np.array(X), np.array(Vc), np.array(Va), law.K, spec, law.label)
@@ -341,9 +491,11 @@ def simulate_batch(
     if len(laws) != len(params):
         raise ConfigError(f"law: expected 1 or {len(params)} laws, got {len(laws)}")
     n = len(params)
-    fmap = _batch_function(spec, n, threads, jit)
     K = np.column_stack([lw.K for lw in laws])
     P = np.column_stack([p.to_vector() for p in params])
+    require_simulation_memory(spec, n)
+    check_rk4_step(spec.dt, K.T, P.T)
+    fmap = _batch_function(spec, n, threads, jit)
     X, Vc, Va = fmap(np.zeros((4, n)), K, P, spec.theta_d, spec.v_max)
     X, Vc, Va = X.full(), Vc.full(), Va.full()
     m = spec.n_steps
@@ -547,6 +699,14 @@ def simulate_records(
     """
     spec = spec or SimulationSpec()
     K, P = _check_batch(K, P)
+    check_rk4_step(spec.dt, K, P)
+    return _records(K, P, spec, jit)
+
+
+def _records(
+    K: np.ndarray, P: np.ndarray, spec: SimulationSpec, jit: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`simulate_records` of checked arguments."""
     key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
     t = np.arange(spec.n_steps + 1) * spec.dt
     native = _native_record(key) if jit else None
@@ -574,11 +734,12 @@ def simulate_metrics(
     """
     spec = spec or SimulationSpec()
     K, P = _check_batch(K, P)
+    check_rk4_step(spec.dt, K, P)
     n = P.shape[0]
     out = np.empty((n, len(METRIC_NAMES)))
     for start in range(0, n, max(1, int(chunk))):
         stop = min(start + max(1, int(chunk)), n)
-        t, R = simulate_records(K[start:stop], P[start:stop], spec, jit=jit)
+        t, R = _records(K[start:stop], P[start:stop], spec, jit)
         # a few records per call: whole chunks would fall out of the CPU caches
         for s in range(0, stop - start, METRICS_BLOCK):
             b = R[s : s + METRICS_BLOCK]

@@ -17,6 +17,7 @@ from typing import Any
 from plant._io import read_toml
 from plant.errors import ConfigError, GainsError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.resources import require_memory
 from plant.uncertainty import SAMPLERS, UncertaintyBox
 from plant.validation import choice, is_real, is_whole, positive, real, whole
 from tuner.control.cl_gains import CLGains, positivity_violations
@@ -30,6 +31,7 @@ __all__ = [
     "AGGREGATES",
     "IPOPT_KEYS_SET_ELSEWHERE",
     "MODES",
+    "TUNE_BYTES_PER_RECORD_SAMPLE",
     "TuneConfig",
     "default_config_document",
     "load_tune_config",
@@ -343,6 +345,32 @@ def _check_consistency(cfg: TuneConfig) -> None:
         )
 
 
+TUNE_BYTES_PER_RECORD_SAMPLE = 256
+"""Memory of a tune per tuning scenario, per step size and per sample of its records [bytes].
+
+Measured once as the peak RSS of ``cltune tune`` (default spec objective, sampled loop,
+both families, narrow box, 8 hold-out and 8 pool samples, multistart 0, max_iter 3) at
+tune.scenarios = 4, 16, 48: 255, 267 and 336 MiB, a slope of 1.84 MiB per scenario (it
+grows with the scenarios: the optimiser's records and sensitivities, 20 rows per sample,
+and the exact checks' records); over 2 step sizes x 4001 samples (4 s at 1 kHz, the longer
+of spec.horizon_s and experiment.duration_s) that is 241 bytes, rounded up to 256.
+"""
+
+
+def _check_memory(cfg: TuneConfig) -> None:
+    """Refuse a study whose tuning scenarios' records cannot fit in memory (before sampling)."""
+    n = cfg.scenarios + (2**cfg.box.dimension if cfg.corners else 0)
+    record_s = max(cfg.specification.horizon_s, cfg.spec.duration)
+    step = 1.0 / cfg.loop.rate_hz if cfg.loop_model == "sampled" else cfg.spec.dt
+    samples = record_s / step + 1
+    records = n * len(cfg.specification.steps_deg)
+    require_memory(
+        "tune.scenarios",
+        float(records) * samples * TUNE_BYTES_PER_RECORD_SAMPLE,
+        f"{n} tuning scenarios x {len(cfg.specification.steps_deg)} steps of {samples:.0f} samples",
+    )
+
+
 # --------------------------------------------------------------------------- the config
 @dataclass(frozen=True, kw_only=True)
 class TuneConfig:
@@ -475,4 +503,5 @@ def load_tune_config(
         document=doc,
     )
     _check_consistency(cfg)
+    _check_memory(cfg)
     return cfg
