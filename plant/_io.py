@@ -80,7 +80,8 @@ def _json_safe(obj: Any) -> Any:
 
 DEFAULT_MAX_BYTES = 64 * 2**20
 """Largest file :func:`read_text` reads unless told otherwise [bytes] (64 MiB: a gains file or
-config is a few KiB; a rig log of 1 kHz rows is about 150 KiB per second of run)."""
+config is a few KiB; a simulated rig log at 1 kHz measured 170 kB per second of run, so this
+holds about 6.5 minutes of log)."""
 
 
 def read_bytes(
