@@ -241,12 +241,43 @@ def test_the_step_check_ignores_a_loop_that_is_unstable_itself():
 
 
 def test_the_step_check_names_the_scenario_of_a_batch():
-    from tuner.sim.closed_loop import SimulationSpec, simulate_metrics
+    from tuner.sim.closed_loop import SimulationSpec, check_rk4_step, simulate_metrics
 
-    law = cl_law(CLGains(epsilon=2.6, c0=5.0), FlexibleLinkParams())
-    P = np.tile(FlexibleLinkParams().to_vector(), (3, 1))
-    with pytest.raises(ConfigError, match=r"^dt: RK4 is unstable at 0\.02 s .*\(scenario 0\)"):
-        simulate_metrics(law.K, P, SimulationSpec(dt=0.02))
+    p = FlexibleLinkParams()
+    fast, slow = cl_law(CLGains(epsilon=2.6, c0=5.0), p).K, cl_law(CLGains(), p).K
+    P = np.tile(p.to_vector(), (3, 1))
+    K = np.vstack([slow, fast, slow])
+    check_rk4_step(0.02, slow, P)  # the paper's gains are slow enough
+    with pytest.raises(ConfigError, match=r"^dt: RK4 is unstable at 0\.02 s .*\(scenario 1\)"):
+        check_rk4_step(0.02, K, P)
+    # more than MAX_RK4_SUBSTEPS (16) sub-steps: refused by the batch evaluators too
+    with pytest.raises(ConfigError, match=r"^dt: RK4 is unstable at 0\.4 s .*\(scenario 1\)"):
+        simulate_metrics(K, P, SimulationSpec(dt=0.4))
+
+
+def test_the_batch_evaluators_sub_step_a_row_that_needs_it():
+    """At 20 ms the fast pole needs 2 RK4 steps per sample: the row equals the 10 ms record
+    taken every other sample (scored by step_metrics), the other rows are untouched."""
+    from tuner.sim.closed_loop import SimulationSpec, simulate, simulate_metrics
+    from tuner.sim.metrics import METRIC_NAMES, step_metrics
+
+    p = FlexibleLinkParams()
+    fast, slow = cl_law(CLGains(epsilon=2.6, c0=5.0), p), cl_law(CLGains(), p)
+    spec = SimulationSpec(dt=0.02)
+    rows = simulate_metrics(np.vstack([fast.K, slow.K]), np.tile(p.to_vector(), (2, 1)), spec)
+    fine = simulate(fast, p, SimulationSpec(dt=0.01))
+    ref = step_metrics(
+        fine.t[::2],
+        fine.tip[::2],
+        spec.theta_d,
+        alpha=fine.alpha[::2],
+        v_cmd=fine.v_cmd[::2],
+        v_max=spec.v_max,
+    )
+    np.testing.assert_allclose(rows[0], [ref.to_dict()[n] for n in METRIC_NAMES], rtol=1e-9)
+    assert math.isfinite(rows[0][0])  # settles, where a plain 20 ms RK4 did not
+    plain = simulate(slow, p, spec).metrics()
+    np.testing.assert_allclose(rows[1], [plain.to_dict()[n] for n in METRIC_NAMES], rtol=1e-9)
 
 
 # --------------------------------------------------------------------------- special files

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import atexit
 import ctypes
+import dataclasses
 import math
 import os
 import shutil
@@ -33,6 +34,7 @@ from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metr
 __all__ = [
     "CLAMPS",
     "DEFAULT_DT",
+    "MAX_RK4_SUBSTEPS",
     "RK4_REAL_LIMIT",
     "RK4_SECTOR_POINTS",
     "SIMULATE_BYTES_PER_STEP",
@@ -49,6 +51,7 @@ __all__ = [
     "require_simulation_memory",
     "rk4_amplification",
     "rk4_stable_step",
+    "rk4_substeps",
     "saturate",
     "simulate",
     "simulate_batch",
@@ -290,6 +293,25 @@ def _stacked_jacobians(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return A, np.asarray(ca.densify(B), dtype=float).T[:, :, None]
 
 
+MAX_RK4_SUBSTEPS = 16
+"""Most RK4 sub-steps per sample :func:`simulate_records` and :func:`simulate_metrics` take
+for a row whose poles need a smaller step (beyond: refused, as by :func:`check_rk4_step`)."""
+
+
+def _loop_poles(K: Any, P: Any) -> np.ndarray:
+    """Sector poles (n, RK4_SECTOR_POINTS, 4) of the gain rows K (4,) or (n, 4) on the
+    parameter rows P (11,) or (n, 11)."""
+    P = np.atleast_2d(np.asarray(P, dtype=float))
+    K = np.broadcast_to(np.asarray(K, dtype=float), (P.shape[0], 4))
+    return _sector_poles(*_stacked_jacobians(P), K)
+
+
+def _unstable_rows(poles: np.ndarray, dt: float) -> np.ndarray:
+    """Rows with a decaying or standing pole that RK4 at ``dt`` makes grow, shape (n,)."""
+    bad = (rk4_amplification(poles * dt) > 1.0 + 1e-12) & (poles.real <= 0)
+    return bad.any(axis=(1, 2))
+
+
 def check_rk4_step(dt: float, K: Any, P: Any) -> None:
     """Refuse an integration step ``dt`` [s] at which RK4 is unstable for the loop's poles.
 
@@ -303,18 +325,39 @@ def check_rk4_step(dt: float, K: Any, P: Any) -> None:
     ConfigError
         ``"dt: RK4 is unstable at 0.02 s for the pole -148.7 1/s; use dt <= 0.0187 s"``.
     """
-    P = np.atleast_2d(np.asarray(P, dtype=float))
-    K = np.broadcast_to(np.asarray(K, dtype=float), (P.shape[0], 4))
-    A, B = _stacked_jacobians(P)
-    poles = _sector_poles(A, B, K)
-    bad = (rk4_amplification(poles * dt) > 1.0 + 1e-12) & (poles.real <= 0)
-    if not bad.any():
-        return
-    i = int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])  # the first plant that fails
+    poles = _loop_poles(K, P)
+    bad = np.flatnonzero(_unstable_rows(poles, dt))
+    if bad.size:
+        _refuse_step(dt, poles, int(bad[0]))
+
+
+def rk4_substeps(dt: float, K: Any, P: Any) -> np.ndarray:
+    """RK4 sub-steps per sample of ``dt`` [s] each row needs, shape (n,): 1 where RK4 is
+    stable at ``dt`` (see :func:`check_rk4_step`), else the power of two k that makes
+    ``dt / k`` stable.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`check_rk4_step`, for a row that would need more than
+        :data:`MAX_RK4_SUBSTEPS`.
+    """
+    poles = _loop_poles(K, P)
+    k = np.ones(poles.shape[0], dtype=int)
+    for i in np.flatnonzero(_unstable_rows(poles, dt)):
+        h = float(np.min(np.vectorize(rk4_stable_step)(poles[i])))
+        k[i] = 2 ** math.ceil(math.log2(dt / h))
+        if k[i] > MAX_RK4_SUBSTEPS:
+            _refuse_step(dt, poles, int(i))
+    return k
+
+
+def _refuse_step(dt: float, poles: np.ndarray, i: int) -> None:
+    """The one-line refusal for row ``i``: its pole with the smallest stable step."""
     steps = np.vectorize(rk4_stable_step)(poles[i])
     fraction, which = np.unravel_index(int(np.argmin(steps)), steps.shape)
     pole = poles[i, fraction, which]
-    where = [f"scenario {i}"] if P.shape[0] > 1 else []
+    where = [f"scenario {i}"] if poles.shape[0] > 1 else []
     if fraction < RK4_SECTOR_POINTS - 1:
         where.append(f"{100 * fraction / (RK4_SECTOR_POINTS - 1):.0f} % of K (saturated)")
     text = f"{pole.real:.4g}" + (f"{pole.imag:+.4g}j" if abs(pole.imag) > 0 else "")
@@ -449,7 +492,9 @@ def simulate(
 
     Refuses (``ConfigError``) before any work a record that cannot fit in memory
     (:func:`require_simulation_memory`) and a step at which RK4 is unstable for the loop's
-    poles (:func:`check_rk4_step`); the batch functions below do the same.
+    poles (:func:`check_rk4_step`); :func:`simulate_batch` does the same.
+    :func:`simulate_records` and :func:`simulate_metrics` (sweeps over many gains and
+    plants) instead integrate a row that needs it with :func:`rk4_substeps` steps per sample.
     """
     params = params or FlexibleLinkParams()
     spec = spec or SimulationSpec()
@@ -679,6 +724,10 @@ def simulate_records(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step responses of many (K, plant) pairs as arrays, from rest.
 
+    A row whose loop makes RK4 unstable at ``spec.dt`` is integrated with
+    :func:`rk4_substeps` steps per sample (up to :data:`MAX_RK4_SUBSTEPS`, else refused)
+    and returned on the grid of ``spec``.
+
     Parameters
     ----------
     K : ndarray, (4,) or (n, 4)
@@ -699,8 +748,25 @@ def simulate_records(
     """
     spec = spec or SimulationSpec()
     K, P = _check_batch(K, P)
-    check_rk4_step(spec.dt, K, P)
-    return _records(K, P, spec, jit)
+    return _substepped_records(K, P, spec, jit)
+
+
+def _substepped_records(
+    K: np.ndarray, P: np.ndarray, spec: SimulationSpec, jit: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_records` on the grid of ``spec``; rows whose poles make RK4 unstable at
+    ``spec.dt`` are integrated with :func:`rk4_substeps` steps per sample and decimated."""
+    k = rk4_substeps(spec.dt, K, P)
+    if np.all(k == 1):
+        return _records(K, P, spec, jit)
+    n, m = P.shape[0], spec.n_steps
+    t = np.arange(m + 1) * spec.dt
+    R = np.empty((n, 3, m + 1))
+    for sub in np.unique(k):
+        rows = np.flatnonzero(k == sub)
+        fine = dataclasses.replace(spec, duration=m * spec.dt, dt=spec.dt / sub)
+        R[rows] = _records(K[rows], P[rows], fine, jit)[1][:, :, :: int(sub)]
+    return t, R
 
 
 def _records(
@@ -734,12 +800,11 @@ def simulate_metrics(
     """
     spec = spec or SimulationSpec()
     K, P = _check_batch(K, P)
-    check_rk4_step(spec.dt, K, P)
     n = P.shape[0]
     out = np.empty((n, len(METRIC_NAMES)))
     for start in range(0, n, max(1, int(chunk))):
         stop = min(start + max(1, int(chunk)), n)
-        t, R = _records(K[start:stop], P[start:stop], spec, jit)
+        t, R = _substepped_records(K[start:stop], P[start:stop], spec, jit)
         # a few records per call: whole chunks would fall out of the CPU caches
         for s in range(0, stop - start, METRICS_BLOCK):
             b = R[s : s + METRICS_BLOCK]
