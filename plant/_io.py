@@ -107,6 +107,8 @@ def read_bytes(
         raise error(f"{path}: {what} not found") from None
     except OSError as exc:
         raise error(f"{path}: cannot read {what} ({exc.strerror})") from None
+    except ValueError as exc:  # a NUL in the name (a string from a config file)
+        raise error(f"{str(path)!r}: cannot read {what} ({exc})") from None
     try:
         with os.fdopen(fd, "rb") as fh:
             # replaced between stat and open: judge what was opened

@@ -291,6 +291,11 @@ def test_read_text_refuses_a_folder_and_a_file_over_the_cap(tmp_path):
     assert read_text(big, "log", max_bytes=101) == "x" * 101
 
 
+def test_read_text_refuses_a_name_with_a_nul(tmp_path):
+    with pytest.raises(ConfigError, match=r"'.*a\\x00b': cannot read gains file \(embedded null"):
+        read_text(str(tmp_path / "a\x00b"), "gains file")
+
+
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc")
 def test_read_bytes_stops_at_the_cap_when_stat_understates_the_size():
     # /proc files are regular files of size 0 with content: a file that grew after stat
