@@ -472,3 +472,21 @@ def test_any_damaged_log_is_read_or_refused_in_one_line(
 @pytest.fixture(scope="module")
 def good_log_text(good_log) -> str:
     return good_log.read_text()
+
+
+def test_a_run_the_machine_cannot_hold_is_refused_up_front(gains_file, tmp_path, monkeypatch, cli):
+    """rig --duration 1e9 (73 TiB in the issue) is refused by the log-size bound; a run that
+    fits the log but not the memory by the memory estimate; neither leaves a folder."""
+    out = tmp_path / "run"
+    code, _, err = cli(
+        ["rig", "--backend", "sim", "--gains", str(gains_file), "--duration", "1e9"]
+        + ["--out", str(out)]
+    )
+    assert code == 2 and err.count("\n") == 1 and "--duration: at most 10737 s" in err
+    import plant.resources
+
+    monkeypatch.setattr(plant.resources, "available_memory_bytes", lambda: 10 * 1024**2)
+    loaded = load_gains_file(gains_file)
+    with pytest.raises(ConfigError, match=r"duration: needs about 39\.1 MiB for a run of 20001"):
+        run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=20.0), out)
+    assert not out.exists()

@@ -14,7 +14,15 @@ from plant.errors import ConfigError
 from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING
 from plant.validation import choice, positive, real, whole
 
-__all__ = ["EXPERIMENTS", "WATCHDOG_MIN_S", "WATCHDOG_PERIODS", "RunSpec"]
+__all__ = [
+    "EXPERIMENTS",
+    "LOG_BYTES_PER_ROW",
+    "MAX_LOG_BYTES",
+    "RUN_BYTES_PER_SAMPLE",
+    "WATCHDOG_MIN_S",
+    "WATCHDOG_PERIODS",
+    "RunSpec",
+]
 
 FREE_SEGMENT_S = 0.3
 """Least free-oscillation time after a doublet [s] (a few cycles of the first link mode)."""
@@ -37,6 +45,15 @@ WATCHDOG_PERIODS = 10
 WATCHDOG_MIN_S = 0.05
 """... and never sooner than this [s]: a Python loop on a desktop kernel can be held up for
 tens of milliseconds by the scheduler, which is not a dead controller (docs/hardware.md)."""
+
+LOG_BYTES_PER_ROW = 200
+"""Size of a row of log.csv [bytes] (167-168 measured on 10 s and 40 s runs at 1 kHz)."""
+MAX_LOG_BYTES = 2 * 1024**3
+"""The largest log.csv a run may write, and the reader reads [bytes] (about 3 h at 1 kHz)."""
+RUN_BYTES_PER_SAMPLE = 2048
+"""Peak memory of a run per sample [bytes]: the rows in memory, the log read back, the
+prediction and the figure (peak RSS growth 1.92 kB/sample for 10 s and 1.56 kB/sample for
+40 s at 1 kHz, simulated rig; rounded up)."""
 
 EXPERIMENTS: tuple[str, ...] = ("step", "pulse")
 """``step``: the gains file's law tracks a set-point; ``pulse``: open-loop voltage doublets."""
@@ -120,6 +137,12 @@ class RunSpec:
             raise ConfigError(
                 f"duration: must cover at least 2 samples at {self.rate_hz:g} Hz, "
                 f"got {self.duration:g} s"
+            )
+        longest = MAX_LOG_BYTES / LOG_BYTES_PER_ROW / self.rate_hz
+        if self.duration > longest:
+            raise ConfigError(
+                f"duration: at most {longest:.0f} s at {self.rate_hz:g} Hz (a log.csv of at "
+                f"most {MAX_LOG_BYTES / 1024**3:g} GiB), got {self.duration:g} s"
             )
 
     def _check_set_point(self) -> None:

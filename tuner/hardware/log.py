@@ -37,7 +37,7 @@ from plant._io import read_text
 from plant.errors import ConfigError
 from plant.rig import Rig
 from tuner.control.gains_file import LoadedGains
-from tuner.hardware.experiment import RunSpec
+from tuner.hardware.experiment import MAX_LOG_BYTES, RunSpec
 
 __all__ = [
     "FLUSH_S",
@@ -431,7 +431,7 @@ def read_log(path: str | Path) -> RigLog:
     of a row: that row is dropped and the log is returned with ``truncated`` set.
     """
     path = Path(path)
-    text = read_text(path, "log file")
+    text = read_text(path, "log file", max_bytes=MAX_LOG_BYTES)
     lines = text.splitlines()
     cut = bool(lines) and not text.endswith(("\n", "\r"))
     if not lines or lines[0].strip() not in {f"# {f}" for f in _READABLE_FORMATS}:

@@ -26,10 +26,11 @@ from pathlib import Path
 from typing import Any
 
 from plant.errors import ConfigError
+from plant.resources import require_memory
 from plant.rig import Rig
 from tuner.control.gains_file import LoadedGains
 from tuner.control.sampled_law import SampledController
-from tuner.hardware.experiment import EXPERIMENTS, RunSpec
+from tuner.hardware.experiment import EXPERIMENTS, RUN_BYTES_PER_SAMPLE, RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, log_header
 from tuner.hardware.loop import LoopEnd, Progress, run_paced, stop_signals
 from tuner.hardware.realtime import raise_priority, restore_priority
@@ -85,6 +86,11 @@ def run_rig(
     if not isinstance(spec, RunSpec):
         raise ConfigError(f"spec: expected a RunSpec, got {type(spec).__name__}")
     _check_voltage_limit(rig, loaded, spec)
+    require_memory(
+        "duration",
+        spec.n_samples * RUN_BYTES_PER_SAMPLE,
+        f"a run of {spec.n_samples} samples ({spec.duration:g} s at {spec.rate_hz:g} Hz)",
+    )
     out = Path(out)
     created = not out.exists()
     try:
