@@ -478,10 +478,8 @@ def test_a_run_the_machine_cannot_hold_is_refused_up_front(gains_file, tmp_path,
     """rig --duration 1e9 (73 TiB in the issue) is refused by the log-size bound; a run that
     fits the log but not the memory by the memory estimate; neither leaves a folder."""
     out = tmp_path / "run"
-    code, _, err = cli(
-        ["rig", "--backend", "sim", "--gains", str(gains_file), "--duration", "1e9"]
-        + ["--out", str(out)]
-    )
+    argv = ["rig", "--backend", "sim", "--gains", str(gains_file), "--duration", "1e9"]
+    code, _, err = cli([*argv, "--out", str(out)])
     assert code == 2 and err.count("\n") == 1 and "--duration: at most 10737 s" in err
     import plant.resources
 
