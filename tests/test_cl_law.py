@@ -182,4 +182,6 @@ def test_positivity_of_huge_gains_is_a_violation_not_an_overflow(cli, tmp_path):
     got = positivity_violations(a1=108.0, a2=1e200, a3=101.0, epsilon=30.0, c0=0.2)
     assert got == ["a1*a3 - a2^2 > 0 (got -inf)"]
     code, _, err = cli(["simulate", "--a2", "1e200", "--out", str(tmp_path / "s")])
-    assert code == 2 and "(40)" in err and len(err.strip().splitlines()) == 1
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "--a2: must be finite and in [-1e+06, 1e+06], got 1e+200" in err
+    assert not (tmp_path / "s").exists()

@@ -245,15 +245,33 @@ def test_simulate_refuses_a_huge_voltage_limit(tmp_path, capsys) -> None:
 
 # --------------------------------------------------------------------------- simulate writes
 def test_simulate_writes_no_gains_file_a_controller_would_refuse(tmp_path, capsys) -> None:
-    # The issue: exit 0, a gains file, and a pole at +4.2e84 printed.
+    # The issue: --a1 1e200 --a2 0 --a3 1e200 gave exit 0, a gains file, and a pole at
+    # +4.2e84 printed. Such gains are now bad input (no loop can be simulated with them).
     out = tmp_path / "out"
     argv = ["simulate", "--a1", "1e200", "--a2", "0", "--a3", "1e200", "--duration", "0.3"]
-    code, stdout, stderr = run_cli([*argv, "--out", str(out)], capsys)
+    code, _, stderr = run_cli([*argv, "--out", str(out)], capsys)
+    assert code == 2 and stderr.count("\n") == 1 and not out.exists()
+    assert "--a1: must be finite and in [-1e+06, 1e+06], got 1e+200" in stderr
+
+
+def test_simulate_writes_no_gains_file_the_loader_refuses(tmp_path, capsys, monkeypatch) -> None:
+    """The last line of defence: whatever CLGains lets through, simulate writes the gains
+    file only if the controller's own check (validate_gains_document) accepts it. No CL
+    gains that simulate reach that refusal today (CLGains refuses the same bounds), so the
+    loader's check is made to refuse, as a future disagreement between the two would."""
+    import tuner.cli.simulate as simulate_cli
+    from plant.errors import GainsFileError
+
+    def refuse(doc, where):
+        raise GainsFileError(f"{where}: state_feedback.K: refused for this test")
+
+    monkeypatch.setattr(simulate_cli, "validate_gains_document", refuse)
+    out = tmp_path / "out"
+    code, stdout, stderr = run_cli(["simulate", "--duration", "0.3", "--out", str(out)], capsys)
     assert code == 3
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "response.png"]
     assert stderr.count("\n") == 1
     assert "no gains file written: a controller would refuse the simulated gains: " in stderr
-    assert "gains.a1: must be finite and in [-1e+06, 1e+06], got 1e+200" in stderr
     assert "closed-loop poles" in stdout  # the user still sees what happened
 
 

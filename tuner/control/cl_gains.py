@@ -11,7 +11,13 @@ import numpy as np
 from plant.errors import ConfigError, GainsError
 from plant.validation import real
 
-__all__ = ["GAIN_NAMES", "PAPER_GAINS", "CLGains", "positivity_violations"]
+__all__ = ["GAIN_MAX", "GAIN_NAMES", "PAPER_GAINS", "CLGains", "positivity_violations"]
+
+
+GAIN_MAX = 1e6
+"""Plausibility bound on each of the five gains, |gain| <= 1e6 (ten times the widest
+``[bounds]`` of the default study, a3 <= 1e5; the paper's gains are about 100). Checked
+first, so that (40) is never evaluated on numbers whose products overflow."""
 
 
 def positivity_violations(
@@ -46,7 +52,8 @@ def positivity_violations(
 class CLGains:
     """Gains of the CL law: M_hat^{-1} = [[a1, a2], [a2, a3]] (35), epsilon (38), c0 (22).
 
-    Refuses, with a message naming the inequality, any set that breaks (40) or has c0 <= 0.
+    Refuses, naming the field, a gain that is not finite or beyond +-:data:`GAIN_MAX`, and,
+    naming the inequality, any set that breaks (40) or has c0 <= 0.
 
     Attributes
     ----------
@@ -67,7 +74,8 @@ class CLGains:
 
     def __post_init__(self) -> None:
         for name in GAIN_NAMES:
-            object.__setattr__(self, name, real(name, getattr(self, name)))
+            value = real(name, getattr(self, name), lo=-GAIN_MAX, hi=GAIN_MAX)
+            object.__setattr__(self, name, value)
         bad = positivity_violations(self.a1, self.a2, self.a3, self.epsilon, self.c0)
         if bad:
             raise GainsError(

@@ -24,7 +24,7 @@ from plant.design_model import linearise
 from plant.errors import ConfigError, GainsError, GainsFileError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams, voltage_limit
 from plant.validation import is_real, real, shown
-from tuner.control.cl_gains import GAIN_NAMES, CLGains
+from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.linear_law import ERROR_STATE_NAMES, FRICTION_MODES
 
@@ -49,9 +49,6 @@ K_RTOL = 1e-9
 """Relative tolerance, entry by entry, for K to count as agreeing with the gains."""
 K_ATOL_REL = 1e-12
 """Absolute tolerance of each entry of K, relative to the largest entry of the law's K."""
-GAIN_MAX = 1e6
-"""Plausibility bound on each of the five gains, |gain| <= 1e6 (ten times the widest
-``[bounds]`` of the default study, a3 <= 1e5; the paper's gains are about 100)."""
 
 
 @dataclass(frozen=True)

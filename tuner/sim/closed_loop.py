@@ -244,7 +244,8 @@ _RK4_COEFFS = np.array([1.0, 1.0, 1.0 / 2, 1.0 / 6, 1.0 / 24])
 def rk4_amplification(z: Any) -> np.ndarray:
     """|R(z)| of classic RK4 for z = lambda dt (any shape): a mode grows per step iff > 1."""
     z = np.asarray(z, dtype=complex)
-    return np.abs(np.polynomial.polynomial.polyval(z, _RK4_COEFFS))
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge z: |R| = inf, unstable
+        return np.abs(np.polynomial.polynomial.polyval(z, _RK4_COEFFS))
 
 
 RK4_REGION_RADIUS = 7.0
