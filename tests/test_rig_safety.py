@@ -124,10 +124,10 @@ def test_board_file_watchdog_process_expires_without_the_writer(tmp_path):
     """The watchdog process alone brings the board file to 0 V once writes stop."""
     path = tmp_path / "board"
     board = BoardState(path)
-    board.arm(0.02)
+    board.arm(0.2)  # long enough that a loaded test machine keeps the reloads in time
     watcher = start_watchdog_process(path)
     try:
-        for _ in range(20):  # 0.1 s of reloads every 5 ms: still running
+        for _ in range(40):  # 0.2 s of reloads every 5 ms: still running
             assert board.write(2.5)
             time.sleep(0.005)
         assert read_board_file(path).output_V == 2.5
@@ -135,7 +135,7 @@ def test_board_file_watchdog_process_expires_without_the_writer(tmp_path):
         assert watcher.wait(timeout=5.0) == 0
         snap = read_board_file(path)
         assert (snap.output_V, snap.state) == (0.0, EXPIRED)
-        assert time.monotonic() - t_last >= 0.02  # not before the timeout
+        assert time.monotonic() - t_last >= 0.2  # not before the timeout
         assert not board.write(1.0)  # expired: held at 0 V
         assert read_board_file(path).output_V == 0.0
     finally:

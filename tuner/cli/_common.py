@@ -47,6 +47,7 @@ __all__ = [
     "add_out",
     "add_samples",
     "add_seed",
+    "bounded_float",
     "check_out_dir",
     "default_out_dir",
     "exit_codes_help",
@@ -220,6 +221,12 @@ probability = _argument_type(float, validation.probability, "a real number")
 """argparse type: a real number strictly between 0 and 1."""
 voltage_limit = _argument_type(float, _voltage_limit, "a real number")
 """argparse type: a clamp [V] in (0, :data:`plant.parameters.VOLTAGE_LIMIT_MAX_V`]."""
+
+
+@functools.cache
+def bounded_float(lo: float, hi: float) -> Callable[[str], float]:
+    """argparse type: a finite real number in [lo, hi]."""
+    return _argument_type(float, functools.partial(validation.real, lo=lo, hi=hi), "a number")
 
 
 @functools.cache

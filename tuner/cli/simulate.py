@@ -22,6 +22,7 @@ from tuner.cli._common import (
     add_command,
     add_gains,
     add_out,
+    bounded_float,
     finite_float,
     format_metrics,
     make_out_dir,
@@ -31,7 +32,7 @@ from tuner.cli._common import (
     voltage_limit,
 )
 from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
-from tuner.control.cl_gains import GAIN_NAMES, CLGains
+from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import (
     gains_document,
@@ -82,13 +83,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_out(p, "runs/simulate-<time>")
 
 
+_GAIN = bounded_float(-GAIN_MAX, GAIN_MAX)
+"""A gain from the command line: finite, within the plausibility bound of gains files."""
+
+
 def _add_gain_flags(p: argparse.ArgumentParser) -> None:
     paper = CLGains()
     g = p.add_argument_group("CL gains (default: the paper's)")
     for name in GAIN_NAMES:
         g.add_argument(
             f"--{name}",
-            type=finite_float,
+            type=_GAIN,
             default=None,
             metavar="X",
             help=f"gain {name} of the CL law (default: {getattr(paper, name):g})",

@@ -16,8 +16,8 @@ __all__ = ["GAIN_MAX", "GAIN_NAMES", "PAPER_GAINS", "CLGains", "positivity_viola
 
 GAIN_MAX = 1e6
 """Plausibility bound on each of the five gains, |gain| <= 1e6 (ten times the widest
-``[bounds]`` of the default study, a3 <= 1e5; the paper's gains are about 100). Checked
-first, so that (40) is never evaluated on numbers whose products overflow."""
+``[bounds]`` of the default study, a3 <= 1e5; the paper's gains are about 100), for gains
+that come from a user (gains files, ``cltune simulate --a1 ...``)."""
 
 
 def positivity_violations(
@@ -52,8 +52,10 @@ def positivity_violations(
 class CLGains:
     """Gains of the CL law: M_hat^{-1} = [[a1, a2], [a2, a3]] (35), epsilon (38), c0 (22).
 
-    Refuses, naming the field, a gain that is not finite or beyond +-:data:`GAIN_MAX`, and,
-    naming the inequality, any set that breaks (40) or has c0 <= 0.
+    Refuses, naming the field, a gain that is not finite, and, naming the inequality, any
+    set that breaks (40) or has c0 <= 0. (The optimiser's coordinates map to any positive
+    size; the plausibility bound :data:`GAIN_MAX` is checked where gains come from a user:
+    the gains file and the command line.)
 
     Attributes
     ----------
@@ -74,8 +76,7 @@ class CLGains:
 
     def __post_init__(self) -> None:
         for name in GAIN_NAMES:
-            value = real(name, getattr(self, name), lo=-GAIN_MAX, hi=GAIN_MAX)
-            object.__setattr__(self, name, value)
+            object.__setattr__(self, name, real(name, getattr(self, name)))
         bad = positivity_violations(self.a1, self.a2, self.a3, self.epsilon, self.c0)
         if bad:
             raise GainsError(
