@@ -100,13 +100,17 @@ def read_bytes(
     be (``"gains file"``, ``"rig log"``) and the rule.
     """
     path = Path(path)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
-        _check_regular(path, os.stat(path), what, error, max_bytes)
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+        st = os.stat(path)
+        _check_regular(path, st, what, error, max_bytes)  # before open: a FIFO never blocks
+        fd = os.open(path, flags)
     except FileNotFoundError:
         raise error(f"{path}: {what} not found") from None
     except OSError as exc:
         raise error(f"{path}: cannot read {what} ({exc.strerror})") from None
+    except ConfigError:  # the refusal of _check_regular, as it is
+        raise
     except ValueError as exc:  # a NUL in the name (a string from a config file)
         raise error(f"{str(path)!r}: cannot read {what} ({exc})") from None
     try:

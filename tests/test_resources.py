@@ -392,6 +392,8 @@ def test_fifos_and_dev_zero_are_refused_without_hanging(tmp_path):
     assert json.loads(child.stdout.strip().splitlines()[-1]) == [2, 2, 2, 2], child.stderr
     lines = child.stderr.strip().splitlines()
     assert len(lines) == 4 and "Traceback" not in child.stderr
+    for line in [*lines[:3], lines[3]]:
+        assert line.count("cannot read") == 1, line  # said once, not wrapped in itself
     for line in lines[:3]:
         assert f"{fifo}: cannot read" in line and "expected a regular file, got a FIFO" in line
     assert (
