@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from plant.parameters import ACTUATOR_LIMIT_V
 from tuner.cli import main
 from tuner.control.baselines import lqr_law
 from tuner.sim.sampled_loop import discretise, simulate_sampled
+from tuner.tuning import shipping
 from tuner.tuning.config import load_tune_config
 from tuner.tuning.spec_tuning import SpecProblem, SpecTerms, _ks, tune_to_spec
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
@@ -279,9 +281,58 @@ def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -
     assert not (out / "gains.json").exists()
     assert "the tuner found no gains that meet the specification" in stdout
     assert "peak deflection (gauge and true)" in stdout and "BINDING" in stdout
-    report = (out / "report.md").read_text()
+    # no earlier result: still failed-* names, so a report.md always belongs to a gains.json
+    assert {p.name for p in out.iterdir()} == {"failed-report.md", "failed-metrics.json"}
+    assert f"tune: the failed run's report is {out / 'failed-report.md'}\n" in stderr
+    report = (out / "failed-report.md").read_text()
     assert "The tuner found no gains that meet the specification" in report
     assert "(limit 0.5 deg): BINDING" in report
+    assert "Figures:" not in report  # a failed spec run draws none
+    assert json.loads((out / "failed-metrics.json").read_text())["shipped_family"] is None
+
+
+@pytest.mark.slow
+def test_failed_tune_leaves_the_earlier_result_untouched(tiny_job, tmp_path, capsys) -> None:
+    # issue 10: a failed tune kept gains.json but overwrote metrics.json and report.md, which
+    # then said "no gains file was written" beside the earlier run's gains and plots
+    code, earlier = tiny_job
+    assert code == 0
+    out = tmp_path / "out"
+    shutil.copytree(earlier, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        TINY_SPEC.replace("[spec]\n", '[spec]\nfamilies = ["compensate"]\n'), encoding="utf-8"
+    )
+    argv = ["tune", "--config", str(cfg), "--out", str(out), "--peak-alpha-max", "0.5"]
+    code, stdout, stderr = _run(argv, capsys)
+    assert code == 4, stderr
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {k: after[k] for k in before} == before
+    assert set(after) - set(before) == {"failed-report.md", "failed-metrics.json"}
+    named = [ln for ln in stderr.splitlines() if "failed-report.md" in ln]
+    assert named == [
+        f"tune: the failed run's report is {out / 'failed-report.md'} (gains.json, report.md, "
+        "metrics.json, response_nominal.png, envelope.png: an earlier run's, untouched)"
+    ]
+    failed = (out / "failed-report.md").read_text()
+    assert "No gains file was written" in failed and "is an earlier run's" in failed
+    assert "**use these gains: gains.json**" in (out / "report.md").read_text()
+    assert "(gains.json not written)" in stdout
+
+
+def test_a_run_that_ships_removes_an_earlier_failed_runs_files(tmp_path) -> None:
+    stale = [tmp_path / f"failed-{n}" for n in shipping.RUN_FILES]
+    for path in stale:
+        path.write_text("old attempt", encoding="utf-8")
+    (tmp_path / "failed-notes.txt").write_text("not ours", encoding="utf-8")
+    lines: list[str] = []
+    shipping.close_folder(tmp_path, failed=False, progress=lines.append)
+    assert not any(p.exists() for p in stale)
+    assert (tmp_path / "failed-notes.txt").exists()  # only the tune's own names go
+    assert lines == []
+    shipping.close_folder(tmp_path, failed=True, progress=lines.append)
+    assert lines == [f"tune: the failed run's report is {tmp_path / 'failed-report.md'}"]
 
 
 def test_bad_spec_flags_are_refused(tmp_path, capsys) -> None:

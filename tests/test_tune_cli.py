@@ -391,25 +391,41 @@ def test_better_existing_gains_are_kept_byte_identical(base_run, tmp_path, capsy
     assert "NOT replaced" in (out / "report.md").read_text(encoding="utf-8")
 
 
+def _contents(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir()}
+
+
 @pytest.mark.slow
-def test_failed_solve_exits_4_and_keeps_the_existing_gains(tmp_path, capsys) -> None:
+def test_failed_solve_exits_4_and_keeps_the_earlier_result_untouched(
+    base_run, tmp_path, capsys
+) -> None:
+    # The folder holds an earlier run's whole result (gains, report, metrics, figures); a
+    # failed run leaves every one of those files byte-identical (it used to overwrite
+    # report.md and metrics.json, which then said "no gains file was written" beside the
+    # kept gains) and writes its own report and metrics under failed-* names.
     out = tmp_path / "out"
-    out.mkdir()
-    write_gains_file(out / "gains.json", PAPER_GAINS.replace(epsilon=20.0), TABLE1)
-    before = (out / "gains.json").read_bytes()
+    shutil.copytree(base_run["out"], out)
+    before = _contents(out)
     # no gains put every scenario's poles left of -60 1/s: infeasible
     cfg = _config(tmp_path / "cfg", "sigma_min = 60.0\n")
     code, stdout, stderr = _run(["tune", "--config", str(cfg), "--out", str(out)], capsys)
     assert code == 4, stderr
-    assert (out / "gains.json").read_bytes() == before
-    assert not (out / "gains.new.json").exists()
+    after = _contents(out)
+    assert {k: after[k] for k in before} == before
+    assert set(after) - set(before) == {"failed-report.md", "failed-metrics.json"}
     assert "FAILED" in stderr
     assert "(gains.json not written)" in stdout
-    metrics = _read_json(out / "metrics.json")
+    named = [ln for ln in stderr.splitlines() if "failed-report.md" in ln]
+    assert named == [
+        f"tune: the failed run's report is {out / 'failed-report.md'} (gains.json, report.md, "
+        "metrics.json, response_nominal.png, envelope.png: an earlier run's, untouched)"
+    ]
+    metrics = _read_json(out / "failed-metrics.json")
     assert metrics["solver"]["all"]["success"] is False
     assert "tuned all" not in metrics["comparison"]
-    report = (out / "report.md").read_text(encoding="utf-8")
+    report = (out / "failed-report.md").read_text(encoding="utf-8")
     assert "No feasible gains" in report
+    assert "carry the prefix `failed-`" in report.splitlines()[2]
     # the report names the scenario whose sampled loop keeps the constraint from holding
     assert re.search(r"binding: tuning scenario #\d, (gauge|tip) reading, decay", report)
 
@@ -432,6 +448,9 @@ def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, mon
     assert not (out / "gains.json").exists()
     assert not (out / "gains.new.json").exists()
     assert "(gains.json not written)" in stdout
+    # report.md always belongs to a gains.json: a failed run's files are failed-*
+    assert {p.name for p in out.iterdir()} == {"failed-report.md", "failed-metrics.json"}
+    assert f"tune: the failed run's report is {out / 'failed-report.md'}\n" in stderr
 
 
 @pytest.mark.slow
@@ -483,10 +502,14 @@ def test_default_box_refuses_spillover_unstable_gains(tmp_path, capsys) -> None:
     assert not (out / "gains.json").exists()
     assert not (out / "gains.new.json").exists()
     assert "(gains.json not written)" in stdout
-    report = (out / "report.md").read_text(encoding="utf-8")
+    # the run's files, figures of the unstable tuned law included, carry the failed- prefix
+    written = {p.name for p in out.iterdir()}
+    assert written == {f"failed-{name}" for name in OUTPUTS - {"gains.json"}}
+    report = (out / "failed-report.md").read_text(encoding="utf-8")
     assert "No tuned gains pass the check on the loop that runs" in report
+    assert "Figures: `failed-response_nominal.png`, `failed-envelope.png`." in report
     assert re.search(r"spectral radius 1\.\d+ \(decay -[\d.]+ 1/s\) at corners #\d+", report)
-    metrics = _read_json(out / "metrics.json")
+    metrics = _read_json(out / "failed-metrics.json")
     assert metrics["shipped_mode"] is None
     for key in ("tuned all", "tuned eps,c0"):
         assert metrics["comparison"][key]["loop_check"]["verdict"] == "fail"

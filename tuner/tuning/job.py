@@ -5,7 +5,8 @@ exact metrics (exact clamp, the record's grid) of the tuned gains, the paper's g
 PFL / LQR baselines on the same scenarios -> the stability gate on the loop that runs
 (:func:`tuner.tuning.shipping.stability_gate`) -> gains.json
 (:func:`tuner.tuning.shipping.ship_gains`), metrics.json, report.md
-(:func:`tuner.tuning.report.tune_report`), figures.
+(:func:`tuner.tuning.report.tune_report`), figures; with ``failed-`` in front of those four
+names when no gains ship (exit 4, :func:`tuner.tuning.shipping.run_file`).
 """
 
 from __future__ import annotations
@@ -268,7 +269,8 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
 
     written, kept = _ship(out, cfg, results, problems, table, chosen, bool(holdout), progress)
     shipment = shipping.Shipment(chosen, gate_notes, written, kept)
-    per_scenario, fine = _tuned_outputs(out, cfg, laws, tuned_key, scenarios)
+    failed = chosen is None
+    per_scenario, fine = _tuned_outputs(out, cfg, laws, tuned_key, scenarios, failed)
     metrics_doc = {
         "model": model_name(cfg),
         "shipped_mode": chosen,
@@ -281,7 +283,7 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         "integration_check": {"dt_s": cfg.spec.dt / 4, "nominal": fine},
         "reference_terms": problems[cfg.mode].reference_terms,
     }
-    atomic_write_json(out / "metrics.json", metrics_doc)
+    atomic_write_json(shipping.run_file(out, "metrics.json", failed=failed), metrics_doc)
     report = tune_report(
         cfg,
         results,
@@ -292,7 +294,8 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         n_holdout=len(holdout),
         elapsed=time.perf_counter() - t_start,
     )
-    atomic_write_text(out / "report.md", report)
+    atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
+    shipping.close_folder(out, failed=failed, progress=progress)
     return _outcome(out, main, shipment, table, bool(holdout))
 
 
@@ -389,10 +392,12 @@ def _tuned_outputs(
     laws: dict[str, LinearLaw],
     tuned_key: str,
     scenarios: list[Scenario],
+    failed: bool,
 ) -> tuple[list[dict[str, Any]], dict[str, float]]:
     """The tuned law's metrics on every tuning scenario, the design model's integration
     check (nominal plant at dt/4; none on the sampled loop, an exact discretisation) and the
-    figures; nothing without a tuned law."""
+    figures (``failed``: a run that ships nothing, :func:`tuner.tuning.shipping.run_file`);
+    nothing without a tuned law."""
     if tuned_key not in laws:
         return [], {}
     tuned_law = laws[tuned_key]
@@ -415,7 +420,7 @@ def _tuned_outputs(
             v_max=cfg.spec.v_max,
         )
         fine = simulate(tuned_law, cfg.nominal, quarter).metrics().to_dict()
-    _figures(out, cfg, laws, tuned_key, scenarios)
+    _figures(out, cfg, laws, tuned_key, scenarios, failed)
     return per_scenario, fine
 
 
@@ -425,9 +430,11 @@ def _figures(
     laws: dict[str, LinearLaw],
     tuned_key: str,
     scenarios: list[Scenario],
+    failed: bool,
 ) -> None:
     """response_nominal.png (the tuned law on the nominal plant) and envelope.png (the
-    paper's gains against the tuned ones over the tuning scenarios)."""
+    paper's gains against the tuned ones over the tuning scenarios); ``failed-`` in front
+    for a run that ships nothing."""
     tuned_law = laws[tuned_key]
     nominal_result = _records(tuned_law, [nominal_scenario(cfg.nominal)], cfg)[0]
     save_figure(
@@ -435,7 +442,7 @@ def _figures(
             nominal_result,
             f"{tuned_key} ({cfg.aggregate}), nominal plant, {model_name(cfg)}:\n{tuned_law.label}",
         ),
-        out / "response_nominal.png",
+        shipping.run_file(out, "response_nominal.png", failed=failed),
     )
     save_figure(
         plot_envelope(
@@ -445,7 +452,7 @@ def _figures(
             },
             title=f"Envelope over {len(scenarios)} tuning scenarios ({model_name(cfg)})",
         ),
-        out / "envelope.png",
+        shipping.run_file(out, "envelope.png", failed=failed),
     )
 
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES
-from tuner.tuning.shipping import Shipment
+from tuner.tuning.shipping import FAILED_PREFIX, Shipment
 from tuner.tuning.specification import SPEC_COLUMNS
 
 if TYPE_CHECKING:
@@ -39,6 +39,11 @@ SPEC_ROWS: dict[str, tuple[str, int]] = {
 }
 """Label and decimals of each spec column in :func:`lead_table`."""
 SET_NAMES = {"tuning": "tuning set", "holdout": "hold-out", "high_fidelity": "high fidelity"}
+FAILED_NOTE = (
+    f"This run shipped no gains, so its files carry the prefix `{FAILED_PREFIX}`; a "
+    "`gains.json`, `report.md` or `metrics.json` in this folder is an earlier run's."
+)
+"""The line under the title of a failed run's report (docs/tuning.md, 'Files and failure')."""
 
 
 def fmt(v: float, digits: int = 3) -> str:
@@ -110,6 +115,8 @@ def tune_report(
     (``fine``: the nominal metrics at dt/4 of the design model; empty: none)."""
     model = model_name(cfg)
     lines = [f"# cltune tune report ({cfg.mode}, {cfg.aggregate})", ""]
+    if shipment.name is None:
+        lines += [FAILED_NOTE, ""]
     lines.append(
         f"Tuned and evaluated on the **{model}**. Step "
         f"{math.degrees(cfg.spec.theta_d):g} deg, {cfg.spec.duration:g} s, clamp "
@@ -141,7 +148,10 @@ def tune_report(
         lines += ["", f"## {title} ({model})", "", comparison_markdown(table, set_name)]
     if fine and tuned_key in table:
         lines += ["", *_integration_check(cfg, fine, table[tuned_key]["nominal"])]
-    lines += ["", "Figures: `response_nominal.png`, `envelope.png`.", ""]
+    if tuned_key in table:  # the figures of the tuned law (job._figures)
+        prefix = FAILED_PREFIX if shipment.name is None else ""
+        lines += ["", f"Figures: `{prefix}response_nominal.png`, `{prefix}envelope.png`."]
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -258,8 +268,9 @@ def spec_report(
     if shipment.name:
         lines += [lead_table(cfg, table, f"tuned ({shipment.name})"), "", _use_line(shipment)]
     elif chosen is None:
-        lines += _no_gains_lines(results)
+        lines += [FAILED_NOTE, "", *_no_gains_lines(results)]
     else:
+        lines += [FAILED_NOTE, ""]
         lines.append("**No result passes the stability gate. No gains file was written.**")
     lines += ["", _spec_study(cfg, n_holdout, n_pool, elapsed), ""]
     lines += [
@@ -281,10 +292,12 @@ def spec_report(
     )
     lines += [f"- {n}" for n in shipment.notes]
     lines += ["", loop_check_markdown(table), ""]
-    lines += [
-        "Figures: `envelope.png` (hold-out, largest step, tuned vs LQR), `response_nominal.png`.",
-        "",
-    ]
+    if shipment.name:  # the figures of what ships (spec_job._figures)
+        lines += [
+            "Figures: `envelope.png` (hold-out, largest step, tuned vs LQR), "
+            "`response_nominal.png`.",
+            "",
+        ]
     return "\n".join(lines)
 
 

@@ -5,6 +5,12 @@ Both the weighted job (:mod:`tuner.tuning.job`) and the spec job (:mod:`tuner.tu
 ship gains only if the loop that runs is stable for every hold-out scenario and box corner
 (:func:`stability_gate`), and write them to ``gains.json``, or to ``gains.new.json`` when the
 folder already holds gains at least as good (:func:`ship_gains`).
+
+A run that ships nothing (exit 4) writes its report, metrics and figures under the names
+:func:`run_file` gives them, ``failed-report.md``, ``failed-metrics.json``, ``failed-*.png``, so
+that ``report.md`` and ``metrics.json`` always describe the folder's ``gains.json`` (or no
+run at all) and an earlier result's files stay untouched; :func:`close_folder` says where the
+failed run's report is, and a run that ships removes an earlier failed run's files.
 """
 
 from __future__ import annotations
@@ -29,8 +35,12 @@ if TYPE_CHECKING:
 __all__ = [
     "CORNERS_PER_ROUND",
     "EXIT_NOT_CONVERGED",
+    "FAILED_PREFIX",
+    "RUN_FILES",
     "Shipment",
     "TuneOutcome",
+    "close_folder",
+    "run_file",
     "ship_gains",
     "slow_corners",
     "stability_gate",
@@ -41,6 +51,11 @@ EXIT_NOT_CONVERGED = 4
 GAINS_FILE = "gains.json"
 NEW_GAINS_FILE = "gains.new.json"
 """Where the new gains go when the existing ``gains.json`` is kept."""
+
+FAILED_PREFIX = "failed-"
+"""Prefix of the files of a tune that ships nothing (exit 4): ``failed-report.md``, ..."""
+RUN_FILES = ("report.md", "metrics.json", "response_nominal.png", "envelope.png")
+"""The files a tune writes besides the gains (a failed one: with :data:`FAILED_PREFIX`)."""
 
 Progress = Callable[[str], None]
 
@@ -184,3 +199,25 @@ def ship_gains(
     if better:
         progress(f"tune: {note}; the new gains are in {target.name}")
     return not better
+
+
+def run_file(out: Path, name: str, *, failed: bool) -> Path:
+    """Where a run writes ``name`` (one of :data:`RUN_FILES`): ``out/name``, or
+    ``out/failed-name`` for a run that ships nothing, so that it neither overwrites an
+    earlier result's files nor can be mistaken for them."""
+    return out / (FAILED_PREFIX + name if failed else name)
+
+
+def close_folder(out: Path, *, failed: bool, progress: Progress) -> None:
+    """After a run has written its files into ``out``: a failed run says, in one line, where
+    its report is (and that the folder's result, if any, is an earlier run's); a run that
+    ships removes an earlier failed run's files, which describe an attempt older than it."""
+    if not failed:
+        for name in RUN_FILES:
+            run_file(out, name, failed=True).unlink(missing_ok=True)
+        return
+    kept = [n for n in (GAINS_FILE, NEW_GAINS_FILE, *RUN_FILES) if (out / n).exists()]
+    progress(
+        f"tune: the failed run's report is {run_file(out, 'report.md', failed=True)}"
+        + (f" ({', '.join(kept)}: an earlier run's, untouched)" if kept else "")
+    )

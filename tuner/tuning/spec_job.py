@@ -11,7 +11,8 @@ gains.json, metrics.json, report.md (:func:`tuner.tuning.report.spec_report`), f
 
 Exit 4 and no gains file when no gains meet the spec on the tuning scenarios (the report
 names the binding limit and the best value reached for each) or when no result passes the
-stability gate.
+stability gate; the report and metrics are then ``failed-report.md`` and
+``failed-metrics.json`` (:func:`tuner.tuning.shipping.run_file`).
 """
 
 from __future__ import annotations
@@ -236,7 +237,8 @@ def run_spec_job(
         "comparison": table,
         "time_s": elapsed,
     }
-    atomic_write_json(out / "metrics.json", metrics_doc)
+    failed = shipped is None
+    atomic_write_json(shipping.run_file(out, "metrics.json", failed=failed), metrics_doc)
     report = spec_report(
         cfg,
         results,
@@ -247,7 +249,8 @@ def run_spec_job(
         n_pool=len(sets["pool"]),
         elapsed=elapsed,
     )
-    atomic_write_text(out / "report.md", report)
+    atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
+    shipping.close_folder(out, failed=failed, progress=progress)
     return _outcome(out, cfg, results, table, chosen, shipment)
 
 
