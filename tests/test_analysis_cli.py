@@ -9,10 +9,14 @@ without (or with a failed) validation record.
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from plant._io import atomic_write_bytes
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
@@ -575,3 +579,119 @@ def test_study_config_errors(tmp_path, text, match):
     folder = _study(tmp_path, text)
     with pytest.raises(ConfigError, match=match):
         run_study(str(folder), tmp_path / "out")
+
+
+# --------------------------------------------------------------------------- study file names
+def _sweeps_config(group_name: str, extra: str = "") -> str:
+    """A one-case paper_sweeps config (0.2 s) with one [[group]] named ``group_name``, every
+    character outside [A-Za-z0-9] written as a TOML escape (any string can be tried)."""
+    escaped = "".join(c if c.isascii() and c.isalnum() else f"\\U{ord(c):08X}" for c in group_name)
+    return (
+        '[study]\nkind = "paper_sweeps"\n[experiment]\nduration_s = 0.2\n'
+        "[[case]]\nfigure = 2\nepsilon = 30.0\nc0 = 0.2\n"
+        f'[[group]]\nname = "{escaped}"\nfigures = [2]\n{extra}'
+    )
+
+
+def _files_under(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*") if p.is_file()}
+
+
+def _run_sweeps(root: Path, config: str, capsys) -> tuple[int, str, Path, set[Path]]:
+    """``cltune study`` of ``config`` (in root/study) into root/a/b/out; returns the exit
+    code, stderr, the out folder and every file the run created under root."""
+    from _cli import run_cli
+
+    folder = root / "study"
+    folder.mkdir()
+    (folder / "config.toml").write_text(config, encoding="utf-8")
+    before = _files_under(root)
+    out = root / "a" / "b" / "out"
+    code, _, err = run_cli(["study", str(folder), "--out", str(out)], capsys)
+    return code, err, out, _files_under(root) - before
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["../../x", "{root}/abs", "a/b", "..", ".hidden", "-rf", "", "x" * 65, "a\\b", "é"],
+)
+def test_group_names_that_are_not_file_stems_are_refused(tmp_path, capsys, name):
+    # issue 10: name = "../../x" or an absolute path wrote the figure outside --out (exit 0)
+    name = name.format(root=tmp_path)  # the absolute path points into tmp_path
+    code, err, _, created = _run_sweeps(tmp_path, _sweeps_config(name), capsys)
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("cltune study: error: group[0].name: expected a file-name stem")
+    assert lines[0].endswith(f"got {name!r}")
+    assert created == set() and not (tmp_path / "a").exists()  # no file, no folder
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ("", r"group\[0\].name: 'fig02' is the name of another figure of the study"),
+        (
+            '[[group]]\nname = "fig02x"\nfigures = [2]\n[[group]]\nname = "fig02x"\nfigures = [2]\n',
+            r"group\[2\].name: 'fig02x' is the name of another figure",
+        ),
+        ("[[group]]\nname = 3\nfigures = [2]\n", r"group\[1\].name: expected a file-name stem"),
+        ('[[group]]\nname = "y"\nfigures = [5]\n', r"group\[1\].figures: \[5\] match no"),
+        ('[[group]]\nname = "y"\nfile = "z"\n', r"group\[1\]: unknown key\(s\) file"),
+        ("[[case]]\nfigure = 2\n", r"case\[1\].figure: figure 2 is given twice"),
+        ("[[case]]\nfigure = true\n", r"case\[1\].figure: expected the paper's figure number"),
+    ],
+)
+def test_study_file_names_must_not_clash(tmp_path, capsys, extra, message):
+    # each clash would overwrite one figure with another silently
+    import re
+
+    text = _sweeps_config("fig02" if not extra else "ok", extra)
+    code, err, _, created = _run_sweeps(tmp_path, text, capsys)
+    assert code == 2, err
+    assert re.search(message, err), err
+    assert created == set() and not (tmp_path / "a").exists()
+
+
+SAFE_LOOKING = st.sampled_from(
+    ["ok", "a.b", "A_b-9", "x" * 64, "..x", "x..", "fig2", "a/../b", "~", "$HOME", "con", "nul"]
+)
+PATH_LIKE = st.lists(
+    st.sampled_from(["..", ".", "/", "\\", "a", "x.y", "-", "_", "~", " ", "\x00", "/tmp"]),
+    max_size=6,
+).map("".join)
+"""Names built from path pieces: traversals, absolute paths, separators, NUL."""
+
+
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(
+    name=st.one_of(
+        st.text(st.characters(blacklist_categories=("Cs",)), max_size=70),
+        st.from_regex(r"\A[A-Za-z0-9._/\\-]{0,70}\Z"),
+        PATH_LIKE,
+        SAFE_LOOKING,
+    )
+)
+def test_any_group_name_is_refused_or_stays_inside_out(capsys, monkeypatch, name):
+    # figures are written by the study's own save_figure path, without rendering them (the
+    # rendering is test_cli.py::test_study_paper_sweeps's): only where files go matters here
+    monkeypatch.setattr("tuner.analysis.studies.plot_paper_layout", lambda *a, **k: None)
+    monkeypatch.setattr(
+        "tuner.analysis.studies.save_figure", lambda _, path: atomic_write_bytes(path, b"png")
+    )
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        code, err, out, created = _run_sweeps(root, _sweeps_config(name), capsys)
+        if code == 2:
+            assert err.startswith("cltune study: error: group[0].name: "), err
+            assert len(err.strip().splitlines()) == 1
+            assert created == set()
+        else:
+            assert code == 0, err
+            resolved_out = out.resolve()
+            assert all(resolved_out in p.resolve().parents for p in created), created
+            assert (out / f"{name}.png").is_file()

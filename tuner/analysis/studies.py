@@ -5,7 +5,9 @@ kinds: each maps to the function that runs it, ``(config, folder, out, progress)
 ``paper_sweeps`` (the paper's figures on the design model) is here; ``robustness``, ``pareto``
 and ``sensitivity`` are in :mod:`tuner.analysis.study_kinds`. Paths in a study config (``gains =
 "path"``, ``compare``, ``[pareto] optimum``) are relative to the study's folder, not to the
-current one.
+current one. A config string that becomes the name of a file the study writes (a
+``[[group]]`` name) must pass :func:`file_stem` first, so every file stays inside the output
+folder; a refused config leaves no output folder behind.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -22,7 +25,7 @@ import numpy as np
 from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
-from plant.validation import choice
+from plant.validation import choice, is_whole
 from tuner.analysis.study_kinds import (
     check_keys,
     pareto_study,
@@ -43,9 +46,11 @@ from tuner.sim.closed_loop import (
 from tuner.sim.metrics import METRIC_NAMES
 
 __all__ = [
+    "FILE_STEM",
     "STUDIES_DIR",
     "STUDY_KINDS",
     "StudyRunner",
+    "file_stem",
     "find_study",
     "load_study_config",
     "run_study",
@@ -55,11 +60,26 @@ __all__ = [
 STUDIES_DIR = Path(__file__).resolve().parents[2] / "studies"
 """The repository's ``studies/`` folder (present in a source checkout / editable install)."""
 
+FILE_STEM = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,63}")
+"""A name a study may turn into a file name: letters, digits, '-', '_' and '.', not starting
+with '.' or '-', 1 to 64 characters; no path separators, so the file stays in its folder."""
+
 Progress = Callable[[str], None]
 StudyRunner = Callable[[dict[str, Any], Path, Path, Progress], str]
 """A study kind: ``(config, folder, out, progress)`` -> a short text summary; ``config`` is the
 parsed ``config.toml``, ``folder`` the study's folder (paths in the config are relative to
 it), ``out`` the output folder (created)."""
+
+
+def file_stem(field: str, value: Any) -> str:
+    """``value`` when it is a string that may become a file name (:data:`FILE_STEM`); else a
+    :class:`ConfigError` naming ``field``."""
+    if not isinstance(value, str) or FILE_STEM.fullmatch(value) is None:
+        raise ConfigError(
+            f"{field}: expected a file-name stem (letters, digits, '-', '_' and '.', not "
+            f"starting with '.' or '-', at most 64 characters), got {value!r}"
+        )
+    return value
 
 
 def find_study(name: str) -> Path:
@@ -95,8 +115,16 @@ def run_study(name: str, out: Path, progress: Progress = lambda _: None) -> str:
     study = config.get("study", {})
     kind = study.get("kind") if isinstance(study, Mapping) else None
     runner = STUDY_KINDS[choice(f"{folder / 'config.toml'}: study.kind", kind, study_kinds())]
+    created = [p for p in (out, *out.parents) if not p.exists()]  # deepest first
     out.mkdir(parents=True, exist_ok=True)
-    return runner(config, folder, out, progress)
+    try:
+        return runner(config, folder, out, progress)
+    except ConfigError:
+        for path in created:  # refused before anything was written: leave no folder
+            if any(path.iterdir()):
+                break
+            path.rmdir()
+        raise
 
 
 # ------------------------------------------------------------------ paper_sweeps: helpers
@@ -170,6 +198,7 @@ def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Pro
     base = CLGains(**config.get("base_gains", {}))
     cases = config.get("case", [])
     laws, ids, short = _paper_cases(cases, base, params, friction)
+    groups = _paper_groups(config.get("group", []), [case["figure"] for case in cases])
     progress(
         f"paper_sweeps: simulating {len(laws)} cases ({spec.duration:g} s at "
         f"{spec.dt * 1e3:g} ms, step {math.degrees(spec.theta_d):g} deg, friction {friction})"
@@ -185,18 +214,15 @@ def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Pro
             out / name,
         )
 
-    for group in config.get("group", []):
-        members = [i for i, c in enumerate(cases) if c["figure"] in group.get("figures", [])]
-        if not members:
-            raise ConfigError(f"group {group.get('name')!r}: figures match no case")
-        progress(f"group {group['name']}: {len(members)} cases")
+    for name, title, members in groups:
+        progress(f"group {name}: {len(members)} cases")
         save_figure(
             plot_paper_layout(
                 [results[i] for i in members],
                 [f"{ids[i]}: {short[i]}" for i in members],
-                title=group.get("title", group["name"]),
+                title=title,
             ),
-            out / f"{group['name']}.png",
+            out / f"{name}.png",
         )
 
     scan = config.get("damping_scan")
@@ -229,10 +255,16 @@ def _paper_cases(
     laws: list[LinearLaw] = []
     ids: list[str] = []
     short: list[str] = []
+    if not isinstance(cases, list):
+        raise ConfigError("case: expected [[case]] tables")
     for i, case in enumerate(cases):
+        if not isinstance(case, Mapping):
+            raise ConfigError(f"case[{i}]: expected a table, got {case!r}")
         fig = case.get("figure")
-        if not isinstance(fig, int):
+        if not is_whole(fig) or fig < 1:
             raise ConfigError(f"case[{i}].figure: expected the paper's figure number, got {fig!r}")
+        if f"Fig. {fig}" in ids:  # its figure file would overwrite the earlier one's
+            raise ConfigError(f"case[{i}].figure: figure {fig} is given twice")
         ids.append(f"Fig. {fig}")
         controller = case.get("controller", "cl")
         if controller == "cl":
@@ -252,6 +284,35 @@ def _paper_cases(
         else:
             raise ConfigError(f"case[{i}].controller: expected cl or pfl, got {controller!r}")
     return laws, ids, short
+
+
+def _paper_groups(groups: Any, figures: list[int]) -> list[tuple[str, str, list[int]]]:
+    """The ``[[group]]`` overlays of a paper_sweeps config, checked before anything runs:
+    (name, title, indices of the cases whose ``figure`` the group lists). The name becomes
+    ``<name>.png``: a :func:`file_stem`, used once and not the name of another figure the
+    study writes (``figNN``, ``damping_vs_c0``)."""
+    if not isinstance(groups, list):
+        raise ConfigError("group: expected [[group]] tables")
+    taken = {f"fig{fig:02d}" for fig in figures} | {"damping_vs_c0"}
+    checked: list[tuple[str, str, list[int]]] = []
+    for i, group in enumerate(groups):
+        where = f"group[{i}]"
+        table = check_keys(group, ("figures", "name", "title"), where)
+        name = file_stem(f"{where}.name", table.get("name"))
+        if name in taken:
+            raise ConfigError(f"{where}.name: {name!r} is the name of another figure of the study")
+        taken.add(name)
+        wanted = table.get("figures", [])
+        if not isinstance(wanted, list) or not all(is_whole(f) for f in wanted):
+            raise ConfigError(f"{where}.figures: expected a list of figure numbers, got {wanted!r}")
+        members = [k for k, fig in enumerate(figures) if fig in wanted]
+        if not members:
+            raise ConfigError(f"{where}.figures: {wanted!r} match no [[case]] figure")
+        title = table.get("title", name)
+        if not isinstance(title, str):
+            raise ConfigError(f"{where}.title: expected a string, got {title!r}")
+        checked.append((name, title, members))
+    return checked
 
 
 def _damping_scan(
