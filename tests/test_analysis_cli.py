@@ -401,6 +401,7 @@ def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
         "samples, every case stable and settled"
     )
     assert "failure probability over the box <= 78.5% at 99% confidence" in lines[0]
+    assert lines[2].startswith("Yield over the 3 box samples (stable and settled): 100.0% (0 ")
     assert "| case | spectral radius |" in out and out.count("| pass |") == 4
     doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
     assert doc["verdict"]["passed"] and len(doc["per_sample"]) == 3
@@ -431,6 +432,43 @@ def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path
     assert "3 of 3 cases fail (0 unstable, 0 not settled, 3 outside the spec" in first
     assert "required: stable and settled, settling_time_s <= 1" in first
     assert "failure probability over the box <= 100% at 90% confidence" in first
+
+
+@pytest.mark.slow
+def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path, capsys):
+    # issue 10: --spec and --confidence with --fidelity high gave no yield in the output. The
+    # hold-out settling times of these cases are 2.303 (nominal), 2.288, 2.335 and 2.315 s:
+    # a 2.325 s limit fails sample 1 only, so the yield is 2 of 3 box samples.
+    from scipy.optimize import brentq
+    from scipy.stats import binom
+
+    argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
+    flags = ["--fidelity", "high", "--samples", "3", "--spec", "settling_time_s=2.325"]
+    code = main([*argv, *flags, "--confidence", "0.9", "--out", str(tmp_path)])
+    assert code == 3
+    lines = capsys.readouterr().out.splitlines()
+    # the Clopper-Pearson bound by its definition: P(Binomial(3, eps) <= 1) = 1 - 0.9
+    eps = brentq(lambda e: binom.cdf(1, 3, e) - 0.1, 1e-9, 1 - 1e-9)
+    assert lines[2] == (
+        "Yield over the 3 box samples (stable and settled, settling_time_s <= 2.325): 66.7% "
+        f"(1 violate); P(violation) ≤ {100 * eps:.3g}% at 90% confidence (Clopper-Pearson)."
+    )
+    doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
+    passed = [r["check"]["passed"] for r in doc["per_sample"]]
+    assert passed == [True, False, True]
+    assert doc["verdict"]["yield"] == pytest.approx(2 / 3)
+    assert doc["verdict"]["bound"] == pytest.approx(eps, rel=1e-6)
+    assert doc["confidence"] == 0.9 and doc["limits"] == {"settling_time_s": 2.325}
+
+
+@pytest.mark.parametrize("flag", [["--workers", "2"], ["--scheduler", "tcp://h:8786"]])
+def test_validate_high_fidelity_refuses_the_parallel_flags(files, tmp_path, capsys, flag):
+    # the high-fidelity cases run in this process: these flags were dropped without a word
+    argv = ["validate", str(files / "stable.json"), "--fidelity", "high", *flag]
+    code = main([*argv, "--out", str(tmp_path / "o")])
+    assert code == 2
+    _one_line_error(capsys, "validate", f"{flag[0]}: only with --fidelity design")
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow
@@ -632,7 +670,8 @@ def test_group_names_that_are_not_file_stems_are_refused(tmp_path, capsys, name)
     [
         ("", r"group\[0\].name: 'fig02' is the name of another figure of the study"),
         (
-            '[[group]]\nname = "fig02x"\nfigures = [2]\n[[group]]\nname = "fig02x"\nfigures = [2]\n',
+            '[[group]]\nname = "fig02x"\nfigures = [2]\n'
+            '[[group]]\nname = "fig02x"\nfigures = [2]\n',
             r"group\[2\].name: 'fig02x' is the name of another figure",
         ),
         ("[[group]]\nname = 3\nfigures = [2]\n", r"group\[1\].name: expected a file-name stem"),

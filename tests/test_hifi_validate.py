@@ -131,6 +131,9 @@ def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
     )
     assert summary["aggregate"]["design"]["count"] == 1
     assert json.loads((tmp_path / "n" / HIFI_METRICS).read_text())["per_sample"] == []
+    # no box samples: no yield and no bound, and the summary does not claim one
+    assert summary["verdict"]["yield"] is None and summary["verdict"]["bound"] is None
+    assert "Yield" not in summary["markdown"]
     assert summary["hifi"]["n_modes"] == 1
     with pytest.raises(ConfigError, match="samples: expected a whole number >= 0"):
         validate_high_fidelity(loaded, box=box, samples=-1, seed=0, spec=spec, out=tmp_path)
@@ -185,6 +188,7 @@ def test_stable_gains_pass(tmp_path_factory, tmp_path):
     assert v["passed"] and v["failed_cases"] == 0 and v["cases"] == 4
     assert v["line"].startswith(f"PASS on the {hifi_label(HifiSpec())}: nominal + 3 iid box")
     assert v["bound"] == pytest.approx(1 - 0.01 ** (1 / 3))
+    assert v["yield"] == 1.0
     radii = _radii(loaded.K, loaded, box, 3, 11, HifiSpec())
     got = [c["spectral_radius"] for c in s["checks"]]
     np.testing.assert_allclose(got, radii, rtol=1e-10)
@@ -203,8 +207,9 @@ def test_unstable_gains_fail(tmp_path_factory, tmp_path):
     radii = _radii(loaded.K, loaded, box, 2, 3, HifiSpec())
     assert np.all(radii >= 1.0)
     assert not v["passed"] and v["unstable"] == 3 and v["failed_samples"] == 2
-    assert v["bound"] == 1.0
+    assert v["bound"] == 1.0 and v["yield"] == 0.0
     assert v["line"].startswith(f"FAIL on the {hifi_label(HifiSpec())}: 3 of 3 cases fail")
+    assert "Yield over the 2 box samples (stable and settled): 0.0% (2 violate)" in s["markdown"]
     assert s["checks"][0]["reasons"][0] == f"unstable (spectral radius {radii[0]:.6f})"
 
 

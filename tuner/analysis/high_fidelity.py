@@ -28,8 +28,9 @@ A case (the nominal plant or a sample) **fails** when it is
 
 The validation **passes** when no case fails. The samples are iid uniform on the box (as
 ``cltune validate`` on the design model), so the number k of failing samples out of N gives
-the one-sided Clopper-Pearson bound on the failure probability over the box at
-``confidence`` (:func:`tuner.analysis.montecarlo.violation_bound`).
+the yield (N - k) / N over the box and the one-sided Clopper-Pearson bound on the failure
+probability at ``confidence`` (:func:`tuner.analysis.montecarlo.violation_bound`, the bound
+of the design-model validation), both in the verdict and in :func:`hifi_markdown`.
 
 ``cltune validate GAINS --fidelity high`` calls :func:`validate_high_fidelity` and prints
 :func:`hifi_markdown`; it exits :data:`EXIT_FAILED` on a fail.
@@ -231,9 +232,10 @@ def validate_high_fidelity(
     Returns
     -------
     dict
-        ``verdict`` (``passed``, the one-line ``line``, counts, the failure-probability
-        ``bound``), ``checks`` (per case: spectral radius, stable, settled, within spec,
-        reasons), ``nominal`` metrics of the three records (:data:`RECORDS`), ``aggregate``
+        ``verdict`` (``passed``, the one-line ``line``, counts, the ``yield`` over the box
+        samples and the failure-probability ``bound``; both None without samples),
+        ``checks`` (per case: spectral radius, stable, settled, within spec, reasons),
+        ``nominal`` metrics of the three records (:data:`RECORDS`), ``aggregate``
         (median / worst / best per metric, settled fraction) per record over the box samples,
         ``difference`` (high fidelity minus design model, median and worst over all cases),
         the settings, the written ``files`` and ``markdown`` (:func:`hifi_markdown`, also
@@ -485,7 +487,7 @@ def _verdict(
     n_unst = sum(not c["stable"] for c in checks)
     n_unset = sum(not c["settled"] for c in checks)
     n_spec = sum(not c["within_spec"] for c in checks)
-    k = sum(not c["passed"] for c in checks[1:])
+    k = sum(not c["passed"] for c in checks[1:])  # the box samples (not the nominal case)
     bound = violation_bound(k, samples, confidence) if samples else None
     criteria = "stable and settled" + (f", {limits.describe()}" if limits is not None else "")
     cases = f"nominal + {samples} iid box samples"
@@ -519,6 +521,7 @@ def _verdict(
         "not_settled": n_unset,
         "outside_spec": n_spec,
         "failed_samples": k,
+        "yield": (samples - k) / samples if samples else None,
         "bound": bound,
         "confidence": confidence,
     }
@@ -539,9 +542,10 @@ def hifi_markdown(summary: dict[str, Any]) -> str:
     verdict = summary["verdict"]
     rows = [summary["nominal"], *summary["per_sample"]]
     shown = rows if len(rows) <= TABLE_ROWS else [r for r in rows if not r["check"]["passed"]]
-    lines = [
-        f"**{verdict['line']}**",
-        "",
+    lines = [f"**{verdict['line']}**", ""]
+    if verdict["yield"] is not None:
+        lines += [_yield_line(verdict, summary["samples"]), ""]
+    lines += [
         "| case | spectral radius | settling [s] | overshoot [%] | peak α [deg] | "
         "peak V_cmd [V] | design-model settling [s] | result |",
         "|---|---|---|---|---|---|---|---|",
@@ -570,6 +574,17 @@ def hifi_markdown(summary: dict[str, Any]) -> str:
         f"{_fmt(agg['peak_command_V']['worst'], '.2f')} V (true tip, high fidelity).",
     ]
     return "\n".join(lines)
+
+
+def _yield_line(verdict: dict[str, Any], samples: int) -> str:
+    """The yield over the box samples and its bound, in the words of the design-model
+    validation's table (:func:`tuner.analysis.montecarlo.summary_markdown`)."""
+    return (
+        f"Yield over the {samples} box samples ({verdict['criteria']}): "
+        f"{100 * verdict['yield']:.1f}% ({verdict['failed_samples']} violate); "
+        f"P(violation) ≤ {100 * verdict['bound']:.3g}% at {100 * verdict['confidence']:g}% "
+        "confidence (Clopper-Pearson)."
+    )
 
 
 def _differences(records: list[dict[str, Any]]) -> dict[str, Any]:

@@ -221,8 +221,9 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         choices=("design", "high"),
         default="design",
         help="design model or the higher-fidelity loop (tuner.analysis.high_fidelity: "
-        "prints a table and PASS/FAIL, exit 3 on a fail: a case unstable, not settled or "
-        "outside a given limit)",
+        "prints PASS/FAIL, the yield over the box samples with its bound at --confidence, "
+        "and a table; exit 3 on a fail: a case unstable, not settled or outside a given "
+        "limit; the cases run one by one in this process, without --workers or --scheduler)",
     )
     _add_parallel(p)
     _add_config_and_out(p, "validate")
@@ -285,8 +286,10 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
 
     given = _given_limits(args)
     yield_spec = YieldSpec(limits={**DEFAULT_LIMITS, **given})
-    if args.fidelity == "high" and args.compare:
-        raise ConfigError("--compare: only with --fidelity design")
+    if args.fidelity == "high":  # flags the high-fidelity validation has no use for
+        for flag in ("compare", "workers", "scheduler"):
+            if getattr(args, flag):
+                raise ConfigError(f"--{flag}: only with --fidelity design")
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
     box = box_for(cfg, loaded)
