@@ -3,7 +3,8 @@
 The flags overlay the study config (``--config``, else the embedded default study); errors in
 the config name its fields (``tune.scenarios: ...``). Exit 0 with gains.json, 4
 (:attr:`ExitCode.NOT_CONVERGED`) when no gains meet the spec or pass the check on the loop
-that runs.
+that runs: then the run's files are ``failed-report.md``, ``failed-metrics.json`` (and
+``failed-*.png``), and an earlier result in the folder stays untouched.
 """
 
 from __future__ import annotations
@@ -44,7 +45,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         renamed=RENAMED,
         help="tune the CL gains robustly (the main job; no arguments = embedded default study)",
         description="Tune the CL gains over sampled plant scenarios on the loop that runs "
-        "and write gains.json, metrics.json, report.md and figures. Default objective: the "
+        "and write gains.json, metrics.json, report.md and figures (exit 4, no gains: "
+        "failed-report.md, failed-metrics.json, failed-*.png; an earlier result stays "
+        "untouched). Default objective: the "
         "shortest worst-case settling time that meets the [spec] table (overshoot, peak "
         f"deflection, both step sizes, the {ACTUATOR_LIMIT_V:g} V clamp).",
     )
