@@ -580,7 +580,8 @@ def bench_job(cfg: TuneConfig, out_dir: Path) -> dict[str, Any]:
         f"{info['cpu_s']:.1f} s CPU over its threads); {wall:.1f} s with interpreter start and "
         f"imports, in a fresh process  [{'PASS' if ok else 'FAIL'}: target < {JOB_TARGET_S:g} s]"
     )
-    doc = json.loads((job_out / "metrics.json").read_text())
+    failed = job_out / "failed-metrics.json"  # a tune that exits 4 writes its run under this
+    doc = json.loads((failed if failed.exists() else job_out / "metrics.json").read_text())
     table = doc["comparison"]
     solver = doc["solver"]["all"]
     print(f"job's tuned objective (mode all): {solver['objective']:.6f}; {solver['message']}")
