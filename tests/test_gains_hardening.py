@@ -286,18 +286,20 @@ def test_gains_refused_is_a_documented_exit_code() -> None:
 @pytest.mark.slow
 def test_simulate_never_replaces_a_gains_file(tmp_path, capsys) -> None:
     # The issue: `simulate --out T` replaced a tuned T/gains.json with the paper gains, and
-    # `simulate --gains T/gains.json --voltage-limit 12 --out T` rewrote it in place.
+    # `simulate --gains T/gains.json --voltage-limit 12 --out T` rewrote it in place. The
+    # metrics and figure of the kept result stay too (the folder stays consistent).
     out = tmp_path / "T"
     tuned = CLGains(a1=108.0, a2=-90.0, a3=95.0, epsilon=25.0, c0=0.3)
     kept = write_gains_file(out / "gains.json", tuned, TABLE1, friction="keep")
+    (out / "metrics.json").write_text('{"from": "the tune"}')
     before = kept.read_bytes()
 
     code, stdout, stderr = run_cli(["simulate", "--duration", "0.3", "--out", str(out)], capsys)
     assert code == 0, stderr
     assert kept.read_bytes() == before
     new = out / "gains.new.json"
-    assert f"{kept} exists and is kept (simulate never replaces it)" in stdout
-    assert f"the new gains are in {new}" in stdout
+    assert f"{kept} exists and is kept with its files (simulate never replaces them)" in stdout
+    assert "this run's files are gains.new.json, metrics.new.json, response.new.png" in stdout
     assert load_gains_file(new, require_validation=False).gains == PAPER_GAINS
 
     argv = ["simulate", "--gains", str(kept), "--voltage-limit", "12", "--duration", "0.3"]
@@ -310,8 +312,13 @@ def test_simulate_never_replaces_a_gains_file(tmp_path, capsys) -> None:
         "gains.json",
         "gains.new.json",
         "metrics.json",
-        "response.png",
+        "metrics.new.json",
+        "response.new.png",
     ]
+    assert (out / "metrics.json").read_text() == '{"from": "the tune"}'
+    new_metrics = json.loads((out / "metrics.new.json").read_text())
+    nominal = second.document["metrics"]["nominal"]  # the run the new gains file records
+    assert new_metrics["settling_time_s"] == nominal["settling_time_s"]
 
 
 # --------------------------------------------------------------------------- property test

@@ -3,7 +3,8 @@
 Writes metrics.json, gains.json (CL only, with the check of the loop that runs) and
 response.png; prints the metrics table, K and the closed-loop poles. The gains file is
 validated as a controller loads it before it is written (refused: no gains file, exit 3), and an
-existing gains.json is never replaced (the new file is then gains.new.json).
+existing gains.json is never replaced, nor the files beside it (this run's are then
+gains.new.json, metrics.new.json and response.new.png).
 """
 
 from __future__ import annotations
@@ -223,11 +224,12 @@ def _run_simulate(args: argparse.Namespace) -> ExitCode:
     metrics = result.metrics()
     poles = closed_loop_poles(law, plant.params)
     make_out_dir(out)
-    atomic_write_json(out / "metrics.json", metrics.to_dict())
+    names = _file_names(out)
+    atomic_write_json(out / names["metrics"], metrics.to_dict())
     refusal = ""
     if args.controller == "cl":
-        refusal = _write_checked_gains(out, args, law, plant, spec, metrics)
-    _save_response(out / "response.png", result, args, law, plant)
+        refusal = _write_checked_gains(out / names["gains"], args, law, plant, spec, metrics)
+    _save_response(out / names["response"], result, args, law, plant)
     _print_summary(law, metrics, poles)
     print(f"wrote {out}/")
     if refusal:
@@ -237,7 +239,7 @@ def _run_simulate(args: argparse.Namespace) -> ExitCode:
 
 
 def _write_checked_gains(
-    out: Path,
+    path: Path,
     args: argparse.Namespace,
     law: LinearLaw,
     plant: _Plant,
@@ -248,7 +250,6 @@ def _write_checked_gains(
     tuned), if a controller would load it; prints the check's verdict.
 
     Returns why a controller would refuse the file (nothing is written then), or ''.
-    An existing gains.json is never replaced: the file is then gains.new.json.
     """
     config = {
         "command": "simulate",
@@ -269,7 +270,6 @@ def _write_checked_gains(
     except GainsFileError as exc:
         return str(exc)
     check = default_loop_check(law.K, plant.params)
-    path = _gains_path(out)
     write_gains_document(path, {**doc, "validation": check.record()})
     verdict = (
         "stable on the default hold-out set and box corners"
@@ -281,15 +281,28 @@ def _write_checked_gains(
     return ""
 
 
-def _gains_path(out: Path) -> Path:
-    """gains.json, or gains.new.json when ``out`` already holds a gains.json (simulate never
-    replaces one: it may be tuned); says so."""
+_FILES = {"gains": GAINS_FILE, "metrics": "metrics.json", "response": "response.png"}
+"""simulate's files in a folder of its own."""
+_NEW_FILES = {
+    "gains": NEW_GAINS_FILE,
+    "metrics": "metrics.new.json",
+    "response": "response.new.png",
+}
+"""simulate's files in a folder that already holds a gains.json."""
+
+
+def _file_names(out: Path) -> dict[str, str]:
+    """The names of this run's files: :data:`_FILES`, or :data:`_NEW_FILES` when ``out``
+    already holds a gains.json (it may be tuned: simulate replaces neither it nor the
+    metrics and figure beside it, so the folder stays consistent); says so."""
     kept = out / GAINS_FILE
     if not (kept.exists() or kept.is_symlink()):
-        return kept
-    new = out / NEW_GAINS_FILE
-    print(f"{kept} exists and is kept (simulate never replaces it); the new gains are in {new}")
-    return new
+        return _FILES
+    print(
+        f"{kept} exists and is kept with its files (simulate never replaces them); this "
+        f"run's files are {', '.join(_NEW_FILES.values())}"
+    )
+    return _NEW_FILES
 
 
 def _save_response(
