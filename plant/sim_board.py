@@ -8,14 +8,17 @@ keeps its output in a small shared file (:class:`BoardState`, a memory map) and 
 watchdog process (:func:`watch`, ``python -m plant.sim_board FILE``) enforces the timeout on
 it, exactly as the board would: the process that wrote the voltage is not needed for it.
 
-The file holds one record (:data:`RECORD`, little endian):
+The file holds one record (:data:`RECORD`, little endian). The controlling process writes
+the first four fields, the watchdog process only the last, so neither can undo the other's
+word (there is no compare-and-swap between processes here):
 
-- ``output_V``: what the amplifier sees now [V];
-- ``last_reload``: ``time.monotonic()`` of the last write or reload [s] (CLOCK_MONOTONIC is
-  system wide, so both processes read the same clock);
+- ``commanded_V``: the last voltage written [V];
+- ``last_reload``: ``time.monotonic()`` of the last write [s] (CLOCK_MONOTONIC is system
+  wide, so both processes read the same clock);
 - ``timeout_s``: the watchdog timeout [s] (0 = not armed);
-- ``state``: :data:`RUNNING`, :data:`EXPIRED` (the watchdog set 0 V) or :data:`STOPPED`
-  (closed cleanly at 0 V).
+- ``state``: :data:`RUNNING` or :data:`STOPPED` (closed cleanly at 0 V);
+- ``expired``: 1 once the watchdog fired. From then on the amplifier sees 0 V whatever is
+  written (:attr:`BoardSnapshot.output_V`), as a board holds its expiration state.
 """
 
 from __future__ import annotations
@@ -41,8 +44,12 @@ __all__ = [
     "watch",
 ]
 
-RECORD = struct.Struct("<dddi")
-"""output_V, last_reload, timeout_s, state."""
+RECORD = struct.Struct("<dddii")
+"""commanded_V, last_reload, timeout_s, state, expired."""
+_WRITER = struct.Struct("<dddi")
+"""The fields the controlling process writes (the first four)."""
+_FLAG = struct.Struct("<i")
+"""The field the watchdog process writes (``expired``), after them."""
 RUNNING, EXPIRED, STOPPED = 0, 1, 2
 STATE_NAMES = {RUNNING: "running", EXPIRED: "expired", STOPPED: "stopped"}
 
@@ -54,14 +61,22 @@ POLL_S = 0.5e-3
 class BoardSnapshot:
     """One reading of the board file (see the module docstring for the fields)."""
 
-    output_V: float
+    commanded_V: float
     last_reload: float
     timeout_s: float
     state: int
+    expired: int
+
+    @property
+    def output_V(self) -> float:
+        """What the amplifier sees [V]: 0 once the watchdog fired or the board stopped."""
+        return 0.0 if self.expired or self.state == STOPPED else self.commanded_V
 
     @property
     def state_name(self) -> str:
         """``running``, ``expired`` or ``stopped``."""
+        if self.expired:
+            return STATE_NAMES[EXPIRED]
         return STATE_NAMES.get(self.state, f"unknown ({self.state})")
 
 
@@ -70,33 +85,29 @@ class BoardState:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self._timeout_s = 0.0
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
-            os.write(fd, RECORD.pack(0.0, time.monotonic(), 0.0, STOPPED))
+            os.write(fd, RECORD.pack(0.0, time.monotonic(), 0.0, STOPPED, 0))
             self._map = mmap.mmap(fd, RECORD.size)
         finally:
             os.close(fd)
 
     def arm(self, timeout_s: float) -> None:
         """Start the watchdog at 0 V with ``timeout_s``."""
-        RECORD.pack_into(self._map, 0, 0.0, time.monotonic(), float(timeout_s), RUNNING)
+        self._timeout_s = float(timeout_s)
+        _FLAG.pack_into(self._map, _WRITER.size, 0)
+        _WRITER.pack_into(self._map, 0, 0.0, time.monotonic(), self._timeout_s, RUNNING)
 
     def write(self, volts: float) -> bool:
-        """Put ``volts`` on the amplifier and reload the watchdog; False (nothing written)
-        once the watchdog has expired."""
-        if self.snapshot().state == EXPIRED:
-            return False
-        RECORD.pack_into(self._map, 0, float(volts), time.monotonic(), self.timeout_s, RUNNING)
-        return True
-
-    @property
-    def timeout_s(self) -> float:
-        """The armed timeout [s]."""
-        return self.snapshot().timeout_s
+        """Put ``volts`` on the amplifier and reload the watchdog; False once the watchdog
+        has expired (the amplifier then stays at 0 V, whatever is written)."""
+        _WRITER.pack_into(self._map, 0, float(volts), time.monotonic(), self._timeout_s, RUNNING)
+        return not self.snapshot().expired
 
     def stop(self) -> None:
         """0 V, watchdog stopped (a clean close); the watchdog process then exits."""
-        RECORD.pack_into(self._map, 0, 0.0, time.monotonic(), 0.0, STOPPED)
+        _WRITER.pack_into(self._map, 0, 0.0, time.monotonic(), 0.0, STOPPED)
         self._map.flush()
 
     def snapshot(self) -> BoardSnapshot:
@@ -128,12 +139,14 @@ def watch(path: str | Path, *, max_life_s: float = 24 * 3600.0) -> int:
         os.close(fd)
     t_end = time.monotonic() + max_life_s
     try:
-        while time.monotonic() < t_end:
-            _, last, timeout, state = RECORD.unpack_from(m, 0)
+        while (now := time.monotonic()) < t_end:
+            # `now` is taken before the record is read: if this process is held up between
+            # the two, the reload it reads can only be newer, never falsely old.
+            _, last, timeout, state = _WRITER.unpack_from(m, 0)
             if state != RUNNING:
                 return state
-            if timeout > 0 and time.monotonic() - last > timeout:
-                RECORD.pack_into(m, 0, 0.0, last, timeout, EXPIRED)
+            if timeout > 0 and now - last > timeout:
+                _FLAG.pack_into(m, _WRITER.size, 1)
                 m.flush()
                 return EXPIRED
             time.sleep(POLL_S)

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from plant.errors import ConfigError, RigError
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, SimulatedRig
-from plant.sim_board import EXPIRED, STOPPED, BoardState, read_board_file, start_watchdog_process
+from plant.sim_board import BoardState, read_board_file, start_watchdog_process
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import log as log_module
@@ -134,10 +134,10 @@ def test_board_file_watchdog_process_expires_without_the_writer(tmp_path):
         t_last = time.monotonic()
         assert watcher.wait(timeout=5.0) == 0
         snap = read_board_file(path)
-        assert (snap.output_V, snap.state) == (0.0, EXPIRED)
+        assert (snap.output_V, snap.state_name) == (0.0, "expired")
         assert time.monotonic() - t_last >= 0.2  # not before the timeout
-        assert not board.write(1.0)  # expired: held at 0 V
-        assert read_board_file(path).output_V == 0.0
+        assert not board.write(1.0)  # expired: held at 0 V whatever is written
+        assert read_board_file(path).output_V == 0.0 and read_board_file(path).expired
     finally:
         watcher.kill()
         board.close()
@@ -149,7 +149,7 @@ def test_a_clean_close_stops_the_board_watchdog(gains_file, tmp_path):
     result = run_rig(rig, loaded, RunSpec(duration=0.2), tmp_path / "run")
     assert result.stop_written
     snap = read_board_file(tmp_path / "board")
-    assert (snap.output_V, snap.state) == (0.0, STOPPED)
+    assert (snap.output_V, snap.state_name) == (0.0, "stopped")
     assert read_log(tmp_path / "run" / "log.csv").header["run"]["watchdog_timeout_s"] == 0.05
 
 
@@ -165,7 +165,7 @@ def test_sigkill_leaves_zero_volts_and_a_readable_truncated_log(gains_file, tmp_
     t_kill = time.monotonic()
     assert child.wait(timeout=10) == -signal.SIGKILL
     timeout = read_board_file(board).timeout_s
-    while read_board_file(board).state != EXPIRED and time.monotonic() - t_kill < 2.0:
+    while not read_board_file(board).expired and time.monotonic() - t_kill < 2.0:
         time.sleep(0.001)
     waited = time.monotonic() - t_kill
     snap = read_board_file(board)
