@@ -253,6 +253,7 @@ def _study_folder(tmp_path: Path, text: str) -> Path:
     return folder
 
 
+@pytest.mark.slow  # 8 s: the heat map's fast corner is sub-stepped (closed_loop.rk4_substeps)
 def test_study_paths_are_relative_to_the_study_folder(tmp_path, monkeypatch):
     """``[pareto] optimum = "gains.json"`` is the study folder's file, whatever the current
     folder; its (epsilon, c0) is marked on the heat maps."""
