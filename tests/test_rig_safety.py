@@ -103,7 +103,7 @@ def test_simulated_watchdog_puts_zero_volts_on_the_plant_when_writes_stop():
         with pytest.raises(RigError, match=r"watchdog expired at t = 0\.0500 s"):
             dog.write(1.0)
         assert dog.write(0.0) == 0.0  # 0 V is what the board holds anyway
-    assert dog.watchdog_expired_at is None or not dog._is_open  # closed: cleared on reopen
+    assert dog.applied_voltage == 0.0  # closed at 0 V
     dog.open()
     assert dog.watchdog_expired_at is None
     dog.close()

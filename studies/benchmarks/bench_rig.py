@@ -29,7 +29,6 @@ from plant.parameters import FlexibleLinkParams
 from plant.rig import SimulatedRig
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
-from tuner.control.sampled_law import SampledController
 from tuner.hardware import log as log_module
 from tuner.hardware import loop, runner
 from tuner.hardware.experiment import RunSpec
@@ -39,15 +38,7 @@ GAINS = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
 
 def per_tick(folder: Path, n: int = 20000) -> None:
     loaded = load_gains_file(folder / "gains.json")
-    spec = RunSpec()
-    ctrl = SampledController(
-        loaded.K,
-        theta_d=spec.theta_d,
-        v_max=loaded.voltage_limit_V,
-        dt=spec.period,
-        cutoff=spec.filter_cutoff,
-        damping=spec.filter_damping,
-    )
+    ctrl = RunSpec().controller(loaded.K, loaded.voltage_limit_V)  # the runner's law
     theta = np.sin(np.arange(n) * 1e-3)
     t0 = time.perf_counter()
     for k in range(n):

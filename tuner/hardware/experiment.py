@@ -13,6 +13,7 @@ from typing import Any
 from plant.errors import ConfigError
 from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING
 from plant.validation import choice, positive, real, whole
+from tuner.control.sampled_law import SampledController
 
 __all__ = [
     "EXPERIMENTS",
@@ -177,6 +178,19 @@ class RunSpec:
     def period(self) -> float:
         """1 / rate_hz [s]."""
         return 1.0 / self.rate_hz
+
+    def controller(self, K: Any, v_max: float) -> SampledController:
+        """The one sampled law (:class:`tuner.control.sampled_law.SampledController`) with
+        the gains ``K`` and clamp ``v_max`` [V] at this experiment's rate, set-point and
+        derivative filters."""
+        return SampledController(
+            K,
+            theta_d=self.theta_d,
+            v_max=float(v_max),
+            dt=self.period,
+            cutoff=self.filter_cutoff,
+            damping=self.filter_damping,
+        )
 
     @property
     def watchdog_timeout(self) -> float:

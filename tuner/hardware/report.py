@@ -475,8 +475,11 @@ def _rescue(
         f"; the out folder {out} could not take the record ({reason}): the log, metrics and "
         f"figure are in {folder}"
     )
-    footer["status"] = {"status": result.status, "exit_code": result.exit_code}
-    footer["status"]["message"] = result.message
+    footer["status"] = {
+        "status": result.status,
+        "exit_code": result.exit_code,
+        "message": result.message,
+    }
     log_path = atomic_write_text(folder / "log.csv", format_log(header, log, footer))
     result.files = _write_reports(folder, log_path, spec, result, loaded)
 

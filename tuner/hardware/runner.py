@@ -29,7 +29,6 @@ from plant.errors import ConfigError
 from plant.resources import require_memory
 from plant.rig import Rig
 from tuner.control.gains_file import LoadedGains
-from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import EXPERIMENTS, RUN_BYTES_PER_SAMPLE, RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, log_header
 from tuner.hardware.loop import LoopEnd, Progress, run_paced, stop_signals
@@ -147,21 +146,21 @@ def _run(
             (out / "log.csv").unlink()
         raise
     log = LogBuffer(spec.n_samples + 1)
-    ctrl = SampledController(
-        loaded.K,
-        theta_d=spec.theta_d,
-        v_max=float(loaded.voltage_limit_V),
-        dt=spec.period,
-        cutoff=spec.filter_cutoff,
-        damping=spec.filter_damping,
+    end = run_paced(
+        rig,
+        spec.controller(loaded.K, loaded.voltage_limit_V),
+        spec,
+        log,
+        progress=progress,
+        stream=stream,
+        received=received,
     )
-    end = run_paced(rig, ctrl, spec, log, progress=progress, stream=stream, received=received)
     return end, header, log, stream
 
 
-def _check_voltage_limit(rig: Rig, loaded: LoadedGains, spec: RunSpec) -> float:
-    """The gains file's voltage limit [V], checked against the pulse amplitude and against
-    what the rig's amplifier can put out."""
+def _check_voltage_limit(rig: Rig, loaded: LoadedGains, spec: RunSpec) -> None:
+    """Check the gains file's voltage limit against the pulse amplitude and against what the
+    rig's amplifier can put out."""
     v_max = float(loaded.voltage_limit_V)
     if spec.experiment == "pulse" and spec.pulse_V > v_max:
         raise ConfigError(
@@ -175,4 +174,3 @@ def _check_voltage_limit(rig: Rig, loaded: LoadedGains, spec: RunSpec) -> float:
             f"can put out, {amp:g} V: the law would saturate where the file says it does not; "
             "use gains tuned for this limit"
         )
-    return v_max
