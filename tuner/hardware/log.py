@@ -46,6 +46,7 @@ __all__ = [
     "LogBuffer",
     "LogStream",
     "RigLog",
+    "describe_rig",
     "format_log",
     "law_from_header",
     "log_header",
@@ -172,10 +173,7 @@ def log_header(
         version = metadata.version("cltune")
     except metadata.PackageNotFoundError:
         version = "unknown"
-    try:
-        rig_info = rig.describe()
-    except Exception as exc:  # a description is not worth failing a run for
-        rig_info = {"describe_failed": str(exc)}
+    rig_info = describe_rig(rig)
     return {
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "pid": os.getpid(),
@@ -190,6 +188,15 @@ def log_header(
         "nominal_parameters": loaded.params.to_dict(),
         **(extra or {}),
     }
+
+
+def describe_rig(rig: Rig) -> dict[str, Any]:
+    """``rig.describe()`` for a log, or what went wrong (a description is not worth failing
+    a run for)."""
+    try:
+        return rig.describe()
+    except Exception as exc:
+        return {"describe_failed": " ".join(f"{type(exc).__name__}: {exc}".split())}
 
 
 def format_row(row: Any, phase: str) -> str:

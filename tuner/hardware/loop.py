@@ -44,7 +44,7 @@ from typing import Any
 from plant.rig import Rig
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.log import LogBuffer, LogStream, format_row
+from tuner.hardware.log import LogBuffer, LogStream, describe_rig, format_row
 
 __all__ = ["LoopEnd", "Progress", "run_paced", "stop_signals"]
 
@@ -177,7 +177,7 @@ def run_paced(
     described = None
     try:
         rig.start_sampling(spec.period, spec.watchdog_timeout)
-        described = _describe(rig)
+        described = describe_rig(rig)
         _run_ticks(rig, ctrl, spec, sinks, progress, state, received)
     except _LimitTrip as exc:
         status, message = "limit", str(exc)
@@ -205,13 +205,6 @@ def run_paced(
         stop_written=stop_written,
         rig=described,
     )
-
-
-def _describe(rig: Rig) -> dict[str, Any]:
-    try:
-        return rig.describe()
-    except Exception as exc:  # a description is not worth failing a run for
-        return {"describe_failed": _one_line(exc)}
 
 
 def _signal_names(received: list[str]) -> str:
