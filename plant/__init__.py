@@ -1,77 +1,69 @@
 """Physics and hardware of the flexible link: parameters, models, sensors, rigs.
 
-``plant`` imports nothing from ``tuner``.
+``plant`` imports nothing from ``tuner``. ``import plant`` is cheap: each name of
+:data:`__all__` is imported from its module the first time it is used (PEP 562), so a
+numpy-only module such as :mod:`plant.sensors` can be imported without CasADi or scipy.
 """
 
-from plant.assumed_modes import (
-    AM_PARAM_NAMES,
-    AssumedModesParams,
-    assumed_modes_dynamics,
-    exact_free_hub_frequencies,
-    free_hub_frequencies,
-    hub_clamped_frequencies,
-    linearise_assumed_modes,
-    measure_outputs,
-)
-from plant.design_model import (
-    STATE_NAMES,
-    LagrangianTerms,
-    design_dynamics,
-    design_terms,
-    linearise,
-)
-from plant.errors import CltuneError, ConfigError, GainsError, GainsFileError, SolverError
-from plant.hifi_sim import HifiPlant, HifiSpec
-from plant.parameters import (
-    INCH,
-    PARAM_NAMES,
-    FlexibleLinkParams,
-    back_emf_damping,
-    equivalent_damping,
-    link_inertia,
-    symbolic_params,
-    voltage_to_torque,
-)
-from plant.rig import Measurement, QuanserRig, Rig, RigError, SimulatedRig
-from plant.sensors import Sensors, SensorSpec
-from plant.uncertainty import DEFAULT_BOX_SPEC, UncertaintyBox
+from __future__ import annotations
 
-__all__ = [
-    "AM_PARAM_NAMES",
-    "DEFAULT_BOX_SPEC",
-    "INCH",
-    "PARAM_NAMES",
-    "STATE_NAMES",
-    "AssumedModesParams",
-    "CltuneError",
-    "ConfigError",
-    "FlexibleLinkParams",
-    "GainsError",
-    "GainsFileError",
-    "HifiPlant",
-    "HifiSpec",
-    "LagrangianTerms",
-    "Measurement",
-    "QuanserRig",
-    "Rig",
-    "RigError",
-    "SensorSpec",
-    "Sensors",
-    "SimulatedRig",
-    "SolverError",
-    "UncertaintyBox",
-    "assumed_modes_dynamics",
-    "back_emf_damping",
-    "design_dynamics",
-    "design_terms",
-    "equivalent_damping",
-    "exact_free_hub_frequencies",
-    "free_hub_frequencies",
-    "hub_clamped_frequencies",
-    "linearise",
-    "linearise_assumed_modes",
-    "link_inertia",
-    "measure_outputs",
-    "symbolic_params",
-    "voltage_to_torque",
-]
+import importlib
+from typing import Any
+
+_API: dict[str, str] = {
+    "AM_PARAM_NAMES": "plant.assumed_modes",
+    "AssumedModesParams": "plant.assumed_modes",
+    "assumed_modes_dynamics": "plant.assumed_modes",
+    "exact_free_hub_frequencies": "plant.assumed_modes",
+    "free_hub_frequencies": "plant.assumed_modes",
+    "hub_clamped_frequencies": "plant.assumed_modes",
+    "linearise_assumed_modes": "plant.assumed_modes",
+    "measure_outputs": "plant.assumed_modes",
+    "STATE_NAMES": "plant.design_model",
+    "LagrangianTerms": "plant.design_model",
+    "design_dynamics": "plant.design_model",
+    "design_terms": "plant.design_model",
+    "linearise": "plant.design_model",
+    "CltuneError": "plant.errors",
+    "ConfigError": "plant.errors",
+    "GainsError": "plant.errors",
+    "GainsFileError": "plant.errors",
+    "SolverError": "plant.errors",
+    "HifiPlant": "plant.hifi_sim",
+    "HifiSpec": "plant.hifi_sim",
+    "INCH": "plant.parameters",
+    "PARAM_NAMES": "plant.parameters",
+    "FlexibleLinkParams": "plant.parameters",
+    "back_emf_damping": "plant.parameters",
+    "equivalent_damping": "plant.parameters",
+    "link_inertia": "plant.parameters",
+    "symbolic_params": "plant.parameters",
+    "voltage_to_torque": "plant.parameters",
+    "Measurement": "plant.rig",
+    "QuanserRig": "plant.rig",
+    "Rig": "plant.rig",
+    "RigError": "plant.rig",
+    "SimulatedRig": "plant.rig",
+    "Sensors": "plant.sensors",
+    "SensorSpec": "plant.sensors",
+    "DEFAULT_BOX_SPEC": "plant.uncertainty",
+    "UncertaintyBox": "plant.uncertainty",
+}
+"""Where each public name lives."""
+
+__all__ = sorted(_API)
+
+
+def __getattr__(name: str) -> Any:
+    """Import ``name`` from its module on first use and keep it (PEP 562)."""
+    module = _API.get(name)
+    if module is None:
+        raise AttributeError(f"module 'plant' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    """The module's own names and the public API (:data:`__all__`)."""
+    return sorted({*globals(), *__all__})

@@ -12,14 +12,16 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import casadi as ca
 import numpy as np
 
 from plant._io import atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.validation import positive, real, shown
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 __all__ = [
     "ACTUATOR_LIMIT_V",
@@ -263,5 +265,7 @@ def symbolic_params(prefix: str = "p") -> tuple[ca.SX, SimpleNamespace]:
     ns : SimpleNamespace
         ``ns.K_st`` etc. are the entries of ``p``, usable with the derived-quantity functions.
     """
+    import casadi as ca  # here, so that the numeric side of plant never loads CasADi
+
     p = ca.SX.sym(prefix, len(PARAM_NAMES))
     return p, SimpleNamespace(**{n: p[i] for i, n in enumerate(PARAM_NAMES)})
