@@ -40,6 +40,7 @@ __all__ = [
     "FILTER_CUTOFF_RAD_S",
     "FILTER_DAMPING",
     "GAUGE_V_PER_INCH",
+    "LOOP_RATE_HZ",
     "SensorReading",
     "SensorSpec",
     "Sensors",
@@ -255,6 +256,9 @@ class Sensors:
 
 
 # --- velocity estimate -----------------------------------------------------------------------
+
+LOOP_RATE_HZ = 1000.0
+"""Default loop rate of the rig [Hz] (Quanser's controllers run at 1 kHz or 500 Hz)."""
 
 FILTER_CUTOFF_RAD_S = 2.0 * math.pi * 50.0
 """Default cut-off wc of the derivative filters that estimate the velocities [rad/s] (50 Hz)."""

@@ -493,6 +493,7 @@ COMMANDS = {
     "tune",
     "simulate",
     "study",
+    "migrate",
     "certify",
     "validate",
     "robustness",
@@ -532,7 +533,8 @@ def test_help_texts_show_the_defaults(capsys) -> None:
         assert text in tune, text
     assert main(["rig", "--help"]) == 0
     rig = " ".join(capsys.readouterr().out.split())
-    assert "(default: 1000.0)" in rig and "(default: q2_usb)" in rig and "Exit codes: 0" in rig
+    assert "(default: 4.0)" in rig and "(default: q2_usb)" in rig and "Exit codes: 0" in rig
+    assert "(default: the gains file's sampling.rate_hz)" in rig
     assert main(["--help"]) == 0
     top = " ".join(capsys.readouterr().out.split())
     assert "Exit codes: 0 done" in top and "130 interrupted" in top

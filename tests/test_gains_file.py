@@ -38,6 +38,10 @@ TOP_LEVEL_KEYS = {
     "friction",
     "voltage_limit_V",
     "state_feedback",
+    "sampling",
+    "derivative_filter",
+    "sensors",
+    "signs",
     "nominal_parameters",
     "metrics",
     "provenance",
@@ -111,13 +115,15 @@ def test_round_trip_non_default_everything(tmp_path: Path) -> None:
 def test_file_is_strict_json_with_the_design_keys(good_file: Path) -> None:
     doc = _strict_load(good_file)
     assert set(doc) == TOP_LEVEL_KEYS
-    assert doc["schema_version"] == 1 == SCHEMA_VERSION
+    assert doc["schema_version"] == 2 == SCHEMA_VERSION
     assert doc["controller"] == "controlled_lagrangian"
     assert doc["gains"] == {"a1": 108.0, "a2": -100.0, "a3": 101.0, "epsilon": 30.0, "c0": 0.2}
     assert doc["friction"] == "compensate"
     assert doc["voltage_limit_V"] == 4.2
     sf = doc["state_feedback"]
-    assert set(sf) == {"order", "K", "law"}
+    assert set(sf) == {"order", "definition", "units", "K", "K_units", "law"}
+    assert sf["units"] == ["rad", "rad", "rad/s", "rad/s"]
+    assert sf["K_units"] == ["V/rad", "V/rad", "V s/rad", "V s/rad"]
     assert sf["order"] == ["alpha", "theta_error", "alpha_dot", "theta_dot"]
     assert sf["law"] == "V = clip(K . e, -voltage_limit_V, voltage_limit_V)"
     assert len(sf["K"]) == 4 and all(isinstance(k, float) for k in sf["K"])
@@ -205,7 +211,7 @@ def _edited(tmp_path: Path, doc: dict[str, Any], **changes: Any) -> Path:
     return _dump(tmp_path / "edited.json", new)
 
 
-@pytest.mark.parametrize("version", [0, 2, "1", None, 1.5])
+@pytest.mark.parametrize("version", [0, 3, "2", "1", None, 1.5])
 def test_unknown_schema_version_is_refused(tmp_path, good_doc, version) -> None:
     path = _edited(tmp_path, good_doc, schema_version=version)
     with pytest.raises(GainsFileError, match=r"schema_version .* is not known"):

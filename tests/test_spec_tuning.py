@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from _cli import run_cli as _run
 from _configs import TINY_SPEC
+from _schema import assert_gains_schema
 
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V
@@ -254,8 +255,9 @@ def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     assert code == 0
     for name in ("gains.json", "metrics.json", "report.md", "envelope.png", "response_nominal.png"):
         assert (out / name).is_file(), name
-    gains = json.loads((out / "gains.json").read_text())
+    gains = assert_gains_schema(out / "gains.json")  # the file the default tune writes
     assert gains["validation"]["verdict"] == "pass"
+    assert gains["sampling"]["rate_hz"] == gains["validation"]["loop"]["rate_hz"]
     robust = gains["metrics"]["robust"]
     assert robust["holdout"]["met"] and robust["tuning"]["met"]
     report = (out / "report.md").read_text()

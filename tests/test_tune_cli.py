@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from _cli import run_cli as _run
 from _configs import TINY_SAMPLED
+from _schema import assert_gains_schema
 
 from plant.parameters import FlexibleLinkParams
 from tuner.cli import main
@@ -164,7 +165,7 @@ def test_tune_gains_file_is_consistent(base_run) -> None:
     assert g.a1 == 108.0  # mode all keeps a1
     assert g.to_dict() == pytest.approx(metrics["solver"]["all"]["gains"], rel=1e-15)
     np.testing.assert_allclose(loaded.K, _closed_form_K(g), rtol=1e-10)
-    doc = _read_json(out / "gains.json")
+    doc = assert_gains_schema(out / "gains.json")
     np.testing.assert_allclose(doc["state_feedback"]["K"], _closed_form_K(g), rtol=1e-10)
     np.testing.assert_allclose(metrics["comparison"]["tuned all"]["K"], loaded.K, rtol=1e-12)
     assert loaded.friction == "compensate"

@@ -1,6 +1,7 @@
 """The ``cltune`` command line: :func:`main` and :func:`build_parser`.
 
-One module per command group (``tune``, ``simulate``, ``study``, ``analysis``, ``hardware``),
+One module per command group (``tune``, ``simulate``, ``study``, ``analysis``, ``hardware``,
+``handoff``),
 each with ``add_commands(subparsers)``; what they share is in :mod:`tuner.cli._common`.
 Every error the user can cause ends the program with exit code 2 and one line on stderr
 naming the flag or field and the rule; outputs are written atomically.
@@ -13,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from plant.errors import CltuneError
-from tuner.cli import analysis, hardware, simulate, study, tune
+from tuner.cli import analysis, handoff, hardware, simulate, study, tune
 from tuner.cli._common import ExitCode, Parser, exit_codes_help
 
 __all__ = ["build_parser", "main"]
@@ -30,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
-    for group in (tune, simulate, study, analysis, hardware):
+    for group in (tune, simulate, study, analysis, hardware, handoff):
         group.add_commands(sub)
     return parser
 

@@ -140,9 +140,15 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
     _add_quanser_flags(p.add_argument_group("Quanser rig (--backend quanser)"))
 
 
-_RUN_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
+_RUN_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
     ("--duration", positive_float, 4.0, "S", "record length [s]"),
-    ("--rate", positive_float, 1000.0, "HZ", "loop rate [Hz]"),
+    (
+        "--rate",
+        positive_float,
+        None,
+        "HZ",
+        "loop rate [Hz] (default: the gains file's sampling.rate_hz)",
+    ),
     ("--step-deg", finite_float, 50.0, "D", "set-point [deg]"),
 )
 """Flag, type, default, metavar and help of the numbers that make the RunSpec."""
@@ -152,7 +158,7 @@ _PULSE_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
     ("--pulse-period", positive_float, 1.0, "S", "pulse: time from one doublet to the next [s]"),
     ("--pulse-start", finite_float, 0.2, "S", "pulse: first doublet [s]"),
 )
-_SAFETY_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
+_SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
     (
         "--alpha-limit-deg",
         positive_float,
@@ -162,8 +168,20 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
     ),
     ("--theta-limit-deg", positive_float, 100.0, "D", "stop when |hub angle| exceeds this [deg]"),
     ("--max-misses", whole_number(), 50, "N", "missed-deadline budget"),
-    ("--filter-hz", positive_float, 50.0, "HZ", "derivative filter cutoff [Hz]"),
-    ("--filter-damping", positive_float, 0.9, "Z", "derivative filter damping ratio"),
+    (
+        "--filter-hz",
+        positive_float,
+        None,
+        "HZ",
+        "derivative filter cutoff [Hz] (default: the gains file's derivative_filter.cutoff_hz)",
+    ),
+    (
+        "--filter-damping",
+        positive_float,
+        None,
+        "Z",
+        "derivative filter damping ratio (default: the gains file's derivative_filter.damping)",
+    ),
 )
 _SIM_NUMBERS: tuple[tuple[str, Any, str, str], ...] = (
     ("modes", whole_number(), "N", "assumed modes"),
@@ -263,9 +281,39 @@ def _add_quanser_flags(q: argparse._ArgumentGroup) -> None:
         )
 
 
-def _run_spec(args: argparse.Namespace) -> RunSpec:
+_LOOP_FLAGS = ("--rate", "--filter-hz", "--filter-damping")
+
+
+def _loop_of(args: argparse.Namespace, loaded: LoadedGains) -> tuple[float, float, float]:
+    """(rate [Hz], filter cut-off [Hz], damping) of the run: the flags given, else the gains
+    file's loop (the one its validation was on)."""
+    fmt = loaded.format
+    stated = (fmt.rate_hz, fmt.filter_cutoff / (2.0 * math.pi), fmt.filter_damping)
+    given = (args.rate, args.filter_hz, args.filter_damping)
+    return tuple(s if g is None else g for s, g in zip(stated, given, strict=True))
+
+
+def _refuse_another_loop(args: argparse.Namespace, loaded: LoadedGains, spec: RunSpec) -> None:
+    """A validated file runs on the loop its validation was on: a rate or filter flag that
+    asks for another one is refused unless --accept-unvalidated."""
+    if loaded.validation is None or args.accept_unvalidated:
+        return
+    fmt = loaded.format
+    stated = (fmt.rate_hz, fmt.filter_cutoff, fmt.filter_damping)
+    chosen = (spec.rate_hz, spec.filter_cutoff, spec.filter_damping)
+    scale = (1.0, 2.0 * math.pi, 1.0)  # the flags' units: Hz, Hz, -
+    for flag, want, got, unit in zip(_LOOP_FLAGS, stated, chosen, scale, strict=True):
+        if not math.isclose(got, want, rel_tol=1e-12):
+            raise ConfigError(
+                f"{flag}: {got / unit:g} is not the gains file's {want / unit:g}, the loop its "
+                "validation was on; pass --accept-unvalidated to run it on another loop"
+            )
+
+
+def _run_spec(args: argparse.Namespace, loaded: LoadedGains) -> RunSpec:
+    rate, cutoff_hz, damping = _loop_of(args, loaded)
     return RunSpec(
-        rate_hz=args.rate,
+        rate_hz=rate,
         duration=args.duration,
         theta_d=math.radians(args.step_deg),
         experiment=args.experiment,
@@ -276,8 +324,8 @@ def _run_spec(args: argparse.Namespace) -> RunSpec:
         alpha_limit=math.radians(args.alpha_limit_deg),
         theta_limit=math.radians(args.theta_limit_deg),
         max_deadline_misses=args.max_misses,
-        filter_cutoff=2.0 * math.pi * args.filter_hz,
-        filter_damping=args.filter_damping,
+        filter_cutoff=2.0 * math.pi * cutoff_hz,
+        filter_damping=damping,
     )
 
 
@@ -322,7 +370,8 @@ def _quanser_rig(args: argparse.Namespace, loaded: LoadedGains) -> QuanserRig:
 def _run_rig(args: argparse.Namespace) -> ExitCode:
     _refuse_other_backend(args)
     loaded = load_gains_file(args.gains, require_validation=not args.accept_unvalidated)
-    spec = _run_spec(args)
+    spec = _run_spec(args, loaded)
+    _refuse_another_loop(args, loaded, spec)
     if spec.experiment == "pulse" and spec.pulse_V > loaded.voltage_limit_V:
         raise ConfigError(
             f"--pulse-volts: must not exceed the gains file's voltage_limit_V "

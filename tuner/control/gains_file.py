@@ -1,16 +1,16 @@
 """The versioned gains file that the controller package loads (docs/design.md section 5).
 
-:func:`write_gains_file` writes it atomically; :func:`load_gains_file` validates it (schema,
-controller, every number finite and plausible, inequalities (40), K consistent with the gains,
-the nominal closed loop stable) and returns gains and K.
+:func:`write_gains_file` writes it atomically (schema version 2, self-describing:
+:mod:`tuner.control.gains_format`); :func:`load_gains_file` validates it (the format's checks,
+which need no plant model, then every number plausible, inequalities (40), K consistent with
+the gains, the nominal closed loop stable) and returns gains and K. A version-1 file is read
+through :func:`tuner.control.gains_format.migrate`.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
-import sys
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
@@ -19,14 +19,24 @@ from typing import Any
 
 import numpy as np
 
-from plant._io import atomic_write_json, read_text
+from plant._io import atomic_write_json
 from plant.design_model import linearise
 from plant.errors import ConfigError, GainsError, GainsFileError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams, voltage_limit
-from plant.validation import is_real, real, shown
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.validation import real, shown
 from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
-from tuner.control.linear_law import ERROR_STATE_NAMES, FRICTION_MODES
+from tuner.control.gains_format import (
+    CONTROLLER,
+    SCHEMA_VERSION,
+    GainsFormat,
+    describe,
+    read_file,
+    read_format,
+    state_feedback,
+    validation_problem,
+)
+from tuner.control.linear_law import FRICTION_MODES
 
 __all__ = [
     "GAIN_MAX",
@@ -42,9 +52,6 @@ __all__ = [
     "write_gains_file",
 ]
 
-SCHEMA_VERSION = 1
-CONTROLLER = "controlled_lagrangian"
-LAW_TEXT = "V = clip(K . e, -voltage_limit_V, voltage_limit_V)"
 K_RTOL = 1e-9
 """Relative tolerance, entry by entry, for K to count as agreeing with the gains."""
 K_ATOL_REL = 1e-12
@@ -65,10 +72,12 @@ class LoadedGains:
     params : FlexibleLinkParams
         The nominal parameters the law was computed for.
     document : dict
-        The whole file as read.
+        The whole file as read, as version 2 (:func:`tuner.control.gains_format.migrate`).
     validation : dict or None
         The recorded check on the loop that runs (``None`` when the file has none), see
         :func:`validation_problem`.
+    format : GainsFormat or None
+        The loop and sensors the file states (rate, derivative filters, calibration).
     """
 
     gains: CLGains
@@ -78,33 +87,7 @@ class LoadedGains:
     params: FlexibleLinkParams
     document: dict[str, Any]
     validation: dict[str, Any] | None = None
-
-
-VALIDATION_VERDICTS: tuple[str, ...] = ("pass", "fail")
-
-
-def validation_problem(validation: Any) -> str:
-    """Why a recorded validation does not allow the gains to run ('' when it does).
-
-    A file may drive a rig only if ``validation.verdict`` is ``"pass"``: the gains were
-    found stable on the sampled N-mode loop (both alpha readings) for every hold-out
-    scenario and box corner when they were written (docs/design.md, "Which model decides").
-    """
-    if validation is None:
-        return (
-            "the file records no validation on the loop that runs (written by an older "
-            "cltune or by hand); re-run `cltune tune`, or check it with `cltune validate` "
-            "and pass --accept-unvalidated to use it anyway"
-        )
-    if not isinstance(validation, dict) or validation.get("verdict") not in VALIDATION_VERDICTS:
-        return "validation.verdict must be 'pass' or 'fail'; the file was edited or corrupted"
-    if validation["verdict"] != "pass":
-        reason = validation.get("reason") or "no reason recorded"
-        return (
-            f"its recorded validation failed on the {validation.get('model', 'loop model')}: "
-            f"{reason}; pass --accept-unvalidated to use it anyway"
-        )
-    return ""
+    format: GainsFormat | None = None
 
 
 def _git_commit() -> str:
@@ -149,10 +132,20 @@ def gains_document(
     metrics: dict[str, Any] | None = None,
     prov: dict[str, Any] | None = None,
     validation: dict[str, Any] | None = None,
+    loop: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The gains file as a dict, with K computed from the CL law for these gains;
-    ``validation`` is the record of the check on the loop that runs (omitted if None)."""
+    """The gains file (version 2) as a dict, with K computed from the CL law for these gains.
+
+    ``validation`` is the record of the check on the loop that runs (omitted if None); the
+    file's ``sampling`` and ``derivative_filter`` are that record's loop, else ``loop`` (a
+    :meth:`tuner.sim.sampled_loop.LoopModel.to_dict`-like mapping: ``rate_hz``,
+    ``filter_cutoff_hz``, ``filter_damping``, ``delay_samples``), else the rig's defaults.
+    """
     law = cl_law(gains, params, friction)
+    if loop is None and validation is not None:
+        loop = validation.get("loop")
+    keys = ("rate_hz", "filter_cutoff_hz", "filter_damping", "delay_samples")
+    described = describe(L_link=params.L_link, **{k: loop[k] for k in keys if k in (loop or {})})
     extra = {} if validation is None else {"validation": validation}
     return {
         "schema_version": SCHEMA_VERSION,
@@ -160,11 +153,12 @@ def gains_document(
         "gains": gains.to_dict(),
         "friction": friction,
         "voltage_limit_V": float(voltage_limit_V),
-        "state_feedback": {"order": list(ERROR_STATE_NAMES), "K": law.K.tolist(), "law": LAW_TEXT},
+        "state_feedback": state_feedback(law.K),
+        **described,
         "nominal_parameters": params.to_dict(),
+        **extra,
         "metrics": metrics if metrics is not None else {"nominal": {}, "robust": {}},
         "provenance": prov if prov is not None else provenance(),
-        **extra,
     }
 
 
@@ -196,56 +190,36 @@ def validate_gains_document(
     doc: Any, *, where: str = "gains file", require_validation: bool = False
 ) -> LoadedGains:
     """Check a gains document (docs/design.md, "The gains file"); raise
-    :class:`GainsFileError` naming the field. With ``require_validation`` the file must also
-    record a passed validation on the loop that runs (:func:`validation_problem`)."""
-    if not isinstance(doc, dict):
-        raise GainsFileError(f"{where}: expected a JSON object at the top level")
-    _check_header(doc, where)
+    :class:`GainsFileError` naming the field.
+
+    First the format's checks (:func:`tuner.control.gains_format.read_format`: a version-1
+    document is migrated), then the ones that need the CL law. With ``require_validation``
+    the file must also record a passed validation on the loop that runs
+    (:func:`validation_problem`).
+    """
+    fmt = read_format(doc, where=where, require_validation=require_validation)
+    doc = fmt.document
     gains = _read_gains(doc, where)
     friction = _field(doc, "friction", where)
     if friction not in FRICTION_MODES:
         raise GainsFileError(
             f"{where}: friction must be one of {', '.join(FRICTION_MODES)}, got {shown(friction)}"
         )
-    vlim = _field(doc, "voltage_limit_V", where)
-    try:
-        vlim = voltage_limit("voltage_limit_V", vlim)
-    except ConfigError as exc:
-        raise GainsFileError(f"{where}: {exc}") from None
     params = _read_params(doc, where)
-    K_law = _check_state_feedback(doc, where, _law_K(gains, params, friction, where))
+    K_law = _check_K(fmt.K, _law_K(gains, params, friction, where), where)
     problem = nominal_loop_problem(K_law, params)
     if problem:
         raise GainsFileError(f"{where}: state_feedback.K: {problem}")
-    validation = doc.get("validation")
-    if validation is not None and not isinstance(validation, dict):
-        raise GainsFileError(f"{where}: validation must be an object")
-    if require_validation:
-        problem = validation_problem(validation)
-        if problem:
-            raise GainsFileError(f"{where}: refused: {problem}")
     return LoadedGains(
         gains=gains,
         K=K_law,
         friction=friction,
-        voltage_limit_V=vlim,
+        voltage_limit_V=fmt.voltage_limit_V,
         params=params,
         document=doc,
-        validation=validation,
+        validation=fmt.validation,
+        format=fmt,
     )
-
-
-def _check_header(doc: dict[str, Any], where: str) -> None:
-    """schema_version and controller are the ones this cltune reads."""
-    version = _field(doc, "schema_version", where)
-    if isinstance(version, bool) or version != SCHEMA_VERSION:
-        raise GainsFileError(
-            f"{where}: schema_version {shown(version)} is not known (this cltune reads "
-            f"{SCHEMA_VERSION}); upgrade cltune or re-export the file"
-        )
-    controller = _field(doc, "controller", where)
-    if controller != CONTROLLER:
-        raise GainsFileError(f"{where}: controller must be '{CONTROLLER}', got {shown(controller)}")
 
 
 def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
@@ -288,24 +262,9 @@ def _law_K(gains: CLGains, params: FlexibleLinkParams, friction: str, where: str
         ) from None
 
 
-def _check_state_feedback(doc: dict[str, Any], where: str, K_law: np.ndarray) -> np.ndarray:
-    """state_feedback holds the error-state order and the K of the CL law; returns K_law."""
-    sf = _field(doc, "state_feedback", where)
-    if not isinstance(sf, dict):
-        raise GainsFileError(f"{where}: state_feedback must be an object")
-    if sf.get("order") != list(ERROR_STATE_NAMES):
-        raise GainsFileError(
-            f"{where}: state_feedback.order must be {list(ERROR_STATE_NAMES)}, "
-            f"got {shown(sf.get('order'))}"
-        )
-    K = sf.get("K")
-    if not (isinstance(K, list) and len(K) == 4 and all(is_real(k) for k in K)):
-        raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers, got {shown(K)}")
-    K = np.array(K, dtype=float)
-    if not np.all(np.isfinite(K)):
-        raise GainsFileError(
-            f"{where}: state_feedback.K must be 4 finite numbers, got {shown(K.tolist())}"
-        )
+def _check_K(K: np.ndarray, K_law: np.ndarray, where: str) -> np.ndarray:
+    """The file's K (4 finite numbers, :func:`read_format`) must be the K of the CL law;
+    returns K_law."""
     # Entry by entry: JSON round-trips floats exactly, so only round-off of the law differs.
     # The absolute part scales with the largest entry (a norm could overflow to inf).
     atol = K_ATOL_REL * float(np.max(np.abs(K_law)))
@@ -349,19 +308,5 @@ def load_gains_file(
     (:func:`validation_problem`); checks that examine gains (``certify``, ``validate``)
     pass ``require_validation=False``, and so does ``--accept-unvalidated``.
     """
-    path = Path(path)
-    text = read_text(path, "gains file", error=GainsFileError)
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise GainsFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    except RecursionError:
-        raise GainsFileError(
-            f"{path}: not valid JSON for a gains file (nested too deeply)"
-        ) from None
-    except ValueError:  # json reads no integer of more than sys.get_int_max_str_digits()
-        raise GainsFileError(
-            f"{path}: not valid JSON for a gains file (an integer of more than "
-            f"{sys.get_int_max_str_digits()} digits)"
-        ) from None
+    doc = read_file(path)
     return validate_gains_document(doc, where=str(path), require_validation=require_validation)

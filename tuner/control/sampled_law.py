@@ -167,10 +167,18 @@ class SampledController:
         return min(max(float(v), -self.v_max), self.v_max)
 
     def command(
-        self, theta: float, alpha: float, theta_dot: float, alpha_dot: float
+        self,
+        theta: float,
+        alpha: float,
+        theta_dot: float,
+        alpha_dot: float,
+        *,
+        theta_d: float | None = None,
     ) -> tuple[float, float]:
         """(V_cmd, V_applied) [V] for the error state e = [alpha, theta - theta_d,
-        alpha_dot, theta_dot]: V_cmd = K . e, V_applied = :meth:`clamp` (V_cmd)."""
-        e = np.array([alpha, theta - self.theta_d, alpha_dot, theta_dot])
+        alpha_dot, theta_dot]: V_cmd = K . e, V_applied = :meth:`clamp` (V_cmd).
+        ``theta_d`` [rad] replaces the set-point for this sample (a moving reference)."""
+        td = self.theta_d if theta_d is None else theta_d
+        e = np.array([alpha, theta - td, alpha_dot, theta_dot])
         v = float(e @ self.K)
         return v, self.clamp(v)

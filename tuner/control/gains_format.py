@@ -1,0 +1,587 @@
+"""The gains file's format, version 2: what a controller needs to run the law (numpy only).
+
+A version-2 ``gains.json`` describes itself (docs/design.md section 5): besides the gains and
+K it states the error state e (order, definition, units), the units of K, the loop rate and
+hold, the derivative filters (continuous form, cut-off, damping, Tustin coefficients, initial
+state), the sensor calibration (encoder counts per revolution, gauge volts per inch), the sign
+conventions, the clamp and the validation the gains passed. This module holds
+
+- :func:`describe`: the blocks that make a document self-describing, built from the loop
+  (rate, filters, delay) and the link length;
+- :func:`migrate`: a version-1 document as version 2 (the loop from its validation record,
+  or the defaults of the rig, which version 1 assumed);
+- :func:`read_format`: every check that needs no model of the plant (structure, finiteness,
+  the blocks agree with one another and with the rate, the recorded validation), returning
+  a :class:`GainsFormat`. :func:`tuner.control.gains_file.load_gains_file` adds the checks that
+  need the CL law (inequalities (40), K equal to the law of the gains, a stable nominal loop);
+- :data:`SCHEMA_PATH`: the JSON Schema of version 2, shipped in the package.
+
+Nothing here imports CasADi, scipy, cvxpy or matplotlib: the runtime controller
+(:mod:`tuner.controller`) is built on it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from copy import deepcopy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant._io import read_text
+from plant.errors import ConfigError, GainsFileError
+from plant.parameters import INCH, voltage_limit
+from plant.sensors import (
+    ENCODER_COUNTS_PER_REV,
+    FILTER_CUTOFF_RAD_S,
+    FILTER_DAMPING,
+    GAUGE_V_PER_INCH,
+    LOOP_RATE_HZ,
+)
+from plant.validation import is_real, shown
+from tuner.control.sampled_law import DerivativeFilter
+
+__all__ = [
+    "CONTROLLER",
+    "ERROR_STATE_DEFINITION",
+    "ERROR_STATE_UNITS",
+    "K_UNITS",
+    "LAW_TEXT",
+    "SCHEMA_PATH",
+    "SCHEMA_VERSION",
+    "SIGN_CONVENTIONS",
+    "GainsFormat",
+    "describe",
+    "migrate",
+    "parse_json",
+    "read_format",
+    "validation_problem",
+]
+
+SCHEMA_VERSION = 2
+"""The version this cltune writes; it reads 1 (migrated on reading, :func:`migrate`) and 2."""
+READABLE_VERSIONS = (1, 2)
+CONTROLLER = "controlled_lagrangian"
+LAW_TEXT = "V = clip(K . e, -voltage_limit_V, voltage_limit_V)"
+SCHEMA_PATH = Path(__file__).with_name("gains.schema.json")
+"""The JSON Schema (draft 2020-12) of a version-2 gains file (a copy is docs/gains.schema.json)."""
+
+ERROR_STATE_ORDER = ("alpha", "theta_error", "alpha_dot", "theta_dot")
+ERROR_STATE_UNITS = ("rad", "rad", "rad/s", "rad/s")
+K_UNITS = ("V/rad", "V/rad", "V s/rad", "V s/rad")
+ERROR_STATE_DEFINITION = {
+    "alpha": "tip deflection angle as the strain gauge reads it, "
+    "alpha = rad_per_V * gauge volts (sensors.strain_gauge) [rad]",
+    "theta_error": "theta - theta_d: the hub angle from the encoder (zeroed at the start of "
+    "the run) minus the set-point theta_d [rad]",
+    "alpha_dot": "the derivative filter's estimate of d(alpha)/dt from the sampled alpha "
+    "(derivative_filter) [rad/s]",
+    "theta_dot": "the derivative filter's estimate of d(theta)/dt from the sampled theta "
+    "(derivative_filter) [rad/s]",
+}
+SIGN_CONVENTIONS = {
+    "voltage": "a positive motor voltage drives the hub in the positive theta direction",
+    "theta": "hub angle, positive in the direction a positive voltage turns the hub",
+    "alpha": "tip deflection relative to the hub, positive in the positive theta direction; "
+    "the tip angle is theta + alpha, so a positive hub acceleration first makes alpha "
+    "negative (the tip lags)",
+    "wiring": "if the encoder or the gauge reads the other way, negate it before the law "
+    "(cltune rig: encoder_sign / gauge_sign; cltune identify refuses a reversed sign)",
+}
+FILTER_TEXT = "H(s) = s wc^2 / (s^2 + 2 zeta wc s + wc^2)"
+DISCRETE_TEXT = (
+    "Tustin (bilinear) s = (2/Ts) (1 - z^-1) / (1 + z^-1), no pre-warping; "
+    "H(z) = (num[0] + num[1] z^-1 + num[2] z^-2) / (den[0] + den[1] z^-1 + den[2] z^-2)"
+)
+REALISATION_TEXT = (
+    "transposed direct form II: y = num[0] u + s1; s1 <- num[1] u - den[1] y + s2; "
+    "s2 <- num[2] u - den[2] y"
+)
+INITIAL_STATE_TEXT = (
+    "at rest at the first sample u0 of the run: s = (I - A)^-1 B u0, so the first output is 0 "
+    "(A = [[-den[1], 1], [-den[2], 0]], B = [num[1] - den[1] num[0], num[2] - den[2] num[0]])"
+)
+HOLD_TEXT = (
+    "zero-order hold: the voltage computed from the sample at t_k is applied from t_k "
+    "(delay_samples 0) or from t_(k+1) (delay_samples 1) until the next one"
+)
+COEFF_RTOL = 1e-12
+"""Relative tolerance of the filter coefficients against the ones the rate, cut-off and damping
+give (JSON round-trips floats exactly; the slack is for files written by other tools)."""
+
+VALIDATION_VERDICTS: tuple[str, ...] = ("pass", "fail")
+
+
+@dataclass(frozen=True)
+class GainsFormat:
+    """What a controller needs from a gains file, checked by :func:`read_format`.
+
+    Attributes
+    ----------
+    K : ndarray, (4,)
+        Gain row on e = [alpha, theta - theta_d, alpha_dot, theta_dot] [V/rad, V s/rad].
+    voltage_limit_V : float
+        The clamp [V].
+    rate_hz : float
+        Loop rate [Hz].
+    delay_samples : int
+        0 or 1 (see ``sampling.hold``).
+    filter_cutoff : float
+        Derivative-filter cut-off wc [rad/s].
+    filter_damping : float
+        Derivative-filter damping ratio zeta [-].
+    counts_per_rev : int
+        Encoder counts per revolution (quadrature).
+    gauge_v_per_inch : float
+        Strain-gauge calibration [V per inch of tip deflection].
+    gauge_rad_per_V : float
+        alpha per gauge volt [rad/V].
+    validation : dict or None
+        The recorded validation on the loop that runs.
+    migrated_from : int or None
+        1 when the file was version 1 (read through :func:`migrate`), else None.
+    document : dict
+        The document, version 2.
+    """
+
+    K: np.ndarray
+    voltage_limit_V: float
+    rate_hz: float
+    delay_samples: int
+    filter_cutoff: float
+    filter_damping: float
+    counts_per_rev: int
+    gauge_v_per_inch: float
+    gauge_rad_per_V: float
+    validation: dict[str, Any] | None
+    migrated_from: int | None
+    document: dict[str, Any]
+
+    @property
+    def period(self) -> float:
+        """Sample period Ts = 1 / rate_hz [s]."""
+        return 1.0 / self.rate_hz
+
+
+def describe(
+    *,
+    L_link: float,
+    rate_hz: float = LOOP_RATE_HZ,
+    filter_cutoff_hz: float = FILTER_CUTOFF_RAD_S / (2.0 * math.pi),
+    filter_damping: float = FILTER_DAMPING,
+    delay_samples: int = 0,
+    counts_per_rev: int = ENCODER_COUNTS_PER_REV,
+    gauge_v_per_inch: float = GAUGE_V_PER_INCH,
+) -> dict[str, Any]:
+    """The self-describing blocks of a version-2 document: ``sampling``,
+    ``derivative_filter``, ``sensors``, ``signs`` (``state_feedback`` gains its
+    ``definition``, ``units`` and ``K_units`` in :func:`state_feedback`).
+
+    Parameters
+    ----------
+    L_link : float
+        Link length [m] (the L of the gauge's alpha = 0.0254 V / L, Appendix A).
+    rate_hz, filter_cutoff_hz, filter_damping, delay_samples
+        The loop the gains run in (the validation's loop).
+    counts_per_rev, gauge_v_per_inch
+        Sensor calibration.
+    """
+    dt = 1.0 / float(rate_hz)
+    filt = DerivativeFilter(dt, 2.0 * math.pi * float(filter_cutoff_hz), float(filter_damping))
+    return {
+        "sampling": {
+            "rate_hz": float(rate_hz),
+            "period_s": dt,
+            "delay_samples": int(delay_samples),
+            "hold": HOLD_TEXT,
+        },
+        "derivative_filter": {
+            "applies_to": ["theta", "alpha"],
+            "continuous": FILTER_TEXT,
+            "cutoff_hz": float(filter_cutoff_hz),
+            "cutoff_rad_s": filt.cutoff,
+            "damping": filt.damping,
+            "discretisation": "tustin",
+            "discrete": DISCRETE_TEXT,
+            "num": filt.b.tolist(),
+            "den": filt.a.tolist(),
+            "realisation": REALISATION_TEXT,
+            "initial_state": INITIAL_STATE_TEXT,
+        },
+        "sensors": {
+            "encoder": {
+                "counts_per_rev": int(counts_per_rev),
+                "rad_per_count": 2.0 * math.pi / counts_per_rev,
+                "zero": "the hub angle when the run starts",
+            },
+            "strain_gauge": {
+                "V_per_inch": float(gauge_v_per_inch),
+                "L_link_m": float(L_link),
+                "rad_per_V": INCH / (float(gauge_v_per_inch) * float(L_link)),
+                "reading": "alpha = 0.0254 * volts / (V_per_inch * L_link) (Appendix A: the "
+                "tip deflection in inches over the link length)",
+            },
+        },
+        "signs": dict(SIGN_CONVENTIONS),
+    }
+
+
+def state_feedback(K: np.ndarray) -> dict[str, Any]:
+    """The ``state_feedback`` block of gain row ``K`` (order, definition, units, K, law)."""
+    return {
+        "order": list(ERROR_STATE_ORDER),
+        "definition": dict(ERROR_STATE_DEFINITION),
+        "units": list(ERROR_STATE_UNITS),
+        "K": [float(k) for k in K],
+        "K_units": list(K_UNITS),
+        "law": LAW_TEXT,
+    }
+
+
+def migrate(doc: dict[str, Any]) -> dict[str, Any]:
+    """A version-1 document as version 2 (a new dict; a version-2 one is returned as is).
+
+    Version 1 stated no loop: its gains ran at the rig's defaults (1 kHz, 50 Hz filters with
+    damping 0.9, no delay), and a validation record names the loop it was checked on, which
+    then decides. The sensors are the SRV02's (4096 counts per revolution, 1 V per inch).
+    """
+    if doc.get("schema_version") != 1:
+        return doc
+    new = deepcopy(doc)
+    validation = doc.get("validation")
+    loop = validation.get("loop") if isinstance(validation, dict) else None
+    loop = loop if isinstance(loop, dict) else {}
+    params = doc.get("nominal_parameters")
+    if not isinstance(params, dict) or "L_link" not in params:
+        raise GainsFileError("nominal_parameters.L_link: missing; cannot migrate the file")
+    keys = ("rate_hz", "filter_cutoff_hz", "filter_damping", "delay_samples")
+    kwargs = {k: loop[k] for k in keys if k in loop}
+    try:
+        blocks = describe(L_link=params["L_link"], **kwargs)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise GainsFileError(f"validation.loop: cannot migrate the file: {exc}") from None
+    sf = new.get("state_feedback")
+    if isinstance(sf, dict):  # version 1 held order, K and law; the rest is the definition
+        full = state_feedback(np.zeros(4))
+        kept = {k: sf[k] for k in ("order", "K", "law") if k in sf}
+        new["state_feedback"] = {**full, **kept, **{k: v for k, v in sf.items() if k not in full}}
+    new.update(blocks)
+    new["schema_version"] = SCHEMA_VERSION
+    return _ordered(new)
+
+
+_ORDER = (
+    "schema_version",
+    "controller",
+    "gains",
+    "friction",
+    "voltage_limit_V",
+    "state_feedback",
+    "sampling",
+    "derivative_filter",
+    "sensors",
+    "signs",
+    "nominal_parameters",
+    "validation",
+    "metrics",
+    "provenance",
+)
+
+
+def _ordered(doc: dict[str, Any]) -> dict[str, Any]:
+    """The document with its keys in the documented order (unknown keys last)."""
+    known = {k: doc[k] for k in _ORDER if k in doc}
+    return {**known, **{k: v for k, v in doc.items() if k not in known}}
+
+
+def parse_json(text: str, where: str) -> Any:
+    """``json.loads`` with the errors a gains file can raise as one-line
+    :class:`GainsFileError`."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise GainsFileError(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise GainsFileError(
+            f"{where}: not valid JSON for a gains file (nested too deeply)"
+        ) from None
+    except ValueError:  # json reads no integer of more than sys.get_int_max_str_digits()
+        raise GainsFileError(
+            f"{where}: not valid JSON for a gains file (an integer of more than "
+            f"{sys.get_int_max_str_digits()} digits)"
+        ) from None
+
+
+def read_file(path: str | Path) -> dict[str, Any]:
+    """The JSON object of a gains file (not yet checked), errors naming the file."""
+    text = read_text(Path(path), "gains file", error=GainsFileError)
+    return parse_json(text, str(path))
+
+
+def validation_problem(validation: Any) -> str:
+    """Why a recorded validation does not allow the gains to run ('' when it does).
+
+    A file may drive a rig only if ``validation.verdict`` is ``"pass"``: the gains were
+    found stable on the sampled N-mode loop (both alpha readings) for every hold-out
+    scenario and box corner when they were written (docs/design.md, "Which model decides").
+    """
+    if validation is None:
+        return (
+            "the file records no validation on the loop that runs (written by an older "
+            "cltune or by hand); re-run `cltune tune`, or check it with `cltune validate` "
+            "and pass --accept-unvalidated to use it anyway"
+        )
+    if not isinstance(validation, dict) or validation.get("verdict") not in VALIDATION_VERDICTS:
+        return "validation.verdict must be 'pass' or 'fail'; the file was edited or corrupted"
+    if validation["verdict"] != "pass":
+        reason = validation.get("reason") or "no reason recorded"
+        return (
+            f"its recorded validation failed on the {validation.get('model', 'loop model')}: "
+            f"{reason}; pass --accept-unvalidated to use it anyway"
+        )
+    return ""
+
+
+def _field(doc: dict[str, Any], key: str, where: str) -> Any:
+    if key not in doc:
+        raise GainsFileError(f"{where}: missing field '{key}'")
+    return doc[key]
+
+
+def _block(doc: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+    block = _field(doc, key, where)
+    if not isinstance(block, dict):
+        raise GainsFileError(f"{where}: {key} must be an object, got {shown(block)}")
+    return block
+
+
+def _number(block: dict[str, Any], name: str, where: str) -> float:
+    """The finite number at the dotted field ``name`` (its last part is the key in ``block``)."""
+    key = name.rsplit(".", 1)[-1]
+    if key not in block:
+        raise GainsFileError(f"{where}: missing field '{name}'")
+    value = block[key]
+    if not is_real(value) or not math.isfinite(float(value)):
+        raise GainsFileError(f"{where}: {name} must be a finite number, got {shown(value)}")
+    return float(value)
+
+
+def _same(name: str, got: Any, want: Any, where: str) -> None:
+    if got != want:
+        raise GainsFileError(f"{where}: {name} must be {shown(want)}, got {shown(got)}")
+
+
+def _close(name: str, got: float, want: float, where: str, hint: str) -> None:
+    if not abs(got - want) <= COEFF_RTOL * max(abs(want), 1e-300):
+        raise GainsFileError(f"{where}: {name} is {got!r} but {hint} gives {want!r}")
+
+
+def read_format(
+    doc: Any, *, where: str = "gains file", require_validation: bool = False
+) -> GainsFormat:
+    """Check everything a controller uses that needs no plant model; raise
+    :class:`GainsFileError` naming the field.
+
+    A version-1 document is read through :func:`migrate`. Checked: the header, the error
+    state (order, units, definitions, K units, law), K (4 finite numbers), the clamp, the
+    sampling block (a rate the filters' Nyquist rule allows, period = 1 / rate), the filter
+    coefficients equal to the Tustin discretisation of the stated cut-off and damping at that
+    rate, the sensor calibration (rad per count and per volt from the stated counts, volts per
+    inch and link length), the signs, and that a recorded validation names the same loop.
+    With ``require_validation`` the file must record a passed validation
+    (:func:`validation_problem`).
+    """
+    if not isinstance(doc, dict):
+        raise GainsFileError(f"{where}: expected a JSON object at the top level")
+    version = _field(doc, "schema_version", where)
+    if isinstance(version, bool) or version not in READABLE_VERSIONS:
+        raise GainsFileError(
+            f"{where}: schema_version {shown(version)} is not known (this cltune reads "
+            f"{', '.join(map(str, READABLE_VERSIONS))}); upgrade cltune or re-export the file"
+        )
+    migrated_from = 1 if version == 1 else None
+    doc = migrate(doc)
+    _same("controller", _field(doc, "controller", where), CONTROLLER, where)
+    K = _read_state_feedback(doc, where)
+    try:
+        vlim = voltage_limit("voltage_limit_V", _field(doc, "voltage_limit_V", where))
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: {exc}") from None
+    rate, delay = _read_sampling(doc, where)
+    cutoff, damping = _read_filter(doc, where, rate)
+    cpr, v_per_inch, rad_per_V = _read_sensors(doc, where)
+    signs = _block(doc, "signs", where)
+    _same("signs", signs, SIGN_CONVENTIONS, where)
+    validation = doc.get("validation")
+    if validation is not None and not isinstance(validation, dict):
+        raise GainsFileError(f"{where}: validation must be an object")
+    _check_validation_loop(validation, rate, cutoff, damping, delay, where)
+    if require_validation:
+        problem = validation_problem(validation)
+        if problem:
+            raise GainsFileError(f"{where}: refused: {problem}")
+    return GainsFormat(
+        K=K,
+        voltage_limit_V=vlim,
+        rate_hz=rate,
+        delay_samples=delay,
+        filter_cutoff=cutoff,
+        filter_damping=damping,
+        counts_per_rev=cpr,
+        gauge_v_per_inch=v_per_inch,
+        gauge_rad_per_V=rad_per_V,
+        validation=validation,
+        migrated_from=migrated_from,
+        document=doc,
+    )
+
+
+def _read_state_feedback(doc: dict[str, Any], where: str) -> np.ndarray:
+    sf = _block(doc, "state_feedback", where)
+    for key, want in (
+        ("order", list(ERROR_STATE_ORDER)),
+        ("units", list(ERROR_STATE_UNITS)),
+        ("K_units", list(K_UNITS)),
+        ("definition", ERROR_STATE_DEFINITION),
+        ("law", LAW_TEXT),
+    ):
+        _same(f"state_feedback.{key}", sf.get(key), want, where)
+    K = sf.get("K")
+    if not (isinstance(K, list) and len(K) == 4 and all(is_real(k) for k in K)):
+        raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers, got {shown(K)}")
+    K = np.array(K, dtype=float)
+    if not np.all(np.isfinite(K)):
+        raise GainsFileError(
+            f"{where}: state_feedback.K must be 4 finite numbers, got {shown(K.tolist())}"
+        )
+    return K
+
+
+def _read_sampling(doc: dict[str, Any], where: str) -> tuple[float, int]:
+    s = _block(doc, "sampling", where)
+    rate = _number(s, "sampling.rate_hz", where)
+    if not rate > 0:
+        raise GainsFileError(f"{where}: sampling.rate_hz must be > 0, got {rate:g}")
+    _close(
+        "sampling.period_s",
+        _number(s, "sampling.period_s", where),
+        1.0 / rate,
+        where,
+        "1 / sampling.rate_hz",
+    )
+    delay = s.get("delay_samples")
+    if isinstance(delay, bool) or delay not in (0, 1):
+        raise GainsFileError(f"{where}: sampling.delay_samples must be 0 or 1, got {shown(delay)}")
+    _same("sampling.hold", s.get("hold"), HOLD_TEXT, where)
+    return rate, int(delay)
+
+
+def _read_filter(doc: dict[str, Any], where: str, rate: float) -> tuple[float, float]:
+    f = _block(doc, "derivative_filter", where)
+    for key, want in (
+        ("applies_to", ["theta", "alpha"]),
+        ("continuous", FILTER_TEXT),
+        ("discretisation", "tustin"),
+        ("discrete", DISCRETE_TEXT),
+        ("realisation", REALISATION_TEXT),
+        ("initial_state", INITIAL_STATE_TEXT),
+    ):
+        _same(f"derivative_filter.{key}", f.get(key), want, where)
+    fc = _number(f, "derivative_filter.cutoff_hz", where)
+    damping = _number(f, "derivative_filter.damping", where)
+    try:
+        filt = DerivativeFilter(1.0 / rate, 2.0 * math.pi * fc, damping)
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: derivative_filter: {exc}") from None
+    _close(
+        "derivative_filter.cutoff_rad_s",
+        _number(f, "derivative_filter.cutoff_rad_s", where),
+        filt.cutoff,
+        where,
+        "2 pi cutoff_hz",
+    )
+    for key, want in (("num", filt.b), ("den", filt.a)):
+        got = f.get(key)
+        if not (isinstance(got, list) and len(got) == 3 and all(is_real(v) for v in got)):
+            raise GainsFileError(
+                f"{where}: derivative_filter.{key} must be 3 numbers, got {shown(got)}"
+            )
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            if not (w == 0.0 and g == 0.0):
+                _close(
+                    f"derivative_filter.{key}[{i}]",
+                    float(g),
+                    float(w),
+                    where,
+                    "the Tustin discretisation of the stated cut-off and damping at the rate",
+                )
+    return filt.cutoff, filt.damping
+
+
+def _read_sensors(doc: dict[str, Any], where: str) -> tuple[int, float, float]:
+    s = _block(doc, "sensors", where)
+    enc = _block(s, "encoder", f"{where}: sensors")
+    cpr = enc.get("counts_per_rev")
+    if isinstance(cpr, bool) or not isinstance(cpr, int) or cpr < 1:
+        raise GainsFileError(
+            f"{where}: sensors.encoder.counts_per_rev must be a whole number >= 1, got {shown(cpr)}"
+        )
+    _close(
+        "sensors.encoder.rad_per_count",
+        _number(enc, "sensors.encoder.rad_per_count", where),
+        2.0 * math.pi / cpr,
+        where,
+        "2 pi / counts_per_rev",
+    )
+    gauge = _block(s, "strain_gauge", f"{where}: sensors")
+    v_per_inch = _number(gauge, "sensors.strain_gauge.V_per_inch", where)
+    L = _number(gauge, "sensors.strain_gauge.L_link_m", where)
+    if not (v_per_inch > 0 and L > 0):
+        raise GainsFileError(f"{where}: sensors.strain_gauge: V_per_inch and L_link_m must be > 0")
+    params = doc.get("nominal_parameters")
+    if isinstance(params, dict) and is_real(params.get("L_link")) and params["L_link"] != L:
+        raise GainsFileError(
+            f"{where}: sensors.strain_gauge.L_link_m {L!r} is not nominal_parameters.L_link "
+            f"{params['L_link']!r}"
+        )
+    rad_per_V = INCH / (v_per_inch * L)
+    _close(
+        "sensors.strain_gauge.rad_per_V",
+        _number(gauge, "sensors.strain_gauge.rad_per_V", where),
+        rad_per_V,
+        where,
+        "0.0254 / (V_per_inch L_link_m)",
+    )
+    return cpr, v_per_inch, rad_per_V
+
+
+def _check_validation_loop(
+    validation: dict[str, Any] | None,
+    rate: float,
+    cutoff: float,
+    damping: float,
+    delay: int,
+    where: str,
+) -> None:
+    """A validation record's loop must be the file's sampling and filters."""
+    loop = validation.get("loop") if isinstance(validation, dict) else None
+    if not isinstance(loop, dict):
+        return
+    stated = {
+        "rate_hz": rate,
+        "filter_cutoff_hz": cutoff / (2.0 * math.pi),
+        "filter_damping": damping,
+        "delay_samples": delay,
+    }
+    for key, value in stated.items():
+        if key in loop and not (
+            is_real(loop[key]) and math.isclose(loop[key], value, rel_tol=1e-12)
+        ):
+            raise GainsFileError(
+                f"{where}: validation.loop.{key} {shown(loop[key])} is not the file's "
+                f"{value!r} (sampling / derivative_filter): the validation was on another loop"
+            )
