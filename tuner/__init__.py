@@ -37,6 +37,7 @@ _API: dict[str, str] = {
     "simulate_high_fidelity": "tuner.sim.hifi_loop",
     "StepMetrics": "tuner.sim.metrics",
     "step_metrics": "tuner.sim.metrics",
+    "to_statespace": "tuner.sim.statespace",
     # tuning
     "TuneConfig": "tuner.tuning.config",
     "load_tune_config": "tuner.tuning.config",
