@@ -22,6 +22,7 @@ _API: dict[str, str] = {
     "lqr_law": "tuner.control.baselines",
     "pfl_law": "tuner.control.baselines",
     "SampledController": "tuner.control.sampled_law",
+    "Controller": "tuner.controller",
     "LoadedGains": "tuner.control.gains_file",
     "load_gains_file": "tuner.control.gains_file",
     "write_gains_file": "tuner.control.gains_file",
