@@ -122,6 +122,7 @@ from tuner.analysis.montecarlo import (
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_energy_function
 from tuner.plots.certificate import plot_sampled_poles
+from tuner.progress import counting
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopModel,
@@ -554,24 +555,38 @@ def _best_decay_rate(
     As: np.ndarray, bound: float, opts: CertificateOptions, progress: Progress
 ) -> tuple[float, np.ndarray | None, list[dict[str, Any]], str]:
     """Bisection on alpha (scaled units); returns (rate, P, log, first status)."""
+    with counting(progress, 1 + opts.max_bisections, "certify: SDP steps") as advance:
+        return _bisect_decay_rate(As, bound, opts, progress, advance)
+
+
+def _bisect_decay_rate(
+    As: np.ndarray,
+    bound: float,
+    opts: CertificateOptions,
+    progress: Progress,
+    advance: Callable[..., None],
+) -> tuple[float, np.ndarray | None, list[dict[str, Any]], str]:
+    """:func:`_best_decay_rate`, ``advance`` after each SDP (and the steps left out)."""
     lmi = _LyapunovLMI(As)
     log: list[dict[str, Any]] = []
     # first: plain stability (a tiny positive rate keeps the LMI strict)
     a0 = max(bound, 0.0) * 1e-4
     status, rate, P = lmi.try_rate(a0, opts.solver)
+    advance()
     log.append({"alpha_scaled": a0, "status": status, "verified_scaled": rate})
     first = status
-    if status not in _ACCEPT + _INFEASIBLE:
-        return 0.0, None, log, first
-    if not (rate > 0 and P is not None):
+    if status not in _ACCEPT + _INFEASIBLE or not (rate > 0 and P is not None):
+        advance(opts.max_bisections)
         return 0.0, None, log, first
     best, best_P = rate, P
     lo, hi = rate, bound
-    for _ in range(opts.max_bisections):
+    for k in range(opts.max_bisections):
         if hi - lo <= opts.rate_rtol * hi:
+            advance(opts.max_bisections - k)
             break
         mid = 0.5 * (lo + hi)
         status, rate, P = lmi.try_rate(mid, opts.solver)
+        advance()
         log.append({"alpha_scaled": mid, "status": status, "verified_scaled": rate})
         if P is not None and rate > best:
             best, best_P = rate, P
@@ -1339,26 +1354,34 @@ class _ReadingSolver:
             )
         return f"undecided after {self.opts.max_rounds} cutting-plane rounds"
 
-    def run(self) -> str:
-        """Bisection on the decay rate; returns the first decision (plain stability)."""
-        r_eig = float(np.max(self.radius))
-        hi = -math.log(r_eig) * self.rate
-        self.first_decay = 1e-3 * hi
-        first = self.decide(self.first_decay)
-        self.progress(f"  SDP at decay {self.first_decay:.4g} 1/s: {first}")
-        if self.best_P is None:
-            return first
-        lo = self.best_decay
-        for _ in range(self.opts.max_bisections):
-            if hi - lo <= self.opts.rate_rtol * hi:
-                break
-            mid = 0.5 * (lo + hi)
-            outcome = self.decide(mid)
-            if outcome == "feasible":
-                lo = max(lo, self.best_decay)
-            else:
-                hi = mid
-            self.progress(f"  decay bisection: [{lo:.5g}, {hi:.5g}] 1/s, last {outcome}")
+    def run(self, desc: str = "certify: SDP steps") -> str:
+        """Bisection on the decay rate; returns the first decision (plain stability). A bar
+        ``desc`` on the progress counts the SDP steps (the first and each bisection; the
+        steps a converged bisection leaves out count as done)."""
+        steps = 1 + self.opts.max_bisections
+        with counting(self.progress, steps, desc) as advance:
+            r_eig = float(np.max(self.radius))
+            hi = -math.log(r_eig) * self.rate
+            self.first_decay = 1e-3 * hi
+            first = self.decide(self.first_decay)
+            advance()
+            self.progress(f"  SDP at decay {self.first_decay:.4g} 1/s: {first}")
+            if self.best_P is None:
+                advance(steps - 1)
+                return first
+            lo = self.best_decay
+            for k in range(self.opts.max_bisections):
+                if hi - lo <= self.opts.rate_rtol * hi:
+                    advance(self.opts.max_bisections - k)
+                    break
+                mid = 0.5 * (lo + hi)
+                outcome = self.decide(mid)
+                if outcome == "feasible":
+                    lo = max(lo, self.best_decay)
+                else:
+                    hi = mid
+                advance()
+                self.progress(f"  decay bisection: [{lo:.5g}, {hi:.5g}] 1/s, last {outcome}")
         return first
 
     @property
@@ -1426,7 +1449,7 @@ def _certify_reading(
         )
         return _reading(loop, eig, "unstable", message, validation)
     solver = _ReadingSolver(Ti @ A @ T, eig.radius, loop.rate_hz, opts, progress)
-    first = solver.run()
+    first = solver.run(f"certify [{loop.alpha_source}]: SDP steps")
     if solver.log:
         what = f"the Lyapunov LMIs of the {loop.label}"
         _raise_on_solver_failure(solver.log[0]["status"], opts.solver, what)

@@ -62,6 +62,7 @@ from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
 from tuner.plots.high_fidelity import plot_hifi_compare
+from tuner.progress import counting, format_yield, shows_bars
 from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
 from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
@@ -256,9 +257,12 @@ def validate_high_fidelity(
     radius = _spectral_radii(loaded.K, cases, specs, linear)
     law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
     runs = []
-    for i, (case, hs) in enumerate(zip(cases, specs, strict=True)):
-        progress(f"high fidelity: {case[0]} ({i + 1}/{len(cases)})")
-        runs.append(_run_case(law, case, hs, spec, loaded.params, varied, radius[i], limits))
+    with counting(progress, len(cases), "validate (high fidelity): cases") as advance:
+        for i, (case, hs) in enumerate(zip(cases, specs, strict=True)):
+            if not shows_bars(progress):
+                progress(f"high fidelity: {case[0]} ({i + 1}/{len(cases)})")
+            runs.append(_run_case(law, case, hs, spec, loaded.params, varied, radius[i], limits))
+            advance()
     settings = {"samples": samples, "seed": seed, "limits": limits, "confidence": confidence}
     summary = _summary([r for r, _ in runs], loaded, box, hifi, linear, spec, **settings)
     text = _write_outputs(Path(out), summary, [t for _, t in runs], loaded, hifi, spec)
@@ -568,7 +572,8 @@ def hifi_markdown(summary: dict[str, Any]) -> str:
     agg = summary["aggregate"]["hifi_true"]
     lines += [
         "",
-        f"Box samples ({agg['count']}): settled {100 * agg['settled_fraction']:.0f}%, worst "
+        f"Box samples ({agg['count']}): settled "
+        f"{format_yield(round(agg['settled_fraction'] * agg['count']), agg['count'])}, worst "
         f"settling {_fmt(agg['settling_time_s']['worst'])} s, worst peak α "
         f"{_fmt(agg['peak_tip_deflection_deg']['worst'], '.2f')} deg, worst peak V_cmd "
         f"{_fmt(agg['peak_command_V']['worst'], '.2f')} V (true tip, high fidelity).",
@@ -581,7 +586,8 @@ def _yield_line(verdict: dict[str, Any], samples: int) -> str:
     validation's table (:func:`tuner.analysis.montecarlo.summary_markdown`)."""
     return (
         f"Yield over the {samples} box samples ({verdict['criteria']}): "
-        f"{100 * verdict['yield']:.1f}% ({verdict['failed_samples']} violate); "
+        f"{format_yield(samples - verdict['failed_samples'], samples)} "
+        f"({verdict['failed_samples']} violate); "
         f"P(violation) ≤ {100 * verdict['bound']:.3g}% at {100 * verdict['confidence']:g}% "
         "confidence (Clopper-Pearson)."
     )

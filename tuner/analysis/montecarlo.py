@@ -32,9 +32,10 @@ from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
 from plant.validation import probability, real, whole
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
+from tuner.progress import counting, format_yield, shows_bars
 from tuner.sim.closed_loop import SimulationSpec, batch_backend
 from tuner.sim.metrics import METRIC_NAMES
-from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
+from tuner.sim.parallel import DEFAULT_TASK_SIZE, Executor, SerialExecutor, evaluate_metrics
 
 __all__ = [
     "DEFAULT_CONFIDENCE",
@@ -412,14 +413,39 @@ def _simulate(
     by_spec: dict[SimulationSpec, list[Candidate]] = {}
     for c in candidates:
         by_spec.setdefault(c.spec, []).append(c)
-    for spec, group in by_spec.items():
-        K = np.vstack([np.tile(c.law.K, (n, 1)) for c in group])
-        M = evaluate_metrics(
-            K, np.tile(P, (len(group), 1)), spec, executor=executor, jit=jit, progress=progress
-        )
-        for i, c in enumerate(group):
-            metrics[c.name] = M[i * n : (i + 1) * n]
+    with counting(progress, n * len(candidates), "validate: simulations") as advance:
+        for spec, group in by_spec.items():
+            K = np.vstack([np.tile(c.law.K, (n, 1)) for c in group])
+            M = evaluate_metrics(
+                K,
+                np.tile(P, (len(group), 1)),
+                spec,
+                executor=executor,
+                jit=jit,
+                progress=_task_counter(progress, advance, n * len(group)),
+            )
+            for i, c in enumerate(group):
+                metrics[c.name] = M[i * n : (i + 1) * n]
     return metrics
+
+
+def _task_counter(
+    progress: Progress, advance: Callable[..., None], rows: int
+) -> Callable[[str], None]:
+    """The executor's progress callable for ``rows`` simulations in tasks of
+    :data:`~tuner.sim.parallel.DEFAULT_TASK_SIZE`: each finished task advances the bar by its
+    rows; its ``"k/n tasks done"`` line is passed on only when no bar shows the count."""
+    left = rows
+
+    def task_done(msg: str) -> None:
+        nonlocal left
+        step = min(DEFAULT_TASK_SIZE, left)
+        left -= step
+        advance(step)
+        if not shows_bars(progress):
+            progress(msg)
+
+    return task_done
 
 
 def _controller_result(
@@ -445,7 +471,7 @@ def _controller_result(
         v_max=c.spec.v_max,
     )
     progress(
-        f"  {c.name}: yield {100 * result.yield_fraction:.1f}% "
+        f"  {c.name}: yield {format_yield(n - k, n)} "
         f"({k} of {n} violate {yield_spec.describe()}); violation probability "
         f"<= {100 * result.bound:.3g}% at {100 * confidence:g}% confidence"
     )
@@ -496,8 +522,9 @@ def summary_markdown(res: MonteCarloResult) -> str:
     for name, c in res.controllers.items():
         ts = c.column("settling_time_s")
         lines.append(
-            f"| {name}: {c.label} | {100 * c.yield_fraction:.1f}% | {c.violations} | "
-            f"{100 * c.bound:.3g}% | {100 * np.mean(np.isfinite(ts)):.0f}% | "
+            f"| {name}: {c.label} | {format_yield(c.passed.size - c.violations, c.passed.size)} | "
+            f"{c.violations} | {100 * c.bound:.3g}% | "
+            f"{format_yield(int(np.count_nonzero(np.isfinite(ts))), ts.size)} | "
             f"{_fmt(float(np.quantile(ts, 0.5, method='lower')))} / {_fmt(float(np.max(ts)))} | "
             f"{np.max(c.column('peak_tip_deflection_deg')):.2f} | "
             f"{np.max(c.column('peak_command_V')):.2f} |"

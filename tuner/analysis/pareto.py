@@ -40,6 +40,7 @@ from tuner.control.cl_law import cl_gain_function
 from tuner.control.gains_file import load_gains_file
 from tuner.plots.common import save_figure
 from tuner.plots.pareto import plot_front, plot_heatmaps
+from tuner.progress import counting
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
 from tuner.tuning.config import MODES, TuneConfig
@@ -362,18 +363,20 @@ def _interior(
     history: list[tuple[float, np.ndarray]] = [(math.log(b.f2), z_b)] if z_b is not None else []
     interior: list[ParetoPoint] = []
     prev_f1 = b.f1
-    for k, e in sorted(enumerate(eps, 1), key=lambda ke: ke[1]):
-        starts = _starts(history, e, z_start, warm)
-        f1_prev = prev_f1 if (warm and history) else math.inf
-        p, z = _best_of(problem, mode, k, e, starts, f1_prev)
-        interior.append(p)
-        if z is not None:
-            history.append((math.log(max(p.f2, 1e-300)), z))
-            prev_f1 = p.f1
-        progress(
-            f"  [{mode}] point {k + 1}/{n_points}: f2 <= {e:.4g}: f1={p.f1:.4g}, "
-            f"f2={p.f2:.4g} ({p.status}, {p.iterations} it, {p.time_s:.1f} s)"
-        )
+    with counting(progress, len(eps), f"pareto [{mode}] points") as advance:
+        for k, e in sorted(enumerate(eps, 1), key=lambda ke: ke[1]):
+            starts = _starts(history, e, z_start, warm)
+            f1_prev = prev_f1 if (warm and history) else math.inf
+            p, z = _best_of(problem, mode, k, e, starts, f1_prev)
+            interior.append(p)
+            if z is not None:
+                history.append((math.log(max(p.f2, 1e-300)), z))
+                prev_f1 = p.f1
+            progress(
+                f"  [{mode}] point {k + 1}/{n_points}: f2 <= {e:.4g}: f1={p.f1:.4g}, "
+                f"f2={p.f2:.4g} ({p.status}, {p.iterations} it, {p.time_s:.1f} s)"
+            )
+            advance()
     return interior
 
 

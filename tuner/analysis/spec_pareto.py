@@ -31,6 +31,7 @@ from tuner.control.cl_gains import PAPER_GAINS
 from tuner.control.cl_law import cl_law
 from tuner.plots.common import save_figure
 from tuner.plots.pareto import plot_spec_pareto
+from tuner.progress import counting
 from tuner.sim.sampled_loop import SampledPlants, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import hifi_spec_rows
@@ -155,32 +156,34 @@ def _sweep(
     order = [centre, *range(centre - 1, -1, -1), *range(centre + 1, len(limits))]
     warm = centre_warm = _Warm(scenarios=sets["tuning"])
     points: list[dict[str, Any]] = []
-    for i, idx in enumerate(order):
-        if idx in (centre - 1, centre + 1):
-            warm = centre_warm
-        c = _point_config(cfg, limits[idx], warm.settling_s)
-        res = _solve(c, warm, sets, checks, lqr_K, progress)
-        point: dict[str, Any] = {
-            "peak_alpha_deg_max": limits[idx],
-            "met": bool(res.best and res.best.met),
-        }
-        if res.best is not None and res.best.met:
-            warm = _Warm(
-                scenarios=res.problem.scenarios,
-                extra=res.problem.stability_extra,
-                z=res.best.z,
-                settling_s=res.best.worst_settling_s,
+    with counting(progress, len(order), "pareto points") as advance:
+        for i, idx in enumerate(order):
+            if idx in (centre - 1, centre + 1):
+                warm = centre_warm
+            c = _point_config(cfg, limits[idx], warm.settling_s)
+            res = _solve(c, warm, sets, checks, lqr_K, progress)
+            point: dict[str, Any] = {
+                "peak_alpha_deg_max": limits[idx],
+                "met": bool(res.best and res.best.met),
+            }
+            if res.best is not None and res.best.met:
+                warm = _Warm(
+                    scenarios=res.problem.scenarios,
+                    extra=res.problem.stability_extra,
+                    z=res.best.z,
+                    settling_s=res.best.worst_settling_s,
+                )
+                if idx == centre:
+                    centre_warm = warm
+                point.update(_checked(res, c, checks))
+            elapsed = time.perf_counter() - t0
+            eta = elapsed / (i + 1) * (len(order) - i - 1)
+            progress(
+                f"pareto: {i + 1}/{len(limits)}: {_point_line(point)} "
+                f"[{elapsed:.0f} s elapsed, about {eta:.0f} s to go]"
             )
-            if idx == centre:
-                centre_warm = warm
-            point.update(_checked(res, c, checks))
-        elapsed = time.perf_counter() - t0
-        eta = elapsed / (i + 1) * (len(order) - i - 1)
-        progress(
-            f"pareto: {i + 1}/{len(limits)}: {_point_line(point)} "
-            f"[{elapsed:.0f} s elapsed, about {eta:.0f} s to go]"
-        )
-        points.append(point)
+            points.append(point)
+            advance()
     return points
 
 

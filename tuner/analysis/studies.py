@@ -37,6 +37,7 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.linear_law import LinearLaw, check_friction
 from tuner.plots.common import plot_damping_scan, plot_paper_layout, save_figure
+from tuner.progress import counting, shows_bars
 from tuner.sim.closed_loop import (
     SimulationResult,
     SimulationSpec,
@@ -206,13 +207,18 @@ def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Pro
     results = simulate_batch(laws, [params] * len(laws), spec)
     rows = [_row(cid, lw, r, params) for cid, lw, r in zip(ids, laws, results, strict=True)]
 
-    for k, (cid, r, case) in enumerate(zip(ids, results, cases, strict=True), 1):
-        progress(f"[{k}/{len(cases)}] {cid}: {r.label}")
-        name = f"fig{case['figure']:02d}.png"
-        save_figure(
-            plot_paper_layout([r], ["tip angle"], title=f"{cid} (simulation, cltune): {r.label}"),
-            out / name,
-        )
+    with counting(progress, len(cases), "paper_sweeps: cases") as advance:
+        for k, (cid, r, case) in enumerate(zip(ids, results, cases, strict=True), 1):
+            if not shows_bars(progress):
+                progress(f"[{k}/{len(cases)}] {cid}: {r.label}")
+            name = f"fig{case['figure']:02d}.png"
+            save_figure(
+                plot_paper_layout(
+                    [r], ["tip angle"], title=f"{cid} (simulation, cltune): {r.label}"
+                ),
+                out / name,
+            )
+            advance()
 
     for name, title, members in groups:
         progress(f"group {name}: {len(members)} cases")

@@ -32,6 +32,7 @@ from tuner.hardware.report import (
     EXIT_NOT_SETTLED,
     EXIT_RECORD_ELSEWHERE,
 )
+from tuner.progress import Reporter
 from tuner.sim.metrics import StepMetrics
 from tuner.tuning.job import EXIT_NOT_CONVERGED
 
@@ -45,6 +46,7 @@ __all__ = [
     "add_command",
     "add_gains",
     "add_out",
+    "add_quiet",
     "add_samples",
     "add_seed",
     "bounded_float",
@@ -59,6 +61,7 @@ __all__ = [
     "print_progress",
     "print_result",
     "probability",
+    "reporter",
     "voltage_limit",
     "whole_number",
 ]
@@ -329,6 +332,24 @@ def print_result(text: str, out: Path, note: str = "") -> None:
 def print_progress(msg: str) -> None:
     """A progress line, to stderr (stdout holds the result)."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def add_quiet(p: argparse.ArgumentParser) -> None:
+    """``--quiet``: no progress lines or bars (see :func:`reporter`)."""
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress on stderr (without it: a bar with an ETA when stderr is a "
+        "terminal, plus the progress lines; plain lines only in a log or a pipe); errors "
+        "and the result still show",
+    )
+
+
+def reporter(args: argparse.Namespace) -> Reporter:
+    """The progress of a command (``progress=`` of the library): lines and, when stderr is
+    a terminal, bars on stderr; nothing with ``--quiet``."""
+    return Reporter(sys.stderr, quiet=bool(getattr(args, "quiet", False)))
 
 
 METRIC_ROWS: tuple[tuple[str, str, str], ...] = (

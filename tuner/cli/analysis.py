@@ -34,14 +34,15 @@ from tuner.cli._common import (
     add_command,
     add_gains,
     add_out,
+    add_quiet,
     add_samples,
     add_seed,
     finite_float,
     make_out_dir,
     out_folder,
-    print_progress,
     print_result,
     probability,
+    reporter,
     whole_number,
 )
 from tuner.control.gains_file import LoadedGains, load_gains_file
@@ -68,6 +69,7 @@ def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
         "tuner/tuning/default_study.toml) and analysis tables (default: the embedded study)",
     )
     add_out(p, f"runs/{command}-<time>")
+    add_quiet(p)
 
 
 def _add_parallel(p: argparse.ArgumentParser) -> None:
@@ -182,11 +184,11 @@ def _run_certify(args: argparse.Namespace) -> ExitCode:
             loop=cfg.loop,
             options=opts,
             nominal=loaded.params,
-            progress=print_progress,
+            progress=reporter(args),
         )
         write = write_sampled_certificate
     else:
-        cert = certify_gains(loaded, cfg, box, opts, progress=print_progress)
+        cert = certify_gains(loaded, cfg, box, opts, progress=reporter(args))
         write = write_certificate
     make_out_dir(out)
     write(cert, out)
@@ -309,7 +311,7 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
             yield_spec=yield_spec,
             confidence=args.confidence,
             executor=ex,
-            progress=print_progress,
+            progress=reporter(args),
         )
     make_out_dir(out)
     _write_mc(res, out)
@@ -342,7 +344,7 @@ def _run_validate_high(
         seed=args.seed,
         spec=spec,
         out=out,
-        progress=print_progress,
+        progress=reporter(args),
         hifi=hifi,
         limits=YieldSpec(limits=given) if given else None,
         confidence=args.confidence,
@@ -439,7 +441,7 @@ def _run_pareto(args: argparse.Namespace) -> ExitCode:
         return _run_spec_pareto(args, cfg)
     out = out_folder(args.out, "pareto")
     with make_executor(args.workers, args.scheduler) as ex:
-        doc = run_pareto(cfg, pcfg, out, executor=ex, progress=print_progress)
+        doc = run_pareto(cfg, pcfg, out, executor=ex, progress=reporter(args))
     print_result(pareto_markdown(doc), out)
     return ExitCode.OK
 
@@ -463,7 +465,7 @@ def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> ExitCode:
     if cfg.loop_model != "sampled":
         raise ConfigError("pareto: the spec sweep runs on the sampled loop (loop.model = sampled)")
     out = out_folder(args.out, "pareto")
-    doc = run_spec_pareto(cfg, out, alpha_limits=limits, progress=print_progress)
+    doc = run_spec_pareto(cfg, out, alpha_limits=limits, progress=reporter(args))
     print_result(spec_pareto_markdown(doc), out)
     return ExitCode.OK
 
@@ -511,7 +513,7 @@ def _run_robustness(args: argparse.Namespace) -> ExitCode:
             samples=args.samples,
             seed=args.seed,
             executor=ex,
-            progress=print_progress,
+            progress=reporter(args),
         )
     atomic_write_text(out / "summary.md", "# cltune robustness\n\n" + text)
     print_result(text, out)

@@ -9,9 +9,10 @@ from tuner.cli._common import (
     ExitCode,
     add_command,
     add_out,
+    add_quiet,
     out_folder,
-    print_progress,
     print_result,
+    reporter,
 )
 
 __all__ = ["add_commands"]
@@ -28,11 +29,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("name", help="study name under studies/ (e.g. paper_sweeps) or a folder")
     add_out(p, "runs/study-NAME-<time>")
+    add_quiet(p)
 
 
 def _run_study(args: argparse.Namespace) -> ExitCode:
     from tuner.analysis.studies import run_study
 
     out = out_folder(args.out, f"study-{Path(args.name).name}")
-    print_result(run_study(args.name, out, progress=print_progress), out)
+    print_result(run_study(args.name, out, progress=reporter(args)), out)
     return ExitCode.OK

@@ -19,11 +19,12 @@ from tuner.cli._common import (
     ExitCode,
     add_command,
     add_out,
+    add_quiet,
     add_seed,
     finite_float,
     out_folder,
-    print_progress,
     print_result,
+    reporter,
     whole_number,
 )
 from tuner.tuning.config import default_config_document
@@ -66,6 +67,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="nominal plant parameters TOML with a [parameters] table",
     )
     add_out(p, "runs/tune-<time>")
+    add_quiet(p)
     _add_search_flags(
         p.add_argument_group("search (default: the config's [tune] and [loop] tables)"), default
     )
@@ -201,6 +203,6 @@ def _run_tune(args: argparse.Namespace) -> ExitCode:
 
     cfg = load_tune_config(args.config, overrides=_overrides(args), params_file=args.params)
     out = out_folder(args.out, "tune")
-    outcome = run_tune_job(cfg, out, progress=print_progress)
+    outcome = run_tune_job(cfg, out, progress=reporter(args))
     print_result(outcome.summary, out, "" if outcome.gains_written else " (gains.json not written)")
     return ExitCode(outcome.exit_code)

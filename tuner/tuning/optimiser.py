@@ -33,6 +33,7 @@ from plant.uncertainty import Scenario
 from tuner.control.baselines import lqr_law
 from tuner.control.cl_gains import CLGains, positivity_violations
 from tuner.control.cl_law import cl_gain_function
+from tuner.progress import counting
 from tuner.sim.closed_loop import pole_extremes
 from tuner.sim.native import jit_available, jit_options, jit_workdir
 from tuner.sim.sampled_loop import (
@@ -910,10 +911,12 @@ def tune(
     start_obj = problem.aggregate_value(problem.objectives(problem.map.from_gains(cfg.start)))
     results = []
     starts = _starts(problem, cfg, [g for g in (warm_starts or []) if g.a1 == cfg.start.a1])
-    for i, z0 in enumerate(starts):
-        r = problem.solve_from(z0, index=i)
-        results.append(r)
-        progress(_start_line(r, len(starts), mode))
+    with counting(progress, len(starts), f"tune [{mode}] starts") as advance:
+        for i, z0 in enumerate(starts):
+            r = problem.solve_from(z0, index=i)
+            results.append(r)
+            progress(_start_line(r, len(starts), mode))
+            advance()
     common = {
         "start_objective": start_obj,
         "iterations": sum(r.iterations for r in results),

@@ -53,6 +53,7 @@ from plant.errors import ConfigError, GainsError
 from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_gain_function
+from tuner.progress import counting
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     ROW_ALPHA,
@@ -843,16 +844,21 @@ class _Exchange:
             for z, K in zip(zs, Ks, strict=True)
             if problem.slowest_rate(K) > 0
         ]
-        for z0, ex in sorted(checked, key=lambda c: _excess(c[1], self.cfg)):
-            # T starts at the start's own exact worst settling time (where it is feasible)
-            t0 = ex["worst"]["settling_time_s"]
-            sol = problem.solve(z0, t0 if math.isfinite(t0) else None, **self.solve_kw)
-            result.solves.append(sol)
-            self._report(f"start {len(result.solves)}", sol)
-            if _better(sol, result.best):
-                result.best = sol
-            if sol.met:
-                break
+        desc = f"tune [{self.label}] starts"
+        with counting(self.progress, len(checked), desc) as advance:
+            ordered = sorted(checked, key=lambda c: _excess(c[1], self.cfg))
+            for k, (z0, ex) in enumerate(ordered, 1):
+                # T starts at the start's own exact worst settling time (where it is feasible)
+                t0 = ex["worst"]["settling_time_s"]
+                sol = problem.solve(z0, t0 if math.isfinite(t0) else None, **self.solve_kw)
+                result.solves.append(sol)
+                self._report(f"start {len(result.solves)}", sol)
+                if _better(sol, result.best):
+                    result.best = sol
+                # a start that meets the spec ends the search: the rest are not needed
+                advance(len(ordered) - k + 1 if sol.met else 1)
+                if sol.met:
+                    break
 
     def check_pool(self, result: SpecTuneResult, best: SpecSolve) -> np.ndarray:
         """Spec rows of the pool for ``best`` (records of the optimiser's length: the pool
