@@ -141,6 +141,26 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(ExitCode.ERROR, f"{self.prog}: error: {message}\n")
 
+    def parse_args(  # type: ignore[override]
+        self, args: Any = None, namespace: argparse.Namespace | None = None
+    ) -> argparse.Namespace:
+        """argparse's, but words no parser knows are the subcommand's error (``cltune tune:
+        error: unrecognized arguments: ...``): argparse leaves them to the top parser,
+        whose message would name no command."""
+        ns, extra = self.parse_known_args(args, namespace)
+        if extra:
+            (self._command_parser(ns) or self).error(f"unrecognized arguments: {' '.join(extra)}")
+        return ns
+
+    def _command_parser(self, ns: argparse.Namespace) -> argparse.ArgumentParser | None:
+        """The parser of the subcommand ``ns`` names, or None (no subcommands, or none
+        chosen)."""
+        for action in self._actions:  # argparse has no public list of a parser's actions
+            if isinstance(action, argparse._SubParsersAction):
+                name = getattr(ns, action.dest, None)
+                return action.choices.get(name) if name else None
+        return None
+
 
 # --------------------------------------------------------------------------- field -> flag
 class FieldFlags:

@@ -19,7 +19,7 @@ from typing import Any
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.rig import QuanserRig, Rig, SimulatedRig
 from plant.sensors import SensorSpec
 from tuner.cli._common import (
@@ -37,6 +37,7 @@ from tuner.cli._common import (
     whole_number,
 )
 from tuner.control.gains_file import LoadedGains, load_gains_file
+from tuner.hardware.experiment import WATCHDOG_MIN_S, WATCHDOG_PERIODS
 from tuner.hardware.runner import EXPERIMENTS, LIMIT_CYCLE_WINDOW_S, RunSpec, run_rig
 
 __all__ = ["add_commands"]
@@ -135,7 +136,17 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
     _add_numbers(p, _RUN_FLAGS)
     add_out(p, "runs/rig-<time>")
     _add_experiment_flags(p.add_argument_group("experiment"))
-    _add_safety_flags(p.add_argument_group("safety and filters"))
+    _add_safety_flags(
+        p.add_argument_group(
+            "safety and filters",
+            "The command is clamped at the gains file's voltage limit (voltage_limit_V, "
+            f"{ACTUATOR_LIMIT_V:g} V by default) before it is written; the board's watchdog, "
+            f"armed when sampling starts, sets the motor to 0 V when no write comes for "
+            f"{WATCHDOG_PERIODS} sample periods (at least {WATCHDOG_MIN_S * 1e3:g} ms: the "
+            "program stalled or was killed); every exit (end, limit, misses, fault, Ctrl-C) "
+            "writes 0 V.",
+        )
+    )
     _add_sim_flags(p.add_argument_group("simulated rig (--backend sim)"))
     _add_quanser_flags(p.add_argument_group("Quanser rig (--backend quanser)"))
 
@@ -158,10 +169,25 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float, str, str], ...] = (
         positive_float,
         20.0,
         "D",
-        "stop when |tip deflection| exceeds this [deg]",
+        "tip-deflection limit: the run stops (0 V, exit 3) at the first sample with "
+        "|alpha| above it [deg]",
     ),
-    ("--theta-limit-deg", positive_float, 100.0, "D", "stop when |hub angle| exceeds this [deg]"),
-    ("--max-misses", whole_number(), 50, "N", "missed-deadline budget"),
+    (
+        "--theta-limit-deg",
+        positive_float,
+        100.0,
+        "D",
+        "hub-angle limit: the run stops (0 V, exit 3) at the first sample with |theta| "
+        "above it [deg]",
+    ),
+    (
+        "--max-misses",
+        whole_number(),
+        50,
+        "N",
+        "missed-deadline budget: an iteration that ends after the next tick is a miss (the "
+        "loop skips to the next tick ahead); more than N misses stop the run (0 V, exit 4)",
+    ),
     ("--filter-hz", positive_float, 50.0, "HZ", "derivative filter cutoff [Hz]"),
     ("--filter-damping", positive_float, 0.9, "Z", "derivative filter damping ratio"),
 )

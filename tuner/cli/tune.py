@@ -77,13 +77,45 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
 
 
+MODE_HELP = (
+    "which CL gains the optimiser frees: 'all' (a2, a3, epsilon and c0; a1 stays the "
+    "start's) or 'epsilon,c0' (only those two; a1, a2, a3 stay the start's), or both as a "
+    "comma list ('epsilon,c0,all'). The weighted objective tunes only the modes given "
+    "(without --mode: both, epsilon,c0 first as a warm start of all) and the first one "
+    "given ships if it passes the check on the loop that runs, else the other; the spec "
+    "objective tunes one mode"
+)
+"""Help of ``tune --mode``."""
+
+
+def parse_modes(text: str) -> list[str]:
+    """The modes of ``--mode``: one of :data:`~tuner.tuning.config.MODES` or a comma list of
+    them (``epsilon,c0`` is one mode: its comma is part of its name), in the order given.
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        An unknown name, a name given twice, or nothing (the message lists the valid ones).
+    """
+    from tuner.tuning.config import MODES
+
+    words, modes = [w.strip() for w in text.split(",")], []
+    i = 0
+    while i < len(words):
+        pair = ",".join(words[i : i + 2])
+        name = pair if pair in MODES else words[i]
+        if name not in MODES or name in modes:
+            why = "given twice" if name in modes else "unknown mode"
+            raise argparse.ArgumentTypeError(
+                f"{why} {name!r} in {text!r}; valid: {' or '.join(sorted(MODES, reverse=True))}"
+                ", or both as a comma list (epsilon,c0,all)"
+            )
+        modes.append(name)
+        i += name.count(",") + 1
+    return modes
+
+
 _CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
-    (
-        "mode",
-        "tune",
-        ("epsilon,c0", "all"),
-        "which gains are free: all (a2, a3, epsilon, c0) or epsilon,c0",
-    ),
     (
         "objective",
         "tune",
@@ -95,7 +127,9 @@ _CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
         "aggregate",
         "tune",
         ("mean", "worst", "cvar"),
-        "how the scenarios' objectives combine (mean: weighted only)",
+        "how the objective combines the scenarios: worst (the largest over the scenarios), "
+        "cvar (the mean of the worst tail, the config's tune.cvar_beta share of them) or "
+        "mean (the average; weighted objective only)",
     ),
     (
         "model",
@@ -128,6 +162,14 @@ _LIMITS: tuple[tuple[str, str, Any, str, str], ...] = (
 
 
 def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> None:
+    g.add_argument(
+        "--mode",
+        type=parse_modes,
+        default=None,
+        metavar="MODE[,MODE]",
+        help=f"{MODE_HELP} (default: {default['tune']['mode']}; the weighted objective tunes "
+        "both then)",
+    )
     for dest, table, choices, what in _CHOICES:
         g.add_argument(
             "--" + dest,
@@ -140,9 +182,16 @@ def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> No
         type=whole_number(),
         default=None,
         metavar="N",
-        help=f"plant samples the optimiser tunes on (default: {default['tune']['scenarios']})",
+        help="plant scenarios the optimiser tunes on: N samples of the uncertainty box "
+        "(the config's [uncertainty] table; more: more robust, slower; a fresh hold-out "
+        f"set and the box corners check the result) (default: {default['tune']['scenarios']})",
     )
-    add_seed(g, f"seed of those samples (default: {default['tune']['seed']})", minimum=None)
+    add_seed(
+        g,
+        "seed of the tuning scenarios (any whole number; the same seed gives the same "
+        f"scenarios, the hold-out set has its own) (default: {default['tune']['seed']})",
+        minimum=None,
+    )
 
 
 def _add_spec_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> None:
@@ -168,9 +217,11 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The config tables the flags set."""
     tune = {
         k: getattr(args, k)
-        for k in ("mode", "aggregate", "scenarios", "seed")
+        for k in ("aggregate", "scenarios", "seed")
         if getattr(args, k) is not None
     }
+    if args.mode:  # the first mode given is the one preferred at the gate
+        tune["mode"] = args.mode[0]
     objective = args.objective or ("weighted" if args.model == "design" else None)
     if objective:
         tune["objective"] = objective
@@ -203,6 +254,6 @@ def _run_tune(args: argparse.Namespace) -> ExitCode:
 
     cfg = load_tune_config(args.config, overrides=_overrides(args), params_file=args.params)
     out = out_folder(args.out, "tune")
-    outcome = run_tune_job(cfg, out, progress=reporter(args))
+    outcome = run_tune_job(cfg, out, progress=reporter(args), modes=args.mode)
     print_result(outcome.summary, out, "" if outcome.gains_written else " (gains.json not written)")
     return ExitCode(outcome.exit_code)

@@ -1,6 +1,7 @@
 """The ``cltune tune`` job: tune, validate on exact metrics, compare, write files and figures.
 
-Data flow: config -> scenarios (and a fresh hold-out set) -> robust NLP (both modes) ->
+Data flow: config -> scenarios (and a fresh hold-out set) -> robust NLP (both modes, or
+those asked for) ->
 exact metrics (exact clamp, the record's grid) of the tuned gains, the paper's gains and the
 PFL / LQR baselines on the same scenarios -> the stability gate on the loop that runs
 (:func:`tuner.tuning.shipping.stability_gate`) -> gains.json
@@ -14,20 +15,21 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
-from plant.errors import GainsFileError
+from plant.errors import ConfigError, GainsFileError
 from plant.uncertainty import Scenario
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_envelope, plot_response, save_figure
+from tuner.progress import counting
 from tuner.sim.closed_loop import (
     SimulationResult,
     SimulationSpec,
@@ -233,10 +235,36 @@ MODE_KEYS = {"all": "tuned all", "epsilon,c0": "tuned eps,c0"}
 """The table entry of each mode's tuned law."""
 
 
-def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None) -> TuneOutcome:
+TUNE_ORDER: tuple[str, ...] = ("epsilon,c0", "all")
+"""The modes the weighted job tunes, in this order (the epsilon,c0 optimum warm-starts mode
+all, which contains it)."""
+
+
+def run_tune_job(
+    cfg: TuneConfig,
+    out: Path,
+    progress: Progress = lambda _: None,
+    *,
+    modes: Sequence[str] | None = None,
+) -> TuneOutcome:
     """Run the whole default job into ``out`` (see the module docstring); with
     ``tune.objective = "spec"`` (the default) the spec-driven job of
-    :mod:`tuner.tuning.spec_job`."""
+    :mod:`tuner.tuning.spec_job`.
+
+    Parameters
+    ----------
+    modes : sequence of str, optional
+        The modes to tune (default: both, :data:`TUNE_ORDER`); they must include
+        ``cfg.mode``, the mode preferred at the gate. The spec job tunes ``cfg.mode`` only,
+        so it takes no other mode.
+
+    Raises
+    ------
+    ConfigError
+        ``modes`` has a name not in :data:`TUNE_ORDER`, leaves out ``cfg.mode``, or holds
+        another mode with ``tune.objective = "spec"``.
+    """
+    modes = _modes(cfg, modes)
     if cfg.objective == "spec":
         from tuner.tuning.spec_job import run_spec_job
 
@@ -251,7 +279,7 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
         + (cfg.loop.label if cfg.loop_model == "sampled" else "continuous design model")
     )
     gate_plants = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
-    problems, results = _tune_modes(cfg, scenarios, corners, gate_plants, progress)
+    problems, results = _tune_modes(cfg, modes, scenarios, corners, gate_plants, progress)
     out.mkdir(parents=True, exist_ok=True)
 
     laws = _laws(cfg, results)
@@ -260,7 +288,9 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
     # Only gains stable on the loop that runs (every hold-out scenario and box corner,
     # gauge and tip readings) may ship; prefer the configured mode, else the other.
     candidates = [cfg.mode] + [m for m in ("all", "epsilon,c0") if m != cfg.mode]
-    candidates = [m for m in candidates if MODE_KEYS[m] in table and results[m].success]
+    candidates = [
+        m for m in candidates if m in results and MODE_KEYS[m] in table and results[m].success
+    ]
     chosen, gate_notes = shipping.stability_gate(
         [(m, MODE_KEYS[m]) for m in candidates], table, cfg.mode, progress
     )
@@ -299,27 +329,48 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
     return _outcome(out, main, shipment, table, bool(holdout))
 
 
+def _modes(cfg: TuneConfig, modes: Sequence[str] | None) -> tuple[str, ...]:
+    """The modes to tune, in :data:`TUNE_ORDER` (see :func:`run_tune_job`)."""
+    if modes is None:
+        return (cfg.mode,) if cfg.objective == "spec" else TUNE_ORDER
+    unknown = [m for m in modes if m not in TUNE_ORDER]
+    if unknown:
+        raise ConfigError(
+            f"mode: unknown mode {unknown[0]!r}; expected {' or '.join(TUNE_ORDER)} "
+            "(or both, separated by a comma)"
+        )
+    if cfg.mode not in modes:
+        raise ConfigError(f"mode: the modes tuned ({', '.join(modes)}) leave out {cfg.mode!r}")
+    if cfg.objective == "spec" and set(modes) != {cfg.mode}:
+        raise ConfigError(
+            f"mode: the spec objective tunes one mode, got {', '.join(modes)} (more than one "
+            "needs tune.objective = 'weighted')"
+        )
+    return tuple(m for m in TUNE_ORDER if m in modes)
+
+
 def _tune_modes(
     cfg: TuneConfig,
+    modes: tuple[str, ...],
     scenarios: list[Scenario],
     corners: list[Scenario],
     gate_plants: dict[str, Any],
     progress: Progress,
 ) -> tuple[dict[str, TuneProblem], dict[str, TuneResult]]:
-    """Both modes, epsilon,c0 first: its optimum is a warm start (and the fallback) of mode
-    all, which contains it; the corner exchange is spent only on the mode meant to ship."""
+    """The ``modes``, epsilon,c0 first: its optimum is a warm start (and the fallback) of
+    mode all, which contains it; the corner exchange is spent only on the mode meant to
+    ship. A bar on ``progress`` counts the modes (each mode's starts: a bar inside it)."""
     results: dict[str, TuneResult] = {}
     problems: dict[str, TuneProblem] = {}
-    for mode in ("epsilon,c0", "all"):
-        warm = (
-            [results["epsilon,c0"].gains]
-            if mode == "all" and results["epsilon,c0"].gains is not None
-            else []
-        )
-        exchange = gate_plants.get("corners", {}) if mode == cfg.mode else {}
-        problems[mode], results[mode] = _tune_with_corner_exchange(
-            cfg, mode, scenarios, corners, exchange, warm, progress, problems.get("epsilon,c0")
-        )
+    with counting(progress, len(modes), "tune: modes") as advance:
+        for mode in modes:
+            first = results.get("epsilon,c0")
+            warm = [first.gains] if mode == "all" and first and first.gains is not None else []
+            exchange = gate_plants.get("corners", {}) if mode == cfg.mode else {}
+            problems[mode], results[mode] = _tune_with_corner_exchange(
+                cfg, mode, scenarios, corners, exchange, warm, progress, problems.get("epsilon,c0")
+            )
+            advance()
     return problems, results
 
 
@@ -331,7 +382,7 @@ def _laws(cfg: TuneConfig, results: dict[str, TuneResult]) -> dict[str, LinearLa
         "paper eps=30": cl_law(cfg.start.replace(epsilon=30.0, c0=0.2), p, cfg.friction),
     }
     for mode, key in (("epsilon,c0", "tuned eps,c0"), ("all", "tuned all")):
-        if results[mode].gains is not None:
+        if mode in results and results[mode].gains is not None:
             laws[key] = cl_law(results[mode].gains, p, cfg.friction)
     laws["PFL"] = pfl_law(p, friction=cfg.friction)
     laws["LQR"] = lqr_law(p)
