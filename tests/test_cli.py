@@ -139,6 +139,24 @@ def test_simulate_stores_inf_as_a_string(tmp_path, capsys) -> None:
 
 
 @pytest.mark.slow
+def test_an_unsettled_run_is_inf_in_every_json_it_writes(tmp_path, capsys) -> None:
+    # The paper's gains do not settle in the default 4 s record (zeta 0.007, the first
+    # mode's envelope e^(-0.093 t) is still 69 % at 4 s), nor on the 4 box plants below.
+    code, stdout, _ = _run(["simulate", "--out", str(tmp_path / "sim")], capsys)
+    assert code == 0 and "inf (not settled)" in stdout
+    sim = _read_json(tmp_path / "sim" / "metrics.json")
+    assert sim["settling_time_s"] == "inf"
+    gains = tmp_path / "sim" / "gains.json"
+    argv = ["validate", str(gains), "--samples", "4", "--workers", "1", "--quiet"]
+    assert _run([*argv, "--out", str(tmp_path / "mc")], capsys)[0] == 0
+    mc = _read_json(tmp_path / "mc" / "montecarlo.json")
+    settling = mc["controllers"]["tuned"]["metrics"]["settling_time_s"]
+    assert settling["max"] == settling["min"] == "inf" and settling["non_finite"] == 4
+    assert settling["mean_finite"] == "nan"  # the mean of no finite values
+    assert mc["controllers"]["tuned"]["settled_fraction"] == 0.0
+
+
+@pytest.mark.slow
 def test_simulate_flags_reach_the_simulation(tmp_path, capsys) -> None:
     out = tmp_path / "flags"
     argv = ["simulate", "--epsilon", "20", "--c0", "0.25", "--friction", "keep"]
@@ -523,6 +541,79 @@ def test_every_flag_has_help_and_shows_its_default_once(command) -> None:
         assert action.help, f"{command} {action.option_strings[0]} has no help"
         shown = formatter._expand_help(action) if action.help else ""
         assert shown.count("(default") <= 1, (command, action.option_strings[0], shown)
+    for action in parser._actions:  # a default to show is shown (a switch is off, [] none)
+        default = action.default
+        if default in (None, argparse.SUPPRESS, False) or default == []:
+            continue
+        name = (action.option_strings or [action.dest])[0]
+        assert f"(default: {default})" in formatter._expand_help(action), (command, name)
+
+
+def test_tune_and_rig_help_explain_the_values() -> None:
+    commands = _commands()
+    tune = " ".join(commands["tune"].format_help().split())
+    for text in (
+        "'all' (a2, a3, epsilon and c0; a1 stays the start's)",
+        "'epsilon,c0' (only those two",
+        "comma list ('epsilon,c0,all')",
+        "worst (the largest over the scenarios)",
+        "cvar (the mean of the worst tail",
+        "mean (the average; weighted objective only)",
+        "N samples of the uncertainty box",
+        "the same seed gives the same scenarios",
+        "--quiet",
+    ):
+        assert text in tune, text
+    rig = " ".join(commands["rig"].format_help().split())
+    for text in (
+        "tip-deflection limit: the run stops (0 V, exit 3)",
+        "hub-angle limit: the run stops (0 V, exit 3)",
+        "more than N misses stop the run (0 V, exit 4)",
+        "clamped at the gains file's voltage limit (voltage_limit_V, 4.2 V by default)",
+        "watchdog, armed when sampling starts, sets the motor to 0 V when no write comes for "
+        "10 sample periods (at least 50 ms",
+    ):
+        assert text in rig, text
+
+
+@pytest.mark.parametrize("command", ["tune", "validate", "certify", "pareto", "study"])
+def test_the_long_commands_take_quiet(command) -> None:
+    help_text = _commands()[command].format_help()
+    assert "-q, --quiet" in help_text and "no progress on stderr" in help_text
+
+
+@pytest.mark.parametrize(
+    ("argv", "line"),
+    [
+        (["tune", "--bogus"], "cltune tune: error: unrecognized arguments: --bogus"),
+        (["--bogus", "tune"], "cltune tune: error: unrecognized arguments: --bogus"),
+        (["tune", "extra"], "cltune tune: error: unrecognized arguments: extra"),
+        (
+            ["validate", "g.json", "--bogus", "3"],
+            "cltune validate: error: unrecognized arguments: --bogus 3",
+        ),
+        (["certify"], "cltune certify: error: the following arguments are required: gains"),
+        (
+            ["pareto", "--points", "1"],
+            "cltune pareto: error: argument --points: expected a whole number >= 2, got 1",
+        ),
+        (
+            ["rig", "--backend", "sim"],
+            "cltune rig: error: the following arguments are required: --gains",
+        ),
+        (
+            ["tune", "--mode", "epsilon"],
+            "cltune tune: error: argument --mode: unknown mode 'epsilon' in 'epsilon'; valid: "
+            "epsilon,c0 or all, or both as a comma list (epsilon,c0,all)",
+        ),
+        (["nope"], "cltune: error: argument COMMAND: invalid choice: 'nope'"),
+    ],
+)
+def test_usage_errors_name_the_subcommand(argv, line, capsys) -> None:
+    assert main(argv) == ExitCode.ERROR
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert len(err.splitlines()) == 1 and err.startswith(line), err
 
 
 def test_help_texts_show_the_defaults(capsys) -> None:

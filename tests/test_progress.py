@@ -142,3 +142,26 @@ def test_validate_shows_a_bar_on_a_terminal_and_none_quiet_or_in_a_log(
     out, err = capsys.readouterr()
     assert err == ""
     assert "yield" in out and "wrote" in out  # the result still shows
+
+
+@pytest.mark.parametrize(
+    ("violating", "shown"), [(0, "100.0%"), (1, "99.9%"), (5, "99.9%"), (10000, "0.0%")]
+)
+def test_the_validate_yield_line_is_100_only_without_violations(violating, shown) -> None:
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from tuner.analysis.montecarlo import YieldSpec, _controller_result
+    from tuner.sim.metrics import METRIC_NAMES
+
+    n = 10000
+    metrics = np.zeros((n, len(METRIC_NAMES)))
+    metrics[:, METRIC_NAMES.index("settling_time_s")] = 1.0  # within the default 1.5 s
+    metrics[:violating, METRIC_NAMES.index("settling_time_s")] = np.inf  # never settles
+    law = SimpleNamespace(K=np.zeros(4), label="test law")
+    candidate = SimpleNamespace(name="tuned", law=law, spec=SimpleNamespace(v_max=4.2))
+    lines: list[str] = []
+    result = _controller_result(candidate, metrics, YieldSpec(), 0.99, lines.append)
+    assert result.violations == violating
+    assert f"yield {shown} ({violating} of {n} violate" in lines[0]

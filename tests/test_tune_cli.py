@@ -234,6 +234,10 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
     metrics = _read_json(out / "metrics.json")
     assert metrics["mode"] == "epsilon,c0"
     assert metrics["aggregate"] == "cvar"
+    # --mode epsilon,c0: only that mode is tuned (without it, the weighted job tunes both)
+    assert set(metrics["solver"]) == {"epsilon,c0"}
+    assert "tuned all" not in metrics["comparison"] and "tuned eps,c0" in metrics["comparison"]
+    assert "tune [epsilon,c0" in stderr and "tune [all" not in stderr
     assert metrics["solver"]["epsilon,c0"]["starts"][0]["start_gains"] == pytest.approx(
         PAPER_GAINS.to_dict()
     )
@@ -513,3 +517,70 @@ def test_default_box_refuses_spillover_unstable_gains(tmp_path, capsys) -> None:
     assert metrics["shipped_mode"] is None
     for key in ("tuned all", "tuned eps,c0"):
         assert metrics["comparison"][key]["loop_check"]["verdict"] == "fail"
+
+
+@pytest.mark.parametrize(
+    ("text", "modes"),
+    [
+        ("all", ["all"]),
+        ("epsilon,c0", ["epsilon,c0"]),
+        ("epsilon,c0,all", ["epsilon,c0", "all"]),
+        ("all,epsilon,c0", ["all", "epsilon,c0"]),
+        (" all , epsilon,c0 ", ["all", "epsilon,c0"]),
+    ],
+)
+def test_mode_takes_a_mode_or_a_comma_list(text, modes) -> None:
+    from tuner.cli.tune import parse_modes
+
+    assert parse_modes(text) == modes
+
+
+@pytest.mark.parametrize(
+    ("text", "why"),
+    [
+        ("epsilon", "unknown mode 'epsilon'"),
+        ("c0", "unknown mode 'c0'"),
+        ("all,bogus", "unknown mode 'bogus'"),
+        ("", "unknown mode ''"),
+        ("all,all", "given twice 'all'"),
+        ("epsilon,c0,epsilon,c0", "given twice 'epsilon,c0'"),
+    ],
+)
+def test_mode_refuses_unknown_names_listing_the_valid_ones(text, why) -> None:
+    import argparse
+
+    from tuner.cli.tune import parse_modes
+
+    with pytest.raises(
+        argparse.ArgumentTypeError, match=rf"^{why} in .*; valid: epsilon,c0 or all"
+    ):
+        parse_modes(text)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["--mode", "all,epsilon,c0"],
+            "cltune tune: error: --mode: the spec objective tunes one mode, got all and "
+            "epsilon,c0 (more than one needs tune.objective = 'weighted')",
+        ),
+    ],
+)
+def test_the_spec_objective_tunes_one_mode(tmp_path, capsys, argv, message) -> None:
+    code, stdout, stderr = _run(["tune", *argv, "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and stdout == ""
+    assert _one_error_line(stderr) == message
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_job_refuses_modes_that_leave_out_the_preferred_one(tmp_path) -> None:
+    from plant.errors import ConfigError
+    from tuner.tuning.job import run_tune_job
+
+    cfg = load_tune_config(_config(tmp_path))  # weighted, mode all
+    with pytest.raises(ConfigError, match=r"^mode: the modes tuned \(epsilon,c0\) leave out 'all'"):
+        run_tune_job(cfg, tmp_path / "o", modes=["epsilon,c0"])
+    with pytest.raises(ConfigError, match=r"^mode: unknown mode 'both'"):
+        run_tune_job(cfg, tmp_path / "o", modes=["all", "both"])
+    assert not (tmp_path / "o").exists()

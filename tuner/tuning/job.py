@@ -340,10 +340,10 @@ def _modes(cfg: TuneConfig, modes: Sequence[str] | None) -> tuple[str, ...]:
             "(or both, separated by a comma)"
         )
     if cfg.mode not in modes:
-        raise ConfigError(f"mode: the modes tuned ({', '.join(modes)}) leave out {cfg.mode!r}")
+        raise ConfigError(f"mode: the modes tuned ({' and '.join(modes)}) leave out {cfg.mode!r}")
     if cfg.objective == "spec" and set(modes) != {cfg.mode}:
         raise ConfigError(
-            f"mode: the spec objective tunes one mode, got {', '.join(modes)} (more than one "
+            f"mode: the spec objective tunes one mode, got {' and '.join(modes)} (more than one "
             "needs tune.objective = 'weighted')"
         )
     return tuple(m for m in TUNE_ORDER if m in modes)
