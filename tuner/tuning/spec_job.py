@@ -30,6 +30,7 @@ from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_spec_envelope, save_figure
+from tuner.progress import counting
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import (
     discretise,
@@ -81,19 +82,21 @@ def _tune_families(
     one's exchanged tuning set."""
     lqr_K = lqr_law(cfg.nominal).K
     results: dict[str, SpecTuneResult] = {}
-    for fam in cfg.families:
-        done = [r for r in results.values() if r.best is not None and r.best.met]
-        results[fam] = tune_to_spec(
-            cfg,
-            done[0].problem.scenarios if done else sets["tuning"],
-            sets["pool"],
-            friction=fam,
-            start_K=[r.best.K for r in done] + [lqr_K],
-            corners=sets["corners"],
-            corner_plants=gate_plants.get("corners"),
-            stability_extra=done[0].problem.stability_extra if done else [],
-            progress=progress,
-        )
+    with counting(progress, len(cfg.families), "tune: families") as advance:
+        for fam in cfg.families:
+            done = [r for r in results.values() if r.best is not None and r.best.met]
+            results[fam] = tune_to_spec(
+                cfg,
+                done[0].problem.scenarios if done else sets["tuning"],
+                sets["pool"],
+                friction=fam,
+                start_K=[r.best.K for r in done] + [lqr_K],
+                corners=sets["corners"],
+                corner_plants=gate_plants.get("corners"),
+                stability_extra=done[0].problem.stability_extra if done else [],
+                progress=progress,
+            )
+            advance()
     return results
 
 
