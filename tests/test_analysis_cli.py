@@ -449,8 +449,8 @@ def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path,
     lines = capsys.readouterr().out.splitlines()
     # the Clopper-Pearson bound by its definition: P(Binomial(3, eps) <= 1) = 1 - 0.9
     eps = brentq(lambda e: binom.cdf(1, 3, e) - 0.1, 1e-9, 1 - 1e-9)
-    assert lines[2] == (
-        "Yield over the 3 box samples (stable and settled, settling_time_s <= 2.325): 66.7% "
+    assert lines[2] == (  # 2/3 = 66.67 %, rounded down: a yield never rounds up
+        "Yield over the 3 box samples (stable and settled, settling_time_s <= 2.325): 66.6% "
         f"(1 violate); P(violation) ≤ {100 * eps:.3g}% at 90% confidence (Clopper-Pearson)."
     )
     doc = json.loads((tmp_path / "hifi_metrics.json").read_text())

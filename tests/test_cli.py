@@ -557,7 +557,8 @@ def test_tune_and_rig_help_explain_the_values() -> None:
         "'epsilon,c0' (only those two",
         "comma list ('epsilon,c0,all')",
         "worst (the largest over the scenarios)",
-        "cvar (the mean of the worst tail",
+        "cvar (the mean over the worst 1 - tune.cvar_beta share of them: with the default "
+        "cvar_beta 0.8, the worst 20 %)",
         "mean (the average; weighted objective only)",
         "N samples of the uncertainty box",
         "the same seed gives the same scenarios",

@@ -128,8 +128,9 @@ _CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
         "tune",
         ("mean", "worst", "cvar"),
         "how the objective combines the scenarios: worst (the largest over the scenarios), "
-        "cvar (the mean of the worst tail, the config's tune.cvar_beta share of them) or "
-        "mean (the average; weighted objective only)",
+        "cvar (the mean over the worst 1 - tune.cvar_beta share of them: with the default "
+        "cvar_beta {cvar_beta:g}, the worst {worst_pct:g} %%) or mean (the average; weighted "
+        "objective only)",
     ),
     (
         "model",
@@ -140,7 +141,8 @@ _CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
         "sampled-loop check either way",
     ),
 )
-"""Flag (dest), its config table, its choices and help."""
+"""Flag (dest), its config table, its choices and help (``{cvar_beta}``, ``{worst_pct}``:
+the default study's)."""
 _LIMITS: tuple[tuple[str, str, Any, str, str], ...] = (
     ("overshoot_max", "overshoot_pct_max", finite_float, "PCT", "largest overshoot [%%]"),
     (
@@ -170,12 +172,14 @@ def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> No
         help=f"{MODE_HELP} (default: {default['tune']['mode']}; the weighted objective tunes "
         "both then)",
     )
+    beta = default["tune"]["cvar_beta"]
     for dest, table, choices, what in _CHOICES:
         g.add_argument(
             "--" + dest,
             choices=choices,
             default=None,
-            help=f"{what} (default: {default[table][dest]})",
+            help=what.format(cvar_beta=beta, worst_pct=round(100 * (1 - beta), 6))
+            + f" (default: {default[table][dest]})",
         )
     g.add_argument(
         "--scenarios",
