@@ -32,6 +32,7 @@ from tuner.hardware.report import (
     EXIT_NOT_SETTLED,
     EXIT_RECORD_ELSEWHERE,
 )
+from tuner.progress import Reporter
 from tuner.sim.metrics import StepMetrics
 from tuner.tuning.job import EXIT_NOT_CONVERGED
 
@@ -45,6 +46,7 @@ __all__ = [
     "add_command",
     "add_gains",
     "add_out",
+    "add_quiet",
     "add_samples",
     "add_seed",
     "bounded_float",
@@ -59,6 +61,7 @@ __all__ = [
     "print_progress",
     "print_result",
     "probability",
+    "reporter",
     "voltage_limit",
     "whole_number",
 ]
@@ -137,6 +140,26 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(ExitCode.ERROR, f"{self.prog}: error: {message}\n")
+
+    def parse_args(  # type: ignore[override]
+        self, args: Any = None, namespace: argparse.Namespace | None = None
+    ) -> argparse.Namespace:
+        """argparse's, but words no parser knows are the subcommand's error (``cltune tune:
+        error: unrecognized arguments: ...``): argparse leaves them to the top parser,
+        whose message would name no command."""
+        ns, extra = self.parse_known_args(args, namespace)
+        if extra:
+            (self._command_parser(ns) or self).error(f"unrecognized arguments: {' '.join(extra)}")
+        return ns
+
+    def _command_parser(self, ns: argparse.Namespace) -> argparse.ArgumentParser | None:
+        """The parser of the subcommand ``ns`` names, or None (no subcommands, or none
+        chosen)."""
+        for action in self._actions:  # argparse has no public list of a parser's actions
+            if isinstance(action, argparse._SubParsersAction):
+                name = getattr(ns, action.dest, None)
+                return action.choices.get(name) if name else None
+        return None
 
 
 # --------------------------------------------------------------------------- field -> flag
@@ -329,6 +352,24 @@ def print_result(text: str, out: Path, note: str = "") -> None:
 def print_progress(msg: str) -> None:
     """A progress line, to stderr (stdout holds the result)."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def add_quiet(p: argparse.ArgumentParser) -> None:
+    """``--quiet``: no progress lines or bars (see :func:`reporter`)."""
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress on stderr (without it: a bar with an ETA when stderr is a "
+        "terminal, plus the progress lines; plain lines only in a log or a pipe); errors "
+        "and the result still show",
+    )
+
+
+def reporter(args: argparse.Namespace) -> Reporter:
+    """The progress of a command (``progress=`` of the library): lines and, when stderr is
+    a terminal, bars on stderr; nothing with ``--quiet``."""
+    return Reporter(sys.stderr, quiet=bool(getattr(args, "quiet", False)))
 
 
 METRIC_ROWS: tuple[tuple[str, str, str], ...] = (
