@@ -165,3 +165,11 @@ def test_the_validate_yield_line_is_100_only_without_violations(violating, shown
     result = _controller_result(candidate, metrics, YieldSpec(), 0.99, lines.append)
     assert result.violations == violating
     assert f"yield {shown} ({violating} of {n} violate" in lines[0]
+
+
+def test_the_report_settled_share_never_rounds_up_to_100() -> None:
+    from tuner.tuning.report import _settled
+
+    assert _settled({"records": 10000, "settled_fraction": 9995 / 10000}) == "99.9%"
+    assert _settled({"records": 512, "settled_fraction": 1.0}) == "100.0%"
+    assert _settled({"count": 3, "settled_fraction": 2 / 3}) == "66.6%"

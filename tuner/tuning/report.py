@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from tuner.progress import format_yield
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES
 from tuner.tuning.shipping import FAILED_PREFIX, Shipment
@@ -89,7 +90,7 @@ def comparison_markdown(table: dict[str, dict[str, Any]], set_name: str) -> str:
             continue
         lines.append(
             f"| {name}: {e['label']} | {fmt(e['nominal']['settling_time_s'])} | "
-            f"{fmt(s['settling_time_s']['worst'])} | {100 * s['settled_fraction']:.0f}% | "
+            f"{fmt(s['settling_time_s']['worst'])} | {_settled(s)} | "
             f"{fmt(s['overshoot_pct']['worst'], 1)} | "
             f"{fmt(s['peak_tip_deflection_deg']['worst'], 2)} | "
             f"{fmt(s['peak_command_V']['worst'], 1)} | "
@@ -240,8 +241,8 @@ def lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
         label, digits = SPEC_ROWS[c]
         cells = [_cell(sm, c, digits) for sm in summaries]
         lines.append(f"| {label} | {limits[c]} | " + " | ".join(cells) + " |")
-    settled = ["—" if sm is None else f"{100 * sm['settled_fraction']:.1f} %" for sm in summaries]
-    lines.append("| settled | 100 % | " + " | ".join(settled) + " |")
+    settled = ["—" if sm is None else _settled(sm) for sm in summaries]
+    lines.append("| settled | 100.0% | " + " | ".join(settled) + " |")
     verdict = ["—" if sm is None else ("**met**" if sm["met"] else "not met") for sm in summaries]
     lines.append("| spec | | " + " | ".join(verdict) + " |")
     return (
@@ -356,3 +357,9 @@ def _family_lines(fam: str, r: SpecTuneResult, chosen: str | None) -> list[str]:
         f"gains {g}; K = [{', '.join(f'{k:.5g}' for k in b.K)}]"
     )
     return [head] + [f"  - exchange {e}" for e in r.exchange]
+
+
+def _settled(summary: dict[str, Any]) -> str:
+    """The settled share of a summary, rounded down (100.0% only when every record settles)."""
+    n = summary.get("records", summary.get("count", 0))
+    return format_yield(round(summary["settled_fraction"] * n), n)
