@@ -30,10 +30,10 @@ from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS
 from tuner.control.cl_law import cl_law
 from tuner.plots.common import save_figure
-from tuner.plots.pareto import plot_spec_pareto
-from tuner.sim.sampled_loop import SampledPlants, discretise_sets, stability_check
+from tuner.plots.pareto import plot_spec_pareto, point_stable
+from tuner.sim.sampled_loop import LoopModel, SampledPlants, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
-from tuner.tuning.hifi_check import hifi_spec_rows
+from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
 
@@ -57,11 +57,15 @@ PARETO_HIFI_SAMPLES = 2
 
 @dataclass(frozen=True)
 class _Checks:
-    """Where every sweep point is checked: the hold-out plants (exact metrics) and the
-    loops of the hold-out set and the box corners (stability)."""
+    """Where every sweep point is checked: the hold-out plants (exact metrics), the loops
+    of the hold-out set and the box corners (stability of the loop that runs) and the same
+    scenarios with the high-fidelity check's :data:`HIFI_MODES` link modes (``hifi_loop``,
+    ``hifi_gate``: stability with the modes the tuning loop leaves out)."""
 
     plants: SampledPlants
     gate: dict[str, Any]
+    hifi_loop: LoopModel
+    hifi_gate: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -108,8 +112,15 @@ def run_spec_pareto(
     holdout = sets["holdout"] or cfg.box.sample_scenarios(
         1, seed=cfg.holdout_seed, method=cfg.sampler
     )
-    gate = discretise_sets(cfg.loop, {"holdout": holdout, "corners": sets["corners"]})
-    checks = _Checks(plants=gate["holdout"][cfg.loop.alpha_source], gate=gate)
+    gate_sets = {"holdout": holdout, "corners": sets["corners"]}
+    gate = discretise_sets(cfg.loop, gate_sets)
+    hifi_loop = dataclasses.replace(cfg.loop, n_modes=max(HIFI_MODES, cfg.loop.n_modes))
+    checks = _Checks(
+        plants=gate["holdout"][cfg.loop.alpha_source],
+        gate=gate,
+        hifi_loop=hifi_loop,
+        hifi_gate=discretise_sets(hifi_loop, gate_sets),
+    )
     lqr = lqr_law(cfg.nominal)
     points = _sweep(cfg, limits, sets, checks, lqr.K, t0, progress)
     doc = {
@@ -228,8 +239,9 @@ def _solve(
 
 def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, Any]:
     """A point's gains, its worst settling time (tuning set and pool), its hold-out and
-    high-fidelity checks, its loop check and the verdict (pass: stable at every corner and
-    the high-fidelity loop meets the spec)."""
+    high-fidelity checks, its loop checks (the loop that runs, and the same loop with the
+    high-fidelity modes), ``stable`` (both pass) and the verdict (pass: stable and the
+    high-fidelity loop meets the spec)."""
     best = res.best
     K = best.K
     hifi = spec_summary(
@@ -237,6 +249,8 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         c.specification,
     )
     check = stability_check(K, c.loop, checks.gate)
+    hifi_check = stability_check(K, checks.hifi_loop, checks.hifi_gate)
+    stable = check.passed and hifi_check.passed
     return {
         "gains": best.gains.to_dict() if best.gains else None,
         "K": K.tolist(),
@@ -246,9 +260,12 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         "holdout": spec_check(K, checks.plants, c),
         "high_fidelity": hifi,
         "loop_check": check.record(),
-        "verdict": "pass" if (hifi["met"] and check.passed) else "fail",
+        "hifi_loop_check": hifi_check.record(),
+        "stable": stable,
+        "verdict": "pass" if (hifi["met"] and stable) else "fail",
         "verdict_reason": "; ".join(
             ([] if check.passed else [check.reason])
+            + ([] if hifi_check.passed else [f"{HIFI_MODES} modes: {hifi_check.reason}"])
             + [f"high fidelity: {v}" for v in hifi["violations"]]
         ),
     }
@@ -297,17 +314,19 @@ def spec_pareto_markdown(doc: dict[str, Any]) -> str:
         f"(family `{doc['family']}`); {doc['time_s']:.0f} s.",
         "",
         "| peak deflection limit [deg] | worst settling, tuning+pool [s] | hold-out worst [s] "
-        "| hold-out spec | checks (stable at every corner, high fidelity) |",
-        "|---|---|---|---|---|",
+        "| hold-out spec | stable (loop that runs, high-fidelity modes) "
+        "| checks (stable at every corner, high fidelity) |",
+        "|---|---|---|---|---|---|",
     ]
     for p in doc["points"]:
         if not p["met"]:
-            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — |")
+            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — | — |")
             continue
         h = p["holdout"]
         lines.append(
             f"| {p['peak_alpha_deg_max']:g} | {p['worst_settling_s']:.3f} | "
             f"{h['worst']['settling_time_s']:.3f} | {'met' if h['met'] else 'not met'} | "
+            f"{'yes' if point_stable(p) else 'NO'} | "
             f"{p['verdict']}{': ' + p['verdict_reason'] if p['verdict_reason'] else ''} |"
         )
     lines += [

@@ -17,6 +17,7 @@ import numpy as np
 
 from plant.parameters import FlexibleLinkParams
 from tuner.control.linear_law import LinearLaw
+from tuner.plots.common import _legend_outside, _legend_under_each
 from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
 
 if TYPE_CHECKING:
@@ -79,7 +80,6 @@ def plot_poles(cert: Any, title: str = "") -> Figure:
     ax.set_xlabel("Re(s) [1/s] (symmetric log scale, linear in [-1, 1])")
     ax.set_ylabel("Im(s) [rad/s]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="best")
     ax.set_title(
         title
         or f"Unsaturated closed-loop poles over {cert.n_scenarios} scenarios "
@@ -87,6 +87,7 @@ def plot_poles(cert: Any, title: str = "") -> Figure:
         fontsize=10,
     )
     fig.tight_layout()
+    _legend_outside(fig, [ax])
     return fig
 
 
@@ -112,13 +113,13 @@ def plot_sampled_poles(cert: Any) -> Figure:
         ax.set_ylabel("Im(ln λ / T) [rad/s]")
         ax.set_title(textwrap.fill(f"{r.loop.label}: {r.status}", 70), fontsize=8)
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7, loc="best")
     fig.suptitle(
         f"Sampled-loop closed-loop poles over {len(cert.tags)} scenarios "
         f"({'certified' if cert.certified else 'NOT certified'})",
         fontsize=10,
     )
     fig.tight_layout()
+    _legend_under_each(fig, axes[0])
     return fig
 
 
@@ -204,7 +205,6 @@ def _roa_panel(
     ax.set_xlabel(xl)
     ax.set_ylabel(yl)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
 
 
 def plot_region_of_attraction(
@@ -249,4 +249,5 @@ def plot_region_of_attraction(
         f"plant's alone, ±{cert.v_max:g} V clamp, projections"
     )
     fig.tight_layout()
+    _legend_outside(fig, axes)
     return fig

@@ -3,9 +3,11 @@
 The style helpers every figure of :mod:`tuner.plots` shares live here: :func:`save_figure`,
 the set-point with its settling band (:func:`_band`), the symmetric limit lines
 (:func:`_limit`), the median and min-max envelope over scenarios (:func:`_envelope`) and the
-legend below the panels (:func:`_legend_below`); the ones with a leading underscore are for
-the modules of this package. matplotlib is imported inside the functions that draw, so
-importing :mod:`tuner` neither loads it nor changes its backend.
+legends outside the axes, so that they never cover data (:func:`_legend_below`,
+:func:`_legend_outside` under the figure, :func:`_legend_under_each` under each panel); the
+ones with a leading underscore are for the modules of this package. matplotlib is imported
+inside the functions that draw, so importing :mod:`tuner` neither loads it nor changes its
+backend.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from tuner.sim.closed_loop import SimulationResult
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from matplotlib.legend import Legend
     from matplotlib.lines import Line2D
 
 __all__ = [
@@ -76,15 +79,31 @@ def _limit(
         )
 
 
-def _envelope(ax: Axes, t: np.ndarray, data: np.ndarray, label: str) -> Line2D:
+GROUP_COLORS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan")
+"""Colours of the laws of the envelope figures, in order (green and red are the band's and
+the limits')."""
+
+
+def _envelope(
+    ax: Axes,
+    t: np.ndarray,
+    data: np.ndarray,
+    label: str,
+    *,
+    color: str | None = None,
+    zorder: float = 2.0,
+) -> Line2D:
     """The median of ``data`` (scenarios x time) and its min-max band, in one colour."""
-    (line,) = ax.plot(t, np.median(data, axis=0), lw=1.1, label=f"{label} (median)")
+    (line,) = ax.plot(
+        t, np.median(data, axis=0), lw=1.1, color=color, zorder=zorder, label=f"{label} (median)"
+    )
     ax.fill_between(
         t,
         data.min(axis=0),
         data.max(axis=0),
         color=line.get_color(),
         alpha=0.25,
+        zorder=zorder,
         label=f"{label} (min-max, {data.shape[0]} scenarios)",
     )
     return line
@@ -93,6 +112,51 @@ def _envelope(ax: Axes, t: np.ndarray, data: np.ndarray, label: str) -> Line2D:
 def _legend_below(fig: Figure, handles: Sequence[Any], ncol: int) -> None:
     """One legend for every panel, centred below them, without a frame."""
     fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
+
+
+def _legend_outside(
+    fig: Figure, axes: Sequence[Axes], *, ncol: int | None = None, fontsize: float = 8
+) -> Legend | None:
+    """One legend for every entry of ``axes`` (each label once, in the order drawn), centred
+    under the figure, outside every axes, so that it never covers data; ``ncol`` default: up
+    to 3. Call it after the layout (``fig.tight_layout()``): :func:`save_figure` keeps the
+    legend in the saved image (tight bounding box). None when nothing is labelled."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(label, handle)
+    if not entries:
+        return None
+    return fig.legend(
+        list(entries.values()),
+        list(entries),
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.0),
+        ncol=ncol or min(3, len(entries)),
+        fontsize=fontsize,
+        frameon=False,
+    )
+
+
+def _legend_under_each(fig: Figure, axes: Sequence[Axes], *, fontsize: float = 7) -> None:
+    """A legend of each of ``axes`` (its own entries) centred under it, below its tick and
+    axis labels, outside every axes; for panels whose entries differ. Call it after the
+    layout (``fig.tight_layout()``)."""
+    renderer = fig.canvas.get_renderer()
+    to_fig = fig.transFigure.inverted()
+    for ax in axes:
+        handles, labels = ax.get_legend_handles_labels()
+        if not handles:
+            continue
+        bb = ax.get_tightbbox(renderer).transformed(to_fig)
+        fig.legend(
+            handles,
+            labels,
+            loc="upper center",
+            bbox_to_anchor=(0.5 * (bb.x0 + bb.x1), bb.y0),
+            fontsize=fontsize,
+            frameon=False,
+        )
 
 
 # --------------------------------------------------------------------------- responses
@@ -107,22 +171,20 @@ def plot_response(result: SimulationResult, title: str = "") -> Figure:
     ax1.plot(t, [math.degrees(v) for v in result.tip], label="tip angle θ+α")
     ax1.plot(t, [math.degrees(v) for v in result.theta], lw=0.9, alpha=0.7, label="hub angle θ")
     ax1.set_ylabel("angle [deg]")
-    ax1.legend(loc="lower right", fontsize=8)
     ax2.plot(
         t, [math.degrees(v) for v in result.alpha], color="tab:purple", label="tip deflection α"
     )
     ax2.set_ylabel("α [deg]")
-    ax2.legend(loc="upper right", fontsize=8)
     ax3.plot(t, result.v_cmd, color="tab:gray", lw=0.9, label="commanded V")
     ax3.plot(t, result.v_applied, color="tab:blue", label="applied V")
     _limit(ax3, result.spec.v_max)
     ax3.set_ylabel("voltage [V]")
     ax3.set_xlabel("time [s]")
-    ax3.legend(loc="upper right", fontsize=8)
     for ax in (ax1, ax2, ax3):
         ax.grid(alpha=0.3)
     fig.suptitle(title or result.label)
     fig.tight_layout()
+    _legend_outside(fig, (ax1, ax2, ax3), ncol=4)
     return fig
 
 
@@ -161,20 +223,33 @@ def plot_paper_layout(
     return fig
 
 
+def _curves(ax: Axes, t: np.ndarray, data: np.ndarray, label: str, k: int) -> None:
+    """Group ``k`` (its colour from :data:`GROUP_COLORS`; the first on top): one record
+    (``data`` 1 x time) as the curve itself, more as :func:`_envelope`."""
+    color = GROUP_COLORS[k % len(GROUP_COLORS)]
+    zorder = 2.5 - 0.1 * k
+    if data.shape[0] == 1:
+        ax.plot(t, data[0], lw=1.1, color=color, zorder=zorder, label=label)
+    else:
+        _envelope(ax, t, data, label, color=color, zorder=zorder)
+
+
 def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = "") -> Figure:
-    """Envelope (min-max band and median) of tip angle and tip deflection over scenarios."""
+    """Envelope (min-max band and median) of tip angle, tip deflection and applied voltage
+    over scenarios, one colour per group (label -> results; one result: its curve); one
+    legend under the panels."""
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True)
     first = next(iter(groups.values()))[0]
     t = first.t
     _band(ax1, first.spec.theta_d, float(t[-1]))
-    for label, results in groups.items():
+    for k, (label, results) in enumerate(groups.items()):
         tip = np.degrees(np.array([r.tip for r in results]))
         alpha = np.degrees(np.array([r.alpha for r in results]))
         volts = np.array([r.v_applied for r in results])
         for ax, data in ((ax1, tip), (ax2, alpha), (ax3, volts)):
-            _envelope(ax, t, data, label)
+            _curves(ax, t, data, label, k)
     _limit(ax3, first.spec.v_max)
     ax1.set_ylabel("tip angle θ+α [deg]")
     ax2.set_ylabel("tip deflection α [deg]")
@@ -182,11 +257,10 @@ def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = ""
     ax3.set_xlabel("time [s]")
     for ax in (ax1, ax2, ax3):
         ax.grid(alpha=0.3)
-    ax1.legend(fontsize=7, loc="lower right")
-    ax3.legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    _legend_outside(fig, (ax1, ax2, ax3), ncol=2)
     return fig
 
 
@@ -244,14 +318,11 @@ def plot_spec_envelope(
         peak_alpha_deg_max=peak_alpha_deg_max,
         v_max=first.v_max,
     )
-    for label, rec in groups.items():
+    for k, (label, rec) in enumerate(groups.items()):
         applied = np.clip(rec.v_cmd, -rec.v_max, rec.v_max)
         channels = (np.degrees(rec.tip), np.degrees(rec.alpha_meas), np.degrees(rec.alpha), applied)
         for a, d in zip(axes, (c[:, ::every] for c in channels), strict=True):
-            if d.shape[0] == 1:  # one record: the curve itself, no envelope
-                a.plot(t, d[0], lw=1.1, label=label)
-            else:
-                _envelope(a, t, d, label)
+            _curves(a, t, d, label, k)
     axes[0].set_ylabel("tip angle θ+α [deg]")
     axes[1].set_ylabel("α as the gauge reads it [deg]")
     axes[2].set_ylabel("true tip deflection α [deg]")
@@ -260,12 +331,10 @@ def plot_spec_envelope(
     for a in axes:
         a.grid(alpha=0.3)
         a.set_xlim(0, float(t[-1]))
-    axes[0].legend(fontsize=7, loc="lower right")
-    for a in axes[1:]:
-        a.legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    _legend_outside(fig, axes, ncol=2)
     return fig
 
 
@@ -289,5 +358,6 @@ def plot_damping_scan(scan: Mapping[str, Any]) -> Figure:
     ax.set_ylabel("smallest closed-loop damping ratio ζ [-]")
     ax.set_title("Damping of the unsaturated CL loop (Table 1, a = (108, -100, 101))")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _legend_outside(fig, [ax])
     return fig

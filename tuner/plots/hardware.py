@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from tuner.plots.common import _band, _limit
+from tuner.plots.common import _band, _legend_outside, _limit
 
 __all__ = ["PredictionRecord", "RigRecord", "plot_rig_compare"]
 
@@ -121,7 +121,6 @@ def plot_rig_compare(
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_xlim(0, t_end)
-        ax.legend(fontsize=7, loc="best")
     g = rlog.header.get("gains", {})
     gains = ", ".join(f"{k} {v:g}" for k, v in g.items())
     what = gains if step else "open loop: the gains file sets only the voltage limit"
@@ -133,6 +132,7 @@ def plot_rig_compare(
         fontsize=10,
     )
     fig.tight_layout()
+    _legend_outside(fig, axes)
     return fig
 
 

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tuner.plots.common import _legend_outside
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -86,13 +88,13 @@ def plot_histograms(res: Any) -> Figure:
         ax.set_xlabel(METRIC_LABELS[metric])
         ax.set_ylabel("samples")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
     fig.suptitle(
         f"Monte Carlo: {res.samples} iid plants of the uncertainty box "
         f"(seed {res.seed}), {math.degrees(res.spec.theta_d):g} deg step, "
         f"±{res.spec.v_max:g} V clamp"
     )
     fig.tight_layout()
+    _legend_outside(fig, axes.ravel(), ncol=3)
     return fig
 
 
@@ -126,9 +128,9 @@ def plot_ecdf(res: Any) -> Figure:
         ax.set_ylabel("fraction of plants ≤ x")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(f"Monte Carlo ECDFs over {res.samples} iid plants (seed {res.seed})")
     fig.tight_layout()
+    _legend_outside(fig, axes.ravel(), ncol=3)
     return fig
 
 
@@ -150,7 +152,7 @@ def plot_yield(res: Any) -> Figure:
         color="k",
         lw=2,
         zorder=3,
-        label=f"lower bound on the yield at {100 * res.confidence:g}% confidence",
+        label=f"yield lower bound ({100 * res.confidence:g}% confidence)",
     )
     for xi, n in zip(x, names, strict=True):
         c = res.controllers[n]
@@ -169,6 +171,6 @@ def plot_yield(res: Any) -> Figure:
         f"Yield against {res.yield_spec.describe()} ({res.samples} iid plants)", fontsize=9
     )
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
+    _legend_outside(fig, [ax], ncol=2)
     return fig

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tuner.plots.common import _legend_outside, _legend_under_each
 from tuner.sim.closed_loop import SimulationSpec
 
 if TYPE_CHECKING:
@@ -21,7 +22,7 @@ if TYPE_CHECKING:
     from matplotlib.colors import LogNorm
     from matplotlib.figure import Figure
 
-__all__ = ["MODE_STYLE", "plot_front", "plot_heatmaps", "plot_spec_pareto"]
+__all__ = ["MODE_STYLE", "plot_front", "plot_heatmaps", "plot_spec_pareto", "point_stable"]
 
 MODE_STYLE: dict[str, tuple[str, str]] = {
     "epsilon,c0": ("tab:blue", "o"),
@@ -77,6 +78,7 @@ def plot_front(
         f"step, ±{spec.v_max:g} V clamp"
     )
     fig.tight_layout()
+    _legend_under_each(fig, (ax1, ax2))
     return fig
 
 
@@ -99,7 +101,6 @@ def _surrogate_panel(ax: Axes, sweeps: Mapping[str, Any]) -> None:
     ax.set_yscale("log")
     ax.set_title("(a) ε-constraint fronts on the surrogates")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
 
 
 def _exact_panel(
@@ -143,7 +144,6 @@ def _exact_panel(
     ax.set_ylabel("worst peak tip deflection |α| [deg]")
     ax.set_title("(b) exact metrics (exact clamp), non-dominated points")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="lower left")
 
 
 def _paper_marks(ax: Axes, paper: Mapping[str, Mapping[str, float]], t_end: float) -> None:
@@ -218,13 +218,13 @@ def plot_heatmaps(
         _log_cells(ax, grid)
         ax.set_xlabel("ε (potential shaping) [-]")
         ax.set_ylabel("c0 (damping injection) [-]")
-        ax.legend(fontsize=7, loc="lower left")
     b = grid.base
     fig.suptitle(
         f"Exact worst-case metrics over {grid.scenarios} scenarios, a = ({b.a1:g}, {b.a2:g}, "
         f"{b.a3:g}) (the paper's); grey = not settled within {spec.duration:g} s"
     )
     fig.tight_layout()
+    _legend_outside(fig, axes, ncol=4)
     return fig
 
 
@@ -304,10 +304,21 @@ def _log_cells(ax: Axes, grid: Any) -> None:
 
 
 # --------------------------------------------------------------------------- spec sweep
+def point_stable(point: Mapping[str, Any]) -> bool:
+    """Whether a spec-sweep point's gains are stable: its ``stable`` flag (the loop that
+    runs and the high-fidelity modes, :mod:`tuner.analysis.spec_pareto`); a document
+    without it: its ``loop_check`` verdict."""
+    if "stable" in point:
+        return bool(point["stable"])
+    return point.get("loop_check", {}).get("verdict") == "pass"
+
+
 def plot_spec_pareto(doc: Mapping[str, Any]) -> Figure:
     """Minimum worst-case settling time against the deflection limit (the spec sweep of
-    :mod:`tuner.analysis.spec_pareto`, its ``pareto.json`` document), each point marked by its
-    high-fidelity verdict, with the paper, PFL and LQR as reference points."""
+    :mod:`tuner.analysis.spec_pareto`, its ``pareto.json`` document): each point filled when
+    its gains are stable (:func:`point_stable`), hollow with a red cross when not, ringed
+    when the high-fidelity loop misses the spec; the paper, PFL and LQR as reference points.
+    One legend under the axes."""
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 5.5))
@@ -332,7 +343,6 @@ def plot_spec_pareto(doc: Mapping[str, Any]) -> Figure:
     ax.set_ylabel("worst-case settling time, 2% band [s]")
     ax.set_ylim(0, top * 1.05)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="center right")  # the front and LQR sit low and left
     spec = doc["spec"]
     ax.set_title(
         f"Spec sweep on the {doc['model']}\novershoot <= {spec['overshoot_pct_max']:g} %, "
@@ -340,27 +350,63 @@ def plot_spec_pareto(doc: Mapping[str, Any]) -> Figure:
         fontsize=9,
     )
     fig.tight_layout()
+    _legend_outside(fig, [ax], ncol=2, fontsize=7)
     return fig
 
 
 def _spec_front(ax: Axes, pts: Sequence[Mapping[str, Any]]) -> None:
-    """The sweep's points that met the spec: the front, the verdict markers and the same
-    gains' hold-out worst."""
+    """The sweep's points that met the spec: the front, each point's stability (filled:
+    stable; hollow and crossed: not), a ring where the high-fidelity loop misses the spec,
+    and the same gains' hold-out worst. The point artists carry the gid ``"stable"``,
+    ``"unstable"`` and ``"hifi-miss"``."""
     x = [p["peak_alpha_deg_max"] for p in pts]
     y = [p["worst_settling_s"] for p in pts]
     ax.plot(x, y, color="tab:blue", lw=1.2, label="minimum worst-case settling (tuning + pool)")
-    for verdict, marker, color in (("pass", "o", "tab:green"), ("fail", "X", "tab:red")):
-        sel = [p for p in pts if p["verdict"] == verdict]
-        if sel:
-            ax.scatter(
-                [p["peak_alpha_deg_max"] for p in sel],
-                [p["worst_settling_s"] for p in sel],
-                marker=marker,
-                s=60,
-                color=color,
-                zorder=3,
-                label=f"stable at every corner and high fidelity meets the spec: {verdict}",
-            )
+    stable = [p for p in pts if point_stable(p)]
+    unstable = [p for p in pts if not point_stable(p)]
+    where = "every hold-out scenario and box corner, both alpha readings"
+    if stable:
+        ax.scatter(
+            [p["peak_alpha_deg_max"] for p in stable],
+            [p["worst_settling_s"] for p in stable],
+            marker="o",
+            s=60,
+            color="tab:blue",
+            edgecolors="k",
+            zorder=3,
+            gid="stable",
+            label=f"stable ({len(stable)}): loop that runs and high-fidelity modes, {where}",
+        )
+    if unstable:
+        ux = [p["peak_alpha_deg_max"] for p in unstable]
+        uy = [p["worst_settling_s"] for p in unstable]
+        ax.scatter(
+            ux,
+            uy,
+            marker="o",
+            s=90,
+            facecolors="none",
+            edgecolors="tab:red",
+            linewidths=1.5,
+            zorder=3,
+            gid="unstable",
+            label=f"UNSTABLE ({len(unstable)}) on the loop that runs or with more modes",
+        )
+        ax.scatter(ux, uy, marker="x", s=45, color="tab:red", zorder=4)
+    missed = [p for p in pts if not p.get("high_fidelity", {}).get("met", True)]
+    if missed:
+        ax.scatter(
+            [p["peak_alpha_deg_max"] for p in missed],
+            [p["worst_settling_s"] for p in missed],
+            marker="o",
+            s=200,
+            facecolors="none",
+            edgecolors="tab:purple",
+            linewidths=1.0,
+            zorder=2,
+            gid="hifi-miss",
+            label=f"high-fidelity loop misses the spec ({len(missed)})",
+        )
     hy = [p["holdout"]["worst"]["settling_time_s"] for p in pts]
     ax.plot(x, hy, ls="--", color="tab:gray", marker=".", label="same gains, hold-out worst")
 

@@ -27,7 +27,7 @@ from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
-from tuner.plots.common import plot_envelope, plot_response, save_figure
+from tuner.plots.common import plot_envelope, save_figure
 from tuner.sim.closed_loop import (
     SimulationResult,
     SimulationSpec,
@@ -270,7 +270,7 @@ def run_tune_job(cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
     written, kept = _ship(out, cfg, results, problems, table, chosen, bool(holdout), progress)
     shipment = shipping.Shipment(chosen, gate_notes, written, kept)
     failed = chosen is None
-    per_scenario, fine = _tuned_outputs(out, cfg, laws, tuned_key, scenarios, failed)
+    per_scenario, fine = _tuned_outputs(out, cfg, laws, tuned_key, scenarios, shipment)
     metrics_doc = {
         "model": model_name(cfg),
         "shipped_mode": chosen,
@@ -392,12 +392,12 @@ def _tuned_outputs(
     laws: dict[str, LinearLaw],
     tuned_key: str,
     scenarios: list[Scenario],
-    failed: bool,
+    shipment: shipping.Shipment,
 ) -> tuple[list[dict[str, Any]], dict[str, float]]:
     """The tuned law's metrics on every tuning scenario, the design model's integration
     check (nominal plant at dt/4; none on the sampled loop, an exact discretisation) and the
-    figures (``failed``: a run that ships nothing, :func:`tuner.tuning.shipping.run_file`);
-    nothing without a tuned law."""
+    figures (``shipment``: what shipped; none: a run that ships nothing,
+    :func:`tuner.tuning.shipping.run_file`); nothing without a tuned law."""
     if tuned_key not in laws:
         return [], {}
     tuned_law = laws[tuned_key]
@@ -420,37 +420,72 @@ def _tuned_outputs(
             v_max=cfg.spec.v_max,
         )
         fine = simulate(tuned_law, cfg.nominal, quarter).metrics().to_dict()
-    _figures(out, cfg, laws, tuned_key, scenarios, failed)
+    _figures(out, cfg, _figure_laws(out, cfg, laws, tuned_key, shipment), scenarios)
     return per_scenario, fine
+
+
+PAPER_LABEL = "paper ε=30, c0=0.2 (hand-tuned, reference)"
+"""The legend label of the paper's gains in the tune's figures."""
+
+
+def _figure_laws(
+    out: Path,
+    cfg: TuneConfig,
+    laws: dict[str, LinearLaw],
+    tuned_key: str,
+    shipment: shipping.Shipment,
+) -> tuple[dict[str, LinearLaw], str, bool]:
+    """The laws of the figures by legend label, named by the file that holds them:
+    gains.json (shipped); when the folder's existing gains.json was kept, it and this run's
+    gains.new.json; for a failed run the tuned law, not shipped; and always the paper's
+    gains. Also the title's note (another mode ships than the configured one; a failed run)
+    and whether the run failed."""
+    shown: dict[str, LinearLaw] = {}
+    tuned = laws[tuned_key]
+    note = ""
+    if shipment.name is None:
+        shown[f"best candidate, NOT shipped (no gains file): {tuned_key}"] = tuned
+        note = "FAILED run: no gains file written"
+    elif shipment.written:
+        shown[f"gains.json (shipped): this run's {tuned_key}"] = tuned
+    else:
+        try:
+            old = load_gains_file(out / shipping.GAINS_FILE, require_validation=False)
+        except (GainsFileError, OSError):
+            old = None
+        if old is not None:
+            label = f"gains.json (shipped, kept): CL, friction {old.friction}"
+            shown[label] = LinearLaw("cl", old.K, label)
+        shown[f"gains.new.json (not shipped): this run's {tuned_key}"] = tuned
+    if shipment.name is not None and shipment.name != cfg.mode:
+        note = f"mode {cfg.mode} failed the stability gate; mode {shipment.name} ships"
+    shown[PAPER_LABEL] = laws["paper eps=30"]
+    return shown, note, shipment.name is None
 
 
 def _figures(
     out: Path,
     cfg: TuneConfig,
-    laws: dict[str, LinearLaw],
-    tuned_key: str,
+    shown: tuple[dict[str, LinearLaw], str, bool],
     scenarios: list[Scenario],
-    failed: bool,
 ) -> None:
-    """response_nominal.png (the tuned law on the nominal plant) and envelope.png (the
-    paper's gains against the tuned ones over the tuning scenarios); ``failed-`` in front
-    for a run that ships nothing."""
-    tuned_law = laws[tuned_key]
-    nominal_result = _records(tuned_law, [nominal_scenario(cfg.nominal)], cfg)[0]
+    """response_nominal.png (the nominal plant) and envelope.png (over the tuning
+    scenarios) of the ``shown`` laws (:func:`_figure_laws`: label -> law, the title's note,
+    failed); ``failed-`` in front for a run that ships nothing."""
+    laws, note, failed = shown
+    extra = f"\n{note}" if note else ""
+    nominal = [nominal_scenario(cfg.nominal)]
     save_figure(
-        plot_response(
-            nominal_result,
-            f"{tuned_key} ({cfg.aggregate}), nominal plant, {model_name(cfg)}:\n{tuned_law.label}",
+        plot_envelope(
+            {label: _records(law, nominal, cfg) for label, law in laws.items()},
+            title=f"Nominal plant, {model_name(cfg)}, {cfg.aggregate} aggregate{extra}",
         ),
         shipping.run_file(out, "response_nominal.png", failed=failed),
     )
     save_figure(
         plot_envelope(
-            {
-                "paper ε=30, c0=0.2": _records(laws["paper eps=30"], scenarios, cfg),
-                f"tuned ({tuned_key.removeprefix('tuned ')})": _records(tuned_law, scenarios, cfg),
-            },
-            title=f"Envelope over {len(scenarios)} tuning scenarios ({model_name(cfg)})",
+            {label: _records(law, scenarios, cfg) for label, law in laws.items()},
+            title=f"Envelope over {len(scenarios)} tuning scenarios ({model_name(cfg)}){extra}",
         ),
         shipping.run_file(out, "envelope.png", failed=failed),
     )

@@ -292,10 +292,19 @@ def spec_report(
     )
     lines += [f"- {n}" for n in shipment.notes]
     lines += ["", loop_check_markdown(table), ""]
-    if shipment.name:  # the figures of what ships (spec_job._figures)
+    if shipment.name or any(f"tuned ({f})" in table for f in results):  # spec_job._figures
+        prefix = "" if shipment.name else FAILED_PREFIX
+        shown = (
+            "gains.json"
+            if shipment.written
+            else "gains.json and gains.new.json"
+            if shipment.name
+            else "the best candidate, not shipped"
+        )
         lines += [
-            "Figures: `envelope.png` (hold-out, largest step, tuned vs LQR), "
-            "`response_nominal.png`.",
+            f"Figures: `{prefix}envelope.png` (hold-out, largest step) and "
+            f"`{prefix}response_nominal.png` (nominal plant): {shown} against the paper's "
+            "hand-tuned gains.",
             "",
         ]
     return "\n".join(lines)

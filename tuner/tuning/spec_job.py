@@ -20,14 +20,17 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import GainsFileError
 from tuner.control.baselines import lqr_law
 from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import load_gains_file
+from tuner.control.gains_file import LoadedGains, load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_spec_envelope, save_figure
 from tuner.sim.metrics import METRIC_NAMES
@@ -209,13 +212,13 @@ def run_spec_job(
     shipped, gate_notes = _gate(results, chosen, table, progress)
     # exact spec metrics of what ships and of the references
     shown = ([f"tuned ({shipped})"] if shipped else []) + ["paper eps=30", "LQR"]
-    plotted = (f"tuned ({shipped})", "LQR") if shipped else ()
+    plotted = (f"tuned ({shipped})", "paper eps=30") if shipped else ("paper eps=30",)
     held = _check_shown(cfg, laws, table, shown, set_plants, progress, plotted)
 
     out.mkdir(parents=True, exist_ok=True)
     written, kept = False, ""
     if shipped:
-        written, kept = _ship(out, cfg, results[shipped], laws, table, set_plants, held, progress)
+        written, kept = _ship(out, cfg, results[shipped], laws, table, set_plants, progress)
     elif chosen is None:
         progress(
             "tune: FAILED: the tuner found no gains that meet the specification; no gains "
@@ -223,6 +226,7 @@ def run_spec_job(
         )
     else:
         progress("tune: FAILED: no result passes the stability gate; no gains file written")
+    _figures(out, cfg, _figure_laws(out, results, laws, chosen, shipped, written), set_plants, held)
     shipment = shipping.Shipment(shipped, gate_notes, written, kept)
     elapsed = time.perf_counter() - t_start
     metrics_doc = {
@@ -291,12 +295,11 @@ def _ship(
     laws: dict[str, LinearLaw],
     table: dict[str, dict[str, Any]],
     set_plants: dict[str, Any],
-    held: dict[str, LoopRecords],
     progress: Progress,
 ) -> tuple[bool, str]:
     """Write the gains file of ``res`` (the family that ships; or gains.new.json, when the
-    existing file is at least as good) and the figures; returns (gains.json written, why the
-    existing file was kept)."""
+    existing file is at least as good); returns (gains.json written, why the existing file
+    was kept)."""
     spec = cfg.specification
     key = f"tuned ({res.friction})"
     new_t = table[key]["tuning"]["worst"]["settling_time_s"]
@@ -323,7 +326,6 @@ def _ship(
         keep_existing=keep,
         progress=progress,
     )
-    _figures(out, cfg, key, set_plants, held, nominal_rec)
     return written, keep[1]
 
 
@@ -390,39 +392,111 @@ def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
     }
 
 
+PAPER_LABEL = "paper ε=30, c0=0.2 (hand-tuned, reference)"
+"""The legend label of the paper's gains in the tune's figures."""
+
+
+@dataclass(frozen=True)
+class _FigureLaws:
+    """What the tune's figures show: legend label -> (table key, or None for gains read
+    from the folder's file, gain row K), the title's note, and whether the run failed (the
+    ``failed-`` files)."""
+
+    laws: dict[str, tuple[str | None, np.ndarray]]
+    note: str
+    failed: bool
+
+
+def _figure_laws(
+    out: Path,
+    results: dict[str, SpecTuneResult],
+    laws: dict[str, LinearLaw],
+    chosen: str | None,
+    shipped: str | None,
+    written: bool,
+) -> _FigureLaws:
+    """The laws of the figures, labelled by the file that holds them: gains.json (shipped);
+    when the folder's existing gains.json was kept, it and this run's gains.new.json; for a
+    failed run the best candidate, not shipped (None: no candidate at all, no figures); and
+    always the paper's gains."""
+    figs: dict[str, tuple[str | None, np.ndarray]] = {}
+    note = ""
+    if shipped is not None:
+        key = f"tuned ({shipped})"
+        if written:
+            figs[f"gains.json (shipped): this run's {key}"] = (key, laws[key].K)
+        else:
+            old = _folder_gains(out / shipping.GAINS_FILE)
+            if old is not None:
+                figs[f"gains.json (shipped, kept): CL, friction {old.friction}"] = (None, old.K)
+            figs[f"gains.new.json (not shipped): this run's {key}"] = (key, laws[key].K)
+        if chosen is not None and chosen != shipped:
+            note = f"the {chosen} family failed the stability gate; the {shipped} family ships"
+    else:
+        fam = chosen or next((f for f in results if f"tuned ({f})" in laws), None)
+        if fam is None:
+            return _FigureLaws({}, "", failed=True)
+        key = f"tuned ({fam})"
+        figs[f"best candidate, NOT shipped (no gains file): {key}"] = (key, laws[key].K)
+        note = "FAILED run: no gains file written"
+    figs[PAPER_LABEL] = ("paper eps=30", laws["paper eps=30"].K)
+    return _FigureLaws(figs, note, failed=shipped is None)
+
+
+def _folder_gains(path: Path) -> LoadedGains | None:
+    """The gains file at ``path`` as read (None when it cannot be read)."""
+    try:
+        return load_gains_file(path, require_validation=False)
+    except (GainsFileError, OSError):
+        return None
+
+
 def _figures(
     out: Path,
     cfg: TuneConfig,
-    key: str,
+    shown: _FigureLaws,
     set_plants: dict[str, Any],
     held: dict[str, LoopRecords],
-    nominal: LoopRecords,
 ) -> None:
-    """envelope.png (``held``: hold-out records of the largest step, tuned vs LQR) and
-    response_nominal.png (``nominal``: the shipped law on the nominal plant, largest step)."""
+    """envelope.png (the largest step on the envelope set, :func:`_envelope_set`; ``held``:
+    records already simulated there, by table key) and response_nominal.png (the nominal
+    plant, largest step) of the ``shown`` laws, ``failed-`` in front for a failed run; none
+    without a law to show."""
+    if not shown.laws or not set_plants:
+        return
     spec = cfg.specification
     step = float(spec.steps_rad[0])
-    pl = set_plants[_envelope_set(set_plants)]
-    groups = {name: held[name] for name in (key, "LQR")}
+    set_name = _envelope_set(set_plants)
+    pl = set_plants[set_name]
+
+    groups = {
+        label: held[key]
+        if key in held
+        else simulate_sampled(K, pl, theta_d=step, duration=cfg.spec.duration, v_max=cfg.spec.v_max)
+        for label, (key, K) in shown.laws.items()
+    }
+    nominal = {label: _nominal_record(cfg, K) for label, (_, K) in shown.laws.items()}
     kw = {
         "peak_alpha_deg_max": spec.peak_alpha_deg_max,
         "overshoot_pct_max": spec.overshoot_pct_max,
         "band": spec.band,
     }
+    note = f"\n{shown.note}" if shown.note else ""
+    where = "hold-out" if set_name == "holdout" else "tuning"
     save_figure(
         plot_spec_envelope(
             groups,
-            title=f"{math.degrees(step):g} deg step, {pl.size} hold-out scenarios, "
-            f"{cfg.loop.label}",
+            title=f"{math.degrees(step):g} deg step, {pl.size} {where} scenarios, "
+            f"{cfg.loop.label}{note}",
             **kw,
         ),
-        out / "envelope.png",
+        shipping.run_file(out, "envelope.png", failed=shown.failed),
     )
     save_figure(
         plot_spec_envelope(
-            {f"{key}, {math.degrees(step):g} deg": nominal},
-            title=f"nominal plant, {cfg.loop.label}",
+            nominal,
+            title=f"{math.degrees(step):g} deg step, nominal plant, {cfg.loop.label}{note}",
             **kw,
         ),
-        out / "response_nominal.png",
+        shipping.run_file(out, "response_nominal.png", failed=shown.failed),
     )
