@@ -657,6 +657,12 @@ def test_prediction_is_the_sampled_loop_at_the_run_rate_and_filters(gains_file, 
 
     fig = plot_compare(log, pred)
     labels = [t.get_text() for ax in fig.axes for t in ax.get_legend().get_texts()]
+    # each panel's legend sits right of the panels, over no data (issue 11)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for leg in (ax.get_legend() for ax in fig.axes):
+        box = leg.get_window_extent(renderer)
+        assert not any(box.overlaps(ax.get_window_extent(renderer)) for ax in fig.axes)
     plt.close(fig)
     assert "tip, sampled 3-mode loop prediction" in labels
     assert "sampled 3-mode loop prediction" in labels

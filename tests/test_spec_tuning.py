@@ -282,12 +282,16 @@ def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -
     assert "the tuner found no gains that meet the specification" in stdout
     assert "peak deflection (gauge and true)" in stdout and "BINDING" in stdout
     # no earlier result: still failed-* names, so a report.md always belongs to a gains.json
-    assert {p.name for p in out.iterdir()} == {"failed-report.md", "failed-metrics.json"}
+    failed_files = {"failed-report.md", "failed-metrics.json"}
+    failed_files |= {"failed-envelope.png", "failed-response_nominal.png"}  # the best candidate
+    assert {p.name for p in out.iterdir()} == failed_files
     assert f"tune: the failed run's report is {out / 'failed-report.md'}\n" in stderr
     report = (out / "failed-report.md").read_text()
     assert "The tuner found no gains that meet the specification" in report
     assert "(limit 0.5 deg): BINDING" in report
-    assert "Figures:" not in report  # a failed spec run draws none
+    # a failed run draws its best candidate, not shipped, against the paper's gains
+    assert "Figures: `failed-envelope.png` (hold-out, largest step) and " in report
+    assert "the best candidate (not shipped) against the paper's" in report
     assert json.loads((out / "failed-metrics.json").read_text())["shipped_family"] is None
 
 
@@ -309,7 +313,12 @@ def test_failed_tune_leaves_the_earlier_result_untouched(tiny_job, tmp_path, cap
     assert code == 4, stderr
     after = {p.name: p.read_bytes() for p in out.iterdir()}
     assert {k: after[k] for k in before} == before
-    assert set(after) - set(before) == {"failed-report.md", "failed-metrics.json"}
+    assert set(after) - set(before) == {
+        "failed-report.md",
+        "failed-metrics.json",
+        "failed-envelope.png",
+        "failed-response_nominal.png",
+    }
     named = [ln for ln in stderr.splitlines() if "failed-report.md" in ln]
     assert named == [
         f"tune: the failed run's report is {out / 'failed-report.md'} (gains.json, report.md, "
@@ -374,6 +383,11 @@ def test_spec_pareto_is_monotone_and_marks_its_points(tmp_path, capsys) -> None:
         w = p["holdout"]["worst"]
         assert max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) <= a * 1.02
         assert p["verdict"] in ("pass", "fail")
+        # each point's stability: the loop that runs and the same loop with 5 modes
+        assert p["hifi_loop_check"]["model"].startswith("sampled 5-mode loop")
+        both = (p["loop_check"]["verdict"], p["hifi_loop_check"]["verdict"]) == ("pass", "pass")
+        assert p["stable"] is both
+        assert p["verdict"] == "fail" or p["stable"]
     assert set(doc["references"]) == {"paper eps=30", "PFL", "LQR"}
     assert (out / "pareto.png").stat().st_size > 10_000
     assert "| 4 |" in (out / "pareto.md").read_text()

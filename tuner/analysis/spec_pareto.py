@@ -112,15 +112,7 @@ def run_spec_pareto(
     holdout = sets["holdout"] or cfg.box.sample_scenarios(
         1, seed=cfg.holdout_seed, method=cfg.sampler
     )
-    gate_sets = {"holdout": holdout, "corners": sets["corners"]}
-    gate = discretise_sets(cfg.loop, gate_sets)
-    hifi_loop = dataclasses.replace(cfg.loop, n_modes=max(HIFI_MODES, cfg.loop.n_modes))
-    checks = _Checks(
-        plants=gate["holdout"][cfg.loop.alpha_source],
-        gate=gate,
-        hifi_loop=hifi_loop,
-        hifi_gate=discretise_sets(hifi_loop, gate_sets),
-    )
+    checks = _make_checks(cfg, holdout, sets["corners"])
     lqr = lqr_law(cfg.nominal)
     points = _sweep(cfg, limits, sets, checks, lqr.K, t0, progress)
     doc = {
@@ -139,6 +131,35 @@ def run_spec_pareto(
     )
     save_figure(plot_spec_pareto(doc), out / "pareto.png")
     return doc
+
+
+def _make_checks(cfg: TuneConfig, holdout: list[Scenario], corners: list[Scenario]) -> _Checks:
+    """The hold-out set (at least one scenario) and the box corners, discretised once on the
+    loop that runs and with :data:`HIFI_MODES` link modes (both alpha readings)."""
+    gate_sets = {"holdout": holdout, "corners": corners}
+    gate = discretise_sets(cfg.loop, gate_sets)
+    hifi_loop = dataclasses.replace(cfg.loop, n_modes=max(HIFI_MODES, cfg.loop.n_modes))
+    return _Checks(
+        plants=gate["holdout"][cfg.loop.alpha_source],
+        gate=gate,
+        hifi_loop=hifi_loop,
+        hifi_gate=discretise_sets(hifi_loop, gate_sets),
+    )
+
+
+def _stability(K: np.ndarray, c: TuneConfig, checks: _Checks) -> dict[str, Any]:
+    """A point's stability: ``loop_check`` (the loop that runs, every hold-out scenario and
+    box corner, both readings), ``hifi_loop_check`` (the same with :data:`HIFI_MODES` modes)
+    and ``stable`` (both pass); ``reasons``: why not, one line each."""
+    check = stability_check(K, c.loop, checks.gate)
+    hifi_check = stability_check(K, checks.hifi_loop, checks.hifi_gate)
+    return {
+        "loop_check": check.record(),
+        "hifi_loop_check": hifi_check.record(),
+        "stable": check.passed and hifi_check.passed,
+        "reasons": ([] if check.passed else [check.reason])
+        + ([] if hifi_check.passed else [f"{hifi_check.model}: {hifi_check.reason}"]),
+    }
 
 
 def _limits(alpha_limits: Sequence[float]) -> list[float]:
@@ -248,9 +269,7 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         hifi_spec_rows({"p": K}, c, PARETO_HIFI_SAMPLES, c.holdout_seed + 1)["p"],
         c.specification,
     )
-    check = stability_check(K, c.loop, checks.gate)
-    hifi_check = stability_check(K, checks.hifi_loop, checks.hifi_gate)
-    stable = check.passed and hifi_check.passed
+    stab = _stability(K, c, checks)
     return {
         "gains": best.gains.to_dict() if best.gains else None,
         "K": K.tolist(),
@@ -259,14 +278,12 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         ),
         "holdout": spec_check(K, checks.plants, c),
         "high_fidelity": hifi,
-        "loop_check": check.record(),
-        "hifi_loop_check": hifi_check.record(),
-        "stable": stable,
-        "verdict": "pass" if (hifi["met"] and stable) else "fail",
+        "loop_check": stab["loop_check"],
+        "hifi_loop_check": stab["hifi_loop_check"],
+        "stable": stab["stable"],
+        "verdict": "pass" if (hifi["met"] and stab["stable"]) else "fail",
         "verdict_reason": "; ".join(
-            ([] if check.passed else [check.reason])
-            + ([] if hifi_check.passed else [f"{HIFI_MODES} modes: {hifi_check.reason}"])
-            + [f"high fidelity: {v}" for v in hifi["violations"]]
+            stab["reasons"] + [f"high fidelity: {v}" for v in hifi["violations"]]
         ),
     }
 

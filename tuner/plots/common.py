@@ -92,10 +92,11 @@ def _envelope(
     *,
     color: str | None = None,
     zorder: float = 2.0,
+    lw: float = 1.1,
 ) -> Line2D:
     """The median of ``data`` (scenarios x time) and its min-max band, in one colour."""
     (line,) = ax.plot(
-        t, np.median(data, axis=0), lw=1.1, color=color, zorder=zorder, label=f"{label} (median)"
+        t, np.median(data, axis=0), lw=lw, color=color, zorder=zorder, label=f"{label} (median)"
     )
     ax.fill_between(
         t,
@@ -157,6 +158,21 @@ def _legend_under_each(fig: Figure, axes: Sequence[Axes], *, fontsize: float = 7
             fontsize=fontsize,
             frameon=False,
         )
+
+
+def _legend_right_each(axes: Sequence[Axes], *, fontsize: float = 7) -> None:
+    """A legend of each of ``axes`` (its own entries) right of it, outside the axes, for
+    stacked panels whose entries differ; call it before the layout (``fig.tight_layout()``
+    makes room for them)."""
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(
+                loc="upper left",
+                bbox_to_anchor=(1.01, 1.0),
+                borderaxespad=0.0,
+                fontsize=fontsize,
+                frameon=False,
+            )
 
 
 # --------------------------------------------------------------------------- responses
@@ -224,14 +240,14 @@ def plot_paper_layout(
 
 
 def _curves(ax: Axes, t: np.ndarray, data: np.ndarray, label: str, k: int) -> None:
-    """Group ``k`` (its colour from :data:`GROUP_COLORS`; the first on top): one record
+    """Group ``k`` (its colour from :data:`GROUP_COLORS`; later ones thinner, on top): one record
     (``data`` 1 x time) as the curve itself, more as :func:`_envelope`."""
     color = GROUP_COLORS[k % len(GROUP_COLORS)]
-    zorder = 2.5 - 0.1 * k
+    lw, zorder = max(1.0, 2.0 - 0.6 * k), 2.0 + 0.1 * k  # identical laws stay visible
     if data.shape[0] == 1:
-        ax.plot(t, data[0], lw=1.1, color=color, zorder=zorder, label=label)
+        ax.plot(t, data[0], lw=lw, color=color, zorder=zorder, label=label)
     else:
-        _envelope(ax, t, data, label, color=color, zorder=zorder)
+        _envelope(ax, t, data, label, color=color, zorder=zorder, lw=lw)
 
 
 def plot_envelope(groups: dict[str, Sequence[SimulationResult]], title: str = "") -> Figure:

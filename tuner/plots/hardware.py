@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from tuner.plots.common import _band, _legend_outside, _limit
+from tuner.plots.common import _band, _legend_right_each, _limit
 
 __all__ = ["PredictionRecord", "RigRecord", "plot_rig_compare"]
 
@@ -107,7 +107,7 @@ def plot_rig_compare(
     step = run.get("experiment", "step") == "step"
     t = rlog.column("t")
     t_end = max(float(run.get("duration_s", t[-1])), float(t[-1]))
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(11.5, 8.5), sharex=True)
     backend = rlog.header.get("rig", {}).get("backend", "?")
     meas = f"measured ({backend} rig)"
     if step:
@@ -131,8 +131,8 @@ def plot_rig_compare(
         f"{what}\nrun {outcome}: {message}",
         fontsize=10,
     )
+    _legend_right_each(axes)
     fig.tight_layout()
-    _legend_outside(fig, axes)
     return fig
 
 

@@ -79,9 +79,11 @@ def plot_histograms(res: Any) -> Figure:
         cols = {n: _finite(c.column(metric)) for n, c in res.controllers.items()}
         finite = np.concatenate([v for v, _ in cols.values()] + [np.zeros(0)])
         bins, log = _histogram_bins(metric, finite)
-        for name, (vals, n_inf) in cols.items():
-            extra = f", {n_inf} not settled" if n_inf and metric == "settling_time_s" else ""
-            ax.hist(vals, bins=bins, histtype="step", lw=1.5, label=f"{name}{extra}")
+        for name, (vals, _) in cols.items():
+            ax.hist(vals, bins=bins, histtype="step", lw=1.5, label=name)
+        unsettled = [f"{n} {k}" for n, (_, k) in cols.items() if k]
+        if metric == "settling_time_s" and unsettled:  # not in the legend: one entry each
+            ax.set_title(f"not settled (not drawn): {', '.join(unsettled)}", fontsize=8)
         if log:
             ax.set_xscale("log")
         _reference_lines(ax, metric, res, vertical=True)
@@ -109,14 +111,16 @@ def plot_ecdf(res: Any) -> Figure:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     for ax, metric in zip(axes.ravel(), PLOT_METRICS, strict=True):
         log = False
+        never: list[str] = []
         for name, c in res.controllers.items():
             col = c.column(metric)
             vals = np.sort(col[np.isfinite(col)])
             y = np.arange(1, vals.size + 1) / col.size
-            label = name
             if vals.size < col.size:
-                label += f" ({100 * (1 - vals.size / col.size):.0f}% never settle)"
-            ax.step(vals, y, where="post", lw=1.5, label=label)
+                never.append(f"{name} {100 * (1 - vals.size / col.size):.0f}%")
+            ax.step(vals, y, where="post", lw=1.5, label=name)
+        if never:  # in the panel's title: the legend has one entry per controller
+            ax.set_title(f"never settle: {', '.join(never)}", fontsize=8)
             if metric == "peak_command_V" and vals.size and vals.max() > 30 * max(vals.min(), 1e-9):
                 log = True
         if metric == "peak_command_V":

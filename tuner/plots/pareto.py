@@ -364,7 +364,6 @@ def _spec_front(ax: Axes, pts: Sequence[Mapping[str, Any]]) -> None:
     ax.plot(x, y, color="tab:blue", lw=1.2, label="minimum worst-case settling (tuning + pool)")
     stable = [p for p in pts if point_stable(p)]
     unstable = [p for p in pts if not point_stable(p)]
-    where = "every hold-out scenario and box corner, both alpha readings"
     if stable:
         ax.scatter(
             [p["peak_alpha_deg_max"] for p in stable],
@@ -375,7 +374,7 @@ def _spec_front(ax: Axes, pts: Sequence[Mapping[str, Any]]) -> None:
             edgecolors="k",
             zorder=3,
             gid="stable",
-            label=f"stable ({len(stable)}): loop that runs and high-fidelity modes, {where}",
+            label=f"stable ({len(stable)}): loop that runs and 5 modes, hold-out and corners",
         )
     if unstable:
         ux = [p["peak_alpha_deg_max"] for p in unstable]
@@ -390,7 +389,7 @@ def _spec_front(ax: Axes, pts: Sequence[Mapping[str, Any]]) -> None:
             linewidths=1.5,
             zorder=3,
             gid="unstable",
-            label=f"UNSTABLE ({len(unstable)}) on the loop that runs or with more modes",
+            label=f"UNSTABLE ({len(unstable)}): loop that runs or 5 modes",
         )
         ax.scatter(ux, uy, marker="x", s=45, color="tab:red", zorder=4)
     missed = [p for p in pts if not p.get("high_fidelity", {}).get("met", True)]

@@ -455,7 +455,7 @@ def _figure_laws(
             old = None
         if old is not None:
             label = f"gains.json (shipped, kept): CL, friction {old.friction}"
-            shown[label] = LinearLaw("cl", old.K, label)
+            shown[label] = LinearLaw(name="cl", K=old.K, label=label)
         shown[f"gains.new.json (not shipped): this run's {tuned_key}"] = tuned
     if shipment.name is not None and shipment.name != cfg.mode:
         note = f"mode {cfg.mode} failed the stability gate; mode {shipment.name} ships"

@@ -299,7 +299,7 @@ def spec_report(
             if shipment.written
             else "gains.json and gains.new.json"
             if shipment.name
-            else "the best candidate, not shipped"
+            else "the best candidate (not shipped)"
         )
         lines += [
             f"Figures: `{prefix}envelope.png` (hold-out, largest step) and "
