@@ -353,3 +353,33 @@ def test_spec_pareto_stability_flag_needs_both_loops(study_config) -> None:
     bad = spec_pareto._stability(cl_law(UNSTABLE, cfg.nominal, "compensate").K, cfg, checks)
     assert bad["loop_check"]["verdict"] == "fail" and bad["stable"] is False
     assert bad["reasons"][0].startswith("unstable: ")
+
+
+def test_weighted_front_marks_unstable_points_hollow_and_crossed() -> None:
+    import matplotlib.pyplot as plt
+
+    from tuner.plots.pareto import plot_front
+
+    def pt(ts: float, alpha: float, stable: bool) -> SimpleNamespace:
+        exact = {
+            "worst_settling_time_s": ts,
+            "worst_peak_tip_deflection_deg": alpha,
+            "worst_peak_command_V": 10.0 * alpha,
+        }
+        return SimpleNamespace(exact=exact, stability={"stable": stable}, f1=ts, f2=alpha)
+
+    pts = [pt(0.4, 9.0, True), pt(0.6, 6.0, False), pt(0.9, 4.0, True), pt(1.2, 3.0, False)]
+    sweeps = {"epsilon,c0": SimpleNamespace(points=[SimpleNamespace(f1=1, f2=2, feasible=True)])}
+    paper = {"paper ε=30": {"worst_settling_time_s": math.inf, **{
+        "worst_peak_tip_deflection_deg": 13.0, "worst_peak_command_V": 48.0}}}  # fmt: skip
+    spec = SimulationSpec(theta_d=STEP, duration=2.0, dt=0.001, v_max=V_MAX)
+    fig = plot_front(
+        sweeps, {"epsilon,c0": pts}, paper, spec=spec, aggregate="worst", n_scenarios=2
+    )
+    ax = fig.axes[1]
+    by_gid = {c.get_gid(): c for c in ax.collections if c.get_gid()}
+    np.testing.assert_allclose(by_gid["stable epsilon,c0"].get_offsets(), [[0.4, 9], [0.9, 4]])
+    np.testing.assert_allclose(by_gid["unstable epsilon,c0"].get_offsets(), [[0.6, 6], [1.2, 3]])
+    texts = _assert_legends_outside(fig, expected=2)  # one under each panel
+    assert "UNSTABLE, mode epsilon,c0 (2): loop that runs or 5 modes" in texts
+    plt.close(fig)

@@ -42,7 +42,9 @@ from tuner.plots.common import save_figure
 from tuner.plots.pareto import plot_front, plot_heatmaps
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
+from tuner.sim.sampled_loop import discretise_sets, stability_check
 from tuner.tuning.config import MODES, TuneConfig
+from tuner.tuning.hifi_check import HIFI_MODES
 from tuner.tuning.objective import ObjectiveWeights
 from tuner.tuning.optimiser import TuneProblem, build_problem, tune
 
@@ -54,6 +56,7 @@ __all__ = [
     "SweepResult",
     "build_sweep_problem",
     "exact_worst",
+    "front_stability",
     "grid_heatmaps",
     "non_dominated",
     "run_pareto",
@@ -184,6 +187,10 @@ class ParetoPoint:
     time_s : float
     exact : dict
         Worst-over-scenario exact metrics (filled by :func:`exact_worst`).
+    stability : dict
+        A front point's stability (filled by :func:`front_stability`): ``loop_check`` (the
+        loop that runs), ``hifi_loop_check`` (the same with the high-fidelity modes), both
+        records of :func:`tuner.sim.sampled_loop.stability_check`, and ``stable`` (both pass).
     """
 
     mode: str
@@ -198,10 +205,12 @@ class ParetoPoint:
     iterations: int
     time_s: float
     exact: dict[str, float] = field(default_factory=dict)
+    stability: dict[str, Any] = field(default_factory=dict)
 
     def document(self) -> dict[str, Any]:
         """JSON-ready dict."""
         return {
+            **self.stability,
             "mode": self.mode,
             "index": self.index,
             "epsilon": self.epsilon,
@@ -549,6 +558,7 @@ def run_pareto(
     sweeps = {m: sweep(cfg, scenarios, pcfg, m, progress=progress) for m in pcfg.modes}
     points, paper = _exact_points(sweeps, scenarios, cfg, executor, progress)
     front, rejected = _fronts(points, sweeps, pcfg.modes)
+    front = front_stability(cfg, front)
     doc: dict[str, Any] = {
         "points": [p.document() for mode in pcfg.modes for p in front[mode]],
         "rejected": rejected,
@@ -631,6 +641,31 @@ def _fronts(
             if not p.feasible:
                 rejected.append({**p.document(), "reason": f"solver: {p.status}"})
     return front, rejected
+
+
+def front_stability(
+    cfg: TuneConfig, front: Mapping[str, Sequence[ParetoPoint]]
+) -> dict[str, list[ParetoPoint]]:
+    """The ``front`` points with their :attr:`ParetoPoint.stability`: the loop that runs
+    (``cfg.loop``) and the same loop with :data:`~tuner.tuning.hifi_check.HIFI_MODES` link
+    modes, for every hold-out scenario and box corner, both alpha readings (exact
+    eigenvalues; the sets discretised once)."""
+    sets = cfg.scenario_sets()
+    gate_sets = {"holdout": sets["holdout"], "corners": sets["corners"]}
+    loops = {
+        "loop_check": cfg.loop,
+        "hifi_loop_check": dataclasses.replace(cfg.loop, n_modes=max(HIFI_MODES, cfg.loop.n_modes)),
+    }
+    gates = {key: discretise_sets(loop, gate_sets) for key, loop in loops.items()}
+    out: dict[str, list[ParetoPoint]] = {}
+    for mode, pts in front.items():
+        out[mode] = []
+        for p in pts:
+            checks = {k: stability_check(p.K, loops[k], gates[k]) for k in loops}
+            stability = {k: c.record() for k, c in checks.items()}
+            stability["stable"] = all(c.passed for c in checks.values())
+            out[mode].append(dataclasses.replace(p, stability=stability))
+    return out
 
 
 def _settings(cfg: TuneConfig, pcfg: ParetoConfig, n_scenarios: int) -> dict[str, Any]:

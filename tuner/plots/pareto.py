@@ -112,7 +112,8 @@ def _exact_panel(
     n_scenarios: int,
 ) -> None:
     """(b): worst peak |alpha| against worst settling time of the fronts, coloured by the
-    worst peak voltage, and the paper's gains."""
+    worst peak voltage (filled: stable; hollow and crossed in red: unstable on the loop that
+    runs, :attr:`~tuner.analysis.pareto.ParetoPoint.stability`), and the paper's gains."""
     from matplotlib.colors import LogNorm
 
     volts = [p.exact[_V_KEY] for pts in front.values() for p in pts]
@@ -124,17 +125,21 @@ def _exact_panel(
         xs = [p.exact["worst_settling_time_s"] for p in pts]
         ys = [p.exact["worst_peak_tip_deflection_deg"] for p in pts]
         ax.plot(xs, ys, color=color, lw=1, zorder=1, label=f"front, mode {mode} ({len(pts)})")
+        stable = [p.stability.get("stable", True) for p in pts]
         sc = ax.scatter(
-            xs,
-            ys,
-            c=[p.exact[_V_KEY] for p in pts],
+            [x for x, ok in zip(xs, stable, strict=True) if ok],
+            [y for y, ok in zip(ys, stable, strict=True) if ok],
+            c=[p.exact[_V_KEY] for p, ok in zip(pts, stable, strict=True) if ok],
             cmap="viridis",
             norm=norm,
             marker=marker,
             edgecolors=color,
             s=45,
             zorder=2,
+            gid=f"stable {mode}",
         )
+        if not all(stable):
+            _unstable_marks(ax, xs, ys, stable, marker, mode)
     _paper_marks(ax, paper, spec.duration)
     if sc is not None:
         _voltage_colorbar(fig, ax, sc, norm, spec.v_max)
@@ -144,6 +149,33 @@ def _exact_panel(
     ax.set_ylabel("worst peak tip deflection |α| [deg]")
     ax.set_title("(b) exact metrics (exact clamp), non-dominated points")
     ax.grid(alpha=0.3, which="both")
+
+
+def _unstable_marks(
+    ax: Axes,
+    xs: Sequence[float],
+    ys: Sequence[float],
+    stable: Sequence[bool],
+    marker: str,
+    mode: str,
+) -> None:
+    """The front points whose gains are unstable on the loop that runs (or with the
+    high-fidelity modes): hollow, crossed in red (gid ``"unstable <mode>"``)."""
+    ux = [x for x, ok in zip(xs, stable, strict=True) if not ok]
+    uy = [y for y, ok in zip(ys, stable, strict=True) if not ok]
+    ax.scatter(
+        ux,
+        uy,
+        marker=marker,
+        s=70,
+        facecolors="none",
+        edgecolors="tab:red",
+        linewidths=1.5,
+        zorder=3,
+        gid=f"unstable {mode}",
+        label=f"UNSTABLE, mode {mode} ({len(ux)}): loop that runs or 5 modes",
+    )
+    ax.scatter(ux, uy, marker="x", s=35, color="tab:red", zorder=4)
 
 
 def _paper_marks(ax: Axes, paper: Mapping[str, Mapping[str, float]], t_end: float) -> None:
