@@ -30,11 +30,11 @@ from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS
 from tuner.control.cl_law import cl_law
 from tuner.plots.common import save_figure
-from tuner.plots.pareto import plot_spec_pareto
+from tuner.plots.pareto import plot_spec_pareto, point_stable
 from tuner.progress import counting
-from tuner.sim.sampled_loop import SampledPlants, discretise_sets, stability_check
+from tuner.sim.sampled_loop import LoopModel, SampledPlants, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
-from tuner.tuning.hifi_check import hifi_spec_rows
+from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
 
@@ -58,11 +58,15 @@ PARETO_HIFI_SAMPLES = 2
 
 @dataclass(frozen=True)
 class _Checks:
-    """Where every sweep point is checked: the hold-out plants (exact metrics) and the
-    loops of the hold-out set and the box corners (stability)."""
+    """Where every sweep point is checked: the hold-out plants (exact metrics), the loops
+    of the hold-out set and the box corners (stability of the loop that runs) and the same
+    scenarios with the high-fidelity check's :data:`HIFI_MODES` link modes (``hifi_loop``,
+    ``hifi_gate``: stability with the modes the tuning loop leaves out)."""
 
     plants: SampledPlants
     gate: dict[str, Any]
+    hifi_loop: LoopModel
+    hifi_gate: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -109,8 +113,7 @@ def run_spec_pareto(
     holdout = sets["holdout"] or cfg.box.sample_scenarios(
         1, seed=cfg.holdout_seed, method=cfg.sampler
     )
-    gate = discretise_sets(cfg.loop, {"holdout": holdout, "corners": sets["corners"]})
-    checks = _Checks(plants=gate["holdout"][cfg.loop.alpha_source], gate=gate)
+    checks = _make_checks(cfg, holdout, sets["corners"])
     lqr = lqr_law(cfg.nominal)
     points = _sweep(cfg, limits, sets, checks, lqr.K, t0, progress)
     doc = {
@@ -129,6 +132,35 @@ def run_spec_pareto(
     )
     save_figure(plot_spec_pareto(doc), out / "pareto.png")
     return doc
+
+
+def _make_checks(cfg: TuneConfig, holdout: list[Scenario], corners: list[Scenario]) -> _Checks:
+    """The hold-out set (at least one scenario) and the box corners, discretised once on the
+    loop that runs and with :data:`HIFI_MODES` link modes (both alpha readings)."""
+    gate_sets = {"holdout": holdout, "corners": corners}
+    gate = discretise_sets(cfg.loop, gate_sets)
+    hifi_loop = dataclasses.replace(cfg.loop, n_modes=max(HIFI_MODES, cfg.loop.n_modes))
+    return _Checks(
+        plants=gate["holdout"][cfg.loop.alpha_source],
+        gate=gate,
+        hifi_loop=hifi_loop,
+        hifi_gate=discretise_sets(hifi_loop, gate_sets),
+    )
+
+
+def _stability(K: np.ndarray, c: TuneConfig, checks: _Checks) -> dict[str, Any]:
+    """A point's stability: ``loop_check`` (the loop that runs, every hold-out scenario and
+    box corner, both readings), ``hifi_loop_check`` (the same with :data:`HIFI_MODES` modes)
+    and ``stable`` (both pass); ``reasons``: why not, one line each."""
+    check = stability_check(K, c.loop, checks.gate)
+    hifi_check = stability_check(K, checks.hifi_loop, checks.hifi_gate)
+    return {
+        "loop_check": check.record(),
+        "hifi_loop_check": hifi_check.record(),
+        "stable": check.passed and hifi_check.passed,
+        "reasons": ([] if check.passed else [check.reason])
+        + ([] if hifi_check.passed else [f"{hifi_check.model}: {hifi_check.reason}"]),
+    }
 
 
 def _limits(alpha_limits: Sequence[float]) -> list[float]:
@@ -231,15 +263,16 @@ def _solve(
 
 def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, Any]:
     """A point's gains, its worst settling time (tuning set and pool), its hold-out and
-    high-fidelity checks, its loop check and the verdict (pass: stable at every corner and
-    the high-fidelity loop meets the spec)."""
+    high-fidelity checks, its loop checks (the loop that runs, and the same loop with the
+    high-fidelity modes), ``stable`` (both pass) and the verdict (pass: stable and the
+    high-fidelity loop meets the spec)."""
     best = res.best
     K = best.K
     hifi = spec_summary(
         hifi_spec_rows({"p": K}, c, PARETO_HIFI_SAMPLES, c.holdout_seed + 1)["p"],
         c.specification,
     )
-    check = stability_check(K, c.loop, checks.gate)
+    stab = _stability(K, c, checks)
     return {
         "gains": best.gains.to_dict() if best.gains else None,
         "K": K.tolist(),
@@ -248,11 +281,12 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         ),
         "holdout": spec_check(K, checks.plants, c),
         "high_fidelity": hifi,
-        "loop_check": check.record(),
-        "verdict": "pass" if (hifi["met"] and check.passed) else "fail",
+        "loop_check": stab["loop_check"],
+        "hifi_loop_check": stab["hifi_loop_check"],
+        "stable": stab["stable"],
+        "verdict": "pass" if (hifi["met"] and stab["stable"]) else "fail",
         "verdict_reason": "; ".join(
-            ([] if check.passed else [check.reason])
-            + [f"high fidelity: {v}" for v in hifi["violations"]]
+            stab["reasons"] + [f"high fidelity: {v}" for v in hifi["violations"]]
         ),
     }
 
@@ -300,17 +334,19 @@ def spec_pareto_markdown(doc: dict[str, Any]) -> str:
         f"(family `{doc['family']}`); {doc['time_s']:.0f} s.",
         "",
         "| peak deflection limit [deg] | worst settling, tuning+pool [s] | hold-out worst [s] "
-        "| hold-out spec | checks (stable at every corner, high fidelity) |",
-        "|---|---|---|---|---|",
+        "| hold-out spec | stable (loop that runs, high-fidelity modes) "
+        "| checks (stable at every corner, high fidelity) |",
+        "|---|---|---|---|---|---|",
     ]
     for p in doc["points"]:
         if not p["met"]:
-            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — |")
+            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — | — |")
             continue
         h = p["holdout"]
         lines.append(
             f"| {p['peak_alpha_deg_max']:g} | {p['worst_settling_s']:.3f} | "
             f"{h['worst']['settling_time_s']:.3f} | {'met' if h['met'] else 'not met'} | "
+            f"{'yes' if point_stable(p) else 'NO'} | "
             f"{p['verdict']}{': ' + p['verdict_reason'] if p['verdict_reason'] else ''} |"
         )
     lines += [

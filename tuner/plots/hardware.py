@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from tuner.plots.common import _band, _limit
+from tuner.plots.common import _band, _legend_right_each, _limit
 
 __all__ = ["PredictionRecord", "RigRecord", "plot_rig_compare"]
 
@@ -107,7 +107,7 @@ def plot_rig_compare(
     step = run.get("experiment", "step") == "step"
     t = rlog.column("t")
     t_end = max(float(run.get("duration_s", t[-1])), float(t[-1]))
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(11.5, 8.5), sharex=True)
     backend = rlog.header.get("rig", {}).get("backend", "?")
     meas = f"measured ({backend} rig)"
     if step:
@@ -121,7 +121,6 @@ def plot_rig_compare(
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.set_xlim(0, t_end)
-        ax.legend(fontsize=7, loc="best")
     g = rlog.header.get("gains", {})
     gains = ", ".join(f"{k} {v:g}" for k, v in g.items())
     what = gains if step else "open loop: the gains file sets only the voltage limit"
@@ -132,6 +131,7 @@ def plot_rig_compare(
         f"{what}\nrun {outcome}: {message}",
         fontsize=10,
     )
+    _legend_right_each(axes)
     fig.tight_layout()
     return fig
 

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tuner.plots.common import _legend_outside
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -77,22 +79,24 @@ def plot_histograms(res: Any) -> Figure:
         cols = {n: _finite(c.column(metric)) for n, c in res.controllers.items()}
         finite = np.concatenate([v for v, _ in cols.values()] + [np.zeros(0)])
         bins, log = _histogram_bins(metric, finite)
-        for name, (vals, n_inf) in cols.items():
-            extra = f", {n_inf} not settled" if n_inf and metric == "settling_time_s" else ""
-            ax.hist(vals, bins=bins, histtype="step", lw=1.5, label=f"{name}{extra}")
+        for name, (vals, _) in cols.items():
+            ax.hist(vals, bins=bins, histtype="step", lw=1.5, label=name)
+        unsettled = [f"{n} {k}" for n, (_, k) in cols.items() if k]
+        if metric == "settling_time_s" and unsettled:  # not in the legend: one entry each
+            ax.set_title(f"not settled (not drawn): {', '.join(unsettled)}", fontsize=8)
         if log:
             ax.set_xscale("log")
         _reference_lines(ax, metric, res, vertical=True)
         ax.set_xlabel(METRIC_LABELS[metric])
         ax.set_ylabel("samples")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
     fig.suptitle(
         f"Monte Carlo: {res.samples} iid plants of the uncertainty box "
         f"(seed {res.seed}), {math.degrees(res.spec.theta_d):g} deg step, "
         f"±{res.spec.v_max:g} V clamp"
     )
     fig.tight_layout()
+    _legend_outside(fig, axes.ravel(), ncol=3)
     return fig
 
 
@@ -107,14 +111,16 @@ def plot_ecdf(res: Any) -> Figure:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     for ax, metric in zip(axes.ravel(), PLOT_METRICS, strict=True):
         log = False
+        never: list[str] = []
         for name, c in res.controllers.items():
             col = c.column(metric)
             vals = np.sort(col[np.isfinite(col)])
             y = np.arange(1, vals.size + 1) / col.size
-            label = name
             if vals.size < col.size:
-                label += f" ({100 * (1 - vals.size / col.size):.0f}% never settle)"
-            ax.step(vals, y, where="post", lw=1.5, label=label)
+                never.append(f"{name} {100 * (1 - vals.size / col.size):.0f}%")
+            ax.step(vals, y, where="post", lw=1.5, label=name)
+        if never:  # in the panel's title: the legend has one entry per controller
+            ax.set_title(f"never settle: {', '.join(never)}", fontsize=8)
             if metric == "peak_command_V" and vals.size and vals.max() > 30 * max(vals.min(), 1e-9):
                 log = True
         if metric == "peak_command_V":
@@ -126,9 +132,9 @@ def plot_ecdf(res: Any) -> Figure:
         ax.set_ylabel("fraction of plants ≤ x")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(f"Monte Carlo ECDFs over {res.samples} iid plants (seed {res.seed})")
     fig.tight_layout()
+    _legend_outside(fig, axes.ravel(), ncol=3)
     return fig
 
 
@@ -150,7 +156,7 @@ def plot_yield(res: Any) -> Figure:
         color="k",
         lw=2,
         zorder=3,
-        label=f"lower bound on the yield at {100 * res.confidence:g}% confidence",
+        label=f"yield lower bound ({100 * res.confidence:g}% confidence)",
     )
     for xi, n in zip(x, names, strict=True):
         c = res.controllers[n]
@@ -169,6 +175,6 @@ def plot_yield(res: Any) -> Figure:
         f"Yield against {res.yield_spec.describe()} ({res.samples} iid plants)", fontsize=9
     )
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
+    _legend_outside(fig, [ax], ncol=2)
     return fig
