@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tuner.plots.common import _legend_outside
+from tuner.progress import format_yield
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -161,7 +162,8 @@ def plot_yield(res: Any) -> Figure:
     for xi, n in zip(x, names, strict=True):
         c = res.controllers[n]
         ax.annotate(
-            f"{100 * c.yield_fraction:.1f}%\nP(viol.) ≤ {100 * c.bound:.3g}%",
+            f"{format_yield(res.samples - c.violations, res.samples)}\n"
+            f"P(viol.) ≤ {100 * c.bound:.3g}%",
             (xi, min(100.0, 100 * c.yield_fraction)),
             textcoords="offset points",
             xytext=(0, 4),
