@@ -282,7 +282,12 @@ def _mc_result() -> SimpleNamespace:
 
     def controller(scale: float, yield_fraction: float, bound: float) -> SimpleNamespace:
         data = {m: f(scale) for m, f in cols.items()}
-        return SimpleNamespace(yield_fraction=yield_fraction, bound=bound, column=lambda m: data[m])
+        return SimpleNamespace(
+            yield_fraction=yield_fraction,
+            violations=round(40 * (1 - yield_fraction)),
+            bound=bound,
+            column=lambda m: data[m],
+        )
 
     return SimpleNamespace(
         controllers={
