@@ -1,4 +1,6 @@
-"""Handing the gains to a controller: ``cltune migrate`` (a version-1 gains file as version 2)."""
+"""Handing the gains to a controller: ``cltune migrate`` (a version-1 gains file as version 2)
+and ``cltune export`` (a gains file as MATLAB, .mat, C or standalone Python code,
+docs/handoff.md)."""
 
 from __future__ import annotations
 
@@ -6,13 +8,13 @@ import argparse
 from pathlib import Path
 
 from plant.errors import ConfigError
-from tuner.cli._common import ExitCode, add_command, add_gains
+from tuner.cli._common import ExitCode, add_command, add_gains, add_out, make_out_dir, out_folder
 
 __all__ = ["add_commands"]
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``migrate`` to the ``cltune`` subcommands."""
+    """Add ``migrate`` and ``export`` to the ``cltune`` subcommands."""
     p = add_command(
         sub,
         "migrate",
@@ -35,6 +37,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--force", action="store_true", help="replace an existing --out file (default: keep it)"
     )
+    _add_export(sub)
 
 
 def _run_migrate(args: argparse.Namespace) -> ExitCode:
@@ -49,4 +52,57 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
         raise ConfigError(f"--out: {out} exists; pass --force to replace it")
     write_gains_document(out, loaded.document)
     print(f"wrote {out} (schema version 2, from version 1)")
+    return ExitCode.OK
+
+
+EXPORT_TARGETS = ("matlab", "mat", "c", "python")
+"""The ``--to`` choices (:data:`tuner.control.export.TARGETS`; kept here so ``cltune --help``
+imports no CasADi)."""
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = add_command(
+        sub,
+        "export",
+        _run_export,
+        help="write a gains file as MATLAB, .mat, C or standalone Python code",
+        description="Check a gains file as a controller's loader does, then write the law for "
+        "another controller: --to matlab (cltune_gains.m, a script defining the struct "
+        "cltune_gains), mat (cltune_gains.mat, the same struct), c (cltune_gains.h, a C99 "
+        "header with cltune_reset / cltune_step) or python (cltune_gains.py, standard library "
+        "only). Every number is the file's, printed so it round-trips exactly; every export "
+        "states its provenance (source, sha256, versions, validation, loop). docs/handoff.md "
+        "shows each route step by step.",
+    )
+    add_gains(p, "the gains file (schema version 1 or 2)")
+    p.add_argument(
+        "--to", required=True, choices=EXPORT_TARGETS, help="what to write (one file in --out)"
+    )
+    add_out(p, "runs/export-<time>/")
+    p.add_argument(
+        "--force", action="store_true", help="replace an existing export file (default: keep it)"
+    )
+    p.add_argument(
+        "--accept-unvalidated",
+        action="store_true",
+        help="export a file without a passed validation on the loop that runs (default: refuse)",
+    )
+
+
+def _run_export(args: argparse.Namespace) -> ExitCode:
+    from plant._io import atomic_write_bytes
+    from tuner.control.export import FILE_NAMES, export_source, read_for_export, render
+
+    out = out_folder(args.out, "export")
+    target = out / FILE_NAMES[args.to]
+    if target.exists() and not args.force:
+        raise ConfigError(f"--out: {target} exists; pass --force to replace it")
+    loaded, data = read_for_export(args.gains, require_validation=not args.accept_unvalidated)
+    payload = render(args.to, export_source(loaded, data, source=str(args.gains), target=args.to))
+    make_out_dir(out)
+    atomic_write_bytes(target, payload)
+    verdict = "validated" if loaded.validation else "NOT validated"
+    if loaded.validation and loaded.validation.get("verdict") != "pass":
+        verdict = "validation FAILED"
+    print(f"wrote {target} ({args.to}, from {args.gains}, {verdict})")
     return ExitCode.OK

@@ -1,0 +1,506 @@
+"""``cltune export``: a gains file as MATLAB, .mat, C and standalone Python code, each carrying
+the file's numbers exactly and its provenance, the C and Python laws agreeing with
+tuner.controller.Controller, and every refusal."""
+
+from __future__ import annotations
+
+import ast
+import copy
+import hashlib
+import importlib.util
+import json
+import re
+import shutil
+import subprocess
+import sys
+from datetime import datetime
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+from _cli import run_cli
+
+from plant.errors import GainsFileError
+from plant.parameters import FlexibleLinkParams
+from tuner.cli.handoff import EXPORT_TARGETS
+from tuner.control import export
+from tuner.control.cl_gains import CLGains
+from tuner.control.gains_file import gains_document, load_gains_file, write_gains_file
+from tuner.control.gains_format import migrate
+from tuner.controller import Controller
+
+V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
+"""A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
+TABLE1 = FlexibleLinkParams()
+GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
+LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
+PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
+N_SEQUENCES = 1000
+TOL_V = 1e-12
+CC_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
+
+
+@pytest.fixture(scope="module")
+def gains_500(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A version-2 file validated on a 500 Hz loop with 40 Hz filters (not the defaults)."""
+    return write_gains_file(
+        tmp_path_factory.mktemp("g") / "gains.json", GOOD, TABLE1, validation=PASSED
+    )
+
+
+def _export(path: Path, target: str, out: Path, capsys, *extra: str) -> tuple[int, str, str]:
+    return run_cli(["export", str(path), "--to", target, "--out", str(out), *extra], capsys)
+
+
+def _document(path: Path) -> dict:
+    """The file's document as version 2 (a version-1 file through gains_format.migrate)."""
+    return migrate(json.loads(path.read_text(encoding="utf-8")))
+
+
+# --------------------------------------------------------------------------- reading back
+_MATLAB_LINE = re.compile(
+    r"^cltune_gains\.(?P<name>[A-Za-z_][\w.]*) = "
+    r"(?P<value>'(?:[^']|'')*'|\[[^\]]*\]|[-+0-9.eE]+|struct\(\));(?:\s+%.*)?$"
+)
+
+
+def _parse_matlab(text: str) -> dict:
+    """Every ``cltune_gains.NAME = VALUE;`` of the script: numbers as float, rows as lists,
+    char arrays as str (a small parser of the subset the export writes)."""
+    values: dict = {}
+    for line in text.splitlines():
+        if not line.startswith("cltune_gains."):
+            assert line == "" or line.startswith("%") or line == "cltune_gains = struct();", line
+            continue
+        m = _MATLAB_LINE.match(line)
+        assert m, f"not an assignment of the expected form: {line}"
+        raw = m["value"]
+        if raw.startswith("'"):
+            value: object = raw[1:-1].replace("''", "'")
+        elif raw.startswith("["):
+            value = [float(v) for v in raw[1:-1].split(",")]
+        elif raw == "struct()":
+            continue
+        else:
+            value = float(raw)
+        values[m["name"]] = value
+    return values
+
+
+def _expected(path: Path) -> dict:
+    """The struct's values as the gains file states them (read from its JSON here)."""
+    doc = _document(path)
+    filt, sensors = doc["derivative_filter"], doc["sensors"]
+    return {
+        "K": doc["state_feedback"]["K"],
+        "V_max": doc["voltage_limit_V"],
+        "Ts": doc["sampling"]["period_s"],
+        "rate_hz": doc["sampling"]["rate_hz"],
+        "delay_samples": doc["sampling"]["delay_samples"],
+        "filter_num": filt["num"],
+        "filter_den": filt["den"],
+        "filter_cutoff_hz": filt["cutoff_hz"],
+        "filter_cutoff_rad_s": filt["cutoff_rad_s"],
+        "filter_damping": filt["damping"],
+        "counts_per_rev": sensors["encoder"]["counts_per_rev"],
+        "rad_per_count": sensors["encoder"]["rad_per_count"],
+        "gauge_V_per_inch": sensors["strain_gauge"]["V_per_inch"],
+        "L_link_m": sensors["strain_gauge"]["L_link_m"],
+        "rad_per_V": sensors["strain_gauge"]["rad_per_V"],
+    }
+
+
+def _check_provenance(prov: dict, path: Path, target: str, verdict: str, model: str) -> None:
+    assert prov["source"] == str(path.resolve())
+    assert prov["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert prov["exported_by"] == f"cltune export --to {target}"
+    assert prov["validation_verdict"] == verdict and prov["validation_model"] == model
+    assert datetime.fromisoformat(prov["created"]).tzinfo is not None
+    assert re.fullmatch(r"[0-9a-f]{40}|unknown", prov["git_commit"])
+    assert prov["cltune_version"]
+    rate = _document(path)["sampling"]["rate_hz"]
+    assert prov["loop"].startswith(f"{rate:g} Hz, zero-order hold, delay 0 sample(s)")
+
+
+def _import(path: Path, name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _c_constants(text: str) -> dict:
+    """``static const double NAME = x;`` and ``NAME[n] = {...};`` of the header."""
+    values: dict = {}
+    for m in re.finditer(r"static const (?:double|long|int) (\w+)(?:\[\d\])? = ([^;]+);", text):
+        raw = m[2].strip()
+        if raw.startswith("{"):
+            values[m[1]] = [float(v) for v in raw[1:-1].split(",")]
+        else:
+            values[m[1]] = float(raw.rstrip("L"))
+    return values
+
+
+def _read_back(target: str, file: Path) -> dict:
+    """K, V_max, Ts, filter num / den and the sha256 read from an export, by the means its
+    users have (a MATLAB-subset parser, loadmat, the header's text, an import)."""
+    if target == "matlab":
+        v = _parse_matlab(file.read_text(encoding="utf-8"))
+        return {
+            "K": v["K"],
+            "V_max": v["V_max"],
+            "Ts": v["Ts"],
+            "num": v["filter_num"],
+            "den": v["filter_den"],
+            "sha256": v["provenance.sha256"],
+        }
+    if target == "mat":
+        from scipy.io import loadmat
+
+        s = loadmat(file, simplify_cells=True)["cltune_gains"]
+        return {
+            "K": s["K"].tolist(),
+            "V_max": s["V_max"],
+            "Ts": s["Ts"],
+            "num": s["filter_num"].tolist(),
+            "den": s["filter_den"].tolist(),
+            "sha256": s["provenance"]["sha256"],
+        }
+    if target == "c":
+        text = file.read_text(encoding="utf-8")
+        c = _c_constants(text)
+        sha = re.search(r'CLTUNE_GAINS_SHA256\[\] = "([0-9a-f]{64})";', text)
+        assert sha
+        return {
+            "K": c["CLTUNE_K"],
+            "V_max": c["CLTUNE_V_MAX"],
+            "Ts": c["CLTUNE_TS"],
+            "num": c["CLTUNE_FILTER_NUM"],
+            "den": c["CLTUNE_FILTER_DEN"],
+            "sha256": sha[1],
+        }
+    mod = _import(file, f"cltune_gains_{target}")
+    return {
+        "K": list(mod.K),
+        "V_max": mod.V_MAX,
+        "Ts": mod.TS,
+        "num": list(mod.FILTER_NUM),
+        "den": list(mod.FILTER_DEN),
+        "sha256": mod.PROVENANCE["sha256"],
+    }
+
+
+# --------------------------------------------------------------------------- round trips
+def test_the_cli_choices_are_the_library_targets() -> None:
+    assert EXPORT_TARGETS == export.TARGETS == ("matlab", "mat", "c", "python")
+
+
+@pytest.mark.parametrize("gains", ["v1", "v2-500Hz"])
+@pytest.mark.parametrize("target", export.TARGETS)
+def test_every_export_round_trips_the_file_numbers_exactly(
+    tmp_path, capsys, gains_500, target, gains
+) -> None:
+    path = V1_FILE if gains == "v1" else gains_500
+    code, out, err = _export(path, target, tmp_path / "out", capsys)
+    file = tmp_path / "out" / export.FILE_NAMES[target]
+    assert (code, err) == (0, "")
+    assert out == f"wrote {file} ({target}, from {path}, validated)\n"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [file.name]  # no temp left
+    doc = _document(path)
+    got = _read_back(target, file)
+    assert got == {
+        "K": doc["state_feedback"]["K"],
+        "V_max": doc["voltage_limit_V"],
+        "Ts": doc["sampling"]["period_s"],
+        "num": doc["derivative_filter"]["num"],
+        "den": doc["derivative_filter"]["den"],
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+    }
+
+
+def test_the_matlab_script_defines_every_value_of_the_file_exactly(
+    tmp_path, capsys, gains_500
+) -> None:
+    assert _export(gains_500, "matlab", tmp_path, capsys)[0] == 0
+    text = (tmp_path / "cltune_gains.m").read_text(encoding="utf-8")
+    values = _parse_matlab(text)
+    prov = {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith("provenance.")}
+    struct = {k: v for k, v in values.items() if not k.startswith("provenance.")}
+    state_order = struct.pop("state_order")
+    assert struct == _expected(gains_500)  # every number, exactly (float == float)
+    assert state_order == "e = [alpha, theta - theta_d, alpha_dot, theta_dot]"
+    assert sorted(prov) == sorted(export.PROVENANCE_KEYS)
+    _check_provenance(prov, gains_500, "matlab", "pass", "test")
+    assert prov["schema_version"] == "2"
+    # the provenance is in the comments too
+    assert f"%   sha256               : {prov['sha256']}" in text.splitlines()
+
+
+def test_the_mat_file_holds_the_same_struct(tmp_path, capsys) -> None:
+    from scipy.io import loadmat
+
+    assert _export(V1_FILE, "mat", tmp_path, capsys)[0] == 0
+    s = loadmat(tmp_path / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
+    raw = loadmat(tmp_path / "cltune_gains.mat")["cltune_gains"][0, 0]
+    assert raw["K"].shape == (1, 4) and raw["filter_num"].shape == (1, 3)  # rows, for Simulink
+    prov = s.pop("provenance")
+    state_order = s.pop("state_order")
+    got = {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in s.items()}
+    assert got == _expected(V1_FILE)
+    assert state_order == "e = [alpha, theta - theta_d, alpha_dot, theta_dot]"
+    assert all(isinstance(v, str) for v in prov.values())
+    assert sorted(prov) == sorted(export.PROVENANCE_KEYS)
+    model = json.loads(V1_FILE.read_text())["validation"]["model"]
+    _check_provenance(prov, V1_FILE, "mat", "pass", model)
+    assert prov["schema_version"] == "1 (read as 2 through migrate)"
+    assert prov["gains_git_commit"] == "1759cd2fa47ab4a51bd4b34b322231a5af6f0cbf"
+
+
+def test_the_python_module_uses_only_the_standard_library(tmp_path, capsys, gains_500) -> None:
+    assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
+    file = tmp_path / "cltune_gains.py"
+    tree = ast.parse(file.read_text(encoding="utf-8"))
+    imports = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
+    assert imports == []
+    # and it runs in a bare interpreter (no site-packages: no numpy to fall back on)
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import cltune_gains as g; "
+        "c = g.Controller(); c.reset(); print(repr(c.step(0.0, 0.0, 1.0)), g.TS, "
+        "'numpy' in sys.modules)"
+    )
+    run = subprocess.run(
+        [sys.executable, "-I", "-S", "-c", code, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    K1 = json.loads(gains_500.read_text())["state_feedback"]["K"][1]
+    # first sample at rest: V = K[1] * (0 - 1), clamped to 4.2 V
+    assert run.stdout.split() == [repr(max(-4.2, min(4.2, -K1))), "0.002", "False"]
+    mod = _import(file, "cltune_gains_prov")
+    _check_provenance(mod.PROVENANCE, gains_500, "python", "pass", "test")
+    assert mod.theta_from_counts(1024) == 1024 * (2 * np.pi / 4096)
+    assert mod.alpha_from_gauge_volts(1.0) == 0.0254 / TABLE1.L_link
+
+
+# --------------------------------------------------------------------------- the same law
+@pytest.fixture(scope="module")
+def sequences(gains_500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """1000 random measurement sequences (theta, alpha, theta_d, volts of Controller).
+
+    Lengths 20-300 samples; each angle a sum of three sines (0.1-40 Hz) plus noise, with an
+    amplitude from 1 mrad to 3 rad (log-uniform), so some sequences stay linear and others
+    clamp; theta sometimes encoder-quantised; theta_d a random constant, stepped half-way in
+    a third of the sequences."""
+    rng = np.random.default_rng(20261215)
+    ctl = Controller.from_file(gains_500)
+    rad_per_count = 2 * np.pi / 4096
+    out = []
+    for _ in range(N_SEQUENCES):
+        n = int(rng.integers(20, 301))
+        t = np.arange(n) * ctl.period
+
+        def signal(scale: float, t: np.ndarray = t) -> np.ndarray:
+            f = rng.uniform(0.1, 40.0, 3)
+            ph = rng.uniform(0, 2 * np.pi, 3)
+            a = rng.normal(size=3)
+            x = (a[:, None] * np.sin(2 * np.pi * f[:, None] * t + ph[:, None])).sum(axis=0)
+            return scale * x + rng.normal(0, 0.01 * scale, t.size)
+
+        scale = 10 ** rng.uniform(-3, np.log10(3.0))
+        theta = signal(scale)
+        if rng.random() < 0.5:
+            theta = np.round(theta / rad_per_count) * rad_per_count
+        alpha = signal(0.1 * scale)
+        theta_d = np.full(n, rng.uniform(-1.5, 1.5))
+        if rng.random() < 1 / 3:
+            theta_d[n // 2 :] = rng.uniform(-1.5, 1.5)
+        out.append((theta, alpha, theta_d, ctl.run(theta, alpha, theta_d)))
+    volts = np.abs(np.concatenate([s[3] for s in out]))
+    clamped = np.mean(volts == ctl.v_max)
+    assert 0.1 < clamped < 0.9, clamped  # both regimes, each in a tenth of the samples or more
+    return out
+
+
+def _max_error(got: np.ndarray, sequences: list) -> float:
+    want = np.concatenate([s[3] for s in sequences])
+    assert got.shape == want.shape
+    return float(np.max(np.abs(got - want)))
+
+
+@pytest.mark.slow
+def test_the_c_header_compiles_and_steps_the_law_of_the_controller(
+    tmp_path, capsys, gains_500, sequences
+) -> None:
+    cc = shutil.which("cc")
+    if cc is None:
+        pytest.skip("no C compiler (cc) on this machine")
+    assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
+    header = tmp_path / "cltune_gains.h"
+    driver = tmp_path / "driver.c"
+    driver.write_text(DRIVER_C, encoding="utf-8")
+    other = tmp_path / "other.c"  # a second translation unit: header-only, include guard
+    other.write_text(OTHER_C, encoding="utf-8")
+    exe = tmp_path / "driver"
+    subprocess.run(
+        [cc, *CC_FLAGS, "-I", str(tmp_path), str(driver), str(other), "-o", str(exe)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    data = tmp_path / "in.bin"
+    with data.open("wb") as fh:
+        np.array([len(sequences)], dtype=np.int32).tofile(fh)
+        for theta, alpha, theta_d, _ in sequences:
+            np.array([theta.size], dtype=np.int32).tofile(fh)
+            np.concatenate([theta, alpha, theta_d]).astype(np.float64).tofile(fh)
+    result = tmp_path / "out.bin"
+    run = subprocess.run([str(exe), str(data), str(result)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    err = _max_error(np.fromfile(result, dtype=np.float64), sequences)
+    print(f"max |C - Controller| over {len(sequences)} sequences: {err:.3g} V")
+    assert err <= TOL_V
+    assert "#ifndef CLTUNE_GAINS_H" in header.read_text(encoding="utf-8")
+
+
+@pytest.mark.slow
+def test_the_python_module_steps_the_law_of_the_controller(
+    tmp_path, capsys, gains_500, sequences
+) -> None:
+    assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
+    mod = _import(tmp_path / "cltune_gains.py", "cltune_gains_law")
+    ctl = mod.Controller()  # one object for every sequence: reset() starts each
+    got = []
+    for theta, alpha, theta_d, _ in sequences:
+        ctl.reset()
+        got.extend(ctl.step(a, b, c) for a, b, c in zip(theta, alpha, theta_d, strict=True))
+    err = _max_error(np.array(got), sequences)
+    print(f"max |python export - Controller| over {len(sequences)} sequences: {err:.3g} V")
+    assert err <= TOL_V
+
+
+DRIVER_C = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "cltune_gains.h"
+#include "cltune_gains.h"
+
+double other_first_volts(void);
+
+/* in.bin: int32 count, then per sequence int32 n and 3n doubles (theta, alpha, theta_d);
+   out.bin: the volts of every step, one state reset before each sequence. */
+int main(int argc, char **argv)
+{
+    FILE *in, *out;
+    int n_seq, n, i, k;
+    double *buf;
+    cltune_state st;
+    if (argc != 3) return 2;
+    in = fopen(argv[1], "rb");
+    out = fopen(argv[2], "wb");
+    if (in == NULL || out == NULL) return 3;
+    if (fread(&n_seq, sizeof n_seq, 1, in) != 1) return 4;
+    for (i = 0; i < n_seq; i++) {
+        if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
+        buf = malloc(3 * (size_t)n * sizeof *buf);
+        if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
+        cltune_reset(&st);
+        for (k = 0; k < n; k++) {
+            double v = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
+            if (fwrite(&v, sizeof v, 1, out) != 1) return 5;
+        }
+        free(buf);
+    }
+    if (other_first_volts() != 0.0) return 6;
+    fclose(in);
+    return fclose(out) == 0 ? 0 : 5;
+}
+"""
+
+OTHER_C = r"""
+#include "cltune_gains.h"
+
+double other_first_volts(void)
+{
+    cltune_state st;
+    cltune_reset(&st);
+    return cltune_step(&st, 0.0, 0.0, 0.0);
+}
+"""
+
+
+# --------------------------------------------------------------------------- refusals
+def test_a_file_the_loader_refuses_is_refused_with_its_message(tmp_path, capsys) -> None:
+    v1 = json.loads(V1_FILE.read_text(encoding="utf-8"))
+    v1["gains"]["a2"] = 1000.0  # breaks (40)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(v1), encoding="utf-8")
+    with pytest.raises(GainsFileError, match="gains:") as refusal:
+        load_gains_file(bad)
+    for target in export.TARGETS:
+        code, out, err = _export(bad, target, tmp_path / "out", capsys)
+        assert (code, out, err) == (2, "", f"cltune export: error: {refusal.value}\n")
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_target_lists_the_valid_ones(tmp_path, capsys) -> None:
+    code, _, err = _export(V1_FILE, "fortran", tmp_path / "out", capsys)
+    assert code == 2
+    assert err.splitlines()[-1] == (
+        "cltune export: error: argument --to: invalid choice: 'fortran' "
+        "(choose from 'matlab', 'mat', 'c', 'python')"
+    )
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(GainsFileError, match="to: must be one of matlab, mat, c, python"):
+        export.render("fortran", None)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("target", export.TARGETS)
+def test_an_existing_export_is_kept_unless_forced(tmp_path, capsys, target) -> None:
+    file = tmp_path / export.FILE_NAMES[target]
+    file.write_text("keep me", encoding="utf-8")
+    code, out, err = _export(V1_FILE, target, tmp_path, capsys)
+    assert (code, out) == (2, "")
+    assert err == f"cltune export: error: --out: {file} exists; pass --force to replace it\n"
+    assert file.read_text(encoding="utf-8") == "keep me"
+    assert _export(V1_FILE, target, tmp_path, capsys, "--force")[0] == 0
+    assert _read_back(target, file)["K"] == json.loads(V1_FILE.read_text())["state_feedback"]["K"]
+
+
+def test_an_unvalidated_file_needs_accept_unvalidated(tmp_path, capsys) -> None:
+    path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1)  # no validation record
+    with pytest.raises(GainsFileError, match="records no validation") as refusal:
+        load_gains_file(path)
+    code, out, err = _export(path, "matlab", tmp_path / "out", capsys)
+    assert (code, out, err) == (2, "", f"cltune export: error: {refusal.value}\n")
+    assert not (tmp_path / "out").exists()
+    code, out, _ = _export(path, "matlab", tmp_path / "out", capsys, "--accept-unvalidated")
+    assert code == 0 and out.endswith(", NOT validated)\n")
+    values = _parse_matlab((tmp_path / "out" / "cltune_gains.m").read_text(encoding="utf-8"))
+    assert values["provenance.validation_verdict"].startswith("none: the file records no")
+    assert values["Ts"] == 0.001  # no validation: the rig's defaults
+
+
+def test_a_failed_validation_is_exported_only_when_accepted_and_says_so(tmp_path, capsys) -> None:
+    failed = {**PASSED, "verdict": "fail", "reason": "unstable at corner 3"}
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(gains_document(GOOD, TABLE1, validation=failed)), encoding="utf-8")
+    code, _, err = _export(path, "c", tmp_path / "out", capsys)
+    assert code == 2 and "its recorded validation failed on the test" in err
+    code, out, _ = _export(path, "c", tmp_path / "out", capsys, "--accept-unvalidated")
+    assert code == 0 and out.endswith(", validation FAILED)\n")
+    text = (tmp_path / "out" / "cltune_gains.h").read_text(encoding="utf-8")
+    assert " *   validation_verdict   : fail: unstable at corner 3" in text
+
+
+def test_a_file_that_changes_while_it_is_read_is_refused(tmp_path, monkeypatch) -> None:
+    doc = json.loads(V1_FILE.read_text(encoding="utf-8"))
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    edited = copy.deepcopy(doc)
+    edited["voltage_limit_V"] = 3.0
+    monkeypatch.setattr(export, "read_bytes", lambda *a, **k: json.dumps(edited).encode())
+    with pytest.raises(GainsFileError, match="changed while it was read; export again"):
+        export.read_for_export(path)
