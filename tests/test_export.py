@@ -504,3 +504,24 @@ def test_a_file_that_changes_while_it_is_read_is_refused(tmp_path, monkeypatch) 
     monkeypatch.setattr(export, "read_bytes", lambda *a, **k: json.dumps(edited).encode())
     with pytest.raises(GainsFileError, match="changed while it was read; export again"):
         export.read_for_export(path)
+
+
+def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys) -> None:
+    from scipy.io import loadmat
+
+    folder = tmp_path / "it's a 'ä' */ folder"
+    folder.mkdir(parents=True)
+    path = folder / "g.json"
+    path.write_bytes(V1_FILE.read_bytes())
+    want = str(path.resolve())
+    for target in export.TARGETS:
+        assert _export(path, target, tmp_path / "out", capsys)[0] == 0
+    out = tmp_path / "out"
+    matlab = _parse_matlab((out / "cltune_gains.m").read_text(encoding="utf-8"))
+    assert matlab["provenance.source"] == want
+    mat = loadmat(out / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
+    assert mat["provenance"]["source"] == want
+    assert _import(out / "cltune_gains.py", "cltune_gains_path").PROVENANCE["source"] == want
+    header = (out / "cltune_gains.h").read_text(encoding="utf-8")
+    assert f" *   source               : {want.replace('*/', '* /')}" in header
+    assert header.count("*/") == header.count("/*")  # no comment closed early

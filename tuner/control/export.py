@@ -250,8 +250,9 @@ def _num(x: float) -> str:
 
 
 def _printable(text: str) -> str:
-    """``text`` in printable ASCII: other characters as JSON escapes (a path may hold any)."""
-    return json.dumps(text, ensure_ascii=True)[1:-1].replace('\\"', '"')
+    """``text`` on one line: control characters (a path may hold a newline) as ``\\uXXXX``
+    escapes, everything else as it is (the files are UTF-8)."""
+    return "".join(c if c.isprintable() else f"\\u{ord(c):04x}" for c in text)
 
 
 def _wrapped(text: str, prefix: str, width: int = 92) -> list[str]:
