@@ -512,6 +512,7 @@ COMMANDS = {
     "simulate",
     "study",
     "migrate",
+    "export",
     "certify",
     "validate",
     "robustness",
