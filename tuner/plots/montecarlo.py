@@ -22,6 +22,9 @@ if TYPE_CHECKING:
 
 __all__ = ["METRIC_LABELS", "PLOT_METRICS", "plot_ecdf", "plot_histograms", "plot_yield"]
 
+MODEL = "design model (one mode, continuous)"
+"""The model every Monte Carlo figure shows (``validate --fidelity high`` has its own)."""
+
 METRIC_LABELS: dict[str, str] = {
     "settling_time_s": "settling time (2% band) [s]",
     "overshoot_pct": "overshoot [%]",
@@ -92,7 +95,7 @@ def plot_histograms(res: Any) -> Figure:
         ax.set_ylabel("samples")
         ax.grid(alpha=0.3)
     fig.suptitle(
-        f"Monte Carlo: {res.samples} iid plants of the uncertainty box "
+        f"Monte Carlo on the {MODEL}: {res.samples} iid plants of the uncertainty box "
         f"(seed {res.seed}), {math.degrees(res.spec.theta_d):g} deg step, "
         f"±{res.spec.v_max:g} V clamp"
     )
@@ -133,7 +136,7 @@ def plot_ecdf(res: Any) -> Figure:
         ax.set_ylabel("fraction of plants ≤ x")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"Monte Carlo ECDFs over {res.samples} iid plants (seed {res.seed})")
+    fig.suptitle(f"Monte Carlo ECDFs on the {MODEL}, {res.samples} iid plants (seed {res.seed})")
     fig.tight_layout()
     _legend_outside(fig, axes.ravel(), ncol=3)
     return fig
@@ -174,7 +177,8 @@ def plot_yield(res: Any) -> Figure:
     ax.set_ylim(0, 118)
     ax.set_ylabel("plants meeting the spec [%]")
     ax.set_title(
-        f"Yield against {res.yield_spec.describe()} ({res.samples} iid plants)", fontsize=9
+        f"Yield against {res.yield_spec.describe()}\n({res.samples} iid plants, {MODEL})",
+        fontsize=9,
     )
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
