@@ -480,6 +480,24 @@ static inline double cltune_alpha_from_gauge_volts(double volts)
 """
 
 
+def _code_numbers(src: ExportSource) -> dict[str, Any]:
+    """The numbers of the C and Python templates, each as its exact text (``%.17g``)."""
+    return {
+        "K": ", ".join(_num(k) for k in src.K),
+        "v_max": _num(src.v_max),
+        "Ts": _num(src.Ts),
+        "rate_hz": _num(src.rate_hz),
+        "delay": int(src.delay_samples),
+        "num": ", ".join(_num(v) for v in src.filter_num),
+        "den": ", ".join(_num(v) for v in src.filter_den),
+        "cutoff_hz": _num(src.filter_cutoff_hz),
+        "damping": _num(src.filter_damping),
+        "cpr": int(src.counts_per_rev),
+        "rad_per_count": _num(src.rad_per_count),
+        "rad_per_V": _num(src.rad_per_V),
+    }
+
+
 def render_c(src: ExportSource) -> str:
     """``cltune_gains.h``: the constants, ``cltune_state``, ``cltune_reset`` and
     ``cltune_step`` (C99, header-only)."""
@@ -488,18 +506,7 @@ def render_c(src: ExportSource) -> str:
         first="\n".join(_wrapped(_c_comment(f"First sample: {FIRST_SAMPLE_TEXT}."), " * ")),
         signs="\n".join(_wrapped(_c_comment(f"Signs: {SIGNS_TEXT}."), " * ")),
         provenance="\n".join(f" *   {_c_comment(line)}" for line in _provenance_lines(src)),
-        K=", ".join(_num(k) for k in src.K),
-        v_max=_num(src.v_max),
-        Ts=_num(src.Ts),
-        rate_hz=_num(src.rate_hz),
-        delay=int(src.delay_samples),
-        num=", ".join(_num(v) for v in src.filter_num),
-        den=", ".join(_num(v) for v in src.filter_den),
-        cutoff_hz=_num(src.filter_cutoff_hz),
-        damping=_num(src.filter_damping),
-        cpr=int(src.counts_per_rev),
-        rad_per_count=_num(src.rad_per_count),
-        rad_per_V=_num(src.rad_per_V),
+        **_code_numbers(src),
         sha256=src.provenance["sha256"],
     )
 
@@ -633,16 +640,5 @@ def render_python(src: ExportSource) -> str:
         signs="\n".join(_wrapped(f"Signs: {SIGNS_TEXT}.", "")),
         provenance="\n".join(f"#   {line}" for line in _provenance_lines(src)),
         prov_dict=prov,
-        K=", ".join(_num(k) for k in src.K),
-        v_max=_num(src.v_max),
-        Ts=_num(src.Ts),
-        rate_hz=_num(src.rate_hz),
-        delay=int(src.delay_samples),
-        num=", ".join(_num(v) for v in src.filter_num),
-        den=", ".join(_num(v) for v in src.filter_den),
-        cutoff_hz=_num(src.filter_cutoff_hz),
-        damping=_num(src.filter_damping),
-        cpr=int(src.counts_per_rev),
-        rad_per_count=_num(src.rad_per_count),
-        rad_per_V=_num(src.rad_per_V),
+        **_code_numbers(src),
     )
