@@ -191,7 +191,10 @@ def _edit(doc: dict, dotted: str, value) -> dict:
         ("sensors.encoder.counts_per_rev", 0, r"counts_per_rev must be a whole number >= 1, got 0"),
         ("state_feedback.units", ["deg"] * 4, r"state_feedback.units must be \['rad'"),
         ("state_feedback.K", [1.0, 2.0], r"state_feedback.K must be 4 numbers"),
-        ("signs.alpha", "positive clockwise", r"signs must be"),
+        ("signs.alpha", 5, r"signs.alpha must be a non-empty text, got 5"),
+        ("signs.theta", KeyError, r"signs must be"),
+        ("state_feedback.definition.alpha", "", r"definition.alpha must be a non-empty text"),
+        ("sampling.hold", None, r"sampling.hold must be a non-empty text"),
         (
             "validation.loop.rate_hz",
             1000.0,
@@ -354,3 +357,12 @@ def test_the_rig_runs_the_file_loop_and_refuses_another(tmp_path, capsys) -> Non
     )
     assert code in (0, 6), err
     assert read_log(tmp_path / "r4" / "log.csv").header["run"]["rate_hz"] == 1000.0
+
+
+def test_a_reworded_sentence_is_still_the_same_version(tmp_path, doc) -> None:
+    """The sentences for people may be reworded within version 2 (their meaning is the
+    version's); the fixed names may not."""
+    edited = _edit(doc, "signs.alpha", "positive in the direction of positive theta")
+    edited = _edit(edited, "derivative_filter.realisation", "TDF-II")
+    assert_gains_schema(edited)
+    assert load_gains_file(_dump(tmp_path, edited)).K.tolist() == doc["state_feedback"]["K"]

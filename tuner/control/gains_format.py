@@ -375,6 +375,13 @@ def _same(name: str, got: Any, want: Any, where: str) -> None:
         raise GainsFileError(f"{where}: {name} must be {shown(want)}, got {shown(got)}")
 
 
+def _text(name: str, got: Any, where: str) -> None:
+    """A sentence for people (its wording may change within a schema version; its meaning
+    is the version's): any non-empty string."""
+    if not (isinstance(got, str) and got.strip()):
+        raise GainsFileError(f"{where}: {name} must be a non-empty text, got {shown(got)}")
+
+
 def _close(name: str, got: float, want: float, where: str, hint: str) -> None:
     if not abs(got - want) <= COEFF_RTOL * max(abs(want), 1e-300):
         raise GainsFileError(f"{where}: {name} is {got!r} but {hint} gives {want!r}")
@@ -387,11 +394,14 @@ def read_format(
     :class:`GainsFileError` naming the field.
 
     A version-1 document is read through :func:`migrate`. Checked: the header, the error
-    state (order, units, definitions, K units, law), K (4 finite numbers), the clamp, the
+    state (order, units, K units and law exactly; a definition text per entry), K (4 finite
+    numbers), the clamp, the
     sampling block (a rate the filters' Nyquist rule allows, period = 1 / rate), the filter
     coefficients equal to the Tustin discretisation of the stated cut-off and damping at that
     rate, the sensor calibration (rad per count and per volt from the stated counts, volts per
-    inch and link length), the signs, and that a recorded validation names the same loop.
+    inch and link length), the signs (a text per convention), and that a recorded validation
+    names the same loop. The sentences for people (definitions, hold, the filter's forms,
+    signs) may be reworded within a schema version; their meaning is the version's.
     With ``require_validation`` the file must record a passed validation
     (:func:`validation_problem`).
     """
@@ -415,7 +425,9 @@ def read_format(
     cutoff, damping = _read_filter(doc, where, rate)
     cpr, v_per_inch, rad_per_V = _read_sensors(doc, where)
     signs = _block(doc, "signs", where)
-    _same("signs", signs, SIGN_CONVENTIONS, where)
+    _same("signs", set(signs), set(SIGN_CONVENTIONS), where)
+    for key in SIGN_CONVENTIONS:
+        _text(f"signs.{key}", signs[key], where)
     validation = doc.get("validation")
     if validation is not None and not isinstance(validation, dict):
         raise GainsFileError(f"{where}: validation must be an object")
@@ -446,10 +458,16 @@ def _read_state_feedback(doc: dict[str, Any], where: str) -> np.ndarray:
         ("order", list(ERROR_STATE_ORDER)),
         ("units", list(ERROR_STATE_UNITS)),
         ("K_units", list(K_UNITS)),
-        ("definition", ERROR_STATE_DEFINITION),
         ("law", LAW_TEXT),
     ):
         _same(f"state_feedback.{key}", sf.get(key), want, where)
+    definition = sf.get("definition")
+    if not (isinstance(definition, dict) and set(definition) == set(ERROR_STATE_ORDER)):
+        raise GainsFileError(
+            f"{where}: state_feedback.definition must define {', '.join(ERROR_STATE_ORDER)}"
+        )
+    for key in ERROR_STATE_ORDER:
+        _text(f"state_feedback.definition.{key}", definition[key], where)
     K = sf.get("K")
     if not (isinstance(K, list) and len(K) == 4 and all(is_real(k) for k in K)):
         raise GainsFileError(f"{where}: state_feedback.K must be 4 numbers, got {shown(K)}")
@@ -476,21 +494,16 @@ def _read_sampling(doc: dict[str, Any], where: str) -> tuple[float, int]:
     delay = s.get("delay_samples")
     if isinstance(delay, bool) or delay not in (0, 1):
         raise GainsFileError(f"{where}: sampling.delay_samples must be 0 or 1, got {shown(delay)}")
-    _same("sampling.hold", s.get("hold"), HOLD_TEXT, where)
+    _text("sampling.hold", s.get("hold"), where)
     return rate, int(delay)
 
 
 def _read_filter(doc: dict[str, Any], where: str, rate: float) -> tuple[float, float]:
     f = _block(doc, "derivative_filter", where)
-    for key, want in (
-        ("applies_to", ["theta", "alpha"]),
-        ("continuous", FILTER_TEXT),
-        ("discretisation", "tustin"),
-        ("discrete", DISCRETE_TEXT),
-        ("realisation", REALISATION_TEXT),
-        ("initial_state", INITIAL_STATE_TEXT),
-    ):
+    for key, want in (("applies_to", ["theta", "alpha"]), ("discretisation", "tustin")):
         _same(f"derivative_filter.{key}", f.get(key), want, where)
+    for key in ("continuous", "discrete", "realisation", "initial_state"):
+        _text(f"derivative_filter.{key}", f.get(key), where)
     fc = _number(f, "derivative_filter.cutoff_hz", where)
     damping = _number(f, "derivative_filter.damping", where)
     try:
