@@ -652,7 +652,9 @@ def front_stability(
     """The ``front`` points with their :attr:`ParetoPoint.stability`: the loop that runs
     (``cfg.loop``) and the same loop with :data:`~tuner.tuning.hifi_check.HIFI_MODES` link
     modes, for every hold-out scenario and box corner, both alpha readings (exact
-    eigenvalues; the sets discretised once)."""
+    eigenvalues; the sets discretised once, and not at all for an empty front)."""
+    if not any(front.values()):
+        return {mode: list(pts) for mode, pts in front.items()}
     sets = cfg.scenario_sets()
     gate_sets = {"holdout": sets["holdout"], "corners": sets["corners"]}
     loops = {
