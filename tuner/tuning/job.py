@@ -49,7 +49,7 @@ from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.optimiser import TuneProblem, TuneResult, as_params, build_problem, tune
 from tuner.tuning.report import comparison_markdown, fmt, model_name, tune_report
-from tuner.tuning.shipping import EXIT_NOT_CONVERGED, TuneOutcome
+from tuner.tuning.shipping import EXIT_NOT_CONVERGED, PAPER_LABEL, TuneOutcome
 
 __all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "metric_summary", "run_tune_job"]
 
@@ -475,10 +475,6 @@ def _tuned_outputs(
     return per_scenario, fine
 
 
-PAPER_LABEL = "paper ε=30, c0=0.2 (hand-tuned, reference)"
-"""The legend label of the paper's gains in the tune's figures."""
-
-
 def _figure_laws(
     out: Path,
     cfg: TuneConfig,
@@ -492,22 +488,13 @@ def _figure_laws(
     gains. Also the title's note (another mode ships than the configured one; a failed run)
     and whether the run failed."""
     shown: dict[str, LinearLaw] = {}
-    tuned = laws[tuned_key]
-    note = ""
-    if shipment.name is None:
-        shown[f"best candidate, NOT shipped (no gains file): {tuned_key}"] = tuned
-        note = "FAILED run: no gains file written"
-    elif shipment.written:
-        shown[f"gains.json (shipped): this run's {tuned_key}"] = tuned
-    else:
-        try:
-            old = load_gains_file(out / shipping.GAINS_FILE, require_validation=False)
-        except (GainsFileError, OSError):
-            old = None
-        if old is not None:
-            label = f"gains.json (shipped, kept): CL, friction {old.friction}"
-            shown[label] = LinearLaw(name="cl", K=old.K, label=label)
-        shown[f"gains.new.json (not shipped): this run's {tuned_key}"] = tuned
+    label, kept = shipping.figure_labels(
+        out, tuned_key, shipped=shipment.name is not None, written=shipment.written
+    )
+    if kept is not None:
+        shown[kept[0]] = LinearLaw(name="cl", K=kept[1], label=kept[0])
+    shown[label] = laws[tuned_key]
+    note = "FAILED run: no gains file written" if shipment.name is None else ""
     if shipment.name is not None and shipment.name != cfg.mode:
         note = f"mode {cfg.mode} failed the stability gate; mode {shipment.name} ships"
     shown[PAPER_LABEL] = laws["paper eps=30"]

@@ -23,9 +23,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from plant.errors import GainsFileError
 from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
-from tuner.control.gains_file import provenance, write_gains_file
+from tuner.control.gains_file import load_gains_file, provenance, write_gains_file
 from tuner.sim.sampled_loop import SampledPlants, spectral_radius
 from tuner.tuning.config import TuneConfig
 
@@ -36,10 +37,12 @@ __all__ = [
     "CORNERS_PER_ROUND",
     "EXIT_NOT_CONVERGED",
     "FAILED_PREFIX",
+    "PAPER_LABEL",
     "RUN_FILES",
     "Shipment",
     "TuneOutcome",
     "close_folder",
+    "figure_labels",
     "run_file",
     "ship_gains",
     "slow_corners",
@@ -58,6 +61,9 @@ RUN_FILES = ("report.md", "metrics.json", "response_nominal.png", "envelope.png"
 """The files a tune writes besides the gains (a failed one: with :data:`FAILED_PREFIX`)."""
 
 Progress = Callable[[str], None]
+
+PAPER_LABEL = "paper ε=30, c0=0.2 (hand-tuned, reference)"
+"""The legend label of the paper's gains in the tune's figures."""
 
 CORNERS_PER_ROUND = 4
 """Box corners a corner-exchange round adds to the stability constraints, per alpha reading."""
@@ -221,3 +227,27 @@ def close_folder(out: Path, *, failed: bool, progress: Progress) -> None:
         f"tune: the failed run's report is {run_file(out, 'report.md', failed=True)}"
         + (f" ({', '.join(kept)}: an earlier run's, untouched)" if kept else "")
     )
+
+
+def figure_labels(
+    out: Path, key: str, *, shipped: bool, written: bool
+) -> tuple[str, tuple[str, np.ndarray] | None]:
+    """How the tune's figures name this run's law ``key``, by the file that holds it, and
+    the folder's kept ``gains.json`` to draw before it.
+
+    Returns ``(label, kept)``: ``gains.json (shipped)`` when the run wrote it;
+    ``gains.new.json (not shipped)`` when the existing ``gains.json`` was kept, with
+    ``kept`` = (its label, its K) (None when it cannot be read); ``best candidate, NOT
+    shipped`` for a run that ships nothing.
+    """
+    if not shipped:
+        return f"best candidate, NOT shipped (no gains file): {key}", None
+    if written:
+        return f"gains.json (shipped): this run's {key}", None
+    try:
+        old = load_gains_file(out / GAINS_FILE, require_validation=False)
+    except (GainsFileError, OSError):
+        kept = None
+    else:
+        kept = (f"gains.json (shipped, kept): CL, friction {old.friction}", old.K)
+    return f"gains.new.json (not shipped): this run's {key}", kept

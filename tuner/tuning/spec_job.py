@@ -30,7 +30,7 @@ from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import GainsFileError
 from tuner.control.baselines import lqr_law
 from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import LoadedGains, load_gains_file
+from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_spec_envelope, save_figure
 from tuner.progress import counting
@@ -46,6 +46,7 @@ from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.report import lead_table, spec_report
+from tuner.tuning.shipping import PAPER_LABEL
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
 
@@ -395,10 +396,6 @@ def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
     }
 
 
-PAPER_LABEL = "paper ε=30, c0=0.2 (hand-tuned, reference)"
-"""The legend label of the paper's gains in the tune's figures."""
-
-
 @dataclass(frozen=True)
 class _FigureLaws:
     """What the tune's figures show: legend label -> (table key, or None for gains read
@@ -424,34 +421,20 @@ def _figure_laws(
     always the paper's gains."""
     figs: dict[str, tuple[str | None, np.ndarray]] = {}
     note = ""
-    if shipped is not None:
-        key = f"tuned ({shipped})"
-        if written:
-            figs[f"gains.json (shipped): this run's {key}"] = (key, laws[key].K)
-        else:
-            old = _folder_gains(out / shipping.GAINS_FILE)
-            if old is not None:
-                figs[f"gains.json (shipped, kept): CL, friction {old.friction}"] = (None, old.K)
-            figs[f"gains.new.json (not shipped): this run's {key}"] = (key, laws[key].K)
-        if chosen is not None and chosen != shipped:
-            note = f"the {chosen} family failed the stability gate; the {shipped} family ships"
-    else:
-        fam = chosen or next((f for f in results if f"tuned ({f})" in laws), None)
-        if fam is None:
-            return _FigureLaws({}, "", failed=True)
-        key = f"tuned ({fam})"
-        figs[f"best candidate, NOT shipped (no gains file): {key}"] = (key, laws[key].K)
+    fam = shipped or chosen or next((f for f in results if f"tuned ({f})" in laws), None)
+    if fam is None:
+        return _FigureLaws({}, "", failed=True)
+    key = f"tuned ({fam})"
+    label, kept = shipping.figure_labels(out, key, shipped=shipped is not None, written=written)
+    if kept is not None:
+        figs[kept[0]] = (None, kept[1])
+    figs[label] = (key, laws[key].K)
+    if shipped is None:
         note = "FAILED run: no gains file written"
+    elif chosen is not None and chosen != shipped:
+        note = f"the {chosen} family failed the stability gate; the {shipped} family ships"
     figs[PAPER_LABEL] = ("paper eps=30", laws["paper eps=30"].K)
     return _FigureLaws(figs, note, failed=shipped is None)
-
-
-def _folder_gains(path: Path) -> LoadedGains | None:
-    """The gains file at ``path`` as read (None when it cannot be read)."""
-    try:
-        return load_gains_file(path, require_validation=False)
-    except (GainsFileError, OSError):
-        return None
 
 
 def _figures(
