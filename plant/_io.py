@@ -170,7 +170,16 @@ def read_text(
     (see :func:`read_bytes`): ``"x.toml: config file is not UTF-8 text (byte 0xff at offset
     12)"``.
     """
-    data = read_bytes(path, what, error=error, max_bytes=max_bytes)
+    return decode_text(
+        read_bytes(path, what, error=error, max_bytes=max_bytes), path, what, error=error
+    )
+
+
+def decode_text(
+    data: bytes, path: str | os.PathLike[str], what: str, *, error: type[ConfigError] = ConfigError
+) -> str:
+    """``data`` (read from ``path``) as UTF-8 text with newlines translated to ``\\n``, as
+    :func:`read_text` gives it; ``error`` names the file when it is not UTF-8."""
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:

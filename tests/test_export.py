@@ -495,15 +495,20 @@ def test_a_failed_validation_is_exported_only_when_accepted_and_says_so(tmp_path
     assert " *   validation_verdict   : fail: unstable at corner 3" in text
 
 
-def test_a_file_that_changes_while_it_is_read_is_refused(tmp_path, monkeypatch) -> None:
+def test_the_checked_document_is_the_one_in_the_hashed_bytes(tmp_path, monkeypatch) -> None:
+    """The file is read once: what the loader checks is what the sha256 is of (here the
+    read returns other bytes than the file on disk holds)."""
     doc = json.loads(V1_FILE.read_text(encoding="utf-8"))
     path = tmp_path / "g.json"
     path.write_text(json.dumps(doc), encoding="utf-8")
     edited = copy.deepcopy(doc)
     edited["voltage_limit_V"] = 3.0
-    monkeypatch.setattr(export, "read_bytes", lambda *a, **k: json.dumps(edited).encode())
-    with pytest.raises(GainsFileError, match="changed while it was read; export again"):
-        export.read_for_export(path)
+    data = json.dumps(edited).encode()
+    monkeypatch.setattr(export, "read_bytes", lambda *a, **k: data)
+    loaded, read = export.read_for_export(path)
+    assert read == data and loaded.voltage_limit_V == 3.0
+    src = export.export_source(loaded, read, source=str(path))
+    assert src.provenance["sha256"] == hashlib.sha256(data).hexdigest()
 
 
 def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys) -> None:

@@ -44,7 +44,7 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
     from tuner.control.gains_file import load_gains_file, write_gains_document
 
     loaded = load_gains_file(args.gains, require_validation=False)
-    if loaded.format is None or loaded.format.migrated_from is None:
+    if loaded.format.migrated_from is None:
         print(f"{args.gains}: already schema version 2; nothing written")
         return ExitCode.OK
     out = args.out if args.out is not None else args.gains.with_suffix(".v2.json")

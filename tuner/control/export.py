@@ -34,8 +34,8 @@ import numpy as np
 
 from plant._io import read_bytes
 from plant.errors import GainsFileError
-from tuner.control.gains_file import LoadedGains, load_gains_file, provenance
-from tuner.control.gains_format import migrate, parse_json
+from tuner.control.gains_file import LoadedGains, provenance, validate_gains_document
+from tuner.control.gains_format import parse_bytes
 
 __all__ = [
     "FILE_NAMES",
@@ -144,24 +144,20 @@ def read_for_export(
 ) -> tuple[LoadedGains, bytes]:
     """The checked gains file at ``path`` and the bytes it was read from.
 
-    :func:`tuner.control.gains_file.load_gains_file` decides (its message is the refusal);
-    the bytes are read after it and must hold the same document, so the sha256 of the
-    provenance is the file that was checked.
+    The bytes are read once; the loader's checks on the document they hold decide (its
+    message is the refusal, as :func:`tuner.control.gains_file.load_gains_file` gives it),
+    so the sha256 of the provenance is the file that was checked.
 
     Raises
     ------
     GainsFileError
-        The loader's refusal, or the file changed while it was read.
+        The loader's refusal.
     """
-    loaded = load_gains_file(path, require_validation=require_validation)
     data = read_bytes(path, "gains file", error=GainsFileError)
-    try:
-        again = migrate(parse_json(data.decode("utf-8"), str(path)))
-    except (UnicodeDecodeError, GainsFileError):
-        again = None
-    if again != loaded.document:
-        raise GainsFileError(f"{path}: the gains file changed while it was read; export again")
-    return loaded, data
+    doc = parse_bytes(data, path)
+    return validate_gains_document(
+        doc, where=str(path), require_validation=require_validation
+    ), data
 
 
 def export_source(
@@ -171,8 +167,6 @@ def export_source(
     the file ``source``; ``target`` names the ``--to`` for the provenance)."""
     doc = loaded.document
     fmt = loaded.format
-    if fmt is None:  # load_gains_file always sets it
-        raise GainsFileError(f"{source}: no format read")
     filt = doc["derivative_filter"]
     enc = doc["sensors"]["encoder"]
     gauge = doc["sensors"]["strain_gauge"]

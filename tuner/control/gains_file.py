@@ -73,11 +73,11 @@ class LoadedGains:
         The nominal parameters the law was computed for.
     document : dict
         The whole file as read, as version 2 (:func:`tuner.control.gains_format.migrate`).
+    format : GainsFormat
+        The loop and sensors the file states (rate, derivative filters, calibration).
     validation : dict or None
         The recorded check on the loop that runs (``None`` when the file has none), see
         :func:`validation_problem`.
-    format : GainsFormat or None
-        The loop and sensors the file states (rate, derivative filters, calibration).
     """
 
     gains: CLGains
@@ -86,8 +86,8 @@ class LoadedGains:
     voltage_limit_V: float
     params: FlexibleLinkParams
     document: dict[str, Any]
+    format: GainsFormat
     validation: dict[str, Any] | None = None
-    format: GainsFormat | None = None
 
 
 def _git_commit() -> str:

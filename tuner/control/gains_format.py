@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from plant._io import read_text
+from plant._io import decode_text, read_bytes
 from plant.errors import ConfigError, GainsFileError
 from plant.parameters import INCH, voltage_limit
 from plant.sensors import (
@@ -57,6 +57,7 @@ __all__ = [
     "GainsFormat",
     "describe",
     "migrate",
+    "parse_bytes",
     "parse_json",
     "read_format",
     "validation_problem",
@@ -316,10 +317,14 @@ def parse_json(text: str, where: str) -> Any:
         ) from None
 
 
-def read_file(path: str | Path) -> dict[str, Any]:
-    """The JSON object of a gains file (not yet checked), errors naming the file."""
-    text = read_text(Path(path), "gains file", error=GainsFileError)
-    return parse_json(text, str(path))
+def read_file(path: str | Path) -> Any:
+    """The JSON document of a gains file (not yet checked), errors naming the file."""
+    return parse_bytes(read_bytes(Path(path), "gains file", error=GainsFileError), path)
+
+
+def parse_bytes(data: bytes, path: str | Path) -> Any:
+    """The JSON document in the bytes ``data`` of the gains file ``path`` (not yet checked)."""
+    return parse_json(decode_text(data, path, "gains file", error=GainsFileError), str(path))
 
 
 def validation_problem(validation: Any) -> str:
