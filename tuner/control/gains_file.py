@@ -30,7 +30,7 @@ from tuner.control.gains_format import (
     CONTROLLER,
     SCHEMA_VERSION,
     GainsFormat,
-    describe,
+    describe_loop,
     read_file,
     read_format,
     state_feedback,
@@ -144,8 +144,7 @@ def gains_document(
     law = cl_law(gains, params, friction)
     if loop is None and validation is not None:
         loop = validation.get("loop")
-    keys = ("rate_hz", "filter_cutoff_hz", "filter_damping", "delay_samples")
-    described = describe(L_link=params.L_link, **{k: loop[k] for k in keys if k in (loop or {})})
+    described = describe_loop(params.L_link, loop)
     extra = {} if validation is None else {"validation": validation}
     return {
         "schema_version": SCHEMA_VERSION,

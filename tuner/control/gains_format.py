@@ -231,6 +231,16 @@ def describe(
     }
 
 
+LOOP_KEYS = ("rate_hz", "filter_cutoff_hz", "filter_damping", "delay_samples")
+"""The fields of a loop record (``validation.loop``, ``LoopModel.to_dict()``) the file states."""
+
+
+def describe_loop(L_link: float, loop: dict[str, Any] | None) -> dict[str, Any]:
+    """:func:`describe` of the loop record ``loop`` (its :data:`LOOP_KEYS`; the rig's
+    defaults for the ones it lacks, all of them for None)."""
+    return describe(L_link=L_link, **{k: loop[k] for k in LOOP_KEYS if k in (loop or {})})
+
+
 def state_feedback(K: np.ndarray) -> dict[str, Any]:
     """The ``state_feedback`` block of gain row ``K`` (order, definition, units, K, law)."""
     return {
@@ -259,10 +269,8 @@ def migrate(doc: dict[str, Any]) -> dict[str, Any]:
     params = doc.get("nominal_parameters")
     if not isinstance(params, dict) or "L_link" not in params:
         raise GainsFileError("nominal_parameters.L_link: missing; cannot migrate the file")
-    keys = ("rate_hz", "filter_cutoff_hz", "filter_damping", "delay_samples")
-    kwargs = {k: loop[k] for k in keys if k in loop}
     try:
-        blocks = describe(L_link=params["L_link"], **kwargs)
+        blocks = describe_loop(params["L_link"], loop)
     except (ConfigError, TypeError, ValueError) as exc:
         raise GainsFileError(f"validation.loop: cannot migrate the file: {exc}") from None
     sf = new.get("state_feedback")
