@@ -272,6 +272,18 @@ class FakeBoard:
         task.deleted = True
 
 
+CLOSE_STEPS = [
+    "write_analog",
+    "task_stop",
+    "task_delete",
+    "watchdog_stop",
+    "watchdog_clear",
+    "write_analog",
+    "close",
+]
+"""The board calls of QuanserRig.close, in order: 0 V, end the task and the watchdog, 0 V."""
+
+
 def make_rig(**fake) -> tuple[QuanserRig, FakeBoard]:
     """A QuanserRig on a FakeBoard whose clock is also the rig's host clock."""
     clock = FakeClock()
@@ -469,14 +481,7 @@ def test_the_watchdog_cuts_the_motor_when_writes_stop():
     # close: the first 0 V write is refused by the expired board, the one after
     # watchdog_clear succeeds, so close reports no error.
     rig.close()
-    assert board.names()[-6:] == [
-        "task_stop",
-        "task_delete",
-        "watchdog_stop",
-        "watchdog_clear",
-        "write_analog",
-        "close",
-    ]
+    assert board.names()[-6:] == CLOSE_STEPS[1:]
     assert board.closed and board.motor_volts == 0.0
 
 
@@ -512,17 +517,6 @@ def test_close_attempts_every_step_when_one_fails(failing, what):
     assert board.closed and board.motor_volts == 0.0
     assert not rig.is_open
     rig.close()  # nothing left to do
-
-
-CLOSE_STEPS = [
-    "write_analog",
-    "task_stop",
-    "task_delete",
-    "watchdog_stop",
-    "watchdog_clear",
-    "write_analog",
-    "close",
-]
 
 
 def test_close_reports_every_failure_in_one_error():
