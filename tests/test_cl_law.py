@@ -185,3 +185,24 @@ def test_positivity_of_huge_gains_is_a_violation_not_an_overflow(cli, tmp_path):
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "--a2: must be finite and in [-1e+06, 1e+06], got 1e+200" in err
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("friction", ["compensate", "keep"])
+def test_closed_form_K_is_the_casadi_law(friction):
+    """cl_closed_form.cl_gain_row (numpy, for the runtime controller) is K of eq. (23) built in
+    CasADi, on random gains satisfying (40) and several plants, to 1e-10 relative."""
+    from tuner.control.cl_closed_form import cl_gain_row
+
+    rng = np.random.default_rng(7)
+    nominal = FlexibleLinkParams()
+    for _ in range(12):
+        v = nominal.to_vector() * rng.uniform(0.5, 2.0, 11)
+        scaled = dict(zip(nominal.to_dict(), v.tolist(), strict=True))
+        params = FlexibleLinkParams(
+            **{k: min(x, 1.0) if k.startswith("eta") else x for k, x in scaled.items()}
+        )
+        for _ in range(20):
+            g = random_valid_gains(rng)
+            want = cl_law(g, params, friction).K
+            got = cl_gain_row(g, params, friction)
+            np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.max(np.abs(want)))

@@ -36,6 +36,11 @@ TABLE1 = FlexibleLinkParams()
 GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
 LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
 PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
+V1_VERDICT = (
+    "none: its validation record is not bound to the gains, K and loop beside it (written by "
+    "cltune before validation.bound, or version 1) (exported unvalidated)"
+)
+"""The provenance's verdict of an export of a version-1 file (--accept-unvalidated)."""
 N_SEQUENCES = 1000
 TOL_V = 1e-12
 CC_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
@@ -203,10 +208,14 @@ def test_every_export_round_trips_the_file_numbers_exactly(
     tmp_path, capsys, gains_500, target, gains
 ) -> None:
     path = V1_FILE if gains == "v1" else gains_500
-    code, out, err = _export(path, target, tmp_path / "out", capsys)
+    # version 1's validation record is not bound to its gains: exported only as unvalidated
+    extra, verdict = (
+        (("--accept-unvalidated",), "NOT validated") if gains == "v1" else ((), "validated")
+    )
+    code, out, err = _export(path, target, tmp_path / "out", capsys, *extra)
     file = tmp_path / "out" / export.FILE_NAMES[target]
     assert (code, err) == (0, "")
-    assert out == f"wrote {file} ({target}, from {path}, validated)\n"
+    assert out == f"wrote {file} ({target}, from {path}, {verdict})\n"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [file.name]  # no temp left
     doc = _document(path)
     got = _read_back(target, file)
@@ -241,7 +250,7 @@ def test_the_matlab_script_defines_every_value_of_the_file_exactly(
 def test_the_mat_file_holds_the_same_struct(tmp_path, capsys) -> None:
     from scipy.io import loadmat
 
-    assert _export(V1_FILE, "mat", tmp_path, capsys)[0] == 0
+    assert _export(V1_FILE, "mat", tmp_path, capsys, "--accept-unvalidated")[0] == 0
     s = loadmat(tmp_path / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
     raw = loadmat(tmp_path / "cltune_gains.mat")["cltune_gains"][0, 0]
     assert raw["K"].shape == (1, 4) and raw["filter_num"].shape == (1, 3)  # rows, for Simulink
@@ -253,7 +262,7 @@ def test_the_mat_file_holds_the_same_struct(tmp_path, capsys) -> None:
     assert all(isinstance(v, str) for v in prov.values())
     assert sorted(prov) == sorted(export.PROVENANCE_KEYS)
     model = json.loads(V1_FILE.read_text())["validation"]["model"]
-    _check_provenance(prov, V1_FILE, "mat", "pass", model)
+    _check_provenance(prov, V1_FILE, "mat", V1_VERDICT, model)
     assert prov["schema_version"] == "1 (read as 2 through migrate)"
     assert prov["gains_git_commit"] == "1759cd2fa47ab4a51bd4b34b322231a5af6f0cbf"
 
@@ -458,15 +467,15 @@ def test_an_unknown_target_lists_the_valid_ones(tmp_path, capsys) -> None:
 
 
 @pytest.mark.parametrize("target", export.TARGETS)
-def test_an_existing_export_is_kept_unless_forced(tmp_path, capsys, target) -> None:
+def test_an_existing_export_is_kept_unless_forced(tmp_path, capsys, target, gains_500) -> None:
     file = tmp_path / export.FILE_NAMES[target]
     file.write_text("keep me", encoding="utf-8")
-    code, out, err = _export(V1_FILE, target, tmp_path, capsys)
+    code, out, err = _export(gains_500, target, tmp_path, capsys)
     assert (code, out) == (2, "")
     assert err == f"cltune export: error: --out: {file} exists; pass --force to replace it\n"
     assert file.read_text(encoding="utf-8") == "keep me"
-    assert _export(V1_FILE, target, tmp_path, capsys, "--force")[0] == 0
-    assert _read_back(target, file)["K"] == json.loads(V1_FILE.read_text())["state_feedback"]["K"]
+    assert _export(gains_500, target, tmp_path, capsys, "--force")[0] == 0
+    assert _read_back(target, file)["K"] == json.loads(gains_500.read_text())["state_feedback"]["K"]
 
 
 def test_an_unvalidated_file_needs_accept_unvalidated(tmp_path, capsys) -> None:
@@ -505,19 +514,19 @@ def test_the_checked_document_is_the_one_in_the_hashed_bytes(tmp_path, monkeypat
     edited["voltage_limit_V"] = 3.0
     data = json.dumps(edited).encode()
     monkeypatch.setattr(export, "read_bytes", lambda *a, **k: data)
-    loaded, read = export.read_for_export(path)
+    loaded, read = export.read_for_export(path, require_validation=False)
     assert read == data and loaded.voltage_limit_V == 3.0
     src = export.export_source(loaded, read, source=str(path))
     assert src.provenance["sha256"] == hashlib.sha256(data).hexdigest()
 
 
-def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys) -> None:
+def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys, gains_500) -> None:
     from scipy.io import loadmat
 
     folder = tmp_path / "it's a 'ä' */ folder"
     folder.mkdir(parents=True)
     path = folder / "g.json"
-    path.write_bytes(V1_FILE.read_bytes())
+    path.write_bytes(gains_500.read_bytes())
     want = str(path.resolve())
     for target in export.TARGETS:
         assert _export(path, target, tmp_path / "out", capsys)[0] == 0

@@ -217,18 +217,26 @@ def test_a_k_that_is_not_the_law_of_the_gains_is_refused_by_the_full_loader(tmp_
     path = _dump(tmp_path, _edit(doc, "state_feedback.K", [K[0] * 1.01, *K[1:]]))
     with pytest.raises(GainsFileError, match="disagrees with the CL law"):
         load_gains_file(path)
-    # the runtime controller has no plant model: it reads the K it is given
-    assert Controller.from_file(path).K[0] == pytest.approx(K[0] * 1.01)
+    # the runtime controller recomputes K from the gains without CasADi (cl_closed_form)
+    with pytest.raises(GainsFileError, match="disagrees with the CL law"):
+        Controller.from_file(path, require_validation=False)
+    flipped = _dump(tmp_path, _edit(doc, "state_feedback.K", [-k for k in K]), "flip.json")
+    with pytest.raises(GainsFileError, match=r"state_feedback.K .* disagrees with the CL law"):
+        Controller.from_file(flipped)
 
 
 # --------------------------------------------------------------------------- migration
 def test_a_version_1_file_reads_as_version_2_with_the_same_law() -> None:
     v1 = json.loads(V1_FILE.read_text(encoding="utf-8"))
     assert v1["schema_version"] == 1 and "sampling" not in v1
-    loaded = load_gains_file(V1_FILE)
+    loaded = load_gains_file(V1_FILE, require_validation=False)
     assert loaded.format.migrated_from == 1
     assert loaded.K.tolist() == v1["state_feedback"]["K"]
     assert loaded.validation == v1["validation"]
+    # its validation record has no digest binding it to the gains: not validated
+    assert not loaded.format.validated and "not bound" in loaded.format.unvalidated
+    with pytest.raises(GainsFileError, match=r"refused: its validation record is not bound"):
+        load_gains_file(V1_FILE)
     v2 = migrate(v1)
     assert_gains_schema(v2)
     assert v2["schema_version"] == 2 and v1["schema_version"] == 1  # a new dict
@@ -302,7 +310,7 @@ def test_the_controller_runs_the_law_the_file_describes(tmp_path, doc) -> None:
 
 
 def test_the_controller_steps_one_sample_at_a_time_and_resets() -> None:
-    ctl = Controller.from_file(V1_FILE)
+    ctl = Controller.from_file(V1_FILE, require_validation=False)
     K = np.array(json.loads(V1_FILE.read_text())["state_feedback"]["K"])
     td = math.radians(50)
     # first sample: filters at rest, so V = K . [alpha, theta - td, 0, 0]
@@ -323,7 +331,8 @@ def test_the_controller_refuses_an_unvalidated_file_by_default(tmp_path) -> None
     assert Controller.from_file(path, require_validation=False).rate_hz == 1000.0
 
 
-def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib() -> None:
+def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib(tmp_path, doc) -> None:
+    """Also while it checks the binding and recomputes K (a bound version-2 file)."""
     code = (
         "import sys, tuner.controller\n"
         "c = tuner.controller.Controller.from_file(sys.argv[1])\n"
@@ -331,7 +340,10 @@ def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib() -> None:
         "print(sorted(m for m in ('casadi', 'cvxpy', 'matplotlib', 'scipy') if m in sys.modules))\n"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code, str(V1_FILE)], capture_output=True, text=True, check=True
+        [sys.executable, "-c", code, str(_dump(tmp_path, doc))],
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert out.stdout.strip() == "[]"
 
@@ -352,6 +364,16 @@ def test_the_rig_runs_the_file_loop_and_refuses_another(tmp_path, capsys) -> Non
     )
     code, _, err = run_cli([*base, "--filter-hz", "50", "--out", str(tmp_path / "r3")], capsys)
     assert code == 2 and "--filter-hz: 50 is not the gains file's 40" in err
+    code, _, err = run_cli(
+        [*base, "--output-delay-samples", "1", "--out", str(tmp_path / "r5")], capsys
+    )
+    assert (code, err.strip()) == (
+        2,
+        "cltune rig: error: --output-delay-samples: 1 is not the gains file's "
+        "sampling.delay_samples 0, the loop its validation was on; pass --accept-unvalidated "
+        "to run it on another loop",
+    )
+    assert not (tmp_path / "r3").exists() and not (tmp_path / "r5").exists()
     code, _, err = run_cli(
         [*base, "--rate", "1000", "--accept-unvalidated", "--out", str(tmp_path / "r4")], capsys
     )

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from plant.errors import ConfigError
 from tuner.cli._common import ExitCode, add_command, add_gains, add_out, make_out_dir, out_folder
@@ -21,10 +22,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         _run_migrate,
         help="rewrite a version-1 gains file as version 2 (self-describing)",
         description="Read a gains file of schema version 1, check it as the loader does, and "
-        "write it as version 2: the same gains, K and validation, with the loop rate, the "
+        "write it as version 2: the same gains and K, with the loop rate, the "
         "derivative filters, the sensor calibration and the sign conventions stated "
         "(docs/design.md section 5). Version 1 assumed the rig's defaults; a validation record "
-        "names its loop, which then decides.",
+        "names its loop, which then decides. Version 1's validation record is not bound to "
+        "the gains: when the file has one, migrate runs the stability check again on that "
+        "loop (the default hold-out set and box corners, a few seconds) and records the new "
+        "verdict, bound to the file (validation.bound).",
     )
     add_gains(p, "the version-1 gains file")
     p.add_argument(
@@ -50,9 +54,32 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
     out = args.out if args.out is not None else args.gains.with_suffix(".v2.json")
     if out.exists() and not args.force:
         raise ConfigError(f"--out: {out} exists; pass --force to replace it")
-    write_gains_document(out, loaded.document)
-    print(f"wrote {out} (schema version 2, from version 1)")
+    doc, verdict = loaded.document, "no validation recorded: NOT validated"
+    if loaded.validation is not None:
+        doc, verdict = _revalidated(loaded, str(args.gains))
+    write_gains_document(out, doc)
+    print(f"wrote {out} (schema version 2, from version 1; {verdict})")
     return ExitCode.OK
+
+
+def _revalidated(loaded: Any, where: str) -> tuple[dict[str, Any], str]:
+    """The migrated document with version 1's (unbound) validation record replaced by the
+    stability check run again on the loop it names, bound to the document; and the verdict."""
+    from tuner.cli.simulate import default_loop_check
+    from tuner.control.gains_format import bind_validation
+    from tuner.sim.sampled_loop import LoopModel
+
+    block = loaded.validation.get("loop")
+    try:
+        loop = LoopModel(**block) if isinstance(block, dict) and block else None
+    except (TypeError, ConfigError) as exc:
+        raise ConfigError(f"{where}: validation.loop: {exc}") from None
+    check = default_loop_check(loaded.K, loaded.params, loop)
+    doc = bind_validation({**loaded.document, "validation": check.record()})
+    verdict = f"stability check run again on {check.model}: " + (
+        "pass" if check.passed else f"FAILED, {check.reason}"
+    )
+    return doc, verdict
 
 
 EXPORT_TARGETS = ("matlab", "mat", "c", "python")
@@ -101,7 +128,7 @@ def _run_export(args: argparse.Namespace) -> ExitCode:
     payload = render(args.to, export_source(loaded, data, source=str(args.gains), target=args.to))
     make_out_dir(out)
     atomic_write_bytes(target, payload)
-    verdict = "validated" if loaded.validation else "NOT validated"
+    verdict = "validated" if loaded.format.validated else "NOT validated"
     if loaded.validation and loaded.validation.get("verdict") != "pass":
         verdict = "validation FAILED"
     print(f"wrote {target} ({args.to}, from {args.gains}, {verdict})")

@@ -277,7 +277,9 @@ def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
         type=int,
         default=None,
         choices=(0, 1),
-        help="samples of delay between the command and the amplifier (default: 0)",
+        help="samples of delay between the command and the amplifier (default: the gains "
+        "file's sampling.delay_samples, the loop it was validated on; another value needs "
+        "--accept-unvalidated)",
     )
     g.add_argument(
         "--board-file",
@@ -320,11 +322,18 @@ def _loop_of(args: argparse.Namespace, loaded: LoadedGains) -> tuple[float, floa
 
 
 def _refuse_another_loop(args: argparse.Namespace, loaded: LoadedGains, spec: RunSpec) -> None:
-    """A validated file runs on the loop its validation was on: a rate or filter flag that
-    asks for another one is refused unless --accept-unvalidated."""
-    if loaded.validation is None or args.accept_unvalidated:
+    """A validated file runs on the loop its validation was on: a rate, filter or output
+    delay flag that asks for another one is refused unless --accept-unvalidated."""
+    if args.accept_unvalidated or not loaded.format.validated:
         return
     fmt = loaded.format
+    delay = args.output_delay_samples
+    if delay is not None and delay != fmt.delay_samples:
+        raise ConfigError(
+            f"--output-delay-samples: {delay} is not the gains file's sampling.delay_samples "
+            f"{fmt.delay_samples}, the loop its validation was on; pass --accept-unvalidated "
+            "to run it on another loop"
+        )
     stated = (fmt.rate_hz, fmt.filter_cutoff, fmt.filter_damping)
     chosen = (spec.rate_hz, spec.filter_cutoff, spec.filter_damping)
     scale = (1.0, 2.0 * math.pi, 1.0)  # the flags' units: Hz, Hz, -
@@ -379,7 +388,8 @@ def _sim_rig(args: argparse.Namespace, loaded: LoadedGains, spec: RunSpec) -> Si
     changes: dict[str, Any] = {"rate_hz": spec.rate_hz, **_given(args, SIM_FIELDS)}
     if args.ideal_sensors:
         changes["sensors"] = SensorSpec.ideal()
-    delay = (args.output_delay_samples or 0) * spec.period
+    samples = args.output_delay_samples
+    delay = (loaded.format.delay_samples if samples is None else samples) * spec.period
     return SimulatedRig(
         params,
         spec=HifiSpec(**changes),

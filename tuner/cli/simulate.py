@@ -42,6 +42,7 @@ from tuner.control.gains_file import (
     validate_gains_document,
     write_gains_document,
 )
+from tuner.control.gains_format import bind_validation
 from tuner.control.linear_law import FRICTION_MODES, LinearLaw
 from tuner.plots.common import plot_response, save_figure
 from tuner.sim.closed_loop import (
@@ -270,7 +271,7 @@ def _write_checked_gains(
     except GainsFileError as exc:
         return str(exc)
     check = default_loop_check(law.K, plant.params)
-    write_gains_document(path, {**doc, "validation": check.record()})
+    write_gains_document(path, bind_validation({**doc, "validation": check.record()}))
     verdict = (
         "stable on the default hold-out set and box corners"
         if check.passed
@@ -331,14 +332,16 @@ def _print_summary(law: LinearLaw, metrics: StepMetrics, poles: Poles) -> None:
     )
 
 
-def default_loop_check(K: Any, params: FlexibleLinkParams) -> Any:
+def default_loop_check(K: Any, params: FlexibleLinkParams, loop: Any = None) -> Any:
     """The shipping check of the default study (sampled loop, its hold-out set and box
-    corners around ``params``) for a gain row: what ``tune`` records in gains.json."""
+    corners around ``params``) for a gain row: what ``tune`` records in gains.json.
+    ``loop`` (a :class:`~tuner.sim.sampled_loop.LoopModel`) replaces the study's loop."""
     from tuner.sim.sampled_loop import discretise_sets, stability_check
     from tuner.tuning.config import load_tune_config
 
     cfg = load_tune_config()
+    loop = cfg.loop if loop is None else loop
     box = dataclasses.replace(cfg.box, nominal=params)
     holdout = box.sample_scenarios(cfg.holdout_samples, seed=cfg.holdout_seed, method=cfg.sampler)
-    sets = discretise_sets(cfg.loop, {"holdout": holdout, "corners": box.vertex_scenarios()})
-    return stability_check(K, cfg.loop, sets)
+    sets = discretise_sets(loop, {"holdout": holdout, "corners": box.vertex_scenarios()})
+    return stability_check(K, loop, sets)

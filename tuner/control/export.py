@@ -177,6 +177,8 @@ def export_source(
         verdict = str(validation.get("verdict"))
         if verdict != "pass":
             verdict += f": {validation.get('reason') or 'no reason recorded'}"
+        elif not fmt.validated:  # a pass that does not vouch for this file (validation.bound)
+            verdict = f"none: {fmt.unvalidated.split(';')[0]} (exported unvalidated)"
         model = str(validation.get("model", ""))
     gains_prov = doc.get("provenance") if isinstance(doc.get("provenance"), dict) else {}
     now = provenance()

@@ -21,22 +21,22 @@ import numpy as np
 
 from plant._io import atomic_write_json
 from plant.design_model import linearise
-from plant.errors import ConfigError, GainsError, GainsFileError
+from plant.errors import ConfigError, GainsFileError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
-from plant.validation import real, shown
-from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
+from tuner.control.cl_gains import GAIN_MAX, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_format import (
     CONTROLLER,
     SCHEMA_VERSION,
     GainsFormat,
+    bind_validation,
+    check_K,
     describe_loop,
     read_file,
     read_format,
     state_feedback,
     validation_problem,
 )
-from tuner.control.linear_law import FRICTION_MODES
 
 __all__ = [
     "GAIN_MAX",
@@ -51,11 +51,6 @@ __all__ = [
     "write_gains_document",
     "write_gains_file",
 ]
-
-K_RTOL = 1e-9
-"""Relative tolerance, entry by entry, for K to count as agreeing with the gains."""
-K_ATOL_REL = 1e-12
-"""Absolute tolerance of each entry of K, relative to the largest entry of the law's K."""
 
 
 @dataclass(frozen=True)
@@ -136,7 +131,9 @@ def gains_document(
 ) -> dict[str, Any]:
     """The gains file (version 2) as a dict, with K computed from the CL law for these gains.
 
-    ``validation`` is the record of the check on the loop that runs (omitted if None); the
+    ``validation`` is the record of the check on the loop that runs (omitted if None), bound
+    to the gains, K, clamp and loop of the document (``validation.bound``,
+    :func:`tuner.control.gains_format.bind_validation`); the
     file's ``sampling`` and ``derivative_filter`` are that record's loop, else ``loop`` (a
     :meth:`tuner.sim.sampled_loop.LoopModel.to_dict`-like mapping: ``rate_hz``,
     ``filter_cutoff_hz``, ``filter_damping``, ``delay_samples``), else the rig's defaults.
@@ -146,19 +143,21 @@ def gains_document(
         loop = validation.get("loop")
     described = describe_loop(params.L_link, loop)
     extra = {} if validation is None else {"validation": validation}
-    return {
-        "schema_version": SCHEMA_VERSION,
-        "controller": CONTROLLER,
-        "gains": gains.to_dict(),
-        "friction": friction,
-        "voltage_limit_V": float(voltage_limit_V),
-        "state_feedback": state_feedback(law.K),
-        **described,
-        "nominal_parameters": params.to_dict(),
-        **extra,
-        "metrics": metrics if metrics is not None else {"nominal": {}, "robust": {}},
-        "provenance": prov if prov is not None else provenance(),
-    }
+    return bind_validation(
+        {
+            "schema_version": SCHEMA_VERSION,
+            "controller": CONTROLLER,
+            "gains": gains.to_dict(),
+            "friction": friction,
+            "voltage_limit_V": float(voltage_limit_V),
+            "state_feedback": state_feedback(law.K),
+            **described,
+            "nominal_parameters": params.to_dict(),
+            **extra,
+            "metrics": metrics if metrics is not None else {"nominal": {}, "robust": {}},
+            "provenance": prov if prov is not None else provenance(),
+        }
+    )
 
 
 def write_gains_file(
@@ -197,15 +196,9 @@ def validate_gains_document(
     (:func:`validation_problem`).
     """
     fmt = read_format(doc, where=where, require_validation=require_validation)
-    doc = fmt.document
-    gains = _read_gains(doc, where)
-    friction = _field(doc, "friction", where)
-    if friction not in FRICTION_MODES:
-        raise GainsFileError(
-            f"{where}: friction must be one of {', '.join(FRICTION_MODES)}, got {shown(friction)}"
-        )
-    params = _read_params(doc, where)
-    K_law = _check_K(fmt.K, _law_K(gains, params, friction, where), where)
+    gains, friction, params = fmt.gains, fmt.friction, fmt.params
+    # read_format checked K against the closed form; here against the law built by the method
+    K_law = check_K(fmt.K, _law_K(gains, params, friction, where), where)
     problem = nominal_loop_problem(K_law, params)
     if problem:
         raise GainsFileError(f"{where}: state_feedback.K: {problem}")
@@ -215,67 +208,21 @@ def validate_gains_document(
         friction=friction,
         voltage_limit_V=fmt.voltage_limit_V,
         params=params,
-        document=doc,
+        document=fmt.document,
         validation=fmt.validation,
         format=fmt,
     )
 
 
-def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
-    """The five CL gains, checked against (40) by :class:`CLGains`."""
-    g = _field(doc, "gains", where)
-    if not isinstance(g, dict) or set(g) != set(GAIN_NAMES):
-        raise GainsFileError(f"{where}: gains must have exactly the keys {', '.join(GAIN_NAMES)}")
-    try:
-        # the plausibility bound first: (40) squares a2, which overflows for |a2| > 1e154
-        values = {n: real(n, g[n], lo=-GAIN_MAX, hi=GAIN_MAX) for n in GAIN_NAMES}
-        return CLGains(**values)
-    except GainsError as exc:
-        raise GainsFileError(f"{where}: gains: {exc}") from None
-    except ConfigError as exc:
-        raise GainsFileError(f"{where}: gains.{exc}") from None
-
-
-def _read_params(doc: dict[str, Any], where: str) -> FlexibleLinkParams:
-    """The nominal plant parameters the law was built for, each in its plausible range
-    (:data:`plant.parameters.PLAUSIBLE_RANGES`)."""
-    nominal = _field(doc, "nominal_parameters", where)
-    if not isinstance(nominal, dict):
-        raise GainsFileError(
-            f"{where}: nominal_parameters must be an object (name: value), got "
-            f"{shown(nominal)} ({type(nominal).__name__})"
-        )
-    try:
-        return FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
-    except ConfigError as exc:
-        raise GainsFileError(f"{where}: {exc}") from None
-
-
 def _law_K(gains: CLGains, params: FlexibleLinkParams, friction: str, where: str) -> np.ndarray:
-    """K of the CL law of ``gains`` at ``params``; refused when it is not finite."""
+    """K of the CL law of ``gains`` at ``params`` (CasADi, eq. (23)); refused when it is not
+    finite."""
     try:
         return cl_law(gains, params, friction).K
     except ConfigError:  # LinearLaw refuses a K that is not 4 finite numbers
         raise GainsFileError(
             f"{where}: gains: the CL law of these gains and nominal_parameters has no finite K"
         ) from None
-
-
-def _check_K(K: np.ndarray, K_law: np.ndarray, where: str) -> np.ndarray:
-    """The file's K (4 finite numbers, :func:`read_format`) must be the K of the CL law;
-    returns K_law."""
-    # Entry by entry: JSON round-trips floats exactly, so only round-off of the law differs.
-    # The absolute part scales with the largest entry (a norm could overflow to inf).
-    atol = K_ATOL_REL * float(np.max(np.abs(K_law)))
-    with np.errstate(over="ignore"):
-        agrees = bool(np.all(np.abs(K - K_law) <= atol + K_RTOL * np.abs(K_law)))
-    if not agrees:
-        raise GainsFileError(
-            f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains, "
-            f"friction and nominal_parameters ({K_law.tolist()}); the file was edited or "
-            "corrupted"
-        )
-    return K_law
 
 
 def nominal_loop_problem(K: np.ndarray, params: FlexibleLinkParams) -> str:

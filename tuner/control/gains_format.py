@@ -22,6 +22,7 @@ Nothing here imports CasADi, scipy, cvxpy or matplotlib: the runtime controller
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -33,8 +34,8 @@ from typing import Any
 import numpy as np
 
 from plant._io import decode_text, read_bytes
-from plant.errors import ConfigError, GainsFileError
-from plant.parameters import INCH, voltage_limit
+from plant.errors import ConfigError, GainsError, GainsFileError
+from plant.parameters import INCH, FlexibleLinkParams, voltage_limit
 from plant.sensors import (
     ENCODER_COUNTS_PER_REV,
     FILTER_CUTOFF_RAD_S,
@@ -42,7 +43,10 @@ from plant.sensors import (
     GAUGE_V_PER_INCH,
     LOOP_RATE_HZ,
 )
-from plant.validation import is_real, shown
+from plant.validation import is_real, real, shown
+from tuner.control.cl_closed_form import cl_gain_row
+from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
+from tuner.control.linear_law import FRICTION_MODES
 from tuner.control.sampled_law import DerivativeFilter
 
 __all__ = [
@@ -55,6 +59,11 @@ __all__ = [
     "SCHEMA_VERSION",
     "SIGN_CONVENTIONS",
     "GainsFormat",
+    "bind_validation",
+    "binding_problem",
+    "bound_definition",
+    "canonical_json",
+    "check_K",
     "describe",
     "migrate",
     "parse_bytes",
@@ -143,6 +152,15 @@ class GainsFormat:
         alpha per gauge volt [rad/V].
     validation : dict or None
         The recorded validation on the loop that runs.
+    unvalidated : str
+        Why the file counts as not validated ('' when it records a passed validation bound
+        to this loop, :func:`validation_problem`, :func:`binding_problem`).
+    gains : CLGains
+        The five CL gains (inequalities (40) hold).
+    friction : str
+        ``compensate`` or ``keep``.
+    params : FlexibleLinkParams
+        The nominal parameters the law was computed for.
     migrated_from : int or None
         1 when the file was version 1 (read through :func:`migrate`), else None.
     document : dict
@@ -159,6 +177,10 @@ class GainsFormat:
     gauge_v_per_inch: float
     gauge_rad_per_V: float
     validation: dict[str, Any] | None
+    unvalidated: str
+    gains: CLGains
+    friction: str
+    params: FlexibleLinkParams
     migrated_from: int | None
     document: dict[str, Any]
 
@@ -166,6 +188,11 @@ class GainsFormat:
     def period(self) -> float:
         """Sample period Ts = 1 / rate_hz [s]."""
         return 1.0 / self.rate_hz
+
+    @property
+    def validated(self) -> bool:
+        """The file records a passed validation bound to the loop it states."""
+        return not self.unvalidated
 
 
 def describe(
@@ -345,8 +372,7 @@ def validation_problem(validation: Any) -> str:
     if validation is None:
         return (
             "the file records no validation on the loop that runs (written by an older "
-            "cltune or by hand); re-run `cltune tune`, or check it with `cltune validate` "
-            "and pass --accept-unvalidated to use it anyway"
+            f"cltune or by hand); {REVALIDATE}"
         )
     if not isinstance(validation, dict) or validation.get("verdict") not in VALIDATION_VERDICTS:
         return "validation.verdict must be 'pass' or 'fail'; the file was edited or corrupted"
@@ -357,6 +383,202 @@ def validation_problem(validation: Any) -> str:
             f"{reason}; pass --accept-unvalidated to use it anyway"
         )
     return ""
+
+
+REVALIDATE = (
+    "re-validate it (`cltune tune`, or `cltune simulate --gains FILE` writes the gains with a "
+    "fresh check on the default loop), or pass --accept-unvalidated to use it anyway"
+)
+"""What a refusal of an unvalidated file tells to do (`cltune validate` writes no file)."""
+
+BOUND_SKIP = "bound"
+"""The key of the validation record that holds its binding (not itself bound)."""
+
+
+def _as_floats(value: Any) -> Any:
+    """``value`` with every number (not bool) a float, for :func:`canonical_json`."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, int | float):
+        try:
+            return float(value)
+        except OverflowError:  # an integer beyond float range stays as written
+            return value
+    if isinstance(value, dict):
+        return {str(k): _as_floats(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_as_floats(v) for v in value]
+    return repr(value)
+
+
+def canonical_json(value: Any) -> str:
+    """The canonical text of a JSON value (docs/design.md section 5): every number as a
+    float (its ``repr``, the shortest text that round-trips), keys sorted, no spaces,
+    ASCII only (``json.dumps(..., sort_keys=True, separators=(",", ":"))``)."""
+    return json.dumps(_as_floats(value), sort_keys=True, separators=(",", ":"))
+
+
+def digest(value: Any) -> str:
+    """sha256 (hex) of :func:`canonical_json` of ``value``."""
+    return hashlib.sha256(canonical_json(value).encode("ascii")).hexdigest()
+
+
+def _pick(block: Any, keys: tuple[str, ...]) -> Any:
+    return {k: block.get(k) for k in keys} if isinstance(block, dict) else block
+
+
+def bound_definition(doc: dict[str, Any]) -> dict[str, Any]:
+    """The definition of the validated loop in a version-2 ``doc``, field by field: what
+    the validation record's digest covers (docs/design.md section 5)."""
+    sf = doc.get("state_feedback")
+    sensors = doc.get("sensors") if isinstance(doc.get("sensors"), dict) else {}
+    validation = doc.get("validation")
+    if isinstance(validation, dict):
+        validation = {k: v for k, v in validation.items() if k != BOUND_SKIP}
+    return {
+        "gains": doc.get("gains"),
+        "friction": doc.get("friction"),
+        "state_feedback": _pick(sf, ("K",)),
+        "voltage_limit_V": doc.get("voltage_limit_V"),
+        "sampling": _pick(doc.get("sampling"), ("rate_hz", "period_s", "delay_samples")),
+        "derivative_filter": _pick(
+            doc.get("derivative_filter"), ("cutoff_hz", "cutoff_rad_s", "damping", "num", "den")
+        ),
+        "sensors": {
+            "encoder": _pick(sensors.get("encoder"), ("counts_per_rev", "rad_per_count")),
+            "strain_gauge": _pick(
+                sensors.get("strain_gauge"), ("V_per_inch", "L_link_m", "rad_per_V")
+            ),
+        },
+        "nominal_parameters": doc.get("nominal_parameters"),
+        "validation": validation,
+    }
+
+
+def _field_digests(definition: dict[str, Any]) -> dict[str, str]:
+    """``{field: digest}``, one level into each block (``gains.a1``, ``sampling.delay_samples``,
+    ``validation.verdict``; ``friction``, ``voltage_limit_V``)."""
+    out: dict[str, str] = {}
+    for key, value in definition.items():
+        if isinstance(value, dict) and value:
+            out.update({f"{key}.{k}": digest(v) for k, v in value.items()})
+        else:
+            out[key] = digest(value)
+    return out
+
+
+def bind_validation(doc: dict[str, Any]) -> dict[str, Any]:
+    """``doc`` (version 2, a new dict) with its validation record bound to it:
+    ``validation.bound`` = {"sha256": digest of :func:`bound_definition`, "fields":
+    {field: digest}}. A document without a validation record is returned as is."""
+    if not isinstance(doc.get("validation"), dict):
+        return doc
+    definition = bound_definition(doc)
+    bound = {"sha256": digest(definition), "fields": _field_digests(definition)}
+    validation = {k: v for k, v in doc["validation"].items() if k != BOUND_SKIP}
+    return {**doc, "validation": {**validation, BOUND_SKIP: bound}}
+
+
+def binding_problem(doc: dict[str, Any]) -> str:
+    """Why the validation record of ``doc`` (version 2) does not vouch for the loop the
+    file states ('' when its digest matches; '' too when it has no record)."""
+    validation = doc.get("validation")
+    if not isinstance(validation, dict):
+        return ""
+    bound = validation.get(BOUND_SKIP)
+    if bound is None:
+        return (
+            "its validation record is not bound to the gains, K and loop beside it (written "
+            f"by cltune before validation.bound, or version 1); {REVALIDATE}"
+        )
+    fields = bound.get("fields") if isinstance(bound, dict) else None
+    if not (
+        isinstance(bound, dict)
+        and isinstance(bound.get("sha256"), str)
+        and isinstance(fields, dict)
+        and all(isinstance(v, str) for v in fields.values())
+    ):
+        return f"validation.bound must be {{sha256, fields}} of hex digests; {REVALIDATE}"
+    definition = bound_definition(doc)
+    if digest(definition) == bound["sha256"]:
+        return ""
+    now = _field_digests(definition)
+    changed = sorted(k for k in set(now) | set(fields) if now.get(k) != fields.get(k))
+    what = ", ".join(changed) if changed else "validation.bound"
+    return f"edited after validation: {what}; {REVALIDATE}"
+
+
+def check_K(K: np.ndarray, K_law: np.ndarray, where: str) -> np.ndarray:
+    """The file's K (4 finite numbers) must be the K of the CL law, entry by entry to
+    :data:`K_RTOL` (plus :data:`K_ATOL_REL` of the largest entry); returns ``K_law``."""
+    # JSON round-trips floats exactly, so only round-off of the law differs. The absolute
+    # part scales with the largest entry (a norm could overflow to inf).
+    atol = K_ATOL_REL * float(np.max(np.abs(K_law)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        agrees = bool(np.all(np.abs(K - K_law) <= atol + K_RTOL * np.abs(K_law)))
+    if not agrees:
+        raise GainsFileError(
+            f"{where}: state_feedback.K {K.tolist()} disagrees with the CL law of the gains, "
+            f"friction and nominal_parameters ({K_law.tolist()}); the file was edited or "
+            "corrupted"
+        )
+    return K_law
+
+
+K_RTOL = 1e-9
+"""Relative tolerance, entry by entry, for K to count as agreeing with the gains."""
+K_ATOL_REL = 1e-12
+"""Absolute tolerance of each entry of K, relative to the largest entry of the law's K."""
+
+
+def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
+    """The five CL gains, checked against (40) by :class:`CLGains`."""
+    g = _field(doc, "gains", where)
+    if not isinstance(g, dict) or set(g) != set(GAIN_NAMES):
+        raise GainsFileError(f"{where}: gains must have exactly the keys {', '.join(GAIN_NAMES)}")
+    try:
+        # the plausibility bound first: (40) squares a2, which overflows for |a2| > 1e154
+        values = {n: real(n, g[n], lo=-GAIN_MAX, hi=GAIN_MAX) for n in GAIN_NAMES}
+        return CLGains(**values)
+    except GainsError as exc:
+        raise GainsFileError(f"{where}: gains: {exc}") from None
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: gains.{exc}") from None
+
+
+def _read_params(doc: dict[str, Any], where: str) -> FlexibleLinkParams:
+    """The nominal plant parameters the law was built for, each in its plausible range
+    (:data:`plant.parameters.PLAUSIBLE_RANGES`)."""
+    nominal = _field(doc, "nominal_parameters", where)
+    if not isinstance(nominal, dict):
+        raise GainsFileError(
+            f"{where}: nominal_parameters must be an object (name: value), got "
+            f"{shown(nominal)} ({type(nominal).__name__})"
+        )
+    try:
+        return FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}: {exc}") from None
+
+
+def _read_law(doc: dict[str, Any], K: np.ndarray, where: str) -> tuple[CLGains, str, Any]:
+    """The gains, friction and nominal parameters; K must be their CL law (closed form,
+    :func:`tuner.control.cl_closed_form.cl_gain_row`)."""
+    gains = _read_gains(doc, where)
+    friction = _field(doc, "friction", where)
+    if friction not in FRICTION_MODES:
+        raise GainsFileError(
+            f"{where}: friction must be one of {', '.join(FRICTION_MODES)}, got {shown(friction)}"
+        )
+    params = _read_params(doc, where)
+    with np.errstate(all="ignore"):
+        K_law = cl_gain_row(gains, params, friction)
+    if not np.all(np.isfinite(K_law)):
+        raise GainsFileError(
+            f"{where}: gains: the CL law of these gains and nominal_parameters has no finite K"
+        )
+    check_K(K, K_law, where)
+    return gains, friction, params
 
 
 def _field(doc: dict[str, Any], key: str, where: str) -> Any:
@@ -445,10 +667,10 @@ def read_format(
     if validation is not None and not isinstance(validation, dict):
         raise GainsFileError(f"{where}: validation must be an object")
     _check_validation_loop(validation, rate, cutoff, damping, delay, where)
-    if require_validation:
-        problem = validation_problem(validation)
-        if problem:
-            raise GainsFileError(f"{where}: refused: {problem}")
+    gains, friction, params = _read_law(doc, K, where)
+    unvalidated = validation_problem(validation) or binding_problem(doc)
+    if require_validation and unvalidated:
+        raise GainsFileError(f"{where}: refused: {unvalidated}")
     return GainsFormat(
         K=K,
         voltage_limit_V=vlim,
@@ -460,6 +682,10 @@ def read_format(
         gauge_v_per_inch=v_per_inch,
         gauge_rad_per_V=rad_per_V,
         validation=validation,
+        unvalidated=unvalidated,
+        gains=gains,
+        friction=friction,
+        params=params,
         migrated_from=migrated_from,
         document=doc,
     )
