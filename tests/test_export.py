@@ -8,7 +8,9 @@ import ast
 import copy
 import hashlib
 import importlib.util
+import itertools
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -539,3 +541,128 @@ def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys, gains_500
     header = (out / "cltune_gains.h").read_text(encoding="utf-8")
     assert f" *   source               : {want.replace('*/', '* /')}" in header
     assert header.count("*/") == header.count("/*")  # no comment closed early
+
+
+# --------------------------------------------------------------------------- sensor faults
+FAULT_DRIVER_C = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "cltune_gains.h"
+
+/* As DRIVER_C (one state, reset before each sequence), writing per step the volts and
+   st.fault (as a double). */
+int main(int argc, char **argv)
+{
+    FILE *in, *out;
+    int n_seq, n, i, k;
+    double *buf, row[2];
+    cltune_state st;
+    if (argc != 3) return 2;
+    in = fopen(argv[1], "rb");
+    out = fopen(argv[2], "wb");
+    if (in == NULL || out == NULL) return 3;
+    if (fread(&n_seq, sizeof n_seq, 1, in) != 1) return 4;
+    for (i = 0; i < n_seq; i++) {
+        if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
+        buf = malloc(3 * (size_t)n * sizeof *buf);
+        if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
+        cltune_reset(&st);
+        for (k = 0; k < n; k++) {
+            row[0] = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
+            row[1] = (double)st.fault;
+            if (fwrite(row, sizeof row[0], 2, out) != 2) return 5;
+        }
+        free(buf);
+    }
+    fclose(in);
+    return fclose(out) == 0 ? 0 : 5;
+}
+"""
+
+
+def _fault_cases(ctl: Controller) -> list[tuple[np.ndarray, int]]:
+    """Sequences (3, n) of theta, alpha, theta_d with one bad sample (NaN, +inf, -inf or
+    just out of range, in each input, at several times) and the sensor recovered after it,
+    each followed by the same sequence clean; (samples, index of the bad one or -1)."""
+    rng = np.random.default_rng(19)
+    from tuner.control.sampled_law import ALPHA_MAX_RAD, THETA_MAX_RAD
+
+    beyond = (THETA_MAX_RAD * (1 + 1e-12), ALPHA_MAX_RAD * (1 + 1e-12), -THETA_MAX_RAD * 1.5)
+    cases = []
+    n = 40
+    for which in range(3):
+        for bad in (math.nan, math.inf, -math.inf, beyond[which]):
+            for k in (0, 1, 17, n - 1):
+                t = np.arange(n) * ctl.period
+                clean = np.vstack(
+                    [
+                        0.5 * np.sin(2 * np.pi * 3 * t) + rng.normal(0, 0.01, n),
+                        0.05 * np.sin(2 * np.pi * 7 * t) + rng.normal(0, 0.002, n),
+                        np.full(n, rng.uniform(-1, 1)),
+                    ]
+                )
+                faulty = clean.copy()
+                faulty[which, k] = bad
+                cases += [(faulty, k), (clean, -1)]
+    return cases
+
+
+def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
+    tmp_path, capsys, gains_500
+) -> None:
+    """Controller, the Python export and the C export: from a NaN, inf or out-of-range
+    theta, alpha or theta_d on, 0.0 V exactly and the fault flag, also after the sensor
+    recovers; the filters stay finite; after reset the law is the clean one again; the
+    three agree to 1e-12."""
+    ctl = Controller.from_file(gains_500)
+    cases = _fault_cases(ctl)
+    assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
+    py = _import(tmp_path / "cltune_gains.py", "cltune_gains_fault").Controller()
+    results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"controller": [], "python": []}
+    for samples, _ in cases:
+        for name, law in (("controller", ctl), ("python", py)):
+            law.reset()
+            volts, faults = [], []
+            for th, al, td in samples.T:
+                volts.append(law.step(th, al, td))
+                faults.append(float(law.fault))
+                if law.fault:
+                    assert law.v_cmd == 0.0
+            results[name].append((np.array(volts), np.array(faults)))
+        assert np.all(np.isfinite(ctl._law.f_theta._s)) and np.all(np.isfinite(ctl._law.f_alpha._s))
+    cc = shutil.which("cc")
+    if cc is not None:  # the C header, compiled as the other export tests do
+        assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
+        (tmp_path / "fault.c").write_text(FAULT_DRIVER_C, encoding="utf-8")
+        exe = tmp_path / "fault"
+        subprocess.run(
+            [cc, *CC_FLAGS, "-I", str(tmp_path), str(tmp_path / "fault.c"), "-o", str(exe)],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        with (tmp_path / "in.bin").open("wb") as fh:
+            np.array([len(cases)], dtype=np.int32).tofile(fh)
+            for samples, _ in cases:
+                np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
+                samples.astype(np.float64).tofile(fh)
+        run = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(tmp_path / "out.bin")])
+        assert run.returncode == 0
+        rows = np.fromfile(tmp_path / "out.bin", dtype=np.float64).reshape(-1, 2)
+        sizes = np.cumsum([0] + [s.shape[1] for s, _ in cases])
+        results["c"] = [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)]
+    for i, (samples, k) in enumerate(cases):
+        volts, faults = results["controller"][i]
+        for name in results:
+            got_v, got_f = results[name][i]
+            np.testing.assert_allclose(got_v, volts, rtol=0, atol=1e-12, err_msg=name)
+            assert np.array_equal(got_f, faults), name
+            assert np.all(np.isfinite(got_v)), name
+        if k < 0:  # after reset: the clean law of a fresh controller
+            fresh = Controller.from_file(gains_500).run(*samples)
+            assert np.array_equal(volts, fresh)
+            assert not faults.any() and np.any(volts != 0.0)
+        else:
+            assert np.all(volts[k:] == 0.0) and np.all(faults[k:] == 1.0) and not faults[:k].any()
+            np.testing.assert_array_equal(volts[:k], results["controller"][i + 1][0][:k])
+    assert "c" in results or shutil.which("cc") is None

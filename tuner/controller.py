@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.validation import real
 from tuner.control.gains_format import GainsFormat, read_file, read_format
 from tuner.control.sampled_law import SampledController
 
@@ -92,9 +91,16 @@ class Controller:
         where = str(Path(path))
         return cls(read_format(read_file(path), where=where, require_validation=require_validation))
 
+    @property
+    def fault(self) -> bool:
+        """A sensor fault is latched: a sample since :meth:`reset` had theta, alpha or
+        theta_d not finite or out of range (:meth:`step`); every command is 0 V until
+        :meth:`reset`."""
+        return self._law.fault
+
     def reset(self) -> None:
         """Start a new run: the next :meth:`step` puts the derivative filters at rest at its
-        angles (velocity estimates 0)."""
+        angles (velocity estimates 0); clears :attr:`fault`."""
         self._law.reset()
         self.v_cmd = 0.0
 
@@ -113,10 +119,14 @@ class Controller:
         Returns
         -------
         float
-            clip(K . e, -v_max, v_max) [V]; :attr:`v_cmd` holds K . e.
+            clip(K . e, -v_max, v_max) [V]; :attr:`v_cmd` holds K . e. 0.0 (and v_cmd 0.0)
+            from a sample with theta, alpha or theta_d not finite, |alpha| above
+            :data:`~tuner.control.sampled_law.ALPHA_MAX_RAD` (90 deg) or |theta|, |theta_d|
+            above :data:`~tuner.control.sampled_law.THETA_MAX_RAD` (100 revolutions) on:
+            :attr:`fault` latches, the filters never see the sample, and only :meth:`reset`
+            clears it (docs/handoff.md).
         """
-        theta_dot, alpha_dot = self._law.velocities(theta, alpha)
-        self.v_cmd, v = self._law.command(theta, alpha, theta_dot, alpha_dot, theta_d=theta_d)
+        self.v_cmd, v = self._law.step(theta, alpha, theta_d)
         return v
 
     def theta_from_counts(self, counts: int) -> float:
@@ -134,9 +144,4 @@ class Controller:
         alpha = np.asarray(alpha, dtype=float)
         td = np.broadcast_to(np.asarray(theta_d, dtype=float), theta.shape)
         self.reset()
-        return np.array(
-            [
-                self.step(th, al, real("theta_d", d))
-                for th, al, d in zip(theta, alpha, td, strict=True)
-            ]
-        )
+        return np.array([self.step(*sample) for sample in zip(theta, alpha, td, strict=True)])

@@ -36,6 +36,7 @@ from plant._io import read_bytes
 from plant.errors import GainsFileError
 from tuner.control.gains_file import LoadedGains, provenance, validate_gains_document
 from tuner.control.gains_format import parse_bytes
+from tuner.control.sampled_law import ALPHA_MAX_RAD, THETA_MAX_RAD
 
 __all__ = [
     "FILE_NAMES",
@@ -359,6 +360,10 @@ C_TEMPLATE = """\
  * {order}; V = clip(K . e, -V_MAX, V_MAX).
 {first}
 {signs}
+ * Sensor fault: a sample with theta, alpha or theta_d not finite (NaN, inf) or out of range
+ * (|alpha| > CLTUNE_ALPHA_MAX_RAD, |theta| or |theta_d| > CLTUNE_THETA_MAX_RAD) sets
+ * st->fault; from it on cltune_step returns 0 V and no sample reaches the filters, until
+ * cltune_reset. The clamp returns 0 V for a NaN command.
  * The arithmetic is that of cltune's SampledController (tuner.controller), operation for
  * operation; numpy's BLAS may fuse or reorder a product and LAPACK solves the rest state by
  * LU, so the two agree to round-off (cltune's tests: within 1e-12 V on 1000 random runs).
@@ -391,15 +396,19 @@ static const double CLTUNE_RAD_PER_COUNT = {rad_per_count};
 static const double CLTUNE_RAD_PER_V = {rad_per_V};
 /* sha256 of the gains file these numbers come from. */
 static const char CLTUNE_GAINS_SHA256[] = "{sha256}";
+/* The range of a sample [rad]: |alpha| (90 deg) and |theta|, |theta_d| (100 revolutions). */
+static const double CLTUNE_ALPHA_MAX_RAD = {alpha_max};
+static const double CLTUNE_THETA_MAX_RAD = {theta_max};
 
 /* The law's state: the two transposed-direct-form-II states of each angle's filter. */
 typedef struct {{
     double s_theta[2];
     double s_alpha[2];
     int started; /* 0 until the first cltune_step after cltune_reset */
+    int fault;   /* 1 after a sample out of range or not finite: 0 V until cltune_reset */
 }} cltune_state;
 
-/* Start a run: the next cltune_step puts the filters at rest at its angles. */
+/* Start a run: the next cltune_step puts the filters at rest at its angles; clears fault. */
 static inline void cltune_reset(cltune_state *st)
 {{
     st->s_theta[0] = 0.0;
@@ -407,6 +416,7 @@ static inline void cltune_reset(cltune_state *st)
     st->s_alpha[0] = 0.0;
     st->s_alpha[1] = 0.0;
     st->started = 0;
+    st->fault = 0;
 }}
 
 /* The filter at rest with constant input u0: s = (I - A)^-1 B u0, with
@@ -442,6 +452,15 @@ static inline double cltune_filter_step(double s[2], double u)
 static inline double cltune_step(cltune_state *st, double theta, double alpha, double theta_d)
 {{
     double theta_dot, alpha_dot, v;
+    /* every comparison with NaN is false: a NaN or inf sample is out of range */
+    if (!(theta >= -CLTUNE_THETA_MAX_RAD && theta <= CLTUNE_THETA_MAX_RAD
+          && alpha >= -CLTUNE_ALPHA_MAX_RAD && alpha <= CLTUNE_ALPHA_MAX_RAD
+          && theta_d >= -CLTUNE_THETA_MAX_RAD && theta_d <= CLTUNE_THETA_MAX_RAD)) {{
+        st->fault = 1;
+    }}
+    if (st->fault) {{
+        return 0.0;
+    }}
     if (!st->started) {{
         cltune_filter_rest(st->s_theta, theta);
         cltune_filter_rest(st->s_alpha, alpha);
@@ -451,13 +470,13 @@ static inline double cltune_step(cltune_state *st, double theta, double alpha, d
     alpha_dot = cltune_filter_step(st->s_alpha, alpha);
     v = alpha * CLTUNE_K[0] + (theta - theta_d) * CLTUNE_K[1] + alpha_dot * CLTUNE_K[2]
         + theta_dot * CLTUNE_K[3];
-    if (v < -CLTUNE_V_MAX) {{
-        v = -CLTUNE_V_MAX;
-    }}
     if (v > CLTUNE_V_MAX) {{
-        v = CLTUNE_V_MAX;
+        return CLTUNE_V_MAX;
     }}
-    return v;
+    if (v < -CLTUNE_V_MAX) {{
+        return -CLTUNE_V_MAX;
+    }}
+    return v == v ? v : 0.0; /* NaN is not equal to itself */
 }}
 
 /* Hub angle of an encoder reading [rad] (counts since the start of the run). */
@@ -491,6 +510,8 @@ def _code_numbers(src: ExportSource) -> dict[str, Any]:
         "cpr": int(src.counts_per_rev),
         "rad_per_count": _num(src.rad_per_count),
         "rad_per_V": _num(src.rad_per_V),
+        "alpha_max": _num(ALPHA_MAX_RAD),
+        "theta_max": _num(THETA_MAX_RAD),
     }
 
 
@@ -529,6 +550,11 @@ s wc^2 / (s^2 + 2 zeta wc s + wc^2), one on each angle, in transposed direct for
 V = clip(K . e, -V_MAX, V_MAX). The arithmetic is that of cltune's SampledController
 (tuner.controller), operation for operation; it agrees with it to round-off.
 
+Sensor fault: a sample with theta, alpha or theta_d not finite (NaN, inf) or out of range
+(|alpha| > ALPHA_MAX_RAD, |theta| or |theta_d| > THETA_MAX_RAD) sets ctl.fault; from it on
+step() returns 0 V and no sample reaches the filters, until reset(). The clamp returns 0 V
+for a NaN command.
+
 {first}
 
 {signs}
@@ -561,6 +587,10 @@ RAD_PER_COUNT = {rad_per_count}
 """Hub angle per encoder count [rad]."""
 RAD_PER_V = {rad_per_V}
 """Tip deflection alpha per strain-gauge volt [rad/V]."""
+ALPHA_MAX_RAD = {alpha_max}
+"""The largest |alpha| of a sample [rad] (90 deg)."""
+THETA_MAX_RAD = {theta_max}
+"""The largest |theta| and |theta_d| of a sample [rad] (100 revolutions)."""
 
 
 def theta_from_counts(counts):
@@ -599,18 +629,31 @@ class Controller:
 
     def __init__(self):
         self.v_cmd = 0.0
+        self.fault = False
         self._s_theta = [0.0, 0.0]
         self._s_alpha = [0.0, 0.0]
         self._started = False
 
     def reset(self):
-        """Start a run: the next step() puts the filters at rest at its angles."""
+        """Start a run: the next step() puts the filters at rest at its angles; clears
+        fault."""
         self.v_cmd = 0.0
+        self.fault = False
         self._started = False
 
     def step(self, theta, alpha, theta_d):
-        """The voltage to apply until the next sample [V] (angles in rad; v_cmd holds K . e)."""
+        """The voltage to apply until the next sample [V] (angles in rad; v_cmd holds K . e);
+        0 V from a sample out of range or not finite on (fault), until reset()."""
         theta, alpha, theta_d = float(theta), float(alpha), float(theta_d)
+        if not (
+            -THETA_MAX_RAD <= theta <= THETA_MAX_RAD
+            and -ALPHA_MAX_RAD <= alpha <= ALPHA_MAX_RAD
+            and -THETA_MAX_RAD <= theta_d <= THETA_MAX_RAD
+        ):
+            self.fault = True
+        if self.fault:
+            self.v_cmd = 0.0
+            return 0.0
         if not self._started:
             self._s_theta = _rest(theta)
             self._s_alpha = _rest(alpha)
@@ -619,7 +662,11 @@ class Controller:
         alpha_dot = _filter_step(self._s_alpha, alpha)
         v = alpha * K[0] + (theta - theta_d) * K[1] + alpha_dot * K[2] + theta_dot * K[3]
         self.v_cmd = v
-        return min(max(v, -V_MAX), V_MAX)
+        if v > V_MAX:
+            return V_MAX
+        if v < -V_MAX:
+            return -V_MAX
+        return v if v == v else 0.0  # NaN is not equal to itself
 '''
 
 

@@ -18,13 +18,21 @@ matrices (:meth:`DerivativeFilter.state_space`). numpy only.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING, check_below_nyquist
 from plant.validation import real
 from tuner.control.linear_law import gain_row
 
-__all__ = ["DerivativeFilter", "SampledController"]
+__all__ = ["ALPHA_MAX_RAD", "THETA_MAX_RAD", "DerivativeFilter", "SampledController"]
+
+ALPHA_MAX_RAD = math.pi / 2.0
+"""The largest |alpha| a sample may read [rad] (90 deg: a link bent that far is not a
+reading of this plant; the rig stops far below, at --alpha-limit-deg)."""
+THETA_MAX_RAD = 200.0 * math.pi
+"""The largest |theta| and |theta_d| a sample may hold [rad] (100 revolutions of the hub)."""
 
 
 class DerivativeFilter:
@@ -111,6 +119,13 @@ class SampledController:
     open-loop voltage, :meth:`clamp`) are called with the sensor reading; :meth:`reset`
     makes the next sample the first again.
 
+    :meth:`step` does both for a controller that cannot stop a run (:class:`tuner.controller.
+    Controller` and the exports): a sample with theta, alpha or theta_d not finite or out of
+    range (|alpha| <= :data:`ALPHA_MAX_RAD`, |theta|, |theta_d| <= :data:`THETA_MAX_RAD`)
+    latches :attr:`fault`; from that sample on the command is 0 V and no sample reaches the
+    filters (their state stays finite) until :meth:`reset`. (The rig runner checks its
+    readings itself and stops the run, docs/hardware.md.)
+
     Parameters
     ----------
     K : array_like, (4,)
@@ -148,10 +163,33 @@ class SampledController:
         self.f_theta = DerivativeFilter(dt, cutoff, damping)
         self.f_alpha = DerivativeFilter(dt, cutoff, damping)
         self._started = False
+        self.fault = False
 
     def reset(self) -> None:
-        """Forget the past samples: the next :meth:`velocities` puts the filters at rest."""
+        """Forget the past samples: the next :meth:`velocities` puts the filters at rest;
+        clears :attr:`fault`."""
         self._started = False
+        self.fault = False
+
+    def step(self, theta: float, alpha: float, theta_d: float) -> tuple[float, float]:
+        """One sample of the law with the sensor fault latch: (V_cmd, V_applied) [V].
+
+        (0.0, 0.0) once :attr:`fault` is set (this sample or an earlier one since
+        :meth:`reset`); a sample is a fault unless -ALPHA_MAX_RAD <= alpha <= ALPHA_MAX_RAD
+        and -THETA_MAX_RAD <= theta, theta_d <= THETA_MAX_RAD (false for NaN and inf, the
+        same comparisons as the exports).
+        """
+        theta, alpha, theta_d = float(theta), float(alpha), float(theta_d)
+        if not (
+            -THETA_MAX_RAD <= theta <= THETA_MAX_RAD
+            and -ALPHA_MAX_RAD <= alpha <= ALPHA_MAX_RAD
+            and -THETA_MAX_RAD <= theta_d <= THETA_MAX_RAD
+        ):
+            self.fault = True
+        if self.fault:
+            return 0.0, 0.0
+        theta_dot, alpha_dot = self.velocities(theta, alpha)
+        return self.command(theta, alpha, theta_dot, alpha_dot, theta_d=theta_d)
 
     def velocities(self, theta: float, alpha: float) -> tuple[float, float]:
         """(theta_dot, alpha_dot) estimates [rad/s] from the measured angles [rad]; the
@@ -163,8 +201,14 @@ class SampledController:
         return self.f_theta.step(theta), self.f_alpha.step(alpha)
 
     def clamp(self, v: float) -> float:
-        """The voltage actually applied for a command ``v``: clip(v, -v_max, v_max) [V]."""
-        return min(max(float(v), -self.v_max), self.v_max)
+        """The voltage actually applied for a command ``v``: clip(v, -v_max, v_max) [V];
+        0 V for a NaN command (the same comparisons as the exports)."""
+        v = float(v)
+        if v > self.v_max:
+            return self.v_max
+        if v < -self.v_max:
+            return -self.v_max
+        return v if v == v else 0.0  # NaN is not equal to itself
 
     def command(
         self,
