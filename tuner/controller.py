@@ -16,10 +16,12 @@ state e = [alpha, theta - theta_d, alpha_dot, theta_dot], V = K . e and the clam
     write_motor_volts(0.0)
 
 The file is checked by :func:`tuner.control.gains_format.read_format` (everything the law
-uses, with no plant model): a file without a passed validation on the loop that runs is
-refused unless ``require_validation=False``. That K is the CL law of the file's gains is
-checked where CasADi is at hand, by :func:`tuner.load_gains_file`, which ``cltune tune`` and
-``cltune export`` run before they write a file.
+uses, with no plant model; K must be the CL law of the file's gains, recomputed in closed
+form by :func:`tuner.control.cl_closed_form.cl_gain_row`): a file without a passed validation
+bound to the loop it states (``validation.bound``, docs/design.md section 5) is refused unless
+``require_validation=False``. A sample with theta, alpha or theta_d not finite or out of range
+gives 0 V and latches :attr:`Controller.fault` until :meth:`Controller.reset`
+(docs/handoff.md).
 """
 
 from __future__ import annotations

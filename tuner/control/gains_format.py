@@ -10,10 +10,14 @@ conventions, the clamp and the validation the gains passed. This module holds
   (rate, filters, delay) and the link length;
 - :func:`migrate`: a version-1 document as version 2 (the loop from its validation record,
   or the defaults of the rig, which version 1 assumed);
-- :func:`read_format`: every check that needs no model of the plant (structure, finiteness,
-  the blocks agree with one another and with the rate, the recorded validation), returning
-  a :class:`GainsFormat`. :func:`tuner.control.gains_file.load_gains_file` adds the checks that
-  need the CL law (inequalities (40), K equal to the law of the gains, a stable nominal loop);
+- :func:`read_format`: every check that needs no CasADi (structure, finiteness, the blocks
+  agree with one another and with the rate, inequalities (40), K equal to the closed form of
+  the CL law, the recorded validation and its binding), returning a :class:`GainsFormat`.
+  :func:`tuner.control.gains_file.load_gains_file` adds the checks that need the design model
+  (K against the law built in CasADi, a stable nominal loop);
+- :func:`bind_validation` / :func:`binding_problem`: the digest ``validation.bound`` over
+  :func:`bound_definition` in :func:`canonical_json` that binds a validation record to the
+  gains, K, clamp, loop, filters and sensors it validated;
 - :data:`SCHEMA_PATH`: the JSON Schema of version 2, shipped in the package.
 
 Nothing here imports CasADi, scipy, cvxpy or matplotlib: the runtime controller
@@ -635,10 +639,13 @@ def read_format(
     coefficients equal to the Tustin discretisation of the stated cut-off and damping at that
     rate, the sensor calibration (rad per count and per volt from the stated counts, volts per
     inch and link length), the signs (a text per convention), and that a recorded validation
-    names the same loop. The sentences for people (definitions, hold, the filter's forms,
-    signs) may be reworded within a schema version; their meaning is the version's.
-    With ``require_validation`` the file must record a passed validation
-    (:func:`validation_problem`).
+    names the same loop; the gains (inequalities (40)), friction and nominal parameters, and
+    K equal to their CL law (:func:`check_K` against the closed form). The sentences for
+    people (definitions, hold, the filter's forms, signs) may be reworded within a schema
+    version; their meaning is the version's. A validation record counts only if its
+    ``bound`` digest matches (:func:`binding_problem`; else ``GainsFormat.unvalidated`` says
+    why). With ``require_validation`` the file must record a passed, bound validation
+    (:func:`validation_problem`, :func:`binding_problem`).
     """
     if not isinstance(doc, dict):
         raise GainsFileError(f"{where}: expected a JSON object at the top level")
