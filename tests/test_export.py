@@ -39,8 +39,8 @@ GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
 LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
 PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
 V1_VERDICT = (
-    "none: its validation record is not bound to the gains, K and loop beside it (written by "
-    "cltune before validation.bound, or version 1) (exported unvalidated)"
+    "none: its validation record (version 1) is not bound to the gains, K and loop beside it "
+    "(exported unvalidated)"
 )
 """The provenance's verdict of an export of a version-1 file (--accept-unvalidated)."""
 N_SEQUENCES = 1000

@@ -235,8 +235,9 @@ def test_a_version_1_file_reads_as_version_2_with_the_same_law() -> None:
     assert loaded.validation == v1["validation"]
     # its validation record has no digest binding it to the gains: not validated
     assert not loaded.format.validated and "not bound" in loaded.format.unvalidated
-    with pytest.raises(GainsFileError, match=r"refused: its validation record is not bound"):
+    with pytest.raises(GainsFileError, match=r"refused: .* \(version 1\) is not bound") as e:
         load_gains_file(V1_FILE)
+    assert "`cltune migrate FILE` runs the check again" in str(e.value)
     v2 = migrate(v1)
     assert_gains_schema(v2)
     assert v2["schema_version"] == 2 and v1["schema_version"] == 1  # a new dict

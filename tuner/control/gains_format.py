@@ -483,17 +483,24 @@ def bind_validation(doc: dict[str, Any]) -> dict[str, Any]:
     return {**doc, "validation": {**validation, BOUND_SKIP: bound}}
 
 
-def binding_problem(doc: dict[str, Any]) -> str:
-    """Why the validation record of ``doc`` (version 2) does not vouch for the loop the
-    file states ('' when its digest matches; '' too when it has no record)."""
+def binding_problem(doc: dict[str, Any], *, version1: bool = False) -> str:
+    """Why the validation record of ``doc`` (version 2; ``version1``: migrated from 1) does
+    not vouch for the loop the file states ('' when its digest matches; '' too when it has
+    no record)."""
     validation = doc.get("validation")
     if not isinstance(validation, dict):
         return ""
     bound = validation.get(BOUND_SKIP)
+    if bound is None and version1:
+        return (
+            "its validation record (version 1) is not bound to the gains, K and loop beside "
+            "it; `cltune migrate FILE` runs the check again and binds it, or pass "
+            "--accept-unvalidated to use it anyway"
+        )
     if bound is None:
         return (
             "its validation record is not bound to the gains, K and loop beside it (written "
-            f"by cltune before validation.bound, or version 1); {REVALIDATE}"
+            f"by a cltune before validation.bound); {REVALIDATE}"
         )
     fields = bound.get("fields") if isinstance(bound, dict) else None
     if not (
@@ -675,7 +682,9 @@ def read_format(
         raise GainsFileError(f"{where}: validation must be an object")
     _check_validation_loop(validation, rate, cutoff, damping, delay, where)
     gains, friction, params = _read_law(doc, K, where)
-    unvalidated = validation_problem(validation) or binding_problem(doc)
+    unvalidated = validation_problem(validation) or binding_problem(
+        doc, version1=migrated_from == 1
+    )
     if require_validation and unvalidated:
         raise GainsFileError(f"{where}: refused: {unvalidated}")
     return GainsFormat(
