@@ -574,10 +574,19 @@ int main(int argc, char **argv)
         }
         free(buf);
     }
+    /* then int32 m and m commands: cltune_clamp of each */
+    if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
+    for (k = 0; k < n; k++) {
+        if (fread(row, sizeof row[0], 1, in) != 1) return 4;
+        row[1] = cltune_clamp(row[0]);
+        if (fwrite(&row[1], sizeof row[1], 1, out) != 1) return 5;
+    }
     fclose(in);
     return fclose(out) == 0 ? 0 : 5;
 }
 """
+COMMANDS = (math.nan, math.inf, -math.inf, 5.0, -5.0, 1.25, -0.0, 4.2)
+"""Commands for the three clamps: NaN gives 0 V, the others clip to +-4.2 V."""
 
 
 def _fault_cases(ctl: Controller) -> list[tuple[np.ndarray, int]]:
@@ -617,7 +626,9 @@ def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
     ctl = Controller.from_file(gains_500)
     cases = _fault_cases(ctl)
     assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
-    py = _import(tmp_path / "cltune_gains.py", "cltune_gains_fault").Controller()
+    mod = _import(tmp_path / "cltune_gains.py", "cltune_gains_fault")
+    py = mod.Controller()
+    clamped: dict[str, list[float]] = {}
     results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"controller": [], "python": []}
     for samples, _ in cases:
         for name, law in (("controller", ctl), ("python", py)):
@@ -646,9 +657,13 @@ def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
             for samples, _ in cases:
                 np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
                 samples.astype(np.float64).tofile(fh)
+            np.array([len(COMMANDS)], dtype=np.int32).tofile(fh)
+            np.array(COMMANDS, dtype=np.float64).tofile(fh)
         run = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(tmp_path / "out.bin")])
         assert run.returncode == 0
-        rows = np.fromfile(tmp_path / "out.bin", dtype=np.float64).reshape(-1, 2)
+        rows = np.fromfile(tmp_path / "out.bin", dtype=np.float64)
+        clamped["c"] = rows[-len(COMMANDS) :].tolist()
+        rows = rows[: -len(COMMANDS)].reshape(-1, 2)
         sizes = np.cumsum([0] + [s.shape[1] for s, _ in cases])
         results["c"] = [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)]
     for i, (samples, k) in enumerate(cases):
@@ -666,3 +681,8 @@ def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
             assert np.all(volts[k:] == 0.0) and np.all(faults[k:] == 1.0) and not faults[:k].any()
             np.testing.assert_array_equal(volts[:k], results["controller"][i + 1][0][:k])
     assert "c" in results or shutil.which("cc") is None
+    # the clamps are NaN-safe: 0 V for a NaN command
+    clamped["controller"] = [ctl._law.clamp(v) for v in COMMANDS]
+    clamped["python"] = [mod.clamp(v) for v in COMMANDS]
+    for name, got in clamped.items():
+        assert got == [0.0, 4.2, -4.2, 4.2, -4.2, 1.25, -0.0, 4.2], name

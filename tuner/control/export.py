@@ -363,7 +363,7 @@ C_TEMPLATE = """\
  * Sensor fault: a sample with theta, alpha or theta_d not finite (NaN, inf) or out of range
  * (|alpha| > CLTUNE_ALPHA_MAX_RAD, |theta| or |theta_d| > CLTUNE_THETA_MAX_RAD) sets
  * st->fault; from it on cltune_step returns 0 V and no sample reaches the filters, until
- * cltune_reset. The clamp returns 0 V for a NaN command.
+ * cltune_reset. The clamp (cltune_clamp) returns 0 V for a NaN command.
  * The arithmetic is that of cltune's SampledController (tuner.controller), operation for
  * operation; numpy's BLAS may fuse or reorder a product and LAPACK solves the rest state by
  * LU, so the two agree to round-off (cltune's tests: within 1e-12 V on 1000 random runs).
@@ -448,6 +448,18 @@ static inline double cltune_filter_step(double s[2], double u)
     return y;
 }}
 
+/* The voltage applied for a command v: clip(v, -V_MAX, V_MAX) [V]; 0 V for a NaN v. */
+static inline double cltune_clamp(double v)
+{{
+    if (v > CLTUNE_V_MAX) {{
+        return CLTUNE_V_MAX;
+    }}
+    if (v < -CLTUNE_V_MAX) {{
+        return -CLTUNE_V_MAX;
+    }}
+    return v == v ? v : 0.0; /* NaN is not equal to itself */
+}}
+
 /* One sample of the law: the voltage to apply until the next sample [V]. */
 static inline double cltune_step(cltune_state *st, double theta, double alpha, double theta_d)
 {{
@@ -470,13 +482,7 @@ static inline double cltune_step(cltune_state *st, double theta, double alpha, d
     alpha_dot = cltune_filter_step(st->s_alpha, alpha);
     v = alpha * CLTUNE_K[0] + (theta - theta_d) * CLTUNE_K[1] + alpha_dot * CLTUNE_K[2]
         + theta_dot * CLTUNE_K[3];
-    if (v > CLTUNE_V_MAX) {{
-        return CLTUNE_V_MAX;
-    }}
-    if (v < -CLTUNE_V_MAX) {{
-        return -CLTUNE_V_MAX;
-    }}
-    return v == v ? v : 0.0; /* NaN is not equal to itself */
+    return cltune_clamp(v);
 }}
 
 /* Hub angle of an encoder reading [rad] (counts since the start of the run). */
@@ -552,8 +558,8 @@ V = clip(K . e, -V_MAX, V_MAX). The arithmetic is that of cltune's SampledContro
 
 Sensor fault: a sample with theta, alpha or theta_d not finite (NaN, inf) or out of range
 (|alpha| > ALPHA_MAX_RAD, |theta| or |theta_d| > THETA_MAX_RAD) sets ctl.fault; from it on
-step() returns 0 V and no sample reaches the filters, until reset(). The clamp returns 0 V
-for a NaN command.
+step() returns 0 V and no sample reaches the filters, until reset(). The clamp (clamp())
+returns 0 V for a NaN command.
 
 {first}
 
@@ -601,6 +607,15 @@ def theta_from_counts(counts):
 def alpha_from_gauge_volts(volts):
     """Tip deflection of a strain-gauge reading [rad]."""
     return float(volts) * RAD_PER_V
+
+
+def clamp(v):
+    """The voltage applied for a command v: clip(v, -V_MAX, V_MAX) [V]; 0 V for a NaN v."""
+    if v > V_MAX:
+        return V_MAX
+    if v < -V_MAX:
+        return -V_MAX
+    return v if v == v else 0.0  # NaN is not equal to itself
 
 
 def _rest(u0):
@@ -662,11 +677,7 @@ class Controller:
         alpha_dot = _filter_step(self._s_alpha, alpha)
         v = alpha * K[0] + (theta - theta_d) * K[1] + alpha_dot * K[2] + theta_dot * K[3]
         self.v_cmd = v
-        if v > V_MAX:
-            return V_MAX
-        if v < -V_MAX:
-            return -V_MAX
-        return v if v == v else 0.0  # NaN is not equal to itself
+        return clamp(v)
 '''
 
 
