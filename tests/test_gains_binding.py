@@ -180,3 +180,25 @@ def test_migrate_runs_the_check_again_and_binds_it(tmp_path, capsys) -> None:
     assert loaded.validation["scenarios"] == v1["validation"]["scenarios"]
     assert loaded.K.tolist() == v1["state_feedback"]["K"]
     assert_gains_schema(out)
+
+
+def test_the_simulated_rig_runs_the_validated_output_delay(tmp_path, capsys) -> None:
+    """A file validated with delay_samples 1: the simulated rig delays its output one period
+    by default, and --output-delay-samples 0 (another loop) is refused unless accepted."""
+    from tuner.control.gains_file import write_gains_file
+    from tuner.hardware.log import read_log
+
+    loop = {**PASSED["loop"], "delay_samples": 1}
+    path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation={**PASSED, "loop": loop})
+    base = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
+    code, _, err = run_cli([*base, "--out", str(tmp_path / "r1")], capsys)
+    assert code in (0, 6), err  # 0.2 s is too short to settle: exit 6 is the honest verdict
+    assert read_log(tmp_path / "r1" / "log.csv").header["rig"]["output_delay_s"] == 1 / 500.0
+    code, _, err = run_cli(
+        [*base, "--output-delay-samples", "0", "--out", str(tmp_path / "r2")], capsys
+    )
+    assert (
+        code == 2
+        and "--output-delay-samples: 0 is not the gains file's sampling.delay_samples 1" in err
+    )
+    assert not (tmp_path / "r2").exists()
