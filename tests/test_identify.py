@@ -323,7 +323,7 @@ def test_the_fit_of_a_negated_theta_log_ends_at_a_bound(logs, tmp_path):
     flipped = _remap(logs["pulse"], tmp_path / "log.csv", theta=("theta", -1.0))
     sig = identify._uniform(read_log(flipped))
     _, th1, _ = identify._smooth_derivatives(sig.theta, sig.dt)
-    link = identify._link_lsq(sig, th1, TABLE1)
+    _, link = identify._link_lsq(sig, th1, TABLE1)
     assert link["coupling_g"] == pytest.approx(20.0)
     assert any(f.startswith("link fit: g = 20 is at its upper bound 20") for f in link["at_bound"])
 

@@ -264,8 +264,10 @@ _STILL_LOG = (
     "(run a step or pulse experiment)"
 )
 
-_HUB_ALPHA_HZ = 10.0
-"""Cut-off of the low-pass on alpha where it drives the hub fit [Hz]."""
+_MODE1_HZ = 40.0
+"""Cut-off of the low-pass on theta where it drives the link model whose first-mode
+deflection is the hub fit's input [Hz]: far above the link mode (3-7 Hz), so that mode keeps
+its amplitude, below the encoder's quantisation noise."""
 
 _REST_PREFIX_S = 1.0
 """Rest prepended to the record before filtering [s]: the runner opens the rig at 0 V with the
@@ -555,11 +557,19 @@ def _at_bounds(
 
 _HUB_Z = ("beta / base", "D_eq / base", "m_c / J_link", "F_c / 0.01 N m", "w(0)", "q(0)")
 """The hub fit's scaled unknowns (:func:`_hub_lsq`)."""
-_LINK_Z = ("omega^2 / base", "c / (2 omega_base)", "g", "gauge offset / 1 mrad", "y(0)", "y'(0)")
+_LINK_Z = (
+    "omega^2 / base",
+    "c / (2 omega_base)",
+    "g",
+    "gauge offset / 1 mrad",
+    "y(0)",
+    "y'(0)",
+    "gauge feedthrough x omega_base^2",
+)
 """The link fit's scaled unknowns (:func:`_link_lsq`)."""
 
 
-def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
+def _hub_lsq(sig: _Signals, base: FlexibleLinkParams, alpha_mode1: np.ndarray) -> dict[str, Any]:
     """Output-error fit of the hub equation (method 3): V and alpha in, theta out (CasADi).
 
     Integrating the hub equation once, with w = J_tot theta + m_c alpha and
@@ -572,9 +582,9 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
     the fit is unbiased for a plant of this form.
     """
     dt = sig.dt
-    beta0, D0, mc0 = _hub_initial(sig, base)
+    beta0, D0, mc0 = _hub_initial(dataclasses.replace(sig, alpha=alpha_mode1), base)
     _, th1, _ = _smooth_derivatives(sig.theta, dt)
-    alpha_in = _smooth_derivatives(sig.alpha, dt, _HUB_ALPHA_HZ)[0]
+    alpha_in = alpha_mode1
     both_ways = _bidirectional(th1)
     J_tot = base.J_hub + base.J_link
     first = max(0, round((_REST_PREFIX_S - 0.1) / dt))
@@ -659,10 +669,15 @@ def _link_initial(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> n
     return np.array([w2, max(c, 0.0), g])
 
 
-def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[str, Any]:
-    """Output-error fit of the link equation with the measured hub angle as input (CasADi)."""
+def _link_lsq(
+    sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Output-error fit of the link equation with the measured hub angle as input (CasADi).
+
+    Returns the first mode's deflection of the fitted model (the hub fit's input) and the
+    estimates."""
     w2_0, c_0, g_0 = _link_initial(sig, th1, base)
-    theta_s = _lowpass(sig.theta, sig.dt)
+    theta_s, _, th2 = _smooth_derivatives(sig.theta, sig.dt)
     alpha_s = _lowpass(sig.alpha, sig.dt)
     dt = sig.dt
     n = sig.t.size - 1
@@ -689,15 +704,16 @@ def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[
     U = np.vstack([theta_s[:-1], theta_s[1:], th1[:-1], th1[1:]])
 
     # Decision variables, scaled to O(1): w2 = W z0, c = C z1, g = z2, offset = 1e-3 z3,
-    # y0 = 1e-2 z4, y0' = 1e-1 z5.
+    # y0 = 1e-2 z4, y0' = 1e-1 z5, feedthrough kappa = z6 / W.
     W = base.K_st / base.J_link
     C = 2.0 * math.sqrt(W)
-    z = ca.MX.sym("z", 6)
+    z = ca.MX.sym("z", 7)
     p_phys = ca.vertcat(W * z[0], C * z[1], z[2])
     s0 = ca.vertcat(1e-2 * z[4], 1e-1 * z[5])
     S = sim(s0, U, ca.repmat(p_phys, 1, n))
     Y = ca.horzcat(s0, S)[0, :]
-    alpha_model = Y - z[2] * ca.DM(theta_s).T + 1e-3 * z[3]
+    mode1 = Y - z[2] * ca.DM(theta_s).T
+    alpha_model = mode1 + 1e-3 * z[3] + z[6] / W * ca.DM(th2).T
     sigma = 1e-3  # rad, of the order of the gauge resolution: objective ~ number of samples
     resid = (alpha_model - ca.DM(alpha_s).T) / sigma
     alpha0 = float(alpha_s[0])
@@ -709,21 +725,31 @@ def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[
             0.0,
             (alpha0 + g_0 * theta_s[0]) / 1e-2,
             (g_0 * th1[0]) / 1e-1,
+            0.0,
         ]
     )
-    lbx = [1e-3, 0.0, 0.05, -1e3, -1e4, -1e4]
-    ubx = [1e3, 1e2, 20.0, 1e3, 1e4, 1e4]
+    lbx = [1e-3, 0.0, 0.05, -1e3, -1e4, -1e4, -1e2]
+    ubx = [1e3, 1e2, 20.0, 1e3, 1e4, 1e4, 1e2]
     zs, fval, info = _least_squares("link_fit", z, resid, z0, lbx, ubx)
+    # The hub fit's input: the fitted model's first-mode deflection, driven by the hub angle
+    # filtered at _MODE1_HZ only (the fit's 10 Hz filter takes a few % off the link mode;
+    # the hub fit's theta and V are not filtered).
+    theta_h, th1_h, _ = _smooth_derivatives(sig.theta, dt, _MODE1_HZ)
+    U_h = np.vstack([theta_h[:-1], theta_h[1:], th1_h[:-1], th1_h[1:]])
+    prm_hat = [W * zs[0], C * zs[1], zs[2]]
+    S_h = np.array(sim([1e-2 * zs[4], 1e-1 * zs[5]], U_h, np.tile(prm_hat, (n, 1)).T))
+    alpha_mode1 = np.concatenate([[1e-2 * zs[4]], S_h[0]]) - zs[2] * theta_h
     w2_hat, c_hat = W * zs[0], C * zs[1]
     omega = math.sqrt(w2_hat)
     rms = math.sqrt(fval) * sigma
-    return {
+    return alpha_mode1, {
         "at_bound": _at_bounds("link", _LINK_Z, zs, lbx, ubx),
         "omega_rad_s": omega,
         "zeta": c_hat / (2.0 * omega),
         "coupling_g": float(zs[2]),
         "K_st": base.J_link * w2_hat,
         "gauge_offset_deg": math.degrees(1e-3 * zs[3]),
+        "gauge_feedthrough_s2": float(zs[6] / W),
         "rms_residual_deg": math.degrees(rms),
         "solver": info,
         "initial_guess": {"omega_rad_s": math.sqrt(w2_0), "coupling_g": float(g_0)},
@@ -914,7 +940,9 @@ def identify_log(
     if mistakes:
         raise IdentifyRefused(rlog.path, mistakes, overridable=False)
     warnings: list[str] = [rlog.truncation_note] if rlog.truncated else []
-    hub = _hub_lsq(sig, base)
+    _, th1, _ = _smooth_derivatives(sig.theta, sig.dt)
+    alpha_mode1, link = _link_lsq(sig, th1, base)
+    hub = _hub_lsq(sig, base, alpha_mode1)
     k, B_eq = _motor_constants(hub, base)
     hub |= {"K_t": k, "B_eq": B_eq}
     if B_eq <= 0:
@@ -922,8 +950,6 @@ def identify_log(
             f"B_eq estimate {B_eq:.3g} N m s/rad is <= 0 (viscous friction below what the log "
             f"resolves against the back-EMF); writing {B_EQ_FLOOR:g}"
         )
-    _, th1, _ = _smooth_derivatives(sig.theta, sig.dt)
-    link = _link_lsq(sig, th1, base)
     free = _free_mode(sig)
     logdec = _link_logdec(free, base, hub["D_eq"]) if free is not None else None
     if stiffness_source == "logdec" and logdec is None:
