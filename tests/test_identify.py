@@ -196,18 +196,25 @@ def test_identify_errors(logs, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_root_strain_gauge_bias(tmp_path):
+def test_root_strain_gauge_meets_the_pulse_tolerances(tmp_path):
     # With the gauge at the clamp (root strain, modes 2 and 3 amplified 6.3x and 17.5x) the
-    # one-mode fit still finds the stiffness from a pulse log, a little less accurately.
+    # link fit's feedthrough term takes the higher modes' quasi-static part, and the hub fit
+    # takes the fitted first mode: the same tolerances as with a tip-angle gauge (before:
+    # K_t +2.1 %, B_eq -0.0014 on Table 1; tests/test_identify_tolerance.py).
     gains = tmp_path / "gains.json"
     write_gains_file(
         gains, CLGains(epsilon=2.6, c0=5.0), TABLE1, validation={"verdict": "pass", "model": "t"}
     )
     rig = SimulatedRig(TRUE, spec=HifiSpec(modal_damping=LINK_ZETA, seed=4))
-    run_rig(rig, load_gains_file(gains), RunSpec(experiment="pulse"), tmp_path / "pulse")
+    loaded = load_gains_file(gains, require_validation=False)
+    run_rig(rig, loaded, RunSpec(experiment="pulse"), tmp_path / "pulse")
     res = identify_log(read_log(tmp_path / "pulse" / "log.csv"))
-    assert _rel(res.link_lsq["K_st"], TRUE.K_st) < 0.03
-    assert res.link_lsq["coupling_g"] == pytest.approx(1.138, abs=0.05)
+    assert _rel(res.link_lsq["K_st"], TRUE.K_st) < 0.01
+    assert res.link_lsq["coupling_g"] == pytest.approx(1.138, abs=0.02)
+    assert _rel(res.hub["K_t"], TRUE.K_t) < 0.01
+    assert res.hub["B_eq"] == pytest.approx(TRUE.B_eq, abs=1e-3)
+    assert res.hub["coupling_ratio"] == pytest.approx(0.853, abs=0.03)
+    assert not res.uncertain
 
 
 # --------------------------------------------------------------------------- refusals
@@ -319,13 +326,14 @@ def test_a_base_that_makes_the_fit_diverge_is_one_line(logs, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_the_fit_of_a_negated_theta_log_ends_at_a_bound(logs, tmp_path):
-    """What made the absurd numbers: the link fit's coupling g goes to its upper bound 20."""
+    """What made the absurd numbers: the link fit of a negated hub angle ends at a bound
+    (before the gauge feedthrough term: g at its upper bound 20; with it: the damping at 0)."""
     flipped = _remap(logs["pulse"], tmp_path / "log.csv", theta=("theta", -1.0))
     sig = identify._uniform(read_log(flipped))
     _, th1, _ = identify._smooth_derivatives(sig.theta, sig.dt)
     _, link = identify._link_lsq(sig, th1, TABLE1)
-    assert link["coupling_g"] == pytest.approx(20.0)
-    assert any(f.startswith("link fit: g = 20 is at its upper bound 20") for f in link["at_bound"])
+    assert link["at_bound"]
+    assert all(f.startswith("link fit: ") and "at its" in f for f in link["at_bound"])
 
 
 @pytest.mark.slow

@@ -27,6 +27,7 @@ from tuner.hardware.report import (
     EXIT_DEADLINE,
     EXIT_FAULT,
     EXIT_IDENTIFY_REFUSED,
+    EXIT_IDENTIFY_UNCERTAIN,
     EXIT_INTERRUPTED,
     EXIT_LIMIT,
     EXIT_NOT_SETTLED,
@@ -83,6 +84,7 @@ class ExitCode(enum.IntEnum):
     NOT_SETTLED = EXIT_NOT_SETTLED
     RECORD_ELSEWHERE = EXIT_RECORD_ELSEWHERE
     IDENTIFY_REFUSED = EXIT_IDENTIFY_REFUSED
+    IDENTIFY_UNCERTAIN = EXIT_IDENTIFY_UNCERTAIN
     INTERRUPTED = EXIT_INTERRUPTED
 
 
@@ -103,6 +105,8 @@ EXIT_MEANINGS: dict[str, str] = {
     "INTERRUPTED": "interrupted (Ctrl-C or SIGTERM)",
     "IDENTIFY_REFUSED": "identification refused: a sign or channel mistake, a fit at a bound, "
     "or an implausible estimate (identify)",
+    "IDENTIFY_UNCERTAIN": "identified and written, but an estimate's 95 % confidence interval "
+    "is wider than its tolerance (identify)",
 }
 """What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""
 

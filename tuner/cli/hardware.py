@@ -480,5 +480,9 @@ def _run_identify(args: argparse.Namespace) -> ExitCode:
         return ExitCode.IDENTIFY_REFUSED
     print(result.report())
     print(f"wrote {toml_path} and {json_path}")
+    if result.uncertain:
+        for line in result.uncertain:
+            print(f"cltune identify: warning: {line}", file=sys.stderr)
+        return ExitCode.IDENTIFY_UNCERTAIN
     print(f"next: cltune tune --params {toml_path}")
     return ExitCode.OK

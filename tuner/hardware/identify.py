@@ -55,6 +55,7 @@ Nothing is written (:class:`IdentifyRefused`, exit code :data:`EXIT_REFUSED`) wh
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
+import scipy.stats
 
 from plant._io import atomic_write_json
 from plant.assumed_modes import AssumedModesParams, cantilever_roots, numeric_matrices
@@ -73,12 +75,14 @@ from plant.errors import CltuneError, ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
 from plant.validation import choice
 from tuner.hardware.log import RigLog, read_log
-from tuner.hardware.report import EXIT_IDENTIFY_REFUSED
+from tuner.hardware.report import EXIT_IDENTIFY_REFUSED, EXIT_IDENTIFY_UNCERTAIN
 
 __all__ = [
     "EXIT_REFUSED",
+    "EXIT_UNCERTAIN",
     "PLAUSIBLE_FACTORS",
     "STIFFNESS_SOURCES",
+    "TOLERANCES",
     "IdentifyRefused",
     "IdentifyResult",
     "identify_log",
@@ -90,6 +94,10 @@ STIFFNESS_SOURCES: tuple[str, ...] = ("lsq", "logdec")
 
 EXIT_REFUSED = EXIT_IDENTIFY_REFUSED
 """Exit code of ``cltune identify`` when it refuses a log (:class:`IdentifyRefused`)."""
+
+EXIT_UNCERTAIN = EXIT_IDENTIFY_UNCERTAIN
+"""Exit code of ``cltune identify`` when it wrote estimates of which one is less certain than
+its tolerance (:attr:`IdentifyResult.uncertain` not empty)."""
 
 PLAUSIBLE_FACTORS: dict[str, float] = {"K_st": 3.0, "K_t": 3.0, "B_eq": 5.0, "coupling": 3.0}
 """An estimate outside [1/f, f] x its base value (Table 1, the log's nominal parameters or
@@ -117,6 +125,15 @@ DEFLECTION_RATIO_MAX = 1.0
 equation gives |alpha / theta| = g (f / f_link)^2 / |1 - (f / f_link)^2| <= 0.26 there even
 for a link 3 x softer than the base (measured on the same logs: 0.001-0.15); swapped theta
 and alpha give 30 (pulse log) and 208 (step log)."""
+
+TOLERANCES: dict[str, dict[str, tuple[bool, float]]] = {
+    "pulse": {"K_st": (True, 0.01), "K_t": (True, 0.01), "B_eq": (False, 1e-3)},
+    "step": {"K_st": (True, 0.03), "K_t": (True, 0.01), "B_eq": (False, 1e-3)},
+}
+"""The documented tolerance of each written estimate (docs/hardware.md, Accuracy), for a
+pulse log (it has free-oscillation segments) and any other log: (relative?, value). An
+estimate whose 95 % confidence interval is wider (half-width > tolerance) is written with a
+warning, and ``cltune identify`` exits :data:`EXIT_UNCERTAIN`."""
 
 BOUND_MARGIN = 0.01
 """A fitted parameter within this relative distance of a non-zero bound is at the bound
@@ -190,6 +207,11 @@ class IdentifyResult:
         holds ``at_bound``, the parameters that ended at a bound; empty for the fits written).
     stiffness_source : str
         ``"lsq"`` or ``"logdec"``.
+    intervals : dict
+        Per written estimate (K_st of the least squares, K_t = K_m, B_eq): the estimate, the
+        half-width of its 95 % confidence interval, the tolerance (:data:`TOLERANCES`).
+    uncertain : list of str
+        One line per estimate whose interval is wider than its tolerance (empty: all within).
     warnings : list of str
     """
 
@@ -199,6 +221,8 @@ class IdentifyResult:
     link_logdec: dict[str, Any] | None
     hub: dict[str, Any]
     stiffness_source: str
+    intervals: dict[str, dict[str, Any]] = field(default_factory=dict)
+    uncertain: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -210,6 +234,8 @@ class IdentifyResult:
             "link_lsq": self.link_lsq,
             "link_logdec": self.link_logdec,
             "hub": self.hub,
+            "confidence_95": self.intervals,
+            "uncertain": self.uncertain,
             "warnings": self.warnings,
         }
 
@@ -244,7 +270,12 @@ class IdentifyResult:
             f"(base {b.K_st:.4g}), K_t = K_m {self.params.K_t:.4g} (base {b.K_t:.4g}), "
             f"B_eq {self.params.B_eq:.3g} (base {b.B_eq:.3g})"
         )
-        lines += [f"warning: {w}" for w in self.warnings]
+        lines += [
+            f"95 % confidence: {name} {c['estimate']:.4g} +- {c['ci95_half_width']:.2g}"
+            f"{c['unit']} (tolerance +- {c['tolerance_rule']})"
+            for name, c in self.intervals.items()
+        ]
+        lines += [f"warning: {w}" for w in self.warnings + self.uncertain]
         return "\n".join(lines)
 
 
@@ -274,6 +305,15 @@ _REST_PREFIX_S = 1.0
 link at rest, so the true history before the first sample is known, and the zero-phase
 filters then treat every signal's start alike (a padded edge would not commute with the
 equations, and a step log's strongest excitation is at its start)."""
+
+_CI_BLOCK_S = 0.25
+"""Length of the blocks of residuals in :func:`_covariance` [s]: longer than the residual's
+correlation (the link period, 0.15-0.3 s), short enough for about 20 blocks in a 4 s log."""
+
+
+def _ci_block(dt: float) -> int:
+    return max(1, round(_CI_BLOCK_S / dt))
+
 
 _END_TRIM_S = 0.3
 """Samples this close to the end are left out of the regressions (filter edge) [s]."""
@@ -474,9 +514,26 @@ def _bidirectional(theta_dot: np.ndarray, threshold: float = 0.2) -> bool:
     return bool(np.mean(theta_dot > threshold) > 0.05 and np.mean(theta_dot < -threshold) > 0.05)
 
 
+def _covariance(jac: np.ndarray, res: np.ndarray, block: int) -> tuple[np.ndarray, int]:
+    """Covariance of a least-squares solution whose residuals are correlated in time.
+
+    The sandwich (JᵀJ)⁻¹ [sum over blocks of (J_bᵀ r_b)(J_bᵀ r_b)ᵀ] (JᵀJ)⁻¹ over contiguous
+    blocks of ``block`` samples: the residual of an output-error fit is not white (sensor
+    quantisation and what the model leaves out are coloured), and the white-noise formula
+    s² (JᵀJ)⁻¹ would give intervals many times too narrow. Returns (covariance, number of
+    blocks).
+    """
+    n = res.size
+    nb = max(2, n // block)
+    edges = np.linspace(0, n, nb + 1).astype(int)
+    scores = np.array([jac[a:b].T @ res[a:b] for a, b in itertools.pairwise(edges)])
+    bread = np.linalg.pinv(jac.T @ jac)
+    return bread @ (scores.T @ scores) @ bread, nb
+
+
 def _least_squares(
-    name: str, z: ca.MX, resid: ca.MX, z0: np.ndarray, lbx: list, ubx: list
-) -> tuple[np.ndarray, float, dict[str, Any]]:
+    name: str, z: ca.MX, resid: ca.MX, z0: np.ndarray, lbx: list, ubx: list, block: int
+) -> tuple[np.ndarray, float, dict[str, Any], np.ndarray]:
     """Minimise mean(resid^2) over ``z`` within bounds.
 
     The residual and its Jacobian (forward-mode AD through the integrator) come from one
@@ -484,8 +541,9 @@ def _least_squares(
     (Gauss-Newton with a trust region: a handful of model evaluations, where IPOPT with an
     exact Hessian of the 5000-step integrator was ~0.6 s per iteration).
 
-    Returns (solution, mean squared residual, info) or raises SolverError (also when the
-    residual is not finite at the starting point: the integrator diverges there).
+    Returns (solution, mean squared residual, info, covariance of the solution by
+    :func:`_covariance` over blocks of ``block`` samples) or raises SolverError (also when
+    the residual is not finite at the starting point: the integrator diverges there).
     """
     r = ca.vec(resid)
     fn = ca.Function(name, [z], [r, ca.jacobian(r, z)])
@@ -523,8 +581,10 @@ def _least_squares(
             f"{name}: the least-squares fit did not converge ({sol.message}); the log may not "
             "excite the plant enough (record one with `cltune rig --experiment pulse`)"
         )
-    mse = float(np.mean(sol.fun**2))
-    return sol.x, mse, {"status": sol.message, "evaluations": int(sol.nfev)}
+    res, jac = evaluate(sol.x)
+    cov, blocks = _covariance(jac, res, block)
+    info = {"status": sol.message, "evaluations": int(sol.nfev), "ci_blocks": blocks}
+    return sol.x, float(np.mean(res**2)), info, cov
 
 
 def _at_bounds(
@@ -629,7 +689,8 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams, alpha_mode1: np.ndarray) -
     )
     lbx = [0.05, 0.02, 0.05, 0.0, -1e5, -1e5]
     ubx = [20.0, 50.0, 5.0, 1e2, 1e5, 1e5]
-    zs, fval, info = _least_squares("hub_fit", z, resid, z0, lbx, ubx)
+    zs, fval, info, cov = _least_squares("hub_fit", z, resid, z0, lbx, ubx, _ci_block(dt))
+    scale = np.array([base.beta, base.D_eq])
     return {
         "at_bound": _at_bounds("hub", _HUB_Z, zs, lbx, ubx, zero_is_physical=(_HUB_Z[3],)),
         "beta": base.beta * zs[0],
@@ -637,6 +698,7 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams, alpha_mode1: np.ndarray) -
         "coupling_m_c": base.J_link * zs[2],
         "coupling_ratio": float(zs[2]),
         "coulomb_Nm": 0.01 * zs[3],
+        "cov_beta_D_eq": (scale[:, None] * cov[:2, :2] * scale[None, :]).tolist(),
         "hub_turned_both_ways": both_ways,
         "rms_residual_deg": math.degrees(math.sqrt(fval) * sigma),
         "solver": info,
@@ -650,6 +712,52 @@ def _motor_constants(hub: dict[str, Any], base: FlexibleLinkParams) -> tuple[flo
     k = hub["beta"] / c1
     B_eq = hub["D_eq"] - hub["beta"] * base.K_g * k
     return k, B_eq
+
+
+def _motor_constant_std(hub: dict[str, Any], base: FlexibleLinkParams) -> tuple[float, float]:
+    """Standard deviations of (K_t = K_m, B_eq) from the hub fit's covariance of (beta, D_eq)
+    (first order: K_t = beta / c1, B_eq = D_eq - K_g beta^2 / c1)."""
+    c1 = base.eta_m * base.eta_g * base.K_g / base.R_m
+    cov = np.asarray(hub["cov_beta_D_eq"])
+    grad = np.array([-2.0 * base.K_g * hub["beta"] / c1, 1.0])
+    return math.sqrt(max(cov[0, 0], 0.0)) / c1, math.sqrt(max(float(grad @ cov @ grad), 0.0))
+
+
+def _intervals(
+    link: dict[str, Any], hub: dict[str, Any], base: FlexibleLinkParams, kind: str
+) -> dict[str, dict[str, Any]]:
+    """95 % confidence interval and tolerance of each written estimate (K_st from the least
+    squares, K_t = K_m, B_eq): half-width = t(0.975, blocks - 1) x standard deviation."""
+    k_std, b_std = _motor_constant_std(hub, base)
+    rows = (
+        ("K_st", link["K_st"], link["K_st_std"], link["solver"]["ci_blocks"], " N m/rad"),
+        ("K_t = K_m", hub["K_t"], k_std, hub["solver"]["ci_blocks"], " N m/A"),
+        ("B_eq", hub["B_eq"], b_std, hub["solver"]["ci_blocks"], " N m s/rad"),
+    )
+    out = {}
+    for name, est, std, blocks, unit in rows:
+        rel, tol = TOLERANCES[kind][name.split()[0]]
+        half = float(scipy.stats.t.ppf(0.975, blocks - 1)) * std
+        out[name] = {
+            "estimate": est,
+            "ci95_half_width": half,
+            "tolerance": tol * abs(est) if rel else tol,
+            "tolerance_rule": f"{100 * tol:g} %" if rel else f"{tol:g}{unit}",
+            "unit": unit,
+        }
+    return out
+
+
+def _uncertain(intervals: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per estimate whose 95 % interval is wider than its tolerance."""
+    return [
+        f"{name} = {c['estimate']:.4g}{c['unit']} +- {c['ci95_half_width']:.2g} (95 % "
+        f"confidence) is less certain than its tolerance +- {c['tolerance_rule']} "
+        f"({c['tolerance']:.2g}): record a longer log or larger pulses (--duration, "
+        "--pulse-volts), and check the log"
+        for name, c in intervals.items()
+        if c["ci95_half_width"] > c["tolerance"]
+    ]
 
 
 # --------------------------------------------------------------------------- link (LSQ)
@@ -730,7 +838,7 @@ def _link_lsq(
     )
     lbx = [1e-3, 0.0, 0.05, -1e3, -1e4, -1e4, -1e2]
     ubx = [1e3, 1e2, 20.0, 1e3, 1e4, 1e4, 1e2]
-    zs, fval, info = _least_squares("link_fit", z, resid, z0, lbx, ubx)
+    zs, fval, info, cov = _least_squares("link_fit", z, resid, z0, lbx, ubx, _ci_block(dt))
     # The hub fit's input: the fitted model's first-mode deflection, driven by the hub angle
     # filtered at _MODE1_HZ only (the fit's 10 Hz filter takes a few % off the link mode;
     # the hub fit's theta and V are not filtered).
@@ -748,6 +856,7 @@ def _link_lsq(
         "zeta": c_hat / (2.0 * omega),
         "coupling_g": float(zs[2]),
         "K_st": base.J_link * w2_hat,
+        "K_st_std": base.J_link * W * math.sqrt(max(cov[0, 0], 0.0)),
         "gauge_offset_deg": math.degrees(1e-3 * zs[3]),
         "gauge_feedthrough_s2": float(zs[6] / W),
         "rms_residual_deg": math.degrees(rms),
@@ -974,6 +1083,12 @@ def identify_log(
             " (log decrement vs least squares); check the log"
         )
     params = dataclasses.replace(base, K_st=K_st, K_t=k, K_m=k, B_eq=max(B_eq, B_EQ_FLOOR))
+    intervals = _intervals(link, hub, base, "pulse" if np.any(sig.phase == "free") else "step")
+    if stiffness is logdec:
+        warnings.append(
+            "K_st written from the log decrement, which has no confidence interval (the one "
+            "shown is the least squares')"
+        )
     return IdentifyResult(
         params=params,
         base=base,
@@ -981,6 +1096,8 @@ def identify_log(
         link_logdec=logdec,
         hub=hub,
         stiffness_source=stiffness_source,
+        intervals=intervals,
+        uncertain=_uncertain(intervals),
         warnings=warnings,
     )
 

@@ -51,6 +51,7 @@ __all__ = [
     "EXIT_DEADLINE",
     "EXIT_FAULT",
     "EXIT_IDENTIFY_REFUSED",
+    "EXIT_IDENTIFY_UNCERTAIN",
     "EXIT_INTERRUPTED",
     "EXIT_LIMIT",
     "EXIT_NOT_SETTLED",
@@ -79,6 +80,9 @@ EXIT_RECORD_ELSEWHERE = 7
 EXIT_IDENTIFY_REFUSED = 8
 """``cltune identify`` refused the log (defined here, with the rig's codes, so that the CLI
 knows every code without importing the identification and scipy.signal)."""
+EXIT_IDENTIFY_UNCERTAIN = 9
+"""``cltune identify`` wrote its estimates, but one's 95 % confidence interval is wider than
+its documented tolerance (tuner.hardware.identify.TOLERANCES)."""
 EXIT_INTERRUPTED = 130
 EXIT_CODES: dict[str, int] = {
     "completed": EXIT_OK,
