@@ -40,10 +40,11 @@ Three estimates, all from one log (``cltune rig`` writes it; any step log works,
    (1, driven by the hub angle) as inputs, not the gauge reading: the gauge also reads the
    higher modes, strongly at the root, which the hub does not feel so (with the reading
    itself, K_t was +2.1 % and B_eq -0.0014 on Table 1). With K_t = K_m = k (one DC-motor
-   constant in SI) beta = eta_m eta_g K_g k / R_m gives k, and B_eq = D_eq - beta K_g k (the back-EMF part
-   of D_eq is beta K_g k). eta_m, eta_g, K_g, R_m, J_hub, m_link and L_link are taken from
-   the base parameters (the log header's nominal ones unless ``--params`` is given):
-   beta and D_eq are identified as wholes, their split into the Table 1 factors is not.
+   constant in SI) beta = eta_m eta_g K_g k / R_m gives k, and B_eq = D_eq - beta K_g k
+   (the back-EMF part of D_eq is beta K_g k). eta_m, eta_g, K_g, R_m, J_hub, m_link and
+   L_link are taken from the base parameters (the log header's nominal ones unless
+   ``--params`` is given): beta and D_eq are identified as wholes, their split into the
+   Table 1 factors is not.
 
 The written parameters are the base ones with K_st (from 1, or 2 on request), K_t = K_m
 (from 3) and B_eq (from 3) replaced. See docs/hardware.md for the accuracy.
