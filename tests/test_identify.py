@@ -56,9 +56,9 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     loaded = load_gains_file(gains, require_validation=False)
     out = {}
     for exp in ("pulse", "step"):
-        # The estimator fits a one-mode link: these logs are taken with the gauge reading
-        # the tip angle (gauge_position=None), so the test measures the estimator, not the
-        # higher modes a root-strain gauge adds (test_root_strain_gauge_bias below).
+        # These logs are taken with the gauge reading the tip angle (gauge_position=None);
+        # the root-strain gauge of the README route: test_root_strain_gauge_meets_the_pulse_
+        # tolerances below and tests/test_identify_tolerance.py.
         spec = HifiSpec(modal_damping=LINK_ZETA, seed=4, gauge_position=None)
         rig = SimulatedRig(TRUE, spec=spec)
         run_rig(rig, loaded, RunSpec(experiment=exp), root / exp)
