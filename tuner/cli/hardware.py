@@ -431,7 +431,9 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         "motor constant K_t = K_m and viscous friction B_eq (output-error fit of the hub) "
         "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`. "
         "Refuses (exit 8, nothing written) a log with a sign or channel mistake, a fit that "
-        "ends at a bound, or an estimate outside 1/3-3 x the base values (B_eq 1/5-5 x).",
+        "ends at a bound, or an estimate outside 1/3-3 x the base values (B_eq 1/5-5 x); "
+        "writes the file, warns and exits 9 when an estimate's 95 % confidence interval is "
+        "wider than its tolerance (docs/hardware.md section 6).",
     )
     p.add_argument("log", type=Path, help="log.csv written by `cltune rig`")
     add_out(p, "params.toml beside the log", metavar="FILE", what="parameters TOML to write")
