@@ -11,6 +11,7 @@ only the command line translates a field into its flag.
 
 from __future__ import annotations
 
+import difflib
 import math
 import reprlib
 from collections.abc import Sequence
@@ -22,6 +23,7 @@ from plant.errors import ConfigError
 
 __all__ = [
     "choice",
+    "did_you_mean",
     "finite_array",
     "is_real",
     "is_whole",
@@ -129,10 +131,24 @@ def whole(field: str, value: Any, *, lo: int | None = None, hi: int | None = Non
     return int(value)
 
 
+def did_you_mean(names: Sequence[Any], known: Sequence[str]) -> str:
+    """``"; did you mean epsilon?"`` for the first of ``names`` with a close match in
+    ``known`` (:func:`difflib.get_close_matches`), else ''; appended to an unknown-key
+    message so a misspelt key names the one it was meant to be."""
+    for name in names:
+        close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1)
+        if close:
+            return f"; did you mean {close[0]}?"
+    return ""
+
+
 def choice(field: str, value: Any, choices: Sequence[str]) -> str:
     """One of the names in ``choices``."""
     if not isinstance(value, str) or value not in choices:
-        raise ConfigError(f"{field}: expected one of {', '.join(choices)}, got {shown(value)}")
+        hint = did_you_mean([value], choices) if isinstance(value, str) else ""
+        raise ConfigError(
+            f"{field}: expected one of {', '.join(choices)}, got {shown(value)}{hint}"
+        )
     return value
 
 

@@ -188,7 +188,12 @@ def _edit(doc: dict, dotted: str, value) -> dict:
             0.381,
             r"L_link_m 0.381 is not nominal_parameters.L_link",
         ),
-        ("sensors.encoder.counts_per_rev", 0, r"counts_per_rev must be a whole number >= 1, got 0"),
+        ("sensors.encoder.counts_per_rev", 0, r"counts_per_rev must be a whole number in \[1, "),
+        (
+            "sensors.encoder.counts_per_rev",
+            10**400,
+            r"counts_per_rev must be a whole number in \[1, 2\^32\], got an integer of about 401",
+        ),
         ("state_feedback.units", ["deg"] * 4, r"state_feedback.units must be \['rad'"),
         ("state_feedback.K", [1.0, 2.0], r"state_feedback.K must be 4 numbers"),
         ("signs.alpha", 5, r"signs.alpha must be a non-empty text, got 5"),

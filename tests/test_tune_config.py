@@ -177,10 +177,18 @@ def test_a_config_file_is_not_mutated_into_the_default() -> None:
 
 # --------------------------------------------------------------------------- errors
 BAD_OVERRIDES: list[tuple[dict[str, Any], type[Exception], str]] = [
-    ({"tunes": {"mode": "all"}}, ConfigError, r"unknown table \[tunes\]; known: tune, "),
+    (
+        {"tunes": {"mode": "all"}},
+        ConfigError,
+        r"unknown table \[tunes\]; did you mean tune\? known: tune, ",
+    ),
     ({"tune": {"bogus": 1}}, ConfigError, r"unknown key\(s\) in \[tune\]: bogus; known: "),
     ({"objective": {"settling": 1.0}}, ConfigError, r"unknown key\(s\) in \[objective\]: settling"),
-    ({"experiment": {"step": 1.0}}, ConfigError, r"unknown key\(s\) in \[experiment\]: step"),
+    (
+        {"experiment": {"step": 1.0}},
+        ConfigError,
+        r"unknown key\(s\) in \[experiment\]: step; did you mean step_deg\? known: ",
+    ),
     (
         {"tune": {"mode": "a2"}},
         ConfigError,

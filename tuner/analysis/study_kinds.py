@@ -24,7 +24,7 @@ from typing import Any
 from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from plant.validation import choice
+from plant.validation import choice, did_you_mean, shown
 from tuner.analysis.certificate import Certificate, CertificateOptions, certify
 from tuner.analysis.montecarlo import (
     DEFAULT_CONFIDENCE,
@@ -119,13 +119,15 @@ def check_keys(
 ) -> dict[str, Any]:
     """``table`` as a dict when it is a table whose keys are all ``known``; else a
     :class:`ConfigError` naming ``where``, the unknown keys (``what``: "key", "term") and
-    the known ones, in the order given."""
+    the known ones, in the order given (with the nearest known name of a misspelt one:
+    ``"case[0]: unknown key(s) epsilom; did you mean epsilon? known: ..."``)."""
     if not isinstance(table, Mapping):
-        raise ConfigError(f"{where}: expected {expected}")
-    unknown = sorted(set(table) - set(known))
+        raise ConfigError(f"{where}: expected {expected}, got {shown(table)}")
+    unknown = sorted(map(str, set(table) - set(known)))
     if unknown:
+        hint = did_you_mean(unknown, known) or ";"
         raise ConfigError(
-            f"{where}: unknown {what}(s) {', '.join(unknown)}; known: {', '.join(known)}"
+            f"{where}: unknown {what}(s) {', '.join(unknown)}{hint} known: {', '.join(known)}"
         )
     return dict(table)
 

@@ -4,13 +4,18 @@ One module per command group (``tune``, ``simulate``, ``study``, ``analysis``, `
 ``handoff``),
 each with ``add_commands(subparsers)``; what they share is in :mod:`tuner.cli._common`.
 Every error the user can cause ends the program with exit code 2 and one line on stderr
-naming the flag or field and the rule; outputs are written atomically.
+naming the flag or field and the rule; outputs are written atomically. An error no check
+foresaw (a bug) still ends in one line, which names the file holding its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import os
 import sys
+import tempfile
+import traceback
 from collections.abc import Sequence
 
 from plant.errors import CltuneError
@@ -41,9 +46,41 @@ def _fail(command: str, message: str) -> ExitCode:
     return ExitCode.ERROR
 
 
+def _safe_streams() -> None:
+    """Print what cannot be encoded (a file name that is not UTF-8, a lone surrogate from a
+    file) as backslash escapes instead of raising: stdout is strict in a UTF-8 locale."""
+    for stream in (sys.stdout, sys.stderr):
+        if isinstance(stream, io.TextIOWrapper):
+            stream.reconfigure(errors="backslashreplace")
+
+
+def _saved_traceback(exc: BaseException) -> str:
+    """Write the traceback of ``exc`` to a new file in the temp folder; returns its path
+    ('' when even that fails)."""
+    try:
+        fd, path = tempfile.mkstemp(prefix="cltune-traceback-", suffix=".txt")
+        with os.fdopen(fd, "w", encoding="utf-8", errors="backslashreplace") as f:
+            f.write("".join(traceback.format_exception(exc)))
+    except OSError:
+        return ""
+    return path
+
+
+def _internal_error(command: str, exc: Exception) -> ExitCode:
+    """The last resort: an error no check foresaw, as one line naming its saved traceback."""
+    path = _saved_traceback(exc)
+    where = f"traceback in {path}" if path else "no traceback saved"
+    text = " ".join(str(exc).split())[:200]
+    return _fail(
+        command,
+        f"internal error {type(exc).__name__}: {text} (a bug in cltune, please report it; {where})",
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cltune`` console script; returns the exit code (also for
     ``--help`` and a usage error, which argparse reports before any command runs)."""
+    _safe_streams()
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # Parser.exit: 0 after --help, ExitCode.ERROR after its message
@@ -57,3 +94,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"cltune {args.command}: interrupted", file=sys.stderr)
         return ExitCode.INTERRUPTED
+    except Exception as exc:  # the last resort: every foreseen error is refused above
+        return _internal_error(args.command, exc)

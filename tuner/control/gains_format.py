@@ -34,7 +34,7 @@ import numpy as np
 
 from plant._io import decode_text, read_bytes
 from plant.errors import ConfigError, GainsFileError
-from plant.parameters import INCH, voltage_limit
+from plant.parameters import INCH, PLAUSIBLE_RANGES, voltage_limit
 from plant.sensors import (
     ENCODER_COUNTS_PER_REV,
     FILTER_CUTOFF_RAD_S,
@@ -42,7 +42,7 @@ from plant.sensors import (
     GAUGE_V_PER_INCH,
     LOOP_RATE_HZ,
 )
-from plant.validation import is_real, shown
+from plant.validation import is_real, positive, real, shown, whole
 from tuner.control.sampled_law import DerivativeFilter
 
 __all__ = [
@@ -115,6 +115,9 @@ COEFF_RTOL = 1e-12
 give (JSON round-trips floats exactly; the slack is for files written by other tools)."""
 
 VALIDATION_VERDICTS: tuple[str, ...] = ("pass", "fail")
+COUNTS_PER_REV_MAX = 2**32
+"""Most encoder counts per revolution a file may state (a 32-bit counter's range; also keeps
+2 pi / counts_per_rev a float)."""
 
 
 @dataclass(frozen=True)
@@ -241,6 +244,21 @@ def describe_loop(L_link: float, loop: dict[str, Any] | None) -> dict[str, Any]:
     return describe(L_link=L_link, **{k: loop[k] for k in LOOP_KEYS if k in (loop or {})})
 
 
+_MIGRATED_LOOP: dict[str, Any] = {
+    "rate_hz": positive,
+    "filter_cutoff_hz": positive,
+    "filter_damping": positive,
+    "delay_samples": lambda field, value: whole(field, value, lo=0, hi=1),
+}
+"""The check of each :data:`LOOP_KEYS` field of a version-1 loop record (the version-2 rules:
+the filter's Nyquist rule is :class:`DerivativeFilter`'s)."""
+
+
+def loop_keys(loop: dict[str, Any]) -> list[str]:
+    """The :data:`LOOP_KEYS` that the loop record ``loop`` holds."""
+    return [k for k in LOOP_KEYS if k in loop]
+
+
 def state_feedback(K: np.ndarray) -> dict[str, Any]:
     """The ``state_feedback`` block of gain row ``K`` (order, definition, units, K, law)."""
     return {
@@ -253,26 +271,36 @@ def state_feedback(K: np.ndarray) -> dict[str, Any]:
     }
 
 
-def migrate(doc: dict[str, Any]) -> dict[str, Any]:
+def migrate(doc: dict[str, Any], where: str = "") -> dict[str, Any]:
     """A version-1 document as version 2 (a new dict; a version-2 one is returned as is).
 
     Version 1 stated no loop: its gains ran at the rig's defaults (1 kHz, 50 Hz filters with
     damping 0.9, no delay), and a validation record names the loop it was checked on, which
     then decides. The sensors are the SRV02's (4096 counts per revolution, 1 V per inch).
+    The fields the new blocks are computed from (``nominal_parameters.L_link``, the loop
+    record's :data:`LOOP_KEYS`) are checked first as version 2 checks them, so a bad one is
+    a :class:`GainsFileError` naming it (``where``, the file, starts the message).
     """
     if doc.get("schema_version") != 1:
         return doc
+    where = f"{where}: " if where else ""
     new = deepcopy(doc)
     validation = doc.get("validation")
     loop = validation.get("loop") if isinstance(validation, dict) else None
     loop = loop if isinstance(loop, dict) else {}
     params = doc.get("nominal_parameters")
     if not isinstance(params, dict) or "L_link" not in params:
-        raise GainsFileError("nominal_parameters.L_link: missing; cannot migrate the file")
-    try:
-        blocks = describe_loop(params["L_link"], loop)
-    except (ConfigError, TypeError, ValueError) as exc:
-        raise GainsFileError(f"validation.loop: cannot migrate the file: {exc}") from None
+        raise GainsFileError(f"{where}nominal_parameters.L_link: missing; cannot migrate the file")
+    try:  # the fields the new blocks are computed from, checked before any arithmetic
+        lo, hi = PLAUSIBLE_RANGES["L_link"]
+        L_link = real("nominal_parameters.L_link", params["L_link"], lo=lo, hi=hi)
+        checked = {k: _MIGRATED_LOOP[k](f"validation.loop.{k}", loop[k]) for k in loop_keys(loop)}
+        try:
+            blocks = describe_loop(L_link, checked)
+        except ConfigError as exc:  # the filter's Nyquist rule
+            raise ConfigError(f"validation.loop: {exc}") from None
+    except ConfigError as exc:
+        raise GainsFileError(f"{where}{exc}; cannot migrate the file") from None
     sf = new.get("state_feedback")
     if isinstance(sf, dict):  # version 1 held order, K and law; the rest is the definition
         full = state_feedback(np.zeros(4))
@@ -427,7 +455,7 @@ def read_format(
             f"{', '.join(map(str, READABLE_VERSIONS))}); upgrade cltune or re-export the file"
         )
     migrated_from = 1 if version == 1 else None
-    doc = migrate(doc)
+    doc = migrate(doc, where)
     _same("controller", _field(doc, "controller", where), CONTROLLER, where)
     K = _read_state_feedback(doc, where)
     try:
@@ -552,9 +580,10 @@ def _read_sensors(doc: dict[str, Any], where: str) -> tuple[int, float, float]:
     s = _block(doc, "sensors", where)
     enc = _block(s, "encoder", f"{where}: sensors")
     cpr = enc.get("counts_per_rev")
-    if isinstance(cpr, bool) or not isinstance(cpr, int) or cpr < 1:
+    if isinstance(cpr, bool) or not isinstance(cpr, int) or not 1 <= cpr <= COUNTS_PER_REV_MAX:
         raise GainsFileError(
-            f"{where}: sensors.encoder.counts_per_rev must be a whole number >= 1, got {shown(cpr)}"
+            f"{where}: sensors.encoder.counts_per_rev must be a whole number in [1, "
+            f"2^32], got {shown(cpr)}"
         )
     _close(
         "sensors.encoder.rad_per_count",

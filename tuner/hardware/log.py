@@ -24,6 +24,7 @@ import json
 import math
 import os
 import queue
+import sys
 import threading
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -36,6 +37,7 @@ import numpy as np
 from plant._io import read_text
 from plant.errors import ConfigError
 from plant.rig import Rig
+from plant.validation import is_real, shown
 from tuner.control.gains_file import LoadedGains
 from tuner.hardware.experiment import MAX_LOG_BYTES, RunSpec
 
@@ -481,6 +483,11 @@ def _read_metadata(path: Path, lines: list[str], start: int) -> tuple[dict[str, 
             meta[key.strip()] = json.loads(value)
         except (json.JSONDecodeError, RecursionError):
             raise ConfigError(f"{path}: line {i + 1}: metadata is not valid JSON") from None
+        except ValueError:  # json reads no integer of more than sys.get_int_max_str_digits()
+            raise ConfigError(
+                f"{path}: line {i + 1}: metadata holds an integer of more than "
+                f"{sys.get_int_max_str_digits()} digits"
+            ) from None
     return meta, len(lines)
 
 
@@ -521,7 +528,9 @@ def _check_times(
             f"previous time stamp {t[i - 1]:.9g} s"
         )
     rate = run.get("rate_hz") if isinstance(run, dict) else None
-    period = 1.0 / rate if isinstance(rate, int | float) and 0 < rate < math.inf else None
+    if rate is not None and not (is_real(rate) and 0 < rate < math.inf):
+        raise ConfigError(f"{path}: run.rate_hz: must be finite and > 0, got {shown(rate)}")
+    period = 1.0 / rate if rate is not None else None
     steps = dt[strict]
     if period and steps.size:
         typical = float(np.median(steps))
@@ -579,6 +588,6 @@ def law_from_header(rlog: RigLog) -> tuple[np.ndarray, float]:
     try:
         K = np.asarray(rlog.header["K"], dtype=float).reshape(4)
         v_max = float(rlog.header["voltage_limit_V"])
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):
         raise ConfigError(f"{rlog.path}: header lacks a valid K / voltage_limit_V") from None
     return K, v_max

@@ -19,7 +19,7 @@ from plant.errors import ConfigError, GainsError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.resources import require_memory
 from plant.uncertainty import SAMPLERS, UncertaintyBox
-from plant.validation import choice, is_real, is_whole, positive, real, whole
+from plant.validation import choice, did_you_mean, is_real, is_whole, positive, real, whole
 from tuner.control.cl_gains import CLGains, positivity_violations
 from tuner.control.linear_law import FRICTION_MODES
 from tuner.sim.closed_loop import SimulationSpec
@@ -93,7 +93,8 @@ def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, 
     out = copy.deepcopy(base)
     for table, values in over.items():
         if table not in TABLES:
-            raise ConfigError(f"{where}: unknown table [{table}]; known: {', '.join(TABLES)}")
+            hint = did_you_mean([table], TABLES) or ";"
+            raise ConfigError(f"{where}: unknown table [{table}]{hint} known: {', '.join(TABLES)}")
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: [{table}] must be a table")
         if table == "uncertainty" and values:
@@ -103,8 +104,9 @@ def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, 
         if table in CLOSED_TABLES:
             unknown = sorted(set(values) - known)
             if unknown:
+                hint = did_you_mean(unknown, sorted(known)) or ";"
                 raise ConfigError(
-                    f"{where}: unknown key(s) in [{table}]: {', '.join(unknown)}; "
+                    f"{where}: unknown key(s) in [{table}]: {', '.join(unknown)}{hint} "
                     f"known: {', '.join(sorted(known))}"
                 )
         values = copy.deepcopy(values)

@@ -1,0 +1,146 @@
+"""Input that used to end in a traceback is refused in one line naming its field (issue 19).
+
+Each case is the reproduction of a traceback found on a14dc33 (ZeroDivisionError, OverflowError,
+ValueError, MemoryError, UnicodeEncodeError, TypeError): the command now exits 2 with
+``cltune CMD: error: <field>: <rule>, got <value>`` and writes nothing, and the last-resort
+handler (one line and a saved traceback) is kept for what no check foresaw.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from _cli import run_cli
+
+from plant.errors import ConfigError
+from tuner.hardware.log import LOG_COLUMNS, LOG_FORMAT, read_log
+
+V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
+BIG = 10**400  # a JSON integer beyond float range
+
+
+def _one_line_refusal(code: int, out: str, err: str, command: str, field: str) -> None:
+    """Exit 2, nothing on stdout, one line on stderr that names ``field`` (no traceback)."""
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"cltune {command}: error: "), err
+    assert field in lines[0] and "internal error" not in lines[0], lines[0]
+    assert "Traceback" not in err and out == ""
+
+
+# --------------------------------------------------------------------------- v1 migration
+def _v1(**edits: object) -> dict:
+    doc = json.loads(V1_FILE.read_text(encoding="utf-8"))
+    for dotted, value in edits.items():
+        *parents, last = dotted.split("__")
+        node = doc
+        for key in parents:
+            node = node[key]
+        node[last] = value
+    return doc
+
+
+V1_CASES = [
+    ({"nominal_parameters__L_link": 0}, "nominal_parameters.L_link: must be finite and in"),
+    ({"nominal_parameters__L_link": BIG}, "nominal_parameters.L_link: must be finite"),
+    ({"nominal_parameters__L_link": "x"}, "nominal_parameters.L_link: expected a real number"),
+    ({"validation__loop__rate_hz": 0}, "validation.loop.rate_hz: must be finite and > 0, got 0"),
+    ({"validation__loop__rate_hz": BIG}, "validation.loop.rate_hz: must be finite and > 0"),
+    ({"validation__loop__filter_cutoff_hz": BIG}, "validation.loop.filter_cutoff_hz: must be"),
+    ({"validation__loop__filter_damping": 0}, "validation.loop.filter_damping: must be finite"),
+    ({"validation__loop__delay_samples": 2}, "validation.loop.delay_samples: expected a whole"),
+    ({"validation__loop__rate_hz": 20.0}, "validation.loop: filter cutoff: must be below"),
+]
+
+
+@pytest.mark.parametrize(("edits", "field"), V1_CASES)
+@pytest.mark.parametrize("command", ["export", "migrate"])
+def test_a_bad_version_1_field_is_refused_by_migrate_and_export(
+    tmp_path, capsys, edits, field, command
+) -> None:
+    src = tmp_path / "old.json"
+    src.write_text(json.dumps(_v1(**edits)), encoding="utf-8")
+    out = tmp_path / "out"
+    argv = (
+        ["export", str(src), "--to", "python", "--out", str(out), "--accept-unvalidated"]
+        if command == "export"
+        else ["migrate", str(src), "--out", str(out)]
+    )
+    code, stdout, err = run_cli(argv, capsys)
+    _one_line_refusal(code, stdout, err, command, field)
+    assert f"{src}: " in err and "cannot migrate the file" in err and not out.exists()
+
+
+# --------------------------------------------------------------------------- rig log metadata
+def _log(tmp_path: Path, run_line: str) -> Path:
+    """A minimal rig log of three rest rows at 1 kHz whose ``run`` metadata is ``run_line``."""
+    rows = []
+    for k in range(3):
+        cells = {c: "0.0" for c in LOG_COLUMNS}
+        cells |= {"t": repr(k * 1e-3), "phase": "rest"}
+        rows.append(",".join(cells[c] for c in LOG_COLUMNS))
+    text = "\n".join([f"# {LOG_FORMAT}", f"# run: {run_line}", ",".join(LOG_COLUMNS), *rows])
+    path = tmp_path / "log.csv"
+    path.write_text(text + "\n", encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("run_line", "match"),
+    [
+        ('{"rate_hz": 1' + "0" * 4999 + "}", r"line 2: metadata holds an integer of more than"),
+        ('{"duration_s": 1' + "0" * 4999 + "}", r"line 2: metadata holds an integer of more"),
+        ('{"rate_hz": ' + str(BIG) + "}", r"run\.rate_hz: must be finite and > 0, got an int"),
+        ('{"rate_hz": 0}', r"run\.rate_hz: must be finite and > 0, got 0"),
+    ],
+)
+def test_a_rig_log_with_an_out_of_range_number_is_refused(tmp_path, run_line, match) -> None:
+    assert read_log(_log(tmp_path, '{"rate_hz": 1000.0}')).n_control == 3
+    with pytest.raises(ConfigError, match=match):
+        read_log(_log(tmp_path, run_line))
+
+
+def test_identify_refuses_a_5000_digit_integer_in_the_run_line(tmp_path, capsys) -> None:
+    log = _log(tmp_path, '{"rate_hz": 1' + "0" * 4999 + "}")
+    code, out, err = run_cli(["identify", str(log), "--out", str(tmp_path / "p.toml")], capsys)
+    _one_line_refusal(code, out, err, "identify", "metadata holds an integer")
+    assert not (tmp_path / "p.toml").exists()
+
+
+# --------------------------------------------------------------------------- last resort
+def test_an_unforeseen_error_is_one_line_with_its_saved_traceback(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import tempfile
+
+    def broken(args):
+        raise RuntimeError("a bug\nover two lines")
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr("tuner.cli.handoff._run_migrate", broken)  # read when the parser is built
+    code, _, err = run_cli(["migrate", str(V1_FILE), "--out", str(tmp_path / "m")], capsys)
+    saved = sorted(tmp_path.glob("cltune-traceback-*.txt"))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and len(saved) == 1
+    assert err.startswith("cltune migrate: error: internal error RuntimeError: a bug over two")
+    assert str(saved[0]) in err and "Traceback" in saved[0].read_text(encoding="utf-8")
+
+
+def test_a_path_that_is_not_utf8_prints_escaped_on_a_strict_stdout(tmp_path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    out = os.fsdecode(os.fsencode(str(tmp_path)) + b"/bad\xffname")
+    env = {**os.environ, "PYTHONIOENCODING": "utf-8:strict", "LC_ALL": "C.UTF-8"}
+    script = "import sys; from tuner.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.run(
+        [sys.executable, "-c", script, "migrate", str(V1_FILE), "--out", out],
+        env=env,
+        capture_output=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert b"bad\\udcffname" in proc.stdout and b"Traceback" not in proc.stderr
+    assert os.listdir(tmp_path) == [os.fsdecode(b"bad\xffname")]
