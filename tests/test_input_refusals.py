@@ -144,3 +144,22 @@ def test_a_path_that_is_not_utf8_prints_escaped_on_a_strict_stdout(tmp_path) -> 
     assert proc.returncode == 0, proc.stderr
     assert b"bad\\udcffname" in proc.stdout and b"Traceback" not in proc.stderr
     assert os.listdir(tmp_path) == [os.fsdecode(b"bad\xffname")]
+
+
+# --------------------------------------------------------------------------- memory
+@pytest.mark.parametrize(
+    ("argv", "field"),
+    [
+        (["certify", "--samples", "1000000000"], "--samples: needs about"),
+        (["certify", "--model", "design", "--samples", "1000000000"], "--samples: needs about"),
+        (["certify", "--validation-samples", "1000000000"], "--validation-samples: needs about"),
+        (["validate", "--fidelity", "high", "--samples", "1000000000"], "--samples: needs"),
+    ],
+)
+def test_sizes_the_machine_cannot_hold_are_refused_with_the_estimate(
+    tmp_path, capsys, argv, field
+) -> None:
+    out = tmp_path / "out"
+    code, stdout, err = run_cli([*argv, str(V1_FILE), "--out", str(out), "-q"], capsys)
+    _one_line_refusal(code, stdout, err, argv[0], field)
+    assert "is available" in err and not out.exists()

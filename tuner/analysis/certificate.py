@@ -111,6 +111,7 @@ import scipy.linalg
 from plant.design_model import design_jacobians
 from plant.errors import ConfigError, SolverError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from plant.validation import choice, finite_array, positive, probability, whole
 from tuner.analysis.montecarlo import (
@@ -132,6 +133,7 @@ from tuner.sim.sampled_loop import (
 from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop_matrices
 
 __all__ = [
+    "CERTIFY_BYTES_PER_SCENARIO",
     "DEFAULT_SAMPLES",
     "DEFAULT_SEED",
     "DEFAULT_VALIDATION_SAMPLES",
@@ -176,6 +178,13 @@ DEFAULT_VALIDATION_SAMPLES = 2000
 """Default number of fresh iid scenarios checked against a certificate afterwards."""
 DEFAULT_VALIDATION_SEED = 8
 """Default seed of those (differs from :data:`DEFAULT_SEED`)."""
+CERTIFY_BYTES_PER_SCENARIO = 8192
+"""Memory of a certificate per scenario, Sobol or fresh validation sample [bytes].
+
+Measured once as the peak RSS of ``cltune certify`` (sampled loop, default two readings) on
+the paper's gains: 172 MiB at 64 and at 512 Sobol samples, 279 MiB at 16384 (7.1 KB per
+scenario: its closed loops and the SDP rows), and 810 MiB against 190 MiB for 100000 fresh
+validation samples against none (6.5 KB each); rounded up to 8 KiB."""
 _ACCEPT = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 """cvxpy statuses whose answer is checked (and then possibly used)."""
 _INFEASIBLE = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
@@ -207,6 +216,18 @@ class _ScenarioOptions:
                 "certificate: no scenarios (vertices off and samples = 0); "
                 "enable vertices or give samples >= 1"
             )
+
+    def require_memory(self) -> None:
+        """Refuse, before any sampling, a scenario set and a fresh validation set that cannot
+        fit in memory (:data:`CERTIFY_BYTES_PER_SCENARIO`; ``certificate.samples`` is named,
+        or ``certificate.validation_samples`` when that is the larger)."""
+        big = "samples" if self.samples >= self.validation_samples else "validation_samples"
+        require_memory(
+            f"certificate.{big}",
+            float(self.samples + self.validation_samples) * CERTIFY_BYTES_PER_SCENARIO,
+            f"a certificate over {self.samples} Sobol samples and {self.validation_samples} "
+            "fresh validation samples",
+        )
 
     def _set(self, name: str, value: Any) -> None:
         """Store a checked value in its canonical type (the options are frozen)."""
@@ -772,6 +793,7 @@ def certify(
     """
     t0 = time.perf_counter()
     opts = options or CertificateOptions()
+    opts.require_memory()
     K = finite_array("K", np.ravel(K), shape=(4,))
     v_max = positive("voltage_limit_V", v_max)
     nominal = nominal or box.nominal
@@ -1607,6 +1629,7 @@ def certify_sampled(
     opts = options or SampledCertificateOptions()
     if not isinstance(opts, SampledCertificateOptions):
         raise ConfigError(f"options: expected SampledCertificateOptions, got {type(opts).__name__}")
+    opts.require_memory()
     loop = LoopModel() if loop is None else loop
     if not isinstance(loop, LoopModel):
         raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")

@@ -50,6 +50,7 @@ from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
+from plant.resources import require_memory
 from plant.uncertainty import Scenario, UncertaintyBox
 from plant.validation import probability, whole
 from tuner.analysis.montecarlo import (
@@ -70,6 +71,7 @@ from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 
 __all__ = [
     "EXIT_FAILED",
+    "HIFI_BYTES_PER_CASE_SAMPLE",
     "HIFI_FIGURE",
     "HIFI_METRICS",
     "HIFI_SUMMARY",
@@ -87,6 +89,13 @@ EXIT_FAILED = 3
 TABLE_ROWS = 32
 """Most cases :func:`hifi_markdown` lists one by one (beyond: the failing ones only)."""
 
+HIFI_BYTES_PER_CASE_SAMPLE = 320
+"""Memory of a high-fidelity validation per case and per sample of its record [bytes] (the
+records of every case are kept for the figure and the file).
+
+Measured once as the peak RSS of ``cltune validate --fidelity high`` (default 4 s step at
+1 ms, 4001 samples per record): 185 MiB at 2 box samples, 230 MiB at 40, 1.19 MB per case,
+298 bytes per sample; rounded up to 320."""
 HIFI_METRICS = "hifi_metrics.json"
 HIFI_FIGURE = "hifi_compare.png"
 HIFI_SUMMARY = "hifi_summary.md"
@@ -313,6 +322,12 @@ def _checked_arguments(
     if limits is not None and not isinstance(limits, YieldSpec):
         raise ConfigError(f"limits: expected a YieldSpec or None, got {type(limits).__name__}")
     probability("confidence", confidence)
+    cases = samples + 1
+    require_memory(
+        "samples",
+        float(cases) * (spec.n_steps + 1) * HIFI_BYTES_PER_CASE_SAMPLE,
+        f"{cases} high-fidelity cases of {spec.n_steps + 1} samples",
+    )
     return hifi
 
 

@@ -96,6 +96,10 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
         sub,
         "certify",
         _run_certify,
+        renamed={
+            "certificate.samples": "--samples",
+            "certificate.validation_samples": "--validation-samples",
+        },
         help="certify robust stability of a gains file (LMIs) on the sampled loop or the "
         "design model",
         description="Default (--model sampled): the sampled N-mode loop that runs on the rig "
@@ -336,7 +340,8 @@ def _run_validate_high(
 
     spec = spec_for(cfg, loaded.voltage_limit_V)
     hifi = cfg.loop.hifi_spec(nominal_scenario(loaded.params), sensors=SensorSpec())
-    make_out_dir(out)
+    # out (checked by out_folder) is created by validate_high_fidelity once its arguments,
+    # memory estimate included, are accepted: a refusal leaves no folder
     result = validate_high_fidelity(
         loaded,
         box=box,
