@@ -316,13 +316,13 @@ BAD_INPUT = [
         [],
         {VLIM: VLIM + "\nvoltage_limit_V = 0.0"},
         "",
-        r"error: experiment.*must be finite and > 0",
+        r"error: experiment.*must be finite and in \(0, 24\]",
     ),
     (
         [],
         {VLIM: VLIM + "\nvoltage_limit_V = -4.2"},
         "",
-        r"error: experiment.*must be finite and > 0",
+        r"error: experiment.*must be finite and in \(0, 24\]",
     ),
     (
         [],

@@ -49,6 +49,7 @@ __all__ = [
     "YieldSpec",
     "box_matrix",
     "iid_unit_samples",
+    "require_monte_carlo_memory",
     "run_monte_carlo",
     "summary_markdown",
     "violation_bound",
@@ -324,6 +325,16 @@ class MonteCarloResult:
         }
 
 
+def require_monte_carlo_memory(samples: int, controllers: int, field: str = "samples") -> None:
+    """Refuse ``samples`` Monte Carlo samples of ``controllers`` controllers that cannot fit in
+    memory (:data:`MONTE_CARLO_BYTES_PER_SAMPLE`); the message starts with ``field``."""
+    require_memory(
+        field,
+        float(samples) * controllers * MONTE_CARLO_BYTES_PER_SAMPLE,
+        f"{samples} Monte Carlo samples x {controllers} controller(s)",
+    )
+
+
 def run_monte_carlo(
     candidates: Sequence[Candidate],
     box: UncertaintyBox,
@@ -349,11 +360,7 @@ def run_monte_carlo(
     _check_candidates(candidates)
     confidence = probability("confidence", confidence)
     samples = whole("samples", samples, lo=1)
-    require_memory(
-        "samples",
-        float(samples) * len(candidates) * MONTE_CARLO_BYTES_PER_SAMPLE,
-        f"{samples} Monte Carlo samples x {len(candidates)} controller(s)",
-    )
+    require_monte_carlo_memory(samples, len(candidates))
     unit = iid_unit_samples(box.dimension, samples, seed)
     P = box_matrix(box, unit)
     executor = executor or SerialExecutor()

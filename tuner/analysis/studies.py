@@ -17,6 +17,7 @@ import io
 import math
 import re
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,17 +26,20 @@ import numpy as np
 from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
-from plant.validation import choice, is_whole
+from plant.validation import choice, is_whole, positive, real, shown, whole
 from tuner.analysis.study_kinds import (
     check_keys,
+    pareto_plan,
     pareto_study,
+    robustness_plan,
     robustness_study,
+    sensitivity_plan,
     sensitivity_study,
 )
 from tuner.control.baselines import pfl_law
-from tuner.control.cl_gains import CLGains
+from tuner.control.cl_gains import GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
-from tuner.control.linear_law import LinearLaw, check_friction
+from tuner.control.linear_law import FRICTION_MODES, LinearLaw
 from tuner.plots.common import plot_damping_scan, plot_paper_layout, save_figure
 from tuner.progress import counting, shows_bars
 from tuner.sim.closed_loop import (
@@ -45,12 +49,14 @@ from tuner.sim.closed_loop import (
     simulate_batch,
 )
 from tuner.sim.metrics import METRIC_NAMES
+from tuner.tuning.config import experiment_spec
 
 __all__ = [
     "FILE_STEM",
     "STUDIES_DIR",
     "STUDY_KINDS",
-    "StudyRunner",
+    "StudyKind",
+    "check_study",
     "file_stem",
     "find_study",
     "load_study_config",
@@ -66,10 +72,18 @@ FILE_STEM = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,63}")
 with '.' or '-', 1 to 64 characters; no path separators, so the file stays in its folder."""
 
 Progress = Callable[[str], None]
-StudyRunner = Callable[[dict[str, Any], Path, Path, Progress], str]
-"""A study kind: ``(config, folder, out, progress)`` -> a short text summary; ``config`` is the
-parsed ``config.toml``, ``folder`` the study's folder (paths in the config are relative to
-it), ``out`` the output folder (created)."""
+
+
+@dataclass(frozen=True)
+class StudyKind:
+    """A study kind: ``check(config, folder)`` -> a plan checks the parsed ``config.toml``
+    (every table, key, type and range; paths in the config are relative to the study's
+    ``folder``) and raises :class:`ConfigError` before anything is written;
+    ``run(plan, folder, out, progress)`` -> a short text summary runs the plan into the
+    output folder ``out`` (created)."""
+
+    check: Callable[[dict[str, Any], Path], Any]
+    run: Callable[[Any, Path, Path, Progress], str]
 
 
 def file_stem(field: str, value: Any) -> str:
@@ -108,18 +122,26 @@ def study_kinds() -> tuple[str, ...]:
     return tuple(STUDY_KINDS)
 
 
-def run_study(name: str, out: Path, progress: Progress = lambda _: None) -> str:
-    """Run the study ``name`` (:func:`find_study`) into folder ``out``; returns a short text
-    summary."""
+def check_study(name: str) -> tuple[StudyKind, Any, Path]:
+    """Check the study ``name`` (:func:`find_study`) without running it: (its kind, its
+    plan, its folder); a bad config raises :class:`ConfigError` naming the field."""
     folder = find_study(name)
     config = load_study_config(folder)
     study = config.get("study", {})
     kind = study.get("kind") if isinstance(study, Mapping) else None
     runner = STUDY_KINDS[choice(f"{folder / 'config.toml'}: study.kind", kind, study_kinds())]
+    return runner, runner.check(config, folder), folder
+
+
+def run_study(name: str, out: Path, progress: Progress = lambda _: None) -> str:
+    """Run the study ``name`` (:func:`find_study`) into folder ``out`` after
+    :func:`check_study` accepted it (a refused config creates no folder); returns a short
+    text summary."""
+    runner, plan, folder = check_study(name)
     created = [p for p in (out, *out.parents) if not p.exists()]  # deepest first
     out.mkdir(parents=True, exist_ok=True)
     try:
-        return runner(config, folder, out, progress)
+        return runner.run(plan, folder, out, progress)
     except ConfigError:
         for path in created:  # refused before anything was written: leave no folder
             if any(path.iterdir()):
@@ -128,20 +150,112 @@ def run_study(name: str, out: Path, progress: Progress = lambda _: None) -> str:
         raise
 
 
-# ------------------------------------------------------------------ paper_sweeps: helpers
+# ------------------------------------------------------------------ paper_sweeps: the plan
+PAPER_TABLES: tuple[str, ...] = (
+    "study",
+    "experiment",
+    "parameters",
+    "base_gains",
+    "case",
+    "group",
+    "damping_scan",
+)
+"""The tables of a paper_sweeps config."""
+_CASE_KEYS = {
+    "cl": ("c0", "controller", "epsilon", "figure"),
+    "pfl": ("controller", "figure", "omega_n", "zeta"),
+}
+"""The keys of a ``[[case]]`` of each controller."""
+_SCAN_POINTS_MAX = 10000
+
+
+@dataclass(frozen=True)
+class PaperPlan:
+    """A checked paper_sweeps config: everything the run needs, nothing written yet."""
+
+    spec: SimulationSpec
+    params: FlexibleLinkParams
+    friction: str
+    base: CLGains
+    figures: list[int]
+    laws: list[LinearLaw]
+    ids: list[str]
+    short: list[str]
+    groups: list[tuple[str, str, list[int]]]
+    scan: dict[str, Any] | None
+
+
+def _paper_plan(config: dict[str, Any], folder: Path) -> PaperPlan:
+    """Check a paper_sweeps config (every table, key, type and range) before anything runs
+    (the config names no files: ``folder`` is not used)."""
+    check_keys(config, PAPER_TABLES, "study config", what="table")
+    check_keys(config.get("study", {}), ("kind",), "study")
+    spec, params, friction = _experiment(config)
+    base = _base_gains(config.get("base_gains", {}))
+    cases = config.get("case", [])
+    laws, ids, short, figures = _paper_cases(cases, base, params, friction)
+    groups = _paper_groups(config.get("group", []), figures)
+    scan = config.get("damping_scan")
+    return PaperPlan(
+        spec=spec,
+        params=params,
+        friction=friction,
+        base=base,
+        figures=figures,
+        laws=laws,
+        ids=ids,
+        short=short,
+        groups=groups,
+        scan=_scan_plan(scan, base) if scan is not None else None,
+    )
+
+
 def _experiment(config: dict[str, Any]) -> tuple[SimulationSpec, FlexibleLinkParams, str]:
     """The ``[experiment]`` (step, record, clamp, friction mode) and ``[parameters]`` of a
-    paper_sweeps config."""
+    paper_sweeps config (the tune config's rules: :func:`tuner.tuning.config.experiment_spec`)."""
     known = ("dt_s", "duration_s", "friction", "step_deg", "voltage_limit_V")
     exp = check_keys(config.get("experiment", {}), known, "experiment")
-    spec = SimulationSpec(
-        theta_d=math.radians(exp.get("step_deg", 50.0)),
-        duration=exp.get("duration_s", 4.0),
-        dt=exp.get("dt_s", 1e-3),
-        v_max=exp.get("voltage_limit_V", ACTUATOR_LIMIT_V),
-    )
+    defaults = {"step_deg": 50.0, "duration_s": 4.0, "dt_s": 1e-3}
+    spec = experiment_spec({**defaults, "voltage_limit_V": ACTUATOR_LIMIT_V, **exp})
     params = FlexibleLinkParams.from_mapping(config.get("parameters", {}))
-    return spec, params, check_friction(exp.get("friction", "compensate"))
+    friction = choice("experiment.friction", exp.get("friction", "compensate"), FRICTION_MODES)
+    return spec, params, friction
+
+
+def _base_gains(table: Any) -> CLGains:
+    """The ``[base_gains]`` the CL cases start from (the missing ones: the paper's)."""
+    given = check_keys(table, GAIN_NAMES, "base_gains")
+    values = {k: real(f"base_gains.{k}", v) for k, v in given.items()}
+    try:
+        return CLGains(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"base_gains: {exc}") from None
+
+
+def _scan_plan(scan: Any, base: CLGains) -> dict[str, Any]:
+    """The ``[damping_scan]``: the c0 grid (``points`` from ``c0_min`` to ``c0_max``, log
+    spaced) and the gains of every (epsilon, c0) on it, each checked against (40)."""
+    known = ("c0_max", "c0_min", "epsilon", "points")
+    table = check_keys(scan, known, "damping_scan")
+    c0_min = positive("damping_scan.c0_min", table.get("c0_min", 0.05))
+    c0_max = real("damping_scan.c0_max", table.get("c0_max", 50.0), lo=c0_min, lo_open=True)
+    points = whole("damping_scan.points", table.get("points", 60), lo=2, hi=_SCAN_POINTS_MAX)
+    epsilons = table.get("epsilon", [base.epsilon])
+    if not isinstance(epsilons, list) or not epsilons:
+        raise ConfigError(
+            f"damping_scan.epsilon: expected a non-empty list of numbers, got {shown(epsilons)}"
+        )
+    c0s = np.geomspace(c0_min, c0_max, points)
+    curves = []
+    for j, eps in enumerate(epsilons):
+        field = f"damping_scan.epsilon[{j}]"
+        eps = real(field, eps)
+        try:
+            gains = [base.replace(epsilon=eps, c0=float(c)) for c in c0s]
+        except ConfigError as exc:
+            raise ConfigError(f"{field}: {exc}") from None
+        curves.append((eps, gains))
+    return {"c0": c0s, "curves": curves}
 
 
 def _row(
@@ -191,15 +305,12 @@ def _csv(rows: list[dict[str, Any]]) -> str:
 
 
 # --------------------------------------------------------------------------- paper_sweeps
-def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+def _paper_sweeps(plan: PaperPlan, folder: Path, out: Path, progress: Progress) -> str:
     """Kind ``paper_sweeps``: every ``[[case]]`` in the paper's layout, the ``[[group]]``
-    overlays and the ``[damping_scan]``; writes the metrics and ``summary.md`` (the config
-    names no files: ``folder`` is not used)."""
-    spec, params, friction = _experiment(config)
-    base = CLGains(**config.get("base_gains", {}))
-    cases = config.get("case", [])
-    laws, ids, short = _paper_cases(cases, base, params, friction)
-    groups = _paper_groups(config.get("group", []), [case["figure"] for case in cases])
+    overlays and the ``[damping_scan]`` of the checked ``plan``; writes the metrics and
+    ``summary.md``."""
+    spec, params, friction = plan.spec, plan.params, plan.friction
+    laws, ids, short = plan.laws, plan.ids, plan.short
     progress(
         f"paper_sweeps: simulating {len(laws)} cases ({spec.duration:g} s at "
         f"{spec.dt * 1e3:g} ms, step {math.degrees(spec.theta_d):g} deg, friction {friction})"
@@ -207,20 +318,19 @@ def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Pro
     results = simulate_batch(laws, [params] * len(laws), spec)
     rows = [_row(cid, lw, r, params) for cid, lw, r in zip(ids, laws, results, strict=True)]
 
-    with counting(progress, len(cases), "paper_sweeps: cases") as advance:
-        for k, (cid, r, case) in enumerate(zip(ids, results, cases, strict=True), 1):
+    with counting(progress, len(laws), "paper_sweeps: cases") as advance:
+        for k, (cid, r, fig) in enumerate(zip(ids, results, plan.figures, strict=True), 1):
             if not shows_bars(progress):
-                progress(f"[{k}/{len(cases)}] {cid}: {r.label}")
-            name = f"fig{case['figure']:02d}.png"
+                progress(f"[{k}/{len(laws)}] {cid}: {r.label}")
             save_figure(
                 plot_paper_layout(
                     [r], ["tip angle"], title=f"{cid} (simulation, cltune): {r.label}"
                 ),
-                out / name,
+                out / f"fig{fig:02d}.png",
             )
             advance()
 
-    for name, title, members in groups:
+    for name, title, members in plan.groups:
         progress(f"group {name}: {len(members)} cases")
         save_figure(
             plot_paper_layout(
@@ -231,10 +341,9 @@ def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Pro
             out / f"{name}.png",
         )
 
-    scan = config.get("damping_scan")
-    if scan:
+    if plan.scan is not None:
         progress("damping scan over c0")
-        data = _damping_scan(scan, base, params)
+        data = _damping_scan(plan.scan, params)
         save_figure(plot_damping_scan(data), out / "damping_vs_c0.png")
         atomic_write_json(out / "damping_vs_c0.json", data)
 
@@ -252,44 +361,49 @@ def _paper_sweeps(config: dict[str, Any], folder: Path, out: Path, progress: Pro
 
 
 def _paper_cases(
-    cases: list[dict[str, Any]], base: CLGains, params: FlexibleLinkParams, friction: str
-) -> tuple[list[LinearLaw], list[str], list[str]]:
-    """The law of every ``[[case]]`` (CL gains on ``base``, or PFL), its id ("Fig. N") and
-    its short label for the overlays."""
+    cases: Any, base: CLGains, params: FlexibleLinkParams, friction: str
+) -> tuple[list[LinearLaw], list[str], list[str], list[int]]:
+    """The law of every ``[[case]]`` (CL gains on ``base``, or PFL), its id ("Fig. N"),
+    its short label for the overlays and its figure number; every key checked."""
+    if not isinstance(cases, list):
+        raise ConfigError("case: expected [[case]] tables")
     if not cases:
         raise ConfigError("case: expected at least one [[case]] table")
     laws: list[LinearLaw] = []
     ids: list[str] = []
     short: list[str] = []
-    if not isinstance(cases, list):
-        raise ConfigError("case: expected [[case]] tables")
+    figures: list[int] = []
     for i, case in enumerate(cases):
+        where = f"case[{i}]"
         if not isinstance(case, Mapping):
-            raise ConfigError(f"case[{i}]: expected a table, got {case!r}")
+            raise ConfigError(f"{where}: expected a table, got {shown(case)}")
+        controller = choice(f"{where}.controller", case.get("controller", "cl"), ("cl", "pfl"))
+        case = check_keys(case, _CASE_KEYS[controller], where)
         fig = case.get("figure")
         if not is_whole(fig) or fig < 1:
-            raise ConfigError(f"case[{i}].figure: expected the paper's figure number, got {fig!r}")
-        if f"Fig. {fig}" in ids:  # its figure file would overwrite the earlier one's
-            raise ConfigError(f"case[{i}].figure: figure {fig} is given twice")
-        ids.append(f"Fig. {fig}")
-        controller = case.get("controller", "cl")
-        if controller == "cl":
-            gains = base.replace(**{k: case[k] for k in ("epsilon", "c0") if k in case})
-            laws.append(cl_law(gains, params, friction))
-            short.append(f"ε={gains.epsilon:g}, c0={gains.c0:g}")
-        elif controller == "pfl":
-            laws.append(
-                pfl_law(
-                    params,
-                    zeta=case.get("zeta", 0.6),
-                    omega_n=case.get("omega_n", 6.5),
-                    friction=friction,
-                )
+            raise ConfigError(
+                f"{where}.figure: expected the paper's figure number (a whole number >= 1), "
+                f"got {shown(fig)}"
             )
-            short.append(laws[-1].label)
-        else:
-            raise ConfigError(f"case[{i}].controller: expected cl or pfl, got {controller!r}")
-    return laws, ids, short
+        if fig in figures:  # its figure file would overwrite the earlier one's
+            raise ConfigError(f"{where}.figure: figure {fig} is given twice")
+        figures.append(fig)
+        ids.append(f"Fig. {fig}")
+        try:
+            if controller == "cl":
+                given = {k: real(f"{where}.{k}", case[k]) for k in ("epsilon", "c0") if k in case}
+                gains = base.replace(**given)
+                laws.append(cl_law(gains, params, friction))
+                short.append(f"ε={gains.epsilon:g}, c0={gains.c0:g}")
+            else:
+                zeta = positive(f"{where}.zeta", case.get("zeta", 0.6))
+                omega_n = positive(f"{where}.omega_n", case.get("omega_n", 6.5))
+                laws.append(pfl_law(params, zeta=zeta, omega_n=omega_n, friction=friction))
+                short.append(laws[-1].label)
+        except ConfigError as exc:
+            msg = str(exc)
+            raise ConfigError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+    return laws, ids, short, figures
 
 
 def _paper_groups(groups: Any, figures: list[int]) -> list[tuple[str, str, list[int]]]:
@@ -321,33 +435,25 @@ def _paper_groups(groups: Any, figures: list[int]) -> list[tuple[str, str, list[
     return checked
 
 
-def _damping_scan(
-    scan: dict[str, Any], base: CLGains, params: FlexibleLinkParams
-) -> dict[str, Any]:
+def _damping_scan(scan: dict[str, Any], params: FlexibleLinkParams) -> dict[str, Any]:
     """Smallest closed-loop damping ratio against c0, for both friction modes and every
-    epsilon of ``scan`` (the ``damping_vs_c0.json`` document)."""
-    c0s = np.geomspace(scan.get("c0_min", 0.05), scan.get("c0_max", 50.0), scan.get("points", 60))
-    data: dict[str, Any] = {"c0": c0s.tolist(), "curves": []}
+    epsilon of the checked ``scan`` (:func:`_scan_plan`; the ``damping_vs_c0.json``
+    document)."""
+    data: dict[str, Any] = {"c0": scan["c0"].tolist(), "curves": []}
     for friction in ("compensate", "keep"):
-        for eps in scan.get("epsilon", [base.epsilon]):
+        for eps, gains in scan["curves"]:
             zmin = [
-                float(
-                    np.min(
-                        closed_loop_poles(
-                            cl_law(base.replace(epsilon=eps, c0=float(c)), params, friction), params
-                        ).zeta
-                    )
-                )
-                for c in c0s
+                float(np.min(closed_loop_poles(cl_law(g, params, friction), params).zeta))
+                for g in gains
             ]
             data["curves"].append({"epsilon": eps, "friction": friction, "min_zeta": zmin})
     return data
 
 
-STUDY_KINDS: dict[str, StudyRunner] = {
-    "paper_sweeps": _paper_sweeps,
-    "robustness": robustness_study,
-    "pareto": pareto_study,
-    "sensitivity": sensitivity_study,
+STUDY_KINDS: dict[str, StudyKind] = {
+    "paper_sweeps": StudyKind(_paper_plan, _paper_sweeps),
+    "robustness": StudyKind(robustness_plan, robustness_study),
+    "pareto": StudyKind(pareto_plan, pareto_study),
+    "sensitivity": StudyKind(sensitivity_plan, sensitivity_study),
 }
-"""The one registry of study kinds: ``[study] kind`` -> the function that runs it."""
+"""The one registry of study kinds: ``[study] kind`` -> its check and its run."""

@@ -24,7 +24,7 @@ from typing import Any
 from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from plant.validation import choice, did_you_mean, shown
+from plant.validation import choice, did_you_mean, probability, shown, whole
 from tuner.analysis.certificate import Certificate, CertificateOptions, certify
 from tuner.analysis.montecarlo import (
     DEFAULT_CONFIDENCE,
@@ -33,6 +33,7 @@ from tuner.analysis.montecarlo import (
     Candidate,
     MonteCarloResult,
     YieldSpec,
+    require_monte_carlo_memory,
     run_monte_carlo,
     summary_markdown,
     write_monte_carlo,
@@ -60,12 +61,16 @@ __all__ = [
     "certificate_options",
     "certify_gains",
     "check_keys",
+    "check_tables",
     "pareto_config_from_mapping",
     "pareto_markdown",
+    "pareto_plan",
     "pareto_study",
     "read_tables",
+    "robustness_plan",
     "robustness_study",
     "run_robustness",
+    "sensitivity_plan",
     "sensitivity_study",
     "spec_for",
     "write_certificate",
@@ -316,55 +321,114 @@ def run_robustness(
 
 
 # --------------------------------------------------------------------------- studies
-def _executor_from(study: Mapping[str, Any]) -> Executor:
+def check_tables(config: Mapping[str, Any], own: Sequence[str], kind: str) -> None:
+    """Refuse an analysis table (:data:`OWN_TABLES`) that is not one of the kind's ``own``
+    (the tune config's tables are :func:`analysis_config`'s to check)."""
+    for table in OWN_TABLES:
+        if table in config and table not in own:
+            raise ConfigError(
+                f"study config: [{table}] is not a table of a {kind} study (its tables: "
+                f"{', '.join(own)} and those of a tune config)"
+            )
+
+
+def _executor_args(study: Mapping[str, Any]) -> tuple[int | None, str | None]:
+    """``study.workers`` (a whole number >= 1) and ``study.scheduler`` (an address), checked
+    (the executor starts only when the study runs)."""
     workers = study.get("workers")
+    if workers is not None:
+        workers = whole("study.workers", workers, lo=1)
     scheduler = study.get("scheduler") or None
-    return make_executor(workers, scheduler)
+    if scheduler is not None and not isinstance(scheduler, str):
+        raise ConfigError(f"study.scheduler: expected an address string, got {shown(scheduler)}")
+    return workers, scheduler
 
 
-def _gains_from(
-    study: Mapping[str, Any], folder: Path, cfg: TuneConfig, out: Path, progress: Progress
-) -> LoadedGains:
-    """The gains a study analyses: ``gains = "tune"`` tunes first (into ``out/tune``),
-    else the gains file at that path, relative to the study's ``folder``."""
+def _names(field: str, value: Any, choices: Sequence[str] | None = None) -> list[str]:
+    """A list of names (each one of ``choices`` when given)."""
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{field}: expected a list of names, got {shown(value)}")
+    if choices is not None:
+        for i, name in enumerate(value):
+            choice(f"{field}[{i}]", name, choices)
+    return value
+
+
+def _gains_source(study: Mapping[str, Any], folder: Path) -> LoadedGains | None:
+    """The gains a study analyses: None for ``gains = "tune"`` (the study tunes first), else
+    the gains file at that path, relative to the study's ``folder``, loaded now."""
     source = study.get("gains", "tune")
     if source == "tune":
-        from tuner.tuning.job import run_tune_job
-
-        progress('study: tuning first (gains = "tune")')
-        outcome = run_tune_job(cfg, out / "tune", progress=progress)
-        if outcome.exit_code != 0 or not (out / "tune" / "gains.json").exists():
-            raise ConfigError(f"study: the tune failed ({outcome.summary}); no gains to analyse")
-        return load_gains_file(out / "tune" / "gains.json", require_validation=False)
+        return None
     if not isinstance(source, str):
         raise ConfigError(f'study.gains: expected "tune" or a gains file path, got {source!r}')
     return load_gains_file(_in_folder(folder, source), require_validation=False)
 
 
-def robustness_study(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
-    """Kind ``robustness``: :func:`run_robustness` on the study's gains; writes
-    ``summary.md``."""
+def _gains_from(
+    loaded: LoadedGains | None, cfg: TuneConfig, out: Path, progress: Progress
+) -> LoadedGains:
+    """The checked gains file, or (None: ``gains = "tune"``) the tune's, into ``out/tune``."""
+    if loaded is not None:
+        return loaded
+    from tuner.tuning.job import run_tune_job
+
+    progress('study: tuning first (gains = "tune")')
+    outcome = run_tune_job(cfg, out / "tune", progress=progress)
+    if outcome.exit_code != 0 or not (out / "tune" / "gains.json").exists():
+        raise ConfigError(f"study: the tune failed ({outcome.summary}); no gains to analyse")
+    return load_gains_file(out / "tune" / "gains.json", require_validation=False)
+
+
+def robustness_plan(config: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """Check a robustness config (every table, key, type, range and memory estimate) before
+    anything runs; returns what :func:`robustness_study` needs."""
+    check_tables(config, ("study", "montecarlo", "certificate"), "robustness")
     known = ("certify_also", "compare", "gains", "kind", "scheduler", "workers")
     study = check_keys(config.get("study", {}), known, "study")
     mc = check_keys(
         config.get("montecarlo", {}), ("confidence", "samples", "seed", "spec"), "montecarlo"
     )
-    cfg = analysis_config(document=config, where="study config")
+    compare = _names("study.compare", study.get("compare", list(BUILTIN_CONTROLLERS)))
+    samples = whole("montecarlo.samples", mc.get("samples", DEFAULT_SAMPLES), lo=1)
+    require_monte_carlo_memory(samples, 1 + len(compare), field="montecarlo.samples")
     cert_opts = certificate_options(config.get("certificate", {}))
-    yspec = _yield_spec(mc["spec"], "montecarlo.spec") if "spec" in mc else YieldSpec()
-    loaded = _gains_from(study, folder, cfg, out, progress)
-    with _executor_from(study) as ex:
+    cert_opts.require_memory()
+    return {
+        "cfg": analysis_config(document=config, where="study config"),
+        "cert_options": cert_opts,
+        "compare": compare,
+        "certify_also": _names(
+            "study.certify_also", study.get("certify_also", ["paper"]), ("paper",)
+        ),
+        "samples": samples,
+        "seed": whole("montecarlo.seed", mc.get("seed", DEFAULT_SEED), lo=0),
+        "confidence": probability(
+            "montecarlo.confidence", mc.get("confidence", DEFAULT_CONFIDENCE)
+        ),
+        "yield_spec": _yield_spec(mc["spec"], "montecarlo.spec") if "spec" in mc else YieldSpec(),
+        "executor": _executor_args(study),
+        "gains": _gains_source(study, folder),
+    }
+
+
+def robustness_study(plan: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``robustness``: :func:`run_robustness` on the study's gains (the checked
+    :func:`robustness_plan`); writes ``summary.md``."""
+    cfg = plan["cfg"]
+    loaded = _gains_from(plan["gains"], cfg, out, progress)
+    with make_executor(*plan["executor"]) as ex:
         _, _, text = run_robustness(
             loaded,
             cfg,
             out,
-            compare=study.get("compare", list(BUILTIN_CONTROLLERS)),
-            cert_options=cert_opts,
-            certify_also=study.get("certify_also", ["paper"]),
-            samples=mc.get("samples", DEFAULT_SAMPLES),
-            seed=mc.get("seed", DEFAULT_SEED),
-            yield_spec=yspec,
-            confidence=mc.get("confidence", DEFAULT_CONFIDENCE),
+            compare=plan["compare"],
+            cert_options=plan["cert_options"],
+            certify_also=plan["certify_also"],
+            samples=plan["samples"],
+            seed=plan["seed"],
+            yield_spec=plan["yield_spec"],
+            confidence=plan["confidence"],
             executor=ex,
             progress=progress,
             folder=folder,
@@ -381,16 +445,23 @@ def robustness_study(config: dict[str, Any], folder: Path, out: Path, progress: 
     return text
 
 
-def pareto_study(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
-    """Kind ``pareto``: :func:`tuner.analysis.pareto.run_pareto` with the ``[pareto]`` table
-    (``optimum``, a gains file, relative to the study's folder); writes ``summary.md``."""
+def pareto_plan(config: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """Check a pareto config before anything runs (``[pareto] optimum``, a gains file, is
+    relative to the study's folder)."""
+    check_tables(config, ("study", "pareto"), "pareto")
     study = check_keys(config.get("study", {}), ("kind", "scheduler", "workers"), "study")
     cfg = analysis_config(document=config, where="study config")
     pcfg = pareto_config_from_mapping(config.get("pareto", {}), peak_p=cfg.weights.peak_p)
     if pcfg.optimum not in ("tune", "none"):
         pcfg = dataclasses.replace(pcfg, optimum=str(_in_folder(folder, pcfg.optimum)))
-    with _executor_from(study) as ex:
-        doc = run_pareto(cfg, pcfg, out, executor=ex, progress=progress)
+    return {"cfg": cfg, "pareto": pcfg, "executor": _executor_args(study)}
+
+
+def pareto_study(plan: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``pareto``: :func:`tuner.analysis.pareto.run_pareto` of the checked
+    :func:`pareto_plan`; writes ``summary.md``."""
+    with make_executor(*plan["executor"]) as ex:
+        doc = run_pareto(plan["cfg"], plan["pareto"], out, executor=ex, progress=progress)
     text = pareto_markdown(doc)
     atomic_write_text(
         out / "summary.md",
@@ -434,20 +505,35 @@ def pareto_markdown(doc: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def sensitivity_study(config: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
-    """Kind ``sensitivity``: elasticities of the surrogate terms to the plant parameters for
-    the study's gains (and the paper's); writes ``sensitivity.json``, the figures and
-    ``summary.md``."""
+def sensitivity_plan(config: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """Check a sensitivity config before anything runs."""
+    check_tables(config, ("study", "sensitivity"), "sensitivity")
     study = check_keys(config.get("study", {}), ("compare_paper", "gains", "kind"), "study")
     sens = check_keys(config.get("sensitivity", {}), ("clamp",), "sensitivity")
-    clamp = choice("sensitivity.clamp", sens.get("clamp", "smooth"), ("smooth", "exact"))
-    cfg = analysis_config(document=config, where="study config")
-    loaded = _gains_from(study, folder, cfg, out, progress)
+    compare_paper = study.get("compare_paper", True)
+    if not isinstance(compare_paper, bool):
+        raise ConfigError(
+            f"study.compare_paper: expected true or false, got {shown(compare_paper)}"
+        )
+    return {
+        "clamp": choice("sensitivity.clamp", sens.get("clamp", "smooth"), ("smooth", "exact")),
+        "compare_paper": compare_paper,
+        "cfg": analysis_config(document=config, where="study config"),
+        "gains": _gains_source(study, folder),
+    }
+
+
+def sensitivity_study(plan: dict[str, Any], folder: Path, out: Path, progress: Progress) -> str:
+    """Kind ``sensitivity``: elasticities of the surrogate terms to the plant parameters for
+    the study's gains (and the paper's) of the checked :func:`sensitivity_plan`; writes
+    ``sensitivity.json``, the figures and ``summary.md``."""
+    cfg, clamp = plan["cfg"], plan["clamp"]
+    loaded = _gains_from(plan["gains"], cfg, out, progress)
     spec = cfg.smooth_spec if clamp == "smooth" else cfg.spec
     spec = dataclasses.replace(spec, v_max=loaded.voltage_limit_V)
     box = box_for(cfg, loaded)
     runs = {"tuned": cl_law(loaded.gains, loaded.params, loaded.friction).K}
-    if study.get("compare_paper", True):
+    if plan["compare_paper"]:
         runs["paper"] = cl_law(PAPER_GAINS, loaded.params, loaded.friction).K
     doc: dict[str, Any] = {}
     parts = []

@@ -183,7 +183,7 @@ def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> No
         )
     g.add_argument(
         "--scenarios",
-        type=whole_number(),
+        type=whole_number(1),
         default=None,
         metavar="N",
         help="plant scenarios the optimiser tunes on: N samples of the uncertainty box "
@@ -192,9 +192,9 @@ def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> No
     )
     add_seed(
         g,
-        "seed of the tuning scenarios (any whole number; the same seed gives the same "
-        f"scenarios, the hold-out set has its own) (default: {default['tune']['seed']})",
-        minimum=None,
+        "seed of the tuning scenarios (a whole number >= 0, as tune.seed; the same seed "
+        "gives the same scenarios, the hold-out set has its own) "
+        f"(default: {default['tune']['seed']})",
     )
 
 

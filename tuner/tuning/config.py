@@ -1,7 +1,7 @@
 """The configuration of a tuning study: the embedded default, a TOML file, CLI overrides.
 
 :func:`load_tune_config` merges the three documents (:func:`merged_document`) and hands each
-table to its own parser (``_tune_fields``, ``_experiment_spec``, ``_spec_fields``, ...);
+table to its own parser (``_tune_fields``, ``experiment_spec``, ``_spec_fields``, ...);
 every parser names the ``table.key`` it refuses, in the words of :mod:`plant.validation`.
 """
 
@@ -16,7 +16,7 @@ from typing import Any
 
 from plant._io import read_toml
 from plant.errors import ConfigError, GainsError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams, voltage_limit
 from plant.resources import require_memory
 from plant.uncertainty import SAMPLERS, UncertaintyBox
 from plant.validation import choice, did_you_mean, is_real, is_whole, positive, real, whole
@@ -34,6 +34,7 @@ __all__ = [
     "TUNE_BYTES_PER_RECORD_SAMPLE",
     "TuneConfig",
     "default_config_document",
+    "experiment_spec",
     "load_tune_config",
     "merged_document",
 ]
@@ -207,14 +208,16 @@ def _tune_fields(t: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _experiment_spec(exp: dict[str, Any]) -> SimulationSpec:
-    """The ``[experiment]`` table; SimulationSpec's own refusals are renamed to its keys."""
+def experiment_spec(exp: dict[str, Any]) -> SimulationSpec:
+    """The ``[experiment]`` table (``step_deg``, ``duration_s``, ``dt_s``, ``voltage_limit_V``,
+    a clamp in (0, 24] V: :func:`plant.parameters.voltage_limit`); SimulationSpec's own
+    refusals are renamed to its keys."""
     try:
         return SimulationSpec(
             theta_d=math.radians(real("experiment.step_deg", exp["step_deg"])),
             duration=real("experiment.duration_s", exp["duration_s"]),
             dt=real("experiment.dt_s", exp["dt_s"]),
-            v_max=real("experiment.voltage_limit_V", exp["voltage_limit_V"]),
+            v_max=voltage_limit("experiment.voltage_limit_V", exp["voltage_limit_V"]),
         )
     except ConfigError as exc:
         msg = str(exc)
@@ -488,7 +491,7 @@ def load_tune_config(
     doc = merged_document(
         path, overrides=overrides, extra_tables=extra_tables, document=document, where=where
     )
-    spec = _experiment_spec(doc["experiment"])
+    spec = experiment_spec(doc["experiment"])
     spec_fields = _spec_fields(doc["spec"])
     loop_fields = _loop_fields(doc["loop"])
     weights = _objective_weights(doc["objective"])
