@@ -34,7 +34,7 @@ def _study(tmp_path: Path, capsys, text: str) -> tuple[int, str, Path]:
     folder.mkdir()
     (folder / "config.toml").write_text(text, encoding="utf-8")
     out = tmp_path / "out"
-    code, stdout, err = run_cli(["study", str(folder), "--out", str(out), "-q"], capsys)
+    code, _, err = run_cli(["study", str(folder), "--out", str(out), "-q"], capsys)
     return code, err, out
 
 
