@@ -163,3 +163,72 @@ def test_sizes_the_machine_cannot_hold_are_refused_with_the_estimate(
     code, stdout, err = run_cli([*argv, str(V1_FILE), "--out", str(out), "-q"], capsys)
     _one_line_refusal(code, stdout, err, argv[0], field)
     assert "is available" in err and not out.exists()
+
+
+# --------------------------------------------------------------------------- export text
+AWKWARD = "a /* b */ c \U0001f600 ä"
+"""Text a gains file may hold: a C comment opener and closer, a character outside the BMP."""
+
+
+def _awkward_file(tmp_path: Path, lone_surrogate: bool = False) -> Path:
+    doc = _v1()
+    doc["validation"]["model"] = AWKWARD + ("\udcff" if lone_surrogate else "")
+    doc["provenance"]["git_commit"] = AWKWARD
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")  # ASCII: "\ud83d\ude00", "\udcff"
+    return path
+
+
+def test_the_c_header_of_awkward_text_compiles_with_wall_werror(tmp_path, capsys) -> None:
+    import shutil
+    import subprocess
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler on this machine")
+    out = tmp_path / "out"
+    code, _, err = run_cli(
+        ["export", str(_awkward_file(tmp_path)), "--to", "c", "--out", str(out)], capsys
+    )
+    assert code == 0, err
+    header = (out / "cltune_gains.h").read_text(encoding="utf-8")
+    assert "a / * b * / c" in header
+    (tmp_path / "main.c").write_text('#include "cltune_gains.h"\nint main(void) { return 0; }\n')
+    flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only"]
+    run = subprocess.run(
+        [cc, *flags, "-I", str(out), str(tmp_path / "main.c")], capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stderr
+
+
+def test_the_python_export_keeps_text_outside_the_bmp_exactly(tmp_path, capsys) -> None:
+    import importlib.util
+    import io
+
+    out = tmp_path / "out"
+    argv = ["export", str(_awkward_file(tmp_path, lone_surrogate=True)), "--to", "python"]
+    code, _, err = run_cli([*argv, "--out", str(out)], capsys)
+    assert code == 0, err
+    text = (out / "cltune_gains.py").read_text(encoding="utf-8")
+    assert "\\U0001f600" in text and "\\udcff" in text  # escapes in the source
+    spec = importlib.util.spec_from_file_location("cltune_gains_awkward", out / "cltune_gains.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.PROVENANCE["gains_git_commit"] == AWKWARD  # one character, not two halves
+    assert module.PROVENANCE["validation_model"] == AWKWARD + "\udcff"  # exactly the file's
+    buf = io.TextIOWrapper(io.BytesIO(), encoding="utf-8")
+    print(module.PROVENANCE["gains_git_commit"], file=buf)  # raised for a surrogate pair
+    buf.flush()
+    assert "\U0001f600".encode() in buf.buffer.getvalue()
+
+
+def test_the_mat_export_escapes_a_lone_surrogate(tmp_path, capsys) -> None:
+    from scipy.io import loadmat
+
+    out = tmp_path / "out"
+    argv = ["export", str(_awkward_file(tmp_path, lone_surrogate=True)), "--to", "mat"]
+    code, _, err = run_cli([*argv, "--out", str(out)], capsys)
+    assert code == 0, err
+    mat = loadmat(out / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
+    assert mat["provenance"]["validation_model"] == AWKWARD + "\\udcff"
+    assert mat["provenance"]["gains_git_commit"] == AWKWARD

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
@@ -249,6 +248,12 @@ def _printable(text: str) -> str:
     return "".join(c if c.isprintable() else f"\\u{ord(c):04x}" for c in text)
 
 
+def _utf8(text: str) -> str:
+    """``text`` with what UTF-8 cannot encode (a lone surrogate, as JSON's ``"\\udcff"``
+    gives) as a ``\\udcff`` escape; every other character as it is."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def _wrapped(text: str, prefix: str, width: int = 92) -> list[str]:
     """``text`` in lines of at most ``width`` characters, each starting with ``prefix``."""
     return [prefix + line for line in textwrap.wrap(text, width - len(prefix))]
@@ -327,17 +332,19 @@ def render_mat(src: ExportSource) -> bytes:
     struct: dict[str, Any] = {}
     for name, value, _ in _matlab_struct(src):
         if isinstance(value, str):
-            struct[name] = value
+            struct[name] = _utf8(value)
         else:
             struct[name] = np.atleast_2d(np.asarray(value, dtype=float))
-    struct["provenance"] = {k: src.provenance[k] for k in PROVENANCE_KEYS}
+    struct["provenance"] = {k: _utf8(src.provenance[k]) for k in PROVENANCE_KEYS}
     buf = io.BytesIO()
     savemat(buf, {"cltune_gains": struct}, do_compression=False, oned_as="row")
     return buf.getvalue()
 
 
 def _c_comment(text: str) -> str:
-    return _printable(text).replace("*/", "* /")
+    """``text`` inside a C block comment: neither ``*/`` (it would end the comment) nor
+    ``/*`` (``-Wcomment``: a comment opened inside one) survives."""
+    return _printable(text).replace("*/", "* /").replace("/*", "/ *")
 
 
 C_TEMPLATE = """\
@@ -623,10 +630,9 @@ class Controller:
 
 def render_python(src: ExportSource) -> str:
     """``cltune_gains.py``: the constants and ``Controller`` (standard library only)."""
-    # a JSON string (ASCII, escapes) is a Python string literal
-    items = "".join(
-        f"    {json.dumps(k)}: {json.dumps(src.provenance[k])},\n" for k in PROVENANCE_KEYS
-    )
+    # ascii() is a Python literal of the exact string in ASCII (\xe4, \U0001f600, \udcff):
+    # a JSON string would write a character outside the BMP as two surrogates
+    items = "".join(f"    {k!a}: {src.provenance[k]!a},\n" for k in PROVENANCE_KEYS)
     prov = "{\n" + items + "}"
     return PY_TEMPLATE.format(
         order=ORDER_TEXT,
