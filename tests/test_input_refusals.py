@@ -232,3 +232,31 @@ def test_the_mat_export_escapes_a_lone_surrogate(tmp_path, capsys) -> None:
     mat = loadmat(out / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
     assert mat["provenance"]["validation_model"] == AWKWARD + "\\udcff"
     assert mat["provenance"]["gains_git_commit"] == AWKWARD
+
+
+# --------------------------------------------------------------------------- nominal parameters
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_gains_file_missing_a_nominal_parameter_is_refused(tmp_path, version) -> None:
+    from plant.errors import GainsFileError
+    from tuner.control.gains_file import load_gains_file
+    from tuner.control.gains_format import migrate
+
+    doc = _v1() if version == 1 else migrate(_v1())
+    assert load_gains_file(_dumped(tmp_path, doc)).params.K_st == doc["nominal_parameters"]["K_st"]
+    del doc["nominal_parameters"]["K_st"]
+    with pytest.raises(GainsFileError, match=r"nominal_parameters: missing K_st \(a gains file"):
+        load_gains_file(_dumped(tmp_path, doc))
+
+
+def test_the_schema_requires_every_nominal_parameter_as_the_loader_does() -> None:
+    from plant.parameters import PARAM_NAMES
+    from tuner.control.gains_format import SCHEMA_PATH
+
+    schema = json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
+    assert set(schema["properties"]["nominal_parameters"]["required"]) == set(PARAM_NAMES)
+
+
+def _dumped(tmp_path: Path, doc: dict) -> Path:
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    return path

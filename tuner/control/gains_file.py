@@ -22,7 +22,7 @@ import numpy as np
 from plant._io import atomic_write_json
 from plant.design_model import linearise
 from plant.errors import ConfigError, GainsError, GainsFileError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, PARAM_NAMES, FlexibleLinkParams
 from plant.validation import real, shown
 from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
 from tuner.control.cl_law import cl_law
@@ -237,7 +237,8 @@ def _read_gains(doc: dict[str, Any], where: str) -> CLGains:
 
 
 def _read_params(doc: dict[str, Any], where: str) -> FlexibleLinkParams:
-    """The nominal plant parameters the law was built for, each in its plausible range
+    """The nominal plant parameters the law was built for: every one of
+    :data:`plant.parameters.PARAM_NAMES`, each in its plausible range
     (:data:`plant.parameters.PLAUSIBLE_RANGES`)."""
     nominal = _field(doc, "nominal_parameters", where)
     if not isinstance(nominal, dict):
@@ -246,9 +247,16 @@ def _read_params(doc: dict[str, Any], where: str) -> FlexibleLinkParams:
             f"{shown(nominal)} ({type(nominal).__name__})"
         )
     try:
-        return FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
+        params = FlexibleLinkParams.from_mapping(nominal, where="nominal_parameters")
     except ConfigError as exc:
         raise GainsFileError(f"{where}: {exc}") from None
+    missing = [name for name in PARAM_NAMES if name not in nominal]
+    if missing:  # Table 1 in their place would be a plant the law was not computed for
+        raise GainsFileError(
+            f"{where}: nominal_parameters: missing {', '.join(missing)} (a gains file states "
+            "every parameter the law was computed for)"
+        )
+    return params
 
 
 def _law_K(gains: CLGains, params: FlexibleLinkParams, friction: str, where: str) -> np.ndarray:
