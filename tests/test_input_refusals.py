@@ -260,3 +260,33 @@ def _dumped(tmp_path: Path, doc: dict) -> Path:
     path = tmp_path / "g.json"
     path.write_text(json.dumps(doc), encoding="utf-8")
     return path
+
+
+# --------------------------------------------------------------------------- honest texts
+def test_the_report_labels_the_peak_command_as_before_the_clamp() -> None:
+    import numpy as np
+
+    from tuner.tuning.config import load_tune_config
+    from tuner.tuning.report import lead_table
+    from tuner.tuning.specification import spec_summary
+
+    cfg = load_tune_config()
+    rows = np.array([[0.8, 1.0, 4.0, 4.5, 12.3], [0.7, 0.5, 3.0, 3.5, 9.0]])  # K.e of 12.3 V
+    text = lead_table(cfg, {"t": {"tuning": spec_summary(rows, cfg.specification)}}, "t")
+    row = next(line for line in text.splitlines() if "peak command" in line)
+    assert row.startswith("| peak command before the clamp [V] | none (applied ≤ 4.2) | 12.30")
+    assert "clamped at" not in text
+
+
+@pytest.mark.parametrize(
+    ("amplitude", "text"),
+    [
+        (1.06e4, "more than 180 deg (the certificate's region on the design model, not a limit"),
+        (6.6, "6.6 deg (the certificate's region on the design model, not a limit or a usable"),
+        (0.0, "none"),
+    ],
+)
+def test_a_certified_step_is_not_printed_as_a_usable_move(amplitude, text) -> None:
+    from tuner.analysis.certificate import certified_step_text
+
+    assert certified_step_text(amplitude).startswith(text)

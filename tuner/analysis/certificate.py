@@ -142,12 +142,14 @@ __all__ = [
     "EXIT_NOT_CERTIFIED",
     "MODELS",
     "SOLVERS",
+    "STEP_SHOWN_MAX_DEG",
     "Certificate",
     "CertificateOptions",
     "ReadingCertificate",
     "RegionOfAttraction",
     "SampledCertificate",
     "SampledCertificateOptions",
+    "certified_step_text",
     "certify",
     "certify_sampled",
     "closed_loop_matrices",
@@ -349,6 +351,25 @@ def _solve(prob: cp.Problem, solver: str) -> str:
 
 
 # --------------------------------------------------------------------------- results
+STEP_SHOWN_MAX_DEG = 180.0
+"""Largest certified step a summary prints as a number [deg]; beyond it, "more than 180 deg"
+(the design model has no hub-angle limit, so its ellipsoid may reach thousands of degrees)."""
+
+
+def certified_step_text(amplitude_deg: float) -> str:
+    """The largest certified step of a region of attraction in words, said plainly to be the
+    certificate's region on the design model and not a limit or a move to make on a rig
+    (the rig's own angle limits and the spec decide that)."""
+    if amplitude_deg <= 0:
+        return "none"
+    value = (
+        f"{amplitude_deg:.3g} deg"
+        if amplitude_deg <= STEP_SHOWN_MAX_DEG
+        else f"more than {STEP_SHOWN_MAX_DEG:g} deg"
+    )
+    return f"{value} (the certificate's region on the design model, not a limit or a usable move)"
+
+
 @dataclass(frozen=True)
 class RegionOfAttraction:
     """A verified invariant ellipsoid of the clamped loop (or why there is none).
@@ -526,7 +547,7 @@ class Certificate:
             f"{d['energy_hessian_eq45']['smallest_eigenvalue']:.4g} "
             f"({hess_text}).",
             f"- Region of attraction with the ±V_max clamp: {roa.status}; largest certified "
-            f"step {roa.amplitude_deg:.3g} deg "
+            f"step {certified_step_text(roa.amplitude_deg)} "
             f"({'covers' if roa.covers_step else 'does not cover'} the {roa.step_deg:g} deg step).",
         ]
         if v.get("samples"):
@@ -538,7 +559,7 @@ class Certificate:
         nom = self.nominal
         lines.append(
             f"- Nominal plant alone: decay rate {nom['decay_rate_per_s']:.4g} /s, certified step "
-            f"{nom['roa_amplitude_deg']:.3g} deg."
+            f"{certified_step_text(nom['roa_amplitude_deg'])}."
         )
         return "\n".join(lines)
 

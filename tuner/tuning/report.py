@@ -36,7 +36,7 @@ SPEC_ROWS: dict[str, tuple[str, int]] = {
     "overshoot_pct": ("overshoot [%]", 2),
     "peak_alpha_deg": ("peak deflection, true [deg]", 2),
     "peak_alpha_read_deg": ("peak deflection, gauge [deg]", 2),
-    "peak_command_V": ("peak command [V]", 2),
+    "peak_command_V": ("peak command before the clamp [V]", 2),
 }
 """Label and decimals of each spec column in :func:`lead_table`."""
 SET_NAMES = {"tuning": "tuning set", "holdout": "hold-out", "high_fidelity": "high fidelity"}
@@ -216,7 +216,9 @@ def _spec_limits(cfg: TuneConfig) -> dict[str, str]:
         "overshoot_pct": f"≤ {spec.overshoot_pct_max:g}",
         "peak_alpha_deg": f"≤ {spec.peak_alpha_deg_max:g}",
         "peak_alpha_read_deg": f"≤ {spec.peak_alpha_deg_max:g}",
-        "peak_command_V": f"clamped at {cfg.spec.v_max:g}",
+        # the law's K . e before the clamp; the spec sets no limit (the amplifier gets at
+        # most the clamp), so the row shows the effort asked, not a breach
+        "peak_command_V": f"none (applied ≤ {cfg.spec.v_max:g})",
     }
 
 
