@@ -36,6 +36,7 @@ from plant.parameters import INCH
 from plant.validation import real, whole
 
 __all__ = [
+    "COUNTS_PER_REV_MAX",
     "ENCODER_COUNTS_PER_REV",
     "FILTER_CUTOFF_RAD_S",
     "FILTER_DAMPING",
@@ -54,6 +55,9 @@ __all__ = [
 ]
 
 ENCODER_COUNTS_PER_REV = 4096
+COUNTS_PER_REV_MAX = 2**32
+"""Most encoder counts per revolution cltune accepts (a 32-bit counter's range; it also keeps
+2 pi / counts_per_rev a float: an integer beyond float range is refused, not an overflow)."""
 """SRV02 load-shaft encoder: 1024 lines, 4096 counts per revolution in quadrature."""
 
 GAUGE_V_PER_INCH = 1.0
@@ -65,7 +69,7 @@ GAUGE_V_PER_INCH = 1.0
 
 def encoder_resolution(counts_per_rev: int = ENCODER_COUNTS_PER_REV) -> float:
     """Angle of one encoder count, 2 pi / counts_per_rev [rad] (1.534e-3 rad for 4096)."""
-    return 2.0 * math.pi / whole("counts_per_rev", counts_per_rev, lo=1)
+    return 2.0 * math.pi / whole("counts_per_rev", counts_per_rev, lo=1, hi=COUNTS_PER_REV_MAX)
 
 
 def theta_to_counts(theta: float, counts_per_rev: int = ENCODER_COUNTS_PER_REV) -> int:
@@ -146,7 +150,7 @@ class SensorSpec:
 
     def __post_init__(self) -> None:
         if self.counts_per_rev is not None:
-            whole("counts_per_rev", self.counts_per_rev, lo=1)
+            whole("counts_per_rev", self.counts_per_rev, lo=1, hi=COUNTS_PER_REV_MAX)
         if self.adc_bits is not None:
             whole("adc_bits", self.adc_bits, lo=1, hi=32)
         object.__setattr__(

@@ -290,3 +290,33 @@ def test_a_certified_step_is_not_printed_as_a_usable_move(amplitude, text) -> No
     from tuner.analysis.certificate import certified_step_text
 
     assert certified_step_text(amplitude).startswith(text)
+
+
+def test_counts_per_rev_beyond_float_range_is_refused_not_an_overflow() -> None:
+    from plant.sensors import SensorSpec, encoder_resolution
+
+    for make in (encoder_resolution, lambda n: SensorSpec(counts_per_rev=n)):
+        with pytest.raises(ConfigError, match=r"counts_per_rev: expected a whole number between"):
+            make(BIG)
+
+
+# --------------------------------------------------------------------------- tune config
+def test_a_tune_config_clamp_above_24_v_is_refused_when_loaded(tmp_path, capsys) -> None:
+    from tuner.tuning.config import load_tune_config
+
+    with pytest.raises(ConfigError, match=r"^experiment\.voltage_limit_V: must be finite and in"):
+        load_tune_config(overrides={"experiment": {"voltage_limit_V": 25.0}})
+    config = tmp_path / "c.toml"
+    config.write_text("[experiment]\nvoltage_limit_V = 25.0\n", encoding="utf-8")
+    out = tmp_path / "out"
+    code, stdout, err = run_cli(["tune", "--config", str(config), "--out", str(out)], capsys)
+    _one_line_refusal(code, stdout, err, "tune", "experiment.voltage_limit_V: must be finite")
+    assert "(0, 24], got 25.0" in err and not out.exists()
+
+
+def test_the_seed_flag_help_and_rule_agree(tmp_path, capsys) -> None:
+    code, out, _ = run_cli(["tune", "--help"], capsys)
+    assert code == 0 and "any whole number" not in out and "a whole number >= 0" in out
+    code, stdout, err = run_cli(["tune", "--seed", "-1", "--out", str(tmp_path / "o")], capsys)
+    _one_line_refusal(code, stdout, err, "tune", "--seed: expected a whole number >= 0, got -1")
+    assert "tune.seed" not in err and not (tmp_path / "o").exists()

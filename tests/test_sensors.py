@@ -120,7 +120,7 @@ def test_gauge_gain_error_offset_and_seeded_noise():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"counts_per_rev": 0}, "counts_per_rev: expected a whole number >= 1"),
+        ({"counts_per_rev": 0}, "counts_per_rev: expected a whole number between 1 and"),
         ({"counts_per_rev": 4096.0}, "counts_per_rev: expected a whole number"),
         ({"adc_bits": 40}, "adc_bits: expected a whole number between 1 and 32"),
         ({"adc_range_V": 0.0}, "adc_range_V: must be finite and > 0"),

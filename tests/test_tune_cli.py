@@ -271,7 +271,7 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
 # --------------------------------------------------------------------------- bad input
 VLIM = "duration_s = 1.0"
 BAD_INPUT = [
-    (["--scenarios", "0"], {}, "", r"tune\.scenarios: expected a whole number >= 1, got 0"),
+    (["--scenarios", "0"], {}, "", r"--scenarios: expected a whole number >= 1, got 0"),
     (
         [],
         {},

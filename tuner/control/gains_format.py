@@ -36,6 +36,7 @@ from plant._io import decode_text, read_bytes
 from plant.errors import ConfigError, GainsFileError
 from plant.parameters import INCH, PLAUSIBLE_RANGES, voltage_limit
 from plant.sensors import (
+    COUNTS_PER_REV_MAX,
     ENCODER_COUNTS_PER_REV,
     FILTER_CUTOFF_RAD_S,
     FILTER_DAMPING,
@@ -115,9 +116,6 @@ COEFF_RTOL = 1e-12
 give (JSON round-trips floats exactly; the slack is for files written by other tools)."""
 
 VALIDATION_VERDICTS: tuple[str, ...] = ("pass", "fail")
-COUNTS_PER_REV_MAX = 2**32
-"""Most encoder counts per revolution a file may state (a 32-bit counter's range; also keeps
-2 pi / counts_per_rev a float)."""
 
 
 @dataclass(frozen=True)
