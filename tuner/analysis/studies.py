@@ -1,7 +1,9 @@
 """Studies: a folder with ``config.toml`` and ``README.md``; ``cltune study NAME`` runs it.
 
 A study config names its ``kind`` in ``[study]``. :data:`STUDY_KINDS` is the one registry of
-kinds: each maps to the function that runs it, ``(config, folder, out, progress) -> summary``.
+kinds: each is a :class:`StudyKind`, a check ``(config, folder) -> plan`` that refuses a bad
+config (unknown tables and keys with the nearest valid name, types, ranges, memory) before
+anything is written, and a run ``(plan, folder, out, progress) -> summary``.
 ``paper_sweeps`` (the paper's figures on the design model) is here; ``robustness``, ``pareto``
 and ``sensitivity`` are in :mod:`tuner.analysis.study_kinds`. Paths in a study config (``gains =
 "path"``, ``compare``, ``[pareto] optimum``) are relative to the study's folder, not to the

@@ -7,9 +7,11 @@ the study's own tables (``[montecarlo]``, ``[certificate]``, ``[pareto]``,
 box, the experiment and, with ``gains = "tune"``, the tune that produces the gains. Paths in
 a study config (gains files) are relative to the study's folder.
 
-Each kind is one function ``(config, folder, out, progress) -> summary`` listed in the registry
-:data:`tuner.analysis.studies.STUDY_KINDS`. The parsers of the tables and the other helpers here
-are shared with the ``certify``, ``validate``, ``robustness`` and ``pareto`` commands of
+Each kind is a check ``(config, folder) -> plan`` (``robustness_plan``, ...), which refuses a bad
+config before anything is written, and a run ``(plan, folder, out, progress) -> summary``, listed
+in the registry :data:`tuner.analysis.studies.STUDY_KINDS`. The parsers of the tables and the
+other helpers here are shared with the ``certify``, ``validate``, ``robustness`` and
+``pareto`` commands of
 :mod:`tuner.cli.analysis`.
 """
 
