@@ -8,7 +8,9 @@ import ast
 import copy
 import hashlib
 import importlib.util
+import itertools
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -36,6 +38,11 @@ TABLE1 = FlexibleLinkParams()
 GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
 LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
 PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
+V1_VERDICT = (
+    "none: its validation record (version 1) is not bound to the gains, K and loop beside it "
+    "(exported unvalidated)"
+)
+"""The provenance's verdict of an export of a version-1 file (--accept-unvalidated)."""
 N_SEQUENCES = 1000
 TOL_V = 1e-12
 CC_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
@@ -203,10 +210,14 @@ def test_every_export_round_trips_the_file_numbers_exactly(
     tmp_path, capsys, gains_500, target, gains
 ) -> None:
     path = V1_FILE if gains == "v1" else gains_500
-    code, out, err = _export(path, target, tmp_path / "out", capsys)
+    # version 1's validation record is not bound to its gains: exported only as unvalidated
+    extra, verdict = (
+        (("--accept-unvalidated",), "NOT validated") if gains == "v1" else ((), "validated")
+    )
+    code, out, err = _export(path, target, tmp_path / "out", capsys, *extra)
     file = tmp_path / "out" / export.FILE_NAMES[target]
     assert (code, err) == (0, "")
-    assert out == f"wrote {file} ({target}, from {path}, validated)\n"
+    assert out == f"wrote {file} ({target}, from {path}, {verdict})\n"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [file.name]  # no temp left
     doc = _document(path)
     got = _read_back(target, file)
@@ -241,7 +252,7 @@ def test_the_matlab_script_defines_every_value_of_the_file_exactly(
 def test_the_mat_file_holds_the_same_struct(tmp_path, capsys) -> None:
     from scipy.io import loadmat
 
-    assert _export(V1_FILE, "mat", tmp_path, capsys)[0] == 0
+    assert _export(V1_FILE, "mat", tmp_path, capsys, "--accept-unvalidated")[0] == 0
     s = loadmat(tmp_path / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
     raw = loadmat(tmp_path / "cltune_gains.mat")["cltune_gains"][0, 0]
     assert raw["K"].shape == (1, 4) and raw["filter_num"].shape == (1, 3)  # rows, for Simulink
@@ -253,7 +264,7 @@ def test_the_mat_file_holds_the_same_struct(tmp_path, capsys) -> None:
     assert all(isinstance(v, str) for v in prov.values())
     assert sorted(prov) == sorted(export.PROVENANCE_KEYS)
     model = json.loads(V1_FILE.read_text())["validation"]["model"]
-    _check_provenance(prov, V1_FILE, "mat", "pass", model)
+    _check_provenance(prov, V1_FILE, "mat", V1_VERDICT, model)
     assert prov["schema_version"] == "1 (read as 2 through migrate)"
     assert prov["gains_git_commit"] == "1759cd2fa47ab4a51bd4b34b322231a5af6f0cbf"
 
@@ -458,15 +469,15 @@ def test_an_unknown_target_lists_the_valid_ones(tmp_path, capsys) -> None:
 
 
 @pytest.mark.parametrize("target", export.TARGETS)
-def test_an_existing_export_is_kept_unless_forced(tmp_path, capsys, target) -> None:
+def test_an_existing_export_is_kept_unless_forced(tmp_path, capsys, target, gains_500) -> None:
     file = tmp_path / export.FILE_NAMES[target]
     file.write_text("keep me", encoding="utf-8")
-    code, out, err = _export(V1_FILE, target, tmp_path, capsys)
+    code, out, err = _export(gains_500, target, tmp_path, capsys)
     assert (code, out) == (2, "")
     assert err == f"cltune export: error: --out: {file} exists; pass --force to replace it\n"
     assert file.read_text(encoding="utf-8") == "keep me"
-    assert _export(V1_FILE, target, tmp_path, capsys, "--force")[0] == 0
-    assert _read_back(target, file)["K"] == json.loads(V1_FILE.read_text())["state_feedback"]["K"]
+    assert _export(gains_500, target, tmp_path, capsys, "--force")[0] == 0
+    assert _read_back(target, file)["K"] == json.loads(gains_500.read_text())["state_feedback"]["K"]
 
 
 def test_an_unvalidated_file_needs_accept_unvalidated(tmp_path, capsys) -> None:
@@ -505,19 +516,19 @@ def test_the_checked_document_is_the_one_in_the_hashed_bytes(tmp_path, monkeypat
     edited["voltage_limit_V"] = 3.0
     data = json.dumps(edited).encode()
     monkeypatch.setattr(export, "read_bytes", lambda *a, **k: data)
-    loaded, read = export.read_for_export(path)
+    loaded, read = export.read_for_export(path, require_validation=False)
     assert read == data and loaded.voltage_limit_V == 3.0
     src = export.export_source(loaded, read, source=str(path))
     assert src.provenance["sha256"] == hashlib.sha256(data).hexdigest()
 
 
-def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys) -> None:
+def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys, gains_500) -> None:
     from scipy.io import loadmat
 
     folder = tmp_path / "it's a 'ä' */ folder"
     folder.mkdir(parents=True)
     path = folder / "g.json"
-    path.write_bytes(V1_FILE.read_bytes())
+    path.write_bytes(gains_500.read_bytes())
     want = str(path.resolve())
     for target in export.TARGETS:
         assert _export(path, target, tmp_path / "out", capsys)[0] == 0
@@ -530,3 +541,148 @@ def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys) -> None:
     header = (out / "cltune_gains.h").read_text(encoding="utf-8")
     assert f" *   source               : {want.replace('*/', '* /')}" in header
     assert header.count("*/") == header.count("/*")  # no comment closed early
+
+
+# --------------------------------------------------------------------------- sensor faults
+FAULT_DRIVER_C = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "cltune_gains.h"
+
+/* As DRIVER_C (one state, reset before each sequence), writing per step the volts and
+   st.fault (as a double). */
+int main(int argc, char **argv)
+{
+    FILE *in, *out;
+    int n_seq, n, i, k;
+    double *buf, row[2];
+    cltune_state st;
+    if (argc != 3) return 2;
+    in = fopen(argv[1], "rb");
+    out = fopen(argv[2], "wb");
+    if (in == NULL || out == NULL) return 3;
+    if (fread(&n_seq, sizeof n_seq, 1, in) != 1) return 4;
+    for (i = 0; i < n_seq; i++) {
+        if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
+        buf = malloc(3 * (size_t)n * sizeof *buf);
+        if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
+        cltune_reset(&st);
+        for (k = 0; k < n; k++) {
+            row[0] = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
+            row[1] = (double)st.fault;
+            if (fwrite(row, sizeof row[0], 2, out) != 2) return 5;
+        }
+        free(buf);
+    }
+    /* then int32 m and m commands: cltune_clamp of each */
+    if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
+    for (k = 0; k < n; k++) {
+        if (fread(row, sizeof row[0], 1, in) != 1) return 4;
+        row[1] = cltune_clamp(row[0]);
+        if (fwrite(&row[1], sizeof row[1], 1, out) != 1) return 5;
+    }
+    fclose(in);
+    return fclose(out) == 0 ? 0 : 5;
+}
+"""
+COMMANDS = (math.nan, math.inf, -math.inf, 5.0, -5.0, 1.25, -0.0, 4.2)
+"""Commands for the three clamps: NaN gives 0 V, the others clip to +-4.2 V."""
+
+
+def _fault_cases(ctl: Controller) -> list[tuple[np.ndarray, int]]:
+    """Sequences (3, n) of theta, alpha, theta_d with one bad sample (NaN, +inf, -inf or
+    just out of range, in each input, at several times) and the sensor recovered after it,
+    each followed by the same sequence clean; (samples, index of the bad one or -1)."""
+    rng = np.random.default_rng(19)
+    from tuner.control.sampled_law import ALPHA_MAX_RAD, THETA_MAX_RAD
+
+    beyond = (THETA_MAX_RAD * (1 + 1e-12), ALPHA_MAX_RAD * (1 + 1e-12), -THETA_MAX_RAD * 1.5)
+    cases = []
+    n = 40
+    for which in range(3):
+        for bad in (math.nan, math.inf, -math.inf, beyond[which]):
+            for k in (0, 1, 17, n - 1):
+                t = np.arange(n) * ctl.period
+                clean = np.vstack(
+                    [
+                        0.5 * np.sin(2 * np.pi * 3 * t) + rng.normal(0, 0.01, n),
+                        0.05 * np.sin(2 * np.pi * 7 * t) + rng.normal(0, 0.002, n),
+                        np.full(n, rng.uniform(-1, 1)),
+                    ]
+                )
+                faulty = clean.copy()
+                faulty[which, k] = bad
+                cases += [(faulty, k), (clean, -1)]
+    return cases
+
+
+def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
+    tmp_path, capsys, gains_500
+) -> None:
+    """Controller, the Python export and the C export: from a NaN, inf or out-of-range
+    theta, alpha or theta_d on, 0.0 V exactly and the fault flag, also after the sensor
+    recovers; the filters stay finite; after reset the law is the clean one again; the
+    three agree to 1e-12."""
+    ctl = Controller.from_file(gains_500)
+    cases = _fault_cases(ctl)
+    assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
+    mod = _import(tmp_path / "cltune_gains.py", "cltune_gains_fault")
+    py = mod.Controller()
+    clamped: dict[str, list[float]] = {}
+    results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"controller": [], "python": []}
+    for samples, _ in cases:
+        for name, law in (("controller", ctl), ("python", py)):
+            law.reset()
+            volts, faults = [], []
+            for th, al, td in samples.T:
+                volts.append(law.step(th, al, td))
+                faults.append(float(law.fault))
+                if law.fault:
+                    assert law.v_cmd == 0.0
+            results[name].append((np.array(volts), np.array(faults)))
+        assert np.all(np.isfinite(ctl._law.f_theta._s)) and np.all(np.isfinite(ctl._law.f_alpha._s))
+    cc = shutil.which("cc")
+    if cc is not None:  # the C header, compiled as the other export tests do
+        assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
+        (tmp_path / "fault.c").write_text(FAULT_DRIVER_C, encoding="utf-8")
+        exe = tmp_path / "fault"
+        subprocess.run(
+            [cc, *CC_FLAGS, "-I", str(tmp_path), str(tmp_path / "fault.c"), "-o", str(exe)],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        with (tmp_path / "in.bin").open("wb") as fh:
+            np.array([len(cases)], dtype=np.int32).tofile(fh)
+            for samples, _ in cases:
+                np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
+                samples.astype(np.float64).tofile(fh)
+            np.array([len(COMMANDS)], dtype=np.int32).tofile(fh)
+            np.array(COMMANDS, dtype=np.float64).tofile(fh)
+        run = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(tmp_path / "out.bin")])
+        assert run.returncode == 0
+        rows = np.fromfile(tmp_path / "out.bin", dtype=np.float64)
+        clamped["c"] = rows[-len(COMMANDS) :].tolist()
+        rows = rows[: -len(COMMANDS)].reshape(-1, 2)
+        sizes = np.cumsum([0] + [s.shape[1] for s, _ in cases])
+        results["c"] = [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)]
+    for i, (samples, k) in enumerate(cases):
+        volts, faults = results["controller"][i]
+        for name in results:
+            got_v, got_f = results[name][i]
+            np.testing.assert_allclose(got_v, volts, rtol=0, atol=1e-12, err_msg=name)
+            assert np.array_equal(got_f, faults), name
+            assert np.all(np.isfinite(got_v)), name
+        if k < 0:  # after reset: the clean law of a fresh controller
+            fresh = Controller.from_file(gains_500).run(*samples)
+            assert np.array_equal(volts, fresh)
+            assert not faults.any() and np.any(volts != 0.0)
+        else:
+            assert np.all(volts[k:] == 0.0) and np.all(faults[k:] == 1.0) and not faults[:k].any()
+            np.testing.assert_array_equal(volts[:k], results["controller"][i + 1][0][:k])
+    assert "c" in results or shutil.which("cc") is None
+    # the clamps are NaN-safe: 0 V for a NaN command
+    clamped["controller"] = [ctl._law.clamp(v) for v in COMMANDS]
+    clamped["python"] = [mod.clamp(v) for v in COMMANDS]
+    for name, got in clamped.items():
+        assert got == [0.0, 4.2, -4.2, 4.2, -4.2, 1.25, -0.0, 4.2], name

@@ -188,7 +188,16 @@ def test_the_c_header_of_awkward_text_compiles_with_wall_werror(tmp_path, capsys
         pytest.skip("no C compiler on this machine")
     out = tmp_path / "out"
     code, _, err = run_cli(
-        ["export", str(_awkward_file(tmp_path)), "--to", "c", "--out", str(out)], capsys
+        [
+            "export",
+            str(_awkward_file(tmp_path)),
+            "--to",
+            "c",
+            "--out",
+            str(out),
+            "--accept-unvalidated",
+        ],
+        capsys,
     )
     assert code == 0, err
     header = (out / "cltune_gains.h").read_text(encoding="utf-8")
@@ -207,6 +216,7 @@ def test_the_python_export_keeps_text_outside_the_bmp_exactly(tmp_path, capsys) 
 
     out = tmp_path / "out"
     argv = ["export", str(_awkward_file(tmp_path, lone_surrogate=True)), "--to", "python"]
+    argv.append("--accept-unvalidated")  # a version-1 record is not bound (not validated)
     code, _, err = run_cli([*argv, "--out", str(out)], capsys)
     assert code == 0, err
     text = (out / "cltune_gains.py").read_text(encoding="utf-8")
@@ -227,6 +237,7 @@ def test_the_mat_export_escapes_a_lone_surrogate(tmp_path, capsys) -> None:
 
     out = tmp_path / "out"
     argv = ["export", str(_awkward_file(tmp_path, lone_surrogate=True)), "--to", "mat"]
+    argv.append("--accept-unvalidated")
     code, _, err = run_cli([*argv, "--out", str(out)], capsys)
     assert code == 0, err
     mat = loadmat(out / "cltune_gains.mat", simplify_cells=True)["cltune_gains"]
@@ -242,10 +253,11 @@ def test_a_gains_file_missing_a_nominal_parameter_is_refused(tmp_path, version) 
     from tuner.control.gains_format import migrate
 
     doc = _v1() if version == 1 else migrate(_v1())
-    assert load_gains_file(_dumped(tmp_path, doc)).params.K_st == doc["nominal_parameters"]["K_st"]
+    loaded = load_gains_file(_dumped(tmp_path, doc), require_validation=False)
+    assert loaded.params.K_st == doc["nominal_parameters"]["K_st"]
     del doc["nominal_parameters"]["K_st"]
     with pytest.raises(GainsFileError, match=r"nominal_parameters: missing K_st \(a gains file"):
-        load_gains_file(_dumped(tmp_path, doc))
+        load_gains_file(_dumped(tmp_path, doc), require_validation=False)
 
 
 def test_the_schema_requires_every_nominal_parameter_as_the_loader_does() -> None:
