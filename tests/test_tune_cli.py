@@ -271,7 +271,7 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
 # --------------------------------------------------------------------------- bad input
 VLIM = "duration_s = 1.0"
 BAD_INPUT = [
-    (["--scenarios", "0"], {}, "", r"tune\.scenarios: expected a whole number >= 1, got 0"),
+    (["--scenarios", "0"], {}, "", r"--scenarios: expected a whole number >= 1, got 0"),
     (
         [],
         {},
@@ -316,13 +316,13 @@ BAD_INPUT = [
         [],
         {VLIM: VLIM + "\nvoltage_limit_V = 0.0"},
         "",
-        r"error: experiment.*must be finite and > 0",
+        r"error: experiment.*must be finite and in \(0, 24\]",
     ),
     (
         [],
         {VLIM: VLIM + "\nvoltage_limit_V = -4.2"},
         "",
-        r"error: experiment.*must be finite and > 0",
+        r"error: experiment.*must be finite and in \(0, 24\]",
     ),
     (
         [],
