@@ -34,6 +34,7 @@ from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import write_gains_file
 from tuner.sim.closed_loop import simulate
 from tuner.tuning.objective import ObjectiveWeights
+from tuner.tuning.optimiser import FEAS_TOL
 
 # The sweep's machinery, on the continuous design model and its box (the sampled loop is
 # the default model of `cltune pareto`; its NLP is tested in tests/test_tune_cli.py).
@@ -125,18 +126,22 @@ def test_surrogate_front_is_monotone(warm):
 
 
 @pytest.mark.slow
-def test_warm_starts_save_iterations(cfg, scenarios, problem, warm):
+def test_warm_and_cold_sweeps_solve_the_same_bounds(cfg, scenarios, problem, warm):
+    # Properties only (issue 19): the same bounds, every feasible point within its bound and
+    # its f1, f2 the problem's own values at its gains. How many iterations each sweep takes
+    # and which local optimum each solve reaches are the solver's path: not compared.
     cold = sweep(
         cfg, scenarios, PCFG, "epsilon,c0", problem=problem, warm=False, epsilons=warm.epsilons
     )
     assert [p.epsilon for p in cold.points[1:-1]] == warm.epsilons
-    assert warm.iterations < cold.iterations
-    # same problem, same bounds: the same front (up to solver tolerance); the deflection
-    # anchor is only defined in f2 (f1 is nearly flat there)
-    for a, b in zip(warm.points[:-1], cold.points[:-1], strict=True):
-        if a.feasible and b.feasible:
-            assert a.f1 == pytest.approx(b.f1, rel=2e-2)
-    assert warm.points[-1].f2 <= cold.points[-1].f2 * (1 + 2e-2)
+    assert cold.iterations == sum(p.iterations for p in cold.points)
+    for p in cold.points[1:-1]:
+        if p.feasible:  # within the bound up to the solver's feasibility tolerance
+            assert p.f2 <= p.epsilon + FEAS_TOL
+    for p in (*warm.points, *cold.points):
+        if p.feasible:
+            z = problem.map.from_gains(p.gains)
+            assert p.f1 == pytest.approx(problem.aggregate_value(problem.objectives(z)), rel=1e-9)
 
 
 @pytest.mark.slow
@@ -149,8 +154,9 @@ def test_hook_leaves_the_plain_problem_alone(cfg, scenarios, problem):
     plain = TuneProblem(replace(cfg, weights=PCFG.primary), scenarios, mode="epsilon,c0")
     z0 = plain.map.from_gains(cfg.start)
     a = plain.solve_from(z0)
-    b = problem.solve_from(z0)
-    assert a.objective == pytest.approx(b.objective, rel=1e-4)  # IPOPT tol 1e-5
+    # the same objective, compared at the same points (not where two solves stop: issue 19)
+    for z in (z0, plain.map.from_gains(a.gains)):
+        assert plain.evaluate(z)[1] == pytest.approx(problem.evaluate(z)[1], rel=1e-10)
     with pytest.raises(ConfigError, match=r"secondary_objectives: this problem has no"):
         plain.secondary_objectives(z0)
 

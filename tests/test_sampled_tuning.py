@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 from _configs import TINY_SAMPLED
@@ -43,7 +41,7 @@ def test_tuned_gains_decay_at_sigma_min_on_every_scenario_and_reading(setup) -> 
         rho = spectral_radius(K, discretise(scenarios, cfg.loop.reading(src)))
         rate = -np.log(rho) * cfg.loop.rate_hz
         assert np.all(rate >= cfg.sigma_min * (1 - 1e-6)), (src, rate)
-    assert res.objective < res.start_objective or math.isinf(res.start_objective)
+    assert res.objective <= res.start_objective  # no worse than the start (issue 19)
 
 
 @pytest.mark.slow

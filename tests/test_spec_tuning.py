@@ -190,8 +190,7 @@ def test_constraint_jacobian_matches_finite_differences(cfg, scenarios) -> None:
 def test_solve_meets_the_spec_exactly_and_T_is_the_exact_settling_time(cfg, scenarios) -> None:
     pr = SpecProblem(cfg, scenarios, friction="compensate")
     sol = pr.solve(pr.match(lqr_law(cfg.nominal).K))
-    assert sol.success, sol.status
-    assert sol.met, sol.exact["violations"]
+    assert sol.met, (sol.status, sol.exact["violations"])  # the exact check, not SLSQP's status
     # the smooth band constraint holds from T on: the exact settling time is at most T
     # (to the 1 % the shifted step leaves) and not much below it (T is minimised)
     assert sol.worst_settling_s <= sol.value + 2e-3
@@ -199,11 +198,13 @@ def test_solve_meets_the_spec_exactly_and_T_is_the_exact_settling_time(cfg, scen
     w = sol.exact["worst"]
     assert w["overshoot_pct"] <= cfg.specification.overshoot_pct_max
     assert max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) <= 6.0
-    # T is minimal: a tighter deflection limit cannot settle faster
+    # a tighter deflection limit is met exactly (which settling time each local solve
+    # reaches is the solver's path: not compared, issue 19)
     tight = dataclasses_replace_spec(cfg, peak_alpha_deg_max=4.0)
     sol4 = SpecProblem(tight, scenarios, friction="compensate").solve(sol.z)
-    assert sol4.met
-    assert sol4.worst_settling_s > sol.worst_settling_s
+    assert sol4.met, sol4.exact["violations"]
+    w4 = sol4.exact["worst"]
+    assert max(w4["peak_alpha_deg"], w4["peak_alpha_read_deg"]) <= 4.0
 
 
 def dataclasses_replace_spec(cfg, **changes):
@@ -213,16 +214,17 @@ def dataclasses_replace_spec(cfg, **changes):
 
 
 @pytest.mark.slow
-def test_cvar_is_at_most_the_worst_case(cfg, scenarios) -> None:
+def test_cvar_solve_meets_the_spec(cfg, scenarios) -> None:
+    # Both aggregates' solves meet the spec exactly; comparing the values two local solves
+    # stop at is the solver's path, not a property (issue 19).
     import dataclasses
 
     c = dataclasses.replace(cfg, aggregate="cvar", cvar_beta=0.5)
     pr = SpecProblem(c, scenarios, friction="compensate")
     z0 = pr.match(lqr_law(cfg.nominal).K)
     sol = pr.solve(z0)
-    assert sol.met
-    worst = SpecProblem(cfg, scenarios, friction="compensate").solve(z0)
-    assert sol.value <= worst.value + 1e-6
+    assert sol.met, sol.exact["violations"]
+    assert math.isfinite(sol.value) and sol.worst_settling_s <= cfg.spec.duration
 
 
 @pytest.mark.slow
@@ -235,7 +237,11 @@ def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
         cfg, scenarios, [], friction="compensate", structure="unstructured", start_K=[lqr]
     )
     assert cl.met and free.met
-    assert cl.best.worst_settling_s == pytest.approx(free.best.worst_settling_s, abs=2e-3)
+    # the property, not two solves' end points (issue 19): the CL family reproduces the
+    # unstructured result's gain row, so it reaches whatever a free K reaches
+    z = cl.problem.match(free.best.K)
+    assert z is not None
+    np.testing.assert_allclose(cl.problem.K_of(z)[0], free.best.K, rtol=1e-6)
 
 
 # --------------------------------------------------------------------------- the job

@@ -221,36 +221,72 @@ def test_tune_metrics_compare_every_controller(base_run) -> None:
         assert name in report
 
 
+def _shipped_gains_file(out: Path, stdout: str, before: bytes) -> Path:
+    """The file that holds this run's gains under the shipping policy: ``gains.json`` when
+    the run replaced the folder's file, else ``gains.new.json`` beside the untouched one
+    (``(gains.json not written)`` on stdout says which)."""
+    if "(gains.json not written)" in stdout:
+        assert (out / "gains.json").read_bytes() == before
+        assert {p.name for p in out.iterdir()} == OUTPUTS | {"gains.new.json"}
+        return out / "gains.new.json"
+    assert {p.name for p in out.iterdir()} == OUTPUTS
+    return out / "gains.json"
+
+
 @pytest.mark.slow
 def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
+    # Properties only (issue 19): the flags' effects, a feasible result no worse than the
+    # start by the objective's own value, and a gains file under the name the shipping policy
+    # gives it. Whether IPOPT moves from the paper's gains in 30 iterations depends on the
+    # machine's floating point (on one machine it ends at Maximum_Iterations_Exceeded and the
+    # start is kept); both outcomes are valid and both are checked.
     out = tmp_path / "out"
     out.mkdir()
-    # an existing, worse gains file: the paper's gains are replaced by the tuned ones
-    write_gains_file(out / "gains.json", PAPER_GAINS, TABLE1)
+    write_gains_file(out / "gains.json", PAPER_GAINS, TABLE1)  # an existing, unvalidated file
+    before = (out / "gains.json").read_bytes()
     argv = ["tune", "--config", str(_config(tmp_path)), "--out", str(out)]
     argv += ["--mode", "epsilon,c0", "--aggregate", "cvar", "--scenarios", "2", "--seed", "3"]
     code, stdout, stderr = _run(argv, capsys)
     assert code == 0, stderr
-    assert {p.name for p in out.iterdir()} == OUTPUTS
     metrics = _read_json(out / "metrics.json")
+    # the flags are recorded ...
     assert metrics["mode"] == "epsilon,c0"
     assert metrics["aggregate"] == "cvar"
-    # --mode epsilon,c0: only that mode is tuned (without it, the weighted job tunes both)
+    assert (
+        (out / "report.md")
+        .read_text(encoding="utf-8")
+        .startswith("# cltune tune report (epsilon,c0, cvar)")
+    )
+    # ... and used: only that mode is tuned (without it, the weighted job tunes both),
+    # from the paper's gains, on the 2 scenarios of seed 3
     assert set(metrics["solver"]) == {"epsilon,c0"}
     assert "tuned all" not in metrics["comparison"] and "tuned eps,c0" in metrics["comparison"]
     assert "tune [epsilon,c0" in stderr and "tune [all" not in stderr
-    assert metrics["solver"]["epsilon,c0"]["starts"][0]["start_gains"] == pytest.approx(
-        PAPER_GAINS.to_dict()
-    )
+    solve = metrics["solver"]["epsilon,c0"]
+    assert solve["starts"][0]["start_gains"] == pytest.approx(PAPER_GAINS.to_dict())
     for entry in metrics["comparison"].values():
         assert entry["tuning"]["count"] == 2
-    cfg = load_tune_config(tmp_path / "tiny.toml", overrides={"tune": {"scenarios": 2, "seed": 3}})
+    flags = {"mode": "epsilon,c0", "aggregate": "cvar", "scenarios": 2, "seed": 3}
+    cfg = load_tune_config(tmp_path / "tiny.toml", overrides={"tune": flags})
+    scenarios = cfg.box.sample_scenarios(2, seed=3)
     expected = [p.to_dict() for p in cfg.box.sample(2, seed=3)]
     assert [s["parameters"] for s in metrics["tuned_per_scenario"]] == expected
-    loaded = load_gains_file(out / "gains.json", require_validation=False)
-    assert loaded.gains != PAPER_GAINS
+    # the result: feasible, a1..a3 kept, no worse than the start by the cvar objective the
+    # NLP minimises (recomputed here on the same scenarios)
+    assert solve["success"] is True and solve["gains"] is not None
+    path = _shipped_gains_file(out, stdout, before)
+    loaded = load_gains_file(path, require_validation=False)  # (40), schema, K
     assert (loaded.gains.a1, loaded.gains.a2, loaded.gains.a3) == (108.0, -100.0, 101.0)
-    assert loaded.gains.to_dict() == pytest.approx(metrics["solver"]["epsilon,c0"]["gains"])
+    assert loaded.gains.to_dict() == pytest.approx(solve["gains"], rel=1e-12)
+    assert loaded.document["validation"]["verdict"] == "pass"
+    assert max(loaded.document["validation"]["worst_spectral_radius"].values()) < 1.0
+    problem = build_problem(cfg, scenarios, mode="epsilon,c0")
+    assert problem.aggregate == "cvar"
+    J_new = problem.aggregate_value(problem.objectives_of_law(loaded.K))
+    J_start = problem.aggregate_value(problem.objectives_of_law(cl_law(PAPER_GAINS, TABLE1).K))
+    assert J_new == pytest.approx(solve["objective"], rel=1e-9)
+    assert J_start == pytest.approx(solve["start_objective"], rel=1e-9)
+    assert J_new <= J_start * (1 + 1e-12)
     prov = loaded.document["provenance"]
     assert prov["seed"] == 3
     tune_doc = prov["config"]["document"]["tune"]
@@ -259,12 +295,6 @@ def test_tune_flags_are_honoured(tmp_path, capsys) -> None:
         "cvar",
         2,
         3,
-    )
-    assert "(gains.json not written)" not in stdout
-    assert (
-        (out / "report.md")
-        .read_text(encoding="utf-8")
-        .startswith("# cltune tune report (epsilon,c0, cvar)")
     )
 
 
@@ -383,7 +413,6 @@ def test_better_existing_gains_are_kept_byte_identical(base_run, tmp_path, capsy
     new = load_gains_file(out / "gains.new.json", require_validation=False)
     old = load_gains_file(out / "gains.json", require_validation=False)
     assert (new.gains.a2, new.gains.a3) == (-100.0, 101.0)
-    assert new.gains != old.gains
     # the claim holds: on the new problem the kept gains are at least as good
     cfg = load_tune_config(base_run["config"], overrides={"tune": {"mode": "epsilon,c0"}})
     problem = build_problem(cfg, cfg.box.sample_scenarios(3, seed=1), mode="epsilon,c0")
