@@ -241,7 +241,14 @@ def test_validate_with_compare(files, tmp_path, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert "| good:" in out and "| paper:" in out and "| lqr:" in out and "| other:" in out
+    # the result names its model and the spec it judges, validate's own (issue 19)
+    assert (
+        "model: design model (continuous, one link mode, eqs. 28-33); spec: settling_time_s "
+        "<= 0.9, peak_tip_deflection_deg <= 10, overshoot_pct <= 30 (the Monte Carlo yield "
+        "spec: DEFAULT_LIMITS and the --spec flags, not the gains file's tuning spec)"
+    ) in out
     doc = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert doc["model"].startswith("design model (continuous") and "spec_source" in doc
     assert doc["samples"] == 16 and doc["spec"] == {
         "settling_time_s": 0.9,
         "peak_tip_deflection_deg": 10.0,

@@ -66,8 +66,13 @@ def _read_json(path: Path) -> Any:
 
 
 def _assert_same_metrics(stored: dict[str, Any], law: LinearLaw, spec: SimulationSpec) -> None:
-    """metrics.json == the metrics of simulate() called directly; inf stored as "inf"."""
+    """metrics.json == the metrics of simulate() called directly; inf stored as "inf"; a
+    metrics.json of simulate names its model and that it judges no spec (issue 19)."""
     direct = simulate(law, TABLE1, spec).metrics().to_dict()
+    if "model" in stored:
+        assert stored["model"].startswith("design model (continuous, one link mode")
+        assert stored["spec"] is None
+        stored = {k: v for k, v in stored.items() if k not in ("model", "spec")}
     assert set(stored) == set(direct)
     for key, value in direct.items():
         if value == math.inf:
@@ -89,8 +94,10 @@ def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     assert _files(out) == {"metrics.json", "gains.json", "response.png"}
 
     metrics = _read_json(out / "metrics.json")
-    assert set(metrics) == METRIC_KEYS
-    assert tuple(metrics) == METRIC_NAMES
+    assert set(metrics) == METRIC_KEYS | {"model", "spec"}
+    assert tuple(metrics) == (*METRIC_NAMES, "model", "spec")
+    assert "model: design model (continuous, one link mode, eqs. 28-33), 50 deg step" in stdout
+    assert "spec: none (simulate reports the metrics, it judges no spec)" in stdout
     _assert_same_metrics(metrics, cl_law(PAPER_GAINS, TABLE1, "compensate"), SimulationSpec())
 
     loaded = load_gains_file(out / "gains.json", require_validation=False)
@@ -99,7 +106,8 @@ def test_simulate_defaults_are_the_paper_gains(tmp_path, capsys) -> None:
     assert loaded.voltage_limit_V == 4.2
     assert loaded.params == TABLE1
     # The gains file carries the same nominal metrics as metrics.json.
-    assert loaded.document["metrics"]["nominal"] == metrics
+    nominal = {k: v for k, v in metrics.items() if k not in ("model", "spec")}
+    assert loaded.document["metrics"]["nominal"] == nominal
 
     assert (out / "response.png").read_bytes()[:8] == PNG_MAGIC
     assert (out / "response.png").stat().st_size > 10_000

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 
 import numpy as np
@@ -297,6 +298,24 @@ def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -
     report = (out / "failed-report.md").read_text()
     assert "The tuner found no gains that meet the specification" in report
     assert "(limit 0.5 deg): BINDING" in report
+    # every limit with the value reached, the bound and by how much it binds (issue 19)
+    assert "Every limit, **compensate** family: its best candidate" in report
+    for limit in ("overshoot", "peak deflection (gauge)", "peak deflection (true)"):
+        assert f"| {limit} | <= " in report, limit
+    assert "| settling time (minimised; must settle in the record) | <= " in report
+    assert "| peak command (clamp) | clamped at 4.2 V |" in report
+    assert "| decay, tuning scenarios | >= 0.1 1/s |" in report
+    assert re.search(
+        r"\| peak deflection \(gauge\) \| <= 0\.5 deg \| [\d.]+ deg \| \*\*yes, by", report
+    )
+    assert "binding (compensate): peak deflection (gauge)" in stdout
+    limits = json.loads((out / "failed-metrics.json").read_text())["families"]["compensate"]
+    rows = {r["limit"]: r for r in limits["limits"]}
+    assert (
+        rows["peak deflection (true)"]["bound"] == 0.5 and rows["peak deflection (true)"]["binds"]
+    )
+    for r in rows.values():
+        assert r["binds"] == (r["kind"] != "clamped at" and r["by"] > 1e-9)
     # a failed run draws its best candidate, not shipped, against the paper's gains
     assert "Figures: `failed-envelope.png` (hold-out, largest step) and " in report
     assert "the best candidate (not shipped) against the paper's" in report
@@ -405,3 +424,48 @@ def test_pareto_alpha_limits_must_be_numbers(tmp_path, capsys) -> None:
     code, _, err = _run(["pareto", "--alpha-limits", "6,x", "--out", str(tmp_path / "o")], capsys)
     assert code == 2
     assert "--alpha-limits: expected limits in deg" in err
+
+
+def test_limit_rows_list_every_limit_with_its_bound_and_margin(cfg) -> None:
+    # issue 19: a failed tune's report lists every limit, not only "no stable start"
+    from tuner.tuning.report import binding_summary, limit_rows, limits_markdown
+
+    exact = {
+        "worst": {
+            "settling_time_s": math.inf,
+            "overshoot_pct": 7.5,
+            "peak_alpha_deg": 5.0,
+            "peak_alpha_read_deg": 6.5,
+            "peak_command_V": 48.0,
+        },
+        "slowest_decay_per_s": -0.5,
+    }
+    gate = {"worst_spectral_radius": {"gauge": 1.0005, "tip": 0.9999}}
+    rows = {r["limit"]: r for r in limit_rows(cfg, exact, gate)}
+    assert list(rows) == [
+        "overshoot",
+        "peak deflection (gauge)",
+        "peak deflection (true)",
+        "settling time (minimised; must settle in the record)",
+        "peak command (clamp)",
+        "decay, tuning scenarios",
+        "spectral radius, hold-out + corners",
+    ]
+    assert rows["overshoot"]["binds"] and rows["overshoot"]["by"] == pytest.approx(2.5)
+    assert rows["peak deflection (gauge)"]["by"] == pytest.approx(0.5)
+    assert not rows["peak deflection (true)"]["binds"]
+    assert rows["peak deflection (true)"]["by"] == pytest.approx(-1.0)
+    settling = rows["settling time (minimised; must settle in the record)"]
+    assert settling["binds"] and settling["bound"] == pytest.approx(2.0)  # 2.5 s less the hold
+    assert not rows["peak command (clamp)"]["binds"]  # the loop clamps it
+    assert rows["decay, tuning scenarios"]["by"] == pytest.approx(0.6)
+    assert rows["decay, tuning scenarios"]["spectral_radius"] == pytest.approx(math.exp(5e-4))
+    assert rows["spectral radius, hold-out + corners"]["binds"]
+    text = "\n".join(limits_markdown(list(rows.values())))
+    assert "| overshoot | <= 5 % | 7.5 % | **yes, by 2.5 %** |" in text
+    assert "| peak deflection (true) | <= 6 deg | 5 deg | no (margin 1 deg) |" in text
+    assert "| <= 2 s | not settled | **yes** |" in text
+    assert "| spectral radius, hold-out + corners | < 1 | 1.000500 | **yes, by 0.000500** |" in text
+    assert "| decay, tuning scenarios | >= 0.1 1/s | -0.5 1/s (spectral radius 1.000500) |" in text
+    assert binding_summary(list(rows.values())).startswith("overshoot 7.5 % (bound <= 5)")
+    assert limit_rows(cfg, None) == []

@@ -123,6 +123,7 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_energy_function
 from tuner.plots.certificate import plot_sampled_poles
 from tuner.progress import counting
+from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopModel,
@@ -162,8 +163,6 @@ __all__ = [
 MODELS: tuple[str, ...] = ("sampled", "design")
 """What ``cltune certify --model`` certifies: the sampled N-mode loop (default) or the
 continuous design model."""
-DESIGN_MODEL_LABEL = "design model (continuous, one link mode, eqs. 28-33)"
-"""How verdicts on the design model name it."""
 EXIT_NOT_CERTIFIED = 3
 """Exit code of ``cltune certify`` when the gains are not certified (errors exit 2)."""
 SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")

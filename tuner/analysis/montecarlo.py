@@ -33,7 +33,7 @@ from plant.validation import probability, real, whole
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
 from tuner.progress import counting, format_yield, shows_bars
-from tuner.sim.closed_loop import SimulationSpec, batch_backend
+from tuner.sim.closed_loop import DESIGN_MODEL_LABEL, SimulationSpec, batch_backend
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import DEFAULT_TASK_SIZE, Executor, SerialExecutor, evaluate_metrics
 
@@ -59,6 +59,11 @@ Progress = Callable[[str], None]
 
 DEFAULT_LIMITS: dict[str, float] = {"settling_time_s": 1.5, "peak_tip_deflection_deg": 10.0}
 """The default spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
+SPEC_SOURCE = (
+    "the Monte Carlo yield spec: DEFAULT_LIMITS and the --spec flags, not the gains file's "
+    "tuning spec"
+)
+"""Which spec a Monte Carlo verdict judges (printed and in montecarlo.json)."""
 DEFAULT_SAMPLES = 1000
 """Default number of iid plants of a validation."""
 DEFAULT_SEED = 2027
@@ -311,7 +316,9 @@ class MonteCarloResult:
                 "dt_s": self.spec.dt,
                 "clamp": self.spec.clamp,
             },
+            "model": DESIGN_MODEL_LABEL,
             "spec": self.yield_spec.limits,
+            "spec_source": SPEC_SOURCE,
             "confidence": self.confidence,
             "bound": "one-sided Clopper-Pearson upper bound on the violation probability; "
             "k = 0: 1 - (1 - confidence)^(1/N)",
@@ -511,6 +518,8 @@ def write_monte_carlo(res: MonteCarloResult, out: Path) -> list[str]:
 def summary_markdown(res: MonteCarloResult) -> str:
     """A short markdown table of the Monte Carlo result."""
     lines = [
+        f"model: {DESIGN_MODEL_LABEL}; spec: {res.yield_spec.describe()} ({SPEC_SOURCE})",
+        "",
         f"{res.samples} iid plants of the box (seed {res.seed}); spec "
         f"{res.yield_spec.describe()}; bound at {100 * res.confidence:g}% confidence "
         f"(Clopper-Pearson). {res.time_s:.1f} s on {res.executor} ({res.backend}).",

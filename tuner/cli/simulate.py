@@ -45,6 +45,7 @@ from tuner.control.gains_file import (
 from tuner.control.linear_law import FRICTION_MODES, LinearLaw
 from tuner.plots.common import plot_response, save_figure
 from tuner.sim.closed_loop import (
+    DESIGN_MODEL_LABEL,
     Poles,
     SimulationResult,
     SimulationSpec,
@@ -225,11 +226,17 @@ def _run_simulate(args: argparse.Namespace) -> ExitCode:
     poles = closed_loop_poles(law, plant.params)
     make_out_dir(out)
     names = _file_names(out)
-    atomic_write_json(out / names["metrics"], metrics.to_dict())
+    atomic_write_json(
+        out / names["metrics"], {**metrics.to_dict(), "model": DESIGN_MODEL_LABEL, "spec": None}
+    )
     refusal = ""
     if args.controller == "cl":
         refusal = _write_checked_gains(out / names["gains"], args, law, plant, spec, metrics)
     _save_response(out / names["response"], result, args, law, plant)
+    print(
+        f"model: {DESIGN_MODEL_LABEL}, {args.step_deg:g} deg step, {spec.duration:g} s, clamp "
+        f"±{plant.v_max:g} V; spec: none (simulate reports the metrics, it judges no spec)"
+    )
     _print_summary(law, metrics, poles)
     print(f"wrote {out}/")
     if refusal:

@@ -34,6 +34,7 @@ from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metr
 __all__ = [
     "CLAMPS",
     "DEFAULT_DT",
+    "DESIGN_MODEL_LABEL",
     "MAX_RK4_SUBSTEPS",
     "RK4_REAL_LIMIT",
     "RK4_SECTOR_POINTS",
@@ -60,6 +61,10 @@ __all__ = [
     "smooth_clamp_error_bound",
     "trajectory_function",
 ]
+
+DESIGN_MODEL_LABEL = "design model (continuous, one link mode, eqs. 28-33)"
+"""How results of this module's simulations name their model (``simulate``, ``validate``,
+the design-model certificate)."""
 
 CLAMPS: tuple[str, ...] = ("exact", "smooth")
 DEFAULT_SMOOTHNESS = 50.0

@@ -22,9 +22,13 @@ if TYPE_CHECKING:
     from tuner.tuning.spec_tuning import SpecTuneResult
 
 __all__ = [
+    "binding_summary",
     "comparison_markdown",
+    "family_limits",
     "fmt",
     "lead_table",
+    "limit_rows",
+    "limits_markdown",
     "loop_check_markdown",
     "model_name",
     "spec_report",
@@ -269,10 +273,11 @@ def spec_report(
     if shipment.name:
         lines += [lead_table(cfg, table, f"tuned ({shipment.name})"), "", _use_line(shipment)]
     elif chosen is None:
-        lines += [FAILED_NOTE, "", *_no_gains_lines(results)]
+        lines += [FAILED_NOTE, "", *_no_gains_lines(results), *_limit_lines(cfg, results, table)]
     else:
         lines += [FAILED_NOTE, ""]
         lines.append("**No result passes the stability gate. No gains file was written.**")
+        lines += _limit_lines(cfg, results, table)
     lines += ["", _spec_study(cfg, n_holdout, n_pool, elapsed), ""]
     lines += [
         "Every number is an exact metric (exact clamp; settled = inside the band and held "
@@ -318,6 +323,91 @@ def _use_line(shipment: Shipment) -> str:
     return f"gains.json NOT replaced: {shipment.kept}; the new gains are in gains.new.json."
 
 
+def limit_rows(
+    cfg: TuneConfig, exact: dict[str, Any] | None, gate: dict[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """Every limit of the spec with the value ``exact`` reached and the bound, and whether
+    it binds by how much (``by`` = value - bound in the limit's unit; > 0: broken).
+
+    ``exact``: an exact summary on the tuning scenarios (:meth:`SpecProblem.exact`: worst
+    over the records, ``slowest_decay_per_s``); ``gate``: the candidate's ``loop_check``
+    record (hold-out and box corners), when it was checked. Rows: overshoot, peak deflection
+    as the gauge reads it and true, settling, the clamp (in the loop: reported, never
+    binding), decay on the tuning scenarios (sigma_min) and stability on the loop that
+    runs (spectral radius < 1). An empty list without ``exact``.
+    """
+    if exact is None:
+        return []
+    spec, w = cfg.specification, exact["worst"]
+    record_end = cfg.spec.duration - spec.settle_hold_s
+    capped = math.isfinite(spec.settling_s_max)
+    settle_bound = spec.settling_s_max if capped else record_end
+
+    def row(limit: str, value: float, bound: float, unit: str, *, upper: bool = True) -> dict:
+        by = (value - bound) if upper else (bound - value)
+        binds = not (by <= 1e-9)  # a NaN (a loop that blew up) binds
+        return {
+            "limit": limit,
+            "value": value,
+            "bound": bound,
+            "unit": unit,
+            "kind": "<=" if upper else ">=",
+            "binds": binds,
+            "by": by,
+        }
+
+    rows = [
+        row("overshoot", w["overshoot_pct"], spec.overshoot_pct_max, "%"),
+        row("peak deflection (gauge)", w["peak_alpha_read_deg"], spec.peak_alpha_deg_max, "deg"),
+        row("peak deflection (true)", w["peak_alpha_deg"], spec.peak_alpha_deg_max, "deg"),
+        row(
+            "settling time" if capped else "settling time (minimised; must settle in the record)",
+            w["settling_time_s"],
+            settle_bound,
+            "s",
+        ),
+    ]
+    clamp = row("peak command (clamp)", w["peak_command_V"], cfg.spec.v_max, "V")
+    clamp.update(binds=False, kind="clamped at")
+    rows.append(clamp)
+    if "slowest_decay_per_s" in exact:
+        decay = exact["slowest_decay_per_s"]
+        rows.append(row("decay, tuning scenarios", decay, cfg.sigma_min, "1/s", upper=False))
+        rows[-1]["spectral_radius"] = math.exp(-decay * cfg.loop.dt)
+    if gate is not None:
+        rho = max(gate["worst_spectral_radius"].values())
+        rows.append(row("spectral radius, hold-out + corners", rho, 1.0, ""))
+        rows[-1]["kind"] = "<"
+        rows[-1]["binds"] = not rho < 1.0
+    return rows
+
+
+def limits_markdown(rows: list[dict[str, Any]]) -> list[str]:
+    """The table of :func:`limit_rows`: limit, bound, value reached, binds by."""
+    if not rows:
+        return []
+
+    def num(v: float, unit: str) -> str:
+        if v == math.inf:
+            return "not settled"
+        return f"{v:.4g}{unit}" if unit else f"{v:.6f}"  # a spectral radius: 6 decimals
+
+    lines = ["| limit | bound | value reached | binds |", "|---|---|---|---|"]
+    for r in rows:
+        unit = f" {r['unit']}" if r["unit"] else ""
+        if r["kind"] == "clamped at":
+            verdict = "no (the loop clamps it)"
+        elif r["binds"]:
+            verdict = f"**yes, by {num(r['by'], unit)}**" if math.isfinite(r["by"]) else "**yes**"
+        else:
+            verdict = f"no (margin {num(-r['by'], unit)})"
+        value = num(r["value"], unit)
+        if "spectral_radius" in r:
+            value += f" (spectral radius {r['spectral_radius']:.6f})"
+        lines.append(f"| {r['limit']} | {r['kind']} {r['bound']:g}{unit} | {value} | {verdict} |")
+    return lines
+
+
 def _no_gains_lines(results: dict[str, SpecTuneResult]) -> list[str]:
     """Why no gains meet the spec: each family's diagnosis."""
     lines = [
@@ -328,6 +418,51 @@ def _no_gains_lines(results: dict[str, SpecTuneResult]) -> list[str]:
         "",
     ]
     return lines + [f"- {fam}: {d}" for fam, r in results.items() for d in r.diagnosis]
+
+
+def family_limits(
+    cfg: TuneConfig, fam: str, r: SpecTuneResult, table: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """:func:`limit_rows` of one family's result: its best candidate (else its closest
+    start) on its tuning scenarios, and its check on the loop that runs when it had one."""
+    gate = table.get(f"tuned ({fam})", {}).get("loop_check")
+    return limit_rows(cfg, r.evidence, gate)
+
+
+def binding_summary(rows: list[dict[str, Any]]) -> str:
+    """The binding limits of :func:`limit_rows` in one line ('' when none binds)."""
+    return "; ".join(
+        f"{r['limit']} {r['value']:.4g}{' ' + r['unit'] if r['unit'] else ''} "
+        f"(bound {r['kind']} {r['bound']:g})"
+        for r in rows
+        if r["binds"]
+    )
+
+
+def _limit_lines(
+    cfg: TuneConfig, results: dict[str, SpecTuneResult], table: dict[str, Any]
+) -> list[str]:
+    """Each family's limit table (:func:`limit_rows`) for a failed run's report."""
+    lines: list[str] = []
+    for fam, r in results.items():
+        rows = family_limits(cfg, fam, r, table)
+        if not rows:
+            lines += ["", f"- {fam}: no start to evaluate"]
+            continue
+        what = (
+            "its best candidate"
+            if r.best is not None
+            else "its start nearest to stable (no start is stable on every tuning scenario)"
+        )
+        lines += [
+            "",
+            f"Every limit, **{fam}** family: {what}, worst over its "
+            f"{len(r.problem.scenarios)} tuning scenarios at every step (the spectral radius: "
+            "hold-out and box corners, both readings):",
+            "",
+            *limits_markdown(rows),
+        ]
+    return lines
 
 
 def _spec_study(cfg: TuneConfig, n_holdout: int, n_pool: int, elapsed: float) -> str:

@@ -45,7 +45,7 @@ from tuner.sim.sampled_loop import (
 from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
-from tuner.tuning.report import lead_table, spec_report
+from tuner.tuning.report import binding_summary, family_limits, lead_table, spec_report
 from tuner.tuning.shipping import PAPER_LABEL
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
@@ -241,7 +241,9 @@ def run_spec_job(
         "chosen_family": chosen,
         "shipped_family": shipped,
         "gate": gate_notes,
-        "families": {fam: _family_dict(r) for fam, r in results.items()},
+        "families": {
+            fam: _family_dict(r, family_limits(cfg, fam, r, table)) for fam, r in results.items()
+        },
         "comparison": table,
         "time_s": elapsed,
     }
@@ -350,12 +352,16 @@ def _outcome(
             gains_written=shipment.written,
             summary=lead_table(cfg, table, f"tuned ({shipment.name})"),
         )
-    main = results[chosen or next(iter(results))]
+    fam = chosen or next(iter(results))
+    main = results[fam]
     reason = (
         "the tuner found no gains that meet the specification: " + "; ".join(main.diagnosis)
         if chosen is None
         else "no result is stable on the loop that runs: " + "; ".join(shipment.notes)
     )
+    binding = binding_summary(family_limits(cfg, fam, main, table))
+    if binding:
+        reason += f"; binding ({fam}): {binding}"
     return shipping.TuneOutcome(
         out=out,
         exit_code=shipping.EXIT_NOT_CONVERGED,
@@ -365,9 +371,10 @@ def _outcome(
     )
 
 
-def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
+def _family_dict(r: SpecTuneResult, limits: list[dict[str, Any]]) -> dict[str, Any]:
     """One family's result for metrics.json: the best solve, the pool, the exchange, every
-    solve."""
+    limit with the value reached and the bound (``limits``, :func:`report.limit_rows`),
+    every solve."""
     b = r.best
     return {
         "structure": r.structure,
@@ -379,6 +386,7 @@ def _family_dict(r: SpecTuneResult) -> dict[str, Any]:
         "pool": r.pool,
         "exchange": r.exchange,
         "diagnosis": r.diagnosis,
+        "limits": limits,
         "time_s": r.time_s,
         "solves": [
             {

@@ -595,6 +595,15 @@ class SpecTuneResult:
     pool: dict[str, Any] | None = None
     diagnosis: list[str] = field(default_factory=list)
     time_s: float = 0.0
+    closest: dict[str, Any] | None = None
+    """Without a stable start (``best`` None): the exact summary (:meth:`SpecProblem.exact`)
+    of the start whose loop is nearest to stable, for the report's limit table."""
+
+    @property
+    def evidence(self) -> dict[str, Any] | None:
+        """The exact summary the report's limit table reads: the best result's, else the
+        closest start's (None: no start at all)."""
+        return self.best.exact if self.best is not None else self.closest
 
     @property
     def met(self) -> bool:
@@ -760,6 +769,9 @@ def tune_to_spec(
     search.solve_starts(result, _start_points(problem, cfg, starts, start_K, structure))
     if result.best is None:
         result.diagnosis = ["no start gives a stable loop on every tuning scenario"]
+        result.closest = _closest_start(
+            problem, _start_points(problem, cfg, starts, start_K, structure)
+        )
         result.time_s = time.perf_counter() - t_start
         return result
     for round_ in range(1, exchange_rounds + 1):
@@ -771,6 +783,17 @@ def tune_to_spec(
         result.diagnosis = _diagnose(result.problem, result.best.z, progress)
     result.time_s = time.perf_counter() - t_start
     return result
+
+
+def _closest_start(problem: SpecProblem, zs: list[np.ndarray]) -> dict[str, Any] | None:
+    """The exact summary of the start in ``zs`` whose loop decays fastest (none is stable:
+    the least unstable one), or None without starts."""
+    if not zs:
+        return None
+    Ks = [problem.K_of(z)[0] for z in zs]
+    K = max(Ks, key=problem.slowest_rate)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return problem.exact(K)
 
 
 def _start_points(
