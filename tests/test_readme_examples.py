@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import re
 import shlex
@@ -98,6 +99,15 @@ EXIT: dict[str, tuple[set[int], str]] = {
         {0, 3},
         "README: 0 certified, 3 not certified (the default gains: no common Lyapunov function)",
     ),
+    "cltune certify runs/t2/gains.json --model design": (
+        {0, 3},
+        "README: 0 certified, 3 not certified (runs/t2 holds the tiny study's gains, not the "
+        "default ones the README's design-model certificate is about)",
+    ),
+    "cltune robustness runs/t2/gains.json": (
+        {0, 3},
+        "docs/design.md section 6: robustness exits 3 when not certified",
+    ),
     "cltune validate runs/t2/gains.json --fidelity high --samples 16": (
         {0, 3},
         "README: --fidelity high exits 3 on a fail",
@@ -151,7 +161,7 @@ def test_the_readme_has_the_examples_this_test_names() -> None:
     # a renamed example must be renamed here too, or its expectation would go unchecked
     flat = {c for chain in COMMANDS for c in chain}
     assert len(flat) >= 25
-    assert FAST | OVERLAID | set(EXIT) <= flat
+    assert FAST | set(OVERLAID) | set(EXIT) <= flat
 
 
 @pytest.mark.parametrize("cmd", sorted(FAST))
@@ -190,11 +200,17 @@ def test_readme_example_runs(cmd, readme_run) -> None:
 
 @pytest.mark.slow
 def test_failed_readme_tunes_name_the_binding_limit(readme_run) -> None:
-    # the two README tunes that exit 4 say which limit binds, by how much, on stdout and in
-    # the failed run's report
-    for cmd in ("cltune tune --mode epsilon,c0",):
-        code, stdout, _ = readme_run[cmd]
-        assert code == 4
-        assert "binding (" in stdout
+    # the two README tunes that exit 4 say which limit binds on stdout; the spec tune's
+    # failed-report.md and failed-metrics.json list every limit with its value and bound
+    cwd = Path(readme_run["__cwd__"][1])
+    code, stdout, _ = readme_run["cltune tune --mode epsilon,c0"]
+    assert code == 4 and "binding (compensate): " in stdout
+    out = cwd / re.search(r"^wrote (\S+)/ \(gains\.json not written\)$", stdout, re.M)[1]
+    report = (out / "failed-report.md").read_text(encoding="utf-8")
+    for limit in ("overshoot", "peak deflection (gauge)", "peak deflection (true)"):
+        assert f"| {limit} | <= " in report, limit
+    assert "| decay, tuning scenarios | >= 0.1 1/s |" in report
+    families = json.loads((out / "failed-metrics.json").read_text(encoding="utf-8"))["families"]
+    assert all(any(r["binds"] for r in f["limits"]) for f in families.values())
     code, stdout, _ = readme_run["cltune tune --model design"]
     assert code == 4 and "spectral radius" in stdout
