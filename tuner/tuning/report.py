@@ -432,8 +432,9 @@ def family_limits(
 def binding_summary(rows: list[dict[str, Any]]) -> str:
     """The binding limits of :func:`limit_rows` in one line ('' when none binds)."""
     return "; ".join(
-        f"{r['limit']} {r['value']:.4g}{' ' + r['unit'] if r['unit'] else ''} "
-        f"(bound {r['kind']} {r['bound']:g})"
+        f"{r['limit']} "
+        + (f"{r['value']:.4g} {r['unit']}" if r["unit"] else f"{r['value']:.6f}")
+        + f" (bound {r['kind']} {r['bound']:g})"
         for r in rows
         if r["binds"]
     )
