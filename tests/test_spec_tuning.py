@@ -314,7 +314,7 @@ def test_infeasible_spec_exits_4_and_names_the_binding_limit(tmp_path, capsys) -
     assert rows["peak deflection (gauge)"]["bound"] == 0.5
     assert any(r["binds"] for r in rows.values())
     for r in rows.values():
-        assert r["binds"] == (r["kind"] != "clamped at" and r["by"] > 1e-9)
+        assert r["binds"] == (r["kind"] != "clamped at" and not float(r["by"]) <= 1e-9)
     # a failed run draws its best candidate, not shipped, against the paper's gains
     assert "Figures: `failed-envelope.png` (hold-out, largest step) and " in report
     assert "the best candidate (not shipped) against the paper's" in report
