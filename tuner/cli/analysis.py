@@ -1,4 +1,5 @@
-"""The analysis commands of ``cltune``: ``certify``, ``validate``, ``robustness``, ``pareto``.
+"""The analysis commands of ``cltune``: ``certify``, ``validate``, ``robustness``, ``pareto``,
+``margins``.
 
 Errors follow the CLI's rule: one line naming the flag or field and the rule, exit code 2;
 ``certify`` (and ``robustness``) exit 3 when the gains are not certified, ``validate
@@ -52,11 +53,12 @@ __all__ = ["add_commands"]
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``certify``, ``validate``, ``robustness`` and ``pareto`` to ``cltune``."""
+    """Add ``certify``, ``validate``, ``robustness``, ``pareto`` and ``margins`` to ``cltune``."""
     _add_certify(sub)
     _add_validate(sub)
     _add_robustness(sub)
     _add_pareto(sub)
+    _add_margins(sub)
 
 
 def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
@@ -518,3 +520,60 @@ def _run_robustness(args: argparse.Namespace) -> ExitCode:
     atomic_write_text(out / "summary.md", "# cltune robustness\n\n" + text)
     print_result(text, out)
     return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
+
+
+# --------------------------------------------------------------------------- margins
+def _add_margins(sub: argparse._SubParsersAction) -> None:
+    p = add_command(
+        sub,
+        "margins",
+        _run_margins,
+        help="stability margins of a gains file on the sampled loop, broken at the plant input",
+        description="The loop that runs ([loop] table of --config), broken at the applied "
+        "voltage, unsaturated, closed loop 1/(1 + L), for alpha read from the strain gauge "
+        "and from the tip angle: the balanced disk margin (with the gain and phase it "
+        "guarantees), the modulus margin min |1 + L|, the lower and upper gain margins, the "
+        "phase margin and the exact delay margin of every scenario of the hold-out set the "
+        "tune uses (--samples, --seed) and of the box corners, the worst of each with its "
+        "plant, and a local search over the box from the worst samples (docs/margins.md). "
+        "Writes margins.json, margins.md and two figures. Exit 0 when computed, 2 on errors.",
+    )
+    add_gains(p)
+    g = p.add_argument_group("scenarios")
+    add_samples(
+        g,
+        "fresh box samples (default: the config's holdout_samples, 256); 0: corners only",
+        default=None,
+        minimum=0,
+    )
+    add_seed(g, "seed of those samples (default: the config's holdout_seed)")
+    g.add_argument("--no-corners", action="store_true", help="leave out the 2^d box corners")
+    g.add_argument(
+        "--no-search", action="store_true", help="skip the local worst-case search over the box"
+    )
+    _add_config_and_out(p, "margins")
+
+
+def _run_margins(args: argparse.Namespace) -> ExitCode:
+    from tuner.analysis.margin_study import margin_study, write_margins
+    from tuner.analysis.study_kinds import analysis_config, box_for
+
+    loaded = load_gains_file(args.gains, require_validation=False)
+    cfg = analysis_config(args.config)
+    box = box_for(cfg, loaded)
+    n = cfg.holdout_samples if args.samples is None else args.samples
+    seed = cfg.holdout_seed if args.seed is None else args.seed
+    if n == 0 and args.no_corners:
+        raise ConfigError("--no-corners: needs --samples >= 1 (no scenarios otherwise)")
+    sets = {
+        "holdout": box.sample_scenarios(n, seed=seed, method=cfg.sampler) if n else [],
+        "corners": [] if args.no_corners else box.vertex_scenarios(),
+    }
+    out = out_folder(args.out, "margins")
+    study = margin_study(
+        loaded.K, cfg.loop, sets, box, search=not args.no_search, progress=reporter(args)
+    )
+    make_out_dir(out)
+    write_margins(study, out)
+    print_result(study.markdown() + "\n\n" + "\n".join(study.verdicts()), out)
+    return ExitCode.OK

@@ -72,6 +72,7 @@ __all__ = [
     "SampledPlants",
     "StabilityCheck",
     "closed_loop_matrices",
+    "continuous_plants",
     "discretise",
     "discretise_sets",
     "nominal_scenario",
@@ -80,6 +81,7 @@ __all__ = [
     "spectral_radius",
     "stability_check",
     "trajectory_function",
+    "zoh",
 ]
 
 ALPHA_SOURCES: tuple[str, ...] = ("gauge", "tip")
@@ -300,6 +302,75 @@ def _output_rows(n_modes: int, gauge_position: float) -> ca.Function:
     return ca.Function("am_output_rows", [p], rows, ["p"], ["c_alpha", "c_theta", "c_gauge"])
 
 
+def _parameter_columns(
+    scenarios: tuple[Scenario, ...], n_modes: int, stiffness_match: str
+) -> np.ndarray:
+    """The assumed-modes parameter vectors of the scenarios as columns, (14, S)."""
+    return np.column_stack(
+        [
+            AssumedModesParams.from_design(
+                s.params,
+                n_modes=n_modes,
+                stiffness_match=stiffness_match,  # type: ignore[arg-type]
+                modal_damping=s.modal_damping,
+            ).to_vector()
+            for s in scenarios
+        ]
+    )
+
+
+@lru_cache(maxsize=8)
+def _continuous_plants(
+    scenarios: tuple[Scenario, ...], n_modes: int, stiffness_match: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of every scenario's continuous plant x' = A x + B V, x = [q, q_dot]
+    (q = [eta_1..eta_N, theta]), shapes (S, 2N+2, 2N+2) and (S, 2N+2); read-only, cached."""
+    n = n_modes
+    S = len(scenarios)
+    P = _parameter_columns(scenarios, n, stiffness_match)
+    M, Kst, C, W = (
+        np.array(v, dtype=float) for v in assumed_modes_matrices(n).map(S)(P)
+    )  # each (n+1, S (n+1)) side by side
+    nq = n + 1
+    M = M.reshape(nq, S, nq).transpose(1, 0, 2)
+    Kst = Kst.reshape(nq, S, nq).transpose(1, 0, 2)
+    C = C.reshape(nq, S, nq).transpose(1, 0, 2)
+    W = W.reshape(nq, S).T
+    nx = 2 * nq
+    A = np.zeros((S, nx, nx))
+    A[:, :nq, nq:] = np.eye(nq)
+    A[:, nq:, :nq] = -np.linalg.solve(M, Kst)
+    A[:, nq:, nq:] = -np.linalg.solve(M, C)
+    B = np.zeros((S, nx))
+    B[:, nq:] = np.linalg.solve(M, W[..., None])[..., 0]
+    for arr in (A, B):
+        arr.setflags(write=False)
+    return A, B
+
+
+def continuous_plants(scenarios: list[Scenario], loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
+    """The continuous plants (A, B) that :func:`discretise` samples with a ZOH, one per
+    scenario: x' = A x + B V with x = [eta_1..eta_N, theta, their rates] (modal
+    coordinates [m], hub angle [rad]) and the applied voltage V [V]; shapes (S, 2N+2, 2N+2)
+    and (S, 2N+2), read-only (e.g. for an input delay that is not a whole sample)."""
+    if not isinstance(loop, LoopModel):
+        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
+    if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
+        raise ConfigError("scenarios: expected a non-empty list of plant.uncertainty.Scenario")
+    return _continuous_plants(tuple(scenarios), loop.n_modes, loop.stiffness_match)
+
+
+def zoh(A: np.ndarray, B: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """exp(A s) and int_0^s exp(A r) dr B of stacked (A, B), (S, n, n) and (S, n): the
+    exact zero-order-hold step over s [s] (``[Phi Gamma; 0 1] = expm([A B; 0 0] s)``)."""
+    S, nx = B.shape
+    aug = np.zeros((S, nx + 1, nx + 1))
+    aug[:, :nx, :nx] = A
+    aug[:, :nx, nx] = B
+    E = scipy.linalg.expm(aug * s)
+    return E[:, :nx, :nx], E[:, :nx, nx]
+
+
 @lru_cache(maxsize=8)
 def _zoh_plants(
     scenarios: tuple[Scenario, ...],
@@ -310,40 +381,12 @@ def _zoh_plants(
 ) -> tuple[np.ndarray, ...]:
     """(Phi, Gamma, c_alpha, c_theta, c_gauge) of every scenario, read-only; cached (the
     same scenarios are discretised for both alpha readings and for many gain rows)."""
-    n = n_modes
     S = len(scenarios)
-    P = np.column_stack(
-        [
-            AssumedModesParams.from_design(
-                s.params,
-                n_modes=n,
-                stiffness_match=stiffness_match,  # type: ignore[arg-type]
-                modal_damping=s.modal_damping,
-            ).to_vector()
-            for s in scenarios
-        ]
-    )
-    M, Kst, C, W = (
-        np.array(v, dtype=float) for v in assumed_modes_matrices(n).map(S)(P)
-    )  # each (n+1, S (n+1)) side by side
-    nq = n + 1
-    M = M.reshape(nq, S, nq).transpose(1, 0, 2)
-    Kst = Kst.reshape(nq, S, nq).transpose(1, 0, 2)
-    C = C.reshape(nq, S, nq).transpose(1, 0, 2)
-    W = W.reshape(nq, S).T
-    Minv_K = np.linalg.solve(M, Kst)
-    Minv_C = np.linalg.solve(M, C)
-    Minv_W = np.linalg.solve(M, W[..., None])[..., 0]
-    nx = 2 * nq
-    # exact ZOH: expm of [[A, B], [0, 0]] T, stacked
-    aug = np.zeros((S, nx + 1, nx + 1))
-    aug[:, :nq, nq:nx] = np.eye(nq)
-    aug[:, nq:nx, :nq] = -Minv_K
-    aug[:, nq:nx, nq:nx] = -Minv_C
-    aug[:, nq:nx, nx] = Minv_W
-    E = scipy.linalg.expm(aug * dt)
-    Phi, Gamma = E[:, :nx, :nx], E[:, :nx, nx]
-    rows = _output_rows(n, gauge_position).map(S)(P)
+    A, B = _continuous_plants(scenarios, n_modes, stiffness_match)
+    Phi, Gamma = zoh(A, B, dt)
+    nx = A.shape[1]
+    P = _parameter_columns(scenarios, n_modes, stiffness_match)
+    rows = _output_rows(n_modes, gauge_position).map(S)(P)
     c_alpha, c_theta, c_gauge = (np.array(r, dtype=float).reshape(S, nx) for r in rows)
     out = (Phi, Gamma, c_alpha, c_theta, c_gauge)
     for arr in out:

@@ -1,0 +1,407 @@
+"""Worst stability margins over scenario sets and the uncertainty box (docs/margins.md).
+
+:func:`margin_study` computes the margins of :mod:`tuner.analysis.margins` for a gain row
+on every scenario of some sets (e.g. the hold-out samples and the box corners), for both
+alpha readings, finds the worst of each margin with its plant, and searches the box locally
+from the worst samples (:func:`worst_case_search`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from plant.errors import ConfigError
+from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
+from tuner.analysis.margins import (
+    DELAY_MAX_SAMPLES,
+    METRICS,
+    LoopMargins,
+    _chunked,
+    _disk,
+    _gain,
+    _modal,
+    _refined_min,
+    delay_margin,
+    frequency_grid,
+    loop_margins,
+)
+from tuner.sim.sampled_loop import ALPHA_SOURCES, LoopModel, discretise, spectral_radius
+
+__all__ = [
+    "SEARCH_METRICS",
+    "MarginStudy",
+    "margin_study",
+    "scenario_parameters",
+    "unit_point",
+    "worst_case_search",
+    "write_margins",
+]
+
+SEARCH_METRICS: tuple[str, ...] = ("disk", "delay_s")
+"""The margins :func:`margin_study` searches the box for."""
+
+
+# --------------------------------------------------------------------------- worst case
+def unit_point(box: UncertaintyBox, scenario: Scenario) -> np.ndarray:
+    """The point of the unit cube (:meth:`UncertaintyBox.scenarios_at_unit`) of ``scenario``
+    (clipped to [0, 1]), shape (dimension,)."""
+    u = []
+    for iv in box.intervals:
+        if iv.name in LOOP_PARAM_NAMES:
+            v = getattr(scenario, iv.name)
+        else:
+            v = getattr(scenario.params, iv.name)
+        u.append((v - iv.lo) / (iv.hi - iv.lo))
+    return np.clip(np.array(u, dtype=float), 0.0, 1.0)
+
+
+def _margins_of(K: np.ndarray, scenarios: list[Scenario], loop: Any, metric: str) -> np.ndarray:
+    """One margin of each scenario (0 for an unstable loop), batched."""
+    plants = discretise(scenarios, loop)
+    if metric == "delay_s":
+        return delay_margin(K, plants)
+    model = _modal(K, plants)
+    w = frequency_grid(plants)
+    fn = _disk if metric == "disk" else (lambda x: np.abs(1 + x))
+    value, _ = _refined_min(model, w, fn(_chunked(model, w)), fn)
+    return np.where(spectral_radius(K, plants) < 1, value, 0.0)
+
+
+def worst_case_search(
+    K: Any,
+    box: UncertaintyBox,
+    loop: Any,
+    starts: list[Scenario],
+    *,
+    metric: str = "disk",
+    iterations: int = 20,
+) -> dict[str, Any]:
+    """Local search over the box for the plant with the smallest margin ``metric``
+    (``disk``, ``modulus`` or ``delay_s``) from each scenario of ``starts`` (e.g. the 3
+    worst samples): a compass search on the unit cube (from each point, the 2 d points
+    one step along each axis, clipped to the box, all starts batched; move to the best,
+    else halve the step; steps 1/4 down to 1/128), at most ``iterations`` rounds.
+
+    The margin found is that of a plant in the box, so the worst case over the box is at
+    most this value (a bound on the worst case from inside the box, as the lower bound
+    on the worst-case gain of MATLAB's ``wcdiskmargin``).
+
+    Returns
+    -------
+    dict
+        ``metric``, ``value`` (the margin found), ``start_values``, ``unit`` (the plant's
+        point of the unit cube), ``parameters`` (the box's quantities there, SI) and
+        ``evaluations`` (margins computed).
+    """
+    if metric not in ("disk", "modulus", "delay_s"):
+        raise ConfigError(f"metric: expected 'disk', 'modulus' or 'delay_s', got {metric!r}")
+    if not starts:
+        raise ConfigError("starts: expected at least one scenario to search from")
+    K = _gain(K)
+    d = box.dimension
+    U = np.array([unit_point(box, sc) for sc in starts])
+    f = _margins_of(K, box.scenarios_at_unit(U), loop, metric)
+    start_values = f.tolist()
+    h = np.full(len(starts), 0.25)
+    dirs = np.vstack([np.eye(d), -np.eye(d)])
+    evals = len(starts)
+    for _ in range(iterations):
+        live = np.nonzero(h >= 1 / 128)[0]
+        if not live.size:
+            break
+        cand = np.clip(U[live, None, :] + h[live, None, None] * dirs[None], 0.0, 1.0)
+        fc = _margins_of(K, box.scenarios_at_unit(cand.reshape(-1, d)), loop, metric)
+        fc = fc.reshape(live.size, 2 * d)
+        evals += fc.size
+        j = np.argmin(fc, axis=1)
+        best = fc[np.arange(live.size), j]
+        moved = best < f[live]
+        U[live[moved]] = cand[moved, j[moved]]
+        f[live[moved]] = best[moved]
+        h[live[~moved]] /= 2
+    i = int(np.argmin(f))
+    worst = box.scenarios_at_unit(U[i])[0]
+    return {
+        "metric": metric,
+        "value": float(f[i]),
+        "start_values": start_values,
+        "unit": U[i].tolist(),
+        "parameters": scenario_parameters(box, worst),
+        "evaluations": evals,
+    }
+
+
+def scenario_parameters(box: UncertaintyBox, scenario: Scenario) -> dict[str, float]:
+    """The box's uncertain quantities at ``scenario`` (SI; tied ones under their own name)."""
+    out = {}
+    for iv in box.intervals:
+        src = scenario if iv.name in LOOP_PARAM_NAMES else scenario.params
+        out[iv.name] = float(getattr(src, iv.name))
+    return out
+
+
+# --------------------------------------------------------------------------- the study
+ROWS: dict[str, str] = {
+    "disk": "disk margin α (balanced)",
+    "modulus": "modulus margin (least distance of L to -1)",
+    "gain_lower": "lower gain margin",
+    "gain_upper": "upper gain margin",
+    "phase_deg": "phase margin",
+    "delay_s": "delay margin",
+}
+"""Row names of the margins table, per metric of :data:`METRICS`."""
+
+CURVE_POINTS = 1200
+"""Frequencies of the common grid the figures show."""
+
+
+@dataclass(frozen=True)
+class MarginStudy:
+    """Margins of one gain row over scenario sets, both alpha readings.
+
+    Attributes
+    ----------
+    K : ndarray (4,)
+    labels : dict
+        Per reading: the loop's :attr:`LoopModel.label` (named in every verdict line).
+    sets : dict
+        ``{set name: {reading: LoopMargins}}``.
+    counts : dict
+        Scenarios per set.
+    worst : dict
+        ``{reading: {metric: {"value", "set", "index", "freq_hz", "parameters"}}}``.
+    search : dict
+        ``{reading: {metric: worst_case_search result}}`` (empty when not searched).
+    curves : dict
+        Per reading: ``f_hz`` (n,), ``L`` (S, n) over every set in order, ``disk`` (S, n),
+        ``worst`` (the row of the worst disk margin), ``mode_bands_hz`` (N, 2): what the
+        figures draw.
+    dt : float
+        Loop period [s].
+    elapsed_s : float
+    """
+
+    K: np.ndarray
+    labels: dict[str, str]
+    sets: dict[str, dict[str, LoopMargins]]
+    counts: dict[str, int]
+    worst: dict[str, dict[str, dict[str, Any]]]
+    search: dict[str, dict[str, dict[str, Any]]]
+    curves: dict[str, dict[str, Any]]
+    dt: float
+    elapsed_s: float
+
+    def document(self) -> dict[str, Any]:
+        """Everything but the curves, as plain data (margins.json)."""
+        return {
+            "K": self.K.tolist(),
+            "convention": "loop broken at the plant input (applied voltage), unsaturated, "
+            "negative feedback: closed loop 1 / (1 + L); docs/margins.md",
+            "models": self.labels,
+            "scenarios": self.counts,
+            "delay_scan_limit_samples": DELAY_MAX_SAMPLES,
+            "worst": self.worst,
+            "worst_case_search": self.search,
+            "elapsed_s": self.elapsed_s,
+        }
+
+    def markdown(self) -> str:
+        """The table per reading (worst over the sets, where, and the box search)."""
+        sets = ", ".join(f"{name} {n}" for name, n in self.counts.items())
+        lines = [f"Stability margins of K = {np.round(self.K, 6).tolist()} over {sets}."]
+        for src, label in self.labels.items():
+            lines += [
+                "",
+                f"### {src} reading: {label}",
+                "",
+                "| margin | worst | where | at | worst-case search |",
+                "|---|---|---|---|---|",
+            ]
+            for metric in METRICS:
+                w = self.worst[src][metric]
+                found = self.search.get(src, {}).get(metric)
+                lines.append(
+                    f"| {ROWS[metric]} | {_show(metric, w['value'], self.dt)} | "
+                    f"{_where(metric, w)} | {_hz(w['freq_hz'])} | "
+                    + (_show(metric, found["value"], self.dt) if found else "-")
+                    + " |"
+                )
+        return "\n".join(lines)
+
+    def verdicts(self) -> list[str]:
+        """One line per reading naming the model: the worst disk, modulus and delay margins."""
+        out = []
+        for src, label in self.labels.items():
+            w = self.worst[src]
+            found = self.search.get(src, {})
+            disk, delay = (
+                min([w[k]["value"], *([found[k]["value"]] if k in found else [])])
+                for k in ("disk", "delay_s")
+            )
+            out.append(
+                f"margins on the {label}: worst disk margin {_show('disk', disk, self.dt)}, "
+                f"modulus margin {w['modulus']['value']:.3f}, delay margin "
+                f"{_show('delay_s', delay, self.dt)} (sets and box search)"
+            )
+        return out
+
+
+def _where(metric: str, w: dict[str, Any]) -> str:
+    """Set and index of the worst scenario; '-' when no scenario has the margin (no
+    crossing, or a delay margin beyond the scan)."""
+    v = w["value"]
+    none = (metric == "gain_lower" and v == 0) or not math.isfinite(v)
+    return "-" if none else f"{w['set']} #{w['index']}"
+
+
+def _hz(f: float) -> str:
+    return f"{f:.2f} Hz" if math.isfinite(f) else "-"
+
+
+def _show(metric: str, v: float, dt: float) -> str:
+    """A margin for the table, with its unit."""
+    if metric == "disk":
+        if v >= 2:
+            return f"{v:.3f} (±inf dB, ±{math.degrees(2 * math.atan(v / 2)):.1f} deg)"
+        db = 20 * math.log10((2 + v) / (2 - v))
+        return f"{v:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(v / 2)):.1f} deg)"
+    if metric in ("gain_lower", "gain_upper"):
+        if v == 0 or not math.isfinite(v):
+            return "none" if v == 0 or v == math.inf else "-"
+        return f"{v:.3f} ({20 * math.log10(v):+.2f} dB)"
+    if metric == "phase_deg":
+        return f"{v:.1f} deg" if math.isfinite(v) else "none (|L| never 1)"
+    if metric == "delay_s":
+        if not math.isfinite(v):
+            return f"> {DELAY_MAX_SAMPLES * dt * 1e3:g} ms (> {DELAY_MAX_SAMPLES:g} samples)"
+        return f"{v * 1e3:.3f} ms ({v / dt:.3f} samples)"
+    return f"{v:.3f}"
+
+
+def _freq_of(m: LoopMargins, metric: str, i: int) -> float:
+    attr = {
+        "disk": "disk_freq_hz",
+        "modulus": "modulus_freq_hz",
+        "gain_lower": "gain_lower_freq_hz",
+        "gain_upper": "gain_upper_freq_hz",
+        "phase_deg": "phase_freq_hz",
+    }.get(metric)
+    return float(getattr(m, attr)[i]) if attr else math.nan
+
+
+def _mode_bands(plants: Any) -> np.ndarray:
+    """Frequency range [Hz] of each flexible mode over the scenarios, (N, 2)."""
+    nx = 2 * plants.loop.n_modes + 2
+    s = np.log(np.linalg.eigvals(plants.F[:, :nx, :nx]).astype(complex)) / plants.loop.dt
+    f = np.sort(np.where(s.imag > 0, np.abs(s), np.nan), axis=1)[:, : plants.loop.n_modes]
+    return np.column_stack([np.nanmin(f, 0), np.nanmax(f, 0)]) / (2 * np.pi)
+
+
+def margin_study(
+    K: Any,
+    loop: LoopModel,
+    sets: dict[str, list[Scenario]],
+    box: UncertaintyBox,
+    *,
+    search: bool = True,
+    progress: Callable[[str], None] = lambda _: None,
+) -> MarginStudy:
+    """The margins of ``K`` on ``loop`` for every scenario of ``sets`` (non-empty lists),
+    gauge and tip reading, the worst of each with its plant and, with ``search``, a
+    :func:`worst_case_search` of the disk and delay margins from the 3 worst scenarios."""
+    t0 = time.perf_counter()
+    K = _gain(K)
+    sets = {name: sc for name, sc in sets.items() if sc}
+    if not sets:
+        raise ConfigError("sets: expected at least one non-empty scenario set")
+    every = [s for sc in sets.values() for s in sc]
+    out: dict[str, dict[str, LoopMargins]] = {name: {} for name in sets}
+    worst: dict[str, dict[str, dict[str, Any]]] = {}
+    found: dict[str, dict[str, dict[str, Any]]] = {}
+    curves: dict[str, dict[str, Any]] = {}
+    labels = {src: loop.reading(src).label for src in ALPHA_SOURCES}
+    for src in ALPHA_SOURCES:
+        lp = loop.reading(src)
+        progress(f"margins: {len(every)} scenarios, {src} reading")
+        for name, sc in sets.items():
+            out[name][src] = loop_margins(K, discretise(sc, lp))
+        worst[src] = {}
+        for metric in METRICS:
+            best: tuple[float, str, int] | None = None
+            for name, by_src in out.items():
+                m = by_src[src]
+                i = m.worst(metric)
+                v = float(getattr(m, metric)[i])
+                key = abs(v) if metric == "phase_deg" else (-v if metric == "gain_lower" else v)
+                if best is None or key < best[0]:
+                    best = (key, name, i)
+            assert best is not None
+            _, name, i = best
+            m = out[name][src]
+            worst[src][metric] = {
+                "value": float(getattr(m, metric)[i]),
+                "set": name,
+                "index": i,
+                "freq_hz": _freq_of(m, metric, i),
+                "parameters": scenario_parameters(box, sets[name][i]),
+                **(
+                    {
+                        "gain_db": float(m.disk_gain_db[i]),
+                        "phase_deg": float(m.disk_phase_deg[i]),
+                    }
+                    if metric == "disk"
+                    else {}
+                ),
+            }
+        if search:
+            found[src] = {}
+            for metric in SEARCH_METRICS:
+                values = np.concatenate([getattr(out[n][src], metric) for n in sets])
+                if not np.isfinite(values).any():
+                    continue  # beyond the scan: nothing to search for
+                starts = [every[i] for i in np.argsort(values)[:3]]
+                progress(f"margins: worst-case search of the {src} {ROWS[metric]}")
+                found[src][metric] = worst_case_search(K, box, lp, starts, metric=metric)
+        plants = discretise(every, lp)
+        f_hz = np.logspace(-2, np.log10(0.5 / lp.dt), CURVE_POINTS)
+        model = _modal(K, plants)
+        L = _chunked(model, 2 * np.pi * f_hz)
+        dm = _disk(L)
+        curves[src] = {
+            "f_hz": f_hz,
+            "L": L,
+            "disk": dm,
+            "worst": int(np.argmin(np.concatenate([out[n][src].disk for n in sets]))),
+            "mode_bands_hz": _mode_bands(plants),
+        }
+    return MarginStudy(
+        K=K,
+        labels=labels,
+        sets=out,
+        counts={name: len(sc) for name, sc in sets.items()},
+        worst=worst,
+        search=found,
+        curves=curves,
+        dt=loop.dt,
+        elapsed_s=time.perf_counter() - t0,
+    )
+
+
+def write_margins(study: MarginStudy, out: Any) -> list[str]:
+    """Write ``margins.json``, ``margins.md``, ``margins_nyquist.png`` and
+    ``margins_disk.png`` into the folder ``out``; returns the names."""
+    from plant._io import atomic_write_json, atomic_write_text
+    from tuner.plots.common import save_figure
+    from tuner.plots.margins import plot_disk_envelope, plot_nyquist
+
+    atomic_write_json(out / "margins.json", study.document())
+    atomic_write_text(out / "margins.md", "# Stability margins\n\n" + study.markdown() + "\n")
+    save_figure(plot_nyquist(study), out / "margins_nyquist.png")
+    save_figure(plot_disk_envelope(study), out / "margins_disk.png")
+    return ["margins.json", "margins.md", "margins_nyquist.png", "margins_disk.png"]
