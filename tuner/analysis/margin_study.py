@@ -29,6 +29,7 @@ from tuner.analysis.margins import (
     _refined_min,
     delay_margin,
     frequency_grid,
+    frequency_response,
     loop_margins,
 )
 from tuner.sim.sampled_loop import ALPHA_SOURCES, LoopModel, discretise, spectral_radius
@@ -157,8 +158,8 @@ ROWS: dict[str, str] = {
 }
 """Row names of the margins table, per metric of :data:`METRICS`."""
 
-CURVE_POINTS = 1200
-"""Frequencies of the common grid the figures show."""
+CURVE_POINTS = 3000
+"""Frequencies of the common grid of the disk-margin envelope (0.05 Hz to Nyquist)."""
 
 
 @dataclass(frozen=True)
@@ -170,8 +171,10 @@ class MarginStudy:
     K : ndarray (4,)
     labels : dict
         Per reading: the loop's :attr:`LoopModel.label` (named in every verdict line).
-    sets : dict
-        ``{set name: {reading: LoopMargins}}``.
+    margins : dict
+        ``{reading: LoopMargins}`` of every scenario, the sets one after the other.
+    set_names : list
+        (set name, index in the set) of each of those scenarios.
     counts : dict
         Scenarios per set.
     worst : dict
@@ -179,9 +182,11 @@ class MarginStudy:
     search : dict
         ``{reading: {metric: worst_case_search result}}`` (empty when not searched).
     curves : dict
-        Per reading: ``f_hz`` (n,), ``L`` (S, n) over every set in order, ``disk`` (S, n),
-        ``worst`` (the row of the worst disk margin), ``mode_bands_hz`` (N, 2): what the
-        figures draw.
+        Per reading, what the figures draw: ``w`` [rad/s] and ``L``, (S, n), every set's
+        scenarios in order, each on its :func:`frequency_grid`; ``f_hz`` (n',) [Hz] with
+        ``disk_worst`` and ``disk_median`` (n',) over the scenarios; ``worst`` (the row of
+        the worst disk margin) and ``worst_L``, its L on a dense grid; ``mode_bands_hz``
+        (N, 2), each link mode's range [Hz].
     dt : float
         Loop period [s].
     elapsed_s : float
@@ -189,7 +194,8 @@ class MarginStudy:
 
     K: np.ndarray
     labels: dict[str, str]
-    sets: dict[str, dict[str, LoopMargins]]
+    margins: dict[str, LoopMargins]
+    set_names: list[tuple[str, int]]
     counts: dict[str, int]
     worst: dict[str, dict[str, dict[str, Any]]]
     search: dict[str, dict[str, dict[str, Any]]]
@@ -303,6 +309,29 @@ def _mode_bands(plants: Any) -> np.ndarray:
     return np.column_stack([np.nanmin(f, 0), np.nanmax(f, 0)]) / (2 * np.pi)
 
 
+def _curves(K: np.ndarray, plants: Any, worst: int) -> dict[str, Any]:
+    """What the figures draw (:attr:`MarginStudy.curves`)."""
+    model = _modal(K, plants)
+    w = frequency_grid(plants)
+    f_hz = np.logspace(np.log10(0.05), np.log10(0.5 / plants.loop.dt), CURVE_POINTS)
+    dm = np.empty((2, f_hz.size))
+    for a in range(0, f_hz.size, 500):  # the envelope, in blocks of frequencies
+        d = _disk(_chunked(model, 2 * np.pi * f_hz[a : a + 500]))
+        dm[:, a : a + 500] = d.min(0), np.median(d, 0)
+    one = plants.subset([worst])
+    w1 = np.sort(np.concatenate([frequency_grid(one, 20000)[0], w[worst]]))
+    return {
+        "w": w,
+        "L": _chunked(model, w),
+        "f_hz": f_hz,
+        "disk_worst": dm[0],
+        "disk_median": dm[1],
+        "worst": worst,
+        "worst_L": frequency_response(K, one, w1)[0],
+        "mode_bands_hz": _mode_bands(plants),
+    }
+
+
 def margin_study(
     K: Any,
     loop: LoopModel,
@@ -321,7 +350,8 @@ def margin_study(
     if not sets:
         raise ConfigError("sets: expected at least one non-empty scenario set")
     every = [s for sc in sets.values() for s in sc]
-    out: dict[str, dict[str, LoopMargins]] = {name: {} for name in sets}
+    names = [(name, i) for name, sc in sets.items() for i in range(len(sc))]
+    out: dict[str, LoopMargins] = {}
     worst: dict[str, dict[str, dict[str, Any]]] = {}
     found: dict[str, dict[str, dict[str, Any]]] = {}
     curves: dict[str, dict[str, Any]] = {}
@@ -329,32 +359,19 @@ def margin_study(
     for src in ALPHA_SOURCES:
         lp = loop.reading(src)
         progress(f"margins: {len(every)} scenarios, {src} reading")
-        for name, sc in sets.items():
-            out[name][src] = loop_margins(K, discretise(sc, lp))
+        plants = discretise(every, lp)
+        m = out[src] = loop_margins(K, plants)
         worst[src] = {}
         for metric in METRICS:
-            best: tuple[float, str, int] | None = None
-            for name, by_src in out.items():
-                m = by_src[src]
-                i = m.worst(metric)
-                v = float(getattr(m, metric)[i])
-                key = abs(v) if metric == "phase_deg" else (-v if metric == "gain_lower" else v)
-                if best is None or key < best[0]:
-                    best = (key, name, i)
-            assert best is not None
-            _, name, i = best
-            m = out[name][src]
+            i = m.worst(metric)
             worst[src][metric] = {
                 "value": float(getattr(m, metric)[i]),
-                "set": name,
-                "index": i,
+                "set": names[i][0],
+                "index": names[i][1],
                 "freq_hz": _freq_of(m, metric, i),
-                "parameters": scenario_parameters(box, sets[name][i]),
+                "parameters": scenario_parameters(box, every[i]),
                 **(
-                    {
-                        "gain_db": float(m.disk_gain_db[i]),
-                        "phase_deg": float(m.disk_phase_deg[i]),
-                    }
+                    {"gain_db": float(m.disk_gain_db[i]), "phase_deg": float(m.disk_phase_deg[i])}
                     if metric == "disk"
                     else {}
                 ),
@@ -362,28 +379,18 @@ def margin_study(
         if search:
             found[src] = {}
             for metric in SEARCH_METRICS:
-                values = np.concatenate([getattr(out[n][src], metric) for n in sets])
+                values = getattr(m, metric)
                 if not np.isfinite(values).any():
                     continue  # beyond the scan: nothing to search for
                 starts = [every[i] for i in np.argsort(values)[:3]]
                 progress(f"margins: worst-case search of the {src} {ROWS[metric]}")
                 found[src][metric] = worst_case_search(K, box, lp, starts, metric=metric)
-        plants = discretise(every, lp)
-        f_hz = np.logspace(-2, np.log10(0.5 / lp.dt), CURVE_POINTS)
-        model = _modal(K, plants)
-        L = _chunked(model, 2 * np.pi * f_hz)
-        dm = _disk(L)
-        curves[src] = {
-            "f_hz": f_hz,
-            "L": L,
-            "disk": dm,
-            "worst": int(np.argmin(np.concatenate([out[n][src].disk for n in sets]))),
-            "mode_bands_hz": _mode_bands(plants),
-        }
+        curves[src] = _curves(K, plants, m.worst("disk"))
     return MarginStudy(
         K=K,
         labels=labels,
-        sets=out,
+        margins=out,
+        set_names=names,
         counts={name: len(sc) for name, sc in sets.items()},
         worst=worst,
         search=found,

@@ -38,11 +38,11 @@ def _nyquist_panel(ax: Axes, study: Any, src: str, lim: tuple[float, ...], legen
     from matplotlib.patches import Circle
 
     c = study.curves[src]
-    L = c["L"]
+    L = c["L"]  # each row on its own grid (dense at the modes); ends at the Nyquist frequency
     segs = [np.column_stack([row.real, row.imag]) for row in L]
     segs += [np.column_stack([row.real, -row.imag]) for row in L]  # negative frequencies
     ax.add_collection(
-        LineCollection(segs, colors=READING_STYLE[src], linewidths=0.3, alpha=0.15, zorder=1)
+        LineCollection(segs, colors=READING_STYLE[src], linewidths=0.3, alpha=0.06, zorder=1)
     )
     alpha = study.worst[src]["disk"]["value"]
     centre, radius = exclusion_disk(alpha)
@@ -54,10 +54,12 @@ def _nyquist_panel(ax: Axes, study: Any, src: str, lim: tuple[float, ...], legen
             edgecolor="tab:red",
             alpha=0.25,
             zorder=2,
-            label=f"exclusion disk of the worst disk margin α = {alpha:.3f}",
+            label=f"exclusion disk of the worst disk margin α = {alpha:.3f} "
+            f"(±{study.worst[src]['disk']['gain_db']:.2f} dB, "
+            f"±{study.worst[src]['disk']['phase_deg']:.1f} deg at once)",
         )
     )
-    worst = L[c["worst"]]
+    worst = c["worst_L"]
     w = study.worst[src]["disk"]
     ax.plot(
         worst.real,
@@ -91,12 +93,13 @@ def plot_nyquist(study: Any, title: str = "") -> Figure:
     fig, axes = plt.subplots(len(readings), 2, figsize=(12, 5.6 * len(readings)), squeeze=False)
     n = sum(study.counts.values())
     for row, src in zip(axes, readings, strict=True):
-        _nyquist_panel(row[0], study, src, (-4.0, 2.0, -3.0, 3.0), legend=True)
+        _nyquist_panel(row[0], study, src, (-3.0, 2.0, -2.5, 2.5), legend=True)
         row[0].set_title(f"{src} reading: {n} plants (overview)", fontsize=10)
         _, radius = exclusion_disk(study.worst[src]["disk"]["value"])
-        r = max(0.6, 2.5 * radius)
+        r = max(0.05, 3 * study.worst[src]["modulus"]["value"], 2.5 * radius)
         _nyquist_panel(row[1], study, src, (-1 - r, -1 + r, -r, r), legend=False)
-        row[1].set_title(f"{src} reading: zoom on -1", fontsize=10)
+        closest = study.worst[src]["modulus"]["value"]
+        row[1].set_title(f"{src} reading: zoom on -1 (closest approach {closest:.3f})", fontsize=10)
     fig.suptitle(
         title
         or "Loop broken at the plant input, closed loop 1/(1 + L): Nyquist curves over the "
@@ -117,11 +120,12 @@ def plot_disk_envelope(study: Any, title: str = "") -> Figure:
     fig, axes = plt.subplots(len(readings), 1, figsize=(10, 3.8 * len(readings)), squeeze=False)
     for ax, src in zip(axes[:, 0], readings, strict=True):
         c = study.curves[src]
-        f, dm = c["f_hz"], np.minimum(c["disk"], 2.0)
+        f = c["f_hz"]
+        lo, med = np.minimum(c["disk_worst"], 2.0), np.minimum(c["disk_median"], 2.0)
         colour = READING_STYLE[src]
-        ax.fill_between(f, dm.min(0), np.median(dm, 0), color=colour, alpha=0.15, lw=0)
-        ax.semilogx(f, dm.min(0), color=colour, lw=1.5, label="worst over the scenarios")
-        ax.semilogx(f, np.median(dm, 0), color=colour, lw=1.0, ls="--", label="median")
+        ax.fill_between(f, lo, med, color=colour, alpha=0.15, lw=0)
+        ax.semilogx(f, lo, color=colour, lw=1.2, label="worst over the scenarios")
+        ax.semilogx(f, med, color=colour, lw=1.0, ls="--", label="median")
         w = study.worst[src]["disk"]
         ax.axhline(w["value"], color="tab:red", lw=0.8, ls=":")
         ax.plot(
@@ -129,7 +133,8 @@ def plot_disk_envelope(study: Any, title: str = "") -> Figure:
             [w["value"]],
             "v",
             color="tab:red",
-            label=f"worst disk margin {w['value']:.3f} at {w['freq_hz']:.1f} Hz "
+            label=f"worst disk margin (refined per plant) {w['value']:.3f} at "
+            f"{w['freq_hz']:.1f} Hz "
             f"(±{w['gain_db']:.2f} dB, ±{w['phase_deg']:.1f} deg)",
         )
         for k, (lo, hi) in enumerate(c["mode_bands_hz"]):
@@ -140,7 +145,7 @@ def plot_disk_envelope(study: Any, title: str = "") -> Figure:
                     color="0.5",
                     alpha=0.2,
                     lw=0,
-                    label="link modes (range)" if k == 0 else None,
+                    label="link modes: frequency range over the scenarios" if k == 0 else None,
                 )
                 ax.text(
                     math.sqrt(lo * hi), 1.93, f"mode {k + 1}", ha="center", va="top", fontsize=7
