@@ -47,7 +47,6 @@ __all__ = [
     "frequency_grid",
     "frequency_response",
     "loop_margins",
-    "open_loop",
 ]
 
 DELAY_STEP = 0.25
@@ -75,32 +74,6 @@ _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 def _gain(K: Any) -> np.ndarray:
     return finite_array("K", np.ravel(np.asarray(K, dtype=float)), shape=(4,))
-
-
-def open_loop(K: Any, plants: SampledPlants) -> tuple[np.ndarray, ...]:
-    """L(z) = C (zI - A)^-1 B + D of every scenario, the loop broken at the plant input.
-
-    Input: the voltage entering the plant's ZOH [V]; output: minus the voltage the law
-    commands [V]. The states are those of ``plants`` (with ``delay_samples = 1`` the last
-    one holds the law's command). ``A - B C`` is :func:`closed_loop_matrices`.
-
-    Returns
-    -------
-    A : (S, m, m), B : (S, m), C : (S, m), D : (S,)
-    """
-    K = _gain(K)
-    H = np.einsum("j,sjm->sm", K, plants.Ce)
-    if not plants.loop.delay_samples:
-        return plants.F.copy(), plants.G.copy(), -H, np.zeros(plants.size)
-    A = plants.F.copy()
-    nx = 2 * plants.loop.n_modes + 2
-    B = np.zeros_like(plants.G)
-    B[:, :nx] = A[:, :nx, -1]  # Gamma: the plant now takes the input ...
-    A[:, :nx, -1] = 0.0
-    A[:, -1, :] = H  # ... and the last state holds the command V_(k-1)
-    C = np.zeros_like(plants.G)
-    C[:, -1] = -1.0
-    return A, B, C, np.zeros(plants.size)
 
 
 @dataclass(frozen=True)

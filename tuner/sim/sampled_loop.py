@@ -76,6 +76,7 @@ __all__ = [
     "discretise",
     "discretise_sets",
     "nominal_scenario",
+    "open_loop_matrices",
     "simulate_sampled",
     "smooth_decay_rate",
     "spectral_radius",
@@ -457,6 +458,33 @@ def closed_loop_matrices(K: np.ndarray, plants: SampledPlants) -> np.ndarray:
     """A_cl = F + G K^T Ce of every scenario, shape (S, m, m)."""
     K = np.asarray(K, dtype=float).reshape(4)
     return plants.F + plants.G[:, :, None] * np.einsum("j,sjm->sm", K, plants.Ce)[:, None, :]
+
+
+def open_loop_matrices(K: Any, plants: SampledPlants) -> tuple[np.ndarray, ...]:
+    """L(z) = C (zI - A)^-1 B + D of every scenario, the loop broken at the plant input.
+
+    Input: the voltage entering the plant's ZOH [V]; output: minus the voltage the law
+    commands [V]. The states are those of ``plants`` (with ``delay_samples = 1`` the last
+    one holds the law's command). ``A - B C`` is :func:`closed_loop_matrices`, so the closed
+    loop is 1 / (1 + L) (:mod:`tuner.analysis.margins`, docs/margins.md).
+
+    Returns
+    -------
+    A : (S, m, m), B : (S, m), C : (S, m), D : (S,)
+    """
+    K = np.asarray(K, dtype=float).reshape(4)
+    H = np.einsum("j,sjm->sm", K, plants.Ce)
+    if not plants.loop.delay_samples:
+        return plants.F.copy(), plants.G.copy(), -H, np.zeros(plants.size)
+    A = plants.F.copy()
+    nx = 2 * plants.loop.n_modes + 2
+    B = np.zeros_like(plants.G)
+    B[:, :nx] = A[:, :nx, -1]  # Gamma: the plant now takes the input ...
+    A[:, :nx, -1] = 0.0
+    A[:, -1, :] = H  # ... and the last state holds the command V_(k-1)
+    C = np.zeros_like(plants.G)
+    C[:, -1] = -1.0
+    return A, B, C, np.zeros(plants.size)
 
 
 def spectral_radius(K: np.ndarray, plants: SampledPlants) -> np.ndarray:

@@ -12,6 +12,10 @@ its Bode plots, margins, ``step_info``, ``forced_response`` and so on:
 Neither has the voltage clamp: both are exact only while |V| <= V_max (small steps). The
 input is the set-point theta_d [rad]; the outputs are named (``tip``, ``alpha``, ``theta``,
 ``V``, and for the sampled loop ``alpha_read``).
+
+With ``open_at="input"`` it returns instead the loop transfer L broken at the plant input
+(the applied voltage), so that the closed loop is ``feedback(L, 1)`` = L / (1 + L) and
+``control.disk_margins`` / ``stability_margins`` apply (docs/margins.md).
 """
 
 from __future__ import annotations
@@ -28,15 +32,30 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw, check_friction
-from tuner.sim.sampled_loop import LoopModel, closed_loop_matrices, discretise, nominal_scenario
+from tuner.sim.sampled_loop import (
+    LoopModel,
+    closed_loop_matrices,
+    discretise,
+    nominal_scenario,
+    open_loop_matrices,
+)
 
 if TYPE_CHECKING:
     import control
 
-__all__ = ["DESIGN_OUTPUTS", "SAMPLED_OUTPUTS", "STATESPACE_MODELS", "to_statespace"]
+__all__ = [
+    "DESIGN_OUTPUTS",
+    "OPEN_AT",
+    "SAMPLED_OUTPUTS",
+    "STATESPACE_MODELS",
+    "to_statespace",
+]
 
 STATESPACE_MODELS: tuple[str, ...] = ("design", "sampled")
 """The loops :func:`to_statespace` builds."""
+
+OPEN_AT: tuple[str, ...] = ("input",)
+"""Where :func:`to_statespace` can break the loop: ``input``, the applied voltage."""
 
 DESIGN_OUTPUTS: tuple[str, ...] = ("tip", "alpha", "theta", "V")
 """Outputs of the design loop: tip angle theta + alpha, alpha, theta [rad], commanded V [V]."""
@@ -112,8 +131,10 @@ def to_statespace(
     friction: str | None = None,
     loop: LoopModel | None = None,
     scenario: Scenario | None = None,
+    open_at: str | None = None,
 ) -> control.StateSpace:
-    """The linear closed loop from the set-point theta_d to the tip angle, alpha, theta and V.
+    """The linear closed loop from the set-point theta_d to the tip angle, alpha, theta and V
+    (or, with ``open_at="input"``, the loop transfer broken at the plant input).
 
     Without the voltage clamp: the system is the loop only while |V| <= V_max, e.g. for
     small steps (a 1 rad step of it is the response to theta_d = 1 rad with an unlimited
@@ -156,17 +177,26 @@ def to_statespace(
         The sampled loop's plant scenario (modal damping, gauge calibration). Default:
         :func:`~tuner.sim.sampled_loop.nominal_scenario` of ``params``; if given, its own
         parameters are the plant's (``params`` then only feeds the CL law).
+    open_at : str, optional
+        ``"input"``: return the open loop L broken at the applied voltage, unsaturated, with
+        the sign that makes the closed loop 1 / (1 + L): input ``u`` (the voltage entering
+        the plant [V]), output ``-V`` (minus the voltage the law commands [V]); the states
+        are those of the closed loop. ``control.feedback(L, 1)`` has the closed loop's
+        poles; ``control.disk_margins(L, omega)`` and ``control.stability_margins(L)``
+        give the margins of :mod:`tuner.analysis.margins` (docs/margins.md).
 
     Returns
     -------
     control.StateSpace
         Input ``theta_d`` [rad]; outputs :data:`DESIGN_OUTPUTS` or :data:`SAMPLED_OUTPUTS`
-        [rad, rad, rad, V(, rad)]; ``dt`` 0 (design) or 1 / rate_hz [s] (sampled).
+        [rad, rad, rad, V(, rad)]; ``dt`` 0 (design) or 1 / rate_hz [s] (sampled). With
+        ``open_at``: the SISO L, input ``u``, output ``-V``.
 
     Raises
     ------
     ConfigError
-        A bad ``model``, ``gains``, ``params``, ``friction``, ``loop`` or ``scenario``; a
+        A bad ``model``, ``gains``, ``params``, ``friction``, ``loop``, ``scenario`` or
+        ``open_at``; a
         ``loop``/``scenario`` with ``model="design"``; python-control not installed
         (``pip install 'cltune[control]'``).
     """
@@ -174,27 +204,43 @@ def to_statespace(
         raise ConfigError(
             f"model: expected one of {', '.join(map(repr, STATESPACE_MODELS))}, got {model!r}"
         )
+    if open_at is not None and open_at not in OPEN_AT:
+        raise ConfigError(
+            f"open_at: expected one of {', '.join(map(repr, OPEN_AT))} or None, got {open_at!r}"
+        )
     K, p, loaded = _law_and_params(gains, params, friction)
     if model == "design":
         if loop is not None or scenario is not None:
             raise ConfigError(
                 "loop, scenario: apply to model='sampled' only (the design loop is continuous)"
             )
-        return _design(K, p)
+        return _design(K, p, open_at)
     if scenario is not None and not isinstance(scenario, Scenario):
         raise ConfigError(
             f"scenario: expected a plant.uncertainty.Scenario, got {type(scenario).__name__}"
         )
     return _sampled(
-        K, nominal_scenario(p) if scenario is None else scenario, _loop_of(loop, loaded)
+        K, nominal_scenario(p) if scenario is None else scenario, _loop_of(loop, loaded), open_at
     )
 
 
-def _design(K: np.ndarray, params: FlexibleLinkParams) -> control.StateSpace:
-    """xdot = (A + B K) x - B K_theta theta_d; y = [tip, alpha, theta, V]."""
+def _design(K: np.ndarray, params: FlexibleLinkParams, open_at: str | None) -> control.StateSpace:
+    """xdot = (A + B K) x - B K_theta theta_d; y = [tip, alpha, theta, V] (or L = -K (sI -
+    A)^-1 B, the loop broken at the input)."""
     ct = _import_control()
     A, B = linearise(params)
     b = B[:, 0]
+    if open_at:
+        return ct.ss(
+            A,
+            b[:, None],
+            -K[None, :],
+            [[0.0]],
+            inputs=["u"],
+            outputs=["-V"],
+            states=list(STATE_NAMES),
+            name="design_open_loop",
+        )
     C = np.array([[1.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], K])
     D = np.array([[0.0], [0.0], [0.0], [-K[1]]])
     return ct.ss(
@@ -209,9 +255,12 @@ def _design(K: np.ndarray, params: FlexibleLinkParams) -> control.StateSpace:
     )
 
 
-def _sampled(K: np.ndarray, scenario: Scenario, loop: LoopModel) -> control.StateSpace:
+def _sampled(
+    K: np.ndarray, scenario: Scenario, loop: LoopModel, open_at: str | None
+) -> control.StateSpace:
     """xi_(k+1) = A_cl xi_k - G K_theta theta_d, A_cl = F + G K^T Ce (the matrices of
-    :mod:`tuner.sim.sampled_loop`); y_k from xi_k and theta_d."""
+    :mod:`tuner.sim.sampled_loop`); y_k from xi_k and theta_d (or L broken at the input,
+    :func:`~tuner.sim.sampled_loop.open_loop_matrices`)."""
     ct = _import_control()
     plants = discretise([scenario], loop)
     A = closed_loop_matrices(K, plants)[0]
@@ -234,6 +283,19 @@ def _sampled(K: np.ndarray, scenario: Scenario, loop: LoopModel) -> control.Stat
     ]
     if len(states) != A.shape[0]:  # the layout of tuner.sim.sampled_loop.discretise
         raise AssertionError(f"sampled loop: {A.shape[0]} states, expected {len(states)}")
+    if open_at:
+        AL, BL, CL, DL = (a[0] for a in open_loop_matrices(K, plants))
+        return ct.ss(
+            AL,
+            BL[:, None],
+            CL[None, :],
+            [[DL]],
+            loop.dt,
+            inputs=["u"],
+            outputs=["-V"],
+            states=states,
+            name="sampled_open_loop",
+        )
     return ct.ss(
         A,
         (-K[1] * G)[:, None],
