@@ -155,8 +155,11 @@ def test_delay_margin_adds_up_with_the_loops_whole_sample_delay():
     T = p0.loop.dt
     stable1 = np.max(np.abs(np.linalg.eigvals(closed_loop_matrices(K_TUNED, p1))), 1) < 1
     assert ((d1 > 0) == stable1).all()
-    assert np.allclose(np.maximum(d0 - T, 0), d1, atol=1e-5 * T)
-    assert (d0 > 0).all() and (d0 < 10 * T).all()
+    assert (d0 > 0).all()
+    known = np.isfinite(d0)  # (inf: beyond the scan's 5 samples)
+    assert known.sum() >= 4
+    assert np.allclose(np.maximum(d0[known] - T, 0), d1[known], atol=2e-4 * T)
+    assert (d1[~known] >= (mg.DELAY_MAX_SAMPLES - 1 - 2e-4) * T).all()
 
 
 def test_delayed_loop_at_zero_delay_is_the_loop_that_runs():

@@ -158,7 +158,7 @@ ROWS: dict[str, str] = {
 }
 """Row names of the margins table, per metric of :data:`METRICS`."""
 
-CURVE_POINTS = 3000
+CURVE_POINTS = 2000
 """Frequencies of the common grid of the disk-margin envelope (0.05 Hz to Nyquist)."""
 
 
@@ -309,10 +309,9 @@ def _mode_bands(plants: Any) -> np.ndarray:
     return np.column_stack([np.nanmin(f, 0), np.nanmax(f, 0)]) / (2 * np.pi)
 
 
-def _curves(K: np.ndarray, plants: Any, worst: int) -> dict[str, Any]:
-    """What the figures draw (:attr:`MarginStudy.curves`)."""
+def _curves(K: np.ndarray, plants: Any, worst: int, w: np.ndarray, L: np.ndarray) -> dict:
+    """What the figures draw (:attr:`MarginStudy.curves`); (w, L) on each plant's grid."""
     model = _modal(K, plants)
-    w = frequency_grid(plants)
     f_hz = np.logspace(np.log10(0.05), np.log10(0.5 / plants.loop.dt), CURVE_POINTS)
     dm = np.empty((2, f_hz.size))
     for a in range(0, f_hz.size, 500):  # the envelope, in blocks of frequencies
@@ -322,7 +321,7 @@ def _curves(K: np.ndarray, plants: Any, worst: int) -> dict[str, Any]:
     w1 = np.sort(np.concatenate([frequency_grid(one, 20000)[0], w[worst]]))
     return {
         "w": w,
-        "L": _chunked(model, w),
+        "L": L,
         "f_hz": f_hz,
         "disk_worst": dm[0],
         "disk_median": dm[1],
@@ -360,7 +359,9 @@ def margin_study(
         lp = loop.reading(src)
         progress(f"margins: {len(every)} scenarios, {src} reading")
         plants = discretise(every, lp)
-        m = out[src] = loop_margins(K, plants)
+        w = frequency_grid(plants)
+        L = frequency_response(K, plants, w)
+        m = out[src] = loop_margins(K, plants, response=(w, L))
         worst[src] = {}
         for metric in METRICS:
             i = m.worst(metric)
@@ -385,7 +386,7 @@ def margin_study(
                 starts = [every[i] for i in np.argsort(values)[:3]]
                 progress(f"margins: worst-case search of the {src} {ROWS[metric]}")
                 found[src][metric] = worst_case_search(K, box, lp, starts, metric=metric)
-        curves[src] = _curves(K, plants, m.worst("disk"))
+        curves[src] = _curves(K, plants, m.worst("disk"), w, L)
     return MarginStudy(
         K=K,
         labels=labels,

@@ -54,9 +54,9 @@ DELAY_STEP = 0.25
 within one step: a quarter sample turns the loop's phase by 9 deg at 100 Hz, above every
 |L| = 1 crossing of this loop (the third link mode is at 65-75 Hz)."""
 
-DELAY_MAX_SAMPLES = 10.0
-"""Largest extra delay scanned [samples] (10 ms at 1 kHz, ten times the delay a board adds);
-a loop still stable there reports ``inf``, printed as "more than 10 samples"."""
+DELAY_MAX_SAMPLES = 5.0
+"""Largest extra delay scanned [samples] (5 ms at 1 kHz, five times the one sample a board
+may add); a loop still stable there reports ``inf``, printed as "> 5 samples"."""
 
 METRICS: tuple[str, ...] = (
     "disk",
@@ -303,16 +303,26 @@ class LoopMargins:
         }
 
 
-def loop_margins(K: Any, plants: SampledPlants, *, delay: bool = True) -> LoopMargins:
+def loop_margins(
+    K: Any,
+    plants: SampledPlants,
+    *,
+    delay: bool = True,
+    response: tuple[np.ndarray, np.ndarray] | None = None,
+) -> LoopMargins:
     """Every margin of every scenario of ``plants`` for the gain row ``K`` (module
-    docstring; ``delay=False`` skips the delay margin, leaving it nan)."""
+    docstring; ``delay=False`` skips the delay margin, leaving it nan). ``response``:
+    (w, L) of :func:`frequency_grid` and :func:`frequency_response` if already computed."""
     from tuner.sim.sampled_loop import spectral_radius
 
     K = _gain(K)
     S, T = plants.size, plants.loop.dt
     model = _modal(K, plants)
-    w = frequency_grid(plants)
-    L = _chunked(model, w)
+    if response is None:
+        w = frequency_grid(plants)
+        L = _chunked(model, w)
+    else:
+        w, L = response
     modulus, w_mod = _refined_min(model, w, np.abs(1 + L), lambda x: np.abs(1 + x))
     disk, w_disk = _refined_min(model, w, _disk(L), _disk)
     # |L| = 1 crossings: the phase margins
@@ -431,7 +441,7 @@ def delayed_loop_matrices(K: Any, plants: SampledPlants, tau_samples: Any) -> np
 def delay_margin(K: Any, plants: SampledPlants) -> np.ndarray:
     """Exact delay margin of every scenario [s]: the largest extra input delay for which
     the loop stays stable (0 when it is unstable without; inf when stable up to
-    :data:`DELAY_MAX_SAMPLES`). Scan by :data:`DELAY_STEP`, then 16 bisections."""
+    :data:`DELAY_MAX_SAMPLES`). Scan by :data:`DELAY_STEP`, then 12 bisections (to 1e-4 samples)."""
     loop = _DelayedLoop(_gain(K), plants)
     S = plants.size
     every = np.arange(S)
@@ -449,7 +459,7 @@ def delay_margin(K: Any, plants: SampledPlants) -> np.ndarray:
     idx = np.nonzero(stable0 & np.isfinite(hi))[0]
     if idx.size:
         a, b = lo[idx], hi[idx]
-        for _ in range(16):
+        for _ in range(12):
             m = (a + b) / 2
             ok = loop.stable(idx, m)
             a, b = np.where(ok, m, a), np.where(ok, b, m)

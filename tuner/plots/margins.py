@@ -39,8 +39,16 @@ def _nyquist_panel(ax: Axes, study: Any, src: str, lim: tuple[float, ...], legen
 
     c = study.curves[src]
     L = c["L"]  # each row on its own grid (dense at the modes); ends at the Nyquist frequency
-    segs = [np.column_stack([row.real, row.imag]) for row in L]
-    segs += [np.column_stack([row.real, -row.imag]) for row in L]  # negative frequencies
+    # only what the panel shows (with one point either side), so that drawing stays quick
+    x0, x1, y0, y1 = lim
+    pad = 0.5 * max(x1 - x0, y1 - y0)
+    inside = (L.real > x0 - pad) & (L.real < x1 + pad) & (np.abs(L.imag) < max(-y0, y1) + pad)
+    near = inside | np.roll(inside, 1, axis=1) | np.roll(inside, -1, axis=1)
+    segs = []
+    for row, keep in zip(L, near, strict=True):
+        pts = np.where(keep, row, np.nan + 0j)
+        segs.append(np.column_stack([pts.real, pts.imag]))
+        segs.append(np.column_stack([pts.real, -pts.imag]))  # negative frequencies
     ax.add_collection(
         LineCollection(segs, colors=READING_STYLE[src], linewidths=0.3, alpha=0.06, zorder=1)
     )
