@@ -517,6 +517,7 @@ COMMANDS = {
     "validate",
     "robustness",
     "pareto",
+    "margins",
     "rig",
     "identify",
 }

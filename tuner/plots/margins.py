@@ -145,6 +145,15 @@ def plot_disk_envelope(study: Any, title: str = "") -> Figure:
             f"{w['freq_hz']:.1f} Hz "
             f"(±{w['gain_db']:.2f} dB, ±{w['phase_deg']:.1f} deg)",
         )
+        found = study.search.get(src, {}).get("disk")
+        if found and found["value"] < w["value"]:
+            ax.axhline(
+                found["value"],
+                color="tab:red",
+                lw=1.0,
+                ls="--",
+                label=f"worst-case search over the box: {found['value']:.3f}",
+            )
         for k, (lo, hi) in enumerate(c["mode_bands_hz"]):
             if math.isfinite(lo):
                 ax.axvspan(
