@@ -178,7 +178,9 @@ class MarginStudy:
     counts : dict
         Scenarios per set.
     worst : dict
-        ``{reading: {metric: {"value", "set", "index", "freq_hz", "parameters"}}}``.
+        ``{reading: {metric: {"value", "set", "index", "freq_hz", "parameters"}}}`` (set,
+        index and parameters None when no scenario has that margin: no crossing, or a delay
+        margin beyond the scan).
     search : dict
         ``{reading: {metric: worst_case_search result}}`` (empty when not searched).
     curves : dict
@@ -260,10 +262,8 @@ class MarginStudy:
 
 def _where(metric: str, w: dict[str, Any]) -> str:
     """Set and index of the worst scenario; '-' when no scenario has the margin (no
-    crossing, or a delay margin beyond the scan)."""
-    v = w["value"]
-    none = (metric == "gain_lower" and v == 0) or not math.isfinite(v)
-    return "-" if none else f"{w['set']} #{w['index']}"
+    crossing, or a delay margin beyond the scan: ``set`` None)."""
+    return "-" if w["set"] is None else f"{w['set']} #{w['index']}"
 
 
 def _hz(f: float) -> str:
@@ -365,12 +365,14 @@ def margin_study(
         worst[src] = {}
         for metric in METRICS:
             i = m.worst(metric)
+            v = float(getattr(m, metric)[i])
+            has = math.isfinite(v) and not (metric == "gain_lower" and v == 0)
             worst[src][metric] = {
-                "value": float(getattr(m, metric)[i]),
-                "set": names[i][0],
-                "index": names[i][1],
+                "value": v,
+                "set": names[i][0] if has else None,
+                "index": names[i][1] if has else None,
                 "freq_hz": _freq_of(m, metric, i),
-                "parameters": scenario_parameters(box, every[i]),
+                "parameters": scenario_parameters(box, every[i]) if has else None,
                 **(
                     {"gain_db": float(m.disk_gain_db[i]), "phase_deg": float(m.disk_phase_deg[i])}
                     if metric == "disk"
