@@ -525,6 +525,7 @@ COMMANDS = {
     "validate",
     "robustness",
     "pareto",
+    "margins",
     "rig",
     "identify",
 }
