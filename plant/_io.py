@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import stat
@@ -17,18 +18,96 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "check_target",
+    "open_for_writing",
     "read_bytes",
     "read_text",
     "read_toml",
 ]
 
 
+def check_target(path: str | os.PathLike[str], field: str | None = None) -> Path:
+    """Refuse an output ``path`` that exists and is not a regular file, or is a symbolic link.
+
+    The one check of every cltune writer (:func:`atomic_write_bytes`, :func:`open_for_writing`)
+    and of the command line before any work: a device, FIFO, socket or folder is never
+    replaced (as root, ``os.replace`` onto ``/dev/null`` would swap the device node for a
+    file), and no file is written through a link (a link planted at ``out/log.csv`` would
+    send the write to whatever it names). The message is one line that starts with
+    ``field`` when given (``"out: runs/x/log.csv is a symbolic link; ..."``), else with the
+    path. Returns ``path``.
+    """
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return path
+    except (OSError, ValueError) as exc:  # a NUL in the name, a folder we may not search
+        raise ConfigError(f"{_named(path, field)}: cannot be written ({exc})") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise ConfigError(
+            f"{_named(path, field)} is a symbolic link; cltune does not write through links: "
+            "remove it or give another path"
+        )
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(
+            f"{_named(path, field)} exists and is {_kind(st.st_mode)}; cltune replaces only "
+            "regular files: give another path"
+        )
+    return path
+
+
+def _named(path: Path, field: str | None) -> str:
+    return f"{field}: {path}" if field else str(path)
+
+
+def open_for_writing(path: str | os.PathLike[str], *, truncate: bool = True) -> int:
+    """A file descriptor of ``path`` opened for reading and writing: created (mode 0666 less
+    the umask), or an existing regular file (truncated with ``truncate``), never a link or
+    anything else (:func:`check_target`; ``O_NOFOLLOW`` and a check of what was opened
+    close the gap between the check and the open). For files written in place while a run
+    goes (a rig's streamed log, a simulated board's record), where a rename cannot be used.
+
+    Raises
+    ------
+    ConfigError
+        ``path`` is a link or not a regular file.
+    OSError
+        It cannot be created or opened.
+    """
+    path = check_target(path)
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags | getattr(os, "O_NONBLOCK", 0), 0o666)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:  # a link planted after the check
+            check_target(path)
+        raise
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(
+                f"{path} exists and is {_kind(st.st_mode)}; cltune replaces only regular files: "
+                "give another path"
+            )
+        os.set_blocking(fd, True)
+        if truncate:
+            os.ftruncate(fd, 0)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename.
 
     A crash or an exception leaves either the old file or the new one, never a partial file.
+    An existing ``path`` that is a link or not a regular file is refused
+    (:func:`check_target`, a :class:`~plant.errors.ConfigError`): the rename would replace
+    the link or the device node itself.
     """
-    path = Path(path)
+    path = check_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:

@@ -51,6 +51,8 @@ from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING, SensorSpec, check
 from plant.validation import choice, is_whole, real, whole
 
 __all__ = [
+    "COULOMB_MAX_NM",
+    "RK4_STEPS_PER_S_MAX",
     "SRV02_MOTOR_INDUCTANCE_H",
     "VELOCITY_SOURCES",
     "HifiPlant",
@@ -63,6 +65,18 @@ VELOCITY_SOURCES: tuple[str, ...] = ("filter", "exact")
 
 SRV02_MOTOR_INDUCTANCE_H = 0.18e-3
 """Armature inductance of the SRV02 motor [H] (Quanser SRV02 manual; L/R = 69 us)."""
+
+
+COULOMB_MAX_NM = 1.0
+"""The largest plausible hub Coulomb friction [N m]: about the torque the SRV02 gives at 10 V
+stalled (K_t K_g eta_m eta_g 10 V / R_m = 1.3 N m); a friction above it holds the hub still
+whatever the law commands (the SRV02's own is of the order of 0.01 N m)."""
+
+RK4_STEPS_PER_S_MAX = 2e5
+"""The integrator's step budget with friction [RK4 steps per simulated second]: h rho <= 0.2
+(:meth:`HifiPlant.substeps`) with rho the fastest rate. A plant that needs more (friction
+too steep for its smoothing, modes too stiff) is refused when it is built, instead of a run
+that takes hours per simulated second and cannot be stopped between its steps."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -139,12 +153,12 @@ class HifiSpec:
         for name, strict in (
             ("filter_cutoff", True),
             ("filter_damping", True),
-            ("coulomb_Nm", False),
             ("coulomb_smoothing", True),
             ("motor_inductance_H", False),
             ("modal_damping", False),
         ):
             object.__setattr__(self, name, real(name, getattr(self, name), lo=0, lo_open=strict))
+        object.__setattr__(self, "coulomb_Nm", _coulomb(self.coulomb_Nm))
         whole("seed", self.seed)
         if self.gauge_position is not None:
             object.__setattr__(self, "gauge_position", _check_gauge_position(self.gauge_position))
@@ -173,6 +187,11 @@ class HifiSpec:
         d = dataclasses.asdict(self)
         d["sensors"] = dataclasses.asdict(self.sensors)
         return d
+
+
+def _coulomb(value: Any) -> float:
+    """A hub Coulomb friction [N m]: finite, in [0, :data:`COULOMB_MAX_NM`]."""
+    return real("coulomb_Nm", value, lo=0, hi=COULOMB_MAX_NM)
 
 
 class HifiPlant:
@@ -227,7 +246,7 @@ class HifiPlant:
         Cg = Cy[0].copy() if gauge is None else np.asarray(gauge, dtype=float).reshape(-1)
         if Cg.shape != (n,):
             raise ConfigError(f"gauge: expected a row of {n} numbers, got shape {Cg.shape}")
-        self.coulomb_Nm = real("coulomb_Nm", coulomb_Nm, lo=0)
+        self.coulomb_Nm = _coulomb(coulomb_Nm)
         self.coulomb_smoothing = real("coulomb_smoothing", coulomb_smoothing, lo=0, lo_open=True)
         self.motor_inductance_H = real("motor_inductance_H", motor_inductance_H, lo=0)
         beta = real("beta", beta, lo=0, lo_open=True)
@@ -262,9 +281,25 @@ class HifiPlant:
                 * self.coulomb_Nm
                 / self.coulomb_smoothing
             )
+        self._check_step_budget()
         self.L_link = FlexibleLinkParams().L_link if L_link is None else float(L_link)
         self.x = np.zeros(A.shape[0])
         self.t = 0.0
+
+    def _check_step_budget(self) -> None:
+        """Refuse a plant with friction whose RK4 integration needs more than
+        :data:`RK4_STEPS_PER_S_MAX` steps per simulated second (see :meth:`substeps`)."""
+        if self.coulomb_Nm == 0.0:
+            return  # linear: exact ZOH, no substeps
+        steps = self._rho / 0.2
+        if steps > RK4_STEPS_PER_S_MAX:
+            raise ConfigError(
+                f"coulomb_Nm: {self.coulomb_Nm:g} N m with coulomb_smoothing "
+                f"{self.coulomb_smoothing:g} rad/s makes the simulated plant too stiff: its "
+                f"fastest rate {self._rho:.3g} 1/s needs {steps:.3g} RK4 steps per simulated "
+                f"second, more than the budget {RK4_STEPS_PER_S_MAX:.0e}; lower the friction "
+                "or raise its smoothing"
+            )
 
     # --- construction -------------------------------------------------------------------
     @classmethod

@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ACTUATOR_LIMIT_V",
     "INCH",
+    "PARAMS_TOML_HEADER",
     "PARAM_NAMES",
     "PLAUSIBLE_FACTOR",
     "PLAUSIBLE_RANGES",
@@ -200,10 +201,14 @@ class FlexibleLinkParams:
 
     def to_toml(self, path: str | os.PathLike[str]) -> Path:
         """Atomically write a TOML file that :meth:`from_toml` reads back exactly."""
-        lines = ["# cltune flexible-link parameters, SI units", "[parameters]"]
+        lines = [PARAMS_TOML_HEADER, "[parameters]"]
         lines += [f"{n} = {getattr(self, n)!r}" for n in PARAM_NAMES]
         return atomic_write_text(path, "\n".join(lines) + "\n")
 
+
+PARAMS_TOML_HEADER = "# cltune flexible-link parameters, SI units"
+"""The first line of a parameters TOML cltune writes (:meth:`FlexibleLinkParams.to_toml`), by
+which ``cltune identify`` knows a file it may replace."""
 
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(FlexibleLinkParams))
 """Order of the parameter vector used by every symbolic function."""

@@ -46,7 +46,7 @@ from plant.sensors import (
     encoder_resolution,
     gauge_volts_to_alpha,
 )
-from plant.sim_board import BoardState, start_watchdog_process
+from plant.sim_board import BoardState, check_board_file, start_watchdog_process
 from plant.validation import is_real, is_whole, positive, real, whole
 
 __all__ = [
@@ -277,7 +277,7 @@ class SimulatedRig(_RigBase):
         self._volts = 0.0
         self._pending: list[tuple[float, float]] = []
         self._is_open = False
-        self.board_file = None if board_file is None else Path(board_file)
+        self.board_file = None if board_file is None else check_board_file(board_file)
         self._board: BoardState | None = None
         self._watcher: subprocess.Popen[bytes] | None = None
         self._watchdog_s = 0.0  # 0: not armed
@@ -312,8 +312,9 @@ class SimulatedRig(_RigBase):
         positive("period_s", period_s)
         timeout = positive("watchdog_timeout_s", watchdog_timeout_s)
         if self.board_file is not None:
-            self._board = BoardState(self.board_file)
-            self._board.arm(timeout)
+            # the board's watchdog on the board's clock: simulated time unless real_time
+            self._board = BoardState(self.board_file, simulated_clock=not self.real_time)
+            self._board.arm(timeout, self.now())
             self._watcher = start_watchdog_process(self.board_file)
         self._watchdog_s, self._last_write_t = timeout, self.now()
 
@@ -338,6 +339,8 @@ class SimulatedRig(_RigBase):
         self._require_open("read")
         t = self.now()
         self._advance_to(t)
+        if self._board is not None:
+            self._board.tick(t)
         y = self.plant.outputs()
         # The gauge reads root strain (calibrated on mode 1), not the tip angle.
         r = self.sensors.read(self.plant.gauge_alpha(), float(y[1]))
@@ -363,8 +366,10 @@ class SimulatedRig(_RigBase):
         v = min(max(_check_volts(volts), -self.max_output_V), self.max_output_V)
         t = self.now()
         self._advance_to(t)
-        if self._board is not None and not self._board.write(v):
-            self._expire(t)
+        if self._board is not None:
+            self._check_watcher(v)
+            if not self._board.write(v, t):
+                self._expire(t)
         if self.watchdog_expired_at is not None:
             if v == 0.0:
                 return 0.0
@@ -424,6 +429,20 @@ class SimulatedRig(_RigBase):
     def true_outputs(self) -> np.ndarray:
         """True [alpha, theta, alpha_dot, theta_dot] at the plant's time."""
         return self.plant.outputs()
+
+    def _check_watcher(self, volts: float) -> None:
+        """Refuse a non-zero ``volts`` once the board's watchdog process is gone while the
+        board runs: nothing would set 0 V should this process die (0 V is still written)."""
+        watcher = self._watcher
+        if watcher is None or volts == 0.0 or watcher.poll() is None:
+            return
+        if self._board is not None and self._board.snapshot().expired:
+            return  # it exited because it fired: the write below reports that
+        raise RigError(
+            f"write: the board's watchdog process (pid {watcher.pid}) ended with code "
+            f"{watcher.returncode} while the board runs: nothing guards the amplifier; "
+            "stopping at 0 V"
+        )
 
     def _require_open(self, op: str) -> None:
         if not self._is_open:

@@ -8,21 +8,35 @@ keeps its output in a small shared file (:class:`BoardState`, a memory map) and 
 watchdog process (:func:`watch`, ``python -m plant.sim_board FILE``) enforces the timeout on
 it, exactly as the board would: the process that wrote the voltage is not needed for it.
 
-The file holds one record (:data:`RECORD`, little endian). The controlling process writes
-the first four fields, the watchdog process only the last, so neither can undo the other's
-word (there is no compare-and-swap between processes here):
+The file holds one record (:data:`RECORD`, little endian) after the 8-byte :data:`MAGIC`, by
+which an existing board file is recognised (any other file at the path is refused, never
+overwritten: :func:`check_board_file`). The controlling process writes the first five
+fields, the watchdog process only the last, so neither can undo the other's word (there is
+no compare-and-swap between processes here):
 
 - ``commanded_V``: the last voltage written [V];
-- ``last_reload``: ``time.monotonic()`` of the last write [s] (CLOCK_MONOTONIC is system
-  wide, so both processes read the same clock);
+- ``last_reload``: the board's time of the last write [s];
 - ``timeout_s``: the watchdog timeout [s] (0 = not armed);
+- ``board_now``: the board's time now [s], published by the controlling process at every
+  read and write when the board runs on simulated time; NaN when its clock is the system's
+  ``time.monotonic()`` (real time; CLOCK_MONOTONIC is system wide, so both processes read
+  the same clock);
 - ``state``: :data:`RUNNING` or :data:`STOPPED` (closed cleanly at 0 V);
 - ``expired``: 1 once the watchdog fired. From then on the amplifier sees 0 V whatever is
   written (:attr:`BoardSnapshot.output_V`), as a board holds its expiration state.
+
+The watchdog measures the timeout on the board's clock: in simulated time a slow
+integration step (wall time) is no missed write, but a board clock that moves on by more
+than the timeout without a write is. It also supervises the process that owns the board: when
+that process is gone (killed), the watchdog sets 0 V at once, whatever the clock says (a
+simulated clock stops with its process). The other way round, the rig checks at every write
+that its watchdog process is alive (:class:`plant.rig.SimulatedRig`): a run whose watchdog
+was killed stops at 0 V.
 """
 
 from __future__ import annotations
 
+import math
 import mmap
 import os
 import struct
@@ -34,20 +48,24 @@ from pathlib import Path
 
 __all__ = [
     "EXPIRED",
+    "MAGIC",
     "RECORD",
     "RUNNING",
     "STOPPED",
     "BoardSnapshot",
     "BoardState",
+    "check_board_file",
     "read_board_file",
     "start_watchdog_process",
     "watch",
 ]
 
-RECORD = struct.Struct("<dddii")
-"""commanded_V, last_reload, timeout_s, state, expired."""
-_WRITER = struct.Struct("<dddi")
-"""The fields the controlling process writes (the first four)."""
+MAGIC = b"CLTBOARD"
+"""The first 8 bytes of a board file."""
+RECORD = struct.Struct("<8sddddii")
+"""MAGIC, commanded_V, last_reload, timeout_s, board_now, state, expired."""
+_WRITER = struct.Struct("<8sddddi")
+"""The fields the controlling process writes (all but the last)."""
 _FLAG = struct.Struct("<i")
 """The field the watchdog process writes (``expired``), after them."""
 RUNNING, EXPIRED, STOPPED = 0, 1, 2
@@ -61,9 +79,11 @@ POLL_S = 0.5e-3
 class BoardSnapshot:
     """One reading of the board file (see the module docstring for the fields)."""
 
+    magic: bytes
     commanded_V: float
     last_reload: float
     timeout_s: float
+    board_now: float
     state: int
     expired: int
 
@@ -80,34 +100,81 @@ class BoardSnapshot:
         return STATE_NAMES.get(self.state, f"unknown ({self.state})")
 
 
-class BoardState:
-    """The shared record of the simulated board, created (or reset) at ``path``."""
+def check_board_file(path: str | Path, field: str = "board_file") -> Path:
+    """Refuse a board-file path that is not new and not a board file (one that starts with
+    :data:`MAGIC` and has the record's size), a link, or not a regular file: the board
+    never truncates another file (a gains file named by mistake). Returns the path."""
+    from plant._io import check_target  # not at the top: the watchdog script is stdlib only
+    from plant.errors import ConfigError
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self._timeout_s = 0.0
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+    path = check_target(path, field)
+    if path.exists():
         try:
-            os.write(fd, RECORD.pack(0.0, time.monotonic(), 0.0, STOPPED, 0))
+            with open(path, "rb") as fh:
+                head = fh.read(RECORD.size + 1)
+        except OSError as exc:
+            raise ConfigError(f"{field}: {path}: cannot read ({exc.strerror})") from None
+        if len(head) != RECORD.size or not head.startswith(MAGIC):
+            raise ConfigError(
+                f"{field}: {path} exists and is not a board file (it would be overwritten); "
+                "give a new path or an earlier run's board file"
+            )
+    return path
+
+
+class BoardState:
+    """The shared record of the simulated board, created (or reset) at ``path`` (a new path
+    or a board file: :func:`check_board_file`).
+
+    ``simulated_clock``: the board runs on the caller's simulated time, passed to
+    :meth:`arm`, :meth:`tick` and :meth:`write` (default: ``time.monotonic()``).
+    """
+
+    def __init__(self, path: str | Path, *, simulated_clock: bool = False) -> None:
+        from plant._io import open_for_writing
+
+        self.path = check_board_file(path)
+        self._timeout_s = 0.0
+        self._simulated = bool(simulated_clock)
+        fd = open_for_writing(self.path)  # no link, no device; new or a board file
+        try:
+            os.write(fd, RECORD.pack(MAGIC, 0.0, 0.0, 0.0, math.nan, STOPPED, 0))
             self._map = mmap.mmap(fd, RECORD.size)
         finally:
             os.close(fd)
 
-    def arm(self, timeout_s: float) -> None:
-        """Start the watchdog at 0 V with ``timeout_s``."""
+    def _clock(self, now: float | None) -> tuple[float, float]:
+        """(the time of a write, the published board time) for ``now``."""
+        if not self._simulated:
+            return time.monotonic(), math.nan
+        t = float(now if now is not None else 0.0)
+        return t, t
+
+    def _put(self, volts: float, now: float | None, timeout: float, state: int) -> None:
+        t, board_now = self._clock(now)
+        _WRITER.pack_into(self._map, 0, MAGIC, float(volts), t, timeout, board_now, state)
+
+    def arm(self, timeout_s: float, now: float | None = None) -> None:
+        """Start the watchdog at 0 V with ``timeout_s`` (at board time ``now``)."""
         self._timeout_s = float(timeout_s)
         _FLAG.pack_into(self._map, _WRITER.size, 0)
-        _WRITER.pack_into(self._map, 0, 0.0, time.monotonic(), self._timeout_s, RUNNING)
+        self._put(0.0, now, self._timeout_s, RUNNING)
 
-    def write(self, volts: float) -> bool:
-        """Put ``volts`` on the amplifier and reload the watchdog; False once the watchdog
-        has expired (the amplifier then stays at 0 V, whatever is written)."""
-        _WRITER.pack_into(self._map, 0, float(volts), time.monotonic(), self._timeout_s, RUNNING)
+    def tick(self, now: float) -> None:
+        """Publish the board's simulated time ``now`` (no reload); nothing in real time."""
+        if self._simulated:
+            struct.pack_into("<d", self._map, _BOARD_NOW_OFFSET, float(now))
+
+    def write(self, volts: float, now: float | None = None) -> bool:
+        """Put ``volts`` on the amplifier and reload the watchdog (at board time ``now``);
+        False once the watchdog has expired (the amplifier then stays at 0 V, whatever is
+        written)."""
+        self._put(volts, now, self._timeout_s, RUNNING)
         return not self.snapshot().expired
 
     def stop(self) -> None:
         """0 V, watchdog stopped (a clean close); the watchdog process then exits."""
-        _WRITER.pack_into(self._map, 0, 0.0, time.monotonic(), 0.0, STOPPED)
+        _WRITER.pack_into(self._map, 0, MAGIC, 0.0, 0.0, 0.0, math.nan, STOPPED)
         self._map.flush()
 
     def snapshot(self) -> BoardSnapshot:
@@ -119,18 +186,24 @@ class BoardState:
         self._map.close()
 
 
+_BOARD_NOW_OFFSET = 8 + 3 * 8
+"""Where ``board_now`` sits in the record [bytes]."""
+
+
 def read_board_file(path: str | Path) -> BoardSnapshot:
     """The record of a board file (for tests and for anyone checking a killed run)."""
     data = Path(path).read_bytes()[: RECORD.size]
     return BoardSnapshot(*RECORD.unpack(data))
 
 
-def watch(path: str | Path, *, max_life_s: float = 24 * 3600.0) -> int:
+def watch(path: str | Path, *, owner: int | None = None, max_life_s: float = 24 * 3600.0) -> int:
     """Enforce the watchdog of the board file at ``path`` until it is stopped or expires.
 
     Every :data:`POLL_S`: a ``stopped`` record ends the watch; a ``running`` one whose last
-    reload is older than its timeout gets 0 V and ``expired`` (what the board's watchdog
-    does), and the watch ends. Returns the final state.
+    reload is older than its timeout on the board's clock (``board_now``, or
+    ``time.monotonic()`` when that is NaN), or whose ``owner`` process (this process's
+    parent) is gone, gets 0 V and ``expired`` (what the board's watchdog does), and the watch
+    ends. Returns the final state.
     """
     fd = os.open(path, os.O_RDWR)
     try:
@@ -142,10 +215,13 @@ def watch(path: str | Path, *, max_life_s: float = 24 * 3600.0) -> int:
         while (now := time.monotonic()) < t_end:
             # `now` is taken before the record is read: if this process is held up between
             # the two, the reload it reads can only be newer, never falsely old.
-            _, last, timeout, state = _WRITER.unpack_from(m, 0)
+            _, _, last, timeout, board_now, state = _WRITER.unpack_from(m, 0)
             if state != RUNNING:
                 return state
-            if timeout > 0 and now - last > timeout:
+            if board_now == board_now:  # not NaN: the board runs on simulated time
+                now = board_now
+            orphaned = owner is not None and os.getppid() != owner
+            if orphaned or (timeout > 0 and now - last > timeout):
                 _FLAG.pack_into(m, _WRITER.size, 1)
                 m.flush()
                 return EXPIRED
@@ -164,7 +240,7 @@ def start_watchdog_process(path: str | Path) -> subprocess.Popen[bytes]:
     the seconds that importing ``plant`` (CasADi) takes.
     """
     return subprocess.Popen(
-        [sys.executable, "-I", "-S", str(Path(__file__).resolve()), str(path)],
+        [sys.executable, "-I", "-S", str(Path(__file__).resolve()), str(path), str(os.getpid())],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -173,4 +249,4 @@ def start_watchdog_process(path: str | Path) -> subprocess.Popen[bytes]:
 
 
 if __name__ == "__main__":  # pragma: no cover - run by start_watchdog_process
-    sys.exit(0 if watch(sys.argv[1]) in (STOPPED, EXPIRED) else 1)
+    sys.exit(0 if watch(sys.argv[1], owner=int(sys.argv[2])) in (STOPPED, EXPIRED) else 1)

@@ -216,7 +216,7 @@ def test_sensors_delay_and_seed_in_the_loop():
         ({"velocity": "tacho"}, "velocity: expected one of filter, exact"),
         ({"rate_hz": 0.0}, "rate_hz: must be finite and > 0"),
         ({"rate_hz": 100.0}, "Nyquist"),  # 50 Hz cut-off is 314 rad/s = Nyquist at 100 Hz
-        ({"coulomb_Nm": -0.1}, "coulomb_Nm: must be finite and >= 0"),
+        ({"coulomb_Nm": -0.1}, "coulomb_Nm: must be finite and in \\[0, 1\\]"),
         ({"coulomb_smoothing": 0.0}, "coulomb_smoothing: must be finite and > 0"),
         ({"motor_inductance_H": -1e-3}, "motor_inductance_H: must be finite and >= 0"),
         ({"modal_damping": -0.1}, "modal_damping: must be finite and >= 0"),

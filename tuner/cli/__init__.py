@@ -10,12 +10,16 @@ naming the flag or field and the rule; outputs are written atomically.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 from plant.errors import CltuneError
 from tuner.cli import analysis, handoff, hardware, simulate, study, tune
-from tuner.cli._common import ExitCode, Parser, exit_codes_help
+from tuner.cli._common import ExitCode, Parser, drop_stream, exit_codes_help
 
 __all__ = ["build_parser", "main"]
 
@@ -41,6 +45,36 @@ def _fail(command: str, message: str) -> ExitCode:
     return ExitCode.ERROR
 
 
+STOP_SIGNALS = tuple(
+    getattr(signal, name) for name in ("SIGTERM", "SIGHUP", "SIGQUIT") if hasattr(signal, name)
+)
+"""Signals that end any command as Ctrl-C does (exit 130, files written atomically stay whole,
+the JIT folder is removed); a rig run records them and stops at 0 V instead
+(:func:`tuner.hardware.loop.stop_signals`)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """A stop signal (:data:`STOP_SIGNALS`), raised where the program is, like Ctrl-C."""
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGTERM, SIGHUP and SIGQUIT raise :class:`Terminated` (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cltune`` console script; returns the exit code (also for
     ``--help`` and a usage error, which argparse reports before any command runs)."""
@@ -49,11 +83,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # Parser.exit: 0 after --help, ExitCode.ERROR after its message
         return ExitCode(exc.code or 0)
     try:
-        return ExitCode(args.run(args))
+        with _stop_on_signals():
+            return ExitCode(args.run(args))
     except CltuneError as exc:  # a library message names fields: show the command's flags
         return _fail(args.command, args.field_flags.translate(str(exc)))
+    except BrokenPipeError:  # the reader of stdout went away before the command was done
+        drop_stream(sys.stdout)
+        return _fail(args.command, "stdout was closed before the result was written")
     except OSError as exc:  # a file system refusal we did not foresee: still one line
         return _fail(args.command, str(exc))
-    except KeyboardInterrupt:
-        print(f"cltune {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        why = f" ({exc})" if isinstance(exc, Terminated) else ""
+        with contextlib.suppress(OSError):
+            print(f"cltune {args.command}: interrupted{why}", file=sys.stderr)
         return ExitCode.INTERRUPTED

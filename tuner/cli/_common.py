@@ -51,7 +51,9 @@ __all__ = [
     "add_seed",
     "bounded_float",
     "check_out_dir",
+    "check_out_file",
     "default_out_dir",
+    "drop_stream",
     "exit_codes_help",
     "finite_float",
     "format_metrics",
@@ -61,6 +63,7 @@ __all__ = [
     "print_progress",
     "print_result",
     "probability",
+    "quiet_print",
     "reporter",
     "voltage_limit",
     "whole_number",
@@ -98,9 +101,11 @@ EXIT_MEANINGS: dict[str, str] = {
     "DEADLINE_MISSED": "missed-deadline budget exceeded (rig)",
     "RIG_FAULT": "rig fault (rig)",
     "NOT_SETTLED": "step not settled or limit cycle (rig)",
-    "RECORD_ELSEWHERE": "the rig ran, but its out folder could not take the record: it is "
-    "in the rescue folder named on stderr (rig)",
-    "INTERRUPTED": "interrupted (Ctrl-C or SIGTERM)",
+    "RECORD_ELSEWHERE": "the rig ran, but its record could not be completed in the out "
+    "folder: it is in the rescue folder named on stderr, or, when no folder could take it, "
+    "only the rows streamed before the failure are (rig)",
+    "INTERRUPTED": "interrupted (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT; a rig run also SIGUSR1, "
+    "and stops at 0 V with its log)",
     "IDENTIFY_REFUSED": "identification refused: a sign or channel mistake, a fit at a bound, "
     "or an implausible estimate (identify)",
 }
@@ -329,6 +334,38 @@ def check_out_dir(out: Path) -> Path:
     return out
 
 
+def check_out_file(
+    path: Path,
+    *,
+    force: bool,
+    ours: Callable[[Path], bool] = lambda _: False,
+    inputs: tuple[Path, ...] = (),
+    flag: str = "--out",
+) -> Path:
+    """Refuse, before any work, an output file ``path`` that may not be written: a link or
+    not a regular file (:func:`plant._io.check_target`, also with ``--force``), one of the
+    command's ``inputs`` (also with ``--force``), or an existing file that is not ``ours``
+    (a file of the kind the command writes) without ``force``."""
+    from plant._io import check_target
+
+    check_target(path, flag)
+    if not path.exists():
+        return path
+    for source in inputs:
+        try:
+            same = os.path.samefile(path, source)
+        except OSError:
+            same = False
+        if same:
+            raise ConfigError(f"{flag}: {path} is the input {source}; give another file")
+    if not force and not ours(path):
+        raise ConfigError(
+            f"{flag}: {path} exists and is not a file this command wrote; pass --force to "
+            "replace it"
+        )
+    return path
+
+
 def out_folder(out: Path | None, command: str) -> Path:
     """The checked output folder: ``out``, or :func:`default_out_dir` of ``command``."""
     return check_out_dir(out or default_out_dir(command))
@@ -344,14 +381,36 @@ def make_out_dir(out: Path) -> None:
 
 # --------------------------------------------------------------------------- output text
 def print_result(text: str, out: Path, note: str = "") -> None:
-    """The command's result ``text`` and ``wrote <out>/<note>``, to stdout."""
-    print(text)
-    print(f"wrote {out}/{note}")
+    """The command's result ``text`` and ``wrote <out>/<note>``, to stdout (a closed pipe
+    drops the text, not the command's exit code: :func:`quiet_print`)."""
+    quiet_print(f"{text}\nwrote {out}/{note}")
 
 
 def print_progress(msg: str) -> None:
     """A progress line, to stderr (stdout holds the result)."""
-    print(msg, file=sys.stderr, flush=True)
+    quiet_print(msg, file=sys.stderr)
+
+
+def quiet_print(text: str, *, file: Any = None) -> None:
+    """``print(text)`` to ``file`` (stdout by default), flushed; a reader that closed the
+    pipe (``cltune rig ... | head -1``) makes the stream go to /dev/null from then on
+    instead of raising, so the work done and its exit code stand."""
+    stream = sys.stdout if file is None else file
+    try:
+        print(text, file=stream, flush=True)
+    except BrokenPipeError:
+        drop_stream(stream)
+
+
+def drop_stream(stream: Any) -> None:
+    """Point ``stream``'s file descriptor at /dev/null (after a broken pipe: the interpreter's
+    own flush at exit would raise again and make the exit code 120)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, stream.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no descriptor (a test's capture)
+        pass
 
 
 def add_quiet(p: argparse.ArgumentParser) -> None:

@@ -8,7 +8,15 @@ import argparse
 from pathlib import Path
 
 from plant.errors import ConfigError
-from tuner.cli._common import ExitCode, add_command, add_gains, add_out, make_out_dir, out_folder
+from tuner.cli._common import (
+    ExitCode,
+    add_command,
+    add_gains,
+    add_out,
+    check_out_file,
+    make_out_dir,
+    out_folder,
+)
 
 __all__ = ["add_commands"]
 
@@ -48,8 +56,9 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
         print(f"{args.gains}: already schema version 2; nothing written")
         return ExitCode.OK
     out = args.out if args.out is not None else args.gains.with_suffix(".v2.json")
-    if out.exists() and not args.force:
+    if out.exists() and not args.force and not out.is_symlink():
         raise ConfigError(f"--out: {out} exists; pass --force to replace it")
+    check_out_file(out, force=args.force)  # never a device, FIFO, folder or link
     write_gains_document(out, loaded.document)
     print(f"wrote {out} (schema version 2, from version 1)")
     return ExitCode.OK
@@ -95,8 +104,9 @@ def _run_export(args: argparse.Namespace) -> ExitCode:
 
     out = out_folder(args.out, "export")
     target = out / FILE_NAMES[args.to]
-    if target.exists() and not args.force:
+    if target.exists() and not args.force and not target.is_symlink():
         raise ConfigError(f"--out: {target} exists; pass --force to replace it")
+    check_out_file(target, force=args.force)  # never a device, FIFO, folder or link
     loaded, data = read_for_export(args.gains, require_validation=not args.accept_unvalidated)
     payload = render(args.to, export_source(loaded, data, source=str(args.gains), target=args.to))
     make_out_dir(out)

@@ -19,7 +19,7 @@ from typing import Any
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, PARAMS_TOML_HEADER, FlexibleLinkParams
 from plant.rig import QuanserRig, Rig, SimulatedRig
 from plant.sensors import SensorSpec
 from tuner.cli._common import (
@@ -29,11 +29,13 @@ from tuner.cli._common import (
     add_out,
     add_seed,
     check_out_dir,
+    check_out_file,
     finite_float,
     out_folder,
     positive_float,
     print_progress,
     print_result,
+    quiet_print,
     whole_number,
 )
 from tuner.control.gains_file import LoadedGains, load_gains_file
@@ -415,7 +417,7 @@ def _run_rig(args: argparse.Namespace) -> ExitCode:
     )
     print_result(result.summary(), Path(result.rescued_to) if result.rescued_to else out)
     if result.exit_code != ExitCode.OK:
-        print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
+        quiet_print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
     return ExitCode(result.exit_code)
 
 
@@ -449,6 +451,12 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         help="which K_st estimate to write",
     )
     p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing --out file that identify did not write (default: refuse; a "
+        "parameters TOML identify wrote is replaced; the log itself, a device or a link never)",
+    )
+    p.add_argument(
         "--accept-outliers",
         action="store_true",
         help="write estimates outside 1/3-3 x the base values (B_eq 1/5-5 x) anyway, with a "
@@ -456,12 +464,27 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
     )
 
 
+def _identify_wrote(path: Path) -> bool:
+    """Whether ``path`` is a file identify writes: its report (``*.identify.json``, by name)
+    or a parameters TOML (by its first line, :meth:`FlexibleLinkParams.to_toml`)."""
+    if path.name.endswith(".identify.json"):
+        return True
+    try:
+        with open(path, "rb") as fh:
+            first = fh.readline(200)
+    except OSError:
+        return False
+    return first.rstrip(b"\r\n") == PARAMS_TOML_HEADER.encode()
+
+
 def _run_identify(args: argparse.Namespace) -> ExitCode:
     from tuner.hardware.identify import IdentifyRefused, run_identify
 
     out = args.out if args.out is not None else args.log.parent / "params.toml"
-    if out.exists() and out.is_dir():
+    if out.exists() and out.is_dir() and not out.is_symlink():
         raise ConfigError(f"--out: {out} is a folder; give a file name such as params.toml")
+    for path in (out, out.with_name(out.stem + ".identify.json")):
+        check_out_file(path, force=args.force, ours=_identify_wrote, inputs=(args.log,))
     try:
         check_out_dir(out.parent)
     except ConfigError as exc:

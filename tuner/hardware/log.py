@@ -33,7 +33,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from plant._io import read_text
+from plant._io import open_for_writing, read_text
 from plant.errors import ConfigError
 from plant.rig import Rig
 from tuner.control.gains_file import LoadedGains
@@ -259,7 +259,9 @@ class LogStream:
         self.flushes = 0
         self.error: str | None = None
         self._queue: queue.Queue[str | None] = queue.Queue(maxsize=QUEUE_ROWS)
-        self._file: TextIO = open(self.path, "w", encoding="utf-8", newline="")
+        # never through a link planted at the path, never into a device or FIFO
+        fd = open_for_writing(self.path)
+        self._file: TextIO = open(fd, "w", encoding="utf-8", newline="")
         try:
             self._file.write(_preamble(header))
             self._file.flush()

@@ -19,8 +19,9 @@ Per iteration:
    the ticks that have passed, keeping the time grid; a hardware-timed board reports the
    samples it skipped as overruns); stop when more than ``max_deadline_misses`` were missed.
 
-Ctrl-C (SIGINT) and SIGTERM never raise inside the loop: :func:`stop_signals` records them
-and the loop ends at the next tick as ``interrupted``. The handlers are installed for the
+Ctrl-C (SIGINT), SIGTERM, SIGHUP, SIGQUIT and SIGUSR1 never raise inside the loop:
+:func:`stop_signals` records them and the loop ends at the next tick as ``interrupted``.
+The handlers are installed for the
 whole run, even where the shell made the process ignore SIGINT (``cltune rig ... &`` from a
 script), and stay until the record is on disk, so no burst of signals can skip the stop or
 the log. Whatever ends the loop - the end of the record, a limit, the missed-deadline
@@ -46,7 +47,7 @@ from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, describe_rig, format_row
 
-__all__ = ["LoopEnd", "Progress", "run_paced", "stop_signals"]
+__all__ = ["RIG_STOP_SIGNALS", "LoopEnd", "Progress", "run_paced", "stop_signals"]
 
 Progress = Callable[[str], None]
 """Called with a line of text about once per second of experiment time."""
@@ -102,10 +103,22 @@ class _Progress:
     misses: int = 0
 
 
+RIG_STOP_SIGNALS = tuple(
+    getattr(signal, name)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1")
+    if hasattr(signal, name)
+)
+"""The signals that stop a rig run at the next tick (0 V, the stop row, the log whole):
+Ctrl-C, ``kill``, a closed terminal (SIGHUP), Ctrl-\\ (SIGQUIT) and SIGUSR1, whose default
+would kill the process with the amplifier held (until the board's watchdog fires) and the
+log without its footer."""
+
+
 @contextlib.contextmanager
 def stop_signals(received: list[str]) -> Iterator[None]:
-    """SIGINT and SIGTERM are recorded in ``received`` (their names), never raised, until
-    the block ends (main thread only; elsewhere Python cannot take signals anyway).
+    """The :data:`RIG_STOP_SIGNALS` are recorded in ``received`` (their names), never
+    raised, until the block ends (main thread only; elsewhere Python cannot take signals
+    anyway).
 
     A SIGINT that the process was started ignoring (a background job of a script) is
     handled too: a rig run must stop on ``kill -INT``.
@@ -118,7 +131,7 @@ def stop_signals(received: list[str]) -> Iterator[None]:
         if len(received) < 100:  # a burst of signals is one request to stop
             received.append(signal.Signals(signum).name)
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, handler) for s in RIG_STOP_SIGNALS}
     try:
         yield
     finally:

@@ -11,7 +11,9 @@ fsynced (:class:`tuner.hardware.log.LogStream`), the exact metrics of the record
 (``tuner.sim.metrics.step_metrics``) go to ``metrics.json`` next to the prediction of the
 sampled 3-mode loop model (:mod:`tuner.hardware.prediction`), and ``compare.png`` overlays
 the two (:func:`plot_compare`). Should the out folder have become unwritable during the run,
-all three go to a rescue folder (:func:`rescue_folder`) that the message names.
+all three go to a rescue folder (:func:`rescue_bases`, the temp dir last) that the message
+names; the exit code is then 7 whatever the run's status (the run ran; its record is not
+whole in the out folder), never 2.
 
 Exit codes (:data:`EXIT_CODES`): 0 completed (and, for a step, settled), 3 limit tripped,
 4 missed-deadline budget exceeded, 5 fault, 6 not settled or limit cycle, 7 the record is in
@@ -64,7 +66,7 @@ __all__ = [
     "log_metrics",
     "not_run_footer",
     "plot_compare",
-    "rescue_folder",
+    "rescue_bases",
     "status_words",
     "step_verdict",
 ]
@@ -75,7 +77,9 @@ EXIT_DEADLINE = 4
 EXIT_FAULT = 5
 EXIT_NOT_SETTLED = 6
 EXIT_RECORD_ELSEWHERE = 7
-"""The rig ran, but its out folder could not take the record: it is in the rescue folder."""
+"""The rig ran, but its record could not be completed in the out folder: it is in the rescue
+folder named on stderr (or, when no folder could take it, only the rows streamed before the
+failure are on disk, and the message says so)."""
 EXIT_IDENTIFY_REFUSED = 8
 """``cltune identify`` refused the log (defined here, with the rig's codes, so that the CLI
 knows every code without importing the identification and scipy.signal)."""
@@ -340,30 +344,19 @@ def not_run_footer() -> dict[str, Any]:
     return {"status": {"status": "not run", "exit_code": None, "message": "rig not opened"}}
 
 
-def rescue_folder() -> Path:
-    """A new folder for a record the out folder could not take.
-
-    The first writable of ``$CLTUNE_RESCUE_DIR``, ``$XDG_STATE_HOME/cltune/rescue`` (or
-    ``~/.local/state/cltune/rescue``) and ``<temp>/cltune-rescue``; in it ``rig-<time>-<pid>``.
-
-    Raises
-    ------
-    OSError
-        None of them can be written.
-    """
+def rescue_bases() -> list[Path]:
+    """Where a record the out folder could not take goes, in order: ``$CLTUNE_RESCUE_DIR``,
+    ``$XDG_STATE_HOME/cltune/rescue`` (or ``~/.local/state/cltune/rescue``), then
+    ``<temp>/cltune-rescue``."""
     state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     bases = [os.environ.get("CLTUNE_RESCUE_DIR"), str(Path(state) / "cltune" / "rescue")]
     bases.append(str(Path(tempfile.gettempdir()) / "cltune-rescue"))
+    return [Path(b) for b in bases if b]
+
+
+def _rescue_folders() -> list[Path]:
     name = f"rig-{datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
-    error: OSError | None = None
-    for base in filter(None, bases):
-        try:
-            folder = Path(base) / name
-            folder.mkdir(parents=True, exist_ok=True)
-            return folder
-        except OSError as exc:
-            error = exc
-    raise error or OSError("no rescue folder")
+    return [base / name for base in rescue_bases()]
 
 
 def finish(
@@ -382,8 +375,8 @@ def finish(
     A step run that reached its end gets its verdict (:func:`step_verdict`) before the
     footer is written, so the log, metrics.json and the exit code all carry it. When the
     stream lost rows (a full queue) the whole log is rewritten from memory; when the out
-    folder cannot take a file, every file goes to :func:`rescue_folder` instead and the
-    exit code is :data:`EXIT_RECORD_ELSEWHERE`.
+    folder cannot take a file, every file goes to a rescue folder (:func:`rescue_bases`)
+    instead and the exit code is :data:`EXIT_RECORD_ELSEWHERE`.
 
     Parameters
     ----------
@@ -465,23 +458,43 @@ def _rescue(
     loaded: LoadedGains,
     exc: OSError,
 ) -> None:
-    """Write the whole record into a rescue folder and say so in ``result`` (exit 7)."""
+    """Write the whole record, from memory, into the first of the rescue folders
+    (:func:`rescue_bases`, the temp dir last) that takes it, and say so in ``result``:
+    exit :data:`EXIT_RECORD_ELSEWHERE` in any case, the run is never reported as if nothing
+    ran. When no folder takes even the log, the message says so and where the rows
+    streamed before the failure are."""
     reason = exc.strerror or str(exc)
-    folder = rescue_folder()  # an OSError here propagates: nowhere is writable
     footer["rescued"] = {"out": str(out), "reason": reason}
     result.exit_code = EXIT_RECORD_ELSEWHERE
-    result.rescued_to = str(folder)
-    result.message += (
-        f"; the out folder {out} could not take the record ({reason}): the log, metrics and "
-        f"figure are in {folder}"
+    base_message = result.message + f"; the out folder {out} could not take the record ({reason})"
+    failures: list[str] = []
+    for folder in _rescue_folders():
+        result.message = f"{base_message}: the log, metrics and figure are in {folder}"
+        footer["status"] = {
+            "status": result.status,
+            "exit_code": result.exit_code,
+            "message": result.message,
+        }
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            log_path = atomic_write_text(folder / "log.csv", format_log(header, log, footer))
+        except OSError as err:
+            failures.append(f"{folder}: {err.strerror or err}")
+            continue
+        result.rescued_to = str(folder)
+        try:
+            result.files = _write_reports(folder, log_path, spec, result, loaded)
+        except OSError as err:  # the log is safe; say what is missing
+            result.files = {"log": str(log_path)}
+            result.message = (
+                f"{base_message}: the log is in {folder} (metrics.json and compare.png could "
+                f"not be written there: {err.strerror or err})"
+            )
+        return
+    result.message = (
+        f"{base_message}, nor could any rescue folder ({'; '.join(failures)}): the record is "
+        f"LOST except the rows streamed to {out / 'log.csv'} before the failure"
     )
-    footer["status"] = {
-        "status": result.status,
-        "exit_code": result.exit_code,
-        "message": result.message,
-    }
-    log_path = atomic_write_text(folder / "log.csv", format_log(header, log, footer))
-    result.files = _write_reports(folder, log_path, spec, result, loaded)
 
 
 def _judge_step(

@@ -22,9 +22,11 @@ The pieces:
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 from typing import Any
 
+from plant._io import check_target
 from plant.errors import ConfigError
 from plant.resources import require_memory
 from plant.rig import Rig
@@ -35,7 +37,15 @@ from tuner.hardware.loop import LoopEnd, Progress, run_paced, stop_signals
 from tuner.hardware.realtime import raise_priority, restore_priority
 from tuner.hardware.report import LIMIT_CYCLE_WINDOW_S, RunResult, finish, not_run_footer
 
-__all__ = ["EXPERIMENTS", "LIMIT_CYCLE_WINDOW_S", "RunResult", "RunSpec", "run_rig"]
+__all__ = [
+    "EXPERIMENTS",
+    "LIMIT_CYCLE_WINDOW_S",
+    "RIG_FILES",
+    "RunResult",
+    "RunSpec",
+    "check_rig_folder",
+    "run_rig",
+]
 """run_rig and what a caller needs to call it (the CLI takes the experiment names and the
 limit-cycle window from here); the rest is imported from the modules that define it."""
 
@@ -62,7 +72,7 @@ def run_rig(
     out : path
         Folder for ``log.csv`` (streamed during the run), ``metrics.json`` and
         ``compare.png`` (created). Should it become unwritable during the run, the record
-        goes to a rescue folder (:func:`tuner.hardware.report.rescue_folder`) and the result
+        goes to a rescue folder (:func:`tuner.hardware.report.rescue_bases`) and the result
         says where (exit code :data:`~tuner.hardware.report.EXIT_RECORD_ELSEWHERE`).
     progress : callable
         Called with a line of text about once per second of experiment time.
@@ -91,6 +101,7 @@ def run_rig(
         f"a run of {spec.n_samples} samples ({spec.duration:g} s at {spec.rate_hz:g} Hz)",
     )
     out = Path(out)
+    check_rig_folder(out)
     created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -156,6 +167,31 @@ def _run(
         received=received,
     )
     return end, header, log, stream
+
+
+RIG_FILES = ("log.csv", "metrics.json", "compare.png")
+"""The files a rig run writes into its folder; ``log.csv`` marks the folder as a rig's."""
+FOREIGN_FILES = ("gains.json", "gains.new.json", "report.md", "failed-report.md")
+"""Files of another command's folder (a tune's or a simulate's): the rig does not write
+beside them (its metrics.json would replace theirs)."""
+
+
+def check_rig_folder(out: Path) -> None:
+    """Refuse, before the rig is opened, an ``out`` the run cannot write into: one of
+    :data:`RIG_FILES` that is a link or not a regular file
+    (:func:`plant._io.check_target`), or another command's folder: one holding
+    :data:`FOREIGN_FILES`, or a metrics.json without a log.csv beside it."""
+    if out.is_dir():
+        foreign = [n for n in FOREIGN_FILES if os.path.lexists(out / n)]
+        if os.path.lexists(out / "metrics.json") and not os.path.lexists(out / "log.csv"):
+            foreign.append("metrics.json")
+        if foreign:
+            raise ConfigError(
+                f"out: {out} is another command's folder (it holds {foreign[0]}); the rig "
+                "writes log.csv, metrics.json and compare.png: choose another folder"
+            )
+    for name in RIG_FILES:
+        check_target(out / name, "out")
 
 
 def _check_voltage_limit(rig: Rig, loaded: LoadedGains, spec: RunSpec) -> None:

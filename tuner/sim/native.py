@@ -20,7 +20,14 @@ from typing import Any
 
 import casadi as ca
 
-__all__ = ["jit_available", "jit_function", "jit_options", "jit_workdir"]
+__all__ = [
+    "JIT_PREFIX",
+    "jit_available",
+    "jit_function",
+    "jit_options",
+    "jit_workdir",
+    "remove_stale_jit_dirs",
+]
 
 
 @cache
@@ -64,11 +71,56 @@ def jit_options() -> dict[str, Any]:
     }
 
 
+JIT_PREFIX = "cltune-jit-"
+"""The private JIT folders in the temp dir: ``cltune-jit-<pid>-<random>``."""
+
+
 @cache
 def _jit_dir() -> str:
-    path = tempfile.mkdtemp(prefix="cltune-jit-")
+    """This process's JIT folder: removed at exit (also after Ctrl-C or a stop signal, which
+    end ``cltune`` through its exit path); those of processes that died without one (``kill
+    -9``) are removed by the next process that makes its own (:func:`remove_stale_jit_dirs`)."""
+    remove_stale_jit_dirs()
+    path = tempfile.mkdtemp(prefix=f"{JIT_PREFIX}{os.getpid()}-")
     atexit.register(shutil.rmtree, path, ignore_errors=True)
     return path
+
+
+def remove_stale_jit_dirs(tmp: str | None = None) -> list[str]:
+    """Remove the JIT folders in ``tmp`` (default: the temp dir) of this user whose process
+    is gone; returns the folders removed. A folder without a process id in its name (cltune
+    before 2026-12-22) is left alone."""
+    tmp = tempfile.gettempdir() if tmp is None else tmp
+    removed = []
+    try:
+        entries = list(os.scandir(tmp))
+    except OSError:
+        return removed
+    for entry in entries:
+        pid_text = entry.name.removeprefix(JIT_PREFIX).partition("-")[0]
+        if not entry.name.startswith(JIT_PREFIX) or not pid_text.isdigit():
+            continue
+        try:
+            if not entry.is_dir(follow_symlinks=False) or entry.stat().st_uid != os.getuid():
+                continue
+        except OSError:
+            continue
+        if _alive(int(pid_text)):
+            continue
+        shutil.rmtree(entry.path, ignore_errors=True)
+        removed.append(entry.path)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (one of another user counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
 
 
 @contextlib.contextmanager

@@ -22,11 +22,10 @@ from typing import Any
 import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
-from plant.errors import ConfigError, GainsFileError
+from plant.errors import ConfigError
 from plant.uncertainty import Scenario
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_envelope, save_figure
 from tuner.progress import counting
@@ -205,13 +204,10 @@ def _tune_with_corner_exchange(
 def _existing_is_better(
     path: Path, problem: TuneProblem, new_objective: float, progress: Progress
 ) -> tuple[bool, str]:
-    """Whether ``path`` holds valid gains at least as good as the new result on this problem."""
-    if not path.exists():
-        return False, ""
-    try:
-        old = load_gains_file(path, require_validation=False)
-    except GainsFileError as exc:
-        progress(f"tune: existing {path.name} is invalid and will be replaced ({exc})")
+    """Whether ``path`` holds valid, validated gains at least as good as the new result on
+    this problem."""
+    old = shipping.existing_gains(path, progress)
+    if old is None:
         return False, ""
     if old.friction != problem.cfg.friction:
         return False, ""  # a different law: not comparable on this problem
@@ -265,10 +261,21 @@ def run_tune_job(
         another mode with ``tune.objective = "spec"``.
     """
     modes = _modes(cfg, modes)
+    out = Path(out)
+    shipping.check_tune_folder(out)
     if cfg.objective == "spec":
         from tuner.tuning.spec_job import run_spec_job
 
-        return run_spec_job(cfg, out, progress)
+        return shipping.write_set(out, lambda stage: run_spec_job(cfg, stage, progress), progress)
+    return shipping.write_set(
+        out, lambda stage: _run_weighted(cfg, stage, progress, modes), progress
+    )
+
+
+def _run_weighted(
+    cfg: TuneConfig, out: Path, progress: Progress, modes: tuple[str, ...]
+) -> TuneOutcome:
+    """The weighted job of :func:`run_tune_job`, into the (temporary) folder ``out``."""
     t_start = time.perf_counter()
     sets = cfg.scenario_sets()
     scenarios, holdout, corners = sets["tuning"], sets["holdout"], sets["corners"]
@@ -280,7 +287,6 @@ def run_tune_job(
     )
     gate_plants = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
     problems, results = _tune_modes(cfg, modes, scenarios, corners, gate_plants, progress)
-    out.mkdir(parents=True, exist_ok=True)
 
     laws = _laws(cfg, results)
     progress("tune: exact metrics (exact clamp) on nominal, tuning and hold-out sets")
@@ -325,7 +331,6 @@ def run_tune_job(
         elapsed=time.perf_counter() - t_start,
     )
     atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
-    shipping.close_folder(out, failed=failed, progress=progress)
     return _outcome(out, main, shipment, table, bool(holdout))
 
 

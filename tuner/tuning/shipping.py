@@ -11,11 +11,23 @@ A run that ships nothing (exit 4) writes its report, metrics and figures under t
 that ``report.md`` and ``metrics.json`` always describe the folder's ``gains.json`` (or no
 run at all) and an earlier result's files stay untouched; :func:`close_folder` says where the
 failed run's report is, and a run that ships removes an earlier failed run's files.
+
+The folder is written as a set (:func:`write_set`): the job writes into a temporary folder
+beside ``out`` (holding a copy of the folder's ``gains.json``, which the job compares
+against), and only when every file is written are they renamed into ``out``, ``gains.json``
+last; a failure on the way (a full disk) removes the temporary folder and leaves the old set
+whole. An existing ``gains.json`` without a passed validation is never kept over a result
+that passes (:func:`existing_gains`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
+import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +35,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from plant.errors import GainsFileError
+from plant._io import check_target
+from plant.errors import ConfigError, GainsFileError
 from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
-from tuner.control.gains_file import load_gains_file, provenance, write_gains_file
+from tuner.control.gains_file import (
+    LoadedGains,
+    load_gains_file,
+    provenance,
+    write_gains_file,
+)
 from tuner.sim.sampled_loop import SampledPlants, spectral_radius
 from tuner.tuning.config import TuneConfig
 
@@ -41,12 +59,15 @@ __all__ = [
     "RUN_FILES",
     "Shipment",
     "TuneOutcome",
+    "check_tune_folder",
     "close_folder",
+    "existing_gains",
     "figure_labels",
     "run_file",
     "ship_gains",
     "slow_corners",
     "stability_gate",
+    "write_set",
 ]
 
 EXIT_NOT_CONVERGED = 4
@@ -61,6 +82,17 @@ RUN_FILES = ("report.md", "metrics.json", "response_nominal.png", "envelope.png"
 """The files a tune writes besides the gains (a failed one: with :data:`FAILED_PREFIX`)."""
 
 Progress = Callable[[str], None]
+
+SET_FILES = (
+    GAINS_FILE,
+    NEW_GAINS_FILE,
+    *RUN_FILES,
+    *(FAILED_PREFIX + name for name in RUN_FILES),
+)
+"""Every file a tune writes into its folder: the names that are the tune's own there."""
+FOREIGN_FILES = ("log.csv",)
+"""A folder holding one of these is another command's (``cltune rig``'s): its metrics.json
+is not the tune's to replace."""
 
 PAPER_LABEL = "paper ε=30, c0=0.2 (hand-tuned, reference)"
 """The legend label of the paper's gains in the tune's figures."""
@@ -251,3 +283,81 @@ def figure_labels(
     else:
         kept = (f"gains.json (shipped, kept): CL, friction {old.friction}", old.K)
     return f"gains.new.json (not shipped): this run's {key}", kept
+
+
+# --------------------------------------------------------------------------- the set
+def check_tune_folder(out: Path) -> None:
+    """Refuse, before any work, a folder the tune cannot write its set into: one of
+    :data:`SET_FILES` that is a link or not a regular file (:func:`plant._io.check_target`),
+    or another command's folder (:data:`FOREIGN_FILES`)."""
+    if out.is_dir():
+        for name in FOREIGN_FILES:
+            if (out / name).exists() or (out / name).is_symlink():
+                raise ConfigError(
+                    f"out: {out} holds {name}, another command's record (cltune rig): the tune "
+                    "would replace its metrics.json; choose another folder"
+                )
+    for name in SET_FILES:
+        check_target(out / name, "out")
+
+
+def existing_gains(path: Path, progress: Progress) -> LoadedGains | None:
+    """The gains file at ``path`` that a new result may have to keep, or None when there is
+    none to keep: missing, invalid, or without a passed validation (a validated result
+    replaces it; a note says so)."""
+    if not path.exists():
+        return None
+    try:
+        old = load_gains_file(path, require_validation=False)
+    except GainsFileError as exc:
+        progress(f"tune: existing {path.name} is invalid and will be replaced ({exc})")
+        return None
+    verdict = (old.validation or {}).get("verdict")
+    if verdict != "pass":
+        why = "failed its validation" if verdict else "records no validation"
+        progress(f"tune: existing {path.name} {why} and will be replaced")
+        return None
+    return old
+
+
+def write_set(out: Path, job: Callable[[Path], TuneOutcome], progress: Progress) -> TuneOutcome:
+    """Run ``job`` into a temporary folder beside ``out``, then rename its files into
+    ``out``, ``gains.json`` last (see the module docstring); the outcome names ``out``.
+
+    An exception from the job (or from a write of its files, e.g. ``OSError(ENOSPC)``)
+    removes the temporary folder, and the folders this call created, and propagates: the
+    files in ``out`` are those of before the run.
+    """
+    created = [p for p in (out, *out.parents) if not p.exists()]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tune-tmp", dir=out.parent))
+    try:
+        old = out / GAINS_FILE
+        kept = old.read_bytes() if old.is_file() else None
+        if kept is not None:  # the job compares its result with the folder's gains
+            (stage / GAINS_FILE).write_bytes(kept)
+        outcome = job(stage)
+        _rename_set(stage, out, kept)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        for folder in created:  # innermost first; only those left empty
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
+    close_folder(out, failed=outcome.exit_code == EXIT_NOT_CONVERGED, progress=progress)
+    return dataclasses.replace(outcome, out=out)
+
+
+def _rename_set(stage: Path, out: Path, kept: bytes | None) -> None:
+    """Move the staged files into ``out``: every file but ``gains.json``, then it (unless it
+    is the folder's own, unchanged)."""
+    out.mkdir(parents=True, exist_ok=True)
+    names = sorted(p.name for p in stage.iterdir() if p.name != GAINS_FILE)
+    gains = stage / GAINS_FILE
+    if gains.exists() and gains.read_bytes() != kept:
+        names.append(GAINS_FILE)
+    for name in names:
+        check_target(out / name, "out")  # planted since the start: refuse, do not replace
+    for name in names:
+        os.replace(stage / name, out / name)

@@ -27,10 +27,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
-from plant.errors import GainsFileError
 from tuner.control.baselines import lqr_law
 from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import load_gains_file
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_spec_envelope, save_figure
 from tuner.progress import counting
@@ -258,18 +256,15 @@ def run_spec_job(
         elapsed=elapsed,
     )
     atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
-    shipping.close_folder(out, failed=failed, progress=progress)
     return _outcome(out, cfg, results, table, chosen, shipment)
 
 
 # --------------------------------------------------------------------------- outputs
 def _existing_is_better(path: Path, cfg: TuneConfig, plants: Any, new_t: float) -> tuple[bool, str]:
-    """Whether ``path`` holds gains that meet the spec on these scenarios at least as fast."""
-    if not path.exists():
-        return False, ""
-    try:
-        old = load_gains_file(path, require_validation=False)
-    except GainsFileError:
+    """Whether ``path`` holds validated gains that meet the spec on these scenarios at least
+    as fast."""
+    old = shipping.existing_gains(path, lambda _: None)
+    if old is None:
         return False, ""
     s = spec_check(old.K, plants, cfg)
     t = s["worst"]["settling_time_s"]
