@@ -455,16 +455,25 @@ def test_a_run_whose_board_watchdog_dies_stops_at_zero_volts(gains_file, tmp_pat
     assert rlog.column("t")[-1] < 0.2
 
 
-@pytest.mark.slow
-def test_board_file_runs_in_simulated_time_do_not_fault(gains_file, tmp_path):
-    """The issue's 4 of 5 faults at t = 3.265 s ("no write for 50 ms"): a simulated-time run
-    slower than real time is no missed write on the board's clock."""
+class _SlowStep(SimulatedRig):
+    """One integration step at t = 0.1 s takes 150 ms of wall time (a loaded machine)."""
+
+    def read(self) -> Measurement:
+        m = super().read()
+        if abs(m.t - 0.1) < 5e-4:
+            time.sleep(0.15)
+        return m
+
+
+def test_a_slow_step_in_simulated_time_is_no_missed_write(gains_file, tmp_path):
+    """The issue's faults at t = 3.265 s ("no write for 50 ms"): a simulated-time run whose
+    step takes longer in wall time than the watchdog's timeout wrote on time on the board's
+    clock."""
     loaded = load_gains_file(gains_file)
-    for i in range(3):
-        rig = SimulatedRig(loaded.params, board_file=tmp_path / f"board{i}")
-        result = run_rig(rig, loaded, RunSpec(duration=4.0), tmp_path / f"run{i}")
-        assert result.status != "fault", result.message
-        assert read_board_file(tmp_path / f"board{i}").state_name == "stopped"
+    rig = _SlowStep(loaded.params, board_file=tmp_path / "board")
+    result = run_rig(rig, loaded, RunSpec(duration=0.5), tmp_path / "run")
+    assert result.status != "fault", result.message
+    assert read_board_file(tmp_path / "board").state_name == "stopped"
 
 
 # --- signals ------------------------------------------------------------------------------
@@ -502,20 +511,23 @@ def _jit_dirs(pid: int) -> list[Path]:
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGINT])
 def test_a_stop_signal_ends_a_tune_with_exit_130_and_no_jit_folder(tmp_path, sig):
+    """Sent once the first start runs (after the JIT compile: while the compiler runs, the C
+    library's system() ignores SIGINT and SIGQUIT, see docs/design.md section 6)."""
     out = tmp_path / "tune"
     child = subprocess.Popen(
         [*CLI, "tune", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
-    t_end = time.monotonic() + 120
-    while not _jit_dirs(child.pid) and time.monotonic() < t_end:
-        assert child.poll() is None, child.communicate()
-        time.sleep(0.01)
+    lines: list[bytes] = []
+    while not any(b"start 1" in ln for ln in lines):
+        line = child.stderr.readline()
+        assert line, (child.wait(), b"".join(lines))
+        lines.append(line)
     assert _jit_dirs(child.pid), "the tune made no JIT folder"
-    time.sleep(0.5)
     child.send_signal(sig)
     _, err = child.communicate(timeout=30)
     assert child.returncode == EXIT_INTERRUPTED, err
-    assert err.decode().splitlines()[-1].startswith("cltune tune: interrupted")
+    name = signal.Signals(sig).name
+    assert err.decode().splitlines()[-1] == f"cltune tune: interrupted ({name})"
     assert not _jit_dirs(child.pid) and not out.exists()
 
 

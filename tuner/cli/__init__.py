@@ -10,12 +10,14 @@ naming the flag or field and the rule; outputs are written atomically.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
+import os
 import signal
 import sys
 import threading
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 from plant.errors import CltuneError
 from tuner.cli import analysis, handoff, hardware, simulate, study, tune
@@ -46,10 +48,13 @@ def _fail(command: str, message: str) -> ExitCode:
 
 
 STOP_SIGNALS = tuple(
-    getattr(signal, name) for name in ("SIGTERM", "SIGHUP", "SIGQUIT") if hasattr(signal, name)
+    getattr(signal, name)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
+    if hasattr(signal, name)
 )
 """Signals that end any command as Ctrl-C does (exit 130, files written atomically stay whole,
-the JIT folder is removed); a rig run records them and stops at 0 V instead
+the JIT folder is removed), also when the process was started with SIGINT ignored (``cltune
+tune &`` from a script); a rig run records them and stops at 0 V instead
 (:func:`tuner.hardware.loop.stop_signals`)."""
 
 
@@ -59,7 +64,7 @@ class Terminated(KeyboardInterrupt):
 
 @contextlib.contextmanager
 def _stop_on_signals() -> Iterator[None]:
-    """SIGTERM, SIGHUP and SIGQUIT raise :class:`Terminated` (main thread only)."""
+    """The :data:`STOP_SIGNALS` raise :class:`Terminated` (main thread only)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -93,7 +98,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # a file system refusal we did not foresee: still one line
         return _fail(args.command, str(exc))
     except KeyboardInterrupt as exc:
-        why = f" ({exc})" if isinstance(exc, Terminated) else ""
+        why = f" ({exc})" if str(exc) else ""
         with contextlib.suppress(OSError):
             print(f"cltune {args.command}: interrupted{why}", file=sys.stderr)
+        if isinstance(exc, Terminated):
+            _exit_now(ExitCode.INTERRUPTED)
         return ExitCode.INTERRUPTED
+
+
+def _exit_now(code: int) -> NoReturn:
+    """End the process after a stop signal: the exit functions (the JIT folder's removal)
+    run and the output is flushed, but not the interpreter's teardown, which after a tune
+    takes about half a second (CasADi's objects, the worker pools) - a signal must end the
+    command within 100 ms. Every file was written atomically, so none is half-written."""
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
