@@ -544,3 +544,21 @@ def test_jit_folders_of_dead_processes_are_removed(tmp_path):
         (folder / "f.c").write_text("int f;")
     assert remove_stale_jit_dirs(str(tmp_path)) == [str(stale)]
     assert not stale.exists() and live.exists() and old.exists()
+
+
+def test_simulate_keeps_a_rig_folders_metrics_and_refuses_a_link(cli, tmp_path):
+    out = tmp_path / "rig"
+    out.mkdir()
+    (out / "log.csv").write_text("rig log")
+    (out / "metrics.json").write_text("rig metrics")
+    code, stdout, err = cli(["simulate", "--out", str(out), "--duration", "1"])
+    assert code == 0, err
+    assert (out / "metrics.json").read_text() == "rig metrics"
+    assert (out / "metrics.new.json").exists() and "log.csv exists and is kept" in stdout
+    other = tmp_path / "sim"
+    other.mkdir()
+    (other / "response.png").symlink_to(out / "log.csv")
+    code, _, err = cli(["simulate", "--out", str(other), "--duration", "1"])
+    assert code == 2 and "--out: " in err and "is a symbolic link" in _error_line(err)
+    assert (out / "log.csv").read_text() == "rig log"
+    assert [p.name for p in other.iterdir()] == ["response.png"]

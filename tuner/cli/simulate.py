@@ -12,10 +12,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 from pathlib import Path
 from typing import Any
 
-from plant._io import atomic_write_json
+from plant._io import atomic_write_json, check_target
 from plant.errors import ConfigError, GainsFileError
 from plant.parameters import ACTUATOR_LIMIT_V, VOLTAGE_LIMIT_MAX_V, FlexibleLinkParams
 from tuner.cli._common import (
@@ -220,11 +221,13 @@ def _run_simulate(args: argparse.Namespace) -> ExitCode:
     )
     law = _law(args, plant)
     out = out_folder(args.out, "simulate")
+    names = _file_names(out)
+    for name in names.values():  # before any work: no link, no device (plant._io)
+        check_target(out / name, "--out")
     result = simulate(law, plant.params, spec)
     metrics = result.metrics()
     poles = closed_loop_poles(law, plant.params)
     make_out_dir(out)
-    names = _file_names(out)
     atomic_write_json(out / names["metrics"], metrics.to_dict())
     refusal = ""
     if args.controller == "cl":
@@ -294,10 +297,13 @@ _NEW_FILES = {
 def _file_names(out: Path) -> dict[str, str]:
     """The names of this run's files: :data:`_FILES`, or :data:`_NEW_FILES` when ``out``
     already holds a gains.json (it may be tuned: simulate replaces neither it nor the
-    metrics and figure beside it, so the folder stays consistent); says so."""
+    metrics and figure beside it, so the folder stays consistent) or a log.csv (a rig's
+    folder, whose metrics.json is the rig's); says so."""
     kept = out / GAINS_FILE
     if not (kept.exists() or kept.is_symlink()):
-        return _FILES
+        if not os.path.lexists(out / "log.csv"):
+            return _FILES
+        kept = out / "log.csv"  # a rig's folder: its metrics.json is not simulate's
     print(
         f"{kept} exists and is kept with its files (simulate never replaces them); this "
         f"run's files are {', '.join(_NEW_FILES.values())}"
