@@ -151,7 +151,12 @@ def test_rig_board_file_must_be_new_or_a_board_file(cli, gains_file, tmp_path):
         assert code == 2 and f"--board-file: {board}" in _error_line(err) and why in err
         assert not (tmp_path / "run").exists()
     assert gains.read_bytes() == gains_file.read_bytes()
-    # a new path becomes a board file, which a later run may reuse
+
+
+@pytest.mark.slow
+def test_rig_board_file_is_made_and_reused(cli, gains_file, tmp_path):
+    """A new path becomes a board file, which a later run may reuse."""
+    gains = gains_file
     board = tmp_path / "board"
     for i in range(2):
         code, _, err = cli(_rig_argv(gains, tmp_path / f"run{i}", "--board-file", str(board)))
@@ -348,6 +353,7 @@ def test_a_record_no_folder_takes_still_exits_7_and_says_so(gains_file, tmp_path
     assert "LOST" in result.message and "File too large" in result.message
 
 
+@pytest.mark.slow
 def test_a_closed_stdout_keeps_the_rig_runs_exit_code(gains_file, tmp_path):
     out = tmp_path / "run"
     argv = [*CLI, *_rig_argv(gains_file, out, "--duration", "1.0")]
@@ -546,7 +552,19 @@ def test_jit_folders_of_dead_processes_are_removed(tmp_path):
     assert not stale.exists() and live.exists() and old.exists()
 
 
-def test_simulate_keeps_a_rig_folders_metrics_and_refuses_a_link(cli, tmp_path):
+def test_simulate_refuses_a_link_before_any_work(cli, tmp_path):
+    other = tmp_path / "sim"
+    other.mkdir()
+    (tmp_path / "victim").write_text("keep me")
+    (other / "response.png").symlink_to(tmp_path / "victim")
+    code, _, err = cli(["simulate", "--out", str(other), "--duration", "1"])
+    assert code == 2 and "--out: " in err and "is a symbolic link" in _error_line(err)
+    assert (tmp_path / "victim").read_text() == "keep me"
+    assert [p.name for p in other.iterdir()] == ["response.png"]
+
+
+@pytest.mark.slow
+def test_simulate_keeps_a_rig_folders_metrics(cli, tmp_path):
     out = tmp_path / "rig"
     out.mkdir()
     (out / "log.csv").write_text("rig log")
@@ -555,10 +573,3 @@ def test_simulate_keeps_a_rig_folders_metrics_and_refuses_a_link(cli, tmp_path):
     assert code == 0, err
     assert (out / "metrics.json").read_text() == "rig metrics"
     assert (out / "metrics.new.json").exists() and "log.csv exists and is kept" in stdout
-    other = tmp_path / "sim"
-    other.mkdir()
-    (other / "response.png").symlink_to(out / "log.csv")
-    code, _, err = cli(["simulate", "--out", str(other), "--duration", "1"])
-    assert code == 2 and "--out: " in err and "is a symbolic link" in _error_line(err)
-    assert (out / "log.csv").read_text() == "rig log"
-    assert [p.name for p in other.iterdir()] == ["response.png"]

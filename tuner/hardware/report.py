@@ -22,6 +22,7 @@ the rescue folder (whatever the run's status), 130 interrupted (Ctrl-C or SIGTER
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import tempfile
@@ -480,6 +481,8 @@ def _rescue(
             log_path = atomic_write_text(folder / "log.csv", format_log(header, log, footer))
         except OSError as err:
             failures.append(f"{folder}: {err.strerror or err}")
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # leave no empty rescue folder
             continue
         result.rescued_to = str(folder)
         try:
