@@ -238,6 +238,21 @@ def test_a_set_is_renamed_in_with_the_gains_last(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["tune"]
 
 
+def test_a_set_goes_into_the_folder_an_out_link_names(tmp_path):
+    real = tmp_path / "elsewhere" / "tune"
+    real.mkdir(parents=True)
+    out = tmp_path / "tune-link"
+    out.symlink_to(real, target_is_directory=True)
+
+    def job(stage: Path) -> shipping.TuneOutcome:
+        (stage / "gains.json").write_text("new")
+        return _outcome(stage)
+
+    assert shipping.write_set(out, job, lambda _: None).out == out
+    assert (real / "gains.json").read_text() == "new" and out.is_symlink()
+    assert sorted(p.name for p in real.parent.iterdir()) == ["tune"]
+
+
 def test_a_failed_validation_is_not_kept_over_a_validated_result(tmp_path):
     path = tmp_path / "gains.json"
     notes: list[str] = []

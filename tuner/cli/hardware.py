@@ -5,7 +5,8 @@ Bad input raises :class:`plant.errors.ConfigError` naming the flag and the rule,
 file whose recorded validation on the loop that runs is missing or failed, unless
 ``--accept-unvalidated`` is given. A run that starts ends with the runner's exit code
 (:class:`~tuner.cli._common.ExitCode`: 0 completed and settled, 3 limit, 4 missed deadlines,
-5 fault, 6 not settled or limit cycle, 130 interrupted).
+5 fault, 6 not settled or limit cycle, 7 record not completed in the out folder, 130
+interrupted).
 """
 
 from __future__ import annotations
@@ -119,8 +120,9 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         epilog="Exit codes: 0 completed (a step run also settled); 2 bad input, or a gains "
         "file without a passed validation (see --accept-unvalidated), nothing run; 3 a "
         "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
-        "settled or limit cycle; 7 the rig ran but the out folder could not take the record, "
-        "which is in the rescue folder named on stderr; 130 interrupted (Ctrl-C or SIGTERM).",
+        "settled or limit cycle; 7 the rig ran but its record could not be completed in the "
+        "out folder: it is in the rescue folder named on stderr; 130 interrupted (Ctrl-C, "
+        "SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at the next tick, the log kept).",
     )
     p.add_argument(
         "--backend",

@@ -330,7 +330,8 @@ def write_set(out: Path, job: Callable[[Path], TuneOutcome], progress: Progress)
     """
     created = [p for p in (out, *out.parents) if not p.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tune-tmp", dir=out.parent))
+    beside = Path(os.path.realpath(out)).parent  # the same file system as out's files
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tune-tmp", dir=beside))
     try:
         old = out / GAINS_FILE
         kept = old.read_bytes() if old.is_file() else None
