@@ -552,6 +552,33 @@ def test_a_stop_signal_ends_a_tune_with_exit_130_and_no_jit_folder(tmp_path, sig
     assert not _jit_dirs(child.pid) and not out.exists()
 
 
+@pytest.mark.slow
+def test_a_stop_signal_during_the_process_pool_stops_its_workers(tmp_path):
+    """SIGTERM while the tune's high-fidelity check runs in worker processes: the command
+    ends without waiting for their tasks, and no worker is left behind."""
+    child = subprocess.Popen(
+        [*CLI, "tune", "--out", str(tmp_path / "tune")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    while b"high-fidelity check" not in (line := child.stderr.readline()):
+        assert line, child.wait()
+    workers: list[str] = []
+    t_end = time.monotonic() + 30
+    while not workers and time.monotonic() < t_end:
+        ps = subprocess.run(["ps", "-o", "pid=", "--ppid", str(child.pid)], capture_output=True)
+        workers = ps.stdout.decode().split()
+        time.sleep(0.05)
+    assert workers, "no worker processes"
+    child.send_signal(signal.SIGTERM)
+    assert child.wait(timeout=30) == EXIT_INTERRUPTED
+    assert child.stderr.read().decode().splitlines()[-1] == "cltune tune: interrupted (SIGTERM)"
+    t_end = time.monotonic() + 10
+    while any(os.path.exists(f"/proc/{pid}") for pid in workers) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert not [pid for pid in workers if os.path.exists(f"/proc/{pid}")]
+
+
 def test_jit_folders_of_dead_processes_are_removed(tmp_path):
     from tuner.sim.native import remove_stale_jit_dirs
 

@@ -10,7 +10,6 @@ naming the flag or field and the rule; outputs are written atomically.
 from __future__ import annotations
 
 import argparse
-import atexit
 import contextlib
 import os
 import signal
@@ -107,11 +106,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _exit_now(code: int) -> NoReturn:
-    """End the process after a stop signal: the exit functions (the JIT folder's removal)
-    run and the output is flushed, but not the interpreter's teardown, which after a tune
-    takes about half a second (CasADi's objects, the worker pools) - a signal must end the
-    command within 100 ms. Every file was written atomically, so none is half-written."""
-    atexit._run_exitfuncs()
+    """End the process after a stop signal: the JIT folder is removed and the output
+    flushed, but neither the ``atexit`` functions nor the interpreter's teardown run, which
+    after a tune take from half a second to seconds (CasADi's objects; multiprocessing
+    joining its queues' threads, which can hang once the workers were stopped) - a signal
+    must end the command within 100 ms. Every file was written atomically, so none is
+    half-written."""
+    native = sys.modules.get("tuner.sim.native")  # not imported: no JIT folder was made
+    if native is not None:
+        native.remove_jit_dir()
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()

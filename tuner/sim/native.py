@@ -26,6 +26,7 @@ __all__ = [
     "jit_function",
     "jit_options",
     "jit_workdir",
+    "remove_jit_dir",
     "remove_stale_jit_dirs",
 ]
 
@@ -84,6 +85,13 @@ def _jit_dir() -> str:
     path = tempfile.mkdtemp(prefix=f"{JIT_PREFIX}{os.getpid()}-")
     atexit.register(shutil.rmtree, path, ignore_errors=True)
     return path
+
+
+def remove_jit_dir() -> None:
+    """Remove this process's JIT folder now, if it made one (for an exit that skips the
+    ``atexit`` functions: ``cltune`` after a stop signal)."""
+    if _jit_dir.cache_info().currsize:
+        shutil.rmtree(_jit_dir(), ignore_errors=True)
 
 
 def remove_stale_jit_dirs(tmp: str | None = None) -> list[str]:

@@ -21,10 +21,11 @@ Executors:
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -47,7 +48,9 @@ __all__ = [
     "default_workers",
     "evaluate_metrics",
     "make_executor",
+    "process_pool",
     "run_metrics_task",
+    "stop_workers",
 ]
 
 DEFAULT_TASK_SIZE = 500
@@ -150,6 +153,33 @@ def _warm_worker() -> None:
     import tuner.sim.closed_loop  # noqa: F401
 
 
+def stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Shut ``pool`` down at once: pending work cancelled, running workers terminated (after
+    Ctrl-C or a stop signal the command must end within 100 ms, not when the current tasks
+    are done). Python before 3.14 has no public call for it, hence ``_processes``."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.kill()  # a forked worker inherits the handler that SIGTERM would raise
+
+
+@contextlib.contextmanager
+def process_pool(**kwargs: Any) -> Iterator[ProcessPoolExecutor]:
+    """``with ProcessPoolExecutor(**kwargs) as pool``, but an interruption (Ctrl-C, a stop
+    signal: a BaseException that is not an Exception) stops the workers at once
+    (:func:`stop_workers`) instead of waiting for their tasks."""
+    pool = ProcessPoolExecutor(**kwargs)
+    try:
+        yield pool
+    except BaseException as exc:
+        if isinstance(exc, Exception):
+            pool.shutdown(wait=True, cancel_futures=True)
+        else:
+            stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
 class LocalPoolExecutor(Executor):
     """A local process pool (``spawn``), started on first use and reused until closed."""
 
@@ -180,6 +210,11 @@ class LocalPoolExecutor(Executor):
             for k, fut in enumerate(futures, 1):
                 out.append(fut.result())
                 _report(progress, k, len(items))
+        except KeyboardInterrupt:  # Ctrl-C or a stop signal: do not wait for the workers
+            if self._pool is not None:
+                stop_workers(self._pool)
+                self._pool = None
+            raise
         except BrokenProcessPool:
             self.close()
             raise SolverError(

@@ -8,7 +8,6 @@ sensors, noise), each case built as ``cltune validate --fidelity high`` builds i
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -17,6 +16,7 @@ from plant.hifi_sim import HifiSpec
 from plant.sensors import SensorSpec
 from tuner.analysis.high_fidelity import case_spec, validation_cases
 from tuner.sim.hifi_loop import simulate_high_fidelity
+from tuner.sim.parallel import process_pool
 from tuner.sim.sampled_loop import LoopRecords
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.specification import spec_columns
@@ -86,7 +86,7 @@ def hifi_spec_rows(
                 )
                 keys.append(name)
     if workers > 1 and len(jobs) > 4:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with process_pool(max_workers=workers) as pool:  # Ctrl-C: workers stopped at once
             rows = list(pool.map(_hifi_case, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
     else:
         rows = [_hifi_case(j) for j in jobs]
