@@ -526,7 +526,9 @@ def test_every_stop_signal_ends_a_rig_run_at_zero_volts_with_its_log(gains_file,
 
 
 def _jit_dirs(pid: int) -> list[Path]:
-    return list(Path(tempfile.gettempdir()).glob(f"cltune-jit-{pid}-*"))
+    """The private folders (JIT, compiled closed loop) of process ``pid``."""
+    tmp = Path(tempfile.gettempdir())
+    return [*tmp.glob(f"cltune-jit-{pid}-*"), *tmp.glob(f"cltune-native-{pid}-*")]
 
 
 @pytest.mark.slow
@@ -584,14 +586,14 @@ def test_jit_folders_of_dead_processes_are_removed(tmp_path):
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True)  # fmt: skip
-    stale = tmp_path / f"cltune-jit-{dead.stdout.strip()}-abc"
+    stale = [tmp_path / f"cltune-{k}-{dead.stdout.strip()}-abc" for k in ("jit", "native")]
     live = tmp_path / f"cltune-jit-{os.getpid()}-abc"
     old = tmp_path / "cltune-jit-abc"  # no pid in the name: not ours to judge
-    for folder in (stale, live, old):
+    for folder in (*stale, live, old):
         folder.mkdir()
         (folder / "f.c").write_text("int f;")
-    assert remove_stale_jit_dirs(str(tmp_path)) == [str(stale)]
-    assert not stale.exists() and live.exists() and old.exists()
+    assert sorted(remove_stale_jit_dirs(str(tmp_path))) == sorted(map(str, stale))
+    assert not any(p.exists() for p in stale) and live.exists() and old.exists()
 
 
 def test_simulate_refuses_a_link_before_any_work(cli, tmp_path):

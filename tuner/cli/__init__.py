@@ -114,7 +114,7 @@ def _exit_now(code: int) -> NoReturn:
     half-written."""
     native = sys.modules.get("tuner.sim.native")  # not imported: no JIT folder was made
     if native is not None:
-        native.remove_jit_dir()
+        native.remove_scratch_dirs()
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()

@@ -8,14 +8,12 @@ version for gradient-based tuning). It is integrated with classic RK4 on a fixed
 
 from __future__ import annotations
 
-import atexit
 import ctypes
 import dataclasses
 import math
 import os
 import shutil
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -680,12 +678,11 @@ class _NativeRecord:
 def _native_record(spec_key: tuple[int, float, str, float]) -> _NativeRecord | None:
     """The compiled record function for (n_steps, dt, clamp, smoothness), built once per
     process; None when no C compiler works (callers then use CasADi's virtual machine)."""
-    from tuner.sim.native import jit_available
+    from tuner.sim.native import jit_available, scratch_dir
 
     if not jit_available():
         return None
-    directory = tempfile.mkdtemp(prefix="cltune-native-")
-    atexit.register(shutil.rmtree, directory, ignore_errors=True)
+    directory = scratch_dir("cltune-native-")
     try:
         return _NativeRecord(record_function(*spec_key), directory)
     except (OSError, subprocess.SubprocessError, AttributeError):

@@ -22,12 +22,14 @@ import casadi as ca
 
 __all__ = [
     "JIT_PREFIX",
+    "SCRATCH_PREFIXES",
     "jit_available",
     "jit_function",
     "jit_options",
     "jit_workdir",
-    "remove_jit_dir",
+    "remove_scratch_dirs",
     "remove_stale_jit_dirs",
+    "scratch_dir",
 ]
 
 
@@ -74,30 +76,43 @@ def jit_options() -> dict[str, Any]:
 
 JIT_PREFIX = "cltune-jit-"
 """The private JIT folders in the temp dir: ``cltune-jit-<pid>-<random>``."""
+SCRATCH_PREFIXES = (JIT_PREFIX, "cltune-native-")
+"""The prefixes of every private folder :func:`scratch_dir` makes (``cltune-native-``: the
+compiled closed loop of :mod:`tuner.sim.closed_loop`)."""
+_SCRATCH: list[str] = []
+"""This process's private folders."""
 
 
-@cache
-def _jit_dir() -> str:
-    """This process's JIT folder: removed at exit (also after Ctrl-C or a stop signal, which
-    end ``cltune`` through its exit path); those of processes that died without one (``kill
-    -9``) are removed by the next process that makes its own (:func:`remove_stale_jit_dirs`)."""
+def scratch_dir(prefix: str) -> str:
+    """A new private folder ``<prefix><pid>-<random>`` in the temp dir (``prefix`` one of
+    :data:`SCRATCH_PREFIXES`), removed at exit (also after Ctrl-C or a stop signal, which
+    end ``cltune`` through :func:`remove_scratch_dirs`); those of processes that died without
+    an exit (``kill -9``) are removed by the next process that makes one
+    (:func:`remove_stale_jit_dirs`)."""
     remove_stale_jit_dirs()
-    path = tempfile.mkdtemp(prefix=f"{JIT_PREFIX}{os.getpid()}-")
+    path = tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-")
+    _SCRATCH.append(path)
     atexit.register(shutil.rmtree, path, ignore_errors=True)
     return path
 
 
-def remove_jit_dir() -> None:
-    """Remove this process's JIT folder now, if it made one (for an exit that skips the
-    ``atexit`` functions: ``cltune`` after a stop signal)."""
-    if _jit_dir.cache_info().currsize:
-        shutil.rmtree(_jit_dir(), ignore_errors=True)
+@cache
+def _jit_dir() -> str:
+    """This process's JIT folder (:func:`scratch_dir`)."""
+    return scratch_dir(JIT_PREFIX)
+
+
+def remove_scratch_dirs() -> None:
+    """Remove this process's private folders now (for an exit that skips the ``atexit``
+    functions: ``cltune`` after a stop signal)."""
+    for path in _SCRATCH:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def remove_stale_jit_dirs(tmp: str | None = None) -> list[str]:
-    """Remove the JIT folders in ``tmp`` (default: the temp dir) of this user whose process
-    is gone; returns the folders removed. A folder without a process id in its name (cltune
-    before 2026-12-22) is left alone."""
+    """Remove the private folders (:data:`SCRATCH_PREFIXES`) in ``tmp`` (default: the temp
+    dir) of this user whose process is gone; returns the folders removed. A folder without a
+    process id in its name (cltune before 2026-12-22) is left alone."""
     tmp = tempfile.gettempdir() if tmp is None else tmp
     removed = []
     try:
@@ -105,8 +120,9 @@ def remove_stale_jit_dirs(tmp: str | None = None) -> list[str]:
     except OSError:
         return removed
     for entry in entries:
-        pid_text = entry.name.removeprefix(JIT_PREFIX).partition("-")[0]
-        if not entry.name.startswith(JIT_PREFIX) or not pid_text.isdigit():
+        prefix = next((p for p in SCRATCH_PREFIXES if entry.name.startswith(p)), None)
+        pid_text = entry.name.removeprefix(prefix or "").partition("-")[0]
+        if prefix is None or not pid_text.isdigit():
             continue
         try:
             if not entry.is_dir(follow_symlinks=False) or entry.stat().st_uid != os.getuid():
