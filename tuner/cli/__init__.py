@@ -11,16 +11,20 @@ foresaw (a bug) still ends in one line, which names the file holding its traceba
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import os
+import signal
 import sys
 import tempfile
+import threading
 import traceback
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any, NoReturn
 
 from plant.errors import CltuneError
 from tuner.cli import analysis, handoff, hardware, simulate, study, tune
-from tuner.cli._common import ExitCode, Parser, exit_codes_help
+from tuner.cli._common import ExitCode, Parser, drop_stream, exit_codes_help
 
 __all__ = ["build_parser", "main"]
 
@@ -77,6 +81,39 @@ def _internal_error(command: str, exc: Exception) -> ExitCode:
     )
 
 
+STOP_SIGNALS = tuple(
+    getattr(signal, name)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
+    if hasattr(signal, name)
+)
+"""Signals that end any command as Ctrl-C does (exit 130, files written atomically stay whole,
+the JIT folder is removed), also when the process was started with SIGINT ignored (``cltune
+tune &`` from a script); a rig run records them and stops at 0 V instead
+(:func:`tuner.hardware.loop.stop_signals`)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """A stop signal (:data:`STOP_SIGNALS`), raised where the program is, like Ctrl-C."""
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """The :data:`STOP_SIGNALS` raise :class:`Terminated` (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cltune`` console script; returns the exit code (also for
     ``--help`` and a usage error, which argparse reports before any command runs)."""
@@ -86,13 +123,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # Parser.exit: 0 after --help, ExitCode.ERROR after its message
         return ExitCode(exc.code or 0)
     try:
-        return ExitCode(args.run(args))
+        with _stop_on_signals():
+            return ExitCode(args.run(args))
     except CltuneError as exc:  # a library message names fields: show the command's flags
         return _fail(args.command, args.field_flags.translate(str(exc)))
+    except BrokenPipeError:  # the reader of stdout went away before the command was done
+        drop_stream(sys.stdout)
+        return _fail(args.command, "stdout was closed before the result was written")
     except OSError as exc:  # a file system refusal we did not foresee: still one line
         return _fail(args.command, str(exc))
-    except KeyboardInterrupt:
-        print(f"cltune {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        why = f" ({exc})" if str(exc) else ""
+        with contextlib.suppress(OSError):
+            print(f"cltune {args.command}: interrupted{why}", file=sys.stderr)
+        if isinstance(exc, Terminated):
+            _exit_now(ExitCode.INTERRUPTED)
         return ExitCode.INTERRUPTED
     except Exception as exc:  # the last resort: every foreseen error is refused above
         return _internal_error(args.command, exc)
+
+
+def _exit_now(code: int) -> NoReturn:
+    """End the process after a stop signal: the JIT folder is removed and the output
+    flushed, but neither the ``atexit`` functions nor the interpreter's teardown run, which
+    after a tune take from half a second to seconds (CasADi's objects; multiprocessing
+    joining its queues' threads, which can hang once the workers were stopped) - a signal
+    must end the command within 100 ms. Every file was written atomically, so none is
+    half-written."""
+    native = sys.modules.get("tuner.sim.native")  # not imported: no JIT folder was made
+    if native is not None:
+        native.remove_scratch_dirs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)

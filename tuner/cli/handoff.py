@@ -9,7 +9,15 @@ from pathlib import Path
 from typing import Any
 
 from plant.errors import ConfigError
-from tuner.cli._common import ExitCode, add_command, add_gains, add_out, make_out_dir, out_folder
+from tuner.cli._common import (
+    ExitCode,
+    add_command,
+    add_gains,
+    add_out,
+    check_out_file,
+    make_out_dir,
+    out_folder,
+)
 
 __all__ = ["add_commands"]
 
@@ -52,11 +60,12 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
         print(f"{args.gains}: already schema version 2; nothing written")
         return ExitCode.OK
     out = args.out if args.out is not None else args.gains.with_suffix(".v2.json")
-    if out.exists() and not args.force:
+    if out.exists() and not args.force and not out.is_symlink():
         raise ConfigError(f"--out: {out} exists; pass --force to replace it")
     doc, verdict = loaded.document, "no validation recorded: NOT validated"
     if loaded.validation is not None:
         doc, verdict = _revalidated(loaded, str(args.gains))
+    check_out_file(out, force=args.force)  # never a device, FIFO, folder or link
     write_gains_document(out, doc)
     print(f"wrote {out} (schema version 2, from version 1; {verdict})")
     return ExitCode.OK
@@ -122,8 +131,9 @@ def _run_export(args: argparse.Namespace) -> ExitCode:
 
     out = out_folder(args.out, "export")
     target = out / FILE_NAMES[args.to]
-    if target.exists() and not args.force:
+    if target.exists() and not args.force and not target.is_symlink():
         raise ConfigError(f"--out: {target} exists; pass --force to replace it")
+    check_out_file(target, force=args.force)  # never a device, FIFO, folder or link
     loaded, data = read_for_export(args.gains, require_validation=not args.accept_unvalidated)
     payload = render(args.to, export_source(loaded, data, source=str(args.gains), target=args.to))
     make_out_dir(out)
