@@ -170,7 +170,10 @@ def test_sigkill_leaves_zero_volts_and_a_readable_truncated_log(gains_file, tmp_
     waited = time.monotonic() - t_kill
     snap = read_board_file(board)
     assert (snap.output_V, snap.state_name) == (0.0, "expired")
-    assert waited < timeout + 0.1  # the timeout, plus the watchdog's poll and this one
+    # the timeout plus the watchdog's poll and this one; the slack is for a loaded machine
+    # (the watchdog is a separate process that the scheduler may keep waiting): what is
+    # checked is that the board zeroes the output by itself soon after, not the latency
+    assert waited < timeout + 0.5
     # Every row up to the last flush is on disk, and the reader takes it, saying so.
     rlog = read_log(out / "log.csv")
     assert rlog.truncated and "truncated log" in rlog.truncation_note

@@ -62,10 +62,10 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
     out = args.out if args.out is not None else args.gains.with_suffix(".v2.json")
     if out.exists() and not args.force and not out.is_symlink():
         raise ConfigError(f"--out: {out} exists; pass --force to replace it")
+    check_out_file(out, force=args.force)  # never a device, FIFO, folder or link
     doc, verdict = loaded.document, "no validation recorded: NOT validated"
     if loaded.validation is not None:
         doc, verdict = _revalidated(loaded, str(args.gains))
-    check_out_file(out, force=args.force)  # never a device, FIFO, folder or link
     write_gains_document(out, doc)
     print(f"wrote {out} (schema version 2, from version 1; {verdict})")
     return ExitCode.OK
