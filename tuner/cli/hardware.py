@@ -329,10 +329,25 @@ def _refuse_another_loop(args: argparse.Namespace, loaded: LoadedGains, spec: Ru
     fmt = loaded.format
     delay = args.output_delay_samples
     if delay is not None and delay != fmt.delay_samples:
+        m = loaded.margins
+        extra = (delay - fmt.delay_samples) * fmt.period
+        if m is None:
+            why = "the file records no delay margin"
+        elif extra > m["delay_s"]:
+            why = (
+                f"{extra * 1e3:g} ms of extra delay is beyond the file's delay margin "
+                f"{m['delay_s'] * 1e3:.3f} ms ({m['delay_s'] / fmt.period:.2f} samples): the "
+                "loop is predicted to go unstable"
+            )
+        else:
+            why = (
+                f"the file's delay margin is {m['delay_s'] * 1e3:.3f} ms "
+                f"({m['delay_s'] / fmt.period:.2f} samples), but the spec was not checked there"
+            )
         raise ConfigError(
             f"--output-delay-samples: {delay} is not the gains file's sampling.delay_samples "
-            f"{fmt.delay_samples}, the loop its validation was on; pass --accept-unvalidated "
-            "to run it on another loop"
+            f"{fmt.delay_samples}, the loop its validation was on ({why}); pass "
+            "--accept-unvalidated to run it on another loop"
         )
     stated = (fmt.rate_hz, fmt.filter_cutoff, fmt.filter_damping)
     chosen = (spec.rate_hz, spec.filter_cutoff, spec.filter_damping)

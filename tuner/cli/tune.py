@@ -159,6 +159,22 @@ _LIMITS: tuple[tuple[str, str, Any, str, str], ...] = (
         "S",
         "upper limit on the settling time [s]; inf: none, only minimised",
     ),
+    (
+        "disk_margin_min",
+        "disk_margin_min",
+        finite_float,
+        "ALPHA",
+        "least balanced disk margin of the loop broken at the plant input, every plant "
+        "checked, both readings, in [0, 2) (0.3: +-2.6 dB with +-17 deg; 0: no limit)",
+    ),
+    (
+        "delay_margin_min",
+        "delay_margin_s_min",
+        finite_float,
+        "S",
+        "least exact delay margin [s] (extra input delay the loop stands; 0.001 is one period "
+        "at 1 kHz; 0: no limit)",
+    ),
 )
 """Flag (dest), its [spec] key, type, metavar and help."""
 

@@ -35,7 +35,7 @@ import numpy as np
 from plant._io import read_bytes
 from plant.errors import GainsFileError
 from tuner.control.gains_file import LoadedGains, provenance, validate_gains_document
-from tuner.control.gains_format import parse_bytes
+from tuner.control.gains_format import margins_text, parse_bytes
 from tuner.control.sampled_law import ALPHA_MAX_RAD, THETA_MAX_RAD
 
 __all__ = [
@@ -81,6 +81,7 @@ PROVENANCE_KEYS = (
     "created",
     "validation_verdict",
     "validation_model",
+    "validation_margins",
     "loop",
     "gains_cltune_version",
     "gains_git_commit",
@@ -198,6 +199,9 @@ def export_source(
         "created": str(now["created"]),
         "validation_verdict": verdict,
         "validation_model": model,
+        "validation_margins": margins_text(validation, fmt.period)
+        if validation is not None
+        else "not recorded",
         "loop": loop,
         "gains_cltune_version": str(gains_prov.get("cltune_version", "")),
         "gains_git_commit": str(gains_prov.get("git_commit", "")),

@@ -32,8 +32,10 @@ from tuner.control.gains_format import (
     bind_validation,
     check_K,
     describe_loop,
+    margins_text,
     read_file,
     read_format,
+    recorded_margins,
     state_feedback,
     validation_problem,
 )
@@ -83,6 +85,17 @@ class LoadedGains:
     document: dict[str, Any]
     format: GainsFormat
     validation: dict[str, Any] | None = None
+
+    @property
+    def margins(self) -> dict[str, float] | None:
+        """The worst stability margins the validation records (``{"disk", "delay_s"}``,
+        :func:`tuner.control.gains_format.recorded_margins`), None when it records none."""
+        return recorded_margins(self.validation)
+
+    @property
+    def margins_text(self) -> str:
+        """The recorded margins in one line (:func:`tuner.control.gains_format.margins_text`)."""
+        return margins_text(self.validation, self.format.period)
 
 
 def _git_commit() -> str:

@@ -69,10 +69,12 @@ __all__ = [
     "canonical_json",
     "check_K",
     "describe",
+    "margins_text",
     "migrate",
     "parse_bytes",
     "parse_json",
     "read_format",
+    "recorded_margins",
     "validation_problem",
 ]
 
@@ -394,6 +396,49 @@ REVALIDATE = (
     "fresh check on the default loop), or pass --accept-unvalidated to use it anyway"
 )
 """What a refusal of an unvalidated file tells to do (`cltune validate` writes no file)."""
+
+
+def recorded_margins(validation: Any) -> dict[str, float] | None:
+    """The worst margins a validation record states (``validation.margins``, written by
+    ``cltune tune``): ``{"disk": alpha, "delay_s": seconds}`` over its readings (a delay
+    margin beyond the scan, recorded as null, is inf); None when it records none."""
+    rec = validation.get("margins") if isinstance(validation, dict) else None
+    worst = rec.get("worst") if isinstance(rec, dict) else None
+    if not isinstance(worst, dict):
+        return None
+    out = {"disk": math.inf, "delay_s": math.inf}
+    for by_metric in worst.values():
+        for metric in out:
+            entry = by_metric.get(metric) if isinstance(by_metric, dict) else None
+            v = entry.get("value") if isinstance(entry, dict) else None
+            if is_real(v):
+                out[metric] = min(out[metric], float(v))
+    return out
+
+
+def margins_text(validation: Any, period_s: float) -> str:
+    """One line with the recorded worst disk and delay margins and where they were checked
+    (``period_s``: the loop period, for the delay in samples), or why there are none."""
+    m = recorded_margins(validation)
+    if m is None:
+        return "not recorded (the file records no stability margins)"
+    a, d = m["disk"], m["delay_s"]
+    disk = f"disk {a:.3f}"
+    if a < 2:
+        db = 20 * math.log10((2 + a) / (2 - a))
+        disk += f" (+-{db:.2f} dB, +-{math.degrees(2 * math.atan(a / 2)):.1f} deg)"
+    delay = (
+        f"delay {d * 1e3:.3f} ms ({d / period_s:.2f} samples)"
+        if math.isfinite(d)
+        else "delay beyond the scan"
+    )
+    rec = validation["margins"]
+    sets = rec.get("sets") if isinstance(rec.get("sets"), dict) else {}
+    where = ", ".join(f"{k} {v}" for k, v in sets.items())
+    if rec.get("worst_case_search"):
+        where += ", worst-case search"
+    return f"worst {disk}, {delay}" + (f" over {where}" if where else "")
+
 
 BOUND_SKIP = "bound"
 """The key of the validation record that holds its binding (not itself bound)."""

@@ -244,11 +244,52 @@ def lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
     settled = ["—" if sm is None else _settled(sm) for sm in summaries]
     lines.append("| settled | 100.0% | " + " | ".join(settled) + " |")
     verdict = ["—" if sm is None else ("**met**" if sm["met"] else "not met") for sm in summaries]
+    lines += _margin_rows(cfg, table, cols)
     lines.append("| spec | | " + " | ".join(verdict) + " |")
     return (
         "\n".join(lines)
         + "\n\nCells: worst (median) over the records (every scenario at every step size)."
+        + (
+            " Margins (loop broken at the plant input, docs/margins.md): worst over the hold-out "
+            "set, the box corners (and, for the tuned gains, a worst-case search of the box), "
+            "both alpha readings."
+            if any("margins" in table.get(k, {}) for k, _ in cols)
+            else ""
+        )
     )
+
+
+def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, str]]) -> list[str]:
+    """The disk-margin and delay-margin rows of :func:`lead_table`, in each law's hold-out
+    column."""
+    from tuner.tuning.margin_terms import worst_margins
+
+    spec, dt = cfg.specification, cfg.loop.dt
+    if not any("margins" in table.get(k, {}) for k, _ in cols):
+        return []
+    disk, delay = [], []
+    for k, s in cols:
+        rec = table.get(k, {}).get("margins")
+        if rec is None or s != "holdout":
+            disk.append("—")
+            delay.append("—")
+            continue
+        w = worst_margins(rec)
+        a = w["disk"]
+        db = 20 * math.log10((2 + a) / (2 - a)) if a < 2 else math.inf
+        disk.append(f"{a:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(a / 2)):.1f}°)")
+        d = w["delay_s"]
+        delay.append(f"{d * 1e3:.3f} ms" if math.isfinite(d) else "> 10 samples")
+    lim_disk = f"≥ {spec.disk_margin_min:g}" if spec.disk_margin_min > 0 else "(none)"
+    lim_delay = (
+        f"≥ {spec.delay_margin_s_min * 1e3:g} ms ({spec.delay_margin_s_min / dt:g} samples)"
+        if spec.delay_margin_s_min > 0
+        else "(none)"
+    )
+    return [
+        f"| disk margin (balanced) | {lim_disk} | " + " | ".join(disk) + " |",
+        f"| delay margin | {lim_delay} | " + " | ".join(delay) + " |",
+    ]
 
 
 def spec_report(

@@ -45,6 +45,7 @@ from tuner.sim.sampled_loop import (
 from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
+from tuner.tuning.margin_terms import margin_record
 from tuner.tuning.report import lead_table, spec_report
 from tuner.tuning.shipping import PAPER_LABEL
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
@@ -136,12 +137,51 @@ def _gate(
     results: dict[str, SpecTuneResult], chosen: str | None, table: dict, progress: Progress
 ) -> tuple[str | None, list[str]]:
     """The family that ships: the chosen one, else another that met the spec, if stable on
-    the loop that runs."""
+    the loop that runs and, when the spec asks for margins, meeting them on the hold-out
+    set, the box corners and the worst-case search (``table[key]["margins"]``)."""
     order = [chosen] if chosen else []
     order += [
         f for f in results if f != chosen and results[f].best is not None and results[f].best.met
     ]
-    return shipping.stability_gate([(f, f"tuned ({f})") for f in order], table, chosen, progress)
+    notes: list[str] = []
+    keep = []
+    for f in order:
+        rec = table[f"tuned ({f})"].get("margins")
+        if rec is not None and rec["verdict"] != "pass":
+            notes.append(f"the {f} result breaks the margins: " + "; ".join(rec["violations"]))
+            progress(f"tune: {notes[-1]}")
+        else:
+            keep.append(f)
+    passed, more = shipping.stability_gate(
+        [(f, f"tuned ({f})") for f in keep], table, keep[0] if keep else chosen, progress
+    )
+    if passed is not None and passed != chosen and notes and not more:
+        more = [f"shipping the {passed} result instead, which passes"]
+        progress(f"tune: {more[0]}")
+    return passed, notes + more
+
+
+def _margins(
+    cfg: TuneConfig,
+    laws: dict[str, LinearLaw],
+    results: dict[str, SpecTuneResult],
+    gate_plants: dict[str, Any],
+    table: dict[str, dict[str, Any]],
+    progress: Progress,
+) -> None:
+    """The margins of every law on the hold-out set and the box corners (both readings;
+    the tuned results that met the spec also with the worst-case search) into
+    ``table[name]["margins"]`` (:func:`tuner.tuning.margin_terms.margin_record`)."""
+    spec = cfg.specification
+    if spec.disk_margin_min <= 0 and spec.delay_margin_s_min <= 0:
+        return  # the study asks for no margins
+    progress("tune: stability margins (disk, delay) on the hold-out set and the box corners")
+    for name, law in laws.items():
+        fam = name[len("tuned (") : -1] if name.startswith("tuned (") else None
+        met = fam is not None and results[fam].met
+        if fam is not None and not met:
+            continue
+        table[name]["margins"] = margin_record(law.K, cfg, gate_plants, search=met)
 
 
 def _check_shown(
@@ -213,6 +253,7 @@ def run_spec_job(
         }
         for name, law in laws.items()
     }
+    _margins(cfg, laws, results, gate_plants, table, progress)
     shipped, gate_notes = _gate(results, chosen, table, progress)
     # exact spec metrics of what ships and of the references
     shown = ([f"tuned ({shipped})"] if shipped else []) + ["paper eps=30", "LQR"]
@@ -326,11 +367,19 @@ def _ship(
         friction=res.friction,
         metrics=metrics_block,
         solver_status=res.best.status,
-        validation=table[key]["loop_check"],
+        validation={**table[key]["loop_check"], **_margin_block(table[key])},
         keep_existing=keep,
         progress=progress,
     )
     return written, keep[1]
+
+
+def _margin_block(entry: dict[str, Any]) -> dict[str, Any]:
+    """The validation record's ``margins`` (none when the study asks for none)."""
+    rec = entry.get("margins")
+    if rec is None:
+        return {}
+    return {"margins": {k: v for k, v in rec.items() if k != "violations"}}
 
 
 def _outcome(
@@ -354,7 +403,8 @@ def _outcome(
     reason = (
         "the tuner found no gains that meet the specification: " + "; ".join(main.diagnosis)
         if chosen is None
-        else "no result is stable on the loop that runs: " + "; ".join(shipment.notes)
+        else "no result is stable with the required margins on the loop that runs: "
+        + "; ".join(shipment.notes)
     )
     return shipping.TuneOutcome(
         out=out,

@@ -69,7 +69,13 @@ from tuner.sim.sampled_loop import (
     smooth_decay_rate,
     spectral_radius,
 )
-from tuner.tuning.shipping import slow_corners
+from tuner.tuning.margin_terms import (
+    MarginTerms,
+    margin_check,
+    margin_offenders,
+    margin_violations,
+)
+from tuner.tuning.shipping import CORNERS_PER_ROUND, slow_corners
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 __all__ = [
@@ -286,6 +292,11 @@ class SpecProblem:
             src: discretise(self.scenarios + self.stability_extra, cfg.loop.reading(src))
             for src in ALPHA_SOURCES
         }
+        self.margins = MarginTerms(
+            list(self.rate_plants.values()),
+            disk_min=self.spec.disk_margin_min,
+            delay_min_s=self.spec.delay_margin_s_min,
+        )
         self.R = self.terms.records
         self.T_hi = min(self.spec.settling_s_max, self.spec.horizon_s - self.spec.settle_hold_s)
         self._build_map()
@@ -439,6 +450,8 @@ class SpecProblem:
             # smooth upper bound on ln(rho) / T_s = -(decay rate), and its K-gradient
             growth, dgrowth = smooth_decay_rate(K, pl)
             add(cfg.sigma_min + growth, dgrowth)
+        if self.margins.size:
+            add(*self.margins(K))
         if b.size:
             rows.append(b)
             jac.append(np.column_stack([db, np.zeros((b.size, n - nz))]))
@@ -573,7 +586,33 @@ class SpecProblem:
                 f"decay {summary['slowest_decay_per_s']:+.3f} 1/s < sigma_min "
                 f"{self.cfg.sigma_min:g} 1/s"
             )
+        if self.margins.size:
+            check = self.margin_check(K)
+            summary["margins"] = check["worst"]
+            lines = self.margin_lines(check)
+            if lines:
+                summary["met"] = False
+                summary["violations"] += lines
         return summary
+
+    def margin_check(self, K: np.ndarray) -> dict[str, Any]:
+        """Exact disk and delay margins of K on the scenarios and the corners exchanged in,
+        both readings (:func:`tuner.tuning.margin_terms.margin_check`)."""
+        return margin_check(
+            K,
+            {"tuning": self.rate_plants},
+            disk_min=self.spec.disk_margin_min,
+            delay_min_s=self.spec.delay_margin_s_min,
+        )
+
+    def margin_lines(self, check: dict[str, Any]) -> list[str]:
+        """The margins of ``check`` below the spec's limits, one line each."""
+        return margin_violations(
+            check["worst"],
+            disk_min=self.spec.disk_margin_min,
+            delay_min_s=self.spec.delay_margin_s_min,
+            dt=self.cfg.loop.dt,
+        )
 
     def slowest_rate(self, K: np.ndarray) -> float:
         """Smallest exact decay rate -ln(rho)/T_s over the scenarios, both readings [1/s]."""
@@ -875,9 +914,48 @@ class _Exchange:
         self.pool_checked = best
         return rows
 
+    @cached_property
+    def pool_readings(self) -> list[SampledPlants]:
+        """The pool's loops for both alpha readings (the margins' exchange)."""
+        loop = self.cfg.loop
+        other = [discretise(self.pool, loop.reading(s)) for s in ALPHA_SOURCES]
+        return [
+            self.pool_plants if s == loop.alpha_source else o
+            for s, o in zip(ALPHA_SOURCES, other, strict=True)
+        ]
+
+    def _margin_limits(self) -> dict[str, float]:
+        spec = self.cfg.specification
+        return {"disk_min": spec.disk_margin_min, "delay_min_s": spec.delay_margin_s_min}
+
+    def _margins_on(self) -> bool:
+        return any(v > 0 for v in self._margin_limits().values())
+
+    def pool_margin_offenders(self, K: np.ndarray) -> list[int]:
+        """Pool scenarios whose margins break the constraints (either reading)."""
+        if self.pool_plants is None or not self._margins_on():
+            return []
+        return margin_offenders(
+            K, self.pool_readings, per=EXCHANGE_PER_CRITERION, **self._margin_limits()
+        )
+
     def slow_corners(self, K: np.ndarray) -> list[Scenario]:
-        """Box corners not yet exchanged in whose loop decays slower than sigma_min."""
-        return slow_corners(K, self.corners, self.corner_plants, self.cfg, self.extra)
+        """Box corners not yet exchanged in whose loop decays slower than sigma_min or
+        whose margins break the constraints."""
+        slow = slow_corners(K, self.corners, self.corner_plants, self.cfg, self.extra)
+        if self.corner_plants and self._margins_on():
+            idx = margin_offenders(
+                K,
+                list(self.corner_plants.values()),
+                per=CORNERS_PER_ROUND,
+                **self._margin_limits(),
+            )
+            slow += [
+                self.corners[i]
+                for i in idx
+                if self.corners[i] not in self.extra and self.corners[i] not in slow
+            ]
+        return slow
 
     def exchange_round(self, result: SpecTuneResult, round_: int, rounds: int) -> bool:
         """Check the best result on the pool and the corners; add the offenders and re-solve
@@ -892,6 +970,7 @@ class _Exchange:
             picks = _pool_offenders(
                 rows, len(self.pool), self.cfg.specification, best.worst_settling_s
             )
+            picks = sorted(set(picks) | set(self.pool_margin_offenders(best.K)))
         new_corners = self.slow_corners(best.K)
         if not picks and not new_corners:
             return False
@@ -931,5 +1010,5 @@ def _exchange_reason(result: SpecTuneResult, n_added: int, n_corners: int) -> st
             + ")"
         )
     if n_corners:
-        why.append(f"{n_corners} box corners decay slower than sigma_min")
+        why.append(f"{n_corners} box corners decay slower than sigma_min or break a margin")
     return " and ".join(why)

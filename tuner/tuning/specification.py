@@ -9,6 +9,11 @@ A control engineer states what the move must do, not weights of surrogates:
 - the settling band (``band``, 2 % of the step) and hold (``settle_hold_s``, 0.5 s: the
   record must stay inside for that long, :mod:`tuner.sim.metrics`);
 - optionally ``settling_s_max``: an upper limit on the settling time [s];
+- the stability margins of the loop broken at the plant input (:mod:`tuner.analysis.margins`)
+  on every plant the gains are checked on, both alpha readings: ``disk_margin_min``, the
+  balanced disk margin (default 0.3: +-2.6 dB together with +-17 deg), and
+  ``delay_margin_s_min``, the exact delay margin [s] (default 0.001, one period of the
+  1 kHz loop); 0 drops the limit;
 - ``steps_deg``: the step sizes the gains must serve (default 50 and 30 deg); every
   scenario runs at each;
 - the voltage limit is the experiment's clamp (``experiment.voltage_limit_V``, by default
@@ -68,6 +73,10 @@ class Specification:
     horizon_s : float
         Length of the optimiser's records [s]; must exceed ``settle_hold_s``. The exact
         checks run the experiment's duration.
+    disk_margin_min : float
+        Least balanced disk margin [-], in [0, 2) (0: no limit).
+    delay_margin_s_min : float
+        Least exact delay margin [s], >= 0 (0: no limit).
     """
 
     overshoot_pct_max: float = 5.0
@@ -77,6 +86,8 @@ class Specification:
     settle_hold_s: float = 0.5
     steps_deg: tuple[float, ...] = (50.0, 30.0)
     horizon_s: float = 2.5
+    disk_margin_min: float = 0.3
+    delay_margin_s_min: float = 0.001
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -110,6 +121,9 @@ class Specification:
                 f"horizon_s: must exceed settle_hold_s ({self.settle_hold_s:g} s), got {horizon}"
             )
         put(self, "horizon_s", horizon)
+        disk = real("disk_margin_min", self.disk_margin_min, lo=0, hi=2, hi_open=True)
+        put(self, "disk_margin_min", disk)
+        put(self, "delay_margin_s_min", real("delay_margin_s_min", self.delay_margin_s_min, lo=0))
 
     @property
     def steps_rad(self) -> np.ndarray:
