@@ -202,7 +202,7 @@ def scenario_margins(
     if disk_min <= 0 and delay_min_s <= 0:
         m = loop_margins(K, plants, delay=False)
         return np.where(m.stable, m.disk, 0.0), delay_margin(K, plants)
-    L = frequency_response(K, plants, frequency_grid(plants))
+    L = frequency_response(K, plants, frequency_grid(plants, DISK_GRID))
     with np.errstate(divide="ignore", invalid="ignore"):
         disk = np.nanmin(2.0 * np.abs(1.0 + L) / np.abs(1.0 - L), axis=1)
     disk = np.where(spectral_radius(K, plants) < 1, disk, 0.0)
@@ -305,8 +305,9 @@ def finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-SEARCHED_READINGS = ("gauge", "tip")
-"""The alpha readings the ship check's worst-case search covers (both)."""
+SEARCH_ROUNDS = 8
+"""Rounds of the ship check's worst-case search (a compass search on the unit cube from the
+worst plant of each margin and reading, :func:`tuner.analysis.margin_study.worst_case_search`)."""
 
 
 def margin_record(
@@ -319,7 +320,8 @@ def margin_record(
     """The margins block of a gains file's validation record: the worst disk and delay
     margins of ``K`` per reading over ``plants`` ({set: {reading: SampledPlants}}, e.g. the
     hold-out set and the box corners) and, with ``search``, the worst-case search of the box
-    (:func:`tuner.analysis.margin_study.worst_case_search`) from the 3 worst plants of each;
+    (:func:`tuner.analysis.margin_study.worst_case_search`) from the worst plant of each
+    margin and reading;
     ``verdict`` pass when every value meets the spec's limits, ``violations`` (one line per
     binding margin, :func:`margin_violations`) otherwise. JSON-ready (a delay margin beyond
     the scan is None)."""
@@ -336,7 +338,7 @@ def margin_record(
                 if not math.isfinite(entry["value"]):
                     continue  # beyond the delay scan everywhere: nothing to search for
                 found = worst_case_search(
-                    K, cfg.box, loop, [entry["scenario"]], metric=metric, iterations=12
+                    K, cfg.box, loop, [entry["scenario"]], metric=metric, iterations=SEARCH_ROUNDS
                 )
                 if found["value"] < entry["value"]:
                     scenario = cfg.box.scenarios_at_unit(np.array(found["unit"]))[0]

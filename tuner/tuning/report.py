@@ -250,9 +250,9 @@ def lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
         "\n".join(lines)
         + "\n\nCells: worst (median) over the records (every scenario at every step size)."
         + (
-            " Margins (loop broken at the plant input, docs/margins.md): worst over the hold-out "
-            "set, the box corners (and, for the tuned gains, a worst-case search of the box), "
-            "both alpha readings."
+            " Margins (loop broken at the plant input, docs/margins.md), both alpha readings: "
+            "the tuned gains' worst over the hold-out set, the box corners and a worst-case "
+            "search of the box; the references' over the hold-out set."
             if any("margins" in table.get(k, {}) for k, _ in cols)
             else ""
         )
@@ -277,12 +277,18 @@ def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, s
         w = worst_margins(rec)
         a = w["disk"]
         db = 20 * math.log10((2 + a) / (2 - a)) if a < 2 else math.inf
-        disk.append(f"{a:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(a / 2)):.1f}°)")
+        disk.append(
+            f"{a:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(a / 2)):.1f}°)"
+            if a > 0
+            else "0 (unstable loop)"
+        )
         d = w["delay_s"]
-        delay.append(f"{d * 1e3:.3f} ms" if math.isfinite(d) else "> 10 samples")
+        delay.append(
+            f"{d * 1e3:.3f} ms" if math.isfinite(d) else "beyond the scan (> 10 loop periods)"
+        )
     lim_disk = f"≥ {spec.disk_margin_min:g}" if spec.disk_margin_min > 0 else "(none)"
     lim_delay = (
-        f"≥ {spec.delay_margin_s_min * 1e3:g} ms ({spec.delay_margin_s_min / dt:g} samples)"
+        f"≥ {spec.delay_margin_s_min * 1e3:g} ms ({spec.delay_margin_s_min / dt:g} loop periods)"
         if spec.delay_margin_s_min > 0
         else "(none)"
     )

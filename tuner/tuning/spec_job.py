@@ -133,16 +133,22 @@ def _laws(cfg: TuneConfig, results: dict[str, SpecTuneResult]) -> dict[str, Line
     return laws
 
 
+def _order(results: dict[str, SpecTuneResult], chosen: str | None) -> list[str]:
+    """The families that may ship, in order: the chosen one, then the others that met the
+    spec."""
+    order = [chosen] if chosen else []
+    return order + [
+        f for f in results if f != chosen and results[f].best is not None and results[f].best.met
+    ]
+
+
 def _gate(
     results: dict[str, SpecTuneResult], chosen: str | None, table: dict, progress: Progress
 ) -> tuple[str | None, list[str]]:
     """The family that ships: the chosen one, else another that met the spec, if stable on
     the loop that runs and, when the spec asks for margins, meeting them on the hold-out
     set, the box corners and the worst-case search (``table[key]["margins"]``)."""
-    order = [chosen] if chosen else []
-    order += [
-        f for f in results if f != chosen and results[f].best is not None and results[f].best.met
-    ]
+    order = _order(results, chosen)
     notes: list[str] = []
     keep = []
     for f in order:
@@ -164,24 +170,32 @@ def _gate(
 def _margins(
     cfg: TuneConfig,
     laws: dict[str, LinearLaw],
-    results: dict[str, SpecTuneResult],
+    order: list[str],
     gate_plants: dict[str, Any],
     table: dict[str, dict[str, Any]],
     progress: Progress,
 ) -> None:
-    """The margins of every law on the hold-out set and the box corners (both readings;
-    the tuned results that met the spec also with the worst-case search) into
-    ``table[name]["margins"]`` (:func:`tuner.tuning.margin_terms.margin_record`)."""
+    """The margins (:func:`tuner.tuning.margin_terms.margin_record`, both readings) into
+    ``table[name]["margins"]``: of the tuned families in ``order`` on the hold-out set, the
+    box corners and the worst-case search, until one meets them (the others are not
+    shipped, so not checked); of the paper's gains and LQR (references for the report) on
+    the hold-out set."""
     spec = cfg.specification
     if spec.disk_margin_min <= 0 and spec.delay_margin_s_min <= 0:
         return  # the study asks for no margins
-    progress("tune: stability margins (disk, delay) on the hold-out set and the box corners")
-    for name, law in laws.items():
-        fam = name[len("tuned (") : -1] if name.startswith("tuned (") else None
-        met = fam is not None and results[fam].met
-        if fam is not None and not met:
-            continue
-        table[name]["margins"] = margin_record(law.K, cfg, gate_plants, search=met)
+    progress(
+        "tune: stability margins (disk, delay) on the hold-out set, the box corners and a "
+        "worst-case search"
+    )
+    for fam in order:
+        rec = margin_record(laws[f"tuned ({fam})"].K, cfg, gate_plants, search=True)
+        table[f"tuned ({fam})"]["margins"] = rec
+        if rec["verdict"] == "pass":
+            break
+    held = {k: v for k, v in gate_plants.items() if k == "holdout"}
+    for name in ("paper eps=30", "LQR"):
+        if held:
+            table[name]["margins"] = margin_record(laws[name].K, cfg, held, search=False)
 
 
 def _check_shown(
@@ -253,7 +267,7 @@ def run_spec_job(
         }
         for name, law in laws.items()
     }
-    _margins(cfg, laws, results, gate_plants, table, progress)
+    _margins(cfg, laws, _order(results, chosen), gate_plants, table, progress)
     shipped, gate_notes = _gate(results, chosen, table, progress)
     # exact spec metrics of what ships and of the references
     shown = ([f"tuned ({shipped})"] if shipped else []) + ["paper eps=30", "LQR"]
