@@ -371,8 +371,8 @@ def test_the_rig_runs_the_file_loop_and_refuses_another(tmp_path, capsys) -> Non
     assert (code, err.strip()) == (
         2,
         "cltune rig: error: --output-delay-samples: 1 is not the gains file's "
-        "sampling.delay_samples 0, the loop its validation was on; pass --accept-unvalidated "
-        "to run it on another loop",
+        "sampling.delay_samples 0, the loop its validation was on (the file records no delay "
+        "margin); pass --accept-unvalidated to run it on another loop",
     )
     assert not (tmp_path / "r3").exists() and not (tmp_path / "r5").exists()
     code, _, err = run_cli(

@@ -111,3 +111,76 @@ def test_default_gains_of_main_are_refused_with_the_delay_margin_binding() -> No
     worst = min(rec["worst"][s]["delay_s"]["value"] or math.inf for s in rec["worst"])
     assert worst < 1e-3
     json.dumps(rec, allow_nan=False)  # the record goes into the gains file as it is
+
+
+@pytest.mark.slow
+def test_unreachable_margin_exits_4_naming_it(tmp_path, cli) -> None:
+    """A margin the 4-gain law cannot reach with the step spec: exit 4, no gains, and the
+    reason names the disk margin with its value and plant."""
+    from _configs import TINY_SPEC
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        TINY_SPEC.replace("[spec]\n", '[spec]\nfamilies = ["compensate"]\n'), encoding="utf-8"
+    )
+    out = tmp_path / "out"
+    argv = ["tune", "--config", str(cfg), "--out", str(out), "--disk-margin-min", "1.9"]
+    code, stdout, stderr = cli(argv)
+    assert code == 4, stderr
+    assert not (out / "gains.json").exists()
+    assert "disk margin" in stdout and "< 1.9" in stdout and "K_st" in stdout
+
+
+@pytest.mark.slow
+def test_default_gains_of_main_fail_the_ship_gate_naming_the_delay_margin() -> None:
+    """The gate of the spec job refuses a family whose margins fail, naming the delay
+    margin (this is why exit 4 names it)."""
+    from types import SimpleNamespace
+
+    from tuner.tuning.spec_job import _gate
+
+    cfg = load_tune_config()
+    sets = cfg.scenario_sets()
+    plants = discretise_sets(cfg.loop, {"holdout": sets["holdout"][:64]})
+    rec = margin_record(K_MAIN, cfg, plants, search=False)
+    table = {"tuned (compensate)": {"loop_check": {"verdict": "pass"}, "margins": rec}}
+    results = {"compensate": SimpleNamespace(best=SimpleNamespace(met=True))}
+    shipped, notes = _gate(results, "compensate", table, lambda _: None)
+    assert shipped is None
+    assert notes[0].startswith("the compensate result breaks the margins: delay margin")
+
+
+def test_rig_names_the_delay_margin_when_refusing_another_delay(tmp_path, cli) -> None:
+    from plant.parameters import FlexibleLinkParams
+    from tuner.control.cl_gains import CLGains
+    from tuner.control.gains_file import load_gains_file, write_gains_file
+
+    loop = {"rate_hz": 1000.0, "filter_cutoff_hz": 50.0, "filter_damping": 0.9, "delay_samples": 0}
+    gains = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
+    for delay_s, why in (
+        (
+            0.0012,
+            "the file's delay margin is 1.200 ms (1.20 samples), but the spec was not "
+            "checked there",
+        ),
+        (0.0004, "1 ms of extra delay is beyond the file's delay margin 0.400 ms (0.40 samples)"),
+    ):
+        margins = {
+            "verdict": "pass",
+            "sets": {"holdout": 8},
+            "worst_case_search": True,
+            "worst": {"gauge": {"disk": {"value": 0.35}, "delay_s": {"value": delay_s}}},
+        }
+        path = write_gains_file(
+            tmp_path / f"g{delay_s}.json",
+            gains,
+            FlexibleLinkParams(),
+            validation={"verdict": "pass", "model": "test", "loop": loop, "margins": margins},
+        )
+        loaded = load_gains_file(path)
+        assert loaded.margins == {"disk": 0.35, "delay_s": delay_s}
+        assert loaded.margins_text.startswith("worst disk 0.350 (+-3.07 dB")
+        argv = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
+        code, _, err = cli([*argv, "--output-delay-samples", "1", "--out", str(tmp_path / "r")])
+        assert code == 2 and why in err, err
+        assert not (tmp_path / "r").exists()

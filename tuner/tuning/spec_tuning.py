@@ -107,6 +107,8 @@ EXCHANGE_ROUNDS = 4
 """Most re-solves of the scenario exchange of :func:`tune_to_spec`."""
 EXCHANGE_PER_CRITERION = 2
 """Pool scenarios added per criterion (settling, overshoot, each deflection) and round."""
+MARGIN_WORDS = ("disk margin", "delay margin")
+"""How the lines of :func:`tuner.tuning.margin_terms.margin_violations` begin."""
 SETTLING_SLACK_S = 0.002
 """A pool record counts as slower than the tuning set's worst only beyond this [s]."""
 
@@ -808,6 +810,11 @@ def tune_to_spec(
         search.check_pool(result, result.best)
     if not result.best.met and diagnose:
         result.diagnosis = _diagnose(result.problem, result.best.z, progress)
+        # a margin the best result still breaks on its own tuning set binds as well
+        for line in result.best.exact["violations"]:
+            if line.startswith(MARGIN_WORDS):
+                result.diagnosis.append(f"{line}, with the step spec enforced: BINDING")
+                progress(f"tune: diagnosis: {result.diagnosis[-1]}")
     result.time_s = time.perf_counter() - t_start
     return result
 
