@@ -259,6 +259,22 @@ def lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
     )
 
 
+def _margin_rule(cfg: TuneConfig) -> str:
+    """The margins part of the ship rule ('' when the spec asks for none)."""
+    spec = cfg.specification
+    parts = []
+    if spec.disk_margin_min > 0:
+        parts.append(f"a disk margin of at least {spec.disk_margin_min:g}")
+    if spec.delay_margin_s_min > 0:
+        parts.append(f"a delay margin of at least {spec.delay_margin_s_min * 1e3:g} ms")
+    if not parts:
+        return ""
+    return (
+        ", and keeps " + " and ".join(parts) + " there and at the worst plant a local search "
+        "of the box finds (both readings)"
+    )
+
+
 def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, str]]) -> list[str]:
     """The disk-margin and delay-margin rows of :func:`lead_table`, in each law's hold-out
     column."""
@@ -336,7 +352,7 @@ def spec_report(
     lines.append(
         "Gains ship only if they meet the spec on the tuning scenarios and the loop that runs "
         "is stable (spectral radius < 1) for every hold-out scenario and box corner, with alpha "
-        "read by the gauge and by the true tip angle."
+        "read by the gauge and by the true tip angle" + _margin_rule(cfg) + "."
     )
     lines += [f"- {n}" for n in shipment.notes]
     lines += ["", loop_check_markdown(table), ""]
