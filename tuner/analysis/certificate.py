@@ -111,6 +111,7 @@ import scipy.linalg
 from plant.design_model import design_jacobians
 from plant.errors import ConfigError, SolverError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
+from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from plant.validation import choice, finite_array, positive, probability, whole
 from tuner.analysis.montecarlo import (
@@ -123,6 +124,7 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_energy_function
 from tuner.plots.certificate import plot_sampled_poles
 from tuner.progress import counting
+from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopModel,
@@ -132,6 +134,7 @@ from tuner.sim.sampled_loop import (
 from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop_matrices
 
 __all__ = [
+    "CERTIFY_BYTES_PER_SCENARIO",
     "DEFAULT_SAMPLES",
     "DEFAULT_SEED",
     "DEFAULT_VALIDATION_SAMPLES",
@@ -140,12 +143,14 @@ __all__ = [
     "EXIT_NOT_CERTIFIED",
     "MODELS",
     "SOLVERS",
+    "STEP_SHOWN_MAX_DEG",
     "Certificate",
     "CertificateOptions",
     "ReadingCertificate",
     "RegionOfAttraction",
     "SampledCertificate",
     "SampledCertificateOptions",
+    "certified_step_text",
     "certify",
     "certify_sampled",
     "closed_loop_matrices",
@@ -162,8 +167,6 @@ __all__ = [
 MODELS: tuple[str, ...] = ("sampled", "design")
 """What ``cltune certify --model`` certifies: the sampled N-mode loop (default) or the
 continuous design model."""
-DESIGN_MODEL_LABEL = "design model (continuous, one link mode, eqs. 28-33)"
-"""How verdicts on the design model name it."""
 EXIT_NOT_CERTIFIED = 3
 """Exit code of ``cltune certify`` when the gains are not certified (errors exit 2)."""
 SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
@@ -176,6 +179,13 @@ DEFAULT_VALIDATION_SAMPLES = 2000
 """Default number of fresh iid scenarios checked against a certificate afterwards."""
 DEFAULT_VALIDATION_SEED = 8
 """Default seed of those (differs from :data:`DEFAULT_SEED`)."""
+CERTIFY_BYTES_PER_SCENARIO = 8192
+"""Memory of a certificate per scenario, Sobol or fresh validation sample [bytes].
+
+Measured once as the peak RSS of ``cltune certify`` (sampled loop, default two readings) on
+the paper's gains: 172 MiB at 64 and at 512 Sobol samples, 279 MiB at 16384 (7.1 KB per
+scenario: its closed loops and the SDP rows), and 810 MiB against 190 MiB for 100000 fresh
+validation samples against none (6.5 KB each); rounded up to 8 KiB."""
 _ACCEPT = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 """cvxpy statuses whose answer is checked (and then possibly used)."""
 _INFEASIBLE = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
@@ -207,6 +217,18 @@ class _ScenarioOptions:
                 "certificate: no scenarios (vertices off and samples = 0); "
                 "enable vertices or give samples >= 1"
             )
+
+    def require_memory(self) -> None:
+        """Refuse, before any sampling, a scenario set and a fresh validation set that cannot
+        fit in memory (:data:`CERTIFY_BYTES_PER_SCENARIO`; ``certificate.samples`` is named,
+        or ``certificate.validation_samples`` when that is the larger)."""
+        big = "samples" if self.samples >= self.validation_samples else "validation_samples"
+        require_memory(
+            f"certificate.{big}",
+            float(self.samples + self.validation_samples) * CERTIFY_BYTES_PER_SCENARIO,
+            f"a certificate over {self.samples} Sobol samples and {self.validation_samples} "
+            "fresh validation samples",
+        )
 
     def _set(self, name: str, value: Any) -> None:
         """Store a checked value in its canonical type (the options are frozen)."""
@@ -328,6 +350,25 @@ def _solve(prob: cp.Problem, solver: str) -> str:
 
 
 # --------------------------------------------------------------------------- results
+STEP_SHOWN_MAX_DEG = 180.0
+"""Largest certified step a summary prints as a number [deg]; beyond it, "more than 180 deg"
+(the design model has no hub-angle limit, so its ellipsoid may reach thousands of degrees)."""
+
+
+def certified_step_text(amplitude_deg: float) -> str:
+    """The largest certified step of a region of attraction in words, said plainly to be the
+    certificate's region on the design model and not a limit or a move to make on a rig
+    (the rig's own angle limits and the spec decide that)."""
+    if amplitude_deg <= 0:
+        return "none"
+    value = (
+        f"{amplitude_deg:.3g} deg"
+        if amplitude_deg <= STEP_SHOWN_MAX_DEG
+        else f"more than {STEP_SHOWN_MAX_DEG:g} deg"
+    )
+    return f"{value} (the certificate's region on the design model, not a limit or a usable move)"
+
+
 @dataclass(frozen=True)
 class RegionOfAttraction:
     """A verified invariant ellipsoid of the clamped loop (or why there is none).
@@ -505,7 +546,7 @@ class Certificate:
             f"{d['energy_hessian_eq45']['smallest_eigenvalue']:.4g} "
             f"({hess_text}).",
             f"- Region of attraction with the ±V_max clamp: {roa.status}; largest certified "
-            f"step {roa.amplitude_deg:.3g} deg "
+            f"step {certified_step_text(roa.amplitude_deg)} "
             f"({'covers' if roa.covers_step else 'does not cover'} the {roa.step_deg:g} deg step).",
         ]
         if v.get("samples"):
@@ -517,7 +558,7 @@ class Certificate:
         nom = self.nominal
         lines.append(
             f"- Nominal plant alone: decay rate {nom['decay_rate_per_s']:.4g} /s, certified step "
-            f"{nom['roa_amplitude_deg']:.3g} deg."
+            f"{certified_step_text(nom['roa_amplitude_deg'])}."
         )
         return "\n".join(lines)
 
@@ -772,6 +813,7 @@ def certify(
     """
     t0 = time.perf_counter()
     opts = options or CertificateOptions()
+    opts.require_memory()
     K = finite_array("K", np.ravel(K), shape=(4,))
     v_max = positive("voltage_limit_V", v_max)
     nominal = nominal or box.nominal
@@ -1607,6 +1649,7 @@ def certify_sampled(
     opts = options or SampledCertificateOptions()
     if not isinstance(opts, SampledCertificateOptions):
         raise ConfigError(f"options: expected SampledCertificateOptions, got {type(opts).__name__}")
+    opts.require_memory()
     loop = LoopModel() if loop is None else loop
     if not isinstance(loop, LoopModel):
         raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")

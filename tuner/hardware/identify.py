@@ -19,10 +19,15 @@ Three estimates, all from one log (``cltune rig`` writes it; any step log works,
    the hub: an output-error fit of alpha over the whole log. The state y = alpha + g theta
    obeys y'' = -(c/J_link) (y' - g theta') - (K_st/J_link) (y - g theta), integrated with RK4
    on the log's grid (theta' from a zero-phase filtered derivative of the encoder), and
-   IPOPT minimises sum (alpha_model + offset - alpha_measured)^2 over omega^2 = K_st /
-   J_link, 2 zeta omega = c / J_link, g, the gauge offset and the initial state. A linear
-   regression on zero-phase filtered derivatives gives the starting point.
-   K_st = J_link omega^2 is the hub-clamped stiffness, as Quanser defines K_stiff.
+   a trust-region least squares minimises sum (alpha_model + offset + kappa theta'' -
+   alpha_measured)^2 over omega^2 = K_st / J_link, 2 zeta omega = c / J_link, g, the gauge
+   offset, the feedthrough kappa and the initial state. A linear regression on zero-phase
+   filtered derivatives gives the starting point. kappa theta'' is the quasi-static response
+   of the higher link modes as the gauge reads it: below their frequencies (21 Hz and up)
+   mode i follows -(g_i / omega_i^2) theta'', and a root-strain gauge weights modes 2 and 3
+   by -6.3 and +17.5 (:func:`plant.assumed_modes.gauge_weights`), so without kappa the fit
+   takes that part as the first mode's (g 1.110 for 1.138). K_st = J_link omega^2 is the
+   hub-clamped stiffness, as Quanser defines K_stiff.
 2. **Link, free-oscillation log decrement** (``pulse`` logs: the 0 V segments). The
    extrema of alpha give the decay rate sigma and damped frequency omega_d of the free-hub
    mode; that mode involves the hub (braked by the motor's back-EMF, D_eq), so it is
@@ -30,15 +35,26 @@ Three estimates, all from one log (``cltune rig`` writes it; any step log works,
    the assumed-modes plant (N = 3, hub free, 0 V, D_eq from step 3) whose first flexible
    pole is sigma + j omega_d, then K_st from EI by the frequency match
    (:meth:`plant.assumed_modes.AssumedModesParams.from_design`).
-3. **Hub, linear least squares** on zero-phase filtered derivatives of the hub equation:
-   beta, D_eq, m_c and a Coulomb term F_c. With K_t = K_m = k (one DC-motor constant in SI)
-   beta = eta_m eta_g K_g k / R_m gives k, and B_eq = D_eq - beta K_g k (the back-EMF part
-   of D_eq is beta K_g k). eta_m, eta_g, K_g, R_m, J_hub, m_link and L_link are taken from
-   the base parameters (the log header's nominal ones unless ``--params`` is given):
-   beta and D_eq are identified as wholes, their split into the Table 1 factors is not.
+3. **Hub, output-error least squares** of the hub equation (:func:`_hub_lsq`): beta, D_eq,
+   m_c and a Coulomb term F_c, with V and the first mode's deflection of the fitted link model
+   (1, driven by the hub angle) as inputs, not the gauge reading: the gauge also reads the
+   higher modes, strongly at the root, which the hub does not feel so (with the reading
+   itself, K_t was +2.1 % and B_eq -0.0014 on Table 1). With K_t = K_m = k (one DC-motor
+   constant in SI) beta = eta_m eta_g K_g k / R_m gives k, and B_eq = D_eq - beta K_g k
+   (the back-EMF part of D_eq is beta K_g k). eta_m, eta_g, K_g, R_m, J_hub, m_link and
+   L_link are taken from the base parameters (the log header's nominal ones unless
+   ``--params`` is given): beta and D_eq are identified as wholes, their split into the
+   Table 1 factors is not.
 
 The written parameters are the base ones with K_st (from 1, or 2 on request), K_t = K_m
 (from 3) and B_eq (from 3) replaced. See docs/hardware.md for the accuracy.
+
+Each written estimate gets a 95 % confidence interval (:func:`_intervals`) from its fit's
+covariance (:func:`_covariance`, residual blocks of :data:`_CI_BLOCK_S`); one wider than its
+documented tolerance (:data:`TOLERANCES`) is listed in :attr:`IdentifyResult.uncertain`, and
+``cltune identify`` writes the file, warns and exits :data:`EXIT_UNCERTAIN`. The interval
+covers the noise and what the model leaves out that varies over the log, not a wrong fixed
+parameter (J_hub, R_m, ... from the base, which no log can separate from beta).
 
 Nothing is written (:class:`IdentifyRefused`, exit code :data:`EXIT_REFUSED`) when
 
@@ -55,6 +71,7 @@ Nothing is written (:class:`IdentifyRefused`, exit code :data:`EXIT_REFUSED`) wh
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,20 +82,32 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
+import scipy.stats
 
 from plant._io import atomic_write_json
 from plant.assumed_modes import AssumedModesParams, cantilever_roots, numeric_matrices
-from plant.design_model import linearise
 from plant.errors import CltuneError, ConfigError, SolverError
 from plant.parameters import FlexibleLinkParams
 from plant.validation import choice
+from tuner.hardware.identify_signals import (
+    _REST_PREFIX_S,
+    _STILL_LOG,
+    _fit_rows,
+    _lowpass,
+    _signal_findings,
+    _Signals,
+    _smooth_derivatives,
+    _uniform,
+)
 from tuner.hardware.log import RigLog, read_log
-from tuner.hardware.report import EXIT_IDENTIFY_REFUSED
+from tuner.hardware.report import EXIT_IDENTIFY_REFUSED, EXIT_IDENTIFY_UNCERTAIN
 
 __all__ = [
     "EXIT_REFUSED",
+    "EXIT_UNCERTAIN",
     "PLAUSIBLE_FACTORS",
     "STIFFNESS_SOURCES",
+    "TOLERANCES",
     "IdentifyRefused",
     "IdentifyResult",
     "identify_log",
@@ -90,6 +119,10 @@ STIFFNESS_SOURCES: tuple[str, ...] = ("lsq", "logdec")
 
 EXIT_REFUSED = EXIT_IDENTIFY_REFUSED
 """Exit code of ``cltune identify`` when it refuses a log (:class:`IdentifyRefused`)."""
+
+EXIT_UNCERTAIN = EXIT_IDENTIFY_UNCERTAIN
+"""Exit code of ``cltune identify`` when it wrote estimates of which one is less certain than
+its tolerance (:attr:`IdentifyResult.uncertain` not empty)."""
 
 PLAUSIBLE_FACTORS: dict[str, float] = {"K_st": 3.0, "K_t": 3.0, "B_eq": 5.0, "coupling": 3.0}
 """An estimate outside [1/f, f] x its base value (Table 1, the log's nominal parameters or
@@ -103,20 +136,14 @@ friction changes 2-3 x with temperature and lubrication, and its estimate is the
 difference of D_eq and the back-EMF part (5-20 x larger), so it carries the errors of both
 (0.0122 for 0.010 with Coulomb friction, 3 x the Table 1 value 0.004)."""
 
-SIGN_MARGIN = 0.5
-"""A sign is accepted when its statistic (a cosine or correlation, see
-:func:`_signal_findings`) is >= this margin, reversed when <= -margin; in between the channel
-does not carry the signal it should. On simulated pulse and step logs (K_st 1.0-2.4, K_t
-0.0065-0.009, B_eq 0.002-0.01, with or without Coulomb friction or a root strain gauge) the
-correct signs give +0.61 to +1.0 (and -0.84 to -1.0 for alpha against theta'') with base
-values up to 3 x off in K_st, K_t or B_eq; every other sign flip or permutation of theta,
-alpha and V_applied is refused."""
-
-DEFLECTION_RATIO_MAX = 1.0
-"""Largest rms of alpha / rms of theta below a quarter of the base link frequency: the link
-equation gives |alpha / theta| = g (f / f_link)^2 / |1 - (f / f_link)^2| <= 0.26 there even
-for a link 3 x softer than the base (measured on the same logs: 0.001-0.15); swapped theta
-and alpha give 30 (pulse log) and 208 (step log)."""
+TOLERANCES: dict[str, dict[str, tuple[bool, float]]] = {
+    "pulse": {"K_st": (True, 0.01), "K_t": (True, 0.01), "B_eq": (False, 1e-3)},
+    "step": {"K_st": (True, 0.03), "K_t": (True, 0.01), "B_eq": (False, 1e-3)},
+}
+"""The documented tolerance of each written estimate (docs/hardware.md, Accuracy), for a
+pulse log (it has free-oscillation segments) and any other log: (relative?, value). An
+estimate whose 95 % confidence interval is wider (half-width > tolerance) is written with a
+warning, and ``cltune identify`` exits :data:`EXIT_UNCERTAIN`."""
 
 BOUND_MARGIN = 0.01
 """A fitted parameter within this relative distance of a non-zero bound is at the bound
@@ -124,13 +151,6 @@ BOUND_MARGIN = 0.01
 
 B_EQ_FLOOR = 1e-5
 """Smallest B_eq written [N m s / rad] (FlexibleLinkParams needs > 0)."""
-
-_SMOOTH_HZ = 10.0
-"""Cut-off of the zero-phase low-pass applied to every signal before differentiating or
-fitting [Hz]. The equations are linear and time invariant, so filtering every term with the
-same filter leaves their coefficients unchanged; 10 Hz keeps the first link mode (3-6 Hz) and
-removes the second (about 21 Hz, which the one-mode equations do not describe) and the
-quantisation noise."""
 
 
 class IdentifyRefused(CltuneError):
@@ -190,6 +210,11 @@ class IdentifyResult:
         holds ``at_bound``, the parameters that ended at a bound; empty for the fits written).
     stiffness_source : str
         ``"lsq"`` or ``"logdec"``.
+    intervals : dict
+        Per written estimate (K_st of the least squares, K_t = K_m, B_eq): the estimate, the
+        half-width of its 95 % confidence interval, the tolerance (:data:`TOLERANCES`).
+    uncertain : list of str
+        One line per estimate whose interval is wider than its tolerance (empty: all within).
     warnings : list of str
     """
 
@@ -199,6 +224,8 @@ class IdentifyResult:
     link_logdec: dict[str, Any] | None
     hub: dict[str, Any]
     stiffness_source: str
+    intervals: dict[str, dict[str, Any]] = field(default_factory=dict)
+    uncertain: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -210,6 +237,8 @@ class IdentifyResult:
             "link_lsq": self.link_lsq,
             "link_logdec": self.link_logdec,
             "hub": self.hub,
+            "confidence_95": self.intervals,
+            "uncertain": self.uncertain,
             "warnings": self.warnings,
         }
 
@@ -244,200 +273,27 @@ class IdentifyResult:
             f"(base {b.K_st:.4g}), K_t = K_m {self.params.K_t:.4g} (base {b.K_t:.4g}), "
             f"B_eq {self.params.B_eq:.3g} (base {b.B_eq:.3g})"
         )
-        lines += [f"warning: {w}" for w in self.warnings]
+        lines += [
+            f"95 % confidence: {name} {c['estimate']:.4g} +- {c['ci95_half_width']:.2g}"
+            f"{c['unit']} (tolerance +- {c['tolerance_rule']})"
+            for name, c in self.intervals.items()
+        ]
+        lines += [f"warning: {w}" for w in self.warnings + self.uncertain]
         return "\n".join(lines)
 
 
-# --------------------------------------------------------------------------- signals
-@dataclass(frozen=True)
-class _Signals:
-    t: np.ndarray
-    dt: float
-    theta: np.ndarray
-    alpha: np.ndarray
-    volts: np.ndarray
-    phase: np.ndarray
+_MODE1_HZ = 40.0
+"""Cut-off of the low-pass on theta where it drives the link model whose first-mode
+deflection is the hub fit's input [Hz]: far above the link mode (3-7 Hz), so that mode keeps
+its amplitude, below the encoder's quantisation noise."""
+
+_CI_BLOCK_S = 0.25
+"""Length of the blocks of residuals in :func:`_covariance` [s]: longer than the residual's
+correlation (the link period, 0.15-0.3 s), short enough for about 20 blocks in a 4 s log."""
 
 
-_STILL_LOG = (
-    "log: the voltage or the hub motion is identically zero; identification needs a moving hub "
-    "(run a step or pulse experiment)"
-)
-
-_HUB_ALPHA_HZ = 10.0
-"""Cut-off of the low-pass on alpha where it drives the hub fit [Hz]."""
-
-_REST_PREFIX_S = 1.0
-"""Rest prepended to the record before filtering [s]: the runner opens the rig at 0 V with the
-link at rest, so the true history before the first sample is known, and the zero-phase
-filters then treat every signal's start alike (a padded edge would not commute with the
-equations, and a step log's strongest excitation is at its start)."""
-
-_END_TRIM_S = 0.3
-"""Samples this close to the end are left out of the regressions (filter edge) [s]."""
-
-
-def _uniform(rlog: RigLog) -> _Signals:
-    """The sampled rows on a uniform grid (a real-time log may skip ticks), with a rest
-    prefix of :data:`_REST_PREFIX_S` (phase ``prefix``)."""
-    t = rlog.column("t")
-    if t.size < 200:
-        raise ConfigError(
-            f"{rlog.path}: only {t.size} samples; identification needs at least 200 "
-            "(a log of >= 1 s at the default rate)"
-        )
-    theta, alpha, volts = rlog.column("theta"), rlog.column("alpha"), rlog.column("V_applied")
-    for name, col in (("theta", theta), ("alpha", alpha), ("V_applied", volts)):
-        if not np.all(np.isfinite(col)):
-            raise ConfigError(f"{rlog.path}: column {name} holds non-finite values")
-    dts = np.diff(t)
-    if np.any(dts <= 0):
-        raise ConfigError(f"{rlog.path}: time stamps must increase")
-    dt = float(np.median(dts))
-    grid = t[0] + dt * np.arange(round((t[-1] - t[0]) / dt) + 1)
-    # Angles are sampled: interpolate. The voltage is held: zero-order hold.
-    # (a tolerance of 1e-3 dt, so that rounding in the time stamps never picks the previous
-    # sample: the voltage must not shift by one period)
-    hold = np.clip(np.searchsorted(t, grid + 1e-3 * dt, side="right") - 1, 0, t.size - 1)
-    phase = rlog.phase[rlog.control][hold]
-    n_pre = round(_REST_PREFIX_S / dt)
-    theta_u, alpha_u = np.interp(grid, t, theta), np.interp(grid, t, alpha)
-    return _Signals(
-        t=dt * np.arange(n_pre + grid.size),
-        dt=dt,
-        theta=np.concatenate([np.full(n_pre, theta_u[0]), theta_u]),
-        alpha=np.concatenate([np.full(n_pre, alpha_u[0]), alpha_u]),
-        volts=np.concatenate([np.zeros(n_pre), volts[hold]]),
-        phase=np.concatenate([np.full(n_pre, "prefix"), phase]),
-    )
-
-
-def _smooth_derivatives(
-    x: np.ndarray, dt: float, cutoff_hz: float | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Zero-phase low-pass (4th-order Butterworth, filtfilt) and its 1st and 2nd derivative.
-
-    The record is extended by its end values (``padtype="constant"``): the start is the rest
-    prefix, the end is trimmed from the regressions.
-    """
-    nyq = 0.5 / dt
-    wn = min((cutoff_hz or _SMOOTH_HZ) / nyq, 0.9)
-    b, a = scipy.signal.butter(4, wn)
-    xs = scipy.signal.filtfilt(b, a, x, padtype="constant", padlen=min(x.size - 1, 3 * b.size))
-    d1 = np.gradient(xs, dt)
-    d2 = np.gradient(d1, dt)
-    return xs, d1, d2
-
-
-def _lowpass(x: np.ndarray, dt: float) -> np.ndarray:
-    return _smooth_derivatives(x, dt)[0]
-
-
-def _fit_rows(sig: _Signals) -> slice:
-    """Rows used by the regressions: all but the last :data:`_END_TRIM_S` (filter edge)."""
-    return slice(0, max(10, sig.t.size - round(_END_TRIM_S / sig.dt)))
-
-
-# --------------------------------------------------------------------------- signs, channels
-def _cosine(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
-
-
-def _nominal_hub_angle(sig: _Signals, base: FlexibleLinkParams) -> np.ndarray:
-    """theta of the design model with the base parameters, from rest, driven by the log's
-    held voltage (exact zero-order-hold discretisation)."""
-    A, B = linearise(base)
-    n = A.shape[0]
-    Phi = scipy.linalg.expm(np.block([[A, B], [np.zeros((1, n + 1))]]) * sig.dt)
-    Ad, Bd = Phi[:n, :n], Phi[:n, n]
-    x, theta = np.zeros(n), np.empty(sig.t.size)
-    for k, v in enumerate(sig.volts):
-        theta[k] = x[1]
-        x = Ad @ x + Bd * v
-    return theta
-
-
-def _signal_findings(sig: _Signals, base: FlexibleLinkParams) -> list[str]:
-    """Sign and channel mistakes, found before any fit (one line each; empty if none).
-
-    Three statistics, each scale-free, so they hold for any plant near the base one:
-
-    * **theta follows V**: the cosine between theta - theta(0) and the hub angle of the
-      design model with the base parameters driven by the logged voltage from rest. The
-      hub's rigid-body motion (beta V = J_tot theta'' + D_eq theta', beta > 0) dominates
-      theta, so a positive voltage turns the hub positive for any positive parameters:
-      the cosine is near +1 whatever the exact values, near -1 with a reversed encoder or
-      motor, near 0 when the column is not the hub angle.
-    * **alpha is a deflection**: below a quarter of the base link frequency the link
-      equation gives |alpha / theta| = g (f / f_link)^2 / |1 - (f / f_link)^2|, a small
-      fraction (:data:`DEFLECTION_RATIO_MAX`); a rotation (the hub angle in the gauge's
-      column) is as large as theta there.
-    * **alpha lags the hub's acceleration**: in the same band alpha = -(g / omega^2)
-      theta'' (the link's inertia holds the tip back), so the correlation of alpha with
-      theta'' is near -1 when alpha's sign agrees with theta's, +1 when it does not.
-
-    Together they separate a reversed encoder (theta against V, alpha against theta), a
-    reversed gauge (alpha alone), a reversed motor or both sensors (theta against V, alpha
-    with theta) and swapped or wrong channels.
-
-    Raises
-    ------
-    ConfigError
-        The voltage or the hub angle is identically zero (nothing to identify).
-    """
-    theta_rest = sig.theta - sig.theta[0]
-    if not np.any(sig.volts) or not np.any(theta_rest):
-        raise ConfigError(_STILL_LOG)
-    findings = []
-    wiring = "(docs/hardware.md section 1)"
-    cos_v = _cosine(theta_rest, _nominal_hub_angle(sig, base))
-    f_band = math.sqrt(base.K_st / base.J_link) / (2 * math.pi) / 4
-    alpha_lf = _smooth_derivatives(sig.alpha - np.median(sig.alpha), sig.dt, f_band)[0]
-    theta_lf, _, theta_acc = _smooth_derivatives(theta_rest, sig.dt, f_band)
-    ratio = float(np.sqrt(np.mean(alpha_lf**2) / np.mean(theta_lf**2)))
-    corr = float(np.corrcoef(alpha_lf, theta_acc)[0, 1]) if np.any(alpha_lf) else 0.0
-    alpha_with_theta = corr <= -SIGN_MARGIN
-    if ratio > DEFLECTION_RATIO_MAX:
-        findings.append(
-            f"alpha moves like a rotation, not a deflection: below {f_band:.2g} Hz (a quarter "
-            f"of the base link frequency) its rms is {ratio:.3g} x theta's, a link's deflection "
-            f"stays below {DEFLECTION_RATIO_MAX:g} x there: the theta and alpha columns are "
-            "swapped, or the gauge channel is not the strain gauge; check encoder_channel / "
-            f"gauge_channel {wiring}"
-        )
-    if cos_v <= -SIGN_MARGIN:
-        if alpha_with_theta:
-            findings.append(
-                f"theta moves negative while V_applied > 0 (cosine {cos_v:+.2f} with the "
-                "nominal model's response) and alpha agrees with theta: the motor's polarity "
-                "is reversed (the motor leads or the amplifier), or both encoder_sign and "
-                f"gauge_sign are; check the motor wiring and the signs {wiring}"
-            )
-        else:
-            findings.append(
-                f"theta moves negative while V_applied > 0 (cosine {cos_v:+.2f} with the "
-                "nominal model's response): the encoder sign is reversed; check encoder_sign "
-                f"/ the encoder wiring {wiring}"
-            )
-    elif cos_v < SIGN_MARGIN:
-        findings.append(
-            f"theta does not follow V_applied (cosine {cos_v:+.2f} with the nominal model's "
-            f"response, a hub angle gives > {SIGN_MARGIN:g}): the theta column is not the hub "
-            f"angle, or the log does not move the hub; check encoder_channel {wiring}"
-        )
-    if ratio <= DEFLECTION_RATIO_MAX and cos_v >= SIGN_MARGIN and corr >= SIGN_MARGIN:
-        findings.append(
-            f"alpha rises with the hub's acceleration (correlation {corr:+.2f}; the link lags "
-            "it, which gives alpha < 0 while theta'' > 0): the gauge sign is reversed; check "
-            f"gauge_sign / the gauge wiring {wiring}"
-        )
-    elif ratio <= DEFLECTION_RATIO_MAX and abs(corr) < SIGN_MARGIN:
-        findings.append(
-            f"alpha does not follow the hub's acceleration (correlation {corr:+.2f}, a link "
-            f"deflection gives < -{SIGN_MARGIN:g}): the alpha column is not the strain gauge; "
-            f"check gauge_channel {wiring}"
-        )
-    return findings
+def _ci_block(dt: float) -> int:
+    return max(1, round(_CI_BLOCK_S / dt))
 
 
 # --------------------------------------------------------------------------- hub
@@ -472,9 +328,26 @@ def _bidirectional(theta_dot: np.ndarray, threshold: float = 0.2) -> bool:
     return bool(np.mean(theta_dot > threshold) > 0.05 and np.mean(theta_dot < -threshold) > 0.05)
 
 
+def _covariance(jac: np.ndarray, res: np.ndarray, block: int) -> tuple[np.ndarray, int]:
+    """Covariance of a least-squares solution whose residuals are correlated in time.
+
+    The sandwich (JᵀJ)⁻¹ [sum over blocks of (J_bᵀ r_b)(J_bᵀ r_b)ᵀ] (JᵀJ)⁻¹ over contiguous
+    blocks of ``block`` samples: the residual of an output-error fit is not white (sensor
+    quantisation and what the model leaves out are coloured), and the white-noise formula
+    s² (JᵀJ)⁻¹ would give intervals many times too narrow. Returns (covariance, number of
+    blocks).
+    """
+    n = res.size
+    nb = max(2, n // block)
+    edges = np.linspace(0, n, nb + 1).astype(int)
+    scores = np.array([jac[a:b].T @ res[a:b] for a, b in itertools.pairwise(edges)])
+    bread = np.linalg.pinv(jac.T @ jac)
+    return bread @ (scores.T @ scores) @ bread, nb
+
+
 def _least_squares(
-    name: str, z: ca.MX, resid: ca.MX, z0: np.ndarray, lbx: list, ubx: list
-) -> tuple[np.ndarray, float, dict[str, Any]]:
+    name: str, z: ca.MX, resid: ca.MX, z0: np.ndarray, lbx: list, ubx: list, block: int
+) -> tuple[np.ndarray, float, dict[str, Any], np.ndarray]:
     """Minimise mean(resid^2) over ``z`` within bounds.
 
     The residual and its Jacobian (forward-mode AD through the integrator) come from one
@@ -482,8 +355,9 @@ def _least_squares(
     (Gauss-Newton with a trust region: a handful of model evaluations, where IPOPT with an
     exact Hessian of the 5000-step integrator was ~0.6 s per iteration).
 
-    Returns (solution, mean squared residual, info) or raises SolverError (also when the
-    residual is not finite at the starting point: the integrator diverges there).
+    Returns (solution, mean squared residual, info, covariance of the solution by
+    :func:`_covariance` over blocks of ``block`` samples) or raises SolverError (also when
+    the residual is not finite at the starting point: the integrator diverges there).
     """
     r = ca.vec(resid)
     fn = ca.Function(name, [z], [r, ca.jacobian(r, z)])
@@ -521,8 +395,10 @@ def _least_squares(
             f"{name}: the least-squares fit did not converge ({sol.message}); the log may not "
             "excite the plant enough (record one with `cltune rig --experiment pulse`)"
         )
-    mse = float(np.mean(sol.fun**2))
-    return sol.x, mse, {"status": sol.message, "evaluations": int(sol.nfev)}
+    res, jac = evaluate(sol.x)
+    cov, blocks = _covariance(jac, res, block)
+    info = {"status": sol.message, "evaluations": int(sol.nfev), "ci_blocks": blocks}
+    return sol.x, float(np.mean(res**2)), info, cov
 
 
 def _at_bounds(
@@ -555,11 +431,19 @@ def _at_bounds(
 
 _HUB_Z = ("beta / base", "D_eq / base", "m_c / J_link", "F_c / 0.01 N m", "w(0)", "q(0)")
 """The hub fit's scaled unknowns (:func:`_hub_lsq`)."""
-_LINK_Z = ("omega^2 / base", "c / (2 omega_base)", "g", "gauge offset / 1 mrad", "y(0)", "y'(0)")
+_LINK_Z = (
+    "omega^2 / base",
+    "c / (2 omega_base)",
+    "g",
+    "gauge offset / 1 mrad",
+    "y(0)",
+    "y'(0)",
+    "gauge feedthrough x omega_base^2",
+)
 """The link fit's scaled unknowns (:func:`_link_lsq`)."""
 
 
-def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
+def _hub_lsq(sig: _Signals, base: FlexibleLinkParams, alpha_mode1: np.ndarray) -> dict[str, Any]:
     """Output-error fit of the hub equation (method 3): V and alpha in, theta out (CasADi).
 
     Integrating the hub equation once, with w = J_tot theta + m_c alpha and
@@ -572,9 +456,9 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
     the fit is unbiased for a plant of this form.
     """
     dt = sig.dt
-    beta0, D0, mc0 = _hub_initial(sig, base)
+    beta0, D0, mc0 = _hub_initial(dataclasses.replace(sig, alpha=alpha_mode1), base)
     _, th1, _ = _smooth_derivatives(sig.theta, dt)
-    alpha_in = _smooth_derivatives(sig.alpha, dt, _HUB_ALPHA_HZ)[0]
+    alpha_in = alpha_mode1
     both_ways = _bidirectional(th1)
     J_tot = base.J_hub + base.J_link
     first = max(0, round((_REST_PREFIX_S - 0.1) / dt))
@@ -619,7 +503,8 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
     )
     lbx = [0.05, 0.02, 0.05, 0.0, -1e5, -1e5]
     ubx = [20.0, 50.0, 5.0, 1e2, 1e5, 1e5]
-    zs, fval, info = _least_squares("hub_fit", z, resid, z0, lbx, ubx)
+    zs, fval, info, cov = _least_squares("hub_fit", z, resid, z0, lbx, ubx, _ci_block(dt))
+    scale = np.array([base.beta, base.D_eq])
     return {
         "at_bound": _at_bounds("hub", _HUB_Z, zs, lbx, ubx, zero_is_physical=(_HUB_Z[3],)),
         "beta": base.beta * zs[0],
@@ -627,6 +512,7 @@ def _hub_lsq(sig: _Signals, base: FlexibleLinkParams) -> dict[str, Any]:
         "coupling_m_c": base.J_link * zs[2],
         "coupling_ratio": float(zs[2]),
         "coulomb_Nm": 0.01 * zs[3],
+        "cov_beta_D_eq": (scale[:, None] * cov[:2, :2] * scale[None, :]).tolist(),
         "hub_turned_both_ways": both_ways,
         "rms_residual_deg": math.degrees(math.sqrt(fval) * sigma),
         "solver": info,
@@ -640,6 +526,52 @@ def _motor_constants(hub: dict[str, Any], base: FlexibleLinkParams) -> tuple[flo
     k = hub["beta"] / c1
     B_eq = hub["D_eq"] - hub["beta"] * base.K_g * k
     return k, B_eq
+
+
+def _motor_constant_std(hub: dict[str, Any], base: FlexibleLinkParams) -> tuple[float, float]:
+    """Standard deviations of (K_t = K_m, B_eq) from the hub fit's covariance of (beta, D_eq)
+    (first order: K_t = beta / c1, B_eq = D_eq - K_g beta^2 / c1)."""
+    c1 = base.eta_m * base.eta_g * base.K_g / base.R_m
+    cov = np.asarray(hub["cov_beta_D_eq"])
+    grad = np.array([-2.0 * base.K_g * hub["beta"] / c1, 1.0])
+    return math.sqrt(max(cov[0, 0], 0.0)) / c1, math.sqrt(max(float(grad @ cov @ grad), 0.0))
+
+
+def _intervals(
+    link: dict[str, Any], hub: dict[str, Any], base: FlexibleLinkParams, kind: str
+) -> dict[str, dict[str, Any]]:
+    """95 % confidence interval and tolerance of each written estimate (K_st from the least
+    squares, K_t = K_m, B_eq): half-width = t(0.975, blocks - 1) x standard deviation."""
+    k_std, b_std = _motor_constant_std(hub, base)
+    rows = (
+        ("K_st", link["K_st"], link["K_st_std"], link["solver"]["ci_blocks"], " N m/rad"),
+        ("K_t = K_m", hub["K_t"], k_std, hub["solver"]["ci_blocks"], " N m/A"),
+        ("B_eq", hub["B_eq"], b_std, hub["solver"]["ci_blocks"], " N m s/rad"),
+    )
+    out = {}
+    for name, est, std, blocks, unit in rows:
+        rel, tol = TOLERANCES[kind][name.split()[0]]
+        half = float(scipy.stats.t.ppf(0.975, blocks - 1)) * std
+        out[name] = {
+            "estimate": est,
+            "ci95_half_width": half,
+            "tolerance": tol * abs(est) if rel else tol,
+            "tolerance_rule": f"{100 * tol:g} %" if rel else f"{tol:g}{unit}",
+            "unit": unit,
+        }
+    return out
+
+
+def _uncertain(intervals: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per estimate whose 95 % interval is wider than its tolerance."""
+    return [
+        f"{name} = {c['estimate']:.4g}{c['unit']} +- {c['ci95_half_width']:.2g} (95 % "
+        f"confidence) is less certain than its tolerance +- {c['tolerance_rule']} "
+        f"({c['tolerance']:.2g}): record a longer log or larger pulses (--duration, "
+        "--pulse-volts), and check the log"
+        for name, c in intervals.items()
+        if c["ci95_half_width"] > c["tolerance"]
+    ]
 
 
 # --------------------------------------------------------------------------- link (LSQ)
@@ -659,10 +591,15 @@ def _link_initial(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> n
     return np.array([w2, max(c, 0.0), g])
 
 
-def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[str, Any]:
-    """Output-error fit of the link equation with the measured hub angle as input (CasADi)."""
+def _link_lsq(
+    sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Output-error fit of the link equation with the measured hub angle as input (CasADi).
+
+    Returns the first mode's deflection of the fitted model (the hub fit's input) and the
+    estimates."""
     w2_0, c_0, g_0 = _link_initial(sig, th1, base)
-    theta_s = _lowpass(sig.theta, sig.dt)
+    theta_s, _, th2 = _smooth_derivatives(sig.theta, sig.dt)
     alpha_s = _lowpass(sig.alpha, sig.dt)
     dt = sig.dt
     n = sig.t.size - 1
@@ -689,15 +626,16 @@ def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[
     U = np.vstack([theta_s[:-1], theta_s[1:], th1[:-1], th1[1:]])
 
     # Decision variables, scaled to O(1): w2 = W z0, c = C z1, g = z2, offset = 1e-3 z3,
-    # y0 = 1e-2 z4, y0' = 1e-1 z5.
+    # y0 = 1e-2 z4, y0' = 1e-1 z5, feedthrough kappa = z6 / W.
     W = base.K_st / base.J_link
     C = 2.0 * math.sqrt(W)
-    z = ca.MX.sym("z", 6)
+    z = ca.MX.sym("z", 7)
     p_phys = ca.vertcat(W * z[0], C * z[1], z[2])
     s0 = ca.vertcat(1e-2 * z[4], 1e-1 * z[5])
     S = sim(s0, U, ca.repmat(p_phys, 1, n))
     Y = ca.horzcat(s0, S)[0, :]
-    alpha_model = Y - z[2] * ca.DM(theta_s).T + 1e-3 * z[3]
+    mode1 = Y - z[2] * ca.DM(theta_s).T
+    alpha_model = mode1 + 1e-3 * z[3] + z[6] / W * ca.DM(th2).T
     sigma = 1e-3  # rad, of the order of the gauge resolution: objective ~ number of samples
     resid = (alpha_model - ca.DM(alpha_s).T) / sigma
     alpha0 = float(alpha_s[0])
@@ -709,21 +647,32 @@ def _link_lsq(sig: _Signals, th1: np.ndarray, base: FlexibleLinkParams) -> dict[
             0.0,
             (alpha0 + g_0 * theta_s[0]) / 1e-2,
             (g_0 * th1[0]) / 1e-1,
+            0.0,
         ]
     )
-    lbx = [1e-3, 0.0, 0.05, -1e3, -1e4, -1e4]
-    ubx = [1e3, 1e2, 20.0, 1e3, 1e4, 1e4]
-    zs, fval, info = _least_squares("link_fit", z, resid, z0, lbx, ubx)
+    lbx = [1e-3, 0.0, 0.05, -1e3, -1e4, -1e4, -1e2]
+    ubx = [1e3, 1e2, 20.0, 1e3, 1e4, 1e4, 1e2]
+    zs, fval, info, cov = _least_squares("link_fit", z, resid, z0, lbx, ubx, _ci_block(dt))
+    # The hub fit's input: the fitted model's first-mode deflection, driven by the hub angle
+    # filtered at _MODE1_HZ only (the fit's 10 Hz filter takes a few % off the link mode;
+    # the hub fit's theta and V are not filtered).
+    theta_h, th1_h, _ = _smooth_derivatives(sig.theta, dt, _MODE1_HZ)
+    U_h = np.vstack([theta_h[:-1], theta_h[1:], th1_h[:-1], th1_h[1:]])
+    prm_hat = [W * zs[0], C * zs[1], zs[2]]
+    S_h = np.array(sim([1e-2 * zs[4], 1e-1 * zs[5]], U_h, np.tile(prm_hat, (n, 1)).T))
+    alpha_mode1 = np.concatenate([[1e-2 * zs[4]], S_h[0]]) - zs[2] * theta_h
     w2_hat, c_hat = W * zs[0], C * zs[1]
     omega = math.sqrt(w2_hat)
     rms = math.sqrt(fval) * sigma
-    return {
+    return alpha_mode1, {
         "at_bound": _at_bounds("link", _LINK_Z, zs, lbx, ubx),
         "omega_rad_s": omega,
         "zeta": c_hat / (2.0 * omega),
         "coupling_g": float(zs[2]),
         "K_st": base.J_link * w2_hat,
+        "K_st_std": base.J_link * W * math.sqrt(max(cov[0, 0], 0.0)),
         "gauge_offset_deg": math.degrees(1e-3 * zs[3]),
+        "gauge_feedthrough_s2": float(zs[6] / W),
         "rms_residual_deg": math.degrees(rms),
         "solver": info,
         "initial_guess": {"omega_rad_s": math.sqrt(w2_0), "coupling_g": float(g_0)},
@@ -914,7 +863,9 @@ def identify_log(
     if mistakes:
         raise IdentifyRefused(rlog.path, mistakes, overridable=False)
     warnings: list[str] = [rlog.truncation_note] if rlog.truncated else []
-    hub = _hub_lsq(sig, base)
+    _, th1, _ = _smooth_derivatives(sig.theta, sig.dt)
+    alpha_mode1, link = _link_lsq(sig, th1, base)
+    hub = _hub_lsq(sig, base, alpha_mode1)
     k, B_eq = _motor_constants(hub, base)
     hub |= {"K_t": k, "B_eq": B_eq}
     if B_eq <= 0:
@@ -922,8 +873,6 @@ def identify_log(
             f"B_eq estimate {B_eq:.3g} N m s/rad is <= 0 (viscous friction below what the log "
             f"resolves against the back-EMF); writing {B_EQ_FLOOR:g}"
         )
-    _, th1, _ = _smooth_derivatives(sig.theta, sig.dt)
-    link = _link_lsq(sig, th1, base)
     free = _free_mode(sig)
     logdec = _link_logdec(free, base, hub["D_eq"]) if free is not None else None
     if stiffness_source == "logdec" and logdec is None:
@@ -948,6 +897,12 @@ def identify_log(
             " (log decrement vs least squares); check the log"
         )
     params = dataclasses.replace(base, K_st=K_st, K_t=k, K_m=k, B_eq=max(B_eq, B_EQ_FLOOR))
+    intervals = _intervals(link, hub, base, "pulse" if np.any(sig.phase == "free") else "step")
+    if stiffness is logdec:
+        warnings.append(
+            "K_st written from the log decrement, which has no confidence interval (the one "
+            "shown is the least squares')"
+        )
     return IdentifyResult(
         params=params,
         base=base,
@@ -955,6 +910,8 @@ def identify_log(
         link_logdec=logdec,
         hub=hub,
         stiffness_source=stiffness_source,
+        intervals=intervals,
+        uncertain=_uncertain(intervals),
         warnings=warnings,
     )
 

@@ -39,8 +39,16 @@ def _nyquist_panel(ax: Axes, study: Any, src: str, lim: tuple[float, ...], legen
 
     c = study.curves[src]
     L = c["L"]  # each row on its own grid (dense at the modes); ends at the Nyquist frequency
-    segs = [np.column_stack([row.real, row.imag]) for row in L]
-    segs += [np.column_stack([row.real, -row.imag]) for row in L]  # negative frequencies
+    # only what the panel shows (with one point either side), so that drawing stays quick
+    x0, x1, y0, y1 = lim
+    pad = 0.5 * max(x1 - x0, y1 - y0)
+    inside = (L.real > x0 - pad) & (L.real < x1 + pad) & (np.abs(L.imag) < max(-y0, y1) + pad)
+    near = inside | np.roll(inside, 1, axis=1) | np.roll(inside, -1, axis=1)
+    segs = []
+    for row, keep in zip(L, near, strict=True):
+        pts = np.where(keep, row, np.nan + 0j)
+        segs.append(np.column_stack([pts.real, pts.imag]))
+        segs.append(np.column_stack([pts.real, -pts.imag]))  # negative frequencies
     ax.add_collection(
         LineCollection(segs, colors=READING_STYLE[src], linewidths=0.3, alpha=0.06, zorder=1)
     )
@@ -137,6 +145,15 @@ def plot_disk_envelope(study: Any, title: str = "") -> Figure:
             f"{w['freq_hz']:.1f} Hz "
             f"(±{w['gain_db']:.2f} dB, ±{w['phase_deg']:.1f} deg)",
         )
+        found = study.search.get(src, {}).get("disk")
+        if found and found["value"] < w["value"]:
+            ax.axhline(
+                found["value"],
+                color="tab:red",
+                lw=1.0,
+                ls="--",
+                label=f"worst-case search over the box: {found['value']:.3f}",
+            )
         for k, (lo, hi) in enumerate(c["mode_bands_hz"]):
             if math.isfinite(lo):
                 ax.axvspan(

@@ -48,7 +48,6 @@ __all__ = [
     "margin_record",
     "margin_violations",
     "scenario_margins",
-    "worst_margins",
 ]
 
 RHO_DISK = 100.0
@@ -376,14 +375,3 @@ def margin_record(
                 row["samples"] = finite_or_none(v / cfg.loop.dt)
             out["worst"][src]["disk" if metric == "disk" else "delay_s"] = row
     return out
-
-
-def worst_margins(record: dict[str, Any]) -> dict[str, float]:
-    """The worst disk and delay margin [s] of a :func:`margin_record` over its readings
-    (None as inf)."""
-    vals: dict[str, float] = {"disk": math.inf, "delay_s": math.inf}
-    for by_metric in record.get("worst", {}).values():
-        for metric in vals:
-            v = by_metric.get(metric, {}).get("value")
-            vals[metric] = min(vals[metric], math.inf if v is None else float(v))
-    return vals

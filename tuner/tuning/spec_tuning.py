@@ -56,16 +56,9 @@ from tuner.control.cl_law import cl_gain_function
 from tuner.progress import counting
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
-    ROW_ALPHA,
-    ROW_READ,
-    ROW_TIP,
-    ROW_VOLTS,
-    SENSITIVITY_ROWS,
-    BufferedFunction,
     LoopRecords,
     SampledPlants,
     discretise,
-    sensitivity_function,
     smooth_decay_rate,
     spectral_radius,
 )
@@ -76,6 +69,7 @@ from tuner.tuning.margin_terms import (
     margin_violations,
 )
 from tuner.tuning.shipping import CORNERS_PER_ROUND, slow_corners
+from tuner.tuning.spec_terms import SpecTerms
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 __all__ = [
@@ -89,20 +83,6 @@ __all__ = [
 
 Progress = Callable[[str], None]
 
-BAND_TAU_S = 0.004
-"""Width of the smooth step that starts the band constraint at T [s] (4 samples at 1 kHz)."""
-BAND_SHIFT = 4.0
-"""The smooth step is sigmoid(4) = 0.982 at T: samples from T on count (almost) fully."""
-RHO_BAND = 100.0
-"""Sharpness of the smooth maximum of w e^2 (units of e^2: the band is 1)."""
-RHO_OVERSHOOT = 20.0
-"""Sharpness of the smooth maximum of the overshoot [1/%]."""
-RHO_ALPHA = 100.0
-"""Sharpness of the smooth maximum of (alpha / alpha_max)^2."""
-LINEAR_MARGIN_V = 0.5
-"""When the largest step commands at most v_max - this [V] everywhere, the smooth clamp
-differs from the identity by < exp(-smoothness * 0.5) / smoothness (3e-13 V at the default
-50/V): the loop is linear, and the smaller steps are exact scaled copies (not re-simulated)."""
 EXCHANGE_ROUNDS = 4
 """Most re-solves of the scenario exchange of :func:`tune_to_spec`."""
 EXCHANGE_PER_CRITERION = 2
@@ -124,95 +104,6 @@ def spec_check(
         K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max, largest=largest
     )
     return spec_summary(rows, spec)
-
-
-def _ks(v: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise KS smooth maximum of v (R, n) and its gradient weights (softmax), (R, n)."""
-    m = np.max(v, axis=1, keepdims=True)
-    e = np.exp(rho * (v - m))
-    s = np.sum(e, axis=1, keepdims=True)
-    return m[:, 0] + np.log(s[:, 0]) / rho, e / s
-
-
-def _weighted(w: np.ndarray, Y: np.ndarray, row: int) -> np.ndarray:
-    """sum_k w[r, k] d Y[r, k, row] / dK: (R, 4), one batched product."""
-    return np.matmul(w[:, None, :], Y[:, :, row + 1 : row + 5])[:, 0, :]
-
-
-class SpecTerms:
-    """The smooth spec quantities of every record and their derivatives in K and T.
-
-    Records run scenario by scenario for each step of ``spec.steps_rad`` in turn (R = S x
-    number of steps). One compiled sensitivity function serves every call (and, being cached
-    per loop structure, every scenario set of the same loop).
-    """
-
-    def __init__(
-        self,
-        plants: SampledPlants,
-        spec: Specification,
-        *,
-        v_max: float,
-        smoothness: float,
-        use_jit: bool,
-    ) -> None:
-        self.plants, self.spec, self.v_max = plants, spec, float(v_max)
-        dt = plants.loop.dt
-        self.n = round(spec.horizon_s / dt)
-        self.t = np.arange(self.n + 1) * dt
-        S = plants.size
-        # jit_function already falls back to the uncompiled function without a compiler
-        fn = sensitivity_function(plants, self.n, smoothness, use_jit=use_jit)
-        self.function = BufferedFunction(fn, (S, self.n + 1, SENSITIVITY_ROWS), 3)
-        self.steps = spec.steps_rad
-        self.records = S * self.steps.size
-
-    def _trajectories(self, K: np.ndarray) -> list[np.ndarray]:
-        """Y (S, n+1, 20) for each step; scaled copies of the largest when it is linear."""
-        big = float(self.steps[0])
-        Y0 = self.function(K, big, self.v_max).copy()
-        out = [Y0]
-        linear = np.max(np.abs(Y0[:, :, ROW_VOLTS])) <= self.v_max - LINEAR_MARGIN_V
-        for d in self.steps[1:]:
-            if linear:
-                out.append(Y0 * (float(d) / big))
-            else:
-                out.append(self.function(K, float(d), self.v_max).copy())
-        return out
-
-    def __call__(self, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Values (4, R): [band KS (<= 1), overshoot KS [%], (alpha/alpha_max)^2 KS and the
-        same for the alpha read], their K-derivatives (4, R, 4) and the band's T-derivative
-        (R,) for the records' target times T (R,)."""
-        spec = self.spec
-        alpha_max = math.radians(spec.peak_alpha_deg_max)
-        S = self.plants.size
-        vals = np.empty((4, self.records))
-        dK = np.empty((4, self.records, 4))
-        dT = np.empty(self.records)
-        for j, (d, Y) in enumerate(zip(self.steps, self._trajectories(K), strict=True)):
-            r = slice(j * S, (j + 1) * S)
-            d = float(d)
-            scale = 1.0 / (spec.band * abs(d))
-            tip = Y[:, :, ROW_TIP]
-            e = (tip - d) * scale
-            z = (self.t[None, :] - T[r, None]) / BAND_TAU_S + BAND_SHIFT
-            w = 0.5 * (1.0 + np.tanh(0.5 * z))
-            B, p = _ks(w * e**2, RHO_BAND)
-            vals[0, r] = B
-            dK[0, r] = _weighted(p * w * 2.0 * e * scale, Y, ROW_TIP)
-            dT[r] = np.sum(p * e**2 * (-w * (1.0 - w) / BAND_TAU_S), axis=1)
-            sign = math.copysign(1.0, d)
-            over = 100.0 * (sign * tip - abs(d)) / abs(d)
-            over_ks, po = _ks(over, RHO_OVERSHOOT)
-            vals[1, r] = over_ks
-            dK[1, r] = _weighted(po * (100.0 * sign / abs(d)), Y, ROW_TIP)
-            for i, row in ((2, ROW_ALPHA), (3, ROW_READ)):
-                a = Y[:, :, row] / alpha_max
-                A, pa = _ks(a**2, RHO_ALPHA)
-                vals[i, r] = A
-                dK[i, r] = _weighted(pa * 2.0 * a / alpha_max, Y, row)
-        return vals, dK, dT
 
 
 @dataclass(frozen=True)
@@ -636,6 +527,15 @@ class SpecTuneResult:
     pool: dict[str, Any] | None = None
     diagnosis: list[str] = field(default_factory=list)
     time_s: float = 0.0
+    closest: dict[str, Any] | None = None
+    """Without a stable start (``best`` None): the exact summary (:meth:`SpecProblem.exact`)
+    of the start whose loop is nearest to stable, for the report's limit table."""
+
+    @property
+    def evidence(self) -> dict[str, Any] | None:
+        """The exact summary the report's limit table reads: the best result's, else the
+        closest start's (None: no start at all)."""
+        return self.best.exact if self.best is not None else self.closest
 
     @property
     def met(self) -> bool:
@@ -801,6 +701,9 @@ def tune_to_spec(
     search.solve_starts(result, _start_points(problem, cfg, starts, start_K, structure))
     if result.best is None:
         result.diagnosis = ["no start gives a stable loop on every tuning scenario"]
+        result.closest = _closest_start(
+            problem, _start_points(problem, cfg, starts, start_K, structure)
+        )
         result.time_s = time.perf_counter() - t_start
         return result
     for round_ in range(1, exchange_rounds + 1):
@@ -817,6 +720,17 @@ def tune_to_spec(
                 progress(f"tune: diagnosis: {result.diagnosis[-1]}")
     result.time_s = time.perf_counter() - t_start
     return result
+
+
+def _closest_start(problem: SpecProblem, zs: list[np.ndarray]) -> dict[str, Any] | None:
+    """The exact summary of the start in ``zs`` whose loop decays fastest (none is stable:
+    the least unstable one), or None without starts."""
+    if not zs:
+        return None
+    Ks = [problem.K_of(z)[0] for z in zs]
+    K = max(Ks, key=problem.slowest_rate)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return problem.exact(K)
 
 
 def _start_points(
