@@ -54,6 +54,8 @@ RHO_DISK = 100.0
 """Sharpness of the smooth maximum of c(w) over a scenario's grid (c is in [-1, 1])."""
 DISK_GRID = 600
 """Points of the log part of the constraint's frequency grid (plus 49 per plant mode)."""
+SCREEN_GRID = 100
+"""Log points of the exchange's fast disk-margin reading (it only ranks the worst few)."""
 DISK_SLACK = 0.01
 """The constraint asks for a disk margin (1 + this) times the limit: the grid cannot see
 between its points, and the exact check must not fail by a rounding."""
@@ -158,7 +160,7 @@ def margin_offenders(
     for pl in plants:
         scores = []
         if disk_min > 0:
-            L = frequency_response(K, pl, frequency_grid(pl, DISK_GRID))
+            L = frequency_response(K, pl, frequency_grid(pl, SCREEN_GRID))
             with np.errstate(divide="ignore", invalid="ignore"):
                 d = np.nanmin(2.0 * np.abs(1.0 + L) / np.abs(1.0 - L), axis=1)
             scores.append(d / disk_min - 1.0)
@@ -304,6 +306,9 @@ def finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
+SEARCH_FACTOR = 2.0
+"""The search runs for a margin whose worst checked value is below this factor times its
+limit (a local search does not halve a margin; the tip reading's are usually far above)."""
 SEARCH_ROUNDS = 8
 """Rounds of the ship check's worst-case search (a compass search on the unit cube from the
 worst plant of each margin and reading, :func:`tuner.analysis.margin_study.worst_case_search`)."""
@@ -320,7 +325,7 @@ def margin_record(
     margins of ``K`` per reading over ``plants`` ({set: {reading: SampledPlants}}, e.g. the
     hold-out set and the box corners) and, with ``search``, the worst-case search of the box
     (:func:`tuner.analysis.margin_study.worst_case_search`) from the worst plant of each
-    margin and reading;
+    margin and reading whose worst is within :data:`SEARCH_FACTOR` of its limit;
     ``verdict`` pass when every value meets the spec's limits, ``violations`` (one line per
     binding margin, :func:`margin_violations`) otherwise. JSON-ready (a delay margin beyond
     the scan is None)."""
@@ -334,8 +339,9 @@ def margin_record(
         for src, by_metric in worst.items():
             loop = cfg.loop.reading(src)
             for metric, entry in by_metric.items():
-                if not math.isfinite(entry["value"]):
-                    continue  # beyond the delay scan everywhere: nothing to search for
+                limit = lim["disk_min"] if metric == "disk" else lim["delay_min_s"]
+                if not entry["value"] < SEARCH_FACTOR * limit:
+                    continue  # far above its limit (or beyond the delay scan): not searched
                 found = worst_case_search(
                     K, cfg.box, loop, [entry["scenario"]], metric=metric, iterations=SEARCH_ROUNDS
                 )
