@@ -711,6 +711,8 @@ def tune_to_spec(
             break
     if search.pool_plants is not None and search.pool_checked is not result.best:
         search.check_pool(result, result.best)
+    if result.pool is not None and result.best.met:
+        search.check_pool_margins(result)
     if not result.best.met and diagnose:
         result.diagnosis = _diagnose(result.problem, result.best.z, progress)
         # a margin the best result still breaks on its own tuning set binds as well
@@ -839,10 +841,9 @@ class _Exchange:
     def pool_readings(self) -> list[SampledPlants]:
         """The pool's loops for both alpha readings (the margins' exchange)."""
         loop = self.cfg.loop
-        other = [discretise(self.pool, loop.reading(s)) for s in ALPHA_SOURCES]
         return [
-            self.pool_plants if s == loop.alpha_source else o
-            for s, o in zip(ALPHA_SOURCES, other, strict=True)
+            self.pool_plants if s == loop.alpha_source else discretise(self.pool, loop.reading(s))
+            for s in ALPHA_SOURCES
         ]
 
     def _margin_limits(self) -> dict[str, float]:
@@ -859,6 +860,22 @@ class _Exchange:
         return margin_offenders(
             K, self.pool_readings, per=EXCHANGE_PER_CRITERION, **self._margin_limits()
         )
+
+    def check_pool_margins(self, result: SpecTuneResult) -> None:
+        """The exact margins of the best result on the pool, both readings (the exchange
+        read them fast); a margin below its limit there breaks ``result.pool``."""
+        if not self._margins_on():
+            return
+        check = margin_check(
+            result.best.K,
+            {"pool": dict(zip(ALPHA_SOURCES, self.pool_readings, strict=True))},
+            **self._margin_limits(),
+        )
+        lines = margin_violations(check["worst"], dt=self.cfg.loop.dt, **self._margin_limits())
+        result.pool["margins_met"] = not lines
+        if lines:
+            result.pool["met"] = False
+            result.pool["violations"] = result.pool["violations"] + lines
 
     def slow_corners(self, K: np.ndarray) -> list[Scenario]:
         """Box corners not yet exchanged in whose loop decays slower than sigma_min or
