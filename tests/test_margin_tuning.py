@@ -150,9 +150,10 @@ def test_default_gains_of_main_fail_the_ship_gate_naming_the_delay_margin() -> N
     assert notes[0].startswith("the compensate result breaks the margins: delay margin")
 
 
-def test_rig_names_the_delay_margin_when_refusing_another_delay(tmp_path, cli) -> None:
+def test_loader_export_and_rig_show_the_recorded_margins(tmp_path, cli) -> None:
     from plant.parameters import FlexibleLinkParams
     from tuner.control.cl_gains import CLGains
+    from tuner.control.export import export_source, read_for_export, render
     from tuner.control.gains_file import load_gains_file, write_gains_file
 
     loop = {"rate_hz": 1000.0, "filter_cutoff_hz": 50.0, "filter_damping": 0.9, "delay_samples": 0}
@@ -180,6 +181,11 @@ def test_rig_names_the_delay_margin_when_refusing_another_delay(tmp_path, cli) -
         loaded = load_gains_file(path)
         assert loaded.margins == {"disk": 0.35, "delay_s": delay_s}
         assert loaded.margins_text.startswith("worst disk 0.350 (+-3.07 dB")
+        assert "over holdout 8, worst-case search" in loaded.margins_text
+        loaded, data = read_for_export(path)
+        src = export_source(loaded, data, source=str(path), target="c")
+        assert src.provenance["validation_margins"] == loaded.margins_text
+        assert loaded.margins_text in render("python", src).decode()
         argv = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
         code, _, err = cli([*argv, "--output-delay-samples", "1", "--out", str(tmp_path / "r")])
         assert code == 2 and why in err, err
