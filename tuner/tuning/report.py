@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from tuner.control.gains_format import recorded_margins
 from tuner.progress import format_yield
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES
@@ -250,11 +251,72 @@ def lead_table(cfg: TuneConfig, table: dict[str, Any], tuned: str) -> str:
     settled = ["—" if sm is None else _settled(sm) for sm in summaries]
     lines.append("| settled | 100.0% | " + " | ".join(settled) + " |")
     verdict = ["—" if sm is None else ("**met**" if sm["met"] else "not met") for sm in summaries]
+    lines += _margin_rows(cfg, table, cols)
     lines.append("| spec | | " + " | ".join(verdict) + " |")
     return (
         "\n".join(lines)
         + "\n\nCells: worst (median) over the records (every scenario at every step size)."
+        + (
+            " Margins (loop broken at the plant input, docs/margins.md), both alpha readings: "
+            "the tuned gains' worst over the hold-out set, the box corners and a worst-case "
+            "search of the box; the references' over the hold-out set."
+            if any("margins" in table.get(k, {}) for k, _ in cols)
+            else ""
+        )
     )
+
+
+def _margin_rule(cfg: TuneConfig) -> str:
+    """The margins part of the ship rule ('' when the spec asks for none)."""
+    spec = cfg.specification
+    parts = []
+    if spec.disk_margin_min > 0:
+        parts.append(f"a disk margin of at least {spec.disk_margin_min:g}")
+    if spec.delay_margin_s_min > 0:
+        parts.append(f"a delay margin of at least {spec.delay_margin_s_min * 1e3:g} ms")
+    if not parts:
+        return ""
+    return (
+        ", and keeps " + " and ".join(parts) + " there and at the worst plant a local search "
+        "of the box finds (both readings)"
+    )
+
+
+def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, str]]) -> list[str]:
+    """The disk-margin and delay-margin rows of :func:`lead_table`, in each law's hold-out
+    column."""
+    spec, dt = cfg.specification, cfg.loop.dt
+    if not any("margins" in table.get(k, {}) for k, _ in cols):
+        return []
+    disk, delay = [], []
+    for k, s in cols:
+        rec = table.get(k, {}).get("margins")
+        if rec is None or s != "holdout":
+            disk.append("—")
+            delay.append("—")
+            continue
+        w = recorded_margins({"margins": rec})
+        a = w["disk"]
+        db = 20 * math.log10((2 + a) / (2 - a)) if a < 2 else math.inf
+        disk.append(
+            f"{a:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(a / 2)):.1f}°)"
+            if a > 0
+            else "0 (unstable loop)"
+        )
+        d = w["delay_s"]
+        delay.append(
+            f"{d * 1e3:.3f} ms" if math.isfinite(d) else "beyond the scan (> 10 loop periods)"
+        )
+    lim_disk = f"≥ {spec.disk_margin_min:g}" if spec.disk_margin_min > 0 else "(none)"
+    lim_delay = (
+        f"≥ {spec.delay_margin_s_min * 1e3:g} ms ({spec.delay_margin_s_min / dt:g} loop periods)"
+        if spec.delay_margin_s_min > 0
+        else "(none)"
+    )
+    return [
+        f"| disk margin (balanced) | {lim_disk} | " + " | ".join(disk) + " |",
+        f"| delay margin | {lim_delay} | " + " | ".join(delay) + " |",
+    ]
 
 
 def spec_report(
@@ -296,7 +358,7 @@ def spec_report(
     lines.append(
         "Gains ship only if they meet the spec on the tuning scenarios and the loop that runs "
         "is stable (spectral radius < 1) for every hold-out scenario and box corner, with alpha "
-        "read by the gauge and by the true tip angle."
+        "read by the gauge and by the true tip angle" + _margin_rule(cfg) + "."
     )
     lines += [f"- {n}" for n in shipment.notes]
     lines += ["", loop_check_markdown(table), ""]
@@ -326,7 +388,10 @@ def _use_line(shipment: Shipment) -> str:
 
 
 def limit_rows(
-    cfg: TuneConfig, exact: dict[str, Any] | None, gate: dict[str, Any] | None = None
+    cfg: TuneConfig,
+    exact: dict[str, Any] | None,
+    gate: dict[str, Any] | None = None,
+    margins: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Every limit of the spec with the value ``exact`` reached and the bound, and whether
     it binds by how much (``by`` = value - bound in the limit's unit; > 0: broken).
@@ -336,7 +401,10 @@ def limit_rows(
     record (hold-out and box corners), when it was checked. Rows: overshoot, peak deflection
     as the gauge reads it and true, settling, the clamp (in the loop: reported, never
     binding), decay on the tuning scenarios (sigma_min) and stability on the loop that
-    runs (spectral radius < 1). An empty list without ``exact``.
+    runs (spectral radius < 1); with margins in the spec, the disk and delay margins on the
+    tuning scenarios (``exact["margins"]``) and on the ship check's sets (``margins``, the
+    candidate's :func:`tuner.tuning.margin_terms.margin_record`). An empty list without
+    ``exact``.
     """
     if exact is None:
         return []
@@ -381,6 +449,27 @@ def limit_rows(
         rows.append(row("spectral radius, hold-out + corners", rho, 1.0, ""))
         rows[-1]["kind"] = "<"
         rows[-1]["binds"] = not rho < 1.0
+    for where, worst in (
+        ("tuning scenarios", exact.get("margins")),
+        ("hold-out + corners + search", (margins or {}).get("worst")),
+    ):
+        if not worst:
+            continue
+        w = recorded_margins({"margins": {"worst": worst}})
+        if spec.disk_margin_min > 0:
+            rows.append(
+                row(f"disk margin, {where}", w["disk"], spec.disk_margin_min, "", upper=False)
+            )
+        if spec.delay_margin_s_min > 0:
+            rows.append(
+                row(
+                    f"delay margin, {where}",
+                    w["delay_s"] * 1e3,
+                    spec.delay_margin_s_min * 1e3,
+                    "ms",
+                    upper=False,
+                )
+            )
     return rows
 
 
@@ -427,8 +516,8 @@ def family_limits(
 ) -> list[dict[str, Any]]:
     """:func:`limit_rows` of one family's result: its best candidate (else its closest
     start) on its tuning scenarios, and its check on the loop that runs when it had one."""
-    gate = table.get(f"tuned ({fam})", {}).get("loop_check")
-    return limit_rows(cfg, r.evidence, gate)
+    entry = table.get(f"tuned ({fam})", {})
+    return limit_rows(cfg, r.evidence, entry.get("loop_check"), entry.get("margins"))
 
 
 def binding_summary(rows: list[dict[str, Any]]) -> str:

@@ -43,6 +43,7 @@ from tuner.sim.sampled_loop import (
 from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
+from tuner.tuning.margin_terms import margin_record
 from tuner.tuning.report import binding_summary, family_limits, lead_table, spec_report
 from tuner.tuning.shipping import PAPER_LABEL
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
@@ -130,16 +131,69 @@ def _laws(cfg: TuneConfig, results: dict[str, SpecTuneResult]) -> dict[str, Line
     return laws
 
 
+def _order(results: dict[str, SpecTuneResult], chosen: str | None) -> list[str]:
+    """The families that may ship, in order: the chosen one, then the others that met the
+    spec."""
+    order = [chosen] if chosen else []
+    return order + [
+        f for f in results if f != chosen and results[f].best is not None and results[f].best.met
+    ]
+
+
 def _gate(
     results: dict[str, SpecTuneResult], chosen: str | None, table: dict, progress: Progress
 ) -> tuple[str | None, list[str]]:
     """The family that ships: the chosen one, else another that met the spec, if stable on
-    the loop that runs."""
-    order = [chosen] if chosen else []
-    order += [
-        f for f in results if f != chosen and results[f].best is not None and results[f].best.met
-    ]
-    return shipping.stability_gate([(f, f"tuned ({f})") for f in order], table, chosen, progress)
+    the loop that runs and, when the spec asks for margins, meeting them on the hold-out
+    set, the box corners and the worst-case search (``table[key]["margins"]``)."""
+    order = _order(results, chosen)
+    notes: list[str] = []
+    keep = []
+    for f in order:
+        rec = table[f"tuned ({f})"].get("margins")
+        if rec is not None and rec["verdict"] != "pass":
+            notes.append(f"the {f} result breaks the margins: " + "; ".join(rec["violations"]))
+            progress(f"tune: {notes[-1]}")
+        else:
+            keep.append(f)
+    passed, more = shipping.stability_gate(
+        [(f, f"tuned ({f})") for f in keep], table, keep[0] if keep else chosen, progress
+    )
+    if passed is not None and passed != chosen and notes and not more:
+        more = [f"shipping the {passed} result instead, which passes"]
+        progress(f"tune: {more[0]}")
+    return passed, notes + more
+
+
+def _margins(
+    cfg: TuneConfig,
+    laws: dict[str, LinearLaw],
+    order: list[str],
+    gate_plants: dict[str, Any],
+    table: dict[str, dict[str, Any]],
+    progress: Progress,
+) -> None:
+    """The margins (:func:`tuner.tuning.margin_terms.margin_record`, both readings) into
+    ``table[name]["margins"]``: of the tuned families in ``order`` on the hold-out set, the
+    box corners and the worst-case search, until one meets them (the others are not
+    shipped, so not checked); of the paper's gains and LQR (references for the report) on
+    the hold-out set."""
+    spec = cfg.specification
+    if spec.disk_margin_min <= 0 and spec.delay_margin_s_min <= 0:
+        return  # the study asks for no margins
+    progress(
+        "tune: stability margins (disk, delay) on the hold-out set, the box corners and a "
+        "worst-case search"
+    )
+    for fam in order:
+        rec = margin_record(laws[f"tuned ({fam})"].K, cfg, gate_plants, search=True)
+        table[f"tuned ({fam})"]["margins"] = rec
+        if rec["verdict"] == "pass":
+            break
+    held = {k: v for k, v in gate_plants.items() if k == "holdout"}
+    for name in ("paper eps=30", "LQR"):
+        if held:
+            table[name]["margins"] = margin_record(laws[name].K, cfg, held, search=False)
 
 
 def _check_shown(
@@ -211,6 +265,7 @@ def run_spec_job(
         }
         for name, law in laws.items()
     }
+    _margins(cfg, laws, _order(results, chosen), gate_plants, table, progress)
     shipped, gate_notes = _gate(results, chosen, table, progress)
     # exact spec metrics of what ships and of the references
     shown = ([f"tuned ({shipped})"] if shipped else []) + ["paper eps=30", "LQR"]
@@ -323,11 +378,19 @@ def _ship(
         friction=res.friction,
         metrics=metrics_block,
         solver_status=res.best.status,
-        validation=table[key]["loop_check"],
+        validation={**table[key]["loop_check"], **_margin_block(table[key])},
         keep_existing=keep,
         progress=progress,
     )
     return written, keep[1]
+
+
+def _margin_block(entry: dict[str, Any]) -> dict[str, Any]:
+    """The validation record's ``margins`` (none when the study asks for none)."""
+    rec = entry.get("margins")
+    if rec is None:
+        return {}
+    return {"margins": {k: v for k, v in rec.items() if k != "violations"}}
 
 
 def _outcome(
@@ -352,7 +415,8 @@ def _outcome(
     reason = (
         "the tuner found no gains that meet the specification: " + "; ".join(main.diagnosis)
         if chosen is None
-        else "no result is stable on the loop that runs: " + "; ".join(shipment.notes)
+        else "no result is stable with the required margins on the loop that runs: "
+        + "; ".join(shipment.notes)
     )
     binding = binding_summary(family_limits(cfg, fam, main, table))
     if binding:

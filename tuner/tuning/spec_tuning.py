@@ -56,20 +56,20 @@ from tuner.control.cl_law import cl_gain_function
 from tuner.progress import counting
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
-    ROW_ALPHA,
-    ROW_READ,
-    ROW_TIP,
-    ROW_VOLTS,
-    SENSITIVITY_ROWS,
-    BufferedFunction,
     LoopRecords,
     SampledPlants,
     discretise,
-    sensitivity_function,
     smooth_decay_rate,
     spectral_radius,
 )
-from tuner.tuning.shipping import slow_corners
+from tuner.tuning.margin_terms import (
+    MarginTerms,
+    margin_check,
+    margin_offenders,
+    margin_violations,
+)
+from tuner.tuning.shipping import CORNERS_PER_ROUND, slow_corners
+from tuner.tuning.spec_terms import SpecTerms
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 __all__ = [
@@ -83,24 +83,12 @@ __all__ = [
 
 Progress = Callable[[str], None]
 
-BAND_TAU_S = 0.004
-"""Width of the smooth step that starts the band constraint at T [s] (4 samples at 1 kHz)."""
-BAND_SHIFT = 4.0
-"""The smooth step is sigmoid(4) = 0.982 at T: samples from T on count (almost) fully."""
-RHO_BAND = 100.0
-"""Sharpness of the smooth maximum of w e^2 (units of e^2: the band is 1)."""
-RHO_OVERSHOOT = 20.0
-"""Sharpness of the smooth maximum of the overshoot [1/%]."""
-RHO_ALPHA = 100.0
-"""Sharpness of the smooth maximum of (alpha / alpha_max)^2."""
-LINEAR_MARGIN_V = 0.5
-"""When the largest step commands at most v_max - this [V] everywhere, the smooth clamp
-differs from the identity by < exp(-smoothness * 0.5) / smoothness (3e-13 V at the default
-50/V): the loop is linear, and the smaller steps are exact scaled copies (not re-simulated)."""
 EXCHANGE_ROUNDS = 4
 """Most re-solves of the scenario exchange of :func:`tune_to_spec`."""
 EXCHANGE_PER_CRITERION = 2
 """Pool scenarios added per criterion (settling, overshoot, each deflection) and round."""
+MARGIN_WORDS = ("disk margin", "delay margin")
+"""How the lines of :func:`tuner.tuning.margin_terms.margin_violations` begin."""
 SETTLING_SLACK_S = 0.002
 """A pool record counts as slower than the tuning set's worst only beyond this [s]."""
 
@@ -116,95 +104,6 @@ def spec_check(
         K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max, largest=largest
     )
     return spec_summary(rows, spec)
-
-
-def _ks(v: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise KS smooth maximum of v (R, n) and its gradient weights (softmax), (R, n)."""
-    m = np.max(v, axis=1, keepdims=True)
-    e = np.exp(rho * (v - m))
-    s = np.sum(e, axis=1, keepdims=True)
-    return m[:, 0] + np.log(s[:, 0]) / rho, e / s
-
-
-def _weighted(w: np.ndarray, Y: np.ndarray, row: int) -> np.ndarray:
-    """sum_k w[r, k] d Y[r, k, row] / dK: (R, 4), one batched product."""
-    return np.matmul(w[:, None, :], Y[:, :, row + 1 : row + 5])[:, 0, :]
-
-
-class SpecTerms:
-    """The smooth spec quantities of every record and their derivatives in K and T.
-
-    Records run scenario by scenario for each step of ``spec.steps_rad`` in turn (R = S x
-    number of steps). One compiled sensitivity function serves every call (and, being cached
-    per loop structure, every scenario set of the same loop).
-    """
-
-    def __init__(
-        self,
-        plants: SampledPlants,
-        spec: Specification,
-        *,
-        v_max: float,
-        smoothness: float,
-        use_jit: bool,
-    ) -> None:
-        self.plants, self.spec, self.v_max = plants, spec, float(v_max)
-        dt = plants.loop.dt
-        self.n = round(spec.horizon_s / dt)
-        self.t = np.arange(self.n + 1) * dt
-        S = plants.size
-        # jit_function already falls back to the uncompiled function without a compiler
-        fn = sensitivity_function(plants, self.n, smoothness, use_jit=use_jit)
-        self.function = BufferedFunction(fn, (S, self.n + 1, SENSITIVITY_ROWS), 3)
-        self.steps = spec.steps_rad
-        self.records = S * self.steps.size
-
-    def _trajectories(self, K: np.ndarray) -> list[np.ndarray]:
-        """Y (S, n+1, 20) for each step; scaled copies of the largest when it is linear."""
-        big = float(self.steps[0])
-        Y0 = self.function(K, big, self.v_max).copy()
-        out = [Y0]
-        linear = np.max(np.abs(Y0[:, :, ROW_VOLTS])) <= self.v_max - LINEAR_MARGIN_V
-        for d in self.steps[1:]:
-            if linear:
-                out.append(Y0 * (float(d) / big))
-            else:
-                out.append(self.function(K, float(d), self.v_max).copy())
-        return out
-
-    def __call__(self, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Values (4, R): [band KS (<= 1), overshoot KS [%], (alpha/alpha_max)^2 KS and the
-        same for the alpha read], their K-derivatives (4, R, 4) and the band's T-derivative
-        (R,) for the records' target times T (R,)."""
-        spec = self.spec
-        alpha_max = math.radians(spec.peak_alpha_deg_max)
-        S = self.plants.size
-        vals = np.empty((4, self.records))
-        dK = np.empty((4, self.records, 4))
-        dT = np.empty(self.records)
-        for j, (d, Y) in enumerate(zip(self.steps, self._trajectories(K), strict=True)):
-            r = slice(j * S, (j + 1) * S)
-            d = float(d)
-            scale = 1.0 / (spec.band * abs(d))
-            tip = Y[:, :, ROW_TIP]
-            e = (tip - d) * scale
-            z = (self.t[None, :] - T[r, None]) / BAND_TAU_S + BAND_SHIFT
-            w = 0.5 * (1.0 + np.tanh(0.5 * z))
-            B, p = _ks(w * e**2, RHO_BAND)
-            vals[0, r] = B
-            dK[0, r] = _weighted(p * w * 2.0 * e * scale, Y, ROW_TIP)
-            dT[r] = np.sum(p * e**2 * (-w * (1.0 - w) / BAND_TAU_S), axis=1)
-            sign = math.copysign(1.0, d)
-            over = 100.0 * (sign * tip - abs(d)) / abs(d)
-            over_ks, po = _ks(over, RHO_OVERSHOOT)
-            vals[1, r] = over_ks
-            dK[1, r] = _weighted(po * (100.0 * sign / abs(d)), Y, ROW_TIP)
-            for i, row in ((2, ROW_ALPHA), (3, ROW_READ)):
-                a = Y[:, :, row] / alpha_max
-                A, pa = _ks(a**2, RHO_ALPHA)
-                vals[i, r] = A
-                dK[i, r] = _weighted(pa * 2.0 * a / alpha_max, Y, row)
-        return vals, dK, dT
 
 
 @dataclass(frozen=True)
@@ -286,6 +185,11 @@ class SpecProblem:
             src: discretise(self.scenarios + self.stability_extra, cfg.loop.reading(src))
             for src in ALPHA_SOURCES
         }
+        self.margins = MarginTerms(
+            list(self.rate_plants.values()),
+            disk_min=self.spec.disk_margin_min,
+            delay_min_s=self.spec.delay_margin_s_min,
+        )
         self.R = self.terms.records
         self.T_hi = min(self.spec.settling_s_max, self.spec.horizon_s - self.spec.settle_hold_s)
         self._build_map()
@@ -439,6 +343,8 @@ class SpecProblem:
             # smooth upper bound on ln(rho) / T_s = -(decay rate), and its K-gradient
             growth, dgrowth = smooth_decay_rate(K, pl)
             add(cfg.sigma_min + growth, dgrowth)
+        if self.margins.size:
+            add(*self.margins(K))
         if b.size:
             rows.append(b)
             jac.append(np.column_stack([db, np.zeros((b.size, n - nz))]))
@@ -573,7 +479,33 @@ class SpecProblem:
                 f"decay {summary['slowest_decay_per_s']:+.3f} 1/s < sigma_min "
                 f"{self.cfg.sigma_min:g} 1/s"
             )
+        if self.margins.size:
+            check = self.margin_check(K)
+            summary["margins"] = check["worst"]
+            lines = self.margin_lines(check)
+            if lines:
+                summary["met"] = False
+                summary["violations"] += lines
         return summary
+
+    def margin_check(self, K: np.ndarray) -> dict[str, Any]:
+        """Exact disk and delay margins of K on the scenarios and the corners exchanged in,
+        both readings (:func:`tuner.tuning.margin_terms.margin_check`)."""
+        return margin_check(
+            K,
+            {"tuning": self.rate_plants},
+            disk_min=self.spec.disk_margin_min,
+            delay_min_s=self.spec.delay_margin_s_min,
+        )
+
+    def margin_lines(self, check: dict[str, Any]) -> list[str]:
+        """The margins of ``check`` below the spec's limits, one line each."""
+        return margin_violations(
+            check["worst"],
+            disk_min=self.spec.disk_margin_min,
+            delay_min_s=self.spec.delay_margin_s_min,
+            dt=self.cfg.loop.dt,
+        )
 
     def slowest_rate(self, K: np.ndarray) -> float:
         """Smallest exact decay rate -ln(rho)/T_s over the scenarios, both readings [1/s]."""
@@ -779,8 +711,15 @@ def tune_to_spec(
             break
     if search.pool_plants is not None and search.pool_checked is not result.best:
         search.check_pool(result, result.best)
+    if result.pool is not None and result.best.met:
+        search.check_pool_margins(result)
     if not result.best.met and diagnose:
         result.diagnosis = _diagnose(result.problem, result.best.z, progress)
+        # a margin the best result still breaks on its own tuning set binds as well
+        for line in result.best.exact["violations"]:
+            if line.startswith(MARGIN_WORDS):
+                result.diagnosis.append(f"{line}, with the step spec enforced: BINDING")
+                progress(f"tune: diagnosis: {result.diagnosis[-1]}")
     result.time_s = time.perf_counter() - t_start
     return result
 
@@ -898,9 +837,63 @@ class _Exchange:
         self.pool_checked = best
         return rows
 
+    @cached_property
+    def pool_readings(self) -> list[SampledPlants]:
+        """The pool's loops for both alpha readings (the margins' exchange)."""
+        loop = self.cfg.loop
+        return [
+            self.pool_plants if s == loop.alpha_source else discretise(self.pool, loop.reading(s))
+            for s in ALPHA_SOURCES
+        ]
+
+    def _margin_limits(self) -> dict[str, float]:
+        spec = self.cfg.specification
+        return {"disk_min": spec.disk_margin_min, "delay_min_s": spec.delay_margin_s_min}
+
+    def _margins_on(self) -> bool:
+        return any(v > 0 for v in self._margin_limits().values())
+
+    def pool_margin_offenders(self, K: np.ndarray) -> list[int]:
+        """Pool scenarios whose margins break the constraints (either reading)."""
+        if self.pool_plants is None or not self._margins_on():
+            return []
+        return margin_offenders(
+            K, self.pool_readings, per=EXCHANGE_PER_CRITERION, **self._margin_limits()
+        )
+
+    def check_pool_margins(self, result: SpecTuneResult) -> None:
+        """The exact margins of the best result on the pool, both readings (the exchange
+        read them fast); a margin below its limit there breaks ``result.pool``."""
+        if not self._margins_on():
+            return
+        check = margin_check(
+            result.best.K,
+            {"pool": dict(zip(ALPHA_SOURCES, self.pool_readings, strict=True))},
+            **self._margin_limits(),
+        )
+        lines = margin_violations(check["worst"], dt=self.cfg.loop.dt, **self._margin_limits())
+        result.pool["margins_met"] = not lines
+        if lines:
+            result.pool["met"] = False
+            result.pool["violations"] = result.pool["violations"] + lines
+
     def slow_corners(self, K: np.ndarray) -> list[Scenario]:
-        """Box corners not yet exchanged in whose loop decays slower than sigma_min."""
-        return slow_corners(K, self.corners, self.corner_plants, self.cfg, self.extra)
+        """Box corners not yet exchanged in whose loop decays slower than sigma_min or
+        whose margins break the constraints."""
+        slow = slow_corners(K, self.corners, self.corner_plants, self.cfg, self.extra)
+        if self.corner_plants and self._margins_on():
+            idx = margin_offenders(
+                K,
+                list(self.corner_plants.values()),
+                per=CORNERS_PER_ROUND,
+                **self._margin_limits(),
+            )
+            slow += [
+                self.corners[i]
+                for i in idx
+                if self.corners[i] not in self.extra and self.corners[i] not in slow
+            ]
+        return slow
 
     def exchange_round(self, result: SpecTuneResult, round_: int, rounds: int) -> bool:
         """Check the best result on the pool and the corners; add the offenders and re-solve
@@ -915,6 +908,7 @@ class _Exchange:
             picks = _pool_offenders(
                 rows, len(self.pool), self.cfg.specification, best.worst_settling_s
             )
+            picks = sorted(set(picks) | set(self.pool_margin_offenders(best.K)))
         new_corners = self.slow_corners(best.K)
         if not picks and not new_corners:
             return False
@@ -954,5 +948,5 @@ def _exchange_reason(result: SpecTuneResult, n_added: int, n_corners: int) -> st
             + ")"
         )
     if n_corners:
-        why.append(f"{n_corners} box corners decay slower than sigma_min")
+        why.append(f"{n_corners} box corners decay slower than sigma_min or break a margin")
     return " and ".join(why)
