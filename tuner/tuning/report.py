@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from tuner.analysis.margins import DELAY_MAX_SAMPLES
 from tuner.control.gains_format import recorded_margins
 from tuner.progress import format_yield
 from tuner.tuning.config import TuneConfig
@@ -282,6 +283,11 @@ def _margin_rule(cfg: TuneConfig) -> str:
     )
 
 
+def _periods(n: float) -> str:
+    """``n`` loop periods in words ("1 loop period", "2.5 loop periods")."""
+    return f"{n:g} loop period" + ("" if n == 1 else "s")
+
+
 def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, str]]) -> list[str]:
     """The disk-margin and delay-margin rows of :func:`lead_table`, in each law's hold-out
     column."""
@@ -305,11 +311,13 @@ def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, s
         )
         d = w["delay_s"]
         delay.append(
-            f"{d * 1e3:.3f} ms" if math.isfinite(d) else "beyond the scan (> 10 loop periods)"
+            f"{d * 1e3:.3f} ms"
+            if math.isfinite(d)
+            else f"beyond the scan (> {DELAY_MAX_SAMPLES:g} loop periods)"
         )
     lim_disk = f"≥ {spec.disk_margin_min:g}" if spec.disk_margin_min > 0 else "(none)"
     lim_delay = (
-        f"≥ {spec.delay_margin_s_min * 1e3:g} ms ({spec.delay_margin_s_min / dt:g} loop periods)"
+        f"≥ {spec.delay_margin_s_min * 1e3:g} ms ({_periods(spec.delay_margin_s_min / dt)})"
         if spec.delay_margin_s_min > 0
         else "(none)"
     )
