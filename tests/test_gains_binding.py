@@ -179,7 +179,55 @@ def test_migrate_runs_the_check_again_and_binds_it(tmp_path, capsys) -> None:
     assert loaded.validation["loop"] == v1["validation"]["loop"]
     assert loaded.validation["scenarios"] == v1["validation"]["scenarios"]
     assert loaded.K.tolist() == v1["state_feedback"]["K"]
+    assert set(loaded.validation["box"]) >= {"K_st", "J_hub", "modal_damping"}  # what it drew from
     assert_gains_schema(out)
+
+
+def test_the_box_a_tune_checked_on_is_bound(study_config, tmp_path) -> None:
+    """The tune's validation record holds the box its hold-out set and corners came from
+    (the provenance's box), so widening or narrowing it after validation is refused."""
+    from _configs import TINY_SAMPLED
+
+    from tuner.tuning.shipping import ship_gains
+
+    cfg = study_config(TINY_SAMPLED)
+    record = {**PASSED, "loop": cfg.loop.to_dict()}
+    assert ship_gains(
+        tmp_path,
+        cfg,
+        GOOD,
+        friction="compensate",
+        metrics={"nominal": {}, "robust": {}},
+        solver_status="test",
+        validation=record,
+        keep_existing=(False, ""),
+        progress=lambda _: None,
+    )
+    path = tmp_path / "gains.json"
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    assert doc["validation"]["box"] == doc["provenance"]["config"]["box"] == cfg.box.to_spec()
+    assert "validation.box" in doc["validation"]["bound"]["fields"]
+    assert load_gains_file(path).format.validated
+    assert_gains_schema(doc)
+    doc["validation"]["box"]["K_st"]["min"] = 0.5 * doc["validation"]["box"]["K_st"]["min"]
+    _refused(_dump(tmp_path, doc, "wider.json"), "validation.box")
+    del doc["validation"]["box"]
+    _refused(_dump(tmp_path, doc, "nobox.json"), "validation.box")
+
+
+def test_a_gains_json_edited_after_validation_is_not_kept_over_a_new_result(doc, tmp_path) -> None:
+    """The tune keeps an existing gains.json only if it is validated as the rig sees it: one
+    whose clamp was edited after validation is replaced (a note says why)."""
+    from tuner.tuning.shipping import existing_gains
+
+    notes: list[str] = []
+    assert existing_gains(_dump(tmp_path, doc), notes.append) is not None and not notes
+    doc["voltage_limit_V"] = 3.0
+    assert existing_gains(_dump(tmp_path, doc), notes.append) is None
+    assert notes == [
+        "tune: existing g.json is not validated (edited after validation: voltage_limit_V) "
+        "and will be replaced"
+    ]
 
 
 def test_the_simulated_rig_runs_the_validated_output_delay(tmp_path, capsys) -> None:

@@ -357,4 +357,4 @@ def default_loop_check(K: Any, params: FlexibleLinkParams, loop: Any = None) -> 
     box = dataclasses.replace(cfg.box, nominal=params)
     holdout = box.sample_scenarios(cfg.holdout_samples, seed=cfg.holdout_seed, method=cfg.sampler)
     sets = discretise_sets(loop, {"holdout": holdout, "corners": box.vertex_scenarios()})
-    return stability_check(K, loop, sets)
+    return stability_check(K, loop, sets, box=box.to_spec())

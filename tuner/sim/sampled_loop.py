@@ -869,6 +869,9 @@ class StabilityCheck:
         corresponding decay rate -ln(rho) rate_hz [1/s] (negative: unstable).
     worst_where : dict
         Per reading: the set and index of the worst scenario.
+    box : dict or None
+        The uncertainty box the sets were drawn from (``UncertaintyBox.to_spec()``), when
+        the caller names it; recorded, so the file's binding covers it.
     """
 
     passed: bool
@@ -878,6 +881,7 @@ class StabilityCheck:
     worst_radius: dict[str, float]
     worst_rate: dict[str, float]
     worst_where: dict[str, str]
+    box: dict[str, Any] | None = None
 
     @property
     def reason(self) -> str:
@@ -902,6 +906,7 @@ class StabilityCheck:
             "worst_decay_rate_per_s": self.worst_rate,
             "worst_scenario": self.worst_where,
             "reason": self.reason,
+            **({"box": self.box} if self.box is not None else {}),
         }
 
 
@@ -918,11 +923,15 @@ def discretise_sets(
 
 
 def stability_check(
-    K: np.ndarray, loop: LoopModel, plant_sets: dict[str, dict[str, SampledPlants]]
+    K: np.ndarray,
+    loop: LoopModel,
+    plant_sets: dict[str, dict[str, SampledPlants]],
+    box: dict[str, Any] | None = None,
 ) -> StabilityCheck:
     """Check ``K`` on ``loop`` for every scenario of ``plant_sets``
     (:func:`discretise_sets`, e.g. hold-out and corners), with the gauge and with the
-    tip-angle reading (exact eigenvalues)."""
+    tip-angle reading (exact eigenvalues); ``box`` (the sets' box, ``to_spec()``) is
+    recorded as given."""
     radius: dict[str, float] = {}
     rate: dict[str, float] = {}
     where: dict[str, str] = {}
@@ -944,4 +953,5 @@ def stability_check(
         worst_radius=radius,
         worst_rate=rate,
         worst_where=where,
+        box=box,
     )

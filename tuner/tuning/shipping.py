@@ -16,8 +16,8 @@ The folder is written as a set (:func:`write_set`): the job writes into a tempor
 beside ``out`` (holding a copy of the folder's ``gains.json``, which the job compares
 against), and only when every file is written are they renamed into ``out``, ``gains.json``
 last; a failure on the way (a full disk) removes the temporary folder and leaves the old set
-whole. An existing ``gains.json`` without a passed validation is never kept over a result
-that passes (:func:`existing_gains`).
+whole. An existing ``gains.json`` without a passed validation bound to it (failed, missing,
+or edited after validation) is never kept over a result that passes (:func:`existing_gains`).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from tuner.control.gains_file import (
     provenance,
     write_gains_file,
 )
+from tuner.control.gains_format import REVALIDATE
 from tuner.sim.sampled_loop import SampledPlants, spectral_radius
 from tuner.tuning.config import TuneConfig
 
@@ -211,7 +212,8 @@ def ship_gains(
     progress: Progress,
 ) -> bool:
     """Write the gains file of ``gains`` (the study's nominal plant and clamp, provenance with
-    the merged config and the box) into ``out``.
+    the merged config and the box, ``validation`` with the box it was checked on, so that
+    its binding covers the box) into ``out``.
 
     ``keep_existing`` = (better, note): when the existing ``gains.json`` is at least as
     good, the new gains go to ``gains.new.json`` and ``note`` (why) is reported. Returns
@@ -232,7 +234,7 @@ def ship_gains(
         voltage_limit_V=cfg.spec.v_max,
         metrics=metrics,
         prov=prov,
-        validation=validation,
+        validation={**validation, "box": cfg.box.to_spec()},  # bound with the record
     )
     if better:
         progress(f"tune: {note}; the new gains are in {target.name}")
@@ -303,8 +305,8 @@ def check_tune_folder(out: Path) -> None:
 
 def existing_gains(path: Path, progress: Progress) -> LoadedGains | None:
     """The gains file at ``path`` that a new result may have to keep, or None when there is
-    none to keep: missing, invalid, or without a passed validation (a validated result
-    replaces it; a note says so)."""
+    none to keep: missing, invalid, or not validated (no passed validation bound to it: a
+    validated result replaces it; a note says so)."""
     if not path.exists():
         return None
     try:
@@ -316,6 +318,10 @@ def existing_gains(path: Path, progress: Progress) -> LoadedGains | None:
     if verdict != "pass":
         why = "failed its validation" if verdict else "records no validation"
         progress(f"tune: existing {path.name} {why} and will be replaced")
+        return None
+    if old.format.unvalidated:  # e.g. edited after validation: rig would refuse it
+        why = old.format.unvalidated.removesuffix(f"; {REVALIDATE}")
+        progress(f"tune: existing {path.name} is not validated ({why}) and will be replaced")
         return None
     return old
 
