@@ -683,6 +683,10 @@ def test_group_names_that_are_not_file_stems_are_refused(tmp_path, capsys, name)
         ),
         ("[[group]]\nname = 3\nfigures = [2]\n", r"group\[1\].name: expected a file-name stem"),
         ('[[group]]\nname = "y"\nfigures = [5]\n', r"group\[1\].figures: \[5\] match no"),
+        (  # a typo in a group's list left that figure out silently
+            '[[group]]\nname = "y"\nfigures = [2, 99]\n',
+            r"group\[1\].figures: \[99\] is no \[\[case\]\] figure \(the cases: \[2\]\)",
+        ),
         ('[[group]]\nname = "y"\nfile = "z"\n', r"group\[1\]: unknown key\(s\) file"),
         ("[[case]]\nfigure = 2\n", r"case\[1\].figure: figure 2 is given twice"),
         ("[[case]]\nfigure = true\n", r"case\[1\].figure: expected the paper's figure number"),

@@ -154,6 +154,7 @@ def test_a_path_that_is_not_utf8_prints_escaped_on_a_strict_stdout(tmp_path) -> 
         (["certify", "--model", "design", "--samples", "1000000000"], "--samples: needs about"),
         (["certify", "--validation-samples", "1000000000"], "--validation-samples: needs about"),
         (["validate", "--fidelity", "high", "--samples", "1000000000"], "--samples: needs"),
+        (["margins", "--samples", "1000000000"], "--samples: needs about"),
     ],
 )
 def test_sizes_the_machine_cannot_hold_are_refused_with_the_estimate(
@@ -166,8 +167,9 @@ def test_sizes_the_machine_cannot_hold_are_refused_with_the_estimate(
 
 
 # --------------------------------------------------------------------------- export text
-AWKWARD = "a /* b */ c \U0001f600 ä"
-"""Text a gains file may hold: a C comment opener and closer, a character outside the BMP."""
+AWKWARD = "a /* b */ c \U0001f600 ä ???/"
+"""Text a gains file may hold: a C comment opener and closer, a character outside the BMP,
+a C99 trigraph (``??/``, a line splice at the end of a line)."""
 
 
 def _awkward_file(tmp_path: Path, lone_surrogate: bool = False) -> Path:
@@ -201,7 +203,7 @@ def test_the_c_header_of_awkward_text_compiles_with_wall_werror(tmp_path, capsys
     )
     assert code == 0, err
     header = (out / "cltune_gains.h").read_text(encoding="utf-8")
-    assert "a / * b * / c" in header
+    assert "a / * b * / c" in header and "??" not in header
     (tmp_path / "main.c").write_text('#include "cltune_gains.h"\nint main(void) { return 0; }\n')
     flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only"]
     run = subprocess.run(

@@ -168,6 +168,16 @@ def test_the_default_record_fits_a_small_machine(machine):
         require_simulation_memory(SimulationSpec(), records=100)
 
 
+def test_the_default_margins_fit_a_small_machine(machine):
+    from tuner.analysis.margin_study import require_margin_memory
+
+    machine(1 * GiB)  # 256 samples + 2048 corners x 320 KiB = 720 MiB
+    require_margin_memory(256, 2048)
+    with pytest.raises(ConfigError, match=r"^samples: needs about 720 MiB for the margins of 256 "):
+        machine(512 * 2**20)
+        require_margin_memory(256, 2048)
+
+
 # --------------------------------------------------------------------------- RK4 step size
 def _rk4_R(z: complex) -> complex:
     return 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError
+from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from tuner.analysis.margins import (
     DELAY_MAX_SAMPLES,
@@ -35,9 +36,11 @@ from tuner.analysis.margins import (
 from tuner.sim.sampled_loop import ALPHA_SOURCES, LoopModel, discretise, spectral_radius
 
 __all__ = [
+    "MARGINS_BYTES_PER_SCENARIO",
     "SEARCH_METRICS",
     "MarginStudy",
     "margin_study",
+    "require_margin_memory",
     "scenario_parameters",
     "unit_point",
     "worst_case_search",
@@ -46,6 +49,22 @@ __all__ = [
 
 SEARCH_METRICS: tuple[str, ...] = ("disk", "delay_s")
 """The margins :func:`margin_study` searches the box for."""
+MARGINS_BYTES_PER_SCENARIO = 320 * 1024
+"""Memory of :func:`margin_study` per scenario (sample or corner) [bytes]. Measured once as
+the peak RSS of ``cltune margins --no-corners --no-search`` on the default tune's gains: 259
+MiB at 200 samples, 774 MiB at 2000, 1.85 GiB at 6000 (286 KiB per scenario: its frequency
+grid and response and the discretised plants of a reading); rounded up to 320 KiB."""
+
+
+def require_margin_memory(samples: int, corners: int) -> None:
+    """Refuse, before any sampling, a margin study of ``samples`` box samples and ``corners``
+    corners that cannot fit in memory (:data:`MARGINS_BYTES_PER_SCENARIO`); the message
+    names ``samples``."""
+    require_memory(
+        "samples",
+        (float(samples) + corners) * MARGINS_BYTES_PER_SCENARIO,
+        f"the margins of {samples} box samples and {corners} corners",
+    )
 
 
 # --------------------------------------------------------------------------- worst case

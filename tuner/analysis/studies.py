@@ -430,6 +430,11 @@ def _paper_groups(groups: Any, figures: list[int]) -> list[tuple[str, str, list[
         members = [k for k, fig in enumerate(figures) if fig in wanted]
         if not members:
             raise ConfigError(f"{where}.figures: {wanted!r} match no [[case]] figure")
+        unknown = [f for f in wanted if f not in figures]
+        if unknown:
+            raise ConfigError(
+                f"{where}.figures: {unknown!r} is no [[case]] figure (the cases: {figures!r})"
+            )
         title = table.get("title", name)
         if not isinstance(title, str):
             raise ConfigError(f"{where}.title: expected a string, got {title!r}")

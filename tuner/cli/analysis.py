@@ -560,7 +560,7 @@ def _add_margins(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_margins(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.margin_study import margin_study, write_margins
+    from tuner.analysis.margin_study import margin_study, require_margin_memory, write_margins
     from tuner.analysis.study_kinds import analysis_config, box_for
 
     loaded = load_gains_file(args.gains, require_validation=False)
@@ -570,6 +570,7 @@ def _run_margins(args: argparse.Namespace) -> ExitCode:
     seed = cfg.holdout_seed if args.seed is None else args.seed
     if n == 0 and args.no_corners:
         raise ConfigError("--no-corners: needs --samples >= 1 (no scenarios otherwise)")
+    require_margin_memory(n, 0 if args.no_corners else 2**box.dimension)
     sets = {
         "holdout": box.sample_scenarios(n, seed=seed, method=cfg.sampler) if n else [],
         "corners": [] if args.no_corners else box.vertex_scenarios(),

@@ -346,8 +346,10 @@ def render_mat(src: ExportSource) -> bytes:
 
 def _c_comment(text: str) -> str:
     """``text`` inside a C block comment: neither ``*/`` (it would end the comment) nor
-    ``/*`` (``-Wcomment``: a comment opened inside one) survives."""
-    return _printable(text).replace("*/", "* /").replace("/*", "/ *")
+    ``/*`` (``-Wcomment``: a comment opened inside one) nor ``??`` (a trigraph in C99:
+    ``??/`` at the end of a line splices it, ``-Wtrigraphs``) survives."""
+    text = _printable(text).replace("*/", "* /").replace("/*", "/ *")
+    return text.replace("??", "? ?").replace("??", "? ?")  # "???" needs the second pass
 
 
 C_TEMPLATE = """\
