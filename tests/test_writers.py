@@ -351,7 +351,9 @@ def test_a_log_that_cannot_be_completed_goes_to_the_temp_dir_when_the_rescue_is_
     assert rlog.n_control == RunSpec(duration=0.5).n_samples
 
 
-def test_a_record_no_folder_takes_still_exits_7_and_says_so(gains_file, tmp_path, monkeypatch):
+def test_a_record_no_folder_takes_still_exits_7_and_says_so(
+    gains_file, tmp_path, monkeypatch, capsys
+):
     _fail_stream(monkeypatch)
     monkeypatch.setattr(report_module, "rescue_bases", lambda: [tmp_path / "nowhere"])
     real = report_module.atomic_write_text
@@ -366,6 +368,14 @@ def test_a_record_no_folder_takes_still_exits_7_and_says_so(gains_file, tmp_path
     result = run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=0.3), tmp_path / "run")
     assert result.exit_code == EXIT_RECORD_ELSEWHERE and result.rescued_to is None
     assert "LOST" in result.message and "File too large" in result.message
+    # the command does not claim the folder holds the record
+    from _cli import run_cli
+
+    code, out, _ = run_cli(_rig_argv(gains_file, tmp_path / "cli"), capsys)
+    assert code == EXIT_RECORD_ELSEWHERE
+    assert out.splitlines()[-1] == (
+        f"wrote {tmp_path / 'cli'}/log.csv (incomplete: the rest of the record is lost)"
+    )
 
 
 @pytest.mark.slow

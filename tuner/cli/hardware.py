@@ -427,7 +427,12 @@ def _run_rig(args: argparse.Namespace) -> ExitCode:
         progress=print_progress,
         header_extra={"command": " ".join(["cltune", *sys.argv[1:]]) if sys.argv else ""},
     )
-    print_result(result.summary(), Path(result.rescued_to) if result.rescued_to else out)
+    lost = result.exit_code == ExitCode.RECORD_ELSEWHERE and not result.rescued_to
+    print_result(
+        result.summary(),
+        Path(result.rescued_to) if result.rescued_to else out,
+        "log.csv (incomplete: the rest of the record is lost)" if lost else "",
+    )
     if result.exit_code != ExitCode.OK:
         quiet_print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
     return ExitCode(result.exit_code)
