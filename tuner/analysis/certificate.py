@@ -114,6 +114,7 @@ from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from plant.validation import choice, finite_array, positive, probability, whole
+from tuner.analysis.certificate_diagnosis import CriticalMode, PairTest, critical_mode, pair_test
 from tuner.analysis.montecarlo import (
     DEFAULT_CONFIDENCE,
     box_matrix,
@@ -128,6 +129,7 @@ from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopModel,
+    continuous_plants,
     discretise,
     nominal_scenario,
 )
@@ -521,6 +523,7 @@ class Certificate:
             "solver": self.solver,
             "time_s": self.time_s,
             "lmi_solves": self.lmi_log,
+            "diagnosis": self.diagnosis,
         }
 
     def markdown(self) -> str:
@@ -1148,6 +1151,9 @@ class ReadingCertificate:
         Every SDP solve: target decay [1/s], working-set size, status, verified decay.
     poles : ndarray, (S, m)
         Continuous-equivalent poles ln(lambda) rate_hz of every scenario [1/s] (for plots).
+    diagnosis : dict
+        Why no certificate can exist, in numbers (:mod:`tuner.analysis.certificate_diagnosis`):
+        the critical mode and the pair test of the slowest scenarios (empty when unstable).
     """
 
     loop: LoopModel
@@ -1163,6 +1169,7 @@ class ReadingCertificate:
     validation: dict[str, Any]
     lmi_log: list[dict[str, Any]]
     poles: np.ndarray
+    diagnosis: dict[str, Any] = field(default_factory=dict)
 
     @property
     def certified(self) -> bool:
@@ -1490,14 +1497,36 @@ def _certify_reading(
             f"{-eig.decay:.4g} 1/s); no Lyapunov function exists"
         )
         return _reading(loop, eig, "unstable", message, validation)
+    what = f"the Lyapunov LMIs of the {loop.label}"
+    mode = critical_mode(A, continuous_plants(scenarios, loop)[0], loop.rate_hz)
+    pairs = _pair_test(Ti @ A @ T, eig.radius, eig.decay, loop.rate_hz, opts, what)
+    diagnosis = _diagnosis(mode, pairs, tags)
+    progress(f"  {mode.text()}; {len(pairs.failed)} of {pairs.pairs} pairs fail the pair test")
+    if pairs.failed:
+        message = (
+            "stable at every checked point but no common quadratic Lyapunov function can "
+            f"exist: {_pairs_text(pairs, mode)}; {mode.text()}"
+        )
+        return _reading(
+            loop,
+            eig,
+            "no_common_lyapunov",
+            message,
+            validation,
+            pairs=pairs,
+            tags=tags,
+            diagnosis=diagnosis,
+        )
     solver = _ReadingSolver(Ti @ A @ T, eig.radius, loop.rate_hz, opts, progress)
     first = solver.run(f"certify [{loop.alpha_source}]: SDP steps")
     if solver.log:
-        what = f"the Lyapunov LMIs of the {loop.label}"
         _raise_on_solver_failure(solver.log[0]["status"], opts.solver, what)
     if solver.best_P is None or solver.best_r is None:
         status, message = _uncertified_reason(solver, first, eig.decay, len(tags))
-        return _reading(loop, eig, status, message, validation, solver=solver, tags=tags)
+        message += f"; {mode.text()}"
+        return _reading(
+            loop, eig, status, message, validation, solver=solver, tags=tags, diagnosis=diagnosis
+        )
     _check_against_eigenvalues(solver.best_r, eig.radius, tags)
     P = Ti.T @ solver.best_P @ Ti
     P = P / np.linalg.eigvalsh(0.5 * (P + P.T))[0]
@@ -1508,7 +1537,75 @@ def _certify_reading(
         f"common quadratic Lyapunov function, decay >= {solver.best_decay:.4g} 1/s (eigenvalue "
         f"bound {eig.decay:.4g} 1/s), verified on all {len(tags)} scenarios"
     )
-    return _reading(loop, eig, "certified", message, validation, solver=solver, tags=tags, P=P)
+    return _reading(
+        loop,
+        eig,
+        "certified",
+        message,
+        validation,
+        solver=solver,
+        tags=tags,
+        P=P,
+        diagnosis=diagnosis,
+    )
+
+
+def _pair_test(
+    Az: np.ndarray,
+    radius: np.ndarray,
+    eigen_decay: float,
+    rate_hz: float,
+    opts: SampledCertificateOptions,
+    what: str,
+) -> PairTest:
+    """The pair test (:func:`pair_test`) of the ``opts.working_set`` slowest scenarios at the
+    first SDP's target (1e-3 of the eigenvalue bound); a solver failure raises."""
+    rho = math.exp(-1e-3 * eigen_decay / rate_hz)
+    pairs = pair_test(
+        Az,
+        radius,
+        rho,
+        lambda As, r: _DiscreteLyapunovLMI(As).solve(r, opts.solver)[0],
+        n=opts.working_set,
+        infeasible=_INFEASIBLE,
+        feasible=_ACCEPT,
+        stop=lambda status: status.startswith("solver_error"),
+    )
+    if pairs.log:
+        _raise_on_solver_failure(pairs.log[-1]["status"], opts.solver, what)
+    return pairs
+
+
+def _pairs_text(pairs: PairTest, mode: CriticalMode) -> str:
+    """'26 of the 28 pairs of the 8 slowest scenarios admit none (e.g. ... at 75.1 Hz and
+    ... at 68.2 Hz)'."""
+    i, j = pairs.failed[0]
+    f = mode.scenario_freq_hz
+    return (
+        f"{len(pairs.failed)} of the {pairs.pairs} pairs of the {len(pairs.scenarios)} slowest "
+        f"scenarios admit none (e.g. the mode at {f[i]:.2f} Hz and at {f[j]:.2f} Hz)"
+    )
+
+
+def _diagnosis(mode: CriticalMode, pairs: PairTest, tags: list[str]) -> dict[str, Any]:
+    """The ``diagnosis`` block of a reading in ``certificate.json``."""
+    f = mode.scenario_freq_hz
+
+    def named(i: int) -> dict[str, Any]:
+        return {"scenario": tags[i], "mode_freq_hz": float(f[i])}
+
+    return {
+        "critical_mode": {**mode.document(), "slowest_scenario": tags[mode.worst]},
+        "pair_test": {
+            "what": "pairs of the slowest scenarios without a common P > 0, A_i^T P A_i <= "
+            "rho^2 P (a necessary condition of the certificate)",
+            "target_contraction": pairs.log[0]["target_contraction"] if pairs.log else None,
+            "scenarios": [named(i) for i in pairs.scenarios],
+            "pairs": pairs.pairs,
+            "failed": [[named(i), named(j)] for i, j in pairs.failed],
+            "undecided": [[named(i), named(j)] for i, j in pairs.undecided],
+        },
+    }
 
 
 def _reading(
@@ -1521,9 +1618,17 @@ def _reading(
     solver: _ReadingSolver | None = None,
     tags: list[str] | None = None,
     P: np.ndarray | None = None,
+    pairs: PairTest | None = None,
+    diagnosis: dict[str, Any] | None = None,
 ) -> ReadingCertificate:
     """A reading's certificate: with ``P`` (on the loop state) certified by ``solver``'s best
-    contraction, else without a Lyapunov function (every fresh scenario then uncovered)."""
+    contraction, else without a Lyapunov function (every fresh scenario then uncovered). A
+    failed pair test (``pairs``) gives the working set (its first failed pair) and the log."""
+    working = [tags[i] for i in solver.W] if solver is not None and tags else []
+    log = solver.log if solver is not None else []
+    if pairs is not None and tags:
+        working = [tags[i] for i in pairs.failed[0]] if pairs.failed else []
+        log = pairs.log
     if P is None and validation["samples"]:
         validation = {**validation, "not_covered": validation["samples"], "not_covered_bound": 1.0}
     return ReadingCertificate(
@@ -1536,10 +1641,11 @@ def _reading(
         eigen_decay=eig.decay,
         unstable=eig.unstable,
         P=P,
-        working_set=[tags[i] for i in solver.W] if solver is not None and tags else [],
+        working_set=working,
         validation=validation,
-        lmi_log=solver.log if solver is not None else [],
+        lmi_log=log,
         poles=eig.poles,
+        diagnosis=diagnosis or {},
     )
 
 
