@@ -428,9 +428,13 @@ def test_sampled_stable_but_not_quadratically_stable_default_box():
         rho = spectral_radius(K, discretise(scen, LoopModel(alpha_source=r.loop.alpha_source)))
         assert rho.max() < 1.0 and r.unstable == []
         assert r.status == "no_common_lyapunov"
-        assert set(r.working_set) <= set(tags) and r.lmi_log[0]["status"].startswith("infeasible")
+        assert set(r.working_set) <= set(tags)
+        # the pair test stops it: a pair of the slowest scenarios admits none
+        assert any(e["status"].startswith("infeasible") for e in r.lmi_log)
+        assert r.diagnosis["pair_test"]["failed"] and len(r.working_set) == 2
     assert "stable at every checked point" in cert.verdict
-    assert "but no common quadratic Lyapunov function" in cert.verdict
+    assert "but no common quadratic Lyapunov function can exist" in cert.verdict
+    assert "critical mode: link mode" in cert.verdict
     assert "2048 box vertices (all 11 dimensions" in cert.verdict
 
 

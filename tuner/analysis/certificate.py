@@ -523,7 +523,6 @@ class Certificate:
             "solver": self.solver,
             "time_s": self.time_s,
             "lmi_solves": self.lmi_log,
-            "diagnosis": self.diagnosis,
         }
 
     def markdown(self) -> str:
@@ -1196,6 +1195,7 @@ class ReadingCertificate:
             "working_set": self.working_set,
             "validation": self.validation,
             "lmi_solves": self.lmi_log,
+            "diagnosis": self.diagnosis,
         }
 
 
