@@ -12,6 +12,7 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -212,6 +213,12 @@ def test_box_without_volume_is_one_line(files, tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- validate
+def json_unit(folder):
+    """The unit-cube points of a Monte Carlo run (montecarlo_samples.npz)."""
+    with np.load(folder / "montecarlo_samples.npz") as z:
+        return z["unit"]
+
+
 @pytest.mark.slow
 def test_validate_with_compare(files, tmp_path, capsys):
     code = main(
@@ -255,6 +262,23 @@ def test_validate_with_compare(files, tmp_path, capsys):
         "overshoot_pct": 30.0,
     }
     assert list(doc["controllers"]) == ["good", "paper", "lqr", "other"]
+    # the margins of the gains under test on the loop that runs, over the same 16 plants
+    from tuner.analysis.margin_study import margin_summary
+    from tuner.analysis.study_kinds import analysis_config, box_for
+    from tuner.control.gains_file import load_gains_file
+
+    loaded = load_gains_file(files / "good.json", require_validation=False)
+    cfg = analysis_config(files / "tiny.toml")
+    box = box_for(cfg, loaded)
+    plants = box.scenarios_at_unit(np.array(json_unit(tmp_path)))
+    again = margin_summary(loaded.K, cfg, {"samples": plants})
+    m = doc["margins"]
+    assert m["sets"] == {"samples": 16} and set(m["worst"]) == {"gauge", "tip"}
+    for src in ("gauge", "tip"):
+        for metric in ("disk", "delay_s"):
+            assert m["worst"][src][metric]["value"] == again["worst"][src][metric]["value"]
+    assert "Stability margins of good on the loop that runs" in out
+    assert "margins on the sampled 3-mode loop" in out and "spec margins (disk >= 0.3" in out
     for f in ("montecarlo_hist.png", "montecarlo_ecdf.png", "montecarlo_yield.png"):
         assert (tmp_path / f).stat().st_size > 10_000
 
@@ -353,10 +377,10 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
     calls = {}
 
     def validate_high_fidelity(
-        loaded, *, box, samples, seed, spec, out, progress, hifi, limits, confidence
+        loaded, *, box, samples, seed, spec, out, progress, hifi, limits, confidence, margins
     ):
         calls.update(loaded=loaded, box=box, samples=samples, seed=seed, spec=spec, out=out)
-        calls.update(hifi=hifi, limits=limits, confidence=confidence)
+        calls.update(hifi=hifi, limits=limits, confidence=confidence, margins=margins)
         return {"verdict": {"passed": False}, "markdown": "**FAIL on the fake loop**"}
 
     monkeypatch.setattr(
@@ -392,6 +416,9 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
     assert calls["confidence"] == 0.9
     assert calls["hifi"].n_modes == 3 and calls["hifi"].gauge_position == 0.0
     assert calls["hifi"].sensors.counts_per_rev == 4096  # the rig's sensors, not ideal ones
+    # the margins on the loop that runs, over the nominal plant and the same 7 samples
+    assert calls["margins"]["sets"] == {"nominal": 1, "samples": 7}
+    assert all("sampled 3-mode loop" in m for m in calls["margins"]["models"].values())
     assert capsys.readouterr().out.startswith("**FAIL on the fake loop**")
 
 
@@ -412,6 +439,9 @@ def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
     assert "| case | spectral radius |" in out and out.count("| pass |") == 4
     doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
     assert doc["verdict"]["passed"] and len(doc["per_sample"]) == 3
+    assert doc["margins"]["sets"] == {"nominal": 1, "samples": 3}
+    assert doc["margins"]["worst"]["gauge"]["disk"]["value"] > 0
+    assert "Stability margins on the loop that runs" in out
     assert (tmp_path / "hifi_summary.md").read_text().startswith("# High-fidelity validation")
 
 
@@ -488,7 +518,10 @@ def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
         "**FAIL on the high-fidelity 3-mode loop, 1 kHz ZOH, 4096-count encoder"
     )
     assert "3 of 3 cases fail (3 unstable" in out and "FAIL: unstable (spectral radius 1.0" in out
-    assert not json.loads((tmp_path / "hifi_metrics.json").read_text())["verdict"]["passed"]
+    doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
+    assert not doc["verdict"]["passed"] and not doc["margins"]["met"]
+    assert doc["margins"]["worst"]["gauge"]["disk"]["value"] == 0  # unstable: no margin
+    assert "no margin" in out
 
 
 # --------------------------------------------------------------------------- robustness
@@ -515,6 +548,9 @@ def test_robustness_command(files, tmp_path, capsys):
     assert "## Certificate (paper)" in text and "## Monte Carlo" in text
     for f in ("certificate.json", "certificate_paper.json", "montecarlo.json"):
         assert (tmp_path / f).exists()
+    margins = json.loads((tmp_path / "montecarlo.json").read_text())["margins"]
+    assert margins["sets"] == {"samples": 8} and "met" in margins
+    assert "margins on the sampled 3-mode loop" in text
 
 
 # --------------------------------------------------------------------------- pareto

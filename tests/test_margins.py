@@ -304,3 +304,77 @@ def test_margins_command_refuses_bad_input(gains_file, tmp_path, cli, flags, mat
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and match in err
     assert not out.exists()
+
+
+# --------------------------------------------------------------------------- summaries
+@pytest.fixture(scope="module")
+def cfg():
+    from tuner.analysis.study_kinds import analysis_config
+
+    return analysis_config(None)
+
+
+def test_margin_summary_equals_the_exact_margins_of_the_same_plants(cfg):
+    from tuner.analysis.margin_study import margin_lines, margin_summary
+    from tuner.sim.sampled_loop import discretise_sets
+    from tuner.tuning.margin_terms import margin_check
+
+    sets = {"a": SCENARIOS}
+    doc = margin_summary(K_TUNED, cfg, sets)
+    spec = cfg.specification
+    check = margin_check(
+        K_TUNED,
+        discretise_sets(cfg.loop, sets),
+        disk_min=spec.disk_margin_min,
+        delay_min_s=spec.delay_margin_s_min,
+    )
+    study = margin_study(K_TUNED, cfg.loop, sets, BOX, search=False)
+    for src in ("gauge", "tip"):
+        for metric in ("disk", "delay_s"):
+            got = doc["worst"][src][metric]["value"]
+            exact = study.worst[src][metric]["value"]
+            want = check["worst"][src][metric]["value"]
+            assert got == (want if math.isfinite(want) else None)  # None: beyond the scan
+            if math.isfinite(exact):
+                assert got == pytest.approx(exact, rel=1e-6)
+            else:
+                assert got is None  # beyond the scan
+    assert doc["met"] == check["met"] is False  # the landed main's gains: 0.45 ms
+    lines = margin_lines(doc)
+    assert all("sampled 3-mode loop" in ln for ln in lines[:2])
+    assert lines[-1].startswith("spec margins (disk >= 0.3, delay >= 1 ms): NOT met")
+
+
+def test_unstable_gains_report_no_margin(cfg):
+    from tuner.analysis.margin_study import margin_cell, margin_lines, margin_summary
+
+    doc = margin_summary(K_UNSTABLE, cfg, {"a": SCENARIOS[:3]})
+    assert doc["worst"]["gauge"]["disk"]["value"] == 0
+    assert doc["worst"]["gauge"]["delay_s"]["value"] == 0
+    assert not doc["met"]
+    assert "no margin" in margin_lines(doc)[0] and margin_cell(doc) == "unstable: none"
+
+
+def test_worst_plant_poles_give_each_mode_its_closed_loop_damping():
+    sets = {"a": SCENARIOS}
+    st = margin_study(K_TUNED, LoopModel(), sets, BOX, search=False)
+    doc = json.loads(json.dumps(st.document()))
+    T = LoopModel().dt
+    for src in ("gauge", "tip"):
+        poles = doc["worst_plant_poles"][src]
+        i = st.worst[src]["disk"]["index"]
+        assert poles["where"] == f"a #{i}"
+        rows = poles["modes"]
+        assert [r["mode"] for r in rows] == [1, 2, 3, "slowest"]
+        plant = discretise([SCENARIOS[i]], LoopModel().reading(src))
+        z = np.linalg.eigvals(closed_loop_matrices(K_TUNED, plant)[0])
+        assert rows[-1]["z_abs"] == pytest.approx(np.abs(z).max(), rel=1e-12)
+        for r in rows:
+            # |z| = exp(-zeta w_n T): frequency and damping are those of s = ln(z) / T
+            wn = 2 * np.pi * r["closed_loop_hz"]
+            zeta = r["closed_loop_damping_pct"] / 100
+            assert r["z_abs"] == pytest.approx(math.exp(-zeta * wn * T), rel=1e-9)
+            assert np.min(np.abs(np.abs(z) - r["z_abs"])) < 1e-12
+        modes = rows[:-1]
+        assert [r["open_loop_hz"] for r in modes] == sorted(r["open_loop_hz"] for r in modes)
+    assert "Closed-loop poles at the worst disk-margin plant" in st.markdown()

@@ -207,6 +207,7 @@ def validate_high_fidelity(
     hifi: HifiSpec | None = None,
     limits: YieldSpec | None = None,
     confidence: float = DEFAULT_CONFIDENCE,
+    margins: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the gains on the high-fidelity loop and on the design model, nominal + samples,
     and decide pass or fail (module docstring).
@@ -233,6 +234,10 @@ def validate_high_fidelity(
         Called with one line per case.
     hifi : HifiSpec, optional
         Modes, rate, sensors, filter, friction (default :class:`plant.hifi_sim.HifiSpec`).
+    margins : dict, optional
+        The gains' margins on the loop that runs over the same plants
+        (:func:`tuner.analysis.margin_study.margin_summary`): written as ``margins`` and
+        shown after the table.
     limits : YieldSpec, optional
         Limits on the true tip's metrics (s, %, deg, V, ...); default none (only stability
         and settling decide).
@@ -274,6 +279,8 @@ def validate_high_fidelity(
             advance()
     settings = {"samples": samples, "seed": seed, "limits": limits, "confidence": confidence}
     summary = _summary([r for r, _ in runs], loaded, box, hifi, linear, spec, **settings)
+    if margins is not None:
+        summary["margins"] = margins
     text = _write_outputs(Path(out), summary, [t for _, t in runs], loaded, hifi, spec)
     # The returned summary leaves the per-sample records to the file (they can be many).
     return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
@@ -593,6 +600,11 @@ def hifi_markdown(summary: dict[str, Any]) -> str:
         f"{_fmt(agg['peak_tip_deflection_deg']['worst'], '.2f')} deg, worst peak V_cmd "
         f"{_fmt(agg['peak_command_V']['worst'], '.2f')} V (true tip, high fidelity).",
     ]
+    if "margins" in summary:
+        from tuner.analysis.margin_study import margin_lines
+
+        lines += ["", "Stability margins on the loop that runs (nominal and the same samples):"]
+        lines += [f"- {line}" for line in margin_lines(summary["margins"])]
     return "\n".join(lines)
 
 

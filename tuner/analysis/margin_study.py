@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,12 +32,23 @@ from tuner.analysis.margins import (
     frequency_response,
     loop_margins,
 )
-from tuner.sim.sampled_loop import ALPHA_SOURCES, LoopModel, discretise, spectral_radius
+from tuner.sim.sampled_loop import (
+    ALPHA_SOURCES,
+    LoopModel,
+    closed_loop_matrices,
+    discretise,
+    discretise_sets,
+    spectral_radius,
+)
 
 __all__ = [
     "SEARCH_METRICS",
     "MarginStudy",
+    "margin_cell",
+    "margin_lines",
     "margin_study",
+    "margin_summary",
+    "mode_damping",
     "scenario_parameters",
     "unit_point",
     "worst_case_search",
@@ -204,6 +215,7 @@ class MarginStudy:
     curves: dict[str, dict[str, Any]]
     dt: float
     elapsed_s: float
+    poles: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def document(self) -> dict[str, Any]:
         """Everything but the curves, as plain data (margins.json)."""
@@ -216,6 +228,7 @@ class MarginStudy:
             "delay_scan_limit_samples": DELAY_MAX_SAMPLES,
             "worst": self.worst,
             "worst_case_search": self.search,
+            "worst_plant_poles": self.poles,
             "elapsed_s": self.elapsed_s,
         }
 
@@ -240,6 +253,8 @@ class MarginStudy:
                     + (_show(metric, found["value"], self.dt) if found else "-")
                     + " |"
                 )
+            if src in self.poles:
+                lines += ["", *_poles_table(self.poles[src])]
         return "\n".join(lines)
 
     def verdicts(self) -> list[str]:
@@ -354,6 +369,7 @@ def margin_study(
     worst: dict[str, dict[str, dict[str, Any]]] = {}
     found: dict[str, dict[str, dict[str, Any]]] = {}
     curves: dict[str, dict[str, Any]] = {}
+    poles: dict[str, dict[str, Any]] = {}
     labels = {src: loop.reading(src).label for src in ALPHA_SOURCES}
     for src in ALPHA_SOURCES:
         lp = loop.reading(src)
@@ -389,6 +405,11 @@ def margin_study(
                 progress(f"margins: worst-case search of the {src} {ROWS[metric]}")
                 found[src][metric] = worst_case_search(K, box, lp, starts, metric=metric)
         curves[src] = _curves(K, plants, m.worst("disk"), w, L)
+        i = m.worst("disk")
+        poles[src] = {
+            "where": f"{names[i][0]} #{names[i][1]}",
+            "modes": mode_damping(K, plants.subset([i])),
+        }
     return MarginStudy(
         K=K,
         labels=labels,
@@ -400,6 +421,145 @@ def margin_study(
         curves=curves,
         dt=loop.dt,
         elapsed_s=time.perf_counter() - t0,
+        poles=poles,
+    )
+
+
+# --------------------------------------------------------------------------- poles
+def _damping_pct(s: complex) -> float:
+    return float(-100 * s.real / abs(s)) if s else 100.0
+
+
+def mode_damping(K: Any, plant: Any) -> list[dict[str, Any]]:
+    """The closed-loop pole of each flexible link mode of the one scenario ``plant``
+    (SampledPlants of size 1), from the discrete poles z as s = ln(z) / T: per mode (by its
+    open-loop frequency) the open-loop and closed-loop natural frequency [Hz] and damping
+    ratio [%], and |z|. Each mode takes the closed-loop pole (upper half plane) nearest in s
+    to its open-loop pole, one pole per mode; a last row ``slowest`` is the closed-loop pole
+    of largest |z| (whatever it belongs to)."""
+    K = _gain(K)
+    T, N = plant.loop.dt, plant.loop.n_modes
+    nx = 2 * N + 2
+    ol = np.log(np.linalg.eigvals(plant.F[0, :nx, :nx]).astype(complex)) / T
+    ol = sorted((s for s in ol if s.imag > 0), key=abs)[:N]
+    z = np.linalg.eigvals(closed_loop_matrices(K, plant)[0]).astype(complex)
+    cl = np.log(z) / T
+    free = [j for j in range(z.size) if cl[j].imag > 0]
+    rows = []
+    for k, s0 in enumerate(ol):
+        j = min(free, key=lambda j: abs(cl[j] - s0))
+        free.remove(j)
+        rows.append(
+            {
+                "mode": k + 1,
+                "open_loop_hz": float(abs(s0) / (2 * np.pi)),
+                "open_loop_damping_pct": _damping_pct(s0),
+                "closed_loop_hz": float(abs(cl[j]) / (2 * np.pi)),
+                "closed_loop_damping_pct": _damping_pct(cl[j]),
+                "z_abs": float(abs(z[j])),
+            }
+        )
+    j = int(np.argmax(np.abs(z)))
+    rows.append(
+        {
+            "mode": "slowest",
+            "open_loop_hz": None,
+            "open_loop_damping_pct": None,
+            "closed_loop_hz": float(abs(cl[j]) / (2 * np.pi)),
+            "closed_loop_damping_pct": _damping_pct(cl[j]),
+            "z_abs": float(abs(z[j])),
+        }
+    )
+    return rows
+
+
+def _poles_table(poles: dict[str, Any]) -> list[str]:
+    """The closed-loop damping of each flexible mode at the worst-disk-margin plant."""
+    lines = [
+        f"Closed-loop poles at the worst disk-margin plant ({poles['where']}), s = ln(z) / T:",
+        "",
+        "| mode | open loop | closed loop | \\|z\\| |",
+        "|---|---|---|---|",
+    ]
+    for r in poles["modes"]:
+        ol = (
+            "-"
+            if r["open_loop_hz"] is None
+            else f"{r['open_loop_hz']:.2f} Hz, ζ {r['open_loop_damping_pct']:.2f} %"
+        )
+        lines.append(
+            f"| {r['mode']} | {ol} | {r['closed_loop_hz']:.2f} Hz, "
+            f"ζ {r['closed_loop_damping_pct']:.3f} % | {r['z_abs']:.6f} |"
+        )
+    return lines
+
+
+# --------------------------------------------------------------------------- summaries
+def margin_summary(
+    K: Any,
+    cfg: Any,
+    sets: dict[str, list[Scenario]] | None = None,
+    *,
+    plants: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """The worst balanced disk margin and worst delay margin of ``K`` on the loop that runs
+    (``cfg.loop``, gauge and tip readings) over the scenario ``sets``, and whether they meet
+    ``cfg``'s ``[spec]`` margins: the ship check's reading
+    (:func:`tuner.tuning.margin_terms.margin_record` without the box search, fast where a
+    scenario is far from a limit, exact for the worst), with ``models`` (the loop of each
+    reading), ``met`` and ``elapsed_s``. What ``validate``, ``robustness`` and ``pareto``
+    report next to their step metrics; JSON-ready. ``plants``: the sets already
+    discretised (:func:`tuner.sim.sampled_loop.discretise_sets` of ``cfg.loop``) instead."""
+    from tuner.tuning.margin_terms import margin_record
+
+    t0 = time.perf_counter()
+    if plants is None:
+        plants = discretise_sets(cfg.loop, sets or {})
+    if not plants:
+        raise ConfigError("sets: expected at least one non-empty scenario set")
+    doc = margin_record(K, cfg, plants, search=False)
+    return {
+        "models": {src: cfg.loop.reading(src).label for src in ALPHA_SOURCES},
+        **doc,
+        "met": doc["verdict"] == "pass",
+        "dt": cfg.loop.dt,
+        "elapsed_s": time.perf_counter() - t0,
+    }
+
+
+def margin_lines(doc: dict[str, Any]) -> list[str]:
+    """One line per reading of a :func:`margin_summary`: the worst disk margin (±dB, ±deg)
+    and delay margin, where, against the spec's margins."""
+    sets = ", ".join(f"{name} {n}" for name, n in doc["sets"].items())
+    spec = f"disk >= {doc['disk_margin_min']:g}, delay >= {doc['delay_margin_s_min'] * 1e3:g} ms"
+    out = []
+    for src, label in doc["models"].items():
+        w = doc["worst"][src]
+        disk, delay = w["disk"]["value"], w["delay_s"]["value"]
+        text = (
+            f"unstable at {w['disk']['where']}: no margin"
+            if disk == 0
+            else f"disk margin {_show('disk', disk, doc['dt'])} at {w['disk']['where']}, "
+            f"delay margin {_show('delay_s', math.inf if delay is None else delay, doc['dt'])}"
+            + (f" at {w['delay_s']['where']}" if delay is not None else "")
+        )
+        out.append(f"margins on the {label} ({sets}): worst {text}")
+    verdict = "met" if doc["met"] else "NOT met: " + "; ".join(doc["violations"])
+    out.append(f"spec margins ({spec}): {verdict}")
+    return out
+
+
+def margin_cell(doc: dict[str, Any]) -> str:
+    """A :func:`margin_summary` in a table cell: the worst disk margin and delay margin over
+    both readings and whether they meet the spec ('unstable: none' when a loop is)."""
+    disk = min(w["disk"]["value"] for w in doc["worst"].values())
+    delays = [w["delay_s"]["value"] for w in doc["worst"].values()]
+    delay = min((math.inf if v is None else v) for v in delays)
+    if disk == 0:
+        return "unstable: none"
+    return (
+        f"{_show('disk', disk, doc['dt'])}, {_show('delay_s', delay, doc['dt'])} "
+        f"({'met' if doc['met'] else 'not met'})"
     )
 
 

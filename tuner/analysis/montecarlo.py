@@ -303,6 +303,7 @@ class MonteCarloResult:
     time_s: float
     executor: str
     backend: str
+    margins: dict[str, Any] | None = None
 
     def document(self) -> dict[str, Any]:
         """The ``montecarlo.json`` document."""
@@ -329,6 +330,7 @@ class MonteCarloResult:
             "time_s": self.time_s,
             "executor": self.executor,
             "backend": self.backend,
+            **({"margins": self.margins} if self.margins is not None else {}),
         }
 
 
@@ -545,6 +547,12 @@ def summary_markdown(res: MonteCarloResult) -> str:
             f"{np.max(c.column('peak_tip_deflection_deg')):.2f} | "
             f"{np.max(c.column('peak_command_V')):.2f} |"
         )
+    if res.margins is not None:
+        from tuner.analysis.margin_study import margin_lines
+
+        name = next(iter(res.controllers))
+        lines += ["", f"Stability margins of {name} on the loop that runs (the same plants):"]
+        lines += [f"- {line}" for line in margin_lines(res.margins)]
     return "\n".join(lines)
 
 

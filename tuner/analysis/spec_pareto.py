@@ -26,6 +26,7 @@ from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from plant.uncertainty import Scenario
 from plant.validation import positive
+from tuner.analysis.margin_study import margin_cell, margin_summary
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS
 from tuner.control.cl_law import cl_law
@@ -273,6 +274,7 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         c.specification,
     )
     stab = _stability(K, c, checks)
+    margins = margin_summary(K, c, plants=checks.gate)
     return {
         "gains": best.gains.to_dict() if best.gains else None,
         "K": K.tolist(),
@@ -284,6 +286,8 @@ def _checked(res: SpecTuneResult, c: TuneConfig, checks: _Checks) -> dict[str, A
         "loop_check": stab["loop_check"],
         "hifi_loop_check": stab["hifi_loop_check"],
         "stable": stab["stable"],
+        "margins": margins,
+        "margins_met": margins["met"],
         "verdict": "pass" if (hifi["met"] and stab["stable"]) else "fail",
         "verdict_reason": "; ".join(
             stab["reasons"] + [f"high fidelity: {v}" for v in hifi["violations"]]
@@ -320,6 +324,7 @@ def _references(cfg: TuneConfig, lqr_K: np.ndarray, checks: _Checks) -> dict[str
             "peak_alpha_deg": max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]),
             "overshoot_pct": w["overshoot_pct"],
             "stable": stability_check(K, cfg.loop, checks.gate).passed,
+            "margins": margin_summary(K, cfg, plants=checks.gate),
         }
     return references
 
@@ -335,32 +340,43 @@ def spec_pareto_markdown(doc: dict[str, Any]) -> str:
         "",
         "| peak deflection limit [deg] | worst settling, tuning+pool [s] | hold-out worst [s] "
         "| hold-out spec | stable (loop that runs, high-fidelity modes) "
+        "| worst disk / delay margin (loop that runs) "
         "| checks (stable at every corner, high fidelity) |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     for p in doc["points"]:
         if not p["met"]:
-            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — | — |")
+            lines.append(f"| {p['peak_alpha_deg_max']:g} | none found | — | — | — | — | — |")
             continue
         h = p["holdout"]
         lines.append(
             f"| {p['peak_alpha_deg_max']:g} | {p['worst_settling_s']:.3f} | "
             f"{h['worst']['settling_time_s']:.3f} | {'met' if h['met'] else 'not met'} | "
-            f"{'yes' if point_stable(p) else 'NO'} | "
+            f"{'yes' if point_stable(p) else 'NO'} | {margin_cell(p['margins'])} | "
             f"{p['verdict']}{': ' + p['verdict_reason'] if p['verdict_reason'] else ''} |"
         )
     lines += [
         "",
-        "| reference | worst settling [s] | peak deflection [deg] | overshoot [%] | stable |",
-        "|---|---|---|---|---|",
+        "| reference | worst settling [s] | peak deflection [deg] | overshoot [%] | stable "
+        "| worst disk / delay margin |",
+        "|---|---|---|---|---|---|",
     ]
     for name, r in doc["references"].items():
         ts = r["worst_settling_s"]
         lines.append(
             f"| {name} | {ts:.3f} | {r['peak_alpha_deg']:.2f} | {r['overshoot_pct']:.1f} | "
-            f"{'yes' if r['stable'] else 'no'} |"
+            f"{'yes' if r['stable'] else 'no'} | {margin_cell(r['margins'])} |"
             if math.isfinite(ts)
             else f"| {name} | not settled | {r['peak_alpha_deg']:.2f} | "
-            f"{r['overshoot_pct']:.1f} | {'yes' if r['stable'] else 'no'} |"
+            f"{r['overshoot_pct']:.1f} | {'yes' if r['stable'] else 'no'} | "
+            f"{margin_cell(r['margins'])} |"
         )
+    m = next(iter(doc["references"].values()))["margins"]
+    if m:
+        lines += [
+            "",
+            f"Margins: the worst over both readings ({', '.join(m['models'].values())}) on "
+            f"the hold-out set and the box corners; met: the spec's disk_margin_min "
+            f"{m['disk_margin_min']:g} and delay_margin_s_min {m['delay_margin_s_min']:g} s.",
+        ]
     return "\n".join(lines)

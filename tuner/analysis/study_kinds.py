@@ -75,6 +75,7 @@ __all__ = [
     "sensitivity_plan",
     "sensitivity_study",
     "spec_for",
+    "with_margins",
     "write_certificate",
 ]
 
@@ -271,6 +272,16 @@ def certify_gains(
     )
 
 
+def with_margins(res: MonteCarloResult, loaded: LoadedGains, cfg: TuneConfig) -> MonteCarloResult:
+    """``res`` with the worst disk and delay margins of the gains under test on the loop that
+    runs (``cfg.loop``, both readings) over the same plants
+    (:func:`tuner.analysis.margin_study.margin_summary`; ``margins`` in montecarlo.json)."""
+    from tuner.analysis.margin_study import margin_summary
+
+    sets = {"samples": res.box.scenarios_at_unit(res.unit)}
+    return dataclasses.replace(res, margins=margin_summary(loaded.K, cfg, sets))
+
+
 def run_robustness(
     loaded: LoadedGains,
     cfg: TuneConfig,
@@ -314,6 +325,7 @@ def run_robustness(
         executor=executor,
         progress=progress,
     )
+    mc = with_margins(mc, loaded, cfg)
     write_monte_carlo(mc, out)
     lines = ["## Certificate (gains under test)", "", cert.markdown(), ""]
     for name, c in others.items():

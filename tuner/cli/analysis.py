@@ -290,7 +290,12 @@ def _given_limits(args: argparse.Namespace) -> dict[str, float]:
 
 
 def _run_validate(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.study_kinds import analysis_config, box_for, candidates_for
+    from tuner.analysis.study_kinds import (
+        analysis_config,
+        box_for,
+        candidates_for,
+        with_margins,
+    )
 
     given = _given_limits(args)
     yield_spec = YieldSpec(limits={**DEFAULT_LIMITS, **given})
@@ -319,6 +324,7 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
             executor=ex,
             progress=reporter(args),
         )
+    res = with_margins(res, loaded, cfg)
     make_out_dir(out)
     _write_mc(res, out)
     print_result(summary_markdown(res), out)
@@ -337,11 +343,19 @@ def _run_validate_high(
     with the rig's sensors (tuner.analysis.high_fidelity); exit 3 on a fail."""
     from plant.sensors import SensorSpec
     from tuner.analysis.high_fidelity import validate_high_fidelity
+    from tuner.analysis.margin_study import margin_summary
+    from tuner.analysis.montecarlo import iid_unit_samples
     from tuner.analysis.study_kinds import spec_for
     from tuner.sim.sampled_loop import nominal_scenario
 
     spec = spec_for(cfg, loaded.voltage_limit_V)
     hifi = cfg.loop.hifi_spec(nominal_scenario(loaded.params), sensors=SensorSpec())
+    # the margins on the loop that runs, over the same plants as the cases
+    sets = {"nominal": [nominal_scenario(loaded.params)]}
+    if args.samples:
+        sets["samples"] = box.scenarios_at_unit(
+            iid_unit_samples(box.dimension, args.samples, args.seed)
+        )
     # out (checked by out_folder) is created by validate_high_fidelity once its arguments,
     # memory estimate included, are accepted: a refusal leaves no folder
     result = validate_high_fidelity(
@@ -355,6 +369,7 @@ def _run_validate_high(
         hifi=hifi,
         limits=YieldSpec(limits=given) if given else None,
         confidence=args.confidence,
+        margins=margin_summary(loaded.K, cfg, sets),
     )
     print_result(result["markdown"], out)
     return ExitCode.OK if result["verdict"]["passed"] else ExitCode.VALIDATION_FAILED
