@@ -285,3 +285,53 @@ def test_study_gains_file_is_looked_up_in_the_study_folder(tmp_path, monkeypatch
     monkeypatch.chdir(tmp_path / "elsewhere")
     with pytest.raises(ConfigError, match=re.escape(str(folder / "nope.json"))):
         run_study(str(folder), tmp_path / "out")
+
+
+# --------------------------------------------------------------------------- spec sweep margins
+def test_spec_pareto_references_report_margins_on_the_loop_that_runs(study_config):
+    """Each reference (and each point, by the same call in ``_checked``) carries the margins of
+    its gains on the hold-out set and the corners, equal to margin_check's; an unstable
+    reference reports none; the table shows them."""
+    from _configs import TINY_SPEC
+
+    from tuner.analysis import spec_pareto
+    from tuner.control.baselines import lqr_law
+    from tuner.tuning.margin_terms import margin_check
+
+    cfg = study_config(TINY_SPEC)
+    holdout = cfg.box.sample_scenarios(2, seed=cfg.holdout_seed, method=cfg.sampler)
+    checks = spec_pareto._make_checks(cfg, holdout, cfg.scenario_sets()["corners"])
+    lqr = lqr_law(cfg.nominal).K
+    refs = spec_pareto._references(cfg, lqr, checks)
+    spec = cfg.specification
+    for r in refs.values():
+        m = r["margins"]
+        assert m["sets"] == {"holdout": 2, "corners": 4}
+        assert all("sampled 3-mode loop" in v for v in m["models"].values())
+        check = margin_check(
+            np.array(r["K"]),
+            checks.gate,
+            disk_min=spec.disk_margin_min,
+            delay_min_s=spec.delay_margin_s_min,
+        )
+        assert m["met"] is check["met"]
+        for src, w in check["worst"].items():
+            v = w["disk"]["value"]
+            assert m["worst"][src]["disk"]["value"] == v
+    for r in refs.values():  # an unstable reference (PFL here) reports no margin
+        disk = min(w["disk"]["value"] for w in r["margins"]["worst"].values())
+        assert (disk == 0) is (not r["stable"])
+        assert r["stable"] or not r["margins"]["met"]
+    doc = {
+        "model": cfg.loop.label,
+        "spec": spec.to_dict(),
+        "family": cfg.families[0],
+        "points": [{"peak_alpha_deg_max": 4.0, "met": False}],
+        "references": refs,
+        "time_s": 1.0,
+    }
+    text = spec_pareto.spec_pareto_markdown(doc)
+    assert "worst disk / delay margin" in text and "disk_margin_min 0.3" in text
+    for name, r in refs.items():
+        row = next(ln for ln in text.splitlines() if ln.startswith(f"| {name} |"))
+        assert ("unstable: none" in row) is (not r["stable"])

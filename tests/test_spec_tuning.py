@@ -415,6 +415,9 @@ def test_spec_pareto_is_monotone_and_marks_its_points(tmp_path, capsys) -> None:
         both = (p["loop_check"]["verdict"], p["hifi_loop_check"]["verdict"]) == ("pass", "pass")
         assert p["stable"] is both
         assert p["verdict"] == "fail" or p["stable"]
+        # each point's margins on the loop that runs (hold-out and corners) against the spec's
+        assert p["margins_met"] is p["margins"]["met"]
+        assert p["margins"]["sets"]["corners"] == 4
     assert set(doc["references"]) == {"paper eps=30", "PFL", "LQR"}
     assert (out / "pareto.png").stat().st_size > 10_000
     assert "| 4 |" in (out / "pareto.md").read_text()
