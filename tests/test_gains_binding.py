@@ -6,6 +6,7 @@ does not validate; migrate runs the check again and binds it."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -183,14 +184,15 @@ def test_migrate_runs_the_check_again_and_binds_it(tmp_path, capsys) -> None:
     assert_gains_schema(out)
 
 
-def test_the_box_a_tune_checked_on_is_bound(study_config, tmp_path) -> None:
+def test_the_box_and_spec_a_tune_checked_on_are_bound(study_config, tmp_path) -> None:
     """The tune's validation record holds the box its hold-out set and corners came from
-    (the provenance's box), so widening or narrowing it after validation is refused."""
+    (the provenance's box) and the spec it was checked to, so widening or narrowing either
+    after validation is refused."""
     from _configs import TINY_SAMPLED
 
     from tuner.tuning.shipping import ship_gains
 
-    cfg = study_config(TINY_SAMPLED)
+    cfg = dataclasses.replace(study_config(TINY_SAMPLED), objective="spec")
     record = {**PASSED, "loop": cfg.loop.to_dict()}
     assert ship_gains(
         tmp_path,
@@ -209,6 +211,11 @@ def test_the_box_a_tune_checked_on_is_bound(study_config, tmp_path) -> None:
     assert "validation.box" in doc["validation"]["bound"]["fields"]
     assert load_gains_file(path).format.validated
     assert_gains_schema(doc)
+    assert doc["validation"]["spec"] == cfg.specification.to_dict()
+    assert "validation.spec" in doc["validation"]["bound"]["fields"]
+    loose = json.loads(json.dumps(doc))
+    loose["validation"]["spec"]["delay_margin_s_min"] = 0.0
+    _refused(_dump(tmp_path, loose, "loose.json"), "validation.spec")
     doc["validation"]["box"]["K_st"]["min"] = 0.5 * doc["validation"]["box"]["K_st"]["min"]
     _refused(_dump(tmp_path, doc, "wider.json"), "validation.box")
     del doc["validation"]["box"]

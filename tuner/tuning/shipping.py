@@ -199,6 +199,16 @@ def stability_gate(
     return passed, notes
 
 
+def _bound_record(validation: dict[str, Any], cfg: TuneConfig) -> dict[str, Any]:
+    """The validation record with what it vouches for besides the loop, so that the file's
+    binding (gains_format.bound) covers it: the box its hold-out set and corners came from
+    and, for the spec objective, the specification the gains were tuned and checked to."""
+    record = {**validation, "box": cfg.box.to_spec()}
+    if cfg.objective == "spec":
+        record["spec"] = cfg.specification.to_dict()
+    return record
+
+
 def ship_gains(
     out: Path,
     cfg: TuneConfig,
@@ -234,7 +244,7 @@ def ship_gains(
         voltage_limit_V=cfg.spec.v_max,
         metrics=metrics,
         prov=prov,
-        validation={**validation, "box": cfg.box.to_spec()},  # bound with the record
+        validation=_bound_record(validation, cfg),
     )
     if better:
         progress(f"tune: {note}; the new gains are in {target.name}")
