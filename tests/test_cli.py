@@ -719,3 +719,33 @@ def test_argument_types_accept_good_values() -> None:
     assert finite_float("-2.5") == -2.5 and positive_float("1e-3") == 1e-3
     assert probability("0.99") == 0.99
     assert whole_number(0)("0") == 0 and whole_number()("-3") == -3
+
+
+_BLAS_PROBE = (
+    "import os, sys; import tuner.cli; names = list(sys.modules); "
+    "print(os.environ.get('OPENBLAS_NUM_THREADS'), "
+    "names.index('tuner.cli._blas') < names.index('numpy'))"
+)
+
+
+@pytest.mark.parametrize(
+    ("given", "want"),
+    [({}, "1"), ({"OMP_NUM_THREADS": "2"}, "None"), ({"OPENBLAS_NUM_THREADS": "2"}, "2")],
+)
+def test_the_command_line_runs_one_blas_thread_unless_the_user_chose(given, want) -> None:
+    """tuner.cli sets OPENBLAS_NUM_THREADS=1 before numpy loads (tuner/cli/_blas.py), and
+    keeps a thread count the user set."""
+    import os
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in _blas_vars()} | given
+    proc = subprocess.run(
+        [sys.executable, "-c", _BLAS_PROBE], env=env, capture_output=True, text=True, check=True
+    )
+    assert proc.stdout.split() == [want, "True"]
+
+
+def _blas_vars() -> tuple[str, ...]:
+    from tuner.cli._blas import THREAD_VARIABLES
+
+    return THREAD_VARIABLES

@@ -23,7 +23,9 @@ from collections.abc import Iterator, Sequence
 from typing import Any, NoReturn
 
 from plant.errors import CltuneError
-from tuner.cli import analysis, handoff, hardware, simulate, study, tune
+
+# _blas first: it sets one BLAS thread before anything imports numpy (tuner/cli/_blas.py)
+from tuner.cli import _blas, analysis, handoff, hardware, simulate, study, tune  # noqa: F401
 from tuner.cli._common import ExitCode, Parser, drop_stream, exit_codes_help
 
 __all__ = ["build_parser", "main"]
