@@ -80,6 +80,7 @@ __all__ = [
     "hifi_markdown",
     "hifi_metrics",
     "linear_loop_of",
+    "require_hifi_memory",
     "validate_high_fidelity",
     "validation_cases",
 ]
@@ -329,13 +330,20 @@ def _checked_arguments(
     if limits is not None and not isinstance(limits, YieldSpec):
         raise ConfigError(f"limits: expected a YieldSpec or None, got {type(limits).__name__}")
     probability("confidence", confidence)
+    require_hifi_memory(samples, spec)
+    return hifi
+
+
+def require_hifi_memory(samples: int, spec: SimulationSpec) -> None:
+    """Refuse, before any sampling, a high-fidelity validation of ``samples`` box samples
+    (plus the nominal case) of ``spec``'s length that cannot fit in memory
+    (:data:`HIFI_BYTES_PER_CASE_SAMPLE`); the message names ``samples``."""
     cases = samples + 1
     require_memory(
         "samples",
         float(cases) * (spec.n_steps + 1) * HIFI_BYTES_PER_CASE_SAMPLE,
         f"{cases} high-fidelity cases of {spec.n_steps + 1} samples",
     )
-    return hifi
 
 
 def validation_cases(

@@ -342,13 +342,15 @@ def _run_validate_high(
     """``validate --fidelity high``: the high-fidelity loop of the config's [loop] table
     with the rig's sensors (tuner.analysis.high_fidelity); exit 3 on a fail."""
     from plant.sensors import SensorSpec
-    from tuner.analysis.high_fidelity import validate_high_fidelity
-    from tuner.analysis.margin_study import margin_summary
+    from tuner.analysis.high_fidelity import require_hifi_memory, validate_high_fidelity
+    from tuner.analysis.margin_study import margin_summary, require_margin_memory
     from tuner.analysis.montecarlo import iid_unit_samples
     from tuner.analysis.study_kinds import spec_for
     from tuner.sim.sampled_loop import nominal_scenario
 
     spec = spec_for(cfg, loaded.voltage_limit_V)
+    require_hifi_memory(args.samples, spec)  # before the margins' samples are drawn
+    require_margin_memory(args.samples, 0)
     hifi = cfg.loop.hifi_spec(nominal_scenario(loaded.params), sensors=SensorSpec())
     # the margins on the loop that runs, over the same plants as the cases
     sets = {"nominal": [nominal_scenario(loaded.params)]}
