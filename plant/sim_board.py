@@ -11,7 +11,7 @@ it, exactly as the board would: the process that wrote the voltage is not needed
 The file holds one record (:data:`RECORD`, little endian) after the 8-byte :data:`MAGIC`, by
 which an existing board file is recognised (any other file at the path is refused, never
 overwritten: :func:`check_board_file`). The controlling process writes the first five
-fields, the watchdog process only the last, so neither can undo the other's word (there is
+fields and ``seq``, the watchdog process only ``expired``, so neither can undo the other's word (there is
 no compare-and-swap between processes here):
 
 - ``commanded_V``: the last voltage written [V];
@@ -23,7 +23,10 @@ no compare-and-swap between processes here):
   the same clock);
 - ``state``: :data:`RUNNING` or :data:`STOPPED` (closed cleanly at 0 V);
 - ``expired``: 1 once the watchdog fired. From then on the amplifier sees 0 V whatever is
-  written (:attr:`BoardSnapshot.output_V`), as a board holds its expiration state.
+  written (:attr:`BoardSnapshot.output_V`), as a board holds its expiration state;
+- ``seq``: a write counter the controlling process makes odd before and even after every
+  write (a sequence lock): the watchdog reads the record only when ``seq`` is even and the
+  same before and after its read, so it never judges a half-written reload time.
 
 The watchdog measures the timeout on the board's clock: in simulated time a slow
 integration step (wall time) is no missed write, but a board clock that moves on by more
@@ -62,12 +65,17 @@ __all__ = [
 
 MAGIC = b"CLTBOARD"
 """The first 8 bytes of a board file."""
-RECORD = struct.Struct("<8sddddii")
-"""MAGIC, commanded_V, last_reload, timeout_s, board_now, state, expired."""
+RECORD = struct.Struct("<8sddddiiI")
+"""MAGIC, commanded_V, last_reload, timeout_s, board_now, state, expired, seq."""
 _WRITER = struct.Struct("<8sddddi")
 """The fields the controlling process writes (all but the last)."""
 _FLAG = struct.Struct("<i")
 """The field the watchdog process writes (``expired``), after them."""
+_SEQ = struct.Struct("<I")
+_SEQ_OFFSET = _WRITER.size + _FLAG.size
+"""The write counter (``seq``, last): odd while the controlling process is writing, so the
+watchdog never acts on a half-written record (struct packs a double byte by byte: a reload
+time read in the middle of a write can look tens of milliseconds old)."""
 RUNNING, EXPIRED, STOPPED = 0, 1, 2
 STATE_NAMES = {RUNNING: "running", EXPIRED: "expired", STOPPED: "stopped"}
 
@@ -86,6 +94,7 @@ class BoardSnapshot:
     board_now: float
     state: int
     expired: int
+    seq: int
 
     @property
     def output_V(self) -> float:
@@ -135,10 +144,11 @@ class BoardState:
 
         self.path = check_board_file(path)
         self._timeout_s = 0.0
+        self._seq = 0
         self._simulated = bool(simulated_clock)
         fd = open_for_writing(self.path)  # no link, no device; new or a board file
         try:
-            os.write(fd, RECORD.pack(MAGIC, 0.0, 0.0, 0.0, math.nan, STOPPED, 0))
+            os.write(fd, RECORD.pack(MAGIC, 0.0, 0.0, 0.0, math.nan, STOPPED, 0, 0))
             self._map = mmap.mmap(fd, RECORD.size)
         finally:
             os.close(fd)
@@ -150,9 +160,21 @@ class BoardState:
         t = float(now if now is not None else 0.0)
         return t, t
 
+    def _begin(self) -> None:
+        """Mark the record as being written (``seq`` odd)."""
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        _SEQ.pack_into(self._map, _SEQ_OFFSET, self._seq)
+
+    def _end(self) -> None:
+        """Mark the record as whole again (``seq`` even)."""
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        _SEQ.pack_into(self._map, _SEQ_OFFSET, self._seq)
+
     def _put(self, volts: float, now: float | None, timeout: float, state: int) -> None:
         t, board_now = self._clock(now)
+        self._begin()
         _WRITER.pack_into(self._map, 0, MAGIC, float(volts), t, timeout, board_now, state)
+        self._end()
 
     def arm(self, timeout_s: float, now: float | None = None) -> None:
         """Start the watchdog at 0 V with ``timeout_s`` (at board time ``now``)."""
@@ -163,7 +185,9 @@ class BoardState:
     def tick(self, now: float) -> None:
         """Publish the board's simulated time ``now`` (no reload); nothing in real time."""
         if self._simulated:
+            self._begin()
             struct.pack_into("<d", self._map, _BOARD_NOW_OFFSET, float(now))
+            self._end()
 
     def write(self, volts: float, now: float | None = None) -> bool:
         """Put ``volts`` on the amplifier and reload the watchdog (at board time ``now``);
@@ -174,7 +198,9 @@ class BoardState:
 
     def stop(self) -> None:
         """0 V, watchdog stopped (a clean close); the watchdog process then exits."""
+        self._begin()
         _WRITER.pack_into(self._map, 0, MAGIC, 0.0, 0.0, 0.0, math.nan, STOPPED)
+        self._end()
         self._map.flush()
 
     def snapshot(self) -> BoardSnapshot:
@@ -215,7 +241,13 @@ def watch(path: str | Path, *, owner: int | None = None, max_life_s: float = 24 
         while (now := time.monotonic()) < t_end:
             # `now` is taken before the record is read: if this process is held up between
             # the two, the reload it reads can only be newer, never falsely old.
+            (seq,) = _SEQ.unpack_from(m, _SEQ_OFFSET)
             _, _, last, timeout, board_now, state = _WRITER.unpack_from(m, 0)
+            if seq % 2 or _SEQ.unpack_from(m, _SEQ_OFFSET)[0] != seq:
+                # a write in progress (the writer's process may even have been paused in
+                # it): look again; a dead owner is caught by the check below next time
+                time.sleep(POLL_S / 10)
+                continue
             if state != RUNNING:
                 return state
             if board_now == board_now:  # not NaN: the board runs on simulated time

@@ -427,6 +427,32 @@ def test_the_board_watchdog_runs_on_the_boards_clock(tmp_path):
         board.close()
 
 
+def test_the_board_watchdog_never_acts_on_a_half_written_record(tmp_path):
+    """A write in progress (seq odd: the writer packs a double byte by byte and may be
+    paused in it) whose reload time looks a second old is not a missed write; the same
+    record once written whole is."""
+    import struct
+
+    from plant import sim_board
+
+    board = BoardState(tmp_path / "board")  # real time
+    board.arm(0.05)
+    watcher = start_watchdog_process(tmp_path / "board")
+    try:
+        assert board.write(1.0)
+        board._begin()  # the writer stops half-way through a write ...
+        struct.pack_into("<d", board._map, 16, time.monotonic() - 1.0)  # last_reload
+        time.sleep(0.3)  # ... for six timeouts: the watchdog waits for a whole record
+        assert watcher.poll() is None and not read_board_file(tmp_path / "board").expired
+        board._end()  # the record is whole and a second old: expired
+        assert watcher.wait(timeout=5) == 0
+        assert read_board_file(tmp_path / "board").state_name == "expired"
+        assert sim_board.RECORD.size == len((tmp_path / "board").read_bytes())
+    finally:
+        watcher.kill()
+        board.close()
+
+
 def test_the_board_watchdog_sets_zero_volts_when_its_owner_dies(tmp_path):
     """The owner (a process on simulated time, whose clock stops with it) is killed: the
     watchdog does not wait for a board clock that no longer moves."""
