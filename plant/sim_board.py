@@ -11,8 +11,8 @@ it, exactly as the board would: the process that wrote the voltage is not needed
 The file holds one record (:data:`RECORD`, little endian) after the 8-byte :data:`MAGIC`, by
 which an existing board file is recognised (any other file at the path is refused, never
 overwritten: :func:`check_board_file`). The controlling process writes the first five
-fields and ``seq``, the watchdog process only ``expired``, so neither can undo the other's word (there is
-no compare-and-swap between processes here):
+fields and ``seq``, the watchdog process only ``expired``, so neither can undo the other's
+word (there is no compare-and-swap between processes here):
 
 - ``commanded_V``: the last voltage written [V];
 - ``last_reload``: the board's time of the last write [s];
