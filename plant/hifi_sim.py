@@ -33,22 +33,20 @@ import dataclasses
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.linalg
 
-from plant.assumed_modes import (
-    AssumedModesParams,
-    _check_gauge_position,
-    gauge_row,
-    linearise_assumed_modes,
-)
-from plant.design_model import linearise
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING, SensorSpec, check_below_nyquist
 from plant.validation import choice, is_whole, real, whole
+
+if TYPE_CHECKING:
+    from plant.assumed_modes import AssumedModesParams
+
+# The models (plant.assumed_modes, plant.design_model: CasADi) and scipy are imported where
+# they are used, so that HifiSpec's defaults are readable without them (cltune rig --help).
 
 __all__ = [
     "COULOMB_MAX_NM",
@@ -161,6 +159,8 @@ class HifiSpec:
         object.__setattr__(self, "coulomb_Nm", _coulomb(self.coulomb_Nm))
         whole("seed", self.seed)
         if self.gauge_position is not None:
+            from plant.assumed_modes import _check_gauge_position
+
             object.__setattr__(self, "gauge_position", _check_gauge_position(self.gauge_position))
         # Check the filter against the rate now rather than at the first sample.
         check_below_nyquist(self.filter_cutoff, self.dt)
@@ -175,6 +175,8 @@ class HifiSpec:
 
     def plant_params(self, design: FlexibleLinkParams) -> AssumedModesParams:
         """The assumed-modes plant of this spec for the design parameters ``design``."""
+        from plant.assumed_modes import AssumedModesParams
+
         return AssumedModesParams.from_design(
             design,
             n_modes=self.n_modes,
@@ -314,6 +316,8 @@ class HifiPlant:
     ) -> HifiPlant:
         """The assumed-modes plant (2N + 2 states, + the current with inductance), its strain
         gauge at ``gauge_position`` x/L (``None``: reading the true tip deflection)."""
+        from plant.assumed_modes import AssumedModesParams, gauge_row, linearise_assumed_modes
+
         if not isinstance(am, AssumedModesParams):
             raise ConfigError(f"am: expected AssumedModesParams, got {type(am).__name__}")
         A, B, Cy = linearise_assumed_modes(am)
@@ -347,6 +351,8 @@ class HifiPlant:
     @classmethod
     def from_design(cls, params: FlexibleLinkParams, **kwargs: Any) -> HifiPlant:
         """The design model of eqs. (28)-(33) (4 states), for cross-checks."""
+        from plant.design_model import linearise
+
         A, B = linearise(params)
         return cls(
             A,
@@ -413,6 +419,8 @@ class HifiPlant:
         M = np.zeros((n + 1, n + 1))
         M[:n, :n] = self.A * dt
         M[:n, n] = self.B * dt
+        import scipy.linalg
+
         E = scipy.linalg.expm(M)
         return E[:n, :n], E[:n, n].copy()
 

@@ -31,11 +31,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from plant.assumed_modes import AssumedModesParams
 from plant.errors import ConfigError, RigError, RigUnavailableError
 from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import FlexibleLinkParams
@@ -48,6 +47,9 @@ from plant.sensors import (
 )
 from plant.sim_board import BoardState, check_board_file, start_watchdog_process
 from plant.validation import is_real, is_whole, positive, real, whole
+
+if TYPE_CHECKING:  # the simulated rig imports the model (CasADi) when it is made
+    from plant.assumed_modes import AssumedModesParams
 
 __all__ = [
     "QUANSER_INSTALL_HINT",
@@ -250,6 +252,8 @@ class SimulatedRig(_RigBase):
         self.spec = HifiSpec() if spec is None else spec
         if not isinstance(self.spec, HifiSpec):
             raise ConfigError(f"spec: expected a HifiSpec, got {type(self.spec).__name__}")
+        from plant.assumed_modes import AssumedModesParams
+
         params = FlexibleLinkParams() if params is None else params
         if isinstance(params, FlexibleLinkParams):
             self.am = self.spec.plant_params(params)

@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 from plant._io import atomic_write_bytes
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
-from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.cli import main
+from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import write_gains_file
 
@@ -111,7 +111,7 @@ def test_certify_design_certified_exits_0(files, tmp_path, capsys):
 @pytest.mark.slow
 def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
     code = _certify(files, tmp_path, "bad.json", *DESIGN, *CERT_FLAGS)
-    assert code == EXIT_NOT_CERTIFIED == 3
+    assert code == ExitCode.NOT_CERTIFIED == 3
     assert "**NOT CERTIFIED on the design model" in capsys.readouterr().out
     assert not json.loads((tmp_path / "certificate.json").read_text())["certified"]
 
@@ -144,7 +144,7 @@ def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
 def test_certify_sampled_unstable_exit_3(files, tmp_path, capsys):
     """A failed validation record does not stop the check; unstable gains exit 3."""
     code = _certify(files, tmp_path, "unstable.json", *CERT_FLAGS)
-    assert code == EXIT_NOT_CERTIFIED
+    assert code == ExitCode.NOT_CERTIFIED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH")
     assert "gauge: unstable at 10 of 10 checked scenarios by eigenvalues" in first
@@ -167,7 +167,7 @@ def test_certify_default_box_stable_but_not_certified(files, tmp_path, capsys):
             str(tmp_path),
         ]
     )
-    assert code == EXIT_NOT_CERTIFIED
+    assert code == ExitCode.NOT_CERTIFIED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop")
     assert "both readings: stable at every checked point" in first
@@ -321,27 +321,27 @@ def test_validate_errors(files, tmp_path, capsys, extra, match):
     ("target", "message", "shown"),
     [
         (
-            "make_executor",
+            "tuner.sim.parallel.make_executor",
             "workers: expected a whole number >= 1, got 0",
             "--workers: expected a whole number >= 1, got 0",
         ),
         (
-            "make_executor",
+            "tuner.sim.parallel.make_executor",
             "scheduler: cannot connect to 'tcp://nowhere:1' (refused)",
             "--scheduler: cannot connect to 'tcp://nowhere:1' (refused)",
         ),
         (
-            "run_monte_carlo",
+            "tuner.analysis.montecarlo.run_monte_carlo",
             "confidence: must be finite and in (0, 1), got 1.5",
             "--confidence: must be finite and in (0, 1), got 1.5",
         ),
         (
-            "run_monte_carlo",
+            "tuner.analysis.montecarlo.run_monte_carlo",
             "samples: expected a whole number >= 1, got 0",
             "--samples: expected a whole number >= 1, got 0",
         ),
         (
-            "run_monte_carlo",
+            "tuner.analysis.montecarlo.run_monte_carlo",
             "montecarlo.confidence: must be finite and in (0, 1), got 1.5",
             "error: montecarlo.confidence: must be finite",
         ),
@@ -355,7 +355,7 @@ def test_validate_shows_library_fields_as_flags(
     def refuse(*args, **kwargs):
         raise ConfigError(message)
 
-    monkeypatch.setattr(f"tuner.cli.analysis.{target}", refuse)
+    monkeypatch.setattr(target, refuse)
     argv = ["validate", str(files / "good.json"), "--config", str(files / "tiny.toml")]
     assert main([*argv, "--samples", "4", "--workers", "1", "--out", str(tmp_path / "o")]) == 2
     _one_line_error(capsys, "validate", shown)
@@ -408,7 +408,7 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
             str(tmp_path),
         ]
     )
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     assert calls["samples"] == 7 and calls["seed"] == 9
     assert calls["loaded"].gains == GOOD
     assert calls["box"].dimension == 3 and calls["spec"].duration == 1.0
@@ -463,7 +463,7 @@ def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path
             str(tmp_path),
         ]
     )
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**FAIL on the high-fidelity 3-mode loop")
     assert "3 of 3 cases fail (0 unstable, 0 not settled, 3 outside the spec" in first
@@ -482,7 +482,7 @@ def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path,
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
     flags = ["--fidelity", "high", "--samples", "3", "--spec", "settling_time_s=2.325"]
     code = main([*argv, *flags, "--confidence", "0.9", "--out", str(tmp_path)])
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     lines = capsys.readouterr().out.splitlines()
     # the Clopper-Pearson bound by its definition: P(Binomial(3, eps) <= 1) = 1 - 0.9
     eps = brentq(lambda e: binom.cdf(1, 3, e) - 0.1, 1e-9, 1 - 1e-9)
@@ -512,7 +512,7 @@ def test_validate_high_fidelity_refuses_the_parallel_flags(files, tmp_path, caps
 def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
     argv = ["validate", str(files / "unstable.json"), "--config", str(files / "hifi.toml")]
     code = main([*argv, "--fidelity", "high", "--samples", "2", "--out", str(tmp_path)])
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     out = capsys.readouterr().out
     assert out.splitlines()[0].startswith(
         "**FAIL on the high-fidelity 3-mode loop, 1 kHz ZOH, 4096-count encoder"

@@ -15,6 +15,7 @@ import math
 import re
 import shutil
 import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -205,9 +206,7 @@ def test_simulate_reuses_a_gains_file(tmp_path, capsys) -> None:
     code, _, _ = _run([*argv, "--voltage-limit", "6", "--out", str(first)], capsys)
     assert code == 0
     second = tmp_path / "second"
-    code, _, stderr = _run(
-        ["simulate", "--gains", str(first / "gains.json"), "--out", str(second)], capsys
-    )
+    code, _, stderr = _run(["simulate", str(first / "gains.json"), "--out", str(second)], capsys)
     assert code == 0, stderr
     # Gains, friction and voltage limit all come from the file: same metrics.
     assert _read_json(second / "metrics.json") == _read_json(first / "metrics.json")
@@ -287,23 +286,23 @@ BAD_INPUTS: list[tuple[str, Argv, str]] = [
     ("friction", lambda p: ["simulate", "--friction", "none"], r"--friction.*invalid choice"),
     (
         "gains-missing",
-        lambda p: ["simulate", "--gains", str(p / "missing.json")],
+        lambda p: ["simulate", str(p / "missing.json")],
         r"missing\.json: gains file not found",
     ),
     (
         "gains-malformed",
-        lambda p: ["simulate", "--gains", _malformed_gains(p)],
+        lambda p: ["simulate", _malformed_gains(p)],
         r"broken\.json: not valid JSON",
     ),
     (
         "gains-K-disagrees",
-        lambda p: ["simulate", "--gains", _edited_gains(p)],
+        lambda p: ["simulate", _edited_gains(p)],
         r"state_feedback\.K .* disagrees",
     ),
     (
         "gains-with-epsilon",
-        lambda p: ["simulate", "--gains", _good_gains(p), "--epsilon", "20"],
-        r"--gains: cannot be combined .*--epsilon",
+        lambda p: ["simulate", _good_gains(p), "--epsilon", "20"],
+        r"gains: a gains file cannot be combined .*--epsilon",
     ),
     (
         "params-missing",
@@ -365,7 +364,7 @@ def _a_folder(tmp_path: Path) -> str:
     ("argv", "pattern"),
     [
         pytest.param(
-            lambda p: ["simulate", "--gains", _non_utf8(p, "g.json")],
+            lambda p: ["simulate", _non_utf8(p, "g.json")],
             r"g\.json",
             id="gains-not-utf8",
         ),
@@ -578,9 +577,9 @@ def test_tune_and_rig_help_explain_the_values() -> None:
         assert text in tune, text
     rig = " ".join(commands["rig"].format_help().split())
     for text in (
-        "tip-deflection limit: the run stops (0 V, exit 3)",
-        "hub-angle limit: the run stops (0 V, exit 3)",
-        "more than N misses stop the run (0 V, exit 4)",
+        "tip-deflection limit: the run stops (0 V, exit 12)",
+        "hub-angle limit: the run stops (0 V, exit 12)",
+        "more than N misses stop the run (0 V, exit 13)",
         "clamped at the gains file's voltage limit (voltage_limit_V, 4.2 V by default)",
         "watchdog, armed when sampling starts, sets the motor to 0 V when no write comes for "
         "10 sample periods (at least 50 ms",
@@ -611,7 +610,7 @@ def test_the_long_commands_take_quiet(command) -> None:
         ),
         (
             ["rig", "--backend", "sim"],
-            "cltune rig: error: the following arguments are required: --gains",
+            "cltune rig: error: gains: a gains file is required (cltune rig GAINS ...)",
         ),
         (
             ["tune", "--mode", "epsilon"],
@@ -648,23 +647,96 @@ def test_usage_errors_return_2_and_help_returns_0(capsys) -> None:
     assert main(["simulate", "--help"]) == ExitCode.OK == 0
 
 
-def test_exit_codes_are_the_libraries() -> None:
-    from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
-    from tuner.analysis.high_fidelity import EXIT_FAILED
-    from tuner.hardware import report
-    from tuner.tuning.job import EXIT_NOT_CONVERGED
+def test_each_exit_code_has_one_meaning_and_is_in_the_help(capsys) -> None:
+    from tuner.cli._common import RIG_EXIT
+    from tuner.hardware.report import STATUSES
 
-    assert ExitCode.NOT_CERTIFIED == EXIT_NOT_CERTIFIED == 3
-    assert ExitCode.VALIDATION_FAILED == EXIT_FAILED == 3
-    assert ExitCode.NOT_CONVERGED == EXIT_NOT_CONVERGED == 4
-    assert ExitCode.OK == report.EXIT_OK == 0
-    assert ExitCode.LIMIT_TRIPPED == report.EXIT_LIMIT == 3
-    assert ExitCode.DEADLINE_MISSED == report.EXIT_DEADLINE == 4
-    assert ExitCode.RIG_FAULT == report.EXIT_FAULT == 5
-    assert ExitCode.NOT_SETTLED == report.EXIT_NOT_SETTLED == 6
-    assert ExitCode.INTERRUPTED == report.EXIT_INTERRUPTED == 130
-    assert set(report.EXIT_CODES.values()) <= set(ExitCode)
-    assert set(EXIT_MEANINGS) == set(ExitCode.__members__)  # aliases included
+    assert len(ExitCode.__members__) == len(ExitCode)  # no aliases: one name per code
+    assert set(EXIT_MEANINGS) == set(ExitCode.__members__)
+    assert len(set(EXIT_MEANINGS.values())) == len(ExitCode)
+    table = {c.name: c.value for c in ExitCode}
+    assert table == {
+        "OK": 0,
+        "ERROR": 2,
+        "NOT_CERTIFIED": 3,
+        "NO_GAINS_SHIPPED": 4,
+        "RIG_FAULT": 5,
+        "NOT_SETTLED": 6,
+        "RECORD_ELSEWHERE": 7,
+        "IDENTIFY_REFUSED": 8,
+        "IDENTIFY_UNCERTAIN": 9,
+        "VALIDATION_FAILED": 10,
+        "GAINS_REFUSED": 11,
+        "LIMIT_TRIPPED": 12,
+        "DEADLINE_MISSED": 13,
+        "INTERRUPTED": 130,
+    }
+    assert set(RIG_EXIT) == set(STATUSES)  # every status of a run has its code
+    assert main(["--help"]) == 0
+    top = " ".join(capsys.readouterr().out.split())
+    for code in ExitCode:
+        assert f"{code.value} {' '.join(EXIT_MEANINGS[code.name].split())}" in top
+
+
+def test_library_modules_define_no_exit_codes() -> None:
+    """The library returns verdicts; only tuner.cli has numbers (issue 21 item 4)."""
+    import importlib
+
+    for name in (
+        "tuner.tuning.shipping",
+        "tuner.tuning.job",
+        "tuner.analysis.high_fidelity",
+        "tuner.hardware.report",
+        "tuner.hardware.runner",
+        "tuner.hardware.identify",
+    ):
+        module = importlib.import_module(name)
+        assert not [n for n in vars(module) if n.startswith("EXIT_")], name
+    from tuner.tuning.shipping import TuneOutcome
+
+    assert "exit_code" not in TuneOutcome.__dataclass_fields__
+
+
+HELP_ARGVS = [
+    ["--help"],
+    *[
+        [command, "--help"]
+        for command in (
+            "tune",
+            "simulate",
+            "study",
+            "certify",
+            "validate",
+            "robustness",
+            "pareto",
+            "margins",
+            "rig",
+            "identify",
+            "migrate",
+            "export",
+        )
+    ],
+]
+
+
+def test_help_loads_neither_casadi_nor_cvxpy() -> None:
+    """``cltune --help`` and every ``cltune COMMAND --help`` in a fresh interpreter."""
+    script = (
+        "import contextlib, io, sys\n"
+        "from tuner.cli import build_parser, main\n"
+        f"argvs = {HELP_ARGVS!r}\n"
+        "commands = build_parser()._subparsers._group_actions[0].choices\n"
+        "assert sorted(commands) == sorted(a[0] for a in argvs[1:]), sorted(commands)\n"
+        "for argv in argvs:\n"
+        "    with contextlib.redirect_stdout(io.StringIO()):\n"
+        "        assert main(argv) == 0, argv\n"
+        "print(sorted(m for m in ('casadi', 'cvxpy') if m in sys.modules))\n"
+    )
+    child = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert child.returncode == 0, child.stderr
+    assert child.stdout.strip() == "[]", child.stdout
 
 
 def test_interrupt_exits_130(tmp_path, capsys, monkeypatch) -> None:
@@ -749,3 +821,72 @@ def _blas_vars() -> tuple[str, ...]:
     from tuner.cli._blas import THREAD_VARIABLES
 
     return THREAD_VARIABLES
+
+
+# --- one command line: --quiet and --out everywhere, the gains file positional ------------------
+def _command_parsers() -> dict[str, argparse.ArgumentParser]:
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(sub.choices)
+
+
+def test_every_command_has_quiet_and_out_and_a_positional_gains_file() -> None:
+    for name, p in _command_parsers().items():
+        flags = {s for a in p._actions for s in a.option_strings}
+        assert {"--quiet", "-q", "--out"} <= flags, name
+        gains = [a for a in p._actions if a.dest == "gains"]
+        if gains:  # the commands that read a gains file take it as the first argument
+            assert gains[0].option_strings == [], name
+
+
+def test_simulate_gains_flag_is_a_deprecated_alias(tmp_path, capsys) -> None:
+    gains = _good_gains(tmp_path)
+    argv = ["--duration", "0.3", "--out"]
+    new = _run(["simulate", gains, *argv, str(tmp_path / "a")], capsys)
+    old = _run(["simulate", "--gains", gains, *argv, str(tmp_path / "b")], capsys)
+    assert new[0] == old[0] == 0 and new[2] == ""
+    assert old[2].count("\n") == 1 and "--gains FILE is deprecated" in old[2]
+    # the two runs differ only by their folders
+    assert new[1].replace(str(tmp_path / "a"), "") == old[1].replace(str(tmp_path / "b"), "")
+    code, _, err = _run(["simulate", gains, "--gains", gains, "--out", str(tmp_path / "c")], capsys)
+    assert code == 2 and err.count("\n") == 1 and "given twice" in err
+    assert not (tmp_path / "c").exists()
+
+
+def test_rig_needs_a_gains_file(tmp_path, capsys) -> None:
+    code, _, err = _run(["rig", "--backend", "sim", "--out", str(tmp_path / "r")], capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert "gains: a gains file is required" in err and not (tmp_path / "r").exists()
+
+
+def test_migrate_writes_under_runs_by_default(tmp_path, capsys, monkeypatch) -> None:
+    v1 = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
+    source = tmp_path / "in" / "old.json"
+    source.parent.mkdir()
+    shutil.copy(v1, source)
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _run(["migrate", str(source), "--quiet"], capsys)
+    assert code == 0, err
+    (written,) = (tmp_path / "runs").glob("migrate-*/old.v2.json")
+    assert sorted(p.name for p in source.parent.iterdir()) == ["old.json"]  # nothing beside
+    assert out.splitlines()[-1].startswith(f"wrote {written.relative_to(tmp_path)} (schema")
+
+
+def test_every_writing_command_ends_with_one_wrote_line(tmp_path, capsys) -> None:
+    """simulate, migrate and export print their result, then ``wrote PATH`` last."""
+    gains = tmp_path / "s" / "gains.json"
+    code, out, _ = _run(["simulate", "--duration", "0.3", "--out", str(gains.parent)], capsys)
+    assert code == 0 and out.splitlines()[-1] == f"wrote {gains.parent}/"
+    code, out, _ = _run(
+        [
+            "export",
+            str(gains),
+            "--to",
+            "python",
+            "--accept-unvalidated",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capsys,
+    )
+    assert code == 0 and out.splitlines()[-1].startswith(f"wrote {tmp_path / 'x'}/cltune_gains")

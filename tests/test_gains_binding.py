@@ -122,7 +122,7 @@ def test_export_and_rig_refuse_an_edited_clamp(doc, tmp_path, capsys) -> None:
     path = _dump(tmp_path, doc)
     for argv in (
         ["export", str(path), "--to", "c", "--out", str(tmp_path / "x")],
-        ["rig", "--backend", "sim", "--gains", str(path), "--out", str(tmp_path / "r")],
+        ["rig", "--backend", "sim", str(path), "--out", str(tmp_path / "r")],
     ):
         code, out, err = run_cli(argv, capsys)
         assert (code, out) == (2, ""), err
@@ -245,7 +245,7 @@ def test_the_simulated_rig_runs_the_validated_output_delay(tmp_path, capsys) -> 
 
     loop = {**PASSED["loop"], "delay_samples": 1}
     path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation={**PASSED, "loop": loop})
-    base = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
+    base = ["rig", "--backend", "sim", str(path), "--duration", "0.2"]
     code, _, err = run_cli([*base, "--out", str(tmp_path / "r1")], capsys)
     assert code in (0, 6), err  # 0.2 s is too short to settle: exit 6 is the honest verdict
     assert read_log(tmp_path / "r1" / "log.csv").header["rig"]["output_delay_s"] == 1 / 500.0

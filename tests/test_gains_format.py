@@ -357,7 +357,7 @@ def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib(tmp_path, 
 # --------------------------------------------------------------------------- the rig
 def test_the_rig_runs_the_file_loop_and_refuses_another(tmp_path, capsys) -> None:
     path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation=PASSED)
-    base = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
+    base = ["rig", "--backend", "sim", str(path), "--duration", "0.2"]
     code, _, err = run_cli([*base, "--out", str(tmp_path / "r1")], capsys)
     assert code in (0, 6), err  # 0.2 s is too short to settle: exit 6 is the honest verdict
     run = read_log(tmp_path / "r1" / "log.csv").header["run"]

@@ -259,16 +259,16 @@ def test_simulate_writes_no_gains_file_the_loader_refuses(tmp_path, capsys, monk
     file only if the controller's own check (validate_gains_document) accepts it. No CL
     gains that simulate reach that refusal today (CLGains refuses the same bounds), so the
     loader's check is made to refuse, as a future disagreement between the two would."""
-    import tuner.cli.simulate as simulate_cli
+    import tuner.control.gains_file as gains_file_module
     from plant.errors import GainsFileError
 
     def refuse(doc, where):
         raise GainsFileError(f"{where}: state_feedback.K: refused for this test")
 
-    monkeypatch.setattr(simulate_cli, "validate_gains_document", refuse)
+    monkeypatch.setattr(gains_file_module, "validate_gains_document", refuse)
     out = tmp_path / "out"
     code, stdout, stderr = run_cli(["simulate", "--duration", "0.3", "--out", str(out)], capsys)
-    assert code == 3
+    assert code == 11
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "response.png"]
     assert stderr.count("\n") == 1
     assert "no gains file written: a controller would refuse the simulated gains: " in stderr
@@ -278,7 +278,7 @@ def test_simulate_writes_no_gains_file_the_loader_refuses(tmp_path, capsys, monk
 def test_gains_refused_is_a_documented_exit_code() -> None:
     from tuner.cli._common import EXIT_MEANINGS, ExitCode, exit_codes_help
 
-    assert ExitCode.GAINS_REFUSED == 3
+    assert ExitCode.GAINS_REFUSED == 11
     assert "no gains file written (simulate)" in EXIT_MEANINGS["GAINS_REFUSED"]
     assert "no gains file written (simulate)" in exit_codes_help()
 
@@ -302,7 +302,7 @@ def test_simulate_never_replaces_a_gains_file(tmp_path, capsys) -> None:
     assert "this run's files are gains.new.json, metrics.new.json, response.new.png" in stdout
     assert load_gains_file(new, require_validation=False).gains == PAPER_GAINS
 
-    argv = ["simulate", "--gains", str(kept), "--voltage-limit", "12", "--duration", "0.3"]
+    argv = ["simulate", str(kept), "--voltage-limit", "12", "--duration", "0.3"]
     code, stdout, stderr = run_cli([*argv, "--out", str(out)], capsys)
     assert code == 0, stderr
     assert kept.read_bytes() == before
@@ -469,7 +469,6 @@ def test_rig_refuses_the_issues_files(tmp_path, capsys, where, changes, field) -
         "sim",
         "--duration",
         "0.2",
-        "--gains",
         str(gains),
         "--out",
         str(out),

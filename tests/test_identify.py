@@ -35,7 +35,7 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import identify
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.identify import EXIT_REFUSED, IdentifyRefused, identify_log, run_identify
+from tuner.hardware.identify import IdentifyRefused, identify_log, run_identify
 from tuner.hardware.log import read_log
 from tuner.hardware.runner import run_rig
 from tuner.tuning.config import load_tune_config
@@ -246,7 +246,7 @@ def _remap(src: Path, dst: Path, **cols: tuple[str, float]) -> Path:
 def _refused(argv: list[str], out: Path, capsys) -> list[str]:
     """Run ``cltune identify``, assert it refused (exit 8, nothing written): its stderr."""
     code, stdout, stderr = run_cli(argv, capsys)
-    assert code == ExitCode.IDENTIFY_REFUSED == EXIT_REFUSED == 8, stderr
+    assert code == ExitCode.IDENTIFY_REFUSED == 8, stderr
     assert not out.exists() and not out.with_name(out.stem + ".identify.json").exists()
     assert "wrote" not in stdout
     lines = stderr.strip().splitlines()

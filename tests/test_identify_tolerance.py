@@ -27,7 +27,7 @@ from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware.experiment import RunSpec
-from tuner.hardware.identify import EXIT_UNCERTAIN, TOLERANCES, identify_log
+from tuner.hardware.identify import TOLERANCES, identify_log
 from tuner.hardware.log import read_log
 from tuner.hardware.runner import run_rig
 
@@ -54,9 +54,9 @@ def _errors(p: FlexibleLinkParams, truth: FlexibleLinkParams) -> dict[str, tuple
 
 
 def _pulse_route(cli, gains: Path, out: Path, *flags: str) -> tuple[int, str, str]:
-    """The README's two commands: `cltune rig --backend sim --gains G --experiment pulse
+    """The README's two commands: `cltune rig G --backend sim --experiment pulse
     --out D` then `cltune identify D/log.csv --out D/p.toml`."""
-    rig = ["rig", "--backend", "sim", "--gains", str(gains), "--experiment", "pulse"]
+    rig = ["rig", "--backend", "sim", str(gains), "--experiment", "pulse"]
     code, _, err = cli([*rig, "--accept-unvalidated", "--out", str(out), *flags])
     assert code == 0, err
     return cli(["identify", str(out / "log.csv"), "--out", str(out / "p.toml")])
@@ -137,7 +137,7 @@ def test_an_estimate_less_certain_than_its_tolerance_warns_and_exits_9(gains, tm
     """Doublets of 0.3 V (a fifth of the default) move the hub 34 encoder counts: B_eq's
     interval (+-0.0017) is wider than its tolerance 0.001."""
     code, stdout, stderr = _pulse_route(cli, gains, tmp_path, "--pulse-volts", "0.3")
-    assert code == ExitCode.IDENTIFY_UNCERTAIN == EXIT_UNCERTAIN == 9, stderr
+    assert code == ExitCode.IDENTIFY_UNCERTAIN == 9, stderr
     warnings = [
         ln for ln in stderr.splitlines() if ln.startswith("cltune identify: warning: B_eq = ")
     ]

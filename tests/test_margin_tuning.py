@@ -186,7 +186,7 @@ def test_loader_export_and_rig_show_the_recorded_margins(tmp_path, cli) -> None:
         src = export_source(loaded, data, source=str(path), target="c")
         assert src.provenance["validation_margins"] == loaded.margins_text
         assert loaded.margins_text in render("python", src).decode()
-        argv = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
+        argv = ["rig", "--backend", "sim", str(path), "--duration", "0.2"]
         code, _, err = cli([*argv, "--output-delay-samples", "1", "--out", str(tmp_path / "r")])
         assert code == 2 and why in err, err
         assert not (tmp_path / "r").exists()

@@ -385,10 +385,10 @@ def test_fifos_and_dev_zero_are_refused_without_hanging(tmp_path):
     zero.symlink_to("/dev/zero")
     out = str(tmp_path / "out")
     runs = [
-        ["simulate", "--gains", str(fifo), "--out", out],
+        ["simulate", str(fifo), "--out", out],
         ["tune", "--config", str(fifo), "--out", out],
         ["identify", str(fifo), "--out", str(tmp_path / "p.toml")],
-        ["simulate", "--gains", str(zero), "--out", out],
+        ["simulate", str(zero), "--out", out],
     ]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     child = subprocess.run(

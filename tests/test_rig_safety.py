@@ -25,17 +25,13 @@ from plant.errors import ConfigError, RigError
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, SimulatedRig
 from plant.sim_board import BoardState, read_board_file, start_watchdog_process
+from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import log as log_module
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LOG_COLUMNS, LogStream, read_log
-from tuner.hardware.report import (
-    EXIT_FAULT,
-    EXIT_INTERRUPTED,
-    EXIT_RECORD_ELSEWHERE,
-    log_metrics,
-)
+from tuner.hardware.report import log_metrics
 from tuner.hardware.runner import run_rig
 
 TABLE1 = FlexibleLinkParams()
@@ -54,7 +50,7 @@ def gains_file(tmp_path_factory) -> Path:
 def _rig_child(gains: Path, out: Path, *extra: str, **popen) -> subprocess.Popen[bytes]:
     # A loaded test machine misses deadlines; these tests are not about them.
     argv = [*CLI, "rig", "--backend", "sim", "--real-time", "--max-misses", "1000000"]
-    argv += ["--gains", str(gains)]
+    argv += [str(gains)]
     return subprocess.Popen(
         [*argv, "--out", str(out), *extra],
         stdout=subprocess.PIPE,
@@ -203,7 +199,7 @@ def test_a_burst_of_signals_stops_at_zero_volts_and_keeps_the_log(gains_file, tm
     for _ in range(400):
         child.send_signal(sig)
         time.sleep(1e-4)
-    assert child.wait(timeout=30) == EXIT_INTERRUPTED, child.communicate()
+    assert child.wait(timeout=30) == ExitCode.INTERRUPTED, child.communicate()
     report = _complete_run(out)
     assert report["status"] == "interrupted" and signal.Signals(sig).name in report["message"]
 
@@ -221,7 +217,7 @@ def test_sigint_stops_a_run_started_with_sigint_ignored(gains_file, tmp_path):
     )
     _wait_for_rows(out / "log.csv", 0.5, child, timeout=60)
     child.send_signal(signal.SIGINT)
-    assert child.wait(timeout=30) == EXIT_INTERRUPTED
+    assert child.wait(timeout=30) == ExitCode.INTERRUPTED
     assert _complete_run(out)["status"] == "interrupted"
 
 
@@ -244,7 +240,7 @@ def test_system_exit_from_the_rig_still_stops_and_logs(gains_file, tmp_path, exc
     loaded = load_gains_file(gains_file)
     rig = _ExitingRig(loaded.params, exc=exc)
     result = run_rig(rig, loaded, RunSpec(duration=1.0), tmp_path)
-    assert (result.status, result.exit_code) == ("fault", EXIT_FAULT)
+    assert result.status == "fault" and not result.record_elsewhere
     assert type(exc).__name__ in result.message
     assert rig.applied_voltage == 0.0
     assert _complete_run(tmp_path)["status"] == "fault"
@@ -274,7 +270,7 @@ def test_unwritable_out_folder_sends_the_record_to_the_rescue_folder(
     out = tmp_path / "run"
     rig = _FolderThief(loaded.params, out=out)
     result = run_rig(rig, loaded, RunSpec(duration=1.0), out)
-    assert result.exit_code == EXIT_RECORD_ELSEWHERE
+    assert result.record_elsewhere
     assert result.rescued_to and Path(result.rescued_to).parent == tmp_path / "rescue"
     assert result.rescued_to in result.message and str(out) in result.message
     rescued = Path(result.rescued_to)
@@ -282,14 +278,14 @@ def test_unwritable_out_folder_sends_the_record_to_the_rescue_folder(
     rlog = read_log(rescued / "log.csv")
     assert not rlog.truncated and rlog.n_control == RunSpec(duration=1.0).n_samples
     assert rlog.header["rescued"]["out"] == str(out)
-    assert json.loads((rescued / "metrics.json").read_text())["exit_code"] == 7
+    assert json.loads((rescued / "metrics.json").read_text())["record_elsewhere"] is True
     assert rig.applied_voltage == 0.0
 
 
 def test_rescue_exit_code_is_distinct_and_listed():
     from tuner.cli._common import EXIT_MEANINGS, ExitCode
 
-    assert ExitCode.RECORD_ELSEWHERE == EXIT_RECORD_ELSEWHERE == 7
+    assert ExitCode.RECORD_ELSEWHERE == 7
     others = {int(c) for n, c in ExitCode.__members__.items() if n != "RECORD_ELSEWHERE"}
     assert 7 not in others and "rescue folder" in EXIT_MEANINGS["RECORD_ELSEWHERE"]
 
@@ -332,7 +328,7 @@ def test_dropped_stream_rows_are_counted_and_the_log_rewritten_whole(
     assert rlog.header["stream"]["rows_dropped"] > 0  # the simulated-time loop outran it
     assert "dropped from the stream" in rlog.header["stream_rewritten"]
     assert rlog.n_control == spec.n_samples and not rlog.truncated
-    assert result.exit_code in (0, 6)
+    assert result.status in ("completed", "not settled")
 
 
 def test_log_records_the_voltage_the_rig_applied(gains_file, tmp_path):
@@ -419,7 +415,7 @@ def test_deeply_nested_metadata_is_one_line(good_log, tmp_path):
 def test_rig_refuses_a_negative_seed(cli, gains_file, tmp_path):
     out = tmp_path / "run"
     code, _, err = cli(
-        ["rig", "--backend", "sim", "--gains", str(gains_file), "--seed", "-1", "--out", str(out)]
+        ["rig", "--backend", "sim", str(gains_file), "--seed", "-1", "--out", str(out)]
     )
     assert code == 2 and "--seed" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
@@ -481,7 +477,7 @@ def test_a_run_the_machine_cannot_hold_is_refused_up_front(gains_file, tmp_path,
     """rig --duration 1e9 (73 TiB in the issue) is refused by the log-size bound; a run that
     fits the log but not the memory by the memory estimate; neither leaves a folder."""
     out = tmp_path / "run"
-    argv = ["rig", "--backend", "sim", "--gains", str(gains_file), "--duration", "1e9"]
+    argv = ["rig", "--backend", "sim", str(gains_file), "--duration", "1e9"]
     code, _, err = cli([*argv, "--out", str(out)])
     assert code == 2 and err.count("\n") == 1 and "--duration: at most 10737 s" in err
     import plant.resources

@@ -32,6 +32,7 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, QuanserRig, RigError, SimulatedRig
+from tuner.cli._common import RIG_EXIT, ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
@@ -39,17 +40,7 @@ from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LOG_COLUMNS, LOG_FORMAT, read_log
 from tuner.hardware.prediction import predict
-from tuner.hardware.report import (
-    EXIT_CODES,
-    EXIT_DEADLINE,
-    EXIT_FAULT,
-    EXIT_INTERRUPTED,
-    EXIT_LIMIT,
-    EXIT_NOT_SETTLED,
-    EXIT_OK,
-    plot_compare,
-    step_verdict,
-)
+from tuner.hardware.report import STATUSES, plot_compare, step_verdict
 from tuner.hardware.runner import run_rig
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import step_metrics
@@ -127,7 +118,7 @@ def test_simulated_rig_end_to_end(gains_file, tmp_path):
     spec = RunSpec(duration=2.0)
     rig = SimulatedRig(loaded.params)
     result = run_rig(rig, loaded, spec, tmp_path)
-    assert (result.status, result.exit_code) == ("completed", EXIT_OK)
+    assert result.status == "completed"
     assert rig.applied_voltage == 0.0
     rows = _assert_stopped_at_zero(tmp_path)
     assert list(rows[0]) == list(LOG_COLUMNS)
@@ -213,7 +204,7 @@ def test_pulse_experiment_has_free_segments(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     spec = RunSpec(experiment="pulse", duration=2.5, pulse_V=1.0)
     result = run_rig(SimulatedRig(loaded.params), loaded, spec, tmp_path)
-    assert result.exit_code == EXIT_OK
+    assert result.status == "completed"
     log = read_log(tmp_path / "log.csv")
     t, v = log.column("t"), log.column("V_applied")
     phase = log.phase[log.control]
@@ -241,14 +232,14 @@ def test_tip_deflection_limit_trips_and_ends_at_zero_volts(gains_file, tmp_path)
     rig = SimulatedRig(loaded.params)
     spec = RunSpec(duration=2.0, alpha_limit=math.radians(1.0))  # the step bends the tip ~2.2 deg
     result = run_rig(rig, loaded, spec, tmp_path)
-    assert (result.status, result.exit_code) == ("limit", EXIT_LIMIT)
+    assert result.status == "limit"
     assert "tip deflection |alpha|" in result.message and "limit 1 deg" in result.message
     assert rig.applied_voltage == 0.0
     rows = _assert_stopped_at_zero(tmp_path)
     stop = rows[-1]
     assert abs(float(stop["alpha"])) > math.radians(1.0)  # the tripping reading
     assert len(rows) < 2001
-    assert json.loads((tmp_path / "metrics.json").read_text())["exit_code"] == EXIT_LIMIT
+    assert json.loads((tmp_path / "metrics.json").read_text())["status"] == "limit"
 
 
 @pytest.mark.slow
@@ -256,7 +247,7 @@ def test_hub_angle_limit_trips(paper_gains_file, tmp_path):
     loaded = load_gains_file(paper_gains_file)  # the paper's gains overshoot by ~70 %
     rig = SimulatedRig(loaded.params)
     result = run_rig(rig, loaded, RunSpec(theta_limit=math.radians(60.0)), tmp_path)
-    assert result.exit_code == EXIT_LIMIT
+    assert result.status == "limit"
     assert "hub angle |theta|" in result.message
     assert rig.applied_voltage == 0.0
     rows = _assert_stopped_at_zero(tmp_path)
@@ -276,7 +267,7 @@ def test_missed_deadline_budget_stops_the_run(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig = _SlowRig(loaded.params, real_time=True)
     result = run_rig(rig, loaded, RunSpec(max_deadline_misses=5), tmp_path)
-    assert (result.status, result.exit_code) == ("deadline", EXIT_DEADLINE)
+    assert result.status == "deadline"
     assert "missed 6 deadlines (budget 5)" in result.message
     assert result.timing["deadline_misses"] == 6
     assert rig.applied_voltage == 0.0
@@ -302,7 +293,7 @@ def test_read_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path, m
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={method: 30})
     result = run_rig(rig, loaded, RT, tmp_path)
-    assert (result.status, result.exit_code) == ("fault", EXIT_FAULT)
+    assert result.status == "fault"
     assert "quanser: read failed" in result.message and f"{method} failed" in result.message
     card = made[0]
     assert card.closed and card.writes[-1] == 0.0
@@ -316,7 +307,7 @@ def test_write_fault_writes_zero_closes_and_keeps_the_log(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={"write_analog": 41})  # write 1 is open's 0 V
     result = run_rig(rig, loaded, RT, tmp_path)
-    assert result.exit_code == EXIT_FAULT and "quanser: write failed" in result.message
+    assert result.status == "fault" and "quanser: write failed" in result.message
     assert result.stop_written
     card = made[0]
     assert card.closed and card.writes[-1] == 0.0
@@ -329,7 +320,7 @@ def test_a_board_that_refuses_every_write_is_still_closed(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={"write_analog": "all_after:11"})
     result = run_rig(rig, loaded, RT, tmp_path)
-    assert result.exit_code == EXIT_FAULT
+    assert result.status == "fault"
     assert not result.stop_written and "final 0 V write FAILED" in result.message
     assert made[0].closed
     _, rows = _rows(tmp_path / "log.csv")
@@ -341,7 +332,7 @@ def test_keyboard_interrupt_from_the_board_ends_at_zero_volts(gains_file, tmp_pa
     loaded = load_gains_file(gains_file)
     rig, made = _quanser(fail={"task_read": 50}, exc=KeyboardInterrupt())
     result = run_rig(rig, loaded, RT, tmp_path)
-    assert (result.status, result.exit_code) == ("interrupted", EXIT_INTERRUPTED)
+    assert result.status == "interrupted"
     assert "Ctrl-C" in result.message
     assert made[0].closed and made[0].writes[-1] == 0.0
     rows = _assert_stopped_at_zero(tmp_path)
@@ -354,7 +345,7 @@ def test_interrupt_during_the_zero_volt_write_is_retried(gains_file, tmp_path):
     # write 21 (a control write) and write 22 (the first stop attempt) raise Ctrl-C
     rig, made = _quanser(fail={"write_analog": (21, 22)}, exc=KeyboardInterrupt())
     result = run_rig(rig, loaded, RT, tmp_path)
-    assert result.exit_code == EXIT_INTERRUPTED and result.stop_written
+    assert result.status == "interrupted" and result.stop_written
     assert made[0].writes[-1] == 0.0 and made[0].closed
     _assert_stopped_at_zero(tmp_path)
 
@@ -376,7 +367,7 @@ def test_sigterm_ends_at_zero_volts_and_restores_the_handler(gains_file, tmp_pat
     before = signal.getsignal(signal.SIGTERM)
     rig = _TerminatedRig(loaded.params)
     result = run_rig(rig, loaded, RunSpec(duration=2.0), tmp_path)
-    assert (result.status, result.exit_code) == ("interrupted", EXIT_INTERRUPTED)
+    assert result.status == "interrupted"
     # The handler only records the signal: the iteration that read t = 0.1 s completes, and
     # the loop stops at the next tick, before reading again.
     assert "SIGTERM" in result.message and "t = 0.100 s" in result.message  # last reading
@@ -397,7 +388,7 @@ def test_non_finite_measurement_is_a_fault(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     rig = _NanRig(loaded.params)
     result = run_rig(rig, loaded, RunSpec(duration=1.0), tmp_path)
-    assert result.exit_code == EXIT_FAULT and "non-finite measurement" in result.message
+    assert result.status == "fault" and "non-finite measurement" in result.message
     assert rig.applied_voltage == 0.0
 
 
@@ -413,11 +404,13 @@ def test_open_failure_propagates_and_leaves_no_folder(gains_file, tmp_path):
     assert not out.exists()
 
 
-def test_exit_codes_are_distinct():
-    codes = [EXIT_OK, EXIT_LIMIT, EXIT_DEADLINE, EXIT_FAULT, EXIT_NOT_SETTLED, EXIT_INTERRUPTED]
-    assert len(set(codes)) == 6 and EXIT_OK == 0 and 2 not in codes
-    assert EXIT_NOT_SETTLED == 6
-    assert EXIT_CODES["not settled"] == EXIT_CODES["limit cycle"] == 6
+def test_rig_exit_codes_are_distinct():
+    codes = {status: RIG_EXIT[status] for status in STATUSES}
+    assert codes["completed"] == 0 and ExitCode.ERROR not in codes.values()
+    assert codes["not settled"] == codes["limit cycle"] == 6
+    others = [c for s, c in codes.items() if s not in ("not settled", "limit cycle")]
+    assert len(set(others)) == len(others) and 6 not in others
+    assert (codes["limit"], codes["deadline"], codes["fault"]) == (12, 13, 5)
 
 
 # --- input checks ---------------------------------------------------------------------------------
@@ -482,7 +475,6 @@ def test_cli_rig_sim(gains_file, tmp_path, capsys):
             "rig",
             "--backend",
             "sim",
-            "--gains",
             str(gains_file),
             "--duration",
             "2.5",
@@ -500,7 +492,6 @@ def test_cli_rig_sim(gains_file, tmp_path, capsys):
             "rig",
             "--backend",
             "sim",
-            "--gains",
             str(gains_file),
             "--duration",
             "1",
@@ -511,7 +502,7 @@ def test_cli_rig_sim(gains_file, tmp_path, capsys):
         ],
         capsys,
     )
-    assert code == EXIT_LIMIT
+    assert code == ExitCode.LIMIT_TRIPPED == 12
     assert err.strip().splitlines()[-1].startswith("cltune rig: limit: tip deflection")
 
 
@@ -535,7 +526,6 @@ def test_cli_rig_bad_input_is_one_line(gains_file, tmp_path, capsys, extra, matc
             "rig",
             "--backend",
             "sim",
-            "--gains",
             str(gains_file),
             "--out",
             str(tmp_path / "x"),
@@ -554,14 +544,14 @@ def test_cli_rig_quanser_without_package_and_sim_only_flags(
 ):
     monkeypatch.setitem(sys.modules, "quanser", None)
     monkeypatch.setitem(sys.modules, "quanser.hardware", None)
-    base = ["rig", "--backend", "quanser", "--gains", str(gains_file), "--out", str(tmp_path / "q")]
+    base = ["rig", "--backend", "quanser", str(gains_file), "--out", str(tmp_path / "q")]
     code, _, err = _cli(base, capsys)
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "not on PyPI" in err
     assert not (tmp_path / "q").exists()
     code, _, err = _cli([*base, "--real-time"], capsys)
     assert code == 2 and "--real-time: applies to --backend sim only" in err
-    code, _, err = _cli(["rig", "--backend", "sim", "--gains", str(tmp_path / "none.json")], capsys)
+    code, _, err = _cli(["rig", "--backend", "sim", str(tmp_path / "none.json")], capsys)
     assert code == 2 and "gains file not found" in err
 
 
@@ -736,12 +726,13 @@ def test_verdict_errors():
 def test_short_step_run_is_not_settled_and_exits_6(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     result = run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=1.0), tmp_path)
-    assert (result.status, result.exit_code) == ("not settled", EXIT_NOT_SETTLED)
+    assert result.status == "not settled"
     assert result.message.startswith("ran the full 1 s, but the tip did not stay inside")
-    assert result.summary().startswith("run not settled (exit 6): ")
+    assert result.summary(6).startswith("run not settled (exit 6): ")
+    assert result.summary().startswith("run not settled: ")
     assert result.metrics["settling_time_s"] == math.inf
     report = json.loads((tmp_path / "metrics.json").read_text())
-    assert (report["status"], report["exit_code"]) == ("not settled", 6)
+    assert (report["status"], report["record_elsewhere"]) == ("not settled", False)
     assert read_log(tmp_path / "log.csv").header["status"]["status"] == "not settled"
     _assert_stopped_at_zero(tmp_path)
 
@@ -751,16 +742,14 @@ def test_pulse_run_gets_no_verdict(gains_file, tmp_path):
     loaded = load_gains_file(gains_file)
     spec = RunSpec(experiment="pulse", duration=1.0, pulse_V=1.0)
     result = run_rig(SimulatedRig(loaded.params), loaded, spec, tmp_path)
-    assert (result.status, result.exit_code) == ("completed", EXIT_OK)
+    assert result.status == "completed"
 
 
 # --- the command line: verdicts and refused gains -----------------------------------------------
 
 
 def _rig_cli(gains: Path, out: Path, capsys, *extra: str) -> tuple[int, str, str]:
-    return _cli(
-        ["rig", "--backend", "sim", "--gains", str(gains), "--out", str(out), *extra], capsys
-    )
+    return _cli(["rig", str(gains), "--backend", "sim", "--out", str(out), *extra], capsys)
 
 
 @pytest.mark.slow
@@ -768,7 +757,7 @@ def test_cli_rig_unstable_gains_end_in_a_limit_cycle_and_exit_6(
     unstable_gains_file, tmp_path, capsys
 ):
     code, out, err = _rig_cli(unstable_gains_file, tmp_path / "u", capsys)
-    assert code == EXIT_NOT_SETTLED == 6, err
+    assert code == ExitCode.NOT_SETTLED == 6, err
     verdict = out.splitlines()[0]
     assert verdict.startswith("run ended in a limit cycle (exit 6): ran the full 4 s, but")
     assert "completed" not in verdict
@@ -822,10 +811,10 @@ def test_cli_rig_help_documents_the_exit_codes(capsys):
     for words in (
         "0 completed",
         "2 bad input",
-        "3 a safety limit tripped",
-        "4 missed-deadline budget exceeded",
         "5 rig fault",
         "6 step not settled or limit cycle",
+        "12 a safety limit tripped",
+        "13 missed-deadline budget exceeded",
         "130 interrupted",
         "--accept-unvalidated",
     ):

@@ -24,9 +24,9 @@ from tuner.tuning.config import (
     AGGREGATES,
     MODES,
     TuneConfig,
-    default_config_document,
     load_tune_config,
 )
+from tuner.tuning.defaults import default_config_document
 from tuner.tuning.objective import ObjectiveWeights
 
 TUNE_DIR = Path(__file__).resolve().parent.parent / "tuner" / "tuning"

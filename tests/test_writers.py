@@ -23,12 +23,12 @@ from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, SimulatedRig
 from plant.sim_board import BoardState, read_board_file, start_watchdog_process
+from tuner.cli._common import RIG_EXIT, ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import report as report_module
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import read_log
-from tuner.hardware.report import EXIT_INTERRUPTED, EXIT_RECORD_ELSEWHERE
 from tuner.hardware.runner import run_rig
 from tuner.tuning import shipping
 
@@ -134,8 +134,8 @@ def test_migrate_and_export_refuse_a_device_even_with_force(cli, gains_file, tmp
 
 
 def _rig_argv(gains: Path, out: Path, *extra: str) -> list[str]:
-    return ["rig", "--backend", "sim", "--gains", str(gains), "--out", str(out), "--duration",
-            "0.2", *extra]  # fmt: skip
+    return ["rig", str(gains), "--backend", "sim", "--out", str(out), "--duration", "0.2",
+            *extra]  # fmt: skip
 
 
 def test_rig_board_file_must_be_new_or_a_board_file(cli, gains_file, tmp_path):
@@ -194,10 +194,8 @@ def _old_set(out: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in out.iterdir()}
 
 
-def _outcome(out: Path, code: int = 0) -> shipping.TuneOutcome:
-    return shipping.TuneOutcome(
-        out=out, exit_code=code, result=None, gains_written=True, summary=""
-    )
+def _outcome(out: Path) -> shipping.TuneOutcome:
+    return shipping.TuneOutcome(out=out, shipped=True, result=None, gains_written=True, summary="")
 
 
 def test_a_failure_mid_set_leaves_the_old_set_whole(tmp_path, monkeypatch):
@@ -343,7 +341,7 @@ def test_a_log_that_cannot_be_completed_goes_to_the_temp_dir_when_the_rescue_is_
     (tmp_path / "tmp").mkdir()
     loaded = load_gains_file(gains_file)
     result = run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=0.5), tmp_path / "run")
-    assert result.exit_code == EXIT_RECORD_ELSEWHERE
+    assert result.record_elsewhere
     rescued = Path(result.rescued_to)
     assert rescued.parent == tmp_path / "tmp" / "cltune-rescue" and str(rescued) in result.message
     rlog = read_log(rescued / "log.csv")
@@ -366,13 +364,13 @@ def test_a_record_no_folder_takes_still_exits_7_and_says_so(
     monkeypatch.setattr(report_module, "atomic_write_text", refuse)
     loaded = load_gains_file(gains_file)
     result = run_rig(SimulatedRig(loaded.params), loaded, RunSpec(duration=0.3), tmp_path / "run")
-    assert result.exit_code == EXIT_RECORD_ELSEWHERE and result.rescued_to is None
+    assert result.record_elsewhere and result.rescued_to is None
     assert "LOST" in result.message and "File too large" in result.message
     # the command does not claim the folder holds the record
     from _cli import run_cli
 
     code, out, _ = run_cli(_rig_argv(gains_file, tmp_path / "cli"), capsys)
-    assert code == EXIT_RECORD_ELSEWHERE
+    assert code == ExitCode.RECORD_ELSEWHERE == 7
     assert out.splitlines()[-1] == (
         f"wrote {tmp_path / 'cli'}/log.csv (incomplete: the rest of the record is lost)"
     )
@@ -388,7 +386,7 @@ def test_a_closed_stdout_keeps_the_rig_runs_exit_code(gains_file, tmp_path):
     os.close(w)
     rlog = read_log(out / "log.csv")
     status = rlog.header["status"]
-    assert child.returncode == status["exit_code"] != 2, child.stderr
+    assert child.returncode == RIG_EXIT[status["status"]] != 2, child.stderr
     assert not rlog.truncated and (out / "metrics.json").exists()
     assert b"Traceback" not in child.stderr and b"Exception ignored" not in child.stderr
 
@@ -550,11 +548,11 @@ def _wait_for_rows(log: Path, child: subprocess.Popen[bytes], timeout: float = 6
 def test_every_stop_signal_ends_a_rig_run_at_zero_volts_with_its_log(gains_file, tmp_path, sig):
     out = tmp_path / "run"
     argv = [*CLI, "rig", "--backend", "sim", "--real-time", "--max-misses", "1000000"]
-    argv += ["--gains", str(gains_file), "--out", str(out), "--duration", "5"]
+    argv += [str(gains_file), "--out", str(out), "--duration", "5"]
     child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     _wait_for_rows(out / "log.csv", child)
     child.send_signal(sig)
-    assert child.wait(timeout=30) == EXIT_INTERRUPTED, child.communicate()
+    assert child.wait(timeout=30) == ExitCode.INTERRUPTED, child.communicate()
     rlog = read_log(out / "log.csv")
     assert not rlog.truncated and rlog.phase[-1] == "stop"
     assert rlog.column("V_applied", control_only=False)[-1] == 0.0
@@ -584,7 +582,7 @@ def test_a_stop_signal_ends_a_tune_with_exit_130_and_no_jit_folder(tmp_path, sig
     assert _jit_dirs(child.pid), "the tune made no JIT folder"
     child.send_signal(sig)
     _, err = child.communicate(timeout=30)
-    assert child.returncode == EXIT_INTERRUPTED, err
+    assert child.returncode == ExitCode.INTERRUPTED, err
     name = signal.Signals(sig).name
     assert err.decode().splitlines()[-1] == f"cltune tune: interrupted ({name})"
     assert not _jit_dirs(child.pid) and not out.exists()
@@ -609,7 +607,7 @@ def test_a_stop_signal_during_the_process_pool_stops_its_workers(tmp_path):
         time.sleep(0.05)
     assert workers, "no worker processes"
     child.send_signal(signal.SIGTERM)
-    assert child.wait(timeout=30) == EXIT_INTERRUPTED
+    assert child.wait(timeout=30) == ExitCode.INTERRUPTED
     assert child.stderr.read().decode().splitlines()[-1] == "cltune tune: interrupted (SIGTERM)"
     t_end = time.monotonic() + 10
     while any(os.path.exists(f"/proc/{pid}") for pid in workers) and time.monotonic() < t_end:

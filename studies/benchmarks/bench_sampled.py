@@ -51,7 +51,7 @@ def _job(model: str) -> tuple[float, int, str]:
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         outcome = run_tune_job(cfg, Path(d) / "out")
-        return time.perf_counter() - t0, outcome.exit_code, outcome.summary.splitlines()[0][:140]
+        return time.perf_counter() - t0, outcome.shipped, outcome.summary.splitlines()[0][:140]
 
 
 def main() -> None:
@@ -68,8 +68,8 @@ def main() -> None:
     job_s, code_s, _ = _job("sampled")
     job_d, code_d, _ = _job("design")
     print(
-        f"default tune job: sampled {job_s:.1f} s (exit {code_s}), design {job_d:.1f} s "
-        f"(exit {code_d}), ratio {job_s / job_d:.2f}"
+        f"default tune job: sampled {job_s:.1f} s (shipped {code_s}), design {job_d:.1f} s "
+        f"(shipped {code_d}), ratio {job_s / job_d:.2f}"
     )
     print(f"[{'PASS' if job_s <= 60.0 else 'FAIL'}] default tune on the sampled loop <= 60 s")
 

@@ -217,7 +217,7 @@ def main() -> None:
             t0 = time.perf_counter()
             out = run_tune_job(c, Path(d) / "out")
             times[name] = time.perf_counter() - t0
-        print(f"6. cltune tune, objective {name}: {times[name]:.1f} s, exit {out.exit_code}")
+        print(f"6. cltune tune, objective {name}: {times[name]:.1f} s, shipped {out.shipped}")
     r = times["spec (default)"] / times["weighted (previous)"]
     print(
         f"   ratio spec / weighted job: {r:.2f}; default job {times['spec (default)']:.1f} s "

@@ -545,7 +545,7 @@ def _job_child(out: Path) -> None:
     t0, c0 = time.perf_counter(), time.process_time()
     outcome = run_tune_job(load_tune_config(), out)
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
-    info = {"elapsed_s": elapsed, "cpu_s": cpu, "exit_code": outcome.exit_code}
+    info = {"elapsed_s": elapsed, "cpu_s": cpu, "shipped": outcome.shipped}
     print("BENCH_JOB " + json.dumps(info))
 
 
@@ -576,7 +576,7 @@ def bench_job(cfg: TuneConfig, out_dir: Path) -> dict[str, Any]:
     info = json.loads(lines[-1].split(" ", 1)[1])
     ok = info["elapsed_s"] < JOB_TARGET_S
     print(
-        f"run_tune_job: {info['elapsed_s']:.1f} s wall (exit code {info['exit_code']}; "
+        f"run_tune_job: {info['elapsed_s']:.1f} s wall (shipped {info['shipped']}; "
         f"{info['cpu_s']:.1f} s CPU over its threads); {wall:.1f} s with interpreter start and "
         f"imports, in a fresh process  [{'PASS' if ok else 'FAIL'}: target < {JOB_TARGET_S:g} s]"
     )

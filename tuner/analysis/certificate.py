@@ -114,6 +114,7 @@ from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from plant.validation import choice, finite_array, positive, probability, whole
+from tuner.analysis import defaults
 from tuner.analysis.certificate_diagnosis import CriticalMode, PairTest, critical_mode, pair_test
 from tuner.analysis.montecarlo import (
     DEFAULT_CONFIDENCE,
@@ -142,7 +143,6 @@ __all__ = [
     "DEFAULT_VALIDATION_SAMPLES",
     "DEFAULT_VALIDATION_SEED",
     "DESIGN_MODEL_LABEL",
-    "EXIT_NOT_CERTIFIED",
     "MODELS",
     "SOLVERS",
     "STEP_SHOWN_MAX_DEG",
@@ -166,21 +166,12 @@ __all__ = [
     "write_sampled_certificate",
 ]
 
-MODELS: tuple[str, ...] = ("sampled", "design")
-"""What ``cltune certify --model`` certifies: the sampled N-mode loop (default) or the
-continuous design model."""
-EXIT_NOT_CERTIFIED = 3
-"""Exit code of ``cltune certify`` when the gains are not certified (errors exit 2)."""
-SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
-"""The SDP solvers (cvxpy names); the first is the default."""
-DEFAULT_SAMPLES = 256
-"""Default number of scrambled-Sobol scenarios in addition to the box vertices."""
-DEFAULT_SEED = 7
-"""Default seed of those scenarios."""
-DEFAULT_VALIDATION_SAMPLES = 2000
-"""Default number of fresh iid scenarios checked against a certificate afterwards."""
-DEFAULT_VALIDATION_SEED = 8
-"""Default seed of those (differs from :data:`DEFAULT_SEED`)."""
+MODELS = defaults.CERTIFY_MODELS
+SOLVERS = defaults.SDP_SOLVERS
+DEFAULT_SAMPLES = defaults.CERTIFICATE_SAMPLES
+DEFAULT_SEED = defaults.CERTIFICATE_SEED
+DEFAULT_VALIDATION_SAMPLES = defaults.CERTIFICATE_VALIDATION_SAMPLES
+DEFAULT_VALIDATION_SEED = defaults.CERTIFICATE_VALIDATION_SEED
 CERTIFY_BYTES_PER_SCENARIO = 8192
 """Memory of a certificate per scenario, Sobol or fresh validation sample [bytes].
 
@@ -272,7 +263,7 @@ class CertificateOptions(_ScenarioOptions):
 
     rate_rtol: float = 1e-3
     max_bisections: int = 40
-    roa_decay: float = 0.01
+    roa_decay: float = defaults.ROA_DECAY
 
     def __post_init__(self) -> None:
         super().__post_init__()

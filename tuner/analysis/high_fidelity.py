@@ -33,7 +33,7 @@ probability at ``confidence`` (:func:`tuner.analysis.montecarlo.violation_bound`
 of the design-model validation), both in the verdict and in :func:`hifi_markdown`.
 
 ``cltune validate GAINS --fidelity high`` calls :func:`validate_high_fidelity` and prints
-:func:`hifi_markdown`; it exits :data:`EXIT_FAILED` on a fail.
+:func:`hifi_markdown`; it exits 10 on a fail.
 """
 
 from __future__ import annotations
@@ -70,7 +70,6 @@ from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 
 __all__ = [
-    "EXIT_FAILED",
     "HIFI_BYTES_PER_CASE_SAMPLE",
     "HIFI_FIGURE",
     "HIFI_METRICS",
@@ -85,8 +84,6 @@ __all__ = [
     "validation_cases",
 ]
 
-EXIT_FAILED = 3
-"""Exit code of ``cltune validate --fidelity high`` when the validation fails (errors: 2)."""
 TABLE_ROWS = 32
 """Most cases :func:`hifi_markdown` lists one by one (beyond: the failing ones only)."""
 

@@ -30,6 +30,7 @@ from plant.parameters import PARAM_NAMES
 from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
 from plant.validation import probability, real, whole
+from tuner.analysis import defaults
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
 from tuner.progress import counting, format_yield, shows_bars
@@ -58,19 +59,15 @@ __all__ = [
 
 Progress = Callable[[str], None]
 
-DEFAULT_LIMITS: dict[str, float] = {"settling_time_s": 1.5, "peak_tip_deflection_deg": 10.0}
-"""The default spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
+DEFAULT_LIMITS = defaults.MONTE_CARLO_LIMITS
 SPEC_SOURCE = (
     "the Monte Carlo yield spec: DEFAULT_LIMITS and the --spec flags, not the gains file's "
     "tuning spec"
 )
 """Which spec a Monte Carlo verdict judges (printed and in montecarlo.json)."""
-DEFAULT_SAMPLES = 1000
-"""Default number of iid plants of a validation."""
-DEFAULT_SEED = 2027
-"""Default seed of those plants (differs from the tune's seeds)."""
-DEFAULT_CONFIDENCE = 0.99
-"""Default confidence of the Clopper-Pearson bound on the violation probability."""
+DEFAULT_SAMPLES = defaults.MONTE_CARLO_SAMPLES
+DEFAULT_SEED = defaults.MONTE_CARLO_SEED
+DEFAULT_CONFIDENCE = defaults.MONTE_CARLO_CONFIDENCE
 MONTE_CARLO_BYTES_PER_SAMPLE = 1024
 """Memory of a validation per sample and per controller [bytes]: the arrays that live for
 the whole run (unit points and parameter rows, 8 x (d + 11) bytes; per controller the tiled

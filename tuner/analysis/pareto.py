@@ -35,6 +35,7 @@ from plant._io import atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from plant.validation import is_real, is_whole, probability, whole
+from tuner.analysis import defaults
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_gain_function
 from tuner.control.gains_file import load_gains_file
@@ -116,7 +117,7 @@ class ParetoConfig:
         IPOPT iterations per solve (>= 1).
     """
 
-    points: int = 15
+    points: int = defaults.PARETO_POINTS
     modes: tuple[str, ...] = ("epsilon,c0", "all")
     primary: ObjectiveWeights = field(
         default_factory=lambda: ObjectiveWeights(itae=1.0, alpha_peak=0.0, alpha_ise=0.0)
@@ -126,7 +127,7 @@ class ParetoConfig:
     )
     anchor_weight: float = 1e-3
     warm: bool = True
-    grid: int = 25
+    grid: int = defaults.PARETO_GRID
     grid_epsilon: tuple[float, float] = (0.01, 100.0)
     grid_c0: tuple[float, float] = (0.01, 100.0)
     grid_scenarios: int = 16

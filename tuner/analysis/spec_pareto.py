@@ -26,6 +26,7 @@ from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from plant.uncertainty import Scenario
 from plant.validation import positive
+from tuner.analysis import defaults
 from tuner.analysis.margin_study import margin_cell, margin_summary
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_gains import PAPER_GAINS
@@ -43,8 +44,7 @@ __all__ = ["DEFAULT_ALPHA_LIMITS", "run_spec_pareto", "spec_pareto_markdown"]
 
 Progress = Callable[[str], None]
 
-DEFAULT_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 6.0, 4.0, 3.0, 2.0)
-"""Deflection limits of the default sweep [deg], loosest first."""
+DEFAULT_ALPHA_LIMITS = defaults.PARETO_ALPHA_LIMITS
 PARETO_MAX_ITER = 40
 """SLSQP iterations per solve of a sweep point (a warm start needs ~5-30)."""
 PARETO_SOLVE_BUDGET_S = 12.0

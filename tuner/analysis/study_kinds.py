@@ -389,7 +389,7 @@ def _gains_from(
 
     progress('study: tuning first (gains = "tune")')
     outcome = run_tune_job(cfg, out / "tune", progress=progress)
-    if outcome.exit_code != 0 or not (out / "tune" / "gains.json").exists():
+    if not outcome.shipped or not (out / "tune" / "gains.json").exists():
         raise ConfigError(f"study: the tune failed ({outcome.summary}); no gains to analyse")
     return load_gains_file(out / "tune" / "gains.json", require_validation=False)
 

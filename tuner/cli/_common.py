@@ -21,25 +21,13 @@ from typing import Any, NoReturn
 from plant import validation
 from plant.errors import ConfigError
 from plant.parameters import voltage_limit as _voltage_limit
-from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
-from tuner.analysis.high_fidelity import EXIT_FAILED
-from tuner.hardware.report import (
-    EXIT_DEADLINE,
-    EXIT_FAULT,
-    EXIT_IDENTIFY_REFUSED,
-    EXIT_IDENTIFY_UNCERTAIN,
-    EXIT_INTERRUPTED,
-    EXIT_LIMIT,
-    EXIT_NOT_SETTLED,
-    EXIT_RECORD_ELSEWHERE,
-)
 from tuner.progress import Reporter
 from tuner.sim.metrics import StepMetrics
-from tuner.tuning.job import EXIT_NOT_CONVERGED
 
 __all__ = [
     "EXIT_MEANINGS",
     "METRIC_ROWS",
+    "RIG_EXIT",
     "ExitCode",
     "FieldFlags",
     "HelpFormatter",
@@ -47,7 +35,6 @@ __all__ = [
     "add_command",
     "add_gains",
     "add_out",
-    "add_quiet",
     "add_samples",
     "add_seed",
     "bounded_float",
@@ -58,12 +45,15 @@ __all__ = [
     "exit_codes_help",
     "finite_float",
     "format_metrics",
+    "gains_path",
     "make_out_dir",
     "out_folder",
     "positive_float",
     "print_progress",
     "print_result",
+    "print_wrote",
     "probability",
+    "progress_lines",
     "quiet_print",
     "reporter",
     "voltage_limit",
@@ -72,60 +62,67 @@ __all__ = [
 
 
 class ExitCode(enum.IntEnum):
-    """The exit codes of ``cltune`` (:data:`EXIT_MEANINGS` says what each means); those of
-    a finished job are the library's own constants, 3 and 4 under a name per command."""
+    """The exit codes of ``cltune``, one meaning each (:data:`EXIT_MEANINGS`). The library
+    returns a verdict (``TuneOutcome.shipped``, ``Certificate.certified``, a validation's
+    ``passed``, ``RunResult.status``); the commands map it to a code here."""
 
     OK = 0
     ERROR = 2
-    NOT_CERTIFIED = EXIT_NOT_CERTIFIED
-    GAINS_REFUSED = 3
-    VALIDATION_FAILED = EXIT_FAILED
-    LIMIT_TRIPPED = EXIT_LIMIT
-    NOT_CONVERGED = EXIT_NOT_CONVERGED
-    DEADLINE_MISSED = EXIT_DEADLINE
-    RIG_FAULT = EXIT_FAULT
-    NOT_SETTLED = EXIT_NOT_SETTLED
-    RECORD_ELSEWHERE = EXIT_RECORD_ELSEWHERE
-    IDENTIFY_REFUSED = EXIT_IDENTIFY_REFUSED
-    IDENTIFY_UNCERTAIN = EXIT_IDENTIFY_UNCERTAIN
-    INTERRUPTED = EXIT_INTERRUPTED
+    NOT_CERTIFIED = 3
+    NO_GAINS_SHIPPED = 4
+    RIG_FAULT = 5
+    NOT_SETTLED = 6
+    RECORD_ELSEWHERE = 7
+    IDENTIFY_REFUSED = 8
+    IDENTIFY_UNCERTAIN = 9
+    VALIDATION_FAILED = 10
+    GAINS_REFUSED = 11
+    LIMIT_TRIPPED = 12
+    DEADLINE_MISSED = 13
+    INTERRUPTED = 130
 
 
 EXIT_MEANINGS: dict[str, str] = {
     "OK": "done (certified, passed, tuned; a rig step run also settled)",
     "ERROR": "bad input or an error to fix: one line on stderr, nothing run",
     "NOT_CERTIFIED": "not certified (certify, robustness)",
-    "GAINS_REFUSED": "the simulated gains would be refused by a controller: no gains file "
-    "written (simulate)",
-    "VALIDATION_FAILED": "validation failed (validate --fidelity high)",
-    "LIMIT_TRIPPED": "a safety limit tripped (rig)",
-    "NOT_CONVERGED": "no gains meet the spec or pass the check on the loop that runs (tune)",
-    "DEADLINE_MISSED": "missed-deadline budget exceeded (rig)",
+    "NO_GAINS_SHIPPED": "no gains shipped: none meet the spec or pass the check on the loop "
+    "that runs (tune)",
     "RIG_FAULT": "rig fault (rig)",
     "NOT_SETTLED": "step not settled or limit cycle (rig)",
     "RECORD_ELSEWHERE": "the rig ran, but its record could not be completed in the out "
     "folder: it is in the rescue folder named on stderr, or, when no folder could take it, "
     "only the rows streamed before the failure are (rig)",
-    "INTERRUPTED": "interrupted (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT; a rig run also SIGUSR1, "
-    "and stops at 0 V with its log)",
     "IDENTIFY_REFUSED": "identification refused: a sign or channel mistake, a fit at a bound, "
     "or an implausible estimate (identify)",
     "IDENTIFY_UNCERTAIN": "identified and written, but an estimate's 95 % confidence interval "
     "is wider than its tolerance (identify)",
+    "VALIDATION_FAILED": "validation failed (validate --fidelity high)",
+    "GAINS_REFUSED": "the simulated gains would be refused by a controller: no gains file "
+    "written (simulate)",
+    "LIMIT_TRIPPED": "a safety limit tripped (rig)",
+    "DEADLINE_MISSED": "missed-deadline budget exceeded (rig)",
+    "INTERRUPTED": "interrupted (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT; a rig run also SIGUSR1, "
+    "and stops at 0 V with its log)",
 }
-"""What each :class:`ExitCode` name means (the ``cltune --help`` epilog)."""
+"""What each :class:`ExitCode` means (the ``cltune --help`` epilog)."""
+
+RIG_EXIT: dict[str, ExitCode] = {
+    "completed": ExitCode.OK,
+    "limit": ExitCode.LIMIT_TRIPPED,
+    "deadline": ExitCode.DEADLINE_MISSED,
+    "fault": ExitCode.RIG_FAULT,
+    "not settled": ExitCode.NOT_SETTLED,
+    "limit cycle": ExitCode.NOT_SETTLED,
+    "interrupted": ExitCode.INTERRUPTED,
+}
+"""A rig run's status (:class:`tuner.hardware.report.RunResult`) -> exit code; a record
+that went elsewhere is :attr:`ExitCode.RECORD_ELSEWHERE` whatever the status."""
 
 
 def exit_codes_help() -> str:
-    """``Exit codes: 0 done ...; 2 ...; ...``: every code and its meanings."""
-    by_code: dict[int, list[str]] = {}
-    for name, code in ExitCode.__members__.items():  # aliases included
-        by_code.setdefault(int(code), []).append(EXIT_MEANINGS[name])
-    return (
-        "Exit codes: "
-        + "; ".join(f"{code} {', '.join(meanings)}" for code, meanings in by_code.items())
-        + "."
-    )
+    """``Exit codes: 0 done ...; 2 ...; ...``: every code and its meaning."""
+    return "Exit codes: " + "; ".join(f"{c.value} {EXIT_MEANINGS[c.name]}" for c in ExitCode) + "."
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -276,9 +273,18 @@ def add_out(
     metavar: str = "DIR",
     what: str = "output folder",
 ) -> None:
-    """``--out``: where the command writes (``default`` says where when it is not given)."""
+    """``--out`` (where the command writes; ``default`` says where when it is not given) and
+    ``--quiet``: every command has both."""
     p.add_argument(
         "--out", type=Path, default=None, metavar=metavar, help=f"{what} (default: {default})"
+    )
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress on stderr (without it: a bar with an ETA when stderr is a "
+        "terminal, plus the progress lines; plain lines only in a log or a pipe); errors, "
+        "warnings and the result still show",
     )
 
 
@@ -286,16 +292,45 @@ def add_gains(
     p: argparse.ArgumentParser | argparse._ArgumentGroup,
     help: str = "gains file (JSON)",
     *,
-    flag: bool = False,
-    required: bool = False,
+    alias: bool = False,
 ) -> None:
-    """The gains file: a positional ``gains`` argument, or ``--gains FILE`` with ``flag``."""
-    if flag:
-        p.add_argument(
-            "--gains", type=Path, default=None, required=required, metavar="FILE", help=help
-        )
-    else:
+    """The gains file, a positional ``gains`` argument; with ``alias`` it may be left out
+    and ``--gains FILE`` (deprecated, not in the help) still gives it: see
+    :func:`gains_path`."""
+    if not alias:
         p.add_argument("gains", type=Path, help=help)
+        return
+    p.add_argument("gains", type=Path, nargs="?", default=None, help=help)
+    p.add_argument(
+        "--gains",
+        dest="gains_alias",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=argparse.SUPPRESS,
+    )
+
+
+def gains_path(args: argparse.Namespace, *, required: bool) -> Path | None:
+    """The gains file of a command with :func:`add_gains` ``alias``: the positional one, or
+    the deprecated ``--gains FILE`` (one warning line on stderr); None when neither is given
+    and it is not ``required``."""
+    alias = getattr(args, "gains_alias", None)
+    if alias is not None:
+        if args.gains is not None:
+            raise ConfigError(
+                f"--gains: the gains file is given twice ({args.gains} and --gains {alias}); "
+                "give it once, as the first argument"
+            )
+        quiet_print(
+            f"cltune {args.command}: warning: --gains FILE is deprecated; give the gains file "
+            f"as the first argument (cltune {args.command} {alias} ...)",
+            file=sys.stderr,
+        )
+        return alias
+    if args.gains is None and required:
+        raise ConfigError(f"gains: a gains file is required (cltune {args.command} GAINS ...)")
+    return args.gains
 
 
 def add_samples(
@@ -342,14 +377,15 @@ def check_out_file(
     path: Path,
     *,
     force: bool,
-    ours: Callable[[Path], bool] = lambda _: False,
+    ours: Callable[[Path], bool] | None = None,
     inputs: tuple[Path, ...] = (),
     flag: str = "--out",
 ) -> Path:
     """Refuse, before any work, an output file ``path`` that may not be written: a link or
     not a regular file (:func:`plant._io.check_target`, also with ``--force``), one of the
-    command's ``inputs`` (also with ``--force``), or an existing file that is not ``ours``
-    (a file of the kind the command writes) without ``force``."""
+    command's ``inputs`` (also with ``--force``), or, without ``force``, an existing file
+    (one the command may replace, ``ours``, excepted: identify's own parameters TOML).
+    This is the policy of every command that writes one file (docs/design.md section 6)."""
     from plant._io import check_target
 
     check_target(path, flag)
@@ -362,12 +398,10 @@ def check_out_file(
             same = False
         if same:
             raise ConfigError(f"{flag}: {path} is the input {source}; give another file")
-    if not force and not ours(path):
-        raise ConfigError(
-            f"{flag}: {path} exists and is not a file this command wrote; pass --force to "
-            "replace it"
-        )
-    return path
+    if force or (ours is not None and ours(path)):
+        return path
+    why = "exists" if ours is None else "exists and is not a file this command wrote"
+    raise ConfigError(f"{flag}: {path} {why}; pass --force to replace it")
 
 
 def out_folder(out: Path | None, command: str) -> Path:
@@ -385,14 +419,25 @@ def make_out_dir(out: Path) -> None:
 
 # --------------------------------------------------------------------------- output text
 def print_result(text: str, out: Path, note: str = "") -> None:
-    """The command's result ``text`` and ``wrote <out>/<note>``, to stdout (a closed pipe
-    drops the text, not the command's exit code: :func:`quiet_print`)."""
-    quiet_print(f"{text}\nwrote {out}/{note}")
+    """The command's result ``text`` and ``wrote <out>/<note>`` (:func:`print_wrote`), to
+    stdout (a closed pipe drops the text, not the command's exit code: :func:`quiet_print`)."""
+    quiet_print(text)
+    print_wrote(f"{out}/{note}")
+
+
+def print_wrote(what: Path | str, note: str = "") -> None:
+    """The line ``wrote <what><note>`` that ends every command that writes, to stdout."""
+    quiet_print(f"wrote {what}{note}")
 
 
 def print_progress(msg: str) -> None:
     """A progress line, to stderr (stdout holds the result)."""
     quiet_print(msg, file=sys.stderr)
+
+
+def progress_lines(args: argparse.Namespace) -> Callable[[str], None]:
+    """Progress as plain lines on stderr (:func:`print_progress`), nothing with ``--quiet``."""
+    return (lambda _msg: None) if getattr(args, "quiet", False) else print_progress
 
 
 def quiet_print(text: str, *, file: Any = None) -> None:
@@ -415,18 +460,6 @@ def drop_stream(stream: Any) -> None:
         os.close(devnull)
     except (OSError, ValueError, AttributeError):  # no descriptor (a test's capture)
         pass
-
-
-def add_quiet(p: argparse.ArgumentParser) -> None:
-    """``--quiet``: no progress lines or bars (see :func:`reporter`)."""
-    p.add_argument(
-        "-q",
-        "--quiet",
-        action="store_true",
-        help="no progress on stderr (without it: a bar with an ETA when stderr is a "
-        "terminal, plus the progress lines; plain lines only in a log or a pipe); errors "
-        "and the result still show",
-    )
 
 
 def reporter(args: argparse.Namespace) -> Reporter:

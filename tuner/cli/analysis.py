@@ -3,39 +3,27 @@
 
 Errors follow the CLI's rule: one line naming the flag or field and the rule, exit code 2;
 ``certify`` (and ``robustness``) exit 3 when the gains are not certified, ``validate
---fidelity high`` exits 3 when the validation fails (:class:`~tuner.cli._common.ExitCode`).
+--fidelity high`` exits 10 when the validation fails (:class:`~tuner.cli._common.ExitCode`).
 These commands examine gains, so they read gains files whether or not the file records a
-passed validation (``require_validation=False``).
+passed validation (``require_validation=False``). The library modules are imported by the
+handlers; the parsers take their defaults from :mod:`tuner.analysis.defaults`, so that
+``--help`` loads neither cvxpy nor CasADi.
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V
-from tuner.analysis import certificate as cert_module
-from tuner.analysis import montecarlo as mc
-from tuner.analysis.certificate import (
-    MODELS,
-    SOLVERS,
-    CertificateOptions,
-    SampledCertificateOptions,
-    certify_sampled,
-    write_sampled_certificate,
-)
-from tuner.analysis.montecarlo import DEFAULT_LIMITS, YieldSpec, run_monte_carlo, summary_markdown
-from tuner.analysis.montecarlo import write_monte_carlo as _write_mc
-from tuner.analysis.pareto import ParetoConfig
-from tuner.analysis.spec_pareto import DEFAULT_ALPHA_LIMITS
+from tuner.analysis import defaults
 from tuner.cli._common import (
     ExitCode,
     add_command,
     add_gains,
     add_out,
-    add_quiet,
     add_samples,
     add_seed,
     finite_float,
@@ -46,8 +34,10 @@ from tuner.cli._common import (
     reporter,
     whole_number,
 )
-from tuner.control.gains_file import LoadedGains, load_gains_file
-from tuner.sim.parallel import make_executor
+
+if TYPE_CHECKING:
+    from tuner.analysis.certificate import CertificateOptions, SampledCertificateOptions
+    from tuner.control.gains_file import LoadedGains
 
 __all__ = ["add_commands"]
 
@@ -71,7 +61,6 @@ def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
         "tuner/tuning/default_study.toml) and analysis tables (default: the embedded study)",
     )
     add_out(p, f"runs/{command}-<time>")
-    add_quiet(p)
 
 
 def _add_parallel(p: argparse.ArgumentParser) -> None:
@@ -90,6 +79,18 @@ def _add_parallel(p: argparse.ArgumentParser) -> None:
         help="run the simulations on a Dask distributed cluster (e.g. tcp://host:8786); "
         "needs dask[distributed]; same results as the local pool",
     )
+
+
+def _gains_inputs(args: argparse.Namespace) -> tuple[LoadedGains, Any, Any, Path]:
+    """The gains file (read whether or not it records a passed validation), the analysis
+    config of ``--config``, its box around the file's nominal plant, and the checked output
+    folder of the command."""
+    from tuner.analysis.study_kinds import analysis_config, box_for
+    from tuner.control.gains_file import load_gains_file
+
+    loaded = load_gains_file(args.gains, require_validation=False)
+    cfg = analysis_config(args.config)
+    return loaded, cfg, box_for(cfg, loaded), out_folder(args.out, args.command)
 
 
 # --------------------------------------------------------------------------- certify
@@ -116,28 +117,29 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
     add_gains(p)
     p.add_argument(
         "--model",
-        choices=MODELS,
+        choices=defaults.CERTIFY_MODELS,
         default="sampled",
         help="sampled: the sampled N-mode loop; design: the continuous design model",
     )
     g = p.add_argument_group("certificate")
-    sampled, design = SampledCertificateOptions(), CertificateOptions()
     add_samples(
         g,
-        f"Sobol scenarios in addition to the box vertices (default: {sampled.samples})",
+        "Sobol scenarios in addition to the box vertices "
+        f"(default: {defaults.CERTIFICATE_SAMPLES})",
         default=None,
         minimum=0,
     )
-    add_seed(g, f"seed of those samples (default: {sampled.seed})")
+    add_seed(g, f"seed of those samples (default: {defaults.CERTIFICATE_SEED})")
     g.add_argument("--no-vertices", action="store_true", help="leave out the 2^d vertices")
-    g.add_argument("--solver", choices=SOLVERS, default="CLARABEL", help="SDP solver")
+    solvers = defaults.SDP_SOLVERS
+    g.add_argument("--solver", choices=solvers, default=solvers[0], help="SDP solver")
     g.add_argument(
         "--validation-samples",
         type=whole_number(0),
         default=None,
         metavar="M",
         help="fresh iid box plants checked against the certificate afterwards "
-        f"(default: {sampled.validation_samples})",
+        f"(default: {defaults.CERTIFICATE_VALIDATION_SAMPLES})",
     )
     g.add_argument(
         "--roa-decay",
@@ -145,18 +147,20 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="R",
         help="--model design: decay rate the invariant ellipsoid must guarantee [1/s] "
-        f"(default: {design.roa_decay:g})",
+        f"(default: {defaults.ROA_DECAY:g})",
     )
     _add_config_and_out(p, "certify")
 
 
 def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCertificateOptions:
     """The options of the model ``args.model`` certifies (``--roa-decay``: design only)."""
+    from tuner.analysis.certificate import CertificateOptions, SampledCertificateOptions
+
     kw: dict[str, Any] = {"solver": args.solver, "vertices": not args.no_vertices}
     for key in ("samples", "seed", "validation_samples"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
-    if not kw["vertices"] and kw.get("samples", cert_module.DEFAULT_SAMPLES) == 0:
+    if not kw["vertices"] and kw.get("samples", defaults.CERTIFICATE_SAMPLES) == 0:
         raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
     if args.model == "sampled":
         if args.roa_decay is not None:
@@ -171,18 +175,15 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
 
 
 def _run_certify(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.study_kinds import (
-        analysis_config,
-        box_for,
-        certify_gains,
-        write_certificate,
+    from tuner.analysis.certificate import (
+        SampledCertificateOptions,
+        certify_sampled,
+        write_sampled_certificate,
     )
+    from tuner.analysis.study_kinds import certify_gains, write_certificate
 
     opts = _cert_options(args)
-    loaded = load_gains_file(args.gains, require_validation=False)
-    cfg = analysis_config(args.config)
-    box = box_for(cfg, loaded)
-    out = out_folder(args.out, "certify")
+    loaded, cfg, box, out = _gains_inputs(args)
     if isinstance(opts, SampledCertificateOptions):
         cert = certify_sampled(
             loaded.K,
@@ -214,8 +215,8 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "spec and the Clopper-Pearson bound on the violation probability.",
     )
     add_gains(p)
-    add_samples(p, "fresh iid box plants", default=mc.DEFAULT_SAMPLES, minimum=1)
-    add_seed(p, "sampling seed", default=mc.DEFAULT_SEED)
+    add_samples(p, "fresh iid box plants", default=defaults.MONTE_CARLO_SAMPLES, minimum=1)
+    add_seed(p, "sampling seed", default=defaults.MONTE_CARLO_SEED)
     _add_limit_flags(p.add_argument_group("specification"))
     p.add_argument(
         "--compare",
@@ -230,7 +231,7 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         default="design",
         help="design model or the higher-fidelity loop (tuner.analysis.high_fidelity: "
         "prints PASS/FAIL, the yield over the box samples with its bound at --confidence, "
-        "and a table; exit 3 on a fail: a case unstable, not settled or outside a given "
+        "and a table; exit 10 on a fail: a case unstable, not settled or outside a given "
         "limit; the cases run one by one in this process, without --workers or --scheduler)",
     )
     _add_parallel(p)
@@ -243,14 +244,16 @@ def _add_limit_flags(g: argparse._ArgumentGroup) -> None:
         type=finite_float,
         default=None,
         metavar="S",
-        help=f"settling-time limit [s] (default: {DEFAULT_LIMITS['settling_time_s']:g})",
+        help="settling-time limit [s] "
+        f"(default: {defaults.MONTE_CARLO_LIMITS['settling_time_s']:g})",
     )
     g.add_argument(
         "--spec-alpha-deg",
         type=finite_float,
         default=None,
         metavar="D",
-        help=f"peak |alpha| limit [deg] (default: {DEFAULT_LIMITS['peak_tip_deflection_deg']:g})",
+        help="peak |alpha| limit [deg] "
+        f"(default: {defaults.MONTE_CARLO_LIMITS['peak_tip_deflection_deg']:g})",
     )
     g.add_argument(
         "--spec",
@@ -264,7 +267,7 @@ def _add_limit_flags(g: argparse._ArgumentGroup) -> None:
     g.add_argument(
         "--confidence",
         type=probability,
-        default=mc.DEFAULT_CONFIDENCE,
+        default=defaults.MONTE_CARLO_CONFIDENCE,
         metavar="C",
         help="confidence of the bound on the violation (failure) probability",
     )
@@ -290,12 +293,21 @@ def _given_limits(args: argparse.Namespace) -> dict[str, float]:
 
 
 def _run_validate(args: argparse.Namespace) -> ExitCode:
+    from tuner.analysis.montecarlo import (
+        DEFAULT_LIMITS,
+        YieldSpec,
+        run_monte_carlo,
+        summary_markdown,
+        write_monte_carlo,
+    )
     from tuner.analysis.study_kinds import (
         analysis_config,
         box_for,
         candidates_for,
         with_margins,
     )
+    from tuner.control.gains_file import load_gains_file
+    from tuner.sim.parallel import make_executor
 
     given = _given_limits(args)
     yield_spec = YieldSpec(limits={**DEFAULT_LIMITS, **given})
@@ -326,7 +338,7 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
         )
     res = with_margins(res, loaded, cfg)
     make_out_dir(out)
-    _write_mc(res, out)
+    write_monte_carlo(res, out)
     print_result(summary_markdown(res), out)
     return ExitCode.OK
 
@@ -340,11 +352,11 @@ def _run_validate_high(
     given: dict[str, float],
 ) -> ExitCode:
     """``validate --fidelity high``: the high-fidelity loop of the config's [loop] table
-    with the rig's sensors (tuner.analysis.high_fidelity); exit 3 on a fail."""
+    with the rig's sensors (tuner.analysis.high_fidelity); exit 10 on a fail."""
     from plant.sensors import SensorSpec
     from tuner.analysis.high_fidelity import require_hifi_memory, validate_high_fidelity
     from tuner.analysis.margin_study import margin_summary, require_margin_memory
-    from tuner.analysis.montecarlo import iid_unit_samples
+    from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples
     from tuner.analysis.study_kinds import spec_for
     from tuner.sim.sampled_loop import nominal_scenario
 
@@ -405,7 +417,7 @@ def _add_pareto(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="DEG[,DEG...]",
         help="spec sweep: deflection limits [deg] "
-        f"(default: {','.join(f'{a:g}' for a in DEFAULT_ALPHA_LIMITS)})",
+        f"(default: {','.join(f'{a:g}' for a in defaults.PARETO_ALPHA_LIMITS)})",
     )
     w = p.add_argument_group("weighted sweep (default: the config's [pareto] table)")
     w.add_argument(
@@ -414,10 +426,9 @@ def _add_pareto(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="which gains are free (default: both)",
     )
-    table = ParetoConfig()
     for flag, lo, metavar, what, shown in (
-        ("--points", 2, "N", "points per front", table.points),
-        ("--grid", 0, "G", "heat-map cells per axis; 0: no heat maps", table.grid),
+        ("--points", 2, "N", "points per front", defaults.PARETO_POINTS),
+        ("--grid", 0, "G", "heat-map cells per axis; 0: no heat maps", defaults.PARETO_GRID),
     ):
         w.add_argument(
             flag,
@@ -458,6 +469,7 @@ def _run_pareto(args: argparse.Namespace) -> ExitCode:
         pareto_config_from_mapping,
         pareto_markdown,
     )
+    from tuner.sim.parallel import make_executor
 
     cfg = analysis_config(args.config)
     pcfg = pareto_config_from_mapping(_pareto_table(args), peak_p=cfg.weights.peak_p)
@@ -471,13 +483,9 @@ def _run_pareto(args: argparse.Namespace) -> ExitCode:
 
 
 def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> ExitCode:
-    from tuner.analysis.spec_pareto import (
-        DEFAULT_ALPHA_LIMITS,
-        run_spec_pareto,
-        spec_pareto_markdown,
-    )
+    from tuner.analysis.spec_pareto import run_spec_pareto, spec_pareto_markdown
 
-    limits = DEFAULT_ALPHA_LIMITS
+    limits = defaults.PARETO_ALPHA_LIMITS
     if args.alpha_limits is not None:
         try:
             limits = tuple(float(v) for v in args.alpha_limits.split(","))
@@ -508,8 +516,8 @@ def _add_robustness(sub: argparse._SubParsersAction) -> None:
         "not. For the loop that runs, use certify and validate --fidelity high.",
     )
     add_gains(p)
-    add_samples(p, "Monte Carlo plants", default=mc.DEFAULT_SAMPLES, minimum=1)
-    add_seed(p, "Monte Carlo seed", default=mc.DEFAULT_SEED)
+    add_samples(p, "Monte Carlo plants", default=defaults.MONTE_CARLO_SAMPLES, minimum=1)
+    add_seed(p, "Monte Carlo seed", default=defaults.MONTE_CARLO_SEED)
     _add_parallel(p)
     _add_config_and_out(p, "robustness")
 
@@ -522,6 +530,8 @@ def _run_robustness(args: argparse.Namespace) -> ExitCode:
         read_tables,
         run_robustness,
     )
+    from tuner.control.gains_file import load_gains_file
+    from tuner.sim.parallel import make_executor
 
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
@@ -578,11 +588,8 @@ def _add_margins(sub: argparse._SubParsersAction) -> None:
 
 def _run_margins(args: argparse.Namespace) -> ExitCode:
     from tuner.analysis.margin_study import margin_study, require_margin_memory, write_margins
-    from tuner.analysis.study_kinds import analysis_config, box_for
 
-    loaded = load_gains_file(args.gains, require_validation=False)
-    cfg = analysis_config(args.config)
-    box = box_for(cfg, loaded)
+    loaded, cfg, box, out = _gains_inputs(args)
     n = cfg.holdout_samples if args.samples is None else args.samples
     seed = cfg.holdout_seed if args.seed is None else args.seed
     if n == 0 and args.no_corners:
@@ -592,7 +599,6 @@ def _run_margins(args: argparse.Namespace) -> ExitCode:
         "holdout": box.sample_scenarios(n, seed=seed, method=cfg.sampler) if n else [],
         "corners": [] if args.no_corners else box.vertex_scenarios(),
     }
-    out = out_folder(args.out, "margins")
     study = margin_study(
         loaded.K, cfg.loop, sets, box, search=not args.no_search, progress=reporter(args)
     )

@@ -5,7 +5,6 @@ docs/handoff.md)."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from plant.errors import ConfigError
@@ -15,8 +14,11 @@ from tuner.cli._common import (
     add_gains,
     add_out,
     check_out_file,
+    default_out_dir,
     make_out_dir,
     out_folder,
+    print_wrote,
+    quiet_print,
 )
 
 __all__ = ["add_commands"]
@@ -39,17 +41,22 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "verdict, bound to the file (validation.bound).",
     )
     add_gains(p, "the version-1 gains file")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=None,
+    add_out(
+        p,
+        "runs/migrate-<time>/GAINS-NAME.v2.json",
         metavar="FILE",
-        help="where to write the version-2 file (default: GAINS with the suffix .v2.json)",
+        what="where to write the version-2 file",
     )
-    p.add_argument(
-        "--force", action="store_true", help="replace an existing --out file (default: keep it)"
-    )
+    _add_force(p, "an existing --out file")
     _add_export(sub)
+
+
+def _add_force(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help=f"replace {what} (default: keep it and refuse, exit 2)",
+    )
 
 
 def _run_migrate(args: argparse.Namespace) -> ExitCode:
@@ -57,17 +64,19 @@ def _run_migrate(args: argparse.Namespace) -> ExitCode:
 
     loaded = load_gains_file(args.gains, require_validation=False)
     if loaded.format.migrated_from is None:
-        print(f"{args.gains}: already schema version 2; nothing written")
+        quiet_print(f"{args.gains}: already schema version 2; nothing written")
         return ExitCode.OK
-    out = args.out if args.out is not None else args.gains.with_suffix(".v2.json")
-    if out.exists() and not args.force and not out.is_symlink():
-        raise ConfigError(f"--out: {out} exists; pass --force to replace it")
-    check_out_file(out, force=args.force)  # never a device, FIFO, folder or link
+    out = args.out
+    if out is None:
+        out = default_out_dir("migrate") / args.gains.with_suffix(".v2.json").name
+    check_out_file(out, force=args.force, inputs=(args.gains,))  # no device, FIFO, folder, link
+    out_folder(out.parent, "migrate")
     doc, verdict = loaded.document, "no validation recorded: NOT validated"
     if loaded.validation is not None:
         doc, verdict = _revalidated(loaded, str(args.gains))
+    make_out_dir(out.parent)
     write_gains_document(out, doc)
-    print(f"wrote {out} (schema version 2, from version 1; {verdict})")
+    print_wrote(out, f" (schema version 2, from version 1; {verdict})")
     return ExitCode.OK
 
 
@@ -115,9 +124,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
         "--to", required=True, choices=EXPORT_TARGETS, help="what to write (one file in --out)"
     )
     add_out(p, "runs/export-<time>/")
-    p.add_argument(
-        "--force", action="store_true", help="replace an existing export file (default: keep it)"
-    )
+    _add_force(p, "an existing export file")
     p.add_argument(
         "--accept-unvalidated",
         action="store_true",
@@ -131,8 +138,6 @@ def _run_export(args: argparse.Namespace) -> ExitCode:
 
     out = out_folder(args.out, "export")
     target = out / FILE_NAMES[args.to]
-    if target.exists() and not args.force and not target.is_symlink():
-        raise ConfigError(f"--out: {target} exists; pass --force to replace it")
     check_out_file(target, force=args.force)  # never a device, FIFO, folder or link
     loaded, data = read_for_export(args.gains, require_validation=not args.accept_unvalidated)
     payload = render(args.to, export_source(loaded, data, source=str(args.gains), target=args.to))
@@ -141,5 +146,5 @@ def _run_export(args: argparse.Namespace) -> ExitCode:
     verdict = "validated" if loaded.format.validated else "NOT validated"
     if loaded.validation and loaded.validation.get("verdict") != "pass":
         verdict = "validation FAILED"
-    print(f"wrote {target} ({args.to}, from {args.gains}, {verdict})")
+    print_wrote(target, f" ({args.to}, from {args.gains}, {verdict})")
     return ExitCode.OK

@@ -3,20 +3,22 @@
 Bad input raises :class:`plant.errors.ConfigError` naming the flag and the rule, which
 ``cltune`` prints as one line with exit code 2, before anything touches a rig; so is a gains
 file whose recorded validation on the loop that runs is missing or failed, unless
-``--accept-unvalidated`` is given. A run that starts ends with the runner's exit code
-(:class:`~tuner.cli._common.ExitCode`: 0 completed and settled, 3 limit, 4 missed deadlines,
-5 fault, 6 not settled or limit cycle, 7 record not completed in the out folder, 130
-interrupted).
+``--accept-unvalidated`` is given. A run that starts ends with the exit code of its status
+(:data:`~tuner.cli._common.RIG_EXIT`: 0 completed and settled, 5 fault, 6 not settled or
+limit cycle, 7 record not completed in the out folder, 12 limit, 13 missed deadlines, 130
+interrupted). The gains file, the runner and the identification are imported by the
+handlers, so that ``--help`` loads neither CasADi nor cvxpy.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
@@ -24,6 +26,7 @@ from plant.parameters import ACTUATOR_LIMIT_V, PARAMS_TOML_HEADER, FlexibleLinkP
 from plant.rig import QuanserRig, Rig, SimulatedRig
 from plant.sensors import SensorSpec
 from tuner.cli._common import (
+    RIG_EXIT,
     ExitCode,
     add_command,
     add_gains,
@@ -32,16 +35,25 @@ from tuner.cli._common import (
     check_out_dir,
     check_out_file,
     finite_float,
+    gains_path,
     out_folder,
     positive_float,
-    print_progress,
     print_result,
+    print_wrote,
+    progress_lines,
     quiet_print,
     whole_number,
 )
-from tuner.control.gains_file import LoadedGains, load_gains_file
-from tuner.hardware.experiment import WATCHDOG_MIN_S, WATCHDOG_PERIODS
-from tuner.hardware.runner import EXPERIMENTS, LIMIT_CYCLE_WINDOW_S, RunSpec, run_rig
+from tuner.hardware.experiment import (
+    EXPERIMENTS,
+    LIMIT_CYCLE_WINDOW_S,
+    WATCHDOG_MIN_S,
+    WATCHDOG_PERIODS,
+    RunSpec,
+)
+
+if TYPE_CHECKING:
+    from tuner.control.gains_file import LoadedGains
 
 __all__ = ["add_commands"]
 
@@ -73,6 +85,9 @@ QUANSER_FIELDS = {
     "gauge_sign": "gauge_sign",
 }
 """Flag (dest) -> :class:`plant.rig.QuanserRig` argument; all of ``--backend quanser`` only."""
+
+
+_E = ExitCode
 
 
 def _flag(dest: str) -> str:
@@ -117,12 +132,14 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         "tip stays inside the 2 % band for 0.5 s before the end; otherwise its verdict is "
         f"'not settled', or 'limit cycle' when the last {LIMIT_CYCLE_WINDOW_S:g} s still "
         "oscillates with the voltage saturated more than 10 % of it.",
-        epilog="Exit codes: 0 completed (a step run also settled); 2 bad input, or a gains "
-        "file without a passed validation (see --accept-unvalidated), nothing run; 3 a "
-        "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
-        "settled or limit cycle; 7 the rig ran but its record could not be completed in the "
-        "out folder: it is in the rescue folder named on stderr; 130 interrupted (Ctrl-C, "
-        "SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at the next tick, the log kept).",
+        epilog=f"Exit codes: 0 completed (a step run also settled); {_E.ERROR} bad input, or "
+        "a gains file without a passed validation (see --accept-unvalidated), nothing run; "
+        f"{_E.RIG_FAULT} rig fault; {_E.NOT_SETTLED} step not settled or limit cycle; "
+        f"{_E.RECORD_ELSEWHERE} the rig ran but its record could not be completed in the out "
+        f"folder: it is in the rescue folder named on stderr; {_E.LIMIT_TRIPPED} a safety "
+        f"limit tripped; {_E.DEADLINE_MISSED} missed-deadline budget exceeded; "
+        f"{_E.INTERRUPTED} interrupted (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at "
+        "the next tick, the log kept).",
     )
     p.add_argument(
         "--backend",
@@ -130,7 +147,7 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
         required=True,
         help="sim: the simulated high-fidelity rig; quanser: a Quanser HIL board",
     )
-    add_gains(p, flag=True, required=True)
+    add_gains(p, "the gains file (JSON) to run", alias=True)
     p.add_argument(
         "--accept-unvalidated",
         action="store_true",
@@ -179,7 +196,8 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
         positive_float,
         20.0,
         "D",
-        "tip-deflection limit: the run stops (0 V, exit 3) at the first sample with "
+        f"tip-deflection limit: the run stops (0 V, exit {_E.LIMIT_TRIPPED}) at the first "
+        "sample with "
         "|alpha| above it [deg]",
     ),
     (
@@ -187,8 +205,8 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
         positive_float,
         100.0,
         "D",
-        "hub-angle limit: the run stops (0 V, exit 3) at the first sample with |theta| "
-        "above it [deg]",
+        f"hub-angle limit: the run stops (0 V, exit {_E.LIMIT_TRIPPED}) at the first sample "
+        "with |theta| above it [deg]",
     ),
     (
         "--max-misses",
@@ -196,7 +214,8 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
         50,
         "N",
         "missed-deadline budget: an iteration that ends after the next tick is a miss (the "
-        "loop skips to the next tick ahead); more than N misses stop the run (0 V, exit 4)",
+        "loop skips to the next tick ahead); more than N misses stop the run (0 V, exit "
+        f"{_E.DEADLINE_MISSED})",
     ),
     (
         "--filter-hz",
@@ -255,7 +274,7 @@ def _add_safety_flags(s: argparse._ArgumentGroup) -> None:
 
 
 def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
-    hifi = HifiSpec()
+    hifi = {f.name: f.default for f in dataclasses.fields(HifiSpec)}  # HifiSpec() loads the model
     g.add_argument("--real-time", action="store_true", default=None, help="pace by the wall clock")
     g.add_argument(
         "--sim-params",
@@ -265,11 +284,11 @@ def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
         help="parameters TOML of the simulated plant (default: the gains file's nominal)",
     )
     for dest, kind, metavar, what in _SIM_NUMBERS:
-        shown = getattr(hifi, SIM_FIELDS[dest])
+        shown = hifi[SIM_FIELDS[dest]]
         g.add_argument(
             _flag(dest), type=kind, default=None, metavar=metavar, help=f"{what} (default: {shown})"
         )
-    add_seed(g, f"sensor noise seed (default: {hifi.seed})")
+    add_seed(g, f"sensor noise seed (default: {hifi['seed']})")
     g.add_argument(
         "--ideal-sensors",
         action="store_true",
@@ -423,8 +442,12 @@ def _quanser_rig(args: argparse.Namespace, loaded: LoadedGains) -> QuanserRig:
 
 
 def _run_rig(args: argparse.Namespace) -> ExitCode:
+    from tuner.control.gains_file import load_gains_file
+    from tuner.hardware.runner import run_rig
+
     _refuse_other_backend(args)
-    loaded = load_gains_file(args.gains, require_validation=not args.accept_unvalidated)
+    gains = gains_path(args, required=True)
+    loaded = load_gains_file(gains, require_validation=not args.accept_unvalidated)
     spec = _run_spec(args, loaded)
     _refuse_another_loop(args, loaded, spec)
     if spec.experiment == "pulse" and spec.pulse_V > loaded.voltage_limit_V:
@@ -439,18 +462,19 @@ def _run_rig(args: argparse.Namespace) -> ExitCode:
         loaded,
         spec,
         out,
-        progress=print_progress,
+        progress=progress_lines(args),
         header_extra={"command": " ".join(["cltune", *sys.argv[1:]]) if sys.argv else ""},
     )
-    lost = result.exit_code == ExitCode.RECORD_ELSEWHERE and not result.rescued_to
+    code = ExitCode.RECORD_ELSEWHERE if result.record_elsewhere else RIG_EXIT[result.status]
+    lost = result.record_elsewhere and not result.rescued_to
     print_result(
-        result.summary(),
+        result.summary(code),
         Path(result.rescued_to) if result.rescued_to else out,
         "log.csv (incomplete: the rest of the record is lost)" if lost else "",
     )
-    if result.exit_code != ExitCode.OK:
+    if code != ExitCode.OK:
         quiet_print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
-    return ExitCode(result.exit_code)
+    return code
 
 
 # --------------------------------------------------------------------------- identify
@@ -535,11 +559,11 @@ def _run_identify(args: argparse.Namespace) -> ExitCode:
         for line in exc.lines():
             print(f"cltune identify: {line}", file=sys.stderr)
         return ExitCode.IDENTIFY_REFUSED
-    print(result.report())
-    print(f"wrote {toml_path} and {json_path}")
+    quiet_print(result.report())
+    print_wrote(toml_path, f" and {json_path}")
     if result.uncertain:
         for line in result.uncertain:
             print(f"cltune identify: warning: {line}", file=sys.stderr)
         return ExitCode.IDENTIFY_UNCERTAIN
-    print(f"next: cltune tune --params {toml_path}")
+    quiet_print(f"next: cltune tune --params {toml_path}")
     return ExitCode.OK

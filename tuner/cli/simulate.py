@@ -2,9 +2,11 @@
 
 Writes metrics.json, gains.json (CL only, with the check of the loop that runs) and
 response.png; prints the metrics table, K and the closed-loop poles. The gains file is
-validated as a controller loads it before it is written (refused: no gains file, exit 3), and an
-existing gains.json is never replaced, nor the files beside it (this run's are then
-gains.new.json, metrics.new.json and response.new.png).
+validated as a controller loads it before it is written (refused: no gains file, exit 11), and
+an existing gains.json is never replaced, nor the files beside it (this run's are then
+gains.new.json, metrics.new.json and response.new.png). The gains file is the positional
+argument (``--gains FILE`` still works, deprecated). The simulation, the gains file and the
+plots are imported by the handler, so that ``--help`` loads neither CasADi nor cvxpy.
 """
 
 from __future__ import annotations
@@ -14,10 +16,9 @@ import dataclasses
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from plant._io import atomic_write_json, check_target
-from plant.errors import ConfigError, GainsFileError
+from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V, VOLTAGE_LIMIT_MAX_V, FlexibleLinkParams
 from tuner.cli._common import (
     ExitCode,
@@ -27,35 +28,23 @@ from tuner.cli._common import (
     bounded_float,
     finite_float,
     format_metrics,
+    gains_path,
     make_out_dir,
     out_folder,
     positive_float,
     print_progress,
+    print_wrote,
+    quiet_print,
     voltage_limit,
 )
-from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R, lqr_law, pfl_law
+from tuner.control.baselines import DEFAULT_LQR_Q, DEFAULT_LQR_R
 from tuner.control.cl_gains import GAIN_MAX, GAIN_NAMES, CLGains
-from tuner.control.cl_law import cl_law
-from tuner.control.gains_file import (
-    gains_document,
-    load_gains_file,
-    provenance,
-    validate_gains_document,
-    write_gains_document,
-)
-from tuner.control.gains_format import bind_validation
-from tuner.control.linear_law import FRICTION_MODES, LinearLaw
-from tuner.plots.common import plot_response, save_figure
-from tuner.sim.closed_loop import (
-    DESIGN_MODEL_LABEL,
-    Poles,
-    SimulationResult,
-    SimulationSpec,
-    closed_loop_poles,
-    simulate,
-)
-from tuner.sim.metrics import StepMetrics
-from tuner.tuning.shipping import GAINS_FILE, NEW_GAINS_FILE
+from tuner.control.linear_law import FRICTION_MODES
+
+if TYPE_CHECKING:
+    from tuner.control.linear_law import LinearLaw
+    from tuner.sim.closed_loop import Poles, SimulationResult, SimulationSpec
+    from tuner.sim.metrics import StepMetrics
 
 __all__ = ["add_commands", "default_loop_check"]
 
@@ -103,10 +92,10 @@ def _add_gain_flags(p: argparse.ArgumentParser) -> None:
             help=f"gain {name} of the CL law (default: {getattr(paper, name):g})",
         )
     add_gains(
-        g,
+        p,
         "gains file (instead of the gain flags); its friction, voltage limit and nominal "
         "parameters are used unless given as flags",
-        flag=True,
+        alias=True,
     )
 
 
@@ -180,17 +169,20 @@ class _Plant:
 
 
 def _plant_from_args(args: argparse.Namespace) -> _Plant:
-    """Gains from the flags or from ``--gains``; ``--params``, ``--friction`` and
+    """Gains from the flags or from the gains file; ``--params``, ``--friction`` and
     ``--voltage-limit`` override the file's."""
+    from tuner.control.gains_file import load_gains_file
+
     gain_flags = {n: getattr(args, n) for n in GAIN_NAMES if getattr(args, n) is not None}
     friction, v_max = args.friction, args.voltage_limit
-    if args.gains is not None:
+    gains_file = gains_path(args, required=False)
+    if gains_file is not None:
         if gain_flags:
             raise ConfigError(
-                f"--gains: cannot be combined with gain flags "
+                f"gains: a gains file cannot be combined with gain flags "
                 f"({', '.join('--' + k for k in gain_flags)})"
             )
-        loaded = load_gains_file(args.gains, require_validation=False)
+        loaded = load_gains_file(gains_file, require_validation=False)
         gains, params = loaded.gains, loaded.params
         friction = friction or loaded.friction
         v_max = v_max if v_max is not None else loaded.voltage_limit_V
@@ -207,6 +199,9 @@ def _plant_from_args(args: argparse.Namespace) -> _Plant:
 
 
 def _law(args: argparse.Namespace, plant: _Plant) -> LinearLaw:
+    from tuner.control.baselines import lqr_law, pfl_law
+    from tuner.control.cl_law import cl_law
+
     if args.controller == "cl":
         return cl_law(plant.gains, plant.params, plant.friction)
     if args.controller == "pfl":
@@ -217,6 +212,14 @@ def _law(args: argparse.Namespace, plant: _Plant) -> LinearLaw:
 
 
 def _run_simulate(args: argparse.Namespace) -> ExitCode:
+    from plant._io import atomic_write_json, check_target
+    from tuner.sim.closed_loop import (
+        DESIGN_MODEL_LABEL,
+        SimulationSpec,
+        closed_loop_poles,
+        simulate,
+    )
+
     plant = _plant_from_args(args)
     spec = SimulationSpec(
         theta_d=math.radians(args.step_deg), duration=args.duration, dt=args.dt, v_max=plant.v_max
@@ -237,12 +240,12 @@ def _run_simulate(args: argparse.Namespace) -> ExitCode:
     if args.controller == "cl":
         refusal = _write_checked_gains(out / names["gains"], args, law, plant, spec, metrics)
     _save_response(out / names["response"], result, args, law, plant)
-    print(
+    quiet_print(
         f"model: {DESIGN_MODEL_LABEL}, {args.step_deg:g} deg step, {spec.duration:g} s, clamp "
         f"±{plant.v_max:g} V; spec: none (simulate reports the metrics, it judges no spec)"
     )
     _print_summary(law, metrics, poles)
-    print(f"wrote {out}/")
+    print_wrote(f"{out}/")
     if refusal:
         print_progress(f"cltune simulate: no gains file written: {refusal}")
         return ExitCode.GAINS_REFUSED
@@ -262,6 +265,15 @@ def _write_checked_gains(
 
     Returns why a controller would refuse the file (nothing is written then), or ''.
     """
+    from plant.errors import GainsFileError
+    from tuner.control.gains_file import (
+        gains_document,
+        provenance,
+        validate_gains_document,
+        write_gains_document,
+    )
+    from tuner.control.gains_format import bind_validation
+
     config = {
         "command": "simulate",
         "step_deg": args.step_deg,
@@ -288,40 +300,36 @@ def _write_checked_gains(
         else f"UNSTABLE, {check.reason}; {path.name} records the failed check and "
         "cltune rig will refuse it"
     )
-    print(f"loop that runs ({check.model}): {verdict}")
+    quiet_print(f"loop that runs ({check.model}): {verdict}")
     return ""
 
 
-_FILES = {"gains": GAINS_FILE, "metrics": "metrics.json", "response": "response.png"}
-"""simulate's files in a folder of its own."""
-_NEW_FILES = {
-    "gains": NEW_GAINS_FILE,
-    "metrics": "metrics.new.json",
-    "response": "response.new.png",
-}
-"""simulate's files in a folder that already holds a gains.json."""
-
-
 def _file_names(out: Path) -> dict[str, str]:
-    """The names of this run's files: :data:`_FILES`, or :data:`_NEW_FILES` when ``out``
-    already holds a gains.json (it may be tuned: simulate replaces neither it nor the
-    metrics and figure beside it, so the folder stays consistent) or a log.csv (a rig's
-    folder, whose metrics.json is the rig's); says so."""
+    """The names of this run's files: gains.json, metrics.json and response.png, or
+    gains.new.json, metrics.new.json and response.new.png when ``out`` already holds a
+    gains.json (it may be tuned: simulate replaces neither it nor the metrics and figure
+    beside it, so the folder stays consistent) or a log.csv (a rig's folder, whose
+    metrics.json is the rig's); says so."""
+    from tuner.tuning.shipping import GAINS_FILE, NEW_GAINS_FILE
+
     kept = out / GAINS_FILE
     if not (kept.exists() or kept.is_symlink()):
         if not os.path.lexists(out / "log.csv"):
-            return _FILES
+            return {"gains": GAINS_FILE, "metrics": "metrics.json", "response": "response.png"}
         kept = out / "log.csv"  # a rig's folder: its metrics.json is not simulate's
-    print(
+    new = {"gains": NEW_GAINS_FILE, "metrics": "metrics.new.json", "response": "response.new.png"}
+    quiet_print(
         f"{kept} exists and is kept with its files (simulate never replaces them); this "
-        f"run's files are {', '.join(_NEW_FILES.values())}"
+        f"run's files are {', '.join(new.values())}"
     )
-    return _NEW_FILES
+    return new
 
 
 def _save_response(
     path: Path, result: SimulationResult, args: argparse.Namespace, law: LinearLaw, plant: _Plant
 ) -> None:
+    from tuner.plots.common import plot_response, save_figure
+
     parts = [law.label] + ([f"friction {plant.friction}"] if law.name != "lqr" else [])
     parts.append(f"step {args.step_deg:g} deg, limit ±{plant.v_max:g} V")
     save_figure(plot_response(result, " | ".join(parts)), path)
@@ -329,13 +337,13 @@ def _save_response(
 
 def _print_summary(law: LinearLaw, metrics: StepMetrics, poles: Poles) -> None:
     """The controller, K, the metrics table and the closed-loop poles, to stdout."""
-    print(f"controller: {law.label}")
-    print(
+    quiet_print(f"controller: {law.label}")
+    quiet_print(
         "K [V/rad, V/rad, V s/rad, V s/rad] on [alpha, theta_error, alpha_dot, theta_dot]: "
         + ", ".join(f"{k:.6g}" for k in law.K)
     )
-    print(format_metrics(metrics))
-    print(
+    quiet_print(format_metrics(metrics))
+    quiet_print(
         "closed-loop poles (unsaturated): "
         + ", ".join(
             f"{s.real:.3f}{s.imag:+.3f}j (zeta {z:.3f})"

@@ -9,7 +9,6 @@ from tuner.cli._common import (
     ExitCode,
     add_command,
     add_out,
-    add_quiet,
     out_folder,
     print_result,
     reporter,
@@ -29,7 +28,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("name", help="study name under studies/ (e.g. paper_sweeps) or a folder")
     add_out(p, "runs/study-NAME-<time>")
-    add_quiet(p)
 
 
 def _run_study(args: argparse.Namespace) -> ExitCode:

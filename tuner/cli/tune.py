@@ -2,7 +2,7 @@
 
 The flags overlay the study config (``--config``, else the embedded default study); errors in
 the config name its fields (``tune.scenarios: ...``). Exit 0 with gains.json, 4
-(:attr:`ExitCode.NOT_CONVERGED`) when no gains meet the spec or pass the check on the loop
+(:attr:`ExitCode.NO_GAINS_SHIPPED`) when no gains meet the spec or pass the check on the loop
 that runs: then the run's files are ``failed-report.md``, ``failed-metrics.json`` (and
 ``failed-*.png``), and an earlier result in the folder stays untouched.
 """
@@ -19,7 +19,6 @@ from tuner.cli._common import (
     ExitCode,
     add_command,
     add_out,
-    add_quiet,
     add_seed,
     finite_float,
     out_folder,
@@ -27,7 +26,7 @@ from tuner.cli._common import (
     reporter,
     whole_number,
 )
-from tuner.tuning.config import default_config_document
+from tuner.tuning.defaults import default_config_document
 
 __all__ = ["add_commands"]
 
@@ -67,7 +66,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="nominal plant parameters TOML with a [parameters] table",
     )
     add_out(p, "runs/tune-<time>")
-    add_quiet(p)
     _add_search_flags(
         p.add_argument_group("search (default: the config's [tune] and [loop] tables)"), default
     )
@@ -276,4 +274,4 @@ def _run_tune(args: argparse.Namespace) -> ExitCode:
     out = out_folder(args.out, "tune")
     outcome = run_tune_job(cfg, out, progress=reporter(args), modes=args.mode)
     print_result(outcome.summary, out, "" if outcome.gains_written else " (gains.json not written)")
-    return ExitCode(outcome.exit_code)
+    return ExitCode.OK if outcome.shipped else ExitCode.NO_GAINS_SHIPPED

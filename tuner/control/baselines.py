@@ -12,15 +12,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from functools import cache
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
-import scipy.linalg
 
-from plant.design_model import design_terms, linearise
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams, symbolic_params
 from tuner.control.linear_law import LinearLaw, check_friction
+
+if TYPE_CHECKING:
+    import casadi as ca
+
+# CasADi, the design model and scipy are imported where they are used, so that the
+# defaults below are readable without them (cltune simulate --help).
 
 __all__ = ["DEFAULT_LQR_Q", "DEFAULT_LQR_R", "lqr_law", "pfl_gain_function", "pfl_law"]
 
@@ -33,6 +37,10 @@ DEFAULT_LQR_R = 1.0
 @cache
 def pfl_gain_function(friction: str = "compensate") -> ca.Function:
     """``pfl_K(zeta, omega_n, p[11]) -> K[1x4]`` for collocated PFL on the design model."""
+    import casadi as ca
+
+    from plant.design_model import design_terms
+
     check_friction(friction)
     e = ca.SX.sym("e", 4)
     zeta = ca.SX.sym("zeta")
@@ -87,6 +95,10 @@ def lqr_law(
         raise ConfigError(f"Q: expected 4 finite weights >= 0, not all zero, got {list(Q)!r}")
     if not (math.isfinite(R) and R > 0):
         raise ConfigError(f"R: must be finite and > 0, got {R!r}")
+    import scipy.linalg
+
+    from plant.design_model import linearise
+
     A, B = linearise(params)
     P = scipy.linalg.solve_continuous_are(A, B, np.diag(Qv), np.array([[R]]))
     K = -(B.T @ P).ravel() / R  # V = -R^{-1} B^T P e

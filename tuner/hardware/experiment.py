@@ -17,6 +17,8 @@ from tuner.control.sampled_law import SampledController
 
 __all__ = [
     "EXPERIMENTS",
+    "LIMIT_CYCLE_SATURATED_FRACTION",
+    "LIMIT_CYCLE_WINDOW_S",
     "LOG_BYTES_PER_ROW",
     "MAX_LOG_BYTES",
     "RUN_BYTES_PER_SAMPLE",
@@ -24,6 +26,12 @@ __all__ = [
     "WATCHDOG_PERIODS",
     "RunSpec",
 ]
+
+LIMIT_CYCLE_WINDOW_S = 1.0
+"""A step that is not settled is a limit cycle when, over the last this-many seconds [s] ..."""
+
+LIMIT_CYCLE_SATURATED_FRACTION = 0.10
+"""... it still oscillates with the voltage saturated more than this fraction of them [-]."""
 
 FREE_SEGMENT_S = 0.3
 """Least free-oscillation time after a doublet [s] (a few cycles of the first link mode)."""

@@ -52,11 +52,11 @@ The written parameters are the base ones with K_st (from 1, or 2 on request), K_
 Each written estimate gets a 95 % confidence interval (:func:`_intervals`) from its fit's
 covariance (:func:`_covariance`, residual blocks of :data:`_CI_BLOCK_S`); one wider than its
 documented tolerance (:data:`TOLERANCES`) is listed in :attr:`IdentifyResult.uncertain`, and
-``cltune identify`` writes the file, warns and exits :data:`EXIT_UNCERTAIN`. The interval
+``cltune identify`` writes the file, warns and exits 9. The interval
 covers the noise and what the model leaves out that varies over the log, not a wrong fixed
 parameter (J_hub, R_m, ... from the base, which no log can separate from beta).
 
-Nothing is written (:class:`IdentifyRefused`, exit code :data:`EXIT_REFUSED`) when
+Nothing is written (:class:`IdentifyRefused`; ``cltune identify`` exits 8) when
 
 * **a sign or channel is wrong** (checked before fitting, :func:`_signal_findings`; never
   overridable): a positive voltage must turn the hub positive, alpha must be a deflection
@@ -100,11 +100,8 @@ from tuner.hardware.identify_signals import (
     _uniform,
 )
 from tuner.hardware.log import RigLog, read_log
-from tuner.hardware.report import EXIT_IDENTIFY_REFUSED, EXIT_IDENTIFY_UNCERTAIN
 
 __all__ = [
-    "EXIT_REFUSED",
-    "EXIT_UNCERTAIN",
     "PLAUSIBLE_FACTORS",
     "STIFFNESS_SOURCES",
     "TOLERANCES",
@@ -116,13 +113,6 @@ __all__ = [
 
 STIFFNESS_SOURCES: tuple[str, ...] = ("lsq", "logdec")
 """Which K_st estimate goes into the parameters file."""
-
-EXIT_REFUSED = EXIT_IDENTIFY_REFUSED
-"""Exit code of ``cltune identify`` when it refuses a log (:class:`IdentifyRefused`)."""
-
-EXIT_UNCERTAIN = EXIT_IDENTIFY_UNCERTAIN
-"""Exit code of ``cltune identify`` when it wrote estimates of which one is less certain than
-its tolerance (:attr:`IdentifyResult.uncertain` not empty)."""
 
 PLAUSIBLE_FACTORS: dict[str, float] = {"K_st": 3.0, "K_t": 3.0, "B_eq": 5.0, "coupling": 3.0}
 """An estimate outside [1/f, f] x its base value (Table 1, the log's nominal parameters or
@@ -143,7 +133,7 @@ TOLERANCES: dict[str, dict[str, tuple[bool, float]]] = {
 """The documented tolerance of each written estimate (docs/hardware.md, Accuracy), for a
 pulse log (it has free-oscillation segments) and any other log: (relative?, value). An
 estimate whose 95 % confidence interval is wider (half-width > tolerance) is written with a
-warning, and ``cltune identify`` exits :data:`EXIT_UNCERTAIN`."""
+warning, and ``cltune identify`` exits 9."""
 
 BOUND_MARGIN = 0.01
 """A fitted parameter within this relative distance of a non-zero bound is at the bound

@@ -1,4 +1,4 @@
-"""What a rig run reports: its verdict and exit code, log.csv, metrics.json and compare.png.
+"""What a rig run reports: its verdict (status), log.csv, metrics.json and compare.png.
 
 A step run that reaches its end gets a verdict from its metrics (:func:`step_verdict`):
 settled only if the tip stays inside the 2 % band for at least ``settle_hold_s`` (0.5 s)
@@ -12,12 +12,11 @@ fsynced (:class:`tuner.hardware.log.LogStream`), the exact metrics of the record
 sampled 3-mode loop model (:mod:`tuner.hardware.prediction`), and ``compare.png`` overlays
 the two (:func:`plot_compare`). Should the out folder have become unwritable during the run,
 all three go to a rescue folder (:func:`rescue_bases`, the temp dir last) that the message
-names; the exit code is then 7 whatever the run's status (the run ran; its record is not
-whole in the out folder), never 2.
+names; :attr:`RunResult.record_elsewhere` is then set whatever the run's status (the run
+ran; its record is not whole in the out folder).
 
-Exit codes (:data:`EXIT_CODES`): 0 completed (and, for a step, settled), 3 limit tripped,
-4 missed-deadline budget exceeded, 5 fault, 6 not settled or limit cycle, 7 the record is in
-the rescue folder (whatever the run's status), 130 interrupted (Ctrl-C or SIGTERM).
+The run's verdict is its :attr:`RunResult.status` (one of :data:`STATUSES`); ``cltune rig``
+maps it to its exit code (``tuner.cli._common.RIG_EXIT``).
 """
 
 from __future__ import annotations
@@ -36,7 +35,11 @@ import numpy as np
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from tuner.control.gains_file import LoadedGains
-from tuner.hardware.experiment import RunSpec
+from tuner.hardware.experiment import (
+    LIMIT_CYCLE_SATURATED_FRACTION,
+    LIMIT_CYCLE_WINDOW_S,
+    RunSpec,
+)
 from tuner.hardware.log import (
     LogBuffer,
     LogStream,
@@ -50,19 +53,8 @@ from tuner.hardware.prediction import PREDICTION_MODES, Prediction, predict
 from tuner.sim.metrics import DEFAULT_SETTLE_HOLD_S, StepMetrics, step_metrics
 
 __all__ = [
-    "EXIT_CODES",
-    "EXIT_DEADLINE",
-    "EXIT_FAULT",
-    "EXIT_IDENTIFY_REFUSED",
-    "EXIT_IDENTIFY_UNCERTAIN",
-    "EXIT_INTERRUPTED",
-    "EXIT_LIMIT",
-    "EXIT_NOT_SETTLED",
-    "EXIT_OK",
-    "EXIT_RECORD_ELSEWHERE",
-    "LIMIT_CYCLE_SATURATED_FRACTION",
-    "LIMIT_CYCLE_WINDOW_S",
     "RAN_TO_END",
+    "STATUSES",
     "RunResult",
     "finish",
     "log_metrics",
@@ -73,41 +65,21 @@ __all__ = [
     "step_verdict",
 ]
 
-EXIT_OK = 0
-EXIT_LIMIT = 3
-EXIT_DEADLINE = 4
-EXIT_FAULT = 5
-EXIT_NOT_SETTLED = 6
-EXIT_RECORD_ELSEWHERE = 7
-"""The rig ran, but its record could not be completed in the out folder: it is in the rescue
-folder named on stderr (or, when no folder could take it, only the rows streamed before the
-failure are on disk, and the message says so)."""
-EXIT_IDENTIFY_REFUSED = 8
-"""``cltune identify`` refused the log (defined here, with the rig's codes, so that the CLI
-knows every code without importing the identification and scipy.signal)."""
-EXIT_IDENTIFY_UNCERTAIN = 9
-"""``cltune identify`` wrote its estimates, but one's 95 % confidence interval is wider than
-its documented tolerance (tuner.hardware.identify.TOLERANCES)."""
-EXIT_INTERRUPTED = 130
-EXIT_CODES: dict[str, int] = {
-    "completed": EXIT_OK,
-    "limit": EXIT_LIMIT,
-    "deadline": EXIT_DEADLINE,
-    "fault": EXIT_FAULT,
-    "not settled": EXIT_NOT_SETTLED,
-    "limit cycle": EXIT_NOT_SETTLED,
-    "interrupted": EXIT_INTERRUPTED,
-}
-"""Run status -> process exit code."""
+STATUSES: tuple[str, ...] = (
+    "completed",
+    "not settled",
+    "limit cycle",
+    "limit",
+    "deadline",
+    "fault",
+    "interrupted",
+)
+"""The statuses of a run that started: it ran to the end of its record (and, for a step,
+settled; or did not settle; or ended in a limit cycle), a safety limit tripped, the
+missed-deadline budget was exceeded, the rig failed, or a stop signal came."""
 
 RAN_TO_END: frozenset[str] = frozenset({"completed", "not settled", "limit cycle"})
 """Statuses of a run that reached the end of its record (the others were stopped early)."""
-
-LIMIT_CYCLE_WINDOW_S = 1.0
-"""A step that is not settled is a limit cycle when, over the last this-many seconds [s] ..."""
-
-LIMIT_CYCLE_SATURATED_FRACTION = 0.10
-"""... it still oscillates with the voltage saturated more than this fraction of them [-]."""
 
 _SUMMARY_METRICS = (
     ("settling_time_s", "settling time [s]"),
@@ -134,8 +106,6 @@ class RunResult:
         ``completed``, ``not settled``, ``limit cycle`` (a step that ran to its end but did
         not settle, see :func:`step_verdict`), ``limit``, ``deadline``, ``fault`` or
         ``interrupted``.
-    exit_code : int
-        :data:`EXIT_CODES` of the status.
     message : str
         One line saying why the run ended.
     samples : int
@@ -151,12 +121,13 @@ class RunResult:
     files : dict
         Paths written.
     rescued_to : str or None
-        The rescue folder, when the out folder could not take the record (then
-        ``exit_code`` is :data:`EXIT_RECORD_ELSEWHERE`).
+        The rescue folder, when the out folder could not take the record.
+    record_elsewhere : bool
+        The out folder could not take the record: it is in ``rescued_to`` or, when that is
+        None, only the rows streamed before the failure are on disk.
     """
 
     status: str
-    exit_code: int
     message: str
     samples: int
     stop_written: bool
@@ -165,10 +136,12 @@ class RunResult:
     predicted: dict[str, Any] | None = None
     files: dict[str, str] = field(default_factory=dict)
     rescued_to: str | None = None
+    record_elsewhere: bool = False
 
-    def summary(self) -> str:
-        """A few lines for the terminal."""
-        lines = [f"run {status_words(self.status)} (exit {self.exit_code}): {self.message}"]
+    def summary(self, exit_code: int | None = None) -> str:
+        """A few lines for the terminal (``exit_code``: the command's, shown when given)."""
+        code = "" if exit_code is None else f" (exit {exit_code})"
+        lines = [f"run {status_words(self.status)}{code}: {self.message}"]
         tm = self.timing
         if tm.get("loop_time_mean_ms") is not None:
             lines.append(
@@ -240,7 +213,7 @@ def step_verdict(
     Returns
     -------
     status : str
-        ``completed``, ``not settled`` or ``limit cycle`` (keys of :data:`EXIT_CODES`).
+        ``completed``, ``not settled`` or ``limit cycle`` (of :data:`STATUSES`).
     reason : str
         One line saying why (without the status words).
 
@@ -346,7 +319,7 @@ def log_metrics(rlog: RigLog) -> StepMetrics | None:
 # --------------------------------------------------------------------------- the files
 def not_run_footer() -> dict[str, Any]:
     """The footer of a log whose rig never ran (it could not be opened)."""
-    return {"status": {"status": "not run", "exit_code": None, "message": "rig not opened"}}
+    return {"status": {"status": "not run", "message": "rig not opened"}}
 
 
 def rescue_bases() -> list[Path]:
@@ -378,10 +351,10 @@ def finish(
     """Close the streamed log.csv with its footer, then write metrics.json and compare.png.
 
     A step run that reached its end gets its verdict (:func:`step_verdict`) before the
-    footer is written, so the log, metrics.json and the exit code all carry it. When the
+    footer is written, so the log, metrics.json and the result all carry it. When the
     stream lost rows (a full queue) the whole log is rewritten from memory; when the out
     folder cannot take a file, every file goes to a rescue folder (:func:`rescue_bases`)
-    instead and the exit code is :data:`EXIT_RECORD_ELSEWHERE`.
+    instead and :attr:`RunResult.record_elsewhere` is set.
 
     Parameters
     ----------
@@ -408,14 +381,13 @@ def finish(
         status, message = _judge_step(log, loaded, spec, message)
     result = RunResult(
         status=status,
-        exit_code=EXIT_CODES[status],
         message=message,
         samples=timing["samples"],
         stop_written=end.stop_written,
         timing=timing,
     )
     footer = {
-        "status": {"status": status, "exit_code": result.exit_code, "message": message},
+        "status": {"status": status, "message": message},
         "timing": timing,
     }
     if end.rig is not None:  # as sampling started: the clock and the watchdog it armed
@@ -465,21 +437,17 @@ def _rescue(
 ) -> None:
     """Write the whole record, from memory, into the first of the rescue folders
     (:func:`rescue_bases`, the temp dir last) that takes it, and say so in ``result``:
-    exit :data:`EXIT_RECORD_ELSEWHERE` in any case, the run is never reported as if nothing
+    ``record_elsewhere`` in any case, the run is never reported as if nothing
     ran. When no folder takes even the log, the message says so and where the rows
     streamed before the failure are."""
     reason = exc.strerror or str(exc)
     footer["rescued"] = {"out": str(out), "reason": reason}
-    result.exit_code = EXIT_RECORD_ELSEWHERE
+    result.record_elsewhere = True
     base_message = result.message + f"; the out folder {out} could not take the record ({reason})"
     failures: list[str] = []
     for folder in _rescue_folders():
         result.message = f"{base_message}: the log, metrics and figure are in {folder}"
-        footer["status"] = {
-            "status": result.status,
-            "exit_code": result.exit_code,
-            "message": result.message,
-        }
+        footer["status"] = {"status": result.status, "message": result.message}
         try:
             folder.mkdir(parents=True, exist_ok=True)
             log_path = atomic_write_text(folder / "log.csv", format_log(header, log, footer))
@@ -533,7 +501,7 @@ def _report(
     report: dict[str, Any] = {
         "experiment": spec.experiment,
         "status": result.status,
-        "exit_code": result.exit_code,
+        "record_elsewhere": result.record_elsewhere,
         "message": result.message,
         "samples": result.samples,
         "timing": result.timing,

@@ -15,7 +15,7 @@ The pieces:
 - :mod:`tuner.hardware.prediction`: the model's prediction of a logged run
   (:func:`~tuner.hardware.prediction.predict`);
 - :mod:`tuner.hardware.report`: the verdict (:func:`~tuner.hardware.report.step_verdict`),
-  the exit codes (:data:`~tuner.hardware.report.EXIT_CODES`), :class:`RunResult`,
+  the statuses (:data:`~tuner.hardware.report.STATUSES`), :class:`RunResult`,
   ``metrics.json`` and ``compare.png``.
 """
 
@@ -35,11 +35,10 @@ from tuner.hardware.experiment import EXPERIMENTS, RUN_BYTES_PER_SAMPLE, RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, log_header
 from tuner.hardware.loop import LoopEnd, Progress, run_paced, stop_signals
 from tuner.hardware.realtime import raise_priority, restore_priority
-from tuner.hardware.report import LIMIT_CYCLE_WINDOW_S, RunResult, finish, not_run_footer
+from tuner.hardware.report import RunResult, finish, not_run_footer
 
 __all__ = [
     "EXPERIMENTS",
-    "LIMIT_CYCLE_WINDOW_S",
     "RIG_FILES",
     "RunResult",
     "RunSpec",
@@ -73,7 +72,7 @@ def run_rig(
         Folder for ``log.csv`` (streamed during the run), ``metrics.json`` and
         ``compare.png`` (created). Should it become unwritable during the run, the record
         goes to a rescue folder (:func:`tuner.hardware.report.rescue_bases`) and the result
-        says where (exit code :data:`~tuner.hardware.report.EXIT_RECORD_ELSEWHERE`).
+        says where (``RunResult.record_elsewhere``).
     progress : callable
         Called with a line of text about once per second of experiment time.
     header_extra : dict, optional

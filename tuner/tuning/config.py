@@ -10,13 +10,12 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from plant._io import read_toml
 from plant.errors import ConfigError, GainsError
-from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams, voltage_limit
+from plant.parameters import FlexibleLinkParams, voltage_limit
 from plant.resources import require_memory
 from plant.uncertainty import SAMPLERS, UncertaintyBox
 from plant.validation import choice, did_you_mean, is_real, is_whole, positive, real, whole
@@ -24,6 +23,7 @@ from tuner.control.cl_gains import CLGains, positivity_violations
 from tuner.control.linear_law import FRICTION_MODES
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.sampled_loop import LoopModel
+from tuner.tuning.defaults import default_config_document
 from tuner.tuning.objective import ObjectiveWeights
 from tuner.tuning.specification import Specification
 
@@ -33,7 +33,6 @@ __all__ = [
     "MODES",
     "TUNE_BYTES_PER_RECORD_SAMPLE",
     "TuneConfig",
-    "default_config_document",
     "experiment_spec",
     "load_tune_config",
     "merged_document",
@@ -73,16 +72,6 @@ EXPERIMENT_FIELDS: dict[str, str] = {
     "v_max": "voltage_limit_V",
 }
 """SimulationSpec attribute -> its key in ``[experiment]`` (for the messages)."""
-
-
-def default_config_document() -> dict[str, Any]:
-    """The embedded default study (``tuner/tuning/default_study.toml``) as a dict, with
-    ``experiment.voltage_limit_V`` = :data:`plant.parameters.ACTUATOR_LIMIT_V` (its one
-    source; the file leaves it out)."""
-    path = resources.files("tuner.tuning").joinpath("default_study.toml")
-    doc = read_toml(path, "embedded default study")
-    doc["experiment"].setdefault("voltage_limit_V", ACTUATOR_LIMIT_V)
-    return doc
 
 
 # --------------------------------------------------------------------------- merging

@@ -48,9 +48,9 @@ from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.optimiser import TuneProblem, TuneResult, as_params, build_problem, tune
 from tuner.tuning.report import comparison_markdown, fmt, model_name, tune_report
-from tuner.tuning.shipping import EXIT_NOT_CONVERGED, PAPER_LABEL, TuneOutcome
+from tuner.tuning.shipping import PAPER_LABEL, TuneOutcome
 
-__all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "metric_summary", "run_tune_job"]
+__all__ = ["TuneOutcome", "metric_summary", "run_tune_job"]
 
 Progress = Callable[[str], None]
 
@@ -549,14 +549,14 @@ def _outcome(
     else:
         return TuneOutcome(
             out=out,
-            exit_code=0,
+            shipped=True,
             result=main,
             gains_written=shipment.written,
             summary=comparison_markdown(table, "holdout" if has_holdout else "tuning"),
         )
     return TuneOutcome(
         out=out,
-        exit_code=EXIT_NOT_CONVERGED,
+        shipped=False,
         result=main,
         gains_written=False,
         summary=summary,

@@ -54,7 +54,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CORNERS_PER_ROUND",
-    "EXIT_NOT_CONVERGED",
     "FAILED_PREFIX",
     "PAPER_LABEL",
     "RUN_FILES",
@@ -71,14 +70,12 @@ __all__ = [
     "write_set",
 ]
 
-EXIT_NOT_CONVERGED = 4
-"""Exit code of ``cltune tune`` when no feasible gains were found."""
 GAINS_FILE = "gains.json"
 NEW_GAINS_FILE = "gains.new.json"
 """Where the new gains go when the existing ``gains.json`` is kept."""
 
 FAILED_PREFIX = "failed-"
-"""Prefix of the files of a tune that ships nothing (exit 4): ``failed-report.md``, ..."""
+"""Prefix of the files of a tune that ships nothing: ``failed-report.md``, ..."""
 RUN_FILES = ("report.md", "metrics.json", "response_nominal.png", "envelope.png")
 """The files a tune writes besides the gains (a failed one: with :data:`FAILED_PREFIX`)."""
 
@@ -123,10 +120,12 @@ def slow_corners(
 
 @dataclass
 class TuneOutcome:
-    """What the job produced (also written to the output folder)."""
+    """What the job produced (also written to the output folder): ``shipped`` is False when
+    no gains meet the spec or pass the check on the loop that runs (``cltune tune`` exits 4);
+    shipped gains went to ``gains.json`` when ``gains_written``, else to gains.new.json."""
 
     out: Path
-    exit_code: int
+    shipped: bool
     result: TuneResult | None  # None for the spec objective (see metrics.json)
     gains_written: bool
     summary: str
@@ -362,7 +361,7 @@ def write_set(out: Path, job: Callable[[Path], TuneOutcome], progress: Progress)
                 folder.rmdir()
         raise
     shutil.rmtree(stage, ignore_errors=True)
-    close_folder(out, failed=outcome.exit_code == EXIT_NOT_CONVERGED, progress=progress)
+    close_folder(out, failed=not outcome.shipped, progress=progress)
     return dataclasses.replace(outcome, out=out)
 
 

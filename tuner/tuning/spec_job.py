@@ -405,7 +405,7 @@ def _outcome(
     if shipment.name is not None:
         return shipping.TuneOutcome(
             out=out,
-            exit_code=0,
+            shipped=True,
             result=None,
             gains_written=shipment.written,
             summary=lead_table(cfg, table, f"tuned ({shipment.name})"),
@@ -423,7 +423,7 @@ def _outcome(
         reason += f"; binding ({fam}): {binding}"
     return shipping.TuneOutcome(
         out=out,
-        exit_code=shipping.EXIT_NOT_CONVERGED,
+        shipped=False,
         result=None,
         gains_written=False,
         summary=reason,

@@ -1,0 +1,64 @@
+"""The defaults and choices of the analyses, in one module that imports nothing.
+
+:mod:`tuner.analysis.certificate`, :mod:`tuner.analysis.montecarlo`,
+:mod:`tuner.analysis.pareto` and :mod:`tuner.analysis.spec_pareto` take their defaults from
+here, and so do the flags of ``cltune certify``, ``validate``, ``robustness`` and ``pareto``:
+``cltune --help`` shows them without loading cvxpy or CasADi.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "CERTIFICATE_SAMPLES",
+    "CERTIFICATE_SEED",
+    "CERTIFICATE_VALIDATION_SAMPLES",
+    "CERTIFICATE_VALIDATION_SEED",
+    "CERTIFY_MODELS",
+    "MONTE_CARLO_CONFIDENCE",
+    "MONTE_CARLO_LIMITS",
+    "MONTE_CARLO_SAMPLES",
+    "MONTE_CARLO_SEED",
+    "PARETO_ALPHA_LIMITS",
+    "PARETO_GRID",
+    "PARETO_POINTS",
+    "ROA_DECAY",
+    "SDP_SOLVERS",
+]
+
+# --------------------------------------------------------------------------- certificates
+CERTIFY_MODELS: tuple[str, ...] = ("sampled", "design")
+"""What ``cltune certify --model`` certifies: the sampled N-mode loop (default) or the
+continuous design model."""
+SDP_SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
+"""The SDP solvers (cvxpy names); the first is the default."""
+CERTIFICATE_SAMPLES = 256
+"""Default number of scrambled-Sobol scenarios in addition to the box vertices."""
+CERTIFICATE_SEED = 7
+"""Default seed of those scenarios."""
+CERTIFICATE_VALIDATION_SAMPLES = 2000
+"""Default number of fresh iid scenarios checked against a certificate afterwards."""
+CERTIFICATE_VALIDATION_SEED = 8
+"""Default seed of those (differs from :data:`CERTIFICATE_SEED`)."""
+ROA_DECAY = 0.01
+"""Default decay rate the design certificate's invariant ellipsoid must guarantee [1/s]."""
+
+# --------------------------------------------------------------------------- Monte Carlo
+MONTE_CARLO_LIMITS: dict[str, float] = {
+    "settling_time_s": 1.5,
+    "peak_tip_deflection_deg": 10.0,
+}
+"""The default yield spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
+MONTE_CARLO_SAMPLES = 1000
+"""Default number of iid plants of a validation."""
+MONTE_CARLO_SEED = 2027
+"""Default seed of those plants (differs from the tune's seeds)."""
+MONTE_CARLO_CONFIDENCE = 0.99
+"""Default confidence of the Clopper-Pearson bound on the violation probability."""
+
+# --------------------------------------------------------------------------- Pareto fronts
+PARETO_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 6.0, 4.0, 3.0, 2.0)
+"""The deflection limits [deg] of the spec sweep, loosest first."""
+PARETO_POINTS = 15
+"""Default points per front of the weighted sweep."""
+PARETO_GRID = 25
+"""Default heat-map cells per axis of the weighted sweep."""
