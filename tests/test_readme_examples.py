@@ -109,8 +109,8 @@ EXIT: dict[str, tuple[set[int], str]] = {
         "docs/design.md section 6: robustness exits 3 when not certified",
     ),
     "cltune validate runs/t2/gains.json --fidelity high --samples 16": (
-        {0, 3},
-        "README: --fidelity high exits 3 on a fail",
+        {0, 10},
+        "README: --fidelity high exits 10 on a fail",
     ),
 }
 """Examples whose README gives an exit code other than 0 (every other one must exit 0)."""
