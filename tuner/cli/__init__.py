@@ -17,7 +17,6 @@ import os
 import signal
 import sys
 import tempfile
-import threading
 import traceback
 from collections.abc import Iterator, Sequence
 from typing import Any, NoReturn
@@ -101,19 +100,13 @@ class Terminated(KeyboardInterrupt):
 @contextlib.contextmanager
 def _stop_on_signals() -> Iterator[None]:
     """The :data:`STOP_SIGNALS` raise :class:`Terminated` (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+    from tuner.hardware.loop import handling_signals
 
     def handler(signum: int, frame: Any) -> None:
         raise Terminated(signal.Signals(signum).name)
 
-    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
-    try:
+    with handling_signals(STOP_SIGNALS, handler):
         yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

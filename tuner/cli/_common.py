@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import enum
 import functools
+import inspect
 import math
 import os
 import sys
@@ -32,11 +33,13 @@ __all__ = [
     "FieldFlags",
     "HelpFormatter",
     "Parser",
+    "add_choice",
     "add_command",
     "add_gains",
     "add_out",
     "add_samples",
     "add_seed",
+    "add_whole",
     "bounded_float",
     "check_out_dir",
     "check_out_file",
@@ -62,50 +65,60 @@ __all__ = [
 
 
 class ExitCode(enum.IntEnum):
-    """The exit codes of ``cltune``, one meaning each (:data:`EXIT_MEANINGS`). The library
-    returns a verdict (``TuneOutcome.shipped``, ``Certificate.certified``, a validation's
-    ``passed``, ``RunResult.status``); the commands map it to a code here."""
+    """The exit codes of ``cltune``, each with its one meaning (``code.meaning``, listed by
+    ``cltune --help``). The library returns a verdict (``TuneOutcome.shipped``,
+    ``Certificate.certified``, a validation's ``passed``, ``RunResult.status``); the commands
+    map it to a code here."""
 
-    OK = 0
-    ERROR = 2
-    NOT_CERTIFIED = 3
-    NO_GAINS_SHIPPED = 4
-    RIG_FAULT = 5
-    NOT_SETTLED = 6
-    RECORD_ELSEWHERE = 7
-    IDENTIFY_REFUSED = 8
-    IDENTIFY_UNCERTAIN = 9
-    VALIDATION_FAILED = 10
-    GAINS_REFUSED = 11
-    LIMIT_TRIPPED = 12
-    DEADLINE_MISSED = 13
-    INTERRUPTED = 130
+    meaning: str
+
+    def __new__(cls, value: int, meaning: str) -> ExitCode:
+        member = int.__new__(cls, value)
+        member._value_ = value
+        member.meaning = meaning
+        return member
+
+    OK = 0, "done (certified, passed, tuned; a rig step run also settled)"
+    ERROR = 2, "bad input or an error to fix: one line on stderr, nothing run"
+    NOT_CERTIFIED = 3, "not certified (certify, robustness)"
+    NO_GAINS_SHIPPED = (
+        4,
+        "no gains shipped: none meet the spec or pass the check on the loop that runs (tune)",
+    )
+    RIG_FAULT = 5, "rig fault (rig)"
+    NOT_SETTLED = 6, "step not settled or limit cycle (rig)"
+    RECORD_ELSEWHERE = (
+        7,
+        "the rig ran, but its record could not be completed in the out folder: it is in the "
+        "rescue folder named on stderr, or, when no folder could take it, only the rows "
+        "streamed before the failure are (rig)",
+    )
+    IDENTIFY_REFUSED = (
+        8,
+        "identification refused: a sign or channel mistake, a fit at a bound, or an "
+        "implausible estimate (identify)",
+    )
+    IDENTIFY_UNCERTAIN = (
+        9,
+        "identified and written, but an estimate's 95 % confidence interval is wider than "
+        "its tolerance (identify)",
+    )
+    VALIDATION_FAILED = 10, "validation failed (validate --fidelity high)"
+    GAINS_REFUSED = (
+        11,
+        "the simulated gains would be refused by a controller: no gains file written (simulate)",
+    )
+    LIMIT_TRIPPED = 12, "a safety limit tripped (rig)"
+    DEADLINE_MISSED = 13, "missed-deadline budget exceeded (rig)"
+    INTERRUPTED = (
+        130,
+        "interrupted (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT; a rig run also SIGUSR1, and stops "
+        "at 0 V with its log)",
+    )
 
 
-EXIT_MEANINGS: dict[str, str] = {
-    "OK": "done (certified, passed, tuned; a rig step run also settled)",
-    "ERROR": "bad input or an error to fix: one line on stderr, nothing run",
-    "NOT_CERTIFIED": "not certified (certify, robustness)",
-    "NO_GAINS_SHIPPED": "no gains shipped: none meet the spec or pass the check on the loop "
-    "that runs (tune)",
-    "RIG_FAULT": "rig fault (rig)",
-    "NOT_SETTLED": "step not settled or limit cycle (rig)",
-    "RECORD_ELSEWHERE": "the rig ran, but its record could not be completed in the out "
-    "folder: it is in the rescue folder named on stderr, or, when no folder could take it, "
-    "only the rows streamed before the failure are (rig)",
-    "IDENTIFY_REFUSED": "identification refused: a sign or channel mistake, a fit at a bound, "
-    "or an implausible estimate (identify)",
-    "IDENTIFY_UNCERTAIN": "identified and written, but an estimate's 95 % confidence interval "
-    "is wider than its tolerance (identify)",
-    "VALIDATION_FAILED": "validation failed (validate --fidelity high)",
-    "GAINS_REFUSED": "the simulated gains would be refused by a controller: no gains file "
-    "written (simulate)",
-    "LIMIT_TRIPPED": "a safety limit tripped (rig)",
-    "DEADLINE_MISSED": "missed-deadline budget exceeded (rig)",
-    "INTERRUPTED": "interrupted (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT; a rig run also SIGUSR1, "
-    "and stops at 0 V with its log)",
-}
-"""What each :class:`ExitCode` means (the ``cltune --help`` epilog)."""
+EXIT_MEANINGS: dict[str, str] = {code.name: code.meaning for code in ExitCode}
+"""What each :class:`ExitCode` means, by name."""
 
 RIG_EXIT: dict[str, ExitCode] = {
     "completed": ExitCode.OK,
@@ -122,7 +135,7 @@ that went elsewhere is :attr:`ExitCode.RECORD_ELSEWHERE` whatever the status."""
 
 def exit_codes_help() -> str:
     """``Exit codes: 0 done ...; 2 ...; ...``: every code and its meaning."""
-    return "Exit codes: " + "; ".join(f"{c.value} {EXIT_MEANINGS[c.name]}" for c in ExitCode) + "."
+    return "Exit codes: " + "; ".join(f"{c.value} {c.meaning}" for c in ExitCode) + "."
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -210,7 +223,14 @@ def add_command(
     **kwargs: Any,
 ) -> argparse.ArgumentParser:
     """Add the subcommand ``name`` (``help``, ``description``, ... in ``kwargs``) whose
-    ``run(args)`` returns the exit code; ``renamed``: see :class:`FieldFlags`."""
+    ``run(args)`` returns the exit code; ``renamed``: see :class:`FieldFlags`.
+
+    ``run``'s docstring is the command's text when ``kwargs`` give none: its first paragraph
+    the one-line ``help`` of ``cltune --help``, the rest the ``description`` of ``cltune
+    NAME --help``."""
+    first, _, rest = inspect.cleandoc(run.__doc__ or "").partition("\n\n")
+    kwargs.setdefault("help", " ".join(first.split()))
+    kwargs.setdefault("description", " ".join(rest.split()) or None)
     p = sub.add_parser(name, **kwargs)
     p.set_defaults(run=run, field_flags=FieldFlags(p, renamed or {}))
     return p
@@ -333,6 +353,33 @@ def gains_path(args: argparse.Namespace, *, required: bool) -> Path | None:
     return args.gains
 
 
+def add_whole(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    flag: str,
+    help: str,
+    *,
+    minimum: int | None,
+    metavar: str = "N",
+    default: int | None = None,
+) -> None:
+    """``flag N``: a whole number >= ``minimum`` (any whole number when None)."""
+    p.add_argument(flag, type=whole_number(minimum), default=default, metavar=metavar, help=help)
+
+
+def add_choice(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    flag: str,
+    choices: tuple[Any, ...],
+    help: str,
+    **kwargs: Any,
+) -> None:
+    """``flag {choices}``; its default is the first choice unless ``kwargs`` give one (or
+    ``required``)."""
+    if not kwargs.get("required"):
+        kwargs.setdefault("default", choices[0])
+    p.add_argument(flag, choices=choices, help=help, **kwargs)
+
+
 def add_samples(
     p: argparse.ArgumentParser | argparse._ArgumentGroup,
     help: str,
@@ -341,7 +388,7 @@ def add_samples(
     minimum: int,
 ) -> None:
     """``--samples N``: a whole number >= ``minimum``."""
-    p.add_argument("--samples", type=whole_number(minimum), default=default, metavar="N", help=help)
+    add_whole(p, "--samples", help, minimum=minimum, default=default)
 
 
 def add_seed(
@@ -352,7 +399,7 @@ def add_seed(
     minimum: int | None = 0,
 ) -> None:
     """``--seed S``: a whole number >= ``minimum`` (any whole number when None)."""
-    p.add_argument("--seed", type=whole_number(minimum), default=default, metavar="S", help=help)
+    add_whole(p, "--seed", help, minimum=minimum, metavar="S", default=default)
 
 
 # --------------------------------------------------------------------------- output folders

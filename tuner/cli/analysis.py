@@ -21,18 +21,19 @@ from plant.parameters import ACTUATOR_LIMIT_V
 from tuner.analysis import defaults
 from tuner.cli._common import (
     ExitCode,
+    add_choice,
     add_command,
     add_gains,
     add_out,
     add_samples,
     add_seed,
+    add_whole,
     finite_float,
     make_out_dir,
     out_folder,
     print_result,
     probability,
     reporter,
-    whole_number,
 )
 
 if TYPE_CHECKING:
@@ -65,12 +66,12 @@ def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
 
 def _add_parallel(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parallel simulation")
-    g.add_argument(
+    add_whole(
+        g,
         "--workers",
-        type=whole_number(1),
-        default=None,
+        "local worker processes (default: one per core; 1 = in this process)",
+        minimum=1,
         metavar="W",
-        help="local worker processes (default: one per core; 1 = in this process)",
     )
     g.add_argument(
         "--scheduler",
@@ -79,6 +80,11 @@ def _add_parallel(p: argparse.ArgumentParser) -> None:
         help="run the simulations on a Dask distributed cluster (e.g. tcp://host:8786); "
         "needs dask[distributed]; same results as the local pool",
     )
+
+
+def _certified(cert: Any) -> ExitCode:
+    """0 when the certificate certifies, else :attr:`ExitCode.NOT_CERTIFIED`."""
+    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
 
 
 def _gains_inputs(args: argparse.Namespace) -> tuple[LoadedGains, Any, Any, Path]:
@@ -103,23 +109,13 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
             "certificate.samples": "--samples",
             "certificate.validation_samples": "--validation-samples",
         },
-        help="certify robust stability of a gains file (LMIs) on the sampled loop or the "
-        "design model",
-        description="Default (--model sampled): the sampled N-mode loop that runs on the rig "
-        "([loop] table of --config: modes, rate, filters, gauge), for alpha read from the "
-        "strain gauge and from the tip angle: eigenvalues of every box vertex (all "
-        "dimensions, modal damping and gauge gain included) and Sobol sample, then a "
-        "discrete-time common quadratic Lyapunov function (best decay rate by bisection, "
-        "cutting planes, every answer verified in numpy). --model design: the continuous "
-        "design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region of attraction). "
-        "Exit 0 when certified, 3 when not, 2 on errors.",
     )
     add_gains(p)
-    p.add_argument(
+    add_choice(
+        p,
         "--model",
-        choices=defaults.CERTIFY_MODELS,
-        default="sampled",
-        help="sampled: the sampled N-mode loop; design: the continuous design model",
+        defaults.CERTIFY_MODELS,
+        "sampled: the sampled N-mode loop; design: the continuous design model",
     )
     g = p.add_argument_group("certificate")
     add_samples(
@@ -131,15 +127,14 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
     )
     add_seed(g, f"seed of those samples (default: {defaults.CERTIFICATE_SEED})")
     g.add_argument("--no-vertices", action="store_true", help="leave out the 2^d vertices")
-    solvers = defaults.SDP_SOLVERS
-    g.add_argument("--solver", choices=solvers, default=solvers[0], help="SDP solver")
-    g.add_argument(
+    add_choice(g, "--solver", defaults.SDP_SOLVERS, "SDP solver")
+    add_whole(
+        g,
         "--validation-samples",
-        type=whole_number(0),
-        default=None,
-        metavar="M",
-        help="fresh iid box plants checked against the certificate afterwards "
+        "fresh iid box plants checked against the certificate afterwards "
         f"(default: {defaults.CERTIFICATE_VALIDATION_SAMPLES})",
+        minimum=0,
+        metavar="M",
     )
     g.add_argument(
         "--roa-decay",
@@ -175,6 +170,16 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
 
 
 def _run_certify(args: argparse.Namespace) -> ExitCode:
+    """certify robust stability of a gains file (LMIs) on the sampled loop or the design model
+
+    Default (--model sampled): the sampled N-mode loop that runs on the rig ([loop] table of
+    --config: modes, rate, filters, gauge), for alpha read from the strain gauge and from
+    the tip angle: eigenvalues of every box vertex (all dimensions, modal damping and gauge
+    gain included) and Sobol sample, then a discrete-time common quadratic Lyapunov function
+    (best decay rate by bisection, cutting planes, every answer verified in numpy). --model
+    design: the continuous design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region
+    of attraction). Exit 0 when certified, 3 when not, 2 on errors.
+    """
     from tuner.analysis.certificate import (
         SampledCertificateOptions,
         certify_sampled,
@@ -200,7 +205,7 @@ def _run_certify(args: argparse.Namespace) -> ExitCode:
     make_out_dir(out)
     write(cert, out)
     print_result(cert.markdown(), out)
-    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
+    return _certified(cert)
 
 
 # --------------------------------------------------------------------------- validate
@@ -391,25 +396,13 @@ def _run_validate_high(
 
 # --------------------------------------------------------------------------- pareto
 def _add_pareto(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "pareto",
-        _run_pareto,
-        renamed={"objective": None},  # a bare objective is the [objective] table
-        help="Pareto front of specifications: minimum worst-case settling time against the "
-        "deflection limit",
-        description="Spec objective (default): sweeps spec.peak_alpha_deg_max (--alpha-limits, "
-        "default 12 to 2 deg), solving the spec problem at each limit warm-started from its "
-        "neighbour, checks each point on a hold-out set and the high-fidelity loop, and plots "
-        "the front with the paper, PFL and LQR; writes pareto.json, pareto.md, pareto.png. "
-        "With --objective weighted: the epsilon-constraint sweep of the weighted surrogates "
-        "(a [pareto] table in --config sets its details; writes heatmaps.png too).",
-    )
-    p.add_argument(
+    p = add_command(sub, "pareto", _run_pareto, renamed={"objective": None})
+    add_choice(
+        p,
         "--objective",
-        choices=("spec", "weighted"),
+        ("spec", "weighted"),
+        "spec (default) or weighted (the surrogate sweep)",
         default=None,
-        help="spec (default) or weighted (the surrogate sweep)",
     )
     p.add_argument(
         "--alpha-limits",
@@ -420,23 +413,18 @@ def _add_pareto(sub: argparse._SubParsersAction) -> None:
         f"(default: {','.join(f'{a:g}' for a in defaults.PARETO_ALPHA_LIMITS)})",
     )
     w = p.add_argument_group("weighted sweep (default: the config's [pareto] table)")
-    w.add_argument(
+    add_choice(
+        w,
         "--mode",
-        choices=("epsilon,c0", "all", "both"),
+        ("epsilon,c0", "all", "both"),
+        "which gains are free (default: both)",
         default=None,
-        help="which gains are free (default: both)",
     )
     for flag, lo, metavar, what, shown in (
         ("--points", 2, "N", "points per front", defaults.PARETO_POINTS),
         ("--grid", 0, "G", "heat-map cells per axis; 0: no heat maps", defaults.PARETO_GRID),
     ):
-        w.add_argument(
-            flag,
-            type=whole_number(lo),
-            default=None,
-            metavar=metavar,
-            help=f"{what} (default: {shown})",
-        )
+        add_whole(w, flag, f"{what} (default: {shown})", minimum=lo, metavar=metavar)
     w.add_argument(
         "--cold", action="store_true", help="no warm starts (every point from the start gains)"
     )
@@ -463,6 +451,16 @@ def _pareto_table(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _run_pareto(args: argparse.Namespace) -> ExitCode:
+    """Pareto front of specifications: minimum worst-case settling time against the deflection
+    limit
+
+    Spec objective (default): sweeps spec.peak_alpha_deg_max (--alpha-limits, default 12 to
+    2 deg), solving the spec problem at each limit warm-started from its neighbour, checks
+    each point on a hold-out set and the high-fidelity loop, and plots the front with the
+    paper, PFL and LQR; writes pareto.json, pareto.md, pareto.png. With --objective
+    weighted: the epsilon-constraint sweep of the weighted surrogates (a [pareto] table in
+    --config sets its details; writes heatmaps.png too).
+    """
     from tuner.analysis.pareto import run_pareto
     from tuner.analysis.study_kinds import (
         analysis_config,
@@ -504,17 +502,7 @@ def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> ExitCode:
 
 # --------------------------------------------------------------------------- robustness
 def _add_robustness(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "robustness",
-        _run_robustness,
-        help="design-model certificate + Monte Carlo of a gains file against the paper, PFL "
-        "and LQR",
-        description="Runs certify --model design on the gains file and on the paper's gains, "
-        "then validate with --compare paper pfl lqr (design model); writes every file of both "
-        "and summary.md. Exit 0 when the gains file is certified on the design model, 3 when "
-        "not. For the loop that runs, use certify and validate --fidelity high.",
-    )
+    p = add_command(sub, "robustness", _run_robustness)
     add_gains(p)
     add_samples(p, "Monte Carlo plants", default=defaults.MONTE_CARLO_SAMPLES, minimum=1)
     add_seed(p, "Monte Carlo seed", default=defaults.MONTE_CARLO_SEED)
@@ -523,6 +511,13 @@ def _add_robustness(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_robustness(args: argparse.Namespace) -> ExitCode:
+    """design-model certificate + Monte Carlo of a gains file against the paper, PFL and LQR
+
+    Runs certify --model design on the gains file and on the paper's gains, then validate
+    with --compare paper pfl lqr (design model); writes every file of both and summary.md.
+    Exit 0 when the gains file is certified on the design model, 3 when not. For the loop
+    that runs, use certify and validate --fidelity high.
+    """
     from plant._io import atomic_write_text
     from tuner.analysis.study_kinds import (
         analysis_config,
@@ -551,25 +546,12 @@ def _run_robustness(args: argparse.Namespace) -> ExitCode:
         )
     atomic_write_text(out / "summary.md", "# cltune robustness\n\n" + text)
     print_result(text, out)
-    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
+    return _certified(cert)
 
 
 # --------------------------------------------------------------------------- margins
 def _add_margins(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "margins",
-        _run_margins,
-        help="stability margins of a gains file on the sampled loop, broken at the plant input",
-        description="The loop that runs ([loop] table of --config), broken at the applied "
-        "voltage, unsaturated, closed loop 1/(1 + L), for alpha read from the strain gauge "
-        "and from the tip angle: the balanced disk margin (with the gain and phase it "
-        "guarantees), the modulus margin min |1 + L|, the lower and upper gain margins, the "
-        "phase margin and the exact delay margin of every scenario of the hold-out set the "
-        "tune uses (--samples, --seed) and of the box corners, the worst of each with its "
-        "plant, and a local search over the box from the worst samples (docs/margins.md). "
-        "Writes margins.json, margins.md and two figures. Exit 0 when computed, 2 on errors.",
-    )
+    p = add_command(sub, "margins", _run_margins)
     add_gains(p)
     g = p.add_argument_group("scenarios")
     add_samples(
@@ -587,6 +569,17 @@ def _add_margins(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_margins(args: argparse.Namespace) -> ExitCode:
+    """stability margins of a gains file on the sampled loop, broken at the plant input
+
+    The loop that runs ([loop] table of --config), broken at the applied voltage,
+    unsaturated, closed loop 1/(1 + L), for alpha read from the strain gauge and from the
+    tip angle: the balanced disk margin (with the gain and phase it guarantees), the modulus
+    margin min |1 + L|, the lower and upper gain margins, the phase margin and the exact
+    delay margin of every scenario of the hold-out set the tune uses (--samples, --seed) and
+    of the box corners, the worst of each with its plant, and a local search over the box
+    from the worst samples (docs/margins.md). Writes margins.json, margins.md and two
+    figures. Exit 0 when computed, 2 on errors.
+    """
     from tuner.analysis.margin_study import margin_study, require_margin_memory, write_margins
 
     loaded, cfg, box, out = _gains_inputs(args)

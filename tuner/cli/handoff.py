@@ -26,20 +26,7 @@ __all__ = ["add_commands"]
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``migrate`` and ``export`` to the ``cltune`` subcommands."""
-    p = add_command(
-        sub,
-        "migrate",
-        _run_migrate,
-        help="rewrite a version-1 gains file as version 2 (self-describing)",
-        description="Read a gains file of schema version 1, check it as the loader does, and "
-        "write it as version 2: the same gains and K, with the loop rate, the "
-        "derivative filters, the sensor calibration and the sign conventions stated "
-        "(docs/design.md section 5). Version 1 assumed the rig's defaults; a validation record "
-        "names its loop, which then decides. Version 1's validation record is not bound to "
-        "the gains: when the file has one, migrate runs the stability check again on that "
-        "loop (the default hold-out set and box corners, a few seconds) and records the new "
-        "verdict, bound to the file (validation.bound).",
-    )
+    p = add_command(sub, "migrate", _run_migrate)
     add_gains(p, "the version-1 gains file")
     add_out(
         p,
@@ -60,6 +47,16 @@ def _add_force(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _run_migrate(args: argparse.Namespace) -> ExitCode:
+    """rewrite a version-1 gains file as version 2 (self-describing)
+
+    Read a gains file of schema version 1, check it as the loader does, and write it as
+    version 2: the same gains and K, with the loop rate, the derivative filters, the sensor
+    calibration and the sign conventions stated (docs/design.md section 5). Version 1
+    assumed the rig's defaults; a validation record names its loop, which then decides.
+    Version 1's validation record is not bound to the gains: when the file has one, migrate
+    runs the stability check again on that loop (the default hold-out set and box corners, a
+    few seconds) and records the new verdict, bound to the file (validation.bound).
+    """
     from tuner.control.gains_file import load_gains_file, write_gains_document
 
     loaded = load_gains_file(args.gains, require_validation=False)
@@ -106,19 +103,7 @@ imports no CasADi)."""
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "export",
-        _run_export,
-        help="write a gains file as MATLAB, .mat, C or standalone Python code",
-        description="Check a gains file as a controller's loader does, then write the law for "
-        "another controller: --to matlab (cltune_gains.m, a script defining the struct "
-        "cltune_gains), mat (cltune_gains.mat, the same struct), c (cltune_gains.h, a C99 "
-        "header with cltune_reset / cltune_step) or python (cltune_gains.py, standard library "
-        "only). Every number is the file's, printed so it round-trips exactly; every export "
-        "states its provenance (source, sha256, versions, validation, loop). docs/handoff.md "
-        "shows each route step by step.",
-    )
+    p = add_command(sub, "export", _run_export)
     add_gains(p, "the gains file (schema version 1 or 2)")
     p.add_argument(
         "--to", required=True, choices=EXPORT_TARGETS, help="what to write (one file in --out)"
@@ -133,6 +118,15 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> ExitCode:
+    """write a gains file as MATLAB, .mat, C or standalone Python code
+
+    Check a gains file as a controller's loader does, then write the law for another
+    controller: --to matlab (cltune_gains.m, a script defining the struct cltune_gains), mat
+    (cltune_gains.mat, the same struct), c (cltune_gains.h, a C99 header with cltune_reset /
+    cltune_step) or python (cltune_gains.py, standard library only). Every number is the
+    file's, printed so it round-trips exactly; every export states its provenance (source,
+    sha256, versions, validation, loop). docs/handoff.md shows each route step by step.
+    """
     from plant._io import atomic_write_bytes
     from tuner.control.export import FILE_NAMES, export_source, read_for_export, render
 

@@ -28,6 +28,7 @@ from plant.sensors import SensorSpec
 from tuner.cli._common import (
     RIG_EXIT,
     ExitCode,
+    add_choice,
     add_command,
     add_gains,
     add_out,
@@ -118,34 +119,39 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------- rig
+RIG_DESCRIPTION = (
+    "Run a gains file on a rig at a fixed rate: V = clip(K . e, +-V_max), velocities from "
+    "derivative filters, stop on tip-deflection / hub-angle limits and on missed deadlines, "
+    "0 V on every exit. Writes log.csv, metrics.json and compare.png (measured vs the sampled "
+    "3-mode loop prediction). A step run is settled only if the tip stays inside the 2 % band "
+    "for 0.5 s before the end; otherwise its verdict is 'not settled', or 'limit cycle' when "
+    f"the last {LIMIT_CYCLE_WINDOW_S:g} s still oscillates with the voltage saturated more "
+    "than 10 % of it."
+)
+"""The description of ``cltune rig --help``."""
+RIG_EPILOG = (
+    f"Exit codes: 0 completed (a step run also settled); {_E.ERROR} bad input, or a gains "
+    "file without a passed validation (see --accept-unvalidated), nothing run; "
+    f"{_E.RIG_FAULT} rig fault; {_E.NOT_SETTLED} step not settled or limit cycle; "
+    f"{_E.RECORD_ELSEWHERE} the rig ran but its record could not be completed in the out "
+    f"folder: it is in the rescue folder named on stderr; {_E.LIMIT_TRIPPED} a safety limit "
+    f"tripped; {_E.DEADLINE_MISSED} missed-deadline budget exceeded; {_E.INTERRUPTED} "
+    "interrupted (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at the next tick, the log "
+    "kept)."
+)
+"""The exit codes of ``cltune rig`` (:data:`~tuner.cli._common.RIG_EXIT`), its help's end."""
+
+
 def _add_rig(sub: argparse._SubParsersAction) -> None:
     p = add_command(
-        sub,
-        "rig",
-        _run_rig,
-        renamed=RENAMED,
-        help="run gains on a rig (simulated or Quanser) with safety limits and a log",
-        description="Run a gains file on a rig at a fixed rate: V = clip(K . e, +-V_max), "
-        "velocities from derivative filters, stop on tip-deflection / hub-angle limits and on "
-        "missed deadlines, 0 V on every exit. Writes log.csv, metrics.json and compare.png "
-        "(measured vs the sampled 3-mode loop prediction). A step run is settled only if the "
-        "tip stays inside the 2 % band for 0.5 s before the end; otherwise its verdict is "
-        f"'not settled', or 'limit cycle' when the last {LIMIT_CYCLE_WINDOW_S:g} s still "
-        "oscillates with the voltage saturated more than 10 % of it.",
-        epilog=f"Exit codes: 0 completed (a step run also settled); {_E.ERROR} bad input, or "
-        "a gains file without a passed validation (see --accept-unvalidated), nothing run; "
-        f"{_E.RIG_FAULT} rig fault; {_E.NOT_SETTLED} step not settled or limit cycle; "
-        f"{_E.RECORD_ELSEWHERE} the rig ran but its record could not be completed in the out "
-        f"folder: it is in the rescue folder named on stderr; {_E.LIMIT_TRIPPED} a safety "
-        f"limit tripped; {_E.DEADLINE_MISSED} missed-deadline budget exceeded; "
-        f"{_E.INTERRUPTED} interrupted (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at "
-        "the next tick, the log kept).",
+        sub, "rig", _run_rig, renamed=RENAMED, description=RIG_DESCRIPTION, epilog=RIG_EPILOG
     )
-    p.add_argument(
+    add_choice(
+        p,
         "--backend",
-        choices=("sim", "quanser"),
+        ("sim", "quanser"),
+        "sim: the simulated high-fidelity rig; quanser: a Quanser HIL board",
         required=True,
-        help="sim: the simulated high-fidelity rig; quanser: a Quanser HIL board",
     )
     add_gains(p, "the gains file (JSON) to run", alias=True)
     p.add_argument(
@@ -259,11 +265,11 @@ def _add_numbers(
 
 
 def _add_experiment_flags(e: argparse._ArgumentGroup) -> None:
-    e.add_argument(
+    add_choice(
+        e,
         "--experiment",
-        choices=EXPERIMENTS,
-        default="step",
-        help="step: closed-loop step; pulse: open-loop voltage doublets with 0 V "
+        EXPERIMENTS,
+        "step: closed-loop step; pulse: open-loop voltage doublets with 0 V "
         "free-oscillation segments, for `cltune identify`",
     )
     _add_numbers(e, _PULSE_FLAGS)
@@ -442,6 +448,7 @@ def _quanser_rig(args: argparse.Namespace, loaded: LoadedGains) -> QuanserRig:
 
 
 def _run_rig(args: argparse.Namespace) -> ExitCode:
+    """run gains on a rig (simulated or Quanser) with safety limits and a log"""
     from tuner.control.gains_file import load_gains_file
     from tuner.hardware.runner import run_rig
 
@@ -479,20 +486,7 @@ def _run_rig(args: argparse.Namespace) -> ExitCode:
 
 # --------------------------------------------------------------------------- identify
 def _add_identify(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "identify",
-        _run_identify,
-        help="identify K_st, link damping, motor constant and hub friction from a rig log",
-        description="Estimate the link stiffness and damping (CasADi least squares with the "
-        "hub angle as input, and the free-oscillation log decrement of a pulse log) and the "
-        "motor constant K_t = K_m and viscous friction B_eq (output-error fit of the hub) "
-        "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`. "
-        "Refuses (exit 8, nothing written) a log with a sign or channel mistake, a fit that "
-        "ends at a bound, or an estimate outside 1/3-3 x the base values (B_eq 1/5-5 x); "
-        "writes the file, warns and exits 9 when an estimate's 95 % confidence interval is "
-        "wider than its tolerance (docs/hardware.md section 6).",
-    )
+    p = add_command(sub, "identify", _run_identify)
     p.add_argument("log", type=Path, help="log.csv written by `cltune rig`")
     add_out(p, "params.toml beside the log", metavar="FILE", what="parameters TOML to write")
     p.add_argument(
@@ -502,12 +496,7 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="base parameters TOML for the fixed values (default: the log's nominal ones)",
     )
-    p.add_argument(
-        "--stiffness-from",
-        choices=("lsq", "logdec"),
-        default="lsq",
-        help="which K_st estimate to write",
-    )
+    add_choice(p, "--stiffness-from", ("lsq", "logdec"), "which K_st estimate to write")
     p.add_argument(
         "--force",
         action="store_true",
@@ -536,6 +525,17 @@ def _identify_wrote(path: Path) -> bool:
 
 
 def _run_identify(args: argparse.Namespace) -> ExitCode:
+    """identify K_st, link damping, motor constant and hub friction from a rig log
+
+    Estimate the link stiffness and damping (CasADi least squares with the hub angle as
+    input, and the free-oscillation log decrement of a pulse log) and the motor constant K_t
+    = K_m and viscous friction B_eq (output-error fit of the hub) from a `cltune rig` log;
+    write a parameters TOML for `cltune tune --params`. Refuses (exit 8, nothing written) a
+    log with a sign or channel mistake, a fit that ends at a bound, or an estimate outside
+    1/3-3 x the base values (B_eq 1/5-5 x); writes the file, warns and exits 9 when an
+    estimate's 95 % confidence interval is wider than its tolerance (docs/hardware.md
+    section 6).
+    """
     from tuner.hardware.identify import IdentifyRefused, run_identify
 
     out = args.out if args.out is not None else args.log.parent / "params.toml"

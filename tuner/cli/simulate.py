@@ -22,6 +22,7 @@ from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V, VOLTAGE_LIMIT_MAX_V, FlexibleLinkParams
 from tuner.cli._common import (
     ExitCode,
+    add_choice,
     add_command,
     add_gains,
     add_out,
@@ -61,15 +62,7 @@ RENAMED = {
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate`` to the ``cltune`` subcommands."""
-    p = add_command(
-        sub,
-        "simulate",
-        _run_simulate,
-        renamed=RENAMED,
-        help="simulate a step response of the design model",
-        description="Simulate the flexible link under a controller and write "
-        "metrics.json, gains.json (CL) and response.png.",
-    )
+    p = add_command(sub, "simulate", _run_simulate, renamed=RENAMED)
     _add_gain_flags(p)
     _add_run_flags(p)
     _add_baseline_flags(p.add_argument_group("baselines"))
@@ -100,11 +93,11 @@ def _add_gain_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
+    add_choice(
+        p,
         "--controller",
-        choices=("cl", "pfl", "lqr"),
-        default="cl",
-        help="the CL law, partial feedback linearisation (PFL) or LQR",
+        ("cl", "pfl", "lqr"),
+        "the CL law, partial feedback linearisation (PFL) or LQR",
     )
     p.add_argument(
         "--params",
@@ -122,11 +115,12 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--dt", type=positive_float, default=1e-3, metavar="S", help="integration step [s]"
     )
-    p.add_argument(
+    add_choice(
+        p,
         "--friction",
-        choices=FRICTION_MODES,
+        FRICTION_MODES,
+        "CL/PFL friction handling (default: the gains file's, else compensate)",
         default=None,
-        help="CL/PFL friction handling (default: the gains file's, else compensate)",
     )
     p.add_argument(
         "--voltage-limit",
@@ -212,6 +206,11 @@ def _law(args: argparse.Namespace, plant: _Plant) -> LinearLaw:
 
 
 def _run_simulate(args: argparse.Namespace) -> ExitCode:
+    """simulate a step response of the design model
+
+    Simulate the flexible link under a controller and write metrics.json, gains.json (CL)
+    and response.png.
+    """
     from plant._io import atomic_write_json, check_target
     from tuner.sim.closed_loop import (
         DESIGN_MODEL_LABEL,

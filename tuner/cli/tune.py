@@ -20,11 +20,11 @@ from tuner.cli._common import (
     add_command,
     add_out,
     add_seed,
+    add_whole,
     finite_float,
     out_folder,
     print_result,
     reporter,
-    whole_number,
 )
 from tuner.tuning.defaults import default_config_document
 
@@ -195,14 +195,13 @@ def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> No
             help=what.format(cvar_beta=beta, worst_pct=round(100 * (1 - beta), 6))
             + f" (default: {default[table][dest]})",
         )
-    g.add_argument(
+    add_whole(
+        g,
         "--scenarios",
-        type=whole_number(1),
-        default=None,
-        metavar="N",
-        help="plant scenarios the optimiser tunes on: N samples of the uncertainty box "
+        "plant scenarios the optimiser tunes on: N samples of the uncertainty box "
         "(the config's [uncertainty] table; more: more robust, slower; a fresh hold-out "
         f"set and the box corners check the result) (default: {default['tune']['scenarios']})",
+        minimum=1,
     )
     add_seed(
         g,

@@ -47,7 +47,14 @@ from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, describe_rig, format_row
 
-__all__ = ["RIG_STOP_SIGNALS", "LoopEnd", "Progress", "run_paced", "stop_signals"]
+__all__ = [
+    "RIG_STOP_SIGNALS",
+    "LoopEnd",
+    "Progress",
+    "handling_signals",
+    "run_paced",
+    "stop_signals",
+]
 
 Progress = Callable[[str], None]
 """Called with a line of text about once per second of experiment time."""
@@ -123,15 +130,25 @@ def stop_signals(received: list[str]) -> Iterator[None]:
     A SIGINT that the process was started ignoring (a background job of a script) is
     handled too: a rig run must stop on ``kill -INT``.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
 
     def handler(signum: int, frame: Any) -> None:
         if len(received) < 100:  # a burst of signals is one request to stop
             received.append(signal.Signals(signum).name)
 
-    previous = {s: signal.signal(s, handler) for s in RIG_STOP_SIGNALS}
+    with handling_signals(RIG_STOP_SIGNALS, handler):
+        yield
+
+
+@contextlib.contextmanager
+def handling_signals(
+    signals: tuple[int, ...], handler: Callable[[int, Any], None]
+) -> Iterator[None]:
+    """``handler`` handles ``signals`` until the block ends, then the previous handlers are
+    back (main thread only: elsewhere Python takes no signals, and nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, handler) for s in signals}
     try:
         yield
     finally:
