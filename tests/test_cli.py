@@ -890,3 +890,12 @@ def test_every_writing_command_ends_with_one_wrote_line(tmp_path, capsys) -> Non
         capsys,
     )
     assert code == 0 and out.splitlines()[-1].startswith(f"wrote {tmp_path / 'x'}/cltune_gains")
+
+
+def test_migrate_never_replaces_its_input_even_with_force(tmp_path, capsys) -> None:
+    source = tmp_path / "old.json"
+    shutil.copy(Path(__file__).with_name("data") / "gains_v1_default_tune.json", source)
+    before = source.read_bytes()
+    code, _, err = _run(["migrate", str(source), "--out", str(source), "--force"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "is the input" in err
+    assert source.read_bytes() == before

@@ -557,13 +557,13 @@ def _run_identify(args: argparse.Namespace) -> ExitCode:
         )
     except IdentifyRefused as exc:
         for line in exc.lines():
-            print(f"cltune identify: {line}", file=sys.stderr)
+            quiet_print(f"cltune identify: {line}", file=sys.stderr)
         return ExitCode.IDENTIFY_REFUSED
     quiet_print(result.report())
     print_wrote(toml_path, f" and {json_path}")
     if result.uncertain:
         for line in result.uncertain:
-            print(f"cltune identify: warning: {line}", file=sys.stderr)
+            quiet_print(f"cltune identify: warning: {line}", file=sys.stderr)
         return ExitCode.IDENTIFY_UNCERTAIN
     quiet_print(f"next: cltune tune --params {toml_path}")
     return ExitCode.OK
