@@ -899,3 +899,17 @@ def test_migrate_never_replaces_its_input_even_with_force(tmp_path, capsys) -> N
     code, _, err = _run(["migrate", str(source), "--out", str(source), "--force"], capsys)
     assert code == 2 and err.count("\n") == 1 and "is the input" in err
     assert source.read_bytes() == before
+
+
+def test_tune_result_names_its_models() -> None:
+    """The tune's printed result opens with the model it tuned on and the one that decided."""
+    from tuner.cli.tune import _model_line
+    from tuner.tuning.config import load_tune_config
+
+    sampled = load_tune_config()
+    assert _model_line(sampled) == f"tuned and checked on the {sampled.loop.label}"
+    design = load_tune_config(
+        overrides={"loop": {"model": "design"}, "tune": {"objective": "weighted"}}
+    )
+    line = _model_line(design)
+    assert line.startswith("tuned on the design model") and line.endswith(design.loop.label)

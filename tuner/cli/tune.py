@@ -24,6 +24,7 @@ from tuner.cli._common import (
     finite_float,
     out_folder,
     print_result,
+    quiet_print,
     reporter,
 )
 from tuner.tuning.defaults import default_config_document
@@ -272,5 +273,15 @@ def _run_tune(args: argparse.Namespace) -> ExitCode:
     cfg = load_tune_config(args.config, overrides=_overrides(args), params_file=args.params)
     out = out_folder(args.out, "tune")
     outcome = run_tune_job(cfg, out, progress=reporter(args), modes=args.mode)
+    quiet_print(f"model: {_model_line(cfg)}")
     print_result(outcome.summary, out, "" if outcome.gains_written else " (gains.json not written)")
     return ExitCode.OK if outcome.shipped else ExitCode.NO_GAINS_SHIPPED
+
+
+def _model_line(cfg: Any) -> str:
+    """Which model the tune optimised on and which one decided whether the gains ship."""
+    if cfg.loop_model == "sampled":
+        return f"tuned and checked on the {cfg.loop.label}"
+    from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
+
+    return f"tuned on the {DESIGN_MODEL_LABEL}; checked on the {cfg.loop.label}"
