@@ -33,6 +33,7 @@ from tuner.cli._common import (
     out_folder,
     print_result,
     probability,
+    quiet_print,
     reporter,
 )
 
@@ -467,6 +468,7 @@ def _run_pareto(args: argparse.Namespace) -> ExitCode:
         pareto_config_from_mapping,
         pareto_markdown,
     )
+    from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
     from tuner.sim.parallel import make_executor
 
     cfg = analysis_config(args.config)
@@ -476,6 +478,10 @@ def _run_pareto(args: argparse.Namespace) -> ExitCode:
     out = out_folder(args.out, "pareto")
     with make_executor(args.workers, args.scheduler) as ex:
         doc = run_pareto(cfg, pcfg, out, executor=ex, progress=reporter(args))
+    quiet_print(
+        f"model: {DESIGN_MODEL_LABEL} (surrogates and exact metrics); the stability of "
+        f"every front point checked on the {cfg.loop.label}"
+    )
     print_result(pareto_markdown(doc), out)
     return ExitCode.OK
 
