@@ -20,7 +20,6 @@ from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
 from tuner.analysis.montecarlo import (
     Candidate,
-    YieldSpec,
     box_matrix,
     iid_unit_samples,
     run_monte_carlo,
@@ -33,6 +32,8 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.sampled_loop import LoopModel
+from tuner.tuning.specification import SPEC_COLUMNS, Specification
 
 SPEC = SimulationSpec(duration=1.0)
 BOX = UncertaintyBox.default()
@@ -82,29 +83,50 @@ def test_bound_errors(args, match):
 
 
 # --------------------------------------------------------------------------- the spec
-def test_yield_spec_defaults_and_mask():
-    spec = YieldSpec()
-    assert spec.limits == {"settling_time_s": 1.5, "peak_tip_deflection_deg": 10.0}
-    M = np.zeros((4, len(METRIC_NAMES)))
+def test_specification_mask_on_design_metrics():
+    """The one Specification judges the design model's metrics: settled, overshoot, peak tip
+    deflection and (when given) the settling time; the gauge's column it lacks is not judged."""
+    spec = Specification(settling_s_max=1.5, peak_alpha_deg_max=10.0, overshoot_pct_max=5.0)
+    M = np.zeros((5, len(METRIC_NAMES)))
     ts, pa = METRIC_NAMES.index("settling_time_s"), METRIC_NAMES.index("peak_tip_deflection_deg")
-    M[:, ts] = [1.0, 1.5, 1.6, math.inf]
-    M[:, pa] = [10.0, 3.0, 3.0, 3.0]
-    np.testing.assert_array_equal(spec.passed(M), [True, True, False, False])
+    M[:, ts] = [1.0, 1.5, 1.6, math.inf, 1.0]
+    M[:, pa] = [10.0, 3.0, 3.0, 3.0, 3.0]
+    M[4, METRIC_NAMES.index("overshoot_pct")] = 5.5
+    np.testing.assert_array_equal(spec.passed(M, METRIC_NAMES), [True, True, False, False, False])
+
+
+def test_specification_mask_on_sampled_columns():
+    """On the sampled loop's columns the gauge's reading is judged too, and a record that
+    never settles fails even without a settling-time limit."""
+    spec = Specification()
+    rows = np.array(
+        [
+            [0.8, 1.0, 5.0, 5.9, 9.0],
+            [0.8, 1.0, 5.0, 6.1, 9.0],  # the gauge reads more than 6 deg
+            [math.inf, 1.0, 5.0, 5.0, 9.0],  # not settled
+            [9.0, 4.9, 6.0, 6.0, 99.0],  # slow but inside every limit (no settling limit)
+        ]
+    )
+    np.testing.assert_array_equal(spec.passed(rows, SPEC_COLUMNS), [True, False, False, True])
 
 
 @pytest.mark.parametrize(
-    ("limits", "match"),
+    ("table", "match"),
     [
-        ({"settling": 1.0}, r"spec: unknown metric 'settling'; known: settling_time_s"),
-        ({"overshoot_pct": -1}, r"spec.overshoot_pct: must be finite and >= 0, got -1"),
-        ({"overshoot_pct": math.inf}, r"spec.overshoot_pct: must be finite and >= 0, got inf"),
-        ({"overshoot_pct": True}, r"spec.overshoot_pct: expected a real number, got True"),
-        ({}, r"spec: expected at least one metric limit"),
+        ({"settling": 1.0}, r"spec: unknown field\(s\) settling; known: band"),
+        ({"overshoot_pct_max": -1}, r"spec.overshoot_pct_max: must be finite and >= 0, got -1"),
+        ("x", r"spec: expected a table of specification fields"),
     ],
 )
-def test_yield_spec_errors(limits, match):
+def test_specification_from_dict_errors(table, match):
     with pytest.raises(ConfigError, match=match):
-        YieldSpec(limits=limits)
+        Specification.from_dict(table)
+
+
+def test_specification_round_trip_of_a_gains_file_record():
+    spec = Specification(settling_s_max=1.2, steps_deg=(40.0,))
+    assert Specification.from_dict(spec.to_dict()) == spec
+    assert Specification.from_dict(Specification().to_dict()).settling_s_max == math.inf
 
 
 # --------------------------------------------------------------------------- sampling
@@ -166,8 +188,8 @@ def mc():
         Candidate("paper", cl_law(), SPEC),
         Candidate("lqr", lqr_law(), SimulationSpec(duration=1.0, v_max=6.0)),
     ]
-    spec = YieldSpec(limits={"settling_time_s": 0.9, "peak_tip_deflection_deg": 10.0})
-    return run_monte_carlo(cands, BOX, samples=24, seed=4, yield_spec=spec, confidence=0.95)
+    spec = Specification(settling_s_max=0.9, peak_alpha_deg_max=10.0, overshoot_pct_max=1e3)
+    return run_monte_carlo(cands, BOX, samples=24, seed=4, specification=spec, confidence=0.95)
 
 
 @pytest.mark.slow
@@ -209,7 +231,7 @@ def test_same_seed_same_plants_and_numbers(mc):
         BOX,
         samples=24,
         seed=4,
-        yield_spec=mc.yield_spec,
+        specification=mc.specification,
         confidence=0.95,
     )
     np.testing.assert_array_equal(again.P, mc.P)
@@ -226,7 +248,9 @@ def test_files_and_summary(mc, tmp_path):
     doc = json.loads((tmp_path / "montecarlo.json").read_text())
     assert doc["samples"] == 24 and doc["seed"] == 4
     assert set(doc["controllers"]) == {"tuned", "paper", "lqr"}
-    assert doc["controllers"]["paper"]["metrics"]["settling_time_s"]["max"] == "inf"
+    assert doc["controllers"]["paper"]["metrics"]["settling_time_s"]["worst"] == "inf"
+    assert doc["spec"]["settling_s_max"] == 0.9 and doc["model"] == mc.model
+    assert doc["verdict"]["passed"] is (mc.controllers["tuned"].violations == 0)
     data = np.load(tmp_path / "montecarlo_samples.npz")
     np.testing.assert_array_equal(data["metrics_lqr"], mc.controllers["lqr"].metrics)
     text = summary_markdown(mc)
@@ -243,3 +267,43 @@ def test_run_errors():
         run_monte_carlo([c], BOX, samples=0)
     with pytest.raises(ConfigError, match=r"^confidence: must be finite and in \(0, 1\)"):
         run_monte_carlo([c], BOX, samples=3, confidence=1.5)
+
+
+# --------------------------------------------------------------------------- sampled loop
+def test_sampled_loop_judges_every_step_by_the_spec():
+    """On the sampled loop each plant's metrics are the worst over the spec's steps of the
+    tune's hold-out records (spec_rows), and the verdict is the spec on them."""
+    from tuner.sim.sampled_loop import discretise
+    from tuner.tuning.specification import spec_rows
+
+    law = cl_law(CLGains(epsilon=2.2, c0=2.8))
+    spec = Specification(steps_deg=(50.0, 20.0))
+    exp = SimulationSpec(duration=3.0)
+    loop = LoopModel(n_modes=2)
+    res = run_monte_carlo(
+        [Candidate("tuned", law, exp)], BOX, specification=spec, loop=loop, samples=6, seed=5
+    )
+    c = res.controllers["tuned"]
+    assert c.columns == SPEC_COLUMNS and c.metrics.shape == (6, len(SPEC_COLUMNS))
+    plants = discretise(BOX.scenarios_at_unit(res.unit), loop)
+    rows = spec_rows(law.K, plants, spec, duration=3.0, v_max=exp.v_max).reshape(2, 6, -1)
+    np.testing.assert_allclose(c.metrics, rows.max(axis=0))
+    np.testing.assert_array_equal(c.passed, spec.passed(c.metrics))
+    assert res.model == loop.label and res.passed is (c.violations == 0)
+    assert "sampled 2-mode loop" in summary_markdown(res).splitlines()[0]
+
+
+def test_metric_summary_is_the_one_table():
+    """tuner.sim.metrics.metric_summary: worst, median, best, mean (inf with a non-finite
+    value) and the settled share; the spec summary's worst and median are its numbers."""
+    from tuner.sim.metrics import metric_summary
+    from tuner.tuning.specification import spec_summary
+
+    rows = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [math.inf, 0.0, 1.0, 2.0, 3.0], [2.0] * 5])
+    t = metric_summary(rows, SPEC_COLUMNS)
+    assert t["count"] == 3 and t["settled_fraction"] == pytest.approx(2 / 3)
+    assert t["settling_time_s"] == {"worst": math.inf, "median": 2.0, "best": 1.0, "mean": math.inf}
+    assert t["overshoot_pct"]["mean"] == pytest.approx(4 / 3)
+    s = spec_summary(rows, Specification())
+    assert s["worst"] == {k: t[k]["worst"] for k in SPEC_COLUMNS}
+    assert s["median"] == {k: t[k]["median"] for k in SPEC_COLUMNS}

@@ -195,7 +195,12 @@ def _point(alpha: float, settling: float, *, stable: bool, hifi_met: bool = True
 
 
 def _pareto_doc(points: list[dict]) -> dict:
-    ref = {"worst_settling_s": 0.5, "peak_alpha_deg": 10.9, "overshoot_pct": 6.6, "stable": True}
+    ref = {
+        "worst_settling_s": 0.5,
+        "peak_tip_deflection_deg": 10.9,
+        "overshoot_pct": 6.6,
+        "stable": True,
+    }
     return {
         "model": "sampled 3-mode loop",
         "spec": {"overshoot_pct_max": 5.0, "steps_deg": [50.0, 30.0]},

@@ -99,7 +99,7 @@ def test_spec_summary_by_hand() -> None:
     assert "not settled: 1 of 3" in text
     assert "overshoot_pct 6 % > 5 % (1 of 3 records)" in text
     assert "peak_alpha_read_deg 6.5 deg > 6 deg (1 of 3 records)" in text
-    assert "peak_alpha_deg" not in text.replace("peak_alpha_read_deg", "")
+    assert "peak_tip_deflection_deg" not in text.replace("peak_alpha_read_deg", "")
     assert spec_summary(rows[:1], spec)["met"]
 
 
@@ -199,14 +199,14 @@ def test_solve_meets_the_spec_exactly_and_T_is_the_exact_settling_time(cfg, scen
     assert sol.worst_settling_s >= sol.value - 0.02
     w = sol.exact["worst"]
     assert w["overshoot_pct"] <= cfg.specification.overshoot_pct_max
-    assert max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) <= 6.0
+    assert max(w["peak_tip_deflection_deg"], w["peak_alpha_read_deg"]) <= 6.0
     # a tighter deflection limit is met exactly (which settling time each local solve
     # reaches is the solver's path: not compared, issue 19)
     tight = dataclasses_replace_spec(cfg, peak_alpha_deg_max=4.0)
     sol4 = SpecProblem(tight, scenarios, friction="compensate").solve(sol.z)
     assert sol4.met, sol4.exact["violations"]
     w4 = sol4.exact["worst"]
-    assert max(w4["peak_alpha_deg"], w4["peak_alpha_read_deg"]) <= 4.0
+    assert max(w4["peak_tip_deflection_deg"], w4["peak_alpha_read_deg"]) <= 4.0
 
 
 def dataclasses_replace_spec(cfg, **changes):
@@ -408,7 +408,7 @@ def test_spec_pareto_is_monotone_and_marks_its_points(tmp_path, capsys) -> None:
     assert pts[4.0]["worst_settling_s"] >= pts[8.0]["worst_settling_s"] - 1e-3
     for a, p in pts.items():
         w = p["holdout"]["worst"]
-        assert max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) <= a * 1.02
+        assert max(w["peak_tip_deflection_deg"], w["peak_alpha_read_deg"]) <= a * 1.02
         assert p["verdict"] in ("pass", "fail")
         # each point's stability: the loop that runs and the same loop with 5 modes
         assert p["hifi_loop_check"]["model"].startswith("sampled 5-mode loop")
@@ -437,7 +437,7 @@ def test_limit_rows_list_every_limit_with_its_bound_and_margin(cfg) -> None:
         "worst": {
             "settling_time_s": math.inf,
             "overshoot_pct": 7.5,
-            "peak_alpha_deg": 5.0,
+            "peak_tip_deflection_deg": 5.0,
             "peak_alpha_read_deg": 6.5,
             "peak_command_V": 48.0,
         },

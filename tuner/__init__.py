@@ -51,7 +51,7 @@ _API: dict[str, str] = {
     "certify": "tuner.analysis.certificate",
     "SampledCertificate": "tuner.analysis.certificate",
     "certify_sampled": "tuner.analysis.certificate",
-    "YieldSpec": "tuner.analysis.montecarlo",
+    "Specification": "tuner.tuning.specification",
     "MonteCarloResult": "tuner.analysis.montecarlo",
     "run_monte_carlo": "tuner.analysis.montecarlo",
     "validate_high_fidelity": "tuner.analysis.high_fidelity",

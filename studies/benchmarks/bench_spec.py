@@ -73,7 +73,11 @@ def _exact_objective(problem: SpecProblem, cfg, plants):
         w = s["worst"]
         excess = (
             max(0.0, w["overshoot_pct"] - spec.overshoot_pct_max) / spec.overshoot_pct_max
-            + max(0.0, max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) - spec.peak_alpha_deg_max)
+            + max(
+                0.0,
+                max(w["peak_tip_deflection_deg"], w["peak_alpha_read_deg"])
+                - spec.peak_alpha_deg_max,
+            )
             / spec.peak_alpha_deg_max
         )
         return PENALTY + min(excess, PENALTY) + (0.0 if math.isfinite(t) else 1.0)
@@ -183,11 +187,12 @@ def main() -> None:
         sw = spec_summary(
             spec_rows(Kw, plants, spec, duration=spec.horizon_s, v_max=cfg.spec.v_max), spec
         )
+        w = sw["worst"]
         print(
             f"4. weighted objective (IPOPT, surrogates): {t_w:.1f} s; exact worst settling "
             f"{sw['worst']['settling_time_s']:.3f} s, overshoot "
             f"{sw['worst']['overshoot_pct']:.2f} %, peak deflection "
-            f"{max(sw['worst']['peak_alpha_deg'], sw['worst']['peak_alpha_read_deg']):.2f} deg: "
+            f"{max(w['peak_tip_deflection_deg'], w['peak_alpha_read_deg']):.2f} deg: "
             f"spec {'met' if sw['met'] else 'NOT met'}"
         )
     else:

@@ -595,12 +595,12 @@ def bench_job(cfg: TuneConfig, out_dir: Path) -> dict[str, Any]:
         rows[key] = {  # metrics.json writes inf as the string "inf"
             "worst_settling_s": float(h["settling_time_s"]["worst"]),
             "settled_fraction": float(h["settled_fraction"]),
-            "worst_peak_alpha_deg": float(h["peak_tip_deflection_deg"]["worst"]),
+            "worst_peak_tip_deflection_deg": float(h["peak_tip_deflection_deg"]["worst"]),
         }
         r = rows[key]
         print(
             f"{key:14s} {r['worst_settling_s']:19.3f} {100 * r['settled_fraction']:7.0f}% "
-            f"{r['worst_peak_alpha_deg']:9.2f} deg"
+            f"{r['worst_peak_tip_deflection_deg']:9.2f} deg"
         )
     t = rows["tuned all"]
     for key in ("paper eps=20", "paper eps=30"):
@@ -612,9 +612,9 @@ def bench_job(cfg: TuneConfig, out_dir: Path) -> dict[str, Any]:
             f"({_change(t['worst_settling_s'], r['worst_settling_s'])}"
             f"; settled within {cfg.spec.duration:g} s: {100 * t['settled_fraction']:.0f}% vs "
             f"{100 * r['settled_fraction']:.1f}% of the plants)\n"
-            f"  worst peak tip deflection {t['worst_peak_alpha_deg']:.2f} vs "
-            f"{r['worst_peak_alpha_deg']:.2f} deg "
-            f"({_change(t['worst_peak_alpha_deg'], r['worst_peak_alpha_deg'])})"
+            f"  worst peak tip deflection {t['worst_peak_tip_deflection_deg']:.2f} vs "
+            f"{r['worst_peak_tip_deflection_deg']:.2f} deg "
+            f"({_change(t['worst_peak_tip_deflection_deg'], r['worst_peak_tip_deflection_deg'])})"
         )
     return {
         "job_s": info["elapsed_s"],

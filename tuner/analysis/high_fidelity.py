@@ -23,8 +23,10 @@ A case (the nominal plant or a sample) **fails** when it is
   decides, and the table says "n/a");
 - *not settled*: the true tip angle is not inside the 2 % band, and staying, before the
   record ends (``settling_time_s`` is ``inf``);
-- *outside the spec*: a given limit (``limits``, a :class:`tuner.analysis.montecarlo.YieldSpec`) is
-  exceeded by the true tip's metrics. Without ``limits`` only stability and settling count.
+- *outside the spec*: a limit of the specification (``limits``, a
+  :class:`tuner.tuning.specification.Specification`: overshoot, peak tip deflection, settling
+  time) is exceeded by the true tip's metrics. Without ``limits`` only stability and settling
+  count.
 
 The validation **passes** when no case fails. The samples are iid uniform on the box (as
 ``cltune validate`` on the design model), so the number k of failing samples out of N gives
@@ -53,12 +55,7 @@ from plant.parameters import FlexibleLinkParams
 from plant.resources import require_memory
 from plant.uncertainty import Scenario, UncertaintyBox
 from plant.validation import probability, whole
-from tuner.analysis.montecarlo import (
-    DEFAULT_CONFIDENCE,
-    YieldSpec,
-    iid_unit_samples,
-    violation_bound,
-)
+from tuner.analysis.montecarlo import DEFAULT_CONFIDENCE, iid_unit_samples, violation_bound
 from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
@@ -66,8 +63,9 @@ from tuner.plots.high_fidelity import plot_hifi_compare
 from tuner.progress import counting, format_yield, shows_bars
 from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
 from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity
-from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
+from tuner.sim.metrics import METRIC_NAMES, StepMetrics, metric_summary, step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.tuning.specification import Specification
 
 __all__ = [
     "EXIT_FAILED",
@@ -183,19 +181,6 @@ Case = tuple[str, FlexibleLinkParams, Scenario | None]
 the nominal plant)."""
 
 
-def _aggregate(rows: list[dict[str, float]]) -> dict[str, Any]:
-    out: dict[str, Any] = {"count": len(rows)}
-    for key in METRIC_NAMES:
-        vals = np.array([r[key] for r in rows], dtype=float)
-        out[key] = {
-            "median": float(np.median(vals)),
-            "worst": float(np.max(vals)),
-            "best": float(np.min(vals)),
-        }
-    out["settled_fraction"] = float(np.mean([math.isfinite(r["settling_time_s"]) for r in rows]))
-    return out
-
-
 def validate_high_fidelity(
     loaded: LoadedGains,
     *,
@@ -206,69 +191,60 @@ def validate_high_fidelity(
     out: Path,
     progress: Callable[[str], None] = lambda s: None,
     hifi: HifiSpec | None = None,
-    limits: YieldSpec | None = None,
+    limits: Specification | None = None,
     confidence: float = DEFAULT_CONFIDENCE,
     margins: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the gains on the high-fidelity loop and on the design model, nominal + samples,
     and decide pass or fail (module docstring).
 
-    Parameters
-    ----------
-    loaded : LoadedGains
-        The gains file (its K is the law; its nominal parameters are the first case).
-    box : UncertaintyBox
-        Where the samples come from: iid uniform points (numpy ``default_rng(seed)``, as
-        :func:`tuner.analysis.montecarlo.iid_unit_samples`); the loop quantities the box varies
-        (modal damping, gauge gain) enter each sample's high-fidelity run.
-    samples : int
-        Number of box samples, >= 0 (the nominal case always runs).
-    seed : int
-        Seed of the box sampling, >= 0; case i's sensor noise uses ``hifi.seed + i``.
-    spec : SimulationSpec
-        The step (theta_d, duration, v_max; dt is the design model's step). Pass the gains
-        file's voltage_limit_V as v_max to validate what the rig will apply.
-    out : Path
-        Folder for ``hifi_metrics.json``, ``hifi_summary.md`` and ``hifi_compare.png``
-        (created).
-    progress : callable
-        Called with one line per case.
-    hifi : HifiSpec, optional
-        Modes, rate, sensors, filter, friction (default :class:`plant.hifi_sim.HifiSpec`).
-    margins : dict, optional
-        The gains' margins on the loop that runs over the same plants
-        (:func:`tuner.analysis.margin_study.margin_summary`): written as ``margins`` and
-        shown after the table.
-    limits : YieldSpec, optional
-        Limits on the true tip's metrics (s, %, deg, V, ...); default none (only stability
-        and settling decide).
-    confidence : float
-        Confidence of the bound on the failure probability, in (0, 1) (default 0.99).
+    ``loaded``: the gains file (its K; its nominal plant is the first case). ``box``, ``samples``
+    (>= 0), ``seed`` (>= 0): the iid box samples (as
+    :func:`tuner.analysis.montecarlo.iid_unit_samples`; the box's modal damping and gauge gain
+    enter each run; case i's sensor noise uses ``hifi.seed + i``). ``spec``: the step
+    (theta_d, duration, v_max: pass the file's voltage limit; dt is the design model's). ``out``:
+    the folder of ``hifi_metrics.json``, ``hifi_summary.md`` and ``hifi_compare.png``.
+    ``hifi``: modes, rate, sensors, filter, friction (default :class:`plant.hifi_sim.HifiSpec`).
+    ``limits``: the :class:`~tuner.tuning.specification.Specification` the true tip must meet
+    (None: only stability and settling). ``confidence``: of the failure-probability bound.
+    ``margins``: the gains' margins on the loop that runs over the same plants
+    (:func:`tuner.analysis.margin_study.margin_summary`), written and shown after the table.
 
-    Returns
-    -------
-    dict
-        ``verdict`` (``passed``, the one-line ``line``, counts, the ``yield`` over the box
-        samples and the failure-probability ``bound``; both None without samples),
-        ``checks`` (per case: spectral radius, stable, settled, within spec, reasons),
-        ``nominal`` metrics of the three records (:data:`RECORDS`), ``aggregate``
-        (median / worst / best per metric, settled fraction) per record over the box samples,
-        ``difference`` (high fidelity minus design model, median and worst over all cases),
-        the settings, the written ``files`` and ``markdown`` (:func:`hifi_markdown`, also
-        written to ``hifi_summary.md``). ``hifi_metrics.json`` holds the same (but the
-        markdown) plus ``per_sample`` (every sample's records and changed parameters).
+    Returns the document of ``hifi_metrics.json`` without ``per_sample``, with ``markdown``
+    (:func:`hifi_markdown`): ``verdict`` (``passed``, ``line``, counts, ``yield`` and ``bound``,
+    None without samples), ``checks`` per case, ``nominal`` records (:data:`RECORDS`),
+    ``aggregate`` (:func:`tuner.sim.metrics.metric_summary` per record over the box samples),
+    ``difference`` (high fidelity minus design model), the settings and ``files``.
 
-    Raises
-    ------
-    ConfigError
-        ``samples`` or ``seed`` is not a whole number, ``samples`` < 0, ``seed`` < 0, a bad
-        ``spec``, ``hifi`` or ``limits``, or ``confidence`` not in (0, 1).
+    Raises :class:`ConfigError` for ``samples`` or ``seed`` not a whole number >= 0, a bad
+    ``spec``, ``hifi`` or ``limits``, or ``confidence`` not in (0, 1).
     """
     hifi = _checked_arguments(samples, seed, spec, hifi, limits, confidence)
     cases = validation_cases(loaded.params, box, samples, seed)
+    linear = linear_loop_of(hifi)
+    runs = _run_cases(loaded, box, cases, hifi, linear, spec, limits, progress)
+    settings = {"samples": samples, "seed": seed, "limits": limits, "confidence": confidence}
+    summary = _summary([r for r, _ in runs], loaded, box, hifi, linear, spec, **settings)
+    if margins is not None:
+        summary["margins"] = margins
+    text = _write_outputs(Path(out), summary, [t for _, t in runs], loaded, hifi, spec)
+    # The returned summary leaves the per-sample records to the file (they can be many).
+    return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
+
+
+def _run_cases(
+    loaded: LoadedGains,
+    box: UncertaintyBox,
+    cases: list[Case],
+    hifi: HifiSpec,
+    linear: LoopModel | None,
+    spec: SimulationSpec,
+    limits: Specification | None,
+    progress: Callable[[str], None],
+) -> list[tuple[dict[str, Any], tuple[SimulationResult, HifiResult]]]:
+    """Every case's record and traces (:func:`_run_case`), one line or bar step per case."""
     varied = {iv.name for iv in box.intervals}
     specs = [case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
-    linear = linear_loop_of(hifi)
     radius = _spectral_radii(loaded.K, cases, specs, linear)
     law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
     runs = []
@@ -278,13 +254,7 @@ def validate_high_fidelity(
                 progress(f"high fidelity: {case[0]} ({i + 1}/{len(cases)})")
             runs.append(_run_case(law, case, hs, spec, loaded.params, varied, radius[i], limits))
             advance()
-    settings = {"samples": samples, "seed": seed, "limits": limits, "confidence": confidence}
-    summary = _summary([r for r, _ in runs], loaded, box, hifi, linear, spec, **settings)
-    if margins is not None:
-        summary["margins"] = margins
-    text = _write_outputs(Path(out), summary, [t for _, t in runs], loaded, hifi, spec)
-    # The returned summary leaves the per-sample records to the file (they can be many).
-    return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
+    return runs
 
 
 def _write_outputs(
@@ -327,8 +297,8 @@ def _checked_arguments(
     hifi = HifiSpec() if hifi is None else hifi
     if not isinstance(hifi, HifiSpec):
         raise ConfigError(f"hifi: expected a HifiSpec, got {type(hifi).__name__}")
-    if limits is not None and not isinstance(limits, YieldSpec):
-        raise ConfigError(f"limits: expected a YieldSpec or None, got {type(limits).__name__}")
+    if limits is not None and not isinstance(limits, Specification):
+        raise ConfigError(f"limits: expected a Specification or None, got {type(limits).__name__}")
     probability("confidence", confidence)
     require_hifi_memory(samples, spec)
     return hifi
@@ -383,7 +353,7 @@ def _run_case(
     nominal: FlexibleLinkParams,
     varied: set[str],
     radius: float | None,
-    limits: YieldSpec | None,
+    limits: Specification | None,
 ) -> tuple[dict[str, Any], tuple[SimulationResult, HifiResult]]:
     """One case on the design model and on the high-fidelity loop ``hs``: its record (the
     three records' metrics, what the sample changed, the largest tip difference, the
@@ -428,7 +398,7 @@ def _summary(
     *,
     samples: int,
     seed: int,
-    limits: YieldSpec | None,
+    limits: Specification | None,
     confidence: float,
 ) -> dict[str, Any]:
     """The ``hifi_metrics.json`` document (but its ``files``): the verdict, the checks, the
@@ -453,11 +423,14 @@ def _summary(
         "samples": samples,
         "seed": seed,
         "sampling": "iid uniform on the box (numpy default_rng(seed).random)",
-        "limits": {} if limits is None else dict(limits.limits),
+        "limits": {} if limits is None else limits.to_dict(),
         "confidence": confidence,
         "nominal": records[0],
         "per_sample": records[1:],
-        "aggregate": {rec: _aggregate([r[rec] for r in box_rows]) for rec in RECORDS},
+        "aggregate": {
+            rec: metric_summary([[r[rec][k] for k in METRIC_NAMES] for r in box_rows])
+            for rec in RECORDS
+        },
         "difference": _differences(records),
         "note": "design: tuner.sim.closed_loop.simulate (design model, continuous law); hifi_true: "
         "plant.hifi_sim (assumed modes, sampled law, sensors, derivative filters), metrics of the "
@@ -474,14 +447,19 @@ def _check(
     radius: float | None,
     hf: HifiResult,
     metrics: StepMetrics,
-    limits: YieldSpec | None,
+    limits: Specification | None,
 ) -> dict[str, Any]:
     """One case's pass/fail (module docstring) and the reasons of a fail."""
     finite = bool(np.all(np.isfinite(hf.x)) and np.all(np.isfinite(hf.v_cmd)))
     stable = finite and (radius is None or radius < 1.0)
     settled = math.isfinite(metrics.settling_time_s)
-    row = np.array([[getattr(metrics, k) for k in METRIC_NAMES]], dtype=float)
-    spec_ok = True if limits is None else bool(limits.passed(row)[0])
+    limits_of = {} if limits is None else limits.limits()
+    bad = [
+        f"{k} {getattr(metrics, k):.4g} > {v:g}"
+        for k, v in limits_of.items()
+        if k in METRIC_NAMES and math.isfinite(v) and not getattr(metrics, k) <= v
+    ]
+    spec_ok = not bad
     reasons = []
     if not stable:
         reasons.append(
@@ -491,12 +469,7 @@ def _check(
         )
     if not settled:
         reasons.append("not settled")
-    if not spec_ok and limits is not None:
-        bad = [
-            f"{k} {getattr(metrics, k):.4g} > {v:g}"
-            for k, v in limits.limits.items()
-            if not (math.isfinite(getattr(metrics, k)) and getattr(metrics, k) <= v)
-        ]
+    if bad:
         reasons.append("outside the spec: " + ", ".join(bad))
     return {
         "case": name,
@@ -512,7 +485,7 @@ def _check(
 def _verdict(
     records: list[dict[str, Any]],
     samples: int,
-    limits: YieldSpec | None,
+    limits: Specification | None,
     confidence: float,
     label: str,
 ) -> dict[str, Any]:
@@ -523,7 +496,7 @@ def _verdict(
     n_spec = sum(not c["within_spec"] for c in checks)
     k = sum(not c["passed"] for c in checks[1:])  # the box samples (not the nominal case)
     bound = violation_bound(k, samples, confidence) if samples else None
-    criteria = "stable and settled" + (f", {limits.describe()}" if limits is not None else "")
+    criteria = "stable, " + (limits.describe() if limits is not None else "settled")
     cases = f"nominal + {samples} iid box samples"
     bound_text = (
         f"; failure probability over the box <= {100 * bound:.3g}% at {100 * confidence:g}% "

@@ -2,9 +2,15 @@
 
 A validation draws N plants **independently and uniformly** from the uncertainty box (not
 the quasi-random Sobol points the tuner uses: the binomial bound below needs iid samples),
-simulates every controller on the same plants (exact clamp, the record's grid), takes the
-exact metrics from :func:`tuner.sim.metrics.step_metrics` and checks them against a
-:class:`YieldSpec` (default: settling time <= 1.5 s and peak |alpha| <= 10 deg).
+simulates every controller on the same plants (exact clamp), takes the exact metrics
+(:mod:`tuner.sim.metrics`) and checks them against a
+:class:`tuner.tuning.specification.Specification` (``cltune validate``: the one recorded in
+the gains file, else the study's ``[spec]``). The loop is the sampled multi-mode loop that
+runs on the rig (``loop``, a :class:`tuner.sim.sampled_loop.LoopModel`: every step of the
+spec, the records of :func:`tuner.tuning.specification.spec_rows`, as the tune's hold-out)
+or, without ``loop``, the design model (the experiment's step; the gauge's reading is not
+judged there: the design model has no gauge). A plant passes when its records at every step
+are settled and inside every limit of the spec.
 
 For a fixed design and N iid samples with k violations, the one-sided Clopper-Pearson bound
 eps_u (:func:`violation_bound`) satisfies P(violation probability <= eps_u) >= confidence;
@@ -16,8 +22,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,49 +34,46 @@ from plant._io import atomic_write_bytes, atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
 from plant.resources import require_memory
-from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
-from plant.validation import probability, real, whole
+from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
+from plant.validation import probability, whole
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
 from tuner.progress import counting, format_yield, shows_bars
 from tuner.sim.closed_loop import DESIGN_MODEL_LABEL, SimulationSpec, batch_backend
-from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.metrics import METRIC_NAMES, metric_summary
 from tuner.sim.parallel import DEFAULT_TASK_SIZE, Executor, SerialExecutor, evaluate_metrics
+from tuner.sim.sampled_loop import LoopModel, discretise
+from tuner.tuning.specification import SPEC_COLUMNS, Specification, spec_rows
 
 __all__ = [
     "DEFAULT_CONFIDENCE",
-    "DEFAULT_LIMITS",
     "DEFAULT_SAMPLES",
     "DEFAULT_SEED",
     "MONTE_CARLO_BYTES_PER_SAMPLE",
     "Candidate",
     "ControllerResult",
     "MonteCarloResult",
-    "YieldSpec",
     "box_matrix",
     "iid_unit_samples",
     "require_monte_carlo_memory",
     "run_monte_carlo",
     "summary_markdown",
+    "verdict_line",
     "violation_bound",
     "write_monte_carlo",
 ]
 
 Progress = Callable[[str], None]
 
-DEFAULT_LIMITS: dict[str, float] = {"settling_time_s": 1.5, "peak_tip_deflection_deg": 10.0}
-"""The default spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
-SPEC_SOURCE = (
-    "the Monte Carlo yield spec: DEFAULT_LIMITS and the --spec flags, not the gains file's "
-    "tuning spec"
-)
-"""Which spec a Monte Carlo verdict judges (printed and in montecarlo.json)."""
 DEFAULT_SAMPLES = 1000
-"""Default number of iid plants of a validation."""
+"""Default number of iid plants of a validation (``[montecarlo] samples``)."""
 DEFAULT_SEED = 2027
-"""Default seed of those plants (differs from the tune's seeds)."""
+"""Default seed of those plants (differs from the tune's seeds; ``[montecarlo] seed``)."""
 DEFAULT_CONFIDENCE = 0.99
-"""Default confidence of the Clopper-Pearson bound on the violation probability."""
+"""Default confidence of the Clopper-Pearson bound on the violation probability
+(``[montecarlo] confidence``)."""
+SAMPLED_CHUNK = 256
+"""Plants simulated together on the sampled loop (bounds the records held at once)."""
 MONTE_CARLO_BYTES_PER_SAMPLE = 1024
 """Memory of a validation per sample and per controller [bytes]: the arrays that live for
 the whole run (unit points and parameter rows, 8 x (d + 11) bytes; per controller the tiled
@@ -82,47 +85,7 @@ sample over the last interval (1.9 kB over the first, where the allocator's step
 rounded up to 1 KiB. 1e9 samples need about 954 GiB."""
 
 
-# --------------------------------------------------------------------------- spec, bound
-@dataclass(frozen=True, kw_only=True)
-class YieldSpec:
-    """Pass/fail requirement on the exact metrics: every named metric <= its limit.
-
-    Attributes
-    ----------
-    limits : mapping of str to float
-        Metric name (one of :data:`tuner.sim.metrics.METRIC_NAMES`) -> upper limit, in the
-        metric's own unit (s, %, deg, V, -, ...). A non-finite metric (e.g. a record that
-        never settles, ``inf``) always fails.
-    """
-
-    limits: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_LIMITS))
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.limits, Mapping) or not self.limits:
-            raise ConfigError("spec: expected at least one metric limit, got none")
-        clean: dict[str, float] = {}
-        for name, value in self.limits.items():
-            if name not in METRIC_NAMES:
-                raise ConfigError(
-                    f"spec: unknown metric {name!r}; known: {', '.join(METRIC_NAMES)}"
-                )
-            clean[name] = real(f"spec.{name}", value, lo=0.0)
-        object.__setattr__(self, "limits", clean)
-
-    def passed(self, metrics: np.ndarray) -> np.ndarray:
-        """Boolean pass mask for a metrics array (n, len(METRIC_NAMES))."""
-        metrics = np.atleast_2d(metrics)
-        ok = np.ones(metrics.shape[0], dtype=bool)
-        for name, limit in self.limits.items():
-            col = metrics[:, METRIC_NAMES.index(name)]
-            ok &= np.isfinite(col) & (col <= limit)
-        return ok
-
-    def describe(self) -> str:
-        """E.g. ``settling_time_s <= 1.5, peak_tip_deflection_deg <= 10``."""
-        return ", ".join(f"{k} <= {v:g}" for k, v in self.limits.items())
-
-
+# --------------------------------------------------------------------------- bound
 def violation_bound(violations: int, samples: int, confidence: float = DEFAULT_CONFIDENCE) -> float:
     """One-sided Clopper-Pearson upper bound on a violation probability.
 
@@ -202,14 +165,15 @@ class Candidate:
 class ControllerResult:
     """One controller's Monte Carlo outcome.
 
-    Pass or fail per sample is the run's :class:`YieldSpec` on the exact metrics.
+    Pass or fail per sample is the run's :class:`~tuner.tuning.specification.Specification`
+    on the exact metrics.
 
     Attributes
     ----------
     name, label : str
     K : ndarray, (4,)
-    metrics : ndarray, (N, len(METRIC_NAMES))
-        Exact metrics per sample, columns in the order of METRIC_NAMES.
+    metrics : ndarray, (N, len(columns))
+        Exact metrics per sample (on the sampled loop: the worst over the spec's steps).
     passed : ndarray of bool, (N,)
     violations : int
     yield_fraction : float
@@ -229,28 +193,16 @@ class ControllerResult:
     yield_fraction: float
     bound: float
     v_max: float
+    columns: tuple[str, ...] = METRIC_NAMES
+    """The names of the columns of ``metrics``."""
 
     def column(self, metric: str) -> np.ndarray:
         """One metric over the samples."""
-        return self.metrics[:, METRIC_NAMES.index(metric)]
+        return self.metrics[:, self.columns.index(metric)]
 
     def summary(self, confidence: float) -> dict[str, Any]:
-        """Plain-dict summary (quantiles of every metric, yield, bound) for JSON."""
-        stats: dict[str, Any] = {}
-        for k, name in enumerate(METRIC_NAMES):
-            col = self.metrics[:, k]
-            fin = col[np.isfinite(col)]
-            # order statistics (method "lower"): exact with inf entries, no interpolation
-            q = np.quantile(col, [0.5, 0.9, 0.99], method="lower")
-            stats[name] = {
-                "min": float(np.min(col)),
-                "median": float(q[0]),
-                "p90": float(q[1]),
-                "p99": float(q[2]),
-                "max": float(np.max(col)),
-                "mean_finite": float(np.mean(fin)) if fin.size else math.nan,
-                "non_finite": int(col.size - fin.size),
-            }
+        """Plain-dict summary (:func:`tuner.sim.metrics.metric_summary` of the metrics, yield,
+        bound) for JSON."""
         return {
             "label": self.label,
             "K": self.K.tolist(),
@@ -261,7 +213,7 @@ class ControllerResult:
             "violation_probability_bound": self.bound,
             "confidence": confidence,
             "settled_fraction": float(np.mean(np.isfinite(self.column("settling_time_s")))),
-            "metrics": stats,
+            "metrics": metric_summary(self.metrics, self.columns),
         }
 
 
@@ -277,7 +229,12 @@ class MonteCarloResult:
     P : ndarray, (N, 11)
         Plant parameters per sample (order of PARAM_NAMES).
     box : UncertaintyBox
-    yield_spec : YieldSpec
+    specification : Specification
+        What every plant must meet.
+    spec_source : str
+        Where that specification comes from (printed and in montecarlo.json).
+    model : str
+        The loop simulated (the sampled loop's label or the design model's).
     confidence : float
     controllers : dict of str to ControllerResult
         In the order given; the first is the one under test.
@@ -296,7 +253,9 @@ class MonteCarloResult:
     unit: np.ndarray
     P: np.ndarray
     box: UncertaintyBox
-    yield_spec: YieldSpec
+    specification: Specification
+    spec_source: str
+    model: str
     confidence: float
     controllers: dict[str, ControllerResult]
     spec: SimulationSpec
@@ -304,6 +263,13 @@ class MonteCarloResult:
     executor: str
     backend: str
     margins: dict[str, Any] | None = None
+
+    @property
+    def passed(self) -> bool:
+        """Every sample of the first controller (the one under test) meets the spec, and so do
+        its stability margins when they were computed (``margins``)."""
+        margins_met = self.margins is None or bool(self.margins["met"])
+        return next(iter(self.controllers.values())).violations == 0 and margins_met
 
     def document(self) -> dict[str, Any]:
         """The ``montecarlo.json`` document."""
@@ -318,9 +284,10 @@ class MonteCarloResult:
                 "dt_s": self.spec.dt,
                 "clamp": self.spec.clamp,
             },
-            "model": DESIGN_MODEL_LABEL,
-            "spec": self.yield_spec.limits,
-            "spec_source": SPEC_SOURCE,
+            "model": self.model,
+            "spec": self.specification.to_dict(),
+            "spec_source": self.spec_source,
+            "verdict": {"passed": self.passed, "line": verdict_line(self)},
             "confidence": self.confidence,
             "bound": "one-sided Clopper-Pearson upper bound on the violation probability; "
             "k = 0: 1 - (1 - confidence)^(1/N)",
@@ -348,15 +315,20 @@ def run_monte_carlo(
     candidates: Sequence[Candidate],
     box: UncertaintyBox,
     *,
+    specification: Specification | None = None,
+    spec_source: str = "the default study's [spec]",
+    loop: LoopModel | None = None,
     samples: int = DEFAULT_SAMPLES,
     seed: int = DEFAULT_SEED,
-    yield_spec: YieldSpec | None = None,
     confidence: float = DEFAULT_CONFIDENCE,
     executor: Executor | None = None,
     jit: bool = True,
     progress: Progress = lambda _: None,
 ) -> MonteCarloResult:
-    """Validate every candidate on the same ``samples`` iid plants of ``box``.
+    """Validate every candidate on the same ``samples`` iid plants of ``box`` against
+    ``specification`` (default: :class:`~tuner.tuning.specification.Specification`'s
+    defaults), on the sampled ``loop`` or (None) the design model (module docstring). The
+    ``executor`` runs the design model's simulations; the sampled loop runs in this process.
 
     Raises
     ------
@@ -365,41 +337,77 @@ def run_monte_carlo(
         (:data:`MONTE_CARLO_BYTES_PER_SAMPLE`), the candidates are empty or their names
         repeat, or ``confidence`` is not in (0, 1).
     """
-    yield_spec = yield_spec or YieldSpec()
+    spec = specification or Specification()
     _check_candidates(candidates)
     confidence = probability("confidence", confidence)
     samples = whole("samples", samples, lo=1)
     require_monte_carlo_memory(samples, len(candidates))
     unit = iid_unit_samples(box.dimension, samples, seed)
-    P = box_matrix(box, unit)
     executor = executor or SerialExecutor()
-    backend = batch_backend(candidates[0].spec, jit)
+    where = "this process (numpy)" if loop is not None else executor.describe()
+    backend = "numpy" if loop is not None else batch_backend(candidates[0].spec, jit)
+    model = loop.label if loop is not None else DESIGN_MODEL_LABEL
     progress(
         f"validate: {samples} iid samples (seed {seed}) x {len(candidates)} controller(s), "
-        f"{candidates[0].spec.duration:g} s at {candidates[0].spec.dt * 1e3:g} ms, "
-        f"{backend}, on {executor.describe()}"
+        f"{candidates[0].spec.duration:g} s on the {model}, {backend}, on {where}"
     )
     t0 = time.perf_counter()
-    metrics = _simulate(candidates, P, executor=executor, jit=jit, progress=progress)
+    if loop is None:
+        columns = METRIC_NAMES
+        metrics = _simulate(candidates, box_matrix(box, unit), executor, jit, progress)
+    else:
+        columns = SPEC_COLUMNS
+        metrics = _simulate_sampled(candidates, box.scenarios_at_unit(unit), loop, spec, progress)
     elapsed = time.perf_counter() - t0
     results = {
-        c.name: _controller_result(c, metrics[c.name], yield_spec, confidence, progress)
+        c.name: _controller_result(c, metrics[c.name], columns, spec, confidence, progress)
         for c in candidates
     }
     return MonteCarloResult(
         samples=samples,
         seed=seed,
         unit=unit,
-        P=P,
+        P=box_matrix(box, unit),
         box=box,
-        yield_spec=yield_spec,
+        specification=spec,
+        spec_source=spec_source,
+        model=model,
         confidence=confidence,
         controllers=results,
         spec=candidates[0].spec,
         time_s=elapsed,
-        executor=executor.describe(),
+        executor=where,
         backend=backend,
     )
+
+
+def _simulate_sampled(
+    candidates: Sequence[Candidate],
+    scenarios: list[Scenario],
+    loop: LoopModel,
+    spec: Specification,
+    progress: Progress,
+) -> dict[str, np.ndarray]:
+    """Per candidate and plant, the worst over the spec's steps of the exact metrics
+    (:data:`~tuner.tuning.specification.SPEC_COLUMNS`) on the sampled ``loop``: the records of
+    :func:`~tuner.tuning.specification.spec_rows` (the tune's hold-out check), in chunks of
+    :data:`SAMPLED_CHUNK` plants."""
+    plants = discretise(scenarios, loop)
+    n, steps = len(scenarios), len(spec.steps_deg)
+    metrics: dict[str, np.ndarray] = {}
+    with counting(progress, n * len(candidates), "validate: plants") as advance:
+        for c in candidates:
+            parts = []
+            for start in range(0, n, SAMPLED_CHUNK):
+                idx = np.arange(start, min(start + SAMPLED_CHUNK, n))
+                rows = spec_rows(
+                    c.law.K, plants.subset(idx), spec, duration=c.spec.duration, v_max=c.spec.v_max
+                )
+                with np.errstate(invalid="ignore"):
+                    parts.append(rows.reshape(steps, idx.size, -1).max(axis=0))
+                advance(idx.size)
+            metrics[c.name] = np.vstack(parts)
+    return metrics
 
 
 def _check_candidates(candidates: Sequence[Candidate]) -> None:
@@ -414,7 +422,6 @@ def _check_candidates(candidates: Sequence[Candidate]) -> None:
 def _simulate(
     candidates: Sequence[Candidate],
     P: np.ndarray,
-    *,
     executor: Executor,
     jit: bool,
     progress: Progress,
@@ -467,12 +474,13 @@ def _task_counter(
 def _controller_result(
     c: Candidate,
     metrics: np.ndarray,
-    yield_spec: YieldSpec,
+    columns: tuple[str, ...],
+    spec: Specification,
     confidence: float,
     progress: Progress,
 ) -> ControllerResult:
-    """One candidate's yield and bound from its metrics over the samples."""
-    ok = yield_spec.passed(metrics)
+    """One candidate's yield and bound from its metrics (``columns``) over the samples."""
+    ok = spec.passed(metrics, columns)
     k = int(np.count_nonzero(~ok))
     n = int(ok.size)
     result = ControllerResult(
@@ -485,10 +493,11 @@ def _controller_result(
         yield_fraction=float(np.mean(ok)),
         bound=violation_bound(k, n, confidence),
         v_max=c.spec.v_max,
+        columns=columns,
     )
     progress(
         f"  {c.name}: yield {format_yield(n - k, n)} "
-        f"({k} of {n} violate {yield_spec.describe()}); violation probability "
+        f"({k} of {n} violate {spec.describe()}); violation probability "
         f"<= {100 * result.bound:.3g}% at {100 * confidence:g}% confidence"
     )
     return result
@@ -508,7 +517,7 @@ def write_monte_carlo(res: MonteCarloResult, out: Path) -> list[str]:
         unit=res.unit,
         parameters=res.P,
         parameter_names=np.array(PARAM_NAMES),
-        metric_names=np.array(METRIC_NAMES),
+        metric_names=np.array(next(iter(res.controllers.values())).columns),
         **{f"metrics_{n}": c.metrics for n, c in res.controllers.items()},
     )
     atomic_write_bytes(out / "montecarlo_samples.npz", buf.getvalue())
@@ -524,14 +533,38 @@ def write_monte_carlo(res: MonteCarloResult, out: Path) -> list[str]:
     ]
 
 
+_DEFLECTIONS = ("peak_tip_deflection_deg", "peak_alpha_read_deg")
+"""The deflection columns of the table's peak alpha (true and, on the sampled loop, read)."""
+
+
+def verdict_line(res: MonteCarloResult) -> str:
+    """PASS when every sample of the first controller (the one under test) meets the spec,
+    else FAIL; the line names the model, the spec and where the spec comes from."""
+    name, c = next(iter(res.controllers.items()))
+    n, k = int(c.passed.size), c.violations
+    what = "every plant meets" if k == 0 else f"{k} of {n} plants violate"
+    margins = ""
+    if res.margins is not None:
+        margins = "; margins " + (
+            "met" if res.margins["met"] else "NOT met: " + "; ".join(res.margins["violations"])
+        )
+    return (
+        f"{'PASS' if res.passed else 'FAIL'} on the {res.model}: {name}, {n} iid box samples, "
+        f"{what} the spec ({res.specification.describe()}; {res.spec_source}); violation "
+        f"probability <= {100 * c.bound:.3g}% at {100 * res.confidence:g}% confidence "
+        f"(Clopper-Pearson){margins}"
+    )
+
+
 def summary_markdown(res: MonteCarloResult) -> str:
-    """A short markdown table of the Monte Carlo result."""
+    """The verdict (:func:`verdict_line`) and a short markdown table of the Monte Carlo
+    result."""
     lines = [
-        f"model: {DESIGN_MODEL_LABEL}; spec: {res.yield_spec.describe()} ({SPEC_SOURCE})",
+        f"**{verdict_line(res)}**",
         "",
-        f"{res.samples} iid plants of the box (seed {res.seed}); spec "
-        f"{res.yield_spec.describe()}; bound at {100 * res.confidence:g}% confidence "
-        f"(Clopper-Pearson). {res.time_s:.1f} s on {res.executor} ({res.backend}).",
+        f"{res.samples} iid plants of the box (seed {res.seed}); bound at "
+        f"{100 * res.confidence:g}% confidence (Clopper-Pearson). {res.time_s:.1f} s on "
+        f"{res.executor} ({res.backend}).",
         "",
         "| controller | yield | violations | P(violation) ≤ | settled | median / max settling [s]"
         " | max peak α [deg] | max peak V_cmd [V] |",
@@ -539,12 +572,17 @@ def summary_markdown(res: MonteCarloResult) -> str:
     ]
     for name, c in res.controllers.items():
         ts = c.column("settling_time_s")
+        peak = [
+            c.column(m)
+            for m in ("peak_tip_deflection_deg", "peak_alpha_read_deg")
+            if m in c.columns
+        ]
         lines.append(
             f"| {name}: {c.label} | {format_yield(c.passed.size - c.violations, c.passed.size)} | "
             f"{c.violations} | {100 * c.bound:.3g}% | "
             f"{format_yield(int(np.count_nonzero(np.isfinite(ts))), ts.size)} | "
             f"{_fmt(float(np.quantile(ts, 0.5, method='lower')))} / {_fmt(float(np.max(ts)))} | "
-            f"{np.max(c.column('peak_tip_deflection_deg')):.2f} | "
+            f"{np.max(peak):.2f} | "
             f"{np.max(c.column('peak_command_V')):.2f} |"
         )
     if res.margins is not None:

@@ -321,7 +321,7 @@ def _references(cfg: TuneConfig, lqr_K: np.ndarray, checks: _Checks) -> dict[str
         references[name] = {
             "K": list(map(float, K)),
             "worst_settling_s": w["settling_time_s"],
-            "peak_alpha_deg": max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]),
+            "peak_tip_deflection_deg": max(w["peak_tip_deflection_deg"], w["peak_alpha_read_deg"]),
             "overshoot_pct": w["overshoot_pct"],
             "stable": stability_check(K, cfg.loop, checks.gate).passed,
             "margins": margin_summary(K, cfg, plants=checks.gate),
@@ -364,10 +364,11 @@ def spec_pareto_markdown(doc: dict[str, Any]) -> str:
     for name, r in doc["references"].items():
         ts = r["worst_settling_s"]
         lines.append(
-            f"| {name} | {ts:.3f} | {r['peak_alpha_deg']:.2f} | {r['overshoot_pct']:.1f} | "
+            f"| {name} | {ts:.3f} | {r['peak_tip_deflection_deg']:.2f} | "
+            f"{r['overshoot_pct']:.1f} | "
             f"{'yes' if r['stable'] else 'no'} | {margin_cell(r['margins'])} |"
             if math.isfinite(ts)
-            else f"| {name} | not settled | {r['peak_alpha_deg']:.2f} | "
+            else f"| {name} | not settled | {r['peak_tip_deflection_deg']:.2f} | "
             f"{r['overshoot_pct']:.1f} | {'yes' if r['stable'] else 'no'} | "
             f"{margin_cell(r['margins'])} |"
         )

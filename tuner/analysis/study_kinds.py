@@ -1,7 +1,7 @@
 """Analysis studies (``cltune study robustness | pareto | sensitivity``) and their helpers.
 
 A study config is a TOML file with a ``[study]`` table (``kind`` and the study's own keys),
-the study's own tables (``[montecarlo]``, ``[certificate]``, ``[pareto]``,
+the study's own tables (``[certificate]``, ``[pareto]``,
 ``[sensitivity]``) and, optionally, the tables of a tune config (``[tune]``,
 ``[experiment]``, ``[uncertainty]``, ...; see ``tuner/tuning/default_study.toml``), which set the
 box, the experiment and, with ``gains = "tune"``, the tune that produces the gains. Paths in
@@ -26,7 +26,7 @@ from typing import Any
 from plant._io import atomic_write_json, atomic_write_text, read_toml
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from plant.validation import choice, did_you_mean, probability, shown, whole
+from plant.validation import choice, did_you_mean, shown, whole
 from tuner.analysis.certificate import Certificate, CertificateOptions, certify
 from tuner.analysis.montecarlo import (
     DEFAULT_CONFIDENCE,
@@ -34,7 +34,6 @@ from tuner.analysis.montecarlo import (
     DEFAULT_SEED,
     Candidate,
     MonteCarloResult,
-    YieldSpec,
     require_monte_carlo_memory,
     run_monte_carlo,
     summary_markdown,
@@ -52,7 +51,7 @@ from tuner.plots.common import save_figure
 from tuner.plots.sensitivity import plot_sensitivity
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.parallel import Executor, make_executor
-from tuner.tuning.config import TuneConfig, load_tune_config
+from tuner.tuning.config import TuneConfig, load_tune_config, montecarlo_settings
 from tuner.tuning.objective import TERM_NAMES, ObjectiveWeights
 
 __all__ = [
@@ -83,7 +82,7 @@ Progress = Callable[[str], None]
 BUILTIN_CONTROLLERS: tuple[str, ...] = ("paper", "pfl", "lqr")
 """Names ``--compare`` accepts besides gains files: the paper's gains (eps = 30, c0 = 0.2),
 PFL (zeta 0.6, omega_n 6.5 rad/s) and LQR (Q = diag(200, 200, 1, 1), R = 1)."""
-OWN_TABLES: tuple[str, ...] = ("study", "montecarlo", "certificate", "pareto", "sensitivity")
+OWN_TABLES: tuple[str, ...] = ("study", "certificate", "pareto", "sensitivity")
 
 
 # --------------------------------------------------------------------------- config
@@ -172,12 +171,6 @@ def _weights(table: Any, peak_p: int, where: str) -> ObjectiveWeights:
         return ObjectiveWeights(**({n: 0.0 for n in TERM_NAMES} | weights), peak_p=peak_p)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
-
-
-def _yield_spec(table: Mapping[str, Any], where: str) -> YieldSpec:
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"{where}: expected a table metric = limit")
-    return YieldSpec(limits=dict(table))
 
 
 def candidates_for(
@@ -274,12 +267,14 @@ def certify_gains(
 
 def with_margins(res: MonteCarloResult, loaded: LoadedGains, cfg: TuneConfig) -> MonteCarloResult:
     """``res`` with the worst disk and delay margins of the gains under test on the loop that
-    runs (``cfg.loop``, both readings) over the same plants
-    (:func:`tuner.analysis.margin_study.margin_summary`; ``margins`` in montecarlo.json)."""
+    runs (``cfg.loop``, both readings) over the same plants, against the margins of the
+    specification ``res`` judges by (:func:`tuner.analysis.margin_study.margin_summary`;
+    ``margins`` in montecarlo.json, part of the verdict)."""
     from tuner.analysis.margin_study import margin_summary
 
     sets = {"samples": res.box.scenarios_at_unit(res.unit)}
-    return dataclasses.replace(res, margins=margin_summary(loaded.K, cfg, sets))
+    judged = dataclasses.replace(cfg, specification=res.specification)
+    return dataclasses.replace(res, margins=margin_summary(loaded.K, judged, sets))
 
 
 def run_robustness(
@@ -292,7 +287,6 @@ def run_robustness(
     certify_also: Sequence[str] = ("paper",),
     samples: int = DEFAULT_SAMPLES,
     seed: int = DEFAULT_SEED,
-    yield_spec: YieldSpec | None = None,
     confidence: float = DEFAULT_CONFIDENCE,
     executor: Executor | None = None,
     progress: Progress = lambda _: None,
@@ -320,7 +314,8 @@ def run_robustness(
         box,
         samples=samples,
         seed=seed,
-        yield_spec=yield_spec,
+        specification=cfg.specification,
+        spec_source="the study's [spec]",
         confidence=confidence,
         executor=executor,
         progress=progress,
@@ -397,30 +392,26 @@ def _gains_from(
 def robustness_plan(config: dict[str, Any], folder: Path) -> dict[str, Any]:
     """Check a robustness config (every table, key, type, range and memory estimate) before
     anything runs; returns what :func:`robustness_study` needs."""
-    check_tables(config, ("study", "montecarlo", "certificate"), "robustness")
+    check_tables(config, ("study", "certificate"), "robustness")
     known = ("certify_also", "compare", "gains", "kind", "scheduler", "workers")
     study = check_keys(config.get("study", {}), known, "study")
-    mc = check_keys(
-        config.get("montecarlo", {}), ("confidence", "samples", "seed", "spec"), "montecarlo"
-    )
+    cfg = analysis_config(document=config, where="study config")
+    mc = montecarlo_settings(cfg.document["montecarlo"])
     compare = _names("study.compare", study.get("compare", list(BUILTIN_CONTROLLERS)))
-    samples = whole("montecarlo.samples", mc.get("samples", DEFAULT_SAMPLES), lo=1)
+    samples = mc["samples"]
     require_monte_carlo_memory(samples, 1 + len(compare), field="montecarlo.samples")
     cert_opts = certificate_options(config.get("certificate", {}))
     cert_opts.require_memory()
     return {
-        "cfg": analysis_config(document=config, where="study config"),
+        "cfg": cfg,
         "cert_options": cert_opts,
         "compare": compare,
         "certify_also": _names(
             "study.certify_also", study.get("certify_also", ["paper"]), ("paper",)
         ),
         "samples": samples,
-        "seed": whole("montecarlo.seed", mc.get("seed", DEFAULT_SEED), lo=0),
-        "confidence": probability(
-            "montecarlo.confidence", mc.get("confidence", DEFAULT_CONFIDENCE)
-        ),
-        "yield_spec": _yield_spec(mc["spec"], "montecarlo.spec") if "spec" in mc else YieldSpec(),
+        "seed": mc["seed"],
+        "confidence": mc["confidence"],
         "executor": _executor_args(study),
         "gains": _gains_source(study, folder),
     }
@@ -441,7 +432,6 @@ def robustness_study(plan: dict[str, Any], folder: Path, out: Path, progress: Pr
             certify_also=plan["certify_also"],
             samples=plan["samples"],
             seed=plan["seed"],
-            yield_spec=plan["yield_spec"],
             confidence=plan["confidence"],
             executor=ex,
             progress=progress,

@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from plant.errors import ConfigError
-from plant.parameters import ACTUATOR_LIMIT_V
 from tuner.analysis import certificate as cert_module
 from tuner.analysis import montecarlo as mc
 from tuner.analysis.certificate import (
@@ -26,7 +25,7 @@ from tuner.analysis.certificate import (
     certify_sampled,
     write_sampled_certificate,
 )
-from tuner.analysis.montecarlo import DEFAULT_LIMITS, YieldSpec, run_monte_carlo, summary_markdown
+from tuner.analysis.montecarlo import run_monte_carlo, summary_markdown
 from tuner.analysis.montecarlo import write_monte_carlo as _write_mc
 from tuner.analysis.pareto import ParetoConfig
 from tuner.analysis.spec_pareto import DEFAULT_ALPHA_LIMITS
@@ -48,6 +47,9 @@ from tuner.cli._common import (
 )
 from tuner.control.gains_file import LoadedGains, load_gains_file
 from tuner.sim.parallel import make_executor
+
+if TYPE_CHECKING:
+    from tuner.tuning.specification import Specification
 
 __all__ = ["add_commands"]
 
@@ -203,35 +205,46 @@ def _run_certify(args: argparse.Namespace) -> ExitCode:
 
 
 # --------------------------------------------------------------------------- validate
+FIDELITIES = ("sampled", "design", "high")
+"""The loops ``validate --fidelity`` runs the gains on (default: the sampled loop)."""
+
+
 def _add_validate(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "validate",
         _run_validate,
-        help="Monte Carlo validation of a gains file on fresh plant samples (yield, bound)",
+        help="Monte Carlo validation of a gains file on fresh plant samples against its spec "
+        "(yield, bound; PASS/FAIL)",
         description="Simulate the gains (and --compare controllers) on N fresh iid plants of "
-        "the uncertainty box, report the exact metrics' distributions, the yield against a "
-        "spec and the Clopper-Pearson bound on the violation probability.",
+        "the uncertainty box and judge every plant by the specification recorded in the gains "
+        "file (validation.spec, written by the spec tune), else by the [spec] table of "
+        "--config or the default study; report the yield, the Clopper-Pearson bound on the "
+        "violation probability and PASS (every plant meets the spec) or FAIL (exit "
+        f"{int(ExitCode.VALIDATION_FAILED)}). N, the seed and the confidence default to the "
+        "[montecarlo] table of --config (or the default study).",
     )
     add_gains(p)
-    add_samples(p, "fresh iid box plants", default=mc.DEFAULT_SAMPLES, minimum=1)
-    add_seed(p, "sampling seed", default=mc.DEFAULT_SEED)
-    _add_limit_flags(p.add_argument_group("specification"))
+    add_samples(p, "fresh iid box plants (default: [montecarlo] samples)", default=None, minimum=1)
+    add_seed(p, "sampling seed (default: [montecarlo] seed)")
+    _add_limit_flags(p.add_argument_group("specification (on top of the gains file's)"))
     p.add_argument(
         "--compare",
         nargs="+",
         default=[],
         metavar="G",
-        help="other gains files or built-ins paper, pfl, lqr, on the same plants",
+        help="other gains files or built-ins paper, pfl, lqr, on the same plants "
+        "(--fidelity sampled and design)",
     )
     p.add_argument(
         "--fidelity",
-        choices=("design", "high"),
-        default="design",
-        help="design model or the higher-fidelity loop (tuner.analysis.high_fidelity: "
-        "prints PASS/FAIL, the yield over the box samples with its bound at --confidence, "
-        "and a table; exit 3 on a fail: a case unstable, not settled or outside a given "
-        "limit; the cases run one by one in this process, without --workers or --scheduler)",
+        choices=FIDELITIES,
+        default="sampled",
+        help="sampled (default): the sampled multi-mode loop of the [loop] table, at every step "
+        "of the spec, as the tune's hold-out; design: the continuous design model (the "
+        "experiment's step; --workers and --scheduler); high: the higher-fidelity loop "
+        "(tuner.analysis.high_fidelity: quantised sensors and noise, the nominal plant too, "
+        "a case also fails when unstable), the cases one by one in this process",
     )
     _add_parallel(p)
     _add_config_and_out(p, "validate")
@@ -243,45 +256,45 @@ def _add_limit_flags(g: argparse._ArgumentGroup) -> None:
         type=finite_float,
         default=None,
         metavar="S",
-        help=f"settling-time limit [s] (default: {DEFAULT_LIMITS['settling_time_s']:g})",
+        help="settling-time limit [s] (spec field settling_s_max)",
     )
     g.add_argument(
         "--spec-alpha-deg",
         type=finite_float,
         default=None,
         metavar="D",
-        help=f"peak |alpha| limit [deg] (default: {DEFAULT_LIMITS['peak_tip_deflection_deg']:g})",
+        help="peak tip-deflection limit [deg] (spec field peak_alpha_deg_max)",
     )
     g.add_argument(
         "--spec",
         action="append",
         default=None,
-        metavar="METRIC=MAX",
-        help=f"another limit, e.g. overshoot_pct=10 or peak_command_V={ACTUATOR_LIMIT_V:g} "
-        "(repeatable); with --fidelity high only the limits given (--spec, --spec-settling, "
-        "--spec-alpha-deg) apply, on top of stable and settled",
+        metavar="FIELD=VALUE",
+        help="another field of the specification, e.g. overshoot_pct_max=10 (repeatable; "
+        "the fields of the [spec] table)",
     )
     g.add_argument(
         "--confidence",
         type=probability,
-        default=mc.DEFAULT_CONFIDENCE,
+        default=None,
         metavar="C",
-        help="confidence of the bound on the violation (failure) probability",
+        help="confidence of the bound on the violation probability (default: [montecarlo] "
+        "confidence)",
     )
 
 
 def _given_limits(args: argparse.Namespace) -> dict[str, float]:
-    """The metric limits the flags give (``--spec-settling``, ``--spec-alpha-deg``,
-    ``--spec METRIC=MAX``)."""
+    """The specification fields the flags give (``--spec-settling``, ``--spec-alpha-deg``,
+    ``--spec FIELD=VALUE``)."""
     limits: dict[str, float] = {}
     if args.spec_settling is not None:
-        limits["settling_time_s"] = args.spec_settling
+        limits["settling_s_max"] = args.spec_settling
     if args.spec_alpha_deg is not None:
-        limits["peak_tip_deflection_deg"] = args.spec_alpha_deg
+        limits["peak_alpha_deg_max"] = args.spec_alpha_deg
     for item in args.spec or []:
         name, sep, value = item.partition("=")
         if not sep:
-            raise ConfigError(f"--spec: expected METRIC=MAX, got {item!r}")
+            raise ConfigError(f"--spec: expected FIELD=VALUE, got {item!r}")
         try:
             limits[name.strip()] = float(value)
         except ValueError:
@@ -289,26 +302,51 @@ def _given_limits(args: argparse.Namespace) -> dict[str, float]:
     return limits
 
 
-def _run_validate(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.study_kinds import (
-        analysis_config,
-        box_for,
-        candidates_for,
-        with_margins,
-    )
+def _validation_spec(
+    args: argparse.Namespace, loaded: LoadedGains, cfg: Any
+) -> tuple[Specification, str]:
+    """The specification ``validate`` judges by and where it comes from: the gains file's
+    ``validation.spec``, else the config's (or the default study's) ``[spec]``; the flags'
+    fields on top."""
+    from tuner.tuning.specification import Specification
 
+    recorded = (loaded.validation or {}).get("spec")
+    if recorded is not None:
+        spec = Specification.from_dict(recorded, f"{args.gains}: validation.spec")
+        source = "the gains file's spec (validation.spec)"
+    else:
+        spec = cfg.specification
+        source = (
+            f"the [spec] of {args.config}"
+            if args.config is not None
+            else "the default study's [spec]"
+        ) + " (the gains file records no spec)"
     given = _given_limits(args)
-    yield_spec = YieldSpec(limits={**DEFAULT_LIMITS, **given})
-    if args.fidelity == "high":  # flags the high-fidelity validation has no use for
-        for flag in ("compare", "workers", "scheduler"):
+    if given:
+        spec = Specification.from_dict({**spec.to_dict(), **given}, "--spec")
+        source += ", with " + ", ".join(f"{k} = {v:g}" for k, v in given.items())
+    return spec, source
+
+
+def _run_validate(args: argparse.Namespace) -> ExitCode:
+    from tuner.analysis.study_kinds import analysis_config, box_for, candidates_for, with_margins
+    from tuner.tuning.config import montecarlo_settings
+
+    if args.fidelity != "design":  # flags only the design model's validation uses
+        for flag in ("workers", "scheduler") + (("compare",) if args.fidelity == "high" else ()):
             if getattr(args, flag):
                 raise ConfigError(f"--{flag}: only with --fidelity design")
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
+    mc_table = montecarlo_settings(cfg.document["montecarlo"])
+    for key in ("samples", "seed", "confidence"):
+        if getattr(args, key) is None:
+            setattr(args, key, mc_table[key])
+    spec, source = _validation_spec(args, loaded, cfg)
     box = box_for(cfg, loaded)
     out = out_folder(args.out, "validate")
     if args.fidelity == "high":
-        return _run_validate_high(args, loaded, cfg, box, out, given)
+        return _run_validate_high(args, loaded, cfg, box, out, spec)
     stem = Path(args.gains).stem
     candidates = candidates_for(
         loaded, args.compare, cfg, name="tuned" if stem == "gains" else stem
@@ -317,9 +355,11 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
         res = run_monte_carlo(
             candidates,
             box,
+            specification=spec,
+            spec_source=source,
+            loop=cfg.loop if args.fidelity == "sampled" else None,
             samples=args.samples,
             seed=args.seed,
-            yield_spec=yield_spec,
             confidence=args.confidence,
             executor=ex,
             progress=reporter(args),
@@ -328,7 +368,7 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
     make_out_dir(out)
     _write_mc(res, out)
     print_result(summary_markdown(res), out)
-    return ExitCode.OK
+    return ExitCode.OK if res.passed else ExitCode.VALIDATION_FAILED
 
 
 def _run_validate_high(
@@ -337,10 +377,11 @@ def _run_validate_high(
     cfg: Any,
     box: Any,
     out: Path,
-    given: dict[str, float],
+    limits: Specification,
 ) -> ExitCode:
     """``validate --fidelity high``: the high-fidelity loop of the config's [loop] table
-    with the rig's sensors (tuner.analysis.high_fidelity); exit 3 on a fail."""
+    with the rig's sensors (tuner.analysis.high_fidelity); the validation-failed exit code
+    on a fail."""
     from plant.sensors import SensorSpec
     from tuner.analysis.high_fidelity import require_hifi_memory, validate_high_fidelity
     from tuner.analysis.margin_study import margin_summary, require_margin_memory
@@ -369,7 +410,7 @@ def _run_validate_high(
         out=out,
         progress=reporter(args),
         hifi=hifi,
-        limits=YieldSpec(limits=given) if given else None,
+        limits=limits,
         confidence=args.confidence,
         margins=margin_summary(loaded.K, cfg, sets),
     )

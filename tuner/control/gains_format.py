@@ -303,7 +303,8 @@ def state_feedback(K: np.ndarray) -> dict[str, Any]:
 
 
 def migrate(doc: dict[str, Any], where: str = "") -> dict[str, Any]:
-    """A version-1 document as version 2 (a new dict; a version-2 one is returned as is).
+    """A version-1 document as version 2 (a new dict; a version-2 one is returned as is but
+    for the old metric names of its ``metrics`` block, :data:`OLD_METRIC_NAMES`, renamed).
 
     Version 1 stated no loop: its gains ran at the rig's defaults (1 kHz, 50 Hz filters with
     damping 0.9, no delay), and a validation record names the loop it was checked on, which
@@ -313,7 +314,7 @@ def migrate(doc: dict[str, Any], where: str = "") -> dict[str, Any]:
     a :class:`GainsFileError` naming it (``where``, the file, starts the message).
     """
     if doc.get("schema_version") != 1:
-        return doc
+        return _renamed_metrics(doc)
     where = f"{where}: " if where else ""
     new = deepcopy(doc)
     validation = doc.get("validation")
@@ -339,7 +340,30 @@ def migrate(doc: dict[str, Any], where: str = "") -> dict[str, Any]:
         new["state_feedback"] = {**full, **kept, **{k: v for k, v in sf.items() if k not in full}}
     new.update(blocks)
     new["schema_version"] = SCHEMA_VERSION
-    return _ordered(new)
+    return _ordered(_renamed_metrics(new))
+
+
+OLD_METRIC_NAMES: dict[str, str] = {"peak_alpha_deg": "peak_tip_deflection_deg"}
+"""Metric names of older files -> the name cltune uses (docs/design.md section 3)."""
+
+
+def _renamed_metrics(doc: dict[str, Any]) -> dict[str, Any]:
+    """``doc`` with the old metric names (:data:`OLD_METRIC_NAMES`) of its ``metrics`` block
+    renamed, at any depth (a new dict when one is renamed, else ``doc`` itself). The block is
+    a report, outside the validation's binding, so renaming it leaves the binding intact."""
+
+    def rename(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {OLD_METRIC_NAMES.get(k, k): rename(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [rename(v) for v in value]
+        return value
+
+    metrics = doc.get("metrics")
+    if not isinstance(metrics, dict):
+        return doc
+    renamed = rename(metrics)
+    return doc if renamed == metrics else {**doc, "metrics": renamed}
 
 
 _ORDER = (

@@ -22,13 +22,11 @@ if TYPE_CHECKING:
 
 __all__ = ["METRIC_LABELS", "PLOT_METRICS", "plot_ecdf", "plot_histograms", "plot_yield"]
 
-MODEL = "design model (one mode, continuous)"
-"""The model every Monte Carlo figure shows (``validate --fidelity high`` has its own)."""
-
 METRIC_LABELS: dict[str, str] = {
     "settling_time_s": "settling time (2% band) [s]",
     "overshoot_pct": "overshoot [%]",
     "peak_tip_deflection_deg": "peak tip deflection |α| [deg]",
+    "peak_alpha_read_deg": "peak deflection read by the gauge [deg]",
     "peak_command_V": "peak commanded voltage [V]",
     "saturated_fraction": "fraction of time saturated [-]",
     "iae": "IAE of tip error [rad s]",
@@ -44,8 +42,8 @@ PLOT_METRICS = ("settling_time_s", "overshoot_pct", "peak_tip_deflection_deg", "
 def _reference_lines(ax: Axes, metric: str, res: Any, vertical: bool) -> None:
     """The spec's limit of ``metric`` (dashed) and, for the voltage, the clamp (dotted)."""
     line = ax.axvline if vertical else ax.axhline
-    limit = res.yield_spec.limits.get(metric)
-    if limit is not None:
+    limit = res.specification.limits().get(metric, math.inf)
+    if math.isfinite(limit):
         unit = METRIC_LABELS[metric].rsplit("[", 1)[-1].rstrip("]")
         line(limit, color="k", ls="--", lw=1.2, label=f"spec ≤ {limit:g} {unit}")
     if metric == "peak_command_V":
@@ -95,7 +93,7 @@ def plot_histograms(res: Any) -> Figure:
         ax.set_ylabel("samples")
         ax.grid(alpha=0.3)
     fig.suptitle(
-        f"Monte Carlo on the {MODEL}: {res.samples} iid plants of the uncertainty box "
+        f"Monte Carlo on the {res.model}: {res.samples} iid plants of the uncertainty box "
         f"(seed {res.seed}), {math.degrees(res.spec.theta_d):g} deg step, "
         f"±{res.spec.v_max:g} V clamp"
     )
@@ -136,7 +134,9 @@ def plot_ecdf(res: Any) -> Figure:
         ax.set_ylabel("fraction of plants ≤ x")
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"Monte Carlo ECDFs on the {MODEL}, {res.samples} iid plants (seed {res.seed})")
+    fig.suptitle(
+        f"Monte Carlo ECDFs on the {res.model}, {res.samples} iid plants (seed {res.seed})"
+    )
     fig.tight_layout()
     _legend_outside(fig, axes.ravel(), ncol=3)
     return fig
@@ -177,7 +177,7 @@ def plot_yield(res: Any) -> Figure:
     ax.set_ylim(0, 118)
     ax.set_ylabel("plants meeting the spec [%]")
     ax.set_title(
-        f"Yield against {res.yield_spec.describe()}\n({res.samples} iid plants, {MODEL})",
+        f"Yield against {res.specification.describe()}\n({res.samples} iid plants, {res.model})",
         fontsize=9,
     )
     ax.grid(alpha=0.3, axis="y")

@@ -456,7 +456,7 @@ def _spec_references(ax: Axes, references: Mapping[str, Mapping[str, Any]], top:
         if not settles:
             label += ", never settles: drawn at the top"
         ax.scatter(
-            [r["peak_alpha_deg"]],
+            [r["peak_tip_deflection_deg"]],
             [r["worst_settling_s"] if settles else top],
             marker=marker,
             s=70,

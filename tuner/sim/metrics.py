@@ -14,6 +14,7 @@ record cut short) has settling time ``inf``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -26,6 +27,7 @@ __all__ = [
     "DEFAULT_SETTLE_HOLD_S",
     "METRIC_NAMES",
     "StepMetrics",
+    "metric_summary",
     "settling_time",
     "step_metrics",
     "step_metrics_batch",
@@ -296,3 +298,29 @@ def step_metrics(
     hold = _check_hold(settle_hold_s)
     row = _metrics_rows(t, tip[None], theta_d, alpha[None], v_cmd[None], v_max, band, hold)[0]
     return StepMetrics(**{k: float(v) for k, v in zip(METRIC_NAMES, row, strict=True)})
+
+
+def metric_summary(rows: np.ndarray, names: Sequence[str] = METRIC_NAMES) -> dict[str, Any]:
+    """The worst / median table of metric rows, the one summary of cltune's records.
+
+    ``rows`` (n, len(names)) holds one record per row, columns named ``names`` (default
+    :data:`METRIC_NAMES`; the first column is the settling time). Returns ``count``, per
+    column ``worst`` (max), ``median``, ``best`` (min) and ``mean`` (``inf`` when a value is
+    not finite), and ``settled_fraction`` (share of finite settling times; 1 without rows).
+    """
+    rows = np.asarray(rows, dtype=float).reshape(-1, len(names))
+    n = int(rows.shape[0])
+    out: dict[str, Any] = {"count": n}
+    for j, key in enumerate(names):
+        vals = rows[:, j]
+        if not n:
+            out[key] = {"worst": math.nan, "median": math.nan, "best": math.nan, "mean": math.nan}
+            continue
+        out[key] = {
+            "worst": float(np.max(vals)),
+            "median": float(np.median(vals)),
+            "best": float(np.min(vals)),
+            "mean": float(np.mean(vals)) if np.all(np.isfinite(vals)) else math.inf,
+        }
+    out["settled_fraction"] = float(np.mean(np.isfinite(rows[:, 0]))) if n else 1.0
+    return out

@@ -19,7 +19,16 @@ from plant.errors import ConfigError, GainsError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams, voltage_limit
 from plant.resources import require_memory
 from plant.uncertainty import SAMPLERS, UncertaintyBox
-from plant.validation import choice, did_you_mean, is_real, is_whole, positive, real, whole
+from plant.validation import (
+    choice,
+    did_you_mean,
+    is_real,
+    is_whole,
+    positive,
+    probability,
+    real,
+    whole,
+)
 from tuner.control.cl_gains import CLGains, positivity_violations
 from tuner.control.linear_law import FRICTION_MODES
 from tuner.sim.closed_loop import SimulationSpec
@@ -37,6 +46,7 @@ __all__ = [
     "experiment_spec",
     "load_tune_config",
     "merged_document",
+    "montecarlo_settings",
 ]
 
 MODES: tuple[str, ...] = ("all", "epsilon,c0")
@@ -54,10 +64,11 @@ TABLES: tuple[str, ...] = (
     "objective",
     "start",
     "bounds",
+    "montecarlo",
     "uncertainty",
     "parameters",
 )
-CLOSED_TABLES: tuple[str, ...] = TABLES[:7]
+CLOSED_TABLES: tuple[str, ...] = TABLES[:8]
 """Tables whose keys are fixed by the default (an unknown key is refused)."""
 IPOPT_TABLE = "ipopt"
 """The sub-table ``[tune.ipopt]``: options handed to IPOPT as they are."""
@@ -102,6 +113,12 @@ def _merge(base: dict[str, Any], over: dict[str, Any], where: str) -> dict[str, 
             out[table] = copy.deepcopy(values)  # a box given replaces the default box
             continue
         known = set(base.get(table, {}))
+        if table == "montecarlo" and "spec" in values:
+            raise ConfigError(
+                f"{where}: [montecarlo] spec: the Monte Carlo yield is judged by the [spec] table "
+                "(overshoot_pct_max, peak_alpha_deg_max, settling_s_max, ...); move the limits "
+                "there"
+            )
         if table in CLOSED_TABLES:
             unknown = sorted(set(values) - known)
             if unknown:
@@ -453,6 +470,17 @@ class TuneConfig:
         )
 
 
+def montecarlo_settings(table: dict[str, Any], where: str = "montecarlo") -> dict[str, Any]:
+    """The checked ``[montecarlo]`` table of a merged config: ``samples`` (a whole number >= 1),
+    ``seed`` (>= 0) and ``confidence`` (in (0, 1)) of ``cltune validate`` and the robustness
+    study; the spec they judge is the ``[spec]`` table (or the gains file's)."""
+    return {
+        "samples": whole(f"{where}.samples", table["samples"], lo=1),
+        "seed": whole(f"{where}.seed", table["seed"], lo=0),
+        "confidence": probability(f"{where}.confidence", table["confidence"]),
+    }
+
+
 def load_tune_config(
     path: str | Path | None = None,
     *,
@@ -492,6 +520,7 @@ def load_tune_config(
         path, overrides=overrides, extra_tables=extra_tables, document=document, where=where
     )
     spec = experiment_spec(doc["experiment"])
+    montecarlo_settings(doc["montecarlo"])  # refused now, used by the analyses
     spec_fields = _spec_fields(doc["spec"])
     loop_fields = _loop_fields(doc["loop"])
     weights = _objective_weights(doc["objective"])

@@ -13,7 +13,6 @@ names when no gains ship (exit 4, :func:`tuner.tuning.shipping.run_file`).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -36,7 +35,7 @@ from tuner.sim.closed_loop import (
     simulate,
     simulate_batch,
 )
-from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.metrics import METRIC_NAMES, metric_summary
 from tuner.sim.sampled_loop import (
     discretise,
     discretise_sets,
@@ -50,32 +49,9 @@ from tuner.tuning.optimiser import TuneProblem, TuneResult, as_params, build_pro
 from tuner.tuning.report import comparison_markdown, fmt, model_name, tune_report
 from tuner.tuning.shipping import EXIT_NOT_CONVERGED, PAPER_LABEL, TuneOutcome
 
-__all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "metric_summary", "run_tune_job"]
+__all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "run_tune_job"]
 
 Progress = Callable[[str], None]
-
-
-def metric_summary(results: list[SimulationResult]) -> dict[str, Any]:
-    """Worst and mean of every exact metric over a set of records, plus the settled share."""
-    return rows_summary(
-        np.array([[r.metrics().to_dict()[k] for k in METRIC_NAMES] for r in results])
-    )
-
-
-def rows_summary(rows: np.ndarray) -> dict[str, Any]:
-    """:func:`metric_summary` of metric rows (n, len(METRIC_NAMES)), plus the median."""
-    rows = np.atleast_2d(np.asarray(rows, dtype=float))
-    out: dict[str, Any] = {"count": int(rows.shape[0])}
-    for j, key in enumerate(METRIC_NAMES):
-        vals = rows[:, j]
-        finite = vals[np.isfinite(vals)]
-        out[key] = {
-            "worst": float(np.max(vals)),
-            "median": float(np.median(vals)),
-            "mean": float(np.mean(finite)) if finite.size == vals.size else math.inf,
-        }
-    out["settled_fraction"] = float(np.mean(np.isfinite(rows[:, 0])))
-    return out
 
 
 def _evaluate(
@@ -105,10 +81,12 @@ def _evaluate(
             if not scen:
                 continue
             if sampled:
-                entry[set_name] = rows_summary(_loop_rows(law.K, plants[set_name], cfg))
+                entry[set_name] = metric_summary(_loop_rows(law.K, plants[set_name], cfg))
             else:
                 res = simulate_batch(law, as_params(scen), cfg.spec, jit=cfg.jit != "off")
-                entry[set_name] = metric_summary(res)
+                entry[set_name] = metric_summary(
+                    [[r.metrics().to_dict()[k] for k in METRIC_NAMES] for r in res]
+                )
             if not sampled:  # the design model's poles; the sampled loop's are in loop_check
                 entry[set_name]["max_real_part"] = max_real_part(law.K, as_params(scen))
         table[name] = entry

@@ -40,7 +40,7 @@ __all__ = [
 SPEC_ROWS: dict[str, tuple[str, int]] = {
     "settling_time_s": ("settling time [s]", 3),
     "overshoot_pct": ("overshoot [%]", 2),
-    "peak_alpha_deg": ("peak deflection, true [deg]", 2),
+    "peak_tip_deflection_deg": ("peak deflection, true [deg]", 2),
     "peak_alpha_read_deg": ("peak deflection, gauge [deg]", 2),
     "peak_command_V": ("peak command before the clamp [V]", 2),
 }
@@ -220,7 +220,7 @@ def _spec_limits(cfg: TuneConfig) -> dict[str, str]:
     return {
         "settling_time_s": settling,
         "overshoot_pct": f"≤ {spec.overshoot_pct_max:g}",
-        "peak_alpha_deg": f"≤ {spec.peak_alpha_deg_max:g}",
+        "peak_tip_deflection_deg": f"≤ {spec.peak_alpha_deg_max:g}",
         "peak_alpha_read_deg": f"≤ {spec.peak_alpha_deg_max:g}",
         # the law's K . e before the clamp; the spec sets no limit (the amplifier gets at
         # most the clamp), so the row shows the effort asked, not a breach
@@ -437,7 +437,7 @@ def limit_rows(
     rows = [
         row("overshoot", w["overshoot_pct"], spec.overshoot_pct_max, "%"),
         row("peak deflection (gauge)", w["peak_alpha_read_deg"], spec.peak_alpha_deg_max, "deg"),
-        row("peak deflection (true)", w["peak_alpha_deg"], spec.peak_alpha_deg_max, "deg"),
+        row("peak deflection (true)", w["peak_tip_deflection_deg"], spec.peak_alpha_deg_max, "deg"),
         row(
             "settling time" if capped else "settling time (minimised; must settle in the record)",
             w["settling_time_s"],

@@ -585,7 +585,7 @@ def _excess(summary: dict[str, Any], cfg: Any) -> float:
     spec, w = cfg.specification, summary["worst"]
     ratio = max(
         w["overshoot_pct"] / max(spec.overshoot_pct_max, 1e-3),
-        max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]) / spec.peak_alpha_deg_max,
+        max(w["peak_tip_deflection_deg"], w["peak_alpha_read_deg"]) / spec.peak_alpha_deg_max,
     )
     return float(ratio + (0.0 if math.isfinite(w["settling_time_s"]) else 1.0))
 
@@ -621,7 +621,7 @@ def _diagnose(problem: SpecProblem, z: np.ndarray, progress: Progress) -> list[s
         w = sol.exact["worst"]
         return {
             "overshoot": w["overshoot_pct"],
-            "peak_alpha": max(w["peak_alpha_deg"], w["peak_alpha_read_deg"]),
+            "peak_alpha": max(w["peak_tip_deflection_deg"], w["peak_alpha_read_deg"]),
             "settling": w["settling_time_s"],
         }
 

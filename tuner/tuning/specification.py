@@ -28,13 +28,15 @@ verdict.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from plant.errors import ConfigError
 from plant.validation import is_real, real
+from tuner.sim.metrics import metric_summary
 
 if TYPE_CHECKING:
     from tuner.sim.sampled_loop import LoopRecords
@@ -44,7 +46,7 @@ __all__ = ["SPEC_COLUMNS", "Specification", "spec_columns", "spec_rows", "spec_s
 SPEC_COLUMNS: tuple[str, ...] = (
     "settling_time_s",
     "overshoot_pct",
-    "peak_alpha_deg",
+    "peak_tip_deflection_deg",
     "peak_alpha_read_deg",
     "peak_command_V",
 )
@@ -137,10 +139,55 @@ class Specification:
         return {
             "settling_time_s": self.settling_s_max,
             "overshoot_pct": self.overshoot_pct_max,
-            "peak_alpha_deg": self.peak_alpha_deg_max,
+            "peak_tip_deflection_deg": self.peak_alpha_deg_max,
             "peak_alpha_read_deg": self.peak_alpha_deg_max,
             "peak_command_V": math.inf,
         }
+
+    def passed(self, rows: np.ndarray, names: Sequence[str] = SPEC_COLUMNS) -> np.ndarray:
+        """Pass mask of metric rows (n, len(names)): settled (a finite settling time) and
+        every column of ``names`` that has a limit (:meth:`limits`) inside it; a column the
+        rows lack (the gauge's reading on the design model) is not judged."""
+        rows = np.atleast_2d(np.asarray(rows, dtype=float))
+        ok = np.isfinite(rows[:, list(names).index("settling_time_s")])
+        for name, limit in self.limits().items():
+            if name in names and math.isfinite(limit):
+                col = rows[:, list(names).index(name)]
+                ok &= np.isfinite(col) & (col <= limit)
+        return ok
+
+    def describe(self) -> str:
+        """The limits as one phrase, e.g. ``settled (2% band, 0.5 s hold), overshoot <= 5%,
+        peak tip deflection <= 6 deg``."""
+        parts = [f"settled ({100 * self.band:g}% band, {self.settle_hold_s:g} s hold)"]
+        if math.isfinite(self.settling_s_max):
+            parts.append(f"settling <= {self.settling_s_max:g} s")
+        parts.append(f"overshoot <= {self.overshoot_pct_max:g}%")
+        parts.append(f"peak tip deflection <= {self.peak_alpha_deg_max:g} deg")
+        return ", ".join(parts)
+
+    @classmethod
+    def from_dict(cls, table: Mapping[str, Any], where: str = "spec") -> Specification:
+        """The specification of a ``[spec]`` table or a gains file's ``validation.spec``
+        (:meth:`to_dict`; ``settling_s_max`` None is inf); an unknown field or a bad value is
+        a :class:`ConfigError` naming ``where``."""
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{where}: expected a table of specification fields")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+            )
+        kw = dict(table)
+        if kw.get("settling_s_max", 0) is None:
+            kw["settling_s_max"] = math.inf
+        if isinstance(kw.get("steps_deg"), list):
+            kw["steps_deg"] = tuple(kw["steps_deg"])
+        try:
+            return cls(**kw)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}.{exc}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as TOML/JSON-ready values (``settling_s_max`` inf as None)."""
@@ -205,34 +252,40 @@ def spec_columns(rec: LoopRecords, spec: Specification) -> np.ndarray:
 
 
 def spec_summary(rows: np.ndarray, spec: Specification) -> dict[str, Any]:
-    """Worst and median of each column over the records, the settled fraction and the
-    verdict: ``met`` (every record inside every limit and settled) and ``violations``
-    (one line per broken limit, with the worst value and how many records break it)."""
-    rows = np.asarray(rows, dtype=float)
+    """Worst and median of each column over the records (:func:`tuner.sim.metrics.metric_summary`),
+    the settled fraction and the verdict: ``met`` (every record inside every limit and
+    settled) and ``violations`` (one line per broken limit, with the worst value and how many
+    records break it)."""
+    rows = np.asarray(rows, dtype=float).reshape(-1, len(SPEC_COLUMNS))
     n = rows.shape[0]
     limits = spec.limits()
-    worst = {c: float(np.max(rows[:, j])) for j, c in enumerate(SPEC_COLUMNS)}
-    median = {c: float(np.median(rows[:, j])) for j, c in enumerate(SPEC_COLUMNS)}
-    settled = np.isfinite(rows[:, 0])
+    table = metric_summary(rows, SPEC_COLUMNS)
+    worst = {c: table[c]["worst"] for c in SPEC_COLUMNS}
+    median = {c: table[c]["median"] for c in SPEC_COLUMNS}
     violations = []
-    if not settled.all():
-        violations.append(f"not settled: {int(n - settled.sum())} of {n} records")
-    units = {"settling_time_s": "s", "overshoot_pct": "%", "peak_alpha_deg": "deg"}
-    units["peak_alpha_read_deg"] = "deg"
+    if table["settled_fraction"] < 1:
+        violations.append(f"not settled: {int(n - np.isfinite(rows[:, 0]).sum())} of {n} records")
     for j, c in enumerate(SPEC_COLUMNS):
         lim = limits[c]
         if not math.isfinite(lim):
             continue
         bad = int(np.sum(rows[:, j] > lim))
         if bad:
-            violations.append(
-                f"{c} {worst[c]:.4g} {units[c]} > {lim:g} {units[c]} ({bad} of {n} records)"
-            )
+            unit = _UNITS[c]
+            violations.append(f"{c} {worst[c]:.4g} {unit} > {lim:g} {unit} ({bad} of {n} records)")
     return {
         "records": n,
         "worst": worst,
         "median": median,
-        "settled_fraction": float(settled.mean()) if n else 1.0,
+        "settled_fraction": table["settled_fraction"],
         "met": not violations,
         "violations": violations,
     }
+
+
+_UNITS = {
+    "settling_time_s": "s",
+    "overshoot_pct": "%",
+    "peak_tip_deflection_deg": "deg",
+    "peak_alpha_read_deg": "deg",
+}
