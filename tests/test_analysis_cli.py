@@ -22,6 +22,7 @@ from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.cli import main
+from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import write_gains_file
 
@@ -227,6 +228,8 @@ def test_validate_with_compare(files, tmp_path, capsys):
             str(files / "good.json"),
             "--config",
             str(files / "tiny.toml"),
+            "--fidelity",
+            "design",
             "--samples",
             "16",
             "--seed",
@@ -234,7 +237,7 @@ def test_validate_with_compare(files, tmp_path, capsys):
             "--spec-settling",
             "0.9",
             "--spec",
-            "overshoot_pct=30",
+            "overshoot_pct_max=30",
             "--compare",
             "paper",
             "lqr",
@@ -245,22 +248,22 @@ def test_validate_with_compare(files, tmp_path, capsys):
             str(tmp_path),
         ]
     )
-    assert code == 0
     out = capsys.readouterr().out
-    assert "| good:" in out and "| paper:" in out and "| lqr:" in out and "| other:" in out
-    # the result names its model and the spec it judges, validate's own (issue 19)
-    assert (
-        "model: design model (continuous, one link mode, eqs. 28-33); spec: settling_time_s "
-        "<= 0.9, peak_tip_deflection_deg <= 10, overshoot_pct <= 30 (the Monte Carlo yield "
-        "spec: DEFAULT_LIMITS and the --spec flags, not the gains file's tuning spec)"
-    ) in out
     doc = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert code == (0 if doc["verdict"]["passed"] else ExitCode.VALIDATION_FAILED)
+    assert "| good:" in out and "| paper:" in out and "| lqr:" in out and "| other:" in out
+    # the verdict names its model and the spec it judges: the config's [spec] (the file
+    # records none) with the flags' fields on top (issue 21)
+    first = out.splitlines()[0]
+    assert first.startswith(("**PASS on the design model (continuous", "**FAIL on the design"))
+    assert "settling <= 0.9 s, overshoot <= 30%, peak tip deflection <= 6 deg" in first
+    assert (
+        f"the [spec] of {files / 'tiny.toml'} (the gains file records no spec), with "
+        "settling_s_max = 0.9, overshoot_pct_max = 30"
+    ) in first
     assert doc["model"].startswith("design model (continuous") and "spec_source" in doc
-    assert doc["samples"] == 16 and doc["spec"] == {
-        "settling_time_s": 0.9,
-        "peak_tip_deflection_deg": 10.0,
-        "overshoot_pct": 30.0,
-    }
+    assert doc["samples"] == 16
+    assert doc["spec"]["settling_s_max"] == 0.9 and doc["spec"]["overshoot_pct_max"] == 30.0
     assert list(doc["controllers"]) == ["good", "paper", "lqr", "other"]
     # the margins of the gains under test on the loop that runs, over the same 16 plants
     from tuner.analysis.margin_study import margin_summary
@@ -288,14 +291,15 @@ def test_validate_with_compare(files, tmp_path, capsys):
     [
         (["--samples", "0"], "--samples: expected a whole number >= 1, got 0"),
         (["--samples", "-4"], "--samples: expected a whole number >= 1, got -4"),
-        (["--spec", "settling=1"], "--spec: unknown metric 'settling'; known: settling_time_s"),
-        (["--spec", "overshoot_pct"], "--spec: expected METRIC=MAX, got 'overshoot_pct'"),
-        (["--spec", "overshoot_pct=abc"], "--spec: overshoot_pct: expected a number"),
-        (["--spec-alpha-deg", "-1"], "spec.peak_tip_deflection_deg: must be finite and >= 0"),
+        (["--spec", "settling=1"], "--spec: unknown field(s) settling; known: overshoot_pct_max"),
+        (["--spec", "overshoot_pct"], "--spec: expected FIELD=VALUE, got 'overshoot_pct'"),
+        (["--spec", "overshoot_pct_max=abc"], "--spec: overshoot_pct_max: expected a number"),
+        (["--spec-alpha-deg", "-1"], "--spec: peak_alpha_deg_max: must be finite and > 0"),
+        (["--workers", "2"], "--workers: only with --fidelity design"),
         (["--confidence", "1.5"], "--confidence: must be finite and in (0, 1), got 1.5"),
         (["--compare", "nowhere.json"], "nowhere.json: gains file not found"),
         (["--compare", "paper", "paper"], "--compare: 'paper' is given twice"),
-        (["--workers", "0"], "--workers: expected a whole number >= 1, got 0"),
+        (["--fidelity", "design", "--workers", "0"], "--workers: expected a whole number >= 1"),
         (["--fidelity", "high", "--compare", "lqr"], "--compare: only with --fidelity design"),
     ],
 )
@@ -357,7 +361,8 @@ def test_validate_shows_library_fields_as_flags(
 
     monkeypatch.setattr(f"tuner.cli.analysis.{target}", refuse)
     argv = ["validate", str(files / "good.json"), "--config", str(files / "tiny.toml")]
-    assert main([*argv, "--samples", "4", "--workers", "1", "--out", str(tmp_path / "o")]) == 2
+    argv += ["--fidelity", "design", "--samples", "4", "--workers", "1"]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
     _one_line_error(capsys, "validate", shown)
     assert not (tmp_path / "o").exists()
 
@@ -401,7 +406,7 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
             "--spec-settling",
             "2.5",
             "--spec",
-            "overshoot_pct=5",
+            "overshoot_pct_max=4",
             "--confidence",
             "0.9",
             "--out",
@@ -412,7 +417,7 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
     assert calls["samples"] == 7 and calls["seed"] == 9
     assert calls["loaded"].gains == GOOD
     assert calls["box"].dimension == 3 and calls["spec"].duration == 1.0
-    assert calls["limits"].limits == {"settling_time_s": 2.5, "overshoot_pct": 5.0}
+    assert calls["limits"].settling_s_max == 2.5 and calls["limits"].overshoot_pct_max == 4.0
     assert calls["confidence"] == 0.9
     assert calls["hifi"].n_modes == 3 and calls["hifi"].gauge_position == 0.0
     assert calls["hifi"].sensors.counts_per_rev == 4096  # the rig's sensors, not ideal ones
@@ -432,10 +437,12 @@ def test_validate_high_fidelity_stable_passes(files, tmp_path, capsys):
     assert lines[0].startswith(
         "**PASS on the high-fidelity 3-mode loop, 1 kHz ZOH, 4096-count encoder, 12-bit gauge "
         "ADC, 50 Hz derivative filters, alpha from the strain gauge: nominal + 3 iid box "
-        "samples, every case stable and settled"
+        "samples, every case stable, settled (2% band, 0.5 s hold), overshoot <= 5%, peak tip "
+        "deflection <= 6 deg"  # the default study's [spec]: the file records none
     )
     assert "failure probability over the box <= 78.5% at 99% confidence" in lines[0]
-    assert lines[2].startswith("Yield over the 3 box samples (stable and settled): 100.0% (0 ")
+    assert lines[2].startswith("Yield over the 3 box samples (stable, settled (2% band, 0.5 s")
+    assert "deflection <= 6 deg): 100.0% (0 " in lines[2]
     assert "| case | spectral radius |" in out and out.count("| pass |") == 4
     doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
     assert doc["verdict"]["passed"] and len(doc["per_sample"]) == 3
@@ -467,7 +474,7 @@ def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**FAIL on the high-fidelity 3-mode loop")
     assert "3 of 3 cases fail (0 unstable, 0 not settled, 3 outside the spec" in first
-    assert "required: stable and settled, settling_time_s <= 1" in first
+    assert "required: stable, settled (2% band, 0.5 s hold), settling <= 1 s" in first
     assert "failure probability over the box <= 100% at 90% confidence" in first
 
 
@@ -480,14 +487,15 @@ def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path,
     from scipy.stats import binom
 
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
-    flags = ["--fidelity", "high", "--samples", "3", "--spec", "settling_time_s=2.325"]
+    flags = ["--fidelity", "high", "--samples", "3", "--spec", "settling_s_max=2.325"]
     code = main([*argv, *flags, "--confidence", "0.9", "--out", str(tmp_path)])
     assert code == 3
     lines = capsys.readouterr().out.splitlines()
     # the Clopper-Pearson bound by its definition: P(Binomial(3, eps) <= 1) = 1 - 0.9
     eps = brentq(lambda e: binom.cdf(1, 3, e) - 0.1, 1e-9, 1 - 1e-9)
     assert lines[2] == (  # 2/3 = 66.67 %, rounded down: a yield never rounds up
-        "Yield over the 3 box samples (stable and settled, settling_time_s <= 2.325): 66.6% "
+        "Yield over the 3 box samples (stable, settled (2% band, 0.5 s hold), settling <= "
+        "2.325 s, overshoot <= 5%, peak tip deflection <= 6 deg): 66.6% "
         f"(1 violate); P(violation) ≤ {100 * eps:.3g}% at 90% confidence (Clopper-Pearson)."
     )
     doc = json.loads((tmp_path / "hifi_metrics.json").read_text())
@@ -495,7 +503,7 @@ def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path,
     assert passed == [True, False, True]
     assert doc["verdict"]["yield"] == pytest.approx(2 / 3)
     assert doc["verdict"]["bound"] == pytest.approx(eps, rel=1e-6)
-    assert doc["confidence"] == 0.9 and doc["limits"] == {"settling_time_s": 2.325}
+    assert doc["confidence"] == 0.9 and doc["limits"]["settling_s_max"] == 2.325
 
 
 @pytest.mark.parametrize("flag", [["--workers", "2"], ["--scheduler", "tcp://h:8786"]])
@@ -781,3 +789,90 @@ def test_any_group_name_is_refused_or_stays_inside_out(capsys, monkeypatch, name
             resolved_out = out.resolve()
             assert all(resolved_out in p.resolve().parents for p in created), created
             assert (out / f"{name}.png").is_file()
+
+
+# --------------------------------------------------------------------------- issue 21
+def _spec_file(folder: Path, name: str, **spec) -> Path:
+    """A gains file (STABLE) whose validation record carries a specification, as the spec
+    tune writes it (validation.spec)."""
+    from tuner.tuning.specification import Specification
+
+    record = {"verdict": "pass", "model": "sampled 3-mode loop"}
+    record["spec"] = Specification(**spec).to_dict()
+    write_gains_file(folder / name, STABLE, FlexibleLinkParams(), validation=record)
+    return folder / name
+
+
+@pytest.mark.parametrize(
+    ("spec", "code", "head"),
+    [
+        ({"peak_alpha_deg_max": 0.5}, ExitCode.VALIDATION_FAILED, "**FAIL"),
+        (
+            {"overshoot_pct_max": 100.0, "peak_alpha_deg_max": 90.0, "disk_margin_min": 0.0}
+            | {"delay_margin_s_min": 0.0},
+            ExitCode.OK,
+            "**PASS",
+        ),
+    ],
+)
+def test_validate_judges_the_file_spec_on_the_sampled_loop_by_default(
+    files, tmp_path, capsys, spec, code, head
+):
+    """No --fidelity: the sampled 3-mode loop, judged by the gains file's own spec; a spec
+    the gains miss exits VALIDATION_FAILED (the old default: the design model against
+    validate's own 1.5 s / 10 deg, exit 0 whatever the yield)."""
+    gains = _spec_file(tmp_path, "spec.json", **spec)
+    argv = ["validate", str(gains), "--config", str(files / "hifi.toml"), "--samples", "6"]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == code
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith(f"{head} on the sampled 3-mode loop, 1 kHz ZOH")
+    assert "the gains file's spec (validation.spec)" in first
+    assert f"peak tip deflection <= {spec['peak_alpha_deg_max']:g} deg" in first
+    doc = json.loads((tmp_path / "o" / "montecarlo.json").read_text())
+    assert doc["model"].startswith("sampled 3-mode loop") and doc["samples"] == 6
+    assert doc["spec"]["peak_alpha_deg_max"] == spec["peak_alpha_deg_max"]
+    assert doc["verdict"]["passed"] is (code == ExitCode.OK)
+
+
+def test_validate_reads_the_montecarlo_table(files, tmp_path, capsys):
+    """[montecarlo] of --config sets validate's samples, seed and confidence."""
+    cfg = tmp_path / "mc.toml"
+    cfg.write_text(
+        (files / "hifi.toml").read_text() + "[montecarlo]\nsamples = 5\nseed = 11\n"
+        "confidence = 0.9\n",
+        encoding="utf-8",
+    )
+    gains = _spec_file(tmp_path, "g.json", peak_alpha_deg_max=90.0, overshoot_pct_max=100.0)
+    main(["validate", str(gains), "--config", str(cfg), "--out", str(tmp_path / "o")])
+    first = capsys.readouterr().out.splitlines()[0]
+    assert ": tuned" not in first and "5 iid box samples" in first and "90% confidence" in first
+    doc = json.loads((tmp_path / "o" / "montecarlo.json").read_text())
+    assert (doc["samples"], doc["seed"], doc["confidence"]) == (5, 11, 0.9)
+
+
+def test_montecarlo_spec_key_points_to_the_spec_table(files, tmp_path, capsys):
+    cfg = tmp_path / "old.toml"
+    cfg.write_text("[montecarlo]\nspec = { settling_time_s = 1.5 }\n", encoding="utf-8")
+    argv = ["validate", str(files / "good.json"), "--config", str(cfg)]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    _one_line_error(capsys, "validate", "[montecarlo] spec: the Monte Carlo yield is judged by")
+    assert not (tmp_path / "o").exists()
+
+
+def test_certify_reads_the_certificate_table(files, tmp_path, monkeypatch):
+    """[certificate] of --config sets certify's options; a flag wins over the table."""
+    seen = {}
+
+    def certify_sampled(K, box, *, loop, options, nominal, progress):
+        seen["options"] = options
+        raise ConfigError("stop here")
+
+    monkeypatch.setattr("tuner.cli.analysis.certify_sampled", certify_sampled)
+    cfg = tmp_path / "cert.toml"
+    cfg.write_text(
+        TINY + "[certificate]\nsamples = 3\nseed = 5\nvalidation_samples = 7\n", encoding="utf-8"
+    )
+    argv = ["certify", str(files / "good.json"), "--config", str(cfg), "--seed", "9"]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    opts = seen["options"]
+    assert (opts.samples, opts.seed, opts.validation_samples) == (3, 9, 7)

@@ -30,7 +30,7 @@ from tuner.analysis.high_fidelity import (
     linear_loop_of,
     validate_high_fidelity,
 )
-from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples
+from tuner.analysis.montecarlo import iid_unit_samples
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
@@ -38,6 +38,7 @@ from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.tuning.specification import Specification
 
 TABLE1 = FlexibleLinkParams()
 STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
@@ -153,7 +154,7 @@ def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
         validate_high_fidelity(loaded, box=box, samples=1, seed=0, spec=None, out=tmp_path)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"seed: expected a whole number >= 0, got -1"):
         validate_high_fidelity(loaded, box=box, samples=1, seed=-1, spec=spec, out=tmp_path)
-    with pytest.raises(ConfigError, match=r"limits: expected a YieldSpec or None, got dict"):
+    with pytest.raises(ConfigError, match=r"limits: expected a Specification or None, got dict"):
         validate_high_fidelity(
             loaded,
             box=box,
@@ -218,15 +219,16 @@ def test_limits_decide_and_are_reported(tmp_path_factory, tmp_path):
     loaded = _loaded(tmp_path_factory, STABLE)
     box = UncertaintyBox.default(loaded.params)
     spec = SimulationSpec(duration=3.0, v_max=loaded.voltage_limit_V)
-    limits = YieldSpec(limits={"settling_time_s": 1.0})
+    limits = Specification(settling_s_max=1.0, overshoot_pct_max=1e3, peak_alpha_deg_max=90.0)
     s = validate_high_fidelity(
         loaded, box=box, samples=1, seed=0, spec=spec, out=tmp_path, limits=limits
     )
     v = s["verdict"]
     assert not v["passed"] and v["outside_spec"] == 2 and v["unstable"] == 0
-    assert "required: stable and settled, settling_time_s <= 1" in v["line"]
+    assert f"required: stable, {limits.describe()}" in v["line"]
+    assert "settling <= 1 s" in v["line"]
     assert s["checks"][0]["reasons"][0].startswith("outside the spec: settling_time_s 2.")
-    assert s["limits"] == {"settling_time_s": 1.0}
+    assert s["limits"] == limits.to_dict()
 
 
 def test_linear_loop_of_the_high_fidelity_spec():

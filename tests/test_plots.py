@@ -304,8 +304,9 @@ def _mc_result() -> SimpleNamespace:
         samples=40,
         seed=3,
         spec=SimpleNamespace(theta_d=STEP, v_max=V_MAX),
-        yield_spec=SimpleNamespace(
-            limits={"settling_time_s": 0.9, "overshoot_pct": 5.0},
+        model="design model",
+        specification=SimpleNamespace(
+            limits=lambda: {"settling_time_s": 0.9, "overshoot_pct": 5.0},
             describe=lambda: "settling ≤ 0.9 s, overshoot ≤ 5 %",
         ),
     )

@@ -152,17 +152,19 @@ def test_the_validate_yield_line_is_100_only_without_violations(violating, shown
 
     import numpy as np
 
-    from tuner.analysis.montecarlo import YieldSpec, _controller_result
+    from tuner.analysis.montecarlo import _controller_result
     from tuner.sim.metrics import METRIC_NAMES
+    from tuner.tuning.specification import Specification
 
     n = 10000
     metrics = np.zeros((n, len(METRIC_NAMES)))
-    metrics[:, METRIC_NAMES.index("settling_time_s")] = 1.0  # within the default 1.5 s
+    metrics[:, METRIC_NAMES.index("settling_time_s")] = 1.0  # settled
     metrics[:violating, METRIC_NAMES.index("settling_time_s")] = np.inf  # never settles
     law = SimpleNamespace(K=np.zeros(4), label="test law")
     candidate = SimpleNamespace(name="tuned", law=law, spec=SimpleNamespace(v_max=4.2))
     lines: list[str] = []
-    result = _controller_result(candidate, metrics, YieldSpec(), 0.99, lines.append)
+    spec = Specification()
+    result = _controller_result(candidate, metrics, METRIC_NAMES, spec, 0.99, lines.append)
     assert result.violations == violating
     assert f"yield {shown} ({violating} of {n} violate" in lines[0]
 

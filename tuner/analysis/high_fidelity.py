@@ -496,7 +496,7 @@ def _verdict(
     n_spec = sum(not c["within_spec"] for c in checks)
     k = sum(not c["passed"] for c in checks[1:])  # the box samples (not the nominal case)
     bound = violation_bound(k, samples, confidence) if samples else None
-    criteria = "stable, " + (limits.describe() if limits is not None else "settled")
+    criteria = "stable and settled" if limits is None else f"stable, {limits.describe()}"
     cases = f"nominal + {samples} iid box samples"
     bound_text = (
         f"; failure probability over the box <= {100 * bound:.3g}% at {100 * confidence:g}% "

@@ -139,10 +139,17 @@ def check_keys(
     return dict(table)
 
 
-def certificate_options(table: Mapping[str, Any], where: str = "certificate") -> CertificateOptions:
-    """:class:`CertificateOptions` from a ``[certificate]`` table (unknown keys refused)."""
-    known = sorted(f.name for f in dataclasses.fields(CertificateOptions))
-    return CertificateOptions(**check_keys(table, known, where))
+def certificate_options(
+    table: Mapping[str, Any], where: str = "certificate", *, options: type = CertificateOptions
+) -> Any:
+    """The certificate ``options`` (:class:`CertificateOptions`, or
+    :class:`~tuner.analysis.certificate.SampledCertificateOptions` for ``cltune certify`` on
+    the sampled loop) from a ``[certificate]`` table (unknown keys refused)."""
+    known = sorted(f.name for f in dataclasses.fields(options))
+    kw = check_keys(table, known, where)
+    if isinstance(kw.get("readings"), list):
+        kw["readings"] = tuple(kw["readings"])
+    return options(**kw)
 
 
 def pareto_config_from_mapping(

@@ -11,11 +11,11 @@ passed validation (``require_validation=False``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from plant.errors import ConfigError
-from tuner.analysis import certificate as cert_module
 from tuner.analysis import montecarlo as mc
 from tuner.analysis.certificate import (
     MODELS,
@@ -132,7 +132,12 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
     )
     add_seed(g, f"seed of those samples (default: {sampled.seed})")
     g.add_argument("--no-vertices", action="store_true", help="leave out the 2^d vertices")
-    g.add_argument("--solver", choices=SOLVERS, default="CLARABEL", help="SDP solver")
+    g.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default=None,
+        help=f"SDP solver (default: [certificate] solver, else {SOLVERS[0]})",
+    )
     g.add_argument(
         "--validation-samples",
         type=whole_number(0),
@@ -153,23 +158,32 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
 
 
 def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCertificateOptions:
-    """The options of the model ``args.model`` certifies (``--roa-decay``: design only)."""
-    kw: dict[str, Any] = {"solver": args.solver, "vertices": not args.no_vertices}
+    """The options of the model ``args.model`` certifies: the ``[certificate]`` table of
+    ``--config`` (its keys those of the model's options), the flags on top (``--roa-decay``:
+    design only)."""
+    from tuner.analysis.study_kinds import certificate_options, read_tables
+
+    kw: dict[str, Any] = {}
+    if args.solver is not None:
+        kw["solver"] = args.solver
+    if args.no_vertices:
+        kw["vertices"] = False
     for key in ("samples", "seed", "validation_samples"):
         if getattr(args, key) is not None:
             kw[key] = getattr(args, key)
-    if not kw["vertices"] and kw.get("samples", cert_module.DEFAULT_SAMPLES) == 0:
-        raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
-    if args.model == "sampled":
-        if args.roa_decay is not None:
-            raise ConfigError(
-                "--roa-decay: only with --model design (the sampled-loop certificate has no "
-                "region-of-attraction part)"
-            )
-        return SampledCertificateOptions(**kw)
+    if args.model == "sampled" and args.roa_decay is not None:
+        raise ConfigError(
+            "--roa-decay: only with --model design (the sampled-loop certificate has no "
+            "region-of-attraction part)"
+        )
     if args.roa_decay is not None:
         kw["roa_decay"] = args.roa_decay
-    return CertificateOptions(**kw)
+    cls = SampledCertificateOptions if args.model == "sampled" else CertificateOptions
+    table = read_tables(args.config).get("certificate", {})
+    opts = dataclasses.replace(certificate_options(table, options=cls), **kw)
+    if not opts.vertices and opts.samples == 0:
+        raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
+    return opts
 
 
 def _run_certify(args: argparse.Namespace) -> ExitCode:
@@ -322,8 +336,17 @@ def _validation_spec(
             else "the default study's [spec]"
         ) + " (the gains file records no spec)"
     given = _given_limits(args)
+    known = [f.name for f in dataclasses.fields(Specification)]
+    unknown = sorted(set(given) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"--spec: unknown field(s) {', '.join(unknown)}; known: {', '.join(known)}"
+        )
     if given:
-        spec = Specification.from_dict({**spec.to_dict(), **given}, "--spec")
+        try:
+            spec = dataclasses.replace(spec, **given)
+        except ConfigError as exc:
+            raise ConfigError(f"--spec: {exc}") from None
         source += ", with " + ", ".join(f"{k} = {v:g}" for k, v in given.items())
     return spec, source
 
