@@ -657,7 +657,7 @@ compare_paper = false
         ),
         (
             '[study]\nkind = "robustness"\n[montecarlo]\nspec = { foo = 1 }\n',
-            r"spec: unknown metric 'foo'",
+            r"\[montecarlo\] spec: the Monte Carlo yield is judged by the \[spec\] table",
         ),
         ('[study]\nkind = "pareto"\n[tune]\nbogus = 1\n', r"unknown key\(s\) in \[tune\]: bogus"),
     ],

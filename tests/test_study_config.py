@@ -107,7 +107,7 @@ ROBUSTNESS = '[study]\nkind = "robustness"\ngains = "{gains}"\n'
     ("extra", "message"),
     [
         ("[montecarlo]\nsamples = -1\n", "montecarlo.samples: expected a whole number >= 1"),
-        ("[montecarlo]\nsample = 10\n", "montecarlo: unknown key(s) sample; did you mean samples?"),
+        ("[montecarlo]\nsample = 10\n", "unknown key(s) in [montecarlo]: sample; did you mean"),
         ('[montecarlo]\nconfidence = "high"\n', "montecarlo.confidence: expected a real number"),
         ("[montecarlo]\nsamples = 1000000000000\n", "montecarlo.samples: needs about"),
         ("[certificate]\nsamples = 1000000000\n", "certificate.samples: needs about"),
@@ -141,7 +141,7 @@ def test_a_bad_robustness_config_is_refused_before_the_certificate(
         ),
         ('[study]\nkind = "sensitivity"\n[sensitivity]\nclamp = "smoth"\n', "did you mean smooth?"),
         ('[study]\nkind = "pareto"\nworkers = "2"\n', "study.workers: expected a whole number"),
-        ('[study]\nkind = "pareto"\n[montecarlo]\nsamples = 5\n', "[montecarlo] is not a table"),
+        ('[study]\nkind = "pareto"\n[certificate]\nsamples = 5\n', "[certificate] is not a table"),
     ],
 )
 def test_the_other_kinds_check_their_tables_too(tmp_path, capsys, text, message) -> None:

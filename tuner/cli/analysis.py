@@ -179,11 +179,10 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
     if args.roa_decay is not None:
         kw["roa_decay"] = args.roa_decay
     cls = SampledCertificateOptions if args.model == "sampled" else CertificateOptions
-    table = read_tables(args.config).get("certificate", {})
-    opts = dataclasses.replace(certificate_options(table, options=cls), **kw)
-    if not opts.vertices and opts.samples == 0:
+    table = {**read_tables(args.config).get("certificate", {}), **kw}
+    if not table.get("vertices", True) and table.get("samples", cls().samples) == 0:
         raise ConfigError("--no-vertices: needs --samples >= 1 (no scenarios otherwise)")
-    return opts
+    return certificate_options(table, options=cls)
 
 
 def _run_certify(args: argparse.Namespace) -> ExitCode:
