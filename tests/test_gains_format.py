@@ -394,3 +394,28 @@ def test_a_reworded_sentence_is_still_the_same_version(tmp_path, doc) -> None:
     edited = _edit(edited, "derivative_filter.realisation", "TDF-II")
     assert_gains_schema(edited)
     assert load_gains_file(_dump(tmp_path, edited)).K.tolist() == doc["state_feedback"]["K"]
+
+
+def test_the_old_deflection_name_is_migrated_in_the_metrics_block() -> None:
+    """Issue 21: one name per quantity. A file's metrics block with the old
+    ``peak_alpha_deg`` (version 1, or version 2 written before the rename) reads back with
+    ``peak_tip_deflection_deg``; the validation's binding is untouched (metrics are not
+    bound)."""
+    import json
+    from pathlib import Path
+
+    from tuner.control.gains_file import validate_gains_document
+    from tuner.control.gains_format import migrate
+
+    path = Path(__file__).parent / "data" / "gains_v1_default_tune.json"
+    doc = json.loads(path.read_text())
+    assert "peak_alpha_deg" in json.dumps(doc["metrics"])
+    for version in (doc, {**migrate(doc), "metrics": doc["metrics"]}):
+        loaded = validate_gains_document(version, where="old.json")
+        text = json.dumps(loaded.document["metrics"])
+        assert '"peak_alpha_deg"' not in text and '"peak_tip_deflection_deg"' in text
+        holdout = loaded.document["metrics"]["robust"]["holdout"]["worst"]
+        old = doc["metrics"]["robust"]["holdout"]["worst"]
+        assert holdout["peak_tip_deflection_deg"] == old["peak_alpha_deg"]
+    v2 = migrate(doc)
+    assert migrate(v2) is v2  # nothing left to rename: the same document

@@ -307,3 +307,17 @@ def test_metric_summary_is_the_one_table():
     s = spec_summary(rows, Specification())
     assert s["worst"] == {k: t[k]["worst"] for k in SPEC_COLUMNS}
     assert s["median"] == {k: t[k]["median"] for k in SPEC_COLUMNS}
+
+
+def test_the_montecarlo_defaults_are_the_default_study_table():
+    """[montecarlo] of default_study.toml is the one source of validate's defaults; the
+    library's constants agree with it."""
+    from tuner.analysis import montecarlo
+    from tuner.tuning.config import default_config_document, montecarlo_settings
+
+    table = montecarlo_settings(default_config_document()["montecarlo"])
+    assert table == {
+        "samples": montecarlo.DEFAULT_SAMPLES,
+        "seed": montecarlo.DEFAULT_SEED,
+        "confidence": montecarlo.DEFAULT_CONFIDENCE,
+    }

@@ -326,37 +326,28 @@ def run_monte_carlo(
     progress: Progress = lambda _: None,
 ) -> MonteCarloResult:
     """Validate every candidate on the same ``samples`` iid plants of ``box`` against
-    ``specification`` (default: :class:`~tuner.tuning.specification.Specification`'s
-    defaults), on the sampled ``loop`` or (None) the design model (module docstring). The
-    ``executor`` runs the design model's simulations; the sampled loop runs in this process.
-
-    Raises
-    ------
-    ConfigError
-        If ``samples`` < 1 or would not fit in memory
-        (:data:`MONTE_CARLO_BYTES_PER_SAMPLE`), the candidates are empty or their names
-        repeat, or ``confidence`` is not in (0, 1).
-    """
+    ``specification`` (default: ``Specification()``), on the sampled ``loop`` or (None) the
+    design model run by ``executor`` (module docstring); :class:`ConfigError` for bad
+    arguments (:func:`_checked_run`)."""
     spec = specification or Specification()
-    _check_candidates(candidates)
-    confidence = probability("confidence", confidence)
-    samples = whole("samples", samples, lo=1)
-    require_monte_carlo_memory(samples, len(candidates))
+    samples, confidence = _checked_run(candidates, samples, confidence)
     unit = iid_unit_samples(box.dimension, samples, seed)
     executor = executor or SerialExecutor()
-    where = "this process (numpy)" if loop is not None else executor.describe()
-    backend = "numpy" if loop is not None else batch_backend(candidates[0].spec, jit)
-    model = loop.label if loop is not None else DESIGN_MODEL_LABEL
+    where, backend, model = (
+        (executor.describe(), batch_backend(candidates[0].spec, jit), DESIGN_MODEL_LABEL)
+        if loop is None
+        else ("this process", "numpy", loop.label)
+    )
     progress(
         f"validate: {samples} iid samples (seed {seed}) x {len(candidates)} controller(s), "
         f"{candidates[0].spec.duration:g} s on the {model}, {backend}, on {where}"
     )
     t0 = time.perf_counter()
+    P = box_matrix(box, unit)
+    columns = METRIC_NAMES if loop is None else SPEC_COLUMNS
     if loop is None:
-        columns = METRIC_NAMES
-        metrics = _simulate(candidates, box_matrix(box, unit), executor, jit, progress)
+        metrics = _simulate(candidates, P, executor, jit, progress)
     else:
-        columns = SPEC_COLUMNS
         metrics = _simulate_sampled(candidates, box.scenarios_at_unit(unit), loop, spec, progress)
     elapsed = time.perf_counter() - t0
     results = {
@@ -367,7 +358,7 @@ def run_monte_carlo(
         samples=samples,
         seed=seed,
         unit=unit,
-        P=box_matrix(box, unit),
+        P=P,
         box=box,
         specification=spec,
         spec_source=spec_source,
@@ -408,6 +399,18 @@ def _simulate_sampled(
                 advance(idx.size)
             metrics[c.name] = np.vstack(parts)
     return metrics
+
+
+def _checked_run(
+    candidates: Sequence[Candidate], samples: Any, confidence: Any
+) -> tuple[int, float]:
+    """The checked candidates (:func:`_check_candidates`), ``samples`` (within memory) and
+    ``confidence`` of a run."""
+    _check_candidates(candidates)
+    confidence = probability("confidence", confidence)
+    samples = whole("samples", samples, lo=1)
+    require_monte_carlo_memory(samples, len(candidates))
+    return samples, confidence
 
 
 def _check_candidates(candidates: Sequence[Candidate]) -> None:
