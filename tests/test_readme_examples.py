@@ -108,6 +108,10 @@ EXIT: dict[str, tuple[set[int], str]] = {
         {0, 3},
         "docs/design.md section 6: robustness exits 3 when not certified",
     ),
+    "cltune validate runs/t2/gains.json": (
+        {0, 3},
+        "README: validate exits 3 when a plant misses the gains file's spec",
+    ),
     "cltune validate runs/t2/gains.json --fidelity high --samples 16": (
         {0, 3},
         "README: --fidelity high exits 3 on a fail",
