@@ -248,15 +248,11 @@ def test_a_version_1_file_reads_as_version_2_with_the_same_law() -> None:
     assert v2["schema_version"] == 2 and v1["schema_version"] == 1  # a new dict
     assert v2["sampling"]["rate_hz"] == v1["validation"]["loop"]["rate_hz"] == 1000.0
     assert v2["derivative_filter"]["cutoff_hz"] == v1["validation"]["loop"]["filter_cutoff_hz"]
-    for key in (
-        "gains",
-        "friction",
-        "voltage_limit_V",
-        "nominal_parameters",
-        "metrics",
-        "provenance",
-    ):
+    for key in ("gains", "friction", "voltage_limit_V", "nominal_parameters", "provenance"):
         assert v2[key] == v1[key]
+    # the metrics are the same numbers under the one deflection name (issue 21)
+    old_name = json.dumps(v1["metrics"]).replace('"peak_alpha_deg"', '"peak_tip_deflection_deg"')
+    assert v2["metrics"] == json.loads(old_name)
     assert migrate(v2) is v2
 
 

@@ -253,7 +253,7 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "--fidelity",
         choices=FIDELITIES,
         default="sampled",
-        help="sampled (default): the sampled multi-mode loop of the [loop] table, at every step "
+        help="sampled: the sampled multi-mode loop of the [loop] table, at every step "
         "of the spec, as the tune's hold-out; design: the continuous design model (the "
         "experiment's step; --workers and --scheduler); high: the higher-fidelity loop "
         "(tuner.analysis.high_fidelity: quantised sensors and noise, the nominal plant too, "
