@@ -612,7 +612,8 @@ workers = 1
 [montecarlo]
 samples = 8
 seed = 5
-spec = {{ settling_time_s = 0.9 }}
+[spec]
+settling_s_max = 0.9
 [certificate]
 samples = 1
 validation_samples = 10
@@ -622,7 +623,9 @@ validation_samples = 10
     text = run_study(str(folder), out)
     assert "CERTIFIED" in text
     assert (out / "summary.md").read_text().startswith("# Study `robustness`")
-    assert json.loads((out / "montecarlo.json").read_text())["spec"] == {"settling_time_s": 0.9}
+    doc = json.loads((out / "montecarlo.json").read_text())
+    assert doc["spec"]["settling_s_max"] == 0.9 and doc["spec_source"] == "the study's [spec]"
+    assert doc["samples"] == 8 and doc["seed"] == 5
 
 
 @pytest.mark.slow
