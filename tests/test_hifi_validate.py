@@ -30,7 +30,7 @@ from tuner.analysis.high_fidelity import (
     linear_loop_of,
     validate_high_fidelity,
 )
-from tuner.analysis.montecarlo import YieldSpec, iid_unit_samples
+from tuner.analysis.montecarlo import YieldSpec
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
@@ -38,6 +38,7 @@ from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.sim.validation_cases import iid_unit_samples
 
 TABLE1 = FlexibleLinkParams()
 STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)

@@ -65,8 +65,9 @@ def _fresh_python(code: str, **env: str) -> str:
 
 
 def _packages(root: str) -> set[str]:
-    """Dotted names of the subpackages (folders with ``__init__.py``) of ``root``."""
-    return {f"{root}.{p.name}" for p in (REPO / root).iterdir() if (p / "__init__.py").is_file()}
+    """Dotted names of the subpackages (folders with ``__init__.py``) of ``root`` (dotted)."""
+    folder = REPO.joinpath(*root.split("."))
+    return {f"{root}.{p.name}" for p in folder.iterdir() if (p / "__init__.py").is_file()}
 
 
 # --------------------------------------------------------------------------- import tuner
@@ -133,12 +134,64 @@ def test_readme_layout_table_matches_the_folders() -> None:
     assert {"plant", "studies", "docs", "tests"} <= listed
 
 
-def test_every_tuner_subpackage_is_in_one_import_layer() -> None:
+def _contracts() -> dict[str, dict]:
+    """The import-linter contracts of pyproject.toml by id."""
     config = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
-    contracts = config["tool"]["importlinter"]["contracts"]
-    (layers,) = [c["layers"] for c in contracts if c["type"] == "layers"]
-    names = [name.strip() for layer in layers for name in re.split(r"[|:]", layer)]
-    assert sorted(names) == sorted(_packages("tuner"))
+    return {c["id"]: c for c in config["tool"]["importlinter"]["contracts"]}
+
+
+def _modules(root: str) -> set[str]:
+    """Dotted names of the top-level modules and subpackages of ``root`` (no ``__init__``)."""
+    folder = REPO.joinpath(*root.split("."))
+    files = {f"{root}.{p.stem}" for p in folder.glob("*.py") if p.stem != "__init__"}
+    return files | _packages(root)
+
+
+def test_the_import_layers_are_a_strict_order_of_every_subpackage() -> None:
+    """One module per layer (no ``:`` or ``|`` siblings that may import each other), every
+    subpackage of tuner and ``tuner.progress`` (at the bottom) in one layer, ``tuner.controller``
+    outside the layers (its own contract)."""
+    layers = _contracts()["layers"]["layers"]
+    assert not [layer for layer in layers if re.search(r"[|:]", layer)]
+    assert sorted(layers) == sorted(_packages("tuner") | {"tuner.progress"})
+    assert layers[-1] == "tuner.progress"
+    assert _modules("tuner") - set(layers) == {"tuner.controller"}
+
+
+def test_the_design_doc_draws_the_import_layers_of_the_contract() -> None:
+    design = (REPO / "docs" / "design.md").read_text(encoding="utf-8")
+    section = design[design.index("## 7. Layers") : design.index("## 8.")]
+    drawn = re.findall(r"^ {4}(tuner\.[a-z_]+)\b.*$", section, flags=re.M)
+    assert drawn == _contracts()["layers"]["layers"]
+    assert "may import each other" not in section
+
+
+RUNTIME = {
+    "tuner.control.gains_format",
+    "tuner.control.sampled_law",
+    "tuner.control.cl_closed_form",
+    "tuner.control.cl_gains",
+    "tuner.control.linear_law",
+    "plant._io",
+    "plant.errors",
+    "plant.parameters",
+    "plant.sensors",
+    "plant.validation",
+}
+"""What ``tuner.controller`` may import: the gains format, the sampled law and the modules of
+cltune these two import."""
+
+
+def test_the_controller_contract_forbids_every_module_it_does_not_need() -> None:
+    """A module added to tuner or plant later is forbidden to the controller unless listed
+    here: the forbidden list and :data:`RUNTIME` cover every module, without overlap."""
+    contract = _contracts()["controller-runtime-only"]
+    assert contract["type"] == "forbidden" and contract["source_modules"] == ["tuner.controller"]
+    forbidden = set(contract["forbidden_modules"])
+    control = _modules("tuner.control")
+    every = (_modules("tuner") - {"tuner.control", "tuner.controller"}) | control
+    assert not forbidden & RUNTIME
+    assert forbidden | RUNTIME == every | _modules("plant")
 
 
 def test_design_doc_lists_every_command(cli) -> None:

@@ -13,7 +13,7 @@ import pytest
 
 from plant.errors import ConfigError
 from plant.uncertainty import UncertaintyBox
-from tuner.analysis.margins import delay_margin, loop_margins
+from tuner.sim.margins import delay_margin, loop_margins
 from tuner.sim.sampled_loop import LoopModel, discretise, discretise_sets
 from tuner.tuning.config import load_tune_config
 from tuner.tuning.margin_terms import (

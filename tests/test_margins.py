@@ -1,4 +1,4 @@
-"""Stability margins of the sampled loop broken at the plant input (tuner.analysis.margins):
+"""Stability margins of the sampled loop broken at the plant input (tuner.sim.margins):
 the open loop closes to the loop that runs, the margins agree with python-control on the
 same L, the gain margins are where stability is lost, and the exact delay margin agrees
 with whole-sample delays and with a fine-step simulation of the delayed loop."""
@@ -15,11 +15,12 @@ import pytest
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
-from tuner.analysis import margins as mg
-from tuner.analysis.margin_study import margin_study, unit_point, worst_case_search
+from tuner.analysis.margin_study import margin_study
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import write_gains_file
 from tuner.control.linear_law import LinearLaw
+from tuner.sim import margins as mg
+from tuner.sim.margin_search import unit_point, worst_case_search
 from tuner.sim.sampled_loop import (
     LoopModel,
     closed_loop_matrices,

@@ -22,7 +22,6 @@ from tuner.analysis.montecarlo import (
     Candidate,
     YieldSpec,
     box_matrix,
-    iid_unit_samples,
     run_monte_carlo,
     summary_markdown,
     violation_bound,
@@ -33,6 +32,7 @@ from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.metrics import METRIC_NAMES
+from tuner.sim.validation_cases import iid_unit_samples
 
 SPEC = SimulationSpec(duration=1.0)
 BOX = UncertaintyBox.default()

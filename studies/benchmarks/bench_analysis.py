@@ -39,7 +39,7 @@ from scipy.integrate import solve_ivp
 from plant.design_model import linearise
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
-from tuner.analysis.montecarlo import box_matrix, iid_unit_samples
+from tuner.analysis.montecarlo import box_matrix
 from tuner.analysis.pareto import ParetoConfig, build_sweep_problem, sweep
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
@@ -47,6 +47,7 @@ from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.metrics import METRIC_NAMES, step_metrics
 from tuner.sim.native import jit_available
 from tuner.sim.parallel import LocalPoolExecutor, default_workers, evaluate_metrics
+from tuner.sim.validation_cases import iid_unit_samples
 from tuner.tuning.config import load_tune_config
 
 REPO = Path(__file__).resolve().parents[2]

@@ -38,7 +38,6 @@ of the design-model validation), both in the verdict and in :func:`hifi_markdown
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -53,12 +52,7 @@ from plant.parameters import FlexibleLinkParams
 from plant.resources import require_memory
 from plant.uncertainty import Scenario, UncertaintyBox
 from plant.validation import probability, whole
-from tuner.analysis.montecarlo import (
-    DEFAULT_CONFIDENCE,
-    YieldSpec,
-    iid_unit_samples,
-    violation_bound,
-)
+from tuner.analysis.montecarlo import DEFAULT_CONFIDENCE, YieldSpec, violation_bound
 from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
@@ -68,6 +62,7 @@ from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
 from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.sim.validation_cases import Case, case_spec, validation_cases
 
 __all__ = [
     "EXIT_FAILED",
@@ -75,14 +70,12 @@ __all__ = [
     "HIFI_FIGURE",
     "HIFI_METRICS",
     "HIFI_SUMMARY",
-    "case_spec",
     "hifi_label",
     "hifi_markdown",
     "hifi_metrics",
     "linear_loop_of",
     "require_hifi_memory",
     "validate_high_fidelity",
-    "validation_cases",
 ]
 
 EXIT_FAILED = 3
@@ -166,23 +159,6 @@ def hifi_label(hifi: HifiSpec) -> str:
     )
 
 
-def case_spec(hifi: HifiSpec, scenario: Scenario | None, varied: set[str], i: int) -> HifiSpec:
-    """The high-fidelity spec of case ``i``: its own noise seed and, for the loop quantities
-    the box varies, the scenario's modal damping and gauge calibration error."""
-    changes: dict[str, Any] = {"seed": hifi.seed + i}
-    if scenario is not None and "modal_damping" in varied:
-        changes["modal_damping"] = scenario.modal_damping
-    if scenario is not None and "gauge_gain" in varied:
-        err = (1.0 + hifi.sensors.gauge_gain_error) * scenario.gauge_gain - 1.0
-        changes["sensors"] = dataclasses.replace(hifi.sensors, gauge_gain_error=err)
-    return dataclasses.replace(hifi, **changes)
-
-
-Case = tuple[str, FlexibleLinkParams, Scenario | None]
-"""A case of the validation: its name, its plant parameters and its box sample (None for
-the nominal plant)."""
-
-
 def _aggregate(rows: list[dict[str, float]]) -> dict[str, Any]:
     out: dict[str, Any] = {"count": len(rows)}
     for key in METRIC_NAMES:
@@ -219,7 +195,7 @@ def validate_high_fidelity(
         The gains file (its K is the law; its nominal parameters are the first case).
     box : UncertaintyBox
         Where the samples come from: iid uniform points (numpy ``default_rng(seed)``, as
-        :func:`tuner.analysis.montecarlo.iid_unit_samples`); the loop quantities the box varies
+        :func:`tuner.sim.validation_cases.iid_unit_samples`); the loop quantities the box varies
         (modal damping, gauge gain) enter each sample's high-fidelity run.
     samples : int
         Number of box samples, >= 0 (the nominal case always runs).
@@ -344,17 +320,6 @@ def require_hifi_memory(samples: int, spec: SimulationSpec) -> None:
         float(cases) * (spec.n_steps + 1) * HIFI_BYTES_PER_CASE_SAMPLE,
         f"{cases} high-fidelity cases of {spec.n_steps + 1} samples",
     )
-
-
-def validation_cases(
-    nominal: FlexibleLinkParams, box: UncertaintyBox, samples: int, seed: int
-) -> list[Case]:
-    """The nominal plant, then ``samples`` iid uniform samples of ``box`` (``seed``)."""
-    cases: list[Case] = [("nominal", nominal, None)]
-    if samples:
-        scen = box.scenarios_at_unit(iid_unit_samples(box.dimension, samples, seed))
-        cases += [(f"sample {i}", s.params, s) for i, s in enumerate(scen)]
-    return cases
 
 
 def _spectral_radii(

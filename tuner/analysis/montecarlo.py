@@ -36,6 +36,7 @@ from tuner.progress import counting, format_yield, shows_bars
 from tuner.sim.closed_loop import DESIGN_MODEL_LABEL, SimulationSpec, batch_backend
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import DEFAULT_TASK_SIZE, Executor, SerialExecutor, evaluate_metrics
+from tuner.sim.validation_cases import iid_unit_samples
 
 __all__ = [
     "DEFAULT_CONFIDENCE",
@@ -48,7 +49,6 @@ __all__ = [
     "MonteCarloResult",
     "YieldSpec",
     "box_matrix",
-    "iid_unit_samples",
     "require_monte_carlo_memory",
     "run_monte_carlo",
     "summary_markdown",
@@ -149,13 +149,6 @@ def violation_bound(violations: int, samples: int, confidence: float = DEFAULT_C
 
 
 # --------------------------------------------------------------------------- sampling
-def iid_unit_samples(dimension: int, n: int, seed: int) -> np.ndarray:
-    """``n`` iid uniform points of the unit cube [0, 1)^dimension (numpy PCG64, seeded)."""
-    n = whole("samples", n, lo=1)
-    seed = whole("seed", seed, lo=0)
-    return np.random.default_rng(seed).random((n, dimension))
-
-
 def box_matrix(box: UncertaintyBox, u: np.ndarray) -> np.ndarray:
     """Design-model parameter vectors at unit-cube points ``u`` (n, d), shape (n, 11).
 

@@ -344,9 +344,9 @@ def _run_validate_high(
     from plant.sensors import SensorSpec
     from tuner.analysis.high_fidelity import require_hifi_memory, validate_high_fidelity
     from tuner.analysis.margin_study import margin_summary, require_margin_memory
-    from tuner.analysis.montecarlo import iid_unit_samples
     from tuner.analysis.study_kinds import spec_for
     from tuner.sim.sampled_loop import nominal_scenario
+    from tuner.sim.validation_cases import iid_unit_samples
 
     spec = spec_for(cfg, loaded.voltage_limit_V)
     require_hifi_memory(args.samples, spec)  # before the margins' samples are drawn

@@ -466,7 +466,7 @@ def open_loop_matrices(K: Any, plants: SampledPlants) -> tuple[np.ndarray, ...]:
     Input: the voltage entering the plant's ZOH [V]; output: minus the voltage the law
     commands [V]. The states are those of ``plants`` (with ``delay_samples = 1`` the last
     one holds the law's command). ``A - B C`` is :func:`closed_loop_matrices`, so the closed
-    loop is 1 / (1 + L) (:mod:`tuner.analysis.margins`, docs/margins.md).
+    loop is 1 / (1 + L) (:mod:`tuner.sim.margins`, docs/margins.md).
 
     Returns
     -------

@@ -183,7 +183,7 @@ def to_statespace(
         the plant [V]), output ``-V`` (minus the voltage the law commands [V]); the states
         are those of the closed loop. ``control.feedback(L, 1)`` has the closed loop's
         poles; ``control.disk_margins(L, omega)`` and ``control.stability_margins(L)``
-        give the margins of :mod:`tuner.analysis.margins` (docs/margins.md).
+        give the margins of :mod:`tuner.sim.margins` (docs/margins.md).
 
     Returns
     -------

@@ -2,7 +2,7 @@
 
 The loop is :func:`tuner.sim.hifi_loop.simulate_high_fidelity` (more modes, quantised
 sensors, noise), each case built as ``cltune validate --fidelity high`` builds it
-(:func:`tuner.analysis.high_fidelity.validation_cases`, ``case_spec``); the rows are
+(:func:`tuner.sim.validation_cases.validation_cases`, ``case_spec``); the rows are
 :func:`tuner.tuning.specification.spec_columns` of its records, as on the sampled loop.
 """
 
@@ -14,10 +14,10 @@ import numpy as np
 
 from plant.hifi_sim import HifiSpec
 from plant.sensors import SensorSpec
-from tuner.analysis.high_fidelity import case_spec, validation_cases
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.parallel import process_pool
 from tuner.sim.sampled_loop import LoopRecords
+from tuner.sim.validation_cases import case_spec, validation_cases
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.specification import spec_columns
 

@@ -3,8 +3,8 @@
 The loop broken at the plant input is linear in the gain row: L(e^{jwT}) = K . h(w), where
 h is the complex 4-vector of transfer functions from the plant's input voltage to minus the
 law's measured error state (gauge, ZOH, derivative filters, loop delay;
-:mod:`tuner.analysis.margins`, closed loop 1 / (1 + L)). So, on a per-scenario frequency
-grid (:func:`tuner.analysis.margins.frequency_grid`: a log grid plus 49 points across each
+:mod:`tuner.sim.margins`, closed loop 1 / (1 + L)). So, on a per-scenario frequency
+grid (:func:`tuner.sim.margins.frequency_grid`: a log grid plus 49 points across each
 lightly damped plant mode),
 
 - the balanced disk margin 2 |1 + L| / |1 - L| >= a0 at every grid point is
@@ -12,14 +12,14 @@ lightly damped plant mode),
   [-1, 1], with an analytic gradient in K; each scenario's constraint is the
   Kreisselmeier-Steinhauser smooth maximum of c over its grid (never below the maximum);
 - the delay margin >= tau_min: the loop with an extra input delay tau_min (whole samples and
-  a fraction, :func:`tuner.analysis.margins.delayed_loop_matrices`, exact for the delayed
+  a fraction, :func:`tuner.sim.margins.delayed_loop_matrices`, exact for the delayed
   ZOH input) must decay at >= ``DELAY_DECAY`` [1/s]; its closed-loop matrix is affine in K,
   and the smooth bound on its slowest rate and the gradient follow as in
   :func:`tuner.sim.sampled_loop.smooth_decay_rate`. Stability at tau_min alone does not
   prove stability at every delay below it; the exact check (:func:`margin_check`) decides.
 
 :func:`margin_check` is the exact check: the disk and delay margins of
-:func:`tuner.analysis.margins.loop_margins` on every scenario of some sets, both alpha
+:func:`tuner.sim.margins.loop_margins` on every scenario of some sets, both alpha
 readings, with the worst of each and where it is.
 """
 
@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from plant.uncertainty import Scenario
-from tuner.analysis.margins import (
+from tuner.sim.margin_search import scenario_parameters, worst_case_search
+from tuner.sim.margins import (
     delay_margin,
     delayed_loop_matrices,
     frequency_grid,
@@ -188,8 +189,8 @@ def scenario_margins(
 
     The fast reading first: the disk margin's minimum over the frequency grid (an upper
     bound on the exact one) and stability with every extra delay of a quarter sample up to
-    the delay limit (the scan of :func:`tuner.analysis.margins.delay_margin`). Exact values
-    (:func:`tuner.analysis.margins.loop_margins`, :func:`~tuner.analysis.margins.delay_margin`)
+    the delay limit (the scan of :func:`tuner.sim.margins.delay_margin`). Exact values
+    (:func:`tuner.sim.margins.loop_margins`, :func:`~tuner.sim.margins.delay_margin`)
     replace them for the :data:`EXACT_WORST` worst of each and, for the disk margin, for
     every scenario the grid puts less than 20 % above the limit (the grid may miss its
     minimum). The other scenarios keep the fast disk value (below the limit: it fails
@@ -311,7 +312,7 @@ SEARCH_FACTOR = 2.0
 limit (a local search does not halve a margin; the tip reading's are usually far above)."""
 SEARCH_ROUNDS = 8
 """Rounds of the ship check's worst-case search (a compass search on the unit cube from the
-worst plant of each margin and reading, :func:`tuner.analysis.margin_study.worst_case_search`)."""
+worst plant of each margin and reading, :func:`tuner.sim.margin_search.worst_case_search`)."""
 
 
 def margin_record(
@@ -324,13 +325,11 @@ def margin_record(
     """The margins block of a gains file's validation record: the worst disk and delay
     margins of ``K`` per reading over ``plants`` ({set: {reading: SampledPlants}}, e.g. the
     hold-out set and the box corners) and, with ``search``, the worst-case search of the box
-    (:func:`tuner.analysis.margin_study.worst_case_search`) from the worst plant of each
+    (:func:`tuner.sim.margin_search.worst_case_search`) from the worst plant of each
     margin and reading whose worst is within :data:`SEARCH_FACTOR` of its limit;
     ``verdict`` pass when every value meets the spec's limits, ``violations`` (one line per
     binding margin, :func:`margin_violations`) otherwise. JSON-ready (a delay margin beyond
     the scan is None)."""
-    from tuner.analysis.margin_study import scenario_parameters, worst_case_search
-
     spec = cfg.specification
     lim = {"disk_min": spec.disk_margin_min, "delay_min_s": spec.delay_margin_s_min}
     check = margin_check(K, plants, **lim)

@@ -11,9 +11,9 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
-from tuner.analysis.margins import DELAY_MAX_SAMPLES
 from tuner.control.gains_format import recorded_margins
 from tuner.progress import format_yield
+from tuner.sim.margins import DELAY_MAX_SAMPLES
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES
 from tuner.tuning.shipping import FAILED_PREFIX, Shipment

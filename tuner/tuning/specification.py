@@ -9,7 +9,7 @@ A control engineer states what the move must do, not weights of surrogates:
 - the settling band (``band``, 2 % of the step) and hold (``settle_hold_s``, 0.5 s: the
   record must stay inside for that long, :mod:`tuner.sim.metrics`);
 - optionally ``settling_s_max``: an upper limit on the settling time [s];
-- the stability margins of the loop broken at the plant input (:mod:`tuner.analysis.margins`)
+- the stability margins of the loop broken at the plant input (:mod:`tuner.sim.margins`)
   on every plant the gains are checked on, both alpha readings: ``disk_margin_min``, the
   balanced disk margin (default 0.3: +-2.6 dB together with +-17 deg), and
   ``delay_margin_s_min``, the exact delay margin [s] (default 0.001, one period of the

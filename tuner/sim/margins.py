@@ -34,7 +34,7 @@ import numpy as np
 
 from plant.errors import ConfigError
 from plant.validation import finite_array
-from tuner.sim.sampled_loop import SampledPlants, continuous_plants
+from tuner.sim.sampled_loop import SampledPlants, continuous_plants, spectral_radius
 
 __all__ = [
     "DELAY_MAX_SAMPLES",
@@ -283,24 +283,31 @@ class LoopMargins:
 
     def record(self, i: int) -> dict[str, Any]:
         """Every margin of scenario ``i`` as plain data (units in the keys)."""
-        return {
-            "stable": bool(self.stable[i]),
-            "disk_margin": float(self.disk[i]),
-            "disk_gain_margin_db": float(self.disk_gain_db[i]),
-            "disk_phase_margin_deg": float(self.disk_phase_deg[i]),
-            "disk_margin_freq_hz": float(self.disk_freq_hz[i]),
-            "modulus_margin": float(self.modulus[i]),
-            "modulus_margin_freq_hz": float(self.modulus_freq_hz[i]),
-            "gain_margin_lower": float(self.gain_lower[i]),
-            "gain_margin_upper": float(self.gain_upper[i]),
-            "gain_margin_lower_freq_hz": float(self.gain_lower_freq_hz[i]),
-            "gain_margin_upper_freq_hz": float(self.gain_upper_freq_hz[i]),
-            "phase_margin_deg": float(self.phase_deg[i]),
-            "phase_margin_freq_hz": float(self.phase_freq_hz[i]),
-            "crossings_hz_deg": self.crossings[i].tolist(),
-            "delay_margin_s": float(self.delay_s[i]),
-            "delay_margin_samples": float(self.delay_samples[i]),
-        }
+        out: dict[str, Any] = {"stable": bool(self.stable[i])}
+        for key, name in _RECORD:
+            value = getattr(self, name)[i]
+            out[key] = value.tolist() if name == "crossings" else float(value)
+        return out
+
+
+_RECORD: tuple[tuple[str, str], ...] = (
+    ("disk_margin", "disk"),
+    ("disk_gain_margin_db", "disk_gain_db"),
+    ("disk_phase_margin_deg", "disk_phase_deg"),
+    ("disk_margin_freq_hz", "disk_freq_hz"),
+    ("modulus_margin", "modulus"),
+    ("modulus_margin_freq_hz", "modulus_freq_hz"),
+    ("gain_margin_lower", "gain_lower"),
+    ("gain_margin_upper", "gain_upper"),
+    ("gain_margin_lower_freq_hz", "gain_lower_freq_hz"),
+    ("gain_margin_upper_freq_hz", "gain_upper_freq_hz"),
+    ("phase_margin_deg", "phase_deg"),
+    ("phase_margin_freq_hz", "phase_freq_hz"),
+    ("crossings_hz_deg", "crossings"),
+    ("delay_margin_s", "delay_s"),
+    ("delay_margin_samples", "delay_samples"),
+)
+"""The keys of :meth:`LoopMargins.record` (in order) and the attribute each one reads."""
 
 
 def loop_margins(
@@ -313,8 +320,6 @@ def loop_margins(
     """Every margin of every scenario of ``plants`` for the gain row ``K`` (module
     docstring; ``delay=False`` skips the delay margin, leaving it nan). ``response``:
     (w, L) of :func:`frequency_grid` and :func:`frequency_response` if already computed."""
-    from tuner.sim.sampled_loop import spectral_radius
-
     K = _gain(K)
     S, T = plants.size, plants.loop.dt
     model = _modal(K, plants)
