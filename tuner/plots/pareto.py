@@ -386,6 +386,15 @@ def plot_spec_pareto(doc: Mapping[str, Any]) -> Figure:
     return fig
 
 
+_HOLLOW = {"marker": "o", "facecolors": "none"}
+_SPEC_MARKS: dict[str, dict[str, Any]] = {
+    "stable": {"marker": "o", "s": 60, "color": "tab:blue", "edgecolors": "k", "zorder": 3},
+    "unstable": {**_HOLLOW, "s": 90, "edgecolors": "tab:red", "linewidths": 1.5, "zorder": 3},
+    "hifi-miss": {**_HOLLOW, "s": 200, "edgecolors": "tab:purple", "linewidths": 1.0, "zorder": 2},
+}
+"""The marker of each kind of sweep point (its gid); unstable ones are also crossed."""
+
+
 def _spec_front(ax: Axes, pts: Sequence[Mapping[str, Any]]) -> None:
     """The sweep's points that met the spec: the front, each point's stability (filled:
     stable; hollow and crossed: not), a ring where the high-fidelity loop misses the spec,
@@ -396,48 +405,24 @@ def _spec_front(ax: Axes, pts: Sequence[Mapping[str, Any]]) -> None:
     ax.plot(x, y, color="tab:blue", lw=1.2, label="minimum worst-case settling (tuning + pool)")
     stable = [p for p in pts if point_stable(p)]
     unstable = [p for p in pts if not point_stable(p)]
-    if stable:
-        ax.scatter(
-            [p["peak_alpha_deg_max"] for p in stable],
-            [p["worst_settling_s"] for p in stable],
-            marker="o",
-            s=60,
-            color="tab:blue",
-            edgecolors="k",
-            zorder=3,
-            gid="stable",
-            label=f"stable ({len(stable)}): loop that runs and 5 modes, hold-out and corners",
-        )
-    if unstable:
-        ux = [p["peak_alpha_deg_max"] for p in unstable]
-        uy = [p["worst_settling_s"] for p in unstable]
-        ax.scatter(
-            ux,
-            uy,
-            marker="o",
-            s=90,
-            facecolors="none",
-            edgecolors="tab:red",
-            linewidths=1.5,
-            zorder=3,
-            gid="unstable",
-            label=f"UNSTABLE ({len(unstable)}): loop that runs or 5 modes",
-        )
-        ax.scatter(ux, uy, marker="x", s=45, color="tab:red", zorder=4)
     missed = [p for p in pts if not p.get("high_fidelity", {}).get("met", True)]
-    if missed:
-        ax.scatter(
-            [p["peak_alpha_deg_max"] for p in missed],
-            [p["worst_settling_s"] for p in missed],
-            marker="o",
-            s=200,
-            facecolors="none",
-            edgecolors="tab:purple",
-            linewidths=1.0,
-            zorder=2,
-            gid="hifi-miss",
-            label=f"high-fidelity loop misses the spec ({len(missed)})",
-        )
+    groups = (
+        (
+            "stable",
+            stable,
+            f"stable ({len(stable)}): loop that runs and 5 modes, hold-out and corners",
+        ),
+        ("unstable", unstable, f"UNSTABLE ({len(unstable)}): loop that runs or 5 modes"),
+        ("hifi-miss", missed, f"high-fidelity loop misses the spec ({len(missed)})"),
+    )
+    for gid, group, label in groups:
+        if not group:
+            continue
+        gx = [p["peak_alpha_deg_max"] for p in group]
+        gy = [p["worst_settling_s"] for p in group]
+        ax.scatter(gx, gy, **_SPEC_MARKS[gid], gid=gid, label=label)
+        if gid == "unstable":
+            ax.scatter(gx, gy, marker="x", s=45, color="tab:red", zorder=4)
     hy = [p["holdout"]["worst"]["settling_time_s"] for p in pts]
     ax.plot(x, hy, ls="--", color="tab:gray", marker=".", label="same gains, hold-out worst")
 

@@ -282,17 +282,18 @@ def step_metrics(
         Records of different lengths or shorter than 2 samples, times not increasing, or a
         bad theta_d, v_max, band or settle_hold_s.
     """
-    t = np.asarray(t, dtype=float)
-    tip = np.asarray(tip, dtype=float)
-    alpha = np.asarray(alpha, dtype=float)
-    v_cmd = np.asarray(v_cmd, dtype=float)
-    n = t.size
-    if n < 2 or tip.shape != (n,) or alpha.shape != (n,) or v_cmd.shape != (n,):
-        raise ConfigError(
-            f"record: expected t, tip, alpha, v_cmd of one length >= 2, got "
-            f"{t.shape}, {tip.shape}, {alpha.shape}, {v_cmd.shape}"
-        )
-    _check_common(t, theta_d, v_max, band)
-    hold = _check_hold(settle_hold_s)
-    row = _metrics_rows(t, tip[None], theta_d, alpha[None], v_cmd[None], v_max, band, hold)[0]
+    shapes = [np.shape(x) for x in (t, tip, alpha, v_cmd)]
+    if np.size(t) < 2 or any(shape != (np.size(t),) for shape in shapes):
+        got = ", ".join(str(shape) for shape in shapes)
+        raise ConfigError(f"record: expected t, tip, alpha, v_cmd of one length >= 2, got {got}")
+    row = step_metrics_batch(
+        t,
+        np.atleast_2d(tip),
+        theta_d,
+        alpha=np.atleast_2d(alpha),
+        v_cmd=np.atleast_2d(v_cmd),
+        v_max=v_max,
+        band=band,
+        settle_hold_s=settle_hold_s,
+    )[0]
     return StepMetrics(**{k: float(v) for k, v in zip(METRIC_NAMES, row, strict=True)})
