@@ -8,6 +8,7 @@ import ast
 import copy
 import hashlib
 import importlib.util
+import inspect
 import itertools
 import json
 import math
@@ -26,7 +27,7 @@ from _cli import run_cli
 from plant.errors import GainsFileError
 from plant.parameters import FlexibleLinkParams
 from tuner.cli.handoff import EXPORT_TARGETS
-from tuner.control import export
+from tuner.control import export, sampled_law
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import gains_document, load_gains_file, write_gains_file
 from tuner.control.gains_format import migrate
@@ -294,6 +295,21 @@ def test_the_python_module_uses_only_the_standard_library(tmp_path, capsys, gain
     _check_provenance(mod.PROVENANCE, gains_500, "python", "pass", "test")
     assert mod.theta_from_counts(1024) == 1024 * (2 * np.pi / 4096)
     assert mod.alpha_from_gauge_volts(1.0) == 0.0254 / TABLE1.L_link
+
+
+def test_the_python_module_checks_the_range_with_the_sampled_laws_own_function(
+    tmp_path, capsys, gains_500
+) -> None:
+    """One implementation of the sensor-fault range: the export carries the source of
+    ``tuner.control.sampled_law.sample_in_range``, which the in-process law calls too."""
+    assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
+    text = (tmp_path / "cltune_gains.py").read_text(encoding="utf-8")
+    assert inspect.getsource(sampled_law.sample_in_range) in text
+    mod = _import(tmp_path / "cltune_gains.py", "cltune_gains_range")
+    edge = (sampled_law.THETA_MAX_RAD, sampled_law.ALPHA_MAX_RAD, -sampled_law.THETA_MAX_RAD)
+    for sample in (edge, (0.0, math.nan, 0.0), (0.0, 1.6, 0.0), (700.0, 0.0, 0.0)):
+        assert mod.sample_in_range(*sample) == sampled_law.sample_in_range(*sample)
+    assert mod.sample_in_range(*edge) and not mod.sample_in_range(0.0, 1.6, 0.0)
 
 
 # --------------------------------------------------------------------------- the same law

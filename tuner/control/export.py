@@ -23,6 +23,7 @@ and model, the loop. numpy only; scipy is imported inside :func:`render_mat`.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import io
 import textwrap
 from dataclasses import dataclass
@@ -35,7 +36,7 @@ from plant._io import read_bytes
 from plant.errors import GainsFileError
 from tuner.control.gains_file import LoadedGains, provenance, validate_gains_document
 from tuner.control.gains_format import margins_text, parse_bytes
-from tuner.control.sampled_law import ALPHA_MAX_RAD, THETA_MAX_RAD
+from tuner.control.sampled_law import ALPHA_MAX_RAD, THETA_MAX_RAD, sample_in_range
 
 __all__ = [
     "FILE_NAMES",
@@ -86,6 +87,9 @@ PROVENANCE_KEYS = (
     "gains_git_commit",
     "gains_created",
 )
+"""The provenance entries of every export, in the order each target writes them: the gains file
+read (path, digest, schema), the export (tool, version, commit, time), the file's validation
+and loop, and the cltune that wrote the file."""
 
 
 @dataclass(frozen=True)
@@ -631,6 +635,8 @@ def clamp(v):
     return v if v == v else 0.0  # NaN is not equal to itself
 
 
+{sample_in_range}
+
 def _rest(u0):
     """The filter's state at rest with constant input u0: s = (I - A)^-1 B u0."""
     b0, a1, a2 = FILTER_NUM[0], FILTER_DEN[1], FILTER_DEN[2]
@@ -673,11 +679,7 @@ class Controller:
         """The voltage to apply until the next sample [V] (angles in rad; v_cmd holds K . e);
         0 V from a sample out of range or not finite on (fault), until reset()."""
         theta, alpha, theta_d = float(theta), float(alpha), float(theta_d)
-        if not (
-            -THETA_MAX_RAD <= theta <= THETA_MAX_RAD
-            and -ALPHA_MAX_RAD <= alpha <= ALPHA_MAX_RAD
-            and -THETA_MAX_RAD <= theta_d <= THETA_MAX_RAD
-        ):
+        if not sample_in_range(theta, alpha, theta_d):
             self.fault = True
         if self.fault:
             self.v_cmd = 0.0
@@ -706,5 +708,6 @@ def render_python(src: ExportSource) -> str:
         signs="\n".join(_wrapped(f"Signs: {SIGNS_TEXT}.", "")),
         provenance="\n".join(f"#   {line}" for line in _provenance_lines(src)),
         prov_dict=prov,
+        sample_in_range=inspect.getsource(sample_in_range),  # the sampled law's own check
         **_code_numbers(src),
     )

@@ -26,13 +26,29 @@ from plant.sensors import FILTER_CUTOFF_RAD_S, FILTER_DAMPING, check_below_nyqui
 from plant.validation import real
 from tuner.control.linear_law import gain_row
 
-__all__ = ["ALPHA_MAX_RAD", "THETA_MAX_RAD", "DerivativeFilter", "SampledController"]
+__all__ = [
+    "ALPHA_MAX_RAD",
+    "THETA_MAX_RAD",
+    "DerivativeFilter",
+    "SampledController",
+    "sample_in_range",
+]
 
 ALPHA_MAX_RAD = math.pi / 2.0
 """The largest |alpha| a sample may read [rad] (90 deg: a link bent that far is not a
 reading of this plant; the rig stops far below, at --alpha-limit-deg)."""
 THETA_MAX_RAD = 200.0 * math.pi
 """The largest |theta| and |theta_d| a sample may hold [rad] (100 revolutions of the hub)."""
+
+
+def sample_in_range(theta: float, alpha: float, theta_d: float) -> bool:
+    """False for a sensor fault: a sample with theta, alpha or theta_d not finite or out of
+    range (|alpha| > ALPHA_MAX_RAD, |theta| or |theta_d| > THETA_MAX_RAD) [rad]."""
+    return (
+        -THETA_MAX_RAD <= theta <= THETA_MAX_RAD
+        and -ALPHA_MAX_RAD <= alpha <= ALPHA_MAX_RAD
+        and -THETA_MAX_RAD <= theta_d <= THETA_MAX_RAD
+    )
 
 
 class DerivativeFilter:
@@ -180,11 +196,7 @@ class SampledController:
         same comparisons as the exports).
         """
         theta, alpha, theta_d = float(theta), float(alpha), float(theta_d)
-        if not (
-            -THETA_MAX_RAD <= theta <= THETA_MAX_RAD
-            and -ALPHA_MAX_RAD <= alpha <= ALPHA_MAX_RAD
-            and -THETA_MAX_RAD <= theta_d <= THETA_MAX_RAD
-        ):
+        if not sample_in_range(theta, alpha, theta_d):
             self.fault = True
         if self.fault:
             return 0.0, 0.0
