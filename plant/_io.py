@@ -237,21 +237,15 @@ def _kind(mode: int) -> str:
 
 
 def read_text(
-    path: str | os.PathLike[str],
-    what: str,
-    *,
-    error: type[ConfigError] = ConfigError,
-    max_bytes: int = DEFAULT_MAX_BYTES,
+    path: str | os.PathLike[str], what: str, *, max_bytes: int = DEFAULT_MAX_BYTES
 ) -> str:
     """The UTF-8 text of the regular file ``path`` (at most ``max_bytes``), newlines
     translated to ``\\n`` as by ``open()``; a missing, special, oversized, unreadable or
-    non-UTF-8 file raises ``error`` with one line naming the file and ``what`` it should be
-    (see :func:`read_bytes`): ``"x.toml: config file is not UTF-8 text (byte 0xff at offset
-    12)"``.
+    non-UTF-8 file raises :class:`ConfigError` with one line naming the file and ``what`` it
+    should be (see :func:`read_bytes`): ``"x.toml: config file is not UTF-8 text (byte 0xff at
+    offset 12)"``.
     """
-    return decode_text(
-        read_bytes(path, what, error=error, max_bytes=max_bytes), path, what, error=error
-    )
+    return decode_text(read_bytes(path, what, max_bytes=max_bytes), path, what)
 
 
 def decode_text(
