@@ -15,6 +15,20 @@ J_HUB = 2.086e-3
 K_ST = 1.66
 B_EQ = 0.004
 ETA_M, ETA_G, K_T, K_M, K_G, R_M = 0.69, 0.9, 0.00767, 0.00767, 70.0, 2.6
+TABLE1_BY_HAND = {
+    "m_link": M_LINK,
+    "L_link": L_LINK,
+    "J_hub": J_HUB,
+    "K_st": K_ST,
+    "B_eq": B_EQ,
+    "eta_m": ETA_M,
+    "eta_g": ETA_G,
+    "K_t": K_T,
+    "K_m": K_M,
+    "K_g": K_G,
+    "R_m": R_M,
+}
+"""Table 1 by name (SI): the one literal copy the tests check the code's defaults against."""
 
 J_LINK = M_LINK * L_LINK**2 / 3
 BETA = ETA_M * ETA_G * K_T * K_G / R_M  # eq. (31), first term

@@ -2,7 +2,12 @@
 
 ``_cli.run_cli(argv, capsys)`` (also the fixture ``cli``) runs ``tuner.cli.main`` in this process
 and returns (exit code, stdout, stderr); ``study_config(text)`` writes a study TOML to a
-fresh folder and loads it as a :class:`~tuner.tuning.config.TuneConfig`.
+fresh folder and loads it as a :class:`~tuner.tuning.config.TuneConfig` (the tiny studies are
+in ``_configs``); ``gains_file`` is a validated file of ``_shared.GOOD``.
+
+Shared constants live in helper modules the tests import: ``_shared`` (Table 1 as the code's
+defaults, the step, named gain sets, validation records), ``_configs`` (tiny study TOML),
+``_reference`` (the paper's Table 1 and formulas typed by hand, independent of the code).
 
 Slow tests carry ``@pytest.mark.slow`` (``--strict-markers`` refuses unknown marks);
 ``pytest -m "not slow"`` is the fast local loop, CI runs every test (README, "Set-up").
@@ -11,6 +16,7 @@ Slow tests carry ``@pytest.mark.slow`` (``--strict-markers`` refuses unknown mar
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -35,3 +41,15 @@ def study_config(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Any]
         return load_tune_config(path, overrides=overrides)
 
     return load
+
+
+@pytest.fixture(scope="module")
+def gains_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A gains file of ``_shared.GOOD`` on Table 1 with the ``PASSED`` record (one per module)."""
+    from _shared import GOOD, PASSED, TABLE1
+
+    from tuner.control.gains_file import write_gains_file
+
+    path = tmp_path_factory.mktemp("gains") / "gains.json"
+    write_gains_file(path, GOOD, TABLE1, validation=PASSED)
+    return path

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import scipy.integrate
+from _shared import TABLE1
 
 from plant.assumed_modes import (
     AM_PARAM_NAMES,
@@ -34,8 +35,6 @@ from plant.assumed_modes import (
 from plant.design_model import linearise
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
-
-TABLE1 = FlexibleLinkParams()
 
 # Measured (see docs/high_fidelity.md): relative error of the Rayleigh-Ritz free-hub
 # frequencies against the exact characteristic equation, modes 1-3, Table 1 parameters:

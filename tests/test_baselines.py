@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 from _reference import J_LINK, K_ST, plant_qdd
+from _shared import TABLE1
 
 from plant.design_model import linearise
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
 from tuner.control.baselines import lqr_law, pfl_law
 from tuner.sim.closed_loop import closed_loop_poles
 
@@ -36,7 +36,7 @@ def _cost_matrix(A, B, K, Q, R):
 
 
 def test_lqr_is_stable_and_locally_optimal():
-    p = FlexibleLinkParams()
+    p = TABLE1
     Q, R = np.diag([200.0, 200.0, 1.0, 1.0]), 1.0
     law = lqr_law(p, Q=np.diag(Q), R=R)
     assert closed_loop_poles(law, p).max_real_part < 0

@@ -6,6 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 from _reference import D_EQ, hessian_39, plant_qdd, shaped_terms
+from _shared import TABLE1
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -31,7 +32,7 @@ def random_valid_gains(rng):
 def test_law_matches_the_shaped_system():
     """Plant (32)-(33) under V gives the same q'' as M_hat q'' + dU_hat/dq = W_hat u_hat."""
     rng = np.random.default_rng(1)
-    p = FlexibleLinkParams()
+    p = TABLE1
     f = cl_construction("compensate")
     law_fn = ca.Function("v", [f.e, f.g, f.p], [f.V])
     for _ in range(25):
@@ -48,7 +49,7 @@ def test_law_matches_the_shaped_system():
 
 def test_keep_friction_leaves_d_eq_acting():
     rng = np.random.default_rng(2)
-    p = FlexibleLinkParams()
+    p = TABLE1
     for _ in range(10):
         g = random_valid_gains(rng)
         e = rng.normal(size=4)
@@ -65,14 +66,14 @@ def test_accelerations_cancel_in_eq_23():
     fn = ca.Function("v_qdd", [c.e, c.qdd, c.g, c.p], [c.V_with_qdd])
     rng = np.random.default_rng(3)
     e = rng.normal(size=4)
-    p = FlexibleLinkParams().to_vector()
+    p = TABLE1.to_vector()
     vals = [float(fn(e, rng.normal(size=2) * 100, PAPER.to_vector(), p)) for _ in range(5)]
     assert np.ptp(vals) < 1e-9 * max(1.0, abs(vals[0]))
 
 
 def test_law_is_linear_and_equals_k():
     rng = np.random.default_rng(4)
-    p = FlexibleLinkParams()
+    p = TABLE1
     c = cl_construction("compensate")
     fn = ca.Function("v", [c.e, c.g, c.p], [c.V])
     K = cl_law(PAPER, p).K
@@ -92,7 +93,7 @@ def test_law_is_linear_and_equals_k():
 
 
 def test_paper_k_closed_form_and_friction_difference():
-    p = FlexibleLinkParams()
+    p = TABLE1
     Kc = cl_law(PAPER, p, "compensate").K
     Kk = cl_law(PAPER, p, "keep").K
     d = 108 * 101 - 100**2
@@ -106,7 +107,7 @@ def test_paper_k_closed_form_and_friction_difference():
 def test_shaped_energy_decays_at_minus_c0_wu_squared():
     """Unsaturated: E_hat(T) - E_hat(0) = -int c0 (W_hat^T q_dot)^2 dt, E_hat non-increasing."""
     g = CLGains(epsilon=20, c0=1.0)
-    p = FlexibleLinkParams()
+    p = TABLE1
     spec = SimulationSpec(theta_d=math.radians(5), duration=2.0, dt=2e-4, v_max=1e6)
     r = simulate(cl_law(g, p), p, spec)
     e = r.x - np.array([0, spec.theta_d, 0, 0])
@@ -122,7 +123,7 @@ def test_shaped_energy_decays_at_minus_c0_wu_squared():
 
 def test_energy_hessian_is_eq_39():
     rng = np.random.default_rng(5)
-    p = FlexibleLinkParams().to_vector()
+    p = TABLE1.to_vector()
     for _ in range(10):
         g = random_valid_gains(rng)
         H = np.array(cl_energy_function()(np.zeros(4), g.to_vector(), p)[1])
@@ -140,11 +141,7 @@ def test_hessian_positive_definite_exactly_when_40_holds(a1, a2, a3, eps):
     assume(
         abs(s) > 1e-2 and abs(d) > 1e-2 and abs(a1) > 1e-2 and abs(a3) > 1e-2 and abs(eps) > 1e-2
     )
-    H = np.array(
-        cl_energy_function()(np.zeros(4), [a1, a2, a3, eps, 1.0], FlexibleLinkParams().to_vector())[
-            1
-        ]
-    )
+    H = np.array(cl_energy_function()(np.zeros(4), [a1, a2, a3, eps, 1.0], TABLE1.to_vector())[1])
     pd = bool(np.all(np.linalg.eigvalsh(0.5 * (H + H.T)) > 0))
     holds_40 = a1 > 0 and a3 > 0 and eps > 0 and s > 0 and d > 0
     assert pd == holds_40
@@ -194,7 +191,7 @@ def test_closed_form_K_is_the_casadi_law(friction):
     from tuner.control.cl_closed_form import cl_gain_row
 
     rng = np.random.default_rng(7)
-    nominal = FlexibleLinkParams()
+    nominal = TABLE1
     for _ in range(12):
         v = nominal.to_vector() * rng.uniform(0.5, 2.0, 11)
         scaled = dict(zip(nominal.to_dict(), v.tolist(), strict=True))

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from _reference import BETA, D_EQ, J_HUB, J_LINK, K_ST, plant_rhs
+from _shared import TABLE1
 
 from plant.design_model import design_dynamics, linearise
 from plant.parameters import FlexibleLinkParams
@@ -11,7 +12,7 @@ from plant.parameters import FlexibleLinkParams
 def test_dynamics_match_hand_solution_of_32_33():
     rng = np.random.default_rng(0)
     f = design_dynamics()
-    p = FlexibleLinkParams().to_vector()
+    p = TABLE1.to_vector()
     for _ in range(20):
         x = rng.normal(size=4)
         V = rng.normal() * 3

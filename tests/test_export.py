@@ -22,22 +22,17 @@ from types import ModuleType
 import numpy as np
 import pytest
 from _cli import run_cli
+from _shared import GOOD, PASSED_500, TABLE1
 
 from plant.errors import GainsFileError
-from plant.parameters import FlexibleLinkParams
 from tuner.cli.handoff import EXPORT_TARGETS
 from tuner.control import export
-from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import gains_document, load_gains_file, write_gains_file
 from tuner.control.gains_format import migrate
 from tuner.controller import Controller
 
 V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
 """A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
-TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
-LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
-PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
 V1_VERDICT = (
     "none: its validation record (version 1) is not bound to the gains, K and loop beside it "
     "(exported unvalidated)"
@@ -52,7 +47,7 @@ CC_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
 def gains_500(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A version-2 file validated on a 500 Hz loop with 40 Hz filters (not the defaults)."""
     return write_gains_file(
-        tmp_path_factory.mktemp("g") / "gains.json", GOOD, TABLE1, validation=PASSED
+        tmp_path_factory.mktemp("g") / "gains.json", GOOD, TABLE1, validation=PASSED_500
     )
 
 
@@ -495,7 +490,7 @@ def test_an_unvalidated_file_needs_accept_unvalidated(tmp_path, capsys) -> None:
 
 
 def test_a_failed_validation_is_exported_only_when_accepted_and_says_so(tmp_path, capsys) -> None:
-    failed = {**PASSED, "verdict": "fail", "reason": "unstable at corner 3"}
+    failed = {**PASSED_500, "verdict": "fail", "reason": "unstable at corner 3"}
     path = tmp_path / "g.json"
     path.write_text(json.dumps(gains_document(GOOD, TABLE1, validation=failed)), encoding="utf-8")
     code, _, err = _export(path, "c", tmp_path / "out", capsys)

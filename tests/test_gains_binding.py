@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
+from _shared import GOOD, PASSED_500, TABLE1
 
 from plant.errors import GainsFileError
 from plant.parameters import FlexibleLinkParams
@@ -24,14 +25,7 @@ from tuner.control.gains_format import bind_validation, canonical_json, read_for
 from tuner.controller import Controller
 
 V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
-TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
-PASSED = {
-    "verdict": "pass",
-    "model": "test",
-    "loop": {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0},
-    "scenarios": {"holdout": 8, "corners": 4},
-}
+PASSED = {**PASSED_500, "scenarios": {"holdout": 8, "corners": 4}}
 REFUSED = "refused: edited after validation: {}; re-validate it"
 
 

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _reference import BETA, D_EQ, J_HUB, J_LINK, K_ST
+from _shared import TABLE1
 
 import plant._io
 from plant.errors import ConfigError, GainsFileError
@@ -30,7 +32,6 @@ from tuner.control.gains_file import (
     write_gains_file,
 )
 
-TABLE1 = FlexibleLinkParams()
 TOP_LEVEL_KEYS = {
     "schema_version",
     "controller",
@@ -152,9 +153,7 @@ def test_non_finite_metrics_are_written_as_strings(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- K closed form
-# Table 1 of the paper, typed in here (not taken from FlexibleLinkParams) ...
-M_LINK, L_LINK, J_HUB, K_ST, B_EQ = 0.065, 16.5 * 0.0254, 2.086e-3, 1.66, 0.004
-ETA_M, ETA_G, K_T, K_M, K_G, R_M = 0.69, 0.9, 0.00767, 0.00767, 70.0, 2.6
+# Table 1 of the paper from tests/_reference.py (not taken from FlexibleLinkParams) ...
 
 
 def _closed_form_K(a1, a2, a3, eps, c0, friction: str) -> np.ndarray:
@@ -169,9 +168,7 @@ def _closed_form_K(a1, a2, a3, eps, c0, friction: str) -> np.ndarray:
         K_theta_dot = -c0 c s (+ D_eq / beta when the law cancels the friction)
     with d = a1 a3 - a2^2, s = a1 + a2, r = (a2 + a3) / s, m21 = J_l a1 + (J_l + J_hub) a2.
     """
-    beta = ETA_M * ETA_G * K_T * K_G / R_M
-    D_eq = B_EQ + ETA_M * ETA_G * K_T * K_G**2 * K_M / R_M
-    J_l = M_LINK * L_LINK**2 / 3.0
+    beta, D_eq, J_l = BETA, D_EQ, J_LINK
     d = a1 * a3 - a2**2
     s = a1 + a2
     r = (a2 + a3) / s
@@ -501,7 +498,7 @@ def _write(tmp_path, validation):
     from tuner.control.cl_gains import PAPER_GAINS
 
     path = tmp_path / "g.json"
-    write_gains_file(path, PAPER_GAINS, FlexibleLinkParams(), validation=validation)
+    write_gains_file(path, PAPER_GAINS, TABLE1, validation=validation)
     return path
 
 

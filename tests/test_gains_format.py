@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
+from _shared import GOOD, PASSED_500, TABLE1
 from scipy import signal
 
 from plant.errors import GainsFileError
-from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import gains_document, load_gains_file, write_gains_file
@@ -29,15 +29,11 @@ from tuner.hardware.log import read_log
 ROOT = Path(__file__).resolve().parents[1]
 V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
 """A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
-TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
-LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
-PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
 
 
 @pytest.fixture
 def doc() -> dict:
-    return gains_document(GOOD, TABLE1, validation=PASSED)
+    return gains_document(GOOD, TABLE1, validation=PASSED_500)
 
 
 def _dump(tmp_path: Path, doc: dict, name: str = "g.json") -> Path:
@@ -59,7 +55,9 @@ def test_shipped_schema_is_a_valid_json_schema_and_docs_hold_the_same_copy() -> 
 def test_written_files_match_the_schema(tmp_path, doc) -> None:
     assert_gains_schema(doc)
     assert_gains_schema(write_gains_file(tmp_path / "a.json", GOOD, TABLE1))
-    assert_gains_schema(write_gains_file(tmp_path / "b.json", CLGains(), TABLE1, validation=PASSED))
+    assert_gains_schema(
+        write_gains_file(tmp_path / "b.json", CLGains(), TABLE1, validation=PASSED_500)
+    )
 
 
 def test_the_schema_rejects_what_the_loader_rejects(doc) -> None:
@@ -356,7 +354,7 @@ def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib(tmp_path, 
 
 # --------------------------------------------------------------------------- the rig
 def test_the_rig_runs_the_file_loop_and_refuses_another(tmp_path, capsys) -> None:
-    path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation=PASSED)
+    path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation=PASSED_500)
     base = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
     code, _, err = run_cli([*base, "--out", str(tmp_path / "r1")], capsys)
     assert code in (0, 6), err  # 0.2 s is too short to settle: exit 6 is the honest verdict

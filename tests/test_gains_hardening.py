@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 from _cli import run_cli
+from _shared import TABLE1
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -36,7 +37,6 @@ from tuner.control.gains_file import (
     write_gains_file,
 )
 
-TABLE1 = FlexibleLinkParams()
 HUGE_INT = 10**400  # 401 digits: float() of it overflows
 
 

@@ -18,23 +18,16 @@ import math
 import numpy as np
 import pytest
 import scipy.integrate
+from _shared import DAMPED, STEP, TABLE1
 
 from plant.assumed_modes import AssumedModesParams
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiPlant, HifiSpec
-from plant.parameters import FlexibleLinkParams
 from plant.sensors import SensorSpec
-from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import simulate
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import step_metrics
-
-TABLE1 = FlexibleLinkParams()
-STEP = math.radians(50.0)
-# Well-damped gains on the design model (docs/reproduction.md): settles in 1.93 s, no overshoot,
-# stays inside 4.2 V. The paper's own gains ring for > 30 s, which would only compare noise.
-GOOD = CLGains(epsilon=2.6, c0=5.0)
 
 
 def _piecewise_ivp(plant: HifiPlant, volts: np.ndarray, dt: float) -> np.ndarray:
@@ -147,7 +140,7 @@ def test_inductance_reduces_to_the_static_motor():
 
 def test_design_model_in_the_sampled_loop_matches_simulate():
     """Only the zero-order hold at 1 kHz differs: measured max |tip difference| 0.033 deg."""
-    law = cl_law(GOOD, TABLE1, "compensate")
+    law = cl_law(DAMPED, TABLE1, "compensate")
     ref = simulate(law, TABLE1)
     hf = simulate_high_fidelity(
         law.K, HifiPlant.from_design(TABLE1), theta_d=STEP, duration=4.0, spec=HifiSpec.ideal()
@@ -166,7 +159,7 @@ def test_one_mode_assumed_modes_plant_is_close_to_the_design_model():
     max |tip difference| 0.52 deg, settling 1.891 vs 1.929 s, IAE 0.4918 vs 0.4922 rad s,
     peak alpha 1.90 vs 1.78 deg. (The first cantilever mode couples 0.97 J_link to the hub
     where the design model couples all of it, docs/high_fidelity.md.)"""
-    law = cl_law(GOOD, TABLE1, "compensate")
+    law = cl_law(DAMPED, TABLE1, "compensate")
     ref = simulate(law, TABLE1)
     spec = HifiSpec.ideal(n_modes=1, modal_damping=0.0)
     hf = simulate_high_fidelity(
@@ -182,7 +175,7 @@ def test_one_mode_assumed_modes_plant_is_close_to_the_design_model():
 
 
 def test_sensors_delay_and_seed_in_the_loop():
-    law = cl_law(GOOD, TABLE1, "compensate")
+    law = cl_law(DAMPED, TABLE1, "compensate")
     am = AssumedModesParams.from_design(TABLE1, n_modes=3, modal_damping=0.01)
     spec = HifiSpec(seed=5)
     a = simulate_high_fidelity(law.K, am, theta_d=STEP, duration=0.5, spec=spec)

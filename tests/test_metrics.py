@@ -19,6 +19,7 @@ import math
 import numpy as np
 import pytest
 import scipy.optimize
+from _shared import V_MAX
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -31,8 +32,6 @@ from tuner.sim.metrics import (
     step_metrics,
     step_metrics_batch,
 )
-
-V_MAX = 4.2
 
 
 def _metrics(

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from _reference import BETA, D_EQ, J_LINK
+from _reference import B_EQ, BETA, D_EQ, J_HUB, J_LINK, K_G, K_ST, M_LINK, R_M, TABLE1_BY_HAND
 
 from plant.errors import ConfigError
 from plant.parameters import (
@@ -19,10 +19,11 @@ from plant.parameters import (
 
 def test_table1_defaults_in_si():
     p = FlexibleLinkParams()
-    assert p.m_link == 0.065
+    assert p.to_dict() == TABLE1_BY_HAND  # every value, exactly, against the one literal copy
+    assert p.m_link == M_LINK
     assert p.L_link == pytest.approx(0.4191, abs=1e-12)  # 16.5 in
-    assert p.J_hub == pytest.approx(2.086e-3)
-    assert (p.K_st, p.B_eq, p.K_g, p.R_m) == (1.66, 0.004, 70.0, 2.6)
+    assert p.J_hub == pytest.approx(J_HUB)
+    assert (p.K_st, p.B_eq, p.K_g, p.R_m) == (K_ST, B_EQ, K_G, R_M)
 
 
 def test_derived_quantities_match_hand_values():

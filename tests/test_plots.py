@@ -8,8 +8,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from _shared import STABLE, STEP, TABLE1, UNSTABLE, V_MAX
 
-from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import write_gains_file
@@ -20,9 +20,6 @@ from tuner.plots.pareto import plot_heatmaps, plot_spec_pareto, point_stable
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.sampled_loop import LoopRecords
 from tuner.tuning import job, shipping, spec_job
-
-STEP = math.radians(50.0)
-V_MAX = 4.2
 
 
 # --------------------------------------------------------------------------- helpers
@@ -102,7 +99,7 @@ def test_response_and_envelope_legends_are_outside() -> None:
 
 # --------------------------------------------------------------------------- the spec job's laws
 def _spec_laws() -> dict[str, LinearLaw]:
-    p = FlexibleLinkParams()
+    p = TABLE1
     return {
         "tuned (compensate)": LinearLaw(name="cl", K=[1.0, 2.0, 0.1, 0.2], label="t"),
         "tuned (keep)": LinearLaw(name="cl", K=[1.5, 2.5, 0.1, 0.2], label="k"),
@@ -124,14 +121,14 @@ def test_spec_figures_show_the_shipped_file_and_the_paper(tmp_path) -> None:
 
 def test_spec_figures_name_a_kept_gains_json_and_the_new_file(tmp_path) -> None:
     kept = CLGains(epsilon=3.0, c0=2.0)
-    write_gains_file(tmp_path / "gains.json", kept, FlexibleLinkParams(), friction="keep")
+    write_gains_file(tmp_path / "gains.json", kept, TABLE1, friction="keep")
     shown = spec_job._figure_laws(tmp_path, {}, _spec_laws(), "compensate", "compensate", False)
     labels = list(shown.laws)
     assert labels[0] == "gains.json (shipped, kept): CL, friction keep"
     assert labels[1] == "gains.new.json (not shipped): this run's tuned (compensate)"
     assert labels[2] == spec_job.PAPER_LABEL
     # the kept curve is the file's law, not this run's
-    expected = cl_law(kept, FlexibleLinkParams(), "keep").K
+    expected = cl_law(kept, TABLE1, "keep").K
     np.testing.assert_allclose(shown.laws[labels[0]][1], expected)
 
 
@@ -160,7 +157,7 @@ def test_weighted_figures_name_the_files(tmp_path) -> None:
     shown, note, failed = job._figure_laws(tmp_path, cfg, laws, "tuned all", shipped)
     assert list(shown) == ["gains.json (shipped): this run's tuned all", job.PAPER_LABEL]
     assert note == "" and not failed
-    write_gains_file(tmp_path / "gains.json", CLGains(), FlexibleLinkParams())
+    write_gains_file(tmp_path / "gains.json", CLGains(), TABLE1)
     kept = shipping.Shipment("epsilon,c0", [], written=False, kept="kept")
     shown, note, failed = job._figure_laws(tmp_path, cfg, laws, "tuned all", kept)
     assert list(shown) == [
@@ -171,7 +168,7 @@ def test_weighted_figures_name_the_files(tmp_path) -> None:
     assert "mode all failed the stability gate; mode epsilon,c0 ships" in note
     np.testing.assert_allclose(
         shown["gains.json (shipped, kept): CL, friction compensate"].K,
-        cl_law(CLGains(), FlexibleLinkParams(), "compensate").K,
+        cl_law(CLGains(), TABLE1, "compensate").K,
     )
     shown, note, failed = job._figure_laws(
         tmp_path, cfg, laws, "tuned all", shipping.Shipment(None, [])
@@ -337,10 +334,6 @@ def test_histogram_and_ecdf_legends_are_outside(plot) -> None:
 
 
 # --------------------------------------------------------------------------- the spec Pareto's flag
-STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
-"""Stable on the sampled 3-mode loop over the whole default box (tests/test_analysis_cli)."""
-UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
-"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop."""
 
 
 def test_spec_pareto_stability_flag_needs_both_loops(study_config) -> None:

@@ -118,13 +118,14 @@ def test_a_yield_is_100_only_without_failures() -> None:
 def test_validate_shows_a_bar_on_a_terminal_and_none_quiet_or_in_a_log(
     tmp_path, capsys, monkeypatch
 ) -> None:
-    from plant.parameters import FlexibleLinkParams
+    from _shared import TABLE1
+
     from tuner.cli import main
     from tuner.control.cl_gains import PAPER_GAINS
     from tuner.control.gains_file import write_gains_file
 
     gains = tmp_path / "paper.json"
-    write_gains_file(gains, PAPER_GAINS, FlexibleLinkParams())
+    write_gains_file(gains, PAPER_GAINS, TABLE1)
     argv = ["validate", str(gains), "--samples", "30", "--workers", "1"]
 
     assert main([*argv, "--out", str(tmp_path / "log")]) == 0

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _cli import run_cli
+from _shared import TABLE1
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import plant.resources as resources
 from plant._io import read_text, read_toml
 from plant.errors import ConfigError, GainsFileError
-from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 
@@ -123,7 +123,7 @@ def test_validate_with_a_billion_samples_is_refused_up_front(machine, tmp_path, 
     gains = tmp_path / "g.json"
     from tuner.control.gains_file import write_gains_file
 
-    write_gains_file(gains, CLGains(), FlexibleLinkParams())
+    write_gains_file(gains, CLGains(), TABLE1)
     out = tmp_path / "out"
     argv = ["validate", str(gains), "--samples", "1000000000", "--out", str(out)]
     code, _, err = run_cli(argv, capsys)
@@ -233,7 +233,7 @@ def test_simulate_refuses_a_step_of_four_seconds(tmp_path, capsys):
 def test_a_step_just_inside_the_bound_settles_as_one_millisecond():
     from tuner.sim.closed_loop import SimulationSpec, simulate
 
-    p = FlexibleLinkParams()
+    p = TABLE1
     law = cl_law(CLGains(epsilon=2.6, c0=5.0), p)
     fine = simulate(law, p, SimulationSpec(dt=1e-3)).metrics().settling_time_s
     coarse = simulate(law, p, SimulationSpec(dt=0.0187)).metrics().settling_time_s
@@ -247,13 +247,13 @@ def test_the_step_check_ignores_a_loop_that_is_unstable_itself():
 
     law = LinearLaw(K=np.array([0.0, 5.0, 0.0, 0.0]), name="positive", label="positive")
     assert closed_loop_poles(law).max_real_part > 0
-    check_rk4_step(1e-3, law.K, FlexibleLinkParams().to_vector())
+    check_rk4_step(1e-3, law.K, TABLE1.to_vector())
 
 
 def test_the_step_check_names_the_scenario_of_a_batch():
     from tuner.sim.closed_loop import SimulationSpec, check_rk4_step, simulate_metrics
 
-    p = FlexibleLinkParams()
+    p = TABLE1
     fast, slow = cl_law(CLGains(epsilon=2.6, c0=5.0), p).K, cl_law(CLGains(), p).K
     P = np.tile(p.to_vector(), (3, 1))
     K = np.vstack([slow, fast, slow])
@@ -271,7 +271,7 @@ def test_the_batch_evaluators_sub_step_a_row_that_needs_it():
     from tuner.sim.closed_loop import SimulationSpec, simulate, simulate_metrics
     from tuner.sim.metrics import METRIC_NAMES, step_metrics
 
-    p = FlexibleLinkParams()
+    p = TABLE1
     fast, slow = cl_law(CLGains(epsilon=2.6, c0=5.0), p), cl_law(CLGains(), p)
     spec = SimulationSpec(dt=0.02)
     rows = simulate_metrics(np.vstack([fast.K, slow.K]), np.tile(p.to_vector(), (2, 1)), spec)

@@ -14,10 +14,10 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
+from _shared import STEP, TABLE1, UNSTABLE
 
 from plant.assumed_modes import AssumedModesParams, gauge_weights, linearise_assumed_modes
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.hifi_loop import simulate_high_fidelity
@@ -32,10 +32,6 @@ from tuner.sim.sampled_loop import (
     stability_check,
 )
 from tuner.tuning.objective import sampled_terms_function, smooth_terms
-
-TABLE1 = FlexibleLinkParams()
-UNSTABLE_K = np.array([14.04, -1.466, 1.510, 0.0565])  # the old default all-mode result
-STEP = math.radians(50.0)
 
 
 def test_gauge_weights_match_the_root_curvature_by_hand() -> None:
@@ -158,11 +154,12 @@ def test_decay_rate_gradient_matches_central_differences() -> None:
 
 def test_the_old_default_gains_fail_the_check_and_lqr_passes() -> None:
     from tuner.control.baselines import lqr_law
+    from tuner.control.cl_law import cl_law
 
     box = UncertaintyBox.default()
     loop = LoopModel()
     sets = discretise_sets(loop, {"holdout": box.sample_scenarios(32, seed=9)})
-    bad = stability_check(UNSTABLE_K, loop, sets)
+    bad = stability_check(cl_law(UNSTABLE, TABLE1).K, loop, sets)
     assert not bad.passed
     assert bad.worst_radius["gauge"] > 1.0
     assert "unstable" in bad.reason and "gauge reading" in bad.reason

@@ -14,9 +14,10 @@ import math
 import numpy as np
 import pytest
 import scipy.signal
+from _shared import TABLE1
 
 from plant.errors import ConfigError
-from plant.parameters import INCH, FlexibleLinkParams
+from plant.parameters import INCH
 from plant.sensors import (
     ENCODER_COUNTS_PER_REV,
     Sensors,
@@ -29,7 +30,7 @@ from plant.sensors import (
 )
 from tuner.control.sampled_law import DerivativeFilter
 
-L = FlexibleLinkParams().L_link
+L = TABLE1.L_link
 Q = 2 * math.pi / 4096
 
 

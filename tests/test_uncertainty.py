@@ -13,37 +13,23 @@ import math
 import _reference as ref
 import numpy as np
 import pytest
+from _shared import TABLE1
 
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
 from plant.uncertainty import DEFAULT_BOX_SPEC, SAMPLERS, Interval, UncertaintyBox
 
-TABLE1 = FlexibleLinkParams()
-# Table 1 by hand, independent of FlexibleLinkParams' defaults.
-NOMINAL_BY_HAND = {
-    "m_link": ref.M_LINK,
-    "L_link": ref.L_LINK,
-    "J_hub": ref.J_HUB,
-    "K_st": ref.K_ST,
-    "B_eq": ref.B_EQ,
-    "eta_m": ref.ETA_M,
-    "eta_g": ref.ETA_G,
-    "K_t": ref.K_T,
-    "K_m": ref.K_M,
-    "K_g": ref.K_G,
-    "R_m": ref.R_M,
-}
 # The default box written out by hand: [lo, hi] in SI (rel r -> nominal (1 -+ r), eta <= 1).
 DEFAULT_BOUNDS_BY_HAND = {
     "K_st": (1.30, 1.992),
-    "m_link": (0.065 * 0.9, 0.065 * 1.1),
-    "L_link": (0.381, 0.4191 * 1.05),
-    "J_hub": (2.086e-3 * 0.85, 2.086e-3 * 1.15),
+    "m_link": (ref.M_LINK * 0.9, ref.M_LINK * 1.1),
+    "L_link": (0.381, ref.L_LINK * 1.05),
+    "J_hub": (ref.J_HUB * 0.85, ref.J_HUB * 1.15),
     "B_eq": (0.002, 0.015),
-    "eta_m": (0.69 * 0.9, 0.69 * 1.1),
-    "eta_g": (0.9 * 0.9, 0.9 * 1.1),  # 0.99 < 1: not capped
-    "K_t": (0.00767 * 0.9, 0.00767 * 1.1),
-    "R_m": (2.6 * 0.9, 2.6 * 1.1),
+    "eta_m": (ref.ETA_M * 0.9, ref.ETA_M * 1.1),
+    "eta_g": (ref.ETA_G * 0.9, ref.ETA_G * 1.1),  # 0.99 < 1: not capped
+    "K_t": (ref.K_T * 0.9, ref.K_T * 1.1),
+    "R_m": (ref.R_M * 0.9, ref.R_M * 1.1),
 }
 LOOP_BOUNDS_BY_HAND = {"modal_damping": (0.005, 0.02), "gauge_gain": (0.95, 1.05)}
 UNCERTAIN = set(DEFAULT_BOUNDS_BY_HAND) | {"K_m"}  # K_m is tied to K_t
@@ -119,7 +105,7 @@ def test_samples_lie_in_the_box_tied_equal_others_nominal(box, method) -> None:
             assert lo - 1e-15 <= getattr(p, name) <= hi + 1e-15, name
         assert p.K_t == p.K_m
         for name in set(PARAM_NAMES) - UNCERTAIN:
-            assert getattr(p, name) == NOMINAL_BY_HAND[name], name
+            assert getattr(p, name) == ref.TABLE1_BY_HAND[name], name
     # The samples spread over the box (not all in a corner, not all equal): each uncertain
     # parameter's samples cover most of its interval.
     for name, (lo, hi) in DEFAULT_BOUNDS_BY_HAND.items():

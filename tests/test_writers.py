@@ -17,13 +17,12 @@ import time
 from pathlib import Path
 
 import pytest
+from _shared import GOOD, PASSED, TABLE1
 
 from plant._io import atomic_write_bytes, atomic_write_json, check_target, open_for_writing
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
 from plant.rig import Measurement, SimulatedRig
 from plant.sim_board import BoardState, read_board_file, start_watchdog_process
-from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import report as report_module
 from tuner.hardware.experiment import RunSpec
@@ -32,18 +31,8 @@ from tuner.hardware.report import EXIT_INTERRUPTED, EXIT_RECORD_ELSEWHERE
 from tuner.hardware.runner import run_rig
 from tuner.tuning import shipping
 
-TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)  # see test_runner
-PASSED = {"verdict": "pass", "model": "test"}
 CLI = [sys.executable, "-c", "import sys; from tuner.cli import main; sys.exit(main())"]
 V1_FILE = Path(__file__).parent / "data" / "gains_v1_default_tune.json"
-
-
-@pytest.fixture(scope="module")
-def gains_file(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("gains") / "gains.json"
-    write_gains_file(path, GOOD, TABLE1, validation=PASSED)
-    return path
 
 
 def _error_line(err: str) -> str:
