@@ -343,31 +343,12 @@ def test_the_c_header_compiles_and_steps_the_law_of_the_controller(
     cc = shutil.which("cc")
     if cc is None:
         pytest.skip("no C compiler (cc) on this machine")
-    assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
-    header = tmp_path / "cltune_gains.h"
-    driver = tmp_path / "driver.c"
-    driver.write_text(DRIVER_C, encoding="utf-8")
-    other = tmp_path / "other.c"  # a second translation unit: header-only, include guard
-    other.write_text(OTHER_C, encoding="utf-8")
-    exe = tmp_path / "driver"
-    subprocess.run(
-        [cc, *CC_FLAGS, "-I", str(tmp_path), str(driver), str(other), "-o", str(exe)],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    data = tmp_path / "in.bin"
-    with data.open("wb") as fh:
-        np.array([len(sequences)], dtype=np.int32).tofile(fh)
-        for theta, alpha, theta_d, _ in sequences:
-            np.array([theta.size], dtype=np.int32).tofile(fh)
-            np.concatenate([theta, alpha, theta_d]).astype(np.float64).tofile(fh)
-    result = tmp_path / "out.bin"
-    run = subprocess.run([str(exe), str(data), str(result)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr
-    err = _max_error(np.fromfile(result, dtype=np.float64), sequences)
+    cases = [np.vstack([theta, alpha, theta_d]) for theta, alpha, theta_d, _ in sequences]
+    steps, _ = _run_c_export(cc, gains_500, tmp_path, capsys, cases)
+    err = _max_error(np.concatenate([volts for volts, _ in steps]), sequences)
     print(f"max |C - Controller| over {len(sequences)} sequences: {err:.3g} V")
     assert err <= TOL_V
+    header = tmp_path / "cltune_gains.h"
     assert "#ifndef CLTUNE_GAINS_H" in header.read_text(encoding="utf-8")
 
 
@@ -395,13 +376,14 @@ DRIVER_C = r"""
 
 double other_first_volts(void);
 
-/* in.bin: int32 count, then per sequence int32 n and 3n doubles (theta, alpha, theta_d);
-   out.bin: the volts of every step, one state reset before each sequence. */
+/* in.bin: int32 count, then per sequence int32 n and 3n doubles (theta, alpha, theta_d),
+   then int32 m and m commands; out.bin: per step of every sequence the volts and st.fault
+   (as a double), one state reset before each sequence, then cltune_clamp of each command. */
 int main(int argc, char **argv)
 {
     FILE *in, *out;
     int n_seq, n, i, k;
-    double *buf;
+    double *buf, row[2];
     cltune_state st;
     if (argc != 3) return 2;
     in = fopen(argv[1], "rb");
@@ -414,10 +396,17 @@ int main(int argc, char **argv)
         if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
         cltune_reset(&st);
         for (k = 0; k < n; k++) {
-            double v = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
-            if (fwrite(&v, sizeof v, 1, out) != 1) return 5;
+            row[0] = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
+            row[1] = (double)st.fault;
+            if (fwrite(row, sizeof row[0], 2, out) != 2) return 5;
         }
         free(buf);
+    }
+    if (fread(&n, sizeof n, 1, in) != 1 || n < 0) return 4;
+    for (k = 0; k < n; k++) {
+        if (fread(row, sizeof row[0], 1, in) != 1) return 4;
+        row[1] = cltune_clamp(row[0]);
+        if (fwrite(&row[1], sizeof row[1], 1, out) != 1) return 5;
     }
     if (other_first_volts() != 0.0) return 6;
     fclose(in);
@@ -435,6 +424,42 @@ double other_first_volts(void)
     return cltune_step(&st, 0.0, 0.0, 0.0);
 }
 """
+
+
+def _run_c_export(
+    cc: str, gains: Path, tmp_path: Path, capsys, cases: list[np.ndarray], commands=()
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[float]]:
+    """The C export of ``gains`` compiled (strict flags, with a second translation unit) with
+    DRIVER_C and run on ``cases`` (each (3, n): theta, alpha, theta_d): per case the volts and
+    the fault flag of every step, and cltune_clamp of each of ``commands``."""
+    assert _export(gains, "c", tmp_path, capsys)[0] == 0
+    driver = tmp_path / "driver.c"
+    driver.write_text(DRIVER_C, encoding="utf-8")
+    other = tmp_path / "other.c"  # a second translation unit: header-only, include guard
+    other.write_text(OTHER_C, encoding="utf-8")
+    exe = tmp_path / "driver"
+    subprocess.run(
+        [cc, *CC_FLAGS, "-I", str(tmp_path), str(driver), str(other), "-o", str(exe)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    data = tmp_path / "in.bin"
+    with data.open("wb") as fh:
+        np.array([len(cases)], dtype=np.int32).tofile(fh)
+        for samples in cases:
+            np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
+            samples.astype(np.float64).tofile(fh)
+        np.array([len(commands)], dtype=np.int32).tofile(fh)
+        np.array(commands, dtype=np.float64).tofile(fh)
+    result = tmp_path / "out.bin"
+    run = subprocess.run([str(exe), str(data), str(result)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = np.fromfile(result, dtype=np.float64)
+    clamped = rows[rows.size - len(commands) :].tolist()
+    rows = rows[: rows.size - len(commands)].reshape(-1, 2)
+    sizes = np.cumsum([0] + [c.shape[1] for c in cases])
+    return [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)], clamped
 
 
 # --------------------------------------------------------------------------- refusals
@@ -539,47 +564,6 @@ def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys, gains_500
 
 
 # --------------------------------------------------------------------------- sensor faults
-FAULT_DRIVER_C = r"""
-#include <stdio.h>
-#include <stdlib.h>
-#include "cltune_gains.h"
-
-/* As DRIVER_C (one state, reset before each sequence), writing per step the volts and
-   st.fault (as a double). */
-int main(int argc, char **argv)
-{
-    FILE *in, *out;
-    int n_seq, n, i, k;
-    double *buf, row[2];
-    cltune_state st;
-    if (argc != 3) return 2;
-    in = fopen(argv[1], "rb");
-    out = fopen(argv[2], "wb");
-    if (in == NULL || out == NULL) return 3;
-    if (fread(&n_seq, sizeof n_seq, 1, in) != 1) return 4;
-    for (i = 0; i < n_seq; i++) {
-        if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
-        buf = malloc(3 * (size_t)n * sizeof *buf);
-        if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
-        cltune_reset(&st);
-        for (k = 0; k < n; k++) {
-            row[0] = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
-            row[1] = (double)st.fault;
-            if (fwrite(row, sizeof row[0], 2, out) != 2) return 5;
-        }
-        free(buf);
-    }
-    /* then int32 m and m commands: cltune_clamp of each */
-    if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
-    for (k = 0; k < n; k++) {
-        if (fread(row, sizeof row[0], 1, in) != 1) return 4;
-        row[1] = cltune_clamp(row[0]);
-        if (fwrite(&row[1], sizeof row[1], 1, out) != 1) return 5;
-    }
-    fclose(in);
-    return fclose(out) == 0 ? 0 : 5;
-}
-"""
 COMMANDS = (math.nan, math.inf, -math.inf, 5.0, -5.0, 1.25, -0.0, 4.2)
 """Commands for the three clamps: NaN gives 0 V, the others clip to +-4.2 V."""
 
@@ -638,29 +622,10 @@ def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
         assert np.all(np.isfinite(ctl._law.f_theta._s)) and np.all(np.isfinite(ctl._law.f_alpha._s))
     cc = shutil.which("cc")
     if cc is not None:  # the C header, compiled as the other export tests do
-        assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
-        (tmp_path / "fault.c").write_text(FAULT_DRIVER_C, encoding="utf-8")
-        exe = tmp_path / "fault"
-        subprocess.run(
-            [cc, *CC_FLAGS, "-I", str(tmp_path), str(tmp_path / "fault.c"), "-o", str(exe)],
-            check=True,
-            capture_output=True,
-            text=True,
+        cases_3n = [samples for samples, _ in cases]
+        results["c"], clamped["c"] = _run_c_export(
+            cc, gains_500, tmp_path, capsys, cases_3n, COMMANDS
         )
-        with (tmp_path / "in.bin").open("wb") as fh:
-            np.array([len(cases)], dtype=np.int32).tofile(fh)
-            for samples, _ in cases:
-                np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
-                samples.astype(np.float64).tofile(fh)
-            np.array([len(COMMANDS)], dtype=np.int32).tofile(fh)
-            np.array(COMMANDS, dtype=np.float64).tofile(fh)
-        run = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(tmp_path / "out.bin")])
-        assert run.returncode == 0
-        rows = np.fromfile(tmp_path / "out.bin", dtype=np.float64)
-        clamped["c"] = rows[-len(COMMANDS) :].tolist()
-        rows = rows[: -len(COMMANDS)].reshape(-1, 2)
-        sizes = np.cumsum([0] + [s.shape[1] for s, _ in cases])
-        results["c"] = [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)]
     for i, (samples, k) in enumerate(cases):
         volts, faults = results["controller"][i]
         for name in results:
