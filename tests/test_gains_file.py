@@ -181,23 +181,25 @@ def _closed_form_K(a1, a2, a3, eps, c0, friction: str) -> np.ndarray:
     return np.array([K_alpha, K_theta, K_alpha_dot, K_theta_dot])
 
 
-@pytest.mark.parametrize("friction", ["compensate", "keep"])
-def test_K_of_paper_gains_matches_closed_form(tmp_path: Path, friction: str) -> None:
-    path = write_gains_file(tmp_path / "g.json", PAPER_GAINS, TABLE1, friction=friction)
+OTHER = CLGains(a1=60.0, a2=-20.0, a3=45.0, epsilon=12.0, c0=1.5)
+
+
+@pytest.mark.parametrize(
+    ("gains", "by_hand", "friction"),
+    [
+        (PAPER_GAINS, (108.0, -100.0, 101.0, 30.0, 0.2), "compensate"),
+        (PAPER_GAINS, (108.0, -100.0, 101.0, 30.0, 0.2), "keep"),
+        (OTHER, (60.0, -20.0, 45.0, 12.0, 1.5), "compensate"),
+    ],
+    ids=["paper-compensate", "paper-keep", "other-compensate"],
+)
+def test_K_in_the_file_matches_the_closed_form(tmp_path: Path, gains, by_hand, friction) -> None:
+    path = write_gains_file(tmp_path / "g.json", gains, TABLE1, friction=friction)
     K_file = np.array(_strict_load(path)["state_feedback"]["K"])
-    K_hand = _closed_form_K(108.0, -100.0, 101.0, 30.0, 0.2, friction)
+    K_hand = _closed_form_K(*by_hand, friction)
     np.testing.assert_allclose(K_file, K_hand, rtol=1e-12)
     np.testing.assert_allclose(
         load_gains_file(path, require_validation=False).K, K_hand, rtol=1e-12
-    )
-
-
-def test_K_closed_form_other_gains(tmp_path: Path) -> None:
-    g = CLGains(a1=60.0, a2=-20.0, a3=45.0, epsilon=12.0, c0=1.5)
-    path = write_gains_file(tmp_path / "g.json", g, TABLE1)
-    K_file = np.array(_strict_load(path)["state_feedback"]["K"])
-    np.testing.assert_allclose(
-        K_file, _closed_form_K(60.0, -20.0, 45.0, 12.0, 1.5, "compensate"), rtol=1e-12
     )
 
 
@@ -208,24 +210,21 @@ def _edited(tmp_path: Path, doc: dict[str, Any], **changes: Any) -> Path:
     return _dump(tmp_path / "edited.json", new)
 
 
-@pytest.mark.parametrize("version", [0, 3, "2", "1", None, 1.5])
+def _refused(path: Path, match: str) -> None:
+    """The loader refuses ``path`` (without asking for a validation) with ``match``."""
+    with pytest.raises(GainsFileError, match=match):
+        load_gains_file(path, require_validation=False)
+
+
+@pytest.mark.parametrize("version", [0, 3, "2", "1", None, 1.5, True])
 def test_unknown_schema_version_is_refused(tmp_path, good_doc, version) -> None:
-    path = _edited(tmp_path, good_doc, schema_version=version)
-    with pytest.raises(GainsFileError, match=r"schema_version .* is not known"):
-        load_gains_file(path, require_validation=False)
-
-
-def test_boolean_schema_version_is_refused(tmp_path, good_doc) -> None:
-    path = _edited(tmp_path, good_doc, schema_version=True)
-    with pytest.raises(GainsFileError, match=r"schema_version"):
-        load_gains_file(path, require_validation=False)
+    _refused(_edited(tmp_path, good_doc, schema_version=version), r"schema_version .* is not known")
 
 
 @pytest.mark.parametrize("controller", ["pfl", "lqr", "", None])
 def test_wrong_controller_is_refused(tmp_path, good_doc, controller) -> None:
     path = _edited(tmp_path, good_doc, controller=controller)
-    with pytest.raises(GainsFileError, match=r"controller must be 'controlled_lagrangian'"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"controller must be 'controlled_lagrangian'")
 
 
 @pytest.mark.parametrize(
@@ -256,15 +255,13 @@ def test_gains_breaking_40_are_refused(tmp_path, good_doc, changes, rule) -> Non
 )
 def test_gains_with_wrong_keys_are_refused(tmp_path, good_doc, gains) -> None:
     path = _edited(tmp_path, good_doc, gains=gains)
-    with pytest.raises(GainsFileError, match=r"gains must have exactly the keys"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"gains must have exactly the keys")
 
 
 @pytest.mark.parametrize("value", ["108", None, True])
 def test_non_numeric_gain_is_refused(tmp_path, good_doc, value) -> None:
     path = _edited(tmp_path, good_doc, gains={**good_doc["gains"], "a1": value})
-    with pytest.raises(GainsFileError, match=r"gains\.a1: expected a real number"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"gains\.a1: expected a real number")
 
 
 @pytest.mark.parametrize("key", REQUIRED_KEYS)
@@ -272,67 +269,47 @@ def test_missing_field_is_refused(tmp_path, good_doc, key) -> None:
     doc = dict(good_doc)
     del doc[key]
     path = _dump(tmp_path / "missing.json", doc)
-    with pytest.raises(GainsFileError, match=rf"missing field '{key}'"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, rf"missing field '{key}'")
 
 
-@pytest.mark.parametrize("index", [0, 1, 2, 3])
-def test_edited_K_is_refused(tmp_path, good_doc, index) -> None:
+# JSON round-trips floats exactly, so a 0.5 % edit of any entry is an edit, not rounding.
+@pytest.mark.parametrize(
+    ("index", "factor"), [(0, 1.01), (1, 1.01), (2, 1.01), (3, 1.01), (2, 1.005)]
+)
+def test_edited_K_is_refused(tmp_path, good_doc, index, factor) -> None:
     sf = json.loads(json.dumps(good_doc["state_feedback"]))
-    sf["K"][index] *= 1.01
+    sf["K"][index] *= factor
     path = _edited(tmp_path, good_doc, state_feedback=sf)
-    with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees with the CL law"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"state_feedback\.K .* disagrees with the CL law")
 
 
-def test_small_entry_of_K_edited_is_refused(tmp_path, good_doc) -> None:
-    # JSON round-trips floats exactly, so a 0.5 % edit of any entry is an edit, not rounding.
-    sf = json.loads(json.dumps(good_doc["state_feedback"]))
-    sf["K"][2] *= 1.005
-    path = _edited(tmp_path, good_doc, state_feedback=sf)
-    with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees with the CL law"):
-        load_gains_file(path, require_validation=False)
-
-
-def test_gains_edited_without_K_are_refused(tmp_path, good_doc) -> None:
-    path = _edited(tmp_path, good_doc, gains={**good_doc["gains"], "epsilon": 31.0})
-    with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees"):
-        load_gains_file(path, require_validation=False)
-
-
-def test_parameters_edited_without_K_are_refused(tmp_path, good_doc) -> None:
-    nominal = {**good_doc["nominal_parameters"], "K_st": 1.3}
-    path = _edited(tmp_path, good_doc, nominal_parameters=nominal)
-    with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees"):
-        load_gains_file(path, require_validation=False)
-
-
-def test_friction_edited_without_K_is_refused(tmp_path, good_doc) -> None:
-    path = _edited(tmp_path, good_doc, friction="keep")
-    with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees"):
-        load_gains_file(path, require_validation=False)
+@pytest.mark.parametrize(
+    ("field", "key", "value"),
+    [("gains", "epsilon", 31.0), ("nominal_parameters", "K_st", 1.3), ("friction", None, "keep")],
+    ids=["gains", "parameters", "friction"],
+)
+def test_an_edit_without_K_is_refused(tmp_path, good_doc, field, key, value) -> None:
+    new = value if key is None else {**good_doc[field], key: value}
+    _refused(_edited(tmp_path, good_doc, **{field: new}), r"state_feedback\.K .* disagrees")
 
 
 @pytest.mark.parametrize("K", [[1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0, 5.0], "abc", None])
 def test_malformed_K_is_refused(tmp_path, good_doc, K) -> None:
     sf = {**good_doc["state_feedback"], "K": K}
     path = _edited(tmp_path, good_doc, state_feedback=sf)
-    with pytest.raises(GainsFileError, match=r"state_feedback\.K must be 4"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"state_feedback\.K must be 4")
 
 
 def test_wrong_state_order_is_refused(tmp_path, good_doc) -> None:
     sf = {**good_doc["state_feedback"], "order": ["theta_error", "alpha", "theta_dot", "alpha_dot"]}
     path = _edited(tmp_path, good_doc, state_feedback=sf)
-    with pytest.raises(GainsFileError, match=r"state_feedback\.order must be"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"state_feedback\.order must be")
 
 
 @pytest.mark.parametrize("friction", ["none", "Compensate", "", None, 0])
 def test_unknown_friction_is_refused(tmp_path, good_doc, friction) -> None:
     path = _edited(tmp_path, good_doc, friction=friction)
-    with pytest.raises(GainsFileError, match=r"friction must be one of compensate, keep"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"friction must be one of compensate, keep")
 
 
 @pytest.mark.parametrize(
@@ -342,15 +319,13 @@ def test_bad_voltage_limit_is_refused(tmp_path, good_doc, vlim) -> None:
     # NaN / Infinity are not strict JSON, but Python's json module reads them: refuse them too.
     # Above 24 V (plant.parameters.VOLTAGE_LIMIT_MAX_V) no SRV02 amplifier goes.
     path = _edited(tmp_path, good_doc, voltage_limit_V=vlim)
-    with pytest.raises(GainsFileError, match=r"voltage_limit_V: must be finite and in \(0, 24\]"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"voltage_limit_V: must be finite and in \(0, 24\]")
 
 
 @pytest.mark.parametrize("vlim", ["4.2", True, None, [4.2]])
 def test_non_numeric_voltage_limit_is_refused(tmp_path, good_doc, vlim) -> None:
     path = _edited(tmp_path, good_doc, voltage_limit_V=vlim)
-    with pytest.raises(GainsFileError, match=r"voltage_limit_V: expected a real number"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"voltage_limit_V: expected a real number")
 
 
 def test_voltage_limit_at_the_bound_loads(tmp_path, good_doc) -> None:
@@ -364,15 +339,13 @@ def test_voltage_limit_at_the_bound_loads(tmp_path, good_doc) -> None:
 def test_malformed_json_is_refused(tmp_path, text) -> None:
     path = tmp_path / "bad.json"
     path.write_text(text, encoding="utf-8")
-    with pytest.raises(GainsFileError, match=r"bad\.json: not valid JSON"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"bad\.json: not valid JSON")
 
 
 @pytest.mark.parametrize("doc", [[], 1, "gains", None])
 def test_non_object_top_level_is_refused(tmp_path, doc) -> None:
     path = _dump(tmp_path / "list.json", doc)
-    with pytest.raises(GainsFileError, match=r"expected a JSON object at the top level"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"expected a JSON object at the top level")
 
 
 def test_missing_file_is_refused(tmp_path) -> None:
@@ -392,23 +365,21 @@ def test_unreadable_path_is_refused(tmp_path) -> None:
 def test_non_utf8_file_is_refused(tmp_path) -> None:
     path = tmp_path / "gains.json"
     path.write_bytes(b"\xff\xfe{\x00}")
-    with pytest.raises(GainsFileError, match=r"gains\.json"):
-        load_gains_file(path, require_validation=False)
+    _refused(path, r"gains\.json")
 
 
-def test_unknown_parameter_name_is_refused(tmp_path, good_doc) -> None:
-    nominal = {**good_doc["nominal_parameters"], "K_foo": 1.0}
-    path = _edited(tmp_path, good_doc, nominal_parameters=nominal)
-    with pytest.raises(GainsFileError, match=r"nominal_parameters: unknown parameter\(s\) K_foo"):
-        load_gains_file(path, require_validation=False)
-
-
-@pytest.mark.parametrize(("name", "value"), [("m_link", -0.065), ("eta_m", 1.5), ("R_m", "2.6")])
-def test_bad_parameter_value_is_refused(tmp_path, good_doc, name, value) -> None:
+@pytest.mark.parametrize(
+    ("name", "value", "match"),
+    [
+        ("K_foo", 1.0, r"nominal_parameters: unknown parameter\(s\) K_foo"),
+        ("m_link", -0.065, "m_link: "),
+        ("eta_m", 1.5, "eta_m: "),
+        ("R_m", "2.6", "R_m: "),
+    ],
+)
+def test_bad_parameter_name_or_value_is_refused(tmp_path, good_doc, name, value, match) -> None:
     nominal = {**good_doc["nominal_parameters"], name: value}
-    path = _edited(tmp_path, good_doc, nominal_parameters=nominal)
-    with pytest.raises(GainsFileError, match=rf"{name}: "):
-        load_gains_file(path, require_validation=False)
+    _refused(_edited(tmp_path, good_doc, nominal_parameters=nominal), match)
 
 
 def test_errors_name_the_file(tmp_path, good_doc) -> None:
