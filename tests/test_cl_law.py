@@ -12,11 +12,9 @@ from hypothesis import strategies as st
 
 from plant.errors import ConfigError, GainsError
 from plant.parameters import FlexibleLinkParams
-from tuner.control.cl_gains import CLGains, positivity_violations
+from tuner.control.cl_gains import PAPER_GAINS, CLGains, positivity_violations
 from tuner.control.cl_law import cl_construction, cl_energy_function, cl_gain_function, cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
-
-PAPER = CLGains()
 
 
 def random_valid_gains(rng):
@@ -67,7 +65,7 @@ def test_accelerations_cancel_in_eq_23():
     rng = np.random.default_rng(3)
     e = rng.normal(size=4)
     p = TABLE1.to_vector()
-    vals = [float(fn(e, rng.normal(size=2) * 100, PAPER.to_vector(), p)) for _ in range(5)]
+    vals = [float(fn(e, rng.normal(size=2) * 100, PAPER_GAINS.to_vector(), p)) for _ in range(5)]
     assert np.ptp(vals) < 1e-9 * max(1.0, abs(vals[0]))
 
 
@@ -76,16 +74,16 @@ def test_law_is_linear_and_equals_k():
     p = TABLE1
     c = cl_construction("compensate")
     fn = ca.Function("v", [c.e, c.g, c.p], [c.V])
-    K = cl_law(PAPER, p).K
+    K = cl_law(PAPER_GAINS, p).K
     for _ in range(10):
         e = rng.normal(size=4)
-        v = float(fn(e, PAPER.to_vector(), p.to_vector()))
+        v = float(fn(e, PAPER_GAINS.to_vector(), p.to_vector()))
         assert v == pytest.approx(float(K @ e), rel=1e-12, abs=1e-12)
     H = ca.hessian(c.V, c.e)[0]
     assert np.all(
         np.array(
             ca.Function("h", [c.e, c.g, c.p], [H])(
-                rng.normal(size=4), PAPER.to_vector(), p.to_vector()
+                rng.normal(size=4), PAPER_GAINS.to_vector(), p.to_vector()
             )
         )
         == 0
@@ -94,13 +92,13 @@ def test_law_is_linear_and_equals_k():
 
 def test_paper_k_closed_form_and_friction_difference():
     p = TABLE1
-    Kc = cl_law(PAPER, p, "compensate").K
-    Kk = cl_law(PAPER, p, "keep").K
+    Kc = cl_law(PAPER_GAINS, p, "compensate").K
+    Kk = cl_law(PAPER_GAINS, p, "keep").K
     d = 108 * 101 - 100**2
     assert Kc[1] == pytest.approx(-30 * p.J_hub * d / (p.beta * 8), rel=1e-12)
     np.testing.assert_allclose(Kc - Kk, [0, 0, 0, D_EQ / p.beta], atol=1e-12)
     g = cl_gain_function("compensate")
-    np.testing.assert_allclose(np.array(g(PAPER.to_vector(), p.to_vector())).ravel(), Kc)
+    np.testing.assert_allclose(np.array(g(PAPER_GAINS.to_vector(), p.to_vector())).ravel(), Kc)
 
 
 @pytest.mark.slow
@@ -162,7 +160,7 @@ def test_hessian_positive_definite_exactly_when_40_holds(a1, a2, a3, eps):
 )
 def test_gains_violating_40_are_refused(changes, match):
     with pytest.raises(GainsError, match=match):
-        PAPER.replace(**changes)
+        PAPER_GAINS.replace(**changes)
 
 
 def test_non_numeric_gains_are_refused():
@@ -171,7 +169,7 @@ def test_non_numeric_gains_are_refused():
     with pytest.raises(ConfigError, match="a1: expected a real number"):
         CLGains(a1="108")
     with pytest.raises(ConfigError, match="friction: expected one of compensate, keep"):
-        cl_law(PAPER, friction="cancel")
+        cl_law(PAPER_GAINS, friction="cancel")
 
 
 def test_positivity_of_huge_gains_is_a_violation_not_an_overflow(cli, tmp_path):

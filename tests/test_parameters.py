@@ -125,21 +125,23 @@ def test_implausible_parameters_from_a_mapping_are_refused(name, value, match):
         FlexibleLinkParams.from_mapping({name: value}, where="where")
 
 
-def test_implausible_parameters_file_is_refused(tmp_path):
-    # `--params` with K_st = 1e100 gave NaN metrics and exit 0 (issue 10).
-    f = tmp_path / "p.toml"
-    f.write_text("[parameters]\nK_st = 1e100\n")
-    with pytest.raises(ConfigError, match=r"p\.toml \[parameters\]: K_st: must be finite and in"):
-        FlexibleLinkParams.from_toml(f)
-
-
-def test_tune_config_parameters_are_checked_too(tmp_path):
+@pytest.mark.parametrize(
+    ("loader", "text", "match"),
+    [
+        # `--params` with K_st = 1e100 gave NaN metrics and exit 0 (issue 10).
+        ("from_toml", "K_st = 1e100", r"p\.toml \[parameters\]: K_st: must be finite and in"),
+        ("load_tune_config", "m_link = 1e-300", r"^parameters: m_link: must be finite and in"),
+    ],
+    ids=["parameters-file", "study-config"],
+)
+def test_implausible_parameters_in_a_file_are_refused(tmp_path, loader, text, match):
     from tuner.tuning.config import load_tune_config
 
-    f = tmp_path / "study.toml"
-    f.write_text("[parameters]\nm_link = 1e-300\n")
-    with pytest.raises(ConfigError, match=r"^parameters: m_link: must be finite and in"):
-        load_tune_config(f)
+    load = {"from_toml": FlexibleLinkParams.from_toml, "load_tune_config": load_tune_config}
+    f = tmp_path / ("p.toml" if loader == "from_toml" else "study.toml")
+    f.write_text(f"[parameters]\n{text}\n")
+    with pytest.raises(ConfigError, match=match):
+        load[loader](f)
 
 
 def test_code_may_still_build_any_positive_plant():
