@@ -10,9 +10,15 @@ gains are ``tuner.control.cl_gains.PAPER_GAINS``.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
+
+DATA = Path(__file__).with_name("data")
+"""tests/data: the stored files the tests read."""
+V1_FILE = DATA / "gains_v1_default_tune.json"
+"""A real version-1 gains file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
 
 TABLE1 = FlexibleLinkParams()
 """The nominal plant: Table 1 as cltune's defaults."""

@@ -22,7 +22,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 from _cli import run_cli
-from _shared import GOOD, PASSED_500, TABLE1
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE
 
 from plant.errors import GainsFileError
 from tuner.cli.handoff import EXPORT_TARGETS
@@ -31,8 +31,6 @@ from tuner.control.gains_file import gains_document, load_gains_file, write_gain
 from tuner.control.gains_format import migrate
 from tuner.controller import Controller
 
-V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
-"""A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
 V1_VERDICT = (
     "none: its validation record (version 1) is not bound to the gains, K and loop beside it "
     "(exported unvalidated)"

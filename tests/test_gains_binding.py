@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
-from _shared import GOOD, PASSED_500, TABLE1
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE
 
 from plant.errors import GainsFileError
 from plant.parameters import FlexibleLinkParams
@@ -24,7 +24,6 @@ from tuner.control.gains_file import gains_document, load_gains_file
 from tuner.control.gains_format import bind_validation, canonical_json, read_format
 from tuner.controller import Controller
 
-V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
 PASSED = {**PASSED_500, "scenarios": {"holdout": 8, "corners": 4}}
 REFUSED = "refused: edited after validation: {}; re-validate it"
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
-from _shared import GOOD, PASSED_500, TABLE1
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE
 from scipy import signal
 
 from plant.errors import GainsFileError
@@ -27,8 +27,6 @@ from tuner.controller import Controller
 from tuner.hardware.log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
-V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
-"""A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
 
 
 @pytest.fixture

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 from _cli import run_cli
+from _shared import V1_FILE
 
 from plant.errors import ConfigError
 from tuner.hardware.log import LOG_COLUMNS, LOG_FORMAT, read_log
 
-V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
 BIG = 10**400  # a JSON integer beyond float range
 
 

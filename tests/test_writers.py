@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from _shared import GOOD, PASSED, TABLE1
+from _shared import GOOD, PASSED, TABLE1, V1_FILE
 
 from plant._io import atomic_write_bytes, atomic_write_json, check_target, open_for_writing
 from plant.errors import ConfigError
@@ -32,7 +32,6 @@ from tuner.hardware.runner import run_rig
 from tuner.tuning import shipping
 
 CLI = [sys.executable, "-c", "import sys; from tuner.cli import main; sys.exit(main())"]
-V1_FILE = Path(__file__).parent / "data" / "gains_v1_default_tune.json"
 
 
 def _error_line(err: str) -> str:
