@@ -1,6 +1,6 @@
-"""The constants the tests share: the plant, the experiment, named gain sets and validation
-records (a module, so tests import it like ``_configs``; ``conftest.py`` builds its gains-file
-fixtures from it).
+"""What the tests share: the plant, the experiment, named gain sets, validation records, the
+stored files and the JSON writer of edited documents (a module, so tests import it like
+``_configs``; ``conftest.py`` builds its gains-file fixture from it).
 
 ``TABLE1`` is the code's default plant, ``FlexibleLinkParams()``; the paper's Table 1 as
 literal numbers, independent of the code, is ``_reference.TABLE1_BY_HAND``. The paper's own
@@ -9,8 +9,10 @@ gains are ``tuner.control.cl_gains.PAPER_GAINS``.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
+from typing import Any
 
 from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
@@ -47,3 +49,9 @@ LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "
 """A 500 Hz loop with 40 Hz filters (not the defaults)."""
 PASSED_500 = {**PASSED, "loop": LOOP_500}
 """A passed record validated on ``LOOP_500``."""
+
+
+def write_json(path: Path, doc: Any) -> Path:
+    """Write ``doc`` (a gains document, edited or not) as JSON text to ``path``; return it."""
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    return path

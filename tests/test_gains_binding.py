@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
-from _shared import GOOD, PASSED_500, TABLE1, V1_FILE
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE, write_json
 
 from plant.errors import GainsFileError
 from plant.parameters import FlexibleLinkParams
@@ -31,12 +31,6 @@ REFUSED = "refused: edited after validation: {}; re-validate it"
 @pytest.fixture
 def doc() -> dict:
     return gains_document(GOOD, TABLE1, validation=PASSED)
-
-
-def _dump(tmp_path: Path, doc: dict, name: str = "g.json") -> Path:
-    path = tmp_path / name
-    path.write_text(json.dumps(doc, indent=2), encoding="utf-8")
-    return path
 
 
 def _with_law(doc: dict, gains: CLGains, params: FlexibleLinkParams) -> dict:
@@ -68,7 +62,7 @@ def test_a_written_validation_is_bound_to_the_file(doc, tmp_path) -> None:
         bound["fields"]
     )
     assert_gains_schema(doc)
-    fmt = Controller.from_file(_dump(tmp_path, doc)).format
+    fmt = Controller.from_file(write_json(tmp_path / "g.json", doc)).format
     assert fmt.validated and fmt.unvalidated == ""
     # the bytes may change (indentation, key order, 4 written as 4.0): the definition is the same
     shuffled = dict(reversed(list(doc.items())))
@@ -91,7 +85,7 @@ def test_a_written_validation_is_bound_to_the_file(doc, tmp_path) -> None:
 )
 def test_an_edit_after_validation_is_refused_naming_the_field(doc, tmp_path, edit, fields) -> None:
     edit(doc)
-    _refused(_dump(tmp_path, doc), fields)
+    _refused(write_json(tmp_path / "g.json", doc), fields)
 
 
 def test_other_gains_with_a_consistent_K_and_the_old_record_are_refused(doc, tmp_path) -> None:
@@ -102,17 +96,17 @@ def test_other_gains_with_a_consistent_K_and_the_old_record_are_refused(doc, tmp
         [f"gains.{k}" for k, v in CLGains().to_dict().items() if v != GOOD.to_dict()[k]]
         + ["state_feedback.K"]
     )
-    _refused(_dump(tmp_path, paper, "paper.json"), ", ".join(fields))
+    _refused(write_json(tmp_path / "paper.json", paper), ", ".join(fields))
     heavier = FlexibleLinkParams(**{**TABLE1.to_dict(), "J_hub": TABLE1.J_hub * 1.2})
     _refused(
-        _dump(tmp_path, _with_law(doc, GOOD, heavier), "p.json"),
+        write_json(tmp_path / "p.json", _with_law(doc, GOOD, heavier)),
         "nominal_parameters.J_hub, state_feedback.K",
     )
 
 
 def test_export_and_rig_refuse_an_edited_clamp(doc, tmp_path, capsys) -> None:
     doc["voltage_limit_V"] = 8.0
-    path = _dump(tmp_path, doc)
+    path = write_json(tmp_path / "g.json", doc)
     for argv in (
         ["export", str(path), "--to", "c", "--out", str(tmp_path / "x")],
         ["rig", "--backend", "sim", "--gains", str(path), "--out", str(tmp_path / "r")],
@@ -141,7 +135,7 @@ def test_export_and_rig_refuse_an_edited_clamp(doc, tmp_path, capsys) -> None:
 def test_a_record_without_a_binding_does_not_validate(doc, tmp_path) -> None:
     """A version-2 file of an older cltune (no validation.bound) and a version-1 file."""
     del doc["validation"]["bound"]
-    path = _dump(tmp_path, doc)
+    path = write_json(tmp_path / "g.json", doc)
     with pytest.raises(GainsFileError, match="refused: its validation record is not bound") as e:
         Controller.from_file(path)
     assert "cltune simulate --gains FILE" in str(e.value)
@@ -152,7 +146,9 @@ def test_a_record_without_a_binding_does_not_validate(doc, tmp_path) -> None:
     with pytest.raises(GainsFileError, match="not bound"):
         load_gains_file(V1_FILE)
     # binding it again makes it validated
-    assert Controller.from_file(_dump(tmp_path, bind_validation(doc), "b.json")).format.validated
+    assert Controller.from_file(
+        write_json(tmp_path / "b.json", bind_validation(doc))
+    ).format.validated
 
 
 def test_the_canonical_text_is_the_documented_one() -> None:
@@ -208,11 +204,11 @@ def test_the_box_and_spec_a_tune_checked_on_are_bound(study_config, tmp_path) ->
     assert "validation.spec" in doc["validation"]["bound"]["fields"]
     loose = json.loads(json.dumps(doc))
     loose["validation"]["spec"]["delay_margin_s_min"] = 0.0
-    _refused(_dump(tmp_path, loose, "loose.json"), "validation.spec")
+    _refused(write_json(tmp_path / "loose.json", loose), "validation.spec")
     doc["validation"]["box"]["K_st"]["min"] = 0.5 * doc["validation"]["box"]["K_st"]["min"]
-    _refused(_dump(tmp_path, doc, "wider.json"), "validation.box")
+    _refused(write_json(tmp_path / "wider.json", doc), "validation.box")
     del doc["validation"]["box"]
-    _refused(_dump(tmp_path, doc, "nobox.json"), "validation.box")
+    _refused(write_json(tmp_path / "nobox.json", doc), "validation.box")
 
 
 def test_a_gains_json_edited_after_validation_is_not_kept_over_a_new_result(doc, tmp_path) -> None:
@@ -221,9 +217,11 @@ def test_a_gains_json_edited_after_validation_is_not_kept_over_a_new_result(doc,
     from tuner.tuning.shipping import existing_gains
 
     notes: list[str] = []
-    assert existing_gains(_dump(tmp_path, doc), notes.append) is not None and not notes
+    assert (
+        existing_gains(write_json(tmp_path / "g.json", doc), notes.append) is not None and not notes
+    )
     doc["voltage_limit_V"] = 3.0
-    assert existing_gains(_dump(tmp_path, doc), notes.append) is None
+    assert existing_gains(write_json(tmp_path / "g.json", doc), notes.append) is None
     assert notes == [
         "tune: existing g.json is not validated (edited after validation: voltage_limit_V) "
         "and will be replaced"

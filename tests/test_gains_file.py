@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from _reference import BETA, D_EQ, J_HUB, J_LINK, K_ST
-from _shared import TABLE1
+from _shared import TABLE1, write_json
 
 import plant._io
 from plant.errors import ConfigError, GainsFileError
@@ -57,11 +57,6 @@ def _reject_constant(name: str) -> Any:
 def _strict_load(path: Path) -> dict[str, Any]:
     """json.load that refuses NaN / Infinity (they are not JSON)."""
     return json.loads(path.read_text(encoding="utf-8"), parse_constant=_reject_constant)
-
-
-def _dump(path: Path, doc: Any) -> Path:
-    path.write_text(json.dumps(doc, indent=2), encoding="utf-8")
-    return path
 
 
 @pytest.fixture
@@ -207,7 +202,7 @@ def test_K_in_the_file_matches_the_closed_form(tmp_path: Path, gains, by_hand, f
 def _edited(tmp_path: Path, doc: dict[str, Any], **changes: Any) -> Path:
     new = json.loads(json.dumps(doc))
     new.update(changes)
-    return _dump(tmp_path / "edited.json", new)
+    return write_json(tmp_path / "edited.json", new)
 
 
 def _refused(path: Path, match: str) -> None:
@@ -268,7 +263,7 @@ def test_non_numeric_gain_is_refused(tmp_path, good_doc, value) -> None:
 def test_missing_field_is_refused(tmp_path, good_doc, key) -> None:
     doc = dict(good_doc)
     del doc[key]
-    path = _dump(tmp_path / "missing.json", doc)
+    path = write_json(tmp_path / "missing.json", doc)
     _refused(path, rf"missing field '{key}'")
 
 
@@ -344,7 +339,7 @@ def test_malformed_json_is_refused(tmp_path, text) -> None:
 
 @pytest.mark.parametrize("doc", [[], 1, "gains", None])
 def test_non_object_top_level_is_refused(tmp_path, doc) -> None:
-    path = _dump(tmp_path / "list.json", doc)
+    path = write_json(tmp_path / "list.json", doc)
     _refused(path, r"expected a JSON object at the top level")
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
-from _shared import GOOD, PASSED_500, TABLE1, V1_FILE
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE, write_json
 from scipy import signal
 
 from plant.errors import GainsFileError
@@ -32,12 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture
 def doc() -> dict:
     return gains_document(GOOD, TABLE1, validation=PASSED_500)
-
-
-def _dump(tmp_path: Path, doc: dict, name: str = "g.json") -> Path:
-    path = tmp_path / name
-    path.write_text(json.dumps(doc), encoding="utf-8")
-    return path
 
 
 # --------------------------------------------------------------------------- the schema
@@ -206,7 +200,7 @@ def _edit(doc: dict, dotted: str, value) -> dict:
 def test_an_inconsistent_file_is_refused_naming_the_field(
     tmp_path, doc, dotted, value, match
 ) -> None:
-    path = _dump(tmp_path, _edit(doc, dotted, value))
+    path = write_json(tmp_path / "g.json", _edit(doc, dotted, value))
     with pytest.raises(GainsFileError, match=match):
         load_gains_file(path, require_validation=False)
     with pytest.raises(GainsFileError, match=match):
@@ -215,13 +209,13 @@ def test_an_inconsistent_file_is_refused_naming_the_field(
 
 def test_a_k_that_is_not_the_law_of_the_gains_is_refused_by_the_full_loader(tmp_path, doc) -> None:
     K = doc["state_feedback"]["K"]
-    path = _dump(tmp_path, _edit(doc, "state_feedback.K", [K[0] * 1.01, *K[1:]]))
+    path = write_json(tmp_path / "g.json", _edit(doc, "state_feedback.K", [K[0] * 1.01, *K[1:]]))
     with pytest.raises(GainsFileError, match="disagrees with the CL law"):
         load_gains_file(path)
     # the runtime controller recomputes K from the gains without CasADi (cl_closed_form)
     with pytest.raises(GainsFileError, match="disagrees with the CL law"):
         Controller.from_file(path, require_validation=False)
-    flipped = _dump(tmp_path, _edit(doc, "state_feedback.K", [-k for k in K]), "flip.json")
+    flipped = write_json(tmp_path / "flip.json", _edit(doc, "state_feedback.K", [-k for k in K]))
     with pytest.raises(GainsFileError, match=r"state_feedback.K .* disagrees with the CL law"):
         Controller.from_file(flipped)
 
@@ -273,7 +267,8 @@ def test_migrate_refuses_a_file_the_loader_refuses(tmp_path, capsys) -> None:
     v1 = json.loads(V1_FILE.read_text(encoding="utf-8"))
     v1["gains"]["a2"] = 1000.0  # breaks (40)
     code, _, err = run_cli(
-        ["migrate", str(_dump(tmp_path, v1)), "--out", str(tmp_path / "o.json")], capsys
+        ["migrate", str(write_json(tmp_path / "g.json", v1)), "--out", str(tmp_path / "o.json")],
+        capsys,
     )
     assert code == 2 and "gains:" in err and not (tmp_path / "o.json").exists()
 
@@ -296,7 +291,7 @@ def _reference_law(doc: dict, theta: np.ndarray, alpha: np.ndarray, theta_d: flo
 
 def test_the_controller_runs_the_law_the_file_describes(tmp_path, doc) -> None:
     rng = np.random.default_rng(7)
-    ctl = Controller.from_file(_dump(tmp_path, doc))
+    ctl = Controller.from_file(write_json(tmp_path / "g.json", doc))
     assert ctl.period == 0.002 and ctl.v_max == 4.2
     volts = []
     for _ in range(20):
@@ -342,7 +337,7 @@ def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib(tmp_path, 
         "print(sorted(m for m in ('casadi', 'cvxpy', 'matplotlib', 'scipy') if m in sys.modules))\n"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code, str(_dump(tmp_path, doc))],
+        [sys.executable, "-c", code, str(write_json(tmp_path / "g.json", doc))],
         capture_output=True,
         text=True,
         check=True,
@@ -389,4 +384,7 @@ def test_a_reworded_sentence_is_still_the_same_version(tmp_path, doc) -> None:
     edited = _edit(doc, "signs.alpha", "positive in the direction of positive theta")
     edited = _edit(edited, "derivative_filter.realisation", "TDF-II")
     assert_gains_schema(edited)
-    assert load_gains_file(_dump(tmp_path, edited)).K.tolist() == doc["state_feedback"]["K"]
+    assert (
+        load_gains_file(write_json(tmp_path / "g.json", edited)).K.tolist()
+        == doc["state_feedback"]["K"]
+    )

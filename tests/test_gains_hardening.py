@@ -14,13 +14,12 @@ from __future__ import annotations
 import json
 import math
 import re
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from _cli import run_cli
-from _shared import TABLE1
+from _shared import TABLE1, write_json
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -38,11 +37,6 @@ from tuner.control.gains_file import (
 )
 
 HUGE_INT = 10**400  # 401 digits: float() of it overflows
-
-
-def _dump(path: Path, doc: Any) -> Path:
-    path.write_text(json.dumps(doc), encoding="utf-8")
-    return path
 
 
 def _paper_doc() -> dict[str, Any]:
@@ -63,7 +57,7 @@ def test_huge_gains_with_the_original_K_are_refused(tmp_path) -> None:
     with pytest.raises(
         GainsFileError, match=r"gains\.a1: must be finite and in \[-1e\+06, 1e\+06\]"
     ):
-        load_gains_file(_dump(tmp_path / "g.json", doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
 
 
 @pytest.mark.parametrize(
@@ -79,14 +73,14 @@ def test_implausible_nominal_parameters_are_refused(tmp_path, name, value, rule)
     doc = _paper_doc()
     doc["nominal_parameters"][name] = value
     with pytest.raises(GainsFileError, match=r"nominal_parameters: " + rule):
-        load_gains_file(_dump(tmp_path / "g.json", doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
 
 
 @pytest.mark.parametrize("nominal", [1.66, [0.065, 0.42], "Table 1", None])
 def test_nominal_parameters_that_are_not_an_object_are_refused(tmp_path, nominal) -> None:
     doc = _paper_doc() | {"nominal_parameters": nominal}
     with pytest.raises(GainsFileError, match=r"nominal_parameters must be an object") as info:
-        load_gains_file(_dump(tmp_path / "g.json", doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
     assert "\n" not in str(info.value)
 
 
@@ -107,7 +101,7 @@ def test_K_tolerance_is_finite_when_the_law_is_huge(tmp_path) -> None:
     doc = _paper_doc()
     doc["gains"] = gains
     with pytest.raises(GainsFileError, match=r"state_feedback\.K .* disagrees with the CL law"):
-        load_gains_file(_dump(tmp_path / "g.json", doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
 
 
 def test_consistent_file_with_an_unstable_nominal_loop_is_refused(tmp_path) -> None:
@@ -115,7 +109,7 @@ def test_consistent_file_with_an_unstable_nominal_loop_is_refused(tmp_path) -> N
     # poles reach +1e137 1/s. The message gives the largest real part.
     gains = CLGains(a1=1e-150, a2=0.0, a3=1e-150, epsilon=30.0, c0=0.2)
     assert _max_real_part(cl_law(gains, TABLE1).K, TABLE1) > 1e100
-    path = _dump(tmp_path / "g.json", gains_document(gains, TABLE1))
+    path = write_json(tmp_path / "g.json", gains_document(gains, TABLE1))
     with pytest.raises(
         GainsFileError,
         match=r"state_feedback\.K: the nominal closed loop .* not stable: the largest real "
@@ -152,7 +146,7 @@ def test_K_that_is_not_4_numbers_is_refused(tmp_path, K) -> None:
     doc = _paper_doc()
     doc["state_feedback"]["K"] = K
     with pytest.raises(GainsFileError, match=r"state_feedback\.K must be 4"):
-        load_gains_file(_dump(tmp_path / "g.json", doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
 
 
 # --------------------------------------------------------------------------- JSON and numbers
@@ -183,7 +177,7 @@ def test_400_digit_integer_is_refused_naming_the_field(tmp_path, where, key) -> 
     with pytest.raises(
         GainsFileError, match=rf"{key}: must be finite .*got an integer of about 401 digits"
     ):
-        load_gains_file(_dump(tmp_path / "g.json", doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
 
 
 def test_validation_helpers_refuse_huge_integers_in_one_line() -> None:
@@ -461,7 +455,7 @@ def test_rig_refuses_the_issues_files(tmp_path, capsys, where, changes, field) -
     # The issue: `cltune rig` ran these (exit 0) with a peak command of 3.7e198 V.
     doc = _paper_doc() | {"validation": {"verdict": "pass"}}
     doc[where] |= changes
-    gains = _dump(tmp_path / "g.json", doc)
+    gains = write_json(tmp_path / "g.json", doc)
     out = tmp_path / "rig"
     argv = [
         "rig",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from _cli import run_cli
-from _shared import V1_FILE
+from _shared import V1_FILE, write_json
 
 from plant.errors import ConfigError
 from tuner.hardware.log import LOG_COLUMNS, LOG_FORMAT, read_log
@@ -255,11 +255,11 @@ def test_a_gains_file_missing_a_nominal_parameter_is_refused(tmp_path, version) 
     from tuner.control.gains_format import migrate
 
     doc = _v1() if version == 1 else migrate(_v1())
-    loaded = load_gains_file(_dumped(tmp_path, doc), require_validation=False)
+    loaded = load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
     assert loaded.params.K_st == doc["nominal_parameters"]["K_st"]
     del doc["nominal_parameters"]["K_st"]
     with pytest.raises(GainsFileError, match=r"nominal_parameters: missing K_st \(a gains file"):
-        load_gains_file(_dumped(tmp_path, doc), require_validation=False)
+        load_gains_file(write_json(tmp_path / "g.json", doc), require_validation=False)
 
 
 def test_the_schema_requires_every_nominal_parameter_as_the_loader_does() -> None:
@@ -268,12 +268,6 @@ def test_the_schema_requires_every_nominal_parameter_as_the_loader_does() -> Non
 
     schema = json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
     assert set(schema["properties"]["nominal_parameters"]["required"]) == set(PARAM_NAMES)
-
-
-def _dumped(tmp_path: Path, doc: dict) -> Path:
-    path = tmp_path / "g.json"
-    path.write_text(json.dumps(doc), encoding="utf-8")
-    return path
 
 
 # --------------------------------------------------------------------------- honest texts
