@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from _cli import run_cli
 from _schema import assert_gains_schema
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE, write_json
 from scipy import signal
 
 from plant.errors import GainsFileError
-from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import gains_document, load_gains_file, write_gains_file
@@ -27,23 +27,11 @@ from tuner.controller import Controller
 from tuner.hardware.log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
-V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
-"""A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
-TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
-LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
-PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
 
 
 @pytest.fixture
 def doc() -> dict:
-    return gains_document(GOOD, TABLE1, validation=PASSED)
-
-
-def _dump(tmp_path: Path, doc: dict, name: str = "g.json") -> Path:
-    path = tmp_path / name
-    path.write_text(json.dumps(doc), encoding="utf-8")
-    return path
+    return gains_document(GOOD, TABLE1, validation=PASSED_500)
 
 
 # --------------------------------------------------------------------------- the schema
@@ -59,7 +47,9 @@ def test_shipped_schema_is_a_valid_json_schema_and_docs_hold_the_same_copy() -> 
 def test_written_files_match_the_schema(tmp_path, doc) -> None:
     assert_gains_schema(doc)
     assert_gains_schema(write_gains_file(tmp_path / "a.json", GOOD, TABLE1))
-    assert_gains_schema(write_gains_file(tmp_path / "b.json", CLGains(), TABLE1, validation=PASSED))
+    assert_gains_schema(
+        write_gains_file(tmp_path / "b.json", CLGains(), TABLE1, validation=PASSED_500)
+    )
 
 
 def test_the_schema_rejects_what_the_loader_rejects(doc) -> None:
@@ -210,7 +200,7 @@ def _edit(doc: dict, dotted: str, value) -> dict:
 def test_an_inconsistent_file_is_refused_naming_the_field(
     tmp_path, doc, dotted, value, match
 ) -> None:
-    path = _dump(tmp_path, _edit(doc, dotted, value))
+    path = write_json(tmp_path / "g.json", _edit(doc, dotted, value))
     with pytest.raises(GainsFileError, match=match):
         load_gains_file(path, require_validation=False)
     with pytest.raises(GainsFileError, match=match):
@@ -219,13 +209,13 @@ def test_an_inconsistent_file_is_refused_naming_the_field(
 
 def test_a_k_that_is_not_the_law_of_the_gains_is_refused_by_the_full_loader(tmp_path, doc) -> None:
     K = doc["state_feedback"]["K"]
-    path = _dump(tmp_path, _edit(doc, "state_feedback.K", [K[0] * 1.01, *K[1:]]))
+    path = write_json(tmp_path / "g.json", _edit(doc, "state_feedback.K", [K[0] * 1.01, *K[1:]]))
     with pytest.raises(GainsFileError, match="disagrees with the CL law"):
         load_gains_file(path)
     # the runtime controller recomputes K from the gains without CasADi (cl_closed_form)
     with pytest.raises(GainsFileError, match="disagrees with the CL law"):
         Controller.from_file(path, require_validation=False)
-    flipped = _dump(tmp_path, _edit(doc, "state_feedback.K", [-k for k in K]), "flip.json")
+    flipped = write_json(tmp_path / "flip.json", _edit(doc, "state_feedback.K", [-k for k in K]))
     with pytest.raises(GainsFileError, match=r"state_feedback.K .* disagrees with the CL law"):
         Controller.from_file(flipped)
 
@@ -277,7 +267,8 @@ def test_migrate_refuses_a_file_the_loader_refuses(tmp_path, capsys) -> None:
     v1 = json.loads(V1_FILE.read_text(encoding="utf-8"))
     v1["gains"]["a2"] = 1000.0  # breaks (40)
     code, _, err = run_cli(
-        ["migrate", str(_dump(tmp_path, v1)), "--out", str(tmp_path / "o.json")], capsys
+        ["migrate", str(write_json(tmp_path / "g.json", v1)), "--out", str(tmp_path / "o.json")],
+        capsys,
     )
     assert code == 2 and "gains:" in err and not (tmp_path / "o.json").exists()
 
@@ -300,7 +291,7 @@ def _reference_law(doc: dict, theta: np.ndarray, alpha: np.ndarray, theta_d: flo
 
 def test_the_controller_runs_the_law_the_file_describes(tmp_path, doc) -> None:
     rng = np.random.default_rng(7)
-    ctl = Controller.from_file(_dump(tmp_path, doc))
+    ctl = Controller.from_file(write_json(tmp_path / "g.json", doc))
     assert ctl.period == 0.002 and ctl.v_max == 4.2
     volts = []
     for _ in range(20):
@@ -346,7 +337,7 @@ def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib(tmp_path, 
         "print(sorted(m for m in ('casadi', 'cvxpy', 'matplotlib', 'scipy') if m in sys.modules))\n"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code, str(_dump(tmp_path, doc))],
+        [sys.executable, "-c", code, str(write_json(tmp_path / "g.json", doc))],
         capture_output=True,
         text=True,
         check=True,
@@ -356,7 +347,7 @@ def test_importing_the_controller_loads_no_casadi_cvxpy_or_matplotlib(tmp_path, 
 
 # --------------------------------------------------------------------------- the rig
 def test_the_rig_runs_the_file_loop_and_refuses_another(tmp_path, capsys) -> None:
-    path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation=PASSED)
+    path = write_gains_file(tmp_path / "g.json", GOOD, TABLE1, validation=PASSED_500)
     base = ["rig", "--backend", "sim", "--gains", str(path), "--duration", "0.2"]
     code, _, err = run_cli([*base, "--out", str(tmp_path / "r1")], capsys)
     assert code in (0, 6), err  # 0.2 s is too short to settle: exit 6 is the honest verdict
@@ -393,4 +384,7 @@ def test_a_reworded_sentence_is_still_the_same_version(tmp_path, doc) -> None:
     edited = _edit(doc, "signs.alpha", "positive in the direction of positive theta")
     edited = _edit(edited, "derivative_filter.realisation", "TDF-II")
     assert_gains_schema(edited)
-    assert load_gains_file(_dump(tmp_path, edited)).K.tolist() == doc["state_feedback"]["K"]
+    assert (
+        load_gains_file(write_json(tmp_path / "g.json", edited)).K.tolist()
+        == doc["state_feedback"]["K"]
+    )
