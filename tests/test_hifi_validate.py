@@ -30,7 +30,6 @@ from tuner.analysis.high_fidelity import (
     linear_loop_of,
     validate_high_fidelity,
 )
-from tuner.analysis.montecarlo import iid_unit_samples
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
@@ -38,6 +37,7 @@ from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.sim.validation_cases import iid_unit_samples
 from tuner.tuning.specification import Specification
 
 TABLE1 = FlexibleLinkParams()

@@ -21,7 +21,6 @@ from plant.uncertainty import UncertaintyBox
 from tuner.analysis.montecarlo import (
     Candidate,
     box_matrix,
-    iid_unit_samples,
     run_monte_carlo,
     summary_markdown,
     violation_bound,
@@ -33,6 +32,7 @@ from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import LoopModel
+from tuner.sim.validation_cases import iid_unit_samples
 from tuner.tuning.specification import SPEC_COLUMNS, Specification
 
 SPEC = SimulationSpec(duration=1.0)

@@ -40,7 +40,6 @@ of the design-model validation), both in the verdict and in :func:`hifi_markdown
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -55,7 +54,7 @@ from plant.parameters import FlexibleLinkParams
 from plant.resources import require_memory
 from plant.uncertainty import Scenario, UncertaintyBox
 from plant.validation import probability, whole
-from tuner.analysis.montecarlo import DEFAULT_CONFIDENCE, iid_unit_samples, violation_bound
+from tuner.analysis.montecarlo import DEFAULT_CONFIDENCE, violation_bound
 from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
@@ -65,6 +64,7 @@ from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
 from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, metric_summary, step_metrics
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
+from tuner.sim.validation_cases import Case, case_spec, validation_cases
 from tuner.tuning.specification import Specification
 
 __all__ = [
@@ -73,14 +73,12 @@ __all__ = [
     "HIFI_FIGURE",
     "HIFI_METRICS",
     "HIFI_SUMMARY",
-    "case_spec",
     "hifi_label",
     "hifi_markdown",
     "hifi_metrics",
     "linear_loop_of",
     "require_hifi_memory",
     "validate_high_fidelity",
-    "validation_cases",
 ]
 
 EXIT_FAILED = 3
@@ -164,23 +162,6 @@ def hifi_label(hifi: HifiSpec) -> str:
     )
 
 
-def case_spec(hifi: HifiSpec, scenario: Scenario | None, varied: set[str], i: int) -> HifiSpec:
-    """The high-fidelity spec of case ``i``: its own noise seed and, for the loop quantities
-    the box varies, the scenario's modal damping and gauge calibration error."""
-    changes: dict[str, Any] = {"seed": hifi.seed + i}
-    if scenario is not None and "modal_damping" in varied:
-        changes["modal_damping"] = scenario.modal_damping
-    if scenario is not None and "gauge_gain" in varied:
-        err = (1.0 + hifi.sensors.gauge_gain_error) * scenario.gauge_gain - 1.0
-        changes["sensors"] = dataclasses.replace(hifi.sensors, gauge_gain_error=err)
-    return dataclasses.replace(hifi, **changes)
-
-
-Case = tuple[str, FlexibleLinkParams, Scenario | None]
-"""A case of the validation: its name, its plant parameters and its box sample (None for
-the nominal plant)."""
-
-
 def validate_high_fidelity(
     loaded: LoadedGains,
     *,
@@ -200,7 +181,7 @@ def validate_high_fidelity(
 
     ``loaded``: the gains file (its K; its nominal plant is the first case). ``box``, ``samples``
     (>= 0), ``seed`` (>= 0): the iid box samples (as
-    :func:`tuner.analysis.montecarlo.iid_unit_samples`; the box's modal damping and gauge gain
+    :func:`tuner.sim.validation_cases.iid_unit_samples`; the box's modal damping and gauge gain
     enter each run; case i's sensor noise uses ``hifi.seed + i``). ``spec``: the step
     (theta_d, duration, v_max: pass the file's voltage limit; dt is the design model's). ``out``:
     the folder of ``hifi_metrics.json``, ``hifi_summary.md`` and ``hifi_compare.png``.
@@ -314,17 +295,6 @@ def require_hifi_memory(samples: int, spec: SimulationSpec) -> None:
         float(cases) * (spec.n_steps + 1) * HIFI_BYTES_PER_CASE_SAMPLE,
         f"{cases} high-fidelity cases of {spec.n_steps + 1} samples",
     )
-
-
-def validation_cases(
-    nominal: FlexibleLinkParams, box: UncertaintyBox, samples: int, seed: int
-) -> list[Case]:
-    """The nominal plant, then ``samples`` iid uniform samples of ``box`` (``seed``)."""
-    cases: list[Case] = [("nominal", nominal, None)]
-    if samples:
-        scen = box.scenarios_at_unit(iid_unit_samples(box.dimension, samples, seed))
-        cases += [(f"sample {i}", s.params, s) for i, s in enumerate(scen)]
-    return cases
 
 
 def _spectral_radii(
