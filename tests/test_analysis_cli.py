@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 from plant._io import atomic_write_bytes
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
-from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.cli import main
+from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import write_gains_file
 
@@ -111,7 +111,7 @@ def test_certify_design_certified_exits_0(files, tmp_path, capsys):
 @pytest.mark.slow
 def test_certify_design_destabilising_gains_exit_3(files, tmp_path, capsys):
     code = _certify(files, tmp_path, "bad.json", *DESIGN, *CERT_FLAGS)
-    assert code == EXIT_NOT_CERTIFIED == 3
+    assert code == ExitCode.NOT_CERTIFIED == 3
     assert "**NOT CERTIFIED on the design model" in capsys.readouterr().out
     assert not json.loads((tmp_path / "certificate.json").read_text())["certified"]
 
@@ -144,7 +144,7 @@ def test_certify_sampled_is_the_default_and_certifies(files, tmp_path, capsys):
 def test_certify_sampled_unstable_exit_3(files, tmp_path, capsys):
     """A failed validation record does not stop the check; unstable gains exit 3."""
     code = _certify(files, tmp_path, "unstable.json", *CERT_FLAGS)
-    assert code == EXIT_NOT_CERTIFIED
+    assert code == ExitCode.NOT_CERTIFIED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop, 1 kHz ZOH")
     assert "gauge: unstable at 10 of 10 checked scenarios by eigenvalues" in first
@@ -167,7 +167,7 @@ def test_certify_default_box_stable_but_not_certified(files, tmp_path, capsys):
             str(tmp_path),
         ]
     )
-    assert code == EXIT_NOT_CERTIFIED
+    assert code == ExitCode.NOT_CERTIFIED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**NOT CERTIFIED on the sampled 3-mode loop")
     assert "both readings: stable at every checked point" in first

@@ -1,4 +1,4 @@
-"""The robustness certificates (tuner/analysis/certificate.py): the design model's and, at the end,
+"""The robustness certificates (tuner/analysis/certificate/): the design model's and, at the end,
 the sampled loop's.
 
 Independent cross-checks of the design-model certificate:
@@ -527,9 +527,9 @@ def test_sampled_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
 def test_sampled_inconsistent_check_raises(monkeypatch):
     """A verified contraction below a spectral radius is impossible: it is reported as a
     solver error instead of a certificate."""
-    import tuner.analysis.certificate as certificate
+    import tuner.analysis.certificate.sampled as sampled
 
-    monkeypatch.setattr(certificate, "lyapunov_contraction", lambda P, A: np.zeros(A.shape[0]))
+    monkeypatch.setattr(sampled, "lyapunov_contraction", lambda P, A: np.zeros(A.shape[0]))
     with pytest.raises(SolverError, match=r"is below its spectral radius"):
         certify_sampled(cl_law(STABLE).K, NO_FREQ_BOX, options=SOPTS)
 

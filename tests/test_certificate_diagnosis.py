@@ -1,4 +1,4 @@
-"""Why the sampled-loop certificate cannot exist (tuner/analysis/certificate_diagnosis.py):
+"""Why the sampled-loop certificate cannot exist (tuner/analysis/certificate/diagnosis.py):
 the pair test on closed loops built by hand, the critical mode against closed forms, and
 ``cltune certify`` stopping at the pair test with the reason in numbers."""
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from tuner.analysis.certificate import _DiscreteLyapunovLMI
-from tuner.analysis.certificate_diagnosis import critical_mode, pair_test
+from tuner.analysis.certificate.diagnosis import critical_mode, pair_test
+from tuner.analysis.certificate.lmi import DiscreteLyapunovLMI
 
 RATE = 1000.0
 PRE_MARGIN_GAINS = Path(__file__).parent / "data" / "gains_v1_default_tune.json"
@@ -33,7 +33,7 @@ def _pair(zeta: float, freqs=(60.0, 75.0)) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _solve(As: np.ndarray, rho: float) -> str:
-    return _DiscreteLyapunovLMI(As).solve(rho, "CLARABEL")[0]
+    return DiscreteLyapunovLMI(As).solve(rho, "CLARABEL")[0]
 
 
 def _pair_test(A: np.ndarray):

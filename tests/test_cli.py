@@ -649,12 +649,11 @@ def test_usage_errors_return_2_and_help_returns_0(capsys) -> None:
 
 
 def test_exit_codes_are_the_libraries() -> None:
-    from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
     from tuner.analysis.high_fidelity import EXIT_FAILED
     from tuner.hardware import report
     from tuner.tuning.job import EXIT_NOT_CONVERGED
 
-    assert ExitCode.NOT_CERTIFIED == EXIT_NOT_CERTIFIED == 3
+    assert ExitCode.NOT_CERTIFIED == 3  # the CLI's own (no library constant)
     assert ExitCode.VALIDATION_FAILED == EXIT_FAILED == 3
     assert ExitCode.NOT_CONVERGED == EXIT_NOT_CONVERGED == 4
     assert ExitCode.OK == report.EXIT_OK == 0

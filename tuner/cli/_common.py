@@ -21,7 +21,6 @@ from typing import Any, NoReturn
 from plant import validation
 from plant.errors import ConfigError
 from plant.parameters import voltage_limit as _voltage_limit
-from tuner.analysis.certificate import EXIT_NOT_CERTIFIED
 from tuner.analysis.high_fidelity import EXIT_FAILED
 from tuner.hardware.report import (
     EXIT_DEADLINE,
@@ -77,7 +76,7 @@ class ExitCode(enum.IntEnum):
 
     OK = 0
     ERROR = 2
-    NOT_CERTIFIED = EXIT_NOT_CERTIFIED
+    NOT_CERTIFIED = 3
     GAINS_REFUSED = 3
     VALIDATION_FAILED = EXIT_FAILED
     LIMIT_TRIPPED = EXIT_LIMIT
