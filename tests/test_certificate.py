@@ -42,9 +42,11 @@ from tuner.analysis.certificate import (
     scenario_set,
     spectral_radius_of,
 )
+from tuner.analysis.certificate.lmi import bisect_decay_rate
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.design_matrices import design_matrices
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop
 
@@ -547,3 +549,72 @@ def test_design_verdict_names_the_model(good):
     assert cert.verdict.startswith(f"CERTIFIED on the {DESIGN_MODEL_LABEL}: ")
     assert cert.document()["model"] == DESIGN_MODEL_LABEL
     assert cert.markdown().startswith("**CERTIFIED on the design model (continuous")
+
+
+# =========================================================================== the package
+class _Edge:
+    """A decay problem feasible up to the rate ``edge``; a feasible target verifies at
+    ``verify`` times itself (a solver that lands a little inside its target)."""
+
+    def __init__(self, edge: float, verify: float) -> None:
+        self.edge, self.verify, self.best_decay, self.targets = edge, verify, 0.0, []
+
+    def attempt(self, target: float) -> tuple[bool, str]:
+        self.targets.append(target)
+        if target > self.edge:
+            return False, "infeasible"
+        self.best_decay = max(self.best_decay, self.verify * target)
+        return True, "feasible"
+
+
+@pytest.mark.parametrize("trust_target", [True, False])
+@pytest.mark.parametrize("verify", [1.0, 0.99])
+def test_the_one_bisection_closes_on_the_feasibility_edge(trust_target, verify):
+    """Both certificates' bisection (lmi.bisect_decay_rate, used by certify with the solver's
+    verdict steering and by certify_sampled with verified rates only): the best verified
+    rate ends within the bracket's tolerance below the edge, never above it, and every
+    target stays inside (0, hi]."""
+    edge, hi, rtol = 0.37, 1.0, 1e-3
+    problem = _Edge(edge, verify)
+    first = bisect_decay_rate(
+        problem, 1e-3, hi, rtol=rtol, steps=60, trust_target=trust_target,
+        progress=lambda _: None, desc="test", unit=" 1/s",
+    )  # fmt: skip
+    assert first == "feasible"
+    assert verify * edge * (1 - 3 * rtol) <= problem.best_decay <= edge
+    assert all(0 < t <= hi for t in problem.targets)
+    # infeasible already at the first target: nothing to bisect, one SDP
+    none = _Edge(1e-4, verify)
+    out = bisect_decay_rate(
+        none, 1e-3, hi, rtol=rtol, steps=60, trust_target=trust_target,
+        progress=lambda _: None, desc="test", unit=" 1/s",
+    )  # fmt: skip
+    assert out == "infeasible" and none.targets == [1e-3] and none.best_decay == 0.0
+
+
+def test_design_matrices_are_the_linearised_design_model():
+    """tuner.sim.design_matrices (no gain argument: the closed loop is A + B K, formed by the
+    caller) against plant.design_model.linearise row by row."""
+    P_rows, _ = scenario_set(BOX3, vertices=True, samples=3)
+    A, B = design_matrices(P_rows)
+    assert A.shape == (P_rows.shape[0], 4, 4) and B.shape == (P_rows.shape[0], 4, 1)
+    for i, row in enumerate(P_rows):
+        A_i, B_i = linearise(FlexibleLinkParams.from_vector(row))
+        np.testing.assert_allclose(A[i], A_i, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(B[i], np.reshape(B_i, (4, 1)), rtol=1e-12, atol=1e-12)
+
+
+def test_the_verdicts_and_options_load_no_solver():
+    """Importing the package, its options, scenario sets and report (the verdict types) does
+    not import cvxpy; only the certificates that solve do."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys; import tuner.analysis.certificate as c; "
+        "import tuner.analysis.certificate.report, tuner.analysis.certificate.scenarios; "
+        "c.Certificate, c.SampledCertificateOptions, c.MODELS, c.certified_step_text; "
+        "print('cvxpy' in sys.modules); c.certify_sampled; print('cvxpy' in sys.modules)"
+    )
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ["False", "True"]

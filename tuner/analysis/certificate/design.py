@@ -133,30 +133,37 @@ def certify(
     return Certificate(
         certified=main["decay_rate"] > 0 and bool(np.all(hmin > 0)),
         message=_design_message(main, hmin, tags),
-        decay_rate=main["decay_rate"],
-        eigen_bound=main["bound"],
-        P=main["P"],
+        **_analysis_fields(main, tags),
         n_scenarios=len(tags),
         n_vertices=n_vert,
         n_samples=opts.samples,
         tags=tags,
-        max_real_part=main["max_re"],
-        unstable=[tags[i] for i in np.flatnonzero(main["max_re"] >= 0)],
         hessian_min_eig=hmin,
-        roa=main["roa"],
         validation=_design_validation(K, box, main, opts),
         nominal=nom["document"],
         state_scale=w,
         solver=opts.solver,
         time_s=time.perf_counter() - t0,
-        lmi_log=main["log"],
-        poles=main["poles"],
         scenario_parameters=P_rows,
         K=K,
         v_max=v_max,
         nominal_roa=nom["roa"],
         nominal_parameters=nominal.to_vector()[None, :],
     )
+
+
+def _analysis_fields(main: dict[str, Any], tags: list[str]) -> dict[str, Any]:
+    """The :class:`Certificate` fields of the analysis ``main`` over the scenarios ``tags``."""
+    return {
+        "decay_rate": main["decay_rate"],
+        "eigen_bound": main["bound"],
+        "P": main["P"],
+        "max_real_part": main["max_re"],
+        "unstable": [tags[i] for i in np.flatnonzero(main["max_re"] >= 0)],
+        "roa": main["roa"],
+        "lmi_log": main["log"],
+        "poles": main["poles"],
+    }
 
 
 def _best_decay_rate(

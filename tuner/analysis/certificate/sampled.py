@@ -132,14 +132,7 @@ def certify_sampled(
         cvxpy's solver fails on a reading's first SDP, or the numerics are inconsistent.
     """
     t0 = time.perf_counter()
-    opts = options or SampledCertificateOptions()
-    if not isinstance(opts, SampledCertificateOptions):
-        raise ConfigError(f"options: expected SampledCertificateOptions, got {type(opts).__name__}")
-    opts.require_memory()
-    loop = LoopModel() if loop is None else loop
-    if not isinstance(loop, LoopModel):
-        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
-    K = finite_array("K", np.ravel(K), shape=(4,))
+    opts, loop, K = _checked(options, loop, K)
     scenarios, tags = sampled_scenario_set(
         box, vertices=opts.vertices, samples=opts.samples, seed=opts.seed
     )
@@ -167,6 +160,21 @@ def certify_sampled(
         time_s=time.perf_counter() - t0,
         coverage=covered,
     )
+
+
+def _checked(
+    options: SampledCertificateOptions | None, loop: LoopModel | None, K: np.ndarray
+) -> tuple[SampledCertificateOptions, LoopModel, np.ndarray]:
+    """The arguments of :func:`certify_sampled` checked (defaults filled in), the options'
+    memory need first (:class:`ConfigError` otherwise)."""
+    opts = options or SampledCertificateOptions()
+    if not isinstance(opts, SampledCertificateOptions):
+        raise ConfigError(f"options: expected SampledCertificateOptions, got {type(opts).__name__}")
+    opts.require_memory()
+    loop = LoopModel() if loop is None else loop
+    if not isinstance(loop, LoopModel):
+        raise ConfigError(f"loop: expected a LoopModel, got {type(loop).__name__}")
+    return opts, loop, finite_array("K", np.ravel(K), shape=(4,))
 
 
 class _Sets:
