@@ -247,27 +247,27 @@ def _analyse(
         ],
         "first_status": first,
     }
-    out["roa"] = _region(
-        A, B, K, v_max, step, opts, w, out["decay_rate"] if P_s is not None else None
-    )
+    # the ellipsoid's decay: half the certified rate, at most roa_decay (None: no P, no ellipsoid)
+    beta = min(opts.roa_decay, 0.5 * out["decay_rate"]) if P_s is not None else None
+    out["roa"] = _region((A, B, K), w, beta, v_max=v_max, step=step, solver=opts.solver)
     return out
 
 
 def _region(
-    A: np.ndarray,
-    B: np.ndarray,
-    K: np.ndarray,
+    loop: tuple[np.ndarray, np.ndarray, np.ndarray],
+    w: float,
+    beta: float | None,
+    *,
     v_max: float,
     step: float,
-    opts: CertificateOptions,
-    w: float,
-    decay_rate: float | None,
+    solver: str,
 ) -> RegionOfAttraction:
-    """The invariant ellipsoid of the clamped loop at half the certified ``decay_rate`` (at
-    most ``opts.roa_decay``; ``None``: no Lyapunov function, so no ellipsoid either), tried
-    at the state scale ``w`` and, the SDP being scale-sensitive, at w / 4 and 4 w."""
+    """The invariant ellipsoid of the clamped ``loop`` (A, B, K) with decay ``beta`` [1/s]
+    (``None``: no Lyapunov function, so no ellipsoid either), tried at the state scale ``w``
+    and, the SDP being scale-sensitive, at w / 4 and 4 w."""
+    A, B, K = loop
     step_deg = math.degrees(abs(step))
-    if decay_rate is None:
+    if beta is None:
         return RegionOfAttraction(
             status="not computed: no common quadratic Lyapunov function for the unsaturated "
             "loop, so no invariant ellipsoid of this kind exists",
@@ -275,15 +275,12 @@ def _region(
             covers_step=False,
             step_deg=step_deg,
         )
-    beta = min(opts.roa_decay, 0.5 * decay_rate)
-    status, amp, Pr, H, rate = roa_ellipsoid(*_scaled(A, B, K, w), v_max, beta / w, opts.solver)
+    status, amp, Pr, H, rate = roa_ellipsoid(*_scaled(A, B, K, w), v_max, beta / w, solver)
     for factor in (0.25, 4.0):  # the SDP is scale-sensitive: retry before giving up
         if Pr is not None:
             break
         w2 = w * factor
-        status, amp, Pr2, H2, rate2 = roa_ellipsoid(
-            *_scaled(A, B, K, w2), v_max, beta / w2, opts.solver
-        )
+        status, amp, Pr2, H2, rate2 = roa_ellipsoid(*_scaled(A, B, K, w2), v_max, beta / w2, solver)
         if Pr2 is not None:  # back to the first scaling: z2 = S z with S = diag(1,1,w/w2,..)
             S = np.diag([1.0, 1.0, w / w2, w / w2])
             Pr, H, rate = S @ Pr2 @ S, H2 @ S, rate2 * w2 / w

@@ -28,14 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "CriticalMode",
-    "PairTest",
-    "critical_mode",
-    "diagnosis_document",
-    "pair_test",
-    "pairs_text",
-]
+__all__ = ["CriticalMode", "PairTest", "critical_mode", "pair_test"]
 
 
 @dataclass(frozen=True)
@@ -190,36 +183,3 @@ def pair_test(
         elif status not in feasible:
             undecided.append((i, j))
     return PairTest(scenarios=order, failed=failed, undecided=undecided, log=log)
-
-
-def pairs_text(pairs: PairTest, mode: CriticalMode) -> str:
-    """'26 of the 28 pairs of the 8 slowest scenarios admit none (e.g. ... at 75.1 Hz and
-    ... at 68.2 Hz)'."""
-    i, j = pairs.failed[0]
-    f = mode.scenario_freq_hz
-    return (
-        f"{len(pairs.failed)} of the {pairs.pairs} pairs of the {len(pairs.scenarios)} slowest "
-        f"scenarios admit none (e.g. the mode at {f[i]:.2f} Hz and at {f[j]:.2f} Hz)"
-    )
-
-
-def diagnosis_document(mode: CriticalMode, pairs: PairTest, tags: list[str]) -> dict[str, Any]:
-    """The ``diagnosis`` block of a reading in ``certificate.json`` (``tags``: the scenario
-    set's)."""
-    f = mode.scenario_freq_hz
-
-    def named(i: int) -> dict[str, Any]:
-        return {"scenario": tags[i], "mode_freq_hz": float(f[i])}
-
-    return {
-        "critical_mode": {**mode.document(), "slowest_scenario": tags[mode.worst]},
-        "pair_test": {
-            "what": "pairs of the slowest scenarios without a common P > 0, A_i^T P A_i <= "
-            "rho^2 P (a necessary condition of the certificate)",
-            "target_contraction": pairs.log[0]["target_contraction"] if pairs.log else None,
-            "scenarios": [named(i) for i in pairs.scenarios],
-            "pairs": pairs.pairs,
-            "failed": [[named(i), named(j)] for i, j in pairs.failed],
-            "undecided": [[named(i), named(j)] for i, j in pairs.undecided],
-        },
-    }

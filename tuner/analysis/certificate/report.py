@@ -16,6 +16,7 @@ import numpy as np
 
 from plant.parameters import ACTUATOR_LIMIT_V
 from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
+from tuner.analysis.certificate.diagnosis import CriticalMode, PairTest
 from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
 from tuner.sim.sampled_loop import LoopModel
 
@@ -27,7 +28,9 @@ __all__ = [
     "SampledCertificate",
     "certified_step_text",
     "coverage_text",
+    "diagnosis_document",
     "joint_label",
+    "pairs_text",
     "sampled_verdict",
     "write_sampled_certificate",
 ]
@@ -464,6 +467,39 @@ def coverage_text(box: UncertaintyBox, n_vert: int, n_samples: int) -> str:
         f"{n_vert} box vertices (all {box.dimension} dimensions{incl}) + {n_samples} Sobol "
         "samples; unsaturated loop"
     )
+
+
+def pairs_text(pairs: PairTest, mode: CriticalMode) -> str:
+    """'26 of the 28 pairs of the 8 slowest scenarios admit none (e.g. ... at 75.1 Hz and
+    ... at 68.2 Hz)'."""
+    i, j = pairs.failed[0]
+    f = mode.scenario_freq_hz
+    return (
+        f"{len(pairs.failed)} of the {pairs.pairs} pairs of the {len(pairs.scenarios)} slowest "
+        f"scenarios admit none (e.g. the mode at {f[i]:.2f} Hz and at {f[j]:.2f} Hz)"
+    )
+
+
+def diagnosis_document(mode: CriticalMode, pairs: PairTest, tags: list[str]) -> dict[str, Any]:
+    """The ``diagnosis`` block of a reading in ``certificate.json`` (``tags``: the scenario
+    set's)."""
+    f = mode.scenario_freq_hz
+
+    def named(i: int) -> dict[str, Any]:
+        return {"scenario": tags[i], "mode_freq_hz": float(f[i])}
+
+    return {
+        "critical_mode": {**mode.document(), "slowest_scenario": tags[mode.worst]},
+        "pair_test": {
+            "what": "pairs of the slowest scenarios without a common P > 0, A_i^T P A_i <= "
+            "rho^2 P (a necessary condition of the certificate)",
+            "target_contraction": pairs.log[0]["target_contraction"] if pairs.log else None,
+            "scenarios": [named(i) for i in pairs.scenarios],
+            "pairs": pairs.pairs,
+            "failed": [[named(i), named(j)] for i, j in pairs.failed],
+            "undecided": [[named(i), named(j)] for i, j in pairs.undecided],
+        },
+    }
 
 
 def sampled_verdict(readings: tuple[ReadingCertificate, ...], covered: str) -> str:

@@ -64,14 +64,7 @@ from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from plant.validation import finite_array
 from tuner.analysis.certificate.checks import lyapunov_contraction, spectral_radius_of
-from tuner.analysis.certificate.diagnosis import (
-    CriticalMode,
-    PairTest,
-    critical_mode,
-    diagnosis_document,
-    pair_test,
-    pairs_text,
-)
+from tuner.analysis.certificate.diagnosis import CriticalMode, PairTest, critical_mode, pair_test
 from tuner.analysis.certificate.lmi import (
     ACCEPT,
     INFEASIBLE,
@@ -84,6 +77,8 @@ from tuner.analysis.certificate.report import (
     ReadingCertificate,
     SampledCertificate,
     coverage_text,
+    diagnosis_document,
+    pairs_text,
     sampled_verdict,
 )
 from tuner.analysis.certificate.scenarios import FreshSet, no_fresh_samples, sampled_scenario_set
