@@ -1,4 +1,4 @@
-"""The Quanser backend's watchdog and hardware-timed sampling (plant/rig.py, QuanserRig).
+"""The Quanser backend's watchdog and hardware-timed sampling (plant/rig/quanser.py, QuanserRig).
 
 :class:`FakeBoard` follows the ``quanser.hardware.HIL`` calls as Quanser's HIL Python
 reference documents them (pages "Watchdog" and "Task IO"; QuanserRig.start_sampling lists

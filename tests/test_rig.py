@@ -1,4 +1,4 @@
-"""Tests of the Rig protocol and its backends (plant/rig.py).
+"""Tests of the Rig protocol and its backends (plant/rig/).
 
 :class:`FakeHIL` follows the documented ``quanser.hardware.HIL`` calls
 (``HIL(card_type, card_identifier)``, ``read_encoder / read_analog / write_analog /
@@ -435,3 +435,24 @@ def test_quanser_rig_without_the_package_says_how_to_install(monkeypatch):
 def test_quanser_rig_config_errors(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         QuanserRig(**kwargs)
+
+
+def test_each_backend_lives_in_its_own_module_and_plant_rig_exports_them():
+    """plant/rig/ is a package (issue 21): protocol, simulated and Quanser backends each in
+    their module, the public names importable from plant.rig and from plant."""
+    import plant
+    import plant.rig as rig_pkg
+
+    homes = {
+        "Measurement": "plant.rig.base",
+        "Rig": "plant.rig.base",
+        "WallClock": "plant.rig.base",
+        "SimulatedRig": "plant.rig.simulated",
+        "QuanserRig": "plant.rig.quanser",
+    }
+    for name, module in homes.items():
+        assert getattr(rig_pkg, name).__module__ == module
+        assert name in rig_pkg.__all__
+    for name in ("Measurement", "QuanserRig", "Rig", "RigError", "SimulatedRig"):
+        assert getattr(plant, name) is getattr(rig_pkg, name)
+    assert isinstance(SimulatedRig(), Rig) and isinstance(QuanserRig(), Rig)
