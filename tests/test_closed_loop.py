@@ -162,3 +162,56 @@ def test_jit_function_compiles_single_output_functions():
     assert float(g(3.0)) == 9.0
     if jit_available():
         assert g is not f, "a single-output function must be compiled, not returned as is"
+
+
+def test_simulate_runs_the_one_record_function():
+    """simulate, simulate_batch and simulate_records are one record function (issue 21): the
+    state record's tip, alpha and commanded voltage are exactly the metrics record's."""
+    from tuner.sim.closed_loop import STATE_RECORD_ROWS, record_function, simulate_records
+
+    p = FlexibleLinkParams(K_st=1.3)
+    law = cl_law(CLGains(epsilon=20, c0=5.0), p)
+    for spec in (SimulationSpec(duration=0.5), SimulationSpec(duration=0.5, clamp="smooth")):
+        r = simulate(law, p, spec)
+        t, R = simulate_records(law.K, p.to_vector()[None], spec, jit=False)
+        np.testing.assert_array_equal(r.t, t)
+        np.testing.assert_array_equal(r.tip, R[0, 0])
+        np.testing.assert_array_equal(r.alpha, R[0, 1])
+        np.testing.assert_array_equal(r.v_cmd, R[0, 2])
+        fn = record_function(spec.n_steps, spec.dt, spec.clamp, spec.smoothness, states=True)
+        assert fn.size_out(0) == (len(STATE_RECORD_ROWS), spec.n_steps + 1)
+
+
+def test_compiled_batch_equals_the_virtual_machine():
+    laws = [cl_law(CLGains(epsilon=e)) for e in (10, 30)]
+    params = [FlexibleLinkParams(), FlexibleLinkParams(K_st=1.3, B_eq=0.015)]
+    spec = SimulationSpec(duration=0.5)
+    for rc, rv in zip(
+        simulate_batch(laws, params, spec, jit=True),
+        simulate_batch(laws, params, spec, jit=False, threads=2),
+        strict=True,
+    ):
+        assert rc.label == rv.label
+        np.testing.assert_allclose(rc.x, rv.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rc.v_applied, rv.v_applied, rtol=0, atol=1e-11)
+
+
+def test_compiled_function_evaluates_rows_like_the_virtual_machine():
+    """tuner.sim.native.compiled_function: the one C compiler helper (issue 21)."""
+    from tuner.sim.native import NATIVE_PREFIX, compiled_function, jit_available
+
+    a, b = ca.SX.sym("a", 3), ca.SX.sym("b", 2)
+    c, d = ca.SX.sym("c"), ca.SX.sym("d")
+    f = ca.Function("rows_demo", [a, b, c, d], [ca.vertcat(a * c, ca.sin(b) + d)])
+    compiled = compiled_function(f)
+    if not jit_available():
+        assert compiled is None
+        return
+    A = np.arange(12.0).reshape(4, 3)
+    B = np.linspace(-1, 1, 8).reshape(4, 2)
+    out = compiled.rows([A, B], [2.0, 0.5])
+    assert out.shape == (4, 1, 5)
+    for i in range(4):
+        ref = np.asarray(f(A[i], B[i], 2.0, 0.5)).ravel()
+        np.testing.assert_allclose(out[i, 0], ref, rtol=0, atol=1e-15)
+    assert NATIVE_PREFIX == "cltune-native-"

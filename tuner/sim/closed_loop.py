@@ -3,17 +3,18 @@
 The loop is ``xdot = f(x, sat(K . e), p)`` with e = x - [0, theta_d, 0, 0], f the design
 model of :mod:`plant.design_model` and ``sat`` the clamp at +-V_max (exact, or a smooth
 version for gradient-based tuning). It is integrated with classic RK4 on a fixed grid
-(default 1 ms) by ``mapaccum``, and batched over parameter scenarios by ``Function.map``.
+(default 1 ms) by ``mapaccum`` (one integrator, ``_integrate``): symbolically for the
+tuner's NLP (:func:`trajectory_function`) and numerically by one record function
+(:func:`record_function`) behind the four entry points :func:`simulate`,
+:func:`simulate_batch` (whole :class:`SimulationResult` objects), :func:`simulate_records`
+and :func:`simulate_metrics` (arrays, for sweeps), batched over parameter scenarios by
+``Function.map`` or compiled to C by :mod:`tuner.sim.native`.
 """
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import math
-import os
-import shutil
-import subprocess
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -22,21 +23,24 @@ import casadi as ca
 import numpy as np
 
 from plant.design_model import design_jacobians, linearise
-from plant.errors import ConfigError, SolverError
+from plant.errors import ConfigError
 from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.resources import require_memory
 from plant.validation import choice, is_real, positive, real
 from tuner.control.linear_law import LinearLaw, gain_row
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
+from tuner.sim.native import CompiledFunction, compiled_function
 
 __all__ = [
     "CLAMPS",
     "DEFAULT_DT",
     "DESIGN_MODEL_LABEL",
     "MAX_RK4_SUBSTEPS",
+    "RECORD_ROWS",
     "RK4_REAL_LIMIT",
     "RK4_SECTOR_POINTS",
     "SIMULATE_BYTES_PER_STEP",
+    "STATE_RECORD_ROWS",
     "Poles",
     "SimulationResult",
     "SimulationSpec",
@@ -78,6 +82,9 @@ Measured once as the peak RSS of one :func:`simulate` above the bare interpreter
 5.6 GiB at 2e6 and at 4e6 steps. It is not linear (the allocator and CasADi's evaluation
 grow in jumps); the largest per-step figure at a size where the jumps dominate the fixed
 cost is 3.0 kB (2e6 steps), rounded up to 3.2 kB. A default record (4000 steps) needs 13 MB.
+That was the trajectory path before issue 21; :func:`simulate` now runs
+:func:`record_function` and needs less (243 MiB instead of 629 MiB at 1e5 steps), so the
+figure is kept as a safe bound.
 """
 METRICS_BLOCK = 8
 """Records per :func:`tuner.sim.metrics.step_metrics_batch` call in :func:`simulate_metrics`
@@ -217,20 +224,53 @@ def _rk4_step(dt: float, clamp: str, smoothness: float) -> ca.Function:
 
 
 @cache
+def _rk4_block(dt: float, clamp: str, smoothness: float, steps: int) -> ca.Function:
+    """``steps`` consecutive :func:`_rk4_step` calls as one SX function (same operations
+    in the same order, hence the same numbers); one step is :func:`_rk4_step` itself."""
+    step = _rk4_step(dt, clamp, smoothness)
+    if steps == 1:
+        return step
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u", step.size1_in(1))
+    xs, vcs, vas = [], [], []
+    xk = x
+    for _ in range(steps):
+        xk, vc, va = step(xk, u)
+        xs.append(xk)
+        vcs.append(vc)
+        vas.append(va)
+    return ca.Function("rk4_block", [x, u], [ca.horzcat(*xs), ca.horzcat(*vcs), ca.horzcat(*vas)])
+
+
+def _integrate(
+    spec_key: tuple[int, float, str, float], unroll: int, x0: Any, K: Any, p: Any, th: Any, vm: Any
+) -> list[ca.MX]:
+    """The one integrator of this module: ``[X[4 x n], V_cmd[1 x n], V_applied[1 x n]]`` of
+    n = ``spec_key[0]`` RK4 steps from ``x0`` (symbolic), ``unroll`` steps per block of the
+    ``mapaccum``; ``X[:, k]`` is the state at t = (k+1) dt, ``V_cmd[k]`` the commanded
+    voltage at t = k dt."""
+    n_steps, dt, clamp, smoothness = spec_key
+    block = _rk4_block(dt, clamp, smoothness, unroll)
+    acc = block.mapaccum("rk4_acc", n_steps // unroll)
+    A, B = design_jacobians()(p)  # once per trajectory, outside the time loop
+    u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps // unroll)
+    return acc(x0, u)
+
+
+@cache
 def trajectory_function(
     n_steps: int, dt: float, clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS
 ) -> ca.Function:
     """``traj(x0[4], K[4], p[11], theta_d, v_max) -> (X[4 x n], V_cmd[1 x n], V_app[1 x n])``.
 
     ``X[:, k]`` is the state at t = (k+1) dt; ``V_cmd[k]`` the commanded voltage at t = k dt.
+    The symbolic loop for the tuner's NLP (one step per block, for CasADi's AD); simulations
+    go through :func:`record_function`.
     """
-    step = _rk4_step(dt, clamp, smoothness)
-    acc = step.mapaccum("rk4_acc", n_steps)
-    x0, K, p, th, vm = args = _loop_symbols(ca.MX)
-    A, B = design_jacobians()(p)  # once per trajectory, outside the time loop
-    u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps)
+    args = _loop_symbols(ca.MX)
+    outs = _integrate((n_steps, dt, clamp, smoothness), 1, *args)
     names = ["x0", *LOOP_INPUTS[1:]]
-    return ca.Function("trajectory", args, acc(x0, u), names, ["X", "V_cmd", "V_applied"])
+    return ca.Function("trajectory", args, outs, names, ["X", "V_cmd", "V_applied"])
 
 
 # --------------------------------------------------------------------------- step size
@@ -471,22 +511,96 @@ class SimulationResult(StateAngles):
         )
 
 
-def _assemble(
-    X: np.ndarray, Vc: np.ndarray, Va: np.ndarray, K: np.ndarray, spec: SimulationSpec, label: str
-) -> SimulationResult:
-    """Prepend x0 = 0 and append the final-sample voltage so every array has n+1 rows."""
-    x = np.vstack([np.zeros((1, 4)), np.asarray(X).T])
-    e_end = x[-1] - np.array([0.0, spec.theta_d, 0.0, 0.0])
-    v_end = float(e_end @ K)
-    va_end = (
-        float(np.clip(v_end, -spec.v_max, spec.v_max))
-        if spec.clamp == "exact"
-        else float(saturate(ca.DM(v_end), spec.v_max, "smooth", spec.smoothness))
+# --------------------------------------------------------------------------- records
+RECORD_UNROLL = 10
+"""RK4 steps per block of :func:`record_function` (straight-line code the C compiler can
+schedule; measured 1.3-2x faster than one step per call, identical numbers)."""
+RECORD_ROWS = ("tip", "alpha", "v_cmd")
+"""Rows of a :func:`record_function` record (what :func:`step_metrics` needs)."""
+STATE_RECORD_ROWS = ("alpha", "theta", "alpha_dot", "theta_dot", "v_cmd", "v_applied")
+"""Rows of a record with ``states=True`` (a :class:`SimulationResult`)."""
+
+
+@cache
+def record_function(
+    n_steps: int,
+    dt: float,
+    clamp: str = "exact",
+    smoothness: float = DEFAULT_SMOOTHNESS,
+    states: bool = False,
+) -> ca.Function:
+    """``record(K[4], p[11], theta_d, v_max) -> R[rows x (n+1)]``: a step response from rest.
+
+    The one record function behind every simulation of this module. Rows of ``R`` on
+    t_k = k dt, k = 0..n: :data:`RECORD_ROWS` (the tip angle theta + alpha [rad], the
+    deflection alpha [rad] and the commanded voltage [V]: exactly what :func:`step_metrics`
+    needs, for large batches such as Monte Carlo and grids) or, with ``states``,
+    :data:`STATE_RECORD_ROWS` (the state and both voltages, for :func:`simulate`). The RK4
+    steps of :func:`trajectory_function` (same numbers), grouped in blocks of up to
+    :data:`RECORD_UNROLL` steps.
+    """
+    unroll = max(u for u in range(1, RECORD_UNROLL + 1) if n_steps % u == 0)
+    K, p, th, vm = _loop_symbols(ca.MX)[1:]
+    X, Vc, Va = _integrate((n_steps, dt, clamp, smoothness), unroll, ca.DM.zeros(4), K, p, th, vm)
+    v_end = ca.dot(K, X[:, -1] - ca.vertcat(0, th, 0, 0))
+    if states:
+        R = ca.vertcat(
+            ca.horzcat(ca.MX.zeros(4, 1), X),
+            ca.horzcat(Vc, v_end),
+            ca.horzcat(Va, saturate(v_end, vm, clamp, smoothness)),
+        )
+    else:
+        zero = ca.MX.zeros(1, 1)  # x0 = 0: tip and alpha start at 0
+        R = ca.vertcat(
+            ca.horzcat(zero, X[0, :] + X[1, :]), ca.horzcat(zero, X[0, :]), ca.horzcat(Vc, v_end)
+        )
+    # dense output: the compiled version writes it straight into a numpy array
+    return ca.Function(
+        "step_record", [K, p, th, vm], [ca.densify(R)], ["K", "p", "theta_d", "v_max"], ["R"]
     )
-    v_cmd = np.append(np.asarray(Vc).ravel(), v_end)
-    v_app = np.append(np.asarray(Va).ravel(), va_end)
-    t = np.arange(x.shape[0]) * spec.dt
-    return SimulationResult(t=t, x=x, v_cmd=v_cmd, v_applied=v_app, spec=spec, label=label)
+
+
+@cache
+def _native_record(key: tuple[int, float, str, float, bool]) -> CompiledFunction | None:
+    """:func:`record_function` of ``key`` compiled to C
+    (:func:`tuner.sim.native.compiled_function`), built once per process; None when no C
+    compiler works."""
+    return compiled_function(record_function(*key))
+
+
+def _records(
+    K: np.ndarray,
+    P: np.ndarray,
+    spec: SimulationSpec,
+    jit: bool,
+    *,
+    states: bool = False,
+    threads: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(t, R[n, rows, m+1]) of checked rows ``K`` (n, 4) and ``P`` (n, 11): the records of
+    :func:`record_function`, compiled when ``jit`` and a C compiler works, else on CasADi's
+    virtual machine (mapped over ``threads`` threads)."""
+    key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness, states)
+    t = np.arange(spec.n_steps + 1) * spec.dt
+    native = _native_record(key) if jit else None
+    if native is not None:
+        return t, native.rows([K, P], [spec.theta_d, spec.v_max]).transpose(0, 2, 1)
+    n, fn = P.shape[0], record_function(*key)
+    mapped = fn.map(n, "thread", threads) if threads > 1 else fn.map(n)
+    R = mapped(K.T, P.T, spec.theta_d, spec.v_max).full()
+    return t, R.reshape(fn.size1_out(0), n, spec.n_steps + 1).transpose(1, 0, 2)
+
+
+def _result(t: np.ndarray, R: np.ndarray, spec: SimulationSpec, label: str) -> SimulationResult:
+    """The :class:`SimulationResult` of one state record (:data:`STATE_RECORD_ROWS`)."""
+    return SimulationResult(
+        t=t.copy(),
+        x=np.ascontiguousarray(R[:4].T),
+        v_cmd=R[4].copy(),
+        v_applied=R[5].copy(),
+        spec=spec,
+        label=label,
+    )
 
 
 def simulate(
@@ -500,24 +614,7 @@ def simulate(
     :func:`simulate_records` and :func:`simulate_metrics` (sweeps over many gains and
     plants) instead integrate a row that needs it with :func:`rk4_substeps` steps per sample.
     """
-    params = params or FlexibleLinkParams()
-    spec = spec or SimulationSpec()
-    require_simulation_memory(spec)
-    check_rk4_step(spec.dt, law.K, params.to_vector())
-    traj = trajectory_function(spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
-    X, Vc, Va = traj(np.zeros(4), law.K, params.to_vector(), spec.theta_d, spec.v_max)
-    return _assemble(np.array(X), np.array(Vc), np.array(Va), law.K, spec, law.label)
-
-
-@cache
-def _batch_function(spec: SimulationSpec, n: int, threads: int, jit: bool) -> ca.Function:
-    traj = trajectory_function(spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
-    fmap = traj.map(n, "thread", threads)
-    if not jit:
-        return fmap
-    from tuner.sim.native import jit_function  # local: compiling is optional
-
-    return jit_function(fmap, "batch")
+    return simulate_batch(law, [params or FlexibleLinkParams()], spec, threads=1)[0]
 
 
 def simulate_batch(
@@ -528,10 +625,11 @@ def simulate_batch(
     threads: int = 2,
     jit: bool = False,
 ) -> list[SimulationResult]:
-    """Step responses of many plants (and optionally one law per plant) in one mapped call.
+    """Step responses of many plants (and optionally one law per plant) in one batch.
 
-    ``jit=True`` compiles the mapped integrator with CasADi's JIT when a C compiler works
-    (see :mod:`tuner.sim.native`), else it silently uses the virtual machine; results are the same.
+    ``jit=True`` uses the compiled record function when a C compiler works (see
+    :mod:`tuner.sim.native`), else it silently uses CasADi's virtual machine, mapped over
+    ``threads`` threads; results are the same. Refuses what :func:`simulate` refuses.
     """
     spec = spec or SimulationSpec()
     if not params:
@@ -539,165 +637,18 @@ def simulate_batch(
     laws = law if isinstance(law, list) else [law] * len(params)
     if len(laws) != len(params):
         raise ConfigError(f"law: expected 1 or {len(params)} laws, got {len(laws)}")
-    n = len(params)
-    K = np.column_stack([lw.K for lw in laws])
-    P = np.column_stack([p.to_vector() for p in params])
-    require_simulation_memory(spec, n)
-    check_rk4_step(spec.dt, K.T, P.T)
-    fmap = _batch_function(spec, n, threads, jit)
-    X, Vc, Va = fmap(np.zeros((4, n)), K, P, spec.theta_d, spec.v_max)
-    X, Vc, Va = X.full(), Vc.full(), Va.full()
-    m = spec.n_steps
-    return [
-        _assemble(
-            X[:, i * m : (i + 1) * m],
-            Vc[:, i * m : (i + 1) * m],
-            Va[:, i * m : (i + 1) * m],
-            laws[i].K,
-            spec,
-            laws[i].label,
-        )
-        for i in range(n)
-    ]
-
-
-# --------------------------------------------------------------------------- batch path
-RECORD_UNROLL = 10
-"""RK4 steps per block of :func:`record_function` (straight-line code the C compiler can
-schedule; measured 1.3-2x faster than one step per call, identical numbers)."""
-
-
-@cache
-def _rk4_block(dt: float, clamp: str, smoothness: float, steps: int) -> ca.Function:
-    """``steps`` consecutive :func:`_rk4_step` calls as one SX function (same operations
-    in the same order, hence the same numbers)."""
-    step = _rk4_step(dt, clamp, smoothness)
-    x = ca.SX.sym("x", 4)
-    u = ca.SX.sym("u", step.size1_in(1))
-    xs, vcs, vas = [], [], []
-    xk = x
-    for _ in range(steps):
-        xk, vc, va = step(xk, u)
-        xs.append(xk)
-        vcs.append(vc)
-        vas.append(va)
-    return ca.Function("rk4_block", [x, u], [ca.horzcat(*xs), ca.horzcat(*vcs), ca.horzcat(*vas)])
-
-
-@cache
-def record_function(
-    n_steps: int, dt: float, clamp: str = "exact", smoothness: float = DEFAULT_SMOOTHNESS
-) -> ca.Function:
-    """``record(K[4], p[11], theta_d, v_max) -> R[3 x (n+1)]``: a step response from rest.
-
-    Rows of ``R`` are the tip angle theta + alpha [rad], the deflection alpha [rad] and the
-    commanded voltage [V] on t_k = k dt, k = 0..n: exactly what :func:`step_metrics` needs,
-    the same RK4 steps as :func:`trajectory_function` (same numbers; a test compares them
-    with :func:`simulate`), grouped in blocks of up to :data:`RECORD_UNROLL` steps, without
-    the other states. Used for large batches (Monte Carlo, grids), where copying whole
-    trajectories into Python objects would cost more than integrating them.
-    """
-    unroll = max(u for u in range(1, RECORD_UNROLL + 1) if n_steps % u == 0)
-    acc = _rk4_block(dt, clamp, smoothness, unroll).mapaccum("rk4_blocks", n_steps // unroll)
-    K = ca.MX.sym("K", 4)
-    p = ca.MX.sym("p", 11)
-    th = ca.MX.sym("theta_d")
-    vm = ca.MX.sym("v_max")
-    A, B = design_jacobians()(p)  # once per record, outside the time loop
-    u = ca.repmat(ca.vertcat(K, A.nz[:], B.nz[:], th, vm), 1, n_steps // unroll)
-    X, Vc, _ = acc(ca.DM.zeros(4), u)
-    e_end = X[:, -1] - ca.vertcat(0, th, 0, 0)
-    zero = ca.MX.zeros(1, 1)  # x0 = 0: tip and alpha start at 0
-    R = ca.vertcat(
-        ca.horzcat(zero, X[0, :] + X[1, :]),
-        ca.horzcat(zero, X[0, :]),
-        ca.horzcat(Vc, ca.dot(K, e_end)),
-    )
-    # dense output: the compiled version writes it straight into a numpy array
-    return ca.Function(
-        "step_record", [K, p, th, vm], [ca.densify(R)], ["K", "p", "theta_d", "v_max"], ["R"]
-    )
-
-
-class _NativeRecord:
-    """:func:`record_function` compiled to a shared library and called through ctypes.
-
-    CasADi's own JIT returns ``DM`` objects whose conversion to numpy costs more than the
-    integration for long records (about 60 ns per number). Here CasADi generates the C code
-    of the same function, the C compiler builds it (``-O2``, no machine-specific flags, so
-    every machine computes the same numbers) and each call writes its output straight into
-    a numpy array. Work arrays are allocated per batch, so threads may call concurrently
-    (ctypes releases the GIL during the call).
-    """
-
-    def __init__(self, fn: ca.Function, directory: str) -> None:
-        name = fn.name()
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fn)
-        gen.generate(directory + os.sep)
-        src = os.path.join(directory, f"{name}.c")
-        lib_path = os.path.join(directory, f"{name}.so")
-        cc = os.environ.get("CC") or shutil.which("gcc") or "cc"
-        subprocess.run(
-            [cc, "-O2", "-shared", "-fPIC", "-o", lib_path, src],
-            check=True,
-            capture_output=True,
-            timeout=300,
-        )
-        self._ct = ctypes
-        self._lib = ctypes.CDLL(lib_path)
-        self._fn = getattr(self._lib, name)
-        ci = ctypes.c_longlong  # casadi_int
-        sizes = [ci() for _ in range(4)]
-        getattr(self._lib, f"{name}_work")(*[ctypes.byref(s) for s in sizes])
-        self.sz_arg, self.sz_res, self.sz_iw, self.sz_w = (max(int(s.value), 1) for s in sizes)
-        self.shape_out = (fn.size1_out(0), fn.size2_out(0))
-
-    def __call__(self, K: np.ndarray, P: np.ndarray, theta_d: float, v_max: float) -> np.ndarray:
-        """Records of n plants, shape (n, n_cols, n_rows) (CasADi's column-major order)."""
-        ct = self._ct
-        dp = ct.POINTER(ct.c_double)
-        n = P.shape[0]
-        K = np.ascontiguousarray(K, dtype=float)
-        P = np.ascontiguousarray(P, dtype=float)
-        scalars = np.array([theta_d, v_max], dtype=float)
-        rows, cols = self.shape_out
-        out = np.empty((n, cols, rows))
-        arg = (dp * self.sz_arg)()
-        res = (dp * self.sz_res)()
-        iw = (ct.c_longlong * self.sz_iw)()
-        w = np.zeros(self.sz_w)
-        w_ptr = w.ctypes.data_as(dp)
-        arg[2] = scalars[0:].ctypes.data_as(dp)
-        arg[3] = scalars[1:].ctypes.data_as(dp)
-        for i in range(n):
-            arg[0] = K[i].ctypes.data_as(dp)
-            arg[1] = P[i].ctypes.data_as(dp)
-            res[0] = out[i].ctypes.data_as(dp)
-            if self._fn(arg, res, iw, w_ptr, 0) != 0:
-                raise SolverError(f"compiled closed loop: evaluation failed for scenario {i}")
-        return out
-
-
-@cache
-def _native_record(spec_key: tuple[int, float, str, float]) -> _NativeRecord | None:
-    """The compiled record function for (n_steps, dt, clamp, smoothness), built once per
-    process; None when no C compiler works (callers then use CasADi's virtual machine)."""
-    from tuner.sim.native import jit_available, scratch_dir
-
-    if not jit_available():
-        return None
-    directory = scratch_dir("cltune-native-")
-    try:
-        return _NativeRecord(record_function(*spec_key), directory)
-    except (OSError, subprocess.SubprocessError, AttributeError):
-        return None
+    K = np.vstack([lw.K for lw in laws])
+    P = np.vstack([p.to_vector() for p in params])
+    require_simulation_memory(spec, len(params))
+    check_rk4_step(spec.dt, K, P)
+    t, R = _records(K, P, spec, jit, states=True, threads=threads)
+    return [_result(t, R[i], spec, lw.label) for i, lw in enumerate(laws)]
 
 
 def batch_backend(spec: SimulationSpec, jit: bool = True) -> str:
     """Build (once per process) what :func:`simulate_records` will use for ``spec``; returns
     ``"compiled C"`` or ``"CasADi VM"`` (no working C compiler, or ``jit=False``)."""
-    key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
+    key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness, False)
     if jit and _native_record(key) is not None:
         return "compiled C"
     record_function(*key)
@@ -739,7 +690,8 @@ def simulate_records(
         Plant parameter vectors (order of :data:`plant.parameters.PARAM_NAMES`).
     spec : SimulationSpec
     jit : bool
-        Use the compiled closed loop (:class:`_NativeRecord`) when a C compiler works;
+        Use the compiled closed loop (:class:`tuner.sim.native.CompiledFunction`) when a C
+        compiler works;
         otherwise, or with ``jit=False``, CasADi's virtual machine. Same numbers.
 
     Returns
@@ -770,20 +722,6 @@ def _substepped_records(
         fine = dataclasses.replace(spec, duration=m * spec.dt, dt=spec.dt / sub)
         R[rows] = _records(K[rows], P[rows], fine, jit)[1][:, :, :: int(sub)]
     return t, R
-
-
-def _records(
-    K: np.ndarray, P: np.ndarray, spec: SimulationSpec, jit: bool
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`simulate_records` of checked arguments."""
-    key = (spec.n_steps, spec.dt, spec.clamp, spec.smoothness)
-    t = np.arange(spec.n_steps + 1) * spec.dt
-    native = _native_record(key) if jit else None
-    if native is not None:
-        return t, native(K, P, spec.theta_d, spec.v_max).transpose(0, 2, 1)
-    n = P.shape[0]
-    R = record_function(*key).map(n)(K.T, P.T, spec.theta_d, spec.v_max).full()
-    return t, R.reshape(3, n, spec.n_steps + 1).transpose(1, 0, 2)
 
 
 def simulate_metrics(

@@ -1,28 +1,41 @@
-"""CasADi JIT compilation with a working fallback.
+"""Compiling CasADi functions to C, with a working fallback.
 
-CasADi can compile a ``casadi.Function`` to C and load it (``jit=True``); that needs a C
-compiler. :func:`jit_available` probes for one once; :func:`jit_function` compiles when it
-can and returns the uncompiled (virtual-machine) function otherwise, so every caller works
-on a machine without a compiler, only slower.
+Two ways, both needing a C compiler (:func:`c_compiler`, the one place that picks it):
+CasADi's own JIT (``jit=True``: :func:`jit_options`, :func:`jit_function`), and
+:class:`CompiledFunction`: CasADi generates the C code, :func:`compile_shared` builds it and
+ctypes calls it row by row, writing straight into numpy arrays (the closed loop's records,
+:mod:`tuner.sim.closed_loop`). :func:`jit_available` probes for a compiler once; without
+one, :func:`jit_function` returns the uncompiled (virtual-machine) function and
+:func:`compiled_function` None, so every caller works on a machine without a compiler, only
+slower.
 """
 
 from __future__ import annotations
 
 import atexit
 import contextlib
+import ctypes
 import os
 import shutil
 import subprocess
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from functools import cache
 from typing import Any
 
 import casadi as ca
+import numpy as np
+
+from plant.errors import SolverError
 
 __all__ = [
     "JIT_PREFIX",
+    "NATIVE_PREFIX",
     "SCRATCH_PREFIXES",
+    "CompiledFunction",
+    "c_compiler",
+    "compile_shared",
+    "compiled_function",
     "jit_available",
     "jit_function",
     "jit_options",
@@ -33,23 +46,39 @@ __all__ = [
 ]
 
 
+def c_compiler() -> str | None:
+    """The C compiler: ``$CC``, else ``gcc``, else ``cc`` on the PATH; None without one."""
+    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+
+
+def compile_shared(
+    src: str, lib: str, flags: Sequence[str] = (), *, timeout: float = 300, check: bool = True
+) -> subprocess.CompletedProcess[bytes]:
+    """Build the shared library ``lib`` from the C file ``src`` with :func:`c_compiler`
+    (``cc [flags] -shared -fPIC -o lib src``); raises OSError without a compiler and, with
+    ``check``, CalledProcessError when it fails."""
+    cc = c_compiler()
+    if not cc:
+        raise OSError("no C compiler ($CC, gcc or cc)")
+    return subprocess.run(
+        [cc, *flags, "-shared", "-fPIC", "-o", lib, src],
+        capture_output=True,
+        timeout=timeout,
+        check=check,
+    )
+
+
 @cache
 def jit_available() -> bool:
     """True when a C compiler can build a shared library here (CasADi's JIT needs one)."""
-    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-    if not cc:
+    if not c_compiler():
         return False
     with tempfile.TemporaryDirectory() as d:
         src = os.path.join(d, "t.c")
         with open(src, "w") as fh:
             fh.write("int f(void){return 1;}\n")
         try:
-            r = subprocess.run(
-                [cc, "-shared", "-fPIC", "-o", os.path.join(d, "t.so"), src],
-                capture_output=True,
-                timeout=60,
-                check=False,
-            )
+            r = compile_shared(src, os.path.join(d, "t.so"), timeout=60, check=False)
         except (OSError, subprocess.SubprocessError):
             return False
         return r.returncode == 0
@@ -76,9 +105,10 @@ def jit_options() -> dict[str, Any]:
 
 JIT_PREFIX = "cltune-jit-"
 """The private JIT folders in the temp dir: ``cltune-jit-<pid>-<random>``."""
-SCRATCH_PREFIXES = (JIT_PREFIX, "cltune-native-")
-"""The prefixes of every private folder :func:`scratch_dir` makes (``cltune-native-``: the
-compiled closed loop of :mod:`tuner.sim.closed_loop`)."""
+NATIVE_PREFIX = "cltune-native-"
+"""The private folders of :func:`compiled_function` (the compiled closed loop)."""
+SCRATCH_PREFIXES = (JIT_PREFIX, NATIVE_PREFIX)
+"""The prefixes of every private folder :func:`scratch_dir` makes."""
 _SCRATCH: list[str] = []
 """This process's private folders."""
 
@@ -169,3 +199,67 @@ def jit_function(f: ca.Function, name: str) -> ca.Function:
             return ca.Function(name, args, outs, f.name_in(), f.name_out(), jit_options())
     except RuntimeError:
         return f
+
+
+class CompiledFunction:
+    """A CasADi Function compiled to a shared library and called through ctypes.
+
+    CasADi's own JIT returns ``DM`` objects whose conversion to numpy costs more than the
+    integration for long records (about 60 ns per number). Here CasADi generates the C code
+    of the function, :func:`compile_shared` builds it (``-O2``, no machine-specific flags, so
+    every machine computes the same numbers) and each call writes its first output straight
+    into a numpy array. Work arrays are allocated per call, so threads may call concurrently
+    (ctypes releases the GIL during the call).
+    """
+
+    def __init__(self, fn: ca.Function, directory: str) -> None:
+        name = fn.name()
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(fn)
+        gen.generate(directory + os.sep)
+        lib_path = os.path.join(directory, f"{name}.so")
+        compile_shared(os.path.join(directory, f"{name}.c"), lib_path, ["-O2"])
+        self._lib = ctypes.CDLL(lib_path)
+        self._fn = getattr(self._lib, name)
+        ci = ctypes.c_longlong  # casadi_int
+        sizes = [ci() for _ in range(4)]
+        getattr(self._lib, f"{name}_work")(*[ctypes.byref(s) for s in sizes])
+        self.sz_arg, self.sz_res, self.sz_iw, self.sz_w = (max(int(s.value), 1) for s in sizes)
+        self.shape_out = (fn.size1_out(0), fn.size2_out(0))
+        self.name = name
+
+    def rows(self, varying: Sequence[np.ndarray], fixed: Sequence[float]) -> np.ndarray:
+        """The first output for each row i: inputs ``varying[j][i]`` first, then the scalars
+        ``fixed``; shape (n, n_cols, n_rows) (CasADi's column-major order)."""
+        dp = ctypes.POINTER(ctypes.c_double)
+        varying = [np.ascontiguousarray(v, dtype=float) for v in varying]
+        scalars = np.array(fixed, dtype=float)
+        n = varying[0].shape[0]
+        rows, cols = self.shape_out
+        out = np.empty((n, cols, rows))
+        arg = (dp * self.sz_arg)()
+        res = (dp * self.sz_res)()
+        iw = (ctypes.c_longlong * self.sz_iw)()
+        w = np.zeros(self.sz_w)
+        w_ptr = w.ctypes.data_as(dp)
+        for j in range(scalars.size):
+            arg[len(varying) + j] = scalars[j:].ctypes.data_as(dp)
+        for i in range(n):
+            for j, v in enumerate(varying):
+                arg[j] = v[i].ctypes.data_as(dp)
+            res[0] = out[i].ctypes.data_as(dp)
+            if self._fn(arg, res, iw, w_ptr, 0) != 0:
+                raise SolverError(f"compiled {self.name}: evaluation failed for row {i}")
+        return out
+
+
+def compiled_function(fn: ca.Function) -> CompiledFunction | None:
+    """``fn`` as a :class:`CompiledFunction` built in a new private folder
+    (:data:`NATIVE_PREFIX`); None when no C compiler works (callers then use CasADi's
+    virtual machine)."""
+    if not jit_available():
+        return None
+    try:
+        return CompiledFunction(fn, scratch_dir(NATIVE_PREFIX))
+    except (OSError, subprocess.SubprocessError, AttributeError):
+        return None
