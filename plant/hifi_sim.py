@@ -194,6 +194,35 @@ def _coulomb(value: Any) -> float:
     return real("coulomb_Nm", value, lo=0, hi=COULOMB_MAX_NM)
 
 
+def _with_motor_current(
+    A: np.ndarray,
+    B: np.ndarray,
+    B_torque: np.ndarray,
+    Cy: np.ndarray,
+    Cg: np.ndarray,
+    L_m: float,
+    R_m: float,
+    K_emf: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, B_torque, Cy, Cg) with the motor current i as an extra, last state.
+
+    L di/dt = V - R i - K_m K_g theta_dot, and the plant sees the voltage
+    V_eff = R i + K_m K_g theta_dot that would drive the same current without inductance, so
+    beta V_eff - D_eq theta_dot = torque - B_eq theta_dot exactly (eq. 31 with the current
+    made explicit).
+    """
+    n = A.shape[0]
+    theta_dot_row = Cy[3]
+    A = np.block(
+        [
+            [A + np.outer(B, K_emf * theta_dot_row), (B * R_m)[:, None]],
+            [(-K_emf / L_m * theta_dot_row)[None, :], np.array([[-R_m / L_m]])],
+        ]
+    )
+    B = np.append(np.zeros(n), 1.0 / L_m)
+    return A, B, np.append(B_torque, 0.0), np.hstack([Cy, np.zeros((4, 1))]), np.append(Cg, 0.0)
+
+
 class HifiPlant:
     """A continuous plant x' = A x + B V (+ Coulomb friction), integrated sample by sample.
 
@@ -251,23 +280,10 @@ class HifiPlant:
         self.motor_inductance_H = real("motor_inductance_H", motor_inductance_H, lo=0)
         beta = real("beta", beta, lo=0, lo_open=True)
         B_torque = B / beta  # effect of 1 N m at the hub
-        theta_dot_row = Cy[3]
         if self.motor_inductance_H > 0.0:
-            # Current i as an extra state: L di/dt = V - R i - K_m K_g theta_dot, and the plant
-            # sees the voltage V_eff = R i + K_m K_g theta_dot that would drive the same current
-            # without inductance, so beta V_eff - D_eq theta_dot = torque - B_eq theta_dot
-            # exactly (eq. 31 with the current made explicit).
-            L_m = self.motor_inductance_H
-            A = np.block(
-                [
-                    [A + np.outer(B, K_emf * theta_dot_row), (B * R_m)[:, None]],
-                    [(-K_emf / L_m * theta_dot_row)[None, :], np.array([[-R_m / L_m]])],
-                ]
+            A, B, B_torque, Cy, Cg = _with_motor_current(
+                A, B, B_torque, Cy, Cg, self.motor_inductance_H, R_m, K_emf
             )
-            B = np.append(np.zeros(n), 1.0 / L_m)
-            B_torque = np.append(B_torque, 0.0)
-            Cy = np.hstack([Cy, np.zeros((4, 1))])
-            Cg = np.append(Cg, 0.0)
         self.A, self.B, self.Cy, self.B_torque = A, B, Cy, B_torque
         self.Cg = Cg
         self._theta_dot_row = Cy[3]

@@ -33,7 +33,7 @@ from tuner.cli import main
 from tuner.cli._common import ExitCode
 from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
-from tuner.hardware import identify
+from tuner.hardware import identify, identify_fits
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.identify import EXIT_REFUSED, IdentifyRefused, identify_log, run_identify
 from tuner.hardware.log import read_log
@@ -331,7 +331,7 @@ def test_the_fit_of_a_negated_theta_log_ends_at_a_bound(logs, tmp_path):
     flipped = _remap(logs["pulse"], tmp_path / "log.csv", theta=("theta", -1.0))
     sig = identify._uniform(read_log(flipped))
     _, th1, _ = identify._smooth_derivatives(sig.theta, sig.dt)
-    _, link = identify._link_lsq(sig, th1, TABLE1)
+    _, link = identify_fits._link_lsq(sig, th1, TABLE1)
     assert link["at_bound"]
     assert all(f.startswith("link fit: ") and "at its" in f for f in link["at_bound"])
 

@@ -144,6 +144,10 @@ def _nominal_hub_angle(sig: _Signals, base: FlexibleLinkParams) -> np.ndarray:
     return theta
 
 
+_WIRING = "(docs/hardware.md section 1)"
+"""Where a finding of :func:`_signal_findings` sends the reader."""
+
+
 def _signal_findings(sig: _Signals, base: FlexibleLinkParams) -> list[str]:
     """Sign and channel mistakes, found before any fit (one line each; empty if none).
 
@@ -172,56 +176,72 @@ def _signal_findings(sig: _Signals, base: FlexibleLinkParams) -> list[str]:
     ConfigError
         The voltage or the hub angle is identically zero (nothing to identify).
     """
-    theta_rest = sig.theta - sig.theta[0]
-    if not np.any(sig.volts) or not np.any(theta_rest):
-        raise ConfigError(_STILL_LOG)
+    cos_v, ratio, corr, f_band = _signal_statistics(sig, base)
     findings = []
-    wiring = "(docs/hardware.md section 1)"
-    cos_v = _cosine(theta_rest, _nominal_hub_angle(sig, base))
-    f_band = math.sqrt(base.K_st / base.J_link) / (2 * math.pi) / 4
-    alpha_lf = _smooth_derivatives(sig.alpha - np.median(sig.alpha), sig.dt, f_band)[0]
-    theta_lf, _, theta_acc = _smooth_derivatives(theta_rest, sig.dt, f_band)
-    ratio = float(np.sqrt(np.mean(alpha_lf**2) / np.mean(theta_lf**2)))
-    corr = float(np.corrcoef(alpha_lf, theta_acc)[0, 1]) if np.any(alpha_lf) else 0.0
-    alpha_with_theta = corr <= -SIGN_MARGIN
     if ratio > DEFLECTION_RATIO_MAX:
         findings.append(
             f"alpha moves like a rotation, not a deflection: below {f_band:.2g} Hz (a quarter "
             f"of the base link frequency) its rms is {ratio:.3g} x theta's, a link's deflection "
             f"stays below {DEFLECTION_RATIO_MAX:g} x there: the theta and alpha columns are "
             "swapped, or the gauge channel is not the strain gauge; check encoder_channel / "
-            f"gauge_channel {wiring}"
+            f"gauge_channel {_WIRING}"
         )
+    findings += _hub_findings(cos_v, corr)
+    if ratio <= DEFLECTION_RATIO_MAX and cos_v >= SIGN_MARGIN and corr >= SIGN_MARGIN:
+        findings.append(
+            f"alpha rises with the hub's acceleration (correlation {corr:+.2f}; the link lags "
+            "it, which gives alpha < 0 while theta'' > 0): the gauge sign is reversed; check "
+            f"gauge_sign / the gauge wiring {_WIRING}"
+        )
+    elif ratio <= DEFLECTION_RATIO_MAX and abs(corr) < SIGN_MARGIN:
+        findings.append(
+            f"alpha does not follow the hub's acceleration (correlation {corr:+.2f}, a link "
+            f"deflection gives < -{SIGN_MARGIN:g}): the alpha column is not the strain gauge; "
+            f"check gauge_channel {_WIRING}"
+        )
+    return findings
+
+
+def _signal_statistics(
+    sig: _Signals, base: FlexibleLinkParams
+) -> tuple[float, float, float, float]:
+    """The statistics of :func:`_signal_findings`: (cosine of theta with the nominal hub
+    angle, rms alpha / theta below ``f_band``, correlation of alpha with theta'' there,
+    ``f_band`` [Hz], a quarter of the base link frequency)."""
+    theta_rest = sig.theta - sig.theta[0]
+    if not np.any(sig.volts) or not np.any(theta_rest):
+        raise ConfigError(_STILL_LOG)
+    cos_v = _cosine(theta_rest, _nominal_hub_angle(sig, base))
+    f_band = math.sqrt(base.K_st / base.J_link) / (2 * math.pi) / 4
+    alpha_lf = _smooth_derivatives(sig.alpha - np.median(sig.alpha), sig.dt, f_band)[0]
+    theta_lf, _, theta_acc = _smooth_derivatives(theta_rest, sig.dt, f_band)
+    ratio = float(np.sqrt(np.mean(alpha_lf**2) / np.mean(theta_lf**2)))
+    corr = float(np.corrcoef(alpha_lf, theta_acc)[0, 1]) if np.any(alpha_lf) else 0.0
+    return cos_v, ratio, corr, f_band
+
+
+def _hub_findings(cos_v: float, corr: float) -> list[str]:
+    """The findings about theta against V of :func:`_signal_findings`."""
+    findings = []
+    alpha_with_theta = corr <= -SIGN_MARGIN
     if cos_v <= -SIGN_MARGIN:
         if alpha_with_theta:
             findings.append(
                 f"theta moves negative while V_applied > 0 (cosine {cos_v:+.2f} with the "
                 "nominal model's response) and alpha agrees with theta: the motor's polarity "
                 "is reversed (the motor leads or the amplifier), or both encoder_sign and "
-                f"gauge_sign are; check the motor wiring and the signs {wiring}"
+                f"gauge_sign are; check the motor wiring and the signs {_WIRING}"
             )
         else:
             findings.append(
                 f"theta moves negative while V_applied > 0 (cosine {cos_v:+.2f} with the "
                 "nominal model's response): the encoder sign is reversed; check encoder_sign "
-                f"/ the encoder wiring {wiring}"
+                f"/ the encoder wiring {_WIRING}"
             )
     elif cos_v < SIGN_MARGIN:
         findings.append(
             f"theta does not follow V_applied (cosine {cos_v:+.2f} with the nominal model's "
             f"response, a hub angle gives > {SIGN_MARGIN:g}): the theta column is not the hub "
-            f"angle, or the log does not move the hub; check encoder_channel {wiring}"
-        )
-    if ratio <= DEFLECTION_RATIO_MAX and cos_v >= SIGN_MARGIN and corr >= SIGN_MARGIN:
-        findings.append(
-            f"alpha rises with the hub's acceleration (correlation {corr:+.2f}; the link lags "
-            "it, which gives alpha < 0 while theta'' > 0): the gauge sign is reversed; check "
-            f"gauge_sign / the gauge wiring {wiring}"
-        )
-    elif ratio <= DEFLECTION_RATIO_MAX and abs(corr) < SIGN_MARGIN:
-        findings.append(
-            f"alpha does not follow the hub's acceleration (correlation {corr:+.2f}, a link "
-            f"deflection gives < -{SIGN_MARGIN:g}): the alpha column is not the strain gauge; "
-            f"check gauge_channel {wiring}"
+            f"angle, or the log does not move the hub; check encoder_channel {_WIRING}"
         )
     return findings

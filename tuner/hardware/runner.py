@@ -92,6 +92,28 @@ def run_rig(
     RigError
         The rig could not be opened (nothing has run; no files are left).
     """
+    out, created = _prepare(rig, loaded, spec, out)
+    real_time = bool(getattr(rig, "real_time", True))
+    received: list[str] = []
+    with stop_signals(received):  # from here to the last file: signals only stop the loop
+        priority = raise_priority() if real_time else {"requested": False}
+        try:
+            end, header, log, stream = _run(
+                rig, loaded, spec, out, progress, header_extra, priority, received
+            )
+        except BaseException:
+            if created:  # leave no empty output folder behind
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+            raise
+        finally:
+            restore_priority(priority)
+        return finish(out, header, log, stream, loaded, spec, end, real_time=real_time)
+
+
+def _prepare(rig: Rig, loaded: LoadedGains, spec: RunSpec, out: str | Path) -> tuple[Path, bool]:
+    """The checks of :func:`run_rig` before the rig is touched, then the folder ``out``
+    made; (the folder, True if it was created: removed again should the run not start)."""
     if not isinstance(spec, RunSpec):
         raise ConfigError(f"spec: expected a RunSpec, got {type(spec).__name__}")
     _check_voltage_limit(rig, loaded, spec)
@@ -107,26 +129,7 @@ def run_rig(
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"out: cannot create folder {out} ({exc.strerror})") from None
-
-    def remove_new_folder() -> None:  # leave no empty output folder behind
-        if created:
-            with contextlib.suppress(OSError):
-                out.rmdir()
-
-    real_time = bool(getattr(rig, "real_time", True))
-    received: list[str] = []
-    with stop_signals(received):  # from here to the last file: signals only stop the loop
-        priority = raise_priority() if real_time else {"requested": False}
-        try:
-            end, header, log, stream = _run(
-                rig, loaded, spec, out, progress, header_extra, priority, received
-            )
-        except BaseException:
-            remove_new_folder()
-            raise
-        finally:
-            restore_priority(priority)
-        return finish(out, header, log, stream, loaded, spec, end, real_time=real_time)
+    return out, created
 
 
 def _run(

@@ -52,10 +52,26 @@ __all__ = [
 ]
 
 STATESPACE_MODELS: tuple[str, ...] = ("design", "sampled")
-"""The loops :func:`to_statespace` builds."""
+"""The loops :func:`to_statespace` builds.
+
+``"design"``: continuous time, the one-mode design model (32), linearised
+(:func:`plant.design_model.linearise`), closed with V = K . e, e = x - [0, theta_d, 0, 0];
+states ``alpha, theta, alpha_dot, theta_dot``. ``"sampled"``: discrete time, ``dt`` = the
+loop period, the loop that runs (:mod:`tuner.sim.sampled_loop`): N-mode plant with ZOH,
+derivative filters, alpha as the law reads it; its A is the matrix whose spectral radius
+:func:`~tuner.sim.sampled_loop.spectral_radius` checks. States ``eta1..etaN`` (modal
+coordinates [m]), ``theta`` [rad], their rates, the two filters' states (``theta_f1,
+theta_f2, alpha_f1, alpha_f2``) and, with a delay, ``V_held`` [V]."""
 
 OPEN_AT: tuple[str, ...] = ("input",)
-"""Where :func:`to_statespace` can break the loop: ``input``, the applied voltage."""
+"""Where :func:`to_statespace` can break the loop: ``input``, the applied voltage.
+
+There it returns the open loop L, unsaturated, with the sign that makes the closed loop
+1 / (1 + L): input ``u`` (the voltage entering the plant [V]), output ``-V`` (minus the
+voltage the law commands [V]); the states are those of the closed loop.
+``control.feedback(L, 1)`` has the closed loop's poles; ``control.disk_margins(L, omega)``
+and ``control.stability_margins(L)`` give the margins of :mod:`tuner.analysis.margins`
+(docs/margins.md)."""
 
 DESIGN_OUTPUTS: tuple[str, ...] = ("tip", "alpha", "theta", "V")
 """Outputs of the design loop: tip angle theta + alpha, alpha, theta [rad], commanded V [V]."""
@@ -156,15 +172,8 @@ def to_statespace(
         The plant. Default: the gains file's nominal parameters, else Table 1. For CLGains
         the law is also computed for it; a gains file's K stays the file's.
     model : str
-        ``"design"``: continuous time, the one-mode design model (32), linearised
-        (:func:`plant.design_model.linearise`), closed with V = K . e,
-        e = x - [0, theta_d, 0, 0]; states ``alpha, theta, alpha_dot, theta_dot``.
-        ``"sampled"``: discrete time, ``dt`` = the loop period, the loop that runs
-        (:mod:`tuner.sim.sampled_loop`): N-mode plant with ZOH, derivative filters,
-        alpha as the law reads it; its A is the matrix whose spectral radius
-        :func:`~tuner.sim.sampled_loop.spectral_radius` checks. States ``eta1..etaN``
-        (modal coordinates [m]), ``theta`` [rad], their rates, the two filters' states
-        (``theta_f1, theta_f2, alpha_f1, alpha_f2``) and, with a delay, ``V_held`` [V].
+        ``"design"`` (continuous) or ``"sampled"`` (discrete, the loop that runs); the
+        loops and their states: :data:`STATESPACE_MODELS`.
     friction : str, optional
         For CLGains: ``"compensate"`` (default) or ``"keep"``
         (:data:`~tuner.control.linear_law.FRICTION_MODES`). For a gains file it must be
@@ -178,12 +187,8 @@ def to_statespace(
         :func:`~tuner.sim.sampled_loop.nominal_scenario` of ``params``; if given, its own
         parameters are the plant's (``params`` then only feeds the CL law).
     open_at : str, optional
-        ``"input"``: return the open loop L broken at the applied voltage, unsaturated, with
-        the sign that makes the closed loop 1 / (1 + L): input ``u`` (the voltage entering
-        the plant [V]), output ``-V`` (minus the voltage the law commands [V]); the states
-        are those of the closed loop. ``control.feedback(L, 1)`` has the closed loop's
-        poles; ``control.disk_margins(L, omega)`` and ``control.stability_margins(L)``
-        give the margins of :mod:`tuner.analysis.margins` (docs/margins.md).
+        ``"input"``: return the open loop L broken at the applied voltage instead
+        (:data:`OPEN_AT`).
 
     Returns
     -------
@@ -200,6 +205,18 @@ def to_statespace(
         ``loop``/``scenario`` with ``model="design"``; python-control not installed
         (``pip install 'cltune[control]'``).
     """
+    _check_choices(model, open_at)
+    K, p, loaded = _law_and_params(gains, params, friction)
+    _check_loop_arguments(model, loop, scenario)
+    if model == "design":
+        return _design(K, p, open_at)
+    return _sampled(
+        K, nominal_scenario(p) if scenario is None else scenario, _loop_of(loop, loaded), open_at
+    )
+
+
+def _check_choices(model: Any, open_at: Any) -> None:
+    """Refuse a ``model`` or ``open_at`` that :func:`to_statespace` does not know."""
     if model not in STATESPACE_MODELS:
         raise ConfigError(
             f"model: expected one of {', '.join(map(repr, STATESPACE_MODELS))}, got {model!r}"
@@ -208,20 +225,18 @@ def to_statespace(
         raise ConfigError(
             f"open_at: expected one of {', '.join(map(repr, OPEN_AT))} or None, got {open_at!r}"
         )
-    K, p, loaded = _law_and_params(gains, params, friction)
-    if model == "design":
-        if loop is not None or scenario is not None:
-            raise ConfigError(
-                "loop, scenario: apply to model='sampled' only (the design loop is continuous)"
-            )
-        return _design(K, p, open_at)
+
+
+def _check_loop_arguments(model: str, loop: Any, scenario: Any) -> None:
+    """``loop`` and ``scenario`` belong to the sampled model; a scenario is a Scenario."""
+    if model == "design" and (loop is not None or scenario is not None):
+        raise ConfigError(
+            "loop, scenario: apply to model='sampled' only (the design loop is continuous)"
+        )
     if scenario is not None and not isinstance(scenario, Scenario):
         raise ConfigError(
             f"scenario: expected a plant.uncertainty.Scenario, got {type(scenario).__name__}"
         )
-    return _sampled(
-        K, nominal_scenario(p) if scenario is None else scenario, _loop_of(loop, loaded), open_at
-    )
 
 
 def _design(K: np.ndarray, params: FlexibleLinkParams, open_at: str | None) -> control.StateSpace:
