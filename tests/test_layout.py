@@ -148,3 +148,37 @@ def test_design_doc_lists_every_command(cli) -> None:
     design = (REPO / "docs" / "design.md").read_text(encoding="utf-8")
     documented = set(re.findall(r"^\| `cltune ([a-z]+)", design, flags=re.M))
     assert commands and documented == commands
+
+
+SPLIT_MODULES = (
+    "plant/rig",
+    "plant/hifi_sim.py",
+    "tuner/sim/closed_loop.py",
+    "tuner/sim/native.py",
+    "tuner/sim/statespace.py",
+    "tuner/hardware/identify.py",
+    "tuner/hardware/identify_fits.py",
+    "tuner/hardware/identify_signals.py",
+    "tuner/hardware/runner.py",
+)
+"""The modules split in issue 21 (rig, closed loop, identification, long functions)."""
+
+
+def test_split_modules_keep_files_and_functions_short() -> None:
+    """No file of :data:`SPLIT_MODULES` over 1000 lines, no function over 80 (docstring
+    included, as measured from ``def`` to its last line)."""
+    import ast
+
+    files = []
+    for m in SPLIT_MODULES:
+        files += [REPO / m] if m.endswith(".py") else sorted((REPO / m).glob("*.py"))
+    assert len(files) >= len(SPLIT_MODULES)
+    long = []
+    for f in files:
+        text = f.read_text(encoding="utf-8")
+        assert text.count("\n") <= 1000, f"{f.relative_to(REPO)}: over 1000 lines"
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                if node.end_lineno - node.lineno + 1 > 80:
+                    long.append(f"{f.relative_to(REPO)}:{node.lineno} {node.name}")
+    assert not long, long
