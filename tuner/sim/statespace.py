@@ -70,7 +70,7 @@ There it returns the open loop L, unsaturated, with the sign that makes the clos
 1 / (1 + L): input ``u`` (the voltage entering the plant [V]), output ``-V`` (minus the
 voltage the law commands [V]); the states are those of the closed loop.
 ``control.feedback(L, 1)`` has the closed loop's poles; ``control.disk_margins(L, omega)``
-and ``control.stability_margins(L)`` give the margins of :mod:`tuner.analysis.margins`
+and ``control.stability_margins(L)`` give the margins of :mod:`tuner.sim.margins`
 (docs/margins.md)."""
 
 DESIGN_OUTPUTS: tuple[str, ...] = ("tip", "alpha", "theta", "V")
