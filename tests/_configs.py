@@ -54,3 +54,9 @@ hifi_samples = 0
 """
 )
 """A 3-scenario spec study on the sampled loop in the narrow box (8 pool, 8 hold-out)."""
+
+TINY_SWEEPS = (
+    '[study]\nkind = "paper_sweeps"\n[experiment]\nduration_s = 0.2\n'
+    "[[case]]\nfigure = 2\nepsilon = 30.0\nc0 = 0.2\n"
+)
+"""A one-case paper_sweeps study (Fig. 2, 0.2 s); tests append or replace lines."""

@@ -24,6 +24,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 import scipy.linalg
+from _shared import STABLE, UNSTABLE, V_MAX
 
 from plant.design_model import linearise
 from plant.errors import ConfigError, SolverError
@@ -53,7 +54,9 @@ from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop
 BOX3 = UncertaintyBox.from_spec(
     {"B_eq": {"min": 0.002, "max": 0.015}, "K_t": {"rel": 0.1, "tie": ["K_m"]}, "R_m": {"rel": 0.1}}
 )
-GOOD = CLGains(epsilon=2.16248, c0=2.8296)  # a robust eps,c0 tune
+ROBUST = CLGains(epsilon=2.16248, c0=2.8296)
+"""A robust eps,c0 tune on the design model, certified on ``BOX3`` (not ``_shared.GOOD``, the
+all-mode gains of the sampled loop)."""
 BAD = CLGains(epsilon=2.0, c0=0.05)  # too little damping injection: two vertices unstable
 OPTS = CertificateOptions(samples=4, validation_samples=50)
 
@@ -68,8 +71,8 @@ def _eigs(K: np.ndarray, params: list[FlexibleLinkParams]) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def good():
-    K = cl_law(GOOD).K
-    return K, certify(K, GOOD, BOX3, options=OPTS)
+    K = cl_law(ROBUST).K
+    return K, certify(K, ROBUST, BOX3, options=OPTS)
 
 
 @pytest.fixture(scope="module")
@@ -130,10 +133,10 @@ def test_certified_gains_agree_with_eigenvalues(good):
 
 def test_single_scenario_rate_equals_eigenvalue_bound():
     nominal_only = UncertaintyBox.from_spec({"R_m": {"min": 2.6, "max": 2.6 * (1 + 1e-9)}})
-    K = cl_law(GOOD).K
+    K = cl_law(ROBUST).K
     cert = certify(
         K,
-        GOOD,
+        ROBUST,
         nominal_only,
         options=CertificateOptions(samples=0, validation_samples=0, rate_rtol=1e-4),
     )
@@ -182,7 +185,7 @@ def test_stable_but_not_quadratically_stable_is_reported_honestly():
 def test_energy_hessian_against_the_formulas(good):
     _, cert = good
     P_rows, _ = scenario_set(BOX3, vertices=True, samples=4, seed=OPTS.seed)
-    g = GOOD
+    g = ROBUST
     M_hat = np.linalg.inv(np.array([[g.a1, g.a2], [g.a2, g.a3]]))  # (35)
     r = (g.a2 + g.a3) / (g.a1 + g.a2)
     for row, hmin in zip(P_rows, cert.hessian_min_eig, strict=True):
@@ -202,7 +205,7 @@ def test_region_of_attraction_is_invariant_in_simulation(good):
     assert roa.status == "certified" and roa.amplitude_deg > 0
     assert roa.covers_step == (roa.amplitude_deg >= 50.0)
     # |H e| <= V_max on the ellipsoid: H P^{-1} H^T <= V_max^2
-    assert roa.H @ np.linalg.inv(roa.P) @ roa.H <= 4.2**2 * (1 + 1e-9)
+    assert roa.H @ np.linalg.inv(roa.P) @ roa.H <= V_MAX**2 * (1 + 1e-9)
     amp = math.radians(roa.amplitude_deg) * 0.999
     spec = SimulationSpec(theta_d=amp, duration=4.0)
     from tuner.control.linear_law import LinearLaw
@@ -227,7 +230,7 @@ def test_saturated_region_is_invariant_in_simulation():
     assert cert.certified and cert.roa.status == "certified"
     roa = cert.roa
     amp = math.radians(roa.amplitude_deg) * 0.999
-    assert abs(K[1]) * amp > 4.2  # the first command saturates: beyond the linear region
+    assert abs(K[1]) * amp > V_MAX  # the first command saturates: beyond the linear region
     from tuner.control.linear_law import LinearLaw
 
     for p in BOX3.vertices():
@@ -259,9 +262,9 @@ def test_option_errors(kwargs, match):
 
 def test_bad_K_and_voltage():
     with pytest.raises(ConfigError, match=r"K: expected shape \(4,\), got \(3,\)"):
-        certify(np.ones(3), GOOD, BOX3, options=OPTS)
+        certify(np.ones(3), ROBUST, BOX3, options=OPTS)
     with pytest.raises(ConfigError, match=r"voltage_limit_V: must be finite and > 0"):
-        certify(cl_law(GOOD).K, GOOD, BOX3, v_max=0.0, options=OPTS)
+        certify(cl_law(ROBUST).K, ROBUST, BOX3, v_max=0.0, options=OPTS)
 
 
 def test_solver_failure_is_reported_never_certified(monkeypatch):
@@ -273,7 +276,7 @@ def test_solver_failure_is_reported_never_certified(monkeypatch):
         SolverError,
         match=r"certify: cvxpy/CLARABEL failed on the Lyapunov LMIs \(status: solver_error",
     ):
-        certify(cl_law(GOOD).K, GOOD, BOX3, options=OPTS)
+        certify(cl_law(ROBUST).K, ROBUST, BOX3, options=OPTS)
 
 
 def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
@@ -302,12 +305,9 @@ def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
 # eigenvalues of every scenario from tuner.sim.sampled_loop.spectral_radius (a different path
 # from the certificate's); the returned P against the Lyapunov inequality in the raw loop
 # coordinates; the unstable scenarios named against the eigenvalues.
-STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
-"""Stable on the sampled 3-mode loop, both readings, at all 2048 vertices of the default box,
-256 Sobol and 2000 iid samples (max spectral radius 0.99847: decay >= 1.53 1/s)."""
-UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
-"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop (gauge: 2234 of
-the 2304 default scenarios)."""
+# _shared.STABLE is stable on the sampled 3-mode loop, both readings, at all 2048 vertices of
+# the default box, 256 Sobol and 2000 iid samples (max spectral radius 0.99847: decay >= 1.53
+# 1/s); _shared.UNSTABLE is unstable there (gauge: 2234 of the 2304 default scenarios).
 NO_FREQ_BOX = UncertaintyBox.from_spec(
     {
         "B_eq": {"min": 0.002, "max": 0.015},

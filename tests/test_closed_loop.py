@@ -1,5 +1,6 @@
 """The RK4 closed loop against a matrix exponential and scipy's solve_ivp."""
 
+import dataclasses
 import math
 
 import casadi as ca
@@ -7,11 +8,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 from _reference import plant_rhs
+from _shared import STEP, TABLE1, V_MAX
 from scipy.integrate import solve_ivp
 
 from plant.design_model import linearise
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import (
@@ -23,11 +24,14 @@ from tuner.sim.closed_loop import (
     smooth_clamp_error_bound,
 )
 
+STIFF = CLGains(epsilon=20, c0=5.0)
+"""Large shaping and damping gains: the clamp acts on the 50 deg step."""
+
 
 def test_unsaturated_rk4_equals_matrix_exponential():
-    p = FlexibleLinkParams()
+    p = TABLE1
     law = cl_law(CLGains(epsilon=20, c0=2.0), p)
-    spec = SimulationSpec(theta_d=math.radians(50), duration=2.0, dt=1e-3, v_max=1e9)
+    spec = SimulationSpec(theta_d=STEP, duration=2.0, dt=1e-3, v_max=1e9)
     r = simulate(law, p, spec)
     A, B = linearise(p)
     Acl = A + B @ law.K[None, :]
@@ -44,12 +48,12 @@ def test_unsaturated_rk4_equals_matrix_exponential():
         # the clamp's corners cost RK4 its order: ~1e-5 rad at 1 ms, shrinking with dt
         (CLGains(), 1e-3, 2e-5),
         (CLGains(), 2.5e-4, 1e-6),
-        (CLGains(epsilon=20, c0=5.0), 1e-3, 2e-5),
+        (STIFF, 1e-3, 2e-5),
     ],
 )
 @pytest.mark.slow
 def test_saturated_rk4_equals_solve_ivp(gains, dt, tol):
-    p = FlexibleLinkParams()
+    p = TABLE1
     law = cl_law(gains, p)
     spec = SimulationSpec(duration=1.5, dt=dt)
     r = simulate(law, p, spec)
@@ -72,7 +76,7 @@ def test_saturated_rk4_equals_solve_ivp(gains, dt, tol):
     np.testing.assert_allclose(r.x[:, :2], sol.y[:2].T, atol=tol)
     np.testing.assert_allclose(
         r.v_applied,
-        np.clip((sol.y.T - [0, spec.theta_d, 0, 0]) @ law.K, -4.2, 4.2),
+        np.clip((sol.y.T - [0, spec.theta_d, 0, 0]) @ law.K, -V_MAX, V_MAX),
         atol=np.abs(law.K).sum() * tol,
     )
 
@@ -82,7 +86,7 @@ def test_voltages_commanded_and_applied():
     np.testing.assert_allclose(
         r.v_cmd, (r.x - [0, r.spec.theta_d, 0, 0]) @ r_law_K(), rtol=1e-9, atol=1e-9
     )
-    np.testing.assert_array_equal(r.v_applied, np.clip(r.v_cmd, -4.2, 4.2))
+    np.testing.assert_array_equal(r.v_applied, np.clip(r.v_cmd, -V_MAX, V_MAX))
     assert r.v_cmd[0] == pytest.approx(-cl_law().K[1] * r.spec.theta_d)
 
 
@@ -90,9 +94,14 @@ def r_law_K():
     return cl_law().K
 
 
-def test_batch_equals_single_runs():
+def _two_laws_two_plants():
+    """Two shaping strengths and two plants (Table 1 and a soft, lossy one) for batches."""
     laws = [cl_law(CLGains(epsilon=e)) for e in (10, 30)]
-    params = [FlexibleLinkParams(), FlexibleLinkParams(K_st=1.3, B_eq=0.015)]
+    return laws, [TABLE1, dataclasses.replace(TABLE1, K_st=1.3, B_eq=0.015)]
+
+
+def test_batch_equals_single_runs():
+    laws, params = _two_laws_two_plants()
     spec = SimulationSpec(duration=1.0)
     batch = simulate_batch(laws, params, spec)
     for lw, pp, rb in zip(laws, params, batch, strict=True):
@@ -104,17 +113,17 @@ def test_batch_equals_single_runs():
 def test_smooth_clamp_error_is_bounded():
     k = 50.0
     v = ca.DM(np.linspace(-20, 20, 40001))
-    exact = np.array(saturate(v, 4.2, "exact")).ravel()
-    smooth = np.array(saturate(v, 4.2, "smooth", k)).ravel()
+    exact = np.array(saturate(v, V_MAX, "exact")).ravel()
+    smooth = np.array(saturate(v, V_MAX, "smooth", k)).ravel()
     err = np.abs(smooth - exact)
     bound = smooth_clamp_error_bound(k)
     assert err.max() <= bound * (1 + 1e-9)
     assert err.max() > 0.99 * bound  # attained at |v| = v_max
-    assert np.all(np.abs(smooth) <= 4.2 + 1e-12)  # never beyond the limit
+    assert np.all(np.abs(smooth) <= V_MAX + 1e-12)  # never beyond the limit
 
 
 def test_smooth_clamp_trajectory_close_to_exact():
-    law = cl_law(CLGains(epsilon=20, c0=5.0))
+    law = cl_law(STIFF)
     exact = simulate(law, spec=SimulationSpec(clamp="exact"))
     smooth = simulate(law, spec=SimulationSpec(clamp="smooth", smoothness=50.0))
     # 14 mV of torque error at worst moves the tip by well under a tenth of a degree here
@@ -150,7 +159,7 @@ def test_batch_bad_input():
     with pytest.raises(ConfigError, match="at least one scenario"):
         simulate_batch(cl_law(), [])
     with pytest.raises(ConfigError, match="expected 1 or 2 laws"):
-        simulate_batch([cl_law()] * 3, [FlexibleLinkParams()] * 2)
+        simulate_batch([cl_law()] * 3, [TABLE1] * 2)
 
 
 def test_jit_function_compiles_single_output_functions():
@@ -169,8 +178,8 @@ def test_simulate_runs_the_one_record_function():
     state record's tip, alpha and commanded voltage are exactly the metrics record's."""
     from tuner.sim.closed_loop import STATE_RECORD_ROWS, record_function, simulate_records
 
-    p = FlexibleLinkParams(K_st=1.3)
-    law = cl_law(CLGains(epsilon=20, c0=5.0), p)
+    p = dataclasses.replace(TABLE1, K_st=1.3)
+    law = cl_law(STIFF, p)
     for spec in (SimulationSpec(duration=0.5), SimulationSpec(duration=0.5, clamp="smooth")):
         r = simulate(law, p, spec)
         t, R = simulate_records(law.K, p.to_vector()[None], spec, jit=False)
@@ -183,8 +192,7 @@ def test_simulate_runs_the_one_record_function():
 
 
 def test_compiled_batch_equals_the_virtual_machine():
-    laws = [cl_law(CLGains(epsilon=e)) for e in (10, 30)]
-    params = [FlexibleLinkParams(), FlexibleLinkParams(K_st=1.3, B_eq=0.015)]
+    laws, params = _two_laws_two_plants()
     spec = SimulationSpec(duration=0.5)
     for rc, rv in zip(
         simulate_batch(laws, params, spec, jit=True),

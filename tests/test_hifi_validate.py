@@ -16,10 +16,10 @@ import math
 
 import numpy as np
 import pytest
+from _shared import DAMPED, STABLE, TABLE1, UNSTABLE
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
-from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
 from tuner.analysis.high_fidelity import (
     HIFI_FIGURE,
@@ -40,12 +40,6 @@ from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 from tuner.sim.validation_cases import iid_unit_samples
 from tuner.tuning.specification import Specification
 
-TABLE1 = FlexibleLinkParams()
-STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
-"""Stable on the sampled 3-mode loop over the default box; settles in ~2.3 s."""
-UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
-"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop with the gauge."""
-
 
 def _loaded(tmp_path_factory, gains: CLGains):
     path = tmp_path_factory.mktemp("g") / "gains.json"
@@ -55,7 +49,7 @@ def _loaded(tmp_path_factory, gains: CLGains):
 
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
-    return _loaded(tmp_path_factory, CLGains(epsilon=2.6, c0=5.0))
+    return _loaded(tmp_path_factory, DAMPED)
 
 
 @pytest.mark.slow
@@ -118,7 +112,7 @@ def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
 
 
 @pytest.mark.slow
-def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
+def test_validate_high_fidelity_nominal_only(loaded, tmp_path):
     spec = SimulationSpec(duration=1.0)
     box = UncertaintyBox.default(loaded.params)
     summary = validate_high_fidelity(
@@ -136,38 +130,34 @@ def test_validate_high_fidelity_nominal_only_and_errors(loaded, tmp_path):
     assert summary["verdict"]["yield"] is None and summary["verdict"]["bound"] is None
     assert "Yield" not in summary["markdown"]
     assert summary["hifi"]["n_modes"] == 1
-    with pytest.raises(ConfigError, match="samples: expected a whole number >= 0"):
-        validate_high_fidelity(loaded, box=box, samples=-1, seed=0, spec=spec, out=tmp_path)
-    with pytest.raises(ConfigError, match="seed: expected a whole number"):
-        validate_high_fidelity(loaded, box=box, samples=1, seed=0.5, spec=spec, out=tmp_path)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="hifi: expected a HifiSpec"):
-        validate_high_fidelity(
-            loaded,
-            box=box,
-            samples=1,
-            seed=0,
-            spec=spec,
-            out=tmp_path,
-            hifi={},  # type: ignore[arg-type]
-        )
-    with pytest.raises(ConfigError, match="spec: expected a SimulationSpec"):
-        validate_high_fidelity(loaded, box=box, samples=1, seed=0, spec=None, out=tmp_path)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match=r"seed: expected a whole number >= 0, got -1"):
-        validate_high_fidelity(loaded, box=box, samples=1, seed=-1, spec=spec, out=tmp_path)
-    with pytest.raises(ConfigError, match=r"limits: expected a Specification or None, got dict"):
-        validate_high_fidelity(
-            loaded,
-            box=box,
-            samples=1,
-            seed=0,
-            spec=spec,
-            out=tmp_path,
-            limits={"settling_time_s": 1.0},  # type: ignore[arg-type]
-        )
-    with pytest.raises(ConfigError, match=r"confidence: must be finite and in \(0, 1\), got 1.5"):
-        validate_high_fidelity(
-            loaded, box=box, samples=1, seed=0, spec=spec, out=tmp_path, confidence=1.5
-        )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"samples": -1}, r"samples: expected a whole number >= 0"),
+        ({"seed": 0.5}, r"seed: expected a whole number"),
+        ({"hifi": {}}, r"hifi: expected a HifiSpec"),
+        ({"spec": None}, r"spec: expected a SimulationSpec"),
+        ({"seed": -1}, r"seed: expected a whole number >= 0, got -1"),
+        (
+            {"limits": {"settling_time_s": 1.0}},
+            r"limits: expected a Specification or None, got dict",
+        ),
+        ({"confidence": 1.5}, r"confidence: must be finite and in \(0, 1\), got 1.5"),
+    ],
+)
+def test_validate_high_fidelity_refuses_bad_arguments(loaded, tmp_path, kwargs, match):
+    args = {
+        "box": UncertaintyBox.default(loaded.params),
+        "samples": 1,
+        "seed": 0,
+        "spec": SimulationSpec(duration=1.0),
+        "out": tmp_path,
+    }
+    with pytest.raises(ConfigError, match=match):
+        validate_high_fidelity(loaded, **{**args, **kwargs})
+    assert not any(tmp_path.iterdir())  # refused before anything is written
 
 
 # --------------------------------------------------------------------------- verdict

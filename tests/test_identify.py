@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 from _cli import run_cli
+from _shared import DAMPED, PASSED, TABLE1
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
@@ -31,7 +32,6 @@ from plant.parameters import FlexibleLinkParams
 from plant.rig import SimulatedRig
 from tuner.cli import main
 from tuner.cli._common import ExitCode
-from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware import identify, identify_fits
 from tuner.hardware.experiment import RunSpec
@@ -40,7 +40,6 @@ from tuner.hardware.log import read_log
 from tuner.hardware.runner import run_rig
 from tuner.tuning.config import load_tune_config
 
-TABLE1 = FlexibleLinkParams()
 TRUE = dataclasses.replace(TABLE1, K_st=1.45, B_eq=0.010, K_t=0.0080, K_m=0.0080)
 LINK_ZETA = 0.01
 
@@ -50,9 +49,7 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     """A pulse log and a step log of the 'true' plant, recorded with Table 1 gains file."""
     root = tmp_path_factory.mktemp("identify")
     gains = root / "gains.json"
-    write_gains_file(
-        gains, CLGains(epsilon=2.6, c0=5.0), TABLE1, validation={"verdict": "pass", "model": "t"}
-    )
+    write_gains_file(gains, DAMPED, TABLE1, validation=PASSED)
     loaded = load_gains_file(gains, require_validation=False)
     out = {}
     for exp in ("pulse", "step"):
@@ -202,9 +199,7 @@ def test_root_strain_gauge_meets_the_pulse_tolerances(tmp_path):
     # takes the fitted first mode: the same tolerances as with a tip-angle gauge (before:
     # K_t +2.1 %, B_eq -0.0014 on Table 1; tests/test_identify_tolerance.py).
     gains = tmp_path / "gains.json"
-    write_gains_file(
-        gains, CLGains(epsilon=2.6, c0=5.0), TABLE1, validation={"verdict": "pass", "model": "t"}
-    )
+    write_gains_file(gains, DAMPED, TABLE1, validation=PASSED)
     rig = SimulatedRig(TRUE, spec=HifiSpec(modal_damping=LINK_ZETA, seed=4))
     loaded = load_gains_file(gains, require_validation=False)
     run_rig(rig, loaded, RunSpec(experiment="pulse"), tmp_path / "pulse")

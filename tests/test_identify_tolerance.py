@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _shared import DAMPED, TABLE1
 
 from plant.hifi_sim import HifiSpec
 from plant.parameters import FlexibleLinkParams
@@ -24,14 +25,12 @@ from plant.rig import SimulatedRig
 from plant.sensors import SensorSpec
 from plant.uncertainty import UncertaintyBox
 from tuner.cli._common import ExitCode
-from tuner.control.cl_gains import CLGains
 from tuner.control.gains_file import load_gains_file, write_gains_file
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.identify import EXIT_UNCERTAIN, TOLERANCES, identify_log
 from tuner.hardware.log import read_log
 from tuner.hardware.runner import run_rig
 
-TABLE1 = FlexibleLinkParams()
 BOX = UncertaintyBox.default(TABLE1)
 FIXED = ("m_link", "L_link", "J_hub", "eta_m", "eta_g", "R_m")
 """What identification takes from its base and does not estimate (docs/hardware.md)."""
@@ -40,7 +39,7 @@ FIXED = ("m_link", "L_link", "J_hub", "eta_m", "eta_g", "R_m")
 @pytest.fixture(scope="module")
 def gains(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("gains") / "gains.json"
-    return write_gains_file(path, CLGains(epsilon=2.6, c0=5.0), TABLE1)
+    return write_gains_file(path, DAMPED, TABLE1)
 
 
 def _errors(p: FlexibleLinkParams, truth: FlexibleLinkParams) -> dict[str, tuple[float, float]]:

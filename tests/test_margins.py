@@ -11,9 +11,9 @@ import math
 import control
 import numpy as np
 import pytest
+from _shared import STABLE, TABLE1
 
 from plant.errors import ConfigError
-from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import UncertaintyBox
 from tuner.analysis.margin_study import margin_study
 from tuner.control.cl_gains import CLGains
@@ -35,6 +35,7 @@ from tuner.sim.statespace import to_statespace
 K_TUNED = np.array([13.860124733008231, -3.796485917016049, 0.16290156904289985, -0.4456585065])
 """The default `cltune tune` gains of the landed main (issue 20)."""
 K_UNSTABLE = np.array([14.04, -1.466, 1.510, 0.0565])
+"""``cl_law(_shared.UNSTABLE).K`` to four digits: unstable on the sampled loop."""
 BOX = UncertaintyBox.default()
 SCENARIOS = [nominal_scenario(), *BOX.sample_scenarios(5, seed=3), BOX.vertex_scenarios()[1593]]
 LOOPS = [LoopModel(), LoopModel(delay_samples=1), LoopModel(alpha_source="tip")]
@@ -254,26 +255,23 @@ modal_damping = { min = 0.005, max = 0.02 }
 
 
 @pytest.fixture(scope="module")
-def gains_file(tmp_path_factory):
+def stable_study(tmp_path_factory):
+    """A folder with ``g.json`` (``_shared.STABLE``, unvalidated) and the ``SMALL`` box."""
     d = tmp_path_factory.mktemp("margins")
-    write_gains_file(
-        d / "g.json",
-        CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4),
-        FlexibleLinkParams(),
-    )
+    write_gains_file(d / "g.json", STABLE, TABLE1)
     (d / "small.toml").write_text(SMALL, encoding="utf-8")
     return d
 
 
 @pytest.mark.slow
-def test_margins_command_prints_the_tables_and_writes_the_figures(gains_file, tmp_path, cli):
+def test_margins_command_prints_the_tables_and_writes_the_figures(stable_study, tmp_path, cli):
     out = tmp_path / "m"
     code, stdout, _ = cli(
         [
             "margins",
-            str(gains_file / "g.json"),
+            str(stable_study / "g.json"),
             "--config",
-            str(gains_file / "small.toml"),
+            str(stable_study / "small.toml"),
             "--samples",
             "4",
             "--out",
@@ -299,9 +297,9 @@ def test_margins_command_prints_the_tables_and_writes_the_figures(gains_file, tm
         (["--samples", "0", "--no-corners"], "--no-corners: needs --samples >= 1"),
     ],
 )
-def test_margins_command_refuses_bad_input(gains_file, tmp_path, cli, flags, match):
+def test_margins_command_refuses_bad_input(stable_study, tmp_path, cli, flags, match):
     out = tmp_path / "m"
-    code, _, err = cli(["margins", str(gains_file / "g.json"), "--out", str(out), *flags])
+    code, _, err = cli(["margins", str(stable_study / "g.json"), "--out", str(out), *flags])
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and match in err
     assert not out.exists()

@@ -37,6 +37,9 @@ from tuner.tuning.specification import SPEC_COLUMNS, Specification
 
 SPEC = SimulationSpec(duration=1.0)
 BOX = UncertaintyBox.default()
+TUNED = CLGains(epsilon=2.2, c0=2.8)
+"""The 'tuned' candidate: an eps,c0 tune on the design model (its own values, not
+``_shared.DAMPED``: the numbers below were measured with it)."""
 
 
 # --------------------------------------------------------------------------- the bound
@@ -182,7 +185,7 @@ def test_box_without_volume_is_refused():
 # --------------------------------------------------------------------------- the run
 @pytest.fixture(scope="module")
 def mc():
-    tuned = cl_law(CLGains(epsilon=2.2, c0=2.8))
+    tuned = cl_law(TUNED)
     cands = [
         Candidate("tuned", tuned, SPEC),
         Candidate("paper", cl_law(), SPEC),
@@ -196,9 +199,7 @@ def mc():
 def test_metrics_equal_single_simulations(mc):
     plants = BOX.at_unit(mc.unit)
     for name, c in mc.controllers.items():
-        law = {"tuned": cl_law(CLGains(epsilon=2.2, c0=2.8)), "paper": cl_law(), "lqr": lqr_law()}[
-            name
-        ]
+        law = {"tuned": cl_law(TUNED), "paper": cl_law(), "lqr": lqr_law()}[name]
         spec = SPEC if name != "lqr" else SimulationSpec(duration=1.0, v_max=6.0)
         for i in (0, 7, 23):
             m = simulate(law, plants[i], spec).metrics()
@@ -227,7 +228,7 @@ def test_yield_and_bound_consistent(mc):
 @pytest.mark.slow
 def test_same_seed_same_plants_and_numbers(mc):
     again = run_monte_carlo(
-        [Candidate("tuned", cl_law(CLGains(epsilon=2.2, c0=2.8)), SPEC)],
+        [Candidate("tuned", cl_law(TUNED), SPEC)],
         BOX,
         samples=24,
         seed=4,
@@ -276,7 +277,7 @@ def test_sampled_loop_judges_every_step_by_the_spec():
     from tuner.sim.sampled_loop import discretise
     from tuner.tuning.specification import spec_rows
 
-    law = cl_law(CLGains(epsilon=2.2, c0=2.8))
+    law = cl_law(TUNED)
     spec = Specification(steps_deg=(50.0, 20.0))
     exp = SimulationSpec(duration=3.0)
     loop = LoopModel(n_modes=2)

@@ -20,12 +20,12 @@ import pytest
 
 control = pytest.importorskip("control")
 
+from _shared import GOOD, TABLE1, V_MAX  # noqa: E402
+
 from plant.design_model import linearise  # noqa: E402
 from plant.errors import ConfigError  # noqa: E402
-from plant.parameters import FlexibleLinkParams  # noqa: E402
 from plant.uncertainty import Scenario  # noqa: E402
 from tuner.control.baselines import lqr_law  # noqa: E402
-from tuner.control.cl_gains import CLGains  # noqa: E402
 from tuner.control.cl_law import cl_law  # noqa: E402
 from tuner.control.gains_file import load_gains_file, write_gains_file  # noqa: E402
 from tuner.sim.closed_loop import SimulationSpec, closed_loop_poles, simulate  # noqa: E402
@@ -42,12 +42,10 @@ from tuner.sim.sampled_loop import (  # noqa: E402
 from tuner.sim.statespace import to_statespace  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-# Well damped on both loops (tests/test_runner.py: the sampled 3-mode loop settles at
-# 1.40 s with 4 % overshoot); the unsaturated response is the one compared here.
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
-STEP = math.radians(5.0)  # ~0.1 V peak command: far from the 4.2 V clamp
+# _shared.GOOD is well damped on both loops; the unsaturated response is the one compared here.
+SMALL_STEP = math.radians(5.0)
+"""Not the paper's 50 deg ``_shared.STEP``: ~0.1 V peak command, far from the 4.2 V clamp."""
 DURATION = 6.0  # [s]: settled by ~1.4 s, so both the 0.5 s hold and the final value are met
-V_MAX = 4.2
 
 
 def _tip_info(sys_: control.StateSpace, T: object = None) -> dict[str, float]:
@@ -58,7 +56,7 @@ def _tip_info(sys_: control.StateSpace, T: object = None) -> dict[str, float]:
 # --------------------------------------------------------------------------- the design loop
 @pytest.fixture(scope="module")
 def design_record():
-    spec = SimulationSpec(theta_d=STEP, duration=DURATION, dt=1e-3, v_max=V_MAX)
+    spec = SimulationSpec(theta_d=SMALL_STEP, duration=DURATION, dt=1e-3, v_max=V_MAX)
     return simulate(cl_law(GOOD), spec=spec)
 
 
@@ -83,14 +81,14 @@ def test_design_step_info_agrees_with_our_metrics(design_record) -> None:
 
 def test_design_outputs_are_our_records_per_radian(design_record) -> None:
     res = design_record
-    y = control.step_response(to_statespace(GOOD), T=res.t).outputs[:, 0, :] * STEP
+    y = control.step_response(to_statespace(GOOD), T=res.t).outputs[:, 0, :] * SMALL_STEP
     for row, ours in zip(y, (res.tip, res.alpha, res.theta, res.v_cmd), strict=True):
         scale = np.max(np.abs(ours))
         assert np.max(np.abs(row - ours)) <= 1e-6 * scale
 
 
 def test_design_poles_are_those_of_a_plus_bk() -> None:
-    params = FlexibleLinkParams()
+    params = TABLE1
     for law in (cl_law(GOOD, params, "keep"), lqr_law()):
         A, B = linearise(params)
         expected = np.sort_complex(np.linalg.eigvals(A + B @ law.K[None, :]))
@@ -115,13 +113,15 @@ def test_dc_gains_follow_from_the_equilibrium() -> None:
 @pytest.fixture(scope="module")
 def sampled_record():
     plants = discretise([nominal_scenario()], LoopModel())
-    return simulate_sampled(cl_law(GOOD).K, plants, theta_d=STEP, duration=DURATION, v_max=V_MAX)
+    return simulate_sampled(
+        cl_law(GOOD).K, plants, theta_d=SMALL_STEP, duration=DURATION, v_max=V_MAX
+    )
 
 
 def test_sampled_step_info_agrees_with_our_metrics(sampled_record) -> None:
     rec = sampled_record
     ours = step_metrics(
-        rec.t, rec.tip[0], STEP, alpha=rec.alpha[0], v_cmd=rec.v_cmd[0], v_max=V_MAX
+        rec.t, rec.tip[0], SMALL_STEP, alpha=rec.alpha[0], v_cmd=rec.v_cmd[0], v_max=V_MAX
     )
     assert ours.saturated_fraction == 0.0 and ours.peak_command_V < 0.1 * V_MAX
     assert 1.0 < ours.settling_time_s < DURATION - 1.0
@@ -138,7 +138,7 @@ def test_sampled_outputs_are_our_records_per_radian(sampled_record) -> None:
     rec = sampled_record
     y = control.step_response(to_statespace(GOOD, model="sampled"), T=rec.t).outputs[:, 0, :]
     ours = (rec.tip, rec.alpha, rec.theta, rec.v_cmd, rec.alpha_meas)
-    for row, o in zip(y * STEP, ours, strict=True):
+    for row, o in zip(y * SMALL_STEP, ours, strict=True):
         assert np.max(np.abs(row - o[0])) <= 1e-9 * np.max(np.abs(o[0]))
 
 
@@ -153,7 +153,7 @@ def test_sampled_spectral_radius_is_the_loops() -> None:
 
 
 def test_sampled_scenario_sets_the_plant() -> None:
-    soft = Scenario(params=FlexibleLinkParams(), modal_damping=0.05, gauge_gain=0.9)
+    soft = Scenario(params=TABLE1, modal_damping=0.05, gauge_gain=0.9)
     rho = np.max(np.abs(control.poles(to_statespace(GOOD, model="sampled", scenario=soft))))
     expected = spectral_radius(cl_law(GOOD).K, discretise([soft], LoopModel()))[0]
     assert rho == pytest.approx(expected, rel=1e-12)
@@ -169,11 +169,11 @@ def test_the_default_loop_is_the_default_studys() -> None:
 
 # --------------------------------------------------------------------------- gains files
 def _gains_file(tmp_path: Path, loop: LoopModel, friction: str = "keep") -> Path:
-    K = cl_law(GOOD, FlexibleLinkParams(), friction).K
+    K = cl_law(GOOD, TABLE1, friction).K
     check = stability_check(K, loop, discretise_sets(loop, {"nominal": [nominal_scenario()]}))
     assert check.passed
     path = tmp_path / "gains.json"
-    write_gains_file(path, GOOD, FlexibleLinkParams(), friction=friction, validation=check.record())
+    write_gains_file(path, GOOD, TABLE1, friction=friction, validation=check.record())
     return path
 
 
@@ -193,7 +193,7 @@ def test_a_gains_file_gives_its_k_friction_and_recorded_loop(tmp_path: Path) -> 
 
 def test_a_gains_file_without_a_loop_block_uses_the_default_loop(tmp_path: Path) -> None:
     path = tmp_path / "bare.json"
-    write_gains_file(path, GOOD, FlexibleLinkParams())
+    write_gains_file(path, GOOD, TABLE1)
     loaded = load_gains_file(path, require_validation=False)
     sys_ = to_statespace(loaded, model="sampled")
     assert sys_.dt == pytest.approx(LoopModel().dt)
@@ -241,7 +241,7 @@ def test_bad_arguments_are_refused_naming_them(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"^loop: expected a LoopModel"):
         to_statespace(GOOD, model="sampled", loop={"n_modes": 2})
     with pytest.raises(ConfigError, match=r"^scenario: expected a plant.uncertainty.Scenario"):
-        to_statespace(GOOD, model="sampled", scenario=FlexibleLinkParams())
+        to_statespace(GOOD, model="sampled", scenario=TABLE1)
 
 
 def test_without_python_control_the_error_says_how_to_install_it(monkeypatch) -> None:

@@ -11,14 +11,12 @@ from pathlib import Path
 
 import pytest
 from _cli import run_cli
+from _configs import TINY_SWEEPS
+from _shared import V1_FILE
 
 from tuner.analysis.studies import STUDIES_DIR, check_study
 
-SWEEPS = (
-    '[study]\nkind = "paper_sweeps"\n[experiment]\nduration_s = 0.2\n'
-    "[[case]]\nfigure = 2\nepsilon = 30.0\nc0 = 0.2\n"
-)
-"""A one-case paper_sweeps config (0.2 s); a test appends or replaces lines."""
+SWEEPS = TINY_SWEEPS
 
 
 def test_every_shipped_study_config_passes_its_check() -> None:
@@ -120,8 +118,7 @@ ROBUSTNESS = '[study]\nkind = "robustness"\ngains = "{gains}"\n'
 def test_a_bad_robustness_config_is_refused_before_the_certificate(
     tmp_path, capsys, extra, message
 ) -> None:
-    gains = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
-    text = ROBUSTNESS.format(gains=gains)
+    text = ROBUSTNESS.format(gains=V1_FILE)
     if extra.startswith("[study]"):
         text = text + extra.removeprefix("[study]\n")
     else:
