@@ -265,20 +265,21 @@ def test_negated_theta_is_refused(logs, tmp_path, capsys, exp):
 
 
 @pytest.mark.slow
-def test_negated_gauge_is_refused(logs, tmp_path, capsys):
-    bad = _remap(logs["pulse"], tmp_path / "log.csv", alpha=("alpha", -1.0))
+@pytest.mark.parametrize(
+    ("column", "says", "not_says"),
+    [
+        ("alpha", ("gauge_sign",), "theta moves"),
+        # theta and alpha agree with each other, not with V: the motor leads (or both signs).
+        ("V_applied", ("motor", "alpha agrees with theta"), None),
+    ],
+    ids=["gauge", "voltage"],
+)
+def test_a_negated_gauge_or_voltage_is_refused(logs, tmp_path, capsys, column, says, not_says):
+    bad = _remap(logs["pulse"], tmp_path / "log.csv", **{column: (column, -1.0)})
     out = tmp_path / "p.toml"
     lines = _refused(["identify", str(bad), "--out", str(out)], out, capsys)
-    assert len(lines) == 2 and "gauge_sign" in lines[0] and "theta moves" not in lines[0]
-
-
-@pytest.mark.slow
-def test_negated_voltage_is_refused(logs, tmp_path, capsys):
-    # theta and alpha agree with each other, not with V: the motor leads (or both signs).
-    bad = _remap(logs["pulse"], tmp_path / "log.csv", V_applied=("V_applied", -1.0))
-    out = tmp_path / "p.toml"
-    lines = _refused(["identify", str(bad), "--out", str(out)], out, capsys)
-    assert len(lines) == 2 and "motor" in lines[0] and "alpha agrees with theta" in lines[0]
+    assert len(lines) == 2 and all(s in lines[0] for s in says), lines
+    assert not_says is None or not_says not in lines[0]
 
 
 @pytest.mark.slow
