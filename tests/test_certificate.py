@@ -1,4 +1,4 @@
-"""The robustness certificates (tuner/analysis/certificate.py): the design model's and, at the end,
+"""The robustness certificates (tuner/analysis/certificate/): the design model's and, at the end,
 the sampled loop's.
 
 Independent cross-checks of the design-model certificate:
@@ -24,6 +24,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 import scipy.linalg
+from _shared import STABLE, UNSTABLE, V_MAX
 
 from plant.design_model import linearise
 from plant.errors import ConfigError, SolverError
@@ -42,16 +43,20 @@ from tuner.analysis.certificate import (
     scenario_set,
     spectral_radius_of,
 )
+from tuner.analysis.certificate.lmi import bisect_decay_rate
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
+from tuner.sim.design_matrices import design_matrices
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
 from tuner.sim.sampled_loop import closed_loop_matrices as sampled_closed_loop
 
 BOX3 = UncertaintyBox.from_spec(
     {"B_eq": {"min": 0.002, "max": 0.015}, "K_t": {"rel": 0.1, "tie": ["K_m"]}, "R_m": {"rel": 0.1}}
 )
-GOOD = CLGains(epsilon=2.16248, c0=2.8296)  # a robust eps,c0 tune
+ROBUST = CLGains(epsilon=2.16248, c0=2.8296)
+"""A robust eps,c0 tune on the design model, certified on ``BOX3`` (not ``_shared.GOOD``, the
+all-mode gains of the sampled loop)."""
 BAD = CLGains(epsilon=2.0, c0=0.05)  # too little damping injection: two vertices unstable
 OPTS = CertificateOptions(samples=4, validation_samples=50)
 
@@ -66,8 +71,8 @@ def _eigs(K: np.ndarray, params: list[FlexibleLinkParams]) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def good():
-    K = cl_law(GOOD).K
-    return K, certify(K, GOOD, BOX3, options=OPTS)
+    K = cl_law(ROBUST).K
+    return K, certify(K, ROBUST, BOX3, options=OPTS)
 
 
 @pytest.fixture(scope="module")
@@ -128,10 +133,10 @@ def test_certified_gains_agree_with_eigenvalues(good):
 
 def test_single_scenario_rate_equals_eigenvalue_bound():
     nominal_only = UncertaintyBox.from_spec({"R_m": {"min": 2.6, "max": 2.6 * (1 + 1e-9)}})
-    K = cl_law(GOOD).K
+    K = cl_law(ROBUST).K
     cert = certify(
         K,
-        GOOD,
+        ROBUST,
         nominal_only,
         options=CertificateOptions(samples=0, validation_samples=0, rate_rtol=1e-4),
     )
@@ -180,7 +185,7 @@ def test_stable_but_not_quadratically_stable_is_reported_honestly():
 def test_energy_hessian_against_the_formulas(good):
     _, cert = good
     P_rows, _ = scenario_set(BOX3, vertices=True, samples=4, seed=OPTS.seed)
-    g = GOOD
+    g = ROBUST
     M_hat = np.linalg.inv(np.array([[g.a1, g.a2], [g.a2, g.a3]]))  # (35)
     r = (g.a2 + g.a3) / (g.a1 + g.a2)
     for row, hmin in zip(P_rows, cert.hessian_min_eig, strict=True):
@@ -200,7 +205,7 @@ def test_region_of_attraction_is_invariant_in_simulation(good):
     assert roa.status == "certified" and roa.amplitude_deg > 0
     assert roa.covers_step == (roa.amplitude_deg >= 50.0)
     # |H e| <= V_max on the ellipsoid: H P^{-1} H^T <= V_max^2
-    assert roa.H @ np.linalg.inv(roa.P) @ roa.H <= 4.2**2 * (1 + 1e-9)
+    assert roa.H @ np.linalg.inv(roa.P) @ roa.H <= V_MAX**2 * (1 + 1e-9)
     amp = math.radians(roa.amplitude_deg) * 0.999
     spec = SimulationSpec(theta_d=amp, duration=4.0)
     from tuner.control.linear_law import LinearLaw
@@ -225,7 +230,7 @@ def test_saturated_region_is_invariant_in_simulation():
     assert cert.certified and cert.roa.status == "certified"
     roa = cert.roa
     amp = math.radians(roa.amplitude_deg) * 0.999
-    assert abs(K[1]) * amp > 4.2  # the first command saturates: beyond the linear region
+    assert abs(K[1]) * amp > V_MAX  # the first command saturates: beyond the linear region
     from tuner.control.linear_law import LinearLaw
 
     for p in BOX3.vertices():
@@ -257,9 +262,9 @@ def test_option_errors(kwargs, match):
 
 def test_bad_K_and_voltage():
     with pytest.raises(ConfigError, match=r"K: expected shape \(4,\), got \(3,\)"):
-        certify(np.ones(3), GOOD, BOX3, options=OPTS)
+        certify(np.ones(3), ROBUST, BOX3, options=OPTS)
     with pytest.raises(ConfigError, match=r"voltage_limit_V: must be finite and > 0"):
-        certify(cl_law(GOOD).K, GOOD, BOX3, v_max=0.0, options=OPTS)
+        certify(cl_law(ROBUST).K, ROBUST, BOX3, v_max=0.0, options=OPTS)
 
 
 def test_solver_failure_is_reported_never_certified(monkeypatch):
@@ -271,7 +276,7 @@ def test_solver_failure_is_reported_never_certified(monkeypatch):
         SolverError,
         match=r"certify: cvxpy/CLARABEL failed on the Lyapunov LMIs \(status: solver_error",
     ):
-        certify(cl_law(GOOD).K, GOOD, BOX3, options=OPTS)
+        certify(cl_law(ROBUST).K, ROBUST, BOX3, options=OPTS)
 
 
 def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
@@ -300,12 +305,9 @@ def test_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
 # eigenvalues of every scenario from tuner.sim.sampled_loop.spectral_radius (a different path
 # from the certificate's); the returned P against the Lyapunov inequality in the raw loop
 # coordinates; the unstable scenarios named against the eigenvalues.
-STABLE = CLGains(a1=100.0, a2=-65.0, a3=65.0, epsilon=3.6, c0=2.4)
-"""Stable on the sampled 3-mode loop, both readings, at all 2048 vertices of the default box,
-256 Sobol and 2000 iid samples (max spectral radius 0.99847: decay >= 1.53 1/s)."""
-UNSTABLE = CLGains(a1=108.0, a2=-82.24441757, a3=158.2637876, epsilon=0.22473565, c0=3.33722938)
-"""K = [14.04, -1.466, 1.510, 0.0565]: unstable on the sampled 3-mode loop (gauge: 2234 of
-the 2304 default scenarios)."""
+# _shared.STABLE is stable on the sampled 3-mode loop, both readings, at all 2048 vertices of
+# the default box, 256 Sobol and 2000 iid samples (max spectral radius 0.99847: decay >= 1.53
+# 1/s); _shared.UNSTABLE is unstable there (gauge: 2234 of the 2304 default scenarios).
 NO_FREQ_BOX = UncertaintyBox.from_spec(
     {
         "B_eq": {"min": 0.002, "max": 0.015},
@@ -527,9 +529,9 @@ def test_sampled_unverifiable_solver_answer_is_not_a_certificate(monkeypatch):
 def test_sampled_inconsistent_check_raises(monkeypatch):
     """A verified contraction below a spectral radius is impossible: it is reported as a
     solver error instead of a certificate."""
-    import tuner.analysis.certificate as certificate
+    import tuner.analysis.certificate.sampled as sampled
 
-    monkeypatch.setattr(certificate, "lyapunov_contraction", lambda P, A: np.zeros(A.shape[0]))
+    monkeypatch.setattr(sampled, "lyapunov_contraction", lambda P, A: np.zeros(A.shape[0]))
     with pytest.raises(SolverError, match=r"is below its spectral radius"):
         certify_sampled(cl_law(STABLE).K, NO_FREQ_BOX, options=SOPTS)
 
@@ -547,3 +549,72 @@ def test_design_verdict_names_the_model(good):
     assert cert.verdict.startswith(f"CERTIFIED on the {DESIGN_MODEL_LABEL}: ")
     assert cert.document()["model"] == DESIGN_MODEL_LABEL
     assert cert.markdown().startswith("**CERTIFIED on the design model (continuous")
+
+
+# =========================================================================== the package
+class _Edge:
+    """A decay problem feasible up to the rate ``edge``; a feasible target verifies at
+    ``verify`` times itself (a solver that lands a little inside its target)."""
+
+    def __init__(self, edge: float, verify: float) -> None:
+        self.edge, self.verify, self.best_decay, self.targets = edge, verify, 0.0, []
+
+    def attempt(self, target: float) -> tuple[bool, str]:
+        self.targets.append(target)
+        if target > self.edge:
+            return False, "infeasible"
+        self.best_decay = max(self.best_decay, self.verify * target)
+        return True, "feasible"
+
+
+@pytest.mark.parametrize("trust_target", [True, False])
+@pytest.mark.parametrize("verify", [1.0, 0.99])
+def test_the_one_bisection_closes_on_the_feasibility_edge(trust_target, verify):
+    """Both certificates' bisection (lmi.bisect_decay_rate, used by certify with the solver's
+    verdict steering and by certify_sampled with verified rates only): the best verified
+    rate ends within the bracket's tolerance below the edge, never above it, and every
+    target stays inside (0, hi]."""
+    edge, hi, rtol = 0.37, 1.0, 1e-3
+    problem = _Edge(edge, verify)
+    first = bisect_decay_rate(
+        problem, 1e-3, hi, rtol=rtol, steps=60, trust_target=trust_target,
+        progress=lambda _: None, desc="test", unit=" 1/s",
+    )  # fmt: skip
+    assert first == "feasible"
+    assert verify * edge * (1 - 3 * rtol) <= problem.best_decay <= edge
+    assert all(0 < t <= hi for t in problem.targets)
+    # infeasible already at the first target: nothing to bisect, one SDP
+    none = _Edge(1e-4, verify)
+    out = bisect_decay_rate(
+        none, 1e-3, hi, rtol=rtol, steps=60, trust_target=trust_target,
+        progress=lambda _: None, desc="test", unit=" 1/s",
+    )  # fmt: skip
+    assert out == "infeasible" and none.targets == [1e-3] and none.best_decay == 0.0
+
+
+def test_design_matrices_are_the_linearised_design_model():
+    """tuner.sim.design_matrices (no gain argument: the closed loop is A + B K, formed by the
+    caller) against plant.design_model.linearise row by row."""
+    P_rows, _ = scenario_set(BOX3, vertices=True, samples=3)
+    A, B = design_matrices(P_rows)
+    assert A.shape == (P_rows.shape[0], 4, 4) and B.shape == (P_rows.shape[0], 4, 1)
+    for i, row in enumerate(P_rows):
+        A_i, B_i = linearise(FlexibleLinkParams.from_vector(row))
+        np.testing.assert_allclose(A[i], A_i, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(B[i], np.reshape(B_i, (4, 1)), rtol=1e-12, atol=1e-12)
+
+
+def test_the_verdicts_and_options_load_no_solver():
+    """Importing the package, its options, scenario sets and report (the verdict types) does
+    not import cvxpy; only the certificates that solve do."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys; import tuner.analysis.certificate as c; "
+        "import tuner.analysis.certificate.report, tuner.analysis.certificate.scenarios; "
+        "c.Certificate, c.SampledCertificateOptions, c.MODELS, c.certified_step_text; "
+        "print('cvxpy' in sys.modules); c.certify_sampled; print('cvxpy' in sys.modules)"
+    )
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ["False", "True"]

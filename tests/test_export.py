@@ -8,6 +8,7 @@ import ast
 import copy
 import hashlib
 import importlib.util
+import inspect
 import itertools
 import json
 import math
@@ -22,22 +23,15 @@ from types import ModuleType
 import numpy as np
 import pytest
 from _cli import run_cli
+from _shared import GOOD, PASSED_500, TABLE1, V1_FILE
 
 from plant.errors import GainsFileError
-from plant.parameters import FlexibleLinkParams
 from tuner.cli.handoff import EXPORT_TARGETS
-from tuner.control import export
-from tuner.control.cl_gains import CLGains
+from tuner.control import export, sampled_law
 from tuner.control.gains_file import gains_document, load_gains_file, write_gains_file
 from tuner.control.gains_format import migrate
 from tuner.controller import Controller
 
-V1_FILE = Path(__file__).with_name("data") / "gains_v1_default_tune.json"
-"""A real version-1 file: the default `cltune tune` of 2026-12-15 (commit 1759cd2)."""
-TABLE1 = FlexibleLinkParams()
-GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)
-LOOP_500 = {"rate_hz": 500.0, "filter_cutoff_hz": 40.0, "filter_damping": 0.8, "delay_samples": 0}
-PASSED = {"verdict": "pass", "model": "test", "loop": LOOP_500}
 V1_VERDICT = (
     "none: its validation record (version 1) is not bound to the gains, K and loop beside it "
     "(exported unvalidated)"
@@ -52,7 +46,7 @@ CC_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
 def gains_500(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A version-2 file validated on a 500 Hz loop with 40 Hz filters (not the defaults)."""
     return write_gains_file(
-        tmp_path_factory.mktemp("g") / "gains.json", GOOD, TABLE1, validation=PASSED
+        tmp_path_factory.mktemp("g") / "gains.json", GOOD, TABLE1, validation=PASSED_500
     )
 
 
@@ -296,6 +290,21 @@ def test_the_python_module_uses_only_the_standard_library(tmp_path, capsys, gain
     assert mod.alpha_from_gauge_volts(1.0) == 0.0254 / TABLE1.L_link
 
 
+def test_the_python_module_checks_the_range_with_the_sampled_laws_own_function(
+    tmp_path, capsys, gains_500
+) -> None:
+    """One implementation of the sensor-fault range: the export carries the source of
+    ``tuner.control.sampled_law.sample_in_range``, which the in-process law calls too."""
+    assert _export(gains_500, "python", tmp_path, capsys)[0] == 0
+    text = (tmp_path / "cltune_gains.py").read_text(encoding="utf-8")
+    assert inspect.getsource(sampled_law.sample_in_range) in text
+    mod = _import(tmp_path / "cltune_gains.py", "cltune_gains_range")
+    edge = (sampled_law.THETA_MAX_RAD, sampled_law.ALPHA_MAX_RAD, -sampled_law.THETA_MAX_RAD)
+    for sample in (edge, (0.0, math.nan, 0.0), (0.0, 1.6, 0.0), (700.0, 0.0, 0.0)):
+        assert mod.sample_in_range(*sample) == sampled_law.sample_in_range(*sample)
+    assert mod.sample_in_range(*edge) and not mod.sample_in_range(0.0, 1.6, 0.0)
+
+
 # --------------------------------------------------------------------------- the same law
 @pytest.fixture(scope="module")
 def sequences(gains_500) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -348,31 +357,12 @@ def test_the_c_header_compiles_and_steps_the_law_of_the_controller(
     cc = shutil.which("cc")
     if cc is None:
         pytest.skip("no C compiler (cc) on this machine")
-    assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
-    header = tmp_path / "cltune_gains.h"
-    driver = tmp_path / "driver.c"
-    driver.write_text(DRIVER_C, encoding="utf-8")
-    other = tmp_path / "other.c"  # a second translation unit: header-only, include guard
-    other.write_text(OTHER_C, encoding="utf-8")
-    exe = tmp_path / "driver"
-    subprocess.run(
-        [cc, *CC_FLAGS, "-I", str(tmp_path), str(driver), str(other), "-o", str(exe)],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    data = tmp_path / "in.bin"
-    with data.open("wb") as fh:
-        np.array([len(sequences)], dtype=np.int32).tofile(fh)
-        for theta, alpha, theta_d, _ in sequences:
-            np.array([theta.size], dtype=np.int32).tofile(fh)
-            np.concatenate([theta, alpha, theta_d]).astype(np.float64).tofile(fh)
-    result = tmp_path / "out.bin"
-    run = subprocess.run([str(exe), str(data), str(result)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr
-    err = _max_error(np.fromfile(result, dtype=np.float64), sequences)
+    cases = [np.vstack([theta, alpha, theta_d]) for theta, alpha, theta_d, _ in sequences]
+    steps, _ = _run_c_export(cc, gains_500, tmp_path, capsys, cases)
+    err = _max_error(np.concatenate([volts for volts, _ in steps]), sequences)
     print(f"max |C - Controller| over {len(sequences)} sequences: {err:.3g} V")
     assert err <= TOL_V
+    header = tmp_path / "cltune_gains.h"
     assert "#ifndef CLTUNE_GAINS_H" in header.read_text(encoding="utf-8")
 
 
@@ -400,13 +390,14 @@ DRIVER_C = r"""
 
 double other_first_volts(void);
 
-/* in.bin: int32 count, then per sequence int32 n and 3n doubles (theta, alpha, theta_d);
-   out.bin: the volts of every step, one state reset before each sequence. */
+/* in.bin: int32 count, then per sequence int32 n and 3n doubles (theta, alpha, theta_d),
+   then int32 m and m commands; out.bin: per step of every sequence the volts and st.fault
+   (as a double), one state reset before each sequence, then cltune_clamp of each command. */
 int main(int argc, char **argv)
 {
     FILE *in, *out;
     int n_seq, n, i, k;
-    double *buf;
+    double *buf, row[2];
     cltune_state st;
     if (argc != 3) return 2;
     in = fopen(argv[1], "rb");
@@ -419,10 +410,17 @@ int main(int argc, char **argv)
         if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
         cltune_reset(&st);
         for (k = 0; k < n; k++) {
-            double v = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
-            if (fwrite(&v, sizeof v, 1, out) != 1) return 5;
+            row[0] = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
+            row[1] = (double)st.fault;
+            if (fwrite(row, sizeof row[0], 2, out) != 2) return 5;
         }
         free(buf);
+    }
+    if (fread(&n, sizeof n, 1, in) != 1 || n < 0) return 4;
+    for (k = 0; k < n; k++) {
+        if (fread(row, sizeof row[0], 1, in) != 1) return 4;
+        row[1] = cltune_clamp(row[0]);
+        if (fwrite(&row[1], sizeof row[1], 1, out) != 1) return 5;
     }
     if (other_first_volts() != 0.0) return 6;
     fclose(in);
@@ -440,6 +438,42 @@ double other_first_volts(void)
     return cltune_step(&st, 0.0, 0.0, 0.0);
 }
 """
+
+
+def _run_c_export(
+    cc: str, gains: Path, tmp_path: Path, capsys, cases: list[np.ndarray], commands=()
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[float]]:
+    """The C export of ``gains`` compiled (strict flags, with a second translation unit) with
+    DRIVER_C and run on ``cases`` (each (3, n): theta, alpha, theta_d): per case the volts and
+    the fault flag of every step, and cltune_clamp of each of ``commands``."""
+    assert _export(gains, "c", tmp_path, capsys)[0] == 0
+    driver = tmp_path / "driver.c"
+    driver.write_text(DRIVER_C, encoding="utf-8")
+    other = tmp_path / "other.c"  # a second translation unit: header-only, include guard
+    other.write_text(OTHER_C, encoding="utf-8")
+    exe = tmp_path / "driver"
+    subprocess.run(
+        [cc, *CC_FLAGS, "-I", str(tmp_path), str(driver), str(other), "-o", str(exe)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    data = tmp_path / "in.bin"
+    with data.open("wb") as fh:
+        np.array([len(cases)], dtype=np.int32).tofile(fh)
+        for samples in cases:
+            np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
+            samples.astype(np.float64).tofile(fh)
+        np.array([len(commands)], dtype=np.int32).tofile(fh)
+        np.array(commands, dtype=np.float64).tofile(fh)
+    result = tmp_path / "out.bin"
+    run = subprocess.run([str(exe), str(data), str(result)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = np.fromfile(result, dtype=np.float64)
+    clamped = rows[rows.size - len(commands) :].tolist()
+    rows = rows[: rows.size - len(commands)].reshape(-1, 2)
+    sizes = np.cumsum([0] + [c.shape[1] for c in cases])
+    return [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)], clamped
 
 
 # --------------------------------------------------------------------------- refusals
@@ -495,7 +529,7 @@ def test_an_unvalidated_file_needs_accept_unvalidated(tmp_path, capsys) -> None:
 
 
 def test_a_failed_validation_is_exported_only_when_accepted_and_says_so(tmp_path, capsys) -> None:
-    failed = {**PASSED, "verdict": "fail", "reason": "unstable at corner 3"}
+    failed = {**PASSED_500, "verdict": "fail", "reason": "unstable at corner 3"}
     path = tmp_path / "g.json"
     path.write_text(json.dumps(gains_document(GOOD, TABLE1, validation=failed)), encoding="utf-8")
     code, _, err = _export(path, "c", tmp_path / "out", capsys)
@@ -544,47 +578,6 @@ def test_the_provenance_keeps_an_awkward_source_path(tmp_path, capsys, gains_500
 
 
 # --------------------------------------------------------------------------- sensor faults
-FAULT_DRIVER_C = r"""
-#include <stdio.h>
-#include <stdlib.h>
-#include "cltune_gains.h"
-
-/* As DRIVER_C (one state, reset before each sequence), writing per step the volts and
-   st.fault (as a double). */
-int main(int argc, char **argv)
-{
-    FILE *in, *out;
-    int n_seq, n, i, k;
-    double *buf, row[2];
-    cltune_state st;
-    if (argc != 3) return 2;
-    in = fopen(argv[1], "rb");
-    out = fopen(argv[2], "wb");
-    if (in == NULL || out == NULL) return 3;
-    if (fread(&n_seq, sizeof n_seq, 1, in) != 1) return 4;
-    for (i = 0; i < n_seq; i++) {
-        if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
-        buf = malloc(3 * (size_t)n * sizeof *buf);
-        if (buf == NULL || fread(buf, sizeof *buf, 3 * (size_t)n, in) != 3 * (size_t)n) return 4;
-        cltune_reset(&st);
-        for (k = 0; k < n; k++) {
-            row[0] = cltune_step(&st, buf[k], buf[n + k], buf[2 * n + k]);
-            row[1] = (double)st.fault;
-            if (fwrite(row, sizeof row[0], 2, out) != 2) return 5;
-        }
-        free(buf);
-    }
-    /* then int32 m and m commands: cltune_clamp of each */
-    if (fread(&n, sizeof n, 1, in) != 1 || n < 1) return 4;
-    for (k = 0; k < n; k++) {
-        if (fread(row, sizeof row[0], 1, in) != 1) return 4;
-        row[1] = cltune_clamp(row[0]);
-        if (fwrite(&row[1], sizeof row[1], 1, out) != 1) return 5;
-    }
-    fclose(in);
-    return fclose(out) == 0 ? 0 : 5;
-}
-"""
 COMMANDS = (math.nan, math.inf, -math.inf, 5.0, -5.0, 1.25, -0.0, 4.2)
 """Commands for the three clamps: NaN gives 0 V, the others clip to +-4.2 V."""
 
@@ -643,29 +636,10 @@ def test_a_bad_sensor_sample_gives_zero_volts_and_a_latched_fault_in_all_three(
         assert np.all(np.isfinite(ctl._law.f_theta._s)) and np.all(np.isfinite(ctl._law.f_alpha._s))
     cc = shutil.which("cc")
     if cc is not None:  # the C header, compiled as the other export tests do
-        assert _export(gains_500, "c", tmp_path, capsys)[0] == 0
-        (tmp_path / "fault.c").write_text(FAULT_DRIVER_C, encoding="utf-8")
-        exe = tmp_path / "fault"
-        subprocess.run(
-            [cc, *CC_FLAGS, "-I", str(tmp_path), str(tmp_path / "fault.c"), "-o", str(exe)],
-            check=True,
-            capture_output=True,
-            text=True,
+        cases_3n = [samples for samples, _ in cases]
+        results["c"], clamped["c"] = _run_c_export(
+            cc, gains_500, tmp_path, capsys, cases_3n, COMMANDS
         )
-        with (tmp_path / "in.bin").open("wb") as fh:
-            np.array([len(cases)], dtype=np.int32).tofile(fh)
-            for samples, _ in cases:
-                np.array([samples.shape[1]], dtype=np.int32).tofile(fh)
-                samples.astype(np.float64).tofile(fh)
-            np.array([len(COMMANDS)], dtype=np.int32).tofile(fh)
-            np.array(COMMANDS, dtype=np.float64).tofile(fh)
-        run = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(tmp_path / "out.bin")])
-        assert run.returncode == 0
-        rows = np.fromfile(tmp_path / "out.bin", dtype=np.float64)
-        clamped["c"] = rows[-len(COMMANDS) :].tolist()
-        rows = rows[: -len(COMMANDS)].reshape(-1, 2)
-        sizes = np.cumsum([0] + [s.shape[1] for s, _ in cases])
-        results["c"] = [(rows[a:b, 0], rows[a:b, 1]) for a, b in itertools.pairwise(sizes)]
     for i, (samples, k) in enumerate(cases):
         volts, faults = results["controller"][i]
         for name in results:

@@ -118,13 +118,14 @@ def test_a_yield_is_100_only_without_failures() -> None:
 def test_validate_shows_a_bar_on_a_terminal_and_none_quiet_or_in_a_log(
     tmp_path, capsys, monkeypatch
 ) -> None:
-    from plant.parameters import FlexibleLinkParams
+    from _shared import TABLE1
+
     from tuner.cli import main
     from tuner.control.cl_gains import PAPER_GAINS
     from tuner.control.gains_file import write_gains_file
 
     gains = tmp_path / "paper.json"
-    write_gains_file(gains, PAPER_GAINS, FlexibleLinkParams())
+    write_gains_file(gains, PAPER_GAINS, TABLE1)
     argv = ["validate", str(gains), "--samples", "30", "--workers", "1"]
 
     assert main([*argv, "--out", str(tmp_path / "log")]) == 0
@@ -152,17 +153,19 @@ def test_the_validate_yield_line_is_100_only_without_violations(violating, shown
 
     import numpy as np
 
-    from tuner.analysis.montecarlo import YieldSpec, _controller_result
+    from tuner.analysis.montecarlo import _controller_result
     from tuner.sim.metrics import METRIC_NAMES
+    from tuner.tuning.specification import Specification
 
     n = 10000
     metrics = np.zeros((n, len(METRIC_NAMES)))
-    metrics[:, METRIC_NAMES.index("settling_time_s")] = 1.0  # within the default 1.5 s
+    metrics[:, METRIC_NAMES.index("settling_time_s")] = 1.0  # settled
     metrics[:violating, METRIC_NAMES.index("settling_time_s")] = np.inf  # never settles
     law = SimpleNamespace(K=np.zeros(4), label="test law")
     candidate = SimpleNamespace(name="tuned", law=law, spec=SimpleNamespace(v_max=4.2))
     lines: list[str] = []
-    result = _controller_result(candidate, metrics, YieldSpec(), 0.99, lines.append)
+    spec = Specification()
+    result = _controller_result(candidate, metrics, METRIC_NAMES, spec, 0.99, lines.append)
     assert result.violations == violating
     assert f"yield {shown} ({violating} of {n} violate" in lines[0]
 

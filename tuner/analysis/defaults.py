@@ -15,7 +15,6 @@ __all__ = [
     "CERTIFICATE_VALIDATION_SEED",
     "CERTIFY_MODELS",
     "MONTE_CARLO_CONFIDENCE",
-    "MONTE_CARLO_LIMITS",
     "MONTE_CARLO_SAMPLES",
     "MONTE_CARLO_SEED",
     "PARETO_ALPHA_LIMITS",
@@ -43,13 +42,9 @@ ROA_DECAY = 0.01
 """Default decay rate the design certificate's invariant ellipsoid must guarantee [1/s]."""
 
 # --------------------------------------------------------------------------- Monte Carlo
-MONTE_CARLO_LIMITS: dict[str, float] = {
-    "settling_time_s": 1.5,
-    "peak_tip_deflection_deg": 10.0,
-}
-"""The default yield spec: settle (2% band) within 1.5 s, peak tip deflection at most 10 deg."""
 MONTE_CARLO_SAMPLES = 1000
-"""Default number of iid plants of a validation."""
+"""Default number of iid plants of a validation (the default study's ``[montecarlo]``
+table says the same for ``validate``)."""
 MONTE_CARLO_SEED = 2027
 """Default seed of those plants (differs from the tune's seeds)."""
 MONTE_CARLO_CONFIDENCE = 0.99

@@ -103,7 +103,7 @@ class ExitCode(enum.IntEnum):
         "identified and written, but an estimate's 95 % confidence interval is wider than "
         "its tolerance (identify)",
     )
-    VALIDATION_FAILED = 10, "validation failed (validate --fidelity high)"
+    VALIDATION_FAILED = 10, "validation failed: a plant outside the spec (validate)"
     GAINS_REFUSED = (
         11,
         "the simulated gains would be refused by a controller: no gains file written (simulate)",

@@ -14,6 +14,7 @@ record cut short) has settling time ``inf``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -26,6 +27,7 @@ __all__ = [
     "DEFAULT_SETTLE_HOLD_S",
     "METRIC_NAMES",
     "StepMetrics",
+    "metric_summary",
     "settling_time",
     "step_metrics",
     "step_metrics_batch",
@@ -282,17 +284,44 @@ def step_metrics(
         Records of different lengths or shorter than 2 samples, times not increasing, or a
         bad theta_d, v_max, band or settle_hold_s.
     """
-    t = np.asarray(t, dtype=float)
-    tip = np.asarray(tip, dtype=float)
-    alpha = np.asarray(alpha, dtype=float)
-    v_cmd = np.asarray(v_cmd, dtype=float)
-    n = t.size
-    if n < 2 or tip.shape != (n,) or alpha.shape != (n,) or v_cmd.shape != (n,):
-        raise ConfigError(
-            f"record: expected t, tip, alpha, v_cmd of one length >= 2, got "
-            f"{t.shape}, {tip.shape}, {alpha.shape}, {v_cmd.shape}"
-        )
-    _check_common(t, theta_d, v_max, band)
-    hold = _check_hold(settle_hold_s)
-    row = _metrics_rows(t, tip[None], theta_d, alpha[None], v_cmd[None], v_max, band, hold)[0]
+    shapes = [np.shape(x) for x in (t, tip, alpha, v_cmd)]
+    if np.size(t) < 2 or any(shape != (np.size(t),) for shape in shapes):
+        got = ", ".join(str(shape) for shape in shapes)
+        raise ConfigError(f"record: expected t, tip, alpha, v_cmd of one length >= 2, got {got}")
+    row = step_metrics_batch(
+        t,
+        np.atleast_2d(tip),
+        theta_d,
+        alpha=np.atleast_2d(alpha),
+        v_cmd=np.atleast_2d(v_cmd),
+        v_max=v_max,
+        band=band,
+        settle_hold_s=settle_hold_s,
+    )[0]
     return StepMetrics(**{k: float(v) for k, v in zip(METRIC_NAMES, row, strict=True)})
+
+
+def metric_summary(rows: np.ndarray, names: Sequence[str] = METRIC_NAMES) -> dict[str, Any]:
+    """The worst / median table of metric rows, the one summary of cltune's records.
+
+    ``rows`` (n, len(names)) holds one record per row, columns named ``names`` (default
+    :data:`METRIC_NAMES`; the first column is the settling time). Returns ``count``, per
+    column ``worst`` (max), ``median``, ``best`` (min) and ``mean`` (``inf`` when a value is
+    not finite), and ``settled_fraction`` (share of finite settling times; 1 without rows).
+    """
+    rows = np.asarray(rows, dtype=float).reshape(-1, len(names))
+    n = int(rows.shape[0])
+    out: dict[str, Any] = {"count": n}
+    for j, key in enumerate(names):
+        vals = rows[:, j]
+        if not n:
+            out[key] = {"worst": math.nan, "median": math.nan, "best": math.nan, "mean": math.nan}
+            continue
+        out[key] = {
+            "worst": float(np.max(vals)),
+            "median": float(np.median(vals)),
+            "best": float(np.min(vals)),
+            "mean": float(np.mean(vals)) if np.all(np.isfinite(vals)) else math.inf,
+        }
+    out["settled_fraction"] = float(np.mean(np.isfinite(rows[:, 0]))) if n else 1.0
+    return out
