@@ -138,7 +138,7 @@ def test_a_record_without_a_binding_does_not_validate(doc, tmp_path) -> None:
     path = write_json(tmp_path / "g.json", doc)
     with pytest.raises(GainsFileError, match="refused: its validation record is not bound") as e:
         Controller.from_file(path)
-    assert "cltune simulate --gains FILE" in str(e.value)
+    assert "cltune simulate FILE" in str(e.value)
     assert (
         Controller.from_file(path, require_validation=False).K.tolist()
         == (doc["state_feedback"]["K"])

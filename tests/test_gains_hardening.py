@@ -280,7 +280,7 @@ def test_gains_refused_is_a_documented_exit_code() -> None:
 @pytest.mark.slow
 def test_simulate_never_replaces_a_gains_file(tmp_path, capsys) -> None:
     # The issue: `simulate --out T` replaced a tuned T/gains.json with the paper gains, and
-    # `simulate --gains T/gains.json --voltage-limit 12 --out T` rewrote it in place. The
+    # `simulate T/gains.json --voltage-limit 12 --out T` rewrote it in place. The
     # metrics and figure of the kept result stay too (the folder stays consistent).
     out = tmp_path / "T"
     tuned = CLGains(a1=108.0, a2=-90.0, a3=95.0, epsilon=25.0, c0=0.3)

@@ -442,7 +442,7 @@ def validation_problem(validation: Any) -> str:
 
 
 REVALIDATE = (
-    "re-validate it (`cltune tune`, or `cltune simulate --gains FILE` writes the gains with a "
+    "re-validate it (`cltune tune`, or `cltune simulate FILE` writes the gains with a "
     "fresh check on the default loop), or pass --accept-unvalidated to use it anyway"
 )
 """What a refusal of an unvalidated file tells to do (`cltune validate` writes no file)."""
