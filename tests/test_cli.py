@@ -156,13 +156,15 @@ def test_an_unsettled_run_is_inf_in_every_json_it_writes(tmp_path, capsys) -> No
     sim = _read_json(tmp_path / "sim" / "metrics.json")
     assert sim["settling_time_s"] == "inf"
     gains = tmp_path / "sim" / "gains.json"
-    argv = ["validate", str(gains), "--samples", "4", "--workers", "1", "--quiet"]
-    assert _run([*argv, "--out", str(tmp_path / "mc")], capsys)[0] == 0
+    argv = ["validate", str(gains), "--fidelity", "design", "--samples", "4", "--workers", "1"]
+    # never settled: outside any spec, so the validation fails (and says so), files written
+    code = _run([*argv, "--quiet", "--out", str(tmp_path / "mc")], capsys)[0]
+    assert code == ExitCode.VALIDATION_FAILED
     mc = _read_json(tmp_path / "mc" / "montecarlo.json")
     settling = mc["controllers"]["tuned"]["metrics"]["settling_time_s"]
-    assert settling["max"] == settling["min"] == "inf" and settling["non_finite"] == 4
-    assert settling["mean_finite"] == "nan"  # the mean of no finite values
-    assert mc["controllers"]["tuned"]["settled_fraction"] == 0.0
+    assert settling == {"worst": "inf", "median": "inf", "best": "inf", "mean": "inf"}
+    tuned = mc["controllers"]["tuned"]
+    assert tuned["settled_fraction"] == 0.0 and tuned["violations"] == tuned["samples"] == 4
 
 
 @pytest.mark.slow
