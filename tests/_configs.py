@@ -21,8 +21,11 @@ modal_damping = { min = 0.01, max = 0.02 }
 """
 """K_st +-2 %, modal damping 1-2 % (4 corners): a tiny sampled-loop tune passes its check."""
 
-TINY_SAMPLED = (
+TINY_WEIGHTED = (
     """
+[loop]
+model = "design"
+n_modes = 1
 [experiment]
 duration_s = 1.0
 """
@@ -36,7 +39,10 @@ max_iter = 30
 jit = "off"
 """
 )
-"""A 3-scenario, 1 s study on the sampled loop in the narrow box (VM, no multistart)."""
+"""A 3-scenario, 1 s study of the weighted objective on the design model in the narrow box
+(VM, no multistart). Its loop that runs has one link mode (``loop.n_modes = 1``), on which
+gains tuned on the one-mode design model pass the stability gate (on the 3-mode loop they are
+spillover-unstable: tests/test_tune_cli.py, test_default_box_refuses_spillover_unstable_gains)."""
 
 TINY_SPEC = (
     """

@@ -188,11 +188,11 @@ def test_the_box_and_spec_a_tune_checked_on_are_bound(study_config, tmp_path) ->
     """The tune's validation record holds the box its hold-out set and corners came from
     (the provenance's box) and the spec it was checked to, so widening or narrowing either
     after validation is refused."""
-    from _configs import TINY_SAMPLED
+    from _configs import TINY_WEIGHTED
 
     from tuner.tuning.shipping import ship_gains
 
-    cfg = dataclasses.replace(study_config(TINY_SAMPLED), objective="spec")
+    cfg = dataclasses.replace(study_config(TINY_WEIGHTED), objective="spec")
     record = {**PASSED, "loop": cfg.loop.to_dict()}
     assert ship_gains(
         tmp_path,

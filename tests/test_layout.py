@@ -25,24 +25,15 @@ REPO = Path(__file__).resolve().parents[1]
 USER_API = (
     "tune run_tune_job simulate simulate_batch load_gains_file write_gains_file "
     "load_tune_config TuneConfig TuneResult CLGains PAPER_GAINS LinearLaw step_metrics "
-    "StepMetrics SimulationSpec SimulationResult certify Certificate run_monte_carlo "
+    "StepMetrics SimulationSpec SimulationResult certify certify_design Certificate "
+    "SampledCertificate run_monte_carlo "
     "validate_high_fidelity run_rig CltuneError ConfigError GainsError GainsFileError "
     "SolverError RigError RigUnavailableError"
 ).split()
 """Names the top-level API must offer (issue 12, "No side effects on import")."""
 
-EXPORTED_BEFORE = (
-    "FRICTION_MODES GAIN_NAMES METRIC_NAMES PAPER_GAINS CLGains LinearLaw LoadedGains "
-    "ObjectiveWeights Poles SimulationResult SimulationSpec StepMetrics TuneConfig TuneProblem "
-    "TuneResult build_problem cl_construction cl_energy_function cl_gain_function cl_law "
-    "closed_loop_poles closed_loop_rhs load_gains_file load_tune_config lqr_law pfl_law "
-    "positivity_violations run_tune_job simulate simulate_batch step_metrics "
-    "trajectory_function tune write_gains_file"
-).split()
-"""``tuner.__all__`` before the API was made lazy: each name must still import."""
-
 BUILDERS = {"build_problem", "cl_construction", "closed_loop_rhs", "trajectory_function"}
-"""CasADi builders: importable from ``tuner`` for old code, not part of its API."""
+"""CasADi builders: not part of the API (import them from their modules)."""
 
 
 def _fresh_python(code: str, **env: str) -> str:
@@ -97,9 +88,10 @@ def test_importing_any_module_keeps_the_users_backend() -> None:
 
 # --------------------------------------------------------------------------- the API
 def test_every_name_of_the_api_map_resolves_to_its_module() -> None:
-    for name, module in {**tuner._API, **tuner._ALSO}.items():
-        value = getattr(importlib.import_module(module), name, None)
-        assert value is not None, f"tuner.{name}: {module} has no {name}"
+    for name, where in tuner._API.items():
+        module, _, attribute = where.partition(":")
+        value = getattr(importlib.import_module(module), attribute or name, None)
+        assert value is not None, f"tuner.{name}: {module} has no {attribute or name}"
         assert getattr(tuner, name) is value, name
 
 
@@ -107,14 +99,21 @@ def test_all_is_the_user_facing_api() -> None:
     assert tuner.__all__ == sorted(tuner._API)
     assert set(USER_API) <= set(tuner.__all__)
     assert not BUILDERS & set(tuner.__all__)
-    assert not set(tuner._API) & set(tuner._ALSO)
     assert set(tuner.__all__) <= set(dir(tuner))
 
 
-def test_names_exported_before_are_still_importable() -> None:
-    namespace: dict[str, object] = {}
-    exec(f"from tuner import {', '.join(EXPORTED_BEFORE)}", namespace)
-    assert all(namespace[name] is getattr(tuner, name) for name in EXPORTED_BEFORE)
+def test_the_plain_names_are_the_defaults() -> None:
+    """tuner.tune is the tune job (the spec objective on the sampled loop by default),
+    tuner.certify the sampled-loop certificate, tuner.simulate cltune simulate's model."""
+    from tuner.analysis.certificate import certify, certify_sampled
+    from tuner.sim.closed_loop import simulate
+    from tuner.tuning.job import tune_study
+
+    assert tuner.tune is tune_study
+    assert tuner.certify is certify_sampled and tuner.certify_design is certify
+    assert tuner.simulate is simulate
+    for legacy in ("TuneProblem", "build_problem", "cl_gain_function", "trajectory_function"):
+        assert not hasattr(tuner, legacy), legacy
 
 
 def test_an_unknown_name_is_an_attribute_error() -> None:

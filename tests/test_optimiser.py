@@ -1,4 +1,5 @@
-"""Tests of the robust tuner (tuning/optimiser.py, tuning/objective.py, sim/native.py in tuner/).
+"""Tests of the weighted objective on the design model (tuning/optimiser.py, tuning/objective.py,
+tuning/gain_map.py, sim/native.py in tuner/).
 
 Cross-checks that do not reuse the code under test:
 
@@ -18,6 +19,7 @@ All tuning runs use a 1 s record and 3 scenarios, so each solve takes about a se
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from pathlib import Path
 
@@ -34,13 +36,14 @@ from tuner.control.cl_law import cl_law
 from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.sim.native import jit_available
 from tuner.tuning.config import TuneConfig, load_tune_config
+from tuner.tuning.gain_map import COORDINATES, GainMap
 from tuner.tuning.objective import ABS_SMOOTHING, routh_hurwitz_function
-from tuner.tuning.optimiser import GainMap, TuneProblem, build_problem, ipopt_options, tune
+from tuner.tuning.optimiser import TuneProblem, build_problem, ipopt_options, tune
 
 TABLE1 = FlexibleLinkParams()
 # This module tests the NLP on the continuous design model (Routh-Hurwitz pole region,
-# recomputation by tuner.sim.closed_loop.simulate); the sampled-loop NLP is tested in
-# tests/test_sampled_tuning.py.
+# recomputation by tuner.sim.closed_loop.simulate), the weighted objective's one model; the
+# sampled loop is tuned by the spec objective (tests/test_spec_tuning.py).
 TINY = (
     """
 [loop]
@@ -193,9 +196,10 @@ def test_gain_map_sizes() -> None:
     assert GainMap("all", PAPER_GAINS).size == 4
 
 
+@pytest.mark.parametrize("coordinates", COORDINATES)
 @pytest.mark.parametrize("mode", ["epsilon,c0", "all"])
-def test_gain_map_round_trip(mode) -> None:
-    gm = GainMap(mode, PAPER_GAINS)
+def test_gain_map_round_trip(mode, coordinates) -> None:
+    gm = GainMap(mode, PAPER_GAINS, coordinates)
     rng = np.random.default_rng(5)
     for _ in range(50):
         eps, c0 = np.exp(rng.uniform(-3, 5)), np.exp(rng.uniform(-5, 3))
@@ -247,10 +251,29 @@ def test_every_z_in_a_box_gives_gains_satisfying_40(mode) -> None:
             np.testing.assert_allclose([g.epsilon, g.c0], np.exp(z), rtol=1e-14)
 
 
+def test_plain_coordinates_are_the_gains_and_their_rows_are_40() -> None:
+    # z = (a2, a3, ln eps, ln c0); the rows (m - a1 - a2) / a1 and (m - (a1 a3 - a2^2)) / a1^2
+    # are <= 0 exactly when (40) holds with the margin m (the spec tuner's SLSQP problem)
+    import casadi as ca
+
+    gm = GainMap("all", PAPER_GAINS, "plain")
+    rng = np.random.default_rng(3)
+    for z in rng.uniform([-200, 0.01, -3, -3], [200, 300, 3, 3], size=(200, 4)):
+        v = gm.to_vector(z)
+        np.testing.assert_allclose(v, [108.0, z[0], z[1], *np.exp(z[2:])], rtol=1e-14)
+        rows = np.array(ca.evalf(gm.positivity_rows(ca.DM(z), 1e-3))).ravel()
+        holds = 108.0 + z[0] > 1e-3 and 108.0 * z[1] - z[0] ** 2 > 1e-3
+        assert bool(np.all(rows < 0)) == holds
+    assert (
+        GainMap("epsilon,c0", PAPER_GAINS, "plain").positivity_rows(ca.SX.sym("z", 2), 1e-3).numel()
+        == 0
+    )
+
+
 def test_gain_map_boxes_contain_the_start() -> None:
     cfg = load_tune_config()
-    for mode in ("epsilon,c0", "all"):
-        gm = GainMap(mode, cfg.start)
+    for mode, coordinates in itertools.product(("epsilon,c0", "all"), COORDINATES):
+        gm = GainMap(mode, cfg.start, coordinates)
         lo, hi = gm.box(cfg.bounds, cfg.margin)
         mlo, mhi = gm.multistart_box(cfg.bounds, cfg.margin)
         z0 = gm.from_gains(cfg.start)
@@ -260,6 +283,11 @@ def test_gain_map_boxes_contain_the_start() -> None:
     lo, hi = GainMap("epsilon,c0", cfg.start).box(cfg.bounds, cfg.margin)
     np.testing.assert_allclose(np.exp(lo), [cfg.bounds["epsilon"][0], cfg.bounds["c0"][0]])
     np.testing.assert_allclose(np.exp(hi), [cfg.bounds["epsilon"][1], cfg.bounds["c0"][1]])
+    # plain coordinates: the study's bounds themselves (a3 above the margin)
+    lo, hi = GainMap("all", cfg.start, "plain").box(cfg.bounds, cfg.margin)
+    b = cfg.bounds
+    np.testing.assert_allclose(lo, [b["a2"][0], b["a3"][0], *np.log([b["epsilon"][0], b["c0"][0]])])
+    np.testing.assert_allclose(hi, [b["a2"][1], b["a3"][1], *np.log([b["epsilon"][1], b["c0"][1]])])
 
 
 @pytest.mark.parametrize("friction", ["compensate", "keep"])
@@ -574,3 +602,11 @@ def test_an_option_ipopt_does_not_know_is_refused_naming_it(tmp_path, scenarios)
     cfg = _tiny(tmp_path, {"tune": {"ipopt": {"tol": "tight"}}})
     with pytest.raises(ConfigError, match=r"tune\.ipopt\.tol: IPOPT refuses 'tight'"):
         build_problem(cfg, scenarios, mode="epsilon,c0")
+
+
+def test_the_weighted_problem_refuses_the_sampled_loop(cfg, scenarios) -> None:
+    """TuneProblem is the design model's NLP: a study on the sampled loop (built past the
+    config's check) is refused naming the fields, before any build."""
+    sampled = dataclasses.replace(cfg, loop_model="sampled")
+    with pytest.raises(ConfigError, match=r"^tune\.objective: 'weighted' with loop\.model"):
+        build_problem(sampled, scenarios)

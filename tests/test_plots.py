@@ -111,72 +111,75 @@ def _spec_laws() -> dict[str, LinearLaw]:
     }
 
 
+def _shipped(name: str | None, written: bool = True) -> shipping.Shipment:
+    return shipping.Shipment(name, [], written=written)
+
+
 def test_spec_figures_show_the_shipped_file_and_the_paper(tmp_path) -> None:
     laws = _spec_laws()
-    shown = spec_job._figure_laws(tmp_path, {}, laws, "compensate", "compensate", True)
+    shown = spec_job._figure_laws(tmp_path, {}, laws, "compensate", _shipped("compensate"))
     assert list(shown.laws) == [
         "gains.json (shipped): this run's tuned (compensate)",
         "paper ε=30, c0=0.2 (hand-tuned, reference)",
     ]
-    assert shown.laws[spec_job.PAPER_LABEL][0] == "paper eps=30"
+    assert shown.laws[shipping.PAPER_LABEL][0] == "paper eps=30"
     assert not shown.failed and shown.note == ""
 
 
 def test_spec_figures_name_a_kept_gains_json_and_the_new_file(tmp_path) -> None:
     kept = CLGains(epsilon=3.0, c0=2.0)
     write_gains_file(tmp_path / "gains.json", kept, FlexibleLinkParams(), friction="keep")
-    shown = spec_job._figure_laws(tmp_path, {}, _spec_laws(), "compensate", "compensate", False)
+    shipment = _shipped("compensate", written=False)
+    shown = spec_job._figure_laws(tmp_path, {}, _spec_laws(), "compensate", shipment)
     labels = list(shown.laws)
     assert labels[0] == "gains.json (shipped, kept): CL, friction keep"
     assert labels[1] == "gains.new.json (not shipped): this run's tuned (compensate)"
-    assert labels[2] == spec_job.PAPER_LABEL
+    assert labels[2] == shipping.PAPER_LABEL
     # the kept curve is the file's law, not this run's
     expected = cl_law(kept, FlexibleLinkParams(), "keep").K
     np.testing.assert_allclose(shown.laws[labels[0]][1], expected)
 
 
 def test_spec_figures_say_when_another_family_ships(tmp_path) -> None:
-    shown = spec_job._figure_laws(tmp_path, {}, _spec_laws(), "keep", "compensate", True)
+    shown = spec_job._figure_laws(tmp_path, {}, _spec_laws(), "keep", _shipped("compensate"))
     assert "the keep family failed the stability gate" in shown.note
     assert "gains.json (shipped): this run's tuned (compensate)" in shown.laws
 
 
 def test_failed_spec_run_shows_its_best_candidate_as_not_shipped(tmp_path) -> None:
     results = {"compensate": object()}
-    shown = spec_job._figure_laws(tmp_path, results, _spec_laws(), None, None, False)
-    assert shown.failed
+    shown = spec_job._figure_laws(tmp_path, results, _spec_laws(), None, _shipped(None, False))
+    assert shown.failed and shown.note == "FAILED run: no gains file written"
     first = next(iter(shown.laws))
     assert first == "best candidate, NOT shipped (no gains file): tuned (compensate)"
-    assert spec_job.PAPER_LABEL in shown.laws
+    assert shipping.PAPER_LABEL in shown.laws
     # without any candidate: no figures
     laws = {k: v for k, v in _spec_laws().items() if not k.startswith("tuned")}
-    assert spec_job._figure_laws(tmp_path, results, laws, None, None, False).laws == {}
+    assert spec_job._figure_laws(tmp_path, results, laws, None, _shipped(None, False)).laws == {}
 
 
 def test_weighted_figures_name_the_files(tmp_path) -> None:
     cfg = SimpleNamespace(mode="all")
     laws = {"tuned all": LinearLaw(name="cl", K=[1.0, 2.0, 0.1, 0.2], label="t"), **_spec_laws()}
-    shipped = shipping.Shipment("all", [], written=True)
-    shown, note, failed = job._figure_laws(tmp_path, cfg, laws, "tuned all", shipped)
-    assert list(shown) == ["gains.json (shipped): this run's tuned all", job.PAPER_LABEL]
-    assert note == "" and not failed
+    shown = job._figure_laws(tmp_path, cfg, laws, "tuned all", _shipped("all"))
+    assert list(shown.laws) == ["gains.json (shipped): this run's tuned all", shipping.PAPER_LABEL]
+    assert shown.note == "" and not shown.failed
     write_gains_file(tmp_path / "gains.json", CLGains(), FlexibleLinkParams())
     kept = shipping.Shipment("epsilon,c0", [], written=False, kept="kept")
-    shown, note, failed = job._figure_laws(tmp_path, cfg, laws, "tuned all", kept)
-    assert list(shown) == [
+    shown = job._figure_laws(tmp_path, cfg, laws, "tuned all", kept)
+    assert list(shown.laws) == [
         "gains.json (shipped, kept): CL, friction compensate",
         "gains.new.json (not shipped): this run's tuned all",
-        job.PAPER_LABEL,
+        shipping.PAPER_LABEL,
     ]
-    assert "mode all failed the stability gate; mode epsilon,c0 ships" in note
+    assert "mode all failed the stability gate; mode epsilon,c0 ships" in shown.note
     np.testing.assert_allclose(
-        shown["gains.json (shipped, kept): CL, friction compensate"].K,
+        shown.laws["gains.json (shipped, kept): CL, friction compensate"][1],
         cl_law(CLGains(), FlexibleLinkParams(), "compensate").K,
     )
-    shown, note, failed = job._figure_laws(
-        tmp_path, cfg, laws, "tuned all", shipping.Shipment(None, [])
-    )
-    assert failed and next(iter(shown)) == "best candidate, NOT shipped (no gains file): tuned all"
+    shown = job._figure_laws(tmp_path, cfg, laws, "tuned all", _shipped(None, False))
+    assert shown.failed
+    assert next(iter(shown.laws)) == "best candidate, NOT shipped (no gains file): tuned all"
 
 
 # --------------------------------------------------------------------------- the spec Pareto plot

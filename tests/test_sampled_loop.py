@@ -3,7 +3,7 @@
 - the strain gauge's mode weights against the curvature at the root computed by hand;
 - the exact ZOH discretisation against a fine classic RK4 of the continuous plant;
 - the batched numpy loop against plant.hifi_sim's sample-by-sample loop (ideal sensors);
-- the forward sensitivities of the objective terms against CasADi's AD of the same loop;
+- the forward sensitivities of the loop's signals against CasADi's AD of the same loop;
 - the eigenvalue-perturbation gradient of the smoothed decay rate against differences.
 """
 
@@ -19,19 +19,24 @@ from plant.assumed_modes import AssumedModesParams, gauge_weights, linearise_ass
 from plant.errors import ConfigError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario, UncertaintyBox
-from tuner.sim.closed_loop import SimulationSpec
 from tuner.sim.hifi_loop import simulate_high_fidelity
 from tuner.sim.sampled_loop import (
+    ROW_ALPHA,
+    ROW_TIP,
+    ROW_VOLTS,
+    SENSITIVITY_ROWS,
+    BufferedFunction,
     LoopModel,
     discretise,
     discretise_sets,
     scenario_columns,
+    sensitivity_function,
     simulate_sampled,
     smooth_decay_rate,
     spectral_radius,
     stability_check,
+    trajectory_function,
 )
-from tuner.tuning.objective import sampled_terms_function, smooth_terms
 
 TABLE1 = FlexibleLinkParams()
 UNSTABLE_K = np.array([14.04, -1.466, 1.510, 0.0565])  # the old default all-mode result
@@ -120,20 +125,26 @@ def test_batched_loop_equals_the_sample_by_sample_hifi_loop(delay) -> None:
 
 @pytest.mark.slow
 def test_forward_sensitivities_match_casadi_ad() -> None:
+    """Tip, true alpha and commanded voltage of every scenario, and their K-derivatives, from
+    the forward sensitivities against CasADi's AD of the same loop (trajectory_function)."""
     loop = LoopModel()
-    box = UncertaintyBox.default()
-    plants = discretise(box.sample_scenarios(3, seed=2), loop)
+    plants = discretise(UncertaintyBox.default().sample_scenarios(3, seed=2), loop)
     K0 = np.array([76.349, -4.8, 0.339, -2.14])
-    kw = {"theta_d": STEP, "duration": 1.0, "v_max": 4.2, "smoothness": 50.0, "peak_p": 8}
-    terms, dterms = smooth_terms(K0, plants, **kw)
-    spec = SimulationSpec(duration=1.0, clamp="smooth", smoothness=50.0)
-    tf = sampled_terms_function(plants.n_states, spec, loop.dt, 8)
+    n, m = round(1.0 / loop.dt), plants.n_states
+    fn = BufferedFunction(sensitivity_function(plants, n, 50.0), (3, n + 1, SENSITIVITY_ROWS), 3)
+    Y = fn(K0, STEP, 4.2)  # (S, n+1, 20)
+    traj = trajectory_function(m, n, "smooth", 50.0)
     Ks = ca.MX.sym("K", 4)
-    t_all = tf.map(3)(ca.repmat(Ks, 1, 3), ca.DM(scenario_columns(plants)))  # 4 x 3
-    f = ca.Function("f", [Ks], [t_all, ca.jacobian(ca.vec(t_all), Ks)])
-    val, jac = (np.array(v) for v in f(K0))
-    np.testing.assert_allclose(terms, val.T, rtol=1e-10)
-    np.testing.assert_allclose(dterms, jac.reshape(3, 4, 4), rtol=1e-8, atol=1e-14)
+    cols = scenario_columns(plants)
+    for s in range(3):
+        F, G, Ce, rows = np.split(cols[:, s], np.cumsum([m * m, m, 4 * m]))
+        signals = traj(ca.DM.zeros(m), Ks, F, G, Ce, rows, STEP, 4.2)
+        for row, sig in zip((ROW_TIP, ROW_ALPHA, ROW_VOLTS), signals, strict=True):
+            val, jac = (
+                np.array(v) for v in ca.Function("f", [Ks], [sig.T, ca.jacobian(sig.T, Ks)])(K0)
+            )
+            np.testing.assert_allclose(Y[s, :, row], val.ravel(), rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(Y[s, :, row + 1 : row + 5], jac, rtol=1e-8, atol=1e-10)
 
 
 def test_decay_rate_gradient_matches_central_differences() -> None:

@@ -7,6 +7,8 @@ of the smaller steps against simulating them, and the end-to-end job as a user r
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import re
@@ -249,12 +251,32 @@ def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
 # --------------------------------------------------------------------------- the job
 @pytest.fixture(scope="module")
 def tiny_job(tmp_path_factory):
+    """The tiny spec tune into a folder that holds a corrupt gains.json (its stderr kept in
+    ``stderr.txt`` beside the folder)."""
     d = tmp_path_factory.mktemp("specjob")
     cfg = d / "tiny.toml"
     cfg.write_text(TINY_SPEC, encoding="utf-8")
     out = d / "out"
-    code = main(["tune", "--config", str(cfg), "--out", str(out)])
+    out.mkdir()
+    (out / "gains.json").write_text("{not json", encoding="utf-8")
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(["tune", "--config", str(cfg), "--out", str(out)])
+    (d / "stderr.txt").write_text(err.getvalue(), encoding="utf-8")
     return code, out
+
+
+@pytest.mark.slow
+def test_spec_tune_reports_and_replaces_an_invalid_gains_json(tiny_job) -> None:
+    """One shipping path: like the weighted job (tests/test_tune_cli.py,
+    test_tune_writes_every_output), the spec job says that the folder's invalid gains.json
+    will be replaced, and replaces it (no gains.new.json)."""
+    code, out = tiny_job
+    assert code == 0
+    stderr = (out.parent / "stderr.txt").read_text(encoding="utf-8")
+    assert "tune: existing gains.json is invalid and will be replaced" in stderr
+    assert assert_gains_schema(out / "gains.json")["validation"]["verdict"] == "pass"
+    assert not (out / "gains.new.json").exists()
 
 
 @pytest.mark.slow

@@ -1,10 +1,12 @@
-"""Tests of ``cltune tune`` (tuner/cli/tune.py, tuner/tuning/job.py).
+"""Tests of ``cltune tune`` (tuner/cli/tune.py, tuner/tuning/job.py, tuner/tuning/shipping.py)
+with the weighted objective on the design model (the spec job: tests/test_spec_tuning.py).
 
 ``tuner.cli.main`` runs in-process on a tiny study (1 s record, 3 scenarios, 8 hold-out
 samples, no multistart, VM). Outputs are cross-checked against the library called directly
 (K by the closed form of eq. (23) for the design model, nominal metrics by ``simulate``,
 scenarios by ``UncertaintyBox.sample``); bad input must exit 2 with one stderr line naming the
-field and write nothing; an existing gains.json is never replaced by a worse or failed result.
+field and write nothing; an existing gains.json is never replaced by a worse or failed result;
+the weighted objective on the sampled loop is not a tuning path and is refused.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 from _cli import run_cli as _run
-from _configs import TINY_SAMPLED
+from _configs import TINY_WEIGHTED
 from _schema import assert_gains_schema
 
 from plant.parameters import FlexibleLinkParams
@@ -30,8 +32,7 @@ from tuner.cli import main
 from tuner.control.cl_gains import PAPER_GAINS, CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import load_gains_file, write_gains_file
-from tuner.sim.closed_loop import SimulationSpec
-from tuner.sim.sampled_loop import LoopModel, discretise, nominal_scenario, simulate_sampled
+from tuner.sim.closed_loop import SimulationSpec, simulate
 from tuner.tuning.config import load_tune_config
 from tuner.tuning.optimiser import build_problem
 
@@ -42,36 +43,48 @@ TABLE1 = FlexibleLinkParams()
 SPEC_1S = SimulationSpec(duration=1.0)
 
 
-def _sampled_nominal(K: np.ndarray) -> dict[str, float]:
-    """Exact metrics of K on the nominal sampled 3-mode loop, 1 s (the tune's model)."""
-    from tuner.sim.metrics import METRIC_NAMES
-
-    rec = simulate_sampled(
-        K,
-        discretise([nominal_scenario(TABLE1)], LoopModel()),
-        theta_d=SPEC_1S.theta_d,
-        duration=1.0,
-        v_max=4.2,
-    )
-    return dict(zip(METRIC_NAMES, rec.metrics_rows()[0].tolist(), strict=True))
+def _design_nominal(g: CLGains) -> dict[str, float]:
+    """Exact metrics of the CL law of ``g`` on the nominal design model, 1 s (the tune's
+    model)."""
+    return simulate(cl_law(g, TABLE1), TABLE1, SPEC_1S).metrics().to_dict()
 
 
-# A narrow box (K_st +-2 %, modal damping 1-2 %: 4 corners) in which a 3-scenario tune on
-# the sampled loop finds gains that pass the shipping check, so the job's outputs can be
-# checked; the default box's check is in test_default_box_refuses_spillover_unstable_gains.
-TINY = TINY_SAMPLED
+# A narrow box (K_st +-2 %, modal damping 1-2 %: 4 corners) and a one-mode loop that runs, on
+# which gains tuned on the design model pass the shipping check, so the job's outputs can be
+# checked; the 3-mode loop's refusal is test_default_box_refuses_spillover_unstable_gains.
+TINY = TINY_WEIGHTED
+
+
+def _merged(text: str, extra: str) -> str:
+    """``text`` + ``extra``, where a table of ``extra`` that ``text`` has already goes into
+    it (its keys replacing the same keys of ``text``): TOML allows each table once."""
+    rest = []
+    for block in re.split(r"(?m)^(?=\[)", extra):
+        head, _, body = block.partition("\n")
+        lines = text.split("\n")
+        if not head.startswith("[") or head not in lines:
+            rest.append(block)
+            continue
+        i = j = lines.index(head)
+        while j + 1 < len(lines) and not lines[j + 1].startswith("["):
+            j += 1
+        new = [ln for ln in body.split("\n") if ln.strip()]
+        keys = {ln.split("=")[0].strip() for ln in new}
+        old = [ln for ln in lines[i + 1 : j + 1] if ln.split("=")[0].strip() not in keys]
+        text = "\n".join(lines[: i + 1] + new + old + lines[j + 1 :])
+    return text + "".join(rest)
 
 
 def _config(folder: Path, extra: str = "", replace: dict[str, str] | None = None) -> Path:
     """The tiny study, with ``replace`` applied to its text and ``extra`` appended (the text
-    ends inside [tune], so bare keys land there; tables may follow)."""
+    ends inside [tune], so bare keys land there; tables may follow, :func:`_merged`)."""
     folder.mkdir(parents=True, exist_ok=True)
     text = TINY
     for old, new in (replace or {}).items():
         assert old in text
         text = text.replace(old, new)
     path = folder / "tiny.toml"
-    path.write_text(text + extra, encoding="utf-8")
+    path.write_text(_merged(text, extra), encoding="utf-8")
     return path
 
 
@@ -176,9 +189,9 @@ def test_tune_gains_file_is_consistent(base_run) -> None:
     assert prov["solver_status"] == metrics["solver"]["all"]["status"]
     assert prov["config"]["document"]["tune"]["scenarios"] == 3
     assert prov["config"]["document"]["experiment"]["duration_s"] == 1.0
-    # the file's nominal metrics are the exact metrics of its own law on the sampled loop,
+    # the file's nominal metrics are the exact metrics of its own law on the design model,
     # recomputed here; the file records the passed check on the loop that runs
-    _same_metrics(doc["metrics"]["nominal"], _sampled_nominal(cl_law(g, TABLE1).K))
+    _same_metrics(doc["metrics"]["nominal"], _design_nominal(g))
     assert doc["validation"]["verdict"] == "pass"
     assert doc["validation"]["scenarios"] == {"holdout": 8, "corners": 4}
     assert max(doc["validation"]["worst_spectral_radius"].values()) < 1.0
@@ -201,9 +214,10 @@ def test_tune_metrics_compare_every_controller(base_run) -> None:
         assert len(entry["K"]) == 4
     # the paper's gains, recomputed here
     for eps in (20.0, 30.0):
-        law = cl_law(PAPER_GAINS.replace(epsilon=eps, c0=0.2), TABLE1)
+        law_gains = PAPER_GAINS.replace(epsilon=eps, c0=0.2)
+        law = cl_law(law_gains, TABLE1)
         np.testing.assert_allclose(table[f"paper eps={eps:g}"]["K"], law.K, rtol=1e-12)
-        _same_metrics(table[f"paper eps={eps:g}"]["nominal"], _sampled_nominal(law.K))
+        _same_metrics(table[f"paper eps={eps:g}"]["nominal"], _design_nominal(law_gains))
     # the tuning scenarios are the config's samples
     cfg = load_tune_config(base_run["config"])
     expected = [p.to_dict() for p in cfg.box.sample(3, seed=1)]
@@ -322,6 +336,7 @@ BAD_INPUT = [
         r"loop\.gauge_position \(x/L, from the clamp\): must be finite and in \[0, 0\.9\]",
     ),
     ([], {}, "[loop]\nmodel = 'fast'\n", r"loop\.model: expected one of sampled, design"),
+    (["--model", "sampled"], {}, "", r"^cltune tune: error: tune\.objective: 'weighted' with"),
     (
         [],
         {"modal_damping = { min = 0.01, max = 0.02 }": "modal_damping = { min = 0.1, max = 0.3 }"},
@@ -460,8 +475,6 @@ def test_failed_solve_exits_4_and_keeps_the_earlier_result_untouched(
     report = (out / "failed-report.md").read_text(encoding="utf-8")
     assert "No feasible gains" in report
     assert "carry the prefix `failed-`" in report.splitlines()[2]
-    # the report names the scenario whose sampled loop keeps the constraint from holding
-    assert re.search(r"binding: tuning scenario #\d, (gauge|tip) reading, decay", report)
 
 
 @pytest.mark.slow
@@ -489,33 +502,27 @@ def test_failed_solve_into_an_empty_folder_writes_no_gains(tmp_path, capsys, mon
 
 @pytest.mark.slow
 def test_existing_gains_infeasible_for_the_new_study_are_not_kept(tmp_path, capsys):
-    # The folder holds gains that are stable on the tiny study's loop but unstable with one
-    # sample of computation delay; the new study adds the delay, so they are replaced, and
-    # the new ones are stable on that loop.
-    from tuner.sim.sampled_loop import spectral_radius
+    # The folder holds validated gains (the paper's) whose design-model poles are not left of
+    # -sigma_min on the tiny study's scenarios: they break the study's constraints, so they
+    # are replaced, and the tune says so; the new gains meet the constraint.
+    from tuner.sim.closed_loop import max_real_part
 
-    old_gains = CLGains(
-        a1=108.0, a2=-98.45013731247822, a3=96.88762116986908, epsilon=10.7395, c0=3.32378
-    )
     out = tmp_path / "out"
     out.mkdir()
     write_gains_file(
-        out / "gains.json", old_gains, TABLE1, validation={"verdict": "pass", "model": "t"}
+        out / "gains.json", PAPER_GAINS, TABLE1, validation={"verdict": "pass", "model": "t"}
     )
-    cfg = _config(
-        tmp_path / "cfg", "[loop]\ndelay_samples = 1\n", {"max_iter = 30": "max_iter = 80"}
-    )
+    cfg = _config(tmp_path / "cfg")
     study = load_tune_config(cfg)
-    plants = discretise(study.box.sample_scenarios(3, seed=1), study.loop)
-    old_K = cl_law(old_gains, TABLE1).K
-    assert spectral_radius(old_K, plants).max() > 1.0  # the premise
+    scenarios = study.box.sample(3, seed=1)
+    assert max_real_part(cl_law(PAPER_GAINS, TABLE1).K, scenarios) > -study.sigma_min  # premise
     code, _, stderr = _run(["tune", "--config", str(cfg), "--out", str(out)], capsys)
     assert code == 0, stderr
-    assert "breaks this study's constraints" in stderr
+    assert "existing gains.json breaks this study's constraints" in stderr
     kept = load_gains_file(out / "gains.json")
-    assert kept.gains != old_gains
-    assert spectral_radius(kept.K, plants).max() < 1.0
-    assert kept.validation["loop"]["delay_samples"] == 1
+    assert kept.gains != PAPER_GAINS
+    assert not (out / "gains.new.json").exists()
+    assert max_real_part(kept.K, scenarios) <= -study.sigma_min * (1 - 1e-6)
 
 
 @pytest.mark.slow
@@ -614,3 +621,52 @@ def test_the_job_refuses_modes_that_leave_out_the_preferred_one(tmp_path) -> Non
     with pytest.raises(ConfigError, match=r"^mode: unknown mode 'both'"):
         run_tune_job(cfg, tmp_path / "o", modes=["all", "both"])
     assert not (tmp_path / "o").exists()
+
+
+WEIGHTED_ON_SAMPLED = (
+    "cltune tune: error: tune.objective: 'weighted' with loop.model = 'sampled' is not a "
+    "tuning path: the weighted objective tunes the design model (loop.model = 'design'); the "
+    "sampled loop is tuned by objective = 'spec'"
+)
+
+
+@pytest.mark.parametrize(
+    ("argv", "config"),
+    [
+        (["--objective", "weighted", "--model", "sampled"], None),
+        ([], '[tune]\nobjective = "weighted"\n'),  # the default loop.model is sampled
+        (["--model", "sampled"], '[tune]\nobjective = "weighted"\n[loop]\nmodel = "design"\n'),
+    ],
+)
+def test_the_weighted_objective_on_the_sampled_loop_is_refused(
+    tmp_path, capsys, argv, config
+) -> None:
+    """One tuning path per model: the flags or a config asking for the weighted objective
+    on the sampled loop exit 2 with one line naming both fields and the rule."""
+    if config is not None:
+        (tmp_path / "c.toml").write_text(config, encoding="utf-8")
+        argv = [*argv, "--config", str(tmp_path / "c.toml")]
+    code, stdout, stderr = _run(["tune", *argv, "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and stdout == ""
+    assert _one_error_line(stderr) == WEIGHTED_ON_SAMPLED
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "tables"),
+    [
+        (
+            ["--objective", "weighted"],
+            {"tune": {"objective": "weighted"}, "loop": {"model": "design"}},
+        ),
+        (["--model", "design"], {"tune": {"objective": "weighted"}, "loop": {"model": "design"}}),
+        (["--objective", "spec"], {"tune": {"objective": "spec"}}),
+        ([], {"tune": {}}),
+    ],
+)
+def test_each_tuning_flag_implies_its_model_or_objective(argv, tables) -> None:
+    from tuner.cli import build_parser
+    from tuner.cli.tune import _overrides
+
+    args = build_parser().parse_args(["tune", *argv])
+    assert _overrides(args) == tables

@@ -153,9 +153,8 @@ def test_params_file_sets_the_nominal(tmp_path) -> None:
 
 def test_overrides_win_over_the_file(tmp_path) -> None:
     path = _write(tmp_path, "[tune]\nscenarios = 5\nseed = 4\nmode = 'epsilon,c0'\n")
-    cfg = load_tune_config(
-        path, overrides={"tune": {"scenarios": 7, "aggregate": "mean", "objective": "weighted"}}
-    )
+    tune = {"scenarios": 7, "aggregate": "mean", "objective": "weighted"}
+    cfg = load_tune_config(path, overrides={"tune": tune, "loop": {"model": "design"}})
     assert cfg.scenarios == 7  # override beats the file
     assert cfg.seed == 4  # the file beats the default
     assert cfg.mode == "epsilon,c0"
@@ -312,6 +311,13 @@ BAD_OVERRIDES: list[tuple[dict[str, Any], type[Exception], str]] = [
         r"uncertainty\.K_st: bounds must satisfy",
     ),
     ({"parameters": {"K_stt": 1.0}}, ConfigError, r"parameters: unknown parameter\(s\) K_stt"),
+    (  # one tuning path per model (the default loop.model is sampled)
+        {"tune": {"objective": "weighted"}},
+        ConfigError,
+        r"^tune\.objective: 'weighted' with loop\.model = 'sampled' is not a tuning path: the "
+        r"weighted objective tunes the design model \(loop\.model = 'design'\); the sampled "
+        r"loop is tuned by objective = 'spec'$",
+    ),
 ]
 
 

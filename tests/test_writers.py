@@ -283,12 +283,12 @@ def test_tune_on_a_full_disk_keeps_the_old_set_and_replaces_a_failed_validation(
     earlier set byte for byte; a gains.json with a failed validation is replaced by the
     validated result, not kept with the result in gains.new.json."""
     from _cli import run_cli
-    from _configs import TINY_SAMPLED
+    from _configs import TINY_WEIGHTED
 
     import plant._io as io_module
 
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY_SAMPLED)
+    cfg.write_text(TINY_WEIGHTED)
     out = tmp_path / "tune"
     code, _, err = run_cli(["tune", "--config", str(cfg), "--out", str(out), "-q"], capsys)
     assert code == 0, err

@@ -3,7 +3,12 @@
 ``import tuner`` is cheap and has no side effects: it imports neither CasADi, cvxpy nor
 matplotlib, and it does not touch matplotlib's backend. Each name of :data:`__all__` is
 imported from its module the first time it is used, e.g. ``tuner.simulate`` is
-:func:`tuner.sim.closed_loop.simulate`. The subpackages and their layers are described in
+:func:`tuner.sim.closed_loop.simulate`. The plain names are the defaults: ``tuner.tune`` runs
+the tune job (:func:`tuner.tuning.job.tune_study`: the spec objective on the sampled loop,
+as ``cltune tune``), ``tuner.certify`` is the sampled-loop certificate
+(:func:`tuner.analysis.certificate.certify_sampled`; the design model's is
+``tuner.certify_design``) and ``tuner.simulate`` the design model's step response, as
+``cltune simulate``. The subpackages and their layers are described in
 docs/design.md: ``control`` (gains, laws, the gains file), ``sim`` (closed loops, metrics),
 ``plots``, ``tuning``, ``analysis`` and ``hardware``, and ``cli`` on top.
 """
@@ -14,6 +19,7 @@ import importlib
 from typing import Any
 
 _API: dict[str, str] = {
+    # name -> "module" (the module's object of that name) or "module:attribute"
     # gains, laws and the gains file
     "CLGains": "tuner.control.cl_gains",
     "PAPER_GAINS": "tuner.control.cl_gains",
@@ -43,14 +49,14 @@ _API: dict[str, str] = {
     "TuneConfig": "tuner.tuning.config",
     "load_tune_config": "tuner.tuning.config",
     "TuneResult": "tuner.tuning.optimiser",
-    "tune": "tuner.tuning.optimiser",
+    "tune": "tuner.tuning.job:tune_study",
     "TuneOutcome": "tuner.tuning.job",
     "run_tune_job": "tuner.tuning.job",
     # analysis: certificates, Monte Carlo, high fidelity, studies
     "Certificate": "tuner.analysis.certificate",
-    "certify": "tuner.analysis.certificate",
+    "certify": "tuner.analysis.certificate:certify_sampled",
+    "certify_design": "tuner.analysis.certificate:certify",
     "SampledCertificate": "tuner.analysis.certificate",
-    "certify_sampled": "tuner.analysis.certificate",
     "YieldSpec": "tuner.analysis.montecarlo",
     "MonteCarloResult": "tuner.analysis.montecarlo",
     "run_monte_carlo": "tuner.analysis.montecarlo",
@@ -74,34 +80,16 @@ _API: dict[str, str] = {
 }
 """The user-facing API: name -> the module that defines it."""
 
-_ALSO: dict[str, str] = {
-    "FRICTION_MODES": "tuner.control.linear_law",
-    "GAIN_NAMES": "tuner.control.cl_gains",
-    "METRIC_NAMES": "tuner.sim.metrics",
-    "ObjectiveWeights": "tuner.tuning.objective",
-    "Poles": "tuner.sim.closed_loop",
-    "TuneProblem": "tuner.tuning.optimiser",
-    "build_problem": "tuner.tuning.optimiser",
-    "cl_construction": "tuner.control.cl_law",
-    "cl_energy_function": "tuner.control.cl_law",
-    "cl_gain_function": "tuner.control.cl_law",
-    "closed_loop_poles": "tuner.sim.closed_loop",
-    "closed_loop_rhs": "tuner.sim.closed_loop",
-    "positivity_violations": "tuner.control.cl_gains",
-    "trajectory_function": "tuner.sim.closed_loop",
-}
-"""Names ``tuner`` exported before its API was trimmed (constants, CasADi builders): still
-importable from ``tuner``, but not part of ``__all__``; import them from their modules."""
-
 __all__ = sorted(_API)
 
 
 def __getattr__(name: str) -> Any:
     """Import ``name`` from its module on first use and keep it (PEP 562)."""
-    module = _API.get(name) or _ALSO.get(name)
-    if module is None:
+    where = _API.get(name)
+    if where is None:
         raise AttributeError(f"module 'tuner' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
+    module, _, attribute = where.partition(":")
+    value = getattr(importlib.import_module(module), attribute or name)
     globals()[name] = value
     return value
 

@@ -15,11 +15,13 @@ Prints, measured in this one run (these machines are noisy: compare the ratios):
    best value against time, and the time it first came within 0.5 % of its own best;
 3. the **time-to-quality ratio**: DE's time to within 0.5 % of its best over the spec
    tuner's time to within 0.5 % of DE's best (target >= 5);
-4. the **weighted objective** (the previous default: surrogate terms by IPOPT) on the same
-   scenarios: its exact worst settling and whether it meets the spec;
+4. the **weighted objective** (the previous default: surrogate terms by IPOPT, on its one
+   model, the design model) on the same scenarios: its exact worst settling on the sampled
+   loop and whether it meets the spec;
 5. **CL structure against an unstructured K** tuned on the same problem;
 6. the **whole default job**: ``cltune tune`` (spec) against the previous default
-   (``objective = "weighted"``), wall time and ratio, each with its result.
+   (``objective = "weighted"`` on the design model), wall time and ratio, each with its
+   result.
 
 It asserts nothing; the targets are printed as PASS/FAIL.
 
@@ -48,6 +50,8 @@ from tuner.tuning.optimiser import build_problem, tune
 from tuner.tuning.spec_tuning import SpecProblem
 from tuner.tuning.specification import spec_rows, spec_summary
 
+WEIGHTED = {"tune": {"objective": "weighted"}, "loop": {"model": "design"}}
+"""The weighted objective's overrides: it tunes the design model (one tuning path per model)."""
 PENALTY = 10.0
 """Added to a DE candidate that breaks the spec or is unstable [s] (above any settling)."""
 
@@ -171,7 +175,7 @@ def main() -> None:
         print(f"3. the spec tuner did not reach DE's best ({v_ours:.4f} > {v_de:.4f} s): FAIL")
 
     # 4. the weighted objective (previous default), exact spec metrics of its result
-    wcfg = load_tune_config(overrides={"tune": {"objective": "weighted"}})
+    wcfg = load_tune_config(overrides=WEIGHTED)
     t0 = time.perf_counter()
     wprob = build_problem(wcfg, scenarios, mode="all")
     wres = tune(wcfg, scenarios, mode="all", problem=wprob)
@@ -210,7 +214,7 @@ def main() -> None:
     times = {}
     for name, over in (
         ("spec (default)", {}),
-        ("weighted (previous)", {"tune": {"objective": "weighted"}}),
+        ("weighted (previous)", WEIGHTED),
     ):
         c = load_tune_config(overrides=over)
         with tempfile.TemporaryDirectory() as d:

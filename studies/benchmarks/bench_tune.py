@@ -6,8 +6,8 @@ Run from the repository root (about 3-4 minutes on an idle 2-core machine)::
 
 Three benchmarks, printed in this order after the machine and library versions:
 
-1. Global quality: the default job's robust tune (mode ``epsilon,c0``, then mode ``all``
-   warm-started from it, as :func:`tuner.tuning.job.run_tune_job` does) against
+1. Global quality: the weighted job's robust tune on the design model (mode ``epsilon,c0``,
+   then mode ``all`` warm-started from it, as :func:`tuner.tuning.job.run_tune_job` does) against
    ``scipy.optimize.differential_evolution`` on the same robust objective, the same
    scenarios, the same z coordinates and the same constraints (as a penalty).
 2. Speed of one objective + gradient evaluation over 64 scenarios x 4 s at 1 ms: a CasADi
@@ -50,6 +50,9 @@ from tuner.tuning.config import TuneConfig, load_tune_config
 from tuner.tuning.job import run_tune_job
 from tuner.tuning.objective import ABS_SMOOTHING, TERM_NAMES
 from tuner.tuning.optimiser import TuneProblem, build_problem, tune
+
+WEIGHTED = {"tune": {"objective": "weighted"}, "loop": {"model": "design"}}
+"""The study's overrides for the weighted objective (its one model, the design model)."""
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO / "runs" / "bench_tune"
@@ -655,7 +658,8 @@ def main(argv: list[str] | None = None) -> int:
         f"scipy {scipy.__version__}; C compiler for CasADi's JIT: "
         f"{'yes' if jit_available() else 'no'}"
     )
-    cfg = load_tune_config()
+    # the weighted objective's one model: the design model (the default job is the spec job)
+    cfg = load_tune_config(overrides=WEIGHTED)
     results: dict[str, Any] = {
         "platform": platform.platform(),
         "cpu": _cpu_model(),

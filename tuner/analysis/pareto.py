@@ -2,7 +2,9 @@
 
 The sweep is an epsilon-constraint method on the robust NLP of :mod:`tuner.tuning.optimiser`
 (one compiled NLP per mode, through the ``secondary`` hook of
-:class:`~tuner.tuning.optimiser.TuneProblem`):
+:class:`~tuner.tuning.optimiser.TuneProblem`), the weighted objective on the design model
+(:func:`run_pareto` tunes there whatever the study's ``loop.model``; the front is then checked
+on the loop that runs, :func:`front_stability`):
 
 * f1 = robust aggregate (the config's mean / worst / cvar) of the settling surrogate
   (normalised ITAE of the tip error, ``[pareto.primary]``);
@@ -41,6 +43,7 @@ from tuner.control.gains_file import load_gains_file
 from tuner.plots.common import save_figure
 from tuner.plots.pareto import plot_front, plot_heatmaps
 from tuner.progress import counting
+from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.parallel import Executor, SerialExecutor, evaluate_metrics
 from tuner.sim.sampled_loop import discretise_sets, stability_check
@@ -275,6 +278,12 @@ def _point(
         ),
         z if r.feasible else None,
     )
+
+
+def on_design_model(cfg: TuneConfig) -> TuneConfig:
+    """The study on the weighted objective's one model, the design model (the sweep's
+    surrogates and exact metrics are the design model's)."""
+    return dataclasses.replace(cfg, objective="weighted", loop_model="design")
 
 
 def build_sweep_problem(
@@ -554,6 +563,7 @@ def run_pareto(
     """Sweep every mode, re-evaluate exactly, filter, write ``pareto.json``, ``pareto.png``
     and (``pcfg.grid`` > 0) ``heatmaps.png`` / ``heatmaps.json``; returns the document."""
     t0 = time.perf_counter()
+    cfg = on_design_model(cfg)
     executor = executor or SerialExecutor()
     scenarios = cfg.box.sample(
         cfg.scenarios, seed=cfg.seed, method=cfg.sampler, corners=cfg.corners
@@ -676,6 +686,7 @@ def front_stability(
 def _settings(cfg: TuneConfig, pcfg: ParetoConfig, n_scenarios: int) -> dict[str, Any]:
     """The ``settings`` of ``pareto.json``: the sweep and the experiment."""
     return {
+        "model": DESIGN_MODEL_LABEL,
         "aggregate": cfg.aggregate,
         "modes": list(pcfg.modes),
         "points_per_front": pcfg.points,

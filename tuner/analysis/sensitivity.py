@@ -19,7 +19,6 @@ everywhere). The tests compare the AD values with central finite differences.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cache
 
@@ -183,17 +182,3 @@ def sensitivities(
         K=K,
         spec=spec,
     )
-
-
-def _fd_check(
-    K: np.ndarray, box: UncertaintyBox, spec: SimulationSpec, j: int, h: float = 1e-4
-) -> np.ndarray:  # pragma: no cover - helper kept for manual checks
-    """Central difference of the terms in log theta_j (for reference)."""
-    terms = scenario_terms_function(spec)
-    iv = box.intervals[j]
-    out = []
-    for s in (1.0, -1.0):
-        changes = {n: getattr(box.nominal, n) * math.exp(s * h) for n in (iv.name, *iv.tied)}
-        p = box.nominal.to_dict() | changes
-        out.append(np.array(terms(K, np.array([p[n] for n in PARAM_NAMES]))[0]).ravel())
-    return (out[0] - out[1]) / (2 * h)

@@ -120,8 +120,9 @@ _CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
         "objective",
         "tune",
         ("spec", "weighted"),
-        "spec (fastest settling meeting the specification) or weighted (the [objective] "
-        "surrogates; implied by --model design)",
+        "spec (fastest settling meeting the specification, on the sampled loop) or weighted "
+        "(the [objective] surrogates on the design model: implies --model design, and is "
+        "implied by it)",
     ),
     (
         "aggregate",
@@ -136,9 +137,9 @@ _CHOICES: tuple[tuple[str, str, tuple[str, ...], str], ...] = (
         "model",
         "loop",
         ("sampled", "design"),
-        "model the optimiser tunes on: sampled (the 3-mode loop that runs on the rig) or "
-        "design (the paper's continuous one-mode model); gains ship only if they pass the "
-        "sampled-loop check either way",
+        "model the optimiser tunes on: sampled (the 3-mode loop that runs on the rig; the "
+        "spec objective) or design (the paper's continuous one-mode model; the weighted "
+        "objective); gains ship only if they pass the sampled-loop check either way",
     ),
 )
 """Flag (dest), its config table, its choices and help (``{cvar_beta}``, ``{worst_pct}``:
@@ -242,12 +243,14 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     }
     if args.mode:  # the first mode given is the one preferred at the gate
         tune["mode"] = args.mode[0]
+    # one tuning path per model: each of the two flags implies the other's pairing
     objective = args.objective or ("weighted" if args.model == "design" else None)
     if objective:
         tune["objective"] = objective
+    model = args.model or ("design" if args.objective == "weighted" else None)
     overrides: dict[str, Any] = {"tune": tune}
-    if args.model:
-        overrides["loop"] = {"model": args.model}
+    if model:
+        overrides["loop"] = {"model": model}
     spec = _spec_overrides(args)
     if spec:
         overrides["spec"] = spec

@@ -74,7 +74,3 @@ class LinearLaw:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "K", gain_row(self.K))
-
-    def commanded_voltage(self, e: np.ndarray) -> np.ndarray:
-        """Commanded (unclamped) voltage for error states ``e`` of shape (..., 4) [V]."""
-        return np.asarray(e, dtype=float) @ self.K

@@ -32,6 +32,7 @@ __all__ = [
     "IPOPT_KEYS_SET_ELSEWHERE",
     "MODES",
     "TUNE_BYTES_PER_RECORD_SAMPLE",
+    "WEIGHTED_ON_DESIGN",
     "TuneConfig",
     "default_config_document",
     "experiment_spec",
@@ -44,6 +45,12 @@ AGGREGATES: tuple[str, ...] = ("mean", "worst", "cvar")
 VOLTAGE_MODES: tuple[str, ...] = ("clamp", "no_saturation")
 LOOP_MODELS: tuple[str, ...] = ("sampled", "design")
 OBJECTIVES: tuple[str, ...] = ("spec", "weighted")
+WEIGHTED_ON_DESIGN = (
+    "tune.objective: 'weighted' with loop.model = 'sampled' is not a tuning path: the weighted "
+    "objective tunes the design model (loop.model = 'design'); the sampled loop is tuned by "
+    "objective = 'spec'"
+)
+"""Why a study asking for the weighted objective on the sampled loop is refused."""
 HESSIANS: tuple[str, ...] = ("limited-memory", "exact")
 JIT_MODES: tuple[str, ...] = ("auto", "on", "off")
 TABLES: tuple[str, ...] = (
@@ -322,7 +329,8 @@ def _plant_fields(doc: dict[str, Any], params_file: str | Path | None) -> dict[s
 
 
 def _check_consistency(cfg: TuneConfig) -> None:
-    """The rules that tie tables together (pole region, spec objective, fresh seeds)."""
+    """The rules that tie tables together (pole region, one tuning path per model: spec on
+    the sampled loop, weighted on the design model; fresh seeds)."""
     if cfg.pole_speed_max <= cfg.sigma_min:
         raise ConfigError(
             f"tune.pole_speed_max: must exceed tune.sigma_min ({cfg.sigma_min:g}), "
@@ -344,6 +352,8 @@ def _check_consistency(cfg: TuneConfig) -> None:
                 "spec.exchange_seed: must differ from tune.seed and tune.holdout_seed (the "
                 "exchange pool must be fresh samples)"
             )
+    if cfg.objective == "weighted" and cfg.loop_model != "design":
+        raise ConfigError(WEIGHTED_ON_DESIGN)
     if cfg.holdout_samples and cfg.holdout_seed == cfg.seed:
         raise ConfigError(
             "tune.holdout_seed: must differ from tune.seed (a hold-out set must be fresh samples)"

@@ -1,18 +1,18 @@
-"""The ``cltune tune`` job: tune, validate on exact metrics, compare, write files and figures.
+"""The ``cltune tune`` job: the spec job (:mod:`tuner.tuning.spec_job`, the default) or the
+weighted objective on the design model (the paper's reproduction), written as a set.
 
-Data flow: config -> scenarios (and a fresh hold-out set) -> robust NLP (both modes, or
-those asked for) ->
-exact metrics (exact clamp, the record's grid) of the tuned gains, the paper's gains and the
-PFL / LQR baselines on the same scenarios -> the stability gate on the loop that runs
-(:func:`tuner.tuning.shipping.stability_gate`) -> gains.json
-(:func:`tuner.tuning.shipping.ship_gains`), metrics.json, report.md
-(:func:`tuner.tuning.report.tune_report`), figures; with ``failed-`` in front of those four
-names when no gains ship (exit 4, :func:`tuner.tuning.shipping.run_file`).
+Data flow of the weighted job: config -> design-model scenarios (and a fresh hold-out set) ->
+robust NLP (both modes, or those asked for, :mod:`tuner.tuning.optimiser`) -> exact metrics
+(exact clamp, the record's grid) of the tuned gains, the paper's gains and the PFL / LQR
+baselines on the same scenarios -> the stability gate on the loop that runs
+(:func:`tuner.tuning.shipping.stability_gate`) -> gains.json (:func:`tuner.tuning.shipping.ship`),
+metrics.json, report.md (:func:`tuner.tuning.report.tune_report`), figures; with ``failed-``
+in front of those four names when no gains ship (exit 4,
+:func:`tuner.tuning.shipping.run_file`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -24,10 +24,9 @@ import numpy as np
 from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from plant.uncertainty import Scenario
-from tuner.control.baselines import lqr_law, pfl_law
-from tuner.control.cl_law import cl_law
+from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
-from tuner.plots.common import plot_envelope, save_figure
+from tuner.plots.common import plot_envelope
 from tuner.progress import counting
 from tuner.sim.closed_loop import (
     SimulationResult,
@@ -37,20 +36,14 @@ from tuner.sim.closed_loop import (
     simulate_batch,
 )
 from tuner.sim.metrics import METRIC_NAMES
-from tuner.sim.sampled_loop import (
-    discretise,
-    discretise_sets,
-    nominal_scenario,
-    simulate_sampled,
-    stability_check,
-)
+from tuner.sim.sampled_loop import discretise_sets, stability_check
 from tuner.tuning import shipping
-from tuner.tuning.config import TuneConfig
+from tuner.tuning.config import TuneConfig, load_tune_config
 from tuner.tuning.optimiser import TuneProblem, TuneResult, as_params, build_problem, tune
 from tuner.tuning.report import comparison_markdown, fmt, model_name, tune_report
-from tuner.tuning.shipping import EXIT_NOT_CONVERGED, PAPER_LABEL, TuneOutcome
+from tuner.tuning.shipping import EXIT_NOT_CONVERGED, TuneOutcome
 
-__all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "metric_summary", "run_tune_job"]
+__all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "metric_summary", "run_tune_job", "tune_study"]
 
 Progress = Callable[[str], None]
 
@@ -86,31 +79,20 @@ def _evaluate(
     progress: Progress,
 ) -> dict[str, dict[str, Any]]:
     """Exact metrics of every law on the nominal plant and every scenario set, on the
-    tuning model (``cfg.loop_model``), and every law's stability on the loop that runs."""
+    design model, and every law's stability on the loop that runs."""
     table: dict[str, dict[str, Any]] = {}
-    sampled = cfg.loop_model == "sampled"
-    plants = {name: discretise(sc, cfg.loop) for name, sc in sets.items() if sc} if sampled else {}
-    nominal_plant = discretise([nominal_scenario(cfg.nominal)], cfg.loop) if sampled else None
     for name, law in laws.items():
         entry: dict[str, Any] = {"label": law.label, "K": law.K.tolist()}
-        if sampled:
-            entry["nominal"] = dict(
-                zip(METRIC_NAMES, _loop_rows(law.K, nominal_plant, cfg)[0].tolist(), strict=True)
-            )
-        else:
-            entry["nominal"] = simulate(law, cfg.nominal, cfg.spec).metrics().to_dict()
+        entry["nominal"] = simulate(law, cfg.nominal, cfg.spec).metrics().to_dict()
         check = stability_check(law.K, cfg.loop, gate_plants)
         entry["loop_check"] = check.record()
         for set_name, scen in sets.items():
             if not scen:
                 continue
-            if sampled:
-                entry[set_name] = rows_summary(_loop_rows(law.K, plants[set_name], cfg))
-            else:
-                res = simulate_batch(law, as_params(scen), cfg.spec, jit=cfg.jit != "off")
-                entry[set_name] = metric_summary(res)
-            if not sampled:  # the design model's poles; the sampled loop's are in loop_check
-                entry[set_name]["max_real_part"] = max_real_part(law.K, as_params(scen))
+            res = simulate_batch(law, as_params(scen), cfg.spec, jit=cfg.jit != "off")
+            entry[set_name] = metric_summary(res)
+            # the design model's poles; the sampled loop's are in loop_check
+            entry[set_name]["max_real_part"] = max_real_part(law.K, as_params(scen))
         table[name] = entry
         progress(
             f"  evaluated {name}: nominal settling "
@@ -123,108 +105,30 @@ def _evaluate(
     return table
 
 
-def _loop_rows(K: np.ndarray, plants: Any, cfg: TuneConfig) -> np.ndarray:
-    """Exact metrics (exact clamp) of K on sampled plants, one row per scenario."""
-    rec = simulate_sampled(
-        K, plants, theta_d=cfg.spec.theta_d, duration=cfg.spec.duration, v_max=cfg.spec.v_max
-    )
-    return rec.metrics_rows()
+def _judge(problem: TuneProblem, new_objective: float, progress: Progress) -> shipping.Judge:
+    """The folder's gains are at least as good when they are the same law (friction mode),
+    meet this problem's constraints and score no worse on its objective."""
 
-
-EXCHANGE_ROUNDS = 3
-"""Most re-solves of the corner exchange in :func:`_tune_with_corner_exchange`."""
-
-
-def _tune_with_corner_exchange(
-    cfg: TuneConfig,
-    mode: str,
-    scenarios: list[Scenario],
-    corners: list[Scenario],
-    corner_plants: dict[str, Any],
-    warm: list,
-    progress: Progress,
-    reuse: TuneProblem | None = None,
-) -> tuple[TuneProblem, TuneResult]:
-    """Tune, then make the result stable at the box corners by scenario exchange.
-
-    The NLP's stability constraints cover the tuning scenarios; the box's corners (2^11 of
-    them: too many to constrain at every iterate) are checked after each solve, and the
-    few whose sampled loop decays slower than sigma_min (either alpha reading) join the
-    stability constraints (not the objective) for a warm-started re-solve, at most
-    :data:`EXCHANGE_ROUNDS` times. The hold-out set never enters the tuning, so its check
-    stays independent. Design model: one plain solve.
-    """
-    # ``reuse``: a problem over the same scenarios whose compiled objective is taken over
-    problem = build_problem(cfg, scenarios, mode=mode, progress=progress, reuse=reuse)
-    result = tune(cfg, scenarios, mode=mode, progress=progress, problem=problem, warm_starts=warm)
-    if cfg.loop_model != "sampled" or not corner_plants:
-        return problem, result
-    extra: list[Scenario] = []
-    quiet = dataclasses.replace(cfg, multistart=0)
-    for round_ in range(1, EXCHANGE_ROUNDS + 1):
-        if not result.success or result.gains is None:
-            break
-        K = cl_law(result.gains, cfg.nominal, cfg.friction).K
-        added = shipping.slow_corners(K, corners, corner_plants, cfg, extra)
-        if not added:
-            break
-        extra += added
-        progress(
-            f"tune [{mode}]: exchange round {round_}: {len(added)} box corners are unstable; "
-            f"re-solving with them in the stability constraints ({len(extra)} in all)"
-        )
-        previous = problem
-        problem = build_problem(
-            quiet,
-            scenarios,
-            mode=mode,
-            progress=progress,
-            stability_extra=extra,
-            reuse=problem,
-        )
-        again = tune(
-            quiet,
-            scenarios,
-            mode=mode,
-            progress=progress,
-            problem=problem,
-            warm_starts=[result.gains],
-        )
-        if not again.success:
+    def judge(old: LoadedGains) -> tuple[bool, str]:
+        if old.friction != problem.cfg.friction:
+            return False, ""  # a different law: not comparable on this problem
+        name = shipping.GAINS_FILE
+        violation = problem.law_violation(old.gains, old.K)
+        if violation > 1e-6:
             progress(
-                f"tune [{mode}]: the re-solve found no feasible point ({again.message}); "
-                "keeping the previous result (the corner check below decides)"
+                f"tune: existing {name} breaks this study's constraints "
+                f"(violation {violation:.3g}) and will be replaced"
             )
-            problem = previous
-            break
-        result = again
-    return problem, result
-
-
-def _existing_is_better(
-    path: Path, problem: TuneProblem, new_objective: float, progress: Progress
-) -> tuple[bool, str]:
-    """Whether ``path`` holds valid, validated gains at least as good as the new result on
-    this problem."""
-    old = shipping.existing_gains(path, progress)
-    if old is None:
+            return False, ""
+        J_old = problem.aggregate_value(problem.objectives_of_law(old.K, old.gains))
+        if J_old <= new_objective:
+            return True, (
+                f"kept the existing {name}: its objective {J_old:.4f} on these "
+                f"scenarios is not worse than the new result's {new_objective:.4f}"
+            )
         return False, ""
-    if old.friction != problem.cfg.friction:
-        return False, ""  # a different law: not comparable on this problem
-    violation = problem.law_violation(old.gains, old.K)
-    if violation > 1e-6:
-        progress(
-            f"tune: existing {path.name} breaks this study's constraints "
-            f"(violation {violation:.3g}) and will be replaced"
-        )
-        return False, ""
-    J_old = problem.aggregate_value(problem.objectives_of_law(old.K, old.gains))
-    if J_old <= new_objective:
-        return True, (
-            f"kept the existing {path.name}: its objective {J_old:.4f} on these "
-            f"scenarios is not worse than the new result's {new_objective:.4f}"
-        )
-    return False, ""
+
+    return judge
 
 
 MODE_KEYS = {"all": "tuned all", "epsilon,c0": "tuned eps,c0"}
@@ -272,6 +176,21 @@ def run_tune_job(
     )
 
 
+def tune_study(
+    out: str | Path,
+    config: str | Path | None = None,
+    *,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    params_file: str | Path | None = None,
+    progress: Progress = lambda _: None,
+) -> TuneOutcome:
+    """``cltune tune`` as a function (``tuner.tune``): the study ``config`` over the embedded
+    default (the spec objective on the sampled loop; ``overrides``: tables as the flags set
+    them), run into ``out`` (:func:`run_tune_job`)."""
+    cfg = load_tune_config(config, overrides=overrides, params_file=params_file)
+    return run_tune_job(cfg, Path(out), progress)
+
+
 def _run_weighted(
     cfg: TuneConfig, out: Path, progress: Progress, modes: tuple[str, ...]
 ) -> TuneOutcome:
@@ -282,11 +201,10 @@ def _run_weighted(
     progress(
         f"tune: {len(scenarios)} scenarios (seed {cfg.seed}), hold-out "
         f"{len(holdout)} (seed {cfg.holdout_seed}), {len(corners)} box corners; "
-        f"mode {cfg.mode}, {cfg.aggregate}, tuned on the "
-        + (cfg.loop.label if cfg.loop_model == "sampled" else "continuous design model")
+        f"mode {cfg.mode}, {cfg.aggregate}, tuned on the continuous design model"
     )
     gate_plants = discretise_sets(cfg.loop, {"holdout": holdout, "corners": corners})
-    problems, results = _tune_modes(cfg, modes, scenarios, corners, gate_plants, progress)
+    problems, results = _tune_modes(cfg, modes, scenarios, progress)
 
     laws = _laws(cfg, results)
     progress("tune: exact metrics (exact clamp) on nominal, tuning and hold-out sets")
@@ -303,7 +221,17 @@ def _run_weighted(
     main = results[chosen or cfg.mode]
     tuned_key = MODE_KEYS[chosen or cfg.mode]
 
-    written, kept = _ship(out, cfg, results, problems, table, chosen, bool(holdout), progress)
+    written, kept = shipping.ship(
+        out,
+        cfg,
+        _candidate(cfg, main, table[tuned_key], bool(holdout)) if chosen else None,
+        judge=_judge(problems[chosen or cfg.mode], main.objective, progress),
+        refusal="no tuned gains are stable on the loop that runs for every hold-out scenario "
+        "and corner"
+        if any(r.success for r in results.values())
+        else main.message,
+        progress=progress,
+    )
     shipment = shipping.Shipment(chosen, gate_notes, written, kept)
     failed = chosen is None
     per_scenario, fine = _tuned_outputs(out, cfg, laws, tuned_key, scenarios, shipment)
@@ -331,7 +259,13 @@ def _run_weighted(
         elapsed=time.perf_counter() - t_start,
     )
     atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
-    return _outcome(out, main, shipment, table, bool(holdout))
+    if chosen is not None:
+        summary = comparison_markdown(table, "holdout" if holdout else "tuning")
+    elif gate_notes:
+        summary = "no tuned gains are stable on the loop that runs: " + "; ".join(gate_notes)
+    else:
+        summary = main.message
+    return shipping.outcome(out, shipment, summary, main)
 
 
 def _modes(cfg: TuneConfig, modes: Sequence[str] | None) -> tuple[str, ...]:
@@ -355,25 +289,25 @@ def _modes(cfg: TuneConfig, modes: Sequence[str] | None) -> tuple[str, ...]:
 
 
 def _tune_modes(
-    cfg: TuneConfig,
-    modes: tuple[str, ...],
-    scenarios: list[Scenario],
-    corners: list[Scenario],
-    gate_plants: dict[str, Any],
-    progress: Progress,
+    cfg: TuneConfig, modes: tuple[str, ...], scenarios: list[Scenario], progress: Progress
 ) -> tuple[dict[str, TuneProblem], dict[str, TuneResult]]:
     """The ``modes``, epsilon,c0 first: its optimum is a warm start (and the fallback) of
-    mode all, which contains it; the corner exchange is spent only on the mode meant to
-    ship. A bar on ``progress`` counts the modes (each mode's starts: a bar inside it)."""
+    mode all, which contains it. A bar on ``progress`` counts the modes (each mode's starts:
+    a bar inside it)."""
     results: dict[str, TuneResult] = {}
     problems: dict[str, TuneProblem] = {}
     with counting(progress, len(modes), "tune: modes") as advance:
         for mode in modes:
             first = results.get("epsilon,c0")
             warm = [first.gains] if mode == "all" and first and first.gains is not None else []
-            exchange = gate_plants.get("corners", {}) if mode == cfg.mode else {}
-            problems[mode], results[mode] = _tune_with_corner_exchange(
-                cfg, mode, scenarios, corners, exchange, warm, progress, problems.get("epsilon,c0")
+            problems[mode] = build_problem(cfg, scenarios, mode=mode, progress=progress)
+            results[mode] = tune(
+                cfg,
+                scenarios,
+                mode=mode,
+                progress=progress,
+                problem=problems[mode],
+                warm_starts=warm,
             )
             advance()
     return problems, results
@@ -381,65 +315,33 @@ def _tune_modes(
 
 def _laws(cfg: TuneConfig, results: dict[str, TuneResult]) -> dict[str, LinearLaw]:
     """The paper's gains (eps = 20 and 30), each mode's tuned gains, PFL and LQR."""
-    p = cfg.nominal
-    laws: dict[str, LinearLaw] = {
-        "paper eps=20": cl_law(cfg.start.replace(epsilon=20.0, c0=0.2), p, cfg.friction),
-        "paper eps=30": cl_law(cfg.start.replace(epsilon=30.0, c0=0.2), p, cfg.friction),
+    tuned = {
+        MODE_KEYS[mode]: (results[mode].gains, cfg.friction)
+        for mode in TUNE_ORDER
+        if mode in results and results[mode].gains is not None
     }
-    for mode, key in (("epsilon,c0", "tuned eps,c0"), ("all", "tuned all")):
-        if mode in results and results[mode].gains is not None:
-            laws[key] = cl_law(results[mode].gains, p, cfg.friction)
-    laws["PFL"] = pfl_law(p, friction=cfg.friction)
-    laws["LQR"] = lqr_law(p)
-    return laws
+    return shipping.laws(cfg, tuned, first=("paper eps=20", "paper eps=30"), last=("PFL", "LQR"))
 
 
-def _ship(
-    out: Path,
-    cfg: TuneConfig,
-    results: dict[str, TuneResult],
-    problems: dict[str, TuneProblem],
-    table: dict[str, dict[str, Any]],
-    chosen: str | None,
-    has_holdout: bool,
-    progress: Progress,
-) -> tuple[bool, str]:
-    """Write the chosen mode's gains file (or gains.new.json when the existing gains.json
-    scores at least as well), or say why none is written; returns (gains.json written,
-    why the existing file was kept)."""
-    main = results[chosen or cfg.mode]
-    if main.success and main.gains is not None and chosen is not None:
-        key = MODE_KEYS[chosen]
-        keep = _existing_is_better(
-            out / shipping.GAINS_FILE, problems[chosen], main.objective, progress
-        )
-        metrics_block = {
-            "nominal": table[key]["nominal"],
-            "robust": {
-                "tuning": table[key]["tuning"],
-                **({"holdout": table[key]["holdout"]} if has_holdout else {}),
-            },
-        }
-        written = shipping.ship_gains(
-            out,
-            cfg,
-            main.gains,
-            friction=cfg.friction,
-            metrics=metrics_block,
-            solver_status=main.status,
-            validation=table[key]["loop_check"],
-            keep_existing=keep,
-            progress=progress,
-        )
-        return written, keep[1]
-    if chosen is None and any(r.success for r in results.values()):
-        progress(
-            "tune: FAILED: no tuned gains are stable on the loop that runs for every "
-            "hold-out scenario and corner; no gains file written"
-        )
-    else:
-        progress(f"tune: FAILED: {main.message}; no gains file written")
-    return False, ""
+def _candidate(
+    cfg: TuneConfig, main: TuneResult, entry: dict[str, Any], has_holdout: bool
+) -> shipping.Candidate:
+    """The gains file's content for ``main``, the mode that ships (``entry``: its table
+    entry)."""
+    metrics_block = {
+        "nominal": entry["nominal"],
+        "robust": {
+            "tuning": entry["tuning"],
+            **({"holdout": entry["holdout"]} if has_holdout else {}),
+        },
+    }
+    return shipping.Candidate(
+        gains=main.gains,
+        friction=cfg.friction,
+        metrics=metrics_block,
+        solver_status=main.status,
+        validation=entry["loop_check"],
+    )
 
 
 def _tuned_outputs(
@@ -451,9 +353,9 @@ def _tuned_outputs(
     shipment: shipping.Shipment,
 ) -> tuple[list[dict[str, Any]], dict[str, float]]:
     """The tuned law's metrics on every tuning scenario, the design model's integration
-    check (nominal plant at dt/4; none on the sampled loop, an exact discretisation) and the
-    figures (``shipment``: what shipped; none: a run that ships nothing,
-    :func:`tuner.tuning.shipping.run_file`); nothing without a tuned law."""
+    check (nominal plant at dt/4) and the figures (``shipment``: what shipped; none: a run
+    that ships nothing, :func:`tuner.tuning.shipping.run_file`); nothing without a tuned
+    law."""
     if tuned_key not in laws:
         return [], {}
     tuned_law = laws[tuned_key]
@@ -467,16 +369,14 @@ def _tuned_outputs(
         }
         for i, r in enumerate(_records(tuned_law, scenarios, cfg))
     ]
-    fine: dict[str, float] = {}
-    if cfg.loop_model != "sampled":
-        quarter = SimulationSpec(
-            theta_d=cfg.spec.theta_d,
-            duration=cfg.spec.duration,
-            dt=cfg.spec.dt / 4,
-            v_max=cfg.spec.v_max,
-        )
-        fine = simulate(tuned_law, cfg.nominal, quarter).metrics().to_dict()
-    _figures(out, cfg, _figure_laws(out, cfg, laws, tuned_key, shipment), scenarios)
+    quarter = SimulationSpec(
+        theta_d=cfg.spec.theta_d,
+        duration=cfg.spec.duration,
+        dt=cfg.spec.dt / 4,
+        v_max=cfg.spec.v_max,
+    )
+    fine = simulate(tuned_law, cfg.nominal, quarter).metrics().to_dict()
+    _figures(out, cfg, laws, tuned_key, scenarios, shipment)
     return per_scenario, fine
 
 
@@ -486,95 +386,46 @@ def _figure_laws(
     laws: dict[str, LinearLaw],
     tuned_key: str,
     shipment: shipping.Shipment,
-) -> tuple[dict[str, LinearLaw], str, bool]:
-    """The laws of the figures by legend label, named by the file that holds them:
-    gains.json (shipped); when the folder's existing gains.json was kept, it and this run's
-    gains.new.json; for a failed run the tuned law, not shipped; and always the paper's
-    gains. Also the title's note (another mode ships than the configured one; a failed run)
-    and whether the run failed."""
-    shown: dict[str, LinearLaw] = {}
-    label, kept = shipping.figure_labels(
-        out, tuned_key, shipped=shipment.name is not None, written=shipment.written
-    )
-    if kept is not None:
-        shown[kept[0]] = LinearLaw(name="cl", K=kept[1], label=kept[0])
-    shown[label] = laws[tuned_key]
-    note = "FAILED run: no gains file written" if shipment.name is None else ""
+) -> shipping.FigureLaws:
+    """:func:`tuner.tuning.shipping.figure_laws` of the tuned law ``tuned_key``; the note
+    says when another mode ships than the configured one."""
+    note = ""
     if shipment.name is not None and shipment.name != cfg.mode:
         note = f"mode {cfg.mode} failed the stability gate; mode {shipment.name} ships"
-    shown[PAPER_LABEL] = laws["paper eps=30"]
-    return shown, note, shipment.name is None
+    return shipping.figure_laws(out, tuned_key, laws, shipment, note)
 
 
 def _figures(
     out: Path,
     cfg: TuneConfig,
-    shown: tuple[dict[str, LinearLaw], str, bool],
+    laws: dict[str, LinearLaw],
+    tuned_key: str,
     scenarios: list[Scenario],
+    shipment: shipping.Shipment,
 ) -> None:
-    """response_nominal.png (the nominal plant) and envelope.png (over the tuning
-    scenarios) of the ``shown`` laws (:func:`_figure_laws`: label -> law, the title's note,
-    failed); ``failed-`` in front for a run that ships nothing."""
-    laws, note, failed = shown
-    extra = f"\n{note}" if note else ""
-    nominal = [nominal_scenario(cfg.nominal)]
-    save_figure(
-        plot_envelope(
-            {label: _records(law, nominal, cfg) for label, law in laws.items()},
-            title=f"Nominal plant, {model_name(cfg)}, {cfg.aggregate} aggregate{extra}",
+    """envelope.png (over the tuning scenarios) and response_nominal.png (the nominal plant)
+    of the laws :func:`_figure_laws` shows, on the design model."""
+    shown = _figure_laws(out, cfg, laws, tuned_key, shipment)
+
+    def records(_: str | None, K: np.ndarray) -> list[SimulationResult]:
+        return _records(LinearLaw(name="cl", K=K), scenarios, cfg)
+
+    shipping.write_figures(
+        out,
+        shown,
+        plot_envelope,
+        records=records,
+        nominal=lambda K: _records(LinearLaw(name="cl", K=K), [cfg.nominal], cfg),
+        titles=(
+            f"Envelope over {len(scenarios)} tuning scenarios ({model_name(cfg)})",
+            f"Nominal plant, {model_name(cfg)}, {cfg.aggregate} aggregate",
         ),
-        shipping.run_file(out, "response_nominal.png", failed=failed),
-    )
-    save_figure(
-        plot_envelope(
-            {label: _records(law, scenarios, cfg) for label, law in laws.items()},
-            title=f"Envelope over {len(scenarios)} tuning scenarios ({model_name(cfg)}){extra}",
-        ),
-        shipping.run_file(out, "envelope.png", failed=failed),
     )
 
 
-def _outcome(
-    out: Path, main: TuneResult, shipment: shipping.Shipment, table: dict, has_holdout: bool
-) -> TuneOutcome:
-    """Exit 0 with the comparison table when gains ship; else exit 4 with the reason."""
-    if shipment.name is None:
-        summary = (
-            "no tuned gains are stable on the loop that runs: " + "; ".join(shipment.notes)
-            if shipment.notes
-            else main.message
-        )
-    elif not main.success:
-        summary = main.message
-    else:
-        return TuneOutcome(
-            out=out,
-            exit_code=0,
-            result=main,
-            gains_written=shipment.written,
-            summary=comparison_markdown(table, "holdout" if has_holdout else "tuning"),
-        )
-    return TuneOutcome(
-        out=out,
-        exit_code=EXIT_NOT_CONVERGED,
-        result=main,
-        gains_written=False,
-        summary=summary,
-    )
-
-
-def _records(law: LinearLaw, scenarios: list[Scenario], cfg: TuneConfig) -> list[SimulationResult]:
-    """Step responses of ``law`` on the tuning model (sampled loop or design model)."""
-    if cfg.loop_model == "design":
-        return simulate_batch(law, as_params(scenarios), cfg.spec, jit=cfg.jit != "off")
-    rec = simulate_sampled(
-        law.K,
-        discretise(scenarios, cfg.loop),
-        theta_d=cfg.spec.theta_d,
-        duration=cfg.spec.duration,
-        v_max=cfg.spec.v_max,
-    )
-    return rec.results(cfg.spec, law.label, cfg.loop.delay_samples)
+def _records(law: LinearLaw, scenarios: list, cfg: TuneConfig) -> list[SimulationResult]:
+    """Step responses of ``law`` on the design model."""
+    return simulate_batch(law, as_params(scenarios), cfg.spec, jit=cfg.jit != "off")
 
 
 def _result_dict(r: TuneResult) -> dict[str, Any]:

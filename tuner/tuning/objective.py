@@ -1,4 +1,5 @@
-"""Smooth per-scenario objective terms and stability conditions for the optimiser.
+"""Smooth per-scenario objective terms and stability conditions of the weighted objective on
+the design model (:mod:`tuner.tuning.optimiser`).
 
 Exact metrics (settling time, peak |alpha|) are not smooth in the gains; the optimiser works
 on documented smooth surrogates computed from the same RK4 closed loop with the smooth clamp:
@@ -26,23 +27,12 @@ from plant.design_model import design_dynamics
 from plant.errors import ConfigError
 from plant.validation import is_whole, real
 from tuner.sim.closed_loop import SimulationSpec, trajectory_function
-from tuner.sim.sampled_loop import (
-    ROW_ALPHA,
-    ROW_TIP,
-    ROW_VOLTS,
-    SENSITIVITY_ROWS,
-    BufferedFunction,
-    SampledPlants,
-    sensitivity_function,
-)
 
 __all__ = [
     "TERM_NAMES",
     "ObjectiveWeights",
     "routh_hurwitz_function",
-    "sampled_terms_function",
     "scenario_terms_function",
-    "smooth_terms",
 ]
 
 TERM_NAMES: tuple[str, ...] = ("itae", "alpha_peak", "alpha_ise", "effort")
@@ -130,26 +120,6 @@ def _terms(
     return ca.vertcat(itae, alpha_peak, alpha_ise, effort)
 
 
-@cache
-def sampled_terms_function(m: int, spec: SimulationSpec, dt: float, peak_p: int = 8) -> ca.Function:
-    """``terms(K[4], col) -> terms[4]`` of one scenario of the sampled loop
-    (:mod:`tuner.sim.sampled_loop`; ``col`` a column of
-    :func:`tuner.sim.sampled_loop.scenario_columns`), on the loop's grid t_k = k dt, k = 0..n,
-    with ``spec``'s clamp (smooth for gradients), step, duration and voltage limit."""
-    from tuner.sim.sampled_loop import trajectory_function
-
-    n = round(spec.duration / dt)
-    traj = trajectory_function(m, n, spec.clamp, spec.smoothness)
-    K = ca.MX.sym("K", 4)
-    sizes = [m * m, m, 4 * m, 2 * m]
-    col = ca.MX.sym("col", sum(sizes))
-    F, G, Ce, rows = ca.vertsplit(col, np.cumsum([0, *sizes]).tolist())
-    tip, alpha, Vc = traj(ca.DM.zeros(m), K, F, G, Ce, rows, spec.theta_d, spec.v_max)
-    t = ca.DM(np.arange(n + 1) * dt).T
-    terms = _terms(t, dt, tip, alpha, Vc, spec.theta_d, peak_p)
-    return ca.Function("sampled_terms", [K, col], [terms], ["K", "col"], ["terms"])
-
-
 def _char_poly(M: ca.SX) -> list[ca.SX]:
     """Coefficients (1, c1, c2, c3, c4) of det(sI - M) for a 4x4 M (Newton's identities)."""
     t1 = ca.trace(M)
@@ -215,63 +185,3 @@ def routh_hurwitz_function(sigma: float = 0.0, speed: float = math.inf) -> ca.Fu
     # the Jacobians do not depend on the state or the input (the model is linear)
     conds = ca.substitute(conds, ca.vertcat(x, V), ca.SX.zeros(5))
     return ca.Function("routh_hurwitz", [K, p], [conds], ["K", "p"], ["conditions"])
-
-
-def smooth_terms(
-    K: np.ndarray,
-    plants: SampledPlants,
-    *,
-    theta_d: float,
-    duration: float,
-    v_max: float,
-    smoothness: float,
-    peak_p: int,
-    function: ca.Function | BufferedFunction | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The optimiser's smooth objective terms of every scenario and their gradient in K.
-
-    The loop runs with the smooth clamp (sharpness ``smoothness`` [1/V]); the terms are
-    those of this module (ITAE of the tip error, L^p norm and ISE of the true
-    alpha, mean-square command) on t_k = k T, k = 0..n, and their gradients follow from the
-    forward sensitivities of :func:`sensitivity_function` (pass it as ``function`` to reuse
-    a compiled one). :func:`trajectory_function` is the same loop through CasADi's AD; the
-    tests check the two against each other.
-
-    Returns
-    -------
-    terms : ndarray, (S, 4)
-        In the order of :data:`tuner.tuning.objective.TERM_NAMES`.
-    dterms_dK : ndarray, (S, 4, 4)
-    """
-    K = np.asarray(K, dtype=float).reshape(4)
-    dt = plants.loop.dt
-    n = round(duration / dt)
-    S = plants.size
-    if function is None:
-        function = sensitivity_function(plants, n, smoothness)
-    if isinstance(function, ca.Function):
-        function = BufferedFunction(function, (S, n + 1, SENSITIVITY_ROWS), 3)
-    Y = function(K, theta_d, v_max)  # (S, n+1, 20): [tip, alpha, alpha read, V] and d/dK
-    t = np.arange(n + 1) * dt
-    T = (n + 1) * dt
-
-    def weighted(w: np.ndarray, first: int) -> np.ndarray:
-        """sum_k w[s, k] * Y[s, k, first + 1 : first + 5]: (S, 4), one batched product."""
-        return np.matmul(w[:, None, :], Y[:, :, first + 1 : first + 5])[:, 0, :]
-
-    err = Y[:, :, ROW_TIP] - theta_d
-    a = np.sqrt(err**2 + ABS_SMOOTHING**2)
-    itae = (a @ t) * dt
-    d_itae = weighted(t * err / a, ROW_TIP) * dt
-    al = Y[:, :, ROW_ALPHA]
-    mean_p = np.sum(al**peak_p, axis=1) * dt / T
-    peak = mean_p ** (1.0 / peak_p)
-    d_mean = weighted(peak_p * al ** (peak_p - 1), ROW_ALPHA) * dt / T
-    d_peak = (peak / (peak_p * np.where(mean_p > 0, mean_p, 1.0)))[:, None] * d_mean
-    ise = np.sum(al**2, axis=1) * dt
-    d_ise = weighted(2 * al, ROW_ALPHA) * dt
-    vv = Y[:, :, ROW_VOLTS]
-    effort = np.sum(vv**2, axis=1) * dt / T
-    d_effort = weighted(2 * vv, ROW_VOLTS) * dt / T
-    terms = np.column_stack([itae, peak, ise, effort])
-    return terms, np.stack([d_itae, d_peak, d_ise, d_effort], axis=1)

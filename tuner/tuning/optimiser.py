@@ -1,17 +1,14 @@
-"""Robust tuning of the CL gains with IPOPT (``casadi.nlpsol``), multistarted.
+"""The weighted objective on the design model: robust tuning of the CL gains with IPOPT
+(``casadi.nlpsol``), multistarted (the paper's reproduction; the product, the spec tuner on the
+sampled loop, is :mod:`tuner.tuning.spec_tuning`).
 
-Decision variables are a reparametrisation z of the gains in which the inequalities (40)
-hold strictly by construction:
-
-* mode ``epsilon,c0``: z = (log eps, log c0); a1, a2, a3 fixed at the start gains;
-* mode ``all``: z = (log s, log d, log eps, log c0) with s = a1 + a2 and d = a1 a3 - a2^2,
-  so a2 = s - a1 and a3 = (a2^2 + d) / a1. a1 stays at its start value: the CL law is
-  invariant under (a1, a2, a3, eps, c0) -> (l a1, l a2, l a3, eps / l, l c0) for any l > 0
-  (K does not change; see docs/tuning.md), so fixing a1 removes a flat direction without
-  losing any reachable law.
+Decision variables are the log coordinates z of :class:`tuner.tuning.gain_map.GainMap`, in
+which the inequalities (40) hold strictly by construction (mode ``epsilon,c0``: z = (log eps,
+log c0); mode ``all``: z = (log s, log d, log kappa_theta, log kappa_d), a1 fixed).
 
 The margin of (40) and the bounds are NLP constraints. Every scenario's linear closed loop
-must have its poles left of -sigma_min (Routh-Hurwitz conditions, smooth in z).
+(the continuous one-mode design model) must have its poles left of -sigma_min and inside
+|s| < pole_speed_max (Routh-Hurwitz conditions, smooth in z).
 """
 
 from __future__ import annotations
@@ -30,39 +27,25 @@ from scipy.stats import qmc
 from plant.errors import ConfigError, GainsError
 from plant.parameters import FlexibleLinkParams
 from plant.uncertainty import Scenario
-from tuner.control.baselines import lqr_law
 from tuner.control.cl_gains import CLGains, positivity_violations
 from tuner.control.cl_law import cl_gain_function
 from tuner.progress import counting
 from tuner.sim.closed_loop import pole_extremes
 from tuner.sim.native import jit_available, jit_options, jit_workdir
-from tuner.sim.sampled_loop import (
-    ALPHA_SOURCES,
-    SENSITIVITY_ROWS,
-    BufferedFunction,
-    discretise,
-    nominal_scenario,
-    sensitivity_function,
-    smooth_decay_rate,
-    spectral_radius,
-)
-from tuner.tuning.config import TuneConfig
-from tuner.tuning.nlp_blocks import KBlock
+from tuner.tuning.config import WEIGHTED_ON_DESIGN, TuneConfig
+from tuner.tuning.gain_map import GainMap
 from tuner.tuning.objective import (
     TERM_NAMES,
     ObjectiveWeights,
     routh_hurwitz_function,
     scenario_terms_function,
-    smooth_terms,
 )
 
 __all__ = [
-    "GainMap",
     "StartResult",
     "TuneProblem",
     "TuneResult",
     "as_params",
-    "as_scenarios",
     "build_problem",
     "tune",
 ]
@@ -73,79 +56,9 @@ def as_params(scenarios: list) -> list[FlexibleLinkParams]:
     return [s.params if isinstance(s, Scenario) else s for s in scenarios]
 
 
-def as_scenarios(scenarios: list) -> list[Scenario]:
-    """Scenarios (a bare FlexibleLinkParams gets the nominal damping and gauge)."""
-    return [s if isinstance(s, Scenario) else nominal_scenario(s) for s in scenarios]
-
-
 Progress = Callable[[str], None]
 FEAS_TOL = 1e-6
 """Largest constraint violation (scaled units) for an IPOPT result to count as feasible."""
-
-
-# --------------------------------------------------------------------------- gain map
-@dataclass(frozen=True)
-class GainMap:
-    """z <-> gains for one mode (see the module docstring)."""
-
-    mode: str
-    start: CLGains
-
-    @property
-    def size(self) -> int:
-        """Number of decision variables."""
-        return 2 if self.mode == "epsilon,c0" else 4
-
-    def gains_expr(self, z: ca.MX) -> ca.MX:
-        """The gain vector (a1, a2, a3, eps, c0) as a CasADi expression of z."""
-        a1 = self.start.a1
-        if self.mode == "epsilon,c0":
-            return ca.vertcat(a1, self.start.a2, self.start.a3, ca.exp(z[0]), ca.exp(z[1]))
-        # z = log(s, d, kappa_theta, kappa_d): eps = kappa_theta s / d, c0 = kappa_d d / s
-        a2 = ca.exp(z[0]) - a1
-        a3 = (a2**2 + ca.exp(z[1])) / a1
-        return ca.vertcat(a1, a2, a3, ca.exp(z[2] + z[0] - z[1]), ca.exp(z[3] + z[1] - z[0]))
-
-    def to_vector(self, z: np.ndarray) -> np.ndarray:
-        """Numeric gains vector for z."""
-        zz = ca.DM(np.asarray(z, dtype=float))
-        return np.array(ca.evalf(self.gains_expr(zz))).ravel()
-
-    def to_gains(self, z: np.ndarray) -> CLGains:
-        """Validated gains for z (may raise :class:`GainsError` on round-off at the edge)."""
-        return CLGains.from_vector(self.to_vector(z))
-
-    def from_gains(self, g: CLGains) -> np.ndarray:
-        """z for the gains ``g`` (a1 must be the start's in mode ``all``)."""
-        if self.mode == "epsilon,c0":
-            return np.log([g.epsilon, g.c0])
-        s = g.a1 + g.a2
-        d = g.a1 * g.a3 - g.a2**2
-        return np.log([s, d, g.epsilon * d / s, g.c0 * s / d])
-
-    def box(
-        self, bounds: dict[str, tuple[float, float]], margin: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Simple bounds on z (in mode ``all`` the epsilon and c0 bounds are constraints)."""
-        lo_e, hi_e = (math.log(max(v, margin)) for v in bounds["epsilon"])
-        lo_c, hi_c = (math.log(max(v, margin)) for v in bounds["c0"])
-        if self.mode == "epsilon,c0":
-            return np.array([lo_e, lo_c]), np.array([hi_e, hi_c])
-        tiny = math.log(max(margin, 1e-9))
-        return (
-            np.array([tiny, tiny, -60.0, -60.0]),
-            np.array([math.log(1e6), math.log(1e12), 60.0, 60.0]),
-        )
-
-    def multistart_box(
-        self, bounds: dict[str, tuple[float, float]], margin: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Where quasi-random starts are drawn: two decades either side of the start in
-        every coordinate of z, within the bounds."""
-        lo, hi = self.box(bounds, margin)
-        z0 = self.from_gains(self.start)
-        spread = math.log(100.0)
-        return np.maximum(lo, z0 - spread), np.minimum(hi, z0 + spread)
 
 
 # --------------------------------------------------------------------------- results
@@ -277,7 +190,8 @@ def _ipopt_refusal(opts: dict[str, Any]) -> str | None:
 
 
 class TuneProblem:
-    """The robust NLP over a fixed set of scenarios (built once, solved from many starts).
+    """The robust NLP of the weighted objective over a fixed set of design-model scenarios
+    (built once, solved from many starts).
 
     Epsilon-constraint hook (for Pareto sweeps): with ``secondary`` weights, a second
     normalised objective J2_i = sum_k w2_k term_k / ref_k is aggregated the same way
@@ -299,15 +213,14 @@ class TuneProblem:
         aggregate: str | None = None,
         use_jit: bool | None = None,
         secondary: ObjectiveWeights | None = None,
-        stability_extra: list[Scenario] | None = None,
-        reuse: TuneProblem | None = None,
     ) -> None:
         t0 = time.perf_counter()
+        if cfg.loop_model != "design":
+            raise ConfigError(WEIGHTED_ON_DESIGN)
         self.cfg = cfg
         self.secondary = secondary
         self.mode = mode or cfg.mode
         self.aggregate = aggregate or cfg.aggregate
-        self.model = cfg.loop_model
         self.scenarios = as_params(scenarios)
         self.map = GainMap(self.mode, cfg.start)
         if use_jit is None:
@@ -322,7 +235,9 @@ class TuneProblem:
         p_nom = cfg.nominal.to_vector()
         K = cl_gain_function(cfg.friction)(gains, p_nom).T  # 4 x 1
         K0 = np.array(cl_gain_function(cfg.friction)(cfg.start.to_vector(), p_nom))
-        ref, terms_fn = self._reference(scenarios, K0, stability_extra, reuse)
+        # the normalising terms: the start gains on the nominal plant
+        terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
+        ref = np.array(terms_fn(K0.T, p_nom)[0]).ravel()
         J, J2 = self._law_functions(z, gains, K, ref, terms_fn)
         self.J_fn = ca.Function("scenario_objectives", [z], [J])
         self.K_fn = ca.Function("gain_row", [z], [K])
@@ -332,35 +247,13 @@ class TuneProblem:
         self.build_time_s = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ the build
-    def _reference(
-        self,
-        scenarios: list,
-        K0: np.ndarray,
-        stability_extra: list[Scenario] | None,
-        reuse: TuneProblem | None,
-    ) -> tuple[np.ndarray, ca.Function | None]:
-        """The normalising terms (the start gains on the nominal plant) and, on the design
-        model, the per-scenario terms function (the sampled model builds its blocks here)."""
-        cfg = self.cfg
-        if self.model == "sampled":
-            if cfg.voltage == "no_saturation":
-                raise ConfigError(
-                    "tune.voltage: 'no_saturation' works only with loop.model = 'design'; "
-                    f"the sampled loop keeps the {cfg.spec.v_max:g} V clamp in the loop"
-                )
-            extra = list(stability_extra or [])
-            ref = self._build_sampled(cfg, as_scenarios(scenarios), K0.ravel(), extra, reuse)
-            return ref, None
-        terms_fn = scenario_terms_function(cfg.smooth_spec, cfg.weights.peak_p)
-        return np.array(terms_fn(K0.T, cfg.nominal.to_vector())[0]).ravel(), terms_fn
-
     def _law_functions(
         self,
         z: ca.MX,
         gains: ca.MX,
         K: ca.MX,
         ref: np.ndarray,
-        terms_fn: ca.Function | None,
+        terms_fn: ca.Function,
     ) -> tuple[ca.MX, ca.MX | None]:
         """Everything that depends on the law, as a function of (gains, K): the normalised
         scenario objectives and the "core" constraints a result must meet (pole region, gain
@@ -397,7 +290,7 @@ class TuneProblem:
         return J, self.secondary_law_fn(gains, K)
 
     def _core_rows(
-        self, z: ca.MX, K: ca.MX, gs: ca.MX, Ks: ca.MX, terms_fn: ca.Function | None
+        self, z: ca.MX, K: ca.MX, gs: ca.MX, Ks: ca.MX, terms_fn: ca.Function
     ) -> tuple[ca.MX, list[tuple[ca.MX, np.ndarray, np.ndarray]]]:
         """The scenario terms (4 x N) as expressions of ``Ks`` and the core constraint rows
         (expression of ``gs``/``Ks``, lower, upper bounds); sets :attr:`rh_fn` (the pole
@@ -405,53 +298,20 @@ class TuneProblem:
         cfg, N = self.cfg, self.N
         rows: list[tuple[ca.MX, np.ndarray, np.ndarray]] = []
         self.rh_fn = None
-        if self.model == "sampled":
-            terms = ca.reshape(self.terms_block(Ks), 4, N)
-            # every scenario's sampled loop, with both alpha readings, decays at least
-            # as fast as sigma_min (smooth upper bound on ln(spectral radius) / T); tuning
-            # scenarios decay at >= sigma_min; exchanged corners (stability only) too
-            rates = self.rate_block(Ks)
-            per_reading = np.full(N + len(self.stability_extra), cfg.sigma_min)
-            rows.append(
-                (
-                    rates,
-                    np.tile(per_reading, len(ALPHA_SOURCES)),
-                    np.full(rates.numel(), np.inf),
-                )
+        P = ca.DM(np.column_stack([p.to_vector() for p in self.scenarios]))
+        terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
+        if cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max):
+            rh = routh_hurwitz_function(cfg.sigma_min, cfg.pole_speed_max).map(N)(
+                ca.repmat(Ks, 1, N), P
             )
-            self.rh_fn = ca.Function("rate_z", [z], [self.rate_block(K) - cfg.sigma_min])
-        else:
-            P = ca.DM(np.column_stack([p.to_vector() for p in self.scenarios]))
-            terms, v_cmd = terms_fn.map(N, "thread", 2)(ca.repmat(Ks, 1, N), P)
-            if cfg.sigma_min > 0 or math.isfinite(cfg.pole_speed_max):
-                rh = routh_hurwitz_function(cfg.sigma_min, cfg.pole_speed_max).map(N)(
-                    ca.repmat(Ks, 1, N), P
-                )
-                rows.append((ca.vec(rh), np.zeros(rh.numel()), np.full(rh.numel(), np.inf)))
-                self.rh_fn = ca.Function("rh_z", [z], [ca.Function("rh", [Ks], [rh])(K)])
+            rows.append((ca.vec(rh), np.zeros(rh.numel()), np.full(rh.numel(), np.inf)))
+            self.rh_fn = ca.Function("rh_z", [z], [ca.Function("rh", [Ks], [rh])(K)])
         if self.mode == "all":  # the bounds are constant in mode epsilon,c0 (z bounds)
-            rows.append(self._gain_bound_rows(gs))
+            rows.append(self.map.bound_rows(gs, cfg.bounds, cfg.margin))
         if cfg.voltage == "no_saturation":
             n = N * cfg.spec.n_steps
             rows.append((ca.vec(v_cmd) / cfg.spec.v_max, -np.ones(n), np.ones(n)))
         return terms, rows
-
-    def _gain_bound_rows(self, gs: ca.MX) -> tuple[ca.MX, np.ndarray, np.ndarray]:
-        """Mode ``all``: the study's bounds on a2, a3, ln epsilon, ln c0 as rows of ``gs``."""
-        cfg = self.cfg
-        (lo2, hi2), (lo3, hi3) = cfg.bounds["a2"], cfg.bounds["a3"]
-        (lo_e, hi_e), (lo_c, hi_c) = cfg.bounds["epsilon"], cfg.bounds["c0"]
-        lo = [
-            lo2,
-            max(lo3, cfg.margin),
-            math.log(max(lo_e, cfg.margin)),
-            math.log(max(lo_c, cfg.margin)),
-        ]
-        return (
-            ca.vertcat(gs[1], gs[2], ca.log(gs[3]), ca.log(gs[4])),
-            np.array(lo),
-            np.array([hi2, hi3, math.log(hi_e), math.log(hi_c)]),
-        )
 
     def _epigraph(self, J: ca.MX, suffix: str) -> _Epigraph:
         """The aggregate of J (1 x N) as NLP pieces: mean; worst (min tau with J_i <= tau);
@@ -508,9 +368,8 @@ class TuneProblem:
     def _build_solver(
         self, nlp: dict[str, ca.MX], opts: dict[str, Any], z: ca.MX, J: ca.MX, J2: ca.MX | None
     ) -> None:
-        """The IPOPT solver; on the design model with JIT, the objectives and the solver's
-        functions compiled (the sampled model's blocks are compiled on their own)."""
-        if not (self.use_jit and self.model == "design"):
+        """The IPOPT solver; with JIT, the objectives and the solver's functions compiled."""
+        if not self.use_jit:
             self.solver = ca.nlpsol("cltune", "ipopt", nlp, opts)
             return
         opts = {**opts, **jit_options()}
@@ -558,13 +417,6 @@ class TuneProblem:
             viol = max(viol, lo_b - v, v - hi_b)
         if positivity_violations(*g, margin=self.cfg.margin):
             viol = max(viol, 1.0)
-        if self.model == "sampled":
-            # exact: eigenvalues of every scenario's sampled loop, both alpha readings;
-            # tuning scenarios need sigma_min, exchanged corners only stability
-            N = len(self.scenarios)
-            rate, rate_extra = self.slowest_rate(K, split=N)
-            short = max(self.cfg.sigma_min - min(rate, rate_extra), 0.0)
-            return max(viol, short)
         re, radius = pole_extremes(K, self.scenarios)
         viol = max(viol, re + self.cfg.sigma_min if re >= -self.cfg.sigma_min else 0.0)
         if radius > self.cfg.pole_speed_max * (1 + 1e-6):
@@ -576,100 +428,9 @@ class TuneProblem:
         return np.array(self.J_fn(z)).ravel()
 
     def max_real_part(self, z: np.ndarray) -> float:
-        """Largest real part of the linear closed-loop poles over the scenarios at z [1/s]
-        (sampled model: of the continuous-equivalent poles, -slowest decay rate)."""
+        """Largest real part of the linear closed-loop poles over the scenarios at z [1/s]."""
         K = np.array(self.K_fn(z)).ravel()
-        if self.model == "sampled":
-            return -self.slowest_rate(K)
         return pole_extremes(K, self.scenarios)[0]
-
-    def binding_scenario(self, K: np.ndarray) -> str:
-        """Sampled model: '; binding: ...' naming the scenario and reading whose loop
-        decays slowest under K (the one that keeps the stability constraints from holding)."""
-        worst, where = -math.inf, ""
-        N = len(self.scenarios)
-        for src, pl in self.plants.items():
-            rho = spectral_radius(K, pl)
-            i = int(np.argmax(rho))
-            if rho[i] > worst:
-                kind = f"tuning scenario #{i}" if i < N else f"box corner #{i - N} (exchanged)"
-                where, worst = f"{kind}, {src} reading", float(rho[i])
-        rate = -math.log(worst) / self.cfg.loop.dt
-        return (
-            f"; binding: {where}, decay {rate:+.3f} 1/s against sigma_min "
-            f"{self.cfg.sigma_min:g} 1/s"
-        )
-
-    def slowest_rate(self, K: np.ndarray, split: int | None = None) -> Any:
-        """Sampled model: the smallest decay rate -ln(rho) / T over the scenarios (and the
-        exchanged corners) and both alpha readings [1/s] (exact eigenvalues; < 0 is
-        unstable). With ``split`` = number of tuning scenarios: (tuning rate, corner rate)."""
-        rho = np.max([spectral_radius(K, pl) for pl in self.plants.values()], axis=0)
-
-        def rate(r: np.ndarray) -> float:
-            worst = float(np.max(r)) if r.size else 0.0
-            return -math.log(worst) / self.cfg.loop.dt if worst > 0 else math.inf
-
-        if split is None:
-            return rate(rho)
-        return rate(rho[:split]), rate(rho[split:])
-
-    def _build_sampled(
-        self,
-        cfg: TuneConfig,
-        scenarios: list[Scenario],
-        K0: np.ndarray,
-        extra: list[Scenario],
-        reuse: TuneProblem | None,
-    ) -> np.ndarray:
-        """Discretise the scenarios and build the two numeric blocks of the sampled NLP
-        (:mod:`tuner.tuning.nlp_blocks`); ``extra`` scenarios join the stability constraints only.
-        ``reuse``: a problem over the same scenarios and experiment whose compiled objective
-        block is taken over (the corner exchange rebuilds only the constraints).
-        Returns the normalising terms of the start gains on the nominal scenario."""
-        loop = cfg.loop
-        self.stability_extra = extra
-        self.plants = {
-            src: discretise(scenarios + extra, loop.reading(src)) for src in ALPHA_SOURCES
-        }
-
-        def rates(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            parts = [smooth_decay_rate(K, pl) for pl in self.plants.values()]
-            return (
-                -np.concatenate([p[0] for p in parts]),
-                -np.concatenate([p[1] for p in parts]),
-            )
-
-        self.rate_block = KBlock("sampled_decay_rates", rates, 2 * (len(scenarios) + len(extra)))
-        if reuse is not None and reuse.model == "sampled":
-            self.terms_block, self.use_jit = reuse.terms_block, reuse.use_jit
-            return np.array([reuse.reference_terms[k] for k in TERM_NAMES])
-        obj_plants = discretise(scenarios, loop)
-        n = round(cfg.spec.duration / loop.dt)
-        kw = {
-            "theta_d": cfg.spec.theta_d,
-            "duration": cfg.spec.duration,
-            "v_max": cfg.spec.v_max,
-            "smoothness": cfg.smoothness,
-            "peak_p": cfg.weights.peak_p,
-        }
-        try:
-            fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=self.use_jit)
-        except RuntimeError:
-            if cfg.jit == "on":
-                raise
-            fn = sensitivity_function(obj_plants, n, cfg.smoothness, use_jit=False)
-            self.use_jit = False
-        N = obj_plants.size
-        fn = BufferedFunction(fn, (N, n + 1, SENSITIVITY_ROWS), 3)
-
-        def terms(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            t, dt = smooth_terms(K, obj_plants, function=fn, **kw)
-            return t.reshape(4 * N), dt.reshape(4 * N, 4)
-
-        self.terms_block = KBlock("sampled_terms", terms, 4 * N)
-        nominal = discretise([nominal_scenario(cfg.nominal)], loop)
-        return smooth_terms(K0, nominal, **kw)[0][0]
 
     def secondary_objectives(self, z: np.ndarray) -> np.ndarray:
         """Normalised second objective of every scenario at z, shape (N,) (needs
@@ -702,31 +463,6 @@ class TuneProblem:
             obj = weights[0] * obj + weights[1] * f2
             viol = max(viol, f2 - epsilon if f2 > epsilon else 0.0)
         return gains, (obj if math.isfinite(obj) else math.inf), viol
-
-    def match_gains(self, K_target: np.ndarray, tries: int = 8) -> np.ndarray | None:
-        """z whose CL law reproduces the gain row ``K_target`` (least squares in z, seeded
-        starts around the start gains), or None when no z reproduces it to 1e-6 relative.
-
-        In mode ``all`` the map z -> K is locally one-to-one, so the CL family reaches e.g.
-        the LQR baseline's K: a start that is stable on the loop that runs.
-        """
-        from scipy.optimize import least_squares
-
-        target = np.asarray(K_target, dtype=float).ravel()
-        scale = np.maximum(np.abs(target), 1.0)
-
-        def residual(z: np.ndarray) -> np.ndarray:
-            return (np.array(self.K_fn(z)).ravel() - target) / scale
-
-        lo, hi = self.xlo[: self.nz], self.xhi[: self.nz]
-        z0 = self.map.from_gains(self.cfg.start)
-        rng = np.random.default_rng(self.cfg.seed)
-        for k in range(tries):
-            start = np.clip(z0 + (rng.normal(size=self.nz) * 2.0 if k else 0.0), lo, hi)
-            r = least_squares(residual, start, bounds=(lo, hi))
-            if np.max(np.abs(r.fun)) < 1e-6:
-                return r.x
-        return None
 
     def _aux0(self, J: np.ndarray) -> np.ndarray:
         """Start values of the epigraph variables of one aggregate of J."""
@@ -797,33 +533,13 @@ class TuneProblem:
         )
 
 
-def cl_law_K(problem: TuneProblem, gains: CLGains) -> np.ndarray:
-    """The gain row of ``gains`` for the problem's nominal plant and friction mode."""
-    p_nom = problem.cfg.nominal.to_vector()
-    return np.array(cl_gain_function(problem.cfg.friction)(gains.to_vector(), p_nom)).ravel()
-
-
 def _starts(problem: TuneProblem, cfg: TuneConfig, warm: list[CLGains]) -> list[np.ndarray]:
     """The start gains, the warm starts (e.g. the epsilon,c0 optimum for mode ``all``), then
     quasi-random starts (Sobol, seeded) at which every scenario simulates to finite numbers
     and, where pole constraints are on, meets them: a start the integrator cannot follow, or
     deep in the infeasible region, wastes IPOPT's time."""
-    # A warm start (the epsilon,c0 optimum, itself started from the start gains) replaces
-    # the start gains: on the loop that runs they are far from feasible and cost IPOPT its
-    # whole iteration budget.
-    starts = [] if warm and problem.model == "sampled" else [problem.map.from_gains(cfg.start)]
+    starts = [problem.map.from_gains(cfg.start)]
     starts += [problem.map.from_gains(g) for g in warm]
-    if problem.model == "sampled" and problem.mode == "all":
-        # the CL gains that reproduce the LQR baseline (stable on the loop that runs)
-        z_lqr = problem.match_gains(lqr_law(cfg.nominal).K)
-        if z_lqr is not None:
-            starts.append(z_lqr)
-    if problem.model == "sampled" and problem.rh_fn is not None:
-        # On the loop that runs the paper's gains are spillover-unstable: IPOPT spends
-        # its iterations getting back to stability. Drop unstable fixed starts when a
-        # stable one (e.g. the epsilon,c0 optimum) is there.
-        stable = [z for z in starts if np.all(np.array(problem.rh_fn(z)) > 0)]
-        starts = stable or starts
     n_fixed = len(starts)
     if cfg.multistart:
         lo, hi = problem.map.multistart_box(cfg.bounds, cfg.margin)
@@ -852,21 +568,12 @@ def build_problem(
     use_jit: bool | None = None,
     progress: Progress = lambda _: None,
     secondary: ObjectiveWeights | None = None,
-    stability_extra: list[Scenario] | None = None,
-    reuse: TuneProblem | None = None,
 ) -> TuneProblem:
     """A :class:`TuneProblem`, JIT-compiled when possible, falling back to the VM on failure.
 
-    ``secondary`` adds the epsilon-constraint hook (see :class:`TuneProblem`);
-    ``stability_extra`` scenarios join the sampled model's stability constraints only.
+    ``secondary`` adds the epsilon-constraint hook (see :class:`TuneProblem`).
     """
-    kw = {
-        "mode": mode,
-        "aggregate": aggregate,
-        "secondary": secondary,
-        "stability_extra": stability_extra,
-        "reuse": reuse,
-    }
+    kw = {"mode": mode, "aggregate": aggregate, "secondary": secondary}
     try:
         return TuneProblem(cfg, scenarios, use_jit=use_jit, **kw)
     except RuntimeError as exc:
@@ -926,7 +633,7 @@ def tune(
         "mode": mode,
         "aggregate": aggregate,
     }
-    return _best_of(problem, results, common)
+    return _best_of(results, common)
 
 
 def _start_line(r: StartResult, n_starts: int, mode: str) -> str:
@@ -945,24 +652,19 @@ def _start_line(r: StartResult, n_starts: int, mode: str) -> str:
     )
 
 
-def _best_of(problem: TuneProblem, results: list[StartResult], common: dict) -> TuneResult:
+def _best_of(results: list[StartResult], common: dict) -> TuneResult:
     """The TuneResult of the multistart: the best feasible start, or the failure naming the
-    closest start's violation (and, on the sampled model, the binding scenario)."""
+    closest start's violation."""
     feasible = [r for r in results if r.feasible]
     if not feasible:
         closest = min(results, key=lambda r: r.max_violation)
-        binding = (
-            problem.binding_scenario(cl_law_K(problem, closest.gains))
-            if problem.model == "sampled" and closest.gains is not None
-            else ""
-        )
         return TuneResult(
             success=False,
             status="no feasible start",
             gains=None,
             objective=math.inf,
             message=f"no start reached a feasible point in {len(results)} starts "
-            f"(best violation {closest.max_violation:.3g}{binding})",
+            f"(best violation {closest.max_violation:.3g})",
             **common,
         )
     best = min(feasible, key=lambda r: r.objective)

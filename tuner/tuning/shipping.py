@@ -1,10 +1,16 @@
-"""What the two ``cltune tune`` jobs share when they ship: the stability gate, the gains file
-and the outcome.
+"""The one shipping path of the two ``cltune tune`` jobs: the reference laws, the stability
+gate, the gains file, the figures and the outcome.
 
 Both the weighted job (:mod:`tuner.tuning.job`) and the spec job (:mod:`tuner.tuning.spec_job`)
-ship gains only if the loop that runs is stable for every hold-out scenario and box corner
-(:func:`stability_gate`), and write them to ``gains.json``, or to ``gains.new.json`` when the
-folder already holds gains at least as good (:func:`ship_gains`).
+compare their tuned laws with the same references (:func:`laws`), ship gains only if the loop
+that runs is stable for every hold-out scenario and box corner (:func:`stability_gate`), and
+write them with :func:`ship`: to ``gains.json``, or to ``gains.new.json`` when the folder
+already holds valid, validated gains that the job's own judge finds at least as good
+(:func:`existing_is_better`; an existing file that is invalid, not validated or failed is
+reported and replaced, whatever the objective); a run with nothing to ship says why and writes
+no gains. Their figures name each law by the file that holds it (:func:`figure_laws`,
+:func:`write_figures`) and their outcome is exit 0 or :data:`EXIT_NOT_CONVERGED`
+(:func:`outcome`).
 
 A run that ships nothing (exit 4) writes its report, metrics and figures under the names
 :func:`run_file` gives them, ``failed-report.md``, ``failed-metrics.json``, ``failed-*.png``, so
@@ -28,7 +34,7 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -38,7 +44,9 @@ import numpy as np
 from plant._io import check_target
 from plant.errors import ConfigError, GainsFileError
 from plant.uncertainty import Scenario
+from tuner.control.baselines import lqr_law, pfl_law
 from tuner.control.cl_gains import CLGains
+from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import (
     LoadedGains,
     load_gains_file,
@@ -46,6 +54,7 @@ from tuner.control.gains_file import (
     write_gains_file,
 )
 from tuner.control.gains_format import REVALIDATE
+from tuner.control.linear_law import LinearLaw
 from tuner.sim.sampled_loop import SampledPlants, spectral_radius
 from tuner.tuning.config import TuneConfig
 
@@ -58,16 +67,24 @@ __all__ = [
     "FAILED_PREFIX",
     "PAPER_LABEL",
     "RUN_FILES",
+    "Candidate",
+    "FigureLaws",
     "Shipment",
     "TuneOutcome",
     "check_tune_folder",
     "close_folder",
     "existing_gains",
+    "existing_is_better",
     "figure_labels",
+    "figure_laws",
+    "laws",
+    "outcome",
     "run_file",
+    "ship",
     "ship_gains",
     "slow_corners",
     "stability_gate",
+    "write_figures",
     "write_set",
 ]
 
@@ -251,6 +268,110 @@ def ship_gains(
     return not better
 
 
+# --------------------------------------------------------------------------- laws, shipping
+def laws(
+    cfg: TuneConfig,
+    tuned: Mapping[str, tuple[CLGains, str]],
+    *,
+    first: Sequence[str] = (),
+    last: Sequence[str] = (),
+) -> dict[str, LinearLaw]:
+    """The job's laws by table key: the references ``first``, the tuned laws (key ->
+    (gains, friction mode)), then the references ``last``. References: ``paper eps=20`` and
+    ``paper eps=30`` (the start's a1..a3 with that epsilon and c0 = 0.2, the study's
+    friction), ``PFL`` and ``LQR``, all designed on the study's nominal plant."""
+    p = cfg.nominal
+
+    def reference(name: str) -> LinearLaw:
+        if name.startswith("paper eps="):
+            eps = float(name.removeprefix("paper eps="))
+            return cl_law(cfg.start.replace(epsilon=eps, c0=0.2), p, cfg.friction)
+        if name == "PFL":
+            return pfl_law(p, friction=cfg.friction)
+        if name == "LQR":
+            return lqr_law(p)
+        raise ConfigError(f"laws: unknown reference {name!r}")
+
+    out = {name: reference(name) for name in first}
+    out.update({key: cl_law(g, p, friction) for key, (g, friction) in tuned.items()})
+    out.update({name: reference(name) for name in last})
+    return out
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """The result a job ships unless the folder's gains are at least as good
+    (:func:`ship`): its gains and friction mode, the gains file's metrics block, the solver
+    status and the validation record (see :func:`ship_gains`)."""
+
+    gains: CLGains
+    friction: str
+    metrics: dict[str, Any]
+    solver_status: str
+    validation: dict[str, Any]
+
+
+Judge = Callable[[LoadedGains], tuple[bool, str]]
+"""A job's comparison of the folder's valid, validated gains with its new result: (the
+existing file is at least as good, why)."""
+
+
+def existing_is_better(path: Path, judge: Judge, progress: Progress) -> tuple[bool, str]:
+    """Whether ``path`` holds valid, validated gains (:func:`existing_gains`, which reports
+    a file it will replace) that ``judge`` finds at least as good as the new result, and
+    why."""
+    old = existing_gains(path, progress)
+    if old is None:
+        return False, ""
+    return judge(old)
+
+
+def ship(
+    out: Path,
+    cfg: TuneConfig,
+    candidate: Candidate | None,
+    *,
+    judge: Judge,
+    refusal: str,
+    progress: Progress,
+) -> tuple[bool, str]:
+    """Write the gains file of ``candidate`` into ``out`` (gains.new.json when the existing
+    gains.json is at least as good by ``judge``), or, without a candidate, report
+    ``refusal`` (why nothing ships) and write no gains. Returns (gains.json written, why the
+    existing file was kept, '' when it was not)."""
+    if candidate is None:
+        progress(f"tune: FAILED: {refusal}; no gains file written")
+        return False, ""
+    keep = existing_is_better(out / GAINS_FILE, judge, progress)
+    written = ship_gains(
+        out,
+        cfg,
+        candidate.gains,
+        friction=candidate.friction,
+        metrics=candidate.metrics,
+        solver_status=candidate.solver_status,
+        validation=candidate.validation,
+        keep_existing=keep,
+        progress=progress,
+    )
+    return written, keep[1]
+
+
+def outcome(
+    out: Path, shipment: Shipment, summary: str, result: TuneResult | None = None
+) -> TuneOutcome:
+    """Exit 0 when gains ship, else :data:`EXIT_NOT_CONVERGED`; ``summary``: the job's
+    comparison table, or why nothing ships."""
+    shipped = shipment.name is not None
+    return TuneOutcome(
+        out=out,
+        exit_code=0 if shipped else EXIT_NOT_CONVERGED,
+        result=result,
+        gains_written=shipped and shipment.written,
+        summary=summary,
+    )
+
+
 def run_file(out: Path, name: str, *, failed: bool) -> Path:
     """Where a run writes ``name`` (one of :data:`RUN_FILES`): ``out/name``, or
     ``out/failed-name`` for a run that ships nothing, so that it neither overwrites an
@@ -295,6 +416,69 @@ def figure_labels(
     else:
         kept = (f"gains.json (shipped, kept): CL, friction {old.friction}", old.K)
     return f"gains.new.json (not shipped): this run's {key}", kept
+
+
+@dataclass(frozen=True)
+class FigureLaws:
+    """What the tune's figures show: legend label -> (table key, or None for gains read
+    from the folder's file, gain row K), the title's note, and whether the run failed (the
+    ``failed-`` files)."""
+
+    laws: dict[str, tuple[str | None, np.ndarray]]
+    note: str
+    failed: bool
+
+
+def figure_laws(
+    out: Path,
+    key: str | None,
+    laws: Mapping[str, LinearLaw],
+    shipment: Shipment,
+    note: str = "",
+) -> FigureLaws:
+    """The laws of the figures, labelled by the file that holds them (:func:`figure_labels`):
+    this run's law ``key`` (shipped; or gains.new.json, after the folder's kept gains.json;
+    for a failed run the best candidate, not shipped; None: no candidate at all, no figures)
+    and always the paper's gains. ``note``: the title's note when gains ship (a failed run's
+    note says so)."""
+    if key is None:
+        return FigureLaws({}, "", failed=True)
+    shipped = shipment.name is not None
+    label, kept = figure_labels(out, key, shipped=shipped, written=shipment.written)
+    figs: dict[str, tuple[str | None, np.ndarray]] = {}
+    if kept is not None:
+        figs[kept[0]] = (None, kept[1])
+    figs[label] = (key, laws[key].K)
+    figs[PAPER_LABEL] = ("paper eps=30", laws["paper eps=30"].K)
+    return FigureLaws(figs, note if shipped else "FAILED run: no gains file written", not shipped)
+
+
+def write_figures(
+    out: Path,
+    shown: FigureLaws,
+    plot: Callable[..., Any],
+    *,
+    records: Callable[[str | None, np.ndarray], Any],
+    nominal: Callable[[np.ndarray], Any],
+    titles: tuple[str, str],
+) -> None:
+    """envelope.png (``records(key, K)`` of every law shown) and response_nominal.png
+    (``nominal(K)``), drawn by ``plot(groups, title=...)`` with ``titles`` = (envelope,
+    nominal) and the note; ``failed-`` in front for a failed run; none without a law."""
+    from tuner.plots.common import save_figure
+
+    if not shown.laws:
+        return
+    note = f"\n{shown.note}" if shown.note else ""
+    groups = {label: records(key, K) for label, (key, K) in shown.laws.items()}
+    save_figure(
+        plot(groups, title=titles[0] + note),
+        run_file(out, "envelope.png", failed=shown.failed),
+    )
+    save_figure(
+        plot({label: nominal(K) for label, (_, K) in shown.laws.items()}, title=titles[1] + note),
+        run_file(out, "response_nominal.png", failed=shown.failed),
+    )
 
 
 # --------------------------------------------------------------------------- the set

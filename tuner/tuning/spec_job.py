@@ -17,10 +17,10 @@ stability gate; the report and metrics are then ``failed-report.md`` and
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,9 +28,8 @@ import numpy as np
 
 from plant._io import atomic_write_json, atomic_write_text
 from tuner.control.baselines import lqr_law
-from tuner.control.cl_law import cl_law
 from tuner.control.linear_law import LinearLaw
-from tuner.plots.common import plot_spec_envelope, save_figure
+from tuner.plots.common import plot_spec_envelope
 from tuner.progress import counting
 from tuner.sim.metrics import METRIC_NAMES
 from tuner.sim.sampled_loop import (
@@ -45,7 +44,6 @@ from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.margin_terms import margin_record
 from tuner.tuning.report import binding_summary, family_limits, lead_table, spec_report
-from tuner.tuning.shipping import PAPER_LABEL
 from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
 from tuner.tuning.specification import spec_summary
 
@@ -121,14 +119,12 @@ def _choose(results: dict[str, SpecTuneResult]) -> str | None:
 # --------------------------------------------------------------------------- evaluation
 def _laws(cfg: TuneConfig, results: dict[str, SpecTuneResult]) -> dict[str, LinearLaw]:
     """The tuned law of each family with a result, the paper's gains and LQR."""
-    p = cfg.nominal
-    laws: dict[str, LinearLaw] = {}
-    for fam, r in results.items():
-        if r.best is not None and r.best.gains is not None:
-            laws[f"tuned ({fam})"] = cl_law(r.best.gains, p, fam)
-    laws["paper eps=30"] = cl_law(cfg.start.replace(epsilon=30.0, c0=0.2), p, cfg.friction)
-    laws["LQR"] = lqr_law(p)
-    return laws
+    tuned = {
+        f"tuned ({fam})": (r.best.gains, fam)
+        for fam, r in results.items()
+        if r.best is not None and r.best.gains is not None
+    }
+    return shipping.laws(cfg, tuned, last=("paper eps=30", "LQR"))
 
 
 def _order(results: dict[str, SpecTuneResult], chosen: str | None) -> list[str]:
@@ -273,18 +269,19 @@ def run_spec_job(
     held = _check_shown(cfg, laws, table, shown, set_plants, progress, plotted)
 
     out.mkdir(parents=True, exist_ok=True)
-    written, kept = False, ""
-    if shipped:
-        written, kept = _ship(out, cfg, results[shipped], laws, table, set_plants, progress)
-    elif chosen is None:
-        progress(
-            "tune: FAILED: the tuner found no gains that meet the specification; no gains "
-            "file written"
-        )
-    else:
-        progress("tune: FAILED: no result passes the stability gate; no gains file written")
-    _figures(out, cfg, _figure_laws(out, results, laws, chosen, shipped, written), set_plants, held)
+    written, kept = shipping.ship(
+        out,
+        cfg,
+        _candidate(cfg, results[shipped], laws, table) if shipped else None,
+        judge=_judge(cfg, set_plants, table, shipped),
+        refusal="the tuner found no gains that meet the specification"
+        if chosen is None
+        else "no result passes the stability gate",
+        progress=progress,
+    )
     shipment = shipping.Shipment(shipped, gate_notes, written, kept)
+    if set_plants:
+        _figures(out, cfg, _figure_laws(out, results, laws, chosen, shipment), set_plants, held)
     elapsed = time.perf_counter() - t_start
     metrics_doc = {
         "objective": "spec",
@@ -313,24 +310,31 @@ def run_spec_job(
         elapsed=elapsed,
     )
     atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
-    return _outcome(out, cfg, results, table, chosen, shipment)
+    return shipping.outcome(out, shipment, _summary(cfg, results, table, chosen, shipment))
 
 
 # --------------------------------------------------------------------------- outputs
-def _existing_is_better(path: Path, cfg: TuneConfig, plants: Any, new_t: float) -> tuple[bool, str]:
-    """Whether ``path`` holds validated gains that meet the spec on these scenarios at least
-    as fast."""
-    old = shipping.existing_gains(path, lambda _: None)
-    if old is None:
+def _judge(
+    cfg: TuneConfig,
+    set_plants: dict[str, Any],
+    table: dict[str, dict[str, Any]],
+    shipped: str | None,
+) -> shipping.Judge:
+    """The folder's gains are at least as good when they meet the spec on these tuning
+    scenarios with a worst settling time not longer than the new result's."""
+
+    def judge(old: Any) -> tuple[bool, str]:
+        new_t = table[f"tuned ({shipped})"]["tuning"]["worst"]["settling_time_s"]
+        s = spec_check(old.K, set_plants["tuning"], cfg)
+        t = s["worst"]["settling_time_s"]
+        if s["met"] and t <= new_t:
+            return True, (
+                f"kept the existing {shipping.GAINS_FILE}: it meets the spec on these scenarios "
+                f"with worst settling {t:.3f} s, not slower than the new result's {new_t:.3f} s"
+            )
         return False, ""
-    s = spec_check(old.K, plants, cfg)
-    t = s["worst"]["settling_time_s"]
-    if s["met"] and t <= new_t:
-        return True, (
-            f"kept the existing {path.name}: it meets the spec on these scenarios with worst "
-            f"settling {t:.3f} s, not slower than the new result's {new_t:.3f} s"
-        )
-    return False, ""
+
+    return judge
 
 
 def _nominal_record(cfg: TuneConfig, K: Any) -> LoopRecords:
@@ -344,22 +348,15 @@ def _nominal_record(cfg: TuneConfig, K: Any) -> LoopRecords:
     )
 
 
-def _ship(
-    out: Path,
+def _candidate(
     cfg: TuneConfig,
     res: SpecTuneResult,
     laws: dict[str, LinearLaw],
     table: dict[str, dict[str, Any]],
-    set_plants: dict[str, Any],
-    progress: Progress,
-) -> tuple[bool, str]:
-    """Write the gains file of ``res`` (the family that ships; or gains.new.json, when the
-    existing file is at least as good); returns (gains.json written, why the existing file
-    was kept)."""
+) -> shipping.Candidate:
+    """The gains file's content for ``res``, the family that ships."""
     spec = cfg.specification
     key = f"tuned ({res.friction})"
-    new_t = table[key]["tuning"]["worst"]["settling_time_s"]
-    keep = _existing_is_better(out / shipping.GAINS_FILE, cfg, set_plants["tuning"], new_t)
     nominal_rec = _nominal_record(cfg, laws[key].K)
     nominal_row = nominal_rec.metrics_rows(band=spec.band, settle_hold_s=spec.settle_hold_s)[0]
     metrics_block = {
@@ -371,18 +368,13 @@ def _ship(
             k: table[key][k] for k in ("tuning", "holdout", "high_fidelity") if k in table[key]
         },
     }
-    written = shipping.ship_gains(
-        out,
-        cfg,
-        res.best.gains,
+    return shipping.Candidate(
+        gains=res.best.gains,
         friction=res.friction,
         metrics=metrics_block,
         solver_status=res.best.status,
         validation={**table[key]["loop_check"], **_margin_block(table[key])},
-        keep_existing=keep,
-        progress=progress,
     )
-    return written, keep[1]
 
 
 def _margin_block(entry: dict[str, Any]) -> dict[str, Any]:
@@ -393,23 +385,16 @@ def _margin_block(entry: dict[str, Any]) -> dict[str, Any]:
     return {"margins": {k: v for k, v in rec.items() if k != "violations"}}
 
 
-def _outcome(
-    out: Path,
+def _summary(
     cfg: TuneConfig,
     results: dict[str, SpecTuneResult],
     table: dict[str, dict[str, Any]],
     chosen: str | None,
     shipment: shipping.Shipment,
-) -> shipping.TuneOutcome:
-    """Exit 0 with the lead table when gains ship; else exit 4 with the reason."""
+) -> str:
+    """The lead table when gains ship; else the reason, with the binding limits."""
     if shipment.name is not None:
-        return shipping.TuneOutcome(
-            out=out,
-            exit_code=0,
-            result=None,
-            gains_written=shipment.written,
-            summary=lead_table(cfg, table, f"tuned ({shipment.name})"),
-        )
+        return lead_table(cfg, table, f"tuned ({shipment.name})")
     fam = chosen or next(iter(results))
     main = results[fam]
     reason = (
@@ -421,13 +406,7 @@ def _outcome(
     binding = binding_summary(family_limits(cfg, fam, main, table))
     if binding:
         reason += f"; binding ({fam}): {binding}"
-    return shipping.TuneOutcome(
-        out=out,
-        exit_code=shipping.EXIT_NOT_CONVERGED,
-        result=None,
-        gains_written=False,
-        summary=reason,
-    )
+    return reason
 
 
 def _family_dict(r: SpecTuneResult, limits: list[dict[str, Any]]) -> dict[str, Any]:
@@ -463,93 +442,61 @@ def _family_dict(r: SpecTuneResult, limits: list[dict[str, Any]]) -> dict[str, A
     }
 
 
-@dataclass(frozen=True)
-class _FigureLaws:
-    """What the tune's figures show: legend label -> (table key, or None for gains read
-    from the folder's file, gain row K), the title's note, and whether the run failed (the
-    ``failed-`` files)."""
-
-    laws: dict[str, tuple[str | None, np.ndarray]]
-    note: str
-    failed: bool
-
-
 def _figure_laws(
     out: Path,
     results: dict[str, SpecTuneResult],
     laws: dict[str, LinearLaw],
     chosen: str | None,
-    shipped: str | None,
-    written: bool,
-) -> _FigureLaws:
-    """The laws of the figures, labelled by the file that holds them: gains.json (shipped);
-    when the folder's existing gains.json was kept, it and this run's gains.new.json; for a
-    failed run the best candidate, not shipped (None: no candidate at all, no figures); and
-    always the paper's gains."""
-    figs: dict[str, tuple[str | None, np.ndarray]] = {}
-    note = ""
+    shipment: shipping.Shipment,
+) -> shipping.FigureLaws:
+    """:func:`tuner.tuning.shipping.figure_laws` of the family that ships (a failed run: the
+    chosen one, else the first with a result); the note says when another family ships
+    than the chosen one."""
+    shipped = shipment.name
     fam = shipped or chosen or next((f for f in results if f"tuned ({f})" in laws), None)
-    if fam is None:
-        return _FigureLaws({}, "", failed=True)
-    key = f"tuned ({fam})"
-    label, kept = shipping.figure_labels(out, key, shipped=shipped is not None, written=written)
-    if kept is not None:
-        figs[kept[0]] = (None, kept[1])
-    figs[label] = (key, laws[key].K)
-    if shipped is None:
-        note = "FAILED run: no gains file written"
-    elif chosen is not None and chosen != shipped:
+    note = ""
+    if chosen is not None and shipped is not None and chosen != shipped:
         note = f"the {chosen} family failed the stability gate; the {shipped} family ships"
-    figs[PAPER_LABEL] = ("paper eps=30", laws["paper eps=30"].K)
-    return _FigureLaws(figs, note, failed=shipped is None)
+    return shipping.figure_laws(out, f"tuned ({fam})" if fam else None, laws, shipment, note)
 
 
 def _figures(
     out: Path,
     cfg: TuneConfig,
-    shown: _FigureLaws,
+    shown: shipping.FigureLaws,
     set_plants: dict[str, Any],
     held: dict[str, LoopRecords],
 ) -> None:
     """envelope.png (the largest step on the envelope set, :func:`_envelope_set`; ``held``:
     records already simulated there, by table key) and response_nominal.png (the nominal
-    plant, largest step) of the ``shown`` laws, ``failed-`` in front for a failed run; none
-    without a law to show."""
-    if not shown.laws or not set_plants:
-        return
+    plant, largest step) of the ``shown`` laws (:func:`tuner.tuning.shipping.write_figures`)."""
     spec = cfg.specification
     step = float(spec.steps_rad[0])
     set_name = _envelope_set(set_plants)
     pl = set_plants[set_name]
 
-    groups = {
-        label: held[key]
-        if key in held
-        else simulate_sampled(K, pl, theta_d=step, duration=cfg.spec.duration, v_max=cfg.spec.v_max)
-        for label, (key, K) in shown.laws.items()
-    }
-    nominal = {label: _nominal_record(cfg, K) for label, (_, K) in shown.laws.items()}
-    kw = {
-        "peak_alpha_deg_max": spec.peak_alpha_deg_max,
-        "overshoot_pct_max": spec.overshoot_pct_max,
-        "band": spec.band,
-    }
-    note = f"\n{shown.note}" if shown.note else ""
+    def records(key: str | None, K: np.ndarray) -> LoopRecords:
+        if key in held:
+            return held[key]
+        return simulate_sampled(
+            K, pl, theta_d=step, duration=cfg.spec.duration, v_max=cfg.spec.v_max
+        )
+
     where = "hold-out" if set_name == "holdout" else "tuning"
-    save_figure(
-        plot_spec_envelope(
-            groups,
-            title=f"{math.degrees(step):g} deg step, {pl.size} {where} scenarios, "
-            f"{cfg.loop.label}{note}",
-            **kw,
+    head = f"{math.degrees(step):g} deg step"
+    shipping.write_figures(
+        out,
+        shown,
+        functools.partial(
+            plot_spec_envelope,
+            peak_alpha_deg_max=spec.peak_alpha_deg_max,
+            overshoot_pct_max=spec.overshoot_pct_max,
+            band=spec.band,
         ),
-        shipping.run_file(out, "envelope.png", failed=shown.failed),
-    )
-    save_figure(
-        plot_spec_envelope(
-            nominal,
-            title=f"{math.degrees(step):g} deg step, nominal plant, {cfg.loop.label}{note}",
-            **kw,
+        records=records,
+        nominal=lambda K: _nominal_record(cfg, K),
+        titles=(
+            f"{head}, {pl.size} {where} scenarios, {cfg.loop.label}",
+            f"{head}, nominal plant, {cfg.loop.label}",
         ),
-        shipping.run_file(out, "response_nominal.png", failed=shown.failed),
     )

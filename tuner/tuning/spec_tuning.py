@@ -1,8 +1,9 @@
 """Tuning to a specification on the sampled loop: the shortest worst-case settling time.
 
 The problem (:mod:`tuner.tuning.specification` for the spec itself). Over the gains z (mode
-``all``: a2, a3, epsilon, c0 with a1 fixed, through :class:`tuner.tuning.optimiser.GainMap`, which
-keeps (40) by construction; or an unstructured gain row K) and a target settling time T,
+``all``: a2, a3, epsilon, c0 with a1 fixed, the plain coordinates of
+:class:`tuner.tuning.gain_map.GainMap`, with (40) as two rows; or an unstructured gain row
+K) and a target settling time T,
 
     minimise T  subject to, for every record r (every scenario at every step size d):
 
@@ -62,6 +63,7 @@ from tuner.sim.sampled_loop import (
     smooth_decay_rate,
     spectral_radius,
 )
+from tuner.tuning.gain_map import GainMap
 from tuner.tuning.margin_terms import (
     MarginTerms,
     margin_check,
@@ -196,35 +198,21 @@ class SpecProblem:
 
     # ------------------------------------------------------------------ z -> K, bounds
     def _build_map(self) -> None:
-        """z -> K. Mode ``all``: z = (a2, a3, ln epsilon, ln c0) with a1 fixed, the study's
-        bounds as simple bounds and (40) (a1 + a2 > margin, a1 a3 - a2^2 > margin) as two
-        scaled rows; mode ``epsilon,c0``: z = (ln epsilon, ln c0). Plain coordinates: SLSQP
-        converges on them from the LQR-matched start, where the log-coordinates of
-        :class:`tuner.tuning.optimiser.GainMap` (IPOPT's) stalled in its line search."""
+        """z -> K through the plain coordinates of :class:`tuner.tuning.gain_map.GainMap`
+        (the study's bounds as simple bounds, (40) as two scaled rows); the unstructured
+        family: z = K."""
         cfg = self.cfg
         if self.structure == "unstructured":
             self.nz = 4
             self.zlo, self.zhi = np.full(4, -1e4), np.full(4, 1e4)
             self._zfun = None
             return
-        a1, m = cfg.start.a1, cfg.margin
-        (lo2, hi2), (lo3, hi3) = cfg.bounds["a2"], cfg.bounds["a3"]
-        (lo_e, hi_e), (lo_c, hi_c) = cfg.bounds["epsilon"], cfg.bounds["c0"]
-        log_e = [math.log(max(lo_e, m)), math.log(hi_e)]
-        log_c = [math.log(max(lo_c, m)), math.log(hi_c)]
-        if cfg.mode == "all":
-            self.nz = 4
-            z = ca.SX.sym("z", 4)
-            g = ca.vertcat(a1, z[0], z[1], ca.exp(z[2]), ca.exp(z[3]))
-            b = ca.vertcat((m - a1 - z[0]) / a1, (m - (a1 * z[1] - z[0] ** 2)) / a1**2)
-            self.zlo = np.array([lo2, max(lo3, m), log_e[0], log_c[0]])
-            self.zhi = np.array([hi2, hi3, log_e[1], log_c[1]])
-        else:
-            self.nz = 2
-            z = ca.SX.sym("z", 2)
-            g = ca.vertcat(a1, cfg.start.a2, cfg.start.a3, ca.exp(z[0]), ca.exp(z[1]))
-            b = ca.SX(0, 1)
-            self.zlo, self.zhi = np.array([log_e[0], log_c[0]]), np.array([log_e[1], log_c[1]])
+        self.map = GainMap(cfg.mode, cfg.start, "plain")
+        self.nz = self.map.size
+        self.zlo, self.zhi = self.map.box(cfg.bounds, cfg.margin)
+        z = ca.SX.sym("z", self.nz)
+        g = self.map.gains_expr(z)
+        b = self.map.positivity_rows(z, cfg.margin)
         K = cl_gain_function(self.friction)(g, cfg.nominal.to_vector()).T
         self._zfun = ca.Function(
             "spec_gain_map", [z], [K, ca.jacobian(K, z), b, ca.jacobian(b, z), g]
@@ -256,8 +244,7 @@ class SpecProblem:
         """z for CL gains (their a1 must be the start's in mode all)."""
         if self._zfun is None:
             raise ConfigError("z_of_gains: the unstructured family has no CL gains")
-        logs = [math.log(gains.epsilon), math.log(gains.c0)]
-        return np.array([gains.a2, gains.a3, *logs] if self.nz == 4 else logs)
+        return self.map.from_gains(gains)
 
     def match(self, K_target: np.ndarray) -> np.ndarray | None:
         """z whose K reproduces ``K_target`` (to 1e-6 relative), or None (least squares)."""
