@@ -32,7 +32,7 @@ from tuner.analysis.study_kinds import pareto_config_from_mapping
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_law
 from tuner.control.gains_file import write_gains_file
-from tuner.sim.closed_loop import simulate
+from tuner.sim.closed_loop import DESIGN_MODEL_LABEL, simulate
 from tuner.tuning.objective import ObjectiveWeights
 from tuner.tuning.optimiser import FEAS_TOL
 
@@ -188,6 +188,7 @@ def test_pareto_json_front_is_non_dominated_and_monotone(run):
         assert p["objectives"]["deflection_surrogate_f2"] > 0
     assert (out / "pareto.png").stat().st_size > 10_000
     assert (out / "heatmaps.png").stat().st_size > 10_000
+    assert on_disk["settings"]["model"] == DESIGN_MODEL_LABEL
 
 
 @pytest.mark.slow
@@ -242,6 +243,22 @@ def test_secondary_peak_p_must_match(cfg, scenarios):
 
     with pytest.raises(ConfigError, match=r"secondary objective: peak_p must equal"):
         TuneProblem(cfg, scenarios, secondary=ObjectiveWeights(alpha_peak=1.0, peak_p=4))
+
+
+def test_the_weighted_sweep_runs_on_the_design_model(cfg, scenarios):
+    """One tuning path per model: the sweep's NLP is the design model's. A study on the
+    sampled loop (the default study's loop.model) is moved there by run_pareto
+    (on_design_model), and the NLP refuses it as it is."""
+    import dataclasses
+
+    from tuner.analysis.pareto import on_design_model
+
+    sampled = dataclasses.replace(cfg, objective="spec", loop_model="sampled")
+    with pytest.raises(ConfigError, match=r"^tune\.objective: 'weighted' with loop\.model"):
+        build_sweep_problem(sampled, scenarios, PCFG, "epsilon,c0")
+    moved = on_design_model(sampled)
+    assert (moved.objective, moved.loop_model) == ("weighted", "design")
+    assert dataclasses.replace(moved, objective=cfg.objective) == cfg  # nothing else changes
 
 
 def test_run_pareto_default_paths(tmp_path: Path):

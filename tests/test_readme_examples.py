@@ -78,7 +78,6 @@ what the README says of it (exit 4, spillover-unstable at box corners) needs onl
 OVERLAID = {
     "cltune tune --peak-alpha-max 8 --overshoot-max 2 --steps 50,30,10": "tiny",
     "cltune tune --aggregate cvar --scenarios 64 --seed 2 --out runs/t2": "tiny",
-    "cltune tune --objective weighted": "tiny",
     "cltune tune -q": "tiny",
     "cltune tune --params runs/p.toml": "tiny",
     "cltune pareto": "tiny",

@@ -27,8 +27,9 @@ from tuner.control.baselines import lqr_law
 from tuner.sim.sampled_loop import discretise, simulate_sampled
 from tuner.tuning import shipping
 from tuner.tuning.config import load_tune_config
+from tuner.tuning.spec_search import tune_to_spec
 from tuner.tuning.spec_terms import SpecTerms, _ks
-from tuner.tuning.spec_tuning import SpecProblem, tune_to_spec
+from tuner.tuning.spec_tuning import SpecProblem
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 

@@ -36,7 +36,8 @@ from tuner.progress import counting
 from tuner.sim.sampled_loop import LoopModel, SampledPlants, discretise_sets, stability_check
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
-from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
+from tuner.tuning.spec_search import SpecTuneResult, tune_to_spec
+from tuner.tuning.spec_tuning import spec_check
 from tuner.tuning.specification import spec_summary
 
 __all__ = ["DEFAULT_ALPHA_LIMITS", "run_spec_pareto", "spec_pareto_markdown"]

@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from plant._io import atomic_write_json, atomic_write_text
 from plant.errors import ConfigError
 from plant.uncertainty import Scenario
 from tuner.control.gains_file import LoadedGains
@@ -247,7 +246,6 @@ def _run_weighted(
         "integration_check": {"dt_s": cfg.spec.dt / 4, "nominal": fine},
         "reference_terms": problems[cfg.mode].reference_terms,
     }
-    atomic_write_json(shipping.run_file(out, "metrics.json", failed=failed), metrics_doc)
     report = tune_report(
         cfg,
         results,
@@ -258,7 +256,7 @@ def _run_weighted(
         n_holdout=len(holdout),
         elapsed=time.perf_counter() - t_start,
     )
-    atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
+    shipping.write_run(out, failed=failed, metrics=metrics_doc, report=report)
     if chosen is not None:
         summary = comparison_markdown(table, "holdout" if holdout else "tuning")
     elif gate_notes:
@@ -376,7 +374,7 @@ def _tuned_outputs(
         v_max=cfg.spec.v_max,
     )
     fine = simulate(tuned_law, cfg.nominal, quarter).metrics().to_dict()
-    _figures(out, cfg, laws, tuned_key, scenarios, shipment)
+    _figures(out, cfg, _figure_laws(out, cfg, laws, tuned_key, shipment), scenarios)
     return per_scenario, fine
 
 
@@ -396,16 +394,10 @@ def _figure_laws(
 
 
 def _figures(
-    out: Path,
-    cfg: TuneConfig,
-    laws: dict[str, LinearLaw],
-    tuned_key: str,
-    scenarios: list[Scenario],
-    shipment: shipping.Shipment,
+    out: Path, cfg: TuneConfig, shown: shipping.FigureLaws, scenarios: list[Scenario]
 ) -> None:
     """envelope.png (over the tuning scenarios) and response_nominal.png (the nominal plant)
-    of the laws :func:`_figure_laws` shows, on the design model."""
-    shown = _figure_laws(out, cfg, laws, tuned_key, shipment)
+    of the ``shown`` laws (:func:`_figure_laws`), on the design model."""
 
     def records(_: str | None, K: np.ndarray) -> list[SimulationResult]:
         return _records(LinearLaw(name="cl", K=K), scenarios, cfg)

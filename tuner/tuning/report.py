@@ -21,7 +21,7 @@ from tuner.tuning.specification import SPEC_COLUMNS
 
 if TYPE_CHECKING:
     from tuner.tuning.optimiser import TuneResult
-    from tuner.tuning.spec_tuning import SpecTuneResult
+    from tuner.tuning.spec_search import SpecTuneResult
 
 __all__ = [
     "binding_summary",
@@ -421,19 +421,7 @@ def limit_rows(
     capped = math.isfinite(spec.settling_s_max)
     settle_bound = spec.settling_s_max if capped else record_end
 
-    def row(limit: str, value: float, bound: float, unit: str, *, upper: bool = True) -> dict:
-        by = (value - bound) if upper else (bound - value)
-        binds = not (by <= 1e-9)  # a NaN (a loop that blew up) binds
-        return {
-            "limit": limit,
-            "value": value,
-            "bound": bound,
-            "unit": unit,
-            "kind": "<=" if upper else ">=",
-            "binds": binds,
-            "by": by,
-        }
-
+    row = _limit_row
     rows = [
         row("overshoot", w["overshoot_pct"], spec.overshoot_pct_max, "%"),
         row("peak deflection (gauge)", w["peak_alpha_read_deg"], spec.peak_alpha_deg_max, "deg"),
@@ -457,20 +445,43 @@ def limit_rows(
         rows.append(row("spectral radius, hold-out + corners", rho, 1.0, ""))
         rows[-1]["kind"] = "<"
         rows[-1]["binds"] = not rho < 1.0
-    for where, worst in (
-        ("tuning scenarios", exact.get("margins")),
-        ("hold-out + corners + search", (margins or {}).get("worst")),
-    ):
+    return rows + _margin_rows(spec, exact.get("margins"), (margins or {}).get("worst"))
+
+
+def _limit_row(limit: str, value: float, bound: float, unit: str, *, upper: bool = True) -> dict:
+    """One row of :func:`limit_rows`: ``by`` = value - bound (upper limits) or bound - value
+    (lower limits); > 0 (or NaN: a loop that blew up) binds."""
+    by = (value - bound) if upper else (bound - value)
+    return {
+        "limit": limit,
+        "value": value,
+        "bound": bound,
+        "unit": unit,
+        "kind": "<=" if upper else ">=",
+        "binds": not (by <= 1e-9),
+        "by": by,
+    }
+
+
+def _margin_rows(
+    spec: Any, tuning: dict[str, Any] | None, checked: dict[str, Any] | None
+) -> list[dict[str, Any]]:
+    """The rows of :func:`limit_rows` of the disk and delay margins the spec asks for, on the
+    tuning scenarios and on the ship check's sets (worst margins, None: not checked)."""
+    rows = []
+    for where, worst in (("tuning scenarios", tuning), ("hold-out + corners + search", checked)):
         if not worst:
             continue
         w = recorded_margins({"margins": {"worst": worst}})
         if spec.disk_margin_min > 0:
             rows.append(
-                row(f"disk margin, {where}", w["disk"], spec.disk_margin_min, "", upper=False)
+                _limit_row(
+                    f"disk margin, {where}", w["disk"], spec.disk_margin_min, "", upper=False
+                )
             )
         if spec.delay_margin_s_min > 0:
             rows.append(
-                row(
+                _limit_row(
                     f"delay margin, {where}",
                     w["delay_s"] * 1e3,
                     spec.delay_margin_s_min * 1e3,

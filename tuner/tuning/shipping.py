@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from plant._io import check_target
+from plant._io import atomic_write_json, atomic_write_text, check_target
 from plant.errors import ConfigError, GainsFileError
 from plant.uncertainty import Scenario
 from tuner.control.baselines import lqr_law, pfl_law
@@ -85,6 +85,7 @@ __all__ = [
     "slow_corners",
     "stability_gate",
     "write_figures",
+    "write_run",
     "write_set",
 ]
 
@@ -377,6 +378,13 @@ def run_file(out: Path, name: str, *, failed: bool) -> Path:
     ``out/failed-name`` for a run that ships nothing, so that it neither overwrites an
     earlier result's files nor can be mistaken for them."""
     return out / (FAILED_PREFIX + name if failed else name)
+
+
+def write_run(out: Path, *, failed: bool, metrics: dict[str, Any], report: str) -> None:
+    """The run's metrics.json and report.md in ``out`` (:func:`run_file`: ``failed-`` in
+    front for a run that ships nothing)."""
+    atomic_write_json(run_file(out, "metrics.json", failed=failed), metrics)
+    atomic_write_text(run_file(out, "report.md", failed=failed), report)
 
 
 def close_folder(out: Path, *, failed: bool, progress: Progress) -> None:

@@ -1,7 +1,7 @@
 """The ``cltune tune`` job with ``objective = "spec"``: tune to the specification, check, ship.
 
 Data flow: config -> tuning scenarios, an exchange pool, a fresh hold-out set, the box
-corners -> :func:`tuner.tuning.spec_tuning.tune_to_spec` for each friction family of the CL law
+corners -> :func:`tuner.tuning.spec_search.tune_to_spec` for each friction family of the CL law
 (``spec.families``; the second starts from the first's result and tuning set) -> the better
 family that meets the spec -> exact spec metrics (exact clamp, every step size) of it, the
 paper's gains and the LQR baseline on the tuning and hold-out sets, and on the
@@ -26,7 +26,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from plant._io import atomic_write_json, atomic_write_text
 from tuner.control.baselines import lqr_law
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import plot_spec_envelope
@@ -44,7 +43,8 @@ from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.margin_terms import margin_record
 from tuner.tuning.report import binding_summary, family_limits, lead_table, spec_report
-from tuner.tuning.spec_tuning import SpecTuneResult, spec_check, tune_to_spec
+from tuner.tuning.spec_search import SpecTuneResult, tune_to_spec
+from tuner.tuning.spec_tuning import spec_check
 from tuner.tuning.specification import spec_summary
 
 if TYPE_CHECKING:
@@ -298,7 +298,6 @@ def run_spec_job(
         "time_s": elapsed,
     }
     failed = shipped is None
-    atomic_write_json(shipping.run_file(out, "metrics.json", failed=failed), metrics_doc)
     report = spec_report(
         cfg,
         results,
@@ -309,7 +308,7 @@ def run_spec_job(
         n_pool=len(sets["pool"]),
         elapsed=elapsed,
     )
-    atomic_write_text(shipping.run_file(out, "report.md", failed=failed), report)
+    shipping.write_run(out, failed=failed, metrics=metrics_doc, report=report)
     return shipping.outcome(out, shipment, _summary(cfg, results, table, chosen, shipment))
 
 
