@@ -30,6 +30,7 @@ from tuner.tuning.config import load_tune_config
 from tuner.tuning.spec_search import tune_to_spec
 from tuner.tuning.spec_terms import SpecTerms, _ks
 from tuner.tuning.spec_tuning import SpecProblem
+from tuner.tuning.spec_tuning import spec_check as spec_check_of
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 
@@ -298,6 +299,33 @@ def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     assert m["objective"] == "spec"
     assert set(m["families"]) == {"compensate", "keep"}
     assert m["shipped_family"] in m["families"]
+
+
+@pytest.mark.slow
+def test_the_spec_judge_keeps_a_folders_gains_only_when_they_meet_the_spec_as_fast(
+    tiny_job, cfg, scenarios
+) -> None:
+    """The spec job's comparison on the one shipping path: the folder's validated gains are
+    kept when they meet the spec on the tuning scenarios and settle no slower than the new
+    result; a faster new result replaces them."""
+    from tuner.control.gains_file import load_gains_file
+    from tuner.tuning.spec_job import _judge
+
+    code, out = tiny_job
+    assert code == 0
+    old = load_gains_file(out / "gains.json")
+    plants = discretise(scenarios, cfg.loop)
+    t_old = spec_check_of(old.K, plants, cfg)
+    assert t_old["met"]
+
+    def judge(new_t: float) -> tuple[bool, str]:
+        table = {"tuned (keep)": {"tuning": {"worst": {"settling_time_s": new_t}}}}
+        return _judge(cfg, {"tuning": plants}, table, "keep")(old)
+
+    slowest = t_old["worst"]["settling_time_s"]
+    kept, why = judge(slowest)
+    assert kept and why.startswith("kept the existing gains.json: it meets the spec")
+    assert judge(slowest - 1e-3) == (False, "")
 
 
 @pytest.mark.slow

@@ -670,3 +670,54 @@ def test_each_tuning_flag_implies_its_model_or_objective(argv, tables) -> None:
 
     args = build_parser().parse_args(["tune", *argv])
     assert _overrides(args) == tables
+
+
+def test_one_shipping_path_for_both_objectives(tmp_path) -> None:
+    """tuner.tuning.shipping.ship, the path of both jobs (each passes only its own judge):
+    an invalid existing gains.json is reported and replaced; a better one (by the judge) is
+    kept and the new gains go to gains.new.json; no candidate writes nothing and says why."""
+    from tuner.tuning import shipping
+
+    cfg = load_tune_config(_config(tmp_path / "cfg"))
+    record = {"verdict": "pass", "model": "test", "loop": cfg.loop.to_dict()}
+    candidate = shipping.Candidate(
+        gains=CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606),
+        friction="compensate",
+        metrics={"nominal": {}, "robust": {}},
+        solver_status="test",
+        validation=record,
+    )
+    lines: list[str] = []
+    calls: list[object] = []
+
+    def ship(folder: Path, better: bool, cand=candidate) -> tuple[bool, str]:
+        def judge(old):
+            calls.append(old)
+            return (True, "kept the existing gains.json: better") if better else (False, "")
+
+        return shipping.ship(
+            folder, cfg, cand, judge=judge, refusal="nothing met the bar", progress=lines.append
+        )
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "gains.json").write_text("{not json", encoding="utf-8")
+    assert ship(out, better=True) == (True, "")  # an invalid file is never judged
+    assert lines == [lines[0]] and lines[0].startswith(
+        "tune: existing gains.json is invalid and will be replaced ("
+    )
+    assert calls == [] and load_gains_file(out / "gains.json").format.validated
+    before = (out / "gains.json").read_bytes()
+    lines.clear()
+    assert ship(out, better=True) == (False, "kept the existing gains.json: better")
+    assert (out / "gains.json").read_bytes() == before and (out / "gains.new.json").is_file()
+    assert lines == [
+        "tune: kept the existing gains.json: better; the new gains are in gains.new.json"
+    ]
+    assert ship(out, better=False) == (True, "")
+    lines.clear()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert ship(empty, better=False, cand=None) == (False, "")
+    assert lines == ["tune: FAILED: nothing met the bar; no gains file written"]
+    assert list(empty.iterdir()) == []

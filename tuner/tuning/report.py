@@ -445,7 +445,7 @@ def limit_rows(
         rows.append(row("spectral radius, hold-out + corners", rho, 1.0, ""))
         rows[-1]["kind"] = "<"
         rows[-1]["binds"] = not rho < 1.0
-    return rows + _margin_rows(spec, exact.get("margins"), (margins or {}).get("worst"))
+    return rows + _margin_limit_rows(spec, exact.get("margins"), (margins or {}).get("worst"))
 
 
 def _limit_row(limit: str, value: float, bound: float, unit: str, *, upper: bool = True) -> dict:
@@ -463,7 +463,7 @@ def _limit_row(limit: str, value: float, bound: float, unit: str, *, upper: bool
     }
 
 
-def _margin_rows(
+def _margin_limit_rows(
     spec: Any, tuning: dict[str, Any] | None, checked: dict[str, Any] | None
 ) -> list[dict[str, Any]]:
     """The rows of :func:`limit_rows` of the disk and delay margins the spec asks for, on the
