@@ -70,13 +70,13 @@ def test_spec_envelope_legend_is_under_the_panels_and_names_each_law() -> None:
 
     groups = {
         "gains.json (shipped): tuned": _records(3),
-        spec_job.PAPER_LABEL: _records(1, scale=3.0),
+        shipping.PAPER_LABEL: _records(1, scale=3.0),
     }
     fig = plot_spec_envelope(groups, peak_alpha_deg_max=6.0, overshoot_pct_max=5.0, band=0.02)
     texts = _assert_legends_outside(fig)
     assert "gains.json (shipped): tuned (median)" in texts
     assert "gains.json (shipped): tuned (min-max, 3 scenarios)" in texts
-    assert spec_job.PAPER_LABEL in texts  # one record: the curve, no band
+    assert shipping.PAPER_LABEL in texts  # one record: the curve, no band
     assert "±4.2 V limit" in texts and "2% band" in texts and "±6 deg limit" in texts
     # every data point lies in its axes, below which the legend sits
     legend_top = fig.legends[0].get_window_extent().y1

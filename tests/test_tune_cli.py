@@ -721,3 +721,14 @@ def test_one_shipping_path_for_both_objectives(tmp_path) -> None:
     assert ship(empty, better=False, cand=None) == (False, "")
     assert lines == ["tune: FAILED: nothing met the bar; no gains file written"]
     assert list(empty.iterdir()) == []
+
+
+def test_tuner_tune_loads_the_study_as_the_command_does(tmp_path) -> None:
+    """``tuner.tune`` is ``cltune tune`` as a function: the same study checks (here the
+    refused weighted objective on the default sampled loop), before anything is written."""
+    import tuner
+    from plant.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^tune\.objective: 'weighted' with loop\.model"):
+        tuner.tune(tmp_path / "o", overrides={"tune": {"objective": "weighted"}})
+    assert not (tmp_path / "o").exists()
