@@ -1,5 +1,5 @@
 """Why the sampled-loop certificate cannot exist, in numbers (used by
-:mod:`tuner.analysis.certificate`).
+:mod:`tuner.analysis.certificate.sampled`).
 
 Two cheap facts, computed before the cutting-plane bisection:
 
