@@ -60,11 +60,7 @@ from tuner.sim.sampled_loop import (
     spectral_radius,
 )
 from tuner.tuning.gain_map import GainMap
-from tuner.tuning.margin_terms import (
-    MarginTerms,
-    margin_check,
-    margin_violations,
-)
+from tuner.tuning.margin_terms import MarginTerms, margin_check, margin_violations
 from tuner.tuning.spec_terms import SpecTerms
 from tuner.tuning.specification import spec_rows, spec_summary
 
