@@ -7,6 +7,8 @@ of the smaller steps against simulating them, and the end-to-end job as a user r
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import re
@@ -25,8 +27,10 @@ from tuner.control.baselines import lqr_law
 from tuner.sim.sampled_loop import discretise, simulate_sampled
 from tuner.tuning import shipping
 from tuner.tuning.config import load_tune_config
+from tuner.tuning.spec_search import tune_to_spec
 from tuner.tuning.spec_terms import SpecTerms, _ks
-from tuner.tuning.spec_tuning import SpecProblem, tune_to_spec
+from tuner.tuning.spec_tuning import SpecProblem
+from tuner.tuning.spec_tuning import spec_check as spec_check_of
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 
@@ -249,12 +253,32 @@ def test_the_cl_family_reaches_the_unstructured_optimum(cfg, scenarios) -> None:
 # --------------------------------------------------------------------------- the job
 @pytest.fixture(scope="module")
 def tiny_job(tmp_path_factory):
+    """The tiny spec tune into a folder that holds a corrupt gains.json (its stderr kept in
+    ``stderr.txt`` beside the folder)."""
     d = tmp_path_factory.mktemp("specjob")
     cfg = d / "tiny.toml"
     cfg.write_text(TINY_SPEC, encoding="utf-8")
     out = d / "out"
-    code = main(["tune", "--config", str(cfg), "--out", str(out)])
+    out.mkdir()
+    (out / "gains.json").write_text("{not json", encoding="utf-8")
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(["tune", "--config", str(cfg), "--out", str(out)])
+    (d / "stderr.txt").write_text(err.getvalue(), encoding="utf-8")
     return code, out
+
+
+@pytest.mark.slow
+def test_spec_tune_reports_and_replaces_an_invalid_gains_json(tiny_job) -> None:
+    """One shipping path: like the weighted job (tests/test_tune_cli.py,
+    test_tune_writes_every_output), the spec job says that the folder's invalid gains.json
+    will be replaced, and replaces it (no gains.new.json)."""
+    code, out = tiny_job
+    assert code == 0
+    stderr = (out.parent / "stderr.txt").read_text(encoding="utf-8")
+    assert "tune: existing gains.json is invalid and will be replaced" in stderr
+    assert assert_gains_schema(out / "gains.json")["validation"]["verdict"] == "pass"
+    assert not (out / "gains.new.json").exists()
 
 
 @pytest.mark.slow
@@ -275,6 +299,33 @@ def test_spec_tune_writes_gains_that_meet_the_spec(tiny_job) -> None:
     assert m["objective"] == "spec"
     assert set(m["families"]) == {"compensate", "keep"}
     assert m["shipped_family"] in m["families"]
+
+
+@pytest.mark.slow
+def test_the_spec_judge_keeps_a_folders_gains_only_when_they_meet_the_spec_as_fast(
+    tiny_job, cfg, scenarios
+) -> None:
+    """The spec job's comparison on the one shipping path: the folder's validated gains are
+    kept when they meet the spec on the tuning scenarios and settle no slower than the new
+    result; a faster new result replaces them."""
+    from tuner.control.gains_file import load_gains_file
+    from tuner.tuning.spec_job import _judge
+
+    code, out = tiny_job
+    assert code == 0
+    old = load_gains_file(out / "gains.json")
+    plants = discretise(scenarios, cfg.loop)
+    t_old = spec_check_of(old.K, plants, cfg)
+    assert t_old["met"]
+
+    def judge(new_t: float) -> tuple[bool, str]:
+        table = {"tuned (keep)": {"tuning": {"worst": {"settling_time_s": new_t}}}}
+        return _judge(cfg, {"tuning": plants}, table, "keep")(old)
+
+    slowest = t_old["worst"]["settling_time_s"]
+    kept, why = judge(slowest)
+    assert kept and why.startswith("kept the existing gains.json: it meets the spec")
+    assert judge(slowest - 1e-3) == (False, "")
 
 
 @pytest.mark.slow
