@@ -324,27 +324,27 @@ def test_validate_errors(files, tmp_path, capsys, extra, match):
     ("target", "message", "shown"),
     [
         (
-            "make_executor",
+            "tuner.sim.parallel.make_executor",
             "workers: expected a whole number >= 1, got 0",
             "--workers: expected a whole number >= 1, got 0",
         ),
         (
-            "make_executor",
+            "tuner.sim.parallel.make_executor",
             "scheduler: cannot connect to 'tcp://nowhere:1' (refused)",
             "--scheduler: cannot connect to 'tcp://nowhere:1' (refused)",
         ),
         (
-            "run_monte_carlo",
+            "tuner.analysis.montecarlo.run_monte_carlo",
             "confidence: must be finite and in (0, 1), got 1.5",
             "--confidence: must be finite and in (0, 1), got 1.5",
         ),
         (
-            "run_monte_carlo",
+            "tuner.analysis.montecarlo.run_monte_carlo",
             "samples: expected a whole number >= 1, got 0",
             "--samples: expected a whole number >= 1, got 0",
         ),
         (
-            "run_monte_carlo",
+            "tuner.analysis.montecarlo.run_monte_carlo",
             "montecarlo.confidence: must be finite and in (0, 1), got 1.5",
             "error: montecarlo.confidence: must be finite",
         ),
@@ -358,7 +358,7 @@ def test_validate_shows_library_fields_as_flags(
     def refuse(*args, **kwargs):
         raise ConfigError(message)
 
-    monkeypatch.setattr(f"tuner.cli.analysis.{target}", refuse)
+    monkeypatch.setattr(target, refuse)
     argv = ["validate", str(files / "good.json"), "--config", str(files / "tiny.toml")]
     argv += ["--fidelity", "design", "--samples", "4", "--workers", "1"]
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
@@ -412,7 +412,7 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
             str(tmp_path),
         ]
     )
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     assert calls["samples"] == 7 and calls["seed"] == 9
     assert calls["loaded"].gains == GOOD
     assert calls["box"].dimension == 3 and calls["spec"].duration == 1.0
@@ -469,7 +469,7 @@ def test_validate_high_fidelity_spec_and_confidence_are_honoured(files, tmp_path
             str(tmp_path),
         ]
     )
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("**FAIL on the high-fidelity 3-mode loop")
     assert "3 of 3 cases fail (0 unstable, 0 not settled, 3 outside the spec" in first
@@ -488,7 +488,7 @@ def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path,
     argv = ["validate", str(files / "stable.json"), "--config", str(files / "hifi.toml")]
     flags = ["--fidelity", "high", "--samples", "3", "--spec", "settling_s_max=2.325"]
     code = main([*argv, *flags, "--confidence", "0.9", "--out", str(tmp_path)])
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     lines = capsys.readouterr().out.splitlines()
     # the Clopper-Pearson bound by its definition: P(Binomial(3, eps) <= 1) = 1 - 0.9
     eps = brentq(lambda e: binom.cdf(1, 3, e) - 0.1, 1e-9, 1 - 1e-9)
@@ -519,7 +519,7 @@ def test_validate_high_fidelity_refuses_the_parallel_flags(files, tmp_path, caps
 def test_validate_high_fidelity_unstable_fails(files, tmp_path, capsys):
     argv = ["validate", str(files / "unstable.json"), "--config", str(files / "hifi.toml")]
     code = main([*argv, "--fidelity", "high", "--samples", "2", "--out", str(tmp_path)])
-    assert code == 3
+    assert code == ExitCode.VALIDATION_FAILED
     out = capsys.readouterr().out
     assert out.splitlines()[0].startswith(
         "**FAIL on the high-fidelity 3-mode loop, 1 kHz ZOH, 4096-count encoder"
@@ -869,7 +869,7 @@ def test_certify_reads_the_certificate_table(files, tmp_path, monkeypatch):
         seen["options"] = options
         raise ConfigError("stop here")
 
-    monkeypatch.setattr("tuner.cli.analysis.certify_sampled", certify_sampled)
+    monkeypatch.setattr("tuner.analysis.certificate.certify_sampled", certify_sampled)
     cfg = tmp_path / "cert.toml"
     cfg.write_text(
         TINY + "[certificate]\nsamples = 3\nseed = 5\nvalidation_samples = 7\n", encoding="utf-8"

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import subprocess
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from plant.assumed_modes import AssumedModesParams
 from plant.errors import ConfigError, RigError
 from plant.hifi_sim import HifiPlant, HifiSpec
 from plant.parameters import FlexibleLinkParams
@@ -17,6 +16,9 @@ from plant.rig.base import Measurement, WallClock, _check_volts, _RigBase
 from plant.sensors import Sensors
 from plant.sim_board import BoardState, check_board_file, start_watchdog_process
 from plant.validation import positive, real
+
+if TYPE_CHECKING:  # the model (CasADi) is imported when a simulated rig is made
+    from plant.assumed_modes import AssumedModesParams
 
 
 class SimulatedRig(_RigBase):
@@ -72,6 +74,8 @@ class SimulatedRig(_RigBase):
         self.spec = HifiSpec() if spec is None else spec
         if not isinstance(self.spec, HifiSpec):
             raise ConfigError(f"spec: expected a HifiSpec, got {type(self.spec).__name__}")
+        from plant.assumed_modes import AssumedModesParams
+
         params = FlexibleLinkParams() if params is None else params
         if isinstance(params, FlexibleLinkParams):
             self.am = self.spec.plant_params(params)

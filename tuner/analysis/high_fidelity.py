@@ -35,7 +35,7 @@ probability at ``confidence`` (:func:`tuner.analysis.montecarlo.violation_bound`
 of the design-model validation), both in the verdict and in :func:`hifi_markdown`.
 
 ``cltune validate GAINS --fidelity high`` calls :func:`validate_high_fidelity` and prints
-:func:`hifi_markdown`; it exits :data:`EXIT_FAILED` on a fail.
+:func:`hifi_markdown`; it exits 10 on a fail.
 """
 
 from __future__ import annotations
@@ -68,7 +68,6 @@ from tuner.sim.validation_cases import Case, case_spec, validation_cases
 from tuner.tuning.specification import Specification
 
 __all__ = [
-    "EXIT_FAILED",
     "HIFI_BYTES_PER_CASE_SAMPLE",
     "HIFI_FIGURE",
     "HIFI_METRICS",
@@ -81,8 +80,6 @@ __all__ = [
     "validate_high_fidelity",
 ]
 
-EXIT_FAILED = 3
-"""Exit code of ``cltune validate --fidelity high`` when the validation fails (errors: 2)."""
 TABLE_ROWS = 32
 """Most cases :func:`hifi_markdown` lists one by one (beyond: the failing ones only)."""
 

@@ -36,6 +36,7 @@ from plant.parameters import PARAM_NAMES
 from plant.resources import require_memory
 from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
 from plant.validation import probability, whole
+from tuner.analysis import defaults
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
 from tuner.progress import counting, format_yield, shows_bars
@@ -65,13 +66,9 @@ __all__ = [
 
 Progress = Callable[[str], None]
 
-DEFAULT_SAMPLES = 1000
-"""Default number of iid plants of a validation (``[montecarlo] samples``)."""
-DEFAULT_SEED = 2027
-"""Default seed of those plants (differs from the tune's seeds; ``[montecarlo] seed``)."""
-DEFAULT_CONFIDENCE = 0.99
-"""Default confidence of the Clopper-Pearson bound on the violation probability
-(``[montecarlo] confidence``)."""
+DEFAULT_SAMPLES = defaults.MONTE_CARLO_SAMPLES
+DEFAULT_SEED = defaults.MONTE_CARLO_SEED
+DEFAULT_CONFIDENCE = defaults.MONTE_CARLO_CONFIDENCE
 SAMPLED_CHUNK = 256
 """Plants simulated together on the sampled loop (bounds the records held at once)."""
 MONTE_CARLO_BYTES_PER_SAMPLE = 1024

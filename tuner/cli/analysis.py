@@ -2,10 +2,12 @@
 ``margins``.
 
 Errors follow the CLI's rule: one line naming the flag or field and the rule, exit code 2;
-``certify`` (and ``robustness``) exit 3 when the gains are not certified, ``validate
---fidelity high`` exits 3 when the validation fails (:class:`~tuner.cli._common.ExitCode`).
-These commands examine gains, so they read gains files whether or not the file records a
-passed validation (``require_validation=False``).
+``certify`` (and ``robustness``) exit 3 when the gains are not certified, ``validate``
+exits 10 when the validation fails (:class:`~tuner.cli._common.ExitCode`). These commands
+examine gains, so they read gains files whether or not the file records a passed validation
+(``require_validation=False``). The library modules are imported by the handlers; the
+parsers take their defaults from :mod:`tuner.analysis.defaults`, so that ``--help`` loads
+neither cvxpy nor CasADi.
 """
 
 from __future__ import annotations
@@ -16,39 +18,28 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from plant.errors import ConfigError
-from tuner.analysis import montecarlo as mc
-from tuner.analysis.certificate import (
-    MODELS,
-    SOLVERS,
-    CertificateOptions,
-    SampledCertificateOptions,
-    certify_sampled,
-    write_sampled_certificate,
-)
-from tuner.analysis.montecarlo import run_monte_carlo, summary_markdown
-from tuner.analysis.montecarlo import write_monte_carlo as _write_mc
-from tuner.analysis.pareto import ParetoConfig
-from tuner.analysis.spec_pareto import DEFAULT_ALPHA_LIMITS
+from tuner.analysis import defaults
 from tuner.cli._common import (
     ExitCode,
+    add_choice,
     add_command,
     add_gains,
     add_out,
-    add_quiet,
     add_samples,
     add_seed,
+    add_whole,
     finite_float,
     make_out_dir,
     out_folder,
     print_result,
     probability,
+    quiet_print,
     reporter,
-    whole_number,
 )
-from tuner.control.gains_file import LoadedGains, load_gains_file
-from tuner.sim.parallel import make_executor
 
 if TYPE_CHECKING:
+    from tuner.analysis.certificate import CertificateOptions, SampledCertificateOptions
+    from tuner.control.gains_file import LoadedGains
     from tuner.tuning.specification import Specification
 
 __all__ = ["add_commands"]
@@ -73,17 +64,16 @@ def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
         "tuner/tuning/default_study.toml) and analysis tables (default: the embedded study)",
     )
     add_out(p, f"runs/{command}-<time>")
-    add_quiet(p)
 
 
 def _add_parallel(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parallel simulation")
-    g.add_argument(
+    add_whole(
+        g,
         "--workers",
-        type=whole_number(1),
-        default=None,
+        "local worker processes (default: one per core; 1 = in this process)",
+        minimum=1,
         metavar="W",
-        help="local worker processes (default: one per core; 1 = in this process)",
     )
     g.add_argument(
         "--scheduler",
@@ -92,6 +82,23 @@ def _add_parallel(p: argparse.ArgumentParser) -> None:
         help="run the simulations on a Dask distributed cluster (e.g. tcp://host:8786); "
         "needs dask[distributed]; same results as the local pool",
     )
+
+
+def _certified(cert: Any) -> ExitCode:
+    """0 when the certificate certifies, else :attr:`ExitCode.NOT_CERTIFIED`."""
+    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
+
+
+def _gains_inputs(args: argparse.Namespace) -> tuple[LoadedGains, Any, Any, Path]:
+    """The gains file (read whether or not it records a passed validation), the analysis
+    config of ``--config``, its box around the file's nominal plant, and the checked output
+    folder of the command."""
+    from tuner.analysis.study_kinds import analysis_config, box_for
+    from tuner.control.gains_file import load_gains_file
+
+    loaded = load_gains_file(args.gains, require_validation=False)
+    cfg = analysis_config(args.config)
+    return loaded, cfg, box_for(cfg, loaded), out_folder(args.out, args.command)
 
 
 # --------------------------------------------------------------------------- certify
@@ -104,47 +111,39 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
             "certificate.samples": "--samples",
             "certificate.validation_samples": "--validation-samples",
         },
-        help="certify robust stability of a gains file (LMIs) on the sampled loop or the "
-        "design model",
-        description="Default (--model sampled): the sampled N-mode loop that runs on the rig "
-        "([loop] table of --config: modes, rate, filters, gauge), for alpha read from the "
-        "strain gauge and from the tip angle: eigenvalues of every box vertex (all "
-        "dimensions, modal damping and gauge gain included) and Sobol sample, then a "
-        "discrete-time common quadratic Lyapunov function (best decay rate by bisection, "
-        "cutting planes, every answer verified in numpy). --model design: the continuous "
-        "design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region of attraction). "
-        "Exit 0 when certified, 3 when not, 2 on errors.",
     )
     add_gains(p)
-    p.add_argument(
+    add_choice(
+        p,
         "--model",
-        choices=MODELS,
-        default="sampled",
-        help="sampled: the sampled N-mode loop; design: the continuous design model",
+        defaults.CERTIFY_MODELS,
+        "sampled: the sampled N-mode loop; design: the continuous design model",
     )
     g = p.add_argument_group("certificate")
-    sampled, design = SampledCertificateOptions(), CertificateOptions()
     add_samples(
         g,
-        f"Sobol scenarios in addition to the box vertices (default: {sampled.samples})",
+        "Sobol scenarios in addition to the box vertices "
+        f"(default: {defaults.CERTIFICATE_SAMPLES})",
         default=None,
         minimum=0,
     )
-    add_seed(g, f"seed of those samples (default: {sampled.seed})")
+    add_seed(g, f"seed of those samples (default: {defaults.CERTIFICATE_SEED})")
     g.add_argument("--no-vertices", action="store_true", help="leave out the 2^d vertices")
-    g.add_argument(
+    solvers = defaults.SDP_SOLVERS
+    add_choice(
+        g,
         "--solver",
-        choices=SOLVERS,
+        solvers,
+        f"SDP solver (default: [certificate] solver, else {solvers[0]})",
         default=None,
-        help=f"SDP solver (default: [certificate] solver, else {SOLVERS[0]})",
     )
-    g.add_argument(
+    add_whole(
+        g,
         "--validation-samples",
-        type=whole_number(0),
-        default=None,
+        "fresh iid box plants checked against the certificate afterwards "
+        f"(default: {defaults.CERTIFICATE_VALIDATION_SAMPLES})",
+        minimum=0,
         metavar="M",
-        help="fresh iid box plants checked against the certificate afterwards "
-        f"(default: {sampled.validation_samples})",
     )
     g.add_argument(
         "--roa-decay",
@@ -152,7 +151,7 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="R",
         help="--model design: decay rate the invariant ellipsoid must guarantee [1/s] "
-        f"(default: {design.roa_decay:g})",
+        f"(default: {defaults.ROA_DECAY:g})",
     )
     _add_config_and_out(p, "certify")
 
@@ -161,6 +160,7 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
     """The options of the model ``args.model`` certifies: the ``[certificate]`` table of
     ``--config`` (its keys those of the model's options), the flags on top (``--roa-decay``:
     design only)."""
+    from tuner.analysis.certificate import CertificateOptions, SampledCertificateOptions
     from tuner.analysis.study_kinds import certificate_options, read_tables
 
     kw: dict[str, Any] = {}
@@ -186,18 +186,25 @@ def _cert_options(args: argparse.Namespace) -> CertificateOptions | SampledCerti
 
 
 def _run_certify(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.study_kinds import (
-        analysis_config,
-        box_for,
-        certify_gains,
-        write_certificate,
+    """certify robust stability of a gains file (LMIs) on the sampled loop or the design model
+
+    Default (--model sampled): the sampled N-mode loop that runs on the rig ([loop] table of
+    --config: modes, rate, filters, gauge), for alpha read from the strain gauge and from
+    the tip angle: eigenvalues of every box vertex (all dimensions, modal damping and gauge
+    gain included) and Sobol sample, then a discrete-time common quadratic Lyapunov function
+    (best decay rate by bisection, cutting planes, every answer verified in numpy). --model
+    design: the continuous design model's certificate (Lyapunov LMIs, eq. 45 Hessian, region
+    of attraction). Exit 0 when certified, 3 when not, 2 on errors.
+    """
+    from tuner.analysis.certificate import (
+        SampledCertificateOptions,
+        certify_sampled,
+        write_sampled_certificate,
     )
+    from tuner.analysis.study_kinds import certify_gains, write_certificate
 
     opts = _cert_options(args)
-    loaded = load_gains_file(args.gains, require_validation=False)
-    cfg = analysis_config(args.config)
-    box = box_for(cfg, loaded)
-    out = out_folder(args.out, "certify")
+    loaded, cfg, box, out = _gains_inputs(args)
     if isinstance(opts, SampledCertificateOptions):
         cert = certify_sampled(
             loaded.K,
@@ -214,7 +221,7 @@ def _run_certify(args: argparse.Namespace) -> ExitCode:
     make_out_dir(out)
     write(cert, out)
     print_result(cert.markdown(), out)
-    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
+    return _certified(cert)
 
 
 # --------------------------------------------------------------------------- validate
@@ -351,7 +358,10 @@ def _validation_spec(
 
 
 def _run_validate(args: argparse.Namespace) -> ExitCode:
+    from tuner.analysis.montecarlo import run_monte_carlo, summary_markdown, write_monte_carlo
     from tuner.analysis.study_kinds import analysis_config, box_for, candidates_for, with_margins
+    from tuner.control.gains_file import load_gains_file
+    from tuner.sim.parallel import make_executor
     from tuner.tuning.config import montecarlo_settings
 
     if args.fidelity != "design":  # flags only the design model's validation uses
@@ -388,7 +398,7 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
         )
     res = with_margins(res, loaded, cfg)
     make_out_dir(out)
-    _write_mc(res, out)
+    write_monte_carlo(res, out)
     print_result(summary_markdown(res), out)
     return ExitCode.OK if res.passed else ExitCode.VALIDATION_FAILED
 
@@ -402,8 +412,7 @@ def _run_validate_high(
     limits: Specification,
 ) -> ExitCode:
     """``validate --fidelity high``: the high-fidelity loop of the config's [loop] table
-    with the rig's sensors (tuner.analysis.high_fidelity); the validation-failed exit code
-    on a fail."""
+    with the rig's sensors (tuner.analysis.high_fidelity); exit 10 on a fail."""
     from plant.sensors import SensorSpec
     from tuner.analysis.high_fidelity import require_hifi_memory, validate_high_fidelity
     from tuner.analysis.margin_study import margin_summary, require_margin_memory
@@ -442,25 +451,13 @@ def _run_validate_high(
 
 # --------------------------------------------------------------------------- pareto
 def _add_pareto(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "pareto",
-        _run_pareto,
-        renamed={"objective": None},  # a bare objective is the [objective] table
-        help="Pareto front of specifications: minimum worst-case settling time against the "
-        "deflection limit",
-        description="Spec objective (default): sweeps spec.peak_alpha_deg_max (--alpha-limits, "
-        "default 12 to 2 deg), solving the spec problem at each limit warm-started from its "
-        "neighbour, checks each point on a hold-out set and the high-fidelity loop, and plots "
-        "the front with the paper, PFL and LQR; writes pareto.json, pareto.md, pareto.png. "
-        "With --objective weighted: the epsilon-constraint sweep of the weighted surrogates "
-        "(a [pareto] table in --config sets its details; writes heatmaps.png too).",
-    )
-    p.add_argument(
+    p = add_command(sub, "pareto", _run_pareto, renamed={"objective": None})
+    add_choice(
+        p,
         "--objective",
-        choices=("spec", "weighted"),
+        ("spec", "weighted"),
+        "spec (default) or weighted (the surrogate sweep)",
         default=None,
-        help="spec (default) or weighted (the surrogate sweep)",
     )
     p.add_argument(
         "--alpha-limits",
@@ -468,27 +465,21 @@ def _add_pareto(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="DEG[,DEG...]",
         help="spec sweep: deflection limits [deg] "
-        f"(default: {','.join(f'{a:g}' for a in DEFAULT_ALPHA_LIMITS)})",
+        f"(default: {','.join(f'{a:g}' for a in defaults.PARETO_ALPHA_LIMITS)})",
     )
     w = p.add_argument_group("weighted sweep (default: the config's [pareto] table)")
-    w.add_argument(
+    add_choice(
+        w,
         "--mode",
-        choices=("epsilon,c0", "all", "both"),
+        ("epsilon,c0", "all", "both"),
+        "which gains are free (default: both)",
         default=None,
-        help="which gains are free (default: both)",
     )
-    table = ParetoConfig()
     for flag, lo, metavar, what, shown in (
-        ("--points", 2, "N", "points per front", table.points),
-        ("--grid", 0, "G", "heat-map cells per axis; 0: no heat maps", table.grid),
+        ("--points", 2, "N", "points per front", defaults.PARETO_POINTS),
+        ("--grid", 0, "G", "heat-map cells per axis; 0: no heat maps", defaults.PARETO_GRID),
     ):
-        w.add_argument(
-            flag,
-            type=whole_number(lo),
-            default=None,
-            metavar=metavar,
-            help=f"{what} (default: {shown})",
-        )
+        add_whole(w, flag, f"{what} (default: {shown})", minimum=lo, metavar=metavar)
     w.add_argument(
         "--cold", action="store_true", help="no warm starts (every point from the start gains)"
     )
@@ -515,12 +506,24 @@ def _pareto_table(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _run_pareto(args: argparse.Namespace) -> ExitCode:
+    """Pareto front of specifications: minimum worst-case settling time against the deflection
+    limit
+
+    Spec objective (default): sweeps spec.peak_alpha_deg_max (--alpha-limits, default 12 to
+    2 deg), solving the spec problem at each limit warm-started from its neighbour, checks
+    each point on a hold-out set and the high-fidelity loop, and plots the front with the
+    paper, PFL and LQR; writes pareto.json, pareto.md, pareto.png. With --objective
+    weighted: the epsilon-constraint sweep of the weighted surrogates (a [pareto] table in
+    --config sets its details; writes heatmaps.png too).
+    """
     from tuner.analysis.pareto import run_pareto
     from tuner.analysis.study_kinds import (
         analysis_config,
         pareto_config_from_mapping,
         pareto_markdown,
     )
+    from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
+    from tuner.sim.parallel import make_executor
 
     cfg = analysis_config(args.config)
     pcfg = pareto_config_from_mapping(_pareto_table(args), peak_p=cfg.weights.peak_p)
@@ -529,18 +532,18 @@ def _run_pareto(args: argparse.Namespace) -> ExitCode:
     out = out_folder(args.out, "pareto")
     with make_executor(args.workers, args.scheduler) as ex:
         doc = run_pareto(cfg, pcfg, out, executor=ex, progress=reporter(args))
+    quiet_print(
+        f"model: {DESIGN_MODEL_LABEL} (surrogates and exact metrics); the stability of "
+        f"every front point checked on the {cfg.loop.label}"
+    )
     print_result(pareto_markdown(doc), out)
     return ExitCode.OK
 
 
 def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> ExitCode:
-    from tuner.analysis.spec_pareto import (
-        DEFAULT_ALPHA_LIMITS,
-        run_spec_pareto,
-        spec_pareto_markdown,
-    )
+    from tuner.analysis.spec_pareto import run_spec_pareto, spec_pareto_markdown
 
-    limits = DEFAULT_ALPHA_LIMITS
+    limits = defaults.PARETO_ALPHA_LIMITS
     if args.alpha_limits is not None:
         try:
             limits = tuple(float(v) for v in args.alpha_limits.split(","))
@@ -559,25 +562,22 @@ def _run_spec_pareto(args: argparse.Namespace, cfg: Any) -> ExitCode:
 
 # --------------------------------------------------------------------------- robustness
 def _add_robustness(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "robustness",
-        _run_robustness,
-        help="design-model certificate + Monte Carlo of a gains file against the paper, PFL "
-        "and LQR",
-        description="Runs certify --model design on the gains file and on the paper's gains, "
-        "then validate with --compare paper pfl lqr (design model); writes every file of both "
-        "and summary.md. Exit 0 when the gains file is certified on the design model, 3 when "
-        "not. For the loop that runs, use certify and validate --fidelity high.",
-    )
+    p = add_command(sub, "robustness", _run_robustness)
     add_gains(p)
-    add_samples(p, "Monte Carlo plants", default=mc.DEFAULT_SAMPLES, minimum=1)
-    add_seed(p, "Monte Carlo seed", default=mc.DEFAULT_SEED)
+    add_samples(p, "Monte Carlo plants", default=defaults.MONTE_CARLO_SAMPLES, minimum=1)
+    add_seed(p, "Monte Carlo seed", default=defaults.MONTE_CARLO_SEED)
     _add_parallel(p)
     _add_config_and_out(p, "robustness")
 
 
 def _run_robustness(args: argparse.Namespace) -> ExitCode:
+    """design-model certificate + Monte Carlo of a gains file against the paper, PFL and LQR
+
+    Runs certify --model design on the gains file and on the paper's gains, then validate
+    with --compare paper pfl lqr (design model); writes every file of both and summary.md.
+    Exit 0 when the gains file is certified on the design model, 3 when not. For the loop
+    that runs, use certify and validate --fidelity high.
+    """
     from plant._io import atomic_write_text
     from tuner.analysis.study_kinds import (
         analysis_config,
@@ -585,6 +585,8 @@ def _run_robustness(args: argparse.Namespace) -> ExitCode:
         read_tables,
         run_robustness,
     )
+    from tuner.control.gains_file import load_gains_file
+    from tuner.sim.parallel import make_executor
 
     loaded = load_gains_file(args.gains, require_validation=False)
     cfg = analysis_config(args.config)
@@ -604,25 +606,12 @@ def _run_robustness(args: argparse.Namespace) -> ExitCode:
         )
     atomic_write_text(out / "summary.md", "# cltune robustness\n\n" + text)
     print_result(text, out)
-    return ExitCode.OK if cert.certified else ExitCode.NOT_CERTIFIED
+    return _certified(cert)
 
 
 # --------------------------------------------------------------------------- margins
 def _add_margins(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "margins",
-        _run_margins,
-        help="stability margins of a gains file on the sampled loop, broken at the plant input",
-        description="The loop that runs ([loop] table of --config), broken at the applied "
-        "voltage, unsaturated, closed loop 1/(1 + L), for alpha read from the strain gauge "
-        "and from the tip angle: the balanced disk margin (with the gain and phase it "
-        "guarantees), the modulus margin min |1 + L|, the lower and upper gain margins, the "
-        "phase margin and the exact delay margin of every scenario of the hold-out set the "
-        "tune uses (--samples, --seed) and of the box corners, the worst of each with its "
-        "plant, and a local search over the box from the worst samples (docs/margins.md). "
-        "Writes margins.json, margins.md and two figures. Exit 0 when computed, 2 on errors.",
-    )
+    p = add_command(sub, "margins", _run_margins)
     add_gains(p)
     g = p.add_argument_group("scenarios")
     add_samples(
@@ -640,12 +629,20 @@ def _add_margins(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_margins(args: argparse.Namespace) -> ExitCode:
-    from tuner.analysis.margin_study import margin_study, require_margin_memory, write_margins
-    from tuner.analysis.study_kinds import analysis_config, box_for
+    """stability margins of a gains file on the sampled loop, broken at the plant input
 
-    loaded = load_gains_file(args.gains, require_validation=False)
-    cfg = analysis_config(args.config)
-    box = box_for(cfg, loaded)
+    The loop that runs ([loop] table of --config), broken at the applied voltage,
+    unsaturated, closed loop 1/(1 + L), for alpha read from the strain gauge and from the
+    tip angle: the balanced disk margin (with the gain and phase it guarantees), the modulus
+    margin min |1 + L|, the lower and upper gain margins, the phase margin and the exact
+    delay margin of every scenario of the hold-out set the tune uses (--samples, --seed) and
+    of the box corners, the worst of each with its plant, and a local search over the box
+    from the worst samples (docs/margins.md). Writes margins.json, margins.md and two
+    figures. Exit 0 when computed, 2 on errors.
+    """
+    from tuner.analysis.margin_study import margin_study, require_margin_memory, write_margins
+
+    loaded, cfg, box, out = _gains_inputs(args)
     n = cfg.holdout_samples if args.samples is None else args.samples
     seed = cfg.holdout_seed if args.seed is None else args.seed
     if n == 0 and args.no_corners:
@@ -655,7 +652,6 @@ def _run_margins(args: argparse.Namespace) -> ExitCode:
         "holdout": box.sample_scenarios(n, seed=seed, method=cfg.sampler) if n else [],
         "corners": [] if args.no_corners else box.vertex_scenarios(),
     }
-    out = out_folder(args.out, "margins")
     study = margin_study(
         loaded.K, cfg.loop, sets, box, search=not args.no_search, progress=reporter(args)
     )

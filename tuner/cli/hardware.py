@@ -3,20 +3,22 @@
 Bad input raises :class:`plant.errors.ConfigError` naming the flag and the rule, which
 ``cltune`` prints as one line with exit code 2, before anything touches a rig; so is a gains
 file whose recorded validation on the loop that runs is missing or failed, unless
-``--accept-unvalidated`` is given. A run that starts ends with the runner's exit code
-(:class:`~tuner.cli._common.ExitCode`: 0 completed and settled, 3 limit, 4 missed deadlines,
-5 fault, 6 not settled or limit cycle, 7 record not completed in the out folder, 130
-interrupted).
+``--accept-unvalidated`` is given. A run that starts ends with the exit code of its status
+(:data:`~tuner.cli._common.RIG_EXIT`: 0 completed and settled, 5 fault, 6 not settled or
+limit cycle, 7 record not completed in the out folder, 12 limit, 13 missed deadlines, 130
+interrupted). The gains file, the runner and the identification are imported by the
+handlers, so that ``--help`` loads neither CasADi nor cvxpy.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from plant.errors import ConfigError
 from plant.hifi_sim import HifiSpec
@@ -24,7 +26,9 @@ from plant.parameters import ACTUATOR_LIMIT_V, PARAMS_TOML_HEADER, FlexibleLinkP
 from plant.rig import QuanserRig, Rig, SimulatedRig
 from plant.sensors import SensorSpec
 from tuner.cli._common import (
+    RIG_EXIT,
     ExitCode,
+    add_choice,
     add_command,
     add_gains,
     add_out,
@@ -32,16 +36,25 @@ from tuner.cli._common import (
     check_out_dir,
     check_out_file,
     finite_float,
+    gains_path,
     out_folder,
     positive_float,
-    print_progress,
     print_result,
+    print_wrote,
+    progress_lines,
     quiet_print,
     whole_number,
 )
-from tuner.control.gains_file import LoadedGains, load_gains_file
-from tuner.hardware.experiment import WATCHDOG_MIN_S, WATCHDOG_PERIODS
-from tuner.hardware.runner import EXPERIMENTS, LIMIT_CYCLE_WINDOW_S, RunSpec, run_rig
+from tuner.hardware.experiment import (
+    EXPERIMENTS,
+    LIMIT_CYCLE_WINDOW_S,
+    WATCHDOG_MIN_S,
+    WATCHDOG_PERIODS,
+    RunSpec,
+)
+
+if TYPE_CHECKING:
+    from tuner.control.gains_file import LoadedGains
 
 __all__ = ["add_commands"]
 
@@ -75,6 +88,9 @@ QUANSER_FIELDS = {
 """Flag (dest) -> :class:`plant.rig.QuanserRig` argument; all of ``--backend quanser`` only."""
 
 
+_E = ExitCode
+
+
 def _flag(dest: str) -> str:
     return "--" + dest.replace("_", "-")
 
@@ -103,34 +119,41 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------- rig
+RIG_DESCRIPTION = (
+    "Run a gains file on a rig at a fixed rate: V = clip(K . e, +-V_max), velocities from "
+    "derivative filters, stop on tip-deflection / hub-angle limits and on missed deadlines, "
+    "0 V on every exit. Writes log.csv, metrics.json and compare.png (measured vs the sampled "
+    "3-mode loop prediction). A step run is settled only if the tip stays inside the 2 % band "
+    "for 0.5 s before the end; otherwise its verdict is 'not settled', or 'limit cycle' when "
+    f"the last {LIMIT_CYCLE_WINDOW_S:g} s still oscillates with the voltage saturated more "
+    "than 10 % of it."
+)
+"""The description of ``cltune rig --help``."""
+RIG_EPILOG = (
+    f"Exit codes: 0 completed (a step run also settled); {_E.ERROR} bad input, or a gains "
+    "file without a passed validation (see --accept-unvalidated), nothing run; "
+    f"{_E.RIG_FAULT} rig fault; {_E.NOT_SETTLED} step not settled or limit cycle; "
+    f"{_E.RECORD_ELSEWHERE} the rig ran but its record could not be completed in the out "
+    f"folder: it is in the rescue folder named on stderr; {_E.LIMIT_TRIPPED} a safety limit "
+    f"tripped; {_E.DEADLINE_MISSED} missed-deadline budget exceeded; {_E.INTERRUPTED} "
+    "interrupted (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at the next tick, the log "
+    "kept)."
+)
+"""The exit codes of ``cltune rig`` (:data:`~tuner.cli._common.RIG_EXIT`), its help's end."""
+
+
 def _add_rig(sub: argparse._SubParsersAction) -> None:
     p = add_command(
-        sub,
-        "rig",
-        _run_rig,
-        renamed=RENAMED,
-        help="run gains on a rig (simulated or Quanser) with safety limits and a log",
-        description="Run a gains file on a rig at a fixed rate: V = clip(K . e, +-V_max), "
-        "velocities from derivative filters, stop on tip-deflection / hub-angle limits and on "
-        "missed deadlines, 0 V on every exit. Writes log.csv, metrics.json and compare.png "
-        "(measured vs the sampled 3-mode loop prediction). A step run is settled only if the "
-        "tip stays inside the 2 % band for 0.5 s before the end; otherwise its verdict is "
-        f"'not settled', or 'limit cycle' when the last {LIMIT_CYCLE_WINDOW_S:g} s still "
-        "oscillates with the voltage saturated more than 10 % of it.",
-        epilog="Exit codes: 0 completed (a step run also settled); 2 bad input, or a gains "
-        "file without a passed validation (see --accept-unvalidated), nothing run; 3 a "
-        "safety limit tripped; 4 missed-deadline budget exceeded; 5 rig fault; 6 step not "
-        "settled or limit cycle; 7 the rig ran but its record could not be completed in the "
-        "out folder: it is in the rescue folder named on stderr; 130 interrupted (Ctrl-C, "
-        "SIGTERM, SIGHUP, SIGQUIT or SIGUSR1: 0 V at the next tick, the log kept).",
+        sub, "rig", _run_rig, renamed=RENAMED, description=RIG_DESCRIPTION, epilog=RIG_EPILOG
     )
-    p.add_argument(
+    add_choice(
+        p,
         "--backend",
-        choices=("sim", "quanser"),
+        ("sim", "quanser"),
+        "sim: the simulated high-fidelity rig; quanser: a Quanser HIL board",
         required=True,
-        help="sim: the simulated high-fidelity rig; quanser: a Quanser HIL board",
     )
-    add_gains(p, flag=True, required=True)
+    add_gains(p, "the gains file (JSON) to run", alias=True)
     p.add_argument(
         "--accept-unvalidated",
         action="store_true",
@@ -179,7 +202,8 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
         positive_float,
         20.0,
         "D",
-        "tip-deflection limit: the run stops (0 V, exit 3) at the first sample with "
+        f"tip-deflection limit: the run stops (0 V, exit {_E.LIMIT_TRIPPED}) at the first "
+        "sample with "
         "|alpha| above it [deg]",
     ),
     (
@@ -187,8 +211,8 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
         positive_float,
         100.0,
         "D",
-        "hub-angle limit: the run stops (0 V, exit 3) at the first sample with |theta| "
-        "above it [deg]",
+        f"hub-angle limit: the run stops (0 V, exit {_E.LIMIT_TRIPPED}) at the first sample "
+        "with |theta| above it [deg]",
     ),
     (
         "--max-misses",
@@ -196,7 +220,8 @@ _SAFETY_FLAGS: tuple[tuple[str, Any, float | None, str, str], ...] = (
         50,
         "N",
         "missed-deadline budget: an iteration that ends after the next tick is a miss (the "
-        "loop skips to the next tick ahead); more than N misses stop the run (0 V, exit 4)",
+        "loop skips to the next tick ahead); more than N misses stop the run (0 V, exit "
+        f"{_E.DEADLINE_MISSED})",
     ),
     (
         "--filter-hz",
@@ -240,11 +265,11 @@ def _add_numbers(
 
 
 def _add_experiment_flags(e: argparse._ArgumentGroup) -> None:
-    e.add_argument(
+    add_choice(
+        e,
         "--experiment",
-        choices=EXPERIMENTS,
-        default="step",
-        help="step: closed-loop step; pulse: open-loop voltage doublets with 0 V "
+        EXPERIMENTS,
+        "step: closed-loop step; pulse: open-loop voltage doublets with 0 V "
         "free-oscillation segments, for `cltune identify`",
     )
     _add_numbers(e, _PULSE_FLAGS)
@@ -255,7 +280,7 @@ def _add_safety_flags(s: argparse._ArgumentGroup) -> None:
 
 
 def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
-    hifi = HifiSpec()
+    hifi = {f.name: f.default for f in dataclasses.fields(HifiSpec)}  # HifiSpec() loads the model
     g.add_argument("--real-time", action="store_true", default=None, help="pace by the wall clock")
     g.add_argument(
         "--sim-params",
@@ -265,11 +290,11 @@ def _add_sim_flags(g: argparse._ArgumentGroup) -> None:
         help="parameters TOML of the simulated plant (default: the gains file's nominal)",
     )
     for dest, kind, metavar, what in _SIM_NUMBERS:
-        shown = getattr(hifi, SIM_FIELDS[dest])
+        shown = hifi[SIM_FIELDS[dest]]
         g.add_argument(
             _flag(dest), type=kind, default=None, metavar=metavar, help=f"{what} (default: {shown})"
         )
-    add_seed(g, f"sensor noise seed (default: {hifi.seed})")
+    add_seed(g, f"sensor noise seed (default: {hifi['seed']})")
     g.add_argument(
         "--ideal-sensors",
         action="store_true",
@@ -423,8 +448,13 @@ def _quanser_rig(args: argparse.Namespace, loaded: LoadedGains) -> QuanserRig:
 
 
 def _run_rig(args: argparse.Namespace) -> ExitCode:
+    """run gains on a rig (simulated or Quanser) with safety limits and a log"""
+    from tuner.control.gains_file import load_gains_file
+    from tuner.hardware.runner import run_rig
+
     _refuse_other_backend(args)
-    loaded = load_gains_file(args.gains, require_validation=not args.accept_unvalidated)
+    gains = gains_path(args, required=True)
+    loaded = load_gains_file(gains, require_validation=not args.accept_unvalidated)
     spec = _run_spec(args, loaded)
     _refuse_another_loop(args, loaded, spec)
     if spec.experiment == "pulse" and spec.pulse_V > loaded.voltage_limit_V:
@@ -439,36 +469,24 @@ def _run_rig(args: argparse.Namespace) -> ExitCode:
         loaded,
         spec,
         out,
-        progress=print_progress,
+        progress=progress_lines(args),
         header_extra={"command": " ".join(["cltune", *sys.argv[1:]]) if sys.argv else ""},
     )
-    lost = result.exit_code == ExitCode.RECORD_ELSEWHERE and not result.rescued_to
+    code = ExitCode.RECORD_ELSEWHERE if result.record_elsewhere else RIG_EXIT[result.status]
+    lost = result.record_elsewhere and not result.rescued_to
     print_result(
-        result.summary(),
+        result.summary(code),
         Path(result.rescued_to) if result.rescued_to else out,
         "log.csv (incomplete: the rest of the record is lost)" if lost else "",
     )
-    if result.exit_code != ExitCode.OK:
+    if code != ExitCode.OK:
         quiet_print(f"cltune rig: {result.status}: {result.message}", file=sys.stderr)
-    return ExitCode(result.exit_code)
+    return code
 
 
 # --------------------------------------------------------------------------- identify
 def _add_identify(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
-        "identify",
-        _run_identify,
-        help="identify K_st, link damping, motor constant and hub friction from a rig log",
-        description="Estimate the link stiffness and damping (CasADi least squares with the "
-        "hub angle as input, and the free-oscillation log decrement of a pulse log) and the "
-        "motor constant K_t = K_m and viscous friction B_eq (output-error fit of the hub) "
-        "from a `cltune rig` log; write a parameters TOML for `cltune tune --params`. "
-        "Refuses (exit 8, nothing written) a log with a sign or channel mistake, a fit that "
-        "ends at a bound, or an estimate outside 1/3-3 x the base values (B_eq 1/5-5 x); "
-        "writes the file, warns and exits 9 when an estimate's 95 % confidence interval is "
-        "wider than its tolerance (docs/hardware.md section 6).",
-    )
+    p = add_command(sub, "identify", _run_identify)
     p.add_argument("log", type=Path, help="log.csv written by `cltune rig`")
     add_out(p, "params.toml beside the log", metavar="FILE", what="parameters TOML to write")
     p.add_argument(
@@ -478,12 +496,7 @@ def _add_identify(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="base parameters TOML for the fixed values (default: the log's nominal ones)",
     )
-    p.add_argument(
-        "--stiffness-from",
-        choices=("lsq", "logdec"),
-        default="lsq",
-        help="which K_st estimate to write",
-    )
+    add_choice(p, "--stiffness-from", ("lsq", "logdec"), "which K_st estimate to write")
     p.add_argument(
         "--force",
         action="store_true",
@@ -512,6 +525,17 @@ def _identify_wrote(path: Path) -> bool:
 
 
 def _run_identify(args: argparse.Namespace) -> ExitCode:
+    """identify K_st, link damping, motor constant and hub friction from a rig log
+
+    Estimate the link stiffness and damping (CasADi least squares with the hub angle as
+    input, and the free-oscillation log decrement of a pulse log) and the motor constant K_t
+    = K_m and viscous friction B_eq (output-error fit of the hub) from a `cltune rig` log;
+    write a parameters TOML for `cltune tune --params`. Refuses (exit 8, nothing written) a
+    log with a sign or channel mistake, a fit that ends at a bound, or an estimate outside
+    1/3-3 x the base values (B_eq 1/5-5 x); writes the file, warns and exits 9 when an
+    estimate's 95 % confidence interval is wider than its tolerance (docs/hardware.md
+    section 6).
+    """
     from tuner.hardware.identify import IdentifyRefused, run_identify
 
     out = args.out if args.out is not None else args.log.parent / "params.toml"
@@ -533,13 +557,13 @@ def _run_identify(args: argparse.Namespace) -> ExitCode:
         )
     except IdentifyRefused as exc:
         for line in exc.lines():
-            print(f"cltune identify: {line}", file=sys.stderr)
+            quiet_print(f"cltune identify: {line}", file=sys.stderr)
         return ExitCode.IDENTIFY_REFUSED
-    print(result.report())
-    print(f"wrote {toml_path} and {json_path}")
+    quiet_print(result.report())
+    print_wrote(toml_path, f" and {json_path}")
     if result.uncertain:
         for line in result.uncertain:
-            print(f"cltune identify: warning: {line}", file=sys.stderr)
+            quiet_print(f"cltune identify: warning: {line}", file=sys.stderr)
         return ExitCode.IDENTIFY_UNCERTAIN
-    print(f"next: cltune tune --params {toml_path}")
+    quiet_print(f"next: cltune tune --params {toml_path}")
     return ExitCode.OK

@@ -2,7 +2,7 @@
 
 The flags overlay the study config (``--config``, else the embedded default study); errors in
 the config name its fields (``tune.scenarios: ...``). Exit 0 with gains.json, 4
-(:attr:`ExitCode.NOT_CONVERGED`) when no gains meet the spec or pass the check on the loop
+(:attr:`ExitCode.NO_GAINS_SHIPPED`) when no gains meet the spec or pass the check on the loop
 that runs: then the run's files are ``failed-report.md``, ``failed-metrics.json`` (and
 ``failed-*.png``), and an earlier result in the folder stays untouched.
 """
@@ -19,15 +19,15 @@ from tuner.cli._common import (
     ExitCode,
     add_command,
     add_out,
-    add_quiet,
     add_seed,
+    add_whole,
     finite_float,
     out_folder,
     print_result,
+    quiet_print,
     reporter,
-    whole_number,
 )
-from tuner.tuning.config import default_config_document
+from tuner.tuning.defaults import default_config_document
 
 __all__ = ["add_commands"]
 
@@ -67,7 +67,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="nominal plant parameters TOML with a [parameters] table",
     )
     add_out(p, "runs/tune-<time>")
-    add_quiet(p)
     _add_search_flags(
         p.add_argument_group("search (default: the config's [tune] and [loop] tables)"), default
     )
@@ -198,14 +197,13 @@ def _add_search_flags(g: argparse._ArgumentGroup, default: dict[str, Any]) -> No
             help=what.format(cvar_beta=beta, worst_pct=round(100 * (1 - beta), 6))
             + f" (default: {default[table][dest]})",
         )
-    g.add_argument(
+    add_whole(
+        g,
         "--scenarios",
-        type=whole_number(1),
-        default=None,
-        metavar="N",
-        help="plant scenarios the optimiser tunes on: N samples of the uncertainty box "
+        "plant scenarios the optimiser tunes on: N samples of the uncertainty box "
         "(the config's [uncertainty] table; more: more robust, slower; a fresh hold-out "
         f"set and the box corners check the result) (default: {default['tune']['scenarios']})",
+        minimum=1,
     )
     add_seed(
         g,
@@ -278,5 +276,15 @@ def _run_tune(args: argparse.Namespace) -> ExitCode:
     cfg = load_tune_config(args.config, overrides=_overrides(args), params_file=args.params)
     out = out_folder(args.out, "tune")
     outcome = run_tune_job(cfg, out, progress=reporter(args), modes=args.mode)
+    quiet_print(f"model: {_model_line(cfg)}")
     print_result(outcome.summary, out, "" if outcome.gains_written else " (gains.json not written)")
-    return ExitCode(outcome.exit_code)
+    return ExitCode.OK if outcome.shipped else ExitCode.NO_GAINS_SHIPPED
+
+
+def _model_line(cfg: Any) -> str:
+    """Which model the tune optimised on and which one decided whether the gains ship."""
+    if cfg.loop_model == "sampled":
+        return f"tuned and checked on the {cfg.loop.label}"
+    from tuner.sim.closed_loop import DESIGN_MODEL_LABEL
+
+    return f"tuned on the {DESIGN_MODEL_LABEL}; checked on the {cfg.loop.label}"

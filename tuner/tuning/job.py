@@ -39,9 +39,9 @@ from tuner.tuning import shipping
 from tuner.tuning.config import TuneConfig, load_tune_config
 from tuner.tuning.optimiser import TuneProblem, TuneResult, as_params, build_problem, tune
 from tuner.tuning.report import comparison_markdown, fmt, model_name, tune_report
-from tuner.tuning.shipping import EXIT_NOT_CONVERGED, TuneOutcome
+from tuner.tuning.shipping import TuneOutcome
 
-__all__ = ["EXIT_NOT_CONVERGED", "TuneOutcome", "run_tune_job", "tune_study"]
+__all__ = ["TuneOutcome", "run_tune_job", "tune_study"]
 
 Progress = Callable[[str], None]
 

@@ -9,8 +9,8 @@ already holds valid, validated gains that the job's own judge finds at least as 
 (:func:`existing_is_better`; an existing file that is invalid, not validated or failed is
 reported and replaced, whatever the objective); a run with nothing to ship says why and writes
 no gains. Their figures name each law by the file that holds it (:func:`figure_laws`,
-:func:`write_figures`) and their outcome is exit 0 or :data:`EXIT_NOT_CONVERGED`
-(:func:`outcome`).
+:func:`write_figures`) and their outcome says whether gains shipped (:func:`outcome`;
+``cltune tune`` exits 4 when none did).
 
 A run that ships nothing (exit 4) writes its report, metrics and figures under the names
 :func:`run_file` gives them, ``failed-report.md``, ``failed-metrics.json``, ``failed-*.png``, so
@@ -63,7 +63,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CORNERS_PER_ROUND",
-    "EXIT_NOT_CONVERGED",
     "FAILED_PREFIX",
     "PAPER_LABEL",
     "RUN_FILES",
@@ -89,14 +88,12 @@ __all__ = [
     "write_set",
 ]
 
-EXIT_NOT_CONVERGED = 4
-"""Exit code of ``cltune tune`` when no feasible gains were found."""
 GAINS_FILE = "gains.json"
 NEW_GAINS_FILE = "gains.new.json"
 """Where the new gains go when the existing ``gains.json`` is kept."""
 
 FAILED_PREFIX = "failed-"
-"""Prefix of the files of a tune that ships nothing (exit 4): ``failed-report.md``, ..."""
+"""Prefix of the files of a tune that ships nothing: ``failed-report.md``, ..."""
 RUN_FILES = ("report.md", "metrics.json", "response_nominal.png", "envelope.png")
 """The files a tune writes besides the gains (a failed one: with :data:`FAILED_PREFIX`)."""
 
@@ -141,10 +138,12 @@ def slow_corners(
 
 @dataclass
 class TuneOutcome:
-    """What the job produced (also written to the output folder)."""
+    """What the job produced (also written to the output folder): ``shipped`` is False when
+    no gains meet the spec or pass the check on the loop that runs (``cltune tune`` exits 4);
+    shipped gains went to ``gains.json`` when ``gains_written``, else to gains.new.json."""
 
     out: Path
-    exit_code: int
+    shipped: bool
     result: TuneResult | None  # None for the spec objective (see metrics.json)
     gains_written: bool
     summary: str
@@ -361,12 +360,12 @@ def ship(
 def outcome(
     out: Path, shipment: Shipment, summary: str, result: TuneResult | None = None
 ) -> TuneOutcome:
-    """Exit 0 when gains ship, else :data:`EXIT_NOT_CONVERGED`; ``summary``: the job's
-    comparison table, or why nothing ships."""
+    """What the job produced: ``shipped`` when gains ship; ``summary``: the job's comparison
+    table, or why nothing ships."""
     shipped = shipment.name is not None
     return TuneOutcome(
         out=out,
-        exit_code=0 if shipped else EXIT_NOT_CONVERGED,
+        shipped=shipped,
         result=result,
         gains_written=shipped and shipment.written,
         summary=summary,
@@ -554,7 +553,7 @@ def write_set(out: Path, job: Callable[[Path], TuneOutcome], progress: Progress)
                 folder.rmdir()
         raise
     shutil.rmtree(stage, ignore_errors=True)
-    close_folder(out, failed=outcome.exit_code == EXIT_NOT_CONVERGED, progress=progress)
+    close_folder(out, failed=not outcome.shipped, progress=progress)
     return dataclasses.replace(outcome, out=out)
 
 
