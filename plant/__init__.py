@@ -7,8 +7,7 @@ numpy-only module such as :mod:`plant.sensors` can be imported without CasADi or
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from plant._lazy import lazy_api
 
 _API: dict[str, str] = {
     "AM_PARAM_NAMES": "plant.assumed_modes",
@@ -53,17 +52,4 @@ _API: dict[str, str] = {
 
 __all__ = sorted(_API)
 
-
-def __getattr__(name: str) -> Any:
-    """Import ``name`` from its module on first use and keep it (PEP 562)."""
-    module = _API.get(name)
-    if module is None:
-        raise AttributeError(f"module 'plant' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    """The module's own names and the public API (:data:`__all__`)."""
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_api(__name__, _API, globals())

@@ -172,6 +172,7 @@ RUNTIME = {
     "tuner.control.cl_gains",
     "tuner.control.linear_law",
     "plant._io",
+    "plant._lazy",
     "plant.errors",
     "plant.parameters",
     "plant.sensors",

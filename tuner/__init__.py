@@ -15,8 +15,7 @@ docs/design.md: ``control`` (gains, laws, the gains file), ``sim`` (closed loops
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from plant._lazy import lazy_api
 
 _API: dict[str, str] = {
     # name -> "module" (the module's object of that name) or "module:attribute"
@@ -82,18 +81,4 @@ _API: dict[str, str] = {
 
 __all__ = sorted(_API)
 
-
-def __getattr__(name: str) -> Any:
-    """Import ``name`` from its module on first use and keep it (PEP 562)."""
-    where = _API.get(name)
-    if where is None:
-        raise AttributeError(f"module 'tuner' has no attribute {name!r}")
-    module, _, attribute = where.partition(":")
-    value = getattr(importlib.import_module(module), attribute or name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    """The module's own names and the user-facing API (:data:`__all__`)."""
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_api(__name__, _API, globals())

@@ -159,7 +159,7 @@ def markdown(result: dict) -> str:
     lines.append("```")
     lines += ["", "Outside the layers:", ""]
     for unit, rule in OUTSIDE.items():
-        if unit == "tuner":
+        if unit == "tuner" or unit in order:
             continue
         targets = [f"{b} {n}" for (a, b), n in sorted(edges.items()) if a == unit]
         lines.append(f"- `{unit}` ({rule}) -> " + (", ".join(targets) or "nothing"))
@@ -178,7 +178,9 @@ def draw(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    names = ["tuner", "tuner.controller", *result["order"][:-1], "tuner.progress", "plant"]
+    names = ["tuner", "tuner.controller", *result["order"]]
+    if "tuner.progress" not in names:
+        names.insert(-1, "tuner.progress")
     short = [n.removeprefix("tuner.") if n != "tuner" else "tuner (API)" for n in names]
     n = len(names)
     counts = np.zeros((n, n))

@@ -1,4 +1,4 @@
-"""The defaults and choices of the analyses, in one module that imports nothing.
+"""The defaults and choices of the analyses, in one module that loads no model.
 
 :mod:`tuner.analysis.certificate`, :mod:`tuner.analysis.montecarlo`,
 :mod:`tuner.analysis.pareto` and :mod:`tuner.analysis.spec_pareto` take their defaults from
@@ -7,6 +7,8 @@ here, and so do the flags of ``cltune certify``, ``validate``, ``robustness`` an
 """
 
 from __future__ import annotations
+
+from tuner.tuning.defaults import default_config_document
 
 __all__ = [
     "CERTIFICATE_SAMPLES",
@@ -42,13 +44,15 @@ ROA_DECAY = 0.01
 """Default decay rate the design certificate's invariant ellipsoid must guarantee [1/s]."""
 
 # --------------------------------------------------------------------------- Monte Carlo
-MONTE_CARLO_SAMPLES = 1000
-"""Default number of iid plants of a validation (the default study's ``[montecarlo]``
-table says the same for ``validate``)."""
-MONTE_CARLO_SEED = 2027
-"""Default seed of those plants (differs from the tune's seeds)."""
-MONTE_CARLO_CONFIDENCE = 0.99
-"""Default confidence of the Clopper-Pearson bound on the violation probability."""
+_MONTECARLO = default_config_document()["montecarlo"]
+MONTE_CARLO_SAMPLES: int = _MONTECARLO["samples"]
+"""Default number of iid plants of a validation: the default study's ``[montecarlo]``
+table (``tuner/tuning/default_study.toml``, the one source of these three numbers)."""
+MONTE_CARLO_SEED: int = _MONTECARLO["seed"]
+"""Default seed of those plants (differs from the tune's seeds), from the same table."""
+MONTE_CARLO_CONFIDENCE: float = _MONTECARLO["confidence"]
+"""Default confidence of the Clopper-Pearson bound on the violation probability, from the
+same table."""
 
 # --------------------------------------------------------------------------- Pareto fronts
 PARETO_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 6.0, 4.0, 3.0, 2.0)

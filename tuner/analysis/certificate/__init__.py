@@ -29,8 +29,7 @@ the package, its options or its report loads no solver.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from plant._lazy import lazy_api
 
 _API: dict[str, str] = {
     "CERTIFY_BYTES_PER_SCENARIO": "options",
@@ -64,17 +63,6 @@ _API: dict[str, str] = {
 
 __all__ = sorted(_API)
 
-
-def __getattr__(name: str) -> Any:
-    """Import ``name`` from its module on first use and keep it (PEP 562)."""
-    module = _API.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    """The module's own names and its API (:data:`__all__`)."""
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_api(
+    __name__, {name: f"{__name__}.{module}" for name, module in _API.items()}, globals()
+)
