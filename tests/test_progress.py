@@ -121,25 +121,27 @@ def test_validate_shows_a_bar_on_a_terminal_and_none_quiet_or_in_a_log(
     from _shared import TABLE1
 
     from tuner.cli import main
+    from tuner.cli._common import ExitCode
     from tuner.control.cl_gains import PAPER_GAINS
     from tuner.control.gains_file import write_gains_file
 
     gains = tmp_path / "paper.json"
     write_gains_file(gains, PAPER_GAINS, TABLE1)
-    argv = ["validate", str(gains), "--samples", "30", "--workers", "1"]
+    argv = ["validate", str(gains), "--samples", "30", "--workers", "1", "--fidelity", "design"]
+    failed = ExitCode.VALIDATION_FAILED  # the paper's gains miss the default spec on every plant
 
-    assert main([*argv, "--out", str(tmp_path / "log")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "log")]) == failed
     err = capsys.readouterr().err
     assert "\r" not in err and "|" not in err
     assert "validate: 30 iid samples" in err and "tasks done" in err
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
-    assert main([*argv, "--out", str(tmp_path / "tty")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "tty")]) == failed
     err = capsys.readouterr().err
     assert re.search(r"validate: simulations: 100%\|.*\| 30/30 ", err), err
     assert "validate: 30 iid samples" in err and "tasks done" not in err  # the bar counts
 
-    assert main([*argv, "--quiet", "--out", str(tmp_path / "quiet")]) == 0
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "quiet")]) == failed
     out, err = capsys.readouterr()
     assert err == ""
     assert "yield" in out and "wrote" in out  # the result still shows
