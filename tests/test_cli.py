@@ -741,6 +741,24 @@ def test_help_loads_neither_casadi_nor_cvxpy() -> None:
     assert child.stdout.strip() == "[]", child.stdout
 
 
+def test_a_refused_flag_value_loads_neither_casadi_nor_cvxpy() -> None:
+    """A command's start (its signal handling, ``tuner.hardware.signals``) loads no model: a
+    flag value the tune refuses up front is refused without CasADi or cvxpy."""
+    script = (
+        "import contextlib, io, sys\n"
+        "from tuner.cli import main\n"
+        "with contextlib.redirect_stderr(io.StringIO()) as err:\n"
+        "    code = main(['tune', '--scenarios', '-3'])\n"
+        "assert code == 2 and 'scenarios' in err.getvalue(), (code, err.getvalue())\n"
+        "print(sorted(m for m in ('casadi', 'cvxpy') if m in sys.modules))\n"
+    )
+    child = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert child.returncode == 0, child.stderr
+    assert child.stdout.strip() == "[]", child.stdout
+
+
 def test_interrupt_exits_130(tmp_path, capsys, monkeypatch) -> None:
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt

@@ -100,7 +100,7 @@ class Terminated(KeyboardInterrupt):
 @contextlib.contextmanager
 def _stop_on_signals() -> Iterator[None]:
     """The :data:`STOP_SIGNALS` raise :class:`Terminated` (main thread only)."""
-    from tuner.hardware.loop import handling_signals
+    from tuner.hardware.signals import handling_signals
 
     def handler(signum: int, frame: Any) -> None:
         raise Terminated(signal.Signals(signum).name)

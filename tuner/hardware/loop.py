@@ -36,7 +36,6 @@ from __future__ import annotations
 import contextlib
 import math
 import signal
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -46,6 +45,7 @@ from plant.rig import Rig
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, describe_rig, format_row
+from tuner.hardware.signals import handling_signals
 
 __all__ = [
     "RIG_STOP_SIGNALS",
@@ -137,23 +137,6 @@ def stop_signals(received: list[str]) -> Iterator[None]:
 
     with handling_signals(RIG_STOP_SIGNALS, handler):
         yield
-
-
-@contextlib.contextmanager
-def handling_signals(
-    signals: tuple[int, ...], handler: Callable[[int, Any], None]
-) -> Iterator[None]:
-    """``handler`` handles ``signals`` until the block ends, then the previous handlers are
-    back (main thread only: elsewhere Python takes no signals, and nothing changes)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {s: signal.signal(s, handler) for s in signals}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 @dataclass

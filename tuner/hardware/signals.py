@@ -1,0 +1,34 @@
+"""Signal handlers for a block, in a module that imports nothing heavy.
+
+The command line (:func:`tuner.cli.main`, every command) and the rig's paced loop
+(:func:`tuner.hardware.loop.stop_signals`) install their handlers with
+:func:`handling_signals`; it lives here so that a command's start (and a refusal of bad
+input) does not load the rig's models.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+__all__ = ["handling_signals"]
+
+
+@contextlib.contextmanager
+def handling_signals(
+    signals: tuple[int, ...], handler: Callable[[int, Any], None]
+) -> Iterator[None]:
+    """``handler`` handles ``signals`` until the block ends, then the previous handlers are
+    back (main thread only: elsewhere Python takes no signals, and nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, handler) for s in signals}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
