@@ -721,10 +721,24 @@ HELP_ARGVS = [
 ]
 
 
+def _models_loaded_by(script: str) -> str:
+    """Which of casadi and cvxpy a fresh interpreter has loaded after running ``script``
+    (with ``contextlib``, ``io`` and ``sys`` imported), as the printed sorted list; the
+    script's own asserts must hold."""
+    report = "print(sorted(m for m in ('casadi', 'cvxpy') if m in sys.modules))\n"
+    child = subprocess.run(
+        [sys.executable, "-c", "import contextlib, io, sys\n" + script + report],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert child.returncode == 0, child.stderr
+    return child.stdout.strip()
+
+
 def test_help_loads_neither_casadi_nor_cvxpy() -> None:
     """``cltune --help`` and every ``cltune COMMAND --help`` in a fresh interpreter."""
     script = (
-        "import contextlib, io, sys\n"
         "from tuner.cli import build_parser, main\n"
         f"argvs = {HELP_ARGVS!r}\n"
         "commands = build_parser()._subparsers._group_actions[0].choices\n"
@@ -732,31 +746,20 @@ def test_help_loads_neither_casadi_nor_cvxpy() -> None:
         "for argv in argvs:\n"
         "    with contextlib.redirect_stdout(io.StringIO()):\n"
         "        assert main(argv) == 0, argv\n"
-        "print(sorted(m for m in ('casadi', 'cvxpy') if m in sys.modules))\n"
     )
-    child = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
-    )
-    assert child.returncode == 0, child.stderr
-    assert child.stdout.strip() == "[]", child.stdout
+    assert _models_loaded_by(script) == "[]"
 
 
 def test_a_refused_flag_value_loads_neither_casadi_nor_cvxpy() -> None:
     """A command's start (its signal handling, ``tuner.hardware.signals``) loads no model: a
     flag value the tune refuses up front is refused without CasADi or cvxpy."""
     script = (
-        "import contextlib, io, sys\n"
         "from tuner.cli import main\n"
         "with contextlib.redirect_stderr(io.StringIO()) as err:\n"
         "    code = main(['tune', '--scenarios', '-3'])\n"
         "assert code == 2 and 'scenarios' in err.getvalue(), (code, err.getvalue())\n"
-        "print(sorted(m for m in ('casadi', 'cvxpy') if m in sys.modules))\n"
     )
-    child = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
-    )
-    assert child.returncode == 0, child.stderr
-    assert child.stdout.strip() == "[]", child.stdout
+    assert _models_loaded_by(script) == "[]"
 
 
 def test_interrupt_exits_130(tmp_path, capsys, monkeypatch) -> None:
