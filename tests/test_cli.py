@@ -699,26 +699,7 @@ def test_library_modules_define_no_exit_codes() -> None:
     assert "exit_code" not in TuneOutcome.__dataclass_fields__
 
 
-HELP_ARGVS = [
-    ["--help"],
-    *[
-        [command, "--help"]
-        for command in (
-            "tune",
-            "simulate",
-            "study",
-            "certify",
-            "validate",
-            "robustness",
-            "pareto",
-            "margins",
-            "rig",
-            "identify",
-            "migrate",
-            "export",
-        )
-    ],
-]
+HELP_ARGVS = [["--help"], *[[command, "--help"] for command in sorted(COMMANDS)]]
 
 
 def _models_loaded_by(script: str) -> str:
