@@ -36,30 +36,35 @@ def _study(tmp_path: Path, capsys, text: str) -> tuple[int, str, Path]:
     return code, err, out
 
 
+def _scan(table: str) -> str:
+    """The tiny sweeps study with a ``[damping_scan]`` table of ``table``'s lines."""
+    return SWEEPS + "[damping_scan]\n" + table
+
+
 BAD_SWEEPS = [
     (
         SWEEPS.replace("epsilon = 30.0", "epsilom = 20.0"),
         "case[0]: unknown key(s) epsilom; did you mean epsilon? known: c0, controller,",
     ),
     (
-        SWEEPS + "[damping_scan]\npointz = 5\n",
+        _scan("pointz = 5\n"),
         "damping_scan: unknown key(s) pointz; did you mean points?",
     ),
     (SWEEPS + "[base_gains]\na_1 = 1.0\n", "base_gains: unknown key(s) a_1; did you mean a1?"),
     (SWEEPS + "[damping_scans]\npoints = 5\n", "unknown table(s) damping_scans; did you mean"),
     (
-        SWEEPS + "[damping_scan]\npoints = -1\n",
+        _scan("points = -1\n"),
         "damping_scan.points: expected a whole number between 2 and 10000, got -1",
     ),
-    (SWEEPS + "[damping_scan]\nc0_min = 0\n", "damping_scan.c0_min: must be finite and > 0"),
+    (_scan("c0_min = 0\n"), "damping_scan.c0_min: must be finite and > 0"),
     (
-        SWEEPS + "[damping_scan]\nc0_min = 5.0\nc0_max = 1.0\n",
+        _scan("c0_min = 5.0\nc0_max = 1.0\n"),
         "damping_scan.c0_max: must be finite and > 5",
     ),
-    (SWEEPS + '[damping_scan]\nc0_max = "50"\n', "damping_scan.c0_max: expected a real number"),
-    (SWEEPS + "[damping_scan]\nepsilon = 20.0\n", "damping_scan.epsilon: expected a non-empty"),
+    (_scan('c0_max = "50"\n'), "damping_scan.c0_max: expected a real number"),
+    (_scan("epsilon = 20.0\n"), "damping_scan.epsilon: expected a non-empty"),
     (
-        SWEEPS + "[damping_scan]\nepsilon = [20.0, -1.0]\n",
+        _scan("epsilon = [20.0, -1.0]\n"),
         "damping_scan.epsilon[1]: gains break the positivity",
     ),
     (SWEEPS.replace("c0 = 0.2", 'c0 = "0.2"'), "case[0].c0: expected a real number, got '0.2'"),
