@@ -229,7 +229,10 @@ def watch(path: str | Path, *, owner: int | None = None, max_life_s: float = 24 
     reload is older than its timeout on the board's clock (``board_now``, or
     ``time.monotonic()`` when that is NaN), or whose ``owner`` process (this process's
     parent) is gone, gets 0 V and ``expired`` (what the board's watchdog does), and the watch
-    ends. Returns the final state.
+    ends. A record being written (``seq`` odd) is not read; it expires too when the owner is
+    gone, or, in real time, when the write has been in progress for longer than the last
+    whole record's timeout (a writer killed or stopped inside a write). Returns the final
+    state.
     """
     fd = os.open(path, os.O_RDWR)
     try:
@@ -237,30 +240,48 @@ def watch(path: str | Path, *, owner: int | None = None, max_life_s: float = 24 
     finally:
         os.close(fd)
     t_end = time.monotonic() + max_life_s
+    # a write in progress (seq odd) is not read; but a writer killed or stopped inside one
+    # leaves seq odd for good, so: a dead owner expires the board whatever seq says, and in
+    # real time a write in progress for longer than the last whole record's timeout is a
+    # writer that stopped reloading (what the board's own watchdog would see)
+    torn_seq, torn_since = None, 0.0
+    timeout_known, real_time = 0.0, True
     try:
         while (now := time.monotonic()) < t_end:
             # `now` is taken before the record is read: if this process is held up between
             # the two, the reload it reads can only be newer, never falsely old.
             (seq,) = _SEQ.unpack_from(m, _SEQ_OFFSET)
             _, _, last, timeout, board_now, state = _WRITER.unpack_from(m, 0)
+            orphaned = owner is not None and os.getppid() != owner
             if seq % 2 or _SEQ.unpack_from(m, _SEQ_OFFSET)[0] != seq:
-                # a write in progress (the writer's process may even have been paused in
-                # it): look again; a dead owner is caught by the check below next time
+                if seq != torn_seq:
+                    torn_seq, torn_since = seq, now
+                # the timeout of the last whole record, else the one read (torn at worst:
+                # then too short, which errs towards 0 V)
+                limit = timeout_known if timeout_known > 0 else timeout
+                stuck = real_time and limit > 0 and now - torn_since > limit
+                if orphaned or stuck:
+                    return _expire(m)
                 time.sleep(POLL_S / 10)
                 continue
+            torn_seq, timeout_known, real_time = None, timeout, board_now != board_now
             if state != RUNNING:
                 return state
-            if board_now == board_now:  # not NaN: the board runs on simulated time
+            if not real_time:  # the board runs on simulated time
                 now = board_now
-            orphaned = owner is not None and os.getppid() != owner
             if orphaned or (timeout > 0 and now - last > timeout):
-                _FLAG.pack_into(m, _WRITER.size, 1)
-                m.flush()
-                return EXPIRED
+                return _expire(m)
             time.sleep(POLL_S)
         return RUNNING
     finally:
         m.close()
+
+
+def _expire(m: mmap.mmap) -> int:
+    """Set the record's ``expired`` flag (the amplifier at 0 V from now on)."""
+    _FLAG.pack_into(m, _WRITER.size, 1)
+    m.flush()
+    return EXPIRED
 
 
 def start_watchdog_process(path: str | Path) -> subprocess.Popen[bytes]:

@@ -415,22 +415,22 @@ def test_the_board_watchdog_runs_on_the_boards_clock(tmp_path):
 
 def test_the_board_watchdog_never_acts_on_a_half_written_record(tmp_path):
     """A write in progress (seq odd: the writer packs a double byte by byte and may be
-    paused in it) whose reload time looks a second old is not a missed write; the same
+    paused in it) whose reload time looks ten seconds old is not a missed write; the same
     record once written whole is."""
     import struct
 
     from plant import sim_board
 
     board = BoardState(tmp_path / "board")  # real time
-    board.arm(0.05)
+    board.arm(2.0)  # a pause of the test machine up to ~2 s cannot fire the watchdog
     watcher = start_watchdog_process(tmp_path / "board")
     try:
         assert board.write(1.0)
-        board._begin()  # the writer stops half-way through a write ...
-        struct.pack_into("<d", board._map, 16, time.monotonic() - 1.0)  # last_reload
-        time.sleep(0.3)  # ... for six timeouts: the watchdog waits for a whole record
+        board._begin()  # the writer is half-way through a write ...
+        struct.pack_into("<d", board._map, 16, time.monotonic() - 10.0)  # last_reload
+        time.sleep(0.2)  # ... whose torn reload time is 5 timeouts old: not acted on
         assert watcher.poll() is None and not read_board_file(tmp_path / "board").expired
-        board._end()  # the record is whole and a second old: expired
+        board._end()  # the record is whole and ten seconds old: expired
         assert watcher.wait(timeout=5) == 0
         assert read_board_file(tmp_path / "board").state_name == "expired"
         assert sim_board.RECORD.size == len((tmp_path / "board").read_bytes())
@@ -439,16 +439,38 @@ def test_the_board_watchdog_never_acts_on_a_half_written_record(tmp_path):
         board.close()
 
 
-def test_the_board_watchdog_sets_zero_volts_when_its_owner_dies(tmp_path):
-    """The owner (a process on simulated time, whose clock stops with it) is killed: the
-    watchdog does not wait for a board clock that no longer moves."""
+def test_the_board_watchdog_expires_a_writer_stopped_inside_a_write(tmp_path):
+    """A writer stopped (Ctrl-Z) half-way through a write leaves seq odd for good: once the
+    write has been in progress for longer than the timeout, the board is at 0 V."""
+    board = BoardState(tmp_path / "board")  # real time
+    board.arm(0.05)
+    watcher = start_watchdog_process(tmp_path / "board")
+    try:
+        assert board.write(3.0)
+        t0 = time.monotonic()
+        board._begin()  # ... and never ends the write
+        assert watcher.wait(timeout=5) == 0
+        assert time.monotonic() - t0 >= 0.05  # not before the timeout
+        snap = read_board_file(tmp_path / "board")
+        assert snap.expired and snap.state_name == "expired"
+    finally:
+        watcher.kill()
+        board.close()
+
+
+@pytest.mark.parametrize("mid_write", [False, True])
+def test_the_board_watchdog_sets_zero_volts_when_its_owner_dies(tmp_path, mid_write):
+    """The owner (a process on simulated time, whose clock stops with it) is killed, also
+    half-way through a write (seq left odd for good): the watchdog does not wait for a board
+    clock that no longer moves, nor for a write that will never end."""
     path = tmp_path / "board"
     code = (
         "import os, sys, time; sys.path.insert(0, sys.argv[2]);"
         "from plant.sim_board import BoardState, start_watchdog_process;"
         "b = BoardState(sys.argv[1], simulated_clock=True); b.arm(0.05, 0.0);"
         "w = start_watchdog_process(sys.argv[1]); b.write(2.0, 0.001);"
-        "print(w.pid, flush=True); time.sleep(60)"
+        + ("b._begin();" if mid_write else "")
+        + "print(w.pid, flush=True); time.sleep(60)"
     )
     owner = subprocess.Popen(
         [sys.executable, "-c", code, str(path), str(Path(__file__).parents[1])],
