@@ -55,10 +55,10 @@ __all__ = [
 ]
 
 ENCODER_COUNTS_PER_REV = 4096
+"""SRV02 load-shaft encoder: 1024 lines, 4096 counts per revolution in quadrature."""
 COUNTS_PER_REV_MAX = 2**32
 """Most encoder counts per revolution cltune accepts (a 32-bit counter's range; it also keeps
 2 pi / counts_per_rev a float: an integer beyond float range is refused, not an overflow)."""
-"""SRV02 load-shaft encoder: 1024 lines, 4096 counts per revolution in quadrature."""
 
 GAUGE_V_PER_INCH = 1.0
 """Strain-gauge calibration of Appendix A: 1 V per inch of tip deflection."""

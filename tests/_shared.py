@@ -14,7 +14,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from plant.parameters import FlexibleLinkParams
+from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from tuner.control.cl_gains import CLGains
 
 DATA = Path(__file__).with_name("data")
@@ -26,7 +26,7 @@ TABLE1 = FlexibleLinkParams()
 """The nominal plant: Table 1 as cltune's defaults."""
 STEP = math.radians(50.0)
 """The paper's 50 deg hub step (rad)."""
-V_MAX = 4.2
+V_MAX = ACTUATOR_LIMIT_V
 """The SRV02 command limit of the experiment (V)."""
 
 GOOD = CLGains(a1=108.0, a2=-75.33, a3=104.08, epsilon=0.3463, c0=0.9606)

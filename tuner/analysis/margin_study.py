@@ -19,6 +19,7 @@ import numpy as np
 from plant.errors import ConfigError
 from plant.resources import require_memory
 from plant.uncertainty import Scenario, UncertaintyBox
+from tuner.control.gains_format import disk_guarantee
 from tuner.sim.margin_search import scenario_parameters, worst_case_search
 from tuner.sim.margins import (
     DELAY_MAX_SAMPLES,
@@ -203,10 +204,8 @@ def _hz(f: float) -> str:
 def _show(metric: str, v: float, dt: float) -> str:
     """A margin for the table, with its unit."""
     if metric == "disk":
-        if v >= 2:
-            return f"{v:.3f} (±inf dB, ±{math.degrees(2 * math.atan(v / 2)):.1f} deg)"
-        db = 20 * math.log10((2 + v) / (2 - v))
-        return f"{v:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(v / 2)):.1f} deg)"
+        db, deg = disk_guarantee(v)
+        return f"{v:.3f} (±{db:.2f} dB, ±{deg:.1f} deg)"
     if metric in ("gain_lower", "gain_upper"):
         if v == 0 or not math.isfinite(v):
             return "none" if v == 0 or v == math.inf else "-"

@@ -565,11 +565,7 @@ def summary_markdown(res: MonteCarloResult) -> str:
     ]
     for name, c in res.controllers.items():
         ts = c.column("settling_time_s")
-        peak = [
-            c.column(m)
-            for m in ("peak_tip_deflection_deg", "peak_alpha_read_deg")
-            if m in c.columns
-        ]
+        peak = [c.column(m) for m in _DEFLECTIONS if m in c.columns]
         lines.append(
             f"| {name}: {c.label} | {format_yield(c.passed.size - c.violations, c.passed.size)} | "
             f"{c.violations} | {100 * c.bound:.3g}% | "

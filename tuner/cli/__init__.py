@@ -82,17 +82,6 @@ def _internal_error(command: str, exc: Exception) -> ExitCode:
     )
 
 
-STOP_SIGNALS = tuple(
-    getattr(signal, name)
-    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
-    if hasattr(signal, name)
-)
-"""Signals that end any command as Ctrl-C does (exit 130, files written atomically stay whole,
-the JIT folder is removed), also when the process was started with SIGINT ignored (``cltune
-tune &`` from a script); a rig run records them and stops at 0 V instead
-(:func:`tuner.hardware.loop.stop_signals`)."""
-
-
 class Terminated(KeyboardInterrupt):
     """A stop signal (:data:`STOP_SIGNALS`), raised where the program is, like Ctrl-C."""
 
@@ -100,7 +89,7 @@ class Terminated(KeyboardInterrupt):
 @contextlib.contextmanager
 def _stop_on_signals() -> Iterator[None]:
     """The :data:`STOP_SIGNALS` raise :class:`Terminated` (main thread only)."""
-    from tuner.hardware.signals import handling_signals
+    from tuner.hardware.signals import STOP_SIGNALS, handling_signals
 
     def handler(signum: int, frame: Any) -> None:
         raise Terminated(signal.Signals(signum).name)

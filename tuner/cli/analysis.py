@@ -359,8 +359,7 @@ def _validation_spec(
 
 def _run_validate(args: argparse.Namespace) -> ExitCode:
     from tuner.analysis.montecarlo import run_monte_carlo, summary_markdown, write_monte_carlo
-    from tuner.analysis.study_kinds import analysis_config, box_for, candidates_for, with_margins
-    from tuner.control.gains_file import load_gains_file
+    from tuner.analysis.study_kinds import candidates_for, with_margins
     from tuner.sim.parallel import make_executor
     from tuner.tuning.config import montecarlo_settings
 
@@ -368,15 +367,12 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
         for flag in ("workers", "scheduler") + (("compare",) if args.fidelity == "high" else ()):
             if getattr(args, flag):
                 raise ConfigError(f"--{flag}: only with --fidelity design")
-    loaded = load_gains_file(args.gains, require_validation=False)
-    cfg = analysis_config(args.config)
+    loaded, cfg, box, out = _gains_inputs(args)
     mc_table = montecarlo_settings(cfg.document["montecarlo"])
     for key in ("samples", "seed", "confidence"):
         if getattr(args, key) is None:
             setattr(args, key, mc_table[key])
     spec, source = _validation_spec(args, loaded, cfg)
-    box = box_for(cfg, loaded)
-    out = out_folder(args.out, "validate")
     if args.fidelity == "high":
         return _run_validate_high(args, loaded, cfg, box, out, spec)
     stem = Path(args.gains).stem

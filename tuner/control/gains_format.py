@@ -70,6 +70,7 @@ __all__ = [
     "canonical_json",
     "check_K",
     "describe",
+    "disk_guarantee",
     "margins_text",
     "migrate",
     "parse_bytes",
@@ -448,6 +449,14 @@ REVALIDATE = (
 """What a refusal of an unvalidated file tells to do (`cltune validate` writes no file)."""
 
 
+def disk_guarantee(alpha: float) -> tuple[float, float]:
+    """(gain [dB], phase [deg]): the simultaneous +- gain and phase changes a balanced disk
+    margin ``alpha`` guarantees, 20 log10((2 + alpha) / (2 - alpha)) (inf for alpha >= 2)
+    and 2 atan(alpha / 2)."""
+    gain_db = 20 * math.log10((2 + alpha) / (2 - alpha)) if alpha < 2 else math.inf
+    return gain_db, math.degrees(2 * math.atan(alpha / 2))
+
+
 def recorded_margins(validation: Any) -> dict[str, float] | None:
     """The worst margins a validation record states (``validation.margins``, written by
     ``cltune tune``): ``{"disk": alpha, "delay_s": seconds}`` over its readings (a delay
@@ -475,8 +484,8 @@ def margins_text(validation: Any, period_s: float) -> str:
     a, d = m["disk"], m["delay_s"]
     disk = f"disk {a:.3f}"
     if a < 2:
-        db = 20 * math.log10((2 + a) / (2 - a))
-        disk += f" (+-{db:.2f} dB, +-{math.degrees(2 * math.atan(a / 2)):.1f} deg)"
+        db, deg = disk_guarantee(a)
+        disk += f" (+-{db:.2f} dB, +-{deg:.1f} deg)"
     delay = (
         f"delay {d * 1e3:.3f} ms ({d / period_s:.2f} samples)"
         if math.isfinite(d)

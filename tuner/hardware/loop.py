@@ -45,7 +45,7 @@ from plant.rig import Rig
 from tuner.control.sampled_law import SampledController
 from tuner.hardware.experiment import RunSpec
 from tuner.hardware.log import LogBuffer, LogStream, describe_rig, format_row
-from tuner.hardware.signals import handling_signals
+from tuner.hardware.signals import STOP_SIGNALS, handling_signals
 
 __all__ = [
     "RIG_STOP_SIGNALS",
@@ -110,10 +110,8 @@ class _Progress:
     misses: int = 0
 
 
-RIG_STOP_SIGNALS = tuple(
-    getattr(signal, name)
-    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1")
-    if hasattr(signal, name)
+RIG_STOP_SIGNALS = STOP_SIGNALS + tuple(
+    getattr(signal, name) for name in ("SIGUSR1",) if hasattr(signal, name)
 )
 """The signals that stop a rig run at the next tick (0 V, the stop row, the log whole):
 Ctrl-C, ``kill``, a closed terminal (SIGHUP), Ctrl-\\ (SIGQUIT) and SIGUSR1, whose default

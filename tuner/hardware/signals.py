@@ -14,7 +14,17 @@ import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["handling_signals"]
+__all__ = ["STOP_SIGNALS", "handling_signals"]
+
+STOP_SIGNALS: tuple[int, ...] = tuple(
+    getattr(signal, name)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
+    if hasattr(signal, name)
+)
+"""Signals that end any command as Ctrl-C does (exit 130, files written atomically stay whole,
+the JIT folder is removed), also when the process was started with SIGINT ignored (``cltune
+tune &`` from a script); a rig run records them and stops at 0 V instead
+(:func:`tuner.hardware.loop.stop_signals`)."""
 
 
 @contextlib.contextmanager

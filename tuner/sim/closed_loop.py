@@ -28,6 +28,7 @@ from plant.parameters import ACTUATOR_LIMIT_V, FlexibleLinkParams
 from plant.resources import require_memory
 from plant.validation import choice, is_real, positive, real
 from tuner.control.linear_law import LinearLaw, gain_row
+from tuner.sim.design_matrices import design_matrices
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, step_metrics, step_metrics_batch
 from tuner.sim.native import CompiledFunction, compiled_function
 
@@ -329,14 +330,6 @@ def _sector_poles(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.linalg.eigvals(loops)
 
 
-def _stacked_jacobians(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The design model's (A, B) of every parameter row of P (n, 11): (n, 4, 4), (n, 4, 1)."""
-    n = P.shape[0]
-    A, B = design_jacobians().map(n)(P.T)
-    A = np.asarray(ca.densify(A), dtype=float).reshape(4, n, 4).transpose(1, 0, 2)
-    return A, np.asarray(ca.densify(B), dtype=float).T[:, :, None]
-
-
 MAX_RK4_SUBSTEPS = 16
 """Most RK4 sub-steps per sample :func:`simulate_records` and :func:`simulate_metrics` take
 for a row whose poles need a smaller step (beyond: refused, as by :func:`check_rk4_step`)."""
@@ -347,7 +340,7 @@ def _loop_poles(K: Any, P: Any) -> np.ndarray:
     parameter rows P (11,) or (n, 11)."""
     P = np.atleast_2d(np.asarray(P, dtype=float))
     K = np.broadcast_to(np.asarray(K, dtype=float), (P.shape[0], 4))
-    return _sector_poles(*_stacked_jacobians(P), K)
+    return _sector_poles(*design_matrices(P), K)
 
 
 def _unstable_rows(poles: np.ndarray, dt: float) -> np.ndarray:

@@ -49,8 +49,7 @@ def _margins_of(K: np.ndarray, scenarios: list[Scenario], loop: Any, metric: str
         return delay_margin(K, plants)
     model = _modal(K, plants)
     w = frequency_grid(plants)
-    fn = _disk if metric == "disk" else (lambda x: np.abs(1 + x))
-    value, _ = _refined_min(model, w, fn(_chunked(model, w)), fn)
+    value, _ = _refined_min(model, w, _disk(_chunked(model, w)), _disk)
     return np.where(spectral_radius(K, plants) < 1, value, 0.0)
 
 
@@ -64,7 +63,7 @@ def worst_case_search(
     iterations: int = 20,
 ) -> dict[str, Any]:
     """Local search over the box for the plant with the smallest margin ``metric``
-    (``disk``, ``modulus`` or ``delay_s``) from each scenario of ``starts`` (e.g. the 3
+    (``disk`` or ``delay_s``) from each scenario of ``starts`` (e.g. the 3
     worst samples): a compass search on the unit cube (from each point, the 2 d points
     one step along each axis, clipped to the box, all starts batched; move to the best,
     else halve the step; steps 1/4 down to 1/128), at most ``iterations`` rounds.
@@ -80,8 +79,8 @@ def worst_case_search(
         point of the unit cube), ``parameters`` (the box's quantities there, SI) and
         ``evaluations`` (margins computed).
     """
-    if metric not in ("disk", "modulus", "delay_s"):
-        raise ConfigError(f"metric: expected 'disk', 'modulus' or 'delay_s', got {metric!r}")
+    if metric not in ("disk", "delay_s"):
+        raise ConfigError(f"metric: expected 'disk' or 'delay_s', got {metric!r}")
     if not starts:
         raise ConfigError("starts: expected at least one scenario to search from")
     K = _gain(K)

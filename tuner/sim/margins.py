@@ -43,7 +43,6 @@ __all__ = [
     "LoopMargins",
     "delay_margin",
     "delayed_loop_matrices",
-    "disk_margin_curve",
     "frequency_grid",
     "frequency_response",
     "loop_margins",
@@ -160,12 +159,6 @@ def frequency_response(K: Any, plants: SampledPlants, w: np.ndarray) -> np.ndarr
 def _disk(L: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         return 2.0 * np.abs(1.0 + L) / np.abs(1.0 - L)
-
-
-def disk_margin_curve(K: Any, plants: SampledPlants, w: np.ndarray) -> np.ndarray:
-    """The disk margin at each frequency, 2 |1 + L| / |1 - L| (``returnall`` of
-    ``control.disk_margins``), (S, n) [-]."""
-    return _disk(frequency_response(K, plants, w))
 
 
 def _golden_min(f: Any, lo: np.ndarray, hi: np.ndarray, iters: int = 36) -> np.ndarray:

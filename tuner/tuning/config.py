@@ -262,10 +262,7 @@ def _spec_fields(table: dict[str, Any]) -> dict[str, Any]:
         "exchange_seed": whole("spec.exchange_seed", sp.pop("exchange_seed"), lo=0),
         "hifi_samples": whole("spec.hifi_samples", sp.pop("hifi_samples"), lo=0),
     }
-    try:
-        fields["specification"] = Specification(**sp)
-    except ConfigError as exc:
-        raise ConfigError(f"spec.{exc}") from None
+    fields["specification"] = Specification.from_dict(sp, "spec")
     return fields
 
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from plant.uncertainty import Scenario
+from tuner.control.gains_format import disk_guarantee
 from tuner.sim.margin_search import scenario_parameters, worst_case_search
 from tuner.sim.margins import (
     delay_margin,
@@ -372,10 +373,9 @@ def margin_record(
                 "parameters": scenario_parameters(cfg.box, e["scenario"]),
             }
             if metric == "disk":
-                row["gain_db"] = finite_or_none(
-                    20 * math.log10((2 + v) / (2 - v)) if v < 2 else math.inf
-                )
-                row["phase_deg"] = math.degrees(2 * math.atan(v / 2))
+                db, deg = disk_guarantee(v)
+                row["gain_db"] = finite_or_none(db)
+                row["phase_deg"] = deg
             else:
                 row["samples"] = finite_or_none(v / cfg.loop.dt)
             out["worst"][src]["disk" if metric == "disk" else "delay_s"] = row

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
-from tuner.control.gains_format import recorded_margins
+from tuner.control.gains_format import disk_guarantee, recorded_margins
 from tuner.progress import format_yield
 from tuner.sim.margins import DELAY_MAX_SAMPLES
 from tuner.tuning.config import TuneConfig
@@ -303,12 +303,8 @@ def _margin_rows(cfg: TuneConfig, table: dict[str, Any], cols: list[tuple[str, s
             continue
         w = recorded_margins({"margins": rec})
         a = w["disk"]
-        db = 20 * math.log10((2 + a) / (2 - a)) if a < 2 else math.inf
-        disk.append(
-            f"{a:.3f} (±{db:.2f} dB, ±{math.degrees(2 * math.atan(a / 2)):.1f}°)"
-            if a > 0
-            else "0 (unstable loop)"
-        )
+        db, deg = disk_guarantee(a)
+        disk.append(f"{a:.3f} (±{db:.2f} dB, ±{deg:.1f}°)" if a > 0 else "0 (unstable loop)")
         d = w["delay_s"]
         delay.append(
             f"{d * 1e3:.3f} ms"

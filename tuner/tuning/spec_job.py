@@ -268,7 +268,6 @@ def run_spec_job(
     plotted = (f"tuned ({shipped})", "paper eps=30") if shipped else ("paper eps=30",)
     held = _check_shown(cfg, laws, table, shown, set_plants, progress, plotted)
 
-    out.mkdir(parents=True, exist_ok=True)
     written, kept = shipping.ship(
         out,
         cfg,

@@ -226,12 +226,11 @@ def tune_to_spec(
     )
     problem = search.problem(scenarios)
     result = SpecTuneResult(friction=friction, structure=structure, best=None, problem=problem)
-    search.solve_starts(result, _start_points(problem, cfg, starts, start_K, structure))
+    zs = _start_points(problem, cfg, starts, start_K, structure)
+    search.solve_starts(result, zs)
     if result.best is None:
         result.diagnosis = ["no start gives a stable loop on every tuning scenario"]
-        result.closest = _closest_start(
-            problem, _start_points(problem, cfg, starts, start_K, structure)
-        )
+        result.closest = _closest_start(problem, zs)
         result.time_s = time.perf_counter() - t_start
         return result
     for round_ in range(1, exchange_rounds + 1):
