@@ -264,6 +264,16 @@ print(json.dumps({"discretise": t_disc, "simulate": t_sim, "checksum": checksum}
 """
 
 
+def _library_env(code: Path) -> dict[str, str]:
+    """As the command line runs it: one BLAS thread unless the user chose a count (the new
+    code's tuner/cli/_blas.py; both codes get the same setting)."""
+    env = _env(code)
+    threads = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    if not any(env.get(name) for name in threads):
+        env["OPENBLAS_NUM_THREADS"] = "1"
+    return env
+
+
 def bench_sampled(codes: Codes, repeats: int, plants: int) -> None:
     """The sampled loop's library calls on ``plants`` iid box plants x 4 s (1000 a chunk:
     the same work for both codes, memory bounded): discretise + simulate_sampled."""
@@ -273,7 +283,7 @@ def bench_sampled(codes: Codes, repeats: int, plants: int) -> None:
             g = _gains_args(codes, which)
             p = subprocess.run(
                 [sys.executable, "-c", SAMPLED_SNIPPET, str(plants), "1000", g],
-                env=_env(codes.code(which)),
+                env=_library_env(codes.code(which)),
                 cwd=codes.tmp,
                 capture_output=True,
                 text=True,
@@ -418,7 +428,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error(f"--rows: unknown {', '.join(sorted(unknown))}; choose from {', '.join(GROUPS)}")
     if args.quick:
         args.repeats = args.heavy_repeats = 1
-        args.samples, args.large, args.plants = (2, 4), 0, 1000
+        args.samples, args.large, args.plants = (4, 16), 0, 1000
         wanted -= {"pareto", "ci", "hifi-10k"}
     if not args.gains and wanted & {"hifi", "hifi-10k", "sampled", "export"}:
         wanted.add("tune")  # G is the tune's gains.json

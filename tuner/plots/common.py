@@ -15,6 +15,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -45,12 +46,14 @@ BAND = 0.02
 
 
 def save_figure(fig: Figure, path: str | os.PathLike[str]) -> Path:
-    """Save ``fig`` as PNG (120 dpi) atomically to ``path`` and close it; returns the path."""
-    import matplotlib.pyplot as plt
-
+    """Save ``fig`` as PNG (120 dpi) atomically to ``path`` and close it; returns the path.
+    A figure made without pyplot (:func:`plot_response`) needs no closing, and pyplot is not
+    imported for it."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    plt = sys.modules.get("matplotlib.pyplot")
+    if plt is not None:
+        plt.close(fig)
     return atomic_write_bytes(path, buf.getvalue())
 
 
@@ -177,10 +180,14 @@ def _legend_right_each(axes: Sequence[Axes], *, fontsize: float = 7) -> None:
 
 # --------------------------------------------------------------------------- responses
 def plot_response(result: SimulationResult, title: str = "") -> Figure:
-    """Tip angle with the 2% band, tip deflection, commanded and applied voltage."""
-    import matplotlib.pyplot as plt
+    """Tip angle with the 2% band, tip deflection, commanded and applied voltage.
 
-    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True)
+    A bare :class:`~matplotlib.figure.Figure`, not pyplot's: ``cltune simulate`` does not
+    import pyplot and its backends (docs/performance.md, "Light commands")."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 8.5))
+    ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
     t = result.t
     t_end = float(t[-1])
     _band(ax1, result.spec.theta_d, t_end)
