@@ -182,11 +182,13 @@ def _legend_right_each(axes: Sequence[Axes], *, fontsize: float = 7) -> None:
 def plot_response(result: SimulationResult, title: str = "") -> Figure:
     """Tip angle with the 2% band, tip deflection, commanded and applied voltage.
 
-    A bare :class:`~matplotlib.figure.Figure`, not pyplot's: ``cltune simulate`` does not
-    import pyplot and its backends (docs/performance.md, "Light commands")."""
+    A bare :class:`~matplotlib.figure.Figure` on an Agg canvas, not pyplot's: ``cltune
+    simulate`` does not import pyplot (docs/performance.md, "Light commands")."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(8, 8.5))
+    FigureCanvasAgg(fig)
     ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
     t = result.t
     t_end = float(t[-1])
