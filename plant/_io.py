@@ -99,6 +99,19 @@ def open_for_writing(path: str | os.PathLike[str], *, truncate: bool = True) -> 
     return fd
 
 
+CACHE_VARIABLE = "CLTUNE_CACHE_DIR"
+"""Environment variable naming cltune's cache folder (:func:`cache_dir`)."""
+
+
+def cache_dir() -> Path:
+    """cltune's cache folder across runs: ``$CLTUNE_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/cltune``, else ``~/.cache/cltune`` (not created here)."""
+    if os.environ.get(CACHE_VARIABLE):
+        return Path(os.environ[CACHE_VARIABLE])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cltune"
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename.
 

@@ -5,17 +5,20 @@ The controller always uses the nominal parameters; each scenario's plant uses a 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import itertools
 import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import qmc
 
+from plant._io import atomic_write_bytes, cache_dir, read_bytes
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
 from plant.validation import probability, real, whole
@@ -28,6 +31,7 @@ __all__ = [
     "Interval",
     "Scenario",
     "UncertaintyBox",
+    "sobol_points",
 ]
 
 SAMPLERS: tuple[str, ...] = ("sobol", "lhs")
@@ -101,6 +105,45 @@ class Interval:
     lo: float
     hi: float
     tied: tuple[str, ...] = ()
+
+
+def _draw_sobol(d: int, n: int, seed: int) -> np.ndarray:
+    from scipy.stats import qmc
+
+    engine = qmc.Sobol(d, scramble=True, seed=seed)
+    with warnings.catch_warnings():  # balance warning for n not a power of 2
+        warnings.simplefilter("ignore", UserWarning)
+        return engine.random(n)
+
+
+def _sobol_file(d: int, n: int, seed: int) -> Path:
+    import scipy  # light: the package, not scipy.stats
+
+    name = f"sobol-d{d}-n{n}-seed{seed}-scipy{scipy.__version__}-numpy{np.__version__}.npy"
+    return cache_dir() / "samples" / name
+
+
+def sobol_points(d: int, n: int, seed: int) -> np.ndarray:
+    """``n`` scrambled Sobol points of the unit cube [0, 1)^d, seeded: scipy's
+    ``qmc.Sobol(d, scramble=True, seed=seed).random(n)``, the same numbers.
+
+    Importing ``scipy.stats`` takes about 0.5 s, more than the rest of ``cltune simulate``
+    or ``migrate``, which draw the default hold-out set (docs/performance.md): the points are
+    stored in the cache folder (:func:`plant._io.cache_dir`, keyed by d, n, the seed and the
+    scipy and numpy versions) and read from there by the next run. A missing, unreadable or
+    malformed cache file is drawn again; a cache folder that cannot be written is skipped.
+    """
+    path = _sobol_file(d, n, seed)
+    with contextlib.suppress(ConfigError, ValueError, OSError):
+        pts = np.load(io.BytesIO(read_bytes(path, "sample cache")), allow_pickle=False)
+        if pts.shape == (n, d) and pts.dtype == np.float64 and ((pts >= 0) & (pts < 1)).all():
+            return pts
+    pts = _draw_sobol(d, n, seed)
+    buf = io.BytesIO()
+    np.save(buf, pts, allow_pickle=False)
+    with contextlib.suppress(ConfigError, OSError):
+        atomic_write_bytes(path, buf.getvalue())
+    return pts
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -253,11 +296,10 @@ class UncertaintyBox:
         pts = np.zeros((0, self.dimension))
         if n > 0:
             if method == "sobol":
-                engine = qmc.Sobol(self.dimension, scramble=True, seed=seed)
-                with warnings.catch_warnings():  # balance warning for n not a power of 2
-                    warnings.simplefilter("ignore", UserWarning)
-                    pts = engine.random(n)
+                pts = sobol_points(self.dimension, n, seed)
             else:
+                from scipy.stats import qmc
+
                 pts = qmc.LatinHypercube(self.dimension, seed=seed).random(n)
         if corners:
             pts = np.vstack([pts, self.corner_points()])

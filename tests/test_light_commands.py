@@ -1,5 +1,7 @@
-"""The light commands import only what they use (issue 23, item 3), and the speed benchmark
-script runs and lists every row of the issue's benchmarks (no timing here)."""
+"""The light commands import only what they use (issue 23, item 3): no heavy module for any
+``--help``, no cvxpy for migrate/export, and simulate without pyplot or scipy.stats (the
+Sobol hold-out points from the cache, :func:`plant.uncertainty.sobol_points`, equal to
+scipy's); the speed benchmark script runs and lists every row of the issue (no timing)."""
 
 from __future__ import annotations
 
@@ -8,10 +10,14 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from plant._io import CACHE_VARIABLE
+from plant.uncertainty import UncertaintyBox, sobol_points
 from tests._shared import DATA
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,7 +27,7 @@ ENTRY = "import sys; from tuner.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
 def _env() -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg")
+    return dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg")  # CLTUNE_CACHE_DIR kept
 
 
 def _loaded_after(argv: list[str], cwd: Path) -> list[str]:
@@ -82,10 +88,74 @@ def test_migrate_and_export_load_no_cvxpy(tmp_path: Path) -> None:
         assert [m for m in loaded if m in ("cvxpy", "matplotlib", "scipy.signal")] == []
 
 
-def test_simulate_loads_neither_cvxpy_nor_pyplot(tmp_path: Path) -> None:
+def test_simulate_loads_neither_cvxpy_nor_pyplot_nor_scipy_stats(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tuner.tuning.config import load_tune_config
+
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "cache"))
+    cfg = load_tune_config()  # a run before this one stored the default hold-out points
+    sobol_points(cfg.box.dimension, cfg.holdout_samples, cfg.holdout_seed)
     loaded = _loaded_after(["simulate", "--out", str(tmp_path / "s"), "-q"], tmp_path)
-    assert [m for m in loaded if m in ("cvxpy", "scipy.signal", "matplotlib.pyplot")] == []
+    assert [m for m in loaded if m not in ("casadi", "matplotlib")] == []
     assert (tmp_path / "s" / "response.png").stat().st_size > 0
+    checked = json.loads((tmp_path / "s" / "gains.json").read_text())["validation"]["scenarios"]
+    assert checked == {"holdout": cfg.holdout_samples, "corners": 2**cfg.box.dimension}
+
+
+def _scipy_sobol(d: int, n: int, seed: int) -> np.ndarray:
+    """The reference: scipy's scrambled Sobol points, drawn directly."""
+    from scipy.stats import qmc
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return qmc.Sobol(d, scramble=True, seed=seed).random(n)
+
+
+def test_sobol_points_are_scipys_drawn_or_cached(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import plant.uncertainty as unc
+
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path))
+    ref = _scipy_sobol(11, 37, 5)
+    assert np.array_equal(sobol_points(11, 37, 5), ref)  # drawn, then stored
+    (stored,) = (tmp_path / "samples").iterdir()
+    assert "d11-n37-seed5" in stored.name
+    monkeypatch.setattr(unc, "_draw_sobol", lambda *a: pytest.fail("not read from the cache"))
+    assert np.array_equal(sobol_points(11, 37, 5), ref)
+    box = UncertaintyBox.default()
+    assert box.sample(37, seed=5) == box.at_unit(ref)
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"not a numpy file", "shape", "range", "dtype"],
+    ids=["garbage", "wrong shape", "out of the cube", "float32"],
+)
+def test_a_bad_sobol_cache_file_is_drawn_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, content: bytes | str
+) -> None:
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path))
+    ref = _scipy_sobol(3, 8, 2)
+    sobol_points(3, 8, 2)
+    (path,) = (tmp_path / "samples").iterdir()
+    bad = {"shape": ref[:4], "range": ref + 1.0, "dtype": ref.astype(np.float32)}
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        np.save(path, bad[content])
+    assert np.array_equal(sobol_points(3, 8, 2), ref)
+    assert np.array_equal(np.load(path), ref)  # and stored again
+
+
+def test_sobol_points_without_a_writable_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("a file, not a folder")
+    monkeypatch.setenv(CACHE_VARIABLE, str(blocker))
+    assert np.array_equal(sobol_points(4, 16, 9), _scipy_sobol(4, 16, 9))
 
 
 def _bench_module():
