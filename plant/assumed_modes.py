@@ -41,7 +41,6 @@ from typing import Any, Literal, TypeVar
 import casadi as ca
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 
 from plant.design_model import LagrangianTerms
 from plant.errors import ConfigError, SolverError
@@ -118,18 +117,41 @@ def _cantilever_residual(b: float) -> float:
     return math.cos(b) + 1.0 / math.cosh(b)
 
 
+_CANTILEVER_ROOTS = (
+    1.8751040687119611,
+    4.694091132974175,
+    7.854757438237614,
+    10.995540734875467,
+    14.13716839104647,
+    17.278759532088237,
+)
+"""The first roots as :func:`cantilever_roots` finds them, to the last bit (a test draws them
+again with brentq): the loops of up to 6 modes do not import scipy.optimize (0.2-0.3 s, a
+quarter of ``cltune simulate``)."""
+
+
 @_cached_per_n_modes
 def cantilever_roots(n_modes: int) -> tuple[float, ...]:
     """Roots beta_i L of the clamped-free equation cos(b) cosh(b) = -1, i = 1..n_modes.
 
     Each root is bracketed in [(i - 1) pi, i pi] (the residual cos b + 1/cosh b changes sign
-    there) and found with :func:`scipy.optimize.brentq`.
+    there) and found with :func:`scipy.optimize.brentq` (the first ones are stored:
+    :data:`_CANTILEVER_ROOTS`).
 
     Returns
     -------
     tuple of float, length n_modes
         1.87510, 4.69409, 7.85476, ... (dimensionless).
     """
+    if n_modes <= len(_CANTILEVER_ROOTS):
+        return _CANTILEVER_ROOTS[:n_modes]
+    return _cantilever_roots_brentq(n_modes)
+
+
+def _cantilever_roots_brentq(n_modes: int) -> tuple[float, ...]:
+    """:func:`cantilever_roots` found with brentq, none stored."""
+    import scipy.optimize
+
     return tuple(
         scipy.optimize.brentq(
             _cantilever_residual, (i - 1) * math.pi, i * math.pi, xtol=1e-15, rtol=1e-15
@@ -704,6 +726,8 @@ def exact_free_hub_frequencies(am: AssumedModesParams, count: int = 3) -> np.nda
         if vals[k] == 0.0:
             roots.append(grid[k])
         elif vals[k] * vals[k + 1] < 0.0:
+            import scipy.optimize
+
             roots.append(
                 scipy.optimize.brentq(
                     _free_hub_det, grid[k], grid[k + 1], args=(r,), xtol=1e-15, rtol=1e-15

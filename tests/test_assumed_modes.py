@@ -77,6 +77,20 @@ def test_cantilever_roots_closed_form():
     assert roots[-1] == pytest.approx(7.5 * math.pi, abs=1e-9)
 
 
+def test_stored_cantilever_roots_are_brentqs_to_the_bit():
+    import scipy.optimize
+
+    def residual(b: float) -> float:  # cos b cosh b + 1 = 0, divided by cosh b
+        return math.cos(b) + 1.0 / math.cosh(b)
+
+    stored = cantilever_roots(6)  # from the table: scipy.optimize not needed
+    for i, root in enumerate(stored, start=1):
+        bracket = ((i - 1) * math.pi, i * math.pi)
+        ref = scipy.optimize.brentq(residual, *bracket, xtol=1e-15, rtol=1e-15)
+        assert root == ref
+    assert cantilever_roots(9)[:6] == stored  # beyond the table: brentq, the same first roots
+
+
 def test_mode_shape_stable_form_matches_textbook_and_boundary_conditions():
     xi = np.linspace(0.0, 1.0, 11)
     for i in (1, 2, 3):

@@ -31,14 +31,14 @@ def _env() -> dict[str, str]:
 
 
 def _loaded_after(argv: list[str], cwd: Path) -> list[str]:
-    """The modules of ``HEAVY`` (and pyplot, scipy.stats) loaded once ``cltune ARGV`` ran
+    """The modules of ``HEAVY`` (and pyplot, scipy.stats/optimize) loaded once ``cltune ARGV`` ran
     in a fresh interpreter."""
     code = (
         "import contextlib, io, json, sys\n"
         "from tuner.cli import main\n"
         "with contextlib.redirect_stdout(io.StringIO()):\n"
         f"    rc = main({argv!r})\n"
-        f"names = {[*HEAVY, 'matplotlib.pyplot', 'scipy.stats']!r}\n"
+        f"names = {[*HEAVY, 'matplotlib.pyplot', 'scipy.stats', 'scipy.optimize']!r}\n"
         "print(json.dumps([rc, [m for m in names if m in sys.modules]]))\n"
     )
     out = subprocess.run(
@@ -88,7 +88,7 @@ def test_migrate_and_export_load_no_cvxpy(tmp_path: Path) -> None:
         assert [m for m in loaded if m in ("cvxpy", "matplotlib", "scipy.signal")] == []
 
 
-def test_simulate_loads_neither_cvxpy_nor_pyplot_nor_scipy_stats(
+def test_simulate_loads_only_casadi_and_matplotlib_of_the_heavy_modules(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from tuner.tuning.config import load_tune_config
