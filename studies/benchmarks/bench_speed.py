@@ -143,21 +143,28 @@ def _fail_line(run: Run) -> str:
 
 
 def alternate(
-    codes: Codes, key: str, args_of: Callable[[str, int], list[str]], repeats: int, ok=(0,)
+    codes: Codes,
+    key: str,
+    args_of: Callable[[str, int], list[str]],
+    repeats: int,
+    ok: tuple[int, ...] = (0,),
+    warmup: bool = False,
 ) -> dict[str, float | None]:
     """Median wall time of ``repeats`` runs of each code, alternating base and new; a code
-    whose run fails (exit not in ``ok``) gets None and its message in the notes."""
+    whose run fails (exit not in ``ok``) gets None and its message in the notes. With
+    ``warmup`` a first run of each is not counted (what a run stores in the cache folder is
+    there for the next, as for a user's second run)."""
     times: dict[str, list[float]] = {"base": [], "new": []}
     failed: dict[str, str] = {}
-    for i in range(repeats):
+    for i in range(-1 if warmup else 0, repeats):
         for which in ("base", "new"):
             if which in failed:
                 continue
             cwd = codes.tmp / f"{key}-{which}-{i}"
             run = run_command(codes.code(which), args_of(which, i), cwd)
-            if run.rc in ok:
+            if run.rc in ok and i >= 0:
                 times[which].append(run.seconds)
-            else:
+            elif run.rc not in ok:
                 failed[which] = _fail_line(run)
     for which, why in failed.items():
         codes.notes[f"{key}/{which}"] = why
@@ -308,17 +315,20 @@ def bench_sampled(codes: Codes, repeats: int, plants: int) -> None:
 def bench_light(codes: Codes, repeats: int, which_rows: set[str]) -> None:
     """``--help``, ``export G --to c`` and ``simulate`` (a fresh --out each run)."""
     if "help" in which_rows:
-        codes.figures["help"] = alternate(codes, "help", lambda w, i: ["--help"], repeats)
+        codes.figures["help"] = alternate(
+            codes, "help", lambda w, i: ["--help"], repeats, warmup=True
+        )
     if "export" in which_rows:
         codes.figures["export"] = alternate(
             codes,
             "export",
             lambda w, i: ["export", _gains_args(codes, w), "--to", "c", "--out", f"x{i}"],
             repeats,
+            warmup=True,
         )
     if "simulate" in which_rows:
         codes.figures["simulate"] = alternate(
-            codes, "simulate", lambda w, i: ["simulate", "--out", f"s{i}"], repeats
+            codes, "simulate", lambda w, i: ["simulate", "--out", f"s{i}"], repeats, warmup=True
         )
 
 
