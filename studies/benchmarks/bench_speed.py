@@ -36,6 +36,8 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[2]
 BASE_COMMIT = "a14dc33"
 ENTRY = "import sys; from tuner.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -70,7 +72,7 @@ ROWS: tuple[Row, ...] = (
     Row("hifi-10k-mem", "  its peak memory [GiB], largest process", "GiB", "< 2 GiB", _at_most(2)),
     Row("sampled", "sampled loop, 10 000 plants x 4 s (compute)", "s", "<= 3 s", _at_most(3.0)),
     Row("pareto", "cltune pareto", "s", "<= 45 s", _at_most(45.0)),
-    Row("tune", "cltune tune (default)", "s", "<= 15 s, same gains", _at_most(15.0)),
+    Row("tune", "cltune tune (default)", "s", "<= 15 s, same gains", _at_most(15.0)),  # + K
     Row("help", "cltune --help", "s", "<= 0.6 s", _at_most(0.6)),
     Row("export", "cltune export G --to c", "s", "<= 0.6 s", _at_most(0.6)),
     Row("simulate", "cltune simulate", "s", "<= 1.5 s", _at_most(1.5)),
@@ -174,15 +176,22 @@ def alternate(
 # --- rows ---------------------------------------------------------------------------------
 
 
-def _shipped_k(path: Path) -> list[float] | None:
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        return [float(k) for k in doc["K"]]
+def _shipped_k(path: Path | None) -> list[float] | None:
+    """The K row of a gains file (version 2: state_feedback.K), None without one."""
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError):
+        doc = json.loads(path.read_text(encoding="utf-8"))  # type: ignore[union-attr]
+        return [float(k) for k in doc["state_feedback"]["K"]]
     return None
 
 
-def bench_tune(codes: Codes, repeats: int) -> None:
-    """Default ``cltune tune``; each code's gains.json becomes its G (unless --gains)."""
+def _same_k(a: list[float] | None, b: list[float] | None) -> bool:
+    return a is not None and b is not None and np.allclose(a, b, rtol=1e-9, atol=0.0)
+
+
+def bench_tune(codes: Codes, repeats: int, ref_gains: str | None) -> None:
+    """Default ``cltune tune``; each code's gains.json becomes its G (unless --gains). The
+    new K is compared with the base's, or with ``ref_gains`` (a gains file of the tree
+    before the speed work: a14dc33 predates the margins work, whose gains differ)."""
     out = {w: codes.tmp / f"tune-out-{w}" for w in ("base", "new")}
 
     def args(which: str, i: int) -> list[str]:
@@ -196,11 +205,13 @@ def bench_tune(codes: Codes, repeats: int) -> None:
             codes.gains[which] = g
         ks[which] = _shipped_k(g)
         print(f"  shipped K ({which}): {ks[which]}")
-    same = None not in ks.values() and all(
-        abs(a - b) <= 1e-9 * max(1.0, abs(a)) for a, b in zip(ks["base"], ks["new"], strict=True)
-    )
-    codes.notes["tune/gains"] = "same gains" if same else "DIFFERENT gains (or none shipped)"
-    print(f"  {codes.notes['tune/gains']}")
+    ref, what = ks["base"], "the base's"
+    if ref_gains:
+        ref, what = _shipped_k(Path(ref_gains)), ref_gains
+        print(f"  K of {ref_gains}: {ref}")
+    same = _same_k(ks["new"], ref)
+    codes.notes["tune/gains"] = f"{'same gains' if same else 'DIFFERENT gains'} as {what}"
+    print(f"  new K vs {what} (1e-9): {codes.notes['tune/gains']}")
 
 
 def _gains_args(codes: Codes, which: str) -> str:
@@ -408,7 +419,7 @@ def report(codes: Codes, wanted: set[str]) -> None:
             verdict = "[not run]" if row.key.split("-mem")[0] not in wanted else "[ERROR]"
         else:
             verdict = "[PASS]" if row.passes(base, new) else "[FAIL]"
-        if row.key == "tune" and "DIFFERENT" in codes.notes.get("tune/gains", ""):
+        if row.key == "tune" and "same gains" not in codes.notes.get("tune/gains", ""):
             verdict = "[FAIL]" if new is not None else verdict
         line = f"{row.label:48s} {_fmt(base, row.unit):>10s} {_fmt(new, row.unit):>10s}"
         print(f"{line} {ratio:>7s}  {row.target:22s} {verdict}")
@@ -421,6 +432,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--base-commit", default=BASE_COMMIT, help="baseline commit (a14dc33)")
     p.add_argument("--base-dir", help="an existing checkout of the baseline (no worktree made)")
     p.add_argument("--gains", help="gains file G for both codes (default: each code's tune)")
+    p.add_argument("--ref-gains", help="gains file whose K the new tune should ship (or base)")
     p.add_argument("--repeats", type=int, default=3, help="runs per code for light rows")
     p.add_argument("--heavy-repeats", type=int, default=1, help="runs for tune/pareto/hifi")
     p.add_argument("--samples", type=int, nargs=2, default=(16, 64), metavar=("N1", "N2"))
@@ -469,7 +481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 g = Path(args.gains).resolve()
                 codes.gains = {"base": g, "new": g}
             steps: list[tuple[str, Callable[[], None]]] = [
-                ("tune", lambda: bench_tune(codes, args.heavy_repeats)),
+                ("tune", lambda: bench_tune(codes, args.heavy_repeats, args.ref_gains)),
                 ("hifi", lambda: bench_hifi(codes, args.heavy_repeats, *args.samples)),
                 ("hifi-10k", lambda: bench_hifi_large(codes, args.large)),
                 ("sampled", lambda: bench_sampled(codes, args.heavy_repeats, args.plants)),
