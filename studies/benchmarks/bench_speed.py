@@ -27,6 +27,7 @@ import contextlib
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -111,6 +112,7 @@ class Run:
     stdout: str
     stderr: str
     maxrss_gib: float = 0.0
+    cpu: float = 0.0  # user + system seconds of the process and its children
 
 
 def run_command(code: Path, args: Sequence[str], cwd: Path, *, memory: bool = False) -> Run:
@@ -127,16 +129,19 @@ def run_command(code: Path, args: Sequence[str], cwd: Path, *, memory: bool = Fa
         )
         cmd = [sys.executable, "-c", wrap, *cmd]
     cwd.mkdir(parents=True, exist_ok=True)
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     p = subprocess.run(cmd, cwd=cwd, env=_env(code), capture_output=True, text=True)
     dt = time.perf_counter() - t
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime
     rss = 0.0
     if memory:
         tail = [ln for ln in p.stderr.splitlines() if ln.startswith("@@bench ")]
         if tail:
             _, wall, kib = tail[-1].split()
             dt, rss = float(wall), float(kib) * 1024 / GIB
-    return Run(dt, p.returncode, p.stdout, p.stderr, rss)
+    return Run(dt, p.returncode, p.stdout, p.stderr, rss, cpu)
 
 
 def _fail_line(run: Run) -> str:
@@ -152,11 +157,13 @@ def alternate(
     ok: tuple[int, ...] = (0,),
     warmup: bool = False,
 ) -> dict[str, float | None]:
-    """Median wall time of ``repeats`` runs of each code, alternating base and new; a code
-    whose run fails (exit not in ``ok``) gets None and its message in the notes. With
+    """Median wall time of ``repeats`` runs of each code, alternating base and new (the
+    median CPU time goes to the notes: less disturbed by a busy machine); a code whose run
+    fails (exit not in ``ok``) gets None and its message in the notes. With
     ``warmup`` a first run of each is not counted (what a run stores in the cache folder is
     there for the next, as for a user's second run)."""
     times: dict[str, list[float]] = {"base": [], "new": []}
+    cpu: dict[str, list[float]] = {"base": [], "new": []}
     failed: dict[str, str] = {}
     for i in range(-1 if warmup else 0, repeats):
         for which in ("base", "new"):
@@ -166,10 +173,14 @@ def alternate(
             run = run_command(codes.code(which), args_of(which, i), cwd)
             if run.rc in ok and i >= 0:
                 times[which].append(run.seconds)
+                cpu[which].append(run.cpu)
             elif run.rc not in ok:
                 failed[which] = _fail_line(run)
     for which, why in failed.items():
         codes.notes[f"{key}/{which}"] = why
+    if cpu["base"] or cpu["new"]:
+        med = {w: f"{statistics.median(c):.2f} s" if c else "-" for w, c in cpu.items()}
+        codes.notes[f"{key}/cpu"] = f"CPU time base {med['base']}, new {med['new']}"
     return {w: statistics.median(ts) if ts and w not in failed else None for w, ts in times.items()}
 
 
