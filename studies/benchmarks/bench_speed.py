@@ -233,7 +233,8 @@ def _gains_args(codes: Codes, which: str) -> str:
 
 
 def bench_hifi(codes: Codes, repeats: int, small: int, large: int) -> None:
-    """validate G --fidelity high at two sample counts; per plant = the slope between them."""
+    """validate G --fidelity high at two sample counts; per plant = the slope between them
+    (noise when the counts are small, as in --quick)."""
     walls = {}
     for n in (small, large):
 
@@ -332,6 +333,8 @@ def bench_sampled(codes: Codes, repeats: int, plants: int) -> None:
         check = runs[0]["checksum"]
         print(f"  {which}: discretise {d:.2f} s + simulate {s:.2f} s; checksum {check:.9g}")
     codes.figures["sampled"] = fig
+    if plants != 10000:
+        codes.notes["sampled"] = f"measured on {plants} plants, not 10000"
 
 
 def bench_light(codes: Codes, repeats: int, which_rows: set[str]) -> None:
