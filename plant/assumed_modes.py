@@ -588,6 +588,22 @@ def numeric_matrices(am: AssumedModesParams) -> dict[str, np.ndarray]:
     return {k: np.array(v, dtype=float) for k, v in out.items()}
 
 
+@_cached_per_n_modes
+def _linearisation(n_modes: int) -> ca.Function:
+    """``(p) -> (A, B, C_y)``: the Jacobians of the dynamics and outputs at the origin (the
+    model is linear), built once per N (a symbolic Jacobian per plant cost ~9 ms)."""
+    n = n_modes
+    x = ca.SX.sym("x", 2 * n + 2)
+    V = ca.SX.sym("V")
+    p, _ = symbolic_am_params()
+    xdot = assumed_modes_dynamics(n)(x, V, p)
+    y = measure_outputs(n)(x, p)
+    xv, origin = ca.vertcat(x, V), ca.SX.zeros(2 * n + 3)
+    jac = [ca.jacobian(xdot, x), ca.jacobian(xdot, V), ca.jacobian(y, x)]
+    jac = [ca.substitute(j, xv, origin) for j in jac]
+    return ca.Function("am_linearisation", [p], jac)
+
+
 def linearise_assumed_modes(am: AssumedModesParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Continuous-time (A, B, C_y) of the assumed-modes plant (exact: the model is linear).
 
@@ -598,26 +614,24 @@ def linearise_assumed_modes(am: AssumedModesParams) -> tuple[np.ndarray, np.ndar
     C_y : ndarray, (4, 2N+2)
         Maps the state to [alpha, theta, alpha_dot, theta_dot] (:func:`measure_outputs`).
     """
-    n = am.n_modes
-    x = ca.SX.sym("x", 2 * n + 2)
-    V = ca.SX.sym("V")
-    pv = am.to_vector()
-    xdot = assumed_modes_dynamics(n)(x, V, pv)
-    y = measure_outputs(n)(x, pv)
-    jac = ca.Function(
-        "am_linearisation", [x, V], [ca.jacobian(xdot, x), ca.jacobian(xdot, V), ca.jacobian(y, x)]
-    )
-    A, B, Cy = jac(np.zeros(2 * n + 2), 0.0)
+    A, B, Cy = _linearisation(am.n_modes)(am.to_vector())
     return np.array(A, dtype=float), np.array(B, dtype=float), np.array(Cy, dtype=float)
+
+
+@cache
+def _gauge_row_function(n_modes: int, position: float) -> ca.Function:
+    """``(p) -> c``, the gauge's row at the origin, built once per (N, position)."""
+    n = n_modes
+    x = ca.SX.sym("x", 2 * n + 2)
+    p, _ = symbolic_am_params()
+    row = ca.jacobian(gauge_output(n, position)(x, p), x)
+    return ca.Function("gauge_row", [p], [ca.substitute(row, x, ca.SX.zeros(2 * n + 2))])
 
 
 def gauge_row(am: AssumedModesParams, position: float = 0.0) -> np.ndarray:
     """Row c, (2N+2,), with alpha_gauge = c . x for the state x (:func:`gauge_output`)."""
-    n = am.n_modes
-    x = ca.SX.sym("x", 2 * n + 2)
-    f = gauge_output(n, position)
-    row = ca.Function("gauge_row", [x], [ca.jacobian(f(x, am.to_vector()), x)])
-    return np.array(row(np.zeros(2 * n + 2)), dtype=float).ravel()
+    f = _gauge_row_function(am.n_modes, _check_gauge_position(position))
+    return np.array(f(am.to_vector()), dtype=float).ravel()
 
 
 def hub_clamped_frequencies(am: AssumedModesParams) -> np.ndarray:

@@ -54,7 +54,9 @@ __all__ = [
     "SRV02_MOTOR_INDUCTANCE_H",
     "VELOCITY_SOURCES",
     "HifiPlant",
+    "HifiPlantBatch",
     "HifiSpec",
+    "zoh_stack",
 ]
 
 VELOCITY_SOURCES: tuple[str, ...] = ("filter", "exact")
@@ -431,14 +433,8 @@ class HifiPlant:
         return out
 
     def _expm_zoh(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        n = self.n_states
-        M = np.zeros((n + 1, n + 1))
-        M[:n, :n] = self.A * dt
-        M[:n, n] = self.B * dt
-        import scipy.linalg
-
-        E = scipy.linalg.expm(M)
-        return E[:n, :n], E[:n, n].copy()
+        Phi, Gamma = zoh_stack(self.A[None], self.B[None], dt)
+        return Phi[0], Gamma[0]
 
     def substeps(self, dt: float) -> int:
         """Number of RK4 substeps over ``dt``: h <= 0.2 / rho, rho the fastest rate, >= 2.
@@ -507,3 +503,100 @@ class HifiPlant:
                 x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             self.x = x
         self.t += dt
+
+
+def zoh_stack(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi, Gamma) of the exact ZOH over ``dt`` [s] of stacked plants, A (P, n, n), B (P, n):
+    [Phi Gamma; 0 1] = expm([A B; 0 0] dt), one stacked ``expm`` (each slice on its own)."""
+    import scipy.linalg
+
+    P, n = B.shape
+    M = np.zeros((P, n + 1, n + 1))
+    M[:, :n, :n] = A * dt
+    M[:, :n, n] = B * dt
+    E = scipy.linalg.expm(M)
+    return E[:, :n, :n].copy(), E[:, :n, n].copy()
+
+
+class HifiPlantBatch:
+    """P :class:`HifiPlant` stepped together over one sample period ``dt`` [s], the same
+    arithmetic as :meth:`HifiPlant.advance` on each: grouped by state size and linearity (no
+    padding, so a plant's numbers do not depend on the others), the linear plants by their
+    exact ZOH (one stacked ``expm`` per group), those with Coulomb friction by each plant's
+    own RK4 substeps (:meth:`HifiPlant.substeps`).
+    """
+
+    def __init__(self, plants: list[HifiPlant], dt: float) -> None:
+        self.size = len(plants)
+        keys = [(p.n_states, p.is_linear) for p in plants]
+        self._groups = [
+            _PlantGroup([plants[i] for i in idx], idx, dt)
+            for idx in (np.flatnonzero([k == key for k in keys]) for key in dict.fromkeys(keys))
+        ]
+
+    def _gather(self, values: list[np.ndarray]) -> np.ndarray:
+        if len(self._groups) == 1:
+            return values[0]
+        out = np.empty((self.size, *values[0].shape[1:]))
+        for g, v in zip(self._groups, values, strict=True):
+            out[g.idx] = v
+        return out
+
+    def outputs(self) -> np.ndarray:
+        """True [alpha, theta, alpha_dot, theta_dot] of every plant, (P, 4)."""
+        return self._gather([np.matmul(g.Cy, g.x[:, :, None])[:, :, 0] for g in self._groups])
+
+    def gauge_alpha(self) -> np.ndarray:
+        """The calibrated gauges' angles (:meth:`HifiPlant.gauge_alpha`), (P,) [rad]."""
+        return self._gather([np.matmul(g.x[:, None, :], g.Cg)[:, 0, 0] for g in self._groups])
+
+    def advance(self, V: np.ndarray) -> None:
+        """One sample period with the voltages ``V`` (P,) [V] held."""
+        for g in self._groups:
+            g.advance(V if len(self._groups) == 1 else V[g.idx])
+
+
+class _PlantGroup:
+    """Plants of one state size, all linear or all with friction, of a :class:`HifiPlantBatch`."""
+
+    def __init__(self, plants: list[HifiPlant], idx: np.ndarray, dt: float) -> None:
+        self.idx = idx
+        self.Cy = np.array([p.Cy for p in plants])
+        self.Cg = np.array([p.Cg for p in plants])[:, :, None]
+        self.x = np.zeros((len(plants), plants[0].n_states))
+        self.linear = plants[0].is_linear
+        if self.linear:
+            self.Phi, self.Gamma = zoh_stack(
+                np.array([p.A for p in plants]), np.array([p.B for p in plants]), dt
+            )
+            return
+        self.A = np.array([p.A for p in plants])
+        self.B = np.array([p.B for p in plants])
+        self.B_torque = np.array([p.B_torque for p in plants])
+        self.td_row = np.array([p._theta_dot_row for p in plants])[:, None, :]
+        self.coulomb = np.array([p.coulomb_Nm for p in plants])
+        self.smoothing = np.array([p.coulomb_smoothing for p in plants])
+        self.steps = np.array([p.substeps(dt) for p in plants])
+        self.h = (dt / self.steps)[:, None]
+
+    def advance(self, V: np.ndarray) -> None:
+        v = V[:, None]
+        if self.linear:
+            self.x = np.matmul(self.Phi, self.x[:, :, None])[:, :, 0] + self.Gamma * v
+            return
+        x, h, f = self.x, self.h, self._rhs
+        for j in range(int(self.steps.max())):  # a plant that needs fewer is held after them
+            k1 = f(x, v)
+            k2 = f(x + 0.5 * h * k1, v)
+            k3 = f(x + 0.5 * h * k2, v)
+            k4 = f(x + h * k3, v)
+            step = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            x = step if j < self.steps.min() else np.where((j < self.steps)[:, None], step, x)
+        self.x = x
+
+    def _rhs(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """:meth:`HifiPlant.rhs` of each plant, x (F, n), v (F, 1)."""
+        rate = np.matmul(self.td_row, x[:, :, None])[:, 0, 0]
+        tau = -self.coulomb * np.tanh(rate / self.smoothing)
+        ax = np.matmul(self.A, x[:, :, None])[:, :, 0]
+        return ax + self.B * v + self.B_torque * tau[:, None]

@@ -42,6 +42,7 @@ __all__ = [
     "FILTER_DAMPING",
     "GAUGE_V_PER_INCH",
     "LOOP_RATE_HZ",
+    "SensorBatch",
     "SensorReading",
     "SensorSpec",
     "Sensors",
@@ -257,6 +258,55 @@ class Sensors:
             theta=theta_m,
             alpha=gauge_volts_to_alpha(volts, self.L_link),
         )
+
+
+class SensorBatch:
+    """P :class:`Sensors` read together, each with its own spec, link length and noise seed,
+    elementwise the arithmetic of :meth:`Sensors.read` (numpy arrays over the plant axis).
+
+    Parameters
+    ----------
+    specs : list of SensorSpec
+    L_links : list of float
+        Each plant's link length [m] (as :class:`Sensors`).
+    seeds : list of int
+        Each plant's noise seed: its ``n_samples`` draws are taken up front from
+        ``numpy.random.default_rng(seed)``, the numbers :meth:`Sensors.read` draws one by one.
+    n_samples : int
+        Readings per plant (samples k = 0..n_samples-1).
+    """
+
+    def __init__(
+        self, specs: list[SensorSpec], L_links: list[float], seeds: list[int], n_samples: int
+    ) -> None:
+        one = [Sensors(s, L, seed) for s, L, seed in zip(specs, L_links, seeds, strict=True)]
+        self.L = np.array([s.L_link for s in one])
+        self.q = np.array([s._q for s in one])
+        self.encoder = np.array([s.counts_per_rev is not None for s in specs])
+        self.gain = np.array([1.0 + s.gauge_gain_error for s in specs])
+        self.offset = np.array([s.gauge_offset_V for s in specs])
+        self.adc = np.array([s.adc_bits is not None for s in specs])
+        self.lsb = np.array([s.adc_lsb_V if s.adc_bits is not None else 1.0 for s in specs])
+        half = np.array([2.0 ** ((s.adc_bits or 1) - 1) for s in specs])
+        self.code_lo, self.code_hi = -half, half - 1.0
+        noise = [s.gauge_noise_V for s in specs]
+        self.noise = np.zeros((len(specs), n_samples))  # each plant's noise [V], by sample
+        for i, (sigma, sensors) in enumerate(zip(noise, one, strict=True)):
+            if sigma > 0.0:
+                self.noise[i] = sigma * sensors.rng.standard_normal(n_samples)
+
+    def read(
+        self, k: int, alpha: np.ndarray, theta: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Sample ``k`` of every plant for the true angles (P,) [rad]: (encoder counts as
+        floats, gauge volts, theta, alpha) as :class:`SensorReading` holds them."""
+        counts = np.floor(theta / self.q + 0.5)
+        theta_m = np.where(self.encoder, counts * self.q, theta)
+        volts = self.gain * (GAUGE_V_PER_INCH * self.L * alpha / INCH)
+        volts = volts + self.offset + self.noise[:, k]
+        code = np.clip(np.round(volts / self.lsb), self.code_lo, self.code_hi)
+        volts = np.where(self.adc, code * self.lsb, volts)
+        return counts, volts, theta_m, INCH * volts / (GAUGE_V_PER_INCH * self.L)
 
 
 # --- velocity estimate -----------------------------------------------------------------------

@@ -12,24 +12,31 @@ One step response from rest at the origin, sample by sample on t_k = k / rate_hz
 
 The experiment (modes, rate, sensors, filters, friction, inductance, seed) is a
 :class:`plant.hifi_sim.HifiSpec`.
+
+:func:`simulate_high_fidelity_batch` steps P plants together, one sample of every plant per
+iteration, vectorised over the plant axis (:class:`plant.hifi_sim.HifiPlantBatch`,
+:class:`plant.sensors.SensorBatch`, the law's filters and clamp elementwise); each plant may
+have its own spec (modes, damping, sensors, noise seed, friction, inductance) as long as the
+loop itself (rate, delay, velocity source, filter) is shared. :func:`simulate_high_fidelity`
+is its batch of one. Every record is computed to its end (no early exit).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from plant.assumed_modes import AssumedModesParams
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiPlant, HifiSpec
+from plant.hifi_sim import HifiPlant, HifiPlantBatch, HifiSpec
 from plant.parameters import ACTUATOR_LIMIT_V
-from plant.sensors import Sensors
+from plant.sensors import SensorBatch
 from tuner.control.sampled_law import SampledController
 from tuner.sim.closed_loop import StateAngles, sampled_step
 
-__all__ = ["HifiResult", "simulate_high_fidelity"]
+__all__ = ["HifiResult", "simulate_high_fidelity", "simulate_high_fidelity_batch"]
 
 
 @dataclass(frozen=True)
@@ -127,18 +134,112 @@ def simulate_high_fidelity(
     spec = HifiSpec() if spec is None else spec
     if not isinstance(spec, HifiSpec):
         raise ConfigError(f"spec: expected a HifiSpec, got {type(spec).__name__}")
-    K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, spec.dt)
-    plant = _hifi_plant(plant, spec)
-    sensors = Sensors(spec.sensors, gauge_length or plant.L_link, seed=spec.seed)
+    return simulate_high_fidelity_batch(
+        K,
+        [plant],
+        theta_d=theta_d,
+        duration=duration,
+        v_max=v_max,
+        specs=[spec],
+        gauge_lengths=[gauge_length],
+        progress=progress,
+    )[0]
+
+
+SHARED_FIELDS = ("rate_hz", "delay_samples", "velocity", "filter_cutoff", "filter_damping")
+"""The :class:`HifiSpec` fields every plant of one batch must share (the loop itself)."""
+
+
+def simulate_high_fidelity_batch(
+    K: np.ndarray,
+    plants: Sequence[AssumedModesParams | HifiPlant],
+    *,
+    theta_d: float,
+    duration: float,
+    v_max: float = ACTUATOR_LIMIT_V,
+    specs: Sequence[HifiSpec],
+    gauge_lengths: Sequence[float | None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[HifiResult]:
+    """Step responses of P plants on the higher-fidelity loop, stepped together.
+
+    The same as :func:`simulate_high_fidelity` on each plant with its spec (``specs[i]``,
+    ``gauge_lengths[i]``), computed one sample of every plant per iteration. The specs may
+    differ in modes, modal damping, sensors, noise seed, friction and inductance; they must
+    share :data:`SHARED_FIELDS`. Memory: about 110 bytes per plant and sample for the
+    records (chunking a large Monte Carlo is the caller's job).
+
+    Raises
+    ------
+    ConfigError
+        Bad K, theta_d, duration or v_max; ``plants`` empty; ``specs`` (or ``gauge_lengths``)
+        not one per plant, not HifiSpec, or differing in a shared field.
+    """
+    plants, specs, lengths = _checked_batch(plants, specs, gauge_lengths)
+    lead = specs[0]
+    K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, lead.dt)
+    hifi = [_hifi_plant(p, s) for p, s in zip(plants, specs, strict=True)]
+    sensors = SensorBatch(
+        [s.sensors for s in specs],
+        [g or p.L_link for g, p in zip(lengths, hifi, strict=True)],
+        [s.seed for s in specs],
+        n + 1,
+    )
     ctrl = SampledController(
         K,
         theta_d=theta_d,
         v_max=v_max,
-        dt=spec.dt,
-        cutoff=spec.filter_cutoff,
-        damping=spec.filter_damping,
+        dt=lead.dt,
+        cutoff=lead.filter_cutoff,
+        damping=lead.filter_damping,
     )
-    return _run_samples(plant, sensors, ctrl, spec, n, progress)
+    cols = _run_samples(HifiPlantBatch(hifi, lead.dt), sensors, ctrl, lead, n, progress)
+    t = np.arange(n + 1) * lead.dt
+    counts = cols.pop("encoder_counts").astype(np.int64)
+    x_true = cols.pop("x")
+    return [
+        HifiResult(
+            t=t,
+            x=x_true[i],
+            encoder_counts=counts[i],
+            theta_d=ctrl.theta_d,
+            v_max=ctrl.v_max,
+            spec=spec,
+            **{name: col[i] for name, col in cols.items()},
+        )
+        for i, spec in enumerate(specs)
+    ]
+
+
+def _checked_batch(
+    plants: Sequence[AssumedModesParams | HifiPlant],
+    specs: Sequence[HifiSpec],
+    gauge_lengths: Sequence[float | None] | None,
+) -> tuple[list, list[HifiSpec], list[float | None]]:
+    """The batch's plants, specs and gauge lengths as lists of one per plant (module rules)."""
+    plants = list(plants)
+    if not plants:
+        raise ConfigError("plants: expected at least one plant, got none")
+    specs = list(specs)
+    if len(specs) != len(plants):
+        raise ConfigError(
+            f"specs: expected one HifiSpec per plant ({len(plants)}), got {len(specs)}"
+        )
+    for i, spec in enumerate(specs):
+        if not isinstance(spec, HifiSpec):
+            raise ConfigError(f"specs[{i}]: expected a HifiSpec, got {type(spec).__name__}")
+        for name in SHARED_FIELDS:
+            if getattr(spec, name) != getattr(specs[0], name):
+                raise ConfigError(
+                    f"specs[{i}].{name}: every plant of a batch shares the loop, expected "
+                    f"{getattr(specs[0], name)!r} (specs[0]), got {getattr(spec, name)!r}"
+                )
+    lengths = [None] * len(plants) if gauge_lengths is None else list(gauge_lengths)
+    if len(lengths) != len(plants):
+        raise ConfigError(
+            f"gauge_lengths: expected one per plant ({len(plants)}), got {len(lengths)}"
+        )
+    return plants, specs, lengths
 
 
 def _hifi_plant(plant: AssumedModesParams | HifiPlant, spec: HifiSpec) -> HifiPlant:
@@ -160,44 +261,53 @@ def _hifi_plant(plant: AssumedModesParams | HifiPlant, spec: HifiSpec) -> HifiPl
 
 
 def _run_samples(
-    plant: HifiPlant,
-    sensors: Sensors,
+    plant: HifiPlantBatch,
+    sensors: SensorBatch,
     ctrl: SampledController,
     spec: HifiSpec,
     n: int,
     progress: Callable[[int, int], None] | None,
-) -> HifiResult:
-    """Step plant, sensors and law over samples k = 0..n from rest at the origin."""
-    cols = {k: np.zeros(n + 1) for k in (*_COLUMNS, "gauge_volts")}
-    counts = np.zeros(n + 1, dtype=np.int64)
-    x_true = np.zeros((n + 1, 4))
+) -> dict[str, np.ndarray]:
+    """Step plants, sensors and law over samples k = 0..n from rest at the origin; the
+    records by column name, (P, n+1) (``x``: (P, n+1, 4)), elementwise per plant the
+    arithmetic of :class:`SampledController` (filters at rest on the first sample, V = K . e,
+    the clamp with 0 V for NaN)."""
+    P = plant.size
+    cols = {k: np.zeros((P, n + 1)) for k in (*_COLUMNS, "gauge_volts", "encoder_counts")}
+    cols["x"] = x_true = np.zeros((P, n + 1, 4))
+    f = ctrl.f_theta  # both filters have the same coefficients
+    (a00, a01), (a10, a11) = f.A
+    b0, b1 = f.B
+    d = f.D
+    rest = np.linalg.solve(np.eye(2) - f.A, f.B)  # filter state at rest per unit input
+    k_a, k_t, k_ad, k_td = ctrl.K
     exact = spec.velocity == "exact"
-    v_prev = 0.0
-    plant.reset()
+    v_prev = np.zeros(P)
     for k in range(n + 1):
         y = plant.outputs()
-        x_true[k] = y
-        r = sensors.read(plant.gauge_alpha(), y[1])
-        thd, ald = ctrl.velocities(r.theta, r.alpha)
+        x_true[:, k] = y
+        counts, volts, theta, alpha = sensors.read(k, plant.gauge_alpha(), y[:, 1])
+        if k == 0:
+            s_t, s_a = [rest[:, None] * u for u in (theta, alpha)]
         if exact:
-            thd, ald = float(y[3]), float(y[2])
-        v_cmd, v_now = ctrl.command(r.theta, r.alpha, thd, ald)
+            thd, ald = y[:, 3], y[:, 2]
+        else:  # y = C s + D u, s+ = A s + B u with C = [1, 0]
+            thd, ald = s_t[0] + d * theta, s_a[0] + d * alpha
+            s_t = np.array(
+                [a00 * s_t[0] + a01 * s_t[1] + b0 * theta, a10 * s_t[0] + a11 * s_t[1] + b1 * theta]
+            )
+            s_a = np.array(
+                [a00 * s_a[0] + a01 * s_a[1] + b0 * alpha, a10 * s_a[0] + a11 * s_a[1] + b1 * alpha]
+            )
+        v_cmd = alpha * k_a + (theta - ctrl.theta_d) * k_t + ald * k_ad + thd * k_td
+        v_now = np.where(v_cmd == v_cmd, np.clip(v_cmd, -ctrl.v_max, ctrl.v_max), 0.0)
         applied = v_now if spec.delay_samples == 0 else v_prev
         v_prev = v_now
-        for name, value in zip(_COLUMNS, (r.theta, r.alpha, thd, ald, v_cmd, applied), strict=True):
-            cols[name][k] = value
-        cols["gauge_volts"][k] = r.gauge_volts
-        counts[k] = r.encoder_counts
+        values = (theta, alpha, thd, ald, v_cmd, applied, volts, counts)
+        for name, value in zip((*_COLUMNS, "gauge_volts", "encoder_counts"), values, strict=True):
+            cols[name][:, k] = value
         if k < n:
-            plant.advance(spec.dt, applied)
+            plant.advance(applied)
         if progress is not None and k % 1000 == 0:
             progress(k, n)
-    return HifiResult(
-        t=np.arange(n + 1) * spec.dt,
-        x=x_true,
-        encoder_counts=counts,
-        theta_d=ctrl.theta_d,
-        v_max=ctrl.v_max,
-        spec=spec,
-        **cols,
-    )
+    return cols

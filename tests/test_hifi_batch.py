@@ -1,0 +1,214 @@
+"""The batched high-fidelity loop (tuner.sim.hifi_loop.simulate_high_fidelity_batch) against
+the per-plant loop it replaced (a14dc33's ``_run_samples``, kept below as the reference:
+HifiPlant.advance, Sensors.read and SampledController, one plant sample by sample).
+
+Tolerances: the linear loop to 1e-9 rad (measured: ~1e-13; the two differ only in the order
+of a few floating-point sums); with Coulomb friction to 1e-7 rad, the RK4 substeps being the
+same but numpy's tanh and summation order differing by rounding, which the friction's
+steep tanh amplifies (measured ~1e-11). A batch of P equals P batches of one exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from _shared import STABLE, STEP, TABLE1, V_MAX
+
+from plant.assumed_modes import AssumedModesParams
+from plant.errors import ConfigError
+from plant.hifi_sim import HifiPlant, HifiSpec
+from plant.parameters import FlexibleLinkParams
+from plant.sensors import Sensors, SensorSpec
+from tuner.control.cl_law import cl_law
+from tuner.control.sampled_law import SampledController
+from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity_batch
+
+COLUMNS = (
+    "theta_meas",
+    "alpha_meas",
+    "theta_dot_est",
+    "alpha_dot_est",
+    "v_cmd",
+    "v_applied",
+    "gauge_volts",
+)
+K_STABLE = cl_law(STABLE, TABLE1).K
+
+
+def reference_loop(K, plant: HifiPlant, spec: HifiSpec, theta_d, duration, v_max=V_MAX):
+    """a14dc33's per-plant loop (simulate_high_fidelity + _run_samples), columns by name."""
+    n = round(duration / spec.dt)
+    sensors = Sensors(spec.sensors, plant.L_link, seed=spec.seed)
+    ctrl = SampledController(
+        K,
+        theta_d=theta_d,
+        v_max=v_max,
+        dt=spec.dt,
+        cutoff=spec.filter_cutoff,
+        damping=spec.filter_damping,
+    )
+    names = ("theta_meas", "alpha_meas", "theta_dot_est", "alpha_dot_est", "v_cmd", "v_applied")
+    cols = {k: np.zeros(n + 1) for k in (*names, "gauge_volts")}
+    counts = np.zeros(n + 1, dtype=np.int64)
+    x_true = np.zeros((n + 1, 4))
+    exact = spec.velocity == "exact"
+    v_prev = 0.0
+    plant.reset()
+    for k in range(n + 1):
+        y = plant.outputs()
+        x_true[k] = y
+        r = sensors.read(plant.gauge_alpha(), y[1])
+        thd, ald = ctrl.velocities(r.theta, r.alpha)
+        if exact:
+            thd, ald = float(y[3]), float(y[2])
+        v_cmd, v_now = ctrl.command(r.theta, r.alpha, thd, ald)
+        applied = v_now if spec.delay_samples == 0 else v_prev
+        v_prev = v_now
+        for name, value in zip(names, (r.theta, r.alpha, thd, ald, v_cmd, applied), strict=True):
+            cols[name][k] = value
+        cols["gauge_volts"][k] = r.gauge_volts
+        counts[k] = r.encoder_counts
+        if k < n:
+            plant.advance(spec.dt, applied)
+    return {**cols, "x": x_true, "encoder_counts": counts}
+
+
+def _plant(spec: HifiSpec, design: FlexibleLinkParams = TABLE1) -> HifiPlant:
+    return HifiPlant.from_spec(design, spec)
+
+
+def _assert_close(r: HifiResult, ref: dict, tol: float) -> None:
+    assert np.max(np.abs(r.x - ref["x"])) <= tol
+    for name in COLUMNS:
+        # volts and voltages scale ~1 with the angles here; 1e3 leaves room for gains
+        assert np.max(np.abs(getattr(r, name) - ref[name])) <= tol * 1e3, name
+    # counts: equal except where the true angle sits within tol of a code edge
+    assert np.mean(r.encoder_counts != ref["encoder_counts"]) < 1e-3
+
+
+# five plants at once, each exercising one part of the loop (ideal: every filter and ZOH)
+BASE = HifiSpec(n_modes=3, sensors=SensorSpec())
+LINEAR_CASES = {
+    "nominal": (BASE, TABLE1),
+    "noise, quantisation, gain error and offset": (
+        dataclasses.replace(
+            BASE,
+            seed=7,
+            modal_damping=0.02,
+            sensors=SensorSpec(gauge_noise_V=0.01, gauge_gain_error=0.1, gauge_offset_V=0.003),
+        ),
+        FlexibleLinkParams(K_st=1.4),
+    ),
+    "ideal sensors, 5 modes": (
+        dataclasses.replace(BASE, n_modes=5, sensors=SensorSpec.ideal()),
+        FlexibleLinkParams(J_hub=2.3e-3),
+    ),
+    "undamped modes (non-settling)": (dataclasses.replace(BASE, modal_damping=0.0), TABLE1),
+    "inductance": (dataclasses.replace(BASE, motor_inductance_H=0.18e-3, seed=3), TABLE1),
+}
+
+
+def _batch(K, cases, theta_d=STEP, duration=2.0, **kw):
+    specs = [s for s, _ in cases]
+    plants = [s.plant_params(p) for s, p in cases]
+    out = simulate_high_fidelity_batch(
+        K, plants, theta_d=theta_d, duration=duration, specs=specs, **kw
+    )
+    refs = [reference_loop(K, _plant(s, p), s, theta_d, duration) for s, p in cases]
+    return out, refs
+
+
+@pytest.mark.slow
+def test_batch_equals_the_per_plant_loop_linear():
+    """Mixed state sizes (3 and 5 modes, inductance), noise, quantisation, gain error, an
+    undamped plant that never settles: every record to 1e-9 rad of the reference."""
+    out, refs = _batch(K_STABLE, list(LINEAR_CASES.values()))
+    for r, ref in zip(out, refs, strict=True):
+        _assert_close(r, ref, 1e-9)
+
+
+@pytest.mark.slow
+def test_batch_saturated_unstable_and_delay():
+    """High gains (saturated at +-v_max, diverging) and a one-sample delay, to 1e-9 rad
+    relative to the record's size (an unstable record grows without bound)."""
+    K_hot = 6.0 * K_STABLE
+    spec = dataclasses.replace(BASE, delay_samples=1)
+    cases = [(spec, TABLE1), (dataclasses.replace(spec, seed=5), FlexibleLinkParams(K_st=1.9))]
+    out, refs = _batch(K_hot, cases, theta_d=2.0, duration=1.0)
+    for r, ref in zip(out, refs, strict=True):
+        assert np.all(np.abs(r.v_applied) <= V_MAX) and np.any(np.abs(r.v_cmd) > 2 * V_MAX)
+        scale = max(1.0, float(np.max(np.abs(ref["x"]))))
+        assert np.max(np.abs(r.x - ref["x"])) <= 1e-9 * scale
+        assert np.max(np.abs(r.v_applied - ref["v_applied"])) <= 1e-9 * V_MAX
+        assert np.array_equal(r.v_applied[1:], np.clip(r.v_cmd[:-1], -V_MAX, V_MAX))
+
+
+@pytest.mark.slow
+def test_batch_with_friction_to_the_rk4_tolerance():
+    """Coulomb friction (RK4 substeps, different counts per plant) beside a linear plant."""
+    fr = dataclasses.replace(BASE, coulomb_Nm=0.02, coulomb_smoothing=0.05)
+    cases = [
+        (fr, TABLE1),
+        (dataclasses.replace(fr, coulomb_Nm=0.05, seed=2), FlexibleLinkParams(K_st=1.9)),
+        (BASE, TABLE1),
+    ]
+    out, refs = _batch(K_STABLE, cases, duration=1.0)
+    steps = {_plant(s, p).substeps(s.dt) for s, p in cases[:2]}
+    assert len(steps) == 2  # the two friction plants take different substep counts
+    for r, ref in zip(out, refs, strict=True):
+        _assert_close(r, ref, 1e-7)
+
+
+def test_batch_of_p_equals_p_batches_of_one():
+    friction = dataclasses.replace(BASE, coulomb_Nm=0.02, coulomb_smoothing=0.05)
+    cases = [*list(LINEAR_CASES.values())[:3], (friction, TABLE1)]
+    specs = [s for s, _ in cases]
+    plants = [s.plant_params(p) for s, p in cases]
+    kw = {"theta_d": STEP, "duration": 0.3}
+    together = simulate_high_fidelity_batch(K_STABLE, plants, specs=specs, **kw)
+    for i, (p, s) in enumerate(zip(plants, specs, strict=True)):
+        (alone,) = simulate_high_fidelity_batch(K_STABLE, [p], specs=[s], **kw)
+        for name in (*COLUMNS, "x", "encoder_counts"):
+            assert np.array_equal(getattr(alone, name), getattr(together[i], name)), name
+
+
+def test_noise_drawn_up_front_equals_the_draws_one_by_one():
+    rng, one = np.random.default_rng(11), np.random.default_rng(11)
+    assert np.array_equal(rng.standard_normal(500), [one.standard_normal() for _ in range(500)])
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("rate_hz", 500.0),
+        ("delay_samples", 1),
+        ("velocity", "exact"),
+        ("filter_cutoff", 200.0),
+        ("filter_damping", 0.7),
+    ],
+)
+def test_batch_refuses_specs_that_differ_in_the_loop(field, value):
+    other = dataclasses.replace(BASE, **{field: value})
+    am = BASE.plant_params(TABLE1)
+    with pytest.raises(ConfigError, match=rf"specs\[1\]\.{field}: every plant"):
+        simulate_high_fidelity_batch(
+            K_STABLE, [am, am], theta_d=STEP, duration=0.1, specs=[BASE, other]
+        )
+
+
+def test_batch_refuses_bad_lengths_and_types():
+    am = BASE.plant_params(TABLE1)
+    kw = {"theta_d": STEP, "duration": 0.1}
+    with pytest.raises(ConfigError, match="plants: expected at least one plant"):
+        simulate_high_fidelity_batch(K_STABLE, [], specs=[], **kw)
+    with pytest.raises(ConfigError, match=r"specs: expected one HifiSpec per plant \(2\), got 1"):
+        simulate_high_fidelity_batch(K_STABLE, [am, am], specs=[BASE], **kw)
+    with pytest.raises(ConfigError, match=r"specs\[0\]: expected a HifiSpec"):
+        simulate_high_fidelity_batch(K_STABLE, [am], specs=[{}], **kw)
+    with pytest.raises(ConfigError, match=r"gauge_lengths: expected one per plant \(1\), got 2"):
+        simulate_high_fidelity_batch(K_STABLE, [am], specs=[BASE], gauge_lengths=[0.4, 0.4], **kw)
+    with pytest.raises(ConfigError, match="plant: expected AssumedModesParams or HifiPlant"):
+        simulate_high_fidelity_batch(K_STABLE, ["x"], specs=[BASE], **kw)
+    assert isinstance(am, AssumedModesParams)
