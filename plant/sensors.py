@@ -281,11 +281,17 @@ class SensorBatch:
     ) -> None:
         one = [Sensors(s, L, seed) for s, L, seed in zip(specs, L_links, seeds, strict=True)]
         self.L = np.array([s.L_link for s in one])
+        self._v_per_rad = GAUGE_V_PER_INCH * self.L  # volts = this * alpha / INCH
         self.q = np.array([s._q for s in one])
         self.encoder = np.array([s.counts_per_rev is not None for s in specs])
         self.gain = np.array([1.0 + s.gauge_gain_error for s in specs])
         self.offset = np.array([s.gauge_offset_V for s in specs])
         self.adc = np.array([s.adc_bits is not None for s in specs])
+        self._all_encoder, self._any_adc, self._all_adc = (
+            self.encoder.all(),
+            self.adc.any(),
+            self.adc.all(),
+        )
         self.lsb = np.array([s.adc_lsb_V if s.adc_bits is not None else 1.0 for s in specs])
         half = np.array([2.0 ** ((s.adc_bits or 1) - 1) for s in specs])
         self.code_lo, self.code_hi = -half, half - 1.0
@@ -301,12 +307,14 @@ class SensorBatch:
         """Sample ``k`` of every plant for the true angles (P,) [rad]: (encoder counts as
         floats, gauge volts, theta, alpha) as :class:`SensorReading` holds them."""
         counts = np.floor(theta / self.q + 0.5)
-        theta_m = np.where(self.encoder, counts * self.q, theta)
-        volts = self.gain * (GAUGE_V_PER_INCH * self.L * alpha / INCH)
-        volts = volts + self.offset + self.noise[:, k]
-        code = np.clip(np.round(volts / self.lsb), self.code_lo, self.code_hi)
-        volts = np.where(self.adc, code * self.lsb, volts)
-        return counts, volts, theta_m, INCH * volts / (GAUGE_V_PER_INCH * self.L)
+        theta_m = (
+            counts * self.q if self._all_encoder else np.where(self.encoder, counts * self.q, theta)
+        )
+        volts = self.gain * (self._v_per_rad * alpha / INCH) + self.offset + self.noise[:, k]
+        if self._any_adc:
+            code = np.minimum(np.maximum(np.rint(volts / self.lsb), self.code_lo), self.code_hi)
+            volts = code * self.lsb if self._all_adc else np.where(self.adc, code * self.lsb, volts)
+        return counts, volts, theta_m, INCH * volts / self._v_per_rad
 
 
 # --- velocity estimate -----------------------------------------------------------------------

@@ -209,6 +209,39 @@ def test_batch_refuses_bad_lengths_and_types():
         simulate_high_fidelity_batch(K_STABLE, [am], specs=[{}], **kw)
     with pytest.raises(ConfigError, match=r"gauge_lengths: expected one per plant \(1\), got 2"):
         simulate_high_fidelity_batch(K_STABLE, [am], specs=[BASE], gauge_lengths=[0.4, 0.4], **kw)
+    with pytest.raises(ConfigError, match=r"K: expected one for all plants or one per plant \(1\)"):
+        simulate_high_fidelity_batch([K_STABLE] * 2, [am], specs=[BASE], **kw)
+    with pytest.raises(ConfigError, match=r"theta_d: expected one for all plants or one per"):
+        simulate_high_fidelity_batch(K_STABLE, [am], specs=[BASE], theta_d=[1, 2], duration=0.1)
+    with pytest.raises(ConfigError, match="theta_d: must be a finite non-zero step"):
+        simulate_high_fidelity_batch(
+            K_STABLE, [am, am], specs=[BASE] * 2, theta_d=[1, 0], duration=0.1
+        )
     with pytest.raises(ConfigError, match="plant: expected AssumedModesParams or HifiPlant"):
         simulate_high_fidelity_batch(K_STABLE, ["x"], specs=[BASE], **kw)
     assert isinstance(am, AssumedModesParams)
+
+
+def test_hifi_spec_rows_batch_each_case_as_alone():
+    """The tune's high-fidelity check (one batch per law and step) gives each case's row as
+    its own run would, in the order law -> step -> case."""
+    from tuner.sim.hifi_loop import simulate_high_fidelity
+    from tuner.tuning.config import load_tune_config
+    from tuner.tuning.hifi_check import _spec_row, hifi_cases, hifi_spec_rows
+
+    cfg = load_tune_config(overrides={"experiment": {"duration_s": 0.4}})
+    rows = hifi_spec_rows({"a": K_STABLE, "b": 0.5 * K_STABLE}, cfg, 2, 3)
+    cases = hifi_cases(cfg, 2, 3)
+    for name, K in (("a", K_STABLE), ("b", 0.5 * K_STABLE)):
+        want = [
+            _spec_row(
+                simulate_high_fidelity(
+                    K, hs.plant_params(p), theta_d=float(step), duration=0.4, spec=hs
+                ),
+                cfg.specification,
+            )
+            for step in cfg.specification.steps_rad
+            for p, hs in cases
+        ]
+        assert rows[name].shape == (2 * 3, len(want[0]))
+        np.testing.assert_array_equal(rows[name], np.array(want))

@@ -5,9 +5,9 @@ One step response from rest at the origin, sample by sample on t_k = k / rate_hz
 1. the true outputs of the plant (:class:`plant.hifi_sim.HifiPlant`) at t_k;
 2. the sensors' readings of them (:class:`plant.sensors.Sensors`: encoder counts, strain
    gauge through the ADC, seeded noise);
-3. the sampled law (:class:`tuner.control.sampled_law.SampledController`, the one the rig
-   runner steps): filtered velocities (or, with ``velocity = "exact"``, the true ones),
-   V_cmd = K . e and the clamp;
+3. the sampled law (the arithmetic of :class:`tuner.control.sampled_law.SampledController`,
+   the one the rig runner steps, on arrays over the plants): filtered velocities (or, with
+   ``velocity = "exact"``, the true ones), V_cmd = K . e and the clamp;
 4. the voltage held over [t_k, t_(k+1)) (zero-order hold), optionally one sample late.
 
 The experiment (modes, rate, sensors, filters, friction, inductance, seed) is a
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from plant.errors import ConfigError
 from plant.hifi_sim import HifiPlant, HifiPlantBatch, HifiSpec
 from plant.parameters import ACTUATOR_LIMIT_V
 from plant.sensors import SensorBatch
-from tuner.control.sampled_law import SampledController
+from tuner.control.sampled_law import DerivativeFilter
 from tuner.sim.closed_loop import StateAngles, sampled_step
 
 __all__ = ["HifiResult", "simulate_high_fidelity", "simulate_high_fidelity_batch"]
@@ -166,8 +167,10 @@ def simulate_high_fidelity_batch(
     The same as :func:`simulate_high_fidelity` on each plant with its spec (``specs[i]``,
     ``gauge_lengths[i]``), computed one sample of every plant per iteration. The specs may
     differ in modes, modal damping, sensors, noise seed, friction and inductance; they must
-    share :data:`SHARED_FIELDS`. Memory: about 110 bytes per plant and sample for the
-    records (chunking a large Monte Carlo is the caller's job).
+    share :data:`SHARED_FIELDS`. ``K`` is one gain row (4,) for all plants or one per plant
+    (P, 4), ``theta_d`` one set-point [rad] or one per plant (P,); ``v_max`` and ``duration``
+    are shared. Memory: about 110 bytes per plant and sample for the records (chunking a
+    large Monte Carlo is the caller's job).
 
     Raises
     ------
@@ -177,7 +180,7 @@ def simulate_high_fidelity_batch(
     """
     plants, specs, lengths = _checked_batch(plants, specs, gauge_lengths)
     lead = specs[0]
-    K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, lead.dt)
+    K, theta_d, v_max, n = _checked_steps(K, theta_d, duration, v_max, lead.dt, len(plants))
     hifi = [_hifi_plant(p, s) for p, s in zip(plants, specs, strict=True)]
     sensors = SensorBatch(
         [s.sensors for s in specs],
@@ -185,15 +188,9 @@ def simulate_high_fidelity_batch(
         [s.seed for s in specs],
         n + 1,
     )
-    ctrl = SampledController(
-        K,
-        theta_d=theta_d,
-        v_max=v_max,
-        dt=lead.dt,
-        cutoff=lead.filter_cutoff,
-        damping=lead.filter_damping,
-    )
-    cols = _run_samples(HifiPlantBatch(hifi, lead.dt), sensors, ctrl, lead, n, progress)
+    f = DerivativeFilter(lead.dt, lead.filter_cutoff, lead.filter_damping)
+    law = (K, theta_d, v_max, f)
+    cols = _run_samples(HifiPlantBatch(hifi, lead.dt), sensors, law, lead, n, progress)
     t = np.arange(n + 1) * lead.dt
     counts = cols.pop("encoder_counts").astype(np.int64)
     x_true = cols.pop("x")
@@ -202,13 +199,30 @@ def simulate_high_fidelity_batch(
             t=t,
             x=x_true[i],
             encoder_counts=counts[i],
-            theta_d=ctrl.theta_d,
-            v_max=ctrl.v_max,
+            theta_d=float(theta_d[i]),
+            v_max=v_max,
             spec=spec,
             **{name: col[i] for name, col in cols.items()},
         )
         for i, spec in enumerate(specs)
     ]
+
+
+def _checked_steps(
+    K: Any, theta_d: Any, duration: Any, v_max: Any, dt: float, P: int
+) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """(K (P, 4), theta_d (P,), v_max, n samples): one gain row and set-point, or one per
+    plant, each checked as :func:`tuner.sim.closed_loop.sampled_step` checks them."""
+    rows = [K] * P if np.ndim(K) < 2 else list(K)
+    steps = [theta_d] * P if np.ndim(theta_d) == 0 else list(theta_d)
+    for name, got in (("K", rows), ("theta_d", steps)):
+        if len(got) != P:
+            raise ConfigError(
+                f"{name}: expected one for all plants or one per plant ({P}), got {len(got)}"
+            )
+    checked = [sampled_step(k, t, duration, v_max, dt) for k, t in zip(rows, steps, strict=True)]
+    K = np.array([c[0] for c in checked])
+    return K, np.array([c[1] for c in checked]), checked[0][3], checked[0][4]
 
 
 def _checked_batch(
@@ -263,7 +277,7 @@ def _hifi_plant(plant: AssumedModesParams | HifiPlant, spec: HifiSpec) -> HifiPl
 def _run_samples(
     plant: HifiPlantBatch,
     sensors: SensorBatch,
-    ctrl: SampledController,
+    law: tuple[np.ndarray, np.ndarray, float, DerivativeFilter],
     spec: HifiSpec,
     n: int,
     progress: Callable[[int, int], None] | None,
@@ -275,36 +289,33 @@ def _run_samples(
     P = plant.size
     cols = {k: np.zeros((P, n + 1)) for k in (*_COLUMNS, "gauge_volts", "encoder_counts")}
     cols["x"] = x_true = np.zeros((P, n + 1, 4))
-    f = ctrl.f_theta  # both filters have the same coefficients
+    K, theta_d, v_max, f = law  # f: the coefficients of both derivative filters
     (a00, a01), (a10, a11) = f.A
-    b0, b1 = f.B
-    d = f.D
+    (b0, b1), d = f.B, f.D
     rest = np.linalg.solve(np.eye(2) - f.A, f.B)  # filter state at rest per unit input
-    k_a, k_t, k_ad, k_td = ctrl.K
+    k_a, k_t, k_ad, k_td = K.T
     exact = spec.velocity == "exact"
     v_prev = np.zeros(P)
+    names = (*_COLUMNS, "gauge_volts", "encoder_counts")
     for k in range(n + 1):
         y = plant.outputs()
         x_true[:, k] = y
         counts, volts, theta, alpha = sensors.read(k, plant.gauge_alpha(), y[:, 1])
-        if k == 0:
-            s_t, s_a = [rest[:, None] * u for u in (theta, alpha)]
+        if k == 0:  # the filters at rest at the first sample's angles
+            t0, t1, a0, a1 = rest[0] * theta, rest[1] * theta, rest[0] * alpha, rest[1] * alpha
         if exact:
             thd, ald = y[:, 3], y[:, 2]
-        else:  # y = C s + D u, s+ = A s + B u with C = [1, 0]
-            thd, ald = s_t[0] + d * theta, s_a[0] + d * alpha
-            s_t = np.array(
-                [a00 * s_t[0] + a01 * s_t[1] + b0 * theta, a10 * s_t[0] + a11 * s_t[1] + b1 * theta]
-            )
-            s_a = np.array(
-                [a00 * s_a[0] + a01 * s_a[1] + b0 * alpha, a10 * s_a[0] + a11 * s_a[1] + b1 * alpha]
-            )
-        v_cmd = alpha * k_a + (theta - ctrl.theta_d) * k_t + ald * k_ad + thd * k_td
-        v_now = np.where(v_cmd == v_cmd, np.clip(v_cmd, -ctrl.v_max, ctrl.v_max), 0.0)
+        else:  # y = C s + D u, s+ = A s + B u with C = [1, 0] (DerivativeFilter.step)
+            thd, ald = t0 + d * theta, a0 + d * alpha
+            t0, t1 = a00 * t0 + a01 * t1 + b0 * theta, a10 * t0 + a11 * t1 + b1 * theta
+            a0, a1 = a00 * a0 + a01 * a1 + b0 * alpha, a10 * a0 + a11 * a1 + b1 * alpha
+        v_cmd = alpha * k_a + (theta - theta_d) * k_t + ald * k_ad + thd * k_td
+        v_now = np.minimum(np.maximum(v_cmd, -v_max), v_max)
+        v_now = np.where(v_cmd == v_cmd, v_now, 0.0)  # 0 V for NaN (SampledController.clamp)
         applied = v_now if spec.delay_samples == 0 else v_prev
         v_prev = v_now
         values = (theta, alpha, thd, ald, v_cmd, applied, volts, counts)
-        for name, value in zip((*_COLUMNS, "gauge_volts", "encoder_counts"), values, strict=True):
+        for name, value in zip(names, values, strict=True):
             cols[name][:, k] = value
         if k < n:
             plant.advance(applied)

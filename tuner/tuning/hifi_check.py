@@ -1,7 +1,8 @@
 """The spec job's high-fidelity check: spec rows of gain rows on the high-fidelity loop.
 
-The loop is :func:`tuner.sim.hifi_loop.simulate_high_fidelity` (more modes, quantised
-sensors, noise), each case built as ``cltune validate --fidelity high`` builds it
+The loop is :func:`tuner.sim.hifi_loop.simulate_high_fidelity_batch` (more modes, quantised
+sensors, noise; every law, step and case in one batch), each case built as
+``cltune validate --fidelity high`` builds it
 (:func:`tuner.sim.validation_cases.validation_cases`, ``case_spec``); the rows are
 :func:`tuner.tuning.specification.spec_columns` of its records, as on the sampled loop.
 """
@@ -14,8 +15,7 @@ import numpy as np
 
 from plant.hifi_sim import HifiSpec
 from plant.sensors import SensorSpec
-from tuner.sim.hifi_loop import simulate_high_fidelity
-from tuner.sim.parallel import process_pool
+from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity_batch
 from tuner.sim.sampled_loop import LoopRecords
 from tuner.sim.validation_cases import case_spec, validation_cases
 from tuner.tuning.config import TuneConfig
@@ -27,12 +27,8 @@ HIFI_MODES = 5
 """Link modes of the high-fidelity check (the tuning loop has ``loop.n_modes`` = 3)."""
 
 
-def _hifi_case(args: tuple) -> list[float]:
+def _spec_row(r: HifiResult, spec: Any) -> list[float]:
     """One record's spec row (:data:`tuner.tuning.specification.SPEC_COLUMNS`)."""
-    K, params, hs, step, duration, v_max, spec = args
-    r = simulate_high_fidelity(
-        K, hs.plant_params(params), theta_d=step, duration=duration, v_max=v_max, spec=hs
-    )
     record = LoopRecords(
         t=r.t,
         tip=r.tip[None],
@@ -63,34 +59,27 @@ def hifi_spec_rows(
     cfg: TuneConfig,
     samples: int,
     seed: int,
-    workers: int = 2,
 ) -> dict[str, np.ndarray]:
     """Spec rows (:data:`tuner.tuning.specification.SPEC_COLUMNS`) of each law's K on the
-    high-fidelity loop, every case of :func:`hifi_cases` at every step size (two processes)."""
+    high-fidelity loop, every case of :func:`hifi_cases` at every step size (all laws, steps
+    and cases in one batch)."""
     spec = cfg.specification
     cases = hifi_cases(cfg, samples, seed)
-    jobs, keys = [], []
-    for name, K in laws.items():
-        for step in spec.steps_rad:
-            for params, hs in cases:
-                jobs.append(
-                    (
-                        np.asarray(K),
-                        params,
-                        hs,
-                        float(step),
-                        cfg.spec.duration,
-                        cfg.spec.v_max,
-                        spec,
-                    )
-                )
-                keys.append(name)
-    if workers > 1 and len(jobs) > 4:
-        with process_pool(max_workers=workers) as pool:  # Ctrl-C: workers stopped at once
-            rows = list(pool.map(_hifi_case, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
-    else:
-        rows = [_hifi_case(j) for j in jobs]
+    jobs = [
+        (name, np.asarray(K), float(step), params, hs)
+        for name, K in laws.items()
+        for step in spec.steps_rad
+        for params, hs in cases
+    ]
+    records = simulate_high_fidelity_batch(
+        np.array([j[1] for j in jobs]),
+        [hs.plant_params(params) for *_, params, hs in jobs],
+        theta_d=[j[2] for j in jobs],
+        duration=cfg.spec.duration,
+        v_max=cfg.spec.v_max,
+        specs=[j[4] for j in jobs],
+    )
     out: dict[str, list] = {name: [] for name in laws}
-    for k, r in zip(keys, rows, strict=True):
-        out[k].append(r)
+    for job, r in zip(jobs, records, strict=True):
+        out[job[0]].append(_spec_row(r, spec))
     return {k: np.array(v) for k, v in out.items()}
