@@ -543,12 +543,9 @@ class HifiPlantBatch:
         return out
 
     def outputs(self) -> np.ndarray:
-        """True [alpha, theta, alpha_dot, theta_dot] of every plant, (P, 4)."""
-        return self._gather([np.matmul(g.Cy, g.x[:, :, None])[:, :, 0] for g in self._groups])
-
-    def gauge_alpha(self) -> np.ndarray:
-        """The calibrated gauges' angles (:meth:`HifiPlant.gauge_alpha`), (P,) [rad]."""
-        return self._gather([np.matmul(g.x[:, None, :], g.Cg)[:, 0, 0] for g in self._groups])
+        """(P, 5): each plant's true [alpha, theta, alpha_dot, theta_dot] (:meth:`HifiPlant.
+        outputs`) and the calibrated gauge's angle (:meth:`HifiPlant.gauge_alpha`) [rad, rad/s]."""
+        return self._gather([np.matmul(g.C, g.x[:, :, None])[:, :, 0] for g in self._groups])
 
     def advance(self, V: np.ndarray) -> None:
         """One sample period with the voltages ``V`` (P,) [V] held."""
@@ -561,8 +558,7 @@ class _PlantGroup:
 
     def __init__(self, plants: list[HifiPlant], idx: np.ndarray, dt: float) -> None:
         self.idx = idx
-        self.Cy = np.array([p.Cy for p in plants])
-        self.Cg = np.array([p.Cg for p in plants])[:, :, None]
+        self.C = np.array([np.vstack([p.Cy, p.Cg]) for p in plants])  # outputs and gauge
         self.x = np.zeros((len(plants), plants[0].n_states))
         self.linear = plants[0].is_linear
         if self.linear:

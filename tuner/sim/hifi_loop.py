@@ -287,20 +287,17 @@ def _run_samples(
     arithmetic of :class:`SampledController` (filters at rest on the first sample, V = K . e,
     the clamp with 0 V for NaN)."""
     P = plant.size
-    cols = {k: np.zeros((P, n + 1)) for k in (*_COLUMNS, "gauge_volts", "encoder_counts")}
-    cols["x"] = x_true = np.zeros((P, n + 1, 4))
+    rec = _Recorder(P, n)
     K, theta_d, v_max, f = law  # f: the coefficients of both derivative filters
     (a00, a01), (a10, a11) = f.A
     (b0, b1), d = f.B, f.D
     rest = np.linalg.solve(np.eye(2) - f.A, f.B)  # filter state at rest per unit input
-    k_a, k_t, k_ad, k_td = K.T
+    k_a, k_t, k_ad, k_td = K.T.copy()
     exact = spec.velocity == "exact"
     v_prev = np.zeros(P)
-    names = (*_COLUMNS, "gauge_volts", "encoder_counts")
     for k in range(n + 1):
-        y = plant.outputs()
-        x_true[:, k] = y
-        counts, volts, theta, alpha = sensors.read(k, plant.gauge_alpha(), y[:, 1])
+        y = plant.outputs()  # (P, 5): alpha, theta, alpha_dot, theta_dot, gauge
+        counts, volts, theta, alpha = sensors.read(k, y[:, 4], y[:, 1])
         if k == 0:  # the filters at rest at the first sample's angles
             t0, t1, a0, a1 = rest[0] * theta, rest[1] * theta, rest[0] * alpha, rest[1] * alpha
         if exact:
@@ -314,11 +311,38 @@ def _run_samples(
         v_now = np.where(v_cmd == v_cmd, v_now, 0.0)  # 0 V for NaN (SampledController.clamp)
         applied = v_now if spec.delay_samples == 0 else v_prev
         v_prev = v_now
-        values = (theta, alpha, thd, ald, v_cmd, applied, volts, counts)
-        for name, value in zip(names, values, strict=True):
-            cols[name][:, k] = value
+        rec.write(k, (theta, alpha, thd, ald, v_cmd, applied, volts, counts), y)
         if k < n:
             plant.advance(applied)
         if progress is not None and k % 1000 == 0:
             progress(k, n)
-    return cols
+    return rec.cols
+
+
+class _Recorder:
+    """The records (P, n+1) by column name (``x``: (P, n+1, 4)), filled through a buffer of
+    :attr:`BLOCK` samples (one sample's values are contiguous over the plants, a record's
+    over the samples: writing a sample straight into the records would touch P rows)."""
+
+    BLOCK = 64
+    NAMES = (*_COLUMNS, "gauge_volts", "encoder_counts")
+
+    def __init__(self, P: int, n: int) -> None:
+        self.cols = {k: np.empty((P, n + 1)) for k in self.NAMES}
+        self.cols["x"] = np.empty((P, n + 1, 4))
+        self.buf = np.empty((self.BLOCK, len(self.NAMES) + 4, P))
+        self.n = n
+
+    def write(self, k: int, values: tuple[np.ndarray, ...], y: np.ndarray) -> None:
+        """Sample ``k``: the values of :attr:`NAMES` (P,) each, the true outputs y (P, >= 4)."""
+        j = k % self.BLOCK
+        row = self.buf[j]
+        for i, v in enumerate(values):
+            row[i] = v
+        row[len(values) :] = y[:, :4].T
+        if j == self.BLOCK - 1 or k == self.n:
+            k0, m = k - j, j + 1
+            block = self.buf[:m]
+            for i, name in enumerate(self.NAMES):
+                self.cols[name][:, k0 : k0 + m] = block[:, i].T
+            self.cols["x"][:, k0 : k0 + m] = block[:, len(self.NAMES) :].transpose(2, 0, 1)
