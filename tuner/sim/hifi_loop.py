@@ -321,28 +321,29 @@ def _run_samples(
 
 class _Recorder:
     """The records (P, n+1) by column name (``x``: (P, n+1, 4)), filled through a buffer of
-    :attr:`BLOCK` samples (one sample's values are contiguous over the plants, a record's
-    over the samples: writing a sample straight into the records would touch P rows)."""
+    :attr:`BLOCK` samples per column (one sample's values are contiguous over the plants, a
+    record's over the samples: a sample written straight into the records touches P rows;
+    a block of 32 written per column costs a twentieth, measured)."""
 
-    BLOCK = 64
+    BLOCK = 32
     NAMES = (*_COLUMNS, "gauge_volts", "encoder_counts")
 
     def __init__(self, P: int, n: int) -> None:
         self.cols = {k: np.empty((P, n + 1)) for k in self.NAMES}
         self.cols["x"] = np.empty((P, n + 1, 4))
-        self.buf = np.empty((self.BLOCK, len(self.NAMES) + 4, P))
+        self.buf = np.empty((len(self.NAMES) + 4, self.BLOCK, P))
         self.n = n
 
     def write(self, k: int, values: tuple[np.ndarray, ...], y: np.ndarray) -> None:
         """Sample ``k``: the values of :attr:`NAMES` (P,) each, the true outputs y (P, >= 4)."""
         j = k % self.BLOCK
-        row = self.buf[j]
         for i, v in enumerate(values):
-            row[i] = v
-        row[len(values) :] = y[:, :4].T
+            self.buf[i, j] = v
+        c = len(values)
+        self.buf[c:, j] = y[:, :4].T
         if j == self.BLOCK - 1 or k == self.n:
             k0, m = k - j, j + 1
-            block = self.buf[:m]
             for i, name in enumerate(self.NAMES):
-                self.cols[name][:, k0 : k0 + m] = block[:, i].T
-            self.cols["x"][:, k0 : k0 + m] = block[:, len(self.NAMES) :].transpose(2, 0, 1)
+                self.cols[name][:, k0 : k0 + m] = self.buf[i, :m].T
+            for i in range(4):
+                self.cols["x"][:, k0 : k0 + m, i] = self.buf[c + i, :m].T
