@@ -2,19 +2,21 @@
 the per-plant loop it replaced (a14dc33's ``_run_samples``, kept below as the reference:
 HifiPlant.advance, Sensors.read and SampledController, one plant sample by sample).
 
-Tolerances: the linear loop to 1e-9 rad (measured: ~1e-13; the two differ only in the order
-of a few floating-point sums); with Coulomb friction to 1e-7 rad, the RK4 substeps being the
-same but numpy's tanh and summation order differing by rounding, which the friction's
-steep tanh amplifies (measured ~1e-11). A batch of P equals P batches of one exactly.
+Tolerances: 1e-9 rad on every record, with and without Coulomb friction (measured: 1e-13;
+the two differ only in the order of a few floating-point sums and in numpy's tanh against
+math.tanh: each plant keeps its own RK4 substep count, so the integrator is the same and
+its own tolerance, ~3e-6 per step on the fastest mode, does not enter). A batch of P
+equals P batches of one exactly.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
-from _shared import STABLE, STEP, TABLE1, V_MAX
+from _shared import STABLE, STEP, TABLE1, UNSTABLE, V_MAX
 
 from plant.assumed_modes import AssumedModesParams
 from plant.errors import ConfigError
@@ -24,6 +26,7 @@ from plant.sensors import Sensors, SensorSpec
 from tuner.control.cl_law import cl_law
 from tuner.control.sampled_law import SampledController
 from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity_batch
+from tuner.sim.metrics import step_metrics
 
 COLUMNS = (
     "theta_meas",
@@ -110,44 +113,53 @@ LINEAR_CASES = {
 }
 
 
-def _batch(K, cases, theta_d=STEP, duration=2.0, **kw):
+def _batch(K, cases, theta_d=STEP, duration=2.0):
+    """The batch and the reference on (spec, design) cases; K one row or one per case."""
     specs = [s for s, _ in cases]
     plants = [s.plant_params(p) for s, p in cases]
-    out = simulate_high_fidelity_batch(
-        K, plants, theta_d=theta_d, duration=duration, specs=specs, **kw
-    )
-    refs = [reference_loop(K, _plant(s, p), s, theta_d, duration) for s, p in cases]
+    out = simulate_high_fidelity_batch(K, plants, theta_d=theta_d, duration=duration, specs=specs)
+    rows = np.broadcast_to(K, (len(cases), 4))
+    refs = [
+        reference_loop(k, _plant(s, p), s, theta_d, duration)
+        for k, (s, p) in zip(rows, cases, strict=True)
+    ]
     return out, refs
 
 
 @pytest.mark.slow
 def test_batch_equals_the_per_plant_loop_linear():
-    """Mixed state sizes (3 and 5 modes, inductance), noise, quantisation, gain error, an
-    undamped plant that never settles: every record to 1e-9 rad of the reference."""
-    out, refs = _batch(K_STABLE, list(LINEAR_CASES.values()))
+    """Mixed state sizes (3 and 5 modes, inductance), noise, quantisation, gain error, and
+    an unstable plant (undamped modes under gains that destabilise the second mode: its
+    deflection grows and never settles): every record to 1e-9 rad of the reference."""
+    K = np.array([K_STABLE, K_STABLE, K_STABLE, cl_law(UNSTABLE, TABLE1).K, K_STABLE])
+    out, refs = _batch(K, list(LINEAR_CASES.values()), duration=3.0)
     for r, ref in zip(out, refs, strict=True):
         _assert_close(r, ref, 1e-9)
+    peak = [np.max(np.abs(out[3].alpha[k * 1000 : (k + 1) * 1000])) for k in (1, 2)]
+    assert peak[1] > 1.3 * peak[0]  # growing: the spillover instability
+    r = out[3]
+    m = step_metrics(r.t, r.tip, STEP, alpha=r.alpha, v_cmd=r.v_cmd, v_max=r.v_max)
+    assert m.settling_time_s == math.inf
 
 
 @pytest.mark.slow
-def test_batch_saturated_unstable_and_delay():
-    """High gains (saturated at +-v_max, diverging) and a one-sample delay, to 1e-9 rad
-    relative to the record's size (an unstable record grows without bound)."""
-    K_hot = 6.0 * K_STABLE
+def test_batch_saturated_with_delay():
+    """High gains on a large step (saturated at +-v_max for a long stretch) and a
+    one-sample delay: to 1e-9 rad of the reference, the applied voltage the clamped command
+    one sample late."""
     spec = dataclasses.replace(BASE, delay_samples=1)
     cases = [(spec, TABLE1), (dataclasses.replace(spec, seed=5), FlexibleLinkParams(K_st=1.9))]
-    out, refs = _batch(K_hot, cases, theta_d=2.0, duration=1.0)
+    out, refs = _batch(6.0 * K_STABLE, cases, theta_d=2.0, duration=1.0)
     for r, ref in zip(out, refs, strict=True):
-        assert np.all(np.abs(r.v_applied) <= V_MAX) and np.any(np.abs(r.v_cmd) > 2 * V_MAX)
-        scale = max(1.0, float(np.max(np.abs(ref["x"]))))
-        assert np.max(np.abs(r.x - ref["x"])) <= 1e-9 * scale
-        assert np.max(np.abs(r.v_applied - ref["v_applied"])) <= 1e-9 * V_MAX
+        assert np.mean(np.abs(r.v_applied) == V_MAX) > 0.05
+        _assert_close(r, ref, 1e-9)
         assert np.array_equal(r.v_applied[1:], np.clip(r.v_cmd[:-1], -V_MAX, V_MAX))
 
 
 @pytest.mark.slow
 def test_batch_with_friction_to_the_rk4_tolerance():
-    """Coulomb friction (RK4 substeps, different counts per plant) beside a linear plant."""
+    """Coulomb friction (RK4 substeps, different counts per plant) beside a linear plant:
+    the same substeps as the per-plant loop, so to 1e-9 rad (not only to RK4's tolerance)."""
     fr = dataclasses.replace(BASE, coulomb_Nm=0.02, coulomb_smoothing=0.05)
     cases = [
         (fr, TABLE1),
@@ -158,7 +170,7 @@ def test_batch_with_friction_to_the_rk4_tolerance():
     steps = {_plant(s, p).substeps(s.dt) for s, p in cases[:2]}
     assert len(steps) == 2  # the two friction plants take different substep counts
     for r, ref in zip(out, refs, strict=True):
-        _assert_close(r, ref, 1e-7)
+        _assert_close(r, ref, 1e-9)
 
 
 def test_batch_of_p_equals_p_batches_of_one():

@@ -11,9 +11,11 @@ theta_m (encoder) and alpha_m (strain gauge):
 3. the applied voltage clip(V_cmd, -v_max, v_max).
 
 :class:`SampledController` does the three steps. The rig runner (:mod:`tuner.hardware.runner`)
-and the high-fidelity loop (:func:`tuner.sim.hifi_loop.simulate_high_fidelity`) step it, and
-the tuner's sampled loop model (:mod:`tuner.sim.sampled_loop`) is built from the same filter
-matrices (:meth:`DerivativeFilter.state_space`). numpy only.
+steps it; the high-fidelity loop (:func:`tuner.sim.hifi_loop.simulate_high_fidelity_batch`)
+does the same arithmetic on arrays over a batch of plants with :class:`DerivativeFilter`'s
+matrices (tested against this class sample by sample), and the tuner's sampled loop model
+(:mod:`tuner.sim.sampled_loop`) is built from the same filter matrices
+(:meth:`DerivativeFilter.state_space`). numpy only.
 """
 
 from __future__ import annotations
