@@ -170,7 +170,8 @@ def simulate_high_fidelity_batch(
     share :data:`SHARED_FIELDS`. ``K`` is one gain row (4,) for all plants or one per plant
     (P, 4), ``theta_d`` one set-point [rad] or one per plant (P,); ``v_max`` and ``duration``
     are shared. Memory: about 110 bytes per plant and sample for the records (chunking a
-    large Monte Carlo is the caller's job).
+    large Monte Carlo is the caller's job); the results' arrays are rows of the batch's
+    arrays (keeping one result keeps its batch's records).
 
     Raises
     ------
