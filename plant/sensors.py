@@ -296,25 +296,38 @@ class SensorBatch:
         half = np.array([2.0 ** ((s.adc_bits or 1) - 1) for s in specs])
         self.code_lo, self.code_hi = -half, half - 1.0
         noise = [s.gauge_noise_V for s in specs]
-        self.noise = np.zeros((len(specs), n_samples))  # each plant's noise [V], by sample
+        self.noise = np.zeros((n_samples, len(specs)))  # each plant's noise [V], by sample
         for i, (sigma, sensors) in enumerate(zip(noise, one, strict=True)):
             if sigma > 0.0:
-                self.noise[i] = sigma * sensors.rng.standard_normal(n_samples)
+                self.noise[:, i] = sigma * sensors.rng.standard_normal(n_samples)
+        # terms that change nothing for any plant are skipped (x * 1.0 and x + 0.0 are x)
+        self._gain = bool(np.any(self.gain != 1.0))
+        self._offset = bool(np.any(self.offset != 0.0))
+        self._noise = any(sigma > 0.0 for sigma in noise)
 
     def read(
         self, k: int, alpha: np.ndarray, theta: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sample ``k`` of every plant for the true angles (P,) [rad]: (encoder counts as
-        floats, gauge volts, theta, alpha) as :class:`SensorReading` holds them."""
+        floats, gauge volts, [theta; alpha] (2, P)) as :class:`SensorReading` holds them."""
+        angles = np.empty((2, theta.shape[0]))
         counts = np.floor(theta / self.q + 0.5)
-        theta_m = (
-            counts * self.q if self._all_encoder else np.where(self.encoder, counts * self.q, theta)
-        )
-        volts = self.gain * (self._v_per_rad * alpha / INCH) + self.offset + self.noise[:, k]
+        if self._all_encoder:
+            np.multiply(counts, self.q, out=angles[0])
+        else:
+            angles[0] = np.where(self.encoder, counts * self.q, theta)
+        volts = self._v_per_rad * alpha / INCH
+        if self._gain:
+            volts = self.gain * volts
+        if self._offset:
+            volts = volts + self.offset
+        if self._noise:
+            volts = volts + self.noise[k]
         if self._any_adc:
             code = np.minimum(np.maximum(np.rint(volts / self.lsb), self.code_lo), self.code_hi)
             volts = code * self.lsb if self._all_adc else np.where(self.adc, code * self.lsb, volts)
-        return counts, volts, theta_m, INCH * volts / self._v_per_rad
+        np.divide(INCH * volts, self._v_per_rad, out=angles[1])
+        return counts, volts, angles
 
 
 # --- velocity estimate -----------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The batched high-fidelity loop (tuner.sim.hifi_loop.simulate_high_fidelity_batch) against
-the per-plant loop it replaced (a14dc33's ``_run_samples``, kept below as the reference:
-HifiPlant.advance, Sensors.read and SampledController, one plant sample by sample).
+the per-plant loop it replaced (``_run_samples`` as in a14dc33 and main 1560b02, kept below
+as the reference: HifiPlant.advance, Sensors.read and SampledController, one plant sample
+by sample).
 
 Tolerances: 1e-9 rad on every record, with and without Coulomb friction (measured: 1e-13;
 the two differ only in the order of a few floating-point sums and in numpy's tanh against
@@ -41,7 +42,7 @@ K_STABLE = cl_law(STABLE, TABLE1).K
 
 
 def reference_loop(K, plant: HifiPlant, spec: HifiSpec, theta_d, duration, v_max=V_MAX):
-    """a14dc33's per-plant loop (simulate_high_fidelity + _run_samples), columns by name."""
+    """The old per-plant loop (simulate_high_fidelity + _run_samples), columns by name."""
     n = round(duration / spec.dt)
     sensors = Sensors(spec.sensors, plant.L_link, seed=spec.seed)
     ctrl = SampledController(
@@ -257,3 +258,13 @@ def test_hifi_spec_rows_batch_each_case_as_alone():
         ]
         assert rows[name].shape == (2 * 3, len(want[0]))
         np.testing.assert_array_equal(rows[name], np.array(want))
+
+
+def test_batch_with_exact_velocities_and_ideal_sensors():
+    """velocity = "exact" (the law reads the true rates), one plant with ideal sensors."""
+    spec = dataclasses.replace(BASE, velocity="exact")
+    cases = [(spec, TABLE1), (HifiSpec.ideal(n_modes=2), FlexibleLinkParams(K_st=1.5))]
+    out, refs = _batch(K_STABLE, cases, duration=0.5)
+    for r, ref in zip(out, refs, strict=True):
+        _assert_close(r, ref, 1e-9)
+        assert np.array_equal(r.theta_dot_est, r.x[:, 3])

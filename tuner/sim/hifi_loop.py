@@ -291,6 +291,7 @@ def _run_samples(
     rec = _Recorder(P, n)
     K, theta_d, v_max, f = law  # f: the coefficients of both derivative filters
     (a00, a01), (a10, a11) = f.A
+    assert a01 == 1.0 and a11 == 0.0  # transposed direct form II (DerivativeFilter.state_space)
     (b0, b1), d = f.B, f.D
     rest = np.linalg.solve(np.eye(2) - f.A, f.B)  # filter state at rest per unit input
     k_a, k_t, k_ad, k_td = K.T.copy()
@@ -298,21 +299,21 @@ def _run_samples(
     v_prev = np.zeros(P)
     for k in range(n + 1):
         y = plant.outputs()  # (P, 5): alpha, theta, alpha_dot, theta_dot, gauge
-        counts, volts, theta, alpha = sensors.read(k, y[:, 4], y[:, 1])
-        if k == 0:  # the filters at rest at the first sample's angles
-            t0, t1, a0, a1 = rest[0] * theta, rest[1] * theta, rest[0] * alpha, rest[1] * alpha
+        counts, volts, u = sensors.read(k, y[:, 4], y[:, 1])  # u: measured [theta; alpha]
+        if k == 0:  # both filters at rest at the first sample's angles
+            s0, s1 = rest[0] * u, rest[1] * u
         if exact:
-            thd, ald = y[:, 3], y[:, 2]
-        else:  # y = C s + D u, s+ = A s + B u with C = [1, 0] (DerivativeFilter.step)
-            thd, ald = t0 + d * theta, a0 + d * alpha
-            t0, t1 = a00 * t0 + a01 * t1 + b0 * theta, a10 * t0 + a11 * t1 + b1 * theta
-            a0, a1 = a00 * a0 + a01 * a1 + b0 * alpha, a10 * a0 + a11 * a1 + b1 * alpha
-        v_cmd = alpha * k_a + (theta - theta_d) * k_t + ald * k_ad + thd * k_td
+            vel = y[:, 3:1:-1].T  # [theta_dot; alpha_dot]
+        else:  # y = C s + D u, s+ = A s + B u with C = [1, 0], A = [[a00, 1], [a10, 0]]
+            vel = s0 + d * u
+            s0, s1 = a00 * s0 + s1 + b0 * u, a10 * s0 + b1 * u
+        theta, alpha = u
+        v_cmd = alpha * k_a + (theta - theta_d) * k_t + vel[1] * k_ad + vel[0] * k_td
         v_now = np.minimum(np.maximum(v_cmd, -v_max), v_max)
         v_now = np.where(v_cmd == v_cmd, v_now, 0.0)  # 0 V for NaN (SampledController.clamp)
         applied = v_now if spec.delay_samples == 0 else v_prev
         v_prev = v_now
-        rec.write(k, (theta, alpha, thd, ald, v_cmd, applied, volts, counts), y)
+        rec.write(k, (u, vel, v_cmd, applied, volts, counts), y)
         if k < n:
             plant.advance(applied)
         if progress is not None and k % 1000 == 0:
@@ -336,15 +337,18 @@ class _Recorder:
         self.n = n
 
     def write(self, k: int, values: tuple[np.ndarray, ...], y: np.ndarray) -> None:
-        """Sample ``k``: the values of :attr:`NAMES` (P,) each, the true outputs y (P, >= 4)."""
+        """Sample ``k``: the values of :attr:`NAMES` in order, each (P,) or a few of them
+        stacked (m, P); the true outputs y (P, >= 4)."""
         j = k % self.BLOCK
-        for i, v in enumerate(values):
-            self.buf[i, j] = v
-        c = len(values)
-        self.buf[c:, j] = y[:, :4].T
+        i = 0
+        for v in values:
+            m = 1 if v.ndim == 1 else v.shape[0]
+            self.buf[i : i + m, j] = v
+            i += m
+        self.buf[i:, j] = y[:, :4].T
         if j == self.BLOCK - 1 or k == self.n:
             k0, m = k - j, j + 1
-            for i, name in enumerate(self.NAMES):
-                self.cols[name][:, k0 : k0 + m] = self.buf[i, :m].T
-            for i in range(4):
-                self.cols["x"][:, k0 : k0 + m, i] = self.buf[c + i, :m].T
+            for c, name in enumerate(self.NAMES):
+                self.cols[name][:, k0 : k0 + m] = self.buf[c, :m].T
+            for c in range(4):
+                self.cols["x"][:, k0 : k0 + m, c] = self.buf[i + c, :m].T
