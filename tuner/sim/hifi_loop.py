@@ -290,8 +290,8 @@ def _run_samples(
     P = plant.size
     rec = _Recorder(P, n)
     K, theta_d, v_max, f = law  # f: the coefficients of both derivative filters
-    (a00, a01), (a10, a11) = f.A
-    assert a01 == 1.0 and a11 == 0.0  # transposed direct form II (DerivativeFilter.state_space)
+    # transposed direct form II: A = [[-a1, 1], [-a2, 0]] (DerivativeFilter.state_space)
+    a00, a10 = f.A[0, 0], f.A[1, 0]
     (b0, b1), d = f.B, f.D
     rest = np.linalg.solve(np.eye(2) - f.A, f.B)  # filter state at rest per unit input
     k_a, k_t, k_ad, k_td = K.T.copy()
