@@ -158,7 +158,7 @@ def test_batch_saturated_with_delay():
 
 
 @pytest.mark.slow
-def test_batch_with_friction_to_the_rk4_tolerance():
+def test_batch_with_friction_equals_the_per_plant_loop():
     """Coulomb friction (RK4 substeps, different counts per plant) beside a linear plant:
     the same substeps as the per-plant loop, so to 1e-9 rad (not only to RK4's tolerance)."""
     fr = dataclasses.replace(BASE, coulomb_Nm=0.02, coulomb_smoothing=0.05)
