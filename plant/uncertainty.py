@@ -132,8 +132,11 @@ def sobol_points(d: int, n: int, seed: int) -> np.ndarray:
     stored in the cache folder (:func:`plant._io.cache_dir`, keyed by d, n, the seed and the
     scipy and numpy versions) and read from there by the next run. A missing, unreadable or
     malformed cache file is drawn again; a cache folder that cannot be written is skipped.
+    Only an integer seed is cached (``None`` draws fresh points every call, as scipy does).
     """
-    path = _sobol_file(d, n, seed)
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        return _draw_sobol(d, n, seed)
+    path = _sobol_file(d, n, int(seed))
     with contextlib.suppress(ConfigError, ValueError, OSError):
         pts = np.load(io.BytesIO(read_bytes(path, "sample cache")), allow_pickle=False)
         if pts.shape == (n, d) and pts.dtype == np.float64 and ((pts >= 0) & (pts < 1)).all():

@@ -149,6 +149,15 @@ def test_a_bad_sobol_cache_file_is_drawn_again(
     assert np.array_equal(np.load(path), ref)  # and stored again
 
 
+def test_sobol_points_cache_only_integer_seeds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path))
+    a, b = sobol_points(3, 8, None), sobol_points(3, 8, None)  # type: ignore[arg-type]
+    assert not np.array_equal(a, b) and not (tmp_path / "samples").exists()
+    assert np.array_equal(sobol_points(3, 8, np.int64(4)), _scipy_sobol(3, 8, 4))
+
+
 def test_sobol_points_without_a_writable_cache(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
