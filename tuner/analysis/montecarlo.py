@@ -34,15 +34,21 @@ from plant._io import atomic_write_bytes, atomic_write_json
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES
 from plant.resources import require_memory
-from plant.uncertainty import LOOP_PARAM_NAMES, Scenario, UncertaintyBox
+from plant.uncertainty import LOOP_PARAM_NAMES, UncertaintyBox
 from plant.validation import probability, whole
 from tuner.analysis import defaults
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.montecarlo import plot_ecdf, plot_histograms, plot_yield
-from tuner.progress import counting, format_yield, shows_bars
+from tuner.progress import format_yield
 from tuner.sim.closed_loop import DESIGN_MODEL_LABEL, SimulationSpec, batch_backend
 from tuner.sim.metrics import METRIC_NAMES, metric_summary
-from tuner.sim.parallel import DEFAULT_TASK_SIZE, Executor, SerialExecutor, evaluate_metrics
+from tuner.sim.parallel import (
+    Executor,
+    MetricsTask,
+    SerialExecutor,
+    run_metrics_task,
+    stream_chunks,
+)
 from tuner.sim.sampled_loop import LoopModel, discretise
 from tuner.sim.validation_cases import iid_unit_samples
 from tuner.tuning.specification import SPEC_COLUMNS, Specification, spec_rows
@@ -52,12 +58,15 @@ __all__ = [
     "DEFAULT_SAMPLES",
     "DEFAULT_SEED",
     "MONTE_CARLO_BYTES_PER_SAMPLE",
+    "MONTE_CARLO_CHUNK",
     "Candidate",
     "ControllerResult",
+    "MonteCarloChunk",
     "MonteCarloResult",
     "box_matrix",
     "require_monte_carlo_memory",
     "run_monte_carlo",
+    "run_monte_carlo_chunk",
     "summary_markdown",
     "verdict_line",
     "violation_bound",
@@ -69,8 +78,10 @@ Progress = Callable[[str], None]
 DEFAULT_SAMPLES = defaults.MONTE_CARLO_SAMPLES
 DEFAULT_SEED = defaults.MONTE_CARLO_SEED
 DEFAULT_CONFIDENCE = defaults.MONTE_CARLO_CONFIDENCE
-SAMPLED_CHUNK = 256
-"""Plants simulated together on the sampled loop (bounds the records held at once)."""
+MONTE_CARLO_CHUNK = 256
+"""Plants per chunk of a validation (one task of the executor; bounds the records held at
+once). The plants of a chunk are rows of the run's iid points, so the result is the same for
+any chunk size and executor."""
 MONTE_CARLO_BYTES_PER_SAMPLE = 1024
 """Memory of a validation per sample and per controller [bytes]: the arrays that live for
 the whole run (unit points and parameter rows, 8 x (d + 11) bytes; per controller the tiled
@@ -313,20 +324,24 @@ def run_monte_carlo(
     confidence: float = DEFAULT_CONFIDENCE,
     executor: Executor | None = None,
     jit: bool = True,
+    chunk: int = MONTE_CARLO_CHUNK,
     progress: Progress = lambda _: None,
 ) -> MonteCarloResult:
     """Validate every candidate on the same ``samples`` iid plants of ``box`` against
     ``specification`` (default: ``Specification()``), on the sampled ``loop`` or (None) the
-    design model run by ``executor`` (module docstring); :class:`ConfigError` for bad
-    arguments (:func:`_checked_run`)."""
+    design model (module docstring), in chunks of ``chunk`` plants on ``executor`` (default:
+    this process; the numbers do not depend on ``chunk`` nor on the executor);
+    :class:`ConfigError` for bad arguments (:func:`_checked_run`)."""
     spec = specification or Specification()
     samples, confidence = _checked_run(candidates, samples, confidence)
+    chunk = whole("chunk", chunk, lo=1)
     unit = iid_unit_samples(box.dimension, samples, seed)
     executor = executor or SerialExecutor()
-    where, backend, model = (
-        (executor.describe(), batch_backend(candidates[0].spec, jit), DESIGN_MODEL_LABEL)
+    where = executor.describe()
+    backend, model = (
+        (batch_backend(candidates[0].spec, jit), DESIGN_MODEL_LABEL)
         if loop is None
-        else ("this process", "numpy", loop.label)
+        else ("numpy", loop.label)
     )
     progress(
         f"validate: {samples} iid samples (seed {seed}) x {len(candidates)} controller(s), "
@@ -335,10 +350,17 @@ def run_monte_carlo(
     t0 = time.perf_counter()
     P = box_matrix(box, unit)
     columns = METRIC_NAMES if loop is None else SPEC_COLUMNS
-    if loop is None:
-        metrics = _simulate(candidates, P, executor, jit, progress)
-    else:
-        metrics = _simulate_sampled(candidates, box.scenarios_at_unit(unit), loop, spec, progress)
+    metrics = _simulate_chunks(
+        candidates,
+        box,
+        unit,
+        loop,
+        spec,
+        executor=executor,
+        jit=jit,
+        chunk=chunk,
+        progress=progress,
+    )
     elapsed = time.perf_counter() - t0
     results = {
         c.name: _controller_result(c, metrics[c.name], columns, spec, confidence, progress)
@@ -362,33 +384,74 @@ def run_monte_carlo(
     )
 
 
-def _simulate_sampled(
+@dataclass(frozen=True)
+class MonteCarloChunk:
+    """A picklable chunk of a validation: every candidate on the plants at the unit-cube
+    points ``unit`` (a row range of the run's iid points), on the sampled ``loop`` or (None)
+    the design model, judged columns as :func:`run_monte_carlo_chunk` returns them."""
+
+    candidates: tuple[Candidate, ...]
+    box: UncertaintyBox
+    unit: np.ndarray
+    loop: LoopModel | None
+    specification: Specification
+    jit: bool = True
+
+
+def run_monte_carlo_chunk(task: MonteCarloChunk) -> dict[str, np.ndarray]:
+    """One chunk (in any process): per candidate, the metric rows of its plants. On the
+    sampled loop the worst over the spec's steps of :data:`~tuner.tuning.specification.
+    SPEC_COLUMNS` (the records of :func:`~tuner.tuning.specification.spec_rows`, the tune's
+    hold-out check); on the design model :data:`~tuner.sim.metrics.METRIC_NAMES` of the
+    experiment's step (:func:`~tuner.sim.parallel.run_metrics_task`). Each plant's row
+    depends on that plant only, so the rows do not depend on how the run is cut."""
+    out: dict[str, np.ndarray] = {}
+    if task.loop is None:
+        P = box_matrix(task.box, task.unit)
+        for c in task.candidates:
+            out[c.name] = run_metrics_task(MetricsTask(K=c.law.K, P=P, spec=c.spec, jit=task.jit))
+        return out
+    plants = discretise(task.box.scenarios_at_unit(task.unit), task.loop)
+    steps, n = len(task.specification.steps_deg), task.unit.shape[0]
+    for c in task.candidates:
+        rows = spec_rows(
+            c.law.K, plants, task.specification, duration=c.spec.duration, v_max=c.spec.v_max
+        )
+        with np.errstate(invalid="ignore"):
+            out[c.name] = rows.reshape(steps, n, -1).max(axis=0)
+    return out
+
+
+def _simulate_chunks(
     candidates: Sequence[Candidate],
-    scenarios: list[Scenario],
-    loop: LoopModel,
+    box: UncertaintyBox,
+    unit: np.ndarray,
+    loop: LoopModel | None,
     spec: Specification,
+    *,
+    executor: Executor,
+    jit: bool,
+    chunk: int,
     progress: Progress,
 ) -> dict[str, np.ndarray]:
-    """Per candidate and plant, the worst over the spec's steps of the exact metrics
-    (:data:`~tuner.tuning.specification.SPEC_COLUMNS`) on the sampled ``loop``: the records of
-    :func:`~tuner.tuning.specification.spec_rows` (the tune's hold-out check), in chunks of
-    :data:`SAMPLED_CHUNK` plants."""
-    plants = discretise(scenarios, loop)
-    n, steps = len(scenarios), len(spec.steps_deg)
-    metrics: dict[str, np.ndarray] = {}
-    with counting(progress, n * len(candidates), "validate: plants") as advance:
-        for c in candidates:
-            parts = []
-            for start in range(0, n, SAMPLED_CHUNK):
-                idx = np.arange(start, min(start + SAMPLED_CHUNK, n))
-                rows = spec_rows(
-                    c.law.K, plants.subset(idx), spec, duration=c.spec.duration, v_max=c.spec.v_max
-                )
-                with np.errstate(invalid="ignore"):
-                    parts.append(rows.reshape(steps, idx.size, -1).max(axis=0))
-                advance(idx.size)
-            metrics[c.name] = np.vstack(parts)
-    return metrics
+    """Metric rows of every candidate on the plants at ``unit``: :class:`MonteCarloChunk`
+    tasks of ``chunk`` consecutive rows on ``executor``, streamed back and put together in
+    row order (:func:`~tuner.sim.parallel.stream_chunks`)."""
+    n = unit.shape[0]
+    starts = range(0, n, chunk)
+    tasks = [
+        MonteCarloChunk(tuple(candidates), box, unit[s : s + chunk], loop, spec, jit)
+        for s in starts
+    ]
+    sizes = [t.unit.shape[0] for t in tasks]
+    parts: dict[str, list[np.ndarray]] = {c.name: [] for c in candidates}
+    desc = f"validate: plants x {len(candidates)} controller(s)"
+    for result in stream_chunks(
+        run_monte_carlo_chunk, tasks, sizes, executor=executor, progress=progress, desc=desc
+    ):
+        for name, rows in result.items():
+            parts[name].append(rows)
+    return {name: np.vstack(rows) for name, rows in parts.items()}
 
 
 def _checked_run(
@@ -410,58 +473,6 @@ def _check_candidates(candidates: Sequence[Candidate]) -> None:
     names = [c.name for c in candidates]
     if len(set(names)) != len(names):
         raise ConfigError(f"controllers: names must be distinct, got {names}")
-
-
-def _simulate(
-    candidates: Sequence[Candidate],
-    P: np.ndarray,
-    executor: Executor,
-    jit: bool,
-    progress: Progress,
-) -> dict[str, np.ndarray]:
-    """Metrics (N, len(METRIC_NAMES)) of every candidate on the plants ``P`` (N, 11).
-
-    One call per distinct experiment (usually one), all controllers' rows together, so the
-    workers stay busy across controllers.
-    """
-    n = P.shape[0]
-    metrics: dict[str, np.ndarray] = {}
-    by_spec: dict[SimulationSpec, list[Candidate]] = {}
-    for c in candidates:
-        by_spec.setdefault(c.spec, []).append(c)
-    with counting(progress, n * len(candidates), "validate: simulations") as advance:
-        for spec, group in by_spec.items():
-            K = np.vstack([np.tile(c.law.K, (n, 1)) for c in group])
-            M = evaluate_metrics(
-                K,
-                np.tile(P, (len(group), 1)),
-                spec,
-                executor=executor,
-                jit=jit,
-                progress=_task_counter(progress, advance, n * len(group)),
-            )
-            for i, c in enumerate(group):
-                metrics[c.name] = M[i * n : (i + 1) * n]
-    return metrics
-
-
-def _task_counter(
-    progress: Progress, advance: Callable[..., None], rows: int
-) -> Callable[[str], None]:
-    """The executor's progress callable for ``rows`` simulations in tasks of
-    :data:`~tuner.sim.parallel.DEFAULT_TASK_SIZE`: each finished task advances the bar by its
-    rows; its ``"k/n tasks done"`` line is passed on only when no bar shows the count."""
-    left = rows
-
-    def task_done(msg: str) -> None:
-        nonlocal left
-        step = min(DEFAULT_TASK_SIZE, left)
-        left -= step
-        advance(step)
-        if not shows_bars(progress):
-            progress(msg)
-
-    return task_done
 
 
 def _controller_result(

@@ -363,10 +363,8 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
     from tuner.sim.parallel import make_executor
     from tuner.tuning.config import montecarlo_settings
 
-    if args.fidelity != "design":  # flags only the design model's validation uses
-        for flag in ("workers", "scheduler") + (("compare",) if args.fidelity == "high" else ()):
-            if getattr(args, flag):
-                raise ConfigError(f"--{flag}: only with --fidelity design")
+    if args.fidelity == "high" and args.compare:
+        raise ConfigError("--compare: only with --fidelity sampled or design")
     loaded, cfg, box, out = _gains_inputs(args)
     mc_table = montecarlo_settings(cfg.document["montecarlo"])
     for key in ("samples", "seed", "confidence"):

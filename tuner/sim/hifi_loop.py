@@ -16,7 +16,7 @@ The experiment (modes, rate, sensors, filters, friction, inductance, seed) is a
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +29,7 @@ from plant.sensors import Sensors
 from tuner.control.sampled_law import SampledController
 from tuner.sim.closed_loop import StateAngles, sampled_step
 
-__all__ = ["HifiResult", "simulate_high_fidelity"]
+__all__ = ["HifiResult", "simulate_high_fidelity", "simulate_high_fidelity_batch"]
 
 
 @dataclass(frozen=True)
@@ -201,3 +201,25 @@ def _run_samples(
         spec=spec,
         **cols,
     )
+
+
+# stand-in: replaced by wt-hifi's batch at merge
+def simulate_high_fidelity_batch(
+    K: np.ndarray,
+    plants: Sequence[AssumedModesParams | HifiPlant],
+    *,
+    theta_d: float,
+    duration: float,
+    v_max: float,
+    specs: Sequence[HifiSpec],
+    gauge_lengths: Sequence[float | None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[HifiResult]:
+    """:func:`simulate_high_fidelity` of every plant with its own spec (and gauge length)."""
+    lengths = [None] * len(plants) if gauge_lengths is None else list(gauge_lengths)
+    return [
+        simulate_high_fidelity(
+            K, p, theta_d=theta_d, duration=duration, v_max=v_max, spec=s, gauge_length=g
+        )
+        for p, s, g in zip(plants, specs, lengths, strict=True)
+    ]

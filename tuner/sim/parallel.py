@@ -21,6 +21,7 @@ Executors:
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import multiprocessing
 import os
@@ -35,6 +36,7 @@ import numpy as np
 
 from plant.errors import ConfigError, SolverError
 from plant.validation import whole
+from tuner.progress import counting, shows_bars
 from tuner.sim.closed_loop import SimulationSpec, batch_backend, simulate_metrics
 from tuner.sim.metrics import METRIC_NAMES
 
@@ -51,6 +53,7 @@ __all__ = [
     "process_pool",
     "run_metrics_task",
     "stop_workers",
+    "stream_chunks",
 ]
 
 DEFAULT_TASK_SIZE = 500
@@ -113,6 +116,18 @@ class Executor:
         """``[fn(x) for x in items]``, possibly elsewhere; ``progress`` after each result."""
         raise NotImplementedError
 
+    def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        """``fn(x) for x in items`` as a stream in the items' order, with at most
+        :meth:`window` items submitted and not yet consumed (memory bounded whatever the
+        number of items). Default: :meth:`map` one window at a time."""
+        step = self.window()
+        for s in range(0, len(items), step):
+            yield from self.map(fn, items[s : s + step])
+
+    def window(self) -> int:
+        """Items in flight at most in :meth:`imap`: two per worker (one running, one queued)."""
+        return 2 * max(1, self.workers)
+
     def close(self) -> None:
         """Release workers or connections (idempotent)."""
 
@@ -147,6 +162,9 @@ class SerialExecutor(Executor):
             _report(progress, k, len(items))
         return out
 
+    def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        return (fn(item) for item in items)
+
 
 def _warm_worker() -> None:
     """Pool initializer: import the simulation stack before the first task arrives."""
@@ -178,6 +196,13 @@ def process_pool(**kwargs: Any) -> Iterator[ProcessPoolExecutor]:
             stop_workers(pool)
         raise
     pool.shutdown(wait=True)
+
+
+_BROKEN_POOL = (
+    "local process pool: a worker process died (out of memory, or a script that starts "
+    "cltune work at import time: guard it with if __name__ == '__main__':); retry with "
+    "workers = 1"
+)
 
 
 class LocalPoolExecutor(Executor):
@@ -217,12 +242,29 @@ class LocalPoolExecutor(Executor):
             raise
         except BrokenProcessPool:
             self.close()
-            raise SolverError(
-                "local process pool: a worker process died (out of memory, or a script that "
-                "starts cltune work at import time: guard it with "
-                "if __name__ == '__main__':); retry with workers = 1"
-            ) from None
+            raise SolverError(_BROKEN_POOL) from None
         return out
+
+    def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        if len(items) <= 1:
+            yield from SerialExecutor().imap(fn, items)
+            return
+        try:
+            pending: collections.deque[Any] = collections.deque()
+            for item in items:
+                pending.append(self._ensure().submit(fn, item))
+                if len(pending) >= self.window():
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        except KeyboardInterrupt:  # Ctrl-C or a stop signal: do not wait for the workers
+            if self._pool is not None:
+                stop_workers(self._pool)
+                self._pool = None
+            raise
+        except BrokenProcessPool:
+            self.close()
+            raise SolverError(_BROKEN_POOL) from None
 
     def close(self) -> None:
         if self._pool is not None:
@@ -275,6 +317,15 @@ class DaskExecutor(Executor):
             out.append(fut.result())
             _report(progress, k, len(items))
         return out
+
+    def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        pending: collections.deque[Any] = collections.deque()
+        for item in items:
+            pending.append(self.client.submit(fn, item, pure=False))
+            if len(pending) >= self.window():
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
     def close(self) -> None:
         if self._owns_client and self.client is not None:
@@ -337,3 +388,28 @@ def evaluate_metrics(
     if out.shape != (n, len(METRIC_NAMES)):  # pragma: no cover - a broken worker
         raise ConfigError(f"executor returned {out.shape}, expected {(n, len(METRIC_NAMES))}")
     return out
+
+
+def stream_chunks(
+    fn: Callable[[Any], Any],
+    tasks: Sequence[Any],
+    sizes: Sequence[int],
+    *,
+    executor: Executor | None = None,
+    progress: Progress = lambda _: None,
+    desc: str = "chunks",
+) -> Iterator[Any]:
+    """``fn(task)`` of every task on ``executor`` (default: in this process), streamed in the
+    tasks' order (:meth:`Executor.imap`: at most a window of results held), one bar of
+    ``sum(sizes)`` units (:func:`tuner.progress.counting`) advanced by ``sizes[i]`` when
+    chunk i is in. The caller reduces the results in that order, so the outcome depends
+    only on the tasks (how the work is cut), never on the executor."""
+    if len(sizes) != len(tasks):  # pragma: no cover - a caller's bug
+        raise ConfigError(f"sizes: expected {len(tasks)} entries, got {len(sizes)}")
+    ex = executor or SerialExecutor()
+    with counting(progress, int(sum(sizes)), desc) as advance:
+        for k, (size, result) in enumerate(zip(sizes, ex.imap(fn, tasks), strict=True), 1):
+            advance(int(size))
+            if not shows_bars(progress):
+                _report(progress, k, len(tasks))
+            yield result
