@@ -299,7 +299,10 @@ def test_validate_with_compare(files, tmp_path, capsys):
         (["--compare", "nowhere.json"], "nowhere.json: gains file not found"),
         (["--compare", "paper", "paper"], "--compare: 'paper' is given twice"),
         (["--fidelity", "design", "--workers", "0"], "--workers: expected a whole number >= 1"),
-        (["--fidelity", "high", "--compare", "lqr"], "--compare: only with --fidelity design"),
+        (
+            ["--fidelity", "high", "--compare", "lqr"],
+            "--compare: only with --fidelity sampled or design",
+        ),
     ],
 )
 def test_validate_errors(files, tmp_path, capsys, extra, match):
@@ -503,16 +506,6 @@ def test_validate_high_fidelity_reports_the_yield_and_its_bound(files, tmp_path,
     assert doc["verdict"]["yield"] == pytest.approx(2 / 3)
     assert doc["verdict"]["bound"] == pytest.approx(eps, rel=1e-6)
     assert doc["confidence"] == 0.9 and doc["limits"]["settling_s_max"] == 2.325
-
-
-@pytest.mark.parametrize("flag", [["--workers", "2"], ["--scheduler", "tcp://h:8786"]])
-def test_validate_high_fidelity_refuses_the_parallel_flags(files, tmp_path, capsys, flag):
-    # the high-fidelity cases run in this process: these flags were dropped without a word
-    argv = ["validate", str(files / "stable.json"), "--fidelity", "high", *flag]
-    code = main([*argv, "--out", str(tmp_path / "o")])
-    assert code == 2
-    _one_line_error(capsys, "validate", f"{flag[0]}: only with --fidelity design")
-    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow

@@ -60,7 +60,7 @@ def test_validate_high_fidelity_writes_its_files(loaded, tmp_path):
     summary = validate_high_fidelity(
         loaded, box=box, samples=3, seed=7, spec=spec, out=tmp_path, progress=lines.append
     )
-    assert len(lines) == 4 and "nominal" in lines[0]
+    assert lines == ["  1/1 tasks done"]  # one chunk of the 4 cases
     assert (tmp_path / HIFI_FIGURE).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / HIFI_SUMMARY).read_text().splitlines()[2] == (
         f"**{summary['verdict']['line']}**"

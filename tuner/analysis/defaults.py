@@ -16,6 +16,7 @@ __all__ = [
     "CERTIFICATE_VALIDATION_SAMPLES",
     "CERTIFICATE_VALIDATION_SEED",
     "CERTIFY_MODELS",
+    "HIFI_DEFAULT_SAMPLES",
     "MONTE_CARLO_CONFIDENCE",
     "MONTE_CARLO_SAMPLES",
     "MONTE_CARLO_SEED",
@@ -24,6 +25,7 @@ __all__ = [
     "PARETO_POINTS",
     "ROA_DECAY",
     "SDP_SOLVERS",
+    "samples_for_bound",
 ]
 
 # --------------------------------------------------------------------------- certificates
@@ -47,12 +49,32 @@ ROA_DECAY = 0.01
 _MONTECARLO = default_config_document()["montecarlo"]
 MONTE_CARLO_SAMPLES: int = _MONTECARLO["samples"]
 """Default number of iid plants of a validation: the default study's ``[montecarlo]``
-table (``tuner/tuning/default_study.toml``, the one source of these three numbers)."""
+table (``tuner/tuning/default_study.toml``, the one source of these three numbers). The
+rule: enough plants for the bound it prints, 0 violations at the default confidence (99 %)
+bounding the violation probability by 0.1 % (``samples_for_bound(0.001, 0.99)`` = 4603,
+rounded up to 5000)."""
 MONTE_CARLO_SEED: int = _MONTECARLO["seed"]
 """Default seed of those plants (differs from the tune's seeds), from the same table."""
 MONTE_CARLO_CONFIDENCE: float = _MONTECARLO["confidence"]
 """Default confidence of the Clopper-Pearson bound on the violation probability, from the
 same table."""
+
+HIFI_DEFAULT_SAMPLES = 500
+"""Default number of iid plants of ``validate --fidelity high``: 0 violations at 99 %
+confidence bound the violation probability by 1 % (``samples_for_bound(0.01, 0.99)`` = 459,
+rounded up to 500); fewer than the sampled loop's :data:`MONTE_CARLO_SAMPLES` while the
+high-fidelity loop costs ~0.1-0.2 s per plant (until it is batched)."""
+
+
+def samples_for_bound(bound: float, confidence: float) -> int:
+    """The fewest iid plants for which 0 violations bound the violation probability by
+    ``bound`` at ``confidence``: the smallest N with 1 - (1 - confidence)^(1/N) <= bound,
+    N = ceil(ln(1 - confidence) / ln(1 - bound)) (the zero-violation case of
+    :func:`tuner.analysis.montecarlo.violation_bound`)."""
+    import math
+
+    return math.ceil(math.log1p(-confidence) / math.log1p(-bound) - 1e-9)
+
 
 # --------------------------------------------------------------------------- Pareto fronts
 PARETO_ALPHA_LIMITS: tuple[float, ...] = (12.0, 10.0, 8.0, 6.0, 4.0, 3.0, 2.0)

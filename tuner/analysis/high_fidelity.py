@@ -40,8 +40,10 @@ of the design-model validation), both in the verdict and in :func:`hifi_markdown
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -59,37 +61,57 @@ from tuner.control.gains_file import LoadedGains
 from tuner.control.linear_law import LinearLaw
 from tuner.plots.common import save_figure
 from tuner.plots.high_fidelity import plot_hifi_compare
-from tuner.progress import counting, format_yield, shows_bars
-from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate
-from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity
+from tuner.progress import format_yield
+from tuner.sim.closed_loop import SimulationResult, SimulationSpec, simulate_batch
+from tuner.sim.hifi_loop import HifiResult, simulate_high_fidelity_batch
 from tuner.sim.metrics import METRIC_NAMES, StepMetrics, metric_summary, step_metrics
+from tuner.sim.parallel import Executor, stream_chunks
 from tuner.sim.sampled_loop import LoopModel, discretise, spectral_radius
-from tuner.sim.validation_cases import Case, case_spec, validation_cases
+from tuner.sim.validation_cases import Case, case_spec, iid_unit_samples
 from tuner.tuning.specification import Specification
 
 __all__ = [
     "HIFI_BYTES_PER_CASE_SAMPLE",
+    "HIFI_BYTES_PER_RECORD",
+    "HIFI_CHUNK",
     "HIFI_FIGURE",
     "HIFI_METRICS",
     "HIFI_SUMMARY",
+    "HIFI_TRACES",
+    "HIFI_TRACES_IN_FLIGHT",
+    "HifiChunk",
     "hifi_label",
     "hifi_markdown",
     "hifi_metrics",
     "linear_loop_of",
     "require_hifi_memory",
+    "run_hifi_chunk",
     "validate_high_fidelity",
 ]
 
+HIFI_CHUNK = 16
+"""Cases per chunk (one task of the executor) of a high-fidelity validation."""
+HIFI_TRACES = 32
+"""Box samples whose traces a high-fidelity validation keeps for its figure: the worst ones
+(failing first, then the slowest to settle); every case's record is kept."""
 TABLE_ROWS = 32
 """Most cases :func:`hifi_markdown` lists one by one (beyond: the failing ones only)."""
 
 HIFI_BYTES_PER_CASE_SAMPLE = 320
-"""Memory of a high-fidelity validation per case and per sample of its record [bytes] (the
-records of every case are kept for the figure and the file).
+"""Memory of a high-fidelity validation per case whose traces are held and per sample of
+its record [bytes]: the traces of the nominal case and the :data:`HIFI_TRACES` worst samples
+(the figure's) and those of the chunks in flight (:data:`HIFI_TRACES_IN_FLIGHT`).
 
 Measured once as the peak RSS of ``cltune validate --fidelity high`` (default 4 s step at
 1 ms, 4001 samples per record): 185 MiB at 2 box samples, 230 MiB at 40, 1.19 MB per case,
 298 bytes per sample; rounded up to 320."""
+HIFI_BYTES_PER_RECORD = 8192
+"""Memory per case of its record (metrics dicts, check, changed parameters; kept for the
+file) [bytes]: an estimate (about 1.5 kB of JSON per record, Python's dicts a few times
+that), not a measurement."""
+HIFI_TRACES_IN_FLIGHT = 4 * HIFI_CHUNK
+"""Cases whose traces are held besides the kept ones: the chunk being reduced and the
+finished chunks waiting in the executor's window (two per worker of a 2-core machine)."""
 HIFI_METRICS = "hifi_metrics.json"
 HIFI_FIGURE = "hifi_compare.png"
 HIFI_SUMMARY = "hifi_summary.md"
@@ -172,6 +194,8 @@ def validate_high_fidelity(
     limits: Specification | None = None,
     confidence: float = DEFAULT_CONFIDENCE,
     margins: dict[str, Any] | None = None,
+    executor: Executor | None = None,
+    chunk: int = HIFI_CHUNK,
 ) -> dict[str, Any]:
     """Run the gains on the high-fidelity loop and on the design model, nominal + samples,
     and decide pass or fail (module docstring).
@@ -187,6 +211,10 @@ def validate_high_fidelity(
     (None: only stability and settling). ``confidence``: of the failure-probability bound.
     ``margins``: the gains' margins on the loop that runs over the same plants
     (:func:`tuner.analysis.margin_study.margin_summary`), written and shown after the table.
+    ``executor``: where the :class:`HifiChunk` tasks of ``chunk`` cases run (default: this
+    process); the result does not depend on it nor on ``chunk``. Every case's record is kept;
+    the traces only of the nominal case and the :data:`HIFI_TRACES` worst samples (the
+    figure's).
 
     Returns the document of ``hifi_metrics.json`` without ``per_sample``, with ``markdown``
     (:func:`hifi_markdown`): ``verdict`` (``passed``, ``line``, counts, ``yield`` and ``bound``,
@@ -198,41 +226,140 @@ def validate_high_fidelity(
     ``spec``, ``hifi`` or ``limits``, or ``confidence`` not in (0, 1).
     """
     hifi = _checked_arguments(samples, seed, spec, hifi, limits, confidence)
-    cases = validation_cases(loaded.params, box, samples, seed)
+    chunk = whole("chunk", chunk, lo=1)
+    unit = iid_unit_samples(box.dimension, samples, seed) if samples else None
     linear = linear_loop_of(hifi)
-    runs = _run_cases(loaded, box, cases, hifi, linear, spec, limits, progress)
+    task = HifiChunk(loaded.K, loaded.params, box, unit, 0, hifi, linear, spec, limits)
+    records, traces = _run_cases(task, samples, executor, chunk, progress)
     settings = {"samples": samples, "seed": seed, "limits": limits, "confidence": confidence}
-    summary = _summary([r for r, _ in runs], loaded, box, hifi, linear, spec, **settings)
+    summary = _summary(records, loaded, box, hifi, linear, spec, **settings)
     if margins is not None:
         summary["margins"] = margins
-    text = _write_outputs(Path(out), summary, [t for _, t in runs], loaded, hifi, spec)
+    text = _write_outputs(Path(out), summary, traces, loaded, hifi, spec)
     # The returned summary leaves the per-sample records to the file (they can be many).
     return {**{k: v for k, v in summary.items() if k != "per_sample"}, "markdown": text}
 
 
+@dataclass(frozen=True)
+class HifiChunk:
+    """A picklable chunk of a high-fidelity validation: the cases ``first`` .. ``first + n -
+    1`` of the run (case 0 is the nominal plant, case i >= 1 box sample i - 1 at the run's
+    iid point ``unit[i - 1]``). A task of the run carries only its own rows of ``unit``
+    (:meth:`cases`)."""
+
+    K: np.ndarray
+    nominal: FlexibleLinkParams
+    box: UncertaintyBox
+    unit: np.ndarray | None
+    first: int
+    hifi: HifiSpec
+    linear: LoopModel | None
+    spec: SimulationSpec
+    limits: Specification | None
+    keep: int = HIFI_TRACES
+
+    def part(self, start: int, stop: int) -> HifiChunk:
+        """The chunk of the run's cases ``start`` .. ``stop - 1`` (this task is the run's)."""
+        rows = None if self.unit is None else self.unit[max(start - 1, 0) : stop - 1]
+        return dataclasses.replace(self, unit=rows, first=start)
+
+    def cases(self) -> list[tuple[int, Case]]:
+        """(case index, case) of this chunk (:func:`tuner.sim.validation_cases.validation_cases`
+        for its rows)."""
+        out: list[tuple[int, Case]] = []
+        if self.first == 0:
+            out.append((0, ("nominal", self.nominal, None)))
+        if self.unit is not None and self.unit.shape[0]:
+            scenarios = self.box.scenarios_at_unit(self.unit)
+            start = max(self.first, 1)
+            out += [
+                (start + j, (f"sample {start + j - 1}", sc.params, sc))
+                for j, sc in enumerate(scenarios)
+            ]
+        return out
+
+
+Kept = list[tuple[tuple[Any, ...], tuple[SimulationResult, HifiResult]]]
+"""Traces kept by a chunk: (rank key, (design, high fidelity)); the smallest keys are kept."""
+
+
+def run_hifi_chunk(task: HifiChunk) -> tuple[list[dict[str, Any]], Kept]:
+    """One chunk (in any process): every case's record (:func:`_record`) in case order and
+    the traces of the nominal case and of the chunk's ``keep`` worst samples (:func:`_rank`).
+    The design model runs the chunk as one batch and the high-fidelity loop as another
+    (:func:`tuner.sim.hifi_loop.simulate_high_fidelity_batch`)."""
+    indexed = task.cases()
+    cases = [c for _, c in indexed]
+    varied = {iv.name for iv in task.box.intervals}
+    specs = [case_spec(task.hifi, sc, varied, i) for i, (_, _, sc) in indexed]
+    radius = _spectral_radii(task.K, cases, specs, task.linear)
+    law = LinearLaw(name="cl", K=task.K, label="CL (gains file)")
+    designs = simulate_batch(law, [p for _, p, _ in cases], task.spec, threads=1)
+    hfs = simulate_high_fidelity_batch(
+        task.K,
+        [hs.plant_params(p) for (_, p, _), hs in zip(cases, specs, strict=True)],
+        theta_d=task.spec.theta_d,
+        duration=task.spec.duration,
+        v_max=task.spec.v_max,
+        specs=specs,
+    )
+    records, kept = [], []
+    for j, (i, case) in enumerate(indexed):
+        rec = _record(case, designs[j], hfs[j], task.nominal, varied, radius[j], task.limits)
+        records.append(rec)
+        kept.append((_rank(i, rec), (designs[j], hfs[j])))
+    return records, _keep(kept, task.keep)
+
+
+def _rank(i: int, record: dict[str, Any]) -> tuple[Any, ...]:
+    """Sort key of case ``i``'s traces, the most telling first: the nominal case, then the
+    failing samples, then the slowest to settle, the largest tip difference; the case index
+    breaks ties (so what is kept does not depend on how the run is cut)."""
+
+    def worst_first(x: float) -> float:
+        return -x if math.isfinite(x) or x == math.inf else -math.inf
+
+    return (
+        i != 0,
+        record["check"]["passed"],
+        worst_first(record["hifi_true"]["settling_time_s"]),
+        worst_first(record["max_tip_difference_deg"]),
+        i,
+    )
+
+
+def _keep(kept: Kept, keep: int) -> Kept:
+    """The nominal case's traces and those of the ``keep`` worst samples (:func:`_rank`)."""
+    return sorted(kept, key=lambda item: item[0])[: keep + 1]
+
+
 def _run_cases(
-    loaded: LoadedGains,
-    box: UncertaintyBox,
-    cases: list[Case],
-    hifi: HifiSpec,
-    linear: LoopModel | None,
-    spec: SimulationSpec,
-    limits: Specification | None,
+    run: HifiChunk,
+    samples: int,
+    executor: Executor | None,
+    chunk: int,
     progress: Callable[[str], None],
-) -> list[tuple[dict[str, Any], tuple[SimulationResult, HifiResult]]]:
-    """Every case's record and traces (:func:`_run_case`), one line or bar step per case."""
-    varied = {iv.name for iv in box.intervals}
-    specs = [case_spec(hifi, sc, varied, i) for i, (_, _, sc) in enumerate(cases)]
-    radius = _spectral_radii(loaded.K, cases, specs, linear)
-    law = LinearLaw(name="cl", K=loaded.K, label="CL (gains file)")
-    runs = []
-    with counting(progress, len(cases), "validate (high fidelity): cases") as advance:
-        for i, (case, hs) in enumerate(zip(cases, specs, strict=True)):
-            if not shows_bars(progress):
-                progress(f"high fidelity: {case[0]} ({i + 1}/{len(cases)})")
-            runs.append(_run_case(law, case, hs, spec, loaded.params, varied, radius[i], limits))
-            advance()
-    return runs
+) -> tuple[list[dict[str, Any]], list[tuple[SimulationResult, HifiResult]]]:
+    """Every case's record in case order and the kept traces (the nominal case first, then
+    the samples in case order): :class:`HifiChunk` tasks of ``chunk`` cases of the ``run``
+    streamed over ``executor`` (:func:`tuner.sim.parallel.stream_chunks`), the traces
+    reduced chunk by chunk (:func:`_keep`) so that memory does not grow with ``samples``."""
+    bounds = [(s, min(s + chunk, samples + 1)) for s in range(0, samples + 1, chunk)]
+    tasks = [run.part(a, b) for a, b in bounds]
+    records: list[dict[str, Any]] = []
+    kept: Kept = []
+    for part, part_kept in stream_chunks(
+        run_hifi_chunk,
+        tasks,
+        [b - a for a, b in bounds],
+        executor=executor,
+        progress=progress,
+        desc="validate (high fidelity): cases",
+    ):
+        records += part
+        kept = _keep(kept + part_kept, run.keep)
+    kept.sort(key=lambda item: item[0][-1])  # case order
+    return records, [traces for _, traces in kept]
 
 
 def _write_outputs(
@@ -254,7 +381,8 @@ def _write_outputs(
     text = hifi_markdown(summary)
     atomic_write_json(out / HIFI_METRICS, summary)
     atomic_write_text(out / HIFI_SUMMARY, "# High-fidelity validation\n\n" + text + "\n")
-    save_figure(plot_hifi_compare(traces, loaded, hifi, spec), out / HIFI_FIGURE)
+    figure = plot_hifi_compare(traces, loaded, hifi, spec, samples=summary["samples"])
+    save_figure(figure, out / HIFI_FIGURE)
     return text
 
 
@@ -284,13 +412,17 @@ def _checked_arguments(
 
 def require_hifi_memory(samples: int, spec: SimulationSpec) -> None:
     """Refuse, before any sampling, a high-fidelity validation of ``samples`` box samples
-    (plus the nominal case) of ``spec``'s length that cannot fit in memory
-    (:data:`HIFI_BYTES_PER_CASE_SAMPLE`); the message names ``samples``."""
+    (plus the nominal case) of ``spec``'s length that cannot fit in memory: every case's
+    record (:data:`HIFI_BYTES_PER_RECORD`) and the traces of at most
+    ``HIFI_TRACES + 1 + HIFI_TRACES_IN_FLIGHT`` cases (:data:`HIFI_BYTES_PER_CASE_SAMPLE`),
+    whatever ``samples``; the message names ``samples``."""
     cases = samples + 1
+    traced = min(cases, HIFI_TRACES + 1 + HIFI_TRACES_IN_FLIGHT)
     require_memory(
         "samples",
-        float(cases) * (spec.n_steps + 1) * HIFI_BYTES_PER_CASE_SAMPLE,
-        f"{cases} high-fidelity cases of {spec.n_steps + 1} samples",
+        float(traced) * (spec.n_steps + 1) * HIFI_BYTES_PER_CASE_SAMPLE
+        + float(cases) * HIFI_BYTES_PER_RECORD,
+        f"{cases} high-fidelity cases ({traced} traces of {spec.n_steps + 1} samples held)",
     )
 
 
@@ -312,29 +444,18 @@ def _spectral_radii(
     return [float(r) for r in spectral_radius(K, discretise(loop_scenarios, linear))]
 
 
-def _run_case(
-    law: LinearLaw,
+def _record(
     case: Case,
-    hs: HifiSpec,
-    spec: SimulationSpec,
+    design: SimulationResult,
+    hf: HifiResult,
     nominal: FlexibleLinkParams,
     varied: set[str],
     radius: float | None,
     limits: Specification | None,
-) -> tuple[dict[str, Any], tuple[SimulationResult, HifiResult]]:
-    """One case on the design model and on the high-fidelity loop ``hs``: its record (the
-    three records' metrics, what the sample changed, the largest tip difference, the
-    pass/fail check) and the two traces."""
+) -> dict[str, Any]:
+    """One case's record from its design-model and high-fidelity traces: the three records'
+    metrics, what the sample changed, the largest tip difference, the pass/fail check."""
     name, params, scenario = case
-    design = simulate(law, params, spec)
-    hf = simulate_high_fidelity(
-        law.K,
-        hs.plant_params(params),
-        theta_d=spec.theta_d,
-        duration=spec.duration,
-        v_max=spec.v_max,
-        spec=hs,
-    )
     true_m = hifi_metrics(hf)
     changed = _changed(params, nominal)
     if scenario is not None:
@@ -352,7 +473,7 @@ def _run_case(
         ),
         "check": _check(name, radius, hf, true_m, limits),
     }
-    return record, (design, hf)
+    return record
 
 
 def _summary(

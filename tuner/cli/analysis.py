@@ -245,7 +245,15 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "[montecarlo] table of --config (or the default study).",
     )
     add_gains(p)
-    add_samples(p, "fresh iid box plants (default: [montecarlo] samples)", default=None, minimum=1)
+    add_samples(
+        p,
+        f"fresh iid box plants (default: [montecarlo] samples, {defaults.MONTE_CARLO_SAMPLES} "
+        "in the default study: "
+        "enough that 0 violations bound the violation probability by 0.1%% at 99%% "
+        f"confidence; --fidelity high: {defaults.HIFI_DEFAULT_SAMPLES}, the same rule for 1%%)",
+        default=None,
+        minimum=1,
+    )
     add_seed(p, "sampling seed (default: [montecarlo] seed)")
     _add_limit_flags(p.add_argument_group("specification (on top of the gains file's)"))
     p.add_argument(
@@ -262,9 +270,10 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         default="sampled",
         help="sampled: the sampled multi-mode loop of the [loop] table, at every step "
         "of the spec, as the tune's hold-out; design: the continuous design model (the "
-        "experiment's step; --workers and --scheduler); high: the higher-fidelity loop "
+        "experiment's step); high: the higher-fidelity loop "
         "(tuner.analysis.high_fidelity: quantised sensors and noise, the nominal plant too, "
-        "a case also fails when unstable), the cases one by one in this process",
+        "a case also fails when unstable); every loop in chunks of plants over --workers or "
+        "--scheduler, the same result for any of them",
     )
     _add_parallel(p)
     _add_config_and_out(p, "validate")
@@ -367,6 +376,8 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
         raise ConfigError("--compare: only with --fidelity sampled or design")
     loaded, cfg, box, out = _gains_inputs(args)
     mc_table = montecarlo_settings(cfg.document["montecarlo"])
+    if args.fidelity == "high" and args.samples is None:
+        args.samples = defaults.HIFI_DEFAULT_SAMPLES
     for key in ("samples", "seed", "confidence"):
         if getattr(args, key) is None:
             setattr(args, key, mc_table[key])
@@ -411,6 +422,7 @@ def _run_validate_high(
     from tuner.analysis.high_fidelity import require_hifi_memory, validate_high_fidelity
     from tuner.analysis.margin_study import margin_summary, require_margin_memory
     from tuner.analysis.study_kinds import spec_for
+    from tuner.sim.parallel import make_executor
     from tuner.sim.sampled_loop import nominal_scenario
     from tuner.sim.validation_cases import iid_unit_samples
 
@@ -426,19 +438,22 @@ def _run_validate_high(
         )
     # out (checked by out_folder) is created by validate_high_fidelity once its arguments,
     # memory estimate included, are accepted: a refusal leaves no folder
-    result = validate_high_fidelity(
-        loaded,
-        box=box,
-        samples=args.samples,
-        seed=args.seed,
-        spec=spec,
-        out=out,
-        progress=reporter(args),
-        hifi=hifi,
-        limits=limits,
-        confidence=args.confidence,
-        margins=margin_summary(loaded.K, cfg, sets),
-    )
+    margins = margin_summary(loaded.K, cfg, sets)
+    with make_executor(args.workers, args.scheduler) as ex:
+        result = validate_high_fidelity(
+            loaded,
+            box=box,
+            samples=args.samples,
+            seed=args.seed,
+            spec=spec,
+            out=out,
+            progress=reporter(args),
+            hifi=hifi,
+            limits=limits,
+            confidence=args.confidence,
+            margins=margins,
+            executor=ex,
+        )
     print_result(result["markdown"], out)
     return ExitCode.OK if result["verdict"]["passed"] else ExitCode.VALIDATION_FAILED
 

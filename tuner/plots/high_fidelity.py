@@ -34,6 +34,7 @@ def plot_hifi_compare(
     loaded: LoadedGains,
     hifi: HifiSpec,
     spec: SimulationSpec,
+    samples: int | None = None,
 ) -> Figure:
     """The paper's layout: (a) tracking of the reference, (b) control effort; design model
     (the paper's "simulation") against the high-fidelity loop (standing in for "experiment").
@@ -49,6 +50,9 @@ def plot_hifi_compare(
         The high-fidelity loop (modes, rate, sensors, velocity source; in the title).
     spec : SimulationSpec
         The step [rad], the record length [s] and the voltage limit [V].
+    samples : int, optional
+        The box samples of the run, when ``traces`` holds only some of them (the legend
+        then says how many of how many are drawn).
     """
     import matplotlib.pyplot as plt
 
@@ -63,7 +67,10 @@ def plot_hifi_compare(
     _limit(ax2, spec.v_max)
     if len(traces) > 1:
         k = len(traces) - 1
-        ax1.plot([], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {k} box samples")
+        some = "" if samples is None or samples == k else f" (the worst {k} of {samples})"
+        ax1.plot(
+            [], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {k} box samples{some}"
+        )
         ax1.plot([], [], color="tab:orange", lw=0.6, alpha=0.5, label=f"high fidelity, {k} samples")
     ax1.set_title("(a) tracking of the reference (nominal plant bold)")
     ax1.set_xlabel("time [s]")
