@@ -294,7 +294,6 @@ def test_validate_with_compare(files, tmp_path, capsys):
         (["--spec", "overshoot_pct"], "--spec: expected FIELD=VALUE, got 'overshoot_pct'"),
         (["--spec", "overshoot_pct_max=abc"], "--spec: overshoot_pct_max: expected a number"),
         (["--spec-alpha-deg", "-1"], "--spec: peak_alpha_deg_max: must be finite and > 0"),
-        (["--workers", "2"], "--workers: only with --fidelity design"),
         (["--confidence", "1.5"], "--confidence: must be finite and in (0, 1), got 1.5"),
         (["--compare", "nowhere.json"], "nowhere.json: gains file not found"),
         (["--compare", "paper", "paper"], "--compare: 'paper' is given twice"),
@@ -384,10 +383,23 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
     calls = {}
 
     def validate_high_fidelity(
-        loaded, *, box, samples, seed, spec, out, progress, hifi, limits, confidence, margins
+        loaded,
+        *,
+        box,
+        samples,
+        seed,
+        spec,
+        out,
+        progress,
+        hifi,
+        limits,
+        confidence,
+        margins,
+        executor,
     ):
         calls.update(loaded=loaded, box=box, samples=samples, seed=seed, spec=spec, out=out)
         calls.update(hifi=hifi, limits=limits, confidence=confidence, margins=margins)
+        calls.update(executor=executor.describe())
         return {"verdict": {"passed": False}, "markdown": "**FAIL on the fake loop**"}
 
     monkeypatch.setattr(
@@ -411,12 +423,15 @@ def test_validate_high_fidelity_passes_the_flags_on(files, tmp_path, capsys, mon
             "overshoot_pct_max=4",
             "--confidence",
             "0.9",
+            "--workers",
+            "1",
             "--out",
             str(tmp_path),
         ]
     )
     assert code == ExitCode.VALIDATION_FAILED
     assert calls["samples"] == 7 and calls["seed"] == 9
+    assert calls["executor"] == "in-process (1 worker)"  # --workers 1
     assert calls["loaded"].gains == GOOD
     assert calls["box"].dimension == 3 and calls["spec"].duration == 1.0
     assert calls["limits"].settling_s_max == 2.5 and calls["limits"].overshoot_pct_max == 4.0
