@@ -67,10 +67,8 @@ def plot_hifi_compare(
     _limit(ax2, spec.v_max)
     if len(traces) > 1:
         k = len(traces) - 1
-        some = "" if samples is None or samples == k else f" (the worst {k} of {samples})"
-        ax1.plot(
-            [], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {k} box samples{some}"
-        )
+        which = f"{k}" if samples is None or samples == k else f"the worst {k} of {samples}"
+        ax1.plot([], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {which} box samples")
         ax1.plot([], [], color="tab:orange", lw=0.6, alpha=0.5, label=f"high fidelity, {k} samples")
     ax1.set_title("(a) tracking of the reference (nominal plant bold)")
     ax1.set_xlabel("time [s]")
