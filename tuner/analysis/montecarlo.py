@@ -443,9 +443,9 @@ def _simulate_chunks(
         MonteCarloChunk(tuple(candidates), box, unit[s : s + chunk], loop, spec, jit)
         for s in starts
     ]
-    sizes = [t.unit.shape[0] for t in tasks]
+    sizes = [t.unit.shape[0] * len(candidates) for t in tasks]  # simulations per chunk
     parts: dict[str, list[np.ndarray]] = {c.name: [] for c in candidates}
-    desc = f"validate: plants x {len(candidates)} controller(s)"
+    desc = "validate: simulations" if loop is None else "validate: plants"
     for result in stream_chunks(
         run_monte_carlo_chunk, tasks, sizes, executor=executor, progress=progress, desc=desc
     ):
