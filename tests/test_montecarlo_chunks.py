@@ -141,7 +141,7 @@ def test_hifi_keeps_the_nominal_and_the_worst_traces_whatever_the_chunks(tmp_pat
 
 @pytest.mark.slow
 def test_hifi_chunks_and_workers_write_the_same_file(tmp_path_factory, tmp_path):
-    """Chunks of 3 in this process and chunks of 16 on 2 worker processes: the same
+    """Chunks of 3 in this process and chunks of 7 on 2 worker processes: the same
     hifi_metrics.json but its ``files`` (the output paths)."""
     path = tmp_path_factory.mktemp("g") / "gains.json"
     write_gains_file(path, STABLE, TABLE1)
@@ -151,7 +151,7 @@ def test_hifi_chunks_and_workers_write_the_same_file(tmp_path_factory, tmp_path)
     args = {"box": box, "samples": 18, "seed": 5, "spec": spec, "limits": Specification()}
     docs = []
     with LocalPoolExecutor(2) as ex:
-        for i, kw in enumerate(({"chunk": 3}, {"executor": ex})):
+        for i, kw in enumerate(({"chunk": 3}, {"chunk": 7, "executor": ex})):
             validate_high_fidelity(loaded, out=tmp_path / str(i), **args, **kw)
             doc = json.loads((tmp_path / str(i) / "hifi_metrics.json").read_text())
             doc.pop("files")
@@ -171,7 +171,7 @@ def _validate(tmp_path, name: str, *flags: str) -> dict:
 @pytest.mark.slow
 def test_validate_1_and_2_workers_write_the_same_files(tmp_path):
     """The sampled loop (the default), 300 plants (two chunks): montecarlo.json the same but
-    time_s and executor, the npz's arrays the same; then --fidelity high, 17 plants (two
+    time_s and executor, the npz's arrays the same; then --fidelity high, 70 plants (two
     chunks): hifi_metrics.json the same but files."""
     gains = tmp_path / "g.json"
     write_gains_file(gains, STABLE, TABLE1)
@@ -194,13 +194,13 @@ def test_validate_1_and_2_workers_write_the_same_files(tmp_path):
         np.testing.assert_array_equal(arrays[0][k], arrays[1][k])
     hifi = []
     for w in ("1", "2"):
-        flags = ["--fidelity", "high", "--samples", "17", "--workers", w]
+        flags = ["--fidelity", "high", "--samples", "70", "--workers", w]
         out = _validate(tmp_path, f"h{w}", *common, *flags)
         doc = json.loads((out / "hifi_metrics.json").read_text())
         doc.pop("files")
         doc["margins"].pop("elapsed_s")
         hifi.append(doc)
-    assert hifi[0] == hifi[1] and hifi[0]["samples"] == 17
+    assert hifi[0] == hifi[1] and hifi[0]["samples"] == 70
 
 
 @pytest.mark.slow

@@ -89,8 +89,10 @@ __all__ = [
     "validate_high_fidelity",
 ]
 
-HIFI_CHUNK = 16
-"""Cases per chunk (one task of the executor) of a high-fidelity validation."""
+HIFI_CHUNK = 64
+"""Cases per chunk (one task of the executor) of a high-fidelity validation: one batch of
+the batched loop (64 cases took 5.0-5.5 s against 6.4-8.2 s in chunks of 16, 4 s steps,
+with wt-hifi's batch, on a loaded machine)."""
 HIFI_TRACES = 32
 """Box samples whose traces a high-fidelity validation keeps for its figure: the worst ones
 (failing first, then the slowest to settle); every case's record is kept."""
@@ -109,9 +111,10 @@ HIFI_BYTES_PER_RECORD = 8192
 """Memory per case of its record (metrics dicts, check, changed parameters; kept for the
 file) [bytes]: an estimate (about 1.5 kB of JSON per record, Python's dicts a few times
 that), not a measurement."""
-HIFI_TRACES_IN_FLIGHT = 4 * HIFI_CHUNK
-"""Cases whose traces are held besides the kept ones: the chunk being reduced and the
-finished chunks waiting in the executor's window (two per worker of a 2-core machine)."""
+HIFI_TRACES_IN_FLIGHT = HIFI_CHUNK + 4 * (HIFI_TRACES + 1)
+"""Cases whose traces are held besides the kept ones: a chunk simulated in this process and
+the kept traces of the finished chunks waiting in the executor's window (two per worker of a
+2-core machine)."""
 HIFI_METRICS = "hifi_metrics.json"
 HIFI_FIGURE = "hifi_compare.png"
 HIFI_SUMMARY = "hifi_summary.md"
