@@ -1,13 +1,22 @@
 """Compiling CasADi functions to C, with a working fallback.
 
-Two ways, both needing a C compiler (:func:`c_compiler`, the one place that picks it):
-CasADi's own JIT (``jit=True``: :func:`jit_options`, :func:`jit_function`), and
-:class:`CompiledFunction`: CasADi generates the C code, :func:`compile_shared` builds it and
-ctypes calls it row by row, writing straight into numpy arrays (the closed loop's records,
+Three ways, all needing a C compiler (:func:`c_compiler`, the one place that picks it):
+CasADi's own JIT for the solvers' functions (``jit=True``: :func:`jit_options`);
+:func:`jit_function`: CasADi generates the C code of a Function, :func:`cached_build` builds
+it and ``casadi.external`` loads it; and :class:`CompiledFunction`: the same build, called
+through ctypes row by row, writing straight into numpy arrays (the closed loop's records,
 :mod:`tuner.sim.closed_loop`). :func:`jit_available` probes for a compiler once; without
 one, :func:`jit_function` returns the uncompiled (virtual-machine) function and
 :func:`compiled_function` None, so every caller works on a machine without a compiler, only
 slower.
+
+Compiled code is cached across runs (:func:`cached_build`): each shared library is stored in
+:func:`cache_dir` (``$CLTUNE_CACHE_DIR``, else ``$XDG_CACHE_HOME/cltune``, else
+``~/.cache/cltune``) under a name keyed by a hash of its C source, the compiler and the
+flags, next to a stamp holding the hash of the library's bytes. A library is loaded only
+when it is a regular file of this user (not a link) whose bytes match its stamp; anything
+else is rebuilt and replaced atomically (temporary file + ``os.replace``). An unwritable
+cache folder builds in a private scratch folder instead, as before.
 """
 
 from __future__ import annotations
@@ -15,8 +24,10 @@ from __future__ import annotations
 import atexit
 import contextlib
 import ctypes
+import hashlib
 import os
 import shutil
+import stat
 import subprocess
 import tempfile
 from collections.abc import Iterator, Sequence
@@ -29,11 +40,15 @@ import numpy as np
 from plant.errors import SolverError
 
 __all__ = [
+    "CACHE_VARIABLE",
     "JIT_PREFIX",
     "NATIVE_PREFIX",
     "SCRATCH_PREFIXES",
     "CompiledFunction",
     "c_compiler",
+    "cache_dir",
+    "cached_build",
+    "cached_library",
     "compile_shared",
     "compiled_function",
     "jit_available",
@@ -82,6 +97,145 @@ def jit_available() -> bool:
         except (OSError, subprocess.SubprocessError):
             return False
         return r.returncode == 0
+
+
+CACHE_VARIABLE = "CLTUNE_CACHE_DIR"
+"""Environment variable naming the cache folder of compiled code (:func:`cache_dir`)."""
+BUILD_FLAGS = ("-O2",)
+"""The compiler flags of every cached library: no machine-specific flags, so every machine
+computes the same numbers."""
+
+
+def cache_dir() -> str:
+    """The folder of cached compiled code: ``$CLTUNE_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/cltune``, else ``~/.cache/cltune``."""
+    if os.environ.get(CACHE_VARIABLE):
+        return os.environ[CACHE_VARIABLE]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "cltune")
+
+
+@cache
+def _compiler_identity(cc: str) -> str:
+    """The compiler's path and first line of ``--version`` (part of every cache key)."""
+    try:
+        r = subprocess.run([cc, "--version"], capture_output=True, timeout=60, check=False)
+        first = r.stdout.decode("utf-8", "replace").partition("\n")[0]
+    except (OSError, subprocess.SubprocessError):
+        first = ""
+    return f"{shutil.which(cc) or cc}|{first}"
+
+
+def _digest(path: str) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.sha256(fh.read()).hexdigest()
+
+
+def _valid_cached(lib: str, stamp: str) -> bool:
+    """Whether ``lib`` may be loaded: a regular file of this user (not a link) whose bytes
+    hash to the content of its ``stamp`` (so a truncated, corrupt or foreign file is not)."""
+    try:
+        st = os.lstat(lib)
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid():
+            return False
+        if not stat.S_ISREG(os.lstat(stamp).st_mode):
+            return False
+        with open(stamp, encoding="ascii") as fh:
+            expected = fh.read().strip()
+        return expected == _digest(lib)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def cached_build(
+    source: str, name: str, scratch: str | None = None, flags: Sequence[str] = BUILD_FLAGS
+) -> str | None:
+    """The path of a shared library built from the C ``source`` with ``flags``.
+
+    From the cache (:func:`cache_dir`) when a valid copy is there (no compiler call), else
+    compiled and stored there atomically; when the cache folder cannot be written, compiled
+    in ``scratch`` (default a new :func:`scratch_dir`). None when no C compiler works or the
+    build fails.
+    """
+    cc = c_compiler()
+    if not cc or not jit_available():
+        return None
+    flags = tuple(flags)
+    ident = "\0".join([source, _compiler_identity(cc), *flags, os.uname().machine])
+    key = hashlib.sha256(ident.encode("utf-8")).hexdigest()[:32]
+    folder = cache_dir()
+    lib = os.path.join(folder, f"{name}-{key}.so")
+    stamp = lib + ".sha256"
+    if _valid_cached(lib, stamp):
+        return lib
+    try:
+        os.makedirs(folder, mode=0o700, exist_ok=True)
+        _build_into(source, name, flags, folder, lib, stamp)
+        return lib
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        where = scratch or scratch_dir(NATIVE_PREFIX)
+        out = os.path.join(where, f"{name}.so")
+        _compile_source(source, name, flags, where, out)
+        return out
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _compile_source(source: str, name: str, flags: Sequence[str], folder: str, out: str) -> None:
+    """Compile ``source`` to ``out`` through a private temporary folder in ``folder``."""
+    with tempfile.TemporaryDirectory(prefix=f".{name}-", dir=folder) as tmp:
+        src = os.path.join(tmp, f"{name}.c")
+        with open(src, "w", encoding="utf-8") as fh:
+            fh.write(source)
+        compile_shared(src, out, flags)
+
+
+def _build_into(
+    source: str, name: str, flags: Sequence[str], folder: str, lib: str, stamp: str
+) -> None:
+    """Build ``lib`` and its ``stamp`` in the cache ``folder``: each written to a temporary
+    file there and renamed into place (a link or anything but a regular file in the way is
+    removed first, never written through)."""
+    fd, tmp_lib = tempfile.mkstemp(prefix=f".{name}-", suffix=".so", dir=folder)
+    os.close(fd)
+    fd, tmp_stamp = tempfile.mkstemp(prefix=f".{name}-", suffix=".sha256", dir=folder)
+    try:
+        _compile_source(source, name, flags, folder, tmp_lib)
+        with os.fdopen(fd, "w", encoding="ascii") as fh:
+            fh.write(_digest(tmp_lib) + "\n")
+        for path in (lib, stamp):
+            with contextlib.suppress(FileNotFoundError):
+                if not stat.S_ISREG(os.lstat(path).st_mode):
+                    os.unlink(path)  # a link or a folder is never written through
+        os.replace(tmp_lib, lib)
+        os.replace(tmp_stamp, stamp)
+    finally:
+        for tmp in (tmp_lib, tmp_stamp):
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def cached_library(
+    source: str, name: str, flags: Sequence[str] = BUILD_FLAGS
+) -> ctypes.CDLL | None:
+    """The C ``source`` built with ``flags`` (:func:`cached_build`) and loaded with ctypes;
+    None without a working compiler."""
+    path = cached_build(source, name, flags=flags)
+    if path is None:
+        return None
+    try:
+        return ctypes.CDLL(path)
+    except OSError:
+        return None
+
+
+def casadi_source(fn: ca.Function) -> str:
+    """The C code CasADi generates for ``fn`` (what :class:`CompiledFunction` builds)."""
+    gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    gen.add(fn)
+    return gen.dump()
 
 
 def jit_options() -> dict[str, Any]:
@@ -189,14 +343,16 @@ def jit_workdir() -> Iterator[None]:
 
 
 def jit_function(f: ca.Function, name: str) -> ca.Function:
-    """``f`` wrapped and JIT-compiled when possible, else ``f`` itself."""
+    """``f`` compiled to C when possible (built once and cached across runs,
+    :func:`cached_build`, loaded with ``casadi.external``), else ``f`` itself."""
     if not jit_available():
         return f
     args = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
     try:
-        with jit_workdir():
-            outs = f.call(args)  # a list even for one output (f(*args) would not be)
-            return ca.Function(name, args, outs, f.name_in(), f.name_out(), jit_options())
+        outs = f.call(args)  # a list even for one output (f(*args) would not be)
+        wrapped = ca.Function(name, args, outs, f.name_in(), f.name_out())
+        path = cached_build(casadi_source(wrapped), name)
+        return f if path is None else ca.external(name, path)
     except RuntimeError:
         return f
 
@@ -206,19 +362,17 @@ class CompiledFunction:
 
     CasADi's own JIT returns ``DM`` objects whose conversion to numpy costs more than the
     integration for long records (about 60 ns per number). Here CasADi generates the C code
-    of the function, :func:`compile_shared` builds it (``-O2``, no machine-specific flags, so
-    every machine computes the same numbers) and each call writes its first output straight
-    into a numpy array. Work arrays are allocated per call, so threads may call concurrently
-    (ctypes releases the GIL during the call).
+    of the function, :func:`cached_build` builds it once (``-O2``, no machine-specific flags,
+    so every machine computes the same numbers; cached across runs) and each call writes its
+    first output straight into a numpy array. Work arrays are allocated per call, so threads
+    may call concurrently (ctypes releases the GIL during the call).
     """
 
-    def __init__(self, fn: ca.Function, directory: str) -> None:
+    def __init__(self, fn: ca.Function, directory: str | None = None) -> None:
         name = fn.name()
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fn)
-        gen.generate(directory + os.sep)
-        lib_path = os.path.join(directory, f"{name}.so")
-        compile_shared(os.path.join(directory, f"{name}.c"), lib_path, ["-O2"])
+        lib_path = cached_build(casadi_source(fn), name, directory)
+        if lib_path is None:
+            raise OSError(f"{name}: no C compiler could build it")
         self._lib = ctypes.CDLL(lib_path)
         self._fn = getattr(self._lib, name)
         ci = ctypes.c_longlong  # casadi_int
@@ -254,12 +408,12 @@ class CompiledFunction:
 
 
 def compiled_function(fn: ca.Function) -> CompiledFunction | None:
-    """``fn`` as a :class:`CompiledFunction` built in a new private folder
-    (:data:`NATIVE_PREFIX`); None when no C compiler works (callers then use CasADi's
-    virtual machine)."""
+    """``fn`` as a :class:`CompiledFunction` (from the cache, or built there; in a private
+    folder, :data:`NATIVE_PREFIX`, when the cache cannot be written); None when no C compiler
+    works (callers then use CasADi's virtual machine)."""
     if not jit_available():
         return None
     try:
-        return CompiledFunction(fn, scratch_dir(NATIVE_PREFIX))
+        return CompiledFunction(fn)
     except (OSError, subprocess.SubprocessError, AttributeError):
         return None

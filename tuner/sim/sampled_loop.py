@@ -58,6 +58,7 @@ from plant.uncertainty import LOOP_NOMINAL, Scenario
 from plant.validation import choice, real, whole
 from tuner.control.sampled_law import DerivativeFilter
 from tuner.sim.closed_loop import sampled_step
+from tuner.sim.sampled_kernel import step_plants
 
 __all__ = [
     "ALPHA_SOURCES",
@@ -604,34 +605,21 @@ def simulate_sampled(
     """Step responses from rest with the exact clamp, all scenarios at once (numpy).
 
     The record has round(duration / T) + 1 samples; at t_k the outputs are those of xi_k and
-    the voltage commanded from them. (A JIT-compiled CasADi version of this loop was
-    measured no faster: ~0.6 us per scenario-step either way.)
+    the voltage commanded from them. The loop runs in a small C kernel when a compiler
+    works, else in numpy (:mod:`tuner.sim.sampled_kernel`; the same records to rounding).
     """
     K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, plants.loop.dt)
-    S, m = plants.size, plants.n_states
     H = np.einsum("j,sjm->sm", K, plants.Ce)  # V = H xi - K_theta theta_d
-    offset = K[1] * theta_d
-    F, G = plants.F, plants.G
-    xi = np.zeros((S, m))
-    X = np.empty((n + 1, S, m))
-    V = np.empty((n + 1, S))
-    with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n + 1):
-            X[k] = xi
-            v = (H * xi).sum(axis=1) - offset
-            V[k] = v
-            xi = np.matmul(F, xi[:, :, None])[:, :, 0] + G * np.clip(v, -v_max, v_max)[:, None]
-    Xs = X.transpose(1, 0, 2)  # (S, n+1, m)
-    rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=2)  # (S, m, 3)
-    out = np.matmul(Xs, rows)  # (S, n+1, 3)
-    alpha, theta = out[:, :, 0], out[:, :, 1]
+    rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=1)  # (S, 3, m)
+    V, out = step_plants(plants.F, plants.G, H, rows, K[1] * theta_d, v_max, n + 1)
+    alpha, theta = out[0], out[1]
     return LoopRecords(
         t=np.arange(n + 1) * plants.loop.dt,
         tip=alpha + theta,
         alpha=alpha,
-        alpha_meas=out[:, :, 2],
+        alpha_meas=out[2],
         theta=theta,
-        v_cmd=V.T.copy(),
+        v_cmd=V,
         theta_d=theta_d,
         v_max=v_max,
     )
