@@ -196,8 +196,9 @@ def _build_into(
     source: str, name: str, flags: Sequence[str], folder: str, lib: str, stamp: str
 ) -> None:
     """Build ``lib`` and its ``stamp`` in the cache ``folder``: each written to a temporary
-    file there and renamed into place (a link or anything but a regular file in the way is
-    removed first, never written through)."""
+    file there and renamed into place (a link in the way is removed first, never written
+    through; a folder in the way makes the rename fail: :func:`cached_build` then builds
+    in a private folder)."""
     fd, tmp_lib = tempfile.mkstemp(prefix=f".{name}-", suffix=".so", dir=folder)
     os.close(fd)
     fd, tmp_stamp = tempfile.mkstemp(prefix=f".{name}-", suffix=".sha256", dir=folder)
@@ -207,8 +208,8 @@ def _build_into(
             fh.write(_digest(tmp_lib) + "\n")
         for path in (lib, stamp):
             with contextlib.suppress(FileNotFoundError):
-                if not stat.S_ISREG(os.lstat(path).st_mode):
-                    os.unlink(path)  # a link or a folder is never written through
+                if stat.S_ISLNK(os.lstat(path).st_mode):
+                    os.unlink(path)  # a link is removed, never written through
         os.replace(tmp_lib, lib)
         os.replace(tmp_stamp, stamp)
     finally:
