@@ -31,8 +31,8 @@ __all__ = ["CHUNK", "NO_NATIVE_VARIABLE", "THREADS", "native_kernel", "step_plan
 
 NO_NATIVE_VARIABLE = "CLTUNE_NO_NATIVE"
 """Set to 1 to force the numpy path (tests, or a machine whose compiler misbehaves)."""
-CHUNK = 512
-"""Plants per numpy chunk (their [F; H; R] columns, ~0.7 MB for m = 11, stay in L2)."""
+CHUNK = 1024
+"""Plants per numpy chunk (their [F; H; R] columns, ~1.6 MB for m = 12, stay in cache)."""
 THREADS = 2
 """Threads the C kernel splits the plants over (the machine has 2 cores)."""
 

@@ -304,11 +304,13 @@ def _output_rows(n_modes: int, gauge_position: float) -> ca.Function:
     return ca.Function("am_output_rows", [p], rows, ["p"], ["c_alpha", "c_theta", "c_gauge"])
 
 
+@lru_cache(maxsize=8)
 def _parameter_columns(
     scenarios: tuple[Scenario, ...], n_modes: int, stiffness_match: str
 ) -> np.ndarray:
-    """The assumed-modes parameter vectors of the scenarios as columns, (14, S)."""
-    return np.column_stack(
+    """The assumed-modes parameter vectors of the scenarios as columns, (14, S); read-only,
+    cached (the plants and their output rows both need them)."""
+    P = np.column_stack(
         [
             AssumedModesParams.from_design(
                 s.params,
@@ -319,6 +321,8 @@ def _parameter_columns(
             for s in scenarios
         ]
     )
+    P.setflags(write=False)
+    return P
 
 
 @lru_cache(maxsize=8)
