@@ -581,8 +581,10 @@ def test_a_stop_signal_ends_a_tune_with_exit_130_and_no_jit_folder(tmp_path, sig
     """Sent once the first start runs (after the JIT compile: while the compiler runs, the C
     library's system() ignores SIGINT and SIGQUIT, see docs/design.md section 6)."""
     out = tmp_path / "tune"
+    (tmp_path / "no-cache").write_text("")  # the compiled-code cache cannot be made here:
+    env = {**os.environ, "CLTUNE_CACHE_DIR": str(tmp_path / "no-cache" / "x")}  # scratch
     child = subprocess.Popen(
-        [*CLI, "tune", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        [*CLI, "tune", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
     )
     lines: list[bytes] = []
     while not any(b"start 1" in ln for ln in lines):
