@@ -33,8 +33,9 @@ NO_NATIVE_VARIABLE = "CLTUNE_NO_NATIVE"
 """Set to 1 to force the numpy path (tests, or a machine whose compiler misbehaves)."""
 CHUNK = 1024
 """Plants per numpy chunk (their [F; H; R] columns, ~1.6 MB for m = 12, stay in cache)."""
-THREADS = 2
-"""Threads the C kernel splits the plants over (the machine has 2 cores)."""
+THREADS = min(2, os.cpu_count() or 1)
+"""Threads the C kernel splits the plants over (at most 2: the reference machine's cores;
+parallel work beyond that goes through processes, :mod:`tuner.sim.parallel`)."""
 
 LANES = 2
 """Plants stepped together by the C kernel (its innermost loop, which the compiler vectorises

@@ -606,7 +606,7 @@ def simulate_sampled(
     duration: float,
     v_max: float,
 ) -> LoopRecords:
-    """Step responses from rest with the exact clamp, all scenarios at once (numpy).
+    """Step responses from rest with the exact clamp, all scenarios at once.
 
     The record has round(duration / T) + 1 samples; at t_k the outputs are those of xi_k and
     the voltage commanded from them. The loop runs in a small C kernel when a compiler
