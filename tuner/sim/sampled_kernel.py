@@ -47,7 +47,8 @@ _SOURCE = r"""
    stored per group of L plants as W[j][i][lane]; G as G[i][lane]; outputs (S, n). */
 int cltune_sampled_steps(long groups, long m_, long n, const double *W, const double *G,
                          double offset, double vmax,
-                         double *v_out, double *a_out, double *b_out, double *c_out)
+                         double *v_out, double *a_out, double *b_out, double *c_out,
+                         double *t_out)
 {
     enum { m = M, r = M + 4 };
     double x[M][L], y[M + 4][L];
@@ -71,6 +72,7 @@ int cltune_sampled_steps(long groups, long m_, long n, const double *W, const do
                 a_out[o + l * n + k] = y[m + 1][l];
                 b_out[o + l * n + k] = y[m + 2][l];
                 c_out[o + l * n + k] = y[m + 3][l];
+                t_out[o + l * n + k] = y[m + 1][l] + y[m + 2][l]; /* tip = alpha + theta */
                 for (i = 0; i < m; ++i) x[i][l] = y[i][l] + g[i * L + l] * u;
             }
         }
@@ -100,7 +102,7 @@ def native_kernel(m: int) -> ctypes._CFuncPtr | None:  # type: ignore[name-defin
     fn = lib.cltune_sampled_steps
     dp = ctypes.POINTER(ctypes.c_double)
     cl = ctypes.c_long
-    fn.argtypes = [cl, cl, cl, dp, dp, ctypes.c_double, ctypes.c_double, dp, dp, dp, dp]
+    fn.argtypes = [cl, cl, cl, dp, dp, ctypes.c_double, ctypes.c_double, dp, dp, dp, dp, dp]
     fn.restype = ctypes.c_int
     return fn
 
@@ -108,8 +110,9 @@ def native_kernel(m: int) -> ctypes._CFuncPtr | None:  # type: ignore[name-defin
 def step_plants(
     F: np.ndarray, G: np.ndarray, H: np.ndarray, R: np.ndarray, offset: float, v_max: float, n: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` samples from rest of every plant: (v, y) of shapes (S, n) and (3, S, n), v the
-    commanded voltage before the clamp and y = R xi_k. F (S, m, m), G and H (S, m), R
+    """``n`` samples from rest of every plant: (v, y) of shapes (S, n) and (4, S, n), v the
+    commanded voltage before the clamp and y = [R xi_k; y_0 + y_1] (with R = [c_alpha;
+    c_theta; c_meas]: alpha, theta, alpha read, tip). F (S, m, m), G and H (S, m), R
     (S, 3, m)."""
     S, m = G.shape
     W = np.concatenate([F, H[:, None, :], R], axis=1).transpose(0, 2, 1)  # (S, m, m+4)
@@ -117,7 +120,7 @@ def step_plants(
     if fn is not None:
         return _native(fn, W, G, float(offset), float(v_max), n)
     v = np.empty((S, n))
-    y = np.empty((3, S, n))
+    y = np.empty((4, S, n))
     for a in range(0, S, CHUNK):
         b = min(a + CHUNK, S)
         _numpy(W[a:b], G[a:b], float(offset), float(v_max), v[a:b], y[:, a:b])
@@ -134,7 +137,7 @@ def _native(fn, W, G, offset, v_max, n):  # type: ignore[no-untyped-def]
     Wg = np.ascontiguousarray(Wg.transpose(0, 2, 3, 1))  # (groups, m, m+4, LANES)
     Gg = np.pad(G, ((0, pad), (0, 0))).reshape(groups, LANES, m)
     Gg = np.ascontiguousarray(Gg.transpose(0, 2, 1))  # (groups, m, LANES)
-    out = np.empty((4, groups * LANES, n))  # v, then y = R xi
+    out = np.empty((5, groups * LANES, n))  # v, then R xi, then tip
     dp = ctypes.POINTER(ctypes.c_double)
     bounds = np.linspace(0, groups, min(THREADS, groups) + 1).astype(int)
     codes = [0] * (len(bounds) - 1)
@@ -167,7 +170,7 @@ def _numpy(W, G, offset, v_max, v, y) -> None:  # type: ignore[no-untyped-def]
     u = np.empty(S)
     n = v.shape[1]
     vv = np.empty((n, S))
-    yy = np.empty((n, 3, S))
+    yy = np.empty((n, 4, S))
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n):
             np.multiply(Wt[0], xi[0], out=acc)
@@ -175,7 +178,8 @@ def _numpy(W, G, offset, v_max, v, y) -> None:  # type: ignore[no-untyped-def]
                 np.multiply(Wt[j], xi[j], out=tmp)
                 acc += tmp
             np.subtract(acc[m], offset, out=vv[k])
-            yy[k] = acc[m + 1 :]
+            yy[k, :3] = acc[m + 1 :]
+            np.add(acc[m + 1], acc[m + 2], out=yy[k, 3])
             np.clip(vv[k], -v_max, v_max, out=u)
             np.multiply(Gt, u, out=xi)
             xi += acc[:m]

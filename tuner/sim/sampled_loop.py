@@ -616,13 +616,12 @@ def simulate_sampled(
     H = np.einsum("j,sjm->sm", K, plants.Ce)  # V = H xi - K_theta theta_d
     rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=1)  # (S, 3, m)
     V, out = step_plants(plants.F, plants.G, H, rows, K[1] * theta_d, v_max, n + 1)
-    alpha, theta = out[0], out[1]
     return LoopRecords(
         t=np.arange(n + 1) * plants.loop.dt,
-        tip=alpha + theta,
-        alpha=alpha,
+        tip=out[3],
+        alpha=out[0],
         alpha_meas=out[2],
-        theta=theta,
+        theta=out[1],
         v_cmd=V,
         theta_d=theta_d,
         v_max=v_max,
