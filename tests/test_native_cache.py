@@ -98,6 +98,16 @@ def test_an_unwritable_cache_folder_still_builds(tmp_path, monkeypatch) -> None:
     assert _answer(lib) == 42
 
 
+@needs_compiler
+def test_a_cache_folder_others_may_write_is_not_used(cache) -> None:
+    folder, calls = cache
+    lib = native.cached_build(SOURCE, "answer")
+    os.chmod(folder, 0o777)
+    again = native.cached_build(SOURCE, "answer")
+    assert again != lib and not again.startswith(str(folder)) and len(calls) == 2
+    assert _answer(again) == 42
+
+
 def test_default_cache_folder_follows_xdg(monkeypatch, tmp_path) -> None:
     monkeypatch.delenv(native.CACHE_VARIABLE, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))

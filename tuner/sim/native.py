@@ -16,7 +16,8 @@ Compiled code is cached across runs (:func:`cached_build`): each shared library 
 flags, next to a stamp holding the hash of the library's bytes. A library is loaded only
 when it is a regular file of this user (not a link) whose bytes match its stamp; anything
 else is rebuilt and replaced atomically (temporary file + ``os.replace``). An unwritable
-cache folder builds in a private scratch folder instead, as before.
+cache folder, or one that group or others may write in, builds in a private scratch folder
+instead, as before.
 """
 
 from __future__ import annotations
@@ -131,6 +132,13 @@ def _digest(path: str) -> str:
         return hashlib.sha256(fh.read()).hexdigest()
 
 
+def _private_folder(folder: str) -> bool:
+    """Whether the cache ``folder`` is this user's and nobody else may write in it (else
+    another user could plant a library with a matching stamp: it is not used)."""
+    st = os.stat(folder)
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+
 def _valid_cached(lib: str, stamp: str) -> bool:
     """Whether ``lib`` may be loaded: a regular file of this user (not a link) whose bytes
     hash to the content of its ``stamp`` (so a truncated, corrupt or foreign file is not)."""
@@ -153,8 +161,9 @@ def cached_build(
     """The path of a shared library built from the C ``source`` with ``flags``.
 
     From the cache (:func:`cache_dir`) when a valid copy is there (no compiler call), else
-    compiled and stored there atomically; when the cache folder cannot be written, compiled
-    in ``scratch`` (default a new :func:`scratch_dir`). None when no C compiler works or the
+    compiled and stored there atomically; when the cache folder cannot be written, or is not
+    private to this user (group or others may write in it), compiled in ``scratch`` (default
+    a new :func:`scratch_dir`). None when no C compiler works or the
     build fails.
     """
     cc = c_compiler()
@@ -166,12 +175,13 @@ def cached_build(
     folder = cache_dir()
     lib = os.path.join(folder, f"{name}-{key}.so")
     stamp = lib + ".sha256"
-    if _valid_cached(lib, stamp):
-        return lib
     try:
         os.makedirs(folder, mode=0o700, exist_ok=True)
-        _build_into(source, name, flags, folder, lib, stamp)
-        return lib
+        if _private_folder(folder):
+            if _valid_cached(lib, stamp):
+                return lib
+            _build_into(source, name, flags, folder, lib, stamp)
+            return lib
     except (OSError, subprocess.SubprocessError):
         pass
     try:
