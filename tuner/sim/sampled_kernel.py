@@ -7,12 +7,13 @@ Per scenario s and sample k (module docstring of :mod:`tuner.sim.sampled_loop`)
 with H = K^T Ce (1 x m), R = [c_alpha; c_theta; c_meas] (3 x m). Two implementations of the
 same arithmetic, one selected automatically:
 
-- a small C kernel (plants outer, the m-state loop inner, in registers and cache; built once
-  with :func:`tuner.sim.native.cached_library`, so a warm cache costs no compiler call),
-  split over :data:`THREADS` threads (ctypes releases the GIL);
-- numpy (no compiler, or ``CLTUNE_NO_NATIVE=1``): the state as (m, S) rows, one fused
-  multiply-add over the plant axis per column of [F; H; R], in chunks of :data:`CHUNK`
-  plants so the matrices stay in cache.
+- a small C kernel: :data:`LANES` plants at a time through all their samples (state and
+  matrices in registers and L1), y = W xi accumulated column by column of W = [F; H; R];
+  built once per state size with :func:`tuner.sim.native.cached_library` (a warm cache
+  costs no compiler call) and split over :data:`THREADS` threads (ctypes releases the GIL);
+- numpy (no compiler, or ``CLTUNE_NO_NATIVE=1``): the state as (m, S) rows, y = W xi as one
+  ``einsum`` over the plant axis per sample, in chunks of :data:`CHUNK` plants so the
+  matrices stay in cache.
 
 Both give the records of the previous stacked-``matmul`` loop to rounding (the summation
 order differs; tests/test_sampled_kernel.py checks 1e-12 relative against a copy of it).
@@ -82,9 +83,10 @@ int cltune_sampled_steps(long groups, long m_, long n, const double *W, const do
 """
 
 
-KERNEL_FLAGS = ("-O3",)
-"""The kernel's flags: -O3 vectorises the column updates (each sum in the same order as -O2,
-so the same numbers); no machine-specific flags."""
+KERNEL_FLAGS = ("-O3", "-ffp-contract=off")
+"""The kernel's flags: -O3 vectorises across the lanes (each sum in the same order as -O2,
+so the same numbers), no fused multiply-adds (GCC contracts them by default where the
+machine has them) and no machine-specific flags: the same numbers on every machine."""
 
 
 @cache
@@ -166,17 +168,13 @@ def _numpy(W, G, offset, v_max, v, y) -> None:  # type: ignore[no-untyped-def]
     Gt = np.ascontiguousarray(G.T)
     xi = np.zeros((m, S))
     acc = np.empty((m + 4, S))
-    tmp = np.empty((m + 4, S))
     u = np.empty(S)
     n = v.shape[1]
     vv = np.empty((n, S))
     yy = np.empty((n, 4, S))
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n):
-            np.multiply(Wt[0], xi[0], out=acc)
-            for j in range(1, m):
-                np.multiply(Wt[j], xi[j], out=tmp)
-                acc += tmp
+            np.einsum("jis,js->is", Wt, xi, out=acc)  # sum_j W[:, j] xi_j, per plant
             np.subtract(acc[m], offset, out=vv[k])
             yy[k, :3] = acc[m + 1 :]
             np.add(acc[m + 1], acc[m + 2], out=yy[k, 3])
