@@ -425,3 +425,24 @@ def test_settle_hold_error_is_one_line() -> None:
     with pytest.raises(ConfigError) as info:
         _metrics(GOOD_T, np.ones(5), 1.0, settle_hold_s=-1.0)
     assert "\n" not in str(info.value)
+
+
+def test_batch_integrals_equal_numpy_trapezoid_on_a_non_uniform_grid() -> None:
+    """iae, ise, itae of step_metrics_batch (one product with trapezoid weights) against
+    numpy's own trapezoid rule, on a non-uniform grid, with a blown-up record."""
+    rng = np.random.default_rng(5)
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(5e-4, 2e-3, 2999))])
+    tip = 0.8 * (1 - np.exp(-t / rng.uniform(0.1, 0.5, (6, 1)))) + 0.01 * rng.standard_normal(
+        (6, t.size)
+    )
+    tip[5, 1000:] = np.inf
+    zero = np.zeros_like(tip)
+    rows = step_metrics_batch(t, tip, 0.8, alpha=zero, v_cmd=zero, v_max=V_MAX)
+    names = list(METRIC_NAMES)
+    err = tip - 0.8
+    with np.errstate(invalid="ignore"):
+        for name, y in (("iae", np.abs(err)), ("ise", err**2), ("itae", t * np.abs(err))):
+            ref = np.trapezoid(y, t, axis=1)
+            got = rows[:, names.index(name)]
+            np.testing.assert_allclose(got[:5], ref[:5], rtol=1e-12, atol=0)
+            assert got[5] == ref[5] == math.inf

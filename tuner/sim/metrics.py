@@ -172,10 +172,10 @@ def _metrics_rows(
     finite = np.all(np.isfinite(tip), axis=1)
     settle = _settling_rows(t, tip, theta_d, band * step, settle_hold_s)
     overshoot = np.maximum(0.0, (np.max(sign * tip, axis=1) - step) / step * 100.0)
-    dt = np.diff(t)
+    weights = _trapezoid_weights(t)
 
     def trapz(y: np.ndarray) -> np.ndarray:
-        return np.sum(0.5 * (y[:, 1:] + y[:, :-1]) * dt, axis=1)
+        return y @ weights  # one matrix-vector product, no (n, m) temporaries
 
     abs_err = np.abs(err)
     return np.column_stack(
@@ -190,6 +190,16 @@ def _metrics_rows(
             trapz(t * abs_err),
         ]
     )
+
+
+def _trapezoid_weights(t: np.ndarray) -> np.ndarray:
+    """w with y @ w the trapezoidal integral of samples y on the grid ``t`` (m,):
+    w_0 = dt_0 / 2, w_i = (dt_(i-1) + dt_i) / 2, w_(m-1) = dt_(m-2) / 2."""
+    dt = np.diff(t)
+    w = np.zeros(t.size)
+    w[:-1] += 0.5 * dt
+    w[1:] += 0.5 * dt
+    return w
 
 
 def step_metrics_batch(
