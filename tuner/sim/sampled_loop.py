@@ -58,6 +58,7 @@ from plant.uncertainty import LOOP_NOMINAL, Scenario
 from plant.validation import choice, real, whole
 from tuner.control.sampled_law import DerivativeFilter
 from tuner.sim.closed_loop import sampled_step
+from tuner.sim.sampled_kernel import step_plants
 
 __all__ = [
     "ALPHA_SOURCES",
@@ -303,11 +304,13 @@ def _output_rows(n_modes: int, gauge_position: float) -> ca.Function:
     return ca.Function("am_output_rows", [p], rows, ["p"], ["c_alpha", "c_theta", "c_gauge"])
 
 
+@lru_cache(maxsize=8)
 def _parameter_columns(
     scenarios: tuple[Scenario, ...], n_modes: int, stiffness_match: str
 ) -> np.ndarray:
-    """The assumed-modes parameter vectors of the scenarios as columns, (14, S)."""
-    return np.column_stack(
+    """The assumed-modes parameter vectors of the scenarios as columns, (14, S); read-only,
+    cached (the plants and their output rows both need them)."""
+    P = np.column_stack(
         [
             AssumedModesParams.from_design(
                 s.params,
@@ -318,6 +321,8 @@ def _parameter_columns(
             for s in scenarios
         ]
     )
+    P.setflags(write=False)
+    return P
 
 
 @lru_cache(maxsize=8)
@@ -601,37 +606,23 @@ def simulate_sampled(
     duration: float,
     v_max: float,
 ) -> LoopRecords:
-    """Step responses from rest with the exact clamp, all scenarios at once (numpy).
+    """Step responses from rest with the exact clamp, all scenarios at once.
 
     The record has round(duration / T) + 1 samples; at t_k the outputs are those of xi_k and
-    the voltage commanded from them. (A JIT-compiled CasADi version of this loop was
-    measured no faster: ~0.6 us per scenario-step either way.)
+    the voltage commanded from them. The loop runs in a small C kernel when a compiler
+    works, else in numpy (:mod:`tuner.sim.sampled_kernel`; the same records to rounding).
     """
     K, theta_d, duration, v_max, n = sampled_step(K, theta_d, duration, v_max, plants.loop.dt)
-    S, m = plants.size, plants.n_states
     H = np.einsum("j,sjm->sm", K, plants.Ce)  # V = H xi - K_theta theta_d
-    offset = K[1] * theta_d
-    F, G = plants.F, plants.G
-    xi = np.zeros((S, m))
-    X = np.empty((n + 1, S, m))
-    V = np.empty((n + 1, S))
-    with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n + 1):
-            X[k] = xi
-            v = (H * xi).sum(axis=1) - offset
-            V[k] = v
-            xi = np.matmul(F, xi[:, :, None])[:, :, 0] + G * np.clip(v, -v_max, v_max)[:, None]
-    Xs = X.transpose(1, 0, 2)  # (S, n+1, m)
-    rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=2)  # (S, m, 3)
-    out = np.matmul(Xs, rows)  # (S, n+1, 3)
-    alpha, theta = out[:, :, 0], out[:, :, 1]
+    rows = np.stack([plants.c_alpha, plants.c_theta, plants.c_meas], axis=1)  # (S, 3, m)
+    V, out = step_plants(plants.F, plants.G, H, rows, K[1] * theta_d, v_max, n + 1)
     return LoopRecords(
         t=np.arange(n + 1) * plants.loop.dt,
-        tip=alpha + theta,
-        alpha=alpha,
-        alpha_meas=out[:, :, 2],
-        theta=theta,
-        v_cmd=V.T.copy(),
+        tip=out[3],
+        alpha=out[0],
+        alpha_meas=out[2],
+        theta=out[1],
+        v_cmd=V,
         theta_d=theta_d,
         v_max=v_max,
     )
