@@ -38,6 +38,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from plant._io import CACHE_VARIABLE
+from plant._io import cache_dir as _cache_folder
 from plant.errors import SolverError
 
 __all__ = [
@@ -100,20 +102,16 @@ def jit_available() -> bool:
         return r.returncode == 0
 
 
-CACHE_VARIABLE = "CLTUNE_CACHE_DIR"
-"""Environment variable naming the cache folder of compiled code (:func:`cache_dir`)."""
 BUILD_FLAGS = ("-O2",)
 """The compiler flags of every cached library: no machine-specific flags, so every machine
 computes the same numbers."""
 
 
 def cache_dir() -> str:
-    """The folder of cached compiled code: ``$CLTUNE_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/cltune``, else ``~/.cache/cltune``."""
-    if os.environ.get(CACHE_VARIABLE):
-        return os.environ[CACHE_VARIABLE]
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "cltune")
+    """The folder of cached compiled code: cltune's cache folder across runs
+    (:func:`plant._io.cache_dir`: ``$CLTUNE_CACHE_DIR``, else ``$XDG_CACHE_HOME/cltune``, else
+    ``~/.cache/cltune``)."""
+    return str(_cache_folder())
 
 
 @cache
