@@ -27,6 +27,7 @@ golden-section search and bisection.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,6 +71,33 @@ METRICS: tuple[str, ...] = (
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
+MEMO_MAX_POINTS = 1_600_000
+"""Largest grid (scenarios x frequencies) whose K-independent frequency-response parts
+:func:`frequency_response` keeps for the next gain row (4 complex arrays, ~100 MB at most:
+the 2048 box corners on the margin constraints' grid fit)."""
+
+_MEMO: dict[int, tuple[weakref.ref, dict[Any, Any]]] = {}
+
+
+def _memo(plants: SampledPlants) -> dict[Any, Any]:
+    """The K-independent quantities already computed for this ``plants`` object (its
+    eigen-decompositions, frequency grids, grid responses), kept while it lives. The same
+    arithmetic on the same arrays: results are bit-identical to computing them again.
+    A :class:`SampledPlants` is treated as immutable (it is a frozen dataclass)."""
+    key = id(plants)
+    entry = _MEMO.get(key)
+    if entry is not None and entry[0]() is plants:
+        return entry[1]
+    memo: dict[Any, Any] = {}
+    _MEMO[key] = (weakref.ref(plants, lambda _, k=key: _MEMO.pop(k, None)), memo)
+    return memo
+
+
+def _frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    for a in arrays:
+        a.setflags(write=False)
+    return arrays
+
 
 def _gain(K: Any) -> np.ndarray:
     return finite_array("K", np.ravel(np.asarray(K, dtype=float)), shape=(4,))
@@ -87,8 +115,9 @@ class _Modal:
     delay: int
     dt: float
 
-    def __call__(self, w: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-        """L(e^{j w T}) at w [rad/s], (S, n) or (n,); ``rows``: those scenarios only."""
+    def parts(self, w: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """The K-independent parts of L at w: (alpha-read / V, theta / V, the derivative
+        filter D(z), z^-delay), each (S, n) or (n,)."""
         sl = slice(None) if rows is None else rows
         lam, rm, rt = self.lam[sl], self.r_meas[sl], self.r_theta[sl]
         z = np.exp(1j * np.broadcast_to(w, (lam.shape[0], np.shape(w)[-1])) * self.dt)
@@ -104,26 +133,46 @@ class _Modal:
         x0 = ((z - d) * Bf[0] + b * Bf[1]) / det
         x1 = (c * Bf[0] + (z - a) * Bf[1]) / det
         D = Cf[0] * x0 + Cf[1] * x1 + Df
+        return ym, yt, D, z ** (-self.delay)
+
+    def combine(self, parts: tuple[np.ndarray, ...]) -> np.ndarray:
+        """L from :meth:`parts` and the law's K."""
+        ym, yt, D, zd = parts
         K = self.K
-        return -((K[0] + K[2] * D) * ym + (K[1] + K[3] * D) * yt) * z ** (-self.delay)
+        return -((K[0] + K[2] * D) * ym + (K[1] + K[3] * D) * yt) * zd
+
+    def __call__(self, w: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """L(e^{j w T}) at w [rad/s], (S, n) or (n,); ``rows``: those scenarios only."""
+        return self.combine(self.parts(w, rows))
 
 
 def _modal(K: Any, plants: SampledPlants) -> _Modal:
-    nx = 2 * plants.loop.n_modes + 2
-    Phi = plants.F[:, :nx, :nx]
-    Gamma = plants.F[:, :nx, -1] if plants.loop.delay_samples else plants.G[:, :nx]
-    lam, V = np.linalg.eig(Phi)
-    g = np.linalg.solve(V, Gamma[:, :, None].astype(complex))[:, :, 0]
-    cm = np.einsum("sm,smi->si", plants.c_meas[:, :nx], V)
-    ct = np.einsum("sm,smi->si", plants.c_theta[:, :nx], V)
+    memo = _memo(plants)
+    if "modal" not in memo:
+        nx = 2 * plants.loop.n_modes + 2
+        Phi = plants.F[:, :nx, :nx]
+        Gamma = plants.F[:, :nx, -1] if plants.loop.delay_samples else plants.G[:, :nx]
+        lam, V = np.linalg.eig(Phi)
+        g = np.linalg.solve(V, Gamma[:, :, None].astype(complex))[:, :, 0]
+        cm = np.einsum("sm,smi->si", plants.c_meas[:, :nx], V)
+        ct = np.einsum("sm,smi->si", plants.c_theta[:, :nx], V)
+        memo["modal"] = _frozen(lam, cm * g, ct * g)
+    lam, rm, rt = memo["modal"]
     filt = plants.loop.filter().state_space()
-    return _Modal(lam, cm * g, ct * g, _gain(K), filt, plants.loop.delay_samples, plants.loop.dt)
+    return _Modal(lam, rm, rt, _gain(K), filt, plants.loop.delay_samples, plants.loop.dt)
 
 
 def frequency_grid(plants: SampledPlants, n: int = 1500) -> np.ndarray:
     """Per-scenario frequencies [rad/s], (S, n + 49 N), sorted: a log grid from 0.01 Hz to the
     Nyquist frequency pi / T, plus 49 points across each lightly damped plant mode
-    (w_n (1 + 6 zeta u), -1 <= u <= 1)."""
+    (w_n (1 + 6 zeta u), -1 <= u <= 1). Read-only (kept for the same ``plants`` and n)."""
+    memo = _memo(plants)
+    if ("grid", n) not in memo:
+        memo["grid", n] = _frozen(_frequency_grid(plants, n))[0]
+    return memo["grid", n]
+
+
+def _frequency_grid(plants: SampledPlants, n: int) -> np.ndarray:
     T = plants.loop.dt
     wN = math.pi / T
     base = np.logspace(math.log10(2 * math.pi * 1e-2), math.log10(wN), n)
@@ -142,18 +191,36 @@ def frequency_grid(plants: SampledPlants, n: int = 1500) -> np.ndarray:
 
 def _chunked(model: _Modal, w: np.ndarray, size: int = 64) -> np.ndarray:
     """model(w) in blocks of ``size`` scenarios (the arrays stay in cache: ~3x faster)."""
+    return model.combine(_chunked_parts(model, w, size))
+
+
+def _chunked_parts(model: _Modal, w: np.ndarray, size: int = 64) -> tuple[np.ndarray, ...]:
+    """:meth:`_Modal.parts` at w, (S, n) each, in blocks of ``size`` scenarios."""
     S = model.lam.shape[0]
     w = np.broadcast_to(w, (S, w.shape[-1]))
-    out = np.empty(w.shape, complex)
+    out = tuple(np.empty(w.shape, complex) for _ in range(4))
     for a in range(0, S, size):
         rows = np.arange(a, min(S, a + size))
-        out[rows] = model(w[rows], rows)
+        for o, p in zip(out, model.parts(w[rows], rows), strict=True):
+            o[rows] = p
     return out
 
 
 def frequency_response(K: Any, plants: SampledPlants, w: np.ndarray) -> np.ndarray:
-    """L(e^{j w T}) of every scenario at ``w`` [rad/s] ((n,) or (S, n)), (S, n) complex."""
-    return _chunked(_modal(K, plants), np.asarray(w, dtype=float))
+    """L(e^{j w T}) of every scenario at ``w`` [rad/s] ((n,) or (S, n)), (S, n) complex.
+    The K-independent parts are kept for the next gain row on the same ``plants`` and w
+    (up to :data:`MEMO_MAX_POINTS` points)."""
+    model = _modal(K, plants)
+    w = np.asarray(w, dtype=float)
+    if plants.size * w.shape[-1] > MEMO_MAX_POINTS:
+        return _chunked(model, w)
+    memo = _memo(plants)
+    key = ("response", w.shape, hash(w.tobytes()))
+    entry = memo.get(key)
+    if entry is None or not np.array_equal(entry[0], w):
+        entry = (_frozen(w.copy())[0], _frozen(*_chunked_parts(model, w)))
+        memo[key] = entry
+    return model.combine(entry[1])
 
 
 def _disk(L: np.ndarray) -> np.ndarray:
@@ -318,7 +385,7 @@ def loop_margins(
     model = _modal(K, plants)
     if response is None:
         w = frequency_grid(plants)
-        L = _chunked(model, w)
+        L = frequency_response(K, plants, w)
     else:
         w, L = response
     modulus, w_mod = _refined_min(model, w, np.abs(1 + L), lambda x: np.abs(1 + x))
@@ -383,11 +450,15 @@ class _DelayedLoop:
     def __init__(self, K: np.ndarray, plants: SampledPlants) -> None:
         self.nx = nx = 2 * plants.loop.n_modes + 2
         self.d0, self.T = plants.loop.delay_samples, plants.loop.dt
-        A, B = continuous_plants(plants.scenarios, plants.loop)
-        self.lam, self.V = np.linalg.eig(A)
-        self.g = np.linalg.solve(self.V, B[:, :, None].astype(complex))[:, :, 0]
-        self.F = plants.F[:, : nx + 4, : nx + 4].copy()
-        self.F[:, :nx, nx:] = 0.0  # the plant sees only the delayed voltages
+        memo = _memo(plants)
+        if "delayed" not in memo:  # K-independent: kept for the next gain row
+            A, B = continuous_plants(plants.scenarios, plants.loop)
+            lam, V = np.linalg.eig(A)
+            g = np.linalg.solve(V, B[:, :, None].astype(complex))[:, :, 0]
+            F = plants.F[:, : nx + 4, : nx + 4].copy()
+            F[:, :nx, nx:] = 0.0  # the plant sees only the delayed voltages
+            memo["delayed"] = _frozen(lam, V, g, F)
+        self.lam, self.V, self.g, self.F = memo["delayed"]
         self.H = np.einsum("j,sjm->sm", K, plants.Ce[:, :, : nx + 4])
 
     def _phi(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
