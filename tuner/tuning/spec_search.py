@@ -21,10 +21,10 @@ import numpy as np
 
 from plant.uncertainty import Scenario
 from tuner.progress import counting
-from tuner.sim.sampled_loop import ALPHA_SOURCES, SampledPlants, discretise
+from tuner.sim.sampled_loop import ALPHA_SOURCES, SampledPlants
 from tuner.tuning.margin_terms import margin_check, margin_offenders, margin_violations
 from tuner.tuning.shipping import CORNERS_PER_ROUND, slow_corners
-from tuner.tuning.spec_tuning import SpecProblem, SpecSolve
+from tuner.tuning.spec_tuning import SpecProblem, SpecSolve, shared_plants
 from tuner.tuning.specification import Specification, spec_rows, spec_summary
 
 __all__ = ["EXCHANGE_ROUNDS", "SpecTuneResult", "tune_to_spec"]
@@ -303,7 +303,7 @@ class _Exchange:
     @cached_property
     def pool_plants(self) -> SampledPlants | None:
         """The pool's discretised loops (None without a pool)."""
-        return discretise(self.pool, self.cfg.loop) if self.pool else None
+        return shared_plants(self.pool, self.cfg.loop) if self.pool else None
 
     def problem(self, scenarios: list[Scenario]) -> SpecProblem:
         """The spec problem over ``scenarios`` and the corners exchanged in so far."""
@@ -368,10 +368,7 @@ class _Exchange:
     def pool_readings(self) -> list[SampledPlants]:
         """The pool's loops for both alpha readings (the margins' exchange)."""
         loop = self.cfg.loop
-        return [
-            self.pool_plants if s == loop.alpha_source else discretise(self.pool, loop.reading(s))
-            for s in ALPHA_SOURCES
-        ]
+        return [shared_plants(self.pool, loop.reading(s)) for s in ALPHA_SOURCES]
 
     def _margin_limits(self) -> dict[str, float]:
         spec = self.cfg.specification

@@ -41,6 +41,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import casadi as ca
@@ -64,9 +65,26 @@ from tuner.tuning.margin_terms import MarginTerms, margin_check, margin_violatio
 from tuner.tuning.spec_terms import SpecTerms
 from tuner.tuning.specification import spec_rows, spec_summary
 
-__all__ = ["SpecProblem", "SpecSolve", "SpecTerms", "spec_check"]
+__all__ = ["SpecProblem", "SpecSolve", "SpecTerms", "shared_plants", "spec_check"]
 
 Progress = Callable[[str], None]
+
+SHARED_SETS = 8
+"""Discretised scenario sets :func:`shared_plants` keeps (the pool, both readings, and the
+latest tuning sets of a tune or a Pareto sweep)."""
+
+
+def shared_plants(scenarios: list[Scenario], loop: Any) -> SampledPlants:
+    """:func:`tuner.sim.sampled_loop.discretise`, the same object for the same scenarios and
+    loop: the problems of the exchange rounds, the families and the Pareto points share it,
+    and with it what :mod:`tuner.sim.margins` keeps per plants object (equal arrays: the
+    results are those of a fresh discretisation)."""
+    return _shared(tuple(scenarios), loop)
+
+
+@lru_cache(maxsize=SHARED_SETS)
+def _shared(scenarios: tuple[Scenario, ...], loop: Any) -> SampledPlants:
+    return discretise(list(scenarios), loop)
 
 
 def spec_check(
@@ -146,7 +164,7 @@ class SpecProblem:
         self.cfg, self.spec = cfg, cfg.specification
         self.friction, self.structure = friction, structure
         self.scenarios = list(scenarios)
-        self.plants = discretise(self.scenarios, cfg.loop)
+        self.plants = shared_plants(self.scenarios, cfg.loop)
         # jit "auto" without a compiler falls back to CasADi's VM inside the sensitivity build
         self.terms = SpecTerms(
             self.plants,
@@ -158,7 +176,7 @@ class SpecProblem:
         # box corners exchanged in for stability only (not for the spec)
         self.stability_extra = list(stability_extra or [])
         self.rate_plants = {
-            src: discretise(self.scenarios + self.stability_extra, cfg.loop.reading(src))
+            src: shared_plants(self.scenarios + self.stability_extra, cfg.loop.reading(src))
             for src in ALPHA_SOURCES
         }
         self.margins = MarginTerms(
