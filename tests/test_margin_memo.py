@@ -1,4 +1,4 @@
-"""The margins' plant-side memo (tuner.sim.margins._memo, issue 23): the K-independent parts
+"""The margins' plant-side memo (tuner.sim.margins.plants_memo, issue 23): the K-independent parts
 of the frequency response, the frequency grid and the delayed loop's decomposition are
 computed once per plants object, and every result is bit-identical to the implementation
 before the memo (kept below as the reference)."""

@@ -47,6 +47,7 @@ __all__ = [
     "frequency_grid",
     "frequency_response",
     "loop_margins",
+    "plants_memo",
 ]
 
 DELAY_STEP = 0.25
@@ -79,9 +80,10 @@ the 2048 box corners on the margin constraints' grid fit)."""
 _MEMO: dict[int, tuple[weakref.ref, dict[Any, Any]]] = {}
 
 
-def _memo(plants: SampledPlants) -> dict[Any, Any]:
-    """The K-independent quantities already computed for this ``plants`` object (its
-    eigen-decompositions, frequency grids, grid responses), kept while it lives. The same
+def plants_memo(plants: SampledPlants) -> dict[Any, Any]:
+    """What has been computed already for this ``plants`` object, kept while it lives: here
+    the K-independent eigen-decompositions, frequency grids and grid responses; callers may
+    keep results of a gain row under their own keys (the spec tuner's exact checks). The same
     arithmetic on the same arrays: results are bit-identical to computing them again.
     A :class:`SampledPlants` is treated as immutable (it is a frozen dataclass)."""
     key = id(plants)
@@ -147,7 +149,7 @@ class _Modal:
 
 
 def _modal(K: Any, plants: SampledPlants) -> _Modal:
-    memo = _memo(plants)
+    memo = plants_memo(plants)
     if "modal" not in memo:
         nx = 2 * plants.loop.n_modes + 2
         Phi = plants.F[:, :nx, :nx]
@@ -166,7 +168,7 @@ def frequency_grid(plants: SampledPlants, n: int = 1500) -> np.ndarray:
     """Per-scenario frequencies [rad/s], (S, n + 49 N), sorted: a log grid from 0.01 Hz to the
     Nyquist frequency pi / T, plus 49 points across each lightly damped plant mode
     (w_n (1 + 6 zeta u), -1 <= u <= 1). Read-only (kept for the same ``plants`` and n)."""
-    memo = _memo(plants)
+    memo = plants_memo(plants)
     if ("grid", n) not in memo:
         memo["grid", n] = _frozen(_frequency_grid(plants, n))[0]
     return memo["grid", n]
@@ -214,7 +216,7 @@ def frequency_response(K: Any, plants: SampledPlants, w: np.ndarray) -> np.ndarr
     w = np.asarray(w, dtype=float)
     if plants.size * w.shape[-1] > MEMO_MAX_POINTS:
         return _chunked(model, w)
-    memo = _memo(plants)
+    memo = plants_memo(plants)
     key = ("response", w.shape, hash(w.tobytes()))
     entry = memo.get(key)
     if entry is None or not np.array_equal(entry[0], w):
@@ -450,7 +452,7 @@ class _DelayedLoop:
     def __init__(self, K: np.ndarray, plants: SampledPlants) -> None:
         self.nx = nx = 2 * plants.loop.n_modes + 2
         self.d0, self.T = plants.loop.delay_samples, plants.loop.dt
-        memo = _memo(plants)
+        memo = plants_memo(plants)
         if "delayed" not in memo:  # K-independent: kept for the next gain row
             A, B = continuous_plants(plants.scenarios, plants.loop)
             lam, V = np.linalg.eig(A)

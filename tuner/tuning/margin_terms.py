@@ -39,6 +39,7 @@ from tuner.sim.margins import (
     frequency_grid,
     frequency_response,
     loop_margins,
+    plants_memo,
 )
 from tuner.sim.sampled_loop import SampledPlants, spectral_radius
 
@@ -198,8 +199,26 @@ def scenario_margins(
     anyway; far above it: it passes) and a delay margin of ``inf`` (stable at every delay
     up to the limit: it passes) or, unstable at one of them, the delay at which stability
     was lost (a bound above the exact margin, which is then below the limit).
-    With both limits 0 every scenario is exact.
+    With both limits 0 every scenario is exact. Kept with ``plants`` for the same K and limits
+    (:func:`tuner.sim.margins.plants_memo`; read-only arrays).
     """
+    K = np.asarray(K, dtype=float).ravel()
+    memo = plants_memo(plants)
+    key = ("scenario_margins", K.tobytes(), float(disk_min), float(delay_min_s))
+    if key not in memo:
+        memo[key] = tuple(_frozen(a) for a in _scenario_margins(K, plants, disk_min, delay_min_s))
+    return memo[key]
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _scenario_margins(
+    K: np.ndarray, plants: SampledPlants, disk_min: float, delay_min_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     S, T = plants.size, plants.loop.dt
     rows = np.arange(S)
     if disk_min <= 0 and delay_min_s <= 0:

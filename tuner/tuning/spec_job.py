@@ -44,7 +44,7 @@ from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.margin_terms import margin_record
 from tuner.tuning.report import binding_summary, family_limits, lead_table, spec_report
 from tuner.tuning.spec_search import SpecTuneResult, tune_to_spec
-from tuner.tuning.spec_tuning import spec_check
+from tuner.tuning.spec_tuning import shared_plants, spec_check
 from tuner.tuning.specification import spec_summary
 
 if TYPE_CHECKING:
@@ -250,7 +250,8 @@ def run_spec_job(
 
     laws = _laws(cfg, results)
     final_tuning = results[chosen].problem.scenarios if chosen else sets["tuning"]
-    set_plants = {"tuning": discretise(final_tuning, cfg.loop)} if final_tuning else {}
+    # the final problem's own plants (shared_plants): its exact check is not repeated
+    set_plants = {"tuning": shared_plants(final_tuning, cfg.loop)} if final_tuning else {}
     if sets["holdout"]:  # discretised once, for the gate: the loop's own reading
         set_plants["holdout"] = gate_plants["holdout"][cfg.loop.alpha_source]
     table: dict[str, dict[str, Any]] = {

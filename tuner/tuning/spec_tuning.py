@@ -52,6 +52,7 @@ from plant.errors import ConfigError, GainsError
 from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_gain_function
+from tuner.sim.margins import plants_memo
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopRecords,
@@ -69,7 +70,7 @@ __all__ = ["SpecProblem", "SpecSolve", "SpecTerms", "shared_plants", "spec_check
 
 Progress = Callable[[str], None]
 
-SHARED_SETS = 8
+SHARED_SETS = 16
 """Discretised scenario sets :func:`shared_plants` keeps (the pool, both readings, and the
 latest tuning sets of a tune or a Pareto sweep)."""
 
@@ -92,11 +93,20 @@ def spec_check(
 ) -> dict[str, Any]:
     """The study's exact spec check of K on ``plants``: :func:`tuner.tuning.specification.spec_rows`
     for the experiment's duration and clamp (``largest``: the records of the largest step,
-    when already simulated), summarised by :func:`tuner.tuning.specification.spec_summary`."""
+    when already simulated), summarised by :func:`tuner.tuning.specification.spec_summary`.
+    The rows are kept with ``plants`` (:func:`tuner.sim.margins.plants_memo`) for the same
+    K, steps, band, hold, duration and clamp: another check of them (another limit, as the
+    Pareto points ask; the tune's table) is not simulated again."""
     spec = cfg.specification
-    rows = spec_rows(
-        K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max, largest=largest
-    )
+    K = np.asarray(K, dtype=float).ravel()
+    duration, v_max = float(cfg.spec.duration), float(cfg.spec.v_max)
+    key = ("spec_rows", K.tobytes(), spec.steps_rad.tobytes(), spec.band, spec.settle_hold_s)
+    memo = plants_memo(plants)
+    rows = memo.get((*key, duration, v_max))
+    if rows is None:
+        rows = spec_rows(K, plants, spec, duration=duration, v_max=v_max, largest=largest)
+        rows.setflags(write=False)
+        memo[*key, duration, v_max] = rows
     return spec_summary(rows, spec)
 
 
