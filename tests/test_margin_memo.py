@@ -119,3 +119,18 @@ def test_memo_is_dropped_with_its_plants_and_is_read_only():
     del plants, w
     gc.collect()
     assert key not in mg._MEMO
+
+
+def test_the_closed_loop_radius_of_a_gain_row_is_computed_once(monkeypatch):
+    from tuner.sim.sampled_loop import spectral_radius
+
+    plants = discretise(SCENARIOS, LoopModel())
+    calls = []
+    monkeypatch.setattr(
+        mg, "spectral_radius", lambda K, pl: calls.append(1) or spectral_radius(K, pl)
+    )
+    first = mg.closed_loop_radius(K_SHIPPED, plants)
+    mg.loop_margins(K_SHIPPED, plants, delay=False)  # reads the same radius
+    assert mg.closed_loop_radius(list(K_SHIPPED), plants) is first
+    assert len(calls) == 1
+    assert np.array_equal(first, spectral_radius(K_SHIPPED, discretise(SCENARIOS, LoopModel())))

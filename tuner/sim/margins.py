@@ -42,6 +42,7 @@ __all__ = [
     "DELAY_STEP",
     "METRICS",
     "LoopMargins",
+    "closed_loop_radius",
     "delay_margin",
     "delayed_loop_matrices",
     "frequency_grid",
@@ -99,6 +100,18 @@ def _frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
     for a in arrays:
         a.setflags(write=False)
     return arrays
+
+
+def closed_loop_radius(K: Any, plants: SampledPlants) -> np.ndarray:
+    """:func:`tuner.sim.sampled_loop.spectral_radius` of every scenario, kept with ``plants``
+    for the same K (read-only): the exchange, the margins and the exact checks of one gain
+    row read the same eigenvalues once."""
+    K = _gain(K)
+    memo = plants_memo(plants)
+    key = ("radius", K.tobytes())
+    if key not in memo:
+        memo[key] = _frozen(spectral_radius(K, plants))[0]
+    return memo[key]
 
 
 def _gain(K: Any) -> np.ndarray:
@@ -418,7 +431,7 @@ def loop_margins(
             lower[s_], w_lo[s_] = k_, w_
         elif k_ >= 1 and k_ < upper[s_]:
             upper[s_], w_up[s_] = k_, w_
-    stable = spectral_radius(K, plants) < 1
+    stable = closed_loop_radius(K, plants) < 1
     delay_s = delay_margin(K, plants) if delay else np.full(S, np.nan)
     bad = ~stable
     disk[bad], phase[bad], lower[bad], upper[bad] = 0.0, 0.0, 1.0, 1.0

@@ -34,6 +34,7 @@ from plant.uncertainty import Scenario
 from tuner.control.gains_format import disk_guarantee
 from tuner.sim.margin_search import scenario_parameters, worst_case_search
 from tuner.sim.margins import (
+    closed_loop_radius,
     delay_margin,
     delayed_loop_matrices,
     frequency_grid,
@@ -41,7 +42,7 @@ from tuner.sim.margins import (
     loop_margins,
     plants_memo,
 )
-from tuner.sim.sampled_loop import SampledPlants, spectral_radius
+from tuner.sim.sampled_loop import SampledPlants
 
 __all__ = [
     "DELAY_DECAY",
@@ -227,7 +228,7 @@ def _scenario_margins(
     L = frequency_response(K, plants, frequency_grid(plants, DISK_GRID))
     with np.errstate(divide="ignore", invalid="ignore"):
         disk = np.nanmin(2.0 * np.abs(1.0 + L) / np.abs(1.0 - L), axis=1)
-    disk = np.where(spectral_radius(K, plants) < 1, disk, 0.0)
+    disk = np.where(closed_loop_radius(K, plants) < 1, disk, 0.0)
     near = (disk >= disk_min) & (disk < 1.2 * disk_min)
     idx = np.union1d(np.argsort(disk)[:EXACT_WORST], rows[near])
     m = loop_margins(K, plants.subset(idx), delay=False)

@@ -55,7 +55,8 @@ from tuner.control.gains_file import (
 )
 from tuner.control.gains_format import REVALIDATE
 from tuner.control.linear_law import LinearLaw
-from tuner.sim.sampled_loop import SampledPlants, spectral_radius
+from tuner.sim.margins import closed_loop_radius
+from tuner.sim.sampled_loop import SampledPlants
 from tuner.tuning.config import TuneConfig
 
 if TYPE_CHECKING:
@@ -130,7 +131,7 @@ def slow_corners(
     limit = math.exp(-cfg.sigma_min * cfg.loop.dt)
     slow: list[int] = []
     for plants in corner_plants.values():
-        rho = spectral_radius(K, plants)
+        rho = closed_loop_radius(K, plants)
         bad = np.flatnonzero(rho > limit)
         slow += bad[np.argsort(-rho[bad])][:CORNERS_PER_ROUND].tolist()
     return [corners[i] for i in sorted(set(slow)) if corners[i] not in exclude]

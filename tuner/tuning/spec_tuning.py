@@ -52,14 +52,13 @@ from plant.errors import ConfigError, GainsError
 from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_gain_function
-from tuner.sim.margins import plants_memo
+from tuner.sim.margins import closed_loop_radius, plants_memo
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopRecords,
     SampledPlants,
     discretise,
     smooth_decay_rate,
-    spectral_radius,
 )
 from tuner.tuning.gain_map import GainMap
 from tuner.tuning.margin_terms import MarginTerms, margin_check, margin_violations
@@ -498,5 +497,5 @@ class SpecProblem:
 
     def slowest_rate(self, K: np.ndarray) -> float:
         """Smallest exact decay rate -ln(rho)/T_s over the scenarios, both readings [1/s]."""
-        rho = max(float(np.max(spectral_radius(K, pl))) for pl in self.rate_plants.values())
+        rho = max(float(np.max(closed_loop_radius(K, pl))) for pl in self.rate_plants.values())
         return -math.log(rho) / self.cfg.loop.dt if rho > 0 else math.inf
