@@ -34,13 +34,15 @@ from plant.uncertainty import Scenario
 from tuner.control.gains_format import disk_guarantee
 from tuner.sim.margin_search import scenario_parameters, worst_case_search
 from tuner.sim.margins import (
+    closed_loop_radius,
     delay_margin,
     delayed_loop_matrices,
     frequency_grid,
     frequency_response,
     loop_margins,
+    plants_memo,
 )
-from tuner.sim.sampled_loop import SampledPlants, spectral_radius
+from tuner.sim.sampled_loop import SampledPlants
 
 __all__ = [
     "DELAY_DECAY",
@@ -198,8 +200,26 @@ def scenario_margins(
     anyway; far above it: it passes) and a delay margin of ``inf`` (stable at every delay
     up to the limit: it passes) or, unstable at one of them, the delay at which stability
     was lost (a bound above the exact margin, which is then below the limit).
-    With both limits 0 every scenario is exact.
+    With both limits 0 every scenario is exact. Kept with ``plants`` for the same K and limits
+    (:func:`tuner.sim.margins.plants_memo`; read-only arrays).
     """
+    K = np.asarray(K, dtype=float).ravel()
+    memo = plants_memo(plants)
+    key = ("scenario_margins", K.tobytes(), float(disk_min), float(delay_min_s))
+    if key not in memo:
+        memo[key] = tuple(_frozen(a) for a in _scenario_margins(K, plants, disk_min, delay_min_s))
+    return memo[key]
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _scenario_margins(
+    K: np.ndarray, plants: SampledPlants, disk_min: float, delay_min_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     S, T = plants.size, plants.loop.dt
     rows = np.arange(S)
     if disk_min <= 0 and delay_min_s <= 0:
@@ -208,7 +228,7 @@ def scenario_margins(
     L = frequency_response(K, plants, frequency_grid(plants, DISK_GRID))
     with np.errstate(divide="ignore", invalid="ignore"):
         disk = np.nanmin(2.0 * np.abs(1.0 + L) / np.abs(1.0 - L), axis=1)
-    disk = np.where(spectral_radius(K, plants) < 1, disk, 0.0)
+    disk = np.where(closed_loop_radius(K, plants) < 1, disk, 0.0)
     near = (disk >= disk_min) & (disk < 1.2 * disk_min)
     idx = np.union1d(np.argsort(disk)[:EXACT_WORST], rows[near])
     m = loop_margins(K, plants.subset(idx), delay=False)

@@ -41,6 +41,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import casadi as ca
@@ -51,22 +52,39 @@ from plant.errors import ConfigError, GainsError
 from plant.uncertainty import Scenario
 from tuner.control.cl_gains import CLGains
 from tuner.control.cl_law import cl_gain_function
+from tuner.sim.margins import closed_loop_radius, plants_memo
 from tuner.sim.sampled_loop import (
     ALPHA_SOURCES,
     LoopRecords,
     SampledPlants,
     discretise,
     smooth_decay_rate,
-    spectral_radius,
 )
 from tuner.tuning.gain_map import GainMap
 from tuner.tuning.margin_terms import MarginTerms, margin_check, margin_violations
 from tuner.tuning.spec_terms import SpecTerms
 from tuner.tuning.specification import spec_rows, spec_summary
 
-__all__ = ["SpecProblem", "SpecSolve", "SpecTerms", "spec_check"]
+__all__ = ["SpecProblem", "SpecSolve", "SpecTerms", "shared_plants", "spec_check"]
 
 Progress = Callable[[str], None]
+
+SHARED_SETS = 16
+"""Discretised scenario sets :func:`shared_plants` keeps (the pool, both readings, and the
+latest tuning sets of a tune or a Pareto sweep)."""
+
+
+def shared_plants(scenarios: list[Scenario], loop: Any) -> SampledPlants:
+    """:func:`tuner.sim.sampled_loop.discretise`, the same object for the same scenarios and
+    loop: the problems of the exchange rounds, the families and the Pareto points share it,
+    and with it what :mod:`tuner.sim.margins` keeps per plants object (equal arrays: the
+    results are those of a fresh discretisation)."""
+    return _shared(tuple(scenarios), loop)
+
+
+@lru_cache(maxsize=SHARED_SETS)
+def _shared(scenarios: tuple[Scenario, ...], loop: Any) -> SampledPlants:
+    return discretise(list(scenarios), loop)
 
 
 def spec_check(
@@ -74,11 +92,20 @@ def spec_check(
 ) -> dict[str, Any]:
     """The study's exact spec check of K on ``plants``: :func:`tuner.tuning.specification.spec_rows`
     for the experiment's duration and clamp (``largest``: the records of the largest step,
-    when already simulated), summarised by :func:`tuner.tuning.specification.spec_summary`."""
+    when already simulated), summarised by :func:`tuner.tuning.specification.spec_summary`.
+    The rows are kept with ``plants`` (:func:`tuner.sim.margins.plants_memo`) for the same
+    K, steps, band, hold, duration and clamp: another check of them (another limit, as the
+    Pareto points ask; the tune's table) is not simulated again."""
     spec = cfg.specification
-    rows = spec_rows(
-        K, plants, spec, duration=cfg.spec.duration, v_max=cfg.spec.v_max, largest=largest
-    )
+    K = np.asarray(K, dtype=float).ravel()
+    duration, v_max = float(cfg.spec.duration), float(cfg.spec.v_max)
+    key = ("spec_rows", K.tobytes(), spec.steps_rad.tobytes(), spec.band, spec.settle_hold_s)
+    memo = plants_memo(plants)
+    rows = memo.get((*key, duration, v_max))
+    if rows is None:
+        rows = spec_rows(K, plants, spec, duration=duration, v_max=v_max, largest=largest)
+        rows.setflags(write=False)
+        memo[*key, duration, v_max] = rows
     return spec_summary(rows, spec)
 
 
@@ -146,7 +173,7 @@ class SpecProblem:
         self.cfg, self.spec = cfg, cfg.specification
         self.friction, self.structure = friction, structure
         self.scenarios = list(scenarios)
-        self.plants = discretise(self.scenarios, cfg.loop)
+        self.plants = shared_plants(self.scenarios, cfg.loop)
         # jit "auto" without a compiler falls back to CasADi's VM inside the sensitivity build
         self.terms = SpecTerms(
             self.plants,
@@ -158,7 +185,7 @@ class SpecProblem:
         # box corners exchanged in for stability only (not for the spec)
         self.stability_extra = list(stability_extra or [])
         self.rate_plants = {
-            src: discretise(self.scenarios + self.stability_extra, cfg.loop.reading(src))
+            src: shared_plants(self.scenarios + self.stability_extra, cfg.loop.reading(src))
             for src in ALPHA_SOURCES
         }
         self.margins = MarginTerms(
@@ -470,5 +497,5 @@ class SpecProblem:
 
     def slowest_rate(self, K: np.ndarray) -> float:
         """Smallest exact decay rate -ln(rho)/T_s over the scenarios, both readings [1/s]."""
-        rho = max(float(np.max(spectral_radius(K, pl))) for pl in self.rate_plants.values())
+        rho = max(float(np.max(closed_loop_radius(K, pl))) for pl in self.rate_plants.values())
         return -math.log(rho) / self.cfg.loop.dt if rho > 0 else math.inf
