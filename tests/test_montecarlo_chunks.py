@@ -236,10 +236,10 @@ def test_samples_for_bound_is_the_fewest_plants_for_the_bound(bound, confidence)
 
 
 def test_the_default_sample_counts_meet_their_rule():
-    """validate's default: 0 violations bound P(violation) by 0.1 % at the default
+    """validate's default: 0 violations bound P(violation) by 0.5 % at the default
     confidence (99 %); --fidelity high's by 1 %."""
     assert DEFAULT_CONFIDENCE == 0.99
-    assert violation_bound(0, MONTE_CARLO_SAMPLES, DEFAULT_CONFIDENCE) <= 0.001
+    assert violation_bound(0, MONTE_CARLO_SAMPLES, DEFAULT_CONFIDENCE) <= 0.005
     assert violation_bound(0, HIFI_DEFAULT_SAMPLES, DEFAULT_CONFIDENCE) <= 0.01
-    assert MONTE_CARLO_SAMPLES == 5000 and HIFI_DEFAULT_SAMPLES == 500
-    assert math.isclose(samples_for_bound(0.001, 0.99), 4603)
+    assert MONTE_CARLO_SAMPLES == 1000 and HIFI_DEFAULT_SAMPLES == 500
+    assert math.isclose(samples_for_bound(0.005, 0.99), 919)

@@ -49,6 +49,7 @@ from tuner.sim.parallel import (
     run_metrics_task,
     stream_chunks,
 )
+from tuner.sim.sampled_kernel import backend_label as sampled_backend
 from tuner.sim.sampled_loop import LoopModel, discretise
 from tuner.sim.validation_cases import iid_unit_samples
 from tuner.tuning.specification import SPEC_COLUMNS, Specification, spec_rows
@@ -341,7 +342,7 @@ def run_monte_carlo(
     backend, model = (
         (batch_backend(candidates[0].spec, jit), DESIGN_MODEL_LABEL)
         if loop is None
-        else ("numpy", loop.label)
+        else (sampled_backend(), loop.label)
     )
     progress(
         f"validate: {samples} iid samples (seed {seed}) x {len(candidates)} controller(s), "

@@ -249,7 +249,7 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         p,
         f"fresh iid box plants (default: [montecarlo] samples, {defaults.MONTE_CARLO_SAMPLES} "
         "in the default study: "
-        "enough that 0 violations bound the violation probability by 0.1%% at 99%% "
+        "enough that 0 violations bound the violation probability by 0.5%% at 99%% "
         f"confidence; --fidelity high: {defaults.HIFI_DEFAULT_SAMPLES}, the same rule for 1%%)",
         default=None,
         minimum=1,

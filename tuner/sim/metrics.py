@@ -175,7 +175,10 @@ def _metrics_rows(
     weights = _trapezoid_weights(t)
 
     def trapz(y: np.ndarray) -> np.ndarray:
-        return y @ weights  # one matrix-vector product, no (n, m) temporaries
+        # one product per row, no (n, m) temporaries; einsum's own loop, not BLAS: a BLAS
+        # matrix-vector product sums a row in an order that depends on how many rows come
+        # with it, so the result would depend on the chunking of a Monte Carlo
+        return np.einsum("ij,j->i", y, weights)
 
     abs_err = np.abs(err)
     return np.column_stack(

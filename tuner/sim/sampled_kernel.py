@@ -28,7 +28,14 @@ from functools import cache
 
 import numpy as np
 
-__all__ = ["CHUNK", "NO_NATIVE_VARIABLE", "THREADS", "native_kernel", "step_plants"]
+__all__ = [
+    "CHUNK",
+    "NO_NATIVE_VARIABLE",
+    "THREADS",
+    "backend_label",
+    "native_kernel",
+    "step_plants",
+]
 
 NO_NATIVE_VARIABLE = "CLTUNE_NO_NATIVE"
 """Set to 1 to force the numpy path (tests, or a machine whose compiler misbehaves)."""
@@ -87,6 +94,17 @@ KERNEL_FLAGS = ("-O3", "-ffp-contract=off")
 """The kernel's flags: -O3 vectorises across the lanes (each sum in the same order as -O2,
 so the same numbers), no fused multiply-adds (GCC contracts them by default where the
 machine has them) and no machine-specific flags: the same numbers on every machine."""
+
+
+def backend_label() -> str:
+    """What runs the sampled loop, for the reports: ``"C kernel"`` when a compiler is there and
+    ``CLTUNE_NO_NATIVE`` is unset (a build that then fails falls back to numpy), else
+    ``"numpy"``."""
+    from tuner.sim.native import c_compiler
+
+    if os.environ.get(NO_NATIVE_VARIABLE, "") not in ("", "0") or c_compiler() is None:
+        return "numpy"
+    return "C kernel"
 
 
 @cache
