@@ -4,8 +4,6 @@ point solved cold on the same scenarios."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 from _configs import TINY_SPEC
 
@@ -15,7 +13,7 @@ from tuner.control.baselines import lqr_law
 
 @pytest.mark.slow
 def test_a_warm_started_point_is_no_worse_than_a_cold_one(study_config, monkeypatch):
-    monkeypatch.setattr(sp, "PARETO_SOLVE_BUDGET_S", math.inf)  # no wall-time path
+    monkeypatch.setattr(sp, "PARETO_MAX_EVALUATIONS", None)  # no budget path
     cfg = study_config(TINY_SPEC.replace("[spec]\n", '[spec]\nfamilies = ["compensate"]\n'))
     sets = cfg.scenario_sets()
     checks = sp._make_checks(cfg, sets["holdout"], sets["corners"])

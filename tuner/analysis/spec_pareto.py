@@ -48,9 +48,11 @@ Progress = Callable[[str], None]
 DEFAULT_ALPHA_LIMITS = defaults.PARETO_ALPHA_LIMITS
 PARETO_MAX_ITER = 40
 """SLSQP iterations per solve of a sweep point (a warm start needs ~5-30)."""
-PARETO_SOLVE_BUDGET_S = 12.0
-"""Wall time after which a sweep point's solve stops (then the next start is tried): a good
-warm start needs 2-10 s here, one that wanders into saturated iterates can take minutes."""
+PARETO_MAX_EVALUATIONS = 120
+"""Constraint evaluations after which a sweep point's solve stops (then the next start is
+tried): a good warm start needs 6-40 here, one that wanders into saturated iterates can take
+hundreds (minutes). It replaced a 12 s wall-time budget (about 80-120 evaluations on this
+2-core machine), with which the front depended on the machine's load."""
 PARETO_EXCHANGE_ROUNDS = 3
 """Exchange checks per sweep point (two re-solves at most; the points carry the exchanged
 scenarios forward, so later points need fewer)."""
@@ -258,7 +260,7 @@ def _solve(
         diagnose=False,
         max_iter=PARETO_MAX_ITER,
         exchange_rounds=PARETO_EXCHANGE_ROUNDS,
-        time_budget_s=PARETO_SOLVE_BUDGET_S,
+        max_evaluations=PARETO_MAX_EVALUATIONS,
         progress=lambda m: progress("  " + m),
     )
 

@@ -197,7 +197,7 @@ def tune_to_spec(
     max_iter: int = 100,
     diagnose: bool = True,
     exchange_rounds: int = EXCHANGE_ROUNDS,
-    time_budget_s: float = math.inf,
+    max_evaluations: int | None = None,
 ) -> SpecTuneResult:
     """Solve the spec problem for one family of K, then exchange scenarios from ``pool``.
 
@@ -221,7 +221,7 @@ def tune_to_spec(
         corners=corners or [],
         corner_plants=corner_plants or {},
         extra=list(stability_extra or []),
-        solve_kw={"max_iter": max_iter, "time_budget_s": time_budget_s},
+        solve_kw={"max_iter": max_iter, "max_evaluations": max_evaluations},
         progress=progress,
     )
     problem = search.problem(scenarios)

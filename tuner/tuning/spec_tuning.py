@@ -383,7 +383,7 @@ class SpecProblem:
         objective: str = "settling",
         max_iter: int = 100,
         settling_cap: bool = True,
-        time_budget_s: float = math.inf,
+        max_evaluations: int | None = None,
     ) -> SpecSolve:
         """SLSQP from z0 and the exact check of the result.
 
@@ -391,8 +391,10 @@ class SpecProblem:
         find the least value of that item (relative to its limit, 0 = at the limit) with
         the rest of the spec enforced (what an infeasible spec reports).
         ``settling_cap = False`` drops T <= settling_s_max (the settling time reachable).
-        ``time_budget_s``: stop after the iteration that exceeds it (the result is checked
-        like any other; a sweep uses it to bound a start that wanders).
+        ``max_evaluations``: stop after the iteration at which the constraint evaluations
+        (line searches included) exceed it (the result is checked like any other; a sweep
+        uses it to bound a start that wanders). A count, not a wall time, so that the result
+        does not depend on how busy the machine is.
         """
         if objective not in ("settling", "overshoot", "peak_alpha"):
             raise ConfigError(f"objective: unknown {objective!r}")
@@ -421,7 +423,7 @@ class SpecProblem:
         f, g = self._objective(objective)
 
         def budget(_: np.ndarray) -> None:
-            if time.perf_counter() - t0 > time_budget_s:
+            if max_evaluations is not None and count[0] > max_evaluations:
                 raise StopIteration
 
         res = minimize(
