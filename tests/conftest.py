@@ -10,17 +10,26 @@ defaults, the step, named gain sets, validation records), ``_configs`` (tiny stu
 ``_reference`` (the paper's Table 1 and formulas typed by hand, independent of the code).
 
 Slow tests carry ``@pytest.mark.slow`` (``--strict-markers`` refuses unknown marks);
-``pytest -m "not slow"`` is the fast local loop, CI runs every test (README, "Set-up").
+``pytest -m "not slow"`` is the fast local loop, CI runs every test (README, "Set-up"), on
+both cores with pytest-xdist (``-n 2 --dist loadgroup``; plain ``pytest`` works too).
+
+Every test process uses one BLAS thread, as ``cltune`` does (``tuner/cli/_blas.py``, run here
+before any test module imports numpy; a thread count set by the user is kept): two xdist
+workers with two OpenBLAS threads each would oversubscribe the two cores.
 """
 
 from __future__ import annotations
 
+import runpy
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 from _cli import run_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+runpy.run_path(str(ROOT / "tuner" / "cli" / "_blas.py"))  # not `import`: tuner.cli is heavy
 
 
 @pytest.fixture

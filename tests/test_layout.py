@@ -235,3 +235,19 @@ def test_split_modules_keep_files_and_functions_short() -> None:
                 if node.end_lineno - node.lineno + 1 > 80:
                     long.append(f"{f.relative_to(REPO)}:{node.lineno} {node.name}")
     assert not long, long
+
+
+# --------------------------------------------------------------------------- CI
+def test_ci_runs_the_readmes_test_command_on_both_cores() -> None:
+    """``.ci/run`` runs the README's test command exactly, every test with pytest-xdist on
+    two workers (issue 23, item 5), and the test extras install pytest-xdist."""
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    (command,) = re.findall(r"^python -m pip install -e '\.\[test\]' && (.+)$", readme, re.M)
+    ci = (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+    assert [line for line in ci if "pytest" in line] == [command]
+    assert command.startswith("python -m pytest -q -n 2 --dist loadgroup")
+    assert " -m " not in command.removeprefix("python -m pytest")  # the slow tests run too
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
+    assert any(
+        r.startswith("pytest-xdist") for r in extras["project"]["optional-dependencies"]["test"]
+    )
