@@ -11,7 +11,8 @@ defaults, the step, named gain sets, validation records), ``_configs`` (tiny stu
 
 Slow tests carry ``@pytest.mark.slow`` (``--strict-markers`` refuses unknown marks);
 ``pytest -m "not slow"`` is the fast local loop, CI runs every test (README, "Set-up"), on
-both cores with pytest-xdist (``-n 2 --dist loadgroup``; plain ``pytest`` works too).
+both cores with pytest-xdist (``-n 2``; plain ``pytest`` works too); the hook at the end
+groups and orders the tests for it.
 
 Every test process uses one BLAS thread, as ``cltune`` does (``tuner/cli/_blas.py``, run here
 before any test module imports numpy; a thread count set by the user is kept): two xdist
@@ -62,3 +63,41 @@ def gains_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("gains") / "gains.json"
     write_gains_file(path, GOOD, TABLE1, validation=PASSED)
     return path
+
+
+def _module_fixture(item: pytest.Item) -> bool:
+    """Whether ``item`` uses a module-scoped fixture of its own module (an expensive result
+    its module's tests share, computed once per process that runs them)."""
+    module = item.nodeid.split("::")[0]
+    defs = getattr(item, "_fixtureinfo", None)
+    if defs is None:
+        return False
+    return any(
+        d.scope == "module" and d.baseid == module
+        for fixturedefs in defs.name2fixturedefs.values()
+        for d in fixturedefs
+    )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Spread the suite over pytest-xdist's workers (``--dist loadgroup``, pyproject.toml).
+
+    The tests of a module that share a module-scoped fixture of that module form one group
+    (``xdist_group``: one worker runs them, so the fixture is computed once, not once per
+    worker); every other test is a unit of its own. In a worker, the units are ordered by
+    their number of slow tests, most first (the longest work starts first and the short tests
+    fill the end; otherwise in pytest's order). A plain run keeps pytest's order."""
+    for item in items:
+        if _module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+    if not hasattr(config, "workerinput"):
+        return
+    units: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        mark = item.get_closest_marker("xdist_group")
+        units.setdefault(mark.args[0] if mark else item.nodeid, []).append(item)
+    ordered = sorted(
+        units.values(),
+        key=lambda unit: -sum(i.get_closest_marker("slow") is not None for i in unit),
+    )
+    items[:] = [item for unit in ordered for item in unit]

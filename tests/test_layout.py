@@ -245,7 +245,7 @@ def test_ci_runs_the_readmes_test_command_on_both_cores() -> None:
     (command,) = re.findall(r"^python -m pip install -e '\.\[test\]' && (.+)$", readme, re.M)
     ci = (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
     assert [line for line in ci if "pytest" in line] == [command]
-    assert command.startswith("python -m pytest -q -n 2 --dist loadgroup")
+    assert command.startswith("python -m pytest -q -n 2")
     assert " -m " not in command.removeprefix("python -m pytest")  # the slow tests run too
     extras = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
     assert any(
