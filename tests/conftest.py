@@ -65,31 +65,36 @@ def gains_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _module_fixture(item: pytest.Item) -> bool:
-    """Whether ``item`` uses a module-scoped fixture of its own module (an expensive result
-    its module's tests share, computed once per process that runs them)."""
-    module = item.nodeid.split("::")[0]
-    defs = getattr(item, "_fixtureinfo", None)
-    if defs is None:
-        return False
-    return any(
-        d.scope == "module" and d.baseid == module
-        for fixturedefs in defs.name2fixturedefs.values()
-        for d in fixturedefs
-    )
+SHARED = {
+    "test_certificate.py": {"good", "bad", "sampled_good"},
+    "test_export.py": {"sequences"},
+    "test_hifi_validate.py": {"loaded"},
+    "test_identify.py": {"logs"},
+    "test_montecarlo.py": {"mc"},
+    "test_optimiser.py": {"problems", "results"},
+    "test_pareto.py": {"problem", "warm", "run"},
+    "test_readme_examples.py": {"readme_run"},
+    "test_sensitivity.py": {"result"},
+    "test_spec_tuning.py": {"tiny_job"},
+    "test_tune_cli.py": {"base_run"},
+}
+"""The module-scoped fixtures that take seconds (a tune, a certificate, simulated rig runs),
+by test file: under xdist the tests that use one run on one worker (cheap fixtures, such as
+a gains file, are simply made again on the other worker)."""
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Spread the suite over pytest-xdist's workers (``--dist loadgroup``, pyproject.toml).
 
-    The tests of a module that share a module-scoped fixture of that module form one group
+    The tests of a module that use one of its :data:`SHARED` fixtures form one group
     (``xdist_group``: one worker runs them, so the fixture is computed once, not once per
     worker); every other test is a unit of its own. In a worker, the units are ordered by
     their number of slow tests, most first (the longest work starts first and the short tests
     fill the end; otherwise in pytest's order). A plain run keeps pytest's order."""
     for item in items:
-        if _module_fixture(item):
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+        module = item.nodeid.split("::")[0]
+        if SHARED.get(Path(module).name, set()) & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group(module))
     if not hasattr(config, "workerinput"):
         return
     units: dict[str, list[pytest.Item]] = {}

@@ -251,3 +251,16 @@ def test_ci_runs_the_readmes_test_command_on_both_cores() -> None:
     assert any(
         r.startswith("pytest-xdist") for r in extras["project"]["optional-dependencies"]["test"]
     )
+
+
+def test_the_shared_fixtures_conftest_groups_exist() -> None:
+    """Each fixture ``conftest.SHARED`` keeps on one xdist worker is a module-scoped fixture
+    of its test file (a renamed one would silently be made again on every worker)."""
+    from conftest import SHARED
+
+    for name, fixtures in SHARED.items():
+        text = (REPO / "tests" / name).read_text(encoding="utf-8")
+        for fixture in fixtures:
+            assert re.search(rf'@pytest\.fixture\(scope="module"\)\ndef {fixture}\(', text), (
+                f"{name}: no module-scoped fixture {fixture}"
+            )
