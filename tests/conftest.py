@@ -73,14 +73,14 @@ SHARED = {
     "test_montecarlo.py": {"mc"},
     "test_optimiser.py": {"problems", "results"},
     "test_pareto.py": {"problem", "warm", "run"},
-    "test_readme_examples.py": {"readme_run"},
     "test_sensitivity.py": {"result"},
     "test_spec_tuning.py": {"tiny_job"},
     "test_tune_cli.py": {"base_run"},
 }
 """The module-scoped fixtures that take seconds (a tune, a certificate, simulated rig runs),
 by test file: under xdist the tests that use one run on one worker (cheap fixtures, such as
-a gains file, are simply made again on the other worker)."""
+a gains file, are simply made again on the other worker). A test file can also mark its
+tests ``xdist_group`` itself (test_readme_examples.py: one group per folder of examples)."""
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

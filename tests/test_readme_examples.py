@@ -6,7 +6,9 @@ stops at the first non-zero exit, as the shell does) and run in-process (``tuner
 with the working directory set to a fresh folder, so ``runs/...`` outputs land there and
 each example finds the files an earlier example wrote, in README order
 (``runs/t2/gains.json``, ``runs/e20c5/gains.json``, ``runs/pulse/log.csv``, ``runs/p.toml``).
-The test supplies the two files the README leaves to the reader: ``OLD.json`` (the
+The examples that name a ``runs/`` path run in one folder, the others (which need no earlier
+example's file) in a second one, so two pytest-xdist workers can run them side by side. The
+test supplies the two files the README leaves to the reader: ``OLD.json`` (the
 version-1 gains file in tests/data) and ``my_study.toml`` (the tiny spec study,
 ``tests/_configs.TINY_SPEC``).
 
@@ -173,13 +175,21 @@ def test_fast_readme_example_runs(cmd, tmp_path) -> None:
     _check(cmd, _run(cmd, cwd, None))
 
 
-@pytest.fixture(scope="module")
-def readme_run(tmp_path_factory) -> dict[str, tuple[int, str, str]]:
-    """Every README example not in FAST, in README order, in one folder: command -> result
-    (a chain's later parts are absent when an earlier part failed, as in the shell)."""
-    cwd, overlays = _folder(tmp_path_factory.mktemp("readme"))
+def lane(chain: list[str]) -> str:
+    """``files`` for a chain that names a ``runs/`` path (it writes a file a later example
+    reads, or reads one), else ``alone`` (it needs nothing an earlier example wrote)."""
+    return "files" if any("runs/" in cmd for cmd in chain) else "alone"
+
+
+def _run_lane(name: str, root: Path) -> dict[str, tuple[int, str, str]]:
+    """Every README example not in FAST whose chain is in lane ``name``, in README order, in
+    one folder: command -> result (a chain's later parts are absent when an earlier part
+    failed, as in the shell)."""
+    cwd, overlays = _folder(root)
     results: dict[str, tuple[int, str, str]] = {}
     for chain in COMMANDS:
+        if lane(chain) != name:
+            continue
         for cmd in chain:
             if cmd in FAST and len(chain) == 1:
                 continue
@@ -191,22 +201,43 @@ def readme_run(tmp_path_factory) -> dict[str, tuple[int, str, str]]:
     return results
 
 
-SLOW = [c for chain in COMMANDS for c in chain if not (c in FAST and len(chain) == 1)]
+# The two lanes are independent, so the two pytest-xdist workers (README) run one each:
+# the whole README in one folder took a worker about as long as the rest of the suite.
+@pytest.fixture(scope="module")
+def readme_files(tmp_path_factory) -> dict[str, tuple[int, str, str]]:
+    """The examples that share ``runs/`` files (``runs/t2``, ``runs/pulse``, ...)."""
+    return _run_lane("files", tmp_path_factory.mktemp("readme-files"))
+
+
+@pytest.fixture(scope="module")
+def readme_alone(tmp_path_factory) -> dict[str, tuple[int, str, str]]:
+    """The examples that need no earlier example's files (the default tunes, pareto, ...)."""
+    return _run_lane("alone", tmp_path_factory.mktemp("readme-alone"))
+
+
+SLOW = [
+    pytest.param(c, lane(chain), marks=pytest.mark.xdist_group(f"readme-{lane(chain)}"), id=c)
+    for chain in COMMANDS
+    for c in chain
+    if not (c in FAST and len(chain) == 1)
+]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cmd", SLOW)
-def test_readme_example_runs(cmd, readme_run) -> None:
-    assert cmd in readme_run, f"{cmd}: not run (an earlier part of its && chain failed)"
-    _check(cmd, readme_run[cmd])
+@pytest.mark.parametrize(("cmd", "lane_name"), SLOW)
+def test_readme_example_runs(cmd, lane_name, request) -> None:
+    results = request.getfixturevalue(f"readme_{lane_name}")
+    assert cmd in results, f"{cmd}: not run (an earlier part of its && chain failed)"
+    _check(cmd, results[cmd])
 
 
 @pytest.mark.slow
-def test_failed_readme_tunes_name_the_binding_limit(readme_run) -> None:
+@pytest.mark.xdist_group("readme-alone")
+def test_failed_readme_tunes_name_the_binding_limit(readme_alone) -> None:
     # the two README tunes that exit 4 say which limit binds on stdout; the spec tune's
     # failed-report.md and failed-metrics.json list every limit with its value and bound
-    cwd = Path(readme_run["__cwd__"][1])
-    code, stdout, _ = readme_run["cltune tune --mode epsilon,c0"]
+    cwd = Path(readme_alone["__cwd__"][1])
+    code, stdout, _ = readme_alone["cltune tune --mode epsilon,c0"]
     assert code == 4 and "binding (compensate): " in stdout
     out = cwd / re.search(r"^wrote (\S+)/ \(gains\.json not written\)$", stdout, re.M)[1]
     report = (out / "failed-report.md").read_text(encoding="utf-8")
@@ -215,5 +246,5 @@ def test_failed_readme_tunes_name_the_binding_limit(readme_run) -> None:
     assert "| decay, tuning scenarios | >= 0.1 1/s |" in report
     families = json.loads((out / "failed-metrics.json").read_text(encoding="utf-8"))["families"]
     assert all(any(r["binds"] for r in f["limits"]) for f in families.values())
-    code, stdout, _ = readme_run["cltune tune --model design"]
+    code, stdout, _ = readme_alone["cltune tune --model design"]
     assert code == 4 and "spectral radius" in stdout
