@@ -40,6 +40,7 @@ of the design-model validation), both in the verdict and in :func:`hifi_markdown
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable
@@ -311,7 +312,9 @@ def run_hifi_chunk(task: HifiChunk) -> tuple[list[dict[str, Any]], Kept]:
         rec = _record(case, designs[j], hfs[j], task.nominal, varied, radius[j], task.limits)
         records.append(rec)
         kept.append((_rank(i, rec), (designs[j], hfs[j])))
-    return records, _keep(kept, task.keep)
+    # copies: a result's arrays are rows of its batch's (simulate_high_fidelity_batch), so a
+    # kept view would keep the whole chunk's records alive when the chunks run in-process
+    return records, [(k, copy.deepcopy(tr)) for k, tr in _keep(kept, task.keep)]
 
 
 def _rank(i: int, record: dict[str, Any]) -> tuple[Any, ...]:

@@ -38,7 +38,7 @@ from tuner.sim.sampled_loop import LoopModel, SampledPlants, discretise_sets, st
 from tuner.tuning.config import TuneConfig
 from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.spec_search import SpecTuneResult, tune_to_spec
-from tuner.tuning.spec_tuning import spec_check
+from tuner.tuning.spec_tuning import releasing_shared_plants, spec_check
 from tuner.tuning.specification import spec_summary
 
 __all__ = ["DEFAULT_ALPHA_LIMITS", "run_spec_pareto", "spec_pareto_markdown"]
@@ -84,6 +84,7 @@ class _Warm:
     settling_s: float | None = None
 
 
+@releasing_shared_plants
 def run_spec_pareto(
     cfg: TuneConfig,
     out: Path,

@@ -47,6 +47,7 @@ __all__ = [
     "delayed_loop_matrices",
     "frequency_grid",
     "frequency_response",
+    "frozen",
     "loop_margins",
     "plants_memo",
 ]
@@ -96,7 +97,8 @@ def plants_memo(plants: SampledPlants) -> dict[Any, Any]:
     return memo
 
 
-def _frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+def frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The arrays, made read-only (what :func:`plants_memo` keeps must not be changed)."""
     for a in arrays:
         a.setflags(write=False)
     return arrays
@@ -110,7 +112,7 @@ def closed_loop_radius(K: Any, plants: SampledPlants) -> np.ndarray:
     memo = plants_memo(plants)
     key = ("radius", K.tobytes())
     if key not in memo:
-        memo[key] = _frozen(spectral_radius(K, plants))[0]
+        memo[key] = frozen(spectral_radius(K, plants))[0]
     return memo[key]
 
 
@@ -171,7 +173,7 @@ def _modal(K: Any, plants: SampledPlants) -> _Modal:
         g = np.linalg.solve(V, Gamma[:, :, None].astype(complex))[:, :, 0]
         cm = np.einsum("sm,smi->si", plants.c_meas[:, :nx], V)
         ct = np.einsum("sm,smi->si", plants.c_theta[:, :nx], V)
-        memo["modal"] = _frozen(lam, cm * g, ct * g)
+        memo["modal"] = frozen(lam, cm * g, ct * g)
     lam, rm, rt = memo["modal"]
     filt = plants.loop.filter().state_space()
     return _Modal(lam, rm, rt, _gain(K), filt, plants.loop.delay_samples, plants.loop.dt)
@@ -183,7 +185,7 @@ def frequency_grid(plants: SampledPlants, n: int = 1500) -> np.ndarray:
     (w_n (1 + 6 zeta u), -1 <= u <= 1). Read-only (kept for the same ``plants`` and n)."""
     memo = plants_memo(plants)
     if ("grid", n) not in memo:
-        memo["grid", n] = _frozen(_frequency_grid(plants, n))[0]
+        memo["grid", n] = frozen(_frequency_grid(plants, n))[0]
     return memo["grid", n]
 
 
@@ -233,7 +235,7 @@ def frequency_response(K: Any, plants: SampledPlants, w: np.ndarray) -> np.ndarr
     key = ("response", w.shape, hash(w.tobytes()))
     entry = memo.get(key)
     if entry is None or not np.array_equal(entry[0], w):
-        entry = (_frozen(w.copy())[0], _frozen(*_chunked_parts(model, w)))
+        entry = (frozen(w.copy())[0], frozen(*_chunked_parts(model, w)))
         memo[key] = entry
     return model.combine(entry[1])
 
@@ -472,7 +474,7 @@ class _DelayedLoop:
             g = np.linalg.solve(V, B[:, :, None].astype(complex))[:, :, 0]
             F = plants.F[:, : nx + 4, : nx + 4].copy()
             F[:, :nx, nx:] = 0.0  # the plant sees only the delayed voltages
-            memo["delayed"] = _frozen(lam, V, g, F)
+            memo["delayed"] = frozen(lam, V, g, F)
         self.lam, self.V, self.g, self.F = memo["delayed"]
         self.H = np.einsum("j,sjm->sm", K, plants.Ce[:, :, : nx + 4])
 

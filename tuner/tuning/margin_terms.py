@@ -39,6 +39,7 @@ from tuner.sim.margins import (
     delayed_loop_matrices,
     frequency_grid,
     frequency_response,
+    frozen,
     loop_margins,
     plants_memo,
 )
@@ -207,14 +208,13 @@ def scenario_margins(
     memo = plants_memo(plants)
     key = ("scenario_margins", K.tobytes(), float(disk_min), float(delay_min_s))
     if key not in memo:
-        memo[key] = tuple(_frozen(a) for a in _scenario_margins(K, plants, disk_min, delay_min_s))
+        memo[key] = frozen(
+            *(
+                np.asarray(a, dtype=float)
+                for a in _scenario_margins(K, plants, disk_min, delay_min_s)
+            )
+        )
     return memo[key]
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.asarray(a, dtype=float)
-    a.setflags(write=False)
-    return a
 
 
 def _scenario_margins(

@@ -44,7 +44,7 @@ from tuner.tuning.hifi_check import HIFI_MODES, hifi_spec_rows
 from tuner.tuning.margin_terms import margin_record
 from tuner.tuning.report import binding_summary, family_limits, lead_table, spec_report
 from tuner.tuning.spec_search import SpecTuneResult, tune_to_spec
-from tuner.tuning.spec_tuning import shared_plants, spec_check
+from tuner.tuning.spec_tuning import releasing_shared_plants, shared_plants, spec_check
 from tuner.tuning.specification import spec_summary
 
 if TYPE_CHECKING:
@@ -235,6 +235,7 @@ def _envelope_set(set_plants: dict[str, Any]) -> str:
 
 
 # --------------------------------------------------------------------------- the job
+@releasing_shared_plants
 def run_spec_job(
     cfg: TuneConfig, out: Path, progress: Progress = lambda _: None
 ) -> shipping.TuneOutcome:

@@ -37,6 +37,7 @@ The search over starts and the scenario exchange that drive this problem are
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -82,6 +83,21 @@ def shared_plants(scenarios: list[Scenario], loop: Any) -> SampledPlants:
     return _shared(tuple(scenarios), loop)
 
 
+def releasing_shared_plants(job: Callable[..., Any]) -> Callable[..., Any]:
+    """``job`` (a tune or a Pareto sweep) that forgets the :func:`shared_plants` sets when it
+    ends, so that they and what :mod:`tuner.sim.margins` keeps with them do not outlive it
+    (an API session, a study of many tunes, a test process)."""
+
+    @functools.wraps(job)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return job(*args, **kwargs)
+        finally:
+            _shared.cache_clear()
+
+    return run
+
+
 @lru_cache(maxsize=SHARED_SETS)
 def _shared(scenarios: tuple[Scenario, ...], loop: Any) -> SampledPlants:
     return discretise(list(scenarios), loop)
@@ -100,12 +116,13 @@ def spec_check(
     K = np.asarray(K, dtype=float).ravel()
     duration, v_max = float(cfg.spec.duration), float(cfg.spec.v_max)
     key = ("spec_rows", K.tobytes(), spec.steps_rad.tobytes(), spec.band, spec.settle_hold_s)
+    key = (*key, duration, v_max)
     memo = plants_memo(plants)
-    rows = memo.get((*key, duration, v_max))
+    rows = memo.get(key)
     if rows is None:
         rows = spec_rows(K, plants, spec, duration=duration, v_max=v_max, largest=largest)
         rows.setflags(write=False)
-        memo[*key, duration, v_max] = rows
+        memo[key] = rows
     return spec_summary(rows, spec)
 
 
