@@ -112,6 +112,23 @@ def cache_dir() -> Path:
     return Path(base) / "cltune"
 
 
+def private_cache_folder(*parts: str) -> Path | None:
+    """The folder ``cache_dir() / parts...``, created with mode 0700 where missing, when it and
+    the cache folder are this user's and nobody else may write in them; else None (what is
+    stored there steers cltune - compiled libraries, sample points - so a folder another user
+    could write is never used)."""
+    folder = cache_dir()
+    try:
+        os.makedirs(folder.joinpath(*parts), mode=0o700, exist_ok=True)
+        for f in (folder, folder.joinpath(*parts)):
+            st = os.lstat(f)
+            if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
+                return None
+    except OSError:
+        return None
+    return folder.joinpath(*parts)
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename.
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from plant._io import atomic_write_bytes, cache_dir, read_bytes
+from plant._io import atomic_write_bytes, private_cache_folder, read_bytes
 from plant.errors import ConfigError
 from plant.parameters import PARAM_NAMES, FlexibleLinkParams
 from plant.validation import probability, real, whole
@@ -116,11 +116,14 @@ def _draw_sobol(d: int, n: int, seed: int) -> np.ndarray:
         return engine.random(n)
 
 
-def _sobol_file(d: int, n: int, seed: int) -> Path:
+def _sobol_file(d: int, n: int, seed: int) -> Path | None:
+    """The cache file of these points, None without a private cache folder."""
     import scipy  # light: the package, not scipy.stats
 
-    name = f"sobol-d{d}-n{n}-seed{seed}-scipy{scipy.__version__}-numpy{np.__version__}.npy"
-    return cache_dir() / "samples" / name
+    folder = private_cache_folder("samples")
+    if folder is None:
+        return None
+    return folder / f"sobol-d{d}-n{n}-seed{seed}-scipy{scipy.__version__}-numpy{np.__version__}.npy"
 
 
 def sobol_points(d: int, n: int, seed: int) -> np.ndarray:
@@ -137,6 +140,8 @@ def sobol_points(d: int, n: int, seed: int) -> np.ndarray:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         return _draw_sobol(d, n, seed)
     path = _sobol_file(d, n, int(seed))
+    if path is None:  # no private cache folder (plant._io.private_cache_folder)
+        return _draw_sobol(d, n, seed)
     with contextlib.suppress(ConfigError, ValueError, OSError):
         pts = np.load(io.BytesIO(read_bytes(path, "sample cache")), allow_pickle=False)
         if pts.shape == (n, d) and pts.dtype == np.float64 and ((pts >= 0) & (pts < 1)).all():

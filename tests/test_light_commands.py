@@ -167,6 +167,29 @@ def test_sobol_points_without_a_writable_cache(
     assert np.array_equal(sobol_points(4, 16, 9), _scipy_sobol(4, 16, 9))
 
 
+def test_sobol_points_ignore_a_cache_folder_others_may_write(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A points file planted in a group-writable cache folder is not read (it would choose
+    the tune's scenarios and hold-out set) and nothing is written there; the same file in a
+    private folder is read (the cache works)."""
+    import scipy
+
+    shared = tmp_path / "shared"
+    (shared / "samples").mkdir(parents=True)
+    os.chmod(shared, 0o777)
+    monkeypatch.setenv(CACHE_VARIABLE, str(shared))
+    planted = np.full((8, 2), 0.5)
+    path = (
+        shared / "samples" / f"sobol-d2-n8-seed3-scipy{scipy.__version__}-numpy{np.__version__}.npy"
+    )
+    np.save(path, planted)
+    assert np.array_equal(sobol_points(2, 8, 3), _scipy_sobol(2, 8, 3))
+    assert np.array_equal(np.load(path), planted)  # not replaced either
+    os.chmod(shared, 0o700)
+    assert np.array_equal(sobol_points(2, 8, 3), planted)  # a private folder is trusted
+
+
 def _bench_module():
     """studies/benchmarks/bench_speed.py as a module (registered: its dataclasses need it)."""
     if "bench_speed" not in sys.modules:

@@ -446,3 +446,23 @@ def test_batch_integrals_equal_numpy_trapezoid_on_a_non_uniform_grid() -> None:
             got = rows[:, names.index(name)]
             np.testing.assert_allclose(got[:5], ref[:5], rtol=1e-12, atol=0)
             assert got[5] == ref[5] == math.inf
+
+
+@pytest.mark.parametrize("samples", [4001, 9000, 20001])
+def test_batch_metrics_of_a_record_do_not_depend_on_the_records_beside_it(samples: int) -> None:
+    """The same record gives the same metrics to the last bit whether it comes alone, in a
+    batch of 7 or of 64 (a Monte Carlo's result must not depend on its chunking; records
+    longer than numpy's einsum buffer, 8192, were split where the batch put them)."""
+    rng = np.random.default_rng(5)
+    t = np.arange(samples) * 1e-3
+    tip = 0.8 + 0.1 * rng.standard_normal((64, samples))
+    alpha = 0.01 * rng.standard_normal((64, samples))
+    v = rng.standard_normal((64, samples))
+
+    def rows(sl: slice) -> np.ndarray:
+        return step_metrics_batch(t, tip[sl], 0.8, alpha=alpha[sl], v_cmd=v[sl], v_max=V_MAX)
+
+    whole = rows(slice(0, 64))
+    for size in (1, 7):
+        parts = np.vstack([rows(slice(i, min(i + size, 64))) for i in range(0, 64, size)])
+        np.testing.assert_array_equal(parts, whole)

@@ -175,10 +175,11 @@ def _metrics_rows(
     weights = _trapezoid_weights(t)
 
     def trapz(y: np.ndarray) -> np.ndarray:
-        # one product per row, no (n, m) temporaries; einsum's own loop, not BLAS: a BLAS
-        # matrix-vector product sums a row in an order that depends on how many rows come
-        # with it, so the result would depend on the chunking of a Monte Carlo
-        return np.einsum("ij,j->i", y, weights)
+        # a row-wise sum of products, not a BLAS matrix-vector product nor einsum: both sum a
+        # row in an order that depends on the rows beside it (BLAS blocking; einsum splits
+        # rows longer than its buffer, 8192), so the result would depend on the chunking of
+        # a Monte Carlo; numpy's pairwise sum of one contiguous row does not
+        return (y * weights).sum(axis=1)
 
     abs_err = np.abs(err)
     return np.column_stack(

@@ -38,7 +38,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from plant._io import CACHE_VARIABLE
+from plant._io import CACHE_VARIABLE, private_cache_folder
 from plant._io import cache_dir as _cache_folder
 from plant.errors import SolverError
 
@@ -130,19 +130,12 @@ def _digest(path: str) -> str:
         return hashlib.sha256(fh.read()).hexdigest()
 
 
-def _private_folder(folder: str) -> bool:
-    """Whether the cache ``folder`` is this user's and nobody else may write in it (else
-    another user could plant a library with a matching stamp: it is not used)."""
-    st = os.stat(folder)
-    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o022
-
-
 def _valid_cached(lib: str, stamp: str) -> bool:
     """Whether ``lib`` may be loaded: a regular file of this user (not a link) whose bytes
     hash to the content of its ``stamp`` (so a truncated, corrupt or foreign file is not)."""
     try:
         st = os.lstat(lib)
-        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid():
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
             return False
         if not stat.S_ISREG(os.lstat(stamp).st_mode):
             return False
@@ -174,8 +167,7 @@ def cached_build(
     lib = os.path.join(folder, f"{name}-{key}.so")
     stamp = lib + ".sha256"
     try:
-        os.makedirs(folder, mode=0o700, exist_ok=True)
-        if _private_folder(folder):
+        if private_cache_folder() is not None:
             if _valid_cached(lib, stamp):
                 return lib
             _build_into(source, name, flags, folder, lib, stamp)
@@ -212,6 +204,7 @@ def _build_into(
     fd, tmp_stamp = tempfile.mkstemp(prefix=f".{name}-", suffix=".sha256", dir=folder)
     try:
         _compile_source(source, name, flags, folder, tmp_lib)
+        os.chmod(tmp_lib, 0o700)  # the linker's mode follows the umask: nobody else may write
         with os.fdopen(fd, "w", encoding="ascii") as fh:
             fh.write(_digest(tmp_lib) + "\n")
         for path in (lib, stamp):

@@ -97,12 +97,13 @@ machine has them) and no machine-specific flags: the same numbers on every machi
 
 
 def backend_label() -> str:
-    """What runs the sampled loop, for the reports: ``"C kernel"`` when a compiler is there and
-    ``CLTUNE_NO_NATIVE`` is unset (a build that then fails falls back to numpy), else
-    ``"numpy"``."""
-    from tuner.sim.native import c_compiler
+    """What runs the sampled loop, for the reports: ``"C kernel"`` when a working compiler is
+    there (:func:`tuner.sim.native.jit_available`) and ``CLTUNE_NO_NATIVE`` is unset (a build
+    that then fails falls back to numpy), else ``"numpy"``; in this process (a Dask worker
+    elsewhere may differ)."""
+    from tuner.sim.native import jit_available
 
-    if os.environ.get(NO_NATIVE_VARIABLE, "") not in ("", "0") or c_compiler() is None:
+    if os.environ.get(NO_NATIVE_VARIABLE, "") not in ("", "0") or not jit_available():
         return "numpy"
     return "C kernel"
 
