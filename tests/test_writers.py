@@ -601,15 +601,17 @@ def test_a_stop_signal_ends_a_tune_with_exit_130_and_no_jit_folder(tmp_path, sig
 
 
 @pytest.mark.slow
-def test_a_stop_signal_during_the_process_pool_stops_its_workers(tmp_path):
-    """SIGTERM while the tune's high-fidelity check runs in worker processes: the command
-    ends without waiting for their tasks, and no worker is left behind."""
+def test_a_stop_signal_during_the_process_pool_stops_its_workers(tmp_path, gains_file):
+    """SIGTERM while validate's chunks run in worker processes: the command ends without
+    waiting for their tasks, and no worker is left behind. (The tune's high-fidelity check,
+    which this test stopped before, is one batch in the command's own process now.)"""
     child = subprocess.Popen(
-        [*CLI, "tune", "--out", str(tmp_path / "tune")],
+        [*CLI, "validate", str(gains_file), "--fidelity", "high", "--samples", "400",
+         "--workers", "2", "--out", str(tmp_path / "val")],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
-    )
-    while b"high-fidelity check" not in (line := child.stderr.readline()):
+    )  # fmt: skip
+    while b"tasks done" not in (line := child.stderr.readline()):  # the first chunk back
         assert line, child.wait()
     workers: list[str] = []
     t_end = time.monotonic() + 30
@@ -620,7 +622,8 @@ def test_a_stop_signal_during_the_process_pool_stops_its_workers(tmp_path):
     assert workers, "no worker processes"
     child.send_signal(signal.SIGTERM)
     assert child.wait(timeout=30) == ExitCode.INTERRUPTED
-    assert child.stderr.read().decode().splitlines()[-1] == "cltune tune: interrupted (SIGTERM)"
+    err = child.stderr.read().decode()
+    assert "cltune validate: interrupted (SIGTERM)" in err.splitlines(), err
     t_end = time.monotonic() + 10
     while any(os.path.exists(f"/proc/{pid}") for pid in workers) and time.monotonic() < t_end:
         time.sleep(0.05)
