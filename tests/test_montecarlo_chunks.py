@@ -243,3 +243,21 @@ def test_the_default_sample_counts_meet_their_rule():
     assert violation_bound(0, HIFI_DEFAULT_SAMPLES, DEFAULT_CONFIDENCE) <= 0.01
     assert MONTE_CARLO_SAMPLES == 1000 and HIFI_DEFAULT_SAMPLES == 500
     assert math.isclose(samples_for_bound(0.005, 0.99), 919)
+
+
+def test_validate_runs_the_sampled_loop_in_this_process_by_default(tmp_path):
+    """Without --workers, the sampled loop runs in this process (its C kernel uses both
+    cores; a pool only added its start-up), also when the run has several chunks; a
+    high-fidelity run of more than VALIDATE_POOL_MIN_HIFI_CASES cases gets one worker per
+    core (the rule itself)."""
+    from tuner.analysis.defaults import VALIDATE_POOL_MIN_HIFI_CASES, validate_workers
+
+    gains = tmp_path / "g.json"
+    write_gains_file(gains, STABLE, TABLE1)
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(HIFI_TOML, encoding="utf-8")
+    out = _validate(tmp_path, "s", str(gains), "--config", str(cfg), "--samples", "300")
+    assert json.loads((out / "montecarlo.json").read_text())["executor"] == "in-process (1 worker)"
+    assert validate_workers("high", VALIDATE_POOL_MIN_HIFI_CASES - 1) == 1
+    assert validate_workers("high", VALIDATE_POOL_MIN_HIFI_CASES) is None
+    assert validate_workers("design", 10) is None

@@ -25,7 +25,9 @@ __all__ = [
     "PARETO_POINTS",
     "ROA_DECAY",
     "SDP_SOLVERS",
+    "VALIDATE_POOL_MIN_HIFI_CASES",
     "samples_for_bound",
+    "validate_workers",
 ]
 
 # --------------------------------------------------------------------------- certificates
@@ -67,6 +69,25 @@ HIFI_DEFAULT_SAMPLES = 500
 confidence bound the violation probability by 1 % (``samples_for_bound(0.01, 0.99)`` = 459,
 rounded up to 500); fewer than the sampled loop's :data:`MONTE_CARLO_SAMPLES`: the batched
 high-fidelity loop costs ~5 ms per plant, and the design model runs beside it."""
+
+
+VALIDATE_POOL_MIN_HIFI_CASES = 512
+"""Fewest high-fidelity cases for which ``validate`` starts a worker per core by default:
+starting two spawned workers costs about 6 s of CPU, which a 500-case run does not win back
+(9.9 s in this process against 10.1 s on 2 workers) and a 2000-case run does (32.7 s against
+21.8 s; idle 2-core machine, 2026-12-22)."""
+
+
+def validate_workers(fidelity: str, samples: int) -> int | None:
+    """``validate``'s default ``--workers``: 1 (this process) on the sampled loop, whose C
+    kernel already runs on both cores (10 000 plants: 17.2 s in this process against 18.9 s on
+    2 workers, measured as above), and for a high-fidelity run of at most
+    :data:`VALIDATE_POOL_MIN_HIFI_CASES` cases; None (one per core) otherwise."""
+    if fidelity == "sampled" or (
+        fidelity == "high" and samples + 1 <= VALIDATE_POOL_MIN_HIFI_CASES
+    ):
+        return 1
+    return None
 
 
 def samples_for_bound(bound: float, confidence: float) -> int:

@@ -66,12 +66,14 @@ def _add_config_and_out(p: argparse.ArgumentParser, command: str) -> None:
     add_out(p, f"runs/{command}-<time>")
 
 
-def _add_parallel(p: argparse.ArgumentParser) -> None:
+def _add_parallel(
+    p: argparse.ArgumentParser, default: str = "one per core; 1 = in this process"
+) -> None:
     g = p.add_argument_group("parallel simulation")
     add_whole(
         g,
         "--workers",
-        "local worker processes (default: one per core; 1 = in this process)",
+        f"local worker processes (default: {default})",
         minimum=1,
         metavar="W",
     )
@@ -275,7 +277,12 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
         "a case also fails when unstable); every loop in chunks of plants over --workers or "
         "--scheduler, the same result for any of them",
     )
-    _add_parallel(p)
+    _add_parallel(
+        p,
+        "in this process for the sampled loop, whose C kernel runs on every core, and for "
+        f"a high-fidelity run of at most {defaults.VALIDATE_POOL_MIN_HIFI_CASES} cases; else "
+        "one per core",
+    )
     _add_config_and_out(p, "validate")
 
 
@@ -381,6 +388,8 @@ def _run_validate(args: argparse.Namespace) -> ExitCode:
     for key in ("samples", "seed", "confidence"):
         if getattr(args, key) is None:
             setattr(args, key, mc_table[key])
+    if args.workers is None and args.scheduler is None:
+        args.workers = defaults.validate_workers(args.fidelity, args.samples)
     spec, source = _validation_spec(args, loaded, cfg)
     if args.fidelity == "high":
         return _run_validate_high(args, loaded, cfg, box, out, spec)
