@@ -118,11 +118,19 @@ class Executor:
 
     def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
         """``fn(x) for x in items`` as a stream in the items' order, with at most
-        :meth:`window` items submitted and not yet consumed (memory bounded whatever the
-        number of items). Default: :meth:`map` one window at a time."""
-        step = self.window()
-        for s in range(0, len(items), step):
-            yield from self.map(fn, items[s : s + step])
+        :meth:`window` items submitted (:meth:`_submit`) and not yet consumed (memory
+        bounded whatever the number of items)."""
+        pending: collections.deque[Any] = collections.deque()
+        for item in items:
+            pending.append(self._submit(fn, item))
+            if len(pending) >= self.window():
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+    def _submit(self, fn: Callable[[Any], Any], item: Any) -> Any:
+        """Start ``fn(item)`` elsewhere; a future (``.result()``) of it."""
+        raise NotImplementedError
 
     def window(self) -> int:
         """Items in flight at most in :meth:`imap`: two per worker (one running, one queued)."""
@@ -250,13 +258,7 @@ class LocalPoolExecutor(Executor):
             yield from SerialExecutor().imap(fn, items)
             return
         try:
-            pending: collections.deque[Any] = collections.deque()
-            for item in items:
-                pending.append(self._ensure().submit(fn, item))
-                if len(pending) >= self.window():
-                    yield pending.popleft().result()
-            while pending:
-                yield pending.popleft().result()
+            yield from super().imap(fn, items)
         except KeyboardInterrupt:  # Ctrl-C or a stop signal: do not wait for the workers
             if self._pool is not None:
                 stop_workers(self._pool)
@@ -265,6 +267,9 @@ class LocalPoolExecutor(Executor):
         except BrokenProcessPool:
             self.close()
             raise SolverError(_BROKEN_POOL) from None
+
+    def _submit(self, fn: Callable[[Any], Any], item: Any) -> Any:
+        return self._ensure().submit(fn, item)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -318,14 +323,8 @@ class DaskExecutor(Executor):
             _report(progress, k, len(items))
         return out
 
-    def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
-        pending: collections.deque[Any] = collections.deque()
-        for item in items:
-            pending.append(self.client.submit(fn, item, pure=False))
-            if len(pending) >= self.window():
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
+    def _submit(self, fn: Callable[[Any], Any], item: Any) -> Any:
+        return self.client.submit(fn, item, pure=False)
 
     def close(self) -> None:
         if self._owns_client and self.client is not None:
