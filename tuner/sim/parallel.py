@@ -237,28 +237,27 @@ class LocalPoolExecutor(Executor):
     ) -> list[Any]:
         if len(items) <= 1:  # starting processes would cost more than the work
             return SerialExecutor().map(fn, items, progress)
-        try:
+        out = []
+        with self._guarded():
             futures = [self._ensure().submit(fn, item) for item in items]
-            out = []
             for k, fut in enumerate(futures, 1):
                 out.append(fut.result())
                 _report(progress, k, len(items))
-        except KeyboardInterrupt:  # Ctrl-C or a stop signal: do not wait for the workers
-            if self._pool is not None:
-                stop_workers(self._pool)
-                self._pool = None
-            raise
-        except BrokenProcessPool:
-            self.close()
-            raise SolverError(_BROKEN_POOL) from None
         return out
 
     def imap(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
         if len(items) <= 1:
             yield from SerialExecutor().imap(fn, items)
             return
-        try:
+        with self._guarded():
             yield from super().imap(fn, items)
+
+    @contextlib.contextmanager
+    def _guarded(self) -> Iterator[None]:
+        """Ctrl-C or a stop signal stops the workers at once (:func:`stop_workers`, no waiting
+        for their tasks); a dead worker becomes one clear SolverError."""
+        try:
+            yield
         except KeyboardInterrupt:  # Ctrl-C or a stop signal: do not wait for the workers
             if self._pool is not None:
                 stop_workers(self._pool)
