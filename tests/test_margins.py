@@ -14,6 +14,7 @@ import pytest
 from _shared import STABLE, TABLE1
 
 from plant.errors import ConfigError
+from plant.hifi_sim import zoh_stack
 from plant.uncertainty import UncertaintyBox
 from tuner.analysis.margin_study import margin_study
 from tuner.control.cl_gains import CLGains
@@ -28,7 +29,6 @@ from tuner.sim.sampled_loop import (
     discretise,
     nominal_scenario,
     open_loop_matrices,
-    zoh,
 )
 from tuner.sim.statespace import to_statespace
 
@@ -179,7 +179,7 @@ def _growth(scenario, loop, tau_s, sub=200, n=3000):
     plants = discretise([scenario], loop)
     A, B = continuous_plants([scenario], loop)
     T, nx = loop.dt, A.shape[1]
-    Ph, Gh = (a[0] for a in zoh(A, B, T / sub))
+    Ph, Gh = (a[0] for a in zoh_stack(A, B, T / sub))
     q = round(tau_s / (T / sub))  # delay in sub-steps
     F = plants.F[0][: nx + 4, : nx + 4]
     H = (K_TUNED @ plants.Ce[0])[: nx + 4]

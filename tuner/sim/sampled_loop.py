@@ -42,7 +42,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 from plant.assumed_modes import (
     AssumedModesParams,
@@ -52,7 +51,7 @@ from plant.assumed_modes import (
     measure_outputs,
 )
 from plant.errors import ConfigError
-from plant.hifi_sim import HifiSpec
+from plant.hifi_sim import HifiSpec, zoh_stack
 from plant.sensors import SensorSpec
 from plant.uncertainty import LOOP_NOMINAL, Scenario
 from plant.validation import choice, real, whole
@@ -83,7 +82,6 @@ __all__ = [
     "spectral_radius",
     "stability_check",
     "trajectory_function",
-    "zoh",
 ]
 
 ALPHA_SOURCES: tuple[str, ...] = ("gauge", "tip")
@@ -366,17 +364,6 @@ def continuous_plants(scenarios: list[Scenario], loop: LoopModel) -> tuple[np.nd
     return _continuous_plants(tuple(scenarios), loop.n_modes, loop.stiffness_match)
 
 
-def zoh(A: np.ndarray, B: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
-    """exp(A s) and int_0^s exp(A r) dr B of stacked (A, B), (S, n, n) and (S, n): the
-    exact zero-order-hold step over s [s] (``[Phi Gamma; 0 1] = expm([A B; 0 0] s)``)."""
-    S, nx = B.shape
-    aug = np.zeros((S, nx + 1, nx + 1))
-    aug[:, :nx, :nx] = A
-    aug[:, :nx, nx] = B
-    E = scipy.linalg.expm(aug * s)
-    return E[:, :nx, :nx], E[:, :nx, nx]
-
-
 @lru_cache(maxsize=8)
 def _zoh_plants(
     scenarios: tuple[Scenario, ...],
@@ -389,7 +376,7 @@ def _zoh_plants(
     same scenarios are discretised for both alpha readings and for many gain rows)."""
     S = len(scenarios)
     A, B = _continuous_plants(scenarios, n_modes, stiffness_match)
-    Phi, Gamma = zoh(A, B, dt)
+    Phi, Gamma = zoh_stack(A, B, dt)
     nx = A.shape[1]
     P = _parameter_columns(scenarios, n_modes, stiffness_match)
     rows = _output_rows(n_modes, gauge_position).map(S)(P)
