@@ -69,7 +69,14 @@ def plot_hifi_compare(
         k = len(traces) - 1
         which = f"{k}" if samples is None or samples == k else f"the worst {k} of {samples}"
         ax1.plot([], [], color="tab:blue", lw=0.6, alpha=0.5, label=f"design, {which} box samples")
-        ax1.plot([], [], color="tab:orange", lw=0.6, alpha=0.5, label=f"high fidelity, {k} samples")
+        ax1.plot(
+            [],
+            [],
+            color="tab:orange",
+            lw=0.6,
+            alpha=0.5,
+            label=f"high fidelity, the same {k} samples",
+        )
     ax1.set_title("(a) tracking of the reference (nominal plant bold)")
     ax1.set_xlabel("time [s]")
     ax1.set_ylabel("tip angle θ+α [deg]")
