@@ -146,15 +146,13 @@ def _valid_cached(lib: str, stamp: str) -> bool:
         return False
 
 
-def cached_build(
-    source: str, name: str, scratch: str | None = None, flags: Sequence[str] = BUILD_FLAGS
-) -> str | None:
+def cached_build(source: str, name: str, flags: Sequence[str] = BUILD_FLAGS) -> str | None:
     """The path of a shared library built from the C ``source`` with ``flags``.
 
     From the cache (:func:`cache_dir`) when a valid copy is there (no compiler call), else
     compiled and stored there atomically; when the cache folder cannot be written, or is not
-    private to this user (group or others may write in it), compiled in ``scratch`` (default
-    a new :func:`scratch_dir`). None when no C compiler works or the
+    private to this user (group or others may write in it), compiled in a new
+    :func:`scratch_dir`. None when no C compiler works or the
     build fails.
     """
     cc = c_compiler()
@@ -175,7 +173,7 @@ def cached_build(
     except (OSError, subprocess.SubprocessError):
         pass
     try:
-        where = scratch or scratch_dir(NATIVE_PREFIX)
+        where = scratch_dir(NATIVE_PREFIX)
         out = os.path.join(where, f"{name}.so")
         _compile_source(source, name, flags, where, out)
         return out
@@ -370,9 +368,9 @@ class CompiledFunction:
     may call concurrently (ctypes releases the GIL during the call).
     """
 
-    def __init__(self, fn: ca.Function, directory: str | None = None) -> None:
+    def __init__(self, fn: ca.Function) -> None:
         name = fn.name()
-        lib_path = cached_build(casadi_source(fn), name, directory)
+        lib_path = cached_build(casadi_source(fn), name)
         if lib_path is None:
             raise OSError(f"{name}: no C compiler could build it")
         self._lib = ctypes.CDLL(lib_path)
